@@ -1,0 +1,117 @@
+"""Invalid-point filters and normals, computed on the depth grid.
+
+Grid operations (3×3 neighbourhoods) cost a few passes over the image, so they keep up with GPU
+stages at tens of images per second; KD-tree work is kept to small, downsampled clouds.
+All masks are (H, W) bool with True = keep; all depths are planar metres.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from operators.geometry.errors import GeometryError
+
+_K3 = np.ones((3, 3), np.uint8)
+
+
+def finite_positive(depth: np.ndarray) -> np.ndarray:
+    """(H, W) bool: finite and > 0."""
+    d = np.asarray(depth)
+    return np.isfinite(d) & (d > 0)
+
+
+def range_mask(depth_m: np.ndarray, near_m: float = 0.05, far_m: float = 100.0) -> np.ndarray:
+    """(H, W) bool: near_m ≤ depth ≤ far_m (non-finite depths fail)."""
+    d = np.asarray(depth_m)
+    with np.errstate(invalid="ignore"):
+        return (d >= near_m) & (d <= far_m)
+
+
+def depth_edges(depth: np.ndarray, valid: np.ndarray, rtol: float = 0.04) -> np.ndarray:
+    """(H, W) bool: True on depth discontinuities.
+
+    A pixel is an edge when, over its valid 3×3 neighbours, (max − min) / depth > rtol — the rule
+    MoGe's CLI applies (`depth_map_edge`, rtol 0.04). Works on any depth-like map (metric or
+    relative depth; pass depth, not disparity). Invalid neighbours are ignored.
+    """
+    d = np.asarray(depth, dtype=np.float32)
+    v = np.asarray(valid, dtype=bool)
+    hi = cv2.dilate(np.where(v, d, 0.0).astype(np.float32), _K3)
+    lo = cv2.erode(np.where(v, d, np.float32(np.finfo(np.float32).max)).astype(np.float32), _K3)
+    with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
+        return v & ((hi - lo) > rtol * d)
+
+
+def flying_pixels(depth_m: np.ndarray, valid: np.ndarray, rtol: float = 0.1, ksize: int = 5) -> np.ndarray:
+    """(H, W) bool: True on isolated pixels whose depth differs from the local median by > rtol.
+
+    A grid stand-in for statistical outlier removal: a median of the valid neighbourhood (invalid
+    pixels are filled with the pixel's own depth first so holes do not pull the median down).
+    """
+    if ksize not in (3, 5):
+        raise GeometryError(f"ksize must be 3 or 5 (OpenCV's float median), got {ksize}")
+    d = np.asarray(depth_m, dtype=np.float32)
+    v = np.asarray(valid, dtype=bool)
+    filled = np.where(v, d, cv2.dilate(np.where(v, d, 0).astype(np.float32), np.ones((ksize, ksize), np.uint8)))
+    med = cv2.medianBlur(filled.astype(np.float32), ksize)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return v & (np.abs(d - med) > rtol * med)
+
+
+def normals_from_points(points: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per-pixel unit normals from an (H, W, 3) camera-frame point map.
+
+    The cross product of the horizontal and vertical central differences, oriented towards the
+    camera (n · P < 0). Returns (normals (H, W, 3) float32, ok (H, W) bool) — ok is False where a
+    neighbour needed for the differences is invalid or the cross product vanishes (those pixels
+    get the normal (0, 0, −1), facing the camera, so a kept point never carries NaN).
+    """
+    p = np.asarray(points, dtype=np.float32)
+    v = np.asarray(valid, dtype=bool)
+    H, W = v.shape
+    dx = np.zeros_like(p)
+    dy = np.zeros_like(p)
+    dx[:, 1:-1] = p[:, 2:] - p[:, :-2]
+    dy[1:-1, :] = p[2:, :] - p[:-2, :]
+    ok = np.zeros((H, W), bool)
+    ok[1:-1, 1:-1] = v[1:-1, 2:] & v[1:-1, :-2] & v[2:, 1:-1] & v[:-2, 1:-1] & v[1:-1, 1:-1]
+    n = np.cross(dx, dy)
+    norm = np.sqrt(np.einsum("hwc,hwc->hw", n, n))
+    ok &= norm > 1e-12
+    with np.errstate(invalid="ignore", divide="ignore"):
+        n /= norm[..., None]
+    flip = np.einsum("hwc,hwc->hw", n, p) > 0
+    n[flip] *= -1
+    n[~ok] = (0.0, 0.0, -1.0)
+    return n, ok
+
+
+def voxel_downsample_indices(points: np.ndarray, voxel_m: float) -> np.ndarray:
+    """Indices (sorted) of one point per occupied voxel of edge `voxel_m` (the first in input order)."""
+    if voxel_m <= 0:
+        raise GeometryError(f"voxel size must be positive, got {voxel_m}")
+    p = np.asarray(points, dtype=np.float32)
+    if len(p) == 0:
+        return np.zeros(0, np.int64)
+    q = np.floor((p - p.min(0)) / voxel_m).astype(np.int64)
+    dims = q.max(0) + 1
+    keys = (q[:, 0] * dims[1] + q[:, 1]) * dims[2] + q[:, 2]
+    _, first = np.unique(keys, return_index=True)
+    return np.sort(first)
+
+
+def statistical_outliers(points: np.ndarray, k: int = 16, std_ratio: float = 2.5) -> np.ndarray:
+    """(N,) bool: True for points whose mean distance to their k neighbours exceeds mean + std_ratio·std.
+
+    The rule of open3d's `remove_statistical_outlier`, with a SciPy KD-tree; meant for small clouds
+    (one object, or a voxel-downsampled scene): it is O(N log N) with a large constant.
+    """
+    from scipy.spatial import cKDTree
+
+    p = np.asarray(points, dtype=np.float64)
+    if len(p) <= k:
+        return np.zeros(len(p), bool)
+    dist, _ = cKDTree(p).query(p, k=k + 1)
+    mean_d = dist[:, 1:].mean(1)
+    return mean_d > mean_d.mean() + std_ratio * mean_d.std()

@@ -1,0 +1,300 @@
+"""Typed run configuration: YAML in, validated pydantic models out, with a stable hash.
+
+Every field is documented; unknown keys are errors (with a "did you mean" hint); cross-field
+rules fail when the YAML loads, not an hour into a run.
+"""
+
+from __future__ import annotations
+
+import difflib
+import hashlib
+import json
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from operators.geometry.fusion import DEFAULT_METHOD_FOR_KIND, METHODS, METHODS_FOR_KIND, RELATIVE_KINDS
+
+
+class ConfigError(ValueError):
+    """A configuration problem; the message names the field and the fix."""
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+
+
+# ---------------------------------------------------------------- sources
+class FolderSource(_Strict):
+    """Every image under a local folder or fsspec URL."""
+
+    type: Literal["folder"] = "folder"
+    path: str = Field(description="Folder or URL (s3://, gs://, memory://) searched recursively for images.")
+    extensions: list[str] = Field(
+        default=[".jpg", ".jpeg", ".png", ".bmp", ".webp", ".tif", ".tiff", ".ppm"],
+        description="File extensions (case-insensitive) that count as images.",
+    )
+    dataset: str | None = Field(default=None, description="Dataset name prefixed to image ids (default: folder name).")
+
+
+class CocoSource(_Strict):
+    """A COCO instances JSON plus its image root."""
+
+    type: Literal["coco"] = "coco"
+    annotations: str = Field(description="Path/URL of the COCO instances JSON.")
+    images: str = Field(description="Folder/URL the JSON's file_name entries are relative to.")
+    dataset: str | None = Field(default=None, description="Dataset name prefixed to image ids (default: JSON stem).")
+
+
+class ManifestSource(_Strict):
+    """A JSONL/CSV/Parquet table, one row per image (RGB-D datasets, predictions made elsewhere)."""
+
+    type: Literal["manifest"] = "manifest"
+    path: str = Field(description="JSONL, CSV or Parquet file; columns: image, optional image_id, depth, ...")
+    dataset: str | None = Field(default=None, description="Dataset name prefixed to image ids (default: file stem).")
+
+
+Source = Annotated[FolderSource | CocoSource | ManifestSource, Field(discriminator="type")]
+
+
+# ---------------------------------------------------------------- stages
+class Resources(_Strict):
+    """What one worker of a stage reserves."""
+
+    num_gpus: float = Field(default=0.0, ge=0, description="GPUs per actor (fractions share a GPU).")
+    num_cpus: float = Field(default=1.0, gt=0, description="CPUs per worker.")
+    concurrency: int = Field(default=1, ge=1, description="Actors in the stage's fixed-size pool.")
+
+
+BACKENDS: dict[str, tuple[str, ...]] = {
+    "intrinsics": ("input", "exif", "default_fov", "fake"),
+    "relative_depth": ("input", "fake"),
+    "metric_depth": ("input", "fake"),
+    "gravity": ("input", "floor_plane", "fake"),
+    "box_masks": (),
+}
+"""Backends this build provides per stage. Model backends (hf, onnx, moge, ...) join as they land."""
+
+
+class StageConfig(_Strict):
+    """One model stage: which backend computes it and how it is batched."""
+
+    backend: str = Field(description="Backend name; see `lift3d doctor` for those available.")
+    model: str | None = Field(default=None, description="Hub id, local path or URL of the weights.")
+    column: str | None = Field(default=None, description="`input` backend: the source column to read.")
+    kind: str | None = Field(default=None, description="relative_depth: the map's kind when the backend cannot tell.")
+    batch_size: int = Field(default=8, ge=1, description="Images per model call.")
+    resources: Resources = Field(default_factory=Resources)
+    options: dict[str, Any] = Field(default_factory=dict, description="Backend-specific options.")
+
+
+class Stages(_Strict):
+    """The model stages, in pipeline order; null switches a stage off."""
+
+    intrinsics: StageConfig | None = Field(default=None, description="K for each image.")
+    relative_depth: StageConfig | None = Field(default=None, description="Fine geometry up to scale (and shift).")
+    metric_depth: StageConfig | None = Field(default=None, description="Depth in metres.")
+    gravity: StageConfig | None = Field(default=None, description="Gravity direction in the camera frame.")
+    box_masks: StageConfig | None = Field(default=None, description="Box-prompted segmenter for boxes-only data.")
+
+    @model_validator(mode="after")
+    def _backends_exist(self) -> Stages:
+        for name, known in BACKENDS.items():
+            stage = getattr(self, name)
+            if stage is not None and stage.backend not in known:
+                hint = f"; available: {', '.join(known)}" if known else " (no backend for this stage yet: set it to null)"
+                raise ValueError(f"stages.{name}.backend: unknown backend {stage.backend!r}{hint}")
+        return self
+
+
+class FusionConfig(_Strict):
+    """How relative depth is calibrated to metric depth."""
+
+    method: str = Field(default="mean_ratio", description=f"One of {METHODS}; mean_ratio is the paper's rule.")
+    trim: float = Field(default=0.0, ge=0.0, lt=0.5, description="Fraction of worst-fitting pixels dropped, then refit.")
+
+    @field_validator("method")
+    @classmethod
+    def _known(cls, v: str) -> str:
+        if v not in METHODS:
+            raise ValueError(f"unknown fusion method {v!r}; use one of {METHODS}")
+        return v
+
+
+class FiltersConfig(_Strict):
+    """Invalid-point removal; every filter's count is written per scene."""
+
+    near_m: float = Field(default=0.05, gt=0, description="Drop points closer than this.")
+    far_m: float = Field(default=80.0, gt=0, description="Drop points farther than this.")
+    edge_rtol: float | None = Field(default=0.04, gt=0, description="Depth-edge threshold (MoGe's rule); null = off.")
+    flying_rtol: float | None = Field(default=0.1, gt=0, description="Isolated-pixel threshold vs local median; null = off.")
+    voxel_m: float | None = Field(default=None, gt=0, description="Voxel downsampling edge in metres; null = off.")
+    outlier_std_ratio: float | None = Field(default=None, gt=0, description="Statistical outliers (k=16); null = off.")
+
+    @model_validator(mode="after")
+    def _range(self) -> FiltersConfig:
+        if self.far_m <= self.near_m:
+            raise ValueError(f"filters.far_m ({self.far_m}) must be larger than filters.near_m ({self.near_m})")
+        return self
+
+
+class RayConfig(_Strict):
+    """How Ray is reached and sized. Not part of the config hash."""
+
+    address: str | None = Field(default=None, description="Cluster address; null = RAY_ADDRESS or a new local Ray.")
+    num_cpus: int | None = Field(default=None, ge=1, description="CPUs of a local Ray (default: all).")
+    rows_per_block: int = Field(default=16, ge=1, description="Images per read block / write task.")
+
+
+class RunConfig(_Strict):
+    """A lift3d run: where images come from, which stages run, where scenes go."""
+
+    source: Source
+    stages: Stages = Field(default_factory=Stages)
+    fusion: FusionConfig = Field(default_factory=FusionConfig)
+    filters: FiltersConfig = Field(default_factory=FiltersConfig)
+    output: str = Field(description="Output root: local path or fsspec URL (s3://bucket/prefix).")
+    storage_options: dict[str, Any] = Field(default_factory=dict, description="fsspec options (e.g. endpoint_url).")
+    ray: RayConfig = Field(default_factory=RayConfig)
+    limit: int | None = Field(default=None, ge=1, description="Process at most this many source images.")
+
+    @model_validator(mode="after")
+    def _cross_field(self) -> RunConfig:
+        s = self.stages
+        if s.metric_depth is None:
+            raise ValueError(
+                "stages.metric_depth is required: depth needs a metric scale (a metric model, or "
+                "`{backend: input, column: depth}` for sensor depth)"
+            )
+        if s.intrinsics is None:
+            raise ValueError("stages.intrinsics is required: use `{backend: default_fov}` for an explicit FoV prior")
+        if s.relative_depth is not None:
+            kind = relative_kind(s.relative_depth)
+            if kind is not None:
+                if kind not in RELATIVE_KINDS:
+                    raise ValueError(f"stages.relative_depth.kind: unknown kind {kind!r}; use one of {RELATIVE_KINDS}")
+                if self.fusion.method not in METHODS_FOR_KIND[kind]:
+                    raise ValueError(
+                        f"fusion.method {self.fusion.method!r} cannot calibrate {kind} "
+                        f"(treating disparity as depth is a bug); set fusion.method to "
+                        f"{DEFAULT_METHOD_FOR_KIND[kind]!r}"
+                    )
+        for name in BACKENDS:
+            st = getattr(s, name)
+            if st is not None and st.backend == "input" and not st.column and name != "intrinsics":
+                raise ValueError(f"stages.{name}: the input backend needs `column:` naming the source column")
+        return self
+
+    def model_stage_names(self) -> list[str]:
+        return [n for n in BACKENDS if getattr(self.stages, n) is not None]
+
+
+def relative_kind(stage: StageConfig) -> str | None:
+    """The relative depth kind a stage produces, when known at load time."""
+    if stage.kind:
+        return stage.kind
+    if stage.backend == "fake":
+        return stage.options.get("kind", "scale_invariant_depth")
+    return None
+
+
+# ---------------------------------------------------------------- loading
+def _format_error(err: ValidationError, raw: dict) -> str:
+    lines = []
+    for e in err.errors():
+        loc = ".".join(str(p) for p in e["loc"] if not (isinstance(p, str) and p in ("folder", "coco", "manifest")))
+        if e["type"] == "extra_forbidden":
+            key = str(e["loc"][-1])
+            parent_model = _model_at(raw, e["loc"][:-1])
+            hint = ""
+            if parent_model is not None:
+                close = difflib.get_close_matches(key, list(parent_model.model_fields), n=1)
+                hint = f" — did you mean {close[0]!r}?" if close else f" — allowed: {', '.join(parent_model.model_fields)}"
+            lines.append(f"  {loc}: unknown key{hint}")
+        else:
+            msg = e["msg"].removeprefix("Value error, ")
+            got = f" (got {e['input']!r})" if e["type"] not in ("missing",) and not isinstance(e["input"], dict) else ""
+            lines.append(f"  {loc or '<top>'}: {msg}{got}")
+    return "invalid config:\n" + "\n".join(lines)
+
+
+def _model_at(raw: dict, loc: tuple) -> type[BaseModel] | None:
+    """The pydantic model class that validates the mapping at `loc` (for key suggestions)."""
+    model: type[BaseModel] = RunConfig
+    node: Any = raw
+    for part in loc:
+        if isinstance(part, int) or part in ("folder", "coco", "manifest"):
+            continue
+        field = model.model_fields.get(str(part))
+        node = node.get(part, {}) if isinstance(node, dict) else {}
+        if field is None:
+            return None
+        ann = field.annotation
+        if part == "source":
+            kind = node.get("type", "folder") if isinstance(node, dict) else "folder"
+            model = {"folder": FolderSource, "coco": CocoSource, "manifest": ManifestSource}.get(kind, FolderSource)
+            continue
+        candidates = [a for a in getattr(ann, "__args__", (ann,)) if isinstance(a, type) and issubclass(a, BaseModel)]
+        if not candidates:
+            return None
+        model = candidates[0]
+    return model
+
+
+def apply_overrides(raw: dict, overrides: list[str]) -> dict:
+    """Apply `a.b.c=value` overrides (value parsed as YAML) to a raw config mapping."""
+    for item in overrides:
+        if "=" not in item:
+            raise ConfigError(f"--set expects KEY=VALUE (e.g. stages.metric_depth.batch_size=8), got {item!r}")
+        key, value = item.split("=", 1)
+        parts = [p for p in key.strip().split(".") if p]
+        if not parts:
+            raise ConfigError(f"--set: empty key in {item!r}")
+        node = raw
+        for p in parts[:-1]:
+            if not isinstance(node.get(p), dict):
+                node[p] = {}
+            node = node[p]
+        node[parts[-1]] = yaml.safe_load(value)
+    return raw
+
+
+def load_config(source: str | Path | dict, overrides: list[str] | None = None) -> RunConfig:
+    """Load and validate a run config from a YAML path (or an already-parsed mapping)."""
+    if isinstance(source, dict):
+        raw = json.loads(json.dumps(source))
+    else:
+        path = Path(source)
+        if not path.is_file():
+            raise ConfigError(f"config file not found: {path}")
+        try:
+            raw = yaml.safe_load(path.read_text()) or {}
+        except yaml.YAMLError as e:
+            raise ConfigError(f"{path}: not valid YAML: {e}") from None
+    if not isinstance(raw, dict):
+        raise ConfigError("a config must be a YAML mapping (source:, stages:, output:, ...)")
+    raw = apply_overrides(raw, overrides or [])
+    try:
+        return RunConfig.model_validate(raw)
+    except ValidationError as e:
+        raise ConfigError(_format_error(e, raw)) from None
+
+
+_NOT_HASHED_STAGE_FIELDS = {"batch_size", "resources"}
+
+
+def config_hash(cfg: RunConfig) -> str:
+    """A stable hash of everything that changes the outputs.
+
+    Ray settings, batch sizes, resources, the output root and `limit` do not change any scene, so
+    a resume may tune them freely.
+    """
+    data = cfg.model_dump(mode="json", exclude={"ray", "output", "storage_options", "limit"})
+    for stage in data["stages"].values():
+        if isinstance(stage, dict):
+            for f in _NOT_HASHED_STAGE_FIELDS:
+                stage.pop(f, None)
+    blob = json.dumps(data, sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]

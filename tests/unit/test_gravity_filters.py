@@ -1,0 +1,164 @@
+"""Gravity alignment, the floor-plane fallback and grid filters against exact geometry."""
+
+import numpy as np
+import pytest
+
+from operators.geometry import filters
+from operators.geometry.errors import GeometryError
+from operators.geometry.gravity import (
+    R_world_from_gravity,
+    angle_between_deg,
+    fit_floor_plane,
+    g_cam_from_geocalib,
+    g_cam_from_perspective_fields,
+    roll_pitch_from_g_cam,
+    world_frame,
+)
+from operators.geometry.projection import backproject_map
+
+K = np.array([[300.0, 0, 159.5], [0, 300.0, 119.5], [0, 0, 1]])
+
+
+def g_from_tilt(pitch_down_deg, roll_deg=0.0):
+    """Gravity of a camera pitched down and rolled (built by rotating the upright g)."""
+    p, r = np.radians(pitch_down_deg), np.radians(roll_deg)
+    Rx = np.array([[1, 0, 0], [0, np.cos(p), -np.sin(p)], [0, np.sin(p), np.cos(p)]])
+    Rz = np.array([[np.cos(r), -np.sin(r), 0], [np.sin(r), np.cos(r), 0], [0, 0, 1]])
+    return Rz @ Rx @ np.array([0, 1.0, 0])
+
+
+def floor_scene(g, height=1.5, h=240, w=320, table=None):
+    """Planar depth of a floor (and optionally a table top) seen by a camera at `height`."""
+    R = R_world_from_gravity(g)
+    jj, ii = np.meshgrid(np.arange(w), np.arange(h))
+    rays = np.stack([(jj - K[0, 2]) / K[0, 0], (ii - K[1, 2]) / K[1, 1], np.ones_like(jj, float)], -1)
+    rz = rays @ R[2]
+    with np.errstate(divide="ignore"):
+        depth = np.where(rz < -1e-6, height / -rz, 0.0)
+        if table is not None:  # a horizontal top at table_h covering the image's lower-centre region
+            table_h, (r0, r1, c0, c1) = table
+            dt = np.where(rz < -1e-6, (height - table_h) / -rz, 0.0)
+            region = np.zeros((h, w), bool)
+            region[r0:r1, c0:c1] = True
+            depth = np.where(region & (dt > 0), dt, depth)
+    depth[depth > 30] = 0
+    return depth.astype(np.float32)
+
+
+def test_R_is_rotation_with_z_up_and_x_from_camera_right():
+    g = g_from_tilt(25, 10)
+    R = R_world_from_gravity(g)
+    np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
+    assert np.linalg.det(R) == pytest.approx(1.0)
+    np.testing.assert_allclose(R @ g, [0, 0, -1], atol=1e-12)
+    cam_x_world = R @ np.array([1.0, 0, 0])
+    assert cam_x_world[1] == pytest.approx(0, abs=1e-12) and cam_x_world[0] > 0
+    # upright, level camera: forward is world +y
+    np.testing.assert_allclose(R_world_from_gravity([0, 1, 0]) @ [0, 0, 1], [0, 1, 0], atol=1e-12)
+
+
+def test_R_stays_defined_when_camera_rolled_90_degrees():
+    R = R_world_from_gravity([1.0, 0, 0])
+    np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
+    np.testing.assert_allclose(R @ [1.0, 0, 0], [0, 0, -1], atol=1e-12)
+
+
+def test_geocalib_and_perspective_fields_conventions():
+    # roll = pitch = 0: gravity points down the image (+y); GeoCalib's vec3d (up) is its negation.
+    np.testing.assert_allclose(g_cam_from_geocalib(0, 0), [0, 1, 0], atol=1e-12)
+    # pitch > 0 looks up: gravity gains a backward (−z) component
+    assert g_cam_from_geocalib(0, np.radians(10))[2] < 0
+    np.testing.assert_allclose(g_cam_from_perspective_fields(12.0, -7.0), g_cam_from_geocalib(np.radians(12), np.radians(-7)))
+    for r, p in [(0.3, -0.2), (-1.0, 0.5), (2.5, 0.1)]:
+        rr, pp = roll_pitch_from_g_cam(g_cam_from_geocalib(r, p))
+        assert (rr, pp) == pytest.approx((r, p), abs=1e-12)
+    # a camera tilted down by 20° has GeoCalib pitch −20°
+    assert np.degrees(roll_pitch_from_g_cam(g_from_tilt(20))[1]) == pytest.approx(-20)
+
+
+@pytest.mark.parametrize("pitch,roll", [(15, 0), (30, 8), (5, -12)])
+def test_gravity_given_puts_floor_at_z0_and_records_height(pitch, roll):
+    g = g_from_tilt(pitch, roll)
+    depth = floor_scene(g, height=1.6, table=(0.75, (140, 200, 100, 220)))
+    pmap = backproject_map(depth, K)
+    valid = depth > 0
+    normals, ok = filters.normals_from_points(pmap, valid)
+    pts, nrm = pmap[valid & ok], normals[valid & ok]
+    frame = world_frame(pts, nrm, g)
+    assert frame.origin_method == "floor"
+    assert frame.camera_height_m == pytest.approx(1.6, abs=1e-3)
+    z = pts @ frame.R[2] + frame.t[2]
+    floor = np.abs(z) < 0.01
+    assert np.abs(z[floor]).max() < 1e-3
+    assert np.median(z[~floor]) == pytest.approx(0.75, abs=1e-3)  # the table top
+
+
+@pytest.mark.parametrize("pitch,roll", [(20, 0), (35, 10), (10, -15)])
+def test_floor_plane_fallback_recovers_gravity_and_height_ignoring_table(pitch, roll):
+    g = g_from_tilt(pitch, roll)
+    depth = floor_scene(g, height=1.4, table=(0.8, (120, 230, 60, 260)))
+    pmap = backproject_map(depth, K)
+    valid = depth > 0
+    normals, ok = filters.normals_from_points(pmap, valid)
+    pts, nrm = pmap[valid & ok], normals[valid & ok]
+    frame = world_frame(pts, nrm, None)
+    assert frame.gravity_method == "floor_plane"
+    assert angle_between_deg(frame.g_cam, g) < 0.1
+    assert frame.camera_height_m == pytest.approx(1.4, abs=2e-3)
+
+
+def test_no_floor_without_gravity_is_a_clear_error():
+    rng = np.random.default_rng(0)
+    wall = np.column_stack([rng.uniform(-2, 2, 5000), rng.uniform(-1, 1, 5000), np.full(5000, 3.0)])
+    normals = np.tile([0, 0, -1.0], (5000, 1))
+    assert fit_floor_plane(wall, normals) is None
+    with pytest.raises(GeometryError, match="no floor"):
+        world_frame(wall, normals, None)
+
+
+def test_percentile_origin_when_no_horizontal_surface():
+    rng = np.random.default_rng(0)
+    wall = np.column_stack([rng.uniform(-2, 2, 5000), rng.uniform(-1, 1, 5000), np.full(5000, 3.0)])
+    frame = world_frame(wall, np.tile([0, 0, -1.0], (5000, 1)), np.array([0, 1.0, 0]))
+    assert frame.origin_method == "percentile" and frame.camera_height_m is None
+    z = wall @ frame.R[2] + frame.t[2]
+    assert np.percentile(z, 1) == pytest.approx(0, abs=1e-9)
+
+
+def test_normals_from_grid_face_camera_and_match_plane():
+    g = g_from_tilt(25)
+    depth = floor_scene(g)
+    pmap = backproject_map(depth, K)
+    n, ok = filters.normals_from_points(pmap, depth > 0)
+    up_cam = -g
+    ang = np.degrees(np.arccos(np.clip(n[ok] @ up_cam, -1, 1)))
+    assert ang.max() < 0.05
+    assert not ok[0].any() and not ok[:, -1].any()  # borders lack a neighbour
+    assert np.isfinite(n).all()
+
+
+def test_depth_edges_and_flying_pixels():
+    d = np.full((50, 60), 2.0, np.float32)
+    d[:, 30:] = 4.0  # a step
+    d[10, 10] = 3.0  # an isolated flying pixel
+    v = np.ones_like(d, bool)
+    e = filters.depth_edges(d, v, rtol=0.04)
+    assert e[:, 29:31].all() and e[:, :28].sum() == 9  # step columns, plus the 3x3 around the fly
+    f = filters.flying_pixels(d, v, rtol=0.1)
+    assert f[10, 10] and f.sum() == 1
+    # invalid neighbours are ignored, not treated as depth 0
+    v2 = v.copy()
+    v2[20:25, 5:10] = False
+    assert not filters.depth_edges(np.full_like(d, 2.0), v2).any()
+
+
+def test_range_voxel_and_statistical_outliers():
+    d = np.array([[0.01, 1.0, 200.0, np.nan]], np.float32)
+    assert filters.range_mask(d, 0.05, 100).tolist() == [[False, True, False, False]]
+    rng = np.random.default_rng(0)
+    pts = rng.uniform(0, 1, (2000, 3)).astype(np.float32)
+    idx = filters.voxel_downsample_indices(pts, 0.25)
+    assert len(idx) == 64 and np.all(np.diff(idx) > 0)
+    cloud = np.vstack([rng.normal(0, 0.05, (1000, 3)), [[3, 3, 3], [-4, 0, 0]]])
+    out = filters.statistical_outliers(cloud)
+    assert out[-2:].all() and out[:-2].mean() < 0.05
