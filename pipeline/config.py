@@ -53,6 +53,9 @@ class ManifestSource(_Strict):
 
     type: Literal["manifest"] = "manifest"
     path: str = Field(description="JSONL, CSV or Parquet file; columns: image, optional image_id, depth, ...")
+    categories: str | None = Field(
+        default=None, description="JSON file with a COCO `categories` list (or a bare list) for `annotations`."
+    )
     dataset: str | None = Field(default=None, description="Dataset name prefixed to image ids (default: file stem).")
 
 

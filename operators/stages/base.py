@@ -1,0 +1,100 @@
+"""What every stage shares: the batch contract, per-row errors and provenance.
+
+A batch is a dict of equal-length numpy arrays, one row per image (Ray Data's "numpy" batch
+format). Per-image maps vary in size, so they travel as object arrays of arrays. A row whose
+`error` is non-empty has failed: later stages pass it through untouched and the writer records
+the reason in the commit log.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable, Iterable
+
+import numpy as np
+
+from operators.geometry.errors import GeometryError
+
+# Placeholders keep every column's element shape rank constant across rows, failed ones included.
+PLACEHOLDER = {
+    "image": lambda: np.zeros((1, 1, 3), np.uint8),
+    "K": lambda: np.zeros((3, 3), np.float64),
+    "g_cam": lambda: np.zeros(3, np.float64),
+    "depth_metric": lambda: np.zeros((1, 1), np.float32),
+    "depth_rel": lambda: np.zeros((1, 1), np.float32),
+    "valid_metric": lambda: np.zeros((1, 1), bool),
+    "valid_rel": lambda: np.zeros((1, 1), bool),
+}
+
+
+class RowError(Exception):
+    """A failure confined to one image; its message becomes the row's `error`."""
+
+
+def num_rows(batch: dict) -> int:
+    return len(next(iter(batch.values()))) if batch else 0
+
+
+def require(batch: dict, columns: Iterable[str], stage: str) -> None:
+    """Raise a KeyError naming the missing columns (a wiring bug, not a per-image failure)."""
+    missing = [c for c in columns if c not in batch]
+    if missing:
+        raise KeyError(f"{stage}: batch lacks column(s) {missing}; present: {sorted(batch)}")
+
+
+def errors_of(batch: dict) -> np.ndarray:
+    n = num_rows(batch)
+    if "error" not in batch:
+        batch["error"] = np.array([""] * n, dtype=object)
+    return batch["error"]
+
+
+def meta_of(batch: dict, i: int) -> dict:
+    """The row's source metadata (manifest columns) as a dict."""
+    raw = batch.get("meta")
+    if raw is None or not raw[i]:
+        return {}
+    return json.loads(raw[i])
+
+
+def object_column(values: list) -> np.ndarray:
+    out = np.empty(len(values), dtype=object)
+    for i, v in enumerate(values):
+        out[i] = v
+    return out
+
+
+def add_provenance(batch: dict, stage: str, record: dict) -> None:
+    """Merge one stage's provenance record into each row's `provenance` JSON."""
+    n = num_rows(batch)
+    prev = batch.get("provenance")
+    out = []
+    for i in range(n):
+        p = json.loads(prev[i]) if prev is not None and prev[i] else {}
+        p[stage] = record
+        out.append(json.dumps(p, sort_keys=True))
+    batch["provenance"] = np.array(out, dtype=object)
+
+
+def map_rows(
+    batch: dict, outputs: dict[str, Callable[[], object]], fn: Callable[[int], dict], stage: str
+) -> dict:
+    """Run `fn(i) -> {column: value}` on every live row; failures become that row's error.
+
+    outputs: the columns fn fills, with their placeholder factory for failed rows. A GeometryError
+    or RowError is a per-image failure; anything else is a bug and propagates.
+    """
+    errs = errors_of(batch)
+    cols: dict[str, list] = {c: [] for c in outputs}
+    for i in range(num_rows(batch)):
+        vals = None
+        if not errs[i]:
+            try:
+                vals = fn(i)
+            except (GeometryError, RowError) as e:
+                errs[i] = f"{stage}: {e}"
+        for c, make in outputs.items():
+            cols[c].append(vals[c] if vals is not None else make())
+    for c, v in cols.items():
+        batch[c] = object_column(v)
+    return batch

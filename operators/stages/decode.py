@@ -1,0 +1,70 @@
+"""Decode encoded image bytes into RGB arrays, refusing decompression bombs before decoding."""
+
+from __future__ import annotations
+
+import io
+import json
+import warnings
+
+import numpy as np
+from PIL import Image, ImageOps, UnidentifiedImageError
+
+from operators.stages.base import PLACEHOLDER, RowError, map_rows, require
+
+DEFAULT_MAX_PIXELS = 100_000_000
+
+
+def decode_image(data: bytes, max_pixels: int = DEFAULT_MAX_PIXELS) -> tuple[np.ndarray, int, dict]:
+    """Decode one image to (H, W, 3) uint8 RGB, upright (EXIF orientation applied).
+
+    Returns (rgb, exif_orientation, exif tags as a JSON-able dict). Raises RowError with a specific
+    reason for empty, unreadable, truncated or oversized (by header, before decoding) input.
+    """
+    if not data:
+        raise RowError("empty file (0 bytes)")
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", Image.DecompressionBombWarning)
+            im = Image.open(io.BytesIO(data))
+            w, h = im.size
+            if w * h > max_pixels:
+                raise RowError(f"image is {w}x{h} = {w * h} pixels, over the limit of {max_pixels}")
+            from operators.backends.exif import read_exif_tags
+
+            tags = read_exif_tags(data)
+            orientation = int(tags.get("Orientation", 1) or 1)
+            im.load()
+            im = ImageOps.exif_transpose(im)
+            rgb = np.asarray(im.convert("RGB"))
+    except RowError:
+        raise
+    except (UnidentifiedImageError, Image.DecompressionBombError, Image.DecompressionBombWarning) as e:
+        raise RowError(f"not a decodable image ({type(e).__name__}: {e})") from None
+    except (OSError, SyntaxError, ValueError) as e:
+        raise RowError(f"corrupt or truncated image ({type(e).__name__}: {e})") from None
+    if rgb.ndim != 3 or rgb.shape[0] < 2 or rgb.shape[1] < 2:
+        raise RowError(f"image too small to lift: {rgb.shape[1]}x{rgb.shape[0]}")
+    return np.ascontiguousarray(rgb), orientation, {k: v for k, v in tags.items() if _jsonable(v)}
+
+
+def _jsonable(v: object) -> bool:
+    return isinstance(v, (int, float, str)) and not (isinstance(v, float) and not np.isfinite(v))
+
+
+class DecodeStage:
+    """image_bytes → image (H, W, 3) uint8, exif (JSON); drops the encoded bytes."""
+
+    def __init__(self, max_pixels: int = DEFAULT_MAX_PIXELS):
+        self.max_pixels = max_pixels
+
+    def __call__(self, batch: dict) -> dict:
+        require(batch, ["image_bytes"], "decode")
+
+        def one(i: int) -> dict:
+            rgb, orientation, tags = decode_image(batch["image_bytes"][i], self.max_pixels)
+            return {"image": rgb, "exif": json.dumps(tags)}
+
+        batch = map_rows(batch, {"image": PLACEHOLDER["image"], "exif": lambda: "{}"}, one, "decode")
+        batch["exif"] = batch["exif"].astype(object)
+        del batch["image_bytes"]
+        return batch

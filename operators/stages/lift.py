@@ -1,0 +1,156 @@
+"""The fuse + project + filter + lift stage: one row's model outputs → one scene dict.
+
+The scene dict is the writer's contract (coord, color, normal, segment, instance, depth_mm,
+camera, objects, summary); see pipeline/writer.py for the files it becomes.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+from operators.geometry import annotations as ann_geo
+from operators.geometry.boxes import frustum_box, object_boxes
+from operators.geometry.errors import GeometryError
+from operators.geometry.lift import FilterConfig, fuse_depth, lift_depth
+from operators.stages.base import RowError
+
+
+class LiftStage:
+    """Builds scenes from rows that carry image, K, depth_metric (+ depth_rel) and g_cam.
+
+    categories: the run's category table (COCO `categories`); `segment` is the index into it.
+    """
+
+    def __init__(
+        self,
+        categories: list[dict] | None = None,
+        fusion_method: str | None = None,
+        fusion_trim: float = 0.0,
+        filters: FilterConfig = FilterConfig(),
+        min_object_points: int = 20,
+    ):
+        self.categories = list(categories or [])
+        self.cat_index = {int(c["id"]): i for i, c in enumerate(self.categories)}
+        self.cat_name = {int(c["id"]): str(c.get("name", c["id"])) for c in self.categories}
+        self.fusion_method = fusion_method
+        self.fusion_trim = fusion_trim
+        self.filters = filters
+        self.min_object_points = min_object_points
+
+    def lift_row(self, batch: dict, i: int) -> dict:
+        """The scene dict of row i; raises RowError/GeometryError for a per-image failure."""
+        image_id = str(batch["image_id"][i])
+        rgb = batch["image"][i]
+        K = np.asarray(batch["K"][i], dtype=np.float64)
+        H, W = rgb.shape[:2]
+        has_rel = "depth_rel" in batch
+        depth_rel = batch["depth_rel"][i] if has_rel else None
+        valid = np.asarray(batch["valid_metric"][i], dtype=bool)
+        if has_rel:
+            valid = valid & np.asarray(batch["valid_rel"][i], dtype=bool)
+        depth_m, dvalid, cal = fuse_depth(
+            depth_rel,
+            str(batch["depth_rel_kind"][i]) if has_rel else None,
+            batch["depth_metric"][i],
+            valid,
+            method=self.fusion_method if has_rel else None,
+            trim=self.fusion_trim,
+        )
+        g = None
+        gravity_method = "floor_plane"
+        if "g_cam" in batch:
+            gv = np.asarray(batch["g_cam"][i], dtype=np.float64)
+            if np.all(np.isfinite(gv)):
+                g, gravity_method = gv, str(batch["gravity_method"][i])
+        seed = int.from_bytes(image_id.encode()[:8].ljust(8, b"\0"), "little") % (2**31)
+        res = lift_depth(rgb, depth_m, dvalid, K, g, self.filters, gravity_method=gravity_method, calibration=cal, seed=seed)
+
+        anns = json.loads(batch["annotations"][i] or "[]") if "annotations" in batch else []
+        instance = np.full(len(res.coord), -1, np.int32)
+        segment = np.full(len(res.coord), -1, np.int32)
+        objects: list[dict] = []
+        skipped: list = []
+        if anns:
+            known = self.cat_index.keys() if self.categories else None
+            decoded = ann_geo.decode_instances(anns, H, W, known)
+            skipped = [{"annotation": int(k), "reason": r} for k, r in decoded.skipped]
+            imap, ignore = ann_geo.rasterize(decoded, H, W)
+            table = ann_geo.category_index_table(decoded, self.cat_index)
+            instance, segment = ann_geo.label_points(imap, ignore, res.rows, res.cols, table)
+            boxes = {b["instance"]: b for b in object_boxes(res.coord, instance, self.min_object_points)}
+            for inst in decoded.instances:
+                if inst.iscrowd:
+                    continue
+                obj = {
+                    "instance": inst.ann_index,
+                    "annotation_id": inst.ann_id,
+                    "category_id": inst.category_id,
+                    "category": self.cat_name.get(inst.category_id, str(inst.category_id)),
+                    "bbox_xywh": [float(v) for v in inst.bbox_xywh],
+                    "mask_pixels": int(inst.area_px),
+                }
+                if inst.mask is not None:
+                    b = boxes.get(inst.ann_index, {"n_points": 0, "reason": "no points survived filtering"})
+                    obj.update({k: b.get(k) for k in ("n_points", "n_inliers", "aabb", "yaw_box", "height_m", "reason")})
+                    obj["box_method"] = "mask_points"
+                else:
+                    fb, why = frustum_box(inst.bbox_xywh, res.depth_m, res.depth_m > 0, K, res.world.R, res.world.t)
+                    obj.update(fb or {"aabb": None, "yaw_box": None, "height_m": None})
+                    obj.pop("corners_world", None)
+                    obj["n_points"] = 0
+                    obj["reason"] = why
+                    obj["box_method"] = "frustum"
+                objects.append(obj)
+
+        camera = {
+            "image_id": image_id,
+            "width": W,
+            "height": H,
+            "K": K.tolist(),
+            "K_method": str(batch["K_method"][i]) if "K_method" in batch else None,
+            **res.world.record(),
+            "calibration": cal.record() if cal is not None else {"method": "metric_only", "scale": 1.0},
+            "filters": res.counts,
+            "provenance": json.loads(batch["provenance"][i]) if "provenance" in batch and batch["provenance"][i] else {},
+            "skipped_annotations": skipped,
+        }
+        depth_mm = np.clip(np.round(res.depth_m * 1000.0), 0, 65535).astype(np.uint16)
+        summary = {
+            "dataset": str(batch["dataset"][i]) if "dataset" in batch else "",
+            "width": W,
+            "height": H,
+            "n_skipped_annotations": len(skipped),
+            "scale": float(cal.scale) if cal is not None else 1.0,
+            "calibration_abs_rel": float(cal.abs_rel) if cal is not None else 0.0,
+            "camera_height_m": float(res.world.camera_height_m) if res.world.camera_height_m is not None else float("nan"),
+            "origin_method": res.world.origin_method,
+            "gravity_method": res.world.gravity_method,
+        }
+        return {
+            "image_id": image_id,
+            "coord": res.coord,
+            "color": res.color,
+            "normal": res.normal,
+            "segment": segment,
+            "instance": instance,
+            "depth_mm": depth_mm,
+            "camera": camera,
+            "objects": objects,
+            "summary": summary,
+        }
+
+    def scenes(self, batch: dict):
+        """Yield (index, scene or None, error) for every row of the batch."""
+        errs = batch.get("error")
+        n = len(batch["image_id"])
+        for i in range(n):
+            if errs is not None and errs[i]:
+                yield i, None, str(errs[i])
+                continue
+            try:
+                yield i, self.lift_row(batch, i), ""
+            except (GeometryError, RowError) as e:
+                yield i, None, f"lift: {e}"
+

@@ -1,0 +1,198 @@
+"""The `lift3d` command line."""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+from pathlib import Path
+
+import typer
+
+from pipeline.config import ConfigError, config_hash, load_config
+
+app = typer.Typer(
+    help=(
+        "lift3d: lift 2D image datasets into metric, gravity-aligned 3D scenes with their "
+        "annotations, on Ray. Start with `lift3d demo`, then `lift3d run CONFIG`."
+    ),
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+
+SET_HELP = "Override a config value, e.g. --set stages.metric_depth.batch_size=8 (repeatable)."
+
+
+def _fail(msg: str, code: int = 2) -> None:
+    typer.secho(msg, fg=typer.colors.RED, err=True)
+    raise typer.Exit(code)
+
+
+def _quiet_ray_data() -> None:
+    """lift3d draws its own progress bar; Ray Data's per-operator bars would interleave with it."""
+    from ray.data import DataContext
+
+    ctx = DataContext.get_current()
+    ctx.enable_progress_bars = False
+    ctx.print_on_execution_start = False
+
+
+@app.command()
+def run(
+    config: Path = typer.Argument(..., help="Run config YAML (see configs/)."),
+    set_: list[str] = typer.Option([], "--set", help=SET_HELP),
+    retry_failed: bool = typer.Option(False, "--retry-failed", help="Re-run images recorded as failed."),
+    force_config: bool = typer.Option(False, "--force-config", help="Continue a root made with another config."),
+    address: str = typer.Option(None, "--address", help="Ray cluster address (default: RAY_ADDRESS or local)."),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show the live progress bar."),
+) -> None:
+    """Lift every image of the config's source; resumes an existing output root."""
+    from pipeline import runner
+
+    try:
+        cfg = load_config(config, set_)
+    except ConfigError as e:
+        _fail(str(e))
+    _quiet_ray_data()
+    try:
+        summary = runner.run(cfg, retry_failed=retry_failed, force_config=force_config, address=address, progress=progress)
+    except (ConfigError, ValueError) as e:
+        _fail(str(e))
+    typer.echo(summary.line())
+    for reason, n in summary.failures.most_common(10):
+        typer.echo(f"  failed ×{n}: {reason}")
+
+
+@app.command()
+def status(
+    root: str = typer.Argument(..., help="Output root (path or URL) of a run."),
+    as_json: bool = typer.Option(False, "--json", help="Print JSON."),
+) -> None:
+    """Done / failed (by reason) / remaining counts of an output root."""
+    from pipeline import runner
+
+    try:
+        st = runner.status(root)
+    except ConfigError as e:
+        _fail(str(e))
+    if as_json:
+        typer.echo(json.dumps(st, indent=2))
+        return
+    typer.echo(f"{st['output']}  (config {st['config_hash']})")
+    typer.echo(f"  done      {st['done']}")
+    typer.echo(f"  failed    {st['failed']}")
+    for reason, n in list(st["failed_by_reason"].items())[:20]:
+        typer.echo(f"    ×{n}  {reason}")
+    typer.echo(f"  remaining {st['remaining'] if st['remaining'] is not None else 'unknown (source unreadable)'}")
+    if st.get("images_per_s"):
+        typer.echo(f"  rate      {st['images_per_s']} images/s so far")
+
+
+@app.command()
+def validate(
+    config: Path = typer.Argument(..., help="Run config YAML."),
+    set_: list[str] = typer.Option([], "--set", help=SET_HELP),
+) -> None:
+    """Check a config and print it resolved, with its hash; starts nothing."""
+    try:
+        cfg = load_config(config, set_)
+    except ConfigError as e:
+        _fail(str(e))
+    typer.echo(json.dumps(cfg.model_dump(mode="json"), indent=2))
+    typer.echo(f"config hash: {config_hash(cfg)}")
+
+
+@app.command()
+def doctor() -> None:
+    """Versions, GPU, which backends import, and whether `import pipeline` is this project."""
+    import importlib
+    import importlib.util
+
+    from pipeline.runner import versions
+
+    for k, v in versions().items():
+        typer.echo(f"{k:>24}: {v}")
+    problems = 0
+    here = Path(__file__).resolve().parent
+    spec = importlib.util.find_spec("pipeline")
+    origin = Path(spec.origin).resolve().parent if spec and spec.origin else None
+    if origin != here:
+        problems += 1
+        typer.secho(f"`import pipeline` resolves to {origin}, not lift3d's {here}: another package "
+                    "named `pipeline` (e.g. MoGe's dlr-pipeline) shadows ours — pip uninstall it", fg="red")
+    else:
+        typer.echo(f"{'import pipeline':>24}: ok ({here})")
+    try:
+        import torch
+
+        gpu = f"{torch.cuda.device_count()} CUDA device(s)" if torch.cuda.is_available() else "none (CPU only)"
+    except ImportError:
+        gpu = "torch not installed"
+    typer.echo(f"{'gpu':>24}: {gpu}")
+    for mod, what in [
+        ("open3d", "open3d (needs libusb-1.0-0)"),
+        ("onnxruntime", "onnx backend"),
+        ("transformers", "hf backend"),
+        ("s3fs", "s3:// output roots"),
+        ("moge", "moge backend"),
+    ]:
+        try:
+            importlib.import_module(mod)
+            typer.echo(f"{what:>24}: importable")
+        except Exception as e:  # noqa: BLE001 - doctor reports any import failure verbatim
+            typer.echo(f"{what:>24}: not available ({type(e).__name__}: {str(e)[:80]})")
+    from pipeline.config import BACKENDS
+
+    for stage, names in BACKENDS.items():
+        typer.echo(f"{'backends ' + stage:>24}: {', '.join(names) or '(none yet)'}")
+    if problems:
+        raise typer.Exit(1)
+
+
+@app.command()
+def demo(
+    n: int = typer.Option(8, "--n", help="Synthetic scenes to render."),
+    out: Path = typer.Option(Path("demo_out"), "--out", help="Folder for the demo's data and outputs."),
+) -> None:
+    """Render synthetic scenes with known answers, lift them, and compare heights to the truth."""
+    import shutil
+
+    from pipeline import runner
+    from pipeline.config import RunConfig
+    from pipeline.demo import demo_config, height_report, write_demo_data
+
+    if out.exists():
+        shutil.rmtree(out)
+    data = out / "data"
+    write_demo_data(data, n=n)
+    cfg = RunConfig.model_validate(demo_config(data, out / "lifted"))
+    _quiet_ray_data()
+    summary = runner.run(cfg)
+    typer.echo(summary.line())
+    for reason, k in summary.failures.most_common(10):
+        typer.echo(f"  failed ×{k}: {reason}")
+    rows = height_report(str(out / "lifted"), data / "truth.json")
+    if rows:
+        err = [abs(r["height_m"] - r["true_height_m"]) / r["true_height_m"] for r in rows]
+        cam = [abs(r["camera_height_m"] - r["true_camera_height_m"]) for r in rows if r["camera_height_m"]]
+        typer.echo(f"\n{len(rows)} objects lifted; object height error: median {100 * sorted(err)[len(err) // 2]:.1f} %, "
+                   f"max {100 * max(err):.1f} %; camera height error median {1000 * sorted(cam)[len(cam) // 2]:.0f} mm")
+        typer.echo(f"{'category':>10} {'lifted m':>9} {'true m':>7}")
+        for r in rows[:12]:
+            typer.echo(f"{r['category']:>10} {r['height_m']:9.3f} {r['true_height_m']:7.3f}")
+    typer.echo(f"\nscenes (Pointcept layout: coord/color/normal/segment/instance.npy, depth.png, camera.json, "
+               f"objects.json) are under {out / 'lifted' / 'scenes'}; `lift3d status {out / 'lifted'}` counts them.")
+    typer.echo("Photos need model weights: on a machine with internet, `lift3d run configs/default.yaml "
+               "--set source.path=YOUR_FOLDER --set output=out/photos` downloads them on first use.")
+    if summary.failed:
+        raise typer.Exit(1)
+
+
+def main() -> None:  # pragma: no cover
+    os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
+    app()
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,103 @@
+"""`make demo` / `lift3d demo`: synthetic RGB-D scenes with known answers, lifted end to end.
+
+No weights are needed: the `fake` backends derive model-like outputs (relative depth with an
+unknown scale, noisy metric depth) from each scene's exact depth, so the demo exercises the real
+pipeline — Ray, fusion, projection, filtering, gravity alignment, annotation lifting, the writer
+and the commit log — and then checks the lifted object heights against the truth.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from operators.geometry.synthetic import make_scene
+
+
+def write_demo_data(folder: str | Path, n: int = 8, width: int = 320, height: int = 240) -> Path:
+    """Render n scenes into `folder` (RGB PNG, depth PNG in mm, frames.jsonl, categories.json,
+    truth.json). Returns the manifest path."""
+    folder = Path(folder)
+    (folder / "rgb").mkdir(parents=True, exist_ok=True)
+    (folder / "depth").mkdir(parents=True, exist_ok=True)
+    truth, categories = {}, None
+    lines = []
+    for i in range(n):
+        s = make_scene(seed=i, width=width, height=height, n_objects=4)
+        categories = s.categories
+        name = f"scene_{i:04d}"
+        cv2.imwrite(str(folder / "rgb" / f"{name}.png"), cv2.cvtColor(s.rgb, cv2.COLOR_RGB2BGR))
+        depth_mm = np.clip(np.round(np.where(s.valid, s.depth_m, 0) * 1000), 0, 65535).astype(np.uint16)
+        cv2.imwrite(str(folder / "depth" / f"{name}.png"), depth_mm)
+        image_id = f"demo/{name}"
+        lines.append(
+            json.dumps(
+                {
+                    "image_id": image_id,
+                    "image": f"rgb/{name}.png",
+                    "depth": f"depth/{name}.png",
+                    "depth_scale": 1000,
+                    "K": s.K.tolist(),
+                    "g_cam": s.g_cam.tolist(),
+                    "annotations": s.coco_annotations(image_id=i),
+                }
+            )
+        )
+        truth[image_id] = {
+            "camera_height_m": s.camera_height_m,
+            "objects": {idx: {"category": o.category, "height_m": o.height_m} for idx, o in enumerate(s.objects)},
+        }
+    (folder / "frames.jsonl").write_text("\n".join(lines) + "\n")
+    (folder / "categories.json").write_text(json.dumps({"categories": categories}))
+    (folder / "truth.json").write_text(json.dumps(truth, indent=1))
+    return folder / "frames.jsonl"
+
+
+def demo_config(data: Path, output: str | Path) -> dict:
+    """The demo's run config: relative depth with an unknown scale calibrated against noisy metric
+    depth by the paper's mean-ratio rule; K and gravity from the manifest."""
+    return {
+        "source": {"type": "manifest", "path": str(data / "frames.jsonl"), "categories": str(data / "categories.json")},
+        "stages": {
+            "intrinsics": {"backend": "input", "column": "K"},
+            "relative_depth": {"backend": "fake", "column": "depth", "options": {"kind": "scale_invariant_depth", "scale": 3.0}},
+            "metric_depth": {"backend": "fake", "column": "depth", "options": {"rel_noise": 0.05, "blur_px": 1.5}},
+            "gravity": {"backend": "input", "column": "g_cam"},
+        },
+        "fusion": {"method": "mean_ratio"},
+        "output": str(output),
+        "ray": {"num_cpus": 2, "rows_per_block": 4},
+    }
+
+
+def height_report(output: str, truth_path: Path) -> list[dict]:
+    """Lifted vs true object heights and camera heights, one row per object."""
+    from pipeline.storage import open_root
+    from pipeline.writer import load_scene
+
+    truth = json.loads(Path(truth_path).read_text())
+    root = open_root(output)
+    rows = []
+    for image_id, t in truth.items():
+        try:
+            scene = load_scene(root, image_id)
+        except FileNotFoundError:
+            continue
+        for obj in scene["objects"]:
+            true = t["objects"].get(str(int(obj["annotation_id"]) - 1))  # synthetic ann id = object index + 1
+            if true is None or obj.get("height_m") is None:
+                continue
+            rows.append(
+                {
+                    "image_id": image_id,
+                    "category": obj["category"],
+                    "height_m": obj["height_m"],
+                    "true_height_m": true["height_m"],
+                    "camera_height_m": scene["camera"].get("camera_height_m"),
+                    "true_camera_height_m": t["camera_height_m"],
+                }
+            )
+    return rows

@@ -1,0 +1,300 @@
+"""Build and run the Ray Data job for a config: read → skip done → fetch → decode → stages →
+lift + write + commit. The commit marker of a write task is written last, so a scene counts as
+done only once its files are complete (see DESIGN.md, "Resume")."""
+
+from __future__ import annotations
+
+import math
+import os
+import platform
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+
+from pipeline.commits import CommitLog, batch_key
+from pipeline.config import ConfigError, RunConfig, config_hash
+from pipeline.sources import load_source
+from pipeline.storage import open_root
+from pipeline.writer import read_run_json, write_index_part, write_run_json, write_scene
+
+# Backends that cost nothing to build run as plain tasks; model backends get fixed actor pools.
+CHEAP_BACKENDS = {"input", "fake", "default_fov", "floor_plane", "exif"}
+STAGE_ORDER = ("intrinsics", "relative_depth", "metric_depth", "gravity")
+
+
+@dataclass
+class RunSummary:
+    output: str
+    config_hash: str
+    total: int = 0
+    skipped_done: int = 0
+    ok: int = 0
+    failed: int = 0
+    failures: Counter = field(default_factory=Counter)
+    wall_s: float = 0.0
+
+    def line(self) -> str:
+        rate = self.ok / self.wall_s if self.wall_s > 0 else 0.0
+        return (
+            f"lifted {self.ok} scene(s), {self.failed} failed, {self.skipped_done} already done "
+            f"(of {self.total} in the source) in {self.wall_s:.1f}s ({rate:.1f} images/s) → {self.output}"
+        )
+
+
+def versions() -> dict:
+    import importlib.metadata as md
+
+    out = {"python": platform.python_version()}
+    for pkg in ("lift3d", "ray", "numpy", "torch", "opencv-python-headless", "pyarrow", "pycocotools"):
+        try:
+            out[pkg] = md.version(pkg)
+        except md.PackageNotFoundError:
+            pass
+    return out
+
+
+# ------------------------------------------------------------------ batch functions (on workers)
+def _fetch(batch: dict, storage_options: dict) -> dict:
+    from pipeline.sources import fetch_batch
+
+    return fetch_batch(batch, storage_options)
+
+
+def _decode(batch: dict, max_pixels: int) -> dict:
+    from operators.stages.decode import DecodeStage
+
+    return DecodeStage(max_pixels)(batch)
+
+
+def _run_stage(batch: dict, name: str, spec: dict) -> dict:
+    from operators.stages.models import build_stage
+
+    return build_stage(name, spec)(batch)
+
+
+class _ModelStage:
+    """Actor wrapper: builds the stage (loads weights) once per actor."""
+
+    def __init__(self, name: str, spec: dict):
+        from operators.stages.models import build_stage
+
+        self.stage = build_stage(name, spec)
+
+    def __call__(self, batch: dict) -> dict:
+        return self.stage(batch)
+
+
+def _lift_write(batch: dict, output: str, storage_options: dict, lift_kwargs: dict, attempts: dict) -> dict:
+    """Lift every row, write its scene, then its index part, then the commit marker (last)."""
+    from operators.geometry.lift import FilterConfig
+    from operators.stages.lift import LiftStage
+
+    root = open_root(output, storage_options)
+    kwargs = dict(lift_kwargs)
+    kwargs["filters"] = FilterConfig(**kwargs.pop("filters"))
+    stage = LiftStage(**kwargs)
+    ids = [str(x) for x in batch["image_id"]]
+    records, index_rows = [], []
+    for i, scene, err in stage.scenes(batch):
+        att = int(attempts.get(ids[i], 0)) + 1
+        if scene is not None:
+            try:
+                index_rows.append(write_scene(root, scene))
+            except (ValueError, OSError) as e:
+                scene, err = None, f"write: {type(e).__name__}: {e}"
+        status = "ok" if scene is not None else "failed"
+        records.append({"image_id": ids[i], "status": status, "reason": err or None, "attempts": att})
+    key = batch_key(ids, attempt=max(r["attempts"] for r in records))
+    if index_rows:
+        write_index_part(root, index_rows, key)
+    CommitLog(root).commit(key, records)
+    return {
+        "image_id": np.array(ids, dtype=object),
+        "status": np.array([r["status"] for r in records], dtype=object),
+        "reason": np.array([r["reason"] or "" for r in records], dtype=object),
+    }
+
+
+# ------------------------------------------------------------------ driver
+def _stage_spec(stage) -> dict:
+    return stage.model_dump(mode="json")
+
+
+def plan_input(cfg: RunConfig, retry_failed: bool, force_config: bool) -> tuple[pa.Table, RunSummary, dict, list]:
+    """Resolve what this run must do: the rows still to lift, and the run.json checks."""
+    root = open_root(cfg.output, cfg.storage_options)
+    h = config_hash(cfg)
+    existing = read_run_json(root)
+    if existing is not None and existing.get("config_hash") != h and not force_config:
+        raise ConfigError(
+            f"{cfg.output} was written with config hash {existing.get('config_hash')} but this config "
+            f"hashes to {h}: the outputs would mix two configs. Use a new output root, or pass "
+            "--force-config to continue anyway."
+        )
+    if existing is None or not force_config:
+        write_run_json(root, cfg.model_dump(mode="json"), h, versions())
+    src = load_source(cfg.source, cfg.storage_options)
+    table = src.table
+    state = CommitLog(root).load()
+    summary = RunSummary(output=cfg.output, config_hash=h, total=table.num_rows)
+    skip = state.ids_to_skip(retry_failed)
+    if skip:
+        keep = pc.invert(pc.is_in(table["image_id"], value_set=pa.array(sorted(skip), pa.string())))
+        table = table.filter(keep)
+    summary.skipped_done = summary.total - table.num_rows
+    if cfg.limit is not None:
+        table = table.slice(0, cfg.limit)
+    attempts = {}
+    if retry_failed and state.failed:
+        pending = set(table["image_id"].to_pylist())
+        attempts = {k: v for k, v in state.attempts.items() if k in pending}
+    return table, summary, attempts, src.categories
+
+
+def init_ray(cfg: RunConfig, address: str | None = None) -> None:
+    import ray
+
+    if ray.is_initialized():
+        return
+    address = address or cfg.ray.address or os.environ.get("RAY_ADDRESS")
+    os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
+    if address:
+        ray.init(address=address, log_to_driver=False)
+    else:
+        os.environ.setdefault("RAY_AUTH_MODE", "disabled")
+        ray.init(num_cpus=cfg.ray.num_cpus, include_dashboard=False, log_to_driver=False, configure_logging=False)
+
+
+def build_dataset(cfg: RunConfig, table: pa.Table, categories: list, attempts: dict):
+    """The Ray Dataset whose rows are (image_id, status, reason) once every scene is committed."""
+    import ray
+
+    bs = cfg.ray.rows_per_block
+    ds = ray.data.from_arrow(table)
+    ds = ds.repartition(max(1, math.ceil(table.num_rows / bs)))
+    so = cfg.storage_options
+    ds = ds.map_batches(_fetch, batch_size=bs, batch_format="numpy", fn_kwargs={"storage_options": so})
+    ds = ds.map_batches(_decode, batch_size=bs, batch_format="numpy", fn_kwargs={"max_pixels": 100_000_000})
+    for name in STAGE_ORDER:
+        stage = getattr(cfg.stages, name)
+        if stage is None:
+            continue
+        spec = _stage_spec(stage)
+        if stage.backend in CHEAP_BACKENDS:
+            ds = ds.map_batches(_run_stage, batch_size=bs, batch_format="numpy", fn_kwargs={"name": name, "spec": spec})
+        else:
+            r = stage.resources
+            ds = ds.map_batches(
+                _ModelStage,
+                batch_size=stage.batch_size,
+                batch_format="numpy",
+                fn_constructor_kwargs={"name": name, "spec": spec},
+                compute=ray.data.ActorPoolStrategy(size=r.concurrency),
+                num_gpus=r.num_gpus,
+                num_cpus=r.num_cpus,
+            )
+    lift_kwargs = {
+        "categories": categories,
+        "fusion_method": cfg.fusion.method,
+        "fusion_trim": cfg.fusion.trim,
+        "filters": cfg.filters.model_dump(),
+    }
+    return ds.map_batches(
+        _lift_write,
+        batch_size=bs,
+        batch_format="numpy",
+        fn_kwargs={"output": cfg.output, "storage_options": so, "lift_kwargs": lift_kwargs, "attempts": attempts},
+    )
+
+
+def run(
+    cfg: RunConfig,
+    retry_failed: bool = False,
+    force_config: bool = False,
+    address: str | None = None,
+    progress: bool = True,
+) -> RunSummary:
+    """Lift every not-yet-committed image of the config's source; returns the run's summary."""
+    t0 = time.time()
+    table, summary, attempts, categories = plan_input(cfg, retry_failed, force_config)
+    if table.num_rows == 0:
+        summary.wall_s = time.time() - t0
+        return summary
+    init_ray(cfg, address)
+    ds = build_dataset(cfg, table, categories, attempts)
+    bar = _progress(table.num_rows) if progress else None
+    try:
+        for out in ds.iter_batches(batch_size=None, batch_format="numpy"):
+            for status, reason in zip(out["status"], out["reason"], strict=True):
+                if status == "ok":
+                    summary.ok += 1
+                else:
+                    summary.failed += 1
+                    summary.failures[str(reason)] += 1
+            if bar is not None:
+                bar[0].update(bar[1], advance=len(out["status"]), ok=summary.ok, failed=summary.failed)
+    finally:
+        if bar is not None:
+            bar[0].stop()
+    summary.wall_s = time.time() - t0
+    return summary
+
+
+def _progress(total: int):
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    class Rate(TextColumn):
+        def render(self, task):
+            speed = task.finished_speed or task.speed
+            return super().render(task) if speed is None else f"{speed:.1f} img/s"
+
+    p = Progress(
+        TextColumn("lifting"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        Rate(""),
+        TextColumn("ok {task.fields[ok]} failed {task.fields[failed]}"),
+        TimeRemainingColumn(),
+        transient=False,
+    )
+    task = p.add_task("lift", total=total, ok=0, failed=0)
+    p.start()
+    return p, task
+
+
+def status(output: str, storage_options: dict | None = None) -> dict:
+    """Counts of a root: done, failed by reason, remaining (when the source is readable), rate."""
+    root = open_root(output, storage_options)
+    run_json = read_run_json(root)
+    if run_json is None:
+        raise ConfigError(f"{output} holds no lift3d run (no run.json)")
+    state = CommitLog(root).load()
+    out = {
+        "output": output,
+        "config_hash": run_json.get("config_hash"),
+        "done": len(state.done),
+        "failed": len(state.failed),
+        "failed_by_reason": state.reason_counts,
+        "markers": state.n_markers,
+    }
+    try:
+        cfg = RunConfig.model_validate(run_json["config"])
+        total = load_source(cfg.source, storage_options or cfg.storage_options).table.num_rows
+        out["total"] = total
+        out["remaining"] = max(0, total - len(state.done) - len(state.failed))
+    except (ValueError, OSError, KeyError) as e:
+        out["remaining"] = None
+        out["source_unreadable"] = str(e)
+    t = CommitLog(root).read_table()
+    if t.num_rows and "committed_at" in t.column_names:
+        ts = t["committed_at"].to_pylist()
+        span = (max(ts) - min(ts)).total_seconds() if hasattr(max(ts), "__sub__") else 0
+        out["images_per_s"] = round(len(state.done) / span, 2) if span > 0 else None
+    return out
+
+
+__all__ = ["run", "status", "RunSummary"]
