@@ -8,14 +8,12 @@ from __future__ import annotations
 
 import numpy as np
 
+from operators.geometry.camera import K_as_3x3
 from operators.geometry.errors import GeometryError
 
 
 def _check_K(K: np.ndarray) -> np.ndarray:
-    K = np.asarray(K, dtype=np.float64)
-    if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
-        raise GeometryError(f"K must be a finite 3x3 matrix with positive focal lengths, got {K.tolist()}")
-    return K
+    return K_as_3x3(K)
 
 
 def ray_grid(K: np.ndarray, height: int, width: int) -> tuple[np.ndarray, np.ndarray]:

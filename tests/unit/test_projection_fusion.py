@@ -38,7 +38,7 @@ def test_backproject_matches_independent_formula_and_map():
 
 
 def test_backproject_rejects_bad_K():
-    with pytest.raises(GeometryError, match="positive focal"):
+    with pytest.raises(GeometryError, match="focal lengths must be positive"):
         backproject(_depth(), np.diag([0.0, 1, 1]))
 
 

@@ -1,0 +1,428 @@
+"""COCO annotations → per-instance masks → a per-pixel instance map → per-point labels.
+
+Three steps, each a pure function:
+
+1. `decode_instances(anns, height, width)` turns one image's COCO annotations (the dicts of an
+   instances JSON) into `Instance`s with a boolean mask, using pycocotools for polygons,
+   compressed RLE (`counts` a str) and uncompressed RLE (`counts` a list). Annotations without
+   a segmentation (`[]`, missing, or `None`: detections, boxes-only exports) become boxes-only
+   instances (`mask is None`). A bad annotation is skipped with a specific reason in
+   `DecodedInstances.skipped`; it never raises and never stops the others.
+2. `rasterize(instances, height, width)` resolves overlaps into one `instance_map` and an
+   `ignore_mask` for crowd regions.
+3. `label_points(instance_map, ignore_mask, rows, cols, table)` gathers per-point `instance`
+   and `segment` ids for the points a scene keeps.
+
+Pixel conventions
+-----------------
+COCO's continuous image coordinates put pixel (row i, col j) on the square [j, j+1] × [i, i+1],
+so its centre is at (j + 0.5, i + 0.5). Ours (OpenCV, docs/conventions.md) put that centre at
+(u, v) = (j, i). Hence u_ours = x_coco − 0.5, and a COCO `bbox` [x, y, w, h] spans the continuous
+OpenCV box [x − 0.5, x + w − 0.5] × [y − 0.5, y + h − 0.5] (`coco_bbox_to_cv_xyxy`). The pixels
+a box covers are those whose centre lies in the half-open box, x ≤ j + 0.5 < x + w, i.e.
+j ∈ [ceil(x − 0.5), ceil(x + w − 0.5)) (`coco_bbox_to_pixel_slice`). This is the rule
+pycocotools follows: an integer box [10, 10, 5, 5] and the polygon with corners (10, 10) and
+(15, 15) both cover rows/cols 10..14, and `toBbox` of that mask gives back [10, 10, 5, 5].
+
+Overlaps and crowds
+-------------------
+A pixel covered by several non-crowd masks goes to the one with the smallest mask area: in
+photographs the object in front usually occludes part of a larger one behind it (a cup on a
+table, a person on a couch), and COCO's overlapping polygons mostly come from such occlusions.
+Ties go to the lower annotation index, so the result never depends on hash or sort stability.
+Crowd annotations (iscrowd=1) never become instances: their pixels go to `ignore_mask`, except
+pixels that an individually annotated (non-crowd) instance also covers — the annotator singled
+that object out, so it keeps them. A boxes-only crowd marks its box as ignored. Boxes-only
+non-crowd instances paint nothing (they get 3D boxes through `boxes.frustum_box`, or masks from
+a box→mask stage upstream).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from pycocotools import mask as mask_utils
+
+from operators.geometry.errors import GeometryError
+
+# A polygon vertex this far outside the image cannot be a real annotation, and pycocotools'
+# rasteriser allocates memory proportional to the edge lengths, so such polygons are refused.
+_POLY_LIMIT_FACTOR = 4
+
+
+@dataclass(frozen=True)
+class Instance:
+    """One decoded COCO annotation.
+
+    ann_index: position of the annotation in the image's annotation list (the `instance` id
+    written per point). ann_id: the annotation's COCO `id` (None when absent, e.g. detections).
+    bbox_xywh: (4,) float64 COCO box [x, y, w, h] in COCO pixel coordinates (see module doc);
+    taken from the annotation, or from the mask when the annotation has none.
+    mask: (H, W) bool, or None for boxes-only annotations. area_px: pixels in the mask
+    (0 when boxes-only); equals pycocotools' `area` of the RLE, not the JSON `area` field.
+    """
+
+    ann_index: int
+    ann_id: int | None
+    category_id: int
+    iscrowd: bool
+    bbox_xywh: np.ndarray
+    mask: np.ndarray | None
+    area_px: int
+
+
+@dataclass
+class DecodedInstances:
+    """The decoded annotations of one image.
+
+    instances: decoded annotations, in annotation order. skipped: (ann_index, reason) for every
+    annotation that could not be used. n_annotations: length of the input list, so per-annotation
+    tables (`category_index_table`) can be indexed by any ann_index.
+    """
+
+    height: int
+    width: int
+    n_annotations: int
+    instances: list[Instance] = field(default_factory=list)
+    skipped: list[tuple[int, str]] = field(default_factory=list)
+
+
+class _Skip(Exception):
+    """Internal: one annotation is unusable; the message is the reason recorded."""
+
+
+def coco_bbox_to_cv_xyxy(bbox_xywh: Sequence[float]) -> np.ndarray:
+    """COCO [x, y, w, h] → continuous box edges (u0, v0, u1, v1) in OpenCV pixel coordinates.
+
+    Returns (4,) float64 with u0 = x − 0.5, v0 = y − 0.5, u1 = x + w − 0.5, v1 = y + h − 0.5
+    (pixel centres at integers, so pixel j spans u ∈ [j − 0.5, j + 0.5]). Not clipped.
+    """
+    x, y, w, h = (float(v) for v in bbox_xywh)
+    return np.array([x - 0.5, y - 0.5, x + w - 0.5, y + h - 0.5], dtype=np.float64)
+
+
+def coco_bbox_to_pixel_slice(bbox_xywh: Sequence[float], height: int, width: int) -> tuple[slice, slice]:
+    """Pixels covered by a COCO box, as (row_slice, col_slice) clipped to an (H, W) image.
+
+    Column j is covered when its centre in COCO coordinates lies in the half-open box:
+    x ≤ j + 0.5 < x + w, i.e. j ∈ [ceil(x − 0.5), ceil(x + w − 0.5)); rows likewise. A box
+    outside the image (or of zero size) gives empty slices. Raises GeometryError for a
+    non-finite box.
+    """
+    x, y, w, h = (float(v) for v in bbox_xywh)
+    if not all(math.isfinite(v) for v in (x, y, w, h)):
+        raise GeometryError(f"bbox must be finite, got {[x, y, w, h]}")
+
+    def _span(lo: float, size: float, n: int) -> slice:
+        a = min(max(math.ceil(lo - 0.5), 0), n)
+        b = min(max(math.ceil(lo + size - 0.5), a), n)
+        return slice(a, b)
+
+    return _span(y, h, height), _span(x, w, width)
+
+
+def rle_string_counts(counts: str | bytes) -> np.ndarray:
+    """Run lengths of a compressed COCO RLE string, (M,) int64, column-major runs from zeros.
+
+    Reimplements pycocotools' `rleFrString` decoding (6-bit chars offset by 48, 5 data bits,
+    0x20 = more chars follow, 0x10 on the last char = negative, runs after the third stored as
+    differences to the run two before) in numpy, because pycocotools does not check that the
+    runs add up to h·w and fills the rest of a short mask with uninitialised memory.
+    Raises ValueError for malformed strings.
+    """
+    raw = counts.encode("ascii") if isinstance(counts, str) else bytes(counts)
+    v = np.frombuffer(raw, dtype=np.uint8).astype(np.int64) - 48
+    if v.size == 0:
+        return np.zeros(0, dtype=np.int64)
+    if np.any((v < 0) | (v > 63)):
+        raise ValueError("RLE string has characters outside the COCO alphabet")
+    more = (v & 0x20) != 0
+    if more[-1]:
+        raise ValueError("RLE string ends inside a run length")
+    ends = np.flatnonzero(~more)
+    starts = np.concatenate([[0], ends[:-1] + 1])
+    n_chars = ends - starts + 1
+    if n_chars.max() > 8:  # 40 bits: far beyond any image size
+        raise ValueError("RLE string has an implausibly long run length")
+    pos = np.arange(v.size) - np.repeat(starts, n_chars)
+    x = np.add.reduceat((v & 0x1F) << (5 * pos), starts)
+    negative = (v[ends] & 0x10) != 0
+    x = np.where(negative, x - (np.int64(1) << (5 * n_chars)), x)
+    out = x.copy()
+    # cnts[m] = x[m] + cnts[m-2] for m > 2: a running sum over each parity from index 1 / 2.
+    out[1::2] = np.cumsum(x[1::2])
+    if x.size > 2:
+        out[2::2] = np.cumsum(x[2::2])
+    return out
+
+
+def _check_size(height: int, width: int) -> tuple[int, int]:
+    if isinstance(height, bool) or isinstance(width, bool):
+        raise GeometryError("height and width must be integers, got bool")
+    h, w = int(height), int(width)
+    if h != height or w != width or h <= 0 or w <= 0:
+        raise GeometryError(f"image size must be positive integers, got height={height!r} width={width!r}")
+    return h, w
+
+
+def _as_int(value: object, what: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise _Skip(f"{what} must be an integer, got {value!r}")
+    if not math.isfinite(float(value)) or float(value) != int(value):
+        raise _Skip(f"{what} must be an integer, got {value!r}")
+    return int(value)
+
+
+def _parse_bbox(bbox: object) -> np.ndarray:
+    if not isinstance(bbox, (list, tuple, np.ndarray)) or len(bbox) != 4:
+        raise _Skip(f"bbox must be [x, y, w, h], got {bbox!r}")
+    try:
+        b = np.asarray(bbox, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise _Skip(f"bbox must be four numbers, got {bbox!r}") from None
+    if not np.all(np.isfinite(b)):
+        raise _Skip(f"bbox has non-finite values {b.tolist()}")
+    if b[2] < 0 or b[3] < 0:
+        raise _Skip(f"bbox has negative width or height {b.tolist()}")
+    return b
+
+
+def _polygons_to_rle(polys: list, height: int, width: int) -> dict:
+    # Some exporters write one flat polygon instead of a list of polygons.
+    if polys and all(isinstance(p, (int, float)) for p in polys):
+        polys = [polys]
+    limit = _POLY_LIMIT_FACTOR * max(height, width) + 16
+    good: list[list[float]] = []
+    problems: list[str] = []
+    for p in polys:
+        try:
+            a = np.asarray(p, dtype=np.float64).ravel()
+        except (TypeError, ValueError):
+            problems.append("polygon has non-numeric coordinates")
+            continue
+        if a.size % 2:
+            problems.append(f"polygon has an odd number of coordinates ({a.size})")
+        elif a.size < 6:
+            # Also guards a pycocotools quirk: a 4-number list is read as a bbox, not a polygon.
+            problems.append(f"polygon with fewer than 3 points ({a.size // 2})")
+        elif not np.all(np.isfinite(a)):
+            problems.append("polygon has non-finite coordinates")
+        elif np.abs(a).max() > limit:
+            problems.append("polygon coordinates lie far outside the image")
+        else:
+            good.append(a.tolist())
+    if not good:
+        raise _Skip(problems[0] if problems else "segmentation is an empty polygon list")
+    # Degenerate parts of a multi-part polygon cover no area; the valid parts are kept.
+    return mask_utils.merge(mask_utils.frPyObjects(good, height, width))
+
+
+def _rle_dict_to_rle(seg: dict, height: int, width: int) -> dict:
+    size = seg.get("size")
+    if not isinstance(size, (list, tuple)) or len(size) != 2:
+        raise _Skip(f"RLE has no valid size, got {size!r}")
+    if [int(size[0]), int(size[1])] != [height, width]:
+        raise _Skip(f"RLE size {list(size)} does not match the image size [{height}, {width}]")
+    counts = seg.get("counts")
+    if isinstance(counts, (list, tuple, np.ndarray)):
+        try:
+            runs = np.asarray(counts, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise _Skip("uncompressed RLE counts must be integers") from None
+        if runs.ndim != 1 or not np.all(np.isfinite(runs)) or np.any(runs != np.round(runs)):
+            raise _Skip("uncompressed RLE counts must be integers")
+        compressed = None
+    elif isinstance(counts, (str, bytes)):
+        try:
+            runs = rle_string_counts(counts)
+        except ValueError as e:
+            raise _Skip(f"compressed RLE is malformed: {e}") from None
+        compressed = counts.encode("ascii") if isinstance(counts, str) else counts
+    else:
+        raise _Skip(f"RLE counts must be a list or a string, got {type(counts).__name__}")
+    if np.any(runs < 0):
+        raise _Skip("RLE has negative run lengths")
+    total = int(runs.sum())
+    if total != height * width:
+        raise _Skip(f"RLE runs cover {total} pixels, the image has {height * width}")
+    if compressed is None:
+        uncompressed = {"size": [height, width], "counts": [int(c) for c in runs]}
+        return mask_utils.frPyObjects(uncompressed, height, width)
+    return {"size": [height, width], "counts": compressed}
+
+
+def _decode_one(
+    ann_index: int, ann: object, height: int, width: int, known: frozenset[int] | None
+) -> Instance:
+    if not isinstance(ann, Mapping):
+        raise _Skip(f"annotation is a {type(ann).__name__}, not a dict")
+    if "category_id" not in ann:
+        raise _Skip("annotation has no category_id")
+    category_id = _as_int(ann["category_id"], "category_id")
+    if known is not None and category_id not in known:
+        raise _Skip(f"unknown category_id {category_id} (not in the category table)")
+    iscrowd = _as_int(ann.get("iscrowd", 0), "iscrowd")
+    if iscrowd not in (0, 1):
+        raise _Skip(f"iscrowd must be 0 or 1, got {iscrowd}")
+    ann_id = ann.get("id")
+    ann_id = None if ann_id is None else _as_int(ann_id, "id")
+    bbox = _parse_bbox(ann["bbox"]) if ann.get("bbox") is not None else None
+
+    seg = ann.get("segmentation")
+    if seg is None or (isinstance(seg, (list, tuple, dict)) and len(seg) == 0):
+        if bbox is None:
+            raise _Skip("annotation has neither a segmentation nor a bbox")
+        if bbox[2] == 0 or bbox[3] == 0:
+            raise _Skip(f"boxes-only annotation has an empty bbox {bbox.tolist()}")
+        rs, cs = coco_bbox_to_pixel_slice(bbox, height, width)
+        if rs.stop == rs.start or cs.stop == cs.start:
+            raise _Skip(f"bbox {bbox.tolist()} lies outside the {width}x{height} image")
+        return Instance(ann_index, ann_id, category_id, bool(iscrowd), bbox, None, 0)
+
+    if isinstance(seg, (list, tuple)):
+        rle = _polygons_to_rle(list(seg), height, width)
+    elif isinstance(seg, Mapping):
+        rle = _rle_dict_to_rle(dict(seg), height, width)
+    else:
+        raise _Skip(f"unsupported segmentation type {type(seg).__name__}")
+    area = int(mask_utils.area(rle))
+    if area == 0:
+        raise _Skip("mask is empty (no pixels inside the image)")
+    mask = np.ascontiguousarray(mask_utils.decode(rle), dtype=bool)
+    if bbox is None:
+        bbox = np.asarray(mask_utils.toBbox(rle), dtype=np.float64).reshape(4)
+    return Instance(ann_index, ann_id, category_id, bool(iscrowd), bbox, mask, area)
+
+
+def decode_instances(
+    anns: Sequence[Mapping], height: int, width: int, category_ids: Iterable[int] | None = None
+) -> DecodedInstances:
+    """Decode one image's COCO annotations into masks.
+
+    anns: the image's annotation dicts (`segmentation`, `bbox` [x, y, w, h] in COCO pixel
+    coordinates, `category_id`, optional `iscrowd`, `id`). height, width: the image size in
+    pixels (from the JSON `images` entry). category_ids: the known category ids; when given,
+    annotations of other categories are skipped.
+
+    Returns DecodedInstances: masks are (height, width) bool. Bad annotations — polygons with
+    < 3 points, RLEs whose size or run total does not match the image, NaN or negative-size
+    boxes, unknown categories, empty masks, boxes outside the image — land in `skipped` as
+    (ann_index, reason). A multi-part polygon keeps its valid parts. Raises GeometryError only
+    for a bad image size or an `anns` that is not a list.
+    """
+    h, w = _check_size(height, width)
+    if isinstance(anns, (str, bytes, Mapping)) or not isinstance(anns, Sequence):
+        raise GeometryError(f"anns must be a list of annotation dicts, got {type(anns).__name__}")
+    known = None if category_ids is None else frozenset(int(c) for c in category_ids)
+    out = DecodedInstances(height=h, width=w, n_annotations=len(anns))
+    for i, ann in enumerate(anns):
+        try:
+            out.instances.append(_decode_one(i, ann, h, w, known))
+        except _Skip as e:
+            out.skipped.append((i, str(e)))
+        except (ValueError, TypeError, KeyError, OverflowError) as e:
+            # pycocotools' own checks, or a field of an unexpected type: still one bad annotation.
+            out.skipped.append((i, f"could not decode: {type(e).__name__}: {e}"))
+    return out
+
+
+def rasterize(
+    instances: DecodedInstances | Sequence[Instance], height: int, width: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Resolve instance masks into one map.
+
+    instances: decoded instances (masks (height, width) bool). Returns (instance_map (H, W)
+    int32: the winning instance's ann_index, −1 where none; ignore_mask (H, W) bool: crowd
+    pixels that no non-crowd instance covers). Overlaps: smallest mask area wins, ties to the
+    lower ann_index (see the module doc for why). Boxes-only non-crowd instances paint nothing;
+    a boxes-only crowd ignores its box's pixels.
+    """
+    h, w = _check_size(height, width)
+    items = instances.instances if isinstance(instances, DecodedInstances) else list(instances)
+    instance_map = np.full((h, w), -1, dtype=np.int32)
+    ignore = np.zeros((h, w), dtype=bool)
+    painted = []
+    for inst in items:
+        if inst.mask is not None and inst.mask.shape != (h, w):
+            raise GeometryError(
+                f"mask of annotation {inst.ann_index} has shape {inst.mask.shape}, expected {(h, w)}"
+            )
+        if inst.iscrowd:
+            if inst.mask is not None:
+                ignore |= inst.mask
+            else:
+                ignore[coco_bbox_to_pixel_slice(inst.bbox_xywh, h, w)] = True
+        elif inst.mask is not None:
+            painted.append(inst)
+    # Painter's order: largest first, so the smallest (then the lowest index) is painted last.
+    painted.sort(key=lambda s: (-s.area_px, -s.ann_index))
+    for inst in painted:
+        np.copyto(instance_map, np.int32(inst.ann_index), where=inst.mask)
+    ignore &= instance_map < 0
+    return instance_map, ignore
+
+
+def category_index_table(decoded: DecodedInstances, category_to_index: Mapping[int, int]) -> np.ndarray:
+    """Per-annotation contiguous category index, (n_annotations,) int32.
+
+    Entry i is category_to_index[category_id of annotation i] for decoded annotations whose
+    category is in the mapping, −1 otherwise (skipped annotations, unmapped categories).
+    This is the `category_index_of_instance` table `label_points` expects.
+    """
+    table = np.full(decoded.n_annotations, -1, dtype=np.int32)
+    for inst in decoded.instances:
+        table[inst.ann_index] = int(category_to_index.get(inst.category_id, -1))
+    return table
+
+
+def label_points(
+    instance_map: np.ndarray,
+    ignore_mask: np.ndarray,
+    rows: np.ndarray,
+    cols: np.ndarray,
+    category_index_of_instance: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per-point instance and semantic labels for kept points.
+
+    instance_map: (H, W) int32 ann_index per pixel (−1 none); ignore_mask: (H, W) bool;
+    rows, cols: (N,) integer pixel indices of the kept points (OpenCV: row i, col j);
+    category_index_of_instance: (n_annotations,) int, the contiguous category index of each
+    ann_index (−1 none), e.g. from `category_index_table`.
+    Returns (instance (N,) int32, segment (N,) int32), −1 = none. Points on ignored (crowd)
+    pixels get −1 for both: −1 is the ignore label in Pointcept-style training, so a crowd's
+    points neither train nor penalise any class.
+    """
+    instance_map = np.asarray(instance_map)
+    ignore_mask = np.asarray(ignore_mask, dtype=bool)
+    if instance_map.ndim != 2 or ignore_mask.shape != instance_map.shape:
+        raise GeometryError(
+            f"instance_map must be (H, W) and ignore_mask the same shape, got "
+            f"{instance_map.shape} and {ignore_mask.shape}"
+        )
+    rows = np.asarray(rows)
+    cols = np.asarray(cols)
+    if rows.shape != cols.shape or rows.ndim != 1:
+        raise GeometryError(
+            f"rows and cols must be (N,) arrays of equal length, got {rows.shape}, {cols.shape}"
+        )
+    if not (np.issubdtype(rows.dtype, np.integer) and np.issubdtype(cols.dtype, np.integer)):
+        raise GeometryError(f"rows and cols must be integer arrays, got {rows.dtype}, {cols.dtype}")
+    h, w = instance_map.shape
+    if rows.size and (rows.min() < 0 or rows.max() >= h or cols.min() < 0 or cols.max() >= w):
+        raise GeometryError(f"point pixel indices fall outside the {h}x{w} map")
+    table = np.asarray(category_index_of_instance, dtype=np.int32).ravel()
+    top = int(instance_map.max(initial=-1))
+    if top >= table.size:
+        raise GeometryError(
+            f"instance_map holds ann_index {top} but the category table has {table.size} entries"
+        )
+    inst = instance_map[rows, cols].astype(np.int32, copy=False)
+    inst = np.where(ignore_mask[rows, cols], np.int32(-1), inst)
+    if table.size:
+        seg = np.where(inst >= 0, table[np.maximum(inst, 0)], np.int32(-1)).astype(np.int32)
+    else:
+        seg = np.full(inst.shape, -1, dtype=np.int32)
+    return inst, seg

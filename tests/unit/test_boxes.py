@@ -1,0 +1,231 @@
+"""3D object boxes: exact synthetic ground truth, injected outliers, yaw, and the frustum rule."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from operators.geometry.boxes import Trim, frustum_box, inlier_mask, object_boxes, yaw_box_xy
+from operators.geometry.errors import GeometryError
+
+RNG_SEED = 1234
+
+
+def _uniform_box(rng, n, lo, hi):
+    return rng.uniform(lo, hi, (n, 3)).astype(np.float32)
+
+
+def _angle_diff(a, b, period):
+    d = (a - b + period / 2) % period - period / 2
+    return abs(d)
+
+
+def test_clean_boxes_are_exact_min_max_and_grouping_ignores_order():
+    rng = np.random.default_rng(RNG_SEED)
+    a = _uniform_box(rng, 3000, [0, 0, 0], [2.0, 1.0, 0.5])
+    b = _uniform_box(rng, 500, [5, -3, 1], [5.4, -2.2, 1.9])
+    none = _uniform_box(rng, 700, [-50, -50, -50], [50, 50, 50])  # instance −1: must be ignored
+    pts = np.vstack([a, b, none])
+    inst = np.r_[np.full(3000, 7), np.full(500, 2), np.full(700, -1)]
+    perm = rng.permutation(len(pts))
+    boxes = object_boxes(pts[perm], inst[perm])
+    assert [bx["instance"] for bx in boxes] == [2, 7]
+    for bx, p in zip(boxes, [b, a], strict=True):
+        lo, hi = p.min(0).astype(np.float64), p.max(0).astype(np.float64)
+        assert bx["n_points"] == bx["n_inliers"] == len(p)
+        np.testing.assert_allclose(bx["aabb"]["center"], (lo + hi) / 2, atol=1e-6)
+        np.testing.assert_allclose(bx["aabb"]["size"], hi - lo, atol=1e-6)
+        assert bx["height_m"] == pytest.approx(hi[2] - lo[2], abs=1e-6)
+        # Axis-aligned points: the yaw box is the same box, its yaw along the long side (b: along y).
+        ext = hi - lo
+        long_yaw = 0.0 if ext[0] >= ext[1] else np.pi / 2
+        assert _angle_diff(bx["yaw_box"]["yaw"], long_yaw, np.pi) < 0.01
+        np.testing.assert_allclose(bx["yaw_box"]["size"][:2], sorted(ext[:2], reverse=True), atol=5e-3)
+        assert bx["reason"] is None
+
+
+def test_box_contains_all_inliers_and_outliers_do_not_stretch_it():
+    rng = np.random.default_rng(RNG_SEED)
+    clean = _uniform_box(rng, 4000, [0, 0, 0], [1.0, 0.6, 0.8])
+    true_lo, true_hi = clean.min(0), clean.max(0)
+    cases = {
+        "one stray 50 m away": np.array([[50.0, 0.3, 0.4]], np.float32),
+        "one stray below the floor": np.array([[0.5, 0.3, -3.0]], np.float32),
+        # 10 % background bleed 1.5 m behind: beyond any percentile rule, cut by the gap rule.
+        "10% bleed behind": _uniform_box(rng, 400, [0, 2.0, 0], [1.0, 2.2, 0.8]),
+        "1% far scatter": _uniform_box(rng, 40, [-30, -30, -30], [30, 30, 30]) + np.float32(40),
+    }
+    for name, out in cases.items():
+        pts = np.vstack([clean, out])
+        inst = np.zeros(len(pts), np.int32)
+        (bx,) = object_boxes(pts, inst)
+        lo = np.asarray(bx["aabb"]["center"]) - np.asarray(bx["aabb"]["size"]) / 2
+        hi = np.asarray(bx["aabb"]["center"]) + np.asarray(bx["aabb"]["size"]) / 2
+        # Contains every inlier, reaches no further than 1 cm beyond them.
+        assert np.all(lo <= true_lo + 1e-6) and np.all(hi >= true_hi - 1e-6), name
+        assert np.all(lo >= true_lo - 0.01) and np.all(hi <= true_hi + 0.01), name
+        assert bx["n_points"] == len(pts) and bx["n_inliers"] == len(clean), name
+    # Sensitivity check: with the fence opened fully the stray does stretch the box.
+    pts = np.vstack([clean, cases["one stray 50 m away"]])
+    (loose,) = object_boxes(pts, np.zeros(len(pts), np.int32), trim=Trim(lo_pct=0, hi_pct=100, gap_frac=100))
+    assert loose["aabb"]["size"][0] > 49
+
+
+def test_trail_of_chained_strays_is_capped():
+    rng = np.random.default_rng(RNG_SEED)
+    clean = _uniform_box(rng, 4000, [0, 0, 0], [1.0, 1.0, 1.0])
+    zeros = np.zeros(4040, np.int32)
+    # 40 strays leaving the object along +x with 15 cm gaps (> g ≈ 5 cm): cut at the first gap.
+    sparse = np.c_[1.0 + 0.15 * np.arange(1, 41), np.full(40, 0.5), np.full(40, 0.5)].astype(np.float32)
+    (bx,) = object_boxes(np.vstack([clean, sparse]), zeros)
+    assert bx["n_inliers"] == 4000 and bx["aabb"]["size"][0] < 1.0
+    # 40 strays 2 cm apart (a flying-pixel trail): chained, but never past the cap.
+    dense = np.c_[1.0 + 0.02 * np.arange(1, 41), np.full(40, 0.5), np.full(40, 0.5)].astype(np.float32)
+    pts = np.vstack([clean, dense])
+    (bx,) = object_boxes(pts, zeros)
+    q_lo, q_hi = np.percentile(pts[:, 0].astype(np.float64), [2, 98])
+    bound = q_hi + Trim().cap * (q_hi - q_lo)
+    hi_x = bx["aabb"]["center"][0] + bx["aabb"]["size"][0] / 2
+    assert bound - 0.02 < hi_x <= bound < dense[:, 0].max()
+
+
+def test_table_with_thin_legs_keeps_its_full_height():
+    rng = np.random.default_rng(RNG_SEED)
+    top = np.c_[rng.uniform(0, 1.2, 3600), rng.uniform(0, 0.8, 3600), 0.72 + rng.normal(0, 0.002, 3600)]
+    legs = np.c_[rng.choice([0.02, 1.18], 400), rng.choice([0.02, 0.78], 400), rng.uniform(0, 0.72, 400)]
+    pts = np.vstack([top, legs]).astype(np.float32)
+    (bx,) = object_boxes(pts, np.zeros(len(pts), np.int32))
+    assert bx["height_m"] == pytest.approx(pts[:, 2].max() - pts[:, 2].min(), abs=1e-6)
+    # A plain 2nd–98th percentile clip would lose the bottom of the legs.
+    assert np.percentile(pts[:, 2], 2) > 0.1
+
+
+def test_min_points_and_non_finite_points():
+    rng = np.random.default_rng(RNG_SEED)
+    pts = _uniform_box(rng, 30, [0, 0, 0], [1, 1, 1])
+    pts[:12] = np.nan
+    inst = np.r_[np.zeros(25, np.int32), np.ones(5, np.int32)]
+    b0, b1 = object_boxes(pts, inst, min_points=10)
+    assert b0["n_points"] == 25 and b0["aabb"] is not None and b0["n_inliers"] == 13
+    assert b1["aabb"] is None and "min_points" in b1["reason"]
+    assert object_boxes(pts, np.full(30, -1)) == []
+    with pytest.raises(GeometryError, match="instance has"):
+        object_boxes(pts, inst[:-1])
+    with pytest.raises(GeometryError, match="integer"):
+        object_boxes(pts, inst.astype(np.float32))
+    assert inlier_mask(pts[12:14]).all()
+
+
+@pytest.mark.parametrize("yaw", [0.0, 0.3, 0.6, 1.2, 1.5, -0.4, -1.3, np.pi / 2 - 0.01])
+def test_rotated_rectangle_gives_yaw_and_size(yaw):
+    rng = np.random.default_rng(RNG_SEED)
+    length, width, height = 2.0, 0.7, 1.1
+    local = rng.uniform([-length / 2, -width / 2], [length / 2, width / 2], (5000, 2))
+    c, s = np.cos(yaw), np.sin(yaw)
+    xy = local @ np.array([[c, s], [-s, c]]) + np.array([12.0, -7.5])  # far from the origin
+    pts = np.c_[xy, rng.uniform(0.2, 0.2 + height, 5000)].astype(np.float32)
+    (bx,) = object_boxes(pts, np.zeros(5000, np.int32))
+    yb = bx["yaw_box"]
+    assert -np.pi / 2 <= yb["yaw"] < np.pi / 2
+    assert _angle_diff(yb["yaw"], yaw, np.pi) < 0.01  # a box is symmetric under a half turn
+    np.testing.assert_allclose(yb["size"], [length, width, height], atol=0.01)
+    np.testing.assert_allclose(yb["center"], [12.0, -7.5, 0.2 + height / 2], atol=0.01)
+
+
+def test_square_yaw_is_defined_modulo_quarter_turn():
+    rng = np.random.default_rng(RNG_SEED)
+    yaw = 0.35
+    local = rng.uniform(-0.5, 0.5, (4000, 2))
+    c, s = np.cos(yaw), np.sin(yaw)
+    xy = local @ np.array([[c, s], [-s, c]])
+    center, size, got = yaw_box_xy(xy)
+    assert _angle_diff(got, yaw, np.pi / 2) < 0.01
+    np.testing.assert_allclose(size, [1.0, 1.0], atol=0.01)
+    np.testing.assert_allclose(center, [0, 0], atol=0.01)
+
+
+# Level camera: world x = cam x, world y = cam z (forward), world z = −cam y (up).
+K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
+R_LEVEL = np.array([[1.0, 0, 0], [0, 0, 1], [0, -1, 0]])
+T = np.array([0.3, -0.2, 1.5])
+BBOX = [100.5, 50.5, 200, 100]  # OpenCV edges u ∈ [100, 300], v ∈ [50, 150]
+
+
+def test_frustum_box_on_a_constant_depth_plane_matches_hand_computed_corners():
+    depth = np.full((480, 640), 4.0, np.float32)
+    box, reason = frustum_box(BBOX, depth, np.ones_like(depth, bool), K, R_LEVEL, T)
+    assert reason is None
+    # u0 = 100 → x_cam = (100 − 320)/500·4 = −1.76; u1 = 300 → −0.16;
+    # v0 = 50 → y_cam = (50 − 240)/500·4 = −1.52 → z_w = 1.52 + 1.5 = 3.02; v1 = 150 → −0.72 → 2.22.
+    expected_near = [[-1.46, 3.8, 3.02], [0.14, 3.8, 3.02], [0.14, 3.8, 2.22], [-1.46, 3.8, 2.22]]
+    np.testing.assert_allclose(box["corners_world"][:4], expected_near, atol=1e-5)
+    np.testing.assert_allclose(box["corners_world"][4:], expected_near, atol=1e-5)  # d_min = d_max
+    np.testing.assert_allclose(box["aabb"]["center"], [-0.66, 3.8, 2.62], atol=1e-5)
+    np.testing.assert_allclose(box["aabb"]["size"], [1.6, 0.0, 0.8], atol=1e-5)
+    assert box["height_m"] == pytest.approx(0.8, abs=1e-5)
+    assert box["depth_min_m"] == box["depth_max_m"] == 4.0
+    assert box["n_valid"] == 200 * 100
+
+
+def test_frustum_box_between_two_depths_and_robust_percentiles():
+    depth = np.full((480, 640), 2.0, np.float32)
+    depth[:, 200:] = 6.0
+    depth[60, 120] = 100.0  # a lone bad depth inside the box: beyond the 95th percentile
+    depth[70, 130] = 0.01
+    box, _ = frustum_box(BBOX, depth, np.ones_like(depth, bool), K, R_LEVEL, T, lo_pct=1, hi_pct=99)
+    assert box["depth_min_m"] == pytest.approx(2.0) and box["depth_max_m"] == pytest.approx(6.0)
+    # Near (d=2): x_cam ∈ [−0.88, −0.08], z_w ∈ [1.86, 2.26]; far (d=6): x_cam ∈ [−2.64, −0.24],
+    # z_w ∈ [2.58, 3.78]; y_w = d − 0.2.
+    lo = np.array([-2.64 + 0.3, 1.8, 1.86])
+    hi = np.array([-0.08 + 0.3, 5.8, 3.78])
+    np.testing.assert_allclose(box["aabb"]["center"], (lo + hi) / 2, atol=1e-5)
+    np.testing.assert_allclose(box["aabb"]["size"], hi - lo, atol=1e-5)
+    assert box["yaw_box"]["size"][2] == pytest.approx(1.92, abs=1e-5)
+
+
+def test_frustum_corners_project_back_onto_the_box_for_a_tilted_camera():
+    # Pitched down by 20° and rolled by 5°: corners must reproject to the box edges at d_min/d_max.
+    def rot_x(a):
+        return np.array([[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]])
+
+    def rot_z(a):
+        return np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+
+    R = R_LEVEL @ rot_x(np.deg2rad(-20)) @ rot_z(np.deg2rad(5))
+    depth = np.linspace(1.0, 9.0, 480 * 640, dtype=np.float32).reshape(480, 640)
+    valid = np.ones_like(depth, bool)
+    box, _ = frustum_box(BBOX, depth, valid, K, R, T, lo_pct=5, hi_pct=95)
+    inside = depth[50:150, 100:300]
+    d_lo, d_hi = np.percentile(inside.astype(np.float64), [5, 95])
+    cw = np.asarray(box["corners_world"])
+    cam = (cw - T) @ R  # R is orthonormal: P_cam = Rᵀ (P_world − t)
+    uv = cam[:, :2] / cam[:, 2:3] * 500 + np.array([320, 240])
+    np.testing.assert_allclose(uv[:4], [[100, 50], [300, 50], [300, 150], [100, 150]], atol=1e-3)
+    np.testing.assert_allclose(uv[4:], uv[:4], atol=1e-3)
+    np.testing.assert_allclose(cam[:4, 2], d_lo, rtol=1e-5)
+    np.testing.assert_allclose(cam[4:, 2], d_hi, rtol=1e-5)
+    aabb_lo = np.asarray(box["aabb"]["center"]) - np.asarray(box["aabb"]["size"]) / 2
+    np.testing.assert_allclose(aabb_lo, cw.min(0), atol=1e-6)
+
+
+def test_frustum_box_reasons_and_errors():
+    depth = np.full((48, 64), 3.0, np.float32)
+    valid = np.ones_like(depth, bool)
+    box, reason = frustum_box([10, 10, 5, 5], depth, np.zeros_like(valid), K, R_LEVEL, T)
+    assert box is None and "no valid depth" in reason
+    depth_nan = depth.copy()
+    depth_nan[:] = np.nan
+    box, reason = frustum_box([10, 10, 5, 5], depth_nan, valid, K, R_LEVEL, T)
+    assert box is None and "no valid depth" in reason
+    box, reason = frustum_box([100, 10, 5, 5], depth, valid, K, R_LEVEL, T)
+    assert box is None and "covers no pixel" in reason
+    with pytest.raises(GeometryError, match="finite"):
+        frustum_box([np.nan, 10, 5, 5], depth, valid, K, R_LEVEL, T)
+    with pytest.raises(GeometryError, match="same shape"):
+        frustum_box([10, 10, 5, 5], depth, valid[:10], K, R_LEVEL, T)
+    with pytest.raises(GeometryError, match="K must"):
+        frustum_box([10, 10, 5, 5], depth, valid, np.eye(2), R_LEVEL, T)
+    # A box overhanging the image is clipped to the image edge (u = W − 0.5).
+    box, _ = frustum_box([60, 10, 20, 5], depth, valid, K, R_LEVEL, T)
+    assert box["n_valid"] == 4 * 5
+    assert max(c[0] for c in box["corners_world"]) == pytest.approx((63.5 - 320) / 500 * 3 + 0.3, abs=1e-5)
