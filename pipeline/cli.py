@@ -43,8 +43,12 @@ def run(
     config: Path = typer.Argument(..., help="Run config YAML (see configs/)."),
     set_: list[str] = typer.Option([], "--set", help=SET_HELP),
     retry_failed: bool = typer.Option(False, "--retry-failed", help="Re-run images recorded as failed."),
-    force_config: bool = typer.Option(False, "--force-config", help="Continue a root made with another config."),
-    address: str = typer.Option(None, "--address", help="Ray cluster address (default: RAY_ADDRESS or local)."),
+    force_config: bool = typer.Option(
+        False, "--force-config", help="Continue a root made with another config."
+    ),
+    address: str = typer.Option(
+        None, "--address", help="Ray cluster address (default: RAY_ADDRESS or local)."
+    ),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show the live progress bar."),
 ) -> None:
     """Lift every image of the config's source; resumes an existing output root."""
@@ -56,7 +60,9 @@ def run(
         _fail(str(e))
     _quiet_ray_data()
     try:
-        summary = runner.run(cfg, retry_failed=retry_failed, force_config=force_config, address=address, progress=progress)
+        summary = runner.run(
+            cfg, retry_failed=retry_failed, force_config=force_config, address=address, progress=progress
+        )
     except (ConfigError, ValueError) as e:
         _fail(str(e))
     typer.echo(summary.line())
@@ -84,7 +90,9 @@ def status(
     typer.echo(f"  failed    {st['failed']}")
     for reason, n in list(st["failed_by_reason"].items())[:20]:
         typer.echo(f"    ×{n}  {reason}")
-    typer.echo(f"  remaining {st['remaining'] if st['remaining'] is not None else 'unknown (source unreadable)'}")
+    typer.echo(
+        f"  remaining {st['remaining'] if st['remaining'] is not None else 'unknown (source unreadable)'}"
+    )
     if st.get("images_per_s"):
         typer.echo(f"  rate      {st['images_per_s']} images/s so far")
 
@@ -119,14 +127,19 @@ def doctor() -> None:
     origin = Path(spec.origin).resolve().parent if spec and spec.origin else None
     if origin != here:
         problems += 1
-        typer.secho(f"`import pipeline` resolves to {origin}, not lift3d's {here}: another package "
-                    "named `pipeline` (e.g. MoGe's dlr-pipeline) shadows ours — pip uninstall it", fg="red")
+        typer.secho(
+            f"`import pipeline` resolves to {origin}, not lift3d's {here}: another package "
+            "named `pipeline` (e.g. MoGe's dlr-pipeline) shadows ours — pip uninstall it",
+            fg="red",
+        )
     else:
         typer.echo(f"{'import pipeline':>24}: ok ({here})")
     try:
         import torch
 
-        gpu = f"{torch.cuda.device_count()} CUDA device(s)" if torch.cuda.is_available() else "none (CPU only)"
+        gpu = (
+            f"{torch.cuda.device_count()} CUDA device(s)" if torch.cuda.is_available() else "none (CPU only)"
+        )
     except ImportError:
         gpu = "torch not installed"
     typer.echo(f"{'gpu':>24}: {gpu}")
@@ -176,15 +189,24 @@ def demo(
     if rows:
         err = [abs(r["height_m"] - r["true_height_m"]) / r["true_height_m"] for r in rows]
         cam = [abs(r["camera_height_m"] - r["true_camera_height_m"]) for r in rows if r["camera_height_m"]]
-        typer.echo(f"\n{len(rows)} objects lifted; object height error: median {100 * sorted(err)[len(err) // 2]:.1f} %, "
-                   f"max {100 * max(err):.1f} %; camera height error median {1000 * sorted(cam)[len(cam) // 2]:.0f} mm")
+        med_err, med_cam = sorted(err)[len(err) // 2], sorted(cam)[len(cam) // 2]
+        typer.echo(
+            f"\n{len(rows)} objects lifted; object height error: median {100 * med_err:.1f} %, "
+            f"max {100 * max(err):.1f} %; camera height error median {1000 * med_cam:.0f} mm\n"
+            "(objects cut by the image border or hidden behind others come out shorter: a lifted "
+            "height is that of the visible part)"
+        )
         typer.echo(f"{'category':>10} {'lifted m':>9} {'true m':>7}")
         for r in rows[:12]:
             typer.echo(f"{r['category']:>10} {r['height_m']:9.3f} {r['true_height_m']:7.3f}")
-    typer.echo(f"\nscenes (Pointcept layout: coord/color/normal/segment/instance.npy, depth.png, camera.json, "
-               f"objects.json) are under {out / 'lifted' / 'scenes'}; `lift3d status {out / 'lifted'}` counts them.")
-    typer.echo("Photos need model weights: on a machine with internet, `lift3d run configs/default.yaml "
-               "--set source.path=YOUR_FOLDER --set output=out/photos` downloads them on first use.")
+    typer.echo(
+        f"\nscenes (Pointcept layout: coord/color/normal/segment/instance.npy, depth.png, camera.json, "
+        f"objects.json) are under {out / 'lifted' / 'scenes'}; `lift3d status {out / 'lifted'}` counts them."
+    )
+    typer.echo(
+        "Photos need model weights: on a machine with internet, `lift3d run configs/default.yaml "
+        "--set source.path=YOUR_FOLDER --set output=out/photos` downloads them on first use."
+    )
     if summary.failed:
         raise typer.Exit(1)
 

@@ -48,7 +48,9 @@ def write_demo_data(folder: str | Path, n: int = 8, width: int = 320, height: in
         )
         truth[image_id] = {
             "camera_height_m": s.camera_height_m,
-            "objects": {idx: {"category": o.category, "height_m": o.height_m} for idx, o in enumerate(s.objects)},
+            "objects": {
+                idx: {"category": o.category, "height_m": o.height_m} for idx, o in enumerate(s.objects)
+            },
         }
     (folder / "frames.jsonl").write_text("\n".join(lines) + "\n")
     (folder / "categories.json").write_text(json.dumps({"categories": categories}))
@@ -60,11 +62,23 @@ def demo_config(data: Path, output: str | Path) -> dict:
     """The demo's run config: relative depth with an unknown scale calibrated against noisy metric
     depth by the paper's mean-ratio rule; K and gravity from the manifest."""
     return {
-        "source": {"type": "manifest", "path": str(data / "frames.jsonl"), "categories": str(data / "categories.json")},
+        "source": {
+            "type": "manifest",
+            "path": str(data / "frames.jsonl"),
+            "categories": str(data / "categories.json"),
+        },
         "stages": {
             "intrinsics": {"backend": "input", "column": "K"},
-            "relative_depth": {"backend": "fake", "column": "depth", "options": {"kind": "scale_invariant_depth", "scale": 3.0}},
-            "metric_depth": {"backend": "fake", "column": "depth", "options": {"rel_noise": 0.05, "blur_px": 1.5}},
+            "relative_depth": {
+                "backend": "fake",
+                "column": "depth",
+                "options": {"kind": "scale_invariant_depth", "scale": 3.0},
+            },
+            "metric_depth": {
+                "backend": "fake",
+                "column": "depth",
+                "options": {"rel_noise": 0.05, "blur_px": 1.5},
+            },
             "gravity": {"backend": "input", "column": "g_cam"},
         },
         "fusion": {"method": "mean_ratio"},

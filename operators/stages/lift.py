@@ -65,7 +65,17 @@ class LiftStage:
             if np.all(np.isfinite(gv)):
                 g, gravity_method = gv, str(batch["gravity_method"][i])
         seed = int.from_bytes(image_id.encode()[:8].ljust(8, b"\0"), "little") % (2**31)
-        res = lift_depth(rgb, depth_m, dvalid, K, g, self.filters, gravity_method=gravity_method, calibration=cal, seed=seed)
+        res = lift_depth(
+            rgb,
+            depth_m,
+            dvalid,
+            K,
+            g,
+            self.filters,
+            gravity_method=gravity_method,
+            calibration=cal,
+            seed=seed,
+        )
 
         anns = json.loads(batch["annotations"][i] or "[]") if "annotations" in batch else []
         instance = np.full(len(res.coord), -1, np.int32)
@@ -93,10 +103,17 @@ class LiftStage:
                 }
                 if inst.mask is not None:
                     b = boxes.get(inst.ann_index, {"n_points": 0, "reason": "no points survived filtering"})
-                    obj.update({k: b.get(k) for k in ("n_points", "n_inliers", "aabb", "yaw_box", "height_m", "reason")})
+                    obj.update(
+                        {
+                            k: b.get(k)
+                            for k in ("n_points", "n_inliers", "aabb", "yaw_box", "height_m", "reason")
+                        }
+                    )
                     obj["box_method"] = "mask_points"
                 else:
-                    fb, why = frustum_box(inst.bbox_xywh, res.depth_m, res.depth_m > 0, K, res.world.R, res.world.t)
+                    fb, why = frustum_box(
+                        inst.bbox_xywh, res.depth_m, res.depth_m > 0, K, res.world.R, res.world.t
+                    )
                     obj.update(fb or {"aabb": None, "yaw_box": None, "height_m": None})
                     obj.pop("corners_world", None)
                     obj["n_points"] = 0
@@ -113,7 +130,9 @@ class LiftStage:
             **res.world.record(),
             "calibration": cal.record() if cal is not None else {"method": "metric_only", "scale": 1.0},
             "filters": res.counts,
-            "provenance": json.loads(batch["provenance"][i]) if "provenance" in batch and batch["provenance"][i] else {},
+            "provenance": json.loads(batch["provenance"][i])
+            if "provenance" in batch and batch["provenance"][i]
+            else {},
             "skipped_annotations": skipped,
         }
         depth_mm = np.clip(np.round(res.depth_m * 1000.0), 0, 65535).astype(np.uint16)
@@ -124,7 +143,9 @@ class LiftStage:
             "n_skipped_annotations": len(skipped),
             "scale": float(cal.scale) if cal is not None else 1.0,
             "calibration_abs_rel": float(cal.abs_rel) if cal is not None else 0.0,
-            "camera_height_m": float(res.world.camera_height_m) if res.world.camera_height_m is not None else float("nan"),
+            "camera_height_m": float(res.world.camera_height_m)
+            if res.world.camera_height_m is not None
+            else float("nan"),
             "origin_method": res.world.origin_method,
             "gravity_method": res.world.gravity_method,
         }
@@ -153,4 +174,3 @@ class LiftStage:
                 yield i, self.lift_row(batch, i), ""
             except (GeometryError, RowError) as e:
                 yield i, None, f"lift: {e}"
-

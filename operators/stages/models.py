@@ -76,7 +76,10 @@ class IntrinsicsStage(_Stage):
             if res.K_oriented is not None:
                 return {"K": res.K_oriented, "K_method": f"exif:{res.method}"}
             if fallback is not None:
-                return {"K": camera.K_from_fov(float(fallback), w, h, axis), "K_method": f"default_fov:{fallback}deg (no EXIF: {res.reason})"}
+                return {
+                    "K": camera.K_from_fov(float(fallback), w, h, axis),
+                    "K_method": f"default_fov:{fallback}deg (no EXIF: {res.reason})",
+                }
             raise RowError(f"no usable EXIF intrinsics: {res.reason}")
 
         batch = map_rows(batch, {"K": PLACEHOLDER["K"], "K_method": lambda: ""}, one, self.name)
@@ -96,7 +99,9 @@ class MetricDepthStage(_Stage):
 
         def one(i: int) -> dict:
             meta = meta_of(batch, i)
-            d = decode_depth(self._bytes(batch, i, column), meta.get(f"{column}_scale", meta.get("depth_scale")), column)
+            d = decode_depth(
+                self._bytes(batch, i, column), meta.get(f"{column}_scale", meta.get("depth_scale")), column
+            )
             check_size(d, batch["image"][i], column)
             valid = np.isfinite(d) & (d > 0)
             if self.backend == "fake":
@@ -135,18 +140,28 @@ class RelativeDepthStage(_Stage):
                 kind = self.options.get("kind", "scale_invariant_depth")
             if kind not in RELATIVE_KINDS:
                 raise RowError(f"relative depth kind unknown ({kind!r}); set stages.relative_depth.kind")
-            raw = decode_depth(self._bytes(batch, i, column), meta.get(f"{column}_scale", meta.get("depth_scale")), column)
+            raw = decode_depth(
+                self._bytes(batch, i, column), meta.get(f"{column}_scale", meta.get("depth_scale")), column
+            )
             check_size(raw, batch["image"][i], column)
             valid = np.isfinite(raw) & (raw > 0)
             if self.backend == "fake":
                 from operators.geometry.synthetic import relative_from_metric
 
                 raw, _ = relative_from_metric(
-                    raw, valid, kind, float(self.options.get("scale", 3.0)), float(self.options.get("shift", 0.0))
+                    raw,
+                    valid,
+                    kind,
+                    float(self.options.get("scale", 3.0)),
+                    float(self.options.get("shift", 0.0)),
                 )
             return {"depth_rel": raw.astype(np.float32), "valid_rel": valid, "depth_rel_kind": kind}
 
-        out = {"depth_rel": PLACEHOLDER["depth_rel"], "valid_rel": PLACEHOLDER["valid_rel"], "depth_rel_kind": lambda: ""}
+        out = {
+            "depth_rel": PLACEHOLDER["depth_rel"],
+            "valid_rel": PLACEHOLDER["valid_rel"],
+            "depth_rel_kind": lambda: "",
+        }
         batch = map_rows(batch, out, one, self.name)
         add_provenance(batch, self.name, self.provenance())
         return batch

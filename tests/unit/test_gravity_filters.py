@@ -68,7 +68,9 @@ def test_geocalib_and_perspective_fields_conventions():
     np.testing.assert_allclose(g_cam_from_geocalib(0, 0), [0, 1, 0], atol=1e-12)
     # pitch > 0 looks up: gravity gains a backward (−z) component
     assert g_cam_from_geocalib(0, np.radians(10))[2] < 0
-    np.testing.assert_allclose(g_cam_from_perspective_fields(12.0, -7.0), g_cam_from_geocalib(np.radians(12), np.radians(-7)))
+    np.testing.assert_allclose(
+        g_cam_from_perspective_fields(12.0, -7.0), g_cam_from_geocalib(np.radians(12), np.radians(-7))
+    )
     for r, p in [(0.3, -0.2), (-1.0, 0.5), (2.5, 0.1)]:
         rr, pp = roll_pitch_from_g_cam(g_cam_from_geocalib(r, p))
         assert (rr, pp) == pytest.approx((r, p), abs=1e-12)
