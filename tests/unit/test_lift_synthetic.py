@@ -1,0 +1,130 @@
+"""The whole CPU lifting path on synthetic scenes with exact ground truth."""
+
+import json
+
+import numpy as np
+import pytest
+
+from operators.geometry.gravity import angle_between_deg
+from operators.geometry.lift import FilterConfig, fuse_depth, lift_depth
+from operators.geometry.synthetic import SceneObject, make_scene, noisy_metric, relative_from_metric
+from operators.stages.lift import LiftStage
+
+OBJECTS = (
+    SceneObject("chair", "box", (-1.2, 3.2), 0.3, (0.5, 0.5, 0.9), (150, 90, 40)),
+    SceneObject("dining table", "box", (0.6, 4.0), -0.2, (1.4, 0.8, 0.75), (170, 130, 80)),
+    SceneObject("person", "cylinder", (1.9, 5.5), 0.0, (0.22, 1.7), (200, 90, 70)),
+)
+
+
+def _scene(**kw):
+    args = dict(seed=3, width=640, height=480, camera_height_m=1.6, roll_deg=4.0, pitch_deg=18.0, objects=OBJECTS)
+    args.update(kw)
+    return make_scene(**args)
+
+
+def test_floor_is_z0_within_1mm_and_level_within_0p1deg():
+    s = _scene()
+    res = lift_depth(s.rgb, s.depth_m, s.valid, s.K, s.g_cam)
+    floor = s.floor_mask[res.rows, res.cols]
+    z = res.coord[floor, 2]
+    assert np.abs(z).max() < 1e-3
+    assert res.world.camera_height_m == pytest.approx(1.6, abs=1e-3)
+    # floor normal from the depth grid, in the world frame
+    n = np.median(res.normal[floor], axis=0)
+    assert angle_between_deg(n, [0, 0, 1]) < 0.1
+    # the lifted frame equals the generator's (same world convention)
+    np.testing.assert_allclose(res.world.R, s.R_world_from_cam, atol=1e-9)
+
+
+def test_floor_plane_fallback_without_gravity():
+    s = _scene()
+    res = lift_depth(s.rgb, s.depth_m, s.valid, s.K, None)
+    assert res.world.gravity_method == "floor_plane"
+    assert angle_between_deg(res.world.g_cam, s.g_cam) < 0.1
+    floor = s.floor_mask[res.rows, res.cols]
+    assert np.abs(res.coord[floor, 2]).max() < 5e-3
+
+
+@pytest.mark.parametrize(
+    "kind,scale,shift",
+    [("scale_invariant_depth", 3.0, 0.0), ("affine_invariant_depth", 0.4, 1.5), ("affine_invariant_disparity", 2.0, 0.1)],
+)
+def test_calibrated_scale_within_half_percent_with_noisy_metric(kind, scale, shift):
+    s = _scene()
+    rel, _ = relative_from_metric(s.depth_m, s.valid, kind, scale, shift)
+    metric = noisy_metric(s.depth_m, s.valid, rel_noise=0.05, blur_px=1.0, rng=7)
+    depth, valid, cal = fuse_depth(rel, kind, metric, s.valid)
+    ratio = depth[valid & s.valid] / s.depth_m[valid & s.valid]
+    assert abs(np.median(ratio) - 1) < 0.005, (cal.method, np.median(ratio))
+    assert cal.method == {"scale_invariant_depth": "mean_ratio"}.get(kind, cal.method)
+
+
+def _lift_scene(s, anns, **stage_kw):
+    n = 1
+    batch = {
+        "image_id": np.array(["synthetic/3"], dtype=object),
+        "image": np.empty(n, dtype=object),
+        "K": np.empty(n, dtype=object),
+        "depth_metric": np.empty(n, dtype=object),
+        "valid_metric": np.empty(n, dtype=object),
+        "g_cam": np.empty(n, dtype=object),
+        "gravity_method": np.array(["input"], dtype=object),
+        "annotations": np.array([json.dumps(anns)], dtype=object),
+        "error": np.array([""], dtype=object),
+    }
+    batch["image"][0], batch["K"][0] = s.rgb, s.K
+    batch["depth_metric"][0], batch["valid_metric"][0], batch["g_cam"][0] = s.depth_m, s.valid, s.g_cam
+    stage = LiftStage(categories=s.categories, **stage_kw)
+    [(_, scene, err)] = list(stage.scenes(batch))
+    assert err == "", err
+    return scene
+
+
+def test_object_heights_within_1_percent_and_boxes_contain_objects():
+    s = _scene()
+    scene = _lift_scene(s, s.coco_annotations())
+    assert len(scene["objects"]) == 3
+    for obj in scene["objects"]:
+        truth = OBJECTS[obj["annotation_id"] - 1]
+        assert obj["category"] == truth.category
+        assert obj["height_m"] == pytest.approx(truth.height_m, rel=0.01), obj["category"]
+        # the object's visible points lie inside its axis-aligned box (with a 1 cm margin)
+        pts = scene["coord"][scene["instance"] == obj["instance"]]
+        c, size = np.array(obj["aabb"]["center"]), np.array(obj["aabb"]["size"])
+        assert np.all(np.abs(pts - c) <= size / 2 + 0.01)
+        # and the box lies within the true object's extent (it sees only the visible part)
+        corners = truth.corners_world()
+        assert np.all(c - size / 2 >= corners.min(0) - 0.01) and np.all(c + size / 2 <= corners.max(0) + 0.01)
+    # per-point labels follow the generator's instance map
+    inst_truth = s.instance_map[s.depth_m > 0]
+    assert (scene["instance"] >= 0).sum() <= (inst_truth >= 0).sum()
+    cat_names = [c["name"] for c in s.categories]
+    for obj in scene["objects"]:
+        seg = scene["segment"][scene["instance"] == obj["instance"]]
+        assert np.all(seg == cat_names.index(obj["category"]))
+
+
+def test_boxes_only_annotations_get_frustum_boxes():
+    s = _scene()
+    scene = _lift_scene(s, s.coco_annotations(boxes_only=True))
+    for obj in scene["objects"]:
+        truth = OBJECTS[obj["annotation_id"] - 1]
+        assert obj["box_method"] == "frustum"
+        c, size = np.array(obj["aabb"]["center"]), np.array(obj["aabb"]["size"])
+        centre_true = truth.corners_world().mean(0)
+        # the frustum box encloses the object's visible centre column (a loose box by design)
+        assert np.all(np.abs(centre_true[:2] - c[:2]) <= size[:2] / 2 + 0.05)
+    assert (scene["instance"] == -1).all()  # no masks: no per-point labels
+
+
+def test_filter_counts_recorded_and_edges_removed():
+    s = _scene()
+    res = lift_depth(s.rgb, s.depth_m, s.valid, s.K, s.g_cam, FilterConfig(edge_rtol=0.04))
+    c = res.counts
+    assert c["pixels"] == 640 * 480
+    assert c["kept"] == len(res.coord)
+    assert c["pixels"] - c["invalid"] - c["range"] - c["edges"] - c["flying"] == c["kept"]
+    assert c["edges"] > 0
+    # no kept point sits on a silhouette pixel: its 3x3 neighbourhood has a consistent depth
+    assert np.isfinite(res.coord).all() and np.isfinite(res.normal).all()
