@@ -187,18 +187,29 @@ def demo(
         typer.echo(f"  failed ×{k}: {reason}")
     rows = height_report(str(out / "lifted"), data / "truth.json")
     if rows:
-        err = [abs(r["height_m"] - r["true_height_m"]) / r["true_height_m"] for r in rows]
-        cam = [abs(r["camera_height_m"] - r["true_camera_height_m"]) for r in rows if r["camera_height_m"]]
-        med_err, med_cam = sorted(err)[len(err) // 2], sorted(cam)[len(cam) // 2]
-        typer.echo(
-            f"\n{len(rows)} objects lifted; object height error: median {100 * med_err:.1f} %, "
-            f"max {100 * max(err):.1f} %; camera height error median {1000 * med_cam:.0f} mm\n"
-            "(objects cut by the image border or hidden behind others come out shorter: a lifted "
-            "height is that of the visible part)"
+        whole = [r for r in rows if r["whole"]]
+
+        def pct(rs: list[dict]) -> str:
+            e = sorted(abs(r["height_m"] - r["true_height_m"]) / r["true_height_m"] for r in rs)
+            return f"median {100 * e[len(e) // 2]:.1f} %, max {100 * e[-1]:.1f} %" if e else "n/a"
+
+        cam = sorted(
+            abs(r["camera_height_m"] - r["true_camera_height_m"]) for r in rows if r["camera_height_m"]
         )
-        typer.echo(f"{'category':>10} {'lifted m':>9} {'true m':>7}")
+        typer.echo(
+            f"\nobject heights, lifted vs true: {len(whole)} objects seen whole: {pct(whole)}; "
+            f"all {len(rows)} objects: {pct(rows)}"
+        )
+        typer.echo(
+            "(an object cut by the image border or hidden behind another is measured by its visible part)"
+        )
+        if cam:
+            typer.echo(f"camera height error: median {1000 * cam[len(cam) // 2]:.0f} mm")
+        typer.echo(f"{'category':>14} {'lifted m':>9} {'true m':>7}  seen whole")
         for r in rows[:12]:
-            typer.echo(f"{r['category']:>10} {r['height_m']:9.3f} {r['true_height_m']:7.3f}")
+            typer.echo(
+                f"{r['category']:>14} {r['height_m']:9.3f} {r['true_height_m']:7.3f}  {'yes' if r['whole'] else 'no'}"
+            )
     typer.echo(
         f"\nscenes (Pointcept layout: coord/color/normal/segment/instance.npy, depth.png, camera.json, "
         f"objects.json) are under {out / 'lifted' / 'scenes'}; `lift3d status {out / 'lifted'}` counts them."

@@ -15,6 +15,7 @@ from typing import Annotated, Any, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from operators.backends.base import MODEL_BACKENDS
 from operators.geometry.fusion import DEFAULT_METHOD_FOR_KIND, METHODS, METHODS_FOR_KIND, RELATIVE_KINDS
 
 
@@ -78,14 +79,18 @@ class Resources(_Strict):
     concurrency: int = Field(default=1, ge=1, description="Actors in the stage's fixed-size pool.")
 
 
-BACKENDS: dict[str, tuple[str, ...]] = {
+WEIGHTLESS_BACKENDS: dict[str, tuple[str, ...]] = {
     "intrinsics": ("input", "exif", "default_fov", "fake"),
-    "relative_depth": ("input", "fake"),
-    "metric_depth": ("input", "fake"),
-    "gravity": ("input", "floor_plane", "fake"),
+    "relative_depth": ("input", "fake", "provided"),
+    "metric_depth": ("input", "fake", "provided"),
+    "gravity": ("input", "floor_plane", "fake", "provided"),
     "box_masks": (),
 }
-"""Backends this build provides per stage. Model backends (hf, onnx, moge, ...) join as they land."""
+BACKENDS: dict[str, tuple[str, ...]] = {
+    stage: names + tuple(sorted(MODEL_BACKENDS.get(stage, {}))) for stage, names in WEIGHTLESS_BACKENDS.items()
+}
+"""Backends per stage: the weightless ones, `provided` (filled by an earlier stage's backend that
+computes several outputs at once) and the model backends registered in operators/backends."""
 
 
 class StageConfig(_Strict):

@@ -48,14 +48,34 @@ def write_demo_data(folder: str | Path, n: int = 8, width: int = 320, height: in
         )
         truth[image_id] = {
             "camera_height_m": s.camera_height_m,
-            "objects": {
-                idx: {"category": o.category, "height_m": o.height_m} for idx, o in enumerate(s.objects)
-            },
+            "objects": {idx: _visibility(s, idx) for idx in range(len(s.objects))},
         }
     (folder / "frames.jsonl").write_text("\n".join(lines) + "\n")
     (folder / "categories.json").write_text(json.dumps({"categories": categories}))
     (folder / "truth.json").write_text(json.dumps(truth, indent=1))
     return folder / "frames.jsonl"
+
+
+def _visibility(s, idx: int) -> dict:
+    """True height of object idx, and whether it is seen whole (not cut by the border, not hidden)."""
+    obj = s.objects[idx]
+    alone = make_scene(
+        seed=0,
+        width=s.rgb.shape[1],
+        height=s.rgb.shape[0],
+        objects=[obj],
+        room=False,
+        roll_deg=s.roll_deg,
+        pitch_deg=s.pitch_deg,
+        camera_height_m=s.camera_height_m,
+        principal_point=(s.K[0, 2], s.K[1, 2]),
+        fov_deg=float(np.degrees(2 * np.arctan(0.5 * s.rgb.shape[1] / s.K[0, 0]))),
+    )
+    silhouette = alone.instance_map == 0
+    visible = s.instance_map == idx
+    border = silhouette[0].any() or silhouette[-1].any() or silhouette[:, 0].any() or silhouette[:, -1].any()
+    frac = float(visible.sum() / max(1, silhouette.sum()))
+    return {"category": obj.category, "height_m": obj.height_m, "whole": bool(not border and frac > 0.98)}
 
 
 def demo_config(data: Path, output: str | Path) -> dict:
@@ -110,6 +130,7 @@ def height_report(output: str, truth_path: Path) -> list[dict]:
                     "category": obj["category"],
                     "height_m": obj["height_m"],
                     "true_height_m": true["height_m"],
+                    "whole": true["whole"],
                     "camera_height_m": scene["camera"].get("camera_height_m"),
                     "true_camera_height_m": t["camera_height_m"],
                 }

@@ -22,7 +22,7 @@ from pipeline.storage import open_root
 from pipeline.writer import read_run_json, write_index_part, write_run_json, write_scene
 
 # Backends that cost nothing to build run as plain tasks; model backends get fixed actor pools.
-CHEAP_BACKENDS = {"input", "fake", "default_fov", "floor_plane", "exif"}
+CHEAP_BACKENDS = {"input", "fake", "default_fov", "floor_plane", "exif", "provided"}
 STAGE_ORDER = ("intrinsics", "relative_depth", "metric_depth", "gravity")
 
 

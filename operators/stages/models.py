@@ -15,23 +15,148 @@ from operators.backends.input import check_size, decode_depth, vector3
 from operators.geometry import camera
 from operators.geometry.errors import GeometryError
 from operators.geometry.fusion import RELATIVE_KINDS
-from operators.stages.base import PLACEHOLDER, RowError, add_provenance, map_rows, meta_of, require
+from operators.backends.base import MODEL_BACKENDS, load_backend
+from operators.stages.base import (
+    PLACEHOLDER,
+    RowError,
+    add_provenance,
+    errors_of,
+    map_rows,
+    meta_of,
+    num_rows,
+    object_column,
+    require,
+)
 
 
 def _seed(image_id: str) -> int:
     return int(hashlib.sha1(image_id.encode()).hexdigest()[:8], 16)
 
 
+# What a model backend's per-image dict keys become as columns (besides the stage's own).
+EXTRA_COLUMNS = ("K", "g_cam", "depth_metric", "valid_metric", "depth_rel", "valid_rel", "depth_rel_kind")
+MODEL_FAILURES = (RowError, GeometryError, RuntimeError, ValueError, MemoryError)
+
+
 class _Stage:
+    """Shared by all stages: backend selection, the `provided` backend, and the model path."""
+
     name = ""
     backends: tuple[str, ...] = ()
+    primary: dict[str, str] = {}  # backend dict key -> column, for this stage's own outputs
 
     def __init__(self, spec: dict):
         self.spec = dict(spec)
         self.backend = self.spec.get("backend")
-        if self.backend not in self.backends:
-            raise ValueError(f"{self.name}: unknown backend {self.backend!r}; available: {self.backends}")
         self.options = dict(self.spec.get("options") or {})
+        self.model = None
+        if self.backend in MODEL_BACKENDS.get(self.name, {}):
+            self.model = load_backend(self.name, self.spec)
+        elif self.backend != "provided" and self.backend not in self.backends:
+            known = (*self.backends, "provided", *MODEL_BACKENDS.get(self.name, {}))
+            raise ValueError(f"{self.name}: unknown backend {self.backend!r}; available: {known}")
+
+    def columns(self) -> list[str]:
+        return list(self.primary.values())
+
+    def _provided(self, batch: dict) -> dict:
+        """`backend: provided` — an earlier stage's backend already filled these columns."""
+        missing = [c for c in self.columns() if c not in batch]
+        if missing:
+            raise KeyError(
+                f"{self.name}: backend `provided` but no earlier stage filled {missing}; configure a "
+                "backend that produces them in an earlier stage"
+            )
+        return batch
+
+    def _run_model(self, batch: dict) -> dict:
+        """Run the model backend on the live rows in chunks of batch_size; a failing chunk is
+        retried image by image, so one bad image fails alone."""
+        errs = errors_of(batch)
+        n = num_rows(batch)
+        bs = int(self.spec.get("batch_size") or 8)
+        live = [i for i in range(n) if not errs[i]]
+        outs: dict[int, dict] = {}
+
+        def infer(idx: list[int]) -> list[dict]:
+            Ks = [np.asarray(batch["K"][i]) if "K" in batch else None for i in idx]
+            res = self.model.infer([batch["image"][i] for i in idx], Ks)
+            if len(res) != len(idx):
+                raise RuntimeError(f"backend returned {len(res)} results for {len(idx)} images")
+            return res
+
+        for start in range(0, len(live), bs):
+            chunk = live[start : start + bs]
+            try:
+                results = infer(chunk)
+            except MODEL_FAILURES:
+                results = []
+                for i in chunk:
+                    try:
+                        results.append(infer([i])[0])
+                    except MODEL_FAILURES as e:
+                        errs[i] = f"{self.name}: {type(e).__name__}: {e}"
+                        results.append(None)
+            for i, r in zip(chunk, results, strict=True):
+                if r is None:
+                    continue
+                try:
+                    outs[i] = self._check(r, batch["image"][i])
+                except RowError as e:
+                    errs[i] = f"{self.name}: {e}"
+        cols = {c for r in outs.values() for c in r}
+        for c in cols:
+            make = PLACEHOLDER.get(c, lambda: "")
+            batch[c] = object_column([outs[i][c] if i in outs and c in outs[i] else make() for i in range(n)])
+        return batch
+
+    def _check(self, r: dict, image: np.ndarray) -> dict:
+        """Map a backend's dict to columns and reject unusable outputs (NaN maps, wrong sizes)."""
+        out = {}
+        for key, value in r.items():
+            col = self.primary.get(key, key)
+            if col not in self.primary.values() and col not in EXTRA_COLUMNS:
+                continue
+            out[col] = value
+        for col in out:
+            if col.startswith("depth_") and col != "depth_rel_kind":
+                d = np.asarray(out[col], dtype=np.float32)
+                check_size(d, image, col)
+                vcol = col.replace("depth_", "valid_")
+                valid = np.isfinite(d) & (d > 0) if col == "depth_metric" else np.isfinite(d)
+                if vcol in out:
+                    valid &= np.asarray(out[vcol], dtype=bool)
+                if not valid.any():
+                    raise RowError(f"model output {col} has no finite valid pixel")
+                out[col], out[vcol] = np.where(valid, d, 0).astype(np.float32), valid
+        kind_col = self.primary.get("kind")
+        if kind_col and kind_col not in out:
+            if not self.spec.get("kind"):
+                raise RowError("backend did not say which relative kind it produced; set `kind:`")
+            out[kind_col] = self.spec["kind"]
+        if "K" in out:
+            out["K"] = camera.K_as_3x3(out["K"])
+        if "g_cam" in out:
+            out["g_cam"] = vector3(out["g_cam"], "g_cam")
+        return out
+
+    def __call__(self, batch: dict) -> dict:
+        if self.backend == "provided":
+            return self._provided(batch)
+        if self.model is None:
+            return self._weightless(batch)
+        require(batch, ["image"], self.name)
+        batch = self._run_model(batch)
+        method = f"{self.backend}:{self.spec.get('model') or ''}"
+        for col in self.method_columns:
+            batch[col] = np.array([method] * num_rows(batch), dtype=object)
+        add_provenance(batch, self.name, self.provenance())
+        return batch
+
+    method_columns: tuple[str, ...] = ()
+
+    def _weightless(self, batch: dict) -> dict:
+        raise ValueError(f"{self.name}: backend {self.backend!r} needs a model")
 
     def provenance(self) -> dict:
         return {"backend": self.backend, "model": self.spec.get("model"), "options": self.options}
@@ -51,8 +176,10 @@ class IntrinsicsStage(_Stage):
 
     name = "intrinsics"
     backends = ("input", "exif", "default_fov", "fake")
+    primary = {"K": "K"}
+    method_columns = ("K_method",)
 
-    def __call__(self, batch: dict) -> dict:
+    def _weightless(self, batch: dict) -> dict:
         require(batch, ["image"], self.name)
         column = self.spec.get("column") or "K"
         fov = float(self.options.get("fov_deg", 60.0))
@@ -92,8 +219,9 @@ class MetricDepthStage(_Stage):
 
     name = "metric_depth"
     backends = ("input", "fake")
+    primary = {"depth": "depth_metric", "valid": "valid_metric"}
 
-    def __call__(self, batch: dict) -> dict:
+    def _weightless(self, batch: dict) -> dict:
         require(batch, ["image"], self.name)
         column = self.spec.get("column") or "depth"
 
@@ -128,8 +256,9 @@ class RelativeDepthStage(_Stage):
 
     name = "relative_depth"
     backends = ("input", "fake")
+    primary = {"depth": "depth_rel", "valid": "valid_rel", "kind": "depth_rel_kind"}
 
-    def __call__(self, batch: dict) -> dict:
+    def _weightless(self, batch: dict) -> dict:
         require(batch, ["image"], self.name)
         column = self.spec.get("column") or "depth"
 
@@ -172,8 +301,10 @@ class GravityStage(_Stage):
 
     name = "gravity"
     backends = ("input", "floor_plane", "fake")
+    primary = {"g_cam": "g_cam"}
+    method_columns = ("gravity_method",)
 
-    def __call__(self, batch: dict) -> dict:
+    def _weightless(self, batch: dict) -> dict:
         column = self.spec.get("column") or "g_cam"
         noise_deg = float(self.options.get("noise_deg", 0.0))
 

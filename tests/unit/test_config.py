@@ -66,7 +66,7 @@ def test_unknown_top_level_key_and_source_key():
 
 
 def test_unknown_backend_lists_available():
-    with pytest.raises(ConfigError, match="available: input, floor_plane, fake"):
+    with pytest.raises(ConfigError, match="available: input, floor_plane, fake, provided"):
         load_config(_with(stages__gravity__backend="geocalibb"))
 
 

@@ -1,0 +1,75 @@
+"""The small interface every model backend implements, and the registry that finds them.
+
+A backend is built once per actor (weights loaded in `__init__`, device chosen there from
+options, never at import) and called on a list of images:
+
+    backend.infer(images, Ks) -> list[dict]
+
+images: (H, W, 3) uint8 RGB arrays of varying sizes; Ks: the rows' (3, 3) intrinsics in pixels
+of those images, or None where no intrinsics stage ran before. Each returned dict holds, at the
+ORIGINAL resolution and in our conventions (docs/conventions.md):
+
+    depth stages:   "depth" (H, W) float32 (metres for metric, the kind's units for relative),
+                    "valid" (H, W) bool; relative backends set "kind"
+    intrinsics:     "K" (3, 3) float64, pixels of the original image
+    gravity:        "g_cam" (3,) unit gravity (down), OpenCV camera frame
+    any backend:    may add the outputs of other stages it computes too ("K", "g_cam", ...)
+
+A failure confined to one image raises RowError from infer for a batch of one; the stage retries
+a failed batch image by image so one bad image never fails the others. Missing packages or
+weights raise EnvironmentError at construction, with the install hint.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Protocol
+
+import numpy as np
+
+
+class Backend(Protocol):
+    def infer(self, images: list[np.ndarray], Ks: list[np.ndarray | None]) -> list[dict]: ...
+
+
+class BackendUnavailable(EnvironmentError):
+    """A backend's package or weights are missing; the message says how to install them."""
+
+
+def require_module(module: str, hint: str):
+    """Import `module` or raise BackendUnavailable with the install hint."""
+    try:
+        return importlib.import_module(module)
+    except ImportError as e:
+        raise BackendUnavailable(f"{module} is not installed ({e}); {hint}") from None
+
+
+# stage -> backend name -> "module:Class". Model backends live in their own modules and import
+# their heavy dependencies inside __init__.
+MODEL_BACKENDS: dict[str, dict[str, str]] = {
+    "intrinsics": {},
+    "relative_depth": {},
+    "metric_depth": {},
+    "gravity": {},
+    "box_masks": {},
+}
+
+
+def load_backend(stage: str, spec: dict) -> Backend:
+    """Build the model backend named by spec["backend"] for `stage`."""
+    table = MODEL_BACKENDS.get(stage, {})
+    if spec.get("backend") not in table:
+        raise ValueError(f"{stage}: no model backend {spec.get('backend')!r}; available: {sorted(table)}")
+    module, cls = table[spec["backend"]].split(":")
+    return getattr(importlib.import_module(module), cls)(spec)
+
+
+def pick_device(requested: str | None = None) -> str:
+    """'cuda' when available (or requested), else 'cpu'; called from a backend's __init__."""
+    import torch
+
+    if requested:
+        if requested.startswith("cuda") and not torch.cuda.is_available():
+            raise BackendUnavailable(f"device {requested!r} requested but CUDA is not available")
+        return requested
+    return "cuda" if torch.cuda.is_available() else "cpu"
