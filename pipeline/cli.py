@@ -43,12 +43,8 @@ def run(
     config: Path = typer.Argument(..., help="Run config YAML (see configs/)."),
     set_: list[str] = typer.Option([], "--set", help=SET_HELP),
     retry_failed: bool = typer.Option(False, "--retry-failed", help="Re-run images recorded as failed."),
-    force_config: bool = typer.Option(
-        False, "--force-config", help="Continue a root made with another config."
-    ),
-    address: str = typer.Option(
-        None, "--address", help="Ray cluster address (default: RAY_ADDRESS or local)."
-    ),
+    force_config: bool = typer.Option(False, "--force-config", help="Continue a root made with another config."),
+    address: str = typer.Option(None, "--address", help="Ray cluster address (default: RAY_ADDRESS or local)."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show the live progress bar."),
 ) -> None:
     """Lift every image of the config's source; resumes an existing output root."""
@@ -90,9 +86,7 @@ def status(
     typer.echo(f"  failed    {st['failed']}")
     for reason, n in list(st["failed_by_reason"].items())[:20]:
         typer.echo(f"    ×{n}  {reason}")
-    typer.echo(
-        f"  remaining {st['remaining'] if st['remaining'] is not None else 'unknown (source unreadable)'}"
-    )
+    typer.echo(f"  remaining {st['remaining'] if st['remaining'] is not None else 'unknown (source unreadable)'}")
     if st.get("images_per_s"):
         typer.echo(f"  rate      {st['images_per_s']} images/s so far")
 
@@ -137,9 +131,7 @@ def doctor() -> None:
     try:
         import torch
 
-        gpu = (
-            f"{torch.cuda.device_count()} CUDA device(s)" if torch.cuda.is_available() else "none (CPU only)"
-        )
+        gpu = f"{torch.cuda.device_count()} CUDA device(s)" if torch.cuda.is_available() else "none (CPU only)"
     except ImportError:
         gpu = "torch not installed"
     typer.echo(f"{'gpu':>24}: {gpu}")
@@ -193,16 +185,12 @@ def demo(
             e = sorted(abs(r["height_m"] - r["true_height_m"]) / r["true_height_m"] for r in rs)
             return f"median {100 * e[len(e) // 2]:.1f} %, max {100 * e[-1]:.1f} %" if e else "n/a"
 
-        cam = sorted(
-            abs(r["camera_height_m"] - r["true_camera_height_m"]) for r in rows if r["camera_height_m"]
-        )
+        cam = sorted(abs(r["camera_height_m"] - r["true_camera_height_m"]) for r in rows if r["camera_height_m"])
         typer.echo(
             f"\nobject heights, lifted vs true: {len(whole)} objects seen whole: {pct(whole)}; "
             f"all {len(rows)} objects: {pct(rows)}"
         )
-        typer.echo(
-            "(an object cut by the image border or hidden behind another is measured by its visible part)"
-        )
+        typer.echo("(an object cut by the image border or hidden behind another is measured by its visible part)")
         if cam:
             typer.echo(f"camera height error: median {1000 * cam[len(cam) // 2]:.0f} mm")
         typer.echo(f"{'category':>14} {'lifted m':>9} {'true m':>7}  seen whole")

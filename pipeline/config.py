@@ -37,9 +37,7 @@ class FolderSource(_Strict):
         default=[".jpg", ".jpeg", ".png", ".bmp", ".webp", ".tif", ".tiff", ".ppm"],
         description="File extensions (case-insensitive) that count as images.",
     )
-    dataset: str | None = Field(
-        default=None, description="Dataset name prefixed to image ids (default: folder name)."
-    )
+    dataset: str | None = Field(default=None, description="Dataset name prefixed to image ids (default: folder name).")
 
 
 class CocoSource(_Strict):
@@ -48,9 +46,7 @@ class CocoSource(_Strict):
     type: Literal["coco"] = "coco"
     annotations: str = Field(description="Path/URL of the COCO instances JSON.")
     images: str = Field(description="Folder/URL the JSON's file_name entries are relative to.")
-    dataset: str | None = Field(
-        default=None, description="Dataset name prefixed to image ids (default: JSON stem)."
-    )
+    dataset: str | None = Field(default=None, description="Dataset name prefixed to image ids (default: JSON stem).")
 
 
 class ManifestSource(_Strict):
@@ -62,9 +58,7 @@ class ManifestSource(_Strict):
         default=None,
         description="JSON file with a COCO `categories` list (or a bare list) for `annotations`.",
     )
-    dataset: str | None = Field(
-        default=None, description="Dataset name prefixed to image ids (default: file stem)."
-    )
+    dataset: str | None = Field(default=None, description="Dataset name prefixed to image ids (default: file stem).")
 
 
 Source = Annotated[FolderSource | CocoSource | ManifestSource, Field(discriminator="type")]
@@ -99,9 +93,7 @@ class StageConfig(_Strict):
     backend: str = Field(description="Backend name; see `lift3d doctor` for those available.")
     model: str | None = Field(default=None, description="Hub id, local path or URL of the weights.")
     column: str | None = Field(default=None, description="`input` backend: the source column to read.")
-    kind: str | None = Field(
-        default=None, description="relative_depth: the map's kind when the backend cannot tell."
-    )
+    kind: str | None = Field(default=None, description="relative_depth: the map's kind when the backend cannot tell.")
     batch_size: int = Field(default=8, ge=1, description="Images per model call.")
     resources: Resources = Field(default_factory=Resources)
     options: dict[str, Any] = Field(default_factory=dict, description="Backend-specific options.")
@@ -111,14 +103,10 @@ class Stages(_Strict):
     """The model stages, in pipeline order; null switches a stage off."""
 
     intrinsics: StageConfig | None = Field(default=None, description="K for each image.")
-    relative_depth: StageConfig | None = Field(
-        default=None, description="Fine geometry up to scale (and shift)."
-    )
+    relative_depth: StageConfig | None = Field(default=None, description="Fine geometry up to scale (and shift).")
     metric_depth: StageConfig | None = Field(default=None, description="Depth in metres.")
     gravity: StageConfig | None = Field(default=None, description="Gravity direction in the camera frame.")
-    box_masks: StageConfig | None = Field(
-        default=None, description="Box-prompted segmenter for boxes-only data."
-    )
+    box_masks: StageConfig | None = Field(default=None, description="Box-prompted segmenter for boxes-only data.")
 
     @model_validator(mode="after")
     def _backends_exist(self) -> Stages:
@@ -126,9 +114,7 @@ class Stages(_Strict):
             stage = getattr(self, name)
             if stage is not None and stage.backend not in known:
                 hint = (
-                    f"; available: {', '.join(known)}"
-                    if known
-                    else " (no backend for this stage yet: set it to null)"
+                    f"; available: {', '.join(known)}" if known else " (no backend for this stage yet: set it to null)"
                 )
                 raise ValueError(f"stages.{name}.backend: unknown backend {stage.backend!r}{hint}")
         return self
@@ -137,9 +123,7 @@ class Stages(_Strict):
 class FusionConfig(_Strict):
     """How relative depth is calibrated to metric depth."""
 
-    method: str = Field(
-        default="mean_ratio", description=f"One of {METHODS}; mean_ratio is the paper's rule."
-    )
+    method: str = Field(default="mean_ratio", description=f"One of {METHODS}; mean_ratio is the paper's rule.")
     trim: float = Field(
         default=0.0, ge=0.0, lt=0.5, description="Fraction of worst-fitting pixels dropped, then refit."
     )
@@ -157,34 +141,24 @@ class FiltersConfig(_Strict):
 
     near_m: float = Field(default=0.05, gt=0, description="Drop points closer than this.")
     far_m: float = Field(default=80.0, gt=0, description="Drop points farther than this.")
-    edge_rtol: float | None = Field(
-        default=0.04, gt=0, description="Depth-edge threshold (MoGe's rule); null = off."
-    )
+    edge_rtol: float | None = Field(default=0.04, gt=0, description="Depth-edge threshold (MoGe's rule); null = off.")
     flying_rtol: float | None = Field(
         default=0.1, gt=0, description="Isolated-pixel threshold vs local median; null = off."
     )
-    voxel_m: float | None = Field(
-        default=None, gt=0, description="Voxel downsampling edge in metres; null = off."
-    )
-    outlier_std_ratio: float | None = Field(
-        default=None, gt=0, description="Statistical outliers (k=16); null = off."
-    )
+    voxel_m: float | None = Field(default=None, gt=0, description="Voxel downsampling edge in metres; null = off.")
+    outlier_std_ratio: float | None = Field(default=None, gt=0, description="Statistical outliers (k=16); null = off.")
 
     @model_validator(mode="after")
     def _range(self) -> FiltersConfig:
         if self.far_m <= self.near_m:
-            raise ValueError(
-                f"filters.far_m ({self.far_m}) must be larger than filters.near_m ({self.near_m})"
-            )
+            raise ValueError(f"filters.far_m ({self.far_m}) must be larger than filters.near_m ({self.near_m})")
         return self
 
 
 class RayConfig(_Strict):
     """How Ray is reached and sized. Not part of the config hash."""
 
-    address: str | None = Field(
-        default=None, description="Cluster address; null = RAY_ADDRESS or a new local Ray."
-    )
+    address: str | None = Field(default=None, description="Cluster address; null = RAY_ADDRESS or a new local Ray.")
     num_cpus: int | None = Field(default=None, ge=1, description="CPUs of a local Ray (default: all).")
     rows_per_block: int = Field(default=16, ge=1, description="Images per read block / write task.")
 
@@ -197,9 +171,7 @@ class RunConfig(_Strict):
     fusion: FusionConfig = Field(default_factory=FusionConfig)
     filters: FiltersConfig = Field(default_factory=FiltersConfig)
     output: str = Field(description="Output root: local path or fsspec URL (s3://bucket/prefix).")
-    storage_options: dict[str, Any] = Field(
-        default_factory=dict, description="fsspec options (e.g. endpoint_url)."
-    )
+    storage_options: dict[str, Any] = Field(default_factory=dict, description="fsspec options (e.g. endpoint_url).")
     ray: RayConfig = Field(default_factory=RayConfig)
     limit: int | None = Field(default=None, ge=1, description="Process at most this many source images.")
 
@@ -212,16 +184,12 @@ class RunConfig(_Strict):
                 "`{backend: input, column: depth}` for sensor depth)"
             )
         if s.intrinsics is None:
-            raise ValueError(
-                "stages.intrinsics is required: use `{backend: default_fov}` for an explicit FoV prior"
-            )
+            raise ValueError("stages.intrinsics is required: use `{backend: default_fov}` for an explicit FoV prior")
         if s.relative_depth is not None:
             kind = relative_kind(s.relative_depth)
             if kind is not None:
                 if kind not in RELATIVE_KINDS:
-                    raise ValueError(
-                        f"stages.relative_depth.kind: unknown kind {kind!r}; use one of {RELATIVE_KINDS}"
-                    )
+                    raise ValueError(f"stages.relative_depth.kind: unknown kind {kind!r}; use one of {RELATIVE_KINDS}")
                 if self.fusion.method not in METHODS_FOR_KIND[kind]:
                     raise ValueError(
                         f"fusion.method {self.fusion.method!r} cannot calibrate {kind} "
@@ -251,9 +219,7 @@ def relative_kind(stage: StageConfig) -> str | None:
 def _format_error(err: ValidationError, raw: dict) -> str:
     lines = []
     for e in err.errors():
-        loc = ".".join(
-            str(p) for p in e["loc"] if not (isinstance(p, str) and p in ("folder", "coco", "manifest"))
-        )
+        loc = ".".join(str(p) for p in e["loc"] if not (isinstance(p, str) and p in ("folder", "coco", "manifest")))
         if e["type"] == "extra_forbidden":
             key = str(e["loc"][-1])
             parent_model = _model_at(raw, e["loc"][:-1])
@@ -261,18 +227,12 @@ def _format_error(err: ValidationError, raw: dict) -> str:
             if parent_model is not None:
                 close = difflib.get_close_matches(key, list(parent_model.model_fields), n=1)
                 hint = (
-                    f" — did you mean {close[0]!r}?"
-                    if close
-                    else f" — allowed: {', '.join(parent_model.model_fields)}"
+                    f" — did you mean {close[0]!r}?" if close else f" — allowed: {', '.join(parent_model.model_fields)}"
                 )
             lines.append(f"  {loc}: unknown key{hint}")
         else:
             msg = e["msg"].removeprefix("Value error, ")
-            got = (
-                f" (got {e['input']!r})"
-                if e["type"] not in ("missing",) and not isinstance(e["input"], dict)
-                else ""
-            )
+            got = f" (got {e['input']!r})" if e["type"] not in ("missing",) and not isinstance(e["input"], dict) else ""
             lines.append(f"  {loc or '<top>'}: {msg}{got}")
     return "invalid config:\n" + "\n".join(lines)
 
@@ -291,13 +251,9 @@ def _model_at(raw: dict, loc: tuple) -> type[BaseModel] | None:
         ann = field.annotation
         if part == "source":
             kind = node.get("type", "folder") if isinstance(node, dict) else "folder"
-            model = {"folder": FolderSource, "coco": CocoSource, "manifest": ManifestSource}.get(
-                kind, FolderSource
-            )
+            model = {"folder": FolderSource, "coco": CocoSource, "manifest": ManifestSource}.get(kind, FolderSource)
             continue
-        candidates = [
-            a for a in getattr(ann, "__args__", (ann,)) if isinstance(a, type) and issubclass(a, BaseModel)
-        ]
+        candidates = [a for a in getattr(ann, "__args__", (ann,)) if isinstance(a, type) and issubclass(a, BaseModel)]
         if not candidates:
             return None
         model = candidates[0]
@@ -308,9 +264,7 @@ def apply_overrides(raw: dict, overrides: list[str]) -> dict:
     """Apply `a.b.c=value` overrides (value parsed as YAML) to a raw config mapping."""
     for item in overrides:
         if "=" not in item:
-            raise ConfigError(
-                f"--set expects KEY=VALUE (e.g. stages.metric_depth.batch_size=8), got {item!r}"
-            )
+            raise ConfigError(f"--set expects KEY=VALUE (e.g. stages.metric_depth.batch_size=8), got {item!r}")
         key, value = item.split("=", 1)
         parts = [p for p in key.strip().split(".") if p]
         if not parts:

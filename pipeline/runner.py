@@ -124,9 +124,7 @@ def _stage_spec(stage) -> dict:
     return stage.model_dump(mode="json")
 
 
-def plan_input(
-    cfg: RunConfig, retry_failed: bool, force_config: bool
-) -> tuple[pa.Table, RunSummary, dict, list]:
+def plan_input(cfg: RunConfig, retry_failed: bool, force_config: bool) -> tuple[pa.Table, RunSummary, dict, list]:
     """Resolve what this run must do: the rows still to lift, and the run.json checks."""
     root = open_root(cfg.output, cfg.storage_options)
     h = config_hash(cfg)
@@ -168,9 +166,7 @@ def init_ray(cfg: RunConfig, address: str | None = None) -> None:
         ray.init(address=address, log_to_driver=False)
     else:
         os.environ.setdefault("RAY_AUTH_MODE", "disabled")
-        ray.init(
-            num_cpus=cfg.ray.num_cpus, include_dashboard=False, log_to_driver=False, configure_logging=False
-        )
+        ray.init(num_cpus=cfg.ray.num_cpus, include_dashboard=False, log_to_driver=False, configure_logging=False)
 
 
 def build_dataset(cfg: RunConfig, table: pa.Table, categories: list, attempts: dict):
@@ -189,9 +185,7 @@ def build_dataset(cfg: RunConfig, table: pa.Table, categories: list, attempts: d
             continue
         spec = _stage_spec(stage)
         if stage.backend in CHEAP_BACKENDS:
-            ds = ds.map_batches(
-                _run_stage, batch_size=bs, batch_format="numpy", fn_kwargs={"name": name, "spec": spec}
-            )
+            ds = ds.map_batches(_run_stage, batch_size=bs, batch_format="numpy", fn_kwargs={"name": name, "spec": spec})
         else:
             r = stage.resources
             ds = ds.map_batches(

@@ -172,9 +172,7 @@ def manifest_rows(src: ManifestSource, storage_options: dict | None = None) -> S
     rows, seen = [], set()
     for n, rec in enumerate(_read_manifest(src.path, storage_options)):
         if not isinstance(rec, dict) or not rec.get("image"):
-            rows.append(
-                {"image_id": f"{dataset}/#row{n}", "dataset": dataset, "error": "source: row has no `image`"}
-            )
+            rows.append({"image_id": f"{dataset}/#row{n}", "dataset": dataset, "error": "source: row has no `image`"})
             continue
         image = str(rec["image"])
         iid = str(rec.get("image_id") or f"{dataset}/{image}")

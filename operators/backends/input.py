@@ -48,9 +48,7 @@ def decode_depth(data: bytes, scale: float | None, what: str = "depth") -> np.nd
 
 def check_size(arr: np.ndarray, image: np.ndarray, what: str) -> None:
     if arr.shape[:2] != image.shape[:2]:
-        raise RowError(
-            f"{what} is {arr.shape[1]}x{arr.shape[0]} but the image is {image.shape[1]}x{image.shape[0]}"
-        )
+        raise RowError(f"{what} is {arr.shape[1]}x{arr.shape[0]} but the image is {image.shape[1]}x{image.shape[0]}")
 
 
 def vector3(value: object, what: str) -> np.ndarray:

@@ -254,9 +254,7 @@ def _rle_dict_to_rle(seg: dict, height: int, width: int) -> dict:
     return {"size": [height, width], "counts": compressed}
 
 
-def _decode_one(
-    ann_index: int, ann: object, height: int, width: int, known: frozenset[int] | None
-) -> Instance:
+def _decode_one(ann_index: int, ann: object, height: int, width: int, known: frozenset[int] | None) -> Instance:
     if not isinstance(ann, Mapping):
         raise _Skip(f"annotation is a {type(ann).__name__}, not a dict")
     if "category_id" not in ann:
@@ -347,9 +345,7 @@ def rasterize(
     painted = []
     for inst in items:
         if inst.mask is not None and inst.mask.shape != (h, w):
-            raise GeometryError(
-                f"mask of annotation {inst.ann_index} has shape {inst.mask.shape}, expected {(h, w)}"
-            )
+            raise GeometryError(f"mask of annotation {inst.ann_index} has shape {inst.mask.shape}, expected {(h, w)}")
         if inst.iscrowd:
             if inst.mask is not None:
                 ignore |= inst.mask
@@ -405,9 +401,7 @@ def label_points(
     rows = np.asarray(rows)
     cols = np.asarray(cols)
     if rows.shape != cols.shape or rows.ndim != 1:
-        raise GeometryError(
-            f"rows and cols must be (N,) arrays of equal length, got {rows.shape}, {cols.shape}"
-        )
+        raise GeometryError(f"rows and cols must be (N,) arrays of equal length, got {rows.shape}, {cols.shape}")
     if not (np.issubdtype(rows.dtype, np.integer) and np.issubdtype(cols.dtype, np.integer)):
         raise GeometryError(f"rows and cols must be integer arrays, got {rows.dtype}, {cols.dtype}")
     h, w = instance_map.shape
@@ -416,9 +410,7 @@ def label_points(
     table = np.asarray(category_index_of_instance, dtype=np.int32).ravel()
     top = int(instance_map.max(initial=-1))
     if top >= table.size:
-        raise GeometryError(
-            f"instance_map holds ann_index {top} but the category table has {table.size} entries"
-        )
+        raise GeometryError(f"instance_map holds ann_index {top} but the category table has {table.size} entries")
     inst = instance_map[rows, cols].astype(np.int32, copy=False)
     inst = np.where(ignore_mask[rows, cols], np.int32(-1), inst)
     if table.size:

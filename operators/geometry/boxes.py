@@ -237,9 +237,7 @@ def frustum_box(
     depth = np.asarray(depth_m)
     valid = np.asarray(valid, dtype=bool)
     if depth.ndim != 2 or valid.shape != depth.shape:
-        raise GeometryError(
-            f"depth_m must be (H, W) and valid the same shape, got {depth.shape}, {valid.shape}"
-        )
+        raise GeometryError(f"depth_m must be (H, W) and valid the same shape, got {depth.shape}, {valid.shape}")
     K = np.asarray(K, dtype=np.float64)
     R = np.asarray(R, dtype=np.float64)
     t = np.asarray(t, dtype=np.float64).ravel()

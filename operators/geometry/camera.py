@@ -70,9 +70,7 @@ def K_as_3x3(value: object) -> np.ndarray:
     if K[0, 0] <= 0 or K[1, 1] <= 0:
         raise GeometryError(f"focal lengths must be positive, got fx={K[0, 0]}, fy={K[1, 1]}")
     if K[1, 0] != 0 or K[2, 0] != 0 or K[2, 1] != 0 or K[2, 2] != 1:
-        raise GeometryError(
-            f"K must be upper triangular with K[2] = [0, 0, 1] (a pinhole K), got {K.tolist()}"
-        )
+        raise GeometryError(f"K must be upper triangular with K[2] = [0, 0, 1] (a pinhole K), got {K.tolist()}")
     return K
 
 
@@ -154,9 +152,7 @@ def K_to_normalized(K: object, width: int, height: int) -> np.ndarray:
     return A_inv @ K_as_3x3(K)
 
 
-def K_from_height_relative(
-    rel_focal: float, rel_cx: float, rel_cy: float, width: int, height: int
-) -> np.ndarray:
+def K_from_height_relative(rel_focal: float, rel_cx: float, rel_cy: float, width: int, height: int) -> np.ndarray:
     """Pixel K from PerspectiveFields' ParamNet outputs (`pred_rel_focal`, `pred_rel_cx`,
     `pred_rel_cy`).
 
@@ -296,9 +292,7 @@ class ResizePlan:
         uv = np.asarray(uv, dtype=np.float64)
         return (uv - A[:2, 2]) / np.diag(A)[:2]
 
-    def apply_to_image(
-        self, image: np.ndarray, interpolation: int | None = None, pad_value: float = 0
-    ) -> np.ndarray:
+    def apply_to_image(self, image: np.ndarray, interpolation: int | None = None, pad_value: float = 0) -> np.ndarray:
         """Resize and pad an (H, W[, C]) original image into the (model_h, model_w[, C]) input.
 
         interpolation: a cv2.INTER_* flag; default INTER_AREA when shrinking, INTER_LINEAR when
@@ -359,9 +353,7 @@ def plan_resize_pad(
         mw, mh = -(-rw // m) * m, -(-rh // m) * m
     left = (mw - rw) // 2 if center else 0
     top = (mh - rh) // 2 if center else 0
-    return ResizePlan(
-        original_wh=(ow, oh), resized_wh=(rw, rh), model_wh=(mw, mh), pad_left=left, pad_top=top
-    )
+    return ResizePlan(original_wh=(ow, oh), resized_wh=(rw, rh), model_wh=(mw, mh), pad_left=left, pad_top=top)
 
 
 def K_to_original(K_model: object, plan: ResizePlan) -> np.ndarray:

@@ -86,9 +86,7 @@ def _check_orientation(orientation: int) -> int:
     return int(orientation)
 
 
-def orientation_transform(
-    orientation: int, wh: Sequence[int]
-) -> tuple[np.ndarray, np.ndarray, tuple[int, int]]:
+def orientation_transform(orientation: int, wh: Sequence[int]) -> tuple[np.ndarray, np.ndarray, tuple[int, int]]:
     """What applying EXIF `orientation` does to a stored W×H image.
 
     Returns (A, R, oriented_wh):
@@ -211,9 +209,7 @@ def _required_positive(tags: Mapping[str, object], name: str, unit: str = "") ->
     return v
 
 
-def _capture_scale(
-    tags: Mapping[str, object], image_wh: tuple[int, int], notes: list[str]
-) -> tuple[float, float]:
+def _capture_scale(tags: Mapping[str, object], image_wh: tuple[int, int], notes: list[str]) -> tuple[float, float]:
     """Stored size / captured size per axis, from ExifImageWidth/Height (1 when absent)."""
     ew, eh = _tag(tags, "ExifImageWidth"), _tag(tags, "ExifImageHeight")
     w, h = image_wh
@@ -233,9 +229,7 @@ def _capture_scale(
     return sx, sy
 
 
-def _route_35mm(
-    tags: Mapping[str, object], image_wh: tuple[int, int], notes: list[str]
-) -> tuple[float, float]:
+def _route_35mm(tags: Mapping[str, object], image_wh: tuple[int, int], notes: list[str]) -> tuple[float, float]:
     f35 = _required_positive(tags, "FocalLengthIn35mmFilm", " mm")
     w, h = image_wh
     ew, eh = _tag(tags, "ExifImageWidth"), _tag(tags, "ExifImageHeight")
@@ -255,9 +249,7 @@ def _route_35mm(
     return f, f
 
 
-def _route_focal_plane(
-    tags: Mapping[str, object], image_wh: tuple[int, int], notes: list[str]
-) -> tuple[float, float]:
+def _route_focal_plane(tags: Mapping[str, object], image_wh: tuple[int, int], notes: list[str]) -> tuple[float, float]:
     f_mm = _required_positive(tags, "FocalLength", " mm")
     xres = _tag(tags, "FocalPlaneXResolution")
     if xres is None:
@@ -268,9 +260,7 @@ def _route_focal_plane(
     unit = _tag(tags, "FocalPlaneResolutionUnit")
     unit = 2.0 if unit is None else unit  # the Exif default is inches
     if unit not in _UNIT_MM:
-        raise _Unusable(
-            f"FocalPlaneResolutionUnit {unit:g} is not an absolute unit (2 inch, 3 cm, 4 mm, 5 um)"
-        )
+        raise _Unusable(f"FocalPlaneResolutionUnit {unit:g} is not an absolute unit (2 inch, 3 cm, 4 mm, 5 um)")
     unit_mm = _UNIT_MM[int(unit)]
     sx, sy = _capture_scale(tags, image_wh, notes)
     zoom = _tag(tags, "DigitalZoomRatio")

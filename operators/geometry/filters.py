@@ -53,9 +53,7 @@ def flying_pixels(depth_m: np.ndarray, valid: np.ndarray, rtol: float = 0.1, ksi
         raise GeometryError(f"ksize must be 3 or 5 (OpenCV's float median), got {ksize}")
     d = np.asarray(depth_m, dtype=np.float32)
     v = np.asarray(valid, dtype=bool)
-    filled = np.where(
-        v, d, cv2.dilate(np.where(v, d, 0).astype(np.float32), np.ones((ksize, ksize), np.uint8))
-    )
+    filled = np.where(v, d, cv2.dilate(np.where(v, d, 0).astype(np.float32), np.ones((ksize, ksize), np.uint8)))
     med = cv2.medianBlur(filled.astype(np.float32), ksize)
     with np.errstate(invalid="ignore", divide="ignore"):
         return v & (np.abs(d - med) > rtol * med)

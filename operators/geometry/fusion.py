@@ -93,9 +93,7 @@ def _fit(method: str, r: np.ndarray, m: np.ndarray) -> tuple[float, float]:
     r_mean, t_mean = r.mean(), target.mean()
     var = np.mean((r - r_mean) ** 2)
     if not var > 1e-12 * max(r_mean**2, 1e-30):
-        raise GeometryError(
-            "relative depth is constant over the valid pixels: scale and shift are undetermined"
-        )
+        raise GeometryError("relative depth is constant over the valid pixels: scale and shift are undetermined")
     scale = float(np.mean((r - r_mean) * (target - t_mean)) / var)
     return scale, float(t_mean - scale * r_mean)
 
@@ -153,9 +151,7 @@ def calibrate(
             r, m = r[keep], m[keep]
             scale, shift = _fit(method, r, m)
     if not (np.isfinite(scale) and np.isfinite(shift)) or scale <= 0:
-        raise GeometryError(
-            f"scale calibration ({method}) gave a non-positive or non-finite scale {scale:.4g}"
-        )
+        raise GeometryError(f"scale calibration ({method}) gave a non-positive or non-finite scale {scale:.4g}")
 
     fit_depth = _apply(method, r, scale, shift)
     abs_rel = float(np.mean(np.abs(fit_depth - m) / m))

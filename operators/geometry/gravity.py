@@ -252,9 +252,7 @@ def world_frame(
     if g_cam is None:
         plane = fit_floor_plane(pts, normals_cam, seed=seed)
         if plane is None:
-            raise GeometryError(
-                "no gravity given and no floor/ground plane found (configure a gravity model)"
-            )
+            raise GeometryError("no gravity given and no floor/ground plane found (configure a gravity model)")
         g = -plane.normal
         R = R_world_from_gravity(g)
         return WorldFrame(R, np.array([0.0, 0.0, plane.d]), g, "floor_plane", "floor_plane", plane.d)
@@ -263,9 +261,7 @@ def world_frame(
     z = pts @ R[2]
     up_facing = None
     if normals_cam is not None:
-        up_facing = np.nan_to_num(np.asarray(normals_cam, dtype=np.float64) @ R[2]) > np.cos(
-            np.radians(up_normal_deg)
-        )
+        up_facing = np.nan_to_num(np.asarray(normals_cam, dtype=np.float64) @ R[2]) > np.cos(np.radians(up_normal_deg))
     h = floor_height(z, up_facing)
     if h is not None:
         return WorldFrame(R, np.array([0.0, 0.0, -h]), g, gravity_method, "floor", -h)

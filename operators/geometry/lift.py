@@ -68,9 +68,7 @@ def fuse_depth(
             v &= np.asarray(valid, dtype=bool)
         return np.where(v, d, 0).astype(np.float32), v, None
     if depth_rel is not None:
-        raise GeometryError(
-            "relative depth without metric depth has no scale: configure a metric_depth stage"
-        )
+        raise GeometryError("relative depth without metric depth has no scale: configure a metric_depth stage")
     raise GeometryError("no depth for this image: configure a depth stage")
 
 
@@ -123,9 +121,7 @@ def lift_depth(
 
     sample = flat.size if flat.size <= cfg.gravity_sample else cfg.gravity_sample
     sub = (
-        np.random.default_rng(seed).choice(flat.size, size=sample, replace=False)
-        if sample < flat.size
-        else slice(None)
+        np.random.default_rng(seed).choice(flat.size, size=sample, replace=False) if sample < flat.size else slice(None)
     )
     frame = world_frame(pts[sub], nrm[sub], g_cam, gravity_method=gravity_method, seed=seed)
 

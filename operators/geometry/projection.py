@@ -86,9 +86,7 @@ def project(points_cam: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarr
     z = p[:, 2]
     with np.errstate(divide="ignore", invalid="ignore"):
         inv = np.where(z > 0, 1.0 / z, np.nan)
-    uv = np.stack(
-        [K[0, 0] * p[:, 0] * inv + K[0, 1] * p[:, 1] * inv + K[0, 2], K[1, 1] * p[:, 1] * inv + K[1, 2]], 1
-    )
+    uv = np.stack([K[0, 0] * p[:, 0] * inv + K[0, 1] * p[:, 1] * inv + K[0, 2], K[1, 1] * p[:, 1] * inv + K[1, 2]], 1)
     return uv, z
 
 

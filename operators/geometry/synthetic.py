@@ -67,9 +67,7 @@ _CATALOG: tuple[_CategorySpec, ...] = (
 _CATEGORY_BY_NAME = {c.name: c for c in _CATALOG}
 
 #: COCO-style category table shared by every synthetic scene (ids are COCO-2017's).
-CATEGORIES: tuple[dict, ...] = tuple(
-    {"id": c.id, "name": c.name, "supercategory": c.supercategory} for c in _CATALOG
-)
+CATEGORIES: tuple[dict, ...] = tuple({"id": c.id, "name": c.name, "supercategory": c.supercategory} for c in _CATALOG)
 
 # A light from above, slightly behind-left of the camera (world frame), for Lambertian shading.
 _LIGHT_WORLD = np.array([-0.3, -0.5, 1.0]) / np.linalg.norm([-0.3, -0.5, 1.0])
@@ -621,9 +619,7 @@ def make_scene(
     if not max_depth_m > 0:
         raise GeometryError(f"max_depth_m must be positive, got {max_depth_m}")
     if room and ceiling_height_m is not None and ceiling_height_m <= camera_height_m:
-        raise GeometryError(
-            f"ceiling_height_m ({ceiling_height_m}) must be above camera_height_m ({camera_height_m})"
-        )
+        raise GeometryError(f"ceiling_height_m ({ceiling_height_m}) must be above camera_height_m ({camera_height_m})")
     rng = np.random.default_rng(seed)
     # Draw every random angle even when given, so the layout of a seed does not depend on them.
     roll_draw, pitch_draw, yaw_draw = rng.uniform(-5, 5), rng.uniform(0, 20), rng.uniform(-20, 20)
@@ -660,9 +656,7 @@ def make_scene(
             if (counts >= need).all():  # no object hidden behind the others or cut to a sliver
                 break
         else:
-            raise GeometryError(
-                f"no layout of {n_objects} objects with every object covering >= {need} px in 20 draws"
-            )
+            raise GeometryError(f"no layout of {n_objects} objects with every object covering >= {need} px in 20 draws")
     maps = _shade(cast, R, t, width, height, placed, walls, max_depth_m, rgb_noise, rng, wall_colors)
     return SyntheticScene(
         g_cam=g_cam,

@@ -76,9 +76,7 @@ def add_provenance(batch: dict, stage: str, record: dict) -> None:
     batch["provenance"] = np.array(out, dtype=object)
 
 
-def map_rows(
-    batch: dict, outputs: dict[str, Callable[[], object]], fn: Callable[[int], dict], stage: str
-) -> dict:
+def map_rows(batch: dict, outputs: dict[str, Callable[[], object]], fn: Callable[[int], dict], stage: str) -> dict:
     """Run `fn(i) -> {column: value}` on every live row; failures become that row's error.
 
     outputs: the columns fn fills, with their placeholder factory for failed rows. A GeometryError

@@ -104,16 +104,11 @@ class LiftStage:
                 if inst.mask is not None:
                     b = boxes.get(inst.ann_index, {"n_points": 0, "reason": "no points survived filtering"})
                     obj.update(
-                        {
-                            k: b.get(k)
-                            for k in ("n_points", "n_inliers", "aabb", "yaw_box", "height_m", "reason")
-                        }
+                        {k: b.get(k) for k in ("n_points", "n_inliers", "aabb", "yaw_box", "height_m", "reason")}
                     )
                     obj["box_method"] = "mask_points"
                 else:
-                    fb, why = frustum_box(
-                        inst.bbox_xywh, res.depth_m, res.depth_m > 0, K, res.world.R, res.world.t
-                    )
+                    fb, why = frustum_box(inst.bbox_xywh, res.depth_m, res.depth_m > 0, K, res.world.R, res.world.t)
                     obj.update(fb or {"aabb": None, "yaw_box": None, "height_m": None})
                     obj.pop("corners_world", None)
                     obj["n_points"] = 0

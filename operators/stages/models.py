@@ -11,11 +11,11 @@ import hashlib
 
 import numpy as np
 
+from operators.backends.base import MODEL_BACKENDS, load_backend
 from operators.backends.input import check_size, decode_depth, vector3
 from operators.geometry import camera
 from operators.geometry.errors import GeometryError
 from operators.geometry.fusion import RELATIVE_KINDS
-from operators.backends.base import MODEL_BACKENDS, load_backend
 from operators.stages.base import (
     PLACEHOLDER,
     RowError,

@@ -27,9 +27,7 @@ from operators.geometry.exif import (
     orientation_transform,
 )
 
-SHARED = Path(
-    os.environ.get("LIFT3D_SHARED_DATA", Path(__file__).resolve().parents[2].parent / "shared" / "data")
-)
+SHARED = Path(os.environ.get("LIFT3D_SHARED_DATA", Path(__file__).resolve().parents[2].parent / "shared" / "data"))
 SAMPLES = SHARED / "exif_samples_ianare"
 
 
@@ -276,18 +274,14 @@ def test_written_jpeg_both_routes_agree_and_35mm_wins():
     assert r.alternatives[ROUTE_35MM] / r.alternatives[ROUTE_FOCAL_PLANE] == pytest.approx(1.0, abs=0.005)
 
 
-@pytest.mark.parametrize(
-    "zoom, factor", [(IFDRational(2, 1), 2.0), (IFDRational(1, 1), 1.0), (IFDRational(0, 1), 1.0)]
-)
+@pytest.mark.parametrize("zoom, factor", [(IFDRational(2, 1), 2.0), (IFDRational(1, 1), 1.0), (IFDRational(0, 1), 1.0)])
 def test_written_jpeg_digital_zoom_on_focal_plane_route(zoom, factor):
     r = exif_intrinsics(jpeg_with_exif((800, 600), exif_ifd={**SENSOR, DZR: zoom}))
     assert r.focal_px == pytest.approx(625.0 * factor, rel=1e-9)
 
 
 def test_written_jpeg_orientation_8():
-    r = exif_intrinsics(
-        jpeg_with_exif((800, 600), ifd0={ORI: 8}, exif_ifd={**SENSOR, FPYR: IFDRational(6000, 1)})
-    )
+    r = exif_intrinsics(jpeg_with_exif((800, 600), ifd0={ORI: 8}, exif_ifd={**SENSOR, FPYR: IFDRational(6000, 1)}))
     assert r.orientation == 8 and r.oriented_wh == (600, 800)
     assert r.K[1, 1] == pytest.approx(600.0)  # FPYR sets fy
     # Rotating 90° counter-clockwise: u' = v, v' = W−1−u → fx' = fy, cx' = cy, cy' = 799 − cx.

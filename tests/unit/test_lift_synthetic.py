@@ -48,7 +48,11 @@ def test_floor_plane_fallback_without_gravity():
 
 @pytest.mark.parametrize(
     "kind,scale,shift",
-    [("scale_invariant_depth", 3.0, 0.0), ("affine_invariant_depth", 0.4, 1.5), ("affine_invariant_disparity", 2.0, 0.1)],
+    [
+        ("scale_invariant_depth", 3.0, 0.0),
+        ("affine_invariant_depth", 0.4, 1.5),
+        ("affine_invariant_disparity", 2.0, 0.1),
+    ],
 )
 def test_calibrated_scale_within_half_percent_with_noisy_metric(kind, scale, shift):
     s = _scene()
