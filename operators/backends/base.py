@@ -6,14 +6,24 @@ options, never at import) and called on a list of images:
     backend.infer(images, Ks) -> list[dict]
 
 images: (H, W, 3) uint8 RGB arrays of varying sizes; Ks: the rows' (3, 3) intrinsics in pixels
-of those images, or None where no intrinsics stage ran before. Each returned dict holds, at the
-ORIGINAL resolution and in our conventions (docs/conventions.md):
+of those images, or None where no intrinsics stage ran before. Each returned dict is keyed by
+COLUMN names, at the ORIGINAL resolution and in our conventions (docs/conventions.md):
 
-    depth stages:   "depth" (H, W) float32 (metres for metric, the kind's units for relative),
-                    "valid" (H, W) bool; relative backends set "kind"
-    intrinsics:     "K" (3, 3) float64, pixels of the original image
-    gravity:        "g_cam" (3,) unit gravity (down), OpenCV camera frame
-    any backend:    may add the outputs of other stages it computes too ("K", "g_cam", ...)
+    "depth_metric" (H, W) float32 metres, "valid_metric" (H, W) bool
+    "depth_rel" (H, W) float32 in the kind's units, "valid_rel" (H, W) bool, "depth_rel_kind" str
+    "K" (3, 3) float64, pixels of the original image
+    "g_cam" (3,) unit gravity (pointing down), OpenCV camera frame
+
+A backend fills its own stage's columns and may fill other stages' columns too (Depth Pro:
+depth_metric + K; MoGe-2: depth_metric + K; GeoCalib: g_cam + K); later stages configured with
+`backend: provided` then use them. ("depth", "valid", "kind" are accepted as the stage's own.)
+
+Box-prompted segmenters (stage box_masks) implement instead
+
+    backend.infer_boxes(images, boxes) -> list[np.ndarray]
+
+boxes: per image an (M, 4) float array of [x0, y0, x1, y1] box edges in continuous OpenCV pixel
+coordinates of that image (pixel centres at integers); returns per image (M, H, W) bool masks.
 
 A failure confined to one image raises RowError from infer for a batch of one; the stage retries
 a failed batch image by image so one bad image never fails the others. Missing packages or
@@ -47,11 +57,33 @@ def require_module(module: str, hint: str):
 # stage -> backend name -> "module:Class". Model backends live in their own modules and import
 # their heavy dependencies inside __init__.
 MODEL_BACKENDS: dict[str, dict[str, str]] = {
-    "intrinsics": {},
-    "relative_depth": {},
-    "metric_depth": {},
-    "gravity": {},
-    "box_masks": {},
+    "intrinsics": {
+        "hf": "operators.backends.hf:HfDepthBackend",  # Depth Pro: K (+ depth_metric)
+        "onnx": "operators.backends.onnx:OnnxBackend",
+        "moge": "operators.backends.moge:MoGeBackend",
+        "wildcamera": "operators.backends.wildcamera:WildCameraBackend",
+        "geocalib": "operators.backends.geocalib:GeoCalibBackend",
+        "perspective_fields": "operators.backends.perspective_fields:PerspectiveFieldsBackend",
+    },
+    "relative_depth": {
+        "hf": "operators.backends.hf:HfDepthBackend",
+        "onnx": "operators.backends.onnx:OnnxBackend",
+        "moge": "operators.backends.moge:MoGeBackend",
+    },
+    "metric_depth": {
+        "hf": "operators.backends.hf:HfDepthBackend",
+        "onnx": "operators.backends.onnx:OnnxBackend",
+        "moge": "operators.backends.moge:MoGeBackend",
+        "metric3d": "operators.backends.metric3d:Metric3DBackend",
+    },
+    "gravity": {
+        "onnx": "operators.backends.onnx:OnnxBackend",
+        "geocalib": "operators.backends.geocalib:GeoCalibBackend",
+        "perspective_fields": "operators.backends.perspective_fields:PerspectiveFieldsBackend",
+    },
+    "box_masks": {
+        "hf": "operators.backends.sam:SamBackend",
+    },
 }
 
 
@@ -61,7 +93,7 @@ def load_backend(stage: str, spec: dict) -> Backend:
     if spec.get("backend") not in table:
         raise ValueError(f"{stage}: no model backend {spec.get('backend')!r}; available: {sorted(table)}")
     module, cls = table[spec["backend"]].split(":")
-    return getattr(importlib.import_module(module), cls)(spec)
+    return getattr(importlib.import_module(module), cls)(dict(spec, stage=stage))
 
 
 def pick_device(requested: str | None = None) -> str:
