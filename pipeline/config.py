@@ -97,6 +97,10 @@ class StageConfig(_Strict):
     batch_size: int = Field(default=8, ge=1, description="Images per model call.")
     resources: Resources = Field(default_factory=Resources)
     options: dict[str, Any] = Field(default_factory=dict, description="Backend-specific options.")
+    runtime_env: dict[str, Any] | None = Field(
+        default=None,
+        description="Ray runtime_env for this stage's workers (e.g. {pip: [...]}) when its packages clash with ours.",
+    )
 
 
 class Stages(_Strict):
@@ -141,7 +145,10 @@ class FiltersConfig(_Strict):
 
     near_m: float = Field(default=0.05, gt=0, description="Drop points closer than this.")
     far_m: float = Field(default=80.0, gt=0, description="Drop points farther than this.")
-    edge_rtol: float | None = Field(default=0.04, gt=0, description="Depth-edge threshold (MoGe's rule); null = off.")
+    edge_rtol: float | None = Field(default=0.04, gt=0, description="Depth-edge threshold; null = off.")
+    edge_method: Literal["planar", "ratio"] = Field(
+        default="planar", description="planar: disparity off a line (planes never edges); ratio: MoGe's 3x3 rule."
+    )
     flying_rtol: float | None = Field(
         default=0.1, gt=0, description="Isolated-pixel threshold vs local median; null = off."
     )
@@ -299,7 +306,7 @@ def load_config(source: str | Path | dict, overrides: list[str] | None = None) -
         raise ConfigError(_format_error(e, raw)) from None
 
 
-_NOT_HASHED_STAGE_FIELDS = {"batch_size", "resources"}
+_NOT_HASHED_STAGE_FIELDS = {"batch_size", "resources", "runtime_env"}
 
 
 def config_hash(cfg: RunConfig) -> str:

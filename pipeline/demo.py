@@ -17,9 +17,12 @@ import numpy as np
 from operators.geometry.synthetic import make_scene
 
 
-def write_demo_data(folder: str | Path, n: int = 8, width: int = 320, height: int = 240) -> Path:
+def write_demo_data(
+    folder: str | Path, n: int = 8, width: int = 320, height: int = 240, visibility: bool = True
+) -> Path:
     """Render n scenes into `folder` (RGB PNG, depth PNG in mm, frames.jsonl, categories.json,
-    truth.json). Returns the manifest path."""
+    truth.json). visibility: also work out which objects are seen whole (renders each object
+    alone; costs a few extra renders per scene). Returns the manifest path."""
     folder = Path(folder)
     (folder / "rgb").mkdir(parents=True, exist_ok=True)
     (folder / "depth").mkdir(parents=True, exist_ok=True)
@@ -48,7 +51,10 @@ def write_demo_data(folder: str | Path, n: int = 8, width: int = 320, height: in
         )
         truth[image_id] = {
             "camera_height_m": s.camera_height_m,
-            "objects": {idx: _visibility(s, idx) for idx in range(len(s.objects))},
+            "objects": {
+                idx: _visibility(s, idx) if visibility else {"category": o.category, "height_m": o.height_m}
+                for idx, o in enumerate(s.objects)
+            },
         }
     (folder / "frames.jsonl").write_text("\n".join(lines) + "\n")
     (folder / "categories.json").write_text(json.dumps({"categories": categories}))
@@ -130,7 +136,7 @@ def height_report(output: str, truth_path: Path) -> list[dict]:
                     "category": obj["category"],
                     "height_m": obj["height_m"],
                     "true_height_m": true["height_m"],
-                    "whole": true["whole"],
+                    "whole": true.get("whole", False),
                     "camera_height_m": scene["camera"].get("camera_height_m"),
                     "true_camera_height_m": t["camera_height_m"],
                 }

@@ -143,7 +143,7 @@ def plan_input(cfg: RunConfig, retry_failed: bool, force_config: bool) -> tuple[
     summary = RunSummary(output=cfg.output, config_hash=h, total=table.num_rows)
     skip = state.ids_to_skip(retry_failed)
     if skip:
-        keep = pc.invert(pc.is_in(table["image_id"], value_set=pa.array(sorted(skip), pa.string())))
+        keep = pc.invert(pc.is_in(table["image_id"], value_set=pa.array(list(skip), pa.string())))
         table = table.filter(keep)
     summary.skipped_done = summary.total - table.num_rows
     if cfg.limit is not None:
@@ -196,6 +196,7 @@ def build_dataset(cfg: RunConfig, table: pa.Table, categories: list, attempts: d
                 compute=ray.data.ActorPoolStrategy(size=r.concurrency),
                 num_gpus=r.num_gpus,
                 num_cpus=r.num_cpus,
+                **({"runtime_env": stage.runtime_env} if stage.runtime_env else {}),
             )
     lift_kwargs = {
         "categories": categories,

@@ -202,7 +202,14 @@ def object_boxes(
             entry["reason"] = f"only {p.shape[0]} finite points (< min_points={min_points})"
             out.append(entry)
             continue
-        p = p[inlier_mask(p, trim)]
+        keep = inlier_mask(p, trim)
+        if keep.sum() < 3:
+            # The per-axis runs around the median can fail to overlap on a split object (two
+            # clusters an occluder cut apart); fall back to the plain percentile core.
+            lo, hi = np.percentile(p, [trim.lo_pct, trim.hi_pct], axis=0)
+            keep = np.all((p >= lo) & (p <= hi), axis=1)
+            entry["reason"] = "trimming runs did not overlap; used the percentile core"
+        p = p[keep]
         entry["n_inliers"] = int(p.shape[0])
         entry.update(_box_dicts(p))
         out.append(entry)

@@ -28,19 +28,42 @@ def range_mask(depth_m: np.ndarray, near_m: float = 0.05, far_m: float = 100.0) 
         return (d >= near_m) & (d <= far_m)
 
 
-def depth_edges(depth: np.ndarray, valid: np.ndarray, rtol: float = 0.04) -> np.ndarray:
-    """(H, W) bool: True on depth discontinuities.
+def depth_edges(depth: np.ndarray, valid: np.ndarray, rtol: float = 0.04, method: str = "planar") -> np.ndarray:
+    """(H, W) bool: True on depth discontinuities. Works on metric or relative DEPTH (not disparity).
 
-    A pixel is an edge when, over its valid 3×3 neighbours, (max − min) / depth > rtol — the rule
-    MoGe's CLI applies (`depth_map_edge`, rtol 0.04). Works on any depth-like map (metric or
-    relative depth; pass depth, not disparity). Invalid neighbours are ignored.
+    method "planar" (default): a pixel is an edge when the disparity 1/d of its row or column
+    neighbours departs from a straight line by more than rtol · (1/d): |s(i−1) + s(i+1) − 2 s(i)| >
+    rtol · s(i) with s = 1/d. Disparity is affine in (u, v) on any plane, so a plane is never an
+    edge at any viewing angle or resolution, while a depth step of about rtol is.
+    method "ratio": MoGe's CLI rule (`depth_map_edge`): (max − min) / d > rtol over the valid 3×3
+    neighbours. It also removes planes seen at grazing angles (a floor within ~2/(f·rtol) rad of
+    the horizon, 26° at f = 110 px), which is why it is not the default.
+    Invalid neighbours are ignored by both.
     """
+    if method == "planar":
+        return _planar_edges(depth, valid, rtol)
+    if method != "ratio":
+        raise GeometryError(f"edge method must be 'planar' or 'ratio', got {method!r}")
     d = np.asarray(depth, dtype=np.float32)
     v = np.asarray(valid, dtype=bool)
     hi = cv2.dilate(np.where(v, d, 0.0).astype(np.float32), _K3)
     lo = cv2.erode(np.where(v, d, np.float32(np.finfo(np.float32).max)).astype(np.float32), _K3)
     with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
         return v & ((hi - lo) > rtol * d)
+
+
+def _planar_edges(depth: np.ndarray, valid: np.ndarray, rtol: float) -> np.ndarray:
+    v = np.asarray(valid, dtype=bool) & finite_positive(depth)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = np.where(v, 1.0 / np.asarray(depth, dtype=np.float32), 0).astype(np.float32)
+    edge = np.zeros(v.shape, bool)
+    c = s[:, 1:-1]
+    both = v[:, :-2] & v[:, 2:] & v[:, 1:-1]
+    edge[:, 1:-1] |= both & (np.abs(s[:, :-2] + s[:, 2:] - 2 * c) > rtol * c)
+    c = s[1:-1, :]
+    both = v[:-2, :] & v[2:, :] & v[1:-1, :]
+    edge[1:-1, :] |= both & (np.abs(s[:-2, :] + s[2:, :] - 2 * c) > rtol * c)
+    return edge
 
 
 def flying_pixels(depth_m: np.ndarray, valid: np.ndarray, rtol: float = 0.1, ksize: int = 5) -> np.ndarray:

@@ -112,6 +112,7 @@ def fit_floor_plane(
     max_below_frac: float = 0.03,
     iterations: int = 200,
     min_inliers: int = 200,
+    normal_agree_deg: float = 15.0,
     seed: int = 0,
 ) -> Plane | None:
     """Find the supporting plane (floor/ground) with RANSAC; None when no plane qualifies.
@@ -122,17 +123,19 @@ def fit_floor_plane(
     A candidate plane must face the camera (camera above it), be tilted less than `max_tilt_deg`
     from the prior, and have fewer than `max_below_frac` of ALL points below it by more than
     2·inlier_m — which rejects table tops and other raised horizontal surfaces, since the floor is
-    the lowest large horizontal surface. The winner (most inliers) is refined by an SVD fit.
+    the lowest large horizontal surface. With normals, an inlier must also have its normal within
+    `normal_agree_deg` of the plane's. The winner (most inliers) is refined by an SVD fit.
     """
     pts = np.asarray(points_cam, dtype=np.float64)
     if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) < min_inliers:
         return None
     prior = _unit(np.asarray(up_prior, dtype=np.float64), "up_prior")
     cos_tilt = np.cos(np.radians(max_tilt_deg))
-    cand = pts
+    cand, cand_n = pts, None
     if normals_cam is not None:
-        nrm = np.asarray(normals_cam, dtype=np.float64)
-        cand = pts[np.nan_to_num(nrm @ prior) > cos_tilt]
+        nrm = np.nan_to_num(np.asarray(normals_cam, dtype=np.float64))
+        sel = nrm @ prior > cos_tilt
+        cand, cand_n = pts[sel], nrm[sel]
     if len(cand) < min_inliers:
         return None
     rng = np.random.default_rng(seed)
@@ -150,7 +153,12 @@ def fit_floor_plane(
     if len(n) == 0:
         return None
     dist_c = cand @ n.T + d  # (M, P) signed distances of candidates to every hypothesis
-    inliers = (np.abs(dist_c) < inlier_m).sum(0)
+    close = np.abs(dist_c) < inlier_m
+    if cand_n is not None:
+        # An inlier must also face the plane's way: a plane cutting through the front of a bench
+        # and a strip of floor gathers points near it, but not points whose normals agree with it.
+        close &= (cand_n @ n.T) > np.cos(np.radians(normal_agree_deg))
+    inliers = close.sum(0)
     probe = pts[rng.integers(0, len(pts), size=min(len(pts), 4000))]
     below = ((probe @ n.T + d) < -2 * inlier_m).mean(0)
     score = np.where(below < max_below_frac, inliers, -1)
@@ -175,14 +183,17 @@ def floor_height(
     z: np.ndarray,
     up_facing: np.ndarray | None = None,
     bin_m: float = 0.02,
-    min_frac: float = 0.05,
+    window_bins: int = 5,
+    min_frac: float = 0.02,
     min_points: int = 200,
 ) -> float | None:
     """Height (world z, metres) of the lowest well-populated horizontal surface, or None.
 
     z: (N,) heights of points in a gravity-aligned frame; up_facing: (N,) bool of points whose
-    normal is near +z (default: all). The lowest 2 cm bin holding ≥ max(min_points, min_frac of
-    the up-facing points), refined to the median of the points within one bin of it.
+    normal is near +z (default: all). Support is counted in a sliding window of `window_bins`
+    2 cm bins (a real floor spreads over several centimetres: sensor noise, a slight tilt); the
+    lowest window holding ≥ max(min_points, min_frac of the up-facing points) wins, and the
+    height is the median of the points within 1.5 bins of that window's fullest bin.
     """
     zz = np.asarray(z, dtype=np.float64)
     if up_facing is not None:
@@ -193,13 +204,14 @@ def floor_height(
     lo = np.floor(zz.min() / bin_m)
     idx = (np.floor(zz / bin_m) - lo).astype(np.int64)
     counts = np.bincount(idx)
-    # Merge each bin with its upper neighbour so a surface straddling a bin edge still counts.
-    pair = counts + np.append(counts[1:], 0)
+    window = np.convolve(counts, np.ones(window_bins, np.int64), mode="full")[window_bins - 1 :]
     need = max(min_points, int(min_frac * len(zz)))
-    hits = np.flatnonzero(pair >= need)
+    hits = np.flatnonzero(window >= need)
     if len(hits) == 0:
         return None
-    centre = (lo + hits[0] + 1.0) * bin_m
+    start = hits[0]
+    peak = start + int(np.argmax(counts[start : start + window_bins]))
+    centre = (lo + peak + 0.5) * bin_m
     near = zz[np.abs(zz - centre) < 1.5 * bin_m]
     return float(np.median(near))
 
@@ -237,11 +249,13 @@ def world_frame(
     gravity_method: str = "given",
     origin_percentile: float = 1.0,
     up_normal_deg: float = 15.0,
+    ransac_sample: int = 20000,
     seed: int = 0,
 ) -> WorldFrame:
     """Build the world frame for one image.
 
-    points_cam, normals_cam: (N, 3) camera-frame points and unit normals (a subsample is fine).
+    points_cam, normals_cam: (N, 3) camera-frame points and unit normals (NaN = no normal). All
+    points: the gravity-given path is two O(N) passes; the RANSAC path draws `ransac_sample`.
     g_cam: (3,) gravity from a model or the source, or None to find the floor plane instead.
     With gravity given the origin goes on the lowest well-populated up-facing surface
     (`origin_method="floor"`); without, the RANSAC floor gives both gravity and origin
@@ -250,7 +264,10 @@ def world_frame(
     """
     pts = np.asarray(points_cam, dtype=np.float64)
     if g_cam is None:
-        plane = fit_floor_plane(pts, normals_cam, seed=seed)
+        sub = slice(None)
+        if len(pts) > ransac_sample:
+            sub = np.sort(np.random.default_rng(seed).choice(len(pts), size=ransac_sample, replace=False))
+        plane = fit_floor_plane(pts[sub], None if normals_cam is None else np.asarray(normals_cam)[sub], seed=seed)
         if plane is None:
             raise GeometryError("no gravity given and no floor/ground plane found (configure a gravity model)")
         g = -plane.normal

@@ -24,6 +24,7 @@ class FilterConfig:
     near_m: float = 0.05
     far_m: float = 80.0
     edge_rtol: float | None = 0.04
+    edge_method: str = "planar"
     flying_rtol: float | None = 0.1
     voxel_m: float | None = None
     outlier_std_ratio: float | None = None  # statistical outliers, only on voxel-downsampled clouds
@@ -106,12 +107,13 @@ def lift_depth(
 
     drop("range", ~filters.range_mask(depth_m, cfg.near_m, cfg.far_m))
     if cfg.edge_rtol is not None:
-        drop("edges", filters.depth_edges(depth_m if edge_depth is None else edge_depth, keep, cfg.edge_rtol))
+        edges = filters.depth_edges(depth_m if edge_depth is None else edge_depth, keep, cfg.edge_rtol, cfg.edge_method)
+        drop("edges", edges)
     if cfg.flying_rtol is not None:
         drop("flying", filters.flying_pixels(depth_m, keep, cfg.flying_rtol))
 
     pmap = backproject_map(np.where(keep, depth_m, 0), K)
-    nmap, _ = filters.normals_from_points(pmap, keep)
+    nmap, nok = filters.normals_from_points(pmap, keep)
     flat = np.flatnonzero(keep)
     if flat.size == 0:
         raise GeometryError("no valid points left after filtering")
@@ -123,7 +125,11 @@ def lift_depth(
     sub = (
         np.random.default_rng(seed).choice(flat.size, size=sample, replace=False) if sample < flat.size else slice(None)
     )
-    frame = world_frame(pts[sub], nrm[sub], g_cam, gravity_method=gravity_method, seed=seed)
+    # Only grid normals that were really computed may vote for the floor; on sparse depth (LiDAR)
+    # almost none are, and the floor search then runs on positions alone.
+    nok_s = nok.reshape(-1)[flat][sub]
+    nrm_s = np.where(nok_s[:, None], nrm[sub], np.nan) if nok_s.mean() >= 0.2 else None
+    frame = world_frame(pts[sub], nrm_s, g_cam, gravity_method=gravity_method, seed=seed)
 
     R = frame.R.astype(np.float32)
     coord = pts @ R.T

@@ -229,3 +229,15 @@ def test_frustum_box_reasons_and_errors():
     box, _ = frustum_box([60, 10, 20, 5], depth, valid, K, R_LEVEL, T)
     assert box["n_valid"] == 4 * 5
     assert max(c[0] for c in box["corners_world"]) == pytest.approx((63.5 - 320) / 500 * 3 + 0.3, abs=1e-5)
+
+
+def test_split_object_whose_axis_runs_do_not_overlap_still_gets_a_box():
+    # Two equal clusters plus one point that makes the x and y medians fall in different clusters:
+    # the per-axis runs intersect in a single point, so the percentile core is used instead.
+    rng = np.random.default_rng(0)
+    a = rng.uniform([0, 0, 0], [0.2, 0.2, 0.2], (50, 3))
+    b = rng.uniform([1, 1, 1], [1.2, 1.2, 1.2], (50, 3))
+    pts = np.vstack([a, b, [[0.1, 1.1, 0.1]]]).astype(np.float32)
+    [box] = object_boxes(pts, np.zeros(len(pts), np.int32))
+    assert box["reason"] and "percentile" in box["reason"]
+    assert box["n_inliers"] >= 85 and box["height_m"] > 0.9  # the 2nd-98th percentile core of 101 points

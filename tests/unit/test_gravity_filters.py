@@ -144,14 +144,26 @@ def test_depth_edges_and_flying_pixels():
     d[:, 30:] = 4.0  # a step
     d[10, 10] = 3.0  # an isolated flying pixel
     v = np.ones_like(d, bool)
-    e = filters.depth_edges(d, v, rtol=0.04)
-    assert e[:, 29:31].all() and e[:, :28].sum() == 9  # step columns, plus the 3x3 around the fly
+    e = filters.depth_edges(d, v, rtol=0.04)  # planar: the step's two columns, the fly and its 4 neighbours
+    assert e[:, 29:31].all() and e[:, :28].sum() == 5 and e[:, 31:].sum() == 0
+    e = filters.depth_edges(d, v, rtol=0.04, method="ratio")  # MoGe's: the fly's whole 3x3
+    assert e[:, 29:31].all() and e[:, :28].sum() == 9
     f = filters.flying_pixels(d, v, rtol=0.1)
     assert f[10, 10] and f.sum() == 1
     # invalid neighbours are ignored, not treated as depth 0
     v2 = v.copy()
     v2[20:25, 5:10] = False
     assert not filters.depth_edges(np.full_like(d, 2.0), v2).any()
+
+
+def test_planar_edges_keep_a_grazing_floor_that_the_ratio_rule_removes():
+    g = g_from_tilt(8)  # a low camera pitch: the far floor is seen at a grazing angle
+    depth = floor_scene(g, height=1.5, h=96, w=128)
+    valid = depth > 0
+    planar = filters.depth_edges(depth, valid, 0.04, "planar")
+    ratio = filters.depth_edges(depth, valid, 0.04, "ratio")
+    assert planar.sum() == 0
+    assert ratio.sum() > 0.2 * valid.sum()
 
 
 def test_range_voxel_and_statistical_outliers():

@@ -1,0 +1,356 @@
+"""One output root on any fsspec filesystem: local disk, ``file://``, ``memory://``, ``s3://``.
+
+Everything the writer and the commit log put under a run's root goes through :class:`Root`, so
+the two guarantees resume depends on live in one place:
+
+- ``write_bytes_atomic``: a reader sees either the old file or the complete new one, never a
+  prefix. Local disk: a temp file in the same folder, fsync, ``os.replace``. Object stores: one
+  PUT (S3 makes an object visible only once its upload completes, multipart included).
+- ``write_if_absent``: of several writers racing for one path, exactly one creates it and the
+  others learn they lost. Local disk: the data goes to a temp file first, then ``os.link`` to
+  the final name, which fails if the name exists (atomic on POSIX filesystems). Object stores:
+  a conditional PUT (``If-None-Match: *``, fsspec's ``mode="create"``) where the filesystem
+  offers one — s3fs does, and AWS S3, MinIO and moto honour it. A filesystem without it gets a
+  best-effort exists-check then PUT, which two concurrent writers can both pass; a server that
+  silently ignores the header behaves the same way.
+
+Paths handed to a Root are relative, ``/``-separated, and may not escape it: absolute paths,
+``..``/``.``/empty components, backslashes and NUL are refused with ``ValueError``.
+"""
+
+from __future__ import annotations
+
+import errno
+import functools
+import inspect
+import os
+import tempfile
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import fsspec
+from fsspec.implementations.local import LocalFileSystem
+from fsspec.implementations.memory import MemoryFileSystem
+
+__all__ = ["Root", "open_root", "check_relpath"]
+
+
+def check_relpath(relpath: str) -> str:
+    """Validate a root-relative path and return it normalised (no trailing ``/``).
+
+    Refuses anything that could resolve outside the root or mean different things on different
+    filesystems: absolute paths, ``..``, ``.`` or empty components (``a//b``), backslashes,
+    NUL, a drive or protocol prefix (``C:``, ``s3:``). Glob characters pass: they are legal
+    file-name characters.
+    """
+    if not isinstance(relpath, str):
+        raise ValueError(f"relative path must be str, got {type(relpath).__name__}")
+    if relpath == "":
+        raise ValueError("relative path is empty")
+    if "\x00" in relpath:
+        raise ValueError(f"relative path contains NUL: {relpath!r}")
+    if "\\" in relpath:
+        raise ValueError(f"relative path contains a backslash: {relpath!r}")
+    if relpath.startswith("/") or relpath.startswith("~"):
+        raise ValueError(f"relative path is absolute: {relpath!r}")
+    stripped = relpath[:-1] if relpath.endswith("/") else relpath
+    parts = stripped.split("/")
+    for part in parts:
+        if part in ("", ".", ".."):
+            raise ValueError(f"relative path has a {part or 'empty'!r} component: {relpath!r}")
+    if parts[0].endswith(":") or "://" in relpath:
+        raise ValueError(f"relative path starts with a drive or protocol: {relpath!r}")
+    return stripped
+
+
+@dataclass
+class Root:
+    """An output root: an fsspec filesystem plus the root's path on it.
+
+    ``fs_root`` is in the filesystem's own form (``/abs/dir`` locally, ``bucket/prefix`` on S3,
+    ``/name`` in memory), without a trailing ``/``. ``url`` is what the user gave, for logs and
+    run.json. Construct with :func:`open_root`.
+    """
+
+    fs: fsspec.AbstractFileSystem
+    fs_root: str
+    url: str
+    _exclusive_put: bool = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        self.fs_root = self.fs_root.rstrip("/") if self.fs_root not in ("/", "") else self.fs_root
+        try:
+            params = inspect.signature(self.fs.pipe_file).parameters
+        except (TypeError, ValueError):
+            params = {}
+        # fsspec >= 2024.12 has pipe_file(mode="create"); s3fs maps it to If-None-Match: *.
+        self._exclusive_put = "mode" in params
+
+    # ----------------------------------------------------------------------------- paths
+    @property
+    def is_local(self) -> bool:
+        """True when the root is on the local filesystem (temp + rename and hard links work)."""
+        return isinstance(self.fs, LocalFileSystem)
+
+    def path(self, *parts: str) -> str:
+        """Full filesystem path of ``parts`` joined with ``/`` under the root (validated)."""
+        if not parts:
+            return self.fs_root
+        rel = check_relpath("/".join(parts))
+        if self.fs_root in ("", "/"):
+            return self.fs_root + rel
+        return f"{self.fs_root}/{rel}"
+
+    def relpath(self, full_path: str) -> str:
+        """Inverse of :meth:`path` for a path this filesystem returned (find/glob)."""
+        full_path = self.fs._strip_protocol(full_path) if "://" in full_path else full_path
+        prefix = self.fs_root if self.fs_root in ("", "/") else self.fs_root + "/"
+        if not full_path.startswith(prefix):
+            raise ValueError(f"{full_path!r} is not under the root {self.fs_root!r}")
+        return full_path[len(prefix) :]
+
+    def _forget(self, full_path: str) -> None:
+        # s3fs caches listings; another worker may have written since, so never trust them.
+        if not self.is_local:
+            self.fs.invalidate_cache(full_path)
+
+    # ----------------------------------------------------------------------------- writes
+    def write_bytes_atomic(self, relpath: str, data: bytes) -> int:
+        """Write ``data`` to ``relpath`` so that readers never see a partial file.
+
+        Overwrites an existing file (deterministic paths: a rerun replaces, never duplicates).
+        Returns the number of bytes written.
+        """
+        full = self.path(relpath)
+        if self.is_local:
+            tmp = self._local_temp_with(full, data)
+            try:
+                os.replace(tmp, full)
+            except BaseException:
+                _unlink_quietly(tmp)
+                raise
+        else:
+            self.fs.pipe_file(full, data)
+            self._forget(full)
+        return len(data)
+
+    def write_many_atomic(self, files: Mapping[str, bytes]) -> int:
+        """:meth:`write_bytes_atomic` for several files; returns the total bytes written.
+
+        Each file is atomic on its own (not the set). On async object stores the PUTs run
+        concurrently, which matters when one scene is eight small objects.
+        """
+        fulls = {self.path(rel): data for rel, data in files.items()}
+        if self.is_local or len(fulls) < 2:
+            return sum(self.write_bytes_atomic(rel, data) for rel, data in files.items())
+        self.fs.pipe(fulls)
+        for full in fulls:
+            self._forget(full)
+        return sum(len(d) for d in fulls.values())
+
+    def write_if_absent(self, relpath: str, data: bytes) -> bool:
+        """Create ``relpath`` with ``data`` only if nothing is there; True if this call created it.
+
+        Local: race-free (temp file + ``os.link``), and the file appears complete. Object stores:
+        conditional PUT where supported, else exists-check then PUT (best effort; see module doc).
+        """
+        full = self.path(relpath)
+        if self.is_local:
+            return self._local_create_exclusive(full, data)
+        self._forget(full)
+        if self._exclusive_put:
+            try:
+                self.fs.pipe_file(full, data, mode="create")
+            except FileExistsError:
+                return False
+            finally:
+                self._forget(full)
+            return True
+        if self.fs.exists(full):
+            return False
+        self.fs.pipe_file(full, data)
+        self._forget(full)
+        return True
+
+    def _local_temp_with(self, full: str, data: bytes) -> str:
+        """Write ``data`` to a hidden temp file beside ``full``, fsync'd; return its path."""
+        folder, name = os.path.split(full)
+        os.makedirs(folder, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{name}.", suffix=".tmp")
+        try:
+            with os.fdopen(fd, "wb") as fh:
+                # mkstemp makes 0600 files; outputs get the permissions a plain open() would give.
+                os.fchmod(fh.fileno(), 0o666 & ~_umask())
+                fh.write(data)
+                fh.flush()
+                os.fsync(fh.fileno())
+        except BaseException:
+            _unlink_quietly(tmp)
+            raise
+        return tmp
+
+    def _local_create_exclusive(self, full: str, data: bytes) -> bool:
+        tmp = self._local_temp_with(full, data)
+        try:
+            try:
+                os.link(tmp, full)
+            except FileExistsError:
+                return False
+            except OSError as exc:
+                # Filesystems without hard links (FAT, some network mounts): O_EXCL still lets
+                # exactly one writer win, but a kill mid-write can leave a short file there.
+                if exc.errno not in _NO_LINK_ERRNOS:
+                    raise
+                return _create_excl_fallback(full, data)
+        finally:
+            _unlink_quietly(tmp)
+        _fsync_dir(os.path.dirname(full))
+        return True
+
+    def remove_many(self, relpaths: Iterable[str]) -> None:
+        """Delete files; ones already gone are fine (another process may have removed them)."""
+        fulls = [self.path(r) for r in relpaths]
+        if self.is_local:
+            for full in fulls:
+                _unlink_quietly(full)
+            return
+        if not fulls:
+            return
+        try:
+            self.fs.rm(fulls)  # s3fs batches these into DeleteObjects calls
+        except FileNotFoundError:
+            for full in fulls:  # some filesystems refuse a batch naming a missing file
+                try:
+                    self.fs.rm_file(full)
+                except FileNotFoundError:
+                    pass
+        for full in fulls:
+            self._forget(full)
+
+    # ----------------------------------------------------------------------------- reads
+    def exists(self, relpath: str) -> bool:
+        """True if a file (or folder) exists at ``relpath``."""
+        full = self.path(relpath)
+        self._forget(full)
+        return bool(self.fs.exists(full))
+
+    def read_bytes(self, relpath: str) -> bytes:
+        """The bytes of ``relpath``; ``FileNotFoundError`` when absent."""
+        full = self.path(relpath)
+        self._forget(full)
+        return self.fs.cat_file(full)
+
+    def read_many(self, relpaths: Iterable[str]) -> dict[str, bytes]:
+        """Bytes of several files, fetched concurrently on async filesystems (s3fs)."""
+        rels = list(relpaths)
+        if not rels:
+            return {}
+        fulls = [self.path(r) for r in rels]
+        if self.is_local:
+            return {r: Path(f).read_bytes() for r, f in zip(rels, fulls, strict=True)}
+        got = self.fs.cat(fulls, on_error="raise")
+        by_full = {self.fs._strip_protocol(k): v for k, v in got.items()}
+        return {r: by_full[self.fs._strip_protocol(f)] for r, f in zip(rels, fulls, strict=True)}
+
+    def list(self, prefix: str = "") -> list[str]:
+        """Sorted root-relative paths of all files under the folder ``prefix`` ('' = the root).
+
+        A missing folder lists as empty.
+        """
+        full = self.path(prefix) if prefix else self.path()
+        self._forget(full)
+        try:
+            found = self.fs.find(full, withdirs=False)
+        except FileNotFoundError:
+            return []
+        return sorted(self.relpath(p) for p in found)
+
+    def glob(self, pattern: str) -> list[str]:
+        """Sorted root-relative paths matching the fsspec glob ``pattern`` (e.g. ``index/*.parquet``)."""
+        full = self.path(pattern)
+        self._forget(self.path())
+        return sorted(self.relpath(p) for p in self.fs.glob(full))
+
+    def __str__(self) -> str:
+        return self.url
+
+
+def open_root(url_or_path: str | os.PathLike[str] | Root, storage_options: Mapping[str, Any] | None = None) -> Root:
+    """Open an output root.
+
+    ``url_or_path``: a local path (relative paths are made absolute), ``file://…``,
+    ``memory://name`` or any fsspec URL such as ``s3://bucket/prefix``. ``storage_options`` go to
+    the filesystem, e.g. ``{"client_kwargs": {"endpoint_url": "http://127.0.0.1:9000"},
+    "key": ..., "secret": ...}`` for an S3-compatible server. A :class:`Root` passes through.
+    """
+    if isinstance(url_or_path, Root):
+        return url_or_path
+    opts = dict(storage_options or {})
+    text = os.fspath(url_or_path)
+    if not isinstance(text, str):
+        raise ValueError(f"output root must be a str path or URL, got {type(text).__name__}")
+    if text == "":
+        raise ValueError("output root is empty")
+    if "://" not in text:
+        local = os.path.abspath(os.path.expanduser(text))
+        return Root(fs=LocalFileSystem(), fs_root=local, url=local)
+    fs, fs_root = fsspec.core.url_to_fs(text, **opts)
+    if isinstance(fs, LocalFileSystem):
+        fs_root = os.path.abspath(fs_root)
+    if isinstance(fs, MemoryFileSystem) and fs_root.strip("/") == "":
+        fs_root = "/"  # memory paths are absolute; its root strips to ''
+    if fs_root.strip("/") == "" and not isinstance(fs, LocalFileSystem | MemoryFileSystem):
+        raise ValueError(f"output root {text!r} names no bucket/folder")
+    return Root(fs=fs, fs_root=fs_root, url=text)
+
+
+# ----------------------------------------------------------------------------- local helpers
+_NO_LINK_ERRNOS = {errno.EPERM, errno.ENOTSUP, errno.EOPNOTSUPP, errno.EXDEV, errno.EMLINK}
+
+
+@functools.cache
+def _umask() -> int:
+    """The process umask, read without changing it (os.umask would, racing other threads)."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("Umask:"):
+                return int(line.split()[1], 8)
+    except (OSError, ValueError):
+        pass
+    return 0o022
+
+
+def _unlink_quietly(path: str) -> None:
+    try:
+        os.unlink(path)
+    except FileNotFoundError:
+        pass
+
+
+def _fsync_dir(folder: str) -> None:
+    """Make a new directory entry durable (POSIX); a no-op where folders cannot be opened."""
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass  # some filesystems refuse fsync on directories; the entry is then as durable as it gets
+    finally:
+        os.close(fd)
+
+
+def _create_excl_fallback(full: str, data: bytes) -> bool:
+    try:
+        fd = os.open(full, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+    except FileExistsError:
+        return False
+    with os.fdopen(fd, "wb") as fh:
+        fh.write(data)
+        fh.flush()
+        os.fsync(fh.fileno())
+    _fsync_dir(os.path.dirname(full))
+    return True

@@ -1,0 +1,344 @@
+"""Write lifted scenes, index parts and run.json under an output root (local or object store).
+
+Layout (see DESIGN.md, "Output layout"); every path is a deterministic function of the image id
+or the batch key, so a rerun overwrites and never duplicates::
+
+    run.json                          resolved config + config hash + versions, created once
+    scenes/<xx>/<safe>-<hash10>/      Pointcept DefaultDataset assets:
+        coord.npy   (N,3) float32, metres, world frame (z up)
+        color.npy   (N,3) uint8, 0-255
+        normal.npy  (N,3) float32, unit, world frame
+        segment.npy (N,)  int32, -1 = none
+        instance.npy(N,)  int32, -1 = none
+        depth.png   (H,W) uint16, millimetres, 0 = invalid (the pseudo-RGBD half)
+        camera.json K, R, t, scale, method, provenance, ... plus "image_id"
+        objects.json per-instance records
+    index/part-<key>.parquet          one summary row per scene of a write task
+
+A scene's files are each written atomically, but a scene is only *done* once a commit marker
+(:mod:`pipeline.commits`) lists its id; the marker is written after everything here.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import re
+from collections.abc import Mapping, Sequence
+from datetime import datetime, timezone
+from typing import Any
+
+import cv2
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from pipeline.commits import CommitLog, check_key
+from pipeline.storage import Root
+
+__all__ = [
+    "SCENES_DIR",
+    "INDEX_DIR",
+    "RUN_JSON",
+    "POINT_FILES",
+    "scene_dir",
+    "encode_scene",
+    "write_scene",
+    "load_scene",
+    "index_part_path",
+    "write_index_part",
+    "read_index",
+    "write_run_json",
+    "read_run_json",
+]
+
+SCENES_DIR = "scenes"
+INDEX_DIR = "index"
+RUN_JSON = "run.json"
+
+# Per-point arrays: name -> (dtype, trailing shape). Pointcept's DefaultDataset reads these names.
+POINT_FILES: dict[str, tuple[np.dtype, tuple[int, ...]]] = {
+    "coord": (np.dtype(np.float32), (3,)),
+    "color": (np.dtype(np.uint8), (3,)),
+    "normal": (np.dtype(np.float32), (3,)),
+    "segment": (np.dtype(np.int32), ()),
+    "instance": (np.dtype(np.int32), ()),
+}
+DEPTH_FILE = "depth.png"
+CAMERA_FILE = "camera.json"
+OBJECTS_FILE = "objects.json"
+
+# Columns every index row has; a scene's own summary may not reuse these names.
+_ROW_KEYS = ("image_id", "scene_dir", "n_points", "n_objects", "bytes_written")
+
+_SAFE_MAX = 96  # keeps a scene folder name (safe part + '-' + 10 hex) far below the 255-byte limit
+_HASH_HEX = 10
+_UNSAFE = re.compile(r"[^A-Za-z0-9._-]")
+
+
+# ----------------------------------------------------------------------------- paths
+def _id_digest(image_id: str) -> str:
+    if not isinstance(image_id, str):
+        raise ValueError(f"image_id must be str, got {type(image_id).__name__}")
+    if image_id == "":
+        raise ValueError("image_id is empty")
+    # surrogatepass: ids decoded from odd file names may hold lone surrogates; still hash them.
+    return hashlib.sha1(image_id.encode("utf-8", "surrogatepass")).hexdigest()
+
+
+def scene_dir(image_id: str) -> str:
+    """Root-relative folder of a scene: ``scenes/<xx>/<safe>-<hash10>``.
+
+    ``<xx>`` is the first 2 hex chars of sha1(image_id) (256 fan-out folders, so none holds
+    millions of entries); ``<safe>`` is the id with every character outside ``[A-Za-z0-9._-]``
+    replaced by ``_``, leading dots removed and cut to 96 characters, so the name can never be
+    ``..``, hidden, absolute or nested. The 10-hex sha1 suffix keeps ids that sanitise alike
+    (``a/b``, ``a_b``, ``a?b``) apart. ``image_id`` is untrusted text; it is stored verbatim in
+    camera.json, which :func:`load_scene` checks.
+    """
+    digest = _id_digest(image_id)
+    safe = _UNSAFE.sub("_", image_id).lstrip(".")[:_SAFE_MAX] or "_"
+    return f"{SCENES_DIR}/{digest[:2]}/{safe}-{digest[:_HASH_HEX]}"
+
+
+# ----------------------------------------------------------------------------- encoding
+def _npy_bytes(arr: np.ndarray) -> bytes:
+    buf = io.BytesIO()
+    np.save(buf, np.ascontiguousarray(arr), allow_pickle=False)
+    return buf.getvalue()
+
+
+def _json_default(obj: Any) -> Any:
+    # The lifting operator may hand over numpy values; JSON gets their plain Python form.
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, np.generic):
+        return obj.item()
+    raise TypeError(f"{type(obj).__name__} is not JSON-serialisable")
+
+
+def _json_bytes(obj: Any, what: str) -> bytes:
+    try:
+        # allow_nan=False: NaN/Infinity are not JSON and most readers outside Python reject them.
+        text = json.dumps(obj, default=_json_default, allow_nan=False, ensure_ascii=False, indent=1)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{what} is not strict JSON: {exc}") from exc
+    return text.encode("utf-8")
+
+
+def _point_array(scene: Mapping[str, Any], name: str) -> np.ndarray:
+    dtype, tail = POINT_FILES[name]
+    if name not in scene:
+        raise ValueError(f"scene is missing {name!r}")
+    arr = np.asarray(scene[name])
+    if arr.ndim != 1 + len(tail) or arr.shape[1:] != tail:
+        want = "(N," + ",".join(map(str, tail)) + ")" if tail else "(N,)"
+        raise ValueError(f"scene[{name!r}] has shape {arr.shape}, expected {want}")
+    if arr.dtype != dtype:
+        if not np.can_cast(arr.dtype, dtype, "safe"):
+            raise ValueError(f"scene[{name!r}] has dtype {arr.dtype}, expected {dtype} (no lossy casts)")
+        arr = arr.astype(dtype)
+    if dtype.kind == "f" and not np.isfinite(arr).all():
+        raise ValueError(f"scene[{name!r}] has non-finite values")
+    return arr
+
+
+def _summary_value(key: str, value: Any) -> Any:
+    if isinstance(value, np.generic):
+        value = value.item()
+    if value is None or isinstance(value, str | int | float | bool):
+        return value
+    raise ValueError(f"scene['summary'][{key!r}] must be a flat scalar, got {type(value).__name__}")
+
+
+def encode_scene(scene: Mapping[str, Any]) -> tuple[str, dict[str, bytes], dict[str, Any]]:
+    """Validate a lifted scene and encode its files.
+
+    Returns ``(scene_dir, {relpath: bytes}, summary_row_without_bytes)``. Raises ``ValueError``
+    naming the offending field for a scene that breaks the contract (module doc), so a writer
+    stage can record it as the image's failure reason.
+    """
+    image_id = scene.get("image_id")
+    folder = scene_dir(image_id)  # validates image_id
+    arrays = {name: _point_array(scene, name) for name in POINT_FILES}
+    n = arrays["coord"].shape[0]
+    for name, arr in arrays.items():
+        if arr.shape[0] != n:
+            raise ValueError(f"scene[{name!r}] has {arr.shape[0]} points, coord has {n}")
+
+    if "depth_mm" not in scene:
+        raise ValueError("scene is missing 'depth_mm'")
+    depth = np.asarray(scene["depth_mm"])
+    if depth.ndim != 2 or depth.size == 0:
+        raise ValueError(f"scene['depth_mm'] must be a non-empty (H,W) array, got shape {depth.shape}")
+    if depth.dtype != np.uint16:
+        raise ValueError(f"scene['depth_mm'] has dtype {depth.dtype}, expected uint16 millimetres")
+    ok, png = cv2.imencode(".png", np.ascontiguousarray(depth))
+    if not ok:
+        raise ValueError("cv2.imencode failed to encode depth_mm as a 16-bit PNG")
+
+    camera = scene.get("camera")
+    if not isinstance(camera, Mapping):
+        raise ValueError(f"scene['camera'] must be a dict, got {type(camera).__name__}")
+    if "image_id" in camera and camera["image_id"] != image_id:
+        raise ValueError("scene['camera']['image_id'] differs from scene['image_id']")
+    objects = scene.get("objects")
+    if not isinstance(objects, Sequence) or isinstance(objects, str | bytes):
+        raise ValueError(f"scene['objects'] must be a list, got {type(objects).__name__}")
+    summary = scene.get("summary") or {}
+    if not isinstance(summary, Mapping):
+        raise ValueError(f"scene['summary'] must be a dict, got {type(summary).__name__}")
+    clash = sorted(set(summary) & set(_ROW_KEYS))
+    if clash:
+        raise ValueError(f"scene['summary'] may not use the reserved index columns {clash}")
+
+    files = {f"{folder}/{name}.npy": _npy_bytes(arr) for name, arr in arrays.items()}
+    files[f"{folder}/{DEPTH_FILE}"] = png.tobytes()
+    # The id goes into camera.json so a scene folder says which image it came from.
+    files[f"{folder}/{CAMERA_FILE}"] = _json_bytes({"image_id": image_id, **camera}, "scene['camera']")
+    files[f"{folder}/{OBJECTS_FILE}"] = _json_bytes(list(objects), "scene['objects']")
+
+    row: dict[str, Any] = {
+        "image_id": image_id,
+        "scene_dir": folder,
+        "n_points": int(n),
+        "n_objects": len(objects),
+    }
+    row.update({str(k): _summary_value(str(k), v) for k, v in summary.items()})
+    return folder, files, row
+
+
+# ----------------------------------------------------------------------------- scenes
+def write_scene(root: Root, scene: Mapping[str, Any]) -> dict[str, Any]:
+    """Write one lifted scene's files, each atomically, and return its index row.
+
+    The row holds ``image_id, scene_dir, n_points, n_objects, bytes_written`` and then the
+    scene's ``summary`` scalars. Raises ``ValueError`` for a scene that breaks the contract
+    (nothing is written then) and ``OSError`` for storage failures.
+    """
+    _, files, row = encode_scene(scene)
+    total = root.write_many_atomic(files)
+    row["bytes_written"] = total
+    # Keep the fixed columns first, in a stable order, for readable index tables.
+    ordered = {k: row[k] for k in _ROW_KEYS}
+    ordered.update({k: v for k, v in row.items() if k not in ordered})
+    return ordered
+
+
+def load_scene(root: Root, image_id: str) -> dict[str, Any]:
+    """Read a scene back: the contract's arrays, ``depth_mm``, ``camera`` and ``objects``.
+
+    ``camera`` comes back without the ``image_id`` the writer added. Raises
+    ``FileNotFoundError`` when the scene is not there and ``ValueError`` when the folder holds
+    another image's scene.
+    """
+    folder = scene_dir(image_id)
+    names = [f"{folder}/{name}.npy" for name in POINT_FILES]
+    names += [f"{folder}/{DEPTH_FILE}", f"{folder}/{CAMERA_FILE}", f"{folder}/{OBJECTS_FILE}"]
+    blobs = root.read_many(names)
+    camera = json.loads(blobs[f"{folder}/{CAMERA_FILE}"])
+    stored_id = camera.pop("image_id", None)
+    if stored_id != image_id:
+        raise ValueError(f"{folder} holds the scene of image {stored_id!r}, not {image_id!r}")
+    out: dict[str, Any] = {"image_id": image_id}
+    for name in POINT_FILES:
+        out[name] = np.load(io.BytesIO(blobs[f"{folder}/{name}.npy"]), allow_pickle=False)
+    depth = cv2.imdecode(np.frombuffer(blobs[f"{folder}/{DEPTH_FILE}"], np.uint8), cv2.IMREAD_UNCHANGED)
+    if depth is None:
+        raise ValueError(f"{folder}/{DEPTH_FILE} is not a readable PNG")
+    out["depth_mm"] = depth
+    out["camera"] = camera
+    out["objects"] = json.loads(blobs[f"{folder}/{OBJECTS_FILE}"])
+    return out
+
+
+# ----------------------------------------------------------------------------- index
+def index_part_path(key: str) -> str:
+    """Root-relative path of the index part of write task ``key``."""
+    return f"{INDEX_DIR}/part-{check_key(key)}.parquet"
+
+
+def write_index_part(root: Root, rows: Sequence[Mapping[str, Any]], key: str) -> str | None:
+    """Write ``index/part-<key>.parquet`` (one row per scene) atomically; return its path.
+
+    ``key`` is the write task's batch key (:func:`pipeline.commits.batch_key`), so a retried task
+    overwrites its own part. Columns are the union of the rows' keys (missing values are null).
+    With no rows (every image of the batch failed) nothing is written and None is returned.
+    """
+    relpath = index_part_path(key)
+    if not rows:
+        return None
+    names: dict[str, None] = {}
+    for row in rows:
+        names.update(dict.fromkeys(row))
+    columns = {}
+    for name in names:
+        values = [row.get(name) for row in rows]
+        try:
+            columns[name] = pa.array(values)
+        except (pa.ArrowInvalid, pa.ArrowTypeError) as exc:
+            raise ValueError(f"index column {name!r} mixes types: {exc}") from exc
+    buf = io.BytesIO()
+    pq.write_table(pa.table(columns), buf, compression="zstd")
+    root.write_bytes_atomic(relpath, buf.getvalue())
+    return relpath
+
+
+def read_index(root: Root, committed_only: bool = True) -> pa.Table:
+    """All index parts as one table.
+
+    With ``committed_only`` (the default) only parts whose write task has a commit marker are
+    read: a task killed between writing its part and its marker is redone later under another
+    key, and its orphan part must not count twice. Parts with different summary columns are
+    unified (missing columns become null).
+    """
+    head, tail = f"{INDEX_DIR}/part-", ".parquet"
+    parts = [p for p in root.list(INDEX_DIR) if p.startswith(head) and p.endswith(tail)]
+    if committed_only:
+        committed = CommitLog(root).committed_keys()
+        parts = [p for p in parts if p[len(head) : -len(tail)] in committed]
+    if not parts:
+        return pa.table({name: pa.array([], pa.null()) for name in _ROW_KEYS})
+    blobs = root.read_many(parts)
+    tables = [pq.read_table(pa.BufferReader(blobs[p])) for p in parts]
+    return pa.concat_tables(tables, promote_options="permissive")
+
+
+# ----------------------------------------------------------------------------- run.json
+def write_run_json(
+    root: Root, resolved_config: Mapping[str, Any], config_hash: str, versions: Mapping[str, Any]
+) -> dict[str, Any]:
+    """Create ``run.json`` if the root has none, and return the run.json that is there.
+
+    The caller compares ``result["config_hash"]`` with its own to refuse continuing a root made
+    with another config; when this call created the file the two are equal by construction.
+    """
+    if not isinstance(config_hash, str) or not config_hash:
+        raise ValueError("config_hash must be a non-empty str")
+    doc = {
+        "config_hash": config_hash,
+        "created_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "versions": dict(versions),
+        "config": dict(resolved_config),
+    }
+    root.write_if_absent(RUN_JSON, _json_bytes(doc, "run.json"))
+    existing = read_run_json(root)
+    if existing is None:  # pragma: no cover - only if someone deletes it between the two calls
+        raise FileNotFoundError(f"{root.path(RUN_JSON)} vanished right after it was created")
+    return existing
+
+
+def read_run_json(root: Root) -> dict[str, Any] | None:
+    """The root's run.json, or None when the root has none yet."""
+    try:
+        data = root.read_bytes(RUN_JSON)
+    except FileNotFoundError:
+        return None
+    try:
+        doc = json.loads(data)
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{root.path(RUN_JSON)} is not valid JSON: {exc}") from exc
+    if not isinstance(doc, dict) or "config_hash" not in doc:
+        raise ValueError(f"{root.path(RUN_JSON)} is not a lift3d run.json (no config_hash)")
+    return doc

@@ -1,0 +1,102 @@
+"""The real pipeline on a real local Ray: end to end, resume, config guard, per-image failures."""
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from pipeline import runner
+from pipeline.commits import CommitLog
+from pipeline.config import ConfigError, RunConfig
+from pipeline.demo import demo_config, write_demo_data
+from pipeline.storage import open_root
+from pipeline.writer import load_scene, read_index, scene_dir
+
+N = 200
+
+
+@pytest.fixture(scope="module")
+def demo_data(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("demo")
+    write_demo_data(folder, n=N, width=128, height=96, visibility=False)
+    return folder
+
+
+def _cfg(data, out, **patch) -> RunConfig:
+    raw = demo_config(data, out)
+    raw["ray"]["rows_per_block"] = 8
+    for k, v in patch.items():
+        raw[k] = v
+    return RunConfig.model_validate(raw)
+
+
+def test_lifts_a_few_hundred_images_then_resumes_with_nothing_to_do(ray_local, demo_data, tmp_path):
+    out = tmp_path / "out"
+    cfg = _cfg(demo_data, out)
+    s = runner.run(cfg, progress=False)
+    assert (s.ok, s.failed, s.total) == (N, 0, N), s.failures
+    state = CommitLog(open_root(str(out))).load()
+    ids = [json.loads(line)["image_id"] for line in (demo_data / "frames.jsonl").read_text().splitlines()]
+    assert state.done == set(ids)
+    root = open_root(str(out))
+    assert read_index(root).num_rows == N
+    truth = json.loads((demo_data / "truth.json").read_text())
+    for image_id in ids[:: N // 10]:
+        scene = load_scene(root, image_id)
+        n = len(scene["coord"])
+        assert n > 1000 and scene["color"].shape == (n, 3) and scene["instance"].shape == (n,)
+        assert scene["camera"]["camera_height_m"] == pytest.approx(truth[image_id]["camera_height_m"], abs=0.02)
+        assert scene["depth_mm"].shape == (96, 128)
+    markers = set(CommitLog(root).keys())
+
+    again = runner.run(cfg, progress=False)
+    assert (again.ok, again.failed, again.skipped_done) == (0, 0, N)
+    assert set(CommitLog(root).keys()) == markers  # no new marker
+
+
+def test_a_different_config_is_refused_unless_forced(ray_local, demo_data, tmp_path):
+    out = tmp_path / "out"
+    runner.run(_cfg(demo_data, out, limit=4), progress=False)
+    other = _cfg(demo_data, out, limit=8, filters={"far_m": 5.0})
+    with pytest.raises(ConfigError, match="--force-config"):
+        runner.run(other, progress=False)
+    s = runner.run(other, force_config=True, progress=False)
+    assert s.skipped_done == 4 and s.ok == 8
+
+
+def test_bad_rows_are_recorded_and_retried_only_on_request(ray_local, demo_data, tmp_path):
+    data = tmp_path / "data"
+    shutil.copytree(demo_data, data)
+    lines = (data / "frames.jsonl").read_text().splitlines()[:6]
+    rows = [json.loads(x) for x in lines]
+    rows[1]["image"] = "rgb/does_not_exist.png"
+    (data / "rgb" / "corrupt.png").write_bytes(b"\x89PNG\r\n\x1a\n" + b"garbage" * 10)
+    rows[2]["image"] = "rgb/corrupt.png"
+    small = np.zeros((10, 10), np.uint16)
+    import cv2
+
+    cv2.imwrite(str(data / "depth" / "small.png"), small)
+    rows[3]["depth"] = "depth/small.png"
+    rows[4]["K"] = [0, 0, 1, 1]
+    (data / "frames.jsonl").write_text("\n".join(json.dumps(r) for r in rows) + "\n")
+    out = tmp_path / "out"
+    cfg = _cfg(data, out)
+    s = runner.run(cfg, progress=False)
+    assert (s.ok, s.failed) == (2, 4)
+    state = CommitLog(open_root(str(out))).load()
+    reasons = {k: v for k, v in state.failed.items()}
+    assert "missing file" in reasons[rows[1]["image_id"]]
+    assert "corrupt" in reasons[rows[2]["image_id"]] or "decodable" in reasons[rows[2]["image_id"]]
+    assert "10x10" in reasons[rows[3]["image_id"]]
+    assert "focal" in reasons[rows[4]["image_id"]]
+    # nothing written for failed rows
+    for r in rows[1:5]:
+        assert not (out / scene_dir(r["image_id"])).exists()
+
+    again = runner.run(cfg, progress=False)
+    assert (again.ok, again.failed, again.skipped_done) == (0, 0, 6)
+    retried = runner.run(cfg, retry_failed=True, progress=False)
+    assert (retried.ok, retried.failed, retried.skipped_done) == (0, 4, 2)
+    state = CommitLog(open_root(str(out))).load()
+    assert all(state.attempts[r["image_id"]] == 2 for r in rows[1:5])

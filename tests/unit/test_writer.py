@@ -1,0 +1,498 @@
+"""Output root + scene writer on real local disk, fsspec memory and a real S3 server (moto)."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import re
+import threading
+import uuid
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pytest
+
+from pipeline import storage
+from pipeline.commits import CommitLog
+from pipeline.storage import check_relpath, open_root
+from pipeline.writer import (
+    POINT_FILES,
+    load_scene,
+    read_index,
+    read_run_json,
+    scene_dir,
+    write_index_part,
+    write_run_json,
+    write_scene,
+)
+
+HOSTILE_IDS = [
+    "../../etc/passwd",
+    "/abs/path",
+    "a/b",
+    "a_b",  # sanitises like "a/b"
+    "a?b",  # and so does this
+    "..",
+    ".",
+    ".hidden",
+    "...",
+    "C:\\Windows\\system32",
+    "s3://other-bucket/key",
+    "with space and\ttab\nnewline",
+    "图片/猫.jpg",
+    "图片/狗.jpg",  # same length as the cat: identical after sanitising
+    "é" * 50,
+    "x" * 300,
+    "x" * 299 + "y",  # differs only past the length cap
+    "nul\x00byte",
+    "~user/file",
+]
+
+
+# ----------------------------------------------------------------------------- fixtures
+@pytest.fixture(scope="module")
+def s3_endpoint():
+    """A real S3-compatible HTTP server (moto) on a free local port."""
+    pytest.importorskip("s3fs")
+    server_mod = pytest.importorskip("moto.server")
+    logging.getLogger("werkzeug").setLevel(logging.ERROR)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("AWS_ACCESS_KEY_ID", "testing")
+        mp.setenv("AWS_SECRET_ACCESS_KEY", "testing")
+        server = server_mod.ThreadedMotoServer(ip_address="127.0.0.1", port=0, verbose=False)
+        server.start()
+        host, port = server.get_host_and_port()
+        try:
+            yield f"http://{host}:{port}"
+        finally:
+            server.stop()
+
+
+def _s3_options(endpoint: str) -> dict:
+    # No region_name: with one, moto's bucket creation fails (ENVIRONMENT.md).
+    return {"key": "testing", "secret": "testing", "client_kwargs": {"endpoint_url": endpoint}}
+
+
+@pytest.fixture(params=["local", "memory", "s3"])
+def root(request, tmp_path):
+    """The same Root API on three real backends."""
+    if request.param == "local":
+        yield open_root(tmp_path / "out")
+    elif request.param == "memory":
+        r = open_root(f"memory://lift3d-test-{uuid.uuid4().hex}")
+        yield r
+        if r.fs.exists(r.path()):
+            r.fs.rm(r.path(), recursive=True)
+    else:
+        endpoint = request.getfixturevalue("s3_endpoint")
+        bucket = f"lift3d-{uuid.uuid4().hex[:12]}"
+        r = open_root(f"s3://{bucket}/run", _s3_options(endpoint))
+        r.fs.mkdir(bucket)
+        yield r
+
+
+def make_scene(image_id: str, n: int = 500, seed: int = 0, h: int = 24, w: int = 32) -> dict:
+    rng = np.random.default_rng(seed)
+    normal = rng.normal(size=(n, 3)).astype(np.float32)
+    normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+    depth = rng.integers(0, 65536, size=(h, w), dtype=np.uint16)
+    depth[0, 0], depth[-1, -1] = 0, 65535  # both ends of the uint16 range survive the PNG
+    return {
+        "image_id": image_id,
+        "coord": rng.normal(scale=3.0, size=(n, 3)).astype(np.float32),
+        "color": rng.integers(0, 256, size=(n, 3), dtype=np.uint8),
+        "normal": normal,
+        "segment": rng.integers(-1, 80, size=n, dtype=np.int32),
+        "instance": rng.integers(-1, 12, size=n, dtype=np.int32),
+        "depth_mm": depth,
+        "camera": {
+            "K": [[500.0, 0.0, 15.5], [0.0, 500.0, 11.5], [0.0, 0.0, 1.0]],
+            "R": np.eye(3).tolist(),
+            "t": [0.0, 0.0, 1.6],
+            "scale": 1.25,
+            "method": "mean_ratio",
+            "provenance": {"metric_depth": {"backend": "fake", "model": "none"}},
+        },
+        "objects": [{"instance": 0, "category": "chair", "bbox_2d": [1, 2, 3, 4], "n_points": 10}],
+        "summary": {"dataset": "test", "height_m": 1.6, "ok_gravity": True, "n_instances": 1},
+    }
+
+
+def local_tree(base: Path) -> list[str]:
+    """Every file and folder under ``base``, hidden ones included, relative, sorted."""
+    out = []
+    for folder, dirs, files in os.walk(base):
+        for name in dirs + files:
+            out.append(os.path.relpath(os.path.join(folder, name), base))
+    return sorted(out)
+
+
+# ----------------------------------------------------------------------------- storage
+@pytest.mark.parametrize(
+    "bad",
+    [
+        "",
+        "/abs",
+        "../x",
+        "a/../b",
+        "a/..",
+        ".",
+        "./a",
+        "a//b",
+        "a/./b",
+        "a\\b",
+        "C:/x",
+        "s3://b/k",
+        "~/x",
+        "a\x00b",
+        "..\\x",
+    ],
+)
+def test_relpaths_that_escape_are_refused(bad, tmp_path):
+    r = open_root(tmp_path / "out")
+    with pytest.raises(ValueError):
+        check_relpath(bad)
+    for call in (
+        lambda: r.path(bad),
+        lambda: r.write_bytes_atomic(bad, b"x"),
+        lambda: r.write_if_absent(bad, b"x"),
+        lambda: r.read_bytes(bad),
+        lambda: r.exists(bad),
+    ):
+        with pytest.raises(ValueError):
+            call()
+    assert local_tree(tmp_path) == []  # nothing was created anywhere
+
+
+def test_relpath_accepts_plain_nested_paths():
+    assert check_relpath("scenes/ab/x-0123456789/coord.npy") == "scenes/ab/x-0123456789/coord.npy"
+    assert check_relpath("index/") == "index"
+    assert check_relpath("a..b/c...d") == "a..b/c...d"  # dots inside a name are harmless
+
+
+def test_open_root_forms(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    rel = open_root("out")
+    assert rel.is_local and rel.fs_root == str(tmp_path / "out")
+    url = open_root(f"file://{tmp_path}/out2/")
+    assert url.is_local and url.fs_root == str(tmp_path / "out2")
+    assert open_root(rel) is rel
+    mem = open_root("memory://x/y")
+    assert not mem.is_local and mem.path("a", "b.txt").endswith("/x/y/a/b.txt")
+    assert open_root("memory://").path("a") == "/a"
+    with pytest.raises(ValueError, match="names no bucket"):
+        open_root("s3://", {"anon": True})
+    with pytest.raises(ValueError):
+        open_root("")
+
+
+def test_write_read_list_glob(root):
+    assert root.list() == [] and not root.exists("a/b.bin")
+    assert root.write_bytes_atomic("a/b.bin", b"one") == 3
+    assert root.write_bytes_atomic("a/b.bin", b"two!") == 4  # overwrite, deterministic path
+    root.write_bytes_atomic("a/c/d.txt", b"d")
+    root.write_bytes_atomic("e.txt", b"e")
+    assert root.read_bytes("a/b.bin") == b"two!"
+    assert root.exists("a/b.bin") and root.exists("a")
+    assert root.list() == ["a/b.bin", "a/c/d.txt", "e.txt"]
+    assert root.list("a") == ["a/b.bin", "a/c/d.txt"]
+    assert root.list("nothing/here") == []
+    assert root.glob("a/*.bin") == ["a/b.bin"]
+    assert root.read_many(["e.txt", "a/c/d.txt"]) == {"e.txt": b"e", "a/c/d.txt": b"d"}
+    with pytest.raises(FileNotFoundError):
+        root.read_bytes("a/missing.bin")
+
+
+def test_listing_stays_inside_a_root_with_a_sibling_prefix(root):
+    # "run" and "run2" share a string prefix; a naive prefix listing would mix them.
+    sibling = open_root(root.url + "2", getattr(root.fs, "storage_options", None))
+    sibling.write_bytes_atomic("x.txt", b"other run")
+    root.write_bytes_atomic("y.txt", b"this run")
+    assert root.list() == ["y.txt"]
+    assert root.glob("*") == ["y.txt"]
+    assert sibling.list() == ["x.txt"]
+
+
+def test_write_if_absent_first_writer_wins(root):
+    assert root.write_if_absent("m/k.parquet", b"first") is True
+    assert root.write_if_absent("m/k.parquet", b"second") is False
+    assert root.read_bytes("m/k.parquet") == b"first"
+
+
+def test_s3_uses_a_conditional_put_not_an_exists_check(s3_endpoint, monkeypatch):
+    bucket = f"lift3d-{uuid.uuid4().hex[:12]}"
+    r = open_root(f"s3://{bucket}/run", _s3_options(s3_endpoint))
+    r.fs.mkdir(bucket)
+    assert r.write_if_absent("k", b"first")
+    # If the decision rested on exists(), blinding it would let the second write through.
+    monkeypatch.setattr(r.fs, "exists", lambda *a, **k: False)
+    assert r.write_if_absent("k", b"second") is False
+    assert r.read_bytes("k") == b"first"
+
+
+def test_write_if_absent_race_local_exactly_one_wins(tmp_path):
+    r = open_root(tmp_path / "out")
+    n_threads, n_trials = 8, 40
+    for trial in range(n_trials):
+        results: dict[int, bool] = {}
+        barrier = threading.Barrier(n_threads)
+
+        def contend(i: int, trial=trial, results=results, barrier=barrier) -> None:
+            barrier.wait()
+            results[i] = r.write_if_absent(f"_commits/{trial}.parquet", f"writer {i}".encode() * 1000)
+
+        threads = [threading.Thread(target=contend, args=(i,)) for i in range(n_threads)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        winners = [i for i, won in results.items() if won]
+        assert len(winners) == 1, (trial, results)
+        # The file is the winner's bytes, complete.
+        assert r.read_bytes(f"_commits/{trial}.parquet") == f"writer {winners[0]}".encode() * 1000
+    assert local_tree(tmp_path / "out" / "_commits") == sorted(f"{t}.parquet" for t in range(n_trials))
+
+
+def test_atomic_write_leaves_no_temp_files_and_old_content_on_failure(tmp_path, monkeypatch):
+    r = open_root(tmp_path / "out")
+    r.write_bytes_atomic("d/f.bin", b"old")
+    r.write_if_absent("d/g.bin", b"g")
+    assert local_tree(tmp_path / "out") == ["d", "d/f.bin", "d/g.bin"]  # no .tmp left behind
+
+    def broken_fsync(fd):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(storage.os, "fsync", broken_fsync)
+    with pytest.raises(OSError, match="No space"):
+        r.write_bytes_atomic("d/f.bin", b"new" * 10_000)
+    with pytest.raises(OSError, match="No space"):
+        r.write_if_absent("d/h.bin", b"h")
+    assert r.read_bytes("d/f.bin") == b"old"  # a failed write never leaves a prefix
+    assert local_tree(tmp_path / "out") == ["d", "d/f.bin", "d/g.bin"]
+
+
+def test_local_files_get_normal_permissions(tmp_path):
+    r = open_root(tmp_path / "out")
+    r.write_bytes_atomic("f", b"x")
+    r.write_if_absent("g", b"x")
+    want = 0o666 & ~storage._umask()
+    assert (tmp_path / "out" / "f").stat().st_mode & 0o777 == want  # not mkstemp's 0600
+    assert (tmp_path / "out" / "g").stat().st_mode & 0o777 == want
+
+
+# ----------------------------------------------------------------------------- scene paths
+def test_scene_dir_is_safe_and_distinct_for_hostile_ids():
+    dirs = [scene_dir(i) for i in HOSTILE_IDS]
+    pattern = re.compile(r"scenes/[0-9a-f]{2}/[A-Za-z0-9_-][A-Za-z0-9._-]{0,95}-[0-9a-f]{10}")
+    for image_id, d in zip(HOSTILE_IDS, dirs, strict=True):
+        assert pattern.fullmatch(d), d
+        assert check_relpath(d) == d  # no '..', '.', empty, absolute or backslash parts
+        digest = hashlib.sha1(image_id.encode("utf-8")).hexdigest()
+        assert d.split("/")[1] == digest[:2] and d.endswith("-" + digest[:10])
+        assert scene_dir(image_id) == d  # deterministic
+    assert len(set(dirs)) == len(dirs)
+    # Sanitising alone would merge these; the hash suffix keeps them apart.
+    assert scene_dir("a/b").rsplit("-", 1)[0].endswith("a_b")
+    assert scene_dir("a_b").rsplit("-", 1)[0].endswith("a_b")
+    assert len(scene_dir("x" * 300).split("/")[-1]) == 96 + 11
+    assert scene_dir("coco/000000139.jpg").startswith("scenes/") and "coco_000000139.jpg-" in scene_dir(
+        "coco/000000139.jpg"
+    )
+
+
+@pytest.mark.parametrize("bad", ["", None, 7, b"bytes"])
+def test_scene_dir_refuses_non_text_ids(bad):
+    with pytest.raises(ValueError):
+        scene_dir(bad)
+
+
+# ----------------------------------------------------------------------------- scenes
+def test_scene_round_trip_exact(root):
+    scene = make_scene("coco/000000139.jpg")
+    row = write_scene(root, scene)
+    folder = scene_dir(scene["image_id"])
+    names = sorted(p.rsplit("/", 1)[1] for p in root.list(folder))
+    assert names == sorted([f"{n}.npy" for n in POINT_FILES] + ["depth.png", "camera.json", "objects.json"])
+    back = load_scene(root, scene["image_id"])
+    for name, (dtype, _) in POINT_FILES.items():
+        assert back[name].dtype == dtype
+        np.testing.assert_array_equal(back[name], scene[name])
+    assert back["depth_mm"].dtype == np.uint16
+    np.testing.assert_array_equal(back["depth_mm"], scene["depth_mm"])
+    assert back["camera"] == scene["camera"]
+    assert back["objects"] == scene["objects"]
+    # camera.json names its image, so a scene folder is self-describing.
+    assert json.loads(root.read_bytes(f"{folder}/camera.json"))["image_id"] == scene["image_id"]
+    sizes = sum(len(b) for b in root.read_many(root.list(folder)).values())
+    assert row == {
+        "image_id": scene["image_id"],
+        "scene_dir": folder,
+        "n_points": 500,
+        "n_objects": 1,
+        "bytes_written": sizes,
+        **scene["summary"],
+    }
+
+
+def test_pointcept_reads_the_npy_files_as_plain_arrays(tmp_path):
+    r = open_root(tmp_path / "out")
+    scene = make_scene("img", n=7)
+    write_scene(r, scene)
+    folder = tmp_path / "out" / scene_dir("img")
+    # What Pointcept's DefaultDataset does: np.load each asset by name, no pickle.
+    data = {n: np.load(folder / f"{n}.npy", allow_pickle=False) for n in POINT_FILES}
+    assert data["coord"].shape == (7, 3) and data["coord"].dtype == np.float32
+    assert data["color"].dtype == np.uint8 and data["segment"].dtype == np.int32
+    assert int(data["segment"].min()) >= -1 and int(data["instance"].min()) >= -1
+
+
+def test_hostile_ids_write_nothing_outside_the_root(tmp_path):
+    base = tmp_path / "sandbox"
+    r = open_root(base / "out")
+    for k, image_id in enumerate(HOSTILE_IDS):
+        write_scene(r, make_scene(image_id, n=5, seed=k, h=3, w=4))
+    tree = local_tree(base)
+    assert all(p == "out" or p.startswith("out/scenes") for p in tree), tree
+    assert not any(p.startswith("..") or "/." in p for p in tree)  # no hidden or temp files
+    n_scene_dirs = len({p.split("/")[3] for p in tree if p.count("/") >= 3})
+    assert n_scene_dirs == len(HOSTILE_IDS)
+    for k, image_id in enumerate(HOSTILE_IDS):
+        back = load_scene(r, image_id)
+        np.testing.assert_array_equal(back["coord"], make_scene(image_id, n=5, seed=k, h=3, w=4)["coord"])
+
+
+def test_unicode_and_numpy_values_in_json(root):
+    scene = make_scene("ünï/cødé 1.jpg", n=3)
+    K = np.array([[1.5, 0, 1], [0, 1.5, 1], [0, 0, 1]], np.float32)
+    scene["camera"] = {"K": K, "scale": np.float64(2.0), "note": "ok — ✓"}
+    scene["objects"] = [{"category": "椅子", "n_points": np.int64(3)}]
+    write_scene(root, scene)
+    back = load_scene(root, scene["image_id"])
+    assert back["camera"] == {"K": [[1.5, 0, 1], [0, 1.5, 1], [0, 0, 1]], "scale": 2.0, "note": "ok — ✓"}
+    assert back["objects"] == [{"category": "椅子", "n_points": 3}]
+
+
+def test_lossless_casts_are_accepted():
+    scene = make_scene("cast", n=4)
+    scene["segment"] = scene["segment"].astype(np.int16)
+    scene["coord"] = scene["coord"].astype(np.float16)
+    r = open_root(f"memory://lift3d-test-{uuid.uuid4().hex}")
+    write_scene(r, scene)
+    back = load_scene(r, "cast")
+    assert back["segment"].dtype == np.int32 and back["coord"].dtype == np.float32
+    np.testing.assert_array_equal(back["segment"], scene["segment"])
+    np.testing.assert_array_equal(back["coord"], scene["coord"].astype(np.float32))
+
+
+@pytest.mark.parametrize(
+    "mutate, message",
+    [
+        (lambda s: s.update(coord=s["coord"].astype(np.float64)), "coord.*float64"),
+        (lambda s: s.update(segment=s["segment"].astype(np.int64)), "segment.*int64"),
+        (lambda s: s.update(color=s["color"][:, :2]), r"color.*shape"),
+        (lambda s: s.update(normal=s["normal"][:-1]), "normal.*points"),
+        (lambda s: s["coord"].__setitem__((0, 0), np.nan), "coord.*non-finite"),
+        (lambda s: s.update(depth_mm=s["depth_mm"].astype(np.float32)), "depth_mm.*uint16"),
+        (lambda s: s.update(depth_mm=np.zeros((0, 4), np.uint16)), "depth_mm"),
+        (lambda s: s.pop("instance"), "missing 'instance'"),
+        (lambda s: s["camera"].update(scale=float("nan")), "camera.*JSON"),
+        (lambda s: s["camera"].update(image_id="someone else"), "image_id"),
+        (lambda s: s["objects"].append({"blob": object()}), "objects.*JSON"),
+        (lambda s: s["summary"].update(n_points=3), "reserved"),
+        (lambda s: s["summary"].update(nested={"a": 1}), "flat scalar"),
+        (lambda s: s.update(image_id=""), "empty"),
+    ],
+)
+def test_contract_violations_raise_and_write_nothing(mutate, message, tmp_path):
+    r = open_root(tmp_path / "out")
+    scene = make_scene("bad", n=6)
+    mutate(scene)
+    with pytest.raises(ValueError, match=message):
+        write_scene(r, scene)
+    assert local_tree(tmp_path) == []
+
+
+def test_load_scene_detects_a_folder_of_another_image(tmp_path):
+    r = open_root(tmp_path / "out")
+    write_scene(r, make_scene("mine", n=3))
+    folder = scene_dir("mine")
+    cam = json.loads(r.read_bytes(f"{folder}/camera.json"))
+    cam["image_id"] = "theirs"
+    r.write_bytes_atomic(f"{folder}/camera.json", json.dumps(cam).encode())
+    with pytest.raises(ValueError, match="theirs"):
+        load_scene(r, "mine")
+    with pytest.raises(FileNotFoundError):
+        load_scene(r, "never written")
+
+
+def test_rewrite_overwrites_in_place(tmp_path):
+    r = open_root(tmp_path / "out")
+    write_scene(r, make_scene("again", n=10, seed=1))
+    before = local_tree(tmp_path / "out")
+    write_scene(r, make_scene("again", n=20, seed=2))
+    assert local_tree(tmp_path / "out") == before  # same files, no duplicates
+    assert load_scene(r, "again")["coord"].shape == (20, 3)
+
+
+# ----------------------------------------------------------------------------- index
+def test_index_parts_only_committed_ones_are_read(root):
+    rows_a = [write_scene(root, make_scene(f"a{i}", n=4, seed=i)) for i in range(3)]
+    rows_b = [write_scene(root, make_scene(f"b{i}", n=4, seed=i)) for i in range(2)]
+    rows_b[0]["extra_metric"] = 0.5  # parts may carry different summary columns
+    assert write_index_part(root, rows_a, "keyA") == "index/part-keyA.parquet"
+    write_index_part(root, rows_b, "keyB")
+    assert write_index_part(root, [], "keyC") is None and not root.exists("index/part-keyC.parquet")
+    log = CommitLog(root)
+    log.commit("keyA", [{"image_id": r["image_id"], "status": "ok"} for r in rows_a])
+    committed = read_index(root)
+    assert sorted(committed.column("image_id").to_pylist()) == ["a0", "a1", "a2"]
+    assert committed.column("n_points").to_pylist() == [4, 4, 4]
+    everything = read_index(root, committed_only=False)
+    assert everything.num_rows == 5
+    extra = dict(
+        zip(
+            everything.column("image_id").to_pylist(),
+            everything.column("extra_metric").to_pylist(),
+            strict=True,
+        )
+    )
+    assert extra["b0"] == 0.5 and extra["a0"] is None
+    with pytest.raises(ValueError):
+        write_index_part(root, rows_a, "../escape")
+
+
+def test_index_part_rejects_mixed_column_types(tmp_path):
+    r = open_root(tmp_path / "out")
+    with pytest.raises(ValueError, match="'x' mixes types"):
+        write_index_part(r, [{"image_id": "a", "x": 1}, {"image_id": "b", "x": "one"}], "k")
+
+
+def test_read_index_of_an_empty_root(tmp_path):
+    t = read_index(open_root(tmp_path / "out"))
+    assert t.num_rows == 0 and "image_id" in t.column_names and isinstance(t, pa.Table)
+
+
+# ----------------------------------------------------------------------------- run.json
+def test_run_json_is_created_once(root):
+    assert read_run_json(root) is None
+    first = write_run_json(root, {"stages": {"metric_depth": "fake"}}, "hash-1", {"lift3d": "0.1.0"})
+    assert first["config_hash"] == "hash-1" and first["config"] == {"stages": {"metric_depth": "fake"}}
+    assert first["versions"] == {"lift3d": "0.1.0"} and "created_at" in first
+    second = write_run_json(root, {"stages": {}}, "hash-2", {"lift3d": "0.2.0"})
+    assert second == first  # what is there wins; the caller compares hashes
+    assert read_run_json(root) == first
+
+
+def test_run_json_not_ours_is_an_error(tmp_path):
+    r = open_root(tmp_path / "out")
+    r.write_bytes_atomic("run.json", b"{not json")
+    with pytest.raises(ValueError, match="not valid JSON"):
+        read_run_json(r)
+    r.write_bytes_atomic("run.json", b"[]")
+    with pytest.raises(ValueError, match="config_hash"):
+        read_run_json(r)
+    with pytest.raises(ValueError, match="strict JSON"):
+        write_run_json(open_root(tmp_path / "o2"), {"x": float("inf")}, "h", {})
