@@ -23,6 +23,7 @@ from pipeline.writer import read_run_json, write_index_part, write_run_json, wri
 
 # Backends that cost nothing to build run as plain tasks; model backends get fixed actor pools.
 CHEAP_BACKENDS = {"input", "fake", "default_fov", "floor_plane", "exif", "provided"}
+COMPACT_AT = 256  # marker files before the driver compacts them at the end of a run
 STAGE_ORDER = ("intrinsics", "relative_depth", "metric_depth", "gravity")
 
 
@@ -166,7 +167,14 @@ def init_ray(cfg: RunConfig, address: str | None = None) -> None:
         ray.init(address=address, log_to_driver=False)
     else:
         os.environ.setdefault("RAY_AUTH_MODE", "disabled")
-        ray.init(num_cpus=cfg.ray.num_cpus, include_dashboard=False, log_to_driver=False, configure_logging=False)
+        # "local" always starts a private Ray, never joins one started elsewhere on this machine.
+        ray.init(
+            address="local",
+            num_cpus=cfg.ray.num_cpus,
+            include_dashboard=False,
+            log_to_driver=False,
+            configure_logging=False,
+        )
 
 
 def build_dataset(cfg: RunConfig, table: pa.Table, categories: list, attempts: dict):
@@ -246,6 +254,10 @@ def run(
     finally:
         if bar is not None:
             bar[0].stop()
+    # Many small markers make the next start slow (~0.4 ms each); fold them into one file.
+    log = CommitLog(open_root(cfg.output, cfg.storage_options))
+    if len(log.marker_files()) >= COMPACT_AT:
+        log.compact()
     summary.wall_s = time.time() - t0
     return summary
 

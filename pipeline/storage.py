@@ -174,6 +174,22 @@ class Root:
         self._forget(full)
         return True
 
+    def remove_stale_temps(self, reldir: str) -> int:
+        """Delete temp files a killed writer left in ``reldir`` (local roots only; object stores
+        have none). Call only where no other writer can be active, e.g. before rewriting a scene
+        that no commit marker lists. Returns how many were removed."""
+        if not self.is_local:
+            return 0
+        folder = self.path(check_relpath(reldir))
+        try:
+            names = os.listdir(folder)
+        except FileNotFoundError:
+            return 0
+        stale = [n for n in names if n.startswith(".") and n.endswith(".tmp")]
+        for n in stale:
+            _unlink_quietly(os.path.join(folder, n))
+        return len(stale)
+
     def _local_temp_with(self, full: str, data: bytes) -> str:
         """Write ``data`` to a hidden temp file beside ``full``, fsync'd; return its path."""
         folder, name = os.path.split(full)

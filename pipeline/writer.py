@@ -217,7 +217,10 @@ def write_scene(root: Root, scene: Mapping[str, Any]) -> dict[str, Any]:
     scene's ``summary`` scalars. Raises ``ValueError`` for a scene that breaks the contract
     (nothing is written then) and ``OSError`` for storage failures.
     """
-    _, files, row = encode_scene(scene)
+    folder, files, row = encode_scene(scene)
+    # A run killed mid-write may have left temp files here; this image is not committed, so no
+    # other writer owns the folder now.
+    root.remove_stale_temps(folder)
     total = root.write_many_atomic(files)
     row["bytes_written"] = total
     # Keep the fixed columns first, in a stable order, for readable index tables.
