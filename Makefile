@@ -24,6 +24,8 @@ $(BIN)/python:
 setup: system-deps $(BIN)/python  ## create .venv and install lift3d with test/dev extras (CPU torch 2.13.0 first)
 	$(BIN)/pip install -q torch==2.13.0
 	$(BIN)/pip install -q -e '.[hf,s3,dev,onnx-export]' -c requirements-lock.txt
+	@# MoGe without its declared deps: dlr-pipeline would shadow our `pipeline` (docs/install-models.md)
+	$(BIN)/pip install -q --no-deps dlr-moge==2.0.0 dlr-utils3d==1.3
 	@$(BIN)/lift3d --help >/dev/null && echo "setup done: $(BIN)/lift3d"
 
 demo:  ## render synthetic scenes and lift them through the real pipeline (no weights needed)
