@@ -78,7 +78,7 @@ WEIGHTLESS_BACKENDS: dict[str, tuple[str, ...]] = {
     "relative_depth": ("input", "fake", "provided"),
     "metric_depth": ("input", "fake", "provided"),
     "gravity": ("input", "floor_plane", "fake", "provided"),
-    "box_masks": (),
+    "box_masks": ("provided",),
 }
 BACKENDS: dict[str, tuple[str, ...]] = {
     stage: names + tuple(sorted(MODEL_BACKENDS.get(stage, {}))) for stage, names in WEIGHTLESS_BACKENDS.items()

@@ -24,7 +24,7 @@ from pipeline.writer import read_run_json, write_index_part, write_run_json, wri
 # Backends that cost nothing to build run as plain tasks; model backends get fixed actor pools.
 CHEAP_BACKENDS = {"input", "fake", "default_fov", "floor_plane", "exif", "provided"}
 COMPACT_AT = 256  # marker files before the driver compacts them at the end of a run
-STAGE_ORDER = ("intrinsics", "relative_depth", "metric_depth", "gravity")
+STAGE_ORDER = ("intrinsics", "relative_depth", "metric_depth", "gravity", "box_masks")
 
 
 @dataclass

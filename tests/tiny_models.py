@@ -138,9 +138,7 @@ def build_depth_pro(folder: Path, use_fov_model: bool = True, seed: int = 0) -> 
     return _save(model, folder, processor)
 
 
-def build_zoedepth(
-    folder: Path, height: int = 64, width: int = 96, seed: int = 0, init_std: float = 0.5
-) -> Path:
+def build_zoedepth(folder: Path, height: int = 64, width: int = 96, seed: int = 0, init_std: float = 0.5) -> Path:
     """ZoeDepth-shaped model (small DINOv2 backbone, patch 16, one metric bin head). Processor
     config as Intel/zoedepth-*'s (reflect padding, keep aspect ratio, multiple of 32, bilinear,
     mean = std = 0.5) with size height×width instead of 384×512. init_std as in build_depth_anything."""

@@ -133,9 +133,7 @@ class HfDepthBackend:
         self.options = dict(self.spec.get("options") or {})
         self.model_id = str(self.spec.get("model") or "")
         if not self.model_id:
-            raise ValueError(
-                f"{self.stage}: backend hf needs `model` (a hub id or a local checkpoint folder)"
-            )
+            raise ValueError(f"{self.stage}: backend hf needs `model` (a hub id or a local checkpoint folder)")
         self.torch = require_module("torch", HINT)
         transformers = require_module("transformers", HINT)
 
@@ -154,12 +152,8 @@ class HfDepthBackend:
             ) from None
         self.family = self.config.model_type
         if self.family not in FAMILIES:
-            raise ValueError(
-                f"{self.stage}: hf model {self.model_id!r} is a {self.family!r}; supported: {FAMILIES}"
-            )
-        self.metric = (
-            self.family != "depth_anything" or getattr(self.config, "depth_estimation_type", None) == "metric"
-        )
+            raise ValueError(f"{self.stage}: hf model {self.model_id!r} is a {self.family!r}; supported: {FAMILIES}")
+        self.metric = self.family != "depth_anything" or getattr(self.config, "depth_estimation_type", None) == "metric"
         self._check_stage()
 
         self.device = pick_device(self.options.get("device"))
@@ -168,9 +162,7 @@ class HfDepthBackend:
         try:
             model = transformers.AutoModelForDepthEstimation.from_pretrained(self.model_id, dtype=self.dtype)
         except OSError as e:
-            raise BackendUnavailable(
-                f"{self.stage}: cannot load hf weights {self.model_id!r} ({e})"
-            ) from None
+            raise BackendUnavailable(f"{self.stage}: cannot load hf weights {self.model_id!r} ({e})") from None
         self.model = model.to(self.device).eval()
 
     # --- construction helpers ----------------------------------------------------------------
@@ -184,9 +176,7 @@ class HfDepthBackend:
                     "use a Depth Pro checkpoint (e.g. apple/DepthPro-hf)"
                 )
             if not getattr(self.config, "use_fov_model", False):
-                raise ValueError(
-                    f"intrinsics: Depth Pro checkpoint {self.model_id!r} has no FoV head (use_fov_model)"
-                )
+                raise ValueError(f"intrinsics: Depth Pro checkpoint {self.model_id!r} has no FoV head (use_fov_model)")
         elif self.stage == "metric_depth" and not self.metric:
             raise ValueError(
                 f"metric_depth: hf model {self.model_id!r} is a relative Depth Anything checkpoint "
@@ -271,9 +261,7 @@ class HfDepthBackend:
             from PIL import Image
 
             # The DPT processor resizes the uint8 image with PIL, then rescales and normalises.
-            mh, mw = (
-                keep_aspect_size(h, w, self.target_hw, self.multiple) if self.keep_aspect else self.target_hw
-            )
+            mh, mw = keep_aspect_size(h, w, self.target_hw, self.multiple) if self.keep_aspect else self.target_hw
             resized = np.asarray(Image.fromarray(image).resize((mw, mh), Image.Resampling(self.resample)))
             x = torch.from_numpy(resized.astype(np.float32) / 255.0).permute(2, 0, 1)
             return (x - self.mean) / self.std
@@ -289,19 +277,13 @@ class HfDepthBackend:
             ph, pw = _zoe_pad(h, w)
             x = torch.from_numpy(np.pad(x.numpy(), ((0, 0), (ph, ph), (pw, pw)), mode="reflect"))
         ph_, pw_ = x.shape[1:]
-        size = (
-            keep_aspect_size(ph_, pw_, self.target_hw, self.multiple) if self.keep_aspect else self.target_hw
-        )
-        x = torch.nn.functional.interpolate(
-            x[None], size=size, mode=TORCH_MODES[self.resample], align_corners=True
-        )
+        size = keep_aspect_size(ph_, pw_, self.target_hw, self.multiple) if self.keep_aspect else self.target_hw
+        x = torch.nn.functional.interpolate(x[None], size=size, mode=TORCH_MODES[self.resample], align_corners=True)
         x = x[0]
         return (x - self.mean) / self.std
 
     def _upsample(self, m, hw: tuple[int, int]):
-        return self.torch.nn.functional.interpolate(
-            m[None, None], size=hw, mode="bilinear", align_corners=False
-        )[0, 0]
+        return self.torch.nn.functional.interpolate(m[None, None], size=hw, mode="bilinear", align_corners=False)[0, 0]
 
     def _finish(self, pred, hw: tuple[int, int], K_in: np.ndarray | None, fov_deg: float | None) -> dict:
         """One image's raw model output (h, w) → its columns at the original (H, W)."""
@@ -325,9 +307,7 @@ class HfDepthBackend:
             return {"depth_rel": d, "valid_rel": valid, "depth_rel_kind": self.rel_kind, **extra}
         return {"depth_metric": d, "valid_metric": valid, **extra}
 
-    def _finish_depth_pro(
-        self, inv_canonical, hw: tuple[int, int], K_in: np.ndarray | None, fov_deg: float | None
-    ):
+    def _finish_depth_pro(self, inv_canonical, hw: tuple[int, int], K_in: np.ndarray | None, fov_deg: float | None):
         """Depth Pro: depth = f_px / (W · canonical inverse depth), f_px from the predicted
         horizontal FoV across the ORIGINAL width (f = 0.5·W / tan(fov/2), as its post-processing
         does), or fx of a known K — which only rescales the depth by f_known / f_pred."""
@@ -343,9 +323,7 @@ class HfDepthBackend:
         elif f_pred is not None:
             f, source = f_pred, "fov"
         else:
-            raise RowError(
-                "Depth Pro checkpoint has no FoV head and the row has no K: run an intrinsics stage first"
-            )
+            raise RowError("Depth Pro checkpoint has no FoV head and the row has no K: run an intrinsics stage first")
         lo, hi = DEPTH_PRO_INV_RANGE
         inv = self._upsample(inv_canonical * (w / f), hw)
         valid = (self.torch.isfinite(inv) & (inv > lo) & (inv < hi)).cpu().numpy()
@@ -362,9 +340,7 @@ class HfDepthBackend:
 def _resample(code: int) -> int:
     """A processor config's PIL resample code, checked against the two the models use."""
     if code not in TORCH_MODES:
-        raise ValueError(
-            f"hf preprocessor resample {code!r} unsupported; expected 2 (bilinear) or 3 (bicubic)"
-        )
+        raise ValueError(f"hf preprocessor resample {code!r} unsupported; expected 2 (bilinear) or 3 (bicubic)")
     return int(code)
 
 

@@ -111,9 +111,7 @@ class SamBackend:
         try:
             proc = transformers.SamImageProcessorPil.from_pretrained(self.model_id, **kw)
         except OSError:  # a checkpoint saved without its processor: SAM's defaults at this size
-            proc = transformers.SamImageProcessorPil(
-                size={"longest_edge": L}, pad_size={"height": L, "width": L}
-            )
+            proc = transformers.SamImageProcessorPil(size={"longest_edge": L}, pad_size={"height": L, "width": L})
         pad = proc.pad_size
         longest = proc.size["longest_edge"] if "longest_edge" in proc.size else None
         if longest != L or (pad["height"], pad["width"]) != (L, L) or not proc.do_pad:
@@ -132,9 +130,7 @@ class SamBackend:
             cfg = {}
         size = cfg.get("size") or {}
         if size and (size.get("height"), size.get("width")) != (self.size, self.size):
-            raise ValueError(
-                f"sam2 backend: processor size {size} != the model's {self.size}x{self.size} input"
-            )
+            raise ValueError(f"sam2 backend: processor size {size} != the model's {self.size}x{self.size} input")
         if cfg.get("do_normalize", True):
             mean, std = cfg.get("image_mean", IMAGENET_MEAN), cfg.get("image_std", IMAGENET_STD)
         else:
@@ -166,9 +162,7 @@ class SamBackend:
                 pixel_values, plans = self._preprocess([images[i] for i in chunk])
                 embeddings = self._embed(pixel_values)
                 for j, i in enumerate(chunk):
-                    emb = (
-                        [e[j : j + 1] for e in embeddings] if self.family == "sam2" else embeddings[j : j + 1]
-                    )
+                    emb = [e[j : j + 1] for e in embeddings] if self.family == "sam2" else embeddings[j : j + 1]
                     results[i] = self._decode(emb, checked[i], plans[j], binarize)
         return results
 
@@ -219,9 +213,7 @@ class SamBackend:
             # float32 boxes: the prompt encoder normalises by L before casting to the model dtype,
             # so half precision never rounds the pixel coordinates.
             b = torch.as_tensor(model_boxes[start : start + self.max_boxes], dtype=torch.float32)
-            out = self.model(
-                image_embeddings=emb, input_boxes=b[None].to(self.device), multimask_output=False
-            )
+            out = self.model(image_embeddings=emb, input_boxes=b[None].to(self.device), multimask_output=False)
             low = out.pred_masks[0, :, :1].float()  # (k, 1, l, l) logits, never squeezed to (l, l)
             outs.extend(self._upsample(low, plan, binarize))
         return np.concatenate(outs)

@@ -38,7 +38,10 @@ def decode_image(data: bytes, max_pixels: int = DEFAULT_MAX_PIXELS) -> tuple[np.
             rgb = np.asarray(im.convert("RGB"))
     except RowError:
         raise
-    except (UnidentifiedImageError, Image.DecompressionBombError, Image.DecompressionBombWarning) as e:
+    except (Image.DecompressionBombError, Image.DecompressionBombWarning) as e:
+        # Pillow's own guard fires while reading the header, before any pixel is decoded.
+        raise RowError(f"image is over the limit of pixels, refused before decoding ({e})") from None
+    except UnidentifiedImageError as e:
         raise RowError(f"not a decodable image ({type(e).__name__}: {e})") from None
     except (OSError, SyntaxError, ValueError) as e:
         raise RowError(f"corrupt or truncated image ({type(e).__name__}: {e})") from None

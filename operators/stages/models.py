@@ -8,6 +8,7 @@ live here; model families (hf, onnx, moge, ...) plug in through the same interfa
 from __future__ import annotations
 
 import hashlib
+import json
 
 import numpy as np
 
@@ -15,7 +16,9 @@ from operators.backends.base import MODEL_BACKENDS, load_backend
 from operators.backends.input import check_size, decode_depth, vector3
 from operators.geometry import camera
 from operators.geometry.errors import GeometryError
+from operators.geometry.exif import intrinsics_from_exif
 from operators.geometry.fusion import RELATIVE_KINDS
+from operators.geometry.synthetic import noisy_metric, relative_from_metric
 from operators.stages.base import (
     PLACEHOLDER,
     RowError,
@@ -104,7 +107,10 @@ class _Stage:
                     outs[i] = self._check(r, batch["image"][i])
                 except RowError as e:
                     errs[i] = f"{self.name}: {e}"
-        cols = {c for r in outs.values() for c in r}
+        # A backend's extra outputs fill only columns no earlier stage filled: a depth model's focal
+        # guess must not overwrite K from a configured intrinsics stage.
+        own = set(self.primary.values())
+        cols = {c for r in outs.values() for c in r if c in own or c not in batch}
         for c in cols:
             make = PLACEHOLDER.get(c, lambda: "")
             batch[c] = object_column([outs[i][c] if i in outs and c in outs[i] else make() for i in range(n)])
@@ -195,10 +201,6 @@ class IntrinsicsStage(_Stage):
                 return {"K": camera.K_as_3x3(meta[column]), "K_method": self.backend}
             if self.backend == "default_fov":
                 return {"K": camera.K_from_fov(fov, w, h, axis), "K_method": f"default_fov:{fov:g}deg:{axis}"}
-            import json
-
-            from operators.geometry.exif import intrinsics_from_exif
-
             res = intrinsics_from_exif(json.loads(batch["exif"][i] or "{}"), (w, h))
             if res.K_oriented is not None:
                 return {"K": res.K_oriented, "K_method": f"exif:{res.method}"}
@@ -233,8 +235,6 @@ class MetricDepthStage(_Stage):
             check_size(d, batch["image"][i], column)
             valid = np.isfinite(d) & (d > 0)
             if self.backend == "fake":
-                from operators.geometry.synthetic import noisy_metric
-
                 d = noisy_metric(
                     d,
                     valid,
@@ -275,8 +275,6 @@ class RelativeDepthStage(_Stage):
             check_size(raw, batch["image"][i], column)
             valid = np.isfinite(raw) & (raw > 0)
             if self.backend == "fake":
-                from operators.geometry.synthetic import relative_from_metric
-
                 raw, _ = relative_from_metric(
                     raw,
                     valid,
@@ -328,11 +326,83 @@ class GravityStage(_Stage):
         return batch
 
 
+class BoxMasksStage(_Stage):
+    """Boxes-only annotations → masks from a box-prompted segmenter (SAM), written back into the
+    row's `annotations` as compressed RLE with `"mask_source": "<backend>:<model>"`."""
+
+    name = "box_masks"
+    backends = ()
+    primary = {}
+
+    def __call__(self, batch: dict) -> dict:
+        if self.backend == "provided" or self.model is None:
+            return batch
+        require(batch, ["image", "annotations"], self.name)
+        from pycocotools import mask as mask_utils
+
+        from operators.geometry.annotations import coco_bbox_to_cv_xyxy
+
+        errs = errors_of(batch)
+        source = f"{self.backend}:{self.spec.get('model') or ''}"
+        todo, anns_of, boxes = [], {}, []
+        for i in range(num_rows(batch)):
+            if errs[i]:
+                continue
+            try:
+                anns = json.loads(batch["annotations"][i] or "[]")
+            except json.JSONDecodeError as e:
+                errs[i] = f"{self.name}: annotations are not valid JSON ({e})"
+                continue
+            if not isinstance(anns, list):
+                continue
+            idx = [k for k, a in enumerate(anns) if _boxes_only(a)]
+            if not idx:
+                continue
+            todo.append(i)
+            anns_of[i] = (anns, idx)
+            boxes.append(np.array([coco_bbox_to_cv_xyxy(anns[k]["bbox"]) for k in idx], dtype=np.float64))
+        bs = int(self.spec.get("batch_size") or 8)
+        for start in range(0, len(todo), bs):
+            chunk = todo[start : start + bs]
+            try:
+                masks = self.model.infer_boxes([batch["image"][i] for i in chunk], boxes[start : start + bs])
+            except MODEL_FAILURES:
+                masks = []
+                for j, i in enumerate(chunk):
+                    try:
+                        masks.append(self.model.infer_boxes([batch["image"][i]], [boxes[start + j]])[0])
+                    except MODEL_FAILURES as e:
+                        errs[i] = f"{self.name}: {type(e).__name__}: {e}"
+                        masks.append(None)
+            for i, m in zip(chunk, masks, strict=True):
+                if m is None:
+                    continue
+                anns, idx = anns_of[i]
+                for k, mask in zip(idx, m, strict=True):
+                    if not mask.any():
+                        continue  # an empty mask stays boxes-only (the frustum rule still boxes it)
+                    rle = mask_utils.encode(np.asfortranarray(mask.astype(np.uint8)))
+                    anns[k]["segmentation"] = {"size": list(rle["size"]), "counts": rle["counts"].decode("ascii")}
+                    anns[k]["mask_source"] = source
+                batch["annotations"][i] = json.dumps(anns)
+        add_provenance(batch, self.name, self.provenance())
+        return batch
+
+
+def _boxes_only(ann: object) -> bool:
+    """A non-crowd annotation with a box and no mask."""
+    if not isinstance(ann, dict) or ann.get("iscrowd") or not isinstance(ann.get("bbox"), list):
+        return False
+    seg = ann.get("segmentation")
+    return not seg
+
+
 STAGES = {
     "intrinsics": IntrinsicsStage,
     "relative_depth": RelativeDepthStage,
     "metric_depth": MetricDepthStage,
     "gravity": GravityStage,
+    "box_masks": BoxMasksStage,
 }
 
 

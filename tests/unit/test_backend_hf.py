@@ -48,9 +48,7 @@ def models(tmp_path_factory) -> dict:
 
 
 def _backend(path, stage: str, **options) -> HfDepthBackend:
-    return HfDepthBackend(
-        {"backend": "hf", "model": str(path), "stage": stage, "batch_size": 4, "options": options}
-    )
+    return HfDepthBackend({"backend": "hf", "model": str(path), "stage": stage, "batch_size": 4, "options": options})
 
 
 @functools.lru_cache(maxsize=8)
@@ -59,9 +57,7 @@ def _raw_model(path: str):
 
 
 def _bilinear(m: torch.Tensor, hw) -> np.ndarray:
-    return torch.nn.functional.interpolate(m[None, None], size=hw, mode="bilinear", align_corners=False)[
-        0, 0
-    ].numpy()
+    return torch.nn.functional.interpolate(m[None, None], size=hw, mode="bilinear", align_corners=False)[0, 0].numpy()
 
 
 # --- resize rules --------------------------------------------------------------------------
@@ -78,9 +74,7 @@ def test_keep_aspect_size_matches_transformers(hw):
     img = np.zeros((3, h, w), np.float32)
     ref = dpt_size(img, (518, 518), keep_aspect_ratio=True, multiple=14)
     assert keep_aspect_size(h, w, (518, 518), 14) == (ref.height, ref.width)
-    assert keep_aspect_size(h, w, (384, 512), 32) == tuple(
-        int(v) for v in zoe_size(img, (384, 512), True, 32)
-    )
+    assert keep_aspect_size(h, w, (384, 512), 32) == tuple(int(v) for v in zoe_size(img, (384, 512), True, 32))
 
 
 def test_large_image_gets_shorter_side_518():
@@ -119,9 +113,7 @@ def test_depth_anything_matches_processor_and_model(models, name):
 
 def test_depth_anything_input_size_option(models):
     b = _backend(models["da_rel"], "relative_depth", input_size=140)
-    x = b._prepare(
-        IMAGES[0]
-    )  # 75×100 upscaled: the longer side to 140, 75·1.4 = 105 rounds (half-even) to 8·14
+    x = b._prepare(IMAGES[0])  # 75×100 upscaled: the longer side to 140, 75·1.4 = 105 rounds (half-even) to 8·14
     assert tuple(x.shape) == (3, 112, 140)
     assert b.infer(IMAGES[:1], [None])[0]["depth_rel"].shape == (75, 100)
 
@@ -141,9 +133,7 @@ def test_dtype_options(models):
         _backend(models["da_metric"], "metric_depth", device="cpu", dtype="float16")
     with pytest.raises(ValueError, match="dtype must be one of"):
         _backend(models["da_metric"], "metric_depth", dtype="int8")
-    r = _backend(models["da_metric"], "metric_depth", device="cpu", dtype="bfloat16").infer(
-        IMAGES[:1], [None]
-    )[0]
+    r = _backend(models["da_metric"], "metric_depth", device="cpu", dtype="bfloat16").infer(IMAGES[:1], [None])[0]
     assert r["depth_metric"].dtype == np.float32 and r["depth_metric"].shape == (75, 100)
 
 
@@ -155,9 +145,7 @@ def _depth_pro_reference(path, img: np.ndarray):
     [0, 1], normalise with mean = std = 0.5, resize (bilinear, no antialias) to 128×128; then
     f = 0.5·W / tan(fov/2) and depth = 1 / clamp(upsample(inv · W / f), 1e-4, 1e4)."""
     x = torch.from_numpy(img).permute(2, 0, 1).float()[None] / 255.0
-    x = torch.nn.functional.interpolate(
-        (x - 0.5) / 0.5, size=(128, 128), mode="bilinear", align_corners=False
-    )
+    x = torch.nn.functional.interpolate((x - 0.5) / 0.5, size=(128, 128), mode="bilinear", align_corners=False)
     with torch.inference_mode():
         out = _raw_model(str(path))(pixel_values=x)
     fov = float(out.field_of_view.reshape(-1)[0])
@@ -277,9 +265,7 @@ def test_stages_end_to_end(models):
     batch = IntrinsicsStage(dict(spec, model=str(models["depth_pro"])))(_batch(IMAGES))
     assert not any(batch["error"])
     for K, (h, w) in zip(batch["K"], SIZES_HW, strict=True):
-        assert (
-            K.shape == (3, 3) and K[0, 0] == K[1, 1] > 0 and (K[0, 2], K[1, 2]) == ((w - 1) / 2, (h - 1) / 2)
-        )
+        assert K.shape == (3, 3) and K[0, 0] == K[1, 1] > 0 and (K[0, 2], K[1, 2]) == ((w - 1) / 2, (h - 1) / 2)
     assert all(m.startswith("hf:") for m in batch["K_method"])
     batch = MetricDepthStage({"backend": "provided"})(batch)
     assert [d.shape for d in batch["depth_metric"]] == SIZES_HW
@@ -296,9 +282,7 @@ def test_stages_end_to_end(models):
 
 def test_bad_image_fails_only_its_row(models):
     images = [IMAGES[0], np.zeros((10, 10), np.uint8), IMAGES[1]]
-    out = MetricDepthStage({"backend": "hf", "model": str(models["da_metric"]), "batch_size": 4})(
-        _batch(images)
-    )
+    out = MetricDepthStage({"backend": "hf", "model": str(models["da_metric"]), "batch_size": 4})(_batch(images))
     assert out["error"][0] == "" and out["error"][2] == "" and "uint8 RGB" in out["error"][1]
     assert out["depth_metric"][2].shape == SIZES_HW[1]
 

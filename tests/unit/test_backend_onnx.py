@@ -269,9 +269,7 @@ def test_fixed_batch_of_one_runs_per_image(models):
     ],
 )
 def test_focal_outputs_map_to_original_pixels(models, name, options, fx, fy):
-    be = OnnxBackend(
-        {"stage": "intrinsics", "model": models[name], "options": {"input_size": [64, 96], **options}}
-    )
+    be = OnnxBackend({"stage": "intrinsics", "model": models[name], "options": {"input_size": [64, 96], **options}})
     (out,) = be.infer(images((100, 200)), [None])
     K = out["K"]
     np.testing.assert_allclose([K[0, 0], K[1, 1]], [fx, fy], rtol=1e-6)
@@ -292,9 +290,7 @@ def test_gravity_outputs(models):
 
 
 def test_K_input_is_fed_in_model_pixels(models):
-    be = OnnxBackend(
-        {"stage": "metric_depth", "model": models["kdepth"], "options": {"input_size": [64, 96]}}
-    )
+    be = OnnxBackend({"stage": "metric_depth", "model": models["kdepth"], "options": {"input_size": [64, 96]}})
     K = camera.make_K(500.0, 500.0, 99.5, 49.5)
     (out,) = be.infer(images((100, 200)), [K])
     np.testing.assert_allclose(out["depth_metric"], 500 * 0.48 / 1000, rtol=1e-6)  # fx_model = 240
@@ -304,9 +300,7 @@ def test_K_input_is_fed_in_model_pixels(models):
 
 def test_through_the_stage_fills_depth_and_K(models):
     _, path = models["conv"]
-    stage = build_stage(
-        "metric_depth", {"backend": "onnx", "model": path, "options": {"input_size": [40, 56]}}
-    )
+    stage = build_stage("metric_depth", {"backend": "onnx", "model": path, "options": {"input_size": [40, 56]}})
     ims = images((50, 100), (33, 47), seed=5)
     batch = {"image_id": np.array(["a", "b"], dtype=object), "image": object_column(ims)}
     out = stage(batch)
@@ -327,9 +321,7 @@ def test_external_data_and_url_loading(models, tmp_path):
     ims = images((30, 40), seed=6)
     ref = OnnxBackend({"stage": "metric_depth", "model": path}).infer(ims, [None])[0]["depth_metric"]
     ext = tmp_path / "ext.onnx"
-    onnx.save_model(
-        onnx.load(path), str(ext), save_as_external_data=True, location="ext.onnx.data", size_threshold=0
-    )
+    onnx.save_model(onnx.load(path), str(ext), save_as_external_data=True, location="ext.onnx.data", size_threshold=0)
     assert (tmp_path / "ext.onnx.data").stat().st_size > 0
     for model in (str(ext), f"file://{ext}"):
         out = OnnxBackend({"stage": "metric_depth", "model": model}).infer(ims, [None])[0]["depth_metric"]

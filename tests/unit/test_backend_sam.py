@@ -229,9 +229,7 @@ def test_sam_post_processing_matches_transformers(backends):
     finally:
         handle.remove()
     feats = be.processor(images=ims, input_data_format="channels_last", return_tensors="pt")
-    for lm, m, osize, rsize in zip(
-        low, masks, feats["original_sizes"], feats["reshaped_input_sizes"], strict=True
-    ):
+    for lm, m, osize, rsize in zip(low, masks, feats["original_sizes"], feats["reshaped_input_sizes"], strict=True):
         assert lm.shape[:3] == (1, len(m), 1)
         ref = be.processor.post_process_masks([lm[0]], [osize.tolist()], [rsize.tolist()])[0]  # (M, 1, H, W)
         np.testing.assert_array_equal(m, ref[:, 0].numpy())

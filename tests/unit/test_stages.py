@@ -1,0 +1,159 @@
+"""Stages called directly on hand-built batches (no Ray)."""
+
+import io
+import json
+import zlib
+
+import cv2
+import numpy as np
+import pytest
+from PIL import Image
+
+from operators.stages.base import object_column
+from operators.stages.decode import DecodeStage
+from operators.stages.lift import LiftStage
+from operators.stages.models import build_stage
+
+
+def _png(arr) -> bytes:
+    buf = io.BytesIO()
+    Image.fromarray(arr).save(buf, format="PNG")
+    return buf.getvalue()
+
+
+def _jpeg(img: Image.Image, **kw) -> bytes:
+    buf = io.BytesIO()
+    img.save(buf, format="JPEG", **kw)
+    return buf.getvalue()
+
+
+def _batch(**cols):
+    n = len(next(iter(cols.values())))
+    out = {"image_id": np.array([f"t/{i}" for i in range(n)], dtype=object), "error": np.array([""] * n, dtype=object)}
+    for k, v in cols.items():
+        out[k] = object_column(list(v))
+    return out
+
+
+def test_decode_handles_odd_images_and_rejects_bad_ones_per_row():
+    rgb = (np.arange(20 * 30 * 3) % 251).astype(np.uint8).reshape(20, 30, 3)
+    rgba = Image.fromarray(np.dstack([rgb, np.full((20, 30), 128, np.uint8)]))
+    gray16 = Image.fromarray((np.arange(600).reshape(20, 30) * 50).astype(np.uint16))
+    palette = Image.fromarray(rgb).convert("P")
+    cmyk = Image.fromarray(rgb).convert("CMYK")
+    good = [_png(rgb), _png(np.asarray(rgba)), _png(np.asarray(gray16)), _png(np.asarray(palette)), _jpeg(cmyk)]
+    bomb = bytearray(_png(np.zeros((2, 2, 3), np.uint8)))
+    bomb[16:24] = (100_000).to_bytes(4, "big") * 2  # IHDR width and height claim 100000 x 100000
+    bomb[29:33] = zlib.crc32(bytes(bomb[12:29])).to_bytes(4, "big")  # with a valid chunk CRC
+    bad = [b"", b"this is text, not a jpeg", _jpeg(Image.fromarray(rgb))[:200], bytes(bomb), _png(np.zeros((1, 1, 3), np.uint8))]
+    out = DecodeStage(max_pixels=50_000_000)(_batch(image_bytes=good + bad))
+    for i in range(len(good)):
+        assert out["error"][i] == "", out["error"][i]
+        assert out["image"][i].shape == (20, 30, 3) and out["image"][i].dtype == np.uint8
+    reasons = list(out["error"][len(good) :])
+    assert "empty file" in reasons[0]
+    assert "not a decodable image" in reasons[1]
+    assert "truncated" in reasons[2] or "corrupt" in reasons[2]
+    assert "over the limit" in reasons[3] and "10000000000 pixels" in reasons[3]
+    assert "too small" in reasons[4]
+    assert "image_bytes" not in out
+
+
+def test_decode_applies_exif_orientation():
+    rgb = np.zeros((20, 40, 3), np.uint8)
+    rgb[:, :5] = 255  # a white band on the left of the stored image
+    img = Image.fromarray(rgb)
+    exif = img.getexif()
+    exif[0x0112] = 6  # rotate 90° clockwise to display
+    data = _jpeg(img, exif=exif.tobytes(), quality=95)
+    out = DecodeStage()(_batch(image_bytes=[data]))
+    up = out["image"][0]
+    assert up.shape == (40, 20, 3)
+    assert up[:5].mean() > 200 and up[-5:].mean() < 50  # the band is now on top
+    assert json.loads(out["exif"][0])["Orientation"] == 6
+
+
+def test_intrinsics_backends():
+    img = np.zeros((48, 64, 3), np.uint8)
+    b = _batch(image=[img, img], meta=[json.dumps({"K": [100, 100, 31.5, 23.5]}), json.dumps({})])
+    out = build_stage("intrinsics", {"backend": "input", "column": "K"})(dict(b))
+    assert out["K"][0][0, 0] == 100 and "no 'K' value" in out["error"][1]
+    out = build_stage("intrinsics", {"backend": "default_fov", "options": {"fov_deg": 90}})(_batch(image=[img]))
+    assert out["K"][0][0, 0] == pytest.approx(32.0) and out["K"][0][0, 2] == pytest.approx(31.5)
+    assert out["K_method"][0] == "default_fov:90deg:x"
+    st = build_stage("intrinsics", {"backend": "exif"})
+    out = st(_batch(image=[img], exif=["{}"]))
+    assert "no usable EXIF" in out["error"][0]
+    st = build_stage("intrinsics", {"backend": "exif", "options": {"fallback_fov_deg": 60}})
+    out = st(_batch(image=[img], exif=["{}"]))
+    assert out["error"][0] == "" and out["K_method"][0].startswith("default_fov:60")
+    exif = {"FocalLengthIn35mmFilm": 28, "Orientation": 1}
+    out = st(_batch(image=[img], exif=[json.dumps(exif)]))
+    assert out["K_method"][0].startswith("exif:")
+    assert out["K"][0][0, 0] == pytest.approx(28 * np.hypot(64, 48) / np.hypot(36, 24), rel=1e-6)
+
+
+def test_depth_input_backend_reads_npy_and_scaled_png_and_checks_size():
+    img = np.zeros((4, 5, 3), np.uint8)
+    d = np.arange(20, dtype=np.float32).reshape(4, 5) / 10
+    buf = io.BytesIO()
+    np.save(buf, d)
+    png = cv2.imencode(".png", (d * 5000).astype(np.uint16))[1].tobytes()
+    small = cv2.imencode(".png", np.ones((2, 2), np.uint16))[1].tobytes()
+    meta = [json.dumps({}), json.dumps({"depth_scale": 5000}), json.dumps({"depth_scale": 1000}), json.dumps({})]
+    b = _batch(image=[img] * 4, meta=meta, depth_bytes=[buf.getvalue(), png, small, png])
+    out = build_stage("metric_depth", {"backend": "input", "column": "depth"})(b)
+    np.testing.assert_allclose(out["depth_metric"][0], d)
+    np.testing.assert_allclose(out["depth_metric"][1], d, atol=1e-4)
+    assert not out["valid_metric"][1][0, 0] and out["valid_metric"][1][0, 1]  # 0 = invalid
+    assert "2x2 but the image is 5x4" in out["error"][2]
+    assert "needs depth_scale" in out["error"][3]
+
+
+def test_fake_gravity_noise_rotates_by_exactly_the_angle():
+    g = [0.0, 0.9, 0.3]
+    b = _batch(image=[np.zeros((2, 2, 3), np.uint8)], meta=[json.dumps({"g_cam": g})])
+    out = build_stage("gravity", {"backend": "fake", "column": "g_cam", "options": {"noise_deg": 2.5}})(b)
+    gv = out["g_cam"][0]
+    ang = np.degrees(np.arccos(np.dot(gv, g / np.linalg.norm(g))))
+    assert ang == pytest.approx(2.5, abs=1e-9) and np.linalg.norm(gv) == pytest.approx(1)
+
+
+def test_provided_backend_requires_an_earlier_stage():
+    st = build_stage("metric_depth", {"backend": "provided"})
+    with pytest.raises(KeyError, match="no earlier stage filled"):
+        st(_batch(image=[np.zeros((2, 2, 3), np.uint8)]))
+
+
+def test_box_masks_stage_fills_boxes_only_annotations_then_lift_uses_them(tmp_path):
+    from operators.geometry.synthetic import SceneObject, make_scene
+    from tests.tiny_models import build_sam
+
+    path = build_sam(tmp_path / "sam")
+    s = make_scene(
+        seed=1,
+        width=160,
+        height=120,
+        objects=(SceneObject("chair", "box", (0.0, 3.0), 0.2, (0.6, 0.6, 0.9), (150, 90, 40)),),
+        pitch_deg=15,
+        roll_deg=0,
+    )
+    anns = s.coco_annotations(boxes_only=True)
+    anns.append({"id": 9, "bbox": [1, 1, 5, 5], "category_id": 62, "iscrowd": 1, "segmentation": []})
+    b = _batch(image=[s.rgb], annotations=[json.dumps(anns)])
+    out = build_stage("box_masks", {"backend": "hf", "model": str(path)})(b)
+    got = json.loads(out["annotations"][0])
+    assert got[0].get("mask_source", "").startswith("hf:") or got[0]["segmentation"] == []
+    assert got[1]["segmentation"] == [] and "mask_source" not in got[1]  # crowd boxes stay as they are
+    if got[0]["segmentation"]:  # a random-weight SAM may return an empty mask; then the box rule applies
+        b2 = _batch(
+            image=[s.rgb],
+            K=[s.K],
+            depth_metric=[s.depth_m],
+            valid_metric=[s.valid],
+            g_cam=[s.g_cam],
+            gravity_method=["input"],
+            annotations=[out["annotations"][0]],
+        )
+        [(_, scene, err)] = list(LiftStage(categories=s.categories).scenes(b2))
+        assert err == "" and scene["objects"][0]["box_method"] == "mask_points"
