@@ -72,6 +72,13 @@ class Resources(_Strict):
     num_cpus: float = Field(default=1.0, gt=0, description="CPUs per worker.")
     concurrency: int = Field(default=1, ge=1, description="Actors in the stage's fixed-size pool.")
 
+    @field_validator("num_gpus")
+    @classmethod
+    def _whole_above_one(cls, v: float) -> float:
+        if v > 1 and v != int(v):
+            raise ValueError(f"num_gpus above 1 must be a whole number (Ray cannot split {v} GPUs), got {v}")
+        return v
+
 
 WEIGHTLESS_BACKENDS: dict[str, tuple[str, ...]] = {
     "intrinsics": ("input", "exif", "default_fov", "fake"),
@@ -209,6 +216,33 @@ class RunConfig(_Strict):
                 raise ValueError(f"stages.{name}: the input backend needs `column:` naming the source column")
         return self
 
+    def resource_problems(self, cpus: float, gpus: float) -> list[str]:
+        """What this config asks of a machine with `cpus` and `gpus` that it cannot get."""
+        problems, need_gpu, need_cpu = [], 0.0, 0.0
+        for name in BACKENDS:
+            st = getattr(self.stages, name)
+            if st is None or st.backend in WEIGHTLESS_BACKENDS.get(name, ()):
+                continue
+            r = st.resources
+            need_gpu += r.num_gpus * r.concurrency
+            need_cpu += r.num_cpus * r.concurrency
+            if r.num_gpus > gpus:
+                problems.append(
+                    f"stages.{name}.resources.num_gpus={r.num_gpus} but {gpus:g} GPU(s) are available "
+                    "(set it to 0 to run this stage on the CPU)"
+                )
+        if need_gpu > gpus and not problems:
+            problems.append(
+                f"the model stages' actor pools need {need_gpu:g} GPUs together (num_gpus x concurrency) "
+                f"but {gpus:g} are available: lower concurrency or num_gpus"
+            )
+        if need_cpu >= cpus:
+            problems.append(
+                f"the model stages' actors reserve {need_cpu:g} CPUs of {cpus:g}: nothing is left for decoding, "
+                "lifting and writing; lower resources.num_cpus or concurrency"
+            )
+        return problems
+
     def model_stage_names(self) -> list[str]:
         return [n for n in BACKENDS if getattr(self.stages, n) is not None]
 
@@ -219,6 +253,11 @@ def relative_kind(stage: StageConfig) -> str | None:
         return stage.kind
     if stage.backend == "fake":
         return stage.options.get("kind", "scale_invariant_depth")
+    model = (stage.model or "").lower()
+    if stage.backend == "hf" and "depth-anything" in model and "metric" not in model:
+        return "affine_invariant_disparity"  # Depth Anything's relative heads predict inverse depth
+    if stage.backend == "moge" and "moge-2" not in model:
+        return "scale_invariant_depth"  # MoGe v1
     return None
 
 

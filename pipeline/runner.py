@@ -177,6 +177,16 @@ def init_ray(cfg: RunConfig, address: str | None = None) -> None:
         )
 
 
+def check_resources(cfg: RunConfig) -> None:
+    """Refuse a config whose actor pools cannot be placed on this Ray cluster (instead of hanging)."""
+    import ray
+
+    total = ray.cluster_resources()
+    problems = cfg.resource_problems(float(total.get("CPU", 0)), float(total.get("GPU", 0)))
+    if problems:
+        raise ConfigError("the config asks for resources this Ray cluster lacks:\n  " + "\n  ".join(problems))
+
+
 def build_dataset(cfg: RunConfig, table: pa.Table, categories: list, attempts: dict):
     """The Ray Dataset whose rows are (image_id, status, reason) once every scene is committed."""
     import ray
@@ -239,6 +249,7 @@ def run(
         summary.wall_s = time.time() - t0
         return summary
     init_ray(cfg, address)
+    check_resources(cfg)
     ds = build_dataset(cfg, table, categories, attempts)
     bar = _progress(table.num_rows) if progress else None
     try:

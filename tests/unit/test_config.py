@@ -108,3 +108,17 @@ def test_missing_file_and_bad_yaml(tmp_path):
     bad.write_text("source: [unclosed")
     with pytest.raises(ConfigError, match="not valid YAML"):
         load_config(bad)
+
+
+def test_impossible_resource_requests_are_named():
+    raw = _with(stages__metric_depth={"backend": "metric3d", "model": "metric3d_vit_small", "resources": {"num_gpus": 1}})
+    cfg = load_config(raw)
+    [p] = cfg.resource_problems(cpus=2, gpus=0)
+    assert "stages.metric_depth.resources.num_gpus=1.0" in p and "set it to 0" in p
+    raw["stages"]["metric_depth"]["resources"] = {"num_gpus": 0.5, "concurrency": 3}
+    assert "need 1.5 GPUs" in load_config(raw).resource_problems(cpus=8, gpus=1)[0]
+    raw["stages"]["metric_depth"]["resources"] = {"num_cpus": 2}
+    assert "nothing is left" in load_config(raw).resource_problems(cpus=2, gpus=0)[0]
+    raw["stages"]["metric_depth"]["resources"] = {"num_gpus": 1.5}
+    with pytest.raises(ConfigError, match="whole number"):
+        load_config(raw)
