@@ -67,6 +67,35 @@ def run(
 
 
 @app.command()
+def submit(
+    config: Path = typer.Argument(..., help="Run config YAML; its output should be on shared storage (s3://...)."),
+    address: str = typer.Option(
+        None, "--address", help="Ray dashboard address, e.g. http://HEAD:8265 (default: RAY_ADDRESS)."
+    ),
+    set_: list[str] = typer.Option([], "--set", help=SET_HELP),
+    pip: list[str] = typer.Option([], "--pip", help="Extra pip requirement for the job's runtime_env (repeatable)."),
+    retry_failed: bool = typer.Option(False, "--retry-failed", help="Re-run images recorded as failed."),
+    force_config: bool = typer.Option(False, "--force-config", help="Continue a root made with another config."),
+    wait: bool = typer.Option(True, "--wait/--no-wait", help="Wait for the job and print its last log lines."),
+) -> None:
+    """Run a config on a Ray cluster through the Ray Jobs API (same config, same code)."""
+    from pipeline.submit import submit as submit_job
+
+    try:
+        cfg = load_config(config, set_)
+    except ConfigError as e:
+        _fail(str(e))
+    address = address or os.environ.get("RAY_ADDRESS")
+    if not address:
+        _fail("no cluster address: pass --address http://HEAD:8265 or set RAY_ADDRESS")
+    extra = (["--retry-failed"] if retry_failed else []) + (["--force-config"] if force_config else [])
+    job_id, state = submit_job(cfg, address, pip=pip, extra_args=extra, wait=wait, echo=typer.echo)
+    typer.echo(f"job {job_id}: {state}")
+    if wait and state != "SUCCEEDED":
+        raise typer.Exit(1)
+
+
+@app.command()
 def status(
     root: str = typer.Argument(..., help="Output root (path or URL) of a run."),
     as_json: bool = typer.Option(False, "--json", help="Print JSON."),

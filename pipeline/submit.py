@@ -1,0 +1,89 @@
+"""`lift3d submit`: run a config on a Ray cluster through the Ray Jobs API.
+
+The job's working_dir is a fresh folder holding this build's `pipeline/` and `operators/`
+packages and the resolved config, so the cluster runs exactly the code and config that were
+validated here. The cluster's Python must have lift3d's dependencies (a Ray image built from
+this repo, or `--pip` to install them into the job's runtime_env).
+"""
+
+from __future__ import annotations
+
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+import yaml
+
+from pipeline.config import RunConfig, config_hash
+
+PACKAGES = ("pipeline", "operators")
+_IGNORE = shutil.ignore_patterns("__pycache__", "*.pyc")
+
+
+def _absolute(path: str | None) -> str | None:
+    if not path or "://" in path:
+        return path
+    return str(Path(path).expanduser().resolve())
+
+
+def resolved_for_cluster(cfg: RunConfig) -> dict:
+    """The config as the job will see it: local paths made absolute (the job runs in its own
+    working_dir), URLs untouched."""
+    data = cfg.model_dump(mode="json")
+    for key in ("path", "annotations", "images", "categories"):
+        if key in data["source"]:
+            data["source"][key] = _absolute(data["source"][key])
+    data["output"] = _absolute(data["output"])
+    return data
+
+
+def build_working_dir(cfg: RunConfig, into: Path) -> Path:
+    """Copy the packages and the resolved config (as run.yaml) into `into`."""
+    here = Path(__file__).resolve().parents[1]
+    for pkg in PACKAGES:
+        shutil.copytree(here / pkg, into / pkg, ignore=_IGNORE)
+    (into / "run.yaml").write_text(yaml.safe_dump(resolved_for_cluster(cfg), sort_keys=False))
+    return into
+
+
+def submit(
+    cfg: RunConfig,
+    address: str,
+    pip: list[str] | None = None,
+    extra_args: list[str] | None = None,
+    wait: bool = True,
+    timeout_s: float | None = None,
+    echo=print,
+) -> tuple[str, str]:
+    """Submit the run; returns (job id, final or current status)."""
+    from ray.job_submission import JobStatus, JobSubmissionClient
+
+    client = JobSubmissionClient(address)
+    with tempfile.TemporaryDirectory(prefix="lift3d-job-") as tmp:
+        wd = build_working_dir(cfg, Path(tmp))
+        runtime_env: dict = {"working_dir": str(wd)}
+        if pip:
+            runtime_env["pip"] = list(pip)
+        args = " ".join(extra_args or [])
+        job_id = client.submit_job(
+            entrypoint=f"python -m pipeline.cli run run.yaml --no-progress {args}".strip(),
+            runtime_env=runtime_env,
+            metadata={"lift3d_config_hash": config_hash(cfg), "output": cfg.output},
+        )
+    echo(f"submitted {job_id} to {address} (config {config_hash(cfg)}, output {cfg.output})")
+    if not wait:
+        return job_id, str(client.get_job_status(job_id))
+    t0 = time.time()
+    terminal = {JobStatus.SUCCEEDED, JobStatus.FAILED, JobStatus.STOPPED}
+    status = client.get_job_status(job_id)
+    while status not in terminal:
+        if timeout_s is not None and time.time() - t0 > timeout_s:
+            echo(f"still {status} after {timeout_s:.0f}s; follow it with `ray job logs -f {job_id}`")
+            return job_id, str(status)
+        time.sleep(1.0)
+        status = client.get_job_status(job_id)
+    logs = client.get_job_logs(job_id)
+    tail = "\n".join(logs.strip().splitlines()[-15:])
+    echo(tail)
+    return job_id, str(status)
