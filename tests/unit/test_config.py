@@ -111,7 +111,9 @@ def test_missing_file_and_bad_yaml(tmp_path):
 
 
 def test_impossible_resource_requests_are_named():
-    raw = _with(stages__metric_depth={"backend": "metric3d", "model": "metric3d_vit_small", "resources": {"num_gpus": 1}})
+    raw = _with(
+        stages__metric_depth={"backend": "metric3d", "model": "metric3d_vit_small", "resources": {"num_gpus": 1}}
+    )
     cfg = load_config(raw)
     [p] = cfg.resource_problems(cpus=2, gpus=0)
     assert "stages.metric_depth.resources.num_gpus=1.0" in p and "set it to 0" in p

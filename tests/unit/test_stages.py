@@ -45,7 +45,13 @@ def test_decode_handles_odd_images_and_rejects_bad_ones_per_row():
     bomb = bytearray(_png(np.zeros((2, 2, 3), np.uint8)))
     bomb[16:24] = (100_000).to_bytes(4, "big") * 2  # IHDR width and height claim 100000 x 100000
     bomb[29:33] = zlib.crc32(bytes(bomb[12:29])).to_bytes(4, "big")  # with a valid chunk CRC
-    bad = [b"", b"this is text, not a jpeg", _jpeg(Image.fromarray(rgb))[:200], bytes(bomb), _png(np.zeros((1, 1, 3), np.uint8))]
+    bad = [
+        b"",
+        b"this is text, not a jpeg",
+        _jpeg(Image.fromarray(rgb))[:200],
+        bytes(bomb),
+        _png(np.zeros((1, 1, 3), np.uint8)),
+    ]
     out = DecodeStage(max_pixels=50_000_000)(_batch(image_bytes=good + bad))
     for i in range(len(good)):
         assert out["error"][i] == "", out["error"][i]

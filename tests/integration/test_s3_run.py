@@ -1,0 +1,63 @@
+"""A run whose source and output root live on a real S3-compatible server (moto, loopback)."""
+
+import json
+
+import pytest
+import s3fs
+
+from pipeline import runner
+from pipeline.commits import CommitLog
+from pipeline.config import RunConfig
+from pipeline.demo import demo_config, write_demo_data
+from pipeline.storage import open_root
+from pipeline.writer import load_scene
+
+
+@pytest.fixture(scope="module")
+def s3_endpoint():
+    from moto import server as server_mod
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("AWS_ACCESS_KEY_ID", "testing")
+        mp.setenv("AWS_SECRET_ACCESS_KEY", "testing")
+        server = server_mod.ThreadedMotoServer(ip_address="127.0.0.1", port=0, verbose=False)
+        server.start()
+        host, port = server.get_host_and_port()
+        try:
+            yield f"http://{host}:{port}"
+        finally:
+            server.stop()
+
+
+def test_run_and_resume_with_source_and_output_on_s3(ray_local, s3_endpoint, tmp_path):
+    opts = {"key": "testing", "secret": "testing", "client_kwargs": {"endpoint_url": s3_endpoint}}
+    fs = s3fs.S3FileSystem(**opts)
+    fs.mkdir("lift3d-data")
+    fs.mkdir("lift3d-out")
+    local = tmp_path / "data"
+    write_demo_data(local, n=12, width=128, height=96, visibility=False)
+    fs.put(str(local) + "/", "lift3d-data/demo/", recursive=True)
+
+    raw = demo_config(local, "s3://lift3d-out/run1")
+    raw["source"] = {
+        "type": "manifest",
+        "path": "s3://lift3d-data/demo/frames.jsonl",
+        "categories": "s3://lift3d-data/demo/categories.json",
+    }
+    raw["storage_options"] = opts
+    raw["ray"]["rows_per_block"] = 4
+    cfg = RunConfig.model_validate(dict(raw, limit=6))
+    first = runner.run(cfg, progress=False)
+    assert (first.ok, first.failed) == (6, 0), first.failures
+
+    full = RunConfig.model_validate(raw)
+    second = runner.run(full, progress=False)  # resume: the 6 done images are skipped
+    assert (second.ok, second.skipped_done) == (6, 6)
+    root = open_root("s3://lift3d-out/run1", opts)
+    ids = [json.loads(x)["image_id"] for x in (local / "frames.jsonl").read_text().splitlines()]
+    assert CommitLog(root).load().done == set(ids)
+    scene = load_scene(root, ids[0])
+    assert len(scene["coord"]) > 1000 and scene["image_id"] == ids[0] and scene["depth_mm"].shape == (96, 128)
+    assert fs.exists("lift3d-out/run1/run.json")
+    third = runner.run(full, progress=False)
+    assert (third.ok, third.skipped_done) == (0, 12)
