@@ -6,8 +6,10 @@ import shutil
 import socket
 import subprocess
 import sys
+import time
 from pathlib import Path
 
+import psutil
 import pytest
 import yaml
 
@@ -35,14 +37,51 @@ def ray_head(tmp_path):
     cmd = [
         str(ray_bin), "start", "--head", "--num-cpus=2", "--node-ip-address=127.0.0.1",
         f"--port={gcs}", "--dashboard-host=127.0.0.1", f"--dashboard-port={dash}",
-        "--disable-usage-stats", f"--temp-dir={temp}",
+        "--disable-usage-stats", f"--temp-dir={temp}", "--block",
     ]  # fmt: skip
-    subprocess.run(cmd, check=True, env=env, capture_output=True, timeout=120)
+    # --block keeps `ray start` in the foreground as the parent of this cluster's processes, so
+    # the fixture can stop exactly this cluster (`ray stop` would stop every Ray on the machine,
+    # the test session's own included).
+    head = subprocess.Popen(cmd, env=env, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    address = f"http://127.0.0.1:{dash}"
     try:
-        yield f"http://127.0.0.1:{dash}", env
+        _wait_for_jobs_api(address, head)
+        yield address, env
     finally:
-        subprocess.run([str(ray_bin), "stop", "--force"], env=env, capture_output=True, timeout=120)
+        _kill_tree(head)
         shutil.rmtree(temp, ignore_errors=True)
+
+
+def _wait_for_jobs_api(address: str, head: subprocess.Popen, timeout_s: float = 90) -> None:
+    from ray.job_submission import JobSubmissionClient
+
+    deadline = time.time() + timeout_s
+    while time.time() < deadline:
+        if head.poll() is not None:
+            raise RuntimeError(f"ray start exited with {head.returncode}")
+        try:
+            JobSubmissionClient(address).list_jobs()
+            return
+        except Exception:  # noqa: BLE001 - not up yet: connection refused, 503, ...
+            time.sleep(1)
+    raise TimeoutError(f"the Ray Jobs API at {address} did not come up in {timeout_s}s")
+
+
+def _kill_tree(proc: subprocess.Popen) -> None:
+    try:
+        root = psutil.Process(proc.pid)
+        family = [root] + root.children(recursive=True)
+    except psutil.NoSuchProcess:
+        return
+    for p in family:
+        try:
+            p.terminate()
+        except psutil.NoSuchProcess:
+            pass
+    _, alive = psutil.wait_procs(family, timeout=20)
+    for p in alive:
+        p.kill()
+    psutil.wait_procs(alive, timeout=10)
 
 
 @pytest.mark.slow
