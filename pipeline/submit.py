@@ -18,6 +18,7 @@ import yaml
 from pipeline.config import RunConfig, config_hash
 
 PACKAGES = ("pipeline", "operators")
+AGENT_WAIT_S = 60
 _IGNORE = shutil.ignore_patterns("__pycache__", "*.pyc")
 
 
@@ -66,11 +67,20 @@ def submit(
         if pip:
             runtime_env["pip"] = list(pip)
         args = " ".join(extra_args or [])
-        job_id = client.submit_job(
-            entrypoint=f"python -m pipeline.cli run run.yaml --no-progress {args}".strip(),
-            runtime_env=runtime_env,
-            metadata={"lift3d_config_hash": config_hash(cfg), "output": cfg.output},
-        )
+        deadline = time.time() + AGENT_WAIT_S
+        while True:
+            try:
+                job_id = client.submit_job(
+                    entrypoint=f"python -m pipeline.cli run run.yaml --no-progress {args}".strip(),
+                    runtime_env=runtime_env,
+                    metadata={"lift3d_config_hash": config_hash(cfg), "output": cfg.output},
+                )
+                break
+            except RuntimeError as e:
+                # A cluster that has just started answers 500 until its job agent is up.
+                if "No available agent" not in str(e) or time.time() > deadline:
+                    raise
+                time.sleep(2)
     echo(f"submitted {job_id} to {address} (config {config_hash(cfg)}, output {cfg.output})")
     if not wait:
         return job_id, str(client.get_job_status(job_id))
