@@ -38,6 +38,9 @@ def ray_head(tmp_path):
         str(ray_bin), "start", "--head", "--num-cpus=2", "--node-ip-address=127.0.0.1",
         f"--port={gcs}", "--dashboard-host=127.0.0.1", f"--dashboard-port={dash}",
         "--disable-usage-stats", f"--temp-dir={temp}", "--block",
+        # its own agent ports: the test session's local Ray already holds the defaults
+        f"--dashboard-agent-listen-port={_free_port()}", f"--dashboard-agent-grpc-port={_free_port()}",
+        f"--metrics-export-port={_free_port()}", f"--runtime-env-agent-port={_free_port()}",
     ]  # fmt: skip
     # --block keeps `ray start` in the foreground as the parent of this cluster's processes, so
     # the fixture can stop exactly this cluster (`ray stop` would stop every Ray on the machine,
