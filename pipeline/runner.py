@@ -4,6 +4,7 @@ done only once its files are complete (see DESIGN.md, "Resume")."""
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import platform
@@ -23,6 +24,7 @@ from pipeline.writer import read_run_json, write_index_part, write_run_json, wri
 
 # Backends that cost nothing to build run as plain tasks; model backends get fixed actor pools.
 CHEAP_BACKENDS = {"input", "fake", "default_fov", "floor_plane", "exif", "provided"}
+MAX_CRASHES = 2  # worker deaths on one image before it is recorded as failed
 COMPACT_AT = 256  # marker files before the driver compacts them at the end of a run
 STAGE_ORDER = ("intrinsics", "relative_depth", "metric_depth", "gravity", "box_masks")
 
@@ -77,16 +79,81 @@ def _run_stage(batch: dict, name: str, spec: dict) -> dict:
     return build_stage(name, spec)(batch)
 
 
-class _ModelStage:
-    """Actor wrapper: builds the stage (loads weights) once per actor."""
+CRASH_DIR = "_crashes"
 
-    def __init__(self, name: str, spec: dict):
+
+class _ModelStage:
+    """Actor wrapper: builds the stage (loads weights) once per actor, and survives images that
+    kill the worker process (a segfault in a model library, the OOM killer).
+
+    Before a batch runs, a crash record is written under the output root; it is removed when the
+    batch finishes. A record found on entry means an earlier attempt at this very batch died with
+    its worker (Ray restarted the actor and retried the task): the batch then runs image by image,
+    the record naming the image in flight, so the image that kills the worker is found and, after
+    `max_crashes` deaths, recorded as failed while the others are lifted. The record lives in the
+    output root, so this works whichever node the retry lands on.
+    """
+
+    def __init__(self, name: str, spec: dict, output: str, storage_options: dict, max_crashes: int):
         from operators.stages.models import build_stage
 
+        self.name = name
         self.stage = build_stage(name, spec)
+        self.root = open_root(output, storage_options)
+        self.max_crashes = max_crashes
 
     def __call__(self, batch: dict) -> dict:
-        return self.stage(batch)
+        errs = batch.get("error")
+        live = [i for i in range(len(batch["image_id"])) if errs is None or not errs[i]]
+        if not live:
+            return self.stage(batch)
+        key = f"{CRASH_DIR}/{self.name}-{batch_key([str(batch['image_id'][i]) for i in live])}.json"
+        try:
+            record = json.loads(self.root.read_bytes(key))
+        except FileNotFoundError:
+            record = None
+        if record is None:
+            self.root.write_bytes_atomic(key, json.dumps({"mode": "batch"}).encode())
+            out = self.stage(batch)
+        else:
+            out = self._isolate(batch, live, record, key)
+        self.root.remove_many([key])
+        return out
+
+    def _isolate(self, batch: dict, live: list[int], record: dict, key: str) -> dict:
+        from operators.stages.base import PLACEHOLDER, object_column
+
+        crashes: dict[str, int] = dict(record.get("crashes", {}))
+        if record.get("in_flight"):
+            crashes[record["in_flight"]] = crashes.get(record["in_flight"], 0) + 1
+        errs = np.array([e or "" for e in batch["error"]], dtype=object)
+        results: dict[int, dict] = {}
+        for i in live:
+            iid = str(batch["image_id"][i])
+            if crashes.get(iid, 0) >= self.max_crashes:
+                errs[i] = f"{self.name}: the worker process died {crashes[iid]} times on this image"
+                continue
+            record = {"mode": "single", "in_flight": iid, "crashes": crashes}
+            self.root.write_bytes_atomic(key, json.dumps(record).encode())
+            one = dict(batch)
+            one["error"] = np.array([e if j == i else (e or "skipped") for j, e in enumerate(errs)], dtype=object)
+            out = self.stage(one)
+            results[i] = {c: out[c][i] for c in out}
+        n = len(batch["image_id"])
+        cols = {c for r in results.values() for c in r} - {"error"}
+        for c in cols:
+            if c in batch:  # a column the batch had: keep rows that did not run
+                values = list(batch[c])
+            else:
+                make = PLACEHOLDER.get(c, lambda: "")
+                values = [make() for _ in range(n)]
+            for i, r in results.items():
+                values[i] = r[c]
+            batch[c] = object_column(values)
+        for i, r in results.items():
+            errs[i] = r["error"]
+        batch["error"] = errs
+        return batch
 
 
 def _lift_write(batch: dict, output: str, storage_options: dict, lift_kwargs: dict, attempts: dict) -> dict:
@@ -210,10 +277,20 @@ def build_dataset(cfg: RunConfig, table: pa.Table, categories: list, attempts: d
                 _ModelStage,
                 batch_size=stage.batch_size,
                 batch_format="numpy",
-                fn_constructor_kwargs={"name": name, "spec": spec},
+                fn_constructor_kwargs={
+                    "name": name,
+                    "spec": spec,
+                    "output": cfg.output,
+                    "storage_options": so,
+                    "max_crashes": MAX_CRASHES,
+                },
                 compute=ray.data.ActorPoolStrategy(size=r.concurrency),
                 num_gpus=r.num_gpus,
                 num_cpus=r.num_cpus,
+                # Restart an actor whose process died and retry its batch, which then isolates
+                # the image that killed it (see _ModelStage); bounded by the batch size.
+                max_restarts=-1,
+                max_task_retries=MAX_CRASHES * stage.batch_size + 2,
                 **({"runtime_env": stage.runtime_env} if stage.runtime_env else {}),
             )
     lift_kwargs = {
@@ -304,7 +381,7 @@ def status(output: str, storage_options: dict | None = None) -> dict:
     state = CommitLog(root).load()
     out = {
         "output": output,
-        "config_hash": run_json.get("config_hash"),
+        "config_hash": runjson.get("config_hash"),
         "done": len(state.done),
         "failed": len(state.failed),
         "failed_by_reason": state.reason_counts,

@@ -75,6 +75,7 @@ MODEL_BACKENDS: dict[str, dict[str, str]] = {
         "onnx": "operators.backends.onnx:OnnxBackend",
         "moge": "operators.backends.moge:MoGeBackend",
         "metric3d": "operators.backends.metric3d:Metric3DBackend",
+        "crashtest": "operators.backends.testing:CrashTestBackend",  # tests only: kills its worker
     },
     "gravity": {
         "onnx": "operators.backends.onnx:OnnxBackend",

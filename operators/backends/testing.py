@@ -1,0 +1,31 @@
+"""Backends for testing the pipeline's failure handling. Not for real runs.
+
+`CrashTestBackend` (metric_depth backend `crashtest`): a constant metric depth, except that an
+image whose top-left pixel equals `options.crash_marker` (default magenta) kills the worker
+process outright — `os._exit`, as a segfault in a native model library would — so tests can
+check that Ray restarts the actor and the pipeline isolates and records that one image.
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+
+class CrashTestBackend:
+    def __init__(self, spec: dict):
+        opts = dict(spec.get("options") or {})
+        self.marker = np.array(opts.get("crash_marker", [255, 0, 255]), dtype=np.uint8)
+        self.depth_m = float(opts.get("depth_m", 3.0))
+
+    def infer(self, images: list[np.ndarray], Ks: list) -> list[dict]:
+        out = []
+        for img in images:
+            if np.array_equal(img[0, 0], self.marker):
+                os._exit(17)  # no exception, no cleanup: the process is gone
+            h, w = img.shape[:2]
+            out.append(
+                {"depth_metric": np.full((h, w), self.depth_m, np.float32), "valid_metric": np.ones((h, w), bool)}
+            )
+        return out

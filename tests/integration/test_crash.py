@@ -1,0 +1,40 @@
+"""A model stage whose worker process dies on one image: Ray restarts it, the pipeline isolates
+the image, records it as failed, and lifts every other image."""
+
+import json
+
+import cv2
+
+from pipeline import runner
+from pipeline.commits import CommitLog
+from pipeline.config import RunConfig
+from pipeline.demo import demo_config, write_demo_data
+from pipeline.storage import open_root
+
+
+def test_worker_crash_on_one_image_is_isolated_and_recorded(ray_local, tmp_path):
+    data = tmp_path / "data"
+    write_demo_data(data, n=8, width=96, height=72, visibility=False)
+    rows = [json.loads(x) for x in (data / "frames.jsonl").read_text().splitlines()]
+    bad = rows[5]
+    img = cv2.imread(str(data / bad["image"]))
+    img[0, 0] = (255, 0, 255)  # BGR magenta: the crash marker
+    cv2.imwrite(str(data / bad["image"]), img)
+
+    raw = demo_config(data, tmp_path / "out")
+    raw["stages"]["relative_depth"] = None
+    raw["stages"]["metric_depth"] = {
+        "backend": "crashtest",
+        "batch_size": 4,
+        "resources": {"num_cpus": 0.5, "concurrency": 1},
+    }
+    raw["ray"]["rows_per_block"] = 4
+    s = runner.run(RunConfig.model_validate(raw), progress=False)
+    assert (s.ok, s.failed) == (7, 1), s.failures
+    state = CommitLog(open_root(str(tmp_path / "out"))).load()
+    assert "worker process died 2 times" in state.failed[bad["image_id"]]
+    assert state.done == {r["image_id"] for r in rows} - {bad["image_id"]}
+    assert not list((tmp_path / "out" / "_crashes").glob("*.json"))  # no record left behind
+
+    again = runner.run(RunConfig.model_validate(raw), progress=False)
+    assert (again.ok, again.failed, again.skipped_done) == (0, 0, 8)  # no new attempt on the failure
