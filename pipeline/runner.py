@@ -381,7 +381,7 @@ def status(output: str, storage_options: dict | None = None) -> dict:
     state = CommitLog(root).load()
     out = {
         "output": output,
-        "config_hash": runjson.get("config_hash"),
+        "config_hash": run_json.get("config_hash"),
         "done": len(state.done),
         "failed": len(state.failed),
         "failed_by_reason": state.reason_counts,

@@ -1,231 +1,29 @@
-"""Readers for the real RGB-D reference frames in the shared data folder (`../shared/data`).
+"""Readers for the real RGB-D reference frames: moved to `pipeline.rgbd_readers` (the eval command
+uses them too); re-exported here so tests keep importing `tests.rgbd_frames`."""
 
-Each frame comes back as RGB, planar depth in metres, K in OpenCV 0-based pixels and, where the
-dataset has it, gravity in the OpenCV camera frame (`g_cam`, pointing down). The raw encodings
-(TUM /5000, SUN RGB-D's 3-bit circular shift, NYU v2 raw disparity) and the SUN RGB-D / KITTI
-calibration conventions are decoded here, once, so tests and the eval command share them.
-Folder notes: each dataset's SOURCE.txt and the folder's README.md.
-
-No pytest here: callers decide what a missing folder means (tests skip, eval reports).
-"""
-
-from __future__ import annotations
-
-import json
-import os
-from dataclasses import dataclass
-from pathlib import Path
-
-import cv2
-import numpy as np
-
-ENV_VAR = "LIFT3D_SHARED_DATA"
-
-# OpenCV camera (x right, y down, z forward) -> SUN RGB-D "depth" axes (x right, y forward, z up),
-# the frame its toolbox (read3dPoints.m) builds [x, z, -y] in before applying Rtilt.
-_CV_TO_SUN = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
-
-
-def shared_data_root() -> Path | None:
-    """The shared data folder ($LIFT3D_SHARED_DATA, else `<repo>/../shared/data`), or None if absent."""
-    env = os.environ.get(ENV_VAR)
-    root = Path(env) if env else Path(__file__).resolve().parents[1].parent / "shared" / "data"
-    return root if (root / "rgbd_manifest.json").is_file() else None
-
-
-@dataclass(frozen=True)
-class RGBDFrame:
-    """One real RGB-D frame.
-
-    rgb: (H, W, 3) uint8 RGB. depth_m: (H, W) float32 planar (z) depth in metres, 0 = invalid.
-    K: (3, 3) float64 in OpenCV 0-based pixels of this image. g_cam: (3,) unit gravity (down) in
-    the OpenCV camera frame, or None when the dataset has none. entry: the manifest entry.
-    """
-
-    source: str
-    frame_id: str
-    rgb: np.ndarray
-    depth_m: np.ndarray
-    K: np.ndarray
-    g_cam: np.ndarray | None
-    entry: dict
-
-    @property
-    def valid(self) -> np.ndarray:
-        """(H, W) bool: pixels with a depth."""
-        return self.depth_m > 0
-
-
-def load_manifest(root: Path) -> list[dict]:
-    """The entries of `rgbd_manifest.json` (paths in them are relative to `root`)."""
-    return json.loads((Path(root) / "rgbd_manifest.json").read_text())
-
-
-def manifest_entry(root: Path, source: str, frame_id: str) -> dict:
-    """The manifest entry of one frame; KeyError naming it when absent."""
-    for e in load_manifest(root):
-        if e["source"] == source and e["id"] == frame_id:
-            return e
-    raise KeyError(f"no frame {source}/{frame_id} in {Path(root) / 'rgbd_manifest.json'}")
-
-
-def load_frame(root: Path, source: str, frame_id: str, k_key: str = "K") -> RGBDFrame:
-    """Load one manifest frame. k_key picks the intrinsics entry ("K", or "K_alt" where present)."""
-    e = manifest_entry(root, source, frame_id)
-    root = Path(root)
-    rgb = read_rgb(root / e["rgb"])
-    depth = read_depth_png(root / e["depth"], float(e["depth_scale"]))
-    if rgb.shape[:2] != depth.shape:
-        raise ValueError(f"{source}/{frame_id}: rgb {rgb.shape[:2]} and depth {depth.shape} differ")
-    g = e.get("gravity_cam_ydown")
-    return RGBDFrame(
-        source=source,
-        frame_id=frame_id,
-        rgb=rgb,
-        depth_m=depth,
-        K=np.asarray(e[k_key], dtype=np.float64),
-        g_cam=None if g is None else np.asarray(g, dtype=np.float64) / np.linalg.norm(g),
-        entry=e,
-    )
-
-
-# ---------------------------------------------------------------------------------------------
-# Images and depth encodings
-
-
-def read_rgb(path: Path) -> np.ndarray:
-    """(H, W, 3) uint8 RGB from a JPEG/PNG/PPM file."""
-    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if bgr is None:
-        raise FileNotFoundError(f"cannot read image {path}")
-    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-
-
-def read_uint16_png(path: Path) -> np.ndarray:
-    """(H, W) uint16 raw values of a 16-bit single-channel PNG."""
-    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if raw is None:
-        raise FileNotFoundError(f"cannot read depth image {path}")
-    if raw.dtype != np.uint16 or raw.ndim != 2:
-        raise ValueError(f"{path}: expected a 16-bit single-channel PNG, got {raw.dtype} {raw.shape}")
-    return raw
-
-
-def read_depth_png(path: Path, scale: float) -> np.ndarray:
-    """(H, W) float32 metres = raw / scale, 0 = invalid (e.g. scale 1000 for mm, 256 for KITTI)."""
-    return (read_uint16_png(path).astype(np.float32) / np.float32(scale)).astype(np.float32)
-
-
-def decode_tum_depth(raw: np.ndarray) -> np.ndarray:
-    """TUM RGB-D depth PNG: metres = raw / 5000, 0 = invalid. (H, W) uint16 -> float32."""
-    return (np.asarray(raw, dtype=np.float32) / np.float32(5000.0)).astype(np.float32)
-
-
-def decode_sun_depth_mm(raw: np.ndarray) -> np.ndarray:
-    """SUN RGB-D depth PNG -> (H, W) uint16 millimetres.
-
-    The stored value is the depth rotated left by 3 bits within 16 bits; the toolbox undoes it with
-    bitor(bitshift(d, -3), bitshift(d, 13)) (read3dPoints.m; Open3D's SUN reader does the same).
-    The toolbox then caps depth at 8 m; that cap is the caller's choice, not part of the encoding.
-    """
-    v = np.asarray(raw, dtype=np.uint16)
-    return (v >> np.uint16(3)) | (v << np.uint16(13))
-
-
-def read_nyu_raw_pgm(path: Path) -> np.ndarray:
-    """(H, W) uint16 raw Kinect disparity of a NYU v2 raw `.pgm`.
-
-    The header says binary PGM (big-endian by the format) but the payload is little-endian.
-    """
-    data = Path(path).read_bytes()
-    fields, pos = [], 0
-    while len(fields) < 4:  # magic, width, height, maxval, separated by whitespace
-        while data[pos : pos + 1].isspace():
-            pos += 1
-        start = pos
-        while not data[pos : pos + 1].isspace():
-            pos += 1
-        fields.append(data[start:pos])
-    if fields[0] != b"P5" or int(fields[3]) != 65535:
-        raise ValueError(f"{path}: not a 16-bit binary PGM (header {fields})")
-    w, h = int(fields[1]), int(fields[2])
-    payload = data[pos + 1 :]  # exactly one whitespace byte ends the header
-    if len(payload) != 2 * w * h:
-        raise ValueError(f"{path}: payload is {len(payload)} bytes, expected {2 * w * h}")
-    return np.frombuffer(payload, dtype="<u2").reshape(h, w).copy()
-
-
-def decode_nyu_disparity(raw: np.ndarray) -> np.ndarray:
-    """NYU v2 raw disparity -> (H, W) float32 metres = 351.3 / (1092.5 − raw); 2047 = invalid (0)."""
-    r = np.asarray(raw, dtype=np.float64)
-    ok = (r < 2047) & (r < 1092.5)
-    with np.errstate(divide="ignore"):
-        return np.where(ok, 351.3 / (1092.5 - r), 0.0).astype(np.float32)
-
-
-# ---------------------------------------------------------------------------------------------
-# SUN RGB-D (VoteNet / mmdet3d extraction: calib/N.txt, depth/N.mat)
-
-
-def read_sunrgbd_calib(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    """(Rtilt (3, 3), K_matlab (3, 3)) from a calib/N.txt: two lines of 9 numbers, column-major.
-
-    K_matlab is in MATLAB 1-based pixels (cx 365 on a 730-wide image); see `sunrgbd_K_opencv`.
-    """
-    lines = [ln.split() for ln in Path(path).read_text().splitlines() if ln.strip()]
-    if len(lines) < 2 or len(lines[0]) != 9 or len(lines[1]) != 9:
-        raise ValueError(f"{path}: expected two lines of 9 numbers (Rtilt, K)")
-    Rtilt = np.array(lines[0], dtype=np.float64).reshape(3, 3, order="F")
-    K = np.array(lines[1], dtype=np.float64).reshape(3, 3, order="F")
-    return Rtilt, K
-
-
-def sunrgbd_K_opencv(K_matlab: np.ndarray) -> np.ndarray:
-    """K in OpenCV 0-based pixels from the toolbox's 1-based K (it back-projects u = 1..W): cx, cy − 1."""
-    K = np.array(K_matlab, dtype=np.float64)
-    K[0, 2] -= 1.0
-    K[1, 2] -= 1.0
-    return K
-
-
-def sunrgbd_upright_from_cam(Rtilt: np.ndarray) -> np.ndarray:
-    """M (3, 3) with P_upright = M · P_cam: OpenCV camera -> SUN RGB-D upright (x right, y fwd, z up).
-
-    The toolbox maps a camera point to [x, z, −y] and then applies Rtilt (read3dPoints.m).
-    """
-    return np.asarray(Rtilt, dtype=np.float64) @ _CV_TO_SUN
-
-
-def sunrgbd_g_cam(Rtilt: np.ndarray) -> np.ndarray:
-    """(3,) unit gravity (down) in the OpenCV camera frame: upright gravity (0, 0, −1) taken back by M."""
-    g = sunrgbd_upright_from_cam(Rtilt).T @ np.array([0.0, 0.0, -1.0])
-    return g / np.linalg.norm(g)
-
-
-def read_sunrgbd_points(path: Path) -> np.ndarray:
-    """(N, 6) float64 (x, y, z upright metres, r, g, b in [0, 1]) from a depth/N.mat ('instance')."""
-    from scipy.io import loadmat
-
-    pts = loadmat(str(path))["instance"]
-    if pts.ndim != 2 or pts.shape[1] != 6:
-        raise ValueError(f"{path}: 'instance' has shape {pts.shape}, expected (N, 6)")
-    return np.asarray(pts, dtype=np.float64)
-
-
-# ---------------------------------------------------------------------------------------------
-# KITTI (mmdet3d demo frame 000008)
-
-
-def read_kitti_velodyne(path: Path) -> np.ndarray:
-    """(N, 4) float32 Velodyne points (x fwd, y left, z up, metres; reflectance) from a .bin."""
-    return np.fromfile(str(path), dtype=np.float32).reshape(-1, 4)
-
-
-def kitti_velo_to_rect(velo_xyz: np.ndarray, calib: dict) -> np.ndarray:
-    """(N, 3) float64 points in the rectified cam0 frame: R0_rect · Tr_velo_to_cam · [x; 1].
-
-    calib: the derived calib JSON (4×4 `R0_rect`, `Tr_velo_to_cam`). Pixels follow from P2 · [X; 1].
-    """
-    T = np.asarray(calib["R0_rect"], dtype=np.float64) @ np.asarray(calib["Tr_velo_to_cam"], dtype=np.float64)
-    p = np.asarray(velo_xyz, dtype=np.float64)
-    return p @ T[:3, :3].T + T[:3, 3]
+from pipeline.rgbd_readers import (  # noqa: F401
+    ENV_VAR,
+    Box3D,
+    RGBDFrame,
+    decode_nyu_disparity,
+    decode_sun_depth_mm,
+    decode_tum_depth,
+    kitti_cam2_offset,
+    kitti_velo_to_rect,
+    load_frame,
+    load_manifest,
+    manifest_entry,
+    read_depth_png,
+    read_kitti_boxes,
+    read_kitti_velodyne,
+    read_nyu_raw_pgm,
+    read_rgb,
+    read_sunrgbd_boxes,
+    read_sunrgbd_calib,
+    read_sunrgbd_points,
+    read_uint16_png,
+    shared_data_root,
+    sunrgbd_g_cam,
+    sunrgbd_K_opencv,
+    sunrgbd_upright_from_cam,
+)
