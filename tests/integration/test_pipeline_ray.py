@@ -100,3 +100,24 @@ def test_bad_rows_are_recorded_and_retried_only_on_request(ray_local, demo_data,
     assert (retried.ok, retried.failed, retried.skipped_done) == (0, 4, 2)
     state = CommitLog(open_root(str(out))).load()
     assert all(state.attempts[r["image_id"]] == 2 for r in rows[1:5])
+
+
+def test_cli_run_then_status(ray_local, demo_data, tmp_path):
+    import yaml
+    from typer.testing import CliRunner
+
+    from pipeline.cli import app
+
+    raw = demo_config(demo_data, tmp_path / "out")
+    raw["limit"] = 5
+    cfg = tmp_path / "run.yaml"
+    cfg.write_text(yaml.safe_dump(raw))
+    cli = CliRunner()
+    res = cli.invoke(app, ["run", str(cfg), "--no-progress"])
+    assert res.exit_code == 0, res.output
+    assert "lifted 5 scene(s), 0 failed, 0 already done (of 200 in the source)" in res.output
+    res = cli.invoke(app, ["status", str(tmp_path / "out"), "--json"])
+    st = json.loads(res.output)
+    assert (st["done"], st["failed"], st["total"], st["remaining"]) == (5, 0, 200, 195)
+    res = cli.invoke(app, ["status", str(tmp_path / "out")])
+    assert "done      5" in res.output and "remaining 195" in res.output
