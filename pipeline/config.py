@@ -212,7 +212,8 @@ class RunConfig(_Strict):
                     )
         for name in BACKENDS:
             st = getattr(s, name)
-            if st is not None and st.backend == "input" and not st.column and name != "intrinsics":
+            constant = name in ("intrinsics", "gravity") and "value" in st.options if st is not None else False
+            if st is not None and st.backend == "input" and not st.column and not constant and name != "intrinsics":
                 raise ValueError(f"stages.{name}: the input backend needs `column:` naming the source column")
         return self
 

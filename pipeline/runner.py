@@ -140,7 +140,7 @@ class _ModelStage:
             out = self.stage(one)
             results[i] = {c: out[c][i] for c in out}
         n = len(batch["image_id"])
-        cols = {c for r in results.values() for c in r} - {"error"}
+        cols = ({c for r in results.values() for c in r} | set(getattr(self.stage, "primary", {}).values())) - {"error"}
         for c in cols:
             if c in batch:  # a column the batch had: keep rows that did not run
                 values = list(batch[c])

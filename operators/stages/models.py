@@ -110,7 +110,9 @@ class _Stage:
         # A backend's extra outputs fill only columns no earlier stage filled: a depth model's focal
         # guess must not overwrite K from a configured intrinsics stage.
         own = set(self.primary.values())
-        cols = {c for r in outs.values() for c in r if c in own or c not in batch}
+        # The stage's own columns exist in every batch, even one whose rows all failed: blocks of
+        # one dataset must share a schema.
+        cols = own | {c for r in outs.values() for c in r if c not in batch}
         for c in cols:
             make = PLACEHOLDER.get(c, lambda: "")
             batch[c] = object_column([outs[i][c] if i in outs and c in outs[i] else make() for i in range(n)])
@@ -167,6 +169,15 @@ class _Stage:
     def provenance(self) -> dict:
         return {"backend": self.backend, "model": self.spec.get("model"), "options": self.options}
 
+    def _value(self, batch: dict, i: int, column: str) -> object:
+        """`options.value` (one value for every image, e.g. a known rig's K) or the row's column."""
+        if "value" in self.options:
+            return self.options["value"]
+        meta = meta_of(batch, i)
+        if column not in meta:
+            raise RowError(f"source row has no {column!r} value")
+        return meta[column]
+
     def _bytes(self, batch: dict, i: int, column: str) -> bytes:
         col = f"{column}_bytes"
         if col not in batch:
@@ -195,10 +206,7 @@ class IntrinsicsStage(_Stage):
         def one(i: int) -> dict:
             h, w = batch["image"][i].shape[:2]
             if self.backend in ("input", "fake"):
-                meta = meta_of(batch, i)
-                if column not in meta:
-                    raise RowError(f"source row has no {column!r} value")
-                return {"K": camera.K_as_3x3(meta[column]), "K_method": self.backend}
+                return {"K": camera.K_as_3x3(self._value(batch, i, column)), "K_method": self.backend}
             if self.backend == "default_fov":
                 return {"K": camera.K_from_fov(fov, w, h, axis), "K_method": f"default_fov:{fov:g}deg:{axis}"}
             res = intrinsics_from_exif(json.loads(batch["exif"][i] or "{}"), (w, h))
@@ -309,10 +317,7 @@ class GravityStage(_Stage):
         def one(i: int) -> dict:
             if self.backend == "floor_plane":
                 return {"g_cam": np.full(3, np.nan), "gravity_method": "floor_plane"}
-            meta = meta_of(batch, i)
-            if column not in meta:
-                raise RowError(f"source row has no {column!r} value")
-            g = vector3(meta[column], column)
+            g = vector3(self._value(batch, i, column), column)
             if self.backend == "fake" and noise_deg > 0:
                 rng = np.random.default_rng(_seed(str(batch["image_id"][i])))
                 axis = np.cross(g, rng.standard_normal(3))

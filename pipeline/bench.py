@@ -1,0 +1,1205 @@
+"""`make bench` / `python -m pipeline.bench`: the CPU benchmark table of this machine.
+
+Four parts, each in its own subprocess so that its thread settings and its peak RSS are its own:
+
+  models   images/s of the model stages (hf Depth Anything V2 relative + metric, Depth Pro, SAM)
+           through operators/backends, on tiny random-weight models (tests/tiny_models.py), with
+           640×480 inputs: the numbers measure the stage and backend wrappers (resize, upsample,
+           checks), not a real network.
+  cpu      decoding and the CPU lifting stage (LiftStage.lift_row) in ms per megapixel per core,
+           single-threaded, broken down by sub-step, against a plain NumPy reference (scale +
+           back-projection + transform + colour gather) and the memory-bandwidth floor.
+  e2e      images/s through Ray (runner.run, num_cpus=2) against a sequential in-process loop over
+           the same operators (fetch → decode → stages → lift → write → commit) on demo data.
+  commits  loading 2 M committed ids on resume (commits.bench_load), before and after compaction.
+
+Run it from the repository root (it imports tests.tiny_models). `--quick` is a smaller run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.metadata as md
+import json
+import os
+import platform
+import resource
+import shutil
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+WIDTH, HEIGHT = 640, 480
+MP = WIDTH * HEIGHT / 1e6
+
+TARGET_LIFT_MS_PER_MP = 15.0  # per core, the whole lifting stage
+ANCHOR_REFERENCE_MS_PER_MP = 56.0  # the issue's plain-NumPy anchor
+ANCHOR_FLOOR_MS_PER_MP = 1.6  # the issue's memory-bandwidth floor
+TARGET_RAY_SPEEDUP = 1.7  # Ray on 2 cores vs the sequential loop
+MARKERS_REALISTIC = 125_000  # 2 M images in write tasks of 16 rows (RayConfig.rows_per_block default)
+
+# Thread pools that read their size from the environment at import time.
+SINGLE_THREAD_ENV = {
+    name: "1"
+    for name in (
+        "OMP_NUM_THREADS",
+        "OPENBLAS_NUM_THREADS",
+        "MKL_NUM_THREADS",
+        "VECLIB_MAXIMUM_THREADS",
+        "NUMEXPR_NUM_THREADS",
+    )
+}
+RESULT_PARTS = ("models", "cpu", "e2e_seq", "e2e_seq_threads", "e2e_ray", "commits")
+
+
+def sizes(quick: bool) -> dict:
+    """How much work each part does; --quick keeps `make bench --quick` under about a minute."""
+    if quick:
+        return dict(model_batches=1, batch=8, cpu_reps=3, e2e_n=16, commit_ids=2_000_000, commit_markers=[1000])
+    return dict(model_batches=3, batch=8, cpu_reps=9, e2e_n=64, commit_ids=2_000_000, commit_markers=[2000, 10000])
+
+
+# ----------------------------------------------------------------------------- small helpers
+def peak_rss_mib() -> float:
+    """This process's peak resident set size (Linux reports ru_maxrss in KiB)."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def timed(fn: Callable[[], object], reps: int, warmup: int = 1) -> tuple[float, float]:
+    """Median (wall seconds, CPU seconds of this process) of fn over `reps` calls, after `warmup`.
+
+    CPU time counts every thread of this process and none of the other processes on the machine,
+    so it stays comparable when other jobs share the cores (wall time does not).
+    """
+    for _ in range(warmup):
+        fn()
+    walls, cpus = [], []
+    for _ in range(max(1, reps)):
+        w, c = time.perf_counter(), time.process_time()
+        fn()
+        walls.append(time.perf_counter() - w)
+        cpus.append(time.process_time() - c)
+    return statistics.median(walls), statistics.median(cpus)
+
+
+class Laps:
+    """Consecutive (wall, CPU) intervals: each lap(name) records the time since the previous one."""
+
+    def __init__(self) -> None:
+        self.T: dict[str, tuple[float, float]] = {}
+        self.last = (time.perf_counter(), time.process_time())
+
+    def lap(self, name: str) -> None:
+        now = (time.perf_counter(), time.process_time())
+        self.T[name] = (now[0] - self.last[0], now[1] - self.last[1])
+        self.last = now
+
+
+def load_average() -> float | None:
+    """The 1-minute load average (runnable processes), to flag runs on a busy machine."""
+    try:
+        return os.getloadavg()[0]
+    except OSError:
+        return None
+
+
+def limit_threads() -> str:
+    """Pin this process to one thread per library; returns what was done, for the table.
+
+    The BLAS/OpenMP pools were sized by SINGLE_THREAD_ENV before numpy was imported (the parent
+    sets it on this subprocess); OpenCV has its own pool, and threadpoolctl (when installed)
+    re-limits any BLAS pool that ignored the environment.
+    """
+    import cv2
+
+    cv2.setNumThreads(1)
+    done = [f"env {'/'.join(k.split('_')[0] for k in SINGLE_THREAD_ENV)}=1", "cv2.setNumThreads(1)"]
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:
+        done.append("threadpoolctl not installed")
+    else:
+        threadpool_limits(1)
+        done.append("threadpoolctl limits=1")
+    return ", ".join(done)
+
+
+def object_column(values: list):
+    import numpy as np
+
+    out = np.empty(len(values), dtype=object)
+    for i, v in enumerate(values):
+        out[i] = v
+    return out
+
+
+def machine() -> dict:
+    """CPU model, cores, memory and the versions that matter for these numbers."""
+    model = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    model = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    usable = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    try:
+        mem_gib = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30
+    except (ValueError, OSError, AttributeError):
+        mem_gib = float("nan")
+    quota = None
+    try:
+        raw = Path("/sys/fs/cgroup/cpu.max").read_text().split()
+        if raw and raw[0] != "max":
+            quota = round(int(raw[0]) / int(raw[1]), 2)
+    except (OSError, ValueError, IndexError):
+        pass
+    vers = {"python": platform.python_version()}
+    for pkg in ("numpy", "opencv-python-headless", "torch", "transformers", "ray", "pyarrow"):
+        try:
+            vers[pkg] = md.version(pkg)
+        except md.PackageNotFoundError:
+            pass
+    return {
+        "cpu": model,
+        "cores": os.cpu_count(),
+        "usable_cores": usable,
+        "cgroup_cpu_quota": quota,
+        "mem_gib": round(mem_gib, 1),
+        "os": f"{platform.system()} {platform.release()}",
+        "versions": vers,
+    }
+
+
+# ----------------------------------------------------------------------------- part: models
+def part_models(work: Path, q: dict) -> dict:
+    """Per-stage images/s of the hf backends on tiny random-weight models, 640×480 inputs."""
+    import numpy as np
+    import torch
+
+    from operators.geometry.synthetic import make_scene
+    from operators.stages.models import build_stage
+    from tests import tiny_models
+
+    folder = work / "tiny_models"
+    t = time.perf_counter()
+    paths = {
+        "da_rel": tiny_models.build_depth_anything(folder / "da_rel"),
+        "da_metric": tiny_models.build_depth_anything(folder / "da_metric", metric=True),
+        "depth_pro": tiny_models.build_depth_pro(folder / "depth_pro"),
+        "sam": tiny_models.build_sam(folder / "sam"),
+    }
+    build_s = time.perf_counter() - t
+    bs = q["batch"]
+    scenes = [make_scene(seed=s, width=WIDTH, height=HEIGHT, n_objects=3) for s in range(4)]
+    images = [scenes[i % len(scenes)].rgb for i in range(bs)]
+    boxes_only = [json.dumps(scenes[i % len(scenes)].coco_annotations(boxes_only=True)) for i in range(bs)]
+
+    def batch() -> dict:
+        return {
+            "image_id": np.array([f"bench/{i}" for i in range(bs)], dtype=object),
+            "image": object_column(images),
+            "annotations": np.array(boxes_only, dtype=object),  # the SAM stage rewrites these
+            "error": np.array([""] * bs, dtype=object),
+        }
+
+    specs = [
+        ("relative_depth", "Depth Anything V2 (relative)", paths["da_rel"]),
+        ("metric_depth", "Depth Anything V2 (metric)", paths["da_metric"]),
+        ("intrinsics", "Depth Pro (K + metric depth)", paths["depth_pro"]),
+        ("box_masks", "SAM ViT (3 boxes per image)", paths["sam"]),
+    ]
+    rows = []
+    for stage_name, label, path in specs:
+        spec = {"backend": "hf", "model": str(path), "batch_size": bs}
+        t = time.perf_counter()
+        stage = build_stage(stage_name, spec)
+        load_s = time.perf_counter() - t
+        holder: dict = {}
+
+        def call(stage=stage, holder=holder) -> None:
+            holder["out"] = stage(batch())
+
+        per_batch, cpu_batch = timed(call, q["model_batches"])
+        errors = [e for e in holder["out"]["error"] if e]
+        backend = stage.model
+        net = _forward_only_s(backend, images)
+        rows.append(
+            {
+                "stage": stage_name,
+                "model": label,
+                "model_input": _model_input(backend),
+                "params": sum(p.numel() for p in backend.model.parameters()),
+                "load_s": round(load_s, 3),
+                "images_per_s": bs / per_batch,
+                "ms_per_image": 1000 * per_batch / bs,
+                "cpu_ms_per_image": 1000 * cpu_batch / bs,
+                "net_ms_per_image": None if net is None else 1000 * net / bs,
+                "errors": errors[:2],
+            }
+        )
+    return {
+        "torch_threads": torch.get_num_threads(),
+        "batch": bs,
+        "build_models_s": round(build_s, 2),
+        "rows": rows,
+        "peak_rss_mib": peak_rss_mib(),
+    }
+
+
+def _model_input(backend) -> str:
+    """The (h × w) the network sees for a 640×480 image."""
+    from operators.backends.hf import keep_aspect_size
+
+    fam = getattr(backend, "family", "")
+    if fam == "depth_anything" and getattr(backend, "keep_aspect", False):
+        h, w = keep_aspect_size(HEIGHT, WIDTH, backend.target_hw, backend.multiple)
+        return f"{h}×{w}"
+    if hasattr(backend, "target_hw"):
+        return f"{backend.target_hw[0]}×{backend.target_hw[1]}"
+    if hasattr(backend, "size"):
+        return f"{backend.size}×{backend.size} (padded)"
+    return "?"
+
+
+def _forward_only_s(backend, images) -> float | None:
+    """Median seconds of the depth network alone on the batch (no pre/post-processing)."""
+    prepare = getattr(backend, "_prepare", None)
+    if prepare is None:
+        return None
+    torch = backend.torch
+    x = torch.stack([prepare(im) for im in images]).to(backend.device, backend.dtype)
+    with torch.inference_mode():
+        return timed(lambda: backend.model(pixel_values=x), 3)[0]
+
+
+# ----------------------------------------------------------------------------- part: cpu
+OBJECTS_SPEC = (
+    ("chair", "box", (-1.2, 3.2), 0.3, (0.5, 0.5, 0.9), (150, 90, 40)),
+    ("dining table", "box", (0.6, 4.0), -0.2, (1.4, 0.8, 0.75), (170, 130, 80)),
+    ("person", "cylinder", (1.9, 5.5), 0.0, (0.22, 1.7), (200, 90, 70)),
+)
+
+
+def lift_scene():
+    """The 640×480 scene of tests/unit/test_lift_synthetic.py (3 objects, roll 4°, pitch 18°)."""
+    from operators.geometry.synthetic import SceneObject, make_scene
+
+    objects = tuple(SceneObject(*o) for o in OBJECTS_SPEC)
+    return make_scene(
+        seed=3, width=WIDTH, height=HEIGHT, camera_height_m=1.6, roll_deg=4.0, pitch_deg=18.0, objects=objects
+    )
+
+
+def lift_batch(s, annotations: list | None) -> dict:
+    """One row as the lift stage receives it: relative (scale-invariant, ×1/3) + noisy metric depth
+    (5 % noise, 1.5 px blur, like the demo), K, given gravity and the scene's COCO annotations."""
+    import numpy as np
+
+    from operators.geometry.synthetic import noisy_metric, relative_from_metric
+
+    rel, _ = relative_from_metric(s.depth_m, s.valid, "scale_invariant_depth", 3.0)
+    metric = noisy_metric(s.depth_m, s.valid, rel_noise=0.05, blur_px=1.5, rng=7)
+    one = lambda v: object_column([v])  # noqa: E731
+    return {
+        "image_id": np.array(["synthetic/3"], dtype=object),
+        "image": one(s.rgb),
+        "K": one(s.K),
+        "depth_rel": one(rel),
+        "valid_rel": one(s.valid),
+        "depth_rel_kind": np.array(["scale_invariant_depth"], dtype=object),
+        "depth_metric": one(metric),
+        "valid_metric": one(s.valid),
+        "g_cam": one(s.g_cam),
+        "gravity_method": np.array(["input"], dtype=object),
+        "annotations": np.array([json.dumps(annotations or [])], dtype=object),
+        "error": np.array([""], dtype=object),
+    }
+
+
+def lift_substeps(batch: dict, stage) -> dict[str, tuple[float, float]]:
+    """(wall, CPU) seconds of each sub-step of LiftStage.lift_row on row 0, calling the same geometry functions
+    in the same order as operators/stages/lift.py and operators/geometry/lift.py (keep in step)."""
+    import numpy as np
+
+    from operators.geometry import annotations as ann_geo
+    from operators.geometry import filters
+    from operators.geometry.boxes import object_boxes
+    from operators.geometry.gravity import world_frame
+    from operators.geometry.lift import fuse_depth
+    from operators.geometry.projection import backproject_map
+
+    laps = Laps()
+    rgb = batch["image"][0]
+    K = np.asarray(batch["K"][0], dtype=np.float64)
+    H, W = rgb.shape[:2]
+    valid = np.asarray(batch["valid_metric"][0], dtype=bool) & np.asarray(batch["valid_rel"][0], dtype=bool)
+    depth_m, dvalid, cal = fuse_depth(
+        batch["depth_rel"][0],
+        str(batch["depth_rel_kind"][0]),
+        batch["depth_metric"][0],
+        valid,
+        method=stage.fusion_method,
+        trim=stage.fusion_trim,
+    )
+    laps.lap("fuse (calibrate)")
+
+    cfg = stage.filters
+    keep = dvalid & filters.finite_positive(depth_m)
+    counts = {"invalid": int(H * W - keep.sum())}
+
+    def drop(name: str, bad) -> None:
+        nonlocal keep
+        bad = bad & keep
+        counts[name] = int(bad.sum())
+        keep &= ~bad
+
+    drop("range", ~filters.range_mask(depth_m, cfg.near_m, cfg.far_m))
+    if cfg.edge_rtol is not None:
+        drop("edges", filters.depth_edges(depth_m, keep, cfg.edge_rtol, cfg.edge_method))
+    if cfg.flying_rtol is not None:
+        drop("flying", filters.flying_pixels(depth_m, keep, cfg.flying_rtol))
+    laps.lap("filters (range, edges, flying)")
+
+    pmap = backproject_map(np.where(keep, depth_m, 0), K)
+    laps.lap("backproject (point map)")
+    nmap, nok = filters.normals_from_points(pmap, keep)
+    laps.lap("normals (grid cross product)")
+
+    flat = np.flatnonzero(keep)
+    rows, cols = np.divmod(flat, W)
+    pts = pmap.reshape(-1, 3)[flat]
+    nrm = nmap.reshape(-1, 3)[flat]
+    laps.lap("select kept points")
+
+    seed = 0
+    sample = min(flat.size, cfg.gravity_sample)
+    sub = (
+        np.random.default_rng(seed).choice(flat.size, size=sample, replace=False) if sample < flat.size else slice(None)
+    )
+    nok_s = nok.reshape(-1)[flat][sub]
+    nrm_s = np.where(nok_s[:, None], nrm[sub], np.nan) if nok_s.mean() >= 0.2 else None
+    g = np.asarray(batch["g_cam"][0], dtype=np.float64)
+    frame = world_frame(pts[sub], nrm_s, g, gravity_method="input", seed=seed)
+    laps.lap("world frame (gravity given)")
+
+    R = frame.R.astype(np.float32)
+    coord = pts @ R.T
+    coord += frame.t.astype(np.float32)
+    normal = (nrm @ R.T).astype(np.float32)
+    color = np.ascontiguousarray(rgb.reshape(-1, 3)[flat])
+    depth_out = np.where(keep, depth_m, 0).astype(np.float32)
+    rows, cols = rows.astype(np.int32), cols.astype(np.int32)
+    laps.lap("to world + colour gather")
+
+    anns = json.loads(batch["annotations"][0] or "[]")
+    known = stage.cat_index.keys() if stage.categories else None
+    decoded = ann_geo.decode_instances(anns, H, W, known)
+    laps.lap("annotations: decode RLE")
+    imap, ignore = ann_geo.rasterize(decoded, H, W)
+    table = ann_geo.category_index_table(decoded, stage.cat_index)
+    instance, _segment = ann_geo.label_points(imap, ignore, rows, cols, table)
+    laps.lap("annotations: rasterize + label")
+
+    object_boxes(coord, instance, stage.min_object_points)
+    laps.lap("3D boxes (object_boxes)")
+
+    frame.record()
+    cal.record()
+    np.clip(np.round(depth_out * 1000.0), 0, 65535).astype(np.uint16)
+    laps.lap("records + depth_mm")
+    del normal, color
+    return laps.T
+
+
+def reference_lift(rgb, depth_rel, scale: float, valid, K, R, t):
+    """The plain, straightforward NumPy reference: scale the relative map, back-project every pixel
+    (meshgrid), move the valid ones to the world and gather their colours (float64 meshgrid maths,
+    as such code is usually written)."""
+    import numpy as np
+
+    d = depth_rel * scale
+    h, w = d.shape
+    u, v = np.meshgrid(np.arange(w), np.arange(h))
+    x = (u - K[0, 2]) / K[0, 0] * d
+    y = (v - K[1, 2]) / K[1, 1] * d
+    points = np.stack([x, y, d], axis=-1).reshape(-1, 3)
+    m = valid.reshape(-1)
+    world = points[m] @ R.T + t
+    colours = rgb.reshape(-1, 3)[m]
+    return world, colours
+
+
+def memory_bandwidth_gbs() -> float:
+    """Single-thread copy bandwidth, GB/s, counting bytes read + written (256 MiB buffers)."""
+    import numpy as np
+
+    src = np.ones(2**28 // 8, np.float64)
+    dst = np.empty_like(src)
+    np.copyto(dst, src)
+    best = float("inf")
+    for _ in range(5):  # the best run: other jobs on the machine only ever slow a copy down
+        t = time.perf_counter()
+        np.copyto(dst, src)
+        best = min(best, time.perf_counter() - t)
+    return 2 * src.nbytes / best / 1e9
+
+
+def part_cpu(work: Path, q: dict) -> dict:
+    threads = limit_threads()
+    import cProfile
+    import pstats
+
+    import cv2
+    import numpy as np
+
+    from operators.backends.input import decode_depth
+    from operators.stages.decode import decode_image
+    from operators.stages.lift import LiftStage
+    from pipeline.storage import open_root
+    from pipeline.writer import write_scene
+
+    reps = q["cpu_reps"]
+    rows: list[dict] = []
+
+    def add(group: str, name: str, wall_cpu: tuple[float, float], megapixels: float = MP, **extra) -> None:
+        wall, cpu = wall_cpu
+        rows.append(
+            {
+                "group": group,
+                "step": name,
+                "cpu_ms": 1000 * cpu,
+                "wall_ms": 1000 * wall,
+                "ms_per_mp": 1000 * cpu / megapixels,  # CPU time: per core, whatever else runs
+                "wall_ms_per_mp": 1000 * wall / megapixels,
+                **extra,
+            }
+        )
+
+    # --- decode
+    s = lift_scene()
+    bgr = cv2.cvtColor(s.rgb, cv2.COLOR_RGB2BGR)
+    encoded = {
+        "PNG (synthetic render, cv2 default level)": cv2.imencode(".png", bgr)[1].tobytes(),
+        "JPEG q90 (synthetic render)": cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, 90])[1].tobytes(),
+    }
+    shared = Path(os.environ.get("LIFT3D_SHARED_DATA", REPO.parent / "shared" / "data"))
+    real = {
+        "JPEG (COCO photo 000000142238)": shared / "coco_panopticapi_sample/sample_data/input_images/000000142238.jpg",
+        "PNG (COCO photo 000000039769)": shared / "coco_hf_transformers_39769/000000039769.png",
+    }
+    for name, path in real.items():
+        if path.is_file():
+            encoded[name] = path.read_bytes()  # read in place, never copied into the repo
+    for name, data in encoded.items():
+        rgb, _, _ = decode_image(data)
+        mp = rgb.shape[0] * rgb.shape[1] / 1e6
+        add(
+            "decode",
+            f"decode {name} {rgb.shape[1]}×{rgb.shape[0]}",
+            timed(lambda d=data: decode_image(d), reps),
+            mp,
+            bytes=len(data),
+        )
+    depth_png = cv2.imencode(".png", np.clip(np.round(s.depth_m * 1000), 0, 65535).astype(np.uint16))[1].tobytes()
+    add(
+        "decode",
+        "decode depth PNG 16-bit (mm)",
+        timed(lambda: decode_depth(depth_png, 1000.0), reps),
+        bytes=len(depth_png),
+    )
+
+    # --- the lifting stage
+    stage = LiftStage(categories=s.categories, fusion_method="mean_ratio")
+    masks = lift_batch(s, s.coco_annotations())
+    whole = timed(lambda: stage.lift_row(masks, 0), reps)
+    scene = stage.lift_row(masks, 0)
+    add(
+        "lift",
+        "LiftStage.lift_row (whole stage, masks)",
+        whole,
+        points=len(scene["coord"]),
+        objects=len(scene["objects"]),
+    )
+    steps: dict[str, list[tuple[float, float]]] = {}
+    lift_substeps(masks, stage)  # warm-up
+    for _ in range(reps):
+        for k, v in lift_substeps(masks, stage).items():
+            steps.setdefault(k, []).append(v)
+    medians = {k: (statistics.median(w for w, _ in v), statistics.median(c for _, c in v)) for k, v in steps.items()}
+    for k, v in medians.items():
+        add("lift_step", k, v)
+    add("lift_step", "sum of sub-steps", (sum(w for w, _ in medians.values()), sum(c for _, c in medians.values())))
+
+    from operators.geometry.gravity import world_frame
+
+    pts = scene["coord"]  # any (N, 3) cloud of this size: the RANSAC cost depends on its sample
+    sub = np.random.default_rng(0).choice(len(pts), size=min(len(pts), stage.filters.gravity_sample), replace=False)
+    cam_pts = (pts - np.asarray(scene["camera"]["t"], np.float32)) @ np.asarray(scene["camera"]["R"], np.float32)
+    cam_nrm = scene["normal"] @ np.asarray(scene["camera"]["R"], np.float32)
+    add(
+        "lift_alt",
+        "world frame, floor_plane RANSAC (no gravity)",
+        timed(lambda: world_frame(cam_pts[sub], cam_nrm[sub], None, seed=0), reps),
+    )
+    boxes_only = lift_batch(s, s.coco_annotations(boxes_only=True))
+    add(
+        "lift_alt",
+        "lift_row, boxes-only annotations (frustum boxes)",
+        timed(lambda: stage.lift_row(boxes_only, 0), reps),
+    )
+    bare = lift_batch(s, [])
+    add("lift_alt", "lift_row, no annotations", timed(lambda: stage.lift_row(bare, 0), reps))
+
+    # --- reference and floor
+    rel = masks["depth_rel"][0]
+    valid = s.valid
+    R, t = s.R_world_from_cam, s.t_world_from_cam
+    add(
+        "reference",
+        "plain NumPy: scale + back-project + transform + colour gather",
+        timed(lambda: reference_lift(s.rgb, rel, 3.0, valid, s.K, R, t), reps),
+    )
+    gbs = memory_bandwidth_gbs()
+    # Minimal traffic of the reference: depth f32 + valid u8 + RGB in; xyz f32 + RGB out.
+    floor_bytes = 4 + 1 + 3 + 12 + 3
+    # Minimal traffic of the whole stage: rel + metric f32, 2 masks, RGB in; coord + normal f32,
+    # colour, instance + segment i32, depth_mm u16 out.
+    stage_bytes = 4 + 4 + 2 + 3 + 12 + 12 + 3 + 8 + 2
+    for label, nbytes in (("reference", floor_bytes), ("whole-stage", stage_bytes)):
+        floor_s = nbytes * WIDTH * HEIGHT / (gbs * 1e9)
+        add("floor", f"memory-bandwidth floor, {label} traffic ({nbytes} B/px at {gbs:.1f} GB/s)", (floor_s, floor_s))
+
+    # --- writing one scene (npy ×5, depth PNG, two JSON files; each atomic + fsync)
+    root = open_root(str(work / "write_bench"))
+    index_row = write_scene(root, scene)
+    add(
+        "write",
+        "write_scene (5 npy + depth PNG + 2 JSON, fsync'd)",
+        timed(lambda: write_scene(root, scene), reps),
+        bytes=index_row["bytes_written"],
+    )
+
+    profile = []
+    if 1000 * whole[1] / MP > TARGET_LIFT_MS_PER_MP:
+        prof = cProfile.Profile()
+        prof.enable()
+        for _ in range(3):
+            stage.lift_row(masks, 0)
+        prof.disable()
+        st = pstats.Stats(prof)
+        entries = sorted(st.stats.items(), key=lambda kv: kv[1][2], reverse=True)[:12]  # by own time
+        for (file, line, fn), (_cc, ncalls, tottime, cumtime, _callers) in entries:
+            where = f"{Path(file).parent.name}/{Path(file).name}:{line}" if line else "builtin"
+            profile.append(
+                {
+                    "function": fn,
+                    "where": where,
+                    "own_ms": 1000 * tottime / 3,
+                    "cum_ms": 1000 * cumtime / 3,
+                    "calls": ncalls // 3,
+                }
+            )
+    return {
+        "threads": threads,
+        "image": f"{WIDTH}×{HEIGHT}",
+        "megapixels": MP,
+        "bandwidth_gbs": gbs,
+        "rows": rows,
+        "whole_ms_per_mp": 1000 * whole[1] / MP,
+        "profile": profile,
+        "peak_rss_mib": peak_rss_mib(),
+    }
+
+
+# ----------------------------------------------------------------------------- part: e2e
+def e2e_config(data: Path, output: Path) -> dict:
+    """The demo's config (pipeline/demo.py) on the bench's demo data, Ray on 2 CPUs."""
+    from pipeline.demo import demo_config
+
+    raw = demo_config(data, output)
+    raw["ray"]["num_cpus"] = 2
+    return raw
+
+
+def part_e2e_seq(work: Path, q: dict) -> dict:
+    """The same operators as the Ray job, called one block after another in this process."""
+    threads = limit_threads() if os.environ.get("OMP_NUM_THREADS") == "1" else "library defaults"
+    import numpy as np
+
+    from pipeline import runner
+    from pipeline.config import RunConfig
+
+    data = work / "demo"
+    out = work / f"seq_out_{os.getpid()}"
+    cfg = RunConfig.model_validate(e2e_config(data, out))
+    table, _summary, attempts, categories = runner.plan_input(cfg, False, False)
+    so = cfg.storage_options
+    bs = cfg.ray.rows_per_block
+    steps: list[tuple[str, Callable[[dict], dict]]] = [
+        ("fetch", lambda b: runner._fetch(b, so)),
+        ("decode", lambda b: runner._decode(b, 100_000_000)),
+    ]
+    for name in runner.STAGE_ORDER:
+        st = getattr(cfg.stages, name)
+        if st is None:
+            continue
+        spec = runner._stage_spec(st)
+        if st.backend in runner.CHEAP_BACKENDS:
+            steps.append((name, lambda b, n=name, sp=spec: runner._run_stage(b, n, sp)))
+        else:
+            actor = runner._ModelStage(name, spec)
+            steps.append((name, actor))
+    # As runner.build_dataset passes them to the write tasks.
+    lift_kwargs = {
+        "categories": categories,
+        "fusion_method": cfg.fusion.method,
+        "fusion_trim": cfg.fusion.trim,
+        "filters": cfg.filters.model_dump(),
+    }
+    statuses: list[str] = []
+
+    def run_block(tbl, output: str, times: dict | None) -> None:
+        batch = {c: np.array(tbl[c].to_pylist(), dtype=object) for c in tbl.column_names}
+        for name, fn in steps:
+            t = time.perf_counter()
+            batch = fn(batch)
+            if times is not None:
+                times[name] = times.get(name, 0.0) + time.perf_counter() - t
+        t = time.perf_counter()
+        res = runner._lift_write(batch, output, so, lift_kwargs, attempts)
+        if times is not None:
+            times["lift + write + commit"] = times.get("lift + write + commit", 0.0) + time.perf_counter() - t
+            statuses.extend(res["status"])
+
+    run_block(table.slice(0, bs), str(work / f"seq_warmup_{os.getpid()}"), None)  # imports, caches
+    times: dict[str, float] = {}
+    t0 = time.perf_counter()
+    for start in range(0, table.num_rows, bs):
+        run_block(table.slice(start, bs), str(out), times)
+    wall = time.perf_counter() - t0
+    n_ok = sum(1 for s in statuses if s == "ok")
+    return {
+        "threads": threads,
+        "n": table.num_rows,
+        "ok": n_ok,
+        "rows_per_block": bs,
+        "wall_s": wall,
+        "images_per_s": table.num_rows / wall,
+        "ms_per_image": {k: 1000 * v / table.num_rows for k, v in times.items()},
+        "peak_rss_mib": peak_rss_mib(),
+    }
+
+
+class MemorySampler(threading.Thread):
+    """Peak summed RSS and PSS of this process and all its descendants (Ray's GCS, raylet, workers).
+
+    PSS splits shared pages (the object store in /dev/shm, shared libraries) between the processes
+    that map them, so its sum is the machine's real cost; the RSS sum counts them once per process.
+    """
+
+    def __init__(self, interval_s: float = 0.5):
+        super().__init__(daemon=True)
+        self.interval_s = interval_s
+        self.stop_event = threading.Event()
+        self.peak_rss = 0
+        self.peak_pss = 0
+        self.peak_procs = 0
+        self.available = True
+
+    def sample(self) -> tuple[int, int, int]:
+        import psutil
+
+        me = psutil.Process()
+        rss = pss = n = 0
+        for p in [me, *me.children(recursive=True)]:
+            try:
+                mi = p.memory_full_info()
+            except (psutil.NoSuchProcess, psutil.AccessDenied, psutil.ZombieProcess):
+                continue
+            rss += mi.rss
+            pss += getattr(mi, "pss", mi.rss)
+            n += 1
+        return rss, pss, n
+
+    def run(self) -> None:
+        try:
+            import psutil  # noqa: F401
+        except ImportError:
+            self.available = False
+            return
+        while not self.stop_event.is_set():
+            rss, pss, n = self.sample()
+            self.peak_rss, self.peak_pss = max(self.peak_rss, rss), max(self.peak_pss, pss)
+            self.peak_procs = max(self.peak_procs, n)
+            self.stop_event.wait(self.interval_s)
+
+    def finish(self) -> dict:
+        self.stop_event.set()
+        self.join(timeout=10)
+        if not self.available:
+            return {"pss_mib": None, "rss_mib": None, "processes": None}
+        return {"pss_mib": self.peak_pss / 2**20, "rss_mib": self.peak_rss / 2**20, "processes": self.peak_procs}
+
+
+def steady_rate(output: Path) -> float | None:
+    """Images/s between the first and the last commit marker of a run (startup and ramp-up left out)."""
+    from pipeline.commits import CommitLog
+    from pipeline.storage import open_root
+
+    t = CommitLog(open_root(str(output))).read_table(["key", "committed_at"])
+    if t.num_rows == 0:
+        return None
+    g = t.group_by("key").aggregate([("committed_at", "min"), ("key", "count")])
+    times = [x.timestamp() for x in g["committed_at_min"].to_pylist()]
+    counts = g["key_count"].to_pylist()
+    order = sorted(range(len(times)), key=times.__getitem__)
+    span = times[order[-1]] - times[order[0]]
+    if span <= 0:
+        return None
+    # Images committed after the first marker, over the time since it.
+    return (sum(counts) - counts[order[0]]) / span
+
+
+def part_e2e_ray(work: Path, q: dict) -> dict:
+    os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
+    os.environ.setdefault("RAY_AUTH_MODE", "disabled")
+    sampler = MemorySampler()
+    sampler.start()
+    import ray
+    from ray.data import DataContext
+
+    from pipeline import runner
+    from pipeline.config import RunConfig
+    from pipeline.storage import open_root
+    from pipeline.writer import read_index
+
+    data = work / "demo"
+    t = time.perf_counter()
+    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False)
+    init_s = time.perf_counter() - t
+    DataContext.get_current().enable_progress_bars = False  # this process is a script, not a library
+    time.sleep(1.0)
+    idle = sampler.sample()
+    runs = []
+    outputs = []
+    for label in ("cold (first job after ray.init)", "warm (second job, same workers)"):
+        out = work / f"ray_out_{len(runs)}"
+        cfg = RunConfig.model_validate(e2e_config(data, out))
+        s = runner.run(cfg, progress=False)
+        runs.append(
+            {
+                "run": label,
+                "ok": s.ok,
+                "failed": s.failed,
+                "failures": dict(s.failures),
+                "wall_s": s.wall_s,
+                "images_per_s": s.ok / s.wall_s if s.wall_s else 0.0,
+                "steady_images_per_s": steady_rate(out),
+            }
+        )
+        outputs.append(out)
+    t = time.perf_counter()
+    ray.shutdown()
+    shutdown_s = time.perf_counter() - t
+    mem = sampler.finish()
+
+    index = read_index(open_root(str(outputs[0])))
+    per_scene = index["bytes_written"].to_pylist() if index.num_rows else []
+    files: dict[str, list[int]] = {}
+    for path in (outputs[0] / "scenes").rglob("*"):
+        if path.is_file():
+            files.setdefault(path.name, []).append(path.stat().st_size)
+    inputs = [p.stat().st_size for p in (data / "rgb").glob("*.png")] + [
+        p.stat().st_size for p in (data / "depth").glob("*.png")
+    ]
+    n_points = index["n_points"].to_pylist() if index.num_rows else []
+    return {
+        "init_s": init_s,
+        "shutdown_s": shutdown_s,
+        "rows_per_block": RunConfig.model_validate(e2e_config(data, outputs[0])).ray.rows_per_block,
+        "runs": runs,
+        "memory": {**mem, "idle_pss_mib": idle[1] / 2**20, "idle_rss_mib": idle[0] / 2**20},
+        "driver_peak_rss_mib": peak_rss_mib(),
+        "output": {
+            "scenes": len(per_scene),
+            "bytes_per_scene": statistics.mean(per_scene) if per_scene else None,
+            "points_per_scene": statistics.mean(n_points) if n_points else None,
+            "file_bytes": {k: statistics.mean(v) for k, v in sorted(files.items())},
+            "input_bytes_per_scene": 2 * statistics.mean(inputs) if inputs else None,
+        },
+    }
+
+
+# ----------------------------------------------------------------------------- part: commits
+def part_commits(work: Path, q: dict) -> dict:
+    from pipeline.commits import bench_load
+
+    results = []
+    for i, m in enumerate(q["commit_markers"]):
+        last = i == len(q["commit_markers"]) - 1
+        results.append(bench_load(q["commit_ids"], n_markers=m, compact=last))
+    out = {"runs": results, "peak_rss_mib": peak_rss_mib()}
+    if len(results) >= 2:
+        a, b = results[0], results[-1]
+        per_marker = (b["load_s"] - a["load_s"]) / (b["n_markers"] - a["n_markers"])
+        out["per_marker_ms"] = 1000 * per_marker
+        out["extrapolated_load_s"] = b["load_s"] + per_marker * (MARKERS_REALISTIC - b["n_markers"])
+    return out
+
+
+PARTS = {
+    "models": part_models,
+    "cpu": part_cpu,
+    "e2e_seq": part_e2e_seq,
+    "e2e_seq_threads": part_e2e_seq,
+    "e2e_ray": part_e2e_ray,
+    "commits": part_commits,
+}
+
+
+# ----------------------------------------------------------------------------- driver
+def run_part(name: str, work: Path, quick: bool, single_thread: bool) -> dict:
+    """Run one part in a fresh interpreter; returns its result dict, or {"error": ...}."""
+    out = work / f"result_{name}.json"
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(REPO), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
+    env.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
+    env.setdefault("RAY_AUTH_MODE", "disabled")
+    if single_thread:
+        env.update(SINGLE_THREAD_ENV)
+    cmd = [sys.executable, "-m", "pipeline.bench", "--part", name, "--work", str(work), "--out", str(out)]
+    if quick:
+        cmd.append("--quick")
+    t = time.perf_counter()
+    proc = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True)
+    wall = time.perf_counter() - t
+    if proc.returncode != 0 or not out.is_file():
+        tail = (proc.stderr or proc.stdout or "").strip().splitlines()[-15:]
+        return {"error": f"exit {proc.returncode}", "log": tail, "part_wall_s": wall}
+    res = json.loads(out.read_text())
+    res["part_wall_s"] = wall
+    return res
+
+
+def fmt_table(headers: list[str], rows: list[list], right: set[int] | None = None) -> str:
+    right = right if right is not None else set(range(1, len(headers)))
+    cells = [[str(c) for c in r] for r in rows]
+    widths = [max(len(h), *(len(r[i]) for r in cells)) if cells else len(h) for i, h in enumerate(headers)]
+
+    def line(vals: list[str]) -> str:
+        return "  ".join(
+            v.rjust(w) if i in right else v.ljust(w) for i, (v, w) in enumerate(zip(vals, widths, strict=True))
+        )
+
+    out = [line(headers), line(["-" * w for w in widths])]
+    out += [line(r) for r in cells]
+    return "\n".join("  " + x for x in out)
+
+
+def f1(x, nd: int = 1) -> str:
+    return "-" if x is None else f"{x:.{nd}f}"
+
+
+def report(results: dict, mach: dict, quick: bool, total_s: float) -> str:
+    lines = []
+    v = mach["versions"]
+    quota = f", cgroup quota {mach['cgroup_cpu_quota']} CPUs" if mach["cgroup_cpu_quota"] else ""
+    lines.append(
+        f"lift3d benchmark ({'quick' if quick else 'full'}) on {mach['cpu']}, {mach['cores']} cores "
+        f"({mach['usable_cores']} usable{quota}), {mach['mem_gib']} GiB, {mach['os']}"
+    )
+    lines.append("  " + ", ".join(f"{k} {val}" for k, val in v.items()))
+    verdicts = []
+
+    def failed(name: str) -> bool:
+        r = results.get(name)
+        if r is None:
+            return True
+        if "error" in r:
+            lines.append(f"  part {name} FAILED ({r['error']}):")
+            lines.extend("    " + x for x in r.get("log", []))
+            return True
+        return False
+
+    # 1. models
+    lines.append("")
+    lines.append(f"1. Model stages, tiny random-weight models, {WIDTH}×{HEIGHT} inputs")
+    if not failed("models"):
+        m = results["models"]
+        lines.append(
+            f"   batch {m['batch']}, torch threads {m['torch_threads']}, CPU; peak RSS {m['peak_rss_mib']:.0f} MiB"
+        )
+        rows = [
+            [
+                r["stage"],
+                r["model"],
+                r["model_input"],
+                f"{r['params'] / 1e6:.2f} M",
+                f1(r["images_per_s"]),
+                f1(r["ms_per_image"]),
+                f1(r["net_ms_per_image"]),
+                "; ".join(r["errors"]) or "-",
+            ]
+            for r in m["rows"]
+        ]
+        lines.append(
+            fmt_table(
+                ["stage", "model (hf backend)", "net input", "params", "images/s", "ms/image", "net ms/img", "errors"],
+                rows,
+                right={3, 4, 5, 6},
+            )
+        )
+        lines.append(
+            "   net ms/img: the network alone; the rest of ms/image is the backend's resize, upsample and checks."
+        )
+
+    # 2. cpu
+    lines.append("")
+    lines.append(f"2. Decode and the CPU lifting stage, single-threaded, {WIDTH}×{HEIGHT} = {MP:.3f} MP")
+    if not failed("cpu"):
+        c = results["cpu"]
+        lines.append(f"   threads: {c['threads']}; peak RSS {c['peak_rss_mib']:.0f} MiB")
+        rows = []
+        for r in c["rows"]:
+            name = ("  " + r["step"]) if r["group"] == "lift_step" else r["step"]
+            extra = []
+            if "bytes" in r:
+                extra.append(f"{r['bytes'] / 1024:.0f} KiB")
+            if "points" in r:
+                extra.append(f"{r['points']} points, {r['objects']} objects")
+            rows.append([name, f1(r["ms"], 2), f1(r["ms_per_mp"]), ", ".join(extra)])
+        lines.append(fmt_table(["step", "ms", "ms/MP/core", "notes"], rows, right={1, 2}))
+        ref = next(r for r in c["rows"] if r["group"] == "reference")
+        floor = next(r for r in c["rows"] if r["group"] == "floor")
+        whole = c["whole_ms_per_mp"]
+        ok = whole <= TARGET_LIFT_MS_PER_MP
+        lines.append(
+            f"   anchors (the issue's): plain NumPy ~{ANCHOR_REFERENCE_MS_PER_MP:g} ms/MP (measured "
+            f"{ref['ms_per_mp']:.1f}), bandwidth floor ~{ANCHOR_FLOOR_MS_PER_MP:g} ms/MP (measured "
+            f"{floor['ms_per_mp']:.1f} at {c['bandwidth_gbs']:.1f} GB/s)"
+        )
+        verdict = f"lifting stage {whole:.1f} ms/MP/core vs target ≤ {TARGET_LIFT_MS_PER_MP:g}: " + (
+            "MET" if ok else f"NOT MET ({whole / TARGET_LIFT_MS_PER_MP:.1f}× over)"
+        )
+        lines.append("   " + verdict)
+        verdicts.append(verdict)
+        if c["profile"]:
+            lines.append("   where lift_row's time goes (cProfile, own time per call, top 12):")
+            prow = [
+                [p["function"], p["where"], f1(p["own_ms"], 2), f1(p["cum_ms"], 2), p["calls"]] for p in c["profile"]
+            ]
+            lines.append(fmt_table(["function", "where", "own ms", "cum ms", "calls"], prow, right={2, 3, 4}))
+
+    # 3. e2e
+    lines.append("")
+    n = results.get("e2e_seq", {}).get("n", "?")
+    lines.append(f"3. End to end, {n} demo images {WIDTH}×{HEIGHT} (fake backends, mean-ratio fusion, write + commit)")
+    seq_ok = not failed("e2e_seq")
+    ray_ok = not failed("e2e_ray")
+    if seq_ok or ray_ok:
+        rows = []
+        if seq_ok:
+            s = results["e2e_seq"]
+            rows.append(
+                [
+                    "sequential loop, 1 thread",
+                    f1(s["wall_s"], 2),
+                    f1(s["images_per_s"], 2),
+                    "-",
+                    f"{s['peak_rss_mib']:.0f} MiB RSS",
+                ]
+            )
+        if "e2e_seq_threads" in results and not failed("e2e_seq_threads"):
+            s2 = results["e2e_seq_threads"]
+            rows.append(
+                [
+                    "sequential loop, library threads",
+                    f1(s2["wall_s"], 2),
+                    f1(s2["images_per_s"], 2),
+                    "-",
+                    f"{s2['peak_rss_mib']:.0f} MiB RSS",
+                ]
+            )
+        if ray_ok:
+            r = results["e2e_ray"]
+            mem = r["memory"]
+            for run in r["runs"]:
+                fails = f", {run['failed']} failed" if run["failed"] else ""
+                rows.append(
+                    [
+                        f"Ray, {run['run']}{fails}",
+                        f1(run["wall_s"], 2),
+                        f1(run["images_per_s"], 2),
+                        f1(run["steady_images_per_s"], 2),
+                        "",
+                    ]
+                )
+            rows[-1][-1] = (
+                f"{f1(mem['pss_mib'], 0)} MiB PSS / {f1(mem['rss_mib'], 0)} MiB RSS, {mem['processes']} processes "
+                f"(idle Ray {f1(mem['idle_pss_mib'], 0)} MiB PSS)"
+            )
+        lines.append(
+            fmt_table(["pipeline", "wall s", "images/s", "steady images/s", "peak memory"], rows, right={1, 2, 3})
+        )
+        if ray_ok:
+            r = results["e2e_ray"]
+            lines.append(
+                f"   ray.init {r['init_s']:.1f} s and ray.shutdown {r['shutdown_s']:.1f} s, not in the walls above; "
+                f"rows_per_block {r['rows_per_block']}; steady = images committed after the first marker / time "
+                "from the first to the last marker"
+            )
+        if seq_ok:
+            s = results["e2e_seq"]
+            parts = ", ".join(f"{k} {v:.1f}" for k, v in s["ms_per_image"].items())
+            lines.append(f"   sequential ms/image by step: {parts}")
+        if seq_ok and ray_ok:
+            s = results["e2e_seq"]
+            warm = results["e2e_ray"]["runs"][-1]
+            ratio_wall = warm["images_per_s"] / s["images_per_s"]
+            ratio_steady = (warm["steady_images_per_s"] or 0.0) / s["images_per_s"]
+            verdict = (
+                f"Ray / sequential (1 thread): {ratio_wall:.2f}× whole warm job, {ratio_steady:.2f}× steady state "
+                f"vs target ≥ {TARGET_RAY_SPEEDUP:g}×: "
+                + ("MET" if max(ratio_wall, ratio_steady) >= TARGET_RAY_SPEEDUP else "NOT MET")
+            )
+            lines.append("   " + verdict)
+            verdicts.append(verdict)
+
+    # 4. memory, resume, output
+    lines.append("")
+    lines.append("4. Peak memory, resume and output size")
+    mem_rows = []
+    for name, label in (
+        ("models", "model stages"),
+        ("cpu", "decode + lift"),
+        ("e2e_seq", "sequential loop"),
+        ("commits", "commit-log load (2 M ids)"),
+    ):
+        if name in results and "error" not in results[name]:
+            mem_rows.append([label, f"{results[name]['peak_rss_mib']:.0f} MiB RSS"])
+    if "e2e_ray" in results and "error" not in results["e2e_ray"]:
+        r = results["e2e_ray"]
+        mem_rows.append(["Ray job (driver + all Ray processes)", f"{f1(r['memory']['pss_mib'], 0)} MiB PSS"])
+        mem_rows.append(["Ray driver alone", f"{r['driver_peak_rss_mib']:.0f} MiB RSS"])
+    if mem_rows:
+        lines.append(fmt_table(["part", "peak"], mem_rows))
+    if not failed("commits"):
+        c = results["commits"]
+        rows = []
+        for run in c["runs"]:
+            rows.append(
+                [
+                    f"{run['n_ids']:,} ids in {run['n_markers']:,} markers",
+                    f1(run["write_s"], 1),
+                    f1(run["load_s"], 2),
+                    f"{run['ids_per_s']:,}" if run["ids_per_s"] else "-",
+                ]
+            )
+            if "load_compacted_s" in run:
+                rows.append(
+                    [
+                        f"  after compact() ({f1(run['compact_s'], 1)} s) into 1 file",
+                        "-",
+                        f1(run["load_compacted_s"], 2),
+                        f"{round(run['n_ids'] / run['load_compacted_s']):,}",
+                    ]
+                )
+        if "extrapolated_load_s" in c:
+            rows.append(
+                [
+                    f"  extrapolated to {MARKERS_REALISTIC:,} markers (2 M / 16 per task, uncompacted)",
+                    "-",
+                    f1(c["extrapolated_load_s"], 1),
+                    f"({c['per_marker_ms']:.2f} ms per marker)",
+                ]
+            )
+        lines.append(fmt_table(["resume: CommitLog.load()", "write s", "load s", "ids/s"], rows))
+    if "e2e_ray" in results and "error" not in results["e2e_ray"]:
+        o = results["e2e_ray"]["output"]
+        if o["bytes_per_scene"]:
+            files = ", ".join(f"{k} {v / 1024:.0f}" for k, v in o["file_bytes"].items())
+            lines.append(
+                f"   output: {o['bytes_per_scene'] / 2**20:.2f} MiB per scene ({o['points_per_scene']:.0f} points; "
+                f"KiB per file: {files}); input RGB + depth PNGs {o['input_bytes_per_scene'] / 2**20:.2f} MiB"
+            )
+    lines.append("")
+    lines.append(f"bench wall time {total_s:.0f} s")
+    for vd in verdicts:
+        lines.append("  " + vd)
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m pipeline.bench", description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="a smaller run (about a minute)")
+    ap.add_argument("--parts", default="models,cpu,e2e,commits", help="comma list of models,cpu,e2e,commits")
+    ap.add_argument("--json", type=Path, help="also write every result as JSON here")
+    ap.add_argument("--keep", type=Path, help="work in this folder and keep it (default: a temp folder, removed)")
+    ap.add_argument("--part", choices=sorted(PARTS), help=argparse.SUPPRESS)
+    ap.add_argument("--work", type=Path, help=argparse.SUPPRESS)
+    ap.add_argument("--out", type=Path, help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    q = sizes(args.quick)
+
+    if args.part:  # a child: run one part, write its JSON
+        res = PARTS[args.part](args.work, q)
+        args.out.write_text(json.dumps(res, default=str))
+        return 0
+
+    wanted = {p.strip() for p in args.parts.split(",") if p.strip()}
+    unknown = wanted - {"models", "cpu", "e2e", "commits"}
+    if unknown:
+        ap.error(f"unknown parts {sorted(unknown)}")
+    work = args.keep or Path(tempfile.mkdtemp(prefix="lift3d-bench-"))
+    work.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    mach = machine()
+    print(f"lift3d bench: {mach['cpu']}, {mach['cores']} cores; working in {work}", flush=True)
+    results: dict = {}
+    try:
+        plan = []
+        if "models" in wanted:
+            plan.append(("models", False))
+        if "cpu" in wanted:
+            plan.append(("cpu", True))
+        if "e2e" in wanted:
+            t = time.perf_counter()
+            from pipeline.demo import write_demo_data
+
+            write_demo_data(work / "demo", n=q["e2e_n"], width=WIDTH, height=HEIGHT, visibility=False)
+            print(f"  demo data: {q['e2e_n']} scenes in {time.perf_counter() - t:.1f} s", flush=True)
+            plan.append(("e2e_seq", True))
+            if not args.quick:
+                plan.append(("e2e_seq_threads", False))
+            plan.append(("e2e_ray", False))
+        if "commits" in wanted:
+            plan.append(("commits", False))
+        for name, single in plan:
+            print(f"  running {name} ...", end="", flush=True)
+            results[name] = run_part(name, work, args.quick, single)
+            status = "failed" if "error" in results[name] else "done"
+            print(f" {status} in {results[name]['part_wall_s']:.1f} s", flush=True)
+    finally:
+        if args.keep is None:
+            shutil.rmtree(work, ignore_errors=True)
+    total = time.perf_counter() - t0
+    print()
+    print(report(results, mach, args.quick, total))
+    if args.json:
+        args.json.write_text(
+            json.dumps({"machine": mach, "quick": args.quick, "results": results}, indent=1, default=str)
+        )
+    return 1 if any("error" in r for r in results.values()) else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

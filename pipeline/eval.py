@@ -1,0 +1,570 @@
+"""`lift3d eval`: run a config's stages in process on frames with ground truth and measure the errors.
+
+The ground truth is a manifest (the `manifest` source's format: `image`, `depth` + `depth_scale`,
+`K`, optional `g_cam`, `camera_height_m`, `annotations` with `boxes_3d`), or the shared data's
+`rgbd_manifest.json` (a JSON list with `rgb`/`depth`/`depth_scale`/`K`/gravity fields), which is
+converted first. Each frame goes through the same code the Ray pipeline runs — fetch_batch →
+DecodeStage → every configured stage in pipeline order → LiftStage.lift_row — without Ray, and
+its outputs are compared against the ground truth (operators/geometry/metrics.py):
+
+- raw metric depth (`depth_metric`) and the lifted scene's calibrated, filtered depth: AbsRel,
+  RMSE, δ<1.25, coverage, scale-factor error median(pred/gt) − 1;
+- the calibration's scale against the scale the same method fits on the ground-truth depth;
+- K against the true K (focal, principal point, FoV); g_cam against the true gravity (angle,
+  roll, pitch); the camera height above the floor;
+- Chamfer distance between the lifted cloud and the ground-truth cloud, in the camera frame
+  (always) and in the gravity frame with the camera at the origin (when the truth has gravity);
+- 3D boxes: centre error and axis-aligned IoU (in the scene's world frame) for annotations
+  with a `boxes_3d` entry.
+
+Ablation mode recalibrates each frame with every fusion method that fits its relative-depth
+kind, with and without trimming, and reports the calibrated depth's errors per method.
+"""
+
+from __future__ import annotations
+
+import fnmatch
+import json
+import math
+import tempfile
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from operators.backends.input import decode_depth
+from operators.geometry import metrics
+from operators.geometry.camera import K_as_3x3
+from operators.geometry.errors import GeometryError
+from operators.geometry.fusion import METHODS_FOR_KIND, calibrate
+from operators.geometry.gravity import R_world_from_gravity
+from operators.geometry.lift import FilterConfig
+from operators.geometry.projection import backproject, project
+from operators.stages.base import RowError
+from operators.stages.decode import DecodeStage
+from operators.stages.lift import LiftStage
+from operators.stages.models import build_stage
+from pipeline import rgbd_readers
+from pipeline.config import ConfigError, ManifestSource, RunConfig, config_hash, load_config
+from pipeline.runner import STAGE_ORDER
+from pipeline.sources import fetch_batch, manifest_rows
+
+ABLATION_TRIMS = (0.0, 0.1, 0.2)
+CHAMFER_VOXEL_M = 0.05
+BATCH_ROWS = 4
+
+# Per-frame metrics in the summary and the printed table: (key, header, format).
+TABLE_COLUMNS = (
+    ("raw_abs_rel", "raw AbsRel", ".4f"),
+    ("raw_delta1", "raw δ1", ".3f"),
+    ("raw_scale_err", "raw scale", "+.3f"),
+    ("depth_abs_rel", "AbsRel", ".4f"),
+    ("depth_rmse", "RMSE m", ".3f"),
+    ("depth_delta1", "δ1", ".3f"),
+    ("depth_coverage", "cover", ".2f"),
+    ("calib_scale_err", "cal scale", "+.4f"),
+    ("focal_rel", "focal", "+.3f"),
+    ("hfov_deg", "hFoV°", "+.2f"),
+    ("gravity_deg", "grav°", ".3f"),
+    ("camera_height_err_m", "height m", "+.3f"),
+    ("chamfer_cam_m", "chamf cam", ".4f"),
+    ("chamfer_world_m", "chamf wld", ".4f"),
+    ("box_center_err_m", "box ctr m", ".3f"),
+    ("box_iou", "box IoU", ".3f"),
+)
+SUMMARY_KEYS = (
+    *(k for k, _, _ in TABLE_COLUMNS),
+    "raw_rmse",
+    "depth_scale_err",
+    "calib_scale",
+    "pp_px",
+    "vfov_deg",
+    "gravity_roll_deg",
+    "gravity_pitch_deg",
+    "chamfer_cam_accuracy_m",
+    "chamfer_cam_completeness_m",
+)
+
+
+# ------------------------------------------------------------------ ground truth manifests
+def _is_rgbd_manifest(data: object) -> bool:
+    return isinstance(data, list) and bool(data) and isinstance(data[0], dict) and "rgb" in data[0]
+
+
+def convert_rgbd_manifest(path: Path) -> tuple[list[dict], list[dict]]:
+    """Rows in the manifest source's format (absolute paths) and a category table, from the shared
+    data's `rgbd_manifest.json` (a JSON list; paths relative to its folder).
+
+    Per entry: image_id `<source>/<id>`, image, depth, depth_scale, K (and K_alt where given),
+    g_cam from `gravity_cam_ydown` (SUN RGB-D), camera_height_m from `ground_plane_cam` (KITTI)
+    or the folder's `derived/calib_gravity.json` floor check (SUN RGB-D), and for frames with 3D
+    labels (SUN RGB-D label/N.txt, KITTI's derived JSON) boxes-only COCO `annotations` with one
+    `boxes_3d` entry each ({annotation: index, corners_cam: 8×3 OpenCV camera metres}).
+    """
+    path = Path(path)
+    root = path.parent
+    entries = json.loads(path.read_text())
+    if not _is_rgbd_manifest(entries):
+        raise ValueError(f"{path}: not an rgbd_manifest.json list (entries with rgb/depth/K)")
+    cat_ids: dict[str, int] = {}
+    rows = []
+    for e in entries:
+        src, fid = str(e["source"]), str(e["id"])
+        row: dict = {
+            "image_id": f"{src}/{fid}",
+            "image": str(root / e["rgb"]),
+            "depth": str(root / e["depth"]),
+            "depth_scale": float(e["depth_scale"]),
+            "K": np.asarray(e["K"], dtype=np.float64).tolist(),
+        }
+        if e.get("K_alt") is not None:
+            row["K_alt"] = e["K_alt"]
+        g = e.get("gravity_cam_ydown")
+        if g is not None:
+            row["g_cam"] = (np.asarray(g, dtype=np.float64) / np.linalg.norm(g)).tolist()
+        height = (e.get("ground_plane_cam") or {}).get("camera_height_m")
+        boxes: list[rgbd_readers.Box3D] = []
+        if src == "mmdet3d_sunrgbd_tests":
+            calib = root / src / "derived" / "calib_gravity.json"
+            if calib.is_file():
+                height = json.loads(calib.read_text()).get(fid, {}).get("camera_height_above_floor_m", height)
+            if e.get("labels") and e.get("Rtilt") is not None:
+                boxes = rgbd_readers.read_sunrgbd_boxes(root / e["labels"], np.asarray(e["Rtilt"]))
+        elif src == "mmdet3d_kitti_demo" and e.get("labels"):
+            boxes = rgbd_readers.read_kitti_boxes(json.loads((root / e["labels"]).read_text()))
+        if height is not None:
+            row["camera_height_m"] = float(height)
+        if boxes:
+            anns, b3d = [], []
+            for k, b in enumerate(boxes):
+                cid = cat_ids.setdefault(b.category, len(cat_ids) + 1)
+                x, y, w, h = b.bbox_xywh
+                anns.append({"id": k + 1, "category_id": cid, "bbox": [x, y, w, h], "area": w * h, "iscrowd": 0})
+                b3d.append({"annotation": k, "corners_cam": b.corners_cam.tolist()})
+            row["annotations"] = anns
+            row["boxes_3d"] = b3d
+        rows.append(row)
+    categories = [{"id": i, "name": n} for n, i in cat_ids.items()]
+    return rows, categories
+
+
+def write_manifest(rows: list[dict], folder: Path, categories: list[dict] | None = None) -> tuple[Path, Path | None]:
+    """Write rows as `gt.jsonl` (and `categories.json`) in `folder`; returns their paths.
+
+    Use it to make degraded variants of a ground-truth manifest, e.g. an extra `K_wrong` column
+    read by `stages.intrinsics: {backend: input, column: K_wrong}`.
+    """
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    man = folder / "gt.jsonl"
+    man.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    cats = None
+    if categories:
+        cats = folder / "categories.json"
+        cats.write_text(json.dumps({"categories": categories}))
+    return man, cats
+
+
+def load_gt_rows(gt_manifest: Path) -> tuple[list[dict], list[dict]]:
+    """(rows, categories) of a ground-truth manifest in either format (paths made absolute).
+
+    A JSONL/CSV/Parquet manifest takes its category table from a `categories.json` beside it.
+    """
+    # Absolute, so relative image paths survive the rewrite into a temporary manifest.
+    gt_manifest = Path(gt_manifest).resolve()
+    if not gt_manifest.is_file():
+        raise ValueError(f"ground-truth manifest not found: {gt_manifest}")
+    if gt_manifest.suffix.lower() == ".json":
+        data = json.loads(gt_manifest.read_text())
+        if _is_rgbd_manifest(data):
+            return convert_rgbd_manifest(gt_manifest)
+    cats = gt_manifest.parent / "categories.json"  # as write_manifest leaves it
+    src = ManifestSource(path=str(gt_manifest), categories=str(cats) if cats.is_file() else None)
+    source_rows = manifest_rows(src)
+    table = source_rows.table.to_pylist()
+    rows = []
+    for r in table:
+        row = {"image_id": r["image_id"], "image": r["uri"], **json.loads(r["meta"] or "{}")}
+        if r["annotations"]:
+            row["annotations"] = json.loads(r["annotations"])
+        rows.append(row)
+    return rows, source_rows.categories
+
+
+# ------------------------------------------------------------------ per-frame evaluation
+def _nan_to_none(x: object) -> object:
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    if isinstance(x, dict):
+        return {k: _nan_to_none(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_nan_to_none(v) for v in x]
+    return x
+
+
+def _gt_of_row(batch: dict, i: int) -> dict:
+    """Ground truth of row i: depth (H, W) metres, K, g_cam, camera height, 3D boxes."""
+    meta = json.loads(batch["meta"][i] or "{}")
+    data = batch["depth_bytes"][i]
+    if not data:
+        raise RowError("ground truth has no `depth` file")
+    depth = decode_depth(bytes(data), meta.get("depth_scale"), "ground-truth depth")
+    if "K" not in meta:
+        raise RowError("ground truth has no `K`")
+    g = meta.get("g_cam")
+    return {
+        "depth": depth,
+        "K": K_as_3x3(meta["K"]),
+        "g_cam": None if g is None else np.asarray(g, dtype=np.float64),
+        "camera_height_m": meta.get("camera_height_m"),
+        "boxes_3d": meta.get("boxes_3d") or [],
+    }
+
+
+def _calibration_inputs(batch: dict, i: int) -> tuple[np.ndarray, str, np.ndarray, np.ndarray] | None:
+    """(depth_rel, kind, depth_metric, valid) of row i as LiftStage fuses them; None without depth_rel."""
+    if "depth_rel" not in batch:
+        return None
+    valid = np.asarray(batch["valid_metric"][i], dtype=bool) & np.asarray(batch["valid_rel"][i], dtype=bool)
+    return batch["depth_rel"][i], str(batch["depth_rel_kind"][i]), batch["depth_metric"][i], valid
+
+
+def _box_metrics(scene: dict, gt_boxes: list[dict], R: np.ndarray, t: np.ndarray) -> dict:
+    """Centre error (camera frame, m) and AABB IoU (scene world frame) of the boxes with GT."""
+    by_instance = {o["instance"]: o for o in scene["objects"]}
+    errs, ious, missing = [], [], 0
+    for b in gt_boxes:
+        obj = by_instance.get(int(b["annotation"]))
+        aabb = obj.get("aabb") if obj else None
+        if not aabb:
+            missing += 1
+            continue
+        corners_cam = np.asarray(b["corners_cam"], dtype=np.float64)
+        c_pred_cam = (np.asarray(aabb["center"], dtype=np.float64) - t) @ R  # Rᵀ(c − t)
+        errs.append(metrics.box_center_error(c_pred_cam, corners_cam.mean(axis=0)))
+        gc, gs = metrics.aabb_of_points(corners_cam @ R.T + t)
+        ious.append(metrics.aabb_iou(aabb["center"], aabb["size"], gc, gs))
+    return {
+        "box_center_err_m": metrics.summarize(errs)["mean"],
+        "box_iou": metrics.summarize(ious)["mean"],
+        "n_boxes": len(errs),
+        "n_boxes_missing": missing,
+    }
+
+
+def _points_depth_map(points_cam: np.ndarray, K: np.ndarray, H: int, W: int) -> np.ndarray:
+    """(H, W) float32 planar depth of camera-frame points at the pixels K projects them to (0 = none).
+
+    The lift back-projects pixel (i, j) with this K, so projecting its point returns (j, i) up to
+    float32 rounding of the world coordinates; rounding to the nearest pixel recovers it.
+    """
+    uv, z = project(points_cam, K)
+    ok = np.all(np.isfinite(uv), axis=1) & (z > 0)
+    cols = np.rint(uv[ok, 0]).astype(np.int64)
+    rows = np.rint(uv[ok, 1]).astype(np.int64)
+    inside = (cols >= 0) & (cols < W) & (rows >= 0) & (rows < H)
+    out = np.zeros((H, W), np.float32)
+    out[rows[inside], cols[inside]] = z[ok][inside]
+    return out
+
+
+def evaluate_frame(batch: dict, i: int, scene: dict, filters: FilterConfig, chamfer_voxel_m: float) -> dict:
+    """All metrics of one lifted frame against the ground truth carried by its row."""
+    gt = _gt_of_row(batch, i)
+    gdepth = gt["depth"]
+    H, W = gdepth.shape
+    out: dict = {"image_id": str(batch["image_id"][i]), "width": W, "height": H}
+
+    vm = np.asarray(batch["valid_metric"][i], dtype=bool)
+    raw = np.where(vm, np.asarray(batch["depth_metric"][i], dtype=np.float32), 0.0)
+    if raw.shape != gdepth.shape:
+        raise RowError(f"depth_metric {raw.shape} and ground-truth depth {gdepth.shape} differ")
+    m = metrics.depth_metrics(raw, gdepth)
+    out.update(raw_abs_rel=m["abs_rel"], raw_rmse=m["rmse"], raw_delta1=m["delta1"])
+    out["raw_scale_err"] = metrics.scale_factor_error(raw, gdepth)
+
+    cam = scene["camera"]
+    R = np.asarray(cam["R"], dtype=np.float64)
+    t = np.asarray(cam["t"], dtype=np.float64)
+    coord = np.asarray(scene["coord"], dtype=np.float64)
+    pred_cam = (coord - t) @ R  # the scene's points back in the camera frame: Rᵀ(P − t)
+
+    # The scene's depth: its calibrated, filtered points at their pixels (float, from the points
+    # rather than the stored uint16 `depth_mm`, which saturates at 65.535 m — counted apart).
+    dep = _points_depth_map(pred_cam, np.asarray(cam["K"]), H, W)
+    m = metrics.depth_metrics(dep, gdepth)
+    out.update(
+        depth_abs_rel=m["abs_rel"],
+        depth_rmse=m["rmse"],
+        depth_delta1=m["delta1"],
+        depth_coverage=m["coverage"],
+    )
+    out["depth_scale_err"] = metrics.scale_factor_error(dep, gdepth)
+    out["depth_mm_saturated_px"] = int(np.count_nonzero(scene["depth_mm"] == np.iinfo(np.uint16).max))
+
+    cal = cam["calibration"]
+    out["calib_method"] = cal.get("method")
+    out["calib_scale"] = float(cal.get("scale", 1.0))
+    out["calib_scale_err"] = float("nan")
+    inputs = _calibration_inputs(batch, i)
+    if inputs is not None and cal.get("method") not in (None, "metric_only"):
+        rel, kind, _, valid = inputs
+        try:  # the scale the same method fits on the true depth: what a perfect metric map would give
+            oracle = calibrate(rel, kind, gdepth, valid & (gdepth > 0), method=cal["method"])
+            out["calib_scale_err"] = metrics.relative_error(out["calib_scale"], oracle.scale)
+        except GeometryError as e:
+            out["calib_scale_note"] = f"oracle fit failed: {e}"
+
+    ke = metrics.intrinsics_errors(cam["K"], gt["K"], W, H)
+    out.update(focal_rel=ke["focal_rel"], pp_px=ke["pp_px"], hfov_deg=ke["hfov_deg"], vfov_deg=ke["vfov_deg"])
+
+    out["gravity_method"] = cam.get("gravity_method")
+    out["gravity_deg"] = out["gravity_roll_deg"] = out["gravity_pitch_deg"] = float("nan")
+    if gt["g_cam"] is not None:
+        ge = metrics.gravity_errors(np.asarray(cam["g_cam"]), gt["g_cam"])
+        out.update(gravity_deg=ge["angle_deg"], gravity_roll_deg=ge["roll_deg"], gravity_pitch_deg=ge["pitch_deg"])
+    h_pred = cam.get("camera_height_m")
+    out["camera_height_err_m"] = (
+        float(h_pred) - float(gt["camera_height_m"])
+        if h_pred is not None and gt["camera_height_m"] is not None
+        else float("nan")
+    )
+
+    # Clouds: the scene's points in the camera frame against the true depth
+    # back-projected with the true K, limited to the range the scene keeps (far points are cut
+    # by design, not an error of the lift).
+    gmask = (gdepth >= filters.near_m) & (gdepth <= filters.far_m)
+    gt_cam, _, _ = backproject(gdepth, gt["K"], gmask)
+    ch = metrics.chamfer_distance(pred_cam, gt_cam, chamfer_voxel_m)
+    out.update(
+        chamfer_cam_m=ch["chamfer"],
+        chamfer_cam_accuracy_m=ch["accuracy"],
+        chamfer_cam_completeness_m=ch["completeness"],
+    )
+    out["chamfer_world_m"] = float("nan")
+    if gt["g_cam"] is not None:
+        # Gravity frames with the camera at the origin: rotation errors count, the origin's height does not.
+        R_gt = R_world_from_gravity(gt["g_cam"])
+        out["chamfer_world_m"] = metrics.chamfer_distance(coord - t, gt_cam @ R_gt.T, chamfer_voxel_m)["chamfer"]
+
+    out.update(box_center_err_m=float("nan"), box_iou=float("nan"), n_boxes=0)
+    if gt["boxes_3d"]:
+        out.update(_box_metrics(scene, gt["boxes_3d"], R, t))
+    out["n_points"] = int(len(coord))
+    return out
+
+
+def ablation_frame(batch: dict, i: int, trims: Sequence[float] = ABLATION_TRIMS) -> dict:
+    """Calibrated-depth errors of row i for every fusion method fitting its relative kind × trims.
+
+    Uses the same `calibrate` the lift stage calls, on the same inputs, before the lift's filters
+    (so every method is scored on the same pixels). Returns {"method[ trim t]": {abs_rel, delta1,
+    rmse, scale_err}} plus "metric_only" (the raw metric map).
+    """
+    gt = _gt_of_row(batch, i)["depth"]
+    inputs = _calibration_inputs(batch, i)
+    if inputs is None:
+        raise RowError("ablation needs relative depth: the row has no depth_rel")
+    rel, kind, met, valid = inputs
+    out = {}
+    raw = np.where(valid, met, 0.0)
+    m = metrics.depth_metrics(raw, gt)
+    out["metric_only"] = {
+        "abs_rel": m["abs_rel"],
+        "delta1": m["delta1"],
+        "rmse": m["rmse"],
+        "scale_err": metrics.scale_factor_error(raw, gt),
+    }
+    for method in METHODS_FOR_KIND[kind]:
+        for trim in trims:
+            name = method if trim == 0 else f"{method} trim {trim:g}"
+            try:
+                cal = calibrate(rel, kind, met, valid, method=method, trim=trim)
+            except GeometryError as e:
+                out[name] = {"error": str(e)}
+                continue
+            m = metrics.depth_metrics(cal.depth_m, gt)
+            out[name] = {
+                "abs_rel": m["abs_rel"],
+                "delta1": m["delta1"],
+                "rmse": m["rmse"],
+                "scale_err": metrics.scale_factor_error(cal.depth_m, gt),
+            }
+    return out
+
+
+# ------------------------------------------------------------------ the run
+def _batches(rows: list[dict], n: int):
+    for start in range(0, len(rows), n):
+        chunk = rows[start : start + n]
+        yield {k: np.array([r[k] for r in chunk], dtype=object) for k in chunk[0]}
+
+
+def evaluate(
+    cfg: RunConfig,
+    gt_manifest: Path,
+    ablation: bool = False,
+    frames: Sequence[str] | None = None,
+    chamfer_voxel_m: float = CHAMFER_VOXEL_M,
+    trims: Sequence[float] = ABLATION_TRIMS,
+) -> dict:
+    """Evaluate a config's stages on the frames of a ground-truth manifest, in process (no Ray).
+
+    cfg: a run config; its `source` and `output` are ignored, the frames come from gt_manifest
+    (either format, see load_gt_rows), `limit` applies. frames: fnmatch patterns on image_id
+    (None = all). Returns a JSON-able report: {config_hash, gt, frames: [per-frame metrics],
+    failed: [{image_id, error}], summary: {metric: {mean, median, n}}, ablation (if asked):
+    {per_frame: {image_id: {method: metrics}}, summary: {method: {abs_rel, delta1, ...: {mean,
+    median, n}}}}, wall_s}. NaN (undefined) metrics are null.
+    """
+    t0 = time.time()
+    if ablation and cfg.stages.relative_depth is None:
+        raise ValueError("--ablation compares fusion methods: configure a stages.relative_depth to calibrate")
+    rows, categories = load_gt_rows(gt_manifest)
+    if not categories and getattr(cfg.source, "categories", None):
+        categories = json.loads(Path(cfg.source.categories).read_text())
+        categories = categories.get("categories", []) if isinstance(categories, dict) else categories
+    if frames:
+        rows = [r for r in rows if any(fnmatch.fnmatchcase(str(r["image_id"]), p) for p in frames)]
+    if cfg.limit is not None:
+        rows = rows[: cfg.limit]
+    if not rows:
+        raise ValueError(f"no frames to evaluate in {gt_manifest}" + (f" matching {list(frames)}" if frames else ""))
+    with tempfile.TemporaryDirectory(prefix="lift3d-eval-") as tmp:
+        # Through the manifest source itself, so rows reach the stages exactly as in a run.
+        man, cats = write_manifest(rows, Path(tmp), categories)
+        table = manifest_rows(ManifestSource(path=str(man), categories=str(cats) if cats else None))
+        src_rows, categories = table.table.to_pylist(), table.categories or categories
+
+    stages = [
+        (n, build_stage(n, getattr(cfg.stages, n).model_dump(mode="json")))
+        for n in STAGE_ORDER
+        if getattr(cfg.stages, n) is not None
+    ]
+    filters = FilterConfig(**cfg.filters.model_dump())
+    lift = LiftStage(categories, fusion_method=cfg.fusion.method, fusion_trim=cfg.fusion.trim, filters=filters)
+    decode = DecodeStage()
+
+    per_frame, failed, abl = [], [], {}
+    for batch in _batches(src_rows, BATCH_ROWS):
+        batch = fetch_batch(batch)
+        batch = decode(batch)
+        for _, stage in stages:
+            batch = stage(batch)
+        for i, scene, err in lift.scenes(batch):
+            iid = str(batch["image_id"][i])
+            if scene is None:
+                failed.append({"image_id": iid, "error": err})
+                continue
+            try:
+                per_frame.append(evaluate_frame(batch, i, scene, filters, chamfer_voxel_m))
+                if ablation:
+                    abl[iid] = ablation_frame(batch, i, trims)
+            except (RowError, GeometryError) as e:
+                failed.append({"image_id": iid, "error": f"eval: {e}"})
+
+    report = {
+        "config_hash": config_hash(cfg),
+        "gt": str(gt_manifest),
+        "stages": {n: f"{getattr(cfg.stages, n).backend}" for n, _ in stages},
+        "fusion": cfg.fusion.model_dump(),
+        "frames": per_frame,
+        "failed": failed,
+        "summary": {k: metrics.summarize(f.get(k) for f in per_frame) for k in SUMMARY_KEYS},
+    }
+    if ablation:
+        methods = list(dict.fromkeys(m for f in abl.values() for m in f))
+        report["ablation"] = {
+            "per_frame": abl,
+            "summary": {
+                m: {
+                    k: metrics.summarize(f[m].get(k) for f in abl.values() if m in f)
+                    for k in ("abs_rel", "delta1", "rmse", "scale_err")
+                }
+                for m in methods
+            },
+        }
+    report["wall_s"] = time.time() - t0
+    return _nan_to_none(report)
+
+
+# ------------------------------------------------------------------ output
+def _fmt(v: object, spec: str) -> str:
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return "–"
+    if isinstance(v, (int, float)):
+        return format(v, spec)
+    return str(v)
+
+
+def format_report(report: dict, per_frame: bool = True) -> list[tuple[str, list[str], list[list[str]]]]:
+    """The report as (title, headers, rows) tables: per-frame metrics with mean/median, ablation."""
+    heads = ["frame"] + [h for _, h, _ in TABLE_COLUMNS]
+    body = []
+    if per_frame:
+        for f in report["frames"]:
+            body.append([f["image_id"]] + [_fmt(f.get(k), s) for k, _, s in TABLE_COLUMNS])
+    for stat in ("mean", "median"):
+        body.append([stat] + [_fmt(report["summary"][k][stat], s) for k, _, s in TABLE_COLUMNS])
+    tables = [("lift3d eval", heads, body)]
+    if report.get("ablation"):
+        rows = []
+        for m, s in report["ablation"]["summary"].items():
+            rows.append(
+                [
+                    m,
+                    _fmt(s["abs_rel"]["mean"], ".4f"),
+                    _fmt(s["abs_rel"]["median"], ".4f"),
+                    _fmt(s["delta1"]["mean"], ".3f"),
+                    _fmt(s["rmse"]["mean"], ".3f"),
+                    _fmt(s["scale_err"]["mean"], "+.4f"),
+                    str(s["abs_rel"]["n"]),
+                ]
+            )
+        tables.append(
+            (
+                "fusion ablation (calibrated depth before filtering)",
+                ["method", "AbsRel mean", "AbsRel median", "δ1 mean", "RMSE m", "scale err", "frames"],
+                rows,
+            )
+        )
+    return tables
+
+
+def print_report(report: dict, per_frame: bool = True) -> None:
+    """Print the report's tables with rich (plain text when the output is not a terminal)."""
+    from rich.console import Console
+    from rich.table import Table
+
+    console = Console(width=250)
+    for title, heads, rows in format_report(report, per_frame):
+        table = Table(title=title, show_lines=False)
+        for k, h in enumerate(heads):
+            table.add_column(h, justify="left" if k == 0 else "right", no_wrap=True)
+        for r in rows:
+            table.add_row(*r)
+        console.print(table)
+    for f in report["failed"]:
+        console.print(f"[red]failed[/red] {f['image_id']}: {f['error']}", highlight=False)
+    n_ok, n_failed = len(report["frames"]), len(report["failed"])
+    console.print(f"{n_ok} frame(s) evaluated, {n_failed} failed, {report['wall_s']:.1f}s", highlight=False)
+
+
+def eval_command(config: Path, gt: Path, out_json: Path | None, ablation: bool, set_: list[str]) -> int:
+    """`lift3d eval CONFIG --gt MANIFEST [--json OUT] [--ablation] [--set k=v]`; returns the exit code:
+    0 when every frame was evaluated, 1 when some failed (or none), 2 for a bad config or manifest."""
+    import sys
+
+    try:
+        cfg = load_config(config, set_)
+        report = evaluate(cfg, gt, ablation=ablation)
+    except (ConfigError, ValueError) as e:
+        print(str(e), file=sys.stderr)
+        return 2
+    print_report(report)
+    if out_json is not None:
+        Path(out_json).parent.mkdir(parents=True, exist_ok=True)
+        Path(out_json).write_text(json.dumps(report, indent=1))
+        print(f"report written to {out_json}")
+    return 0 if report["frames"] and not report["failed"] else 1

@@ -1,0 +1,151 @@
+"""The bad-input corpus: every broken file and annotation there is, through the real pipeline.
+
+Each valid image is lifted; each invalid one is recorded with a specific reason; nothing is
+written outside the output root; the job exits 0 and lists the failures; a second run makes no
+new attempt on them unless --retry-failed is given."""
+
+import io
+import json
+import math
+import zlib
+
+import numpy as np
+import pytest
+import yaml
+from PIL import Image
+from typer.testing import CliRunner
+
+from pipeline.cli import app
+from pipeline.commits import CommitLog
+from pipeline.storage import open_root
+from pipeline.writer import load_scene
+
+RGB = (np.indices((48, 64)).sum(0)[..., None] * [3, 5, 7] % 255).astype(np.uint8)
+
+
+def _save(img: Image.Image, fmt: str, **kw) -> bytes:
+    buf = io.BytesIO()
+    img.save(buf, format=fmt, **kw)
+    return buf.getvalue()
+
+
+def _bomb() -> bytes:
+    png = bytearray(_save(Image.fromarray(np.zeros((2, 2, 3), np.uint8)), "PNG"))
+    png[16:24] = (100_000).to_bytes(4, "big") * 2
+    png[29:33] = zlib.crc32(bytes(png[12:29])).to_bytes(4, "big")
+    return bytes(png)
+
+
+def _rotated() -> bytes:
+    img = Image.fromarray(RGB)
+    exif = img.getexif()
+    exif[0x0112] = 6
+    return _save(img, "JPEG", exif=exif.tobytes())
+
+
+GOOD = {
+    "good.jpg": lambda: _save(Image.fromarray(RGB), "JPEG"),
+    "rotated.jpg": _rotated,
+    "gray.png": lambda: _save(Image.fromarray(RGB[..., 0]), "PNG"),
+    "rgba.png": lambda: _save(Image.fromarray(np.dstack([RGB, RGB[..., :1]])), "PNG"),
+    "palette.png": lambda: _save(Image.fromarray(RGB).convert("P"), "PNG"),
+    "png16.png": lambda: _save(Image.fromarray((RGB[..., 0].astype(np.uint16) * 250)), "PNG"),
+    "cmyk.jpg": lambda: _save(Image.fromarray(RGB).convert("CMYK"), "JPEG"),
+    "wrong_ext.png": lambda: _save(Image.fromarray(RGB), "JPEG"),  # a JPEG named .png
+}
+BAD = {
+    "empty.jpg": (lambda: b"", "empty file"),
+    "truncated.jpg": (lambda: _save(Image.fromarray(RGB), "JPEG")[:300], "truncated"),
+    "text.jpg": (lambda: b"not an image at all\n" * 10, "not a decodable image"),
+    "tiny.png": (lambda: _save(Image.fromarray(np.zeros((1, 1, 3), np.uint8)), "PNG"), "too small"),
+    "bomb.png": (_bomb, "over the limit"),
+}
+
+
+@pytest.fixture
+def corpus(tmp_path):
+    images = tmp_path / "images"
+    images.mkdir()
+    entries, anns = [], []
+    for n, (name, make) in enumerate(GOOD.items(), 1):
+        (images / name).write_bytes(make())
+        entries.append({"id": n, "file_name": name, "width": 64, "height": 48})
+    for name, (make, _) in BAD.items():
+        (images / name).write_bytes(make())
+        entries.append({"id": len(entries) + 1, "file_name": name, "width": 64, "height": 48})
+    (images / "dir.jpg").mkdir()  # a path that cannot be read as a file
+    hostile = {
+        "dir.jpg": "unreadable file",
+        "missing.jpg": "missing file",
+        "../../etc/passwd": "escapes the image root",
+        "/etc/hostname": "escapes the image root",
+    }
+    for name in hostile:
+        entries.append({"id": len(entries) + 1, "file_name": name, "width": 64, "height": 48})
+    entries.append({"id": 1, "file_name": "good.jpg", "width": 64, "height": 48})  # duplicated id
+    poly = [[10, 10, 40, 10, 40, 30, 10, 30]]
+    anns = [
+        {"id": 1, "image_id": 1, "category_id": 1, "bbox": [10, 10, 30, 20], "segmentation": poly, "iscrowd": 0},
+        {"id": 2, "image_id": 1, "category_id": 1, "bbox": [1, 1, 5, 5], "segmentation": [[1, 1, 5, 5]], "iscrowd": 0},
+        {"id": 3, "image_id": 1, "category_id": 1, "bbox": [1, 1, 5, 5], "iscrowd": 0,
+         "segmentation": {"size": [10, 10], "counts": [0, 100]}},
+        {"id": 4, "image_id": 1, "category_id": 999, "bbox": [1, 1, 5, 5], "segmentation": poly, "iscrowd": 0},
+        {"id": 5, "image_id": 1, "category_id": 1, "bbox": [math.nan, 1, 5, 5], "segmentation": [], "iscrowd": 0},
+        {"id": 6, "image_id": 4242, "category_id": 1, "bbox": [1, 1, 5, 5], "segmentation": [], "iscrowd": 0},
+    ]  # fmt: skip
+    coco = {"images": entries, "annotations": anns, "categories": [{"id": 1, "name": "thing"}]}
+    (tmp_path / "instances.json").write_text(json.dumps(coco))
+    expected = {}
+    for e in entries[len(GOOD) : -1]:  # the bad files and hostile names (the last entry is the duplicate)
+        name = e["file_name"]
+        reason = BAD[name][1] if name in BAD else hostile.get(name)
+        expected[f"instances/{e['id']}"] = reason
+    expected["instances/1#dup17"] = "appears more than once"
+    return tmp_path, expected
+
+
+def _tree(folder, skip):
+    return sorted(str(p.relative_to(folder)) for p in folder.rglob("*") if skip not in p.parts)
+
+
+def test_bad_input_corpus(ray_local, corpus):
+    root_dir, expected = corpus
+    out = root_dir / "out"
+    cfg = {
+        "source": {"type": "coco", "annotations": str(root_dir / "instances.json"), "images": str(root_dir / "images")},
+        "stages": {
+            "intrinsics": {"backend": "default_fov", "options": {"fov_deg": 60}},
+            # constant depth from the test backend (a model actor on real Ray; no weights needed)
+            "metric_depth": {"backend": "crashtest", "options": {"depth_m": 2.5}, "resources": {"num_cpus": 0.5}},
+            "gravity": {"backend": "input", "options": {"value": [0, 1, 0]}},
+        },
+        "output": str(out),
+        "ray": {"rows_per_block": 4},
+    }
+    f = root_dir / "run.yaml"
+    f.write_text(yaml.safe_dump(cfg))
+    before = _tree(root_dir, "out")
+    cli = CliRunner()
+    res = cli.invoke(app, ["run", str(f), "--no-progress"])
+    assert res.exit_code == 0, res.output
+    assert f"lifted {len(GOOD)} scene(s), {len(expected)} failed" in res.output
+    assert "failed ×" in res.output
+    assert _tree(root_dir, "out") == before and out.is_dir()  # nothing written outside the output root
+
+    root = open_root(str(out))
+    state = CommitLog(root).load()
+    assert state.done == {f"instances/{i}" for i in range(1, len(GOOD) + 1)}
+    for image_id, reason in expected.items():
+        assert reason in state.failed[image_id], (image_id, state.failed[image_id])
+    scene = load_scene(root, "instances/1")
+    skipped = {s["annotation"]: s["reason"] for s in scene["camera"]["skipped_annotations"]}
+    assert set(skipped) == {1, 2, 3, 4}  # ann 0 is good; 1: <3 points, 2: RLE size, 3: category, 4: NaN
+    assert len(scene["objects"]) == 1 and scene["objects"][0]["n_points"] > 100
+    up = load_scene(root, "instances/2")  # the EXIF-rotated photo is lifted upright
+    assert up["depth_mm"].shape == (64, 48)
+
+    again = cli.invoke(app, ["run", str(f), "--no-progress"])
+    assert again.exit_code == 0 and f"0 failed, {len(GOOD) + len(expected)} already done" in again.output
+    retry = cli.invoke(app, ["run", str(f), "--no-progress", "--retry-failed"])
+    assert retry.exit_code == 0 and f"lifted 0 scene(s), {len(expected)} failed" in retry.output
+    assert all(n == 2 for k, n in CommitLog(root).load().attempts.items() if k in expected)
