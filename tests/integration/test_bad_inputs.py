@@ -49,7 +49,7 @@ GOOD = {
     "gray.png": lambda: _save(Image.fromarray(RGB[..., 0]), "PNG"),
     "rgba.png": lambda: _save(Image.fromarray(np.dstack([RGB, RGB[..., :1]])), "PNG"),
     "palette.png": lambda: _save(Image.fromarray(RGB).convert("P"), "PNG"),
-    "png16.png": lambda: _save(Image.fromarray((RGB[..., 0].astype(np.uint16) * 250)), "PNG"),
+    "png16.png": lambda: _save(Image.fromarray(RGB[..., 0].astype(np.uint16) * 250), "PNG"),
     "cmyk.jpg": lambda: _save(Image.fromarray(RGB).convert("CMYK"), "JPEG"),
     "wrong_ext.png": lambda: _save(Image.fromarray(RGB), "JPEG"),  # a JPEG named .png
 }
