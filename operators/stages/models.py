@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import time
 
 import numpy as np
 
@@ -243,6 +244,8 @@ class MetricDepthStage(_Stage):
             check_size(d, batch["image"][i], column)
             valid = np.isfinite(d) & (d > 0)
             if self.backend == "fake":
+                if self.options.get("delay_s"):  # a model's latency, for tests that need pacing
+                    time.sleep(float(self.options["delay_s"]))
                 d = noisy_metric(
                     d,
                     valid,

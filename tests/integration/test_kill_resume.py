@@ -36,6 +36,9 @@ REPO = Path(__file__).resolve().parents[2]
 def _write_cfg(data: Path, out: Path, path: Path) -> Path:
     raw = demo_config(data, out)
     raw["ray"] = {"num_cpus": 2, "rows_per_block": 4}
+    # 50 ms of "model latency" per image spreads the commits over a few seconds, so kills land
+    # between and during writes rather than before or after the whole burst
+    raw["stages"]["metric_depth"]["options"]["delay_s"] = 0.05
     path.write_text(yaml.safe_dump(raw))
     return path
 
@@ -75,6 +78,21 @@ def _kill_all(proc: subprocess.Popen) -> None:
         time.sleep(0.2)
 
 
+def _committed(out: Path) -> int:
+    """Images committed so far (cheap: markers hold 4 images each in this test; ok or failed)."""
+    folder = out / "_commits"
+    return 4 * sum(1 for n in os.listdir(folder) if n.endswith(".parquet")) if folder.is_dir() else 0
+
+
+def _wait_for_commits(out: Path, n: int, proc: subprocess.Popen, timeout_s: float = 240) -> None:
+    """Poll until at least n images are committed (or the run ends by itself)."""
+    deadline = time.time() + timeout_s
+    while time.time() < deadline and proc.poll() is None:
+        if _committed(out) >= n:
+            return
+        time.sleep(0.1)
+
+
 def _run_to_end(cfg: Path) -> None:
     proc = _start(cfg)
     _, err = proc.communicate(timeout=300)
@@ -98,22 +116,26 @@ def test_sigkill_at_random_moments_then_resume_is_exactly_once(tmp_path):
     write_demo_data(data, n=N, width=128, height=96, visibility=False)
     ids = [json.loads(x)["image_id"] for x in (data / "frames.jsonl").read_text().splitlines()]
 
-    # the uninterrupted reference run, timed to place the kills
+    # the uninterrupted reference run
     ref_out = tmp_path / "ref"
-    t0 = time.time()
     _run_to_end(_write_cfg(data, ref_out, tmp_path / "ref.yaml"))
-    duration = time.time() - t0
 
     out = tmp_path / "out"
     cfg = _write_cfg(data, out, tmp_path / "run.yaml")
     before = _snapshot(data)
     rng = np.random.default_rng(1234)
-    # before Ray is up, early in the writes, mid-run, near the end
-    moments = [0.3, *(duration * f for f in rng.uniform([0.35, 0.55, 0.8], [0.5, 0.75, 0.95]))]
+    # Kill points by progress, not by clock (the machine may be busy): before Ray is up, then
+    # once a random share of the images is committed — a random extra delay lands the kill
+    # between, or in the middle of, scene writes and marker writes.
+    targets = [0, *sorted(rng.choice(np.arange(4, N - 8), size=3, replace=False).tolist())]
     progress = []
-    for t in moments:
+    for target in targets:
         proc = _start(cfg)
-        time.sleep(t)
+        if target == 0:
+            time.sleep(0.3)
+        else:
+            _wait_for_commits(out, max(target, progress[-1] + 4), proc)
+            time.sleep(float(rng.uniform(0, 0.5)))
         _kill_all(proc)
         progress.append(len(CommitLog(open_root(str(out))).load().done) if (out / "run.json").exists() else 0)
     _run_to_end(cfg)
@@ -126,7 +148,7 @@ def test_sigkill_at_random_moments_then_resume_is_exactly_once(tmp_path):
         counts[image_id] = counts.get(image_id, 0) + 1
     assert set(counts) == set(ids)
     assert all(c == 1 for c in counts.values()), {k: c for k, c in counts.items() if c > 1}
-    assert progress[-1] > 0, f"no kill happened after the first commits: {progress} (run took {duration:.1f}s)"
+    assert sum(0 < p < N for p in progress) >= 2, f"kills did not land mid-run: {progress}"
     # everything written lives under the output root's known folders
     top = {p.name for p in out.iterdir()}
     assert top <= {"run.json", "scenes", "index", "_commits"}, top

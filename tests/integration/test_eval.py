@@ -1,0 +1,186 @@
+"""`lift3d eval` on the real RGB-D frames of ../shared/data, in process (no Ray).
+
+(a) With the ground truth itself as input (depth, K, gravity from the manifest) every error is
+    ~0. (b) With deliberately degraded inputs (the `fake` backends, a wrong K column) each error
+    moves the way the degradation says: these are checks of the evaluation and of fusion, not
+    model accuracies (no weights here). Skipped when the shared data folder is absent.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from operators.geometry.fusion import METHODS_FOR_KIND
+from pipeline import rgbd_readers
+from pipeline.config import ConfigError, load_config
+from pipeline.eval import eval_command, evaluate, load_gt_rows, write_manifest
+
+SUN = ["mmdet3d_sunrgbd_tests/*"]
+# One frame per dataset family: TUM, NYU v2, KITTI raw (semi-dense), SUN RGB-D.
+MIXED = [
+    "open3d_other_formats/TUM",
+    "metric3d_kitti_nyu_demo/rgb_00000.jpg",
+    "metric3d_kitti_nyu_demo/0000000050.png",
+    "mmdet3d_sunrgbd_tests/000001",
+]
+INPUT = {
+    "intrinsics": {"backend": "input", "column": "K"},
+    "metric_depth": {"backend": "input", "column": "depth"},
+}
+NOISY_METRIC = {"backend": "fake", "column": "depth", "options": {"rel_noise": 0.1, "blur_px": 2.0}}
+
+
+@pytest.fixture(scope="module")
+def gt():
+    root = rgbd_readers.shared_data_root()
+    if root is None:
+        pytest.skip(f"shared reference data not found (set ${rgbd_readers.ENV_VAR} or place it at ../shared/data)")
+    return root / "rgbd_manifest.json"
+
+
+def _cfg(stages: dict, **extra):
+    return load_config({"source": {"type": "folder", "path": "unused"}, "output": "unused", "stages": stages, **extra})
+
+
+def _by_id(report: dict) -> dict:
+    return {f["image_id"]: f for f in report["frames"]}
+
+
+@pytest.fixture(scope="module")
+def exact(gt):
+    """All frames, depth and K from the ground truth; gravity from the floor (most frames have none)."""
+    return evaluate(_cfg(INPUT), gt)
+
+
+def test_rgbd_manifest_conversion(gt):
+    rows, cats = load_gt_rows(gt)
+    by = {r["image_id"]: r for r in rows}
+    assert len(rows) == len(json.loads(gt.read_text())) >= 12
+    assert {c["name"] for c in cats} >= {"bed", "night_stand"}
+    sun = by["mmdet3d_sunrgbd_tests/000001"]
+    np.testing.assert_allclose(np.linalg.norm(sun["g_cam"]), 1.0)
+    assert abs(sun["camera_height_m"] - 1.232) < 1e-3  # the folder's floor check
+    assert len(sun["boxes_3d"]) == len(sun["annotations"]) == 6
+    kitti = by["mmdet3d_kitti_demo/000008"]
+    assert abs(kitti["camera_height_m"] - 1.723) < 1e-3 and "g_cam" not in kitti
+    assert len(kitti["boxes_3d"]) == 6  # the DontCare instances are dropped
+    assert "boxes_3d" not in by["open3d_other_formats/TUM"]
+
+
+def test_ground_truth_inputs_give_zero_errors(exact):
+    frames = _by_id(exact)
+    assert len(frames) >= 12
+    # The only failures allowed: frames without gravity whose floor the RANSAC cannot find.
+    assert all("no floor/ground plane found" in f["error"] for f in exact["failed"]), exact["failed"]
+    assert {"open3d_other_formats/TUM", "metric3d_kitti_nyu_demo/0000000050.png"} <= frames.keys()
+    for iid, f in frames.items():
+        # Both sides decode the same PNG, so only float32 rounding is left (the spec allows 1e-3,
+        # the depth PNGs' mm rounding; the scene's depth comes from its float points, not depth_mm).
+        assert f["raw_abs_rel"] < 1e-6 and f["depth_abs_rel"] < 1e-5, iid
+        assert f["raw_delta1"] == 1.0 and f["depth_delta1"] == 1.0, iid
+        assert abs(f["raw_scale_err"]) < 1e-6, iid
+        assert f["focal_rel"] == 0.0 and f["pp_px"] == 0.0 and f["hfov_deg"] == 0.0, iid
+        assert f["depth_coverage"] > 0.9, iid  # the filters drop edges and far points only
+        assert f["chamfer_cam_m"] < 0.01, iid  # the filtered-away edge points, 5 cm voxels
+    # KITTI's far points exceed the uint16 millimetre depth_mm (65.535 m): counted, not hidden
+    assert frames["metric3d_kitti_nyu_demo/0000000050.png"]["depth_mm_saturated_px"] > 0
+
+
+def test_ground_truth_gravity_on_sunrgbd(gt):
+    r = evaluate(_cfg({**INPUT, "gravity": {"backend": "input", "column": "g_cam"}}), gt, frames=SUN)
+    assert len(r["frames"]) == 4 and not r["failed"]
+    for f in r["frames"]:
+        assert f["gravity_deg"] < 0.01 and abs(f["gravity_roll_deg"]) < 0.01, f["image_id"]
+        assert f["chamfer_world_m"] < 0.01, f["image_id"]
+        # the floor found under the true gravity vs the data folder's own floor check
+        assert abs(f["camera_height_err_m"]) < 0.06, f["image_id"]
+        # frustum boxes of the 2D boxes vs the 3D labels: the rule is coarse, the frames are right
+        assert f["n_boxes"] >= 2 and f["box_center_err_m"] < 1.0 and f["box_iou"] > 0.05, f["image_id"]
+
+
+def test_relative_depth_calibrated_against_noisy_metric(gt):
+    stages = {
+        **INPUT,
+        "metric_depth": NOISY_METRIC,
+        "relative_depth": {
+            "backend": "fake",
+            "column": "depth",
+            "options": {"kind": "scale_invariant_depth"},
+        },
+    }
+    r = evaluate(_cfg(stages), gt, frames=MIXED, ablation=True)
+    assert len(r["frames"]) == 4, r["failed"]
+    for f in r["frames"]:
+        assert f["raw_abs_rel"] > 0.05, f["image_id"]  # 10 % noise + 2 px blur
+        assert f["depth_abs_rel"] < 0.1 * f["raw_abs_rel"], f["image_id"]  # the shape is exact, the scale fitted
+        assert abs(f["calib_scale_err"]) < 0.01 and f["calib_method"] == "mean_ratio", f["image_id"]
+    s = r["ablation"]["summary"]
+    assert set(METHODS_FOR_KIND["scale_invariant_depth"]) <= s.keys() and "mean_ratio trim 0.1" in s
+    for method, m in s.items():
+        if method != "metric_only":
+            assert m["abs_rel"]["n"] == 4 and m["abs_rel"]["mean"] < 0.5 * s["metric_only"]["abs_rel"]["mean"], method
+
+
+def test_affine_disparity_needs_the_disparity_fit(gt):
+    rel = {
+        "backend": "fake",
+        "column": "depth",
+        "options": {"kind": "affine_invariant_disparity", "scale": 2.0, "shift": 0.1},
+    }
+    stages = {**INPUT, "metric_depth": NOISY_METRIC, "relative_depth": rel}
+    with pytest.raises(ConfigError, match="disparity_scale_shift"):
+        _cfg(stages, fusion={"method": "mean_ratio"})
+    r = evaluate(_cfg(stages, fusion={"method": "disparity_scale_shift"}), gt, frames=MIXED[:2])
+    assert len(r["frames"]) == 2, r["failed"]
+    for f in r["frames"]:
+        assert f["depth_abs_rel"] < 0.5 * f["raw_abs_rel"] and f["depth_delta1"] > 0.99, f["image_id"]
+
+
+def test_ten_percent_wrong_focal(gt, exact, tmp_path):
+    rows, cats = load_gt_rows(gt)
+    for row in rows:
+        K = np.array(row["K"], dtype=np.float64)
+        K[0, 0] *= 1.1
+        K[1, 1] *= 1.1
+        row["K_wrong"] = K.tolist()
+    manifest, _ = write_manifest(rows, tmp_path, cats)
+    r = evaluate(_cfg({**INPUT, "intrinsics": {"backend": "input", "column": "K_wrong"}}), manifest, frames=MIXED)
+    base = _by_id(exact)
+    assert len(r["frames"]) == 4, r["failed"]
+    for f in r["frames"]:
+        assert f["focal_rel"] == pytest.approx(0.1, abs=1e-9) and f["hfov_deg"] < -3.0, f["image_id"]
+        assert f["depth_abs_rel"] < 1e-5, f["image_id"]  # the depth is right, the rays are not
+        assert f["chamfer_cam_m"] > 5 * base[f["image_id"]]["chamfer_cam_m"] + 0.02, f["image_id"]
+
+
+def test_gravity_noise_and_metric_bias(gt):
+    stages = {
+        **INPUT,
+        "metric_depth": {"backend": "fake", "column": "depth", "options": {"bias": 1.2}},
+        "gravity": {"backend": "fake", "column": "g_cam", "options": {"noise_deg": 3.0}},
+    }
+    r = evaluate(_cfg(stages), gt, frames=SUN)
+    assert len(r["frames"]) == 4, r["failed"]
+    for f in r["frames"]:
+        assert f["gravity_deg"] == pytest.approx(3.0, abs=1e-6), f["image_id"]
+        assert f["raw_abs_rel"] == pytest.approx(0.2, abs=1e-3) and f["raw_delta1"] == 1.0, f["image_id"]
+        assert f["raw_scale_err"] == pytest.approx(0.2, abs=1e-3), f["image_id"]
+        assert f["depth_scale_err"] == pytest.approx(0.2, abs=1e-3), f["image_id"]
+        assert f["chamfer_world_m"] > 0.3, f["image_id"]  # 20 % too deep at 2-4 m, and tilted
+        # (the camera height moves too, but a 3° tilt alone shifts the floor found by ±0.1-0.2 m)
+
+
+def test_eval_command_writes_strict_json(gt, tmp_path, capsys):
+    cfg = tmp_path / "eval.yaml"
+    cfg.write_text(json.dumps({"source": {"type": "folder", "path": "unused"}, "output": "unused", "stages": INPUT}))
+    out = tmp_path / "report.json"
+    code = eval_command(cfg, gt, out, False, ["limit=1"], frames=["open3d_other_formats/*"])
+    assert code == 0
+    report = json.loads(out.read_text(), parse_constant=lambda c: pytest.fail(f"non-JSON constant {c}"))
+    assert [f["image_id"] for f in report["frames"]] == ["open3d_other_formats/TUM"]
+    assert "lift3d eval" in capsys.readouterr().out
+    # ablation without a relative stage is a usage error
+    assert eval_command(cfg, gt, None, True, [], frames=None) == 2
