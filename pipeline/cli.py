@@ -59,8 +59,8 @@ def run(
         summary = runner.run(
             cfg, retry_failed=retry_failed, force_config=force_config, address=address, progress=progress
         )
-    except (ConfigError, ValueError) as e:
-        _fail(str(e))
+    except (ConfigError, ValueError, runner.StallError) as e:
+        _fail(str(e), code=1 if isinstance(e, runner.StallError) else 2)
     typer.echo(summary.line())
     for reason, n in summary.failures.most_common(10):
         typer.echo(f"  failed ×{n}: {reason}")

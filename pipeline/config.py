@@ -102,6 +102,9 @@ class StageConfig(_Strict):
     column: str | None = Field(default=None, description="`input` backend: the source column to read.")
     kind: str | None = Field(default=None, description="relative_depth: the map's kind when the backend cannot tell.")
     batch_size: int = Field(default=8, ge=1, description="Images per model call.")
+    max_batch_pixels: int | None = Field(
+        default=64_000_000, ge=1, description="Split a model call so its images hold at most this many pixels."
+    )
     resources: Resources = Field(default_factory=Resources)
     options: dict[str, Any] = Field(default_factory=dict, description="Backend-specific options.")
     runtime_env: dict[str, Any] | None = Field(
@@ -169,8 +172,25 @@ class FiltersConfig(_Strict):
         return self
 
 
+class DecodeConfig(_Strict):
+    """Limits applied when images are decoded (memory safety)."""
+
+    max_pixels: int = Field(
+        default=100_000_000, ge=4, description="Refuse images above this many pixels, by header, before decoding."
+    )
+    resize_above_pixels: int | None = Field(
+        default=16_000_000,
+        ge=4,
+        description="Downscale larger images to this many pixels (K, depth inputs follow); null = never.",
+    )
+
+
 class RayConfig(_Strict):
     """How Ray is reached and sized. Not part of the config hash."""
+
+    stall_timeout_s: float = Field(
+        default=1800.0, gt=0, description="Fail the run when no image finishes for this long, instead of hanging."
+    )
 
     address: str | None = Field(default=None, description="Cluster address; null = RAY_ADDRESS or a new local Ray.")
     num_cpus: int | None = Field(default=None, ge=1, description="CPUs of a local Ray (default: all).")
@@ -184,6 +204,7 @@ class RunConfig(_Strict):
     stages: Stages = Field(default_factory=Stages)
     fusion: FusionConfig = Field(default_factory=FusionConfig)
     filters: FiltersConfig = Field(default_factory=FiltersConfig)
+    decode: DecodeConfig = Field(default_factory=DecodeConfig)
     output: str = Field(description="Output root: local path or fsspec URL (s3://bucket/prefix).")
     storage_options: dict[str, Any] = Field(default_factory=dict, description="fsspec options (e.g. endpoint_url).")
     ray: RayConfig = Field(default_factory=RayConfig)
@@ -346,7 +367,7 @@ def load_config(source: str | Path | dict, overrides: list[str] | None = None) -
         raise ConfigError(_format_error(e, raw)) from None
 
 
-_NOT_HASHED_STAGE_FIELDS = {"batch_size", "resources", "runtime_env"}
+_NOT_HASHED_STAGE_FIELDS = {"batch_size", "resources", "runtime_env", "max_batch_pixels"}
 
 
 def config_hash(cfg: RunConfig) -> str:

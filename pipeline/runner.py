@@ -8,6 +8,8 @@ import json
 import math
 import os
 import platform
+import queue
+import threading
 import time
 from collections import Counter
 from dataclasses import dataclass, field
@@ -67,10 +69,10 @@ def _fetch(batch: dict, storage_options: dict) -> dict:
     return fetch_batch(batch, storage_options)
 
 
-def _decode(batch: dict, max_pixels: int) -> dict:
+def _decode(batch: dict, max_pixels: int, resize_above_pixels: int | None) -> dict:
     from operators.stages.decode import DecodeStage
 
-    return DecodeStage(max_pixels)(batch)
+    return DecodeStage(max_pixels, resize_above_pixels)(batch)
 
 
 def _run_stage(batch: dict, name: str, spec: dict) -> dict:
@@ -263,7 +265,12 @@ def build_dataset(cfg: RunConfig, table: pa.Table, categories: list, attempts: d
     ds = ds.repartition(max(1, math.ceil(table.num_rows / bs)))
     so = cfg.storage_options
     ds = ds.map_batches(_fetch, batch_size=bs, batch_format="numpy", fn_kwargs={"storage_options": so})
-    ds = ds.map_batches(_decode, batch_size=bs, batch_format="numpy", fn_kwargs={"max_pixels": 100_000_000})
+    ds = ds.map_batches(
+        _decode,
+        batch_size=bs,
+        batch_format="numpy",
+        fn_kwargs={"max_pixels": cfg.decode.max_pixels, "resize_above_pixels": cfg.decode.resize_above_pixels},
+    )
     for name in STAGE_ORDER:
         stage = getattr(cfg.stages, name)
         if stage is None:
@@ -330,7 +337,7 @@ def run(
     ds = build_dataset(cfg, table, categories, attempts)
     bar = _progress(table.num_rows) if progress else None
     try:
-        for out in ds.iter_batches(batch_size=None, batch_format="numpy"):
+        for out in _watch(ds.iter_batches(batch_size=None, batch_format="numpy"), cfg.ray.stall_timeout_s):
             for status, reason in zip(out["status"], out["reason"], strict=True):
                 if status == "ok":
                     summary.ok += 1
@@ -348,6 +355,43 @@ def run(
         log.compact()
     summary.wall_s = time.time() - t0
     return summary
+
+
+class StallError(RuntimeError):
+    """No image finished within the stall timeout."""
+
+
+def _watch(batches, timeout_s: float):
+    """Yield from `batches`, raising StallError when none arrives for timeout_s seconds.
+
+    The iteration runs in a helper thread so the driver notices a stall (a wedged actor, a
+    cluster without the resources a stage waits for) instead of hanging forever.
+    """
+    q: queue.Queue = queue.Queue(maxsize=4)
+    done = object()
+
+    def pump() -> None:
+        try:
+            for b in batches:
+                q.put(b)
+            q.put(done)
+        except BaseException as e:  # noqa: BLE001 - handed to the driver thread, re-raised there
+            q.put(e)
+
+    threading.Thread(target=pump, daemon=True, name="lift3d-results").start()
+    while True:
+        try:
+            item = q.get(timeout=timeout_s)
+        except queue.Empty:
+            raise StallError(
+                f"no image finished in {timeout_s:.0f}s (ray.stall_timeout_s): a stage is stuck or waits for "
+                "resources the cluster lacks; committed images are kept, rerun to resume"
+            ) from None
+        if item is done:
+            return
+        if isinstance(item, BaseException):
+            raise item
+        yield item
 
 
 def _progress(total: int):

@@ -6,6 +6,7 @@ import io
 import json
 import warnings
 
+import cv2
 import numpy as np
 from PIL import Image, ImageOps, UnidentifiedImageError
 
@@ -54,20 +55,37 @@ def _jsonable(v: object) -> bool:
     return isinstance(v, (int, float, str)) and not (isinstance(v, float) and not np.isfinite(v))
 
 
-class DecodeStage:
-    """image_bytes → image (H, W, 3) uint8, exif (JSON); drops the encoded bytes."""
+def downscale(rgb: np.ndarray, max_pixels: int) -> tuple[np.ndarray, tuple[int, int]]:
+    """Area-downscale an image to at most `max_pixels`, keeping its aspect; returns (image, (W, H)
+    of the image as decoded). Later stages map K and depth inputs from that size to this one."""
+    h, w = rgb.shape[:2]
+    if h * w <= max_pixels:
+        return rgb, (w, h)
+    s = (max_pixels / (h * w)) ** 0.5
+    nw, nh = max(2, int(w * s)), max(2, int(h * s))
+    return cv2.resize(rgb, (nw, nh), interpolation=cv2.INTER_AREA), (w, h)
 
-    def __init__(self, max_pixels: int = DEFAULT_MAX_PIXELS):
+
+class DecodeStage:
+    """image_bytes → image (H, W, 3) uint8, `decoded_wh` (size before any downscale), exif (JSON);
+    drops the encoded bytes."""
+
+    def __init__(self, max_pixels: int = DEFAULT_MAX_PIXELS, resize_above_pixels: int | None = None):
         self.max_pixels = max_pixels
+        self.resize_above_pixels = resize_above_pixels
 
     def __call__(self, batch: dict) -> dict:
         require(batch, ["image_bytes"], "decode")
 
         def one(i: int) -> dict:
             rgb, orientation, tags = decode_image(batch["image_bytes"][i], self.max_pixels)
-            return {"image": rgb, "exif": json.dumps(tags)}
+            wh = (rgb.shape[1], rgb.shape[0])
+            if self.resize_above_pixels:
+                rgb, wh = downscale(rgb, self.resize_above_pixels)
+            return {"image": rgb, "exif": json.dumps(tags), "decoded_wh": np.array(wh, np.int64)}
 
-        batch = map_rows(batch, {"image": PLACEHOLDER["image"], "exif": lambda: "{}"}, one, "decode")
+        outputs = {"image": PLACEHOLDER["image"], "exif": lambda: "{}", "decoded_wh": lambda: np.zeros(2, np.int64)}
+        batch = map_rows(batch, outputs, one, "decode")
         batch["exif"] = batch["exif"].astype(object)
         del batch["image_bytes"]
         return batch

@@ -11,6 +11,7 @@ import hashlib
 import json
 import time
 
+import cv2
 import numpy as np
 
 from operators.backends.base import MODEL_BACKENDS, load_backend
@@ -31,6 +32,23 @@ from operators.stages.base import (
     object_column,
     require,
 )
+
+
+def _decoded_wh(batch: dict, i: int) -> tuple[int, int] | None:
+    if "decoded_wh" not in batch:
+        return None
+    wh = tuple(int(v) for v in np.asarray(batch["decoded_wh"][i]).ravel())
+    return wh if len(wh) == 2 and wh[0] > 0 else None
+
+
+def _follow_downscale(depth: np.ndarray, batch: dict, i: int) -> np.ndarray:
+    """A depth input at the decoded image's size, resized (nearest: no mixed depths) to the
+    downscaled image; other sizes pass through for check_size to judge."""
+    src = _decoded_wh(batch, i)
+    h, w = batch["image"][i].shape[:2]
+    if src is not None and src != (w, h) and depth.shape == (src[1], src[0]):
+        return cv2.resize(depth, (w, h), interpolation=cv2.INTER_NEAREST)
+    return depth
 
 
 def _seed(image_id: str) -> int:
@@ -89,8 +107,7 @@ class _Stage:
                 raise RuntimeError(f"backend returned {len(res)} results for {len(idx)} images")
             return res
 
-        for start in range(0, len(live), bs):
-            chunk = live[start : start + bs]
+        for chunk in _chunks(live, bs, self.spec.get("max_batch_pixels"), batch["image"]):
             try:
                 results = infer(chunk)
             except MODEL_FAILURES:
@@ -189,6 +206,22 @@ class _Stage:
         return bytes(data)
 
 
+def _chunks(rows: list[int], batch_size: int, max_pixels: int | None, images) -> list[list[int]]:
+    """Split rows into model calls of ≤ batch_size images and ≤ max_pixels pixels (a call always
+    holds at least one image), so a batch of panoramas cannot exhaust an actor's memory."""
+    out, cur, px = [], [], 0
+    for i in rows:
+        n = int(images[i].shape[0]) * int(images[i].shape[1])
+        if cur and (len(cur) >= batch_size or (max_pixels and px + n > max_pixels)):
+            out.append(cur)
+            cur, px = [], 0
+        cur.append(i)
+        px += n
+    if cur:
+        out.append(cur)
+    return out
+
+
 class IntrinsicsStage(_Stage):
     """Adds `K` (3, 3, pixels of the decoded image) and `K_method`."""
 
@@ -207,7 +240,11 @@ class IntrinsicsStage(_Stage):
         def one(i: int) -> dict:
             h, w = batch["image"][i].shape[:2]
             if self.backend in ("input", "fake"):
-                return {"K": camera.K_as_3x3(self._value(batch, i, column)), "K_method": self.backend}
+                K = camera.K_as_3x3(self._value(batch, i, column))
+                src = _decoded_wh(batch, i)
+                if src is not None and src != (w, h):  # the image was downscaled at decode
+                    K = camera.K_resize(K, src, (w, h))
+                return {"K": K, "K_method": self.backend}
             if self.backend == "default_fov":
                 return {"K": camera.K_from_fov(fov, w, h, axis), "K_method": f"default_fov:{fov:g}deg:{axis}"}
             res = intrinsics_from_exif(json.loads(batch["exif"][i] or "{}"), (w, h))
@@ -241,6 +278,7 @@ class MetricDepthStage(_Stage):
             d = decode_depth(
                 self._bytes(batch, i, column), meta.get(f"{column}_scale", meta.get("depth_scale")), column
             )
+            d = _follow_downscale(d, batch, i)
             check_size(d, batch["image"][i], column)
             valid = np.isfinite(d) & (d > 0)
             if self.backend == "fake":
@@ -283,6 +321,7 @@ class RelativeDepthStage(_Stage):
             raw = decode_depth(
                 self._bytes(batch, i, column), meta.get(f"{column}_scale", meta.get("depth_scale")), column
             )
+            raw = _follow_downscale(raw, batch, i)
             check_size(raw, batch["image"][i], column)
             valid = np.isfinite(raw) & (raw > 0)
             if self.backend == "fake":

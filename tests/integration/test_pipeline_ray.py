@@ -121,3 +121,12 @@ def test_cli_run_then_status(ray_local, demo_data, tmp_path):
     assert (st["done"], st["failed"], st["total"], st["remaining"]) == (5, 0, 200, 195)
     res = cli.invoke(app, ["status", str(tmp_path / "out")])
     assert "done      5" in res.output and "remaining 195" in res.output
+
+
+def test_a_stalled_run_fails_with_a_clear_message(ray_local, demo_data, tmp_path):
+    raw = demo_config(demo_data, tmp_path / "out")
+    raw["limit"] = 2
+    raw["stages"]["metric_depth"]["options"]["delay_s"] = 6  # a "model" slower than the stall timeout
+    raw["ray"]["stall_timeout_s"] = 2
+    with pytest.raises(runner.StallError, match="no image finished in 2s"):
+        runner.run(RunConfig.model_validate(raw), progress=False)

@@ -163,3 +163,36 @@ def test_box_masks_stage_fills_boxes_only_annotations_then_lift_uses_them(tmp_pa
         )
         [(_, scene, err)] = list(LiftStage(categories=s.categories).scenes(b2))
         assert err == "" and scene["objects"][0]["box_method"] == "mask_points"
+
+
+def test_large_images_are_downscaled_with_K_and_depth_following():
+    from operators.geometry.projection import project
+
+    rgb = np.zeros((400, 600, 3), np.uint8)
+    rgb[100, 450] = 255  # a marked pixel
+    K = np.array([[500.0, 0, 299.5], [0, 500.0, 199.5], [0, 0, 1]])
+    depth = np.full((400, 600), 2.0, np.float32)
+    buf = io.BytesIO()
+    np.save(buf, depth)
+    b = _batch(image_bytes=[_png(rgb)], meta=[json.dumps({"K": K.tolist()})], depth_bytes=[buf.getvalue()])
+    out = DecodeStage(resize_above_pixels=60_000)(b)
+    img = out["image"][0]
+    assert img.shape[0] * img.shape[1] <= 60_000 and tuple(out["decoded_wh"][0]) == (600, 400)
+    out = build_stage("intrinsics", {"backend": "input", "column": "K"})(out)
+    out = build_stage("metric_depth", {"backend": "input", "column": "depth"})(out)
+    assert out["error"][0] == "" and out["depth_metric"][0].shape == img.shape[:2]
+    # the 3D point seen at the marked pixel projects, with the new K, onto the marked pixel's new place
+    P = 2.0 * np.linalg.inv(K) @ np.array([450, 100, 1.0])
+    uv, _ = project(P[None], out["K"][0])
+    u, v = uv[:, 0], uv[:, 1]
+    s = img.shape[1] / 600
+    assert (u[0], v[0]) == pytest.approx(((450 + 0.5) * s - 0.5, (100 + 0.5) * s - 0.5), abs=1e-6)
+    assert img[int(round(v[0])), int(round(u[0]))].max() > 0
+
+
+def test_model_calls_are_split_by_a_pixel_budget():
+    from operators.stages.models import _chunks
+
+    imgs = [np.zeros((100, 100, 3))] * 3 + [np.zeros((1000, 1000, 3))] + [np.zeros((100, 100, 3))] * 2
+    assert _chunks(list(range(6)), 4, 50_000, imgs) == [[0, 1, 2], [3], [4, 5]]
+    assert _chunks(list(range(6)), 2, None, imgs) == [[0, 1], [2, 3], [4, 5]]
