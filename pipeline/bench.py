@@ -187,7 +187,11 @@ def part_models(work: Path, q: dict) -> dict:
 
     from operators.geometry.synthetic import make_scene
     from operators.stages.models import build_stage
-    from tests import tiny_models
+
+    try:
+        from tests import tiny_models
+    except ImportError as e:
+        raise SystemExit(f"models part: run from the repository root, it builds tests/tiny_models.py ({e})") from None
 
     folder = work / "tiny_models"
     t = time.perf_counter()
@@ -326,8 +330,8 @@ def lift_batch(s, annotations: list | None) -> dict:
 
 
 def lift_substeps(batch: dict, stage) -> dict[str, tuple[float, float]]:
-    """(wall, CPU) seconds of each sub-step of LiftStage.lift_row on row 0, calling the same geometry functions
-    in the same order as operators/stages/lift.py and operators/geometry/lift.py (keep in step)."""
+    """(wall, CPU) seconds of each sub-step of LiftStage.lift_row on row 0, calling the same geometry
+    functions in the same order as operators/stages/lift.py and operators/geometry/lift.py (keep in step)."""
     import numpy as np
 
     from operators.geometry import annotations as ann_geo
@@ -537,7 +541,11 @@ def part_cpu(work: Path, q: dict) -> dict:
     medians = {k: (statistics.median(w for w, _ in v), statistics.median(c for _, c in v)) for k, v in steps.items()}
     for k, v in medians.items():
         add("lift_step", k, v)
-    add("lift_step", "sum of sub-steps", (sum(w for w, _ in medians.values()), sum(c for _, c in medians.values())))
+    add(
+        "lift_step",
+        "sum of sub-steps",
+        (sum(w for w, _ in medians.values()), sum(c for _, c in medians.values())),
+    )
 
     from operators.geometry.gravity import world_frame
 
@@ -576,7 +584,11 @@ def part_cpu(work: Path, q: dict) -> dict:
     stage_bytes = 4 + 4 + 2 + 3 + 12 + 12 + 3 + 8 + 2
     for label, nbytes in (("reference", floor_bytes), ("whole-stage", stage_bytes)):
         floor_s = nbytes * WIDTH * HEIGHT / (gbs * 1e9)
-        add("floor", f"memory-bandwidth floor, {label} traffic ({nbytes} B/px at {gbs:.1f} GB/s)", (floor_s, floor_s))
+        add(
+            "floor",
+            f"memory-bandwidth floor, {label} traffic ({nbytes} B/px at {gbs:.1f} GB/s)",
+            (floor_s, floor_s),
+        )
 
     # --- writing one scene (npy ×5, depth PNG, two JSON files; each atomic + fsync)
     root = open_root(str(work / "write_bench"))
@@ -669,32 +681,36 @@ def part_e2e_seq(work: Path, q: dict) -> dict:
 
     def run_block(tbl, output: str, times: dict | None) -> None:
         batch = {c: np.array(tbl[c].to_pylist(), dtype=object) for c in tbl.column_names}
+        laps = Laps()
         for name, fn in steps:
-            t = time.perf_counter()
             batch = fn(batch)
-            if times is not None:
-                times[name] = times.get(name, 0.0) + time.perf_counter() - t
-        t = time.perf_counter()
+            laps.lap(name)
         res = runner._lift_write(batch, output, so, lift_kwargs, attempts)
+        laps.lap("lift + write + commit")
         if times is not None:
-            times["lift + write + commit"] = times.get("lift + write + commit", 0.0) + time.perf_counter() - t
+            for k, (_w, c) in laps.T.items():
+                times[k] = times.get(k, 0.0) + c
             statuses.extend(res["status"])
 
     run_block(table.slice(0, bs), str(work / f"seq_warmup_{os.getpid()}"), None)  # imports, caches
     times: dict[str, float] = {}
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     for start in range(0, table.num_rows, bs):
         run_block(table.slice(start, bs), str(out), times)
-    wall = time.perf_counter() - t0
-    n_ok = sum(1 for s in statuses if s == "ok")
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    n = table.num_rows
     return {
         "threads": threads,
-        "n": table.num_rows,
-        "ok": n_ok,
+        "n": n,
+        "ok": sum(1 for s in statuses if s == "ok"),
         "rows_per_block": bs,
         "wall_s": wall,
-        "images_per_s": table.num_rows / wall,
-        "ms_per_image": {k: 1000 * v / table.num_rows for k, v in times.items()},
+        "cpu_s": cpu,
+        "images_per_s": n / wall,
+        "cpu_ms_per_image": 1000 * cpu / n,
+        # What one core would do if it had nothing else to run: the comparable number on a busy machine.
+        "images_per_cpu_s": n / cpu,
+        "cpu_ms_per_image_by_step": {k: 1000 * v / n for k, v in times.items()},
         "peak_rss_mib": peak_rss_mib(),
     }
 
@@ -714,6 +730,23 @@ class MemorySampler(threading.Thread):
         self.peak_pss = 0
         self.peak_procs = 0
         self.available = True
+
+    @staticmethod
+    def cpu_seconds() -> float | None:
+        """User + system CPU seconds of this process and its live descendants (Ray's processes)."""
+        try:
+            import psutil
+        except ImportError:
+            return None
+        me = psutil.Process()
+        total = 0.0
+        for p in [me, *me.children(recursive=True)]:
+            try:
+                ct = p.cpu_times()
+            except (psutil.NoSuchProcess, psutil.AccessDenied, psutil.ZombieProcess):
+                continue
+            total += ct.user + ct.system
+        return total
 
     def sample(self) -> tuple[int, int, int]:
         import psutil
@@ -747,7 +780,11 @@ class MemorySampler(threading.Thread):
         self.join(timeout=10)
         if not self.available:
             return {"pss_mib": None, "rss_mib": None, "processes": None}
-        return {"pss_mib": self.peak_pss / 2**20, "rss_mib": self.peak_rss / 2**20, "processes": self.peak_procs}
+        return {
+            "pss_mib": self.peak_pss / 2**20,
+            "rss_mib": self.peak_rss / 2**20,
+            "processes": self.peak_procs,
+        }
 
 
 def steady_rate(output: Path) -> float | None:
@@ -794,7 +831,10 @@ def part_e2e_ray(work: Path, q: dict) -> dict:
     for label in ("cold (first job after ray.init)", "warm (second job, same workers)"):
         out = work / f"ray_out_{len(runs)}"
         cfg = RunConfig.model_validate(e2e_config(data, out))
+        c0 = sampler.cpu_seconds()
         s = runner.run(cfg, progress=False)
+        c1 = sampler.cpu_seconds()
+        cpu = None if c0 is None or c1 is None else c1 - c0
         runs.append(
             {
                 "run": label,
@@ -804,6 +844,9 @@ def part_e2e_ray(work: Path, q: dict) -> dict:
                 "wall_s": s.wall_s,
                 "images_per_s": s.ok / s.wall_s if s.wall_s else 0.0,
                 "steady_images_per_s": steady_rate(out),
+                # CPU of the driver and every Ray process (GCS, raylet, workers) over the job.
+                "cpu_s": cpu,
+                "cpu_ms_per_image": None if cpu is None or not s.ok else 1000 * cpu / s.ok,
             }
         )
         outputs.append(out)
@@ -879,15 +922,39 @@ def run_part(name: str, work: Path, quick: bool, single_thread: bool) -> dict:
     cmd = [sys.executable, "-m", "pipeline.bench", "--part", name, "--work", str(work), "--out", str(out)]
     if quick:
         cmd.append("--quick")
+    busy0, ours0 = machine_busy_s(), children_cpu_s()
     t = time.perf_counter()
     proc = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True)
     wall = time.perf_counter() - t
+    busy1, ours1 = machine_busy_s(), children_cpu_s()
+    other = None
+    if busy0 is not None and busy1 is not None and wall > 0:
+        # CPU the rest of the machine used meanwhile, as a fraction of all cores (Ray processes that
+        # outlived the part are not in `ours`, so this can only overstate the others' share).
+        other = max(0.0, (busy1 - busy0) - (ours1 - ours0)) / (wall * (os.cpu_count() or 1))
     if proc.returncode != 0 or not out.is_file():
         tail = (proc.stderr or proc.stdout or "").strip().splitlines()[-15:]
-        return {"error": f"exit {proc.returncode}", "log": tail, "part_wall_s": wall}
+        return {"error": f"exit {proc.returncode}", "log": tail, "part_wall_s": wall, "other_load": other}
     res = json.loads(out.read_text())
     res["part_wall_s"] = wall
+    res["other_load"] = other
     return res
+
+
+def machine_busy_s() -> float | None:
+    """CPU seconds the whole machine has spent busy since boot (/proc/stat), or None off Linux."""
+    try:
+        with open("/proc/stat") as f:
+            vals = [int(x) for x in f.readline().split()[1:9]]
+    except (OSError, ValueError):
+        return None
+    idle = vals[3] + vals[4]  # idle + iowait
+    return (sum(vals) - idle) / os.sysconf("SC_CLK_TCK")
+
+
+def children_cpu_s() -> float:
+    ru = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return ru.ru_utime + ru.ru_stime
 
 
 def fmt_table(headers: list[str], rows: list[list], right: set[int] | None = None) -> str:
@@ -910,33 +977,44 @@ def f1(x, nd: int = 1) -> str:
 
 
 def report(results: dict, mach: dict, quick: bool, total_s: float) -> str:
-    lines = []
-    v = mach["versions"]
+    """The printed table: one section per part, then the verdicts against the targets."""
+    lines: list[str] = []
     quota = f", cgroup quota {mach['cgroup_cpu_quota']} CPUs" if mach["cgroup_cpu_quota"] else ""
     lines.append(
         f"lift3d benchmark ({'quick' if quick else 'full'}) on {mach['cpu']}, {mach['cores']} cores "
         f"({mach['usable_cores']} usable{quota}), {mach['mem_gib']} GiB, {mach['os']}"
     )
-    lines.append("  " + ", ".join(f"{k} {val}" for k, val in v.items()))
-    verdicts = []
+    lines.append("  " + ", ".join(f"{k} {val}" for k, val in mach["versions"].items()))
+    verdicts: list[str] = []
+    busy = [n for n, r in results.items() if (r.get("other_load") or 0) > 0.1]
+    if busy:
+        lines.append(
+            f"  WARNING: other processes used the CPUs during {', '.join(busy)} (see 'others' per part): "
+            "wall times there are inflated; CPU-time columns are the comparable ones"
+        )
 
-    def failed(name: str) -> bool:
+    def ok(name: str) -> bool:
         r = results.get(name)
         if r is None:
-            return True
+            return False
         if "error" in r:
             lines.append(f"  part {name} FAILED ({r['error']}):")
             lines.extend("    " + x for x in r.get("log", []))
-            return True
-        return False
+            return False
+        return True
+
+    def others(name: str) -> str:
+        load = results.get(name, {}).get("other_load")
+        return "" if load is None else f"; others used {100 * load:.0f} % of the machine meanwhile"
 
     # 1. models
     lines.append("")
-    lines.append(f"1. Model stages, tiny random-weight models, {WIDTH}×{HEIGHT} inputs")
-    if not failed("models"):
+    lines.append(f"1. Model stages on tiny random-weight models, {WIDTH}×{HEIGHT} inputs, CPU")
+    if ok("models"):
         m = results["models"]
         lines.append(
-            f"   batch {m['batch']}, torch threads {m['torch_threads']}, CPU; peak RSS {m['peak_rss_mib']:.0f} MiB"
+            f"   batch {m['batch']}, torch threads {m['torch_threads']}; peak RSS {m['peak_rss_mib']:.0f} MiB"
+            + others("models")
         )
         rows = [
             [
@@ -945,154 +1023,171 @@ def report(results: dict, mach: dict, quick: bool, total_s: float) -> str:
                 r["model_input"],
                 f"{r['params'] / 1e6:.2f} M",
                 f1(r["images_per_s"]),
-                f1(r["ms_per_image"]),
+                f1(r["cpu_ms_per_image"]),
                 f1(r["net_ms_per_image"]),
                 "; ".join(r["errors"]) or "-",
             ]
             for r in m["rows"]
         ]
+        heads = [
+            "stage",
+            "model (hf backend)",
+            "net input",
+            "params",
+            "images/s",
+            "CPU ms/img",
+            "net ms/img",
+            "errors",
+        ]
+        lines.append(fmt_table(heads, rows, right={3, 4, 5, 6}))
         lines.append(
-            fmt_table(
-                ["stage", "model (hf backend)", "net input", "params", "images/s", "ms/image", "net ms/img", "errors"],
-                rows,
-                right={3, 4, 5, 6},
-            )
-        )
-        lines.append(
-            "   net ms/img: the network alone; the rest of ms/image is the backend's resize, upsample and checks."
+            "   net ms/img: the network alone (wall); the rest is the backend's resize, upsample and checks "
+            "at 640×480, which a GPU does not remove"
         )
 
     # 2. cpu
     lines.append("")
-    lines.append(f"2. Decode and the CPU lifting stage, single-threaded, {WIDTH}×{HEIGHT} = {MP:.3f} MP")
-    if not failed("cpu"):
+    lines.append(f"2. Decode and the CPU lifting stage, one thread, {WIDTH}×{HEIGHT} = {MP:.3f} MP")
+    if ok("cpu"):
         c = results["cpu"]
-        lines.append(f"   threads: {c['threads']}; peak RSS {c['peak_rss_mib']:.0f} MiB")
+        lines.append(f"   threads: {c['threads']}; peak RSS {c['peak_rss_mib']:.0f} MiB" + others("cpu"))
         rows = []
         for r in c["rows"]:
             name = ("  " + r["step"]) if r["group"] == "lift_step" else r["step"]
-            extra = []
+            notes = []
             if "bytes" in r:
-                extra.append(f"{r['bytes'] / 1024:.0f} KiB")
+                notes.append(f"{r['bytes'] / 1024:.0f} KiB")
             if "points" in r:
-                extra.append(f"{r['points']} points, {r['objects']} objects")
-            rows.append([name, f1(r["ms"], 2), f1(r["ms_per_mp"]), ", ".join(extra)])
-        lines.append(fmt_table(["step", "ms", "ms/MP/core", "notes"], rows, right={1, 2}))
+                notes.append(f"{r['points']} points, {r['objects']} objects")
+            rows.append([name, f1(r["cpu_ms"], 2), f1(r["ms_per_mp"]), f1(r["wall_ms"], 2), ", ".join(notes)])
+        lines.append(fmt_table(["step", "CPU ms", "ms/MP/core", "wall ms", "notes"], rows, right={1, 2, 3}))
         ref = next(r for r in c["rows"] if r["group"] == "reference")
         floor = next(r for r in c["rows"] if r["group"] == "floor")
         whole = c["whole_ms_per_mp"]
-        ok = whole <= TARGET_LIFT_MS_PER_MP
         lines.append(
-            f"   anchors (the issue's): plain NumPy ~{ANCHOR_REFERENCE_MS_PER_MP:g} ms/MP (measured "
-            f"{ref['ms_per_mp']:.1f}), bandwidth floor ~{ANCHOR_FLOOR_MS_PER_MP:g} ms/MP (measured "
+            f"   anchors from the issue: plain NumPy ~{ANCHOR_REFERENCE_MS_PER_MP:g} ms/MP (here "
+            f"{ref['ms_per_mp']:.1f}), bandwidth floor ~{ANCHOR_FLOOR_MS_PER_MP:g} ms/MP (here "
             f"{floor['ms_per_mp']:.1f} at {c['bandwidth_gbs']:.1f} GB/s)"
         )
-        verdict = f"lifting stage {whole:.1f} ms/MP/core vs target ≤ {TARGET_LIFT_MS_PER_MP:g}: " + (
-            "MET" if ok else f"NOT MET ({whole / TARGET_LIFT_MS_PER_MP:.1f}× over)"
+        verdict = f"lifting stage {whole:.0f} ms/MP/core (CPU time) vs target ≤ {TARGET_LIFT_MS_PER_MP:g}: " + (
+            "MET" if whole <= TARGET_LIFT_MS_PER_MP else f"NOT MET ({whole / TARGET_LIFT_MS_PER_MP:.0f}× over)"
         )
         lines.append("   " + verdict)
         verdicts.append(verdict)
         if c["profile"]:
             lines.append("   where lift_row's time goes (cProfile, own time per call, top 12):")
             prow = [
-                [p["function"], p["where"], f1(p["own_ms"], 2), f1(p["cum_ms"], 2), p["calls"]] for p in c["profile"]
+                [p["function"][:60], p["where"], f1(p["own_ms"], 2), f1(p["cum_ms"], 2), p["calls"]]
+                for p in c["profile"]
             ]
             lines.append(fmt_table(["function", "where", "own ms", "cum ms", "calls"], prow, right={2, 3, 4}))
 
     # 3. e2e
     lines.append("")
     n = results.get("e2e_seq", {}).get("n", "?")
-    lines.append(f"3. End to end, {n} demo images {WIDTH}×{HEIGHT} (fake backends, mean-ratio fusion, write + commit)")
-    seq_ok = not failed("e2e_seq")
-    ray_ok = not failed("e2e_ray")
-    if seq_ok or ray_ok:
-        rows = []
-        if seq_ok:
-            s = results["e2e_seq"]
+    lines.append(f"3. End to end, {n} demo images {WIDTH}×{HEIGHT} (fake backends, mean-ratio fusion, write, commit)")
+    seq_ok, ray_ok = ok("e2e_seq"), ok("e2e_ray")
+    rows = []
+    for name, label in (
+        ("e2e_seq", "sequential loop, 1 thread"),
+        ("e2e_seq_threads", "sequential, library threads"),
+    ):
+        if name in results and (name == "e2e_seq" and seq_ok or name != "e2e_seq" and ok(name)):
+            r = results[name]
             rows.append(
                 [
-                    "sequential loop, 1 thread",
-                    f1(s["wall_s"], 2),
-                    f1(s["images_per_s"], 2),
+                    label,
+                    f1(r["wall_s"], 2),
+                    f1(r["images_per_s"], 2),
                     "-",
-                    f"{s['peak_rss_mib']:.0f} MiB RSS",
+                    f1(r["cpu_ms_per_image"], 0),
+                    f1(r["images_per_cpu_s"], 2),
+                    f"{r['peak_rss_mib']:.0f} MiB RSS",
+                    f"{100 * (r.get('other_load') or 0):.0f} %",
                 ]
             )
-        if "e2e_seq_threads" in results and not failed("e2e_seq_threads"):
-            s2 = results["e2e_seq_threads"]
+    if ray_ok:
+        r = results["e2e_ray"]
+        for run in r["runs"]:
+            fails = f", {run['failed']} failed" if run["failed"] else ""
+            cpu_ms = run["cpu_ms_per_image"]
             rows.append(
                 [
-                    "sequential loop, library threads",
-                    f1(s2["wall_s"], 2),
-                    f1(s2["images_per_s"], 2),
-                    "-",
-                    f"{s2['peak_rss_mib']:.0f} MiB RSS",
+                    f"Ray, {run['run']}{fails}",
+                    f1(run["wall_s"], 2),
+                    f1(run["images_per_s"], 2),
+                    f1(run["steady_images_per_s"], 2),
+                    f1(cpu_ms, 0),
+                    f1(None if not cpu_ms else 1000 / cpu_ms, 2),
+                    "",
+                    f"{100 * (r.get('other_load') or 0):.0f} %",
                 ]
             )
-        if ray_ok:
-            r = results["e2e_ray"]
-            mem = r["memory"]
-            for run in r["runs"]:
-                fails = f", {run['failed']} failed" if run["failed"] else ""
-                rows.append(
-                    [
-                        f"Ray, {run['run']}{fails}",
-                        f1(run["wall_s"], 2),
-                        f1(run["images_per_s"], 2),
-                        f1(run["steady_images_per_s"], 2),
-                        "",
-                    ]
-                )
-            rows[-1][-1] = (
-                f"{f1(mem['pss_mib'], 0)} MiB PSS / {f1(mem['rss_mib'], 0)} MiB RSS, {mem['processes']} processes "
-                f"(idle Ray {f1(mem['idle_pss_mib'], 0)} MiB PSS)"
-            )
+        mem = r["memory"]
+        rows[-1][6] = f"{f1(mem['pss_mib'], 0)} MiB PSS, {mem['processes']} procs"
+    if rows:
+        heads = [
+            "pipeline",
+            "wall s",
+            "images/s",
+            "steady img/s",
+            "CPU ms/img",
+            "img/CPU-s",
+            "peak memory",
+            "others",
+        ]
+        lines.append(fmt_table(heads, rows, right={1, 2, 3, 4, 5, 7}))
         lines.append(
-            fmt_table(["pipeline", "wall s", "images/s", "steady images/s", "peak memory"], rows, right={1, 2, 3})
+            "   CPU ms/img: all CPU the pipeline's processes used (Ray: driver, GCS, raylet, workers) per "
+            "image; others: CPU other jobs used meanwhile, % of the machine"
         )
-        if ray_ok:
-            r = results["e2e_ray"]
-            lines.append(
-                f"   ray.init {r['init_s']:.1f} s and ray.shutdown {r['shutdown_s']:.1f} s, not in the walls above; "
-                f"rows_per_block {r['rows_per_block']}; steady = images committed after the first marker / time "
-                "from the first to the last marker"
-            )
-        if seq_ok:
-            s = results["e2e_seq"]
-            parts = ", ".join(f"{k} {v:.1f}" for k, v in s["ms_per_image"].items())
-            lines.append(f"   sequential ms/image by step: {parts}")
-        if seq_ok and ray_ok:
-            s = results["e2e_seq"]
-            warm = results["e2e_ray"]["runs"][-1]
-            ratio_wall = warm["images_per_s"] / s["images_per_s"]
-            ratio_steady = (warm["steady_images_per_s"] or 0.0) / s["images_per_s"]
-            verdict = (
-                f"Ray / sequential (1 thread): {ratio_wall:.2f}× whole warm job, {ratio_steady:.2f}× steady state "
-                f"vs target ≥ {TARGET_RAY_SPEEDUP:g}×: "
-                + ("MET" if max(ratio_wall, ratio_steady) >= TARGET_RAY_SPEEDUP else "NOT MET")
-            )
-            lines.append("   " + verdict)
-            verdicts.append(verdict)
+    if ray_ok:
+        r = results["e2e_ray"]
+        mem = r["memory"]
+        lines.append(
+            f"   ray.init {r['init_s']:.1f} s and ray.shutdown {r['shutdown_s']:.1f} s are outside the "
+            f"walls; rows_per_block {r['rows_per_block']}; steady = images after the first commit marker / "
+            f"time from the first to the last; Ray idle {f1(mem['idle_pss_mib'], 0)} MiB PSS, peak "
+            f"{f1(mem['pss_mib'], 0)} MiB PSS / {f1(mem['rss_mib'], 0)} MiB RSS summed"
+        )
+    if seq_ok:
+        steps = results["e2e_seq"]["cpu_ms_per_image_by_step"]
+        lines.append("   sequential CPU ms/image by step: " + ", ".join(f"{k} {v:.1f}" for k, v in steps.items()))
+    if seq_ok and ray_ok:
+        s1 = results["e2e_seq"]
+        warm = results["e2e_ray"]["runs"][-1]
+        ratio_wall = warm["images_per_s"] / s1["images_per_s"]
+        ratio_steady = (warm["steady_images_per_s"] or 0.0) / s1["images_per_s"]
+        measured = max(ratio_wall, ratio_steady)
+        verdict = (
+            f"Ray / sequential: {ratio_wall:.2f}× (warm job) and {ratio_steady:.2f}× (steady) measured vs "
+            f"target ≥ {TARGET_RAY_SPEEDUP:g}×: " + ("MET" if measured >= TARGET_RAY_SPEEDUP else "NOT MET")
+        )
+        if warm["cpu_ms_per_image"]:
+            eff = s1["cpu_ms_per_image"] / warm["cpu_ms_per_image"]
+            verdict += f"; CPU per image Ray/sequential {1 / eff:.2f}× → at most {2 * eff:.2f}× on 2 idle cores"
+        lines.append("   " + verdict)
+        verdicts.append(verdict)
 
     # 4. memory, resume, output
     lines.append("")
     lines.append("4. Peak memory, resume and output size")
     mem_rows = []
     for name, label in (
-        ("models", "model stages"),
+        ("models", "model stages (torch + 4 tiny models)"),
         ("cpu", "decode + lift"),
         ("e2e_seq", "sequential loop"),
-        ("commits", "commit-log load (2 M ids)"),
+        ("commits", "commit-log load, 2 M ids"),
     ):
         if name in results and "error" not in results[name]:
             mem_rows.append([label, f"{results[name]['peak_rss_mib']:.0f} MiB RSS"])
-    if "e2e_ray" in results and "error" not in results["e2e_ray"]:
+    if ray_ok:
         r = results["e2e_ray"]
         mem_rows.append(["Ray job (driver + all Ray processes)", f"{f1(r['memory']['pss_mib'], 0)} MiB PSS"])
         mem_rows.append(["Ray driver alone", f"{r['driver_peak_rss_mib']:.0f} MiB RSS"])
     if mem_rows:
         lines.append(fmt_table(["part", "peak"], mem_rows))
-    if not failed("commits"):
+    if ok("commits"):
         c = results["commits"]
         rows = []
         for run in c["runs"]:
@@ -1107,7 +1202,7 @@ def report(results: dict, mach: dict, quick: bool, total_s: float) -> str:
             if "load_compacted_s" in run:
                 rows.append(
                     [
-                        f"  after compact() ({f1(run['compact_s'], 1)} s) into 1 file",
+                        f"  after compact() ({f1(run['compact_s'], 1)} s) into one file",
                         "-",
                         f1(run["load_compacted_s"], 2),
                         f"{round(run['n_ids'] / run['load_compacted_s']):,}",
@@ -1116,25 +1211,26 @@ def report(results: dict, mach: dict, quick: bool, total_s: float) -> str:
         if "extrapolated_load_s" in c:
             rows.append(
                 [
-                    f"  extrapolated to {MARKERS_REALISTIC:,} markers (2 M / 16 per task, uncompacted)",
+                    f"  extrapolated: {MARKERS_REALISTIC:,} markers (2 M ids / 16 per task), uncompacted",
                     "-",
                     f1(c["extrapolated_load_s"], 1),
-                    f"({c['per_marker_ms']:.2f} ms per marker)",
+                    f"({c['per_marker_ms']:.2f} ms/marker)",
                 ]
             )
         lines.append(fmt_table(["resume: CommitLog.load()", "write s", "load s", "ids/s"], rows))
-    if "e2e_ray" in results and "error" not in results["e2e_ray"]:
+        lines.append("   " + others("commits").lstrip("; "))
+    if ray_ok:
         o = results["e2e_ray"]["output"]
         if o["bytes_per_scene"]:
             files = ", ".join(f"{k} {v / 1024:.0f}" for k, v in o["file_bytes"].items())
             lines.append(
-                f"   output: {o['bytes_per_scene'] / 2**20:.2f} MiB per scene ({o['points_per_scene']:.0f} points; "
-                f"KiB per file: {files}); input RGB + depth PNGs {o['input_bytes_per_scene'] / 2**20:.2f} MiB"
+                f"   output: {o['bytes_per_scene'] / 2**20:.2f} MiB per scene ({o['points_per_scene']:.0f} "
+                f"points; KiB per file: {files}); its inputs (RGB + depth PNG) "
+                f"{o['input_bytes_per_scene'] / 2**20:.2f} MiB"
             )
     lines.append("")
     lines.append(f"bench wall time {total_s:.0f} s")
-    for vd in verdicts:
-        lines.append("  " + vd)
+    lines.extend("  " + v for v in verdicts)
     return "\n".join(lines)
 
 

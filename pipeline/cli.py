@@ -134,6 +134,21 @@ def validate(
     typer.echo(f"config hash: {config_hash(cfg)}")
 
 
+@app.command("eval")
+def eval_(
+    config: Path = typer.Argument(..., help="Run config YAML whose stages are evaluated."),
+    gt: Path = typer.Option(..., "--gt", help="Ground truth: a manifest (JSONL/CSV/Parquet) or rgbd_manifest.json."),
+    out_json: Path = typer.Option(None, "--json", help="Also write the full report as JSON."),
+    ablation: bool = typer.Option(False, "--ablation", help="Compare every fusion method (and trims) on the frames."),
+    frames: list[str] = typer.Option([], "--frames", help="Only frames whose image_id matches this glob (repeatable)."),
+    set_: list[str] = typer.Option([], "--set", help=SET_HELP),
+) -> None:
+    """Run the config's stages in process on frames with ground truth and report the errors."""
+    from pipeline.eval import eval_command
+
+    raise typer.Exit(eval_command(config, gt, out_json, ablation, set_, frames=frames))
+
+
 @app.command()
 def doctor() -> None:
     """Versions, GPU, which backends import, and whether `import pipeline` is this project."""

@@ -33,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
+from operators.backends.base import BackendUnavailable
 from operators.backends.input import decode_depth
 from operators.geometry import metrics
 from operators.geometry.camera import K_as_3x3
@@ -140,7 +141,8 @@ def convert_rgbd_manifest(path: Path) -> tuple[list[dict], list[dict]]:
             for k, b in enumerate(boxes):
                 cid = cat_ids.setdefault(b.category, len(cat_ids) + 1)
                 x, y, w, h = b.bbox_xywh
-                anns.append({"id": k + 1, "category_id": cid, "bbox": [x, y, w, h], "area": w * h, "iscrowd": 0})
+                ann = {"id": k + 1, "category_id": cid, "bbox": [x, y, w, h], "area": w * h}
+                anns.append({**ann, "iscrowd": 0})
                 b3d.append({"annotation": k, "corners_cam": b.corners_cam.tolist()})
             row["annotations"] = anns
             row["boxes_3d"] = b3d
@@ -149,7 +151,11 @@ def convert_rgbd_manifest(path: Path) -> tuple[list[dict], list[dict]]:
     return rows, categories
 
 
-def write_manifest(rows: list[dict], folder: Path, categories: list[dict] | None = None) -> tuple[Path, Path | None]:
+def write_manifest(
+    rows: list[dict],
+    folder: Path,
+    categories: list[dict] | None = None,
+) -> tuple[Path, Path | None]:
     """Write rows as `gt.jsonl` (and `categories.json`) in `folder`; returns their paths.
 
     Use it to make degraded variants of a ground-truth manifest, e.g. an extra `K_wrong` column
@@ -291,7 +297,7 @@ def evaluate_frame(batch: dict, i: int, scene: dict, filters: FilterConfig, cham
     pred_cam = (coord - t) @ R  # the scene's points back in the camera frame: Rᵀ(P − t)
 
     # The scene's depth: its calibrated, filtered points at their pixels (float, from the points
-    # rather than the stored uint16 `depth_mm`, which saturates at 65.535 m — counted apart).
+    # rather than the stored uint16 `depth_mm`, which holds 0 beyond 65.535 m — counted apart).
     dep = _points_depth_map(pred_cam, np.asarray(cam["K"]), H, W)
     m = metrics.depth_metrics(dep, gdepth)
     out.update(
@@ -301,7 +307,7 @@ def evaluate_frame(batch: dict, i: int, scene: dict, filters: FilterConfig, cham
         depth_coverage=m["coverage"],
     )
     out["depth_scale_err"] = metrics.scale_factor_error(dep, gdepth)
-    out["depth_mm_saturated_px"] = int(np.count_nonzero(scene["depth_mm"] == np.iinfo(np.uint16).max))
+    out["depth_mm_beyond_range_px"] = int(np.count_nonzero((scene["depth_mm"] == 0) & (dep > 65.535)))
 
     cal = cam["calibration"]
     out["calib_method"] = cal.get("method")
@@ -323,7 +329,8 @@ def evaluate_frame(batch: dict, i: int, scene: dict, filters: FilterConfig, cham
     out["gravity_deg"] = out["gravity_roll_deg"] = out["gravity_pitch_deg"] = float("nan")
     if gt["g_cam"] is not None:
         ge = metrics.gravity_errors(np.asarray(cam["g_cam"]), gt["g_cam"])
-        out.update(gravity_deg=ge["angle_deg"], gravity_roll_deg=ge["roll_deg"], gravity_pitch_deg=ge["pitch_deg"])
+        out["gravity_deg"] = ge["angle_deg"]
+        out["gravity_roll_deg"], out["gravity_pitch_deg"] = ge["roll_deg"], ge["pitch_deg"]
     h_pred = cam.get("camera_height_m")
     out["camera_height_err_m"] = (
         float(h_pred) - float(gt["camera_height_m"])
@@ -346,7 +353,8 @@ def evaluate_frame(batch: dict, i: int, scene: dict, filters: FilterConfig, cham
     if gt["g_cam"] is not None:
         # Gravity frames with the camera at the origin: rotation errors count, the origin's height does not.
         R_gt = R_world_from_gravity(gt["g_cam"])
-        out["chamfer_world_m"] = metrics.chamfer_distance(coord - t, gt_cam @ R_gt.T, chamfer_voxel_m)["chamfer"]
+        ch = metrics.chamfer_distance(coord - t, gt_cam @ R_gt.T, chamfer_voxel_m)
+        out["chamfer_world_m"] = ch["chamfer"]
 
     out.update(box_center_err_m=float("nan"), box_iou=float("nan"), n_boxes=0)
     if gt["boxes_3d"]:
@@ -430,7 +438,8 @@ def evaluate(
     if cfg.limit is not None:
         rows = rows[: cfg.limit]
     if not rows:
-        raise ValueError(f"no frames to evaluate in {gt_manifest}" + (f" matching {list(frames)}" if frames else ""))
+        which = f" matching {list(frames)}" if frames else ""
+        raise ValueError(f"no frames to evaluate in {gt_manifest}{which}")
     with tempfile.TemporaryDirectory(prefix="lift3d-eval-") as tmp:
         # Through the manifest source itself, so rows reach the stages exactly as in a run.
         man, cats = write_manifest(rows, Path(tmp), categories)
@@ -443,12 +452,13 @@ def evaluate(
         if getattr(cfg.stages, n) is not None
     ]
     filters = FilterConfig(**cfg.filters.model_dump())
-    lift = LiftStage(categories, fusion_method=cfg.fusion.method, fusion_trim=cfg.fusion.trim, filters=filters)
+    fusion = cfg.fusion
+    lift = LiftStage(categories, fusion_method=fusion.method, fusion_trim=fusion.trim, filters=filters)
     decode = DecodeStage()
 
     per_frame, failed, abl = [], [], {}
     for batch in _batches(src_rows, BATCH_ROWS):
-        batch = fetch_batch(batch)
+        batch = fetch_batch(batch, cfg.storage_options)
         batch = decode(batch)
         for _, stage in stages:
             batch = stage(batch)
@@ -551,20 +561,30 @@ def print_report(report: dict, per_frame: bool = True) -> None:
     console.print(f"{n_ok} frame(s) evaluated, {n_failed} failed, {report['wall_s']:.1f}s", highlight=False)
 
 
-def eval_command(config: Path, gt: Path, out_json: Path | None, ablation: bool, set_: list[str]) -> int:
-    """`lift3d eval CONFIG --gt MANIFEST [--json OUT] [--ablation] [--set k=v]`; returns the exit code:
-    0 when every frame was evaluated, 1 when some failed (or none), 2 for a bad config or manifest."""
+def eval_command(
+    config: Path,
+    gt: Path,
+    out_json: Path | None,
+    ablation: bool,
+    set_: list[str],
+    frames: list[str] | None = None,
+) -> int:
+    """`lift3d eval CONFIG --gt MANIFEST [--json OUT] [--ablation] [--set k=v] [--frames GLOB]`.
+
+    Prints the tables, writes the JSON report when asked, and returns the exit code: 0 when every
+    frame was evaluated, 1 when some failed (or none did), 2 for a bad config or manifest.
+    """
     import sys
 
     try:
         cfg = load_config(config, set_)
-        report = evaluate(cfg, gt, ablation=ablation)
-    except (ConfigError, ValueError) as e:
+        report = evaluate(cfg, gt, ablation=ablation, frames=frames or None)
+    except (ConfigError, ValueError, BackendUnavailable) as e:
         print(str(e), file=sys.stderr)
         return 2
     print_report(report)
     if out_json is not None:
         Path(out_json).parent.mkdir(parents=True, exist_ok=True)
-        Path(out_json).write_text(json.dumps(report, indent=1))
+        Path(out_json).write_text(json.dumps(report, indent=1, allow_nan=False))
         print(f"report written to {out_json}")
     return 0 if report["frames"] and not report["failed"] else 1

@@ -279,7 +279,8 @@ def read_sunrgbd_boxes(label_path: Path, Rtilt: np.ndarray) -> list[Box3D]:
         a = np.arctan2(oy, ox)
         axes = np.array([[np.cos(a), np.sin(a), 0.0], [-np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
         corners_up = _box_corners(centroid, axes, np.array([hl, hw, hh]))
-        boxes.append(Box3D(name, (float(xmin - 1.0), float(ymin - 1.0), float(w2d), float(h2d)), corners_up @ M))
+        bbox = (float(xmin - 1.0), float(ymin - 1.0), float(w2d), float(h2d))
+        boxes.append(Box3D(name, bbox, corners_up @ M))
     return boxes
 
 

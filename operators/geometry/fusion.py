@@ -145,7 +145,10 @@ def calibrate(
     m = met[ok].astype(np.float64)
     scale, shift = _fit(method, r, m)
     if trim > 0:
-        resid = np.abs(_apply(method, r, scale, shift) - m) / m
+        # |log ratio| ranks an over- and an under-estimate by the same factor equally (|fit − m|/m
+        # would drop more of the pixels whose metric value rose, biasing the scale).
+        with np.errstate(divide="ignore", invalid="ignore"):
+            resid = np.abs(np.log(np.maximum(_apply(method, r, scale, shift), 1e-12) / m))
         keep = resid <= np.quantile(resid, 1.0 - trim)
         if keep.sum() >= MIN_VALID_PIXELS:
             r, m = r[keep], m[keep]

@@ -26,7 +26,7 @@ NAN = float("nan")
 def _same_shape(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray | None) -> np.ndarray:
     """(H, W) bool of pixels where both maps hold a finite positive depth (and `valid`)."""
     if pred.shape != gt.shape or pred.ndim != 2:
-        raise GeometryError(f"predicted {pred.shape} and ground-truth {gt.shape} depth must be the same (H, W)")
+        raise GeometryError(f"predicted {pred.shape} and true {gt.shape} depth must be the same (H, W)")
     ok = np.isfinite(gt) & (gt > 0) & np.isfinite(pred) & (pred > 0)
     if valid is not None:
         v = np.asarray(valid, dtype=bool)
@@ -196,8 +196,9 @@ def aabb_of_points(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def box_center_error(center_pred: np.ndarray, center_gt: np.ndarray) -> float:
     """Euclidean distance between two (3,) box centres in the same frame, metres."""
-    d = np.asarray(center_pred, dtype=np.float64).reshape(3) - np.asarray(center_gt, dtype=np.float64).reshape(3)
-    return float(np.linalg.norm(d))
+    a = np.asarray(center_pred, dtype=np.float64).reshape(3)
+    b = np.asarray(center_gt, dtype=np.float64).reshape(3)
+    return float(np.linalg.norm(a - b))
 
 
 def aabb_iou(center_a: np.ndarray, size_a: np.ndarray, center_b: np.ndarray, size_b: np.ndarray) -> float:

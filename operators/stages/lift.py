@@ -130,7 +130,10 @@ class LiftStage:
             else {},
             "skipped_annotations": skipped,
         }
-        depth_mm = np.clip(np.round(res.depth_m * 1000.0), 0, 65535).astype(np.uint16)
+        # uint16 millimetres reach 65.535 m; farther depths are stored as 0 (invalid), never clipped
+        # to a wrong value (the points in coord.npy keep them).
+        mm = np.round(res.depth_m * 1000.0)
+        depth_mm = np.where(mm <= 65535, mm, 0).astype(np.uint16)
         summary = {
             "dataset": str(batch["dataset"][i]) if "dataset" in batch else "",
             "width": W,

@@ -196,6 +196,15 @@ class _Stage:
             raise RowError(f"source row has no {column!r} value")
         return meta[column]
 
+    def _depth_input(self, batch: dict, i: int, column: str) -> np.ndarray:
+        """The depth-like map a source row names in `column`, decoded with its scale and brought
+        to the (possibly downscaled) image's size; (H, W) float32."""
+        meta = meta_of(batch, i)
+        d = decode_depth(self._bytes(batch, i, column), meta.get(f"{column}_scale", meta.get("depth_scale")), column)
+        d = _follow_downscale(d, batch, i)
+        check_size(d, batch["image"][i], column)
+        return d
+
     def _bytes(self, batch: dict, i: int, column: str) -> bytes:
         col = f"{column}_bytes"
         if col not in batch:
@@ -274,12 +283,7 @@ class MetricDepthStage(_Stage):
         column = self.spec.get("column") or "depth"
 
         def one(i: int) -> dict:
-            meta = meta_of(batch, i)
-            d = decode_depth(
-                self._bytes(batch, i, column), meta.get(f"{column}_scale", meta.get("depth_scale")), column
-            )
-            d = _follow_downscale(d, batch, i)
-            check_size(d, batch["image"][i], column)
+            d = self._depth_input(batch, i, column)
             valid = np.isfinite(d) & (d > 0)
             if self.backend == "fake":
                 if self.options.get("delay_s"):  # a model's latency, for tests that need pacing
@@ -318,11 +322,7 @@ class RelativeDepthStage(_Stage):
                 kind = self.options.get("kind", "scale_invariant_depth")
             if kind not in RELATIVE_KINDS:
                 raise RowError(f"relative depth kind unknown ({kind!r}); set stages.relative_depth.kind")
-            raw = decode_depth(
-                self._bytes(batch, i, column), meta.get(f"{column}_scale", meta.get("depth_scale")), column
-            )
-            raw = _follow_downscale(raw, batch, i)
-            check_size(raw, batch["image"][i], column)
+            raw = self._depth_input(batch, i, column)
             valid = np.isfinite(raw) & (raw > 0)
             if self.backend == "fake":
                 raw, _ = relative_from_metric(

@@ -37,12 +37,15 @@ NOISY_METRIC = {"backend": "fake", "column": "depth", "options": {"rel_noise": 0
 def gt():
     root = rgbd_readers.shared_data_root()
     if root is None:
-        pytest.skip(f"shared reference data not found (set ${rgbd_readers.ENV_VAR} or place it at ../shared/data)")
+        pytest.skip(f"shared reference data not found (set ${rgbd_readers.ENV_VAR} or use ../shared/data)")
     return root / "rgbd_manifest.json"
 
 
+UNUSED = {"source": {"type": "folder", "path": "unused"}, "output": "unused"}  # eval reads --gt instead
+
+
 def _cfg(stages: dict, **extra):
-    return load_config({"source": {"type": "folder", "path": "unused"}, "output": "unused", "stages": stages, **extra})
+    return load_config({**UNUSED, "stages": stages, **extra})
 
 
 def _by_id(report: dict) -> dict:
@@ -86,7 +89,7 @@ def test_ground_truth_inputs_give_zero_errors(exact):
         assert f["depth_coverage"] > 0.9, iid  # the filters drop edges and far points only
         assert f["chamfer_cam_m"] < 0.01, iid  # the filtered-away edge points, 5 cm voxels
     # KITTI's far points exceed the uint16 millimetre depth_mm (65.535 m): counted, not hidden
-    assert frames["metric3d_kitti_nyu_demo/0000000050.png"]["depth_mm_saturated_px"] > 0
+    assert frames["metric3d_kitti_nyu_demo/0000000050.png"]["depth_mm_beyond_range_px"] > 0
 
 
 def test_ground_truth_gravity_on_sunrgbd(gt):
@@ -115,13 +118,15 @@ def test_relative_depth_calibrated_against_noisy_metric(gt):
     assert len(r["frames"]) == 4, r["failed"]
     for f in r["frames"]:
         assert f["raw_abs_rel"] > 0.05, f["image_id"]  # 10 % noise + 2 px blur
-        assert f["depth_abs_rel"] < 0.1 * f["raw_abs_rel"], f["image_id"]  # the shape is exact, the scale fitted
+        # the relative map's shape is exact and its scale fitted: far below the metric map's error
+        assert f["depth_abs_rel"] < 0.1 * f["raw_abs_rel"], f["image_id"]
         assert abs(f["calib_scale_err"]) < 0.01 and f["calib_method"] == "mean_ratio", f["image_id"]
     s = r["ablation"]["summary"]
     assert set(METHODS_FOR_KIND["scale_invariant_depth"]) <= s.keys() and "mean_ratio trim 0.1" in s
+    raw_abs_rel = s["metric_only"]["abs_rel"]["mean"]
     for method, m in s.items():
         if method != "metric_only":
-            assert m["abs_rel"]["n"] == 4 and m["abs_rel"]["mean"] < 0.5 * s["metric_only"]["abs_rel"]["mean"], method
+            assert m["abs_rel"]["n"] == 4 and m["abs_rel"]["mean"] < 0.5 * raw_abs_rel, method
 
 
 def test_affine_disparity_needs_the_disparity_fit(gt):
@@ -147,7 +152,8 @@ def test_ten_percent_wrong_focal(gt, exact, tmp_path):
         K[1, 1] *= 1.1
         row["K_wrong"] = K.tolist()
     manifest, _ = write_manifest(rows, tmp_path, cats)
-    r = evaluate(_cfg({**INPUT, "intrinsics": {"backend": "input", "column": "K_wrong"}}), manifest, frames=MIXED)
+    wrong = _cfg({**INPUT, "intrinsics": {"backend": "input", "column": "K_wrong"}})
+    r = evaluate(wrong, manifest, frames=MIXED)
     base = _by_id(exact)
     assert len(r["frames"]) == 4, r["failed"]
     for f in r["frames"]:
@@ -175,7 +181,7 @@ def test_gravity_noise_and_metric_bias(gt):
 
 def test_eval_command_writes_strict_json(gt, tmp_path, capsys):
     cfg = tmp_path / "eval.yaml"
-    cfg.write_text(json.dumps({"source": {"type": "folder", "path": "unused"}, "output": "unused", "stages": INPUT}))
+    cfg.write_text(json.dumps({**UNUSED, "stages": INPUT}))
     out = tmp_path / "report.json"
     code = eval_command(cfg, gt, out, False, ["limit=1"], frames=["open3d_other_formats/*"])
     assert code == 0

@@ -2,7 +2,6 @@
 
 import json
 
-import pytest
 import s3fs
 
 from pipeline import runner
@@ -11,22 +10,6 @@ from pipeline.config import RunConfig
 from pipeline.demo import demo_config, write_demo_data
 from pipeline.storage import open_root
 from pipeline.writer import load_scene
-
-
-@pytest.fixture(scope="module")
-def s3_endpoint():
-    from moto import server as server_mod
-
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setenv("AWS_ACCESS_KEY_ID", "testing")
-        mp.setenv("AWS_SECRET_ACCESS_KEY", "testing")
-        server = server_mod.ThreadedMotoServer(ip_address="127.0.0.1", port=0, verbose=False)
-        server.start()
-        host, port = server.get_host_and_port()
-        try:
-            yield f"http://{host}:{port}"
-        finally:
-            server.stop()
 
 
 def test_run_and_resume_with_source_and_output_on_s3(ray_local, s3_endpoint, tmp_path):
