@@ -10,7 +10,9 @@ Four parts, each in its own subprocess so that its thread settings and its peak 
            single-threaded, broken down by sub-step, against a plain NumPy reference (scale +
            back-projection + transform + colour gather) and the memory-bandwidth floor.
   e2e      images/s through Ray (runner.run, num_cpus=2) against a sequential in-process loop over
-           the same operators (fetch → decode → stages → lift → write → commit) on demo data.
+           the same batch functions (fetch → decode → stages → lift → write → commit), recorded from
+           runner.build_dataset so the two cannot drift apart, on demo data; CPU time per image of
+           every process involved, to separate Ray's own cost from contention on a shared machine.
   commits  loading 2 M committed ids on resume (commits.bench_load), before and after compaction.
 
 Run it from the repository root (it imports tests.tiny_models). `--quick` is a smaller run.
@@ -55,7 +57,6 @@ SINGLE_THREAD_ENV = {
         "NUMEXPR_NUM_THREADS",
     )
 }
-RESULT_PARTS = ("models", "cpu", "e2e_seq", "e2e_seq_threads", "e2e_ray", "commits")
 
 
 def sizes(quick: bool) -> dict:
@@ -131,12 +132,9 @@ def limit_threads() -> str:
 
 
 def object_column(values: list):
-    import numpy as np
+    from operators.stages.base import object_column as column
 
-    out = np.empty(len(values), dtype=object)
-    for i, v in enumerate(values):
-        out[i] = v
-    return out
+    return column(values)
 
 
 def machine() -> dict:
@@ -633,17 +631,78 @@ def part_cpu(work: Path, q: dict) -> dict:
 
 
 # ----------------------------------------------------------------------------- part: e2e
-def e2e_config(data: Path, output: Path) -> dict:
+def e2e_config(data: Path, output: Path, rows_per_block: int | None = None) -> dict:
     """The demo's config (pipeline/demo.py) on the bench's demo data, Ray on 2 CPUs."""
     from pipeline.demo import demo_config
 
     raw = demo_config(data, output)
     raw["ray"]["num_cpus"] = 2
+    if rows_per_block:
+        raw["ray"]["rows_per_block"] = rows_per_block
     return raw
 
 
+class PlanRecorder:
+    """Stands in for `ray.data` while runner.build_dataset runs and records its map_batches calls, so
+    the sequential loop runs exactly the batch functions, with exactly the arguments, of the Ray job."""
+
+    class ActorPoolStrategy:
+        def __init__(self, **_kwargs) -> None:
+            pass
+
+    def __init__(self) -> None:
+        self.steps: list[tuple[object, dict, dict | None]] = []
+
+    def from_arrow(self, _table):
+        return self
+
+    def repartition(self, _n: int):
+        return self
+
+    def map_batches(self, fn, *, fn_kwargs=None, fn_constructor_kwargs=None, **_options):
+        self.steps.append((fn, dict(fn_kwargs or {}), fn_constructor_kwargs))
+        return self
+
+    def __getattr__(self, name: str):
+        raise AttributeError(
+            f"runner.build_dataset calls ray.data / Dataset.{name}, which pipeline/bench.py's PlanRecorder "
+            "does not know: add it there so the sequential loop still mirrors the Ray job"
+        )
+
+
+def recorded_steps(cfg, table, categories: list, attempts: dict) -> list[tuple[str, Callable[[dict], dict]]]:
+    """(label, batch → batch) for every map_batches of runner.build_dataset, in order; actor stages
+    are constructed once here, as an actor would be. Real Ray is never imported."""
+    import types
+
+    from pipeline import runner
+
+    rec = PlanRecorder()
+    fake = types.ModuleType("ray")
+    fake.data = rec
+    saved = sys.modules.get("ray")
+    sys.modules["ray"] = fake
+    try:
+        runner.build_dataset(cfg, table, categories, attempts)
+    finally:
+        if saved is None:
+            del sys.modules["ray"]
+        else:
+            sys.modules["ray"] = saved
+    steps = []
+    for fn, kwargs, ctor in rec.steps:
+        label = str((ctor or kwargs).get("name") or getattr(fn, "__name__", "step").strip("_"))
+        if ctor is not None:
+            obj = fn(**ctor)
+            steps.append((label, lambda b, obj=obj, kw=kwargs: obj(b, **kw)))
+        else:
+            steps.append((label, lambda b, fn=fn, kw=kwargs: fn(b, **kw)))
+    return steps
+
+
 def part_e2e_seq(work: Path, q: dict) -> dict:
-    """The same operators as the Ray job, called one block after another in this process."""
+    """The Ray job's own batch functions (recorded from runner.build_dataset), called one block after
+    another in this one process."""
     threads = limit_threads() if os.environ.get("OMP_NUM_THREADS") == "1" else "library defaults"
     import numpy as np
 
@@ -651,52 +710,32 @@ def part_e2e_seq(work: Path, q: dict) -> dict:
     from pipeline.config import RunConfig
 
     data = work / "demo"
-    out = work / f"seq_out_{os.getpid()}"
-    cfg = RunConfig.model_validate(e2e_config(data, out))
+    tag = "seq_1t" if os.environ.get("OMP_NUM_THREADS") == "1" else "seq_mt"
+    cfg = RunConfig.model_validate(e2e_config(data, work / f"{tag}_out", q.get("rows_per_block")))
+    warm_cfg = RunConfig.model_validate(e2e_config(data, work / f"{tag}_warmup", q.get("rows_per_block")))
     table, _summary, attempts, categories = runner.plan_input(cfg, False, False)
-    so = cfg.storage_options
+    runner.plan_input(warm_cfg, False, False)
+    steps = recorded_steps(cfg, table, categories, attempts)
+    warm_steps = recorded_steps(warm_cfg, table, categories, attempts)
     bs = cfg.ray.rows_per_block
-    steps: list[tuple[str, Callable[[dict], dict]]] = [
-        ("fetch", lambda b: runner._fetch(b, so)),
-        ("decode", lambda b: runner._decode(b, 100_000_000)),
-    ]
-    for name in runner.STAGE_ORDER:
-        st = getattr(cfg.stages, name)
-        if st is None:
-            continue
-        spec = runner._stage_spec(st)
-        if st.backend in runner.CHEAP_BACKENDS:
-            steps.append((name, lambda b, n=name, sp=spec: runner._run_stage(b, n, sp)))
-        else:
-            actor = runner._ModelStage(name, spec)
-            steps.append((name, actor))
-    # As runner.build_dataset passes them to the write tasks.
-    lift_kwargs = {
-        "categories": categories,
-        "fusion_method": cfg.fusion.method,
-        "fusion_trim": cfg.fusion.trim,
-        "filters": cfg.filters.model_dump(),
-    }
     statuses: list[str] = []
 
-    def run_block(tbl, output: str, times: dict | None) -> None:
+    def run_block(tbl, steps, times: dict | None) -> None:
         batch = {c: np.array(tbl[c].to_pylist(), dtype=object) for c in tbl.column_names}
         laps = Laps()
         for name, fn in steps:
             batch = fn(batch)
             laps.lap(name)
-        res = runner._lift_write(batch, output, so, lift_kwargs, attempts)
-        laps.lap("lift + write + commit")
         if times is not None:
             for k, (_w, c) in laps.T.items():
                 times[k] = times.get(k, 0.0) + c
-            statuses.extend(res["status"])
+            statuses.extend(batch["status"])
 
-    run_block(table.slice(0, bs), str(work / f"seq_warmup_{os.getpid()}"), None)  # imports, caches
+    run_block(table.slice(0, bs), warm_steps, None)  # imports and caches, into another output root
     times: dict[str, float] = {}
     t0, c0 = time.perf_counter(), time.process_time()
     for start in range(0, table.num_rows, bs):
-        run_block(table.slice(start, bs), str(out), times)
+        run_block(table.slice(start, bs), steps, times)
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     n = table.num_rows
     return {
@@ -704,6 +743,7 @@ def part_e2e_seq(work: Path, q: dict) -> dict:
         "n": n,
         "ok": sum(1 for s in statuses if s == "ok"),
         "rows_per_block": bs,
+        "steps": [name for name, _ in steps],
         "wall_s": wall,
         "cpu_s": cpu,
         "images_per_s": n / wall,
@@ -732,21 +772,35 @@ class MemorySampler(threading.Thread):
         self.available = True
 
     @staticmethod
-    def cpu_seconds() -> float | None:
-        """User + system CPU seconds of this process and its live descendants (Ray's processes)."""
+    def cpu_by_process() -> dict[int, tuple[str, float]] | None:
+        """pid → (name, user + system CPU seconds) of this process ("driver") and its live descendants
+        (Ray's GCS, raylet, workers titled ray::<task>, Ray Data's actors)."""
         try:
             import psutil
         except ImportError:
             return None
         me = psutil.Process()
-        total = 0.0
+        out = {}
         for p in [me, *me.children(recursive=True)]:
             try:
                 ct = p.cpu_times()
+                name = "driver" if p.pid == me.pid else p.name()
             except (psutil.NoSuchProcess, psutil.AccessDenied, psutil.ZombieProcess):
                 continue
-            total += ct.user + ct.system
-        return total
+            out[p.pid] = (name, ct.user + ct.system)
+        return out
+
+    @staticmethod
+    def cpu_delta(before: dict | None, after: dict | None) -> dict[str, float] | None:
+        """CPU seconds per process name between two cpu_by_process() snapshots (new processes in full)."""
+        if before is None or after is None:
+            return None
+        out: dict[str, float] = {}
+        for pid, (name, cpu) in after.items():
+            # A worker is titled ray::<task> while it runs one and ray::IDLE between tasks.
+            label = "Ray workers" if name.startswith(("ray::MapBatches", "ray::IDLE")) else name
+            out[label] = out.get(label, 0.0) + cpu - (before[pid][1] if pid in before else 0.0)
+        return dict(sorted(out.items(), key=lambda kv: -kv[1]))
 
     def sample(self) -> tuple[int, int, int]:
         import psutil
@@ -830,11 +884,11 @@ def part_e2e_ray(work: Path, q: dict) -> dict:
     outputs = []
     for label in ("cold (first job after ray.init)", "warm (second job, same workers)"):
         out = work / f"ray_out_{len(runs)}"
-        cfg = RunConfig.model_validate(e2e_config(data, out))
-        c0 = sampler.cpu_seconds()
+        cfg = RunConfig.model_validate(e2e_config(data, out, q.get("rows_per_block")))
+        before = sampler.cpu_by_process()
         s = runner.run(cfg, progress=False)
-        c1 = sampler.cpu_seconds()
-        cpu = None if c0 is None or c1 is None else c1 - c0
+        by_proc = sampler.cpu_delta(before, sampler.cpu_by_process())
+        cpu = None if by_proc is None else sum(by_proc.values())
         runs.append(
             {
                 "run": label,
@@ -847,9 +901,17 @@ def part_e2e_ray(work: Path, q: dict) -> dict:
                 # CPU of the driver and every Ray process (GCS, raylet, workers) over the job.
                 "cpu_s": cpu,
                 "cpu_ms_per_image": None if cpu is None or not s.ok else 1000 * cpu / s.ok,
+                "cpu_ms_per_image_by_process": None
+                if by_proc is None or not s.ok
+                else {k: 1000 * v / s.ok for k, v in by_proc.items()},
             }
         )
         outputs.append(out)
+    # What Ray's processes burn between jobs (heartbeats, metrics, Ray Data's actors), once warm.
+    idle_s = 3.0
+    before = sampler.cpu_by_process()
+    time.sleep(idle_s)
+    idle_cpu = sampler.cpu_delta(before, sampler.cpu_by_process())
     t = time.perf_counter()
     ray.shutdown()
     shutdown_s = time.perf_counter() - t
@@ -868,9 +930,11 @@ def part_e2e_ray(work: Path, q: dict) -> dict:
     return {
         "init_s": init_s,
         "shutdown_s": shutdown_s,
-        "rows_per_block": RunConfig.model_validate(e2e_config(data, outputs[0])).ray.rows_per_block,
+        "rows_per_block": cfg.ray.rows_per_block,
         "runs": runs,
         "memory": {**mem, "idle_pss_mib": idle[1] / 2**20, "idle_rss_mib": idle[0] / 2**20},
+        # Share of one core Ray's processes burn while no job runs (heartbeats, metrics, actors).
+        "idle_cpu_pct_of_core": None if idle_cpu is None else 100 * sum(idle_cpu.values()) / idle_s,
         "driver_peak_rss_mib": peak_rss_mib(),
         "output": {
             "scenes": len(per_scene),
@@ -910,7 +974,7 @@ PARTS = {
 
 
 # ----------------------------------------------------------------------------- driver
-def run_part(name: str, work: Path, quick: bool, single_thread: bool) -> dict:
+def run_part(name: str, work: Path, quick: bool, single_thread: bool, rows_per_block: int | None = None) -> dict:
     """Run one part in a fresh interpreter; returns its result dict, or {"error": ...}."""
     out = work / f"result_{name}.json"
     env = dict(os.environ)
@@ -922,6 +986,8 @@ def run_part(name: str, work: Path, quick: bool, single_thread: bool) -> dict:
     cmd = [sys.executable, "-m", "pipeline.bench", "--part", name, "--work", str(work), "--out", str(out)]
     if quick:
         cmd.append("--quick")
+    if rows_per_block:
+        cmd += ["--rows-per-block", str(rows_per_block)]
     busy0, ours0 = machine_busy_s(), children_cpu_s()
     t = time.perf_counter()
     proc = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True)
@@ -1150,6 +1216,14 @@ def report(results: dict, mach: dict, quick: bool, total_s: float) -> str:
             f"time from the first to the last; Ray idle {f1(mem['idle_pss_mib'], 0)} MiB PSS, peak "
             f"{f1(mem['pss_mib'], 0)} MiB PSS / {f1(mem['rss_mib'], 0)} MiB RSS summed"
         )
+    if ray_ok:
+        r = results["e2e_ray"]
+        by_proc = r["runs"][-1].get("cpu_ms_per_image_by_process") or {}
+        top = ", ".join(f"{k} {v:.0f}" for k, v in list(by_proc.items())[:7])
+        lines.append(
+            f"   Ray warm job, CPU ms/image by process: {top}; Ray idle between jobs burns "
+            f"{f1(r.get('idle_cpu_pct_of_core'), 0)} % of a core"
+        )
     if seq_ok:
         steps = results["e2e_seq"]["cpu_ms_per_image_by_step"]
         lines.append("   sequential CPU ms/image by step: " + ", ".join(f"{k} {v:.1f}" for k, v in steps.items()))
@@ -1239,12 +1313,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="a smaller run (about a minute)")
     ap.add_argument("--parts", default="models,cpu,e2e,commits", help="comma list of models,cpu,e2e,commits")
     ap.add_argument("--json", type=Path, help="also write every result as JSON here")
+    ap.add_argument("--rows-per-block", type=int, help="e2e: images per Ray block / write task (default: the demo's 4)")
     ap.add_argument("--keep", type=Path, help="work in this folder and keep it (default: a temp folder, removed)")
     ap.add_argument("--part", choices=sorted(PARTS), help=argparse.SUPPRESS)
     ap.add_argument("--work", type=Path, help=argparse.SUPPRESS)
     ap.add_argument("--out", type=Path, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     q = sizes(args.quick)
+    q["rows_per_block"] = args.rows_per_block
 
     if args.part:  # a child: run one part, write its JSON
         res = PARTS[args.part](args.work, q)
@@ -1281,7 +1357,7 @@ def main(argv: list[str] | None = None) -> int:
             plan.append(("commits", False))
         for name, single in plan:
             print(f"  running {name} ...", end="", flush=True)
-            results[name] = run_part(name, work, args.quick, single)
+            results[name] = run_part(name, work, args.quick, single, args.rows_per_block)
             status = "failed" if "error" in results[name] else "done"
             print(f" {status} in {results[name]['part_wall_s']:.1f} s", flush=True)
     finally:
