@@ -82,6 +82,43 @@ def flying_pixels(depth_m: np.ndarray, valid: np.ndarray, rtol: float = 0.1, ksi
         return v & (np.abs(d - med) > rtol * med)
 
 
+def normal_planes(
+    X: np.ndarray, Y: np.ndarray, Z: np.ndarray, valid: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Per-pixel unit normals from the camera-frame coordinate planes X, Y, Z (each (H, W)).
+
+    The same rule as `normals_from_points` (the cross product of the horizontal and vertical
+    central differences, facing the camera), computed plane by plane, which is several times
+    faster than on an interleaved (H, W, 3) array. Returns (nx, ny, nz, ok), each (H, W); where ok
+    is False the normal is (0, 0, −1).
+    """
+    v = np.asarray(valid, dtype=bool)
+    H, W = v.shape
+    nx = np.zeros((H, W), np.float32)
+    ny = np.zeros((H, W), np.float32)
+    nz = np.full((H, W), -1.0, np.float32)
+    ok = np.zeros((H, W), bool)
+    if H < 3 or W < 3:
+        return nx, ny, nz, ok
+    c = (slice(1, -1), slice(1, -1))
+    ok[c] = v[1:-1, 2:] & v[1:-1, :-2] & v[2:, 1:-1] & v[:-2, 1:-1] & v[c]
+    ax, ay, az = (A[1:-1, 2:] - A[1:-1, :-2] for A in (X, Y, Z))  # d/du
+    bx, by, bz = (A[2:, 1:-1] - A[:-2, 1:-1] for A in (X, Y, Z))  # d/dv
+    cx = ay * bz - az * by
+    cy = az * bx - ax * bz
+    cz = ax * by - ay * bx
+    norm = np.sqrt(cx * cx + cy * cy + cz * cz)
+    good = ok[c] & (norm > 1e-12)
+    ok[c] = good
+    facing = cx * X[c] + cy * Y[c] + cz * Z[c]
+    with np.errstate(invalid="ignore", divide="ignore"):  # norm 0 where not good: masked below
+        inv = np.where(facing > 0, -1.0, 1.0).astype(np.float32) / norm
+        for out, comp in ((nx, cx), (ny, cy)):
+            out[c] = np.where(good, comp * inv, 0.0)
+        nz[c] = np.where(good, cz * inv, -1.0)
+    return nx, ny, nz, ok
+
+
 def normals_from_points(points: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Per-pixel unit normals from an (H, W, 3) camera-frame point map.
 
@@ -91,23 +128,8 @@ def normals_from_points(points: np.ndarray, valid: np.ndarray) -> tuple[np.ndarr
     get the normal (0, 0, −1), facing the camera, so a kept point never carries NaN).
     """
     p = np.asarray(points, dtype=np.float32)
-    v = np.asarray(valid, dtype=bool)
-    H, W = v.shape
-    dx = np.zeros_like(p)
-    dy = np.zeros_like(p)
-    dx[:, 1:-1] = p[:, 2:] - p[:, :-2]
-    dy[1:-1, :] = p[2:, :] - p[:-2, :]
-    ok = np.zeros((H, W), bool)
-    ok[1:-1, 1:-1] = v[1:-1, 2:] & v[1:-1, :-2] & v[2:, 1:-1] & v[:-2, 1:-1] & v[1:-1, 1:-1]
-    n = np.cross(dx, dy)
-    norm = np.sqrt(np.einsum("hwc,hwc->hw", n, n))
-    ok &= norm > 1e-12
-    with np.errstate(invalid="ignore", divide="ignore"):
-        n /= norm[..., None]
-    flip = np.einsum("hwc,hwc->hw", n, p) > 0
-    n[flip] *= -1
-    n[~ok] = (0.0, 0.0, -1.0)
-    return n, ok
+    nx, ny, nz, ok = normal_planes(p[..., 0], p[..., 1], p[..., 2], valid)
+    return np.stack([nx, ny, nz], -1), ok
 
 
 def voxel_downsample_indices(points: np.ndarray, voxel_m: float) -> np.ndarray:

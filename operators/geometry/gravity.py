@@ -279,6 +279,21 @@ def world_frame(
     up_facing = None
     if normals_cam is not None:
         up_facing = np.nan_to_num(np.asarray(normals_cam, dtype=np.float64) @ R[2]) > np.cos(np.radians(up_normal_deg))
+    return frame_from_heights(z, up_facing, g, R, gravity_method, origin_percentile)
+
+
+def frame_from_heights(
+    z: np.ndarray,
+    up_facing: np.ndarray | None,
+    g_cam: np.ndarray,
+    R: np.ndarray,
+    gravity_method: str = "given",
+    origin_percentile: float = 1.0,
+) -> WorldFrame:
+    """The world frame for a known gravity, from the points' heights z = R[2]·P_cam (N,) and which
+    of them face up: origin on the lowest horizontal surface (`floor`), else at the
+    `origin_percentile` of the heights (`percentile`)."""
+    g = _unit(g_cam, "g_cam")
     h = floor_height(z, up_facing)
     if h is not None:
         return WorldFrame(R, np.array([0.0, 0.0, -h]), g, gravity_method, "floor", -h)

@@ -13,8 +13,8 @@ import numpy as np
 from operators.geometry import filters
 from operators.geometry.errors import GeometryError
 from operators.geometry.fusion import Calibration, calibrate
-from operators.geometry.gravity import world_frame
-from operators.geometry.projection import backproject_map
+from operators.geometry.gravity import R_world_from_gravity, frame_from_heights, world_frame
+from operators.geometry.projection import ray_grid
 
 
 @dataclass(frozen=True)
@@ -112,30 +112,48 @@ def lift_depth(
     if cfg.flying_rtol is not None:
         drop("flying", filters.flying_pixels(depth_m, keep, cfg.flying_rtol))
 
-    pmap = backproject_map(np.where(keep, depth_m, 0), K)
-    nmap, nok = filters.normals_from_points(pmap, keep)
-    flat = np.flatnonzero(keep)
-    if flat.size == 0:
+    # Everything per pixel runs on (H, W) planes and 1-D arrays: strided (N, 3) gathers and
+    # interleaved cross products cost several times more (measured by `make bench`).
+    d = np.where(keep, depth_m, 0).astype(np.float32)
+    xr, yr = ray_grid(K, H, W)
+    X, Y, Z = d * xr[None, :], d * yr[:, None], d
+    nx, ny, nz, nok = filters.normal_planes(X, Y, Z, keep)
+    n_kept = int(np.count_nonzero(keep))
+    if n_kept == 0:
         raise GeometryError("no valid points left after filtering")
-    rows, cols = np.divmod(flat, W)
-    pts = pmap.reshape(-1, 3)[flat]
-    nrm = nmap.reshape(-1, 3)[flat]
+    rows, cols = np.nonzero(keep)
+    px, py, pz = X[keep], Y[keep], Z[keep]
+    qx, qy, qz, qok = nx[keep], ny[keep], nz[keep], nok[keep]
 
-    sample = flat.size if flat.size <= cfg.gravity_sample else cfg.gravity_sample
-    sub = (
-        np.random.default_rng(seed).choice(flat.size, size=sample, replace=False) if sample < flat.size else slice(None)
-    )
     # Only grid normals that were really computed may vote for the floor; on sparse depth (LiDAR)
     # almost none are, and the floor search then runs on positions alone.
-    nok_s = nok.reshape(-1)[flat][sub]
-    nrm_s = np.where(nok_s[:, None], nrm[sub], np.nan) if nok_s.mean() >= 0.2 else None
-    frame = world_frame(pts[sub], nrm_s, g_cam, gravity_method=gravity_method, seed=seed)
-
-    R = frame.R.astype(np.float32)
-    coord = pts @ R.T
-    coord += frame.t.astype(np.float32)
-    normal = nrm @ R.T
-    color = np.ascontiguousarray(rgb.reshape(-1, 3)[flat])
+    use_normals = qok.mean() >= 0.2
+    if g_cam is None:
+        sub = np.arange(n_kept)
+        if n_kept > cfg.gravity_sample:
+            sub = np.sort(np.random.default_rng(seed).choice(n_kept, size=cfg.gravity_sample, replace=False))
+        nrm_s = None
+        if use_normals:
+            nrm_s = np.stack([qx[sub], qy[sub], qz[sub]], 1)
+            nrm_s[~qok[sub]] = np.nan
+        frame = world_frame(np.stack([px[sub], py[sub], pz[sub]], 1), nrm_s, None, seed=seed)
+        R = frame.R
+    else:
+        R = R_world_from_gravity(g_cam)
+    R32 = R.astype(np.float32)
+    wx = R32[0, 0] * px + R32[0, 1] * py + R32[0, 2] * pz
+    wy = R32[1, 0] * px + R32[1, 1] * py + R32[1, 2] * pz
+    wz = R32[2, 0] * px + R32[2, 1] * py + R32[2, 2] * pz
+    mx = R32[0, 0] * qx + R32[0, 1] * qy + R32[0, 2] * qz
+    my = R32[1, 0] * qx + R32[1, 1] * qy + R32[1, 2] * qz
+    mz = R32[2, 0] * qx + R32[2, 1] * qy + R32[2, 2] * qz
+    if g_cam is not None:
+        up = (mz > np.float32(np.cos(np.radians(15.0)))) & qok if use_normals else None
+        frame = frame_from_heights(wz, up, g_cam, R, gravity_method)
+    wz += np.float32(frame.t[2])
+    coord = np.stack([wx, wy, wz], 1)
+    normal = np.stack([mx, my, mz], 1)
+    color = np.ascontiguousarray(rgb[keep])
 
     sel = None
     if cfg.voxel_m:
