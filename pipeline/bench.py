@@ -670,7 +670,7 @@ class PlanRecorder:
         )
 
 
-def recorded_steps(cfg, table, categories: list, attempts: dict) -> list[tuple[str, Callable[[dict], dict]]]:
+def recorded_steps(cfg, plan) -> list[tuple[str, Callable[[dict], dict]]]:
     """(label, batch → batch) for every map_batches of runner.build_dataset, in order; actor stages
     are constructed once here, as an actor would be. Real Ray is never imported."""
     import types
@@ -683,7 +683,7 @@ def recorded_steps(cfg, table, categories: list, attempts: dict) -> list[tuple[s
     saved = sys.modules.get("ray")
     sys.modules["ray"] = fake
     try:
-        runner.build_dataset(cfg, table, categories, attempts)
+        runner.build_dataset(cfg, plan)
     finally:
         if saved is None:
             del sys.modules["ray"]
@@ -713,10 +713,11 @@ def part_e2e_seq(work: Path, q: dict) -> dict:
     tag = "seq_1t" if os.environ.get("OMP_NUM_THREADS") == "1" else "seq_mt"
     cfg = RunConfig.model_validate(e2e_config(data, work / f"{tag}_out", q.get("rows_per_block")))
     warm_cfg = RunConfig.model_validate(e2e_config(data, work / f"{tag}_warmup", q.get("rows_per_block")))
-    table, _summary, attempts, categories = runner.plan_input(cfg, False, False)
-    runner.plan_input(warm_cfg, False, False)
-    steps = recorded_steps(cfg, table, categories, attempts)
-    warm_steps = recorded_steps(warm_cfg, table, categories, attempts)
+    plan = runner.plan_input(cfg, False, False)
+    warm_plan = runner.plan_input(warm_cfg, False, False)
+    table = plan.table
+    steps = recorded_steps(cfg, plan)
+    warm_steps = recorded_steps(warm_cfg, warm_plan)
     bs = cfg.ray.rows_per_block
     statuses: list[str] = []
 

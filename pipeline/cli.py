@@ -134,6 +134,30 @@ def validate(
     typer.echo(f"config hash: {config_hash(cfg)}")
 
 
+@app.command("index")
+def index_(
+    annotations: str = typer.Argument(..., help="COCO/Objects365 instances JSON (path or URL)."),
+    images: str = typer.Option(..., "--images", help="Folder/URL the JSON's file_name entries are relative to."),
+    out: str = typer.Option(..., "--out", help="Output folder/URL for index.json, categories.json, shard-*.parquet."),
+    dataset: str = typer.Option(None, "--dataset", help="Image-id prefix (default: the JSON's file stem)."),
+    shard_images: int = typer.Option(100_000, "--shard-images", help="Images per Parquet shard."),
+) -> None:
+    """Convert a huge COCO JSON into Parquet shards once (streaming, bounded memory); runs then use
+    `source: {type: index, path: OUT}`."""
+    from pipeline.coco_index import build_index
+    from pipeline.sources import SourceError
+
+    try:
+        info = build_index(annotations, images, out, dataset=dataset, shard_images=shard_images)
+    except (SourceError, ValueError, OSError) as e:
+        _fail(str(e))
+    c = info["counts"]
+    typer.echo(
+        f"indexed {c['images']} images, {c['annotations']} annotations into {c['shards']} shard(s) at {out} "
+        f"({c['error_rows']} rows with errors, {c['orphan_annotations']} annotations of unknown images)"
+    )
+
+
 @app.command("eval")
 def eval_(
     config: Path = typer.Argument(..., help="Run config YAML whose stages are evaluated."),

@@ -61,7 +61,14 @@ class ManifestSource(_Strict):
     dataset: str | None = Field(default=None, description="Dataset name prefixed to image ids (default: file stem).")
 
 
-Source = Annotated[FolderSource | CocoSource | ManifestSource, Field(discriminator="type")]
+class IndexSource(_Strict):
+    """Parquet shards written by `lift3d index` (million-image COCO/Objects365 runs)."""
+
+    type: Literal["index"] = "index"
+    path: str = Field(description="The folder/URL `lift3d index` wrote (index.json, shard-*.parquet).")
+
+
+Source = Annotated[FolderSource | CocoSource | ManifestSource | IndexSource, Field(discriminator="type")]
 
 
 # ---------------------------------------------------------------- stages
@@ -287,7 +294,9 @@ def relative_kind(stage: StageConfig) -> str | None:
 def _format_error(err: ValidationError, raw: dict) -> str:
     lines = []
     for e in err.errors():
-        loc = ".".join(str(p) for p in e["loc"] if not (isinstance(p, str) and p in ("folder", "coco", "manifest")))
+        loc = ".".join(
+            str(p) for p in e["loc"] if not (isinstance(p, str) and p in ("folder", "coco", "manifest", "index"))
+        )
         if e["type"] == "extra_forbidden":
             key = str(e["loc"][-1])
             parent_model = _model_at(raw, e["loc"][:-1])
@@ -310,7 +319,7 @@ def _model_at(raw: dict, loc: tuple) -> type[BaseModel] | None:
     model: type[BaseModel] = RunConfig
     node: Any = raw
     for part in loc:
-        if isinstance(part, int) or part in ("folder", "coco", "manifest"):
+        if isinstance(part, int) or part in ("folder", "coco", "manifest", "index"):
             continue
         field = model.model_fields.get(str(part))
         node = node.get(part, {}) if isinstance(node, dict) else {}
@@ -319,7 +328,9 @@ def _model_at(raw: dict, loc: tuple) -> type[BaseModel] | None:
         ann = field.annotation
         if part == "source":
             kind = node.get("type", "folder") if isinstance(node, dict) else "folder"
-            model = {"folder": FolderSource, "coco": CocoSource, "manifest": ManifestSource}.get(kind, FolderSource)
+            model = {"folder": FolderSource, "coco": CocoSource, "manifest": ManifestSource, "index": IndexSource}.get(
+                kind, FolderSource
+            )
             continue
         candidates = [a for a in getattr(ann, "__args__", (ann,)) if isinstance(a, type) and issubclass(a, BaseModel)]
         if not candidates:

@@ -19,7 +19,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from pipeline.commits import CommitLog, batch_key
-from pipeline.config import ConfigError, RunConfig, config_hash
+from pipeline.config import ConfigError, IndexSource, RunConfig, config_hash
 from pipeline.sources import load_source
 from pipeline.storage import open_root
 from pipeline.writer import read_run_json, write_index_part, write_run_json, write_scene
@@ -194,7 +194,21 @@ def _stage_spec(stage) -> dict:
     return stage.model_dump(mode="json")
 
 
-def plan_input(cfg: RunConfig, retry_failed: bool, force_config: bool) -> tuple[pa.Table, RunSummary, dict, list]:
+@dataclass
+class InputPlan:
+    """What a run must do. Small sources come as one table; an index comes as its shard files,
+    read by the workers (the driver only reads their image_id columns)."""
+
+    table: pa.Table | None
+    shards: list[str]
+    n_todo: int
+    summary: RunSummary
+    attempts: dict
+    categories: list
+    skip: set = field(default_factory=set)
+
+
+def plan_input(cfg: RunConfig, retry_failed: bool, force_config: bool) -> InputPlan:
     """Resolve what this run must do: the rows still to lift, and the run.json checks."""
     root = open_root(cfg.output, cfg.storage_options)
     h = config_hash(cfg)
@@ -207,9 +221,11 @@ def plan_input(cfg: RunConfig, retry_failed: bool, force_config: bool) -> tuple[
         )
     if existing is None or not force_config:
         write_run_json(root, cfg.model_dump(mode="json"), h, versions())
+    state = CommitLog(root).load()
+    if isinstance(cfg.source, IndexSource):
+        return _plan_index(cfg, state, retry_failed, h)
     src = load_source(cfg.source, cfg.storage_options)
     table = src.table
-    state = CommitLog(root).load()
     summary = RunSummary(output=cfg.output, config_hash=h, total=table.num_rows)
     skip = state.ids_to_skip(retry_failed)
     if skip:
@@ -222,7 +238,46 @@ def plan_input(cfg: RunConfig, retry_failed: bool, force_config: bool) -> tuple[
     if retry_failed and state.failed:
         pending = set(table["image_id"].to_pylist())
         attempts = {k: v for k, v in state.attempts.items() if k in pending}
-    return table, summary, attempts, src.categories
+    return InputPlan(table, [], table.num_rows, summary, attempts, src.categories)
+
+
+def _plan_index(cfg: RunConfig, state, retry_failed: bool, h: str) -> InputPlan:
+    from pipeline.coco_index import list_shards
+
+    so = cfg.storage_options
+    shards = list_shards(cfg.source.path, so)
+    ids = pa.concat_arrays(
+        [_read_parquet(path, so, columns=["image_id"])["image_id"].combine_chunks() for path in shards]
+    ) if shards else pa.array([], pa.string())  # fmt: skip
+    skip = state.ids_to_skip(retry_failed)
+    n_skip = int(pc.sum(pc.is_in(ids, value_set=pa.array(list(skip), pa.string()))).as_py() or 0) if skip else 0
+    todo = len(ids) - n_skip if cfg.limit is None else min(len(ids) - n_skip, cfg.limit)
+    summary = RunSummary(output=cfg.output, config_hash=h, total=len(ids), skipped_done=n_skip)
+    attempts = {k: v for k, v in state.attempts.items() if k in state.failed} if retry_failed else {}
+    root = open_root(cfg.source.path, so)
+    categories = json.loads(root.read_bytes("categories.json"))
+    return InputPlan(None, shards, todo, summary, attempts, categories, skip)
+
+
+def _read_parquet(path: str, storage_options: dict | None, columns: list[str] | None = None) -> pa.Table:
+    import fsspec
+    import pyarrow.parquet as pq
+
+    with fsspec.open(path, "rb", **(storage_options or {})) as f:
+        return pq.read_table(f, columns=columns)
+
+
+def _drop_ids(batch: pa.Table, skip) -> pa.Table:
+    """Remove already committed rows (skip: an ObjectRef of a pyarrow string array)."""
+    import ray
+
+    skip = ray.get(skip) if isinstance(skip, ray.ObjectRef) else skip
+    return batch.filter(pc.invert(pc.is_in(batch["image_id"], value_set=skip)))
+
+
+def _read_shards(batch: dict, storage_options: dict) -> pa.Table:
+    """One shard path per row → that shard's rows (a task per shard, streamed)."""
+    return pa.concat_tables([_read_parquet(str(p), storage_options) for p in batch["path"]])
 
 
 def init_ray(cfg: RunConfig, address: str | None = None) -> None:
@@ -256,14 +311,25 @@ def check_resources(cfg: RunConfig) -> None:
         raise ConfigError("the config asks for resources this Ray cluster lacks:\n  " + "\n  ".join(problems))
 
 
-def build_dataset(cfg: RunConfig, table: pa.Table, categories: list, attempts: dict):
+def build_dataset(cfg: RunConfig, plan: InputPlan):
     """The Ray Dataset whose rows are (image_id, status, reason) once every scene is committed."""
     import ray
 
     bs = cfg.ray.rows_per_block
-    ds = ray.data.from_arrow(table)
-    ds = ds.repartition(max(1, math.ceil(table.num_rows / bs)))
     so = cfg.storage_options
+    categories, attempts = plan.categories, plan.attempts
+    if plan.table is not None:
+        ds = ray.data.from_arrow(plan.table)
+        ds = ds.repartition(max(1, math.ceil(plan.table.num_rows / bs)))
+    else:
+        ds = ray.data.from_items([{"path": p} for p in plan.shards])
+        ds = ds.map_batches(_read_shards, batch_size=1, batch_format="numpy", fn_kwargs={"storage_options": so})
+        if plan.skip:
+            ref = ray.put(pa.array(list(plan.skip), pa.string()))
+            ds = ds.map_batches(_drop_ids, batch_size=None, batch_format="pyarrow", fn_kwargs={"skip": ref})
+        if cfg.limit is not None:
+            ds = ds.limit(cfg.limit)
+        ds = ds.repartition(target_num_rows_per_block=bs)
     ds = ds.map_batches(_fetch, batch_size=bs, batch_format="numpy", fn_kwargs={"storage_options": so})
     ds = ds.map_batches(
         _decode,
@@ -328,14 +394,15 @@ def run(
 ) -> RunSummary:
     """Lift every not-yet-committed image of the config's source; returns the run's summary."""
     t0 = time.time()
-    table, summary, attempts, categories = plan_input(cfg, retry_failed, force_config)
-    if table.num_rows == 0:
+    plan = plan_input(cfg, retry_failed, force_config)
+    summary = plan.summary
+    if plan.n_todo == 0:
         summary.wall_s = time.time() - t0
         return summary
     init_ray(cfg, address)
     check_resources(cfg)
-    ds = build_dataset(cfg, table, categories, attempts)
-    bar = _progress(table.num_rows) if progress else None
+    ds = build_dataset(cfg, plan)
+    bar = _progress(plan.n_todo) if progress else None
     try:
         for out in _watch(ds.iter_batches(batch_size=None, batch_format="numpy"), cfg.ray.stall_timeout_s):
             for status, reason in zip(out["status"], out["reason"], strict=True):

@@ -19,7 +19,7 @@ from pathlib import PurePosixPath
 import fsspec
 import pyarrow as pa
 
-from pipeline.config import CocoSource, FolderSource, ManifestSource
+from pipeline.config import CocoSource, FolderSource, IndexSource, ManifestSource
 
 FILE_COLUMNS = ("depth", "depth_rel", "depth_metric")
 """Manifest columns that name files (fetched as `<name>_bytes` before the stages run)."""
@@ -212,6 +212,10 @@ def load_source(src, storage_options: dict | None = None) -> SourceRows:
         return coco_rows(src, storage_options)
     if isinstance(src, ManifestSource):
         return manifest_rows(src, storage_options)
+    if isinstance(src, IndexSource):
+        from pipeline.coco_index import index_rows
+
+        return index_rows(src.path, storage_options)
     raise SourceError(f"unsupported source type {type(src).__name__}")
 
 
