@@ -114,6 +114,13 @@ class StageConfig(_Strict):
     )
     resources: Resources = Field(default_factory=Resources)
     options: dict[str, Any] = Field(default_factory=dict, description="Backend-specific options.")
+    actor_group: str | None = Field(
+        default=None,
+        description=(
+            "Model stages with the same group run in one actor (one process holds their weights; the "
+            "first stage's batch_size and resources apply). They must be consecutive model stages."
+        ),
+    )
     runtime_env: dict[str, Any] | None = Field(
         default=None,
         description="Ray runtime_env for this stage's workers (e.g. {pip: [...]}) when its packages clash with ours.",
@@ -238,6 +245,24 @@ class RunConfig(_Strict):
                         f"(treating disparity as depth is a bug); set fusion.method to "
                         f"{DEFAULT_METHOD_FOR_KIND[kind]!r}"
                     )
+        seen_groups: dict[str, str] = {}
+        previous = None
+        for name in BACKENDS:
+            st = getattr(s, name)
+            if st is None:
+                continue
+            if st.actor_group is not None:
+                if st.backend in WEIGHTLESS_BACKENDS.get(name, ()):
+                    raise ValueError(
+                        f"stages.{name}.actor_group: only model backends share actors ({st.backend!r} is none)"
+                    )
+                if st.actor_group in seen_groups and previous != st.actor_group:
+                    raise ValueError(
+                        f"stages.{name}.actor_group {st.actor_group!r}: the stages of a group must be consecutive "
+                        f"(stages.{seen_groups[st.actor_group]} is in it, with another stage between)"
+                    )
+                seen_groups.setdefault(st.actor_group, name)
+            previous = st.actor_group
         for name in BACKENDS:
             st = getattr(s, name)
             constant = name in ("intrinsics", "gravity") and "value" in st.options if st is not None else False
@@ -248,10 +273,15 @@ class RunConfig(_Strict):
     def resource_problems(self, cpus: float, gpus: float) -> list[str]:
         """What this config asks of a machine with `cpus` and `gpus` that it cannot get."""
         problems, need_gpu, need_cpu = [], 0.0, 0.0
+        groups_seen: set[str] = set()
         for name in BACKENDS:
             st = getattr(self.stages, name)
             if st is None or st.backend in WEIGHTLESS_BACKENDS.get(name, ()):
                 continue
+            if st.actor_group is not None:  # one actor per group: the first stage's resources
+                if st.actor_group in groups_seen:
+                    continue
+                groups_seen.add(st.actor_group)
             r = st.resources
             need_gpu += r.num_gpus * r.concurrency
             need_cpu += r.num_cpus * r.concurrency
@@ -378,7 +408,7 @@ def load_config(source: str | Path | dict, overrides: list[str] | None = None) -
         raise ConfigError(_format_error(e, raw)) from None
 
 
-_NOT_HASHED_STAGE_FIELDS = {"batch_size", "resources", "runtime_env", "max_batch_pixels"}
+_NOT_HASHED_STAGE_FIELDS = {"batch_size", "resources", "runtime_env", "max_batch_pixels", "actor_group"}
 
 
 def config_hash(cfg: RunConfig) -> str:

@@ -96,11 +96,12 @@ class _ModelStage:
     output root, so this works whichever node the retry lands on.
     """
 
-    def __init__(self, name: str, spec: dict, output: str, storage_options: dict, max_crashes: int):
+    def __init__(self, names: list[str], specs: list[dict], output: str, storage_options: dict, max_crashes: int):
         from operators.stages.models import build_stage
 
-        self.name = name
-        self.stage = build_stage(name, spec)
+        self.name = "+".join(names)
+        stages = [build_stage(n, sp) for n, sp in zip(names, specs, strict=True)]
+        self.stage = stages[0] if len(stages) == 1 else _Chain(stages)
         self.root = open_root(output, storage_options)
         self.max_crashes = max_crashes
 
@@ -155,6 +156,20 @@ class _ModelStage:
         for i, r in results.items():
             errs[i] = r["error"]
         batch["error"] = errs
+        return batch
+
+
+class _Chain:
+    """Several model stages in one actor (`actor_group`): their weights share one process and
+    the batch goes from one model to the next without an object-store hop."""
+
+    def __init__(self, stages: list):
+        self.stages = stages
+        self.primary = {c: c for st in stages for c in getattr(st, "primary", {}).values()}
+
+    def __call__(self, batch: dict) -> dict:
+        for st in self.stages:
+            batch = st(batch)
         return batch
 
 
@@ -301,6 +316,24 @@ def init_ray(cfg: RunConfig, address: str | None = None) -> None:
         )
 
 
+def _stage_groups(cfg: RunConfig) -> list[list[str]]:
+    """Configured stages in pipeline order; consecutive model stages sharing an `actor_group`
+    form one group (one actor), every other stage is a group of its own."""
+    groups: list[list[str]] = []
+    last = None
+    for name in STAGE_ORDER:
+        st = getattr(cfg.stages, name)
+        if st is None:
+            continue
+        group = st.actor_group if st.backend not in CHEAP_BACKENDS else None
+        if group is not None and group == last:
+            groups[-1].append(name)
+        else:
+            groups.append([name])
+        last = group
+    return groups
+
+
 def check_resources(cfg: RunConfig) -> None:
     """Refuse a config whose actor pools cannot be placed on this Ray cluster (instead of hanging)."""
     import ray
@@ -337,13 +370,12 @@ def build_dataset(cfg: RunConfig, plan: InputPlan):
         batch_format="numpy",
         fn_kwargs={"max_pixels": cfg.decode.max_pixels, "resize_above_pixels": cfg.decode.resize_above_pixels},
     )
-    for name in STAGE_ORDER:
-        stage = getattr(cfg.stages, name)
-        if stage is None:
-            continue
-        spec = _stage_spec(stage)
+    for names in _stage_groups(cfg):
+        stage = getattr(cfg.stages, names[0])
+        specs = [_stage_spec(getattr(cfg.stages, n)) for n in names]
         if stage.backend in CHEAP_BACKENDS:
-            ds = ds.map_batches(_run_stage, batch_size=bs, batch_format="numpy", fn_kwargs={"name": name, "spec": spec})
+            fn_kwargs = {"name": names[0], "spec": specs[0]}
+            ds = ds.map_batches(_run_stage, batch_size=bs, batch_format="numpy", fn_kwargs=fn_kwargs)
         else:
             r = stage.resources
             ds = ds.map_batches(
@@ -351,8 +383,8 @@ def build_dataset(cfg: RunConfig, plan: InputPlan):
                 batch_size=stage.batch_size,
                 batch_format="numpy",
                 fn_constructor_kwargs={
-                    "name": name,
-                    "spec": spec,
+                    "names": names,
+                    "specs": specs,
                     "output": cfg.output,
                     "storage_options": so,
                     "max_crashes": MAX_CRASHES,
