@@ -9,22 +9,25 @@ of RAM on one machine, so million-scale runs read an index built once by :func:`
 
 The rows are the ones :func:`pipeline.sources.coco_rows` makes from the same JSON: same image ids
 and uris, the same error rules (hostile or missing file_name, a repeated id becomes
-``<dataset>/<id>#dup<row>``), each image's annotations in file order. Shard ``k`` holds the images
-at rows ``[k·shard_images, (k+1)·shard_images)`` of the JSON's `images` list, ordered by image id
-(numerically for integer ids) within the shard.
+``<dataset>/<id>#dup<row>``), each image's annotations in file order (the annotations string is
+byte-identical to coco_rows'). The output is sorted by image id (integer ids numerically, then
+other ids by text, a duplicate right after its original) and cut into shards of
+``shard_images`` rows; index.json lists each shard's first and last image id.
 
 How memory stays bounded:
 
 - One streaming parse (ijson, C backend) yields images, annotations and categories in file order
   (:class:`_Prefixes`), whatever the order of the top-level keys.
-- Per image only its id and row number stay in memory (16 bytes for an integer id); the rest of
-  the image record goes to a spill file on local temp disk as it is read.
-- Each annotation is serialised as it is read and appended to its shard's spill file (Arrow IPC);
-  its image is found by a vectorised search over the sorted ids. When the JSON puts annotations
-  before images, they are spilled as they come and routed once the images are known (a pass over
-  the local spill, not a second parse of the JSON).
-- Each shard is assembled from its own spill: peak memory ≈ one shard's annotation JSON (about
-  ``shard_images × boxes per image × ~180 bytes`` for Objects365) plus the id table.
+- Per image only its id, row number and output rank stay in memory (~32 bytes for an integer id);
+  the rest of each image record goes to a spill file on local temp disk as it is read.
+- Each annotation is serialised as it is read and appended to the spill of its bucket (a run of
+  consecutive output rows; at most ``_MAX_OPEN_SPILLS`` buckets); its image is found by a
+  vectorised search over the sorted ids. When the JSON puts annotations before images, they are
+  spilled as they come and routed once the images are known (a pass over the local spill, not a
+  second parse of the JSON).
+- Shards are assembled one bucket at a time: peak memory is a few times one bucket's annotation
+  JSON (``max(4096, images / 128)`` images' worth) plus one compressed shard while it is handed
+  to the output root, whatever the JSON's size (up to the id table).
 """
 
 from __future__ import annotations
@@ -62,15 +65,16 @@ _I64_MIN, _I64_MAX = -(2**63), 2**63 - 1
 _READ_SIZE = 256 << 10  # ijson builds every item of one read before yielding any
 _IMAGE_BATCH = 16_384  # image records per spill batch
 _ANN_BATCH = 8192  # annotations serialised between two routing steps
-_ROW_GROUP = 8_192  # rows per Parquet row group (the unit a reader can split a shard into)
+_ROW_GROUP = 4_096  # rows per Parquet row group (the unit a reader can split a shard into)
 _MAX_OPEN_SPILLS = 128  # open spill files at once; shards beyond that share a spill
+_PIECE_BYTES = 64 << 20  # spilled annotations are merged into arrays of about this size
 _PROGRESS_EVERY_S = 10.0
 
 _IMAGE_SPILL = pa.schema(
     [
+        ("row", pa.int64()),  # position among the image rows, in file order
         ("id_text", pa.string()),  # f"{id}": what the row's image_id is made of
         ("id_repr", pa.string()),  # repr(id): what the duplicate-id message quotes
-        ("id_int", pa.int64()),  # the id when it is an integer (null otherwise): the sort key
         ("uri", pa.string()),
         ("error", pa.string()),
         ("meta", pa.string()),
@@ -100,9 +104,10 @@ def build_index(
     its ``file_name`` entries are relative to (becomes each row's ``uri``). ``out``: local folder
     or fsspec URL; every file is written atomically, ``index.json`` last, and a rebuild removes
     shards the new index no longer lists. ``dataset``: image-id prefix (default: the JSON's
-    stem). ``shard_images``: images per shard; peak memory grows with it (see the module doc).
-    ``storage_options`` apply to both the JSON and ``out``. ``tmp_dir``: local folder for the
-    spill files (default: the system temp dir; needs about the JSON's size, lz4-compressed).
+    stem). ``shard_images``: rows per shard (memory hardly depends on it: one compressed shard
+    is held while it is handed to ``out``). ``storage_options`` apply to both the JSON and
+    ``out``. ``tmp_dir``: local folder for the spill files (default: the system temp dir; they
+    take about a third of the JSON's size, lz4-compressed).
 
     Raises :class:`pipeline.sources.SourceError` when the JSON is missing, not valid JSON, or has
     no ``images`` list, and ``ValueError`` for a bad ``shard_images``.
@@ -119,7 +124,7 @@ def build_index(
     meter = _Progress(enabled=progress, total_bytes=fingerprint["size"])
 
     with tempfile.TemporaryDirectory(prefix="lift3d-index-", dir=tmp_dir) as spill_dir:
-        images = _ImageTable(os.path.join(spill_dir, "images.arrow"), ds, images_root)
+        images = _ImageTable(spill_dir, ds, images_root)
         router: _AnnRouter | None = None
         pending = _PendingSpill(os.path.join(spill_dir, "pending.arrow"))
         categories: list[dict] = []
@@ -127,7 +132,8 @@ def build_index(
         batch_ids: list = []
         batch_json: list[str] = []
         n_annotations = 0
-        dumps = json.dumps
+        dumps = _fast_dumps()
+        run_tag, seen_tags = "", set()
 
         def flush() -> None:
             if not batch_json:
@@ -141,6 +147,14 @@ def build_index(
 
         try:
             for tag, item in _tagged_items(annotations, opts, meter):
+                if tag != run_tag:  # arrays are contiguous: a tag seen before means a repeated key
+                    if tag in seen_tags:
+                        raise SourceError(
+                            f"source.annotations: the JSON has more than one top-level `{tag.split('.')[0]}` "
+                            "key (json.load would keep only the last one)"
+                        )
+                    seen_tags.add(tag)
+                    run_tag = tag
                 if tag == _ANNS:
                     if type(item) is not dict:
                         continue
@@ -156,11 +170,6 @@ def build_index(
                         meter.tick(images.n_rows, n_annotations)
                 elif tag == _IMAGES:
                     raw_image_items += 1
-                    if router is not None:
-                        raise SourceError(
-                            "source.annotations: images appear again after the annotations — the JSON "
-                            "has more than one top-level `images` key"
-                        )
                     images.add(item)
                     if images.n_rows % _IMAGE_BATCH == 0:
                         meter.tick(images.n_rows, n_annotations)
@@ -181,7 +190,7 @@ def build_index(
         router.close()
         meter.tick(images.n_rows, n_annotations, force=True)
 
-        shard_entries, error_rows = _write_shards(root, images, router, ds, meter)
+        shard_entries = _write_shards(root, images, router, ds, meter)
 
     shard_names = {s["path"] for s in shard_entries}
     root.remove_many([p for p in root.glob("shard-*.parquet") if p not in shard_names])
@@ -197,7 +206,7 @@ def build_index(
             "images": images.n_rows,
             "annotations": n_annotations,
             "orphan_annotations": router.orphans,
-            "error_rows": error_rows,
+            "error_rows": sum(e["error_rows"] for e in shard_entries),
             "duplicate_ids": len(images.ids.dup_rows),
             "categories": len(categories),
             "shards": len(shard_entries),
@@ -223,8 +232,8 @@ def read_index(index_dir: str, storage_options: dict | None = None) -> dict:
         raise SourceError(f"{index_dir}/index.json is not a lift3d COCO index")
     if index.get("version") != INDEX_VERSION:
         raise SourceError(
-            f"{index_dir}: index version {index.get('version')!r}, this lift3d reads version {INDEX_VERSION}; "
-            "rebuild it with `lift3d index`"
+            f"{index_dir}: index version {index.get('version')!r}, this lift3d reads version "
+            f"{INDEX_VERSION}; rebuild it with `lift3d index`"
         )
     return index
 
@@ -340,7 +349,10 @@ def _tagged_items(path: str, opts: dict, meter: _Progress) -> Iterator[tuple[str
             for item in ijson.items(_CountingReader(f, meter), prefixes, use_float=True, buf_size=_READ_SIZE):
                 yield pop(), item
         return
-    print("lift3d index: this ijson cannot match several prefixes; parsing the JSON once per array", file=sys.stderr)
+    print(
+        "lift3d index: this ijson cannot match several prefixes; parsing the JSON once per array",
+        file=sys.stderr,
+    )
     for tag in (_IMAGES, _ANNS, _CATS):
         with fsspec.open(path, "rb", **opts) as f:
             for item in ijson.items(_CountingReader(f, meter), tag, use_float=True, buf_size=_READ_SIZE):
@@ -363,6 +375,43 @@ def _has_images_list(path: str, opts: dict) -> bool:
     return found
 
 
+@functools.cache
+def _fast_dumps() -> Callable[[object], str]:
+    """``json.dumps`` with default arguments, without its per-call encoder set-up (~2x faster).
+
+    Builds the C encoder json.dumps builds on every call, once; falls back to json.dumps if this
+    Python's encoder differs (checked against json.dumps on a sample).
+    """
+    try:
+        from json.encoder import c_make_encoder, encode_basestring_ascii
+
+        encoder = c_make_encoder(
+            None, json.JSONEncoder().default, encode_basestring_ascii, None, ": ", ", ", False, False, True
+        )
+
+        def dumps(obj: object) -> str:
+            return "".join(encoder(obj, 0))
+
+        sample = {
+            "id": 1,
+            "bbox": [0.1, 2.5e-07, 1e22, -3],
+            "s": 'é"\\',
+            "n": None,
+            "t": True,
+            "d": {"k": []},
+        }
+        if dumps(sample) == json.dumps(sample):
+            return dumps
+    except (ImportError, TypeError):
+        pass
+    return json.dumps
+
+
+def _may_escape(name: str) -> bool:
+    """Cheap necessary condition for sources._escapes (which builds a PurePosixPath, ~10 µs)."""
+    return name[:1] in ("/", "\\", "~") or "://" in name or ".." in name
+
+
 class _CountingReader:
     """A file wrapper that reports bytes read to the progress meter."""
 
@@ -379,24 +428,33 @@ class _CountingReader:
 # ----------------------------------------------------------------------------- images and ids
 @dataclass
 class _IdTable:
-    """Image ids resolved to groups: ``gid`` = the row of the first image with that id (value equality).
+    """Image ids resolved once all images are read.
 
-    Rows that share an id (duplicates; 1 and 1.0) share a gid and all get its annotations, as in
-    ``coco_rows``. Integer ids live in sorted numpy arrays; other ids in a dict.
+    ``gid``: a row number naming an id group (the first row whose id equals it, with Python
+    equality, as the dict in coco_rows: duplicates, and 1 vs 1.0, share a group and all get its
+    annotations). ``rank``: a row's place in the output order, by id (integers numerically
+    first, then other ids by text, ties in file order). Output shard ``k`` holds ranks
+    ``[k·shard_images, …)``; spill bucket ``b`` holds ranks ``[b·bucket_rows, …)``.
     """
 
     n_rows: int
     shard_images: int
+    bucket_rows: int
     uniq_ids: np.ndarray  # (U,) int64, sorted
     uniq_gid: np.ndarray  # (U,) int64
     other_gid: dict  # non-int64 id -> gid
-    row_gid: np.ndarray  # (n_rows,) int64: each row's gid (-1: its id cannot be looked up)
+    row_gid: np.ndarray  # (n_rows,) int64: each row's gid (-1: an unhashable id, matches nothing)
+    rank: np.ndarray  # (n_rows,) int64: each row's output position
     dup_rows: set[int]  # rows whose image_id becomes "#dup<row>" (same str(id) as an earlier row)
-    extra_shards: dict[int, set[int]] = field(default_factory=dict)  # gid -> shards other than gid's own
+    extra_buckets: dict[int, list[int]] = field(default_factory=dict)  # gid -> other buckets of its rows
 
     @property
     def n_shards(self) -> int:
         return -(-self.n_rows // self.shard_images)
+
+    @property
+    def n_buckets(self) -> int:
+        return -(-self.n_rows // self.bucket_rows)
 
     def lookup(self, values: list) -> np.ndarray:
         """(N,) int64 gids of annotation ``image_id`` values; -1 for an id no image has."""
@@ -443,8 +501,9 @@ class _IdTable:
 class _ImageTable:
     """Collects image rows in file order: ids in memory, the rest of each record spilled to disk."""
 
-    def __init__(self, spill_path: str, dataset: str, images_root: str):
-        self.spill_path = spill_path
+    def __init__(self, spill_dir: str, dataset: str, images_root: str):
+        self.spill_dir = spill_dir
+        self.spill_path = os.path.join(spill_dir, "images.arrow")
         self.dataset = dataset
         self.images_root = images_root
         self.n_rows = 0
@@ -452,8 +511,9 @@ class _ImageTable:
         self._int_rows = array("q")
         self._other: list[tuple[int, object]] = []  # (row, id) for ids that are not int64
         self._cols: dict[str, list] = {name: [] for name in _IMAGE_SPILL.names}
-        self._writer = pa.ipc.new_stream(pa.OSFile(spill_path, "wb"), _IMAGE_SPILL, options=_SPILL_OPTIONS)
+        self._writer = pa.ipc.new_stream(pa.OSFile(self.spill_path, "wb"), _IMAGE_SPILL, options=_SPILL_OPTIONS)
         self.ids: _IdTable | None = None
+        self._dumps = _fast_dumps()
 
     def add(self, img: object) -> None:
         """One element of the `images` array; non-dicts and dicts without `id` are skipped (as coco_rows)."""
@@ -462,8 +522,7 @@ class _ImageTable:
         iid = img["id"]
         row = self.n_rows
         self.n_rows += 1
-        is_int = type(iid) is int and _I64_MIN <= iid <= _I64_MAX
-        if is_int:
+        if type(iid) is int and _I64_MIN <= iid <= _I64_MAX:
             self._int_ids.append(iid)
             self._int_rows.append(row)
         else:
@@ -474,41 +533,54 @@ class _ImageTable:
         uri, error = "", ""
         if not name:
             error = "source: image has no file_name"
-        elif _escapes(name):
+        elif _may_escape(name) and _escapes(name):
             error = f"source: file_name {name!r} escapes the image root (absolute or '..')"
         else:
             uri = _join(self.images_root, name)
         c = self._cols
+        c["row"].append(row)
         c["id_text"].append(f"{iid}")
         c["id_repr"].append(repr(iid))
-        c["id_int"].append(iid if is_int else None)
         c["uri"].append(uri)
         c["error"].append(error)
-        c["meta"].append(json.dumps(meta))
-        if len(c["id_text"]) >= _IMAGE_BATCH:
+        c["meta"].append(self._dumps(meta))
+        if len(c["row"]) >= _IMAGE_BATCH:
             self._flush()
 
     def _flush(self) -> None:
-        if self._cols["id_text"]:
+        if self._cols["row"]:
             self._writer.write_batch(pa.record_batch(self._cols, schema=_IMAGE_SPILL))
             self._cols = {name: [] for name in _IMAGE_SPILL.names}
 
     def finish(self, shard_images: int) -> _IdTable:
-        """Close the spill and resolve ids: groups, duplicates, cross-shard annotation copies."""
+        """Close the spill and resolve ids: groups, duplicates, output order, cross-bucket copies."""
         self._flush()
         self._writer.close()
         n = self.n_rows
-        ids = np.frombuffer(self._int_ids, dtype=np.int64) if len(self._int_ids) else np.zeros(0, np.int64)
-        rows = np.frombuffer(self._int_rows, dtype=np.int64) if len(self._int_rows) else np.zeros(0, np.int64)
+        # Temporaries are dropped as soon as possible: at 1.7 M images each one is 14 MB.
+        ids = np.array(self._int_ids, dtype=np.int64)
+        self._int_ids = array("q")
         order = np.argsort(ids, kind="stable")  # stable: within one id, the earliest row comes first
-        s_ids, s_rows = ids[order], rows[order]
+        s_ids = ids[order]
+        del ids
+        s_rows = np.array(self._int_rows, dtype=np.int64)[order]
+        self._int_rows = array("q")
+        del order
         first = np.ones(len(s_ids), dtype=bool)
         first[1:] = s_ids[1:] != s_ids[:-1]
         uniq_ids, uniq_gid = s_ids[first], s_rows[first]
         row_gid = np.full(n, -1, dtype=np.int64)
         row_gid[s_rows] = uniq_gid[np.cumsum(first) - 1]
         dup_rows = set(s_rows[~first].tolist())  # for ints, equal values <=> equal str(id)
-        table = _IdTable(n, shard_images, uniq_ids, uniq_gid, {}, row_gid, dup_rows)
+        del first
+
+        # Output order: integer ids numerically, then the other ids by their text; ties by row.
+        other = sorted(self._other, key=lambda ri: (f"{ri[1]}", ri[0]))
+        rank = np.empty(n, dtype=np.int64)
+        rank[s_rows] = np.arange(len(s_rows), dtype=np.int64)
+        rank[np.array([r for r, _ in other], dtype=np.int64)] = np.arange(len(s_rows), n, dtype=np.int64)
+        bucket_rows = max(_ROW_GROUP, -(-n // _MAX_OPEN_SPILLS))
+        table = _IdTable(n, shard_images, bucket_rows, uniq_ids, uniq_gid, {}, row_gid, rank, dup_rows)
 
         # Other ids (strings, floats, big ints, ...): Python equality for grouping, str() for duplicates.
         first_by_text: dict[str, int] = {}
@@ -526,6 +598,7 @@ class _ImageTable:
                 dup_rows.add(row)
             else:
                 first_by_text[text] = row
+        self._other = []
         # A string id "7" and an integer id 7 make the same image_id text: the later row is the dup.
         if len(s_ids):
             for text, row in first_by_text.items():
@@ -536,23 +609,57 @@ class _ImageTable:
                     group = [row, *s_rows[lo:hi].tolist()]
                     dup_rows.update(r for r in group if r != min(group))
 
-        # A gid's annotations go to its own shard; rows of the same group in other shards need copies.
-        shard_of_row = np.arange(n, dtype=np.int64) // shard_images
-        ok = row_gid >= 0
-        away = np.flatnonzero(ok & (row_gid // shard_images != shard_of_row))
+        del s_ids, s_rows
+        # A gid's annotations are spilled to the bucket of the gid's own row; a row of its group that
+        # sits in another bucket (a duplicate at a bucket edge; 1.0 ranked after all integers) needs a copy.
+        bucket_of_row = rank // bucket_rows
+        away = np.flatnonzero((row_gid >= 0) & (bucket_of_row[np.maximum(row_gid, 0)] != bucket_of_row))
+        extra: dict[int, set[int]] = {}
         for r in away.tolist():
-            table.extra_shards.setdefault(int(row_gid[r]), set()).add(int(shard_of_row[r]))
-        self._int_ids = array("q")
-        self._int_rows = array("q")
-        self._other = []
+            extra.setdefault(int(row_gid[r]), set()).add(int(bucket_of_row[r]))
+        del bucket_of_row
+        table.extra_buckets = {g: sorted(b) for g, b in extra.items()}
         self.ids = table
         return table
 
-    def read_rows(self) -> Iterator[pa.RecordBatch]:
-        """The spilled image records, in file order."""
+    def partition(self) -> None:
+        """Split the file-order image spill into one spill per bucket (rows of a rank range)."""
+        ids = self.ids
+        writers: dict[int, pa.ipc.RecordBatchStreamWriter] = {}
         with pa.OSFile(self.spill_path, "rb") as f:
-            reader = pa.ipc.open_stream(f)
-            yield from reader
+            for batch in pa.ipc.open_stream(f):
+                buckets = ids.rank[batch.column(0).to_numpy()] // ids.bucket_rows
+                for b, sel in _groups(buckets):
+                    w = writers.get(b)
+                    if w is None:
+                        path = self.bucket_path(b)
+                        w = writers[b] = pa.ipc.new_stream(pa.OSFile(path, "wb"), _IMAGE_SPILL, options=_SPILL_OPTIONS)
+                    w.write_batch(batch.take(pa.array(sel)))
+        for w in writers.values():
+            w.close()
+        os.unlink(self.spill_path)
+
+    def bucket_path(self, bucket: int) -> str:
+        return os.path.join(self.spill_dir, f"img-{bucket:05d}.arrow")
+
+    def read_bucket(self, bucket: int) -> pa.Table:
+        """The image records of one bucket, in output (rank) order."""
+        path = self.bucket_path(bucket)
+        with pa.OSFile(path, "rb") as f:
+            table = pa.ipc.open_stream(f).read_all()
+        os.unlink(path)
+        order = np.argsort(self.ids.rank[table.column("row").to_numpy()], kind="stable")
+        return table.take(pa.array(order)).combine_chunks()
+
+
+def _groups(keys: np.ndarray) -> Iterator[tuple[int, np.ndarray]]:
+    """``(key, indices)`` for each distinct value of ``keys`` (N,), indices in their original order."""
+    order = np.argsort(keys, kind="stable")
+    ks = keys[order]
+    starts = np.flatnonzero(np.r_[True, ks[1:] != ks[:-1]]) if len(ks) else np.zeros(0, np.int64)
+    ends = np.r_[starts[1:], len(order)]
+    for s, e in zip(starts.tolist(), ends.tolist(), strict=True):
+        yield int(ks[s]), order[s:e]
 
 
 # ----------------------------------------------------------------------------- annotation spills
@@ -584,200 +691,223 @@ class _PendingSpill:
 
 
 class _AnnRouter:
-    """Appends each annotation (as JSON) to the spill of the shard(s) whose rows carry its image id.
+    """Appends each annotation (as JSON) to the spill of the bucket(s) holding the rows of its image.
 
-    Spills are Arrow IPC streams of (gid, ann). With more shards than ``_MAX_OPEN_SPILLS``, runs of
-    consecutive shards share one spill ("bucket"), so open files stay bounded.
+    Spills are Arrow IPC streams of (gid, ann), one per bucket: at most ``_MAX_OPEN_SPILLS`` files.
     """
 
     def __init__(self, ids: _IdTable, spill_dir: str):
         self.ids = ids
         self.spill_dir = spill_dir
-        self.n_shards = ids.n_shards
-        self.n_buckets = max(1, min(self.n_shards, _MAX_OPEN_SPILLS))
         self._writers: dict[int, pa.ipc.RecordBatchStreamWriter] = {}
         self.orphans = 0
-        self.attached = 0
-        # gid -> buckets beyond its own that need a copy (a duplicate id in another shard's bucket)
-        self._extra_buckets: dict[int, list[int]] = {}
-        for gid, shards in ids.extra_shards.items():
-            own = self.bucket_of(gid // ids.shard_images)
-            more = sorted({self.bucket_of(s) for s in shards} - {own})
-            if more:
-                self._extra_buckets[gid] = more
-        self._extra_keys = np.array(sorted(self._extra_buckets), dtype=np.int64)
-
-    def bucket_of(self, shard):
-        return shard * self.n_buckets // max(self.n_shards, 1)
+        self._calls = 0
+        self._extra_keys = np.array(sorted(ids.extra_buckets), dtype=np.int64)
 
     def spill_path(self, bucket: int) -> str:
         return os.path.join(self.spill_dir, f"ann-{bucket:05d}.arrow")
 
     def route(self, image_ids: list, jsons: list[str]) -> None:
-        gids = self.ids.lookup(image_ids)
+        self._calls += 1
+        if self._calls % 16 == 0:
+            _release_arrow_memory()
+        ids = self.ids
+        gids = ids.lookup(image_ids)
         keep = np.flatnonzero(gids >= 0)
         self.orphans += len(gids) - len(keep)
-        self.attached += len(keep)
         if not len(keep):
             return
         anns = pa.array(jsons, type=pa.string())
         gids_k = gids[keep]
-        buckets = self.bucket_of(gids_k // self.ids.shard_images)
+        buckets = ids.rank[gids_k] // ids.bucket_rows
         if len(self._extra_keys):
-            hit = np.flatnonzero(np.isin(gids_k, self._extra_keys))
-            if len(hit):
-                add_rows = [i for i in hit.tolist() for _ in self._extra_buckets[int(gids_k[i])]]
-                add_buckets = [b for i in hit.tolist() for b in self._extra_buckets[int(gids_k[i])]]
-                keep = np.concatenate([keep, keep[add_rows]])
-                gids_k = np.concatenate([gids_k, gids_k[add_rows]])
-                buckets = np.concatenate([buckets, np.array(add_buckets, dtype=np.int64)])
-        order = np.argsort(buckets, kind="stable")  # stable: file order within a bucket
-        b_sorted = buckets[order]
-        starts = np.flatnonzero(np.r_[True, b_sorted[1:] != b_sorted[:-1]])
-        ends = np.r_[starts[1:], len(order)]
-        for s, e in zip(starts.tolist(), ends.tolist(), strict=True):
-            sel = order[s:e]
-            b = int(b_sorted[s])
+            hit = np.flatnonzero(np.isin(gids_k, self._extra_keys)).tolist()
+            if hit:
+                more = [(i, b) for i in hit for b in ids.extra_buckets[int(gids_k[i])]]
+                at = np.array([i for i, _ in more], dtype=np.int64)
+                keep = np.concatenate([keep, keep[at]])
+                gids_k = np.concatenate([gids_k, gids_k[at]])
+                buckets = np.concatenate([buckets, np.array([b for _, b in more], dtype=np.int64)])
+        for b, sel in _groups(buckets):  # file order within each bucket
             w = self._writers.get(b)
             if w is None:
                 w = pa.ipc.new_stream(pa.OSFile(self.spill_path(b), "wb"), _ANN_SPILL, options=_SPILL_OPTIONS)
                 self._writers[b] = w
-            batch = pa.record_batch([pa.array(gids_k[sel]), anns.take(pa.array(keep[sel]))], schema=_ANN_SPILL)
-            w.write_batch(batch)
+            w.write_batch(pa.record_batch([pa.array(gids_k[sel]), anns.take(pa.array(keep[sel]))], schema=_ANN_SPILL))
 
     def close(self) -> None:
         for w in self._writers.values():
             w.close()
+        self._writers = {}
 
-    def read_bucket(self, bucket: int) -> pa.Table:
-        """All (gid, ann) of one bucket, in file order (empty when it received none)."""
+    def read_bucket(self, bucket: int) -> _Bucket:
+        """All annotations of one bucket, sorted by gid (file order within a gid); empty when none came."""
         path = self.spill_path(bucket)
-        if not os.path.exists(path):
-            return _ANN_SPILL.empty_table()
-        with pa.OSFile(path, "rb") as f:
-            table = pa.ipc.open_stream(f).read_all()
-        os.unlink(path)  # the table is in memory; free the disk as shards are written
-        return table
+        gids: list[np.ndarray] = []
+        pieces: list[pa.Array] = []
+        pending: list[pa.Array] = []
+        pending_bytes = 0
+        if os.path.exists(path):
+            with pa.OSFile(path, "rb") as f:
+                for batch in pa.ipc.open_stream(f):
+                    gids.append(batch.column(0).to_numpy())
+                    pending.append(batch.column(1))
+                    pending_bytes += batch.column(1).nbytes
+                    # Spill batches can be tiny; merge them into ~64 MB pieces as they are read, so
+                    # the bucket is held once (not once as batches plus once merged).
+                    if pending_bytes >= _PIECE_BYTES:
+                        pieces.append(pa.concat_arrays(pending))
+                        pending, pending_bytes = [], 0
+            os.unlink(path)  # in memory now; free the disk as shards are written
+        if pending:
+            pieces.append(pa.concat_arrays(pending))
+        gid = np.concatenate(gids) if gids else np.zeros(0, np.int64)
+        order = np.argsort(gid, kind="stable")  # stable: each image's annotations stay in file order
+        starts = np.cumsum([0] + [len(p) for p in pieces], dtype=np.int64)
+        return _Bucket(gid[order], order, pieces, starts)
+
+
+@dataclass
+class _Bucket:
+    """One bucket's annotations: ``pieces`` in spill order, and that order sorted by gid."""
+
+    sorted_gid: np.ndarray  # (A,) int64, ascending
+    order: np.ndarray  # (A,) int64: sorted position -> spill index
+    pieces: list[pa.Array]  # string arrays whose concatenation is the spill, in order
+    starts: np.ndarray  # (len(pieces) + 1,) int64: spill index where each piece starts
+
+    def take(self, idx: np.ndarray) -> pa.Array:
+        """The annotation JSON at spill indices ``idx`` (N,), in that order."""
+        if not len(idx):
+            return pa.array([], pa.string())
+        if len(self.pieces) == 1:
+            return self.pieces[0].take(pa.array(idx))
+        which = np.searchsorted(self.starts, idx, "right") - 1
+        parts, at = [], []
+        for k, sel in _groups(which):
+            parts.append(self.pieces[k].take(pa.array(idx[sel] - self.starts[k])))
+            at.append(sel)
+        back = np.empty(len(idx), dtype=np.int64)
+        back[np.concatenate(at)] = np.arange(len(idx), dtype=np.int64)
+        return pa.concat_arrays(parts).take(pa.array(back))
+
+    def json_lists(self, gid: np.ndarray) -> tuple[pa.Array, np.ndarray]:
+        """(N,) ``json.dumps`` of each gid's annotation list ("[]" for none), and (N,) their lengths."""
+        lo = np.searchsorted(self.sorted_gid, gid, "left")
+        hi = np.searchsorted(self.sorted_gid, gid, "right")
+        lens = np.where(gid >= 0, hi - lo, 0)
+        offsets = np.zeros(len(gid) + 1, dtype=np.int64)
+        np.cumsum(lens, out=offsets[1:])
+        pick = np.repeat(lo - offsets[:-1], lens) + np.arange(int(offsets[-1]), dtype=np.int64)
+        lists = pa.ListArray.from_arrays(pa.array(offsets, pa.int32()), self.take(self.order[pick]))
+        # "[" + ", ".join(json.dumps(ann) ...) + "]" is exactly json.dumps(list_of_anns).
+        return pc.binary_join_element_wise("[", pc.binary_join(lists, ", "), "]", ""), lens
 
 
 # ----------------------------------------------------------------------------- shard assembly
-class _RowFeed:
-    """Hands out the spilled image records in consecutive slices of a given length."""
+class _ShardWriter:
+    """Takes rows in output order and cuts them into ``shard-NNNNN.parquet`` files of S rows.
 
-    def __init__(self, batches: Iterator[pa.RecordBatch]):
-        self._batches = batches
-        self._buf: list[pa.RecordBatch] = []
-        self._have = 0
+    A shard is written to local temp disk first (an in-memory sink would hold the whole
+    compressed shard, twice while it grows) and handed to the root in one atomic write.
+    """
 
-    def take(self, n: int) -> pa.Table:
-        while self._have < n:
-            b = next(self._batches)
-            self._buf.append(b)
-            self._have += b.num_rows
-        t = pa.Table.from_batches(self._buf, schema=_IMAGE_SPILL)
-        head, rest = t.slice(0, n), t.slice(n)
-        self._buf = rest.to_batches()
-        self._have = rest.num_rows
-        return head.combine_chunks()
+    def __init__(self, root, shard_images: int, meter: _Progress, n_shards: int, spill_dir: str):
+        self.root = root
+        self.tmp_path = os.path.join(spill_dir, "shard.parquet")
+        self.S = shard_images
+        self.meter = meter
+        self.n_shards = n_shards
+        self.entries: list[dict] = []
+        self._writer = None
 
+    def write(self, table: pa.Table, n_anns: np.ndarray) -> None:
+        """Append rows (ROW_SCHEMA); ``n_anns`` (N,) counts each row's annotations."""
+        s = 0
+        while s < table.num_rows:
+            if self._writer is None:
+                # Only `dataset` repeats; dictionary-encoding unique strings would waste memory and time.
+                self._writer = pq.ParquetWriter(
+                    self.tmp_path, ROW_SCHEMA, compression="zstd", use_dictionary=["dataset"]
+                )
+                self._stats = {
+                    "rows": 0,
+                    "annotations": 0,
+                    "error_rows": 0,
+                    "first_id": None,
+                    "last_id": None,
+                }
+            k = min(self.S - self._stats["rows"], table.num_rows - s)
+            part = table.slice(s, k)
+            self._writer.write_table(part, row_group_size=_ROW_GROUP)
+            st = self._stats
+            st["rows"] += k
+            st["annotations"] += int(n_anns[s : s + k].sum())
+            st["error_rows"] += k - int(pc.sum(pc.equal(part.column("error"), "")).as_py() or 0)
+            st["first_id"] = st["first_id"] or part.column("image_id")[0].as_py()
+            st["last_id"] = part.column("image_id")[k - 1].as_py()
+            s += k
+            if st["rows"] == self.S:
+                self._close()
 
-def _write_shards(root, images: _ImageTable, router: _AnnRouter, dataset: str, meter: _Progress):
-    """Write every shard (one bucket's spill in memory at a time); return (shard entries, error rows)."""
-    ids = images.ids
-    S = ids.shard_images
-    feed = _RowFeed(images.read_rows())
-    entries: list[dict] = []
-    error_rows = 0
-    bucket_loaded, bucket_table = -1, None
-    for shard in range(ids.n_shards):
-        b = router.bucket_of(shard)
-        if b != bucket_loaded:
-            bucket_table = None  # drop the previous bucket before loading the next
-            bucket_table = router.read_bucket(b)
-            bucket_loaded = b
-        lo = shard * S
-        n = min(S, ids.n_rows - lo)
-        rows = feed.take(n)
-        data, n_anns, n_err = _shard_parquet(rows, lo, ids, bucket_table, dataset)
-        name = f"shard-{shard:05d}.parquet"
-        size = root.write_bytes_atomic(name, memoryview(data) if root.is_local else data.to_pybytes())
+    def finish(self) -> list[dict]:
+        if self._writer is not None:
+            self._close()
+        return self.entries
+
+    def _close(self) -> None:
+        self._writer.close()
+        self._writer = None
+        with open(self.tmp_path, "rb") as f:
+            data = f.read()
+        os.unlink(self.tmp_path)
+        name = f"shard-{len(self.entries):05d}.parquet"
+        size = self.root.write_bytes_atomic(name, data)
         del data
+        self.entries.append({"path": name, **self._stats, "bytes": size})
         _release_arrow_memory()
-        entries.append({"path": name, "rows": n, "annotations": n_anns, "bytes": size})
-        error_rows += n_err
-        meter.shard(shard + 1, ids.n_shards)
-    return entries, error_rows
+        self.meter.shard(len(self.entries), self.n_shards)
 
 
-def _shard_parquet(rows: pa.Table, first_row: int, ids: _IdTable, anns: pa.Table, dataset: str):
-    """Parquet bytes of one shard: rows ``first_row …`` (spilled records) joined with their annotations."""
-    n = rows.num_rows
-    row_no = np.arange(first_row, first_row + n, dtype=np.int64)
-    id_int = rows.column("id_int")
-    if id_int.null_count == 0:
-        order = np.argsort(id_int.to_numpy(), kind="stable")
-    else:
-        ints = id_int.to_pylist()
-        texts = rows.column("id_text").to_pylist()
-        order = np.array(
-            sorted(range(n), key=lambda i: (0, ints[i], "") if ints[i] is not None else (1, 0, texts[i])),
-            dtype=np.int64,
-        )
-    rows = rows.take(pa.array(order))
-    row_no = row_no[order]
-    gid = ids.row_gid[row_no]
-
-    image_id = pc.binary_join_element_wise(f"{dataset}/", rows.column("id_text"), "")
-    uri, error = rows.column("uri"), rows.column("error")
-    dups = [i for i, r in enumerate(row_no.tolist()) if r in ids.dup_rows] if ids.dup_rows else []
-    if dups:
-        image_id, uri, error = image_id.to_pylist(), uri.to_pylist(), error.to_pylist()
-        reprs = rows.column("id_repr").to_pylist()
-        texts = rows.column("id_text").to_pylist()
-        for i in dups:
-            image_id[i] = f"{dataset}/{texts[i]}#dup{int(row_no[i])}"
-            error[i] = f"source: image id {reprs[i]} appears more than once in the COCO JSON"
-            uri[i] = ""
-        image_id, uri, error = pa.array(image_id, pa.string()), pa.array(uri, pa.string()), pa.array(error, pa.string())
-    n_err = n - pc.sum(pc.equal(error, "")).as_py() if n else 0
-
-    a_gid = anns.column("gid").to_numpy()
-    a_order = np.argsort(a_gid, kind="stable")  # stable: each image's annotations stay in file order
-    a_sorted = a_gid[a_order]
-    a_text = anns.column("ann")
-
-    sink = pa.BufferOutputStream()
-    n_anns = 0
-    # Only `dataset` repeats; dictionary-encoding the unique strings would just waste memory and time.
-    with pq.ParquetWriter(sink, ROW_SCHEMA, compression="zstd", use_dictionary=["dataset"]) as writer:
-        for s in range(0, n, _ROW_GROUP):
-            e = min(n, s + _ROW_GROUP)
-            g = gid[s:e]
-            lo = np.searchsorted(a_sorted, g, "left")
-            hi = np.searchsorted(a_sorted, g, "right")
-            lens = np.where(g >= 0, hi - lo, 0)
-            offsets = np.zeros(len(g) + 1, dtype=np.int64)
-            np.cumsum(lens, out=offsets[1:])
-            total = int(offsets[-1])
-            n_anns += total
-            pick = np.repeat(lo - offsets[:-1], lens) + np.arange(total, dtype=np.int64)
-            values = a_text.take(pa.array(a_order[pick])).combine_chunks() if total else pa.array([], pa.string())
-            lists = pa.ListArray.from_arrays(pa.array(offsets, pa.int32()), values)
-            # ", ".join of json.dumps(ann) inside [] is exactly json.dumps(list_of_anns).
-            joined = pc.binary_join_element_wise("[", pc.binary_join(lists, ", "), "]", "")
+def _write_shards(root, images: _ImageTable, router: _AnnRouter, dataset: str, meter: _Progress) -> list[dict]:
+    """Assemble every shard, one bucket (images + their annotations) in memory at a time."""
+    ids = images.ids
+    images.partition()
+    out = _ShardWriter(root, ids.shard_images, meter, ids.n_shards, images.spill_dir)
+    for b in range(ids.n_buckets):
+        rows = images.read_bucket(b)
+        anns = router.read_bucket(b)
+        row_no = rows.column("row").to_numpy()
+        image_id = pc.binary_join_element_wise(f"{dataset}/", rows.column("id_text"), "")
+        uri, error = rows.column("uri"), rows.column("error")
+        dups = [i for i, r in enumerate(row_no.tolist()) if r in ids.dup_rows] if ids.dup_rows else []
+        if dups:
+            image_id, uri, error = image_id.to_pylist(), uri.to_pylist(), error.to_pylist()
+            reprs, texts = rows.column("id_repr").to_pylist(), rows.column("id_text").to_pylist()
+            for i in dups:
+                image_id[i] = f"{dataset}/{texts[i]}#dup{int(row_no[i])}"
+                error[i] = f"source: image id {reprs[i]} appears more than once in the COCO JSON"
+                uri[i] = ""
+            image_id, uri, error = (pa.array(c, pa.string()) for c in (image_id, uri, error))
+        for s in range(0, rows.num_rows, _ROW_GROUP):
+            k = min(_ROW_GROUP, rows.num_rows - s)
+            gid = ids.row_gid[row_no[s : s + k]]
+            annotations, n_anns = anns.json_lists(gid)
             table = pa.table(
                 {
-                    "image_id": image_id.slice(s, e - s),
-                    "uri": uri.slice(s, e - s),
-                    "dataset": pa.array([dataset] * (e - s), pa.string()),
-                    "annotations": joined,
-                    "meta": rows.column("meta").slice(s, e - s),
-                    "error": error.slice(s, e - s),
+                    "image_id": image_id.slice(s, k),
+                    "uri": uri.slice(s, k),
+                    "dataset": pa.array([dataset] * k, pa.string()),
+                    "annotations": annotations,
+                    "meta": rows.column("meta").slice(s, k),
+                    "error": error.slice(s, k),
                 },
                 schema=ROW_SCHEMA,
             )
-            writer.write_table(table, row_group_size=_ROW_GROUP)
-    return sink.getvalue(), n_anns, int(n_err)
+            out.write(table, n_anns)
+        del rows, anns
+        _release_arrow_memory()
+    return out.finish()
 
 
 def _release_arrow_memory() -> None:
@@ -822,5 +952,6 @@ class _Progress:
             c = index["counts"]
             self._say(
                 f"done: {c['images']:,} images, {c['annotations']:,} annotations "
-                f"({c['orphan_annotations']:,} orphan), {c['error_rows']:,} error rows, {c['shards']:,} shards"
+                f"({c['orphan_annotations']:,} orphan), {c['error_rows']:,} error rows, "
+                f"{c['shards']:,} shards"
             )

@@ -102,7 +102,7 @@ def coco_rows(src: CocoSource, storage_options: dict | None = None) -> SourceRow
     categories = [c for c in data.get("categories", []) if isinstance(c, dict) and "id" in c]
     by_image: dict = {}
     orphans = 0
-    image_ids = {img.get("id") for img in data["images"] if isinstance(img, dict)}
+    image_ids = {img["id"] for img in data["images"] if isinstance(img, dict) and "id" in img}
     for ann in data.get("annotations", []) or []:
         if not isinstance(ann, dict):
             continue
