@@ -22,41 +22,9 @@ SAM_SIZE, SAM2_SIZE = 256, 128
 
 
 def tiny_sam(path):
-    from transformers import (
-        SamConfig,
-        SamImageProcessorPil,
-        SamMaskDecoderConfig,
-        SamModel,
-        SamPromptEncoderConfig,
-        SamVisionConfig,
-    )
+    from tests.tiny_models import build_sam
 
-    torch.manual_seed(0)
-    config = SamConfig(
-        vision_config=SamVisionConfig(
-            hidden_size=32,
-            output_channels=16,
-            num_hidden_layers=2,
-            num_attention_heads=2,
-            image_size=SAM_SIZE,
-            patch_size=16,
-            window_size=4,
-            global_attn_indexes=[1],
-            num_pos_feats=8,
-            mlp_dim=64,
-        ),
-        prompt_encoder_config=SamPromptEncoderConfig(
-            hidden_size=16, image_size=SAM_SIZE, patch_size=16, mask_input_channels=4
-        ),
-        mask_decoder_config=SamMaskDecoderConfig(
-            hidden_size=16, mlp_dim=32, num_hidden_layers=2, num_attention_heads=2, iou_head_hidden_dim=16
-        ),
-    )
-    SamModel(config).eval().save_pretrained(path)
-    SamImageProcessorPil(
-        size={"longest_edge": SAM_SIZE}, pad_size={"height": SAM_SIZE, "width": SAM_SIZE}
-    ).save_pretrained(path)
-    return str(path)
+    return str(build_sam(path))  # a SAM_SIZE (256) input, like the real processor's 1024
 
 
 def tiny_sam2(path):
