@@ -36,9 +36,9 @@ REPO = Path(__file__).resolve().parents[2]
 def _write_cfg(data: Path, out: Path, path: Path) -> Path:
     raw = demo_config(data, out)
     raw["ray"] = {"num_cpus": 2, "rows_per_block": 4}
-    # 50 ms of "model latency" per image spreads the commits over a few seconds, so kills land
+    # 100 ms of "model latency" per image spreads the commits over a few seconds, so kills land
     # between and during writes rather than before or after the whole burst
-    raw["stages"]["metric_depth"]["options"]["delay_s"] = 0.05
+    raw["stages"]["metric_depth"]["options"]["delay_s"] = 0.1
     path.write_text(yaml.safe_dump(raw))
     return path
 
@@ -135,7 +135,7 @@ def test_sigkill_at_random_moments_then_resume_is_exactly_once(tmp_path):
             time.sleep(0.3)
         else:
             _wait_for_commits(out, max(target, progress[-1] + 4), proc)
-            time.sleep(float(rng.uniform(0, 0.5)))
+            time.sleep(float(rng.uniform(0, 0.15)))  # up to ~one block per worker further
         _kill_all(proc)
         progress.append(len(CommitLog(open_root(str(out))).load().done) if (out / "run.json").exists() else 0)
     _run_to_end(cfg)

@@ -307,27 +307,27 @@ from pipeline.config import CocoSource
 from pipeline.coco_index import build_index
 from pipeline.sources import coco_rows
 
-big, tiny, tmp = sys.argv[1:4]
+mode, big, tiny, tmp = sys.argv[1:5]
 def peak():
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024  # KiB on Linux
 
 with open(tiny, "w") as f:
     f.write(json.dumps({"images": [{"id": 1, "file_name": "a"}], "annotations": [{"image_id": 1}]}))
-build_index(tiny, "/r", tmp + "/warm", progress=False)  # imports and first-use allocations
+build_index(tiny, "/r", tmp + "/warm-" + mode, progress=False)  # imports and first-use allocations
+coco_rows(CocoSource(annotations=tiny, images="/r"))
 before = peak()
-index = build_index(big, "/r", tmp + "/idx", shard_images=2000, progress=False)
-after_index = peak()
-rows = coco_rows(CocoSource(annotations=big, images="/r"))
-after_coco = peak()
-print(json.dumps({"index": after_index - before, "coco_rows": after_coco - before, "counts": index["counts"],
-                  "coco_rows_n": rows.table.num_rows}))
+if mode == "index":
+    out = build_index(big, "/r", tmp + "/idx", shard_images=2000, progress=False)["counts"]
+else:
+    out = {"images": coco_rows(CocoSource(annotations=big, images="/r")).table.num_rows}
+print(json.dumps({"grew": peak() - before, "counts": out}))
 """
 
 
 def test_peak_memory_is_bounded_by_a_shard_not_the_json(tmp_path):
     """20 k images / 200 k boxes (~26 MB of JSON), 10 shards: the build's RSS growth is a small
-    fraction of what coco_rows (json.load) needs for the same file, measured in one fresh
-    interpreter (ru_maxrss is a high-water mark, so the index build runs first).
+    fraction of what coco_rows (json.load) needs for the same file, each measured in a fresh
+    interpreter after the same warm-up.
 
     At this size the allocators' fixed overhead (~50 MB) dominates the build's growth; the
     million-image numbers are in scripts/bench_index.py.
@@ -336,18 +336,23 @@ def test_peak_memory_is_bounded_by_a_shard_not_the_json(tmp_path):
     _write_big_json(big, 20_000, 10)
     size = big.stat().st_size
     root = Path(__file__).resolve().parents[2]
-    proc = subprocess.run(
-        [sys.executable, "-c", _MEMORY_PROBE, str(big), str(tmp_path / "tiny.json"), str(tmp_path)],
-        cwd=root,
-        capture_output=True,
-        text=True,
-        timeout=180,
-    )
-    assert proc.returncode == 0, proc.stderr
-    got = json.loads(proc.stdout.strip().splitlines()[-1])
-    assert got["counts"]["images"] == got["coco_rows_n"] == 20_000
-    assert got["counts"]["annotations"] == 200_000 and got["counts"]["shards"] == 10
-    index_mb, coco_mb = got["index"] / 1e6, got["coco_rows"] / 1e6
+
+    def probe(mode: str) -> dict:
+        # each measurement in its own fresh interpreter: ru_maxrss is a process's high-water mark
+        proc = subprocess.run(
+            [sys.executable, "-c", _MEMORY_PROBE, mode, str(big), str(tmp_path / "tiny.json"), str(tmp_path)],
+            cwd=root,
+            capture_output=True,
+            text=True,
+            timeout=180,
+        )
+        assert proc.returncode == 0, proc.stderr
+        return json.loads(proc.stdout.strip().splitlines()[-1])
+
+    idx, coco = probe("index"), probe("coco")
+    assert coco["counts"]["images"] == idx["counts"]["images"] == 20_000
+    assert idx["counts"]["annotations"] == 200_000 and idx["counts"]["shards"] == 10
+    index_mb, coco_mb = idx["grew"] / 1e6, coco["grew"] / 1e6
     assert coco_mb > 4 * size / 1e6  # json.load's Python objects: many times the file
     assert index_mb < coco_mb / 2.5, f"index build grew {index_mb:.0f} MB, coco_rows {coco_mb:.0f} MB"
     assert index_mb < 150, f"index build grew {index_mb:.0f} MB for a {size / 1e6:.0f} MB JSON"
