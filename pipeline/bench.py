@@ -68,8 +68,13 @@ def sizes(quick: bool) -> dict:
 
 # ----------------------------------------------------------------------------- small helpers
 def peak_rss_mib() -> float:
-    """This process's peak resident set size (Linux reports ru_maxrss in KiB)."""
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    """This process's own peak resident set size: VmHWM where /proc has it (ru_maxrss would include
+    the spawning process's high-water mark, which Linux carries across fork + exec)."""
+    try:
+        with open("/proc/self/status") as f:
+            return next(int(line.split()[1]) for line in f if line.startswith("VmHWM:")) / 1024.0
+    except (OSError, StopIteration):
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
 def timed(fn: Callable[[], object], reps: int, warmup: int = 1) -> tuple[float, float]:

@@ -302,19 +302,25 @@ def _write_big_json(path: Path, n_images: int, per_image: int) -> None:
 
 
 _MEMORY_PROBE = """
-import json, resource, sys
+import json, sys
 from pipeline.config import CocoSource
 from pipeline.coco_index import build_index
 from pipeline.sources import coco_rows
 
 mode, big, tiny, tmp = sys.argv[1:5]
 def peak():
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024  # KiB on Linux
+    # VmHWM, this process's own high-water mark: ru_maxrss would include the RSS of the process
+    # that spawned us (Linux carries the parent's high-water mark across fork + exec)
+    with open("/proc/self/status") as f:
+        return next(int(line.split()[1]) * 1024 for line in f if line.startswith("VmHWM:"))
 
 with open(tiny, "w") as f:
     f.write(json.dumps({"images": [{"id": 1, "file_name": "a"}], "annotations": [{"image_id": 1}]}))
-build_index(tiny, "/r", tmp + "/warm-" + mode, progress=False)  # imports and first-use allocations
-coco_rows(CocoSource(annotations=tiny, images="/r"))
+# warm up only the code this mode measures: imports and first-use allocations
+if mode == "index":
+    build_index(tiny, "/r", tmp + "/warm", progress=False)
+else:
+    coco_rows(CocoSource(annotations=tiny, images="/r"))
 before = peak()
 if mode == "index":
     out = build_index(big, "/r", tmp + "/idx", shard_images=2000, progress=False)["counts"]
