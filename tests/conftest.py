@@ -2,6 +2,7 @@
 
 import logging
 import os
+import uuid
 from pathlib import Path
 
 import pytest
@@ -52,3 +53,27 @@ def s3_endpoint():
             yield f"http://{host}:{port}"
         finally:
             server.stop()
+
+
+def s3_options(endpoint: str) -> dict:
+    """fsspec options for the moto server. No region_name: with one, moto's bucket creation fails."""
+    return {"key": "testing", "secret": "testing", "client_kwargs": {"endpoint_url": endpoint}}
+
+
+@pytest.fixture(params=["local", "memory", "s3"])
+def any_root(request, tmp_path):
+    """The same storage Root API on three real backends: local disk, memory://, S3 (moto)."""
+    from pipeline.storage import open_root
+
+    if request.param == "local":
+        yield open_root(tmp_path / "out")
+    elif request.param == "memory":
+        r = open_root(f"memory://lift3d-test-{uuid.uuid4().hex}")
+        yield r
+        if r.fs.exists(r.path()):
+            r.fs.rm(r.path(), recursive=True)
+    else:
+        bucket = f"lift3d-{uuid.uuid4().hex[:12]}"
+        r = open_root(f"s3://{bucket}/run", s3_options(request.getfixturevalue("s3_endpoint")))
+        r.fs.mkdir(bucket)
+        yield r

@@ -108,16 +108,7 @@ class _Stage:
             return res
 
         for chunk in _chunks(live, bs, self.spec.get("max_batch_pixels"), batch["image"]):
-            try:
-                results = infer(chunk)
-            except MODEL_FAILURES:
-                results = []
-                for i in chunk:
-                    try:
-                        results.append(infer([i])[0])
-                    except MODEL_FAILURES as e:
-                        errs[i] = f"{self.name}: {type(e).__name__}: {e}"
-                        results.append(None)
+            results = _call_or_one_by_one(infer, chunk, errs, self.name)
             for i, r in zip(chunk, results, strict=True):
                 if r is None:
                     continue
@@ -213,6 +204,22 @@ class _Stage:
         if data is None or len(data) == 0:
             raise RowError(f"{column!r} is missing for this image")
         return bytes(data)
+
+
+def _call_or_one_by_one(call, rows: list[int], errs: np.ndarray, stage: str) -> list:
+    """call(rows) for a whole model call; if it fails, again image by image, so one bad image
+    fails alone (its error set, its result None)."""
+    try:
+        return call(rows)
+    except MODEL_FAILURES:
+        out = []
+        for i in rows:
+            try:
+                out.append(call([i])[0])
+            except MODEL_FAILURES as e:
+                errs[i] = f"{stage}: {type(e).__name__}: {e}"
+                out.append(None)
+        return out
 
 
 def _chunks(rows: list[int], batch_size: int, max_pixels: int | None, images) -> list[list[int]]:
@@ -391,7 +398,7 @@ class BoxMasksStage(_Stage):
 
         errs = errors_of(batch)
         source = f"{self.backend}:{self.spec.get('model') or ''}"
-        todo, anns_of, boxes = [], {}, []
+        todo, anns_of, boxes_of = [], {}, {}
         for i in range(num_rows(batch)):
             if errs[i]:
                 continue
@@ -407,20 +414,14 @@ class BoxMasksStage(_Stage):
                 continue
             todo.append(i)
             anns_of[i] = (anns, idx)
-            boxes.append(np.array([coco_bbox_to_cv_xyxy(anns[k]["bbox"]) for k in idx], dtype=np.float64))
+            boxes_of[i] = np.array([coco_bbox_to_cv_xyxy(anns[k]["bbox"]) for k in idx], dtype=np.float64)
+
+        def infer(rows: list[int]) -> list[np.ndarray]:
+            return self.model.infer_boxes([batch["image"][i] for i in rows], [boxes_of[i] for i in rows])
+
         bs = int(self.spec.get("batch_size") or 8)
-        for start in range(0, len(todo), bs):
-            chunk = todo[start : start + bs]
-            try:
-                masks = self.model.infer_boxes([batch["image"][i] for i in chunk], boxes[start : start + bs])
-            except MODEL_FAILURES:
-                masks = []
-                for j, i in enumerate(chunk):
-                    try:
-                        masks.append(self.model.infer_boxes([batch["image"][i]], [boxes[start + j]])[0])
-                    except MODEL_FAILURES as e:
-                        errs[i] = f"{self.name}: {type(e).__name__}: {e}"
-                        masks.append(None)
+        for chunk in _chunks(todo, bs, self.spec.get("max_batch_pixels"), batch["image"]):
+            masks = _call_or_one_by_one(infer, chunk, errs, self.name)
             for i, m in zip(chunk, masks, strict=True):
                 if m is None:
                     continue

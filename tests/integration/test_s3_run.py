@@ -10,10 +10,11 @@ from pipeline.config import RunConfig
 from pipeline.demo import demo_config, write_demo_data
 from pipeline.storage import open_root
 from pipeline.writer import load_scene
+from tests.conftest import s3_options
 
 
 def test_run_and_resume_with_source_and_output_on_s3(ray_local, s3_endpoint, tmp_path):
-    opts = {"key": "testing", "secret": "testing", "client_kwargs": {"endpoint_url": s3_endpoint}}
+    opts = s3_options(s3_endpoint)
     fs = s3fs.S3FileSystem(**opts)
     fs.mkdir("lift3d-data")
     fs.mkdir("lift3d-out")

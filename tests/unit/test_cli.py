@@ -25,27 +25,26 @@ def test_doctor_reports_that_pipeline_is_ours():
     assert "import pipeline: ok" in res.output and "backends metric_depth" in res.output
 
 
-def test_validate_names_a_typo_and_exits_2(tmp_path):
+def _config(tmp_path, metric_depth: dict):
     cfg = {
         "source": {"type": "folder", "path": "x"},
-        "stages": {"intrinsics": {"backend": "default_fov"}, "metric_depth": {"backend": "input", "colum": "d"}},
+        "stages": {"intrinsics": {"backend": "default_fov"}, "metric_depth": metric_depth},
         "output": "o",
     }
     f = tmp_path / "c.yaml"
     f.write_text(yaml.safe_dump(cfg))
+    return f
+
+
+def test_validate_names_a_typo_and_exits_2(tmp_path):
+    f = _config(tmp_path, {"backend": "input", "colum": "d"})
     res = runner.invoke(app, ["validate", str(f)])
     assert res.exit_code == 2
     assert "stages.metric_depth.colum" in res.output and "did you mean 'column'" in res.output
 
 
 def test_validate_prints_resolved_config_and_hash(tmp_path):
-    cfg = {
-        "source": {"type": "folder", "path": "x"},
-        "stages": {"intrinsics": {"backend": "default_fov"}, "metric_depth": {"backend": "input", "column": "d"}},
-        "output": "o",
-    }
-    f = tmp_path / "c.yaml"
-    f.write_text(yaml.safe_dump(cfg))
+    f = _config(tmp_path, {"backend": "input", "column": "d"})
     res = runner.invoke(app, ["validate", str(f), "--set", "filters.far_m=12"])
     assert res.exit_code == 0
     body, last = res.output.rsplit("\n", 2)[0], res.output.strip().splitlines()[-1]

@@ -16,23 +16,10 @@ from pipeline.writer import load_scene, read_index, scene_dir, write_index_part,
 
 
 # ----------------------------------------------------------------------------- fixtures
-@pytest.fixture(params=["local", "memory", "s3"])
-def root(request, tmp_path):
-    if request.param == "local":
-        yield open_root(tmp_path / "out")
-    elif request.param == "memory":
-        r = open_root(f"memory://lift3d-test-{uuid.uuid4().hex}")
-        yield r
-        if r.fs.exists(r.path()):
-            r.fs.rm(r.path(), recursive=True)
-    else:
-        endpoint = request.getfixturevalue("s3_endpoint")
-        bucket = f"lift3d-{uuid.uuid4().hex[:12]}"
-        # No region_name: with one, moto's bucket creation fails.
-        opts = {"key": "testing", "secret": "testing", "client_kwargs": {"endpoint_url": endpoint}}
-        r = open_root(f"s3://{bucket}/run", opts)
-        r.fs.mkdir(bucket)
-        yield r
+@pytest.fixture
+def root(any_root):
+    """The same Root API on three real backends (tests/conftest.py)."""
+    return any_root
 
 
 def ok(image_id, attempts=1):

@@ -27,6 +27,7 @@ from pipeline.writer import (
     write_run_json,
     write_scene,
 )
+from tests.conftest import s3_options
 
 HOSTILE_IDS = [
     "../../etc/passwd",
@@ -52,27 +53,10 @@ HOSTILE_IDS = [
 
 
 # ----------------------------------------------------------------------------- fixtures
-def _s3_options(endpoint: str) -> dict:
-    # No region_name: with one, moto's bucket creation fails (ENVIRONMENT.md).
-    return {"key": "testing", "secret": "testing", "client_kwargs": {"endpoint_url": endpoint}}
-
-
-@pytest.fixture(params=["local", "memory", "s3"])
-def root(request, tmp_path):
-    """The same Root API on three real backends."""
-    if request.param == "local":
-        yield open_root(tmp_path / "out")
-    elif request.param == "memory":
-        r = open_root(f"memory://lift3d-test-{uuid.uuid4().hex}")
-        yield r
-        if r.fs.exists(r.path()):
-            r.fs.rm(r.path(), recursive=True)
-    else:
-        endpoint = request.getfixturevalue("s3_endpoint")
-        bucket = f"lift3d-{uuid.uuid4().hex[:12]}"
-        r = open_root(f"s3://{bucket}/run", _s3_options(endpoint))
-        r.fs.mkdir(bucket)
-        yield r
+@pytest.fixture
+def root(any_root):
+    """The same Root API on three real backends (tests/conftest.py)."""
+    return any_root
 
 
 def make_scene(image_id: str, n: int = 500, seed: int = 0, h: int = 24, w: int = 32) -> dict:
@@ -205,7 +189,7 @@ def test_write_if_absent_first_writer_wins(root):
 
 def test_s3_uses_a_conditional_put_not_an_exists_check(s3_endpoint, monkeypatch):
     bucket = f"lift3d-{uuid.uuid4().hex[:12]}"
-    r = open_root(f"s3://{bucket}/run", _s3_options(s3_endpoint))
+    r = open_root(f"s3://{bucket}/run", s3_options(s3_endpoint))
     r.fs.mkdir(bucket)
     assert r.write_if_absent("k", b"first")
     # If the decision rested on exists(), blinding it would let the second write through.
