@@ -46,6 +46,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from pycocotools import mask as mask_utils
 
+from operators.geometry import kernels
 from operators.geometry.errors import GeometryError
 
 # A polygon vertex this far outside the image cannot be a real annotation, and pycocotools'
@@ -407,14 +408,33 @@ def label_points(
     h, w = instance_map.shape
     if rows.size and (rows.min() < 0 or rows.max() >= h or cols.min() < 0 or cols.max() >= w):
         raise GeometryError(f"point pixel indices fall outside the {h}x{w} map")
-    table = np.asarray(category_index_of_instance, dtype=np.int32).ravel()
+    return label_pixels(instance_map, ignore_mask, rows.astype(np.int64) * w + cols, category_index_of_instance)
+
+
+def label_pixels(
+    instance_map: np.ndarray,
+    ignore_mask: np.ndarray,
+    pixel: np.ndarray,
+    category_index_of_instance: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """`label_points` for points given by flat pixel index (row · W + col), e.g. `LiftResult.pixel`."""
+    instance_map = np.ascontiguousarray(instance_map, dtype=np.int32)
+    ignore_mask = np.ascontiguousarray(ignore_mask, dtype=bool)
+    if instance_map.ndim != 2 or ignore_mask.shape != instance_map.shape:
+        raise GeometryError(
+            f"instance_map must be (H, W) and ignore_mask the same shape, got "
+            f"{instance_map.shape} and {ignore_mask.shape}"
+        )
+    pixel = np.asarray(pixel)
+    if pixel.ndim != 1 or not np.issubdtype(pixel.dtype, np.integer):
+        raise GeometryError(f"pixel must be an (N,) integer array, got {pixel.dtype} {pixel.shape}")
+    if pixel.size and (pixel.min() < 0 or pixel.max() >= instance_map.size):
+        raise GeometryError(f"point pixel indices fall outside the {instance_map.shape[0]}x{instance_map.shape[1]} map")
+    table = np.ascontiguousarray(category_index_of_instance, dtype=np.int32).ravel()
     top = int(instance_map.max(initial=-1))
     if top >= table.size:
         raise GeometryError(f"instance_map holds ann_index {top} but the category table has {table.size} entries")
-    inst = instance_map[rows, cols].astype(np.int32, copy=False)
-    inst = np.where(ignore_mask[rows, cols], np.int32(-1), inst)
-    if table.size:
-        seg = np.where(inst >= 0, table[np.maximum(inst, 0)], np.int32(-1)).astype(np.int32)
-    else:
-        seg = np.full(inst.shape, -1, dtype=np.int32)
+    inst = np.empty(pixel.shape, np.int32)
+    seg = np.empty(pixel.shape, np.int32)
+    kernels.label_pixels(instance_map, ignore_mask, pixel, table, inst, seg)
     return inst, seg

@@ -10,6 +10,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from operators.geometry import kernels
 from operators.geometry.errors import GeometryError
 
 _K3 = np.ones((3, 3), np.uint8)
@@ -53,33 +54,35 @@ def depth_edges(depth: np.ndarray, valid: np.ndarray, rtol: float = 0.04, method
 
 
 def _planar_edges(depth: np.ndarray, valid: np.ndarray, rtol: float) -> np.ndarray:
-    v = np.asarray(valid, dtype=bool) & finite_positive(depth)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        s = np.where(v, 1.0 / np.asarray(depth, dtype=np.float32), 0).astype(np.float32)
-    edge = np.zeros(v.shape, bool)
-    c = s[:, 1:-1]
-    both = v[:, :-2] & v[:, 2:] & v[:, 1:-1]
-    edge[:, 1:-1] |= both & (np.abs(s[:, :-2] + s[:, 2:] - 2 * c) > rtol * c)
-    c = s[1:-1, :]
-    both = v[:-2, :] & v[2:, :] & v[1:-1, :]
-    edge[1:-1, :] |= both & (np.abs(s[:-2, :] + s[2:, :] - 2 * c) > rtol * c)
-    return edge
+    out = np.empty(np.shape(depth), bool)
+    kernels.planar_edges(_f32(depth), _mask(valid, out.shape), float(rtol), out)
+    return out
+
+
+def _f32(a: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(a, dtype=np.float32)
+
+
+def _mask(m: np.ndarray, shape: tuple) -> np.ndarray:
+    m = np.ascontiguousarray(m, dtype=bool)
+    if m.shape != shape:
+        raise GeometryError(f"mask {m.shape} and map {shape} must be the same (H, W)")
+    return m
 
 
 def flying_pixels(depth_m: np.ndarray, valid: np.ndarray, rtol: float = 0.1, ksize: int = 5) -> np.ndarray:
     """(H, W) bool: True on isolated pixels whose depth differs from the local median by > rtol.
 
-    A grid stand-in for statistical outlier removal: a median of the valid neighbourhood (invalid
-    pixels are filled with the pixel's own depth first so holes do not pull the median down).
+    A grid stand-in for statistical outlier removal. The median is OpenCV's `medianBlur` (ksize
+    3 or 5, replicated border) of the depth with every invalid pixel filled by the largest valid
+    depth of its ksize×ksize neighbourhood (0 when there is none), so holes do not pull the median
+    down; computed without sorting (kernels.flying_pixels).
     """
     if ksize not in (3, 5):
         raise GeometryError(f"ksize must be 3 or 5 (OpenCV's float median), got {ksize}")
-    d = np.asarray(depth_m, dtype=np.float32)
-    v = np.asarray(valid, dtype=bool)
-    filled = np.where(v, d, cv2.dilate(np.where(v, d, 0).astype(np.float32), np.ones((ksize, ksize), np.uint8)))
-    med = cv2.medianBlur(filled.astype(np.float32), ksize)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        return v & (np.abs(d - med) > rtol * med)
+    out = np.empty(np.shape(depth_m), bool)
+    kernels.flying_pixels(_f32(depth_m), _mask(valid, out.shape), float(rtol), ksize, out)
+    return out
 
 
 def normal_planes(
@@ -87,35 +90,16 @@ def normal_planes(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Per-pixel unit normals from the camera-frame coordinate planes X, Y, Z (each (H, W)).
 
-    The same rule as `normals_from_points` (the cross product of the horizontal and vertical
-    central differences, facing the camera), computed plane by plane, which is several times
-    faster than on an interleaved (H, W, 3) array. Returns (nx, ny, nz, ok), each (H, W); where ok
-    is False the normal is (0, 0, −1).
+    The rule of `normals_from_points` (the cross product of the horizontal and vertical central
+    differences, facing the camera) on three (H, W) planes. Returns (nx, ny, nz, ok), each (H, W);
+    where ok is False the normal is (0, 0, −1). The lifting stage computes the same normals from
+    the depth and the rays inside `kernels.lift_points`.
     """
-    v = np.asarray(valid, dtype=bool)
-    H, W = v.shape
-    nx = np.zeros((H, W), np.float32)
-    ny = np.zeros((H, W), np.float32)
-    nz = np.full((H, W), -1.0, np.float32)
-    ok = np.zeros((H, W), bool)
-    if H < 3 or W < 3:
-        return nx, ny, nz, ok
-    c = (slice(1, -1), slice(1, -1))
-    ok[c] = v[1:-1, 2:] & v[1:-1, :-2] & v[2:, 1:-1] & v[:-2, 1:-1] & v[c]
-    ax, ay, az = (A[1:-1, 2:] - A[1:-1, :-2] for A in (X, Y, Z))  # d/du
-    bx, by, bz = (A[2:, 1:-1] - A[:-2, 1:-1] for A in (X, Y, Z))  # d/dv
-    cx = ay * bz - az * by
-    cy = az * bx - ax * bz
-    cz = ax * by - ay * bx
-    norm = np.sqrt(cx * cx + cy * cy + cz * cz)
-    good = ok[c] & (norm > 1e-12)
-    ok[c] = good
-    facing = cx * X[c] + cy * Y[c] + cz * Z[c]
-    with np.errstate(invalid="ignore", divide="ignore"):  # norm 0 where not good: masked below
-        inv = np.where(facing > 0, -1.0, 1.0).astype(np.float32) / norm
-        for out, comp in ((nx, cx), (ny, cy)):
-            out[c] = np.where(good, comp * inv, 0.0)
-        nz[c] = np.where(good, cz * inv, -1.0)
+    X, Y, Z = _f32(X), _f32(Y), _f32(Z)
+    v = _mask(valid, X.shape)
+    nx, ny, nz = (np.empty(X.shape, np.float32) for _ in range(3))
+    ok = np.empty(X.shape, bool)
+    kernels.normal_planes(X, Y, Z, v, nx, ny, nz, ok)
     return nx, ny, nz, ok
 
 

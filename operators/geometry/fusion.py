@@ -20,6 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from operators.geometry import kernels
 from operators.geometry.errors import GeometryError
 
 RELATIVE_KINDS = ("scale_invariant_depth", "affine_invariant_depth", "affine_invariant_disparity")
@@ -81,20 +82,27 @@ def check_method(kind: str, method: str) -> None:
         )
 
 
-def _fit(method: str, r: np.ndarray, m: np.ndarray) -> tuple[float, float]:
-    """Fit the method's model on 1-D float64 arrays (relative r, metric m). Returns (scale, shift)."""
+def _moments(r: np.ndarray, m: np.ndarray, disparity: bool) -> tuple:
+    """`kernels.fit_moments`' sums, of 1-D float64 fit pixels (the trimmed refit)."""
+    t = 1.0 / m if disparity else m
+    dr = r - r.mean()
+    return r.size, r.sum(), t.sum(), np.dot(dr, dr), np.dot(dr, t - t.mean()), np.dot(r, r), np.dot(r, m)
+
+
+def _fit(method: str, moments: tuple, r: np.ndarray | None = None, m: np.ndarray | None = None) -> tuple[float, float]:
+    """(scale, shift) of the method's model from the fit pixels' sums (`kernels.fit_moments`);
+    median_ratio needs the pixels themselves (1-D float64 relative r, metric m)."""
+    n, sr, st, cvv, cvt, srr, srm = moments
     if method == "mean_ratio":
-        return float(m.mean() / r.mean()), 0.0
+        return float(st / sr), 0.0
     if method == "median_ratio":
         return float(np.median(m / r)), 0.0
     if method == "least_squares":
-        return float(np.dot(r, m) / np.dot(r, r)), 0.0
-    target = 1.0 / m if method == "disparity_scale_shift" else m
-    r_mean, t_mean = r.mean(), target.mean()
-    var = np.mean((r - r_mean) ** 2)
-    if not var > 1e-12 * max(r_mean**2, 1e-30):
+        return float(srm / srr), 0.0
+    r_mean, t_mean = sr / n, st / n
+    if not cvv / n > 1e-12 * max(r_mean**2, 1e-30):
         raise GeometryError("relative depth is constant over the valid pixels: scale and shift are undetermined")
-    scale = float(np.mean((r - r_mean) * (target - t_mean)) / var)
+    scale = float(cvt / cvv)
     return scale, float(t_mean - scale * r_mean)
 
 
@@ -133,17 +141,21 @@ def calibrate(
     met = np.asarray(depth_metric, dtype=np.float32)
     if rel.shape != met.shape or rel.ndim != 2:
         raise GeometryError(f"relative {rel.shape} and metric {met.shape} depth must be the same (H, W)")
-    ok = np.isfinite(rel) & np.isfinite(met) & (met > 0)
-    # Disparity may be zero (points at infinity) but depth-like relative maps must be positive.
-    ok &= (rel >= 0) if kind == "affine_invariant_disparity" else (rel > 0)
-    if valid is not None:
-        ok &= np.asarray(valid, dtype=bool)
-    n = int(ok.sum())
+    disparity = kind == "affine_invariant_disparity"
+    ok = np.ones(rel.shape, bool) if valid is None else np.ascontiguousarray(valid, dtype=bool)
+    if ok.shape != rel.shape:
+        raise GeometryError(f"valid {ok.shape} and depth {rel.shape} must be the same (H, W)")
+    rel, met = np.ascontiguousarray(rel), np.ascontiguousarray(met)
+    moments = kernels.fit_moments(rel, met, ok, disparity, method in ("scale_shift", "disparity_scale_shift"))
+    n = int(moments[0])
     if n < MIN_VALID_PIXELS:
         raise GeometryError(f"scale calibration needs at least {MIN_VALID_PIXELS} valid pixels, got {n}")
-    r = rel[ok].astype(np.float64)
-    m = met[ok].astype(np.float64)
-    scale, shift = _fit(method, r, m)
+    r = m = None
+    if method == "median_ratio" or trim > 0:
+        # Disparity may be zero (points at infinity) but depth-like relative maps must be positive.
+        fit = ok & np.isfinite(rel) & np.isfinite(met) & (met > 0) & ((rel >= 0) if disparity else (rel > 0))
+        r, m = rel[fit].astype(np.float64), met[fit].astype(np.float64)
+    scale, shift = _fit(method, moments, r, m)
     if trim > 0:
         # |log ratio| ranks an over- and an under-estimate by the same factor equally (|fit − m|/m
         # would drop more of the pixels whose metric value rose, biasing the scale).
@@ -152,22 +164,21 @@ def calibrate(
         keep = resid <= np.quantile(resid, 1.0 - trim)
         if keep.sum() >= MIN_VALID_PIXELS:
             r, m = r[keep], m[keep]
-            scale, shift = _fit(method, r, m)
+            scale, shift = _fit(method, _moments(r, m, disparity), r, m)
     if not (np.isfinite(scale) and np.isfinite(shift)) or scale <= 0:
         raise GeometryError(f"scale calibration ({method}) gave a non-positive or non-finite scale {scale:.4g}")
 
-    fit_depth = _apply(method, r, scale, shift)
-    abs_rel = float(np.mean(np.abs(fit_depth - m) / m))
-    out = np.zeros(rel.shape, dtype=np.float32)
-    defined = np.isfinite(rel) & ((rel >= 0) if kind == "affine_invariant_disparity" else (rel > 0))
-    out[defined] = _apply(method, rel[defined].astype(np.float64), scale, shift)
-    out_valid = defined & (out > 0) & np.isfinite(out)
+    out = np.empty(rel.shape, dtype=np.float32)
+    out_valid = np.empty(rel.shape, dtype=bool)
+    abs_rel_sum, n_fit, n_fit_valid = kernels.apply_calibration(rel, met, ok, scale, shift, disparity, out, out_valid)
+    if r is not None:  # trimmed: the quality figure over the pixels of the final fit
+        fit_depth = _apply(method, r, scale, shift)
+        abs_rel_sum, n_fit = float(np.sum(np.abs(fit_depth - m) / m)), r.size
     if method == "disparity_scale_shift":
-        lost = 1.0 - out_valid[ok].mean()
+        lost = 1.0 - n_fit_valid / n
         if lost > 0.5:
             raise GeometryError(
                 f"disparity fit makes {lost:.0%} of the valid pixels negative: the relative map is "
                 "probably not affine-invariant disparity"
             )
-    out[~out_valid] = 0.0
-    return Calibration(out, out_valid, scale, shift, method, kind, abs_rel, int(r.size))
+    return Calibration(out, out_valid, scale, shift, method, kind, float(abs_rel_sum / n_fit), int(n_fit))

@@ -22,6 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from operators.geometry import kernels
 from operators.geometry.errors import GeometryError
 
 _CAM_X = np.array([1.0, 0.0, 0.0])
@@ -186,6 +187,7 @@ def floor_height(
     window_bins: int = 5,
     min_frac: float = 0.02,
     min_points: int = 200,
+    median_sample: int = 16384,
 ) -> float | None:
     """Height (world z, metres) of the lowest well-populated horizontal surface, or None.
 
@@ -193,27 +195,18 @@ def floor_height(
     normal is near +z (default: all). Support is counted in a sliding window of `window_bins`
     2 cm bins (a real floor spreads over several centimetres: sensor noise, a slight tilt); the
     lowest window holding ≥ max(min_points, min_frac of the up-facing points) wins, and the
-    height is the median of the points within 1.5 bins of that window's fullest bin.
+    height is the median of the points within 1.5 bins of that window's fullest bin (of an even
+    stride of at most `median_sample` of them: a floor holds 10⁵ points; the median of 16 k of
+    them is within a fraction of a millimetre of the full one — 0.3 mm for a floor with 1 cm
+    noise in tests/unit/test_kernels.py — for a tenth of the sort).
     """
-    zz = np.asarray(z, dtype=np.float64)
-    if up_facing is not None:
-        zz = zz[np.asarray(up_facing, dtype=bool)]
-    zz = zz[np.isfinite(zz)]
-    if len(zz) < min_points:
-        return None
-    lo = np.floor(zz.min() / bin_m)
-    idx = (np.floor(zz / bin_m) - lo).astype(np.int64)
-    counts = np.bincount(idx)
-    window = np.convolve(counts, np.ones(window_bins, np.int64), mode="full")[window_bins - 1 :]
-    need = max(min_points, int(min_frac * len(zz)))
-    hits = np.flatnonzero(window >= need)
-    if len(hits) == 0:
-        return None
-    start = hits[0]
-    peak = start + int(np.argmax(counts[start : start + window_bins]))
-    centre = (lo + peak + 0.5) * bin_m
-    near = zz[np.abs(zz - centre) < 1.5 * bin_m]
-    return float(np.median(near))
+    zz = np.asarray(z)
+    zz = zz if zz.dtype == np.float32 else zz.astype(np.float64)  # float32 views (coord[:, 2]) as they are
+    up = np.ones(zz.shape, bool) if up_facing is None else np.ascontiguousarray(up_facing, dtype=bool)
+    if zz.ndim != 1 or up.shape != zz.shape:
+        raise GeometryError(f"z and up_facing must be (N,) arrays of equal length, got {zz.shape}, {up.shape}")
+    h = kernels.floor_height(zz, up, float(bin_m), window_bins, float(min_frac), min_points, median_sample)
+    return None if np.isnan(h) else float(h)
 
 
 @dataclass(frozen=True)

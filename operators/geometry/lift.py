@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from operators.geometry import filters
+from operators.geometry import filters, kernels
 from operators.geometry.errors import GeometryError
 from operators.geometry.fusion import Calibration, calibrate
 from operators.geometry.gravity import R_world_from_gravity, frame_from_heights, world_frame
@@ -33,17 +33,27 @@ class FilterConfig:
 
 @dataclass
 class LiftResult:
-    """One lifted scene; arrays aligned point by point."""
+    """One lifted scene; arrays aligned point by point, in row-major pixel order."""
 
     coord: np.ndarray  # (N, 3) float32, world metres
     color: np.ndarray  # (N, 3) uint8
     normal: np.ndarray  # (N, 3) float32, world frame
-    rows: np.ndarray  # (N,) int32 pixel row of each point
-    cols: np.ndarray  # (N,) int32 pixel column
-    depth_m: np.ndarray  # (H, W) float32 calibrated depth, 0 = invalid
+    pixel: np.ndarray  # (N,) int32 flat pixel index row · W + col of each point
+    width: int  # W, to split `pixel`
+    depth_m: np.ndarray  # (H, W) float32 calibrated depth of the kept pixels, 0 = dropped
     world: object  # gravity.WorldFrame
     calibration: Calibration | None
     counts: dict = field(default_factory=dict)
+
+    @property
+    def rows(self) -> np.ndarray:
+        """(N,) int32 pixel row of each point."""
+        return (self.pixel // self.width).astype(np.int32)
+
+    @property
+    def cols(self) -> np.ndarray:
+        """(N,) int32 pixel column of each point."""
+        return (self.pixel % self.width).astype(np.int32)
 
 
 def fuse_depth(
@@ -92,68 +102,61 @@ def lift_depth(
     edge_depth: the map depth edges are detected on (default depth_m; the relative depth keeps
     sharper edges when the metric map is blurry).
     """
+    depth_m = np.ascontiguousarray(depth_m, dtype=np.float32)
     H, W = depth_m.shape
-    if rgb.shape[:2] != (H, W):
-        raise GeometryError(f"image {rgb.shape[:2]} and depth {(H, W)} sizes differ")
-    counts = {"pixels": H * W}
-    keep = np.asarray(valid, dtype=bool) & filters.finite_positive(depth_m)
-    counts["invalid"] = int(H * W - keep.sum())
-
-    def drop(name: str, bad: np.ndarray) -> None:
-        nonlocal keep
-        bad = bad & keep
-        counts[name] = int(bad.sum())
-        keep &= ~bad
-
-    drop("range", ~filters.range_mask(depth_m, cfg.near_m, cfg.far_m))
+    rgb = np.ascontiguousarray(rgb, dtype=np.uint8)
+    if rgb.shape != (H, W, 3):
+        raise GeometryError(f"image {rgb.shape} must be (H, W, 3) of the depth's size {(H, W)}")
+    valid = np.ascontiguousarray(valid, dtype=bool)
+    if valid.shape != (H, W):
+        raise GeometryError(f"valid {valid.shape} and depth {(H, W)} sizes differ")
+    keep = np.empty((H, W), bool)
+    n_invalid, n_range = kernels.keep_mask(depth_m, valid, float(cfg.near_m), float(cfg.far_m), keep)
+    counts = {"pixels": H * W, "invalid": int(n_invalid), "range": int(n_range)}
     if cfg.edge_rtol is not None:
         edges = filters.depth_edges(depth_m if edge_depth is None else edge_depth, keep, cfg.edge_rtol, cfg.edge_method)
-        drop("edges", edges)
+        counts["edges"] = int(np.count_nonzero(edges))
+        keep &= ~edges
     if cfg.flying_rtol is not None:
-        drop("flying", filters.flying_pixels(depth_m, keep, cfg.flying_rtol))
-
-    # Everything per pixel runs on (H, W) planes and 1-D arrays: strided (N, 3) gathers and
-    # interleaved cross products cost several times more (measured by `make bench`).
-    d = np.where(keep, depth_m, 0).astype(np.float32)
-    xr, yr = ray_grid(K, H, W)
-    X, Y, Z = d * xr[None, :], d * yr[:, None], d
-    nx, ny, nz, nok = filters.normal_planes(X, Y, Z, keep)
+        flying = filters.flying_pixels(depth_m, keep, cfg.flying_rtol)
+        counts["flying"] = int(np.count_nonzero(flying))
+        keep &= ~flying
     n_kept = int(np.count_nonzero(keep))
     if n_kept == 0:
         raise GeometryError("no valid points left after filtering")
-    rows, cols = np.nonzero(keep)
-    px, py, pz = X[keep], Y[keep], Z[keep]
-    qx, qy, qz, qok = nx[keep], ny[keep], nz[keep], nok[keep]
+
+    # One fused pass back-projects, takes grid normals, rotates and gathers colours (kernels.py);
+    # without gravity it works in the camera frame (R = I) and the floor plane's R follows.
+    R = None if g_cam is None else R_world_from_gravity(g_cam)
+    xr, yr = ray_grid(K, H, W)
+    coord = np.empty((n_kept, 3), np.float32)
+    normal = np.empty((n_kept, 3), np.float32)
+    color = np.empty((n_kept, 3), np.uint8)
+    pixel = np.empty(n_kept, np.int32)
+    normal_class = np.empty(n_kept, np.uint8)  # 0 no normal, 1 a normal, 2 one within 15° of up
+    R32 = np.eye(3, dtype=np.float32) if R is None else R.astype(np.float32)
+    cos_up = np.float32(np.cos(np.radians(15.0)))
+    kernels.lift_points(depth_m, keep, xr, yr, R32, rgb, cos_up, coord, normal, color, pixel, normal_class)
 
     # Only grid normals that were really computed may vote for the floor; on sparse depth (LiDAR)
     # almost none are, and the floor search then runs on positions alone.
-    use_normals = qok.mean() >= 0.2
-    if g_cam is None:
+    use_normals = np.count_nonzero(normal_class) >= 0.2 * n_kept
+    if R is None:
         sub = np.arange(n_kept)
         if n_kept > cfg.gravity_sample:
             sub = np.sort(np.random.default_rng(seed).choice(n_kept, size=cfg.gravity_sample, replace=False))
         nrm_s = None
         if use_normals:
-            nrm_s = np.stack([qx[sub], qy[sub], qz[sub]], 1)
-            nrm_s[~qok[sub]] = np.nan
-        frame = world_frame(np.stack([px[sub], py[sub], pz[sub]], 1), nrm_s, None, seed=seed)
-        R = frame.R
+            nrm_s = normal[sub]
+            nrm_s[normal_class[sub] == 0] = np.nan
+        frame = world_frame(coord[sub], nrm_s, None, seed=seed)
+        R32 = frame.R.astype(np.float32)
+        coord = coord @ R32.T
+        normal = normal @ R32.T
     else:
-        R = R_world_from_gravity(g_cam)
-    R32 = R.astype(np.float32)
-    wx = R32[0, 0] * px + R32[0, 1] * py + R32[0, 2] * pz
-    wy = R32[1, 0] * px + R32[1, 1] * py + R32[1, 2] * pz
-    wz = R32[2, 0] * px + R32[2, 1] * py + R32[2, 2] * pz
-    mx = R32[0, 0] * qx + R32[0, 1] * qy + R32[0, 2] * qz
-    my = R32[1, 0] * qx + R32[1, 1] * qy + R32[1, 2] * qz
-    mz = R32[2, 0] * qx + R32[2, 1] * qy + R32[2, 2] * qz
-    if g_cam is not None:
-        up = (mz > np.float32(np.cos(np.radians(15.0)))) & qok if use_normals else None
-        frame = frame_from_heights(wz, up, g_cam, R, gravity_method)
-    wz += np.float32(frame.t[2])
-    coord = np.stack([wx, wy, wz], 1)
-    normal = np.stack([mx, my, mz], 1)
-    color = np.ascontiguousarray(rgb[keep])
+        up = normal_class == 2 if use_normals else None
+        frame = frame_from_heights(coord[:, 2], up, g_cam, R, gravity_method)
+    coord[:, 2] += np.float32(frame.t[2])
 
     sel = None
     if cfg.voxel_m:
@@ -161,19 +164,20 @@ def lift_depth(
         counts["voxel"] = int(len(coord) - len(sel))
     if cfg.outlier_std_ratio is not None:
         idx = np.arange(len(coord)) if sel is None else sel
-        bad = filters.statistical_outliers(coord[idx], std_ratio=cfg.outlier_std_ratio)
-        counts["outliers"] = int(bad.sum())
-        sel = idx[~bad]
+        bad_pts = filters.statistical_outliers(coord[idx], std_ratio=cfg.outlier_std_ratio)
+        counts["outliers"] = int(bad_pts.sum())
+        sel = idx[~bad_pts]
     if sel is not None:
-        coord, normal, color, rows, cols = coord[sel], normal[sel], color[sel], rows[sel], cols[sel]
+        coord, normal, color, pixel = coord[sel], normal[sel], color[sel], pixel[sel]
     counts["kept"] = int(len(coord))
-    depth_out = np.where(keep, depth_m, 0).astype(np.float32)
+    depth_out = np.empty((H, W), np.float32)
+    kernels.kept_depth(depth_m, keep, depth_out)
     return LiftResult(
         coord=coord,
         color=color,
-        normal=normal.astype(np.float32),
-        rows=rows.astype(np.int32),
-        cols=cols.astype(np.int32),
+        normal=normal,
+        pixel=pixel,
+        width=W,
         depth_m=depth_out,
         world=frame,
         calibration=calibration,

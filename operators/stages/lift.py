@@ -11,6 +11,7 @@ import json
 import numpy as np
 
 from operators.geometry import annotations as ann_geo
+from operators.geometry import kernels
 from operators.geometry.boxes import frustum_box, object_boxes
 from operators.geometry.errors import GeometryError
 from operators.geometry.lift import FilterConfig, fuse_depth, lift_depth
@@ -88,7 +89,7 @@ class LiftStage:
             skipped = [{"annotation": int(k), "reason": r} for k, r in decoded.skipped]
             imap, ignore = ann_geo.rasterize(decoded, H, W)
             table = ann_geo.category_index_table(decoded, self.cat_index)
-            instance, segment = ann_geo.label_points(imap, ignore, res.rows, res.cols, table)
+            instance, segment = ann_geo.label_pixels(imap, ignore, res.pixel, table)
             boxes = {b["instance"]: b for b in object_boxes(res.coord, instance, self.min_object_points)}
             for inst in decoded.instances:
                 if inst.iscrowd:
@@ -132,8 +133,8 @@ class LiftStage:
         }
         # uint16 millimetres reach 65.535 m; farther depths are stored as 0 (invalid), never clipped
         # to a wrong value (the points in coord.npy keep them).
-        mm = np.round(res.depth_m * 1000.0)
-        depth_mm = np.where(mm <= 65535, mm, 0).astype(np.uint16)
+        depth_mm = np.empty(res.depth_m.shape, np.uint16)
+        kernels.depth_millimetres(res.depth_m, depth_mm)
         summary = {
             "dataset": str(batch["dataset"][i]) if "dataset" in batch else "",
             "width": W,

@@ -1,0 +1,468 @@
+"""Compiled per-pixel passes of the lifting stage (numba).
+
+The lifting stage touches every pixel of every image, so its per-pixel work is written as a few
+fused loops here instead of ~30 whole-image NumPy passes (`make bench`: 190 → ~15 ms per
+megapixel per core; docs/benchmarks.md). Each function is one rule stated once; the modules
+that own the rules (filters, gravity, fusion, annotations, lift) call these and document them.
+`tests/unit/test_kernels.py` checks every kernel against a plain NumPy/OpenCV statement of the
+same rule (tests/reference_numpy.py), bit for bit where the arithmetic allows.
+
+Conventions: (H, W) C-contiguous arrays, float32 depths in metres (0 or non-finite = none),
+bool masks with True = keep. Loops are written row by row with branch-free inner loops so LLVM
+vectorises them; float32 arithmetic is kept float32 (no fastmath: results equal NumPy's).
+Compiled code is cached on disk next to this file (or numba's user cache when that is
+read-only), so only the first process on a machine pays the compile (a few seconds).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+_JIT = {"cache": True, "nogil": True, "error_model": "numpy"}
+# Sums may be reassociated (vectorised): they then differ from a sequential or NumPy's pairwise
+# sum in the last bits, as those two differ from each other.
+_JIT_SUMS = {**_JIT, "fastmath": {"reassoc"}}
+
+
+@njit(**_JIT)
+def keep_mask(depth, valid, near_m, far_m, keep):
+    """keep ← valid & finite & depth > 0 & near ≤ depth ≤ far. Returns (n_invalid, n_out_of_range)."""
+    H, W = depth.shape
+    n_invalid = 0
+    n_range = 0
+    for i in range(H):
+        di, vi, ki = depth[i], valid[i], keep[i]
+        for j in range(W):
+            d = di[j]
+            ok = vi[j] & (d > 0) & (d < np.inf)
+            inside = (d >= near_m) & (d <= far_m)
+            n_invalid += not ok
+            n_range += ok & (not inside)
+            ki[j] = ok & inside
+    return n_invalid, n_range
+
+
+@njit(**_JIT)
+def planar_edges(depth, valid, rtol, out):
+    """out ← the planar depth-edge rule of `filters.depth_edges` on valid pixels. Returns the count.
+
+    s = 1/depth on valid pixels with a finite positive depth (0 elsewhere); a pixel is an edge when
+    the three values of its row, or of its column, are defined and |s₋ + s₊ − 2s| > rtol · s.
+    """
+    H, W = depth.shape
+    s = np.empty((H, W), np.float32)
+    zero, one, two = np.float32(0), np.float32(1), np.float32(2)
+    r = np.float32(rtol)
+    for i in range(H):
+        di, vi, si = depth[i], valid[i], s[i]
+        for j in range(W):
+            d = di[j]
+            si[j] = one / d if vi[j] & (d > 0) & (d < np.inf) else zero
+    n = 0
+    for i in range(H):
+        si, oi = s[i], out[i]
+        for j in range(W):
+            oi[j] = False
+        for j in range(1, W - 1):
+            a, c, b = si[j - 1], si[j], si[j + 1]
+            oi[j] = (a > zero) & (b > zero) & (c > zero) & (abs(a + b - two * c) > r * c)
+        if 0 < i < H - 1:
+            su, sd = s[i - 1], s[i + 1]
+            for j in range(W):
+                a, c, b = su[j], si[j], sd[j]
+                oi[j] |= (a > zero) & (b > zero) & (c > zero) & (abs(a + b - two * c) > r * c)
+        for j in range(W):
+            n += oi[j]
+    return n
+
+
+@njit(**_JIT, inline="always")
+def _max_into(dst, src, off, n):
+    for j in range(n):
+        x = src[j + off]
+        dst[j] = x if x > dst[j] else dst[j]
+
+
+@njit(**_JIT, inline="always")
+def _min_into(dst, src, off, n):
+    for j in range(n):
+        x = src[j + off]
+        dst[j] = x if x < dst[j] else dst[j]
+
+
+@njit(**_JIT)
+def flying_pixels(depth, valid, rtol, ksize, out):
+    """out ← valid & |d − med| > rtol · med, med the ksize×ksize median. Returns the count.
+
+    The rule of `filters.flying_pixels`, equal to OpenCV's `medianBlur` (replicated border) over
+    the depth with invalid pixels filled by the largest valid depth of their ksize×ksize
+    neighbourhood (0 when there is none). No median is sorted: with m = (k² + 1)/2 the median
+    rank, d is flying iff at least m window values x are "low" (d − x > rtol·x) or m are "high"
+    (x − d > rtol·x); each test is monotone in x, so this is exactly the median test. Pixels whose
+    window minimum is not low and maximum not high (almost all of them) are decided by a
+    separable min/max without counting.
+    """
+    H, W = depth.shape
+    p = ksize // 2
+    rank = (ksize * ksize + 1) // 2
+    zero = np.float32(0)
+    r = np.float32(rtol)
+    # Valid depths, 0 elsewhere, zero-padded: 0 never beats a valid depth, so the padded maximum
+    # is the dilation that ignores the border.
+    g = np.zeros((H + 2 * p, W + 2 * p), np.float32)
+    for i in range(H):
+        di, vi, gi = depth[i], valid[i], g[i + p]
+        for j in range(W):
+            gi[j + p] = di[j] if vi[j] else zero
+    t = np.empty((H + 2 * p, W), np.float32)
+    for i in range(H + 2 * p):
+        ti, gi = t[i], g[i]
+        for j in range(W):
+            ti[j] = gi[j]
+        for b in range(1, ksize):
+            _max_into(ti, gi, b, W)
+    # The filled map, padded by replication (medianBlur's border).
+    f = np.empty((H + 2 * p, W + 2 * p), np.float32)
+    col = np.empty(W, np.float32)
+    for i in range(H):
+        for j in range(W):
+            col[j] = t[i, j]
+        for a in range(1, ksize):
+            _max_into(col, t[i + a], 0, W)
+        di, vi, fi = depth[i], valid[i], f[i + p]
+        for j in range(W):
+            fi[j + p] = di[j] if vi[j] else col[j]
+        for b in range(p):
+            fi[b] = fi[p]
+            fi[W + p + b] = fi[W + p - 1]
+    for b in range(p):
+        f[b] = f[p]
+        f[H + p + b] = f[H + p - 1]
+    lo_r = np.empty((H + 2 * p, W), np.float32)
+    hi_r = np.empty((H + 2 * p, W), np.float32)
+    for i in range(H + 2 * p):
+        fi, li, hi = f[i], lo_r[i], hi_r[i]
+        for j in range(W):
+            li[j] = fi[j]
+            hi[j] = fi[j]
+        for b in range(1, ksize):
+            _min_into(li, fi, b, W)
+            _max_into(hi, fi, b, W)
+    lo = np.empty(W, np.float32)
+    hi = np.empty(W, np.float32)
+    maybe = np.empty(W, np.bool_)
+    n = 0
+    for i in range(H):
+        for j in range(W):
+            lo[j] = lo_r[i, j]
+            hi[j] = hi_r[i, j]
+        for a in range(1, ksize):
+            _min_into(lo, lo_r[i + a], 0, W)
+            _max_into(hi, hi_r[i + a], 0, W)
+        di, vi, oi = depth[i], valid[i], out[i]
+        for j in range(W):
+            d = di[j]
+            maybe[j] = vi[j] & (((d - lo[j]) > r * lo[j]) | ((hi[j] - d) > r * hi[j]))
+            oi[j] = False
+        for j in range(W):
+            if maybe[j]:
+                d = di[j]
+                n_low = 0
+                n_high = 0
+                for a in range(ksize):
+                    fa = f[i + a]
+                    for b in range(ksize):
+                        x = fa[j + b]
+                        if x <= d:
+                            n_low += (d - x) > r * x
+                        else:
+                            n_high += (x - d) > r * x
+                bad = (n_low >= rank) | (n_high >= rank)
+                oi[j] = bad
+                n += bad
+    return n
+
+
+@njit(**_JIT, inline="always")
+def _normal(ax, ay, az, bx, by, bz, px, py, pz, ok):
+    """Unit normal (nx, ny, nz, ok) from the u- and v-differences a, b at point p (camera frame).
+
+    n = a × b, flipped to face the camera (n · p < 0); (0, 0, −1) where ok is False or a × b
+    vanishes. The one statement of the grid-normal convention (filters.normal_planes).
+    """
+    cx = ay * bz - az * by
+    cy = az * bx - ax * bz
+    cz = ax * by - ay * bx
+    norm = np.sqrt(cx * cx + cy * cy + cz * cz)
+    ok = ok & (norm > np.float32(1e-12))
+    inv = (np.float32(-1) if cx * px + cy * py + cz * pz > 0 else np.float32(1)) / norm
+    zero = np.float32(0)
+    return (cx * inv if ok else zero), (cy * inv if ok else zero), (cz * inv if ok else np.float32(-1)), ok
+
+
+@njit(**_JIT)
+def normal_planes(X, Y, Z, valid, nx, ny, nz, ok):
+    """Grid normals of camera-frame coordinate planes X, Y, Z (H, W) into nx, ny, nz, ok.
+
+    Central differences: a = P(i, j+1) − P(i, j−1), b = P(i+1, j) − P(i−1, j); ok needs the pixel
+    and its four neighbours valid (so never on the border).
+    """
+    H, W = X.shape
+    for i in range(H):
+        for j in range(W):
+            nx[i, j] = 0
+            ny[i, j] = 0
+            nz[i, j] = -1
+            ok[i, j] = False
+    for i in range(1, H - 1):
+        for j in range(1, W - 1):
+            v = valid[i, j] & valid[i, j - 1] & valid[i, j + 1] & valid[i - 1, j] & valid[i + 1, j]
+            nx[i, j], ny[i, j], nz[i, j], ok[i, j] = _normal(
+                X[i, j + 1] - X[i, j - 1],
+                Y[i, j + 1] - Y[i, j - 1],
+                Z[i, j + 1] - Z[i, j - 1],
+                X[i + 1, j] - X[i - 1, j],
+                Y[i + 1, j] - Y[i - 1, j],
+                Z[i + 1, j] - Z[i - 1, j],
+                X[i, j],
+                Y[i, j],
+                Z[i, j],
+                v,
+            )
+
+
+@njit(**_JIT)
+def lift_points(depth, keep, xr, yr, R, rgb, cos_up, coord, normal, color, pixel, normal_class):
+    """Back-project, rotate and gather the kept pixels, in row-major order. Returns the count.
+
+    depth (H, W) float32 metres; keep (H, W) bool; xr (W,), yr (H,) float32 normalised rays
+    (projection.ray_grid); R (3, 3) float32, P_world = R · P_cam; rgb (H, W, 3) uint8.
+    Writes, for the k-th kept pixel: coord[k] = R · d·(xr, yr, 1), normal[k] = R · grid normal
+    (the `normal_planes` rule on the kept pixels), color[k], pixel[k] = i·W + j, and
+    normal_class[k] = 0 (no normal), 1 (a normal), 2 (a normal with world z > cos_up: facing
+    up). Outputs must hold count(keep) rows.
+    """
+    H, W = depth.shape
+    r00, r01, r02 = R[0, 0], R[0, 1], R[0, 2]
+    r10, r11, r12 = R[1, 0], R[1, 1], R[1, 2]
+    r20, r21, r22 = R[2, 0], R[2, 1], R[2, 2]
+    rows = np.empty((7, W), np.float32)
+    class_row = np.zeros(W, np.uint8)
+    no_depth = np.zeros(W, np.float32)
+    no_keep = np.zeros(W, np.bool_)
+    k = 0
+    for i in range(H):
+        di, ki = depth[i], keep[i]
+        inner = 0 < i < H - 1
+        du, dd = (depth[i - 1], depth[i + 1]) if inner else (no_depth, no_depth)
+        ku, kd = (keep[i - 1], keep[i + 1]) if inner else (no_keep, no_keep)
+        y = yr[i]
+        yu, yd = (yr[i - 1], yr[i + 1]) if inner else (y, y)
+        wx, wy, wz, mx, my, mz = rows[0], rows[1], rows[2], rows[3], rows[4], rows[5]
+        for j in range(W):
+            d = di[j]
+            px, py = d * xr[j], d * y
+            wx[j] = r00 * px + r01 * py + r02 * d
+            wy[j] = r10 * px + r11 * py + r12 * d
+            wz[j] = r20 * px + r21 * py + r22 * d
+            mx[j], my[j], mz[j] = -r02, -r12, -r22  # R · (0, 0, −1): no normal
+            class_row[j] = 0
+        for j in range(1, W - 1):
+            d, dl, dr = di[j], di[j - 1], di[j + 1]
+            ok = ki[j] & ki[j - 1] & ki[j + 1] & ku[j] & kd[j]
+            nx, ny, nz, ok = _normal(
+                dr * xr[j + 1] - dl * xr[j - 1],
+                dr * y - dl * y,
+                dr - dl,
+                dd[j] * xr[j] - du[j] * xr[j],
+                dd[j] * yd - du[j] * yu,
+                dd[j] - du[j],
+                d * xr[j],
+                d * y,
+                d,
+                ok,
+            )
+            mx[j] = r00 * nx + r01 * ny + r02 * nz
+            my[j] = r10 * nx + r11 * ny + r12 * nz
+            mz[j] = r20 * nx + r21 * ny + r22 * nz
+            class_row[j] = np.uint8(ok) + np.uint8(ok & (mz[j] > cos_up))
+        ci = rgb[i]
+        base = i * W
+        for j in range(W):
+            if ki[j]:
+                coord[k, 0], coord[k, 1], coord[k, 2] = wx[j], wy[j], wz[j]
+                normal[k, 0], normal[k, 1], normal[k, 2] = mx[j], my[j], mz[j]
+                color[k, 0], color[k, 1], color[k, 2] = ci[j, 0], ci[j, 1], ci[j, 2]
+                pixel[k] = base + j
+                normal_class[k] = class_row[j]
+                k += 1
+    return k
+
+
+@njit(**_JIT)
+def kept_depth(depth, keep, depth_out):
+    """depth_out ← depth where keep, else 0."""
+    H, W = depth.shape
+    for i in range(H):
+        di, ki, oi = depth[i], keep[i], depth_out[i]
+        for j in range(W):
+            oi[j] = di[j] if ki[j] else np.float32(0)
+
+
+@njit(**_JIT)
+def depth_millimetres(depth, out):
+    """out (uint16) ← round-half-even(depth · 1000) where that is ≤ 65535, else 0 (never clipped)."""
+    H, W = depth.shape
+    thousand = np.float32(1000)
+    for i in range(H):
+        di, oi = depth[i], out[i]
+        for j in range(W):
+            mm = np.rint(di[j] * thousand)
+            oi[j] = np.uint16(mm) if mm <= 65535 else np.uint16(0)
+
+
+@njit(**_JIT)
+def floor_height(z, up, bin_m, window_bins, min_frac, min_points, median_sample):
+    """`gravity.floor_height` over the finite z[k] with up[k]; NaN where it finds none.
+
+    Bin q = floor(z / bin_m) (one division per point; monotone in z, so the lowest bin is that of
+    the lowest point), counts per bin, the first window of `window_bins` bins holding ≥ need
+    points, its fullest bin, and the median of the points within 1.5 bins of that bin's centre
+    (of every step-th of them in input order, so that at most `median_sample` are sorted).
+    """
+    zs = np.empty(z.shape[0], np.float64)
+    n = 0
+    for k in range(z.shape[0]):
+        v = np.float64(z[k])
+        zs[n] = v
+        n += up[k] & (v > -np.inf) & (v < np.inf)
+    if n < min_points:
+        return np.nan
+    zs = zs[:n]
+    q = np.empty(n, np.int64)
+    q_lo = np.int64(0)
+    q_hi = np.int64(0)
+    for k in range(n):
+        b = np.int64(np.floor(zs[k] / bin_m))
+        q[k] = b
+        q_lo = b if k == 0 or b < q_lo else q_lo
+        q_hi = b if k == 0 or b > q_hi else q_hi
+    counts = np.zeros(q_hi - q_lo + 1, np.int64)
+    for k in range(n):
+        counts[q[k] - q_lo] += 1
+    need = max(min_points, int(min_frac * n))
+    nb = counts.shape[0]
+    window = 0
+    for c in range(min(window_bins, nb)):
+        window += counts[c]
+    start = -1
+    for b in range(nb):  # window = counts[b : b + window_bins].sum()
+        if b > 0:
+            window -= counts[b - 1]
+            if b + window_bins - 1 < nb:
+                window += counts[b + window_bins - 1]
+        if window >= need:
+            start = b
+            break
+    if start < 0:
+        return np.nan
+    peak = start
+    for b in range(start, min(start + window_bins, nb)):
+        if counts[b] > counts[peak]:
+            peak = b
+    centre = (np.float64(q_lo) + peak + 0.5) * bin_m
+    m = 0
+    for k in range(n):
+        m += abs(zs[k] - centre) < 1.5 * bin_m
+    step = (m + median_sample - 1) // median_sample  # every step-th near point: ≤ median_sample
+    near = np.empty(m // step + 1, np.float64)
+    i = 0
+    c = 0
+    for k in range(n):
+        if abs(zs[k] - centre) < 1.5 * bin_m:
+            if c % step == 0:
+                near[i] = zs[k]
+                i += 1
+            c += 1
+    return np.median(near[:i])
+
+
+@njit(**_JIT_SUMS)
+def fit_moments(rel, met, valid, disparity, centred):
+    """Sums over the fit pixels (finite rel and metric, metric > 0, rel > 0 — or ≥ 0 for disparity
+    — and valid): (n, Σr, Σt, Σ(r − r̄)², Σ(r − r̄)(t − t̄), Σr², Σr·m) with t = 1/m for disparity,
+    else m; float64. The centred sums take a second pass, only when `centred` (else 0)."""
+    H, W = rel.shape
+    n = 0
+    sr = 0.0
+    st = 0.0
+    srr = 0.0
+    srm = 0.0
+    for i in range(H):
+        for j in range(W):
+            r = np.float64(rel[i, j])
+            m = np.float64(met[i, j])
+            ok = valid[i, j] & (m > 0) & (m < np.inf) & (r < np.inf) & ((r >= 0) if disparity else (r > 0))
+            if ok:
+                n += 1
+                sr += r
+                st += 1.0 / m if disparity else m
+                srr += r * r
+                srm += r * m
+    if n == 0 or not centred:
+        return n, sr, st, 0.0, 0.0, srr, srm
+    r_mean, t_mean = sr / n, st / n
+    cvv = 0.0
+    cvt = 0.0
+    for i in range(H):
+        for j in range(W):
+            r = np.float64(rel[i, j])
+            m = np.float64(met[i, j])
+            ok = valid[i, j] & (m > 0) & (m < np.inf) & (r < np.inf) & ((r >= 0) if disparity else (r > 0))
+            if ok:
+                dr = r - r_mean
+                cvv += dr * dr
+                cvt += dr * ((1.0 / m if disparity else m) - t_mean)
+    return n, sr, st, cvv, cvt, srr, srm
+
+
+@njit(**_JIT_SUMS)
+def apply_calibration(rel, met, valid, scale, shift, disparity, out, out_valid):
+    """out ← the calibrated depth (s·r + b, or 1/(s·r + b) for disparity; float64 maths, stored
+    float32; 0 where undefined or ≤ 0), out_valid its mask. Returns (Σ |fit − m|/m over the fit
+    pixels, number of fit pixels, number of fit pixels left valid)."""
+    H, W = rel.shape
+    abs_rel = 0.0
+    n_fit = 0
+    n_fit_valid = 0
+    for i in range(H):
+        for j in range(W):
+            r = np.float64(rel[i, j])
+            defined = (r < np.inf) & ((r >= 0) if disparity else (r > 0))
+            v = scale * r + shift
+            if disparity:
+                v = 1.0 / v if v > 0 else 0.0
+            d = np.float32(v) if defined else np.float32(0)
+            ok = defined & (d > 0) & (d < np.inf)
+            out[i, j] = d if ok else np.float32(0)
+            out_valid[i, j] = ok
+            m = np.float64(met[i, j])
+            if valid[i, j] & (m > 0) & (m < np.inf) & defined:
+                n_fit += 1
+                n_fit_valid += ok
+                abs_rel += abs(v - m) / m
+    return abs_rel, n_fit, n_fit_valid
+
+
+@njit(**_JIT)
+def label_pixels(instance_map, ignore, pixel, table, instance, segment):
+    """instance[k], segment[k] ← the labels of flat pixel pixel[k] (−1 none; −1 both on ignored
+    pixels); segment = table[instance]."""
+    imap = instance_map.ravel()
+    ign = ignore.ravel()
+    for k in range(pixel.shape[0]):
+        p = pixel[k]
+        inst = np.int32(-1) if ign[p] else imap[p]
+        instance[k] = inst
+        segment[k] = table[inst] if inst >= 0 else np.int32(-1)

@@ -1,0 +1,174 @@
+"""The compiled kernels against plain NumPy/OpenCV statements of the same rules (tests/reference_numpy.py)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from operators.geometry import annotations as ann_geo
+from operators.geometry import filters, kernels
+from operators.geometry.fusion import calibrate
+from operators.geometry.gravity import R_world_from_gravity, floor_height
+from operators.geometry.lift import FilterConfig, lift_depth
+from operators.geometry.synthetic import make_scene, noisy_metric
+from tests import reference_numpy as ref
+from tests import rgbd_frames as rf
+
+SIZES = [(1, 1), (1, 7), (2, 2), (3, 3), (4, 9), (5, 5), (17, 23), (40, 31)]
+
+
+def _rough_depth(rng, h, w):
+    """Depth with steps, spikes, holes and non-finite values where invalid."""
+    d = rng.uniform(0.5, 4.0, (h, w)).astype(np.float32)
+    d[rng.random((h, w)) < 0.15] *= 2.5
+    d[rng.random((h, w)) < 0.05] = rng.choice([0.0, -1.0, np.nan, np.inf], size=1)[0]
+    valid = rng.random((h, w)) < 0.8
+    return d, valid
+
+
+@pytest.mark.parametrize("seed", range(4))
+@pytest.mark.parametrize("shape", SIZES)
+def test_planar_edges_equal_reference(shape, seed):
+    rng = np.random.default_rng(seed)
+    d, valid = _rough_depth(rng, *shape)
+    np.testing.assert_array_equal(filters.depth_edges(d, valid, 0.04), ref.planar_edges(d, valid, 0.04))
+
+
+@pytest.mark.parametrize("ksize", [3, 5])
+@pytest.mark.parametrize("seed", range(4))
+@pytest.mark.parametrize("shape", SIZES)
+def test_flying_pixels_equal_opencv_median(shape, seed, ksize):
+    rng = np.random.default_rng(seed)
+    d, valid = _rough_depth(rng, *shape)
+    valid &= ref.finite_positive(d)  # the lifting stage only asks about finite positive depths
+    got = filters.flying_pixels(d, valid, 0.1, ksize)
+    np.testing.assert_array_equal(got, ref.flying_pixels(d, valid, 0.1, ksize))
+
+
+def test_flying_pixels_equal_opencv_on_real_depth(shared_data):
+    f = rf.load_frame(shared_data, "metric3d_kitti_nyu_demo", "rgb_00050.jpg")
+    valid = f.valid & ref.finite_positive(f.depth_m)
+    got = filters.flying_pixels(f.depth_m, valid, 0.02)
+    want = ref.flying_pixels(f.depth_m, valid, 0.02)
+    assert want.sum() > 50  # the rule has work to do on a real Kinect frame at 2 %
+    np.testing.assert_array_equal(got, want)
+
+
+@pytest.mark.parametrize("shape", SIZES)
+def test_normal_planes_equal_reference(shape):
+    rng = np.random.default_rng(0)
+    h, w = shape
+    X = rng.normal(0, 1, (h, w)).astype(np.float32)
+    Y = rng.normal(0, 1, (h, w)).astype(np.float32)
+    Z = rng.uniform(1, 3, (h, w)).astype(np.float32)
+    valid = rng.random((h, w)) < 0.9
+    for got, want in zip(filters.normal_planes(X, Y, Z, valid), ref.normal_planes(X, Y, Z, valid), strict=True):
+        np.testing.assert_array_equal(got, want)
+
+
+def _check_lift(rgb, depth, valid, K, g_cam):
+    res = lift_depth(rgb, depth, valid, K, g_cam, FilterConfig(edge_rtol=0.04, flying_rtol=0.1))
+    R = R_world_from_gravity(g_cam)
+    coord, normal, color, rows, cols, _ok = ref.lift(rgb, depth, valid, K, R)
+    np.testing.assert_array_equal(res.rows, rows)
+    np.testing.assert_array_equal(res.cols, cols)
+    np.testing.assert_array_equal(res.color, color)
+    np.testing.assert_array_equal(res.normal, normal)
+    t = np.float32(res.world.t[2])
+    np.testing.assert_array_equal(res.coord[:, :2], coord[:, :2])
+    np.testing.assert_array_equal(res.coord[:, 2], coord[:, 2] + t)
+    np.testing.assert_array_equal(
+        res.depth_m, np.where(np.isin(np.arange(depth.size), res.pixel).reshape(depth.shape), depth, 0)
+    )
+    return res
+
+
+def test_lift_points_equal_reference_on_a_synthetic_scene():
+    s = make_scene(seed=5, width=160, height=120, n_objects=3)
+    depth = noisy_metric(s.depth_m, s.valid, rel_noise=0.002, blur_px=1.0, rng=1)
+    res = _check_lift(s.rgb, depth, s.valid, s.K, s.g_cam)
+    assert res.counts["edges"] > 0 and len(res.coord) > 0.5 * depth.size
+
+
+def test_lift_points_equal_reference_on_a_real_frame(shared_data):
+    f = rf.load_frame(shared_data, "metric3d_kitti_nyu_demo", "rgb_00000.jpg")
+    g = f.g_cam if f.g_cam is not None else np.array([0.0, 1.0, 0.0])
+    _check_lift(f.rgb, f.depth_m, f.valid, f.K, g)
+
+
+def test_floor_height_equals_the_full_median_rule():
+    rng = np.random.default_rng(3)
+    # A floor at −1.5 m (1 cm noise), a table top, walls; few points: every near point is sorted.
+    z = np.concatenate([rng.normal(-1.5, 0.01, 5000), rng.normal(-0.8, 0.005, 2000), rng.uniform(-1.5, 1, 3000)])
+    up = np.r_[np.ones(7000, bool), rng.random(3000) < 0.1]
+    for zz in (z, z.astype(np.float32)):
+        assert floor_height(zz, up) == ref.floor_height(zz, up)
+        assert floor_height(zz) == ref.floor_height(zz)
+    assert floor_height(z[:100]) is ref.floor_height(z[:100]) is None  # below min_points
+    # 400 k floor points (1 cm noise): the strided median stays within 0.5 mm of the full one.
+    big = rng.normal(-1.2, 0.01, 400_000)
+    assert abs(floor_height(big) - ref.floor_height(big)) < 5e-4
+
+
+CASES = [
+    ("scale_invariant_depth", "mean_ratio"),
+    ("scale_invariant_depth", "median_ratio"),
+    ("scale_invariant_depth", "least_squares"),
+    ("scale_invariant_depth", "scale_shift"),
+    ("affine_invariant_depth", "scale_shift"),
+    ("affine_invariant_disparity", "disparity_scale_shift"),
+]
+
+
+@pytest.mark.parametrize("kind,method", CASES)
+def test_calibration_fits_equal_reference(kind, method):
+    rng = np.random.default_rng(11)
+    h, w = 60, 80
+    metric = rng.uniform(1.0, 6.0, (h, w)).astype(np.float32)
+    if kind == "affine_invariant_disparity":
+        rel = (0.7 / metric - 0.02).astype(np.float32)
+    else:
+        rel = (metric / 3.0 + (0.4 if kind == "affine_invariant_depth" else 0.0)).astype(np.float32)
+    rel *= rng.normal(1, 0.02, rel.shape).astype(np.float32)
+    metric[0, :5] = np.nan
+    rel[1, :5] = -1
+    valid = rng.random((h, w)) < 0.9
+    cal = calibrate(rel, kind, metric, valid, method=method)
+    ok = valid & np.isfinite(rel) & np.isfinite(metric) & (metric > 0)
+    ok &= (rel >= 0) if kind == "affine_invariant_disparity" else (rel > 0)
+    r, m = rel[ok].astype(np.float64), metric[ok].astype(np.float64)
+    scale, shift = ref.fit(method, r, m)
+    assert cal.scale == pytest.approx(scale, rel=1e-10)
+    assert cal.shift == pytest.approx(shift, rel=1e-9, abs=1e-12)
+    assert cal.n_fit == ok.sum()
+    v = cal.scale * rel.astype(np.float64) + cal.shift
+    if kind == "affine_invariant_disparity":
+        with np.errstate(divide="ignore"):
+            v = np.where(v > 0, 1.0 / v, 0.0)
+    want = np.where(cal.valid, v, 0).astype(np.float32)
+    np.testing.assert_array_equal(cal.depth_m, want)
+    fit_d = cal.scale * r + cal.shift if kind != "affine_invariant_disparity" else 1.0 / (cal.scale * r + cal.shift)
+    assert cal.abs_rel == pytest.approx(np.mean(np.abs(fit_d - m) / m), rel=1e-9)
+
+
+def test_label_pixels_equal_fancy_indexing():
+    rng = np.random.default_rng(2)
+    imap = rng.integers(-1, 6, (30, 40)).astype(np.int32)
+    ignore = rng.random((30, 40)) < 0.1
+    table = np.array([3, -1, 0, 7, 2, 1], np.int32)
+    pixel = np.sort(rng.choice(imap.size, 500, replace=False)).astype(np.int32)
+    inst, seg = ann_geo.label_pixels(imap, ignore, pixel, table)
+    want = np.where(ignore.ravel()[pixel], -1, imap.ravel()[pixel])
+    np.testing.assert_array_equal(inst, want)
+    np.testing.assert_array_equal(seg, np.where(want >= 0, table[np.maximum(want, 0)], -1))
+
+
+def test_depth_millimetres_rounds_half_even_and_never_clips():
+    d = np.array([[0.0, 0.0004, 0.0005, 0.0015, 1.2345678, 65.535, 65.5355, 70.0, np.inf, np.nan]], np.float32)
+    out = np.empty(d.shape, np.uint16)
+    kernels.depth_millimetres(d, out)
+    with np.errstate(invalid="ignore"):
+        mm = np.round(d * 1000.0)
+        want = np.where(mm <= 65535, mm, 0).astype(np.uint16)
+    np.testing.assert_array_equal(out, want)
+    assert out[0, 5] == 65535 and out[0, 6] == 0 and out[0, 7] == 0
