@@ -338,11 +338,11 @@ def lift_substeps(batch: dict, stage) -> dict[str, tuple[float, float]]:
     import numpy as np
 
     from operators.geometry import annotations as ann_geo
-    from operators.geometry import filters
+    from operators.geometry import filters, kernels
     from operators.geometry.boxes import object_boxes
-    from operators.geometry.gravity import world_frame
+    from operators.geometry.gravity import R_world_from_gravity, frame_from_heights
     from operators.geometry.lift import fuse_depth
-    from operators.geometry.projection import backproject_map
+    from operators.geometry.projection import ray_grid
 
     laps = Laps()
     rgb = batch["image"][0]
@@ -357,55 +357,31 @@ def lift_substeps(batch: dict, stage) -> dict[str, tuple[float, float]]:
         method=stage.fusion_method,
         trim=stage.fusion_trim,
     )
-    laps.lap("fuse (calibrate)")
+    laps.lap("fuse (calibrate, 2 compiled passes)")
 
     cfg = stage.filters
-    keep = dvalid & filters.finite_positive(depth_m)
-    counts = {"invalid": int(H * W - keep.sum())}
+    keep = np.empty((H, W), bool)
+    kernels.keep_mask(depth_m, dvalid, float(cfg.near_m), float(cfg.far_m), keep)
+    laps.lap("keep mask (valid, range)")
+    keep &= ~filters.depth_edges(depth_m, keep, cfg.edge_rtol, cfg.edge_method)
+    laps.lap("depth edges (planar)")
+    keep &= ~filters.flying_pixels(depth_m, keep, cfg.flying_rtol)
+    laps.lap("flying pixels (5×5 median test)")
 
-    def drop(name: str, bad) -> None:
-        nonlocal keep
-        bad = bad & keep
-        counts[name] = int(bad.sum())
-        keep &= ~bad
-
-    drop("range", ~filters.range_mask(depth_m, cfg.near_m, cfg.far_m))
-    if cfg.edge_rtol is not None:
-        drop("edges", filters.depth_edges(depth_m, keep, cfg.edge_rtol, cfg.edge_method))
-    if cfg.flying_rtol is not None:
-        drop("flying", filters.flying_pixels(depth_m, keep, cfg.flying_rtol))
-    laps.lap("filters (range, edges, flying)")
-
-    pmap = backproject_map(np.where(keep, depth_m, 0), K)
-    laps.lap("backproject (point map)")
-    nmap, nok = filters.normals_from_points(pmap, keep)
-    laps.lap("normals (grid cross product)")
-
-    flat = np.flatnonzero(keep)
-    rows, cols = np.divmod(flat, W)
-    pts = pmap.reshape(-1, 3)[flat]
-    nrm = nmap.reshape(-1, 3)[flat]
-    laps.lap("select kept points")
-
-    seed = 0
-    sample = min(flat.size, cfg.gravity_sample)
-    sub = (
-        np.random.default_rng(seed).choice(flat.size, size=sample, replace=False) if sample < flat.size else slice(None)
-    )
-    nok_s = nok.reshape(-1)[flat][sub]
-    nrm_s = np.where(nok_s[:, None], nrm[sub], np.nan) if nok_s.mean() >= 0.2 else None
+    n = int(np.count_nonzero(keep))
     g = np.asarray(batch["g_cam"][0], dtype=np.float64)
-    frame = world_frame(pts[sub], nrm_s, g, gravity_method="input", seed=seed)
-    laps.lap("world frame (gravity given)")
-
-    R = frame.R.astype(np.float32)
-    coord = pts @ R.T
-    coord += frame.t.astype(np.float32)
-    normal = (nrm @ R.T).astype(np.float32)
-    color = np.ascontiguousarray(rgb.reshape(-1, 3)[flat])
-    depth_out = np.where(keep, depth_m, 0).astype(np.float32)
-    rows, cols = rows.astype(np.int32), cols.astype(np.int32)
-    laps.lap("to world + colour gather")
+    R = R_world_from_gravity(g)
+    xr, yr = ray_grid(K, H, W)
+    coord, normal = np.empty((n, 3), np.float32), np.empty((n, 3), np.float32)
+    color, pixel, normal_class = np.empty((n, 3), np.uint8), np.empty(n, np.int32), np.empty(n, np.uint8)
+    cos_up = np.float32(np.cos(np.radians(15.0)))
+    kernels.lift_points(
+        depth_m, keep, xr, yr, R.astype(np.float32), rgb, cos_up, coord, normal, color, pixel, normal_class
+    )
+    laps.lap("lift points (back-project, normals, rotate, gather)")
+    frame = frame_from_heights(coord[:, 2], normal_class == 2, g, R, "input")
+    coord[:, 2] += np.float32(frame.t[2])
+    laps.lap("world frame (gravity given: floor height)")
 
     anns = json.loads(batch["annotations"][0] or "[]")
     known = stage.cat_index.keys() if stage.categories else None
@@ -413,7 +389,7 @@ def lift_substeps(batch: dict, stage) -> dict[str, tuple[float, float]]:
     laps.lap("annotations: decode RLE")
     imap, ignore = ann_geo.rasterize(decoded, H, W)
     table = ann_geo.category_index_table(decoded, stage.cat_index)
-    instance, _segment = ann_geo.label_points(imap, ignore, rows, cols, table)
+    instance, _segment = ann_geo.label_pixels(imap, ignore, pixel, table)
     laps.lap("annotations: rasterize + label")
 
     object_boxes(coord, instance, stage.min_object_points)
@@ -421,9 +397,10 @@ def lift_substeps(batch: dict, stage) -> dict[str, tuple[float, float]]:
 
     frame.record()
     cal.record()
-    np.clip(np.round(depth_out * 1000.0), 0, 65535).astype(np.uint16)
-    laps.lap("records + depth_mm")
-    del normal, color
+    depth_out = np.empty((H, W), np.float32)
+    kernels.kept_depth(depth_m, keep, depth_out)
+    kernels.depth_millimetres(depth_out, np.empty((H, W), np.uint16))
+    laps.lap("records + depth out + depth_mm")
     return laps.T
 
 

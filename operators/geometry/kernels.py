@@ -108,58 +108,49 @@ def flying_pixels(depth, valid, rtol, ksize, out):
     rank = (ksize * ksize + 1) // 2
     zero = np.float32(0)
     r = np.float32(rtol)
-    # Valid depths, 0 elsewhere, zero-padded: 0 never beats a valid depth, so the padded maximum
-    # is the dilation that ignores the border.
-    g = np.zeros((H + 2 * p, W + 2 * p), np.float32)
-    for i in range(H):
-        di, vi, gi = depth[i], valid[i], g[i + p]
-        for j in range(W):
-            gi[j + p] = di[j] if vi[j] else zero
-    t = np.empty((H + 2 * p, W), np.float32)
-    for i in range(H + 2 * p):
-        ti, gi = t[i], g[i]
-        for j in range(W):
-            ti[j] = gi[j]
-        for b in range(1, ksize):
-            _max_into(ti, gi, b, W)
-    # The filled map, padded by replication (medianBlur's border).
+    # The filled map f, replicate-padded by p (medianBlur's border), built row by row: the
+    # dilation is a vertical then a horizontal running maximum of the valid depths (0 elsewhere;
+    # 0 never beats a valid depth, and the zero padding makes the dilation ignore the border).
     f = np.empty((H + 2 * p, W + 2 * p), np.float32)
-    col = np.empty(W, np.float32)
+    col = np.zeros(W + 2 * p, np.float32)
+    dil = np.empty(W, np.float32)
     for i in range(H):
-        for j in range(W):
-            col[j] = t[i, j]
-        for a in range(1, ksize):
-            _max_into(col, t[i + a], 0, W)
+        cm = col[p : p + W]
+        cm[:] = zero
+        for a in range(max(i - p, 0), min(i + p + 1, H)):
+            da, va = depth[a], valid[a]
+            for j in range(W):
+                x = da[j] if va[j] else zero
+                cm[j] = x if x > cm[j] else cm[j]
+        dil[:] = col[:W]
+        for b in range(1, ksize):
+            _max_into(dil, col, b, W)
         di, vi, fi = depth[i], valid[i], f[i + p]
         for j in range(W):
-            fi[j + p] = di[j] if vi[j] else col[j]
+            fi[j + p] = di[j] if vi[j] else dil[j]
         for b in range(p):
             fi[b] = fi[p]
             fi[W + p + b] = fi[W + p - 1]
     for b in range(p):
         f[b] = f[p]
         f[H + p + b] = f[H + p - 1]
-    lo_r = np.empty((H + 2 * p, W), np.float32)
-    hi_r = np.empty((H + 2 * p, W), np.float32)
-    for i in range(H + 2 * p):
-        fi, li, hi = f[i], lo_r[i], hi_r[i]
-        for j in range(W):
-            li[j] = fi[j]
-            hi[j] = fi[j]
-        for b in range(1, ksize):
-            _min_into(li, fi, b, W)
-            _max_into(hi, fi, b, W)
+    vlo = np.empty(W + 2 * p, np.float32)
+    vhi = np.empty(W + 2 * p, np.float32)
     lo = np.empty(W, np.float32)
     hi = np.empty(W, np.float32)
     maybe = np.empty(W, np.bool_)
     n = 0
     for i in range(H):
-        for j in range(W):
-            lo[j] = lo_r[i, j]
-            hi[j] = hi_r[i, j]
+        vlo[:] = f[i]
+        vhi[:] = f[i]
         for a in range(1, ksize):
-            _min_into(lo, lo_r[i + a], 0, W)
-            _max_into(hi, hi_r[i + a], 0, W)
+            _min_into(vlo, f[i + a], 0, W + 2 * p)
+            _max_into(vhi, f[i + a], 0, W + 2 * p)
+        lo[:] = vlo[:W]
+        hi[:] = vhi[:W]
+        for b in range(1, ksize):
+            _min_into(lo, vlo, b, W)
+            _max_into(hi, vhi, b, W)
         di, vi, oi = depth[i], valid[i], out[i]
         for j in range(W):
             d = di[j]
@@ -339,20 +330,27 @@ def floor_height(z, up, bin_m, window_bins, min_frac, min_points, median_sample)
         n += up[k] & (v > -np.inf) & (v < np.inf)
     if n < min_points:
         return np.nan
-    zs = zs[:n]
     q = np.empty(n, np.int64)
-    q_lo = np.int64(0)
-    q_hi = np.int64(0)
     for k in range(n):
-        b = np.int64(np.floor(zs[k] / bin_m))
-        q[k] = b
-        q_lo = b if k == 0 or b < q_lo else q_lo
-        q_hi = b if k == 0 or b > q_hi else q_hi
-    counts = np.zeros(q_hi - q_lo + 1, np.int64)
+        q[k] = np.int64(np.floor(zs[k] / bin_m))
+    q_lo = q[0]
+    q_hi = q[0]
     for k in range(n):
-        counts[q[k] - q_lo] += 1
+        q_lo = min(q_lo, q[k])
+        q_hi = max(q_hi, q[k])
+    # Four interleaved histograms: most points fall in a few bins, and one counter would make
+    # every increment wait for the previous one.
+    nb = q_hi - q_lo + 1
+    part = np.zeros((4, nb), np.int64)
+    for k in range(0, n - 3, 4):
+        part[0, q[k] - q_lo] += 1
+        part[1, q[k + 1] - q_lo] += 1
+        part[2, q[k + 2] - q_lo] += 1
+        part[3, q[k + 3] - q_lo] += 1
+    for k in range(n - n % 4, n):
+        part[0, q[k] - q_lo] += 1
+    counts = part[0] + part[1] + part[2] + part[3]
     need = max(min_points, int(min_frac * n))
-    nb = counts.shape[0]
     window = 0
     for c in range(min(window_bins, nb)):
         window += counts[c]
@@ -372,19 +370,23 @@ def floor_height(z, up, bin_m, window_bins, min_frac, min_points, median_sample)
         if counts[b] > counts[peak]:
             peak = b
     centre = (np.float64(q_lo) + peak + 0.5) * bin_m
+    # The near points lie in bins peak − 1 … peak + 1 (up to rounding at their edges): their count
+    # sets the stride, so one pass picks every step-th of them.
     m = 0
-    for k in range(n):
-        m += abs(zs[k] - centre) < 1.5 * bin_m
-    step = (m + median_sample - 1) // median_sample  # every step-th near point: ≤ median_sample
-    near = np.empty(m // step + 1, np.float64)
+    for b in range(max(peak - 1, 0), min(peak + 2, nb)):
+        m += counts[b]
+    step = max((m + median_sample - 1) // median_sample, 1)
+    near = np.empty(median_sample + 2, np.float64)
     i = 0
-    c = 0
+    skip = 0  # near points still to pass over before the next pick
     for k in range(n):
-        if abs(zs[k] - centre) < 1.5 * bin_m:
-            if c % step == 0:
-                near[i] = zs[k]
+        v = zs[k]
+        if abs(v - centre) < 1.5 * bin_m:
+            if skip == 0 and i < near.shape[0]:
+                near[i] = v
                 i += 1
-            c += 1
+                skip = step
+            skip -= 1
     return np.median(near[:i])
 
 
