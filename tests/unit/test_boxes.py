@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 
-from operators.geometry.boxes import Trim, frustum_box, inlier_mask, object_boxes, yaw_box_xy
+from operators.geometry.boxes import Trim, frustum_box, inlier_mask, object_boxes, sorted_percentile, yaw_box_xy
 from operators.geometry.errors import GeometryError
 
 RNG_SEED = 1234
@@ -241,3 +242,152 @@ def test_split_object_whose_axis_runs_do_not_overlap_still_gets_a_box():
     [box] = object_boxes(pts, np.zeros(len(pts), np.int32))
     assert box["reason"] and "percentile" in box["reason"]
     assert box["n_inliers"] >= 85 and box["height_m"] > 0.9  # the 2nd-98th percentile core of 101 points
+
+
+def _reference_inliers(points, trim=Trim()):
+    """The trimming rule of the module doc, written out plainly: float64, np.sort, np.percentile."""
+    p = np.asarray(points, dtype=np.float64)
+    n = len(p)
+    if n < 3:
+        return np.ones(n, bool)
+    keep = np.ones(n, bool)
+    for a in range(3):
+        s = np.sort(p[:, a])
+        q_lo, q_hi = np.percentile(s, [trim.lo_pct, trim.hi_pct])
+        spread = q_hi - q_lo
+        g = max(max(trim.gap_frac, trim.gap_k / n) * spread, trim.min_gap_m)
+        big = np.flatnonzero(np.diff(s) > g)  # gap j lies between s[j] and s[j + 1]
+        below, above = big[big < n // 2], big[big >= n // 2]
+        lo = s[below[-1] + 1] if below.size else s[0]
+        hi = s[above[0]] if above.size else s[-1]
+        lo, hi = max(lo, q_lo - trim.cap * spread), min(hi, q_hi + trim.cap * spread)
+        keep &= (p[:, a] >= lo) & (p[:, a] <= hi)
+    return keep
+
+
+def _object_with_strays(rng, n):
+    """A rotated box's visible faces with depth noise, plus background bleed, a flying-pixel trail
+    and far scatter, far from the origin (float32)."""
+    faces = rng.integers(0, 3, n)
+    u = rng.uniform(-0.5, 0.5, (n, 3)) * rng.uniform(0.1, 2.0, 3)
+    half = np.abs(u).max(axis=0)
+    u[faces == 0, 2] = half[2]
+    u[faces == 1, 1] = -half[1]
+    u[faces == 2, 0] = -half[0]
+    u += rng.normal(0, 0.003, u.shape)
+    k = n // 10
+    u[:k] += [0.0, 1.5, 0.0] + rng.normal(0, rng.uniform(0.01, 0.5), (k, 3))  # bleed behind
+    u[k : 2 * k] = u[k] + np.outer(np.arange(k), rng.normal(0, 0.01, 3))  # trail
+    u[2 * k : 2 * k + 5] = rng.uniform(-30, 30, (5, 3))  # scatter
+    yaw = rng.uniform(-np.pi, np.pi)
+    c, s = np.cos(yaw), np.sin(yaw)
+    u[:, :2] = u[:, :2] @ np.array([[c, s], [-s, c]])
+    if rng.random() < 0.3:
+        u = np.round(u, 2)  # ties and collinear runs
+    return (u + rng.uniform(-100, 100, 3)).astype(np.float32)
+
+
+def test_sorted_percentile_equals_numpy_linear_bit_for_bit():
+    rng = np.random.default_rng(RNG_SEED)
+    for n in [1, 2, 3, 7, 50, 1001, 25000]:
+        for dtype in (np.float32, np.float64):
+            values = np.sort(rng.normal(0, 10, n).astype(dtype))
+            for pct in [0.0, 2.0, 50.0, 98.0, 100.0, *rng.uniform(0, 100, 5)]:
+                assert sorted_percentile(values, pct) == np.percentile(values.astype(np.float64), pct), (n, pct)
+
+
+def test_inlier_mask_equals_the_plain_reference_of_the_rule():
+    rng = np.random.default_rng(RNG_SEED)
+    trims = [Trim(), Trim(lo_pct=5, hi_pct=95, gap_frac=0.02, gap_k=4, min_gap_m=0.005, cap=0.2)]
+    trimmed = 0
+    for trial in range(60):
+        pts = _object_with_strays(rng, int(rng.integers(3, 6000)))
+        trim = trims[trial % 2]
+        expected = _reference_inliers(pts, trim)
+        np.testing.assert_array_equal(inlier_mask(pts, trim), expected)
+        trimmed += not expected.all()
+        (bx,) = object_boxes(pts, np.zeros(len(pts), np.int32), min_points=1, trim=trim)
+        if bx["reason"] is None:
+            kept = pts[expected].astype(np.float64)
+            assert bx["n_inliers"] == expected.sum()
+            assert bx["aabb"]["size"] == (kept.max(0) - kept.min(0)).tolist()
+    assert trimmed > 40  # the strays are mostly cut, so the comparison covers real trimming
+
+
+def test_yaw_box_is_the_exact_minimum_area_rectangle_of_all_points():
+    # The rectangle is computed from the points that can lie on the convex hull only; it must be the
+    # one cv2.minAreaRect finds from all of them.
+    rng = np.random.default_rng(RNG_SEED)
+    for trial in range(40):
+        n = int(rng.integers(1, 20000))
+        local = rng.uniform(-0.5, 0.5, (n, 2)) * rng.uniform(0.01, 3.0, 2)
+        if trial % 4 == 1:
+            local = local[np.hypot(*local.T) < 0.25 * np.abs(local).max()]  # a disc: a hull of many points
+        if trial % 4 == 2:
+            local = np.round(local, 2)  # duplicates and collinear hull edges
+        if trial % 4 == 3:
+            local[:, 1] = 0.5 * local[:, 0]  # all on one line
+        yaw = rng.uniform(-np.pi, np.pi)
+        c, s = np.cos(yaw), np.sin(yaw)
+        xy = local @ np.array([[c, s], [-s, c]]) + rng.uniform(-1000, 1000, 2)
+        if len(xy) == 0:
+            continue
+        mean = xy.mean(axis=0)
+        rel = (xy - mean).astype(np.float32)
+        (cx, cy), (w, h), _ = cv2.minAreaRect(rel)
+        center, size, _ = yaw_box_xy(xy)
+        np.testing.assert_allclose(center, [cx + mean[0], cy + mean[1]], atol=1e-6)
+        np.testing.assert_allclose(size, [max(w, h), min(w, h)], atol=1e-6)
+
+
+def test_rotated_box_of_25k_points_is_accurate_and_contains_every_inlier():
+    rng = np.random.default_rng(RNG_SEED)
+    yaw = 0.7
+    local = rng.uniform([-1.0, -0.3], [1.0, 0.3], (25000, 2))
+    c, s = np.cos(yaw), np.sin(yaw)
+    xy = local @ np.array([[c, s], [-s, c]]) + np.array([3000.0, -2000.0])
+    pts = np.c_[xy, rng.uniform(0, 0.9, 25000)].astype(np.float32)
+    (bx,) = object_boxes(pts, np.zeros(25000, np.int32))
+    yb = bx["yaw_box"]
+    assert bx["n_inliers"] == 25000
+    assert _angle_diff(yb["yaw"], yaw, np.pi) < np.deg2rad(0.2)
+    np.testing.assert_allclose(yb["size"][:2], [2.0, 0.6], atol=0.01)
+    # Every point in the box's frame lies within its half-extents.
+    c, s = np.cos(yb["yaw"]), np.sin(yb["yaw"])
+    d = pts[:, :2].astype(np.float64) - yb["center"][:2]
+    along, across = d @ [c, s], d @ [-s, c]
+    assert np.abs(along).max() <= yb["size"][0] / 2 + 1e-5
+    assert np.abs(across).max() <= yb["size"][1] / 2 + 1e-5
+
+
+def test_grouping_does_not_depend_on_id_values_or_dtype():
+    rng = np.random.default_rng(RNG_SEED)
+    pts = np.vstack([_uniform_box(rng, 300, [k, 0, 0], [k + 0.5, 1, 1]) for k in range(4)])
+    small = np.repeat(np.array([3, 0, 2, -1]), 300)
+    expected = object_boxes(pts, small)
+    assert [b["instance"] for b in expected] == [0, 2, 3]
+    for ids in [small.astype(np.int8), small.astype(np.int64), np.where(small >= 0, small * 10**12 + 5, -3)]:
+        got = object_boxes(pts, ids)
+        assert [b["instance"] for b in got] == sorted({int(v) for v in ids if v >= 0})
+        for b, e in zip(got, expected, strict=True):
+            assert {**b, "instance": None} == {**e, "instance": None}
+    assert object_boxes(pts, np.full(len(pts), -1)) == [] and object_boxes(pts[:0], small[:0]) == []
+
+
+def test_tiny_and_degenerate_objects_get_boxes():
+    # Fewer than 3 points are not trimmed.
+    for n in range(3):
+        assert inlier_mask(np.zeros((n, 3), np.float32)).tolist() == [True] * n
+    two = np.array([[0, 0, 0], [1, 2, 3]], np.float32)
+    (bx,) = object_boxes(two, np.zeros(2, np.int32), min_points=1)
+    assert bx["n_inliers"] == 2 and bx["reason"] is None and bx["aabb"]["size"] == [1.0, 2.0, 3.0]
+    # Every gap is cut, so each run is its axis's median point, a different point per axis; the
+    # percentile core holds no point either (each one is an axis's min or max).
+    three = np.array([[6, 5, 6], [2, 6, 7], [3, 4, 9]], np.float32)
+    (bx,) = object_boxes(three, np.zeros(3, np.int32), min_points=1, trim=Trim(gap_k=0, min_gap_m=0))
+    assert bx["n_inliers"] == 3 and "all points" in bx["reason"] and bx["aabb"]["size"] == [4.0, 2.0, 3.0]
+    # Points on one vertical line: a zero-area footprint.
+    line = np.c_[np.full(50, 4.0), np.full(50, -2.0), np.linspace(0, 1, 50)].astype(np.float32)
+    (bx,) = object_boxes(line, np.zeros(50, np.int32))
+    np.testing.assert_allclose(bx["yaw_box"]["size"], [0, 0, 1], atol=1e-6)
+    np.testing.assert_allclose(bx["yaw_box"]["center"], [4, -2, 0.5], atol=1e-6)
