@@ -61,9 +61,15 @@ SINGLE_THREAD_ENV = {
 
 def sizes(quick: bool) -> dict:
     """How much work each part does; --quick keeps `make bench --quick` under about a minute."""
+    # e2e: blocks of the product's default size (ray.rows_per_block = 16), and enough of them that
+    # both workers stay busy past the ramp-up; --quick uses blocks of 8.
     if quick:
-        return dict(model_batches=1, batch=8, cpu_reps=3, e2e_n=16, commit_ids=2_000_000, commit_markers=[1000])
-    return dict(model_batches=3, batch=8, cpu_reps=9, e2e_n=64, commit_ids=2_000_000, commit_markers=[2000, 10000])
+        return dict(
+            model_batches=1, batch=8, cpu_reps=3, e2e_n=32, e2e_rows=8, commit_ids=2_000_000, commit_markers=[1000]
+        )
+    return dict(
+        model_batches=3, batch=8, cpu_reps=9, e2e_n=128, e2e_rows=16, commit_ids=2_000_000, commit_markers=[2000, 10000]
+    )
 
 
 # ----------------------------------------------------------------------------- small helpers
@@ -671,8 +677,11 @@ def recorded_steps(cfg, plan) -> list[tuple[str, Callable[[dict], dict]]]:
             del sys.modules["ray"]
         else:
             sys.modules["ray"] = saved
+    calls = []
+    for fn, kwargs, ctor in rec.steps:  # runner._run_steps: its steps one by one, to time each
+        calls += [(f, kw, None) for f, kw in kwargs["steps"]] if fn is runner._run_steps else [(fn, kwargs, ctor)]
     steps = []
-    for fn, kwargs, ctor in rec.steps:
+    for fn, kwargs, ctor in calls:
         label = str((ctor or kwargs).get("name") or getattr(fn, "__name__", "step").strip("_"))
         if ctor is not None:
             obj = fn(**ctor)
@@ -693,6 +702,7 @@ def part_e2e_seq(work: Path, q: dict) -> dict:
 
     data = work / "demo"
     tag = "seq_1t" if os.environ.get("OMP_NUM_THREADS") == "1" else "seq_mt"
+    tag += f"_copy{q['copy']}" if q.get("copy") is not None else ""
     cfg = RunConfig.model_validate(e2e_config(data, work / f"{tag}_out", q.get("rows_per_block")))
     warm_cfg = RunConfig.model_validate(e2e_config(data, work / f"{tag}_warmup", q.get("rows_per_block")))
     plan = runner.plan_input(cfg, False, False)
@@ -716,6 +726,7 @@ def part_e2e_seq(work: Path, q: dict) -> dict:
 
     run_block(table.slice(0, bs), warm_steps, None)  # imports and caches, into another output root
     times: dict[str, float] = {}
+    start_epoch = time.time()
     t0, c0 = time.perf_counter(), time.process_time()
     for start in range(0, table.num_rows, bs):
         run_block(table.slice(start, bs), steps, times)
@@ -728,6 +739,7 @@ def part_e2e_seq(work: Path, q: dict) -> dict:
         "rows_per_block": bs,
         "steps": [name for name, _ in steps],
         "wall_s": wall,
+        "window": [start_epoch, start_epoch + wall],  # the timed loop, epoch seconds
         "cpu_s": cpu,
         "images_per_s": n / wall,
         "cpu_ms_per_image": 1000 * cpu / n,
@@ -957,9 +969,11 @@ PARTS = {
 
 
 # ----------------------------------------------------------------------------- driver
-def run_part(name: str, work: Path, quick: bool, single_thread: bool, rows_per_block: int | None = None) -> dict:
+def run_part(
+    name: str, work: Path, quick: bool, single_thread: bool, rows_per_block: int | None = None, copy: int | None = None
+) -> dict:
     """Run one part in a fresh interpreter; returns its result dict, or {"error": ...}."""
-    out = work / f"result_{name}.json"
+    out = work / f"result_{name}{'' if copy is None else f'_copy{copy}'}.json"
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join([str(REPO), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
     env.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
@@ -971,6 +985,8 @@ def run_part(name: str, work: Path, quick: bool, single_thread: bool, rows_per_b
         cmd.append("--quick")
     if rows_per_block:
         cmd += ["--rows-per-block", str(rows_per_block)]
+    if copy is not None:
+        cmd += ["--copy", str(copy)]
     busy0, ours0 = machine_busy_s(), children_cpu_s()
     t = time.perf_counter()
     proc = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True)
@@ -988,6 +1004,34 @@ def run_part(name: str, work: Path, quick: bool, single_thread: bool, rows_per_b
     res["part_wall_s"] = wall
     res["other_load"] = other
     return res
+
+
+def run_parallel_seq(work: Path, quick: bool, rows_per_block: int | None, copies: int) -> dict:
+    """The sequential loop in `copies` independent processes at once (no Ray, nothing shared but the
+    machine): how much faster two cores really run this work than one. On a VM whose two vCPUs
+    share a physical core (or a CPU quota) this is well below 2×, and no scheduler can beat it."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(copies) as ex:
+        futs = [ex.submit(run_part, "e2e_seq", work, quick, True, rows_per_block, i) for i in range(copies)]
+        runs = [f.result() for f in futs]
+    bad = [r for r in runs if "error" in r]
+    if bad:
+        return bad[0]
+    start = min(r["window"][0] for r in runs)
+    end = max(r["window"][1] for r in runs)
+    overlap = max(0.0, min(r["window"][1] for r in runs) - max(r["window"][0] for r in runs))
+    n = sum(r["n"] for r in runs)
+    return {
+        "copies": copies,
+        "n": n,
+        "wall_s": end - start,
+        "images_per_s": n / (end - start),
+        "overlap_frac": overlap / (end - start),
+        "cpu_ms_per_image": sum(1000 * r["cpu_s"] for r in runs) / n,
+        "part_wall_s": max(r["part_wall_s"] for r in runs),
+        "other_load": max(r.get("other_load") or 0.0 for r in runs),
+    }
 
 
 def machine_busy_s() -> float | None:
@@ -1155,6 +1199,20 @@ def report(results: dict, mach: dict, quick: bool, total_s: float) -> str:
                     f"{100 * (r.get('other_load') or 0):.0f} %",
                 ]
             )
+        if name == "e2e_seq" and ok("e2e_seq_x2"):
+            r = results["e2e_seq_x2"]
+            rows.append(
+                [
+                    f"2 sequential loops at once (no Ray), {100 * r['overlap_frac']:.0f} % overlap",
+                    f1(r["wall_s"], 2),
+                    f1(r["images_per_s"], 2),
+                    "-",
+                    f1(r["cpu_ms_per_image"], 0),
+                    f1(1000 / r["cpu_ms_per_image"], 2),
+                    "",
+                    f"{100 * (r.get('other_load') or 0):.0f} %",
+                ]
+            )
     if ray_ok:
         r = results["e2e_ray"]
         for run in r["runs"]:
@@ -1225,6 +1283,16 @@ def report(results: dict, mach: dict, quick: bool, total_s: float) -> str:
             verdict += f"; CPU per image Ray/sequential {1 / eff:.2f}× → at most {2 * eff:.2f}× on 2 idle cores"
         lines.append("   " + verdict)
         verdicts.append(verdict)
+        if ok("e2e_seq_x2"):
+            x2 = results["e2e_seq_x2"]["images_per_s"] / s1["images_per_s"]
+            best = max(warm["images_per_s"], warm["steady_images_per_s"] or 0.0)
+            ceiling = (
+                f"machine ceiling: 2 independent sequential loops run {x2:.2f}× one loop on these "
+                f"{os.cpu_count()} vCPUs (2.00× on 2 real cores); Ray reaches "
+                f"{best / results['e2e_seq_x2']['images_per_s']:.0%} of that ceiling"
+            )
+            lines.append("   " + ceiling)
+            verdicts.append(ceiling)
 
     # 4. memory, resume, output
     lines.append("")
@@ -1296,14 +1364,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="a smaller run (about a minute)")
     ap.add_argument("--parts", default="models,cpu,e2e,commits", help="comma list of models,cpu,e2e,commits")
     ap.add_argument("--json", type=Path, help="also write every result as JSON here")
-    ap.add_argument("--rows-per-block", type=int, help="e2e: images per Ray block / write task (default: the demo's 4)")
+    ap.add_argument(
+        "--rows-per-block",
+        type=int,
+        help="e2e: images per Ray block / write task (default 16, the product default; --quick 8)",
+    )
     ap.add_argument("--keep", type=Path, help="work in this folder and keep it (default: a temp folder, removed)")
     ap.add_argument("--part", choices=sorted(PARTS), help=argparse.SUPPRESS)
     ap.add_argument("--work", type=Path, help=argparse.SUPPRESS)
     ap.add_argument("--out", type=Path, help=argparse.SUPPRESS)
+    ap.add_argument("--copy", type=int, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     q = sizes(args.quick)
-    q["rows_per_block"] = args.rows_per_block
+    q["rows_per_block"] = args.rows_per_block or q["e2e_rows"]
+    q["copy"] = args.copy
 
     if args.part:  # a child: run one part, write its JSON
         res = PARTS[args.part](args.work, q)
@@ -1333,6 +1407,7 @@ def main(argv: list[str] | None = None) -> int:
             write_demo_data(work / "demo", n=q["e2e_n"], width=WIDTH, height=HEIGHT, visibility=False)
             print(f"  demo data: {q['e2e_n']} scenes in {time.perf_counter() - t:.1f} s", flush=True)
             plan.append(("e2e_seq", True))
+            plan.append(("e2e_seq_x2", True))
             if not args.quick:
                 plan.append(("e2e_seq_threads", False))
             plan.append(("e2e_ray", False))
@@ -1340,7 +1415,10 @@ def main(argv: list[str] | None = None) -> int:
             plan.append(("commits", False))
         for name, single in plan:
             print(f"  running {name} ...", end="", flush=True)
-            results[name] = run_part(name, work, args.quick, single, args.rows_per_block)
+            if name == "e2e_seq_x2":
+                results[name] = run_parallel_seq(work, args.quick, args.rows_per_block, 2)
+            else:
+                results[name] = run_part(name, work, args.quick, single, args.rows_per_block)
             status = "failed" if "error" in results[name] else "done"
             print(f" {status} in {results[name]['part_wall_s']:.1f} s", flush=True)
     finally:

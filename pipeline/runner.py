@@ -81,6 +81,22 @@ def _run_stage(batch: dict, name: str, spec: dict) -> dict:
     return build_stage(name, spec)(batch)
 
 
+def _run_steps(batch: dict, steps: list) -> dict:
+    """Consecutive task-based steps as one Ray Data task: the batch goes from one step to the next
+    as the same numpy dict. Separate map_batches calls would be fused into one task too, but each
+    converts its output back into an Arrow block and the next converts it out again.
+
+    OpenCV sizes its thread pool to the machine, not to the task: a 1-CPU task then competes with
+    its neighbours for every core. Ray sets OMP_NUM_THREADS to the task's CPUs; OpenCV follows it.
+    """
+    import cv2
+
+    cv2.setNumThreads(max(1, int(os.environ.get("OMP_NUM_THREADS") or 1)))
+    for fn, kwargs in steps:
+        batch = fn(batch, **kwargs)
+    return batch
+
+
 CRASH_DIR = "_crashes"
 
 
@@ -363,58 +379,56 @@ def build_dataset(cfg: RunConfig, plan: InputPlan):
         if cfg.limit is not None:
             ds = ds.limit(cfg.limit)
         ds = ds.repartition(target_num_rows_per_block=bs)
-    ds = ds.map_batches(_fetch, batch_size=bs, batch_format="numpy", fn_kwargs={"storage_options": so})
-    ds = ds.map_batches(
-        _decode,
-        batch_size=bs,
-        batch_format="numpy",
-        fn_kwargs={"max_pixels": cfg.decode.max_pixels, "resize_above_pixels": cfg.decode.resize_above_pixels},
-    )
+    steps: list = [
+        (_fetch, {"storage_options": so}),
+        (_decode, {"max_pixels": cfg.decode.max_pixels, "resize_above_pixels": cfg.decode.resize_above_pixels}),
+    ]
+
+    def task_steps(ds):
+        return ds.map_batches(_run_steps, batch_size=bs, batch_format="numpy", fn_kwargs={"steps": list(steps)})
+
     for names in _stage_groups(cfg):
         stage = getattr(cfg.stages, names[0])
         specs = [_stage_spec(getattr(cfg.stages, n)) for n in names]
         if stage.backend in CHEAP_BACKENDS:
-            fn_kwargs = {"name": names[0], "spec": specs[0]}
-            ds = ds.map_batches(_run_stage, batch_size=bs, batch_format="numpy", fn_kwargs=fn_kwargs)
-        else:
-            r = stage.resources
-            ds = ds.map_batches(
-                _ModelStage,
-                batch_size=stage.batch_size,
-                batch_format="numpy",
-                fn_constructor_kwargs={
-                    "names": names,
-                    "specs": specs,
-                    "output": cfg.output,
-                    "storage_options": so,
-                    "max_crashes": MAX_CRASHES,
-                },
-                compute=ray.data.ActorPoolStrategy(size=r.concurrency),
-                num_gpus=r.num_gpus,
-                num_cpus=r.num_cpus,
-                # Restart an actor whose process died and retry its batch, which then isolates
-                # the image that killed it (see _ModelStage); bounded by the batch size.
-                max_restarts=-1,
-                max_task_retries=MAX_CRASHES * stage.batch_size + 2,
-                **({"runtime_env": stage.runtime_env} if stage.runtime_env else {}),
-            )
+            steps.append((_run_stage, {"name": names[0], "spec": specs[0]}))
+            continue
+        if steps:
+            ds, steps = task_steps(ds), []
+        r = stage.resources
+        ds = ds.map_batches(
+            _ModelStage,
+            batch_size=stage.batch_size,
+            batch_format="numpy",
+            fn_constructor_kwargs={
+                "names": names,
+                "specs": specs,
+                "output": cfg.output,
+                "storage_options": so,
+                "max_crashes": MAX_CRASHES,
+            },
+            compute=ray.data.ActorPoolStrategy(size=r.concurrency),
+            num_gpus=r.num_gpus,
+            num_cpus=r.num_cpus,
+            # Restart an actor whose process died and retry its batch, which then isolates
+            # the image that killed it (see _ModelStage); bounded by the batch size.
+            max_restarts=-1,
+            max_task_retries=MAX_CRASHES * stage.batch_size + 2,
+            **({"runtime_env": stage.runtime_env} if stage.runtime_env else {}),
+        )
     lift_kwargs = {
         "categories": categories,
         "fusion_method": cfg.fusion.method,
         "fusion_trim": cfg.fusion.trim,
         "filters": cfg.filters.model_dump(),
     }
-    return ds.map_batches(
-        _lift_write,
-        batch_size=bs,
-        batch_format="numpy",
-        fn_kwargs={
-            "output": cfg.output,
-            "storage_options": so,
-            "lift_kwargs": lift_kwargs,
-            "attempts": attempts,
-        },
+    steps.append(
+        (
+            _lift_write,
+            {"output": cfg.output, "storage_options": so, "lift_kwargs": lift_kwargs, "attempts": attempts},
+        )
     )
+    return task_steps(ds)
 
 
 def run(
