@@ -169,10 +169,66 @@ def _hull_candidates(xy):
     return np.ascontiguousarray(xy.T)
 
 
+@_jit
+def _monotone_chain(pts, order):
+    """Convex hull vertices (h, 2) float32, counter-clockwise, of pts (m, 2) float32 given `order`,
+    the indices sorted by x (Andrew's monotone chain; ties in x are put in y order here). Collinear
+    and repeated points are dropped; cross products in float64."""
+    m = order.shape[0]
+    idx = order.copy()
+    i = 0
+    while i < m:  # equal-x runs (rare, short): insertion sort by y
+        j = i + 1
+        while j < m and pts[idx[j], 0] == pts[idx[i], 0]:
+            j += 1
+        for a in range(i + 1, j):
+            v = idx[a]
+            b = a - 1
+            while b >= i and pts[idx[b], 1] > pts[v, 1]:
+                idx[b + 1] = idx[b]
+                b -= 1
+            idx[b + 1] = v
+        i = j
+    hull = np.empty(2 * m + 1, np.int64)
+    h = 0
+    for rnd in range(2):  # lower hull left to right, then upper hull right to left
+        start = h
+        for q in range(m):
+            k = idx[q] if rnd == 0 else idx[m - 1 - q]
+            while h >= start + 2:
+                o, a = hull[h - 2], hull[h - 1]
+                ox, oy = np.float64(pts[o, 0]), np.float64(pts[o, 1])
+                cross = (np.float64(pts[a, 0]) - ox) * (np.float64(pts[k, 1]) - oy) - (np.float64(pts[a, 1]) - oy) * (
+                    np.float64(pts[k, 0]) - ox
+                )
+                if cross > 0:
+                    break
+                h -= 1
+            hull[h] = k
+            h += 1
+        h -= 1  # the last point of each chain starts the other
+    out = np.empty((max(h, 1), 2), np.float32)
+    for q in range(max(h, 1)):
+        out[q, 0] = pts[hull[q], 0]
+        out[q, 1] = pts[hull[q], 1]
+    return out
+
+
+def _hull(xy: np.ndarray) -> np.ndarray:
+    """Points (m, 2) float32 with the same convex hull as xy (2, k) float32: the Akl–Toussaint
+    candidates, reduced to the hull's vertices when many remain. Points on vertical faces project
+    to nearly straight lines in x/y, which leave the filter almost nothing to drop; cv2's own hull
+    then sorts with a slow comparator (~3 ms for 25 k points against NumPy's SIMD argsort, 0.3 ms)."""
+    cand = _hull_candidates(xy)
+    if cand.shape[0] <= 256:
+        return cand
+    return _monotone_chain(cand, np.argsort(cand[:, 0]))
+
+
 def _min_area_rect(xy: np.ndarray, origin: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
     """yaw_box_xy of the points origin + xy, from xy (2, k ≥ 1) float32 (rows x, y) relative to origin (2,) float64."""
     # minAreaRect depends on the convex hull alone, so the hull candidates give the same rectangle.
-    rect = cv2.minAreaRect(_hull_candidates(xy))
+    rect = cv2.minAreaRect(_hull(xy))
     corners = cv2.boxPoints(rect).astype(np.float64)  # (4, 2), consecutive corners
     e0 = corners[1] - corners[0]
     e1 = corners[2] - corners[1]

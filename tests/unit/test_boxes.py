@@ -318,15 +318,21 @@ def test_yaw_box_is_the_exact_minimum_area_rectangle_of_all_points():
     # The rectangle is computed from the points that can lie on the convex hull only; it must be the
     # one cv2.minAreaRect finds from all of them.
     rng = np.random.default_rng(RNG_SEED)
-    for trial in range(40):
+    for trial in range(50):
         n = int(rng.integers(1, 20000))
         local = rng.uniform(-0.5, 0.5, (n, 2)) * rng.uniform(0.01, 3.0, 2)
-        if trial % 4 == 1:
+        if trial % 5 == 1:
             local = local[np.hypot(*local.T) < 0.25 * np.abs(local).max()]  # a disc: a hull of many points
-        if trial % 4 == 2:
+        if trial % 5 == 2:
             local = np.round(local, 2)  # duplicates and collinear hull edges
-        if trial % 4 == 3:
+        if trial % 5 == 3:
             local[:, 1] = 0.5 * local[:, 0]  # all on one line
+        if trial % 5 == 4:
+            # Two vertical faces of a box seen from a corner: an L of points 1 mm thick, which leaves
+            # the hull filter almost nothing to drop (the monotone-chain path).
+            half = n // 2
+            local[:half, 1] = rng.normal(0, 0.001, half)
+            local[half:, 0] = rng.normal(0, 0.001, n - half)
         yaw = rng.uniform(-np.pi, np.pi)
         c, s = np.cos(yaw), np.sin(yaw)
         xy = local @ np.array([[c, s], [-s, c]]) + rng.uniform(-1000, 1000, 2)
@@ -338,6 +344,21 @@ def test_yaw_box_is_the_exact_minimum_area_rectangle_of_all_points():
         center, size, _ = yaw_box_xy(xy)
         np.testing.assert_allclose(center, [cx + mean[0], cy + mean[1]], atol=1e-6)
         np.testing.assert_allclose(size, [max(w, h), min(w, h)], atol=1e-6)
+
+
+def test_monotone_chain_gives_the_opencv_hull():
+    from operators.geometry.boxes import _monotone_chain
+
+    rng = np.random.default_rng(RNG_SEED)
+    for trial in range(30):
+        pts = rng.normal(0, 1, (int(rng.integers(1, 3000)), 2)).astype(np.float32)
+        if trial % 3 == 1:
+            pts = np.round(pts, 1)  # ties in x, duplicates, collinear runs
+        if trial % 3 == 2:
+            pts[:, 1] = np.float32(0.25) * pts[:, 0]  # one line: the hull is its two ends
+        got = _monotone_chain(pts, np.argsort(pts[:, 0]))
+        want = cv2.convexHull(pts).reshape(-1, 2)
+        assert {tuple(p) for p in got.tolist()} == {tuple(p) for p in want.tolist()}, trial
 
 
 def test_rotated_box_of_25k_points_is_accurate_and_contains_every_inlier():
