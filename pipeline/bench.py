@@ -73,6 +73,25 @@ def sizes(quick: bool) -> dict:
 
 
 # ----------------------------------------------------------------------------- small helpers
+def rss_mib() -> float | None:
+    """This process's resident set size now (VmRSS), or None off Linux."""
+    try:
+        with open("/proc/self/status") as f:
+            return next(int(line.split()[1]) for line in f if line.startswith("VmRSS:")) / 1024.0
+    except (OSError, StopIteration):
+        return None
+
+
+def reset_peak_rss() -> bool:
+    """Reset VmHWM to the current RSS (Linux ≥ 4.0: `5` into /proc/self/clear_refs)."""
+    try:
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")
+        return True
+    except OSError:
+        return False
+
+
 def peak_rss_mib() -> float:
     """This process's own peak resident set size: VmHWM where /proc has it (ru_maxrss would include
     the spawning process's high-water mark, which Linux carries across fork + exec)."""
@@ -958,6 +977,60 @@ def part_commits(work: Path, q: dict) -> dict:
     return out
 
 
+BIG_W, BIG_H = 4608, 3456  # 15.9 MP: just under decode.resize_above_pixels (16 MP), the largest image a stage sees
+
+
+def part_big(work: Path, q: dict) -> dict:
+    """Memory and time of the lifting stage and the writer on one image at the decode cap (16 MP)."""
+    limit_threads()
+    import numpy as np
+
+    from operators.geometry.synthetic import SceneObject, make_scene
+    from operators.stages.lift import LiftStage
+    from pipeline.storage import open_root
+    from pipeline.writer import write_scene
+
+    objects = tuple(SceneObject(*o) for o in OBJECTS_SPEC)
+    s = make_scene(
+        seed=3, width=BIG_W, height=BIG_H, camera_height_m=1.6, roll_deg=4.0, pitch_deg=18.0, objects=objects
+    )
+    batch = lift_batch(s, s.coco_annotations())
+    stage = LiftStage(categories=s.categories, fusion_method="mean_ratio")
+    stage.lift_row(lift_batch(lift_scene(), []), 0)  # compiled kernels loaded, imports done
+    del s
+    inputs = sum(v[0].nbytes for v in batch.values() if isinstance(v[0], np.ndarray))
+    base = rss_mib()
+    can_reset = reset_peak_rss()
+    c0, t0 = time.process_time(), time.perf_counter()
+    scene = stage.lift_row(batch, 0)
+    cpu, wall = time.process_time() - c0, time.perf_counter() - t0
+    lift_peak = peak_rss_mib()
+    out_bytes = sum(v.nbytes for v in scene.values() if isinstance(v, np.ndarray))
+    held = rss_mib()
+    reset_peak_rss()
+    c0 = time.process_time()
+    row = write_scene(open_root(str(work / "big_write")), scene)
+    write_cpu = time.process_time() - c0
+    write_peak = peak_rss_mib()
+    mp = BIG_W * BIG_H / 1e6
+    return {
+        "image": f"{BIG_W}×{BIG_H}",
+        "megapixels": mp,
+        "points": int(len(scene["coord"])),
+        "lift_cpu_ms": 1000 * cpu,
+        "lift_wall_ms": 1000 * wall,
+        "lift_ms_per_mp": 1000 * cpu / mp,
+        "write_cpu_ms": 1000 * write_cpu,
+        "inputs_mib": inputs / 2**20,
+        "scene_mib": out_bytes / 2**20,
+        "bytes_written_mib": row["bytes_written"] / 2**20,
+        "rss_before_mib": base,
+        "lift_peak_over_before_mib": (lift_peak - base) if can_reset and base is not None else None,
+        "write_peak_over_held_mib": (write_peak - held) if can_reset and held is not None else None,
+        "peak_rss_mib": max(lift_peak, write_peak),
+    }
+
+
 PARTS = {
     "models": part_models,
     "cpu": part_cpu,
@@ -965,6 +1038,7 @@ PARTS = {
     "e2e_seq_threads": part_e2e_seq,
     "e2e_ray": part_e2e_ray,
     "commits": part_commits,
+    "big": part_big,
 }
 
 
@@ -1312,6 +1386,15 @@ def report(results: dict, mach: dict, quick: bool, total_s: float) -> str:
         mem_rows.append(["Ray driver alone", f"{r['driver_peak_rss_mib']:.0f} MiB RSS"])
     if mem_rows:
         lines.append(fmt_table(["part", "peak"], mem_rows))
+    if ok("big"):
+        b = results["big"]
+        lines.append(
+            f"   one {b['image']} image ({b['megapixels']:.1f} MP, the decode cap), {b['points']:,} points: lift "
+            f"{b['lift_cpu_ms']:.0f} ms CPU ({b['lift_ms_per_mp']:.0f} ms/MP); inputs {b['inputs_mib']:.0f} MiB, scene "
+            f"{b['scene_mib']:.0f} MiB; peak RSS during the lift {f1(b['lift_peak_over_before_mib'], 0)} MiB above "
+            f"the inputs held before it, during write_scene {f1(b['write_peak_over_held_mib'], 0)} MiB above the "
+            f"scene held ({b['bytes_written_mib']:.0f} MiB written, {b['write_cpu_ms']:.0f} ms CPU)"
+        )
     if ok("commits"):
         c = results["commits"]
         rows = []
@@ -1362,7 +1445,9 @@ def report(results: dict, mach: dict, quick: bool, total_s: float) -> str:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m pipeline.bench", description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="a smaller run (about a minute)")
-    ap.add_argument("--parts", default="models,cpu,e2e,commits", help="comma list of models,cpu,e2e,commits")
+    ap.add_argument(
+        "--parts", default="models,cpu,e2e,commits,big", help="comma list of models,cpu,e2e,commits,big (16 MP memory)"
+    )
     ap.add_argument("--json", type=Path, help="also write every result as JSON here")
     ap.add_argument(
         "--rows-per-block",
@@ -1385,7 +1470,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
 
     wanted = {p.strip() for p in args.parts.split(",") if p.strip()}
-    unknown = wanted - {"models", "cpu", "e2e", "commits"}
+    unknown = wanted - {"models", "cpu", "e2e", "commits", "big"}
     if unknown:
         ap.error(f"unknown parts {sorted(unknown)}")
     work = args.keep or Path(tempfile.mkdtemp(prefix="lift3d-bench-"))
@@ -1413,6 +1498,8 @@ def main(argv: list[str] | None = None) -> int:
             plan.append(("e2e_ray", False))
         if "commits" in wanted:
             plan.append(("commits", False))
+        if "big" in wanted:
+            plan.append(("big", True))
         for name, single in plan:
             print(f"  running {name} ...", end="", flush=True)
             if name == "e2e_seq_x2":
