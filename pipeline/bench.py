@@ -1104,7 +1104,7 @@ def run_parallel_seq(work: Path, quick: bool, rows_per_block: int | None, copies
         "overlap_frac": overlap / (end - start),
         "cpu_ms_per_image": sum(1000 * r["cpu_s"] for r in runs) / n,
         "part_wall_s": max(r["part_wall_s"] for r in runs),
-        "other_load": max(r.get("other_load") or 0.0 for r in runs),
+        "other_load": None,  # each copy counts the other as "other": not measurable this way
     }
 
 
@@ -1284,7 +1284,7 @@ def report(results: dict, mach: dict, quick: bool, total_s: float) -> str:
                     f1(r["cpu_ms_per_image"], 0),
                     f1(1000 / r["cpu_ms_per_image"], 2),
                     "",
-                    f"{100 * (r.get('other_load') or 0):.0f} %",
+                    "–",
                 ]
             )
     if ray_ok:

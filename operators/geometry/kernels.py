@@ -1,8 +1,9 @@
 """Compiled per-pixel passes of the lifting stage (numba).
 
 The lifting stage touches every pixel of every image, so its per-pixel work is written as a few
-fused loops here instead of ~30 whole-image NumPy passes (`make bench`: 190 → ~15 ms per
-megapixel per core; docs/benchmarks.md). Each function is one rule stated once; the modules
+fused loops here instead of ~30 whole-image NumPy passes (`make bench`, docs/benchmarks.md: the
+stage without annotations went from 130–166 to 22–26 ms per megapixel per core). The 3D-box kernels
+live in boxes.py beside their rule. Each function is one rule stated once; the modules
 that own the rules (filters, gravity, fusion, annotations, lift) call these and document them.
 `tests/unit/test_kernels.py` checks every kernel against a plain NumPy/OpenCV statement of the
 same rule (tests/reference_numpy.py), bit for bit where the arithmetic allows.
