@@ -41,7 +41,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import InitVar, dataclass, field
 
 import numpy as np
 from pycocotools import mask as mask_utils
@@ -62,8 +62,12 @@ class Instance:
     written per point). ann_id: the annotation's COCO `id` (None when absent, e.g. detections).
     bbox_xywh: (4,) float64 COCO box [x, y, w, h] in COCO pixel coordinates (see module doc);
     taken from the annotation, or from the mask when the annotation has none.
-    mask: (H, W) bool, or None for boxes-only annotations. area_px: pixels in the mask
-    (0 when boxes-only); equals pycocotools' `area` of the RLE, not the JSON `area` field.
+    mask: (H, W) bool, or None for boxes-only annotations. Built from an RLE (`runs`, `shape`),
+    it is decoded on first access only: `rasterize` paints the runs straight into the instance
+    map, so the lifting stage never materialises one full-size mask per annotation.
+    area_px: pixels in the mask (0 when boxes-only); equals pycocotools' `area` of the RLE, not
+    the JSON `area` field. runs: (M,) int64 run lengths of the mask, column-major, starting with
+    zeros (COCO's RLE), or None.
     """
 
     ann_index: int
@@ -71,8 +75,38 @@ class Instance:
     category_id: int
     iscrowd: bool
     bbox_xywh: np.ndarray
-    mask: np.ndarray | None
+    dense_mask: InitVar[np.ndarray | None]
     area_px: int
+    runs: np.ndarray | None = None
+    shape: tuple[int, int] | None = None
+    _mask: np.ndarray | None = field(init=False, repr=False, compare=False, default=None)
+
+    def __post_init__(self, dense_mask: np.ndarray | None) -> None:
+        object.__setattr__(self, "_mask", dense_mask)
+
+    @property
+    def has_mask(self) -> bool:
+        """True unless the annotation is boxes-only."""
+        return self._mask is not None or self.runs is not None
+
+    @property
+    def mask_shape(self) -> tuple[int, int] | None:
+        return self._mask.shape if self._mask is not None else self.shape
+
+    @property
+    def mask(self) -> np.ndarray | None:
+        if self._mask is None and self.runs is not None:
+            m = np.zeros(self.shape, dtype=bool)
+            kernels.paint_runs(m, self.runs, True)
+            object.__setattr__(self, "_mask", m)
+        return self._mask
+
+    def paint(self, target: np.ndarray, value) -> None:
+        """target[mask] = value, from the runs when the dense mask was never needed."""
+        if self._mask is None and self.runs is not None:
+            kernels.paint_runs(target, self.runs, value)
+        else:
+            np.copyto(target, value, where=self._mask)
 
 
 @dataclass
@@ -290,10 +324,10 @@ def _decode_one(ann_index: int, ann: object, height: int, width: int, known: fro
     area = int(mask_utils.area(rle))
     if area == 0:
         raise _Skip("mask is empty (no pixels inside the image)")
-    mask = np.ascontiguousarray(mask_utils.decode(rle), dtype=bool)
     if bbox is None:
         bbox = np.asarray(mask_utils.toBbox(rle), dtype=np.float64).reshape(4)
-    return Instance(ann_index, ann_id, category_id, bool(iscrowd), bbox, mask, area)
+    runs = rle_string_counts(rle["counts"])  # checked to cover height·width (pycocotools made or read it)
+    return Instance(ann_index, ann_id, category_id, bool(iscrowd), bbox, None, area, runs, (height, width))
 
 
 def decode_instances(
@@ -345,19 +379,19 @@ def rasterize(
     ignore = np.zeros((h, w), dtype=bool)
     painted = []
     for inst in items:
-        if inst.mask is not None and inst.mask.shape != (h, w):
-            raise GeometryError(f"mask of annotation {inst.ann_index} has shape {inst.mask.shape}, expected {(h, w)}")
+        if inst.has_mask and inst.mask_shape != (h, w):
+            raise GeometryError(f"mask of annotation {inst.ann_index} has shape {inst.mask_shape}, expected {(h, w)}")
         if inst.iscrowd:
-            if inst.mask is not None:
-                ignore |= inst.mask
+            if inst.has_mask:
+                inst.paint(ignore, True)
             else:
                 ignore[coco_bbox_to_pixel_slice(inst.bbox_xywh, h, w)] = True
-        elif inst.mask is not None:
+        elif inst.has_mask:
             painted.append(inst)
     # Painter's order: largest first, so the smallest (then the lowest index) is painted last.
     painted.sort(key=lambda s: (-s.area_px, -s.ann_index))
     for inst in painted:
-        np.copyto(instance_map, np.int32(inst.ann_index), where=inst.mask)
+        inst.paint(instance_map, np.int32(inst.ann_index))
     ignore &= instance_map < 0
     return instance_map, ignore
 

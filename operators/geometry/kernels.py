@@ -469,3 +469,25 @@ def label_pixels(instance_map, ignore, pixel, table, instance, segment):
         inst = np.int32(-1) if ign[p] else imap[p]
         instance[k] = inst
         segment[k] = table[inst] if inst >= 0 else np.int32(-1)
+
+
+@njit(**_JIT)
+def paint_runs(out, runs, value):
+    """out[mask] ← value for the mask of COCO run lengths `runs` (column-major, from zeros) on the
+    (H, W) C-order array out. Touches only the mask's pixels; runs past H·W are ignored."""
+    H, W = out.shape
+    p = 0
+    for k in range(runs.shape[0]):
+        n = runs[k]
+        if k % 2 == 1 and n > 0:
+            c = p // H
+            r = p - c * H
+            left = n
+            while left > 0 and c < W:
+                m = min(left, H - r)
+                for rr in range(r, r + m):
+                    out[rr, c] = value
+                left -= m
+                r = 0
+                c += 1
+        p += n

@@ -102,7 +102,7 @@ class LiftStage:
                     "bbox_xywh": [float(v) for v in inst.bbox_xywh],
                     "mask_pixels": int(inst.area_px),
                 }
-                if inst.mask is not None:
+                if inst.has_mask:
                     b = boxes.get(inst.ann_index, {"n_points": 0, "reason": "no points survived filtering"})
                     obj.update(
                         {k: b.get(k) for k in ("n_points", "n_inliers", "aabb", "yaw_box", "height_m", "reason")}

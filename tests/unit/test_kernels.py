@@ -172,3 +172,22 @@ def test_depth_millimetres_rounds_half_even_and_never_clips():
         want = np.where(mm <= 65535, mm, 0).astype(np.uint16)
     np.testing.assert_array_equal(out, want)
     assert out[0, 5] == 65535 and out[0, 6] == 0 and out[0, 7] == 0
+
+
+def test_paint_runs_equals_pycocotools_decode():
+    from pycocotools import mask as mask_utils
+
+    rng = np.random.default_rng(4)
+    for h, w in [(1, 1), (1, 9), (7, 1), (13, 17), (48, 64)]:
+        for _ in range(5):
+            m = rng.random((h, w)) < rng.uniform(0.05, 0.95)
+            rle = mask_utils.encode(np.asfortranarray(m.astype(np.uint8)))
+            runs = ann_geo.rle_string_counts(rle["counts"])
+            out = np.full((h, w), -1, np.int32)
+            kernels.paint_runs(out, runs, np.int32(5))
+            np.testing.assert_array_equal(out == 5, mask_utils.decode(rle).astype(bool))
+            np.testing.assert_array_equal(out[~m], -1)
+    # Runs that claim more pixels than the map has stop at its end instead of writing past it.
+    out = np.zeros((3, 3), bool)
+    kernels.paint_runs(out, np.array([2, 100], np.int64), True)
+    assert out.sum() == 7
