@@ -45,6 +45,19 @@ def test_flying_pixels_equal_opencv_median(shape, seed, ksize):
     np.testing.assert_array_equal(got, ref.flying_pixels(d, valid, 0.1, ksize))
 
 
+@pytest.mark.parametrize("invalid_frac", [0.0, 0.002, 0.02, 0.3])
+def test_flying_pixels_equal_opencv_median_at_any_hole_density(invalid_frac):
+    # Rows with few holes fill them pixel by pixel, others by running maxima: both must agree.
+    rng = np.random.default_rng(7)
+    d = rng.uniform(0.5, 4.0, (60, 200)).astype(np.float32)
+    d[rng.random(d.shape) < 0.1] *= 2.0
+    valid = rng.random(d.shape) >= invalid_frac
+    valid[5, :] = False  # one empty row
+    valid[:, 0] = False  # one empty column, at the border
+    np.testing.assert_array_equal(filters.flying_pixels(d, valid, 0.1), ref.flying_pixels(d, valid, 0.1))
+    np.testing.assert_array_equal(filters.flying_pixels(d, valid, 0.1, 3), ref.flying_pixels(d, valid, 0.1, 3))
+
+
 def test_flying_pixels_equal_opencv_on_real_depth(shared_data):
     f = rf.load_frame(shared_data, "metric3d_kitti_nyu_demo", "rgb_00050.jpg")
     valid = f.valid & ref.finite_positive(f.depth_m)
