@@ -203,6 +203,7 @@ def doctor() -> None:
     except ImportError:
         gpu = "torch not installed"
     typer.echo(f"{'gpu':>24}: {gpu}")
+    problems += _check_kernels()
     for mod, what in [
         ("open3d", "open3d (needs libusb-1.0-0)"),
         ("onnxruntime", "onnx backend"),
@@ -221,6 +222,27 @@ def doctor() -> None:
         typer.echo(f"{'backends ' + stage:>24}: {', '.join(names) or '(none yet)'}")
     if problems:
         raise typer.Exit(1)
+
+
+def _check_kernels() -> int:
+    """Compile (first time on this machine) or load the lifting stage's numba kernels on a tiny
+    synthetic scene, and say where their cache lives. Returns 1 on failure."""
+    import time
+
+    t = time.perf_counter()
+    try:
+        from operators.geometry import kernels
+        from operators.geometry.lift import lift_depth
+        from operators.geometry.synthetic import make_scene
+
+        s = make_scene(seed=0, width=32, height=24, n_objects=1)
+        lift_depth(s.rgb, s.depth_m, s.valid, s.K, s.g_cam)
+        cache = kernels.lift_points._cache._cache_path
+    except Exception as e:  # noqa: BLE001 - doctor reports any failure verbatim
+        typer.secho(f"{'lifting kernels':>24}: FAILED ({type(e).__name__}: {str(e)[:120]})", fg="red")
+        return 1
+    typer.echo(f"{'lifting kernels':>24}: ready in {time.perf_counter() - t:.1f} s (numba cache: {cache})")
+    return 0
 
 
 @app.command()

@@ -54,7 +54,7 @@ def versions() -> dict:
     import importlib.metadata as md
 
     out = {"python": platform.python_version()}
-    for pkg in ("lift3d", "ray", "numpy", "torch", "opencv-python-headless", "pyarrow", "pycocotools"):
+    for pkg in ("lift3d", "ray", "numpy", "numba", "torch", "opencv-python-headless", "pyarrow", "pycocotools"):
         try:
             out[pkg] = md.version(pkg)
         except md.PackageNotFoundError:
