@@ -3,15 +3,16 @@
 Three steps, each a pure function:
 
 1. `decode_instances(anns, height, width)` turns one image's COCO annotations (the dicts of an
-   instances JSON) into `Instance`s with a boolean mask, using pycocotools for polygons,
-   compressed RLE (`counts` a str) and uncompressed RLE (`counts` a list). Annotations without
+   instances JSON) into `Instance`s carrying their mask as COCO run lengths (a boolean (H, W)
+   mask on first access), using pycocotools for polygons, compressed RLE (`counts` a str) and
+   uncompressed RLE (`counts` a list). Annotations without
    a segmentation (`[]`, missing, or `None`: detections, boxes-only exports) become boxes-only
    instances (`mask is None`). A bad annotation is skipped with a specific reason in
    `DecodedInstances.skipped`; it never raises and never stops the others.
 2. `rasterize(instances, height, width)` resolves overlaps into one `instance_map` and an
    `ignore_mask` for crowd regions.
-3. `label_points(instance_map, ignore_mask, rows, cols, table)` gathers per-point `instance`
-   and `segment` ids for the points a scene keeps.
+3. `label_points(instance_map, ignore_mask, rows, cols, table)` (or `label_pixels` with flat
+   pixel indices) gathers per-point `instance` and `segment` ids for the points a scene keeps.
 
 Pixel conventions
 -----------------
