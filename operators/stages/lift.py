@@ -79,8 +79,7 @@ class LiftStage:
         )
 
         anns = json.loads(batch["annotations"][i] or "[]") if "annotations" in batch else []
-        instance = np.full(len(res.coord), -1, np.int32)
-        segment = np.full(len(res.coord), -1, np.int32)
+        instance = segment = None
         objects: list[dict] = []
         skipped: list = []
         if anns:
@@ -117,6 +116,9 @@ class LiftStage:
                     obj["box_method"] = "frustum"
                 objects.append(obj)
 
+        if instance is None:  # no annotations
+            instance = np.full(len(res.coord), -1, np.int32)
+            segment = np.full(len(res.coord), -1, np.int32)
         camera = {
             "image_id": image_id,
             "width": W,
