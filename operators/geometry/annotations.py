@@ -410,6 +410,18 @@ def category_index_table(decoded: DecodedInstances, category_to_index: Mapping[i
     return table
 
 
+def _label_maps(instance_map: np.ndarray, ignore_mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The instance map as C-contiguous int32 and the ignore mask as bool, checked to be one (H, W)."""
+    instance_map = np.ascontiguousarray(instance_map, dtype=np.int32)
+    ignore_mask = np.ascontiguousarray(ignore_mask, dtype=bool)
+    if instance_map.ndim != 2 or ignore_mask.shape != instance_map.shape:
+        raise GeometryError(
+            f"instance_map must be (H, W) and ignore_mask the same shape, got "
+            f"{instance_map.shape} and {ignore_mask.shape}"
+        )
+    return instance_map, ignore_mask
+
+
 def label_points(
     instance_map: np.ndarray,
     ignore_mask: np.ndarray,
@@ -427,13 +439,7 @@ def label_points(
     pixels get −1 for both: −1 is the ignore label in Pointcept-style training, so a crowd's
     points neither train nor penalise any class.
     """
-    instance_map = np.asarray(instance_map)
-    ignore_mask = np.asarray(ignore_mask, dtype=bool)
-    if instance_map.ndim != 2 or ignore_mask.shape != instance_map.shape:
-        raise GeometryError(
-            f"instance_map must be (H, W) and ignore_mask the same shape, got "
-            f"{instance_map.shape} and {ignore_mask.shape}"
-        )
+    instance_map, ignore_mask = _label_maps(instance_map, ignore_mask)
     rows = np.asarray(rows)
     cols = np.asarray(cols)
     if rows.shape != cols.shape or rows.ndim != 1:
@@ -453,13 +459,7 @@ def label_pixels(
     category_index_of_instance: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray]:
     """`label_points` for points given by flat pixel index (row · W + col), e.g. `LiftResult.pixel`."""
-    instance_map = np.ascontiguousarray(instance_map, dtype=np.int32)
-    ignore_mask = np.ascontiguousarray(ignore_mask, dtype=bool)
-    if instance_map.ndim != 2 or ignore_mask.shape != instance_map.shape:
-        raise GeometryError(
-            f"instance_map must be (H, W) and ignore_mask the same shape, got "
-            f"{instance_map.shape} and {ignore_mask.shape}"
-        )
+    instance_map, ignore_mask = _label_maps(instance_map, ignore_mask)
     pixel = np.asarray(pixel)
     if pixel.ndim != 1 or not np.issubdtype(pixel.dtype, np.integer):
         raise GeometryError(f"pixel must be an (N,) integer array, got {pixel.dtype} {pixel.shape}")

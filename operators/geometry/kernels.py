@@ -391,11 +391,21 @@ def floor_height(z, up, bin_m, window_bins, min_frac, min_points, median_sample)
     return np.median(near[:i])
 
 
+@njit(**_JIT, inline="always")
+def _fit_pixel(rel, met, valid, i, j, disparity):
+    """(is a fit pixel, r, m) of pixel (i, j) as float64: finite rel and metric, metric > 0,
+    rel > 0 (≥ 0 for disparity, where 0 is a point at infinity) and valid."""
+    r = np.float64(rel[i, j])
+    m = np.float64(met[i, j])
+    ok = valid[i, j] & (m > 0) & (m < np.inf) & (r < np.inf) & ((r >= 0) if disparity else (r > 0))
+    return ok, r, m
+
+
 @njit(**_JIT_SUMS)
 def fit_moments(rel, met, valid, disparity, centred):
-    """Sums over the fit pixels (finite rel and metric, metric > 0, rel > 0 — or ≥ 0 for disparity
-    — and valid): (n, Σr, Σt, Σ(r − r̄)², Σ(r − r̄)(t − t̄), Σr², Σr·m) with t = 1/m for disparity,
-    else m; float64. The centred sums take a second pass, only when `centred` (else 0)."""
+    """Sums over the fit pixels (`_fit_pixel`): (n, Σr, Σt, Σ(r − r̄)², Σ(r − r̄)(t − t̄), Σr², Σr·m)
+    with t = 1/m for disparity, else m; float64. The centred sums take a second pass, only when
+    `centred` (else 0)."""
     H, W = rel.shape
     n = 0
     sr = 0.0
@@ -404,9 +414,7 @@ def fit_moments(rel, met, valid, disparity, centred):
     srm = 0.0
     for i in range(H):
         for j in range(W):
-            r = np.float64(rel[i, j])
-            m = np.float64(met[i, j])
-            ok = valid[i, j] & (m > 0) & (m < np.inf) & (r < np.inf) & ((r >= 0) if disparity else (r > 0))
+            ok, r, m = _fit_pixel(rel, met, valid, i, j, disparity)
             if ok:
                 n += 1
                 sr += r
@@ -420,9 +428,7 @@ def fit_moments(rel, met, valid, disparity, centred):
     cvt = 0.0
     for i in range(H):
         for j in range(W):
-            r = np.float64(rel[i, j])
-            m = np.float64(met[i, j])
-            ok = valid[i, j] & (m > 0) & (m < np.inf) & (r < np.inf) & ((r >= 0) if disparity else (r > 0))
+            ok, r, m = _fit_pixel(rel, met, valid, i, j, disparity)
             if ok:
                 dr = r - r_mean
                 cvv += dr * dr
