@@ -121,7 +121,9 @@ class Root:
         """Write ``data`` to ``relpath`` so that readers never see a partial file.
 
         Overwrites an existing file (deterministic paths: a rerun replaces, never duplicates).
-        Returns the number of bytes written.
+        ``data`` is bytes, or an object with ``chunks()`` (buffers written in turn to local files),
+        ``__len__`` and ``__bytes__`` (for object stores), such as writer.NpyBlob. Returns the
+        number of bytes written.
         """
         full = self.path(relpath)
         if self.is_local:
@@ -132,7 +134,7 @@ class Root:
                 _unlink_quietly(tmp)
                 raise
         else:
-            self.fs.pipe_file(full, data)
+            self.fs.pipe_file(full, bytes(data))
             self._forget(full)
         return len(data)
 
@@ -142,9 +144,9 @@ class Root:
         Each file is atomic on its own (not the set). On async object stores the PUTs run
         concurrently, which matters when one scene is eight small objects.
         """
-        fulls = {self.path(rel): data for rel, data in files.items()}
-        if self.is_local or len(fulls) < 2:
+        if self.is_local or len(files) < 2:
             return sum(self.write_bytes_atomic(rel, data) for rel, data in files.items())
+        fulls = {self.path(rel): bytes(data) for rel, data in files.items()}
         self.fs.pipe(fulls)
         for full in fulls:
             self._forget(full)
@@ -199,7 +201,8 @@ class Root:
             with os.fdopen(fd, "wb") as fh:
                 # mkstemp makes 0600 files; outputs get the permissions a plain open() would give.
                 os.fchmod(fh.fileno(), 0o666 & ~_umask())
-                fh.write(data)
+                for chunk in data.chunks() if hasattr(data, "chunks") else (data,):
+                    fh.write(chunk)
                 fh.flush()
                 os.fsync(fh.fileno())
         except BaseException:

@@ -103,10 +103,35 @@ def scene_dir(image_id: str) -> str:
 
 
 # ----------------------------------------------------------------------------- encoding
-def _npy_bytes(arr: np.ndarray) -> bytes:
-    buf = io.BytesIO()
-    np.save(buf, np.ascontiguousarray(arr), allow_pickle=False)
-    return buf.getvalue()
+class NpyBlob:
+    """One .npy file as its header plus the array's own buffer, so a local write streams the
+    array without serialising a copy of it first (a 16 MP scene's arrays are ~560 MiB).
+
+    The bytes are those of ``np.save`` (format 1.0, or 2.0 when the header needs it). Storage
+    writes ``chunks()`` to local files and ``bytes(blob)`` (one copy) to object stores.
+    """
+
+    def __init__(self, arr: np.ndarray):
+        self.array = np.ascontiguousarray(arr)
+        head = io.BytesIO()
+        header = np.lib.format.header_data_from_array_1_0(self.array)
+        try:
+            np.lib.format.write_array_header_1_0(head, header)
+        except ValueError:  # a header longer than 65535 bytes (absurd shapes): format 2.0, as np.save
+            head = io.BytesIO()
+            np.lib.format.write_array_header_2_0(head, header)
+        self.header = head.getvalue()
+
+    def __len__(self) -> int:
+        return len(self.header) + self.array.nbytes
+
+    def chunks(self):
+        """The file's bytes as two buffers: the header and the array's memory."""
+        yield self.header
+        yield memoryview(self.array).cast("B") if self.array.size else b""
+
+    def __bytes__(self) -> bytes:
+        return self.header + self.array.tobytes()
 
 
 def _json_default(obj: Any) -> Any:
@@ -155,7 +180,7 @@ def _summary_value(key: str, value: Any) -> Any:
 def encode_scene(scene: Mapping[str, Any]) -> tuple[str, dict[str, bytes], dict[str, Any]]:
     """Validate a lifted scene and encode its files.
 
-    Returns ``(scene_dir, {relpath: bytes}, summary_row_without_bytes)``. Raises ``ValueError``
+    Returns ``(scene_dir, {relpath: bytes or NpyBlob}, summary_row_without_bytes)``. Raises ``ValueError``
     naming the offending field for a scene that breaks the contract (module doc), so a writer
     stage can record it as the image's failure reason.
     """
@@ -193,7 +218,7 @@ def encode_scene(scene: Mapping[str, Any]) -> tuple[str, dict[str, bytes], dict[
     if clash:
         raise ValueError(f"scene['summary'] may not use the reserved index columns {clash}")
 
-    files = {f"{folder}/{name}.npy": _npy_bytes(arr) for name, arr in arrays.items()}
+    files: dict[str, Any] = {f"{folder}/{name}.npy": NpyBlob(arr) for name, arr in arrays.items()}
     files[f"{folder}/{DEPTH_FILE}"] = png.tobytes()
     # The id goes into camera.json so a scene folder says which image it came from.
     files[f"{folder}/{CAMERA_FILE}"] = _json_bytes({"image_id": image_id, **camera}, "scene['camera']")

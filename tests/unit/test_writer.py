@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 import os
 import re
@@ -461,3 +462,26 @@ def test_run_json_not_ours_is_an_error(tmp_path):
         read_run_json(r)
     with pytest.raises(ValueError, match="strict JSON"):
         write_run_json(open_root(tmp_path / "o2"), {"x": float("inf")}, "h", {})
+
+
+@pytest.mark.parametrize(
+    "arr",
+    [
+        np.arange(12, dtype=np.float32).reshape(4, 3),
+        np.zeros((0, 3), np.float32),
+        np.array([1, -1, 7], np.int32),
+        np.arange(24, dtype=np.uint8).reshape(8, 3),
+        np.asfortranarray(np.ones((5, 3), np.float64)),
+    ],
+)
+def test_npy_blob_is_byte_for_byte_np_save(arr, tmp_path):
+    from pipeline.writer import NpyBlob
+
+    buf = io.BytesIO()
+    np.save(buf, np.ascontiguousarray(arr), allow_pickle=False)
+    blob = NpyBlob(arr)
+    assert bytes(blob) == buf.getvalue() and len(blob) == len(buf.getvalue())
+    assert b"".join(bytes(c) for c in blob.chunks()) == buf.getvalue()
+    root = open_root(str(tmp_path))
+    assert root.write_bytes_atomic("a/x.npy", blob) == len(blob)
+    assert (tmp_path / "a" / "x.npy").read_bytes() == buf.getvalue()
