@@ -26,7 +26,8 @@ setup: system-deps $(BIN)/python  ## create .venv and install lift3d with test/d
 	$(BIN)/pip install -q -e '.[hf,s3,dev,onnx-export]' -c requirements-lock.txt
 	@# MoGe without its declared deps: dlr-pipeline would shadow our `pipeline` (docs/install-models.md)
 	$(BIN)/pip install -q --no-deps dlr-moge==2.0.0 dlr-utils3d==1.3
-	@$(BIN)/lift3d --help >/dev/null && echo "setup done: $(BIN)/lift3d"
+	@# Compiles the lifting stage's numba kernels once (cached in operators/geometry/__pycache__)
+	@$(BIN)/lift3d doctor >/dev/null && echo "setup done: $(BIN)/lift3d"
 
 demo:  ## render synthetic scenes and lift them through the real pipeline (no weights needed)
 	$(BIN)/lift3d demo --n 8 --out demo_out

@@ -29,6 +29,7 @@ head_node_type: head
 
 setup_commands:
   - python -c "import pipeline, operators; print('lift3d', pipeline.__file__)"
+  - lift3d doctor   # compiles the lifting kernels once per node (numba cache)
 
 head_start_ray_commands:
   - ray stop
