@@ -60,7 +60,7 @@ SINGLE_THREAD_ENV = {
 
 
 def sizes(quick: bool) -> dict:
-    """How much work each part does; --quick keeps `make bench --quick` under about a minute."""
+    """How much work each part does; --quick keeps a run to about 1.5 minutes."""
     # e2e: blocks of the product's default size (ray.rows_per_block = 16), and enough of them that
     # both workers stay busy past the ramp-up; --quick uses blocks of 8.
     if quick:
@@ -1444,7 +1444,7 @@ def report(results: dict, mach: dict, quick: bool, total_s: float) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m pipeline.bench", description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="a smaller run (about a minute)")
+    ap.add_argument("--quick", action="store_true", help="a smaller run (about 1.5 minutes)")
     ap.add_argument(
         "--parts", default="models,cpu,e2e,commits,big", help="comma list of models,cpu,e2e,commits,big (16 MP memory)"
     )
