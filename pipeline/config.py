@@ -208,7 +208,14 @@ class RayConfig(_Strict):
 
     address: str | None = Field(default=None, description="Cluster address; null = RAY_ADDRESS or a new local Ray.")
     num_cpus: int | None = Field(default=None, ge=1, description="CPUs of a local Ray (default: all).")
-    rows_per_block: int = Field(default=16, ge=1, description="Images per read block / write task.")
+    rows_per_block: int = Field(
+        default=16,
+        ge=1,
+        description=(
+            "Images per read block / write task. A task holds its block's decoded images and depth maps "
+            "(~13 bytes per pixel each; ~200 MiB for a 16 MP photo): lower it for multi-megapixel images."
+        ),
+    )
 
 
 class RunConfig(_Strict):
