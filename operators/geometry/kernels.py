@@ -2,17 +2,19 @@
 
 The lifting stage touches every pixel of every image, so its per-pixel work is written as a few
 fused loops here instead of ~30 whole-image NumPy passes (`make bench`, docs/benchmarks.md: the
-stage without annotations went from 130–166 to 22–26 ms per megapixel per core). The 3D-box kernels
-live in boxes.py beside their rule. Each function is one rule stated once; the modules
-that own the rules (filters, gravity, fusion, annotations, lift) call these and document them.
+stage without annotations went from 130–166 to 21–26 ms per megapixel per core on a quiet
+machine). The 3D-box kernels live in boxes.py beside their rule. Each function is one rule stated
+once; the modules that own the rules (filters, gravity, fusion, annotations, lift) call these and
+document them.
 `tests/unit/test_kernels.py` checks every kernel against a plain NumPy/OpenCV statement of the
 same rule (tests/reference_numpy.py), bit for bit where the arithmetic allows.
 
 Conventions: (H, W) C-contiguous arrays, float32 depths in metres (0 or non-finite = none),
 bool masks with True = keep. Loops are written row by row with branch-free inner loops so LLVM
-vectorises them; float32 arithmetic is kept float32 (no fastmath: results equal NumPy's).
-Compiled code is cached on disk next to this file (or numba's user cache when that is
-read-only), so only the first process on a machine pays the compile (a few seconds).
+vectorises them; float32 arithmetic is kept float32 (no fastmath: results equal NumPy's, except
+the reassociated sums below). Compiled code is cached on disk next to this file (or in numba's
+user-wide cache where that is not writable), so only the first process on a machine pays the
+compile (~10 s; `lift3d doctor` does it ahead).
 """
 
 from __future__ import annotations
