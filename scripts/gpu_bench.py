@@ -52,6 +52,23 @@ class Arch:
     boxes_per_image: int = 0
 
 
+def _dinov2_large(**kw) -> dict:
+    """The DINOv2 ViT-L/14 encoder both Depth Anything V2 Large and Depth Pro build on (their
+    image and patch sizes differ: passed in)."""
+    return dict(
+        model_type="dinov2",
+        hidden_size=1024,
+        num_hidden_layers=24,
+        num_attention_heads=16,
+        mlp_ratio=4,
+        layerscale_value=1.0,
+        layer_norm_eps=1e-6,
+        qkv_bias=True,
+        use_swiglu_ffn=False,
+        **kw,
+    )
+
+
 def _depth_anything_config(tiny: bool):
     from transformers import DepthAnythingConfig
 
@@ -76,21 +93,8 @@ def _depth_anything_config(tiny: bool):
             fusion_hidden_size=16,
             head_hidden_size=8,
         )
-    backbone = dict(
-        model_type="dinov2",
-        image_size=518,
-        patch_size=14,
-        hidden_size=1024,
-        num_hidden_layers=24,
-        num_attention_heads=16,
-        mlp_ratio=4,
-        layerscale_value=1.0,
-        layer_norm_eps=1e-6,
-        qkv_bias=True,
-        use_swiglu_ffn=False,
-        out_indices=[5, 12, 18, 24],
-        apply_layernorm=True,
-        reshape_hidden_states=False,
+    backbone = _dinov2_large(
+        image_size=518, patch_size=14, out_indices=[5, 12, 18, 24], apply_layernorm=True, reshape_hidden_states=False
     )
     return DepthAnythingConfig(
         backbone_config=backbone,
@@ -129,19 +133,7 @@ def _depth_pro_config(tiny: bool):
             patch_model_config=enc,
             fov_model_config=enc,
         )
-    enc = dict(
-        model_type="dinov2",
-        image_size=384,
-        patch_size=16,
-        hidden_size=1024,
-        num_hidden_layers=24,
-        num_attention_heads=16,
-        mlp_ratio=4,
-        layerscale_value=1.0,
-        layer_norm_eps=1e-6,
-        qkv_bias=True,
-        use_swiglu_ffn=False,
-    )
+    enc = _dinov2_large(image_size=384, patch_size=16)
     return DepthProConfig(
         patch_size=384,
         fusion_hidden_size=256,

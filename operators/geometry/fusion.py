@@ -152,8 +152,8 @@ def calibrate(
         raise GeometryError(f"scale calibration needs at least {MIN_VALID_PIXELS} valid pixels, got {n}")
     r = m = None
     if method == "median_ratio" or trim > 0:
-        # Disparity may be zero (points at infinity) but depth-like relative maps must be positive.
-        fit = ok & np.isfinite(rel) & np.isfinite(met) & (met > 0) & ((rel >= 0) if disparity else (rel > 0))
+        fit = np.empty(rel.shape, bool)
+        kernels.fit_mask(rel, met, ok, disparity, fit)
         r, m = rel[fit].astype(np.float64), met[fit].astype(np.float64)
     scale, shift = _fit(method, moments, r, m)
     if trim > 0:

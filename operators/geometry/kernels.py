@@ -394,13 +394,28 @@ def floor_height(z, up, bin_m, window_bins, min_frac, min_points, median_sample)
 
 
 @njit(**_JIT, inline="always")
+def _defined_rel(r, disparity):
+    """A relative value the calibration can map: finite and > 0 (≥ 0 for disparity, where 0 is a
+    point at infinity)."""
+    return (r < np.inf) & ((r >= 0) if disparity else (r > 0))
+
+
+@njit(**_JIT, inline="always")
 def _fit_pixel(rel, met, valid, i, j, disparity):
-    """(is a fit pixel, r, m) of pixel (i, j) as float64: finite rel and metric, metric > 0,
-    rel > 0 (≥ 0 for disparity, where 0 is a point at infinity) and valid."""
+    """(is a fit pixel, r, m) of pixel (i, j) as float64: a defined relative value, a finite
+    metric > 0, and valid."""
     r = np.float64(rel[i, j])
     m = np.float64(met[i, j])
-    ok = valid[i, j] & (m > 0) & (m < np.inf) & (r < np.inf) & ((r >= 0) if disparity else (r > 0))
-    return ok, r, m
+    return valid[i, j] & (m > 0) & (m < np.inf) & _defined_rel(r, disparity), r, m
+
+
+@njit(**_JIT)
+def fit_mask(rel, met, valid, disparity, out):
+    """out ← the fit pixels (`_fit_pixel`), for the fits that need the pixels themselves."""
+    H, W = rel.shape
+    for i in range(H):
+        for j in range(W):
+            out[i, j] = _fit_pixel(rel, met, valid, i, j, disparity)[0]
 
 
 @njit(**_JIT_SUMS)
@@ -449,8 +464,8 @@ def apply_calibration(rel, met, valid, scale, shift, disparity, out, out_valid):
     n_fit_valid = 0
     for i in range(H):
         for j in range(W):
-            r = np.float64(rel[i, j])
-            defined = (r < np.inf) & ((r >= 0) if disparity else (r > 0))
+            fit, r, m = _fit_pixel(rel, met, valid, i, j, disparity)
+            defined = _defined_rel(r, disparity)
             v = scale * r + shift
             if disparity:
                 v = 1.0 / v if v > 0 else 0.0
@@ -458,8 +473,7 @@ def apply_calibration(rel, met, valid, scale, shift, disparity, out, out_valid):
             ok = defined & (d > 0) & (d < np.inf)
             out[i, j] = d if ok else np.float32(0)
             out_valid[i, j] = ok
-            m = np.float64(met[i, j])
-            if valid[i, j] & (m > 0) & (m < np.inf) & defined:
+            if fit:
                 n_fit += 1
                 n_fit_valid += ok
                 abs_rel += abs(v - m) / m
