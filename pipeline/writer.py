@@ -177,6 +177,15 @@ def _summary_value(key: str, value: Any) -> Any:
     raise ValueError(f"scene['summary'][{key!r}] must be a flat scalar, got {type(value).__name__}")
 
 
+# depth.png: zlib level 1 and PNG's "sub" filter on every row, a lossless 16-bit PNG. On depth maps
+# level 1 is both faster and smaller than OpenCV's default level; the fixed filter halves the encode
+# again against libpng's adaptive choice, for about 3 % more bytes on a lifted scene's smooth map
+# (up to 17 % on sensor maps with holes; docs/benchmarks.md). OpenCV < 4.11 lacks the option.
+_DEPTH_PNG_PARAMS = [cv2.IMWRITE_PNG_COMPRESSION, 1]
+if hasattr(cv2, "IMWRITE_PNG_FILTER"):
+    _DEPTH_PNG_PARAMS += [cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB]
+
+
 def encode_scene(scene: Mapping[str, Any]) -> tuple[str, dict[str, bytes], dict[str, Any]]:
     """Validate a lifted scene and encode its files.
 
@@ -199,9 +208,7 @@ def encode_scene(scene: Mapping[str, Any]) -> tuple[str, dict[str, bytes], dict[
         raise ValueError(f"scene['depth_mm'] must be a non-empty (H,W) array, got shape {depth.shape}")
     if depth.dtype != np.uint16:
         raise ValueError(f"scene['depth_mm'] has dtype {depth.dtype}, expected uint16 millimetres")
-    # zlib level 1: on depth maps both faster and smaller than OpenCV's default (640×480: 4.8 ms and
-    # 67 KiB against 8.4 ms and 153 KiB); still a lossless 16-bit PNG.
-    ok, png = cv2.imencode(".png", np.ascontiguousarray(depth), [cv2.IMWRITE_PNG_COMPRESSION, 1])
+    ok, png = cv2.imencode(".png", np.ascontiguousarray(depth), _DEPTH_PNG_PARAMS)
     if not ok:
         raise ValueError("cv2.imencode failed to encode depth_mm as a 16-bit PNG")
 
