@@ -144,17 +144,27 @@ def flying_pixels(depth, valid, rtol, ksize, out):
     maybe = np.empty(W, np.bool_)
     n = 0
     for i in range(H):
-        vlo[:] = f[i]
-        vhi[:] = f[i]
-        for a in range(1, ksize):
-            _min_into(vlo, f[i + a], 0, W + 2 * p)
-            _max_into(vhi, f[i + a], 0, W + 2 * p)
-        lo[:] = vlo[:W]
-        hi[:] = vhi[:W]
-        for b in range(1, ksize):
-            _min_into(lo, vlo, b, W)
-            _max_into(hi, vhi, b, W)
         di, vi, oi = depth[i], valid[i], out[i]
+        if ksize == 5:  # one pass down the window's rows, one across: the minima and maxima stay in registers
+            f0, f1, f2, f3, f4 = f[i], f[i + 1], f[i + 2], f[i + 3], f[i + 4]
+            for j in range(W + 2 * p):
+                a0, a1, a2, a3, a4 = f0[j], f1[j], f2[j], f3[j], f4[j]
+                vlo[j] = min(min(min(a0, a1), min(a2, a3)), a4)
+                vhi[j] = max(max(max(a0, a1), max(a2, a3)), a4)
+            for j in range(W):
+                lo[j] = min(min(min(vlo[j], vlo[j + 1]), min(vlo[j + 2], vlo[j + 3])), vlo[j + 4])
+                hi[j] = max(max(max(vhi[j], vhi[j + 1]), max(vhi[j + 2], vhi[j + 3])), vhi[j + 4])
+        else:
+            vlo[:] = f[i]
+            vhi[:] = f[i]
+            for a in range(1, ksize):
+                _min_into(vlo, f[i + a], 0, W + 2 * p)
+                _max_into(vhi, f[i + a], 0, W + 2 * p)
+            lo[:] = vlo[:W]
+            hi[:] = vhi[:W]
+            for b in range(1, ksize):
+                _min_into(lo, vlo, b, W)
+                _max_into(hi, vhi, b, W)
         for j in range(W):
             d = di[j]
             maybe[j] = vi[j] & (((d - lo[j]) > r * lo[j]) | ((hi[j] - d) > r * hi[j]))
