@@ -180,7 +180,7 @@ def _summary_value(key: str, value: Any) -> Any:
 # depth.png: zlib level 1 and PNG's "sub" filter on every row, a lossless 16-bit PNG. On depth maps
 # level 1 is both faster and smaller than OpenCV's default level; the fixed filter halves the encode
 # again against libpng's adaptive choice, for about 3 % more bytes on a lifted scene's smooth map
-# (up to 17 % on sensor maps with holes; docs/benchmarks.md). OpenCV < 4.11 lacks the option.
+# (up to 17 % on sensor maps with holes; docs/benchmarks.md). Older OpenCV builds lack the option.
 _DEPTH_PNG_PARAMS = [cv2.IMWRITE_PNG_COMPRESSION, 1]
 if hasattr(cv2, "IMWRITE_PNG_FILTER"):
     _DEPTH_PNG_PARAMS += [cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB]
