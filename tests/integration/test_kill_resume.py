@@ -36,9 +36,10 @@ REPO = Path(__file__).resolve().parents[2]
 def _write_cfg(data: Path, out: Path, path: Path) -> Path:
     raw = demo_config(data, out)
     raw["ray"] = {"num_cpus": 2, "rows_per_block": 4}
-    # 100 ms of "model latency" per image spreads the commits over a few seconds, so kills land
-    # between and during writes rather than before or after the whole burst
-    raw["stages"]["metric_depth"]["options"]["delay_s"] = 0.1
+    # 250 ms of "model latency" per image spreads the commits over ~8 s, so kills land between
+    # and during writes rather than before or after the whole burst, even when a busy machine
+    # wakes the polling test late
+    raw["stages"]["metric_depth"]["options"]["delay_s"] = 0.25
     path.write_text(yaml.safe_dump(raw))
     return path
 
@@ -127,14 +128,17 @@ def test_sigkill_at_random_moments_then_resume_is_exactly_once(tmp_path):
     # Kill points by progress, not by clock (the machine may be busy): before Ray is up, then
     # once a random share of the images is committed — a random extra delay lands the kill
     # between, or in the middle of, scene writes and marker writes.
-    targets = [0, *sorted(rng.choice(np.arange(4, N - 8), size=3, replace=False).tolist())]
+    # Each later target is a few blocks past the last kill's progress, so a kill that landed late
+    # still leaves room for the next ones to land mid-run.
     progress = []
-    for target in targets:
+    for k in range(4):
+        if k and progress[-1] >= N - 8:
+            break
         proc = _start(cfg)
-        if target == 0:
+        if k == 0:
             time.sleep(0.3)
         else:
-            _wait_for_commits(out, max(target, progress[-1] + 4), proc)
+            _wait_for_commits(out, progress[-1] + int(rng.integers(4, 13)), proc)
             time.sleep(float(rng.uniform(0, 0.15)))  # up to ~one block per worker further
         _kill_all(proc)
         progress.append(len(CommitLog(open_root(str(out))).load().done) if (out / "run.json").exists() else 0)
