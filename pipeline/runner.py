@@ -410,11 +410,11 @@ def build_dataset(cfg: RunConfig, plan: InputPlan):
             compute=ray.data.ActorPoolStrategy(size=r.concurrency),
             num_gpus=r.num_gpus,
             num_cpus=r.num_cpus,
-            # Restart an actor whose process died and retry its batch, which then isolates
-            # the image that killed it (see _ModelStage); bounded by the batch size.
-            max_restarts=-1,
-            max_task_retries=MAX_CRASHES * stage.batch_size + 2,
-            **({"runtime_env": stage.runtime_env} if stage.runtime_env else {}),
+            # Ray Data restarts an actor whose process died and retries its batch (its defaults for
+            # actor pools: max_restarts=-1, max_task_retries=-1); the retry then isolates the image
+            # that killed it (see _ModelStage), so the retries end after at most MAX_CRASHES deaths
+            # per image. Passing the two through **ray_remote_args is deprecated (gone in Ray 2.64).
+            runtime_env=stage.runtime_env or None,
         )
     lift_kwargs = {
         "categories": categories,

@@ -4,6 +4,8 @@
 image whose top-left pixel equals `options.crash_marker` (default magenta) kills the worker
 process outright — `os._exit`, as a segfault in a native model library would — so tests can
 check that Ray restarts the actor and the pipeline isolates and records that one image.
+With `options.depth_m_env` naming an environment variable, the depth is read from that variable
+in the worker (tests check that a stage's `runtime_env` reaches its actors).
 """
 
 from __future__ import annotations
@@ -18,6 +20,8 @@ class CrashTestBackend:
         opts = dict(spec.get("options") or {})
         self.marker = np.array(opts.get("crash_marker", [255, 0, 255]), dtype=np.uint8)
         self.depth_m = float(opts.get("depth_m", 3.0))
+        if opts.get("depth_m_env"):
+            self.depth_m = float(os.environ[opts["depth_m_env"]])
 
     def infer(self, images: list[np.ndarray], Ks: list) -> list[dict]:
         out = []

@@ -4,12 +4,14 @@ the image, records it as failed, and lifts every other image."""
 import json
 
 import cv2
+import numpy as np
 
 from pipeline import runner
 from pipeline.commits import CommitLog
 from pipeline.config import RunConfig
 from pipeline.demo import demo_config, write_demo_data
 from pipeline.storage import open_root
+from pipeline.writer import load_scene
 
 
 def test_worker_crash_on_one_image_is_isolated_and_recorded(ray_local, tmp_path):
@@ -38,3 +40,24 @@ def test_worker_crash_on_one_image_is_isolated_and_recorded(ray_local, tmp_path)
 
     again = runner.run(RunConfig.model_validate(raw), progress=False)
     assert (again.ok, again.failed, again.skipped_done) == (0, 0, 8)  # no new attempt on the failure
+
+
+def test_stage_runtime_env_reaches_its_actors(ray_local, tmp_path):
+    """A stage's `runtime_env` (here env_vars) is passed to its actor pool: the crashtest backend
+    reads its depth from a variable only that runtime_env sets."""
+    data = tmp_path / "data"
+    write_demo_data(data, n=2, width=64, height=48, visibility=False)
+    raw = demo_config(data, tmp_path / "out")
+    raw["stages"]["relative_depth"] = None
+    raw["stages"]["metric_depth"] = {
+        "backend": "crashtest",
+        "options": {"depth_m_env": "LIFT3D_TEST_DEPTH_M"},
+        "resources": {"num_cpus": 0.5, "concurrency": 1},
+        "runtime_env": {"env_vars": {"LIFT3D_TEST_DEPTH_M": "4.25"}},
+    }
+    s = runner.run(RunConfig.model_validate(raw), progress=False)
+    assert (s.ok, s.failed) == (2, 0), s.failures
+    root = open_root(str(tmp_path / "out"))
+    for iid in CommitLog(root).load().done:
+        depth = load_scene(root, iid)["depth_mm"]
+        assert int(np.median(depth[depth > 0])) == 4250
