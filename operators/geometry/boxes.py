@@ -47,11 +47,14 @@ Exactness and cost
 Both boxes are exact for the inliers: the aabb is their min/max, the yaw box their minimum-area
 rectangle. cv2.minAreaRect depends on the convex hull alone, so it is fed only the inliers that
 are not provably inside the hull (an exact Akl–Toussaint filter), which gives the same rectangle
-as all of them; nothing is subsampled. The trimming matches a float64 implementation of the rule
+as all of them; nothing is subsampled. Where thousands remain (straight faces project onto lines
+in x/y), their exact hull goes in instead: sorted as integer keys, those strictly inside the hull
+of every 16th dropped (float64 test), then a monotone chain. The trimming matches a float64 implementation of the rule
 exactly: float32 points are sorted as float32 (same order and values), and the percentiles and
 gaps are computed in float64 from the sorted values, as np.percentile's 'linear' method does.
 The per-point work runs in numba kernels (compiled on first use, cached in __pycache__): about
-1.4 ms of CPU on one core for a lifted 640 × 480 scene with 41k object points in 3 objects.
+2.3 ms of CPU on one core for the bench's lifted 640 × 480 scene: 45k object points in 3 objects
+(pipeline/bench.py, `3D boxes`).
 """
 
 from __future__ import annotations
@@ -157,72 +160,160 @@ def _outside_polygon(xy, v):
 
 @_jit
 def _hull_candidates(xy):
-    """A subset of xy (2, k ≥ 1) float32 (rows x, y) with exactly the same convex hull, as (m, 2) float32.
+    """A subset of xy (2, k ≥ 1) float32 (rows x, y) with exactly the same convex hull, as (m, 2) float32:
+    the points outside the polygon of the extremes, in 16 directions, of every 8th point (any points
+    of xy make a valid inner polygon). That drops the bulk of the interior; typically tens of points
+    remain, thousands where faces run along the hull (convex_hull then reduces them exactly; a second,
+    32-direction pass here costs more than it saves, measured)."""
+    return np.ascontiguousarray(_outside_polygon(xy, _extreme_points(xy[:, ::8], 16)).T)
 
-    Pass 1: the polygon of the extremes of every 8th point in 16 directions (any points of xy make a
-    valid inner polygon) drops the bulk of the interior; pass 2: the extremes of what is left in 32
-    directions. Typically tens of points remain (a few thousand where a dense, noisy face runs
-    along the hull).
-    """
-    xy = _outside_polygon(xy, _extreme_points(xy[:, ::8], 16))
-    xy = _outside_polygon(xy, _extreme_points(xy, 32))
-    return np.ascontiguousarray(xy.T)
+
+_SIGN = np.uint32(0x80000000)
 
 
 @_jit
-def _monotone_chain(pts, order):
-    """Convex hull vertices (h, 2) float32, counter-clockwise, of pts (m, 2) float32 given `order`,
-    the indices sorted by x (Andrew's monotone chain; ties in x are put in y order here). Collinear
-    and repeated points are dropped; cross products in float64."""
-    m = order.shape[0]
-    idx = order.copy()
-    i = 0
-    while i < m:  # equal-x runs (rare, short): insertion sort by y
-        j = i + 1
-        while j < m and pts[idx[j], 0] == pts[idx[i], 0]:
-            j += 1
-        for a in range(i + 1, j):
-            v = idx[a]
-            b = a - 1
-            while b >= i and pts[idx[b], 1] > pts[v, 1]:
-                idx[b + 1] = idx[b]
-                b -= 1
-            idx[b + 1] = v
-        i = j
-    hull = np.empty(2 * m + 1, np.int64)
+def _xy_keys(bits):
+    """uint64 keys (m,) of points given as the float32 bits (m, 2) uint32 of (x, y): unsigned order of
+    the keys is lexicographic (x, y) order of the (finite) values, −0.0 taken as 0.0. Each half is
+    the IEEE bits with the sign bit set (non-negative values) or all bits flipped (negative ones)."""
+    keys = np.empty(bits.shape[0], np.uint64)
+    for i in range(bits.shape[0]):
+        k = np.uint64(0)
+        for a in range(2):
+            b = bits[i, a]
+            if b == _SIGN:  # −0.0
+                b = np.uint32(0)
+            b = ~b if b & _SIGN else b | _SIGN
+            k = (k << np.uint64(32)) | np.uint64(b)
+        keys[i] = k
+    return keys
+
+
+@_jit
+def _chain(sx, sy):
+    """Andrew's monotone chain over points sorted by (x, y), given as float64 arrays sx, sy (m ≥ 1,).
+
+    Returns (hx, hy, h, n_low): the h ≥ 1 hull vertices counter-clockwise in hx[:h], hy[:h],
+    starting at the first point; hx[:n_low + 1] is the lower chain, left to right, ending at the
+    last point. Collinear and repeated points are dropped (cross products in float64)."""
+    m = sx.shape[0]
+    # The hull so far as coordinates, not indices: the inner loop loads nothing indirectly.
+    hx = np.empty(2 * m + 1)
+    hy = np.empty(2 * m + 1)
     h = 0
+    n_low = 0
     for rnd in range(2):  # lower hull left to right, then upper hull right to left
         start = h
         for q in range(m):
-            k = idx[q] if rnd == 0 else idx[m - 1 - q]
+            k = q if rnd == 0 else m - 1 - q
+            x, y = sx[k], sy[k]
             while h >= start + 2:
-                o, a = hull[h - 2], hull[h - 1]
-                ox, oy = np.float64(pts[o, 0]), np.float64(pts[o, 1])
-                cross = (np.float64(pts[a, 0]) - ox) * (np.float64(pts[k, 1]) - oy) - (np.float64(pts[a, 1]) - oy) * (
-                    np.float64(pts[k, 0]) - ox
-                )
-                if cross > 0:
+                ox, oy = hx[h - 2], hy[h - 2]
+                if (hx[h - 1] - ox) * (y - oy) - (hy[h - 1] - oy) * (x - ox) > 0:
                     break
                 h -= 1
-            hull[h] = k
+            hx[h] = x
+            hy[h] = y
             h += 1
         h -= 1  # the last point of each chain starts the other
-    out = np.empty((max(h, 1), 2), np.float32)
-    for q in range(max(h, 1)):
-        out[q, 0] = pts[hull[q], 0]
-        out[q, 1] = pts[hull[q], 1]
+        if rnd == 0:
+            n_low = h
+    return hx, hy, max(h, 1), min(n_low, max(h, 1) - 1)
+
+
+@_jit
+def _strictly_inside(ax, ay, bx, by, x, y):
+    """(b − a) × (p − a) > its float64 rounding bound, a comfortable 1e-13 relative: p strictly left of a → b."""
+    dx, dy = bx - ax, by - ay
+    px, py = x - ax, y - ay
+    return dx * py - dy * px > 1e-13 * (abs(dx) + abs(dy)) * (abs(px) + abs(py))
+
+
+@_jit
+def _drop_inside_subhull(sx, sy, step):
+    """The points of sx, sy (sorted by (x, y), float64) that are not strictly inside the hull of
+    every `step`-th of them, still sorted. That hull's vertices are points of the set, so the kept
+    points have the same convex hull; the test is exact up to a margin 1e-13 relative, far above
+    float64 rounding and far below the float32 spacing of the inputs. Points along a straight face
+    lie within rounding of one line, where a float32 filter needs a margin that keeps them all."""
+    m = sx.shape[0]
+    n_sub = (m - 1) // step + 1
+    ux = np.empty(n_sub + 1)
+    uy = np.empty(n_sub + 1)
+    for q in range(n_sub):
+        ux[q], uy[q] = sx[q * step], sy[q * step]
+    ux[n_sub], uy[n_sub] = sx[m - 1], sy[m - 1]  # the last point: the sub-hull spans every x
+    hx, hy, h, n_low = _chain(ux, uy)
+    kx = np.empty(m)
+    ky = np.empty(m)
+    if h < 3:
+        kx[:], ky[:] = sx, sy
+        return kx, ky
+    x_lo, x_hi = hx[0], hx[n_low]
+    # Lower chain hx[0..n_low] left to right; upper chain hx[n_low..h] then hx[0], right to left.
+    lo = 0
+    up = h  # the upper edge a = (hx[up % h]) → b = (hx[up - 1]), walked right to left reversed
+    k = 0
+    for q in range(m):
+        x, y = sx[q], sy[q]
+        inside = False
+        if x_lo < x < x_hi:
+            while hx[lo + 1] < x:
+                lo += 1
+            while hx[up - 1] < x:
+                up -= 1
+            a = up % h
+            inside = _strictly_inside(hx[lo], hy[lo], hx[lo + 1], hy[lo + 1], x, y) and _strictly_inside(
+                hx[up - 1], hy[up - 1], hx[a], hy[a], x, y
+            )
+        if not inside:
+            kx[k], ky[k] = x, y
+            k += 1
+    return kx[:k], ky[:k]
+
+
+@_jit
+def _monotone_chain(keys):
+    """Convex hull vertices (h, 2) float32, counter-clockwise, of the points whose _xy_keys are
+    `keys`, sorted ascending (monotone chain on lexicographically sorted points; beyond 512 points,
+    first without those strictly inside the hull of every 16th). Collinear and repeated points are
+    dropped; cross products in float64 of the float32 values."""
+    m = keys.shape[0]
+    bits = np.empty((m, 2), np.uint32)
+    for q in range(m):
+        for a in range(2):  # undo _xy_keys
+            b = np.uint32((keys[q] >> np.uint64(32 * (1 - a))) & np.uint64(0xFFFFFFFF))
+            bits[q, a] = b ^ _SIGN if b & _SIGN else ~b
+    xy = bits.view(np.float32)
+    sx = xy[:, 0].astype(np.float64)
+    sy = xy[:, 1].astype(np.float64)
+    if m > 512:
+        sx, sy = _drop_inside_subhull(sx, sy, 16)
+    hx, hy, h, _ = _chain(sx, sy)
+    out = np.empty((h, 2), np.float32)
+    for q in range(h):
+        out[q, 0] = hx[q]
+        out[q, 1] = hy[q]
     return out
+
+
+def convex_hull(pts: np.ndarray) -> np.ndarray:
+    """Convex hull vertices (h, 2) float32, counter-clockwise, of finite points pts (m ≥ 1, 2) float32.
+
+    The points are sorted as uint64 keys that order them by (x, y) (NumPy's SIMD sort of plain
+    integers: no index payload, no tie pass for equal x), then chained."""
+    return _monotone_chain(np.sort(_xy_keys(np.ascontiguousarray(pts, np.float32).view(np.uint32))))
 
 
 def _hull(xy: np.ndarray) -> np.ndarray:
     """Points (m, 2) float32 with the same convex hull as xy (2, k) float32: the Akl–Toussaint
     candidates, reduced to the hull's vertices when many remain. Points on vertical faces project
-    to nearly straight lines in x/y, which leave the filter almost nothing to drop; cv2's own hull
-    then sorts with a slow comparator (~3 ms for 25 k points against NumPy's SIMD argsort, 0.3 ms)."""
+    to nearly straight lines in x/y, which leave that filter almost nothing to drop; cv2's own hull
+    would then sort them with a slow comparator (~3 ms for 25 k points; convex_hull: ~0.3 ms)."""
     cand = _hull_candidates(xy)
     if cand.shape[0] <= 256:
         return cand
-    return _monotone_chain(cand, np.argsort(cand[:, 0]))
+    return convex_hull(cand)
 
 
 def _min_area_rect(xy: np.ndarray, origin: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:

@@ -346,19 +346,25 @@ def test_yaw_box_is_the_exact_minimum_area_rectangle_of_all_points():
         np.testing.assert_allclose(size, [max(w, h), min(w, h)], atol=1e-6)
 
 
-def test_monotone_chain_gives_the_opencv_hull():
-    from operators.geometry.boxes import _monotone_chain
+def test_convex_hull_is_the_opencv_hull():
+    from operators.geometry.boxes import convex_hull
 
     rng = np.random.default_rng(RNG_SEED)
-    for trial in range(30):
+    for trial in range(40):
         pts = rng.normal(0, 1, (int(rng.integers(1, 3000)), 2)).astype(np.float32)
-        if trial % 3 == 1:
+        if trial % 4 == 1:
             pts = np.round(pts, 1)  # ties in x, duplicates, collinear runs
-        if trial % 3 == 2:
+        if trial % 4 == 2:
             pts[:, 1] = np.float32(0.25) * pts[:, 0]  # one line: the hull is its two ends
-        got = _monotone_chain(pts, np.argsort(pts[:, 0]))
+        if trial % 4 == 3:  # signed zeros and negative values sharing an x (the keys' sign handling)
+            pts[: len(pts) // 3, 0] = rng.choice(np.float32([0.0, -0.0, -1.5, 2.0]), len(pts) // 3)
+        got = convex_hull(pts)
         want = cv2.convexHull(pts).reshape(-1, 2)
         assert {tuple(p) for p in got.tolist()} == {tuple(p) for p in want.tolist()}, trial
+        # counter-clockwise: every turn is to the left
+        if len(got) >= 3:
+            d = np.roll(got, -1, axis=0).astype(np.float64) - got
+            assert (d[:, 0] * np.roll(d[:, 1], -1) - d[:, 1] * np.roll(d[:, 0], -1) > 0).all(), trial
 
 
 def test_rotated_box_of_25k_points_is_accurate_and_contains_every_inlier():
