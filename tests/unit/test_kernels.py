@@ -82,7 +82,7 @@ def test_normal_planes_equal_reference(shape):
 def _check_lift(rgb, depth, valid, K, g_cam):
     res = lift_depth(rgb, depth, valid, K, g_cam, FilterConfig(edge_rtol=0.04, flying_rtol=0.1))
     R = R_world_from_gravity(g_cam)
-    coord, normal, color, rows, cols, _ok = ref.lift(rgb, depth, valid, K, R)
+    coord, normal, color, rows, cols, ok = ref.lift(rgb, depth, valid, K, R)
     np.testing.assert_array_equal(res.rows, rows)
     np.testing.assert_array_equal(res.cols, cols)
     np.testing.assert_array_equal(res.color, color)
@@ -93,6 +93,12 @@ def _check_lift(rgb, depth, valid, K, g_cam):
     np.testing.assert_array_equal(
         res.depth_m, np.where(np.isin(np.arange(depth.size), res.pixel).reshape(depth.shape), depth, 0)
     )
+    # The origin: the floor rule on the heights of the points whose normal faces up (all points
+    # when too few normals exist); the median there is strided beyond 16 k points.
+    up = ok & (normal[:, 2] > np.float32(np.cos(np.radians(15.0))))
+    h = ref.floor_height(coord[:, 2], up if ok.sum() >= 0.2 * len(ok) else None)
+    assert res.world.origin_method == "floor" and h is not None
+    assert abs(res.world.t[2] + h) < (5e-4 if up.sum() > 16384 else 1e-12)
     return res
 
 
