@@ -644,6 +644,19 @@ def object_boxes(
     return out
 
 
+@_jit
+def _box_depths(depth, valid, r0, r1, c0, c1):
+    """The depths of depth[r0:r1, c0:c1] that are valid, finite and > 0, row by row, as (n,) of depth's dtype."""
+    out = np.empty((r1 - r0) * (c1 - c0), depth.dtype)
+    n = 0
+    for i in range(r0, r1):
+        for j in range(c0, c1):
+            v = depth[i, j]
+            out[n] = v
+            n += valid[i, j] & (v > 0) & (v < np.inf)
+    return out[:n]
+
+
 def frustum_box(
     bbox_xywh_coco: Sequence[float],
     depth_m: np.ndarray,
@@ -686,11 +699,17 @@ def frustum_box(
     rs, cs = coco_bbox_to_pixel_slice(bbox_xywh_coco, h, w)  # raises on a non-finite box
     if rs.stop == rs.start or cs.stop == cs.start:
         return None, f"bbox {list(bbox_xywh_coco)} covers no pixel of the {w}x{h} depth map"
-    d = depth[rs, cs]
-    d = d[valid[rs, cs] & np.isfinite(d) & (d > 0)]
+    depth = depth if depth.dtype in (np.float32, np.float64) else depth.astype(np.float64)
+    d = _box_depths(depth, valid, rs.start, rs.stop, cs.start, cs.stop)
     if d.size == 0:
         return None, "no valid depth inside the bbox"
-    d_min, d_max = (float(v) for v in np.percentile(d.astype(np.float64), [lo_pct, hi_pct]))
+    # np.percentile's 'linear' rule needs two order statistics per percentile: a partition at just
+    # those ranks (in the input dtype, whose order and values a float64 copy would keep) gives
+    # them, and sorted_percentile interpolates them as np.percentile does, bit for bit.
+    n = d.size
+    kth = sorted({min(int((n - 1) * (p / 100.0)) + o, n - 1) for p in (lo_pct, hi_pct) for o in (0, 1)})
+    d = np.partition(d, kth)
+    d_min, d_max = float(sorted_percentile(d, float(lo_pct))), float(sorted_percentile(d, float(hi_pct)))
 
     u0, v0, u1, v1 = coco_bbox_to_cv_xyxy(bbox_xywh_coco)
     u0, u1 = np.clip([u0, u1], -0.5, w - 0.5)

@@ -90,6 +90,7 @@ class LiftStage:
             table = ann_geo.category_index_table(decoded, self.cat_index)
             instance, segment = ann_geo.label_pixels(imap, ignore, res.pixel, table)
             boxes = {b["instance"]: b for b in object_boxes(res.coord, instance, self.min_object_points)}
+            has_depth = res.depth_m > 0  # the kept pixels, for frustum boxes
             for inst in decoded.instances:
                 if inst.iscrowd:
                     continue
@@ -108,7 +109,7 @@ class LiftStage:
                     )
                     obj["box_method"] = "mask_points"
                 else:
-                    fb, why = frustum_box(inst.bbox_xywh, res.depth_m, res.depth_m > 0, K, res.world.R, res.world.t)
+                    fb, why = frustum_box(inst.bbox_xywh, res.depth_m, has_depth, K, res.world.R, res.world.t)
                     obj.update(fb or {"aabb": None, "yaw_box": None, "height_m": None})
                     obj.pop("corners_world", None)
                     obj["n_points"] = 0

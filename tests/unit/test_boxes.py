@@ -209,6 +209,32 @@ def test_frustum_corners_project_back_onto_the_box_for_a_tilted_camera():
     np.testing.assert_allclose(aabb_lo, cw.min(0), atol=1e-6)
 
 
+def test_frustum_depth_bounds_are_numpy_percentiles_bit_for_bit():
+    # The bounds come from a partition at the needed ranks, not a float64 copy and np.percentile:
+    # they must still be exactly np.percentile's over the box's valid, finite, positive depths.
+    from operators.geometry.annotations import coco_bbox_to_pixel_slice
+
+    rng = np.random.default_rng(RNG_SEED)
+    depth = rng.uniform(0.5, 9.0, (480, 640)).astype(np.float32)
+    depth[rng.random(depth.shape) < 0.05] = np.nan
+    depth[rng.random(depth.shape) < 0.05] = 0.0
+    depth[rng.random(depth.shape) < 0.01] = np.inf
+    valid = rng.random(depth.shape) < 0.9
+    for trial in range(200):
+        bbox = [*rng.uniform(-20, 600, 2).tolist(), *rng.uniform(0.5, 200, 2).tolist()]
+        lo, hi = sorted(rng.uniform(0, 100, 2))
+        d = depth.astype(np.float64) if trial % 2 else depth
+        box, reason = frustum_box(bbox, d, valid, K, R_LEVEL, T, lo_pct=lo, hi_pct=hi)
+        rs, cs = coco_bbox_to_pixel_slice(bbox, *depth.shape)
+        win = d[rs, cs][valid[rs, cs] & np.isfinite(d[rs, cs]) & (d[rs, cs] > 0)]
+        if win.size == 0:  # outside the image, or no valid depth there
+            assert box is None and reason is not None
+            continue
+        want = np.percentile(win.astype(np.float64), [lo, hi])
+        assert [box["depth_min_m"], box["depth_max_m"]] == want.tolist(), trial
+        assert box["n_valid"] == win.size
+
+
 def test_frustum_box_reasons_and_errors():
     depth = np.full((48, 64), 3.0, np.float32)
     valid = np.ones_like(depth, bool)
