@@ -273,6 +273,18 @@ def _route_focal_plane(tags: Mapping[str, object], image_wh: tuple[int, int], no
 _ROUTES = ((ROUTE_35MM, _route_35mm), (ROUTE_FOCAL_PLANE, _route_focal_plane))
 
 
+def exif_orientation(tags: Mapping[str, object]) -> int:
+    """The EXIF Orientation (1..8) of `tags`; 1 when it is missing or not one of 1..8."""
+    o_val = _tag(tags, "Orientation")
+    return int(o_val) if o_val is not None and not math.isnan(o_val) and o_val in _ORIENT else 1
+
+
+def stored_wh(tags: Mapping[str, object], upright_wh: Sequence[int]) -> tuple[int, int]:
+    """(W, H) of the image as stored in its file, from its size after applying `tags`' Orientation
+    (the decoded, upright image): swapped for the orientations that transpose (5..8)."""
+    return orientation_transform(exif_orientation(tags), upright_wh)[2]  # a transpose undoes itself
+
+
 def intrinsics_from_exif(
     tags: Mapping[str, object],
     image_wh: Sequence[int],
@@ -295,12 +307,9 @@ def intrinsics_from_exif(
 
     notes: list[str] = []
     o_val = _tag(tags, "Orientation")
-    orientation = 1
-    if o_val is not None:
-        if not math.isnan(o_val) and o_val in _ORIENT:
-            orientation = int(o_val)
-        else:
-            notes.append(f"Orientation {tags.get('Orientation')!r} is not 1..8: ignored")
+    orientation = exif_orientation(tags)
+    if o_val is not None and orientation != o_val:  # present, but not one of 1..8
+        notes.append(f"Orientation {tags.get('Orientation')!r} is not 1..8: ignored")
     A, R, oriented_wh = orientation_transform(orientation, wh)
     base = dict(image_wh=wh, orientation=orientation, oriented_wh=oriented_wh, R_oriented_from_stored=R)
 

@@ -18,7 +18,7 @@ from operators.backends.base import MODEL_BACKENDS, load_backend
 from operators.backends.input import check_size, decode_depth, vector3
 from operators.geometry import camera
 from operators.geometry.errors import GeometryError
-from operators.geometry.exif import intrinsics_from_exif
+from operators.geometry.exif import intrinsics_from_exif, stored_wh
 from operators.geometry.fusion import RELATIVE_KINDS
 from operators.geometry.synthetic import noisy_metric, relative_from_metric
 from operators.stages.base import (
@@ -263,9 +263,15 @@ class IntrinsicsStage(_Stage):
                 return {"K": K, "K_method": self.backend}
             if self.backend == "default_fov":
                 return {"K": camera.K_from_fov(fov, w, h, axis), "K_method": f"default_fov:{fov:g}deg:{axis}"}
-            res = intrinsics_from_exif(json.loads(batch["exif"][i] or "{}"), (w, h))
+            # The EXIF describes the file as stored; the image here is upright (its Orientation
+            # applied at decode) and maybe downscaled since: K for the stored size, then oriented
+            # (intrinsics_from_exif), then rescaled to this image.
+            tags = json.loads(batch["exif"][i] or "{}")
+            upright = _decoded_wh(batch, i) or (w, h)
+            res = intrinsics_from_exif(tags, stored_wh(tags, upright))
             if res.K_oriented is not None:
-                return {"K": res.K_oriented, "K_method": f"exif:{res.method}"}
+                K = res.K_oriented if upright == (w, h) else camera.K_resize(res.K_oriented, upright, (w, h))
+                return {"K": K, "K_method": f"exif:{res.method}"}
             if fallback is not None:
                 return {
                     "K": camera.K_from_fov(float(fallback), w, h, axis),

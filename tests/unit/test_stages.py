@@ -79,6 +79,31 @@ def test_decode_applies_exif_orientation():
     assert json.loads(out["exif"][0])["Orientation"] == 6
 
 
+@pytest.mark.parametrize("extra", [{}, {"FocalLengthIn35mmFilm": 35}])
+@pytest.mark.parametrize("resize", [None, 400_000])
+def test_exif_intrinsics_of_a_rotated_photo_are_those_of_the_upright_image(shared_data, extra, resize):
+    # A Canon JPEG stored 2048×1536 with Orientation 6: the stage sees it upright (1536×2048) and
+    # maybe downscaled, while its EXIF describes the stored file.
+    from operators.backends.exif import exif_intrinsics
+    from operators.geometry import camera
+    from operators.geometry.exif import intrinsics_from_exif
+
+    data = (shared_data / "exif_samples_ianare" / "hdr" / "canon_hdr_NO.jpg").read_bytes()
+    ref = exif_intrinsics(data)
+    assert (ref.image_wh, ref.orientation, ref.oriented_wh) == ((2048, 1536), 6, (1536, 2048))
+    out = DecodeStage(resize_above_pixels=resize)(_batch(image_bytes=[data]))
+    tags = {**json.loads(out["exif"][0]), **extra}
+    out["exif"][0] = json.dumps(tags)
+    h, w = out["image"][0].shape[:2]
+    assert (w, h) == (1536, 2048) if resize is None else (w < h < 2048)
+    got = build_stage("intrinsics", {"backend": "exif"})(out)
+    assert got["error"][0] == ""
+    want = intrinsics_from_exif(tags, ref.image_wh).K_oriented  # K of the upright full-size image
+    np.testing.assert_allclose(got["K"][0], camera.K_resize(want, ref.oriented_wh, (w, h)), rtol=1e-12)
+    # The principal point is the upright image's centre (no EXIF route sets another).
+    assert got["K"][0][0, 2] == pytest.approx((w - 1) / 2) and got["K"][0][1, 2] == pytest.approx((h - 1) / 2)
+
+
 def test_intrinsics_backends():
     img = np.zeros((48, 64, 3), np.uint8)
     b = _batch(image=[img, img], meta=[json.dumps({"K": [100, 100, 31.5, 23.5]}), json.dumps({})])
