@@ -373,7 +373,8 @@ def lift_substeps(batch: dict, stage) -> dict[str, tuple[float, float]]:
     rgb = batch["image"][0]
     K = np.asarray(batch["K"][0], dtype=np.float64)
     H, W = rgb.shape[:2]
-    valid = np.asarray(batch["valid_metric"][0], dtype=bool) & np.asarray(batch["valid_rel"][0], dtype=bool)
+    valid_rel = np.asarray(batch["valid_rel"][0], dtype=bool)
+    valid = np.asarray(batch["valid_metric"][0], dtype=bool) & valid_rel
     depth_m, dvalid, cal = fuse_depth(
         batch["depth_rel"][0],
         str(batch["depth_rel_kind"][0]),
@@ -381,6 +382,7 @@ def lift_substeps(batch: dict, stage) -> dict[str, tuple[float, float]]:
         valid,
         method=stage.fusion_method,
         trim=stage.fusion_trim,
+        valid_rel=valid_rel,
     )
     laps.lap("fuse (calibrate, 2 compiled passes)")
 

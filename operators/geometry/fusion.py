@@ -36,6 +36,11 @@ DEFAULT_METHOD_FOR_KIND = {
     "affine_invariant_disparity": "disparity_scale_shift",
 }
 MIN_VALID_PIXELS = 16
+_KIND_CODE = {
+    "scale_invariant_depth": kernels.SCALE_INVARIANT_DEPTH,
+    "affine_invariant_depth": kernels.AFFINE_DEPTH,
+    "affine_invariant_disparity": kernels.AFFINE_DISPARITY,
+}
 
 
 @dataclass(frozen=True)
@@ -121,14 +126,18 @@ def calibrate(
     valid: np.ndarray | None = None,
     method: str | None = None,
     trim: float = 0.0,
+    rel_valid: np.ndarray | None = None,
 ) -> Calibration:
     """Fit relative depth to metric depth over the valid pixels and return calibrated metric depth.
 
     depth_rel: (H, W) relative map of `kind`; depth_metric: (H, W) metres; valid: (H, W) bool of
-    pixels both maps trust (non-finite and non-positive values are always excluded). method:
-    one of METHODS, default the kind's (`mean_ratio` for scale-invariant depth — the paper's
-    rule s = mean(d_metric)/mean(d_rel)). trim: fraction of the worst-fitting pixels dropped
-    before a refit.
+    pixels both maps trust, the fit pixels (non-finite values, metric values ≤ 0 and, for
+    scale-invariant depth, relative values ≤ 0 are always excluded; with a shift to fit, a relative
+    value of any sign counts). method: one of METHODS, default the kind's (`mean_ratio` for
+    scale-invariant depth — the paper's rule s = mean(d_metric)/mean(d_rel)). trim: fraction of
+    the worst-fitting pixels dropped before a refit. rel_valid: (H, W) bool of the pixels where
+    the relative map is defined (its model's mask; default all): the calibrated depth covers those
+    of them where the fitted depth is positive, metric holes included.
 
     Raises GeometryError on degenerate input (fewer than 16 valid pixels, constant relative
     depth, a non-positive scale, or a disparity fit that turns most pixels negative).
@@ -142,18 +151,20 @@ def calibrate(
     if rel.shape != met.shape or rel.ndim != 2:
         raise GeometryError(f"relative {rel.shape} and metric {met.shape} depth must be the same (H, W)")
     disparity = kind == "affine_invariant_disparity"
+    code = _KIND_CODE[kind]
     ok = np.ones(rel.shape, bool) if valid is None else np.ascontiguousarray(valid, dtype=bool)
-    if ok.shape != rel.shape:
-        raise GeometryError(f"valid {ok.shape} and depth {rel.shape} must be the same (H, W)")
+    rel_ok = np.ones(rel.shape, bool) if rel_valid is None else np.ascontiguousarray(rel_valid, dtype=bool)
+    if ok.shape != rel.shape or rel_ok.shape != rel.shape:
+        raise GeometryError(f"valid {ok.shape}, rel_valid {rel_ok.shape} and depth {rel.shape} must be the same (H, W)")
     rel, met = np.ascontiguousarray(rel), np.ascontiguousarray(met)
-    moments = kernels.fit_moments(rel, met, ok, disparity, method in ("scale_shift", "disparity_scale_shift"))
+    moments = kernels.fit_moments(rel, met, ok, code, method in ("scale_shift", "disparity_scale_shift"))
     n = int(moments[0])
     if n < MIN_VALID_PIXELS:
         raise GeometryError(f"scale calibration needs at least {MIN_VALID_PIXELS} valid pixels, got {n}")
     r = m = None
     if method == "median_ratio" or trim > 0:
         fit = np.empty(rel.shape, bool)
-        kernels.fit_mask(rel, met, ok, disparity, fit)
+        kernels.fit_mask(rel, met, ok, code, fit)
         r, m = rel[fit].astype(np.float64), met[fit].astype(np.float64)
     scale, shift = _fit(method, moments, r, m)
     if trim > 0:
@@ -170,7 +181,9 @@ def calibrate(
 
     out = np.empty(rel.shape, dtype=np.float32)
     out_valid = np.empty(rel.shape, dtype=bool)
-    abs_rel_sum, n_fit, n_fit_valid = kernels.apply_calibration(rel, met, ok, scale, shift, disparity, out, out_valid)
+    abs_rel_sum, n_fit, n_fit_valid = kernels.apply_calibration(
+        rel, met, ok, rel_ok, scale, shift, code, out, out_valid
+    )
     if r is not None:  # trimmed: the quality figure over the pixels of the final fit
         fit_depth = _apply(method, r, scale, shift)
         abs_rel_sum, n_fit = float(np.sum(np.abs(fit_depth - m) / m)), r.size

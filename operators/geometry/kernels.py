@@ -403,36 +403,42 @@ def floor_height(z, up, bin_m, window_bins, min_frac, min_points, median_sample)
     return np.median(near[:i])
 
 
-@njit(**_JIT, inline="always")
-def _defined_rel(r, disparity):
-    """A relative value the calibration can map: finite and > 0 (≥ 0 for disparity, where 0 is a
-    point at infinity)."""
-    return (r < np.inf) & ((r >= 0) if disparity else (r > 0))
+# The relative kinds, as the fusion kernels take them (`kind` below).
+SCALE_INVARIANT_DEPTH, AFFINE_DEPTH, AFFINE_DISPARITY = 0, 1, 2
 
 
 @njit(**_JIT, inline="always")
-def _fit_pixel(rel, met, valid, i, j, disparity):
+def _defined_rel(r, kind):
+    """A relative value the calibration can map: finite, and > 0 for scale-invariant depth. With an
+    unknown shift (affine depth or disparity) any sign can map to a positive depth; the fitted
+    value decides."""
+    return (abs(r) < np.inf) & ((r > 0) if kind == SCALE_INVARIANT_DEPTH else True)
+
+
+@njit(**_JIT, inline="always")
+def _fit_pixel(rel, met, valid, i, j, kind):
     """(is a fit pixel, r, m) of pixel (i, j) as float64: a defined relative value, a finite
     metric > 0, and valid."""
     r = np.float64(rel[i, j])
     m = np.float64(met[i, j])
-    return valid[i, j] & (m > 0) & (m < np.inf) & _defined_rel(r, disparity), r, m
+    return valid[i, j] & (m > 0) & (m < np.inf) & _defined_rel(r, kind), r, m
 
 
 @njit(**_JIT)
-def fit_mask(rel, met, valid, disparity, out):
+def fit_mask(rel, met, valid, kind, out):
     """out ← the fit pixels (`_fit_pixel`), for the fits that need the pixels themselves."""
     H, W = rel.shape
     for i in range(H):
         for j in range(W):
-            out[i, j] = _fit_pixel(rel, met, valid, i, j, disparity)[0]
+            out[i, j] = _fit_pixel(rel, met, valid, i, j, kind)[0]
 
 
 @njit(**_JIT_SUMS)
-def fit_moments(rel, met, valid, disparity, centred):
+def fit_moments(rel, met, valid, kind, centred):
     """Sums over the fit pixels (`_fit_pixel`): (n, Σr, Σt, Σ(r − r̄)², Σ(r − r̄)(t − t̄), Σr², Σr·m)
     with t = 1/m for disparity, else m; float64. The centred sums take a second pass, only when
     `centred` (else 0)."""
+    disparity = kind == AFFINE_DISPARITY
     H, W = rel.shape
     n = 0
     sr = 0.0
@@ -441,7 +447,7 @@ def fit_moments(rel, met, valid, disparity, centred):
     srm = 0.0
     for i in range(H):
         for j in range(W):
-            ok, r, m = _fit_pixel(rel, met, valid, i, j, disparity)
+            ok, r, m = _fit_pixel(rel, met, valid, i, j, kind)
             if ok:
                 n += 1
                 sr += r
@@ -455,7 +461,7 @@ def fit_moments(rel, met, valid, disparity, centred):
     cvt = 0.0
     for i in range(H):
         for j in range(W):
-            ok, r, m = _fit_pixel(rel, met, valid, i, j, disparity)
+            ok, r, m = _fit_pixel(rel, met, valid, i, j, kind)
             if ok:
                 dr = r - r_mean
                 cvv += dr * dr
@@ -464,18 +470,19 @@ def fit_moments(rel, met, valid, disparity, centred):
 
 
 @njit(**_JIT_SUMS)
-def apply_calibration(rel, met, valid, scale, shift, disparity, out, out_valid):
+def apply_calibration(rel, met, valid, rel_valid, scale, shift, kind, out, out_valid):
     """out ← the calibrated depth (s·r + b, or 1/(s·r + b) for disparity; float64 maths, stored
-    float32; 0 where undefined or ≤ 0), out_valid its mask. Returns (Σ |fit − m|/m over the fit
-    pixels, number of fit pixels, number of fit pixels left valid)."""
+    float32; 0 where undefined, ≤ 0 or not rel_valid), out_valid its mask. Returns (Σ |fit − m|/m
+    over the fit pixels, number of fit pixels, number of fit pixels left valid)."""
+    disparity = kind == AFFINE_DISPARITY
     H, W = rel.shape
     abs_rel = 0.0
     n_fit = 0
     n_fit_valid = 0
     for i in range(H):
         for j in range(W):
-            fit, r, m = _fit_pixel(rel, met, valid, i, j, disparity)
-            defined = _defined_rel(r, disparity)
+            fit, r, m = _fit_pixel(rel, met, valid, i, j, kind)
+            defined = rel_valid[i, j] & _defined_rel(r, kind)
             v = scale * r + shift
             if disparity:
                 v = 1.0 / v if v > 0 else 0.0

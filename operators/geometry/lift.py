@@ -63,14 +63,19 @@ def fuse_depth(
     valid: np.ndarray | None,
     method: str | None = None,
     trim: float = 0.0,
+    valid_rel: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, Calibration | None]:
     """Scale-calibrated depth for one image: (depth_m (H, W) float32, valid (H, W) bool, calibration).
 
-    With both maps the relative one is calibrated against the metric one; with only a metric map
-    it is used as is (calibration None). A relative map alone has no scale: an error.
+    With both maps the relative one is calibrated against the metric one over `valid`, and the
+    result covers the pixels `valid_rel` (the relative model's own mask) allows (fusion.calibrate);
+    with only a metric map it is used as is (calibration None). A relative map alone has no scale:
+    an error.
     """
     if depth_rel is not None and depth_metric is not None:
-        cal = calibrate(depth_rel, depth_rel_kind or "", depth_metric, valid, method=method, trim=trim)
+        cal = calibrate(
+            depth_rel, depth_rel_kind or "", depth_metric, valid, method=method, trim=trim, rel_valid=valid_rel
+        )
         return cal.depth_m, cal.valid, cal
     if depth_metric is not None:
         d = np.asarray(depth_metric, dtype=np.float32)

@@ -49,8 +49,9 @@ class LiftStage:
         has_rel = "depth_rel" in batch
         depth_rel = batch["depth_rel"][i] if has_rel else None
         valid = np.asarray(batch["valid_metric"][i], dtype=bool)
+        valid_rel = np.asarray(batch["valid_rel"][i], dtype=bool) if has_rel else None
         if has_rel:
-            valid = valid & np.asarray(batch["valid_rel"][i], dtype=bool)
+            valid = valid & valid_rel
         depth_m, dvalid, cal = fuse_depth(
             depth_rel,
             str(batch["depth_rel_kind"][i]) if has_rel else None,
@@ -58,6 +59,7 @@ class LiftStage:
             valid,
             method=self.fusion_method if has_rel else None,
             trim=self.fusion_trim,
+            valid_rel=valid_rel,
         )
         g = None
         gravity_method = "floor_plane"

@@ -154,7 +154,7 @@ def test_calibration_fits_equal_reference(kind, method):
     valid = rng.random((h, w)) < 0.9
     cal = calibrate(rel, kind, metric, valid, method=method)
     ok = valid & np.isfinite(rel) & np.isfinite(metric) & (metric > 0)
-    ok &= (rel >= 0) if kind == "affine_invariant_disparity" else (rel > 0)
+    ok &= (rel > 0) if kind == "scale_invariant_depth" else np.isfinite(rel)
     r, m = rel[ok].astype(np.float64), metric[ok].astype(np.float64)
     scale, shift = ref.fit(method, r, m)
     assert cal.scale == pytest.approx(scale, rel=1e-10)
@@ -166,7 +166,10 @@ def test_calibration_fits_equal_reference(kind, method):
             v = np.where(v > 0, 1.0 / v, 0.0)
     want = np.where(cal.valid, v, 0).astype(np.float32)
     np.testing.assert_array_equal(cal.depth_m, want)
-    fit_d = cal.scale * r + cal.shift if kind != "affine_invariant_disparity" else 1.0 / (cal.scale * r + cal.shift)
+    fit_d = cal.scale * r + cal.shift
+    if kind == "affine_invariant_disparity":  # a fit pixel whose fitted disparity is ≤ 0 has depth 0
+        with np.errstate(divide="ignore"):
+            fit_d = np.where(fit_d > 0, 1.0 / fit_d, 0.0)
     assert cal.abs_rel == pytest.approx(np.mean(np.abs(fit_d - m) / m), rel=1e-9)
 
 

@@ -130,3 +130,60 @@ def test_valid_mask_and_inf_pixels_excluded():
     valid[10:20] = False
     cal = calibrate(rel, "scale_invariant_depth", metric, valid)
     assert cal.scale == pytest.approx(2.0, rel=1e-5)
+
+
+def test_affine_depth_of_any_sign_is_calibrated():
+    # An affine-invariant map has an unknown offset: a zero-mean one is negative on the near half,
+    # and those pixels are as valid as the others.
+    true = _depth()
+    rel = (true - true.mean()) / 2.0
+    assert (rel < 0).mean() > 0.3
+    cal = calibrate(rel, "affine_invariant_depth", true)
+    assert cal.scale == pytest.approx(2.0, rel=1e-5) and cal.shift == pytest.approx(true.mean(), rel=1e-5)
+    assert cal.valid.all() and cal.n_fit == true.size
+    np.testing.assert_allclose(cal.depth_m, true, rtol=1e-5)
+
+
+@pytest.mark.parametrize("kind", ["scale_invariant_depth", "affine_invariant_depth", "affine_invariant_disparity"])
+def test_pixels_the_relative_model_marks_invalid_stay_invalid(kind):
+    # Model stages store 0 where the relative map is invalid; 0 is a legal disparity (and affine
+    # value), so the relative mask itself must bound the output, not the value.
+    true = _depth()
+    rel = {"scale_invariant_depth": true / 3, "affine_invariant_depth": true / 3 - 0.5}.get(kind, 2.0 / true - 0.1)
+    rel_valid = np.ones_like(true, bool)
+    rel_valid[:10] = False
+    rel = np.where(rel_valid, rel, 0).astype(np.float32)
+    metric_valid = np.ones_like(true, bool)
+    metric_valid[20:30] = False  # a metric hole: filled by the relative map
+    cal = calibrate(rel, kind, true, metric_valid & rel_valid, rel_valid=rel_valid)
+    assert not cal.valid[:10].any() and (cal.depth_m[:10] == 0).all()
+    assert cal.valid[10:].all()
+    np.testing.assert_allclose(cal.depth_m[10:], true[10:], rtol=1e-4)
+
+
+def test_lift_stage_drops_what_the_relative_model_marks_invalid():
+    from operators.geometry.lift import FilterConfig
+    from operators.stages.base import object_column
+    from operators.stages.lift import LiftStage
+
+    true = _depth()
+    h, w = true.shape
+    valid = np.ones((h, w), bool)
+    valid[:10] = False
+    disp = np.where(valid, 2.0 / true - 0.1, 0).astype(np.float32)
+    one = lambda v: object_column([v])  # noqa: E731
+    batch = {
+        "image_id": np.array(["x"], dtype=object),
+        "image": one(np.zeros((h, w, 3), np.uint8)),
+        "K": one(np.array([[150.0, 0, (w - 1) / 2], [0, 150.0, (h - 1) / 2], [0, 0, 1]])),
+        "depth_rel": one(disp),
+        "valid_rel": one(valid),
+        "depth_rel_kind": np.array(["affine_invariant_disparity"], dtype=object),
+        "depth_metric": one(true),
+        "valid_metric": one(np.ones((h, w), bool)),
+        "g_cam": one(np.array([0.0, 1.0, 0.0])),
+        "gravity_method": np.array(["input"], dtype=object),
+    }
+    [(_, scene, err)] = list(LiftStage(filters=FilterConfig(edge_rtol=None, flying_rtol=None)).scenes(batch))
+    assert not err
+    assert not scene["depth_mm"][:10].any() and scene["depth_mm"][10:].all()
