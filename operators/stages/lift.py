@@ -80,7 +80,7 @@ class LiftStage:
             seed=seed,
         )
 
-        anns = json.loads(batch["annotations"][i] or "[]") if "annotations" in batch else []
+        anns = _annotations(batch["annotations"][i]) if "annotations" in batch else []
         instance = segment = None
         objects: list[dict] = []
         skipped: list = []
@@ -178,3 +178,14 @@ class LiftStage:
                 yield i, self.lift_row(batch, i), ""
             except (GeometryError, RowError) as e:
                 yield i, None, f"lift: {e}"
+            except Exception as e:  # noqa: BLE001 — anything else is still this image's failure, not the batch's
+                yield i, None, f"lift: {type(e).__name__}: {e}"
+
+
+def _annotations(text):
+    """The row's annotations, parsed from JSON text (empty for none); RowError when it is not JSON
+    (decode_instances judges the rest)."""
+    try:
+        return json.loads(text or "[]")
+    except (TypeError, ValueError) as e:
+        raise RowError(f"annotations are not valid JSON: {e}") from None

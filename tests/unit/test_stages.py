@@ -190,6 +190,30 @@ def test_box_masks_stage_fills_boxes_only_annotations_then_lift_uses_them(tmp_pa
         assert err == "" and scene["objects"][0]["box_method"] == "mask_points"
 
 
+def test_lift_failures_stay_with_their_row():
+    # Broken annotation text, or any unexpected error while lifting one row, fails that row with a
+    # reason; the other rows of the batch are lifted.
+    from operators.geometry.synthetic import make_scene
+
+    s = make_scene(seed=1, width=64, height=48, n_objects=1)
+    good = json.dumps(s.coco_annotations())
+    b = _batch(
+        image=[s.rgb] * 4,
+        K=[s.K, s.K, s.K, np.full((3, 3), np.nan)],
+        depth_metric=[s.depth_m] * 4,
+        valid_metric=[s.valid] * 4,
+        g_cam=[s.g_cam] * 4,
+        gravity_method=["input"] * 4,
+        annotations=[good, '[{"bbox": [1, 2', good, good],
+    )
+    b["K"][2] = "not a matrix"  # an error lift_row does not anticipate
+    out = {i: (scene, err) for i, scene, err in LiftStage(categories=s.categories).scenes(b)}
+    assert out[0][1] == "" and out[0][0]["objects"]
+    assert out[1][0] is None and out[1][1].startswith("lift: annotations are not valid JSON")
+    assert out[2][0] is None and out[2][1].startswith("lift: ValueError")
+    assert out[3][0] is None and out[3][1].startswith("lift: ")
+
+
 def test_large_images_are_downscaled_with_K_and_depth_following():
     from operators.geometry.projection import project
 
