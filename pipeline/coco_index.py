@@ -52,7 +52,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-from pipeline.sources import ROW_SCHEMA, SourceError, SourceRows, _dataset_name, _escapes, _join
+from pipeline.sources import ROW_SCHEMA, SourceError, SourceRows, _dataset_name, _escapes, _join, check_categories
 from pipeline.storage import open_root
 
 __all__ = ["INDEX_FORMAT", "build_index", "index_rows", "list_shards", "read_index", "source_fingerprint"]
@@ -127,7 +127,7 @@ def build_index(
         images = _ImageTable(spill_dir, ds, images_root)
         router: _AnnRouter | None = None
         pending = _PendingSpill(os.path.join(spill_dir, "pending.arrow"))
-        categories: list[dict] = []
+        raw_categories: list = []
         raw_image_items = 0
         batch_ids: list = []
         batch_json: list[str] = []
@@ -173,8 +173,8 @@ def build_index(
                     images.add(item)
                     if images.n_rows % _IMAGE_BATCH == 0:
                         meter.tick(images.n_rows, n_annotations)
-                elif isinstance(item, dict) and "id" in item:
-                    categories.append(item)
+                else:
+                    raw_categories.append(item)
             flush()
         except FileNotFoundError:
             raise SourceError(f"source.annotations: file not found: {annotations}") from None
@@ -183,6 +183,7 @@ def build_index(
 
         if raw_image_items == 0 and not _has_images_list(annotations, opts):
             raise SourceError("source.annotations: a COCO JSON needs an `images` list")
+        categories = check_categories(raw_categories, f"source.annotations ({annotations})")
         if router is None:
             router = _AnnRouter(images.finish(shard_images), spill_dir)
             for ids, jsons in pending.read():
@@ -261,7 +262,7 @@ def index_rows(index_dir: str, storage_options: dict | None = None) -> SourceRow
             raise SourceError(f"{index_dir}/{s['path']}: columns {t.schema.names} are not the row schema")
         tables.append(t)
     table = pa.concat_tables(tables) if tables else ROW_SCHEMA.empty_table()
-    categories = json.loads(root.read_bytes("categories.json"))
+    categories = check_categories(json.loads(root.read_bytes("categories.json")), f"{index_dir}/categories.json")
     rows = SourceRows(table, categories)
     rows.orphan_annotations = index["counts"]["orphan_annotations"]  # type: ignore[attr-defined]
     return rows

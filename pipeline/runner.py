@@ -20,9 +20,9 @@ import pyarrow.compute as pc
 
 from pipeline.commits import CommitLog, batch_key
 from pipeline.config import ConfigError, IndexSource, RunConfig, config_hash
-from pipeline.sources import load_source
+from pipeline.sources import check_categories, load_source
 from pipeline.storage import open_root
-from pipeline.writer import read_run_json, write_index_part, write_run_json, write_scene
+from pipeline.writer import index_part_path, read_run_json, write_index_part, write_run_json, write_scene
 
 # Backends that cost nothing to build run as plain tasks; model backends get fixed actor pools.
 CHEAP_BACKENDS = {"input", "fake", "default_fov", "floor_plane", "exif", "provided"}
@@ -210,9 +210,14 @@ def _lift_write(batch: dict, output: str, storage_options: dict, lift_kwargs: di
         status = "ok" if scene is not None else "failed"
         records.append({"image_id": ids[i], "status": status, "reason": err or None, "attempts": att})
     key = batch_key(ids, attempt=max(r["attempts"] for r in records))
+    log = CommitLog(root)
     if index_rows:
         write_index_part(root, index_rows, key)
-    CommitLog(root).commit(key, records)
+    elif not root.exists(log.marker_path(key)):
+        # Every image failed. An attempt at this same batch killed before its marker may have left
+        # a part under this key, which the marker written now would make count (read_index).
+        root.remove_many([index_part_path(key)])
+    log.commit(key, records)
     return {
         "image_id": np.array(ids, dtype=object),
         "status": np.array([r["status"] for r in records], dtype=object),
@@ -240,21 +245,39 @@ class InputPlan:
 
 
 def plan_input(cfg: RunConfig, retry_failed: bool, force_config: bool) -> InputPlan:
-    """Resolve what this run must do: the rows still to lift, and the run.json checks."""
+    """Resolve what this run must do: the rows still to lift, and the run.json checks.
+
+    run.json is created only once the source has loaded and the plan stands, so a start that fails
+    on a wrong source (a typo in a path) does not tie the output root to that broken config.
+    """
     root = open_root(cfg.output, cfg.storage_options)
     h = config_hash(cfg)
     existing = read_run_json(root)
-    if existing is not None and existing.get("config_hash") != h and not force_config:
+    if existing is not None and not force_config:
+        _check_hash(cfg, existing, h)
+    state = CommitLog(root).load()
+    if isinstance(cfg.source, IndexSource):
+        plan = _plan_index(cfg, state, retry_failed, h)
+    else:
+        plan = _plan_table(cfg, state, retry_failed, h)
+    if existing is None or not force_config:
+        # Another start may have created run.json meanwhile; the first one wins, so check again.
+        created = write_run_json(root, cfg.model_dump(mode="json"), h, versions())
+        if not force_config:
+            _check_hash(cfg, created, h)
+    return plan
+
+
+def _check_hash(cfg: RunConfig, run_json: dict, h: str) -> None:
+    if run_json.get("config_hash") != h:
         raise ConfigError(
-            f"{cfg.output} was written with config hash {existing.get('config_hash')} but this config "
+            f"{cfg.output} was written with config hash {run_json.get('config_hash')} but this config "
             f"hashes to {h}: the outputs would mix two configs. Use a new output root, or pass "
             "--force-config to continue anyway."
         )
-    if existing is None or not force_config:
-        write_run_json(root, cfg.model_dump(mode="json"), h, versions())
-    state = CommitLog(root).load()
-    if isinstance(cfg.source, IndexSource):
-        return _plan_index(cfg, state, retry_failed, h)
+
+
+def _plan_table(cfg: RunConfig, state, retry_failed: bool, h: str) -> InputPlan:
     src = load_source(cfg.source, cfg.storage_options)
     table = src.table
     summary = RunSummary(output=cfg.output, config_hash=h, total=table.num_rows)
@@ -286,7 +309,7 @@ def _plan_index(cfg: RunConfig, state, retry_failed: bool, h: str) -> InputPlan:
     summary = RunSummary(output=cfg.output, config_hash=h, total=len(ids), skipped_done=n_skip)
     attempts = {k: v for k, v in state.attempts.items() if k in state.failed} if retry_failed else {}
     root = open_root(cfg.source.path, so)
-    categories = json.loads(root.read_bytes("categories.json"))
+    categories = check_categories(json.loads(root.read_bytes("categories.json")), f"{cfg.source.path}/categories.json")
     return InputPlan(None, shards, todo, summary, attempts, categories, skip)
 
 

@@ -99,7 +99,7 @@ def coco_rows(src: CocoSource, storage_options: dict | None = None) -> SourceRow
     if not isinstance(data, dict) or not isinstance(data.get("images"), list):
         raise SourceError("source.annotations: a COCO JSON needs an `images` list")
     dataset = _dataset_name(src.dataset, src.annotations)
-    categories = [c for c in data.get("categories", []) if isinstance(c, dict) and "id" in c]
+    categories = check_categories(data.get("categories", []) or [], f"source.annotations ({src.annotations})")
     by_image: dict = {}
     orphans = 0
     image_ids = {img["id"] for img in data["images"] if isinstance(img, dict) and "id" in img}
@@ -186,10 +186,16 @@ def manifest_rows(src: ManifestSource, storage_options: dict | None = None) -> S
             if k in ("image", "image_id", "annotations") or v is None or v == "":
                 continue
             if isinstance(v, str) and k in ("K", "g_cam"):
-                v = json.loads(v)
+                try:
+                    v = json.loads(v)
+                except json.JSONDecodeError as e:
+                    row["error"] = row.get("error") or f"source: column `{k}` is not valid JSON ({e}): {v[:80]!r}"
+                    continue
             meta[k] = _join(base, v) if k in FILE_COLUMNS and isinstance(v, str) else v
-        anns = rec.get("annotations")
-        row["annotations"] = anns if isinstance(anns, str) else json.dumps(anns or [])
+        anns, problem = _manifest_annotations(rec.get("annotations"))
+        row["annotations"] = anns
+        if problem:
+            row["error"] = row.get("error") or f"source: column `annotations` {problem}"
         row["meta"] = json.dumps(meta)
         rows.append(row)
     categories: list[dict] = []
@@ -200,8 +206,59 @@ def manifest_rows(src: ManifestSource, storage_options: dict | None = None) -> S
         except (FileNotFoundError, json.JSONDecodeError) as e:
             raise SourceError(f"source.categories: cannot read {src.categories!r} ({e})") from None
         items = data.get("categories", []) if isinstance(data, dict) else data
-        categories = [c for c in items if isinstance(c, dict) and "id" in c]
+        categories = check_categories(items, f"source.categories ({src.categories})")
     return SourceRows(_table(rows), categories)
+
+
+def _manifest_annotations(value) -> tuple[str, str]:
+    """A manifest row's `annotations` cell as the row's JSON text, and what is wrong with it ("" if
+    nothing): a JSON list (or its text), or empty/None for an image without annotations."""
+    if value is None or (isinstance(value, str) and not value.strip()):
+        return "[]", ""
+    if isinstance(value, str):
+        try:
+            parsed = json.loads(value)
+        except json.JSONDecodeError as e:
+            return "", f"is not valid JSON ({e}): {value[:80]!r}"
+    else:
+        parsed = value
+    if not isinstance(parsed, list):
+        return "", f"must be a JSON list of COCO annotations, got {type(parsed).__name__}"
+    return (value if isinstance(value, str) else json.dumps(parsed)), ""
+
+
+def _is_int_id(value) -> bool:
+    if isinstance(value, bool):
+        return False
+    if isinstance(value, int):
+        return True
+    if isinstance(value, float):
+        return value.is_integer()
+    if isinstance(value, str):
+        try:
+            int(value)
+        except ValueError:
+            return False
+        return True
+    return False
+
+
+def check_categories(items, where: str) -> list[dict]:
+    """The category dicts of `items` (those with an `id`); SourceError naming the first entry whose
+    id is not an integer (annotations refer to categories by integer `category_id`)."""
+    if not isinstance(items, list):
+        raise SourceError(f"{where}: `categories` must be a list, got {type(items).__name__}")
+    categories = []
+    for n, c in enumerate(items):
+        if not isinstance(c, dict) or "id" not in c:
+            continue
+        if not _is_int_id(c["id"]):
+            raise SourceError(
+                f"{where}: categories[{n}] {json.dumps(c, default=str)[:200]} has id {c['id']!r}; "
+                "category ids must be integers"
+            )
+        categories.append(c)
+    return categories
 
 
 def load_source(src, storage_options: dict | None = None) -> SourceRows:

@@ -362,3 +362,18 @@ def test_peak_memory_is_bounded_by_a_shard_not_the_json(tmp_path):
     assert coco_mb > 4 * size / 1e6  # json.load's Python objects: many times the file
     assert index_mb < coco_mb / 2.5, f"index build grew {index_mb:.0f} MB, coco_rows {coco_mb:.0f} MB"
     assert index_mb < 150, f"index build grew {index_mb:.0f} MB for a {size / 1e6:.0f} MB JSON"
+
+
+def test_non_integer_category_id_is_a_source_error(tmp_path):
+    path = tmp_path / "c.json"
+    images = [{"id": 1, "file_name": "a.jpg"}]
+    path.write_text(json.dumps({"images": images, "categories": [{"id": 1}, {"id": "misc"}]}))
+    with pytest.raises(SourceError, match=r"categories\[1\] .*'misc'.*must be integers"):
+        build_index(str(path), "/r", str(tmp_path / "idx"), progress=False)
+    assert not (tmp_path / "idx" / "categories.json").exists()
+    # An index built before this check: reading it names its categories.json.
+    path.write_text(json.dumps({"images": images, "categories": [{"id": 1}]}))
+    build_index(str(path), "/r", str(tmp_path / "idx"), progress=False)
+    (tmp_path / "idx" / "categories.json").write_text(json.dumps([{"id": "misc"}]))
+    with pytest.raises(SourceError, match=r"idx/categories.json: categories\[0\]"):
+        index_rows(str(tmp_path / "idx"))

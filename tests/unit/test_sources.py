@@ -52,3 +52,51 @@ def test_coco_orphans_and_missing_file_names(tmp_path):
     rows = src.table.to_pylist()
     assert len(json.loads(rows[0]["annotations"])) == 1 and "no file_name" in rows[1]["error"]
     assert src.orphan_annotations == 1 and src.categories == [{"id": 1, "name": "x"}]
+
+
+def test_manifest_bad_annotations_cell_fails_only_its_row(tmp_path):
+    rows = [
+        {"image": "a.png", "annotations": [{"id": 1, "category_id": 1, "bbox": [0, 0, 1, 1]}]},
+        {"image": "b.png", "annotations": "not json"},
+        {"image": "c.png", "annotations": '{"id": 1}'},
+        {"image": "d.png", "annotations": ""},
+        {"image": "e.png"},
+    ]
+    (tmp_path / "m.jsonl").write_text("\n".join(json.dumps(r) for r in rows))
+    t = manifest_rows(ManifestSource(path=str(tmp_path / "m.jsonl"))).table.to_pylist()
+    assert [r["error"] for r in t[:1] + t[3:]] == ["", "", ""]
+    assert len(json.loads(t[0]["annotations"])) == 1
+    assert [json.loads(r["annotations"]) for r in t[3:]] == [[], []]
+    assert "`annotations` is not valid JSON" in t[1]["error"] and "'not json'" in t[1]["error"]
+    assert "`annotations` must be a JSON list" in t[2]["error"] and "dict" in t[2]["error"]
+
+
+def test_manifest_bad_K_or_g_cam_cell_fails_only_its_row(tmp_path):
+    (tmp_path / "m.csv").write_text(
+        'image,K,g_cam\na.png,"[500,500,48,36]","[0,1,0]"\nb.png,"[500,500,48","[0,1,0]"\nc.png,"[500,500,48,36]",up\n'
+    )
+    t = manifest_rows(ManifestSource(path=str(tmp_path / "m.csv"))).table.to_pylist()
+    assert t[0]["error"] == "" and json.loads(t[0]["meta"])["K"] == [500, 500, 48, 36]
+    assert t[1]["error"].startswith("source: column `K` is not valid JSON") and "[500,500,48" in t[1]["error"]
+    assert t[2]["error"].startswith("source: column `g_cam` is not valid JSON") and "'up'" in t[2]["error"]
+
+
+@pytest.mark.parametrize("bad_id", ["misc", None, 1.5, True, [1]])
+def test_non_integer_category_id_is_a_source_error_naming_the_entry(bad_id, tmp_path):
+    cats = [{"id": 1, "name": "chair"}, {"id": bad_id, "name": "misc"}]
+    coco = {"images": [{"id": 1, "file_name": "a.jpg"}], "annotations": [], "categories": cats}
+    (tmp_path / "c.json").write_text(json.dumps(coco))
+    with pytest.raises(SourceError, match=r"source.annotations .*categories\[1\] .*must be integers"):
+        coco_rows(CocoSource(annotations=str(tmp_path / "c.json"), images=str(tmp_path)))
+    (tmp_path / "m.jsonl").write_text(json.dumps({"image": "a.png"}))
+    (tmp_path / "cats.json").write_text(json.dumps({"categories": cats}))
+    with pytest.raises(SourceError, match=r"source.categories .*cats.json.*categories\[1\] .*misc"):
+        manifest_rows(ManifestSource(path=str(tmp_path / "m.jsonl"), categories=str(tmp_path / "cats.json")))
+
+
+def test_integer_like_category_ids_are_kept(tmp_path):
+    cats = [{"id": 1}, {"id": 2.0}, {"id": "3"}, {"name": "no id"}, "junk"]
+    (tmp_path / "m.jsonl").write_text(json.dumps({"image": "a.png"}))
+    (tmp_path / "cats.json").write_text(json.dumps(cats))
+    src = manifest_rows(ManifestSource(path=str(tmp_path / "m.jsonl"), categories=str(tmp_path / "cats.json")))
+    assert src.categories == [{"id": 1}, {"id": 2.0}, {"id": "3"}]
