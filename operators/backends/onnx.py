@@ -309,7 +309,8 @@ class OnnxBackend:
                 v = np.asarray(raw[vname])
                 v = v[0] if v.ndim == 3 and v.shape[0] == 1 else v
                 v = (v > self.valid_threshold) if v.dtype != bool else v
-                valid &= self._to_original(v.astype(np.uint8), plan, cv2.INTER_NEAREST).astype(bool)
+                # Centre-aligned like the depth's INTER_LINEAR (INTER_NEAREST would shift the mask).
+                valid &= self._to_original(v.astype(np.uint8), plan, cv2.INTER_NEAREST_EXACT).astype(bool)
             if self.depth_mode == "metric":
                 out.update(depth_metric=depth, valid_metric=valid & (depth > 0))
             else:

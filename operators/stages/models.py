@@ -43,11 +43,13 @@ def _decoded_wh(batch: dict, i: int) -> tuple[int, int] | None:
 
 def _follow_downscale(depth: np.ndarray, batch: dict, i: int) -> np.ndarray:
     """A depth input at the decoded image's size, resized (nearest: no mixed depths) to the
-    downscaled image; other sizes pass through for check_size to judge."""
+    downscaled image; other sizes pass through for check_size to judge. INTER_NEAREST_EXACT takes
+    the source pixel under each new pixel's centre, as the image's resize and K_resize assume
+    (INTER_NEAREST takes floor(j·s): a shift of up to a pixel toward the top-left)."""
     src = _decoded_wh(batch, i)
     h, w = batch["image"][i].shape[:2]
     if src is not None and src != (w, h) and depth.shape == (src[1], src[0]):
-        return cv2.resize(depth, (w, h), interpolation=cv2.INTER_NEAREST)
+        return cv2.resize(depth, (w, h), interpolation=cv2.INTER_NEAREST_EXACT)
     return depth
 
 

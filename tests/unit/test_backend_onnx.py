@@ -167,7 +167,8 @@ def test_pad_plan_by_hand_matches_torch_model(models):
     x[16:48] = normalise(resized)
     depth_m, valid_m, focal_m = torch_outputs(conv, np.ascontiguousarray(x.transpose(2, 0, 1)))
     want = cv2.resize(depth_m[16:48], (100, 50), interpolation=cv2.INTER_LINEAR)
-    want_valid = cv2.resize(valid_m[16:48].astype(np.uint8), (100, 50), interpolation=cv2.INTER_NEAREST) > 0
+    # Centre-aligned nearest (the depth's INTER_LINEAR is centre-aligned; INTER_NEAREST is not).
+    want_valid = cv2.resize(valid_m[16:48].astype(np.uint8), (100, 50), interpolation=cv2.INTER_NEAREST_EXACT) > 0
 
     (out,) = be.infer([img], [None])
     assert out["depth_metric"].shape == (50, 100) and out["depth_metric"].dtype == np.float32

@@ -239,6 +239,23 @@ def test_large_images_are_downscaled_with_K_and_depth_following():
     assert img[int(round(v[0])), int(round(u[0]))].max() > 0
 
 
+def test_downscaled_depth_input_samples_the_pixel_under_each_new_pixel_centre():
+    # A depth ramp that encodes its source column: each new pixel must take the source pixel under
+    # its centre, (j + 0.5)·s − 0.5 as K_resize has it, to within half a source pixel.
+    w0, h0 = 1600, 1200
+    depth = np.tile(1.0 + 0.001 * np.arange(w0, dtype=np.float32), (h0, 1))
+    buf = io.BytesIO()
+    np.save(buf, depth)
+    b = _batch(image_bytes=[_png(np.zeros((h0, w0, 3), np.uint8))], depth_bytes=[buf.getvalue()])
+    out = DecodeStage(resize_above_pixels=120_000)(b)  # 400×300: s = 4
+    out = build_stage("metric_depth", {"backend": "input", "column": "depth"})(out)
+    d = out["depth_metric"][0]
+    s = w0 / d.shape[1]
+    sampled = (d[0].astype(np.float64) - 1.0) / 0.001
+    centre = (np.arange(d.shape[1]) + 0.5) * s - 0.5
+    assert np.abs(sampled - centre).max() <= 0.5 + 1e-3
+
+
 def test_model_calls_are_split_by_a_pixel_budget():
     from operators.stages.models import _chunks
 
