@@ -44,6 +44,7 @@ import math
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import InitVar, dataclass, field
 
+import cv2
 import numpy as np
 from pycocotools import mask as mask_utils
 
@@ -329,6 +330,62 @@ def _decode_one(ann_index: int, ann: object, height: int, width: int, known: fro
         bbox = np.asarray(mask_utils.toBbox(rle), dtype=np.float64).reshape(4)
     runs = rle_string_counts(rle["counts"])  # checked to cover height·width (pycocotools made or read it)
     return Instance(ann_index, ann_id, category_id, bool(iscrowd), bbox, None, area, runs, (height, width))
+
+
+def rescale_annotations(anns: list, src_wh: Sequence[int], dst_wh: Sequence[int]) -> list:
+    """One image's COCO annotations moved from an image of size src_wh (W, H) to the same image
+    resized to dst_wh: bboxes, polygons and `area` scaled (COCO's continuous coordinates put the
+    image's corner at 0, so a resize is a plain scale per axis), RLE masks resized (area rule: a
+    new pixel is set when at least half of it was) and re-encoded as compressed RLE.
+
+    Entries this cannot read (not dicts, non-numeric boxes or polygons, RLEs of another size or
+    malformed) are passed on unchanged for decode_instances to judge and report.
+    """
+    w0, h0 = int(src_wh[0]), int(src_wh[1])
+    w1, h1 = int(dst_wh[0]), int(dst_wh[1])
+    sx, sy = w1 / w0, h1 / h0
+    out = []
+    for ann in anns:
+        if not isinstance(ann, Mapping):
+            out.append(ann)
+            continue
+        a = dict(ann)
+        box = _scaled_xy(a.get("bbox"), sx, sy)
+        if box is not None and len(box) == 4:
+            a["bbox"] = box
+        seg = a.get("segmentation")
+        if isinstance(seg, (list, tuple)) and seg:
+            polys = [seg] if all(isinstance(p, (int, float)) for p in seg) else seg
+            scaled = [_scaled_xy(p, sx, sy) for p in polys]
+            if all(p is not None for p in scaled):
+                a["segmentation"] = scaled
+        elif isinstance(seg, Mapping) and list(seg.get("size") or []) == [h0, w0]:
+            try:
+                mask = _rle_dict_to_mask(dict(seg), h0, w0)
+            except (_Skip, TypeError, ValueError):
+                mask = None
+            if mask is not None:
+                small = cv2.resize(mask.astype(np.uint8) * 255, (w1, h1), interpolation=cv2.INTER_AREA) >= 128
+                rle = mask_utils.encode(np.asfortranarray(small.astype(np.uint8)))
+                a["segmentation"] = {"size": [h1, w1], "counts": rle["counts"].decode("ascii")}
+        if isinstance(a.get("area"), (int, float)) and not isinstance(a["area"], bool):
+            a["area"] = float(a["area"]) * sx * sy
+        out.append(a)
+    return out
+
+
+def _scaled_xy(values: object, sx: float, sy: float) -> list[float] | None:
+    """[x0·sx, y0·sy, x1·sx, …] of a flat list of numbers; None when it is not one."""
+    if not isinstance(values, (list, tuple)) or not all(
+        isinstance(v, (int, float)) and not isinstance(v, bool) for v in values
+    ):
+        return None
+    return [float(v) * (sx if k % 2 == 0 else sy) for k, v in enumerate(values)]
+
+
+def _rle_dict_to_mask(seg: dict, height: int, width: int) -> np.ndarray:
+    """The (height, width) bool mask of a COCO RLE dict of that size (_Skip when malformed)."""
+    return mask_utils.decode(_rle_dict_to_rle(seg, height, width)).astype(bool)
 
 
 def decode_instances(

@@ -68,7 +68,9 @@ def downscale(rgb: np.ndarray, max_pixels: int) -> tuple[np.ndarray, tuple[int, 
 
 class DecodeStage:
     """image_bytes → image (H, W, 3) uint8, `decoded_wh` (size before any downscale), exif (JSON);
-    drops the encoded bytes."""
+    drops the encoded bytes. A downscaled row's `annotations` are moved to the new size (boxes,
+    polygons and masks: annotations.rescale_annotations), so that every later stage (box masks,
+    lifting, objects.json) sees them in the pixels of the image it gets, as K and depth inputs."""
 
     def __init__(self, max_pixels: int = DEFAULT_MAX_PIXELS, resize_above_pixels: int | None = None):
         self.max_pixels = max_pixels
@@ -88,4 +90,23 @@ class DecodeStage:
         batch = map_rows(batch, outputs, one, "decode")
         batch["exif"] = batch["exif"].astype(object)
         del batch["image_bytes"]
+        if "annotations" in batch:
+            batch["annotations"] = np.asarray(batch["annotations"], dtype=object)
+            for i, img in enumerate(batch["image"]):
+                wh = (img.shape[1], img.shape[0]) if getattr(img, "ndim", 0) == 3 else None
+                src = tuple(int(v) for v in batch["decoded_wh"][i])
+                if wh is not None and src != wh and src[0] > 0 and batch["annotations"][i]:
+                    batch["annotations"][i] = _rescaled(batch["annotations"][i], src, wh)
         return batch
+
+
+def _rescaled(text: str, src_wh: tuple[int, int], dst_wh: tuple[int, int]) -> str:
+    """An annotations JSON list moved from src_wh to dst_wh; text that is not a JSON list is kept
+    for the lift stage to report."""
+    from operators.geometry.annotations import rescale_annotations
+
+    try:
+        anns = json.loads(text)
+    except (TypeError, ValueError):
+        return text
+    return json.dumps(rescale_annotations(anns, src_wh, dst_wh)) if isinstance(anns, list) else text

@@ -256,6 +256,43 @@ def test_downscaled_depth_input_samples_the_pixel_under_each_new_pixel_centre():
     assert np.abs(sampled - centre).max() <= 0.5 + 1e-3
 
 
+def test_downscaled_images_take_their_annotations_along():
+    # A 600×400 photo downscaled to 300×200 at decode: the object's polygon, RLE and box must land
+    # on the same object in the smaller image (before, they were rasterised on the small grid
+    # unscaled: the polygon fell outside it and the RLE was refused for its size).
+    from pycocotools import mask as mask_utils
+
+    from operators.geometry.annotations import decode_instances
+
+    big = np.zeros((400, 600), bool)
+    big[250:350, 400:500] = True
+    rle = mask_utils.encode(np.asfortranarray(big.astype(np.uint8)))
+    anns = [
+        {"id": 1, "category_id": 1, "bbox": [400, 250, 100, 100], "area": 10000,
+         "segmentation": [[400, 250, 500, 250, 500, 350, 400, 350]]},
+        {"id": 2, "category_id": 1, "bbox": [400, 250, 100, 100], "iscrowd": 0,
+         "segmentation": {"size": [400, 600], "counts": rle["counts"].decode("ascii")}},
+        {"id": 3, "category_id": 1, "bbox": [400, 250, 100, 100]},  # boxes-only
+    ]  # fmt: skip
+
+    def batch():
+        return _batch(image_bytes=[_png(np.zeros((400, 600, 3), np.uint8))], annotations=[json.dumps(anns)])
+
+    out = DecodeStage(resize_above_pixels=60_000)(batch())
+    h, w = out["image"][0].shape[:2]
+    assert (w, h) == (300, 200)
+    got = json.loads(out["annotations"][0])
+    assert [a["bbox"] for a in got] == [[200.0, 125.0, 50.0, 50.0]] * 3 and got[0]["area"] == 2500.0
+    dec = decode_instances(got, h, w)
+    assert not dec.skipped and len(dec.instances) == 3
+    want = np.zeros((h, w), bool)
+    want[125:175, 200:250] = True
+    for inst in dec.instances[:2]:
+        np.testing.assert_array_equal(inst.mask, want)
+    small = DecodeStage(resize_above_pixels=None)(batch())  # no downscale: the text is untouched
+    assert small["annotations"][0] == json.dumps(anns)
+
+
 def test_model_calls_are_split_by_a_pixel_budget():
     from operators.stages.models import _chunks
 
