@@ -10,9 +10,11 @@ reason in `error` and flows to the commit log like any other failure.
 from __future__ import annotations
 
 import csv
+import hashlib
 import io
 import json
 import posixpath
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import PurePosixPath
 
@@ -23,6 +25,11 @@ from pipeline.config import CocoSource, FolderSource, IndexSource, ManifestSourc
 
 FILE_COLUMNS = ("depth", "depth_rel", "depth_metric")
 """Manifest columns that name files (fetched as `<name>_bytes` before the stages run)."""
+
+EXACT_URI = "exact_uri"
+"""Meta key of a folder row whose file name is not valid UTF-8: the uri with the name's own bytes
+(lone surrogates, as os.fsdecode gives them; JSON spells them as \\udcXX escapes). `uri` and
+`image_id` spell those bytes as %XX, since Arrow strings must be UTF-8."""
 
 ROW_SCHEMA = pa.schema(
     [
@@ -56,6 +63,44 @@ def _join(base: str, rel: str) -> str:
     return posixpath.join(base, rel)
 
 
+def _text(name: str) -> str:
+    """`name` as valid UTF-8 text: characters UTF-8 cannot encode (the lone surrogates that stand
+    for a file name's undecodable bytes) become %XX escapes of their bytes; other names unchanged."""
+    try:
+        name.encode("utf-8")
+        return name
+    except UnicodeEncodeError:
+        pass
+    out = []
+    for ch in name:
+        if "\ud800" <= ch <= "\udfff":
+            raw = ch.encode("utf-8", "surrogateescape" if "\udc80" <= ch <= "\udcff" else "surrogatepass")
+            out.append("".join(f"%{b:02X}" for b in raw))
+        else:
+            out.append(ch)
+    return "".join(out)
+
+
+def _fs_path(uri: str, storage_options: dict | None, cache: dict | None = None):
+    """The filesystem and path of `uri`, taken literally: a `::` in a file name is part of the name,
+    not a URL chain (only a protocol spelled as a chain, e.g. `simplecache::s3://...`, is one)."""
+    proto, sep, _ = uri.partition("://")
+    if sep and "::" in proto:
+        return fsspec.core.url_to_fs(uri, **(storage_options or {}))
+    proto = proto if sep else "file"
+    fs = None if cache is None else cache.get(proto)
+    if fs is None:
+        fs = fsspec.filesystem(proto, **(storage_options or {}))
+        if cache is not None:
+            cache[proto] = fs
+    return fs, fs._strip_protocol(uri)
+
+
+def _open(uri: str, storage_options: dict | None, cache: dict | None = None):
+    fs, path = _fs_path(uri, storage_options, cache)
+    return fs.open(path, "rb")
+
+
 def _escapes(rel: str) -> bool:
     p = PurePosixPath(rel.replace("\\", "/"))
     return p.is_absolute() or "://" in rel or ".." in p.parts or rel.startswith("~")
@@ -74,7 +119,7 @@ def _dataset_name(explicit: str | None, path: str) -> str:
 
 
 def folder_rows(src: FolderSource, storage_options: dict | None = None) -> SourceRows:
-    fs, root = fsspec.core.url_to_fs(src.path, **(storage_options or {}))
+    fs, root = _fs_path(src.path, storage_options)
     if not fs.isdir(root):
         raise SourceError(f"source.path {src.path!r} is not a folder")
     exts = tuple(e.lower() for e in src.extensions)
@@ -84,13 +129,26 @@ def folder_rows(src: FolderSource, storage_options: dict | None = None) -> Sourc
         if not full.lower().endswith(exts):
             continue
         rel = posixpath.relpath(full, root.rstrip("/") or "/")
-        rows.append({"image_id": f"{dataset}/{rel}", "uri": _join(src.path, rel), "dataset": dataset})
+        text = _text(rel)
+        row = {"image_id": f"{dataset}/{text}", "uri": _join(src.path, text), "dataset": dataset}
+        if text != rel:  # a name that is not UTF-8: read it by its own bytes
+            row["meta"] = json.dumps({EXACT_URI: _join(src.path, rel)})
+        rows.append(row)
+    counts = Counter(r["image_id"] for r in rows)
+    for r in rows:
+        if r.get("meta") and counts[r["image_id"]] > 1:  # its %-escaped id is another file's id too
+            raw = json.loads(r["meta"])[EXACT_URI].encode("utf-8", "surrogatepass")
+            r["image_id"] += f"#{hashlib.sha256(raw).hexdigest()[:8]}"
+            r["error"] = (
+                f"source: file name {r['uri']!r} is not UTF-8 (%XX: its undecodable bytes) and its id "
+                "would be another file's; rename it"
+            )
     return SourceRows(_table(rows))
 
 
 def coco_rows(src: CocoSource, storage_options: dict | None = None) -> SourceRows:
     try:
-        with fsspec.open(src.annotations, "rb", **(storage_options or {})) as f:
+        with _open(src.annotations, storage_options) as f:
             data = json.load(f)
     except FileNotFoundError:
         raise SourceError(f"source.annotations: file not found: {src.annotations}") from None
@@ -139,7 +197,7 @@ def coco_rows(src: CocoSource, storage_options: dict | None = None) -> SourceRow
 
 def _read_manifest(path: str, storage_options: dict | None) -> list[dict]:
     try:
-        with fsspec.open(path, "rb", **(storage_options or {})) as f:
+        with _open(path, storage_options) as f:
             raw = f.read()
     except FileNotFoundError:
         raise SourceError(f"source.path: manifest not found: {path}") from None
@@ -201,7 +259,7 @@ def manifest_rows(src: ManifestSource, storage_options: dict | None = None) -> S
     categories: list[dict] = []
     if src.categories:
         try:
-            with fsspec.open(src.categories, "rb", **(storage_options or {})) as f:
+            with _open(src.categories, storage_options) as f:
                 data = json.load(f)
         except (FileNotFoundError, json.JSONDecodeError) as e:
             raise SourceError(f"source.categories: cannot read {src.categories!r} ({e})") from None
@@ -287,6 +345,7 @@ def fetch_batch(batch: dict, storage_options: dict | None = None) -> dict:
     errors = np.array([e or "" for e in batch["error"]], dtype=object)
     image_bytes = np.empty(n, dtype=object)
     extra = {c: np.empty(n, dtype=object) for c in FILE_COLUMNS}
+    filesystems: dict = {}  # one filesystem per protocol for the whole batch
     for i in range(n):
         image_bytes[i] = b""
         for c in FILE_COLUMNS:
@@ -294,17 +353,25 @@ def fetch_batch(batch: dict, storage_options: dict | None = None) -> dict:
         if errors[i]:
             continue
         meta = json.loads(batch["meta"][i]) if batch["meta"][i] else {}
+        uri = str(batch["uri"][i])
+        exact = meta.get(EXACT_URI)
+        if isinstance(exact, str) and _text(exact) == uri:
+            uri = exact
         try:
-            image_bytes[i] = _read(str(batch["uri"][i]), storage_options)
+            image_bytes[i] = _read(uri, storage_options, filesystems)
             for c in FILE_COLUMNS:
                 if isinstance(meta.get(c), str):
-                    extra[c][i] = _read(meta[c], storage_options)
+                    uri = meta[c]
+                    extra[c][i] = _read(uri, storage_options, filesystems)
         except FileNotFoundError as e:
             errors[i] = f"fetch: missing file {e.filename or e}"
         except (PermissionError, IsADirectoryError) as e:
             errors[i] = f"fetch: unreadable file {getattr(e, 'filename', '') or e} ({type(e).__name__})"
         except OSError as e:
             errors[i] = f"fetch: cannot read file ({type(e).__name__}: {e})"
+        except Exception as e:  # noqa: BLE001 - a filesystem's odd failure on one file must not end the batch
+            errors[i] = f"fetch: cannot read {uri} ({type(e).__name__}: {e})"
+        errors[i] = _text(errors[i])  # a file name in the message may hold undecodable bytes
     batch["error"] = errors
     batch["image_bytes"] = image_bytes
     for c, v in extra.items():
@@ -312,6 +379,6 @@ def fetch_batch(batch: dict, storage_options: dict | None = None) -> dict:
     return batch
 
 
-def _read(uri: str, storage_options: dict | None) -> bytes:
-    with fsspec.open(uri, "rb", **(storage_options or {})) as f:
+def _read(uri: str, storage_options: dict | None, cache: dict | None = None) -> bytes:
+    with _open(uri, storage_options, cache) as f:
         return f.read()

@@ -100,3 +100,74 @@ def test_integer_like_category_ids_are_kept(tmp_path):
     (tmp_path / "cats.json").write_text(json.dumps(cats))
     src = manifest_rows(ManifestSource(path=str(tmp_path / "m.jsonl"), categories=str(tmp_path / "cats.json")))
     assert src.categories == [{"id": 1}, {"id": 2.0}, {"id": "3"}]
+
+
+def _fetch(table, storage_options=None):
+    rows = table.to_pylist()
+    return fetch_batch({k: [r[k] for r in rows] for k in table.column_names}, storage_options)
+
+
+def test_file_names_with_double_colons_are_read_literally(tmp_path):
+    # fsspec.open would take `a::b.png` for the URL chain `a` :: `b.png`
+    (tmp_path / "sub::dir").mkdir()
+    for name in ("a::b.png", "sub::dir/c.png", "plain.png"):
+        (tmp_path / name).write_bytes(name.encode())
+    t = folder_rows(FolderSource(path=str(tmp_path), dataset="ds")).table
+    out = _fetch(t)
+    assert list(out["image_id"]) == ["ds/a::b.png", "ds/plain.png", "ds/sub::dir/c.png"]
+    assert list(out["error"]) == ["", "", ""]
+    assert list(out["image_bytes"]) == [b"a::b.png", b"plain.png", b"sub::dir/c.png"]
+    inner = _fetch(folder_rows(FolderSource(path=str(tmp_path / "sub::dir"))).table)  # a `::` in the root
+    assert list(inner["image_bytes"]) == [b"sub::dir/c.png"] and list(inner["error"]) == [""]
+
+
+def test_file_names_with_double_colons_on_s3(s3_endpoint):
+    import s3fs
+
+    from tests.conftest import s3_options
+
+    opts = s3_options(s3_endpoint)
+    fs = s3fs.S3FileSystem(**opts)
+    fs.mkdir("lift3d-colons")
+    fs.pipe("lift3d-colons/imgs/a::b.png", b"1")
+    fs.pipe("lift3d-colons/imgs/plain.png", b"2")
+    out = _fetch(folder_rows(FolderSource(path="s3://lift3d-colons/imgs"), opts).table, opts)
+    assert list(out["uri"]) == ["s3://lift3d-colons/imgs/a::b.png", "s3://lift3d-colons/imgs/plain.png"]
+    assert list(out["image_bytes"]) == [b"1", b"2"] and list(out["error"]) == ["", ""]
+
+
+def test_unexpected_fetch_exception_fails_only_its_row(tmp_path):
+    (tmp_path / "ok.png").write_bytes(b"ok")
+    batch = {
+        "image_id": ["ds/odd", "ds/ok"],
+        "uri": ["nosuchprotocol://bucket/x.png", str(tmp_path / "ok.png")],
+        "meta": ["", ""],
+        "error": ["", ""],
+    }
+    out = fetch_batch(batch)
+    assert out["error"][0].startswith("fetch: cannot read nosuchprotocol://bucket/x.png (ValueError: ")
+    assert list(out["image_bytes"]) == [b"", b"ok"] and out["error"][1] == ""
+
+
+def test_non_utf8_file_name_is_lifted_with_an_escaped_id(tmp_path):
+    folder = bytes(tmp_path)
+    for name in (b"\xff.png", b"good.png", b"caf\xc3\xa9.png"):
+        with open(folder + b"/" + name, "wb") as f:
+            f.write(name)
+    t = folder_rows(FolderSource(path=str(tmp_path), dataset="ds")).table
+    out = _fetch(t)
+    assert list(out["image_id"]) == ["ds/café.png", "ds/good.png", "ds/%FF.png"]  # ordinary ids unchanged
+    assert out["uri"][2] == f"{tmp_path}/%FF.png"
+    assert list(out["error"]) == ["", "", ""]
+    assert list(out["image_bytes"]) == [b"caf\xc3\xa9.png", b"good.png", b"\xff.png"]
+
+
+def test_non_utf8_file_name_whose_escaped_id_is_taken_is_an_error_row(tmp_path):
+    folder = bytes(tmp_path)
+    for name in (b"\xff.png", b"%FF.png"):
+        with open(folder + b"/" + name, "wb") as f:
+            f.write(name)
+    out = _fetch(folder_rows(FolderSource(path=str(tmp_path), dataset="ds")).table)
+    assert out["image_id"][0] == "ds/%FF.png" and out["error"][0] == "" and out["image_bytes"][0] == b"%FF.png"
+    assert out["image_id"][1].startswith("ds/%FF.png#")
+    assert "%FF.png' is not UTF-8" in out["error"][1] and "rename it" in out["error"][1]
