@@ -9,6 +9,7 @@ from __future__ import annotations
 import difflib
 import hashlib
 import json
+import os
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -417,14 +418,31 @@ def load_config(source: str | Path | dict, overrides: list[str] | None = None) -
 
 _NOT_HASHED_STAGE_FIELDS = {"batch_size", "resources", "runtime_env", "max_batch_pixels", "actor_group"}
 
+SOURCE_PATH_FIELDS = ("path", "annotations", "images", "categories")
+"""The `source:` fields that name files or folders."""
 
-def config_hash(cfg: RunConfig) -> str:
+
+def absolute_path(path: str | None) -> str | None:
+    """A local path as the sources read it: `~` expanded, relative to the working directory, made
+    absolute and normalised. URLs (s3://...) and empty values are returned unchanged."""
+    if not path or "://" in path:
+        return path
+    return os.path.abspath(os.path.expanduser(path))
+
+
+def config_hash(cfg: RunConfig, paths_as_spelled: bool = False) -> str:
     """A stable hash of everything that changes the outputs.
 
     Ray settings, batch sizes, resources, the output root and `limit` do not change any scene, so
-    a resume may tune them freely.
+    a resume may tune them freely. Local source paths are hashed absolute, so `frames.jsonl` and
+    `/data/frames.jsonl` (what `lift3d submit` sends the cluster) hash alike; `paths_as_spelled`
+    gives the hash of the paths as written, which roots started before that rule carry.
     """
     data = cfg.model_dump(mode="json", exclude={"ray", "output", "storage_options", "limit"})
+    if not paths_as_spelled:
+        for key in SOURCE_PATH_FIELDS:
+            if key in data["source"]:
+                data["source"][key] = absolute_path(data["source"][key])
     for stage in data["stages"].values():
         if isinstance(stage, dict):
             for f in _NOT_HASHED_STAGE_FIELDS:

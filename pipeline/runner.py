@@ -269,12 +269,16 @@ def plan_input(cfg: RunConfig, retry_failed: bool, force_config: bool) -> InputP
 
 
 def _check_hash(cfg: RunConfig, run_json: dict, h: str) -> None:
-    if run_json.get("config_hash") != h:
-        raise ConfigError(
-            f"{cfg.output} was written with config hash {run_json.get('config_hash')} but this config "
-            f"hashes to {h}: the outputs would mix two configs. Use a new output root, or pass "
-            "--force-config to continue anyway."
-        )
+    stored = run_json.get("config_hash")
+    # A root started before local source paths were hashed absolute carries the hash of the paths as
+    # they were spelled then; that spelling still continues it.
+    if stored in (h, config_hash(cfg, paths_as_spelled=True)):
+        return
+    raise ConfigError(
+        f"{cfg.output} was written with config hash {stored} but this config "
+        f"hashes to {h}: the outputs would mix two configs. Use a new output root, or pass "
+        "--force-config to continue anyway."
+    )
 
 
 def _plan_table(cfg: RunConfig, state, retry_failed: bool, h: str) -> InputPlan:

@@ -15,27 +15,21 @@ from pathlib import Path
 
 import yaml
 
-from pipeline.config import RunConfig, config_hash
+from pipeline.config import SOURCE_PATH_FIELDS, RunConfig, absolute_path, config_hash
 
 PACKAGES = ("pipeline", "operators")
 AGENT_WAIT_S = 60
 _IGNORE = shutil.ignore_patterns("__pycache__", "*.pyc")
 
 
-def _absolute(path: str | None) -> str | None:
-    if not path or "://" in path:
-        return path
-    return str(Path(path).expanduser().resolve())
-
-
 def resolved_for_cluster(cfg: RunConfig) -> dict:
     """The config as the job will see it: local paths made absolute (the job runs in its own
-    working_dir), URLs untouched."""
+    working_dir), URLs untouched. The paths are those config_hash hashes, so the job's hash is ours."""
     data = cfg.model_dump(mode="json")
-    for key in ("path", "annotations", "images", "categories"):
+    for key in SOURCE_PATH_FIELDS:
         if key in data["source"]:
-            data["source"][key] = _absolute(data["source"][key])
-    data["output"] = _absolute(data["output"])
+            data["source"][key] = absolute_path(data["source"][key])
+    data["output"] = absolute_path(data["output"])
     return data
 
 

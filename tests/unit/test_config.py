@@ -101,6 +101,28 @@ def test_hash_is_stable_and_ignores_performance_knobs():
     assert config_hash(a) != config_hash(c)
 
 
+def test_hash_does_not_depend_on_how_local_paths_are_spelled(tmp_path, monkeypatch):
+    from pipeline.config import RunConfig
+    from pipeline.submit import resolved_for_cluster
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "sub").mkdir()
+    relative = load_config(_with())
+    h = config_hash(relative)
+    for spelling in (str(tmp_path / "frames.jsonl"), "./frames.jsonl", "sub/../frames.jsonl"):
+        assert config_hash(load_config(_with(source__path=spelling))) == h
+    # `lift3d submit` sends the cluster absolute paths; the job must hash what submit recorded
+    assert config_hash(RunConfig.model_validate(resolved_for_cluster(relative))) == h
+    coco = {"type": "coco", "annotations": "ann/c.json", "images": "imgs"}
+    spelled_abs = {"type": "coco", "annotations": str(tmp_path / "ann/c.json"), "images": f"{tmp_path}/imgs/"}
+    assert config_hash(load_config(_with(source=coco))) == config_hash(load_config(_with(source=spelled_abs)))
+    assert config_hash(load_config(_with(source__path="s3://b/frames.jsonl"))) != h  # URLs are not local paths
+    # Roots started with absolute paths (or through submit) keep the hash they were started with.
+    absolute = load_config(_with(source__path=str(tmp_path / "frames.jsonl")))
+    assert config_hash(absolute, paths_as_spelled=True) == h
+    assert config_hash(relative, paths_as_spelled=True) != h
+
+
 def test_missing_file_and_bad_yaml(tmp_path):
     with pytest.raises(ConfigError, match="not found"):
         load_config(tmp_path / "nope.yaml")

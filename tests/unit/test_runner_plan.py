@@ -71,3 +71,31 @@ def test_failed_source_load_does_not_write_run_json(demo, tmp_path):
     # Once written, run.json still refuses another config (before anything is lifted).
     with pytest.raises(ConfigError, match="config hash"):
         runner.plan_input(RunConfig.model_validate(bad), False, False)
+
+
+def _relative_demo(demo, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    rel = json.loads(json.dumps(demo))
+    rel["source"] = {"type": "manifest", "path": "data/frames.jsonl", "categories": "data/categories.json"}
+    return rel
+
+
+def test_root_started_with_relative_paths_continues_with_absolute_ones(demo, tmp_path, monkeypatch):
+    # `lift3d run` with relative paths, then the same config through `lift3d submit` (absolute paths)
+    rel = _relative_demo(demo, tmp_path, monkeypatch)
+    runner.plan_input(RunConfig.model_validate(rel), False, False)
+    assert runner.plan_input(RunConfig.model_validate(demo), False, False).n_todo == 2
+
+
+def test_root_hashed_with_relative_paths_before_the_rule_still_continues(demo, tmp_path, monkeypatch):
+    from pipeline.config import config_hash
+    from pipeline.writer import write_run_json
+
+    rel = RunConfig.model_validate(_relative_demo(demo, tmp_path, monkeypatch))
+    old = config_hash(rel, paths_as_spelled=True)  # what such a root's run.json holds
+    write_run_json(open_root(str(tmp_path / "out")), rel.model_dump(mode="json"), old, {})
+    assert runner.plan_input(rel, False, False).n_todo == 2
+    other = _relative_demo(demo, tmp_path, monkeypatch)
+    other["fusion"] = {"method": "median_ratio"}
+    with pytest.raises(ConfigError, match=f"config hash {old}"):
+        runner.plan_input(RunConfig.model_validate(other), False, False)
