@@ -9,9 +9,10 @@ of RAM on one machine, so million-scale runs read an index built once by :func:`
 
 The rows are the ones :func:`pipeline.sources.coco_rows` makes from the same JSON: same image ids
 and uris, the same error rules (hostile or missing file_name, a repeated id becomes
-``<dataset>/<id>#dup<row>``), each image's annotations in file order (the annotations string is
-byte-identical to coco_rows'). The output is sorted by image id (integer ids numerically, then
-other ids by text, a duplicate right after its original) and cut into shards of
+``<dataset>/<id>#dup<N>``, N its row or the next number no id of the JSON uses:
+:func:`pipeline.sources.dup_numbers`), each image's annotations in file order (the annotations
+string is byte-identical to coco_rows'). The output is sorted by image id (integer ids
+numerically, then other ids by text, a duplicate right after its original) and cut into shards of
 ``shard_images`` rows; index.json lists each shard's first and last image id.
 
 How memory stays bounded:
@@ -52,7 +53,16 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-from pipeline.sources import ROW_SCHEMA, SourceError, SourceRows, _dataset_name, _escapes, _join, check_categories
+from pipeline.sources import (
+    ROW_SCHEMA,
+    SourceError,
+    SourceRows,
+    _dataset_name,
+    _escapes,
+    _join,
+    check_categories,
+    dup_numbers,
+)
 from pipeline.storage import open_root
 
 __all__ = ["INDEX_FORMAT", "build_index", "index_rows", "list_shards", "read_index", "source_fingerprint"]
@@ -84,7 +94,7 @@ _ANN_SPILL = pa.schema([("gid", pa.int64()), ("ann", pa.string())])
 # Annotations read before any image: their image id as int64, or as JSON when it is not one.
 _PENDING_SPILL = pa.schema([("id_int", pa.int64()), ("id_json", pa.string()), ("ann", pa.string())])
 _SPILL_OPTIONS = pa.ipc.IpcWriteOptions(compression="lz4")
-_CANONICAL_INT = re.compile(r"-?(0|[1-9][0-9]*)")
+_CANONICAL_INT = re.compile(r"0|-?[1-9][0-9]*")  # the texts str(int) gives: no "-0", no leading 0
 
 
 # ----------------------------------------------------------------------------- public API
@@ -180,6 +190,8 @@ def build_index(
             raise SourceError(f"source.annotations: file not found: {annotations}") from None
         except ijson.JSONError as e:
             raise SourceError(f"source.annotations: not valid JSON ({e})") from None
+        except RecursionError:  # an item nested too deeply to serialise (json.load refuses it too)
+            raise SourceError("source.annotations: the JSON nests too deeply to read") from None
 
         if raw_image_items == 0 and not _has_images_list(annotations, opts):
             raise SourceError("source.annotations: a COCO JSON needs an `images` list")
@@ -446,7 +458,7 @@ class _IdTable:
     other_gid: dict  # non-int64 id -> gid
     row_gid: np.ndarray  # (n_rows,) int64: each row's gid (-1: an unhashable id, matches nothing)
     rank: np.ndarray  # (n_rows,) int64: each row's output position
-    dup_rows: set[int]  # rows whose image_id becomes "#dup<row>" (same str(id) as an earlier row)
+    dup_rows: dict[int, int]  # row -> N: rows whose image_id becomes "<id>#dup<N>" (same str(id) as an earlier row)
     extra_buckets: dict[int, list[int]] = field(default_factory=dict)  # gid -> other buckets of its rows
 
     @property
@@ -572,7 +584,8 @@ class _ImageTable:
         uniq_ids, uniq_gid = s_ids[first], s_rows[first]
         row_gid = np.full(n, -1, dtype=np.int64)
         row_gid[s_rows] = uniq_gid[np.cumsum(first) - 1]
-        dup_rows = set(s_rows[~first].tolist())  # for ints, equal values <=> equal str(id)
+        # dup row -> its id's text; for ints, equal values <=> equal str(id)
+        dup_text = dict(zip(s_rows[~first].tolist(), map(str, s_ids[~first].tolist()), strict=True))
         del first
 
         # Output order: integer ids numerically, then the other ids by their text; ties by row.
@@ -581,7 +594,7 @@ class _ImageTable:
         rank[s_rows] = np.arange(len(s_rows), dtype=np.int64)
         rank[np.array([r for r, _ in other], dtype=np.int64)] = np.arange(len(s_rows), n, dtype=np.int64)
         bucket_rows = max(_ROW_GROUP, -(-n // _MAX_OPEN_SPILLS))
-        table = _IdTable(n, shard_images, bucket_rows, uniq_ids, uniq_gid, {}, row_gid, rank, dup_rows)
+        table = _IdTable(n, shard_images, bucket_rows, uniq_ids, uniq_gid, {}, row_gid, rank, {})
 
         # Other ids (strings, floats, big ints, ...): Python equality for grouping, str() for duplicates.
         first_by_text: dict[str, int] = {}
@@ -596,7 +609,7 @@ class _ImageTable:
             row_gid[row] = g
             text = f"{iid}"
             if text in first_by_text:
-                dup_rows.add(row)
+                dup_text[row] = text
             else:
                 first_by_text[text] = row
         self._other = []
@@ -608,9 +621,12 @@ class _ImageTable:
                 lo, hi = np.searchsorted(s_ids, int(text), "left"), np.searchsorted(s_ids, int(text), "right")
                 if hi > lo:
                     group = [row, *s_rows[lo:hi].tolist()]
-                    dup_rows.update(r for r in group if r != min(group))
+                    dup_text.update((r, text) for r in group if r != min(group))
 
         del s_ids, s_rows
+        # New ids "<text>#dup<N>" must not be ids of the JSON. They hold a '#', so only the texts of
+        # the non-int64 ids (first_by_text: all of them, once each) can equal one.
+        table.dup_rows = dup_numbers(dup_text, first_by_text)
         # A gid's annotations are spilled to the bucket of the gid's own row; a row of its group that
         # sits in another bucket (a duplicate at a bucket edge; 1.0 ranked after all integers) needs a copy.
         bucket_of_row = rank // bucket_rows
@@ -886,7 +902,7 @@ def _write_shards(root, images: _ImageTable, router: _AnnRouter, dataset: str, m
             image_id, uri, error = image_id.to_pylist(), uri.to_pylist(), error.to_pylist()
             reprs, texts = rows.column("id_repr").to_pylist(), rows.column("id_text").to_pylist()
             for i in dups:
-                image_id[i] = f"{dataset}/{texts[i]}#dup{int(row_no[i])}"
+                image_id[i] = f"{dataset}/{texts[i]}#dup{ids.dup_rows[int(row_no[i])]}"
                 error[i] = f"source: image id {reprs[i]} appears more than once in the COCO JSON"
                 uri[i] = ""
             image_id, uri, error = (pa.array(c, pa.string()) for c in (image_id, uri, error))

@@ -118,6 +118,28 @@ def _dataset_name(explicit: str | None, path: str) -> str:
     return stem or "data"
 
 
+def _list_or_empty(value) -> list:
+    """A JSON field that should be a list: itself, or [] when it is anything else (null, an object)."""
+    return value if isinstance(value, list) else []
+
+
+def dup_numbers(dups: dict[int, str], ids) -> dict[int, int]:
+    """The N of each repeated id's new id ``<id>#dup<N>``: ``dups`` maps a row number to its id's
+    text, ``ids`` holds the text of every id the source has. N is the row number, or the next number
+    after it when that id is taken (by one of ``ids``, or by an earlier row's new id), so a new id
+    never equals another row's id. Rows are numbered as the caller's ``#dup`` ids count them.
+    """
+    out: dict[int, int] = {}
+    made: set[str] = set()
+    for row in sorted(dups):
+        text, n = dups[row], row
+        while f"{text}#dup{n}" in ids or f"{text}#dup{n}" in made:
+            n += 1
+        made.add(f"{text}#dup{n}")
+        out[row] = n
+    return out
+
+
 def folder_rows(src: FolderSource, storage_options: dict | None = None) -> SourceRows:
     fs, root = _fs_path(src.path, storage_options)
     if not fs.isdir(root):
@@ -154,31 +176,54 @@ def coco_rows(src: CocoSource, storage_options: dict | None = None) -> SourceRow
         raise SourceError(f"source.annotations: file not found: {src.annotations}") from None
     except json.JSONDecodeError as e:
         raise SourceError(f"source.annotations: not valid JSON ({e})") from None
+    except UnicodeDecodeError as e:
+        raise SourceError(f"source.annotations: not valid JSON (not UTF-8: {e})") from None
+    except RecursionError:
+        raise SourceError("source.annotations: the JSON nests too deeply to read") from None
     if not isinstance(data, dict) or not isinstance(data.get("images"), list):
         raise SourceError("source.annotations: a COCO JSON needs an `images` list")
     dataset = _dataset_name(src.dataset, src.annotations)
-    categories = check_categories(data.get("categories", []) or [], f"source.annotations ({src.annotations})")
+    # A field that is not a list (null, a number, an object) holds nothing, as for `lift3d index`,
+    # which streams only the items of top-level arrays.
+    categories = check_categories(_list_or_empty(data.get("categories")), f"source.annotations ({src.annotations})")
+    images = [img for img in data["images"] if isinstance(img, dict) and "id" in img]
+    texts = [f"{img['id']}" for img in images]  # what each row's image_id is made of
+    image_ids: set = set()
+    for img in images:
+        try:
+            image_ids.add(img["id"])
+        except TypeError:  # unhashable (a list as id): its row has no annotations, as in the index
+            pass
     by_image: dict = {}
     orphans = 0
-    image_ids = {img["id"] for img in data["images"] if isinstance(img, dict) and "id" in img}
-    for ann in data.get("annotations", []) or []:
+    for ann in _list_or_empty(data.get("annotations")):
         if not isinstance(ann, dict):
             continue
         iid = ann.get("image_id")
-        if iid in image_ids:
+        try:
+            known = iid in image_ids
+        except TypeError:  # unhashable: matches no image
+            known = False
+        if known:
             by_image.setdefault(iid, []).append(ann)
         else:
             orphans += 1
-    rows, seen = [], set()
-    for img in data["images"]:
-        if not isinstance(img, dict) or "id" not in img:
-            continue
+    first_row: dict[str, int] = {}
+    dups: dict[int, str] = {}
+    for n, text in enumerate(texts):
+        if text in first_row:
+            dups[n] = text
+        else:
+            first_row[text] = n
+    dup_number = dup_numbers(dups, first_row)
+    rows = []
+    for n, img in enumerate(images):
         iid = img["id"]
-        row = {"image_id": f"{dataset}/{iid}", "dataset": dataset}
+        row = {"image_id": f"{dataset}/{texts[n]}", "dataset": dataset}
         name = str(img.get("file_name", ""))
         meta = {k: img[k] for k in ("width", "height", "file_name") if k in img}
-        if row["image_id"] in seen:
-            row["image_id"] = f"{dataset}/{iid}#dup{len(seen)}"
+        if n in dup_number:
+            row["image_id"] = f"{dataset}/{texts[n]}#dup{dup_number[n]}"
             row["error"] = f"source: image id {iid!r} appears more than once in the COCO JSON"
         elif not name:
             row["error"] = "source: image has no file_name"
@@ -186,8 +231,11 @@ def coco_rows(src: CocoSource, storage_options: dict | None = None) -> SourceRow
             row["error"] = f"source: file_name {name!r} escapes the image root (absolute or '..')"
         else:
             row["uri"] = _join(src.images, name)
-        seen.add(row["image_id"])
-        row["annotations"] = json.dumps(by_image.get(iid, []))
+        try:
+            anns = by_image.get(iid, [])
+        except TypeError:  # unhashable id
+            anns = []
+        row["annotations"] = json.dumps(anns)
         row["meta"] = json.dumps(meta)
         rows.append(row)
     out = SourceRows(_table(rows), categories)
@@ -227,18 +275,37 @@ def _read_manifest(path: str, storage_options: dict | None) -> list[dict]:
 def manifest_rows(src: ManifestSource, storage_options: dict | None = None) -> SourceRows:
     base = posixpath.dirname(src.path) if "://" in src.path else str(PurePosixPath(src.path).parent)
     dataset = _dataset_name(src.dataset, src.path)
-    rows, seen = [], set()
-    for n, rec in enumerate(_read_manifest(src.path, storage_options)):
-        if not isinstance(rec, dict) or not rec.get("image"):
-            rows.append({"image_id": f"{dataset}/#row{n}", "dataset": dataset, "error": "source: row has no `image`"})
+    recs = _read_manifest(src.path, storage_options)
+    # Each row's id: its own, or `<dataset>/#row<n>` for a row without an image. A repeated id (or a
+    # `#row` id that a real row uses) becomes `<id>#dup<N>`, N chosen so no row's id is reused.
+    ids: list[str | None] = []
+    for rec in recs:
+        has_image = isinstance(rec, dict) and rec.get("image")
+        ids.append(str(rec.get("image_id") or f"{dataset}/{rec['image']!s}") if has_image else None)
+    real = {iid for iid in ids if iid is not None}
+    first: set[str] = set()
+    dups: dict[int, str] = {}
+    for n, iid in enumerate(ids):
+        if iid is None:
+            if f"{dataset}/#row{n}" in real:
+                dups[n] = f"{dataset}/#row{n}"
+        elif iid in first:
+            dups[n] = iid
+        else:
+            first.add(iid)
+    dup_number = dup_numbers(dups, real)
+    rows = []
+    for n, rec in enumerate(recs):
+        if ids[n] is None:
+            iid = f"{dataset}/#row{n}" + (f"#dup{dup_number[n]}" if n in dup_number else "")
+            rows.append({"image_id": iid, "dataset": dataset, "error": "source: row has no `image`"})
             continue
         image = str(rec["image"])
-        iid = str(rec.get("image_id") or f"{dataset}/{image}")
+        iid = ids[n]
         row = {"image_id": iid, "dataset": dataset, "uri": _join(base, image)}
-        if iid in seen:
-            row["image_id"] = f"{iid}#dup{n}"
+        if n in dup_number:
+            row["image_id"] = f"{iid}#dup{dup_number[n]}"
             row["error"] = f"source: image_id {iid!r} appears more than once"
-        seen.add(row["image_id"])
         meta = {}
         for k, v in rec.items():
             if k in ("image", "image_id", "annotations") or v is None or v == "":

@@ -377,3 +377,63 @@ def test_non_integer_category_id_is_a_source_error(tmp_path):
     (tmp_path / "idx" / "categories.json").write_text(json.dumps([{"id": "misc"}]))
     with pytest.raises(SourceError, match=r"idx/categories.json: categories\[0\]"):
         index_rows(str(tmp_path / "idx"))
+
+
+ODD_IDS = {
+    # a repeated id's #dup<row> would be a real id: both readers take the next free number
+    "dup-before-real": ([1, "1#dup2", 1], ["ds/1", "ds/1#dup2", "ds/1#dup3"]),
+    "dup-after-real": ([1, 1, "1#dup1"], ["ds/1", "ds/1#dup2", "ds/1#dup1"]),
+    "dups-chain": ([1, 1, "1#dup1", "1#dup2", 1, "1", "1#dup5"], None),
+    "str-dups": (["a", "a", "a#dup1", "a#dup2", 7, "7#dup4", 7], None),
+    "no-collision": ([3, 1, 3, "x", "x", 3], ["ds/3", "ds/1", "ds/3#dup2", "ds/x", "ds/x#dup4", "ds/3#dup5"]),
+    # "-0" is not the text of 0: not a duplicate
+    "minus-zero": ([0, "-0", "0"], ["ds/0", "ds/-0", "ds/0#dup2"]),
+    # unhashable ids match no annotation (and no other row's id object), but their text still counts
+    "unhashable": (
+        [[1], 2, {"k": 1}, [1], "[1]#dup3"],
+        ["ds/[1]", "ds/2", "ds/{'k': 1}", "ds/[1]#dup4", "ds/[1]#dup3"],
+    ),
+}
+
+
+@pytest.mark.parametrize("case", sorted(ODD_IDS))
+@pytest.mark.parametrize("shard_images", [1, 2, 1000])
+@pytest.mark.parametrize("order", ["images-first", "annotations-first"])
+def test_duplicate_and_odd_ids_match_coco_rows(case, shard_images, order, tmp_path, monkeypatch):
+    monkeypatch.setattr(coco_index, "_ROW_GROUP", 1)  # buckets of 1-2 rows: copies across buckets too
+    monkeypatch.setattr(coco_index, "_MAX_OPEN_SPILLS", 4)
+    ids, want = ODD_IDS[case]
+    images = [{"id": i, "file_name": f"{n}.jpg"} for n, i in enumerate(ids)]
+    anns = [{"id": 100 + n, "image_id": i} for n, i in enumerate(ids + [[1], {"k": 1}, 999])]
+    doc = {"images": images, "annotations": anns, "categories": None}
+    if order == "annotations-first":
+        doc = {"annotations": anns, "categories": None, "images": images}
+    path = tmp_path / "ds.json"
+    path.write_text(json.dumps(doc))
+    build_index(str(path), "/r", str(tmp_path / "idx"), dataset="ds", shard_images=shard_images, progress=False)
+    _assert_same_as_coco_rows(path, str(tmp_path / "idx"), images="/r", dataset="ds")
+    got = index_rows(str(tmp_path / "idx")).table.to_pylist()
+    assert len({r["image_id"] for r in got}) == len(ids)
+    if want is not None:
+        assert sorted(r["image_id"] for r in got) == sorted(want)
+    texts = [f"{i}" for i in ids]
+    firsts = {f"ds/{t}" for n, t in enumerate(texts) if t not in texts[:n]}
+    assert {r["image_id"] for r in got if r["error"] == ""} == firsts  # every first occurrence keeps its id
+
+
+@pytest.mark.parametrize("value", ["null", "5", '"abc"', '{"a": {"id": 1}}'])
+def test_non_list_annotations_or_categories_match_coco_rows(value, tmp_path):
+    path = tmp_path / "ds.json"
+    path.write_text(f'{{"images": [{{"id": 1, "file_name": "a.jpg"}}], "annotations": {value}, "categories": {value}}}')
+    build_index(str(path), "/r", str(tmp_path / "idx"), progress=False)
+    _assert_same_as_coco_rows(path, str(tmp_path / "idx"), images="/r")
+
+
+def test_too_deeply_nested_json_is_a_source_error_in_both_readers(tmp_path):
+    path = tmp_path / "deep.json"
+    deep = json.dumps({"image_id": 1, "x": 0}).replace("0", "[" * 5000 + "]" * 5000)
+    path.write_text(f'{{"images": [{{"id": 1, "file_name": "a.jpg"}}], "annotations": [{deep}]}}')
+    with pytest.raises(SourceError, match="nests too deeply"):
+        build_index(str(path), "/r", str(tmp_path / "idx"), progress=False)
+    with pytest.raises(SourceError, match="nests too deeply"):
+        coco_rows(CocoSource(annotations=str(path), images="/r"))

@@ -171,3 +171,75 @@ def test_non_utf8_file_name_whose_escaped_id_is_taken_is_an_error_row(tmp_path):
     assert out["image_id"][0] == "ds/%FF.png" and out["error"][0] == "" and out["image_bytes"][0] == b"%FF.png"
     assert out["image_id"][1].startswith("ds/%FF.png#")
     assert "%FF.png' is not UTF-8" in out["error"][1] and "rename it" in out["error"][1]
+
+
+def _coco(tmp_path, doc, **kw):
+    (tmp_path / "ds.json").write_text(doc if isinstance(doc, str) else json.dumps(doc))
+    return coco_rows(CocoSource(annotations=str(tmp_path / "ds.json"), images="/r", **kw))
+
+
+@pytest.mark.parametrize(
+    "ids, want",
+    [
+        ([1, 2, 1, 1], ["ds/1", "ds/2", "ds/1#dup2", "ds/1#dup3"]),  # no collision: #dup<row>, as always
+        ([1, "1#dup2", 1], ["ds/1", "ds/1#dup2", "ds/1#dup3"]),  # row 2's #dup2 is a real id: next free N
+        ([1, 1, "1#dup1"], ["ds/1", "ds/1#dup2", "ds/1#dup1"]),  # a later real id keeps its id too
+        ([1, 1, "1#dup1", "1#dup2", 1], ["ds/1", "ds/1#dup3", "ds/1#dup1", "ds/1#dup2", "ds/1#dup4"]),
+    ],
+)
+def test_coco_duplicate_ids_never_take_a_real_id(ids, want, tmp_path):
+    images = [{"id": i, "file_name": f"{n}.jpg"} for n, i in enumerate(ids)]
+    rows = _coco(tmp_path, {"images": images}).table.to_pylist()
+    assert [r["image_id"] for r in rows] == want
+    firsts = [n for n, i in enumerate(ids) if i not in ids[:n]]
+    assert [n for n, r in enumerate(rows) if r["error"] == ""] == firsts  # only the repeats are errors
+    assert all("appears more than once" in r["error"] for n, r in enumerate(rows) if n not in firsts)
+
+
+def test_manifest_duplicate_ids_never_take_a_real_id(tmp_path):
+    rows = [
+        {"image": "a.jpg", "image_id": "x"},
+        {"image": "b.jpg", "image_id": "x#dup2"},
+        {"image": "c.jpg", "image_id": "x"},  # would be x#dup2: taken
+        {"image": "d.jpg", "image_id": "x"},  # x#dup3 is row 2's now
+        {"depth": "no image"},  # m/#row4: a real id below
+        {"image": "e.jpg", "image_id": "m/#row4"},
+        {"image": "f.jpg", "image_id": "y"},
+        {"image": "g.jpg", "image_id": "y"},  # no collision: y#dup7, as always
+    ]
+    (tmp_path / "m.jsonl").write_text("\n".join(json.dumps(r) for r in rows))
+    t = manifest_rows(ManifestSource(path=str(tmp_path / "m.jsonl"))).table.to_pylist()
+    ids = [r["image_id"] for r in t]
+    assert ids == ["x", "x#dup2", "x#dup3", "x#dup4", "m/#row4#dup4", "m/#row4", "y", "y#dup7"]
+    assert [r["error"] == "" for r in t] == [True, True, False, False, False, True, True, False]
+    assert "no `image`" in t[4]["error"] and "more than once" in t[3]["error"]
+
+
+def test_coco_unhashable_ids_match_nothing(tmp_path):
+    images = [{"id": i, "file_name": f"{n}.jpg"} for n, i in enumerate([[1], 2, {"k": 1}])]
+    anns = [{"id": 7, "image_id": [1]}, {"id": 8, "image_id": {"k": 1}}, {"id": 9, "image_id": 2}]
+    src = _coco(tmp_path, {"images": images, "annotations": anns}, dataset="ds")
+    rows = src.table.to_pylist()
+    assert [r["image_id"] for r in rows] == ["ds/[1]", "ds/2", "ds/{'k': 1}"]
+    assert [json.loads(r["annotations"]) for r in rows] == [[], [anns[2]], []]
+    assert [r["error"] for r in rows] == ["", "", ""] and src.orphan_annotations == 2
+
+
+@pytest.mark.parametrize("value", ["null", "5", '"abc"', '{"a": {"id": 1}}'])
+def test_coco_non_list_annotations_or_categories_are_empty(value, tmp_path):
+    doc = f'{{"images": [{{"id": 1, "file_name": "a.jpg"}}], "annotations": {value}, "categories": {value}}}'
+    src = _coco(tmp_path, doc, dataset="ds")
+    assert src.table.to_pylist()[0]["annotations"] == "[]" and src.categories == [] and src.orphan_annotations == 0
+
+
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        (b'{"images": [{"id": 1, "file_name": "\xff.jpg"}]}', "not valid JSON .*not UTF-8"),
+        (b'{"images": [{"id": 1, "x": ' + b"[" * 100_000 + b"]" * 100_000 + b"}]}", "nests too deeply"),
+    ],
+)
+def test_coco_undecodable_json_is_a_source_error(text, message, tmp_path):
+    (tmp_path / "ds.json").write_bytes(text)
+    with pytest.raises(SourceError, match=message):
+        coco_rows(CocoSource(annotations=str(tmp_path / "ds.json"), images="/r"))
