@@ -24,6 +24,20 @@ app = typer.Typer(
 SET_HELP = "Override a config value, e.g. --set stages.metric_depth.batch_size=8 (repeatable)."
 
 
+DEMO_MARKER = ".lift3d-demo"  # in a folder `lift3d demo` made, so that only such a folder is ever replaced
+
+
+def _old_demo_folder(out: Path) -> bool:
+    """A folder an earlier `lift3d demo` made before it left DEMO_MARKER: only its data/ (with the
+    demo's frames.jsonl and truth.json) and lifted/."""
+    names = {p.name for p in out.iterdir()}
+    return (
+        names <= {"data", "lifted"}
+        and (out / "data" / "truth.json").is_file()
+        and (out / "data" / "frames.jsonl").is_file()
+    )
+
+
 def _fail(msg: str, code: int = 2) -> None:
     typer.secho(msg, fg=typer.colors.RED, err=True)
     raise typer.Exit(code)
@@ -61,6 +75,8 @@ def run(
         )
     except (ConfigError, ValueError, runner.StallError) as e:
         _fail(str(e), code=1 if isinstance(e, runner.StallError) else 2)
+    except OSError as e:  # the output root or the source cannot be read or written (permissions, disk full)
+        _fail(f"{type(e).__name__}: {e}", code=1)
     typer.echo(summary.line())
     for reason, n in summary.failures.most_common(10):
         typer.echo(f"  failed ×{n}: {reason}")
@@ -105,8 +121,10 @@ def status(
 
     try:
         st = runner.status(root)
-    except ConfigError as e:
+    except (ConfigError, ValueError) as e:
         _fail(str(e))
+    except OSError as e:
+        _fail(f"{type(e).__name__}: {e}", code=1)
     if as_json:
         typer.echo(json.dumps(st, indent=2))
         return
@@ -248,7 +266,12 @@ def _check_kernels() -> int:
 @app.command()
 def demo(
     n: int = typer.Option(8, "--n", help="Synthetic scenes to render."),
-    out: Path = typer.Option(Path("demo_out"), "--out", help="Folder for the demo's data and outputs."),
+    out: Path = typer.Option(
+        Path("demo_out"),
+        "--out",
+        help="Folder for the demo's data and outputs: a new or empty folder, or one an earlier demo made "
+        "(which is replaced); any other folder is refused, never deleted.",
+    ),
 ) -> None:
     """Render synthetic scenes with known answers, lift them, and compare heights to the truth."""
     import shutil
@@ -257,8 +280,15 @@ def demo(
     from pipeline.config import RunConfig
     from pipeline.demo import demo_config, height_report, write_demo_data
 
-    if out.exists():
+    marker = out / DEMO_MARKER
+    if out.exists() and not out.is_dir():
+        _fail(f"--out {out} is a file, not a folder")
+    if out.is_dir() and any(out.iterdir()):
+        if not (marker.is_file() or _old_demo_folder(out)):
+            _fail(f"--out {out} is a folder the demo did not make and it is not empty: pick a new or empty folder")
         shutil.rmtree(out)
+    out.mkdir(parents=True, exist_ok=True)
+    marker.write_text("made by `lift3d demo`, which replaces this folder on its next run\n")
     data = out / "data"
     write_demo_data(data, n=n)
     cfg = RunConfig.model_validate(demo_config(data, out / "lifted"))

@@ -314,10 +314,12 @@ def open_root(url_or_path: str | os.PathLike[str] | Root, storage_options: Mappi
         raise ValueError("output root is empty")
     if "://" not in text:
         local = os.path.abspath(os.path.expanduser(text))
+        _check_local_folder(local)
         return Root(fs=LocalFileSystem(), fs_root=local, url=local)
     fs, fs_root = fsspec.core.url_to_fs(text, **opts)
     if isinstance(fs, LocalFileSystem):
         fs_root = os.path.abspath(fs_root)
+        _check_local_folder(fs_root)
     if isinstance(fs, MemoryFileSystem) and fs_root.strip("/") == "":
         fs_root = "/"  # memory paths are absolute; its root strips to ''
     if fs_root.strip("/") == "" and not isinstance(fs, LocalFileSystem | MemoryFileSystem):
@@ -326,6 +328,17 @@ def open_root(url_or_path: str | os.PathLike[str] | Root, storage_options: Mappi
 
 
 # ----------------------------------------------------------------------------- local helpers
+def _check_local_folder(path: str) -> None:
+    """ValueError when a local root is, or lies under, something that is not a folder (a file):
+    every later read or write there would fail with NotADirectoryError."""
+    p = path
+    while not os.path.lexists(p) and os.path.dirname(p) != p:
+        p = os.path.dirname(p)
+    if os.path.lexists(p) and not os.path.isdir(p):
+        where = "is" if p == path else f"lies under {p}, which is"
+        raise ValueError(f"root {path} {where} a file, not a folder")
+
+
 _NO_LINK_ERRNOS = {errno.EPERM, errno.ENOTSUP, errno.EOPNOTSUPP, errno.EXDEV, errno.EMLINK}
 
 

@@ -56,3 +56,38 @@ def test_validate_prints_resolved_config_and_hash(tmp_path):
 def test_status_of_a_folder_that_is_no_run(tmp_path):
     res = runner.invoke(app, ["status", str(tmp_path)])
     assert res.exit_code == 2 and "no lift3d run" in res.output
+
+
+def test_demo_never_deletes_a_folder_it_did_not_make(tmp_path):
+    mine = tmp_path / "thesis"
+    mine.mkdir()
+    (mine / "thesis.tex").write_text("years of work")
+    res = runner.invoke(app, ["demo", "--out", str(mine)])
+    assert res.exit_code == 2 and "did not make" in res.output
+    assert (mine / "thesis.tex").read_text() == "years of work"
+    a_file = tmp_path / "notes.txt"
+    a_file.write_text("keep")
+    res = runner.invoke(app, ["demo", "--out", str(a_file)])
+    assert res.exit_code == 2 and "is a file" in res.output and a_file.read_text() == "keep"
+
+
+def test_an_output_root_that_is_a_file_is_a_clean_error(tmp_path):
+    data = tmp_path / "imgs"
+    data.mkdir()
+    out = tmp_path / "out"
+    out.write_text("not a folder")
+    f = _config(tmp_path, {"backend": "fake"})
+    res = runner.invoke(app, ["run", str(f), "--no-progress", "--set", f"source.path={data}", "--set", f"output={out}"])
+    assert res.exit_code == 2 and "is a file, not a folder" in res.output and "Traceback" not in res.output
+    res = runner.invoke(app, ["status", str(out / "sub")])
+    assert res.exit_code == 2 and f"lies under {out}" in res.output
+
+
+def test_unreadable_config_and_bad_set_values_are_clean_errors(tmp_path):
+    f = tmp_path / "c.yaml"
+    f.write_bytes(b"\xff\xfe source: {}")
+    res = runner.invoke(app, ["validate", str(f)])
+    assert res.exit_code == 2 and "not a text (UTF-8) YAML file" in res.output
+    g = _config(tmp_path, {"backend": "fake"})
+    res = runner.invoke(app, ["validate", str(g), "--set", "stages.metric_depth.batch_size=["])
+    assert res.exit_code == 2 and "--set stages.metric_depth.batch_size" in res.output
