@@ -86,6 +86,24 @@ SUMMARY_KEYS = (
     "chamfer_cam_accuracy_m",
     "chamfer_cam_completeness_m",
 )
+# Signed per-frame errors (prediction − truth, or a ratio − 1). Averaging them lets opposite errors
+# cancel, so the summary reports `abs_<key>` (mean and median of |error|, the standard figure) and
+# `<key>_bias` (of the signed values: which way the errors lean) instead of `<key>`.
+SIGNED_KEYS = frozenset(
+    {
+        "raw_scale_err",
+        "depth_scale_err",
+        "calib_scale_err",
+        "focal_rel",
+        "hfov_deg",
+        "vfov_deg",
+        "gravity_roll_deg",
+        "gravity_pitch_deg",
+        "camera_height_err_m",
+    }
+)
+ABLATION_KEYS = ("abs_rel", "delta1", "rmse", "scale_err")
+ABLATION_SIGNED = frozenset({"scale_err"})  # summarized as abs_scale_err and scale_err_bias
 
 
 # ------------------------------------------------------------------ ground truth manifests
@@ -175,7 +193,9 @@ def write_manifest(
 def load_gt_rows(gt_manifest: Path) -> tuple[list[dict], list[dict]]:
     """(rows, categories) of a ground-truth manifest in either format (paths made absolute).
 
-    A JSONL/CSV/Parquet manifest takes its category table from a `categories.json` beside it.
+    A JSONL/CSV/Parquet manifest takes its category table from a `categories.json` beside it. A
+    row the manifest source marks as bad (a cell that is not valid JSON, a repeated id) keeps its
+    reason as `error`; `evaluate` lists such rows as failed instead of evaluating them.
     """
     # Absolute, so relative image paths survive the rewrite into a temporary manifest.
     gt_manifest = Path(gt_manifest).resolve()
@@ -194,6 +214,8 @@ def load_gt_rows(gt_manifest: Path) -> tuple[list[dict], list[dict]]:
         row = {"image_id": r["image_id"], "image": r["uri"], **json.loads(r["meta"] or "{}")}
         if r["annotations"]:
             row["annotations"] = json.loads(r["annotations"])
+        if r["error"]:
+            row["error"] = r["error"]
         rows.append(row)
     return rows, source_rows.categories
 
@@ -224,8 +246,30 @@ def _gt_of_row(batch: dict, i: int) -> dict:
         "K": K_as_3x3(meta["K"]),
         "g_cam": None if g is None else np.asarray(g, dtype=np.float64),
         "camera_height_m": meta.get("camera_height_m"),
-        "boxes_3d": meta.get("boxes_3d") or [],
+        "boxes_3d": _gt_boxes(meta.get("boxes_3d")),
     }
+
+
+def _gt_boxes(value: object) -> list[dict]:
+    """The ground truth's `boxes_3d`: a list of {annotation: index, corners_cam: 8×3}; RowError otherwise."""
+    if value is None:
+        return []
+    if not isinstance(value, list) or not all(isinstance(b, dict) for b in value):
+        raise RowError(
+            "ground-truth `boxes_3d` must be a list of {annotation, corners_cam} objects, got "
+            f"{json.dumps(value, default=str)[:80]}"
+        )
+    for n, b in enumerate(value):
+        ann = b.get("annotation")
+        if isinstance(ann, bool) or not isinstance(ann, int | float) or not float(ann).is_integer():
+            raise RowError(f"ground-truth boxes_3d[{n}]: `annotation` must be an annotation index, got {ann!r}")
+        try:
+            corners = np.asarray(b.get("corners_cam"), dtype=np.float64)
+        except (TypeError, ValueError):
+            corners = np.empty(0)
+        if corners.shape != (8, 3) or not np.all(np.isfinite(corners)):
+            raise RowError(f"ground-truth boxes_3d[{n}]: `corners_cam` must be 8×3 finite metres")
+    return value
 
 
 def _calibration_inputs(batch: dict, i: int) -> tuple[np.ndarray, str, np.ndarray, np.ndarray] | None:
@@ -403,6 +447,20 @@ def ablation_frame(batch: dict, i: int, trims: Sequence[float] = ABLATION_TRIMS)
 
 
 # ------------------------------------------------------------------ the run
+def summarize_frames(frames: Sequence[dict], keys: Sequence[str], signed: frozenset = SIGNED_KEYS) -> dict:
+    """{key: {mean, median, n}} over the frames defining it; a signed key gives `abs_<key>` (of
+    |value|) and `<key>_bias` (of the signed values) instead."""
+    out = {}
+    for k in keys:
+        values = [f.get(k) for f in frames]
+        if k in signed:
+            out[f"abs_{k}"] = metrics.summarize(None if v is None else abs(v) for v in values)
+            out[f"{k}_bias"] = metrics.summarize(values)
+        else:
+            out[k] = metrics.summarize(values)
+    return out
+
+
 def _batches(rows: list[dict], n: int):
     for start in range(0, len(rows), n):
         chunk = rows[start : start + n]
@@ -422,9 +480,11 @@ def evaluate(
     cfg: a run config; its `source` and `output` are ignored, the frames come from gt_manifest
     (either format, see load_gt_rows), `limit` applies. frames: fnmatch patterns on image_id
     (None = all). Returns a JSON-able report: {config_hash, gt, frames: [per-frame metrics],
-    failed: [{image_id, error}], summary: {metric: {mean, median, n}}, ablation (if asked):
-    {per_frame: {image_id: {method: metrics}}, summary: {method: {abs_rel, delta1, ...: {mean,
-    median, n}}}}, wall_s}. NaN (undefined) metrics are null.
+    failed: [{image_id, error}], summary: {metric: {mean, median, n}} (a signed error as
+    `abs_<metric>` of |error| and `<metric>_bias` of the signed values, see SIGNED_KEYS), ablation
+    (if asked): {per_frame: {image_id: {method: metrics}}, summary: {method: {abs_rel, delta1,
+    rmse, abs_scale_err, scale_err_bias: {mean, median, n}}}}, wall_s}. NaN (undefined) metrics
+    are null.
     """
     t0 = time.time()
     if ablation and cfg.stages.relative_depth is None:
@@ -440,6 +500,9 @@ def evaluate(
     if not rows:
         which = f" matching {list(frames)}" if frames else ""
         raise ValueError(f"no frames to evaluate in {gt_manifest}{which}")
+    # Rows the source already rejected (a malformed cell) fail with its reason, as in a run.
+    failed = [{"image_id": str(r["image_id"]), "error": r["error"]} for r in rows if r.get("error")]
+    rows = [r for r in rows if not r.get("error")]
     with tempfile.TemporaryDirectory(prefix="lift3d-eval-") as tmp:
         # Through the manifest source itself, so rows reach the stages exactly as in a run.
         man, cats = write_manifest(rows, Path(tmp), categories)
@@ -456,7 +519,7 @@ def evaluate(
     lift = LiftStage(categories, fusion_method=fusion.method, fusion_trim=fusion.trim, filters=filters)
     decode = DecodeStage()
 
-    per_frame, failed, abl = [], [], {}
+    per_frame, abl = [], {}
     for batch in _batches(src_rows, BATCH_ROWS):
         batch = fetch_batch(batch, cfg.storage_options)
         batch = decode(batch)
@@ -481,17 +544,14 @@ def evaluate(
         "fusion": cfg.fusion.model_dump(),
         "frames": per_frame,
         "failed": failed,
-        "summary": {k: metrics.summarize(f.get(k) for f in per_frame) for k in SUMMARY_KEYS},
+        "summary": summarize_frames(per_frame, SUMMARY_KEYS),
     }
     if ablation:
         methods = list(dict.fromkeys(m for f in abl.values() for m in f))
         report["ablation"] = {
             "per_frame": abl,
             "summary": {
-                m: {
-                    k: metrics.summarize(f[m].get(k) for f in abl.values() if m in f)
-                    for k in ("abs_rel", "delta1", "rmse", "scale_err")
-                }
+                m: summarize_frames([f[m] for f in abl.values() if m in f], ABLATION_KEYS, ABLATION_SIGNED)
                 for m in methods
             },
         }
@@ -515,8 +575,19 @@ def format_report(report: dict, per_frame: bool = True) -> list[tuple[str, list[
     if per_frame:
         for f in report["frames"]:
             body.append([f["image_id"]] + [_fmt(f.get(k), s) for k, _, s in TABLE_COLUMNS])
-    for stat in ("mean", "median"):
-        body.append([stat] + [_fmt(report["summary"][k][stat], s) for k, _, s in TABLE_COLUMNS])
+    summary = report["summary"]
+    for stat in ("mean", "median"):  # of |error| for the signed columns (of the value for the others)
+        body.append(
+            [f"{stat} |·|"]
+            + [
+                _fmt(summary[f"abs_{k}"][stat], s.lstrip("+")) if k in SIGNED_KEYS else _fmt(summary[k][stat], s)
+                for k, _, s in TABLE_COLUMNS
+            ]
+        )
+    body.append(
+        ["bias (signed mean)"]
+        + [_fmt(summary[f"{k}_bias"]["mean"], s) if k in SIGNED_KEYS else "" for k, _, s in TABLE_COLUMNS]
+    )
     tables = [("lift3d eval", heads, body)]
     if report.get("ablation"):
         rows = []
@@ -528,14 +599,24 @@ def format_report(report: dict, per_frame: bool = True) -> list[tuple[str, list[
                     _fmt(s["abs_rel"]["median"], ".4f"),
                     _fmt(s["delta1"]["mean"], ".3f"),
                     _fmt(s["rmse"]["mean"], ".3f"),
-                    _fmt(s["scale_err"]["mean"], "+.4f"),
+                    _fmt(s["abs_scale_err"]["mean"], ".4f"),
+                    _fmt(s["scale_err_bias"]["mean"], "+.4f"),
                     str(s["abs_rel"]["n"]),
                 ]
             )
         tables.append(
             (
                 "fusion ablation (calibrated depth before filtering)",
-                ["method", "AbsRel mean", "AbsRel median", "δ1 mean", "RMSE m", "scale err", "frames"],
+                [
+                    "method",
+                    "AbsRel mean",
+                    "AbsRel median",
+                    "δ1 mean",
+                    "RMSE m",
+                    "|scale err| mean",
+                    "scale bias",
+                    "frames",
+                ],
                 rows,
             )
         )

@@ -19,8 +19,8 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from pipeline.commits import CommitLog, batch_key
-from pipeline.config import ConfigError, IndexSource, RunConfig, config_hash
-from pipeline.sources import check_categories, load_source
+from pipeline.config import CocoSource, ConfigError, IndexSource, ManifestSource, RunConfig, config_hash
+from pipeline.sources import SourceError, check_categories, load_source
 from pipeline.storage import open_root
 from pipeline.writer import index_part_path, read_run_json, write_index_part, write_run_json, write_scene
 
@@ -281,9 +281,39 @@ def _check_hash(cfg: RunConfig, run_json: dict, h: str) -> None:
     )
 
 
+def _annotated_rows(annotations: pa.ChunkedArray | pa.Array) -> int:
+    """How many `annotations` cells hold at least one annotation (not null, "" or an empty list)."""
+    bare = pc.replace_substring_regex(pc.fill_null(annotations, ""), pattern=r"\s+", replacement="")
+    return int(pc.sum(pc.invert(pc.is_in(bare, value_set=pa.array(["", "[]"], pa.string())))).as_py() or 0)
+
+
+def _check_category_table(cfg: RunConfig, n_annotated: int, what: str, categories: list) -> None:
+    """Refuse a source whose rows carry annotations but which has no category table: the lift would
+    label every point with segment -1 (no category) without saying so."""
+    if n_annotated == 0 or categories:
+        return
+    src = cfg.source
+    if isinstance(src, ManifestSource):
+        how = (
+            "set `source.categories` to a JSON file of the COCO categories the annotations' "
+            'category_id refer to ([{id, name}, ...] or {"categories": [...]})'
+        )
+    elif isinstance(src, CocoSource):
+        how = f"add the `categories` list ([{{id, name}}, ...]) to {src.annotations}"
+    elif isinstance(src, IndexSource):
+        how = f"rebuild the index (`lift3d index`) from a COCO JSON whose `categories` list is not empty ({src.path})"
+    else:
+        how = "give the source a category table"
+    raise SourceError(
+        f"source: {n_annotated} {what} but the source has no category table, so every point of "
+        f"those images would get segment -1; {how}"
+    )
+
+
 def _plan_table(cfg: RunConfig, state, retry_failed: bool, h: str) -> InputPlan:
     src = load_source(cfg.source, cfg.storage_options)
     table = src.table
+    _check_category_table(cfg, _annotated_rows(table["annotations"]), "row(s) carry annotations", src.categories)
     summary = RunSummary(output=cfg.output, config_hash=h, total=table.num_rows)
     skip = state.ids_to_skip(retry_failed)
     if skip:
@@ -301,6 +331,7 @@ def _plan_table(cfg: RunConfig, state, retry_failed: bool, h: str) -> InputPlan:
 
 def _plan_index(cfg: RunConfig, state, retry_failed: bool, h: str) -> InputPlan:
     from pipeline.coco_index import list_shards
+    from pipeline.coco_index import read_index as read_coco_index
 
     so = cfg.storage_options
     shards = list_shards(cfg.source.path, so)
@@ -314,6 +345,9 @@ def _plan_index(cfg: RunConfig, state, retry_failed: bool, h: str) -> InputPlan:
     attempts = {k: v for k, v in state.attempts.items() if k in state.failed} if retry_failed else {}
     root = open_root(cfg.source.path, so)
     categories = check_categories(json.loads(root.read_bytes("categories.json")), f"{cfg.source.path}/categories.json")
+    # index.json counts each shard's annotations (those attached to an image row; orphans are not)
+    n_annotated = sum(int(s.get("annotations") or 0) for s in read_coco_index(cfg.source.path, so)["shards"])
+    _check_category_table(cfg, n_annotated, "annotation(s) are attached to its images", categories)
     return InputPlan(None, shards, todo, summary, attempts, categories, skip)
 
 

@@ -26,6 +26,10 @@ from pipeline.config import CocoSource, FolderSource, IndexSource, ManifestSourc
 FILE_COLUMNS = ("depth", "depth_rel", "depth_metric")
 """Manifest columns that name files (fetched as `<name>_bytes` before the stages run)."""
 
+JSON_COLUMNS = ("K", "K_alt", "g_cam", "boxes_3d")
+"""Manifest columns holding a JSON value: a text cell (a CSV's, or a string in any format) is decoded;
+one that is not valid JSON fails its row."""
+
 EXACT_URI = "exact_uri"
 """Meta key of a folder row whose file name is not valid UTF-8: the uri with the name's own bytes
 (lone surrogates, as os.fsdecode gives them; JSON spells them as \\udcXX escapes). `uri` and
@@ -310,7 +314,7 @@ def manifest_rows(src: ManifestSource, storage_options: dict | None = None) -> S
         for k, v in rec.items():
             if k in ("image", "image_id", "annotations") or v is None or v == "":
                 continue
-            if isinstance(v, str) and k in ("K", "g_cam"):
+            if isinstance(v, str) and k in JSON_COLUMNS:
                 try:
                     v = json.loads(v)
                 except json.JSONDecodeError as e:

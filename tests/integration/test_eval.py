@@ -8,6 +8,7 @@
 
 from __future__ import annotations
 
+import csv
 import json
 
 import numpy as np
@@ -16,7 +17,7 @@ import pytest
 from operators.geometry.fusion import METHODS_FOR_KIND
 from pipeline import rgbd_readers
 from pipeline.config import ConfigError, load_config
-from pipeline.eval import eval_command, evaluate, load_gt_rows, write_manifest
+from pipeline.eval import eval_command, evaluate, format_report, load_gt_rows, write_manifest
 
 SUN = ["mmdet3d_sunrgbd_tests/*"]
 # One frame per dataset family: TUM, NYU v2, KITTI raw (semi-dense), SUN RGB-D.
@@ -127,6 +128,13 @@ def test_relative_depth_calibrated_against_noisy_metric(gt):
     for method, m in s.items():
         if method != "metric_only":
             assert m["abs_rel"]["n"] == 4 and m["abs_rel"]["mean"] < 0.5 * raw_abs_rel, method
+        # the scale error is signed per frame: summarized as |error| and, apart, its signed bias
+        per_frame = [f[method]["scale_err"] for f in r["ablation"]["per_frame"].values()]
+        assert m["abs_scale_err"]["mean"] == pytest.approx(np.mean(np.abs(per_frame))), method
+        assert m["scale_err_bias"]["mean"] == pytest.approx(np.mean(per_frame)), method
+        assert "scale_err" not in m, method
+    title, heads, rows = format_report(r)[1]
+    assert "|scale err| mean" in heads and len(rows) == len(s)
 
 
 def test_affine_disparity_needs_the_disparity_fit(gt):
@@ -190,3 +198,76 @@ def test_eval_command_writes_strict_json(gt, tmp_path, capsys):
     assert "lift3d eval" in capsys.readouterr().out
     # ablation without a relative stage is a usage error
     assert eval_command(cfg, gt, None, True, [], frames=None) == 2
+
+
+def _write_csv(path, rows, cols):
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, cols)
+        w.writeheader()
+        for r in rows:
+            w.writerow({c: json.dumps(r[c]) if isinstance(r[c], list | dict) else r[c] for c in cols})
+
+
+def test_csv_manifest_with_boxes_3d(gt, tmp_path):
+    # CSV cells are text: boxes_3d (like K and g_cam) is decoded as JSON; a malformed cell fails its row.
+    rows, cats = load_gt_rows(gt)
+    rows = [r for r in rows if r["image_id"].startswith("mmdet3d_sunrgbd_tests/00000")][:2]
+    assert len(rows) == 2 and all(r["boxes_3d"] for r in rows)
+    cols = ["image_id", "image", "depth", "depth_scale", "K", "g_cam", "camera_height_m", "annotations", "boxes_3d"]
+    rows[1] = {**rows[1], "boxes_3d": json.dumps(rows[1]["boxes_3d"])[:-5]}  # cut short: not JSON
+    _write_csv(tmp_path / "gt.csv", rows, cols)
+    (tmp_path / "categories.json").write_text(json.dumps({"categories": cats}))
+    stages = {**INPUT, "gravity": {"backend": "input", "column": "g_cam"}}
+    r = evaluate(_cfg(stages), tmp_path / "gt.csv")
+    assert [f["image_id"] for f in r["frames"]] == [rows[0]["image_id"]], r["failed"]
+    f = r["frames"][0]
+    assert f["n_boxes"] == len(rows[0]["boxes_3d"]) and f["box_iou"] > 0.05
+    assert [x["image_id"] for x in r["failed"]] == [rows[1]["image_id"]]
+    assert "column `boxes_3d` is not valid JSON" in r["failed"][0]["error"]
+
+
+@pytest.mark.parametrize("boxes", [{"annotation": 0}, ["not a box"], [{"annotation": "first", "corners_cam": []}]])
+def test_malformed_boxes_3d_fails_its_frame(gt, tmp_path, boxes):
+    rows, cats = load_gt_rows(gt)
+    rows = [r for r in rows if r["image_id"] == "mmdet3d_sunrgbd_tests/000001"]
+    rows[0]["boxes_3d"] = boxes
+    manifest, _ = write_manifest(rows, tmp_path, cats)
+    r = evaluate(_cfg({**INPUT, "gravity": {"backend": "input", "column": "g_cam"}}), manifest)
+    assert not r["frames"] and len(r["failed"]) == 1
+    assert r["failed"][0]["error"].startswith("eval: ground-truth") and "boxes_3d" in r["failed"][0]["error"]
+
+
+def test_summary_reports_absolute_errors_not_signed_means(gt, tmp_path):
+    # Focal 10 % too long on one frame and 10 % too short on the other: the errors must not cancel.
+    rows, cats = load_gt_rows(gt)
+    rows = [r for r in rows if r["image_id"] in ("mmdet3d_sunrgbd_tests/000001", "mmdet3d_sunrgbd_tests/000002")]
+    for r, factor in zip(rows, (1.1, 0.9), strict=True):
+        K = np.array(r["K"], dtype=np.float64)
+        K[0, 0] *= factor
+        K[1, 1] *= factor
+        r["K_mod"] = K.tolist()
+    manifest, _ = write_manifest(rows, tmp_path, cats)
+    stages = {
+        **INPUT,
+        "intrinsics": {"backend": "input", "column": "K_mod"},
+        "gravity": {"backend": "fake", "column": "g_cam", "options": {"noise_deg": 3.0}},
+    }
+    r = evaluate(_cfg(stages), manifest)
+    assert len(r["frames"]) == 2, r["failed"]
+    focal = sorted(f["focal_rel"] for f in r["frames"])  # per frame: still signed
+    assert focal == pytest.approx([-0.1, 0.1], abs=1e-9)
+    s = r["summary"]
+    assert "focal_rel" not in s and "hfov_deg" not in s  # no signed mean under the error's own name
+    assert s["abs_focal_rel"]["mean"] == pytest.approx(0.1, abs=1e-9)
+    assert s["abs_focal_rel"]["median"] == pytest.approx(0.1, abs=1e-9) and s["abs_focal_rel"]["n"] == 2
+    assert abs(s["focal_rel_bias"]["mean"]) < 1e-9
+    hfov = [abs(f["hfov_deg"]) for f in r["frames"]]
+    assert s["abs_hfov_deg"]["mean"] == pytest.approx(np.mean(hfov)) and s["abs_hfov_deg"]["mean"] > 4.0
+    for k in ("vfov_deg", "gravity_roll_deg", "gravity_pitch_deg", "camera_height_err_m"):
+        values = [abs(f[k]) for f in r["frames"]]
+        assert s[f"abs_{k}"]["mean"] == pytest.approx(np.mean(values)), k
+        assert s[f"{k}_bias"]["mean"] == pytest.approx(np.mean([f[k] for f in r["frames"]])), k
+    assert s["gravity_deg"]["mean"] == pytest.approx(3.0, abs=1e-6)  # unsigned: as before
+    table = {row[0]: row for row in format_report(r)[0][2]}
+    col = format_report(r)[0][1].index("focal")
+    assert table["mean |·|"][col] == "0.100" and table["bias (signed mean)"][col] in ("+0.000", "-0.000")

@@ -99,3 +99,64 @@ def test_root_hashed_with_relative_paths_before_the_rule_still_continues(demo, t
     other["fusion"] = {"method": "median_ratio"}
     with pytest.raises(ConfigError, match=f"config hash {old}"):
         runner.plan_input(RunConfig.model_validate(other), False, False)
+
+
+def _no_categories(cfg: dict, tmp_path, annotations: bool) -> dict:
+    """The demo config with its manifest's category table dropped (and, if asked, its annotations)."""
+    out = json.loads(json.dumps(cfg))
+    out["source"].pop("categories")
+    if not annotations:
+        man = tmp_path / "data" / "frames.jsonl"
+        rows = [json.loads(line) for line in man.read_text().splitlines()]
+        for n, row in enumerate(rows):
+            row["annotations"] = ["", "[ ]", None][n % 3]
+        man.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    return out
+
+
+def test_annotations_without_a_category_table_are_refused(demo, tmp_path):
+    # Without categories every point would silently get segment -1: refuse before anything runs.
+    cfg = RunConfig.model_validate(_no_categories(demo, tmp_path, annotations=True))
+    with pytest.raises(SourceError, match=r"2 row\(s\) carry annotations .*set `source.categories`"):
+        runner.plan_input(cfg, False, False)
+    assert not (tmp_path / "out" / "run.json").exists()
+
+
+def test_a_source_without_annotations_needs_no_category_table(demo, tmp_path):
+    cfg = RunConfig.model_validate(_no_categories(demo, tmp_path, annotations=False))
+    assert runner.plan_input(cfg, False, False).n_todo == 2
+
+
+def _coco(tmp_path, annotations: list, categories: list) -> str:
+    (tmp_path / "imgs").mkdir(exist_ok=True)
+    images = [{"id": 1, "file_name": "a.png", "width": 8, "height": 8}, {"id": 2, "file_name": "b.png"}]
+    coco = {"images": images, "annotations": annotations, "categories": categories}
+    path = tmp_path / "coco.json"
+    path.write_text(json.dumps(coco))
+    return str(path)
+
+
+ANN = {"id": 7, "image_id": 1, "category_id": 1, "bbox": [1, 1, 4, 4], "area": 16, "iscrowd": 0}
+
+
+@pytest.mark.parametrize("via_index", [False, True])
+@pytest.mark.parametrize(
+    "annotations, categories, refused",
+    [([ANN], [], True), ([ANN], [{"id": 1, "name": "box"}], False), ([], [], False)],
+)
+def test_coco_and_index_sources_with_annotations_need_categories(tmp_path, annotations, categories, refused, via_index):
+    from pipeline.coco_index import build_index
+
+    coco = _coco(tmp_path, annotations, categories)
+    if via_index:
+        build_index(coco, str(tmp_path / "imgs"), str(tmp_path / "idx"), progress=False)
+        source = {"type": "index", "path": str(tmp_path / "idx")}
+    else:
+        source = {"type": "coco", "annotations": coco, "images": str(tmp_path / "imgs")}
+    cfg = RunConfig.model_validate({**demo_config(tmp_path, tmp_path / "out"), "source": source})
+    if refused:
+        with pytest.raises(SourceError, match="no category table.*`categories`"):
+            runner.plan_input(cfg, False, False)
+        assert not (tmp_path / "out" / "run.json").exists()
+    else:
+        assert runner.plan_input(cfg, False, False).n_todo == 2

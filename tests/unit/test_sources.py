@@ -1,5 +1,6 @@
 """Sources: folder (local and memory://), manifest paths, COCO rows."""
 
+import csv
 import json
 
 import fsspec
@@ -79,6 +80,23 @@ def test_manifest_bad_K_or_g_cam_cell_fails_only_its_row(tmp_path):
     assert t[0]["error"] == "" and json.loads(t[0]["meta"])["K"] == [500, 500, 48, 36]
     assert t[1]["error"].startswith("source: column `K` is not valid JSON") and "[500,500,48" in t[1]["error"]
     assert t[2]["error"].startswith("source: column `g_cam` is not valid JSON") and "'up'" in t[2]["error"]
+
+
+def test_manifest_boxes_3d_and_K_alt_text_cells_are_json(tmp_path):
+    # A CSV ground-truth manifest (`lift3d eval --gt x.csv`) spells every list as text.
+    box = {"annotation": 0, "corners_cam": [[0.0, 0.0, 1.0]] * 8}
+    K, K_alt = "[500,500,48,36]", "[510,510,48,36]"
+    with open(tmp_path / "m.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["image", "K", "K_alt", "boxes_3d"])
+        w.writerow(["a.png", K, K_alt, json.dumps([box])])
+        w.writerow(["b.png", K, K_alt, '[{"annotation": 0'])
+        w.writerow(["c.png", K, "[510,", ""])
+    t = manifest_rows(ManifestSource(path=str(tmp_path / "m.csv"))).table.to_pylist()
+    meta = json.loads(t[0]["meta"])
+    assert t[0]["error"] == "" and meta["boxes_3d"] == [box] and meta["K_alt"] == [510, 510, 48, 36]
+    assert t[1]["error"].startswith("source: column `boxes_3d` is not valid JSON"), t[1]["error"]
+    assert t[2]["error"].startswith("source: column `K_alt` is not valid JSON") and "'[510,'" in t[2]["error"]
 
 
 @pytest.mark.parametrize("bad_id", ["misc", None, 1.5, True, [1]])
