@@ -199,6 +199,19 @@ def _lift_write(batch: dict, output: str, storage_options: dict, lift_kwargs: di
     kwargs["filters"] = FilterConfig(**kwargs.pop("filters"))
     stage = LiftStage(**kwargs)
     ids = [str(x) for x in batch["image_id"]]
+    key = batch_key(ids, attempt=max(int(attempts.get(i, 0)) + 1 for i in ids))
+    log = CommitLog(root)
+    marker = log.marker_path(key)
+    if root.exists(marker):
+        # Ray re-ran a task that had already committed (its worker died after the marker): the first
+        # commit stands, so report it rather than rewrite scenes and the index part it lists.
+        done = log.read_table(paths=[marker]).to_pydict()
+        by_id = dict(zip(done["image_id"], zip(done["status"], done["reason"], strict=True), strict=True))
+        return {
+            "image_id": np.array(ids, dtype=object),
+            "status": np.array([by_id[i][0] for i in ids], dtype=object),
+            "reason": np.array([by_id[i][1] or "" for i in ids], dtype=object),
+        }
     records, index_rows = [], []
     for i, scene, err in stage.scenes(batch):
         att = int(attempts.get(ids[i], 0)) + 1
@@ -209,11 +222,9 @@ def _lift_write(batch: dict, output: str, storage_options: dict, lift_kwargs: di
                 scene, err = None, f"write: {type(e).__name__}: {e}"
         status = "ok" if scene is not None else "failed"
         records.append({"image_id": ids[i], "status": status, "reason": err or None, "attempts": att})
-    key = batch_key(ids, attempt=max(r["attempts"] for r in records))
-    log = CommitLog(root)
     if index_rows:
         write_index_part(root, index_rows, key)
-    elif not root.exists(log.marker_path(key)):
+    else:
         # Every image failed. An attempt at this same batch killed before its marker may have left
         # a part under this key, which the marker written now would make count (read_index).
         root.remove_many([index_part_path(key)])

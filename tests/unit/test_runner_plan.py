@@ -52,6 +52,23 @@ def test_all_failed_retry_of_a_committed_task_keeps_its_part(tmp_path):
     assert CommitLog(root).load().done == set(ids)
 
 
+def test_retry_of_a_committed_task_reports_the_commit_and_rewrites_nothing(tmp_path):
+    # Ray re-runs a task whose worker died after its marker: a rerun that now fails (say, the
+    # storage blinked) must neither replace the committed part nor disagree with the marker.
+    ids = ["d/a", "d/b"]
+    root = open_root(str(tmp_path))
+    key = batch_key(ids)
+    write_index_part(root, [_index_row("d/a")], key)
+    CommitLog(root).commit(
+        key, [{"image_id": "d/a", "status": "ok"}, {"image_id": "d/b", "status": "failed", "reason": "x"}]
+    )
+    before = sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*"))
+    out = runner._lift_write(_failed_batch(ids), str(tmp_path), {}, LIFT_KWARGS, {})
+    assert list(out["status"]) == ["ok", "failed"] and list(out["reason"]) == ["", "x"]
+    assert sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*")) == before
+    assert read_index(root)["image_id"].to_pylist() == ["d/a"]
+
+
 @pytest.fixture
 def demo(tmp_path):
     write_demo_data(tmp_path / "data", n=2, width=96, height=72, visibility=False)
