@@ -113,14 +113,22 @@ def submit(
 
 @app.command()
 def status(
-    root: str = typer.Argument(..., help="Output root (path or URL) of a run."),
+    root: str = typer.Argument(
+        ...,
+        help="Output root (path or URL) of a run, or the run's config YAML: its output and storage_options "
+        "are used (an S3-compatible endpoint set only in the config needs this).",
+    ),
     as_json: bool = typer.Option(False, "--json", help="Print JSON."),
 ) -> None:
     """Done / failed (by reason) / remaining counts of an output root."""
     from pipeline import runner
 
     try:
-        st = runner.status(root)
+        storage_options = None
+        if root.lower().endswith((".yaml", ".yml")) and Path(root).is_file():
+            cfg = load_config(root)
+            root, storage_options = cfg.output, cfg.storage_options
+        st = runner.status(root, storage_options)
     except (ConfigError, ValueError) as e:
         _fail(str(e))
     except OSError as e:

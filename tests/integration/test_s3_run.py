@@ -45,3 +45,16 @@ def test_run_and_resume_with_source_and_output_on_s3(ray_local, s3_endpoint, tmp
     assert fs.exists("lift3d-out/run1/run.json")
     third = runner.run(full, progress=False)
     assert (third.ok, third.skipped_done) == (0, 12)
+
+    # `lift3d status` of a root whose S3 endpoint is set only in the config: given the config file.
+    import yaml
+    from typer.testing import CliRunner
+
+    from pipeline.cli import app
+
+    cfg_file = tmp_path / "run.yaml"
+    cfg_file.write_text(yaml.safe_dump(raw))
+    res = CliRunner().invoke(app, ["status", str(cfg_file), "--json"])
+    assert res.exit_code == 0, res.output
+    st = json.loads(res.output)
+    assert (st["done"], st["failed"], st["remaining"]) == (12, 0, 0)
