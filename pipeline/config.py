@@ -345,6 +345,8 @@ def _format_error(err: ValidationError, raw: dict) -> str:
                     f" — did you mean {close[0]!r}?" if close else f" — allowed: {', '.join(parent_model.model_fields)}"
                 )
             lines.append(f"  {loc}: unknown key{hint}")
+        elif e["type"] == "union_tag_not_found":  # a source without `type:`
+            lines.append(f"  {loc}: needs `type:` — one of folder, coco, manifest, index")
         else:
             msg = e["msg"].removeprefix("Value error, ")
             got = f" (got {e['input']!r})" if e["type"] not in ("missing",) and not isinstance(e["input"], dict) else ""

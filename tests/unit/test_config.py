@@ -146,3 +146,8 @@ def test_impossible_resource_requests_are_named():
     raw["stages"]["metric_depth"]["resources"] = {"num_gpus": 1.5}
     with pytest.raises(ConfigError, match="whole number"):
         load_config(raw)
+
+
+def test_a_source_without_type_says_which_types_exist():
+    with pytest.raises(ConfigError, match="source: needs `type:` — one of folder, coco, manifest, index"):
+        load_config({"source": {"path": "x"}, "output": "o", "stages": {"metric_depth": {"backend": "fake"}}})
