@@ -242,10 +242,12 @@ def doctor() -> None:
             typer.echo(f"{what:>24}: importable")
         except Exception as e:  # noqa: BLE001 - doctor reports any import failure verbatim
             typer.echo(f"{what:>24}: not available ({type(e).__name__}: {str(e)[:80]})")
+    from operators.backends.base import TEST_BACKENDS
     from pipeline.config import BACKENDS
 
     for stage, names in BACKENDS.items():
-        typer.echo(f"{'backends ' + stage:>24}: {', '.join(names) or '(none yet)'}")
+        shown = [n for n in names if n not in TEST_BACKENDS]
+        typer.echo(f"{'backends ' + stage:>24}: {', '.join(shown) or '(none yet)'}")
     if problems:
         raise typer.Exit(1)
 

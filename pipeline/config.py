@@ -16,7 +16,7 @@ from typing import Annotated, Any, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from operators.backends.base import MODEL_BACKENDS
+from operators.backends.base import MODEL_BACKENDS, TEST_BACKENDS
 from operators.geometry.fusion import DEFAULT_METHOD_FOR_KIND, METHODS, METHODS_FOR_KIND, RELATIVE_KINDS
 
 
@@ -142,8 +142,9 @@ class Stages(_Strict):
         for name, known in BACKENDS.items():
             stage = getattr(self, name)
             if stage is not None and stage.backend not in known:
+                shown = [b for b in known if b not in TEST_BACKENDS]
                 hint = (
-                    f"; available: {', '.join(known)}" if known else " (no backend for this stage yet: set it to null)"
+                    f"; available: {', '.join(shown)}" if shown else " (no backend for this stage yet: set it to null)"
                 )
                 raise ValueError(f"stages.{name}.backend: unknown backend {stage.backend!r}{hint}")
         return self

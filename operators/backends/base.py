@@ -88,11 +88,17 @@ MODEL_BACKENDS: dict[str, dict[str, str]] = {
 }
 
 
+TEST_BACKENDS = frozenset({"crashtest"})
+"""Backends for the test suite: accepted in configs, left out of the lists users are shown."""
+
+
 def load_backend(stage: str, spec: dict) -> Backend:
     """Build the model backend named by spec["backend"] for `stage`."""
     table = MODEL_BACKENDS.get(stage, {})
     if spec.get("backend") not in table:
-        raise ValueError(f"{stage}: no model backend {spec.get('backend')!r}; available: {sorted(table)}")
+        raise ValueError(
+            f"{stage}: no model backend {spec.get('backend')!r}; available: {sorted(set(table) - TEST_BACKENDS)}"
+        )
     module, cls = table[spec["backend"]].split(":")
     return getattr(importlib.import_module(module), cls)(dict(spec, stage=stage))
 

@@ -24,6 +24,7 @@ def test_doctor_reports_that_pipeline_is_ours():
     assert res.exit_code == 0, res.output
     assert "import pipeline: ok" in res.output and "backends metric_depth" in res.output
     assert "lifting kernels: ready in" in res.output and "numba cache:" in res.output
+    assert "crashtest" not in res.output  # a test-suite backend, not offered to users
 
 
 def _config(tmp_path, metric_depth: dict):
