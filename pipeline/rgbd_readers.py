@@ -156,12 +156,21 @@ def read_nyu_raw_pgm(path: Path) -> np.ndarray:
     return np.frombuffer(payload, dtype="<u2").reshape(h, w).copy()
 
 
+NYU_MAX_DEPTH_M = 10.0
+"""The NYU toolbox's maxDepth (depth_rel2depth_abs clamps to it); raw values just under 1092.5 map
+to hundreds of metres, far beyond the Kinect's range."""
+
+
 def decode_nyu_disparity(raw: np.ndarray) -> np.ndarray:
-    """NYU v2 raw disparity -> (H, W) float32 metres = 351.3 / (1092.5 − raw); 2047 = invalid (0)."""
+    """NYU v2 raw disparity -> (H, W) float32 metres = 351.3 / (1092.5 − raw); 2047 = invalid (0).
+
+    Depths beyond NYU_MAX_DEPTH_M are invalid (0) too: the toolbox clamps them to 10 m, which would
+    put a false wall there."""
     r = np.asarray(raw, dtype=np.float64)
     ok = (r < 2047) & (r < 1092.5)
     with np.errstate(divide="ignore"):
-        return np.where(ok, 351.3 / (1092.5 - r), 0.0).astype(np.float32)
+        d = np.where(ok, 351.3 / (1092.5 - r), 0.0)
+    return np.where(d <= NYU_MAX_DEPTH_M, d, 0.0).astype(np.float32)
 
 
 # ---------------------------------------------------------------------------------------------

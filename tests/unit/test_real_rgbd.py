@@ -166,6 +166,14 @@ def test_nyu_raw_disparity_decoding_matches_derived(root):
     assert np.abs(m * 1000.0 - derived_mm).max() <= 0.5
 
 
+def test_nyu_raw_values_beyond_the_sensor_range_are_invalid():
+    # 351.3 / (1092.5 − raw): 1057 is 9.9 m; 1058 would be 10.2 m and 1092 is 703 m (the toolbox clamps
+    # those to 10 m; a false wall there is worse than a hole).
+    m = rf.decode_nyu_disparity(np.array([[0, 1057, 1058, 1092, 1093, 2047]], np.uint16))
+    assert m[0, 0] == pytest.approx(351.3 / 1092.5) and m[0, 1] == pytest.approx(351.3 / 35.5)
+    assert (m[0, 2:] == 0).all()
+
+
 @pytest.mark.parametrize("fid", SUN_IDS)
 def test_sunrgbd_backproject_matches_dataset_points(root, fid):
     """Depth PNG + 0-based K + Rtilt reproduce the dataset's own upright cloud (depth/N.mat)."""
