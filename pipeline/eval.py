@@ -360,8 +360,10 @@ def evaluate_frame(batch: dict, i: int, scene: dict, filters: FilterConfig, cham
     inputs = _calibration_inputs(batch, i)
     if inputs is not None and cal.get("method") not in (None, "metric_only"):
         rel, kind, _, valid = inputs
-        try:  # the scale the same method fits on the true depth: what a perfect metric map would give
-            oracle = calibrate(rel, kind, gdepth, valid & (gdepth > 0), method=cal["method"])
+        try:  # the scale the same method (and trim) fits on the true depth: what a perfect metric map would give
+            oracle = calibrate(
+                rel, kind, gdepth, valid & (gdepth > 0), method=cal["method"], trim=float(cal.get("trim") or 0.0)
+            )
             out["calib_scale_err"] = metrics.relative_error(out["calib_scale"], oracle.scale)
         except GeometryError as e:
             out["calib_scale_note"] = f"oracle fit failed: {e}"

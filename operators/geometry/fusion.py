@@ -52,7 +52,8 @@ class Calibration:
     scale, shift: the fitted model's parameters (shift 0 for scale-only methods); in disparity
     space for `disparity_scale_shift`.
     abs_rel: mean |d_cal − d_metric| / d_metric over the fit pixels (the quality figure).
-    n_fit: pixels used by the final fit.
+    n_fit: pixels used by the final fit. trim: the fraction of worst-fitting pixels dropped before
+    the refit (0: none).
     """
 
     depth_m: np.ndarray
@@ -63,6 +64,7 @@ class Calibration:
     kind: str
     abs_rel: float
     n_fit: int
+    trim: float = 0.0
 
     def record(self) -> dict:
         """The JSON-able summary written with every scene."""
@@ -73,6 +75,7 @@ class Calibration:
             "shift": self.shift,
             "abs_rel_vs_metric": self.abs_rel,
             "n_fit_pixels": self.n_fit,
+            "trim": self.trim,
         }
 
 
@@ -194,4 +197,4 @@ def calibrate(
                 f"disparity fit makes {lost:.0%} of the valid pixels negative: the relative map is "
                 "probably not affine-invariant disparity"
             )
-    return Calibration(out, out_valid, scale, shift, method, kind, float(abs_rel_sum / n_fit), int(n_fit))
+    return Calibration(out, out_valid, scale, shift, method, kind, float(abs_rel_sum / n_fit), int(n_fit), trim)

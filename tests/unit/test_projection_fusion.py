@@ -187,3 +187,10 @@ def test_lift_stage_drops_what_the_relative_model_marks_invalid():
     [(_, scene, err)] = list(LiftStage(filters=FilterConfig(edge_rtol=None, flying_rtol=None)).scenes(batch))
     assert not err
     assert not scene["depth_mm"][:10].any() and scene["depth_mm"][10:].all()
+
+
+def test_the_calibration_record_says_which_trim_was_used():
+    # camera.json's calibration names the trim, so `lift3d eval` fits its oracle scale the same way.
+    true = _depth()
+    assert calibrate(true / 2, "scale_invariant_depth", true).record()["trim"] == 0.0
+    assert calibrate(true / 2, "scale_invariant_depth", true, trim=0.1).record()["trim"] == 0.1
