@@ -378,6 +378,7 @@ def check_categories(items, where: str) -> list[dict]:
     if not isinstance(items, list):
         raise SourceError(f"{where}: `categories` must be a list, got {type(items).__name__}")
     categories = []
+    first: dict[int, int] = {}
     for n, c in enumerate(items):
         if not isinstance(c, dict) or "id" not in c:
             continue
@@ -386,6 +387,10 @@ def check_categories(items, where: str) -> list[dict]:
                 f"{where}: categories[{n}] {json.dumps(c, default=str)[:200]} has id {c['id']!r}; "
                 "category ids must be integers"
             )
+        cid = int(float(c["id"])) if isinstance(c["id"], float) else int(c["id"])
+        if cid in first:  # which name would the points of that id get?
+            raise SourceError(f"{where}: categories[{n}] repeats the id {cid} of categories[{first[cid]}]")
+        first[cid] = n
         categories.append(c)
     return categories
 

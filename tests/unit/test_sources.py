@@ -120,6 +120,15 @@ def test_integer_like_category_ids_are_kept(tmp_path):
     assert src.categories == [{"id": 1}, {"id": 2.0}, {"id": "3"}]
 
 
+def test_a_repeated_category_id_is_a_source_error(tmp_path):
+    # Two names for one id: the points of that id could carry either; refuse rather than pick.
+    cats = [{"id": 1, "name": "chair"}, {"id": 2, "name": "table"}, {"id": "1", "name": "seat"}]
+    (tmp_path / "m.jsonl").write_text(json.dumps({"image": "a.png"}))
+    (tmp_path / "cats.json").write_text(json.dumps(cats))
+    with pytest.raises(SourceError, match=r"categories\[2\] repeats the id 1 of categories\[0\]"):
+        manifest_rows(ManifestSource(path=str(tmp_path / "m.jsonl"), categories=str(tmp_path / "cats.json")))
+
+
 def _fetch(table, storage_options=None):
     rows = table.to_pylist()
     return fetch_batch({k: [r[k] for r in rows] for k in table.column_names}, storage_options)
