@@ -339,11 +339,29 @@ class Settings:
     deadline: float  # perf_counter value after which nothing new starts
     device: str
     rows: list[dict] = field(default_factory=list)
+    json_path: str | None = None  # rewritten after every row: a later crash or kill loses nothing
+    header: dict = field(default_factory=dict)
 
 
 def emit(s: Settings, row: dict) -> None:
     s.rows.append(row)
     print(format_row(row), flush=True)
+    write_json(s)
+
+
+def write_json(s: Settings, **extra) -> None:
+    """The rows so far to s.json_path, atomically (temp file + rename)."""
+    if not s.json_path:
+        return
+    tmp = f"{s.json_path}.tmp"
+    with open(tmp, "w") as f:
+        json.dump({**s.header, "rows": s.rows, **extra}, f, indent=1)
+    os.replace(tmp, s.json_path)
+
+
+def _why(e: BaseException) -> str:
+    lines = str(e).splitlines()
+    return f"{type(e).__name__}: {lines[0][:100] if lines else ''}"
 
 
 def sync(torch, device: str) -> None:
@@ -388,7 +406,10 @@ def measure(torch, arch: Arch, model, batch: int, dtype_name: str, s: Settings, 
 def free(torch, device: str) -> None:
     gc.collect()
     if device.startswith("cuda"):
-        torch.cuda.empty_cache()
+        try:
+            torch.cuda.empty_cache()
+        except Exception as e:  # noqa: BLE001 - after a sticky CUDA error this raises too; the next row says so
+            print(f"  (empty_cache failed: {_why(e)})", flush=True)
 
 
 def run_arch(torch, arch: Arch, s: Settings, util: UtilSampler, backend_rows: bool, tmp: str) -> None:
@@ -400,8 +421,8 @@ def run_arch(torch, arch: Arch, s: Settings, util: UtilSampler, backend_rows: bo
     try:
         with torch.device(s.device):  # build on the GPU: random init of ~1 B parameters in a second
             model = arch.build().eval()
-    except (RuntimeError, ValueError, TypeError) as e:
-        emit(s, {**base, "status": f"build failed: {type(e).__name__}: {str(e).splitlines()[0][:120]}"})
+    except Exception as e:  # noqa: BLE001 - any failure of one network (another transformers) must not end the run
+        emit(s, {**base, "status": f"build failed: {_why(e)}"})
         return
     params_m = sum(p.numel() for p in model.parameters()) / 1e6
     base["params_m"] = params_m
@@ -410,9 +431,12 @@ def run_arch(torch, arch: Arch, s: Settings, util: UtilSampler, backend_rows: bo
         base["note"] = f"params differ from the released {arch.expected_params_m} M"
     for dtype_name in s.dtypes:
         dtype = getattr(torch, DTYPE_NAMES[dtype_name])
-        model.to(dtype)
-        per_image_s = None  # from the last batch size, to predict the next one's cost
         stop = None
+        try:
+            model.to(dtype)
+        except Exception as e:  # noqa: BLE001
+            stop = f"skipped (conversion to {dtype_name} failed: {_why(e)})"
+        per_image_s = None  # from the last batch size, to predict the next one's cost
         for bs in s.batch_sizes:
             row = {**base, "dtype": dtype_name, "batch": bs}
             predicted = None if per_image_s is None else per_image_s * bs * (2 + 2) + 2 * s.min_time_s
@@ -429,8 +453,8 @@ def run_arch(torch, arch: Arch, s: Settings, util: UtilSampler, backend_rows: bo
                 except torch.cuda.OutOfMemoryError:
                     row["status"] = "OOM"
                     stop = f"skipped (OOM at batch {bs})"
-                except RuntimeError as e:  # e.g. an op without a kernel for this dtype on this device
-                    row["status"] = f"error: {str(e).splitlines()[0][:100]}"
+                except Exception as e:  # noqa: BLE001 - e.g. an op without a kernel for this dtype on this device
+                    row["status"] = f"error: {_why(e)}"
                     stop = "skipped (error at a smaller batch)"
                 free(torch, s.device)
             emit(s, row)
@@ -447,7 +471,6 @@ def backend_row(torch, arch: Arch, model, s: Settings, tmp: str, base: dict) -> 
 
     try:
         from operators.backends.hf import HfDepthBackend
-        from operators.stages.base import RowError
     except ImportError as e:
         emit(s, {**base, "dtype": "-", "batch": 8, "status": f"backend row skipped ({e}; set PYTHONPATH=.)"})
         return
@@ -497,9 +520,8 @@ def backend_row(torch, arch: Arch, model, s: Settings, tmp: str, base: dict) -> 
         row.update(images_per_s=8 * n / elapsed, ms_per_batch=1000 * elapsed / n, iterations=n, status="ok")
         row["host_threads"] = torch.get_num_threads()
         del backend
-    except (RuntimeError, ValueError, OSError, RowError) as e:
-        # Random weights can predict a FoV Depth Pro's post-processing rightly refuses.
-        row["status"] = f"error: {type(e).__name__}: {str(e).splitlines()[0][:100]}"
+    except Exception as e:  # noqa: BLE001 - random weights can predict a FoV Depth Pro's post-processing refuses
+        row["status"] = f"error: {_why(e)}"
     finally:
         shutil.rmtree(folder, ignore_errors=True)
         free(torch, s.device)
@@ -619,9 +641,14 @@ def main(argv: list[str] | None = None) -> int:
     print(f"  GPU utilisation from: {util.source}")
     print(HEADER, flush=True)
     tmp = tempfile.mkdtemp(prefix="lift3d-gpu-bench-")
+    s.json_path = args.json
+    s.header = {"device": what, "torch": torch.__version__, "transformers": transformers.__version__}
     try:
         for arch in archs:
-            run_arch(torch, arch, s, util, not args.no_backend, tmp)
+            try:
+                run_arch(torch, arch, s, util, not args.no_backend, tmp)
+            except Exception as e:  # noqa: BLE001 - one network's failure keeps the others' rows
+                emit(s, {"model": arch.name, "status": f"failed: {_why(e)}"})
     finally:
         util.close()
         shutil.rmtree(tmp, ignore_errors=True)
@@ -631,9 +658,7 @@ def main(argv: list[str] | None = None) -> int:
         print(line)
     total = time.perf_counter() - t_start
     print(f"total {total:.0f} s")
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump({"device": what, "torch": torch.__version__, "rows": s.rows, "total_s": total}, f, indent=1)
+    write_json(s, total_s=total)
     return 0
 
 
