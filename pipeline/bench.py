@@ -1192,6 +1192,7 @@ def report(results: dict, mach: dict, quick: bool, total_s: float) -> str:
                 r["model_input"],
                 f"{r['params'] / 1e6:.2f} M",
                 f1(r["images_per_s"]),
+                f1(r["ms_per_image"]),
                 f1(r["cpu_ms_per_image"]),
                 f1(r["net_ms_per_image"]),
                 "; ".join(r["errors"]) or "-",
@@ -1204,14 +1205,15 @@ def report(results: dict, mach: dict, quick: bool, total_s: float) -> str:
             "net input",
             "params",
             "images/s",
+            "wall ms/img",
             "CPU ms/img",
             "net ms/img",
             "errors",
         ]
-        lines.append(fmt_table(heads, rows, right={3, 4, 5, 6}))
+        lines.append(fmt_table(heads, rows, right={3, 4, 5, 6, 7}))
         lines.append(
-            "   net ms/img: the network alone (wall); the rest is the backend's resize, upsample and checks "
-            "at 640×480, which a GPU does not remove"
+            "   net ms/img: the network alone (wall); wall ms/img − net ms/img is the backend's resize, upsample "
+            "and checks at 640×480, which a GPU does not remove (CPU ms/img sums both torch threads: not comparable)"
         )
 
     # 2. cpu
