@@ -12,6 +12,7 @@ import queue
 import threading
 import time
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -195,9 +196,6 @@ def _lift_write(batch: dict, output: str, storage_options: dict, lift_kwargs: di
     from operators.stages.lift import LiftStage
 
     root = open_root(output, storage_options)
-    kwargs = dict(lift_kwargs)
-    kwargs["filters"] = FilterConfig(**kwargs.pop("filters"))
-    stage = LiftStage(**kwargs)
     ids = [str(x) for x in batch["image_id"]]
     key = batch_key(ids, attempt=max(int(attempts.get(i, 0)) + 1 for i in ids))
     log = CommitLog(root)
@@ -212,6 +210,9 @@ def _lift_write(batch: dict, output: str, storage_options: dict, lift_kwargs: di
             "status": np.array([by_id[i][0] for i in ids], dtype=object),
             "reason": np.array([by_id[i][1] or "" for i in ids], dtype=object),
         }
+    kwargs = dict(lift_kwargs)
+    kwargs["filters"] = FilterConfig(**kwargs.pop("filters"))
+    stage = LiftStage(**kwargs)
     records, index_rows = [], []
     for i, scene, err in stage.scenes(batch):
         att = int(attempts.get(ids[i], 0)) + 1
@@ -298,10 +299,14 @@ def _annotated_rows(annotations: pa.ChunkedArray | pa.Array) -> int:
     return int(pc.sum(pc.invert(pc.is_in(bare, value_set=pa.array(["", "[]"], pa.string())))).as_py() or 0)
 
 
-def _check_category_table(cfg: RunConfig, n_annotated: int, what: str, categories: list) -> None:
+def _check_category_table(cfg: RunConfig, count_annotated: Callable[[], int], what: str, categories: list) -> None:
     """Refuse a source whose rows carry annotations but which has no category table: the lift would
-    label every point with segment -1 (no category) without saying so."""
-    if n_annotated == 0 or categories:
+    label every point with segment -1 (no category) without saying so. The annotations are counted
+    only when the table is missing (the count reads every annotation's text, or the index's json)."""
+    if categories:
+        return
+    n_annotated = count_annotated()
+    if n_annotated == 0:
         return
     src = cfg.source
     if isinstance(src, ManifestSource):
@@ -324,7 +329,9 @@ def _check_category_table(cfg: RunConfig, n_annotated: int, what: str, categorie
 def _plan_table(cfg: RunConfig, state, retry_failed: bool, h: str) -> InputPlan:
     src = load_source(cfg.source, cfg.storage_options)
     table = src.table
-    _check_category_table(cfg, _annotated_rows(table["annotations"]), "row(s) carry annotations", src.categories)
+    _check_category_table(
+        cfg, lambda: _annotated_rows(table["annotations"]), "row(s) carry annotations", src.categories
+    )
     summary = RunSummary(output=cfg.output, config_hash=h, total=table.num_rows)
     skip = state.ids_to_skip(retry_failed)
     if skip:
@@ -356,8 +363,10 @@ def _plan_index(cfg: RunConfig, state, retry_failed: bool, h: str) -> InputPlan:
     attempts = {k: v for k, v in state.attempts.items() if k in state.failed} if retry_failed else {}
     root = open_root(cfg.source.path, so)
     categories = check_categories(json.loads(root.read_bytes("categories.json")), f"{cfg.source.path}/categories.json")
-    # index.json counts each shard's annotations (those attached to an image row; orphans are not)
-    n_annotated = sum(int(s.get("annotations") or 0) for s in read_coco_index(cfg.source.path, so)["shards"])
+
+    def n_annotated() -> int:  # index.json counts each shard's annotations (attached ones; orphans are not)
+        return sum(int(s.get("annotations") or 0) for s in read_coco_index(cfg.source.path, so)["shards"])
+
     _check_category_table(cfg, n_annotated, "annotation(s) are attached to its images", categories)
     return InputPlan(None, shards, todo, summary, attempts, categories, skip)
 

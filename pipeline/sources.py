@@ -387,7 +387,7 @@ def check_categories(items, where: str) -> list[dict]:
                 f"{where}: categories[{n}] {json.dumps(c, default=str)[:200]} has id {c['id']!r}; "
                 "category ids must be integers"
             )
-        cid = int(float(c["id"])) if isinstance(c["id"], float) else int(c["id"])
+        cid = int(c["id"])  # an integral float or an integer's text, as _is_int_id accepts
         if cid in first:  # which name would the points of that id get?
             raise SourceError(f"{where}: categories[{n}] repeats the id {cid} of categories[{first[cid]}]")
         first[cid] = n
