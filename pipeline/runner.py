@@ -111,6 +111,10 @@ class _ModelStage:
     the record naming the image in flight, so the image that kills the worker is found and, after
     `max_crashes` deaths, recorded as failed while the others are lifted. The record lives in the
     output root, so this works whichever node the retry lands on.
+
+    A record also stays when the whole job is stopped (a user's kill, a lost driver) with the batch
+    in flight; it carries its write time, so the end of the next complete run removes it
+    (`clear_stale_crash_records`).
     """
 
     def __init__(self, names: list[str], specs: list[dict], output: str, storage_options: dict, max_crashes: int):
@@ -133,7 +137,7 @@ class _ModelStage:
         except FileNotFoundError:
             record = None
         if record is None:
-            self.root.write_bytes_atomic(key, json.dumps({"mode": "batch"}).encode())
+            self.root.write_bytes_atomic(key, json.dumps({"mode": "batch", "t": time.time()}).encode())
             out = self.stage(batch)
         else:
             out = self._isolate(batch, live, record, key)
@@ -151,9 +155,12 @@ class _ModelStage:
         for i in live:
             iid = str(batch["image_id"][i])
             if crashes.get(iid, 0) >= self.max_crashes:
-                errs[i] = f"{self.name}: the worker process died {crashes[iid]} times on this image"
+                errs[i] = (
+                    f"{self.name}: the worker process died {crashes[iid]} times on this image "
+                    "(a crash, the OOM killer, or the job stopped while it ran)"
+                )
                 continue
-            record = {"mode": "single", "in_flight": iid, "crashes": crashes}
+            record = {"mode": "single", "in_flight": iid, "crashes": crashes, "t": time.time()}
             self.root.write_bytes_atomic(key, json.dumps(record).encode())
             one = dict(batch)
             one["error"] = np.array([e if j == i else (e or "skipped") for j, e in enumerate(errs)], dtype=object)
@@ -174,6 +181,27 @@ class _ModelStage:
             errs[i] = r["error"]
         batch["error"] = errs
         return batch
+
+
+def clear_stale_crash_records(root, before: float) -> int:
+    """Remove the crash records written before `before` (a run's start); returns how many.
+
+    Called when a run has finished every batch: a record of its own is removed by its batch, so any
+    older one is left by an earlier job stopped with that batch in flight, whose images have been
+    batched afresh since. Records of a start that began later (another driver) are kept.
+    """
+    stale = []
+    for rel in root.list(CRASH_DIR):
+        try:
+            t = json.loads(root.read_bytes(rel)).get("t")
+        except FileNotFoundError:
+            continue
+        except ValueError:  # a torn or foreign file: not a record this version writes
+            t = None
+        if not isinstance(t, int | float) or t < before:
+            stale.append(rel)
+    root.remove_many(stale)
+    return len(stale)
 
 
 class _Chain:
@@ -543,8 +571,10 @@ def run(
     finally:
         if bar is not None:
             bar[0].stop()
+    root = open_root(cfg.output, cfg.storage_options)
+    clear_stale_crash_records(root, before=t0)
     # Many small markers make the next start slow (~0.4 ms each); fold them into one file.
-    log = CommitLog(open_root(cfg.output, cfg.storage_options))
+    log = CommitLog(root)
     if len(log.marker_files()) >= COMPACT_AT:
         log.compact()
     summary.wall_s = time.time() - t0

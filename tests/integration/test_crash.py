@@ -31,12 +31,16 @@ def test_worker_crash_on_one_image_is_isolated_and_recorded(ray_local, tmp_path)
         "resources": {"num_cpus": 0.5, "concurrency": 1},
     }
     raw["ray"]["rows_per_block"] = 4
+    # An earlier job stopped with a batch in flight left its record; those images are batched afresh.
+    stale = tmp_path / "out" / "_crashes" / "metric_depth-0123456789abcdef-a1.json"
+    stale.parent.mkdir(parents=True)
+    stale.write_text(json.dumps({"mode": "single", "in_flight": rows[0]["image_id"], "crashes": {}, "t": 1.0}))
     s = runner.run(RunConfig.model_validate(raw), progress=False)
     assert (s.ok, s.failed) == (7, 1), s.failures
     state = CommitLog(open_root(str(tmp_path / "out"))).load()
     assert "worker process died 2 times" in state.failed[bad["image_id"]]
     assert state.done == {r["image_id"] for r in rows} - {bad["image_id"]}
-    assert not list((tmp_path / "out" / "_crashes").glob("*.json"))  # no record left behind
+    assert not list((tmp_path / "out" / "_crashes").glob("*.json"))  # no record left behind, the stale one gone
 
     again = runner.run(RunConfig.model_validate(raw), progress=False)
     assert (again.ok, again.failed, again.skipped_done) == (0, 0, 8)  # no new attempt on the failure
@@ -61,3 +65,15 @@ def test_stage_runtime_env_reaches_its_actors(ray_local, tmp_path):
     for iid in CommitLog(root).load().done:
         depth = load_scene(root, iid)["depth_mm"]
         assert int(np.median(depth[depth > 0])) == 4250
+
+
+def test_stale_crash_records_are_cleared_but_a_later_start_keeps_its_own(tmp_path):
+    root = open_root(str(tmp_path))
+    old = {"mode": "batch", "t": 100.0}
+    root.write_bytes_atomic("_crashes/old.json", json.dumps(old).encode())
+    root.write_bytes_atomic("_crashes/pre-t.json", json.dumps({"mode": "batch"}).encode())  # older version
+    root.write_bytes_atomic("_crashes/torn.json", b'{"mode": "ba')
+    root.write_bytes_atomic("_crashes/later.json", json.dumps({"mode": "batch", "t": 300.0}).encode())
+    assert runner.clear_stale_crash_records(root, before=200.0) == 3
+    assert root.list("_crashes") == ["_crashes/later.json"]
+    assert runner.clear_stale_crash_records(open_root(str(tmp_path / "none")), before=200.0) == 0
