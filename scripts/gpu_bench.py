@@ -18,8 +18,9 @@ The configs are written out by hand with the sizes of the released checkpoints:
 For each network: images/s at batch 1/4/8/16 in fp16 and fp32 (torch's defaults: TF32 matmuls off,
 cuDNN TF32 convolutions on; --tf32 allows TF32 matmuls too), mean GPU utilisation while it ran
 (nvidia-smi, sampled every 100 ms) and peak allocated memory. A batch size that runs out of memory
-is reported as OOM and the larger ones of that dtype are skipped; a global time budget (--budget-s)
-skips what would not fit. Exits 0 with a message where CUDA is absent (unless --dry-run).
+is reported as OOM and the larger ones of that dtype, and as large ones of wider dtypes, are
+skipped; a global time budget (--budget-s) skips what would not fit. Exits 0 with a message
+where CUDA is absent (unless --dry-run).
 """
 
 from __future__ import annotations
@@ -37,6 +38,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from datetime import datetime
 
 DTYPE_NAMES = {"fp16": "float16", "bf16": "bfloat16", "fp32": "float32"}
 
@@ -268,17 +270,24 @@ def make_inputs(arch: Arch, batch: int, dtype, device) -> dict:
 
 # ----------------------------------------------------------------------------- GPU utilisation
 class UtilSampler:
-    """GPU utilisation and memory from `nvidia-smi -lms 100` in the background, averaged per window."""
+    """GPU utilisation and memory from `nvidia-smi -lms 100` in the background, averaged per window.
+
+    Each sample is placed at the time nvidia-smi stamped it (its `timestamp` field, local wall
+    clock, mapped onto perf_counter), not at the time this process read the line: a pipe flushed
+    late would otherwise shift samples into the next window.
+    """
 
     def __init__(self, gpu: str | None):
         self.samples: list[tuple[float, float, float]] = []  # (perf_counter, util %, memory MiB)
         self.proc = None
         self.source = "none"
+        # wall clock − perf_counter, to place nvidia-smi's wall-clock stamps on the perf_counter axis
+        self.offset = time.time() - time.perf_counter()
         if gpu is None or shutil.which("nvidia-smi") is None:
             return
         cmd = [
             "nvidia-smi",
-            "--query-gpu=utilization.gpu,memory.used",
+            "--query-gpu=timestamp,utilization.gpu,memory.used",
             "--format=csv,noheader,nounits",
             "-i",
             gpu,
@@ -294,11 +303,25 @@ class UtilSampler:
 
     def _read(self) -> None:
         for line in self.proc.stdout:
-            parts = [p.strip() for p in line.split(",")]
-            try:
-                self.samples.append((time.perf_counter(), float(parts[0]), float(parts[1])))
-            except (ValueError, IndexError):
-                continue
+            sample = self.parse(line, time.perf_counter())
+            if sample is not None:
+                self.samples.append(sample)
+
+    def parse(self, line: str, read_at: float) -> tuple[float, float, float] | None:
+        """(perf_counter time, util %, memory MiB) of one `timestamp, util, memory` line; None if
+        it is not one. The read time stands in for a stamp that does not parse."""
+        parts = [p.strip() for p in line.split(",")]
+        try:
+            util, mem = float(parts[1]), float(parts[2])
+        except (ValueError, IndexError):
+            return None
+        try:  # e.g. "2026/12/12 20:45:01.123", in the machine's local time, as time.time() counts it
+            at = datetime.strptime(parts[0], "%Y/%m/%d %H:%M:%S.%f").timestamp() - self.offset
+        except ValueError:
+            at = read_at
+        if not read_at - 5 <= at <= read_at + 0.5:  # another time zone or clock: the stamp misleads
+            at = read_at
+        return at, util, mem
 
     def window(self, t0: float, t1: float) -> tuple[float | None, float | None]:
         """(mean utilisation %, max memory used MiB) of the samples taken in [t0, t1]."""
@@ -429,6 +452,7 @@ def run_arch(torch, arch: Arch, s: Settings, util: UtilSampler, backend_rows: bo
     base["build_s"] = round(time.perf_counter() - t, 1)
     if arch.expected_params_m and abs(params_m / arch.expected_params_m - 1) > 0.03:
         base["note"] = f"params differ from the released {arch.expected_params_m} M"
+    oom: tuple[int, int, str] | None = None  # (bytes per element, batch, dtype) of the smallest OOM so far
     for dtype_name in s.dtypes:
         dtype = getattr(torch, DTYPE_NAMES[dtype_name])
         stop = None
@@ -443,6 +467,9 @@ def run_arch(torch, arch: Arch, s: Settings, util: UtilSampler, backend_rows: bo
             left = s.deadline - time.perf_counter()
             if stop is not None:
                 row["status"] = stop
+            elif oom is not None and dtype.itemsize >= oom[0] and bs >= oom[1]:
+                # A wider dtype at a batch as large needs more memory than the one that did not fit.
+                row["status"] = f"skipped ({oom[2]} ran out of memory at batch {oom[1]})"
             elif left < 5 or (predicted is not None and predicted > left):
                 row["status"] = "skipped (time budget)"
             else:
@@ -453,6 +480,8 @@ def run_arch(torch, arch: Arch, s: Settings, util: UtilSampler, backend_rows: bo
                 except torch.cuda.OutOfMemoryError:
                     row["status"] = "OOM"
                     stop = f"skipped (OOM at batch {bs})"
+                    if oom is None or dtype.itemsize < oom[0] or bs < oom[1]:
+                        oom = (dtype.itemsize, bs, dtype_name)
                 except Exception as e:  # noqa: BLE001 - e.g. an op without a kernel for this dtype on this device
                     row["status"] = f"error: {_why(e)}"
                     stop = "skipped (error at a smaller batch)"

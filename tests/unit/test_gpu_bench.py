@@ -4,6 +4,7 @@ not lose its measurements when one network fails."""
 import importlib.util
 import json
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -40,3 +41,40 @@ def test_a_failing_network_keeps_the_other_rows_and_the_json(gpu_bench, tmp_path
         and by_model["depth-anything-v2-large"]["images_per_s"] > 0
     )
     assert by_model["sam-vit-base"]["status"].startswith("error: ValueError")
+
+
+def test_an_fp16_oom_skips_fp32_from_that_batch_on(gpu_bench, tmp_path, monkeypatch):
+    """fp32 needs twice fp16's memory: after fp16 ran out at batch 4, fp32 runs batch 1 only."""
+    import torch
+
+    real, tried = gpu_bench.measure, []
+
+    def measure(torch_, arch, model, batch, dtype_name, *args):
+        tried.append((dtype_name, batch))
+        if dtype_name == "fp16" and batch >= 4:
+            raise torch.cuda.OutOfMemoryError("CUDA out of memory. Tried to allocate 2.00 GiB")
+        return real(torch_, arch, model, batch, dtype_name, *args)
+
+    monkeypatch.setattr(gpu_bench, "measure", measure)
+    out = tmp_path / "gpu.json"
+    args = ["--dry-run", "--no-backend", "--dtypes", "fp16,fp32", "--batch-sizes", "1,4,8", "--json", str(out)]
+    assert gpu_bench.main([*args, "--models", "depth-anything-v2-large"]) == 0
+    assert tried == [("fp16", 1), ("fp16", 4), ("fp32", 1)]
+    status = {(r["dtype"], r["batch"]): r["status"] for r in json.loads(out.read_text())["rows"]}
+    assert status[("fp16", 1)] == "ok" and status[("fp32", 1)] == "ok"
+    assert status[("fp16", 4)] == "OOM" and status[("fp16", 8)] == "skipped (OOM at batch 4)"
+    assert status[("fp32", 4)] == status[("fp32", 8)] == "skipped (fp16 ran out of memory at batch 4)"
+
+
+def test_gpu_samples_are_placed_at_nvidia_smi_stamps(gpu_bench):
+    from datetime import datetime
+
+    sampler = gpu_bench.UtilSampler(None)  # no nvidia-smi started; parse() alone
+    now_perf = time.perf_counter()
+    stamp = datetime.fromtimestamp(now_perf + sampler.offset - 1.5).strftime("%Y/%m/%d %H:%M:%S.%f")[:-3]
+    at, util, mem = sampler.parse(f"{stamp}, 87, 40536\n", read_at=now_perf)
+    assert abs(at - (now_perf - 1.5)) < 0.002 and (util, mem) == (87.0, 40536.0)
+    assert sampler.parse("not a stamp, 50, 10", read_at=now_perf)[0] == now_perf
+    hours_off = datetime.fromtimestamp(now_perf + sampler.offset - 3600).strftime("%Y/%m/%d %H:%M:%S.%f")
+    assert sampler.parse(f"{hours_off}, 50, 10", read_at=now_perf)[0] == now_perf  # another time zone
+    assert sampler.parse("[N/A], [N/A]", read_at=now_perf) is None
