@@ -189,7 +189,7 @@ def build_index(
         except FileNotFoundError:
             raise SourceError(f"source.annotations: file not found: {annotations}") from None
         except ijson.JSONError as e:
-            raise SourceError(f"source.annotations: not valid JSON ({e})") from None
+            raise SourceError(f"source.annotations: not valid JSON ({_one_line(e)})") from None
         except RecursionError:  # an item nested too deeply to serialise (json.load refuses it too)
             raise SourceError("source.annotations: the JSON nests too deeply to read") from None
 
@@ -359,6 +359,7 @@ def _tagged_items(path: str, opts: dict, meter: _Progress) -> Iterator[tuple[str
         prefixes = _Prefixes((_IMAGES, _ANNS, _CATS))
         pop = prefixes.tags.popleft
         with fsspec.open(path, "rb", **opts) as f:
+            _skip_bom(f)
             for item in ijson.items(_CountingReader(f, meter), prefixes, use_float=True, buf_size=_READ_SIZE):
                 yield pop(), item
         return
@@ -368,6 +369,7 @@ def _tagged_items(path: str, opts: dict, meter: _Progress) -> Iterator[tuple[str
     )
     for tag in (_IMAGES, _ANNS, _CATS):
         with fsspec.open(path, "rb", **opts) as f:
+            _skip_bom(f)
             for item in ijson.items(_CountingReader(f, meter), tag, use_float=True, buf_size=_READ_SIZE):
                 yield tag, item
 
@@ -378,6 +380,7 @@ def _has_images_list(path: str, opts: dict) -> bool:
 
     found = False
     with fsspec.open(path, "rb", **opts) as f:
+        _skip_bom(f)
         events = ijson.parse(f, buf_size=_READ_SIZE)
         first = next(events, None)
         if first is None or first[1] != "start_map":
@@ -423,6 +426,27 @@ def _fast_dumps() -> Callable[[object], str]:
 def _may_escape(name: str) -> bool:
     """Cheap necessary condition for sources._escapes (which builds a PurePosixPath, ~10 µs)."""
     return name[:1] in ("/", "\\", "~") or "://" in name or ".." in name
+
+
+def _one_line(e: Exception) -> str:
+    """yajl's error on one line: the message, the text around the fault, and a hint for NaN."""
+    lines = [x.strip() for x in str(e).splitlines() if x.strip()]
+    if not lines:
+        return type(e).__name__
+    context = [x for x in lines[1:] if "(right here)" not in x]
+    text = f"{lines[0]} near {context[0]!r}" if context else lines[0]
+    if context and re.search(r"\b(NaN|-?Infinity)\b", context[0]):
+        text += (
+            "; NaN and Infinity are not JSON: json.load (a `coco` source) accepts them, a streaming "
+            "parse does not, so write them as null"
+        )
+    return text
+
+
+def _skip_bom(f) -> None:
+    """Step over a leading UTF-8 byte-order mark (Windows tools write one), as json.load does."""
+    if f.read(3) != b"\xef\xbb\xbf":
+        f.seek(0)
 
 
 class _CountingReader:

@@ -437,3 +437,27 @@ def test_too_deeply_nested_json_is_a_source_error_in_both_readers(tmp_path):
         build_index(str(path), "/r", str(tmp_path / "idx"), progress=False)
     with pytest.raises(SourceError, match="nests too deeply"):
         coco_rows(CocoSource(annotations=str(path), images="/r"))
+
+
+@pytest.mark.parametrize("fallback", [False, True])
+def test_a_byte_order_mark_is_read_as_coco_rows_reads_it(fallback, tmp_path, monkeypatch):
+    """A JSON saved by a Windows tool starts with a UTF-8 BOM; json.load steps over it, so must the index."""
+    path = _real(REAL_JSONS[2])
+    bom = tmp_path / "bom.json"
+    bom.write_bytes(b"\xef\xbb\xbf" + path.read_bytes())
+    if fallback:
+        monkeypatch.setattr(coco_index, "_multi_prefix_works", lambda: False)
+    index = build_index(str(bom), "/data/imgs", str(tmp_path / "idx"), dataset="d", progress=False)
+    assert index["counts"]["annotations"] == len(json.loads(path.read_text())["annotations"]) > 0
+    _assert_same_as_coco_rows(bom, str(tmp_path / "idx"), dataset="d")
+    empty = tmp_path / "empty.json"
+    empty.write_bytes(b'\xef\xbb\xbf{"images": []}')  # the no-images check parses it too
+    assert build_index(str(empty), "/r", str(tmp_path / "idx2"), progress=False)["counts"]["images"] == 0
+
+
+def test_nan_says_why_the_stream_refuses_it(tmp_path):
+    path = tmp_path / "nan.json"
+    path.write_text('{"images": [{"id": 1, "file_name": "a.jpg"}], "annotations": [{"image_id": 1, "area": NaN}]}')
+    assert coco_rows(CocoSource(annotations=str(path), images="/r")).table.num_rows == 1  # json.load takes it
+    with pytest.raises(SourceError, match="not valid JSON.*NaN and Infinity are not JSON.*write them as null"):
+        build_index(str(path), "/r", str(tmp_path / "idx"), progress=False)
