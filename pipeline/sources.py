@@ -28,7 +28,8 @@ FILE_COLUMNS = ("depth", "depth_rel", "depth_metric")
 
 JSON_COLUMNS = ("K", "K_alt", "g_cam", "boxes_3d")
 """Manifest columns holding a JSON value: a text cell (a CSV's, or a string in any format) is decoded;
-one that is not valid JSON fails its row."""
+one that is not valid JSON fails its row. Other columns stay as read; an `input` backend pointed at
+one (`column: K_x1.1`) decodes its text cells itself."""
 
 EXACT_URI = "exact_uri"
 """Meta key of a folder row whose file name is not valid UTF-8: the uri with the name's own bytes

@@ -187,7 +187,13 @@ class _Stage:
         meta = meta_of(batch, i)
         if column not in meta:
             raise RowError(f"source row has no {column!r} value")
-        return meta[column]
+        v = meta[column]
+        if isinstance(v, str):  # a text cell (CSV) of a column the source does not know to decode
+            try:
+                return json.loads(v)
+            except json.JSONDecodeError as e:
+                raise RowError(f"column {column!r} is not valid JSON ({e}): {v[:80]!r}") from None
+        return v
 
     def _depth_input(self, batch: dict, i: int, column: str) -> np.ndarray:
         """The depth-like map a source row names in `column`, decoded with its scale and brought

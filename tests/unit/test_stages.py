@@ -124,6 +124,24 @@ def test_intrinsics_backends():
     assert out["K"][0][0, 0] == pytest.approx(28 * np.hypot(64, 48) / np.hypot(36, 24), rel=1e-6)
 
 
+def test_input_values_in_text_cells_of_any_column_are_json(tmp_path):
+    """A CSV manifest's own K / g_cam columns (e.g. a degraded K for an ablation) arrive as text."""
+    from pipeline.config import ManifestSource
+    from pipeline.sources import manifest_rows
+
+    (tmp_path / "m.csv").write_text('image,K_x1.1,g_up\na.png,"[110, 110, 31.5, 23.5]","[0, 1, 0]"\nb.png,"[110,,1]"\n')
+    rows = manifest_rows(ManifestSource(path=str(tmp_path / "m.csv"))).table
+    img = np.zeros((48, 64, 3), np.uint8)
+    b = _batch(image=[img, img], meta=rows["meta"].to_pylist())
+    out = build_stage("intrinsics", {"backend": "input", "column": "K_x1.1"})(dict(b))
+    assert out["error"][0] == "" and out["K"][0][0, 0] == 110 and out["K"][0][1, 2] == 23.5
+    assert "column 'K_x1.1' is not valid JSON" in out["error"][1] and "'[110,,1]'" in out["error"][1]
+    out = build_stage("gravity", {"backend": "input", "column": "g_up"})(
+        _batch(image=[img], meta=rows["meta"].to_pylist()[:1])
+    )
+    assert out["error"][0] == "" and list(out["g_cam"][0]) == [0, 1, 0]
+
+
 def test_depth_input_backend_reads_npy_and_scaled_png_and_checks_size():
     img = np.zeros((4, 5, 3), np.uint8)
     d = np.arange(20, dtype=np.float32).reshape(4, 5) / 10
