@@ -440,13 +440,25 @@ def absolute_path(path: str | None) -> str | None:
     return os.path.abspath(os.path.expanduser(path))
 
 
-def config_hash(cfg: RunConfig, paths_as_spelled: bool = False) -> str:
+def model_path(model: str | None) -> str | None:
+    """`stages.*.model` made absolute when it names a local file or folder: one spelled as a path
+    (`./`, `../`, `~`, `/`) or one that exists relative to the working directory, as the backends'
+    loaders (`from_pretrained`) would find it. Hub ids ("org/name"), hub names and URLs are kept."""
+    if not model or "://" in model:
+        return model
+    if model.startswith(("./", "../", "~", "/")) or os.path.exists(os.path.expanduser(model)):
+        return absolute_path(model)
+    return model
+
+
+def config_hash(cfg: RunConfig, paths_as_spelled: bool = False, models_as_spelled: bool = False) -> str:
     """A stable hash of everything that changes the outputs.
 
     Ray settings, batch sizes, resources, the output root and `limit` do not change any scene, so
-    a resume may tune them freely. Local source paths are hashed absolute, so `frames.jsonl` and
-    `/data/frames.jsonl` (what `lift3d submit` sends the cluster) hash alike; `paths_as_spelled`
-    gives the hash of the paths as written, which roots started before that rule carry.
+    a resume may tune them freely. Local source paths and local model paths are hashed absolute,
+    so `frames.jsonl` and `/data/frames.jsonl` (what `lift3d submit` sends the cluster) hash alike.
+    Roots started before those rules carry the hash of the paths as written: `paths_as_spelled`
+    (no rule) and `models_as_spelled` (source paths absolute, models as written) give those.
     """
     data = cfg.model_dump(mode="json", exclude={"ray", "output", "storage_options", "limit"})
     if not paths_as_spelled:
@@ -457,5 +469,7 @@ def config_hash(cfg: RunConfig, paths_as_spelled: bool = False) -> str:
         if isinstance(stage, dict):
             for f in _NOT_HASHED_STAGE_FIELDS:
                 stage.pop(f, None)
+            if not (paths_as_spelled or models_as_spelled) and stage.get("model"):
+                stage["model"] = model_path(stage["model"])
     blob = json.dumps(data, sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(blob.encode()).hexdigest()[:16]

@@ -310,9 +310,9 @@ def plan_input(cfg: RunConfig, retry_failed: bool, force_config: bool) -> InputP
 
 def _check_hash(cfg: RunConfig, run_json: dict, h: str) -> None:
     stored = run_json.get("config_hash")
-    # A root started before local source paths were hashed absolute carries the hash of the paths as
-    # they were spelled then; that spelling still continues it.
-    if stored in (h, config_hash(cfg, paths_as_spelled=True)):
+    # A root started before local source (or model) paths were hashed absolute carries the hash of
+    # the paths as they were spelled then; that spelling still continues it.
+    if stored in (h, config_hash(cfg, models_as_spelled=True), config_hash(cfg, paths_as_spelled=True)):
         return
     raise ConfigError(
         f"{cfg.output} was written with config hash {stored} but this config "

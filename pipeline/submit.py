@@ -15,7 +15,7 @@ from pathlib import Path
 
 import yaml
 
-from pipeline.config import SOURCE_PATH_FIELDS, RunConfig, absolute_path, config_hash
+from pipeline.config import SOURCE_PATH_FIELDS, RunConfig, absolute_path, config_hash, model_path
 
 PACKAGES = ("pipeline", "operators")
 AGENT_WAIT_S = 60
@@ -24,11 +24,16 @@ _IGNORE = shutil.ignore_patterns("__pycache__", "*.pyc")
 
 def resolved_for_cluster(cfg: RunConfig) -> dict:
     """The config as the job will see it: local paths made absolute (the job runs in its own
-    working_dir), URLs untouched. The paths are those config_hash hashes, so the job's hash is ours."""
+    working_dir), URLs and hub ids untouched. The paths are those config_hash hashes, so the job's
+    hash is ours. An absolute path serves a cluster whose nodes share this machine's file system
+    (or one node on it); elsewhere put the weights on a shared mount or object store."""
     data = cfg.model_dump(mode="json")
     for key in SOURCE_PATH_FIELDS:
         if key in data["source"]:
             data["source"][key] = absolute_path(data["source"][key])
+    for stage in data["stages"].values():
+        if isinstance(stage, dict) and stage.get("model"):
+            stage["model"] = model_path(stage["model"])
     data["output"] = absolute_path(data["output"])
     return data
 

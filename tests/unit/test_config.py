@@ -123,6 +123,28 @@ def test_hash_does_not_depend_on_how_local_paths_are_spelled(tmp_path, monkeypat
     assert config_hash(relative, paths_as_spelled=True) != h
 
 
+def test_local_model_paths_hash_and_ship_absolute(tmp_path, monkeypatch):
+    from pipeline.config import RunConfig
+    from pipeline.submit import resolved_for_cluster
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "weights" / "da").mkdir(parents=True)
+    stage = {"backend": "hf", "model": "weights/da", "kind": "scale_invariant_depth"}
+    rel = load_config(_with(stages__relative_depth=stage))
+    absolute = load_config(_with(stages__relative_depth={**stage, "model": str(tmp_path / "weights/da")}))
+    assert config_hash(rel) == config_hash(absolute)
+    shipped = resolved_for_cluster(rel)
+    assert shipped["stages"]["relative_depth"]["model"] == str(tmp_path / "weights" / "da")
+    assert config_hash(RunConfig.model_validate(shipped)) == config_hash(rel)
+    # A hub id is not a path here: kept as written, and it still changes the hash.
+    hub = load_config(_with(stages__relative_depth={**stage, "model": "depth-anything/Depth-Anything-V2-Small-hf"}))
+    assert resolved_for_cluster(hub)["stages"]["relative_depth"]["model"] == "depth-anything/Depth-Anything-V2-Small-hf"
+    assert config_hash(hub) != config_hash(rel)
+    # Roots started before the rule (source absolute, model as written) keep their hash.
+    assert config_hash(rel, models_as_spelled=True) != config_hash(rel)
+    assert config_hash(absolute, models_as_spelled=True) == config_hash(rel)
+
+
 def test_missing_file_and_bad_yaml(tmp_path):
     with pytest.raises(ConfigError, match="not found"):
         load_config(tmp_path / "nope.yaml")

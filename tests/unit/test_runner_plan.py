@@ -118,6 +118,20 @@ def test_root_hashed_with_relative_paths_before_the_rule_still_continues(demo, t
         runner.plan_input(RunConfig.model_validate(other), False, False)
 
 
+def test_root_hashed_with_a_relative_model_path_before_the_rule_still_continues(demo, tmp_path, monkeypatch):
+    from pipeline.config import config_hash
+    from pipeline.writer import write_run_json
+
+    rel = _relative_demo(demo, tmp_path, monkeypatch)
+    (tmp_path / "weights").mkdir()
+    rel["stages"]["metric_depth"]["model"] = "weights"  # a local folder, spelled relative
+    cfg = RunConfig.model_validate(rel)
+    old = config_hash(cfg, models_as_spelled=True)  # what such a root's run.json holds
+    assert old != config_hash(cfg)
+    write_run_json(open_root(str(tmp_path / "out")), cfg.model_dump(mode="json"), old, {})
+    assert runner.plan_input(cfg, False, False).n_todo == 2
+
+
 def _no_categories(cfg: dict, tmp_path, annotations: bool) -> dict:
     """The demo config with its manifest's category table dropped (and, if asked, its annotations)."""
     out = json.loads(json.dumps(cfg))
