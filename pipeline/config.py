@@ -442,11 +442,12 @@ def absolute_path(path: str | None) -> str | None:
 
 def model_path(model: str | None) -> str | None:
     """`stages.*.model` made absolute when it names a local file or folder: one spelled as a path
-    (`./`, `../`, `~`, `/`) or one that exists relative to the working directory, as the backends'
-    loaders (`from_pretrained`) would find it. Hub ids ("org/name"), hub names and URLs are kept."""
+    (`./`, `../`, `~`, `/`), or a `dir/name` that exists relative to the working directory (as
+    `from_pretrained` would find it before trying the hub). Hub ids that are not here, URLs and
+    bare names (`metric3d_vit_small`, a GeoCalib or PerspectiveFields version) are kept."""
     if not model or "://" in model:
         return model
-    if model.startswith(("./", "../", "~", "/")) or os.path.exists(os.path.expanduser(model)):
+    if model.startswith(("./", "../", "~", "/")) or ("/" in model and os.path.exists(model)):
         return absolute_path(model)
     return model
 

@@ -140,6 +140,9 @@ def test_local_model_paths_hash_and_ship_absolute(tmp_path, monkeypatch):
     hub = load_config(_with(stages__relative_depth={**stage, "model": "depth-anything/Depth-Anything-V2-Small-hf"}))
     assert resolved_for_cluster(hub)["stages"]["relative_depth"]["model"] == "depth-anything/Depth-Anything-V2-Small-hf"
     assert config_hash(hub) != config_hash(rel)
+    (tmp_path / "metric3d_vit_small").mkdir()  # a bare name is a hub/version name even if a folder has it
+    m3d = load_config(_with(stages__metric_depth={"backend": "metric3d", "model": "metric3d_vit_small"}))
+    assert resolved_for_cluster(m3d)["stages"]["metric_depth"]["model"] == "metric3d_vit_small"
     # Roots started before the rule (source absolute, model as written) keep their hash.
     assert config_hash(rel, models_as_spelled=True) != config_hash(rel)
     assert config_hash(absolute, models_as_spelled=True) == config_hash(rel)

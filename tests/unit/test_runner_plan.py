@@ -123,8 +123,8 @@ def test_root_hashed_with_a_relative_model_path_before_the_rule_still_continues(
     from pipeline.writer import write_run_json
 
     rel = _relative_demo(demo, tmp_path, monkeypatch)
-    (tmp_path / "weights").mkdir()
-    rel["stages"]["metric_depth"]["model"] = "weights"  # a local folder, spelled relative
+    (tmp_path / "weights" / "m").mkdir(parents=True)
+    rel["stages"]["metric_depth"]["model"] = "weights/m"  # a local folder, spelled relative
     cfg = RunConfig.model_validate(rel)
     old = config_hash(cfg, models_as_spelled=True)  # what such a root's run.json holds
     assert old != config_hash(cfg)
