@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import sys
+from enum import Enum
 from pathlib import Path
 
 import typer
@@ -144,6 +145,79 @@ def status(
     typer.echo(f"  remaining {st['remaining'] if st['remaining'] is not None else 'unknown (source unreadable)'}")
     if st.get("images_per_s"):
         typer.echo(f"  rate      {st['images_per_s']} images/s so far")
+
+
+class ExportFormat(str, Enum):
+    ll3da = "ll3da"
+    tgnn = "tgnn"
+
+
+@app.command("export")
+def export_(
+    root: str = typer.Argument(
+        ...,
+        help="Output root (path or URL) of a run, or the run's config YAML: its output and storage_options "
+        "are used, for OUT too.",
+    ),
+    fmt: ExportFormat = typer.Option(
+        ..., "--format", help="ll3da (VoteNet/ScanNet .npy files) or tgnn (one .pth a scene)."
+    ),
+    out: str = typer.Option(
+        ...,
+        "--out",
+        help="Folder/URL for the files (flat, plus scans.txt and labels.json); not ROOT itself nor inside its "
+        "scenes/, index/ or _commits/. A rerun overwrites with the same bytes.",
+    ),
+    max_points: int = typer.Option(
+        None,
+        "--max-points",
+        min=0,
+        help="Keep at most N points per scene, a random subset fixed by the image id; 0 keeps all. "
+        "Default: 50000 for ll3da (as LL3DA's own preprocessing), all for tgnn.",
+    ),
+    limit: int = typer.Option(None, "--limit", min=1, help="Export only the first N committed scenes (by image id)."),
+    workers: int = typer.Option(4, "--workers", min=1, help="Scenes read, converted and written at once."),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show the live progress bar."),
+) -> None:
+    """Write the committed scenes of a run as LL3DA or TGNN training files.
+
+    ll3da, per scene: <scan>_aligned_vert.npy (N×9 float32: x y z r g b nx ny nz), _sem_label.npy
+    (segment + 1, 0 = unannotated), _ins_label.npy (instance + 1, 0 = none), _aligned_bbox.npy (K×8: cx cy
+    cz dx dy dz label object_id). tgnn, per scene: <scan>.pth = torch.save((xyz − mean, rgb/127.5 − 1,
+    segment, instance)), −100 = ignore; read it with torch.load(f, weights_only=False). Both: scans.txt and
+    labels.json (label → category). Details: docs/conventions.md, "Export".
+    """
+    from pipeline.export import export
+
+    try:
+        storage_options = None
+        if root.lower().endswith((".yaml", ".yml")) and Path(root).is_file():
+            cfg = load_config(root)
+            root, storage_options = cfg.output, cfg.storage_options
+        summary = export(
+            root,
+            out,
+            fmt.value,
+            max_points=max_points,
+            limit=limit,
+            storage_options=storage_options,
+            workers=workers,
+            progress=progress,
+        )
+    except (ConfigError, ValueError) as e:  # ExportError is a ValueError
+        _fail(str(e))
+    except OSError as e:  # the root or OUT cannot be read or written (permissions, disk full)
+        _fail(f"{type(e).__name__}: {e}", code=1)
+    typer.echo(summary.line())
+    typer.echo(f"  labels from {summary.labels_source} -> labels.json")
+    for note in summary.notes:
+        typer.echo(f"  note: {note}")
+    for image_id, reason in list(summary.failed.items())[:20]:
+        typer.echo(f"  failed {image_id!r}: {reason}")
+    if len(summary.failed) > 20:
+        typer.echo(f"  ... and {len(summary.failed) - 20} more failed scene(s)")
+    if summary.failed:
+        raise typer.Exit(1)
 
 
 @app.command()

@@ -1,0 +1,533 @@
+"""`lift3d export`: the committed scenes of an output root as LL3DA or TGNN training files.
+
+Only committed scenes are read (:func:`pipeline.writer.read_index`), and both ROOT and OUT go
+through :class:`pipeline.storage.Root`, so either may be a local folder or an object-store URL.
+Every output file is a function of its scene alone (subsampling is seeded by the image id), so a
+rerun overwrites with the same bytes. ``<scan>`` is the scene folder's name, ``<safe id>-<hash10>``.
+Labels: ``segment`` is the category's index in the run's category table, ``instance`` the
+annotation's index in its image (both −1 = none; docs/conventions.md).
+
+LL3DA (VoteNet/ScanNet style; Open3DA/LL3DA data/scannet/batch_load_scannet_data.py), all in OUT::
+
+    <scan>_aligned_vert.npy  (N, 9) float32: x y z (m, world frame, z up), r g b (0-255), nx ny nz
+    <scan>_sem_label.npy     (N,) int32: segment + 1 (0 = unannotated, ScanNet's rule)
+    <scan>_ins_label.npy     (N,) int32: instance + 1 (0 = none)
+    <scan>_aligned_bbox.npy  (K, 8) float32: cx cy cz dx dy dz label object_id, one row per instance
+                             that has points, in instance order: the min/max box of ALL its points
+                             (before subsampling, as upstream), label = its points' sem label,
+                             object_id = instance (= ins_label − 1: upstream stores obj_id − 1)
+
+TGNN (hanhung/TGNN prepare_data.py, PointGroup style), all in OUT::
+
+    <scan>.pth  torch.save((coords, colors, sem_labels, instance_labels)): numpy arrays,
+                coords (N, 3) float32 = xyz − its mean, colors (N, 3) float32 = rgb/127.5 − 1,
+                sem_labels = segment, instance_labels = instance, (N,) int32, −100 = ignore
+
+Both formats also get ``scans.txt`` (the exported scan names, sorted, one a line) and
+``labels.json`` (label → segment, category id and name; see :func:`label_table`).
+
+Subsampling (``max_points``; LL3DA's upstream caps scans at 50 000): a uniform random subset
+without replacement, the same for every per-point array, kept in the original point order. The
+"random" order is a fixed integer hash (splitmix64) of the point index and sha1(image_id), so the
+choice is identical on every machine and numpy version (numpy's generators promise neither).
+
+Reading the .pth files: torch ≥ 2.6 loads with ``weights_only=True`` by default, which refuses
+numpy arrays. Pass ``torch.load(f, weights_only=False)`` (the files hold only arrays), or keep
+the default inside ``torch.serialization.safe_globals([numpy.ndarray, bytearray])``. The arrays
+are pickled as ``numpy.ndarray(shape, dtype, bytearray)`` rather than numpy 2's default reduction,
+whose ``numpy._core`` module numpy 1.x (which TGNN-era code pins) cannot import.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import os
+import pickle
+import time
+import types
+from collections import Counter
+from collections.abc import Mapping
+from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from pipeline.commits import COMMITS_DIR
+from pipeline.config import absolute_path
+from pipeline.sources import check_categories
+from pipeline.storage import Root, open_root
+from pipeline.writer import INDEX_DIR, POINT_FILES, SCENES_DIR, load_scene, read_index, read_run_json, scene_dir
+
+__all__ = [
+    "FORMATS",
+    "DEFAULT_MAX_POINTS",
+    "TGNN_IGNORE",
+    "ExportError",
+    "ExportSummary",
+    "scan_name",
+    "subsample_indices",
+    "aligned_boxes",
+    "convert_scene",
+    "scene_label_evidence",
+    "label_table",
+    "run_categories",
+    "export",
+]
+
+FORMATS = ("ll3da", "tgnn")
+DEFAULT_MAX_POINTS = {"ll3da": 50_000, "tgnn": 0}  # 0 = keep every point (TGNN's upstream keeps all)
+TGNN_IGNORE = -100
+SCANS_FILE = "scans.txt"
+LABELS_FILE = "labels.json"
+
+
+class ExportError(ValueError):
+    """The export as a whole cannot run (no run, no committed scenes, OUT inside the run); the
+    message says what to change."""
+
+
+# ----------------------------------------------------------------------------- one scene
+def scan_name(folder: str) -> str:
+    """The scan name of a scene folder: its last component, ``<safe id>-<hash10>`` (unique, file-name safe)."""
+    return folder.rstrip("/").rsplit("/", 1)[-1]
+
+
+def _splitmix64(x: np.ndarray) -> np.ndarray:
+    """splitmix64's finaliser on uint64 (wrapping arithmetic): a bijection, so distinct inputs get distinct keys."""
+    x = x + np.uint64(0x9E3779B97F4A7C15)
+    x = (x ^ (x >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+    x = (x ^ (x >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+    return x ^ (x >> np.uint64(31))
+
+
+def subsample_indices(n: int, max_points: int, image_id: str) -> np.ndarray | None:
+    """Sorted indices of ``max_points`` of ``n`` points drawn without replacement, or None to keep all
+    (``max_points`` 0 or ≥ n). Deterministic per ``image_id`` on any machine (module doc)."""
+    if max_points <= 0 or n <= max_points:
+        return None
+    seed = np.uint64(int.from_bytes(hashlib.sha1(image_id.encode("utf-8", "surrogatepass")).digest()[:8], "little"))
+    keys = _splitmix64(np.arange(n, dtype=np.uint64) ^ seed)
+    return np.sort(np.argpartition(keys, max_points - 1)[:max_points])
+
+
+def _point_arrays(scene: Mapping[str, Any]) -> dict[str, np.ndarray]:
+    """The scene's per-point arrays in the writer's dtypes; ValueError for a scene that breaks the
+    writer's contract (wrong shapes or lengths, labels below −1, non-finite coordinates, no points)."""
+    arrays = {}
+    for name, (dtype, tail) in POINT_FILES.items():
+        if name not in scene:
+            raise ValueError(f"scene has no {name!r}")
+        arr = np.asarray(scene[name])
+        if arr.ndim != 1 + len(tail) or arr.shape[1:] != tail:
+            raise ValueError(
+                f"{name} has shape {arr.shape}, expected (N{',' if tail else ''}{','.join(map(str, tail))})"
+            )
+        if arr.dtype != dtype:
+            if not np.can_cast(arr.dtype, dtype, "safe"):
+                raise ValueError(f"{name} has dtype {arr.dtype}, expected {dtype}")
+            arr = arr.astype(dtype)
+        arrays[name] = arr
+    n = len(arrays["coord"])
+    if n == 0:
+        raise ValueError("scene has no points")
+    for name, arr in arrays.items():
+        if len(arr) != n:
+            raise ValueError(f"{name} has {len(arr)} points, coord has {n}")
+    if not np.isfinite(arrays["coord"]).all():
+        raise ValueError("coord has non-finite values")
+    for name in ("segment", "instance"):
+        if int(arrays[name].min()) < -1:
+            raise ValueError(f"{name} has values below -1 (the writer's 'none')")
+    return arrays
+
+
+def _instance_labels(segment: np.ndarray, instance: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(ids, labels): every instance id that has points, ascending, and the label (segment + 1) most
+    of its points carry (the lift gives all of an instance's points one segment; ties to the lower)."""
+    m = instance >= 0
+    if not m.any():
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    ins, lab = instance[m].astype(np.int64), segment[m].astype(np.int64) + 1
+    base = int(lab.max()) + 1
+    keys, counts = np.unique(ins * base + lab, return_counts=True)  # one key per (instance, label) pair
+    pair_ins, pair_lab = keys // base, keys % base
+    order = np.lexsort((pair_lab, -counts, pair_ins))
+    pair_ins, pair_lab = pair_ins[order], pair_lab[order]
+    first = np.r_[True, pair_ins[1:] != pair_ins[:-1]]
+    return pair_ins[first], pair_lab[first]
+
+
+def _boxes(coord: np.ndarray, instance: np.ndarray, ids: np.ndarray, labels: np.ndarray) -> np.ndarray:
+    rows = np.zeros((len(ids), 8), np.float32)
+    if len(ids) == 0:
+        return rows
+    sel = np.flatnonzero(instance >= 0)
+    sel = sel[np.argsort(instance[sel], kind="stable")]
+    grouped = instance[sel]
+    starts = np.flatnonzero(np.r_[True, grouped[1:] != grouped[:-1]])  # one group per id in `ids`
+    pts = coord[sel].astype(np.float64)
+    lo, hi = np.minimum.reduceat(pts, starts, axis=0), np.maximum.reduceat(pts, starts, axis=0)
+    rows[:, 0:3] = (lo + hi) / 2
+    rows[:, 3:6] = hi - lo
+    rows[:, 6] = labels
+    rows[:, 7] = ids
+    return rows
+
+
+def aligned_boxes(coord: np.ndarray, segment: np.ndarray, instance: np.ndarray) -> np.ndarray:
+    """(K, 8) float32 rows ``[cx, cy, cz, dx, dy, dz, label, object_id]``, one per instance with points
+    (ascending id): the axis-aligned min/max box of its points in coord's frame, full extents,
+    label = segment + 1 of its points, object_id = the instance id (0-based, as upstream's obj_id − 1)."""
+    return _boxes(coord, instance, *_instance_labels(segment, instance))
+
+
+def _npy(arr: np.ndarray) -> bytes:
+    buf = io.BytesIO()
+    np.save(buf, np.ascontiguousarray(arr), allow_pickle=False)
+    return buf.getvalue()
+
+
+def _ll3da_files(points: dict[str, np.ndarray], scan: str, keep: np.ndarray | None, boxes: np.ndarray) -> dict:
+    if keep is not None:
+        points = {k: v[keep] for k, v in points.items()}
+    vert = np.empty((len(points["coord"]), 9), np.float32)
+    vert[:, 0:3] = points["coord"]
+    vert[:, 3:6] = points["color"]
+    vert[:, 6:9] = points["normal"]
+    return {
+        f"{scan}_aligned_vert.npy": _npy(vert),
+        f"{scan}_sem_label.npy": _npy((points["segment"] + 1).astype(np.int32)),
+        f"{scan}_ins_label.npy": _npy((points["instance"] + 1).astype(np.int32)),
+        f"{scan}_aligned_bbox.npy": _npy(boxes),
+    }
+
+
+class _Numpy1Pickler(pickle.Pickler):
+    """Pickles an ndarray as ``numpy.ndarray(shape, dtype, bytearray)``: globals that numpy 1.x and 2.x
+    both have (numpy 2's own reduction names ``numpy._core``; module doc). The bytearray keeps the
+    loaded arrays writable."""
+
+    def reducer_override(self, obj):
+        if type(obj) is np.ndarray:
+            a = np.ascontiguousarray(obj)
+            return np.ndarray, (a.shape, a.dtype.str, bytearray(a.data))
+        return NotImplemented
+
+
+_PICKLE_MODULE = types.ModuleType("lift3d_numpy1_pickle")  # torch.save wants a module with a Pickler
+_PICKLE_MODULE.Pickler = _Numpy1Pickler
+
+
+def _tgnn_files(points: dict[str, np.ndarray], scan: str, keep: np.ndarray | None) -> dict[str, bytes]:
+    import torch  # lazily: only this format needs it
+
+    if keep is not None:
+        points = {k: v[keep] for k, v in points.items()}
+    xyz = points["coord"].astype(np.float64)
+    coords = (xyz - xyz.mean(axis=0)).astype(np.float32)
+    colors = points["color"].astype(np.float32) / np.float32(127.5) - np.float32(1.0)
+    sem = np.where(points["segment"] >= 0, points["segment"], TGNN_IGNORE).astype(np.int32)
+    ins = np.where(points["instance"] >= 0, points["instance"], TGNN_IGNORE).astype(np.int32)
+    buf = io.BytesIO()
+    torch.save((coords, colors, sem, ins), buf, pickle_module=_PICKLE_MODULE)  # protocol 2, torch's default
+    return {f"{scan}.pth": buf.getvalue()}
+
+
+@dataclass
+class _Converted:
+    files: dict[str, bytes]
+    evidence: Counter
+    n_points: int
+    n_boxes: int
+
+
+def _convert(scene: Mapping[str, Any], fmt: str, scan: str | None, max_points: int | None) -> _Converted:
+    if fmt not in FORMATS:
+        raise ValueError(f"unknown export format {fmt!r}; choose one of {', '.join(FORMATS)}")
+    image_id = scene.get("image_id")
+    scan = scan or scan_name(scene_dir(image_id))
+    points = _point_arrays(scene)
+    ids, labels = _instance_labels(points["segment"], points["instance"])
+    cap = DEFAULT_MAX_POINTS[fmt] if max_points is None else max_points
+    keep = subsample_indices(len(points["coord"]), cap, image_id)
+    if fmt == "ll3da":  # boxes from every point, before subsampling, as upstream
+        files = _ll3da_files(points, scan, keep, _boxes(points["coord"], points["instance"], ids, labels))
+    else:
+        files = _tgnn_files(points, scan, keep)
+    n = len(points["coord"]) if keep is None else len(keep)
+    return _Converted(files, _evidence(scene.get("objects"), ids, labels), n, len(ids))
+
+
+def convert_scene(
+    scene: Mapping[str, Any], fmt: str, scan: str | None = None, max_points: int | None = None
+) -> dict[str, bytes]:
+    """One loaded scene (:func:`pipeline.writer.load_scene`) as ``{path relative to OUT: bytes}``.
+
+    ``scan`` defaults to the name of the scene's folder; ``max_points`` to the format's default
+    (:data:`DEFAULT_MAX_POINTS`; 0 keeps all). Raises ValueError for a scene that breaks the
+    writer's contract.
+    """
+    return _convert(scene, fmt, scan, max_points).files
+
+
+# ----------------------------------------------------------------------------- label table
+def scene_label_evidence(scene: Mapping[str, Any]) -> Counter:
+    """``Counter{(label, category_id, name): objects}`` over the scene's objects.json records whose
+    instance has points: which category each label (segment + 1) stands for, as the scene saw it."""
+    points = _point_arrays(scene)
+    return _evidence(scene.get("objects"), *_instance_labels(points["segment"], points["instance"]))
+
+
+def _evidence(objects: Any, ids: np.ndarray, labels: np.ndarray) -> Counter:
+    label_of = dict(zip(ids.tolist(), labels.tolist(), strict=True))
+    evidence: Counter = Counter()
+    for obj in objects if isinstance(objects, list) else []:
+        if not isinstance(obj, Mapping):
+            continue
+        inst, cid = obj.get("instance"), obj.get("category_id")
+        if isinstance(inst, int) and isinstance(cid, int) and label_of.get(inst, 0) > 0:
+            evidence[(label_of[inst], cid, str(obj.get("category", cid)))] += 1
+    return evidence
+
+
+def label_table(evidence: Counter, categories: list[dict] | None = None, where: str = "") -> tuple[dict, list[str]]:
+    """labels.json's document and notes for the user.
+
+    With the run's category table (``categories``, COCO ``{id, name}`` dicts, in the run's order),
+    label L is ``categories[L − 1]`` for every category, seen or not. Without it, or when the
+    scenes' objects contradict it (the table file changed since the run), the labels are those the
+    exported scenes' objects show, each with the category most of its objects carry.
+    """
+    notes: list[str] = []
+    if categories:
+        clash = [
+            (lab, cid)
+            for lab, cid, _ in sorted(evidence)
+            if lab > len(categories) or int(categories[lab - 1]["id"]) != cid
+        ]
+        if not clash:
+            entries = [
+                {"label": i + 1, "segment": i, "category_id": int(c["id"]), "name": str(c.get("name", c["id"]))}
+                for i, c in enumerate(categories)
+            ]
+            return _labels_doc(entries, f"the run's category table ({where})"), notes
+        lab, cid = clash[0]
+        notes.append(
+            f"the run's category table ({where}) disagrees with the scenes' objects (label {lab} is category "
+            f"{cid} in the scenes): {LABELS_FILE} lists the labels the scenes show instead"
+        )
+    best: dict[int, tuple[int, int, str]] = {}
+    for (lab, cid, name), n in sorted(evidence.items()):
+        if lab not in best or n > best[lab][0]:
+            best[lab] = (n, cid, name)
+    entries = [
+        {"label": lab, "segment": lab - 1, "category_id": cid, "name": name} for lab, (_, cid, name) in best.items()
+    ]
+    if not categories and where:
+        notes.append(f"{where}; {LABELS_FILE} lists only the categories of the exported scenes' objects")
+    return _labels_doc(sorted(entries, key=lambda e: e["label"]), "the exported scenes' objects.json"), notes
+
+
+def _labels_doc(entries: list[dict], source: str) -> dict:
+    return {
+        "source": source,
+        "ll3da": "sem_label and bbox label = label = segment + 1, 0 = unannotated; ins_label = instance + 1, 0 = none",
+        "tgnn": f"sem_labels = segment, instance_labels = instance, {TGNN_IGNORE} = ignore",
+        "labels": entries,
+    }
+
+
+def run_categories(run_json: Mapping[str, Any], storage_options: Mapping[str, Any] | None) -> tuple[list | None, str]:
+    """(categories, where) of the run's category table, as its run.json config names it, or
+    (None, why not). A COCO source's table sits inside its annotations JSON (often GBs), so it is
+    not read here; relative paths resolve against the working directory, as the run did."""
+    src = (run_json.get("config") or {}).get("source") or {}
+    kind = src.get("type")
+    if kind == "manifest" and src.get("categories"):
+        path = str(src["categories"])
+    elif kind == "index" and src.get("path"):
+        path = str(src["path"]).rstrip("/") + "/categories.json"
+    else:
+        why = {"coco": "inside its annotations JSON, not re-read", "folder": "none (a folder source)"}
+        return None, f"the run's category table: {why.get(kind, 'not named in run.json')}"
+    try:
+        full = absolute_path(path)
+        folder, name = full.rsplit("/", 1)
+        data = json.loads(open_root(folder or "/", storage_options).read_bytes(name))
+        items = data.get("categories", []) if isinstance(data, dict) else data
+        return check_categories(items, path), path
+    except (OSError, ValueError, ImportError) as e:  # SourceError and JSON errors are ValueErrors
+        return None, f"the run's category table {path} is unreadable ({type(e).__name__}: {e})"
+
+
+# ----------------------------------------------------------------------------- the export
+@dataclass
+class ExportSummary:
+    """What an export did: scenes exported, failures (image id → reason), the label table's source."""
+
+    fmt: str
+    out: str
+    exported: int = 0
+    failed: dict[str, str] = field(default_factory=dict)
+    points: int = 0
+    boxes: int = 0
+    labels_source: str = ""
+    notes: list[str] = field(default_factory=list)
+    wall_s: float = 0.0
+
+    def line(self) -> str:
+        return (
+            f"exported {self.exported} scene(s) as {self.fmt} to {self.out}: {self.points} points"
+            + (f", {self.boxes} boxes" if self.fmt == "ll3da" else "")
+            + f"; {len(self.failed)} failed; {self.wall_s:.1f} s"
+        )
+
+
+def _same_place(a: Root, b: Root) -> tuple[str, str] | None:
+    """Comparable full paths of two roots on the same filesystem kind, else None."""
+    if type(a.fs) is not type(b.fs):
+        return None
+    if a.is_local:
+        return os.path.realpath(a.fs_root), os.path.realpath(b.fs_root)
+    return a.fs_root.rstrip("/"), b.fs_root.rstrip("/")
+
+
+def _check_out(src: Root, dst: Root) -> None:
+    """ExportError when OUT is the run root itself or inside one of its own folders."""
+    paths = _same_place(src, dst)
+    if paths is None:
+        return
+    root, out = paths
+    if out == root:
+        raise ExportError(f"--out {dst} is the run root itself: pick another folder (e.g. {src}/export_ll3da)")
+    for sub in (SCENES_DIR, INDEX_DIR, COMMITS_DIR):
+        inside = f"{root}/{sub}"
+        if out == inside or out.startswith(inside + "/"):
+            raise ExportError(f"--out {dst} is inside the run's {sub}/ folder: pick a folder outside {src}/{sub}")
+
+
+def _progress(total: int):
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    class Rate(TextColumn):
+        def render(self, task):
+            speed = task.finished_speed or task.speed
+            return super().render(task) if speed is None else f"{speed:.1f} scenes/s"
+
+    p = Progress(
+        TextColumn("exporting"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        Rate(""),
+        TextColumn("ok {task.fields[ok]} failed {task.fields[failed]}"),
+        TimeRemainingColumn(),
+        transient=False,
+    )
+    task = p.add_task("export", total=total, ok=0, failed=0)
+    p.start()
+    return p, task
+
+
+def export(
+    root: str | Root,
+    out: str | Root,
+    fmt: str,
+    *,
+    max_points: int | None = None,
+    limit: int | None = None,
+    storage_options: Mapping[str, Any] | None = None,
+    workers: int = 4,
+    progress: bool = False,
+) -> ExportSummary:
+    """Export the committed scenes of ``root`` into ``out`` in format ``fmt`` (module doc).
+
+    Scenes go in image-id order (``limit`` takes the first ones), ``workers`` at a time (threads:
+    the time goes to I/O and numpy). A scene that cannot be read, converted or written is recorded
+    in the summary's ``failed`` and the export goes on. ``storage_options`` apply to both roots.
+    Raises ExportError for an export that cannot start.
+    """
+    t0 = time.time()
+    if fmt not in FORMATS:
+        raise ExportError(f"unknown export format {fmt!r}; choose one of {', '.join(FORMATS)}")
+    if max_points is not None and max_points < 0:
+        raise ExportError(f"--max-points must be >= 0 (0 keeps every point), got {max_points}")
+    if limit is not None and limit < 1:
+        raise ExportError(f"--limit must be >= 1, got {limit}")
+    if workers < 1:
+        raise ExportError(f"--workers must be >= 1, got {workers}")
+    src = open_root(root, storage_options)
+    dst = open_root(out, storage_options)
+    _check_out(src, dst)
+    run_json = read_run_json(src)
+    if run_json is None:
+        raise ExportError(f"{src} holds no lift3d run (no run.json)")
+    if fmt == "tgnn":
+        try:
+            import torch  # noqa: F401 - fail here, not once per scene
+        except ImportError as e:
+            raise ExportError(f"--format tgnn needs torch ({e}): pip install torch") from None
+    table = read_index(src)
+    ids = sorted({i for i in table.column("image_id").to_pylist() if isinstance(i, str) and i})
+    if not ids:
+        raise ExportError(f"{src} has no committed scenes yet (`lift3d status {src}` counts them)")
+    if limit is not None:
+        ids = ids[:limit]
+
+    summary = ExportSummary(fmt=fmt, out=str(dst))
+    evidence: Counter = Counter()
+    scans: list[str] = []
+    bar = _progress(len(ids)) if progress else None
+
+    def one(image_id: str):
+        scan = scan_name(scene_dir(image_id))
+        try:
+            done = _convert(load_scene(src, image_id), fmt, scan, max_points)
+        except Exception as e:  # noqa: BLE001 - any reason is this scene's failure; the others go on
+            return image_id, scan, f"{type(e).__name__}: {e}", None
+        try:
+            dst.write_many_atomic(done.files)
+        except OSError as e:
+            return image_id, scan, f"writing to {dst}: {type(e).__name__}: {e}", None
+        return image_id, scan, None, done
+
+    def record(result) -> None:
+        image_id, scan, error, done = result
+        if error is not None:
+            summary.failed[image_id] = error
+        else:
+            summary.exported += 1
+            summary.points += done.n_points
+            summary.boxes += done.n_boxes
+            evidence.update(done.evidence)
+            scans.append(scan)
+        if bar is not None:
+            bar[0].update(bar[1], advance=1, ok=summary.exported, failed=len(summary.failed))
+
+    try:
+        # At most `workers` scenes in flight: a 16 MP scene holds ~0.5 GiB while it converts.
+        with ThreadPoolExecutor(max_workers=workers) as pool:
+            pending: set = set()
+            for image_id in ids:
+                pending.add(pool.submit(one, image_id))
+                if len(pending) >= workers:
+                    finished, pending = wait(pending, return_when=FIRST_COMPLETED)
+                    for fut in finished:
+                        record(fut.result())
+            for fut in pending:
+                record(fut.result())
+    finally:
+        if bar is not None:
+            bar[0].stop()
+
+    categories, where = run_categories(run_json, storage_options)
+    doc, notes = label_table(evidence, categories, where)
+    summary.labels_source, summary.notes = doc["source"], notes
+    if summary.exported:  # a run where everything failed keeps the previous export's lists
+        dst.write_bytes_atomic(SCANS_FILE, "".join(f"{s}\n" for s in sorted(scans)).encode())
+        dst.write_bytes_atomic(LABELS_FILE, (json.dumps(doc, indent=1, ensure_ascii=False) + "\n").encode())
+    summary.failed = dict(sorted(summary.failed.items()))
+    summary.wall_s = time.time() - t0
+    return summary

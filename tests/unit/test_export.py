@@ -1,0 +1,284 @@
+"""`lift3d export`: committed roots written with the real writer and commit log, exported to LL3DA
+and TGNN files, and the files read back the way those projects read them."""
+
+from __future__ import annotations
+
+import io
+import json
+import pickletools
+import uuid
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from pipeline.cli import app
+from pipeline.commits import CommitLog, batch_key
+from pipeline.export import (
+    ExportError,
+    aligned_boxes,
+    convert_scene,
+    export,
+    scan_name,
+    subsample_indices,
+)
+from pipeline.storage import open_root
+from pipeline.writer import scene_dir, write_index_part, write_run_json, write_scene
+from tests.unit.test_writer import make_scene
+
+CATEGORIES = [{"id": 1, "name": "person"}, {"id": 62, "name": "chair"}, {"id": 67, "name": "dining table"}]
+# instance -> category id; its points get segment = that category's index in CATEGORIES
+OBJECT_CATEGORY = {0: 62, 1: 1, 2: 67}
+SEGMENT_OF = {c["id"]: i for i, c in enumerate(CATEGORIES)}
+
+
+def labelled_scene(image_id: str, n: int = 400, seed: int = 0) -> dict:
+    """The writer tests' scene with known labels: instances −1, 0, 1, 2 in turn, each instance's
+    points carrying its category's segment, coord[:, 0] = the point's index (to find it again),
+    and one boxes-only object (instance 3) that has no points."""
+    scene = make_scene(image_id, n=n, seed=seed)
+    instance = (np.arange(n) % 4 - 1).astype(np.int32)
+    segment = np.array([SEGMENT_OF[OBJECT_CATEGORY[i]] if i >= 0 else -1 for i in instance], np.int32)
+    scene["coord"][:, 0] = np.arange(n, dtype=np.float32)
+    scene["instance"], scene["segment"] = instance, segment
+    name = {c["id"]: c["name"] for c in CATEGORIES}
+    scene["objects"] = [
+        {"instance": i, "category_id": cid, "category": name[cid], "n_points": int((instance == i).sum())}
+        for i, cid in OBJECT_CATEGORY.items()
+    ] + [{"instance": 3, "category_id": 1, "category": "person", "n_points": 0, "box_method": "frustum"}]
+    return scene
+
+
+def committed_root(where, scenes: list[dict], uncommitted: list[dict] = (), source: dict | None = None):
+    """A root as a run leaves it: run.json, the scenes, their index part and (last) the commit marker.
+    `uncommitted` scenes get files and an index part but no marker (a task killed before committing)."""
+    root = open_root(where)
+    write_run_json(root, {"source": source or {"type": "folder", "path": "imgs"}}, "0123456789abcdef", {})
+    rows = [write_scene(root, s) for s in scenes]
+    key = batch_key([s["image_id"] for s in scenes])
+    write_index_part(root, rows, key)
+    if uncommitted:
+        write_index_part(
+            root, [write_scene(root, s) for s in uncommitted], batch_key([s["image_id"] for s in uncommitted])
+        )
+    CommitLog(root).commit(key, [{"image_id": r["image_id"], "status": "ok"} for r in rows])
+    return root
+
+
+def manifest_source(tmp_path: Path, categories: list[dict]) -> dict:
+    cats = tmp_path / "categories.json"
+    cats.write_text(json.dumps({"categories": categories}))
+    return {"type": "manifest", "path": str(tmp_path / "frames.jsonl"), "categories": str(cats)}
+
+
+def scan_of(image_id: str) -> str:
+    return scan_name(scene_dir(image_id))
+
+
+def tree_bytes(folder: Path) -> dict[str, bytes]:
+    return {p.name: p.read_bytes() for p in sorted(folder.iterdir())}
+
+
+# ----------------------------------------------------------------------------- LL3DA
+def test_ll3da_layout_labels_and_boxes(tmp_path):
+    scenes = [labelled_scene("coco/1.jpg", seed=1), labelled_scene("coco/2.jpg", n=100, seed=2)]
+    committed_root(tmp_path / "run", scenes, source=manifest_source(tmp_path, CATEGORIES))
+    s = export(str(tmp_path / "run"), str(tmp_path / "ll3da"), "ll3da")
+    assert (s.exported, s.failed, s.points, s.boxes) == (2, {}, 500, 6)
+    out = tmp_path / "ll3da"
+    assert (out / "scans.txt").read_text() == "".join(f"{n}\n" for n in sorted(scan_of(x["image_id"]) for x in scenes))
+
+    scene, scan = scenes[0], scan_of(scenes[0]["image_id"])
+    vert = np.load(out / f"{scan}_aligned_vert.npy", allow_pickle=False)
+    sem = np.load(out / f"{scan}_sem_label.npy", allow_pickle=False)
+    ins = np.load(out / f"{scan}_ins_label.npy", allow_pickle=False)
+    bbox = np.load(out / f"{scan}_aligned_bbox.npy", allow_pickle=False)
+    assert vert.shape == (400, 9) and vert.dtype == np.float32  # under the 50 000 default: every point
+    np.testing.assert_array_equal(vert[:, 0:3], scene["coord"])
+    np.testing.assert_array_equal(vert[:, 3:6], scene["color"].astype(np.float32))  # 0-255 as float
+    np.testing.assert_array_equal(vert[:, 6:9], scene["normal"])
+    assert sem.dtype.kind == "i" and ins.dtype.kind == "i"
+    np.testing.assert_array_equal(sem, scene["segment"] + 1)  # 0 = unannotated
+    np.testing.assert_array_equal(ins, scene["instance"] + 1)  # 0 = none
+    assert sem.min() == 0 and ins.min() == 0
+
+    # One row per instance with points (the boxes-only instance 3 has none), ascending.
+    assert bbox.shape == (3, 8) and bbox.dtype == np.float32
+    for row, inst in zip(bbox, [0, 1, 2], strict=True):
+        pts = scene["coord"][scene["instance"] == inst].astype(np.float64)
+        lo, hi = pts.min(0), pts.max(0)
+        np.testing.assert_allclose(row[0:3], (lo + hi) / 2, rtol=1e-6)
+        np.testing.assert_allclose(row[3:6], hi - lo, rtol=1e-6)
+        assert row[6] == SEGMENT_OF[OBJECT_CATEGORY[inst]] + 1  # the same label as its points' sem label
+        assert row[7] == inst  # object_id = ins_label - 1, as upstream's obj_id - 1
+        assert set(sem[ins == inst + 1]) == {row[6]}
+
+    labels = json.loads((out / "labels.json").read_text())
+    assert labels["source"].startswith("the run's category table")
+    assert labels["labels"] == [
+        {"label": i + 1, "segment": i, "category_id": c["id"], "name": c["name"]} for i, c in enumerate(CATEGORIES)
+    ]
+
+
+def test_subsampling_is_aligned_capped_and_deterministic(tmp_path):
+    scenes = [labelled_scene(f"big/{i}", n=3000, seed=i) for i in range(2)]
+    committed_root(tmp_path / "run", scenes)
+    a = export(str(tmp_path / "run"), str(tmp_path / "a"), "ll3da", max_points=1000)
+    assert a.exported == 2 and a.points == 2000
+    scene, scan = scenes[0], scan_of(scenes[0]["image_id"])
+    vert = np.load(tmp_path / "a" / f"{scan}_aligned_vert.npy")
+    sem = np.load(tmp_path / "a" / f"{scan}_sem_label.npy")
+    ins = np.load(tmp_path / "a" / f"{scan}_ins_label.npy")
+    assert len(vert) == len(sem) == len(ins) == 1000
+    idx = vert[:, 0].astype(np.int64)  # coord x is the original point's index
+    assert len(np.unique(idx)) == 1000 and np.all(np.diff(idx) > 0)  # without replacement, in point order
+    np.testing.assert_array_equal(vert[:, 3:6], scene["color"][idx])
+    np.testing.assert_array_equal(vert[:, 6:9], scene["normal"][idx])
+    np.testing.assert_array_equal(sem, scene["segment"][idx] + 1)
+    np.testing.assert_array_equal(ins, scene["instance"][idx] + 1)
+    # Boxes come from every point of the object, before subsampling (upstream's order).
+    bbox = np.load(tmp_path / "a" / f"{scan}_aligned_bbox.npy")
+    np.testing.assert_array_equal(bbox, aligned_boxes(scene["coord"], scene["segment"], scene["instance"]))
+
+    # Same bytes on a rerun into another folder and over the first one.
+    export(str(tmp_path / "run"), str(tmp_path / "b"), "ll3da", max_points=1000)
+    first = tree_bytes(tmp_path / "a")
+    assert tree_bytes(tmp_path / "b") == first
+    export(str(tmp_path / "run"), str(tmp_path / "a"), "ll3da", max_points=1000, workers=1)
+    assert tree_bytes(tmp_path / "a") == first
+
+    keep = subsample_indices(3000, 1000, "big/0")
+    np.testing.assert_array_equal(keep, idx)
+    assert not np.array_equal(keep, subsample_indices(3000, 1000, "big/1"))  # seeded by the image id
+    assert subsample_indices(3000, 0, "x") is None and subsample_indices(3000, 3000, "x") is None
+
+
+def test_convert_scene_refuses_scenes_that_break_the_contract():
+    scene = labelled_scene("x", n=8)
+    scene["segment"] = scene["segment"][:5]
+    with pytest.raises(ValueError, match="segment has 5 points"):
+        convert_scene(scene, "ll3da")
+    scene = labelled_scene("x", n=8)
+    scene["instance"][0] = -7
+    with pytest.raises(ValueError, match="below -1"):
+        convert_scene(scene, "tgnn")
+
+
+# ----------------------------------------------------------------------------- TGNN
+def test_tgnn_tuple_reads_back_centred_with_ignore_labels():
+    torch = pytest.importorskip("torch")
+    # memory:// roots: the export goes through Root for reading and writing alike.
+    scene = labelled_scene("coco/7.jpg", n=300, seed=7)
+    base = f"memory://lift3d-export-{uuid.uuid4().hex}"
+    root = committed_root(f"{base}/run", [scene])
+    s = export(root, f"{base}/tgnn", "tgnn")
+    assert s.exported == 1 and s.points == 300
+    out = open_root(f"{base}/tgnn")
+    blob = out.read_bytes(f"{scan_of('coco/7.jpg')}.pth")
+
+    coords, colors, sem, ins = torch.load(io.BytesIO(blob), weights_only=False)
+    assert all(isinstance(a, np.ndarray) for a in (coords, colors, sem, ins))
+    assert coords.shape == colors.shape == (300, 3) and coords.dtype == colors.dtype == np.float32
+    xyz = scene["coord"].astype(np.float64)
+    np.testing.assert_allclose(coords, xyz - xyz.mean(0), atol=1e-4)
+    np.testing.assert_allclose(coords.mean(0), 0, atol=1e-4)
+    np.testing.assert_allclose(colors, scene["color"] / 127.5 - 1, atol=1e-6)
+    assert colors.min() >= -1 and colors.max() <= 1
+    np.testing.assert_array_equal(sem, np.where(scene["segment"] >= 0, scene["segment"], -100))
+    np.testing.assert_array_equal(ins, np.where(scene["instance"] >= 0, scene["instance"], -100))
+    assert set(np.unique(ins)) == {-100, 0, 1, 2}
+    coords[0] = 0  # writable, as the upstream loaders' in-place edits need
+
+    # torch >= 2.6's default (weights_only=True) refuses numpy arrays unless they are allowed.
+    with pytest.raises(Exception, match="[Ww]eights only"):
+        torch.load(io.BytesIO(blob))
+    with torch.serialization.safe_globals([np.ndarray, bytearray]):
+        assert np.array_equal(torch.load(io.BytesIO(blob))[3], ins)
+    # Only globals numpy 1.x has too: no numpy._core (numpy 2's default reduction).
+    pkl = zipfile.ZipFile(io.BytesIO(blob)).read("archive/data.pkl")
+    names = {arg for op, arg, _ in pickletools.genops(pkl) if op.name in ("GLOBAL", "STACK_GLOBAL")}
+    assert names == {"numpy ndarray", "__builtin__ bytearray", "_codecs encode"}
+    out.fs.rm(base.replace("memory://", "/"), recursive=True)
+
+
+# ----------------------------------------------------------------------------- which scenes
+def test_only_committed_scenes_and_a_broken_scene_does_not_stop_the_rest(tmp_path):
+    good = [labelled_scene(f"d/{i}", n=50, seed=i) for i in range(3)]
+    killed = [labelled_scene("d/killed", n=50, seed=9)]
+    root = committed_root(tmp_path / "run", good, uncommitted=killed)
+    root.write_bytes_atomic(f"{scene_dir('d/1')}/coord.npy", b"not an npy file")
+    s = export(str(tmp_path / "run"), str(tmp_path / "out"), "ll3da", workers=2)
+    assert s.exported == 2 and list(s.failed) == ["d/1"] and "ValueError" in s.failed["d/1"]
+    assert (tmp_path / "out" / "scans.txt").read_text().split() == sorted([scan_of("d/0"), scan_of("d/2")])
+    names = {p.name for p in (tmp_path / "out").iterdir()}
+    assert not any(scan_of("d/killed") in n or scan_of("d/1") in n for n in names)
+
+    s = export(str(tmp_path / "run"), str(tmp_path / "one"), "ll3da", limit=1)  # first by image id
+    assert s.exported == 1 and (tmp_path / "one" / "scans.txt").read_text() == f"{scan_of('d/0')}\n"
+
+
+def test_labels_from_the_scenes_when_the_run_table_is_missing_or_contradicts_them(tmp_path):
+    committed_root(tmp_path / "run", [labelled_scene("a", n=40)])  # folder source: no category table
+    s = export(str(tmp_path / "run"), str(tmp_path / "out"), "ll3da")
+    doc = json.loads((tmp_path / "out" / "labels.json").read_text())
+    assert doc["source"] == "the exported scenes' objects.json" and any("only the categories" in n for n in s.notes)
+    assert [(e["label"], e["category_id"], e["name"]) for e in doc["labels"]] == [
+        (1, 1, "person"),
+        (2, 62, "chair"),
+        (3, 67, "dining table"),
+    ]
+    swapped = [CATEGORIES[1], CATEGORIES[0], CATEGORIES[2]]  # a table file edited since the run
+    committed_root(tmp_path / "run2", [labelled_scene("a", n=40)], source=manifest_source(tmp_path, swapped))
+    s = export(str(tmp_path / "run2"), str(tmp_path / "out2"), "ll3da")
+    assert any("disagrees" in n for n in s.notes)
+    doc2 = json.loads((tmp_path / "out2" / "labels.json").read_text())
+    assert doc2["labels"] == doc["labels"]
+
+
+def test_export_refusals(tmp_path):
+    root = committed_root(tmp_path / "run", [labelled_scene("a", n=10)])
+    for out, what in [(tmp_path / "run", "run root itself"), (tmp_path / "run/scenes/x", "scenes/")]:
+        with pytest.raises(ExportError, match=what):
+            export(str(tmp_path / "run"), str(out), "ll3da")
+    with pytest.raises(ExportError, match="no run.json"):
+        export(str(tmp_path / "nothing"), str(tmp_path / "o"), "ll3da")
+    root.remove_many(root.list("_commits"))  # the scenes are there but not committed
+    with pytest.raises(ExportError, match="no committed scenes"):
+        export(str(tmp_path / "run"), str(tmp_path / "o"), "tgnn")
+    assert not (tmp_path / "o").exists()
+
+
+# ----------------------------------------------------------------------------- CLI
+runner = CliRunner()
+
+
+def test_cli_help_and_a_run(tmp_path):
+    pytest.importorskip("torch")
+    res = runner.invoke(app, ["--help"])
+    assert res.exit_code == 0 and "export" in res.output
+    res = runner.invoke(app, ["export", "--help"])
+    assert res.exit_code == 0
+    for opt in ("--format", "--out", "--max-points", "--limit", "weights_only=False"):
+        assert opt in res.output
+
+    committed_root(tmp_path / "run", [labelled_scene("a", n=30), labelled_scene("b", n=30)])
+    res = runner.invoke(app, ["export", str(tmp_path / "run"), "--format", "tgnn", "--out", str(tmp_path / "t")])
+    assert res.exit_code == 0, res.output
+    assert "exported 2 scene(s) as tgnn" in res.output and "0 failed" in res.output
+    assert sorted(p.name for p in (tmp_path / "t").glob("*.pth")) == sorted(f"{scan_of(i)}.pth" for i in "ab")
+
+
+def test_cli_errors_are_one_line_with_exit_2_and_failures_exit_1(tmp_path):
+    res = runner.invoke(app, ["export", str(tmp_path / "none"), "--format", "ll3da", "--out", str(tmp_path / "o")])
+    assert res.exit_code == 2 and res.output.strip().endswith("holds no lift3d run (no run.json)")
+    assert len(res.output.strip().splitlines()) == 1
+    res = runner.invoke(app, ["export", str(tmp_path), "--format", "ply", "--out", str(tmp_path / "o")])
+    assert res.exit_code == 2
+    root = committed_root(tmp_path / "run", [labelled_scene("a", n=10), labelled_scene("b", n=10)])
+    root.write_bytes_atomic(f"{scene_dir('b')}/instance.npy", b"\x93NUMPY broken")
+    res = runner.invoke(
+        app, ["export", str(tmp_path / "run"), "--format", "ll3da", "--out", str(tmp_path / "o"), "--no-progress"]
+    )
+    assert res.exit_code == 1 and "1 failed" in res.output and "failed 'b':" in res.output
