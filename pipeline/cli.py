@@ -220,6 +220,66 @@ def export_(
         raise typer.Exit(1)
 
 
+@app.command("report")
+def report_(
+    root: str = typer.Argument(
+        ...,
+        help="Output root (path or URL) of a run, or the run's config YAML (its output and storage_options).",
+    ),
+    json_out: Path = typer.Option(None, "--json", help="Also write the whole report (with histograms) as JSON."),
+    max_scenes: int = typer.Option(
+        20_000,
+        "--max-scenes",
+        min=0,
+        help="Read objects from at most N scenes (a fixed sample spread over the root); 0 = every scene. "
+        "Scene-level figures always cover every committed scene.",
+    ),
+    priors: Path = typer.Option(
+        None,
+        "--priors",
+        help="Typical heights to compare with, JSON/YAML {category: [low, typical, high]} in metres "
+        "(default: rough figures for COCO categories, pipeline/report.py).",
+    ),
+    min_objects: int = typer.Option(
+        5, "--min-objects", min=1, help="A category with fewer compared objects is flagged 'few'."
+    ),
+    include_cut_off: bool = typer.Option(
+        False, "--include-cut-off", help="Also compare objects whose 2D box touches the image border."
+    ),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar while reading."),
+) -> None:
+    """Quality of a run without ground truth: lifted object heights per category against typical
+    real-world heights (a wrong metric scale makes every category too tall or too short), and the
+    distributions of camera height, calibration scale and residual over the committed scenes."""
+    from pipeline.report import format_report, load_priors, report
+
+    try:
+        storage_options = None
+        if root.lower().endswith((".yaml", ".yml")) and Path(root).is_file():
+            cfg = load_config(root)
+            root, storage_options = cfg.output, cfg.storage_options
+        table = load_priors(priors) if priors is not None else None
+        rep = report(
+            root,
+            storage_options=storage_options,
+            max_scenes=max_scenes,
+            priors=table,
+            min_objects=min_objects,
+            include_cut_off=include_cut_off,
+            progress=progress,
+        )
+    except FileNotFoundError as e:
+        _fail(str(e).strip("'\""))
+    except (ConfigError, ValueError) as e:
+        _fail(str(e))
+    except OSError as e:
+        _fail(f"{type(e).__name__}: {e}", code=1)
+    typer.echo(format_report(rep))
+    if json_out is not None:
+        json_out.write_text(json.dumps(rep, indent=1) + "\n")
+        typer.echo(f"report written to {json_out}")
+
+
 @app.command()
 def validate(
     config: Path = typer.Argument(..., help="Run config YAML."),

@@ -13,7 +13,7 @@ runner = CliRunner()
 def test_help_lists_every_command():
     res = runner.invoke(app, ["--help"])
     assert res.exit_code == 0
-    for cmd in ("run", "submit", "status", "validate", "doctor", "demo"):
+    for cmd in ("run", "submit", "status", "validate", "doctor", "demo", "index", "eval", "export", "report"):
         assert cmd in res.output
     res = runner.invoke(app, ["run", "--help"])
     assert "--retry-failed" in res.output and "--set" in res.output

@@ -1,0 +1,120 @@
+"""`lift3d report` on roots written with the real writer and commit log: which objects are compared,
+the sample, unreadable scenes, priors tables and the CLI."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from pipeline.cli import app
+from pipeline.report import PRIORS, HeightPrior, format_report, load_priors, report
+from pipeline.writer import OBJECTS_FILE, scene_dir
+from tests.unit.test_export import committed_root
+from tests.unit.test_writer import make_scene
+
+W, H = 32, 24
+
+
+def person(height_m: float, bbox=(8, 4, 6, 14), n_inliers: int = 200, **extra) -> dict:
+    return {"category": "person", "height_m": height_m, "bbox_xywh": list(bbox), "n_inliers": n_inliers, **extra}
+
+
+def scene_with(image_id: str, objects: list[dict], camera_height_m: float = 1.5, seed: int = 0) -> dict:
+    s = make_scene(image_id, n=50, seed=seed, h=H, w=W)
+    s["objects"] = objects
+    s["summary"] = {"width": W, "height": H, "camera_height_m": camera_height_m, "scale": 2.0}
+    return s
+
+
+def test_which_objects_are_compared(tmp_path):
+    objs = [person(1.70 + 0.01 * k) for k in range(5)]
+    objs += [
+        person(0.9, bbox=(0, 4, 6, 14)),  # touches the left border: a lower bound
+        person(1.2, bbox=(8, 10, 6, 14)),  # reaches the bottom edge (y + h = 24)
+        person(1.75, n_inliers=5),  # too few points
+        person(1.75, n_inliers=0, n_points=900),  # all its points trimmed as outliers
+        person(None),  # no height
+        person(1.6, reason="no points left after filtering"),
+        {"category": "chair", "height_m": 0.9, "bbox_xywh": [10, 5, 5, 5], "n_points": 80},  # no n_inliers
+        "not a record",
+    ]
+    committed_root(tmp_path / "r", [scene_with("a/1", objs)])
+    rep = report(str(tmp_path / "r"), progress=False)
+    o = rep["objects"]
+    assert (o["objects"], o["compared"], o["cut off by the image border"]) == (12, 6, 2)
+    assert (o["fewer than 30 points"], o["no height"], o["not an object record"]) == (2, 2, 1)
+    rows = {r["category"]: r for r in rep["categories"]}
+    assert rows["person"]["n"] == 5 and rows["person"]["p50"] == pytest.approx(1.72)
+    assert rows["person"]["ratio"] == pytest.approx(1.72 / PRIORS["person"].typical)
+    assert rows["person"]["flag"] == "ok" and rows["person"]["in_range"] == 1.0
+    assert rows["chair"]["flag"] == "few"  # 1 < min_objects: not in the overall ratio
+    assert rep["height_ratio"] == {"median_ratio": pytest.approx(1.72 / 1.7), "categories": 1, "objects": 5}
+    assert sum(rows["person"]["hist"]["counts"]) == 5
+    with_cut = report(str(tmp_path / "r"), include_cut_off=True, progress=False)
+    assert with_cut["objects"]["compared"] == 8
+    assert {r["category"]: r["n"] for r in with_cut["categories"]}["person"] == 7
+
+
+def test_sample_is_fixed_and_scene_figures_cover_every_scene(tmp_path):
+    scenes = [scene_with(f"a/{k}", [person(1.7)], camera_height_m=1.0 + k / 100, seed=k) for k in range(30)]
+    committed_root(tmp_path / "r", scenes)
+    a = report(str(tmp_path / "r"), max_scenes=10, progress=False)
+    b = report(str(tmp_path / "r"), max_scenes=10, progress=False)
+    assert a["objects"]["sampled_scenes"] == a["objects"]["read_scenes"] == 10 and a == b
+    assert a["objects"]["compared"] == 10
+    assert a["scenes"]["scenes"] == 30 and a["scenes"]["camera_height_m"]["n"] == 30
+    assert a["scenes"]["camera_height_m"]["p50"] == pytest.approx(np.median([1.0 + k / 100 for k in range(30)]))
+    assert report(str(tmp_path / "r"), max_scenes=0, progress=False)["objects"]["read_scenes"] == 30
+    assert "(sampled 10)" in format_report(a)
+
+
+def test_an_unreadable_scene_is_counted_and_the_others_read(tmp_path):
+    scenes = [scene_with(f"a/{k}", [person(1.7)], seed=k) for k in range(3)]
+    root = committed_root(tmp_path / "r", scenes)
+    root.write_bytes_atomic(f"{scene_dir('a/1')}/{OBJECTS_FILE}", b"{not json")
+    (tmp_path / "r" / scene_dir("a/2") / OBJECTS_FILE).unlink()
+    rep = report(str(tmp_path / "r"), progress=False)
+    assert rep["objects"]["read_scenes"] == 1 and rep["objects"]["compared"] == 1
+    assert rep["objects"]["unreadable_scenes"] == {
+        f"{OBJECTS_FILE} is not JSON": 1,
+        f"{OBJECTS_FILE} unreadable (FileNotFoundError)": 1,
+    }
+
+
+def test_priors_tables(tmp_path):
+    (tmp_path / "p.yaml").write_text("person: [1.8, 1.9, 2.0]\nchair: {low: 0.4, typical: 0.45, high: 0.5}\n")
+    (tmp_path / "p.json").write_text(json.dumps({"person": [1.8, 1.9, 2.0]}))
+    table = load_priors(tmp_path / "p.yaml")
+    assert table["person"] == HeightPrior(1.8, 1.9, 2.0) and table["chair"] == HeightPrior(0.4, 0.45, 0.5)
+    assert load_priors(tmp_path / "p.json") == {"person": HeightPrior(1.8, 1.9, 2.0)}
+    bads = {
+        "[1, 2]": "maps category names",
+        "cat: [0.3, 0.2, 0.4]": "low <= typical",
+        "cat: [a, b, c]": "needs \\[low, typical, high\\]",
+        "cat: [0, 0.2, 0.4]": "0 < low",
+    }
+    for bad, message in bads.items():
+        (tmp_path / "bad.yaml").write_text(bad)
+        with pytest.raises(ValueError, match=message):
+            load_priors(tmp_path / "bad.yaml")
+    committed_root(tmp_path / "r", [scene_with("a/1", [person(1.7) for _ in range(5)])])
+    rep = report(str(tmp_path / "r"), priors=table, progress=False)
+    assert rep["categories"][0]["flag"] == "short" and rep["categories"][0]["in_range"] == 0.0
+
+
+def test_cli(tmp_path):
+    runner = CliRunner()
+    assert "report" in runner.invoke(app, ["--help"]).output
+    helped = runner.invoke(app, ["report", "--help"])
+    assert helped.exit_code == 0 and "--max-scenes" in helped.output and "--priors" in helped.output
+    committed_root(tmp_path / "r", [scene_with("a/1", [person(1.7) for _ in range(5)])])
+    res = runner.invoke(app, ["report", str(tmp_path / "r"), "--json", str(tmp_path / "rep.json"), "--no-progress"])
+    assert res.exit_code == 0, res.output
+    assert "person" in res.output and "1.70 (1.00–1.95)" in res.output
+    assert json.loads((tmp_path / "rep.json").read_text())["categories"][0]["n"] == 5
+    missing = runner.invoke(app, ["report", str(tmp_path / "nothing")])
+    assert missing.exit_code == 2 and "no run.json" in missing.output and "Traceback" not in missing.output
+    assert sorted(p.name for p in (tmp_path / "r").iterdir()) == ["_commits", "index", "run.json", "scenes"]
