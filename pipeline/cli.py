@@ -144,7 +144,9 @@ def status(
         typer.echo(f"    ×{n}  {reason}")
     typer.echo(f"  remaining {st['remaining'] if st['remaining'] is not None else 'unknown (source unreadable)'}")
     if st.get("images_per_s"):
-        typer.echo(f"  rate      {st['images_per_s']} images/s so far")
+        w = st["rate_window"]
+        latest = f"latest run: {w['images']} images in {w['seconds']:.0f} s"
+        typer.echo(f"  rate      {st['images_per_s']} images/s ({latest})")
 
 
 class ExportFormat(str, Enum):

@@ -374,6 +374,23 @@ def _tagged_items(path: str, opts: dict, meter: _Progress) -> Iterator[tuple[str
                 yield tag, item
 
 
+def count_images(path: str, storage_options: dict | None = None) -> int:
+    """How many rows a COCO JSON's `images` array gives (dicts with an `id`, as coco_rows and the
+    index count them), streamed: constant memory whatever the file's size."""
+    ijson = _require_ijson()
+    n = 0
+    try:
+        with fsspec.open(path, "rb", **(storage_options or {})) as f:
+            _skip_bom(f)
+            for item in ijson.items(f, _IMAGES, use_float=True, buf_size=_READ_SIZE):
+                n += type(item) is dict and "id" in item
+    except FileNotFoundError:
+        raise SourceError(f"source.annotations: file not found: {path}") from None
+    except ijson.JSONError as e:
+        raise SourceError(f"source.annotations: not valid JSON ({_one_line(e)})") from None
+    return n
+
+
 def _has_images_list(path: str, opts: dict) -> bool:
     """Whether the JSON is an object whose (last) ``images`` member is an array (empty here)."""
     import ijson

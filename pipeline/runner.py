@@ -657,18 +657,54 @@ def status(output: str, storage_options: dict | None = None) -> dict:
     }
     try:
         cfg = RunConfig.model_validate(run_json["config"])
-        total = load_source(cfg.source, storage_options or cfg.storage_options).table.num_rows
+        total = _source_total(cfg.source, storage_options or cfg.storage_options)
         out["total"] = total
         out["remaining"] = max(0, total - len(state.done) - len(state.failed))
     except (ValueError, OSError, KeyError) as e:
         out["remaining"] = None
         out["source_unreadable"] = str(e)
-    t = CommitLog(root).read_table()
-    if t.num_rows and "committed_at" in t.column_names:
-        ts = t["committed_at"].to_pylist()
-        span = (max(ts) - min(ts)).total_seconds() if hasattr(max(ts), "__sub__") else 0
-        out["images_per_s"] = round(len(state.done) / span, 2) if span > 0 else None
+    rate = _latest_rate(state._table)
+    if rate is not None:
+        out["images_per_s"], out["rate_window"] = rate
     return out
+
+
+RATE_GAP_S = 600.0
+"""A pause between commits longer than this separates two runs of a root (`status`'s rate)."""
+
+
+def _source_total(src, storage_options: dict | None) -> int:
+    """How many rows the source gives, without building them where that is costly: an index's
+    index.json holds the count, a COCO JSON is counted streaming (json.load of COCO-scale files
+    takes GBs and a while)."""
+    if isinstance(src, IndexSource):
+        from pipeline.coco_index import read_index as read_coco_index
+
+        return int(read_coco_index(src.path, storage_options)["counts"]["images"])
+    if isinstance(src, CocoSource):
+        from pipeline.coco_index import count_images
+
+        return count_images(src.annotations, storage_options)
+    return load_source(src, storage_options).table.num_rows
+
+
+def _latest_rate(table: pa.Table | None) -> tuple[float, dict] | None:
+    """(images/s, window) of the latest run: images committed ok after its first commit, over the
+    time from that commit to the last. A pause over RATE_GAP_S starts a new run, so a root resumed
+    days later reports the speed of the resumed run, not the total over the days between."""
+    if table is None or table.num_rows == 0 or "committed_at" not in table.column_names:
+        return None
+    ok = pc.filter(table["committed_at"], pc.equal(table["status"], "ok"))
+    if len(ok) < 2:
+        return None
+    ms = np.sort(pc.cast(ok, pa.int64()).to_numpy(zero_copy_only=False)) / 1e3  # committed_at: ms since the epoch
+    gaps = np.flatnonzero(np.diff(ms) > RATE_GAP_S)
+    first = ms[gaps[-1] + 1] if gaps.size else ms[0]
+    n = int(np.sum(ms > first))  # images the first commit lists were lifted before the window opened
+    span = float(ms[-1] - first)
+    if n == 0 or span <= 0:
+        return None
+    return round(n / span, 2), {"images": n, "seconds": round(span, 1)}
 
 
 __all__ = ["run", "status", "RunSummary"]

@@ -3,6 +3,7 @@
 import json
 
 import numpy as np
+import pyarrow as pa
 import pytest
 
 from pipeline import runner
@@ -191,3 +192,52 @@ def test_coco_and_index_sources_with_annotations_need_categories(tmp_path, annot
         assert not (tmp_path / "out" / "run.json").exists()
     else:
         assert runner.plan_input(cfg, False, False).n_todo == 2
+
+
+def _log_table(commits: list[tuple[float, int]]) -> pa.Table:
+    """Commit-log rows: per (seconds since the epoch, images) one commit listing that many ok ids."""
+    ms = [int(t * 1000) for t, n in commits for _ in range(n)]
+    return pa.table(
+        {
+            "image_id": [f"i{k}" for k in range(len(ms))],
+            "status": ["ok"] * len(ms),
+            "committed_at": pa.array(ms, pa.timestamp("ms", tz="UTC")),
+        }
+    )
+
+
+def test_status_rate_is_that_of_the_latest_run():
+    day0 = 1.7e9
+    first = [(day0 + k, 10) for k in range(10)]  # 10 img/s for 9 s
+    resumed = [(day0 + 3 * 86400 + 2 * k, 10) for k in range(6)]  # 5 img/s, three days later
+    rate, window = runner._latest_rate(_log_table(first + resumed))
+    assert rate == 5.0 and window == {"images": 50, "seconds": 10.0}  # the first commit opens the window
+    assert runner._latest_rate(_log_table(first))[0] == 10.0
+    assert runner._latest_rate(_log_table([(day0, 10)])) is None  # one commit: no span to divide by
+
+
+def test_status_counts_an_index_from_index_json_and_a_coco_json_streaming(tmp_path, monkeypatch):
+    from pipeline import coco_index
+    from pipeline.config import CocoSource, IndexSource
+    from pipeline.sources import coco_rows
+
+    coco = {
+        "images": [{"id": k, "file_name": f"{k}.jpg"} for k in range(7)] + [{"file_name": "no-id.jpg"}, 3, {"id": 2}],
+        "annotations": [{"image_id": 1, "bbox": [0, 0, 1, 1], "category_id": 1}],
+        "categories": [{"id": 1, "name": "person"}],
+    }
+    path = tmp_path / "c.json"
+    path.write_text(json.dumps(coco))
+    want = coco_rows(CocoSource(annotations=str(path), images="/img")).table.num_rows
+    assert want == 8  # dicts with an id, the repeated id 2 included (its row fails)
+    assert runner._source_total(CocoSource(annotations=str(path), images="/img"), None) == want
+    coco_index.build_index(str(path), "/img", str(tmp_path / "idx"), progress=False)
+
+    def no_shard_reads(*a, **k):
+        raise AssertionError("status read every shard to count the rows")
+
+    monkeypatch.setattr(coco_index, "index_rows", no_shard_reads)
+    assert runner._source_total(IndexSource(path=str(tmp_path / "idx")), None) == want
+    with pytest.raises(SourceError, match="not valid JSON"):
+        (tmp_path / "bad.json").write_text('{"images": [{"id": 1}, ')
+        runner._source_total(CocoSource(annotations=str(tmp_path / "bad.json"), images="/img"), None)
