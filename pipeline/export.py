@@ -59,7 +59,17 @@ from pipeline.commits import COMMITS_DIR
 from pipeline.config import absolute_path
 from pipeline.sources import check_categories
 from pipeline.storage import Root, open_root
-from pipeline.writer import INDEX_DIR, POINT_FILES, SCENES_DIR, load_scene, read_index, read_run_json, scene_dir
+from pipeline.writer import (
+    CATEGORIES_FILE,
+    INDEX_DIR,
+    POINT_FILES,
+    SCENES_DIR,
+    load_scene,
+    read_categories,
+    read_index,
+    read_run_json,
+    scene_dir,
+)
 
 __all__ = [
     "FORMATS",
@@ -342,8 +352,9 @@ def _labels_doc(entries: list[dict], source: str) -> dict:
 
 def run_categories(run_json: Mapping[str, Any], storage_options: Mapping[str, Any] | None) -> tuple[list | None, str]:
     """(categories, where) of the run's category table, as its run.json config names it, or
-    (None, why not). A COCO source's table sits inside its annotations JSON (often GBs), so it is
-    not read here; relative paths resolve against the working directory, as the run did."""
+    (None, why not): for roots started before the table was kept in the root (categories.json).
+    A COCO source's table sits inside its annotations JSON (often GBs), so it is not read here;
+    relative paths resolve against the working directory, as the run did."""
     src = (run_json.get("config") or {}).get("source") or {}
     kind = src.get("type")
     if kind == "manifest" and src.get("categories"):
@@ -522,7 +533,11 @@ def export(
         if bar is not None:
             bar[0].stop()
 
-    categories, where = run_categories(run_json, storage_options)
+    stored = read_categories(src)  # roots written since lift3d keeps the table beside run.json
+    if stored is not None:
+        categories, where = stored, f"{src}/{CATEGORIES_FILE}"
+    else:
+        categories, where = run_categories(run_json, storage_options)
     doc, notes = label_table(evidence, categories, where)
     summary.labels_source, summary.notes = doc["source"], notes
     if summary.exported:  # a run where everything failed keeps the previous export's lists

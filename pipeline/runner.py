@@ -23,7 +23,16 @@ from pipeline.commits import CommitLog, batch_key
 from pipeline.config import CocoSource, ConfigError, IndexSource, ManifestSource, RunConfig, config_hash
 from pipeline.sources import SourceError, check_categories, load_source
 from pipeline.storage import open_root
-from pipeline.writer import index_part_path, read_run_json, write_index_part, write_run_json, write_scene
+from pipeline.writer import (
+    CATEGORIES_FILE,
+    category_table,
+    index_part_path,
+    read_run_json,
+    write_categories,
+    write_index_part,
+    write_run_json,
+    write_scene,
+)
 
 # Backends that cost nothing to build run as plain tasks; model backends get fixed actor pools.
 CHEAP_BACKENDS = {"input", "fake", "default_fov", "floor_plane", "exif", "provided"}
@@ -305,7 +314,27 @@ def plan_input(cfg: RunConfig, retry_failed: bool, force_config: bool) -> InputP
         created = write_run_json(root, cfg.model_dump(mode="json"), h, versions())
         if not force_config:
             _check_hash(cfg, created, h)
+    _check_categories_file(root, plan.categories, force_config)
     return plan
+
+
+def _check_categories_file(root, categories: list, force_config: bool) -> None:
+    """Store the run's category table in the root (segment k = categories[k]), and refuse to go on
+    with another one: the config hash names the source's files, not what they hold, so an edited
+    categories file would give the same segment numbers to other categories."""
+    now = [(c["id"], c["name"]) for c in category_table(categories)]
+    there = [(c.get("id"), c.get("name")) for c in write_categories(root, categories, replace=force_config)]
+    if there != now:
+        k = next((k for k, (a, b) in enumerate(zip(there, now, strict=False)) if a != b), None)
+        if k is None:
+            diff = f"{len(there)} categories there, {len(now)} now"
+        else:
+            diff = f"segment {k} is {there[k][0]}:{there[k][1]!r} there, {now[k][0]}:{now[k][1]!r} now"
+        raise ConfigError(
+            f"{root.path(CATEGORIES_FILE)}: the source's category table changed since this root started ({diff}), "
+            "so segment numbers would mean other categories in new scenes. Use a new output root, or pass "
+            "--force-config to continue with the new table."
+        )
 
 
 def _check_hash(cfg: RunConfig, run_json: dict, h: str) -> None:

@@ -14,6 +14,7 @@ or the batch key, so a rerun overwrites and never duplicates::
         camera.json K, R, t, scale, method, provenance, ... plus "image_id"
         objects.json per-instance records
     index/part-<key>.parquet          one summary row per scene of a write task
+    categories.json                   the run's category table: segment k = categories[k]
 
 A scene's files are each written atomically, but a scene is only *done* once a commit marker
 (:mod:`pipeline.commits`) lists its id; the marker is written after everything here.
@@ -51,11 +52,15 @@ __all__ = [
     "read_index",
     "write_run_json",
     "read_run_json",
+    "category_table",
+    "write_categories",
+    "read_categories",
 ]
 
 SCENES_DIR = "scenes"
 INDEX_DIR = "index"
 RUN_JSON = "run.json"
+CATEGORIES_FILE = "categories.json"
 
 # Per-point arrays: name -> (dtype, trailing shape). Pointcept's DefaultDataset reads these names.
 POINT_FILES: dict[str, tuple[np.dtype, tuple[int, ...]]] = {
@@ -379,3 +384,40 @@ def read_run_json(root: Root) -> dict[str, Any] | None:
     if not isinstance(doc, dict) or "config_hash" not in doc:
         raise ValueError(f"{root.path(RUN_JSON)} is not a lift3d run.json (no config_hash)")
     return doc
+
+
+# ----------------------------------------------------------------------------- categories.json
+def category_table(categories: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
+    """The rows of categories.json: ``{segment, id, name}`` per category, in the run's order (a
+    point's ``segment`` is its category's place in that order), plus any other fields it had."""
+    rows = []
+    for k, c in enumerate(categories):
+        extra = {f: v for f, v in c.items() if f not in ("segment", "id", "name")}
+        rows.append({"segment": k, "id": int(c["id"]), "name": str(c.get("name", c["id"])), **extra})
+    return rows
+
+
+def write_categories(root: Root, categories: Sequence[Mapping[str, Any]], replace: bool = False) -> list[dict]:
+    """Create ``categories.json`` (see :func:`category_table`) if the root has none, or always with
+    ``replace``; return the table that is there."""
+    doc = _json_bytes({"categories": category_table(categories)}, "categories.json")
+    if replace:
+        root.write_bytes_atomic(CATEGORIES_FILE, doc)
+    else:
+        root.write_if_absent(CATEGORIES_FILE, doc)
+    return read_categories(root) or []
+
+
+def read_categories(root: Root) -> list[dict] | None:
+    """The root's category table (rows of :func:`category_table`), or None when it has none
+    (roots written before lift3d stored it)."""
+    try:
+        doc = json.loads(root.read_bytes(CATEGORIES_FILE))
+    except FileNotFoundError:
+        return None
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{root.path(CATEGORIES_FILE)} is not valid JSON: {exc}") from exc
+    rows = doc.get("categories") if isinstance(doc, dict) else None
+    if not isinstance(rows, list):
+        raise ValueError(f"{root.path(CATEGORIES_FILE)} holds no `categories` list")
+    return rows

@@ -237,6 +237,20 @@ def test_labels_from_the_scenes_when_the_run_table_is_missing_or_contradicts_the
     assert doc2["labels"] == doc["labels"]
 
 
+def test_labels_from_the_table_the_root_keeps(tmp_path):
+    """A run stores its category table in the root (categories.json); that one wins over the source
+    file run.json names, which may be gone or elsewhere by the time of the export."""
+    from pipeline.writer import write_categories
+
+    extra = {"id": 90, "name": "toothbrush"}  # in the table, on no point of the exported scenes
+    root = committed_root(tmp_path / "run", [labelled_scene("a", n=40)], source=manifest_source(tmp_path, []))
+    write_categories(root, [*CATEGORIES, extra])
+    s = export(str(tmp_path / "run"), str(tmp_path / "out"), "ll3da")
+    doc = json.loads((tmp_path / "out" / "labels.json").read_text())
+    assert doc["source"].endswith("categories.json)") and not s.notes
+    assert [(e["label"], e["category_id"]) for e in doc["labels"]] == [(1, 1), (2, 62), (3, 67), (4, 90)]
+
+
 def test_export_refusals(tmp_path):
     root = committed_root(tmp_path / "run", [labelled_scene("a", n=10)])
     for out, what in [(tmp_path / "run", "run root itself"), (tmp_path / "run/scenes/x", "scenes/")]:

@@ -76,6 +76,22 @@ def demo(tmp_path):
     return demo_config(tmp_path / "data", tmp_path / "out")
 
 
+def test_the_root_keeps_the_category_table_and_refuses_another(demo, tmp_path):
+    runner.plan_input(RunConfig.model_validate(demo), False, False)
+    cats = json.loads((tmp_path / "data" / "categories.json").read_text())["categories"]
+    stored = json.loads((tmp_path / "out" / "categories.json").read_text())["categories"]
+    assert [(c["segment"], c["id"], c["name"]) for c in stored] == [(k, c["id"], c["name"]) for k, c in enumerate(cats)]
+    runner.plan_input(RunConfig.model_validate(demo), False, False)  # the same table continues
+    # The categories file edited in place: the config hash cannot see it, the stored table does.
+    swapped = [cats[1], cats[0], *cats[2:]]
+    (tmp_path / "data" / "categories.json").write_text(json.dumps({"categories": swapped}))
+    with pytest.raises(ConfigError, match=f"segment 0 is {cats[0]['id']}:'{cats[0]['name']}' there"):
+        runner.plan_input(RunConfig.model_validate(demo), False, False)
+    runner.plan_input(RunConfig.model_validate(demo), False, True)  # --force-config takes the new one
+    stored = json.loads((tmp_path / "out" / "categories.json").read_text())["categories"]
+    assert [c["id"] for c in stored] == [c["id"] for c in swapped]
+
+
 def test_failed_source_load_does_not_write_run_json(demo, tmp_path):
     bad = json.loads(json.dumps(demo))
     bad["source"]["path"] = str(tmp_path / "data" / "frames.jsnol")
