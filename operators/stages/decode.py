@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import io
 import json
+import threading
 import warnings
+from contextlib import contextmanager
 
 import cv2
 import numpy as np
@@ -24,24 +26,20 @@ def decode_image(data: bytes, max_pixels: int = DEFAULT_MAX_PIXELS) -> tuple[np.
     if not data:
         raise RowError("empty file (0 bytes)")
     try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("error", Image.DecompressionBombWarning)
+        from operators.backends.exif import read_exif_tags
+
+        with _own_pixel_limit():  # Pillow checks the size when it opens a file; decoding does not
             im = Image.open(io.BytesIO(data))
-            w, h = im.size
+            w, h = im.size  # from the header: nothing is decoded yet
             if w * h > max_pixels:
                 raise RowError(f"image is {w}x{h} = {w * h} pixels, over the limit of {max_pixels}")
-            from operators.backends.exif import read_exif_tags
-
             tags = read_exif_tags(data)
-            orientation = int(tags.get("Orientation", 1) or 1)
-            im.load()
-            im = ImageOps.exif_transpose(im)
-            rgb = np.asarray(im.convert("RGB"))
+        orientation = int(tags.get("Orientation", 1) or 1)
+        im.load()
+        im = ImageOps.exif_transpose(im)
+        rgb = np.asarray(im.convert("RGB"))
     except RowError:
         raise
-    except (Image.DecompressionBombError, Image.DecompressionBombWarning) as e:
-        # Pillow's own guard fires while reading the header, before any pixel is decoded.
-        raise RowError(f"image is over the limit of pixels, refused before decoding ({e})") from None
     except UnidentifiedImageError as e:
         raise RowError(f"not a decodable image ({type(e).__name__}: {e})") from None
     except (OSError, SyntaxError, ValueError) as e:
@@ -49,6 +47,24 @@ def decode_image(data: bytes, max_pixels: int = DEFAULT_MAX_PIXELS) -> tuple[np.
     if rgb.ndim != 3 or rgb.shape[0] < 2 or rgb.shape[1] < 2:
         raise RowError(f"image too small to lift: {rgb.shape[1]}x{rgb.shape[0]}")
     return np.ascontiguousarray(rgb), orientation, {k: v for k, v in tags.items() if _jsonable(v)}
+
+
+_PIL_LIMIT_LOCK = threading.Lock()
+
+
+@contextmanager
+def _own_pixel_limit():
+    """Pillow's decompression-bomb guard (a module global, ~89 MP by default) off while decoding:
+    `max_pixels` (decode.max_pixels) checks the header's size instead, so a user's limit above
+    Pillow's is honoured. The lock keeps threads of one process from restoring it under another."""
+    with _PIL_LIMIT_LOCK, warnings.catch_warnings():
+        warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+        saved = Image.MAX_IMAGE_PIXELS
+        Image.MAX_IMAGE_PIXELS = None
+        try:
+            yield
+        finally:
+            Image.MAX_IMAGE_PIXELS = saved
 
 
 def _jsonable(v: object) -> bool:
