@@ -1,15 +1,19 @@
 """Typed run configuration: YAML in, validated pydantic models out, with a stable hash.
 
-Every field is documented; unknown keys are errors (with a "did you mean" hint); cross-field
-rules fail when the YAML loads, not an hour into a run.
+Every field is documented; unknown keys are errors (with a "did you mean" hint), and so are
+`options:` keys the stage's backend does not read; cross-field rules fail when the YAML loads,
+not an hour into a run.
 """
 
 from __future__ import annotations
 
+import copy
 import difflib
 import hashlib
 import json
 import os
+import re
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -18,6 +22,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from operators.backends.base import MODEL_BACKENDS, TEST_BACKENDS
 from operators.geometry.fusion import DEFAULT_METHOD_FOR_KIND, METHODS, METHODS_FOR_KIND, RELATIVE_KINDS
+from operators.stages.models import backend_options
 
 
 class ConfigError(ValueError):
@@ -114,7 +119,10 @@ class StageConfig(_Strict):
         default=64_000_000, ge=1, description="Split a model call so its images hold at most this many pixels."
     )
     resources: Resources = Field(default_factory=Resources)
-    options: dict[str, Any] = Field(default_factory=dict, description="Backend-specific options.")
+    options: dict[str, Any] = Field(
+        default_factory=dict,
+        description="Backend-specific options: only the names the backend declares (others fail at load).",
+    )
     actor_group: str | None = Field(
         default=None,
         description=(
@@ -139,15 +147,35 @@ class Stages(_Strict):
 
     @model_validator(mode="after")
     def _backends_exist(self) -> Stages:
+        unknown_options = []
         for name, known in BACKENDS.items():
             stage = getattr(self, name)
-            if stage is not None and stage.backend not in known:
+            if stage is None:
+                continue
+            if stage.backend not in known:
                 shown = [b for b in known if b not in TEST_BACKENDS]
                 hint = (
                     f"; available: {', '.join(shown)}" if shown else " (no backend for this stage yet: set it to null)"
                 )
                 raise ValueError(f"stages.{name}.backend: unknown backend {stage.backend!r}{hint}")
+            unknown_options += _unknown_options(name, stage)
+        if unknown_options:
+            raise ValueError("\n  ".join(unknown_options))
         return self
+
+
+def _unknown_options(name: str, stage: StageConfig) -> list[str]:
+    """One message per `stages.<name>.options` key that the stage's backend never reads (it
+    would be ignored silently: `fov: 90` for `fov_deg` gave every scene the default 60°)."""
+    declared = backend_options(name, stage.backend)
+    takes = f"its options: {', '.join(sorted(declared))}" if declared else "it takes no options"
+    out = []
+    for key in stage.options:
+        if key not in declared:
+            close = _closest(key, declared)
+            hint = f" (did you mean {close!r}?)" if close else ""
+            out.append(f"stages.{name}.options: unknown option {key!r} for backend {stage.backend}{hint}; {takes}")
+    return out
 
 
 class FusionConfig(_Strict):
@@ -330,28 +358,43 @@ def relative_kind(stage: StageConfig) -> str | None:
 
 
 # ---------------------------------------------------------------- loading
-def _format_error(err: ValidationError, raw: dict) -> str:
+def _closest(key: str, choices) -> str | None:
+    """The choice a misspelled key most likely meant, if any is close enough."""
+    close = difflib.get_close_matches(key, sorted(choices), n=1)
+    return close[0] if close else None
+
+
+_SOURCE_TAGS = ("folder", "coco", "manifest", "index")
+
+
+def _field_path(loc: tuple) -> tuple[str, ...]:
+    """A pydantic error location as the config's dotted path (without the source union's tags)."""
+    return tuple(str(p) for p in loc if not (isinstance(p, str) and p in _SOURCE_TAGS))
+
+
+def _format_error(err: ValidationError, raw: dict, overrides: tuple[_Override, ...] = ()) -> str:
     lines = []
     for e in err.errors():
-        loc = ".".join(
-            str(p) for p in e["loc"] if not (isinstance(p, str) and p in ("folder", "coco", "manifest", "index"))
-        )
+        path = _field_path(e["loc"])
+        loc = ".".join(path)
         if e["type"] == "extra_forbidden":
             key = str(e["loc"][-1])
             parent_model = _model_at(raw, e["loc"][:-1])
             hint = ""
             if parent_model is not None:
-                close = difflib.get_close_matches(key, list(parent_model.model_fields), n=1)
-                hint = (
-                    f" — did you mean {close[0]!r}?" if close else f" — allowed: {', '.join(parent_model.model_fields)}"
-                )
-            lines.append(f"  {loc}: unknown key{hint}")
+                close = _closest(key, parent_model.model_fields)
+                hint = f" — did you mean {close!r}?" if close else f" — allowed: {', '.join(parent_model.model_fields)}"
+            line = f"  {loc}: unknown key{hint}"
         elif e["type"] == "union_tag_not_found":  # a source without `type:`
-            lines.append(f"  {loc}: needs `type:` — one of folder, coco, manifest, index")
+            line = f"  {loc}: needs `type:` — one of folder, coco, manifest, index"
         else:
             msg = e["msg"].removeprefix("Value error, ")
-            got = f" (got {e['input']!r})" if e["type"] not in ("missing",) and not isinstance(e["input"], dict) else ""
-            lines.append(f"  {loc or '<top>'}: {msg}{got}")
+            shown = e["type"] == "missing" or isinstance(e["input"], dict) or repr(e["input"]) in msg
+            got = "" if shown else f" (got {e['input']!r})"
+            # A model validator's message that names its own field needs no location before it.
+            line = f"  {msg}{got}" if loc and msg.startswith(f"{loc}.") else f"  {loc or '<top>'}: {msg}{got}"
+        source = next((o for o in reversed(overrides) if path[: len(o.parts)] == o.parts), None)
+        lines.append(line + (f" (from --set {source.item})" if source else ""))
     return "invalid config:\n" + "\n".join(lines)
 
 
@@ -380,29 +423,94 @@ def _model_at(raw: dict, loc: tuple) -> type[BaseModel] | None:
     return model
 
 
-def apply_overrides(raw: dict, overrides: list[str]) -> dict:
-    """Apply `a.b.c=value` overrides (value parsed as YAML) to a raw config mapping."""
-    for item in overrides:
-        if "=" not in item:
-            raise ConfigError(f"--set expects KEY=VALUE (e.g. stages.metric_depth.batch_size=8), got {item!r}")
-        key, value = item.split("=", 1)
-        parts = [p for p in key.strip().split(".") if p]
-        if not parts:
-            raise ConfigError(f"--set: empty key in {item!r}")
+@dataclass(frozen=True)
+class _Override:
+    """One `--set KEY=VALUE`: the path it writes, its text and the value that text stands for."""
+
+    item: str  # as given, for messages
+    parts: tuple[str, ...]  # KEY split at the dots
+    text: str  # VALUE as written
+    value: Any  # VALUE read as YAML, or the text itself where YAML would lose some of it
+    scalar: bool  # value is a YAML number, bool or date: its text is tried where the field rejects it
+
+
+_YAML_COMMENT = re.compile(r"(^|\s)#")
+
+
+def _parse_override(item: str) -> _Override:
+    """Read one `--set KEY=VALUE`. VALUE is YAML (numbers, true/false, null, [lists], {maps}),
+    except where YAML would drop text: a ` #` (YAML's comment) is kept as part of a string, and
+    text that is not valid YAML (`@home`, `a: b: c`) is the string as written."""
+    if "=" not in item:
+        raise ConfigError(f"--set expects KEY=VALUE (e.g. stages.metric_depth.batch_size=8), got {item!r}")
+    key, text = item.split("=", 1)
+    parts = tuple(p for p in key.strip().split(".") if p)
+    if not parts:
+        raise ConfigError(f"--set: empty key in {item!r}")
+    try:
+        value = yaml.safe_load(text)
+    except yaml.YAMLError as e:
+        if text.lstrip().startswith(("[", "{")):  # meant as a list or mapping: say what is wrong with it
+            raise ConfigError(f"--set {key.strip()}: the value {text!r} is not valid YAML ({e})") from None
+        return _Override(item, parts, text, text, scalar=False)
+    if _YAML_COMMENT.search(text) and json.dumps(value, default=str).count("#") < text.count("#"):
+        # YAML read ` #...` as a comment and dropped it; `out/run #2` is a name, never a comment.
+        if isinstance(value, (list, dict)):
+            raise ConfigError(
+                f"--set {key.strip()}: ' #' starts a YAML comment, which would drop part of {text!r}; "
+                "remove the comment or quote the text that holds the '#'"
+            )
+        return _Override(item, parts, text, text, scalar=False)
+    scalar = value is not None and not isinstance(value, (str, list, dict))
+    return _Override(item, parts, text, value, scalar)
+
+
+def _apply(raw: dict, overrides: list[_Override], literal: set[int]) -> dict:
+    """Write the overrides into `raw`; those numbered in `literal` as their text."""
+    for i, o in enumerate(overrides):
         node = raw
-        for p in parts[:-1]:
+        for p in o.parts[:-1]:
             if not isinstance(node.get(p), dict):
                 node[p] = {}
             node = node[p]
-        try:
-            node[parts[-1]] = yaml.safe_load(value)
-        except yaml.YAMLError as e:
-            raise ConfigError(f"--set {key.strip()}: the value {value!r} is not valid YAML ({e})") from None
+        node[o.parts[-1]] = o.text if i in literal else o.value
     return raw
 
 
-def load_config(source: str | Path | dict, overrides: list[str] | None = None) -> RunConfig:
-    """Load and validate a run config from a YAML path (or an already-parsed mapping)."""
+def apply_overrides(raw: dict, overrides: list[str]) -> dict:
+    """Apply `a.b.c=value` overrides to a raw config mapping, each value read as `_parse_override`
+    says (load_config also retries a number or bool as its text where the field wants a string)."""
+    return _apply(raw, [_parse_override(o) for o in overrides], set())
+
+
+def _validate(raw: dict, overrides: list[_Override]) -> RunConfig:
+    """RunConfig of `raw` with the overrides; an override whose YAML reading is a number, bool or
+    date that its field rejects (`output=2024`, `source.path=no`: strings) is retried as its text."""
+    literal: set[int] = set()
+    while True:
+        data = _apply(copy.deepcopy(raw), overrides, literal)
+        try:
+            return RunConfig.model_validate(data)
+        except ValidationError as e:
+            failed = [_field_path(err["loc"]) for err in e.errors()]
+            retry = {
+                i
+                for i, o in enumerate(overrides)
+                if o.scalar and i not in literal and any(path[: len(o.parts)] == o.parts for path in failed)
+            }
+            if not retry:
+                raise ConfigError(_format_error(e, data, tuple(overrides))) from None
+            literal |= retry
+
+
+def load_config(
+    source: str | Path | dict, overrides: list[str] | None = None, check_model_paths: bool = True
+) -> RunConfig:
+    """Load and validate a run config from a YAML path (or an already-parsed mapping).
+
+    check_model_paths: refuse a `stages.*.model` spelled as a local path that is not here. Off for
+    commands that only read a run's outputs (`status`, `report`, `export` of a config): the weights
+    need to be where the run runs, not where its outputs are looked at."""
     if isinstance(source, dict):
         raw = json.loads(json.dumps(source))
     else:
@@ -419,11 +527,18 @@ def load_config(source: str | Path | dict, overrides: list[str] | None = None) -
             raise ConfigError(f"{path}: cannot read the config ({e.strerror or e})") from None
     if not isinstance(raw, dict):
         raise ConfigError("a config must be a YAML mapping (source:, stages:, output:, ...)")
-    raw = apply_overrides(raw, overrides or [])
-    try:
-        return RunConfig.model_validate(raw)
-    except ValidationError as e:
-        raise ConfigError(_format_error(e, raw)) from None
+    cfg = _validate(raw, [_parse_override(o) for o in overrides or []])
+    # Checked here, not in the models: RunConfig of a root's run.json (`lift3d status ROOT`) must
+    # not depend on the machine that reads it. A run's driver loads its config (a job submitted to
+    # a cluster loads it on the cluster), so the weights must be where the run starts.
+    missing = [
+        f"stages.{name}.model: no such file or folder {st.model!r} (a local path; a hub id looks like org/name)"
+        for name in BACKENDS
+        if check_model_paths and (st := getattr(cfg.stages, name)) is not None and missing_local_model(st.model)
+    ]
+    if missing:
+        raise ConfigError("invalid config:\n  " + "\n  ".join(missing))
+    return cfg
 
 
 _NOT_HASHED_STAGE_FIELDS = {"batch_size", "resources", "runtime_env", "max_batch_pixels", "actor_group"}
@@ -440,14 +555,32 @@ def absolute_path(path: str | None) -> str | None:
     return os.path.abspath(os.path.expanduser(path))
 
 
+WEIGHT_SUFFIXES = (".onnx", ".pt", ".pth", ".safetensors", ".ckpt", ".bin")
+"""File name endings that make a `stages.*.model` a local file (`model.onnx`, `weights/last.ckpt`)."""
+
+
+def spelled_as_path(model: str | None) -> bool:
+    """Whether a `stages.*.model` is written as a local path: starting `./`, `../`, `~` or `/`, or
+    ending in a weights-file suffix. URLs (`://`), hub ids (`org/name`) and bare names
+    (`metric3d_vit_small`, `pinhole`) are not."""
+    if not model or "://" in model:
+        return False
+    return model.startswith(("./", "../", "~", "/")) or model.lower().endswith(WEIGHT_SUFFIXES)
+
+
+def missing_local_model(model: str | None) -> bool:
+    """A model spelled as a local path that does not exist here (relative to the working directory)."""
+    return spelled_as_path(model) and not os.path.exists(os.path.expanduser(model))
+
+
 def model_path(model: str | None) -> str | None:
     """`stages.*.model` made absolute when it names a local file or folder: one spelled as a path
-    (`./`, `../`, `~`, `/`), or a `dir/name` that exists relative to the working directory (as
+    (spelled_as_path), or a `dir/name` that exists relative to the working directory (as
     `from_pretrained` would find it before trying the hub). Hub ids that are not here, URLs and
     bare names (`metric3d_vit_small`, a GeoCalib or PerspectiveFields version) are kept."""
     if not model or "://" in model:
         return model
-    if model.startswith(("./", "../", "~", "/")) or ("/" in model and os.path.exists(model)):
+    if spelled_as_path(model) or ("/" in model and os.path.exists(model)):
         return absolute_path(model)
     return model
 

@@ -28,6 +28,9 @@ coordinates of that image (pixel centres at integers); returns per image (M, H, 
 A failure confined to one image raises RowError from infer for a batch of one; the stage retries
 a failed batch image by image so one bad image never fails the others. Missing packages or
 weights raise EnvironmentError at construction, with the install hint.
+
+Each backend class declares the `options:` names it reads, `OPTIONS = frozenset({...})`; config
+load rejects any other key, so a misspelled option fails there instead of being ignored.
 """
 
 from __future__ import annotations
@@ -92,15 +95,19 @@ TEST_BACKENDS = frozenset({"crashtest"})
 """Backends for the test suite: accepted in configs, left out of the lists users are shown."""
 
 
+def backend_class(stage: str, backend: str | None) -> type:
+    """The class of a model backend (importing its module, not its heavy packages). Each declares
+    `OPTIONS`, a frozenset of the `options:` names it reads; config load rejects any other."""
+    table = MODEL_BACKENDS.get(stage, {})
+    if backend not in table:
+        raise ValueError(f"{stage}: no model backend {backend!r}; available: {sorted(set(table) - TEST_BACKENDS)}")
+    module, cls = table[backend].split(":")
+    return getattr(importlib.import_module(module), cls)
+
+
 def load_backend(stage: str, spec: dict) -> Backend:
     """Build the model backend named by spec["backend"] for `stage`."""
-    table = MODEL_BACKENDS.get(stage, {})
-    if spec.get("backend") not in table:
-        raise ValueError(
-            f"{stage}: no model backend {spec.get('backend')!r}; available: {sorted(set(table) - TEST_BACKENDS)}"
-        )
-    module, cls = table[spec["backend"]].split(":")
-    return getattr(importlib.import_module(module), cls)(dict(spec, stage=stage))
+    return backend_class(stage, spec.get("backend"))(dict(spec, stage=stage))
 
 
 def pick_device(requested: str | None = None) -> str:

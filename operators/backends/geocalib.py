@@ -44,6 +44,9 @@ CAMERA_MODELS = ("pinhole", "simple_radial", "simple_divisional")
 class GeoCalibBackend:
     """GeoCalib behind the backend interface (see the module docstring for the contract)."""
 
+    # The `options:` names read below; config load rejects any other key.
+    OPTIONS = frozenset({"weights", "camera_model", "use_known_focal", "device"})
+
     def __init__(self, spec: dict, model=None):
         self.spec = dict(spec)
         opts = dict(self.spec.get("options") or {})

@@ -127,6 +127,9 @@ class HfDepthBackend:
     scale_invariant_depth (exact up to the one scale the fusion fits).
     """
 
+    # The `options:` names read below; config load rejects any other key.
+    OPTIONS = frozenset({"device", "dtype", "input_size"})
+
     def __init__(self, spec: dict):
         self.spec = dict(spec)
         self.stage = self.spec.get("stage") or "metric_depth"

@@ -90,6 +90,9 @@ def hub_load(repo: str, entry: str, hub_dir: str | None, hint: str, **kwargs):
 class Metric3DBackend:
     """Metric3D v2 behind the backend interface (see the module docstring for the contract)."""
 
+    # The `options:` names read below; config load rejects any other key.
+    OPTIONS = frozenset({"input_size", "max_depth_m", "min_confidence", "device", "dtype", "hub_dir"})
+
     def __init__(self, spec: dict, model=None):
         self.spec = dict(spec)
         opts = dict(self.spec.get("options") or {})

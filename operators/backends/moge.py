@@ -75,6 +75,9 @@ def moge_version(model: str | None, version: object = None) -> int:
 class MoGeBackend:
     """MoGe v1/v2 behind the backend interface (see the module docstring for the contract)."""
 
+    # The `options:` names read below; config load rejects any other key.
+    OPTIONS = frozenset({"version", "device", "dtype", "num_tokens", "resolution_level", "use_known_fov"})
+
     def __init__(self, spec: dict, model=None):
         self.spec = dict(spec)
         opts = dict(self.spec.get("options") or {})

@@ -138,6 +138,24 @@ def _static(dim) -> int | None:
 class OnnxBackend:
     """ONNX Runtime session for one exported model; see the module docstring for the contract."""
 
+    # The `options:` names read below; config load rejects any other key.
+    OPTIONS = frozenset(
+        {
+            "device",
+            "input_name",
+            "input_size",
+            "resize",
+            "multiple_of",
+            "max_side",
+            "mean",
+            "std",
+            "fov_axis",
+            "valid_threshold",
+            "depth",
+            "emit",
+        }
+    )
+
     def __init__(self, spec: dict):
         ort = require_module("onnxruntime", _ORT_HINT)
         self.spec = dict(spec)

@@ -48,6 +48,9 @@ def _scalar(value) -> float:
 class PerspectiveFieldsBackend:
     """PerspectiveFields ParamNet behind the backend interface (see the module docstring)."""
 
+    # The `options:` names read below; config load rejects any other key.
+    OPTIONS = frozenset({"device"})
+
     def __init__(self, spec: dict, model=None):
         self.spec = dict(spec)
         opts = dict(self.spec.get("options") or {})

@@ -70,6 +70,9 @@ def _dtype(torch, name: str | None, device: str):
 class SamBackend:
     """SAM / SAM 2 box → mask; see the module docstring."""
 
+    # The `options:` names read below; config load rejects any other key.
+    OPTIONS = frozenset({"revision", "device", "dtype", "max_boxes_per_call", "images_per_call", "mask_threshold"})
+
     def __init__(self, spec: dict):
         self.torch = torch = require_module("torch", _HINT)
         transformers = require_module("transformers", _HINT)

@@ -1,9 +1,10 @@
 """Backends for testing the pipeline's failure handling. Not for real runs.
 
-`CrashTestBackend` (metric_depth backend `crashtest`): a constant metric depth, except that an
-image whose top-left pixel equals `options.crash_marker` (default magenta) kills the worker
-process outright — `os._exit`, as a segfault in a native model library would — so tests can
-check that Ray restarts the actor and the pipeline isolates and records that one image.
+`CrashTestBackend` (metric_depth backend `crashtest`): a constant metric depth
+(`options.depth_m`, default 3 m), except that an image whose top-left pixel equals
+`options.crash_marker` (default magenta) kills the worker process outright — `os._exit`, as a
+segfault in a native model library would — so tests can check that Ray restarts the actor and
+the pipeline isolates and records that one image.
 With `options.depth_m_env` naming an environment variable, the depth is read from that variable
 in the worker (tests check that a stage's `runtime_env` reaches its actors).
 """
@@ -16,6 +17,9 @@ import numpy as np
 
 
 class CrashTestBackend:
+    # The `options:` names read below; config load rejects any other key.
+    OPTIONS = frozenset({"crash_marker", "depth_m", "depth_m_env"})
+
     def __init__(self, spec: dict):
         opts = dict(spec.get("options") or {})
         self.marker = np.array(opts.get("crash_marker", [255, 0, 255]), dtype=np.uint8)

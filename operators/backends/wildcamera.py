@@ -48,6 +48,9 @@ def K_from_wildcamera(K_wild: object) -> np.ndarray:
 class WildCameraBackend:
     """WildCamera behind the backend interface (see the module docstring for the contract)."""
 
+    # The `options:` names read below; config load rejects any other key.
+    OPTIONS = frozenset({"wtassumption", "hub_dir", "device"})
+
     def __init__(self, spec: dict, model=None):
         self.spec = dict(spec)
         opts = dict(self.spec.get("options") or {})

@@ -10,11 +10,12 @@ from __future__ import annotations
 import hashlib
 import json
 import time
+from typing import Any
 
 import cv2
 import numpy as np
 
-from operators.backends.base import MODEL_BACKENDS, load_backend
+from operators.backends.base import MODEL_BACKENDS, backend_class, load_backend
 from operators.backends.input import check_size, decode_depth, vector3
 from operators.geometry import camera
 from operators.geometry.errors import GeometryError
@@ -62,11 +63,20 @@ EXTRA_COLUMNS = ("K", "g_cam", "depth_metric", "valid_metric", "depth_rel", "val
 MODEL_FAILURES = (RowError, GeometryError, RuntimeError, ValueError, MemoryError)
 
 
+_UNSET = object()
+
+
+class UndeclaredOptionError(LookupError):
+    """A backend read an option it does not declare: a bug here (config load checks the user's
+    `options:` keys against the declared names, so an undeclared one would be ignored silently)."""
+
+
 class _Stage:
     """Shared by all stages: backend selection, the `provided` backend, and the model path."""
 
     name = ""
-    backends: tuple[str, ...] = ()
+    # weightless backend -> the `options:` names it reads (through _option, which enforces this)
+    backends: dict[str, frozenset[str]] = {}
     primary: dict[str, str] = {}  # backend dict key -> column, for this stage's own outputs
 
     def __init__(self, spec: dict):
@@ -82,6 +92,15 @@ class _Stage:
 
     def columns(self) -> list[str]:
         return list(self.primary.values())
+
+    def _option(self, name: str, default: Any = None) -> Any:
+        """`options[name]`, or default; only the names `backends` declares for this backend."""
+        if name not in self.backends.get(self.backend, frozenset()):
+            raise UndeclaredOptionError(
+                f"{self.name}: backend {self.backend!r} reads option {name!r} without declaring it in "
+                f"{type(self).__name__}.backends"
+            )
+        return self.options.get(name, default)
 
     def _provided(self, batch: dict) -> dict:
         """`backend: provided` — an earlier stage's backend already filled these columns."""
@@ -182,8 +201,9 @@ class _Stage:
 
     def _value(self, batch: dict, i: int, column: str) -> object:
         """`options.value` (one value for every image, e.g. a known rig's K) or the row's column."""
-        if "value" in self.options:
-            return self.options["value"]
+        value = self._option("value", _UNSET)
+        if value is not _UNSET:
+            return value
         meta = meta_of(batch, i)
         if column not in meta:
             raise RowError(f"source row has no {column!r} value")
@@ -250,16 +270,22 @@ class IntrinsicsStage(_Stage):
     """Adds `K` (3, 3, pixels of the decoded image) and `K_method`."""
 
     name = "intrinsics"
-    backends = ("input", "exif", "default_fov", "fake")
+    backends = {
+        "input": frozenset({"value"}),
+        "exif": frozenset({"fallback_fov_deg", "axis"}),
+        "default_fov": frozenset({"fov_deg", "axis"}),
+        "fake": frozenset({"value"}),
+    }
     primary = {"K": "K"}
     method_columns = ("K_method",)
 
     def _weightless(self, batch: dict) -> dict:
         require(batch, ["image"], self.name)
         column = self.spec.get("column") or "K"
-        fov = float(self.options.get("fov_deg", 60.0))
-        axis = self.options.get("axis", "x")
-        fallback = self.options.get("fallback_fov_deg")
+        # Each backend reads only the options it declares (input and fake: `value`, in _value).
+        axis = self._option("axis", "x") if self.backend in ("default_fov", "exif") else "x"
+        fov = float(self._option("fov_deg", 60.0)) if self.backend == "default_fov" else None
+        fallback = self._option("fallback_fov_deg") if self.backend == "exif" else None
 
         def one(i: int) -> dict:
             h, w = batch["image"][i].shape[:2]
@@ -296,7 +322,7 @@ class MetricDepthStage(_Stage):
     """Adds `depth_metric` (H, W) float32 metres and `valid_metric`."""
 
     name = "metric_depth"
-    backends = ("input", "fake")
+    backends = {"input": frozenset(), "fake": frozenset({"delay_s", "rel_noise", "blur_px", "bias"})}
     primary = {"depth": "depth_metric", "valid": "valid_metric"}
 
     def _weightless(self, batch: dict) -> dict:
@@ -307,14 +333,15 @@ class MetricDepthStage(_Stage):
             d = self._depth_input(batch, i, column)
             valid = np.isfinite(d) & (d > 0)
             if self.backend == "fake":
-                if self.options.get("delay_s"):  # a model's latency, for tests that need pacing
-                    time.sleep(float(self.options["delay_s"]))
+                delay_s = self._option("delay_s")
+                if delay_s:  # a model's latency, for tests that need pacing
+                    time.sleep(float(delay_s))
                 d = noisy_metric(
                     d,
                     valid,
-                    rel_noise=float(self.options.get("rel_noise", 0.0)),
-                    blur_px=float(self.options.get("blur_px", 0.0)),
-                    bias=float(self.options.get("bias", 1.0)),
+                    rel_noise=float(self._option("rel_noise", 0.0)),
+                    blur_px=float(self._option("blur_px", 0.0)),
+                    bias=float(self._option("bias", 1.0)),
                     rng=_seed(str(batch["image_id"][i])),
                 )
             return {"depth_metric": d.astype(np.float32), "valid_metric": valid}
@@ -329,7 +356,7 @@ class RelativeDepthStage(_Stage):
     """Adds `depth_rel` (H, W) float32, `valid_rel` and `depth_rel_kind`."""
 
     name = "relative_depth"
-    backends = ("input", "fake")
+    backends = {"input": frozenset(), "fake": frozenset({"kind", "scale", "shift"})}
     primary = {"depth": "depth_rel", "valid": "valid_rel", "kind": "depth_rel_kind"}
 
     def _weightless(self, batch: dict) -> dict:
@@ -340,7 +367,7 @@ class RelativeDepthStage(_Stage):
             meta = meta_of(batch, i)
             kind = self.spec.get("kind") or meta.get(f"{column}_kind") or meta.get("depth_rel_kind")
             if self.backend == "fake":
-                kind = self.options.get("kind", "scale_invariant_depth")
+                kind = self._option("kind", "scale_invariant_depth")
             if kind not in RELATIVE_KINDS:
                 raise RowError(f"relative depth kind unknown ({kind!r}); set stages.relative_depth.kind")
             raw = self._depth_input(batch, i, column)
@@ -350,8 +377,8 @@ class RelativeDepthStage(_Stage):
                     raw,
                     valid,
                     kind,
-                    float(self.options.get("scale", 3.0)),
-                    float(self.options.get("shift", 0.0)),
+                    float(self._option("scale", 3.0)),
+                    float(self._option("shift", 0.0)),
                 )
             return {"depth_rel": raw.astype(np.float32), "valid_rel": valid, "depth_rel_kind": kind}
 
@@ -369,13 +396,17 @@ class GravityStage(_Stage):
     """Adds `g_cam` (3,) unit gravity in the camera frame (NaN = find the floor) and `gravity_method`."""
 
     name = "gravity"
-    backends = ("input", "floor_plane", "fake")
+    backends = {
+        "input": frozenset({"value"}),
+        "floor_plane": frozenset(),
+        "fake": frozenset({"value", "noise_deg"}),
+    }
     primary = {"g_cam": "g_cam"}
     method_columns = ("gravity_method",)
 
     def _weightless(self, batch: dict) -> dict:
         column = self.spec.get("column") or "g_cam"
-        noise_deg = float(self.options.get("noise_deg", 0.0))
+        noise_deg = float(self._option("noise_deg", 0.0)) if self.backend == "fake" else 0.0
 
         def one(i: int) -> dict:
             if self.backend == "floor_plane":
@@ -399,7 +430,7 @@ class BoxMasksStage(_Stage):
     row's `annotations` as compressed RLE with `"mask_source": "<backend>:<model>"`."""
 
     name = "box_masks"
-    backends = ()
+    backends = {}
     primary = {}
 
     def __call__(self, batch: dict) -> dict:
@@ -466,6 +497,20 @@ STAGES = {
     "gravity": GravityStage,
     "box_masks": BoxMasksStage,
 }
+
+
+def backend_options(stage: str, backend: str) -> frozenset[str]:
+    """The `options:` names `backend` reads in `stage`: a weightless backend's from its stage
+    class's `backends`, a model backend's from its class's OPTIONS; `provided` reads none.
+    Raises ValueError on an unknown stage or backend."""
+    if stage not in STAGES:
+        raise ValueError(f"unknown stage {stage!r}; stages: {list(STAGES)}")
+    if backend == "provided":
+        return frozenset()
+    weightless = STAGES[stage].backends
+    if backend in weightless:
+        return weightless[backend]
+    return backend_class(stage, backend).OPTIONS
 
 
 def build_stage(name: str, spec: dict):

@@ -11,6 +11,8 @@ from tests.tiny_models import build_depth_anything, build_depth_pro
 
 
 def _cfg(tmp_path, **over):
+    for d in ("dp", "da"):  # the model folders must exist for the config to load
+        (tmp_path / d).mkdir(exist_ok=True)
     raw = {
         "source": {"type": "folder", "path": str(tmp_path)},
         "stages": {

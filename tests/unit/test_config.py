@@ -176,3 +176,149 @@ def test_impossible_resource_requests_are_named():
 def test_a_source_without_type_says_which_types_exist():
     with pytest.raises(ConfigError, match="source: needs `type:` — one of folder, coco, manifest, index"):
         load_config({"source": {"path": "x"}, "output": "o", "stages": {"metric_depth": {"backend": "fake"}}})
+
+
+# ---------------------------------------------------------------- stage options
+def test_an_option_the_backend_does_not_read_fails_at_load_with_a_suggestion():
+    with pytest.raises(ConfigError) as e:
+        load_config(_with(stages__intrinsics={"backend": "default_fov", "options": {"fov": 90}}))
+    assert (
+        "stages.intrinsics.options: unknown option 'fov' for backend default_fov (did you mean 'fov_deg'?); "
+        "its options: axis, fov_deg"
+    ) in str(e.value)
+    with pytest.raises(
+        ConfigError, match=r"unknown option 'fallback_fov' for backend exif \(did you mean 'fallback_fov_deg'"
+    ):
+        load_config(_with(stages__intrinsics={"backend": "exif", "options": {"fallback_fov": 50}}))
+    with pytest.raises(ConfigError) as e:
+        load_config(_with(stages__gravity={"backend": "floor_plane", "options": {"max_sid": 1, "foo": 2}}))
+    assert "unknown option 'max_sid' for backend floor_plane; it takes no options" in str(e.value)
+    assert "unknown option 'foo' for backend floor_plane" in str(e.value)
+    # model backends declare theirs; `provided` reads none; --set writes are checked the same way
+    with pytest.raises(ConfigError, match=r"unknown option 'dtyp' for backend metric3d \(did you mean 'dtype'\?\)"):
+        load_config(_with(stages__metric_depth={"backend": "metric3d", "options": {"dtyp": "float16"}}))
+    with pytest.raises(ConfigError, match="unknown option 'device' for backend provided; it takes no options"):
+        load_config(_with(stages__gravity={"backend": "provided", "options": {"device": "cpu"}}))
+    with pytest.raises(ConfigError, match="unknown option 'fov'"):
+        load_config(_with(stages__intrinsics={"backend": "default_fov"}), ["stages.intrinsics.options.fov=90"])
+    ok = load_config(_with(stages__intrinsics={"backend": "default_fov", "options": {"fov_deg": 90, "axis": "y"}}))
+    assert ok.stages.intrinsics.options == {"fov_deg": 90, "axis": "y"}
+
+
+def test_every_declared_option_of_every_backend_loads():
+    from operators.stages.models import backend_options
+    from pipeline.config import BACKENDS
+
+    for stage, backends in BACKENDS.items():
+        for backend in backends:
+            names = backend_options(stage, backend)
+            spec = {
+                "backend": backend,
+                "column": "c",
+                "kind": "scale_invariant_depth" if stage == "relative_depth" else None,
+            }
+            spec["options"] = {k: "scale_invariant_depth" if k == "kind" else [0, 1, 0] for k in names}
+            cfg = load_config(_with(**{f"stages__{stage}": spec}))
+            assert set(getattr(cfg.stages, stage).options) == names
+
+
+def test_documented_option_names_are_declared_by_a_backend():
+    """`options.NAME` in the README and docs must be an option some backend reads."""
+    import re
+
+    from operators.stages.models import backend_options
+    from pipeline.config import BACKENDS
+
+    declared = {n for stage, backends in BACKENDS.items() for b in backends for n in backend_options(stage, b)}
+    texts = [REPO / "README.md", *(REPO / "docs").glob("*.md"), *(REPO / "configs").glob("*.yaml")]
+    documented = {m for f in texts for m in re.findall(r"options\.(\w+)", f.read_text(encoding="utf-8"))}
+    assert documented and documented <= declared, sorted(documented - declared)
+
+
+# ---------------------------------------------------------------- local model paths
+@pytest.mark.parametrize("model", ["nope.onnx", "./missing/weights", "../nope/model.pt", "/nope/lift3d/m.safetensors",
+                                   "~/lift3d-no-such-folder", "ckpt/last.CKPT", "w.pth"])  # fmt: skip
+def test_a_model_spelled_as_a_local_path_must_exist(tmp_path, monkeypatch, model):
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(ConfigError) as e:
+        load_config(_with(stages__metric_depth={"backend": "onnx", "model": model}))
+    assert (
+        f"stages.metric_depth.model: no such file or folder {model!r} (a local path; a hub id looks like org/name)"
+        in str(e.value)
+    )
+    with pytest.raises(ConfigError, match="no such file or folder"):
+        load_config(_with(), ["stages.metric_depth.backend=onnx", f"stages.metric_depth.model={model}"])
+    # Commands that only read a run's outputs (status, report, export of a config) do not need them.
+    stage = {"backend": "onnx", "model": model}
+    assert load_config(_with(stages__metric_depth=stage), check_model_paths=False).stages.metric_depth.model == model
+
+
+def test_hub_ids_bare_names_urls_and_existing_paths_load(tmp_path, monkeypatch):
+    from pipeline.config import RunConfig, model_path
+
+    monkeypatch.chdir(tmp_path)
+    for stage in (
+        {"backend": "hf", "model": "org/not-here-Metric-hf"},  # a hub id that is no folder here
+        {"backend": "metric3d", "model": "metric3d_vit_small"},
+        {"backend": "onnx", "model": "s3://bucket/model.onnx"},
+        {"backend": "onnx", "model": "https://host/weights/model.onnx"},
+        {"backend": "moge", "model": "Ruicheng/moge-2-vitl-normal"},
+    ):
+        assert load_config(_with(stages__metric_depth=stage)).stages.metric_depth.model == stage["model"]
+    (tmp_path / "model.onnx").write_bytes(b"onnx")
+    (tmp_path / "ckpt").mkdir()
+    for spelled in ("model.onnx", "./model.onnx", str(tmp_path / "model.onnx"), "./ckpt", "ckpt/../model.onnx"):
+        load_config(_with(stages__metric_depth={"backend": "onnx", "model": spelled}))
+    # a bare weights file name is a local path too: hashed and shipped absolute like ./model.onnx
+    bare = load_config(_with(stages__metric_depth={"backend": "onnx", "model": "model.onnx"}))
+    dotted = load_config(_with(stages__metric_depth={"backend": "onnx", "model": "./model.onnx"}))
+    assert model_path("model.onnx") == str(tmp_path / "model.onnx") and config_hash(bare) == config_hash(dotted)
+    # A root's run.json is validated without the check: `lift3d status` may run on another machine.
+    raw = _with(stages__metric_depth={"backend": "onnx", "model": "/elsewhere/model.onnx"})
+    assert RunConfig.model_validate(raw).stages.metric_depth.model == "/elsewhere/model.onnx"
+
+
+# ---------------------------------------------------------------- --set values
+def test_set_values_that_yaml_would_cut_or_retype_stay_the_text_written():
+    cfg = load_config(_with(), ["output=out/a #b", "source.path=weird dir #1", "source.dataset=1.10"])
+    assert (cfg.output, cfg.source.path, cfg.source.dataset) == ("out/a #b", "weird dir #1", "1.10")
+    cfg = load_config(_with(), ["source.path=no", "output=2024"])
+    assert (cfg.source.path, cfg.output) == ("no", "2024")
+    for word in ("yes", "off", "true", "2024-01-01", "#1"):
+        assert load_config(_with(), [f"output={word}"]).output == word
+    assert load_config(_with(), ['output="run #2"']).output == "run #2"  # quoted: YAML keeps the '#'
+    assert load_config(_with(), ["source.dataset=@home"]).source.dataset == "@home"  # not YAML: the text
+
+
+def test_set_values_still_read_as_yaml_where_the_field_takes_them():
+    cfg = load_config(
+        _with(stages__relative_depth={"backend": "fake", "column": "depth"}),
+        [
+            "ray.num_cpus=4",
+            "stages.relative_depth=null",
+            "stages.gravity.backend=input",
+            "stages.gravity.options.value=[0,1,0]",
+            "filters.far_m=20",
+            "filters.edge_rtol=null",
+            "limit=10",
+        ],
+    )
+    assert cfg.ray.num_cpus == 4 and cfg.stages.relative_depth is None and cfg.filters.far_m == 20.0
+    assert cfg.stages.gravity.options == {"value": [0, 1, 0]} and cfg.filters.edge_rtol is None and cfg.limit == 10
+    # options take any type: a YAML bool stays a bool there (`no` as the string would be truthy)
+    moge = {"backend": "moge", "model": "Ruicheng/moge-2-vitl-normal"}
+    cfg = load_config(_with(stages__metric_depth=moge), ["stages.metric_depth.options.use_known_fov=no"])
+    assert cfg.stages.metric_depth.options == {"use_known_fov": False}
+
+
+def test_set_values_that_cannot_be_taken_literally_are_named():
+    with pytest.raises(ConfigError, match=r"' #' starts a YAML comment"):
+        load_config(_with(), ["stages.gravity.backend=input", "stages.gravity.options.value=[0,1,0] #up"])
+    with pytest.raises(ConfigError, match=r"--set stages.metric_depth.batch_size: the value '\[0,' is not valid YAML"):
+        load_config(_with(), ["stages.metric_depth.batch_size=[0,"])
+    with pytest.raises(ConfigError) as e:
+        load_config(_with(), ["stages.metric_depth.batch_size=eight"])
+    assert "stages.metric_depth.batch_size: " in str(e.value)
+    assert "(from --set stages.metric_depth.batch_size=eight)" in str(e.value)
+    with pytest.raises(ConfigError, match=r"limit: .*\(from --set limit=no\)"):
+        load_config(_with(), ["limit=no"])  # a number field: `no` is neither a number nor a string it takes

@@ -317,3 +317,101 @@ def test_model_calls_are_split_by_a_pixel_budget():
     imgs = [np.zeros((100, 100, 3))] * 3 + [np.zeros((1000, 1000, 3))] + [np.zeros((100, 100, 3))] * 2
     assert _chunks(list(range(6)), 4, 50_000, imgs) == [[0, 1, 2], [3], [4, 5]]
     assert _chunks(list(range(6)), 2, None, imgs) == [[0, 1], [2, 3], [4, 5]]
+
+
+# ---------------------------------------------------------------- declared options
+def _option_reads(tree) -> tuple[set[str], list[str]]:
+    """The option names a module reads with a literal key (`opts.get("k")`, `opts["k"]`,
+    `"k" in opts`, the same on `self.options`), and every other use of an options mapping or of
+    `spec.get("options")` (passed to a helper, read with a computed key): those cannot be checked."""
+    import ast
+
+    for node in ast.walk(tree):
+        for child in ast.iter_child_nodes(node):
+            child.parent = node
+
+    def holder(n) -> bool:
+        return (isinstance(n, ast.Name) and n.id in ("opts", "options")) or (
+            isinstance(n, ast.Attribute) and n.attr == "options"
+        )
+
+    def acquires(n) -> bool:  # `x = dict(spec.get("options") or {})`, `self.options = opts`
+        stmt = n
+        while not isinstance(stmt, ast.stmt):
+            stmt = stmt.parent
+        return isinstance(stmt, ast.Assign) and all(holder(t) for t in stmt.targets)
+
+    reads, unchecked = set(), []
+    for n in ast.walk(tree):
+        if isinstance(n, ast.Constant) and n.value == "options" and not acquires(n):
+            unchecked.append(ast.unparse(n.parent))
+        if not holder(n) or isinstance(getattr(n, "ctx", None), ast.Store) or acquires(n):
+            continue
+        p = n.parent
+        key = None
+        if isinstance(p, ast.Subscript) and p.value is n and isinstance(p.slice, ast.Constant):
+            key = p.slice.value
+        elif isinstance(p, ast.Attribute) and p.attr == "get" and isinstance(p.parent, ast.Call):
+            args = p.parent.args
+            key = args[0].value if args and isinstance(args[0], ast.Constant) else None
+        elif (
+            isinstance(p, ast.Compare) and isinstance(p.left, ast.Constant) and isinstance(p.ops[0], ast.In | ast.NotIn)
+        ):
+            key = p.left.value
+        if isinstance(key, str):
+            reads.add(key)
+        else:
+            unchecked.append(ast.unparse(p))
+    return reads, unchecked
+
+
+def test_every_model_backend_declares_exactly_the_options_it_reads():
+    """Config load rejects option keys a backend does not declare, so a read of an undeclared
+    option would be a setting no config can give, and a declared one never read would be ignored."""
+    import ast
+    import importlib
+    import inspect
+
+    from operators.backends.base import MODEL_BACKENDS, backend_class
+
+    for stage, table in MODEL_BACKENDS.items():
+        for name, target in table.items():
+            module = importlib.import_module(target.split(":")[0])
+            cls = backend_class(stage, name)
+            reads, unchecked = _option_reads(ast.parse(inspect.getsource(module)))
+            assert not unchecked, f"{module.__name__}: options used in a way this test cannot check: {unchecked}"
+            assert reads == cls.OPTIONS, (module.__name__, sorted(reads ^ cls.OPTIONS))
+            undocumented = [o for o in cls.OPTIONS if o not in module.__doc__]
+            assert not undocumented, f"{module.__name__}: document options {undocumented} in its docstring"
+
+
+def test_weightless_backends_read_options_only_through_the_declared_names(monkeypatch):
+    import ast
+    import inspect
+
+    from operators.stages import models
+
+    # In models.py only _option touches the options mapping (and __init__ / provenance hold it).
+    tree = ast.parse(inspect.getsource(models))
+    for fn in ast.walk(tree):
+        if isinstance(fn, ast.FunctionDef) and fn.name not in ("__init__", "_option", "provenance"):
+            reads, unchecked = _option_reads(fn)
+            assert not reads and not unchecked, (fn.name, reads, unchecked)
+    # Each weightless backend, run on a batch, reads exactly the options it declares.
+    seen: list[str] = []
+    real = models._Stage._option
+    monkeypatch.setattr(
+        models._Stage, "_option", lambda self, name, default=None: seen.append(name) or real(self, name, default)
+    )
+    img = np.zeros((4, 5, 3), np.uint8)
+    buf = io.BytesIO()
+    np.save(buf, np.ones((4, 5), np.float32))
+    meta = json.dumps({"K": [5, 5, 2, 1.5], "g_cam": [0, 1, 0]})
+    for stage, cls in models.STAGES.items():
+        for backend, declared in cls.backends.items():
+            seen.clear()
+            spec = {"backend": backend, "kind": "scale_invariant_depth" if stage == "relative_depth" else None}
+            build_stage(stage, spec)(_batch(image=[img], meta=[meta], depth_bytes=[buf.getvalue()], exif=["{}"]))
+            assert set(seen) == declared, (stage, backend, sorted(set(seen) ^ declared))
+    with pytest.raises(models.UndeclaredOptionError, match="'fov_deg' without declaring it"):
+        real(build_stage("intrinsics", {"backend": "exif"}), "fov_deg")
