@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import json
+import logging
 import os
 import sys
+import time
 from enum import Enum
 from pathlib import Path
 
@@ -45,12 +47,31 @@ def _fail(msg: str, code: int = 2) -> None:
 
 
 def _quiet_ray_data() -> None:
-    """lift3d draws its own progress bar; Ray Data's per-operator bars would interleave with it."""
+    """lift3d draws its own progress bar; Ray Data's per-operator bars would interleave with it.
+
+    Also: no automatic `ray.init()` from a Ray call after the run has shut Ray down (a stopped run's
+    threads started a second local Ray while the process exited)."""
+    os.environ.setdefault("RAY_ENABLE_AUTO_CONNECT", "0")  # read when ray is first imported
     from ray.data import DataContext
 
     ctx = DataContext.get_current()
     ctx.enable_progress_bars = False
     ctx.print_on_execution_start = False
+    # ...and it says so on every run ("Progress bars disabled. To enable, ...").
+    logging.getLogger("ray.data._internal.progress").setLevel(logging.ERROR)
+
+
+def _quiet_shutdown() -> None:
+    """Stop Ray under a stopped run without its threads' tracebacks: Ray Data's executor thread
+    still polls the cluster and logs every call that finds Ray gone."""
+    import threading
+
+    import ray
+
+    for name in ("ray", "ray.data"):
+        logging.getLogger(name).setLevel(logging.CRITICAL)
+    threading.excepthook = lambda args: None
+    ray.shutdown()
 
 
 @app.command()
@@ -74,6 +95,15 @@ def run(
         summary = runner.run(
             cfg, retry_failed=retry_failed, force_config=force_config, address=address, progress=progress
         )
+    except runner.Interrupted as e:
+        _quiet_shutdown()
+        s = e.summary
+        typer.echo(
+            f"interrupted after {s.wall_s:.0f} s: {s.ok} lifted and {s.failed} failed in this run (committed images "
+            "are kept); run the same command again to resume",
+            err=True,
+        )
+        raise typer.Exit(130) from None
     except (ConfigError, ValueError, runner.StallError) as e:
         _fail(str(e), code=1 if isinstance(e, runner.StallError) else 2)
     except OSError as e:  # the output root or the source cannot be read or written (permissions, disk full)
@@ -120,15 +150,22 @@ def status(
         "are used (an S3-compatible endpoint set only in the config needs this).",
     ),
     as_json: bool = typer.Option(False, "--json", help="Print JSON."),
+    failed: bool = typer.Option(
+        False, "--failed", help="List every failed image: its id and reason, tab-separated, one a line."
+    ),
 ) -> None:
-    """Done / failed (by reason) / remaining counts of an output root."""
+    """Done / failed (by kind of reason) / remaining counts of an output root, its last run and rate."""
     from pipeline import runner
 
     try:
         storage_options = None
         if root.lower().endswith((".yaml", ".yml")) and Path(root).is_file():
-            cfg = load_config(root)
+            cfg = load_config(root, check_model_paths=False)
             root, storage_options = cfg.output, cfg.storage_options
+        if failed:
+            for image_id, reason in runner.failed_images(root, storage_options).items():
+                typer.echo(f"{image_id}\t{reason}")
+            return
         st = runner.status(root, storage_options)
     except (ConfigError, ValueError) as e:
         _fail(str(e))
@@ -139,10 +176,22 @@ def status(
         return
     typer.echo(f"{st['output']}  (config {st['config_hash']})")
     typer.echo(f"  done      {st['done']}")
-    typer.echo(f"  failed    {st['failed']}")
-    for reason, n in list(st["failed_by_reason"].items())[:20]:
-        typer.echo(f"    ×{n}  {reason}")
+    typer.echo(f"  failed    {st['failed']}" + ("  (list them: lift3d status ROOT --failed)" if st["failed"] else ""))
+    kinds = list(st["failed_by_kind"].items())
+    for kind, k in kinds[:15]:
+        typer.echo(f"    ×{k['n']}  {k['example'] if k['n'] == 1 else kind}")
+    if len(kinds) > 15:
+        typer.echo(f"    ... {len(kinds) - 15} more kinds ({sum(k['n'] for _, k in kinds[15:])} images)")
     typer.echo(f"  remaining {st['remaining'] if st['remaining'] is not None else 'unknown (source unreadable)'}")
+    last = st.get("last_run")
+    if last:
+        started = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(last["started_at"]))
+        how = last["outcome"] or "no end recorded (still running, or killed)"
+        done = f", {last['ok']} lifted, {last['failed']} failed" if last.get("ok") is not None else ""
+        typer.echo(f"  last run  started {started} (config {last['config_hash']}): {how}{done}")
+    if st.get("config_hashes"):
+        mixed = ", ".join(f"{h} ×{n} run(s)" for h, n in st["config_hashes"].items())
+        typer.echo(f"  note      written with more than one config (--force-config): {mixed}")
     if st.get("images_per_s"):
         w = st["rate_window"]
         latest = f"latest run: {w['images']} images in {w['seconds']:.0f} s"
@@ -194,7 +243,7 @@ def export_(
     try:
         storage_options = None
         if root.lower().endswith((".yaml", ".yml")) and Path(root).is_file():
-            cfg = load_config(root)
+            cfg = load_config(root, check_model_paths=False)
             root, storage_options = cfg.output, cfg.storage_options
         summary = export(
             root,
@@ -258,7 +307,7 @@ def report_(
     try:
         storage_options = None
         if root.lower().endswith((".yaml", ".yml")) and Path(root).is_file():
-            cfg = load_config(root)
+            cfg = load_config(root, check_model_paths=False)
             root, storage_options = cfg.output, cfg.storage_options
         table = load_priors(priors) if priors is not None else None
         rep = report(

@@ -5,10 +5,11 @@ done only once its files are complete (see DESIGN.md, "Resume")."""
 from __future__ import annotations
 
 import json
-import math
 import os
 import platform
 import queue
+import re
+import signal
 import threading
 import time
 from collections import Counter
@@ -20,11 +21,20 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from pipeline.commits import CommitLog, batch_key
-from pipeline.config import CocoSource, ConfigError, IndexSource, ManifestSource, RunConfig, config_hash
+from pipeline.config import (
+    SOURCE_PATH_FIELDS,
+    CocoSource,
+    ConfigError,
+    IndexSource,
+    ManifestSource,
+    RunConfig,
+    config_hash,
+)
 from pipeline.sources import SourceError, check_categories, load_source
 from pipeline.storage import open_root
 from pipeline.writer import (
     CATEGORIES_FILE,
+    RUN_JSON,
     category_table,
     index_part_path,
     read_run_json,
@@ -192,6 +202,40 @@ class _ModelStage:
         return batch
 
 
+_ADDRESS = re.compile(r" at 0x[0-9a-fA-F]+>")
+
+
+def clean_reason(reason: str | None) -> str | None:
+    """A failure reason without what differs between two tries of the same failure: object
+    addresses (`<_io.BytesIO object at 0x7f…>`), so equal failures read, and group, alike."""
+    return _ADDRESS.sub(">", reason) if reason else reason
+
+
+_SPECIFICS = [
+    (re.compile(r"'[^']*'|\"[^\"]*\""), "'…'"),  # quoted names, ids, values
+    (re.compile(r"(?:\b[A-Za-z][\w+.-]*://|(?<!\w)[/~])\S*|\S+/\S+\.\w+"), "…"),  # URLs, paths, files
+    (re.compile(r"\b\d+x\d+\b"), "NxN"),  # sizes
+    (re.compile(r"\b0x[0-9a-fA-F]+\b|\b\d+(\.\d+)?(e[-+]?\d+)?\b"), "N"),  # numbers, addresses
+]
+
+
+def reason_kind(reason: str) -> str:
+    """A failure reason with what is specific to one image (paths, quoted names, numbers) replaced,
+    so `fetch: missing file /data/a.jpg` and `... /data/b.jpg` count as one kind."""
+    for pattern, repl in _SPECIFICS:
+        reason = pattern.sub(repl, reason)
+    return reason
+
+
+def reason_kinds(reasons) -> dict[str, dict]:
+    """{kind: {"n": count, "example": one reason}} over failure reasons, most common first."""
+    kinds: dict[str, dict] = {}
+    for r in reasons:
+        k = kinds.setdefault(reason_kind(str(r)), {"n": 0, "example": str(r)})
+        k["n"] += 1
+    return dict(sorted(kinds.items(), key=lambda kv: -kv[1]["n"]))
+
+
 def clear_stale_crash_records(root, before: float) -> int:
     """Remove the crash records written before `before` (a run's start); returns how many.
 
@@ -227,8 +271,13 @@ class _Chain:
         return batch
 
 
-def _lift_write(batch: dict, output: str, storage_options: dict, lift_kwargs: dict, attempts: dict) -> dict:
-    """Lift every row, write its scene, then its index part, then the commit marker (last)."""
+def _lift_write(
+    batch: dict, output: str, storage_options: dict, lift_kwargs: dict, attempts: dict, config_hash: str = ""
+) -> dict:
+    """Lift every row, write its scene, then its index part, then the commit marker (last).
+
+    Each scene's camera.json and index row name the config hash it was made with, so a root
+    continued with --force-config tells its scenes apart."""
     from operators.geometry.lift import FilterConfig
     from operators.stages.lift import LiftStage
 
@@ -253,13 +302,16 @@ def _lift_write(batch: dict, output: str, storage_options: dict, lift_kwargs: di
     records, index_rows = [], []
     for i, scene, err in stage.scenes(batch):
         att = int(attempts.get(ids[i], 0)) + 1
+        if scene is not None and config_hash:
+            scene["camera"]["config_hash"] = config_hash
+            scene["summary"]["config_hash"] = config_hash
         if scene is not None:
             try:
                 index_rows.append(write_scene(root, scene))
             except (ValueError, OSError) as e:
                 scene, err = None, f"write: {type(e).__name__}: {e}"
         status = "ok" if scene is not None else "failed"
-        records.append({"image_id": ids[i], "status": status, "reason": err or None, "attempts": att})
+        records.append({"image_id": ids[i], "status": status, "reason": clean_reason(err) or None, "attempts": att})
     if index_rows:
         write_index_part(root, index_rows, key)
     else:
@@ -302,9 +354,15 @@ def plan_input(cfg: RunConfig, retry_failed: bool, force_config: bool) -> InputP
     root = open_root(cfg.output, cfg.storage_options)
     h = config_hash(cfg)
     existing = read_run_json(root)
+    state = CommitLog(root).load()
+    if existing is not None and not _hash_matches(cfg, existing, h) and _abandoned(root, state):
+        # No image was ever committed under that config and every run of it has ended (its start
+        # failed, say on a model that would not load): nothing would mix, so this config takes the
+        # root over instead of being refused.
+        root.remove_many([RUN_JSON, CATEGORIES_FILE])
+        existing = None
     if existing is not None and not force_config:
         _check_hash(cfg, existing, h)
-    state = CommitLog(root).load()
     if isinstance(cfg.source, IndexSource):
         plan = _plan_index(cfg, state, retry_failed, h)
     else:
@@ -337,15 +395,35 @@ def _check_categories_file(root, categories: list, force_config: bool) -> None:
         )
 
 
-def _check_hash(cfg: RunConfig, run_json: dict, h: str) -> None:
+def _abandoned(root, state) -> bool:
+    """Whether a root holds no commit and only runs that have ended: then no scene of its config
+    exists and no driver is still starting with it (another start racing this one keeps its claim;
+    so does one killed outright, which journals no end)."""
+    runs = read_journal(root)
+    return state.n_markers == 0 and bool(runs) and all(r.get("ended_at") is not None for r in runs)
+
+
+def _hash_matches(cfg: RunConfig, run_json: dict, h: str) -> bool:
     stored = run_json.get("config_hash")
     # A root started before local source (or model) paths were hashed absolute carries the hash of
     # the paths as they were spelled then; that spelling still continues it.
-    if stored in (h, config_hash(cfg, models_as_spelled=True), config_hash(cfg, paths_as_spelled=True)):
+    return stored in (h, config_hash(cfg, models_as_spelled=True), config_hash(cfg, paths_as_spelled=True))
+
+
+def _check_hash(cfg: RunConfig, run_json: dict, h: str) -> None:
+    if _hash_matches(cfg, run_json, h):
         return
+    missing = [
+        f"source.{key} {getattr(cfg.source, key)!r} does not exist"
+        for key in SOURCE_PATH_FIELDS
+        if isinstance(getattr(cfg.source, key, None), str)
+        and "://" not in getattr(cfg.source, key)
+        and not os.path.exists(os.path.expanduser(getattr(cfg.source, key)))
+    ]
+    hint = f" (note: {'; '.join(missing)} — a typo?)" if missing else ""
     raise ConfigError(
-        f"{cfg.output} was written with config hash {stored} but this config "
-        f"hashes to {h}: the outputs would mix two configs. Use a new output root, or pass "
+        f"{cfg.output} was written with config hash {run_json.get('config_hash')} but this config "
+        f"hashes to {h}: the outputs would mix two configs{hint}. Use a new output root, or pass "
         "--force-config to continue anyway."
     )
 
@@ -468,6 +546,10 @@ def init_ray(cfg: RunConfig, address: str | None = None) -> None:
             log_to_driver=False,
             configure_logging=False,
         )
+    if threading.current_thread() is threading.main_thread():
+        # Ray's handler exits at once; a stop by SIGTERM (a scheduler, `kill`) ends like Ctrl-C instead:
+        # the journal records it and the user is told how to resume.
+        signal.signal(signal.SIGTERM, _interrupt)
 
 
 def _stage_groups(cfg: RunConfig) -> list[list[str]]:
@@ -507,7 +589,7 @@ def build_dataset(cfg: RunConfig, plan: InputPlan):
     categories, attempts = plan.categories, plan.attempts
     if plan.table is not None:
         ds = ray.data.from_arrow(plan.table)
-        ds = ds.repartition(max(1, math.ceil(plan.table.num_rows / bs)))
+        ds = ds.repartition(target_num_rows_per_block=bs)
     else:
         ds = ray.data.from_items([{"path": p} for p in plan.shards])
         ds = ds.map_batches(_read_shards, batch_size=1, batch_format="numpy", fn_kwargs={"storage_options": so})
@@ -560,12 +642,14 @@ def build_dataset(cfg: RunConfig, plan: InputPlan):
         "fusion_trim": cfg.fusion.trim,
         "filters": cfg.filters.model_dump(),
     }
-    steps.append(
-        (
-            _lift_write,
-            {"output": cfg.output, "storage_options": so, "lift_kwargs": lift_kwargs, "attempts": attempts},
-        )
-    )
+    write_kwargs = {
+        "output": cfg.output,
+        "storage_options": so,
+        "lift_kwargs": lift_kwargs,
+        "attempts": attempts,
+        "config_hash": plan.summary.config_hash,
+    }
+    steps.append((_lift_write, write_kwargs))
     return task_steps(ds)
 
 
@@ -583,24 +667,37 @@ def run(
     if plan.n_todo == 0:
         summary.wall_s = time.time() - t0
         return summary
-    init_ray(cfg, address)
-    check_resources(cfg)
-    ds = build_dataset(cfg, plan)
-    bar = _progress(plan.n_todo) if progress else None
-    try:
-        for out in _watch(ds.iter_batches(batch_size=None, batch_format="numpy"), cfg.ray.stall_timeout_s):
-            for status, reason in zip(out["status"], out["reason"], strict=True):
-                if status == "ok":
-                    summary.ok += 1
-                else:
-                    summary.failed += 1
-                    summary.failures[str(reason)] += 1
-            if bar is not None:
-                bar[0].update(bar[1], advance=len(out["status"]), ok=summary.ok, failed=summary.failed)
-    finally:
-        if bar is not None:
-            bar[0].stop()
     root = open_root(cfg.output, cfg.storage_options)
+    journal = RunJournal.start(root, summary.config_hash, plan.n_todo, retry_failed, force_config, t0)
+    outcome = "error"
+    try:
+        init_ray(cfg, address)
+        check_resources(cfg)
+        ds = build_dataset(cfg, plan)
+        bar = _progress(plan.n_todo) if progress else None
+        try:
+            # No prefetching: a write task's result reaches the driver when it commits (with one batch
+            # prefetched, each waited for the next task), so the bar and the journal keep up.
+            batches = ds.iter_batches(batch_size=None, batch_format="numpy", prefetch_batches=0)
+            for out in _watch(batches, cfg.ray.stall_timeout_s):
+                for status, reason in zip(out["status"], out["reason"], strict=True):
+                    if status == "ok":
+                        summary.ok += 1
+                    else:
+                        summary.failed += 1
+                        summary.failures[str(reason)] += 1
+                if bar is not None:
+                    bar[0].update(bar[1], advance=len(out["status"]), ok=summary.ok, failed=summary.failed)
+        finally:
+            if bar is not None:
+                bar[0].stop()
+        outcome = "finished"
+    except KeyboardInterrupt:
+        outcome = "interrupted"
+        summary.wall_s = time.time() - t0
+        raise Interrupted(summary) from None
+    finally:
+        journal.end(outcome, summary.ok, summary.failed, time.time() - t0)
     clear_stale_crash_records(root, before=t0)
     # Many small markers make the next start slow (~0.4 ms each); fold them into one file.
     log = CommitLog(root)
@@ -610,8 +707,75 @@ def run(
     return summary
 
 
+RUNS_DIR = "_runs"
+
+
+@dataclass
+class RunJournal:
+    """One file per `lift3d run` under `_runs/`: when it started, with which config hash (and
+    whether --force-config let it continue a root of another config), how much it had to do, and,
+    once it ends, how it ended and what it committed. `lift3d status` reads the latest for the rate
+    and lists the configs a root was written with. A job killed outright leaves no end."""
+
+    root: object
+    path: str
+    doc: dict
+
+    @classmethod
+    def start(cls, root, config_hash: str, todo: int, retry_failed: bool, force_config: bool, t0: float):
+        run_json = read_run_json(root) or {}
+        stamp = time.strftime("%Y%m%dT%H%M%S", time.gmtime(t0)) + f"{t0 % 1:.3f}"[1:]
+        doc = {
+            "started_at": t0,
+            "config_hash": config_hash,
+            "forced": bool(force_config and run_json.get("config_hash") not in (None, config_hash)),
+            "retry_failed": retry_failed,
+            "todo": todo,
+            "host": platform.node(),
+            "pid": os.getpid(),
+        }
+        journal = cls(root, f"{RUNS_DIR}/{stamp}Z-{os.getpid()}.json", doc)
+        journal._write()
+        return journal
+
+    def end(self, outcome: str, ok: int, failed: int, wall_s: float) -> None:
+        self.doc.update({"ended_at": time.time(), "outcome": outcome, "ok": ok, "failed": failed, "wall_s": wall_s})
+        try:
+            self._write()
+        except OSError:  # the journal is a record, not the outputs: an unwritable one must not mask the run's end
+            pass
+
+    def _write(self) -> None:
+        self.root.write_bytes_atomic(self.path, json.dumps(self.doc, indent=1).encode())
+
+
+def read_journal(root) -> list[dict]:
+    """The `_runs/` records of a root, oldest first (unreadable ones left out)."""
+    runs = []
+    for rel in root.list(RUNS_DIR):
+        try:
+            doc = json.loads(root.read_bytes(rel))
+        except (OSError, ValueError):
+            continue
+        if isinstance(doc, dict) and isinstance(doc.get("started_at"), int | float):
+            runs.append(doc)
+    return sorted(runs, key=lambda d: d["started_at"])
+
+
 class StallError(RuntimeError):
     """No image finished within the stall timeout."""
+
+
+class Interrupted(KeyboardInterrupt):
+    """The run was stopped (Ctrl-C, SIGTERM); `summary` counts what the driver saw committed."""
+
+    def __init__(self, summary: RunSummary):
+        super().__init__("interrupted")
+        self.summary = summary
+
+
+def _interrupt(signum, frame) -> None:
+    raise KeyboardInterrupt
 
 
 def _watch(batches, timeout_s: float):
@@ -651,9 +815,14 @@ def _progress(total: int):
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
     class Rate(TextColumn):
+        """Images over the time since the bar started: results arrive a write task (rows_per_block
+        images) at a time, so rich's speed between updates reads several times too high."""
+
         def render(self, task):
-            speed = task.finished_speed or task.speed
-            return super().render(task) if speed is None else f"{speed:.1f} img/s"
+            elapsed = task.finished_time if task.finished else task.elapsed
+            if not task.completed or not elapsed:
+                return super().render(task)
+            return f"{task.completed / elapsed:.1f} img/s"
 
     p = Progress(
         TextColumn("lifting"),
@@ -669,6 +838,12 @@ def _progress(total: int):
     return p, task
 
 
+def failed_images(output: str, storage_options: dict | None = None) -> dict[str, str]:
+    """image_id → reason of every image a root records as failed (and never lifted), by id."""
+    state = CommitLog(open_root(output, storage_options)).load()
+    return dict(sorted(state.failed.items()))
+
+
 def status(output: str, storage_options: dict | None = None) -> dict:
     """Counts of a root: done, failed by reason, remaining (when the source is readable), rate."""
     root = open_root(output, storage_options)
@@ -682,6 +857,7 @@ def status(output: str, storage_options: dict | None = None) -> dict:
         "done": len(state.done),
         "failed": len(state.failed),
         "failed_by_reason": state.reason_counts,
+        "failed_by_kind": reason_kinds(state.failed.values()),
         "markers": state.n_markers,
     }
     try:
@@ -692,10 +868,41 @@ def status(output: str, storage_options: dict | None = None) -> dict:
     except (ValueError, OSError, KeyError) as e:
         out["remaining"] = None
         out["source_unreadable"] = str(e)
-    rate = _latest_rate(state._table)
+    runs = read_journal(root)
+    if runs:
+        last = runs[-1]
+        out["runs"] = len(runs)
+        out["last_run"] = {k: last.get(k) for k in ("started_at", "ended_at", "outcome", "ok", "failed", "wall_s")}
+        out["last_run"]["config_hash"] = last.get("config_hash")
+        hashes = Counter(r.get("config_hash") for r in runs)
+        if len(hashes) > 1 or run_json.get("config_hash") not in hashes:
+            out["config_hashes"] = dict(hashes)  # --force-config continued it with another config
+    rate = _run_rate(runs[-1], state._table) if runs else _latest_rate(state._table)
     if rate is not None:
         out["images_per_s"], out["rate_window"] = rate
     return out
+
+
+def _run_rate(run: dict, table: pa.Table | None) -> tuple[float, dict] | None:
+    """(images/s, window) of a journaled run: its committed images over its wall time once it has
+    ended, else those committed since it started over the time to its latest commit."""
+    if run.get("ended_at") is not None and run.get("wall_s"):
+        ok = int(run.get("ok") or 0)
+        return (
+            (round(ok / float(run["wall_s"]), 2), {"images": ok, "seconds": round(float(run["wall_s"]), 1)})
+            if ok
+            else None
+        )
+    if table is None or table.num_rows == 0:
+        return None
+    ms = pc.cast(pc.filter(table["committed_at"], pc.equal(table["status"], "ok")), pa.int64()).to_numpy(
+        zero_copy_only=False
+    )
+    since = ms[ms >= run["started_at"] * 1e3] / 1e3
+    if since.size == 0:
+        return None
+    span = float(since.max() - run["started_at"])
+    return (round(since.size / span, 2), {"images": int(since.size), "seconds": round(span, 1)}) if span > 0 else None
 
 
 RATE_GAP_S = 600.0

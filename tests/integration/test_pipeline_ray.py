@@ -63,6 +63,17 @@ def test_a_different_config_is_refused_unless_forced(ray_local, demo_data, tmp_p
         runner.run(other, progress=False)
     s = runner.run(other, force_config=True, progress=False)
     assert s.skipped_done == 4 and s.ok == 8
+    # Each scene names the config it was made with; status says the root holds two.
+    root = open_root(str(out))
+    index = read_index(root).to_pylist()
+    by_hash: dict = {}
+    for row in index:
+        assert load_scene(root, row["image_id"])["camera"]["config_hash"] == row["config_hash"]
+        by_hash[row["config_hash"]] = by_hash.get(row["config_hash"], 0) + 1
+    first = json.loads((out / "run.json").read_text())["config_hash"]
+    assert by_hash == {first: 4, runner.config_hash(other): 8}
+    st = runner.status(str(out))
+    assert st["config_hashes"] == {first: 1, runner.config_hash(other): 1}
 
 
 def test_bad_rows_are_recorded_and_retried_only_on_request(ray_local, demo_data, tmp_path):
@@ -130,3 +141,33 @@ def test_a_stalled_run_fails_with_a_clear_message(ray_local, demo_data, tmp_path
     raw["ray"]["stall_timeout_s"] = 2
     with pytest.raises(runner.StallError, match="no image finished in 2s"):
         runner.run(RunConfig.model_validate(raw), progress=False)
+
+
+def test_results_reach_the_driver_as_each_write_task_commits(ray_local, demo_data, tmp_path, monkeypatch):
+    """The bar and the journal follow the commits: one result per write task (rows_per_block rows),
+    delivered when that task commits, not when the next one does (Ray Data's prefetching held each
+    result back until the next task finished; misaligned blocks merged two tasks' results)."""
+    import time
+
+    raw = demo_config(demo_data, tmp_path / "out")
+    raw["limit"] = 12
+    raw["ray"]["rows_per_block"] = 4
+    raw["stages"]["metric_depth"]["options"]["delay_s"] = 0.6  # 2.4 s a task: 3 tasks on 2 CPUs end apart
+    arrivals = []
+    watch = runner._watch
+
+    def timed(batches, timeout):
+        for b in watch(batches, timeout):
+            arrivals.append((time.time(), [str(i) for i in b["image_id"]]))
+            yield b
+
+    monkeypatch.setattr(runner, "_watch", timed)
+    s = runner.run(RunConfig.model_validate(raw), progress=False)
+    assert s.ok == 12
+    assert [len(ids) for _, ids in arrivals] == [4, 4, 4]
+    log = CommitLog(open_root(str(tmp_path / "out"))).read_table(["image_id", "committed_at"]).to_pylist()
+    committed = {r["image_id"]: r["committed_at"].timestamp() for r in log}
+    lags = [t - committed[ids[0]] for t, ids in arrivals]
+    ends = sorted({round(committed[ids[0]], 1) for _, ids in arrivals})
+    assert ends[-1] - ends[0] > 1.5, ends  # some task committed well after another (else nothing is shown)
+    assert max(lags) < 1.0, lags

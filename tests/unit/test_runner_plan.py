@@ -257,3 +257,80 @@ def test_status_counts_an_index_from_index_json_and_a_coco_json_streaming(tmp_pa
     with pytest.raises(SourceError, match="not valid JSON"):
         (tmp_path / "bad.json").write_text('{"images": [{"id": 1}, ')
         runner._source_total(CocoSource(annotations=str(tmp_path / "bad.json"), images="/img"), None)
+
+
+def _journal(root, config_hash: str, t0: float, end: tuple | None) -> None:
+    j = runner.RunJournal.start(root, config_hash, todo=10, retry_failed=False, force_config=False, t0=t0)
+    if end is not None:
+        j.end(*end)
+
+
+def test_a_root_whose_runs_all_ended_before_any_commit_takes_another_config(demo, tmp_path):
+    """A start that failed (say a model that would not load) leaves run.json but no scene: the next
+    config may take the root over. One still running (no end journaled) or with commits may not."""
+    from pipeline.config import config_hash
+
+    other = json.loads(json.dumps(demo))
+    other["fusion"] = {"method": "median_ratio"}
+    first, second = RunConfig.model_validate(demo), RunConfig.model_validate(other)
+    runner.plan_input(first, False, False)
+    root = open_root(str(tmp_path / "out"))
+    _journal(root, config_hash(first), 1000.0, None)  # started, no end: maybe starting right now
+    with pytest.raises(ConfigError, match="config hash"):
+        runner.plan_input(second, False, False)
+    for rel in root.list("_runs"):
+        root.remove_many([rel])
+    _journal(root, config_hash(first), 1000.0, ("error", 0, 0, 3.0))
+    assert runner.plan_input(second, False, False).n_todo == 2
+    assert json.loads((tmp_path / "out" / "run.json").read_text())["config_hash"] == config_hash(second)
+    CommitLog(root).commit(batch_key(["x"]), [{"image_id": "x", "status": "failed", "reason": "r"}])
+    with pytest.raises(ConfigError, match="config hash"):  # a commit: the root is the second config's
+        runner.plan_input(first, False, False)
+
+
+def test_hash_mismatch_names_a_source_path_that_does_not_exist(demo, tmp_path):
+    runner.plan_input(RunConfig.model_validate(demo), False, False)
+    CommitLog(open_root(str(tmp_path / "out"))).commit(batch_key(["x"]), [{"image_id": "x", "status": "ok"}])
+    typo = json.loads(json.dumps(demo))
+    typo["source"]["path"] = str(tmp_path / "data" / "frames.jsnol")
+    with pytest.raises(ConfigError, match="frames.jsnol' does not exist — a typo"):
+        runner.plan_input(RunConfig.model_validate(typo), False, False)
+
+
+def test_status_reads_the_journal_groups_reasons_and_lists_failures(demo, tmp_path):
+    from typer.testing import CliRunner
+
+    from pipeline.cli import app
+
+    runner.plan_input(RunConfig.model_validate(demo), False, False)
+    root = open_root(str(tmp_path / "out"))
+    h = json.loads((tmp_path / "out" / "run.json").read_text())["config_hash"]
+    _journal(root, h, 1000.0, ("interrupted", 3, 0, 30.0))
+    _journal(root, "feedfacefeedface", 5000.0, ("finished", 8, 3, 4.0))  # --force-config with another one
+    failed = [
+        {"image_id": f"d/{k}", "status": "failed", "reason": f"fetch: missing file /data/img_{k}.jpg"} for k in range(3)
+    ] + [{"image_id": "d/z", "status": "failed", "reason": "decode: cannot identify image file <_io.BytesIO object>"}]
+    CommitLog(root).commit(batch_key(["d/0"]), failed + [{"image_id": "d/ok", "status": "ok"}])
+    st = runner.status(str(tmp_path / "out"))
+    assert st["last_run"]["outcome"] == "finished" and st["runs"] == 2
+    assert st["images_per_s"] == 2.0 and st["rate_window"] == {"images": 8, "seconds": 4.0}
+    assert st["config_hashes"] == {h: 1, "feedfacefeedface": 1}
+    assert st["failed_by_kind"]["fetch: missing file …"]["n"] == 3
+    res = CliRunner().invoke(app, ["status", str(tmp_path / "out")])
+    assert res.exit_code == 0, res.output
+    assert "×3  fetch: missing file …" in res.output and "×1  decode: cannot identify" in res.output
+    assert "last run  started" in res.output and ": finished, 8 lifted, 3 failed" in res.output
+    assert "written with more than one config" in res.output
+    listed = CliRunner().invoke(app, ["status", str(tmp_path / "out"), "--failed"])
+    lines = listed.output.splitlines()
+    assert lines[0] == "d/0\tfetch: missing file /data/img_0.jpg" and len(lines) == 4
+
+
+def test_failure_reasons_drop_object_addresses():
+    r = "decode: not a decodable image (cannot identify image file <_io.BytesIO object at 0x7f9e657a4860>)"
+    assert runner.clean_reason(r) == r.replace(" at 0x7f9e657a4860>", ">")
+    assert runner.clean_reason("") == "" and runner.clean_reason(None) is None
+    assert runner.reason_kind("decode: image is 9500x10000 = 95000000 pixels, over the limit of 100") == (
+        "decode: image is NxN = N pixels, over the limit of N"
+    )
+    assert runner.reason_kind("lift: no floor/ground plane found") == "lift: no floor/ground plane found"

@@ -1,0 +1,85 @@
+"""Stopping `lift3d run` with Ctrl-C (SIGINT) or SIGTERM: a one-line message that says how to
+resume, exit code 130, no tracebacks from Ray's threads, the stop journaled, and a rerun that
+finishes the job."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pyarrow.parquet as pq
+import pytest
+import yaml
+
+from pipeline.demo import demo_config, write_demo_data
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture
+def config(tmp_path) -> Path:
+    write_demo_data(tmp_path / "data", n=12, width=96, height=72, visibility=False)
+    raw = demo_config(tmp_path / "data", tmp_path / "out")
+    raw["ray"]["rows_per_block"] = 2
+    raw["stages"]["metric_depth"]["options"]["delay_s"] = 0.5  # 1 s a write task: time to stop it
+    path = tmp_path / "run.yaml"
+    path.write_text(yaml.safe_dump(raw))
+    return path
+
+
+def _start(config: Path) -> subprocess.Popen:
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    return subprocess.Popen(
+        [sys.executable, "-m", "pipeline.cli", "run", str(config), "--no-progress"],
+        cwd=config.parent,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        # A shell starts background jobs with SIGINT ignored; Python then never raises KeyboardInterrupt.
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )
+
+
+def _stop_after_first_commit(proc: subprocess.Popen, out: Path, sig: int) -> tuple[int, str]:
+    deadline = time.time() + 90
+    while not list((out / "_commits").glob("*.parquet")):
+        assert proc.poll() is None, proc.communicate()[0]
+        assert time.time() < deadline, "no commit within 90 s"
+        time.sleep(0.2)
+    proc.send_signal(sig)
+    output, _ = proc.communicate(timeout=60)
+    return proc.returncode, output
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["ctrl-c", "sigterm"])
+def test_a_stopped_run_says_how_to_resume_and_resumes(config, sig):
+    out = config.parent / "out"
+    rc, output = _stop_after_first_commit(_start(config), out, sig)
+    assert rc == 130, output
+    assert "interrupted after" in output and "run the same command again to resume" in output
+    assert "Traceback" not in output and "RaySystemError" not in output, output
+    runs = [json.loads(p.read_text()) for p in sorted((out / "_runs").glob("*.json"))]
+    assert [r["outcome"] for r in runs] == ["interrupted"]
+    if sig == signal.SIGTERM:
+        return  # resuming is the same after either stop; once is enough
+
+    done = subprocess.run(
+        [sys.executable, "-m", "pipeline.cli", "run", str(config), "--no-progress"],
+        cwd=config.parent,
+        env=dict(os.environ, PYTHONPATH=str(REPO)),
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert "already done" in done.stdout and "0 failed" in done.stdout
+    runs = [json.loads(p.read_text()) for p in sorted((out / "_runs").glob("*.json"))]
+    assert [r["outcome"] for r in runs] == ["interrupted", "finished"]
+    committed = set()
+    for p in (out / "_commits").glob("*.parquet"):
+        committed |= set(pq.read_table(p, columns=["image_id"])["image_id"].to_pylist())
+    assert len(committed) == 12
