@@ -109,8 +109,14 @@ def run(
     except OSError as e:  # the output root or the source cannot be read or written (permissions, disk full)
         _fail(f"{type(e).__name__}: {e}", code=1)
     typer.echo(summary.line())
-    for reason, n in summary.failures.most_common(10):
-        typer.echo(f"  failed ×{n}: {reason}")
+    kinds = list(runner.reason_kinds(summary.failures.elements()).items())
+    for kind, k in kinds[:10]:
+        typer.echo(f"  failed ×{k['n']}: {k['example'] if k['n'] == 1 else kind}")
+    if len(kinds) > 10:
+        typer.echo(f"  ... {len(kinds) - 10} more kinds of failure (lift3d status {cfg.output} --failed lists them)")
+    if summary.failed and not summary.ok:
+        typer.echo("every image of this run failed", err=True)
+        raise typer.Exit(1)
 
 
 @app.command()

@@ -25,6 +25,7 @@ from pipeline.config import (
     SOURCE_PATH_FIELDS,
     CocoSource,
     ConfigError,
+    FolderSource,
     IndexSource,
     ManifestSource,
     RunConfig,
@@ -61,11 +62,14 @@ class RunSummary:
     failed: int = 0
     failures: Counter = field(default_factory=Counter)
     wall_s: float = 0.0
+    skipped_failed: int = 0  # of skipped_done: images recorded as failed by an earlier run
 
     def line(self) -> str:
         rate = self.ok / self.wall_s if self.wall_s > 0 else 0.0
+        n = self.skipped_failed
+        earlier = f", {n} of them failed before (--retry-failed re-runs them)" if n else ""
         return (
-            f"lifted {self.ok} scene(s), {self.failed} failed, {self.skipped_done} already done "
+            f"lifted {self.ok} scene(s), {self.failed} failed, {self.skipped_done} already done{earlier} "
             f"(of {self.total} in the source) in {self.wall_s:.1f}s ({rate:.1f} images/s) → {self.output}"
         )
 
@@ -461,9 +465,42 @@ def _check_category_table(cfg: RunConfig, count_annotated: Callable[[], int], wh
     )
 
 
+def _check_whole_source(cfg: RunConfig, table: pa.Table) -> None:
+    """Refuse a source that cannot give a single image, instead of failing every row one by one
+    (a COCO image folder that does not exist gave 300 × "missing file" and exit code 0)."""
+    src = cfg.source
+    if isinstance(src, FolderSource) and table.num_rows == 0:
+        raise SourceError(
+            f"source.path {src.path!r}: no images found (files ending {', '.join(src.extensions)}); "
+            "set source.extensions for other file types"
+        )
+    if isinstance(src, ManifestSource) and table.num_rows:
+        no_image = pc.sum(pc.equal(pc.fill_null(table["error"], ""), "source: row has no `image`")).as_py()
+        if no_image == table.num_rows:
+            raise SourceError(
+                f"source.path {src.path!r}: none of its {table.num_rows} rows has an `image` (the path or URL of "
+                "the picture); a ground-truth file for `lift3d eval --gt` is another format"
+            )
+    if isinstance(src, CocoSource):
+        _check_images_root("source.images", src.images, cfg.storage_options)
+
+
+def _check_images_root(field_name: str, images: str, storage_options: dict | None) -> None:
+    import fsspec
+
+    try:
+        fs, path = fsspec.core.url_to_fs(images, **(storage_options or {}))
+        found = fs.isdir(path)
+    except (OSError, ValueError, ImportError):  # an object store we cannot ask: let the rows say
+        return
+    if not found:
+        raise SourceError(f"{field_name} {images!r} is not a folder: the images' file_name entries are relative to it")
+
+
 def _plan_table(cfg: RunConfig, state, retry_failed: bool, h: str) -> InputPlan:
     src = load_source(cfg.source, cfg.storage_options)
     table = src.table
+    _check_whole_source(cfg, table)
     _check_category_table(
         cfg, lambda: _annotated_rows(table["annotations"]), "row(s) carry annotations", src.categories
     )
@@ -473,6 +510,8 @@ def _plan_table(cfg: RunConfig, state, retry_failed: bool, h: str) -> InputPlan:
         keep = pc.invert(pc.is_in(table["image_id"], value_set=pa.array(list(skip), pa.string())))
         table = table.filter(keep)
     summary.skipped_done = summary.total - table.num_rows
+    if not retry_failed and state.failed:
+        summary.skipped_failed = len(state.failed)
     if cfg.limit is not None:
         table = table.slice(0, cfg.limit)
     attempts = {}
@@ -495,9 +534,14 @@ def _plan_index(cfg: RunConfig, state, retry_failed: bool, h: str) -> InputPlan:
     n_skip = int(pc.sum(pc.is_in(ids, value_set=pa.array(list(skip), pa.string()))).as_py() or 0) if skip else 0
     todo = len(ids) - n_skip if cfg.limit is None else min(len(ids) - n_skip, cfg.limit)
     summary = RunSummary(output=cfg.output, config_hash=h, total=len(ids), skipped_done=n_skip)
+    if not retry_failed and state.failed:
+        summary.skipped_failed = len(state.failed)
     attempts = {k: v for k, v in state.attempts.items() if k in state.failed} if retry_failed else {}
     root = open_root(cfg.source.path, so)
     categories = check_categories(json.loads(root.read_bytes("categories.json")), f"{cfg.source.path}/categories.json")
+    images_root = read_coco_index(cfg.source.path, so).get("images_root")
+    if images_root:
+        _check_images_root(f"the index's images_root ({cfg.source.path}/index.json)", images_root, so)
 
     def n_annotated() -> int:  # index.json counts each shard's annotations (attached ones; orphans are not)
         return sum(int(s.get("annotations") or 0) for s in read_coco_index(cfg.source.path, so)["shards"])

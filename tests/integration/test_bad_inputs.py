@@ -146,6 +146,8 @@ def test_bad_input_corpus(ray_local, corpus):
 
     again = cli.invoke(app, ["run", str(f), "--no-progress"])
     assert again.exit_code == 0 and f"0 failed, {len(GOOD) + len(expected)} already done" in again.output
+    assert f"{len(expected)} of them failed before (--retry-failed re-runs them)" in again.output
     retry = cli.invoke(app, ["run", str(f), "--no-progress", "--retry-failed"])
-    assert retry.exit_code == 0 and f"lifted 0 scene(s), {len(expected)} failed" in retry.output
+    assert f"lifted 0 scene(s), {len(expected)} failed" in retry.output
+    assert retry.exit_code == 1 and "every image of this run failed" in retry.output  # nothing lifted: not a success
     assert all(n == 2 for k, n in CommitLog(root).load().attempts.items() if k in expected)

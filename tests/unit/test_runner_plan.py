@@ -334,3 +334,26 @@ def test_failure_reasons_drop_object_addresses():
         "decode: image is NxN = N pixels, over the limit of N"
     )
     assert runner.reason_kind("lift: no floor/ground plane found") == "lift: no floor/ground plane found"
+
+
+def test_a_source_that_cannot_give_one_image_is_refused_before_anything_runs(tmp_path):
+    def plan(source: dict):
+        stages = {"intrinsics": {"backend": "default_fov"}, "metric_depth": {"backend": "fake"}}
+        cfg = {"source": source, "stages": stages, "output": str(tmp_path / "out")}
+        return runner.plan_input(RunConfig.model_validate(cfg), False, False)
+
+    (tmp_path / "empty").mkdir()
+    (tmp_path / "empty" / "notes.txt").write_text("no pictures here")
+    with pytest.raises(SourceError, match="no images found"):
+        plan({"type": "folder", "path": str(tmp_path / "empty")})
+    gt = tmp_path / "gt.jsonl"  # rows with other columns but no `image`: not a lift3d manifest
+    gt.write_text("".join(json.dumps({"rgb": f"{k}.png", "depth": f"{k}.png"}) + "\n" for k in range(3)))
+    with pytest.raises(SourceError, match="none of its 3 rows has an `image`"):
+        plan({"type": "manifest", "path": str(gt)})
+    coco = tmp_path / "c.json"
+    coco.write_text(json.dumps({"images": [{"id": 1, "file_name": "a.jpg"}], "annotations": [], "categories": []}))
+    with pytest.raises(SourceError, match="source.images .*nowhere' is not a folder"):
+        plan({"type": "coco", "annotations": str(coco), "images": str(tmp_path / "nowhere")})
+    assert not (tmp_path / "out" / "run.json").exists()  # none of them claimed the root
+    (tmp_path / "imgs").mkdir()
+    assert plan({"type": "coco", "annotations": str(coco), "images": str(tmp_path / "imgs")}).n_todo == 1
