@@ -367,7 +367,8 @@ def index_(
     try:
         info = build_index(annotations, images, out, dataset=dataset, shard_images=shard_images)
     except (SourceError, ValueError, OSError) as e:
-        _fail(str(e))
+        # The same checks serve `source: {type: coco}`; here the JSON is this command's argument.
+        _fail(str(e).replace("source.annotations: ", f"{annotations}: ", 1))
     c = info["counts"]
     typer.echo(
         f"indexed {c['images']} images, {c['annotations']} annotations into {c['shards']} shard(s) at {out} "
