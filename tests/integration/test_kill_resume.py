@@ -155,7 +155,9 @@ def test_sigkill_at_random_moments_then_resume_is_exactly_once(tmp_path):
     assert sum(0 < p < N for p in progress) >= 2, f"kills did not land mid-run: {progress}"
     # everything written lives under the output root's known folders
     top = {p.name for p in out.iterdir()}
-    assert top <= {"run.json", "scenes", "index", "_commits"}, top
+    assert top <= {"run.json", "categories.json", "scenes", "index", "_commits", "_runs"}, top
+    ended = [json.loads(p.read_text()).get("outcome") for p in sorted((out / "_runs").glob("*.json"))]
+    assert ended[-1] == "finished" and set(ended[:-1]) <= {None}  # a SIGKILLed run journals no end
     for image_id in ids:
         assert _scene_bytes(out, image_id) == _scene_bytes(ref_out, image_id), image_id
     leftovers = [p for p in out.rglob("*") if p.name.startswith(".") or p.name.endswith(".tmp")]
