@@ -27,6 +27,8 @@ from operators.geometry.errors import GeometryError
 
 _CAM_X = np.array([1.0, 0.0, 0.0])
 _CAM_Z = np.array([0.0, 0.0, 1.0])
+_FIT_FACING_DEG = 45.0
+_COS_0P1_DEG, _COS_1_DEG, _COS_3_DEG = (float(np.cos(np.radians(a))) for a in (0.1, 1.0, 3.0))
 
 
 def _unit(v: np.ndarray, what: str) -> np.ndarray:
@@ -97,11 +99,183 @@ class Plane:
         return float(self.d)
 
 
-def _fit_plane_svd(p: np.ndarray) -> tuple[np.ndarray, float]:
-    c = p.mean(0)
-    _, _, vt = np.linalg.svd(p - c, full_matrices=False)
-    n = vt[2]
-    return n, float(-np.dot(n, c))
+def _fit_plane_lsq(p: np.ndarray, near: np.ndarray, origin: np.ndarray) -> tuple[np.ndarray, float]:
+    """Least-squares plane (n, d) through the points p[near] (p: (N, 3) float64, `origin` subtracted),
+    oriented so that d ≥ 0 (the camera, at −origin, on the n side). The moments come from two matrix
+    products over all N points: cheaper than gathering the selected ones (a third of the time)."""
+    w = near.astype(np.float64)
+    k = w.sum()
+    c = (w @ p) / k
+    cov = (p * w[:, None]).T @ p / k - np.outer(c, c)
+    _, vecs = np.linalg.eigh(cov)  # the normal: the direction of least scatter
+    n = vecs[:, 0]
+    d = float(-np.dot(n, c + origin))
+    return (n, d) if d >= 0 else (-n, -d)
+
+
+class _FloorRules:
+    """The rules a supporting plane must pass, and its score (see `fit_floor_plane`), on N points.
+
+    pts: (N, 3) float64; normals: (N, 3) with NaN rows (no normal) or None; cand: (N,) bool, the
+    points that may be floor. Distances are float32 (metres to 1 µm), least-squares moments float64.
+    """
+
+    def __init__(
+        self,
+        pts,
+        normals,
+        cand,
+        prior,
+        *,
+        max_tilt_deg,
+        normal_agree_deg,
+        inlier_m,
+        max_below_frac,
+        min_inliers,
+        min_agreeing,
+    ):
+        self.pts = np.ascontiguousarray(pts, dtype=np.float32)
+        self.origin = pts.mean(0)
+        self.centred = pts - self.origin
+        self.normals = None if normals is None else np.nan_to_num(normals).astype(np.float32)  # none: 0, no vote
+        self.cand = cand
+        self.prior = prior
+        self.cos_tilt = float(np.cos(np.radians(max_tilt_deg)))
+        self.cos_agree = float(np.cos(np.radians(normal_agree_deg)))
+        self.cos_fit = float(np.cos(np.radians(_FIT_FACING_DEG)))
+        self.inlier_m = inlier_m
+        self.max_below_frac = max_below_frac
+        self.min_inliers = min_inliers
+        self.min_agreeing = min_agreeing
+
+    def fit_mask(self, n: np.ndarray, dist: np.ndarray) -> np.ndarray:
+        """The points a refit of the plane uses: within inlier_m and, with normals, facing its way
+        (within _FIT_FACING_DEG): the bottom strips of walls and box sides, which touch the floor,
+        would tilt it."""
+        near = np.abs(dist) < self.inlier_m
+        if self.normals is not None:
+            near &= self.normals @ n.astype(np.float32) > self.cos_fit
+        return near
+
+    def distances(self, n: np.ndarray, d: float) -> np.ndarray:
+        return self.pts @ n.astype(np.float32) + np.float32(d)
+
+    def score(self, n: np.ndarray, dist: np.ndarray) -> tuple[int, np.ndarray] | None:
+        """(score, inlier mask) of the plane with unit normal n and signed distances `dist`, or None
+        when it breaks a rule."""
+        below = np.count_nonzero(dist < -2 * self.inlier_m)
+        if n @ self.prior <= self.cos_tilt or below >= self.max_below_frac * len(dist):
+            return None
+        inl = np.abs(dist) < self.inlier_m
+        if np.count_nonzero(inl) < self.min_inliers:
+            return None
+        if self.normals is None:
+            return int(np.count_nonzero(inl & self.cand)), inl
+        agree = int(np.count_nonzero(inl & self.cand & (self.normals @ n.astype(np.float32) > self.cos_agree)))
+        if agree < self.min_agreeing:
+            return None  # a cut across other surfaces gathers points, not points facing its way
+        return agree, inl
+
+    def refine(self, n: np.ndarray, d: float, max_steps: int = 8) -> tuple[np.ndarray, float, int, np.ndarray] | None:
+        """Least-squares refits on the points within inlier_m until the plane settles (0.1°, 2 mm);
+        the last of the plane and its refits that passes every rule, with its score and inliers, or
+        None when none does."""
+        dist = self.distances(n, d)
+        res = self.score(n, dist)
+        best = None if res is None else (n, d, *res)
+        for _ in range(max_steps):
+            near = self.fit_mask(n, dist)
+            if np.count_nonzero(near) < 3:
+                break
+            n_new, d_new = _fit_plane_lsq(self.centred, near, self.origin)
+            settled = n_new @ n > _COS_0P1_DEG and abs(d_new - d) < 0.002
+            n, d = n_new, d_new
+            dist = self.distances(n, d)
+            res = self.score(n, dist)
+            if res is None:
+                break  # a refit that breaks a rule ends the walk: keep the last plane that passed
+            best = (n, d, *res)
+            if settled:
+                break
+        return best
+
+    def settle(self, n: np.ndarray, d: float, steps: int = 2) -> np.ndarray:
+        """The normal after `steps` least-squares refits on the points within inlier_m, whatever the rules."""
+        for _ in range(steps):
+            near = self.fit_mask(n, self.distances(n, d))
+            if np.count_nonzero(near) < 3:
+                break
+            n, d = _fit_plane_lsq(self.centred, near, self.origin)
+        return n
+
+
+def _hypotheses(
+    cand: np.ndarray,
+    cand_n: np.ndarray | None,
+    probe: np.ndarray,
+    rules: _FloorRules,
+    confidence: float,
+    max_hypotheses: int,
+    rng: np.random.Generator,
+    score_sample: int = 1024,
+    batch: int = 256,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """3-point plane hypotheses from the (M, 3) candidates, in batches until `confidence` is reached.
+
+    Each hypothesis is scored on a fixed random `score_sample` of the candidates (its inliers that
+    agree in normal) and tested for points below it on `probe` (float32 points). The number drawn
+    is the standard adaptive bound N = log(1 − confidence) / log(1 − w³), w the share of the scored
+    candidates within inlier_m of the best hypothesis that passes the below test (at least one batch,
+    at most `max_hypotheses`). Returns normals (P, 3), offsets (P,), scores (P,), below-test pass (P,).
+    """
+    sub = slice(None) if len(cand) <= score_sample else rng.choice(len(cand), size=score_sample, replace=False)
+    S_T = np.ascontiguousarray(cand[sub].T, dtype=np.float32)  # (3, score_sample): (P, M) products below
+    S_nT = None if cand_n is None else np.ascontiguousarray(cand_n[sub].T, dtype=np.float32)
+    probe_T = np.ascontiguousarray(probe.T)
+    below_max = rules.max_below_frac * probe_T.shape[1]
+    out_n, out_d, out_s, out_v = [], [], [], []
+    drawn, need, best_pos = 0, max_hypotheses, 0
+    while drawn < need:
+        idx = rng.integers(0, len(cand), size=(batch, 3))
+        drawn += batch
+        a, b, c = cand[idx[:, 0]], cand[idx[:, 1]], cand[idx[:, 2]]
+        n = np.cross(b - a, c - a)
+        norm = np.linalg.norm(n, axis=1)
+        good = norm > 1e-9
+        n, a = n[good] / norm[good, None], a[good]
+        d = -np.einsum("ij,ij->i", n, a)
+        flip = d < 0  # orient every normal to the camera's side: signed distance of the origin = d > 0
+        n[flip], d[flip] = -n[flip], -d[flip]
+        ok = (n @ rules.prior) > rules.cos_tilt
+        n, d = n[ok], d[ok]
+        if len(n) == 0:
+            continue
+        n32, d32 = n.astype(np.float32), d.astype(np.float32)[:, None]
+        valid = np.count_nonzero(n32 @ probe_T + d32 < -2 * rules.inlier_m, axis=1) < below_max
+        if drawn > batch:
+            # The first batch is scored whole: its best-supported planes, floor or not, give the
+            # sweep its directions. After it only planes that may be the floor are worth scoring.
+            n, d, n32, d32, valid = n[valid], d[valid], n32[valid], d32[valid], valid[valid]
+            if len(n) == 0:
+                continue
+        close = np.abs(n32 @ S_T + d32) < rules.inlier_m  # (P, score_sample)
+        pos = np.count_nonzero(close, axis=1)
+        if S_nT is not None:
+            # An inlier must also face the plane's way: a plane cutting through the front of a bench
+            # and a strip of floor gathers points near it, but not points whose normals agree with it.
+            close &= (n32 @ S_nT) > rules.cos_agree
+        score = np.count_nonzero(close, axis=1)
+        out_n.append(n), out_d.append(d), out_s.append(score), out_v.append(valid)
+        if valid.any():
+            best_pos = max(best_pos, int(pos[valid][np.argmax(score[valid])]))
+        w = best_pos / S_T.shape[1]
+        if w >= 1.0:
+            break
+        if w > 0.01:
+            need = min(max_hypotheses, int(np.ceil(np.log1p(-confidence) / np.log1p(-(w**3)))))
+    if not out_n:
+        return np.empty((0, 3)), np.empty(0), np.empty(0, np.int64), np.empty(0, bool)
+    return np.concatenate(out_n), np.concatenate(out_d), np.concatenate(out_s), np.concatenate(out_v)
 
 
 def fit_floor_plane(
@@ -111,73 +285,117 @@ def fit_floor_plane(
     max_tilt_deg: float = 45.0,
     inlier_m: float = 0.03,
     max_below_frac: float = 0.03,
-    iterations: int = 200,
     min_inliers: int = 200,
     normal_agree_deg: float = 15.0,
+    min_agreeing: int = 100,
+    confidence: float = 0.999,
+    max_hypotheses: int = 2048,
     seed: int = 0,
 ) -> Plane | None:
     """Find the supporting plane (floor/ground) with RANSAC; None when no plane qualifies.
 
     points_cam: (N, 3) camera-frame points (metres; pass a subsample of ~10⁴–10⁵ points).
-    normals_cam: (N, 3) unit normals or None; when given, only points whose normal is within
-    `max_tilt_deg` of `up_prior` (default: image up, camera −y) can be floor.
-    A candidate plane must face the camera (camera above it), be tilted less than `max_tilt_deg`
-    from the prior, and have fewer than `max_below_frac` of ALL points below it by more than
-    2·inlier_m — which rejects table tops and other raised horizontal surfaces, since the floor is
-    the lowest large horizontal surface. With normals, an inlier must also have its normal within
-    `normal_agree_deg` of the plane's. The winner (most inliers) is refined by an SVD fit.
+    normals_cam: (N, 3) unit normals (NaN rows = none) or None; when given, only points whose
+    normal is within `max_tilt_deg` of `up_prior` (default: image up, camera −y) can be floor
+    (the candidates). seed: the random draws; the plane found does not depend on it beyond noise.
+
+    The rule: the floor is the lowest large horizontal surface. A plane qualifies when it faces the
+    camera (camera above it), is tilted less than `max_tilt_deg` from the prior, has fewer than
+    `max_below_frac` of ALL points below it by more than 2·inlier_m (which rejects table tops and
+    other raised surfaces), holds at least `min_inliers` points within inlier_m and, with normals,
+    at least `min_agreeing` candidate inliers whose normal is within `normal_agree_deg` of its own
+    (a plane cutting through a bench front and a strip of floor gathers points near it, not points
+    facing its way). The qualifying plane with the most such agreeing inliers wins (without
+    normals: the most candidate inliers).
+
+    The search: (1) 3-point RANSAC, drawn until N = log(1 − confidence) / log(1 − w³) hypotheses
+    for w, the share of the candidates within inlier_m of the best plane so far that passes the
+    below test (at most `max_hypotheses`: p = 0.999 down to w = 0.15, 0.99 to w = 0.13). (2) A
+    sweep along the normals of the two best-supported planes, floor or not (the bed top above a
+    strip of floor): the lowest 10 cm band holding `min_inliers` candidates (`floor_height`), the
+    floor parallel to the other horizontal surfaces, however few draws hit it. (3) The best two
+    distinct qualifying hypotheses and the sweep's bands are refined by least-squares refits on the
+    points within inlier_m that face the plane's way (normal within 45°: the bottom strips of walls
+    and box sides touch the floor and would tilt it) until they settle; the last refit that still
+    qualifies counts.
+
+    Why: grid normals of real depth are noisy (on the SUN RGB-D floors of ../shared/data a median
+    25° off the floor's, so only ~40 % of a floor's points agree within 15°; TUM's Kinect v1 floor
+    normals lean towards the camera), so the count that must reach `min_inliers` is by position
+    and normals only rank and vet. On SUN RGB-D 000002 (a strip of floor: 12 % of the candidates)
+    200 fixed draws, no refit and "≥ 200 agreeing inliers" found the floor for 6 seeds in 50.
+    Limitation: with no floor in view, a plane across several furniture tops at similar heights
+    can qualify, as a table top can.
     """
     pts = np.asarray(points_cam, dtype=np.float64)
     if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) < min_inliers:
         return None
     prior = _unit(np.asarray(up_prior, dtype=np.float64), "up_prior")
-    cos_tilt = np.cos(np.radians(max_tilt_deg))
-    cand, cand_n = pts, None
+    nrm = None
+    cand = np.ones(len(pts), bool)
     if normals_cam is not None:
-        nrm = np.nan_to_num(np.asarray(normals_cam, dtype=np.float64))
-        sel = nrm @ prior > cos_tilt
-        cand, cand_n = pts[sel], nrm[sel]
-    if len(cand) < min_inliers:
+        nrm = np.asarray(normals_cam, dtype=np.float64)
+        cand = np.nan_to_num(nrm) @ prior > np.cos(np.radians(max_tilt_deg))
+    if np.count_nonzero(cand) < min_inliers:
         return None
+    rules = _FloorRules(
+        pts,
+        nrm,
+        cand,
+        prior,
+        max_tilt_deg=max_tilt_deg,
+        normal_agree_deg=normal_agree_deg,
+        inlier_m=inlier_m,
+        max_below_frac=max_below_frac,
+        min_inliers=min_inliers,
+        min_agreeing=min_agreeing,
+    )
     rng = np.random.default_rng(seed)
-    samples = rng.integers(0, len(cand), size=(iterations, 3))
-    a, b, c = cand[samples[:, 0]], cand[samples[:, 1]], cand[samples[:, 2]]
-    n = np.cross(b - a, c - a)
-    norm = np.linalg.norm(n, axis=1)
-    good = norm > 1e-9
-    n, a = n[good] / norm[good, None], a[good]
-    d = -np.einsum("ij,ij->i", n, a)
-    flip = d < 0  # orient every normal to the camera's side: signed distance of the origin = d > 0
-    n[flip], d[flip] = -n[flip], -d[flip]
-    ok = (n @ prior) > cos_tilt
-    n, d = n[ok], d[ok]
-    if len(n) == 0:
+    cand_p = pts[cand]
+    cand_n = None if rules.normals is None else rules.normals[cand]
+    probe = rules.pts[rng.choice(len(pts), size=min(len(pts), 1024), replace=False)]
+    hn, hd, hs, hv = _hypotheses(cand_p, cand_n, probe, rules, confidence, max_hypotheses, rng)
+
+    best = None
+    tried: list[tuple[np.ndarray, float]] = []  # planes refined so far
+    settled: list[tuple[np.ndarray, float]] = []  # and the planes they settled to
+
+    def refine(n: np.ndarray, d: float) -> None:
+        nonlocal best
+        if any(n @ m > _COS_1_DEG and abs(d - e) < inlier_m for m, e in tried + settled):
+            return  # the same plane as one refined already
+        tried.append((n, d))
+        res = rules.refine(n, d)
+        if res is not None:
+            settled.append(res[:2])
+            if best is None or res[2] > best[2]:
+                best = res
+
+    for k in _distinct(hn, hd, np.flatnonzero(hv)[np.argsort(-hs[hv], kind="stable")], 2, inlier_m):
+        refine(hn[k], float(hd[k]))
+    for k in _distinct(hn, hd, np.argsort(-hs, kind="stable"), 2, inlier_m):  # the sweep
+        same = [m for m, e in settled if hn[k] @ m > _COS_3_DEG and abs(hd[k] - e) < inlier_m]
+        up = same[0] if same else rules.settle(hn[k], float(hd[k]))
+        h = floor_height(cand_p @ up, None, bin_m=0.02, window_bins=5, min_points=min_inliers)  # along up
+        if h is not None and h < 0:
+            refine(up, -h)
+    if best is None:
         return None
-    dist_c = cand @ n.T + d  # (M, P) signed distances of candidates to every hypothesis
-    close = np.abs(dist_c) < inlier_m
-    if cand_n is not None:
-        # An inlier must also face the plane's way: a plane cutting through the front of a bench
-        # and a strip of floor gathers points near it, but not points whose normals agree with it.
-        close &= (cand_n @ n.T) > np.cos(np.radians(normal_agree_deg))
-    inliers = close.sum(0)
-    probe = pts[rng.integers(0, len(pts), size=min(len(pts), 4000))]
-    below = ((probe @ n.T + d) < -2 * inlier_m).mean(0)
-    score = np.where(below < max_below_frac, inliers, -1)
-    best = int(np.argmax(score))
-    if score[best] < min_inliers:
-        return None
-    n_best, d_best = n[best], d[best]
-    for _ in range(2):  # refine on the inliers of all points, then re-select
-        sel = np.abs(pts @ n_best + d_best) < inlier_m
-        if sel.sum() < 3:
-            return None
-        n_new, d_new = _fit_plane_svd(pts[sel])
-        if d_new < 0:
-            n_new, d_new = -n_new, -d_new
-        n_best, d_best = n_new, d_new
-    dist = pts @ n_best + d_best
-    sel = np.abs(dist) < inlier_m
-    return Plane(n_best, float(d_best), int(sel.sum()), float(np.sqrt(np.mean(dist[sel] ** 2))))
+    n, d, _, inl = best
+    dist = pts[inl] @ n + d
+    return Plane(n, float(d), int(np.count_nonzero(inl)), float(np.sqrt(np.mean(dist**2))))
+
+
+def _distinct(n: np.ndarray, d: np.ndarray, order: np.ndarray, k: int, inlier_m: float) -> list[int]:
+    """Up to k indices from `order` (best first) of planes that differ from each earlier pick by
+    more than 3° or inlier_m: the best of each cluster of near-identical hypotheses."""
+    picked: list[int] = []
+    rest = np.asarray(order)
+    while rest.size and len(picked) < k:
+        i = int(rest[0])
+        picked.append(i)
+        rest = rest[(n[rest] @ n[i] < _COS_3_DEG) | (np.abs(d[rest] - d[i]) >= inlier_m)]
+    return picked
 
 
 def floor_height(

@@ -6,6 +6,7 @@ camera, objects, summary); see pipeline/writer.py for the files it becomes.
 
 from __future__ import annotations
 
+import hashlib
 import json
 
 import numpy as np
@@ -67,7 +68,9 @@ class LiftStage:
             gv = np.asarray(batch["g_cam"][i], dtype=np.float64)
             if np.all(np.isfinite(gv)):
                 g, gravity_method = gv, str(batch["gravity_method"][i])
-        seed = int.from_bytes(image_id.encode()[:8].ljust(8, b"\0"), "little") % (2**31)
+        # The whole id seeds the floor search (its first 8 bytes did: every `dataset/...` id of one
+        # dataset shared a seed); surrogatepass for ids made from undecodable file names.
+        seed = int.from_bytes(hashlib.sha1(image_id.encode("utf-8", "surrogatepass")).digest()[:4], "little")
         res = lift_depth(
             rgb,
             depth_m,

@@ -14,7 +14,9 @@ from operators.geometry.gravity import (
     roll_pitch_from_g_cam,
     world_frame,
 )
+from operators.geometry.lift import lift_depth
 from operators.geometry.projection import backproject_map
+from operators.geometry.synthetic import SceneObject, make_scene
 
 K = np.array([[300.0, 0, 159.5], [0, 300.0, 119.5], [0, 0, 1]])
 
@@ -107,6 +109,42 @@ def test_floor_plane_fallback_recovers_gravity_and_height_ignoring_table(pitch, 
     assert frame.gravity_method == "floor_plane"
     assert angle_between_deg(frame.g_cam, g) < 0.1
     assert frame.camera_height_m == pytest.approx(1.4, abs=2e-3)
+
+
+def _cluttered_room(pitch_deg: float, roll_deg: float):
+    """Two dining tables and a couch fill the view of a camera 1.5 m up: the floor shows only in the
+    gaps (2–4 % of the pixels, 7–13 % of the up-facing ones), under large raised horizontal tops."""
+    top = (170, 130, 80)
+    objects = [
+        SceneObject("dining table", "box", (-0.95, 2.3), 0.0, (1.8, 1.2, 0.75), top),
+        SceneObject("dining table", "box", (0.95, 2.3), 0.0, (1.8, 1.2, 0.75), top),
+        SceneObject("couch", "box", (0.0, 3.8), 0.0, (3.8, 1.2, 0.85), (90, 120, 90)),
+    ]
+    return make_scene(
+        seed=1,
+        width=320,
+        height=240,
+        camera_height_m=1.5,
+        pitch_deg=pitch_deg,
+        roll_deg=roll_deg,
+        objects=objects,
+        room_size_m=(5.0, 7.0),
+        room_yaw_deg=0.0,
+    )
+
+
+@pytest.mark.parametrize("pitch,roll,floor_frac", [(18, 3, 0.018), (19, -4, 0.036)])
+def test_floor_plane_found_under_heavy_clutter_for_every_seed(pitch, roll, floor_frac):
+    """The former search (200 draws, refits on every point within 3 cm) found this floor for 2 and 7
+    seeds in 20, and then 2–4 cm too high and tilted 0.5–1.1°: the bottom strips of the walls and box
+    sides, within 3 cm of the floor, pulled the fit."""
+    s = _cluttered_room(pitch, roll)
+    assert np.mean(s.floor_mask[s.valid]) == pytest.approx(floor_frac, abs=0.002)
+    for seed in range(10):
+        lr = lift_depth(s.rgb, s.depth_m, s.valid, s.K, None, seed=seed)
+        assert lr.world.gravity_method == "floor_plane"
+        assert angle_between_deg(lr.world.g_cam, s.g_cam) < 0.05, seed
+        assert lr.world.camera_height_m == pytest.approx(1.5, abs=1e-3), seed
 
 
 def test_no_floor_without_gravity_is_a_clear_error():
