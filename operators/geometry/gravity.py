@@ -133,7 +133,9 @@ class _FloorRules:
         max_below_frac,
         min_inliers,
         min_agreeing,
+        min_camera_height_m=0.0,
     ):
+        self.min_camera_height_m = min_camera_height_m
         self.pts = np.ascontiguousarray(pts, dtype=np.float32)
         self.origin = pts.mean(0)
         self.centred = pts - self.origin
@@ -160,9 +162,11 @@ class _FloorRules:
     def distances(self, n: np.ndarray, d: float) -> np.ndarray:
         return self.pts @ n.astype(np.float32) + np.float32(d)
 
-    def score(self, n: np.ndarray, dist: np.ndarray) -> tuple[int, np.ndarray] | None:
-        """(score, inlier mask) of the plane with unit normal n and signed distances `dist`, or None
-        when it breaks a rule."""
+    def score(self, n: np.ndarray, dist: np.ndarray, d: float | None = None) -> tuple[int, np.ndarray] | None:
+        """(score, inlier mask) of the plane with unit normal n, offset d (the camera's height above
+        it; None: not checked) and signed distances `dist`, or None when it breaks a rule."""
+        if d is not None and d < self.min_camera_height_m:
+            return None  # a camera on the floor: noise near the lens, not the ground
         below = np.count_nonzero(dist < -2 * self.inlier_m)
         if n @ self.prior <= self.cos_tilt or below >= self.max_below_frac * len(dist):
             return None
@@ -181,7 +185,7 @@ class _FloorRules:
         the last of the plane and its refits that passes every rule, with its score and inliers, or
         None when none does."""
         dist = self.distances(n, d)
-        res = self.score(n, dist)
+        res = self.score(n, dist, d)
         best = None if res is None else (n, d, *res)
         for _ in range(max_steps):
             near = self.fit_mask(n, dist)
@@ -191,7 +195,7 @@ class _FloorRules:
             settled = n_new @ n > _COS_0P1_DEG and abs(d_new - d) < 0.002
             n, d = n_new, d_new
             dist = self.distances(n, d)
-            res = self.score(n, dist)
+            res = self.score(n, dist, d)
             if res is None:
                 break  # a refit that breaks a rule ends the walk: keep the last plane that passed
             best = (n, d, *res)
@@ -290,6 +294,7 @@ def fit_floor_plane(
     min_agreeing: int = 100,
     confidence: float = 0.999,
     max_hypotheses: int = 2048,
+    min_camera_height_m: float = 0.1,
     seed: int = 0,
 ) -> Plane | None:
     """Find the supporting plane (floor/ground) with RANSAC; None when no plane qualifies.
@@ -305,7 +310,9 @@ def fit_floor_plane(
     other raised surfaces), holds at least `min_inliers` points within inlier_m and, with normals,
     at least `min_agreeing` candidate inliers whose normal is within `normal_agree_deg` of its own
     (a plane cutting through a bench front and a strip of floor gathers points near it, not points
-    facing its way). The qualifying plane with the most such agreeing inliers wins (without
+    facing its way), and lies at least `min_camera_height_m` below the camera (with 10 % per-pixel
+    noise on KITTI 000008's sparse LiDAR, a plane 3 mm from the lens through the noise near it
+    qualified otherwise). The qualifying plane with the most such agreeing inliers wins (without
     normals: the most candidate inliers).
 
     The search: (1) 3-point RANSAC, drawn until N = log(1 − confidence) / log(1 − w³) hypotheses
@@ -349,6 +356,7 @@ def fit_floor_plane(
         max_below_frac=max_below_frac,
         min_inliers=min_inliers,
         min_agreeing=min_agreeing,
+        min_camera_height_m=min_camera_height_m,
     )
     rng = np.random.default_rng(seed)
     cand_p = pts[cand]

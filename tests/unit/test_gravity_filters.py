@@ -214,3 +214,16 @@ def test_range_voxel_and_statistical_outliers():
     cloud = np.vstack([rng.normal(0, 0.05, (1000, 3)), [[3, 3, 3], [-4, 0, 0]]])
     out = filters.statistical_outliers(cloud)
     assert out[-2:].all() and out[:-2].mean() < 0.05
+
+
+def test_a_floor_at_the_lens_is_no_floor():
+    """The camera stands above the floor: a plane a few mm from the lens (what i.i.d. noise near the
+    camera made of KITTI 000008's sparse LiDAR) is refused; the same patch 1.5 m down is the floor."""
+    from operators.geometry.gravity import fit_floor_plane
+
+    rng = np.random.default_rng(0)
+    x, z = rng.uniform(-1, 1, 5000), rng.uniform(0.5, 3, 5000)
+    up = np.tile([0.0, -1.0, 0.0], (5000, 1))
+    assert fit_floor_plane(np.stack([x, np.full_like(x, 0.003), z], 1), up) is None
+    plane = fit_floor_plane(np.stack([x, np.full_like(x, 1.5), z], 1), up)
+    assert plane is not None and plane.d == pytest.approx(1.5)
