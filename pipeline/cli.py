@@ -135,7 +135,7 @@ def submit(
     from pipeline.submit import submit as submit_job
 
     try:
-        cfg = load_config(config, set_)
+        cfg = load_config(config, set_, check_model_paths=False)  # weights may be on the cluster only: the job checks
     except ConfigError as e:
         _fail(str(e))
     address = address or os.environ.get("RAY_ADDRESS")
@@ -188,7 +188,10 @@ def status(
         typer.echo(f"    ×{k['n']}  {k['example'] if k['n'] == 1 else kind}")
     if len(kinds) > 15:
         typer.echo(f"    ... {len(kinds) - 15} more kinds ({sum(k['n'] for _, k in kinds[15:])} images)")
-    typer.echo(f"  remaining {st['remaining'] if st['remaining'] is not None else 'unknown (source unreadable)'}")
+    if st["remaining"] is not None:
+        typer.echo(f"  remaining {st['remaining']}")
+    else:
+        typer.echo(f"  remaining unknown: the source is unreadable here ({st.get('source_unreadable', '')[:300]})")
     last = st.get("last_run")
     if last:
         started = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(last["started_at"]))

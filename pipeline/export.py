@@ -475,6 +475,17 @@ def export(
     run_json = read_run_json(src)
     if run_json is None:
         raise ExportError(f"{src} holds no lift3d run (no run.json)")
+    # The label table first, so that a broken one is known before any scene is converted.
+    table_notes: list[str] = []
+    try:
+        stored = read_categories(src)  # roots written since lift3d keeps the table beside run.json
+    except (OSError, ValueError) as e:
+        stored = None
+        table_notes.append(f"{src}/{CATEGORIES_FILE} is unreadable ({e}); the labels come from elsewhere")
+    if stored is not None:
+        categories, where = stored, f"{src}/{CATEGORIES_FILE}"
+    else:
+        categories, where = run_categories(run_json, storage_options)
     if fmt == "tgnn":
         try:
             import torch  # noqa: F401 - fail here, not once per scene
@@ -533,13 +544,8 @@ def export(
         if bar is not None:
             bar[0].stop()
 
-    stored = read_categories(src)  # roots written since lift3d keeps the table beside run.json
-    if stored is not None:
-        categories, where = stored, f"{src}/{CATEGORIES_FILE}"
-    else:
-        categories, where = run_categories(run_json, storage_options)
     doc, notes = label_table(evidence, categories, where)
-    summary.labels_source, summary.notes = doc["source"], notes
+    summary.labels_source, summary.notes = doc["source"], table_notes + notes
     if summary.exported:  # a run where everything failed keeps the previous export's lists
         dst.write_bytes_atomic(SCANS_FILE, "".join(f"{s}\n" for s in sorted(scans)).encode())
         dst.write_bytes_atomic(LABELS_FILE, (json.dumps(doc, indent=1, ensure_ascii=False) + "\n").encode())

@@ -47,7 +47,8 @@ def _p(low: float, typical: float, high: float) -> HeightPrior:
     return HeightPrior(low, typical, high)
 
 
-# COCO-2017 category names (Objects365 shares many). Rough, for a sanity check: see the module doc.
+# COCO-2017 category names (Objects365 shares many; names are matched without case). Rough, for a
+# sanity check: see the module doc.
 PRIORS: dict[str, HeightPrior] = {
     "person": _p(1.0, 1.7, 1.95),  # low end: seated people
     "bicycle": _p(0.9, 1.05, 1.25),
@@ -185,21 +186,32 @@ def _read_objects(
     return got, failed
 
 
-def _cut_off(bbox: object, width: float, height: float) -> bool:
-    """Whether a COCO [x, y, w, h] box reaches the image border (unknown size: never)."""
-    if not (isinstance(bbox, list | tuple) and len(bbox) == 4) or not (width > 0 and height > 0):
+def _cut_off(bbox: object, width: float, height: float) -> bool | None:
+    """Whether a COCO [x, y, w, h] box reaches the image border (unknown image size: False); None
+    when the box is not four finite numbers."""
+    if not (isinstance(bbox, list | tuple) and len(bbox) == 4):
+        return None
+    if not all(isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) for v in bbox):
+        return None
+    if not (width > 0 and height > 0):
         return False
     x, y, w, h = (float(v) for v in bbox)
     return x <= BORDER_PX or y <= BORDER_PX or x + w >= width - BORDER_PX or y + h >= height - BORDER_PX
 
 
+def _key(name: str) -> str:
+    """Category names compared without case or extra spaces: Objects365 writes "Dining Table"."""
+    return " ".join(name.lower().split())
+
+
 def _category_rows(heights: dict[str, list[float]], priors: Mapping[str, HeightPrior], min_objects: int) -> list[dict]:
+    by_key = {_key(k): v for k, v in priors.items()}
     rows = []
     for name, hs in heights.items():
         v = np.asarray(hs, np.float64)
         q = _quantiles(v)
         row: dict[str, Any] = {"category": name, "n": int(v.size), **q}
-        prior = priors.get(name)
+        prior = by_key.get(_key(name))
         if prior is not None:
             row["prior"] = {"low": prior.low, "typical": prior.typical, "high": prior.high}
             row["ratio"] = q["p50"] / prior.typical
@@ -271,11 +283,18 @@ def report(
             if o.get("reason") or not isinstance(hm, int | float) or not math.isfinite(hm):
                 counts["no height"] += 1
                 continue
-            n_pts = o.get("n_inliers") if o.get("n_inliers") is not None else o.get("n_points")
-            if not isinstance(n_pts, int | float) or n_pts < MIN_INLIERS:
-                counts[f"fewer than {MIN_INLIERS} points"] += 1
+            # A frustum box (boxes-only annotations) keeps no points of its own: its height comes
+            # from the depths inside the 2D box, so the point count does not apply.
+            if o.get("box_method") != "frustum":
+                n_pts = o.get("n_inliers") if o.get("n_inliers") is not None else o.get("n_points")
+                if not isinstance(n_pts, int | float) or n_pts < MIN_INLIERS:
+                    counts[f"fewer than {MIN_INLIERS} points"] += 1
+                    continue
+            cut = _cut_off(o.get("bbox_xywh"), w, h)
+            if cut is None:
+                counts["2D box unreadable"] += 1
                 continue
-            if not include_cut_off and _cut_off(o.get("bbox_xywh"), w, h):
+            if cut and not include_cut_off:
                 counts["cut off by the image border"] += 1
                 continue
             counts["compared"] += 1

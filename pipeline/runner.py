@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
+from pydantic import TypeAdapter
 
 from pipeline.commits import CommitLog, batch_key
 from pipeline.config import (
@@ -29,6 +30,7 @@ from pipeline.config import (
     IndexSource,
     ManifestSource,
     RunConfig,
+    Source,
     config_hash,
 )
 from pipeline.sources import SourceError, check_categories, load_source
@@ -359,7 +361,7 @@ def plan_input(cfg: RunConfig, retry_failed: bool, force_config: bool) -> InputP
     h = config_hash(cfg)
     existing = read_run_json(root)
     state = CommitLog(root).load()
-    if existing is not None and not _hash_matches(cfg, existing, h) and _abandoned(root, state):
+    if existing is not None and not _hash_matches(cfg, existing, h) and _abandoned(root, state, existing):
         # No image was ever committed under that config and every run of it has ended (its start
         # failed, say on a model that would not load): nothing would mix, so this config takes the
         # root over instead of being refused.
@@ -399,12 +401,16 @@ def _check_categories_file(root, categories: list, force_config: bool) -> None:
         )
 
 
-def _abandoned(root, state) -> bool:
-    """Whether a root holds no commit and only runs that have ended: then no scene of its config
-    exists and no driver is still starting with it (another start racing this one keeps its claim;
-    so does one killed outright, which journals no end)."""
+def _abandoned(root, state, run_json: dict) -> bool:
+    """Whether a root holds no commit, and the config its run.json names has run and every run has
+    ended: then no scene of that config exists and no driver is still starting with it. A start
+    that wrote run.json but has not journaled yet keeps its claim (its hash has no entry), and so
+    does one killed outright (it journals no end)."""
+    if state.n_markers:
+        return False
     runs = read_journal(root)
-    return state.n_markers == 0 and bool(runs) and all(r.get("ended_at") is not None for r in runs)
+    mine = [r for r in runs if r.get("config_hash") == run_json.get("config_hash")]
+    return bool(mine) and all(r.get("ended_at") is not None for r in runs)
 
 
 def _hash_matches(cfg: RunConfig, run_json: dict, h: str) -> bool:
@@ -486,14 +492,11 @@ def _check_whole_source(cfg: RunConfig, table: pa.Table) -> None:
 
 
 def _check_images_root(field_name: str, images: str, storage_options: dict | None) -> None:
-    import fsspec
-
-    try:
-        fs, path = fsspec.core.url_to_fs(images, **(storage_options or {}))
-        found = fs.isdir(path)
-    except (OSError, ValueError, ImportError):  # an object store we cannot ask: let the rows say
+    """A local image root must be a folder. URLs are left to the rows: an HTTP server need not
+    list folders, and an object-store prefix is no folder until it holds objects."""
+    if "://" in images and not images.startswith("file://"):
         return
-    if not found:
+    if not os.path.isdir(os.path.expanduser(images.removeprefix("file://"))):
         raise SourceError(f"{field_name} {images!r} is not a folder: the images' file_name entries are relative to it")
 
 
@@ -511,7 +514,8 @@ def _plan_table(cfg: RunConfig, state, retry_failed: bool, h: str) -> InputPlan:
         table = table.filter(keep)
     summary.skipped_done = summary.total - table.num_rows
     if not retry_failed and state.failed:
-        summary.skipped_failed = len(state.failed)
+        failed = pa.array(list(state.failed), pa.string())
+        summary.skipped_failed = int(pc.sum(pc.is_in(src.table["image_id"], value_set=failed)).as_py() or 0)
     if cfg.limit is not None:
         table = table.slice(0, cfg.limit)
     attempts = {}
@@ -535,7 +539,8 @@ def _plan_index(cfg: RunConfig, state, retry_failed: bool, h: str) -> InputPlan:
     todo = len(ids) - n_skip if cfg.limit is None else min(len(ids) - n_skip, cfg.limit)
     summary = RunSummary(output=cfg.output, config_hash=h, total=len(ids), skipped_done=n_skip)
     if not retry_failed and state.failed:
-        summary.skipped_failed = len(state.failed)
+        failed = pa.array(list(state.failed), pa.string())
+        summary.skipped_failed = int(pc.sum(pc.is_in(ids, value_set=failed)).as_py() or 0)
     attempts = {k: v for k, v in state.attempts.items() if k in state.failed} if retry_failed else {}
     root = open_root(cfg.source.path, so)
     categories = check_categories(json.loads(root.read_bytes("categories.json")), f"{cfg.source.path}/categories.json")
@@ -590,10 +595,6 @@ def init_ray(cfg: RunConfig, address: str | None = None) -> None:
             log_to_driver=False,
             configure_logging=False,
         )
-    if threading.current_thread() is threading.main_thread():
-        # Ray's handler exits at once; a stop by SIGTERM (a scheduler, `kill`) ends like Ctrl-C instead:
-        # the journal records it and the user is told how to resume.
-        signal.signal(signal.SIGTERM, _interrupt)
 
 
 def _stage_groups(cfg: RunConfig) -> list[list[str]]:
@@ -714,8 +715,13 @@ def run(
     root = open_root(cfg.output, cfg.storage_options)
     journal = RunJournal.start(root, summary.config_hash, plan.n_todo, retry_failed, force_config, t0)
     outcome = "error"
+    previous_sigterm, installed = None, False
     try:
         init_ray(cfg, address)
+        if threading.current_thread() is threading.main_thread():
+            # Ray's handler exits at once; a stop by SIGTERM (a scheduler, `kill`) ends like Ctrl-C
+            # instead, while the run lasts: the journal records it and the user is told how to resume.
+            previous_sigterm, installed = signal.signal(signal.SIGTERM, _interrupt), True
         check_resources(cfg)
         ds = build_dataset(cfg, plan)
         bar = _progress(plan.n_todo) if progress else None
@@ -741,6 +747,8 @@ def run(
         summary.wall_s = time.time() - t0
         raise Interrupted(summary) from None
     finally:
+        if installed:  # None: a handler not set from Python; the default then
+            signal.signal(signal.SIGTERM, signal.SIG_DFL if previous_sigterm is None else previous_sigterm)
         journal.end(outcome, summary.ok, summary.failed, time.time() - t0)
     clear_stale_crash_records(root, before=t0)
     # Many small markers make the next start slow (~0.4 ms each); fold them into one file.
@@ -905,21 +913,26 @@ def status(output: str, storage_options: dict | None = None) -> dict:
         "markers": state.n_markers,
     }
     try:
-        cfg = RunConfig.model_validate(run_json["config"])
-        total = _source_total(cfg.source, storage_options or cfg.storage_options)
+        # The source alone: a run.json written by an older lift3d may hold settings this one refuses
+        # (an options key it now checks), which say nothing about how many images there are.
+        conf = run_json["config"]
+        source = TypeAdapter(Source).validate_python(conf["source"])
+        total = _source_total(source, storage_options or conf.get("storage_options") or {})
         out["total"] = total
         out["remaining"] = max(0, total - len(state.done) - len(state.failed))
-    except (ValueError, OSError, KeyError) as e:
+    except (ValueError, OSError, KeyError, TypeError) as e:
         out["remaining"] = None
-        out["source_unreadable"] = str(e)
+        out["source_unreadable"] = " ".join(str(e).split())
     runs = read_journal(root)
     if runs:
         last = runs[-1]
         out["runs"] = len(runs)
         out["last_run"] = {k: last.get(k) for k in ("started_at", "ended_at", "outcome", "ok", "failed", "wall_s")}
         out["last_run"]["config_hash"] = last.get("config_hash")
-        hashes = Counter(r.get("config_hash") for r in runs)
-        if len(hashes) > 1 or run_json.get("config_hash") not in hashes:
+        # Runs that may have committed scenes (a start that failed before any commit made none).
+        wrote = [r for r in runs if r.get("ended_at") is None or int(r.get("ok") or 0) > 0]
+        hashes = Counter(r.get("config_hash") for r in wrote)
+        if len(hashes) > 1:
             out["config_hashes"] = dict(hashes)  # --force-config continued it with another config
     rate = _run_rate(runs[-1], state._table) if runs else _latest_rate(state._table)
     if rate is not None:
@@ -964,7 +977,10 @@ def _source_total(src, storage_options: dict | None) -> int:
     if isinstance(src, CocoSource):
         from pipeline.coco_index import count_images
 
-        return count_images(src.annotations, storage_options)
+        try:
+            return count_images(src.annotations, storage_options)
+        except SourceError:  # not strict JSON (NaN, say), which json.load, as the run does, reads
+            pass
     return load_source(src, storage_options).table.num_rows
 
 

@@ -452,7 +452,7 @@ def run_arch(torch, arch: Arch, s: Settings, util: UtilSampler, backend_rows: bo
     base["build_s"] = round(time.perf_counter() - t, 1)
     if arch.expected_params_m and abs(params_m / arch.expected_params_m - 1) > 0.03:
         base["note"] = f"params differ from the released {arch.expected_params_m} M"
-    oom: tuple[int, int, str] | None = None  # (bytes per element, batch, dtype) of the smallest OOM so far
+    ooms: dict[int, tuple[int, str]] = {}  # bytes per element -> (smallest batch that ran out, its dtype)
     for dtype_name in s.dtypes:
         dtype = getattr(torch, DTYPE_NAMES[dtype_name])
         stop = None
@@ -467,9 +467,10 @@ def run_arch(torch, arch: Arch, s: Settings, util: UtilSampler, backend_rows: bo
             left = s.deadline - time.perf_counter()
             if stop is not None:
                 row["status"] = stop
-            elif oom is not None and dtype.itemsize >= oom[0] and bs >= oom[1]:
-                # A wider dtype at a batch as large needs more memory than the one that did not fit.
-                row["status"] = f"skipped ({oom[2]} ran out of memory at batch {oom[1]})"
+            elif known := [(b, n) for size, (b, n) in ooms.items() if size <= dtype.itemsize and b <= bs]:
+                # A dtype as wide at a batch as large needs as much memory as one that did not fit.
+                b, name = min(known)
+                row["status"] = f"skipped ({name} ran out of memory at batch {b})"
             elif left < 5 or (predicted is not None and predicted > left):
                 row["status"] = "skipped (time budget)"
             else:
@@ -480,8 +481,8 @@ def run_arch(torch, arch: Arch, s: Settings, util: UtilSampler, backend_rows: bo
                 except torch.cuda.OutOfMemoryError:
                     row["status"] = "OOM"
                     stop = f"skipped (OOM at batch {bs})"
-                    if oom is None or dtype.itemsize < oom[0] or bs < oom[1]:
-                        oom = (dtype.itemsize, bs, dtype_name)
+                    if dtype.itemsize not in ooms or bs < ooms[dtype.itemsize][0]:
+                        ooms[dtype.itemsize] = (bs, dtype_name)
                 except Exception as e:  # noqa: BLE001 - e.g. an op without a kernel for this dtype on this device
                     row["status"] = f"error: {_why(e)}"
                     stop = "skipped (error at a smaller batch)"

@@ -28,18 +28,20 @@ def decode_image(data: bytes, max_pixels: int = DEFAULT_MAX_PIXELS) -> tuple[np.
     try:
         from operators.backends.exif import read_exif_tags
 
-        with _own_pixel_limit():  # Pillow checks the size when it opens a file; decoding does not
+        with _own_pixel_limit():  # Pillow checks the size when it opens a file, TIFF again when it loads
             im = Image.open(io.BytesIO(data))
             w, h = im.size  # from the header: nothing is decoded yet
             if w * h > max_pixels:
                 raise RowError(f"image is {w}x{h} = {w * h} pixels, over the limit of {max_pixels}")
             tags = read_exif_tags(data)
+            im.load()
         orientation = int(tags.get("Orientation", 1) or 1)
-        im.load()
         im = ImageOps.exif_transpose(im)
         rgb = np.asarray(im.convert("RGB"))
     except RowError:
         raise
+    except Image.DecompressionBombError as e:  # a check of Pillow's outside the guard above: this row's error
+        raise RowError(f"image is over Pillow's pixel limit ({e})") from None
     except UnidentifiedImageError as e:
         raise RowError(f"not a decodable image ({type(e).__name__}: {e})") from None
     except (OSError, SyntaxError, ValueError) as e:

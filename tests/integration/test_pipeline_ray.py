@@ -162,7 +162,11 @@ def test_results_reach_the_driver_as_each_write_task_commits(ray_local, demo_dat
             yield b
 
     monkeypatch.setattr(runner, "_watch", timed)
+    import signal
+
+    before = signal.getsignal(signal.SIGTERM)
     s = runner.run(RunConfig.model_validate(raw), progress=False)
+    assert signal.getsignal(signal.SIGTERM) is before  # the run's SIGTERM handler lasts only the run
     assert s.ok == 12
     assert [len(ids) for _, ids in arrivals] == [4, 4, 4]
     log = CommitLog(open_root(str(tmp_path / "out"))).read_table(["image_id", "committed_at"]).to_pylist()

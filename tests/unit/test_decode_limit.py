@@ -26,3 +26,17 @@ def test_decode_limit_is_lift3ds_not_pillows(monkeypatch):
     with pytest.raises(RowError, match="50 = 3000 pixels, over the limit of 2999"):
         decode_image(data, max_pixels=2999)
     assert Image.MAX_IMAGE_PIXELS == 1000  # put back
+
+
+def test_a_tiff_is_checked_again_when_it_loads_and_still_decodes(monkeypatch):
+    """Pillow's TIFF reader checks its limit a second time while loading the pixels."""
+    from operators.stages.decode import DecodeStage
+
+    monkeypatch.setattr(Image, "MAX_IMAGE_PIXELS", 1000)
+    buf = io.BytesIO()
+    Image.fromarray(np.zeros((50, 60, 3), np.uint8)).save(buf, format="TIFF")
+    out = DecodeStage(max_pixels=10_000)(
+        {"image_id": np.array(["a", "b"], dtype=object), "error": np.array(["", ""], dtype=object),
+         "image_bytes": np.array([_png(np.zeros((50, 60, 3), np.uint8)), buf.getvalue()], dtype=object)}
+    )  # fmt: skip
+    assert list(out["error"]) == ["", ""] and out["image"][1].shape == (50, 60, 3)

@@ -251,6 +251,14 @@ def test_labels_from_the_table_the_root_keeps(tmp_path):
     assert [(e["label"], e["category_id"]) for e in doc["labels"]] == [(1, 1), (2, 62), (3, 67), (4, 90)]
 
 
+def test_a_broken_root_table_is_noted_and_the_export_completes(tmp_path):
+    root = committed_root(tmp_path / "run", [labelled_scene("a", n=40)])
+    root.write_bytes_atomic("categories.json", b"{torn")
+    s = export(str(tmp_path / "run"), str(tmp_path / "out"), "ll3da")
+    assert s.exported == 1 and any("categories.json is unreadable" in n for n in s.notes)
+    assert (tmp_path / "out" / "scans.txt").is_file() and (tmp_path / "out" / "labels.json").is_file()
+
+
 def test_export_refusals(tmp_path):
     root = committed_root(tmp_path / "run", [labelled_scene("a", n=10)])
     for out, what in [(tmp_path / "run", "run root itself"), (tmp_path / "run/scenes/x", "scenes/")]:

@@ -78,3 +78,22 @@ def test_gpu_samples_are_placed_at_nvidia_smi_stamps(gpu_bench):
     hours_off = datetime.fromtimestamp(now_perf + sampler.offset - 3600).strftime("%Y/%m/%d %H:%M:%S.%f")
     assert sampler.parse(f"{hours_off}, 50, 10", read_at=now_perf)[0] == now_perf  # another time zone
     assert sampler.parse("[N/A], [N/A]", read_at=now_perf) is None
+
+
+def test_ooms_of_several_dtypes_are_all_remembered(gpu_bench, tmp_path, monkeypatch):
+    """fp16 runs out at 8, fp32 at 4: bf16 (fp16's width) must still skip 8, not retry it."""
+    import torch
+
+    real, tried = gpu_bench.measure, []
+    first_oom = {"fp16": 8, "fp32": 4, "bf16": 8}
+
+    def measure(torch_, arch, model, batch, dtype_name, *args):
+        tried.append((dtype_name, batch))
+        if batch >= first_oom[dtype_name]:
+            raise torch.cuda.OutOfMemoryError("CUDA out of memory")
+        return real(torch_, arch, model, batch, dtype_name, *args)
+
+    monkeypatch.setattr(gpu_bench, "measure", measure)
+    args = ["--dry-run", "--no-backend", "--dtypes", "fp16,fp32,bf16", "--batch-sizes", "1,4,8"]
+    assert gpu_bench.main([*args, "--models", "depth-anything-v2-large", "--json", str(tmp_path / "g.json")]) == 0
+    assert ("bf16", 8) not in tried and ("bf16", 4) in tried

@@ -40,11 +40,14 @@ def test_which_objects_are_compared(tmp_path):
         person(1.6, reason="no points left after filtering"),
         {"category": "chair", "height_m": 0.9, "bbox_xywh": [10, 5, 5, 5], "n_points": 80},  # no n_inliers
         "not a record",
+        person(1.7, bbox=(None, 4, 6, 14)),  # a box that is not four numbers
+        person(1.7, bbox=(8, 4, "x", 14)),
     ]
     committed_root(tmp_path / "r", [scene_with("a/1", objs)])
     rep = report(str(tmp_path / "r"), progress=False)
     o = rep["objects"]
-    assert (o["objects"], o["compared"], o["cut off by the image border"]) == (12, 6, 2)
+    assert (o["objects"], o["compared"], o["cut off by the image border"]) == (14, 6, 2)
+    assert o["2D box unreadable"] == 2
     assert (o["fewer than 30 points"], o["no height"], o["not an object record"]) == (2, 2, 1)
     rows = {r["category"]: r for r in rep["categories"]}
     assert rows["person"]["n"] == 5 and rows["person"]["p50"] == pytest.approx(1.72)
@@ -118,3 +121,16 @@ def test_cli(tmp_path):
     missing = runner.invoke(app, ["report", str(tmp_path / "nothing")])
     assert missing.exit_code == 2 and "no run.json" in missing.output and "Traceback" not in missing.output
     assert sorted(p.name for p in (tmp_path / "r").iterdir()) == ["_commits", "index", "run.json", "scenes"]
+
+
+def test_frustum_boxes_are_compared_and_names_match_without_case(tmp_path):
+    """Boxes-only datasets (Objects365: "Person", frustum boxes without points of their own)."""
+    objs = [
+        {"category": "Person", "height_m": 1.7, "bbox_xywh": [8, 4, 6, 14], "n_points": 0, "box_method": "frustum"}
+        for _ in range(5)
+    ]
+    committed_root(tmp_path / "r", [scene_with("a/1", objs)])
+    rep = report(str(tmp_path / "r"), progress=False)
+    assert rep["objects"]["compared"] == 5 and rep["objects"]["box_methods"] == {"frustum": 5}
+    row = rep["categories"][0]
+    assert row["category"] == "Person" and row["prior"]["typical"] == 1.7 and row["flag"] == "ok"

@@ -357,3 +357,54 @@ def test_a_source_that_cannot_give_one_image_is_refused_before_anything_runs(tmp
     assert not (tmp_path / "out" / "run.json").exists()  # none of them claimed the root
     (tmp_path / "imgs").mkdir()
     assert plan({"type": "coco", "annotations": str(coco), "images": str(tmp_path / "imgs")}).n_todo == 1
+
+
+def test_a_start_that_has_not_journaled_yet_keeps_its_claim(demo, tmp_path):
+    """Config Z failed to start (ended, no commit); X writes run.json and is about to journal its
+    start when Y arrives: Y must be refused, not take the root over from X."""
+    from pipeline.config import config_hash
+
+    z, x, y = (json.loads(json.dumps(demo)) for _ in range(3))
+    x["fusion"], y["fusion"] = {"method": "median_ratio"}, {"method": "least_squares"}
+    z_cfg, x_cfg, y_cfg = (RunConfig.model_validate(c) for c in (z, x, y))
+    root = open_root(str(tmp_path / "out"))
+    runner.plan_input(z_cfg, False, False)
+    _journal(root, config_hash(z_cfg), 1000.0, ("error", 0, 0, 3.0))
+    runner.plan_input(x_cfg, False, False)  # takes over from Z; its journal entry comes next
+    with pytest.raises(ConfigError, match="config hash"):
+        runner.plan_input(y_cfg, False, False)
+    # Status names only configs that may have written scenes: Z's failed start wrote none.
+    _journal(root, config_hash(x_cfg), 2000.0, ("finished", 2, 0, 5.0))
+    assert "config_hashes" not in runner.status(str(tmp_path / "out"))
+
+
+def test_status_of_an_older_root_and_of_non_strict_json(demo, tmp_path):
+    runner.plan_input(RunConfig.model_validate(demo), False, False)
+    run_json = json.loads((tmp_path / "out" / "run.json").read_text())
+    run_json["config"]["stages"]["metric_depth"]["options"]["foo"] = 1  # what an older lift3d accepted
+    (tmp_path / "out" / "run.json").write_text(json.dumps(run_json))
+    st = runner.status(str(tmp_path / "out"))
+    assert st["total"] == 2 and st["remaining"] == 2
+    coco = tmp_path / "nan.json"
+    coco.write_text('{"images": [{"id": 1, "file_name": "a.jpg"}, {"id": 2, "file_name": "b.jpg"}], '
+                    '"annotations": [{"image_id": 1, "area": NaN}], "categories": []}')  # fmt: skip
+    from pipeline.config import CocoSource
+
+    assert runner._source_total(CocoSource(annotations=str(coco), images=str(tmp_path)), None) == 2
+
+
+def test_skipped_failures_count_only_images_of_this_source(demo, tmp_path):
+    cfg = RunConfig.model_validate(demo)
+    runner.plan_input(cfg, False, False)
+    ids = [json.loads(x)["image_id"] for x in (tmp_path / "data" / "frames.jsonl").read_text().splitlines()]
+    records = [{"image_id": ids[0], "status": "failed", "reason": "r"}]
+    records += [{"image_id": f"gone/{k}", "status": "failed", "reason": "r"} for k in range(3)]
+    CommitLog(open_root(str(tmp_path / "out"))).commit(batch_key(["f"]), records)
+    plan = runner.plan_input(cfg, False, False)
+    assert plan.summary.skipped_failed == 1 and "1 of them failed before" in plan.summary.line()
+
+
+def test_url_image_roots_are_left_to_the_rows():
+    runner._check_images_root("source.images", "http://127.0.0.1:9/no/listing", None)  # no request made
+    with pytest.raises(SourceError, match="is not a folder"):
+        runner._check_images_root("source.images", "/lift3d/no/such/folder", None)
