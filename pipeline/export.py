@@ -421,25 +421,9 @@ def _check_out(src: Root, dst: Root) -> None:
 
 
 def _progress(total: int):
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+    from pipeline.progress import progress_bar
 
-    class Rate(TextColumn):
-        def render(self, task):
-            speed = task.finished_speed or task.speed
-            return super().render(task) if speed is None else f"{speed:.1f} scenes/s"
-
-    p = Progress(
-        TextColumn("exporting"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        Rate(""),
-        TextColumn("ok {task.fields[ok]} failed {task.fields[failed]}"),
-        TimeRemainingColumn(),
-        transient=False,
-    )
-    task = p.add_task("export", total=total, ok=0, failed=0)
-    p.start()
-    return p, task
+    return progress_bar("exporting", "scenes", total)
 
 
 def export(

@@ -327,11 +327,9 @@ def report(
 
 
 def _progress(total: int):
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+    from pipeline.progress import progress_bar
 
-    p = Progress(TextColumn("reading objects"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())
-    task = p.add_task("objects", total=total)
-    p.start()
+    p, task = progress_bar("reading objects", "scenes", total, counts=False)
     return (lambda n: p.update(task, advance=n)), p.stop
 
 

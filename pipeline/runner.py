@@ -864,30 +864,9 @@ def _watch(batches, timeout_s: float):
 
 
 def _progress(total: int):
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+    from pipeline.progress import progress_bar
 
-    class Rate(TextColumn):
-        """Images over the time since the bar started: results arrive a write task (rows_per_block
-        images) at a time, so rich's speed between updates reads several times too high."""
-
-        def render(self, task):
-            elapsed = task.finished_time if task.finished else task.elapsed
-            if not task.completed or not elapsed:
-                return super().render(task)
-            return f"{task.completed / elapsed:.1f} img/s"
-
-    p = Progress(
-        TextColumn("lifting"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        Rate(""),
-        TextColumn("ok {task.fields[ok]} failed {task.fields[failed]}"),
-        TimeRemainingColumn(),
-        transient=False,
-    )
-    task = p.add_task("lift", total=total, ok=0, failed=0)
-    p.start()
-    return p, task
+    return progress_bar("lifting", "img", total)
 
 
 def failed_images(output: str, storage_options: dict | None = None) -> dict[str, str]:

@@ -27,3 +27,13 @@ from pipeline.rgbd_readers import (  # noqa: F401
     sunrgbd_K_opencv,
     sunrgbd_upright_from_cam,
 )
+
+
+def shared_data_or_skip():
+    """The shared reference data's root; skips the calling test when it is absent."""
+    import pytest
+
+    r = shared_data_root()
+    if r is None:
+        pytest.skip(f"shared reference data not found (set ${ENV_VAR} or place it at ../shared/data)")
+    return r

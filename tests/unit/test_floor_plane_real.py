@@ -27,17 +27,16 @@ from operators.stages.lift import LiftStage
 from tests import rgbd_frames as rf
 
 SUN_DIR = "mmdet3d_sunrgbd_tests"
-SEEDS = range(20)
-# The QA ids, and ids that differ in their first 8 bytes (the stage seeds from those).
-IDS = [f"sun2_copy{k}" for k in range(12)] + [f"{SUN_DIR}/000002"] + [f"{k:02d}-000002" for k in range(7)]
 
 
 @pytest.fixture(scope="module")
 def root():
-    r = rf.shared_data_root()
-    if r is None:
-        pytest.skip(f"shared reference data not found (set ${rf.ENV_VAR} or place it at ../shared/data)")
-    return r
+    return rf.shared_data_or_skip()
+
+
+SEEDS = range(20)
+# The QA ids, and ids that differ in their first 8 bytes (the stage seeds from those).
+IDS = [f"sun2_copy{k}" for k in range(12)] + [f"{SUN_DIR}/000002"] + [f"{k:02d}-000002" for k in range(7)]
 
 
 def _sun_truth(root, fid):

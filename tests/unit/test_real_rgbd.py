@@ -34,10 +34,7 @@ GRAVITY_SAMPLE = 20000  # the subsample size lift_depth uses for the world frame
 
 @pytest.fixture(scope="module")
 def root():
-    r = rf.shared_data_root()
-    if r is None:
-        pytest.skip(f"shared reference data not found (set ${rf.ENV_VAR} or place it at ../shared/data)")
-    return r
+    return rf.shared_data_or_skip()
 
 
 BACKPROJECT_FRAMES = [
