@@ -35,7 +35,7 @@ def root():
 
 
 SEEDS = range(20)
-# The QA ids, and ids that differ in their first 8 bytes (the stage seeds from those).
+# The QA ids, and ids that differ in their first 8 bytes (the stage seeded the search from those).
 IDS = [f"sun2_copy{k}" for k in range(12)] + [f"{SUN_DIR}/000002"] + [f"{k:02d}-000002" for k in range(7)]
 
 
