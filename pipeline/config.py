@@ -431,7 +431,7 @@ class _Override:
     parts: tuple[str, ...]  # KEY split at the dots
     text: str  # VALUE as written
     value: Any  # VALUE read as YAML, or the text itself where YAML would lose some of it
-    scalar: bool  # value is a YAML number, bool or date: its text is tried where the field rejects it
+    scalar: bool  # YAML read the value as other than its text: the text is tried where the field rejects it
 
 
 _YAML_COMMENT = re.compile(r"(^|\s)#")
@@ -451,7 +451,8 @@ def _parse_override(item: str) -> _Override:
         value = yaml.safe_load(text)
     except yaml.YAMLError as e:
         if text.lstrip().startswith(("[", "{")):  # meant as a list or mapping: say what is wrong with it
-            raise ConfigError(f"--set {key.strip()}: the value {text!r} is not valid YAML ({e})") from None
+            why = " ".join(str(e).split())
+            raise ConfigError(f"--set {key.strip()}: the value {text!r} is not valid YAML ({why})") from None
         return _Override(item, parts, text, text, scalar=False)
     if _YAML_COMMENT.search(text) and json.dumps(value, default=str).count("#") < text.count("#"):
         # YAML read ` #...` as a comment and dropped it; `out/run #2` is a name, never a comment.
@@ -461,7 +462,9 @@ def _parse_override(item: str) -> _Override:
                 "remove the comment or quote the text that holds the '#'"
             )
         return _Override(item, parts, text, text, scalar=False)
-    scalar = value is not None and not isinstance(value, (str, list, dict))
+    # Anything YAML read as other than the text itself (a number, a bool, a date, or a mapping
+    # from `out/exp: v2`) is retried as the text where its field rejects it.
+    scalar = value is not None and not (isinstance(value, str) and value == text.strip())
     return _Override(item, parts, text, value, scalar)
 
 

@@ -322,3 +322,9 @@ def test_set_values_that_cannot_be_taken_literally_are_named():
     assert "(from --set stages.metric_depth.batch_size=eight)" in str(e.value)
     with pytest.raises(ConfigError, match=r"limit: .*\(from --set limit=no\)"):
         load_config(_with(), ["limit=no"])  # a number field: `no` is neither a number nor a string it takes
+
+
+def test_set_text_that_yaml_reads_as_a_mapping_is_kept_where_a_string_is_wanted():
+    cfg = load_config(_with(), ["output=out/exp: v2"])
+    assert cfg.output == "out/exp: v2"
+    assert load_config(_with(), ["stages.gravity.options={}"]).stages.gravity.options == {}  # a mapping still works
