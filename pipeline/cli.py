@@ -525,7 +525,9 @@ def demo(
             )
     typer.echo(
         f"\nscenes (Pointcept layout: coord/color/normal/segment/instance.npy, depth.png, camera.json, "
-        f"objects.json) are under {out / 'lifted' / 'scenes'}; `lift3d status {out / 'lifted'}` counts them."
+        f"objects.json) are under {out / 'lifted' / 'scenes'}; `lift3d status {out / 'lifted'}` counts them, "
+        f"`lift3d report {out / 'lifted'}` compares their object heights with typical sizes, and "
+        f"`lift3d export {out / 'lifted'} --format ll3da --out {out / 'll3da'}` rewrites them for LL3DA (or tgnn)."
     )
     typer.echo(
         "Photos need model weights: on a machine with internet, `lift3d run configs/default.yaml "
