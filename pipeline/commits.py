@@ -114,6 +114,11 @@ class CommitState:
     _table: pa.Table | None = field(default=None, repr=False)
 
     @property
+    def records(self) -> pa.Table | None:
+        """Every marker row read (image_id, status, reason, attempts, committed_at), unordered."""
+        return self._table
+
+    @property
     def reason_counts(self) -> dict[str, int]:
         """Failed ids per exact reason, most common first."""
         return dict(Counter(self.failed.values()).most_common())

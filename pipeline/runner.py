@@ -913,7 +913,7 @@ def status(output: str, storage_options: dict | None = None) -> dict:
         hashes = Counter(r.get("config_hash") for r in wrote)
         if len(hashes) > 1:
             out["config_hashes"] = dict(hashes)  # --force-config continued it with another config
-    rate = _run_rate(runs[-1], state._table) if runs else _latest_rate(state._table)
+    rate = _run_rate(runs[-1], state.records) if runs else _latest_rate(state.records)
     if rate is not None:
         out["images_per_s"], out["rate_window"] = rate
     return out
