@@ -37,8 +37,10 @@ from pipeline.sources import SourceError, check_categories, load_source
 from pipeline.storage import open_root
 from pipeline.writer import (
     CATEGORIES_FILE,
+    INDEX_DIR,
     RUN_JSON,
     category_table,
+    compact_index,
     index_part_path,
     read_run_json,
     write_categories,
@@ -755,6 +757,8 @@ def run(
     log = CommitLog(root)
     if len(log.marker_files()) >= COMPACT_AT:
         log.compact()
+    if sum(p.startswith(f"{INDEX_DIR}/part-") for p in root.list(INDEX_DIR)) >= COMPACT_AT:
+        compact_index(root)  # likewise the index parts, which report, export and eval read
     summary.wall_s = time.time() - t0
     return summary
 

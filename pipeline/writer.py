@@ -14,6 +14,7 @@ or the batch key, so a rerun overwrites and never duplicates::
         camera.json K, R, t, scale, method, provenance, ... plus "image_id"
         objects.json per-instance records
     index/part-<key>.parquet          one summary row per scene of a write task
+    index/compacted-<hash>.parquet    committed parts folded into one (compact_index)
     categories.json                   the run's category table: segment k = categories[k]
 
 A scene's files are each written atomically, but a scene is only *done* once a commit marker
@@ -33,6 +34,7 @@ from typing import Any
 import cv2
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from pipeline.commits import CommitLog, check_key
@@ -50,6 +52,7 @@ __all__ = [
     "index_part_path",
     "write_index_part",
     "read_index",
+    "compact_index",
     "write_run_json",
     "read_run_json",
     "category_table",
@@ -327,24 +330,69 @@ def write_index_part(root: Root, rows: Sequence[Mapping[str, Any]], key: str) ->
     return relpath
 
 
+_PART_HEAD, _PART_TAIL = f"{INDEX_DIR}/part-", ".parquet"
+_COMPACTED_HEAD = f"{INDEX_DIR}/compacted-"
+
+
+def _index_files(root: Root, committed_only: bool) -> tuple[list[str], list[str]]:
+    """(compacted files, part files) under index/; parts only of committed tasks if asked."""
+    names = root.list(INDEX_DIR)
+    compacted = [p for p in names if p.startswith(_COMPACTED_HEAD) and p.endswith(_PART_TAIL)]
+    parts = [p for p in names if p.startswith(_PART_HEAD) and p.endswith(_PART_TAIL)]
+    if committed_only:
+        committed = CommitLog(root).committed_keys()
+        parts = [p for p in parts if p[len(_PART_HEAD) : -len(_PART_TAIL)] in committed]
+    return compacted, parts
+
+
+def _read_index_files(root: Root, paths: Sequence[str]) -> pa.Table:
+    """The files' rows as one table, one row per image_id (the last file's, in `paths` order)."""
+    if not paths:
+        return pa.table({name: pa.array([], pa.null()) for name in _ROW_KEYS})
+    blobs = root.read_many(paths)
+    table = pa.concat_tables([pq.read_table(pa.BufferReader(blobs[p])) for p in paths], promote_options="permissive")
+    ids = table["image_id"]
+    if pc.count_distinct(ids).as_py() == len(ids):
+        return table
+    # A compaction killed before it removed its inputs leaves their rows twice (the same rows).
+    last = {iid: n for n, iid in enumerate(ids.to_pylist())}
+    return table.take(pa.array(sorted(last.values())))
+
+
 def read_index(root: Root, committed_only: bool = True) -> pa.Table:
-    """All index parts as one table.
+    """All index parts as one table, one row per scene.
 
     With ``committed_only`` (the default) only parts whose write task has a commit marker are
     read: a task killed between writing its part and its marker is redone later under another
-    key, and its orphan part must not count twice. Parts with different summary columns are
-    unified (missing columns become null).
+    key, and its orphan part must not count twice. Compacted files (:func:`compact_index`) hold
+    committed rows only and are always read. Parts with different summary columns are unified
+    (missing columns become null).
     """
-    head, tail = f"{INDEX_DIR}/part-", ".parquet"
-    parts = [p for p in root.list(INDEX_DIR) if p.startswith(head) and p.endswith(tail)]
-    if committed_only:
-        committed = CommitLog(root).committed_keys()
-        parts = [p for p in parts if p[len(head) : -len(tail)] in committed]
-    if not parts:
-        return pa.table({name: pa.array([], pa.null()) for name in _ROW_KEYS})
-    blobs = root.read_many(parts)
-    tables = [pq.read_table(pa.BufferReader(blobs[p])) for p in parts]
-    return pa.concat_tables(tables, promote_options="permissive")
+    compacted, parts = _index_files(root, committed_only)
+    return _read_index_files(root, sorted(compacted) + sorted(parts))
+
+
+def compact_index(root: Root, min_files: int = 2) -> dict[str, Any]:
+    """Fold the committed index parts, and earlier compacted files, into one
+    ``index/compacted-<hash>.parquet``; return counts. A million-image root has ~10⁵ parts, one per
+    write task, which every read of the index (report, export, eval) would fetch one by one.
+
+    Safe at any kill point: the new file is written atomically before any input is removed, and
+    read_index keeps one row per image should both be there. Parts of uncommitted tasks are left.
+    Does nothing with fewer than ``min_files`` inputs. One process at a time.
+    """
+    compacted, parts = _index_files(root, committed_only=True)
+    inputs = sorted(compacted) + sorted(parts)
+    if len(inputs) < max(2, min_files):
+        return {"files_in": len(inputs), "rows": None, "compacted": None}
+    table = _read_index_files(root, inputs)
+    digest = hashlib.sha1("\n".join(inputs).encode("utf-8")).hexdigest()
+    out = f"{_COMPACTED_HEAD}{digest}{_PART_TAIL}"
+    buf = io.BytesIO()
+    pq.write_table(table, buf, compression="zstd", row_group_size=262_144)
+    root.write_bytes_atomic(out, buf.getvalue())
+    root.remove_many([p for p in inputs if p != out])
+    return {"files_in": len(inputs), "rows": table.num_rows, "compacted": out}
 
 
 # ----------------------------------------------------------------------------- run.json

@@ -162,6 +162,7 @@ def test_results_reach_the_driver_as_each_write_task_commits(ray_local, demo_dat
             yield b
 
     monkeypatch.setattr(runner, "_watch", timed)
+    monkeypatch.setattr(runner, "COMPACT_AT", 2)  # and the end of the run folds markers and index parts
     import signal
 
     before = signal.getsignal(signal.SIGTERM)
@@ -175,3 +176,7 @@ def test_results_reach_the_driver_as_each_write_task_commits(ray_local, demo_dat
     ends = sorted({round(committed[ids[0]], 1) for _, ids in arrivals})
     assert ends[-1] - ends[0] > 1.5, ends  # some task committed well after another (else nothing is shown)
     assert max(lags) < 1.0, lags
+    root = open_root(str(tmp_path / "out"))
+    assert [p.rsplit("/", 1)[-1][:10] for p in root.list("index")] == ["compacted-"]
+    assert len(CommitLog(root).marker_files()) == 1
+    assert sorted(read_index(root)["image_id"].to_pylist()) == sorted(committed)

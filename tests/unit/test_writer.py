@@ -430,6 +430,36 @@ def test_index_parts_only_committed_ones_are_read(root):
         write_index_part(root, rows_a, "../escape")
 
 
+def test_compacting_the_index_keeps_its_rows_and_leaves_uncommitted_parts(root):
+    from pipeline.writer import compact_index
+
+    log = CommitLog(root)
+    for k in range(4):
+        rows = [write_scene(root, make_scene(f"s{k}-{i}", n=4, seed=i)) for i in range(2)]
+        if k == 1:
+            rows[0]["extra_metric"] = 0.5
+        write_index_part(root, rows, f"key{k}")
+        if k < 3:  # key3: a task killed before its marker
+            log.commit(f"key{k}", [{"image_id": r["image_id"], "status": "ok"} for r in rows])
+    before = read_index(root).sort_by("image_id")
+    out = compact_index(root)
+    assert out["files_in"] == 3 and out["rows"] == 6
+    assert sorted(root.list("index")) == sorted([out["compacted"], "index/part-key3.parquet"])
+    after = read_index(root).sort_by("image_id")
+    assert after.to_pylist() == before.to_pylist()
+    # Killed after writing the compacted file, before removing its inputs: one row per image still.
+    rows = [write_scene(root, make_scene("late", n=4, seed=9))]
+    write_index_part(root, rows, "key4")
+    log.commit("key4", [{"image_id": "late", "status": "ok"}])
+    copy = out["compacted"].replace("compacted-", "compacted-0")
+    root.write_bytes_atomic(copy, root.read_bytes(out["compacted"]))
+    assert read_index(root).num_rows == 7
+    second = compact_index(root)  # folds both compacted files and the new part, not key3
+    assert second["files_in"] == 3 and second["rows"] == 7
+    assert sorted(root.list("index")) == sorted([second["compacted"], "index/part-key3.parquet"])
+    assert read_index(root, committed_only=False).num_rows == 9
+
+
 def test_index_part_rejects_mixed_column_types(tmp_path):
     r = open_root(tmp_path / "out")
     with pytest.raises(ValueError, match="'x' mixes types"):
