@@ -46,6 +46,16 @@ def _fail(msg: str, code: int = 2) -> None:
     raise typer.Exit(code)
 
 
+def _output_root(root: str) -> tuple[str, dict | None]:
+    """(output root, storage_options) of a ROOT argument: a path/URL as given, or a run config YAML,
+    whose `output` and `storage_options` are used (an S3 endpoint set only there needs this). The
+    config's weights need not be here: these commands only read the run's outputs."""
+    if root.lower().endswith((".yaml", ".yml")) and Path(root).is_file():
+        cfg = load_config(root, check_model_paths=False)
+        return cfg.output, cfg.storage_options
+    return root, None
+
+
 def _quiet_ray_data() -> None:
     """lift3d draws its own progress bar; Ray Data's per-operator bars would interleave with it.
 
@@ -164,10 +174,7 @@ def status(
     from pipeline import runner
 
     try:
-        storage_options = None
-        if root.lower().endswith((".yaml", ".yml")) and Path(root).is_file():
-            cfg = load_config(root, check_model_paths=False)
-            root, storage_options = cfg.output, cfg.storage_options
+        root, storage_options = _output_root(root)
         if failed:
             for image_id, reason in runner.failed_images(root, storage_options).items():
                 typer.echo(f"{image_id}\t{reason}")
@@ -250,10 +257,7 @@ def export_(
     from pipeline.export import export
 
     try:
-        storage_options = None
-        if root.lower().endswith((".yaml", ".yml")) and Path(root).is_file():
-            cfg = load_config(root, check_model_paths=False)
-            root, storage_options = cfg.output, cfg.storage_options
+        root, storage_options = _output_root(root)
         summary = export(
             root,
             out,
@@ -314,10 +318,7 @@ def report_(
     from pipeline.report import format_report, load_priors, report
 
     try:
-        storage_options = None
-        if root.lower().endswith((".yaml", ".yml")) and Path(root).is_file():
-            cfg = load_config(root, check_model_paths=False)
-            root, storage_options = cfg.output, cfg.storage_options
+        root, storage_options = _output_root(root)
         table = load_priors(priors) if priors is not None else None
         rep = report(
             root,

@@ -351,6 +351,7 @@ class InputPlan:
     attempts: dict
     categories: list
     skip: set = field(default_factory=set)
+    forced: bool = False  # --force-config continues a root started with another config
 
 
 def plan_input(cfg: RunConfig, retry_failed: bool, force_config: bool) -> InputPlan:
@@ -381,6 +382,7 @@ def plan_input(cfg: RunConfig, retry_failed: bool, force_config: bool) -> InputP
         if not force_config:
             _check_hash(cfg, created, h)
     _check_categories_file(root, plan.categories, force_config)
+    plan.forced = force_config and existing is not None and not _hash_matches(cfg, existing, h)
     return plan
 
 
@@ -715,7 +717,7 @@ def run(
         summary.wall_s = time.time() - t0
         return summary
     root = open_root(cfg.output, cfg.storage_options)
-    journal = RunJournal.start(root, summary.config_hash, plan.n_todo, retry_failed, force_config, t0)
+    journal = RunJournal.start(root, summary.config_hash, plan.n_todo, retry_failed, plan.forced, t0)
     outcome = "error"
     previous_sigterm, installed = None, False
     try:
@@ -778,13 +780,12 @@ class RunJournal:
     doc: dict
 
     @classmethod
-    def start(cls, root, config_hash: str, todo: int, retry_failed: bool, force_config: bool, t0: float):
-        run_json = read_run_json(root) or {}
+    def start(cls, root, config_hash: str, todo: int, retry_failed: bool, forced: bool, t0: float):
         stamp = time.strftime("%Y%m%dT%H%M%S", time.gmtime(t0)) + f"{t0 % 1:.3f}"[1:]
         doc = {
             "started_at": t0,
             "config_hash": config_hash,
-            "forced": bool(force_config and run_json.get("config_hash") not in (None, config_hash)),
+            "forced": forced,
             "retry_failed": retry_failed,
             "todo": todo,
             "host": platform.node(),
@@ -923,28 +924,6 @@ def status(output: str, storage_options: dict | None = None) -> dict:
     return out
 
 
-def _run_rate(run: dict, table: pa.Table | None) -> tuple[float, dict] | None:
-    """(images/s, window) of a journaled run: its committed images over its wall time once it has
-    ended, else those committed since it started over the time to its latest commit."""
-    if run.get("ended_at") is not None and run.get("wall_s"):
-        ok = int(run.get("ok") or 0)
-        return (
-            (round(ok / float(run["wall_s"]), 2), {"images": ok, "seconds": round(float(run["wall_s"]), 1)})
-            if ok
-            else None
-        )
-    if table is None or table.num_rows == 0:
-        return None
-    ms = pc.cast(pc.filter(table["committed_at"], pc.equal(table["status"], "ok")), pa.int64()).to_numpy(
-        zero_copy_only=False
-    )
-    since = ms[ms >= run["started_at"] * 1e3] / 1e3
-    if since.size == 0:
-        return None
-    span = float(since.max() - run["started_at"])
-    return (round(since.size / span, 2), {"images": int(since.size), "seconds": round(span, 1)}) if span > 0 else None
-
-
 RATE_GAP_S = 600.0
 """A pause between commits longer than this separates two runs of a root (`status`'s rate)."""
 
@@ -967,23 +946,42 @@ def _source_total(src, storage_options: dict | None) -> int:
     return load_source(src, storage_options).table.num_rows
 
 
-def _latest_rate(table: pa.Table | None) -> tuple[float, dict] | None:
-    """(images/s, window) of the latest run: images committed ok after its first commit, over the
-    time from that commit to the last. A pause over RATE_GAP_S starts a new run, so a root resumed
-    days later reports the speed of the resumed run, not the total over the days between."""
+def _ok_commit_times(table: pa.Table | None) -> np.ndarray:
+    """Sorted commit times (seconds since the epoch) of the images committed ok."""
     if table is None or table.num_rows == 0 or "committed_at" not in table.column_names:
-        return None
+        return np.empty(0)
     ok = pc.filter(table["committed_at"], pc.equal(table["status"], "ok"))
-    if len(ok) < 2:
+    return np.sort(pc.cast(ok, pa.int64()).to_numpy(zero_copy_only=False)) / 1e3  # committed_at: ms
+
+
+def _rate(images: int, seconds: float) -> tuple[float, dict] | None:
+    if not images or seconds <= 0:
         return None
-    ms = np.sort(pc.cast(ok, pa.int64()).to_numpy(zero_copy_only=False)) / 1e3  # committed_at: ms since the epoch
-    gaps = np.flatnonzero(np.diff(ms) > RATE_GAP_S)
-    first = ms[gaps[-1] + 1] if gaps.size else ms[0]
-    n = int(np.sum(ms > first))  # images the first commit lists were lifted before the window opened
-    span = float(ms[-1] - first)
-    if n == 0 or span <= 0:
+    return round(images / seconds, 2), {"images": int(images), "seconds": round(float(seconds), 1)}
+
+
+def _run_rate(run: dict, table: pa.Table | None) -> tuple[float, dict] | None:
+    """(images/s, window) of a journaled run: its committed images over its wall time once it has
+    ended, else those committed since it started over the time to its latest commit."""
+    if run.get("ended_at") is not None and run.get("wall_s"):
+        return _rate(int(run.get("ok") or 0), float(run["wall_s"]))
+    since = _ok_commit_times(table)
+    since = since[since >= run["started_at"]]
+    return _rate(since.size, float(since[-1] - run["started_at"])) if since.size else None
+
+
+def _latest_rate(table: pa.Table | None) -> tuple[float, dict] | None:
+    """(images/s, window) of the latest run, for roots without a journal: images committed ok after
+    its first commit, over the time from that commit to the last. A pause over RATE_GAP_S starts a
+    new run, so a root resumed days later reports the speed of the resumed run, not the total over
+    the days between."""
+    t = _ok_commit_times(table)
+    if t.size < 2:
         return None
-    return round(n / span, 2), {"images": n, "seconds": round(span, 1)}
+    gaps = np.flatnonzero(np.diff(t) > RATE_GAP_S)
+    first = t[gaps[-1] + 1] if gaps.size else t[0]
+    # the images the first commit lists were lifted before the window opened
+    return _rate(int(np.sum(t > first)), float(t[-1] - first))
 
 
 __all__ = ["run", "status", "RunSummary"]

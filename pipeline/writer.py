@@ -448,12 +448,13 @@ def category_table(categories: Sequence[Mapping[str, Any]]) -> list[dict[str, An
 def write_categories(root: Root, categories: Sequence[Mapping[str, Any]], replace: bool = False) -> list[dict]:
     """Create ``categories.json`` (see :func:`category_table`) if the root has none, or always with
     ``replace``; return the table that is there."""
-    doc = _json_bytes({"categories": category_table(categories)}, "categories.json")
+    table = category_table(categories)
+    doc = _json_bytes({"categories": table}, "categories.json")
     if replace:
         root.write_bytes_atomic(CATEGORIES_FILE, doc)
-    else:
-        root.write_if_absent(CATEGORIES_FILE, doc)
-    return read_categories(root) or []
+    elif not root.write_if_absent(CATEGORIES_FILE, doc):
+        return read_categories(root) or []  # an earlier start's table
+    return json.loads(doc)["categories"]  # as a reader of the file gets it
 
 
 def read_categories(root: Root) -> list[dict] | None:

@@ -260,7 +260,7 @@ def test_status_counts_an_index_from_index_json_and_a_coco_json_streaming(tmp_pa
 
 
 def _journal(root, config_hash: str, t0: float, end: tuple | None) -> None:
-    j = runner.RunJournal.start(root, config_hash, todo=10, retry_failed=False, force_config=False, t0=t0)
+    j = runner.RunJournal.start(root, config_hash, todo=10, retry_failed=False, forced=False, t0=t0)
     if end is not None:
         j.end(*end)
 
