@@ -22,6 +22,10 @@ app = typer.Typer(
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
+    # Plain click help: typer's rich panels print `<bool>` beside every flag (as if it took a value),
+    # read `[low, high]` in a help text as markup and drop it, and squeeze options into a column
+    # a third of the terminal wide.
+    rich_markup_mode=None,
 )
 
 SET_HELP = "Override a config value, e.g. --set stages.metric_depth.batch_size=8 (repeatable)."
@@ -84,10 +88,10 @@ def _quiet_shutdown() -> None:
     ray.shutdown()
 
 
-@app.command()
+@app.command(short_help="Lift a config's images to 3D scenes; resumes its output root.")
 def run(
-    config: Path = typer.Argument(..., help="Run config YAML (see configs/)."),
-    set_: list[str] = typer.Option([], "--set", help=SET_HELP),
+    config: Path = typer.Argument(..., metavar="CONFIG", help="Run config YAML (see configs/)."),
+    set_: list[str] = typer.Option([], "--set", metavar="KEY=VALUE", help=SET_HELP),
     retry_failed: bool = typer.Option(False, "--retry-failed", help="Re-run images recorded as failed."),
     force_config: bool = typer.Option(False, "--force-config", help="Continue a root made with another config."),
     address: str = typer.Option(None, "--address", help="Ray cluster address (default: RAY_ADDRESS or local)."),
@@ -129,14 +133,18 @@ def run(
         raise typer.Exit(1)
 
 
-@app.command()
+@app.command(short_help="The same run as a job on a Ray cluster (Ray Jobs API).")
 def submit(
-    config: Path = typer.Argument(..., help="Run config YAML; its output should be on shared storage (s3://...)."),
+    config: Path = typer.Argument(
+        ..., metavar="CONFIG", help="Run config YAML; its output should be on shared storage (s3://...)."
+    ),
     address: str = typer.Option(
         None, "--address", help="Ray dashboard address, e.g. http://HEAD:8265 (default: RAY_ADDRESS)."
     ),
-    set_: list[str] = typer.Option([], "--set", help=SET_HELP),
-    pip: list[str] = typer.Option([], "--pip", help="Extra pip requirement for the job's runtime_env (repeatable)."),
+    set_: list[str] = typer.Option([], "--set", metavar="KEY=VALUE", help=SET_HELP),
+    pip: list[str] = typer.Option(
+        [], "--pip", metavar="REQUIREMENT", help="Extra pip requirement for the job's runtime_env (repeatable)."
+    ),
     retry_failed: bool = typer.Option(False, "--retry-failed", help="Re-run images recorded as failed."),
     force_config: bool = typer.Option(False, "--force-config", help="Continue a root made with another config."),
     wait: bool = typer.Option(True, "--wait/--no-wait", help="Wait for the job and print its last log lines."),
@@ -158,10 +166,11 @@ def submit(
         raise typer.Exit(1)
 
 
-@app.command()
+@app.command(short_help="Done / failed / remaining counts of a root, its last run.")
 def status(
     root: str = typer.Argument(
         ...,
+        metavar="ROOT",
         help="Output root (path or URL) of a run, or the run's config YAML: its output and storage_options "
         "are used (an S3-compatible endpoint set only in the config needs this).",
     ),
@@ -219,10 +228,11 @@ class ExportFormat(str, Enum):
     tgnn = "tgnn"
 
 
-@app.command("export")
+@app.command("export", short_help="Committed scenes as LL3DA or TGNN training files.")
 def export_(
     root: str = typer.Argument(
         ...,
+        metavar="ROOT",
         help="Output root (path or URL) of a run, or the run's config YAML: its output and storage_options "
         "are used, for OUT too.",
     ),
@@ -284,10 +294,11 @@ def export_(
         raise typer.Exit(1)
 
 
-@app.command("report")
+@app.command("report", short_help="Object heights per category vs typical sizes (quality).")
 def report_(
     root: str = typer.Argument(
         ...,
+        metavar="ROOT",
         help="Output root (path or URL) of a run, or the run's config YAML (its output and storage_options).",
     ),
     json_out: Path = typer.Option(None, "--json", help="Also write the whole report (with histograms) as JSON."),
@@ -341,10 +352,10 @@ def report_(
         typer.echo(f"report written to {json_out}")
 
 
-@app.command()
+@app.command(short_help="Check a config and print it resolved, with its hash.")
 def validate(
-    config: Path = typer.Argument(..., help="Run config YAML."),
-    set_: list[str] = typer.Option([], "--set", help=SET_HELP),
+    config: Path = typer.Argument(..., metavar="CONFIG", help="Run config YAML."),
+    set_: list[str] = typer.Option([], "--set", metavar="KEY=VALUE", help=SET_HELP),
 ) -> None:
     """Check a config and print it resolved, with its hash; starts nothing."""
     try:
@@ -355,9 +366,9 @@ def validate(
     typer.echo(f"config hash: {config_hash(cfg)}")
 
 
-@app.command("index")
+@app.command("index", short_help="Stream a huge COCO JSON into Parquet shards, once.")
 def index_(
-    annotations: str = typer.Argument(..., help="COCO/Objects365 instances JSON (path or URL)."),
+    annotations: str = typer.Argument(..., metavar="ANNOTATIONS", help="COCO/Objects365 instances JSON (path or URL)."),
     images: str = typer.Option(..., "--images", help="Folder/URL the JSON's file_name entries are relative to."),
     out: str = typer.Option(..., "--out", help="Output folder/URL for index.json, categories.json, shard-*.parquet."),
     dataset: str = typer.Option(None, "--dataset", help="Image-id prefix (default: the JSON's file stem)."),
@@ -380,14 +391,16 @@ def index_(
     )
 
 
-@app.command("eval")
+@app.command("eval", short_help="Errors against RGB-D ground truth (and --ablation).")
 def eval_(
-    config: Path = typer.Argument(..., help="Run config YAML whose stages are evaluated."),
+    config: Path = typer.Argument(..., metavar="CONFIG", help="Run config YAML whose stages are evaluated."),
     gt: Path = typer.Option(..., "--gt", help="Ground truth: a manifest (JSONL/CSV/Parquet) or rgbd_manifest.json."),
     out_json: Path = typer.Option(None, "--json", help="Also write the full report as JSON."),
     ablation: bool = typer.Option(False, "--ablation", help="Compare every fusion method (and trims) on the frames."),
-    frames: list[str] = typer.Option([], "--frames", help="Only frames whose image_id matches this glob (repeatable)."),
-    set_: list[str] = typer.Option([], "--set", help=SET_HELP),
+    frames: list[str] = typer.Option(
+        [], "--frames", metavar="GLOB", help="Only frames whose image_id matches this glob (repeatable)."
+    ),
+    set_: list[str] = typer.Option([], "--set", metavar="KEY=VALUE", help=SET_HELP),
 ) -> None:
     """Run the config's stages in process on frames with ground truth and report the errors."""
     from pipeline.eval import eval_command
@@ -395,7 +408,7 @@ def eval_(
     raise typer.Exit(eval_command(config, gt, out_json, ablation, set_, frames=frames))
 
 
-@app.command()
+@app.command(short_help="Versions, GPU, importable backends, kernel cache.")
 def doctor() -> None:
     """Versions, GPU, which backends import, and whether `import pipeline` is this project."""
     import importlib
@@ -469,7 +482,7 @@ def _check_kernels() -> int:
     return 0
 
 
-@app.command()
+@app.command(short_help="Lift synthetic scenes with known answers; no weights.")
 def demo(
     n: int = typer.Option(8, "--n", help="Synthetic scenes to render."),
     out: Path = typer.Option(

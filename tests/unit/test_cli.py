@@ -15,8 +15,20 @@ def test_help_lists_every_command():
     assert res.exit_code == 0
     for cmd in ("run", "submit", "status", "validate", "doctor", "demo", "index", "eval", "export", "report"):
         assert cmd in res.output
+    commands = res.output.split("Commands:")[1]
+    assert "..." not in commands  # each command has a whole one-line summary, not a cut sentence
     res = runner.invoke(app, ["run", "--help"])
-    assert "--retry-failed" in res.output and "--set" in res.output
+    assert "--retry-failed" in res.output and "--set KEY=VALUE" in res.output
+
+
+def test_help_shows_flags_as_flags_and_keeps_brackets():
+    """Typer's rich panels printed `--retry-failed <bool>` (a flag read as taking a value) and ate
+    `[low, typical, high]` from a help text as markup."""
+    for cmd in ("run", "submit", "status", "export", "report", "eval", "validate", "index", "demo"):
+        res = runner.invoke(app, [cmd, "--help"])
+        assert res.exit_code == 0 and "<bool>" not in res.output, (cmd, res.output)
+    res = runner.invoke(app, ["report", "--help"])
+    assert "{category: [low, typical, high]}" in " ".join(res.output.split())
 
 
 def test_doctor_reports_that_pipeline_is_ours():
