@@ -15,7 +15,6 @@ import json
 import numpy as np
 import pytest
 
-from operators.geometry.errors import GeometryError
 from operators.geometry.filters import normals_from_points
 from operators.geometry.gravity import angle_between_deg, fit_floor_plane, world_frame
 from operators.geometry.lift import lift_depth
@@ -26,9 +25,8 @@ SUN_IDS = ["000001", "000002", "000003", "000004"]
 SUN_DIR = "mmdet3d_sunrgbd_tests"
 KITTI_DIR = "mmdet3d_kitti_demo"
 # Frames with a clearly visible floor. 000002 shows only a strip of it (≈5 % of the valid
-# pixels within ±5 cm of the floor, mostly hidden by the bed and the bench in front of it).
+# pixels within ±3 cm of the floor, mostly hidden by the bed and the bench in front of it).
 SUN_FLOOR_IDS = ["000001", "000003", "000004"]
-SUN_LITTLE_FLOOR_ID = "000002"
 GRAVITY_SAMPLE = 20000  # the subsample size lift_depth uses for the world frame
 
 
@@ -243,8 +241,42 @@ def test_sunrgbd_gravity_from_rtilt(root, fid):
     assert abs(wf.camera_height_m - gj["camera_height_above_floor_m"]) < 0.05
 
 
+def _depth_floor(root, fid: str, M: np.ndarray, pts: np.ndarray) -> tuple[np.ndarray, float]:
+    """The depth's own floor plane, (unit normal n pointing up, camera height h): n·p + h = 0.
+
+    Starts from Rtilt's up and the folder's camera height, then refits by least squares (SVD) to
+    the points within 3 cm of the plane until it settles. Rtilt's up is 1.5-2.9° off these floors
+    (SUN's tilt is a per-sequence estimate), so it is the wrong yardstick for a floor fit.
+    """
+    up = _dataset_up_cam(M)
+    gj = json.loads((root / SUN_DIR / "derived" / "calib_gravity.json").read_text())[fid]
+    n, h = up, gj["camera_height_above_floor_m"]
+    for it in range(10):
+        band = pts[np.abs(pts @ n + h) < (0.05 if it == 0 else 0.03)]
+        c = band.mean(axis=0)
+        n = np.linalg.svd(band - c, full_matrices=False)[2][2]
+        n = n if n @ up > 0 else -n
+        h = -float(n @ c)
+    return n, h
+
+
+@pytest.mark.parametrize("fid", SUN_IDS)
+def test_sunrgbd_floor_fallback_finds_the_depths_floor(root, fid):
+    """Without gravity, the floor plane found (for any seed, and through lift_depth) is the floor in
+    the depth to < 0.5° and 1 cm, on 000002 too, where the floor is a strip (5 % of the pixels)."""
+    f, _, _, M = _sun(root, fid)
+    n, h = _depth_floor(root, fid, M, backproject(f.depth_m, f.K)[0])
+    worlds = [world_frame(*_points_normals(f.depth_m, f.K, seed=seed), None, seed=seed) for seed in range(6)]
+    worlds.append(lift_depth(f.rgb, f.depth_m, f.valid, f.K, None).world)
+    for wf in worlds:
+        assert wf.gravity_method == wf.origin_method == "floor_plane"
+        assert angle_between_deg(wf.R[2], n) < 0.5
+        assert abs(wf.camera_height_m - h) < 0.01
+
+
 @pytest.mark.parametrize("fid", SUN_FLOOR_IDS)
 def test_sunrgbd_floor_fallback_recovers_up(root, fid):
+    """Against the dataset's own up (Rtilt), to its floors' tilt of up to 3°; the floor then lies flat."""
     f, _, _, M = _sun(root, fid)
     gj = json.loads((root / SUN_DIR / "derived" / "calib_gravity.json").read_text())[fid]
     pts, nrm = _points_normals(f.depth_m, f.K)
@@ -262,26 +294,6 @@ def test_sunrgbd_floor_fallback_recovers_up(root, fid):
     assert np.mean(np.abs(floor) < 0.05) > 0.95
 
 
-def test_sunrgbd_floor_fallback_little_floor_fails_cleanly(root):
-    f, _, _, M = _sun(root, SUN_LITTLE_FLOOR_ID)
-    up = _dataset_up_cam(M)
-    outcomes = []
-    for seed in range(6):
-        pts, nrm = _points_normals(f.depth_m, f.K, seed=seed)
-        try:
-            wf = world_frame(pts, nrm, None, seed=seed)
-        except GeometryError:
-            outcomes.append("GeometryError")
-            continue
-        outcomes.append(round(angle_between_deg(wf.R[2], up), 1))
-    try:
-        lr = lift_depth(f.rgb, f.depth_m, f.valid, f.K, None)
-        outcomes.append(round(angle_between_deg(lr.world.R[2], up), 1))
-    except GeometryError:
-        outcomes.append("GeometryError")
-    assert all(o == "GeometryError" or o < 3.0 for o in outcomes), outcomes
-
-
 def _floor_heights(lr) -> np.ndarray:
     """World z of the lifted floor points: world normal within 10° of +z and less than 15 cm up.
 
@@ -293,7 +305,7 @@ def _floor_heights(lr) -> np.ndarray:
 
 
 # Median floor height (m) allowed with Rtilt's gravity. The floor of 000004 is tilted 2.5-3°
-# against Rtilt's up (an SVD fit of its ±10 cm band: 2.45°; our RANSAC: 2.9°), so across its
+# against Rtilt's up (`_depth_floor`: 2.87°; our RANSAC: 2.9°), so across its
 # 1.5-4.5 m of visible floor the height rises by ~10 cm towards the camera; the others lie flat
 # to ~2 cm. The origin goes on the lowest well-populated part, so no floor is far below zero.
 SUN_FLOOR_MEDIAN_TOL = {"000001": 0.03, "000002": 0.03, "000003": 0.03, "000004": 0.08}
