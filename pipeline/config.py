@@ -511,7 +511,8 @@ def load_config(
 ) -> RunConfig:
     """Load and validate a run config from a YAML path (or an already-parsed mapping).
 
-    check_model_paths: refuse a `stages.*.model` spelled as a local path that is not here. Off for
+    check_model_paths: refuse a `stages.*.model` spelled as a local path, or a path-valued option
+    (`hub_dir`, a GeoCalib `weights` path), that is not here. Off for
     commands that only read a run's outputs (`status`, `report`, `export` of a config): the weights
     need to be where the run runs, not where its outputs are looked at."""
     if isinstance(source, dict):
@@ -535,9 +536,10 @@ def load_config(
     # not depend on the machine that reads it. A run's driver loads its config (a job submitted to
     # a cluster loads it on the cluster), so the weights must be where the run starts.
     missing = [
-        f"stages.{name}.model: no such file or folder {st.model!r} (a local path; a hub id looks like org/name)"
+        line
         for name in BACKENDS
-        if check_model_paths and (st := getattr(cfg.stages, name)) is not None and missing_local_model(st.model)
+        if check_model_paths and (st := getattr(cfg.stages, name)) is not None
+        for line in missing_local_paths(name, st)
     ]
     if missing:
         raise ConfigError("invalid config:\n  " + "\n  ".join(missing))
@@ -576,6 +578,44 @@ def missing_local_model(model: str | None) -> bool:
     return spelled_as_path(model) and not os.path.exists(os.path.expanduser(model))
 
 
+FOLDER_OPTIONS = ("hub_dir",)
+"""`options:` names whose value is always a local folder (a clone for torch.hub's source="local")."""
+WEIGHTS_OPTIONS = ("weights",)
+"""`options:` names read like `model`: a local path when spelled as one, else a version name
+(GeoCalib's `weights: pinhole | distorted | path/to/checkpoint`)."""
+
+
+def _local_option(key: str, value) -> bool:
+    if not isinstance(value, str) or not value or "://" in value:
+        return False
+    return key in FOLDER_OPTIONS or (key in WEIGHTS_OPTIONS and spelled_as_path(value))
+
+
+def missing_local_paths(name: str, stage: StageConfig) -> list[str]:
+    """One line per local path of a stage (its `model`, path-valued `options:`) that is not here."""
+    out = []
+    if missing_local_model(stage.model):
+        out.append(
+            f"stages.{name}.model: no such file or folder {stage.model!r} (a local path; a hub id looks like org/name)"
+        )
+    for key, value in stage.options.items():
+        if _local_option(key, value) and not os.path.exists(os.path.expanduser(value)):
+            out.append(f"stages.{name}.options.{key}: no such file or folder {value!r} (a local path)")
+    return out
+
+
+def absolute_stage_paths(stage: dict) -> dict:
+    """A stage's dumped config with its local paths absolute (`model`, path-valued `options:`), as
+    config_hash hashes them and `lift3d submit` ships them. Changes `stage` in place; returns it."""
+    if stage.get("model"):
+        stage["model"] = model_path(stage["model"])
+    options = stage.get("options") or {}
+    for key, value in options.items():
+        if _local_option(key, value):
+            options[key] = absolute_path(value)
+    return stage
+
+
 def model_path(model: str | None) -> str | None:
     """`stages.*.model` made absolute when it names a local file or folder: one spelled as a path
     (spelled_as_path), or a `dir/name` that exists relative to the working directory (as
@@ -592,10 +632,11 @@ def config_hash(cfg: RunConfig, paths_as_spelled: bool = False, models_as_spelle
     """A stable hash of everything that changes the outputs.
 
     Ray settings, batch sizes, resources, the output root and `limit` do not change any scene, so
-    a resume may tune them freely. Local source paths and local model paths are hashed absolute,
-    so `frames.jsonl` and `/data/frames.jsonl` (what `lift3d submit` sends the cluster) hash alike.
-    Roots started before those rules carry the hash of the paths as written: `paths_as_spelled`
-    (no rule) and `models_as_spelled` (source paths absolute, models as written) give those.
+    a resume may tune them freely. Local source paths and a stage's local paths (its model, a
+    `hub_dir` or `weights` option) are hashed absolute, so `frames.jsonl` and `/data/frames.jsonl`
+    (what `lift3d submit` sends the cluster) hash alike. Roots started before those rules carry
+    the hash of the paths as written: `paths_as_spelled` (no rule) and `models_as_spelled` (source
+    paths absolute, a stage's paths as written) give those.
     """
     data = cfg.model_dump(mode="json", exclude={"ray", "output", "storage_options", "limit"})
     if not paths_as_spelled:
@@ -606,7 +647,7 @@ def config_hash(cfg: RunConfig, paths_as_spelled: bool = False, models_as_spelle
         if isinstance(stage, dict):
             for f in _NOT_HASHED_STAGE_FIELDS:
                 stage.pop(f, None)
-            if not (paths_as_spelled or models_as_spelled) and stage.get("model"):
-                stage["model"] = model_path(stage["model"])
+            if not (paths_as_spelled or models_as_spelled):
+                absolute_stage_paths(stage)
     blob = json.dumps(data, sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(blob.encode()).hexdigest()[:16]

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import yaml
 
-from pipeline.config import SOURCE_PATH_FIELDS, RunConfig, absolute_path, config_hash, model_path
+from pipeline.config import SOURCE_PATH_FIELDS, RunConfig, absolute_path, absolute_stage_paths, config_hash
 
 PACKAGES = ("pipeline", "operators")
 AGENT_WAIT_S = 60
@@ -32,8 +32,8 @@ def resolved_for_cluster(cfg: RunConfig) -> dict:
         if key in data["source"]:
             data["source"][key] = absolute_path(data["source"][key])
     for stage in data["stages"].values():
-        if isinstance(stage, dict) and stage.get("model"):
-            stage["model"] = model_path(stage["model"])
+        if isinstance(stage, dict):
+            absolute_stage_paths(stage)
     data["output"] = absolute_path(data["output"])
     return data
 

@@ -253,6 +253,46 @@ def test_a_model_spelled_as_a_local_path_must_exist(tmp_path, monkeypatch, model
     assert load_config(_with(stages__metric_depth=stage), check_model_paths=False).stages.metric_depth.model == model
 
 
+def test_path_options_must_exist_and_hash_and_ship_absolute(tmp_path, monkeypatch):
+    """`options.hub_dir` (always a folder) and a GeoCalib `options.weights` spelled as a path are local
+    paths like `model`: checked at load, hashed and shipped absolute. `weights: pinhole` is a name."""
+    from pipeline.config import RunConfig
+    from pipeline.submit import resolved_for_cluster
+
+    monkeypatch.chdir(tmp_path)
+    metric = {"backend": "metric3d", "model": "metric3d_vit_small", "options": {"hub_dir": "clones/Metric3D"}}
+    with pytest.raises(ConfigError) as e:
+        load_config(_with(stages__metric_depth=metric))
+    assert "stages.metric_depth.options.hub_dir: no such file or folder 'clones/Metric3D' (a local path)" in str(
+        e.value
+    )
+    gravity = {"backend": "geocalib", "options": {"weights": "./ckpt/geocalib.tar"}}
+    with pytest.raises(ConfigError, match="stages.gravity.options.weights: no such file or folder"):
+        load_config(_with(stages__gravity=gravity))
+    assert load_config(_with(stages__metric_depth=metric), check_model_paths=False)  # status/report/export/submit
+    named = load_config(_with(stages__gravity={"backend": "geocalib", "options": {"weights": "distorted"}}))
+    assert resolved_for_cluster(named)["stages"]["gravity"]["options"]["weights"] == "distorted"
+
+    (tmp_path / "clones" / "Metric3D").mkdir(parents=True)
+    (tmp_path / "ckpt").mkdir()
+    (tmp_path / "ckpt" / "geocalib.tar").write_bytes(b"x")
+    rel = load_config(_with(stages__metric_depth=metric, stages__gravity=gravity))
+    absolute = load_config(
+        _with(
+            stages__metric_depth={**metric, "options": {"hub_dir": str(tmp_path / "clones/Metric3D")}},
+            stages__gravity={**gravity, "options": {"weights": str(tmp_path / "ckpt/geocalib.tar")}},
+        )
+    )
+    assert config_hash(rel) == config_hash(absolute)
+    shipped = resolved_for_cluster(rel)
+    assert shipped["stages"]["metric_depth"]["options"]["hub_dir"] == str(tmp_path / "clones" / "Metric3D")
+    assert shipped["stages"]["gravity"]["options"]["weights"] == str(tmp_path / "ckpt" / "geocalib.tar")
+    assert config_hash(RunConfig.model_validate(shipped)) == config_hash(rel)
+    assert rel.stages.metric_depth.options["hub_dir"] == "clones/Metric3D"  # the config itself is left as written
+    # A root started with a relative hub_dir before the rule carries the hash of it as written.
+    assert config_hash(rel, models_as_spelled=True) != config_hash(rel)
+
+
 def test_hub_ids_bare_names_urls_and_existing_paths_load(tmp_path, monkeypatch):
     from pipeline.config import RunConfig, model_path
 
