@@ -628,6 +628,23 @@ def model_path(model: str | None) -> str | None:
     return model
 
 
+def with_absolute_paths(cfg: RunConfig) -> RunConfig:
+    """The config with every local path absolute: source paths, a stage's local paths
+    (absolute_stage_paths) and the output; URLs and hub ids untouched. These are the paths
+    config_hash hashes, so the hash is unchanged. Ray workers do not share the driver's working
+    directory (on a cluster started elsewhere, or a submitted job's working_dir), so `lift3d run`
+    and `lift3d submit` both hand the workers this."""
+    data = cfg.model_dump(mode="json")
+    for key in SOURCE_PATH_FIELDS:
+        if key in data["source"]:
+            data["source"][key] = absolute_path(data["source"][key])
+    for stage in data["stages"].values():
+        if isinstance(stage, dict):
+            absolute_stage_paths(stage)
+    data["output"] = absolute_path(data["output"])
+    return RunConfig.model_validate(data)
+
+
 def config_hash(cfg: RunConfig, paths_as_spelled: bool = False, models_as_spelled: bool = False) -> str:
     """A stable hash of everything that changes the outputs.
 

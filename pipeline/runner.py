@@ -32,6 +32,7 @@ from pipeline.config import (
     RunConfig,
     Source,
     config_hash,
+    with_absolute_paths,
 )
 from pipeline.sources import SourceError, check_categories, load_source
 from pipeline.storage import open_root
@@ -359,19 +360,26 @@ def plan_input(cfg: RunConfig, retry_failed: bool, force_config: bool) -> InputP
 
     run.json is created only once the source has loaded and the plan stands, so a start that fails
     on a wrong source (a typo in a path) does not tie the output root to that broken config.
+
+    Local paths are made absolute first (with_absolute_paths), in the rows and in run.json: Ray
+    workers resolve a relative path against their own working directory, which on a cluster started
+    elsewhere (`--address`) is not the driver's (every image was a missing file, and the outputs
+    were split between two folders). Roots hashed before that rule are matched with the config as
+    written.
     """
+    spelled, cfg = cfg, with_absolute_paths(cfg)
     root = open_root(cfg.output, cfg.storage_options)
     h = config_hash(cfg)
     existing = read_run_json(root)
     state = CommitLog(root).load()
-    if existing is not None and not _hash_matches(cfg, existing, h) and _abandoned(root, state, existing):
+    if existing is not None and not _hash_matches(spelled, existing, h) and _abandoned(root, state, existing):
         # No image was ever committed under that config and every run of it has ended (its start
         # failed, say on a model that would not load): nothing would mix, so this config takes the
         # root over instead of being refused.
         root.remove_many([RUN_JSON, CATEGORIES_FILE])
         existing = None
     if existing is not None and not force_config:
-        _check_hash(cfg, existing, h)
+        _check_hash(spelled, existing, h)
     if isinstance(cfg.source, IndexSource):
         plan = _plan_index(cfg, state, retry_failed, h)
     else:
@@ -380,9 +388,9 @@ def plan_input(cfg: RunConfig, retry_failed: bool, force_config: bool) -> InputP
         # Another start may have created run.json meanwhile; the first one wins, so check again.
         created = write_run_json(root, cfg.model_dump(mode="json"), h, versions())
         if not force_config:
-            _check_hash(cfg, created, h)
+            _check_hash(spelled, created, h)
     _check_categories_file(root, plan.categories, force_config)
-    plan.forced = force_config and existing is not None and not _hash_matches(cfg, existing, h)
+    plan.forced = force_config and existing is not None and not _hash_matches(spelled, existing, h)
     return plan
 
 
@@ -712,6 +720,7 @@ def run(
     """Lift every not-yet-committed image of the config's source; returns the run's summary."""
     t0 = time.time()
     plan = plan_input(cfg, retry_failed, force_config)
+    cfg = with_absolute_paths(cfg)  # as plan_input's rows: the workers get absolute paths only
     summary = plan.summary
     if plan.n_todo == 0:
         summary.wall_s = time.time() - t0

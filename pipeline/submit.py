@@ -15,7 +15,7 @@ from pathlib import Path
 
 import yaml
 
-from pipeline.config import SOURCE_PATH_FIELDS, RunConfig, absolute_path, absolute_stage_paths, config_hash
+from pipeline.config import RunConfig, config_hash, with_absolute_paths
 
 PACKAGES = ("pipeline", "operators")
 AGENT_WAIT_S = 60
@@ -23,19 +23,10 @@ _IGNORE = shutil.ignore_patterns("__pycache__", "*.pyc")
 
 
 def resolved_for_cluster(cfg: RunConfig) -> dict:
-    """The config as the job will see it: local paths made absolute (the job runs in its own
-    working_dir), URLs and hub ids untouched. The paths are those config_hash hashes, so the job's
-    hash is ours. An absolute path serves a cluster whose nodes share this machine's file system
+    """The config as the job will see it (config.with_absolute_paths): the job runs in its own
+    working_dir. An absolute path serves a cluster whose nodes share this machine's file system
     (or one node on it); elsewhere put the weights on a shared mount or object store."""
-    data = cfg.model_dump(mode="json")
-    for key in SOURCE_PATH_FIELDS:
-        if key in data["source"]:
-            data["source"][key] = absolute_path(data["source"][key])
-    for stage in data["stages"].values():
-        if isinstance(stage, dict):
-            absolute_stage_paths(stage)
-    data["output"] = absolute_path(data["output"])
-    return data
+    return with_absolute_paths(cfg).model_dump(mode="json")
 
 
 def build_working_dir(cfg: RunConfig, into: Path) -> Path:

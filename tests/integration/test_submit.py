@@ -26,8 +26,11 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-@pytest.fixture
-def ray_head(tmp_path):
+@pytest.fixture(scope="module")
+def ray_head(tmp_path_factory):
+    """(dashboard address, env, GCS address) of a `ray start --head` cluster, started in a folder of
+    its own: its workers' working directory is none of the tests'."""
+    head_cwd = tmp_path_factory.mktemp("head_cwd")
     ray_bin = Path(sys.executable).with_name("ray")
     # As a user who activated the venv before `ray start`: job drivers run its `python`.
     path = f"{ray_bin.parent}{os.pathsep}{os.environ.get('PATH', '')}"
@@ -45,11 +48,13 @@ def ray_head(tmp_path):
     # --block keeps `ray start` in the foreground as the parent of this cluster's processes, so
     # the fixture can stop exactly this cluster (`ray stop` would stop every Ray on the machine,
     # the test session's own included).
-    head = subprocess.Popen(cmd, env=env, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    head = subprocess.Popen(
+        cmd, cwd=head_cwd, env=env, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
     address = f"http://127.0.0.1:{dash}"
     try:
         _wait_for_jobs_api(address, head)
-        yield address, env
+        yield address, env, f"127.0.0.1:{gcs}"
     finally:
         _kill_tree(head)
         shutil.rmtree(temp, ignore_errors=True)
@@ -89,7 +94,7 @@ def _kill_tree(proc: subprocess.Popen) -> None:
 
 @pytest.mark.slow
 def test_submit_runs_the_config_on_the_cluster(ray_head, tmp_path):
-    address, env = ray_head
+    address, env, _ = ray_head
     data = tmp_path / "data"
     write_demo_data(data, n=10, width=128, height=96, visibility=False)
     out = tmp_path / "out"
@@ -109,3 +114,29 @@ def test_submit_runs_the_config_on_the_cluster(ray_head, tmp_path):
     assert "SUCCEEDED" in proc.stdout and "lifted 10 scene(s), 0 failed" in proc.stdout
     ids = {json.loads(x)["image_id"] for x in (data / "frames.jsonl").read_text().splitlines()}
     assert CommitLog(open_root(str(out))).load().done == ids
+
+
+@pytest.mark.slow
+def test_run_with_address_and_relative_paths(ray_head, tmp_path):
+    """`lift3d run --address` to a cluster started in another folder, with the config's paths
+    relative: the workers resolved them against their own working directory (every image was a
+    missing file, and the failure records went to a second `out/` under the head's folder)."""
+    _, env, gcs = ray_head
+    write_demo_data(tmp_path / "data", n=4, width=96, height=72, visibility=False)
+    raw = demo_config(Path("data"), Path("out"))
+    assert raw["source"]["path"] == "data/frames.jsonl" and raw["output"] == "out"
+    (tmp_path / "run.yaml").write_text(yaml.safe_dump(raw))
+    proc = subprocess.run(
+        [sys.executable, "-m", "pipeline.cli", "run", "run.yaml", "--address", gcs, "--no-progress"],
+        cwd=tmp_path,
+        env=dict(env, PYTHONPATH=str(REPO)),
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    assert "lifted 4 scene(s), 0 failed" in proc.stdout
+    ids = {json.loads(x)["image_id"] for x in (tmp_path / "data" / "frames.jsonl").read_text().splitlines()}
+    assert CommitLog(open_root(str(tmp_path / "out"))).load().done == ids
+    run_json = json.loads((tmp_path / "out" / "run.json").read_text())
+    assert run_json["config"]["source"]["path"] == str(tmp_path / "data" / "frames.jsonl")
