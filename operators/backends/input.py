@@ -21,11 +21,14 @@ def decode_depth(data: bytes, scale: float | None, what: str = "depth") -> np.nd
     """
     if not data:
         raise RowError(f"{what}: empty file")
+    scale = _scale(scale, what)
     if data[:6] == NPY_MAGIC:
         try:
             arr = np.load(io.BytesIO(data), allow_pickle=False)
         except ValueError as e:
             raise RowError(f"{what}: unreadable .npy ({e})") from None
+        if arr.dtype.kind not in "biuf":
+            raise RowError(f"{what}: the .npy holds {arr.dtype}, not numbers")
         arr = np.asarray(arr, dtype=np.float32)
         if scale:
             arr = arr / np.float32(scale)
@@ -44,6 +47,20 @@ def decode_depth(data: bytes, scale: float | None, what: str = "depth") -> np.nd
     if arr.ndim != 2:
         raise RowError(f"{what}: expected an (H, W) map, got shape {arr.shape}")
     return arr
+
+
+def _scale(value: object, what: str) -> float | None:
+    """A row's `<column>_scale` / `depth_scale` (raw / scale = metres) as a positive number; None
+    for none (absent, empty, 0). A manifest's CSV cells are text: "1000" is read, "1,000" is not."""
+    if value is None or value == "" or (not isinstance(value, bool) and value == 0):
+        return None
+    try:
+        s = float(value) if not isinstance(value, bool) else float("nan")
+    except (TypeError, ValueError):
+        s = float("nan")
+    if not np.isfinite(s) or s <= 0:
+        raise RowError(f"{what}: depth_scale must be a positive number (raw / scale = metres), got {value!r}")
+    return s
 
 
 def check_size(arr: np.ndarray, image: np.ndarray, what: str) -> None:

@@ -61,7 +61,8 @@ class Instance:
     """One decoded COCO annotation.
 
     ann_index: position of the annotation in the image's annotation list (the `instance` id
-    written per point). ann_id: the annotation's COCO `id` (None when absent, e.g. detections).
+    written per point). ann_id: the annotation's COCO `id` (None when absent, e.g. detections;
+    its text when it is not an integer).
     bbox_xywh: (4,) float64 COCO box [x, y, w, h] in COCO pixel coordinates (see module doc);
     taken from the annotation, or from the mask when the annotation has none.
     mask: (H, W) bool, or None for boxes-only annotations. Built from an RLE (`runs`, `shape`),
@@ -73,7 +74,7 @@ class Instance:
     """
 
     ann_index: int
-    ann_id: int | None
+    ann_id: int | str | None
     category_id: int
     iscrowd: bool
     bbox_xywh: np.ndarray
@@ -141,6 +142,22 @@ def coco_bbox_to_cv_xyxy(bbox_xywh: Sequence[float]) -> np.ndarray:
     return np.array([x - 0.5, y - 0.5, x + w - 0.5, y + h - 0.5], dtype=np.float64)
 
 
+def box_prompt(bbox: object, height: int, width: int) -> np.ndarray | None:
+    """A boxes-only annotation's bbox as a segmenter prompt: continuous (u0, v0, u1, v1) edges
+    clipped to the (H, W) image, or None when decode_instances would skip the box (not four
+    numbers, non-finite, negative or zero size, or covering no pixel of the image) — it is then
+    not prompted, and the lift records why."""
+    try:
+        b = _parse_bbox(bbox)
+    except _Skip:
+        return None
+    rs, cs = coco_bbox_to_pixel_slice(b, height, width)
+    if b[2] == 0 or b[3] == 0 or rs.stop == rs.start or cs.stop == cs.start:
+        return None
+    e = coco_bbox_to_cv_xyxy(b)
+    return np.clip(e, -0.5, [width - 0.5, height - 0.5, width - 0.5, height - 0.5])
+
+
 def coco_bbox_to_pixel_slice(bbox_xywh: Sequence[float], height: int, width: int) -> tuple[slice, slice]:
     """Pixels covered by a COCO box, as (row_slice, col_slice) clipped to an (H, W) image.
 
@@ -205,6 +222,16 @@ def _check_size(height: int, width: int) -> tuple[int, int]:
     return h, w
 
 
+def _annotation_id(value: object) -> int | str | None:
+    """The annotation's `id`, only ever provenance: an integer as such, any other scalar (a UUID,
+    say) as its text, so its type never decides whether the object is kept."""
+    if value is None:
+        return None
+    if _is_number(value) and math.isfinite(float(value)) and float(value) == int(value):
+        return int(value)
+    return str(value)
+
+
 def _as_int(value: object, what: str) -> int:
     if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
         raise _Skip(f"{what} must be an integer, got {value!r}")
@@ -213,13 +240,22 @@ def _as_int(value: object, what: str) -> int:
     return int(value)
 
 
+def _is_number(v: object) -> bool:
+    """A JSON number (int or float; not a bool, not numeric text): the one test that parsing and
+    rescaling share, so an entry is either scaled and read, or refused with a reason."""
+    return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, (bool, np.bool_))
+
+
+def _numbers(values: object) -> bool:
+    return isinstance(values, (list, tuple, np.ndarray)) and all(_is_number(v) for v in np.ravel(values))
+
+
 def _parse_bbox(bbox: object) -> np.ndarray:
     if not isinstance(bbox, (list, tuple, np.ndarray)) or len(bbox) != 4:
         raise _Skip(f"bbox must be [x, y, w, h], got {bbox!r}")
-    try:
-        b = np.asarray(bbox, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise _Skip(f"bbox must be four numbers, got {bbox!r}") from None
+    if not all(_is_number(v) for v in bbox):
+        raise _Skip(f"bbox must be four numbers, got {bbox!r}")
+    b = np.asarray(bbox, dtype=np.float64)
     if not np.all(np.isfinite(b)):
         raise _Skip(f"bbox has non-finite values {b.tolist()}")
     if b[2] < 0 or b[3] < 0:
@@ -229,17 +265,16 @@ def _parse_bbox(bbox: object) -> np.ndarray:
 
 def _polygons_to_rle(polys: list, height: int, width: int) -> dict:
     # Some exporters write one flat polygon instead of a list of polygons.
-    if polys and all(isinstance(p, (int, float)) for p in polys):
+    if polys and all(_is_number(p) for p in polys):
         polys = [polys]
     limit = _POLY_LIMIT_FACTOR * max(height, width) + 16
     good: list[list[float]] = []
     problems: list[str] = []
     for p in polys:
-        try:
-            a = np.asarray(p, dtype=np.float64).ravel()
-        except (TypeError, ValueError):
+        if not isinstance(p, (list, tuple)) or not all(_is_number(v) for v in p):
             problems.append("polygon has non-numeric coordinates")
             continue
+        a = np.asarray(p, dtype=np.float64).ravel()
         if a.size % 2:
             problems.append(f"polygon has an odd number of coordinates ({a.size})")
         elif a.size < 6:
@@ -299,11 +334,12 @@ def _decode_one(ann_index: int, ann: object, height: int, width: int, known: fro
     category_id = _as_int(ann["category_id"], "category_id")
     if known is not None and category_id not in known:
         raise _Skip(f"unknown category_id {category_id} (not in the category table)")
-    iscrowd = _as_int(ann.get("iscrowd", 0), "iscrowd")
+    crowd = ann.get("iscrowd")
+    # JSON true/false and null are read as pycocotools reads them (truthiness); 0/1 otherwise.
+    iscrowd = int(bool(crowd)) if crowd is None or isinstance(crowd, bool) else _as_int(crowd, "iscrowd")
     if iscrowd not in (0, 1):
         raise _Skip(f"iscrowd must be 0 or 1, got {iscrowd}")
-    ann_id = ann.get("id")
-    ann_id = None if ann_id is None else _as_int(ann_id, "id")
+    ann_id = _annotation_id(ann.get("id"))
     bbox = _parse_bbox(ann["bbox"]) if ann.get("bbox") is not None else None
 
     seg = ann.get("segmentation")
@@ -355,10 +391,10 @@ def rescale_annotations(anns: list, src_wh: Sequence[int], dst_wh: Sequence[int]
             a["bbox"] = box
         seg = a.get("segmentation")
         if isinstance(seg, (list, tuple)) and seg:
-            polys = [seg] if all(isinstance(p, (int, float)) for p in seg) else seg
-            scaled = [_scaled_xy(p, sx, sy) for p in polys]
-            if all(p is not None for p in scaled):
-                a["segmentation"] = scaled
+            polys = [seg] if all(_is_number(p) for p in seg) else seg
+            # Each part on its own: a part that cannot be read stays as it is and is refused at
+            # decode, while the others (scaled) are kept there.
+            a["segmentation"] = [q if (q := _scaled_xy(p, sx, sy)) is not None else p for p in polys]
         elif isinstance(seg, Mapping) and list(seg.get("size") or []) == [h0, w0]:
             try:
                 mask = _rle_dict_to_mask(dict(seg), h0, w0)
@@ -376,9 +412,7 @@ def rescale_annotations(anns: list, src_wh: Sequence[int], dst_wh: Sequence[int]
 
 def _scaled_xy(values: object, sx: float, sy: float) -> list[float] | None:
     """[x0·sx, y0·sy, x1·sx, …] of a flat list of numbers; None when it is not one."""
-    if not isinstance(values, (list, tuple)) or not all(
-        isinstance(v, (int, float)) and not isinstance(v, bool) for v in values
-    ):
+    if not isinstance(values, (list, tuple)) or not all(_is_number(v) for v in values):
         return None
     return [float(v) * (sx if k % 2 == 0 else sy) for k, v in enumerate(values)]
 

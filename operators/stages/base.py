@@ -9,11 +9,14 @@ the reason in the commit log.
 from __future__ import annotations
 
 import json
+import logging
 from collections.abc import Callable, Iterable
 
 import numpy as np
 
 from operators.geometry.errors import GeometryError
+
+_log = logging.getLogger(__name__)
 
 # Placeholders keep every column's element shape rank constant across rows, failed ones included.
 PLACEHOLDER = {
@@ -80,7 +83,9 @@ def map_rows(batch: dict, outputs: dict[str, Callable[[], object]], fn: Callable
     """Run `fn(i) -> {column: value}` on every live row; failures become that row's error.
 
     outputs: the columns fn fills, with their placeholder factory for failed rows. A GeometryError
-    or RowError is a per-image failure; anything else is a bug and propagates.
+    or RowError is a per-image failure with its message. Any other exception is still confined to
+    its image, named with its type (and logged with its traceback): one input that reaches a
+    case the code did not foresee must not stop, on every rerun, a job of a million images.
     """
     errs = errors_of(batch)
     cols: dict[str, list] = {c: [] for c in outputs}
@@ -91,6 +96,9 @@ def map_rows(batch: dict, outputs: dict[str, Callable[[], object]], fn: Callable
                 vals = fn(i)
             except (GeometryError, RowError) as e:
                 errs[i] = f"{stage}: {e}"
+            except Exception as e:  # noqa: BLE001 — see the docstring
+                _log.exception("%s: unexpected error on row %d", stage, i)
+                errs[i] = f"{stage}: {type(e).__name__}: {e}"
         for c, make in outputs.items():
             cols[c].append(vals[c] if vals is not None else make())
     for c, v in cols.items():

@@ -439,7 +439,7 @@ class BoxMasksStage(_Stage):
         require(batch, ["image", "annotations"], self.name)
         from pycocotools import mask as mask_utils
 
-        from operators.geometry.annotations import coco_bbox_to_cv_xyxy
+        from operators.geometry.annotations import box_prompt
 
         errs = errors_of(batch)
         source = f"{self.backend}:{self.spec.get('model') or ''}"
@@ -454,12 +454,17 @@ class BoxMasksStage(_Stage):
                 continue
             if not isinstance(anns, list):
                 continue
-            idx = [k for k, a in enumerate(anns) if _boxes_only(a)]
+            # Only boxes the lift would read are prompted (a bad or off-image box would fail the
+            # whole image in the segmenter, or come back with a mask made up at the border); the
+            # others stay boxes-only, and the lift records why it skips them.
+            H, W = batch["image"][i].shape[:2]
+            prompts = {k: box_prompt(a["bbox"], H, W) for k, a in enumerate(anns) if _boxes_only(a)}
+            idx = [k for k, b in prompts.items() if b is not None]
             if not idx:
                 continue
             todo.append(i)
             anns_of[i] = (anns, idx)
-            boxes_of[i] = np.array([coco_bbox_to_cv_xyxy(anns[k]["bbox"]) for k in idx], dtype=np.float64)
+            boxes_of[i] = np.array([prompts[k] for k in idx], dtype=np.float64)
 
         def infer(rows: list[int]) -> list[np.ndarray]:
             return self.model.infer_boxes([batch["image"][i] for i in rows], [boxes_of[i] for i in rows])

@@ -201,6 +201,45 @@ def test_bad_annotations_are_skipped_with_reasons_and_others_survive():
         decode_instances({"segmentation": []}, H, W)
 
 
+def test_numbers_are_json_numbers_so_rescaling_and_decoding_agree():
+    """Numeric text, as some exporters write, is refused with a reason: the downscale (which scales
+    numbers only) passed it on unscaled, and decoding then read it with np.asarray, so the object
+    landed at the unscaled place. A polygon list with a broken part keeps its good parts, scaled."""
+    from operators.geometry.annotations import rescale_annotations
+
+    anns = [
+        _ann([[str(v) for v in _rect(2, 2, 8, 8)]]),
+        _ann([], bbox=["2", "2", "6", "6"]),
+        _ann([_rect(2, 2, 8, 8), None]),
+        _ann([], bbox=[2, 2, True, 6]),
+    ]
+    small = rescale_annotations(anns, (W, H), (W // 2, H // 2))
+    dec = decode_instances(small, H // 2, W // 2)
+    reasons = dict(dec.skipped)
+    assert "non-numeric" in reasons[0] and "four numbers" in reasons[1] and "four numbers" in reasons[3]
+    (poly,) = dec.instances
+    assert poly.ann_index == 2 and poly.area_px == 9  # the 6×6 square at half size
+    np.testing.assert_allclose(poly.bbox_xywh, [1, 1, 3, 3])
+
+
+def test_crowd_flags_and_ids_as_pycocotools_reads_them():
+    """iscrowd true/false/null are read by truth (pycocotools' way), and an `id` that is not an
+    integer (a UUID) is kept as text: it is provenance only, so its type never drops the object."""
+    anns = [
+        _ann([_rect(1, 1, 4, 4)], crowd=False, ann_id="6f1c2a9e-uuid"),
+        _ann([_rect(5, 5, 8, 8)], crowd=None, ann_id=7.0),
+        _ann([_rect(10, 10, 14, 14)], crowd=True),
+        _ann([_rect(1, 10, 4, 14)], crowd=2),
+    ]
+    dec = decode_instances(anns, H, W)
+    assert [(i.ann_index, i.ann_id, i.iscrowd) for i in dec.instances] == [
+        (0, "6f1c2a9e-uuid", False),
+        (1, 7, False),
+        (2, None, True),
+    ]
+    assert dec.skipped == [(3, "iscrowd must be 0 or 1, got 2")]
+
+
 # ---------------------------------------------------------------------------------------------
 # Overlaps, crowds, point labels
 

@@ -159,6 +159,31 @@ def test_depth_input_backend_reads_npy_and_scaled_png_and_checks_size():
     assert "needs depth_scale" in out["error"][3]
 
 
+def test_depth_input_refuses_bad_scales_and_non_numeric_npy_per_image():
+    """A CSV cell "1,000" as depth_scale, or a .npy of strings or records, fails its own image with
+    a reason (it raised out of the stage and stopped the run); "1000" as text is a number."""
+    img = np.zeros((4, 5, 3), np.uint8)
+    png = cv2.imencode(".png", np.full((4, 5), 3000, np.uint16))[1].tobytes()
+
+    def npy(a):
+        buf = io.BytesIO()
+        np.save(buf, a)
+        return buf.getvalue()
+
+    cells = [{"depth_scale": "1000"}, {"depth_scale": "1,000"}, {"depth_scale": -5}, {"depth_scale": True}, {}, {}]
+    data = [png, png, png, png, npy(np.full((4, 5), "x")), npy(np.zeros((4, 5), [("a", "f4"), ("b", "f4")]))]
+    b = _batch(image=[img] * 6, meta=[json.dumps(c) for c in cells], depth_bytes=data)
+    out = build_stage("metric_depth", {"backend": "input", "column": "depth"})(b)
+    assert out["error"][0] == "" and np.allclose(out["depth_metric"][0], 3.0)
+    for i, bad in ((1, "'1,000'"), (2, "-5"), (3, "True")):
+        assert (
+            out["error"][i]
+            == f"metric_depth: depth: depth_scale must be a positive number (raw / scale = metres), got {bad}"
+        )
+    assert out["error"][4] == "metric_depth: depth: the .npy holds <U1, not numbers"
+    assert "the .npy holds [('a', '<f4'), ('b', '<f4')], not numbers" in out["error"][5]
+
+
 def test_fake_gravity_noise_rotates_by_exactly_the_angle():
     g = [0.0, 0.9, 0.3]
     b = _batch(image=[np.zeros((2, 2, 3), np.uint8)], meta=[json.dumps({"g_cam": g})])
@@ -206,6 +231,56 @@ def test_box_masks_stage_fills_boxes_only_annotations_then_lift_uses_them(tmp_pa
         )
         [(_, scene, err)] = list(LiftStage(categories=s.categories).scenes(b2))
         assert err == "" and scene["objects"][0]["box_method"] == "mask_points"
+
+
+def test_box_masks_prompts_only_boxes_the_lift_reads(tmp_path):
+    """A box the lift would skip (three numbers, NaN, negative or zero size, off the image, text)
+    is not prompted: it crashed the job ([x, y, w] unpacked outside any guard), failed the whole
+    image (NaN, negative), or came back with a mask made up at the image border (off-image, zero
+    width). Such boxes stay boxes-only, and the good box of the same image gets its mask."""
+    from pycocotools import mask as mask_utils
+
+    from tests.tiny_models import build_sam
+
+    path = build_sam(tmp_path / "sam")
+    rng = np.random.default_rng(3)
+    image = rng.integers(0, 256, (96, 128, 3), dtype=np.uint8)
+    bad = [[10, 10, 40], [float("nan"), 5, 20, 20], [30, 30, -10, 20], [1000, 1000, 50, 50], [20, 20, 0, 30],
+           ["10", "10", "40", "30"]]  # fmt: skip
+    anns = [{"id": k, "bbox": b, "category_id": 1} for k, b in enumerate(bad)]
+    anns.append({"id": 99, "bbox": [20, 16, 60, 50], "category_id": 1})
+    st = build_stage("box_masks", {"backend": "hf", "model": str(path), "options": {"mask_threshold": -1e9}})
+    seen = []
+    hook = st.model.model.prompt_encoder.register_forward_pre_hook(
+        lambda m, args, kwargs: seen.append(kwargs["input_boxes"].detach().numpy().copy()), with_kwargs=True
+    )
+    try:
+        out = st(_batch(image=[image], annotations=[json.dumps(anns)]))
+    finally:
+        hook.remove()
+    assert out["error"][0] == ""
+    # one prompt, the good box's edges (x − 0.5 … x + w − 0.5) in the 256-px input of a 128-px-wide image
+    assert len(seen) == 1 and seen[0].shape[:2] == (1, 1)
+    np.testing.assert_allclose(seen[0][0, 0], (np.array([19.5, 15.5, 79.5, 65.5]) + 0.5) * 2 - 0.5, atol=1e-4)
+    got = json.loads(out["annotations"][0])
+    assert json.dumps([a["bbox"] for a in got[:-1]]) == json.dumps(bad)  # untouched (NaN != NaN)
+    assert all("mask_source" not in a and not a.get("segmentation") for a in got[:-1])
+    # a threshold below every logit: the random-weight model's mask is never empty
+    assert got[-1]["mask_source"].startswith("hf:")
+    assert mask_utils.decode(got[-1]["segmentation"]).shape == (96, 128)
+
+
+def test_unexpected_errors_stay_with_their_row():
+    """An exception no stage foresaw (here numpy's, from a manifest cell) fails its image with the
+    exception's type and message; the batch's other rows go on."""
+    from operators.stages.base import map_rows
+
+    def one(i):
+        return {"v": float(["1", "1,000", "2"][i])}
+
+    out = map_rows(_batch(image=[np.zeros((2, 2, 3), np.uint8)] * 3), {"v": lambda: np.nan}, one, "metric_depth")
+    assert list(out["error"]) == ["", "metric_depth: ValueError: could not convert string to float: '1,000'", ""]
+    assert out["v"][0] == 1.0 and out["v"][2] == 2.0
 
 
 def test_lift_failures_stay_with_their_row():
