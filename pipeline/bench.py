@@ -419,7 +419,9 @@ def lift_substeps(batch: dict, stage) -> dict[str, tuple[float, float]]:
     instance, _segment = ann_geo.label_pixels(imap, ignore, pixel, table)
     laps.lap("annotations: rasterize + label")
 
-    object_boxes(coord, instance, stage.min_object_points)
+    object_boxes(
+        coord, instance, stage.min_object_points, camera_center=frame.t, pixel_angle_rad=1.0 / min(K[0, 0], K[1, 1])
+    )
     laps.lap("3D boxes (object_boxes)")
 
     frame.record()

@@ -20,10 +20,16 @@ edges, flying pixels between surfaces, a lone bad depth value. Per axis (x, y, z
 sorted and the box keeps the contiguous run of values around the median in which no gap between
 neighbours exceeds
 
-    g = max(gap_frac · spread, gap_k · spread / n, min_gap_m),   spread = q_hi − q_lo
+    g = max(gap_frac · spread, gap_k · spread / n, min_gap_m, pixel_gap_k · footprint),
+    spread = q_hi − q_lo
 
 (q the lo/hi percentiles, default 2nd/98th; n the object's point count), clamped to
 [q_lo − cap · spread, q_hi + cap · spread]. A point outside the run on any axis is dropped.
+footprint is the size of one pixel at the object's distance (the median distance of its points
+from the camera × the angle of one pixel, 1/f), when the caller gives the camera: a surface
+sampled on the pixel grid lies in levels about one footprint apart along any axis, more on a
+slanted one. Without that term a small object's spread-relative g fell below the level spacing:
+a clean 20-row object at 2.5 m (2.3 cm a pixel) kept one row of points and got height 0.
 
 Why this rule and not a plain percentile clip or a median/MAD distance:
 1. A dense, clean object has no gap larger than g, so its box is the exact min/max of its
@@ -36,7 +42,10 @@ Why this rule and not a plain percentile clip or a median/MAD distance:
    form a gap-free run down to the floor, so the height comes out right.
 4. Strays chained to the object by small gaps (a trail of flying pixels) can stretch the box by
    at most cap × spread beyond the percentile core. The gap_k/n term keeps sparse objects
-   (tens of points, whose natural gaps are about spread/n) from being cut apart.
+   (tens of points, whose natural gaps are about spread/n) from being cut apart. The footprint term
+   does the same for small objects on the pixel grid (a few tens of rows or columns, whose
+   points sit in levels one pixel apart, with nothing between), and stays far below the gap
+   to a background 0.3 m or more behind (4 footprints: 9 cm at 2.5 m for f = 110 px).
 
 Objects of fewer than 3 points are not trimmed. When the per-axis runs keep fewer than 3 points
 (a split object), the inliers are the points inside the percentile core on every axis, and all
@@ -369,8 +378,9 @@ class Trim:
 
     lo_pct, hi_pct: percentiles bounding the core; gap_frac: largest allowed gap as a fraction
     of the core's spread; gap_k: the same in units of the mean gap spread / n (for sparse
-    objects); min_gap_m: gaps up to this many metres are never cut; cap: farthest the box may
-    reach beyond the core, as a fraction of the spread.
+    objects); min_gap_m: gaps up to this many metres are never cut; pixel_gap_k: nor gaps up to
+    this many pixel footprints at the object's distance (when object_boxes knows the camera);
+    cap: farthest the box may reach beyond the core, as a fraction of the spread.
     """
 
     lo_pct: float = 2.0
@@ -378,12 +388,13 @@ class Trim:
     gap_frac: float = 0.05
     gap_k: float = 16.0
     min_gap_m: float = 0.02
+    pixel_gap_k: float = 4.0
     cap: float = 0.5
 
     def __post_init__(self) -> None:
         if not (0 <= self.lo_pct < self.hi_pct <= 100):
             raise GeometryError(f"Trim needs 0 ≤ lo_pct < hi_pct ≤ 100, got {self.lo_pct}, {self.hi_pct}")
-        if min(self.gap_frac, self.gap_k, self.min_gap_m, self.cap) < 0:
+        if min(self.gap_frac, self.gap_k, self.min_gap_m, self.pixel_gap_k, self.cap) < 0:
             raise GeometryError(f"Trim parameters must be ≥ 0, got {self}")
 
 
@@ -457,13 +468,26 @@ def _inside(cols, bounds):
     return keep
 
 
-def _trim(cols: np.ndarray, trim: Trim) -> tuple[np.ndarray, np.ndarray]:
-    """(inlier mask (n,) bool, percentile core (2, 3)) of one object's columns cols (3, n) (module doc)."""
+def _trim(cols: np.ndarray, trim: Trim, footprint_m: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """(inlier mask (n,) bool, percentile core (2, 3)) of one object's columns cols (3, n) (module doc);
+    footprint_m: one pixel's size at the object's distance, 0 when unknown."""
+    min_gap = max(trim.min_gap_m, trim.pixel_gap_k * footprint_m)
     # float32 sorts run on SIMD kernels; the order and values equal a float64 sort's, so nothing is lost.
     fences, core = _trim_fences(
-        np.sort(cols, axis=1), trim.lo_pct, trim.hi_pct, trim.gap_frac, trim.gap_k, trim.min_gap_m, trim.cap
+        np.sort(cols, axis=1), trim.lo_pct, trim.hi_pct, trim.gap_frac, trim.gap_k, min_gap, trim.cap
     )
     return _inside(cols, fences), core
+
+
+@_jit
+def _median_range(cols, cx, cy, cz):
+    """Median distance of the points cols (3, n) from (cx, cy, cz), float64."""
+    n = cols.shape[1]
+    d = np.empty(n)
+    for i in range(n):
+        dx, dy, dz = cols[0, i] - cx, cols[1, i] - cy, cols[2, i] - cz
+        d[i] = np.sqrt(dx * dx + dy * dy + dz * dz)
+    return np.median(d)
 
 
 def _float_points(points: np.ndarray) -> np.ndarray:
@@ -568,12 +592,17 @@ def object_boxes(
     instance: np.ndarray,
     min_points: int = 20,
     trim: Trim = Trim(),
+    camera_center: Sequence[float] | None = None,
+    pixel_angle_rad: float | None = None,
 ) -> list[dict]:
     """3D boxes of every instance's points.
 
     points_world: (N, 3) float32 points in the z-up world frame, metres (float64 is kept as is).
     instance: (N,) int instance id per point (−1 = none, ignored). min_points: instances with
     fewer (finite) points get no box. trim: the robust trimming rule (module doc).
+    camera_center (3,) in the world (t of P_world = R·P_cam + t) and pixel_angle_rad (1/f, f the
+    smaller focal length in pixels): with both, gaps of a few pixels' footprint at each object's
+    distance are never cut (Trim.pixel_gap_k); the lift passes them.
 
     Returns one dict per instance id present, sorted by id: `instance`, `n_points` (all its
     points), `n_inliers`, `aabb` {center (3,), size (3,)}, `yaw_box` {center (3,),
@@ -602,6 +631,18 @@ def object_boxes(
     else:
         order, ids, starts, counts = _group_sparse(inst)
     pts = _float_points(pts)
+    if (camera_center is None) != (pixel_angle_rad is None):
+        raise GeometryError("camera_center and pixel_angle_rad go together")
+    if pixel_angle_rad is not None:
+        cc = np.asarray(camera_center, dtype=np.float64).ravel()
+        if (
+            cc.shape != (3,)
+            or not np.all(np.isfinite(cc))
+            or not (np.isfinite(pixel_angle_rad) and pixel_angle_rad > 0)
+        ):
+            raise GeometryError(
+                f"need a finite (3,) camera_center and pixel_angle_rad > 0, got {cc}, {pixel_angle_rad}"
+            )
     out: list[dict] = []
     for iid, s, n in zip(ids.tolist(), starts.tolist(), counts.tolist(), strict=True):
         entry: dict = {
@@ -623,7 +664,8 @@ def object_boxes(
             entry["reason"] = f"only {m} finite points (< min_points={min_points})"
             out.append(entry)
             continue
-        keep, core = _trim(cols, trim)
+        footprint = 0.0 if pixel_angle_rad is None else float(_median_range(cols, *cc)) * pixel_angle_rad
+        keep, core = _trim(cols, trim, footprint)
         k = int(np.count_nonzero(keep))
         if k < 3 <= m:
             # The per-axis runs around the median can fail to overlap on a split object (two

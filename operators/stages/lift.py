@@ -94,7 +94,16 @@ class LiftStage:
             imap, ignore = ann_geo.rasterize(decoded, H, W)
             table = ann_geo.category_index_table(decoded, self.cat_index)
             instance, segment = ann_geo.label_pixels(imap, ignore, res.pixel, table)
-            boxes = {b["instance"]: b for b in object_boxes(res.coord, instance, self.min_object_points)}
+            boxes = {
+                b["instance"]: b
+                for b in object_boxes(
+                    res.coord,
+                    instance,
+                    self.min_object_points,
+                    camera_center=res.world.t,
+                    pixel_angle_rad=1.0 / float(min(K[0, 0], K[1, 1])),
+                )
+            }
             has_depth = res.depth_m > 0  # the kept pixels, for frustum boxes
             for inst in decoded.instances:
                 if inst.iscrowd:

@@ -72,6 +72,33 @@ def test_box_contains_all_inliers_and_outliers_do_not_stretch_it():
     assert loose["aabb"]["size"][0] > 49
 
 
+def test_small_objects_on_the_pixel_grid_keep_their_extent_and_still_lose_bleed():
+    """A clean planar object of R pixel rows at 2.5 m (f = 110.85 px: 2.26 cm a pixel) has its
+    heights in R levels one pixel apart. With fewer than ~21 rows the spread-relative gap fell
+    below that spacing and one row survived (height 0); narrow objects lost their width so.
+    Given the camera, gaps of up to 4 footprints are kept, and bleed 0.3 m behind is still cut."""
+    f, d = 110.85, 2.5
+    step = d / f
+    cam = dict(camera_center=[0.3, 0.0, 0.3], pixel_angle_rad=1 / f)
+    for rows, cols in ((10, 30), (20, 30), (60, 10), (60, 20), (4, 4)):
+        r, c = np.mgrid[0:rows, 0:cols]
+        pts = np.stack([c.ravel() * step, np.full(r.size, d), (rows - 1 - r.ravel()) * step], 1).astype(np.float32)
+        inst = np.zeros(len(pts), np.int32)
+        (bx,) = object_boxes(pts, inst, min_points=1, **cam)
+        assert bx["n_inliers"] == len(pts) and bx["reason"] is None, (rows, cols)
+        np.testing.assert_allclose(bx["aabb"]["size"], [(cols - 1) * step, 0, (rows - 1) * step], atol=1e-6)
+        if rows == 20:
+            (old,) = object_boxes(pts, inst, min_points=1)  # without the camera: the old collapse
+            assert old["height_m"] == 0
+            bleed = pts[: cols * 5] + np.float32([0, 0.3, 0])  # the top 5 rows seen again 0.3 m behind
+            (cut,) = object_boxes(np.vstack([pts, bleed]), np.zeros(len(pts) + len(bleed), np.int32), **cam)
+            assert cut["n_inliers"] == len(pts) and cut["aabb"]["size"][1] == 0
+    with pytest.raises(GeometryError, match="go together"):
+        object_boxes(pts, inst, camera_center=[0, 0, 0])
+    with pytest.raises(GeometryError, match="pixel_angle_rad > 0"):
+        object_boxes(pts, inst, camera_center=[0, 0, 0], pixel_angle_rad=0.0)
+
+
 def test_trail_of_chained_strays_is_capped():
     rng = np.random.default_rng(RNG_SEED)
     clean = _uniform_box(rng, 4000, [0, 0, 0], [1.0, 1.0, 1.0])

@@ -109,6 +109,21 @@ def test_object_heights_within_1_percent_and_boxes_contain_objects():
         assert np.all(seg == cat_names.index(obj["category"]))
 
 
+def test_small_objects_keep_their_height():
+    """The same room at 96 × 72: the objects span 8-25 pixel rows. Their points sit in levels one
+    pixel footprint apart, which the spread-relative gap rule alone read as gaps: the table came
+    out 2 mm tall (and 0.75 m at 128 px wide). Within two footprints at each object's distance."""
+    s = _scene(width=96, height=72)
+    scene = _lift_scene(s, s.coco_annotations())
+    assert len(scene["objects"]) == 3
+    f = min(s.K[0, 0], s.K[1, 1])
+    cam = np.asarray(scene["camera"]["t"])  # the camera centre in the world
+    for obj in scene["objects"]:
+        truth = OBJECTS[obj["annotation_id"] - 1]
+        distance = np.linalg.norm(truth.corners_world().mean(0)[:2] - cam[:2])
+        assert obj["reason"] is None and obj["height_m"] == pytest.approx(truth.height_m, abs=2 * distance / f), obj
+
+
 def test_boxes_only_annotations_get_frustum_boxes():
     s = _scene()
     scene = _lift_scene(s, s.coco_annotations(boxes_only=True))
