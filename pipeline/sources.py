@@ -241,7 +241,7 @@ def coco_rows(src: CocoSource, storage_options: dict | None = None) -> SourceRow
         except TypeError:  # unhashable id
             anns = []
         row["annotations"] = json.dumps(anns)
-        row["meta"] = json.dumps(meta)
+        row["meta"] = json.dumps(meta, default=_json_cell)
         rows.append(row)
     out = SourceRows(_table(rows), categories)
     out.orphan_annotations = orphans  # type: ignore[attr-defined]
@@ -259,7 +259,10 @@ def _read_manifest(path: str, storage_options: dict | None) -> list[dict]:
         import pyarrow.parquet as pq
 
         return pq.read_table(io.BytesIO(raw)).to_pylist()
-    text = raw.decode("utf-8")
+    try:
+        text = raw.decode("utf-8-sig")  # a leading BOM (Excel's "CSV UTF-8") is not part of the header
+    except UnicodeDecodeError as e:
+        raise SourceError(f"source.path: {path} is not UTF-8 text ({e})") from None
     if low.endswith(".csv"):
         return list(csv.DictReader(io.StringIO(text)))
     if low.endswith(".json"):
@@ -275,6 +278,26 @@ def _read_manifest(path: str, storage_options: dict | None) -> list[dict]:
             except json.JSONDecodeError as e:
                 raise SourceError(f"source.path: line {n} is not valid JSON ({e})") from None
     return rows
+
+
+def _json_cell(v: object):
+    """Extra manifest columns that JSON has no type for, as Parquet gives them: dates and times as
+    ISO text, decimals as numbers, numpy scalars and arrays as their values. Binary cells (bytes)
+    are not carried (null): the rows travel through every stage, and no stage reads them."""
+    import datetime
+    import decimal
+
+    if isinstance(v, (datetime.datetime, datetime.date, datetime.time)):
+        return v.isoformat()
+    if isinstance(v, datetime.timedelta):
+        return v.total_seconds()
+    if isinstance(v, decimal.Decimal):
+        return float(v)
+    if isinstance(v, (bytes, bytearray, memoryview)):
+        return None
+    if hasattr(v, "tolist"):  # numpy scalars and arrays
+        return v.tolist()
+    return str(v)
 
 
 def manifest_rows(src: ManifestSource, storage_options: dict | None = None) -> SourceRows:
@@ -326,7 +349,7 @@ def manifest_rows(src: ManifestSource, storage_options: dict | None = None) -> S
         row["annotations"] = anns
         if problem:
             row["error"] = row.get("error") or f"source: column `annotations` {problem}"
-        row["meta"] = json.dumps(meta)
+        row["meta"] = json.dumps(meta, default=_json_cell)
         rows.append(row)
     categories: list[dict] = []
     if src.categories:

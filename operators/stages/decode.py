@@ -37,7 +37,7 @@ def decode_image(data: bytes, max_pixels: int = DEFAULT_MAX_PIXELS) -> tuple[np.
             im.load()
         orientation = int(tags.get("Orientation", 1) or 1)
         im = ImageOps.exif_transpose(im)
-        rgb = np.asarray(im.convert("RGB"))
+        rgb = _to_rgb8(im)
     except RowError:
         raise
     except Image.DecompressionBombError as e:  # a check of Pillow's outside the guard above: this row's error
@@ -49,6 +49,25 @@ def decode_image(data: bytes, max_pixels: int = DEFAULT_MAX_PIXELS) -> tuple[np.
     if rgb.ndim != 3 or rgb.shape[0] < 2 or rgb.shape[1] < 2:
         raise RowError(f"image too small to lift: {rgb.shape[1]}x{rgb.shape[0]}")
     return np.ascontiguousarray(rgb), orientation, {k: v for k, v in tags.items() if _jsonable(v)}
+
+
+def _to_rgb8(im: Image.Image) -> np.ndarray:
+    """(H, W, 3) uint8 RGB of a decoded image. Pillow's convert("RGB") clips the wide grey modes
+    to 0..255 instead of scaling them (a 16-bit greyscale PNG or TIFF came out white, a float TIFF
+    black), so those are scaled here: 16-bit (I;16*, and I holding values up to 65535) by 1/257,
+    float (F) from [0, 1] when its values lie there (else taken as 0..255), NaN as 0."""
+    if im.mode.startswith("I;16") or im.mode in ("I", "F"):
+        a = np.asarray(im)
+        if a.dtype.kind == "f":
+            a = np.nan_to_num(a.astype(np.float64), nan=0.0, posinf=255.0, neginf=0.0)
+            finite_max = float(a.max(initial=0.0))
+            g = np.clip(a * 255.0 if finite_max <= 1.0 else a, 0, 255)
+        else:
+            a = a.astype(np.int64)
+            g = np.clip(a, 0, 65535) / 257.0 if im.mode.startswith("I;16") or a.max(initial=0) > 255 else a
+        grey = np.rint(np.clip(g, 0, 255)).astype(np.uint8)
+        return np.repeat(grey[..., None], 3, axis=2)
+    return np.asarray(im.convert("RGB"))
 
 
 _PIL_LIMIT_LOCK = threading.Lock()

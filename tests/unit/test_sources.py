@@ -82,6 +82,51 @@ def test_manifest_bad_K_or_g_cam_cell_fails_only_its_row(tmp_path):
     assert t[2]["error"].startswith("source: column `g_cam` is not valid JSON") and "'up'" in t[2]["error"]
 
 
+def test_manifest_with_a_byte_order_mark(tmp_path):
+    """Excel's "CSV UTF-8" starts with a BOM: the first header was read as '\ufeffimage' (the run
+    refused: no row has an `image`) or '\ufeffimage_id' (the ids silently fell back to paths)."""
+    (tmp_path / "m.csv").write_bytes(b"\xef\xbb\xbfimage_id,image\nframe_0,a.png\n")
+    (tmp_path / "m.jsonl").write_bytes(b'\xef\xbb\xbf{"image": "a.png"}\n')
+    (tmp_path / "bad.csv").write_bytes(b"image\n\xff\xfe.png\n")
+    (row,) = manifest_rows(ManifestSource(path=str(tmp_path / "m.csv"))).table.to_pylist()
+    assert row["image_id"] == "frame_0" and row["uri"].endswith("/a.png")
+    (row,) = manifest_rows(ManifestSource(path=str(tmp_path / "m.jsonl"))).table.to_pylist()
+    assert row["image_id"] == "m/a.png"
+    with pytest.raises(SourceError, match="is not UTF-8 text"):
+        manifest_rows(ManifestSource(path=str(tmp_path / "bad.csv")))
+
+
+def test_parquet_manifest_extra_columns_of_any_type(tmp_path):
+    """Timestamps, decimals and binary cells in extra columns (a `captured_at`, say) crashed the
+    start with a JSON TypeError: dates become ISO text, decimals numbers, binary is not carried."""
+    import datetime
+    import decimal
+
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    t = pa.table(
+        {
+            "image": ["a.png"],
+            "captured_at": [datetime.datetime(2024, 5, 1, 12, 30)],
+            "day": [datetime.date(2024, 5, 1)],
+            "price": pa.array([decimal.Decimal("1.25")], pa.decimal128(5, 2)),
+            "thumb": [b"\x89PNG..."],
+            "tags": [["a", "b"]],
+        }
+    )
+    pq.write_table(t, tmp_path / "m.parquet")
+    (row,) = manifest_rows(ManifestSource(path=str(tmp_path / "m.parquet"))).table.to_pylist()
+    assert row["error"] == ""
+    assert json.loads(row["meta"]) == {
+        "captured_at": "2024-05-01T12:30:00",
+        "day": "2024-05-01",
+        "price": 1.25,
+        "thumb": None,
+        "tags": ["a", "b"],
+    }
+
+
 def test_manifest_boxes_3d_and_K_alt_text_cells_are_json(tmp_path):
     # A CSV ground-truth manifest (`lift3d eval --gt x.csv`) spells every list as text.
     box = {"annotation": 0, "corners_cam": [[0.0, 0.0, 1.0]] * 8}

@@ -65,6 +65,36 @@ def test_decode_handles_odd_images_and_rejects_bad_ones_per_row():
     assert "image_bytes" not in out
 
 
+def test_decode_scales_wide_grey_modes_to_8_bit():
+    """16-bit greyscale PNG/TIFF (Pillow's I;16 and I) and float TIFF (F) keep their picture:
+    Pillow's convert("RGB") clipped them, white for 16-bit and black for float."""
+    from operators.stages.decode import decode_image
+
+    ramp8 = (np.arange(48 * 64).reshape(48, 64) % 256).astype(np.uint8)
+
+    def encoded(arr, fmt):
+        buf = io.BytesIO()
+        Image.fromarray(arr).save(buf, fmt)
+        return buf.getvalue()
+
+    for arr, fmt in (
+        (ramp8.astype(np.uint16) * 257, "PNG"),
+        (ramp8.astype(np.uint16) * 257, "TIFF"),
+        (ramp8.astype(np.int32) * 257, "TIFF"),
+        (ramp8.astype(np.float32) / 255, "TIFF"),
+        (ramp8.astype(np.float32), "TIFF"),
+        (ramp8, "PNG"),
+    ):
+        rgb, _, _ = decode_image(encoded(arr, fmt))
+        assert rgb.shape == (48, 64, 3) and rgb.dtype == np.uint8, (arr.dtype, fmt)
+        np.testing.assert_array_equal(rgb[..., 0], ramp8, err_msg=f"{arr.dtype} {fmt}")
+        assert (rgb == rgb[..., :1]).all()
+    nan = ramp8.astype(np.float32) / 255
+    nan[0, :5] = np.nan
+    rgb, _, _ = decode_image(encoded(nan, "TIFF"))
+    assert (rgb[0, :5] == 0).all() and (rgb[1:, :, 0] == ramp8[1:]).all()
+
+
 def test_decode_applies_exif_orientation():
     rgb = np.zeros((20, 40, 3), np.uint8)
     rgb[:, :5] = 255  # a white band on the left of the stored image
