@@ -410,6 +410,72 @@ def rescale_annotations(anns: list, src_wh: Sequence[int], dst_wh: Sequence[int]
     return out
 
 
+def _oriented_xy(values: object, orientation: int, w: int, h: int) -> list[float] | None:
+    """A flat [x0, y0, x1, …] list of numbers in a raw W×H image moved as EXIF `orientation`
+    turns that image upright (COCO's continuous coordinates); None when it is not such a list."""
+    if not isinstance(values, (list, tuple)) or len(values) % 2 or not all(_is_number(v) for v in values):
+        return None
+    x, y = np.asarray(values[0::2], np.float64), np.asarray(values[1::2], np.float64)
+    u, v = {
+        2: (w - x, y),
+        3: (w - x, h - y),
+        4: (x, h - y),
+        5: (y, x),
+        6: (h - y, x),
+        7: (h - y, w - x),
+        8: (y, w - x),
+    }[orientation]
+    return np.stack([u, v], axis=1).ravel().tolist()
+
+
+def _oriented_mask(mask: np.ndarray, orientation: int) -> np.ndarray:
+    """A raw (H, W) mask turned upright as Pillow's exif_transpose turns the image."""
+    return {
+        2: lambda m: m[:, ::-1],
+        3: lambda m: m[::-1, ::-1],
+        4: lambda m: m[::-1],
+        5: lambda m: m.T,
+        6: lambda m: np.rot90(m, -1),
+        7: lambda m: np.rot90(m, 2).T,
+        8: lambda m: np.rot90(m, 1),
+    }[orientation](mask)
+
+
+def orient_annotations(anns: list, raw_wh: Sequence[int], orientation: int) -> list:
+    """One image's COCO annotations, made on the raw stored pixels (raw_wh = (W, H)), moved to the
+    upright image that EXIF `orientation` (2-8; 1 = as stored) gives: boxes (their corners' min/max),
+    polygons (each vertex) and RLE masks of the raw size (turned with the image). As
+    rescale_annotations, entries this cannot read are passed on for decode_instances to judge."""
+    if orientation not in range(2, 9):
+        return list(anns)
+    w, h = int(raw_wh[0]), int(raw_wh[1])
+    out = []
+    for ann in anns:
+        if not isinstance(ann, Mapping):
+            out.append(ann)
+            continue
+        a = dict(ann)
+        box = a.get("bbox")
+        if isinstance(box, (list, tuple)) and len(box) == 4 and all(_is_number(v) for v in box):
+            x, y, bw, bh = (float(v) for v in box)
+            c = _oriented_xy([x, y, x + bw, y + bh], orientation, w, h)
+            a["bbox"] = [min(c[0], c[2]), min(c[1], c[3]), abs(c[2] - c[0]), abs(c[3] - c[1])]
+        seg = a.get("segmentation")
+        if isinstance(seg, (list, tuple)) and seg:
+            polys = [seg] if all(_is_number(p) for p in seg) else seg
+            a["segmentation"] = [q if (q := _oriented_xy(p, orientation, w, h)) is not None else p for p in polys]
+        elif isinstance(seg, Mapping) and list(seg.get("size") or []) == [h, w]:
+            try:
+                mask = _rle_dict_to_mask(dict(seg), h, w)
+            except (_Skip, TypeError, ValueError):
+                mask = None
+            if mask is not None:
+                rle = mask_utils.encode(np.asfortranarray(_oriented_mask(mask, orientation).astype(np.uint8)))
+                a["segmentation"] = {"size": list(rle["size"]), "counts": rle["counts"].decode("ascii")}
+        out.append(a)
+    return out
+
+
 def _scaled_xy(values: object, sx: float, sy: float) -> list[float] | None:
     """[x0·sx, y0·sy, x1·sx, …] of a flat list of numbers; None when it is not one."""
     if not isinstance(values, (list, tuple)) or not all(_is_number(v) for v in values):

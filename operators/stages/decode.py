@@ -12,7 +12,7 @@ import cv2
 import numpy as np
 from PIL import Image, ImageOps, UnidentifiedImageError
 
-from operators.stages.base import PLACEHOLDER, RowError, map_rows, require
+from operators.stages.base import PLACEHOLDER, RowError, map_rows, meta_of, require
 
 DEFAULT_MAX_PIXELS = 100_000_000
 
@@ -116,9 +116,15 @@ class DecodeStage:
     def __call__(self, batch: dict) -> dict:
         require(batch, ["image_bytes"], "decode")
 
+        has_anns = "annotations" in batch
+        if has_anns:
+            batch["annotations"] = np.asarray(batch["annotations"], dtype=object)
+
         def one(i: int) -> dict:
             rgb, orientation, tags = decode_image(batch["image_bytes"][i], self.max_pixels)
             wh = (rgb.shape[1], rgb.shape[0])
+            if has_anns and batch["annotations"][i]:
+                batch["annotations"][i] = _to_image_frame(batch["annotations"][i], meta_of(batch, i), wh, orientation)
             if self.resize_above_pixels:
                 rgb, wh = downscale(rgb, self.resize_above_pixels)
             return {"image": rgb, "exif": json.dumps(tags), "decoded_wh": np.array(wh, np.int64)}
@@ -127,14 +133,55 @@ class DecodeStage:
         batch = map_rows(batch, outputs, one, "decode")
         batch["exif"] = batch["exif"].astype(object)
         del batch["image_bytes"]
-        if "annotations" in batch:
-            batch["annotations"] = np.asarray(batch["annotations"], dtype=object)
+        if has_anns:
             for i, img in enumerate(batch["image"]):
                 wh = (img.shape[1], img.shape[0]) if getattr(img, "ndim", 0) == 3 else None
                 src = tuple(int(v) for v in batch["decoded_wh"][i])
                 if wh is not None and src != wh and src[0] > 0 and batch["annotations"][i]:
                     batch["annotations"][i] = _rescaled(batch["annotations"][i], src, wh)
         return batch
+
+
+ASPECT_TOLERANCE = 0.01
+"""Relative aspect-ratio difference up to which a COCO `images` entry's size and the decoded
+file's are taken for one image at two resolutions (a resized copy of a dataset)."""
+
+
+def _to_image_frame(text: str, meta: dict, wh: tuple[int, int], orientation: int) -> str:
+    """A row's annotations moved into the pixels of its decoded, upright image (size wh), when its
+    source states the size they were made on (a COCO `images` entry's width and height):
+
+    - that size is the upright image's: as they are;
+    - it is the stored size of an image that EXIF turns a quarter (orientations 5-8: width and
+      height swap): made on the raw pixels, so turned with the image (orient_annotations).
+      Orientations 2-4 keep the size, so nothing tells their frames apart: the upright one is
+      assumed, as by viewers and detectron2's loader;
+    - the same aspect ratio (within ASPECT_TOLERANCE): a resized copy, so scaled;
+    - anything else: RowError, since the annotations would land in the wrong place.
+    Sources that state no size (manifests) are taken to annotate the upright image."""
+    w0, h0 = meta.get("width"), meta.get("height")
+    if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and v > 0 and v == int(v) for v in (w0, h0)):
+        return text  # no size stated (or not a size): nothing to check against
+    w0, h0 = int(w0), int(h0)
+    if (w0, h0) == tuple(wh):
+        return text
+    from operators.geometry.annotations import orient_annotations
+
+    try:
+        anns = json.loads(text)
+    except (TypeError, ValueError):
+        return text  # the lift stage reports it
+    if not isinstance(anns, list):
+        return text
+    if orientation in (5, 6, 7, 8) and (h0, w0) == wh:
+        return json.dumps(orient_annotations(anns, (w0, h0), orientation))
+    if abs((w0 / h0) / (wh[0] / wh[1]) - 1) <= ASPECT_TOLERANCE:
+        return _rescaled(text, (w0, h0), wh)
+    raise RowError(
+        f"the source gives this image as {w0}x{h0}, but the file decodes to {wh[0]}x{wh[1]}"
+        + (f" (EXIF orientation {orientation})" if orientation != 1 else "")
+        + ": its annotations would land in the wrong place"
+    )
 
 
 def _rescaled(text: str, src_wh: tuple[int, int], dst_wh: tuple[int, int]) -> str:

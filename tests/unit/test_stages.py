@@ -109,6 +109,75 @@ def test_decode_applies_exif_orientation():
     assert json.loads(out["exif"][0])["Orientation"] == 6
 
 
+@pytest.mark.parametrize("orientation", range(1, 9))
+def test_annotations_of_the_stored_pixels_turn_with_an_exif_rotated_image(orientation):
+    """A COCO `images` entry gives the stored size (64x48); EXIF turns the photo upright. For the
+    quarter turns (5-8, width and height swap) the annotations were made on the stored pixels and
+    now turn with it: box, polygon and RLE land on the bright patch in the upright image (they
+    were applied unturned, or the RLE refused). Orientations 1-4 keep the size and the frame."""
+    from pycocotools import mask as mask_utils
+
+    from operators.geometry.annotations import decode_instances
+
+    raw = np.full((48, 64, 3), 20, np.uint8)
+    raw[6:18, 40:58] = 235  # rows 6-17, cols 40-57 of the stored image
+    img = Image.fromarray(raw)
+    exif = img.getexif()
+    exif[0x0112] = orientation
+    data = _jpeg(img, exif=exif.tobytes(), quality=98)
+    patch = np.zeros((48, 64), bool)
+    patch[6:18, 40:58] = True
+    poly = [40, 6, 58, 6, 58, 18, 40, 18]  # COCO continuous coordinates of the patch
+    rle = mask_utils.encode(np.asfortranarray(patch.astype(np.uint8)))
+    anns = [
+        {"id": 1, "category_id": 1, "bbox": [40, 6, 18, 12], "segmentation": [poly]},
+        {"id": 2, "category_id": 1, "bbox": [40, 6, 18, 12],
+         "segmentation": {"size": [48, 64], "counts": rle["counts"].decode()}},
+        {"id": 3, "category_id": 1, "bbox": [40, 6, 18, 12]},
+    ]  # fmt: skip
+    meta = json.dumps({"width": 64, "height": 48, "file_name": "a.jpg"})
+    out = DecodeStage()(_batch(image_bytes=[data], annotations=[json.dumps(anns)], meta=[meta]))
+    assert out["error"][0] == ""
+    if orientation in (2, 3, 4):  # the same size either way: taken as made on the upright image
+        assert json.loads(out["annotations"][0]) == anns
+        return
+    up = out["image"][0]
+    bright = up[..., 0] > 128
+    assert bright.sum() == 12 * 18
+    H, W = bright.shape
+    dec = decode_instances(json.loads(out["annotations"][0]), H, W)
+    assert dec.skipped == []
+    for inst in dec.instances[:2]:
+        np.testing.assert_array_equal(inst.mask, bright)
+    rows, cols = np.nonzero(bright)
+    x0, y0 = cols.min(), rows.min()
+    for inst in dec.instances:
+        np.testing.assert_allclose(inst.bbox_xywh, [x0, y0, cols.max() + 1 - x0, rows.max() + 1 - y0])
+
+
+def test_annotations_for_another_image_size_are_scaled_or_refused():
+    """A COCO entry's size against the decoded file's: the same aspect ratio is a resized copy of
+    the dataset (scaled); another one fails the image, naming both sizes (they were applied as they
+    were, landing in the wrong place)."""
+    from operators.geometry.annotations import decode_instances
+
+    data = _jpeg(Image.fromarray(np.zeros((48, 64, 3), np.uint8)), quality=90)
+    anns = json.dumps(
+        [{"id": 1, "category_id": 1, "bbox": [0, 0, 64, 48], "segmentation": [[0, 0, 128, 0, 128, 96, 0, 96]]}]
+    )
+    metas = [{"width": 128, "height": 96}, {"width": 100, "height": 96}, {"width": 64.0, "height": 48.0}, {}]
+    b = _batch(image_bytes=[data] * 4, annotations=[anns] * 4, meta=[json.dumps(m) for m in metas])
+    out = DecodeStage()(b)
+    assert out["error"][0] == "" and out["error"][2] == "" and out["error"][3] == ""
+    (inst,) = decode_instances(json.loads(out["annotations"][0]), 48, 64).instances
+    np.testing.assert_allclose(inst.bbox_xywh, [0, 0, 32, 24])
+    assert inst.mask.all()
+    assert out["error"][1] == (
+        "decode: the source gives this image as 100x96, but the file decodes to 64x48: its annotations would land in "
+        "the wrong place"
+    )
+
+
 @pytest.mark.parametrize("extra", [{}, {"FocalLengthIn35mmFilm": 35}])
 @pytest.mark.parametrize("resize", [None, 400_000])
 def test_exif_intrinsics_of_a_rotated_photo_are_those_of_the_upright_image(shared_data, extra, resize):
