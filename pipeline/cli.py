@@ -166,6 +166,14 @@ def submit(
         raise typer.Exit(1)
 
 
+_ESCAPES = str.maketrans({"\\": "\\\\", "\t": "\\t", "\n": "\\n", "\r": "\\r"})
+
+
+def _field(text: object) -> str:
+    """One field of a tab-separated line: a file name may hold a tab or a newline."""
+    return str(text).translate(_ESCAPES)
+
+
 @app.command(short_help="Done / failed / remaining counts of a root, its last run.")
 def status(
     root: str = typer.Argument(
@@ -176,7 +184,10 @@ def status(
     ),
     as_json: bool = typer.Option(False, "--json", help="Print JSON."),
     failed: bool = typer.Option(
-        False, "--failed", help="List every failed image: its id and reason, tab-separated, one a line."
+        False,
+        "--failed",
+        help="List every failed image: its id and reason, tab-separated, one a line (a backslash, tab, "
+        "newline or carriage return inside either is written \\\\, \\t, \\n, \\r).",
     ),
 ) -> None:
     """Done / failed (by kind of reason) / remaining counts of an output root, its last run and rate."""
@@ -186,7 +197,7 @@ def status(
         root, storage_options = _output_root(root)
         if failed:
             for image_id, reason in runner.failed_images(root, storage_options).items():
-                typer.echo(f"{image_id}\t{reason}")
+                typer.echo(f"{_field(image_id)}\t{_field(reason)}")
             return
         st = runner.status(root, storage_options)
     except (ConfigError, ValueError) as e:

@@ -309,7 +309,10 @@ def test_status_reads_the_journal_groups_reasons_and_lists_failures(demo, tmp_pa
     _journal(root, "feedfacefeedface", 5000.0, ("finished", 8, 3, 4.0))  # --force-config with another one
     failed = [
         {"image_id": f"d/{k}", "status": "failed", "reason": f"fetch: missing file /data/img_{k}.jpg"} for k in range(3)
-    ] + [{"image_id": "d/z", "status": "failed", "reason": "decode: cannot identify image file <_io.BytesIO object>"}]
+    ] + [
+        {"image_id": "d/z", "status": "failed", "reason": "decode: cannot identify image file <_io.BytesIO object>"},
+        {"image_id": "d/a\tb\nc.jpg", "status": "failed", "reason": "lift: C:\\x\n"},
+    ]
     CommitLog(root).commit(batch_key(["d/0"]), failed + [{"image_id": "d/ok", "status": "ok"}])
     st = runner.status(str(tmp_path / "out"))
     assert st["last_run"]["outcome"] == "finished" and st["runs"] == 2
@@ -323,7 +326,10 @@ def test_status_reads_the_journal_groups_reasons_and_lists_failures(demo, tmp_pa
     assert "written with more than one config" in res.output
     listed = CliRunner().invoke(app, ["status", str(tmp_path / "out"), "--failed"])
     lines = listed.output.splitlines()
-    assert lines[0] == "d/0\tfetch: missing file /data/img_0.jpg" and len(lines) == 4
+    assert lines[0] == "d/0\tfetch: missing file /data/img_0.jpg" and len(lines) == 5
+    # one line and two fields per image, whatever its name holds (escaped as \t, \n, \\)
+    assert all(len(line.split("\t")) == 2 for line in lines)
+    assert "d/a\\tb\\nc.jpg\tlift: C:\\\\x\\n" in lines
 
 
 def test_failure_reasons_drop_object_addresses():
