@@ -14,7 +14,42 @@ import typer
 
 from pipeline.config import ConfigError, config_hash, load_config
 
+_STORE_MODULES = ("botocore", "aiobotocore", "s3fs", "gcsfs", "adlfs", "aiohttp", "google.auth", "azure")
+STORE_HINT = (
+    "S3: credentials from AWS_ACCESS_KEY_ID/AWS_SECRET_ACCESS_KEY, ~/.aws or an instance role, or the "
+    "config's storage_options {key, secret}; an S3-compatible server also needs AWS_ENDPOINT_URL or "
+    "storage_options.client_kwargs.endpoint_url (for status/report/export, pass the run's config YAML)"
+)
+
+
+def storage_error(e: BaseException) -> str | None:
+    """One line for an object-store failure (no credentials, endpoint unreachable, access denied):
+    botocore's and the fsspec backends' exceptions are not OSError, so they escaped every command as
+    a 100-line traceback, and s3fs's PermissionError('Forbidden') named no cause. None for any
+    other exception."""
+    stores = {m.split(".")[0] for m in _STORE_MODULES}
+    if not any((type(x).__module__ or "").split(".")[0] in stores for x in (e, e.__cause__) if x is not None):
+        return None
+    lines = str(e).strip().splitlines()
+    return f"object store error: {type(e).__name__}: {lines[0] if lines else ''} ({STORE_HINT})"
+
+
+class _Commands(typer.core.TyperGroup):
+    """Every command ends an object-store failure with one line and exit 1 (storage_error)."""
+
+    def invoke(self, ctx):
+        try:
+            return super().invoke(ctx)
+        except Exception as e:
+            msg = storage_error(e)
+            if msg is None:
+                raise
+            typer.echo(msg, err=True)
+            raise typer.Exit(1) from None
+
+
 app = typer.Typer(
+    cls=_Commands,
     help=(
         "lift3d: lift 2D image datasets into metric, gravity-aligned 3D scenes with their "
         "annotations, on Ray. Start with `lift3d demo`, then `lift3d run CONFIG`."
@@ -107,7 +142,12 @@ def run(
     _quiet_ray_data()
     try:
         summary = runner.run(
-            cfg, retry_failed=retry_failed, force_config=force_config, address=address, progress=progress
+            cfg,
+            retry_failed=retry_failed,
+            force_config=force_config,
+            address=address,
+            progress=progress,
+            warn=lambda text: typer.echo(text, err=True),
         )
     except runner.Interrupted as e:
         _quiet_shutdown()
@@ -121,7 +161,7 @@ def run(
     except (ConfigError, ValueError, runner.StallError) as e:
         _fail(str(e), code=1 if isinstance(e, runner.StallError) else 2)
     except OSError as e:  # the output root or the source cannot be read or written (permissions, disk full)
-        _fail(f"{type(e).__name__}: {e}", code=1)
+        _fail(storage_error(e) or f"{type(e).__name__}: {e}", code=1)
     typer.echo(summary.line())
     kinds = list(runner.reason_kinds(summary.failures.elements()).items())
     for kind, k in kinds[:10]:
@@ -203,7 +243,7 @@ def status(
     except (ConfigError, ValueError) as e:
         _fail(str(e))
     except OSError as e:
-        _fail(f"{type(e).__name__}: {e}", code=1)
+        _fail(storage_error(e) or f"{type(e).__name__}: {e}", code=1)
     if as_json:
         typer.echo(json.dumps(st, indent=2))
         return
@@ -292,7 +332,7 @@ def export_(
     except (ConfigError, ValueError) as e:  # ExportError is a ValueError
         _fail(str(e))
     except OSError as e:  # the root or OUT cannot be read or written (permissions, disk full)
-        _fail(f"{type(e).__name__}: {e}", code=1)
+        _fail(storage_error(e) or f"{type(e).__name__}: {e}", code=1)
     typer.echo(summary.line())
     typer.echo(f"  labels from {summary.labels_source} -> labels.json")
     for note in summary.notes:
@@ -356,7 +396,7 @@ def report_(
     except (ConfigError, ValueError) as e:
         _fail(str(e))
     except OSError as e:
-        _fail(f"{type(e).__name__}: {e}", code=1)
+        _fail(storage_error(e) or f"{type(e).__name__}: {e}", code=1)
     typer.echo(format_report(rep))
     if json_out is not None:
         json_out.write_text(json.dumps(rep, indent=1) + "\n")
@@ -373,7 +413,11 @@ def validate(
         cfg = load_config(config, set_)
     except ConfigError as e:
         _fail(str(e))
-    typer.echo(json.dumps(cfg.model_dump(mode="json"), indent=2))
+    from pipeline.storage import without_secrets
+
+    doc = cfg.model_dump(mode="json")
+    doc["storage_options"] = without_secrets(doc["storage_options"], mask="***")  # a terminal is shared too
+    typer.echo(json.dumps(doc, indent=2))
     typer.echo(f"config hash: {config_hash(cfg)}")
 
 

@@ -35,7 +35,7 @@ from pipeline.config import (
     with_absolute_paths,
 )
 from pipeline.sources import SourceError, check_categories, load_source
-from pipeline.storage import open_root
+from pipeline.storage import open_root, without_secrets
 from pipeline.writer import (
     CATEGORIES_FILE,
     INDEX_DIR,
@@ -68,11 +68,14 @@ class RunSummary:
     failures: Counter = field(default_factory=Counter)
     wall_s: float = 0.0
     skipped_failed: int = 0  # of skipped_done: images recorded as failed by an earlier run
+    done_elsewhere: int = 0  # of skipped_done: committed by another driver while this run lifted them
 
     def line(self) -> str:
         rate = self.ok / self.wall_s if self.wall_s > 0 else 0.0
         n = self.skipped_failed
         earlier = f", {n} of them failed before (--retry-failed re-runs them)" if n else ""
+        if self.done_elsewhere:
+            earlier += f", {self.done_elsewhere} of them committed meanwhile by another run on this root"
         return (
             f"lifted {self.ok} scene(s), {self.failed} failed, {self.skipped_done} already done{earlier} "
             f"(of {self.total} in the source) in {self.wall_s:.1f}s ({rate:.1f} images/s) → {self.output}"
@@ -298,13 +301,7 @@ def _lift_write(
     if root.exists(marker):
         # Ray re-ran a task that had already committed (its worker died after the marker): the first
         # commit stands, so report it rather than rewrite scenes and the index part it lists.
-        done = log.read_table(paths=[marker]).to_pydict()
-        by_id = dict(zip(done["image_id"], zip(done["status"], done["reason"], strict=True), strict=True))
-        return {
-            "image_id": np.array(ids, dtype=object),
-            "status": np.array([by_id[i][0] for i in ids], dtype=object),
-            "reason": np.array([by_id[i][1] or "" for i in ids], dtype=object),
-        }
+        return _committed_result(log, marker, ids, elsewhere=False)
     kwargs = dict(lift_kwargs)
     kwargs["filters"] = FilterConfig(**kwargs.pop("filters"))
     stage = LiftStage(**kwargs)
@@ -327,11 +324,28 @@ def _lift_write(
         # Every image failed. An attempt at this same batch killed before its marker may have left
         # a part under this key, which the marker written now would make count (read_index).
         root.remove_many([index_part_path(key)])
-    log.commit(key, records)
+    if not log.commit(key, records):
+        # The marker appeared while this task lifted the batch: another driver on this root (the
+        # same config, so the same batches) committed it first. Its commit stands; these images
+        # count as done elsewhere, not as lifted by this run.
+        return _committed_result(log, marker, ids, elsewhere=True)
     return {
         "image_id": np.array(ids, dtype=object),
         "status": np.array([r["status"] for r in records], dtype=object),
         "reason": np.array([r["reason"] or "" for r in records], dtype=object),
+        "elsewhere": np.zeros(len(ids), dtype=bool),
+    }
+
+
+def _committed_result(log: CommitLog, marker: str, ids: list[str], elsewhere: bool) -> dict:
+    """A write task's result read from its batch's existing marker."""
+    done = log.read_table(paths=[marker]).to_pydict()
+    by_id = dict(zip(done["image_id"], zip(done["status"], done["reason"], strict=True), strict=True))
+    return {
+        "image_id": np.array(ids, dtype=object),
+        "status": np.array([by_id[i][0] for i in ids], dtype=object),
+        "reason": np.array([by_id[i][1] or "" for i in ids], dtype=object),
+        "elsewhere": np.full(len(ids), elsewhere, dtype=bool),
     }
 
 
@@ -386,7 +400,9 @@ def plan_input(cfg: RunConfig, retry_failed: bool, force_config: bool) -> InputP
         plan = _plan_table(cfg, state, retry_failed, h)
     if existing is None or not force_config:
         # Another start may have created run.json meanwhile; the first one wins, so check again.
-        created = write_run_json(root, cfg.model_dump(mode="json"), h, versions())
+        doc = cfg.model_dump(mode="json")
+        doc["storage_options"] = without_secrets(doc["storage_options"])  # never into the dataset
+        created = write_run_json(root, doc, h, versions())
         if not force_config:
             _check_hash(spelled, created, h)
     _check_categories_file(root, plan.categories, force_config)
@@ -716,8 +732,10 @@ def run(
     force_config: bool = False,
     address: str | None = None,
     progress: bool = True,
+    warn: Callable[[str], None] | None = None,
 ) -> RunSummary:
-    """Lift every not-yet-committed image of the config's source; returns the run's summary."""
+    """Lift every not-yet-committed image of the config's source; returns the run's summary.
+    warn: told of anything the user should know before the run goes on (another live run)."""
     t0 = time.time()
     plan = plan_input(cfg, retry_failed, force_config)
     cfg = with_absolute_paths(cfg)  # as plan_input's rows: the workers get absolute paths only
@@ -727,6 +745,14 @@ def run(
         return summary
     root = open_root(cfg.output, cfg.storage_options)
     journal = RunJournal.start(root, summary.config_hash, plan.n_todo, retry_failed, plan.forced, t0)
+    others = other_live_runs(read_journal(root), journal.doc)
+    if others and warn is not None:
+        desc = "; ".join(f"started {_when(r['started_at'])} by pid {r.get('pid')} on {r.get('host')}" for r in others)
+        warn(
+            f"warning: {len(others)} other run(s) of this root have no recorded end ({desc}). If one is still "
+            "running, both lift the same images and the first commit of each batch wins; the other's work is "
+            "counted as done elsewhere. Stop one of them unless that is what you want."
+        )
     outcome = "error"
     previous_sigterm, installed = None, False
     try:
@@ -743,8 +769,11 @@ def run(
             # prefetched, each waited for the next task), so the bar and the journal keep up.
             batches = ds.iter_batches(batch_size=None, batch_format="numpy", prefetch_batches=0)
             for out in _watch(batches, cfg.ray.stall_timeout_s):
-                for status, reason in zip(out["status"], out["reason"], strict=True):
-                    if status == "ok":
+                for status, reason, elsewhere in zip(out["status"], out["reason"], out["elsewhere"], strict=True):
+                    if elsewhere:  # committed by another driver meanwhile
+                        summary.skipped_done += 1
+                        summary.done_elsewhere += 1
+                    elif status == "ok":
                         summary.ok += 1
                     else:
                         summary.failed += 1
@@ -813,6 +842,36 @@ class RunJournal:
 
     def _write(self) -> None:
         self.root.write_bytes_atomic(self.path, json.dumps(self.doc, indent=1).encode())
+
+
+def other_live_runs(runs: list[dict], mine: dict) -> list[dict]:
+    """Journaled runs other than `mine` with no end: live, or killed outright. One on this host
+    whose process is gone is known dead and left out."""
+    out = []
+    for r in runs:
+        if r.get("ended_at") is not None or (r.get("pid"), r.get("started_at")) == (
+            mine.get("pid"),
+            mine.get("started_at"),
+        ):
+            continue
+        if r.get("host") == platform.node() and isinstance(r.get("pid"), int) and not _pid_alive(r["pid"]):
+            continue
+        out.append(r)
+    return out
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's process
+        return True
+    return True
+
+
+def _when(t: float) -> str:
+    return time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(t))
 
 
 def read_journal(root) -> list[dict]:

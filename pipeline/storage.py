@@ -327,6 +327,37 @@ def open_root(url_or_path: str | os.PathLike[str] | Root, storage_options: Mappi
     return Root(fs=fs, fs_root=fs_root, url=text)
 
 
+SECRET_WORDS = ("key", "secret", "token", "password", "passwd", "credential", "connection_string", "sas", "signature")
+"""An fsspec option whose name holds one of these (any case, at any depth: `client_kwargs`) is a
+credential: s3fs `key`/`secret`/`token`, botocore `aws_secret_access_key`, adlfs `account_key`,
+`sas_token`, `connection_string`, gcsfs `token`. Endpoints, regions and profile names are not."""
+
+
+def _is_secret(name: object) -> bool:
+    return isinstance(name, str) and any(w in name.lower() for w in SECRET_WORDS)
+
+
+def without_secrets(options: Mapping[str, Any] | None, mask: str | None = None) -> dict:
+    """storage_options with every credential left out (mask=None: what a root keeps in run.json,
+    which travels with the dataset to whoever reads it) or replaced by `mask` (for printing).
+    Readers of the root bring their own credentials (environment, instance role, a config)."""
+
+    def clean(v):
+        if isinstance(v, list):
+            return [clean(x) for x in v]
+        if not isinstance(v, Mapping):
+            return v
+        out = {}
+        for k, x in v.items():
+            if not _is_secret(k):
+                out[k] = clean(x)
+            elif mask is not None:
+                out[k] = mask
+        return out
+
+    return clean(dict(options or {}))
+
+
 # ----------------------------------------------------------------------------- local helpers
 def _check_local_folder(path: str) -> None:
     """ValueError when a local root is, or lies under, something that is not a folder (a file):

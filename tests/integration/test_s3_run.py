@@ -43,6 +43,9 @@ def test_run_and_resume_with_source_and_output_on_s3(ray_local, s3_endpoint, tmp
     scene = load_scene(root, ids[0])
     assert len(scene["coord"]) > 1000 and scene["image_id"] == ids[0] and scene["depth_mm"].shape == (96, 128)
     assert fs.exists("lift3d-out/run1/run.json")
+    # The root travels with the dataset: its run.json keeps the endpoint, never the credentials.
+    kept = json.loads(fs.cat("lift3d-out/run1/run.json"))["config"]["storage_options"]
+    assert kept == {"client_kwargs": {"endpoint_url": s3_endpoint}}
     third = runner.run(full, progress=False)
     assert (third.ok, third.skipped_done) == (0, 12)
 
@@ -58,3 +61,35 @@ def test_run_and_resume_with_source_and_output_on_s3(ray_local, s3_endpoint, tmp
     assert res.exit_code == 0, res.output
     st = json.loads(res.output)
     assert (st["done"], st["failed"], st["remaining"]) == (12, 0, 0)
+    shown = CliRunner().invoke(app, ["validate", str(cfg_file)])
+    assert shown.exit_code == 0 and '"secret": "***"' in shown.output and '"testing"' not in shown.output
+
+
+def test_object_store_errors_are_one_line(s3_endpoint, tmp_path, monkeypatch):
+    """No credentials, or wrong ones, end a command with one line naming the cause and where
+    credentials and the endpoint come from (botocore's exceptions are not OSError: they escaped as
+    100-line tracebacks; s3fs's PermissionError said only 'Forbidden')."""
+    import yaml
+    from typer.testing import CliRunner
+
+    from pipeline.cli import app
+
+    for var in ("AWS_ACCESS_KEY_ID", "AWS_SECRET_ACCESS_KEY", "AWS_SESSION_TOKEN", "AWS_PROFILE"):
+        monkeypatch.delenv(var, raising=False)
+    monkeypatch.setenv("AWS_CONFIG_FILE", "/dev/null")
+    monkeypatch.setenv("AWS_SHARED_CREDENTIALS_FILE", "/dev/null")
+    monkeypatch.setenv("AWS_EC2_METADATA_DISABLED", "true")
+    raw = demo_config(tmp_path, "s3://lift3d-out/no-creds")
+    raw["storage_options"] = {"client_kwargs": {"endpoint_url": s3_endpoint}, "skip_instance_cache": True}
+    cfg = tmp_path / "run.yaml"
+    cfg.write_text(yaml.safe_dump(raw))
+    for cmd in (
+        ["status", str(cfg)],
+        ["report", str(cfg)],
+        ["export", str(cfg), "--format", "ll3da", "--out", str(tmp_path / "x")],
+    ):
+        res = CliRunner().invoke(app, cmd)
+        assert res.exit_code == 1, (cmd, res.output, res.exception)
+        lines = res.output.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("object store error: NoCredentialsError"), (cmd, res.output)
+        assert "AWS_ENDPOINT_URL" in lines[0] and "Traceback" not in res.output

@@ -104,3 +104,23 @@ def test_unreadable_config_and_bad_set_values_are_clean_errors(tmp_path):
     g = _config(tmp_path, {"backend": "fake"})
     res = runner.invoke(app, ["validate", str(g), "--set", "stages.metric_depth.batch_size=["])
     assert res.exit_code == 2 and "--set stages.metric_depth.batch_size" in res.output
+
+
+def test_storage_errors_are_recognised_by_their_origin():
+    """s3fs turns a 403 into PermissionError('Forbidden') raised from botocore's ClientError: that
+    one, and botocore's own exceptions, get the object-store line; other errors do not."""
+    from botocore.exceptions import ClientError, NoCredentialsError
+
+    from pipeline.cli import storage_error
+
+    try:
+        try:
+            raise ClientError({"Error": {"Code": "403", "Message": "Forbidden"}}, "HeadObject")
+        except ClientError as ce:
+            raise PermissionError("Forbidden") from ce
+    except PermissionError as e:
+        denied = e
+    assert storage_error(denied).startswith("object store error: PermissionError: Forbidden (S3: credentials")
+    assert storage_error(NoCredentialsError()).startswith("object store error: NoCredentialsError: Unable to locate")
+    assert storage_error(PermissionError("/data/out: permission denied")) is None
+    assert storage_error(ValueError("x")) is None

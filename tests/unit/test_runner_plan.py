@@ -70,6 +70,54 @@ def test_retry_of_a_committed_task_reports_the_commit_and_rewrites_nothing(tmp_p
     assert read_index(root)["image_id"].to_pylist() == ["d/a"]
 
 
+def test_a_batch_another_driver_commits_first_counts_as_done_elsewhere(tmp_path, monkeypatch):
+    """Two drivers on one root lift the same batch; the other one's marker lands while this task
+    is writing. Its commit stands, and this task reports the images as done elsewhere (it reported
+    them as lifted by this run: both drivers said `lifted 12`, for 12 images in all)."""
+    ids = ["d/a", "d/b"]
+    root = open_root(str(tmp_path))
+    other = [{"image_id": "d/a", "status": "ok"}, {"image_id": "d/b", "status": "failed", "reason": "theirs"}]
+    real_commit = CommitLog.commit
+
+    def lose_the_race(log, key, records):
+        if key == batch_key(ids):
+            real_commit(log, key, other)  # the other driver's commit, just before ours
+        return real_commit(log, key, records)
+
+    monkeypatch.setattr(CommitLog, "commit", lose_the_race)
+    out = runner._lift_write(_failed_batch(ids), str(tmp_path), {}, LIFT_KWARGS, {})
+    assert list(out["elsewhere"]) == [True, True]
+    assert list(out["status"]) == ["ok", "failed"] and list(out["reason"]) == ["", "theirs"]
+    assert CommitLog(root).load().done == {"d/a"}
+    plain = runner._lift_write(_failed_batch(["d/c"]), str(tmp_path), {}, LIFT_KWARGS, {})
+    assert list(plain["elsewhere"]) == [False]
+
+
+def test_a_run_warns_of_other_runs_without_an_end(tmp_path):
+    import os
+    import platform
+
+    mine = {"started_at": 30.0, "pid": os.getpid(), "host": platform.node()}
+    dead = subprocess_pid_that_exited()
+    runs = [
+        {"started_at": 10.0, "pid": 12, "host": "other-node"},  # elsewhere: cannot tell, so listed
+        {"started_at": 11.0, "pid": dead, "host": platform.node()},  # here and gone: killed, not listed
+        {"started_at": 12.0, "pid": os.getppid(), "host": platform.node(), "ended_at": 20.0},
+        {"started_at": 13.0, "pid": os.getppid(), "host": platform.node()},  # here and alive
+        mine,
+    ]
+    assert [r["started_at"] for r in runner.other_live_runs(runs, mine)] == [10.0, 13.0]
+
+
+def subprocess_pid_that_exited() -> int:
+    import subprocess
+    import sys
+
+    p = subprocess.Popen([sys.executable, "-c", "pass"])
+    p.wait()
+    return p.pid
+
+
 @pytest.fixture
 def demo(tmp_path):
     write_demo_data(tmp_path / "data", n=2, width=96, height=72, visibility=False)
