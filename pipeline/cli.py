@@ -187,9 +187,22 @@ def submit(
     ),
     retry_failed: bool = typer.Option(False, "--retry-failed", help="Re-run images recorded as failed."),
     force_config: bool = typer.Option(False, "--force-config", help="Continue a root made with another config."),
-    wait: bool = typer.Option(True, "--wait/--no-wait", help="Wait for the job and print its last log lines."),
+    wait: bool = typer.Option(
+        True,
+        "--wait/--no-wait",
+        help="Wait for the job, printing its log as it runs (Ctrl-C stops waiting, not the job).",
+    ),
+    env: list[str] = typer.Option(
+        [],
+        "--env",
+        metavar="NAME[=VALUE]",
+        help="Set an environment variable in the job's processes: NAME=VALUE, or NAME alone to pass this "
+        "shell's value (e.g. --env AWS_ACCESS_KEY_ID --env AWS_SECRET_ACCESS_KEY --env AWS_ENDPOINT_URL). "
+        "Repeatable. Values are visible to whoever can read the cluster's job list.",
+    ),
 ) -> None:
     """Run a config on a Ray cluster through the Ray Jobs API (same config, same code)."""
+    from pipeline.submit import Detached
     from pipeline.submit import submit as submit_job
 
     try:
@@ -199,8 +212,17 @@ def submit(
     address = address or os.environ.get("RAY_ADDRESS")
     if not address:
         _fail("no cluster address: pass --address http://HEAD:8265 or set RAY_ADDRESS")
+    env_vars = {}
+    for item in env:
+        name, eq, value = item.partition("=")
+        if not name or not (eq or name in os.environ):
+            _fail(f"--env {item!r}: give NAME=VALUE, or the NAME of a variable set in this shell")
+        env_vars[name] = value if eq else os.environ[name]
     extra = (["--retry-failed"] if retry_failed else []) + (["--force-config"] if force_config else [])
-    job_id, state = submit_job(cfg, address, pip=pip, extra_args=extra, wait=wait, echo=typer.echo)
+    try:
+        job_id, state = submit_job(cfg, address, pip=pip, extra_args=extra, wait=wait, echo=typer.echo, env=env_vars)
+    except Detached:
+        raise typer.Exit(130) from None
     typer.echo(f"job {job_id}: {state}")
     if wait and state != "SUCCEEDED":
         raise typer.Exit(1)

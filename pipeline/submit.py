@@ -46,8 +46,13 @@ def submit(
     wait: bool = True,
     timeout_s: float | None = None,
     echo=print,
+    env: dict[str, str] | None = None,
 ) -> tuple[str, str]:
-    """Submit the run; returns (job id, final or current status)."""
+    """Submit the run; returns (job id, final or current status).
+
+    env: environment variables for the job's processes (runtime_env env_vars), e.g. credentials.
+    While waiting, the job's log is streamed as it is written. Ctrl-C stops the waiting, not the
+    job: Detached is raised after saying how to follow and stop it."""
     from ray.job_submission import JobStatus, JobSubmissionClient
 
     client = JobSubmissionClient(address)
@@ -56,6 +61,8 @@ def submit(
         runtime_env: dict = {"working_dir": str(wd)}
         if pip:
             runtime_env["pip"] = list(pip)
+        if env:
+            runtime_env["env_vars"] = dict(env)
         args = " ".join(extra_args or [])
         deadline = time.time() + AGENT_WAIT_S
         while True:
@@ -72,18 +79,48 @@ def submit(
                     raise
                 time.sleep(2)
     echo(f"submitted {job_id} to {address} (config {config_hash(cfg)}, output {cfg.output})")
+    follow = (
+        f"follow it with `ray job logs -f {job_id} --address {address}`, "
+        f"stop it with `ray job stop {job_id} --address {address}`"
+    )
     if not wait:
+        echo(follow)
         return job_id, str(client.get_job_status(job_id))
-    t0 = time.time()
     terminal = {JobStatus.SUCCEEDED, JobStatus.FAILED, JobStatus.STOPPED}
-    status = client.get_job_status(job_id)
-    while status not in terminal:
-        if timeout_s is not None and time.time() - t0 > timeout_s:
-            echo(f"still {status} after {timeout_s:.0f}s; follow it with `ray job logs -f {job_id}`")
-            return job_id, str(status)
-        time.sleep(1.0)
+    try:
+        finished = _stream_logs(client, job_id, timeout_s, echo)
         status = client.get_job_status(job_id)
-    logs = client.get_job_logs(job_id)
-    tail = "\n".join(logs.strip().splitlines()[-15:])
-    echo(tail)
+        if not finished and status not in terminal:
+            echo(f"still {status} after {timeout_s:.0f}s; {follow}")
+            return job_id, str(status)
+        while status not in terminal:  # the log closes a moment before the status turns
+            time.sleep(0.5)
+            status = client.get_job_status(job_id)
+    except KeyboardInterrupt:
+        echo(f"stopped waiting; job {job_id} keeps running on the cluster: {follow}")
+        raise Detached(job_id) from None
     return job_id, str(status)
+
+
+class Detached(KeyboardInterrupt):
+    """Ctrl-C while waiting for a submitted job: the job goes on."""
+
+    def __init__(self, job_id: str):
+        super().__init__(job_id)
+        self.job_id = job_id
+
+
+def _stream_logs(client, job_id: str, timeout_s: float | None, echo) -> bool:
+    """Print the job's log as it is written until the job ends (True) or timeout_s passes (False)."""
+    import asyncio
+
+    async def follow():
+        async for chunk in client.tail_job_logs(job_id):
+            if chunk:
+                echo(chunk.rstrip("\n"))
+
+    try:
+        asyncio.run(asyncio.wait_for(follow(), timeout_s))
+    except TimeoutError:
+        return False
+    return True

@@ -9,6 +9,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import psutil
 import pytest
 import yaml
@@ -140,3 +141,73 @@ def test_run_with_address_and_relative_paths(ray_head, tmp_path):
     assert CommitLog(open_root(str(tmp_path / "out"))).load().done == ids
     run_json = json.loads((tmp_path / "out" / "run.json").read_text())
     assert run_json["config"]["source"]["path"] == str(tmp_path / "data" / "frames.jsonl")
+
+
+def _job_config(tmp_path, n=4, **metric):
+    data = tmp_path / "data"
+    write_demo_data(data, n=n, width=96, height=72, visibility=False)
+    raw = demo_config(data, tmp_path / "out")
+    if metric:
+        raw["stages"]["metric_depth"] = {"backend": "crashtest", "options": metric}
+    cfg = tmp_path / "run.yaml"
+    cfg.write_text(yaml.safe_dump(raw))
+    return cfg, data
+
+
+@pytest.mark.slow
+def test_submit_passes_env_and_streams_the_log(ray_head, tmp_path):
+    """--env NAME passes this shell's variable to the job's processes (credentials, an endpoint:
+    the job's workers do not inherit the submitter's environment). The log is printed as the job
+    runs, ending with the job's own summary line."""
+    address, env, _ = ray_head
+    cfg, _ = _job_config(tmp_path, depth_m_env="LIFT3D_TEST_DEPTH")
+    proc = subprocess.run(
+        [sys.executable, "-m", "pipeline.cli", "submit", str(cfg), "--address", address, "--env", "LIFT3D_TEST_DEPTH"],
+        cwd=tmp_path,
+        env=dict(env, LIFT3D_TEST_DEPTH="2.0"),
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    assert "lifted 4 scene(s), 0 failed" in proc.stdout and proc.stdout.rstrip().endswith("SUCCEEDED")
+    root = open_root(str(tmp_path / "out"))
+    from pipeline.writer import load_scene
+
+    (some,) = [i for i in CommitLog(root).load().done][:1]
+    depth = load_scene(root, some)["depth_mm"]
+    assert abs(np.mean(depth[depth > 0]) - 2000) < 100  # the crashtest depth came from the variable
+    bad = subprocess.run(
+        [sys.executable, "-m", "pipeline.cli", "submit", str(cfg), "--address", address, "--env", "NOT_SET_HERE_X"],
+        cwd=tmp_path, env=env, capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert bad.returncode == 2 and "give NAME=VALUE, or the NAME of a variable set in this shell" in bad.stderr
+
+
+@pytest.mark.slow
+def test_ctrl_c_stops_waiting_not_the_job(ray_head, tmp_path):
+    import signal
+
+    from ray.job_submission import JobStatus, JobSubmissionClient
+
+    address, env, _ = ray_head
+    cfg, _ = _job_config(tmp_path, n=40)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "pipeline.cli", "submit", str(cfg), "--address", address],
+        cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),  # a background shell ignores SIGINT
+    )  # fmt: skip
+    seen = []
+    while not (line := proc.stdout.readline()).startswith("submitted raysubmit_"):  # after Ray's upload lines
+        seen.append(line)
+        assert line and len(seen) < 50, seen
+    job_id = line.split()[1]
+    time.sleep(2)
+    proc.send_signal(signal.SIGINT)
+    rest = proc.stdout.read()
+    assert proc.wait(timeout=60) == 130
+    assert f"stopped waiting; job {job_id} keeps running on the cluster" in rest
+    assert f"ray job stop {job_id} --address {address}" in rest and "Traceback" not in rest
+    client = JobSubmissionClient(address)
+    assert client.get_job_status(job_id) in (JobStatus.PENDING, JobStatus.RUNNING, JobStatus.SUCCEEDED)
+    client.stop_job(job_id)
