@@ -35,11 +35,15 @@ def storage_error(e: BaseException) -> str | None:
 
 
 class _Commands(typer.core.TyperGroup):
-    """Every command ends an object-store failure with one line and exit 1 (storage_error)."""
+    """Every command ends an object-store failure with one line and exit 1 (storage_error), and a
+    Ctrl-C the command does not handle itself with one line and exit 130 (typer exits silently)."""
 
     def invoke(self, ctx):
         try:
             return super().invoke(ctx)
+        except KeyboardInterrupt:
+            typer.echo("interrupted", err=True)
+            raise typer.Exit(130) from None
         except Exception as e:
             msg = storage_error(e)
             if msg is None:
@@ -157,6 +161,10 @@ def run(
             "are kept); run the same command again to resume",
             err=True,
         )
+        raise typer.Exit(130) from None
+    except KeyboardInterrupt:  # before the run started (loading, planning): nothing was lifted
+        _quiet_shutdown()
+        typer.echo("interrupted before the run started; nothing was lifted", err=True)
         raise typer.Exit(130) from None
     except (ConfigError, ValueError, runner.StallError) as e:
         _fail(str(e), code=1 if isinstance(e, runner.StallError) else 2)
@@ -628,7 +636,7 @@ def demo(
         raise typer.Exit(1)
 
 
-def main() -> None:  # pragma: no cover
+def main() -> None:
     os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
     app()
 

@@ -754,21 +754,30 @@ def run(
             "counted as done elsewhere. Stop one of them unless that is what you want."
         )
     outcome = "error"
-    previous_sigterm, installed = None, False
+    stop = _StopRequest()
+    previous: dict = {}
     try:
+        main = threading.current_thread() is threading.main_thread()
+        if main:
+            # Ctrl-C and SIGTERM (a scheduler, `kill`) only ask the run to stop; the driver stops at
+            # its next check (within half a second) and the journal records it. Raised wherever
+            # the signal landed, a KeyboardInterrupt could fire inside logging's fork handlers while
+            # Ray started its processes: swallowed there, with the logging lock left held, the run
+            # hung. A second signal raises at once.
+            previous[signal.SIGINT] = signal.signal(signal.SIGINT, stop.handler)
         init_ray(cfg, address)
-        if threading.current_thread() is threading.main_thread():
-            # Ray's handler exits at once; a stop by SIGTERM (a scheduler, `kill`) ends like Ctrl-C
-            # instead, while the run lasts: the journal records it and the user is told how to resume.
-            previous_sigterm, installed = signal.signal(signal.SIGTERM, _interrupt), True
+        if main:  # after ray.init, which sets its own SIGTERM handler (it exits at once)
+            previous[signal.SIGTERM] = signal.signal(signal.SIGTERM, stop.handler)
+        stop.check()
         check_resources(cfg)
         ds = build_dataset(cfg, plan)
+        stop.check()
         bar = _progress(plan.n_todo) if progress else None
         try:
             # No prefetching: a write task's result reaches the driver when it commits (with one batch
             # prefetched, each waited for the next task), so the bar and the journal keep up.
             batches = ds.iter_batches(batch_size=None, batch_format="numpy", prefetch_batches=0)
-            for out in _watch(batches, cfg.ray.stall_timeout_s):
+            for out in _watch(batches, cfg.ray.stall_timeout_s, stop.check):
                 for status, reason, elsewhere in zip(out["status"], out["reason"], out["elsewhere"], strict=True):
                     if elsewhere:  # committed by another driver meanwhile
                         summary.skipped_done += 1
@@ -789,8 +798,8 @@ def run(
         summary.wall_s = time.time() - t0
         raise Interrupted(summary) from None
     finally:
-        if installed:  # None: a handler not set from Python; the default then
-            signal.signal(signal.SIGTERM, signal.SIG_DFL if previous_sigterm is None else previous_sigterm)
+        for sig, handler in previous.items():  # None: a handler not set from Python; the default then
+            signal.signal(sig, signal.SIG_DFL if handler is None else handler)
         journal.end(outcome, summary.ok, summary.failed, time.time() - t0)
     clear_stale_crash_records(root, before=t0)
     # Many small markers make the next start slow (~0.4 ms each); fold them into one file.
@@ -899,12 +908,28 @@ class Interrupted(KeyboardInterrupt):
         self.summary = summary
 
 
-def _interrupt(signum, frame) -> None:
-    raise KeyboardInterrupt
+class _StopRequest:
+    """Set by SIGINT/SIGTERM during a run; `check` raises KeyboardInterrupt once it is set."""
+
+    def __init__(self) -> None:
+        self.requested = False
+
+    def handler(self, signum, frame) -> None:
+        if self.requested:
+            raise KeyboardInterrupt  # asked twice: stop now, wherever the driver is
+        self.requested = True
+
+    def check(self) -> None:
+        if self.requested:
+            raise KeyboardInterrupt
 
 
-def _watch(batches, timeout_s: float):
-    """Yield from `batches`, raising StallError when none arrives for timeout_s seconds.
+POLL_S = 0.5
+
+
+def _watch(batches, timeout_s: float, check: Callable[[], None] = lambda: None):
+    """Yield from `batches`, raising StallError when none arrives for timeout_s seconds, and calling
+    `check` (which may raise to stop) at least every POLL_S seconds.
 
     The iteration runs in a helper thread so the driver notices a stall (a wedged actor, a
     cluster without the resources a stage waits for) instead of hanging forever.
@@ -921,14 +946,19 @@ def _watch(batches, timeout_s: float):
             q.put(e)
 
     threading.Thread(target=pump, daemon=True, name="lift3d-results").start()
+    last = time.monotonic()
     while True:
+        check()
         try:
-            item = q.get(timeout=timeout_s)
+            item = q.get(timeout=POLL_S)
         except queue.Empty:
+            if time.monotonic() - last < timeout_s:
+                continue
             raise StallError(
                 f"no image finished in {timeout_s:.0f}s (ray.stall_timeout_s): a stage is stuck or waits for "
                 "resources the cluster lacks; committed images are kept, rerun to resume"
             ) from None
+        last = time.monotonic()
         if item is done:
             return
         if isinstance(item, BaseException):

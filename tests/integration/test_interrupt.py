@@ -33,7 +33,7 @@ def config(tmp_path) -> Path:
 def _start(config: Path) -> subprocess.Popen:
     env = dict(os.environ, PYTHONPATH=str(REPO))
     return subprocess.Popen(
-        [sys.executable, "-m", "pipeline.cli", "run", str(config), "--no-progress"],
+        [sys.executable, "-m", "pipeline", "run", str(config), "--no-progress"],  # what `lift3d` runs
         cwd=config.parent,
         env=env,
         stdout=subprocess.PIPE,
@@ -83,3 +83,21 @@ def test_a_stopped_run_says_how_to_resume_and_resumes(config, sig):
     for p in (out / "_commits").glob("*.parquet"):
         committed |= set(pq.read_table(p, columns=["image_id"])["image_id"].to_pylist())
     assert len(committed) == 12
+
+
+@pytest.mark.parametrize("delay_s", [0.5, 1.5, 3.0, 4.5])
+def test_ctrl_c_at_any_moment_of_the_start_ends_cleanly(config, delay_s):
+    """Ctrl-C while lift3d imports, the run plans, or Ray starts its processes: exit 130 with one
+    line and no traceback, never a hang (raised wherever it landed, one swallowed inside logging's
+    fork handlers left a lock held and the run waited out its 30-minute stall timeout)."""
+    proc = _start(config)
+    time.sleep(delay_s)
+    proc.send_signal(signal.SIGINT)
+    try:
+        output, _ = proc.communicate(timeout=60)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        pytest.fail(f"still running 60 s after Ctrl-C at {delay_s} s: {proc.communicate()[0][-2000:]}")
+    assert proc.returncode == 130, output
+    assert "Traceback" not in output, output
+    assert "interrupted" in output
