@@ -777,7 +777,12 @@ def run(
             # No prefetching: a write task's result reaches the driver when it commits (with one batch
             # prefetched, each waited for the next task), so the bar and the journal keep up.
             batches = ds.iter_batches(batch_size=None, batch_format="numpy", prefetch_batches=0)
-            for out in _watch(batches, cfg.ray.stall_timeout_s, stop.check):
+
+            def tick() -> None:
+                stop.check()
+                journal.beat()
+
+            for out in _watch(batches, cfg.ray.stall_timeout_s, tick):
                 for status, reason, elsewhere in zip(out["status"], out["reason"], out["elsewhere"], strict=True):
                     if elsewhere:  # committed by another driver meanwhile
                         summary.skipped_done += 1
@@ -820,11 +825,13 @@ class RunJournal:
     """One file per `lift3d run` under `_runs/`: when it started, with which config hash (and
     whether --force-config let it continue a root of another config), how much it had to do, and,
     once it ends, how it ended and what it committed. `lift3d status` reads the latest for the rate
-    and lists the configs a root was written with. A job killed outright leaves no end."""
+    and lists the configs a root was written with. A job killed outright leaves no end; while a run
+    lasts it rewrites `alive_at` every HEARTBEAT_S, so other runs can tell a live one from that."""
 
     root: object
     path: str
     doc: dict
+    _beat_at: float = 0.0
 
     @classmethod
     def start(cls, root, config_hash: str, todo: int, retry_failed: bool, forced: bool, t0: float):
@@ -838,7 +845,7 @@ class RunJournal:
             "host": platform.node(),
             "pid": os.getpid(),
         }
-        journal = cls(root, f"{RUNS_DIR}/{stamp}Z-{os.getpid()}.json", doc)
+        journal = cls(root, f"{RUNS_DIR}/{stamp}Z-{os.getpid()}.json", doc, _beat_at=t0)
         journal._write()
         return journal
 
@@ -849,15 +856,36 @@ class RunJournal:
         except OSError:  # the journal is a record, not the outputs: an unwritable one must not mask the run's end
             pass
 
+    def beat(self) -> None:
+        """Record that the run is alive, at most every HEARTBEAT_S (a failed write is let go)."""
+        now = time.time()
+        if now - self._beat_at < HEARTBEAT_S:
+            return
+        self._beat_at = now
+        self.doc["alive_at"] = now
+        try:
+            self._write()
+        except Exception:  # noqa: BLE001 — a storage blip must not stop the run over its journal
+            pass
+
     def _write(self) -> None:
         self.root.write_bytes_atomic(self.path, json.dumps(self.doc, indent=1).encode())
 
 
-def other_live_runs(runs: list[dict], mine: dict) -> list[dict]:
-    """Journaled runs other than `mine` with no end: live, or killed outright. One on this host
-    whose process is gone is known dead and left out."""
+HEARTBEAT_S = 60.0
+STALE_S = 600.0
+"""A run with no end whose last sign of life (alive_at, else started_at) is older is taken as killed."""
+
+
+def other_live_runs(runs: list[dict], mine: dict, now: float | None = None) -> list[dict]:
+    """Journaled runs other than `mine` that may be running: no recorded end, and a sign of life
+    (heartbeat, else start) within STALE_S; on this host, only if the process is alive."""
+    now = time.time() if now is None else now
     out = []
     for r in runs:
+        last = r.get("alive_at", r.get("started_at"))
+        if not isinstance(last, int | float) or now - last > STALE_S:
+            continue
         if r.get("ended_at") is not None or (r.get("pid"), r.get("started_at")) == (
             mine.get("pid"),
             mine.get("started_at"),

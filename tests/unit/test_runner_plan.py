@@ -97,16 +97,32 @@ def test_a_run_warns_of_other_runs_without_an_end(tmp_path):
     import os
     import platform
 
-    mine = {"started_at": 30.0, "pid": os.getpid(), "host": platform.node()}
+    now = 10_000.0
+    mine = {"started_at": now, "pid": os.getpid(), "host": platform.node()}
     dead = subprocess_pid_that_exited()
+    here = platform.node()
     runs = [
-        {"started_at": 10.0, "pid": 12, "host": "other-node"},  # elsewhere: cannot tell, so listed
-        {"started_at": 11.0, "pid": dead, "host": platform.node()},  # here and gone: killed, not listed
-        {"started_at": 12.0, "pid": os.getppid(), "host": platform.node(), "ended_at": 20.0},
-        {"started_at": 13.0, "pid": os.getppid(), "host": platform.node()},  # here and alive
+        {"started_at": now - 100, "pid": 12, "host": "other-node"},  # elsewhere, recent: listed
+        {"started_at": now - 9000, "pid": 12, "host": "other-node", "alive_at": now - 30},  # heartbeat: listed
+        {"started_at": now - 9000, "pid": 12, "host": "other-node", "alive_at": now - 900},  # stale: killed
+        {"started_at": now - 90, "pid": dead, "host": here},  # here and gone: killed, not listed
+        {"started_at": now - 80, "pid": os.getppid(), "host": here, "ended_at": now - 20},  # ended
+        {"started_at": now - 70, "pid": os.getppid(), "host": here},  # here and alive
         mine,
     ]
-    assert [r["started_at"] for r in runner.other_live_runs(runs, mine)] == [10.0, 13.0]
+    assert [r["started_at"] for r in runner.other_live_runs(runs, mine, now)] == [now - 100, now - 9000, now - 70]
+
+
+def test_the_journal_beats_while_a_run_lasts(tmp_path, monkeypatch):
+    root = open_root(str(tmp_path))
+    clock = [1000.0]
+    monkeypatch.setattr(runner.time, "time", lambda: clock[0])
+    j = runner.RunJournal.start(root, "h", 5, False, False, 1000.0)
+    j.beat()  # within HEARTBEAT_S of the start: nothing written
+    assert "alive_at" not in json.loads((tmp_path / j.path).read_text())
+    clock[0] += runner.HEARTBEAT_S + 1
+    j.beat()
+    assert json.loads((tmp_path / j.path).read_text())["alive_at"] == clock[0]
 
 
 def subprocess_pid_that_exited() -> int:
