@@ -292,7 +292,15 @@ def status(
     last = st.get("last_run")
     if last:
         started = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(last["started_at"]))
-        how = last["outcome"] or "no end recorded (still running, or killed)"
+        how = last["outcome"]
+        if not how:
+            seen = last.get("alive_at") or last["started_at"]
+            ago = time.time() - seen
+            how = (
+                f"running (alive {ago:.0f} s ago)"
+                if ago <= runner.STALE_S
+                else f"no end recorded: killed, last seen {time.strftime('%Y-%m-%d %H:%M:%S', time.localtime(seen))}"
+            )
         done = f", {last['ok']} lifted, {last['failed']} failed" if last.get("ok") is not None else ""
         typer.echo(f"  last run  started {started} (config {last['config_hash']}): {how}{done}")
     if st.get("config_hashes"):

@@ -1037,7 +1037,9 @@ def status(output: str, storage_options: dict | None = None) -> dict:
     if runs:
         last = runs[-1]
         out["runs"] = len(runs)
-        out["last_run"] = {k: last.get(k) for k in ("started_at", "ended_at", "outcome", "ok", "failed", "wall_s")}
+        out["last_run"] = {
+            k: last.get(k) for k in ("started_at", "ended_at", "alive_at", "outcome", "ok", "failed", "wall_s")
+        }
         out["last_run"]["config_hash"] = last.get("config_hash")
         # Runs that may have committed scenes (a start that failed before any commit made none).
         wrote = [r for r in runs if r.get("ended_at") is None or int(r.get("ok") or 0) > 0]

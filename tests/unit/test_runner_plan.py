@@ -478,3 +478,22 @@ def test_url_image_roots_are_left_to_the_rows():
     runner._check_images_root("source.images", "http://127.0.0.1:9/no/listing", None)  # no request made
     with pytest.raises(SourceError, match="is not a folder"):
         runner._check_images_root("source.images", "/lift3d/no/such/folder", None)
+
+
+@pytest.mark.parametrize(
+    "age_s, shown", [(30, "running (alive 30 s ago)"), (3600, "no end recorded: killed, last seen")]
+)
+def test_status_tells_a_running_run_from_a_killed_one(demo, tmp_path, age_s, shown):
+    import time
+
+    from typer.testing import CliRunner
+
+    from pipeline.cli import app
+
+    runner.plan_input(RunConfig.model_validate(demo), False, False)
+    root = open_root(str(tmp_path / "out"))
+    j = runner.RunJournal.start(root, "h", 10, False, False, time.time() - 7200)
+    j.doc["alive_at"] = time.time() - age_s
+    j._write()
+    res = CliRunner().invoke(app, ["status", str(tmp_path / "out")])
+    assert res.exit_code == 0 and shown in res.output, res.output
