@@ -28,10 +28,19 @@ def storage_error(e: BaseException) -> str | None:
     a 100-line traceback, and s3fs's PermissionError('Forbidden') named no cause. None for any
     other exception."""
     stores = {m.split(".")[0] for m in _STORE_MODULES}
-    if not any((type(x).__module__ or "").split(".")[0] in stores for x in (e, e.__cause__) if x is not None):
+    # The chain: s3fs's PermissionError raised from botocore's ClientError; a Ray task's error
+    # (RayTaskError.cause) when a write task met it during a run.
+    chain, x = [], e
+    while x is not None and len(chain) < 8:
+        chain.append(x)
+        x = getattr(x, "cause", None) or x.__cause__ or x.__context__
+    found = next((x for x in chain if (type(x).__module__ or "").split(".")[0] in stores), None)
+    if found is None:
         return None
-    lines = str(e).strip().splitlines()
-    return f"object store error: {type(e).__name__}: {lines[0] if lines else ''} ({STORE_HINT})"
+    shown = e if isinstance(e, OSError) else found  # s3fs's own message ("Forbidden"), else botocore's
+    lines = str(shown).strip().splitlines()
+    during = "; committed images are kept, rerun to resume" if shown is not e else ""
+    return f"object store error: {type(shown).__name__}: {lines[0] if lines else ''}{during} ({STORE_HINT})"
 
 
 class _Commands(typer.core.TyperGroup):

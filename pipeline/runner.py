@@ -853,8 +853,8 @@ class RunJournal:
         self.doc.update({"ended_at": time.time(), "outcome": outcome, "ok": ok, "failed": failed, "wall_s": wall_s})
         try:
             self._write()
-        except OSError:  # the journal is a record, not the outputs: an unwritable one must not mask the run's end
-            pass
+        except Exception:  # noqa: BLE001 — a record, not the outputs: an unwritable one (the store down: botocore's
+            pass  # errors are not OSError) must not mask how the run ended
 
     def beat(self) -> None:
         """Record that the run is alive, at most every HEARTBEAT_S (a failed write is let go)."""

@@ -123,4 +123,11 @@ def test_storage_errors_are_recognised_by_their_origin():
     assert storage_error(denied).startswith("object store error: PermissionError: Forbidden (S3: credentials")
     assert storage_error(NoCredentialsError()).startswith("object store error: NoCredentialsError: Unable to locate")
     assert storage_error(PermissionError("/data/out: permission denied")) is None
+    # during a run: a write task's error reaches the driver wrapped (RayTaskError.cause)
+    from ray.exceptions import RayTaskError
+
+    wrapped = RayTaskError("_lift_write", "Traceback ...", NoCredentialsError())
+    assert storage_error(wrapped).startswith(
+        "object store error: NoCredentialsError: Unable to locate credentials; committed images are kept, rerun"
+    )
     assert storage_error(ValueError("x")) is None
