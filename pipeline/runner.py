@@ -34,7 +34,7 @@ from pipeline.config import (
     config_hash,
     with_absolute_paths,
 )
-from pipeline.sources import SourceError, check_categories, load_source
+from pipeline.sources import SourceError, check_categories, default_dataset, load_source
 from pipeline.storage import open_root, without_secrets
 from pipeline.writer import (
     CATEGORIES_FILE,
@@ -382,8 +382,14 @@ def plan_input(cfg: RunConfig, retry_failed: bool, force_config: bool) -> InputP
     written.
     """
     spelled, cfg = cfg, with_absolute_paths(cfg)
+    if getattr(cfg.source, "dataset", "") is None:
+        # Image ids keep the dataset name of the path as written: a folder `.` names its ids
+        # `data/...` (its absolute path would name them after the working folder, re-lifting a root).
+        cfg = cfg.model_copy(
+            update={"source": cfg.source.model_copy(update={"dataset": default_dataset(spelled.source)})}
+        )
     root = open_root(cfg.output, cfg.storage_options)
-    h = config_hash(cfg)
+    h = config_hash(spelled)
     existing = read_run_json(root)
     state = CommitLog(root).load()
     if existing is not None and not _hash_matches(spelled, existing, h) and _abandoned(root, state, existing):

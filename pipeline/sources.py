@@ -21,7 +21,7 @@ from pathlib import PurePosixPath
 import fsspec
 import pyarrow as pa
 
-from pipeline.config import CocoSource, FolderSource, IndexSource, ManifestSource
+from pipeline.config import CocoSource, FolderSource, IndexSource, ManifestSource, Source
 
 FILE_COLUMNS = ("depth", "depth_rel", "depth_metric")
 """Manifest columns that name files (fetched as `<name>_bytes` before the stages run)."""
@@ -114,6 +114,13 @@ def _escapes(rel: str) -> bool:
 def _table(rows: list[dict]) -> pa.Table:
     cols = {name: [r.get(name, "") or "" for r in rows] for name in ROW_SCHEMA.names}
     return pa.table(cols, schema=ROW_SCHEMA)
+
+
+def default_dataset(src: Source) -> str | None:
+    """The dataset name a folder, COCO or manifest source gives its image ids when `dataset` is not
+    set (None for an index, whose ids come with it): the stem of its path as written."""
+    path = {"folder": "path", "coco": "annotations", "manifest": "path"}.get(src.type)
+    return _dataset_name(src.dataset, getattr(src, path)) if path else None
 
 
 def _dataset_name(explicit: str | None, path: str) -> str:

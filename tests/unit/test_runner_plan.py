@@ -497,3 +497,26 @@ def test_status_tells_a_running_run_from_a_killed_one(demo, tmp_path, age_s, sho
     j._write()
     res = CliRunner().invoke(app, ["status", str(tmp_path / "out")])
     assert res.exit_code == 0 and shown in res.output, res.output
+
+
+@pytest.mark.parametrize("spelled, dataset", [(".", "data"), ("./", "data"), ("imgs", "imgs"), ("../imgs", "imgs")])
+def test_image_ids_keep_the_dataset_name_of_the_path_as_written(tmp_path, monkeypatch, spelled, dataset):
+    """Local paths reach the workers absolute, but a folder source's default dataset name stays that
+    of its path as written: `.` names ids `data/...` as it always did (its absolute path would name
+    them after the working folder, and a resumed root would lift every image again)."""
+    from PIL import Image
+
+    (tmp_path / "imgs").mkdir()
+    Image.new("RGB", (8, 8)).save(tmp_path / "imgs" / "a.png")
+    monkeypatch.chdir(tmp_path / "imgs" if spelled.startswith(".") and spelled != "../imgs" else tmp_path)
+    if spelled == "../imgs":
+        (tmp_path / "sub").mkdir()
+        monkeypatch.chdir(tmp_path / "sub")
+    raw = {
+        "source": {"type": "folder", "path": spelled},
+        "stages": {"intrinsics": {"backend": "default_fov"}, "metric_depth": {"backend": "crashtest"}},
+        "output": str(tmp_path / "out"),
+    }
+    plan = runner.plan_input(RunConfig.model_validate(raw), False, False)
+    assert plan.table["image_id"].to_pylist() == [f"{dataset}/a.png"]
+    assert plan.table["uri"].to_pylist() == [str(tmp_path / "imgs" / "a.png")]
