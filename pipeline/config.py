@@ -604,15 +604,16 @@ def missing_local_paths(name: str, stage: StageConfig) -> list[str]:
     return out
 
 
-def absolute_stage_paths(stage: dict) -> dict:
-    """A stage's dumped config with its local paths absolute (`model`, path-valued `options:`), as
-    config_hash hashes them and `lift3d submit` ships them. Changes `stage` in place; returns it."""
+def absolute_stage_paths(stage: dict, options: bool = True) -> dict:
+    """A stage's dumped config with its local paths absolute (`model`, and path-valued `options:`
+    unless options=False), as config_hash hashes them and `lift3d submit` ships them. Changes
+    `stage` in place; returns it."""
     if stage.get("model"):
         stage["model"] = model_path(stage["model"])
-    options = stage.get("options") or {}
-    for key, value in options.items():
+    opts = (stage.get("options") or {}) if options else {}
+    for key, value in opts.items():
         if _local_option(key, value):
-            options[key] = absolute_path(value)
+            opts[key] = absolute_path(value)
     return stage
 
 
@@ -645,15 +646,18 @@ def with_absolute_paths(cfg: RunConfig) -> RunConfig:
     return RunConfig.model_validate(data)
 
 
-def config_hash(cfg: RunConfig, paths_as_spelled: bool = False, models_as_spelled: bool = False) -> str:
+def config_hash(
+    cfg: RunConfig, paths_as_spelled: bool = False, models_as_spelled: bool = False, options_as_spelled: bool = False
+) -> str:
     """A stable hash of everything that changes the outputs.
 
     Ray settings, batch sizes, resources, the output root and `limit` do not change any scene, so
     a resume may tune them freely. Local source paths and a stage's local paths (its model, a
     `hub_dir` or `weights` option) are hashed absolute, so `frames.jsonl` and `/data/frames.jsonl`
     (what `lift3d submit` sends the cluster) hash alike. Roots started before those rules carry
-    the hash of the paths as written: `paths_as_spelled` (no rule) and `models_as_spelled` (source
-    paths absolute, a stage's paths as written) give those.
+    the hash of the paths as written then: `paths_as_spelled` (no rule), `models_as_spelled`
+    (source paths absolute, a stage's paths as written) and `options_as_spelled` (source and model
+    paths absolute, path-valued options as written) give those.
     """
     data = cfg.model_dump(mode="json", exclude={"ray", "output", "storage_options", "limit"})
     if not paths_as_spelled:
@@ -665,6 +669,6 @@ def config_hash(cfg: RunConfig, paths_as_spelled: bool = False, models_as_spelle
             for f in _NOT_HASHED_STAGE_FIELDS:
                 stage.pop(f, None)
             if not (paths_as_spelled or models_as_spelled):
-                absolute_stage_paths(stage)
+                absolute_stage_paths(stage, options=not options_as_spelled)
     blob = json.dumps(data, sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(blob.encode()).hexdigest()[:16]

@@ -451,7 +451,12 @@ def _hash_matches(cfg: RunConfig, run_json: dict, h: str) -> bool:
     stored = run_json.get("config_hash")
     # A root started before local source (or model) paths were hashed absolute carries the hash of
     # the paths as they were spelled then; that spelling still continues it.
-    return stored in (h, config_hash(cfg, models_as_spelled=True), config_hash(cfg, paths_as_spelled=True))
+    return stored in (
+        h,
+        config_hash(cfg, options_as_spelled=True),
+        config_hash(cfg, models_as_spelled=True),
+        config_hash(cfg, paths_as_spelled=True),
+    )
 
 
 def _check_hash(cfg: RunConfig, run_json: dict, h: str) -> None:

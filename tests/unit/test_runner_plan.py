@@ -520,3 +520,36 @@ def test_image_ids_keep_the_dataset_name_of_the_path_as_written(tmp_path, monkey
     plan = runner.plan_input(RunConfig.model_validate(raw), False, False)
     assert plan.table["image_id"].to_pylist() == [f"{dataset}/a.png"]
     assert plan.table["uri"].to_pylist() == [str(tmp_path / "imgs" / "a.png")]
+
+
+def test_root_hashed_before_path_options_were_absolute_still_continues(demo, tmp_path, monkeypatch):
+    """Until path-valued options were hashed absolute, a root's hash had its model path absolute and
+    its `hub_dir` as written; such a root continues (the review found it refused)."""
+    import pipeline.config as config_mod
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "ckpt").mkdir()
+    (tmp_path / "ckpt" / "m.pth").write_bytes(b"x")
+    (tmp_path / "clones" / "Metric3D").mkdir(parents=True)
+    raw = json.loads(json.dumps(demo))
+    raw["stages"]["metric_depth"] = {
+        "backend": "crashtest",
+        "model": "./ckpt/m.pth",
+        "options": {"depth_m_env": "X"},
+    }
+    # crashtest reads no hub_dir: put one on a backend that does, as the old code hashed it
+    raw["stages"]["intrinsics"] = {"backend": "wildcamera", "options": {"hub_dir": "clones/Metric3D"}}
+    cfg = RunConfig.model_validate(raw)
+
+    def old_rule(stage, options=True):  # the rule before 2ce7c5a: the model only
+        if stage.get("model"):
+            stage["model"] = config_mod.model_path(stage["model"])
+        return stage
+
+    with monkeypatch.context() as m:
+        m.setattr(config_mod, "absolute_stage_paths", old_rule)
+        m.setattr(runner, "with_absolute_paths", lambda c: c)
+        runner.plan_input(cfg, False, False)
+        old_hash = json.loads((tmp_path / "out" / "run.json").read_text())["config_hash"]
+    assert old_hash != config_mod.config_hash(cfg)
+    runner.plan_input(cfg, False, False)  # continues, no ConfigError
