@@ -61,6 +61,7 @@ MARKER_SCHEMA = pa.schema(
     ]
 )
 COMPACTED_PREFIX = "compacted-"
+WRITER_KEY = b"lift3d_writer"
 _KEY = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,127}")
 
 
@@ -183,7 +184,7 @@ class CommitLog:
         ]
 
     # ----------------------------------------------------------------------------- write
-    def commit(self, key: str, records: Sequence[Mapping[str, Any]]) -> bool:
+    def commit(self, key: str, records: Sequence[Mapping[str, Any]], writer: str | None = None) -> bool:
         """Write the marker of ``key`` listing ``records``; False if the marker already existed.
 
         Each record: ``image_id`` (str), ``status`` ('ok'|'failed'), ``reason`` (str, required
@@ -210,15 +211,23 @@ class CommitLog:
             )
         except (pa.ArrowInvalid, pa.ArrowTypeError) as exc:
             raise ValueError(f"commit records of {key!r} have a wrongly typed field: {exc}") from exc
-        return self.commit_table(key, table)
+        return self.commit_table(key, table, writer)
 
-    def commit_table(self, key: str, table: pa.Table) -> bool:
-        """Columnar :meth:`commit`: ``table`` has image_id, status, reason, attempts columns."""
+    def commit_table(self, key: str, table: pa.Table, writer: str | None = None) -> bool:
+        """Columnar :meth:`commit`: ``table`` has image_id, status, reason, attempts columns.
+        writer: who commits (a run's id), kept in the marker's metadata (:meth:`writer_of`)."""
         path = self.marker_path(key)
         if key.startswith(COMPACTED_PREFIX):
             raise ValueError(f"commit key {key!r} uses the prefix reserved for compacted markers")
         table = _validated_marker(table, key)
+        if writer:
+            table = table.replace_schema_metadata({**(table.schema.metadata or {}), WRITER_KEY: writer.encode()})
         return self.root.write_if_absent(path, _parquet_bytes(table))
+
+    def writer_of(self, marker: str) -> str | None:
+        """The writer a marker names (None for markers written without one, or by older versions)."""
+        meta = pq.read_schema(io.BytesIO(self.root.read_bytes(marker))).metadata or {}
+        return meta[WRITER_KEY].decode() if WRITER_KEY in meta else None
 
     # ----------------------------------------------------------------------------- read
     def read_table(self, columns: Sequence[str] | None = None, paths: Sequence[str] | None = None) -> pa.Table:

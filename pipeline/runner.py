@@ -284,7 +284,13 @@ class _Chain:
 
 
 def _lift_write(
-    batch: dict, output: str, storage_options: dict, lift_kwargs: dict, attempts: dict, config_hash: str = ""
+    batch: dict,
+    output: str,
+    storage_options: dict,
+    lift_kwargs: dict,
+    attempts: dict,
+    config_hash: str = "",
+    run_id: str = "",
 ) -> dict:
     """Lift every row, write its scene, then its index part, then the commit marker (last).
 
@@ -299,9 +305,10 @@ def _lift_write(
     log = CommitLog(root)
     marker = log.marker_path(key)
     if root.exists(marker):
-        # Ray re-ran a task that had already committed (its worker died after the marker): the first
-        # commit stands, so report it rather than rewrite scenes and the index part it lists.
-        return _committed_result(log, marker, ids, elsewhere=False)
+        # Committed already: by this run (Ray re-ran a task whose worker died after the marker), or
+        # by another run on this root. The first commit stands, so report it rather than rewrite
+        # scenes and the index part it lists; the marker's writer tells whose it was.
+        return _committed_result(log, marker, ids, elsewhere=_elsewhere(log, marker, run_id))
     kwargs = dict(lift_kwargs)
     kwargs["filters"] = FilterConfig(**kwargs.pop("filters"))
     stage = LiftStage(**kwargs)
@@ -324,7 +331,7 @@ def _lift_write(
         # Every image failed. An attempt at this same batch killed before its marker may have left
         # a part under this key, which the marker written now would make count (read_index).
         root.remove_many([index_part_path(key)])
-    if not log.commit(key, records):
+    if not log.commit(key, records, writer=run_id or None):
         # The marker appeared while this task lifted the batch: another driver on this root (the
         # same config, so the same batches) committed it first. Its commit stands; these images
         # count as done elsewhere, not as lifted by this run.
@@ -335,6 +342,12 @@ def _lift_write(
         "reason": np.array([r["reason"] or "" for r in records], dtype=object),
         "elsewhere": np.zeros(len(ids), dtype=bool),
     }
+
+
+def _elsewhere(log: CommitLog, marker: str, run_id: str) -> bool:
+    """Whether a marker was written by a run other than `run_id` (unknown writer: taken as ours)."""
+    writer = log.writer_of(marker)
+    return bool(run_id and writer and writer != run_id)
 
 
 def _committed_result(log: CommitLog, marker: str, ids: list[str], elsewhere: bool) -> dict:
@@ -664,8 +677,9 @@ def check_resources(cfg: RunConfig) -> None:
         raise ConfigError("the config asks for resources this Ray cluster lacks:\n  " + "\n  ".join(problems))
 
 
-def build_dataset(cfg: RunConfig, plan: InputPlan):
-    """The Ray Dataset whose rows are (image_id, status, reason) once every scene is committed."""
+def build_dataset(cfg: RunConfig, plan: InputPlan, run_id: str = ""):
+    """The Ray Dataset whose rows are (image_id, status, reason, elsewhere) once every scene is
+    committed; run_id names this run in its commit markers."""
     import ray
 
     bs = cfg.ray.rows_per_block
@@ -732,6 +746,7 @@ def build_dataset(cfg: RunConfig, plan: InputPlan):
         "lift_kwargs": lift_kwargs,
         "attempts": attempts,
         "config_hash": plan.summary.config_hash,
+        "run_id": run_id,
     }
     steps.append((_lift_write, write_kwargs))
     return task_steps(ds)
@@ -781,7 +796,7 @@ def run(
             previous[signal.SIGTERM] = signal.signal(signal.SIGTERM, stop.handler)
         stop.check()
         check_resources(cfg)
-        ds = build_dataset(cfg, plan)
+        ds = build_dataset(cfg, plan, run_id=journal.path)
         stop.check()
         bar = _progress(plan.n_todo) if progress else None
         try:
@@ -818,14 +833,24 @@ def run(
             signal.signal(sig, signal.SIG_DFL if handler is None else handler)
         journal.end(outcome, summary.ok, summary.failed, time.time() - t0)
     clear_stale_crash_records(root, before=t0)
-    # Many small markers make the next start slow (~0.4 ms each); fold them into one file.
+    compact_if_alone(root, journal.doc)
+    summary.wall_s = time.time() - t0
+    return summary
+
+
+def compact_if_alone(root, mine: dict) -> bool:
+    """Fold the markers (and likewise the index parts, which report, export and eval read) into one
+    file each once there are COMPACT_AT of them: many small markers make a start slow (~0.4 ms
+    each). Not while another run lives (other_live_runs): its tasks look for their batch's own
+    marker to tell what is committed, and would lift a compacted batch again. True if it ran."""
+    if other_live_runs(read_journal(root), mine):
+        return False
     log = CommitLog(root)
     if len(log.marker_files()) >= COMPACT_AT:
         log.compact()
     if sum(p.startswith(f"{INDEX_DIR}/part-") for p in root.list(INDEX_DIR)) >= COMPACT_AT:
-        compact_index(root)  # likewise the index parts, which report, export and eval read
-    summary.wall_s = time.time() - t0
-    return summary
+        compact_index(root)
+    return True
 
 
 RUNS_DIR = "_runs"

@@ -79,10 +79,10 @@ def test_a_batch_another_driver_commits_first_counts_as_done_elsewhere(tmp_path,
     other = [{"image_id": "d/a", "status": "ok"}, {"image_id": "d/b", "status": "failed", "reason": "theirs"}]
     real_commit = CommitLog.commit
 
-    def lose_the_race(log, key, records):
+    def lose_the_race(log, key, records, writer=None):
         if key == batch_key(ids):
-            real_commit(log, key, other)  # the other driver's commit, just before ours
-        return real_commit(log, key, records)
+            real_commit(log, key, other, writer="_runs/other.json")  # the other driver's, just before ours
+        return real_commit(log, key, records, writer)
 
     monkeypatch.setattr(CommitLog, "commit", lose_the_race)
     out = runner._lift_write(_failed_batch(ids), str(tmp_path), {}, LIFT_KWARGS, {})
@@ -91,6 +91,24 @@ def test_a_batch_another_driver_commits_first_counts_as_done_elsewhere(tmp_path,
     assert CommitLog(root).load().done == {"d/a"}
     plain = runner._lift_write(_failed_batch(["d/c"]), str(tmp_path), {}, LIFT_KWARGS, {})
     assert list(plain["elsewhere"]) == [False]
+
+
+def test_a_marker_found_at_the_start_of_a_task_is_told_by_its_writer(tmp_path):
+    """The usual two-driver case: the other run committed the batch before this run's task began.
+    The marker's writer tells it from this run's own earlier attempt (a Ray retry), whose commit
+    still counts as lifted by this run; a marker of unknown writer (older versions) too."""
+    root = open_root(str(tmp_path))
+    log = CommitLog(root)
+    for ids, writer, mine, elsewhere in (
+        (["d/a"], "_runs/other.json", "_runs/me.json", True),
+        (["d/b"], "_runs/me.json", "_runs/me.json", False),
+        (["d/c"], None, "_runs/me.json", False),
+    ):
+        log.commit(batch_key(ids), [{"image_id": ids[0], "status": "ok"}], writer=writer)
+        out = runner._lift_write(_failed_batch(ids), str(tmp_path), {}, LIFT_KWARGS, {}, run_id=mine)
+        assert list(out["status"]) == ["ok"] and list(out["elsewhere"]) == [elsewhere], ids
+    assert log.writer_of(log.marker_path(batch_key(["d/a"]))) == "_runs/other.json"
+    assert log.load().done == {"d/a", "d/b", "d/c"}
 
 
 def test_a_run_warns_of_other_runs_without_an_end(tmp_path):
@@ -553,3 +571,26 @@ def test_root_hashed_before_path_options_were_absolute_still_continues(demo, tmp
         old_hash = json.loads((tmp_path / "out" / "run.json").read_text())["config_hash"]
     assert old_hash != config_mod.config_hash(cfg)
     runner.plan_input(cfg, False, False)  # continues, no ConfigError
+
+
+def test_no_compaction_while_another_run_lives(tmp_path, monkeypatch):
+    """A run that ends folds the markers into one file, unless another run of the root is alive:
+    that run's tasks look for their batch's own marker, and would lift a compacted batch again."""
+    import os
+    import platform
+    import time
+
+    root = open_root(str(tmp_path))
+    log = CommitLog(root)
+    monkeypatch.setattr(runner, "COMPACT_AT", 3)
+    for k in range(4):
+        log.commit(batch_key([f"d/{k}"]), [{"image_id": f"d/{k}", "status": "ok"}])
+    mine = runner.RunJournal.start(root, "h", 1, False, False, time.time()).doc
+    other = runner.RunJournal.start(root, "h", 1, False, False, time.time() - 5)
+    other.doc["pid"] = os.getppid()  # alive, on this host
+    other.doc["host"] = platform.node()
+    other._write()
+    assert not runner.compact_if_alone(root, mine) and len(log.marker_files()) == 4
+    other.end("finished", 1, 0, 5.0)
+    assert runner.compact_if_alone(root, mine) and [p.split("/")[-1][:10] for p in log.marker_files()] == ["compacted-"]
+    assert log.load().done == {f"d/{k}" for k in range(4)}
