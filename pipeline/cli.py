@@ -14,7 +14,7 @@ import typer
 
 from pipeline.config import ConfigError, config_hash, load_config
 
-_STORE_MODULES = ("botocore", "aiobotocore", "s3fs", "gcsfs", "adlfs", "aiohttp", "google.auth", "azure")
+_STORE_MODULES = ("botocore", "aiobotocore", "s3fs", "gcsfs", "adlfs", "google.auth", "azure")
 STORE_HINT = (
     "S3: credentials from AWS_ACCESS_KEY_ID/AWS_SECRET_ACCESS_KEY, ~/.aws or an instance role, or the "
     "config's storage_options {key, secret}; an S3-compatible server also needs AWS_ENDPOINT_URL or "

@@ -53,7 +53,7 @@ def submit(
     env: environment variables for the job's processes (runtime_env env_vars), e.g. credentials.
     While waiting, the job's log is streamed as it is written. Ctrl-C stops the waiting, not the
     job: Detached is raised after saying how to follow and stop it."""
-    from ray.job_submission import JobStatus, JobSubmissionClient
+    from ray.job_submission import JobSubmissionClient
 
     client = JobSubmissionClient(address)
     with tempfile.TemporaryDirectory(prefix="lift3d-job-") as tmp:
@@ -86,20 +86,35 @@ def submit(
     if not wait:
         echo(follow)
         return job_id, str(client.get_job_status(job_id))
+    return job_id, wait_for_job(client, job_id, follow, timeout_s, echo)
+
+
+def wait_for_job(client, job_id: str, follow: str, timeout_s: float | None, echo) -> str:
+    """Stream the job's log until it ends, then its final status. A broken log stream falls back to
+    polling the status; timeout_s (None: none) returns the current one. Ctrl-C: Detached."""
+    from ray.job_submission import JobStatus
+
     terminal = {JobStatus.SUCCEEDED, JobStatus.FAILED, JobStatus.STOPPED}
+    t0 = time.time()
     try:
-        finished = _stream_logs(client, job_id, timeout_s, echo)
+        try:
+            _stream_logs(client, job_id, timeout_s, echo)
+        except Exception as e:  # noqa: BLE001 — the log stream broke (the dashboard restarted, a proxy closed it)
+            echo(f"(the job's log stream ended: {type(e).__name__}: {e}; waiting for its status instead)")
         status = client.get_job_status(job_id)
-        if not finished and status not in terminal:
-            echo(f"still {status} after {timeout_s:.0f}s; {follow}")
-            return job_id, str(status)
-        while status not in terminal:  # the log closes a moment before the status turns
-            time.sleep(0.5)
+        while status not in terminal:  # the stream ended early, or a moment before the status turned
+            if timeout_s is not None and time.time() - t0 > timeout_s:
+                echo(f"still {status} after {timeout_s:.0f}s; {follow}")
+                return str(status)
+            time.sleep(POLL_S)
             status = client.get_job_status(job_id)
     except KeyboardInterrupt:
         echo(f"stopped waiting; job {job_id} keeps running on the cluster: {follow}")
         raise Detached(job_id) from None
-    return job_id, str(status)
+    return str(status)
+
+
+POLL_S = 1.0
 
 
 class Detached(KeyboardInterrupt):
@@ -111,7 +126,8 @@ class Detached(KeyboardInterrupt):
 
 
 def _stream_logs(client, job_id: str, timeout_s: float | None, echo) -> bool:
-    """Print the job's log as it is written until the job ends (True) or timeout_s passes (False)."""
+    """Print the job's log as it is written until the stream ends (True; normally when the job
+    does) or timeout_s passes (False). A broken stream raises."""
     import asyncio
 
     async def follow():
@@ -121,6 +137,6 @@ def _stream_logs(client, job_id: str, timeout_s: float | None, echo) -> bool:
 
     try:
         asyncio.run(asyncio.wait_for(follow(), timeout_s))
-    except TimeoutError:
+    except (TimeoutError, asyncio.TimeoutError):  # one class from Python 3.11, two before
         return False
     return True
