@@ -832,8 +832,12 @@ def run(
         for sig, handler in previous.items():  # None: a handler not set from Python; the default then
             signal.signal(sig, signal.SIG_DFL if handler is None else handler)
         journal.end(outcome, summary.ok, summary.failed, time.time() - t0)
-    clear_stale_crash_records(root, before=t0)
-    compact_if_alone(root, journal.doc)
+    try:
+        clear_stale_crash_records(root, before=t0)
+        compact_if_alone(root, journal.doc)  # minutes on a large root: a Ctrl-C here loses nothing
+    except KeyboardInterrupt:
+        summary.wall_s = time.time() - t0
+        raise Interrupted(summary) from None
     summary.wall_s = time.time() - t0
     return summary
 
