@@ -54,6 +54,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from pipeline.sources import (
+    COCO_SIZE,
     ROW_SCHEMA,
     SourceError,
     SourceRows,
@@ -584,6 +585,8 @@ class _ImageTable:
         # The same rules, in the same order, as pipeline.sources.coco_rows (duplicates: see finish).
         name = str(img.get("file_name", ""))
         meta = {k: img[k] for k in ("width", "height", "file_name") if k in img}
+        if "width" in img and "height" in img:
+            meta[COCO_SIZE] = [img["width"], img["height"]]  # what the annotations were made on (decode checks it)
         uri, error = "", ""
         if not name:
             error = "source: image has no file_name"

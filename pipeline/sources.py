@@ -23,6 +23,11 @@ import pyarrow as pa
 
 from pipeline.config import CocoSource, FolderSource, IndexSource, ManifestSource, Source
 
+COCO_SIZE = "coco_wh"
+"""Row meta key: [width, height] of the COCO `images` entry, the size its annotations were made
+on; the decode stage checks the file against it (operators/stages/decode.py). Only COCO and
+index rows carry it: a manifest's own `width`/`height` columns may mean anything."""
+
 FILE_COLUMNS = ("depth", "depth_rel", "depth_metric")
 """Manifest columns that name files (fetched as `<name>_bytes` before the stages run)."""
 
@@ -234,6 +239,8 @@ def coco_rows(src: CocoSource, storage_options: dict | None = None) -> SourceRow
         row = {"image_id": f"{dataset}/{texts[n]}", "dataset": dataset}
         name = str(img.get("file_name", ""))
         meta = {k: img[k] for k in ("width", "height", "file_name") if k in img}
+        if "width" in img and "height" in img:
+            meta[COCO_SIZE] = [img["width"], img["height"]]  # what the annotations were made on (decode checks it)
         if n in dup_number:
             row["image_id"] = f"{dataset}/{texts[n]}#dup{dup_number[n]}"
             row["error"] = f"source: image id {iid!r} appears more than once in the COCO JSON"

@@ -227,7 +227,9 @@ def _annotation_id(value: object) -> int | str | None:
     say) as its text, so its type never decides whether the object is kept."""
     if value is None:
         return None
-    if _is_number(value) and math.isfinite(float(value)) and float(value) == int(value):
+    if isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_)):
+        return int(value)  # exact at any size (a float test fails above 2**53)
+    if isinstance(value, (float, np.floating)) and math.isfinite(value) and value == int(value):
         return int(value)
     return str(value)
 

@@ -55,13 +55,14 @@ def _to_rgb8(im: Image.Image) -> np.ndarray:
     """(H, W, 3) uint8 RGB of a decoded image. Pillow's convert("RGB") clips the wide grey modes
     to 0..255 instead of scaling them (a 16-bit greyscale PNG or TIFF came out white, a float TIFF
     black), so those are scaled here: 16-bit (I;16*, and I holding values up to 65535) by 1/257,
-    float (F) from [0, 1] when its values lie there (else taken as 0..255), NaN as 0."""
+    float (F) from [0, 1] when nearly all its values lie there (99.9 %: a few overshooting pixels
+    are clipped, not taken for a 0..255 image), else as 0..255; NaN as 0."""
     if im.mode.startswith("I;16") or im.mode in ("I", "F"):
         a = np.asarray(im)
         if a.dtype.kind == "f":
             a = np.nan_to_num(a.astype(np.float64), nan=0.0, posinf=255.0, neginf=0.0)
-            finite_max = float(a.max(initial=0.0))
-            g = np.clip(a * 255.0 if finite_max <= 1.0 else a, 0, 255)
+            unit = float(np.percentile(a, 99.9)) <= 1.0
+            g = np.clip(a * 255.0 if unit else a, 0, 255)
         else:
             a = a.astype(np.int64)
             g = np.clip(a, 0, 65535) / 257.0 if im.mode.startswith("I;16") or a.max(initial=0) > 255 else a
@@ -142,6 +143,10 @@ class DecodeStage:
         return batch
 
 
+COCO_SIZE = "coco_wh"
+"""The row meta key holding a COCO `images` entry's [width, height] (pipeline.sources.COCO_SIZE;
+operators never import pipeline)."""
+
 ASPECT_TOLERANCE = 0.01
 """Relative aspect-ratio difference up to which a COCO `images` entry's size and the decoded
 file's are taken for one image at two resolutions (a resized copy of a dataset)."""
@@ -158,8 +163,10 @@ def _to_image_frame(text: str, meta: dict, wh: tuple[int, int], orientation: int
       assumed, as by viewers and detectron2's loader;
     - the same aspect ratio (within ASPECT_TOLERANCE): a resized copy, so scaled;
     - anything else: RowError, since the annotations would land in the wrong place.
-    Sources that state no size (manifests) are taken to annotate the upright image."""
-    w0, h0 = meta.get("width"), meta.get("height")
+    Rows without that size (manifests: their own `width`/`height` columns may mean anything, and
+    index shards built before it was kept) are taken to annotate the upright image."""
+    size = meta.get(COCO_SIZE)
+    w0, h0 = size if isinstance(size, list) and len(size) == 2 else (None, None)
     if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and v > 0 and v == int(v) for v in (w0, h0)):
         return text  # no size stated (or not a size): nothing to check against
     w0, h0 = int(w0), int(h0)

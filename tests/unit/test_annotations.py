@@ -230,12 +230,14 @@ def test_crowd_flags_and_ids_as_pycocotools_reads_them():
         _ann([_rect(5, 5, 8, 8)], crowd=None, ann_id=7.0),
         _ann([_rect(10, 10, 14, 14)], crowd=True),
         _ann([_rect(1, 10, 4, 14)], crowd=2),
+        _ann([_rect(5, 10, 8, 14)], ann_id=2**53 + 1),  # an integer past float's exact range
     ]
     dec = decode_instances(anns, H, W)
     assert [(i.ann_index, i.ann_id, i.iscrowd) for i in dec.instances] == [
         (0, "6f1c2a9e-uuid", False),
         (1, 7, False),
         (2, None, True),
+        (4, 2**53 + 1, False),
     ]
     assert dec.skipped == [(3, "iscrowd must be 0 or 1, got 2")]
 

@@ -155,7 +155,7 @@ def test_hostile_names_duplicates_orphans(shard_images, order, bucket_rows, tmp_
     for iid, word in [("ds/2", "escapes"), ("ds/3", "escapes"), ("ds/10", "escapes"), ("ds/11", "escapes")]:
         assert word in rows[iid]["error"] and rows[iid]["uri"] == ""
     assert rows["ds/4"]["error"] == "source: image has no file_name"
-    assert rows["ds/1"]["meta"] == {"width": 4, "height": 3, "file_name": "a.jpg"}
+    assert rows["ds/1"]["meta"] == {"width": 4, "height": 3, "file_name": "a.jpg", "coco_wh": [4, 3]}
     c = index["counts"]
     assert (c["images"], c["annotations"], c["orphan_annotations"], c["duplicate_ids"]) == (12, 9, 2, 2)
     assert c["error_rows"] == 7 and c["categories"] == 1

@@ -93,6 +93,10 @@ def test_decode_scales_wide_grey_modes_to_8_bit():
     nan[0, :5] = np.nan
     rgb, _, _ = decode_image(encoded(nan, "TIFF"))
     assert (rgb[0, :5] == 0).all() and (rgb[1:, :, 0] == ramp8[1:]).all()
+    hot = ramp8.astype(np.float32) / 255
+    hot[0, 0] = 1.5  # one overshooting pixel of a [0, 1] image: clipped, not a 0..255 image (black)
+    rgb, _, _ = decode_image(encoded(hot, "TIFF"))
+    assert rgb[0, 0, 0] == 255 and (rgb[1:, :, 0] == ramp8[1:]).all()
 
 
 def test_decode_applies_exif_orientation():
@@ -135,7 +139,7 @@ def test_annotations_of_the_stored_pixels_turn_with_an_exif_rotated_image(orient
          "segmentation": {"size": [48, 64], "counts": rle["counts"].decode()}},
         {"id": 3, "category_id": 1, "bbox": [40, 6, 18, 12]},
     ]  # fmt: skip
-    meta = json.dumps({"width": 64, "height": 48, "file_name": "a.jpg"})
+    meta = json.dumps({"width": 64, "height": 48, "file_name": "a.jpg", "coco_wh": [64, 48]})
     out = DecodeStage()(_batch(image_bytes=[data], annotations=[json.dumps(anns)], meta=[meta]))
     assert out["error"][0] == ""
     if orientation in (2, 3, 4):  # the same size either way: taken as made on the upright image
@@ -165,10 +169,18 @@ def test_annotations_for_another_image_size_are_scaled_or_refused():
     anns = json.dumps(
         [{"id": 1, "category_id": 1, "bbox": [0, 0, 64, 48], "segmentation": [[0, 0, 128, 0, 128, 96, 0, 96]]}]
     )
-    metas = [{"width": 128, "height": 96}, {"width": 100, "height": 96}, {"width": 64.0, "height": 48.0}, {}]
-    b = _batch(image_bytes=[data] * 4, annotations=[anns] * 4, meta=[json.dumps(m) for m in metas])
+    metas = [
+        {"coco_wh": [128, 96]},
+        {"coco_wh": [100, 96]},
+        {"coco_wh": [64.0, 48.0]},
+        {},
+        {"width": 100, "height": 96},
+    ]
+    b = _batch(image_bytes=[data] * 5, annotations=[anns] * 5, meta=[json.dumps(m) for m in metas])
     out = DecodeStage()(b)
     assert out["error"][0] == "" and out["error"][2] == "" and out["error"][3] == ""
+    # a manifest's own width/height columns are not the COCO entry's size: not checked
+    assert out["error"][4] == "" and out["annotations"][4] == anns
     (inst,) = decode_instances(json.loads(out["annotations"][0]), 48, 64).instances
     np.testing.assert_allclose(inst.bbox_xywh, [0, 0, 32, 24])
     assert inst.mask.all()
