@@ -28,12 +28,13 @@ def storage_error(e: BaseException) -> str | None:
     a 100-line traceback, and s3fs's PermissionError('Forbidden') named no cause. None for any
     other exception."""
     stores = {m.split(".")[0] for m in _STORE_MODULES}
-    # The chain: s3fs's PermissionError raised from botocore's ClientError; a Ray task's error
-    # (RayTaskError.cause) when a write task met it during a run.
+    # The explicit chain only: s3fs's PermissionError raised from botocore's ClientError; a Ray
+    # task's error (RayTaskError.cause) when a write task met it during a run. Not __context__: a
+    # bug raised while handling a store error must keep its traceback.
     chain, x = [], e
     while x is not None and len(chain) < 8:
         chain.append(x)
-        x = getattr(x, "cause", None) or x.__cause__ or x.__context__
+        x = getattr(x, "cause", None) or x.__cause__
     found = next((x for x in chain if (type(x).__module__ or "").split(".")[0] in stores), None)
     if found is None:
         return None

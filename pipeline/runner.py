@@ -44,6 +44,7 @@ from pipeline.writer import (
     compact_index,
     index_part_path,
     read_run_json,
+    scrub_run_json,
     write_categories,
     write_index_part,
     write_run_json,
@@ -404,6 +405,8 @@ def plan_input(cfg: RunConfig, retry_failed: bool, force_config: bool) -> InputP
     root = open_root(cfg.output, cfg.storage_options)
     h = config_hash(spelled)
     existing = read_run_json(root)
+    if existing is not None and scrub_run_json(root, existing, without_secrets):
+        existing = read_run_json(root)  # a root from before credentials were kept out: now they are
     state = CommitLog(root).load()
     if existing is not None and not _hash_matches(spelled, existing, h) and _abandoned(root, state, existing):
         # No image was ever committed under that config and every run of it has ended (its start

@@ -419,6 +419,21 @@ def write_run_json(
     return existing
 
 
+def scrub_run_json(root: Root, existing: Mapping[str, Any], scrub) -> bool:
+    """Rewrite run.json with its config's storage_options passed through `scrub` (the credentials
+    left out), when that changes them: roots started before credentials were kept out of run.json.
+    The rest is kept byte for byte in meaning; True if it was rewritten."""
+    conf = existing.get("config")
+    if not isinstance(conf, Mapping) or not isinstance(conf.get("storage_options"), Mapping):
+        return False
+    clean = scrub(conf["storage_options"])
+    if clean == conf["storage_options"]:
+        return False
+    doc = {**existing, "config": {**conf, "storage_options": clean}}
+    root.write_bytes_atomic(RUN_JSON, _json_bytes(doc, "run.json"))
+    return True
+
+
 def read_run_json(root: Root) -> dict[str, Any] | None:
     """The root's run.json, or None when the root has none yet."""
     try:

@@ -51,13 +51,15 @@ def decode_depth(data: bytes, scale: float | None, what: str = "depth") -> np.nd
 
 def _scale(value: object, what: str) -> float | None:
     """A row's `<column>_scale` / `depth_scale` (raw / scale = metres) as a positive number; None
-    for none (absent, empty, 0). A manifest's CSV cells are text: "1000" is read, "1,000" is not."""
-    if value is None or value == "" or (not isinstance(value, bool) and value == 0):
+    for none (absent, empty, 0 or "0"). A manifest's CSV cells are text: "1000" is read, "1,000" is not."""
+    if value is None or value == "":
         return None
     try:
         s = float(value) if not isinstance(value, bool) else float("nan")
     except (TypeError, ValueError):
         s = float("nan")
+    if s == 0:
+        return None  # 0 and "0" alike
     if not np.isfinite(s) or s <= 0:
         raise RowError(f"{what}: depth_scale must be a positive number (raw / scale = metres), got {value!r}")
     return s

@@ -44,8 +44,9 @@ Why this rule and not a plain percentile clip or a median/MAD distance:
    at most cap × spread beyond the percentile core. The gap_k/n term keeps sparse objects
    (tens of points, whose natural gaps are about spread/n) from being cut apart. The footprint term
    does the same for small objects on the pixel grid (a few tens of rows or columns, whose
-   points sit in levels one pixel apart, with nothing between), and stays far below the gap
-   to a background 0.3 m or more behind (4 footprints: 9 cm at 2.5 m for f = 110 px).
+   points sit in levels one pixel apart, with nothing between). It grows with distance: 4
+   footprints are 2 cm at 2.5 m for f = 500 px, 8 cm at 10 m, 0.3 m at 37 m; bleed onto a
+   background nearer behind a far object than that is no longer cut.
 
 Objects of fewer than 3 points are not trimmed. When the per-axis runs keep fewer than 3 points
 (a split object), the inliers are the points inside the percentile core on every axis, and all

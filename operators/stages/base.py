@@ -86,6 +86,7 @@ def map_rows(batch: dict, outputs: dict[str, Callable[[], object]], fn: Callable
     or RowError is a per-image failure with its message. Any other exception is still confined to
     its image, named with its type (and logged with its traceback): one input that reaches a
     case the code did not foresee must not stop, on every rerun, a job of a million images.
+    MemoryError and ImportError are the process's, not the image's: they propagate.
     """
     errs = errors_of(batch)
     cols: dict[str, list] = {c: [] for c in outputs}
@@ -96,6 +97,8 @@ def map_rows(batch: dict, outputs: dict[str, Callable[[], object]], fn: Callable
                 vals = fn(i)
             except (GeometryError, RowError) as e:
                 errs[i] = f"{stage}: {e}"
+            except (MemoryError, ImportError):
+                raise  # the process, not the image: every row would fail the same way
             except Exception as e:  # noqa: BLE001 — see the docstring
                 _log.exception("%s: unexpected error on row %d", stage, i)
                 errs[i] = f"{stage}: {type(e).__name__}: {e}"

@@ -594,3 +594,22 @@ def test_no_compaction_while_another_run_lives(tmp_path, monkeypatch):
     other.end("finished", 1, 0, 5.0)
     assert runner.compact_if_alone(root, mine) and [p.split("/")[-1][:10] for p in log.marker_files()] == ["compacted-"]
     assert log.load().done == {f"d/{k}" for k in range(4)}
+
+
+def test_a_root_that_kept_credentials_is_scrubbed_at_its_next_start(demo, tmp_path):
+    """Roots started before credentials were kept out of run.json: the next start rewrites it
+    without them, keeping everything else (the hash, the endpoint)."""
+    runner.plan_input(RunConfig.model_validate(demo), False, False)
+    path = tmp_path / "out" / "run.json"
+    doc = json.loads(path.read_text())
+    doc["config"]["storage_options"] = {
+        "key": "AKIA",
+        "secret": "s3cr3t",
+        "client_kwargs": {"endpoint_url": "http://x"},
+    }
+    path.write_text(json.dumps(doc))
+    runner.plan_input(RunConfig.model_validate(demo), False, False)
+    after = json.loads(path.read_text())
+    assert after["config"]["storage_options"] == {"client_kwargs": {"endpoint_url": "http://x"}}
+    assert after["config_hash"] == doc["config_hash"] and after["created_at"] == doc["created_at"]
+    assert "s3cr3t" not in path.read_text()
