@@ -15,6 +15,7 @@ import time
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
@@ -638,18 +639,28 @@ def init_ray(cfg: RunConfig, address: str | None = None) -> None:
         return
     address = address or cfg.ray.address or os.environ.get("RAY_ADDRESS")
     os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
-    if address:
-        ray.init(address=address, log_to_driver=False)
-    else:
-        os.environ.setdefault("RAY_AUTH_MODE", "disabled")
-        # "local" always starts a private Ray, never joins one started elsewhere on this machine.
-        ray.init(
-            address="local",
-            num_cpus=cfg.ray.num_cpus,
-            include_dashboard=False,
-            log_to_driver=False,
-            configure_logging=False,
-        )
+    # Ray puts the driver's working directory first on its workers' sys.path (and a local Ray's
+    # workers start in it), so a `pipeline/` or `operators/` folder there (another checkout, a
+    # project of one's own) was what the workers imported, not the code the driver runs. During
+    # ray.init the working directory is the folder holding this very package; every path the
+    # workers get is absolute (with_absolute_paths), so nothing else depends on it.
+    here, home = os.getcwd(), str(Path(__file__).resolve().parents[1])
+    os.chdir(home)
+    try:
+        if address:
+            ray.init(address=address, log_to_driver=False)
+        else:
+            os.environ.setdefault("RAY_AUTH_MODE", "disabled")
+            # "local" always starts a private Ray, never joins one started elsewhere on this machine.
+            ray.init(
+                address="local",
+                num_cpus=cfg.ray.num_cpus,
+                include_dashboard=False,
+                log_to_driver=False,
+                configure_logging=False,
+            )
+    finally:
+        os.chdir(here)
 
 
 def _stage_groups(cfg: RunConfig) -> list[list[str]]:

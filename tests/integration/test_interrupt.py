@@ -101,3 +101,23 @@ def test_ctrl_c_at_any_moment_of_the_start_ends_cleanly(config, delay_s):
     assert proc.returncode == 130, output
     assert "Traceback" not in output, output
     assert "interrupted" in output
+
+
+def test_a_pipeline_folder_in_the_working_directory_does_not_shadow_the_workers_code(config, tmp_path):
+    """Ray put the driver's working directory first on the workers' sys.path: run from a folder
+    holding another `pipeline/` (another checkout, a project's own), the workers imported that one
+    while the driver ran lift3d's (ActorDiedError ... ImportError, or mixed versions)."""
+    shadow = tmp_path / "elsewhere"
+    for pkg in ("pipeline", "operators"):
+        (shadow / pkg).mkdir(parents=True)
+        (shadow / pkg / "__init__.py").write_text(f'raise ImportError("a {pkg} package that is not lift3d")\n')
+    lift3d = Path(sys.executable).with_name("lift3d")  # the console script: the driver imports lift3d's
+    done = subprocess.run(
+        [str(lift3d), "run", str(config), "--no-progress"],
+        cwd=shadow,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
+    assert "lifted 12 scene(s), 0 failed" in done.stdout
