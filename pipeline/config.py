@@ -22,7 +22,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from operators.backends.base import MODEL_BACKENDS, TEST_BACKENDS
 from operators.geometry.fusion import DEFAULT_METHOD_FOR_KIND, METHODS, METHODS_FOR_KIND, RELATIVE_KINDS
-from operators.stages.models import backend_options
+from operators.stages.models import backend_options, option_problems
 
 
 class ConfigError(ValueError):
@@ -175,7 +175,8 @@ def _unknown_options(name: str, stage: StageConfig) -> list[str]:
             close = _closest(key, declared)
             hint = f" (did you mean {close!r}?)" if close else ""
             out.append(f"stages.{name}.options: unknown option {key!r} for backend {stage.backend}{hint}; {takes}")
-    return out
+    # and the values of those it reads (`fov_deg: abc` failed in the workers, `fov_deg: 0` on every image)
+    return out + option_problems(name, stage.backend, stage.options)
 
 
 class FusionConfig(_Strict):

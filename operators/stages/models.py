@@ -504,6 +504,76 @@ STAGES = {
 }
 
 
+def _number(lo: float | None = None, hi: float | None = None, lo_open: bool = False, hi_open: bool = False):
+    """A check that an option is a real number within the bounds (None: unbounded)."""
+
+    def check(v: object) -> str | None:
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v):
+            return f"must be a number, got {v!r}"
+        low_bad = lo is not None and (v <= lo if lo_open else v < lo)
+        high_bad = hi is not None and (v >= hi if hi_open else v > hi)
+        if low_bad or high_bad:
+            left = "(-inf" if lo is None else f"{'(' if lo_open else '['}{lo:g}"
+            right = "inf)" if hi is None else f"{hi:g}{')' if hi_open else ']'}"
+            return f"must be in {left}, {right}, got {v!r}"
+        return None
+
+    return check
+
+
+def _choice(*allowed: str):
+    def check(v: object) -> str | None:
+        return None if v in allowed else f"must be one of {', '.join(map(repr, allowed))}, got {v!r}"
+
+    return check
+
+
+def _via(parse):
+    def check(v: object) -> str | None:
+        try:
+            parse(v)
+        except (GeometryError, RowError, TypeError, ValueError) as e:
+            return str(e)
+        return None
+
+    return check
+
+
+_FOV = _number(0, 180, lo_open=True, hi_open=True)
+OPTION_VALUES = {
+    ("intrinsics", "default_fov"): {"fov_deg": _FOV, "axis": _choice("x", "y", "diagonal")},
+    ("intrinsics", "exif"): {"fallback_fov_deg": _FOV, "axis": _choice("x", "y", "diagonal")},
+    ("intrinsics", "input"): {"value": _via(camera.K_as_3x3)},
+    ("intrinsics", "fake"): {"value": _via(camera.K_as_3x3)},
+    ("metric_depth", "fake"): {
+        "delay_s": _number(0),
+        "rel_noise": _number(0),
+        "blur_px": _number(0),
+        "bias": _number(0, lo_open=True),
+    },
+    ("relative_depth", "fake"): {
+        "kind": _choice(*RELATIVE_KINDS),
+        "scale": _number(0, lo_open=True),
+        "shift": _number(),
+    },
+    ("gravity", "input"): {"value": _via(lambda v: vector3(v, "value"))},
+    ("gravity", "fake"): {"value": _via(lambda v: vector3(v, "value")), "noise_deg": _number(0, 180)},
+}
+"""How the weightless backends' option values are checked at config load (their meaning: each
+stage's code above); a model backend checks its own when it loads."""
+
+
+def option_problems(stage: str, backend: str, options: dict) -> list[str]:
+    """One message per option value the backend would refuse (or misread) when it runs."""
+    checks = OPTION_VALUES.get((stage, backend), {})
+    out = []
+    for key, value in options.items():
+        problem = checks[key](value) if key in checks and value is not None else None
+        if problem:
+            out.append(f"stages.{stage}.options.{key}: {problem}")
+    return out
+
+
 def backend_options(stage: str, backend: str) -> frozenset[str]:
     """The `options:` names `backend` reads in `stage`: a weightless backend's from its stage
     class's `backends`, a model backend's from its class's OPTIONS; `provided` reads none.

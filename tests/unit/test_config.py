@@ -1,5 +1,6 @@
 """Config loading: typed, strict, with messages that name the field and the fix."""
 
+import json
 from pathlib import Path
 
 import pytest
@@ -217,9 +218,57 @@ def test_every_declared_option_of_every_backend_loads():
                 "column": "c",
                 "kind": "scale_invariant_depth" if stage == "relative_depth" else None,
             }
-            spec["options"] = {k: "scale_invariant_depth" if k == "kind" else [0, 1, 0] for k in names}
+            spec["options"] = {k: VALID_OPTION.get((stage, k), [0, 1, 0]) for k in names}
             cfg = load_config(_with(**{f"stages__{stage}": spec}))
             assert set(getattr(cfg.stages, stage).options) == names
+
+
+# A value each checked option accepts (others, a model backend's, are the backend's to judge).
+VALID_OPTION = {
+    ("relative_depth", "kind"): "scale_invariant_depth",
+    ("intrinsics", "fov_deg"): 60,
+    ("intrinsics", "fallback_fov_deg"): 60,
+    ("intrinsics", "axis"): "x",
+    ("intrinsics", "value"): [500, 500, 32, 24],
+    ("metric_depth", "delay_s"): 0,
+    ("metric_depth", "rel_noise"): 0.05,
+    ("metric_depth", "blur_px"): 1.5,
+    ("metric_depth", "bias"): 1.0,
+    ("relative_depth", "scale"): 3.0,
+    ("relative_depth", "shift"): 0.0,
+    ("gravity", "noise_deg"): 2.0,
+}
+
+
+@pytest.mark.parametrize(
+    "stage, backend, options, message",
+    [
+        ("intrinsics", "default_fov", {"fov_deg": "abc"}, "intrinsics.options.fov_deg: must be a number, got 'abc'"),
+        ("intrinsics", "default_fov", {"fov_deg": 0}, "stages.intrinsics.options.fov_deg: must be in (0, 180), got 0"),
+        ("intrinsics", "default_fov", {"axis": "z"}, "intrinsics.options.axis: must be one of 'x', 'y', 'diagonal'"),
+        ("intrinsics", "exif", {"fallback_fov_deg": 200}, "fallback_fov_deg: must be in (0, 180), got 200"),
+        ("intrinsics", "input", {"value": [500, 500, 32]}, "stages.intrinsics.options.value: intrinsics must be"),
+        ("gravity", "input", {"value": [0, 0, 0]}, "stages.gravity.options.value: value must be a finite non-zero"),
+        ("gravity", "fake", {"value": [0, 1]}, "stages.gravity.options.value: value must be a 3-vector"),
+        ("metric_depth", "fake", {"rel_noise": -0.1}, "metric_depth.options.rel_noise: must be in [0, inf), got -0.1"),
+        ("relative_depth", "fake", {"kind": "disparity"}, "stages.relative_depth.options.kind: must be one of"),
+    ],
+)  # fmt: skip
+def test_weightless_option_values_are_checked_at_load(stage, backend, options, message):
+    """Values the backend would refuse or misread fail at load, naming the field: `fov_deg: abc`
+    failed in the workers with a traceback, `fov_deg: 0` failed every image at run time."""
+    spec = {"backend": backend, "options": options}
+    if stage == "relative_depth":
+        spec["kind"] = "scale_invariant_depth"
+    with pytest.raises(ConfigError) as e:
+        load_config(_with(**{f"stages__{stage}": spec}))
+    assert message in str(e.value)
+    with pytest.raises(ConfigError, match="must be"):  # the same through --set
+        key, value = next(iter(options.items()))
+        load_config(
+            _with(**{f"stages__{stage}": {**spec, "options": {}}}),
+            [f"stages.{stage}.options.{key}={json.dumps(value)}"],
+        )
 
 
 def test_documented_option_names_are_declared_by_a_backend():
@@ -231,7 +280,7 @@ def test_documented_option_names_are_declared_by_a_backend():
 
     declared = {n for stage, backends in BACKENDS.items() for b in backends for n in backend_options(stage, b)}
     texts = [REPO / "README.md", *(REPO / "docs").glob("*.md"), *(REPO / "configs").glob("*.yaml")]
-    documented = {m for f in texts for m in re.findall(r"options\.(\w+)", f.read_text(encoding="utf-8"))}
+    documented = {m for f in texts for m in re.findall(r"(?<!storage_)options\.(\w+)", f.read_text(encoding="utf-8"))}
     assert documented and documented <= declared, sorted(documented - declared)
 
 
