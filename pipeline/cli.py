@@ -587,12 +587,12 @@ def _check_kernels() -> int:
 
 @app.command(short_help="Lift synthetic scenes with known answers; no weights.")
 def demo(
-    n: int = typer.Option(8, "--n", help="Synthetic scenes to render."),
+    n: int = typer.Option(8, "--n", min=1, help="Synthetic scenes to render."),
     out: Path = typer.Option(
         Path("demo_out"),
         "--out",
         help="Folder for the demo's data and outputs: a new or empty folder, or one an earlier demo made "
-        "(which is replaced); any other folder is refused, never deleted.",
+        "(whose data/ and lifted/ are replaced; anything else there is kept); any other folder is refused.",
     ),
 ) -> None:
     """Render synthetic scenes with known answers, lift them, and compare heights to the truth."""
@@ -608,9 +608,11 @@ def demo(
     if out.is_dir() and any(out.iterdir()):
         if not (marker.is_file() or _old_demo_folder(out)):
             _fail(f"--out {out} is a folder the demo did not make and it is not empty: pick a new or empty folder")
-        shutil.rmtree(out)
+        # Only what the demo wrote: an export it suggested (ll3da/) or a user's notes stay.
+        for name in ("data", "lifted"):
+            shutil.rmtree(out / name, ignore_errors=True)
     out.mkdir(parents=True, exist_ok=True)
-    marker.write_text("made by `lift3d demo`, which replaces this folder on its next run\n")
+    marker.write_text("made by `lift3d demo`, which replaces its data/ and lifted/ on its next run\n")
     data = out / "data"
     write_demo_data(data, n=n)
     cfg = RunConfig.model_validate(demo_config(data, out / "lifted"))

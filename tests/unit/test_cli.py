@@ -131,3 +131,24 @@ def test_storage_errors_are_recognised_by_their_origin():
         "object store error: NoCredentialsError: Unable to locate credentials; committed images are kept, rerun"
     )
     assert storage_error(ValueError("x")) is None
+
+
+def test_demo_replaces_only_what_it_wrote(tmp_path):
+    """A rerun into an earlier demo's folder replaces its data/ and lifted/; the export the demo
+    suggests (ll3da/ inside it) and a user's notes stay (the whole folder was deleted)."""
+    from pipeline.cli import DEMO_MARKER
+
+    out = tmp_path / "demo_out"
+    for sub in ("data", "lifted", "ll3da"):
+        (out / sub).mkdir(parents=True)
+    (out / DEMO_MARKER).write_text("made by `lift3d demo`")
+    (out / "data" / "stale.txt").write_text("old demo data")
+    (out / "ll3da" / "scans.txt").write_text("exported")
+    (out / "notes.txt").write_text("mine")
+    res = runner.invoke(app, ["demo", "--n", "1", "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    assert (out / "notes.txt").read_text() == "mine" and (out / "ll3da" / "scans.txt").read_text() == "exported"
+    assert not (out / "data" / "stale.txt").exists() and (out / "data" / "frames.jsonl").is_file()
+    assert (out / "lifted" / "run.json").is_file()
+    res = runner.invoke(app, ["demo", "--n", "0", "--out", str(tmp_path / "zero")])
+    assert res.exit_code == 2 and "Invalid value for '--n'" in res.output and not (tmp_path / "zero").exists()
