@@ -183,7 +183,7 @@ def run(
     typer.echo(summary.line())
     kinds = list(runner.reason_kinds(summary.failures.elements()).items())
     for kind, k in kinds[:10]:
-        typer.echo(f"  failed ×{k['n']}: {k['example'] if k['n'] == 1 else kind}")
+        typer.echo(f"  failed ×{k['n']}: {k['example'] if k['same'] else kind}")
     if len(kinds) > 10:
         typer.echo(f"  ... {len(kinds) - 10} more kinds of failure (lift3d status {cfg.output} --failed lists them)")
     if summary.failed and not summary.ok:
@@ -292,7 +292,7 @@ def status(
     typer.echo(f"  failed    {st['failed']}" + ("  (list them: lift3d status ROOT --failed)" if st["failed"] else ""))
     kinds = list(st["failed_by_kind"].items())
     for kind, k in kinds[:15]:
-        typer.echo(f"    ×{k['n']}  {k['example'] if k['n'] == 1 else kind}")
+        typer.echo(f"    ×{k['n']}  {k['example'] if k.get('same', k['n'] == 1) else kind}")
     if len(kinds) > 15:
         typer.echo(f"    ... {len(kinds) - 15} more kinds ({sum(k['n'] for _, k in kinds[15:])} images)")
     if st["remaining"] is not None:

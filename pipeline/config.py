@@ -164,6 +164,30 @@ class Stages(_Strict):
         return self
 
 
+def column_problems(cfg: RunConfig) -> list[str]:
+    """Stages that read a column of each source row (`input`, `fake`, unless given a constant
+    `options.value`) when the source has no columns: only a manifest's rows carry them, so every
+    image of a folder, COCO or index run would fail. Checked when a run plans (`lift3d eval`
+    replaces the source with its ground-truth manifest, so not at load)."""
+    if cfg.source.type == "manifest":
+        return []
+    out = []
+    for name, column in (
+        ("intrinsics", "K"),
+        ("relative_depth", "depth"),
+        ("metric_depth", "depth"),
+        ("gravity", "g_cam"),
+    ):
+        st = getattr(cfg.stages, name)
+        if st is not None and st.backend in ("input", "fake") and "value" not in st.options:
+            out.append(
+                f"stages.{name}: backend {st.backend!r} reads the `{st.column or column}` column of each source "
+                f"row, which only a manifest source has (source.type is {cfg.source.type}): every image would "
+                "fail; use a model backend, or a manifest that gives the column"
+            )
+    return out
+
+
 def _unknown_options(name: str, stage: StageConfig) -> list[str]:
     """One message per `stages.<name>.options` key that the stage's backend never reads (it
     would be ignored silently: `fov: 90` for `fov_deg` gave every scene the default 60°)."""

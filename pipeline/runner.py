@@ -32,6 +32,7 @@ from pipeline.config import (
     ManifestSource,
     RunConfig,
     Source,
+    column_problems,
     config_hash,
     with_absolute_paths,
 )
@@ -242,11 +243,13 @@ def reason_kind(reason: str) -> str:
 
 
 def reason_kinds(reasons) -> dict[str, dict]:
-    """{kind: {"n": count, "example": one reason}} over failure reasons, most common first."""
+    """{kind: {"n": count, "example": one reason, "same": all reasons identical}} over failure
+    reasons, most common first."""
     kinds: dict[str, dict] = {}
     for r in reasons:
-        k = kinds.setdefault(reason_kind(str(r)), {"n": 0, "example": str(r)})
+        k = kinds.setdefault(reason_kind(str(r)), {"n": 0, "example": str(r), "same": True})
         k["n"] += 1
+        k["same"] &= k["example"] == str(r)  # every reason of the kind word for word: show it whole
     return dict(sorted(kinds.items(), key=lambda kv: -kv[1]["n"]))
 
 
@@ -777,6 +780,9 @@ def run(
     """Lift every not-yet-committed image of the config's source; returns the run's summary.
     warn: told of anything the user should know before the run goes on (another live run)."""
     t0 = time.time()
+    problems = column_problems(cfg)
+    if problems:
+        raise ConfigError("invalid config for this source:\n  " + "\n  ".join(problems))
     plan = plan_input(cfg, retry_failed, force_config)
     cfg = with_absolute_paths(cfg)  # as plan_input's rows: the workers get absolute paths only
     summary = plan.summary

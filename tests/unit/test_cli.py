@@ -89,7 +89,7 @@ def test_an_output_root_that_is_a_file_is_a_clean_error(tmp_path):
     data.mkdir()
     out = tmp_path / "out"
     out.write_text("not a folder")
-    f = _config(tmp_path, {"backend": "fake"})
+    f = _config(tmp_path, {"backend": "crashtest"})
     res = runner.invoke(app, ["run", str(f), "--no-progress", "--set", f"source.path={data}", "--set", f"output={out}"])
     assert res.exit_code == 2 and "is a file, not a folder" in res.output and "Traceback" not in res.output
     res = runner.invoke(app, ["status", str(out / "sub")])
@@ -152,3 +152,25 @@ def test_demo_replaces_only_what_it_wrote(tmp_path):
     assert (out / "lifted" / "run.json").is_file()
     res = runner.invoke(app, ["demo", "--n", "0", "--out", str(tmp_path / "zero")])
     assert res.exit_code == 2 and "Invalid value for '--n'" in res.output and not (tmp_path / "zero").exists()
+
+
+def test_a_run_whose_stages_read_columns_a_folder_lacks_is_refused(tmp_path):
+    """Only a manifest's rows carry columns: `fake`/`input` depth (or K, gravity without a constant
+    value) over a folder failed every image at run time, with the reason blanked in the summary."""
+    data = tmp_path / "imgs"
+    data.mkdir()
+    f = _config(tmp_path, {"backend": "fake"})
+    res = runner.invoke(app, ["run", str(f), "--no-progress", "--set", f"source.path={data}"])
+    assert res.exit_code == 2, res.output
+    assert (
+        "stages.metric_depth: backend 'fake' reads the `depth` column of each source row, which only a manifest"
+        in res.output
+    )
+    assert not (tmp_path / "o").exists()  # refused before anything was written
+    from pipeline.config import column_problems, load_config
+
+    const = load_config(
+        _config(tmp_path, {"backend": "crashtest"}),
+        ["stages.gravity.backend=input", "stages.gravity.options.value=[0,1,0]"],
+    )
+    assert column_problems(const) == []  # a constant value reads no column

@@ -414,6 +414,18 @@ def test_status_reads_the_journal_groups_reasons_and_lists_failures(demo, tmp_pa
     assert "d/a\\tb\\nc.jpg\tlift: C:\\\\x\\n" in lines
 
 
+def test_a_kind_whose_reasons_are_all_alike_is_shown_whole():
+    kinds = runner.reason_kinds(
+        ["metric_depth: 'depth' is missing for this image"] * 3 + ["fetch: missing file /a", "fetch: missing file /b"]
+    )
+    assert kinds["metric_depth: '…' is missing for this image"] == {
+        "n": 3,
+        "example": "metric_depth: 'depth' is missing for this image",
+        "same": True,
+    }
+    assert kinds["fetch: missing file …"]["same"] is False
+
+
 def test_failure_reasons_drop_object_addresses():
     r = "decode: not a decodable image (cannot identify image file <_io.BytesIO object at 0x7f9e657a4860>)"
     assert runner.clean_reason(r) == r.replace(" at 0x7f9e657a4860>", ">")
