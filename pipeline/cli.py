@@ -276,8 +276,11 @@ def status(
     try:
         root, storage_options = _output_root(root)
         if failed:
-            for image_id, reason in runner.failed_images(root, storage_options).items():
-                typer.echo(f"{_field(image_id)}\t{_field(reason)}")
+            try:
+                for image_id, reason in runner.failed_images(root, storage_options).items():
+                    typer.echo(f"{_field(image_id)}\t{_field(reason)}")
+            except BrokenPipeError:  # `| head`: the reader has all it wants
+                sys.stdout = open(os.devnull, "w")  # noqa: SIM115 — Python flushes stdout at exit
             return
         st = runner.status(root, storage_options)
     except (ConfigError, ValueError) as e:

@@ -299,12 +299,17 @@ def kitti_cam2_offset(calib: dict) -> np.ndarray:
     return np.linalg.solve(P2[:, :3], P2[:, 3])
 
 
+KITTI_CLASSES = ("Pedestrian", "Cyclist", "Car")
+"""mmdet3d's KITTI label order (KittiDataset.METAINFO['classes']): label k is KITTI_CLASSES[k]."""
+
+
 def read_kitti_boxes(calib: dict) -> list[Box3D]:
     """3D boxes of the derived KITTI calib+labels JSON (mmdet3d instances), in the cam2 frame.
 
     `bbox_3d_cam` = (x, y, z, l, h, w, ry) in the rectified cam0 frame with (x, y, z) the centre of
     the box's BOTTOM face (KITTI labels; y points down), ry the rotation about camera y. Instances
-    with label −1 (DontCare) are skipped. `bbox_xyxy` is a 0-based pixel box.
+    with label −1 (DontCare) are skipped. `bbox_xyxy` is a 0-based pixel box. The category is the
+    class name (KITTI_CLASSES; a label beyond them stays its number).
     """
     t = kitti_cam2_offset(calib)
     boxes = []
@@ -316,5 +321,7 @@ def read_kitti_boxes(calib: dict) -> list[Box3D]:
         axes = np.array([[c, 0.0, -s], [0.0, 1.0, 0.0], [s, 0.0, c]])  # rows: the box's l, h, w axes
         corners = _box_corners(np.array([x, y - h / 2.0, z]) + t, axes, np.array([ln / 2, h / 2, w / 2]))
         x0, y0, x1, y1 = (float(v) for v in inst["bbox_xyxy"])
-        boxes.append(Box3D(str(inst.get("label")), (x0, y0, x1 - x0, y1 - y0), corners))
+        label = int(inst["label"])
+        name = KITTI_CLASSES[label] if label < len(KITTI_CLASSES) else str(label)
+        boxes.append(Box3D(name, (x0, y0, x1 - x0, y1 - y0), corners))
     return boxes

@@ -417,3 +417,15 @@ def test_set_text_that_yaml_reads_as_a_mapping_is_kept_where_a_string_is_wanted(
     cfg = load_config(_with(), ["output=out/exp: v2"])
     assert cfg.output == "out/exp: v2"
     assert load_config(_with(), ["stages.gravity.options={}"]).stages.gravity.options == {}  # a mapping still works
+
+
+def test_a_key_given_twice_is_refused(tmp_path):
+    """YAML keeps the last of two equal keys silently: the first `filters:` block was lost."""
+    f = tmp_path / "dup.yaml"
+    f.write_text(yaml.safe_dump(_with()) + "filters: {near_m: 0.5}\nfilters: {far_m: 3}\n")
+    with pytest.raises(ConfigError, match="key 'filters' appears twice"):
+        load_config(f)
+    nested = tmp_path / "nested.yaml"
+    nested.write_text("stages:\n  intrinsics: {backend: default_fov, backend: exif}\n")
+    with pytest.raises(ConfigError, match="key 'backend' appears twice"):
+        load_config(nested)

@@ -362,3 +362,16 @@ def test_kitti_lift_depth_floor_fallback_on_sparse_depth(root):
     f = rf.load_frame(root, KITTI_DIR, "000008")
     lr = lift_depth(f.rgb, f.depth_m, f.valid, f.K, None)
     assert abs(lr.world.camera_height_m - 1.72) < 0.05
+
+
+def test_kitti_boxes_are_named_by_class(root):
+    """The derived labels give mmdet3d's class index (0 Pedestrian, 1 Cyclist, 2 Car): a box's
+    category is the class name, which `lift3d report` matches to its typical heights (it was "2")."""
+    from pipeline.rgbd_readers import KITTI_CLASSES, read_kitti_boxes
+
+    calib = json.loads((root / KITTI_DIR / "derived" / "000008_calib_and_labels.json").read_text())
+    assert "0 Pedestrian, 1 Cyclist, 2 Car" in calib["metainfo_classes"]
+    boxes = read_kitti_boxes(calib)
+    labels = [int(i["label"]) for i in calib["instances"] if int(i["label"]) >= 0]
+    assert boxes and [b.category for b in boxes] == [KITTI_CLASSES[k] for k in labels]
+    assert "Car" in {b.category for b in boxes}

@@ -625,3 +625,24 @@ def test_a_root_that_kept_credentials_is_scrubbed_at_its_next_start(demo, tmp_pa
     assert after["config"]["storage_options"] == {"client_kwargs": {"endpoint_url": "http://x"}}
     assert after["config_hash"] == doc["config_hash"] and after["created_at"] == doc["created_at"]
     assert "s3cr3t" not in path.read_text()
+
+
+def test_status_failed_into_a_closed_pipe_is_quiet(tmp_path):
+    """`lift3d status ROOT --failed | head -1` printed a BrokenPipeError traceback and exited 1."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    (tmp_path / "out").mkdir()
+    root = open_root(str(tmp_path / "out"))
+    (tmp_path / "out" / "run.json").write_text(json.dumps({"config_hash": "h", "config": {}}))
+    ids = [f"d/{k:05d}" for k in range(20000)]
+    CommitLog(root).commit(batch_key(ids), [{"image_id": i, "status": "failed", "reason": "x"} for i in ids])
+    repo = Path(runner.__file__).resolve().parents[1]
+    cmd = f"set -o pipefail; {sys.executable} -m pipeline status {tmp_path / 'out'} --failed | head -1"
+    res = subprocess.run(
+        ["bash", "-c", cmd], capture_output=True, text=True, env=dict(os.environ, PYTHONPATH=str(repo))
+    )
+    assert res.returncode == 0 and res.stdout == "d/00000\tx\n", (res.returncode, res.stderr[-1000:])
+    assert "BrokenPipeError" not in res.stderr
