@@ -443,7 +443,7 @@ def report_(
             progress=progress,
         )
     except FileNotFoundError as e:
-        _fail(str(e).strip("'\""))
+        _fail(f"no such file: {e.filename}" if e.filename else str(e))
     except (ConfigError, ValueError) as e:
         _fail(str(e))
     except OSError as e:
