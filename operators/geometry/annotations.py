@@ -382,32 +382,47 @@ def rescale_annotations(anns: list, src_wh: Sequence[int], dst_wh: Sequence[int]
     w0, h0 = int(src_wh[0]), int(src_wh[1])
     w1, h1 = int(dst_wh[0]), int(dst_wh[1])
     sx, sy = w1 / w0, h1 / h0
+
+    def box(b):
+        scaled = _scaled_xy(b, sx, sy)
+        return scaled if scaled is not None and len(scaled) == 4 else None
+
+    def mask(m):  # the area rule: a new pixel is set when at least half of it was
+        return cv2.resize(m.astype(np.uint8) * 255, (w1, h1), interpolation=cv2.INTER_AREA) >= 128
+
+    out = _moved(anns, box, lambda p: _scaled_xy(p, sx, sy), (h0, w0), mask)
+    for a in out:
+        if isinstance(a, dict) and isinstance(a.get("area"), (int, float)) and not isinstance(a["area"], bool):
+            a["area"] = float(a["area"]) * sx * sy
+    return out
+
+
+def _moved(anns: list, box, xy, mask_hw: tuple[int, int], mask) -> list:
+    """Each annotation dict with its bbox, polygons and RLE mask (of size mask_hw) moved by the
+    given maps: box(bbox) and xy(flat polygon) return None for what they cannot read, which then
+    stays as it is for decode_instances to judge; mask((H, W) bool) returns the new mask. A
+    polygon list is moved part by part, so a broken part does not lose the others."""
     out = []
     for ann in anns:
         if not isinstance(ann, Mapping):
             out.append(ann)
             continue
         a = dict(ann)
-        box = _scaled_xy(a.get("bbox"), sx, sy)
-        if box is not None and len(box) == 4:
-            a["bbox"] = box
+        moved_box = box(a.get("bbox"))
+        if moved_box is not None:
+            a["bbox"] = moved_box
         seg = a.get("segmentation")
         if isinstance(seg, (list, tuple)) and seg:
             polys = [seg] if all(_is_number(p) for p in seg) else seg
-            # Each part on its own: a part that cannot be read stays as it is and is refused at
-            # decode, while the others (scaled) are kept there.
-            a["segmentation"] = [q if (q := _scaled_xy(p, sx, sy)) is not None else p for p in polys]
-        elif isinstance(seg, Mapping) and list(seg.get("size") or []) == [h0, w0]:
+            a["segmentation"] = [q if (q := xy(p)) is not None else p for p in polys]
+        elif isinstance(seg, Mapping) and list(seg.get("size") or []) == list(mask_hw):
             try:
-                mask = _rle_dict_to_mask(dict(seg), h0, w0)
+                m = _rle_dict_to_mask(dict(seg), *mask_hw)
             except (_Skip, TypeError, ValueError):
-                mask = None
-            if mask is not None:
-                small = cv2.resize(mask.astype(np.uint8) * 255, (w1, h1), interpolation=cv2.INTER_AREA) >= 128
-                rle = mask_utils.encode(np.asfortranarray(small.astype(np.uint8)))
-                a["segmentation"] = {"size": [h1, w1], "counts": rle["counts"].decode("ascii")}
-        if isinstance(a.get("area"), (int, float)) and not isinstance(a["area"], bool):
-            a["area"] = float(a["area"]) * sx * sy
+                m = None
+            if m is not None:
+                rle = mask_utils.encode(np.asfortranarray(mask(m).astype(np.uint8)))
+                a["segmentation"] = {"size": list(rle["size"]), "counts": rle["counts"].decode("ascii")}
         out.append(a)
     return out
 
@@ -451,31 +466,17 @@ def orient_annotations(anns: list, raw_wh: Sequence[int], orientation: int) -> l
     if orientation not in range(2, 9):
         return list(anns)
     w, h = int(raw_wh[0]), int(raw_wh[1])
-    out = []
-    for ann in anns:
-        if not isinstance(ann, Mapping):
-            out.append(ann)
-            continue
-        a = dict(ann)
-        box = a.get("bbox")
-        if isinstance(box, (list, tuple)) and len(box) == 4 and all(_is_number(v) for v in box):
-            x, y, bw, bh = (float(v) for v in box)
-            c = _oriented_xy([x, y, x + bw, y + bh], orientation, w, h)
-            a["bbox"] = [min(c[0], c[2]), min(c[1], c[3]), abs(c[2] - c[0]), abs(c[3] - c[1])]
-        seg = a.get("segmentation")
-        if isinstance(seg, (list, tuple)) and seg:
-            polys = [seg] if all(_is_number(p) for p in seg) else seg
-            a["segmentation"] = [q if (q := _oriented_xy(p, orientation, w, h)) is not None else p for p in polys]
-        elif isinstance(seg, Mapping) and list(seg.get("size") or []) == [h, w]:
-            try:
-                mask = _rle_dict_to_mask(dict(seg), h, w)
-            except (_Skip, TypeError, ValueError):
-                mask = None
-            if mask is not None:
-                rle = mask_utils.encode(np.asfortranarray(_oriented_mask(mask, orientation).astype(np.uint8)))
-                a["segmentation"] = {"size": list(rle["size"]), "counts": rle["counts"].decode("ascii")}
-        out.append(a)
-    return out
+
+    def box(b):
+        if not (isinstance(b, (list, tuple)) and len(b) == 4 and all(_is_number(v) for v in b)):
+            return None
+        x, y, bw, bh = (float(v) for v in b)
+        c = _oriented_xy([x, y, x + bw, y + bh], orientation, w, h)
+        return [min(c[0], c[2]), min(c[1], c[3]), abs(c[2] - c[0]), abs(c[3] - c[1])]
+
+    return _moved(
+        anns, box, lambda p: _oriented_xy(p, orientation, w, h), (h, w), lambda m: _oriented_mask(m, orientation)
+    )
 
 
 def _scaled_xy(values: object, sx: float, sy: float) -> list[float] | None:
