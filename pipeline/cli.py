@@ -319,6 +319,9 @@ def status(
     if st.get("config_hashes"):
         mixed = ", ".join(f"{h} ×{n} run(s)" for h, n in st["config_hashes"].items())
         typer.echo(f"  note      written with more than one config (--force-config): {mixed}")
+    if st.get("outputs_revs"):
+        revs = ", ".join(f"{r} ×{n} run(s)" for r, n in st["outputs_revs"].items())
+        typer.echo(f"  note      scenes of more than one outputs revision (camera.json names each): {revs}")
     if st.get("images_per_s"):
         w = st["rate_window"]
         latest = f"latest run: {w['images']} images in {w['seconds']:.0f} s"

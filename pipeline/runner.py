@@ -41,6 +41,7 @@ from pipeline.storage import open_root, without_secrets
 from pipeline.writer import (
     CATEGORIES_FILE,
     INDEX_DIR,
+    OUTPUTS_REV,
     RUN_JSON,
     category_table,
     compact_index,
@@ -322,6 +323,7 @@ def _lift_write(
         att = int(attempts.get(ids[i], 0)) + 1
         if scene is not None and config_hash:
             scene["camera"]["config_hash"] = config_hash
+            scene["camera"]["outputs_rev"] = OUTPUTS_REV
             scene["summary"]["config_hash"] = config_hash
         if scene is not None:
             try:
@@ -791,7 +793,15 @@ def run(
         return summary
     root = open_root(cfg.output, cfg.storage_options)
     journal = RunJournal.start(root, summary.config_hash, plan.n_todo, retry_failed, plan.forced, t0)
-    others = other_live_runs(read_journal(root), journal.doc)
+    runs = read_journal(root)
+    older = sorted({int(r.get("outputs_rev", 1)) for r in runs if _wrote(r)} - {OUTPUTS_REV})
+    if older and warn is not None:
+        warn(
+            f"note: this root holds scenes written at outputs revision {', '.join(map(str, older))}; this lift3d "
+            f"writes revision {OUTPUTS_REV} (what changed: pipeline/writer.py OUTPUTS_REV). The config is the same, "
+            "but scenes of the two revisions may differ; each scene's camera.json names its revision."
+        )
+    others = other_live_runs(runs, journal.doc)
     if others and warn is not None:
         desc = "; ".join(f"started {_when(r['started_at'])} by pid {r.get('pid')} on {r.get('host')}" for r in others)
         warn(
@@ -904,6 +914,7 @@ class RunJournal:
             "todo": todo,
             "host": platform.node(),
             "pid": os.getpid(),
+            "outputs_rev": OUTPUTS_REV,
         }
         journal = cls(root, f"{RUNS_DIR}/{stamp}Z-{os.getpid()}.json", doc, _beat_at=t0)
         journal._write()
@@ -935,6 +946,11 @@ class RunJournal:
 HEARTBEAT_S = 60.0
 STALE_S = 600.0
 """A run with no end whose last sign of life (alive_at, else started_at) is older is taken as killed."""
+
+
+def _wrote(run: dict) -> bool:
+    """Whether a journaled run may have committed scenes (a start that failed before any commit made none)."""
+    return run.get("ended_at") is None or int(run.get("ok") or 0) > 0
 
 
 def other_live_runs(runs: list[dict], mine: dict, now: float | None = None) -> list[dict]:
@@ -1102,10 +1118,13 @@ def status(output: str, storage_options: dict | None = None) -> dict:
         }
         out["last_run"]["config_hash"] = last.get("config_hash")
         # Runs that may have committed scenes (a start that failed before any commit made none).
-        wrote = [r for r in runs if r.get("ended_at") is None or int(r.get("ok") or 0) > 0]
+        wrote = [r for r in runs if _wrote(r)]
         hashes = Counter(r.get("config_hash") for r in wrote)
         if len(hashes) > 1:
             out["config_hashes"] = dict(hashes)  # --force-config continued it with another config
+        revs = Counter(r.get("outputs_rev", 1) for r in wrote)
+        if len(revs) > 1:
+            out["outputs_revs"] = {int(k): n for k, n in sorted(revs.items())}  # resumed by a newer lift3d
     rate = _run_rate(runs[-1], state.records) if runs else _latest_rate(state.records)
     if rate is not None:
         out["images_per_s"], out["rate_window"] = rate

@@ -396,6 +396,20 @@ def compact_index(root: Root, min_files: int = 2) -> dict[str, Any]:
 
 
 # ----------------------------------------------------------------------------- run.json
+OUTPUTS_REV = 2
+"""Revision of the rules that make a scene from the same inputs and config: scenes of one config
+hash but of different revisions may differ. Every scene's camera.json and every run's journal
+record name it; a run continuing a root written at another revision says so, and `lift3d status`
+lists the revisions a root holds.
+
+1: up to December 2026's sixth session (journals without the field; roots older than the journal
+   show none).
+2: 3D boxes keep gaps up to 4 pixel footprints (small objects no longer collapse); numeric text in
+   boxes and polygons is refused; COCO `images` sizes are checked (EXIF quarter turns, resized
+   copies); 16-bit and float grey images decode to their picture.
+"""
+
+
 def write_run_json(
     root: Root, resolved_config: Mapping[str, Any], config_hash: str, versions: Mapping[str, Any]
 ) -> dict[str, Any]:

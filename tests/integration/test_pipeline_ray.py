@@ -180,3 +180,25 @@ def test_results_reach_the_driver_as_each_write_task_commits(ray_local, demo_dat
     assert [p.rsplit("/", 1)[-1][:10] for p in root.list("index")] == ["compacted-"]
     assert len(CommitLog(root).marker_files()) == 1
     assert sorted(read_index(root)["image_id"].to_pylist()) == sorted(committed)
+
+
+def test_a_root_written_at_an_older_outputs_revision_says_so(ray_local, demo_data, tmp_path):
+    """A run continuing a root whose scenes an older lift3d wrote (journaled without outputs_rev)
+    says the two revisions may differ; its own scenes name their revision in camera.json."""
+    from pipeline.writer import OUTPUTS_REV, load_scene
+
+    out = tmp_path / "out"
+    root = open_root(str(out))
+    old = runner.RunJournal.start(root, "h", 4, False, False, 1000.0)
+    del old.doc["outputs_rev"]
+    old.end("finished", 4, 0, 5.0)
+    notes = []
+    s = runner.run(_cfg(demo_data, out, limit=8), progress=False, warn=notes.append)
+    assert s.ok == 8
+    assert any(f"outputs revision 1; this lift3d writes revision {OUTPUTS_REV}" in n for n in notes), notes
+    some = next(iter(CommitLog(root).load().done))
+    assert load_scene(root, some)["camera"]["outputs_rev"] == OUTPUTS_REV
+    notes.clear()
+    fresh = tmp_path / "fresh"
+    runner.run(_cfg(demo_data, fresh, limit=2), progress=False, warn=notes.append)
+    assert notes == []  # a root of one revision: nothing to say

@@ -646,3 +646,25 @@ def test_status_failed_into_a_closed_pipe_is_quiet(tmp_path):
     )
     assert res.returncode == 0 and res.stdout == "d/00000\tx\n", (res.returncode, res.stderr[-1000:])
     assert "BrokenPipeError" not in res.stderr
+
+
+def test_status_lists_the_outputs_revisions_a_root_holds(demo, tmp_path):
+    """Scenes of one config hash may differ across lift3d versions that changed how a scene is
+    made (writer.OUTPUTS_REV): the journal records each run's revision, and status lists them."""
+    from typer.testing import CliRunner
+
+    from pipeline.cli import app
+    from pipeline.writer import OUTPUTS_REV
+
+    runner.plan_input(RunConfig.model_validate(demo), False, False)
+    root = open_root(str(tmp_path / "out"))
+    old = runner.RunJournal.start(root, "h", 10, False, False, 1000.0)
+    del old.doc["outputs_rev"]  # a run journaled by an older lift3d
+    old.end("finished", 4, 0, 5.0)
+    new = runner.RunJournal.start(root, "h", 6, False, False, 2000.0)
+    assert new.doc["outputs_rev"] == OUTPUTS_REV
+    new.end("finished", 6, 0, 5.0)
+    st = runner.status(str(tmp_path / "out"))
+    assert st["outputs_revs"] == {1: 1, OUTPUTS_REV: 1}
+    res = CliRunner().invoke(app, ["status", str(tmp_path / "out")])
+    assert "scenes of more than one outputs revision" in res.output
