@@ -402,8 +402,8 @@ hash but of different revisions may differ. Every scene's camera.json and every 
 record name it; a run continuing a root written at another revision says so, and `lift3d status`
 lists the revisions a root holds.
 
-1: up to December 2026's sixth session (journals without the field; roots older than the journal
-   show none).
+1: lift3d up to commit a8420a9 (its journals lack the field; roots older than the journal show
+   no revision at all).
 2: 3D boxes keep gaps up to 4 pixel footprints (small objects no longer collapse); numeric text in
    boxes and polygons is refused; COCO `images` sizes are checked (EXIF quarter turns, resized
    copies); 16-bit and float grey images decode to their picture.
