@@ -489,7 +489,10 @@ def index_(
     from pipeline.sources import SourceError
 
     try:
-        info = build_index(annotations, images, out, dataset=dataset, shard_images=shard_images)
+        from pipeline.config import absolute_path
+
+        # The shards hold each image's path: absolute, so a run from any folder (or node) finds it.
+        info = build_index(annotations, absolute_path(images), out, dataset=dataset, shard_images=shard_images)
     except (SourceError, ValueError, OSError) as e:
         # The same checks serve `source: {type: coco}`; here the JSON is this command's argument.
         _fail(str(e).replace("source.annotations: ", f"{annotations}: ", 1))

@@ -99,10 +99,10 @@ def versions() -> dict:
 
 
 # ------------------------------------------------------------------ batch functions (on workers)
-def _fetch(batch: dict, storage_options: dict) -> dict:
+def _fetch(batch: dict, storage_options: dict, base_dir: str | None = None) -> dict:
     from pipeline.sources import fetch_batch
 
-    return fetch_batch(batch, storage_options)
+    return fetch_batch(batch, storage_options, base_dir)
 
 
 def _decode(batch: dict, max_pixels: int, resize_above_pixels: int | None) -> dict:
@@ -717,7 +717,7 @@ def build_dataset(cfg: RunConfig, plan: InputPlan, run_id: str = ""):
             ds = ds.limit(cfg.limit)
         ds = ds.repartition(target_num_rows_per_block=bs)
     steps: list = [
-        (_fetch, {"storage_options": so}),
+        (_fetch, {"storage_options": so, "base_dir": os.getcwd()}),  # for an index's relative paths
         (_decode, {"max_pixels": cfg.decode.max_pixels, "resize_above_pixels": cfg.decode.resize_above_pixels}),
     ]
 

@@ -448,10 +448,12 @@ def load_source(src, storage_options: dict | None = None) -> SourceRows:
     raise SourceError(f"unsupported source type {type(src).__name__}")
 
 
-def fetch_batch(batch: dict, storage_options: dict | None = None) -> dict:
+def fetch_batch(batch: dict, storage_options: dict | None = None, base_dir: str | None = None) -> dict:
     """Read each row's image (and files named in its meta) into `*_bytes` columns.
 
-    A missing or unreadable file becomes the row's error; the batch goes on.
+    A missing or unreadable file becomes the row's error; the batch goes on. base_dir: where a
+    relative local path is read from (the driver's working directory; an index built with a
+    relative `--images` holds such paths, and the workers' working directory is not the driver's).
     """
     import numpy as np
 
@@ -472,11 +474,11 @@ def fetch_batch(batch: dict, storage_options: dict | None = None) -> dict:
         if isinstance(exact, str) and _text(exact) == uri:
             uri = exact
         try:
-            image_bytes[i] = _read(uri, storage_options, filesystems)
+            image_bytes[i] = _read(uri, storage_options, filesystems, base_dir)
             for c in FILE_COLUMNS:
                 if isinstance(meta.get(c), str):
                     uri = meta[c]
-                    extra[c][i] = _read(uri, storage_options, filesystems)
+                    extra[c][i] = _read(uri, storage_options, filesystems, base_dir)
         except FileNotFoundError as e:
             errors[i] = f"fetch: missing file {e.filename or e}"
         except (PermissionError, IsADirectoryError) as e:
@@ -493,6 +495,8 @@ def fetch_batch(batch: dict, storage_options: dict | None = None) -> dict:
     return batch
 
 
-def _read(uri: str, storage_options: dict | None, cache: dict | None = None) -> bytes:
+def _read(uri: str, storage_options: dict | None, cache: dict | None = None, base_dir: str | None = None) -> bytes:
+    if base_dir and "://" not in uri and not uri.startswith(("/", "~")):
+        uri = posixpath.join(base_dir, uri)
     with _open(uri, storage_options, cache) as f:
         return f.read()

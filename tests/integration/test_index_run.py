@@ -53,3 +53,28 @@ def test_index_then_run_and_resume(ray_local, tmp_path):
     assert state.done == {f"instances/{i}" for i in range(1, 11)}
     third = runner.run(RunConfig.model_validate(raw), progress=False)
     assert (third.ok, third.skipped_done) == (0, 10)
+
+
+def test_an_index_of_relative_paths_runs_from_its_folder(ray_local, tmp_path, monkeypatch):
+    """An index built with a relative image root (as older `lift3d index` stored it; it now stores
+    the root absolute) holds relative image paths: the workers, whose working directory is not the
+    driver's, read them from the driver's."""
+    from pipeline.coco_index import build_index
+
+    _coco(tmp_path, 3)
+    monkeypatch.chdir(tmp_path)
+    build_index("instances.json", "img", "idx", shard_images=4)  # relative, as before
+    raw = {
+        "source": {"type": "index", "path": "idx"},
+        "stages": {
+            "intrinsics": {"backend": "default_fov"},
+            "metric_depth": {"backend": "crashtest", "options": {"depth_m": 3.0}, "resources": {"num_cpus": 0.5}},
+            "gravity": {"backend": "input", "options": {"value": [0, 1, 0]}},
+        },
+        "output": "out",
+    }
+    s = runner.run(RunConfig.model_validate(raw), progress=False)
+    assert (s.ok, s.failed) == (3, 0), s.failures
+    res = CliRunner().invoke(app, ["index", "instances.json", "--images", "img", "--out", "idx2"])
+    assert res.exit_code == 0, res.output
+    assert json.loads((tmp_path / "idx2" / "index.json").read_text())["images_root"] == str(tmp_path / "img")
