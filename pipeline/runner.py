@@ -541,6 +541,8 @@ def _check_whole_source(cfg: RunConfig, table: pa.Table) -> None:
             f"source.path {src.path!r}: no images found (files ending {', '.join(src.extensions)}); "
             "set source.extensions for other file types"
         )
+    if isinstance(src, ManifestSource) and table.num_rows == 0:
+        raise SourceError(f"source.path {src.path!r}: the manifest has no rows")  # as an empty folder
     if isinstance(src, ManifestSource) and table.num_rows:
         no_image = pc.sum(pc.equal(pc.fill_null(table["error"], ""), "source: row has no `image`")).as_py()
         if no_image == table.num_rows:

@@ -450,6 +450,9 @@ def test_a_source_that_cannot_give_one_image_is_refused_before_anything_runs(tmp
     gt.write_text("".join(json.dumps({"rgb": f"{k}.png", "depth": f"{k}.png"}) + "\n" for k in range(3)))
     with pytest.raises(SourceError, match="none of its 3 rows has an `image`"):
         plan({"type": "manifest", "path": str(gt)})
+    (tmp_path / "empty.jsonl").write_text("\n")  # no rows: refused like an empty folder (it exited 0)
+    with pytest.raises(SourceError, match="the manifest has no rows"):
+        plan({"type": "manifest", "path": str(tmp_path / "empty.jsonl")})
     coco = tmp_path / "c.json"
     coco.write_text(json.dumps({"images": [{"id": 1, "file_name": "a.jpg"}], "annotations": [], "categories": []}))
     with pytest.raises(SourceError, match="source.images .*nowhere' is not a folder"):
