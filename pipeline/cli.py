@@ -45,8 +45,9 @@ def storage_error(e: BaseException) -> str | None:
 
 
 class _Commands(typer.core.TyperGroup):
-    """Every command ends an object-store failure with one line and exit 1 (storage_error), and a
-    Ctrl-C the command does not handle itself with one line and exit 130 (typer exits silently)."""
+    """Every command ends a file or object-store failure with one line and exit 1 (an OSError: a
+    root or source that cannot be read or written, permissions, a full disk; storage_error), and a
+    Ctrl-C it does not handle itself with one line and exit 130 (typer exits silently)."""
 
     def invoke(self, ctx):
         try:
@@ -56,10 +57,9 @@ class _Commands(typer.core.TyperGroup):
             raise typer.Exit(130) from None
         except Exception as e:
             msg = storage_error(e)
-            if msg is None:
+            if msg is None and not isinstance(e, OSError):
                 raise
-            typer.echo(msg, err=True)
-            raise typer.Exit(1) from None
+            _fail(msg or f"{type(e).__name__}: {e}", code=1)
 
 
 app = typer.Typer(
@@ -178,8 +178,6 @@ def run(
         raise typer.Exit(130) from None
     except (ConfigError, ValueError, runner.StallError) as e:
         _fail(str(e), code=1 if isinstance(e, runner.StallError) else 2)
-    except OSError as e:  # the output root or the source cannot be read or written (permissions, disk full)
-        _fail(storage_error(e) or f"{type(e).__name__}: {e}", code=1)
     typer.echo(summary.line())
     kinds = list(runner.reason_kinds(summary.failures.elements()).items())
     for kind, k in kinds[:10]:
@@ -285,8 +283,6 @@ def status(
         st = runner.status(root, storage_options)
     except (ConfigError, ValueError) as e:
         _fail(str(e))
-    except OSError as e:
-        _fail(storage_error(e) or f"{type(e).__name__}: {e}", code=1)
     if as_json:
         typer.echo(json.dumps(st, indent=2))
         return
@@ -385,8 +381,6 @@ def export_(
         )
     except (ConfigError, ValueError) as e:  # ExportError is a ValueError
         _fail(str(e))
-    except OSError as e:  # the root or OUT cannot be read or written (permissions, disk full)
-        _fail(storage_error(e) or f"{type(e).__name__}: {e}", code=1)
     typer.echo(summary.line())
     typer.echo(f"  labels from {summary.labels_source} -> labels.json")
     for note in summary.notes:
@@ -449,8 +443,6 @@ def report_(
         _fail(f"no such file: {e.filename}" if e.filename else str(e))
     except (ConfigError, ValueError) as e:
         _fail(str(e))
-    except OSError as e:
-        _fail(storage_error(e) or f"{type(e).__name__}: {e}", code=1)
     typer.echo(format_report(rep))
     if json_out is not None:
         json_out.write_text(json.dumps(rep, indent=1) + "\n")
