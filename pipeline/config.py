@@ -676,15 +676,23 @@ def with_absolute_paths(cfg: RunConfig) -> RunConfig:
     config_hash hashes, so the hash is unchanged. Ray workers do not share the driver's working
     directory (on a cluster started elsewhere, or a submitted job's working_dir), so `lift3d run`
     and `lift3d submit` both hand the workers this."""
-    data = cfg.model_dump(mode="json")
-    for key in SOURCE_PATH_FIELDS:
-        if key in data["source"]:
-            data["source"][key] = absolute_path(data["source"][key])
-    for stage in data["stages"].values():
-        if isinstance(stage, dict):
-            absolute_stage_paths(stage)
+    data = _absolute_paths(cfg.model_dump(mode="json"))
     data["output"] = absolute_path(data["output"])
     return RunConfig.model_validate(data)
+
+
+def _absolute_paths(data: dict, sources: bool = True, stages: bool = True, options: bool = True) -> dict:
+    """A dumped config's local source paths and stage paths (absolute_stage_paths) made absolute,
+    in place; the flags leave a kind as written (config_hash's rules for older roots)."""
+    if sources:
+        for key in SOURCE_PATH_FIELDS:
+            if key in data["source"]:
+                data["source"][key] = absolute_path(data["source"][key])
+    if stages:
+        for stage in data["stages"].values():
+            if isinstance(stage, dict):
+                absolute_stage_paths(stage, options=options)
+    return data
 
 
 def config_hash(
@@ -701,15 +709,15 @@ def config_hash(
     paths absolute, path-valued options as written) give those.
     """
     data = cfg.model_dump(mode="json", exclude={"ray", "output", "storage_options", "limit"})
-    if not paths_as_spelled:
-        for key in SOURCE_PATH_FIELDS:
-            if key in data["source"]:
-                data["source"][key] = absolute_path(data["source"][key])
     for stage in data["stages"].values():
         if isinstance(stage, dict):
             for f in _NOT_HASHED_STAGE_FIELDS:
                 stage.pop(f, None)
-            if not (paths_as_spelled or models_as_spelled):
-                absolute_stage_paths(stage, options=not options_as_spelled)
+    _absolute_paths(
+        data,
+        sources=not paths_as_spelled,
+        stages=not (paths_as_spelled or models_as_spelled),
+        options=not options_as_spelled,
+    )
     blob = json.dumps(data, sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
