@@ -300,7 +300,7 @@ def status(
         typer.echo(f"  remaining unknown: the source is unreadable here ({st.get('source_unreadable', '')[:300]})")
     last = st.get("last_run")
     if last:
-        started = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(last["started_at"]))
+        started = runner.format_time(last["started_at"])
         how = last["outcome"]
         if not how:
             seen = last.get("alive_at") or last["started_at"]
@@ -308,7 +308,7 @@ def status(
             how = (
                 f"running (alive {ago:.0f} s ago)"
                 if ago <= runner.STALE_S
-                else f"no end recorded: killed, last seen {time.strftime('%Y-%m-%d %H:%M:%S', time.localtime(seen))}"
+                else f"no end recorded: killed, last seen {runner.format_time(seen)}"
             )
         done = f", {last['ok']} lifted, {last['failed']} failed" if last.get("ok") is not None else ""
         typer.echo(f"  last run  started {started} (config {last['config_hash']}): {how}{done}")

@@ -387,6 +387,7 @@ class InputPlan:
     categories: list
     skip: set = field(default_factory=set)
     forced: bool = False  # --force-config continues a root started with another config
+    cfg: RunConfig | None = None  # the config the rows were made with: every local path absolute
 
 
 def plan_input(cfg: RunConfig, retry_failed: bool, force_config: bool) -> InputPlan:
@@ -435,6 +436,7 @@ def plan_input(cfg: RunConfig, retry_failed: bool, force_config: bool) -> InputP
             _check_hash(spelled, created, h)
     _check_categories_file(root, plan.categories, force_config)
     plan.forced = force_config and existing is not None and not _hash_matches(spelled, existing, h)
+    plan.cfg = cfg
     return plan
 
 
@@ -532,6 +534,14 @@ def _check_category_table(cfg: RunConfig, count_annotated: Callable[[], int], wh
     )
 
 
+def _n_failed_before(ids, state) -> int:
+    """How many of the source's ids the commit log records as failed (skipped without --retry-failed)."""
+    if not state.failed:
+        return 0
+    failed = pa.array(list(state.failed), pa.string())
+    return int(pc.sum(pc.is_in(ids, value_set=failed)).as_py() or 0)
+
+
 def _check_whole_source(cfg: RunConfig, table: pa.Table) -> None:
     """Refuse a source that cannot give a single image, instead of failing every row one by one
     (a COCO image folder that does not exist gave 300 × "missing file" and exit code 0)."""
@@ -541,9 +551,9 @@ def _check_whole_source(cfg: RunConfig, table: pa.Table) -> None:
             f"source.path {src.path!r}: no images found (files ending {', '.join(src.extensions)}); "
             "set source.extensions for other file types"
         )
-    if isinstance(src, ManifestSource) and table.num_rows == 0:
-        raise SourceError(f"source.path {src.path!r}: the manifest has no rows")  # as an empty folder
-    if isinstance(src, ManifestSource) and table.num_rows:
+    if isinstance(src, ManifestSource):
+        if table.num_rows == 0:
+            raise SourceError(f"source.path {src.path!r}: the manifest has no rows")  # as an empty folder
         no_image = pc.sum(pc.equal(pc.fill_null(table["error"], ""), "source: row has no `image`")).as_py()
         if no_image == table.num_rows:
             raise SourceError(
@@ -576,9 +586,8 @@ def _plan_table(cfg: RunConfig, state, retry_failed: bool, h: str) -> InputPlan:
         keep = pc.invert(pc.is_in(table["image_id"], value_set=pa.array(list(skip), pa.string())))
         table = table.filter(keep)
     summary.skipped_done = summary.total - table.num_rows
-    if not retry_failed and state.failed:
-        failed = pa.array(list(state.failed), pa.string())
-        summary.skipped_failed = int(pc.sum(pc.is_in(src.table["image_id"], value_set=failed)).as_py() or 0)
+    if not retry_failed:
+        summary.skipped_failed = _n_failed_before(src.table["image_id"], state)
     if cfg.limit is not None:
         table = table.slice(0, cfg.limit)
     attempts = {}
@@ -601,9 +610,8 @@ def _plan_index(cfg: RunConfig, state, retry_failed: bool, h: str) -> InputPlan:
     n_skip = int(pc.sum(pc.is_in(ids, value_set=pa.array(list(skip), pa.string()))).as_py() or 0) if skip else 0
     todo = len(ids) - n_skip if cfg.limit is None else min(len(ids) - n_skip, cfg.limit)
     summary = RunSummary(output=cfg.output, config_hash=h, total=len(ids), skipped_done=n_skip)
-    if not retry_failed and state.failed:
-        failed = pa.array(list(state.failed), pa.string())
-        summary.skipped_failed = int(pc.sum(pc.is_in(ids, value_set=failed)).as_py() or 0)
+    if not retry_failed:
+        summary.skipped_failed = _n_failed_before(ids, state)
     attempts = {k: v for k, v in state.attempts.items() if k in state.failed} if retry_failed else {}
     root = open_root(cfg.source.path, so)
     categories = check_categories(json.loads(root.read_bytes("categories.json")), f"{cfg.source.path}/categories.json")
@@ -788,7 +796,7 @@ def run(
     if problems:
         raise ConfigError("invalid config for this source:\n  " + "\n  ".join(problems))
     plan = plan_input(cfg, retry_failed, force_config)
-    cfg = with_absolute_paths(cfg)  # as plan_input's rows: the workers get absolute paths only
+    cfg = plan.cfg  # as the rows: the workers get absolute paths only
     summary = plan.summary
     if plan.n_todo == 0:
         summary.wall_s = time.time() - t0
@@ -805,7 +813,9 @@ def run(
         )
     others = other_live_runs(runs, journal.doc)
     if others and warn is not None:
-        desc = "; ".join(f"started {_when(r['started_at'])} by pid {r.get('pid')} on {r.get('host')}" for r in others)
+        desc = "; ".join(
+            f"started {format_time(r['started_at'])} by pid {r.get('pid')} on {r.get('host')}" for r in others
+        )
         warn(
             f"warning: {len(others)} other run(s) of this root have no recorded end ({desc}). If one is still "
             "running, both lift the same images and the first commit of each batch wins; the other's work is "
@@ -924,25 +934,25 @@ class RunJournal:
 
     def end(self, outcome: str, ok: int, failed: int, wall_s: float) -> None:
         self.doc.update({"ended_at": time.time(), "outcome": outcome, "ok": ok, "failed": failed, "wall_s": wall_s})
-        try:
-            self._write()
-        except Exception:  # noqa: BLE001 — a record, not the outputs: an unwritable one (the store down: botocore's
-            pass  # errors are not OSError) must not mask how the run ended
+        self._write(quiet=True)
 
     def beat(self) -> None:
-        """Record that the run is alive, at most every HEARTBEAT_S (a failed write is let go)."""
+        """Record that the run is alive, at most every HEARTBEAT_S."""
         now = time.time()
         if now - self._beat_at < HEARTBEAT_S:
             return
         self._beat_at = now
         self.doc["alive_at"] = now
-        try:
-            self._write()
-        except Exception:  # noqa: BLE001 — a storage blip must not stop the run over its journal
-            pass
+        self._write(quiet=True)
 
-    def _write(self) -> None:
-        self.root.write_bytes_atomic(self.path, json.dumps(self.doc, indent=1).encode())
+    def _write(self, quiet: bool = False) -> None:
+        """quiet: a failed write is let go. The journal is a record, not the outputs: a storage blip
+        (botocore's errors are not OSError) must neither stop a run nor mask how it ended."""
+        try:
+            self.root.write_bytes_atomic(self.path, json.dumps(self.doc, indent=1).encode())
+        except Exception:  # noqa: BLE001 — see the docstring
+            if not quiet:
+                raise
 
 
 HEARTBEAT_S = 60.0
@@ -985,7 +995,7 @@ def _pid_alive(pid: int) -> bool:
     return True
 
 
-def _when(t: float) -> str:
+def format_time(t: float) -> str:
     return time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(t))
 
 
