@@ -10,6 +10,7 @@ from __future__ import annotations
 import hashlib
 import json
 import time
+from collections.abc import Callable
 from typing import Any
 
 import cv2
@@ -71,12 +72,54 @@ class UndeclaredOptionError(LookupError):
     `options:` keys against the declared names, so an undeclared one would be ignored silently)."""
 
 
+def _number(lo: float | None = None, hi: float | None = None, lo_open: bool = False, hi_open: bool = False):
+    """A check that an option is a real number within the bounds (None: unbounded)."""
+
+    def check(v: object) -> str | None:
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v):
+            return f"must be a number, got {v!r}"
+        low_bad = lo is not None and (v <= lo if lo_open else v < lo)
+        high_bad = hi is not None and (v >= hi if hi_open else v > hi)
+        if low_bad or high_bad:
+            left = "(-inf" if lo is None else f"{'(' if lo_open else '['}{lo:g}"
+            right = "inf)" if hi is None else f"{hi:g}{')' if hi_open else ']'}"
+            return f"must be in {left}, {right}, got {v!r}"
+        return None
+
+    return check
+
+
+def _choice(*allowed: str):
+    def check(v: object) -> str | None:
+        return None if v in allowed else f"must be one of {', '.join(map(repr, allowed))}, got {v!r}"
+
+    return check
+
+
+def _via(parse):
+    def check(v: object) -> str | None:
+        try:
+            parse(v)
+        except (GeometryError, RowError, TypeError, ValueError) as e:
+            return str(e)
+        return None
+
+    return check
+
+
+_FOV = _number(0, 180, lo_open=True, hi_open=True)
+_AXIS = _choice("x", "y", "diagonal")
+_K = _via(camera.K_as_3x3)
+_G = _via(lambda v: vector3(v, "value"))
+
+
 class _Stage:
     """Shared by all stages: backend selection, the `provided` backend, and the model path."""
 
     name = ""
-    # weightless backend -> the `options:` names it reads (through _option, which enforces this)
-    backends: dict[str, frozenset[str]] = {}
+    # weightless backend -> {the `options:` name it reads (through _option, which enforces this):
+    # the check of its value at config load (option_problems)}
+    backends: dict[str, dict[str, Callable[[object], str | None]]] = {}
     primary: dict[str, str] = {}  # backend dict key -> column, for this stage's own outputs
 
     def __init__(self, spec: dict):
@@ -95,7 +138,7 @@ class _Stage:
 
     def _option(self, name: str, default: Any = None) -> Any:
         """`options[name]`, or default; only the names `backends` declares for this backend."""
-        if name not in self.backends.get(self.backend, frozenset()):
+        if name not in self.backends.get(self.backend, {}):
             raise UndeclaredOptionError(
                 f"{self.name}: backend {self.backend!r} reads option {name!r} without declaring it in "
                 f"{type(self).__name__}.backends"
@@ -271,10 +314,10 @@ class IntrinsicsStage(_Stage):
 
     name = "intrinsics"
     backends = {
-        "input": frozenset({"value"}),
-        "exif": frozenset({"fallback_fov_deg", "axis"}),
-        "default_fov": frozenset({"fov_deg", "axis"}),
-        "fake": frozenset({"value"}),
+        "input": {"value": _K},
+        "exif": {"fallback_fov_deg": _FOV, "axis": _AXIS},
+        "default_fov": {"fov_deg": _FOV, "axis": _AXIS},
+        "fake": {"value": _K},
     }
     primary = {"K": "K"}
     method_columns = ("K_method",)
@@ -322,7 +365,15 @@ class MetricDepthStage(_Stage):
     """Adds `depth_metric` (H, W) float32 metres and `valid_metric`."""
 
     name = "metric_depth"
-    backends = {"input": frozenset(), "fake": frozenset({"delay_s", "rel_noise", "blur_px", "bias"})}
+    backends = {
+        "input": {},
+        "fake": {
+            "delay_s": _number(0),
+            "rel_noise": _number(0),
+            "blur_px": _number(0),
+            "bias": _number(0, lo_open=True),
+        },
+    }
     primary = {"depth": "depth_metric", "valid": "valid_metric"}
 
     def _weightless(self, batch: dict) -> dict:
@@ -356,7 +407,10 @@ class RelativeDepthStage(_Stage):
     """Adds `depth_rel` (H, W) float32, `valid_rel` and `depth_rel_kind`."""
 
     name = "relative_depth"
-    backends = {"input": frozenset(), "fake": frozenset({"kind", "scale", "shift"})}
+    backends = {
+        "input": {},
+        "fake": {"kind": _choice(*RELATIVE_KINDS), "scale": _number(0, lo_open=True), "shift": _number()},
+    }
     primary = {"depth": "depth_rel", "valid": "valid_rel", "kind": "depth_rel_kind"}
 
     def _weightless(self, batch: dict) -> dict:
@@ -397,9 +451,9 @@ class GravityStage(_Stage):
 
     name = "gravity"
     backends = {
-        "input": frozenset({"value"}),
-        "floor_plane": frozenset(),
-        "fake": frozenset({"value", "noise_deg"}),
+        "input": {"value": _G},
+        "floor_plane": {},
+        "fake": {"value": _G, "noise_deg": _number(0, 180)},
     }
     primary = {"g_cam": "g_cam"}
     method_columns = ("gravity_method",)
@@ -504,68 +558,10 @@ STAGES = {
 }
 
 
-def _number(lo: float | None = None, hi: float | None = None, lo_open: bool = False, hi_open: bool = False):
-    """A check that an option is a real number within the bounds (None: unbounded)."""
-
-    def check(v: object) -> str | None:
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v):
-            return f"must be a number, got {v!r}"
-        low_bad = lo is not None and (v <= lo if lo_open else v < lo)
-        high_bad = hi is not None and (v >= hi if hi_open else v > hi)
-        if low_bad or high_bad:
-            left = "(-inf" if lo is None else f"{'(' if lo_open else '['}{lo:g}"
-            right = "inf)" if hi is None else f"{hi:g}{')' if hi_open else ']'}"
-            return f"must be in {left}, {right}, got {v!r}"
-        return None
-
-    return check
-
-
-def _choice(*allowed: str):
-    def check(v: object) -> str | None:
-        return None if v in allowed else f"must be one of {', '.join(map(repr, allowed))}, got {v!r}"
-
-    return check
-
-
-def _via(parse):
-    def check(v: object) -> str | None:
-        try:
-            parse(v)
-        except (GeometryError, RowError, TypeError, ValueError) as e:
-            return str(e)
-        return None
-
-    return check
-
-
-_FOV = _number(0, 180, lo_open=True, hi_open=True)
-OPTION_VALUES = {
-    ("intrinsics", "default_fov"): {"fov_deg": _FOV, "axis": _choice("x", "y", "diagonal")},
-    ("intrinsics", "exif"): {"fallback_fov_deg": _FOV, "axis": _choice("x", "y", "diagonal")},
-    ("intrinsics", "input"): {"value": _via(camera.K_as_3x3)},
-    ("intrinsics", "fake"): {"value": _via(camera.K_as_3x3)},
-    ("metric_depth", "fake"): {
-        "delay_s": _number(0),
-        "rel_noise": _number(0),
-        "blur_px": _number(0),
-        "bias": _number(0, lo_open=True),
-    },
-    ("relative_depth", "fake"): {
-        "kind": _choice(*RELATIVE_KINDS),
-        "scale": _number(0, lo_open=True),
-        "shift": _number(),
-    },
-    ("gravity", "input"): {"value": _via(lambda v: vector3(v, "value"))},
-    ("gravity", "fake"): {"value": _via(lambda v: vector3(v, "value")), "noise_deg": _number(0, 180)},
-}
-"""How the weightless backends' option values are checked at config load (their meaning: each
-stage's code above); a model backend checks its own when it loads."""
-
-
 def option_problems(stage: str, backend: str, options: dict) -> list[str]:
-    """One message per option value the backend would refuse (or misread) when it runs."""
-    checks = OPTION_VALUES.get((stage, backend), {})
+    """One message per option value a weightless backend would refuse (or misread) when it runs,
+    by the checks its stage declares (`backends`); a model backend judges its own when it loads."""
+    checks = STAGES[stage].backends.get(backend, {}) if stage in STAGES else {}
     out = []
     for key, value in options.items():
         problem = checks[key](value) if key in checks and value is not None else None
@@ -584,7 +580,7 @@ def backend_options(stage: str, backend: str) -> frozenset[str]:
         return frozenset()
     weightless = STAGES[stage].backends
     if backend in weightless:
-        return weightless[backend]
+        return frozenset(weightless[backend])
     return backend_class(stage, backend).OPTIONS
 
 

@@ -580,7 +580,7 @@ def test_weightless_backends_read_options_only_through_the_declared_names(monkey
     # In models.py only _option touches the options mapping (and __init__ / provenance hold it).
     tree = ast.parse(inspect.getsource(models))
     for fn in ast.walk(tree):
-        # option_problems checks values at config load, for the names OPTION_VALUES lists
+        # option_problems checks values at config load, by the checks each stage's backends declare
         if isinstance(fn, ast.FunctionDef) and fn.name not in ("__init__", "_option", "provenance", "option_problems"):
             reads, unchecked = _option_reads(fn)
             assert not reads and not unchecked, (fn.name, reads, unchecked)
@@ -599,8 +599,7 @@ def test_weightless_backends_read_options_only_through_the_declared_names(monkey
             seen.clear()
             spec = {"backend": backend, "kind": "scale_invariant_depth" if stage == "relative_depth" else None}
             build_stage(stage, spec)(_batch(image=[img], meta=[meta], depth_bytes=[buf.getvalue()], exif=["{}"]))
-            assert set(seen) == declared, (stage, backend, sorted(set(seen) ^ declared))
-    for (stage, backend), checks in models.OPTION_VALUES.items():  # checks only what the backend reads
-        assert set(checks) <= models.STAGES[stage].backends[backend], (stage, backend)
+            assert set(seen) == set(declared), (stage, backend, sorted(set(seen) ^ set(declared)))
+            assert all(callable(check) for check in declared.values()), (stage, backend)  # each value checked
     with pytest.raises(models.UndeclaredOptionError, match="'fov_deg' without declaring it"):
         real(build_stage("intrinsics", {"backend": "exif"}), "fov_deg")
