@@ -172,6 +172,10 @@ def run(
             err=True,
         )
         raise typer.Exit(130) from None
+    except runner.ErrorStreak as e:
+        _quiet_shutdown()
+        s = e.summary
+        _fail(f"{e}\nThis run lifted {s.ok} and recorded {s.failed} as failed in {s.wall_s:.0f} s.", code=1)
     except KeyboardInterrupt:  # before the run started (loading, planning): nothing was lifted
         _quiet_shutdown()
         typer.echo("interrupted before the run started; nothing was lifted", err=True)

@@ -255,10 +255,19 @@ class DecodeConfig(_Strict):
 
 
 class RayConfig(_Strict):
-    """How Ray is reached and sized. Not part of the config hash."""
+    """How Ray is reached and sized, and when the driver gives up. Not part of the config hash."""
 
     stall_timeout_s: float = Field(
         default=1800.0, gt=0, description="Fail the run when no image finishes for this long, instead of hanging."
+    )
+    max_error_streak: int = Field(
+        default=1000,
+        ge=0,
+        description=(
+            "Stop the run when this many images fail unexpectedly (an exception no rule foresaw, or a worker "
+            "that kept dying) with none lifted in between: a bug, a broken model or GPU, a full disk. An "
+            "image's own fault (missing or corrupt file, no valid depth) never counts. 0 = never stop."
+        ),
     )
 
     address: str | None = Field(default=None, description="Cluster address; null = RAY_ADDRESS or a new local Ray.")

@@ -4,6 +4,7 @@ done only once its files are complete (see DESIGN.md, "Resume")."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import platform
@@ -22,6 +23,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 from pydantic import TypeAdapter
 
+from operators.stages.base import is_unexpected, unexpected_reason
 from pipeline.commits import CommitLog, batch_key
 from pipeline.config import (
     SOURCE_PATH_FIELDS,
@@ -57,6 +59,7 @@ from pipeline.writer import (
 # Backends that cost nothing to build run as plain tasks; model backends get fixed actor pools.
 CHEAP_BACKENDS = {"input", "fake", "default_fov", "floor_plane", "exif", "provided"}
 MAX_CRASHES = 2  # worker deaths on one image before it is recorded as failed
+CRASHED = "the worker process died"  # how an image that kept killing its worker is recorded
 COMPACT_AT = 256  # marker files before the driver compacts them at the end of a run
 STAGE_ORDER = ("intrinsics", "relative_depth", "metric_depth", "gravity", "box_masks")
 
@@ -191,7 +194,7 @@ class _ModelStage:
             iid = str(batch["image_id"][i])
             if crashes.get(iid, 0) >= self.max_crashes:
                 errs[i] = (
-                    f"{self.name}: the worker process died {crashes[iid]} times on this image "
+                    f"{self.name}: {CRASHED} {crashes[iid]} times on this image "
                     "(a crash, the OOM killer, or the job stopped while it ran)"
                 )
                 continue
@@ -329,7 +332,7 @@ def _lift_write(
             try:
                 index_rows.append(write_scene(root, scene))
             except (ValueError, OSError) as e:
-                scene, err = None, f"write: {type(e).__name__}: {e}"
+                scene, err = None, unexpected_reason("write", e)
         status = "ok" if scene is not None else "failed"
         records.append({"image_id": ids[i], "status": status, "reason": clean_reason(err) or None, "attempts": att})
     if index_rows:
@@ -823,6 +826,7 @@ def run(
         )
     outcome = "error"
     stop = _StopRequest()
+    streak = _Streak(cfg.ray.max_error_streak)
     previous: dict = {}
     try:
         main = threading.current_thread() is threading.main_thread()
@@ -850,18 +854,26 @@ def run(
                 stop.check()
                 journal.beat()
 
-            for out in _watch(batches, cfg.ray.stall_timeout_s, tick):
-                for status, reason, elsewhere in zip(out["status"], out["reason"], out["elsewhere"], strict=True):
-                    if elsewhere:  # committed by another driver meanwhile
-                        summary.skipped_done += 1
-                        summary.done_elsewhere += 1
-                    elif status == "ok":
-                        summary.ok += 1
-                    else:
-                        summary.failed += 1
-                        summary.failures[str(reason)] += 1
-                if bar is not None:
-                    bar[0].update(bar[1], advance=len(out["status"]), ok=summary.ok, failed=summary.failed)
+            # closed at once when the loop stops early, so the dataset's execution ends with it
+            with contextlib.closing(_watch(batches, cfg.ray.stall_timeout_s, tick)) as results:
+                for out in results:
+                    for status, reason, elsewhere in zip(out["status"], out["reason"], out["elsewhere"], strict=True):
+                        if elsewhere:  # committed by another driver meanwhile
+                            summary.skipped_done += 1
+                            summary.done_elsewhere += 1
+                        elif status == "ok":
+                            summary.ok += 1
+                        else:
+                            summary.failed += 1
+                            summary.failures[str(reason)] += 1
+                        if not elsewhere:
+                            streak.see(str(status), reason)
+                    if bar is not None:
+                        bar[0].update(bar[1], advance=len(out["status"]), ok=summary.ok, failed=summary.failed)
+                    if streak.tripped():
+                        outcome = "stopped: error streak"
+                        summary.wall_s = time.time() - t0
+                        raise ErrorStreak(streak.message(), summary)
         finally:
             if bar is not None:
                 bar[0].stop()
@@ -1016,6 +1028,57 @@ class StallError(RuntimeError):
     """No image finished within the stall timeout."""
 
 
+class ErrorStreak(RuntimeError):
+    """ray.max_error_streak images in a row failed unexpectedly; `summary` counts what the run committed."""
+
+    def __init__(self, message: str, summary: RunSummary):
+        super().__init__(message)
+        self.summary = summary
+
+
+class _Streak:
+    """Counts the images that failed unexpectedly (is_unexpected, or kept killing their worker)
+    since the last image lifted, and stops the run at `limit` (0: never).
+
+    One image's own fault (a missing or corrupt file, no valid depth) neither counts nor breaks
+    the streak: a bug can hide between bad files. Images committed by another run are not seen.
+    A job of a million images must not record every one as failed because of a bug, a broken
+    model or device, or a full disk: the run stops with the cause instead.
+    """
+
+    def __init__(self, limit: int):
+        self.limit = limit
+        self.n = 0
+        self.kinds: Counter = Counter()
+        self.example: dict[str, str] = {}
+
+    def see(self, status: str, reason: str | None) -> None:
+        if status == "ok":
+            self.n = 0
+            self.kinds.clear()
+            return
+        text = str(reason or "")
+        if not (is_unexpected(text) or CRASHED in text):
+            return
+        kind = reason_kind(text)
+        self.n += 1
+        self.kinds[kind] += 1
+        self.example.setdefault(kind, text)
+
+    def tripped(self) -> bool:
+        return 0 < self.limit <= self.n
+
+    def message(self) -> str:
+        top = "\n".join(f"  ×{n}: {self.example[k]}" for k, n in self.kinds.most_common(3))
+        return (
+            f"stopped: {self.n} images failed unexpectedly with none lifted since the first of them "
+            f"(ray.max_error_streak={self.limit}). That is a bug, a broken model or device, or a full disk, "
+            f"not bad images:\n{top}\n"
+            "Committed scenes are kept, and these images are recorded as failed: fix the cause, then rerun "
+            "with --retry-failed (lift3d status ROOT --failed lists them). --set ray.max_error_streak=0 never stops."
+        )
+
+
 class Interrupted(KeyboardInterrupt):
     """The run was stopped (Ctrl-C, SIGTERM); `summary` counts what the driver saw committed."""
 
@@ -1048,38 +1111,61 @@ def _watch(batches, timeout_s: float, check: Callable[[], None] = lambda: None):
     `check` (which may raise to stop) at least every POLL_S seconds.
 
     The iteration runs in a helper thread so the driver notices a stall (a wedged actor, a
-    cluster without the resources a stage waits for) instead of hanging forever.
+    cluster without the resources a stage waits for) instead of hanging forever. When the driver
+    stops early (a stall, a stop request, ray.max_error_streak), the helper closes `batches`,
+    which ends its execution: left running, the dataset went on lifting (and failing) images into
+    the root behind the caller's back, until the queue filled.
     """
     q: queue.Queue = queue.Queue(maxsize=4)
     done = object()
+    halt = threading.Event()
+
+    def put(item) -> bool:
+        while not halt.is_set():
+            try:
+                q.put(item, timeout=POLL_S)
+                return True
+            except queue.Full:
+                continue
+        return False
 
     def pump() -> None:
+        it = iter(batches)  # Ray Data's iterable makes a generator: closing it ends the execution
         try:
-            for b in batches:
-                q.put(b)
-            q.put(done)
+            for b in it:
+                if not put(b):
+                    break
+            else:
+                put(done)
         except BaseException as e:  # noqa: BLE001 - handed to the driver thread, re-raised there
-            q.put(e)
+            put(e)
+        finally:
+            close = getattr(it, "close", None)
+            if close is not None:
+                close()
 
     threading.Thread(target=pump, daemon=True, name="lift3d-results").start()
     last = time.monotonic()
-    while True:
-        check()
-        try:
-            item = q.get(timeout=POLL_S)
-        except queue.Empty:
-            if time.monotonic() - last < timeout_s:
-                continue
-            raise StallError(
-                f"no image finished in {timeout_s:.0f}s (ray.stall_timeout_s): a stage is stuck or waits for "
-                "resources the cluster lacks; committed images are kept, rerun to resume"
-            ) from None
-        last = time.monotonic()
-        if item is done:
-            return
-        if isinstance(item, BaseException):
-            raise item
-        yield item
+    try:
+        while True:
+            check()
+            try:
+                item = q.get(timeout=POLL_S)
+            except queue.Empty:
+                if time.monotonic() - last < timeout_s:
+                    continue
+                raise StallError(
+                    f"no image finished in {timeout_s:.0f}s (ray.stall_timeout_s): a stage is stuck or waits for "
+                    "resources the cluster lacks; committed images are kept, rerun to resume"
+                ) from None
+            last = time.monotonic()
+            if item is done:
+                return
+            if isinstance(item, BaseException):
+                raise item
+            yield item
+    finally:
+        halt.set()
 
 
 def _progress(total: int):

@@ -6,7 +6,10 @@
 segfault in a native model library would — so tests can check that Ray restarts the actor and
 the pipeline isolates and records that one image.
 With `options.depth_m_env` naming an environment variable, the depth is read from that variable
-in the worker (tests check that a stage's `runtime_env` reaches its actors).
+in the worker (tests check that a stage's `runtime_env` reaches its actors). With
+`options.raise_env` naming one that is set in the worker, every model call raises a RuntimeError
+with its value, as a GPU left in an error state does (tests of `ray.max_error_streak`); being read
+from the environment, the fault comes and goes without changing the config.
 """
 
 from __future__ import annotations
@@ -18,7 +21,7 @@ import numpy as np
 
 class CrashTestBackend:
     # The `options:` names read below; config load rejects any other key.
-    OPTIONS = frozenset({"crash_marker", "depth_m", "depth_m_env"})
+    OPTIONS = frozenset({"crash_marker", "depth_m", "depth_m_env", "raise_env"})
 
     def __init__(self, spec: dict):
         opts = dict(spec.get("options") or {})
@@ -26,8 +29,12 @@ class CrashTestBackend:
         self.depth_m = float(opts.get("depth_m", 3.0))
         if opts.get("depth_m_env"):
             self.depth_m = float(os.environ[opts["depth_m_env"]])
+        self.raise_env = opts.get("raise_env")
 
     def infer(self, images: list[np.ndarray], Ks: list) -> list[dict]:
+        fault = os.environ.get(self.raise_env) if self.raise_env else None
+        if fault:
+            raise RuntimeError(fault)
         out = []
         for img in images:
             if np.array_equal(img[0, 0], self.marker):

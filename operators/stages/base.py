@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import logging
+import re
 from collections.abc import Callable, Iterable
 
 import numpy as np
@@ -32,6 +33,22 @@ PLACEHOLDER = {
 
 class RowError(Exception):
     """A failure confined to one image; its message becomes the row's `error`."""
+
+
+def unexpected_reason(stage: str, e: BaseException) -> str:
+    """The row error of an exception no rule foresaw (not a RowError or GeometryError): `stage: TypeName: message`."""
+    return f"{stage}: {type(e).__name__}: {e}"
+
+
+# `stage: TypeName: ` with a class-like name; the expected kinds name no type (`stage: message`),
+# or are a model call's RowError/GeometryError, which that path also names.
+_UNEXPECTED = re.compile(r"[^\s:]+: (?!(?:RowError|GeometryError): )[A-Z]\w*: ")
+
+
+def is_unexpected(reason: str) -> bool:
+    """Whether a row error is an unexpected_reason: a bug, a broken model or device, a full disk, rather
+    than the image's own fault (a missing or corrupt file, no valid depth)."""
+    return bool(_UNEXPECTED.match(reason or ""))
 
 
 def num_rows(batch: dict) -> int:
@@ -101,7 +118,7 @@ def map_rows(batch: dict, outputs: dict[str, Callable[[], object]], fn: Callable
                 raise  # the process, not the image: every row would fail the same way
             except Exception as e:  # noqa: BLE001 — see the docstring
                 _log.exception("%s: unexpected error on row %d", stage, i)
-                errs[i] = f"{stage}: {type(e).__name__}: {e}"
+                errs[i] = unexpected_reason(stage, e)
         for c, make in outputs.items():
             cols[c].append(vals[c] if vals is not None else make())
     for c, v in cols.items():

@@ -16,7 +16,7 @@ from operators.geometry import kernels
 from operators.geometry.boxes import frustum_box, object_boxes
 from operators.geometry.errors import GeometryError
 from operators.geometry.lift import FilterConfig, fuse_depth, lift_depth
-from operators.stages.base import RowError
+from operators.stages.base import RowError, unexpected_reason
 
 
 class LiftStage:
@@ -191,7 +191,7 @@ class LiftStage:
             except (GeometryError, RowError) as e:
                 yield i, None, f"lift: {e}"
             except Exception as e:  # noqa: BLE001 — anything else is still this image's failure, not the batch's
-                yield i, None, f"lift: {type(e).__name__}: {e}"
+                yield i, None, unexpected_reason("lift", e)
 
 
 def _annotations(text):

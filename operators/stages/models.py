@@ -33,6 +33,7 @@ from operators.stages.base import (
     num_rows,
     object_column,
     require,
+    unexpected_reason,
 )
 
 
@@ -288,7 +289,7 @@ def _call_or_one_by_one(call, rows: list[int], errs: np.ndarray, stage: str) -> 
             try:
                 out.append(call([i])[0])
             except MODEL_FAILURES as e:
-                errs[i] = f"{stage}: {type(e).__name__}: {e}"
+                errs[i] = unexpected_reason(stage, e)
                 out.append(None)
         return out
 

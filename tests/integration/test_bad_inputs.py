@@ -15,6 +15,7 @@ import yaml
 from PIL import Image
 from typer.testing import CliRunner
 
+from operators.stages.base import is_unexpected
 from pipeline.cli import app
 from pipeline.commits import CommitLog
 from pipeline.storage import open_root
@@ -137,6 +138,8 @@ def test_bad_input_corpus(ray_local, corpus):
     assert state.done == {f"instances/{i}" for i in range(1, len(GOOD) + 1)}
     for image_id, reason in expected.items():
         assert reason in state.failed[image_id], (image_id, state.failed[image_id])
+    # Every one of them is the image's own fault: none would count towards ray.max_error_streak.
+    assert not {k: r for k, r in state.failed.items() if is_unexpected(r)}
     scene = load_scene(root, "instances/1")
     skipped = {s["annotation"]: s["reason"] for s in scene["camera"]["skipped_annotations"]}
     assert set(skipped) == {1, 2, 3, 4}  # ann 0 is good; 1: <3 points, 2: RLE size, 3: category, 4: NaN

@@ -2,9 +2,16 @@
 the image, records it as failed, and lifts every other image."""
 
 import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
 
 import cv2
 import numpy as np
+import pytest
+import yaml
 
 from pipeline import runner
 from pipeline.commits import CommitLog
@@ -77,3 +84,64 @@ def test_stale_crash_records_are_cleared_but_a_later_start_keeps_its_own(tmp_pat
     assert runner.clear_stale_crash_records(root, before=200.0) == 3
     assert root.list("_crashes") == ["_crashes/later.json"]
     assert runner.clear_stale_crash_records(open_root(str(tmp_path / "none")), before=200.0) == 0
+
+
+def test_a_model_failing_every_image_stops_the_run_and_a_retry_lifts_them(ray_local, tmp_path):
+    """ray.max_error_streak: a model that fails every call (as a GPU left in an error state) stops
+    the run with the cause instead of recording every image as failed; after the fix, --retry-failed
+    lifts them. The fault comes from the stage's runtime_env, which the config hash leaves out."""
+    data = tmp_path / "data"
+    write_demo_data(data, n=48, width=64, height=48, visibility=False)
+    raw = demo_config(data, tmp_path / "out")
+    raw["stages"]["relative_depth"] = None
+    metric = {"backend": "crashtest", "options": {"raise_env": "LIFT3D_TEST_FAULT"}, "batch_size": 4}
+    raw["stages"]["metric_depth"] = {
+        **metric,
+        "resources": {"num_cpus": 0.5, "concurrency": 1},
+        "runtime_env": {"env_vars": {"LIFT3D_TEST_FAULT": "CUDA error: an illegal memory access was encountered"}},
+    }
+    raw["ray"].update(rows_per_block=4, max_error_streak=6)
+    with pytest.raises(runner.ErrorStreak) as stopped:
+        runner.run(RunConfig.model_validate(raw), progress=False)
+    assert "metric_depth: RuntimeError: CUDA error: an illegal memory access" in str(stopped.value)
+    s = stopped.value.summary
+    assert s.ok == 0 and s.failed >= 6
+    root = open_root(str(tmp_path / "out"))
+    state = CommitLog(root).load()
+    assert not state.done and len(state.failed) >= 6
+    (journal,) = runner.read_journal(root)
+    assert journal["outcome"] == "stopped: error streak" and journal["failed"] == s.failed
+
+    # Tasks already running when the run stopped still commit theirs (failed); the execution ends
+    # with them. Wait for that before the retry, or their commits would race the retry's.
+    seen, still = -1, 0
+    while still < 3:
+        time.sleep(1)
+        n = len(CommitLog(root).load().failed)
+        still = still + 1 if n == seen else 0
+        seen = n
+    assert seen < 48  # ...and then nothing more: the other images were never tried
+    fixed = {**metric, "resources": {"num_cpus": 0.5, "concurrency": 1}}
+    fault = raw["stages"]["metric_depth"]
+    raw["stages"]["metric_depth"] = fixed
+    again = runner.run(RunConfig.model_validate(raw), retry_failed=True, progress=False)
+    # 24: the stopped run's execution ended with it (nothing went on being committed behind its back)
+    assert (again.ok, again.failed, again.done_elsewhere) == (48, 0, 0), again
+
+    # The command: exit 1 and what to do, without a traceback.
+    raw["stages"]["metric_depth"] = fault
+    raw["output"] = str(tmp_path / "out2")
+    config = tmp_path / "run.yaml"
+    config.write_text(yaml.safe_dump(raw))
+    res = subprocess.run(
+        [sys.executable, "-m", "pipeline", "run", str(config), "--no-progress", "--set", "ray.max_error_streak=4"],
+        cwd=tmp_path,
+        env=dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[2])),
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert res.returncode == 1, res.stderr
+    assert "failed unexpectedly with none lifted" in res.stderr and "(ray.max_error_streak=4)" in res.stderr
+    assert "RuntimeError: CUDA error" in res.stderr and "rerun with --retry-failed" in res.stderr
+    assert "This run lifted 0 and recorded" in res.stderr and "Traceback" not in res.stderr

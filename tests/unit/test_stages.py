@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from operators.stages.base import object_column
+from operators.stages.base import is_unexpected, object_column
 from operators.stages.decode import DecodeStage
 from operators.stages.lift import LiftStage
 from operators.stages.models import build_stage
@@ -392,6 +392,7 @@ def test_unexpected_errors_stay_with_their_row():
     out = map_rows(_batch(image=[np.zeros((2, 2, 3), np.uint8)] * 3), {"v": lambda: np.nan}, one, "metric_depth")
     assert list(out["error"]) == ["", "metric_depth: ValueError: could not convert string to float: '1,000'", ""]
     assert out["v"][0] == 1.0 and out["v"][2] == 2.0
+    assert [is_unexpected(e) for e in out["error"]] == [False, True, False]  # what ray.max_error_streak counts
 
 
 def test_lift_failures_stay_with_their_row():
@@ -416,6 +417,8 @@ def test_lift_failures_stay_with_their_row():
     assert out[1][0] is None and out[1][1].startswith("lift: annotations are not valid JSON")
     assert out[2][0] is None and out[2][1].startswith("lift: ValueError")
     assert out[3][0] is None and out[3][1].startswith("lift: ")
+    # The image's own faults are expected; the error no rule foresaw is not (ray.max_error_streak).
+    assert [is_unexpected(out[i][1]) for i in (1, 2, 3)] == [False, True, False], out[3][1]
 
 
 def test_large_images_are_downscaled_with_K_and_depth_following():
