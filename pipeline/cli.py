@@ -482,11 +482,14 @@ def index_(
     """Convert a huge COCO JSON into Parquet shards once (streaming, bounded memory); runs then use
     `source: {type: index, path: OUT}`."""
     from pipeline.coco_index import build_index
+    from pipeline.runner import check_images_root
     from pipeline.sources import SourceError
 
     try:
         from pipeline.config import absolute_path
 
+        # Before the JSON is read (minutes for Objects365): a run over the index would refuse it.
+        check_images_root("--images", images, None)
         # The shards hold each image's path: absolute, so a run from any folder (or node) finds it.
         info = build_index(annotations, absolute_path(images), out, dataset=dataset, shard_images=shard_images)
     except (SourceError, ValueError, OSError) as e:

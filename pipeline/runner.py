@@ -564,10 +564,10 @@ def _check_whole_source(cfg: RunConfig, table: pa.Table) -> None:
                 "the picture); a ground-truth file for `lift3d eval --gt` is another format"
             )
     if isinstance(src, CocoSource):
-        _check_images_root("source.images", src.images, cfg.storage_options)
+        check_images_root("source.images", src.images, cfg.storage_options)
 
 
-def _check_images_root(field_name: str, images: str, storage_options: dict | None) -> None:
+def check_images_root(field_name: str, images: str, storage_options: dict | None) -> None:
     """A local image root must be a folder. URLs are left to the rows: an HTTP server need not
     list folders, and an object-store prefix is no folder until it holds objects."""
     if "://" in images and not images.startswith("file://"):
@@ -620,7 +620,7 @@ def _plan_index(cfg: RunConfig, state, retry_failed: bool, h: str) -> InputPlan:
     categories = check_categories(json.loads(root.read_bytes("categories.json")), f"{cfg.source.path}/categories.json")
     images_root = read_coco_index(cfg.source.path, so).get("images_root")
     if images_root:
-        _check_images_root(f"the index's images_root ({cfg.source.path}/index.json)", images_root, so)
+        check_images_root(f"the index's images_root ({cfg.source.path}/index.json)", images_root, so)
 
     def n_annotated() -> int:  # index.json counts each shard's annotations (attached ones; orphans are not)
         return sum(int(s.get("annotations") or 0) for s in read_coco_index(cfg.source.path, so)["shards"])

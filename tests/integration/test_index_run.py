@@ -78,3 +78,15 @@ def test_an_index_of_relative_paths_runs_from_its_folder(ray_local, tmp_path, mo
     res = CliRunner().invoke(app, ["index", "instances.json", "--images", "img", "--out", "idx2"])
     assert res.exit_code == 0, res.output
     assert json.loads((tmp_path / "idx2" / "index.json").read_text())["images_root"] == str(tmp_path / "img")
+
+
+def test_index_refuses_an_images_folder_that_is_not_there_before_reading_the_json(tmp_path, monkeypatch):
+    # A run over that index would be refused at plan, after the whole JSON was indexed (minutes for
+    # Objects365); a URL is left to the rows, as for a run.
+    _coco(tmp_path, 2)
+    monkeypatch.chdir(tmp_path)
+    res = CliRunner().invoke(app, ["index", "instances.json", "--images", "imgs", "--out", "idx"])
+    assert res.exit_code == 2 and "--images 'imgs' is not a folder" in res.output, res.output
+    assert not (tmp_path / "idx").exists()
+    res = CliRunner().invoke(app, ["index", "instances.json", "--images", "img", "--out", "idx"])
+    assert res.exit_code == 0, res.output

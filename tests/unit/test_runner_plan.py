@@ -508,9 +508,9 @@ def test_skipped_failures_count_only_images_of_this_source(demo, tmp_path):
 
 
 def test_url_image_roots_are_left_to_the_rows():
-    runner._check_images_root("source.images", "http://127.0.0.1:9/no/listing", None)  # no request made
+    runner.check_images_root("source.images", "http://127.0.0.1:9/no/listing", None)  # no request made
     with pytest.raises(SourceError, match="is not a folder"):
-        runner._check_images_root("source.images", "/lift3d/no/such/folder", None)
+        runner.check_images_root("source.images", "/lift3d/no/such/folder", None)
 
 
 @pytest.mark.parametrize(
