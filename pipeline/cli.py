@@ -122,6 +122,9 @@ def _quiet_ray_data() -> None:
     ctx.print_on_execution_start = False
     # ...and it says so on every run ("Progress bars disabled. To enable, ...").
     logging.getLogger("ray.data._internal.progress").setLevel(logging.ERROR)
+    # ...and each run ended with its INFO line ("✔️  Dataset dataset_… execution finished in 2.09
+    # seconds") above lift3d's own summary; its warnings still show.
+    logging.getLogger("ray.data._internal.execution.streaming_executor").setLevel(logging.WARNING)
 
 
 def _quiet_shutdown() -> None:

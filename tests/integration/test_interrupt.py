@@ -77,6 +77,7 @@ def test_a_stopped_run_says_how_to_resume_and_resumes(config, sig):
     )
     assert done.returncode == 0, done.stdout + done.stderr
     assert "already done" in done.stdout and "0 failed" in done.stdout
+    assert "execution finished" not in done.stderr, done.stderr  # Ray Data's INFO line above lift3d's summary
     runs = [json.loads(p.read_text()) for p in sorted((out / "_runs").glob("*.json"))]
     assert [r["outcome"] for r in runs] == ["interrupted", "finished"]
     committed = set()
