@@ -427,6 +427,12 @@ def report_(
     include_cut_off: bool = typer.Option(
         False, "--include-cut-off", help="Also compare objects whose 2D box touches the image border."
     ),
+    include_frustum: bool = typer.Option(
+        False,
+        "--include-frustum",
+        help="Also compare the frustum boxes of boxes-only annotations (their heights are upper bounds: the "
+        "frustum reaches the background behind the object).",
+    ),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar while reading."),
 ) -> None:
     """Quality of a run without ground truth: lifted object heights per category against typical
@@ -445,6 +451,7 @@ def report_(
             min_objects=min_objects,
             include_cut_off=include_cut_off,
             progress=progress,
+            include_frustum=include_frustum,
         )
     except FileNotFoundError as e:
         _fail(f"no such file: {e.filename}" if e.filename else str(e))

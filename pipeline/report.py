@@ -9,7 +9,11 @@ for every committed scene, the distributions of the camera height, the calibrati
 residual, and how the floor and gravity were found.
 
 Objects whose 2D box touches the image border are left out of the comparison by default: only
-part of them is in the picture, so their height is a lower bound. Occlusion cannot be told from
+part of them is in the picture, so their height is a lower bound. Frustum boxes (boxes-only
+annotations lifted without masks) are left out as well: the frustum of the 2D box between the
+near and far depths inside it reaches the background behind the object, so its height is an upper
+bound, often several times the object's (a bed 4 m "tall" on the ground-truth depth of SUN RGB-D
+frames); comparing it would blame a right metric scale. Occlusion cannot be told from
 the outputs and biases heights low as well; the medians are a sanity check, not a measurement.
 
 The typical heights (`PRIORS`) are rough figures for whole, upright objects (standard furniture
@@ -239,13 +243,15 @@ def report(
     min_objects: int = 5,
     include_cut_off: bool = False,
     progress: bool = True,
+    include_frustum: bool = False,
 ) -> dict[str, Any]:
     """The quality report of a root's committed scenes (see the module doc), as a JSON-able dict.
 
     max_scenes: objects are read from at most this many scenes (a fixed spread-out sample; 0 =
     all); the scene distributions always cover every committed scene. min_objects: a category with
     fewer compared objects is flagged "few" and left out of the overall scale ratio.
-    include_cut_off: also compare objects whose 2D box touches the image border.
+    include_cut_off: also compare objects whose 2D box touches the image border. include_frustum: also
+    compare frustum boxes (module doc: their heights are upper bounds).
     Raises FileNotFoundError for a root without run.json.
     """
     root = open_root(output, storage_options)
@@ -269,7 +275,7 @@ def report(
     if sample.num_rows and "width" in sample.column_names and "height" in sample.column_names:
         for d, w, h in zip(dirs, sample["width"].to_pylist(), sample["height"].to_pylist(), strict=True):
             size[d] = (float(w or 0), float(h or 0))
-    counts: Counter = Counter()
+    counts: Counter = Counter({"objects": 0, "compared": 0})  # in the JSON even when none
     methods: Counter = Counter()
     heights: dict[str, list[float]] = {}
     for d, objs in objects.items():
@@ -285,7 +291,11 @@ def report(
                 continue
             # A frustum box (boxes-only annotations) keeps no points of its own: its height comes
             # from the depths inside the 2D box, so the point count does not apply.
-            if o.get("box_method") != "frustum":
+            if o.get("box_method") == "frustum":
+                if not include_frustum:
+                    counts["frustum boxes"] += 1
+                    continue
+            else:
                 n_pts = o.get("n_inliers") if o.get("n_inliers") is not None else o.get("n_points")
                 if not isinstance(n_pts, int | float) or n_pts < MIN_INLIERS:
                     counts[f"fewer than {MIN_INLIERS} points"] += 1
@@ -320,6 +330,7 @@ def report(
             **{k: int(v) for k, v in counts.items()},
             "box_methods": dict(methods.most_common()),
             "include_cut_off": include_cut_off,
+            "include_frustum": include_frustum,
         },
         "categories": rows,
         "height_ratio": overall,
@@ -358,7 +369,10 @@ def format_report(rep: Mapping[str, Any]) -> str:
             lines.append(f"  {col:<20} " + ", ".join(f"{k} {v}" for k, v in s[col].items()))
     fixed = ("objects", "compared", "sampled_scenes", "read_scenes")
     skipped = {k: v for k, v in o.items() if type(v) is int and k not in fixed}
-    cut = "" if o["include_cut_off"] else " (objects cut off by the image border are left out: --include-cut-off)"
+    left_out = [] if o["include_cut_off"] else ["objects cut off by the image border (--include-cut-off)"]
+    if o.get("frustum boxes"):
+        left_out.append("frustum boxes of boxes-only annotations, whose heights are upper bounds (--include-frustum)")
+    cut = f" (left out: {'; '.join(left_out)})" if left_out else ""
     lines.append(
         f"objects: {o.get('compared', 0)} compared of {o.get('objects', 0)} in {o['read_scenes']} scenes"
         + (f" (sampled {o['sampled_scenes']})" if o["sampled_scenes"] < s["scenes"] else "")

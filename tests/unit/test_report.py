@@ -123,14 +123,19 @@ def test_cli(tmp_path):
     assert sorted(p.name for p in (tmp_path / "r").iterdir()) == ["_commits", "index", "run.json", "scenes"]
 
 
-def test_frustum_boxes_are_compared_and_names_match_without_case(tmp_path):
-    """Boxes-only datasets (Objects365: "Person", frustum boxes without points of their own)."""
+def test_frustum_boxes_are_left_out_unless_asked_and_names_match_without_case(tmp_path):
+    """Boxes-only datasets (Objects365: "Person", frustum boxes without points of their own). A
+    frustum's height is an upper bound (on the ground-truth depth of SUN RGB-D frames a bed came
+    out 4 m tall), so by default the report does not hold it against the typical heights."""
     objs = [
         {"category": "Person", "height_m": 1.7, "bbox_xywh": [8, 4, 6, 14], "n_points": 0, "box_method": "frustum"}
         for _ in range(5)
     ]
     committed_root(tmp_path / "r", [scene_with("a/1", objs)])
     rep = report(str(tmp_path / "r"), progress=False)
+    assert rep["objects"]["compared"] == 0 and rep["objects"]["frustum boxes"] == 5 and not rep["categories"]
+    assert "frustum boxes 5" in format_report(rep) and "--include-frustum" in format_report(rep)
+    rep = report(str(tmp_path / "r"), progress=False, include_frustum=True)
     assert rep["objects"]["compared"] == 5 and rep["objects"]["box_methods"] == {"frustum": 5}
     row = rep["categories"][0]
     assert row["category"] == "Person" and row["prior"]["typical"] == 1.7 and row["flag"] == "ok"
