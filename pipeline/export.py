@@ -252,6 +252,14 @@ class _Converted:
     evidence: Counter
     n_points: int
     n_boxes: int
+    n_pointless: int  # objects.json records whose instance has no points (frustum boxes): no box row
+
+
+def _pointless(objects: Any, ids: np.ndarray) -> int:
+    have = set(ids.tolist())
+    if not isinstance(objects, list):
+        return 0
+    return sum(1 for o in objects if isinstance(o, Mapping) and o.get("instance") not in have)
 
 
 def _convert(scene: Mapping[str, Any], fmt: str, scan: str | None, max_points: int | None) -> _Converted:
@@ -268,7 +276,8 @@ def _convert(scene: Mapping[str, Any], fmt: str, scan: str | None, max_points: i
     else:
         files = _tgnn_files(points, scan, keep)
     n = len(points["coord"]) if keep is None else len(keep)
-    return _Converted(files, _evidence(scene.get("objects"), ids, labels), n, len(ids))
+    objects = scene.get("objects")
+    return _Converted(files, _evidence(objects, ids, labels), n, len(ids), _pointless(objects, ids))
 
 
 def convert_scene(
@@ -385,6 +394,7 @@ class ExportSummary:
     failed: dict[str, str] = field(default_factory=dict)
     points: int = 0
     boxes: int = 0
+    pointless: int = 0  # objects without points of their own (frustum boxes of boxes-only annotations)
     labels_source: str = ""
     notes: list[str] = field(default_factory=list)
     wall_s: float = 0.0
@@ -394,6 +404,12 @@ class ExportSummary:
             f"exported {self.exported} scene(s) as {self.fmt} to {self.out}: {self.points} points"
             + (f", {self.boxes} boxes" if self.fmt == "ll3da" else "")
             + f"; {len(self.failed)} failed; {self.wall_s:.1f} s"
+            + (
+                f"\n{self.pointless} object(s) have no points of their own (boxes-only annotations: frustum boxes) "
+                "and so no box or instance here; a box_masks stage (SAM) gives them masks"
+                if self.pointless
+                else ""
+            )
         )
 
 
@@ -507,6 +523,7 @@ def export(
             summary.exported += 1
             summary.points += done.n_points
             summary.boxes += done.n_boxes
+            summary.pointless += done.n_pointless
             evidence.update(done.evidence)
             scans.append(scan)
         if bar is not None:

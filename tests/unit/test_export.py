@@ -87,6 +87,8 @@ def test_ll3da_layout_labels_and_boxes(tmp_path):
     committed_root(tmp_path / "run", scenes, source=manifest_source(tmp_path, CATEGORIES))
     s = export(str(tmp_path / "run"), str(tmp_path / "ll3da"), "ll3da")
     assert (s.exported, s.failed, s.points, s.boxes) == (2, {}, 500, 6)
+    # ...and the boxes-only object of each scene has none, which the summary says (it was silent)
+    assert s.pointless == 2 and "2 object(s) have no points of their own" in s.line() and "box_masks" in s.line()
     out = tmp_path / "ll3da"
     assert (out / "scans.txt").read_text() == "".join(f"{n}\n" for n in sorted(scan_of(x["image_id"]) for x in scenes))
 
