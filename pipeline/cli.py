@@ -400,6 +400,40 @@ def export_(
         raise typer.Exit(1)
 
 
+@app.command("splits", short_help="Pointcept split files of the committed scenes (train/val).")
+def splits_(
+    root: str = typer.Argument(
+        ...,
+        metavar="ROOT",
+        help="Output root (path or URL) of a run, or the run's config YAML (its output and storage_options).",
+    ),
+    val: float = typer.Option(
+        0.0,
+        "--val",
+        min=0.0,
+        max=0.999,
+        help="Hold out this share of the scenes as splits/val.json (the rest: splits/train.json), chosen by "
+        "each image id's hash: the same images on every rerun and in every root.",
+    ),
+) -> None:
+    """Write ROOT/splits/all.json (and train.json / val.json with --val): JSON lists of the committed
+    scene folders, relative to ROOT, as Pointcept's DefaultDataset reads a split file. Train with
+    data_root=ROOT, split="splits/train.json". Rerun it as the root grows; only committed scenes are
+    listed (the folder of a killed, never-committed write is not)."""
+    from pipeline.splits import write_splits
+
+    try:
+        root, storage_options = _output_root(root)
+        written = write_splits(root, storage_options, val=val)
+    except FileNotFoundError as e:
+        _fail(str(e))
+    except (ConfigError, ValueError) as e:
+        _fail(str(e))
+    for name, n in written.items():
+        typer.echo(f"{n:>9} scenes  {root.rstrip('/')}/{name}")
+    typer.echo(f'Pointcept: data_root="{root}", split="splits/{"train" if val else "all"}.json"')
+
+
 @app.command("report", short_help="Object heights per category vs typical sizes (quality).")
 def report_(
     root: str = typer.Argument(
@@ -663,7 +697,8 @@ def demo(
     typer.echo(
         f"\nscenes (Pointcept layout: coord/color/normal/segment/instance.npy, depth.png, camera.json, "
         f"objects.json) are under {out / 'lifted' / 'scenes'}; `lift3d status {out / 'lifted'}` counts them, "
-        f"`lift3d report {out / 'lifted'}` compares their object heights with typical sizes, and "
+        f"`lift3d report {out / 'lifted'}` compares their object heights with typical sizes, "
+        f"`lift3d splits {out / 'lifted'} --val 0.1` writes the split files Pointcept reads them by, and "
         f"`lift3d export {out / 'lifted'} --format ll3da --out {out / 'll3da'}` rewrites them for LL3DA (or tgnn)."
     )
     typer.echo(

@@ -13,7 +13,7 @@ runner = CliRunner()
 def test_help_lists_every_command():
     res = runner.invoke(app, ["--help"])
     assert res.exit_code == 0
-    for cmd in ("run", "submit", "status", "validate", "doctor", "demo", "index", "eval", "export", "report"):
+    for cmd in ("run", "submit", "status", "validate", "doctor", "demo", "index", "eval", "export", "report", "splits"):
         assert cmd in res.output
     commands = res.output.split("Commands:")[1]
     assert "..." not in commands  # each command has a whole one-line summary, not a cut sentence
@@ -24,7 +24,7 @@ def test_help_lists_every_command():
 def test_help_shows_flags_as_flags_and_keeps_brackets():
     """Typer's rich panels printed `--retry-failed <bool>` (a flag read as taking a value) and ate
     `[low, typical, high]` from a help text as markup."""
-    for cmd in ("run", "submit", "status", "export", "report", "eval", "validate", "index", "demo"):
+    for cmd in ("run", "submit", "status", "export", "report", "eval", "validate", "index", "demo", "splits"):
         res = runner.invoke(app, [cmd, "--help"])
         assert res.exit_code == 0 and "<bool>" not in res.output, (cmd, res.output)
     res = runner.invoke(app, ["report", "--help"])

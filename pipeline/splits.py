@@ -1,0 +1,65 @@
+"""`lift3d splits`: split files of a root's committed scenes, as Pointcept's `DefaultDataset` reads them.
+
+Pointcept lists a split either by globbing ``data_root/<split>/*`` or, when ``data_root/<split>``
+is a file, from the JSON list of scene folders in it, each relative to ``data_root``
+(Pointcept/Pointcept pointcept/datasets/defaults.py, ``get_data_list``). The glob does not fit a
+root: ``scenes/`` holds the 256 hash-prefix folders, not scenes, and ``scenes/*`` also picks up
+the folder of any image whose write was killed before its commit and never lifted since. The
+split files list the committed scenes only (the index), so ``data_root=ROOT,
+split="splits/train.json"`` reads exactly those.
+
+Files, in ROOT (local or object store), each a JSON list of ``scenes/<xx>/<name>`` sorted::
+
+    splits/all.json     every committed scene
+    splits/train.json   the scenes not held out (with --val)
+    splits/val.json     a fixed share of them, held out (with --val)
+
+An image's side is a function of its id alone (sha1 of the id, as a number in [0, 1), below
+`val` → val), so as a root grows, rewriting the files only adds scenes: none moves between train
+and val, and two roots of the same images split them alike.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from collections.abc import Mapping
+from typing import Any
+
+from pipeline.storage import Root, open_root
+from pipeline.writer import read_index, read_run_json
+
+SPLITS_DIR = "splits"
+
+
+def held_out(image_id: str, val: float) -> bool:
+    """Whether an image goes to val: sha1(id)'s first 8 bytes, as a fraction of 2⁶⁴, below val."""
+    u = int.from_bytes(hashlib.sha1(image_id.encode("utf-8", "surrogatepass")).digest()[:8], "big") / 2.0**64
+    return u < val
+
+
+def write_splits(output: str | Root, storage_options: Mapping[str, Any] | None = None, val: float = 0.0) -> dict:
+    """Write the split files of a root's committed scenes (module doc); returns {file: scenes}.
+
+    Raises FileNotFoundError for a root without run.json and ValueError for val outside [0, 1)."""
+    if not 0.0 <= val < 1.0:
+        raise ValueError(f"--val must be in [0, 1), got {val}")
+    root = open_root(output, dict(storage_options or {}))
+    if read_run_json(root) is None:
+        raise FileNotFoundError(f"{root} holds no lift3d run (no run.json)")
+    index = read_index(root)
+    scenes: dict[str, str] = {}
+    if index.num_rows:
+        for iid, folder in zip(index["image_id"].to_pylist(), index["scene_dir"].to_pylist(), strict=True):
+            scenes[str(iid)] = str(folder)
+    lists = {"all": sorted(scenes.values())}
+    if val > 0:
+        lists["train"] = sorted(d for i, d in scenes.items() if not held_out(i, val))
+        lists["val"] = sorted(d for i, d in scenes.items() if held_out(i, val))
+    root.write_many_atomic({f"{SPLITS_DIR}/{name}.json": json.dumps(v, indent=0).encode() for name, v in lists.items()})
+    if val == 0:  # files of an earlier split with --val would not match all.json any more
+        root.remove_many([f"{SPLITS_DIR}/train.json", f"{SPLITS_DIR}/val.json"])
+    return {f"{SPLITS_DIR}/{name}.json": len(v) for name, v in lists.items()}
+
+
+__all__ = ["SPLITS_DIR", "held_out", "write_splits"]

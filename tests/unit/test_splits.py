@@ -1,0 +1,77 @@
+"""`lift3d splits`: Pointcept split files of a root's committed scenes."""
+
+import glob
+import json
+import os
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from pipeline.cli import app
+from pipeline.splits import held_out, write_splits
+from pipeline.writer import scene_dir
+from tests.unit.test_export import committed_root, labelled_scene
+
+
+def pointcept_data_list(data_root: str, split: str) -> list[str]:
+    """Pointcept's DefaultDataset.get_data_list for one split, as upstream states it
+    (Pointcept/Pointcept pointcept/datasets/defaults.py): a file holds a JSON list of scene paths
+    relative to data_root; anything else is a folder whose children are globbed."""
+    if os.path.isfile(os.path.join(data_root, split)):
+        with open(os.path.join(data_root, split)) as f:
+            return [os.path.join(data_root, d) for d in json.load(f)]
+    return glob.glob(os.path.join(data_root, split, "*"))
+
+
+def test_split_files_list_the_committed_scenes_as_pointcept_reads_them(tmp_path):
+    done = [labelled_scene(f"coco/{i}.jpg", n=40, seed=i) for i in range(30)]
+    killed = [labelled_scene("coco/killed.jpg", n=40)]  # written, never committed
+    committed_root(tmp_path / "r", done, uncommitted=killed)
+    root = str(tmp_path / "r")
+
+    # The glob Pointcept falls back to does not fit a root: scenes/ holds hash-prefix folders, and
+    # scenes/* also picks up the killed write.
+    assert all(not os.path.exists(os.path.join(p, "coord.npy")) for p in pointcept_data_list(root, "scenes"))
+    assert os.path.join(root, scene_dir("coco/killed.jpg")) in pointcept_data_list(root, "scenes/*")
+
+    written = write_splits(root, val=0.2)
+    assert written["splits/all.json"] == 30 and written["splits/train.json"] + written["splits/val.json"] == 30
+    listed = pointcept_data_list(root, "splits/all.json")
+    assert sorted(listed) == sorted(os.path.join(root, scene_dir(s["image_id"])) for s in done)
+    for path in listed:  # each entry is a scene folder DefaultDataset.get_data loads
+        coord = np.load(os.path.join(path, "coord.npy"))
+        assert coord.dtype == np.float32 and coord.shape == (40, 3)
+    train = set(pointcept_data_list(root, "splits/train.json"))
+    val = set(pointcept_data_list(root, "splits/val.json"))
+    assert not train & val and train | val == set(listed)
+    assert {os.path.join(root, scene_dir(s["image_id"])) for s in done if held_out(s["image_id"], 0.2)} == val
+    assert 0 < len(val) < 15  # about a fifth of 30
+
+
+def test_a_growing_root_moves_no_scene_between_train_and_val(tmp_path):
+    first = [labelled_scene(f"d/{i}", n=10, seed=i) for i in range(200)]
+    committed_root(tmp_path / "a", first)
+    write_splits(str(tmp_path / "a"), val=0.1)
+    val_before = json.loads((tmp_path / "a/splits/val.json").read_text())
+    more = first + [labelled_scene(f"d/{i}", n=10, seed=i) for i in range(200, 400)]
+    committed_root(tmp_path / "b", more)  # the same images and 200 more
+    write_splits(str(tmp_path / "b"), val=0.1)
+    val_after = json.loads((tmp_path / "b/splits/val.json").read_text())
+    assert set(val_before) <= set(val_after) and len(val_after) > len(val_before)
+    assert 0.05 < len(val_after) / 400 < 0.15
+    # Without --val only all.json: an earlier train/val pair that no longer matches it is removed.
+    write_splits(str(tmp_path / "b"))
+    assert sorted(p.name for p in (tmp_path / "b/splits").iterdir()) == ["all.json"]
+
+
+def test_cli(tmp_path):
+    committed_root(tmp_path / "r", [labelled_scene("x/1", n=10)])
+    res = CliRunner().invoke(app, ["splits", str(tmp_path / "r"), "--val", "0.5"])
+    assert res.exit_code == 0, res.output
+    assert 'split="splits/train.json"' in res.output and "splits/val.json" in res.output
+    bad = CliRunner().invoke(app, ["splits", str(tmp_path / "none")])
+    assert bad.exit_code == 2 and "no run.json" in bad.output
+    assert CliRunner().invoke(app, ["splits", str(tmp_path / "r"), "--val", "1"]).exit_code == 2
+    with pytest.raises(ValueError, match="--val"):
+        write_splits(str(tmp_path / "r"), val=-0.1)
