@@ -694,6 +694,8 @@ def demo(
             typer.echo(
                 f"{r['category']:>14} {r['height_m']:9.3f} {r['true_height_m']:7.3f}  {'yes' if r['whole'] else 'no'}"
             )
+        if len(rows) > 12:
+            typer.echo(f"{'':>14} ... {len(rows) - 12} more objects (the first 12 of {len(rows)} are shown)")
     typer.echo(
         f"\nscenes (Pointcept layout: coord/color/normal/segment/instance.npy, depth.png, camera.json, "
         f"objects.json) are under {out / 'lifted' / 'scenes'}; `lift3d status {out / 'lifted'}` counts them, "
