@@ -667,7 +667,7 @@ class PlanRecorder:
     def from_arrow(self, _table):
         return self
 
-    def repartition(self, _n: int):
+    def repartition(self, *_args, **_kwargs):
         return self
 
     def map_batches(self, fn, *, fn_kwargs=None, fn_constructor_kwargs=None, **_options):

@@ -1,0 +1,21 @@
+"""pipeline/bench.py's sequential loop: it replays runner.build_dataset's own batch functions
+without Ray (PlanRecorder), so it breaks whenever the job's Dataset calls change. It did once,
+unnoticed: `make bench` lost its Ray-vs-sequential rows when build_dataset began passing
+repartition a keyword."""
+
+from pipeline import bench, runner
+from pipeline.commits import CommitLog
+from pipeline.demo import write_demo_data
+from pipeline.storage import open_root
+
+
+def test_the_sequential_loop_runs_the_ray_job_s_steps_and_commits_every_image(tmp_path):
+    write_demo_data(tmp_path / "demo", n=5, width=64, height=48, visibility=False)
+    res = bench.part_e2e_seq(tmp_path, {"rows_per_block": 2, "copy": None})
+    assert (res["n"], res["ok"], res["rows_per_block"]) == (5, 5, 2)
+    # the same steps, in the same order, as the Ray job's map_batches (runner.build_dataset)
+    assert res["steps"][0] == "fetch" and res["steps"][-1] == "lift_write", res["steps"]
+    assert set(res["cpu_ms_per_image_by_step"]) == set(res["steps"])
+    (out,) = [p for p in tmp_path.iterdir() if p.name.endswith("_out")]
+    assert len(CommitLog(open_root(str(out))).load().done) == 5
+    assert runner.read_journal(open_root(str(out))) == []  # batch functions only: no driver ran
