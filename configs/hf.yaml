@@ -1,4 +1,4 @@
-# pip-only: every model through transformers (pip install 'lift3d[hf]'), no git installs.
+# pip-only: every model through transformers (the hf extra: pip install -e '.[hf]' in the checkout; make setup does it), no git installs.
 #   Depth Pro (Apple research licence): metric depth + focal, in the intrinsics stage
 #   Depth Anything V2 Small (Apache-2.0): relative depth = affine-invariant DISPARITY
 #   SAM ViT-B (Apache-2.0): masks for boxes-only annotations

@@ -3,6 +3,8 @@
 #                     "K": [fx, fy, cx, cy], "annotations": [...COCO annotations...]}
 # Gravity comes from the floor plane (RANSAC on the depth grid's normals); give `g_cam` per row
 # and set `gravity: {backend: input, column: g_cam}` when the dataset records it.
+# Rows with annotations need the category table: add `categories: categories.json` (COCO's
+# {"categories": [{"id", "name"}]}) to the source.
 source: {type: manifest, path: frames.jsonl}
 stages:
   intrinsics:   {backend: input, column: K}

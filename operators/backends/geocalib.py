@@ -37,7 +37,10 @@ from operators.geometry import camera, gravity
 from operators.geometry.errors import GeometryError
 from operators.stages.base import RowError
 
-HINT = "pip install git+https://github.com/cvg/GeoCalib (it needs kornia; see docs/install-models.md)"
+HINT = (
+    "pip install --no-deps git+https://github.com/cvg/GeoCalib && pip install kornia matplotlib torchvision "
+    "(--no-deps: its opencv-python would be a second OpenCV; docs/install-models.md)"
+)
 CAMERA_MODELS = ("pinhole", "simple_radial", "simple_divisional")
 
 

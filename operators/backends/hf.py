@@ -46,7 +46,7 @@ from operators.backends.base import BackendUnavailable, pick_device, require_mod
 from operators.geometry import camera
 from operators.stages.base import RowError
 
-HINT = "install the hf extra: pip install 'lift3d[hf]' (transformers>=4.45)"
+HINT = "install the hf extra: pip install -e '.[hf]' in the lift3d checkout (transformers>=4.45)"
 FAMILIES = ("depth_anything", "depth_pro", "zoedepth")
 DTYPES = ("float32", "float16", "bfloat16")
 

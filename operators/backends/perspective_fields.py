@@ -37,7 +37,10 @@ from operators.geometry import camera, gravity
 from operators.geometry.errors import GeometryError
 from operators.stages.base import RowError
 
-HINT = "pip install git+https://github.com/jinlinyi/PerspectiveFields.git (see docs/install-models.md)"
+HINT = (
+    "pip install --no-deps git+https://github.com/jinlinyi/PerspectiveFields.git, then its runtime packages "
+    "(--no-deps: it declares a second OpenCV; the commands are in docs/install-models.md)"
+)
 DEFAULT_VERSION = "Paramnet-360Cities-edina-centered"
 
 

@@ -47,7 +47,7 @@ from operators.stages.base import RowError
 DEFAULT_MODEL = "facebook/sam-vit-base"
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
-_HINT = "pip install 'lift3d[hf]' (transformers>=4.45) and torch"
+_HINT = "install the hf extra: pip install -e '.[hf]' in the lift3d checkout (transformers>=4.45) and torch"
 # Bound on float32 elements of full-resolution logits held at once while post-processing (1 GiB).
 _UPSAMPLE_BUDGET = 2**28
 
