@@ -650,6 +650,20 @@ def _read_shards(batch: dict, storage_options: dict) -> pa.Table:
     return pa.concat_tables([_read_parquet(str(p), storage_options) for p in batch["path"]])
 
 
+def missing_backend_packages(cfg: RunConfig) -> list[str]:
+    """The model stages whose packages this Python lacks (backends.base.missing_packages), one line
+    each. Stages with a runtime_env are left out: their workers install their own."""
+    from operators.backends.base import MODEL_BACKENDS, missing_packages
+
+    out = []
+    for name in STAGE_ORDER:
+        stage = getattr(cfg.stages, name, None)
+        if stage is None or stage.runtime_env or stage.backend not in MODEL_BACKENDS.get(name, {}):
+            continue
+        out += [f"stages.{name} (backend {stage.backend}): {m}" for m in missing_packages(name, _stage_spec(stage))]
+    return out
+
+
 def init_ray(cfg: RunConfig, address: str | None = None) -> None:
     import ray
 
@@ -798,6 +812,11 @@ def run(
     problems = column_problems(cfg)
     if problems:
         raise ConfigError("invalid config for this source:\n  " + "\n  ".join(problems))
+    local = not (address or cfg.ray.address or os.environ.get("RAY_ADDRESS"))
+    missing = missing_backend_packages(cfg) if local else []  # a cluster's workers may have what we lack
+    if missing:
+        # Found by the actors, each start failed with a page of Ray tracebacks, 15-40 s in.
+        raise ConfigError("a model stage's package is not installed here:\n  " + "\n  ".join(missing))
     plan = plan_input(cfg, retry_failed, force_config)
     cfg = plan.cfg  # as the rows: the workers get absolute paths only
     summary = plan.summary

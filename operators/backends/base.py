@@ -36,6 +36,7 @@ load rejects any other key, so a misspelled option fails there instead of being 
 from __future__ import annotations
 
 import importlib
+import importlib.util
 from typing import Protocol
 
 import numpy as np
@@ -103,6 +104,21 @@ def backend_class(stage: str, backend: str | None) -> type:
         raise ValueError(f"{stage}: no model backend {backend!r}; available: {sorted(set(table) - TEST_BACKENDS)}")
     module, cls = table[backend].split(":")
     return getattr(importlib.import_module(module), cls)
+
+
+def missing_packages(stage: str, spec: dict) -> list[str]:
+    """What this Python lacks of the packages a model backend imports when it starts (its class's
+    `REQUIRES`), each with its install hint. Looked up with importlib.util.find_spec: nothing is
+    imported, so a check costs milliseconds, not torch's import."""
+    out = []
+    for module, hint in getattr(backend_class(stage, spec.get("backend")), "REQUIRES", ()):
+        try:
+            found = importlib.util.find_spec(module) is not None
+        except (ImportError, ValueError):
+            found = False
+        if not found:
+            out.append(f"{module} is not installed; {hint}")
+    return out
 
 
 def load_backend(stage: str, spec: dict) -> Backend:

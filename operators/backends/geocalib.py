@@ -47,6 +47,8 @@ CAMERA_MODELS = ("pinhole", "simple_radial", "simple_divisional")
 class GeoCalibBackend:
     """GeoCalib behind the backend interface (see the module docstring for the contract)."""
 
+    # The packages __init__ imports (module, install hint), looked up before a local run starts.
+    REQUIRES = (("torch", "pip install torch"), ("geocalib", HINT))
     # The `options:` names read below; config load rejects any other key.
     OPTIONS = frozenset({"weights", "camera_model", "use_known_focal", "device"})
 

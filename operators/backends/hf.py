@@ -127,6 +127,8 @@ class HfDepthBackend:
     scale_invariant_depth (exact up to the one scale the fusion fits).
     """
 
+    # The packages __init__ imports (module, install hint), looked up before a local run starts.
+    REQUIRES = (("torch", HINT), ("transformers", HINT))
     # The `options:` names read below; config load rejects any other key.
     OPTIONS = frozenset({"device", "dtype", "input_size"})
 

@@ -90,6 +90,8 @@ def hub_load(repo: str, entry: str, hub_dir: str | None, hint: str, **kwargs):
 class Metric3DBackend:
     """Metric3D v2 behind the backend interface (see the module docstring for the contract)."""
 
+    # The packages __init__ imports (module, install hint), looked up before a local run starts.
+    REQUIRES = (("torch", "pip install torch"),)
     # The `options:` names read below; config load rejects any other key.
     OPTIONS = frozenset({"input_size", "max_depth_m", "min_confidence", "device", "dtype", "hub_dir"})
 

@@ -45,7 +45,7 @@ from pathlib import Path
 
 import numpy as np
 
-from operators.backends.base import pick_device, require_module
+from operators.backends.base import BackendUnavailable, pick_device, require_module
 from operators.geometry import camera
 from operators.geometry.errors import GeometryError
 from operators.stages.base import RowError
@@ -75,6 +75,8 @@ def moge_version(model: str | None, version: object = None) -> int:
 class MoGeBackend:
     """MoGe v1/v2 behind the backend interface (see the module docstring for the contract)."""
 
+    # The packages __init__ imports (module, install hint), looked up before a local run starts.
+    REQUIRES = (("torch", "pip install torch"), ("moge", HINT))
     # The `options:` names read below; config load rejects any other key.
     OPTIONS = frozenset({"version", "device", "dtype", "num_tokens", "resolution_level", "use_known_fov"})
 
@@ -105,7 +107,14 @@ class MoGeBackend:
         if not name:
             raise ValueError("moge: set `model` (e.g. Ruicheng/moge-2-vitl-normal or a local model.pt)")
         path = Path(str(name)).expanduser()
-        return module.MoGeModel.from_pretrained(str(path) if path.exists() else name)
+        try:
+            return module.MoGeModel.from_pretrained(str(path) if path.exists() else name)
+        except OSError as e:  # huggingface_hub's not-found and offline errors are OSErrors
+            raise BackendUnavailable(
+                f"{self.stage}: cannot load MoGe model {name!r} ({type(e).__name__}: {str(e).splitlines()[0]}); "
+                "download it first (`huggingface-cli download <id> model.pt`, docs/install-models.md) or point "
+                "`model` at a local model.pt"
+            ) from None
 
     def infer(self, images: list[np.ndarray], Ks: list[np.ndarray | None]) -> list[dict]:
         """images: (H, W, 3) uint8 RGB; Ks: (3, 3) pixel intrinsics or None. One dict per image."""

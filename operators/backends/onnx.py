@@ -138,6 +138,8 @@ def _static(dim) -> int | None:
 class OnnxBackend:
     """ONNX Runtime session for one exported model; see the module docstring for the contract."""
 
+    # The packages __init__ imports (module, install hint), looked up before a local run starts.
+    REQUIRES = (("onnxruntime", _ORT_HINT),)
     # The `options:` names read below; config load rejects any other key.
     OPTIONS = frozenset(
         {

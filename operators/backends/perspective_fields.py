@@ -51,6 +51,8 @@ def _scalar(value) -> float:
 class PerspectiveFieldsBackend:
     """PerspectiveFields ParamNet behind the backend interface (see the module docstring)."""
 
+    # The packages __init__ imports (module, install hint), looked up before a local run starts.
+    REQUIRES = (("torch", "pip install torch"), ("perspective2d", HINT))
     # The `options:` names read below; config load rejects any other key.
     OPTIONS = frozenset({"device"})
 

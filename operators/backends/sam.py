@@ -70,6 +70,8 @@ def _dtype(torch, name: str | None, device: str):
 class SamBackend:
     """SAM / SAM 2 box → mask; see the module docstring."""
 
+    # The packages __init__ imports (module, install hint), looked up before a local run starts.
+    REQUIRES = (("torch", _HINT), ("transformers", _HINT))
     # The `options:` names read below; config load rejects any other key.
     OPTIONS = frozenset({"revision", "device", "dtype", "max_boxes_per_call", "images_per_call", "mask_threshold"})
 

@@ -48,6 +48,8 @@ def K_from_wildcamera(K_wild: object) -> np.ndarray:
 class WildCameraBackend:
     """WildCamera behind the backend interface (see the module docstring for the contract)."""
 
+    # The packages __init__ imports (module, install hint), looked up before a local run starts.
+    REQUIRES = (("torch", "pip install torch"), ("PIL", "pip install pillow"))
     # The `options:` names read below; config load rejects any other key.
     OPTIONS = frozenset({"wtassumption", "hub_dir", "device"})
 

@@ -250,6 +250,23 @@ def test_real_moge2_loads_and_batches_like_single_calls(scenes, tmp_path):
     assert free["K"].shape == (3, 3) and free["depth_metric"].shape == (128, 96)
 
 
+def test_moge_weights_that_are_not_here_name_the_stage_the_model_and_what_to_do(monkeypatch):
+    """Offline, MoGe's from_pretrained raised huggingface_hub's LocalEntryNotFoundError, which named
+    neither the stage nor the model (QA)."""
+    pytest.importorskip("moge.model.v2", reason="MoGe not installed (docs/install-models.md)")
+    import huggingface_hub
+
+    from operators.backends.base import BackendUnavailable
+
+    # HF_HUB_OFFLINE=1, as read when huggingface_hub was imported: no retries against the network
+    monkeypatch.setattr(huggingface_hub.constants, "HF_HUB_OFFLINE", True)
+    with pytest.raises(BackendUnavailable) as err:
+        MoGeBackend({"model": "Ruicheng/moge-2-vitl-normal", "stage": "metric_depth", "options": CPU})
+    msg = str(err.value)
+    assert msg.startswith("metric_depth: cannot load MoGe model 'Ruicheng/moge-2-vitl-normal'")
+    assert "huggingface-cli download" in msg and "local model.pt" in msg and "\n" not in msg
+
+
 # --- Metric3D ---------------------------------------------------------------------------------
 
 

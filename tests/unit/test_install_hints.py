@@ -25,3 +25,67 @@ def test_git_installs_are_hinted_as_the_doc_gives_them():
 def test_the_hf_extra_is_installed_from_the_checkout_not_from_pypi():
     for hint in (hf.HINT, sam._HINT):
         assert "lift3d[" not in hint and "pip install -e '.[hf]'" in hint
+
+
+def _geocalib_config(tmp_path, **gravity):
+    from pipeline.config import RunConfig
+
+    (tmp_path / "imgs").mkdir(exist_ok=True)
+    return RunConfig.model_validate(
+        {
+            "source": {"type": "folder", "path": str(tmp_path / "imgs")},
+            "stages": {
+                "intrinsics": {"backend": "default_fov"},
+                "metric_depth": {"backend": "crashtest"},  # a model backend that needs nothing
+                "gravity": {"backend": "geocalib", **gravity},
+            },
+            "output": str(tmp_path / "out"),
+        }
+    )
+
+
+def test_a_local_run_whose_model_package_is_missing_stops_before_ray_with_the_hint(tmp_path):
+    """It used to start Ray, and each actor's start failed with a page of tracebacks, 15-40 s in."""
+    import importlib.util
+
+    import pytest
+
+    from pipeline import runner
+    from pipeline.config import ConfigError
+
+    if importlib.util.find_spec("geocalib") is not None:
+        pytest.skip("GeoCalib is installed here")
+    cfg = _geocalib_config(tmp_path)
+    line = f"stages.gravity (backend geocalib): geocalib is not installed; {geocalib.HINT}"
+    assert runner.missing_backend_packages(cfg) == [line]
+    with pytest.raises(ConfigError, match="geocalib is not installed; pip install --no-deps"):
+        runner.run(cfg, progress=False)
+    assert not (tmp_path / "out").exists()  # refused before anything was written
+    # A stage with its own runtime_env installs its packages in its workers: not checked here.
+    assert runner.missing_backend_packages(_geocalib_config(tmp_path, runtime_env={"pip": ["geocalib"]})) == []
+
+
+def test_the_command_says_it_in_one_line_at_once(tmp_path):
+    import importlib.util
+    import subprocess
+    import sys
+    import time
+
+    import pytest
+    import yaml
+
+    if importlib.util.find_spec("geocalib") is not None:
+        pytest.skip("GeoCalib is installed here")
+    cfg = _geocalib_config(tmp_path).model_dump(mode="json")
+    (tmp_path / "run.yaml").write_text(yaml.safe_dump(cfg))
+    t = time.monotonic()
+    res = subprocess.run(
+        [sys.executable, "-m", "pipeline", "run", str(tmp_path / "run.yaml"), "--no-progress"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env={k: v for k, v in __import__("os").environ.items() if k != "RAY_ADDRESS"},
+    )
+    assert res.returncode == 2, res.stderr
+    assert "geocalib is not installed" in res.stderr and "Traceback" not in res.stderr
+    assert time.monotonic() - t < 60  # no Ray started
