@@ -36,16 +36,19 @@ class RowError(Exception):
 
 
 def unexpected_reason(stage: str, e: BaseException) -> str:
-    """The row error of an exception no rule foresaw (not a RowError or GeometryError): `stage: TypeName: message`."""
-    return f"{stage}: {type(e).__name__}: {e}"
+    """The row error of an exception no rule foresaw (not a RowError or GeometryError):
+    `stage: unexpected TypeName: message`, the type qualified by its module unless a builtin
+    (`cv2.error`, `numpy.linalg.LinAlgError`). The word is the mark `is_unexpected` reads; the
+    expected reasons (`stage: message`) never begin with it."""
+    t = type(e)
+    name = t.__qualname__ if t.__module__ == "builtins" else f"{t.__module__}.{t.__qualname__}"
+    return f"{stage}: unexpected {name}: {e}"
 
 
-# `stage: TypeName: ` with a class-like name; the expected kinds name no type (`stage: message`),
-# or are a model call's RowError/GeometryError, which that path also names.
-_UNEXPECTED = re.compile(r"[^\s:]+: (?!(?:RowError|GeometryError): )[A-Z]\w*: ")
+_UNEXPECTED = re.compile(r"[^\s:]+: unexpected ")
 
 
-def is_unexpected(reason: str) -> bool:
+def is_unexpected(reason: str | None) -> bool:
     """Whether a row error is an unexpected_reason: a bug, a broken model or device, a full disk, rather
     than the image's own fault (a missing or corrupt file, no valid depth)."""
     return bool(_UNEXPECTED.match(reason or ""))

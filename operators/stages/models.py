@@ -288,9 +288,12 @@ def _call_or_one_by_one(call, rows: list[int], errs: np.ndarray, stage: str) -> 
         for i in rows:
             try:
                 out.append(call([i])[0])
+                continue
+            except (RowError, GeometryError) as e:  # the image's own fault, as map_rows words it
+                errs[i] = f"{stage}: {e}"
             except MODEL_FAILURES as e:
                 errs[i] = unexpected_reason(stage, e)
-                out.append(None)
+            out.append(None)
         return out
 
 

@@ -103,7 +103,7 @@ def test_a_model_failing_every_image_stops_the_run_and_a_retry_lifts_them(ray_lo
     raw["ray"].update(rows_per_block=4, max_error_streak=6)
     with pytest.raises(runner.ErrorStreak) as stopped:
         runner.run(RunConfig.model_validate(raw), progress=False)
-    assert "metric_depth: RuntimeError: CUDA error: an illegal memory access" in str(stopped.value)
+    assert "metric_depth: unexpected RuntimeError: CUDA error: an illegal memory access" in str(stopped.value)
     s = stopped.value.summary
     assert s.ok == 0 and s.failed >= 6
     root = open_root(str(tmp_path / "out"))
@@ -143,5 +143,5 @@ def test_a_model_failing_every_image_stops_the_run_and_a_retry_lifts_them(ray_lo
     )
     assert res.returncode == 1, res.stderr
     assert "failed unexpectedly with none lifted" in res.stderr and "(ray.max_error_streak=4)" in res.stderr
-    assert "RuntimeError: CUDA error" in res.stderr and "rerun with --retry-failed" in res.stderr
+    assert "unexpected RuntimeError: CUDA error" in res.stderr and "rerun with --retry-failed" in res.stderr
     assert "This run lifted 0 and recorded" in res.stderr and "Traceback" not in res.stderr

@@ -6,7 +6,7 @@ written out by hand, so a change of wording there shows up here."""
 import numpy as np
 import pytest
 
-from operators.stages.base import RowError, is_unexpected, map_rows, object_column
+from operators.stages.base import RowError, is_unexpected, map_rows, object_column, unexpected_reason
 from operators.stages.models import build_stage
 from pipeline import runner
 from pipeline.config import RunConfig
@@ -25,7 +25,7 @@ def test_a_model_that_fails_every_call_gives_unexpected_reasons(monkeypatch):
     monkeypatch.setenv("LIFT3D_TEST_FAULT", "CUDA error: an illegal memory access was encountered")
     stage = build_stage("metric_depth", {"backend": "crashtest", "options": {"raise_env": "LIFT3D_TEST_FAULT"}})
     out = stage(_images(3))
-    fault = "metric_depth: RuntimeError: CUDA error: an illegal memory access was encountered"
+    fault = "metric_depth: unexpected RuntimeError: CUDA error: an illegal memory access was encountered"
     assert list(out["error"]) == [fault] * 3
     assert all(is_unexpected(e) for e in out["error"])
     monkeypatch.delenv("LIFT3D_TEST_FAULT")
@@ -40,19 +40,37 @@ def test_an_image_s_own_fault_is_expected_even_where_its_type_is_named():
 
     out = map_rows(_images(2), {"v": lambda: np.nan}, one, "metric_depth")
     assert not is_unexpected(out["error"][0])
-    # A model call's RowError names its type (`stage: RowError: ...`); it is still the image's fault.
-    assert not is_unexpected("relative_depth: RowError: model output depth has no finite valid pixel")
-    assert not is_unexpected("intrinsics: GeometryError: K must be finite")
+    # ...and so is a model call's, one image at a time (it used to read `stage: RowError: ...`).
+    stage = build_stage("metric_depth", {"backend": "crashtest"})
+    stage.model.infer = lambda images, Ks: (_ for _ in ()).throw(RowError("no usable depth"))
+    assert list(stage(_images(2))["error"]) == ["metric_depth: no usable depth"] * 2
     for expected in (
         "fetch: missing file /data/a.jpg",
         "decode: not a decodable image (UnidentifiedImageError: cannot identify image file)",
         "lift: no valid points left after filtering",
         "gravity: PerspectiveFields output unusable: ValueError: nan",
+        "lift: unexpectedly few points",  # the mark is the word and a space, then the type
         "",
         None,
     ):
         assert not is_unexpected(expected), expected
-    assert is_unexpected("write: OSError: [Errno 28] No space left on device")
+    assert is_unexpected(unexpected_reason("write", OSError(28, "No space left on device")))
+
+
+def test_an_exception_class_of_any_name_is_unexpected():
+    """cv2.error's class name is lowercase: read off `stage: Name: ` text, a bug raising it on every
+    image was not counted (QA). The type is qualified by its module unless a builtin."""
+    import cv2
+
+    try:
+        cv2.resize(np.zeros((0, 0), np.uint8), (4, 4))
+    except cv2.error as e:
+        reason = unexpected_reason("lift", e)
+    assert reason.startswith("lift: unexpected cv2.error: ") and is_unexpected(reason)
+    assert unexpected_reason("lift", KeyError("K")) == "lift: unexpected KeyError: 'K'"
+    assert unexpected_reason("fit", np.linalg.LinAlgError("singular")).startswith(
+        "fit: unexpected numpy.linalg.LinAlgError: singular"
+    )
 
 
 def _streak(limit: int, events) -> runner._Streak:
@@ -62,7 +80,7 @@ def _streak(limit: int, events) -> runner._Streak:
     return s
 
 
-BUG = "lift: KeyError: 'K'"
+BUG = "lift: unexpected KeyError: 'K'"
 MISSING = "fetch: missing file /data/x.jpg"
 DIED = f"metric_depth: {runner.CRASHED} 2 times on this image (a crash, the OOM killer, ...)"
 
@@ -76,7 +94,8 @@ def test_the_streak_counts_unexpected_failures_since_the_last_lifted_image():
     assert not _streak(3, [("failed", MISSING)] * 100).tripped()
     assert not _streak(0, [("failed", BUG)] * 10_000).tripped()  # 0: never
     msg = s.message()
-    assert "3 images failed unexpectedly" in msg and "×2: lift: KeyError: 'K'" in msg and runner.CRASHED in msg
+    assert "3 images failed unexpectedly" in msg and runner.CRASHED in msg
+    assert "×2: lift: unexpected KeyError: 'K'" in msg
     assert "--retry-failed" in msg and "ray.max_error_streak=0" in msg
 
 
@@ -117,3 +136,22 @@ def test_a_run_that_stops_early_ends_its_source():
     results.close()
     assert closed.wait(10 * runner.POLL_S)
     assert len(made) <= 6  # the one taken, four queued, one waiting: nothing after the stop
+
+
+def test_no_expected_reason_begins_with_the_mark():
+    """The contract is_unexpected relies on: no RowError, GeometryError or per-image reason that lift3d
+    writes begins with "unexpected " (read off the code, where they are written)."""
+    import re
+    from pathlib import Path
+
+    repo = Path(__file__).resolve().parents[2]
+    pattern = re.compile(
+        r"""(?:RowError|GeometryError|SourceError)\(\s*f?["']unexpected|errors?\[i\] = f?["'][^"']*: unexpected"""
+    )
+    hits = [
+        f"{p.relative_to(repo)}:{n}"
+        for p in [*repo.glob("operators/**/*.py"), *repo.glob("pipeline/**/*.py")]
+        for n, line in enumerate(p.read_text().splitlines(), 1)
+        if pattern.search(line)
+    ]
+    assert hits == []

@@ -390,7 +390,8 @@ def test_unexpected_errors_stay_with_their_row():
         return {"v": float(["1", "1,000", "2"][i])}
 
     out = map_rows(_batch(image=[np.zeros((2, 2, 3), np.uint8)] * 3), {"v": lambda: np.nan}, one, "metric_depth")
-    assert list(out["error"]) == ["", "metric_depth: ValueError: could not convert string to float: '1,000'", ""]
+    bad = "metric_depth: unexpected ValueError: could not convert string to float: '1,000'"
+    assert list(out["error"]) == ["", bad, ""]
     assert out["v"][0] == 1.0 and out["v"][2] == 2.0
     assert [is_unexpected(e) for e in out["error"]] == [False, True, False]  # what ray.max_error_streak counts
 
@@ -415,7 +416,7 @@ def test_lift_failures_stay_with_their_row():
     out = {i: (scene, err) for i, scene, err in LiftStage(categories=s.categories).scenes(b)}
     assert out[0][1] == "" and out[0][0]["objects"]
     assert out[1][0] is None and out[1][1].startswith("lift: annotations are not valid JSON")
-    assert out[2][0] is None and out[2][1].startswith("lift: ValueError")
+    assert out[2][0] is None and out[2][1].startswith("lift: unexpected ValueError")
     assert out[3][0] is None and out[3][1].startswith("lift: ")
     # The image's own faults are expected; the error no rule foresaw is not (ray.max_error_streak).
     assert [is_unexpected(out[i][1]) for i in (1, 2, 3)] == [False, True, False], out[3][1]
