@@ -821,6 +821,13 @@ def run(
     cfg = plan.cfg  # as the rows: the workers get absolute paths only
     summary = plan.summary
     if plan.n_todo == 0:
+        # A run killed in its end-of-run compaction left the markers of a finished root: fold them
+        # now, or no later run would (each would have nothing to do).
+        try:
+            compact_if_alone(open_root(cfg.output, cfg.storage_options), {})
+        except KeyboardInterrupt:
+            summary.wall_s = time.time() - t0
+            raise Interrupted(summary) from None  # nothing is lost: the next run compacts
         summary.wall_s = time.time() - t0
         return summary
     root = open_root(cfg.output, cfg.storage_options)

@@ -202,3 +202,21 @@ def test_a_root_written_at_an_older_outputs_revision_says_so(ray_local, demo_dat
     fresh = tmp_path / "fresh"
     runner.run(_cfg(demo_data, fresh, limit=2), progress=False, warn=notes.append)
     assert notes == []  # a root of one revision: nothing to say
+
+
+def test_a_finished_root_whose_compaction_was_killed_is_compacted_by_the_next_run(ray_local, tmp_path, monkeypatch):
+    """Killed during its end-of-run compaction, a run left every image committed and the markers
+    unfolded; each later run had nothing to do and returned before compacting, so none ever did (QA)."""
+    write_demo_data(tmp_path / "d", n=8, width=64, height=48, visibility=False)
+    raw = demo_config(tmp_path / "d", tmp_path / "out")
+    raw["ray"]["rows_per_block"] = 2
+    monkeypatch.setattr(runner, "COMPACT_AT", 10**6)  # as if killed before it folded anything
+    assert runner.run(RunConfig.model_validate(raw), progress=False).ok == 8
+    root = open_root(str(tmp_path / "out"))
+    assert len(CommitLog(root).marker_files()) == 4
+    monkeypatch.setattr(runner, "COMPACT_AT", 2)
+    again = runner.run(RunConfig.model_validate(raw), progress=False)
+    assert (again.ok, again.skipped_done) == (0, 8)
+    assert [p.rsplit("/", 1)[-1][:10] for p in CommitLog(root).marker_files()] == ["compacted-"]
+    assert [p.rsplit("/", 1)[-1][:10] for p in root.list("index")] == ["compacted-"]
+    assert len(CommitLog(root).load().done) == 8
