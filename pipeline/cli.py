@@ -127,15 +127,38 @@ def _quiet_ray_data() -> None:
     logging.getLogger("ray.data._internal.execution.streaming_executor").setLevel(logging.WARNING)
 
 
+def _stop_ray_and_exit(message: str, code: int, red: bool = False) -> None:
+    """Say how the run ended, then stop Ray and exit with `code`. The message goes first: should a
+    thread touch Ray after the shutdown, Ray's core worker ends the process at once (exit 1, "The
+    core worker has already been shutdown"), which happened to about every other Ctrl-C typed in a
+    terminal (QA); _quiet_shutdown stops the thread that did."""
+    typer.secho(message, fg=typer.colors.RED if red else None, err=True)
+    sys.stderr.flush()
+    sys.stdout.flush()
+    _quiet_shutdown()
+    raise typer.Exit(code)
+
+
 def _quiet_shutdown() -> None:
-    """Stop Ray under a stopped run without its threads' tracebacks: Ray Data's executor thread
-    still polls the cluster and logs every call that finds Ray gone."""
+    """Stop Ray under a stopped run without its threads' tracebacks. Ray Data's executor of the
+    stopped dataset still runs its scheduling loop in a thread of its own: it is shut down first
+    (it joins that thread), since its next call into Ray after ray.shutdown would end the process."""
     import threading
 
     import ray
 
     for name in ("ray", "ray.data"):
         logging.getLogger(name).setLevel(logging.CRITICAL)
+    try:
+        from ray.data._internal.execution.streaming_executor import StreamingExecutor
+    except ImportError:  # another Ray: leave its threads be
+        StreamingExecutor = ()  # noqa: N806
+    for t in threading.enumerate():
+        if isinstance(t, StreamingExecutor) and t.is_alive():
+            try:
+                t.shutdown(force=True)
+            except Exception:  # noqa: BLE001 - best effort: Ray is being stopped anyway
+                pass
     threading.excepthook = lambda args: None
     ray.shutdown()
 
@@ -167,24 +190,25 @@ def run(
             warn=lambda text: typer.echo(text, err=True),
         )
     except runner.Interrupted as e:
-        _quiet_shutdown()
         s = e.summary
-        typer.echo(
+        _stop_ray_and_exit(
             f"interrupted after {s.wall_s:.0f} s: {s.ok} lifted and {s.failed} failed in this run (committed images "
             "are kept); run the same command again to resume",
-            err=True,
+            130,
         )
-        raise typer.Exit(130) from None
     except runner.ErrorStreak as e:
-        _quiet_shutdown()
         s = e.summary
-        _fail(f"{e}\nThis run lifted {s.ok} and recorded {s.failed} as failed in {s.wall_s:.0f} s.", code=1)
+        _stop_ray_and_exit(
+            f"{e}\nThis run lifted {s.ok} and recorded {s.failed} as failed in {s.wall_s:.0f} s.", 1, red=True
+        )
     except KeyboardInterrupt:  # before the run started (loading, planning): nothing was lifted
         _quiet_shutdown()
         typer.echo("interrupted before the run started; nothing was lifted", err=True)
         raise typer.Exit(130) from None
-    except (ConfigError, ValueError, runner.StallError) as e:
-        _fail(str(e), code=1 if isinstance(e, runner.StallError) else 2)
+    except runner.StallError as e:
+        _stop_ray_and_exit(str(e), 1, red=True)  # without the stop, ~70 lines of Ray tracebacks followed (QA)
+    except (ConfigError, ValueError) as e:
+        _fail(str(e), code=2)
     typer.echo(summary.line())
     kinds = list(runner.reason_kinds(summary.failures.elements()).items())
     for kind, k in kinds[:10]:
@@ -312,11 +336,12 @@ def status(
         if not how:
             seen = last.get("alive_at") or last["started_at"]
             ago = time.time() - seen
-            how = (
-                f"running (alive {ago:.0f} s ago)"
-                if ago <= runner.STALE_S
-                else f"no end recorded: killed, last seen {runner.format_time(seen)}"
-            )
+            if last.get("gone"):
+                how = f"no end recorded: killed (its process, pid {last['pid']} on this host, is gone)"
+            elif ago <= runner.STALE_S:
+                how = f"running (alive {ago:.0f} s ago)"
+            else:
+                how = f"no end recorded: killed, last seen {runner.format_time(seen)}"
         done = f", {last['ok']} lifted, {last['failed']} failed" if last.get("ok") is not None else ""
         typer.echo(f"  last run  started {started} (config {last['config_hash']}): {how}{done}")
     if st.get("config_hashes"):

@@ -908,6 +908,17 @@ def run(
         outcome = "interrupted"
         summary.wall_s = time.time() - t0
         raise Interrupted(summary) from None
+    except SystemExit as e:
+        if e.code != signal.SIGTERM:
+            raise
+        # A SIGTERM while Ray started: ray.init's own handler (ours is set after it) exits with the
+        # signal's number; it was journaled as an error and ended with exit 15 and no message (QA).
+        outcome = "interrupted"
+        summary.wall_s = time.time() - t0
+        raise Interrupted(summary) from None
+    except StallError:
+        outcome = "stalled"
+        raise
     finally:
         for sig, handler in previous.items():  # None: a handler not set from Python; the default then
             signal.signal(sig, signal.SIG_DFL if handler is None else handler)
@@ -1241,6 +1252,14 @@ def status(output: str, storage_options: dict | None = None) -> dict:
             k: last.get(k) for k in ("started_at", "ended_at", "alive_at", "outcome", "ok", "failed", "wall_s")
         }
         out["last_run"]["config_hash"] = last.get("config_hash")
+        # A run of this host whose process is gone was killed, whatever its heartbeat's age says.
+        out["last_run"]["gone"] = (
+            not last.get("outcome")
+            and last.get("host") == platform.node()
+            and isinstance(last.get("pid"), int)
+            and not _pid_alive(last["pid"])
+        )
+        out["last_run"]["pid"] = last.get("pid")
         # Runs that may have committed scenes (a start that failed before any commit made none).
         wrote = [r for r in runs if _wrote(r)]
         hashes = Counter(r.get("config_hash") for r in wrote)

@@ -122,3 +122,40 @@ def test_a_pipeline_folder_in_the_working_directory_does_not_shadow_the_workers_
     )
     assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
     assert "lifted 12 scene(s), 0 failed" in done.stdout
+
+
+@pytest.mark.parametrize("attempt", [1, 2, 3])
+def test_ctrl_c_typed_in_a_terminal_reaches_the_whole_group_and_still_ends_cleanly(tmp_path, attempt):
+    """A terminal's Ctrl-C signals the driver's whole process group, Ray's processes included. With
+    a model stage's actors running, about every other such stop ended with exit 1 and only Ray's
+    "The core worker has already been shutdown" (QA): Ray Data's executor thread called into Ray
+    after the shutdown. Three tries, as that was a race."""
+    write_demo_data(tmp_path / "data", n=12, width=64, height=48, visibility=False)
+    raw = demo_config(tmp_path / "data", tmp_path / "out")
+    raw["ray"]["rows_per_block"] = 2
+    raw["stages"]["relative_depth"] = None
+    raw["stages"]["metric_depth"] = {  # an actor pool, as model stages run
+        "backend": "crashtest",
+        "batch_size": 2,
+        "resources": {"num_cpus": 0.5, "concurrency": 1},
+    }
+    (tmp_path / "run.yaml").write_text(yaml.safe_dump(raw))
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "pipeline", "run", str(tmp_path / "run.yaml"), "--no-progress"],
+        cwd=tmp_path,
+        env=dict(os.environ, PYTHONPATH=str(REPO)),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        start_new_session=True,  # its own group, as a terminal's foreground job
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )
+    deadline = time.time() + 120
+    while not list((tmp_path / "out" / "_commits").glob("*.parquet")):
+        assert proc.poll() is None, proc.communicate()[0]
+        assert time.time() < deadline, "no commit within 120 s"
+        time.sleep(0.1)
+    os.killpg(proc.pid, signal.SIGINT)
+    output, _ = proc.communicate(timeout=60)
+    assert proc.returncode == 130, output
+    assert "interrupted after" in output and "core worker has already been shutdown" not in output, output

@@ -532,6 +532,28 @@ def test_status_tells_a_running_run_from_a_killed_one(demo, tmp_path, age_s, sho
     assert res.exit_code == 0 and shown in res.output, res.output
 
 
+def test_status_calls_a_run_whose_process_is_gone_killed_at_once(demo, tmp_path):
+    """A run killed on this host: its heartbeat is recent, but its pid is gone (QA: 'running (alive
+    50 s ago)' for up to 10 minutes after a kill -9)."""
+    import subprocess
+    import time
+
+    from typer.testing import CliRunner
+
+    from pipeline.cli import app
+
+    runner.plan_input(RunConfig.model_validate(demo), False, False)
+    root = open_root(str(tmp_path / "out"))
+    dead = subprocess.Popen(["true"])
+    dead.wait()
+    j = runner.RunJournal.start(root, "h", 10, False, False, time.time() - 60)
+    j.doc["alive_at"], j.doc["pid"] = time.time() - 20, dead.pid
+    j._write()
+    res = CliRunner().invoke(app, ["status", str(tmp_path / "out")])
+    assert res.exit_code == 0 and f"killed (its process, pid {dead.pid} on this host, is gone)" in res.output
+    assert "running" not in res.output
+
+
 @pytest.mark.parametrize("spelled, dataset", [(".", "data"), ("./", "data"), ("imgs", "imgs"), ("../imgs", "imgs")])
 def test_image_ids_keep_the_dataset_name_of_the_path_as_written(tmp_path, monkeypatch, spelled, dataset):
     """Local paths reach the workers absolute, but a folder source's default dataset name stays that
@@ -671,3 +693,31 @@ def test_status_lists_the_outputs_revisions_a_root_holds(demo, tmp_path):
     assert st["outputs_revs"] == {1: 1, OUTPUTS_REV: 1}
     res = CliRunner().invoke(app, ["status", str(tmp_path / "out")])
     assert "scenes of more than one outputs revision" in res.output
+
+
+def test_a_sigterm_in_ray_s_start_is_an_interruption_and_a_stall_is_journaled_as_one(demo, tmp_path, monkeypatch):
+    """ray.init sets a SIGTERM handler of its own, before lift3d's, that calls sys.exit(15): a
+    scheduler's SIGTERM then ended the run with exit 15, no message and an 'error' in the journal."""
+    import signal
+
+    def sigterm_in_ray_init(cfg, address=None):
+        raise SystemExit(signal.SIGTERM)  # what ray.init's handler raises where the signal lands
+
+    monkeypatch.setattr(runner, "init_ray", sigterm_in_ray_init)
+    with pytest.raises(runner.Interrupted):
+        runner.run(RunConfig.model_validate(demo), progress=False)
+    root = open_root(str(tmp_path / "out"))
+    assert [r["outcome"] for r in runner.read_journal(root)] == ["interrupted"]
+
+    def stall(*_a, **_k):
+        raise runner.StallError("no image finished in 1s")
+
+    monkeypatch.setattr(runner, "init_ray", lambda cfg, address=None: None)
+    monkeypatch.setattr(runner, "check_resources", lambda cfg: None)
+    monkeypatch.setattr(runner, "build_dataset", stall)
+    with pytest.raises(runner.StallError):
+        runner.run(RunConfig.model_validate(demo), progress=False)
+    assert [r["outcome"] for r in runner.read_journal(root)][-1] == "stalled"
+    monkeypatch.setattr(runner, "init_ray", lambda cfg, address=None: (_ for _ in ()).throw(SystemExit(3)))
+    with pytest.raises(SystemExit):  # any other exit is not ours to reinterpret
+        runner.run(RunConfig.model_validate(demo), progress=False)
