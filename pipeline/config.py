@@ -717,11 +717,7 @@ def config_hash(
     (source paths absolute, a stage's paths as written) and `options_as_spelled` (source and model
     paths absolute, path-valued options as written) give those.
     """
-    data = cfg.model_dump(mode="json", exclude={"ray", "output", "storage_options", "limit"})
-    for stage in data["stages"].values():
-        if isinstance(stage, dict):
-            for f in _NOT_HASHED_STAGE_FIELDS:
-                stage.pop(f, None)
+    data = hashed_part(cfg.model_dump(mode="json"))
     _absolute_paths(
         data,
         sources=not paths_as_spelled,
@@ -730,3 +726,34 @@ def config_hash(
     )
     blob = json.dumps(data, sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def hashed_part(data: dict) -> dict:
+    """The part of a dumped config that config_hash hashes (paths as they are in `data`): without
+    the Ray settings, output, storage_options, limit and each stage's batching and resources."""
+    data = {k: v for k, v in data.items() if k not in ("ray", "output", "storage_options", "limit")}
+    stages = data.get("stages") or {}
+    data["stages"] = {
+        name: ({k: v for k, v in st.items() if k not in _NOT_HASHED_STAGE_FIELDS} if isinstance(st, dict) else st)
+        for name, st in stages.items()
+    }
+    return data
+
+
+def config_differences(old: dict, new: dict, limit: int = 8) -> list[str]:
+    """`key: old → new` for each hashed value that differs between two dumped configs (run.json's and
+    this run's, paths absolute in both), dotted keys, at most `limit` of them."""
+    def flat(d, prefix=""):
+        out = {}
+        for k, v in (d or {}).items():
+            if isinstance(v, dict) and v:
+                out.update(flat(v, f"{prefix}{k}."))
+            else:
+                out[f"{prefix}{k}"] = v
+        return out
+
+    a, b = flat(hashed_part(old)), flat(hashed_part(new))
+    keys = sorted(k for k in a.keys() | b.keys() if a.get(k) != b.get(k))
+    return [f"{k}: {json.dumps(a.get(k))} → {json.dumps(b.get(k))}" for k in keys[:limit]] + (
+        [f"... and {len(keys) - limit} more"] if len(keys) > limit else []
+    )

@@ -35,6 +35,7 @@ from pipeline.config import (
     RunConfig,
     Source,
     column_problems,
+    config_differences,
     config_hash,
     with_absolute_paths,
 )
@@ -425,7 +426,7 @@ def plan_input(cfg: RunConfig, retry_failed: bool, force_config: bool) -> InputP
         root.remove_many([RUN_JSON, CATEGORIES_FILE])
         existing = None
     if existing is not None and not force_config:
-        _check_hash(spelled, existing, h)
+        _check_hash(spelled, existing, h, cfg)
     if isinstance(cfg.source, IndexSource):
         plan = _plan_index(cfg, state, retry_failed, h)
     else:
@@ -436,7 +437,7 @@ def plan_input(cfg: RunConfig, retry_failed: bool, force_config: bool) -> InputP
         doc["storage_options"] = without_secrets(doc["storage_options"])  # never into the dataset
         created = write_run_json(root, doc, h, versions())
         if not force_config:
-            _check_hash(spelled, created, h)
+            _check_hash(spelled, created, h, cfg)
     _check_categories_file(root, plan.categories, force_config)
     plan.forced = force_config and existing is not None and not _hash_matches(spelled, existing, h)
     plan.cfg = cfg
@@ -486,7 +487,7 @@ def _hash_matches(cfg: RunConfig, run_json: dict, h: str) -> bool:
     )
 
 
-def _check_hash(cfg: RunConfig, run_json: dict, h: str) -> None:
+def _check_hash(cfg: RunConfig, run_json: dict, h: str, written: RunConfig | None = None) -> None:
     if _hash_matches(cfg, run_json, h):
         return
     missing = [
@@ -497,9 +498,13 @@ def _check_hash(cfg: RunConfig, run_json: dict, h: str) -> None:
         and not os.path.exists(os.path.expanduser(getattr(cfg.source, key)))
     ]
     hint = f" (note: {'; '.join(missing)} — a typo?)" if missing else ""
+    # written: this config as run.json would hold it (paths absolute, dataset named), so that only
+    # real differences show
+    changed = config_differences(run_json.get("config") or {}, (written or cfg).model_dump(mode="json"))
+    what = ("\n  what differs from the root's run.json:\n    " + "\n    ".join(changed) + "\n") if changed else " "
     raise ConfigError(
         f"{cfg.output} was written with config hash {run_json.get('config_hash')} but this config "
-        f"hashes to {h}: the outputs would mix two configs{hint}. Use a new output root, or pass "
+        f"hashes to {h}: the outputs would mix two configs{hint}.{what}Use a new output root, or pass "
         "--force-config to continue anyway."
     )
 

@@ -429,3 +429,52 @@ def test_a_key_given_twice_is_refused(tmp_path):
     nested.write_text("stages:\n  intrinsics: {backend: default_fov, backend: exif}\n")
     with pytest.raises(ConfigError, match="key 'backend' appears twice"):
         load_config(nested)
+
+
+def test_config_differences_list_the_hashed_keys_that_differ():
+    from pipeline.config import config_differences
+
+    old = {
+        "source": {"type": "folder", "path": "/d"},
+        "stages": {"metric_depth": {"backend": "hf", "model": "a", "batch_size": 8, "options": {"dtype": "fp16"}}},
+        "ray": {"num_cpus": 2},
+        "output": "/o",
+        "limit": None,
+    }
+    new = json.loads(json.dumps(old))
+    new["stages"]["metric_depth"].update(batch_size=32, model="b", options={"dtype": "bf16"})
+    new["ray"]["num_cpus"], new["output"], new["limit"] = 8, "/p", 10  # none of these is hashed
+    assert config_differences(old, new) == [
+        'stages.metric_depth.model: "a" → "b"',
+        'stages.metric_depth.options.dtype: "fp16" → "bf16"',
+    ]
+    new["filters"] = {f"k{i}": i for i in range(12)}
+    out = config_differences(old, new, limit=3)
+    assert len(out) == 4 and out[-1] == "... and 11 more"
+
+
+# A root keeps the hash it was started with, and a run continues it only if the config hashes alike:
+# a change to how the hash is computed would refuse every user's root. This pins it (paths as
+# written, so the value does not depend on where the checkout is).
+PINNED_CONFIG = {
+    "source": {"type": "manifest", "path": "frames.jsonl"},
+    "stages": {
+        "intrinsics": {"backend": "input", "column": "K"},
+        "relative_depth": {"backend": "fake", "batch_size": 4},
+        "metric_depth": {"backend": "input", "column": "depth", "resources": {"num_cpus": 2}},
+        "gravity": {"backend": "floor_plane"},
+    },
+    "fusion": {"method": "median_ratio"},
+    "filters": {"near_m": 0.1, "far_m": 10.0},
+    "output": "out/x",
+    "ray": {"rows_per_block": 4},
+}
+
+
+def test_the_config_hash_of_a_fixed_config_never_changes():
+    from pipeline.config import RunConfig
+
+    assert config_hash(RunConfig.model_validate(PINNED_CONFIG), paths_as_spelled=True) == PINNED_HASH
+
+
+PINNED_HASH = "8e38f4e0bee70ebb"  # the same before and after config_hash was split into hashed_part

@@ -358,8 +358,12 @@ def test_a_root_whose_runs_all_ended_before_any_commit_takes_another_config(demo
     runner.plan_input(first, False, False)
     root = open_root(str(tmp_path / "out"))
     _journal(root, config_hash(first), 1000.0, None)  # started, no end: maybe starting right now
-    with pytest.raises(ConfigError, match="config hash"):
+    with pytest.raises(ConfigError, match="config hash") as refused:
         runner.plan_input(second, False, False)
+    # ...naming what differs, and nothing else (paths, the dataset name and batching are the same; QA)
+    assert 'what differs from the root\'s run.json:\n    fusion.method: "mean_ratio" → "median_ratio"\nUse' in str(
+        refused.value
+    )
     for rel in root.list("_runs"):
         root.remove_many([rel])
     _journal(root, config_hash(first), 1000.0, ("error", 0, 0, 3.0))
