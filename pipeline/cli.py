@@ -46,12 +46,16 @@ def storage_error(e: BaseException) -> str | None:
 
 class _Commands(typer.core.TyperGroup):
     """Every command ends a file or object-store failure with one line and exit 1 (an OSError: a
-    root or source that cannot be read or written, permissions, a full disk; storage_error), and a
-    Ctrl-C it does not handle itself with one line and exit 130 (typer exits silently)."""
+    root or source that cannot be read or written, permissions, a full disk; storage_error), a
+    Ctrl-C it does not handle itself with one line and exit 130 (typer exits silently), and output
+    into a pipe whose reader has gone (`| head`) quietly."""
 
     def invoke(self, ctx):
         try:
             return super().invoke(ctx)
+        except BrokenPipeError:  # `lift3d status ROOT | head`: the reader has all it wants
+            sys.stdout = open(os.devnull, "w")  # noqa: SIM115 — Python flushes stdout at exit
+            return None
         except KeyboardInterrupt:
             typer.echo("interrupted", err=True)
             raise typer.Exit(130) from None
@@ -66,7 +70,10 @@ app = typer.Typer(
     cls=_Commands,
     help=(
         "lift3d: lift 2D image datasets into metric, gravity-aligned 3D scenes with their "
-        "annotations, on Ray. Start with `lift3d demo`, then `lift3d run CONFIG`."
+        "annotations, on Ray. Start with `lift3d demo`, then `lift3d run CONFIG`.\n\n"
+        "Exit codes: 0 done; 1 the work failed (every image of a run, a stall, an error streak, a "
+        "storage error, scenes an export could not read); 2 a config or usage error, refused before "
+        "anything ran; 130 stopped by Ctrl-C or SIGTERM (committed work is kept)."
     ),
     no_args_is_help=True,
     add_completion=False,
@@ -305,11 +312,8 @@ def status(
     try:
         root, storage_options = _output_root(root)
         if failed:
-            try:
-                for image_id, reason in runner.failed_images(root, storage_options).items():
-                    typer.echo(f"{_field(image_id)}\t{_field(reason)}")
-            except BrokenPipeError:  # `| head`: the reader has all it wants
-                sys.stdout = open(os.devnull, "w")  # noqa: SIM115 — Python flushes stdout at exit
+            for image_id, reason in runner.failed_images(root, storage_options).items():
+                typer.echo(f"{_field(image_id)}\t{_field(reason)}")  # `| head`: the group's BrokenPipe rule
             return
         st = runner.status(root, storage_options)
     except (ConfigError, ValueError) as e:

@@ -15,6 +15,7 @@ def test_help_lists_every_command():
     assert res.exit_code == 0
     for cmd in ("run", "submit", "status", "validate", "doctor", "demo", "index", "eval", "export", "report", "splits"):
         assert cmd in res.output
+    assert "Exit codes: 0 done; 1 the work failed" in " ".join(res.output.split()) and "130 stopped" in res.output
     commands = res.output.split("Commands:")[1]
     assert "..." not in commands  # each command has a whole one-line summary, not a cut sentence
     res = runner.invoke(app, ["run", "--help"])

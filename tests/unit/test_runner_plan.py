@@ -675,6 +675,14 @@ def test_status_failed_into_a_closed_pipe_is_quiet(tmp_path):
     )
     assert res.returncode == 0 and res.stdout == "d/00000\tx\n", (res.returncode, res.stderr[-1000:])
     assert "BrokenPipeError" not in res.stderr
+    # Any command, any size of output: `true` reads nothing and is gone before status writes (QA:
+    # `lift3d status ROOT | head -4` printed the traceback too).
+    for args in ("", "--json"):
+        cmd = f"set -o pipefail; {sys.executable} -m pipeline status {tmp_path / 'out'} {args} | true"
+        res = subprocess.run(
+            ["bash", "-c", cmd], capture_output=True, text=True, env=dict(os.environ, PYTHONPATH=str(repo))
+        )
+        assert res.returncode == 0 and "BrokenPipeError" not in res.stderr, (args, res.stderr[-1000:])
 
 
 def test_status_lists_the_outputs_revisions_a_root_holds(demo, tmp_path):
