@@ -904,7 +904,7 @@ def run(
                     if streak.tripped():
                         outcome = "stopped: error streak"
                         summary.wall_s = time.time() - t0
-                        raise ErrorStreak(streak.message(), summary)
+                        raise ErrorStreak(streak.message(cfg.output), summary)
         finally:
             if bar is not None:
                 bar[0].stop()
@@ -1110,14 +1110,15 @@ class _Streak:
     def tripped(self) -> bool:
         return 0 < self.limit <= self.n
 
-    def message(self) -> str:
+    def message(self, output: str = "ROOT") -> str:
         top = "\n".join(f"  ×{n}: {self.example[k]}" for k, n in self.kinds.most_common(3))
         return (
             f"stopped: {self.n} images failed unexpectedly with none lifted since the first of them "
             f"(ray.max_error_streak={self.limit}). That is a bug, a broken model or device, or a full disk, "
             f"not bad images:\n{top}\n"
             "Committed scenes are kept, and these images are recorded as failed: fix the cause, then rerun "
-            "with --retry-failed (lift3d status ROOT --failed lists them). --set ray.max_error_streak=0 never stops."
+            f"with --retry-failed (lift3d status {output} --failed lists them). --set ray.max_error_streak=0 "
+            "never stops."
         )
 
 
