@@ -454,9 +454,7 @@ def splits_(
     try:
         root, storage_options = _output_root(root)
         written = write_splits(root, storage_options, val=val)
-    except FileNotFoundError as e:
-        _fail(str(e))
-    except (ConfigError, ValueError) as e:
+    except (FileNotFoundError, ConfigError, ValueError) as e:  # no run.json, a bad --val
         _fail(str(e))
     for name, n in written.items():
         typer.echo(f"{n:>9} scenes  {root.rstrip('/')}/{name}")
