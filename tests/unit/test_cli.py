@@ -175,3 +175,24 @@ def test_a_run_whose_stages_read_columns_a_folder_lacks_is_refused(tmp_path):
         ["stages.gravity.backend=input", "stages.gravity.options.value=[0,1,0]"],
     )
     assert column_problems(const) == []  # a constant value reads no column
+
+
+def test_a_ctrl_c_while_typer_builds_the_commands_ends_with_one_line(monkeypatch, capsys):
+    """A Ctrl-C 0.5 s after the start landed in typer's get_type_hints, before any command ran (and
+    its group's handler), and printed a traceback with exit -2 (seen once in CI)."""
+    import pytest
+
+    import pipeline.__main__ as entry
+    from pipeline import cli
+
+    def building_the_group():
+        raise KeyboardInterrupt  # where the signal landed
+
+    monkeypatch.setattr(cli, "main", building_the_group)
+    with pytest.raises(SystemExit) as done:
+        try:
+            entry.main()
+        except KeyboardInterrupt:
+            pytest.fail("the KeyboardInterrupt escaped (a traceback and exit -2)")
+    assert done.value.code == 130
+    assert capsys.readouterr().err == "interrupted before the run started; nothing was lifted\n"
