@@ -45,19 +45,15 @@ def _default(field) -> str:
 
 
 def _text(value) -> str:
-    if isinstance(value, BaseModel):
-        return "see below"
-    if value in ({}, []):
-        return f"`{json.dumps(value)}`"
-    return f"`{json.dumps(value)}`" if value is not None else "`null`"
+    return "see below" if isinstance(value, BaseModel) else f"`{json.dumps(value)}`"
 
 
 def _rows(model: type[BaseModel], prefix: str) -> list[str]:
     rows = []
     for name, field in model.model_fields.items():
         nested = _models(field.annotation)
-        desc = field.description or ((nested[0].__doc__ or "").strip().splitlines() or [""])[0] if nested else ""
-        desc = field.description or desc or ("selects this kind of source" if name == "type" else "")
+        doc = (nested[0].__doc__ or "").strip().split("\n")[0] if nested else ""  # a section's own doc
+        desc = field.description or doc or ("selects this kind of source" if name == "type" else "")
         rows.append(f"| `{prefix}{name}` | {_default(field)} | {desc.replace('|', '/')} |")
         if len(nested) == 1 and nested[0] not in (C.StageConfig,):
             rows += _rows(nested[0], f"{prefix}{name}.")

@@ -40,7 +40,6 @@ whose ``numpy._core`` module numpy 1.x (which TGNN-era code pins) cannot import.
 
 from __future__ import annotations
 
-import hashlib
 import io
 import json
 import os
@@ -64,6 +63,7 @@ from pipeline.writer import (
     INDEX_DIR,
     POINT_FILES,
     SCENES_DIR,
+    id_hash64,
     load_scene,
     read_categories,
     read_index,
@@ -118,7 +118,7 @@ def subsample_indices(n: int, max_points: int, image_id: str) -> np.ndarray | No
     (``max_points`` 0 or ≥ n). Deterministic per ``image_id`` on any machine (module doc)."""
     if max_points <= 0 or n <= max_points:
         return None
-    seed = np.uint64(int.from_bytes(hashlib.sha1(image_id.encode("utf-8", "surrogatepass")).digest()[:8], "little"))
+    seed = np.uint64(id_hash64(image_id))
     keys = _splitmix64(np.arange(n, dtype=np.uint64) ^ seed)
     return np.sort(np.argpartition(keys, max_points - 1)[:max_points])
 

@@ -828,13 +828,7 @@ def run(
     if plan.n_todo == 0:
         # A run killed in its end-of-run compaction left the markers of a finished root: fold them
         # now, or no later run would (each would have nothing to do).
-        try:
-            compact_if_alone(open_root(cfg.output, cfg.storage_options), {})
-        except KeyboardInterrupt:
-            summary.wall_s = time.time() - t0
-            raise Interrupted(summary) from None  # nothing is lost: the next run compacts
-        summary.wall_s = time.time() - t0
-        return summary
+        return _tidy_up(open_root(cfg.output, cfg.storage_options), {}, summary, t0)
     root = open_root(cfg.output, cfg.storage_options)
     journal = RunJournal.start(root, summary.config_hash, plan.n_todo, retry_failed, plan.forced, t0)
     runs = read_journal(root)
@@ -909,15 +903,12 @@ def run(
             if bar is not None:
                 bar[0].stop()
         outcome = "finished"
-    except KeyboardInterrupt:
-        outcome = "interrupted"
-        summary.wall_s = time.time() - t0
-        raise Interrupted(summary) from None
-    except SystemExit as e:
-        if e.code != signal.SIGTERM:
+    except (KeyboardInterrupt, SystemExit) as e:
+        # A SystemExit(15) is a SIGTERM while Ray started: ray.init's own handler (ours is set after
+        # it) exits with the signal's number; it was journaled as an error and ended with exit 15
+        # and no message (QA). Any other exit is not ours to reinterpret.
+        if isinstance(e, SystemExit) and e.code != signal.SIGTERM:
             raise
-        # A SIGTERM while Ray started: ray.init's own handler (ours is set after it) exits with the
-        # signal's number; it was journaled as an error and ended with exit 15 and no message (QA).
         outcome = "interrupted"
         summary.wall_s = time.time() - t0
         raise Interrupted(summary) from None
@@ -928,9 +919,17 @@ def run(
         for sig, handler in previous.items():  # None: a handler not set from Python; the default then
             signal.signal(sig, signal.SIG_DFL if handler is None else handler)
         journal.end(outcome, summary.ok, summary.failed, time.time() - t0)
+    return _tidy_up(root, journal.doc, summary, t0, clear_crashes=True)
+
+
+def _tidy_up(root, mine: dict, summary: RunSummary, t0: float, clear_crashes: bool = False) -> RunSummary:
+    """The end of a run that did its work, or had none to do: the crash records older jobs left
+    (clear_crashes, after a run that finished every batch) and compaction (compact_if_alone), whose
+    minutes on a large root a Ctrl-C may cut short without losing anything."""
     try:
-        clear_stale_crash_records(root, before=t0)
-        compact_if_alone(root, journal.doc)  # minutes on a large root: a Ctrl-C here loses nothing
+        if clear_crashes:
+            clear_stale_crash_records(root, before=t0)
+        compact_if_alone(root, mine)
     except KeyboardInterrupt:
         summary.wall_s = time.time() - t0
         raise Interrupted(summary) from None

@@ -14,28 +14,26 @@ Files, in ROOT (local or object store), each a JSON list of ``scenes/<xx>/<name>
     splits/train.json   the scenes not held out (with --val)
     splits/val.json     a fixed share of them, held out (with --val)
 
-An image's side is a function of its id alone (sha1 of the id, as a number in [0, 1), below
+An image's side is a function of its id alone (writer.id_hash64, as a number in [0, 1), below
 `val` → val), so as a root grows, rewriting the files only adds scenes: none moves between train
 and val, and two roots of the same images split them alike.
 """
 
 from __future__ import annotations
 
-import hashlib
 import json
 from collections.abc import Mapping
 from typing import Any
 
 from pipeline.storage import Root, open_root
-from pipeline.writer import read_index, read_run_json
+from pipeline.writer import id_hash64, read_index, read_run_json
 
 SPLITS_DIR = "splits"
 
 
 def held_out(image_id: str, val: float) -> bool:
-    """Whether an image goes to val: sha1(id)'s first 8 bytes, as a fraction of 2⁶⁴, below val."""
-    u = int.from_bytes(hashlib.sha1(image_id.encode("utf-8", "surrogatepass")).digest()[:8], "big") / 2.0**64
-    return u < val
+    """Whether an image goes to val: its id_hash64, as a fraction of 2⁶⁴, below val."""
+    return id_hash64(image_id) / 2.0**64 < val
 
 
 def write_splits(output: str | Root, storage_options: Mapping[str, Any] | None = None, val: float = 0.0) -> dict:

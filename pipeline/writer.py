@@ -95,6 +95,12 @@ def _id_digest(image_id: str) -> str:
     return hashlib.sha1(image_id.encode("utf-8", "surrogatepass")).hexdigest()
 
 
+def id_hash64(image_id: str) -> int:
+    """The first 8 bytes of sha1(image_id), little-endian: a per-image number that is the same on every
+    machine and Python (export's subsample seed, the splits' side of an image)."""
+    return int.from_bytes(hashlib.sha1(image_id.encode("utf-8", "surrogatepass")).digest()[:8], "little")
+
+
 def scene_dir(image_id: str) -> str:
     """Root-relative folder of a scene: ``scenes/<xx>/<safe>-<hash10>``.
 
