@@ -71,9 +71,10 @@ app = typer.Typer(
     help=(
         "lift3d: lift 2D image datasets into metric, gravity-aligned 3D scenes with their "
         "annotations, on Ray. Start with `lift3d demo`, then `lift3d run CONFIG`.\n\n"
-        "Exit codes: 0 done; 1 the work failed (every image of a run, a stall, an error streak, a "
-        "storage error, scenes an export could not read); 2 a config or usage error, refused before "
-        "anything ran; 130 stopped by Ctrl-C or SIGTERM (committed work is kept)."
+        "Exit codes: 0 done (also a --retry-failed run whose images were all bad again); 1 the work failed "
+        "(every image of a run, a stall, an error streak, a storage error, scenes an export could not read); "
+        "2 a config or usage error, refused before anything ran; 130 stopped by Ctrl-C or SIGTERM "
+        "(committed work is kept)."
     ),
     no_args_is_help=True,
     add_completion=False,
@@ -223,8 +224,19 @@ def run(
     if len(kinds) > 10:
         typer.echo(f"  ... {len(kinds) - 10} more kinds of failure (lift3d status {cfg.output} --failed lists them)")
     if summary.failed and not summary.ok:
-        typer.echo("every image of this run failed", err=True)
-        raise typer.Exit(1)
+        text, code = nothing_lifted(summary, retry_failed)
+        typer.echo(text, err=True)
+        raise typer.Exit(code)
+
+
+def nothing_lifted(summary, retry_failed: bool) -> tuple[str, int]:
+    """The last line and exit code of a run in which every image failed. That is a failed job (1),
+    except a --retry-failed run over images recorded as failed before that failed again, each for a
+    reason of its own (a corrupt or missing file): a scheduled retry must not read as broken (0)."""
+    if retry_failed and summary.failed_again == summary.failed and not summary.unexpected:
+        where = f"lift3d status {summary.output} --failed lists them"
+        return f"the {summary.failed} retried image(s) failed again, each for a reason of its own ({where})", 0
+    return "every image of this run failed", 1
 
 
 @app.command(short_help="The same run as a job on a Ray cluster (Ray Jobs API).")

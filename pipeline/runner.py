@@ -77,6 +77,8 @@ class RunSummary:
     wall_s: float = 0.0
     skipped_failed: int = 0  # of skipped_done: images recorded as failed by an earlier run
     done_elsewhere: int = 0  # of skipped_done: committed by another driver while this run lifted them
+    failed_again: int = 0  # of failed: images an earlier run had recorded as failed (--retry-failed)
+    unexpected: int = 0  # of failed: failures no rule foresaw (failed_unexpectedly)
 
     def line(self) -> str:
         rate = self.ok / self.wall_s if self.wall_s > 0 else 0.0
@@ -882,7 +884,8 @@ def run(
             # closed at once when the loop stops early, so the dataset's execution ends with it
             with contextlib.closing(_watch(batches, cfg.ray.stall_timeout_s, tick)) as results:
                 for out in results:
-                    for status, reason, elsewhere in zip(out["status"], out["reason"], out["elsewhere"], strict=True):
+                    rows = zip(out["image_id"], out["status"], out["reason"], out["elsewhere"], strict=True)
+                    for image_id, status, reason, elsewhere in rows:
                         if elsewhere:  # committed by another driver meanwhile
                             summary.skipped_done += 1
                             summary.done_elsewhere += 1
@@ -891,6 +894,8 @@ def run(
                         else:
                             summary.failed += 1
                             summary.failures[str(reason)] += 1
+                            summary.failed_again += image_id in plan.attempts
+                            summary.unexpected += failed_unexpectedly(reason)
                         if not elsewhere:
                             streak.see(str(status), reason)
                     if bar is not None:
@@ -1077,6 +1082,13 @@ class ErrorStreak(RuntimeError):
         self.summary = summary
 
 
+def failed_unexpectedly(reason: str | None) -> bool:
+    """Whether a failure is no fault of the image: an exception no rule foresaw (is_unexpected), or
+    an image that kept killing its worker."""
+    text = str(reason or "")
+    return is_unexpected(text) or CRASHED in text
+
+
 class _Streak:
     """Counts the images that failed unexpectedly (is_unexpected, or kept killing their worker)
     since the last image lifted, and stops the run at `limit` (0: never).
@@ -1098,9 +1110,9 @@ class _Streak:
             self.n = 0
             self.kinds.clear()
             return
-        text = str(reason or "")
-        if not (is_unexpected(text) or CRASHED in text):
+        if not failed_unexpectedly(reason):
             return
+        text = str(reason)
         kind = reason_kind(text)
         self.n += 1
         self.kinds[kind] += 1

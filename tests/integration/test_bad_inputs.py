@@ -152,5 +152,7 @@ def test_bad_input_corpus(ray_local, corpus):
     assert f"{len(expected)} of them failed before (--retry-failed re-runs them)" in again.output
     retry = cli.invoke(app, ["run", str(f), "--no-progress", "--retry-failed"])
     assert f"lifted 0 scene(s), {len(expected)} failed" in retry.output
-    assert retry.exit_code == 1 and "every image of this run failed" in retry.output  # nothing lifted: not a success
+    # Nothing lifted, but each image failed again for a reason of its own: a scheduled retry is no failed job.
+    assert retry.exit_code == 0, retry.output
+    assert f"the {len(expected)} retried image(s) failed again, each for a reason of its own" in retry.output
     assert all(n == 2 for k, n in CommitLog(root).load().attempts.items() if k in expected)

@@ -15,11 +15,30 @@ def test_help_lists_every_command():
     assert res.exit_code == 0
     for cmd in ("run", "submit", "status", "validate", "doctor", "demo", "index", "eval", "export", "report", "splits"):
         assert cmd in res.output
-    assert "Exit codes: 0 done; 1 the work failed" in " ".join(res.output.split()) and "130 stopped" in res.output
+    text = " ".join(res.output.split())
+    assert "Exit codes: 0 done (also a --retry-failed run" in text and "130 stopped" in text
     commands = res.output.split("Commands:")[1]
     assert "..." not in commands  # each command has a whole one-line summary, not a cut sentence
     res = runner.invoke(app, ["run", "--help"])
     assert "--retry-failed" in res.output and "--set KEY=VALUE" in res.output
+
+
+def test_a_run_that_lifted_nothing_fails_unless_a_retry_found_its_images_bad_again():
+    """`--retry-failed` over images that are bad in themselves exited 1, so a scheduled retry job
+    read as failed. It exits 0 when every failure is one retried that failed again for an expected
+    reason; a new image failing, or an unexpected failure (a bug, a dead worker), still fails it."""
+    from pipeline.cli import nothing_lifted
+    from pipeline.runner import RunSummary
+
+    def summary(**kw):
+        return RunSummary(output="out/r", config_hash="h", total=5, **kw)
+
+    bad_again = summary(failed=3, failed_again=3)
+    text, code = nothing_lifted(bad_again, retry_failed=True)
+    assert code == 0 and "the 3 retried image(s) failed again" in text and "lift3d status out/r --failed" in text
+    assert nothing_lifted(bad_again, retry_failed=False)[1] == 1
+    assert nothing_lifted(summary(failed=3, failed_again=2), retry_failed=True) == ("every image of this run failed", 1)
+    assert nothing_lifted(summary(failed=3, failed_again=3, unexpected=1), retry_failed=True)[1] == 1
 
 
 def test_help_shows_flags_as_flags_and_keeps_brackets():
