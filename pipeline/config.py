@@ -233,6 +233,12 @@ class FiltersConfig(_Strict):
     )
     voxel_m: float | None = Field(default=None, gt=0, description="Voxel downsampling edge in metres; null = off.")
     outlier_std_ratio: float | None = Field(default=None, gt=0, description="Statistical outliers (k=16); null = off.")
+    min_points: int = Field(
+        default=1,
+        ge=1,
+        description="Record an image as failed when its scene keeps fewer points than this after every filter "
+        "(a photo of sky, a blank wall beyond far_m); 1 commits any scene with a point.",
+    )
 
     @model_validator(mode="after")
     def _range(self) -> FiltersConfig:
@@ -728,16 +734,41 @@ def config_hash(
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
+LATER_FIELDS: dict[str, object] = {"filters.min_points": 1}
+"""Hashed fields added after roots were first written, by dotted key, each with the value that does
+what lift3d did before the field existed. config_hash leaves such a field out while it holds that
+value, so a new field changes no existing root's hash (each would otherwise refuse every root
+started before it), while a run that sets it differs. Every new field that changes the outputs
+goes here, with a default equal to its old behaviour: the pinned hash in tests/unit/test_config.py
+fails otherwise."""
+
+
 def hashed_part(data: dict) -> dict:
     """The part of a dumped config that config_hash hashes (paths as they are in `data`): without
-    the Ray settings, output, storage_options, limit and each stage's batching and resources."""
+    the Ray settings, output, storage_options, limit, each stage's batching and resources, and the
+    LATER_FIELDS that hold their old behaviour."""
     data = {k: v for k, v in data.items() if k not in ("ray", "output", "storage_options", "limit")}
+    for key, old in LATER_FIELDS.items():
+        *parents, leaf = key.split(".")
+        part = data
+        for name in parents:
+            part = part.get(name) if isinstance(part, dict) else None
+        if isinstance(part, dict) and leaf in part and part[leaf] == old:
+            data = _without(data, parents, leaf)
     stages = data.get("stages") or {}
     data["stages"] = {
         name: ({k: v for k, v in st.items() if k not in _NOT_HASHED_STAGE_FIELDS} if isinstance(st, dict) else st)
         for name, st in stages.items()
     }
     return data
+
+
+def _without(data: dict, parents: list[str], leaf: str) -> dict:
+    """`data` with data[p0][p1]...[leaf] left out, copying each dict on the way (not in place)."""
+    if not parents:
+        return {k: v for k, v in data.items() if k != leaf}
+    head, *rest = parents
+    return {**data, head: _without(data[head], rest, leaf)}
 
 
 def config_differences(old: dict, new: dict, limit: int = 8) -> list[str]:
@@ -753,6 +784,7 @@ def config_differences(old: dict, new: dict, limit: int = 8) -> list[str]:
         return out
 
     a, b = flat(hashed_part(old)), flat(hashed_part(new))
+    a, b = {**LATER_FIELDS, **a}, {**LATER_FIELDS, **b}  # a field from before it existed: its old behaviour
     keys = sorted(k for k in a.keys() | b.keys() if a.get(k) != b.get(k))
     return [f"{k}: {json.dumps(a.get(k))} → {json.dumps(b.get(k))}" for k in keys[:limit]] + (
         [f"... and {len(keys) - limit} more"] if len(keys) > limit else []

@@ -28,6 +28,7 @@ class FilterConfig:
     flying_rtol: float | None = 0.1
     voxel_m: float | None = None
     outlier_std_ratio: float | None = None  # statistical outliers, only on voxel-downsampled clouds
+    min_points: int = 1  # an image whose scene keeps fewer points fails
     gravity_sample: int = 20000
 
 
@@ -127,8 +128,8 @@ def lift_depth(
         counts["flying"] = int(np.count_nonzero(flying))
         keep &= ~flying
     n_kept = int(np.count_nonzero(keep))
-    if n_kept == 0:
-        raise GeometryError("no valid points left after filtering")
+    if n_kept < max(cfg.min_points, 1):  # the voxel and outlier filters below only drop more
+        raise GeometryError(_too_few_points(n_kept, cfg.min_points))
 
     # One fused pass back-projects, takes grid normals, rotates and gathers colours (kernels.py);
     # without gravity it works in the camera frame (R = I) and the floor plane's R follows.
@@ -175,6 +176,8 @@ def lift_depth(
     if sel is not None:
         coord, normal, color, pixel = coord[sel], normal[sel], color[sel], pixel[sel]
     counts["kept"] = int(len(coord))
+    if counts["kept"] < cfg.min_points:
+        raise GeometryError(_too_few_points(counts["kept"], cfg.min_points))
     depth_out = np.empty((H, W), np.float32)
     kernels.kept_depth(depth_m, keep, depth_out)
     return LiftResult(
@@ -188,3 +191,9 @@ def lift_depth(
         calibration=calibration,
         counts=counts,
     )
+
+
+def _too_few_points(n: int, min_points: int) -> str:
+    if n == 0:
+        return "no valid points left after filtering"
+    return f"only {n} point(s) left after filtering, fewer than filters.min_points ({min_points})"

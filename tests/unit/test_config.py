@@ -478,3 +478,22 @@ def test_the_config_hash_of_a_fixed_config_never_changes():
 
 
 PINNED_HASH = "8e38f4e0bee70ebb"  # the same before and after config_hash was split into hashed_part
+
+
+def test_a_field_added_later_changes_no_hash_while_it_keeps_the_old_behaviour():
+    """LATER_FIELDS: filters.min_points came after roots were written. At its default (what lift3d
+    did before: any point commits) it is left out of the hash, so those roots continue; set, it
+    differs like any other output-changing field, and a refusal names the old behaviour."""
+    from pipeline.config import LATER_FIELDS, RunConfig, config_differences
+
+    assert LATER_FIELDS["filters.min_points"] == RunConfig.model_validate(PINNED_CONFIG).filters.min_points
+    raw = json.loads(json.dumps(PINNED_CONFIG))
+    raw["filters"]["min_points"] = 1
+    assert config_hash(RunConfig.model_validate(raw), paths_as_spelled=True) == PINNED_HASH
+    raw["filters"]["min_points"] = 100
+    assert config_hash(RunConfig.model_validate(raw), paths_as_spelled=True) != PINNED_HASH
+    old = RunConfig.model_validate(PINNED_CONFIG).model_dump(mode="json")
+    del old["filters"]["min_points"]  # a run.json written before the field existed
+    new = RunConfig.model_validate(raw).model_dump(mode="json")
+    assert config_differences(old, new) == ["filters.min_points: 1 → 100"]
+    assert config_differences(old, RunConfig.model_validate(PINNED_CONFIG).model_dump(mode="json")) == []

@@ -147,3 +147,27 @@ def test_filter_counts_recorded_and_edges_removed():
     assert c["edges"] > 0
     # no kept point sits on a silhouette pixel: its 3x3 neighbourhood has a consistent depth
     assert np.isfinite(res.coord).all() and np.isfinite(res.normal).all()
+
+
+def test_min_points_fails_a_near_empty_scene_with_its_count():
+    """filters.min_points: a scene that keeps a handful of points (most of the image beyond far_m,
+    sky) fails with the count instead of being committed as a scene of 4 points. The check counts
+    what is left after every filter, the voxel grid's too; 1 (the default) keeps any point."""
+    from operators.geometry.errors import GeometryError
+
+    s = _scene(width=64, height=48)
+    few = np.zeros_like(s.valid)
+    few[20:22, 30:32] = s.valid[20:22, 30:32]
+    assert few.sum() == 4
+    res = lift_depth(s.rgb, s.depth_m, few, s.K, s.g_cam, FilterConfig(edge_rtol=None, flying_rtol=None))
+    assert len(res.coord) == 4  # the old behaviour, and the default's
+    msg = r"only 4 point\(s\) left after filtering, fewer than filters.min_points \(5\)"
+    with pytest.raises(GeometryError, match=msg):
+        lift_depth(s.rgb, s.depth_m, few, s.K, s.g_cam, FilterConfig(edge_rtol=None, flying_rtol=None, min_points=5))
+    whole = lift_depth(s.rgb, s.depth_m, s.valid, s.K, s.g_cam, FilterConfig(voxel_m=0.5))
+    n = whole.counts["kept"]  # the voxel grid leaves far fewer points than pixels kept
+    assert n < whole.counts["pixels"] - whole.counts["invalid"] - whole.counts["range"] - whole.counts["edges"] - 1
+    with pytest.raises(GeometryError, match=f"only {n} point"):
+        lift_depth(s.rgb, s.depth_m, s.valid, s.K, s.g_cam, FilterConfig(voxel_m=0.5, min_points=n + 1))
+    with pytest.raises(GeometryError, match="^no valid points left after filtering$"):
+        lift_depth(s.rgb, s.depth_m, np.zeros_like(s.valid), s.K, s.g_cam, FilterConfig(min_points=5))
