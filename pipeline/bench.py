@@ -609,6 +609,9 @@ def part_cpu(work: Path, q: dict) -> dict:
         bytes=index_row["bytes_written"],
     )
 
+    # --- the synthetic renderer the tests and the demo draw their scenes with (not part of a run)
+    add("render", f"synthetic scene render (make_scene, 3 objects) {WIDTH}×{HEIGHT}", timed(lift_scene, reps))
+
     profile = []
     if 1000 * whole[1] / MP > TARGET_LIFT_MS_PER_MP:
         prof = cProfile.Profile()

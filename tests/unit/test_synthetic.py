@@ -7,8 +7,6 @@ u = col, v = row) and moves it to the world with the scene's R, t, so a wrong si
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pytest
 from pycocotools import mask as mask_utils
@@ -223,18 +221,6 @@ def test_deterministic_per_seed():
         np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
     assert a.objects == b.objects and a.objects != c.objects
     assert not np.array_equal(a.depth_m, c.depth_m)
-
-
-def test_vga_renders_well_under_a_second():
-    make_scene(seed=0, width=64, height=48)  # warm up imports
-    best = min(_timed(lambda s=s: make_scene(seed=s, width=640, height=480)) for s in range(3))
-    assert best < 0.5
-
-
-def _timed(fn) -> float:
-    t0 = time.perf_counter()
-    fn()
-    return time.perf_counter() - t0
 
 
 def test_bad_inputs_raise():
