@@ -275,6 +275,15 @@ class RayConfig(_Strict):
             "image's own fault (missing or corrupt file, no valid depth) never counts. 0 = never stop."
         ),
     )
+    restart_worker_after: int = Field(
+        default=3,
+        ge=0,
+        description=(
+            "A model worker whose every image failed unexpectedly in this many batches in a row exits, so "
+            "Ray starts it afresh (a GPU left in an error state recovers in a new process) and retries its "
+            "last batch there. 0 = never."
+        ),
+    )
 
     address: str | None = Field(default=None, description="Cluster address; null = RAY_ADDRESS or a new local Ray.")
     num_cpus: int | None = Field(default=None, ge=1, description="CPUs of a local Ray (default: all).")

@@ -11,6 +11,7 @@ import platform
 import queue
 import re
 import signal
+import sys
 import threading
 import time
 from collections import Counter
@@ -60,6 +61,7 @@ from pipeline.writer import (
 # Backends that cost nothing to build run as plain tasks; model backends get fixed actor pools.
 CHEAP_BACKENDS = {"input", "fake", "default_fov", "floor_plane", "exif", "provided"}
 MAX_CRASHES = 2  # worker deaths on one image before it is recorded as failed
+RESTART_EXIT = 75  # a model worker that found itself broken exits with it (EX_TEMPFAIL), for Ray to restart
 CRASHED = "the worker process died"  # how an image that kept killing its worker is recorded
 COMPACT_AT = 256  # marker files before the driver compacts them at the end of a run
 STAGE_ORDER = ("intrinsics", "relative_depth", "metric_depth", "gravity", "box_masks")
@@ -156,9 +158,24 @@ class _ModelStage:
     A record also stays when the whole job is stopped (a user's kill, a lost driver) with the batch
     in flight; it carries its write time, so the end of the next complete run removes it
     (`clear_stale_crash_records`).
+
+    A worker whose every image failed unexpectedly in `restart_after` batches in a row is taken as
+    broken (a GPU left in an error state fails every call of its process, while the others' go on):
+    it exits with that batch's record in place, so Ray starts it afresh and the retry runs the batch
+    in the new process, image by image. Without this, one such worker among healthy ones failed its
+    share of a job's images to the end, and the driver's error streak never saw it (the healthy
+    workers' images lift in between).
     """
 
-    def __init__(self, names: list[str], specs: list[dict], output: str, storage_options: dict, max_crashes: int):
+    def __init__(
+        self,
+        names: list[str],
+        specs: list[dict],
+        output: str,
+        storage_options: dict,
+        max_crashes: int,
+        restart_after: int = 0,
+    ):
         from operators.stages.models import build_stage
 
         self.name = "+".join(names)
@@ -166,6 +183,8 @@ class _ModelStage:
         self.stage = stages[0] if len(stages) == 1 else _Chain(stages)
         self.root = open_root(output, storage_options)
         self.max_crashes = max_crashes
+        self.restart_after = restart_after
+        self.bad_batches = 0
 
     def __call__(self, batch: dict) -> dict:
         errs = batch.get("error")
@@ -180,10 +199,27 @@ class _ModelStage:
         if record is None:
             self.root.write_bytes_atomic(key, json.dumps({"mode": "batch", "t": time.time()}).encode())
             out = self.stage(batch)
+            if self._broken(out, live):  # the record stays: the retry isolates this batch
+                print(
+                    f"{self.name}: every image failed unexpectedly in {self.bad_batches} batches in a row in this "
+                    f"worker (pid {os.getpid()}; last: {out['error'][live[0]]}); it exits so that Ray starts it "
+                    "afresh and retries the batch (ray.restart_worker_after)",
+                    file=sys.stderr,
+                    flush=True,
+                )
+                os._exit(RESTART_EXIT)
         else:
             out = self._isolate(batch, live, record, key)
         self.root.remove_many([key])
         return out
+
+    def _broken(self, out: dict, live: list[int]) -> bool:
+        """Counts the batches in a row whose every live image failed unexpectedly; whether that reached
+        restart_after. Only whole batches count: in isolation a record of crashes is in play."""
+        errs = out.get("error")
+        bad = errs is not None and all(failed_unexpectedly(errs[i]) for i in live)
+        self.bad_batches = self.bad_batches + 1 if bad else 0
+        return 0 < self.restart_after <= self.bad_batches
 
     def _isolate(self, batch: dict, live: list[int], record: dict, key: str) -> dict:
         from operators.stages.base import PLACEHOLDER, object_column
@@ -777,6 +813,7 @@ def build_dataset(cfg: RunConfig, plan: InputPlan, run_id: str = ""):
                 "output": cfg.output,
                 "storage_options": so,
                 "max_crashes": MAX_CRASHES,
+                "restart_after": cfg.ray.restart_worker_after,
             },
             compute=ray.data.ActorPoolStrategy(size=r.concurrency),
             num_gpus=r.num_gpus,

@@ -9,7 +9,10 @@ With `options.depth_m_env` naming an environment variable, the depth is read fro
 in the worker (tests check that a stage's `runtime_env` reaches its actors). With
 `options.raise_env` naming one that is set in the worker, every model call raises a RuntimeError
 with its value, as a GPU left in an error state does (tests of `ray.max_error_streak`); being read
-from the environment, the fault comes and goes without changing the config.
+from the environment, the fault comes and goes without changing the config. With
+`options.poison_file` naming a file that exists when a worker starts, that worker takes the file
+(removes it) and every one of its model calls raises, as a process whose GPU context is broken
+does; the next worker started finds no file and works (tests of `ray.restart_worker_after`).
 """
 
 from __future__ import annotations
@@ -21,7 +24,7 @@ import numpy as np
 
 class CrashTestBackend:
     # The `options:` names read below; config load rejects any other key.
-    OPTIONS = frozenset({"crash_marker", "depth_m", "depth_m_env", "raise_env"})
+    OPTIONS = frozenset({"crash_marker", "depth_m", "depth_m_env", "raise_env", "poison_file"})
 
     def __init__(self, spec: dict):
         opts = dict(spec.get("options") or {})
@@ -30,9 +33,18 @@ class CrashTestBackend:
         if opts.get("depth_m_env"):
             self.depth_m = float(os.environ[opts["depth_m_env"]])
         self.raise_env = opts.get("raise_env")
+        self.poisoned = False
+        if opts.get("poison_file"):
+            try:
+                os.remove(opts["poison_file"])  # one worker takes it
+                self.poisoned = True
+            except FileNotFoundError:
+                pass
 
     def infer(self, images: list[np.ndarray], Ks: list) -> list[dict]:
         fault = os.environ.get(self.raise_env) if self.raise_env else None
+        if self.poisoned:
+            fault = "CUDA error: an illegal memory access was encountered (this process only)"
         if fault:
             raise RuntimeError(fault)
         out = []

@@ -145,3 +145,36 @@ def test_a_model_failing_every_image_stops_the_run_and_a_retry_lifts_them(ray_lo
     assert "failed unexpectedly with none lifted" in res.stderr and "(ray.max_error_streak=4)" in res.stderr
     assert "unexpected RuntimeError: CUDA error" in res.stderr and "rerun with --retry-failed" in res.stderr
     assert "This run lifted 0 and recorded" in res.stderr and "Traceback" not in res.stderr
+
+
+def test_a_worker_broken_for_good_restarts_itself_and_its_last_batch_is_retried(ray_local, tmp_path):
+    """ray.restart_worker_after: a model worker whose every call fails unexpectedly (its process
+    holds a broken GPU context; the next process works) exits after 3 such batches; Ray starts it
+    afresh and the third batch is retried there, image by image. Without it, that worker failed every
+    image it was given to the end of the job."""
+    data = tmp_path / "data"
+    write_demo_data(data, n=24, width=64, height=48, visibility=False)
+    poison = tmp_path / "poison"
+    raw = demo_config(data, tmp_path / "out")
+    raw["stages"]["relative_depth"] = None
+    raw["stages"]["metric_depth"] = {
+        "backend": "crashtest",
+        "options": {"poison_file": str(poison)},
+        "batch_size": 4,
+        "resources": {"num_cpus": 0.5, "concurrency": 1},
+    }
+    raw["ray"].update(rows_per_block=4, max_error_streak=0)
+    poison.touch()
+    s = runner.run(RunConfig.model_validate(raw), progress=False)
+    assert (s.ok, s.failed) == (16, 8), s  # two batches failed; the third was retried by the new worker
+    assert not poison.exists()
+    state = CommitLog(open_root(str(tmp_path / "out"))).load()
+    assert len(state.done) == 16 and len(state.failed) == 8
+    assert all("unexpected RuntimeError: CUDA error" in r and "(this process only)" in r for r in state.failed.values())
+    assert not open_root(str(tmp_path / "out")).list("_crashes")  # the retried batch's record is gone
+
+    poison.touch()
+    raw["output"] = str(tmp_path / "never")
+    raw["ray"]["restart_worker_after"] = 0
+    s = runner.run(RunConfig.model_validate(raw), progress=False)
+    assert (s.ok, s.failed) == (0, 24), s  # the broken worker kept failing everything
