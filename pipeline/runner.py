@@ -161,10 +161,12 @@ class _ModelStage:
 
     A worker whose every image failed unexpectedly in `restart_after` batches in a row is taken as
     broken (a GPU left in an error state fails every call of its process, while the others' go on):
-    it exits with that batch's record in place, so Ray starts it afresh and the retry runs the batch
-    in the new process, image by image. Without this, one such worker among healthy ones failed its
-    share of a job's images to the end, and the driver's error streak never saw it (the healthy
-    workers' images lift in between).
+    it exits, its record saying "restart", so Ray starts it afresh and the retry runs that batch
+    whole in the new process. Without this, one such worker among healthy ones failed its share of
+    a job's images to the end, and the driver's error streak never saw it (the healthy workers'
+    images lift in between). A fresh process that fails the batch again restarts no more: the
+    cause is then not the process (a batch too large for the GPU, a bug), and retrying image by
+    image would have hidden that from the streak, two batches in three failing for ever.
     """
 
     def __init__(
@@ -196,18 +198,13 @@ class _ModelStage:
             record = json.loads(self.root.read_bytes(key))
         except FileNotFoundError:
             record = None
-        if record is None:
+        if record is None or record.get("mode") == "restart":
             self.root.write_bytes_atomic(key, json.dumps({"mode": "batch", "t": time.time()}).encode())
             out = self.stage(batch)
-            if self._broken(out, live):  # the record stays: the retry isolates this batch
-                print(
-                    f"{self.name}: every image failed unexpectedly in {self.bad_batches} batches in a row in this "
-                    f"worker (pid {os.getpid()}; last: {out['error'][live[0]]}); it exits so that Ray starts it "
-                    "afresh and retries the batch (ray.restart_worker_after)",
-                    file=sys.stderr,
-                    flush=True,
-                )
-                os._exit(RESTART_EXIT)
+            if record is not None:  # the batch a broken worker left: did the fresh process help?
+                self._after_restart(out, live)
+            elif self._broken(out, live):
+                self._restart(key, out["error"][live[0]])
         else:
             out = self._isolate(batch, live, record, key)
         self.root.remove_many([key])
@@ -216,10 +213,32 @@ class _ModelStage:
     def _broken(self, out: dict, live: list[int]) -> bool:
         """Counts the batches in a row whose every live image failed unexpectedly; whether that reached
         restart_after. Only whole batches count: in isolation a record of crashes is in play."""
-        errs = out.get("error")
-        bad = errs is not None and all(failed_unexpectedly(errs[i]) for i in live)
-        self.bad_batches = self.bad_batches + 1 if bad else 0
+        self.bad_batches = self.bad_batches + 1 if _all_unexpected(out, live) else 0
         return 0 < self.restart_after <= self.bad_batches
+
+    def _restart(self, key: str, last: str) -> None:
+        """Exit, leaving a record that has the retry run this batch whole in the fresh process."""
+        self.root.write_bytes_atomic(key, json.dumps({"mode": "restart", "t": time.time()}).encode())
+        print(
+            f"{self.name}: every image failed unexpectedly in {self.bad_batches} batches in a row in this worker "
+            f"(pid {os.getpid()}; last: {last}); it exits so that Ray starts it afresh and retries the batch "
+            "(ray.restart_worker_after)",
+            file=sys.stderr,
+            flush=True,
+        )
+        os._exit(RESTART_EXIT)
+
+    def _after_restart(self, out: dict, live: list[int]) -> None:
+        """A fresh process that fails the batch again was not the cure (a batch too large for the GPU, a
+        bug): this worker restarts no more, so the error streak stops the run with the cause."""
+        if _all_unexpected(out, live):
+            self.restart_after = 0
+            print(
+                f"{self.name}: the batch failed again in a fresh worker (pid {os.getpid()}): the cause is not the "
+                "process, so this worker restarts no more",
+                file=sys.stderr,
+                flush=True,
+            )
 
     def _isolate(self, batch: dict, live: list[int], record: dict, key: str) -> dict:
         from operators.stages.base import PLACEHOLDER, object_column
@@ -1117,6 +1136,11 @@ class ErrorStreak(RuntimeError):
     def __init__(self, message: str, summary: RunSummary):
         super().__init__(message)
         self.summary = summary
+
+
+def _all_unexpected(out: dict, live: list[int]) -> bool:
+    errs = out.get("error")
+    return errs is not None and all(failed_unexpectedly(errs[i]) for i in live)
 
 
 def failed_unexpectedly(reason: str | None) -> bool:

@@ -13,6 +13,7 @@ from the environment, the fault comes and goes without changing the config. With
 `options.poison_file` naming a file that exists when a worker starts, that worker takes the file
 (removes it) and every one of its model calls raises, as a process whose GPU context is broken
 does; the next worker started finds no file and works (tests of `ray.restart_worker_after`).
+`options.starts_file` names a file each worker appends its pid to when it starts.
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ import numpy as np
 
 class CrashTestBackend:
     # The `options:` names read below; config load rejects any other key.
-    OPTIONS = frozenset({"crash_marker", "depth_m", "depth_m_env", "raise_env", "poison_file"})
+    OPTIONS = frozenset({"crash_marker", "depth_m", "depth_m_env", "raise_env", "poison_file", "starts_file"})
 
     def __init__(self, spec: dict):
         opts = dict(spec.get("options") or {})
@@ -33,6 +34,9 @@ class CrashTestBackend:
         if opts.get("depth_m_env"):
             self.depth_m = float(os.environ[opts["depth_m_env"]])
         self.raise_env = opts.get("raise_env")
+        if opts.get("starts_file"):
+            with open(opts["starts_file"], "a") as f:
+                f.write(f"{os.getpid()}\n")
         self.poisoned = False
         if opts.get("poison_file"):
             try:

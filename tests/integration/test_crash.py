@@ -150,16 +150,17 @@ def test_a_model_failing_every_image_stops_the_run_and_a_retry_lifts_them(ray_lo
 def test_a_worker_broken_for_good_restarts_itself_and_its_last_batch_is_retried(ray_local, tmp_path):
     """ray.restart_worker_after: a model worker whose every call fails unexpectedly (its process
     holds a broken GPU context; the next process works) exits after 3 such batches; Ray starts it
-    afresh and the third batch is retried there, image by image. Without it, that worker failed every
-    image it was given to the end of the job."""
+    afresh and the third batch is retried there. Without it, that worker failed every image it was
+    given to the end of the job. A fault the fresh process has too (not the process's) restarts
+    it once, not every third batch: the retry fails again and the worker restarts no more."""
     data = tmp_path / "data"
     write_demo_data(data, n=24, width=64, height=48, visibility=False)
-    poison = tmp_path / "poison"
+    poison, starts = tmp_path / "poison", tmp_path / "starts"
     raw = demo_config(data, tmp_path / "out")
     raw["stages"]["relative_depth"] = None
     raw["stages"]["metric_depth"] = {
         "backend": "crashtest",
-        "options": {"poison_file": str(poison)},
+        "options": {"poison_file": str(poison), "starts_file": str(starts)},
         "batch_size": 4,
         "resources": {"num_cpus": 0.5, "concurrency": 1},
     }
@@ -167,7 +168,7 @@ def test_a_worker_broken_for_good_restarts_itself_and_its_last_batch_is_retried(
     poison.touch()
     s = runner.run(RunConfig.model_validate(raw), progress=False)
     assert (s.ok, s.failed) == (16, 8), s  # two batches failed; the third was retried by the new worker
-    assert not poison.exists()
+    assert not poison.exists() and len(starts.read_text().split()) == 2
     state = CommitLog(open_root(str(tmp_path / "out"))).load()
     assert len(state.done) == 16 and len(state.failed) == 8
     assert all("unexpected RuntimeError: CUDA error" in r and "(this process only)" in r for r in state.failed.values())
@@ -178,3 +179,13 @@ def test_a_worker_broken_for_good_restarts_itself_and_its_last_batch_is_retried(
     raw["ray"]["restart_worker_after"] = 0
     s = runner.run(RunConfig.model_validate(raw), progress=False)
     assert (s.ok, s.failed) == (0, 24), s  # the broken worker kept failing everything
+
+    # Every process fails (the fault is in the environment): one restart, then none.
+    starts.unlink()
+    raw["output"] = str(tmp_path / "everywhere")
+    raw["ray"]["restart_worker_after"] = 3
+    raw["stages"]["metric_depth"]["options"] = {"raise_env": "LIFT3D_TEST_FAULT", "starts_file": str(starts)}
+    raw["stages"]["metric_depth"]["runtime_env"] = {"env_vars": {"LIFT3D_TEST_FAULT": "RuntimeError in every process"}}
+    s = runner.run(RunConfig.model_validate(raw), progress=False)
+    assert (s.ok, s.failed) == (0, 24), s
+    assert len(starts.read_text().split()) == 2  # 6 batches: without the rule, a restart every third
