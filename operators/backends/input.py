@@ -4,6 +4,9 @@ predictions made elsewhere). Files named in the row arrive as bytes, fetched by 
 from __future__ import annotations
 
 import io
+import re
+import struct
+import warnings
 
 import cv2
 import numpy as np
@@ -13,15 +16,25 @@ from operators.stages.base import RowError
 NPY_MAGIC = b"\x93NUMPY"
 
 
-def decode_depth(data: bytes, scale: float | None, what: str = "depth") -> np.ndarray:
+DEFAULT_MAX_PIXELS = 100_000_000  # decode.max_pixels' default: the limit of a map with no image to match
+
+
+def decode_depth(
+    data: bytes, scale: float | None, what: str = "depth", image_wh: tuple[int, int] | None = None
+) -> np.ndarray:
     """Decode a depth-like map from .npy (float, metres unless `scale`) or an integer PNG/TIFF.
 
     scale: raw value / scale = metres (1000 for millimetre PNGs, 5000 for TUM, 256 for KITTI).
     Integer images need a scale; 0 means invalid and stays 0. Returns (H, W) float32.
+    image_wh: the (W, H) of the row's image as decoded. A map whose header (PNG, TIFF, .npy) gives
+    more pixels than that (than DEFAULT_MAX_PIXELS without it) is refused before it is decoded — a
+    decompression bomb: a 0.8 MB PNG of 20000×20000 took 2.3 GB to decode, only to be refused for its
+    size — and so is a .npy shorter than its header says (numpy would allocate the whole array first).
     """
     if not data:
         raise RowError(f"{what}: empty file")
     scale = _scale(scale, what)
+    _check_header(data, what, image_wh)
     if data[:6] == NPY_MAGIC:
         try:
             arr = np.load(io.BytesIO(data), allow_pickle=False)
@@ -47,6 +60,56 @@ def decode_depth(data: bytes, scale: float | None, what: str = "depth") -> np.nd
     if arr.ndim != 2:
         raise RowError(f"{what}: expected an (H, W) map, got shape {arr.shape}")
     return arr
+
+
+def _check_header(data: bytes, what: str, image_wh: tuple[int, int] | None) -> None:
+    """Refuse, from its header alone, a map larger than its image or a .npy with less data than its shape."""
+    if data[:6] == NPY_MAGIC:
+        f = io.BytesIO(data)
+        try:
+            version = np.lib.format.read_magic(f)
+            read = {(1, 0): np.lib.format.read_array_header_1_0, (2, 0): np.lib.format.read_array_header_2_0}
+            if version not in read:
+                return  # numpy's own reader judges other versions
+            shape, _, dtype = read[version](f)
+        except ValueError as e:
+            raise RowError(f"{what}: unreadable .npy ({e})") from None
+        n = int(np.prod(shape, dtype=object))
+        if n * dtype.itemsize > len(data) - f.tell():
+            raise RowError(f"{what}: truncated .npy (its header says {shape} {dtype}, the file is {len(data)} bytes)")
+        size = shape[:2][::-1] if len(shape) >= 2 else (n, 1)
+    else:
+        size = _image_header_size(data)
+        if size is None:
+            return  # not a format Pillow reads: OpenCV's own limits apply (or it is not an image)
+        n = size[0] * size[1] if size[1] else size[0]
+    dims = f"{size[0]}x{size[1]}" if size[1] else f"{n} pixels"
+    if image_wh is not None and n > image_wh[0] * image_wh[1]:
+        raise RowError(f"{what} is {dims} by its header but the image is {image_wh[0]}x{image_wh[1]}; not decoded")
+    if image_wh is None and n > DEFAULT_MAX_PIXELS:
+        raise RowError(f"{what} is {dims} by its header, over {DEFAULT_MAX_PIXELS} pixels; not decoded")
+
+
+_PILLOW_BOMB = re.compile(r"\((\d+) pixels\)")
+
+
+def _image_header_size(data: bytes) -> tuple[int, int] | None:
+    """(W, H) of a PNG/TIFF/... from its header (nothing decoded); (pixels, 0) when over Pillow's own
+    guard (its message gives the count only); None when Pillow cannot tell."""
+    from PIL import Image, UnidentifiedImageError
+
+    if data[:8] == b"\x89PNG\r\n\x1a\n" and data[12:16] == b"IHDR" and len(data) >= 24:
+        return struct.unpack(">II", data[16:24])  # most depth maps: the size without Pillow's own guard
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+        try:
+            with Image.open(io.BytesIO(data)) as im:
+                return im.size
+        except Image.DecompressionBombError as e:  # "Image size (400000000 pixels) exceeds limit of ..."
+            m = _PILLOW_BOMB.search(str(e))
+            return (int(m.group(1)) if m else 1 << 62, 0)
+        except (UnidentifiedImageError, OSError, SyntaxError, ValueError):
+            return None
 
 
 def _scale(value: object, what: str) -> float | None:

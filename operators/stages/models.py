@@ -263,7 +263,10 @@ class _Stage:
         """The depth-like map a source row names in `column`, decoded with its scale and brought
         to the (possibly downscaled) image's size; (H, W) float32."""
         meta = meta_of(batch, i)
-        d = decode_depth(self._bytes(batch, i, column), meta.get(f"{column}_scale", meta.get("depth_scale")), column)
+        h, w = batch["image"][i].shape[:2]
+        wh = _decoded_wh(batch, i) or (w, h)  # as decoded: a map of that size follows a downscale
+        scale = meta.get(f"{column}_scale", meta.get("depth_scale"))
+        d = decode_depth(self._bytes(batch, i, column), scale, column, image_wh=wh)
         d = _follow_downscale(d, batch, i)
         check_size(d, batch["image"][i], column)
         return d

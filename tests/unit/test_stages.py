@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from operators.stages.base import is_unexpected, object_column
+from operators.stages.base import RowError, is_unexpected, object_column
 from operators.stages.decode import DecodeStage
 from operators.stages.lift import LiftStage
 from operators.stages.models import build_stage
@@ -293,6 +293,42 @@ def test_depth_input_refuses_bad_scales_and_non_numeric_npy_per_image():
         )
     assert out["error"][4] == "metric_depth: depth: the .npy holds <U1, not numbers"
     assert "the .npy holds [('a', '<f4'), ('b', '<f4')], not numbers" in out["error"][5]
+
+
+def _png_claiming(width: int, height: int) -> bytes:
+    """A small 16-bit PNG whose header (IHDR, its CRC redone) says width x height."""
+    import struct
+
+    png = bytearray(cv2.imencode(".png", np.ones((4, 5), np.uint16))[1].tobytes())
+    assert png[12:16] == b"IHDR"
+    png[16:24] = struct.pack(">II", width, height)
+    png[29:33] = struct.pack(">I", zlib.crc32(bytes(png[12:29])))
+    return bytes(png)
+
+
+def test_depth_maps_larger_than_their_image_are_refused_from_the_header():
+    """A depth PNG whose header says 20000×20000 (a decompression bomb: 0.8 MB that took 2.3 GB to
+    decode, then failed for its size) is refused before decoding, as a .npy larger than its image or
+    shorter than its header says (numpy allocates the whole array before reading)."""
+    from operators.backends.input import decode_depth
+
+    img = np.zeros((4, 5, 3), np.uint8)
+
+    def npy(a):
+        buf = io.BytesIO()
+        np.save(buf, a)
+        return buf.getvalue()
+
+    huge_npy = npy(np.zeros((1, 1), np.float32)).replace(b"(1, 1)", b"(99999, 99999)")
+    data = [_png_claiming(20000, 20000), npy(np.zeros((40, 50), np.float32)), huge_npy, _png_claiming(5, 4)]
+    b = _batch(image=[img] * 4, meta=[json.dumps({"depth_scale": 1000})] * 4, depth_bytes=data)
+    out = build_stage("metric_depth", {"backend": "input", "column": "depth"})(b)
+    assert out["error"][0] == "metric_depth: depth is 20000x20000 by its header but the image is 5x4; not decoded"
+    assert out["error"][1] == "metric_depth: depth is 50x40 by its header but the image is 5x4; not decoded"
+    assert out["error"][2].startswith("metric_depth: depth: truncated .npy (its header says (99999, 99999) float32")
+    assert out["error"][3] == "" and np.allclose(out["depth_metric"][3], 0.001)  # a true header passes
+    with pytest.raises(RowError, match=r"depth is 20000x20000 by its header, over 100000000 pixels"):
+        decode_depth(_png_claiming(20000, 20000), 1000.0)  # no image to match: decode.max_pixels' default
 
 
 def test_fake_gravity_noise_rotates_by_exactly_the_angle():
