@@ -54,6 +54,8 @@ def K_as_3x3(value: object) -> np.ndarray:
     non-finite entries, non-positive focal length, or a bottom row / lower triangle that is not
     [0, 0, 1] / zero (that would not be a pinhole K). A skew K[0, 1] is kept as given.
     """
+    if any(isinstance(x, (bool, np.bool_)) for x in np.asarray(value, dtype=object).ravel()):
+        raise GeometryError(f"intrinsics must be numbers, not booleans, got {value!r}")  # True would read as 1
     try:
         arr = np.array(value, dtype=np.float64)
     except (TypeError, ValueError) as exc:
@@ -72,6 +74,33 @@ def K_as_3x3(value: object) -> np.ndarray:
     if K[1, 0] != 0 or K[2, 0] != 0 or K[2, 1] != 0 or K[2, 2] != 1:
         raise GeometryError(f"K must be upper triangular with K[2] = [0, 0, 1] (a pinhole K), got {K.tolist()}")
     return K
+
+
+MAX_FOV_DEG = 170.0  # no rectilinear lens comes near it; fx = 1 px on a 640-wide image is 179.6°
+PRINCIPAL_POINT_SPAN = 1.0  # the principal point may lie up to this many image sizes outside the image
+
+
+def check_K_fits(K: np.ndarray, width: int, height: int) -> None:
+    """Refuse a valid-looking K that cannot be this image's camera: a field of view over MAX_FOV_DEG
+    along either axis, or a principal point more than PRINCIPAL_POINT_SPAN image sizes outside the
+    image (crops of a larger frame keep theirs a little outside). Such a K (a principal point of 1e30,
+    a focal of 1 px) gave scenes of 1e28 m that far_m, a depth limit, never caught."""
+    for axis, name, f, c, size in (
+        ("horizontal", "cx", K[0, 0], K[0, 2], width),
+        ("vertical", "cy", K[1, 1], K[1, 2], height),
+    ):
+        fov = float(np.degrees(2 * np.arctan(size / (2 * f))))
+        if fov > MAX_FOV_DEG:
+            raise GeometryError(
+                f"K does not fit the {width}x{height} image: its {axis} field of view is {fov:.1f}° (focal {f:g} px), "
+                f"over {MAX_FOV_DEG:g}°"
+            )
+        span = PRINCIPAL_POINT_SPAN * size
+        if not -span <= c <= size + span:
+            raise GeometryError(
+                f"K does not fit the {width}x{height} image: its principal point {name}={c:g} px lies more than "
+                f"{PRINCIPAL_POINT_SPAN:g}× the image's size outside it"
+            )
 
 
 # --- field of view ---------------------------------------------------------------------------

@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from operators.geometry import filters, kernels
+from operators.geometry.camera import check_K_fits
 from operators.geometry.errors import GeometryError
 from operators.geometry.fusion import Calibration, calibrate
 from operators.geometry.gravity import R_world_from_gravity, frame_from_heights, world_frame
@@ -116,6 +117,7 @@ def lift_depth(
     valid = np.ascontiguousarray(valid, dtype=bool)
     if valid.shape != (H, W):
         raise GeometryError(f"valid {valid.shape} and depth {(H, W)} sizes differ")
+    check_K_fits(K, W, H)
     keep = np.empty((H, W), bool)
     n_invalid, n_range = kernels.keep_mask(depth_m, valid, float(cfg.near_m), float(cfg.far_m), keep)
     counts = {"pixels": H * W, "invalid": int(n_invalid), "range": int(n_range)}

@@ -295,3 +295,32 @@ def test_plan_rejects_wrong_image_size():
 
 def test_full_frame_diagonal():
     assert FULL_FRAME_DIAGONAL_MM == pytest.approx(43.2666, abs=1e-4)
+
+
+def test_a_K_that_cannot_be_the_images_camera_is_refused():
+    """QA committed scenes of 1e28 m from K [277, 277, 1e30, 1e30], and read [true, true, true, true]
+    as fx = 1 (objects 426 m tall): booleans are refused, and the lift refuses a field of view over
+    170° or a principal point more than one image size outside the image."""
+    from operators.geometry.camera import check_K_fits
+    from operators.geometry.lift import FilterConfig, lift_depth
+
+    with pytest.raises(GeometryError, match="not booleans"):
+        K_as_3x3([True, True, True, True])
+    with pytest.raises(GeometryError, match="not booleans"):
+        K_as_3x3(np.array([[True, 0, 1], [0, 1, 1], [0, 0, 1]], dtype=object))
+    check_K_fits(K_as_3x3([500, 500, 320, 240]), 640, 480)
+    check_K_fits(K_as_3x3([500, 500, -600, 900]), 640, 480)  # a crop's: outside, within one size
+    check_K_fits(K_as_3x3([29, 22, 320, 240]), 640, 480)  # 169.6° and 169.5°: wide, but a pinhole
+    with pytest.raises(GeometryError, match=r"horizontal field of view is 179.6° \(focal 1 px\), over 170°"):
+        check_K_fits(K_as_3x3([1, 500, 320, 240]), 640, 480)
+    with pytest.raises(GeometryError, match="vertical field of view"):
+        check_K_fits(K_as_3x3([500, 20, 320, 240]), 640, 480)
+    with pytest.raises(GeometryError, match=r"principal point cx=1e\+30 px lies more than 1× the image's size"):
+        check_K_fits(K_as_3x3([277, 277, 1e30, 1e30]), 640, 480)
+    with pytest.raises(GeometryError, match="principal point cy=-481"):
+        check_K_fits(K_as_3x3([500, 500, 320, -481]), 640, 480)
+    depth = np.full((48, 64), 2.0, np.float32)
+    with pytest.raises(GeometryError, match="K does not fit the 64x48 image"):
+        lift_depth(
+            np.zeros((48, 64, 3), np.uint8), depth, depth > 0, K_as_3x3([277, 277, 1e30, 1e30]), None, FilterConfig()
+        )
