@@ -40,7 +40,7 @@ def decode_depth(
             arr = np.load(io.BytesIO(data), allow_pickle=False)
         except ValueError as e:
             raise RowError(f"{what}: unreadable .npy ({e})") from None
-        if arr.dtype.kind not in "biuf":
+        if arr.dtype.kind not in "iuf":  # booleans too: a mask would read as 1 m everywhere
             raise RowError(f"{what}: the .npy holds {arr.dtype}, not numbers")
         arr = np.asarray(arr, dtype=np.float32)
         if scale:
@@ -140,4 +140,5 @@ def vector3(value: object, what: str) -> np.ndarray:
         raise RowError(f"{what} must be a 3-vector, got {value!r}") from None
     if not np.all(np.isfinite(v)) or np.linalg.norm(v) < 1e-9:
         raise RowError(f"{what} must be a finite non-zero 3-vector, got {v.tolist()}")
+    v = v / np.max(np.abs(v))  # its norm overflowed to inf for entries of 1e200 (a zero vector came out)
     return v / np.linalg.norm(v)

@@ -331,6 +331,18 @@ def test_depth_maps_larger_than_their_image_are_refused_from_the_header():
         decode_depth(_png_claiming(20000, 20000), 1000.0)  # no image to match: decode.max_pixels' default
 
 
+def test_huge_gravity_vectors_and_boolean_depth_maps():
+    """g_cam [1e200, 1e200, 1e200] overflowed its norm and came out a zero vector (refused later as
+    "got [0.0, 0.0, 0.0]"); a boolean .npy depth read as 1 m everywhere."""
+    from operators.backends.input import decode_depth, vector3
+
+    np.testing.assert_allclose(vector3([1e200, 1e200, 1e200], "g_cam"), np.full(3, 3**-0.5))
+    buf = io.BytesIO()
+    np.save(buf, np.ones((4, 5), bool))
+    with pytest.raises(RowError, match="the .npy holds bool, not numbers"):
+        decode_depth(buf.getvalue(), None)
+
+
 def test_fake_gravity_noise_rotates_by_exactly_the_angle():
     g = [0.0, 0.9, 0.3]
     b = _batch(image=[np.zeros((2, 2, 3), np.uint8)], meta=[json.dumps({"g_cam": g})])
