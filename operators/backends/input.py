@@ -138,7 +138,7 @@ def vector3(value: object, what: str) -> np.ndarray:
         v = np.asarray(value, dtype=np.float64).reshape(3)
     except (TypeError, ValueError):
         raise RowError(f"{what} must be a 3-vector, got {value!r}") from None
-    if not np.all(np.isfinite(v)) or np.linalg.norm(v) < 1e-9:
+    if not np.all(np.isfinite(v)) or np.max(np.abs(v)) < 1e-9:
         raise RowError(f"{what} must be a finite non-zero 3-vector, got {v.tolist()}")
-    v = v / np.max(np.abs(v))  # its norm overflowed to inf for entries of 1e200 (a zero vector came out)
+    v = v / np.max(np.abs(v))  # first: the norm of entries like 1e200 overflowed (a zero vector came out)
     return v / np.linalg.norm(v)
