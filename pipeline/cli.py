@@ -133,6 +133,14 @@ def _quiet_ray_data() -> None:
     # ...and each run ended with its INFO line ("✔️  Dataset dataset_… execution finished in 2.09
     # seconds") above lift3d's own summary; its warnings still show.
     logging.getLogger("ray.data._internal.execution.streaming_executor").setLevel(logging.WARNING)
+    # ...and a task's exception that aborts the execution was logged with its whole traceback (and
+    # advice on DataContext.max_errored_blocks), then raised here, where the command words it (one
+    # line for a storage failure) or shows its traceback once.
+    logging.getLogger("ray.data._internal.execution.streaming_executor_state").addFilter(_not_the_abort)
+
+
+def _not_the_abort(record: logging.LogRecord) -> bool:
+    return "Dataset execution will now abort" not in record.getMessage()
 
 
 def _stop_ray_and_exit(message: str, code: int, red: bool = False) -> None:

@@ -93,3 +93,51 @@ def test_object_store_errors_are_one_line(s3_endpoint, tmp_path, monkeypatch):
         lines = res.output.strip().splitlines()
         assert len(lines) == 1 and lines[0].startswith("object store error: NoCredentialsError"), (cmd, res.output)
         assert "AWS_ENDPOINT_URL" in lines[0] and "Traceback" not in res.output
+
+
+def test_an_object_store_gone_during_a_run_ends_with_one_line(tmp_path, monkeypatch):
+    """The endpoint dies after the first commit: the write task's botocore error reached the driver
+    inside Ray Data's UserCodeException, whose cause does not survive pickling, so the command ended
+    with a 120-260-line traceback (QA) instead of storage_error's line. Exit 1, that line, nothing else."""
+    import os
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    import yaml
+    from moto.server import ThreadedMotoServer
+
+    monkeypatch.setenv("AWS_ACCESS_KEY_ID", "testing")
+    monkeypatch.setenv("AWS_SECRET_ACCESS_KEY", "testing")
+    server = ThreadedMotoServer(ip_address="127.0.0.1", port=0, verbose=False)  # this test's own: it stops it
+    server.start()
+    host, port = server.get_host_and_port()
+    opts = s3_options(f"http://{host}:{port}")
+    fs = s3fs.S3FileSystem(**opts)
+    fs.mkdir("gone")
+    write_demo_data(tmp_path / "data", n=40, width=64, height=48, visibility=False)
+    raw = demo_config(tmp_path / "data", "s3://gone/out")
+    raw["storage_options"] = opts
+    raw["stages"]["metric_depth"]["options"]["delay_s"] = 0.3  # the run outlasts the server
+    (tmp_path / "run.yaml").write_text(yaml.safe_dump(raw))
+    repo = Path(__file__).resolve().parents[2]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "pipeline", "run", str(tmp_path / "run.yaml"), "--no-progress"],
+        cwd=tmp_path,
+        env=dict(os.environ, PYTHONPATH=str(repo)),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        deadline = time.time() + 120
+        while time.time() < deadline and not fs.glob("gone/out/_commits/*", refresh=True):
+            time.sleep(0.2)
+    finally:
+        server.stop()
+    out, err = proc.communicate(timeout=300)
+    assert proc.returncode == 1, err[-3000:]
+    assert err.strip().splitlines() == [err.strip()], err[-3000:]  # one line
+    assert err.startswith("object store error: EndpointConnectionError: Could not connect to the endpoint URL")
+    assert "committed images are kept, rerun to resume" in err
