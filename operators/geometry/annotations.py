@@ -138,7 +138,7 @@ def coco_bbox_to_cv_xyxy(bbox_xywh: Sequence[float]) -> np.ndarray:
     Returns (4,) float64 with u0 = x − 0.5, v0 = y − 0.5, u1 = x + w − 0.5, v1 = y + h − 0.5
     (pixel centres at integers, so pixel j spans u ∈ [j − 0.5, j + 0.5]). Not clipped.
     """
-    x, y, w, h = (float(v) for v in bbox_xywh)
+    x, y, w, h = (_as_float(v) for v in bbox_xywh)
     return np.array([x - 0.5, y - 0.5, x + w - 0.5, y + h - 0.5], dtype=np.float64)
 
 
@@ -166,13 +166,14 @@ def coco_bbox_to_pixel_slice(bbox_xywh: Sequence[float], height: int, width: int
     outside the image (or of zero size) gives empty slices. Raises GeometryError for a
     non-finite box.
     """
-    x, y, w, h = (float(v) for v in bbox_xywh)
+    x, y, w, h = (_as_float(v) for v in bbox_xywh)
     if not all(math.isfinite(v) for v in (x, y, w, h)):
         raise GeometryError(f"bbox must be finite, got {[x, y, w, h]}")
 
     def _span(lo: float, size: float, n: int) -> slice:
-        a = min(max(math.ceil(lo - 0.5), 0), n)
-        b = min(max(math.ceil(lo + size - 0.5), a), n)
+        # Clamped before the ceil (the same for an integer n): lo + size may overflow to inf.
+        a = math.ceil(min(max(lo - 0.5, 0), n))
+        b = math.ceil(min(max(lo + size - 0.5, a), n))
         return slice(a, b)
 
     return _span(y, h, height), _span(x, w, width)
@@ -237,7 +238,7 @@ def _annotation_id(value: object) -> int | str | None:
 def _as_int(value: object, what: str) -> int:
     if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
         raise _Skip(f"{what} must be an integer, got {value!r}")
-    if not math.isfinite(float(value)) or float(value) != int(value):
+    if not math.isfinite(_as_float(value)) or float(value) != int(value):
         raise _Skip(f"{what} must be an integer, got {value!r}")
     return int(value)
 
@@ -246,6 +247,20 @@ def _is_number(v: object) -> bool:
     """A JSON number (int or float; not a bool, not numeric text): the one test that parsing and
     rescaling share, so an entry is either scaled and read, or refused with a reason."""
     return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, (bool, np.bool_))
+
+
+def _as_float(v: object) -> float:
+    """float(v), an integer past float's range (JSON allows any number of digits) as ±inf instead
+    of an OverflowError, so that the checks for finite values judge it."""
+    try:
+        return float(v)
+    except OverflowError:
+        return math.inf if v > 0 else -math.inf
+
+
+def _floats(values: Iterable) -> np.ndarray:
+    """(N,) float64 of numbers (_is_number), an integer past float's range as ±inf."""
+    return np.array([_as_float(v) for v in values], dtype=np.float64)
 
 
 def _numbers(values: object) -> bool:
@@ -257,7 +272,7 @@ def _parse_bbox(bbox: object) -> np.ndarray:
         raise _Skip(f"bbox must be [x, y, w, h], got {bbox!r}")
     if not all(_is_number(v) for v in bbox):
         raise _Skip(f"bbox must be four numbers, got {bbox!r}")
-    b = np.asarray(bbox, dtype=np.float64)
+    b = _floats(bbox)
     if not np.all(np.isfinite(b)):
         raise _Skip(f"bbox has non-finite values {b.tolist()}")
     if b[2] < 0 or b[3] < 0:
@@ -276,7 +291,7 @@ def _polygons_to_rle(polys: list, height: int, width: int) -> dict:
         if not isinstance(p, (list, tuple)) or not all(_is_number(v) for v in p):
             problems.append("polygon has non-numeric coordinates")
             continue
-        a = np.asarray(p, dtype=np.float64).ravel()
+        a = _floats(p)
         if a.size % 2:
             problems.append(f"polygon has an odd number of coordinates ({a.size})")
         elif a.size < 6:
@@ -296,15 +311,13 @@ def _polygons_to_rle(polys: list, height: int, width: int) -> dict:
 
 def _rle_dict_to_rle(seg: dict, height: int, width: int) -> dict:
     size = seg.get("size")
-    if not isinstance(size, (list, tuple)) or len(size) != 2:
+    if not isinstance(size, (list, tuple)) or len(size) != 2 or not all(_is_number(v) for v in size):
         raise _Skip(f"RLE has no valid size, got {size!r}")
-    if [int(size[0]), int(size[1])] != [height, width]:
-        raise _Skip(f"RLE size {list(size)} does not match the image size [{height}, {width}]")
     counts = seg.get("counts")
     if isinstance(counts, (list, tuple, np.ndarray)):
         try:
             runs = np.asarray(counts, dtype=np.float64)
-        except (TypeError, ValueError):
+        except (TypeError, ValueError, OverflowError):  # OverflowError: an integer past float's range
             raise _Skip("uncompressed RLE counts must be integers") from None
         if runs.ndim != 1 or not np.all(np.isfinite(runs)) or np.any(runs != np.round(runs)):
             raise _Skip("uncompressed RLE counts must be integers")
@@ -317,11 +330,17 @@ def _rle_dict_to_rle(seg: dict, height: int, width: int) -> dict:
         compressed = counts.encode("ascii") if isinstance(counts, str) else counts
     else:
         raise _Skip(f"RLE counts must be a list or a string, got {type(counts).__name__}")
+    # After the counts are read: a moved annotation whose counts could not be read keeps the old
+    # size, and its reason is then the counts, not the size.
+    if list(size) != [height, width]:
+        raise _Skip(f"RLE size {list(size)} does not match the image size [{height}, {width}]")
     if np.any(runs < 0):
         raise _Skip("RLE has negative run lengths")
-    total = int(runs.sum())
+    total = runs.sum()  # finite runs may still add up to inf
     if total != height * width:
-        raise _Skip(f"RLE runs cover {total} pixels, the image has {height * width}")
+        raise _Skip(
+            f"RLE runs cover {int(total) if np.isfinite(total) else total} pixels, the image has {height * width}"
+        )
     if compressed is None:
         uncompressed = {"size": [height, width], "counts": [int(c) for c in runs]}
         return mask_utils.frPyObjects(uncompressed, height, width)
@@ -377,7 +396,9 @@ def rescale_annotations(anns: list, src_wh: Sequence[int], dst_wh: Sequence[int]
     new pixel is set when at least half of it was) and re-encoded as compressed RLE.
 
     Entries this cannot read (not dicts, non-numeric boxes or polygons, RLEs of another size or
-    malformed) are passed on unchanged for decode_instances to judge and report.
+    malformed, an area that is no finite number) are passed on unchanged for decode_instances to
+    judge and report; an integer past float's range (JSON allows any length) is moved as ±inf, which
+    it refuses as non-finite. Nothing here raises for an annotation's values.
     """
     w0, h0 = int(src_wh[0]), int(src_wh[1])
     w1, h1 = int(dst_wh[0]), int(dst_wh[1])
@@ -391,8 +412,8 @@ def rescale_annotations(anns: list, src_wh: Sequence[int], dst_wh: Sequence[int]
         return cv2.resize(m.astype(np.uint8) * 255, (w1, h1), interpolation=cv2.INTER_AREA) >= 128
 
     out = _moved(anns, box, lambda p: _scaled_xy(p, sx, sy), (h0, w0), mask)
-    for a in out:
-        if isinstance(a, dict) and isinstance(a.get("area"), (int, float)) and not isinstance(a["area"], bool):
+    for a in out:  # an area that is no finite number stays as it is (the lift does not read it)
+        if isinstance(a, dict) and _is_number(a.get("area")) and math.isfinite(_as_float(a["area"])):
             a["area"] = float(a["area"]) * sx * sy
     return out
 
@@ -415,10 +436,14 @@ def _moved(anns: list, box, xy, mask_hw: tuple[int, int], mask) -> list:
         if isinstance(seg, (list, tuple)) and seg:
             polys = [seg] if all(_is_number(p) for p in seg) else seg
             a["segmentation"] = [q if (q := xy(p)) is not None else p for p in polys]
-        elif isinstance(seg, Mapping) and list(seg.get("size") or []) == list(mask_hw):
+        elif (
+            isinstance(seg, Mapping)
+            and isinstance(seg.get("size"), (list, tuple))
+            and list(seg["size"]) == list(mask_hw)
+        ):
             try:
                 m = _rle_dict_to_mask(dict(seg), *mask_hw)
-            except (_Skip, TypeError, ValueError):
+            except (_Skip, TypeError, ValueError, OverflowError):  # decode_instances reports it
                 m = None
             if m is not None:
                 rle = mask_utils.encode(np.asfortranarray(mask(m).astype(np.uint8)))
@@ -432,7 +457,7 @@ def _oriented_xy(values: object, orientation: int, w: int, h: int) -> list[float
     turns that image upright (COCO's continuous coordinates); None when it is not such a list."""
     if not isinstance(values, (list, tuple)) or len(values) % 2 or not all(_is_number(v) for v in values):
         return None
-    x, y = np.asarray(values[0::2], np.float64), np.asarray(values[1::2], np.float64)
+    x, y = _floats(values[0::2]), _floats(values[1::2])
     u, v = {
         2: (w - x, y),
         3: (w - x, h - y),
@@ -470,7 +495,7 @@ def orient_annotations(anns: list, raw_wh: Sequence[int], orientation: int) -> l
     def box(b):
         if not (isinstance(b, (list, tuple)) and len(b) == 4 and all(_is_number(v) for v in b)):
             return None
-        x, y, bw, bh = (float(v) for v in b)
+        x, y, bw, bh = (_as_float(v) for v in b)
         c = _oriented_xy([x, y, x + bw, y + bh], orientation, w, h)
         return [min(c[0], c[2]), min(c[1], c[3]), abs(c[2] - c[0]), abs(c[3] - c[1])]
 
@@ -483,7 +508,7 @@ def _scaled_xy(values: object, sx: float, sy: float) -> list[float] | None:
     """[x0·sx, y0·sy, x1·sx, …] of a flat list of numbers; None when it is not one."""
     if not isinstance(values, (list, tuple)) or not all(_is_number(v) for v in values):
         return None
-    return [float(v) * (sx if k % 2 == 0 else sy) for k, v in enumerate(values)]
+    return [_as_float(v) * (sx if k % 2 == 0 else sy) for k, v in enumerate(values)]
 
 
 def _rle_dict_to_mask(seg: dict, height: int, width: int) -> np.ndarray:

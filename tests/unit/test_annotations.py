@@ -222,6 +222,90 @@ def test_numbers_are_json_numbers_so_rescaling_and_decoding_agree():
     np.testing.assert_allclose(poly.bbox_xywh, [1, 1, 3, 3])
 
 
+BIG = 10**400  # JSON has integers of any length; float() of this one overflows
+
+
+def _moves():
+    """(name, anns → anns, (height, width) after): what decode does to a row's annotations."""
+    from operators.geometry.annotations import orient_annotations, rescale_annotations
+
+    return [
+        ("as is", lambda a: a, (H, W)),
+        ("downscaled", lambda a: rescale_annotations(a, (W, H), (W // 2, H // 2)), (H // 2, W // 2)),
+        ("upscaled", lambda a: rescale_annotations(a, (W, H), (W * 2, H * 2)), (H * 2, W * 2)),
+        ("EXIF 3", lambda a: orient_annotations(a, (W, H), 3), (H, W)),
+        ("EXIF 6", lambda a: orient_annotations(a, (W, H), 6), (W, H)),
+    ]
+
+
+def test_numbers_past_floats_range_and_odd_rle_sizes_are_skipped_with_a_reason():
+    """A 400-digit integer in a box, a polygon or an RLE's counts, a box whose edges overflow to
+    infinity, an RLE `size` that is no list of two numbers: moving them (a downscale, a COCO entry
+    of another size, an EXIF turn) raised OverflowError or TypeError outside any per-annotation
+    guard, which crashed the Ray task on every rerun or failed the whole image as unexpected, and
+    box_prompt raised too. Each is one skipped annotation with a reason of its own; the others lift.
+    An `area` past float's range stays as it is: the lift never reads it."""
+    from operators.geometry.annotations import box_prompt
+
+    anns = [
+        _ann([_rect(2, 2, 8, 8)]),
+        dict(_ann([_rect(10, 10, 20, 20)]), area=BIG),
+        _ann([], bbox=[BIG, 0, 5, 5]),
+        _ann([[BIG, 0, 10, 0, 10, 10]]),
+        _ann({"size": [H, W], "counts": [BIG, 0]}),
+        _ann([], bbox=[1e308, 1e308, 1e308, 1e308]),
+        _ann({"size": 5, "counts": [0, H * W]}),
+        _ann({"size": True, "counts": [0, H * W]}),
+        _ann({"size": [str(H), str(W)], "counts": [0, H * W]}),
+        _ann([_rect(2, 2, 8, 8)], cat=BIG),
+    ]
+    anns = json.loads(json.dumps(anns))
+    for name, move, (h, w) in _moves():
+        got = move(anns)
+        json.dumps(got)
+        dec = decode_instances(got, h, w)
+        reasons = dict(dec.skipped)
+        assert [i.ann_index for i in dec.instances] == [0, 1], (name, reasons)
+        assert not any(r.startswith("could not decode") for r in reasons.values()), (name, reasons)
+        assert got[1]["area"] == BIG
+        for a in got:
+            box_prompt(a.get("bbox"), h, w)
+    reasons = dict(decode_instances(anns, H, W).skipped)
+    assert "non-finite" in reasons[2] and "non-finite" in reasons[3] and "counts must be integers" in reasons[4]
+    assert "outside the 40x30 image" in reasons[5] and "category_id must be an integer" in reasons[9]
+    assert all("no valid size" in reasons[k] for k in (6, 7, 8))
+
+
+def test_no_malformed_value_makes_a_transform_raise():
+    """Every value JSON can hold (and a few nested ones) in each field of one annotation, moved as
+    decode moves it: the move returns, and decode_instances then keeps or skips it with a reason."""
+    from operators.geometry.annotations import box_prompt
+
+    pool = [BIG, -BIG, 2**64, float("nan"), float("inf"), 1e308, -1e308, 0, -1, 1.5, "7", "", [], {}, None,
+            True, [1, 2], {"a": 1}, [[1, [2]]], [BIG], [float("nan")]]  # fmt: skip
+    base = _ann([_rect(2, 2, 8, 8)], bbox=[2, 2, 6, 6])
+    base["area"] = 36
+    anns = list(pool)
+    for v in pool:
+        anns += [dict(base, **{k: v}) for k in ("bbox", "segmentation", "area", "category_id", "iscrowd")]
+        anns += [
+            dict(base, bbox=[v, 2, 6, 6]),
+            dict(base, bbox=[2, 2, 6, v]),
+            dict(base, segmentation=[[v, 2, 8, 2, 8, 8]]),
+        ]
+        rles = [{"size": v, "counts": [0, H * W]}, {"size": [H, v]}, {"size": [H, W], "counts": v}]
+        anns += [dict(base, segmentation=r) for r in [*rles, {"size": [H, W], "counts": [v, 0]}]]
+    anns = json.loads(json.dumps(anns))
+    for name, move, (h, w) in _moves():
+        got = move(anns)
+        json.dumps(got)
+        dec = decode_instances(got, h, w)
+        assert len(dec.instances) + len(dec.skipped) == len(anns), name
+        for a in got:
+            if isinstance(a, dict):
+                box_prompt(a.get("bbox"), h, w)
+
+
 def test_crowd_flags_and_ids_as_pycocotools_reads_them():
     """iscrowd true/false/null are read by truth (pycocotools' way), and an `id` that is not an
     integer (a UUID) is kept as text: it is provenance only, so its type never drops the object."""
