@@ -7,6 +7,7 @@ import json
 import threading
 import warnings
 from contextlib import contextmanager
+from fractions import Fraction
 
 import cv2
 import numpy as np
@@ -128,18 +129,15 @@ class DecodeStage:
                 batch["annotations"][i] = _to_image_frame(batch["annotations"][i], meta_of(batch, i), wh, orientation)
             if self.resize_above_pixels:
                 rgb, wh = downscale(rgb, self.resize_above_pixels)
+                new_wh = (rgb.shape[1], rgb.shape[0])
+                if has_anns and batch["annotations"][i] and new_wh != wh:  # in the row's own error handling
+                    batch["annotations"][i] = _rescaled(batch["annotations"][i], wh, new_wh)
             return {"image": rgb, "exif": json.dumps(tags), "decoded_wh": np.array(wh, np.int64)}
 
         outputs = {"image": PLACEHOLDER["image"], "exif": lambda: "{}", "decoded_wh": lambda: np.zeros(2, np.int64)}
         batch = map_rows(batch, outputs, one, "decode")
         batch["exif"] = batch["exif"].astype(object)
         del batch["image_bytes"]
-        if has_anns:
-            for i, img in enumerate(batch["image"]):
-                wh = (img.shape[1], img.shape[0]) if getattr(img, "ndim", 0) == 3 else None
-                src = tuple(int(v) for v in batch["decoded_wh"][i])
-                if wh is not None and src != wh and src[0] > 0 and batch["annotations"][i]:
-                    batch["annotations"][i] = _rescaled(batch["annotations"][i], src, wh)
         return batch
 
 
@@ -167,8 +165,11 @@ def _to_image_frame(text: str, meta: dict, wh: tuple[int, int], orientation: int
     index shards built before it was kept) are taken to annotate the upright image."""
     size = meta.get(COCO_SIZE)
     w0, h0 = size if isinstance(size, list) and len(size) == 2 else (None, None)
-    if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and v > 0 and v == int(v) for v in (w0, h0)):
-        return text  # no size stated (or not a size): nothing to check against
+    if not all(
+        isinstance(v, int) and not isinstance(v, bool) and v > 0 or isinstance(v, float) and v > 0 and v.is_integer()
+        for v in (w0, h0)
+    ):
+        return text  # no size stated (or not a size: NaN and infinity included): nothing to check against
     w0, h0 = int(w0), int(h0)
     if (w0, h0) == tuple(wh):
         return text
@@ -182,7 +183,8 @@ def _to_image_frame(text: str, meta: dict, wh: tuple[int, int], orientation: int
         return text
     if orientation in (5, 6, 7, 8) and (h0, w0) == wh:
         return json.dumps(orient_annotations(anns, (w0, h0), orientation))
-    if abs((w0 / h0) / (wh[0] / wh[1]) - 1) <= ASPECT_TOLERANCE:
+    # In exact fractions: a size of many digits (JSON allows any) overflows a float's division.
+    if abs(Fraction(w0 * wh[1], h0 * wh[0]) - 1) <= ASPECT_TOLERANCE:
         return _rescaled(text, (w0, h0), wh)
     raise RowError(
         f"the source gives this image as {w0}x{h0}, but the file decodes to {wh[0]}x{wh[1]}"

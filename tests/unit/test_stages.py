@@ -190,6 +190,94 @@ def test_annotations_for_another_image_size_are_scaled_or_refused():
     )
 
 
+BIG = 10**400  # JSON has integers of any length; float() of this one overflows
+
+
+def _hostile_annotations(h: int, w: int) -> list:
+    """One good annotation, then one each of the values that made decode's moves raise (QA)."""
+    return [
+        {"id": 1, "category_id": 1, "bbox": [0, 0, w / 2, h / 2], "segmentation": [[0, 0, w / 2, 0, w / 2, h / 2]]},
+        {"id": 2, "category_id": 1, "bbox": [0, 0, w / 2, h / 2], "area": BIG},  # kept: the lift never reads it
+        {"id": 3, "category_id": 1, "bbox": [0, 0, 10, 10], "segmentation": {"size": 5, "counts": [0, h * w]}},
+        {"id": 4, "category_id": 1, "bbox": [BIG, 0, 10, 10]},
+        {"id": 5, "category_id": 1, "bbox": [0, 0, 10, 10], "segmentation": [[BIG, 0, 10, 0, 10, 10]]},
+        {"id": 6, "category_id": 1, "bbox": [0, 0, 10, 10], "segmentation": {"size": [h, w], "counts": [BIG, 0]}},
+        {"id": 7, "category_id": 1, "bbox": [1e308, 1e308, 1e308, 1e308]},
+    ]
+
+
+def _assert_hostile_skipped(skipped: list[dict]) -> None:
+    reasons = {s["annotation"]: s["reason"] for s in skipped}
+    assert sorted(reasons) == [2, 3, 4, 5, 6], reasons
+    assert "no valid size" in reasons[2] and "counts must be integers" in reasons[5], reasons
+    assert not any(r.startswith("could not decode") for r in reasons.values()), reasons
+
+
+def test_bad_annotations_of_a_downscaled_image_are_skipped_and_the_image_lifts():
+    """QA: an `area` of 10**400, or an RLE `size` of 5, on an image that decode downscales raised
+    OverflowError / TypeError after the per-row error handling: the Ray task died, on every rerun.
+    The rescale runs in the row's guard now, and each bad annotation is skipped with its reason in
+    the scene's skipped_annotations; the image and the batch's other image lift."""
+    from operators.geometry import camera
+
+    anns = _hostile_annotations(400, 600)
+    b = _batch(image_bytes=[_png(np.zeros((400, 600, 3), np.uint8))] * 2, annotations=[json.dumps(anns)] * 2)
+    out = DecodeStage(resize_above_pixels=60_000)(b)
+    assert list(out["error"]) == ["", ""]
+    h, w = out["image"][0].shape[:2]
+    assert (w, h) == (300, 200)
+    out.update(
+        K=object_column([camera.K_from_fov(60, w, h)] * 2),
+        depth_metric=object_column([np.full((h, w), 2.0, np.float32)] * 2),
+        valid_metric=object_column([np.ones((h, w), bool)] * 2),
+        g_cam=object_column([np.array([0.0, 1.0, 0.0])] * 2),
+        gravity_method=object_column(["input"] * 2),
+    )
+    for _, scene, err in LiftStage().scenes(out):
+        assert err == ""
+        assert [o["annotation_id"] for o in scene["objects"]] == [1, 2]
+        np.testing.assert_allclose(scene["objects"][0]["bbox_xywh"], [0, 0, 150, 100])
+        _assert_hostile_skipped(scene["camera"]["skipped_annotations"])
+
+
+def test_bad_annotations_moved_to_the_image_frame_are_skipped_and_impossible_sizes_ignored():
+    """The same values moved because a COCO entry gives another size (640x480 for a 64x48 file:
+    scaled) or the stored size of an EXIF-turned photo failed the image as 'decode: unexpected
+    OverflowError' / 'TypeError' (QA); each is now one skipped annotation. An entry of infinite
+    width or height is no size (as NaN or -1 already were): ignored, as before a size was kept.
+    One of 400 digits is a size, of another aspect: the expected refusal, not an unexpected error."""
+    from operators.geometry.annotations import decode_instances
+
+    small = _jpeg(Image.fromarray(np.zeros((48, 64, 3), np.uint8)), quality=90)
+    turned = Image.fromarray(np.zeros((48, 64, 3), np.uint8))
+    exif = turned.getexif()
+    exif[0x0112] = 6
+    turned = _jpeg(turned, exif=exif.tobytes(), quality=90)  # stored 64x48, upright 48x64
+    inf = float("inf")
+    rows = [
+        (small, [640, 480], _hostile_annotations(480, 640)),
+        (turned, [64, 48], _hostile_annotations(48, 64)),
+        (small, [64, inf], _hostile_annotations(48, 64)),
+        (small, [inf, inf], _hostile_annotations(48, 64)),
+        (small, [BIG, 48], _hostile_annotations(48, 64)),
+    ]
+    b = _batch(
+        image_bytes=[r[0] for r in rows],
+        annotations=[json.dumps(r[2]) for r in rows],
+        meta=[json.dumps({"coco_wh": r[1]}) for r in rows],
+    )
+    out = DecodeStage()(b)
+    assert list(out["error"][:4]) == [""] * 4
+    assert out["error"][4].startswith(f"decode: the source gives this image as {BIG}x48, but the file decodes")
+    assert not is_unexpected(out["error"][4])
+    assert out["annotations"][2] == b["annotations"][2] and out["annotations"][3] == b["annotations"][3]
+    for i in range(4):
+        h, w = out["image"][i].shape[:2]
+        dec = decode_instances(json.loads(out["annotations"][i]), h, w)
+        assert [inst.ann_id for inst in dec.instances] == [1, 2], dec.skipped
+        _assert_hostile_skipped([{"annotation": k, "reason": r} for k, r in dec.skipped])
+
+
 @pytest.mark.parametrize("extra", [{}, {"FocalLengthIn35mmFilm": 35}])
 @pytest.mark.parametrize("resize", [None, 400_000])
 def test_exif_intrinsics_of_a_rotated_photo_are_those_of_the_upright_image(shared_data, extra, resize):
