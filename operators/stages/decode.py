@@ -28,6 +28,7 @@ def decode_image(data: bytes, max_pixels: int = DEFAULT_MAX_PIXELS) -> tuple[np.
         raise RowError("empty file (0 bytes)")
     try:
         from operators.backends.exif import read_exif_tags
+        from operators.geometry.exif import exif_orientation
 
         with _own_pixel_limit():  # Pillow checks the size when it opens a file, TIFF again when it loads
             im = Image.open(io.BytesIO(data))
@@ -36,7 +37,9 @@ def decode_image(data: bytes, max_pixels: int = DEFAULT_MAX_PIXELS) -> tuple[np.
                 raise RowError(f"image is {w}x{h} = {w * h} pixels, over the limit of {max_pixels}")
             tags = read_exif_tags(data)
             im.load()
-        orientation = int(tags.get("Orientation", 1) or 1)
+        # 1 unless 1..8, as the intrinsics read it, and as exif_transpose (which turns only for
+        # 2..8) applies it: a rational 0/0 (NaN) or 13/2 failed the image or was taken for 6.
+        orientation = exif_orientation(tags)
         im = ImageOps.exif_transpose(im)
         rgb = _to_rgb8(im)
     except RowError:

@@ -113,6 +113,25 @@ def test_decode_applies_exif_orientation():
     assert json.loads(out["exif"][0])["Orientation"] == 6
 
 
+@pytest.mark.parametrize("rational", [(0, 0), (13, 2)])
+def test_an_exif_orientation_that_is_no_integer_1_to_8_is_taken_for_1(rational):
+    """An Orientation stored as the rational 0/0 failed an image that decodes fine as 'corrupt or
+    truncated image (ValueError: cannot convert float NaN to integer)' (QA), and 13/2 was read as 6
+    while Pillow turned nothing, so annotations of the swapped size would have been turned. Both
+    are 1, as the EXIF intrinsics read them: the image decodes as stored."""
+    import struct
+
+    from operators.stages.decode import decode_image
+
+    # TIFF header, IFD0 with one RATIONAL (type 5) Orientation entry, its value after the IFD
+    tiff = b"II*\0" + struct.pack("<IHHHII", 8, 1, 0x0112, 5, 1, 26) + struct.pack("<III", 0, *rational)
+    data = _jpeg(Image.fromarray(np.zeros((48, 64, 3), np.uint8)), exif=b"Exif\0\0" + tiff)
+    rgb, orientation, _ = decode_image(data)
+    assert rgb.shape == (48, 64, 3) and orientation == 1
+    out = DecodeStage()(_batch(image_bytes=[data]))
+    assert out["error"][0] == "" and out["image"][0].shape == (48, 64, 3)
+
+
 @pytest.mark.parametrize("orientation", range(1, 9))
 def test_annotations_of_the_stored_pixels_turn_with_an_exif_rotated_image(orientation):
     """A COCO `images` entry gives the stored size (64x48); EXIF turns the photo upright. For the
