@@ -17,6 +17,7 @@ from operators.geometry.errors import GeometryError
 from operators.geometry.exif import NO_ROUTE, ExifIntrinsics, intrinsics_from_exif, orientation_transform
 
 EXIF_IFD = 0x8769  # pointer from IFD0 to the Exif sub-IFD (FocalLength, FocalPlane*, ...)
+ORIENTATION_TAG = 0x0112  # IFD0's Orientation, the one Pillow's exif_transpose applies
 
 
 class ExifReadError(ValueError):
@@ -55,10 +56,12 @@ def _tags_of(img: Image.Image) -> dict[str, float | int]:
     except (OSError, ValueError, SyntaxError, struct.error) as exc:
         raise ExifReadError(f"EXIF block cannot be parsed: {exc}") from exc
     out: dict[str, float | int] = {}
-    # Exif-IFD values win over IFD0 ones of the same name (the Exif IFD is where they belong).
+    # Exif-IFD values win over IFD0 ones of the same name (the Exif IFD is where they belong), but
+    # Orientation is IFD0's: that is the one Pillow's exif_transpose turns the image by, so one in
+    # the Exif IFD alone said 6 of an image decoded unturned (its K and annotations then turned).
     for table in (ifd0, sub):
         for tag_id, value in table.items():
-            if tag_id == EXIF_IFD:
+            if tag_id == EXIF_IFD or (table is sub and tag_id == ORIENTATION_TAG):
                 continue
             v = _scalar(value)
             if v is not None:

@@ -406,3 +406,26 @@ def test_orient_K_rejects_skew_under_transpose_and_bad_orientation():
         orient_K(K, (37, 23), 6)
     with pytest.raises(GeometryError, match="1..8"):
         orient_K(K, (37, 23), 9)
+
+
+def test_orientation_comes_from_ifd0_the_one_the_image_is_turned_by():
+    """An Orientation in the Exif sub-IFD alone said 6 while Pillow's exif_transpose (which reads
+    IFD0's) left the image as stored: K and annotations would have been turned for an unturned image."""
+    from operators.stages.decode import decode_image
+
+    def jpeg(ifd0: dict, sub: dict) -> bytes:
+        ex = Image.Exif()
+        ex.update(ifd0)
+        ex.get_ifd(0x8769).update(sub)
+        buf = io.BytesIO()
+        Image.new("RGB", (40, 20)).save(buf, "JPEG", exif=ex.tobytes())
+        return buf.getvalue()
+
+    only_sub = jpeg({}, {0x0112: 6, 0x920A: IFDRational(50, 1)})
+    assert "Orientation" not in read_exif_tags(only_sub) and read_exif_tags(only_sub)["FocalLength"] == 50.0
+    rgb, orientation, _ = decode_image(only_sub)
+    assert orientation == 1 and rgb.shape[:2] == (20, 40)
+    both = jpeg({0x0112: 6}, {0x0112: 1})
+    assert read_exif_tags(both)["Orientation"] == 6
+    rgb, orientation, _ = decode_image(both)
+    assert orientation == 6 and rgb.shape[:2] == (40, 20)  # turned, as the tag says
