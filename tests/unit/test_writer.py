@@ -155,6 +155,24 @@ def test_open_root_forms(tmp_path, monkeypatch):
         open_root("")
 
 
+def test_a_root_spelled_with_doubled_slashes_or_an_upper_case_scheme_is_the_same_root(s3_endpoint):
+    """`s3://bucket//out` wrote its commits where a listing of it never found them again (every
+    resume re-planned the whole source as done by another run, `status` said 0 done), and `S3://`
+    was 'Protocol not known' (QA)."""
+    import s3fs
+
+    from tests.conftest import s3_options
+
+    opts = s3_options(s3_endpoint)
+    s3fs.S3FileSystem(**opts).mkdir("doubled")
+    spelled = open_root("S3://doubled//out//run", opts)
+    assert spelled.url == "s3://doubled/out/run" and spelled.fs_root == "doubled/out/run"
+    spelled.write_bytes_atomic("_commits/a.parquet", b"x")
+    assert spelled.list("_commits") == ["_commits/a.parquet"]
+    assert open_root("s3://doubled/out/run", opts).list("_commits") == ["_commits/a.parquet"]
+    assert open_root("memory://m//n").fs_root == "/m/n" and open_root("file:///tmp//x").fs_root == "/tmp/x"
+
+
 def test_write_read_list_glob(root):
     assert root.list() == [] and not root.exists("a/b.bin")
     assert root.write_bytes_atomic("a/b.bin", b"one") == 3
