@@ -40,7 +40,7 @@ from pipeline.config import (
     config_hash,
     with_absolute_paths,
 )
-from pipeline.sources import SourceError, check_categories, default_dataset, load_source
+from pipeline.sources import SourceError, check_categories, default_dataset, load_source, max_file_bytes
 from pipeline.storage import open_root, without_secrets
 from pipeline.writer import (
     CATEGORIES_FILE,
@@ -107,10 +107,10 @@ def versions() -> dict:
 
 
 # ------------------------------------------------------------------ batch functions (on workers)
-def _fetch(batch: dict, storage_options: dict, base_dir: str | None = None) -> dict:
+def _fetch(batch: dict, storage_options: dict, base_dir: str | None, max_bytes: int) -> dict:
     from pipeline.sources import fetch_batch
 
-    return fetch_batch(batch, storage_options, base_dir)
+    return fetch_batch(batch, storage_options, base_dir, max_bytes)
 
 
 def _decode(batch: dict, max_pixels: int, resize_above_pixels: int | None) -> dict:
@@ -810,7 +810,8 @@ def build_dataset(cfg: RunConfig, plan: InputPlan, run_id: str = ""):
             ds = ds.limit(cfg.limit)
         ds = ds.repartition(target_num_rows_per_block=bs)
     steps: list = [
-        (_fetch, {"storage_options": so, "base_dir": os.getcwd()}),  # for an index's relative paths
+        # base_dir: for an index's relative paths; max_bytes: no file larger than an image decode accepts
+        (_fetch, {"storage_options": so, "base_dir": os.getcwd(), "max_bytes": max_file_bytes(cfg.decode.max_pixels)}),
         (_decode, {"max_pixels": cfg.decode.max_pixels, "resize_above_pixels": cfg.decode.resize_above_pixels}),
     ]
 

@@ -13,15 +13,18 @@ import csv
 import hashlib
 import io
 import json
+import os
 import posixpath
+import stat
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import PurePosixPath
 
 import fsspec
 import pyarrow as pa
+from fsspec.implementations.local import LocalFileSystem
 
-from pipeline.config import CocoSource, FolderSource, IndexSource, ManifestSource, Source
+from pipeline.config import CocoSource, DecodeConfig, FolderSource, IndexSource, ManifestSource, Source
 
 COCO_SIZE = "coco_wh"
 """Row meta key: [width, height] of the COCO `images` entry, the size its annotations were made
@@ -448,12 +451,43 @@ def load_source(src, storage_options: dict | None = None) -> SourceRows:
     raise SourceError(f"unsupported source type {type(src).__name__}")
 
 
-def fetch_batch(batch: dict, storage_options: dict | None = None, base_dir: str | None = None) -> dict:
+BYTES_PER_PIXEL = 8
+"""The most bytes a pixel of a real image or depth file takes, stored uncompressed: four channels of
+16 bits (an RGBA 16-bit TIFF), or a float64 depth map. Compressed photos take far less (a 100 MP
+JPEG: ~30 MB)."""
+
+HEADER_BYTES = 16 << 20
+"""Room for what a file holds besides its pixels (EXIF, ICC profiles, XMP, a thumbnail)."""
+
+
+def max_file_bytes(max_pixels: int) -> int:
+    """The size cap of one fetched file: an image of `decode.max_pixels` pixels stored uncompressed at
+    BYTES_PER_PIXEL, plus HEADER_BYTES (816 MiB at the default 100 MP). A larger file cannot be an
+    image decode accepts; it is refused before it is read, so that a symlink to /dev/zero or a
+    runaway file does not read until memory runs out."""
+    return max_pixels * BYTES_PER_PIXEL + HEADER_BYTES
+
+
+DEFAULT_MAX_FILE_BYTES = max_file_bytes(DecodeConfig.model_fields["max_pixels"].default)
+
+
+class Unreadable(OSError):
+    """A file fetch will not read: not a regular file, or over the size cap. Its message is the reason."""
+
+
+def fetch_batch(
+    batch: dict,
+    storage_options: dict | None = None,
+    base_dir: str | None = None,
+    max_bytes: int = DEFAULT_MAX_FILE_BYTES,
+) -> dict:
     """Read each row's image (and files named in its meta) into `*_bytes` columns.
 
     A missing or unreadable file becomes the row's error; the batch goes on. base_dir: where a
     relative local path is read from (the driver's working directory; an index built with a
     relative `--images` holds such paths, and the workers' working directory is not the driver's).
+    max_bytes: the most one file may hold (max_file_bytes of the run's decode.max_pixels); a local
+    file that is not a regular file (a FIFO, a device, a socket) fails its row unread.
     """
     import numpy as np
 
@@ -474,11 +508,13 @@ def fetch_batch(batch: dict, storage_options: dict | None = None, base_dir: str 
         if isinstance(exact, str) and _text(exact) == uri:
             uri = exact
         try:
-            image_bytes[i] = _read(uri, storage_options, filesystems, base_dir)
+            image_bytes[i] = _read(uri, storage_options, filesystems, base_dir, max_bytes)
             for c in FILE_COLUMNS:
                 if isinstance(meta.get(c), str):
                     uri = meta[c]
-                    extra[c][i] = _read(uri, storage_options, filesystems, base_dir)
+                    extra[c][i] = _read(uri, storage_options, filesystems, base_dir, max_bytes)
+        except Unreadable as e:
+            errors[i] = f"fetch: {e}"
         except FileNotFoundError as e:
             errors[i] = f"fetch: missing file {e.filename or e}"
         except (PermissionError, IsADirectoryError) as e:
@@ -495,8 +531,59 @@ def fetch_batch(batch: dict, storage_options: dict | None = None, base_dir: str 
     return batch
 
 
-def _read(uri: str, storage_options: dict | None, cache: dict | None = None, base_dir: str | None = None) -> bytes:
+_NOT_REGULAR = {
+    stat.S_IFIFO: "a FIFO",
+    stat.S_IFCHR: "a character device",
+    stat.S_IFBLK: "a block device",
+    stat.S_IFSOCK: "a socket",
+    stat.S_IFDIR: "a folder",
+}
+
+
+def _read(
+    uri: str,
+    storage_options: dict | None,
+    cache: dict | None = None,
+    base_dir: str | None = None,
+    max_bytes: int = DEFAULT_MAX_FILE_BYTES,
+) -> bytes:
     if base_dir and "://" not in uri and not uri.startswith(("/", "~")):
         uri = posixpath.join(base_dir, uri)
-    with _open(uri, storage_options, cache) as f:
-        return f.read()
+    fs, path = _fs_path(uri, storage_options, cache)
+    if isinstance(fs, LocalFileSystem):
+        return _read_local(uri, path, max_bytes)
+    with fs.open(path, "rb") as f:
+        size = getattr(f, "size", None)
+        if isinstance(size, int) and size > max_bytes:
+            raise Unreadable(_too_large(uri, size, max_bytes))
+        data = f.read(max_bytes + 1)
+    if len(data) > max_bytes:
+        raise Unreadable(_too_large(uri, None, max_bytes))
+    return data
+
+
+def _read_local(uri: str, path: str, max_bytes: int) -> bytes:
+    """A local file's bytes, if it is a regular file of at most max_bytes. Opening a FIFO the plain way
+    waits for a writer, for ever (a FIFO named x.jpg stalled the run); O_NONBLOCK opens it at once, and
+    fstat then tells what was opened (a symlink followed), before anything is read."""
+    fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0))
+    with os.fdopen(fd, "rb") as f:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            kind = _NOT_REGULAR.get(stat.S_IFMT(st.st_mode), "not a regular file")
+            raise Unreadable(f"unreadable file {uri} ({kind}, not a regular file)")
+        if st.st_size > max_bytes:
+            raise Unreadable(_too_large(uri, st.st_size, max_bytes))
+        data = f.read(max_bytes + 1)  # bounded even if the file grows meanwhile
+    if len(data) > max_bytes:
+        raise Unreadable(_too_large(uri, None, max_bytes))
+    return data
+
+
+def _too_large(uri: str, size: int | None, max_bytes: int) -> str:
+    held = f"{size:,} bytes" if size is not None else "more"
+    return (
+        f"file {uri} is too large to be an image: {held}, over the {max_bytes:,} bytes a file may hold "
+        f"(decode.max_pixels × {BYTES_PER_PIXEL} bytes + {HEADER_BYTES >> 20} MiB; raise decode.max_pixels "
+        "if it is a real image)"
+    )

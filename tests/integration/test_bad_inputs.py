@@ -7,6 +7,7 @@ new attempt on them unless --retry-failed is given."""
 import io
 import json
 import math
+import os
 import zlib
 
 import numpy as np
@@ -75,8 +76,10 @@ def corpus(tmp_path):
         (images / name).write_bytes(make())
         entries.append({"id": len(entries) + 1, "file_name": name, "width": 64, "height": 48})
     (images / "dir.jpg").mkdir()  # a path that cannot be read as a file
+    os.mkfifo(images / "fifo.jpg")  # opened the plain way, it blocked its batch for ever (the run stalled)
     hostile = {
         "dir.jpg": "unreadable file",
+        "fifo.jpg": "images/fifo.jpg (a FIFO, not a regular file)",
         "missing.jpg": "missing file",
         "../../etc/passwd": "escapes the image root",
         "/etc/hostname": "escapes the image root",
@@ -101,7 +104,7 @@ def corpus(tmp_path):
         name = e["file_name"]
         reason = BAD[name][1] if name in BAD else hostile.get(name)
         expected[f"instances/{e['id']}"] = reason
-    expected["instances/1#dup17"] = "appears more than once"
+    expected[f"instances/1#dup{len(entries) - 1}"] = "appears more than once"  # its row number
     return tmp_path, expected
 
 
@@ -121,7 +124,7 @@ def test_bad_input_corpus(ray_local, corpus):
             "gravity": {"backend": "input", "options": {"value": [0, 1, 0]}},
         },
         "output": str(out),
-        "ray": {"rows_per_block": 4},
+        "ray": {"rows_per_block": 4, "stall_timeout_s": 120},  # a fetch that blocks fails the test, not hangs it
     }
     f = root_dir / "run.yaml"
     f.write_text(yaml.safe_dump(cfg))

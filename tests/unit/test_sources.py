@@ -315,3 +315,63 @@ def test_coco_undecodable_json_is_a_source_error(text, message, tmp_path):
     (tmp_path / "ds.json").write_bytes(text)
     with pytest.raises(SourceError, match=message):
         coco_rows(CocoSource(annotations=str(tmp_path / "ds.json"), images="/r"))
+
+
+def _fetch_within(table, seconds: float = 10.0, **kw):
+    """fetch_batch of `table`'s rows in a thread; fails the test if it is still reading after `seconds`
+    (a FIFO it opened the blocking way is then given a writer, so that the thread ends)."""
+    import threading
+
+    rows = table.to_pylist()
+    out: dict = {}
+    t = threading.Thread(target=lambda: out.update(fetch_batch({k: [r[k] for r in rows] for k in rows[0]}, **kw)))
+    t.start()
+    t.join(seconds)
+    if t.is_alive():
+        for r in rows:
+            if r["uri"].endswith("fifo.jpg"):
+                with open(r["uri"], "wb"):
+                    pass
+        t.join()
+        pytest.fail(f"fetch_batch still reading after {seconds} s")
+    return out
+
+
+def test_fifos_and_devices_in_a_folder_fail_their_row_unread(tmp_path):
+    """A FIFO named x.jpg blocked its batch's fetch for ever (the run stalled, its good images never
+    committed); a symlink to /dev/zero read until memory ran out. Neither is read, each says why."""
+    import os
+
+    (tmp_path / "good.jpg").write_bytes(b"good")
+    os.mkfifo(tmp_path / "fifo.jpg")
+    (tmp_path / "null.jpg").symlink_to("/dev/null")  # a device, as /dev/zero is (which the old code read for ever)
+    t = folder_rows(FolderSource(path=str(tmp_path), dataset="ds")).table
+    out = _fetch_within(t)
+    assert list(out["image_id"]) == ["ds/fifo.jpg", "ds/good.jpg", "ds/null.jpg"]
+    assert list(out["image_bytes"]) == [b"", b"good", b""]
+    assert out["error"][0] == f"fetch: unreadable file {tmp_path}/fifo.jpg (a FIFO, not a regular file)"
+    assert out["error"][1] == ""
+    assert out["error"][2] == f"fetch: unreadable file {tmp_path}/null.jpg (a character device, not a regular file)"
+
+
+def test_a_file_over_the_size_cap_fails_its_row_unread(tmp_path):
+    from pipeline.sources import DEFAULT_MAX_FILE_BYTES, max_file_bytes
+
+    # The cap fits a 100 MP image stored uncompressed at 16-bit RGBA (or a float64 depth map), plus headers.
+    assert DEFAULT_MAX_FILE_BYTES == max_file_bytes(100_000_000) == 800_000_000 + (16 << 20)
+    with open(tmp_path / "huge.jpg", "wb") as f:
+        f.truncate(DEFAULT_MAX_FILE_BYTES + 1)  # sparse: no disk used
+    (tmp_path / "small.jpg").write_bytes(b"x" * 1000)
+    fs = fsspec.filesystem("memory")
+    fs.pipe("/capped/big.jpg", b"y" * 1001)
+    fs.pipe("/capped/small.jpg", b"y" * 1000)
+    t = folder_rows(FolderSource(path=str(tmp_path), dataset="ds")).table
+    out = _fetch_within(t)
+    assert out["error"][0].startswith(f"fetch: file {tmp_path}/huge.jpg is too large to be an image: 816,777,217 bytes")
+    assert "raise decode.max_pixels" in out["error"][0] and out["image_bytes"][0] == b""
+    assert out["error"][1] == "" and out["image_bytes"][1] == b"x" * 1000
+    small = _fetch_within(t, max_bytes=999)
+    assert "small.jpg is too large to be an image: 1,000 bytes, over the 999 bytes" in small["error"][1]
+    mem = _fetch_within(folder_rows(FolderSource(path="memory://capped", dataset="m")).table, max_bytes=1000)
+    assert "big.jpg is too large" in mem["error"][0] and list(mem["error"][1:]) == [""]
+    assert list(mem["image_bytes"]) == [b"", b"y" * 1000]
