@@ -449,6 +449,7 @@ class InputPlan:
     skip: set = field(default_factory=set)
     forced: bool = False  # --force-config continues a root started with another config
     cfg: RunConfig | None = None  # the config the rows were made with: every local path absolute
+    notes: list[str] = field(default_factory=list)  # the source's (SourceRows.notes), for the run to warn of
 
 
 def plan_input(cfg: RunConfig, retry_failed: bool, force_config: bool) -> InputPlan:
@@ -639,7 +640,7 @@ def check_images_root(field_name: str, images: str, storage_options: dict | None
 
 
 def _plan_table(cfg: RunConfig, state, retry_failed: bool, h: str) -> InputPlan:
-    src = load_source(cfg.source, cfg.storage_options)
+    src = load_source(cfg.source, cfg.storage_options, cfg.output)
     table = src.table
     _check_whole_source(cfg, table)
     _check_category_table(
@@ -659,7 +660,7 @@ def _plan_table(cfg: RunConfig, state, retry_failed: bool, h: str) -> InputPlan:
     if retry_failed and state.failed:
         pending = set(table["image_id"].to_pylist())
         attempts = {k: v for k, v in state.attempts.items() if k in pending}
-    return InputPlan(table, [], table.num_rows, summary, attempts, src.categories)
+    return InputPlan(table, [], table.num_rows, summary, attempts, src.categories, notes=src.notes)
 
 
 def _plan_index(cfg: RunConfig, state, retry_failed: bool, h: str) -> InputPlan:
@@ -875,7 +876,8 @@ def run(
     warn: Callable[[str], None] | None = None,
 ) -> RunSummary:
     """Lift every not-yet-committed image of the config's source; returns the run's summary.
-    warn: told of anything the user should know before the run goes on (another live run)."""
+    warn: told of anything the user should know before the run goes on (another live run, source
+    entries left out)."""
     t0 = time.time()
     problems = column_problems(cfg)
     if problems:
@@ -888,6 +890,9 @@ def run(
     plan = plan_input(cfg, retry_failed, force_config)
     cfg = plan.cfg  # as the rows: the workers get absolute paths only
     summary = plan.summary
+    for note in plan.notes:  # what the source left out, which no row records
+        if warn is not None:
+            warn(note)
     if plan.n_todo == 0:
         # A run killed in its end-of-run compaction left the markers of a finished root: fold them
         # now, or no later run would (each would have nothing to do).
@@ -1321,7 +1326,7 @@ def status(output: str, storage_options: dict | None = None) -> dict:
         # (an options key it now checks), which say nothing about how many images there are.
         conf = run_json["config"]
         source = TypeAdapter(Source).validate_python(conf["source"])
-        total = _source_total(source, storage_options or conf.get("storage_options") or {})
+        total = _source_total(source, storage_options or conf.get("storage_options") or {}, conf.get("output"))
         out["total"] = total
         out["remaining"] = max(0, total - len(state.done) - len(state.failed))
     except (ValueError, OSError, KeyError, TypeError) as e:
@@ -1361,7 +1366,7 @@ RATE_GAP_S = 600.0
 """A pause between commits longer than this separates two runs of a root (`status`'s rate)."""
 
 
-def _source_total(src, storage_options: dict | None) -> int:
+def _source_total(src, storage_options: dict | None, output: str | None = None) -> int:
     """How many rows the source gives, without building them where that is costly: an index's
     index.json holds the count, a COCO JSON is counted streaming (json.load of COCO-scale files
     takes GBs and a while)."""
@@ -1376,7 +1381,7 @@ def _source_total(src, storage_options: dict | None) -> int:
             return count_images(src.annotations, storage_options)
         except SourceError:  # not strict JSON (NaN, say), which json.load, as the run does, reads
             pass
-    return load_source(src, storage_options).table.num_rows
+    return load_source(src, storage_options, output).table.num_rows
 
 
 def _ok_commit_times(table: pa.Table | None) -> np.ndarray:

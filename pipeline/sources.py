@@ -64,6 +64,9 @@ class SourceError(ValueError):
 class SourceRows:
     table: pa.Table
     categories: list[dict] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
+    """What the user should know of the source that no row records (entries left out, say); the run
+    prints each before it starts."""
 
 
 def _join(base: str, rel: str) -> str:
@@ -160,22 +163,35 @@ def dup_numbers(dups: dict[int, str], ids) -> dict[int, int]:
     return out
 
 
-def folder_rows(src: FolderSource, storage_options: dict | None = None) -> SourceRows:
+def folder_rows(src: FolderSource, storage_options: dict | None = None, output: str | None = None) -> SourceRows:
+    """Every file of the folder with one of the extensions. output: the run's output root; when it lies
+    inside the folder, its files are left out (with a note): they are the run's own scenes, which each
+    rerun would otherwise lift again as new photos (`output: imgs/out` beside photos in `imgs`)."""
     fs, root = _fs_path(src.path, storage_options)
     if not fs.isdir(root):
         raise SourceError(f"source.path {src.path!r} is not a folder")
     exts = tuple(e.lower() for e in src.extensions)
     dataset = _dataset_name(src.dataset, src.path)
-    rows = []
+    inner = _output_inside(src.path, root, output, storage_options)
+    rows, n_inner = [], 0
     for full in sorted(fs.find(root)):
         if not full.lower().endswith(exts):
             continue
         rel = posixpath.relpath(full, root.rstrip("/") or "/")
+        if inner is not None and (rel + "/").startswith(inner + "/"):
+            n_inner += 1
+            continue
         text = _text(rel)
         row = {"image_id": f"{dataset}/{text}", "uri": _join(src.path, text), "dataset": dataset}
         if text != rel:  # a name that is not UTF-8: read it by its own bytes
             row["meta"] = json.dumps({EXACT_URI: _join(src.path, rel)})
         rows.append(row)
+    notes = []
+    if inner is not None:
+        notes.append(
+            f"note: the output root {output} lies inside source.path {src.path}: its files are not lifted as photos"
+            + (f" ({n_inner} left out)" if n_inner else "")
+        )
     counts = Counter(r["image_id"] for r in rows)
     for r in rows:
         if r.get("meta") and counts[r["image_id"]] > 1:  # its %-escaped id is another file's id too
@@ -185,7 +201,29 @@ def folder_rows(src: FolderSource, storage_options: dict | None = None) -> Sourc
                 f"source: file name {r['uri']!r} is not UTF-8 (%XX: its undecodable bytes) and its id "
                 "would be another file's; rename it"
             )
-    return SourceRows(_table(rows))
+    return SourceRows(_table(rows), notes=notes)
+
+
+def _output_inside(path: str, root: str, output: str | None, storage_options: dict | None) -> str | None:
+    """Where the output root lies inside the folder source `path` (`root`: its filesystem path), as a
+    path relative to it; None when it lies elsewhere. Paths are compared as written (made absolute):
+    an output reached through a symlink is not recognised. SourceError when the output root is the
+    folder itself: its photos and its scenes would be one tree."""
+    if not output:
+        return None
+    out_fs, out_path = _fs_path(output, storage_options)
+    fs, _ = _fs_path(path, storage_options)
+    if out_fs.protocol != fs.protocol:
+        return None
+    if isinstance(fs, LocalFileSystem):
+        root, out_path = os.path.abspath(root), os.path.abspath(out_path)
+    rel = posixpath.relpath(out_path.rstrip("/") or "/", root.rstrip("/") or "/")
+    if rel == ".":
+        raise SourceError(
+            f"output {output!r} is the folder source.path {path!r} itself: the run would lift its own scenes; "
+            "choose an output root outside it (or a subfolder, which the source leaves out)"
+        )
+    return None if rel == ".." or rel.startswith("../") else rel
 
 
 def coco_rows(src: CocoSource, storage_options: dict | None = None) -> SourceRows:
@@ -436,10 +474,10 @@ def check_categories(items, where: str) -> list[dict]:
     return categories
 
 
-def load_source(src, storage_options: dict | None = None) -> SourceRows:
-    """Rows for any configured source."""
+def load_source(src, storage_options: dict | None = None, output: str | None = None) -> SourceRows:
+    """Rows for any configured source. output: the run's output root, which a folder source leaves out."""
     if isinstance(src, FolderSource):
-        return folder_rows(src, storage_options)
+        return folder_rows(src, storage_options, output)
     if isinstance(src, CocoSource):
         return coco_rows(src, storage_options)
     if isinstance(src, ManifestSource):

@@ -733,3 +733,17 @@ def test_a_sigterm_in_ray_s_start_is_an_interruption_and_a_stall_is_journaled_as
     monkeypatch.setattr(runner, "init_ray", lambda cfg, address=None: (_ for _ in ()).throw(SystemExit(3)))
     with pytest.raises(SystemExit):  # any other exit is not ours to reinterpret
         runner.run(RunConfig.model_validate(demo), progress=False)
+
+
+def test_a_folder_source_s_output_root_inside_it_is_not_lifted(tmp_path):
+    (tmp_path / "imgs" / "out" / "scenes" / "x").mkdir(parents=True)
+    (tmp_path / "imgs" / "a.jpg").write_bytes(b"img")
+    (tmp_path / "imgs" / "out" / "scenes" / "x" / "depth.png").write_bytes(b"scene")
+    cfg = {
+        "source": {"type": "folder", "path": str(tmp_path / "imgs")},
+        "stages": {"intrinsics": {"backend": "default_fov"}, "metric_depth": {"backend": "fake"}},
+        "output": str(tmp_path / "imgs" / "out"),
+    }
+    plan = runner.plan_input(RunConfig.model_validate(cfg), False, False)
+    assert plan.table["image_id"].to_pylist() == ["imgs/a.jpg"] and "lies inside source.path" in plan.notes[0]
+    assert runner.status(str(tmp_path / "imgs" / "out"))["total"] == 1

@@ -375,3 +375,31 @@ def test_a_file_over_the_size_cap_fails_its_row_unread(tmp_path):
     mem = _fetch_within(folder_rows(FolderSource(path="memory://capped", dataset="m")).table, max_bytes=1000)
     assert "big.jpg is too large" in mem["error"][0] and list(mem["error"][1:]) == [""]
     assert list(mem["image_bytes"]) == [b"", b"y" * 1000]
+
+
+def test_a_folder_source_leaves_out_an_output_root_inside_it(tmp_path):
+    """`source.path: imgs` with `output: imgs/out` lifted its own scenes on every rerun (2, 4, 6 images:
+    `imgs/out/scenes/.../depth.png`). The output root's files are no photos: left out, with a note."""
+    for name in ("a.jpg", "sub/b.jpg", "out/scenes/x/depth.png", "outer/c.jpg", "out.jpg"):
+        (tmp_path / name).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / name).write_bytes(b"img")
+    src = FolderSource(path=str(tmp_path), dataset="ds")
+    rows = folder_rows(src, output=str(tmp_path / "out"))
+    assert [r["image_id"] for r in rows.table.to_pylist()] == [
+        "ds/a.jpg",
+        "ds/out.jpg",
+        "ds/outer/c.jpg",
+        "ds/sub/b.jpg",
+    ]
+    note = f"note: the output root {tmp_path}/out lies inside source.path {tmp_path}: its files are not lifted"
+    assert rows.notes == [note + " as photos (1 left out)"]
+    for elsewhere in (str(tmp_path.parent / "out"), "memory://out", None):  # outside it: every file, no note
+        rows = folder_rows(src, output=elsewhere)
+        assert rows.table.num_rows == 5 and rows.notes == []
+    with pytest.raises(SourceError, match="is the folder source.path .* itself"):
+        folder_rows(src, output=str(tmp_path) + "/")
+    fs = fsspec.filesystem("memory")
+    fs.pipe("/bkt/imgs/a.jpg", b"1")
+    fs.pipe("/bkt/imgs/run/scenes/x/depth.png", b"2")
+    rows = folder_rows(FolderSource(path="memory://bkt/imgs"), output="memory://bkt/imgs/run")
+    assert [r["image_id"] for r in rows.table.to_pylist()] == ["imgs/a.jpg"] and len(rows.notes) == 1
