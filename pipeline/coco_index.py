@@ -276,9 +276,7 @@ def index_rows(index_dir: str, storage_options: dict | None = None) -> SourceRow
         tables.append(t)
     table = pa.concat_tables(tables) if tables else ROW_SCHEMA.empty_table()
     categories = check_categories(json.loads(root.read_bytes("categories.json")), f"{index_dir}/categories.json")
-    rows = SourceRows(table, categories)
-    rows.orphan_annotations = index["counts"]["orphan_annotations"]  # type: ignore[attr-defined]
-    return rows
+    return SourceRows(table, categories, index["counts"]["orphan_annotations"])
 
 
 def source_fingerprint(path: str, storage_options: dict | None = None) -> dict:

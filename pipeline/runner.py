@@ -681,15 +681,23 @@ def _plan_index(cfg: RunConfig, state, retry_failed: bool, h: str) -> InputPlan:
     attempts = {k: v for k, v in state.attempts.items() if k in state.failed} if retry_failed else {}
     root = open_root(cfg.source.path, so)
     categories = check_categories(json.loads(root.read_bytes("categories.json")), f"{cfg.source.path}/categories.json")
-    images_root = read_coco_index(cfg.source.path, so).get("images_root")
+    index = read_coco_index(cfg.source.path, so)
+    images_root = index.get("images_root")
     if images_root:
         check_images_root(f"the index's images_root ({cfg.source.path}/index.json)", images_root, so)
+    orphans = int(index.get("counts", {}).get("orphan_annotations") or 0)
+    notes = []
+    if orphans:
+        notes.append(
+            f"note: source.path ({cfg.source.path}): {orphans} annotation(s) of the COCO JSON it was built from "
+            "name an image_id that no image has; they belong to no image and are not used"
+        )
 
     def n_annotated() -> int:  # index.json counts each shard's annotations (attached ones; orphans are not)
         return sum(int(s.get("annotations") or 0) for s in read_coco_index(cfg.source.path, so)["shards"])
 
     _check_category_table(cfg, n_annotated, "annotation(s) are attached to its images", categories)
-    return InputPlan(None, shards, todo, summary, attempts, categories, skip)
+    return InputPlan(None, shards, todo, summary, attempts, categories, skip, notes=notes)
 
 
 def _read_parquet(path: str, storage_options: dict | None, columns: list[str] | None = None) -> pa.Table:

@@ -64,6 +64,7 @@ class SourceError(ValueError):
 class SourceRows:
     table: pa.Table
     categories: list[dict] = field(default_factory=list)
+    orphan_annotations: int = 0  # COCO annotations whose image_id names no image
     notes: list[str] = field(default_factory=list)
     """What the user should know of the source that no row records (entries left out, say); the run
     prints each before it starts."""
@@ -245,6 +246,7 @@ def coco_rows(src: CocoSource, storage_options: dict | None = None) -> SourceRow
     # which streams only the items of top-level arrays.
     categories = check_categories(_list_or_empty(data.get("categories")), f"source.annotations ({src.annotations})")
     images = [img for img in data["images"] if isinstance(img, dict) and "id" in img]
+    notes = _left_out_images(data["images"], src.annotations) if len(images) < len(data["images"]) else []
     texts = [f"{img['id']}" for img in images]  # what each row's image_id is made of
     image_ids: set = set()
     for img in images:
@@ -253,9 +255,10 @@ def coco_rows(src: CocoSource, storage_options: dict | None = None) -> SourceRow
         except TypeError:  # unhashable (a list as id): its row has no annotations, as in the index
             pass
     by_image: dict = {}
-    orphans = 0
-    for ann in _list_or_empty(data.get("annotations")):
+    orphans, first_orphan, not_objects = 0, None, 0
+    for n, ann in enumerate(_list_or_empty(data.get("annotations"))):
         if not isinstance(ann, dict):
+            not_objects += 1
             continue
         iid = ann.get("image_id")
         try:
@@ -266,6 +269,16 @@ def coco_rows(src: CocoSource, storage_options: dict | None = None) -> SourceRow
             by_image.setdefault(iid, []).append(ann)
         else:
             orphans += 1
+            first_orphan = (n, iid) if first_orphan is None else first_orphan
+    where = f"source.annotations ({src.annotations})"
+    if orphans:
+        n, iid = first_orphan
+        notes.append(
+            f"note: {where}: {orphans} annotation(s) name an image_id that no image has (the first: "
+            f"annotations[{n}], image_id {repr(iid)[:80]}); they belong to no image and are not used"
+        )
+    if not_objects:
+        notes.append(f"note: {where}: {not_objects} `annotations` entries are not objects and are not used")
     first_row: dict[str, int] = {}
     dups: dict[int, str] = {}
     for n, text in enumerate(texts):
@@ -298,9 +311,24 @@ def coco_rows(src: CocoSource, storage_options: dict | None = None) -> SourceRow
         row["annotations"] = json.dumps(anns)
         row["meta"] = json.dumps(meta, default=_json_cell)
         rows.append(row)
-    out = SourceRows(_table(rows), categories)
-    out.orphan_annotations = orphans  # type: ignore[attr-defined]
-    return out
+    return SourceRows(_table(rows), categories, orphans, notes)
+
+
+def _left_out_images(entries: list, path: str) -> list[str]:
+    """The note on the `images` entries that give no row (not an object, or no `id`): which and how many."""
+    no_id = [n for n, e in enumerate(entries) if isinstance(e, dict) and "id" not in e]
+    not_dict = [n for n, e in enumerate(entries) if not isinstance(e, dict)]
+
+    def first(ns: list[int]) -> str:
+        return ", ".join(f"images[{n}]" for n in ns[:3]) + (", ..." if len(ns) > 3 else "")
+
+    parts = [f"{len(no_id)} without an `id` ({first(no_id)})"] if no_id else []
+    parts += [f"{len(not_dict)} not an object ({first(not_dict)})"] if not_dict else []
+    n = len(no_id) + len(not_dict)
+    return [
+        f"note: source.annotations ({path}): {n} of its {len(entries)} `images` entries give no image: "
+        + "; ".join(parts)
+    ]
 
 
 def _read_manifest(path: str, storage_options: dict | None) -> list[dict]:

@@ -735,6 +735,31 @@ def test_a_sigterm_in_ray_s_start_is_an_interruption_and_a_stall_is_journaled_as
         runner.run(RunConfig.model_validate(demo), progress=False)
 
 
+def test_a_run_tells_what_the_source_could_not_use(tmp_path):
+    """COCO `images` entries without an `id` or that are no object, and annotations whose image_id
+    matches no image, were left out with no word from `lift3d run` (`lift3d index` counted the
+    orphans). The run warns of them, also when nothing is left to do."""
+    (tmp_path / "imgs").mkdir()
+    images = [{"id": 1, "file_name": "a.jpg"}, {"file_name": "b.jpg"}, "c.jpg"]
+    coco = {"images": images, "annotations": [{"id": 1, "image_id": "1", "bbox": [0, 0, 1, 1]}], "categories": []}
+    (tmp_path / "c.json").write_text(json.dumps(coco))
+    cfg = RunConfig.model_validate(
+        {
+            "source": {"type": "coco", "annotations": str(tmp_path / "c.json"), "images": str(tmp_path / "imgs")},
+            "stages": {"intrinsics": {"backend": "default_fov"}, "metric_depth": {"backend": "crashtest"}},
+            "output": str(tmp_path / "out"),
+        }
+    )
+    plan = runner.plan_input(cfg, False, False)
+    assert plan.n_todo == 1 and len(plan.notes) == 2
+    CommitLog(open_root(str(tmp_path / "out"))).commit(batch_key(["c/1"]), [{"image_id": "c/1", "status": "ok"}])
+    told: list[str] = []
+    summary = runner.run(cfg, warn=told.append)  # nothing to do: no Ray starts
+    assert summary.total == 1 and told == plan.notes
+    assert "2 of its 3 `images` entries give no image: 1 without an `id` (images[1]); 1 not an object" in told[0]
+    assert "1 annotation(s) name an image_id that no image has (the first: annotations[0], image_id '1')" in told[1]
+
+
 def test_a_folder_source_s_output_root_inside_it_is_not_lifted(tmp_path):
     (tmp_path / "imgs" / "out" / "scenes" / "x").mkdir(parents=True)
     (tmp_path / "imgs" / "a.jpg").write_bytes(b"img")

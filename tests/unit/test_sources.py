@@ -403,3 +403,21 @@ def test_a_folder_source_leaves_out_an_output_root_inside_it(tmp_path):
     fs.pipe("/bkt/imgs/run/scenes/x/depth.png", b"2")
     rows = folder_rows(FolderSource(path="memory://bkt/imgs"), output="memory://bkt/imgs/run")
     assert [r["image_id"] for r in rows.table.to_pylist()] == ["imgs/a.jpg"] and len(rows.notes) == 1
+
+
+def test_coco_entries_that_give_no_image_and_orphan_annotations_are_noted(tmp_path):
+    """Entries without an `id` or that are no object were dropped with no word ("of 30 in the source"
+    for 33 entries), and `lift3d run` never told of annotations whose image_id matched no image."""
+    images = [{"id": 1, "file_name": "a.jpg"}, {"file_name": "b.jpg"}, "c.jpg", None, {"id": 2, "file_name": "d.jpg"}]
+    anns = [{"id": 1, "image_id": 1}, {"id": 2, "image_id": "1"}, {"id": 3, "image_id": 7}, "junk"]
+    src = _coco(tmp_path, {"images": images, "annotations": anns})
+    where = f"source.annotations ({tmp_path}/ds.json)"
+    assert src.table.num_rows == 2 and src.orphan_annotations == 2
+    assert src.notes == [
+        f"note: {where}: 3 of its 5 `images` entries give no image: 1 without an `id` (images[1]); "
+        "2 not an object (images[2], images[3])",
+        f"note: {where}: 2 annotation(s) name an image_id that no image has (the first: annotations[1], "
+        "image_id '1'); they belong to no image and are not used",
+        f"note: {where}: 1 `annotations` entries are not objects and are not used",
+    ]
+    assert _coco(tmp_path, {"images": images[:1], "annotations": anns[:1]}).notes == []
