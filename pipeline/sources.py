@@ -341,7 +341,11 @@ def _read_manifest(path: str, storage_options: dict | None) -> list[dict]:
     if low.endswith(".parquet"):
         import pyarrow.parquet as pq
 
-        return pq.read_table(io.BytesIO(raw)).to_pylist()
+        table = pq.read_table(io.BytesIO(raw))
+        problem = _image_column_problem(table)
+        if problem:
+            raise SourceError(f"source.path: {path}: {problem}")
+        return table.to_pylist()
     try:
         text = raw.decode("utf-8-sig")  # a leading BOM (Excel's "CSV UTF-8") is not part of the header
     except UnicodeDecodeError as e:
@@ -391,8 +395,8 @@ def manifest_rows(src: ManifestSource, storage_options: dict | None = None) -> S
     # `#row` id that a real row uses) becomes `<id>#dup<N>`, N chosen so no row's id is reused.
     ids: list[str | None] = []
     for rec in recs:
-        has_image = isinstance(rec, dict) and rec.get("image")
-        ids.append(str(rec.get("image_id") or f"{dataset}/{rec['image']!s}") if has_image else None)
+        has_image = isinstance(rec, dict) and isinstance(rec.get("image"), str) and rec["image"]
+        ids.append(str(rec.get("image_id") or f"{dataset}/{rec['image']}") if has_image else None)
     real = {iid for iid in ids if iid is not None}
     first: set[str] = set()
     dups: dict[int, str] = {}
@@ -409,9 +413,10 @@ def manifest_rows(src: ManifestSource, storage_options: dict | None = None) -> S
     for n, rec in enumerate(recs):
         if ids[n] is None:
             iid = f"{dataset}/#row{n}" + (f"#dup{dup_number[n]}" if n in dup_number else "")
-            rows.append({"image_id": iid, "dataset": dataset, "error": "source: row has no `image`"})
+            error = _image_problem(rec.get("image") if isinstance(rec, dict) else None)
+            rows.append({"image_id": iid, "dataset": dataset, "error": error})
             continue
-        image = str(rec["image"])
+        image = rec["image"]
         iid = ids[n]
         row = {"image_id": iid, "dataset": dataset, "uri": _join(base, image)}
         if n in dup_number:
@@ -446,6 +451,53 @@ def manifest_rows(src: ManifestSource, storage_options: dict | None = None) -> S
     return SourceRows(_table(rows), categories)
 
 
+def _image_problem(value) -> str:
+    """The error of a manifest row whose `image` is no path: missing, or not a string."""
+    if not value:
+        return "source: row has no `image`"
+    if isinstance(value, (bytes, bytearray, memoryview)):
+        got = "bytes"
+    elif isinstance(value, dict):
+        got = f"an object with keys {', '.join(map(str, value))[:80]}"  # {bytes, path}: a Hugging Face image
+    else:
+        got = type(value).__name__
+    return f"source: `image` must be a path or URL string; got {got} (lift3d reads images from files)"
+
+
+def _image_column_problem(table: pa.Table) -> str:
+    """Why a Parquet manifest's `image` column as a whole holds no paths ("" if it may): inline image
+    data, as a Hugging Face dataset stores images ({bytes, path} structs) or raw bytes."""
+    if "image" not in table.column_names:
+        return ""
+    t = table.schema.field("image").type
+    inline = pa.types.is_binary(t) or pa.types.is_large_binary(t) or pa.types.is_fixed_size_binary(t)
+    if not inline and not pa.types.is_struct(t):
+        return ""
+    held = "image bytes" if inline else "image data (Hugging Face datasets store images as {bytes, path})"
+    return (
+        f"its column `image` is {t}: {held}, not paths. lift3d reads images from files: write each image "
+        "to a file and put its path or URL in `image`"
+    )
+
+
+class _NotJson(TypeError):
+    """An annotation value that cannot go into the row's JSON; the message is the row's reason."""
+
+
+def _annotation_value(v: object):
+    """An annotation value JSON has no type for, as Parquet gives them: bytes that are ASCII text
+    (compressed RLE counts, which pycocotools.mask.encode returns as bytes) as that text; other
+    bytes fail the row; dates, decimals and numpy values as _json_cell carries them."""
+    if isinstance(v, (bytes, bytearray, memoryview)):
+        try:
+            return bytes(v).decode("ascii")
+        except UnicodeDecodeError:
+            raise _NotJson(
+                f"holds bytes that are not ASCII text ({bytes(v)[:40]!r}); compressed RLE `counts` are ASCII"
+            ) from None
+    return _json_cell(v)
+
+
 def _manifest_annotations(value) -> tuple[str, str]:
     """A manifest row's `annotations` cell as the row's JSON text, and what is wrong with it ("" if
     nothing): a JSON list (or its text), or empty/None for an image without annotations."""
@@ -460,7 +512,12 @@ def _manifest_annotations(value) -> tuple[str, str]:
         parsed = value
     if not isinstance(parsed, list):
         return "", f"must be a JSON list of COCO annotations, got {type(parsed).__name__}"
-    return (value if isinstance(value, str) else json.dumps(parsed)), ""
+    if isinstance(value, str) and _text(value) == value:
+        return value, ""
+    try:  # a list from Parquet or JSON, or a text with lone surrogates (Arrow strings are UTF-8): as JSON
+        return json.dumps(parsed, default=_annotation_value), ""
+    except _NotJson as e:
+        return "", str(e)
 
 
 def _is_int_id(value) -> bool:

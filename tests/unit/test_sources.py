@@ -405,6 +405,33 @@ def test_a_folder_source_leaves_out_an_output_root_inside_it(tmp_path):
     assert [r["image_id"] for r in rows.table.to_pylist()] == ["imgs/a.jpg"] and len(rows.notes) == 1
 
 
+def test_parquet_rle_counts_as_bytes_are_their_ascii_text(tmp_path):
+    """pycocotools.mask.encode gives `counts` as bytes: a Parquet manifest built from it ended the run at
+    planning with a 70-line `bytes is not JSON serializable` traceback. ASCII bytes are the RLE string."""
+    import numpy as np
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+    from pycocotools import mask as mask_utils
+
+    m = np.zeros((48, 64), np.uint8)
+    m[10:30, 10:40] = 1
+    rle = mask_utils.encode(np.asfortranarray(m))
+    assert isinstance(rle["counts"], bytes)
+    ann = {"id": 1, "category_id": 1, "bbox": [10.0, 10.0, 30.0, 20.0], "segmentation": {"size": [48, 64]}}
+    rows = [
+        {"image": "a.png", "annotations": [{**ann, "segmentation": {**ann["segmentation"], "counts": rle["counts"]}}]},
+        {"image": "b.png", "annotations": [{**ann, "segmentation": {**ann["segmentation"], "counts": b"\x00\xff"}}]},
+        {"image": "c.png", "annotations": []},
+    ]
+    pq.write_table(pa.Table.from_pylist(rows), tmp_path / "m.parquet")
+    t = manifest_rows(ManifestSource(path=str(tmp_path / "m.parquet"))).table.to_pylist()
+    (got,) = json.loads(t[0]["annotations"])
+    assert got["segmentation"]["counts"] == rle["counts"].decode("ascii") and t[0]["error"] == ""
+    assert mask_utils.decode({"size": [48, 64], "counts": got["segmentation"]["counts"]}).sum() == m.sum()
+    assert t[1]["error"].startswith("source: column `annotations` holds bytes that are not ASCII text (b'\\x00\\xff')")
+    assert t[2]["error"] == "" and t[2]["annotations"] == "[]"
+
+
 def test_coco_entries_that_give_no_image_and_orphan_annotations_are_noted(tmp_path):
     """Entries without an `id` or that are no object were dropped with no word ("of 30 in the source"
     for 33 entries), and `lift3d run` never told of annotations whose image_id matched no image."""
@@ -421,3 +448,25 @@ def test_coco_entries_that_give_no_image_and_orphan_annotations_are_noted(tmp_pa
         f"note: {where}: 1 `annotations` entries are not objects and are not used",
     ]
     assert _coco(tmp_path, {"images": images[:1], "annotations": anns[:1]}).notes == []
+
+
+def test_a_manifest_image_that_is_no_path_is_refused_or_fails_its_row(tmp_path):
+    """A Parquet `image` column of bytes, or of Hugging Face {bytes, path} structs, was str()-ed into a
+    ~2 KB id and a "missing file". A whole column of image data is refused; a JSON row's object fails."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    png = b"\x89PNG\r\n\x1a\n" + b"\0" * 2000
+    pq.write_table(pa.Table.from_pylist([{"image": png}]), tmp_path / "raw.parquet")
+    pq.write_table(pa.Table.from_pylist([{"image": {"bytes": png, "path": "a.png"}}]), tmp_path / "hf.parquet")
+    with pytest.raises(SourceError, match=r"raw.parquet: its column `image` is binary: image bytes, not paths"):
+        manifest_rows(ManifestSource(path=str(tmp_path / "raw.parquet")))
+    with pytest.raises(SourceError, match=r"hf.parquet: its column `image` is struct<bytes: binary, path: string>"):
+        manifest_rows(ManifestSource(path=str(tmp_path / "hf.parquet")))
+    rows = [{"image": "a.png"}, {"image": {"path": "a.png"}}, {"image": ["a.png"]}, {"image": 7}]
+    (tmp_path / "m.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    t = manifest_rows(ManifestSource(path=str(tmp_path / "m.jsonl"))).table.to_pylist()
+    assert [r["image_id"] for r in t] == ["m/a.png", "m/#row1", "m/#row2", "m/#row3"]
+    assert t[0]["error"] == ""
+    want = "source: `image` must be a path or URL string; got {} (lift3d reads images from files)"
+    assert [r["error"] for r in t[1:]] == [want.format(g) for g in ("an object with keys path", "list", "int")]
