@@ -55,12 +55,14 @@ import pyarrow.parquet as pq
 
 from pipeline.sources import (
     COCO_SIZE,
+    EXACT_URI,
     ROW_SCHEMA,
     SourceError,
     SourceRows,
     _dataset_name,
     _escapes,
     _join,
+    _text,
     check_categories,
     dup_numbers,
 )
@@ -191,6 +193,8 @@ def build_index(
             raise SourceError(f"source.annotations: file not found: {annotations}") from None
         except ijson.JSONError as e:
             raise SourceError(f"source.annotations: not valid JSON ({_one_line(e)})") from None
+        except UnicodeDecodeError as e:
+            raise SourceError(_not_utf8(annotations, e)) from None
         except RecursionError:  # an item nested too deeply to serialise (json.load refuses it too)
             raise SourceError("source.annotations: the JSON nests too deeply to read") from None
 
@@ -387,7 +391,19 @@ def count_images(path: str, storage_options: dict | None = None) -> int:
         raise SourceError(f"source.annotations: file not found: {path}") from None
     except ijson.JSONError as e:
         raise SourceError(f"source.annotations: not valid JSON ({_one_line(e)})") from None
+    except UnicodeDecodeError as e:
+        raise SourceError(_not_utf8(path, e)) from None
     return n
+
+
+def _not_utf8(path: str, e: UnicodeDecodeError) -> str:
+    # ijson's C backend turns a \udcXX escape (json.dumps of a file name os.listdir read from bytes
+    # that are not UTF-8) into bytes it then cannot decode; json.load, as the coco source reads, takes it.
+    return (
+        f"source.annotations: {path} cannot be streamed: it is not UTF-8, or a string in it is a lone "
+        f"surrogate (a \\udcXX escape, as json.dumps writes a file name that is not UTF-8) ({e}). Rename such "
+        "files, or read the JSON as `source: {type: coco}` (whole, in memory), which takes those names"
+    )
 
 
 def _has_images_list(path: str, opts: dict) -> bool:
@@ -591,10 +607,12 @@ class _ImageTable:
         elif _may_escape(name) and _escapes(name):
             error = f"source: file_name {name!r} escapes the image root (absolute or '..')"
         else:
-            uri = _join(self.images_root, name)
+            uri = _join(self.images_root, _text(name))
+            if uri != _join(self.images_root, name):  # not UTF-8: read by its own bytes
+                meta[EXACT_URI] = _join(self.images_root, name)
         c = self._cols
         c["row"].append(row)
-        c["id_text"].append(f"{iid}")
+        c["id_text"].append(_text(f"{iid}"))
         c["id_repr"].append(repr(iid))
         c["uri"].append(uri)
         c["error"].append(error)
@@ -649,7 +667,7 @@ class _ImageTable:
             except TypeError:
                 g = -1  # an unhashable id can match no annotation
             row_gid[row] = g
-            text = f"{iid}"
+            text = _text(f"{iid}")
             if text in first_by_text:
                 dup_text[row] = text
             else:

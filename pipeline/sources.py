@@ -247,7 +247,7 @@ def coco_rows(src: CocoSource, storage_options: dict | None = None) -> SourceRow
     categories = check_categories(_list_or_empty(data.get("categories")), f"source.annotations ({src.annotations})")
     images = [img for img in data["images"] if isinstance(img, dict) and "id" in img]
     notes = _left_out_images(data["images"], src.annotations) if len(images) < len(data["images"]) else []
-    texts = [f"{img['id']}" for img in images]  # what each row's image_id is made of
+    texts = [_text(f"{img['id']}") for img in images]  # what each row's image_id is made of
     image_ids: set = set()
     for img in images:
         try:
@@ -303,7 +303,9 @@ def coco_rows(src: CocoSource, storage_options: dict | None = None) -> SourceRow
         elif _escapes(name):
             row["error"] = f"source: file_name {name!r} escapes the image root (absolute or '..')"
         else:
-            row["uri"] = _join(src.images, name)
+            row["uri"] = _join(src.images, _text(name))
+        if name and _text(name) != name and not _escapes(name):  # not UTF-8: read by its own bytes, as the index
+            meta[EXACT_URI] = _join(src.images, name)
         try:
             anns = by_image.get(iid, [])
         except TypeError:  # unhashable id
@@ -396,7 +398,7 @@ def manifest_rows(src: ManifestSource, storage_options: dict | None = None) -> S
     ids: list[str | None] = []
     for rec in recs:
         has_image = isinstance(rec, dict) and isinstance(rec.get("image"), str) and rec["image"]
-        ids.append(str(rec.get("image_id") or f"{dataset}/{rec['image']}") if has_image else None)
+        ids.append(_text(str(rec.get("image_id") or f"{dataset}/{rec['image']}")) if has_image else None)
     real = {iid for iid in ids if iid is not None}
     first: set[str] = set()
     dups: dict[int, str] = {}
@@ -418,11 +420,13 @@ def manifest_rows(src: ManifestSource, storage_options: dict | None = None) -> S
             continue
         image = rec["image"]
         iid = ids[n]
-        row = {"image_id": iid, "dataset": dataset, "uri": _join(base, image)}
+        row = {"image_id": iid, "dataset": dataset, "uri": _join(base, _text(image))}
         if n in dup_number:
             row["image_id"] = f"{iid}#dup{dup_number[n]}"
             row["error"] = f"source: image_id {iid!r} appears more than once"
         meta = {}
+        if row["uri"] != _join(base, image):  # not UTF-8 (as the folder source): read by its own bytes
+            meta[EXACT_URI] = _join(base, image)
         for k, v in rec.items():
             if k in ("image", "image_id", "annotations") or v is None or v == "":
                 continue

@@ -461,3 +461,29 @@ def test_nan_says_why_the_stream_refuses_it(tmp_path):
     assert coco_rows(CocoSource(annotations=str(path), images="/r")).table.num_rows == 1  # json.load takes it
     with pytest.raises(SourceError, match="not valid JSON.*NaN and Infinity are not JSON.*write them as null"):
         build_index(str(path), "/r", str(tmp_path / "idx"), progress=False)
+
+
+def test_a_file_name_with_a_lone_surrogate(tmp_path, monkeypatch):
+    """json.dumps writes a file name that is not UTF-8 as "\\udcff". ijson's C backend cannot read it: a
+    refusal that says so (it was a bare codec message); its Python backend can: the rows of coco_rows
+    (id %XX, the file read by its own bytes)."""
+    import ijson
+
+    path = tmp_path / "c.json"
+    images = [
+        {"id": 1, "file_name": "a.jpg"},
+        {"id": 2, "file_name": "b-\udcff.jpg"},
+        {"id": "x\udcff", "file_name": "a.jpg"},
+    ]
+    path.write_text(json.dumps({"images": images, "annotations": [], "categories": []}))
+    if ijson.backend == "yajl2_c":
+        with pytest.raises(
+            SourceError, match=r"c.json cannot be streamed: .*lone surrogate .*`source: \{type: coco\}`"
+        ):
+            build_index(str(path), "/r", str(tmp_path / "c_idx"), dataset="ds", progress=False)
+    monkeypatch.setattr("ijson.items", ijson.get_backend("python").items)
+    build_index(str(path), "/r", str(tmp_path / "idx"), dataset="ds", progress=False)
+    _assert_same_as_coco_rows(path, str(tmp_path / "idx"), images="/r", dataset="ds")
+    rows = _by_id(index_rows(str(tmp_path / "idx")))
+    assert sorted(rows) == ["ds/1", "ds/2", "ds/x%FF"]
+    assert rows["ds/2"]["uri"] == "/r/b-%FF.jpg" and rows["ds/2"]["meta"]["exact_uri"] == "/r/b-\udcff.jpg"

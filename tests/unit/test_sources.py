@@ -432,6 +432,35 @@ def test_parquet_rle_counts_as_bytes_are_their_ascii_text(tmp_path):
     assert t[2]["error"] == "" and t[2]["annotations"] == "[]"
 
 
+def test_lone_surrogates_in_manifest_and_coco_names_are_escaped_ids_read_by_their_bytes(tmp_path):
+    """json.dumps writes a file name os.listdir read from bytes that are not UTF-8 as "\\udcff". One such
+    name in a manifest's `image` or `image_id`, or a COCO file_name, refused the whole dataset with a bare
+    "surrogates not allowed". As in the folder source: its id spells the bytes %XX, its file is read."""
+    with open(bytes(tmp_path) + b"/bad-\xff.png", "wb") as f:
+        f.write(b"bad")
+    (tmp_path / "good.png").write_bytes(b"good")
+    rows = [
+        {"image": "good.png", "depth": "bad-\udcff.png"},
+        {"image": "bad-\udcff.png"},
+        {"image": "good.png", "image_id": "frame-\udcff"},
+    ]
+    (tmp_path / "m.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    out = _fetch(manifest_rows(ManifestSource(path=str(tmp_path / "m.jsonl"))).table)
+    assert list(out["image_id"]) == ["m/good.png", "m/bad-%FF.png", "frame-%FF"]
+    assert out["uri"][1] == f"{tmp_path}/bad-%FF.png" and list(out["error"]) == ["", "", ""]
+    assert list(out["image_bytes"]) == [b"good", b"bad", b"good"] and out["depth_bytes"][0] == b"bad"
+    images = [
+        {"id": 1, "file_name": "good.png"},
+        {"id": 2, "file_name": "bad-\udcff.png"},
+        {"id": "x\udcff", "file_name": "good.png"},
+    ]
+    (tmp_path / "c.json").write_text(json.dumps({"images": images}))
+    out = _fetch(coco_rows(CocoSource(annotations=str(tmp_path / "c.json"), images=str(tmp_path))).table)
+    assert list(out["image_id"]) == ["c/1", "c/2", "c/x%FF"] and list(out["error"]) == ["", "", ""]
+    assert out["uri"][1] == f"{tmp_path}/bad-%FF.png" and list(out["image_bytes"]) == [b"good", b"bad", b"good"]
+    assert json.loads(out["meta"][1])["file_name"] == "bad-\udcff.png"
+
+
 def test_coco_entries_that_give_no_image_and_orphan_annotations_are_noted(tmp_path):
     """Entries without an `id` or that are no object were dropped with no word ("of 30 in the source"
     for 33 entries), and `lift3d run` never told of annotations whose image_id matched no image."""
