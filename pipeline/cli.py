@@ -13,6 +13,7 @@ from pathlib import Path
 import typer
 
 from pipeline.config import ConfigError, config_hash, load_config
+from pipeline.submit import SUBMITTED_ENV
 
 _STORE_MODULES = ("botocore", "aiobotocore", "s3fs", "gcsfs", "adlfs", "google.auth", "azure")
 STORE_HINT = (
@@ -207,9 +208,10 @@ def run(
         )
     except runner.Interrupted as e:
         s = e.summary
+        again = "submit the same config again" if os.environ.get(SUBMITTED_ENV) else "run the same command again"
         _stop_ray_and_exit(
             f"interrupted after {s.wall_s:.0f} s: {s.ok} lifted and {s.failed} failed in this run (committed images "
-            "are kept); run the same command again to resume",
+            f"are kept); {again} to resume",
             130,
         )
     except runner.ErrorStreak as e:
@@ -277,6 +279,7 @@ def submit(
 ) -> None:
     """Run a config on a Ray cluster through the Ray Jobs API (same config, same code)."""
     from pipeline.submit import Detached
+    from pipeline.submit import notes as submit_notes
     from pipeline.submit import submit as submit_job
 
     try:
@@ -293,13 +296,17 @@ def submit(
             _fail(f"--env {item!r}: give NAME=VALUE, or the NAME of a variable set in this shell")
         env_vars[name] = value if eq else os.environ[name]
     extra = (["--retry-failed"] if retry_failed else []) + (["--force-config"] if force_config else [])
+    for line in submit_notes(cfg, env_vars):
+        typer.echo(line, err=True)
     try:
-        job_id, state = submit_job(cfg, address, pip=pip, extra_args=extra, wait=wait, echo=typer.echo, env=env_vars)
+        job_id, state, code = submit_job(
+            cfg, address, pip=pip, extra_args=extra, wait=wait, echo=typer.echo, env=env_vars
+        )
     except Detached:
         raise typer.Exit(130) from None
     typer.echo(f"job {job_id}: {state}")
-    if wait and state != "SUCCEEDED":
-        raise typer.Exit(1)
+    if code:  # the job's own: 2 for a config the cluster refused, 1 for failed work, 130 for a stop
+        raise typer.Exit(code)
 
 
 _ESCAPES = str.maketrans({"\\": "\\\\", "\t": "\\t", "\n": "\\n", "\r": "\\r"})

@@ -8,6 +8,7 @@ this repo, or `--pip` to install them into the job's runtime_env).
 
 from __future__ import annotations
 
+import os
 import shutil
 import tempfile
 import time
@@ -47,22 +48,19 @@ def submit(
     timeout_s: float | None = None,
     echo=print,
     env: dict[str, str] | None = None,
-) -> tuple[str, str]:
-    """Submit the run; returns (job id, final or current status).
+) -> tuple[str, str, int]:
+    """Submit the run; returns (job id, final or current status, the command's exit code: exit_code).
 
     env: environment variables for the job's processes (runtime_env env_vars), e.g. credentials.
     While waiting, the job's log is streamed as it is written. Ctrl-C stops the waiting, not the
     job: Detached is raised after saying how to follow and stop it."""
-    from ray.job_submission import JobSubmissionClient
-
-    client = JobSubmissionClient(address)
+    client = connect(address)
     with tempfile.TemporaryDirectory(prefix="lift3d-job-") as tmp:
         wd = build_working_dir(cfg, Path(tmp))
         runtime_env: dict = {"working_dir": str(wd)}
         if pip:
             runtime_env["pip"] = list(pip)
-        if env:
-            runtime_env["env_vars"] = dict(env)
+        runtime_env["env_vars"] = {**(env or {}), SUBMITTED_ENV: "1"}
         args = " ".join(extra_args or [])
         deadline = time.time() + AGENT_WAIT_S
         while True:
@@ -85,8 +83,83 @@ def submit(
     )
     if not wait:
         echo(follow)
-        return job_id, str(client.get_job_status(job_id))
-    return job_id, wait_for_job(client, job_id, follow, timeout_s, echo)
+        return job_id, str(client.get_job_status(job_id)), 0
+    status = wait_for_job(client, job_id, follow, timeout_s, echo)
+    return job_id, status, exit_code(client, job_id, status)
+
+
+SUBMITTED_ENV = "LIFT3D_SUBMITTED"
+"""Set in a submitted job's processes: its driver's messages then say to resubmit, not to rerun."""
+
+
+AWS_VARIABLES = ("AWS_ACCESS_KEY_ID", "AWS_SECRET_ACCESS_KEY", "AWS_SESSION_TOKEN", "AWS_ENDPOINT_URL", "AWS_PROFILE")
+
+
+def notes(cfg: RunConfig, env: dict[str, str]) -> list[str]:
+    """What the submitter should know before the job goes: local paths the cluster must see, this
+    shell's AWS variables the job will not have, credentials that travel in the job's package."""
+    from pipeline.config import SOURCE_PATH_FIELDS
+    from pipeline.storage import without_secrets
+
+    paths = [("output", cfg.output)] + [
+        (f"source.{k}", v) for k in SOURCE_PATH_FIELDS if isinstance(v := getattr(cfg.source, k, None), str) and v
+    ]
+    out = []
+    local = [f"{name} {v}" for name, v in paths if "://" not in v]
+    if local:
+        out.append(
+            f"note: {'; '.join(local)}: local, so the job reads and writes it on the cluster's own disks at "
+            "that absolute path (one machine, or a file system the nodes share); use URLs (s3://...) otherwise"
+        )
+    if any(v.startswith("s3://") for _, v in paths):
+        unpassed = [n for n in AWS_VARIABLES if n in os.environ and n not in env]
+        if unpassed:
+            out.append(
+                f"note: {', '.join(unpassed)} set in this shell do not reach the job (its processes have the "
+                f"cluster's environment): pass them with {' '.join(f'--env {n}' for n in unpassed)}, or rely on "
+                "the nodes' own credentials"
+            )
+    if without_secrets(cfg.storage_options) != cfg.storage_options:
+        out.append(
+            "note: the credentials in storage_options travel in the job's package (its run.yaml), readable on "
+            "the cluster; --env NAME or the nodes' instance role keeps them out of it"
+        )
+    return out
+
+
+def connect(address: str):
+    """A JobSubmissionClient for the cluster at `address`. Without a scheme Ray reads an address as
+    the cluster's GCS (HEAD:6379), and one of a dashboard (HEAD:8265) then hung ~45 s and ended in
+    a traceback (QA): such an address is tried as http:// first, then as Ray reads it. A cluster
+    that answers neither way is a ConnectionError saying what to give."""
+    from ray.job_submission import JobSubmissionClient
+
+    if "://" in address:
+        return JobSubmissionClient(address)
+    try:
+        return JobSubmissionClient(f"http://{address}")
+    except Exception as as_http:  # noqa: BLE001 — not a dashboard: the GCS reading
+        try:
+            return JobSubmissionClient(address)
+        except Exception as as_gcs:  # noqa: BLE001 — Ray raises RpcError, ConnectionError, ValueError...
+            first = (str(as_gcs).strip().splitlines() or [""])[0]
+            raise ConnectionError(
+                f"no Ray cluster answered at {address!r}, as a dashboard (http://{address}: "
+                f"{type(as_http).__name__}) or as its GCS ({type(as_gcs).__name__}: {first}); give the "
+                "dashboard's address, e.g. --address http://HEAD:8265"
+            ) from None
+
+
+def exit_code(client, job_id: str, status: str) -> int:
+    """The command's exit code for a job that ended in `status`: 0 when it succeeded, the job's own
+    (2 for a config the cluster refused, 130 for a stop) when it ran and failed, else 1."""
+    if status == "SUCCEEDED":
+        return 0
+    try:
+        code = client.get_job_info(job_id).driver_exit_code
+    except Exception:  # noqa: BLE001 — an older Ray, or the dashboard gone: the status alone
+        code = None
+    return code if isinstance(code, int) and code > 0 else 1
 
 
 def wait_for_job(client, job_id: str, follow: str, timeout_s: float | None, echo) -> str:

@@ -211,3 +211,23 @@ def test_ctrl_c_stops_waiting_not_the_job(ray_head, tmp_path):
     client = JobSubmissionClient(address)
     assert client.get_job_status(job_id) in (JobStatus.PENDING, JobStatus.RUNNING, JobStatus.SUCCEEDED)
     client.stop_job(job_id)
+
+
+def test_a_config_the_cluster_refuses_exits_2_and_a_dashboard_address_needs_no_scheme(ray_head, tmp_path):
+    """The job's own exit code comes back: a config refused on the cluster (a model path only the
+    submitter's checks skip) was exit 1 although --help says 2. The dashboard's address without
+    http:// (Ray reads a bare address as the GCS's) hung ~45 s and ended in a traceback (QA)."""
+    address, env, _ = ray_head
+    cfg, _ = _job_config(tmp_path)
+    raw = yaml.safe_load(cfg.read_text())
+    raw["stages"]["metric_depth"] = {"backend": "onnx", "model": "./not-here.onnx"}
+    cfg.write_text(yaml.safe_dump(raw))
+    proc = subprocess.run(
+        [sys.executable, "-m", "pipeline.cli", "submit", str(cfg), "--address", address.removeprefix("http://")],
+        cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    out = proc.stdout + proc.stderr
+    assert proc.returncode == 2, out[-3000:]
+    assert "stages.metric_depth.model: no such file or folder" in out and ": FAILED" in out
+    # what the submitter is told before the job goes: the output is a local path on the cluster's disks
+    assert f"note: output {tmp_path / 'out'}" in proc.stderr and "cluster's own disks" in proc.stderr

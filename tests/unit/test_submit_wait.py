@@ -35,3 +35,30 @@ def test_the_timeout_holds_after_a_broken_stream(monkeypatch):
     client = BrokenStreamClient([JobStatus.RUNNING])
     assert submit.wait_for_job(client, "raysubmit_1", "follow it with X", 0.2, lines.append) == "RUNNING"
     assert lines[-1] == "still RUNNING after 0s; follow it with X"
+
+
+def test_submit_notes_what_the_cluster_will_not_have(monkeypatch):
+    """Before the job goes: local paths live on the cluster's disks; this shell's AWS variables do not
+    reach the job unless passed with --env; storage_options credentials travel in its package."""
+    from pipeline.config import RunConfig
+    from pipeline.submit import notes
+
+    raw = {
+        "source": {"type": "folder", "path": "s3://b/photos"},
+        "stages": {"intrinsics": {"backend": "default_fov"}, "metric_depth": {"backend": "fake"}},
+        "output": "s3://b/out",
+    }
+    monkeypatch.delenv("AWS_PROFILE", raising=False)
+    monkeypatch.delenv("AWS_SESSION_TOKEN", raising=False)
+    monkeypatch.setenv("AWS_ACCESS_KEY_ID", "k")
+    monkeypatch.setenv("AWS_SECRET_ACCESS_KEY", "s")
+    monkeypatch.setenv("AWS_ENDPOINT_URL", "http://minio:9000")
+    (aws,) = notes(RunConfig.model_validate(raw), {"AWS_ACCESS_KEY_ID": "k"})
+    assert aws.startswith("note: AWS_SECRET_ACCESS_KEY, AWS_ENDPOINT_URL set in this shell do not reach the job")
+    assert "--env AWS_SECRET_ACCESS_KEY --env AWS_ENDPOINT_URL" in aws
+    passed = {n: "x" for n in ("AWS_ACCESS_KEY_ID", "AWS_SECRET_ACCESS_KEY", "AWS_ENDPOINT_URL")}
+    assert notes(RunConfig.model_validate(raw), passed) == []
+    local = dict(raw, output="out/x", storage_options={"key": "k", "secret": "s"})
+    lines = notes(RunConfig.model_validate(local), passed)
+    assert lines[0].startswith("note: output out/x: local, so the job reads and writes it on the cluster's own disks")
+    assert lines[1].startswith("note: the credentials in storage_options travel in the job's package")
