@@ -345,8 +345,9 @@ def label_table(evidence: Counter, categories: list[dict] | None = None, where: 
     entries = [
         {"label": lab, "segment": lab - 1, "category_id": cid, "name": name} for lab, (_, cid, name) in best.items()
     ]
-    if not categories and where:
-        notes.append(f"{where}; {LABELS_FILE} lists only the categories of the exported scenes' objects")
+    if not categories and where:  # where: why there is none, or the file of an empty table
+        why = f"the run's category table ({where}) is empty" if categories is not None else where
+        notes.append(f"{why}; {LABELS_FILE} lists only the categories of the exported scenes' objects")
     return _labels_doc(sorted(entries, key=lambda e: e["label"]), "the exported scenes' objects.json"), notes
 
 

@@ -306,3 +306,21 @@ def test_cli_errors_are_one_line_with_exit_2_and_failures_exit_1(tmp_path):
         app, ["export", str(tmp_path / "run"), "--format", "ll3da", "--out", str(tmp_path / "o"), "--no-progress"]
     )
     assert res.exit_code == 1 and "1 failed" in res.output and "failed 'b':" in res.output
+
+
+def test_the_label_note_of_a_root_with_an_empty_category_table_reads():
+    """A root whose categories.json holds no category (an RGB-D run) printed
+    "note: s3://…/categories.json; labels.json lists only …": the file where a reason belongs."""
+    from collections import Counter
+
+    from pipeline.export import label_table
+
+    evidence = Counter({(1, 62, "chair"): 2})
+    doc, notes = label_table(evidence, [], "s3://b/out/categories.json")
+    assert notes == [
+        "the run's category table (s3://b/out/categories.json) is empty; labels.json lists only the categories "
+        "of the exported scenes' objects"
+    ]
+    assert [e["name"] for e in doc["labels"]] == ["chair"]
+    _, notes = label_table(evidence, None, "the run's category table: none (a folder source)")
+    assert notes[0].startswith("the run's category table: none (a folder source); labels.json lists only")
