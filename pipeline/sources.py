@@ -642,10 +642,10 @@ def fetch_batch(
                     extra[c][i] = _read(uri, storage_options, filesystems, base_dir, max_bytes)
         except Unreadable as e:
             errors[i] = f"fetch: {e}"
-        except FileNotFoundError as e:
-            errors[i] = f"fetch: missing file {e.filename or e}"
+        except FileNotFoundError:  # the URL as the row names it: the filesystem's name drops the scheme
+            errors[i] = f"fetch: missing file {uri}"
         except (PermissionError, IsADirectoryError) as e:
-            errors[i] = f"fetch: unreadable file {getattr(e, 'filename', '') or e} ({type(e).__name__})"
+            errors[i] = f"fetch: unreadable file {uri} ({type(e).__name__})"
         except OSError as e:
             errors[i] = f"fetch: cannot read file ({type(e).__name__}: {e})"
         except Exception as e:  # noqa: BLE001 - a filesystem's odd failure on one file must not end the batch

@@ -25,6 +25,9 @@ def test_folder_source_local_and_memory(tmp_path):
     batch = {k: [r[k] for r in rows] for k in rows[0]}
     out = fetch_batch(batch)
     assert list(out["image_bytes"]) == [b"1", b"2"] and list(out["error"]) == ["", ""]
+    fs.rm("/bucket/imgs/q.jpg")  # gone since it was listed: the reason names the URL, scheme and all
+    out = fetch_batch({k: [r[k] for r in rows] for k in rows[0]})
+    assert out["error"][0] == "fetch: missing file memory://bucket/imgs/q.jpg"  # was /bucket/imgs/q.jpg
     with pytest.raises(SourceError, match="not a folder"):
         folder_rows(FolderSource(path=str(tmp_path / "nope")))
 
