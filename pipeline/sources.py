@@ -339,11 +339,18 @@ def _read_manifest(path: str, storage_options: dict | None) -> list[dict]:
             raw = f.read()
     except FileNotFoundError:
         raise SourceError(f"source.path: manifest not found: {path}") from None
+    except IsADirectoryError:
+        hint = "for a folder of images: type folder"
+        raise SourceError(f"source.path: {path} is a folder, not a manifest file ({hint})") from None
     low = path.lower()
     if low.endswith(".parquet"):
+        import pyarrow as pa
         import pyarrow.parquet as pq
 
-        table = pq.read_table(io.BytesIO(raw))
+        try:
+            table = pq.read_table(io.BytesIO(raw))
+        except (pa.ArrowException, OSError) as e:  # ArrowInvalid "Parquet magic bytes not found", ...
+            raise SourceError(f"source.path: {path} is not a readable Parquet file ({e})") from None
         problem = _image_column_problem(table)
         if problem:
             raise SourceError(f"source.path: {path}: {problem}")
@@ -355,9 +362,12 @@ def _read_manifest(path: str, storage_options: dict | None) -> list[dict]:
     if low.endswith(".csv"):
         return list(csv.DictReader(io.StringIO(text)))
     if low.endswith(".json"):
-        data = json.loads(text)
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as e:
+            raise SourceError(f"source.path: {path} is not valid JSON ({e})") from None
         if not isinstance(data, list):
-            raise SourceError("source.path: a .json manifest must be a list of rows")
+            raise SourceError(f"source.path: {path}: a .json manifest must be a list of rows")
         return data
     rows = []
     for n, line in enumerate(text.splitlines(), 1):
@@ -365,7 +375,7 @@ def _read_manifest(path: str, storage_options: dict | None) -> list[dict]:
             try:
                 rows.append(json.loads(line))
             except json.JSONDecodeError as e:
-                raise SourceError(f"source.path: line {n} is not valid JSON ({e})") from None
+                raise SourceError(f"source.path: {path}: line {n} is not valid JSON ({e})") from None
     return rows
 
 

@@ -502,3 +502,23 @@ def test_a_manifest_image_that_is_no_path_is_refused_or_fails_its_row(tmp_path):
     assert t[0]["error"] == ""
     want = "source: `image` must be a path or URL string; got {} (lift3d reads images from files)"
     assert [r["error"] for r in t[1:]] == [want.format(g) for g in ("an object with keys path", "list", "int")]
+
+
+def test_a_manifest_that_cannot_be_read_is_named_in_the_refusal(tmp_path):
+    """A broken .json manifest printed only "Expecting value: line 1 column 1 (char 0)", a corrupt
+    Parquet one an Arrow error naming no file, and a folder given as the manifest IsADirectoryError
+    with exit 1 (QA): each is a SourceError (exit 2) that names the file."""
+    bad_json = tmp_path / "m.json"
+    bad_json.write_text("not json")
+    bad_parquet = tmp_path / "m.parquet"
+    bad_parquet.write_bytes(b"PAR1 not really")
+    (tmp_path / "dir.jsonl").mkdir()
+    cases = [
+        (bad_json, f"source.path: {bad_json} is not valid JSON (Expecting value"),
+        (bad_parquet, f"source.path: {bad_parquet} is not a readable Parquet file"),
+        (tmp_path / "dir.jsonl", f"source.path: {tmp_path / 'dir.jsonl'} is a folder, not a manifest file"),
+    ]
+    for path, message in cases:
+        with pytest.raises(SourceError) as e:
+            manifest_rows(ManifestSource(path=str(path)))
+        assert str(e.value).startswith(message), str(e.value)
