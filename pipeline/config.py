@@ -310,6 +310,11 @@ class RunConfig(_Strict):
     ray: RayConfig = Field(default_factory=RayConfig)
     limit: int | None = Field(default=None, ge=1, description="Process at most this many source images.")
 
+    @field_validator("storage_options", mode="before")
+    @classmethod
+    def _no_options(cls, value):
+        return {} if value is None else value  # `storage_options:` with nothing under it (YAML null)
+
     @model_validator(mode="after")
     def _cross_field(self) -> RunConfig:
         s = self.stages

@@ -497,3 +497,12 @@ def test_a_field_added_later_changes_no_hash_while_it_keeps_the_old_behaviour():
     new = RunConfig.model_validate(raw).model_dump(mode="json")
     assert config_differences(old, new) == ["filters.min_points: 1 → 100"]
     assert config_differences(old, RunConfig.model_validate(PINNED_CONFIG).model_dump(mode="json")) == []
+
+
+def test_an_empty_storage_options_key_is_no_options():
+    """`storage_options:` with nothing under it is YAML null: 'Input should be a valid dictionary' (QA)."""
+    from pipeline.config import RunConfig
+
+    raw = dict(PINNED_CONFIG, storage_options=None)
+    cfg = RunConfig.model_validate(raw)
+    assert cfg.storage_options == {} and config_hash(cfg, paths_as_spelled=True) == PINNED_HASH
