@@ -485,7 +485,11 @@ def splits_(
         _fail(str(e))
     for name, n in written.items():
         typer.echo(f"{n:>9} scenes  {root.rstrip('/')}/{name}")
-    typer.echo(f'Pointcept: data_root="{root}", split="splits/{"train" if val else "all"}.json"')
+    split = f'split="splits/{"train" if val else "all"}.json"'
+    if "://" in root and not root.startswith("file://"):  # Pointcept reads data_root with os.path and np.load
+        typer.echo(f"Pointcept reads local files: copy or mount {root} there, then data_root=THAT_FOLDER, {split}")
+    else:
+        typer.echo(f'Pointcept: data_root="{root}", {split}')
 
 
 @app.command("report", short_help="Object heights per category vs typical sizes (quality).")
