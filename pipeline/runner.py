@@ -627,6 +627,8 @@ def _check_whole_source(cfg: RunConfig, table: pa.Table) -> None:
                 "the picture); a ground-truth file for `lift3d eval --gt` is another format"
             )
     if isinstance(src, CocoSource):
+        if table.num_rows == 0:  # as an empty folder or manifest (it ran, lifting nothing, with exit 0)
+            raise SourceError(f"source.annotations {src.annotations!r}: the COCO JSON lists no usable `images`")
         check_images_root("source.images", src.images, cfg.storage_options)
 
 

@@ -461,8 +461,12 @@ def test_a_source_that_cannot_give_one_image_is_refused_before_anything_runs(tmp
     coco.write_text(json.dumps({"images": [{"id": 1, "file_name": "a.jpg"}], "annotations": [], "categories": []}))
     with pytest.raises(SourceError, match="source.images .*nowhere' is not a folder"):
         plan({"type": "coco", "annotations": str(coco), "images": str(tmp_path / "nowhere")})
-    assert not (tmp_path / "out" / "run.json").exists()  # none of them claimed the root
     (tmp_path / "imgs").mkdir()
+    no_images = tmp_path / "none.json"  # an images list of nothing usable: it ran, lifting nothing, exit 0
+    no_images.write_text(json.dumps({"images": [{"file_name": "a.jpg"}], "annotations": [], "categories": []}))
+    with pytest.raises(SourceError, match="the COCO JSON lists no usable `images`"):
+        plan({"type": "coco", "annotations": str(no_images), "images": str(tmp_path / "imgs")})
+    assert not (tmp_path / "out" / "run.json").exists()  # none of them claimed the root
     assert plan({"type": "coco", "annotations": str(coco), "images": str(tmp_path / "imgs")}).n_todo == 1
 
 
