@@ -210,8 +210,9 @@ def run(
         s = e.summary
         again = "submit the same config again" if os.environ.get(SUBMITTED_ENV) else "run the same command again"
         _stop_ray_and_exit(
-            f"interrupted after {s.wall_s:.0f} s: {s.ok} lifted and {s.failed} failed in this run (committed images "
-            f"are kept); {again} to resume",
+            # "so far": writes already running may still commit while Ray stops (status counts them)
+            f"interrupted after {s.wall_s:.0f} s: {s.ok} lifted and {s.failed} failed in this run so far (committed "
+            f"images are kept; lift3d status {cfg.output} counts them); {again} to resume",
             130,
         )
     except runner.ErrorStreak as e:
