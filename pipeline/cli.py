@@ -42,7 +42,10 @@ def storage_error(e: BaseException) -> str | None:
     shown = e if isinstance(e, OSError) else found  # s3fs's own message ("Forbidden"), else botocore's
     lines = str(shown).strip().splitlines()
     during = "; committed images are kept, rerun to resume" if shown is not e else ""
-    return f"object store error: {type(shown).__name__}: {lines[0] if lines else ''}{during} ({STORE_HINT})"
+    hint = STORE_HINT
+    if isinstance(shown, FileNotFoundError) and "bucket does not exist" in str(shown):  # names no bucket
+        hint = "the bucket of the output root or of a source URL: check its name, or create it"
+    return f"object store error: {type(shown).__name__}: {lines[0] if lines else ''}{during} ({hint})"
 
 
 class _Commands(typer.core.TyperGroup):

@@ -143,6 +143,16 @@ def test_storage_errors_are_recognised_by_their_origin():
     assert storage_error(denied).startswith("object store error: PermissionError: Forbidden (S3: credentials")
     assert storage_error(NoCredentialsError()).startswith("object store error: NoCredentialsError: Unable to locate")
     assert storage_error(PermissionError("/data/out: permission denied")) is None
+    try:  # s3fs's NoSuchBucket: no path, and no credentials problem (QA)
+        try:
+            raise ClientError({"Error": {"Code": "NoSuchBucket", "Message": "no bucket"}}, "PutObject")
+        except ClientError as ce:
+            raise FileNotFoundError("The specified bucket does not exist") from ce
+    except FileNotFoundError as e:
+        assert storage_error(e) == (
+            "object store error: FileNotFoundError: The specified bucket does not exist (the bucket of the output "
+            "root or of a source URL: check its name, or create it)"
+        )
     # during a run: a write task's error reaches the driver wrapped (RayTaskError.cause)
     from ray.exceptions import RayTaskError
 
