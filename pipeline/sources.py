@@ -115,6 +115,14 @@ def _fs_path(uri: str, storage_options: dict | None, cache: dict | None = None):
 
 def _open(uri: str, storage_options: dict | None, cache: dict | None = None):
     fs, path = _fs_path(uri, storage_options, cache)
+    if isinstance(fs, LocalFileSystem):  # a manifest or COCO JSON that is a FIFO blocked the driver's read
+        try:
+            mode = os.stat(path).st_mode
+        except OSError:
+            mode = None  # missing: fs.open says so
+        if mode is not None and not stat.S_ISREG(mode) and not stat.S_ISDIR(mode):
+            kind = _NOT_REGULAR.get(stat.S_IFMT(mode), "not a regular file")
+            raise SourceError(f"{uri} is {kind}, not a regular file: nothing reads it")
     return fs.open(path, "rb")
 
 

@@ -522,3 +522,17 @@ def test_a_manifest_that_cannot_be_read_is_named_in_the_refusal(tmp_path):
         with pytest.raises(SourceError) as e:
             manifest_rows(ManifestSource(path=str(path)))
         assert str(e.value).startswith(message), str(e.value)
+
+
+def test_a_manifest_that_is_a_fifo_is_refused_unread(tmp_path):
+    """fetch refuses FIFOs; a manifest or COCO JSON that is one blocked the driver's read for ever."""
+    import os
+
+    fifo = tmp_path / "frames.jsonl"
+    os.mkfifo(fifo)
+    with pytest.raises(SourceError, match="is a FIFO, not a regular file"):
+        manifest_rows(ManifestSource(path=str(fifo)))
+    coco = tmp_path / "instances.json"
+    os.mkfifo(coco)
+    with pytest.raises(SourceError, match="is a FIFO, not a regular file"):
+        coco_rows(CocoSource(annotations=str(coco), images=str(tmp_path)))
