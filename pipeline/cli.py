@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import re
 import sys
 import time
 from enum import Enum
@@ -38,14 +39,36 @@ def storage_error(e: BaseException) -> str | None:
         x = getattr(x, "cause", None) or x.__cause__
     found = next((x for x in chain if (type(x).__module__ or "").split(".")[0] in stores), None)
     if found is None:
-        return None
-    shown = e if isinstance(e, OSError) else found  # s3fs's own message ("Forbidden"), else botocore's
-    lines = str(shown).strip().splitlines()
-    during = "; committed images are kept, rerun to resume" if shown is not e else ""
+        remote = next((t for x in chain if (t := _remote_store_error(x))), None)
+        if remote is None:
+            return None
+        name, text = remote
+    else:
+        shown = e if isinstance(e, OSError) else found  # s3fs's own message ("Forbidden"), else botocore's
+        name, text = type(shown).__name__, (str(shown).strip().splitlines() or [""])[0]
+    during = "; committed images are kept, rerun to resume" if found is None or shown is not e else ""
     hint = STORE_HINT
-    if isinstance(shown, FileNotFoundError) and "bucket does not exist" in str(shown):  # names no bucket
+    if "bucket does not exist" in text or "NoSuchBucket" in text:  # the error names no bucket
         hint = "the bucket of the output root or of a source URL: check its name, or create it"
-    return f"object store error: {type(shown).__name__}: {lines[0] if lines else ''}{during} ({hint})"
+    return f"object store error: {name}: {text}{during} ({hint})"
+
+
+_STORES_RE = "|".join(re.escape(m) for m in _STORE_MODULES)
+_REMOTE_LINE = re.compile(rf"^(?:{_STORES_RE})[\w.]*\.(\w+): (.*)$")
+
+
+def _remote_store_error(e: BaseException) -> tuple[str, str] | None:
+    """(type name, message) of the last object-store exception in a Ray task error's traceback text.
+    Ray Data wraps a task's exception in a UserCodeException, whose cause does not survive pickling
+    to the driver: only the task's traceback text still names it (`botocore.exceptions.X: message`)."""
+    if type(e).__module__ != "ray.exceptions":
+        return None
+    found = None
+    for line in (getattr(e, "traceback_str", None) or str(e)).splitlines():
+        m = _REMOTE_LINE.match(line.strip())
+        if m:
+            found = (m.group(1), m.group(2).strip())
+    return found
 
 
 class _Commands(typer.core.TyperGroup):
@@ -137,9 +160,9 @@ def _quiet_ray_data() -> None:
     # ...and each run ended with its INFO line ("✔️  Dataset dataset_… execution finished in 2.09
     # seconds") above lift3d's own summary; its warnings still show.
     logging.getLogger("ray.data._internal.execution.streaming_executor").setLevel(logging.WARNING)
-    # ...and a task's exception that aborts the execution was logged with its whole traceback (and
-    # advice on DataContext.max_errored_blocks), then raised here, where the command words it (one
-    # line for a storage failure) or shows its traceback once.
+    # ...and a task's exception that aborts the execution was logged, with advice on
+    # DataContext.max_errored_blocks, before it is raised here, where the command words it (one line
+    # for a storage failure) or shows its traceback once.
     logging.getLogger("ray.data._internal.execution.streaming_executor_state").addFilter(_not_the_abort)
 
 

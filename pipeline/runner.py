@@ -941,12 +941,6 @@ def run(
             previous[signal.SIGTERM] = signal.signal(signal.SIGTERM, stop.handler)
         stop.check()
         check_resources(cfg)
-        from ray.data import DataContext
-
-        # A task's own exception, not Ray Data's UserCodeException around it: pickled to the driver,
-        # that one loses its __cause__, so an object-store failure in a write task (credentials, an
-        # endpoint gone) ended the command as a 120-260-line traceback instead of storage_error's line.
-        DataContext.get_current().raise_original_map_exception = True
         ds = build_dataset(cfg, plan, run_id=journal.path)
         stop.check()
         bar = _progress(plan.n_todo) if progress else None

@@ -96,8 +96,8 @@ def test_object_store_errors_are_one_line(s3_endpoint, tmp_path, monkeypatch):
 
 
 def test_an_object_store_gone_during_a_run_ends_with_one_line(tmp_path, monkeypatch):
-    """The endpoint dies after the first commit: the write task's botocore error reached the driver
-    inside Ray Data's UserCodeException, whose cause does not survive pickling, so the command ended
+    """The endpoint dies after the first commit: the write task's botocore error reaches the driver
+    inside Ray Data's UserCodeException, whose cause does not survive pickling, and the command ended
     with a 120-260-line traceback (QA) instead of storage_error's line. Exit 1, that line, nothing else."""
     import os
     import subprocess

@@ -161,6 +161,23 @@ def test_storage_errors_are_recognised_by_their_origin():
         "object store error: NoCredentialsError: Unable to locate credentials; committed images are kept, rerun"
     )
     assert storage_error(ValueError("x")) is None
+    # ...as Ray Data delivers it: a UserCodeException whose cause was lost in pickling; only the task's
+    # traceback text names the store's exception (QA: a 120-260-line traceback instead of this line)
+    from ray.exceptions import UserCodeException
+
+    remote = (
+        "Traceback (most recent call last):\n  File \"x.py\", line 1, in f\n"
+        "ConnectionRefusedError: [Errno 111] Connect call failed\n\nThe above exception was the direct cause:\n"
+        'botocore.exceptions.EndpointConnectionError: Could not connect to the endpoint URL: "http://h/b/k"\n\n'
+        "ray.exceptions.UserCodeException: UDF failed to process a data block."
+    )
+    lost = RayTaskError("MapBatches(_run_steps)", remote, UserCodeException("UDF failed to process a data block."))
+    assert storage_error(lost.as_instanceof_cause()).startswith(
+        'object store error: EndpointConnectionError: Could not connect to the endpoint URL: "http://h/b/k"; '
+        "committed images are kept, rerun to resume (S3: credentials"
+    )
+    bug = RayTaskError("f", "Traceback ...\nValueError: a bug", UserCodeException("UDF failed"))
+    assert storage_error(bug.as_instanceof_cause()) is None  # any other task error keeps its traceback
 
 
 def test_demo_replaces_only_what_it_wrote(tmp_path):
