@@ -711,7 +711,8 @@ def _read_local(uri: str, path: str, max_bytes: int) -> bytes:
     """A local file's bytes, if it is a regular file of at most max_bytes. Opening a FIFO the plain way
     waits for a writer, for ever (a FIFO named x.jpg stalled the run); O_NONBLOCK opens it at once, and
     fstat then tells what was opened (a symlink followed), before anything is read."""
-    fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0))
+    flags = os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0) | getattr(os, "O_BINARY", 0)
+    fd = os.open(path, flags)
     with os.fdopen(fd, "rb") as f:
         st = os.fstat(fd)
         if not stat.S_ISREG(st.st_mode):
@@ -719,7 +720,11 @@ def _read_local(uri: str, path: str, max_bytes: int) -> bytes:
             raise Unreadable(f"unreadable file {uri} ({kind}, not a regular file)")
         if st.st_size > max_bytes:
             raise Unreadable(_too_large(uri, st.st_size, max_bytes))
-        data = f.read(max_bytes + 1)  # bounded even if the file grows meanwhile
+        # The size it has: read(n) allocates n bytes at once, and n = max_bytes (816 MiB) failed every
+        # image under an address-space limit. A file grown since is read on, still bounded.
+        data = f.read(st.st_size + 1)
+        while len(data) > st.st_size and len(data) <= max_bytes and (more := f.read(1 << 20)):
+            data += more
     if len(data) > max_bytes:
         raise Unreadable(_too_large(uri, None, max_bytes))
     return data

@@ -536,3 +536,21 @@ def test_a_manifest_that_is_a_fifo_is_refused_unread(tmp_path):
     os.mkfifo(coco)
     with pytest.raises(SourceError, match="is a FIFO, not a regular file"):
         coco_rows(CocoSource(annotations=str(coco), images=str(tmp_path)))
+
+
+def test_a_local_read_asks_for_the_files_size_not_the_cap(tmp_path):
+    """read(max_bytes + 1) had every fetch ask for an 816 MiB buffer, so under an address-space limit
+    (ulimit -v, overcommit off) every image failed with a MemoryError."""
+    import tracemalloc
+
+    from pipeline.sources import _read_local
+
+    f = tmp_path / "a.jpg"
+    f.write_bytes(b"x" * 100_000)
+    tracemalloc.start()
+    try:
+        data = _read_local(str(f), str(f), 816 << 20)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert data == b"x" * 100_000 and peak < 1 << 20
