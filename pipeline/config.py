@@ -310,6 +310,11 @@ class RunConfig(_Strict):
     ray: RayConfig = Field(default_factory=RayConfig)
     limit: int | None = Field(default=None, ge=1, description="Process at most this many source images.")
 
+    @field_validator("output")
+    @classmethod
+    def _normal_output(cls, value: str) -> str:
+        return normal_url(value)  # one spelling for open_root, the folder source's check, submit's notes
+
     @field_validator("storage_options", mode="before")
     @classmethod
     def _no_options(cls, value):
@@ -620,6 +625,25 @@ _NOT_HASHED_STAGE_FIELDS = {"batch_size", "resources", "runtime_env", "max_batch
 
 SOURCE_PATH_FIELDS = ("path", "annotations", "images", "categories")
 """The `source:` fields that name files or folders."""
+
+
+OBJECT_STORES = ("s3", "s3a", "gs", "gcs", "az", "abfs", "abfss", "adl", "memory")
+"""Protocols whose keys have no empty segments: `s3://bucket//out` names bucket/out."""
+
+
+def normal_url(text: str) -> str:
+    """An object-store URL as its store names it: `S3://` is s3 (fsspec knows only lower-case
+    protocols), and `s3://bucket//out` is bucket/out — stores list keys without the empty segment,
+    so a root spelled with it never found its own commits (each resume re-planned the whole source,
+    `status` said 0 done). Anything else (a local path, file://, http, a query string, a chained
+    `a::b` URL) is returned as written."""
+    if "://" not in text or "::" in text:
+        return text
+    scheme, rest = text.split("://", 1)
+    if scheme.lower() not in OBJECT_STORES:
+        return text
+    path, q, query = rest.partition("?")
+    return f"{scheme.lower()}://{path[:1]}{re.sub(r'/{2,}', '/', path[1:])}{q}{query}"
 
 
 def absolute_path(path: str | None) -> str | None:

@@ -24,7 +24,6 @@ import errno
 import functools
 import inspect
 import os
-import re
 import tempfile
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
@@ -34,6 +33,8 @@ from typing import Any
 import fsspec
 from fsspec.implementations.local import LocalFileSystem
 from fsspec.implementations.memory import MemoryFileSystem
+
+from pipeline.config import normal_url
 
 __all__ = ["Root", "open_root", "check_relpath"]
 
@@ -317,11 +318,7 @@ def open_root(url_or_path: str | os.PathLike[str] | Root, storage_options: Mappi
         local = os.path.abspath(os.path.expanduser(text))
         _check_local_folder(local)
         return Root(fs=LocalFileSystem(), fs_root=local, url=local)
-    scheme, rest = text.split("://", 1)
-    # `S3://...` is s3 (fsspec knows only lower-case protocols), and `s3://bucket//out` is
-    # bucket/out: object stores list keys without the empty segment, so a root spelled with it
-    # never found its own commits (every resume re-planned the whole source, `status` said 0 done).
-    text = f"{scheme.lower()}://{rest[:1]}{re.sub(r'/{2,}', '/', rest[1:])}"
+    text = normal_url(text)
     fs, fs_root = fsspec.core.url_to_fs(text, **opts)
     if isinstance(fs, LocalFileSystem):
         fs_root = os.path.abspath(fs_root)

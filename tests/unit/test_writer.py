@@ -171,6 +171,19 @@ def test_a_root_spelled_with_doubled_slashes_or_an_upper_case_scheme_is_the_same
     assert spelled.list("_commits") == ["_commits/a.parquet"]
     assert open_root("s3://doubled/out/run", opts).list("_commits") == ["_commits/a.parquet"]
     assert open_root("memory://m//n").fs_root == "/m/n" and open_root("file:///tmp//x").fs_root == "/tmp/x"
+    # Only object-store paths: a chained URL, a query string, http and local paths stay as written (review).
+    from pipeline.config import RunConfig, normal_url
+
+    for kept in ("zip://a.json::memory://b/arch.zip", "https://h/x?u=http://y//z", "s3://b/o?x=a//b", "/a//b"):
+        assert normal_url(kept) == kept
+    cfg = RunConfig.model_validate(
+        {
+            "source": {"type": "folder", "path": "imgs"},
+            "stages": {"intrinsics": {"backend": "default_fov"}, "metric_depth": {"backend": "fake"}},
+            "output": "S3://b//out",
+        }
+    )
+    assert cfg.output == "s3://b/out"  # one spelling for the folder source's check and submit's notes too
 
 
 def test_write_read_list_glob(root):
