@@ -76,30 +76,27 @@ def K_as_3x3(value: object) -> np.ndarray:
     return K
 
 
-MAX_FOV_DEG = 170.0  # no rectilinear lens comes near it; fx = 1 px on a 640-wide image is 179.6°
-PRINCIPAL_POINT_SPAN = 1.0  # the principal point may lie up to this many image sizes outside the image
+MAX_FOV_DEG = 170.0
+"""The widest field of view a K may give along an axis: rays up to 85° off the optical axis. No
+rectilinear lens comes near it; fx = 1 px on a 640-wide image is 179.6°."""
 
 
 def check_K_fits(K: np.ndarray, width: int, height: int) -> None:
-    """Refuse a valid-looking K that cannot be this image's camera: a field of view over MAX_FOV_DEG
-    along either axis, or a principal point more than PRINCIPAL_POINT_SPAN image sizes outside the
-    image (crops of a larger frame keep theirs a little outside). Such a K (a principal point of 1e30,
-    a focal of 1 px) gave scenes of 1e28 m that far_m, a depth limit, never caught."""
+    """Refuse a valid-looking K that cannot be this image's camera: one whose rays through the image's
+    edge pixels lie more than MAX_FOV_DEG / 2 off the optical axis, along either axis. That catches a
+    principal point of 1e30 and a focal of 1 px (scenes of 1e28 m that far_m, a depth limit, never
+    caught) while a crop's K, whose principal point lies far outside the small image, still passes."""
+    limit = np.tan(np.radians(MAX_FOV_DEG / 2))
     for axis, name, f, c, size in (
         ("horizontal", "cx", K[0, 0], K[0, 2], width),
         ("vertical", "cy", K[1, 1], K[1, 2], height),
     ):
-        fov = float(np.degrees(2 * np.arctan(size / (2 * f))))
-        if fov > MAX_FOV_DEG:
+        far = max(abs(-0.5 - c), abs(size - 0.5 - c))  # the image's edges, pixel centres at integers
+        if far > limit * f:
+            angle = float(np.degrees(np.arctan2(far, f)))
             raise GeometryError(
-                f"K does not fit the {width}x{height} image: its {axis} field of view is {fov:.1f}° (focal {f:g} px), "
-                f"over {MAX_FOV_DEG:g}°"
-            )
-        span = PRINCIPAL_POINT_SPAN * size
-        if not -span <= c <= size + span:
-            raise GeometryError(
-                f"K does not fit the {width}x{height} image: its principal point {name}={c:g} px lies more than "
-                f"{PRINCIPAL_POINT_SPAN:g}× the image's size outside it"
+                f"K does not fit the {width}x{height} image: its {axis} rays reach {angle:.1f}° off the optical "
+                f"axis (focal {f:g} px, principal point {name}={c:g} px), over {MAX_FOV_DEG / 2:g}°"
             )
 
 

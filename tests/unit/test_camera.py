@@ -299,8 +299,9 @@ def test_full_frame_diagonal():
 
 def test_a_K_that_cannot_be_the_images_camera_is_refused():
     """QA committed scenes of 1e28 m from K [277, 277, 1e30, 1e30], and read [true, true, true, true]
-    as fx = 1 (objects 426 m tall): booleans are refused, and the lift refuses a field of view over
-    170° or a principal point more than one image size outside the image."""
+    as fx = 1 (objects 426 m tall): booleans are refused, and the lift refuses a K whose rays through
+    the image's edges lie over 85° off the optical axis (a field of view over 170°). A crop's K, with
+    its principal point far outside the small image, is a real camera and passes."""
     from operators.geometry.camera import check_K_fits
     from operators.geometry.lift import FilterConfig, lift_depth
 
@@ -309,18 +310,19 @@ def test_a_K_that_cannot_be_the_images_camera_is_refused():
     with pytest.raises(GeometryError, match="not booleans"):
         K_as_3x3(np.array([[True, 0, 1], [0, 1, 1], [0, 0, 1]], dtype=object))
     check_K_fits(K_as_3x3([500, 500, 320, 240]), 640, 480)
-    check_K_fits(K_as_3x3([500, 500, -600, 900]), 640, 480)  # a crop's: outside, within one size
-    check_K_fits(K_as_3x3([29, 22, 320, 240]), 640, 480)  # 169.6° and 169.5°: wide, but a pinhole
-    with pytest.raises(GeometryError, match=r"horizontal field of view is 179.6° \(focal 1 px\), over 170°"):
+    check_K_fits(K_as_3x3([29, 22, 319.5, 239.5]), 640, 480)  # 169.6° and 169.5°: wide, but a pinhole
+    corner_crop = K_crop([3000, 3000, 2000, 1500], 3800, 2800)  # a 200×200 crop at the corner
+    assert corner_crop[0, 2] == -1800
+    check_K_fits(corner_crop, 200, 200)
+    with pytest.raises(GeometryError, match=r"horizontal rays reach 89.8° off the optical axis \(focal 1 px"):
         check_K_fits(K_as_3x3([1, 500, 320, 240]), 640, 480)
-    with pytest.raises(GeometryError, match="vertical field of view"):
+    with pytest.raises(GeometryError, match="vertical rays reach"):
         check_K_fits(K_as_3x3([500, 20, 320, 240]), 640, 480)
-    with pytest.raises(GeometryError, match=r"principal point cx=1e\+30 px lies more than 1× the image's size"):
+    with pytest.raises(GeometryError, match=r"principal point cx=1e\+30 px\), over 85°"):
         check_K_fits(K_as_3x3([277, 277, 1e30, 1e30]), 640, 480)
-    with pytest.raises(GeometryError, match="principal point cy=-481"):
-        check_K_fits(K_as_3x3([500, 500, 320, -481]), 640, 480)
+    with pytest.raises(GeometryError, match="principal point cy=-6000"):
+        check_K_fits(K_as_3x3([500, 500, 320, -6000]), 640, 480)  # 85.4° at the bottom edge
     depth = np.full((48, 64), 2.0, np.float32)
+    K = K_as_3x3([277, 277, 1e30, 1e30])
     with pytest.raises(GeometryError, match="K does not fit the 64x48 image"):
-        lift_depth(
-            np.zeros((48, 64, 3), np.uint8), depth, depth > 0, K_as_3x3([277, 277, 1e30, 1e30]), None, FilterConfig()
-        )
+        lift_depth(np.zeros((48, 64, 3), np.uint8), depth, depth > 0, K, None, FilterConfig())

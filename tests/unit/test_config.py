@@ -244,9 +244,9 @@ VALID_OPTION = {
     "stage, backend, options, message",
     [
         ("intrinsics", "default_fov", {"fov_deg": "abc"}, "intrinsics.options.fov_deg: must be a number, got 'abc'"),
-        ("intrinsics", "default_fov", {"fov_deg": 0}, "stages.intrinsics.options.fov_deg: must be in (0, 180), got 0"),
+        ("intrinsics", "default_fov", {"fov_deg": 0}, "stages.intrinsics.options.fov_deg: must be in (0, 170], got 0"),
         ("intrinsics", "default_fov", {"axis": "z"}, "intrinsics.options.axis: must be one of 'x', 'y', 'diagonal'"),
-        ("intrinsics", "exif", {"fallback_fov_deg": 200}, "fallback_fov_deg: must be in (0, 180), got 200"),
+        ("intrinsics", "exif", {"fallback_fov_deg": 200}, "fallback_fov_deg: must be in (0, 170], got 200"),
         ("intrinsics", "input", {"value": [500, 500, 32]}, "stages.intrinsics.options.value: intrinsics must be"),
         ("gravity", "input", {"value": [0, 0, 0]}, "stages.gravity.options.value: value must be a finite non-zero"),
         ("gravity", "fake", {"value": [0, 1]}, "stages.gravity.options.value: value must be a 3-vector"),
