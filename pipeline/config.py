@@ -279,9 +279,9 @@ class RayConfig(_Strict):
         default=3,
         ge=0,
         description=(
-            "A model worker whose every image failed unexpectedly in this many batches in a row exits, so "
-            "Ray starts it afresh (a GPU left in an error state recovers in a new process) and retries its "
-            "last batch there. 0 = never."
+            "A model worker whose every image failed unexpectedly in this many batches in a row (8 images at "
+            "least) exits, so Ray starts it afresh (a GPU left in an error state recovers in a new process) "
+            "and retries its last batch there; one whose retry fails too restarts no more. 0 = never."
         ),
     )
 

@@ -61,6 +61,7 @@ from pipeline.writer import (
 # Backends that cost nothing to build run as plain tasks; model backends get fixed actor pools.
 CHEAP_BACKENDS = {"input", "fake", "default_fov", "floor_plane", "exif", "provided"}
 MAX_CRASHES = 2  # worker deaths on one image before it is recorded as failed
+RESTART_MIN_IMAGES = 8  # a worker restarts itself only after this many images failed in its bad batches
 RESTART_EXIT = 75  # a model worker that found itself broken exits with it (EX_TEMPFAIL), for Ray to restart
 CRASHED = "the worker process died"  # how an image that kept killing its worker is recorded
 COMPACT_AT = 256  # marker files before the driver compacts them at the end of a run
@@ -186,7 +187,7 @@ class _ModelStage:
         self.root = open_root(output, storage_options)
         self.max_crashes = max_crashes
         self.restart_after = restart_after
-        self.bad_batches = 0
+        self.bad_batches = self.bad_images = 0
 
     def __call__(self, batch: dict) -> dict:
         errs = batch.get("error")
@@ -211,10 +212,14 @@ class _ModelStage:
         return out
 
     def _broken(self, out: dict, live: list[int]) -> bool:
-        """Counts the batches in a row whose every live image failed unexpectedly; whether that reached
-        restart_after. Only whole batches count: in isolation a record of crashes is in play."""
-        self.bad_batches = self.bad_batches + 1 if _all_unexpected(out, live) else 0
-        return 0 < self.restart_after <= self.bad_batches
+        """Counts the batches in a row whose every live image failed unexpectedly, and their images;
+        whether that reached restart_after batches and RESTART_MIN_IMAGES images (with batch_size 1,
+        three images that each hit a bug would restart a healthy worker). Only whole batches count:
+        in isolation a record of crashes is in play."""
+        bad = _all_unexpected(out, live)
+        self.bad_batches = self.bad_batches + 1 if bad else 0
+        self.bad_images = self.bad_images + len(live) if bad else 0
+        return 0 < self.restart_after <= self.bad_batches and self.bad_images >= RESTART_MIN_IMAGES
 
     def _restart(self, key: str, last: str) -> None:
         """Exit, leaving a record that has the retry run this batch whole in the fresh process."""
