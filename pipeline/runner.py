@@ -613,7 +613,7 @@ def _n_failed_before(ids, state) -> int:
     return int(pc.sum(pc.is_in(ids, value_set=failed)).as_py() or 0)
 
 
-def _check_whole_source(cfg: RunConfig, table: pa.Table) -> None:
+def _check_whole_source(cfg: RunConfig, table: pa.Table, notes: list[str] = ()) -> None:
     """Refuse a source that cannot give a single image, instead of failing every row one by one
     (a COCO image folder that does not exist gave 300 × "missing file" and exit code 0)."""
     src = cfg.source
@@ -633,7 +633,8 @@ def _check_whole_source(cfg: RunConfig, table: pa.Table) -> None:
             )
     if isinstance(src, CocoSource):
         if table.num_rows == 0:  # as an empty folder or manifest (it ran, lifting nothing, with exit 0)
-            raise SourceError(f"source.annotations {src.annotations!r}: the COCO JSON lists no usable `images`")
+            why = "".join(f"\n  {n.removeprefix('note: ')}" for n in notes)  # which entries, and why not
+            raise SourceError(f"source.annotations {src.annotations!r}: the COCO JSON lists no usable `images`{why}")
         check_images_root("source.images", src.images, cfg.storage_options)
 
 
@@ -649,7 +650,7 @@ def check_images_root(field_name: str, images: str, storage_options: dict | None
 def _plan_table(cfg: RunConfig, state, retry_failed: bool, h: str) -> InputPlan:
     src = load_source(cfg.source, cfg.storage_options, cfg.output)
     table = src.table
-    _check_whole_source(cfg, table)
+    _check_whole_source(cfg, table, src.notes)
     _check_category_table(
         cfg, lambda: _annotated_rows(table["annotations"]), "row(s) carry annotations", src.categories
     )

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import yaml
 
-from pipeline.config import RunConfig, config_hash, with_absolute_paths
+from pipeline.config import RunConfig, absolute_path, config_hash, with_absolute_paths
 
 PACKAGES = ("pipeline", "operators")
 AGENT_WAIT_S = 60
@@ -105,13 +105,13 @@ def notes(cfg: RunConfig, env: dict[str, str]) -> list[str]:
         (f"source.{k}", v) for k in SOURCE_PATH_FIELDS if isinstance(v := getattr(cfg.source, k, None), str) and v
     ]
     out = []
-    local = [f"{name} {v}" for name, v in paths if "://" not in v]
+    local = [f"{name} {absolute_path(v)}" for name, v in paths if "://" not in v]  # as the job gets them
     if local:
         out.append(
             f"note: {'; '.join(local)}: local, so the job reads and writes it on the cluster's own disks at "
             "that absolute path (one machine, or a file system the nodes share); use URLs (s3://...) otherwise"
         )
-    if any(v.startswith("s3://") for _, v in paths):
+    if any(v.lower().startswith(("s3://", "s3a://")) for _, v in paths):
         unpassed = [n for n in AWS_VARIABLES if n in os.environ and n not in env]
         if unpassed:
             out.append(
@@ -142,11 +142,13 @@ def connect(address: str):
         try:
             return JobSubmissionClient(address)
         except Exception as as_gcs:  # noqa: BLE001 — Ray raises RpcError, ConnectionError, ValueError...
-            first = (str(as_gcs).strip().splitlines() or [""])[0]
+
+            def first(e: Exception) -> str:
+                return f"{type(e).__name__}: {(str(e).strip().splitlines() or [''])[0][:200]}"
+
             raise ConnectionError(
-                f"no Ray cluster answered at {address!r}, as a dashboard (http://{address}: "
-                f"{type(as_http).__name__}) or as its GCS ({type(as_gcs).__name__}: {first}); give the "
-                "dashboard's address, e.g. --address http://HEAD:8265"
+                f"no Ray cluster answered at {address!r}, as a dashboard (http://{address}: {first(as_http)}) "
+                f"or as its GCS ({first(as_gcs)}); give the dashboard's address, e.g. --address http://HEAD:8265"
             ) from None
 
 

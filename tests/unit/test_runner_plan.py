@@ -464,7 +464,8 @@ def test_a_source_that_cannot_give_one_image_is_refused_before_anything_runs(tmp
     (tmp_path / "imgs").mkdir()
     no_images = tmp_path / "none.json"  # an images list of nothing usable: it ran, lifting nothing, exit 0
     no_images.write_text(json.dumps({"images": [{"file_name": "a.jpg"}], "annotations": [], "categories": []}))
-    with pytest.raises(SourceError, match="the COCO JSON lists no usable `images`"):
+    why = r"the COCO JSON lists no usable `images`\n.*1 without an `id` \(images\[0\]\)"
+    with pytest.raises(SourceError, match=why):
         plan({"type": "coco", "annotations": str(no_images), "images": str(tmp_path / "imgs")})
     assert not (tmp_path / "out" / "run.json").exists()  # none of them claimed the root
     assert plan({"type": "coco", "annotations": str(coco), "images": str(tmp_path / "imgs")}).n_todo == 1

@@ -3,6 +3,8 @@ closes the websocket): it goes on polling the job's status. A stand-in for the J
 broken websocket cannot be made on demand with a real cluster; the streaming itself is tested on
 a real `ray start --head` in tests/integration/test_submit.py."""
 
+import os
+
 from ray.job_submission import JobStatus
 
 from pipeline import submit
@@ -60,5 +62,5 @@ def test_submit_notes_what_the_cluster_will_not_have(monkeypatch):
     assert notes(RunConfig.model_validate(raw), passed) == []
     local = dict(raw, output="out/x", storage_options={"key": "k", "secret": "s"})
     lines = notes(RunConfig.model_validate(local), passed)
-    assert lines[0].startswith("note: output out/x: local, so the job reads and writes it on the cluster's own disks")
+    assert lines[0].startswith(f"note: output {os.path.abspath('out/x')}: local, so the job reads and writes it")
     assert lines[1].startswith("note: the credentials in storage_options travel in the job's package")
