@@ -166,7 +166,7 @@ def test_storage_errors_are_recognised_by_their_origin():
     from ray.exceptions import UserCodeException
 
     remote = (
-        "Traceback (most recent call last):\n  File \"x.py\", line 1, in f\n"
+        'Traceback (most recent call last):\n  File "x.py", line 1, in f\n'
         "ConnectionRefusedError: [Errno 111] Connect call failed\n\nThe above exception was the direct cause:\n"
         'botocore.exceptions.EndpointConnectionError: Could not connect to the endpoint URL: "http://h/b/k"\n\n'
         "ray.exceptions.UserCodeException: UDF failed to process a data block."
