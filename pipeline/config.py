@@ -812,6 +812,7 @@ def _without(data: dict, parents: list[str], leaf: str) -> dict:
 def config_differences(old: dict, new: dict, limit: int = 8) -> list[str]:
     """`key: old → new` for each hashed value that differs between two dumped configs (run.json's and
     this run's, paths absolute in both), dotted keys, at most `limit` of them."""
+
     def flat(d, prefix=""):
         out = {}
         for k, v in (d or {}).items():
