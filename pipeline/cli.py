@@ -516,7 +516,7 @@ def splits_(
     if "://" in root and not root.startswith("file://"):  # Pointcept reads data_root with os.path and np.load
         typer.echo(f"Pointcept reads local files: copy or mount {root} there, then data_root=THAT_FOLDER, {split}")
     else:
-        typer.echo(f'Pointcept: data_root="{root}", {split}')
+        typer.echo(f'Pointcept: data_root="{root.removeprefix("file://")}", {split}')
 
 
 @app.command("report", short_help="Object heights per category vs typical sizes (quality).")

@@ -122,7 +122,7 @@ def _open(uri: str, storage_options: dict | None, cache: dict | None = None):
             mode = None  # missing: fs.open says so
         if mode is not None and not stat.S_ISREG(mode) and not stat.S_ISDIR(mode):
             kind = _NOT_REGULAR.get(stat.S_IFMT(mode), "not a regular file")
-            raise SourceError(f"{uri} is {kind}, not a regular file: nothing reads it")
+            raise SourceError(f"source: {uri} is {kind}, not a regular file: nothing reads it")
     return fs.open(path, "rb")
 
 
@@ -241,6 +241,8 @@ def coco_rows(src: CocoSource, storage_options: dict | None = None) -> SourceRow
             data = json.load(f)
     except FileNotFoundError:
         raise SourceError(f"source.annotations: file not found: {src.annotations}") from None
+    except IsADirectoryError:
+        raise SourceError(f"source.annotations: {src.annotations} is a folder, not a COCO JSON file") from None
     except json.JSONDecodeError as e:
         raise SourceError(f"source.annotations: not valid JSON ({e})") from None
     except UnicodeDecodeError as e:
@@ -466,8 +468,8 @@ def manifest_rows(src: ManifestSource, storage_options: dict | None = None) -> S
         try:
             with _open(src.categories, storage_options) as f:
                 data = json.load(f)
-        except (FileNotFoundError, json.JSONDecodeError) as e:
-            raise SourceError(f"source.categories: cannot read {src.categories!r} ({e})") from None
+        except (FileNotFoundError, IsADirectoryError, json.JSONDecodeError, UnicodeDecodeError) as e:
+            raise SourceError(f"source.categories: cannot read {src.categories!r} ({type(e).__name__}: {e})") from None
         items = data.get("categories", []) if isinstance(data, dict) else data
         categories = check_categories(items, f"source.categories ({src.categories})")
     return SourceRows(_table(rows), categories)

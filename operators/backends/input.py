@@ -74,15 +74,18 @@ def _check_header(data: bytes, what: str, image_wh: tuple[int, int] | None) -> N
             shape, _, dtype = read[version](f)
         except ValueError as e:
             raise RowError(f"{what}: unreadable .npy ({e})") from None
-        n = int(np.prod(shape, dtype=object))
-        if n * dtype.itemsize > len(data) - f.tell():
+        if dtype.hasobject:  # pickled objects: decode_depth refuses them as not numbers
+            return
+        if int(np.prod(shape, dtype=object)) * dtype.itemsize > len(data) - f.tell():
             raise RowError(f"{what}: truncated .npy (its header says {shape} {dtype}, the file is {len(data)} bytes)")
-        size = shape[:2][::-1] if len(shape) >= 2 else (n, 1)
+        if len(shape) != 2:
+            return  # not a map: decode_depth says so, with its shape
+        size = (int(shape[1]), int(shape[0]))
     else:
         size = _image_header_size(data)
         if size is None:
             return  # not a format Pillow reads: OpenCV's own limits apply (or it is not an image)
-        n = size[0] * size[1] if size[1] else size[0]
+    n = size[0] * size[1] if size[1] else size[0]
     dims = f"{size[0]}x{size[1]}" if size[1] else f"{n} pixels"
     if image_wh is not None and n > image_wh[0] * image_wh[1]:
         raise RowError(f"{what} is {dims} by its header but the image is {image_wh[0]}x{image_wh[1]}; not decoded")

@@ -79,11 +79,14 @@ def K_as_3x3(value: object) -> np.ndarray:
 MAX_FOV_DEG = 170.0
 """The widest field of view a K may give along an axis: rays up to 85° off the optical axis. No
 rectilinear lens comes near it; fx = 1 px on a 640-wide image is 179.6°."""
+MIN_FOV_DEG = 0.1  # the narrowest: a 2000 mm lens on a full-frame sensor still sees ~1°
+MAX_PIXEL_ASPECT = 4.0  # fy / fx: square pixels are 1, a 2× anamorphic lens 2
 
 
 def check_K_fits(K: np.ndarray, width: int, height: int) -> None:
     """Refuse a valid-looking K that cannot be this image's camera: one whose rays through the image's
-    edge pixels lie more than MAX_FOV_DEG / 2 off the optical axis, along either axis. That catches a
+    edge pixels lie more than MAX_FOV_DEG / 2 off the optical axis, or span less than MIN_FOV_DEG,
+    along either axis, or whose focal lengths differ more than MAX_PIXEL_ASPECT-fold. That catches a
     principal point of 1e30 and a focal of 1 px (scenes of 1e28 m that far_m, a depth limit, never
     caught) while a crop's K, whose principal point lies far outside the small image, still passes."""
     limit = np.tan(np.radians(MAX_FOV_DEG / 2))
@@ -98,6 +101,18 @@ def check_K_fits(K: np.ndarray, width: int, height: int) -> None:
                 f"K does not fit the {width}x{height} image: its {axis} rays reach {angle:.1f}° off the optical "
                 f"axis (focal {f:g} px, principal point {name}={c:g} px), over {MAX_FOV_DEG / 2:g}°"
             )
+        span = float(np.degrees(np.arctan2(size - 0.5 - c, f) - np.arctan2(-0.5 - c, f)))
+        if span < MIN_FOV_DEG:  # every point on nearly one ray: fx = 1e30 committed a scene 4.7 cm wide
+            raise GeometryError(
+                f"K does not fit the {width}x{height} image: its {axis} field of view is {span:.2g}° (focal "
+                f"{f:g} px), under {MIN_FOV_DEG:g}°"
+            )
+    ratio = max(K[0, 0], K[1, 1]) / min(K[0, 0], K[1, 1])
+    if ratio > MAX_PIXEL_ASPECT:
+        raise GeometryError(
+            f"K does not fit a camera: fx = {K[0, 0]:g} and fy = {K[1, 1]:g} px differ {ratio:.3g}-fold "
+            f"(pixels are at most {MAX_PIXEL_ASPECT:g}× taller than wide, anamorphic lenses included)"
+        )
 
 
 # --- field of view ---------------------------------------------------------------------------

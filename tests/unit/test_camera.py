@@ -322,6 +322,12 @@ def test_a_K_that_cannot_be_the_images_camera_is_refused():
         check_K_fits(K_as_3x3([277, 277, 1e30, 1e30]), 640, 480)
     with pytest.raises(GeometryError, match="principal point cy=-6000"):
         check_K_fits(K_as_3x3([500, 500, 320, -6000]), 640, 480)  # 85.4° at the bottom edge
+    with pytest.raises(GeometryError, match=r"horizontal field of view is 7.3e-27° \(focal 1e\+30 px\), under 0.1°"):
+        check_K_fits(K_as_3x3([1e30, 1e30, 64, 48]), 128, 96)  # QA: a scene 4.7 cm wide, all on one ray
+    check_K_fits(K_as_3x3([25000, 25000, 3000, 2000]), 6000, 4000)  # a 1200 mm lens at 24 MP: 13.7°
+    with pytest.raises(GeometryError, match="differ 100-fold"):
+        check_K_fits(K_as_3x3([100, 1e4, 64, 48]), 128, 96)
+    check_K_fits(K_as_3x3([500, 1000, 320, 240]), 640, 480)  # a 2× anamorphic squeeze
     depth = np.full((48, 64), 2.0, np.float32)
     K = K_as_3x3([277, 277, 1e30, 1e30])
     with pytest.raises(GeometryError, match="K does not fit the 64x48 image"):

@@ -554,3 +554,18 @@ def test_a_local_read_asks_for_the_files_size_not_the_cap(tmp_path):
     finally:
         tracemalloc.stop()
     assert data == b"x" * 100_000 and peak < 1 << 20
+
+
+def test_a_folder_or_binary_file_as_coco_json_or_categories_is_refused_naming_the_field(tmp_path):
+    """A folder given as source.annotations or source.categories ended with a bare IsADirectoryError
+    and exit 1; a categories file that is not UTF-8 with a bare codec error (QA)."""
+    (tmp_path / "m").mkdir()
+    with pytest.raises(SourceError, match="source.annotations: .*/m is a folder, not a COCO JSON file"):
+        coco_rows(CocoSource(annotations=str(tmp_path / "m"), images=str(tmp_path)))
+    manifest = tmp_path / "f.jsonl"
+    manifest.write_text(json.dumps({"image": "a.jpg"}) + "\n")
+    with pytest.raises(SourceError, match="source.categories: cannot read .*IsADirectoryError"):
+        manifest_rows(ManifestSource(path=str(manifest), categories=str(tmp_path / "m")))
+    (tmp_path / "cats.json").write_bytes(b"\x8a\xff\x00 not text")
+    with pytest.raises(SourceError, match="source.categories: cannot read .*cats.json.*UnicodeDecodeError"):
+        manifest_rows(ManifestSource(path=str(manifest), categories=str(tmp_path / "cats.json")))

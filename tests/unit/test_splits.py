@@ -75,6 +75,8 @@ def test_cli(tmp_path):
     assert CliRunner().invoke(app, ["splits", str(tmp_path / "r"), "--val", "1"]).exit_code == 2
     with pytest.raises(ValueError, match="--val"):
         write_splits(str(tmp_path / "r"), val=-0.1)
+    res = CliRunner().invoke(app, ["splits", f"file://{tmp_path / 'r'}"])
+    assert f'Pointcept: data_root="{tmp_path / "r"}"' in res.output  # a path Pointcept opens, no file:// (QA)
     # A root on an object store: Pointcept reads data_root with os.path and np.load (QA)
     committed_root(f"memory://splits-{os.getpid()}/r", [labelled_scene("x/1", n=10)])
     res = CliRunner().invoke(app, ["splits", f"memory://splits-{os.getpid()}/r"])

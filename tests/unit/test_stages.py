@@ -434,6 +434,9 @@ def test_depth_maps_larger_than_their_image_are_refused_from_the_header():
     assert out["error"][1] == "metric_depth: depth is 50x40 by its header but the image is 5x4; not decoded"
     assert out["error"][2].startswith("metric_depth: depth: truncated .npy (its header says (99999, 99999) float32")
     assert out["error"][3] == "" and np.allclose(out["depth_metric"][3], 0.001)  # a true header passes
+    b = _batch(image=[img], meta=[json.dumps({})], depth_bytes=[npy(np.zeros((4, 5, 3), np.float32))])
+    out = build_stage("metric_depth", {"backend": "input", "column": "depth"})(b)
+    assert out["error"][0] == "metric_depth: depth: expected an (H, W) map, got shape (4, 5, 3)"  # not "is 5x4..."
     with pytest.raises(RowError, match=r"depth is 20000x20000 by its header, over 100000000 pixels"):
         decode_depth(_png_claiming(20000, 20000), 1000.0)  # no image to match: decode.max_pixels' default
 
