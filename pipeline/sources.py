@@ -215,8 +215,8 @@ def folder_rows(src: FolderSource, storage_options: dict | None = None, output: 
 
 def _output_inside(path: str, root: str, output: str | None, storage_options: dict | None) -> str | None:
     """Where the output root lies inside the folder source `path` (`root`: its filesystem path), as a
-    path relative to it; None when it lies elsewhere. Paths are compared as written (made absolute):
-    an output reached through a symlink is not recognised. SourceError when the output root is the
+    path relative to it; None when it lies elsewhere. Local paths are compared resolved (symlinks
+    followed), object-store ones as written. SourceError when the output root is the
     folder itself: its photos and its scenes would be one tree."""
     if not output:
         return None
@@ -224,8 +224,8 @@ def _output_inside(path: str, root: str, output: str | None, storage_options: di
     fs, _ = _fs_path(path, storage_options)
     if out_fs.protocol != fs.protocol:
         return None
-    if isinstance(fs, LocalFileSystem):
-        root, out_path = os.path.abspath(root), os.path.abspath(out_path)
+    if isinstance(fs, LocalFileSystem):  # resolved: a symlinked spelling of either is the same folder
+        root, out_path = os.path.realpath(root), os.path.realpath(out_path)
     rel = posixpath.relpath(out_path.rstrip("/") or "/", root.rstrip("/") or "/")
     if rel == ".":
         raise SourceError(

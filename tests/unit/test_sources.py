@@ -401,6 +401,10 @@ def test_a_folder_source_leaves_out_an_output_root_inside_it(tmp_path):
         assert rows.table.num_rows == 5 and rows.notes == []
     with pytest.raises(SourceError, match="is the folder source.path .* itself"):
         folder_rows(src, output=str(tmp_path) + "/")
+    link = tmp_path.parent / f"{tmp_path.name}-link"  # the same folder spelled through a symlink (QA)
+    link.symlink_to(tmp_path)
+    assert folder_rows(src, output=str(link / "out")).table.num_rows == 4
+    assert folder_rows(FolderSource(path=str(link), dataset="ds"), output=str(tmp_path / "out")).table.num_rows == 4
     fs = fsspec.filesystem("memory")
     fs.pipe("/bkt/imgs/a.jpg", b"1")
     fs.pipe("/bkt/imgs/run/scenes/x/depth.png", b"2")
