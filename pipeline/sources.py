@@ -121,8 +121,7 @@ def _open(uri: str, storage_options: dict | None, cache: dict | None = None):
         except OSError:
             mode = None  # missing: fs.open says so
         if mode is not None and not stat.S_ISREG(mode) and not stat.S_ISDIR(mode):
-            kind = _NOT_REGULAR.get(stat.S_IFMT(mode), "not a regular file")
-            raise SourceError(f"source: {uri} is {kind}, not a regular file: nothing reads it")
+            raise SourceError(f"source: {uri} is {_kind(mode)}, not a regular file: nothing reads it")
     return fs.open(path, "rb")
 
 
@@ -181,7 +180,7 @@ def folder_rows(src: FolderSource, storage_options: dict | None = None, output: 
         raise SourceError(f"source.path {src.path!r} is not a folder")
     exts = tuple(e.lower() for e in src.extensions)
     dataset = _dataset_name(src.dataset, src.path)
-    inner = _output_inside(src.path, root, output, storage_options)
+    inner = _output_inside(src.path, fs, root, output, storage_options)
     rows, n_inner = [], 0
     for full in sorted(fs.find(root)):
         if not full.lower().endswith(exts):
@@ -213,15 +212,14 @@ def folder_rows(src: FolderSource, storage_options: dict | None = None, output: 
     return SourceRows(_table(rows), notes=notes)
 
 
-def _output_inside(path: str, root: str, output: str | None, storage_options: dict | None) -> str | None:
-    """Where the output root lies inside the folder source `path` (`root`: its filesystem path), as a
+def _output_inside(path: str, fs, root: str, output: str | None, storage_options: dict | None) -> str | None:
+    """Where the output root lies inside the folder source `path` (`fs`, `root`: its filesystem and path), as a
     path relative to it; None when it lies elsewhere. Local paths are compared resolved (symlinks
     followed), object-store ones as written. SourceError when the output root is the
     folder itself: its photos and its scenes would be one tree."""
     if not output:
         return None
     out_fs, out_path = _fs_path(output, storage_options)
-    fs, _ = _fs_path(path, storage_options)
     if out_fs.protocol != fs.protocol:
         return None
     if isinstance(fs, LocalFileSystem):  # resolved: a symlinked spelling of either is the same folder
@@ -354,7 +352,6 @@ def _read_manifest(path: str, storage_options: dict | None) -> list[dict]:
         raise SourceError(f"source.path: {path} is a folder, not a manifest file ({hint})") from None
     low = path.lower()
     if low.endswith(".parquet"):
-        import pyarrow as pa
         import pyarrow.parquet as pq
 
         try:
@@ -687,6 +684,11 @@ _NOT_REGULAR = {
 }
 
 
+def _kind(mode: int) -> str:
+    """What a file that is not a regular one is ("a FIFO"), from its st_mode."""
+    return _NOT_REGULAR.get(stat.S_IFMT(mode), "an unknown kind of file")
+
+
 def _read(
     uri: str,
     storage_options: dict | None,
@@ -718,8 +720,7 @@ def _read_local(uri: str, path: str, max_bytes: int) -> bytes:
     with os.fdopen(fd, "rb") as f:
         st = os.fstat(fd)
         if not stat.S_ISREG(st.st_mode):
-            kind = _NOT_REGULAR.get(stat.S_IFMT(st.st_mode), "not a regular file")
-            raise Unreadable(f"unreadable file {uri} ({kind}, not a regular file)")
+            raise Unreadable(f"unreadable file {uri} ({_kind(st.st_mode)}, not a regular file)")
         if st.st_size > max_bytes:
             raise Unreadable(_too_large(uri, st.st_size, max_bytes))
         # The size it has: read(n) allocates n bytes at once, and n = max_bytes (816 MiB) failed every
