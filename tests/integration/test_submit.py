@@ -36,29 +36,45 @@ def ray_head(tmp_path_factory):
     # As a user who activated the venv before `ray start`: job drivers run its `python`.
     path = f"{ray_bin.parent}{os.pathsep}{os.environ.get('PATH', '')}"
     env = dict(os.environ, PATH=path, RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER="0", RAY_AUTH_MODE="disabled")
-    gcs, dash = _free_port(), _free_port()
     temp = Path("/tmp") / f"ray_head_{os.getpid()}"
+    log = head_cwd / "ray_start.log"
+    # The free ports are picked before `ray start` binds them, so another process on a busy machine
+    # can take one in between and `ray start` exits 1: start again on fresh ports, a few times.
+    for attempt in range(3):
+        head, address, gcs = _start_head(ray_bin, head_cwd, env, temp, log)
+        try:
+            _wait_for_jobs_api(address, head)
+            break
+        except RuntimeError:
+            _kill_tree(head)
+            shutil.rmtree(temp, ignore_errors=True)
+            if attempt == 2:
+                raise RuntimeError(f"ray start exited 3 times; its last output:\n{log.read_text()[-3000:]}") from None
+    try:
+        yield address, env, gcs
+    finally:
+        _kill_tree(head)
+        shutil.rmtree(temp, ignore_errors=True)
+
+
+def _start_head(ray_bin: Path, cwd: Path, env: dict, temp: Path, log: Path) -> tuple[subprocess.Popen, str, str]:
+    """A `ray start --head --block` on fresh free ports: (process, dashboard URL, GCS address)."""
+    gcs, dash = _free_port(), _free_port()
     cmd = [
         str(ray_bin), "start", "--head", "--num-cpus=2", "--node-ip-address=127.0.0.1",
         f"--port={gcs}", "--dashboard-host=127.0.0.1", f"--dashboard-port={dash}",
         "--disable-usage-stats", f"--temp-dir={temp}", "--block",
-        # its own agent ports: the test session's local Ray already holds the defaults
+        # its own agent and client ports: the test session's local Ray already holds the defaults
         f"--dashboard-agent-listen-port={_free_port()}", f"--dashboard-agent-grpc-port={_free_port()}",
         f"--metrics-export-port={_free_port()}", f"--runtime-env-agent-port={_free_port()}",
+        f"--ray-client-server-port={_free_port()}",
     ]  # fmt: skip
     # --block keeps `ray start` in the foreground as the parent of this cluster's processes, so
     # the fixture can stop exactly this cluster (`ray stop` would stop every Ray on the machine,
     # the test session's own included).
-    head = subprocess.Popen(
-        cmd, cwd=head_cwd, env=env, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
-    )
-    address = f"http://127.0.0.1:{dash}"
-    try:
-        _wait_for_jobs_api(address, head)
-        yield address, env, f"127.0.0.1:{gcs}"
-    finally:
-        _kill_tree(head)
-        shutil.rmtree(temp, ignore_errors=True)
+    with log.open("wb") as out:
+        head = subprocess.Popen(cmd, cwd=cwd, env=env, start_new_session=True, stdout=out, stderr=subprocess.STDOUT)
+    return head, f"http://127.0.0.1:{dash}", f"127.0.0.1:{gcs}"
 
 
 def _wait_for_jobs_api(address: str, head: subprocess.Popen, timeout_s: float = 90) -> None:
