@@ -470,12 +470,6 @@ def plan_input(cfg: RunConfig, retry_failed: bool, force_config: bool) -> InputP
     written.
     """
     spelled, cfg = cfg, with_absolute_paths(cfg)
-    if getattr(cfg.source, "dataset", "") is None:
-        # Image ids keep the dataset name of the path as written: a folder `.` names its ids
-        # `data/...` (its absolute path would name them after the working folder, re-lifting a root).
-        cfg = cfg.model_copy(
-            update={"source": cfg.source.model_copy(update={"dataset": default_dataset(spelled.source)})}
-        )
     root = open_root(cfg.output, cfg.storage_options)
     h = config_hash(spelled)
     existing = read_run_json(root)
@@ -488,6 +482,10 @@ def plan_input(cfg: RunConfig, retry_failed: bool, force_config: bool) -> InputP
         # root over instead of being refused.
         root.remove_many([RUN_JSON, CATEGORIES_FILE])
         existing = None
+    if getattr(cfg.source, "dataset", "") is None:
+        cfg = cfg.model_copy(
+            update={"source": cfg.source.model_copy(update={"dataset": _dataset_name(spelled, existing, h)})}
+        )
     if existing is not None and not force_config:
         _check_hash(spelled, existing, h, cfg)
     if isinstance(cfg.source, IndexSource):
@@ -505,6 +503,22 @@ def plan_input(cfg: RunConfig, retry_failed: bool, force_config: bool) -> InputP
     plan.forced = force_config and existing is not None and not _hash_matches(spelled, existing, h)
     plan.cfg = cfg
     return plan
+
+
+def _dataset_name(spelled: RunConfig, run_json: dict | None, h: str) -> str | None:
+    """The dataset name of the image ids of a source whose `dataset` is not set: the one the root's
+    run.json recorded at its first run, when this config continues it; else that of the path as
+    written (a folder `.` names its ids `data/...`).
+
+    The root's name wins because the path as written differs between the ways one config reaches a
+    root: `lift3d submit` sends the cluster the paths absolute (the folder `.` becomes the working
+    folder's name), and both hash alike. Without it a root started by `run` and continued by
+    `submit`, or the other way, lifted every image a second time under new ids."""
+    if run_json is not None and _hash_matches(spelled, run_json, h):
+        name = ((run_json.get("config") or {}).get("source") or {}).get("dataset")
+        if isinstance(name, str) and name:
+            return name
+    return default_dataset(spelled.source)
 
 
 def _check_categories_file(root, categories: list, force_config: bool) -> None:

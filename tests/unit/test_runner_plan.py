@@ -586,6 +586,41 @@ def test_image_ids_keep_the_dataset_name_of_the_path_as_written(tmp_path, monkey
     assert plan.table["uri"].to_pylist() == [str(tmp_path / "imgs" / "a.png")]
 
 
+@pytest.mark.parametrize("first, then", [(".", "abs"), ("abs", ".")])
+def test_a_root_keeps_its_dataset_name_whichever_way_the_path_is_spelled(tmp_path, monkeypatch, first, then):
+    """`lift3d submit` sends the cluster the folder `.` as its absolute path, which hashes alike but
+    named the ids after the folder (`imgs/...`) where `lift3d run` names them `data/...`: a root
+    started one way and continued the other lifted every image again. The root's recorded name wins."""
+    from PIL import Image
+
+    (tmp_path / "imgs").mkdir()
+    Image.new("RGB", (8, 8)).save(tmp_path / "imgs" / "a.png")
+    monkeypatch.chdir(tmp_path / "imgs")
+    spell = {".": ".", "abs": str(tmp_path / "imgs")}
+    names = {".": "data", "abs": "imgs"}
+
+    def plan(path):
+        raw = {
+            "source": {"type": "folder", "path": path},
+            "stages": {"intrinsics": {"backend": "default_fov"}, "metric_depth": {"backend": "crashtest"}},
+            "output": str(tmp_path / "out"),
+        }
+        return runner.plan_input(RunConfig.model_validate(raw), False, False)
+
+    assert plan(spell[first]).table["image_id"].to_pylist() == [f"{names[first]}/a.png"]
+    assert plan(spell[then]).table["image_id"].to_pylist() == [f"{names[first]}/a.png"]
+    # A root of its own still takes the name of its path as written.
+    monkeypatch.chdir(tmp_path)
+    raw = {
+        "source": {"type": "folder", "path": str(tmp_path / "imgs")},
+        "stages": {"intrinsics": {"backend": "default_fov"}, "metric_depth": {"backend": "crashtest"}},
+        "output": str(tmp_path / "out2"),
+    }
+    assert runner.plan_input(RunConfig.model_validate(raw), False, False).table["image_id"].to_pylist() == [
+        "imgs/a.png"
+    ]
+
+
 def test_root_hashed_before_path_options_were_absolute_still_continues(demo, tmp_path, monkeypatch):
     """Until path-valued options were hashed absolute, a root's hash had its model path absolute and
     its `hub_dir` as written; such a root continues (the review found it refused)."""
