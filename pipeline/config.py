@@ -29,12 +29,28 @@ class ConfigError(ValueError):
     """A configuration problem; the message names the field and the fix."""
 
 
-class _Strict(BaseModel):
+class _StrictSource(BaseModel):
+    # The sources' fields are text (which refuses a boolean already); pydantic allows no validator
+    # on `type`, their discriminator, so they go without _Strict's.
     model_config = ConfigDict(extra="forbid", validate_assignment=True)
 
 
+class _Strict(_StrictSource):
+    @field_validator("*", mode="before")
+    @classmethod
+    def _no_booleans(cls, value):
+        # No field takes a boolean, but pydantic reads true as 1: YAML's `near_m: yes` was 1 m,
+        # `min_points: true` was 1. (Booleans inside `options:` are the backends' to judge.)
+        if isinstance(value, bool):
+            raise ValueError(
+                "takes no boolean (YAML reads unquoted true/false, yes/no and on/off as booleans; null leaves a "
+                "setting unset or a stage off)"
+            )
+        return value
+
+
 # ---------------------------------------------------------------- sources
-class FolderSource(_Strict):
+class FolderSource(_StrictSource):
     """Every image under a local folder or fsspec URL."""
 
     type: Literal["folder"] = "folder"
@@ -46,7 +62,7 @@ class FolderSource(_Strict):
     dataset: str | None = Field(default=None, description="Dataset name prefixed to image ids (default: folder name).")
 
 
-class CocoSource(_Strict):
+class CocoSource(_StrictSource):
     """A COCO instances JSON plus its image root."""
 
     type: Literal["coco"] = "coco"
@@ -55,7 +71,7 @@ class CocoSource(_Strict):
     dataset: str | None = Field(default=None, description="Dataset name prefixed to image ids (default: JSON stem).")
 
 
-class ManifestSource(_Strict):
+class ManifestSource(_StrictSource):
     """A JSONL/CSV/Parquet table, one row per image (RGB-D datasets, predictions made elsewhere)."""
 
     type: Literal["manifest"] = "manifest"
@@ -67,7 +83,7 @@ class ManifestSource(_Strict):
     dataset: str | None = Field(default=None, description="Dataset name prefixed to image ids (default: file stem).")
 
 
-class IndexSource(_Strict):
+class IndexSource(_StrictSource):
     """Parquet shards written by `lift3d index` (million-image COCO/Objects365 runs)."""
 
     type: Literal["index"] = "index"

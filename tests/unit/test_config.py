@@ -56,6 +56,20 @@ def test_wrong_type_names_field_and_value():
     assert "stages.metric_depth.batch_size" in str(e.value) and "'eight'" in str(e.value)
 
 
+@pytest.mark.parametrize(
+    "field, value",
+    [("filters__near_m", True), ("filters__min_points", True), ("ray__num_cpus", True), ("fusion__trim", False),
+     ("stages__metric_depth__batch_size", False), ("decode__resize_above_pixels", True)],
+)  # fmt: skip
+def test_a_boolean_where_a_number_belongs_is_refused(field, value):
+    """pydantic reads true as 1: YAML's `near_m: yes` loaded as 1 m and `min_points: true` as 1 (QA)."""
+    with pytest.raises(ConfigError) as e:
+        load_config(_with(**{field: value}))
+    assert f"{field.replace('__', '.')}: takes no boolean" in str(e.value)
+    # Booleans inside options and storage_options are values of their own (the backends judge them).
+    assert load_config(_with(storage_options={"anon": True})).storage_options == {"anon": True}
+
+
 def test_unknown_top_level_key_and_source_key():
     raw = _with()
     raw["outptu"] = "x"
