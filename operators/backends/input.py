@@ -33,7 +33,7 @@ def decode_depth(
     """
     if not data:
         raise RowError(f"{what}: empty file")
-    scale = _scale(scale, what)
+    given, scale = scale, _scale(scale, what)
     _check_header(data, what, image_wh)
     if data[:6] == NPY_MAGIC:
         try:
@@ -50,16 +50,28 @@ def decode_depth(
         if raw is None:
             raise RowError(f"{what}: not a decodable image or .npy file")
         if raw.ndim == 3:
-            raise RowError(f"{what}: expected a single-channel map, got {raw.shape[2]} channels")
+            raise RowError(f"{what}: expected a single-channel map, got {_channels(data, raw.shape[2])}")
         if np.issubdtype(raw.dtype, np.integer):
             if not scale:
-                raise RowError(f"{what}: integer map needs depth_scale (raw / scale = metres)")
+                zero = " (its depth_scale is 0, which reads as none)" if given not in (None, "") else ""
+                raise RowError(f"{what}: integer map needs depth_scale (raw / scale = metres){zero}")
             arr = raw.astype(np.float32) / np.float32(scale)
         else:
             arr = raw.astype(np.float32) / np.float32(scale or 1.0)
     if arr.ndim != 2:
         raise RowError(f"{what}: expected an (H, W) map, got shape {arr.shape}")
     return arr
+
+
+_PNG_COLOUR_TYPES = {2: "an RGB PNG", 3: "a palette PNG", 4: "a grey + alpha PNG", 6: "an RGBA PNG"}
+
+
+def _channels(data: bytes, decoded: int) -> str:
+    """What a many-channel depth file is: a PNG by its colour type (OpenCV decodes grey + alpha
+    and palette PNGs to 4 and 3 channels, so its count misnames them), else the decoded count."""
+    if data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 25 and data[25] in _PNG_COLOUR_TYPES:
+        return _PNG_COLOUR_TYPES[data[25]]
+    return f"{decoded} channels"
 
 
 def _check_header(data: bytes, what: str, image_wh: tuple[int, int] | None) -> None:

@@ -277,6 +277,9 @@ class _Stage:
             raise RowError(f"source row has no {column!r} file")
         data = batch[col][i]
         if data is None or len(data) == 0:
+            given = meta_of(batch, i).get(column)
+            if given is not None and not isinstance(given, str):  # fetch reads path strings only
+                raise RowError(f"{column!r} is {type(given).__name__} {str(given)[:40]}, not the path or URL of a file")
             raise RowError(f"{column!r} is missing for this image")
         return bytes(data)
 

@@ -377,6 +377,23 @@ def test_depth_input_backend_reads_npy_and_scaled_png_and_checks_size():
     assert "needs depth_scale" in out["error"][3]
 
 
+def test_depth_input_reasons_name_what_the_row_holds():
+    """QA: a depth column holding a list read "'depth' is missing"; depth_scale 0 (which reads as none)
+    gave "integer map needs depth_scale" as if none were given; a grey + alpha PNG was "4 channels"."""
+    img = np.zeros((4, 5, 3), np.uint8)
+    png16 = cv2.imencode(".png", np.ones((4, 5), np.uint16))[1].tobytes()
+    la = io.BytesIO()
+    Image.new("LA", (5, 4)).save(la, "PNG")
+    meta = [{"depth": [1.0, 2.0]}, {"depth_scale": 0}, {"depth_scale": 1000}]
+    b = _batch(image=[img] * 3, meta=[json.dumps(m) for m in meta], depth_bytes=[b"", png16, la.getvalue()])
+    out = build_stage("metric_depth", {"backend": "input", "column": "depth"})(b)
+    assert out["error"][0] == "metric_depth: 'depth' is list [1.0, 2.0], not the path or URL of a file"
+    assert out["error"][1].endswith(
+        "integer map needs depth_scale (raw / scale = metres) (its depth_scale is 0, which reads as none)"
+    )
+    assert out["error"][2] == "metric_depth: depth: expected a single-channel map, got a grey + alpha PNG"
+
+
 def test_depth_input_refuses_bad_scales_and_non_numeric_npy_per_image():
     """A CSV cell "1,000" as depth_scale, or a .npy of strings or records, fails its own image with
     a reason (it raised out of the stage and stopped the run); "1000" as text is a number."""
