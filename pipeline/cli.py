@@ -273,6 +273,14 @@ def nothing_lifted(summary, retry_failed: bool) -> tuple[str, int]:
     if retry_failed and summary.failed_again == summary.failed and not summary.unexpected:
         where = f"lift3d status {summary.output} --failed lists them"
         return f"the {summary.failed} retried image(s) failed again, each for a reason of its own ({where})", 0
+    if retry_failed and summary.failed_again:
+        # Say which part makes it a failed job: images new to this root, or failures no rule foresaw.
+        new = summary.failed - summary.failed_again
+        why = [
+            f"{new} new to this root" if new else "",
+            f"{summary.unexpected} failed unexpectedly" if summary.unexpected else "",
+        ]
+        return f"every image of this run failed ({summary.failed_again} retried; {', '.join(w for w in why if w)})", 1
     return "every image of this run failed", 1
 
 

@@ -37,8 +37,16 @@ def test_a_run_that_lifted_nothing_fails_unless_a_retry_found_its_images_bad_aga
     text, code = nothing_lifted(bad_again, retry_failed=True)
     assert code == 0 and "the 3 retried image(s) failed again" in text and "lift3d status out/r --failed" in text
     assert nothing_lifted(bad_again, retry_failed=False)[1] == 1
-    assert nothing_lifted(summary(failed=3, failed_again=2), retry_failed=True) == ("every image of this run failed", 1)
-    assert nothing_lifted(summary(failed=3, failed_again=3, unexpected=1), retry_failed=True)[1] == 1
+    # Which part made it a failed job is said (it read as if the retried images had failed it).
+    assert nothing_lifted(summary(failed=3, failed_again=2), retry_failed=True) == (
+        "every image of this run failed (2 retried; 1 new to this root)",
+        1,
+    )
+    assert nothing_lifted(summary(failed=3, failed_again=3, unexpected=1), retry_failed=True) == (
+        "every image of this run failed (3 retried; 1 failed unexpectedly)",
+        1,
+    )
+    assert nothing_lifted(summary(failed=3), retry_failed=True) == ("every image of this run failed", 1)
 
 
 def test_help_shows_flags_as_flags_and_keeps_brackets():
