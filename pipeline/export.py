@@ -35,7 +35,9 @@ Reading the .pth files: torch ≥ 2.6 loads with ``weights_only=True`` by defaul
 numpy arrays. Pass ``torch.load(f, weights_only=False)`` (the files hold only arrays), or keep
 the default inside ``torch.serialization.safe_globals([numpy.ndarray, bytearray])``. The arrays
 are pickled as ``numpy.ndarray(shape, dtype, bytearray)`` rather than numpy 2's default reduction,
-whose ``numpy._core`` module numpy 1.x (which TGNN-era code pins) cannot import.
+whose ``numpy._core`` module numpy 1.x (which TGNN-era code pins) cannot import, and written in torch's
+legacy (pre-1.6) serialization format: TGNN pins torch 1.4.0 (its README), and torch < 1.6 refuses the zip
+format every torch since writes by default ("is a zip archive (did you mean to use torch.jit.load()?)").
 """
 
 from __future__ import annotations
@@ -227,8 +229,14 @@ class _Numpy1Pickler(pickle.Pickler):
         return NotImplemented
 
 
-_PICKLE_MODULE = types.ModuleType("lift3d_numpy1_pickle")  # torch.save wants a module with a Pickler
+def _numpy1_dump(obj, file, protocol=None) -> None:
+    _Numpy1Pickler(file, protocol=protocol).dump(obj)
+
+
+# torch.save wants a module with a Pickler (and, for the legacy format, a dump)
+_PICKLE_MODULE = types.ModuleType("lift3d_numpy1_pickle")
 _PICKLE_MODULE.Pickler = _Numpy1Pickler
+_PICKLE_MODULE.dump = _numpy1_dump
 
 
 def _tgnn_files(points: dict[str, np.ndarray], scan: str, keep: np.ndarray | None) -> dict[str, bytes]:
@@ -242,7 +250,11 @@ def _tgnn_files(points: dict[str, np.ndarray], scan: str, keep: np.ndarray | Non
     sem = np.where(points["segment"] >= 0, points["segment"], TGNN_IGNORE).astype(np.int32)
     ins = np.where(points["instance"] >= 0, points["instance"], TGNN_IGNORE).astype(np.int32)
     buf = io.BytesIO()
-    torch.save((coords, colors, sem, ins), buf, pickle_module=_PICKLE_MODULE)  # protocol 2, torch's default
+    # The legacy (pre-1.6) format, not the zip one: torch < 1.6, which TGNN pins (1.4.0, its README), refuses a
+    # zip file ("is a zip archive (did you mean to use torch.jit.load()?)"); every later torch reads both.
+    torch.save(
+        (coords, colors, sem, ins), buf, pickle_module=_PICKLE_MODULE, _use_new_zipfile_serialization=False
+    )  # protocol 2, torch's default
     return {f"{scan}.pth": buf.getvalue()}
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import io
 import json
+import pickle
 import pickletools
 import uuid
 import zipfile
@@ -169,6 +170,13 @@ def test_convert_scene_refuses_scenes_that_break_the_contract():
 
 
 # ----------------------------------------------------------------------------- TGNN
+class _NoStorageUnpickler(pickle.Unpickler):
+    """A plain unpickler that fails on any torch storage (persistent id): the object must be numpy only."""
+
+    def persistent_load(self, pid):
+        raise AssertionError(f"unexpected torch storage {pid!r}")
+
+
 def test_tgnn_tuple_reads_back_centred_with_ignore_labels():
     torch = pytest.importorskip("torch")
     # memory:// roots: the export goes through Root for reading and writing alike.
@@ -198,8 +206,22 @@ def test_tgnn_tuple_reads_back_centred_with_ignore_labels():
         torch.load(io.BytesIO(blob))
     with torch.serialization.safe_globals([np.ndarray, bytearray]):
         assert np.array_equal(torch.load(io.BytesIO(blob))[3], ins)
+    # TGNN pins torch 1.4.0 (hanhung/TGNN README.md, "conda install pytorch==1.4.0"). torch < 1.6 reads only
+    # torch's legacy format and raises "is a zip archive (did you mean to use torch.jit.load()?)" on the zip
+    # one that torch >= 1.6 writes by default (pytorch/pytorch#43766). The legacy stream, as torch 1.4's
+    # _legacy_load reads it: pickles of the magic number, the protocol version (1001), sys_info, the object
+    # (storages as persistent ids: none here) and the list of storage keys, then the storages' bytes.
+    assert not zipfile.is_zipfile(io.BytesIO(blob))
+    f = io.BytesIO(blob)
+    assert pickle.load(f) == 0x1950A86A20F9469CFC6C and pickle.load(f) == 1001
+    assert pickle.load(f)["little_endian"] is True
+    start = f.tell()
+    loaded = _NoStorageUnpickler(f).load()
+    pkl = blob[start : f.tell()]
+    assert pickle.load(f) == [] and f.read() == b""  # no storages follow
+    for a, b in zip(loaded, torch.load(io.BytesIO(blob), weights_only=False), strict=True):
+        assert a.dtype == b.dtype and np.array_equal(a, b)
     # Only globals numpy 1.x has too: no numpy._core (numpy 2's default reduction).
-    pkl = zipfile.ZipFile(io.BytesIO(blob)).read("archive/data.pkl")
     names = {arg for op, arg, _ in pickletools.genops(pkl) if op.name in ("GLOBAL", "STACK_GLOBAL")}
     assert names == {"numpy ndarray", "__builtin__ bytearray", "_codecs encode"}
     out.fs.rm(base.replace("memory://", "/"), recursive=True)
