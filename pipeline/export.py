@@ -77,6 +77,7 @@ __all__ = [
     "FORMATS",
     "DEFAULT_MAX_POINTS",
     "TGNN_IGNORE",
+    "LL3DA_MAX_OBJ",
     "ExportError",
     "ExportSummary",
     "scan_name",
@@ -92,6 +93,9 @@ __all__ = [
 FORMATS = ("ll3da", "tgnn")
 DEFAULT_MAX_POINTS = {"ll3da": 50_000, "tgnn": 0}  # 0 = keep every point (TGNN's upstream keeps all)
 TGNN_IGNORE = -100
+# LL3DA's DatasetConfig.max_num_obj (Open3DA/LL3DA datasets/scannet_base_dataset.py): its loader copies the
+# boxes into a (128, 6) array, `target_bboxes[0:K, :] = instance_bboxes[:, 0:6]`, which raises for K > 128.
+LL3DA_MAX_OBJ = 128
 SCANS_FILE = "scans.txt"
 LABELS_FILE = "labels.json"
 
@@ -514,6 +518,7 @@ def export(
     summary = ExportSummary(fmt=fmt, out=str(dst))
     evidence: Counter = Counter()
     scans: list[str] = []
+    crowded: dict[str, int] = {}  # ll3da scans with more boxes than LL3DA's loader takes
     bar = _progress(len(ids)) if progress else None
 
     def one(image_id: str):
@@ -539,6 +544,8 @@ def export(
             summary.pointless += done.n_pointless
             evidence.update(done.evidence)
             scans.append(scan)
+            if fmt == "ll3da" and done.n_boxes > LL3DA_MAX_OBJ:
+                crowded[scan] = done.n_boxes
         if bar is not None:
             bar[0].update(bar[1], advance=1, ok=summary.exported, failed=len(summary.failed))
 
@@ -560,6 +567,13 @@ def export(
 
     doc, notes = label_table(evidence, categories, where)
     summary.labels_source, summary.notes = doc["source"], table_notes + notes
+    if crowded:
+        most = max(sorted(crowded), key=crowded.get)
+        summary.notes.append(
+            f"{len(crowded)} scan(s) have more than {LL3DA_MAX_OBJ} boxes (the most: {crowded[most]} in {most}): "
+            f"LL3DA's loader fails on them (DatasetConfig.max_num_obj = {LL3DA_MAX_OBJ}); raise max_num_obj in "
+            "your dataset subclass"
+        )
     if summary.exported:  # a run where everything failed keeps the previous export's lists
         dst.write_bytes_atomic(SCANS_FILE, "".join(f"{s}\n" for s in sorted(scans)).encode())
         dst.write_bytes_atomic(LABELS_FILE, (json.dumps(doc, indent=1, ensure_ascii=False) + "\n").encode())

@@ -125,6 +125,31 @@ def test_ll3da_layout_labels_and_boxes(tmp_path):
     ]
 
 
+def test_scans_with_more_boxes_than_ll3da_loads_are_named(tmp_path):
+    # LL3DA's ScanNetBaseDataset copies a scan's boxes into np.zeros((max_num_obj, 6)) with max_num_obj = 128
+    # (Open3DA/LL3DA datasets/scannet_base_dataset.py, DatasetConfig and _get_scan_data): 129 boxes or more
+    # raise a broadcast error there, so the export must say which scans those are.
+    crowded = labelled_scene("many/objects", n=400, seed=3)
+    instance = (np.arange(400) % 131 - 1).astype(np.int32)  # -1 and 130 instances with points
+    crowded["instance"], crowded["segment"] = instance, np.where(instance >= 0, 0, -1).astype(np.int32)
+    crowded["objects"] = [{"instance": i, "category_id": 1, "category": "person"} for i in range(130)]
+    just_fits = labelled_scene("few/objects", n=400, seed=4)
+    instance = (np.arange(400) % 129 - 1).astype(np.int32)  # 128 instances: LL3DA's limit, which loads
+    just_fits["instance"], just_fits["segment"] = instance, np.where(instance >= 0, 0, -1).astype(np.int32)
+    just_fits["objects"] = [{"instance": i, "category_id": 1, "category": "person"} for i in range(128)]
+    committed_root(tmp_path / "run", [crowded, just_fits])
+    s = export(str(tmp_path / "run"), str(tmp_path / "ll3da"), "ll3da")
+    assert s.exported == 2 and s.boxes == 258
+    bbox = np.load(tmp_path / "ll3da" / f"{scan_of('many/objects')}_aligned_bbox.npy")
+    assert len(bbox) == 130  # every box is kept: the note says what to change upstream
+    [note] = [n for n in s.notes if "128" in n]
+    assert note.startswith("1 scan(s) have more than 128 boxes") and scan_of("many/objects") in note
+    assert scan_of("few/objects") not in note
+    # tgnn has no boxes: no such note
+    t = export(str(tmp_path / "run"), str(tmp_path / "tgnn"), "tgnn")
+    assert not [n for n in t.notes if "128" in n]
+
+
 def test_subsampling_is_aligned_capped_and_deterministic(tmp_path):
     scenes = [labelled_scene(f"big/{i}", n=3000, seed=i) for i in range(2)]
     committed_root(tmp_path / "run", scenes)
