@@ -243,6 +243,53 @@ def K_resize(K: object, src_wh: Sequence[float], dst_wh: Sequence[float]) -> np.
     return resize_matrix(src_wh, dst_wh) @ K_as_3x3(K)
 
 
+def resize_depth(depth: np.ndarray, dst_wh: Sequence[int], inverse: bool = True, rtol: float = 0.05) -> np.ndarray:
+    """A depth-like (H, W) map resampled to dst_wh = (W', H') at the new pixels' centres, the points
+    K_resize maps them to: u = (u' + 0.5)·W/W' − 0.5 in the source (likewise v).
+
+    Where the four source pixels around that point are valid (finite, > 0) and agree within `rtol`
+    (their range over their largest value), the map is interpolated bilinearly there, in 1/value
+    (`inverse`: depth, whose inverse is affine in (u, v) on any plane, so a plane stays exact) or in
+    the value itself (disparity); elsewhere (depth edges, invalid pixels) the source pixel under the
+    centre is taken (cv2.INTER_NEAREST_EXACT), so no depths of two surfaces are mixed. Nearest
+    alone sat half a source pixel off the centre wherever the centre falls between source pixels
+    (every pixel of a 2× downscale): a floor came out tilted, 0.6 % low. Returns float32."""
+    d = np.asarray(depth, dtype=np.float32)
+    if d.ndim != 2:
+        raise GeometryError(f"depth must be (H, W), got shape {d.shape}")
+    h, w = d.shape
+    dw, dh = _int_size(dst_wh, "dst_wh")
+    near = cv2.resize(d, (dw, dh), interpolation=cv2.INTER_NEAREST_EXACT)
+    if h < 2 or w < 2:
+        return near
+
+    def axis(n_dst: int, n_src: int) -> tuple[np.ndarray, np.ndarray]:
+        x = (np.arange(n_dst, dtype=np.float64) + 0.5) * (n_src / n_dst) - 0.5
+        i0 = np.clip(np.floor(x).astype(np.int64), 0, n_src - 2)
+        return i0, np.clip(x - i0, 0.0, 1.0)
+
+    j0, fu = axis(dw, w)
+    i0, fv = axis(dh, h)
+    fu, fv = fu.astype(np.float32), fv.astype(np.float32)
+    out = np.empty((dh, dw), np.float32)
+    step = max(1, (1 << 20) // dw)  # ~1 M pixels at a time: a 16 MP map needs no GB of temporaries
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        for r in range(0, dh, step):
+            rows = i0[r : r + step]
+            q = [d[np.ix_(rows + a, j0 + b)] for a in (0, 1) for b in (0, 1)]
+            ok = np.logical_and.reduce([np.isfinite(x) & (x > 0) for x in q])
+            if inverse:
+                q = [np.float32(1) / x for x in q]
+            hi, lo = np.maximum.reduce(q), np.minimum.reduce(q)
+            ok &= hi - lo <= np.float32(rtol) * hi
+            wu, wv = fu[None, :], fv[r : r + step, None]
+            mid = (q[0] * (1 - wu) + q[1] * wu) * (1 - wv) + (q[2] * (1 - wu) + q[3] * wu) * wv
+            if inverse:
+                mid = np.float32(1) / mid
+            out[r : r + step] = np.where(ok, mid, near[r : r + step])
+    return out
+
+
 def K_crop(K: object, x0: float, y0: float) -> np.ndarray:
     """K of the crop `image[y0:, x0:]` (the crop's top-left pixel is original pixel (x0, y0)):
     cx' = cx − x0, cy' = cy − y0. Returns (3, 3) float64."""

@@ -13,7 +13,6 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-import cv2
 import numpy as np
 
 from operators.backends.base import MODEL_BACKENDS, backend_class, load_backend
@@ -44,15 +43,15 @@ def _decoded_wh(batch: dict, i: int) -> tuple[int, int] | None:
     return wh if len(wh) == 2 and wh[0] > 0 else None
 
 
-def _follow_downscale(depth: np.ndarray, batch: dict, i: int) -> np.ndarray:
-    """A depth input at the decoded image's size, resized (nearest: no mixed depths) to the
-    downscaled image; other sizes pass through for check_size to judge. INTER_NEAREST_EXACT takes
-    the source pixel under each new pixel's centre, as the image's resize and K_resize assume
-    (INTER_NEAREST takes floor(j·s): a shift of up to a pixel toward the top-left)."""
+def _follow_downscale(depth: np.ndarray, batch: dict, i: int, inverse: bool = True) -> np.ndarray:
+    """A depth input at the decoded image's size, resized to the downscaled image at the points
+    K_resize puts its pixels' centres (camera.resize_depth: interpolated where the surface is smooth,
+    the source pixel under the centre at edges, so no depths of two surfaces mix); other sizes pass
+    through for check_size to judge. inverse: interpolate 1/value (depth), else the value (disparity)."""
     src = _decoded_wh(batch, i)
     h, w = batch["image"][i].shape[:2]
     if src is not None and src != (w, h) and depth.shape == (src[1], src[0]):
-        return cv2.resize(depth, (w, h), interpolation=cv2.INTER_NEAREST_EXACT)
+        return camera.resize_depth(depth, (w, h), inverse=inverse)
     return depth
 
 
@@ -259,15 +258,16 @@ class _Stage:
                 raise RowError(f"column {column!r} is not valid JSON ({e}): {v[:80]!r}") from None
         return v
 
-    def _depth_input(self, batch: dict, i: int, column: str) -> np.ndarray:
+    def _depth_input(self, batch: dict, i: int, column: str, inverse: bool = True) -> np.ndarray:
         """The depth-like map a source row names in `column`, decoded with its scale and brought
-        to the (possibly downscaled) image's size; (H, W) float32."""
+        to the (possibly downscaled) image's size; (H, W) float32. inverse: the map is a depth (a
+        disparity: False), for the resampling (_follow_downscale)."""
         meta = meta_of(batch, i)
         h, w = batch["image"][i].shape[:2]
         wh = _decoded_wh(batch, i) or (w, h)  # as decoded: a map of that size follows a downscale
         scale = meta.get(f"{column}_scale", meta.get("depth_scale"))
         d = decode_depth(self._bytes(batch, i, column), scale, column, image_wh=wh)
-        d = _follow_downscale(d, batch, i)
+        d = _follow_downscale(d, batch, i, inverse)
         check_size(d, batch["image"][i], column)
         return d
 
@@ -434,7 +434,9 @@ class RelativeDepthStage(_Stage):
                 kind = self._option("kind", "scale_invariant_depth")
             if kind not in RELATIVE_KINDS:
                 raise RowError(f"relative depth kind unknown ({kind!r}); set stages.relative_depth.kind")
-            raw = self._depth_input(batch, i, column)
+            # the fake backend reads metric depth; an input disparity is affine on planes as it is
+            disparity = self.backend != "fake" and kind == "affine_invariant_disparity"
+            raw = self._depth_input(batch, i, column, inverse=not disparity)
             valid = np.isfinite(raw) & (raw > 0)
             if self.backend == "fake":
                 raw, _ = relative_from_metric(
