@@ -402,7 +402,7 @@ def compact_index(root: Root, min_files: int = 2) -> dict[str, Any]:
 
 
 # ----------------------------------------------------------------------------- run.json
-OUTPUTS_REV = 2
+OUTPUTS_REV = 3
 """Revision of the rules that make a scene from the same inputs and config: scenes of one config
 hash but of different revisions may differ. Every scene's camera.json and every run's journal
 record name it; a run continuing a root written at another revision says so, and `lift3d status`
@@ -413,6 +413,10 @@ lists the revisions a root holds.
 2: 3D boxes keep gaps up to 4 pixel footprints (small objects no longer collapse); numeric text in
    boxes and polygons is refused; COCO `images` sizes are checked (EXIF quarter turns, resized
    copies); 16-bit and float grey images decode to their picture.
+3: a yaw box whose points outline a right triangle (two faces of a box, its top hidden) takes the
+   rectangle along the legs, not the tied one along the hypotenuse (13-27° of yaw); depth inputs of
+   images downscaled at decode are sampled at the new pixels' centres (interpolated on smooth
+   surfaces), not half a source pixel off.
 """
 
 

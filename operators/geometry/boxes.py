@@ -55,16 +55,24 @@ points if that core holds none; `reason` says which.
 Exactness and cost
 ------------------
 Both boxes are exact for the inliers: the aabb is their min/max, the yaw box their minimum-area
-rectangle. cv2.minAreaRect depends on the convex hull alone, so it is fed only the inliers that
-are not provably inside the hull (an exact Akl–Toussaint filter), which gives the same rectangle
-as all of them; nothing is subsampled. Where thousands remain (straight faces project onto lines
-in x/y), their exact hull goes in instead: sorted as integer keys, those strictly inside the hull
-of every 16th dropped (float64 test), then a monotone chain. The trimming matches a float64 implementation of the rule
-exactly: float32 points are sorted as float32 (same order and values), and the percentiles and
-gaps are computed in float64 from the sorted values, as np.percentile's 'linear' method does.
-The per-point work runs in numba kernels (compiled on first use, cached in __pycache__): about
-2.3 ms of CPU on one core for the bench's lifted 640 × 480 scene: 45k object points in 3 objects
-(pipeline/bench.py, `3D boxes`).
+rectangle, found by rotating calipers over the inliers' exact convex hull (the rectangle depends on
+the hull alone; nothing is subsampled). The hull is built from the inliers that are not provably
+inside it (an exact Akl–Toussaint filter); where thousands remain (straight faces project onto
+lines in x/y), those strictly inside the hull of every 16th are dropped (float64 test) before a
+monotone chain on points sorted as integer keys.
+
+One tie is broken: rectangles within RECT_TIE (5 %) of the least area whose orientations differ
+(modulo a quarter turn) are judged by the mean distance of the points to their nearest side, and
+the closest wins. Two faces of a box seen without its top outline a right triangle, whose
+rectangles along the legs (the box's) and along the hypotenuse have exactly the same area;
+cv2.minAreaRect took the hypotenuse's in most cases, 13-27° of yaw off (a box taller than the
+camera, or far away). The box's faces lie on the sides of its own rectangle.
+
+The trimming matches a float64 implementation of the rule exactly: float32 points are sorted as
+float32 (same order and values), and the percentiles and gaps are computed in float64 from the
+sorted values, as np.percentile's 'linear' method does. The per-point work runs in numba kernels
+(compiled on first use, cached in __pycache__): about 2.3 ms of CPU on one core for the bench's
+lifted 640 × 480 scene: 45k object points in 3 objects (pipeline/bench.py, `3D boxes`).
 """
 
 from __future__ import annotations
@@ -72,7 +80,6 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-import cv2
 import numba
 import numpy as np
 
@@ -315,29 +322,115 @@ def convex_hull(pts: np.ndarray) -> np.ndarray:
     return _monotone_chain(np.sort(_xy_keys(np.ascontiguousarray(pts, np.float32).view(np.uint32))))
 
 
-def _hull(xy: np.ndarray) -> np.ndarray:
-    """Points (m, 2) float32 with the same convex hull as xy (2, k) float32: the Akl–Toussaint
-    candidates, reduced to the hull's vertices when many remain. Points on vertical faces project
-    to nearly straight lines in x/y, which leave that filter almost nothing to drop; cv2's own hull
-    would then sort them with a slow comparator (~3 ms for 25 k points; convex_hull: ~0.3 ms)."""
-    cand = _hull_candidates(xy)
-    if cand.shape[0] <= 256:
-        return cand
-    return convex_hull(cand)
+RECT_TIE = 0.05
+"""Rectangles within this fraction of the minimum area count as tied (yaw_box_xy)."""
+_ORIENT_BIN = np.radians(0.5)  # candidate orientations closer than this (modulo a quarter turn) are one
+_SCORE_POINTS = 4096  # at most this many points judge the tied rectangles
+
+
+@_jit
+def _calipers(hx, hy):
+    """The rectangle of the hull (hx, hy) (h ≥ 1 vertices, float64, counter-clockwise) with a side on
+    each hull edge: rows (area, ux, uy, u0, u1, v0, v1), u along the edge's unit direction (ux, uy),
+    v along (−uy, ux), [u0, u1] × [v0, v1] the hull's extents. The minimum-area rectangle is one of
+    them (it has a side on a hull edge). One zero-size row for a single point.
+
+    Rotating calipers: the vertices farthest along u, along −u and along v (the hull lies on the
+    left of each counter-clockwise edge, so the edge itself is the least v) move forward around the
+    hull as the edge does, so all rows cost O(h), not O(h²)."""
+    h = hx.shape[0]
+    out = np.zeros((max(h, 1), 7))
+    if h < 2:
+        out[0] = (0.0, 1.0, 0.0, hx[0], hx[0], hy[0], hy[0])
+        return out[:1]
+    far_u = far_v = near_u = -1
+    n = 0
+    for i in range(h):
+        ex, ey = hx[(i + 1) % h] - hx[i], hy[(i + 1) % h] - hy[i]
+        length = np.hypot(ex, ey)
+        if length == 0:
+            continue
+        ux, uy = ex / length, ey / length
+        if far_u < 0:  # the first edge: find the three extremes by a full scan
+            far_u = far_v = near_u = i
+            for q in range(h):
+                if hx[q] * ux + hy[q] * uy > hx[far_u] * ux + hy[far_u] * uy:
+                    far_u = q
+                if hy[q] * ux - hx[q] * uy > hy[far_v] * ux - hx[far_v] * uy:
+                    far_v = q
+                if hx[q] * ux + hy[q] * uy < hx[near_u] * ux + hy[near_u] * uy:
+                    near_u = q
+        for _ in range(h):  # each extreme moves forward while that gains
+            nxt = (far_u + 1) % h
+            if (hx[nxt] - hx[far_u]) * ux + (hy[nxt] - hy[far_u]) * uy <= 0:
+                break
+            far_u = nxt
+        for _ in range(h):
+            nxt = (far_v + 1) % h
+            if (hy[nxt] - hy[far_v]) * ux - (hx[nxt] - hx[far_v]) * uy <= 0:
+                break
+            far_v = nxt
+        for _ in range(h):
+            nxt = (near_u + 1) % h
+            if (hx[nxt] - hx[near_u]) * ux + (hy[nxt] - hy[near_u]) * uy >= 0:
+                break
+            near_u = nxt
+        u0 = hx[near_u] * ux + hy[near_u] * uy
+        u1 = hx[far_u] * ux + hy[far_u] * uy
+        v0 = hy[i] * ux - hx[i] * uy
+        v1 = hy[far_v] * ux - hx[far_v] * uy
+        out[n] = ((u1 - u0) * (v1 - v0), ux, uy, u0, u1, v0, v1)
+        n += 1
+    if n == 0:
+        out[0] = (0.0, 1.0, 0.0, hx[0], hx[0], hy[0], hy[0])
+        n = 1
+    return out[:n]
+
+
+@_jit
+def _side_distance(xy, step, rect):
+    """Mean distance of every step-th point of xy (2, k) float32 to the nearest side of rect, a
+    _calipers row (the points lie inside it)."""
+    ux, uy, u0, u1, v0, v1 = rect[1], rect[2], rect[3], rect[4], rect[5], rect[6]
+    total = 0.0
+    m = 0
+    for i in range(0, xy.shape[1], step):
+        x, y = np.float64(xy[0, i]), np.float64(xy[1, i])
+        u = x * ux + y * uy
+        v = y * ux - x * uy
+        total += max(min(u - u0, u1 - u, v - v0, v1 - v), 0.0)
+        m += 1
+    return total / max(m, 1)
 
 
 def _min_area_rect(xy: np.ndarray, origin: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
     """yaw_box_xy of the points origin + xy, from xy (2, k ≥ 1) float32 (rows x, y) relative to origin (2,) float64."""
-    # minAreaRect depends on the convex hull alone, so the hull candidates give the same rectangle.
-    rect = cv2.minAreaRect(_hull(xy))
-    corners = cv2.boxPoints(rect).astype(np.float64)  # (4, 2), consecutive corners
-    e0 = corners[1] - corners[0]
-    e1 = corners[2] - corners[1]
-    l0, l1 = float(np.hypot(*e0)), float(np.hypot(*e1))
-    long_edge = e0 if l0 >= l1 else e1
-    yaw = _wrap_half_turn(float(np.arctan2(long_edge[1], long_edge[0])))
-    center = corners.mean(axis=0) + origin
-    return center, np.array([max(l0, l1), min(l0, l1)]), yaw
+    # The rectangles depend on the hull alone: its candidates (typically tens, thousands where faces
+    # run along it) reduced exactly, by a monotone chain (cv2's hull sorted thousands with a slow
+    # comparator, ~3 ms for 25 k points).
+    hull = convex_hull(_hull_candidates(xy)).astype(np.float64)
+    rects = _calipers(np.ascontiguousarray(hull[:, 0]), np.ascontiguousarray(hull[:, 1]))
+    best = rects[int(np.argmin(rects[:, 0]))]
+    tied = rects[rects[:, 0] <= best[0] * (1 + RECT_TIE)]
+    # Orientations modulo a quarter turn: a rectangle's sides give the same one twice.
+    orient = np.mod(np.arctan2(tied[:, 2], tied[:, 1]), np.pi / 2)
+    bins = np.round(orient / _ORIENT_BIN).astype(np.int64) % int(round(np.pi / 2 / _ORIENT_BIN))
+    if len(np.unique(bins)) > 1:
+        # Two faces of a box seen without its top outline a right triangle, whose rectangle along the
+        # legs (the box's) and along the hypotenuse have the same area: the one whose sides the points
+        # lie on wins (the box's faces are its sides; a triangle's points fill the other).
+        step = max(1, -(-xy.shape[1] // _SCORE_POINTS))
+        first = {}
+        for k in np.argsort(tied[:, 0], kind="stable"):
+            first.setdefault(int(bins[k]), k)  # the smallest rectangle of each orientation
+        picks = [tied[k] for k in first.values()]
+        best = min(picks, key=lambda r: (_side_distance(xy, step, r), r[0]))
+    _, ux, uy, u0, u1, v0, v1 = best
+    du, dv = u1 - u0, v1 - v0
+    uc, vc = (u0 + u1) / 2, (v0 + v1) / 2
+    center = np.array([uc * ux - vc * uy, uc * uy + vc * ux]) + origin
+    yaw = float(np.arctan2(uy, ux)) if du >= dv else float(np.arctan2(ux, -uy))
+    return center, np.array([max(du, dv), min(du, dv)]), _wrap_half_turn(yaw)
 
 
 def yaw_box_xy(xy: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
@@ -345,10 +438,10 @@ def yaw_box_xy(xy: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
 
     Returns (center (2,) float64, size (2,) float64 = (length, width) with length ≥ width,
     yaw: direction of the length side from +x, counter-clockwise, in [−π/2, π/2)).
-    Uses cv2.minAreaRect on float32 coordinates relative to the mean (keeps float32 precision
-    for scenes far from the origin), fed only the points that can lie on the convex hull, so the
-    rectangle is exact, the same as from all points; the yaw comes from the rectangle's corner
-    points, not from minAreaRect's angle, whose convention has changed between OpenCV versions.
+    Works on float32 coordinates relative to the mean (keeps float32 precision for scenes far from
+    the origin) and their exact convex hull, so the rectangle is the same as from all points; among
+    rectangles tied within RECT_TIE of the least area, the one the points lie closest to the sides
+    of (module doc: a box seen without its top).
     """
     xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
     if xy.shape[0] == 0:
@@ -610,7 +703,8 @@ def object_boxes(
     size (length, width, height), yaw (rad, [−π/2, π/2))}, `height_m` (top − bottom of the
     inliers), `reason` (None, or why the boxes are None or how the inliers were chosen). Points
     are grouped once (a counting sort); the per-instance work touches only that instance's points.
-    The aabb is the exact min/max of the inliers, the yaw box their exact minimum-area rectangle.
+    The aabb is the exact min/max of the inliers, the yaw box their minimum-area rectangle (module doc:
+    its one tie-break).
     """
     pts = np.asarray(points_world)
     inst = np.asarray(instance).ravel()

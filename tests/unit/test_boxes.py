@@ -367,9 +367,22 @@ def test_inlier_mask_equals_the_plain_reference_of_the_rule():
     assert trimmed > 40  # the strays are mostly cut, so the comparison covers real trimming
 
 
+def _inside_rect(xy, center, size, yaw, tol):
+    """Whether every point of xy (N, 2) lies in the rectangle (center, (length, width), yaw) within tol."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    d = xy - center
+    u, v = d @ [c, s], d @ [-s, c]
+    return np.all(np.abs(u) <= size[0] / 2 + tol) and np.all(np.abs(v) <= size[1] / 2 + tol)
+
+
 def test_yaw_box_is_the_exact_minimum_area_rectangle_of_all_points():
     # The rectangle is computed from the points that can lie on the convex hull only; it must be the
-    # one cv2.minAreaRect finds from all of them.
+    # one cv2.minAreaRect finds from all of them where that minimum is unique (a uniform rectangle of
+    # points, rounded ones, a line). Where other orientations tie within RECT_TIE (a disc, a cross of
+    # two thin bars: no one orientation is right) the rectangle holds every point and its area is
+    # within RECT_TIE of the minimum.
+    from operators.geometry.boxes import RECT_TIE
+
     rng = np.random.default_rng(RNG_SEED)
     for trial in range(50):
         n = int(rng.integers(1, 20000))
@@ -394,9 +407,66 @@ def test_yaw_box_is_the_exact_minimum_area_rectangle_of_all_points():
         mean = xy.mean(axis=0)
         rel = (xy - mean).astype(np.float32)
         (cx, cy), (w, h), _ = cv2.minAreaRect(rel)
-        center, size, _ = yaw_box_xy(xy)
+        center, size, yaw = yaw_box_xy(xy)
+        if trial % 5 in (1, 4):
+            assert size[0] * size[1] <= w * h * (1 + RECT_TIE) + 1e-9
+            assert _inside_rect(xy, center, size, yaw, 1e-4)
+            continue
         np.testing.assert_allclose(center, [cx + mean[0], cy + mean[1]], atol=1e-6)
         np.testing.assert_allclose(size, [max(w, h), min(w, h)], atol=1e-6)
+
+
+def test_caliper_rectangles_are_the_hull_extents_along_each_edge():
+    """The O(h) rotating calipers against a brute-force projection of every hull vertex on every edge,
+    and their smallest rectangle against cv2.minAreaRect's area."""
+    from operators.geometry.boxes import _calipers, convex_hull
+
+    rng = np.random.default_rng(RNG_SEED)
+    for trial in range(300):
+        n = int(rng.integers(3, 400))
+        pts = rng.normal(0, 1, (n, 2)) * rng.uniform(0.01, 3, 2)
+        if trial % 3 == 1:
+            pts = np.round(pts, 1)  # collinear runs, duplicates
+        if trial % 3 == 2:  # an ellipse: a hull of hundreds of vertices
+            a = rng.uniform(0, 2 * np.pi, n)
+            pts = np.c_[3 * np.cos(a), np.sin(a)]
+        hull = convex_hull(pts.astype(np.float32)).astype(np.float64)
+        hx, hy = np.ascontiguousarray(hull[:, 0]), np.ascontiguousarray(hull[:, 1])
+        rows = _calipers(hx, hy)
+        assert len(rows) == len(hull)
+        for area, ux, uy, u0, u1, v0, v1 in rows:
+            u, v = hx * ux + hy * uy, hy * ux - hx * uy
+            np.testing.assert_allclose([u.min(), u.max(), v.min(), v.max()], [u0, u1, v0, v1], atol=1e-12)
+            assert area == pytest.approx((u1 - u0) * (v1 - v0))
+        (_, _), (w, h), _ = cv2.minAreaRect(pts.astype(np.float32))
+        assert rows[:, 0].min() == pytest.approx(w * h, rel=1e-5)
+
+
+@pytest.mark.parametrize("yaw", np.linspace(-np.pi / 2, np.pi / 2, 13, endpoint=False))
+@pytest.mark.parametrize("length, width", [(3.0, 1.5), (1.0, 0.9), (4.0, 0.5)])
+def test_two_faces_without_their_top_give_the_box_yaw(yaw, length, width):
+    """A box seen from beside, top hidden (an object taller than the camera, or far): its points lie on
+    two vertical faces, an L whose hull is a right triangle. The rectangles along the legs (the box)
+    and along the hypotenuse have the same area, and cv2.minAreaRect took the hypotenuse's in most
+    cases: yaw 13-27° off, the box 10 % longer (QA, a 3 × 1.5 m box at 40 m)."""
+    rng = np.random.default_rng(RNG_SEED)
+    n = 4000
+    # The faces y = −width/2 (the long one) and x = −length/2, in the box's frame, 2 mm of noise.
+    t = rng.uniform(0, 1, n)
+    face = t < length / (length + width)
+    local = np.where(
+        face[:, None],
+        np.c_[rng.uniform(-length / 2, length / 2, n), np.full(n, -width / 2)],
+        np.c_[np.full(n, -length / 2), rng.uniform(-width / 2, width / 2, n)],
+    ) + rng.normal(0, 0.002, (n, 2))
+    c, s = np.cos(yaw), np.sin(yaw)
+    xy = local @ np.array([[c, s], [-s, c]]) + np.array([30.0, -12.0])
+    pts = np.c_[xy, rng.uniform(0.0, 2.0, n)].astype(np.float32)
+    (bx,) = object_boxes(pts, np.zeros(n, np.int32))
+    yb = bx["yaw_box"]
+    period = np.pi / 2 if abs(length - width) < 0.2 else np.pi
+    assert _angle_diff(yb["yaw"], yaw, period) < np.radians(0.5)
+    np.testing.assert_allclose(yb["size"][:2], [length, width], atol=0.02)
 
 
 def test_convex_hull_is_the_opencv_hull():

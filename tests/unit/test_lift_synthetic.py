@@ -109,6 +109,30 @@ def test_object_heights_within_1_percent_and_boxes_contain_objects():
         assert np.all(seg == cat_names.index(obj["category"]))
 
 
+@pytest.mark.parametrize("yaw", [0.2, 0.7, 1.1, -0.4])
+@pytest.mark.parametrize("distance_m", [12.0, 40.0])
+def test_a_box_taller_than_the_camera_gets_its_yaw(yaw, distance_m):
+    """A 3 × 1.5 × 2 m box, 12 or 40 m away, from a camera 1.5 m high: its top is hidden, so its
+    points outline a right triangle, whose rectangles along the legs and along the hypotenuse tie.
+    The yaw came out 13-27° off in each of these (QA); the box's own faces now decide it."""
+    obj = SceneObject("couch", "box", (2.0, distance_m), yaw, (3.0, 1.5, 2.0), (120, 120, 200))
+    s = make_scene(
+        seed=1,
+        camera_height_m=1.5,
+        roll_deg=0.0,
+        pitch_deg=2.0,
+        room=False,
+        objects=(obj,),
+        width=640,
+        height=480,
+        max_depth_m=120.0,
+    )
+    (o,) = _lift_scene(s, s.coco_annotations())["objects"]
+    err = (o["yaw_box"]["yaw"] - yaw + np.pi / 2) % np.pi - np.pi / 2
+    assert abs(err) < np.radians(1.0), np.degrees(err)
+    assert o["yaw_box"]["size"][0] == pytest.approx(3.0, abs=0.15)  # it sees only part of the far face
+
+
 def test_small_objects_keep_their_height():
     """The same room at 96 × 72: the objects span 8-25 pixel rows. Their points sit in levels one
     pixel footprint apart, which the spread-relative gap rule alone read as gaps: the table came
