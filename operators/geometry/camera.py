@@ -149,12 +149,15 @@ def _axis_size(width: float, height: float, axis: str) -> float:
         return height
     if axis == "diagonal":
         return math.hypot(width, height)
-    raise GeometryError(f"axis must be 'x', 'y' or 'diagonal', got {axis!r}")
+    if axis == "long":
+        return max(width, height)
+    raise GeometryError(f"axis must be 'x', 'y', 'diagonal' or 'long', got {axis!r}")
 
 
 def K_from_fov(fov_deg: float, width: int, height: int, axis: str = "x") -> np.ndarray:
     """K (3, 3) for square pixels with the given FoV along `axis` ("x": across W, "y": across H,
-    "diagonal": across hypot(W, H)); principal point at the geometric centre ((W−1)/2, (H−1)/2)."""
+    "diagonal": across hypot(W, H), "long": across max(W, H), so that one camera's portrait and
+    landscape photos get one focal length); principal point at the geometric centre ((W−1)/2, (H−1)/2)."""
     w, h = _positive_size(width, height)
     f = focal_from_fov(fov_deg, _axis_size(w, h, axis))
     return make_K(f, f, (w - 1.0) / 2.0, (h - 1.0) / 2.0)

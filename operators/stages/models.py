@@ -108,7 +108,7 @@ def _via(parse):
 
 
 _FOV = _number(0, camera.MAX_FOV_DEG, lo_open=True)  # wider is no pinhole: the lift refuses such a K
-_AXIS = _choice("x", "y", "diagonal")
+_AXIS = _choice("x", "y", "diagonal", "long")
 _K = _via(camera.K_as_3x3)
 _G = _via(lambda v: vector3(v, "value"))
 

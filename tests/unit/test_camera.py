@@ -138,6 +138,15 @@ def test_K_from_fov_axes_and_centre(axis, size):
         K_from_fov(70.0, 640, 480, axis="z")
 
 
+def test_K_from_fov_along_the_long_side_is_the_same_for_portrait_and_landscape():
+    """QA: with axis x, one camera's portrait photo (480 x 640) got a focal 25 % shorter than its
+    landscape one; `long` measures the FoV across the longer side of either."""
+    f = 0.5 * 640 / math.tan(math.radians(35.0))
+    assert K_from_fov(70.0, 640, 480, axis="long")[0, 0] == pytest.approx(f)
+    assert K_from_fov(70.0, 480, 640, axis="long")[0, 0] == pytest.approx(f)
+    assert K_from_fov(70.0, 480, 640, axis="x")[0, 0] == pytest.approx(0.75 * f)
+
+
 # --- model conventions -------------------------------------------------------------------------
 
 

@@ -330,6 +330,11 @@ def test_intrinsics_backends():
     out = build_stage("intrinsics", {"backend": "default_fov", "options": {"fov_deg": 90}})(_batch(image=[img]))
     assert out["K"][0][0, 0] == pytest.approx(32.0) and out["K"][0][0, 2] == pytest.approx(31.5)
     assert out["K_method"][0] == "default_fov:90deg:x"
+    portrait = np.zeros((64, 48, 3), np.uint8)  # axis long: one focal for both orientations
+    out = build_stage("intrinsics", {"backend": "default_fov", "options": {"fov_deg": 90, "axis": "long"}})(
+        _batch(image=[img, portrait])
+    )
+    assert out["K"][0][0, 0] == out["K"][1][0, 0] == pytest.approx(32.0) and out["K_method"][1].endswith(":long")
     st = build_stage("intrinsics", {"backend": "exif"})
     out = st(_batch(image=[img], exif=["{}"]))
     assert "no usable EXIF" in out["error"][0]
