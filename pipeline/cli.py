@@ -138,10 +138,16 @@ def _output_root(root: str) -> tuple[str, dict | None]:
     """(output root, storage_options) of a ROOT argument: a path/URL as given, or a run config YAML,
     whose `output` and `storage_options` are used (an S3 endpoint set only there needs this). The
     config's weights need not be here: these commands only read the run's outputs."""
+    output, storage_options, _ = _root_and_config(root)
+    return output, storage_options
+
+
+def _root_and_config(root: str):
+    """_output_root's (output root, storage_options), and the config when ROOT names one (else None)."""
     if root.lower().endswith((".yaml", ".yml")) and Path(root).is_file():
         cfg = load_config(root, check_model_paths=False)
-        return cfg.output, cfg.storage_options
-    return root, None
+        return cfg.output, cfg.storage_options, cfg
+    return root, None, None
 
 
 def _quiet_ray_data() -> None:
@@ -358,7 +364,8 @@ def status(
         ...,
         metavar="ROOT",
         help="Output root (path or URL) of a run, or the run's config YAML: its output and storage_options "
-        "are used (an S3-compatible endpoint set only in the config needs this).",
+        "are used (an S3-compatible endpoint set only in the config needs this), and a note says when "
+        "`lift3d run` of that config would refuse the root (the counts are the root's).",
     ),
     as_json: bool = typer.Option(False, "--json", help="Print JSON."),
     failed: bool = typer.Option(
@@ -372,12 +379,12 @@ def status(
     from pipeline import runner
 
     try:
-        root, storage_options = _output_root(root)
+        root, storage_options, cfg = _root_and_config(root)
         if failed:
             for image_id, reason in runner.failed_images(root, storage_options).items():
                 typer.echo(f"{_field(image_id)}\t{_field(reason)}")  # `| head`: the group's BrokenPipe rule
             return
-        st = runner.status(root, storage_options)
+        st = runner.status(root, storage_options, cfg)
     except (ConfigError, ValueError) as e:
         _fail(str(e))
     if as_json:
@@ -420,6 +427,13 @@ def status(
         w = st["rate_window"]
         latest = f"latest run: {w['images']} images in {w['seconds']:.0f} s"
         typer.echo(f"  rate      {st['images_per_s']} images/s ({latest})")
+    if st.get("config_mismatch"):
+        # The counts above are the root's (its run.json's source), not this config's: `lift3d run`
+        # of the config would refuse the root, which the counts alone did not say (QA).
+        text = st["config_mismatch"].replace("\n", "\n            ")
+        typer.secho(
+            f"  note      this config is not the root's: `lift3d run` of it would refuse it. {text}", fg="yellow"
+        )
 
 
 class ExportFormat(str, Enum):

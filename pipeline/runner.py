@@ -482,10 +482,7 @@ def plan_input(cfg: RunConfig, retry_failed: bool, force_config: bool) -> InputP
         # root over instead of being refused.
         root.remove_many([RUN_JSON, CATEGORIES_FILE])
         existing = None
-    if getattr(cfg.source, "dataset", "") is None:
-        cfg = cfg.model_copy(
-            update={"source": cfg.source.model_copy(update={"dataset": _dataset_name(spelled, existing, h)})}
-        )
+    cfg = _with_dataset(spelled, cfg, existing, h)
     if existing is not None and not force_config:
         _check_hash(spelled, existing, h, cfg)
     if isinstance(cfg.source, IndexSource):
@@ -519,6 +516,27 @@ def _dataset_name(spelled: RunConfig, run_json: dict | None, h: str) -> str | No
         if isinstance(name, str) and name:
             return name
     return default_dataset(spelled.source)
+
+
+def _with_dataset(spelled: RunConfig, cfg: RunConfig, run_json: dict | None, h: str) -> RunConfig:
+    """cfg (spelled's paths made absolute) with its source's dataset named (_dataset_name), as run.json holds it."""
+    if getattr(cfg.source, "dataset", "") is not None:
+        return cfg
+    return cfg.model_copy(
+        update={"source": cfg.source.model_copy(update={"dataset": _dataset_name(spelled, run_json, h)})}
+    )
+
+
+def config_mismatch(cfg: RunConfig, run_json: dict) -> str | None:
+    """None when `lift3d run` of `cfg` continues the root whose run.json this is; else why it would
+    refuse (the hashes and what differs). For `lift3d status CONFIG`, which reads the root of a
+    config that may have been edited since the root was written."""
+    h = config_hash(cfg)
+    try:
+        _check_hash(cfg, run_json, h, _with_dataset(cfg, with_absolute_paths(cfg), run_json, h))
+    except ConfigError as e:
+        return str(e)
+    return None
 
 
 def _check_categories_file(root, categories: list, force_config: bool) -> None:
@@ -1331,8 +1349,10 @@ def failed_images(output: str, storage_options: dict | None = None) -> dict[str,
     return dict(sorted(state.failed.items()))
 
 
-def status(output: str, storage_options: dict | None = None) -> dict:
-    """Counts of a root: done, failed by reason, remaining (when the source is readable), rate."""
+def status(output: str, storage_options: dict | None = None, cfg: RunConfig | None = None) -> dict:
+    """Counts of a root: done, failed by reason, remaining (when the source is readable), rate.
+    cfg: the config the root was named by (`lift3d status CONFIG`); when `lift3d run` of it would
+    not continue this root, `config_mismatch` says why (the counts are the root's, not the config's)."""
     root = open_root(output, storage_options)
     run_json = read_run_json(root)
     if run_json is None:
@@ -1385,6 +1405,9 @@ def status(output: str, storage_options: dict | None = None) -> dict:
     rate = _run_rate(runs[-1], state.records) if runs else _latest_rate(state.records)
     if rate is not None:
         out["images_per_s"], out["rate_window"] = rate
+    # A root no run of its config committed to is taken over by another config (plan_input): no note.
+    if cfg is not None and (mismatch := config_mismatch(cfg, run_json)) and not _abandoned(root, state, run_json):
+        out["config_mismatch"] = mismatch
     return out
 
 

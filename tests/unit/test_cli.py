@@ -250,3 +250,36 @@ def test_a_ctrl_c_while_typer_builds_the_commands_ends_with_one_line(monkeypatch
             pytest.fail("the KeyboardInterrupt escaped (a traceback and exit -2)")
     assert done.value.code == 130
     assert capsys.readouterr().err == "interrupted before the run started; nothing was lifted\n"
+
+
+def test_status_of_a_config_says_when_it_is_not_the_roots_config(tmp_path, monkeypatch):
+    """`lift3d status CONFIG` printed the root's counts as the config's even after the config was
+    edited (QA: far_m 10 → 20 gave `remaining 0`, while `lift3d run CONFIG` refuses the root). It
+    now notes that, with what differs; the config the root was made with prints no note."""
+    from pipeline import runner as run_module
+    from pipeline.config import load_config
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "frames.jsonl").write_text('{"image": "a.png", "depth": "a_d.png", "depth_scale": 1000}\n')
+    cfg = {
+        "source": {"type": "manifest", "path": "frames.jsonl"},
+        "stages": {"intrinsics": {"backend": "default_fov"}, "metric_depth": {"backend": "input", "column": "depth"}},
+        "filters": {"far_m": 10.0},
+        "output": str(tmp_path / "out"),
+    }
+    same = tmp_path / "same.yaml"
+    same.write_text(yaml.safe_dump(cfg))
+    run_module.plan_input(load_config(same), retry_failed=False, force_config=False)  # writes run.json
+    edited = tmp_path / "edited.yaml"
+    edited.write_text(yaml.safe_dump({**cfg, "filters": {"far_m": 20.0}, "stages": {**cfg["stages"]}}))
+
+    res = runner.invoke(app, ["status", str(same)])
+    assert res.exit_code == 0 and "note" not in res.output, res.output
+    res = runner.invoke(app, ["status", str(edited)])
+    assert res.exit_code == 0, res.output
+    assert "this config is not the root's: `lift3d run` of it would refuse it" in res.output
+    assert "filters.far_m: 10.0 → 20.0" in res.output
+    res = runner.invoke(app, ["status", str(edited), "--json"])
+    assert "filters.far_m" in json.loads(res.output)["config_mismatch"]
+    res = runner.invoke(app, ["status", str(tmp_path / "out")])  # a root named by its path: nothing to compare
+    assert "note" not in res.output
