@@ -57,6 +57,33 @@ _STORES_RE = "|".join(re.escape(m) for m in _STORE_MODULES)
 _REMOTE_LINE = re.compile(rf"^(?:{_STORES_RE})[\w.]*\.(\w+): (.*)$")
 
 
+_UNAVAILABLE = re.compile(r"^(?:[\w.]*\.)?BackendUnavailable: ")
+
+
+def model_load_error(e: BaseException) -> str | None:
+    """The message of a BackendUnavailable (a model stage's package or weights missing) that stopped
+    a run, or None. A model actor raises it in its constructor; the driver gets Ray's ActorDiedError
+    (or a task error) whose text holds the actor's traceback: a run offline ended with ~190 lines of
+    tracebacks, the one line that says what to do buried in them (QA)."""
+    from operators.backends.base import BackendUnavailable
+
+    seen, x = 0, e
+    while x is not None and seen < 8:
+        if isinstance(x, BackendUnavailable):
+            return str(x).strip()
+        lines = (getattr(x, "traceback_str", None) or str(x)).splitlines()
+        starts = [i for i, line in enumerate(lines) if _UNAVAILABLE.match(line.strip())]
+        if starts:  # the last one; its message may span lines (transformers' offline error does)
+            rest = [_UNAVAILABLE.sub("", lines[starts[-1]].strip())]
+            for line in lines[starts[-1] + 1 :]:
+                if not line.strip() or line.startswith(("Traceback", "During handling", "The above")):
+                    break
+                rest.append(line.strip())
+            return " ".join(rest)
+        seen, x = seen + 1, getattr(x, "cause", None) or x.__cause__ or x.__context__
+    return None
+
+
 def _remote_store_error(e: BaseException) -> tuple[str, str] | None:
     """(type name, message) of the last object-store exception in a Ray task error's traceback text.
     Ray Data wraps a task's exception in a UserCodeException, whose cause does not survive pickling
@@ -99,7 +126,8 @@ app = typer.Typer(
         "lift3d: lift 2D image datasets into metric, gravity-aligned 3D scenes with their "
         "annotations, on Ray. Start with `lift3d demo`, then `lift3d run CONFIG`.\n\n"
         "Exit codes: 0 done (also a --retry-failed run whose images were all bad again); 1 the work failed "
-        "(every image of a run, a stall, an error streak, a storage error, scenes an export could not read); "
+        "(every image of a run, a stall, an error streak, a model that would not load, a storage error, scenes an "
+        "export could not read, a frame eval could not lift); "
         "2 a config or usage error, refused before anything ran; 130 stopped by Ctrl-C or SIGTERM "
         "(committed work is kept)."
     ),
@@ -170,10 +198,20 @@ def _quiet_ray_data() -> None:
     # DataContext.max_errored_blocks, before it is raised here, where the command words it (one line
     # for a storage failure) or shows its traceback once.
     logging.getLogger("ray.data._internal.execution.streaming_executor_state").addFilter(_not_the_abort)
+    # ...and a model actor that could not load its model read to Ray Data as a bug of its own ("please
+    # open an issue on the Ray project"), with ~95 lines of its stack: `run` says it in one line.
+    logging.getLogger("ray.data.exceptions").addFilter(_not_a_model_load)
 
 
 def _not_the_abort(record: logging.LogRecord) -> bool:
     return "Dataset execution will now abort" not in record.getMessage()
+
+
+def _not_a_model_load(record: logging.LogRecord) -> bool:
+    """False for Ray Data's records of a model_load_error: it logs them while handling the exception
+    (sys.exc_info), before raising it to `run`."""
+    exc = record.exc_info[1] if record.exc_info else sys.exc_info()[1]
+    return exc is None or model_load_error(exc) is None
 
 
 def _stop_ray_and_exit(message: str, code: int, red: bool = False) -> None:
@@ -260,6 +298,16 @@ def run(
         _stop_ray_and_exit(str(e), 1, red=True)  # without the stop, ~70 lines of Ray tracebacks followed (QA)
     except (ConfigError, ValueError) as e:
         _fail(str(e), code=2)
+    except Exception as e:
+        msg = model_load_error(e)
+        if msg is None:
+            raise
+        _stop_ray_and_exit(
+            f"a model stage could not start: {msg}\nCommitted images are kept (lift3d status {cfg.output}); "
+            "rerun the same command once the model loads.",
+            1,
+            red=True,
+        )
     typer.echo(summary.line())
     kinds = list(runner.reason_kinds(summary.failures.elements()).items())
     for kind, k in kinds[:10]:

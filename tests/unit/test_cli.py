@@ -283,3 +283,62 @@ def test_status_of_a_config_says_when_it_is_not_the_roots_config(tmp_path, monke
     assert "filters.far_m" in json.loads(res.output)["config_mismatch"]
     res = runner.invoke(app, ["status", str(tmp_path / "out")])  # a root named by its path: nothing to compare
     assert "note" not in res.output
+
+
+def test_a_model_that_will_not_load_ends_the_run_with_its_message(tmp_path, monkeypatch):
+    """A model actor that cannot load its weights (offline, a wrong hub id) raises BackendUnavailable
+    in its constructor; the driver gets Ray's ActorDiedError, whose text holds that traceback. The
+    run ended with ~190 lines of driver traceback plus ~95 that Ray Data logged as a Ray bug
+    ("please open an issue on the Ray project"), the line saying what to do buried (QA). Now: the
+    message, on one line, exit 1."""
+    import logging
+    import sys
+
+    from ray.exceptions import RayTaskError, UserCodeException
+
+    from operators.backends.base import BackendUnavailable
+    from pipeline import runner as run_module
+    from pipeline.cli import _not_a_model_load, model_load_error
+
+    actor_text = (
+        "The actor died because of an error raised in its creation task, ray::MapWorker(...).__init__()\n"
+        'Traceback (most recent call last):\n  File "hf.py", line 154, in __init__\n    raise BackendUnavailable(\n'
+        "operators.backends.base.BackendUnavailable: intrinsics: cannot load hf model 'apple/DepthPro-hf' "
+        "(We couldn't connect to 'https://huggingface.co'.\nCheck your internet connection.); download it first"
+    )
+    want = (
+        "intrinsics: cannot load hf model 'apple/DepthPro-hf' (We couldn't connect to 'https://huggingface.co'. "
+        "Check your internet connection.); download it first"
+    )
+
+    class ActorDied(Exception):  # ray.exceptions.ActorDiedError's str is the actor's traceback text
+        pass
+
+    died = ActorDied(actor_text)
+    assert model_load_error(died) == want
+    task = RayTaskError("MapBatches(_ModelStage)", actor_text, UserCodeException("UDF failed"))
+    assert model_load_error(task.as_instanceof_cause()) == want
+    assert model_load_error(BackendUnavailable("moge: pip install dlr-moge")) == "moge: pip install dlr-moge"
+    assert model_load_error(RuntimeError("a bug")) is None
+    try:  # Ray Data logs it while handling it: that record is dropped, others are kept
+        raise died
+    except ActorDied:
+        rec = logging.LogRecord("ray.data.exceptions", logging.ERROR, "x", 1, "internal code", None, None)
+        assert not _not_a_model_load(rec)
+        assert _not_a_model_load(
+            logging.LogRecord("r", logging.ERROR, "x", 1, "m", None, (RuntimeError, RuntimeError("bug"), None))
+        )
+    assert sys.exc_info()[1] is None and _not_a_model_load(rec)
+
+    def offline(*_a, **_k):
+        raise died
+
+    monkeypatch.setattr(run_module, "run", offline)
+    f = _config(tmp_path, {"backend": "input", "column": "depth"})
+    cfg = yaml.safe_load(f.read_text())
+    cfg["source"] = {"type": "manifest", "path": str(tmp_path / "frames.jsonl")}
+    (tmp_path / "frames.jsonl").write_text('{"image": "a.png", "depth": "d.png", "depth_scale": 1000}\n')
+    f.write_text(yaml.safe_dump(cfg))
+    res = runner.invoke(app, ["run", str(f), "--no-progress"])
+    assert res.exit_code == 1 and isinstance(res.exception, SystemExit), res.exception
+    assert f"a model stage could not start: {want}" in res.output and "Traceback" not in res.output
