@@ -153,11 +153,17 @@ class StageConfig(_Strict):
 
 
 class Stages(_Strict):
-    """The model stages, in pipeline order; null switches a stage off."""
+    """The model stages, in pipeline order; null switches a stage off (not intrinsics, metric_depth)."""
 
-    intrinsics: StageConfig | None = Field(default=None, description="K for each image.")
+    intrinsics: StageConfig | None = Field(
+        default=None, description="K for each image. Required (`{backend: default_fov}` for an explicit FoV prior)."
+    )
     relative_depth: StageConfig | None = Field(default=None, description="Fine geometry up to scale (and shift).")
-    metric_depth: StageConfig | None = Field(default=None, description="Depth in metres.")
+    metric_depth: StageConfig | None = Field(
+        default=None,
+        description="Depth in metres. Required (a metric model, or `{backend: input, column: depth}` for "
+        "sensor depth).",
+    )
     gravity: StageConfig | None = Field(default=None, description="Gravity direction in the camera frame.")
     box_masks: StageConfig | None = Field(default=None, description="Box-prompted segmenter for boxes-only data.")
 
