@@ -61,15 +61,18 @@ class _Plain:
             self._print(self._state(per_s))
 
     def stop(self) -> None:
-        per_s = self.rate.per_s(self.done, time.monotonic())
-        self._print(self._state(per_s, final=True))
+        # The last line's rate is over the bar's whole time, as "N in T s" reads: the rate from the
+        # first results (for the ETA) was 12.1 img/s beside "40/40 img ... in 60 s" in a 40-image
+        # demo, its results having come in three groups, two close together (QA).
+        took = time.monotonic() - self.started
+        self._print(self._state(self.done / took if took > 0 and self.done else None, final=True, took=took))
 
-    def _state(self, per_s: float | None, final: bool = False) -> str:
+    def _state(self, per_s: float | None, final: bool = False, took: float = 0.0) -> str:
         counts = f", ok {self.fields['ok']} failed {self.fields['failed']}" if self.counts else ""
         rate = f", {per_s:.1f} {self.unit}/s" if per_s else ""
         eta = "" if final else f", ETA {_eta(per_s, self.total - self.done)}"
-        took = f" in {time.monotonic() - self.started:.0f} s" if final else ""
-        return f"{int(self.done)}/{self.total} {self.unit}{counts}{rate}{eta}{took}"
+        took_text = f" in {took:.0f} s" if final else ""
+        return f"{int(self.done)}/{self.total} {self.unit}{counts}{rate}{eta}{took_text}"
 
     def _print(self, state: str) -> None:
         print(f"{self.label}: {state}", file=sys.stderr, flush=True)
@@ -81,6 +84,7 @@ def progress_bar(label: str, unit: str, total: int, counts: bool = True):
     counts: show the `ok` / `failed` fields. The rate and ETA count from the first items (_Rate)."""
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
+    from rich.text import Text
 
     if not Console(stderr=False).is_terminal:
         return _Plain(label, unit, total, counts), 0
@@ -88,6 +92,8 @@ def progress_bar(label: str, unit: str, total: int, counts: bool = True):
 
     class Rate(TextColumn):
         def render(self, task):
+            if task.finished and task.finished_time:  # over the whole time, as _Plain's last line
+                return Text(f"{task.completed / task.finished_time:.1f} {unit}/s in {task.finished_time:.0f} s")
             per_s = rate.per_s(task.completed, time.monotonic())
             left = task.total - task.completed if task.total is not None else 0
             text = f"{per_s:.1f} {unit}/s " if per_s else ""

@@ -38,3 +38,32 @@ def test_lines_come_at_most_every_interval(capsys, monkeypatch):
     p.stop()
     lines = capsys.readouterr().err.splitlines()
     assert lines[0] == "exporting: starting" and len(lines) == 2 and lines[1].startswith("exporting: 50/100 scenes")
+
+
+def test_the_last_line_gives_the_rate_over_its_own_time(capsys, monkeypatch):
+    """A 40-image demo printed `40/40 img, ok 40 failed 0, 12.1 img/s in 60 s`: the rate from the
+    first results, its three groups of results two close together, beside the whole time (QA). The
+    last line's rate is now done / its time, as "N in T s" reads; the ETA lines keep the other."""
+    now = [0.0]
+    monkeypatch.setattr(progress.time, "monotonic", lambda: now[0])
+    monkeypatch.setattr(progress, "PLAIN_EVERY_S", 3600.0)
+    p, task = progress_bar("lifting", "img", 40)
+    now[0] = 58.0
+    p.update(task, advance=16, ok=16, failed=0)  # Ray started, models loaded: the first group
+    now[0] = 60.0
+    p.update(task, advance=24, ok=40, failed=0)
+    p.stop()
+    last = capsys.readouterr().err.splitlines()[-1]
+    assert last == "lifting: 40/40 img, ok 40 failed 0, 0.7 img/s in 60 s", last
+
+
+def test_a_finished_bar_on_a_terminal_shows_the_same(monkeypatch):
+    import rich.console
+
+    monkeypatch.setattr(rich.console.Console, "is_terminal", property(lambda self: True))
+    p, task = progress_bar("lifting", "img", 4)
+    p.update(task, advance=4, ok=4, failed=0)
+    p.stop()
+    t = p.tasks[0]
+    rate_column = p.columns[-1]
+    assert str(rate_column.render(t)) == f"{4 / t.finished_time:.1f} img/s in {t.finished_time:.0f} s"
