@@ -294,7 +294,13 @@ def load_scene(root: Root, image_id: str) -> dict[str, Any]:
         raise ValueError(f"{folder} holds the scene of image {stored_id!r}, not {image_id!r}")
     out: dict[str, Any] = {"image_id": image_id}
     for name in POINT_FILES:
-        out[name] = np.load(io.BytesIO(blobs[f"{folder}/{name}.npy"]), allow_pickle=False)
+        try:
+            out[name] = np.load(io.BytesIO(blobs[f"{folder}/{name}.npy"]), allow_pickle=False)
+        except (ValueError, EOFError) as e:
+            # numpy reads a file without the .npy header as a pickle and advises loading it with
+            # allow_pickle (export printed that advice for a truncated or overwritten scene file, QA)
+            what = "no .npy header" if "pickled" in str(e) else " ".join(str(e).split())[:200]
+            raise ValueError(f"{folder}/{name}.npy is not a readable .npy array ({what})") from None
     depth = cv2.imdecode(np.frombuffer(blobs[f"{folder}/{DEPTH_FILE}"], np.uint8), cv2.IMREAD_UNCHANGED)
     if depth is None:
         raise ValueError(f"{folder}/{DEPTH_FILE} is not a readable PNG")

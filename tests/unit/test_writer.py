@@ -546,3 +546,20 @@ def test_npy_blob_is_byte_for_byte_np_save(arr, tmp_path):
     root = open_root(str(tmp_path))
     assert root.write_bytes_atomic("a/x.npy", blob) == len(blob)
     assert (tmp_path / "a" / "x.npy").read_bytes() == buf.getvalue()
+
+
+def test_a_scene_file_that_is_no_npy_array_is_named(root):
+    """A coord.npy overwritten with other bytes, or cut short: export listed it with numpy's
+    'This file contains pickled (object) data. If you trust the file you can load it unsafely'
+    (QA), advice that does not fit a broken scene file. The error names the file."""
+    scene = make_scene("coco/broken.jpg")
+    write_scene(root, scene)
+    folder = scene_dir(scene["image_id"])
+    root.write_bytes_atomic(f"{folder}/coord.npy", b"junk\n")
+    with pytest.raises(ValueError, match=r"coord\.npy is not a readable \.npy array \(no \.npy header\)$"):
+        load_scene(root, scene["image_id"])
+    good = io.BytesIO()
+    np.save(good, scene["coord"])
+    root.write_bytes_atomic(f"{folder}/coord.npy", good.getvalue()[:-40])  # truncated
+    with pytest.raises(ValueError, match=r"coord\.npy is not a readable \.npy array \("):
+        load_scene(root, scene["image_id"])
