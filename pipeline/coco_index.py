@@ -132,6 +132,11 @@ def build_index(
     ds = _dataset_name(dataset, annotations)
     fingerprint = source_fingerprint(annotations, opts)
     root = open_root(out, opts)
+    if root.exists("run.json"):  # writer.RUN_JSON; a typo'd --out replaced a run's categories.json (QA)
+        raise ValueError(
+            f"--out {out} is the output root of a lift3d run (it holds run.json): the index's files would "
+            "replace the run's categories.json; index into a folder of its own"
+        )
     # A rebuild must never leave an old index.json describing a half-written set of shards.
     root.remove_many(["index.json"])
     meter = _Progress(enabled=progress, total_bytes=fingerprint["size"])

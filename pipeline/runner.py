@@ -473,6 +473,11 @@ def plan_input(cfg: RunConfig, retry_failed: bool, force_config: bool) -> InputP
     root = open_root(cfg.output, cfg.storage_options)
     h = config_hash(spelled)
     existing = read_run_json(root)
+    if existing is None and root.exists("index.json"):  # coco_index's; a run root has index/ parts instead
+        raise ConfigError(
+            f"output {cfg.output} holds a `lift3d index` (index.json, its categories.json and shards): "
+            "a run there would mix its files with the index's; pick another output root"
+        )
     if existing is not None and scrub_run_json(root, existing, without_secrets):
         existing = read_run_json(root)  # a root from before credentials were kept out: now they are
     state = CommitLog(root).load()

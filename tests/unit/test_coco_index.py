@@ -487,3 +487,41 @@ def test_a_file_name_with_a_lone_surrogate(tmp_path, monkeypatch):
     rows = _by_id(index_rows(str(tmp_path / "idx")))
     assert sorted(rows) == ["ds/1", "ds/2", "ds/x%FF"]
     assert rows["ds/2"]["uri"] == "/r/b-%FF.jpg" and rows["ds/2"]["meta"]["exact_uri"] == "/r/b-\udcff.jpg"
+
+
+def test_an_index_never_goes_into_a_run_root_nor_a_run_into_an_index(tmp_path):
+    """`lift3d index --out ROOT` of a run's root replaced its categories.json with COCO's (the run's
+    segment table; the next run refused the root, export labelled by the wrong table), and a run
+    into an index folder left run.json there and failed on 'categories.json holds no categories
+    list' (QA). Both are refused, naming the other kind of folder, and nothing is written."""
+    from pipeline import runner
+    from pipeline.config import ConfigError, RunConfig
+
+    path = _real(REAL_JSONS[1])
+    root = tmp_path / "run"
+    root.mkdir()
+    (root / "run.json").write_text('{"config_hash": "h"}')
+    (root / "categories.json").write_text('{"categories": [{"segment": 0, "id": 1, "name": "bed"}]}')
+    with pytest.raises(ValueError, match="is the output root of a lift3d run"):
+        build_index(str(path), "/r", str(root), progress=False)
+    assert sorted(p.name for p in root.iterdir()) == ["categories.json", "run.json"]
+    assert "bed" in (root / "categories.json").read_text()
+
+    idx = tmp_path / "idx"
+    build_index(str(path), "/r", str(idx), progress=False)
+    before = sorted(p.name for p in idx.iterdir())
+    frames = tmp_path / "frames.jsonl"
+    frames.write_text('{"image": "a.png", "depth": "d.png", "depth_scale": 1000}\n')
+    cfg = RunConfig.model_validate(
+        {
+            "source": {"type": "manifest", "path": str(frames)},
+            "stages": {
+                "intrinsics": {"backend": "default_fov"},
+                "metric_depth": {"backend": "input", "column": "depth"},
+            },
+            "output": str(idx),
+        }
+    )
+    with pytest.raises(ConfigError, match="holds a `lift3d index`"):
+        runner.plan_input(cfg, retry_failed=False, force_config=False)
+    assert sorted(p.name for p in idx.iterdir()) == before
