@@ -112,7 +112,7 @@ class MoGeBackend:
         except OSError as e:  # huggingface_hub's not-found and offline errors are OSErrors
             raise BackendUnavailable(
                 f"{self.stage}: cannot load MoGe model {name!r} ({type(e).__name__}: {str(e).splitlines()[0]}); "
-                "download it first (`huggingface-cli download <id> model.pt`, docs/install-models.md) or point "
+                "download it first (`hf download <id> model.pt`, docs/install-models.md) or point "
                 "`model` at a local model.pt"
             ) from None
 

@@ -264,7 +264,7 @@ def test_moge_weights_that_are_not_here_name_the_stage_the_model_and_what_to_do(
         MoGeBackend({"model": "Ruicheng/moge-2-vitl-normal", "stage": "metric_depth", "options": CPU})
     msg = str(err.value)
     assert msg.startswith("metric_depth: cannot load MoGe model 'Ruicheng/moge-2-vitl-normal'")
-    assert "huggingface-cli download" in msg and "local model.pt" in msg and "\n" not in msg
+    assert "`hf download <id> model.pt`" in msg and "local model.pt" in msg and "\n" not in msg
 
 
 # --- Metric3D ---------------------------------------------------------------------------------
