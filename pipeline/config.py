@@ -307,6 +307,16 @@ class RayConfig(_Strict):
         ),
     )
 
+    storage_retry_s: float = Field(
+        default=300.0,
+        ge=0,
+        description=(
+            "Retry an object-store call this long, in all, while the store is unreachable or busy (connection "
+            "refused or reset, timeouts, 503 SlowDown), with backoff up to 30 s, before the run ends (it resumes "
+            "where it stopped). Missing files and refused credentials are never retried. 0 = no retries."
+        ),
+    )
+
     address: str | None = Field(default=None, description="Cluster address; null = RAY_ADDRESS or a new local Ray.")
     num_cpus: int | None = Field(default=None, ge=1, description="CPUs of a local Ray (default: all).")
     rows_per_block: int = Field(

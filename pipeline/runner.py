@@ -41,7 +41,7 @@ from pipeline.config import (
     with_absolute_paths,
 )
 from pipeline.sources import SourceError, check_categories, default_dataset, load_source, max_file_bytes
-from pipeline.storage import open_root, without_secrets
+from pipeline.storage import open_root, transient_store_error, without_secrets
 from pipeline.writer import (
     CATEGORIES_FILE,
     INDEX_DIR,
@@ -108,10 +108,10 @@ def versions() -> dict:
 
 
 # ------------------------------------------------------------------ batch functions (on workers)
-def _fetch(batch: dict, storage_options: dict, base_dir: str | None, max_bytes: int) -> dict:
+def _fetch(batch: dict, storage_options: dict, base_dir: str | None, max_bytes: int, retry_s: float) -> dict:
     from pipeline.sources import fetch_batch
 
-    return fetch_batch(batch, storage_options, base_dir, max_bytes)
+    return fetch_batch(batch, storage_options, base_dir, max_bytes, retry_s)
 
 
 def _decode(batch: dict, max_pixels: int, resize_above_pixels: int | None) -> dict:
@@ -178,13 +178,14 @@ class _ModelStage:
         storage_options: dict,
         max_crashes: int,
         restart_after: int = 0,
+        retry_s: float | None = None,
     ):
         from operators.stages.models import build_stage
 
         self.name = "+".join(names)
         stages = [build_stage(n, sp) for n, sp in zip(names, specs, strict=True)]
         self.stage = stages[0] if len(stages) == 1 else _Chain(stages)
-        self.root = open_root(output, storage_options)
+        self.root = open_root(output, storage_options, retry_s)
         self.max_crashes = max_crashes
         self.restart_after = restart_after
         self.bad_batches = self.bad_images = 0
@@ -363,6 +364,7 @@ def _lift_write(
     attempts: dict,
     config_hash: str = "",
     run_id: str = "",
+    retry_s: float | None = None,
 ) -> dict:
     """Lift every row, write its scene, then its index part, then the commit marker (last).
 
@@ -371,7 +373,7 @@ def _lift_write(
     from operators.geometry.lift import FilterConfig
     from operators.stages.lift import LiftStage
 
-    root = open_root(output, storage_options)
+    root = open_root(output, storage_options, retry_s)
     ids = [str(x) for x in batch["image_id"]]
     key = batch_key(ids, attempt=max(int(attempts.get(i, 0)) + 1 for i in ids))
     log = CommitLog(root)
@@ -395,6 +397,8 @@ def _lift_write(
             try:
                 index_rows.append(write_scene(root, scene))
             except (ValueError, OSError) as e:
+                if transient_store_error(e):  # the store stayed away past ray.storage_retry_s: the run ends
+                    raise
                 scene, err = None, unexpected_reason("write", e)
         status = "ok" if scene is not None else "failed"
         records.append({"image_id": ids[i], "status": status, "reason": clean_reason(err) or None, "attempts": att})
@@ -470,7 +474,7 @@ def plan_input(cfg: RunConfig, retry_failed: bool, force_config: bool) -> InputP
     written.
     """
     spelled, cfg = cfg, with_absolute_paths(cfg)
-    root = open_root(cfg.output, cfg.storage_options)
+    root = open_root(cfg.output, cfg.storage_options, cfg.ray.storage_retry_s)
     h = config_hash(spelled)
     existing = read_run_json(root)
     if existing is None and root.exists("index.json"):  # coco_index's; a run root has index/ parts instead
@@ -861,7 +865,15 @@ def build_dataset(cfg: RunConfig, plan: InputPlan, run_id: str = ""):
         ds = ds.repartition(target_num_rows_per_block=bs)
     steps: list = [
         # base_dir: for an index's relative paths; max_bytes: no file larger than an image decode accepts
-        (_fetch, {"storage_options": so, "base_dir": os.getcwd(), "max_bytes": max_file_bytes(cfg.decode.max_pixels)}),
+        (
+            _fetch,
+            {
+                "storage_options": so,
+                "base_dir": os.getcwd(),
+                "max_bytes": max_file_bytes(cfg.decode.max_pixels),
+                "retry_s": cfg.ray.storage_retry_s,
+            },
+        ),
         (_decode, {"max_pixels": cfg.decode.max_pixels, "resize_above_pixels": cfg.decode.resize_above_pixels}),
     ]
 
@@ -886,6 +898,7 @@ def build_dataset(cfg: RunConfig, plan: InputPlan, run_id: str = ""):
                 "specs": specs,
                 "output": cfg.output,
                 "storage_options": so,
+                "retry_s": cfg.ray.storage_retry_s,
                 "max_crashes": MAX_CRASHES,
                 "restart_after": cfg.ray.restart_worker_after,
             },
@@ -911,6 +924,7 @@ def build_dataset(cfg: RunConfig, plan: InputPlan, run_id: str = ""):
         "attempts": attempts,
         "config_hash": plan.summary.config_hash,
         "run_id": run_id,
+        "retry_s": cfg.ray.storage_retry_s,
     }
     steps.append((_lift_write, write_kwargs))
     return task_steps(ds)
@@ -945,8 +959,8 @@ def run(
     if plan.n_todo == 0:
         # A run killed in its end-of-run compaction left the markers of a finished root: fold them
         # now, or no later run would (each would have nothing to do).
-        return _tidy_up(open_root(cfg.output, cfg.storage_options), {}, summary, t0)
-    root = open_root(cfg.output, cfg.storage_options)
+        return _tidy_up(open_root(cfg.output, cfg.storage_options, cfg.ray.storage_retry_s), {}, summary, t0)
+    root = open_root(cfg.output, cfg.storage_options, cfg.ray.storage_retry_s)
     journal = RunJournal.start(root, summary.config_hash, plan.n_todo, retry_failed, plan.forced, t0)
     runs = read_journal(root)
     older = sorted({int(r.get("outputs_rev", 1)) for r in runs if _wrote(r)} - {OUTPUTS_REV})

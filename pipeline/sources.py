@@ -25,6 +25,7 @@ import pyarrow as pa
 from fsspec.implementations.local import LocalFileSystem
 
 from pipeline.config import CocoSource, DecodeConfig, FolderSource, IndexSource, ManifestSource, Source
+from pipeline.storage import STORE_RETRY_S, call_with_retries, transient_store_error
 
 COCO_SIZE = "coco_wh"
 """Row meta key: [width, height] of the COCO `images` entry, the size its annotations were made
@@ -624,6 +625,7 @@ def fetch_batch(
     storage_options: dict | None = None,
     base_dir: str | None = None,
     max_bytes: int = DEFAULT_MAX_FILE_BYTES,
+    retry_s: float = STORE_RETRY_S,
 ) -> dict:
     """Read each row's image (and files named in its meta) into `*_bytes` columns.
 
@@ -631,7 +633,9 @@ def fetch_batch(
     relative local path is read from (the driver's working directory; an index built with a
     relative `--images` holds such paths, and the workers' working directory is not the driver's).
     max_bytes: the most one file may hold (max_file_bytes of the run's decode.max_pixels); a local
-    file that is not a regular file (a FIFO, a device, a socket) fails its row unread.
+    file that is not a regular file (a FIFO, a device, a socket) fails its row unread. retry_s: how
+    long an object-store read is retried while the store is unreachable or busy (storage.call_with_retries);
+    once one read used it all up, the rest of the batch is not retried (each would wait as long).
     """
     import numpy as np
 
@@ -640,6 +644,16 @@ def fetch_batch(
     image_bytes = np.empty(n, dtype=object)
     extra = {c: np.empty(n, dtype=object) for c in FILE_COLUMNS}
     filesystems: dict = {}  # one filesystem per protocol for the whole batch
+    retry = [retry_s]
+
+    def read(uri: str) -> bytes:
+        try:
+            return _read(uri, storage_options, filesystems, base_dir, max_bytes, retry[0])
+        except Exception as e:
+            if transient_store_error(e):
+                retry[0] = 0.0  # the store stayed away: the batch's other files fail at once
+            raise
+
     for i in range(n):
         image_bytes[i] = b""
         for c in FILE_COLUMNS:
@@ -652,11 +666,11 @@ def fetch_batch(
         if isinstance(exact, str) and _text(exact) == uri:
             uri = exact
         try:
-            image_bytes[i] = _read(uri, storage_options, filesystems, base_dir, max_bytes)
+            image_bytes[i] = read(uri)
             for c in FILE_COLUMNS:
                 if isinstance(meta.get(c), str):
                     uri = meta[c]
-                    extra[c][i] = _read(uri, storage_options, filesystems, base_dir, max_bytes)
+                    extra[c][i] = read(uri)
         except Unreadable as e:
             errors[i] = f"fetch: {e}"
         except FileNotFoundError:  # the URL as the row names it: the filesystem's name drops the scheme
@@ -695,17 +709,22 @@ def _read(
     cache: dict | None = None,
     base_dir: str | None = None,
     max_bytes: int = DEFAULT_MAX_FILE_BYTES,
+    retry_s: float = 0.0,
 ) -> bytes:
     if base_dir and "://" not in uri and not uri.startswith(("/", "~")):
         uri = posixpath.join(base_dir, uri)
     fs, path = _fs_path(uri, storage_options, cache)
     if isinstance(fs, LocalFileSystem):
         return _read_local(uri, path, max_bytes)
-    with fs.open(path, "rb") as f:
-        size = getattr(f, "size", None)
-        if isinstance(size, int) and size > max_bytes:
-            raise Unreadable(_too_large(uri, size, max_bytes))
-        data = f.read(max_bytes + 1)
+
+    def remote() -> bytes:
+        with fs.open(path, "rb") as f:
+            size = getattr(f, "size", None)
+            if isinstance(size, int) and size > max_bytes:
+                raise Unreadable(_too_large(uri, size, max_bytes))
+            return f.read(max_bytes + 1)
+
+    data = call_with_retries(remote, uri, retry_s)
     if len(data) > max_bytes:
         raise Unreadable(_too_large(uri, None, max_bytes))
     return data

@@ -14,6 +14,12 @@ the two guarantees resume depends on live in one place:
   best-effort exists-check then PUT, which two concurrent writers can both pass; a server that
   silently ignores the header behaves the same way.
 
+Object-store calls (everything but local disk) are retried while the store is unreachable or busy
+(connection refused or reset, timeouts, 500/503 SlowDown), with backoff, for up to ``retry_s``
+seconds (``ray.storage_retry_s`` in a run; STORE_RETRY_S by default): a store restarting or a
+network blip mid-run no longer ends a days-long job. The clients' own retries (botocore's, s3fs's)
+give up after ~10 s. Missing files, refused credentials and the like are not retried.
+
 Paths handed to a Root are relative, ``/``-separated, and may not escape it: absolute paths,
 ``..``/``.``/empty components, backslashes and NUL are refused with ``ValueError``.
 """
@@ -24,7 +30,9 @@ import errno
 import functools
 import inspect
 import os
+import sys
 import tempfile
+import time
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -36,7 +44,65 @@ from fsspec.implementations.memory import MemoryFileSystem
 
 from pipeline.config import normal_url
 
-__all__ = ["Root", "open_root", "check_relpath"]
+__all__ = ["Root", "open_root", "check_relpath", "call_with_retries", "transient_store_error", "STORE_RETRY_S"]
+
+STORE_RETRY_S = 300.0
+"""How long an object-store call is retried, in all, while the store is unreachable or busy."""
+_RETRY_FIRST_S, _RETRY_MAX_S = 1.0, 30.0  # backoff: 1, 2, 4, ... 30, 30 s between attempts
+# errno values s3fs and the OS give a store that is busy or gone: 503 SlowDown/ServiceUnavailable
+# (EBUSY), 500 InternalError (EREMOTEIO), and connections refused, reset or timed out.
+_TRANSIENT_ERRNOS = {
+    errno.EBUSY, errno.EREMOTEIO, errno.ETIMEDOUT, errno.ECONNRESET, errno.ECONNREFUSED, errno.ECONNABORTED,
+    errno.EAGAIN, errno.EPIPE, errno.ENETUNREACH, errno.EHOSTUNREACH,
+}  # fmt: skip
+_TRANSIENT_NAMES = {
+    "ConnectionError",  # botocore's: EndpointConnectionError, ConnectTimeoutError, ConnectionClosedError
+    "HTTPClientError",  # botocore's: ReadTimeoutError, ...
+    "ClientConnectionError",  # aiohttp's (gcsfs, adlfs, http): refused, reset, server disconnected
+    "ClientPayloadError",
+    "ServerTimeoutError",
+    "FSTimeoutError",  # fsspec's
+}
+
+
+def call_with_retries(fn, where: str, retry_s: float = STORE_RETRY_S):
+    """fn(), retried with backoff (1, 2, 4, ... 30 s) while it fails for a transient reason
+    (transient_store_error), for up to retry_s seconds in all; each retry says so on stderr (a Ray
+    worker's stderr goes to its log under Ray's session folder). The last failure is raised as it came."""
+    if retry_s <= 0:
+        return fn()
+    deadline = time.monotonic() + retry_s
+    delay = _RETRY_FIRST_S
+    while True:
+        try:
+            return fn()
+        except Exception as e:
+            left = deadline - time.monotonic()
+            if not transient_store_error(e) or left <= 0:
+                raise
+            wait = min(delay, left)
+            first = (str(e).strip().splitlines() or [""])[0][:200]
+            print(
+                f"object store {where}: {type(e).__name__}: {first}; retrying in {wait:.0f} s "
+                f"(for {left:.0f} s more: ray.storage_retry_s)",
+                file=sys.stderr,
+                flush=True,
+            )
+            time.sleep(wait)
+            delay = min(delay * 2, _RETRY_MAX_S)
+
+
+def transient_store_error(e: BaseException) -> bool:
+    """Whether an exception of an object-store call says the store was unreachable or busy (worth
+    retrying), not that the request was wrong: a missing file, a refused credential, a bucket that does
+    not exist, a conditional write that lost are never transient."""
+    if isinstance(e, (FileNotFoundError, FileExistsError, PermissionError, IsADirectoryError, NotADirectoryError)):
+        return False
+    if isinstance(e, (ConnectionError, TimeoutError)):  # the builtin ones: refused, reset, timed out
+        return True
+    if isinstance(e, OSError) and e.errno in _TRANSIENT_ERRNOS:
+        return True
+    return any(c.__name__ in _TRANSIENT_NAMES for c in type(e).__mro__)
 
 
 def check_relpath(relpath: str) -> str:
@@ -79,6 +145,7 @@ class Root:
     fs: fsspec.AbstractFileSystem
     fs_root: str
     url: str
+    retry_s: float = STORE_RETRY_S  # object stores: how long a call is retried while the store is away
     _exclusive_put: bool = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -113,6 +180,13 @@ class Root:
             raise ValueError(f"{full_path!r} is not under the root {self.fs_root!r}")
         return full_path[len(prefix) :]
 
+    def _call(self, fn, *args, **kwargs):
+        """fn(*args, **kwargs) on the filesystem, retried while the store is away (call_with_retries);
+        local disk: called once."""
+        if self.is_local:
+            return fn(*args, **kwargs)
+        return call_with_retries(functools.partial(fn, *args, **kwargs), self.url, self.retry_s)
+
     def _forget(self, full_path: str) -> None:
         # s3fs caches listings; another worker may have written since, so never trust them.
         if not self.is_local:
@@ -136,7 +210,7 @@ class Root:
                 _unlink_quietly(tmp)
                 raise
         else:
-            self.fs.pipe_file(full, bytes(data))
+            self._call(self.fs.pipe_file, full, bytes(data))
             self._forget(full)
         return len(data)
 
@@ -149,7 +223,7 @@ class Root:
         if self.is_local or len(files) < 2:
             return sum(self.write_bytes_atomic(rel, data) for rel, data in files.items())
         fulls = {self.path(rel): bytes(data) for rel, data in files.items()}
-        self.fs.pipe(fulls)
+        self._call(self.fs.pipe, fulls)
         for full in fulls:
             self._forget(full)
         return sum(len(d) for d in fulls.values())
@@ -166,15 +240,21 @@ class Root:
         self._forget(full)
         if self._exclusive_put:
             try:
-                self.fs.pipe_file(full, data, mode="create")
+                self._call(self.fs.pipe_file, full, data, mode="create")
             except FileExistsError:
-                return False
+                # Ours, when a retry (the client's or _call's) followed a PUT whose answer was lost:
+                # the object holds exactly these bytes (a marker names its writer and time).
+                self._forget(full)
+                try:
+                    return self._call(self.fs.cat_file, full) == bytes(data)
+                except FileNotFoundError:  # removed since (a compaction): not ours to have made
+                    return False
             finally:
                 self._forget(full)
             return True
-        if self.fs.exists(full):
+        if self._call(self.fs.exists, full):
             return False
-        self.fs.pipe_file(full, data)
+        self._call(self.fs.pipe_file, full, data)
         self._forget(full)
         return True
 
@@ -240,11 +320,11 @@ class Root:
         if not fulls:
             return
         try:
-            self.fs.rm(fulls)  # s3fs batches these into DeleteObjects calls
+            self._call(self.fs.rm, fulls)  # s3fs batches these into DeleteObjects calls
         except FileNotFoundError:
             for full in fulls:  # some filesystems refuse a batch naming a missing file
                 try:
-                    self.fs.rm_file(full)
+                    self._call(self.fs.rm_file, full)
                 except FileNotFoundError:
                     pass
         for full in fulls:
@@ -255,13 +335,13 @@ class Root:
         """True if a file (or folder) exists at ``relpath``."""
         full = self.path(relpath)
         self._forget(full)
-        return bool(self.fs.exists(full))
+        return bool(self._call(self.fs.exists, full))
 
     def read_bytes(self, relpath: str) -> bytes:
         """The bytes of ``relpath``; ``FileNotFoundError`` when absent."""
         full = self.path(relpath)
         self._forget(full)
-        return self.fs.cat_file(full)
+        return self._call(self.fs.cat_file, full)
 
     def read_many(self, relpaths: Iterable[str]) -> dict[str, bytes]:
         """Bytes of several files, fetched concurrently on async filesystems (s3fs)."""
@@ -271,7 +351,7 @@ class Root:
         fulls = [self.path(r) for r in rels]
         if self.is_local:
             return {r: Path(f).read_bytes() for r, f in zip(rels, fulls, strict=True)}
-        got = self.fs.cat(fulls, on_error="raise")
+        got = self._call(self.fs.cat, fulls, on_error="raise")
         by_full = {self.fs._strip_protocol(k): v for k, v in got.items()}
         return {r: by_full[self.fs._strip_protocol(f)] for r, f in zip(rels, fulls, strict=True)}
 
@@ -283,7 +363,7 @@ class Root:
         full = self.path(prefix) if prefix else self.path()
         self._forget(full)
         try:
-            found = self.fs.find(full, withdirs=False)
+            found = self._call(self.fs.find, full, withdirs=False)
         except FileNotFoundError:
             return []
         return sorted(self.relpath(p) for p in found)
@@ -292,22 +372,34 @@ class Root:
         """Sorted root-relative paths matching the fsspec glob ``pattern`` (e.g. ``index/*.parquet``)."""
         full = self.path(pattern)
         self._forget(self.path())
-        return sorted(self.relpath(p) for p in self.fs.glob(full))
+        return sorted(self.relpath(p) for p in self._call(self.fs.glob, full))
 
     def __str__(self) -> str:
         return self.url
 
 
-def open_root(url_or_path: str | os.PathLike[str] | Root, storage_options: Mapping[str, Any] | None = None) -> Root:
+def open_root(
+    url_or_path: str | os.PathLike[str] | Root,
+    storage_options: Mapping[str, Any] | None = None,
+    retry_s: float | None = None,
+) -> Root:
     """Open an output root.
 
     ``url_or_path``: a local path (relative paths are made absolute), ``file://…``,
     ``memory://name`` or any fsspec URL such as ``s3://bucket/prefix``. ``storage_options`` go to
     the filesystem, e.g. ``{"client_kwargs": {"endpoint_url": "http://127.0.0.1:9000"},
-    "key": ..., "secret": ...}`` for an S3-compatible server. A :class:`Root` passes through.
+    "key": ..., "secret": ...}`` for an S3-compatible server. ``retry_s``: how long object-store
+    calls are retried while the store is unreachable (None: STORE_RETRY_S). A :class:`Root` passes
+    through.
     """
     if isinstance(url_or_path, Root):
         return url_or_path
+    root = _open_root(url_or_path, storage_options)
+    root.retry_s = STORE_RETRY_S if retry_s is None else float(retry_s)
+    return root
+
+
+def _open_root(url_or_path: str | os.PathLike[str], storage_options: Mapping[str, Any] | None) -> Root:
     opts = dict(storage_options or {})
     text = os.fspath(url_or_path)
     if not isinstance(text, str):

@@ -120,6 +120,7 @@ def test_an_object_store_gone_during_a_run_ends_with_one_line(tmp_path, monkeypa
     raw = demo_config(tmp_path / "data", "s3://gone/out")
     raw["storage_options"] = opts
     raw["stages"]["metric_depth"]["options"]["delay_s"] = 0.3  # the run outlasts the server
+    raw["ray"] = {"storage_retry_s": 0}  # gone for good: no waiting for it (test_store_outage.py waits)
     (tmp_path / "run.yaml").write_text(yaml.safe_dump(raw))
     repo = Path(__file__).resolve().parents[2]
     proc = subprocess.Popen(

@@ -1,0 +1,186 @@
+"""An object store that goes away mid-run and comes back (storage.call_with_retries): the calls wait
+for it, up to ray.storage_retry_s, instead of ending a days-long job on the first refused connection.
+The store is a real moto server behind a real TCP proxy that refuses connections while down."""
+
+from __future__ import annotations
+
+import errno
+import threading
+import time
+import uuid
+
+import pytest
+
+from tests.conftest import s3_options
+from tests.store_proxy import PausableProxy
+
+s3fs = pytest.importorskip("s3fs")
+
+
+@pytest.fixture
+def proxy(s3_endpoint):
+    p = PausableProxy(int(s3_endpoint.rsplit(":", 1)[1]))
+    yield p
+    p.down()
+
+
+def _fast_fail(endpoint: str) -> dict:
+    """s3_options whose clients give up on a refused connection at once (botocore's and s3fs's own
+    retries take ~10 s), so the tests time lift3d's retries alone."""
+    opts = s3_options(endpoint)
+    opts.update(skip_instance_cache=True, config_kwargs={"retries": {"max_attempts": 1}})
+    return opts
+
+
+def _bucket(endpoint: str) -> str:
+    name = f"outage-{uuid.uuid4().hex[:10]}"
+    s3fs.S3FileSystem(**s3_options(endpoint), skip_instance_cache=True).mkdir(name)
+    return name
+
+
+def _back_after(proxy: PausableProxy, seconds: float) -> threading.Timer:
+    t = threading.Timer(seconds, proxy.up)
+    t.start()
+    return t
+
+
+def test_transient_errors_are_told_from_the_requests_own_faults():
+    from botocore.exceptions import EndpointConnectionError, NoCredentialsError, ReadTimeoutError
+
+    from pipeline.storage import transient_store_error
+
+    assert transient_store_error(EndpointConnectionError(endpoint_url="http://x"))
+    assert transient_store_error(ReadTimeoutError(endpoint_url="http://x"))
+    assert transient_store_error(OSError(errno.EBUSY, "SlowDown"))  # s3fs's 503
+    assert transient_store_error(ConnectionResetError())
+    assert not transient_store_error(FileNotFoundError("no such key"))
+    assert not transient_store_error(PermissionError("Forbidden"))
+    assert not transient_store_error(FileExistsError("412: a conditional write lost"))
+    assert not transient_store_error(NoCredentialsError())
+    assert not transient_store_error(OSError(errno.EINVAL, "The specified bucket is not valid."))
+    assert not transient_store_error(ValueError("bad"))
+
+
+def test_root_calls_wait_for_the_store_to_come_back(proxy, s3_endpoint, capfd):
+    from pipeline.storage import open_root
+
+    bucket = _bucket(s3_endpoint)
+    root = open_root(f"s3://{bucket}/run", _fast_fail(proxy.url), retry_s=60)
+    root.write_bytes_atomic("before.txt", b"a")
+    proxy.down()
+    _back_after(proxy, 3.0)
+    t0 = time.monotonic()
+    root.write_bytes_atomic("during.txt", b"b")
+    assert time.monotonic() - t0 >= 2.5
+    assert "retrying in" in capfd.readouterr().err
+    # The conditional PUT of a commit marker, a listing and reads, through another outage.
+    proxy.down()
+    _back_after(proxy, 2.0)
+    assert root.write_if_absent("_commits/m.parquet", b"marker") is True
+    assert root.write_if_absent("_commits/m.parquet", b"another writer's") is False
+    assert root.list() == ["_commits/m.parquet", "before.txt", "during.txt"]
+    assert root.read_many(["before.txt", "during.txt"]) == {"before.txt": b"a", "during.txt": b"b"}
+
+
+def test_a_store_that_stays_away_fails_after_retry_s_and_its_own_faults_at_once(proxy, s3_endpoint):
+    from botocore.exceptions import EndpointConnectionError
+
+    from pipeline.storage import open_root
+
+    bucket = _bucket(s3_endpoint)
+    root = open_root(f"s3://{bucket}/run", _fast_fail(proxy.url), retry_s=3)
+    t0 = time.monotonic()
+    with pytest.raises(FileNotFoundError):
+        root.read_bytes("no-such-file")  # the request's own fault: not retried
+    assert time.monotonic() - t0 < 2
+    proxy.down()
+    t0 = time.monotonic()
+    with pytest.raises(EndpointConnectionError):
+        root.write_bytes_atomic("x.txt", b"x")
+    assert 3 <= time.monotonic() - t0 < 30
+    never = open_root(f"s3://{bucket}/run", _fast_fail(proxy.url), retry_s=0)  # 0: no retries
+    t0 = time.monotonic()
+    with pytest.raises(EndpointConnectionError):
+        never.write_bytes_atomic("x.txt", b"x")
+    assert time.monotonic() - t0 < 2
+
+
+def test_fetch_waits_for_a_source_store_and_a_batch_waits_once(proxy, s3_endpoint):
+    import numpy as np
+
+    from pipeline.sources import fetch_batch
+
+    bucket = _bucket(s3_endpoint)
+    fs = s3fs.S3FileSystem(**s3_options(s3_endpoint), skip_instance_cache=True)
+    fs.pipe_file(f"{bucket}/a.jpg", b"jpeg-a")
+    fs.pipe_file(f"{bucket}/b.jpg", b"jpeg-b")
+
+    def batch():
+        return {
+            "image_id": np.array(["d/a", "d/b"], dtype=object),
+            "uri": np.array([f"s3://{bucket}/a.jpg", f"s3://{bucket}/b.jpg"], dtype=object),
+            "meta": np.array(["", ""], dtype=object),
+            "error": np.array(["", ""], dtype=object),
+        }
+
+    proxy.down()
+    _back_after(proxy, 3.0)
+    out = fetch_batch(batch(), _fast_fail(proxy.url), retry_s=60)
+    assert list(out["error"]) == ["", ""] and list(out["image_bytes"]) == [b"jpeg-a", b"jpeg-b"]
+    # Away for good: the first read waits retry_s, the batch's next one no more (16 images would
+    # otherwise wait 16 times as long); both fail their rows, as an unreadable file does.
+    proxy.down()
+    t0 = time.monotonic()
+    out = fetch_batch(batch(), _fast_fail(proxy.url), retry_s=3)
+    assert 3 <= time.monotonic() - t0 < 20
+    assert all(e.startswith("fetch: cannot read") and "EndpointConnectionError" in e for e in out["error"])
+
+
+@pytest.mark.slow
+def test_a_run_goes_on_through_an_outage_of_its_output_store(proxy, s3_endpoint, tmp_path):
+    """The output store refuses connections for 8 s after the first commit: the run waits for it
+    and finishes with every image committed once (it ended at the first refused write)."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    import yaml
+
+    from pipeline.commits import CommitLog
+    from pipeline.demo import demo_config, write_demo_data
+    from pipeline.storage import open_root
+
+    bucket = _bucket(s3_endpoint)
+    write_demo_data(tmp_path / "data", n=40, width=64, height=48, visibility=False)
+    raw = demo_config(tmp_path / "data", f"s3://{bucket}/out")
+    raw["storage_options"] = _fast_fail(proxy.url)
+    raw["stages"]["metric_depth"]["options"]["delay_s"] = 0.3  # the run outlasts the outage's start
+    raw["ray"] = {"storage_retry_s": 120, "rows_per_block": 4}
+    (tmp_path / "run.yaml").write_text(yaml.safe_dump(raw))
+    repo = Path(__file__).resolve().parents[2]
+    env = dict(os.environ, PYTHONPATH=str(repo), AWS_ACCESS_KEY_ID="testing", AWS_SECRET_ACCESS_KEY="testing")
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "pipeline", "run", str(tmp_path / "run.yaml"), "--no-progress"],
+        cwd=tmp_path,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    fs = s3fs.S3FileSystem(**s3_options(s3_endpoint), skip_instance_cache=True)
+    deadline = time.time() + 120
+    while time.time() < deadline and not fs.glob(f"{bucket}/out/_commits/*", refresh=True):
+        time.sleep(0.2)
+    proxy.down()
+    assert proc.poll() is None  # the outage starts mid-run
+    time.sleep(8)
+    back = time.time()
+    proxy.up()
+    out, err = proc.communicate(timeout=300)
+    assert proc.returncode == 0, err[-3000:]
+    log = CommitLog(open_root(f"s3://{bucket}/out", s3_options(s3_endpoint)))
+    state = log.load()
+    assert len(state.done) == 40 and not state.failed
+    # Work went on after the store came back (the workers' retry lines go to Ray's worker logs).
+    assert max(t.timestamp() for t in log.read_table(["committed_at"]).column("committed_at").to_pylist()) > back
