@@ -474,7 +474,7 @@ def plan_input(cfg: RunConfig, retry_failed: bool, force_config: bool) -> InputP
     written.
     """
     spelled, cfg = cfg, with_absolute_paths(cfg)
-    root = open_root(cfg.output, cfg.storage_options, cfg.ray.storage_retry_s)
+    root = open_root(cfg.output, cfg.storage_options)  # no retries: a mistyped endpoint fails the start at once
     h = config_hash(spelled)
     existing = read_run_json(root)
     if existing is None and root.exists("index.json"):  # coco_index's; a run root has index/ parts instead

@@ -25,7 +25,7 @@ import pyarrow as pa
 from fsspec.implementations.local import LocalFileSystem
 
 from pipeline.config import CocoSource, DecodeConfig, FolderSource, IndexSource, ManifestSource, Source
-from pipeline.storage import STORE_RETRY_S, call_with_retries, transient_store_error
+from pipeline.storage import call_with_retries, transient_store_error
 
 COCO_SIZE = "coco_wh"
 """Row meta key: [width, height] of the COCO `images` entry, the size its annotations were made
@@ -625,7 +625,7 @@ def fetch_batch(
     storage_options: dict | None = None,
     base_dir: str | None = None,
     max_bytes: int = DEFAULT_MAX_FILE_BYTES,
-    retry_s: float = STORE_RETRY_S,
+    retry_s: float = 0.0,
 ) -> dict:
     """Read each row's image (and files named in its meta) into `*_bytes` columns.
 

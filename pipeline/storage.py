@@ -16,9 +16,11 @@ the two guarantees resume depends on live in one place:
 
 Object-store calls (everything but local disk) are retried while the store is unreachable or busy
 (connection refused or reset, timeouts, 500/503 SlowDown), with backoff, for up to ``retry_s``
-seconds (``ray.storage_retry_s`` in a run; STORE_RETRY_S by default): a store restarting or a
-network blip mid-run no longer ends a days-long job. The clients' own retries (botocore's, s3fs's)
-give up after ~10 s. Missing files, refused credentials and the like are not retried.
+seconds: a run's roots (``ray.storage_retry_s``, 300 s) once it has started, so that a store
+restarting or a network blip mid-run no longer ends a days-long job. The clients' own retries
+(botocore's, s3fs's) give up after ~10 s. Missing files, refused credentials and the like are not
+retried, and a root opened without ``retry_s`` (a command's, a run's start) is not either: a
+mistyped endpoint fails at once.
 
 Paths handed to a Root are relative, ``/``-separated, and may not escape it: absolute paths,
 ``..``/``.``/empty components, backslashes and NUL are refused with ``ValueError``.
@@ -44,10 +46,8 @@ from fsspec.implementations.memory import MemoryFileSystem
 
 from pipeline.config import normal_url
 
-__all__ = ["Root", "open_root", "check_relpath", "call_with_retries", "transient_store_error", "STORE_RETRY_S"]
+__all__ = ["Root", "open_root", "check_relpath", "call_with_retries", "transient_store_error"]
 
-STORE_RETRY_S = 300.0
-"""How long an object-store call is retried, in all, while the store is unreachable or busy."""
 _RETRY_FIRST_S, _RETRY_MAX_S = 1.0, 30.0  # backoff: 1, 2, 4, ... 30, 30 s between attempts
 # errno values s3fs and the OS give a store that is busy or gone: 503 SlowDown/ServiceUnavailable
 # (EBUSY), 500 InternalError (EREMOTEIO), and connections refused, reset or timed out.
@@ -65,7 +65,7 @@ _TRANSIENT_NAMES = {
 }
 
 
-def call_with_retries(fn, where: str, retry_s: float = STORE_RETRY_S):
+def call_with_retries(fn, where: str, retry_s: float):
     """fn(), retried with backoff (1, 2, 4, ... 30 s) while it fails for a transient reason
     (transient_store_error), for up to retry_s seconds in all; each retry says so on stderr (a Ray
     worker's stderr goes to its log under Ray's session folder). The last failure is raised as it came."""
@@ -145,7 +145,7 @@ class Root:
     fs: fsspec.AbstractFileSystem
     fs_root: str
     url: str
-    retry_s: float = STORE_RETRY_S  # object stores: how long a call is retried while the store is away
+    retry_s: float = 0.0  # object stores: how long a call is retried while the store is away
     _exclusive_put: bool = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -389,13 +389,13 @@ def open_root(
     ``memory://name`` or any fsspec URL such as ``s3://bucket/prefix``. ``storage_options`` go to
     the filesystem, e.g. ``{"client_kwargs": {"endpoint_url": "http://127.0.0.1:9000"},
     "key": ..., "secret": ...}`` for an S3-compatible server. ``retry_s``: how long object-store
-    calls are retried while the store is unreachable (None: STORE_RETRY_S). A :class:`Root` passes
-    through.
+    calls are retried while the store is unreachable or busy (None: not at all). A :class:`Root`
+    passes through.
     """
     if isinstance(url_or_path, Root):
         return url_or_path
     root = _open_root(url_or_path, storage_options)
-    root.retry_s = STORE_RETRY_S if retry_s is None else float(retry_s)
+    root.retry_s = 0.0 if retry_s is None else float(retry_s)
     return root
 
 

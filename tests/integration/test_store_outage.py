@@ -98,7 +98,8 @@ def test_a_store_that_stays_away_fails_after_retry_s_and_its_own_faults_at_once(
     with pytest.raises(EndpointConnectionError):
         root.write_bytes_atomic("x.txt", b"x")
     assert 3 <= time.monotonic() - t0 < 30
-    never = open_root(f"s3://{bucket}/run", _fast_fail(proxy.url), retry_s=0)  # 0: no retries
+    # A root opened without retry_s (status, export, a run's start): a mistyped endpoint fails at once.
+    never = open_root(f"s3://{bucket}/run", _fast_fail(proxy.url))
     t0 = time.monotonic()
     with pytest.raises(EndpointConnectionError):
         never.write_bytes_atomic("x.txt", b"x")
