@@ -463,6 +463,8 @@ def status(
                 how = f"running (alive {ago:.0f} s ago)"
             else:
                 how = f"no end recorded: killed, last seen {runner.format_time(seen)}"
+        if last.get("error"):
+            how = f"{how} ({last['error']})"
         done = f", {last['ok']} lifted, {last['failed']} failed" if last.get("ok") is not None else ""
         typer.echo(f"  last run  started {started} (config {last['config_hash']}): {how}{done}")
     if st.get("config_hashes"):

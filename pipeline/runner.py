@@ -980,7 +980,7 @@ def run(
             "running, both lift the same images and the first commit of each batch wins; the other's work is "
             "counted as done elsewhere. Stop one of them unless that is what you want."
         )
-    outcome = "error"
+    outcome, error = "error", ""
     stop = _StopRequest()
     streak = _Streak(cfg.ray.max_error_streak)
     previous: dict = {}
@@ -1049,11 +1049,27 @@ def run(
     except StallError:
         outcome = "stalled"
         raise
+    except Exception as e:
+        if outcome == "error":  # what ended it, for `lift3d status` (days later, on another machine)
+            error = error_line(e)
+        raise
     finally:
         for sig, handler in previous.items():  # None: a handler not set from Python; the default then
             signal.signal(sig, signal.SIG_DFL if handler is None else handler)
-        journal.end(outcome, summary.ok, summary.failed, time.time() - t0)
+        journal.end(outcome, summary.ok, summary.failed, time.time() - t0, error)
     return _tidy_up(root, journal.doc, summary, t0, clear_crashes=True)
+
+
+def error_line(e: BaseException) -> str:
+    """One line naming an exception that ended a run: its type and first line, or, for a Ray task's
+    error (whose first lines name Ray's wrappers), the last `Name: message` line of its traceback."""
+    text = getattr(e, "traceback_str", None) or str(e)
+    if type(e).__module__.startswith("ray."):
+        named = [ln.strip() for ln in text.splitlines() if re.match(r"^\s*[\w.]+(Error|Exception|Exit)\b.*: ", ln)]
+        if named:
+            return named[-1][:300]
+    first = (str(e).strip().splitlines() or [""])[0]
+    return f"{type(e).__name__}: {first}"[:300]
 
 
 def _tidy_up(root, mine: dict, summary: RunSummary, t0: float, clear_crashes: bool = False) -> RunSummary:
@@ -1119,8 +1135,11 @@ class RunJournal:
         journal._write()
         return journal
 
-    def end(self, outcome: str, ok: int, failed: int, wall_s: float) -> None:
+    def end(self, outcome: str, ok: int, failed: int, wall_s: float, error: str = "") -> None:
+        """error: what ended a run whose outcome is "error" (`lift3d status` shows it)."""
         self.doc.update({"ended_at": time.time(), "outcome": outcome, "ok": ok, "failed": failed, "wall_s": wall_s})
+        if error:
+            self.doc["error"] = error
         self._write(quiet=True)
 
     def beat(self) -> None:
@@ -1402,7 +1421,7 @@ def status(output: str, storage_options: dict | None = None, cfg: RunConfig | No
         last = runs[-1]
         out["runs"] = len(runs)
         out["last_run"] = {
-            k: last.get(k) for k in ("started_at", "ended_at", "alive_at", "outcome", "ok", "failed", "wall_s")
+            k: last.get(k) for k in ("started_at", "ended_at", "alive_at", "outcome", "ok", "failed", "wall_s", "error")
         }
         out["last_run"]["config_hash"] = last.get("config_hash")
         # A run of this host whose process is gone was killed, whatever its heartbeat's age says.

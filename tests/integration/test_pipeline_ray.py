@@ -134,6 +134,24 @@ def test_cli_run_then_status(ray_local, demo_data, tmp_path):
     assert "done      5" in res.output and "remaining 195" in res.output
 
 
+def test_status_says_what_ended_a_run_that_failed(ray_local, demo_data, tmp_path):
+    """`lift3d status` said only "last run ... error" (QA): the journal now keeps what ended it."""
+    from typer.testing import CliRunner
+
+    from pipeline.cli import app
+    from pipeline.config import ConfigError
+
+    raw = demo_config(demo_data, tmp_path / "out")
+    raw["stages"]["metric_depth"] = {"backend": "crashtest", "resources": {"num_gpus": 1}}  # the local Ray has none
+    with pytest.raises(ConfigError, match="resources this Ray cluster lacks"):
+        runner.run(RunConfig.model_validate(raw), progress=False)
+    last = runner.status(str(tmp_path / "out"))["last_run"]
+    assert last["outcome"] == "error"
+    assert last["error"].startswith("ConfigError: the config asks for resources this Ray cluster lacks")
+    res = CliRunner().invoke(app, ["status", str(tmp_path / "out")])
+    assert "): error (ConfigError: the config asks for resources this Ray cluster lacks" in res.output, res.output
+
+
 def test_a_stalled_run_fails_with_a_clear_message(ray_local, demo_data, tmp_path):
     raw = demo_config(demo_data, tmp_path / "out")
     raw["limit"] = 2

@@ -812,3 +812,19 @@ def test_a_folder_source_s_output_root_inside_it_is_not_lifted(tmp_path):
     plan = runner.plan_input(RunConfig.model_validate(cfg), False, False)
     assert plan.table["image_id"].to_pylist() == ["imgs/a.jpg"] and "lies inside source.path" in plan.notes[0]
     assert runner.status(str(tmp_path / "imgs" / "out"))["total"] == 1
+
+
+def test_error_line_names_the_exception_inside_a_ray_task_error():
+    """A run ended by a Ray task's error: its first lines name Ray's wrappers, so `lift3d status` would
+    have said 'RayTaskError(UserCodeException): ray::MapBatches...'; the task's own exception is wanted."""
+    from ray.exceptions import RayTaskError
+
+    tb = (
+        'Traceback (most recent call last):\n  File "runner.py", line 1, in _lift_write\n'
+        'botocore.exceptions.EndpointConnectionError: Could not connect to the endpoint URL: "http://x/b"'
+    )
+    e = RayTaskError("MapBatches(_run_steps)", tb, ValueError("lost in pickling"))
+    assert runner.error_line(e) == (
+        'botocore.exceptions.EndpointConnectionError: Could not connect to the endpoint URL: "http://x/b"'
+    )
+    assert runner.error_line(OSError(28, "No space left on device")) == "OSError: [Errno 28] No space left on device"
