@@ -249,17 +249,35 @@ class CommitLog:
             except FileNotFoundError:
                 raise
             except (pa.ArrowInvalid, OSError) as exc:
-                where = self.root.path(COMMITS_DIR)
-                raise ValueError(f"a commit marker under {where} is unreadable: {exc}") from exc
+                raise ValueError(self._unreadable(self._first_unreadable(paths), exc)) from exc
         blobs = self.root.read_many(paths)
         tables = []
         for p in paths:
             try:
                 t = pq.read_table(pa.BufferReader(blobs[p]), schema=MARKER_SCHEMA, columns=schema.names)
             except (pa.ArrowInvalid, OSError) as exc:
-                raise ValueError(f"commit marker {self.root.path(p)} is unreadable: {exc}") from exc
+                raise ValueError(self._unreadable(p, exc)) from exc
             tables.append(t)
         return pa.concat_tables(tables)
+
+    def _first_unreadable(self, paths: list[str]) -> str | None:
+        """The first of a local root's marker files Arrow cannot read (its dataset reader names none)."""
+        for p in paths:
+            try:
+                pq.read_table(self.root.path(p), schema=MARKER_SCHEMA)
+            except (pa.ArrowInvalid, OSError):
+                return p
+        return None
+
+    def _unreadable(self, path: str | None, exc: BaseException) -> str:
+        """What to do about an unreadable marker (damaged on disk or in the store: a marker is written
+        atomically, so no crash of ours leaves one): every command that loads the log stops on it."""
+        where = self.root.path(path) if path else f"a commit marker under {self.root.path(COMMITS_DIR)}"
+        return (
+            f"{where} is unreadable ({exc}). Restore it from a backup, or move it out of {COMMITS_DIR}/: the "
+            "images it recorded then count as not done, and the next run lifts them again (their scenes are "
+            "rewritten in place)"
+        )
 
     def _read_consistent(self, columns: Sequence[str] | None = None) -> tuple[pa.Table, int]:
         # A compaction between our listing and our reads removes files we listed; its output

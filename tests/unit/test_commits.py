@@ -199,8 +199,13 @@ def test_hidden_temp_files_are_not_markers_and_corrupt_markers_are_errors(tmp_pa
     (tmp_path / "out" / "_commits" / ".k2.parquet.abc123.tmp").write_bytes(b"PAR1 half")
     assert log.load().done == {"a"} and log.load().n_markers == 1
     (tmp_path / "out" / "_commits" / "k3.parquet").write_bytes(b"not parquet at all")
-    with pytest.raises(ValueError, match="unreadable"):
+    with pytest.raises(ValueError, match="unreadable") as e:
         log.load()
+    # It names the file and what to do (QA: every command stopped with no advice).
+    assert str(e.value).startswith(f"{tmp_path / 'out' / '_commits' / 'k3.parquet'} is unreadable")
+    assert "move it out of _commits/" in str(e.value) and "the next run lifts them again" in str(e.value)
+    (tmp_path / "out" / "_commits" / "k3.parquet").rename(tmp_path / "k3.parquet")
+    assert log.load().done == {"a"}
 
 
 def test_marker_schema_on_disk(root):
