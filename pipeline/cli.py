@@ -381,7 +381,9 @@ def submit(
     env_vars = {}
     for item in env:
         name, eq, value = item.partition("=")
-        if not name or not (eq or name in os.environ):
+        if not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", name):  # what a shell can export (QA: `1BAD=x` went)
+            _fail(f"--env {item!r}: {name!r} is no environment variable name (letters, digits, _; not a digit first)")
+        if not (eq or name in os.environ):
             _fail(f"--env {item!r}: give NAME=VALUE, or the NAME of a variable set in this shell")
         env_vars[name] = value if eq else os.environ[name]
     extra = (["--retry-failed"] if retry_failed else []) + (["--force-config"] if force_config else [])

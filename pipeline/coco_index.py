@@ -998,6 +998,16 @@ def _release_arrow_memory() -> None:
 
 
 # ----------------------------------------------------------------------------- progress
+
+
+def _megabytes(done: int, total: int) -> str:
+    """'N of M MB' (kB below 1 MB, one decimal below 10 MB): a small JSON read '0 of 0 MB' (QA)."""
+    if total < 1e6:
+        return f"{done / 1e3:,.0f} of {total / 1e3:,.0f} kB"
+    digits = 1 if total < 10e6 else 0
+    return f"{done / 1e6:,.{digits}f} of {total / 1e6:,.{digits}f} MB"
+
+
 class _Progress:
     """Throttled progress lines on stderr (every ``_PROGRESS_EVERY_S``); silent when disabled."""
 
@@ -1019,8 +1029,7 @@ class _Progress:
         self.last = now
         pct = f" ({100 * self.bytes_read / self.total:.0f}%)" if self.total else ""
         self._say(
-            f"read {self.bytes_read / 1e6:,.0f} of {self.total / 1e6:,.0f} MB{pct}: "
-            f"{images:,} images, {annotations:,} annotations"
+            f"read {_megabytes(self.bytes_read, self.total)}{pct}: {images:,} images, {annotations:,} annotations"
         )
 
     def shard(self, done: int, total: int) -> None:

@@ -342,3 +342,18 @@ def test_a_model_that_will_not_load_ends_the_run_with_its_message(tmp_path, monk
     res = runner.invoke(app, ["run", str(f), "--no-progress"])
     assert res.exit_code == 1 and isinstance(res.exception, SystemExit), res.exception
     assert f"a model stage could not start: {want}" in res.output and "Traceback" not in res.output
+
+
+def test_submit_refuses_an_env_name_no_shell_could_set(tmp_path):
+    """`submit --env 1BAD=x` was passed to the job (QA); refused before any cluster is reached."""
+    import yaml
+    from typer.testing import CliRunner
+
+    from pipeline.cli import app
+    from pipeline.demo import demo_config
+
+    cfg = tmp_path / "run.yaml"
+    cfg.write_text(yaml.safe_dump(demo_config(tmp_path, tmp_path / "out")))
+    for bad in ("1BAD=x", "A-B=1", "=x"):
+        res = CliRunner().invoke(app, ["submit", str(cfg), "--address", "http://127.0.0.1:9", "--env", bad])
+        assert res.exit_code == 2 and "is no environment variable name" in res.output, (bad, res.output)

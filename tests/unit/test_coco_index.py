@@ -525,3 +525,12 @@ def test_an_index_never_goes_into_a_run_root_nor_a_run_into_an_index(tmp_path):
     with pytest.raises(ConfigError, match="holds a `lift3d index`"):
         runner.plan_input(cfg, retry_failed=False, force_config=False)
     assert sorted(p.name for p in idx.iterdir()) == before
+
+
+def test_progress_sizes_read_sensibly_for_small_and_large_files():
+    """A small JSON's progress read 'read 0 of 0 MB' (QA)."""
+    from pipeline.coco_index import _megabytes
+
+    assert _megabytes(20_000, 48_000) == "20 of 48 kB"
+    assert _megabytes(1_250_000, 3_500_000) == "1.2 of 3.5 MB"
+    assert _megabytes(1_500_000_000, 25_000_000_000) == "1,500 of 25,000 MB"
