@@ -655,14 +655,18 @@ def eval_command(
     """`lift3d eval CONFIG --gt MANIFEST [--json OUT] [--ablation] [--set k=v] [--frames GLOB]`.
 
     Prints the tables, writes the JSON report when asked, and returns the exit code: 0 when every
-    frame was evaluated, 1 when some failed (or none did), 2 for a bad config or manifest.
+    frame was evaluated, 1 when some failed (or none did) or a model would not load (as `lift3d run`),
+    2 for a bad config or manifest.
     """
     import sys
 
     try:
         cfg = load_config(config, set_)
         report = evaluate(cfg, gt, ablation=ablation, frames=frames or None)
-    except (ConfigError, ValueError, BackendUnavailable) as e:
+    except BackendUnavailable as e:
+        print(f"a model stage could not start: {e}", file=sys.stderr)
+        return 1
+    except (ConfigError, ValueError) as e:
         print(str(e), file=sys.stderr)
         return 2
     print_report(report)

@@ -200,6 +200,17 @@ def test_eval_command_writes_strict_json(gt, tmp_path, capsys):
     assert eval_command(cfg, gt, None, True, [], frames=None) == 2
 
 
+def test_eval_of_a_model_that_will_not_load_exits_1_as_run_does(gt, tmp_path, capsys, monkeypatch):
+    """eval loads its stages in process: BackendUnavailable read as a config error (exit 2), where
+    `lift3d run` exits 1 for the same config (QA)."""
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")  # a hub id not in the cache fails at once
+    cfg = tmp_path / "eval.yaml"
+    stages = {**INPUT, "relative_depth": {"backend": "hf", "model": "lift3d-test/no-such-model"}}
+    cfg.write_text(json.dumps({**UNUSED, "stages": stages}))
+    assert eval_command(cfg, gt, None, False, ["limit=1"], frames=["open3d_other_formats/*"]) == 1
+    assert capsys.readouterr().err.startswith("a model stage could not start: relative_depth")
+
+
 def _write_csv(path, rows, cols):
     with open(path, "w", newline="") as f:
         w = csv.DictWriter(f, cols)
