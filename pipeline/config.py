@@ -313,7 +313,8 @@ class RayConfig(_Strict):
         description=(
             "Retry an object-store call this long, in all, while the store is unreachable or busy (connection "
             "refused or reset, timeouts, 503 SlowDown), with backoff up to 30 s, before the run ends (it resumes "
-            "where it stopped). Missing files and refused credentials are never retried. 0 = no retries."
+            "where it stopped). Missing files and refused credentials are never retried. 0 = no retries. Must be "
+            "below stall_timeout_s (the default becomes half of stall_timeout_s when that is 300 s or less)."
         ),
     )
 
@@ -327,6 +328,19 @@ class RayConfig(_Strict):
             "(~13 bytes per pixel each; ~200 MiB for a 16 MP photo): lower it for multi-megapixel images."
         ),
     )
+
+    @model_validator(mode="after")
+    def _retry_within_stall(self) -> RayConfig:
+        if self.storage_retry_s < self.stall_timeout_s:
+            return self
+        if "storage_retry_s" not in self.model_fields_set:  # the default, under a shorter stall_timeout_s
+            object.__setattr__(self, "storage_retry_s", self.stall_timeout_s / 2)
+        else:
+            raise ValueError(
+                f"ray.storage_retry_s ({self.storage_retry_s:g}) must be below ray.stall_timeout_s "
+                f"({self.stall_timeout_s:g}): a run waiting for its object store would be called stalled first"
+            )
+        return self
 
 
 class RunConfig(_Strict):

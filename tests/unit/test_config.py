@@ -70,6 +70,15 @@ def test_a_boolean_where_a_number_belongs_is_refused(field, value):
     assert load_config(_with(storage_options={"anon": True})).storage_options == {"anon": True}
 
 
+def test_storage_retries_stay_below_the_stall_timeout():
+    """A run waiting for its object store must not be called stalled first: the default retry window
+    follows a short stall_timeout_s; an explicit one at or above it is refused."""
+    assert load_config(_with(ray={"stall_timeout_s": 120})).ray.storage_retry_s == 60
+    assert load_config(_with()).ray.storage_retry_s == 300
+    with pytest.raises(ConfigError, match=r"ray.storage_retry_s \(120\) must be below ray.stall_timeout_s \(120\)"):
+        load_config(_with(ray={"stall_timeout_s": 120, "storage_retry_s": 120}))
+
+
 def test_unknown_top_level_key_and_source_key():
     raw = _with()
     raw["outptu"] = "x"
