@@ -5,6 +5,7 @@ done only once its files are complete (see DESIGN.md, "Resume")."""
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import os
 import platform
@@ -399,16 +400,24 @@ def _lift_write(
             except (ValueError, OSError) as e:
                 if transient_store_error(e):  # the store stayed away past ray.storage_retry_s: the run ends
                     raise
+                if _out_of_space(e):
+                    raise OutputFull.of(e, root, f"the scene of {ids[i]!r}") from e
                 scene, err = None, unexpected_reason("write", e)
         status = "ok" if scene is not None else "failed"
         records.append({"image_id": ids[i], "status": status, "reason": clean_reason(err) or None, "attempts": att})
-    if index_rows:
-        write_index_part(root, index_rows, key)
-    else:
-        # Every image failed. An attempt at this same batch killed before its marker may have left
-        # a part under this key, which the marker written now would make count (read_index).
-        root.remove_many([index_part_path(key)])
-    if not log.commit(key, records, writer=run_id or None):
+    try:
+        if index_rows:
+            write_index_part(root, index_rows, key)
+        else:
+            # Every image failed. An attempt at this same batch killed before its marker may have left
+            # a part under this key, which the marker written now would make count (read_index).
+            root.remove_many([index_part_path(key)])
+        committed = log.commit(key, records, writer=run_id or None)
+    except OSError as e:
+        if _out_of_space(e):
+            raise OutputFull.of(e, root, "the index part and commit marker of a batch") from e
+        raise
+    if not committed:
         # The marker appeared while this task lifted the batch: another driver on this root (the
         # same config, so the same batches) committed it first. Its commit stands; these images
         # count as done elsewhere, not as lifted by this run.
@@ -419,6 +428,28 @@ def _lift_write(
         "reason": np.array([r["reason"] or "" for r in records], dtype=object),
         "elsewhere": np.zeros(len(ids), dtype=bool),
     }
+
+
+NO_SPACE_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT})
+
+
+def _out_of_space(e: BaseException) -> bool:
+    return isinstance(e, OSError) and e.errno in NO_SPACE_ERRNOS
+
+
+class OutputFull(OSError):
+    """The output root has no space left (ENOSPC, EDQUOT) while a write task wrote its batch.
+
+    Not the images' fault: the task raises instead of recording them as failed, so it writes no
+    marker, the run stops (Ray Data ends the execution at a task's exception) and a plain rerun lifts
+    the batch once space is freed. Recorded as failed, every image of the run's remaining batches
+    failed within seconds (the error streak stops a run only after 1000 of them, a 30-image run
+    exited 0), and a rerun skipped them all unless told --retry-failed (QA)."""
+
+    @classmethod
+    def of(cls, e: OSError, root, what: str) -> OutputFull:
+        why = e.strerror or os.strerror(e.errno)
+        return cls(e.errno, f"{why}: the output root {root} is full (writing {what})")
 
 
 def _elsewhere(log: CommitLog, marker: str, run_id: str) -> bool:

@@ -828,3 +828,56 @@ def test_error_line_names_the_exception_inside_a_ray_task_error():
         'botocore.exceptions.EndpointConnectionError: Could not connect to the endpoint URL: "http://x/b"'
     )
     assert runner.error_line(OSError(28, "No space left on device")) == "OSError: [Errno 28] No space left on device"
+
+
+def _lifting_batch(monkeypatch, ids):
+    """_lift_write over `ids` whose lift succeeds (a stand-in scene each); write_scene is the real one."""
+    from operators.stages.lift import LiftStage
+
+    def scenes(self, batch):
+        for i, image_id in enumerate(batch["image_id"]):
+            yield i, {"image_id": str(image_id), "camera": {}, "summary": {}}, ""
+
+    monkeypatch.setattr(LiftStage, "scenes", scenes)
+    return {"image_id": np.array(ids, dtype=object), "error": np.array([""] * len(ids), dtype=object)}
+
+
+@pytest.mark.parametrize("where", ["scene", "marker"])
+def test_a_full_output_root_stops_the_task_and_records_nothing(tmp_path, monkeypatch, where):
+    """A full disk is not the images' fault. Its ENOSPC on a scene was recorded as the image's failure
+    ('write: unexpected OSError: [Errno 28] ...'): a 30-image run on a full disk exited 0 with 23 failed,
+    and a rerun after freeing space skipped them (--retry-failed needed). Now the task raises OutputFull
+    and writes no marker, so a plain rerun lifts the batch; on the marker's own write, the same error."""
+    import errno
+
+    ids = ["d/a", "d/b"]
+    batch = _lifting_batch(monkeypatch, ids)
+    full = OSError(errno.ENOSPC, "No space left on device")
+
+    def no_space(*_a, **_k):
+        raise full
+
+    if where == "scene":
+        monkeypatch.setattr(runner, "write_scene", no_space)
+    else:
+        monkeypatch.setattr(runner, "write_scene", lambda root, scene: _index_row(scene["image_id"]))
+        monkeypatch.setattr(CommitLog, "commit", no_space)
+    with pytest.raises(runner.OutputFull) as info:
+        runner._lift_write(batch, str(tmp_path), {}, LIFT_KWARGS, {})
+    assert info.value.errno == errno.ENOSPC and f"the output root {tmp_path} is full" in str(info.value)
+    state = CommitLog(open_root(str(tmp_path))).load()
+    assert state.n_markers == 0 and not state.done and not state.failed
+
+
+def test_a_scene_write_error_other_than_a_full_disk_is_still_the_image_s_failure(tmp_path, monkeypatch):
+    import errno
+
+    batch = _lifting_batch(monkeypatch, ["d/a", "d/b"])
+
+    def broken(root, scene):
+        raise OSError(errno.EIO, "Input/output error")
+
+    monkeypatch.setattr(runner, "write_scene", broken)
+    out = runner._lift_write(batch, str(tmp_path), {}, LIFT_KWARGS, {})
+    assert list(out["status"]) == ["failed", "failed"]
+    assert out["reason"][0] == "write: unexpected OSError: [Errno 5] Input/output error"
