@@ -98,6 +98,24 @@ def _remote_store_error(e: BaseException) -> tuple[str, str] | None:
     return found
 
 
+_OS_ERROR_LINE = re.compile(r"^((?:[\w.]+\.)?\w+): (\[Errno (\d+)\] .*)$")
+
+
+def task_os_error(e: BaseException) -> tuple[str, int] | None:
+    """(one line, errno) of the OSError a Ray task raised that ended a run: the output root full
+    (runner.OutputFull), unwritable, gone. Ray Data wraps it in a UserCodeException whose cause does not
+    survive pickling: only the task's traceback text still names it. None for any other error (a bug
+    keeps its traceback) and for object-store errors (storage_error words those)."""
+    if type(e).__module__ != "ray.exceptions":
+        return None
+    found = None
+    for line in (getattr(e, "traceback_str", None) or str(e)).splitlines():
+        m = _OS_ERROR_LINE.match(line.strip())
+        if m:
+            found = (f"{m.group(1).rsplit('.', 1)[-1]}: {m.group(2).strip()}", int(m.group(3)))
+    return found
+
+
 class _Commands(typer.core.TyperGroup):
     """Every command ends a file or object-store failure with one line and exit 1 (an OSError: a
     root or source that cannot be read or written, permissions, a full disk; storage_error), a
@@ -301,7 +319,18 @@ def run(
     except Exception as e:
         msg = model_load_error(e)
         if msg is None:
-            raise
+            failed = task_os_error(e) if storage_error(e) is None else None
+            if failed is None:
+                raise
+            line, code = failed
+            fix = "free space there" if code in runner.NO_SPACE_ERRNOS else "fix the cause"
+            _stop_ray_and_exit(
+                f"stopped: a task failed with {line}\nCommitted images are kept, and the "
+                f"images in flight were not recorded (lift3d status {cfg.output}); {fix}, then rerun the same "
+                "command to resume.",
+                1,
+                red=True,
+            )
         _stop_ray_and_exit(
             f"a model stage could not start: {msg}\nCommitted images are kept (lift3d status {cfg.output}); "
             "rerun the same command once the model loads.",

@@ -357,3 +357,42 @@ def test_submit_refuses_an_env_name_no_shell_could_set(tmp_path):
     for bad in ("1BAD=x", "A-B=1", "=x"):
         res = CliRunner().invoke(app, ["submit", str(cfg), "--address", "http://127.0.0.1:9", "--env", bad])
         assert res.exit_code == 2 and "is no environment variable name" in res.output, (bad, res.output)
+
+
+def test_a_task_s_os_error_ends_the_run_with_one_line(tmp_path, monkeypatch):
+    """A write task that meets a full output root raises runner.OutputFull; the driver gets Ray Data's
+    UserCodeException, whose text alone names it. The run ended with a 143-line traceback (QA). Now: one
+    line naming it, what to do, exit 1. A task's other errors (a bug) keep their traceback."""
+    from ray.exceptions import RayTaskError, UserCodeException
+
+    from pipeline import runner as run_module
+    from pipeline.cli import task_os_error
+
+    text = (
+        'Traceback (most recent call last):\n  File "storage.py", line 203, in _local_temp_with\n'
+        "OSError: [Errno 28] No space left on device\n\nThe above exception was the direct cause:\n\n"
+        'Traceback (most recent call last):\n  File "runner.py", line 392, in _lift_write\n'
+        "pipeline.runner.OutputFull: [Errno 28] No space left on device: the output root /o is full (writing "
+        "the scene of 'd/a')\n\nThe above exception was the direct cause of the following exception:\n\n"
+        "ray.exceptions.UserCodeException: UDF failed to process a data block."
+    )
+    full = RayTaskError("MapBatches(_run_steps)", text, UserCodeException("UDF failed")).as_instanceof_cause()
+    line = "OutputFull: [Errno 28] No space left on device: the output root /o is full (writing the scene of 'd/a')"
+    assert task_os_error(full) == (line, 28)
+    bug = RayTaskError("f", "Traceback ...\nValueError: a bug", UserCodeException("UDF failed"))
+    assert task_os_error(bug.as_instanceof_cause()) is None
+    assert task_os_error(OSError(28, "No space left on device")) is None  # the driver's own: _Commands words it
+
+    def disk_full(*_a, **_k):
+        raise full
+
+    monkeypatch.setattr(run_module, "run", disk_full)
+    f = _config(tmp_path, {"backend": "input", "column": "depth"})
+    cfg = yaml.safe_load(f.read_text())
+    cfg["source"] = {"type": "manifest", "path": str(tmp_path / "frames.jsonl")}
+    (tmp_path / "frames.jsonl").write_text('{"image": "a.png", "depth": "d.png", "depth_scale": 1000}\n')
+    f.write_text(yaml.safe_dump(cfg))
+    res = runner.invoke(app, ["run", str(f), "--no-progress"])
+    assert res.exit_code == 1 and isinstance(res.exception, SystemExit), res.exception
+    assert f"stopped: a task failed with {line}\n" in res.output and "Traceback" not in res.output
+    assert "free space there, then rerun the same command to resume" in res.output
