@@ -58,8 +58,9 @@ Both boxes are exact for the inliers: the aabb is their min/max, the yaw box the
 rectangle, found by rotating calipers over the inliers' exact convex hull (the rectangle depends on
 the hull alone; nothing is subsampled). The hull is built from the inliers that are not provably
 inside it (an exact Akl–Toussaint filter); where thousands remain (straight faces project onto
-lines in x/y), those strictly inside the hull of every 16th are dropped (float64 test) before a
-monotone chain on points sorted as integer keys.
+lines in x/y: a box seen without its top keeps ~90 % of its points), those strictly inside the
+hull of every 16th are dropped (float64 test) before a monotone chain on points sorted as integer
+keys.
 
 One tie is broken: rectangles within RECT_TIE (5 %) of the least area whose orientations differ
 (modulo a quarter turn) are judged by the mean distance of the points to their nearest side, and
@@ -68,11 +69,15 @@ rectangles along the legs (the box's) and along the hypotenuse have exactly the 
 cv2.minAreaRect took the hypotenuse's in most cases, 13-27° of yaw off (a box taller than the
 camera, or far away). The box's faces lie on the sides of its own rectangle.
 
-The trimming matches a float64 implementation of the rule exactly: float32 points are sorted as
-float32 (same order and values), and the percentiles and gaps are computed in float64 from the
-sorted values, as np.percentile's 'linear' method does. The per-point work runs in numba kernels
-(compiled on first use, cached in __pycache__): about 2.3 ms of CPU on one core for the bench's
-lifted 640 × 480 scene: 45k object points in 3 objects (pipeline/bench.py, `3D boxes`).
+The trimming matches a float64 implementation of the rule exactly, and sorts nothing: the five
+order statistics it reads per axis (the two around each percentile, the median) come from a
+histogram selection, the percentiles are interpolated from them in float64 as np.percentile's
+'linear' method does, and the gaps are found by a walk over buckets half a gap wide (their float64
+differences are those of the sorted values' neighbours). Sorting cost 18-50 ns a value where
+NumPy's SIMD sort is off (AMD Zen 4: 3.4 of the 5.6 ms below), the selection ~3. The per-point work
+runs in numba kernels (compiled on first use, cached in __pycache__): about 3 ms of CPU on one
+core of an AMD EPYC (Zen 4) for the bench's lifted 640 × 480 scene: 45k object points in 3 objects
+(pipeline/bench.py, `3D boxes`; 5.6 ms with sorts, 2.3 ms with sorts on an AVX-512 Xeon).
 """
 
 from __future__ import annotations
@@ -314,12 +319,78 @@ def _monotone_chain(keys):
     return out
 
 
+@_jit
+def _chain_search(hx, lo, hi, x, rising):
+    """The number of hx[lo:hi] below x (rising: hx non-decreasing there) or at least x (not rising:
+    non-increasing), by bisection."""
+    a, b = lo, hi
+    while a < b:
+        c = (a + b) // 2
+        if (hx[c] < x) if rising else (hx[c] >= x):
+            a = c + 1
+        else:
+            b = c
+    return a - lo
+
+
+@_jit
+def _outside_sample_hull(pts, step):
+    """The points of pts (m, 2) float32 that are not strictly inside the hull of every `step`-th of
+    them, in input order (m', 2) float32: the same convex hull, since that hull's vertices are points of
+    the set. The test is _drop_inside_subhull's (float64, margin 1e-13 relative), for unsorted points:
+    each finds its lower and upper hull edge by bisection. Only the sample is sorted, so points along
+    straight faces, which no polygon of a few extremes can drop (they lie on its edges within
+    rounding), cost a sort of 1/step of them; the sample's hull hugs their rounding noise from outside,
+    which leaves a few percent."""
+    m = pts.shape[0]
+    sub = np.ascontiguousarray(pts[::step])
+    keys = np.sort(_xy_keys(sub.view(np.uint32)))
+    n_sub = keys.shape[0]
+    bits = np.empty((n_sub, 2), np.uint32)
+    for q in range(n_sub):
+        for a in range(2):  # undo _xy_keys
+            b = np.uint32((keys[q] >> np.uint64(32 * (1 - a))) & np.uint64(0xFFFFFFFF))
+            bits[q, a] = b ^ _SIGN if b & _SIGN else ~b
+    sxy = bits.view(np.float32)
+    hx, hy, h, n_low = _chain(sxy[:, 0].astype(np.float64), sxy[:, 1].astype(np.float64))
+    if h < 3:
+        return pts
+    x_lo, x_hi = hx[0], hx[n_low]
+    keep = np.empty(m, np.bool_)
+    for q in range(m):
+        x, y = np.float64(pts[q, 0]), np.float64(pts[q, 1])
+        inside = False
+        if x_lo < x < x_hi:
+            # As _drop_inside_subhull's walks: the lower edge hx[lo] → hx[lo + 1] with hx[lo + 1] ≥ x
+            # first, the upper edge hx[up - 1] → hx[up % h] with hx[up - 1] ≥ x last.
+            lo = _chain_search(hx, 1, n_low + 1, x, True)
+            up = n_low + _chain_search(hx, n_low, h, x, False)
+            a = up % h
+            inside = _strictly_inside(hx[lo], hy[lo], hx[lo + 1], hy[lo + 1], x, y) and _strictly_inside(
+                hx[up - 1], hy[up - 1], hx[a], hy[a], x, y
+            )
+        keep[q] = not inside
+    out = np.empty((np.count_nonzero(keep), 2), np.float32)
+    k = 0
+    for q in range(m):
+        if keep[q]:
+            out[k] = pts[q]
+            k += 1
+    return out
+
+
+_SAMPLE_HULL_ABOVE = 2048  # candidate sets larger than this are first thinned by _outside_sample_hull
+
+
 def convex_hull(pts: np.ndarray) -> np.ndarray:
     """Convex hull vertices (h, 2) float32, counter-clockwise, of finite points pts (m ≥ 1, 2) float32.
 
-    The points are sorted as uint64 keys that order them by (x, y) (NumPy's SIMD sort of plain
-    integers: no index payload, no tie pass for equal x), then chained."""
-    return _monotone_chain(np.sort(_xy_keys(np.ascontiguousarray(pts, np.float32).view(np.uint32))))
+    Large sets are first thinned exactly (_outside_sample_hull); the points are sorted as uint64 keys
+    that order them by (x, y) (plain integers: no index payload, no tie pass for equal x), then chained."""
+    p = np.ascontiguousarray(pts, np.float32)
+    if p.shape[0] > _SAMPLE_HULL_ABOVE:
+        p = _outside_sample_hull(p, 16)
+    return _monotone_chain(np.sort(_xy_keys(p.view(np.uint32))))
 
 
 RECT_TIE = 0.05
@@ -562,14 +633,211 @@ def _inside(cols, bounds):
     return keep
 
 
+_SMALL = 512  # at most this many values are sorted outright (_order_stats)
+_BINS = 4096  # the value histogram of _order_stats
+
+
+@_jit
+def _order_stats(x, ranks):
+    """np.sort(x)[ranks] as float64 (x (n,) finite, ranks (k,) ascending in [0, n)), without sorting x.
+
+    A histogram of _BINS equal bins over [min, max] (the bin index is a monotone function of the
+    value, so every value of a bin lies between those of the bins before and after it) tells which bin
+    holds each rank; only the values of those bins are gathered, and each such set is resolved the
+    same way, or sorted outright at _SMALL values or fewer. A set's min and max fall in its first and
+    last bins, so every set is smaller than the one it came from. Three passes over x instead of a
+    sort: NumPy's sort runs 18-50 ns a value where its SIMD kernels are off (AMD Zen 4), this ~2-3."""
+    k = ranks.shape[0]
+    out = np.empty(k)
+    todo = [(x, ranks.copy(), np.arange(k))]  # (values, ranks among them, where the answers go)
+    while len(todo) > 0:
+        v, r, at = todo.pop()
+        n = v.shape[0]
+        if n <= _SMALL:
+            s = np.sort(v)
+            for j in range(r.shape[0]):
+                out[at[j]] = s[r[j]]
+            continue
+        lo = hi = np.float64(v[0])
+        for i in range(1, n):
+            lo = min(lo, np.float64(v[i]))
+            hi = max(hi, np.float64(v[i]))
+        if lo == hi:
+            for j in range(r.shape[0]):
+                out[at[j]] = lo
+            continue
+        nb = _BINS
+        scale = nb / (hi - lo)
+        before = np.zeros(nb + 1, np.int64)  # before[b]: the values in the bins before b
+        for i in range(n):
+            before[min(int((np.float64(v[i]) - lo) * scale), nb - 1) + 1] += 1
+        for b in range(nb):
+            before[b + 1] += before[b]
+        bin_of = np.empty(r.shape[0], np.int64)
+        slot = np.full(nb, -1, np.int64)
+        n_slots = 0
+        b = 0
+        for j in range(r.shape[0]):
+            while before[b + 1] <= r[j]:
+                b += 1
+            bin_of[j] = b
+            if slot[b] < 0:
+                slot[b] = n_slots
+                n_slots += 1
+        # The values of the needed bins, gathered in one pass, each bin's run contiguous.
+        start = np.zeros(n_slots + 1, np.int64)
+        for b in range(nb):
+            if slot[b] >= 0:
+                start[slot[b] + 1] = before[b + 1] - before[b]
+        for q in range(n_slots):
+            start[q + 1] += start[q]
+        buf = np.empty(start[n_slots], v.dtype)
+        fill = start[:n_slots].copy()
+        for i in range(n):
+            q = slot[min(int((np.float64(v[i]) - lo) * scale), nb - 1)]
+            if q >= 0:
+                buf[fill[q]] = v[i]
+                fill[q] += 1
+        j = 0
+        while j < r.shape[0]:
+            b = bin_of[j]
+            e = j
+            while e < r.shape[0] and bin_of[e] == b:
+                e += 1
+            q = slot[b]
+            todo.append((buf[start[q] : start[q + 1]], r[j:e] - before[b], at[j:e].copy()))
+            j = e
+    return out
+
+
+@_jit
+def _percentile_of(a, b, n, pct):
+    """sorted_percentile from the two order statistics it reads: a = s[i], b = s[i + 1] (float64)."""
+    vi = (n - 1) * (pct / 100.0)
+    if vi >= n - 1:
+        return a
+    t = vi - int(np.floor(vi))
+    d = b - a
+    if t >= 0.5:
+        return b - d * (1.0 - t)
+    return a + d * t
+
+
+@_jit
+def _percentile_ranks(n, pct):
+    """The two sorted positions (i, i + 1, clipped to n − 1) that sorted_percentile(·, pct) reads."""
+    vi = (n - 1) * (pct / 100.0)
+    if vi >= n - 1:
+        return n - 1, n - 1
+    i = int(np.floor(vi))
+    return i, i + 1
+
+
+@_jit
+def _gap_fences(x, med, g, c_lo, c_hi):
+    """The run of x around the median value med in which no gap between neighbours exceeds g, clamped
+    to [c_lo, c_hi] (the rule's fences for one axis), as (low, high, ok), without sorting x.
+
+    Values in [c_lo, c_hi] go into buckets g/2 wide: two values of one bucket differ by less than g,
+    so every gap > g lies between the largest value of a non-empty bucket and the smallest of the next
+    one (or the largest value below c_lo, the smallest above c_hi). Walking the buckets from med's
+    outwards finds the same gaps as walking the sorted values: the same float64 differences of the
+    same neighbours. ok is False (the caller sorts) when g is not positive, med is outside the clamp,
+    or the buckets would outnumber the values (a rule set with gap_frac = 0)."""
+    n = x.shape[0]
+    if not (g > 0 and c_lo <= med <= c_hi):
+        return 0.0, 0.0, False
+    width = g / 2
+    span = (c_hi - c_lo) / width
+    if not span < 4 * n + 64:
+        return 0.0, 0.0, False
+    nb = int(span) + 1
+    inv = 1.0 / width
+    b_min = np.full(nb, np.inf)
+    b_max = np.full(nb, -np.inf)
+    below = -np.inf
+    above = np.inf
+    for i in range(n):
+        v = np.float64(x[i])
+        if v < c_lo:
+            below = max(below, v)
+        elif v > c_hi:
+            above = min(above, v)
+        else:
+            b = min(int((v - c_lo) * inv), nb - 1)
+            b_min[b] = min(b_min[b], v)
+            b_max[b] = max(b_max[b], v)
+    km = min(int((med - c_lo) * inv), nb - 1)
+    # Down: the lowest value reached from med without crossing a gap > g (−inf: below c_lo).
+    cur = b_min[km]
+    low = -np.inf
+    found = False
+    for b in range(km - 1, -1, -1):
+        if b_max[b] > -np.inf:
+            if cur - b_max[b] > g:
+                low, found = cur, True
+                break
+            cur = b_min[b]
+    if not found:
+        low = cur if below == -np.inf or cur - below > g else -np.inf
+    cur = b_max[km]
+    high = np.inf
+    found = False
+    for b in range(km + 1, nb):
+        if b_min[b] < np.inf:
+            if b_min[b] - cur > g:
+                high, found = cur, True
+                break
+            cur = b_max[b]
+    if not found:
+        high = cur if above == np.inf or above - cur > g else np.inf
+    return max(low, c_lo), min(high, c_hi), True
+
+
+@_jit
+def _trim_fences_unsorted(cols, lo_pct, hi_pct, gap_frac, gap_k, min_gap_m, cap):
+    """_trim_fences of cols (3, n) itself, not sorted: the same (fences, core), bit for bit, from
+    five order statistics per axis (_order_stats) and a bucket walk (_gap_fences). ok is False
+    when an axis needs the sorted values (_gap_fences)."""
+    n = cols.shape[1]
+    fences = np.empty((2, 3))
+    core = np.empty((2, 3))
+    if n < 3:
+        fences[0] = -np.inf
+        fences[1] = np.inf
+        return fences, fences.copy(), True
+    i_lo, i_lo1 = _percentile_ranks(n, lo_pct)
+    i_hi, i_hi1 = _percentile_ranks(n, hi_pct)
+    m = n // 2
+    ranks = np.array(sorted({i_lo, i_lo1, i_hi, i_hi1, m}), np.int64)
+    for a in range(3):
+        vals = _order_stats(cols[a], ranks)
+        at = {}
+        for j in range(ranks.shape[0]):
+            at[ranks[j]] = vals[j]
+        q_lo = _percentile_of(at[i_lo], at[i_lo1], n, lo_pct)
+        q_hi = _percentile_of(at[i_hi], at[i_hi1], n, hi_pct)
+        core[0, a] = q_lo
+        core[1, a] = q_hi
+        spread = q_hi - q_lo
+        g = max(max(gap_frac, gap_k / n) * spread, min_gap_m)
+        lo, hi, ok = _gap_fences(cols[a], at[m], g, q_lo - cap * spread, q_hi + cap * spread)
+        if not ok:
+            return fences, core, False
+        fences[0, a] = lo
+        fences[1, a] = hi
+    return fences, core, True
+
+
 def _trim(cols: np.ndarray, trim: Trim, footprint_m: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """(inlier mask (n,) bool, percentile core (2, 3)) of one object's columns cols (3, n) (module doc);
     footprint_m: one pixel's size at the object's distance, 0 when unknown."""
     min_gap = max(trim.min_gap_m, trim.pixel_gap_k * footprint_m)
-    # float32 sorts run on SIMD kernels; the order and values equal a float64 sort's, so nothing is lost.
-    fences, core = _trim_fences(
-        np.sort(cols, axis=1), trim.lo_pct, trim.hi_pct, trim.gap_frac, trim.gap_k, min_gap, trim.cap
-    )
+    args = (trim.lo_pct, trim.hi_pct, trim.gap_frac, trim.gap_k, min_gap, trim.cap)
+    fences, core, ok = _trim_fences_unsorted(cols, *args)
+    if not ok:
+        # float32 sorts keep the order and values of a float64 sort, so nothing is lost.
+        fences, core = _trim_fences(np.sort(cols, axis=1), *args)
     return _inside(cols, fences), core
 
 
@@ -581,7 +849,10 @@ def _median_range(cols, cx, cy, cz):
     for i in range(n):
         dx, dy, dz = cols[0, i] - cx, cols[1, i] - cy, cols[2, i] - cz
         d[i] = np.sqrt(dx * dx + dy * dy + dz * dz)
-    return np.median(d)
+    if n % 2:
+        return _order_stats(d, np.array([n // 2]))[0]
+    mid = _order_stats(d, np.array([n // 2 - 1, n // 2]))
+    return (mid[0] + mid[1]) / 2  # np.median's mean of the middle two
 
 
 def _float_points(points: np.ndarray) -> np.ndarray:

@@ -541,3 +541,78 @@ def test_tiny_and_degenerate_objects_get_boxes():
     (bx,) = object_boxes(line, np.zeros(50, np.int32))
     np.testing.assert_allclose(bx["yaw_box"]["size"], [0, 0, 1], atol=1e-6)
     np.testing.assert_allclose(bx["yaw_box"]["center"], [4, -2, 0.5], atol=1e-6)
+
+
+def test_order_stats_are_the_sorted_values_at_those_ranks():
+    """_order_stats (histogram selection, no sort) against np.sort: ties, float32/64, and values so
+    concentrated (a few far outliers) that the rank's bin holds nearly all of them, which resolves
+    through further histogram levels before the final sort."""
+    from operators.geometry.boxes import _order_stats
+
+    rng = np.random.default_rng(RNG_SEED)
+    for trial in range(300):
+        n = int(rng.integers(1, 40000))
+        x = rng.normal(0, 1, n)
+        if trial % 3 == 0:
+            x[:5] = rng.choice([1e6, -1e6], 5)  # every other value lands in one or two of 4096 bins
+        if trial % 3 == 1:
+            x = np.round(x, 1)  # long runs of equal values
+        x = x.astype(np.float32 if trial % 2 else np.float64)
+        ranks = np.unique(rng.integers(0, n, int(rng.integers(1, 6))))
+        np.testing.assert_array_equal(_order_stats(x, ranks), np.sort(x)[ranks].astype(np.float64))
+
+
+def test_trim_fences_without_sorting_equal_the_sorted_walk_bit_for_bit():
+    """_trim_fences_unsorted (order statistics and a bucket walk) against _trim_fences on the sorted
+    values, over objects with strays and far scatter and over rule settings; where it declines (no
+    positive gap, a median outside the clamp) the caller sorts; the default rule never declines."""
+    from operators.geometry.boxes import _trim_fences, _trim_fences_unsorted
+
+    rng = np.random.default_rng(RNG_SEED)
+    used = 0
+    for trial in range(400):
+        n = int(rng.choice([1, 2, 3, 4, 9, 100, 700, 3000, 20000]))
+        pts = _object_with_strays(rng, n) if n >= 10 and trial % 2 else rng.normal(0, 1, (n, 3)) * 0.3
+        cols = np.ascontiguousarray(np.asarray(pts, np.float64 if trial % 3 == 0 else np.float32).T)
+        lo_pct, hi_pct = (2.0, 98.0) if trial % 4 else (float(rng.choice([0, 30, 60])), float(rng.choice([95, 100])))
+        args = (lo_pct, hi_pct, *rng.choice([[0.05, 16.0, 0.02], [0.0, 4.0, 0.0], [0.01, 0.0, 0.005], [0, 0, 0]]))
+        args = (*args, float(rng.choice([0.0, 0.5, 3.0])))
+        want = _trim_fences(np.sort(cols, axis=1), *args)
+        fences, core, ok = _trim_fences_unsorted(cols, *args)
+        if ok:
+            used += 1
+            np.testing.assert_array_equal(fences, want[0], err_msg=str((trial, n, args)))
+            np.testing.assert_array_equal(core, want[1], err_msg=str((trial, n, args)))
+        else:  # the product's rule never declines on an object of any size
+            assert args != (2.0, 98.0, 0.05, 16.0, 0.02, 0.5), (trial, n)
+    assert used > 250
+
+
+def test_convex_hull_of_face_points_thinned_by_a_sample_hull_is_unchanged():
+    """Points on a box's vertical faces project onto lines: the polygon filter keeps ~90 % of them and
+    convex_hull first drops those strictly inside the hull of every 16th; the hull must be the one the
+    monotone chain gives on all of them, vertex for vertex."""
+    from operators.geometry import boxes
+
+    rng = np.random.default_rng(RNG_SEED)
+    for trial in range(60):
+        n = int(rng.integers(boxes._SAMPLE_HULL_ABOVE + 1, 30000))
+        local = rng.uniform(-0.5, 0.5, (n, 2)) * rng.uniform(0.01, 3.0, 2)
+        half = n // 2
+        if trial % 4 == 0:  # an L of two faces with noise, as a box seen without its top
+            local[:half, 1] = rng.normal(0, 0.001, half)
+            local[half:, 0] = rng.normal(0, 0.001, n - half)
+        if trial % 4 == 1:  # the same, exactly on the lines (within float32 rounding once rotated)
+            local[:half, 1] = 0.0
+            local[half:, 0] = 0.0
+        if trial % 4 == 2:
+            local[:, 1] = 0.5 * local[:, 0]  # one line
+        if trial % 4 == 3:
+            local = np.round(local, 2)  # a grid: ties and collinear hull edges
+        yaw = rng.uniform(-np.pi, np.pi)
+        c, s = np.cos(yaw), np.sin(yaw)
+        pts = (local @ np.array([[c, s], [-s, c]]) + rng.uniform(-5, 5, 2)).astype(np.float32)
+        unthinned = boxes._monotone_chain(np.sort(boxes._xy_keys(pts.view(np.uint32))))
+        np.testing.assert_array_equal(boxes.convex_hull(pts), unthinned, err_msg=str(trial))
+        if trial % 4 < 2:
+            assert len(boxes._outside_sample_hull(pts, 16)) < n / 4  # the thinning is worth its pass
