@@ -212,6 +212,19 @@ def _xy_keys(bits):
 
 
 @_jit
+def _unkey(keys):
+    """The points (sx, sy), float64 arrays (m,), whose _xy_keys are keys (m,): _xy_keys undone."""
+    m = keys.shape[0]
+    bits = np.empty((m, 2), np.uint32)
+    for q in range(m):
+        for a in range(2):
+            b = np.uint32((keys[q] >> np.uint64(32 * (1 - a))) & np.uint64(0xFFFFFFFF))
+            bits[q, a] = b ^ _SIGN if b & _SIGN else ~b
+    xy = bits.view(np.float32)
+    return xy[:, 0].astype(np.float64), xy[:, 1].astype(np.float64)
+
+
+@_jit
 def _chain(sx, sy):
     """Andrew's monotone chain over points sorted by (x, y), given as float64 arrays sx, sy (m ≥ 1,).
 
@@ -301,14 +314,7 @@ def _monotone_chain(keys):
     first without those strictly inside the hull of every 16th). Collinear and repeated points are
     dropped; cross products in float64 of the float32 values."""
     m = keys.shape[0]
-    bits = np.empty((m, 2), np.uint32)
-    for q in range(m):
-        for a in range(2):  # undo _xy_keys
-            b = np.uint32((keys[q] >> np.uint64(32 * (1 - a))) & np.uint64(0xFFFFFFFF))
-            bits[q, a] = b ^ _SIGN if b & _SIGN else ~b
-    xy = bits.view(np.float32)
-    sx = xy[:, 0].astype(np.float64)
-    sy = xy[:, 1].astype(np.float64)
+    sx, sy = _unkey(keys)
     if m > 512:
         sx, sy = _drop_inside_subhull(sx, sy, 16)
     hx, hy, h, _ = _chain(sx, sy)
@@ -344,15 +350,8 @@ def _outside_sample_hull(pts, step):
     which leaves a few percent."""
     m = pts.shape[0]
     sub = np.ascontiguousarray(pts[::step])
-    keys = np.sort(_xy_keys(sub.view(np.uint32)))
-    n_sub = keys.shape[0]
-    bits = np.empty((n_sub, 2), np.uint32)
-    for q in range(n_sub):
-        for a in range(2):  # undo _xy_keys
-            b = np.uint32((keys[q] >> np.uint64(32 * (1 - a))) & np.uint64(0xFFFFFFFF))
-            bits[q, a] = b ^ _SIGN if b & _SIGN else ~b
-    sxy = bits.view(np.float32)
-    hx, hy, h, n_low = _chain(sxy[:, 0].astype(np.float64), sxy[:, 1].astype(np.float64))
+    sx, sy = _unkey(np.sort(_xy_keys(sub.view(np.uint32))))
+    hx, hy, h, n_low = _chain(sx, sy)
     if h < 3:
         return pts
     x_lo, x_hi = hx[0], hx[n_low]
@@ -849,10 +848,7 @@ def _median_range(cols, cx, cy, cz):
     for i in range(n):
         dx, dy, dz = cols[0, i] - cx, cols[1, i] - cy, cols[2, i] - cz
         d[i] = np.sqrt(dx * dx + dy * dy + dz * dz)
-    if n % 2:
-        return _order_stats(d, np.array([n // 2]))[0]
-    mid = _order_stats(d, np.array([n // 2 - 1, n // 2]))
-    return (mid[0] + mid[1]) / 2  # np.median's mean of the middle two
+    return np.median(d)
 
 
 def _float_points(points: np.ndarray) -> np.ndarray:
