@@ -533,8 +533,21 @@ def part_cpu(work: Path, q: dict) -> dict:
     # --- the lifting stage
     stage = LiftStage(categories=s.categories, fusion_method="mean_ratio")
     masks = lift_batch(s, s.coco_annotations())
-    whole = timed(lambda: stage.lift_row(masks, 0), reps)
-    scene = stage.lift_row(masks, 0)
+    # The whole stage and its sub-steps alternate, call by call, so that both see the same spells of
+    # a shared machine: timed one after the other, the whole read 17.5 ms beside sub-steps summing
+    # 11.6 in one run (0.6-1.7 ms apart in others).
+    scene = stage.lift_row(masks, 0)  # warm-up
+    lift_substeps(masks, stage)
+    whole_walls, whole_cpus = [], []
+    steps: dict[str, list[tuple[float, float]]] = {}
+    for _ in range(reps):
+        w, c = time.perf_counter(), time.process_time()
+        stage.lift_row(masks, 0)
+        whole_walls.append(time.perf_counter() - w)
+        whole_cpus.append(time.process_time() - c)
+        for k, v in lift_substeps(masks, stage).items():
+            steps.setdefault(k, []).append(v)
+    whole = (statistics.median(whole_walls), statistics.median(whole_cpus))
     add(
         "lift",
         "LiftStage.lift_row (whole stage, masks)",
@@ -542,11 +555,6 @@ def part_cpu(work: Path, q: dict) -> dict:
         points=len(scene["coord"]),
         objects=len(scene["objects"]),
     )
-    steps: dict[str, list[tuple[float, float]]] = {}
-    lift_substeps(masks, stage)  # warm-up
-    for _ in range(reps):
-        for k, v in lift_substeps(masks, stage).items():
-            steps.setdefault(k, []).append(v)
     medians = {k: (statistics.median(w for w, _ in v), statistics.median(c for _, c in v)) for k, v in steps.items()}
     for k, v in medians.items():
         add("lift_step", k, v)
