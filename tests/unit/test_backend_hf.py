@@ -56,6 +56,17 @@ def _raw_model(path: str):
     return transformers.AutoModelForDepthEstimation.from_pretrained(str(path)).eval()
 
 
+def _assert_close_but_a_rare_pixel(actual, desired, rtol: float, atol: float = 0.0) -> None:
+    """All values within 10 × (rtol, atol) and all but 0.1 % within (rtol, atol). A random-weight network
+    amplifies float32 rounding at the odd pixel, and that rounding depends on the kernels torch picks for
+    a shape on a CPU: on an AMD EPYC one pixel in 7 447 differed by 1.5e-4 (the median 2e-7) where a
+    Xeon's stayed within 1e-4. A wrong resize, crop or batch mix-up moves most pixels, not one."""
+    a, d = np.asarray(actual, np.float64), np.asarray(desired, np.float64)
+    np.testing.assert_allclose(a, d, rtol=10 * rtol, atol=10 * atol)
+    beyond = np.abs(a - d) > atol + rtol * np.abs(d)
+    assert beyond.mean() <= 1e-3, f"{beyond.sum()} of {beyond.size} values beyond rtol={rtol}, atol={atol}"
+
+
 def _bilinear(m: torch.Tensor, hw) -> np.ndarray:
     return torch.nn.functional.interpolate(m[None, None], size=hw, mode="bilinear", align_corners=False)[0, 0].numpy()
 
@@ -166,7 +177,7 @@ def test_depth_pro_intrinsics_K_and_depth(models):
         assert r["depth_metric"].shape == (h, w) and r["depth_metric"].dtype == np.float32
         np.testing.assert_array_equal(r["valid_metric"], valid)
         assert valid.any()
-        np.testing.assert_allclose(r["depth_metric"][valid], depth[valid], rtol=1e-4)
+        _assert_close_but_a_rare_pixel(r["depth_metric"][valid], depth[valid], rtol=1e-4)
         assert r["focal_source"] == "fov"
 
 
@@ -233,7 +244,7 @@ def test_batching_does_not_change_outputs(models, name, stage, col):
     together = b.infer(mixed, [None] * 4)
     alone = [b.infer([img], [None])[0] for img in mixed]
     for t, a in zip(together, alone, strict=True):
-        np.testing.assert_allclose(t[col], a[col], rtol=1e-4, atol=1e-5 * float(np.abs(a[col]).max()))
+        _assert_close_but_a_rare_pixel(t[col], a[col], rtol=1e-4, atol=1e-5 * float(np.abs(a[col]).max()))
     assert not np.allclose(together[0][col], together[2][col])  # different images, different maps
 
 
