@@ -78,6 +78,16 @@ def _config(tmp_path, metric_depth: dict):
     return f
 
 
+def _manifest_config(tmp_path):
+    """A valid config over a one-frame manifest (whose files need not exist: the tests stop its run)."""
+    f = _config(tmp_path, {"backend": "input", "column": "depth"})
+    cfg = yaml.safe_load(f.read_text())
+    cfg["source"] = {"type": "manifest", "path": str(tmp_path / "frames.jsonl")}
+    (tmp_path / "frames.jsonl").write_text('{"image": "a.png", "depth": "d.png", "depth_scale": 1000}\n')
+    f.write_text(yaml.safe_dump(cfg))
+    return f
+
+
 def test_validate_names_a_typo_and_exits_2(tmp_path):
     f = _config(tmp_path, {"backend": "input", "colum": "d"})
     res = runner.invoke(app, ["validate", str(f)])
@@ -334,12 +344,7 @@ def test_a_model_that_will_not_load_ends_the_run_with_its_message(tmp_path, monk
         raise died
 
     monkeypatch.setattr(run_module, "run", offline)
-    f = _config(tmp_path, {"backend": "input", "column": "depth"})
-    cfg = yaml.safe_load(f.read_text())
-    cfg["source"] = {"type": "manifest", "path": str(tmp_path / "frames.jsonl")}
-    (tmp_path / "frames.jsonl").write_text('{"image": "a.png", "depth": "d.png", "depth_scale": 1000}\n')
-    f.write_text(yaml.safe_dump(cfg))
-    res = runner.invoke(app, ["run", str(f), "--no-progress"])
+    res = runner.invoke(app, ["run", str(_manifest_config(tmp_path)), "--no-progress"])
     assert res.exit_code == 1 and isinstance(res.exception, SystemExit), res.exception
     assert f"a model stage could not start: {want}" in res.output and "Traceback" not in res.output
 
@@ -387,12 +392,7 @@ def test_a_task_s_os_error_ends_the_run_with_one_line(tmp_path, monkeypatch):
         raise full
 
     monkeypatch.setattr(run_module, "run", disk_full)
-    f = _config(tmp_path, {"backend": "input", "column": "depth"})
-    cfg = yaml.safe_load(f.read_text())
-    cfg["source"] = {"type": "manifest", "path": str(tmp_path / "frames.jsonl")}
-    (tmp_path / "frames.jsonl").write_text('{"image": "a.png", "depth": "d.png", "depth_scale": 1000}\n')
-    f.write_text(yaml.safe_dump(cfg))
-    res = runner.invoke(app, ["run", str(f), "--no-progress"])
+    res = runner.invoke(app, ["run", str(_manifest_config(tmp_path)), "--no-progress"])
     assert res.exit_code == 1 and isinstance(res.exception, SystemExit), res.exception
     assert f"stopped: a task failed with {line}\n" in res.output and "Traceback" not in res.output
     assert "free space there, then rerun the same command to resume" in res.output
