@@ -127,3 +127,31 @@ def lift(rgb, depth_m, valid, K, R, near_m=0.05, far_m=80.0, edge_rtol=0.04, fly
     normal = np.stack([R[k, 0] * n[:, 0] + R[k, 1] * n[:, 1] + R[k, 2] * n[:, 2] for k in range(3)], 1)
     rows, cols = np.nonzero(keep)
     return coord, normal, rgb[keep], rows, cols, ok[keep]
+
+
+def rle_string_counts(counts: str | bytes) -> np.ndarray:
+    """COCO's compressed RLE string decoded in whole-array NumPy steps (kernels.rle_runs' rule);
+    ValueError with rle_runs' messages, checked in the same order."""
+    raw = counts.encode("ascii") if isinstance(counts, str) else bytes(counts)
+    v = np.frombuffer(raw, dtype=np.uint8).astype(np.int64) - 48
+    if v.size == 0:
+        return np.zeros(0, dtype=np.int64)
+    if np.any((v < 0) | (v > 63)):
+        raise ValueError("RLE string has characters outside the COCO alphabet")
+    more = (v & 0x20) != 0
+    if more[-1]:
+        raise ValueError("RLE string ends inside a run length")
+    ends = np.flatnonzero(~more)
+    starts = np.concatenate([[0], ends[:-1] + 1])
+    n_chars = ends - starts + 1
+    if n_chars.max() > 8:
+        raise ValueError("RLE string has an implausibly long run length")
+    pos = np.arange(v.size) - np.repeat(starts, n_chars)
+    x = np.add.reduceat((v & 0x1F) << (5 * pos), starts)
+    negative = (v[ends] & 0x10) != 0
+    x = np.where(negative, x - (np.int64(1) << (5 * n_chars)), x)
+    out = x.copy()
+    out[1::2] = np.cumsum(x[1::2])  # cnts[m] = x[m] + cnts[m - 2] for m > 2
+    if x.size > 2:
+        out[2::2] = np.cumsum(x[2::2])
+    return out

@@ -179,39 +179,27 @@ def coco_bbox_to_pixel_slice(bbox_xywh: Sequence[float], height: int, width: int
     return _span(y, h, height), _span(x, w, width)
 
 
+_RLE_ERRORS = {
+    kernels.RLE_ALPHABET: "RLE string has characters outside the COCO alphabet",
+    kernels.RLE_ENDS_IN_RUN: "RLE string ends inside a run length",
+    kernels.RLE_LONG_RUN: "RLE string has an implausibly long run length",
+}
+
+
 def rle_string_counts(counts: str | bytes) -> np.ndarray:
     """Run lengths of a compressed COCO RLE string, (M,) int64, column-major runs from zeros.
 
     Reimplements pycocotools' `rleFrString` decoding (6-bit chars offset by 48, 5 data bits,
     0x20 = more chars follow, 0x10 on the last char = negative, runs after the third stored as
-    differences to the run two before) in numpy, because pycocotools does not check that the
-    runs add up to h·w and fills the rest of a short mask with uninitialised memory.
+    differences to the run two before; `kernels.rle_runs`), because pycocotools does not check that
+    the runs add up to h·w and fills the rest of a short mask with uninitialised memory.
     Raises ValueError for malformed strings.
     """
     raw = counts.encode("ascii") if isinstance(counts, str) else bytes(counts)
-    v = np.frombuffer(raw, dtype=np.uint8).astype(np.int64) - 48
-    if v.size == 0:
-        return np.zeros(0, dtype=np.int64)
-    if np.any((v < 0) | (v > 63)):
-        raise ValueError("RLE string has characters outside the COCO alphabet")
-    more = (v & 0x20) != 0
-    if more[-1]:
-        raise ValueError("RLE string ends inside a run length")
-    ends = np.flatnonzero(~more)
-    starts = np.concatenate([[0], ends[:-1] + 1])
-    n_chars = ends - starts + 1
-    if n_chars.max() > 8:  # 40 bits: far beyond any image size
-        raise ValueError("RLE string has an implausibly long run length")
-    pos = np.arange(v.size) - np.repeat(starts, n_chars)
-    x = np.add.reduceat((v & 0x1F) << (5 * pos), starts)
-    negative = (v[ends] & 0x10) != 0
-    x = np.where(negative, x - (np.int64(1) << (5 * n_chars)), x)
-    out = x.copy()
-    # cnts[m] = x[m] + cnts[m-2] for m > 2: a running sum over each parity from index 1 / 2.
-    out[1::2] = np.cumsum(x[1::2])
-    if x.size > 2:
-        out[2::2] = np.cumsum(x[2::2])
-    return out
+    runs, error = kernels.rle_runs(np.frombuffer(raw, dtype=np.uint8))
+    if error:
+        raise ValueError(_RLE_ERRORS[error])
+    return runs
 
 
 def _check_size(height: int, width: int) -> tuple[int, int]:

@@ -510,6 +510,53 @@ def label_pixels(instance_map, ignore, pixel, table, instance, segment):
         segment[k] = table[inst] if inst >= 0 else np.int32(-1)
 
 
+# rle_runs' errors, in the order they are reported when a string has several.
+RLE_ALPHABET, RLE_ENDS_IN_RUN, RLE_LONG_RUN = 1, 2, 3
+
+
+@njit(**_JIT)
+def rle_runs(raw):
+    """(runs (M,) int64, error) of a compressed COCO RLE string given as its bytes raw (n,) uint8.
+
+    pycocotools' `rleFrString`: each char c − 48 holds 5 data bits (least significant first) and
+    0x20 when more chars of the same value follow; 0x10 on a value's last char makes it negative
+    (minus 2^(5·chars)); from the fourth value on, each is a difference to the run two before.
+    error: 0, or RLE_ALPHABET (a char outside 48…111), RLE_ENDS_IN_RUN (the last char asks for
+    more), RLE_LONG_RUN (a value of more than 8 chars: 40 bits, past any image), the first of these
+    in that order when several apply; runs is then empty. One pass, ~1 µs for a COCO mask's few
+    hundred chars (the NumPy statement of the rule, tests/reference_numpy.py, took ~80 µs).
+    """
+    n = raw.shape[0]
+    out = np.empty(n, np.int64)
+    bad_char = False
+    long_run = False
+    m = 0
+    x = np.int64(0)
+    k = 0  # chars of the value read so far
+    more = False
+    for i in range(n):
+        c = np.int64(raw[i]) - 48
+        if c < 0 or c > 63:
+            bad_char = True
+            c = np.int64(0)
+        more = (c & 0x20) != 0
+        if k < 8:
+            x |= (c & 0x1F) << (5 * k)
+        k += 1
+        if not more:
+            long_run |= k > 8
+            if c & 0x10:
+                x -= np.int64(1) << (5 * min(k, 8))
+            if m > 2:
+                x += out[m - 2]
+            out[m] = x
+            m += 1
+            x = np.int64(0)
+            k = 0
+    error = RLE_ALPHABET if bad_char else RLE_ENDS_IN_RUN if (n > 0 and more) else RLE_LONG_RUN if long_run else 0
+    return (out[:0].copy(), error) if error else (out[:m].copy(), 0)
+
+
 @njit(**_JIT)
 def paint_runs(out, runs, value):
     """out[mask] ← value for the mask of COCO run lengths `runs` (column-major, from zeros) on the

@@ -213,3 +213,45 @@ def test_paint_runs_equals_pycocotools_decode():
     out = np.zeros((3, 3), bool)
     kernels.paint_runs(out, np.array([2, 100], np.int64), True)
     assert out.sum() == 7
+
+
+def _decoded_or_error(fn, counts):
+    try:
+        return fn(counts).tolist()
+    except ValueError as e:
+        return str(e)
+
+
+def test_rle_runs_equal_the_numpy_decoding_of_any_string():
+    """kernels.rle_runs (through ann_geo.rle_string_counts) against the whole-array NumPy decoding: the
+    runs of real masks (pycocotools' strings, with the long runs of big masks), and, for random
+    strings, the same runs or the same error (alphabet, a string ending inside a value, a value of
+    more than 8 chars) in the same order of precedence."""
+    from pycocotools import mask as mask_utils
+
+    rng = np.random.default_rng(5)
+    for h, w in [(1, 1), (13, 17), (480, 640), (3000, 4000)]:
+        for _ in range(3):
+            m = np.zeros((h, w), bool)
+            r0, c0 = rng.integers(0, h), rng.integers(0, w)
+            m[r0 : r0 + int(rng.integers(1, h + 1)), c0 : c0 + int(rng.integers(1, w + 1))] = True
+            m ^= rng.random((h, w)) < 0.001
+            counts = mask_utils.encode(np.asfortranarray(m.astype(np.uint8)))["counts"]
+            assert ann_geo.rle_string_counts(counts).tolist() == ref.rle_string_counts(counts).tolist()
+    alphabet = np.arange(48, 112, dtype=np.uint8)
+    seen = set()
+    for trial in range(3000):
+        n = int(rng.integers(0, 40))
+        raw = rng.choice(alphabet, n)
+        if trial % 3 == 0:
+            raw = raw & np.uint8(0x5F) | np.uint8(0x40)  # no continuation bits: one char per value
+        if trial % 7 == 1 and n:
+            raw[rng.integers(0, n)] = rng.choice([32, 47, 112, 200])  # outside the alphabet
+        if trial % 11 == 2:
+            raw = np.concatenate([raw, np.full(int(rng.integers(8, 12)), 48 + 0x20, np.uint8), [48]])  # too long
+        counts = raw.tobytes()
+        want = _decoded_or_error(ref.rle_string_counts, counts)
+        got = _decoded_or_error(ann_geo.rle_string_counts, counts)
+        assert got == want, (trial, counts)
+        seen.add(want if isinstance(want, str) else "runs")
+    assert len(seen) == 4  # every error and successful decodes were exercised
