@@ -251,6 +251,21 @@ def _floats(values: Iterable) -> np.ndarray:
     return np.array([_as_float(v) for v in values], dtype=np.float64)
 
 
+_PLAIN_NUMBERS = frozenset({float, int})
+
+
+def _number_array(values: list | tuple) -> np.ndarray | None:
+    """_floats(values) when every entry is a number (_is_number), else None. JSON's plain floats and
+    ints are recognised by their exact types in one pass (a bool's type is bool, not int): a COCO
+    polygon's few dozen coordinates were tested one by one, ~40 µs an annotation."""
+    if set(map(type, values)) <= _PLAIN_NUMBERS:
+        try:
+            return np.array(values, dtype=np.float64)
+        except OverflowError:  # an integer past float's range: ±inf, as _floats reads it
+            return _floats(values)
+    return _floats(values) if all(_is_number(v) for v in values) else None
+
+
 def _numbers(values: object) -> bool:
     return isinstance(values, (list, tuple, np.ndarray)) and all(_is_number(v) for v in np.ravel(values))
 
@@ -276,10 +291,10 @@ def _polygons_to_rle(polys: list, height: int, width: int) -> dict:
     good: list[list[float]] = []
     problems: list[str] = []
     for p in polys:
-        if not isinstance(p, (list, tuple)) or not all(_is_number(v) for v in p):
+        a = _number_array(p) if isinstance(p, (list, tuple)) else None
+        if a is None:
             problems.append("polygon has non-numeric coordinates")
             continue
-        a = _floats(p)
         if a.size % 2:
             problems.append(f"polygon has an odd number of coordinates ({a.size})")
         elif a.size < 6:

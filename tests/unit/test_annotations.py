@@ -577,3 +577,21 @@ def test_real_overlapping_polygons_resolve_to_the_smaller_instance():
                 assert not np.any(imap[both] == b.ann_index)  # the larger never wins a shared pixel
     assert contested > 1000  # the cats lie on the couch/bed: real overlaps exist
     assert len(masks) == 6
+
+
+def test_polygon_coordinates_are_numbers_of_any_json_kind():
+    """Polygons are read through a one-pass type check: floats and ints (an int past float's range
+    as inf) are coordinates, NumPy numbers too; a bool or numeric text is not."""
+    square = [2.0, 2.0, 8, 2, 8.0, 8, 2, 8]
+    anns = [
+        _ann([square]),
+        _ann([[np.float32(v) for v in square]]),
+        _ann([[*square[:-1], True]]),
+        _ann([[*square[:-1], "8"]]),
+        _ann([[*square[:-1], 10**400]]),
+    ]
+    dec = decode_instances(anns, H, W)
+    assert [i.ann_index for i in dec.instances] == [0, 1] and dec.instances[0].area_px == dec.instances[1].area_px
+    reasons = dict(dec.skipped)
+    assert reasons[2] == reasons[3] == "polygon has non-numeric coordinates"
+    assert reasons[4] == "polygon has non-finite coordinates"
