@@ -633,14 +633,14 @@ def _inside(cols, bounds):
 
 
 _SMALL = 512  # at most this many values are sorted outright (_order_stats)
-_BINS = 4096  # the value histogram of _order_stats
+_BINS = 4096  # the most bins of _order_stats' value histogram
 
 
 @_jit
 def _order_stats(x, ranks):
     """np.sort(x)[ranks] as float64 (x (n,) finite, ranks (k,) ascending in [0, n)), without sorting x.
 
-    A histogram of _BINS equal bins over [min, max] (the bin index is a monotone function of the
+    A histogram of n/4 equal bins (64 to _BINS) over [min, max] (the bin index is a monotone function of the
     value, so every value of a bin lies between those of the bins before and after it) tells which bin
     holds each rank; only the values of those bins are gathered, and each such set is resolved the
     same way, or sorted outright at _SMALL values or fewer. A set's min and max fall in its first and
@@ -665,7 +665,7 @@ def _order_stats(x, ranks):
             for j in range(r.shape[0]):
                 out[at[j]] = lo
             continue
-        nb = _BINS
+        nb = min(_BINS, max(64, n // 4))  # about four values a bin: the tables cost no more than the data
         scale = nb / (hi - lo)
         before = np.zeros(nb + 1, np.int64)  # before[b]: the values in the bins before b
         for i in range(n):
