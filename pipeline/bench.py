@@ -357,6 +357,25 @@ def lift_batch(s, annotations: list | None) -> dict:
     }
 
 
+def many_polygons(categories: list, width: int, height: int, n: int) -> list:
+    """n COCO polygon annotations (ellipses of 12-28 vertices, 30-150 px across, seed 0) over a
+    width × height image, for the per-object cost of a crowded image (COCO averages ~7 objects, some
+    images hold dozens): they outline regions of the scene, not its objects, which costs the same."""
+    import numpy as np
+
+    rng = np.random.default_rng(0)
+    anns = []
+    for k in range(n):
+        w, h = rng.uniform(30, 150, 2)
+        x, y = rng.uniform(0, width - w), rng.uniform(0, height - h)
+        t = np.sort(rng.uniform(0, 2 * np.pi, int(rng.integers(12, 29))))
+        poly = np.c_[x + w / 2 * (1 + np.cos(t)), y + h / 2 * (1 + np.sin(t))].ravel()
+        cat = categories[k % len(categories)]["id"]
+        seg = [poly.tolist()]
+        anns.append({"id": k + 1, "category_id": cat, "segmentation": seg, "bbox": [x, y, w, h], "iscrowd": 0})
+    return anns
+
+
 def lift_substeps(batch: dict, stage) -> dict[str, tuple[float, float]]:
     """(wall, CPU) seconds of each sub-step of LiftStage.lift_row on row 0, calling the same geometry
     functions in the same order as operators/stages/lift.py and operators/geometry/lift.py (keep in step)."""
@@ -582,7 +601,17 @@ def part_cpu(work: Path, q: dict) -> dict:
         timed(lambda: stage.lift_row(boxes_only, 0), reps),
     )
     bare = lift_batch(s, [])
-    add("lift_alt", "lift_row, no annotations", timed(lambda: stage.lift_row(bare, 0), reps))
+    no_annotations = timed(lambda: stage.lift_row(bare, 0), reps)
+    add("lift_alt", "lift_row, no annotations", no_annotations)
+    many = lift_batch(s, many_polygons(s.categories, WIDTH, HEIGHT, 20))
+    n_many = len(stage.lift_row(many, 0)["objects"])
+    crowded = timed(lambda: stage.lift_row(many, 0), reps)
+    add(
+        "lift_alt",
+        f"lift_row, {n_many} polygon annotations (regions of the same scene)",
+        crowded,
+        per_object_ms=1000 * (crowded[1] - no_annotations[1]) / max(n_many, 1),
+    )
 
     # --- reference and floor
     rel = masks["depth_rel"][0]
@@ -1243,6 +1272,8 @@ def report(results: dict, mach: dict, quick: bool, total_s: float) -> str:
                 notes.append(f"{r['bytes'] / 1024:.0f} KiB")
             if "points" in r:
                 notes.append(f"{r['points']} points, {r['objects']} objects")
+            if "per_object_ms" in r:
+                notes.append(f"{r['per_object_ms']:.2f} ms an object over none")
             rows.append([name, f1(r["cpu_ms"], 2), f1(r["ms_per_mp"]), f1(r["wall_ms"], 2), ", ".join(notes)])
         lines.append(fmt_table(["step", "CPU ms", "ms/MP/core", "wall ms", "notes"], rows, right={1, 2, 3}))
         ref = next(r for r in c["rows"] if r["group"] == "reference")
