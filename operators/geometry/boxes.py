@@ -638,7 +638,7 @@ _BINS = 4096  # the most bins of _order_stats' value histogram
 
 @_jit
 def _order_stats(x, ranks):
-    """np.sort(x)[ranks] as float64 (x (n,) finite, ranks (k,) ascending in [0, n)), without sorting x.
+    """np.sort(x)[ranks] as float64 (x (n,), ranks (k,) ascending in [0, n)), without sorting x.
 
     A histogram of n/4 equal bins (64 to _BINS) over [min, max] (the bin index is a monotone function of the
     value, so every value of a bin lies between those of the bins before and after it) tells which bin
@@ -658,9 +658,17 @@ def _order_stats(x, ranks):
                 out[at[j]] = s[r[j]]
             continue
         lo = hi = np.float64(v[0])
-        for i in range(1, n):
-            lo = min(lo, np.float64(v[i]))
-            hi = max(hi, np.float64(v[i]))
+        finite = True
+        for i in range(n):
+            x = np.float64(v[i])
+            finite &= abs(x) < np.inf  # NaN fails too: it would have no bin
+            lo = min(lo, x)
+            hi = max(hi, x)
+        if not finite:  # np.sort orders NaN and ±inf as NumPy does
+            s = np.sort(v)
+            for j in range(r.shape[0]):
+                out[at[j]] = s[r[j]]
+            continue
         if lo == hi:
             for j in range(r.shape[0]):
                 out[at[j]] = lo
@@ -742,7 +750,7 @@ def _gap_fences(x, med, g, c_lo, c_hi):
     one (or the largest value below c_lo, the smallest above c_hi). Walking the buckets from med's
     outwards finds the same gaps as walking the sorted values: the same float64 differences of the
     same neighbours. ok is False (the caller sorts) when g is not positive, med is outside the clamp,
-    or the buckets would outnumber the values (a rule set with gap_frac = 0)."""
+    the buckets would outnumber the values (a rule set with gap_frac = 0), or x holds NaN or ±inf."""
     n = x.shape[0]
     if not (g > 0 and c_lo <= med <= c_hi):
         return 0.0, 0.0, False
@@ -756,16 +764,23 @@ def _gap_fences(x, med, g, c_lo, c_hi):
     b_max = np.full(nb, -np.inf)
     below = -np.inf
     above = np.inf
+    finite = True
     for i in range(n):
         v = np.float64(x[i])
         if v < c_lo:
             below = max(below, v)
+            finite &= v > -np.inf
         elif v > c_hi:
             above = min(above, v)
-        else:
+            finite &= v < np.inf
+        elif v == v:
             b = min(int((v - c_lo) * inv), nb - 1)
             b_min[b] = min(b_min[b], v)
             b_max[b] = max(b_max[b], v)
+        else:  # NaN: no bucket
+            finite = False
+    if not finite:
+        return 0.0, 0.0, False
     km = min(int((med - c_lo) * inv), nb - 1)
     # Down: the lowest value reached from med without crossing a gap > g (−inf: below c_lo).
     cur = b_min[km]
@@ -797,7 +812,7 @@ def _gap_fences(x, med, g, c_lo, c_hi):
 def _trim_fences_unsorted(cols, lo_pct, hi_pct, gap_frac, gap_k, min_gap_m, cap):
     """_trim_fences of cols (3, n) itself, not sorted: the same (fences, core), bit for bit, from
     five order statistics per axis (_order_stats) and a bucket walk (_gap_fences). ok is False
-    when an axis needs the sorted values (_gap_fences)."""
+    when an axis needs the sorted values (_gap_fences) or holds a non-finite value."""
     n = cols.shape[1]
     fences = np.empty((2, 3))
     core = np.empty((2, 3))

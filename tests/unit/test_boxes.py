@@ -616,3 +616,25 @@ def test_convex_hull_of_face_points_thinned_by_a_sample_hull_is_unchanged():
         np.testing.assert_array_equal(boxes.convex_hull(pts), unthinned, err_msg=str(trial))
         if trial % 4 < 2:
             assert len(boxes._outside_sample_hull(pts, 16)) < n / 4  # the thinning is worth its pass
+
+
+def test_non_finite_values_take_the_sorted_path():
+    """A NaN or inf has no histogram bin (its bin index would be undefined, a write out of bounds):
+    _order_stats sorts such values as np.sort does, and the trimming declines for the caller to sort,
+    so inlier_mask of points with non-finite rows gives the sorted rule's answer, as before."""
+    from operators.geometry.boxes import _order_stats, _trim_fences, _trim_fences_unsorted
+
+    rng = np.random.default_rng(RNG_SEED)
+    x = rng.normal(0, 1, 5000)
+    x[[10, 2000]] = np.nan, np.inf
+    ranks = np.array([0, 100, 2500, 4998, 4999])
+    np.testing.assert_array_equal(_order_stats(x, ranks), np.sort(x)[ranks])
+    cols = np.ascontiguousarray(rng.normal(0, 1, (3, 3000)).astype(np.float32))
+    cols[1, 7] = np.nan
+    args = (2.0, 98.0, 0.05, 16.0, 0.02, 0.5)
+    assert not _trim_fences_unsorted(cols, *args)[2]
+    want = _trim_fences(np.sort(cols, axis=1), *args)[0]
+    got = inlier_mask(cols.T)
+    x, y, z = cols
+    inside = (want[0, 0] <= x) & (x <= want[1, 0]) & (want[0, 1] <= y) & (y <= want[1, 1])
+    np.testing.assert_array_equal(got, inside & (want[0, 2] <= z) & (z <= want[1, 2]))
