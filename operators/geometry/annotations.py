@@ -657,6 +657,8 @@ def label_pixels(
     top = int(instance_map.max(initial=-1))
     if top >= table.size:
         raise GeometryError(f"instance_map holds ann_index {top} but the category table has {table.size} entries")
+    if top < 0:  # no mask painted (boxes-only annotations): every point is −1 either way
+        return np.full(pixel.shape, -1, np.int32), np.full(pixel.shape, -1, np.int32)
     inst = np.empty(pixel.shape, np.int32)
     seg = np.empty(pixel.shape, np.int32)
     kernels.label_pixels(instance_map, ignore_mask, pixel, table, inst, seg)

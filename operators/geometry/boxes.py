@@ -741,6 +741,22 @@ def _percentile_ranks(n, pct):
 
 
 @_jit
+def _core_and_median(x, lo_pct, hi_pct):
+    """(np.percentile(x, lo_pct), np.percentile(x, hi_pct), np.sort(x)[n // 2]) of x (n ≥ 1,) as
+    float64, 'linear' percentiles bit for bit, from five order statistics (_order_stats)."""
+    n = x.shape[0]
+    i_lo, i_lo1 = _percentile_ranks(n, lo_pct)
+    i_hi, i_hi1 = _percentile_ranks(n, hi_pct)
+    m = n // 2
+    ranks = np.array(sorted({i_lo, i_lo1, i_hi, i_hi1, m}), np.int64)
+    vals = _order_stats(x, ranks)
+    at = {}
+    for j in range(ranks.shape[0]):
+        at[ranks[j]] = vals[j]
+    return _percentile_of(at[i_lo], at[i_lo1], n, lo_pct), _percentile_of(at[i_hi], at[i_hi1], n, hi_pct), at[m]
+
+
+@_jit
 def _gap_fences(x, med, g, c_lo, c_hi):
     """The run of x around the median value med in which no gap between neighbours exceeds g, clamped
     to [c_lo, c_hi] (the rule's fences for one axis), as (low, high, ok), without sorting x.
@@ -811,7 +827,7 @@ def _gap_fences(x, med, g, c_lo, c_hi):
 @_jit
 def _trim_fences_unsorted(cols, lo_pct, hi_pct, gap_frac, gap_k, min_gap_m, cap):
     """_trim_fences of cols (3, n) itself, not sorted: the same (fences, core), bit for bit, from
-    five order statistics per axis (_order_stats) and a bucket walk (_gap_fences). ok is False
+    five order statistics per axis (_core_and_median) and a bucket walk (_gap_fences). ok is False
     when an axis needs the sorted values (_gap_fences) or holds a non-finite value."""
     n = cols.shape[1]
     fences = np.empty((2, 3))
@@ -820,22 +836,13 @@ def _trim_fences_unsorted(cols, lo_pct, hi_pct, gap_frac, gap_k, min_gap_m, cap)
         fences[0] = -np.inf
         fences[1] = np.inf
         return fences, fences.copy(), True
-    i_lo, i_lo1 = _percentile_ranks(n, lo_pct)
-    i_hi, i_hi1 = _percentile_ranks(n, hi_pct)
-    m = n // 2
-    ranks = np.array(sorted({i_lo, i_lo1, i_hi, i_hi1, m}), np.int64)
     for a in range(3):
-        vals = _order_stats(cols[a], ranks)
-        at = {}
-        for j in range(ranks.shape[0]):
-            at[ranks[j]] = vals[j]
-        q_lo = _percentile_of(at[i_lo], at[i_lo1], n, lo_pct)
-        q_hi = _percentile_of(at[i_hi], at[i_hi1], n, hi_pct)
+        q_lo, q_hi, med = _core_and_median(cols[a], lo_pct, hi_pct)
         core[0, a] = q_lo
         core[1, a] = q_hi
         spread = q_hi - q_lo
         g = max(max(gap_frac, gap_k / n) * spread, min_gap_m)
-        lo, hi, ok = _gap_fences(cols[a], at[m], g, q_lo - cap * spread, q_hi + cap * spread)
+        lo, hi, ok = _gap_fences(cols[a], med, g, q_lo - cap * spread, q_hi + cap * spread)
         if not ok:
             return fences, core, False
         fences[0, a] = lo
@@ -1122,13 +1129,10 @@ def frustum_box(
     d = _box_depths(depth, valid, rs.start, rs.stop, cs.start, cs.stop)
     if d.size == 0:
         return None, "no valid depth inside the bbox"
-    # np.percentile's 'linear' rule needs two order statistics per percentile: a partition at just
-    # those ranks (in the input dtype, whose order and values a float64 copy would keep) gives
-    # them, and sorted_percentile interpolates them as np.percentile does, bit for bit.
-    n = d.size
-    kth = sorted({min(int((n - 1) * (p / 100.0)) + o, n - 1) for p in (lo_pct, hi_pct) for o in (0, 1)})
-    d = np.partition(d, kth)
-    d_min, d_max = float(sorted_percentile(d, float(lo_pct))), float(sorted_percentile(d, float(hi_pct)))
+    # np.percentile's 'linear' rule needs two order statistics per percentile: a selection of just
+    # those ranks (in the input dtype, whose order and values a float64 copy would keep; np.partition
+    # took ~5x as long here) gives them, interpolated as np.percentile does, bit for bit.
+    d_min, d_max, _ = _core_and_median(d, float(lo_pct), float(hi_pct))
 
     u0, v0, u1, v1 = coco_bbox_to_cv_xyxy(bbox_xywh_coco)
     u0, u1 = np.clip([u0, u1], -0.5, w - 0.5)

@@ -237,7 +237,7 @@ def test_frustum_corners_project_back_onto_the_box_for_a_tilted_camera():
 
 
 def test_frustum_depth_bounds_are_numpy_percentiles_bit_for_bit():
-    # The bounds come from a partition at the needed ranks, not a float64 copy and np.percentile:
+    # The bounds come from a selection of the needed ranks, not a float64 copy and np.percentile:
     # they must still be exactly np.percentile's over the box's valid, finite, positive depths.
     from operators.geometry.annotations import coco_bbox_to_pixel_slice
 
@@ -638,3 +638,20 @@ def test_non_finite_values_take_the_sorted_path():
     x, y, z = cols
     inside = (want[0, 0] <= x) & (x <= want[1, 0]) & (want[0, 1] <= y) & (y <= want[1, 1])
     np.testing.assert_array_equal(got, inside & (want[0, 2] <= z) & (z <= want[1, 2]))
+
+
+def test_core_and_median_equal_numpy_bit_for_bit():
+    """The percentiles the trimming and the frustum boxes read, without a sort or a partition."""
+    from operators.geometry.boxes import _core_and_median
+
+    rng = np.random.default_rng(RNG_SEED)
+    for trial in range(200):
+        n = int(rng.integers(1, 30000))
+        x = rng.gamma(2.0, 1.5, n).astype(np.float32 if trial % 2 else np.float64)
+        if trial % 3 == 0:
+            x = np.round(x, 1).astype(x.dtype)
+        lo, hi = sorted(rng.uniform(0, 100, 2)) if trial % 4 else (5.0, 95.0)
+        q_lo, q_hi, med = _core_and_median(x, lo, hi)
+        w = x.astype(np.float64)
+        assert (q_lo, q_hi) == (np.percentile(w, lo), np.percentile(w, hi)), trial
+        assert med == np.sort(w)[n // 2], trial
