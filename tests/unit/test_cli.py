@@ -88,6 +88,19 @@ def _manifest_config(tmp_path):
     return f
 
 
+def _run_stopped_by(error: BaseException, tmp_path, monkeypatch):
+    """`lift3d run` of _manifest_config whose runner.run raises `error`; asserts exit 1 (no traceback)."""
+    from pipeline import runner as run_module
+
+    def stopped(*_a, **_k):
+        raise error
+
+    monkeypatch.setattr(run_module, "run", stopped)
+    res = runner.invoke(app, ["run", str(_manifest_config(tmp_path)), "--no-progress"])
+    assert res.exit_code == 1 and isinstance(res.exception, SystemExit), res.exception
+    return res
+
+
 def test_validate_names_a_typo_and_exits_2(tmp_path):
     f = _config(tmp_path, {"backend": "input", "colum": "d"})
     res = runner.invoke(app, ["validate", str(f)])
@@ -307,7 +320,6 @@ def test_a_model_that_will_not_load_ends_the_run_with_its_message(tmp_path, monk
     from ray.exceptions import RayTaskError, UserCodeException
 
     from operators.backends.base import BackendUnavailable
-    from pipeline import runner as run_module
     from pipeline.cli import _not_a_model_load, model_load_error
 
     actor_text = (
@@ -340,12 +352,7 @@ def test_a_model_that_will_not_load_ends_the_run_with_its_message(tmp_path, monk
         )
     assert sys.exc_info()[1] is None and _not_a_model_load(rec)
 
-    def offline(*_a, **_k):
-        raise died
-
-    monkeypatch.setattr(run_module, "run", offline)
-    res = runner.invoke(app, ["run", str(_manifest_config(tmp_path)), "--no-progress"])
-    assert res.exit_code == 1 and isinstance(res.exception, SystemExit), res.exception
+    res = _run_stopped_by(died, tmp_path, monkeypatch)
     assert f"a model stage could not start: {want}" in res.output and "Traceback" not in res.output
 
 
@@ -370,7 +377,6 @@ def test_a_task_s_os_error_ends_the_run_with_one_line(tmp_path, monkeypatch):
     line naming it, what to do, exit 1. A task's other errors (a bug) keep their traceback."""
     from ray.exceptions import RayTaskError, UserCodeException
 
-    from pipeline import runner as run_module
     from pipeline.cli import task_os_error
 
     text = (
@@ -388,11 +394,6 @@ def test_a_task_s_os_error_ends_the_run_with_one_line(tmp_path, monkeypatch):
     assert task_os_error(bug.as_instanceof_cause()) is None
     assert task_os_error(OSError(28, "No space left on device")) is None  # the driver's own: _Commands words it
 
-    def disk_full(*_a, **_k):
-        raise full
-
-    monkeypatch.setattr(run_module, "run", disk_full)
-    res = runner.invoke(app, ["run", str(_manifest_config(tmp_path)), "--no-progress"])
-    assert res.exit_code == 1 and isinstance(res.exception, SystemExit), res.exception
+    res = _run_stopped_by(full, tmp_path, monkeypatch)
     assert f"stopped: a task failed with {line}\n" in res.output and "Traceback" not in res.output
     assert "free space there, then rerun the same command to resume" in res.output
