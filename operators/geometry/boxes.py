@@ -73,8 +73,8 @@ The trimming matches a float64 implementation of the rule exactly, and sorts not
 order statistics it reads per axis (the two around each percentile, the median) come from a
 histogram selection, the percentiles are interpolated from them in float64 as np.percentile's
 'linear' method does, and the gaps are found by a walk over buckets half a gap wide (their float64
-differences are those of the sorted values' neighbours). Sorting cost 18-50 ns a value where
-NumPy's SIMD sort is off (AMD Zen 4: 3.4 of the 5.6 ms below), the selection ~3. The per-point work
+differences are those of the sorted values' neighbours). NumPy's sort ran at scalar speed on this
+project's AMD EPYC (Zen 4), 18-50 ns a value (3.4 of the 5.6 ms below); the selection ~3. The per-point work
 runs in numba kernels (compiled on first use, cached in __pycache__): about 3 ms of CPU on one
 core of an AMD EPYC (Zen 4) for the bench's lifted 640 × 480 scene: 45k object points in 3 objects
 (pipeline/bench.py, `3D boxes`; 5.6 ms with sorts, 2.3 ms with sorts on an AVX-512 Xeon).
@@ -645,26 +645,22 @@ def _order_stats(x, ranks):
     holds each rank; only the values of those bins are gathered, and each such set is resolved the
     same way, or sorted outright at _SMALL values or fewer. A set's min and max fall in its first and
     last bins, so every set is smaller than the one it came from. Three passes over x instead of a
-    sort: NumPy's sort runs 18-50 ns a value where its SIMD kernels are off (AMD Zen 4), this ~2-3."""
+    sort, ~3 ns a value: NumPy's sort ran at 18-50 ns a value on this project's AMD EPYC (Zen 4)."""
     k = ranks.shape[0]
     out = np.empty(k)
     todo = [(x, ranks.copy(), np.arange(k))]  # (values, ranks among them, where the answers go)
     while len(todo) > 0:
         v, r, at = todo.pop()
         n = v.shape[0]
-        if n <= _SMALL:
-            s = np.sort(v)
-            for j in range(r.shape[0]):
-                out[at[j]] = s[r[j]]
-            continue
         lo = hi = np.float64(v[0])
         finite = True
-        for i in range(n):
-            x = np.float64(v[i])
-            finite &= abs(x) < np.inf  # NaN fails too: it would have no bin
-            lo = min(lo, x)
-            hi = max(hi, x)
-        if not finite:  # np.sort orders NaN and ±inf as NumPy does
+        if n > _SMALL:
+            for i in range(n):
+                w = np.float64(v[i])
+                finite &= abs(w) < np.inf  # NaN fails too: it would have no bin
+                lo = min(lo, w)
+                hi = max(hi, w)
+        if n <= _SMALL or not finite:  # np.sort orders NaN and ±inf as NumPy does
             s = np.sort(v)
             for j in range(r.shape[0]):
                 out[at[j]] = s[r[j]]
