@@ -815,6 +815,22 @@ def missing_backend_packages(cfg: RunConfig) -> list[str]:
     return out
 
 
+def offline_hub_models(cfg: RunConfig) -> list[str]:
+    """The model stages that cannot load their hub model offline (backends.base.offline_hub_model),
+    one line each. Stages with a runtime_env are left out, as for missing packages."""
+    from operators.backends.base import MODEL_BACKENDS, offline_hub_model
+
+    out = []
+    for name in STAGE_ORDER:
+        stage = getattr(cfg.stages, name, None)
+        if stage is None or stage.runtime_env or stage.backend not in MODEL_BACKENDS.get(name, {}):
+            continue
+        why = offline_hub_model(name, _stage_spec(stage))
+        if why:
+            out.append(why)
+    return out
+
+
 def init_ray(cfg: RunConfig, address: str | None = None) -> None:
     import ray
 
@@ -981,6 +997,11 @@ def run(
     if missing:
         # Found by the actors, each start failed with a page of Ray tracebacks, 15-40 s in.
         raise ConfigError("a model stage's package is not installed here:\n  " + "\n  ".join(missing))
+    offline = offline_hub_models(cfg) if local else []  # a cluster's workers have caches of their own
+    if offline:
+        from operators.backends.base import BackendUnavailable
+
+        raise BackendUnavailable("; ".join(offline))
     plan = plan_input(cfg, retry_failed, force_config)
     cfg = plan.cfg  # as the rows: the workers get absolute paths only
     summary = plan.summary

@@ -121,6 +121,37 @@ def missing_packages(stage: str, spec: dict) -> list[str]:
     return out
 
 
+_TRUE = {"1", "ON", "YES", "TRUE"}  # huggingface_hub's reading of its boolean variables
+
+
+def offline_hub_model(stage: str, spec: dict) -> str | None:
+    """Why a stage cannot load its model here, when that is known before any actor starts: its backend
+    reads the Hugging Face hub (`READS_HF_HUB`), `model` is a hub id (org/name, not a local path),
+    HF_HUB_OFFLINE or TRANSFORMERS_OFFLINE is set, and the cache holds no snapshot of it. Else None.
+    Offline, each model actor failed to start with ~130 lines of Ray's logs before the same message."""
+    import os
+
+    model = spec.get("model")
+    if not getattr(backend_class(stage, spec.get("backend")), "READS_HF_HUB", False):
+        return None
+    if not isinstance(model, str) or "://" in model or model.count("/") != 1 or model.startswith(("/", ".", "~")):
+        return None
+    if os.path.exists(os.path.expanduser(model)):
+        return None
+    if not any(os.environ.get(v, "").upper() in _TRUE for v in ("HF_HUB_OFFLINE", "TRANSFORMERS_OFFLINE")):
+        return None
+    from huggingface_hub import constants
+
+    snapshots = os.path.join(constants.HF_HUB_CACHE, "models--" + model.replace("/", "--"), "snapshots")
+    if os.path.isdir(snapshots) and os.listdir(snapshots):
+        return None
+    return (
+        f"{stage}: cannot load {spec.get('backend')} model {model!r} (offline: HF_HUB_OFFLINE is set and the "
+        f"Hugging Face cache {constants.HF_HUB_CACHE} holds no snapshot of it); download it first "
+        f"(`hf download {model}`) or point `model` at a saved checkpoint folder"
+    )
+
+
 def load_backend(stage: str, spec: dict) -> Backend:
     """Build the model backend named by spec["backend"] for `stage`."""
     return backend_class(stage, spec.get("backend"))(dict(spec, stage=stage))

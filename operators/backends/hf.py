@@ -129,6 +129,7 @@ class HfDepthBackend:
 
     # The packages __init__ imports (module, install hint), looked up before a local run starts.
     REQUIRES = (("torch", HINT), ("transformers", HINT))
+    READS_HF_HUB = True  # a `model` that is a hub id loads through the Hugging Face cache
     # The `options:` names read below; config load rejects any other key.
     OPTIONS = frozenset({"device", "dtype", "input_size"})
 

@@ -77,6 +77,7 @@ class MoGeBackend:
 
     # The packages __init__ imports (module, install hint), looked up before a local run starts.
     REQUIRES = (("torch", "pip install torch"), ("moge", HINT))
+    READS_HF_HUB = True  # a `model` that is a hub id loads through the Hugging Face cache
     # The `options:` names read below; config load rejects any other key.
     OPTIONS = frozenset({"version", "device", "dtype", "num_tokens", "resolution_level", "use_known_fov"})
 

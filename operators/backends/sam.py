@@ -72,6 +72,7 @@ class SamBackend:
 
     # The packages __init__ imports (module, install hint), looked up before a local run starts.
     REQUIRES = (("torch", _HINT), ("transformers", _HINT))
+    READS_HF_HUB = True  # a `model` that is a hub id loads through the Hugging Face cache
     # The `options:` names read below; config load rejects any other key.
     OPTIONS = frozenset({"revision", "device", "dtype", "max_boxes_per_call", "images_per_call", "mask_threshold"})
 

@@ -89,3 +89,68 @@ def test_the_command_says_it_in_one_line_at_once(tmp_path):
     assert res.returncode == 2, res.stderr
     assert "geocalib is not installed" in res.stderr and "Traceback" not in res.stderr
     assert time.monotonic() - t < 60  # no Ray started
+
+
+def _hub_config(tmp_path, model: str, **stage):
+    from pipeline.config import RunConfig
+
+    (tmp_path / "imgs").mkdir(exist_ok=True)
+    return RunConfig.model_validate(
+        {
+            "source": {"type": "folder", "path": str(tmp_path / "imgs")},
+            "stages": {
+                "intrinsics": {"backend": "default_fov"},
+                "metric_depth": {"backend": "hf", "model": model, **stage},
+            },
+            "output": str(tmp_path / "out"),
+        }
+    )
+
+
+def test_an_offline_run_whose_hub_model_is_not_cached_stops_before_ray(tmp_path, monkeypatch):
+    """HF_HUB_OFFLINE=1 (usual on cluster nodes) and a hub id the cache lacks: every model actor failed
+    to start, ~130 lines of Ray's logs before the one line that says so (QA). Now refused before Ray
+    starts, with the same message; a cached snapshot, a local folder or an online run pass."""
+    import subprocess
+    import sys
+    import time
+
+    import yaml
+
+    from pipeline import runner
+
+    model = "depth-anything/Depth-Anything-V2-Metric-Indoor-Small-hf"
+    monkeypatch.setenv("HF_HUB_CACHE", str(tmp_path / "hub"))
+    monkeypatch.setattr("huggingface_hub.constants.HF_HUB_CACHE", str(tmp_path / "hub"))
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    cfg = _hub_config(tmp_path, model)
+    (why,) = runner.offline_hub_models(cfg)
+    assert why.startswith(f"metric_depth: cannot load hf model {model!r} (offline: HF_HUB_OFFLINE is set")
+    assert f"`hf download {model}`" in why
+    assert runner.offline_hub_models(_hub_config(tmp_path, model, runtime_env={"pip": ["x"]})) == []
+    (tmp_path / "d").mkdir()
+    monkeypatch.chdir(tmp_path)
+    assert runner.offline_hub_models(_hub_config(tmp_path, "./d")) == []  # a local folder
+    monkeypatch.setenv("HF_HUB_OFFLINE", "0")
+    assert runner.offline_hub_models(cfg) == []  # online: the actor downloads it
+    monkeypatch.setenv("TRANSFORMERS_OFFLINE", "yes")
+    assert len(runner.offline_hub_models(cfg)) == 1
+    (tmp_path / "hub" / ("models--" + model.replace("/", "--")) / "snapshots" / "abc123").mkdir(parents=True)
+    assert runner.offline_hub_models(cfg) == []  # cached
+
+    (tmp_path / "hub2").mkdir()
+    (tmp_path / "run.yaml").write_text(yaml.safe_dump(cfg.model_dump(mode="json")))
+    env = {k: v for k, v in __import__("os").environ.items() if k not in ("RAY_ADDRESS", "TRANSFORMERS_OFFLINE")}
+    env.update(HF_HUB_OFFLINE="1", HF_HUB_CACHE=str(tmp_path / "hub2"))
+    t = time.monotonic()
+    res = subprocess.run(
+        [sys.executable, "-m", "pipeline", "run", str(tmp_path / "run.yaml"), "--no-progress"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env=env,
+    )
+    assert res.returncode == 1, res.stderr
+    assert res.stderr.startswith(f"a model stage could not start: metric_depth: cannot load hf model {model!r}")
+    assert "Traceback" not in res.stderr and len(res.stderr.splitlines()) == 2, res.stderr
+    assert time.monotonic() - t < 60 and not (tmp_path / "out").exists()  # no Ray started, nothing written
