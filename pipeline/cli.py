@@ -812,11 +812,15 @@ def _check_kernels() -> int:
     t = time.perf_counter()
     try:
         from operators.geometry import kernels
-        from operators.geometry.lift import lift_depth
-        from operators.geometry.synthetic import make_scene
+        from operators.stages.lift import LiftStage
+        from pipeline.bench import lift_batch, lift_scene
 
-        s = make_scene(seed=0, width=32, height=24, n_objects=1)
-        lift_depth(s.rgb, s.depth_m, s.valid, s.K, s.g_cam)
+        # The bench's scene through the stage, with masks and with boxes only: every kernel a run
+        # calls, with a run's argument types (the 3D boxes' alone took ~16 s to compile).
+        s = lift_scene()
+        stage = LiftStage(categories=s.categories)
+        for anns in (s.coco_annotations(), s.coco_annotations(boxes_only=True)):
+            stage.lift_row(lift_batch(s, anns), 0)
         cache = kernels.lift_points._cache._cache_path
     except Exception as e:  # noqa: BLE001 - doctor reports any failure verbatim
         typer.secho(f"{'lifting kernels':>24}: FAILED ({type(e).__name__}: {str(e)[:120]})", fg="red")

@@ -638,78 +638,72 @@ _BINS = 4096  # the most bins of _order_stats' value histogram
 
 @_jit
 def _order_stats(x, ranks):
-    """np.sort(x)[ranks] as float64 (x (n,), ranks (k,) ascending in [0, n)), without sorting x.
+    """np.sort(x)[ranks] as float64 (x (n,), ranks (k,) in [0, n), any order), without sorting x.
 
-    A histogram of n/4 equal bins (64 to _BINS) over [min, max] (the bin index is a monotone function of the
-    value, so every value of a bin lies between those of the bins before and after it) tells which bin
-    holds each rank; only the values of those bins are gathered, and each such set is resolved the
-    same way, or sorted outright at _SMALL values or fewer. A set's min and max fall in its first and
-    last bins, so every set is smaller than the one it came from. Three passes over x instead of a
-    sort, ~3 ns a value: NumPy's sort ran at 18-50 ns a value on this project's AMD EPYC (Zen 4)."""
+    A histogram of about n/4 equal bins (64 to _BINS) over [min, max] (the bin index is a monotone
+    function of the value, so every value of a bin lies between those of the bins before and after
+    it) tells which bin holds each rank; only the values of those bins are gathered and sorted (a
+    few, a few hundred at most unless the values crowd into one bin, which one far stray can make
+    them do: then that bin's sort is still smaller than the whole). Two passes over x: NumPy's sort
+    ran at 18-50 ns a value on this project's AMD EPYC (Zen 4), this ~3. Values of _SMALL or fewer,
+    or with a NaN or ±inf (which have no bin), are sorted outright."""
+    n = x.shape[0]
     k = ranks.shape[0]
     out = np.empty(k)
-    todo = [(x, ranks.copy(), np.arange(k))]  # (values, ranks among them, where the answers go)
-    while len(todo) > 0:
-        v, r, at = todo.pop()
-        n = v.shape[0]
-        lo = hi = np.float64(v[0])
-        finite = True
-        if n > _SMALL:
-            for i in range(n):
-                w = np.float64(v[i])
-                finite &= abs(w) < np.inf  # NaN fails too: it would have no bin
-                lo = min(lo, w)
-                hi = max(hi, w)
-        if n <= _SMALL or not finite:  # np.sort orders NaN and ±inf as NumPy does
-            s = np.sort(v)
-            for j in range(r.shape[0]):
-                out[at[j]] = s[r[j]]
-            continue
-        if lo == hi:
-            for j in range(r.shape[0]):
-                out[at[j]] = lo
-            continue
-        nb = min(_BINS, max(64, n // 4))  # about four values a bin: the tables cost no more than the data
-        scale = nb / (hi - lo)
-        before = np.zeros(nb + 1, np.int64)  # before[b]: the values in the bins before b
+    lo = hi = np.float64(x[0])
+    finite = True
+    if n > _SMALL:
         for i in range(n):
-            before[min(int((np.float64(v[i]) - lo) * scale), nb - 1) + 1] += 1
-        for b in range(nb):
-            before[b + 1] += before[b]
-        bin_of = np.empty(r.shape[0], np.int64)
-        slot = np.full(nb, -1, np.int64)
-        n_slots = 0
-        b = 0
-        for j in range(r.shape[0]):
-            while before[b + 1] <= r[j]:
-                b += 1
-            bin_of[j] = b
-            if slot[b] < 0:
-                slot[b] = n_slots
-                n_slots += 1
-        # The values of the needed bins, gathered in one pass, each bin's run contiguous.
-        start = np.zeros(n_slots + 1, np.int64)
-        for b in range(nb):
-            if slot[b] >= 0:
-                start[slot[b] + 1] = before[b + 1] - before[b]
-        for q in range(n_slots):
-            start[q + 1] += start[q]
-        buf = np.empty(start[n_slots], v.dtype)
-        fill = start[:n_slots].copy()
-        for i in range(n):
-            q = slot[min(int((np.float64(v[i]) - lo) * scale), nb - 1)]
-            if q >= 0:
-                buf[fill[q]] = v[i]
-                fill[q] += 1
-        j = 0
-        while j < r.shape[0]:
-            b = bin_of[j]
-            e = j
-            while e < r.shape[0] and bin_of[e] == b:
-                e += 1
-            q = slot[b]
-            todo.append((buf[start[q] : start[q + 1]], r[j:e] - before[b], at[j:e].copy()))
-            j = e
+            w = np.float64(x[i])
+            finite &= abs(w) < np.inf  # NaN fails too
+            lo = min(lo, w)
+            hi = max(hi, w)
+    if n <= _SMALL or not finite:  # np.sort orders NaN and ±inf as NumPy does
+        s = np.sort(x)
+        for j in range(k):
+            out[j] = s[ranks[j]]
+        return out
+    if lo == hi:
+        out[:] = lo
+        return out
+    order = np.argsort(ranks)
+    nb = min(_BINS, max(64, n // 4))  # about four values a bin: the tables cost no more than the data
+    scale = nb / (hi - lo)
+    before = np.zeros(nb + 1, np.int64)  # before[b]: the values in the bins before b
+    for i in range(n):
+        before[min(int((np.float64(x[i]) - lo) * scale), nb - 1) + 1] += 1
+    for b in range(nb):
+        before[b + 1] += before[b]
+    bin_of = np.empty(k, np.int64)
+    slot = np.full(nb, -1, np.int64)
+    n_slots = 0
+    b = 0
+    for j in order:  # ascending ranks: the bins in order
+        while before[b + 1] <= ranks[j]:
+            b += 1
+        bin_of[j] = b
+        if slot[b] < 0:
+            slot[b] = n_slots
+            n_slots += 1
+    # The values of the needed bins, gathered in one pass, each bin's run contiguous.
+    start = np.zeros(n_slots + 1, np.int64)
+    for b in range(nb):
+        if slot[b] >= 0:
+            start[slot[b] + 1] = before[b + 1] - before[b]
+    for q in range(n_slots):
+        start[q + 1] += start[q]
+    buf = np.empty(start[n_slots], x.dtype)
+    fill = start[:n_slots].copy()
+    for i in range(n):
+        q = slot[min(int((np.float64(x[i]) - lo) * scale), nb - 1)]
+        if q >= 0:
+            buf[fill[q]] = x[i]
+            fill[q] += 1
+    for q in range(n_slots):
+        buf[start[q] : start[q + 1]].sort()
+    for j in range(k):
+        b = bin_of[j]
+        out[j] = buf[start[slot[b]] + ranks[j] - before[b]]
     return out
 
 
@@ -743,13 +737,8 @@ def _core_and_median(x, lo_pct, hi_pct):
     n = x.shape[0]
     i_lo, i_lo1 = _percentile_ranks(n, lo_pct)
     i_hi, i_hi1 = _percentile_ranks(n, hi_pct)
-    m = n // 2
-    ranks = np.array(sorted({i_lo, i_lo1, i_hi, i_hi1, m}), np.int64)
-    vals = _order_stats(x, ranks)
-    at = {}
-    for j in range(ranks.shape[0]):
-        at[ranks[j]] = vals[j]
-    return _percentile_of(at[i_lo], at[i_lo1], n, lo_pct), _percentile_of(at[i_hi], at[i_hi1], n, hi_pct), at[m]
+    v = _order_stats(x, np.array([i_lo, i_lo1, i_hi, i_hi1, n // 2], np.int64))
+    return _percentile_of(v[0], v[1], n, lo_pct), _percentile_of(v[2], v[3], n, hi_pct), v[4]
 
 
 @_jit

@@ -544,9 +544,9 @@ def test_tiny_and_degenerate_objects_get_boxes():
 
 
 def test_order_stats_are_the_sorted_values_at_those_ranks():
-    """_order_stats (histogram selection, no sort) against np.sort: ties, float32/64, and values so
-    concentrated (a few far outliers) that the rank's bin holds nearly all of them, which resolves
-    through further histogram levels before the final sort."""
+    """_order_stats (histogram selection, no sort) against np.sort: ties, float32/64, ranks in any
+    order and repeated, and values so concentrated (a few far outliers) that the rank's bin holds
+    nearly all of them (that bin's sort then does the work)."""
     from operators.geometry.boxes import _order_stats
 
     rng = np.random.default_rng(RNG_SEED)
@@ -558,7 +558,7 @@ def test_order_stats_are_the_sorted_values_at_those_ranks():
         if trial % 3 == 1:
             x = np.round(x, 1)  # long runs of equal values
         x = x.astype(np.float32 if trial % 2 else np.float64)
-        ranks = np.unique(rng.integers(0, n, int(rng.integers(1, 6))))
+        ranks = rng.integers(0, n, int(rng.integers(1, 6)))
         np.testing.assert_array_equal(_order_stats(x, ranks), np.sort(x)[ranks].astype(np.float64))
 
 
