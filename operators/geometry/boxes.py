@@ -644,7 +644,7 @@ def _order_stats(x, ranks):
     function of the value, so every value of a bin lies between those of the bins before and after
     it) tells which bin holds each rank; only the values of those bins are gathered and sorted (a
     few, a few hundred at most unless the values crowd into one bin, which one far stray can make
-    them do: then that bin's sort is still smaller than the whole). Two passes over x: NumPy's sort
+    them do: then that bin's sort is still smaller than the whole). Three passes over x: NumPy's sort
     ran at 18-50 ns a value on this project's AMD EPYC (Zen 4), this ~3. Values of _SMALL or fewer,
     or with a NaN or ±inf (which have no bin), are sorted outright."""
     n = x.shape[0]
