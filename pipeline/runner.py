@@ -36,6 +36,7 @@ from pipeline.config import (
     ManifestSource,
     RunConfig,
     Source,
+    StageConfig,
     column_problems,
     config_differences,
     config_hash,
@@ -804,31 +805,34 @@ def _read_shards(batch: dict, storage_options: dict) -> pa.Table:
 def missing_backend_packages(cfg: RunConfig) -> list[str]:
     """The model stages whose packages this Python lacks (backends.base.missing_packages), one line
     each. Stages with a runtime_env are left out: their workers install their own."""
-    from operators.backends.base import MODEL_BACKENDS, missing_packages
+    from operators.backends.base import missing_packages
+
+    out = []
+    for name, stage in _local_model_stages(cfg):
+        out += [f"stages.{name} (backend {stage.backend}): {m}" for m in missing_packages(name, _stage_spec(stage))]
+    return out
+
+
+def _local_model_stages(cfg: RunConfig) -> list[tuple[str, StageConfig]]:
+    """(name, config) of the model stages whose workers use the driver's environment (no runtime_env):
+    what this Python lacks, they lack too."""
+    from operators.backends.base import MODEL_BACKENDS
 
     out = []
     for name in STAGE_ORDER:
         stage = getattr(cfg.stages, name, None)
-        if stage is None or stage.runtime_env or stage.backend not in MODEL_BACKENDS.get(name, {}):
-            continue
-        out += [f"stages.{name} (backend {stage.backend}): {m}" for m in missing_packages(name, _stage_spec(stage))]
+        if stage is not None and not stage.runtime_env and stage.backend in MODEL_BACKENDS.get(name, {}):
+            out.append((name, stage))
     return out
 
 
 def offline_hub_models(cfg: RunConfig) -> list[str]:
     """The model stages that cannot load their hub model offline (backends.base.offline_hub_model),
     one line each. Stages with a runtime_env are left out, as for missing packages."""
-    from operators.backends.base import MODEL_BACKENDS, offline_hub_model
+    from operators.backends.base import offline_hub_model
 
-    out = []
-    for name in STAGE_ORDER:
-        stage = getattr(cfg.stages, name, None)
-        if stage is None or stage.runtime_env or stage.backend not in MODEL_BACKENDS.get(name, {}):
-            continue
-        why = offline_hub_model(name, _stage_spec(stage))
-        if why:
-            out.append(why)
-    return out
+    found = (offline_hub_model(name, _stage_spec(stage)) for name, stage in _local_model_stages(cfg))
+    return [why for why in found if why]
 
 
 def init_ray(cfg: RunConfig, address: str | None = None) -> None:

@@ -563,6 +563,30 @@ class Trim:
 
 
 @_jit
+def _percentile_of(a, b, n, pct):
+    """The percentile of a sorted s from the two order statistics it reads, a = s[i], b = s[i + 1]
+    (float64; i, i + 1 from _percentile_ranks): np.percentile's 'linear' arithmetic."""
+    vi = (n - 1) * (pct / 100.0)
+    if vi >= n - 1:
+        return a
+    t = vi - int(np.floor(vi))
+    d = b - a
+    if t >= 0.5:
+        return b - d * (1.0 - t)
+    return a + d * t
+
+
+@_jit
+def _percentile_ranks(n, pct):
+    """The two sorted positions (i, i + 1, clipped to n − 1) that sorted_percentile(·, pct) reads."""
+    vi = (n - 1) * (pct / 100.0)
+    if vi >= n - 1:
+        return n - 1, n - 1
+    i = int(np.floor(vi))
+    return i, i + 1
+
+
+@_jit
 def sorted_percentile(values, pct):
     """Percentile pct ∈ [0, 100] of a sorted, non-empty 1-D array, as float64.
 
@@ -570,17 +594,8 @@ def sorted_percentile(values, pct):
     bit: the same virtual index (n − 1)·pct/100, weight and two-sided interpolation arithmetic.
     """
     n = values.shape[0]
-    vi = (n - 1) * (pct / 100.0)
-    if vi >= n - 1:
-        return np.float64(values[n - 1])
-    i = int(np.floor(vi))
-    t = vi - i
-    a = np.float64(values[i])
-    b = np.float64(values[i + 1])
-    d = b - a
-    if t >= 0.5:
-        return b - d * (1.0 - t)
-    return a + d * t
+    i, j = _percentile_ranks(n, pct)
+    return _percentile_of(np.float64(values[i]), np.float64(values[j]), n, pct)
 
 
 @_jit
@@ -705,29 +720,6 @@ def _order_stats(x, ranks):
         b = bin_of[j]
         out[j] = buf[start[slot[b]] + ranks[j] - before[b]]
     return out
-
-
-@_jit
-def _percentile_of(a, b, n, pct):
-    """sorted_percentile from the two order statistics it reads: a = s[i], b = s[i + 1] (float64)."""
-    vi = (n - 1) * (pct / 100.0)
-    if vi >= n - 1:
-        return a
-    t = vi - int(np.floor(vi))
-    d = b - a
-    if t >= 0.5:
-        return b - d * (1.0 - t)
-    return a + d * t
-
-
-@_jit
-def _percentile_ranks(n, pct):
-    """The two sorted positions (i, i + 1, clipped to n − 1) that sorted_percentile(·, pct) reads."""
-    vi = (n - 1) * (pct / 100.0)
-    if vi >= n - 1:
-        return n - 1, n - 1
-    i = int(np.floor(vi))
-    return i, i + 1
 
 
 @_jit

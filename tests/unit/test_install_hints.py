@@ -67,28 +67,38 @@ def test_a_local_run_whose_model_package_is_missing_stops_before_ray_with_the_hi
 
 def test_the_command_says_it_in_one_line_at_once(tmp_path):
     import importlib.util
+
+    import pytest
+
+    if importlib.util.find_spec("geocalib") is not None:
+        pytest.skip("GeoCalib is installed here")
+    res, seconds = _lift3d_run(_geocalib_config(tmp_path), tmp_path)
+    assert res.returncode == 2, res.stderr
+    assert "geocalib is not installed" in res.stderr and "Traceback" not in res.stderr
+    assert seconds < 60  # no Ray started
+
+
+def _lift3d_run(cfg, tmp_path, **env):
+    """(result, seconds) of `lift3d run` of cfg in a fresh process with env added (RAY_ADDRESS and
+    TRANSFORMERS_OFFLINE dropped: a local run, online unless env says otherwise)."""
+    import os
     import subprocess
     import sys
     import time
 
-    import pytest
     import yaml
 
-    if importlib.util.find_spec("geocalib") is not None:
-        pytest.skip("GeoCalib is installed here")
-    cfg = _geocalib_config(tmp_path).model_dump(mode="json")
-    (tmp_path / "run.yaml").write_text(yaml.safe_dump(cfg))
+    (tmp_path / "run.yaml").write_text(yaml.safe_dump(cfg.model_dump(mode="json")))
+    environ = {k: v for k, v in os.environ.items() if k not in ("RAY_ADDRESS", "TRANSFORMERS_OFFLINE")}
     t = time.monotonic()
     res = subprocess.run(
         [sys.executable, "-m", "pipeline", "run", str(tmp_path / "run.yaml"), "--no-progress"],
         capture_output=True,
         text=True,
         timeout=120,
-        env={k: v for k, v in __import__("os").environ.items() if k != "RAY_ADDRESS"},
+        env={**environ, **env},
     )
-    assert res.returncode == 2, res.stderr
-    assert "geocalib is not installed" in res.stderr and "Traceback" not in res.stderr
-    assert time.monotonic() - t < 60  # no Ray started
+    return res, time.monotonic() - t
 
 
 def _hub_config(tmp_path, model: str, **stage):
@@ -111,11 +121,6 @@ def test_an_offline_run_whose_hub_model_is_not_cached_stops_before_ray(tmp_path,
     """HF_HUB_OFFLINE=1 (usual on cluster nodes) and a hub id the cache lacks: every model actor failed
     to start, ~130 lines of Ray's logs before the one line that says so (QA). Now refused before Ray
     starts, with the same message; a cached snapshot, a local folder or an online run pass."""
-    import subprocess
-    import sys
-    import time
-
-    import yaml
 
     from pipeline import runner
 
@@ -139,18 +144,8 @@ def test_an_offline_run_whose_hub_model_is_not_cached_stops_before_ray(tmp_path,
     assert runner.offline_hub_models(cfg) == []  # cached
 
     (tmp_path / "hub2").mkdir()
-    (tmp_path / "run.yaml").write_text(yaml.safe_dump(cfg.model_dump(mode="json")))
-    env = {k: v for k, v in __import__("os").environ.items() if k not in ("RAY_ADDRESS", "TRANSFORMERS_OFFLINE")}
-    env.update(HF_HUB_OFFLINE="1", HF_HUB_CACHE=str(tmp_path / "hub2"))
-    t = time.monotonic()
-    res = subprocess.run(
-        [sys.executable, "-m", "pipeline", "run", str(tmp_path / "run.yaml"), "--no-progress"],
-        capture_output=True,
-        text=True,
-        timeout=120,
-        env=env,
-    )
+    res, seconds = _lift3d_run(cfg, tmp_path, HF_HUB_OFFLINE="1", HF_HUB_CACHE=str(tmp_path / "hub2"))
     assert res.returncode == 1, res.stderr
     assert res.stderr.startswith(f"a model stage could not start: metric_depth: cannot load hf model {model!r}")
     assert "Traceback" not in res.stderr and len(res.stderr.splitlines()) == 2, res.stderr
-    assert time.monotonic() - t < 60 and not (tmp_path / "out").exists()  # no Ray started, nothing written
+    assert seconds < 60 and not (tmp_path / "out").exists()  # no Ray started, nothing written
