@@ -17,6 +17,7 @@ import threading
 import time
 from collections import Counter
 from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -358,6 +359,15 @@ class _Chain:
         return batch
 
 
+WRITE_BEHIND_MAX_BYTES = 64 << 20
+"""A scene of up to this many bytes of arrays (about 2 MP of image) is written while the next image is
+lifted; a larger one before, so a write task never holds two large scenes (16 MP: ~560 MB each)."""
+
+
+def _scene_nbytes(scene: dict) -> int:
+    return sum(v.nbytes for v in scene.values() if isinstance(v, np.ndarray))
+
+
 def _lift_write(
     batch: dict,
     output: str,
@@ -389,23 +399,47 @@ def _lift_write(
     kwargs["filters"] = FilterConfig(**kwargs.pop("filters"))
     stage = LiftStage(**kwargs)
     records, index_rows = [], []
-    for i, scene, err in stage.scenes(batch):
-        att = int(attempts.get(ids[i], 0)) + 1
-        if scene is not None and config_hash:
-            scene["camera"]["config_hash"] = config_hash
-            scene["camera"]["outputs_rev"] = OUTPUTS_REV
-            scene["summary"]["config_hash"] = config_hash
-        if scene is not None:
-            try:
-                index_rows.append(write_scene(root, scene))
-            except (ValueError, OSError) as e:
-                if transient_store_error(e):  # the store stayed away past ray.storage_retry_s: the run ends
-                    raise
-                if _out_of_space(e):
-                    raise OutputFull.of(e, root, f"the scene of {ids[i]!r}") from e
-                scene, err = None, unexpected_reason("write", e)
-        status = "ok" if scene is not None else "failed"
+
+    def record(i: int, att: int, err: str) -> None:
+        status = "failed" if err else "ok"
         records.append({"image_id": ids[i], "status": status, "reason": clean_reason(err) or None, "attempts": att})
+
+    def settle(i: int, att: int, written: Future) -> None:
+        try:
+            index_rows.append(written.result())
+        except (ValueError, OSError) as e:
+            if transient_store_error(e):  # the store stayed away past ray.storage_retry_s: the run ends
+                raise
+            if _out_of_space(e):
+                raise OutputFull.of(e, root, f"the scene of {ids[i]!r}") from e
+            record(i, att, unexpected_reason("write", e))
+            return
+        record(i, att, "")
+
+    # Each scene is written (its files fsync'd: ~10 ms of waiting for a 640×480 scene on a local disk,
+    # round trips on an object store) in a background thread while the next image is lifted; at most
+    # one write is in flight, and a scene above WRITE_BEHIND_MAX_BYTES is written before the next lift.
+    with ThreadPoolExecutor(1, thread_name_prefix="lift3d-write") as writer:
+        pending: tuple | None = None  # (row index, attempt, Future) of the scene being written
+        for i, scene, err in stage.scenes(batch):
+            att = int(attempts.get(ids[i], 0)) + 1
+            if pending is not None:
+                settle(*pending)
+                pending = None
+            if scene is None:
+                record(i, att, err)
+                continue
+            if config_hash:
+                scene["camera"]["config_hash"] = config_hash
+                scene["camera"]["outputs_rev"] = OUTPUTS_REV
+                scene["summary"]["config_hash"] = config_hash
+            pending = (i, att, writer.submit(write_scene, root, scene))
+            if _scene_nbytes(scene) > WRITE_BEHIND_MAX_BYTES:
+                settle(*pending)
+                pending = None
+            del scene  # the writer holds it until written
+        if pending is not None:
+            settle(*pending)
     try:
         if index_rows:
             write_index_part(root, index_rows, key)
