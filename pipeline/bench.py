@@ -758,6 +758,13 @@ def part_e2e_seq(work: Path, q: dict) -> dict:
     """The Ray job's own batch functions (recorded from runner.build_dataset), called one block after
     another in this one process."""
     threads = limit_threads() if os.environ.get("OMP_NUM_THREADS") == "1" else "library defaults"
+    if os.environ.get("OMP_NUM_THREADS") == "1" and hasattr(os, "sched_setaffinity"):
+        # One core: the scene writes run in a thread beside the lift (runner._lift_write), which on a
+        # free second core made "one sequential loop" use ~1.1 cores. A copy runs on a core of its own.
+        cores = sorted(os.sched_getaffinity(0))
+        core = cores[(q.get("copy") or 0) % len(cores)]
+        os.sched_setaffinity(0, {core})
+        threads += f", pinned to core {core}"
     import numpy as np
 
     from pipeline import runner
