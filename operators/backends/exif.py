@@ -1,7 +1,9 @@
 """EXIF intrinsics backend: reads the tags of an encoded image with Pillow and hands them to
 `operators.geometry.exif.intrinsics_from_exif`.
 
-Only the header is parsed (Pillow opens lazily), so this is cheap enough to run on every image.
+For a JPEG, WebP or TIFF only the header is parsed (Pillow opens lazily). A PNG may keep its eXIf
+chunk after the pixels, and Pillow decodes the whole image to look for it: give `exif_tags` an image
+already loaded where the pixels are wanted anyway (the decode stage does).
 """
 
 from __future__ import annotations
@@ -48,7 +50,9 @@ def _open(data: bytes) -> Image.Image:
         raise ExifReadError(f"not a readable image: {exc}") from exc
 
 
-def _tags_of(img: Image.Image) -> dict[str, float | int]:
+def exif_tags(img: Image.Image) -> dict[str, float | int]:
+    """`read_exif_tags` of an opened Pillow image (a PNG not yet loaded is decoded to find its eXIf
+    chunk; after `img.load()` nothing is decoded again)."""
     try:
         exif = img.getexif()
         ifd0 = dict(exif.items())
@@ -77,7 +81,7 @@ def read_exif_tags(data: bytes) -> dict[str, float | int]:
     Raises ExifReadError when the bytes are not an image or the EXIF block is corrupt.
     """
     with _open(data) as img:
-        return _tags_of(img)
+        return exif_tags(img)
 
 
 def exif_intrinsics(data: bytes, image_wh: Sequence[int] | None = None, **limits: float) -> ExifIntrinsics:
@@ -93,7 +97,7 @@ def exif_intrinsics(data: bytes, image_wh: Sequence[int] | None = None, **limits
     with _open(data) as img:
         stored_wh = img.size
         try:
-            tags = _tags_of(img)
+            tags = exif_tags(img)
         except ExifReadError as exc:
             wh = tuple(image_wh) if image_wh is not None else stored_wh
             _, R, oriented_wh = orientation_transform(1, wh)

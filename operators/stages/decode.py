@@ -27,7 +27,7 @@ def decode_image(data: bytes, max_pixels: int = DEFAULT_MAX_PIXELS) -> tuple[np.
     if not data:
         raise RowError("empty file (0 bytes)")
     try:
-        from operators.backends.exif import read_exif_tags
+        from operators.backends.exif import exif_tags
         from operators.geometry.exif import exif_orientation
 
         with _own_pixel_limit():  # Pillow checks the size when it opens a file, TIFF again when it loads
@@ -35,8 +35,10 @@ def decode_image(data: bytes, max_pixels: int = DEFAULT_MAX_PIXELS) -> tuple[np.
             w, h = im.size  # from the header: nothing is decoded yet
             if w * h > max_pixels:
                 raise RowError(f"image is {w}x{h} = {w * h} pixels, over the limit of {max_pixels}")
-            tags = read_exif_tags(data)
             im.load()
+            # After load: a PNG's tags may follow its pixels, and Pillow decoded the whole image a
+            # second time to find them when asked first (a third of a 640x480 PNG's decode time).
+            tags = exif_tags(im)
         # 1 unless 1..8, as the intrinsics read it, and as exif_transpose (which turns only for
         # 2..8) applies it: a rational 0/0 (NaN) or 13/2 failed the image or was taken for 6.
         orientation = exif_orientation(tags)

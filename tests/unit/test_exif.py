@@ -429,3 +429,41 @@ def test_orientation_comes_from_ifd0_the_one_the_image_is_turned_by():
     assert read_exif_tags(both)["Orientation"] == 6
     rgb, orientation, _ = decode_image(both)
     assert orientation == 6 and rgb.shape[:2] == (40, 20)  # turned, as the tag says
+
+
+def _png_chunks(data: bytes) -> list[tuple[bytes, bytes]]:
+    """(type, whole chunk bytes) of a PNG, in file order."""
+    import struct
+
+    out, pos = [], 8
+    while pos < len(data):
+        (length,) = struct.unpack(">I", data[pos : pos + 4])
+        out.append((data[pos + 4 : pos + 8], data[pos : pos + 12 + length]))
+        pos += 12 + length
+    return out
+
+
+@pytest.mark.parametrize("where", ["before the pixels", "after the pixels"])
+def test_png_exif_is_read_once_the_pixels_are_decoded_before_or_after_its_chunk(where):
+    """decode_image reads a PNG's tags after decoding it (asked first, Pillow decoded the whole image
+    a second time to look for an eXIf chunk after IDAT); one there is still found, and applied."""
+    from operators.stages.decode import decode_image
+
+    pixels = np.random.default_rng(7).integers(0, 255, size=(20, 40, 3), dtype=np.uint8)
+    ex = Image.Exif()
+    ex[ORI] = 6
+    ex.get_ifd(0x8769)[0x920A] = IFDRational(28, 1)  # FocalLength
+    buf = io.BytesIO()
+    Image.fromarray(pixels).save(buf, "PNG", exif=ex)
+    chunks = _png_chunks(buf.getvalue())
+    kinds = [k for k, _ in chunks]
+    assert b"eXIf" in kinds and kinds[-1] == b"IEND"
+    if where == "after the pixels":
+        exif_chunk = next(c for k, c in chunks if k == b"eXIf")
+        chunks = [(k, c) for k, c in chunks if k != b"eXIf"]
+        chunks.insert(len(chunks) - 1, (b"eXIf", exif_chunk))
+        assert [k for k, _ in chunks].index(b"eXIf") > [k for k, _ in chunks].index(b"IDAT")
+    data = buf.getvalue()[:8] + b"".join(c for _, c in chunks)
+    rgb, orientation, tags = decode_image(data)
+    assert orientation == 6 and tags["FocalLength"] == 28.0 and tags == read_exif_tags(data)
+    assert np.array_equal(rgb, np.rot90(pixels, -1))  # 6: turned 90° clockwise to be upright
