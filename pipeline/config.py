@@ -325,7 +325,9 @@ class RayConfig(_Strict):
         ge=1,
         description=(
             "Images per read block / write task. A task holds its block's decoded images and depth maps "
-            "(~13 bytes per pixel each; ~200 MiB for a 16 MP photo): lower it for multi-megapixel images."
+            "(~13 bytes per pixel each; ~200 MiB for a 16 MP photo): lower it for multi-megapixel images. "
+            "Larger blocks amortise Ray Data's 0.1-0.2 s between two tasks on a CPU: 32 raised the steady "
+            "rate ~25 % over 16 on 640x480 images on 2 cores (docs/benchmarks.md)."
         ),
     )
 
