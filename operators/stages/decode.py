@@ -37,7 +37,7 @@ def decode_image(data: bytes, max_pixels: int = DEFAULT_MAX_PIXELS) -> tuple[np.
                 raise RowError(f"image is {w}x{h} = {w * h} pixels, over the limit of {max_pixels}")
             im.load()
             # After load: a PNG's tags may follow its pixels, and Pillow decoded the whole image a
-            # second time to find them when asked first (a third of a 640x480 PNG's decode time).
+            # second time to find them when asked first (two fifths of a 640x480 PNG's decode time).
             tags = exif_tags(im)
         # 1 unless 1..8, as the intrinsics read it, and as exif_transpose (which turns only for
         # 2..8) applies it: a rational 0/0 (NaN) or 13/2 failed the image or was taken for 6.
