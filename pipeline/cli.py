@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
@@ -13,6 +14,7 @@ from pathlib import Path
 
 import typer
 
+from pipeline import interrupts
 from pipeline.config import ConfigError, config_hash, load_config
 from pipeline.submit import SUBMITTED_ENV
 
@@ -244,6 +246,19 @@ def _stop_ray_and_exit(message: str, code: int, red: bool = False) -> None:
     raise typer.Exit(code)
 
 
+def _interrupted_before_the_run() -> None:
+    """Ctrl-C before `lift3d run` lifted anything: one line, exit 130, and the process (pipeline/__main__.py)
+    told to skip the interpreter's finalisation: landing in an import (ray.data's), the interrupt left
+    modules half done whose exit hooks then ended the process by SIGINT (exit -2, CI). Ray, if it
+    started, is stopped first."""
+    if "ray" in sys.modules:
+        with contextlib.suppress(Exception):  # a Ray half imported has nothing to stop
+            _quiet_shutdown()
+    typer.echo("interrupted before the run started; nothing was lifted", err=True)
+    interrupts.exit_without_finalising = True
+    raise typer.Exit(130)
+
+
 def _quiet_shutdown() -> None:
     """Stop Ray under a stopped run without its threads' tracebacks. Ray Data's executor of the
     stopped dataset still runs its scheduling loop in a thread of its own: it is shut down first
@@ -278,14 +293,18 @@ def run(
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show the live progress bar."),
 ) -> None:
     """Lift every image of the config's source; resumes an existing output root."""
-    from pipeline import runner
+    try:
+        from pipeline import runner
 
+        try:
+            cfg = load_config(config, set_)
+        except ConfigError as e:
+            _fail(str(e))
+        _quiet_ray_data()  # imports ray.data: a second or more
+    except KeyboardInterrupt:
+        _interrupted_before_the_run()
     try:
-        cfg = load_config(config, set_)
-    except ConfigError as e:
-        _fail(str(e))
-    _quiet_ray_data()
-    try:
+        interrupts.raise_if_swallowed()
         summary = runner.run(
             cfg,
             retry_failed=retry_failed,
@@ -309,9 +328,7 @@ def run(
             f"{e}\nThis run lifted {s.ok} and recorded {s.failed} as failed in {s.wall_s:.0f} s.", 1, red=True
         )
     except KeyboardInterrupt:  # before the run started (loading, planning): nothing was lifted
-        _quiet_shutdown()
-        typer.echo("interrupted before the run started; nothing was lifted", err=True)
-        raise typer.Exit(130) from None
+        _interrupted_before_the_run()
     except runner.StallError as e:
         _stop_ray_and_exit(str(e), 1, red=True)  # without the stop, ~70 lines of Ray tracebacks followed (QA)
     except (ConfigError, ValueError) as e:

@@ -1,6 +1,8 @@
 """The command line: help, doctor, validate, status errors."""
 
 import json
+import sys
+from pathlib import Path
 
 import yaml
 from typer.testing import CliRunner
@@ -8,6 +10,7 @@ from typer.testing import CliRunner
 from pipeline.cli import app
 
 runner = CliRunner()
+REPO = Path(__file__).resolve().parents[2]
 
 
 def test_help_lists_every_command():
@@ -254,25 +257,22 @@ def test_a_run_whose_stages_read_columns_a_folder_lacks_is_refused(tmp_path):
     assert column_problems(const) == []  # a constant value reads no column
 
 
-def test_a_ctrl_c_while_typer_builds_the_commands_ends_with_one_line(monkeypatch, capsys):
+def test_a_ctrl_c_while_typer_builds_the_commands_ends_with_one_line():
     """A Ctrl-C 0.5 s after the start landed in typer's get_type_hints, before any command ran (and
-    its group's handler), and printed a traceback with exit -2 (seen once in CI)."""
-    import pytest
+    its group's handler), and printed a traceback with exit -2 (seen once in CI). The entry point
+    ends such a process without the interpreter's finalisation (os._exit), so it runs in its own."""
+    import subprocess
 
-    import pipeline.__main__ as entry
-    from pipeline import cli
-
-    def building_the_group():
-        raise KeyboardInterrupt  # where the signal landed
-
-    monkeypatch.setattr(cli, "main", building_the_group)
-    with pytest.raises(SystemExit) as done:
-        try:
-            entry.main()
-        except KeyboardInterrupt:
-            pytest.fail("the KeyboardInterrupt escaped (a traceback and exit -2)")
-    assert done.value.code == 130
-    assert capsys.readouterr().err == "interrupted before the run started; nothing was lifted\n"
+    code = (
+        "import pipeline.__main__ as entry, pipeline.cli as cli\n"
+        "def building_the_group():\n"
+        "    raise KeyboardInterrupt  # where the signal landed\n"
+        "cli.main = building_the_group\n"
+        "entry.main()\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=REPO)
+    assert done.returncode == 130, done.stderr
+    assert done.stderr == "interrupted before the run started; nothing was lifted\n"
 
 
 def test_status_of_a_config_says_when_it_is_not_the_roots_config(tmp_path, monkeypatch):

@@ -1,0 +1,34 @@
+"""Ctrl-C while the command line starts (imports, the config, planning), before a run installs its
+own handlers (runner.run).
+
+Python raises a SIGINT's KeyboardInterrupt wherever the main thread is; inside a callback Python
+calls for itself (an import lock's, a weakref's) it is printed as "Exception ignored" and lost, and
+the run went on and exited 0 (QA: 1 of 25 Ctrl-Cs a second in). The handler here remembers the
+signal, so the command raises it again before the run starts.
+"""
+
+from __future__ import annotations
+
+import signal
+
+_seen = False
+exit_without_finalising = False
+"""Set by a command that stopped on Ctrl-C before it started anything (pipeline/__main__.py reads it)."""
+
+
+def _handler(signum, frame) -> None:
+    global _seen
+    _seen = True
+    raise KeyboardInterrupt
+
+
+def install() -> None:
+    """Take over SIGINT from Python's default handler (one the user or a shell set is left alone)."""
+    if signal.getsignal(signal.SIGINT) is signal.default_int_handler:
+        signal.signal(signal.SIGINT, _handler)
+
+
+def raise_if_swallowed() -> None:
+    """KeyboardInterrupt when a SIGINT came and its exception was lost on the way."""
+    if _seen:
+        raise KeyboardInterrupt
