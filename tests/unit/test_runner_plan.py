@@ -830,13 +830,19 @@ def test_error_line_names_the_exception_inside_a_ray_task_error():
     assert runner.error_line(OSError(28, "No space left on device")) == "OSError: [Errno 28] No space left on device"
 
 
-def _lifting_batch(monkeypatch, ids):
-    """_lift_write over `ids` whose lift succeeds (a stand-in scene each); write_scene is the real one."""
+def _lifting_batch(monkeypatch, ids, before_lift=lambda i: None):
+    """_lift_write over `ids` whose lift yields a stand-in scene each (None, with an error, for ids
+    ending in '!'); before_lift(i) runs just before row i is lifted."""
     from operators.stages.lift import LiftStage
 
     def scenes(self, batch):
         for i, image_id in enumerate(batch["image_id"]):
-            yield i, {"image_id": str(image_id), "camera": {}, "summary": {}}, ""
+            before_lift(i)
+            if str(image_id).endswith("!"):
+                yield i, None, "lift: no valid depth"
+            else:
+                scene = {"image_id": str(image_id), "camera": {}, "summary": {}, "coord": np.zeros((4, 3), np.float32)}
+                yield i, scene, ""
 
     monkeypatch.setattr(LiftStage, "scenes", scenes)
     return {"image_id": np.array(ids, dtype=object), "error": np.array([""] * len(ids), dtype=object)}
@@ -883,24 +889,6 @@ def test_a_scene_write_error_other_than_a_full_disk_is_still_the_image_s_failure
     assert out["reason"][0] == "write: unexpected OSError: [Errno 5] Input/output error"
 
 
-def _scenes_by_row(monkeypatch, ids, before_lift):
-    """_lift_write over `ids` whose lift yields a stand-in scene each (None, with an error, for ids
-    ending in '!'); before_lift(i) runs just before row i is lifted."""
-    from operators.stages.lift import LiftStage
-
-    def scenes(self, batch):
-        for i, image_id in enumerate(batch["image_id"]):
-            before_lift(i)
-            if str(image_id).endswith("!"):
-                yield i, None, "lift: no valid depth"
-            else:
-                scene = {"image_id": str(image_id), "camera": {}, "summary": {}, "coord": np.zeros((4, 3), np.float32)}
-                yield i, scene, ""
-
-    monkeypatch.setattr(LiftStage, "scenes", scenes)
-    return {"image_id": np.array(ids, dtype=object), "error": np.array([""] * len(ids), dtype=object)}
-
-
 def test_a_scene_is_written_while_the_next_image_is_lifted(tmp_path, monkeypatch):
     """The fsync'd writes (~10 ms a 640×480 scene here) overlap the next lift: the write of row 0 waits
     until row 1's lift has begun, which only a write in the background lets happen (else: timeout)."""
@@ -915,7 +903,7 @@ def test_a_scene_is_written_while_the_next_image_is_lifted(tmp_path, monkeypatch
             overlapped.append(lifting[i + 1].wait(timeout=20))
         return _index_row(scene["image_id"])
 
-    batch = _scenes_by_row(monkeypatch, ["d/0", "d/1", "d/2"], lambda i: lifting[i].set())
+    batch = _lifting_batch(monkeypatch, ["d/0", "d/1", "d/2"], lambda i: lifting[i].set())
     monkeypatch.setattr(runner, "write_scene", write)
     out = runner._lift_write(batch, str(tmp_path), {}, LIFT_KWARGS, {})
     assert overlapped == [True, True]
@@ -927,7 +915,7 @@ def test_a_scene_above_the_write_behind_limit_is_written_before_the_next_lift(tm
     """A task never holds two large scenes (16 MP: ~560 MB each): above WRITE_BEHIND_MAX_BYTES the
     write finishes before the next image is lifted."""
     written, seen_at_lift = [], []
-    batch = _scenes_by_row(monkeypatch, ["d/0", "d/1"], lambda i: seen_at_lift.append(list(written)))
+    batch = _lifting_batch(monkeypatch, ["d/0", "d/1"], lambda i: seen_at_lift.append(list(written)))
     monkeypatch.setattr(runner, "write_scene", lambda root, scene: written.append(scene["image_id"]) or {})
     monkeypatch.setattr(runner, "WRITE_BEHIND_MAX_BYTES", 47)  # the stand-in scenes hold 48 bytes
     monkeypatch.setattr(runner, "write_index_part", lambda *a: None)
@@ -939,7 +927,7 @@ def test_write_behind_keeps_each_image_s_record_in_order_with_lift_and_write_fai
     import errno
 
     ids = ["d/0", "d/1!", "d/2", "d/3!", "d/4"]
-    batch = _scenes_by_row(monkeypatch, ids, lambda i: None)
+    batch = _lifting_batch(monkeypatch, ids)
 
     def write(root, scene):
         if scene["image_id"] == "d/2":
