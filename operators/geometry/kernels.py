@@ -245,7 +245,7 @@ def lift_points(depth, keep, xr, yr, R, rgb, cos_up, coord, normal, color, pixel
     Writes, for the k-th kept pixel: coord[k] = R · d·(xr, yr, 1), normal[k] = R · grid normal
     (the `normal_planes` rule on the kept pixels), color[k], pixel[k] = i·W + j, and
     normal_class[k] = 0 (no normal), 1 (a normal), 2 (a normal with world z > cos_up: facing
-    up). Outputs must hold count(keep) rows.
+    up). Outputs must be C-contiguous and hold count(keep) rows.
     """
     H, W = depth.shape
     r00, r01, r02 = R[0, 0], R[0, 1], R[0, 2]
@@ -255,6 +255,7 @@ def lift_points(depth, keep, xr, yr, R, rgb, cos_up, coord, normal, color, pixel
     class_row = np.zeros(W, np.uint8)
     no_depth = np.zeros(W, np.float32)
     no_keep = np.zeros(W, np.bool_)
+    coord_flat, normal_flat, color_flat = coord.reshape(-1), normal.reshape(-1), color.reshape(-1)
     k = 0
     for i in range(H):
         di, ki = depth[i], keep[i]
@@ -291,17 +292,48 @@ def lift_points(depth, keep, xr, yr, R, rgb, cos_up, coord, normal, color, pixel
             my[j] = r10 * nx + r11 * ny + r12 * nz
             mz[j] = r20 * nx + r21 * ny + r22 * nz
             class_row[j] = np.uint8(ok) + np.uint8(ok & (mz[j] > cos_up))
-        ci = rgb[i]
+        # The kept pixels, run by run (the bench's scene has ~2.4 runs a row, of ~260 pixels), copied
+        # by loops over views that start at 0: those vectorise, where one `if keep` loop over the row
+        # stored value by value (this kernel 2.6 → 2.0 ms on that scene, alternating calls).
+        ci = rgb[i].reshape(-1)
         base = i * W
+        n_row = 0
         for j in range(W):
-            if ki[j]:
-                coord[k, 0], coord[k, 1], coord[k, 2] = wx[j], wy[j], wz[j]
-                normal[k, 0], normal[k, 1], normal[k, 2] = mx[j], my[j], mz[j]
-                color[k, 0], color[k, 1], color[k, 2] = ci[j, 0], ci[j, 1], ci[j, 2]
-                pixel[k] = base + j
-                normal_class[k] = class_row[j]
-                k += 1
+            n_row += ki[j]
+        j = 0
+        while j < W:
+            if not ki[j]:
+                j += 1
+                continue
+            e = W if n_row == W else j + 1
+            while e < W and ki[e]:
+                e += 1
+            n = e - j
+            _interleave3(coord_flat[3 * k : 3 * (k + n)], wx[j:e], wy[j:e], wz[j:e])
+            _interleave3(normal_flat[3 * k : 3 * (k + n)], mx[j:e], my[j:e], mz[j:e])
+            _copy_into(color_flat[3 * k : 3 * (k + n)], ci[3 * j : 3 * e])
+            _copy_into(normal_class[k : k + n], class_row[j:e])
+            px = pixel[k : k + n]
+            for q in range(n):
+                px[q] = base + j + q
+            k += n
+            j = e
     return k
+
+
+@njit(**_JIT, inline="always")
+def _interleave3(out, x, y, z):
+    """out[3q], out[3q + 1], out[3q + 2] ← x[q], y[q], z[q]."""
+    for q in range(x.shape[0]):
+        out[3 * q] = x[q]
+        out[3 * q + 1] = y[q]
+        out[3 * q + 2] = z[q]
+
+
+@njit(**_JIT, inline="always")
+def _copy_into(out, src):
+    for q in range(src.shape[0]):
+        out[q] = src[q]
 
 
 @njit(**_JIT)

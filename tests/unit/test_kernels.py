@@ -10,6 +10,7 @@ from operators.geometry import filters, kernels
 from operators.geometry.fusion import calibrate
 from operators.geometry.gravity import R_world_from_gravity, floor_height
 from operators.geometry.lift import FilterConfig, lift_depth
+from operators.geometry.projection import ray_grid
 from operators.geometry.synthetic import make_scene, noisy_metric
 from tests import reference_numpy as ref
 from tests import rgbd_frames as rf
@@ -100,6 +101,42 @@ def _check_lift(rgb, depth, valid, K, g_cam):
     assert res.world.origin_method == "floor" and h is not None
     assert abs(res.world.t[2] + h) < (5e-4 if up.sum() > 16384 else 1e-12)
     return res
+
+
+@pytest.mark.parametrize("pattern", ["all", "none", "random", "runs"])
+@pytest.mark.parametrize("shape", SIZES + [(6, 64)])
+def test_lift_points_kernel_on_any_keep_pattern(shape, pattern):
+    """lift_points copies the kept pixels run by run: rows kept whole, rows with none, single pixels
+    and runs that touch either end of a row all give the whole-array statement's points."""
+    rng = np.random.default_rng(len(pattern) + shape[0] * 31 + shape[1])
+    h, w = shape
+    depth = rng.uniform(0.5, 4.0, (h, w)).astype(np.float32)
+    keep = {
+        "all": np.ones((h, w), bool),
+        "none": np.zeros((h, w), bool),
+        "random": rng.random((h, w)) < 0.5,
+        "runs": np.cumsum(rng.random((h, w)) < 0.1, axis=1) % 2 == 0,
+    }[pattern]
+    K = np.array([[0.9 * w + 1, 0, w / 2], [0, 0.9 * w + 1, h / 2], [0, 0, 1]])
+    R = R_world_from_gravity(np.array([0.1, 0.95, 0.2])).astype(np.float32)
+    rgb = rng.integers(0, 256, (h, w, 3), dtype=np.uint8)
+    n = int(keep.sum())
+    coord, normal = np.empty((n, 3), np.float32), np.empty((n, 3), np.float32)
+    color, pixel, cls = np.empty((n, 3), np.uint8), np.empty(n, np.int32), np.empty(n, np.uint8)
+    xr, yr = ray_grid(K, h, w)
+    cos_up = np.float32(0.5)
+    assert kernels.lift_points(depth, keep, xr, yr, R, rgb, cos_up, coord, normal, color, pixel, cls) == n
+    d = np.where(keep, depth, 0).astype(np.float32)
+    X, Y, Z = d * xr[None, :], d * yr[:, None], d
+    nx, ny, nz, ok = ref.normal_planes(X, Y, Z, keep)
+    p = np.stack([X[keep], Y[keep], Z[keep]], 1)
+    m = np.stack([nx[keep], ny[keep], nz[keep]], 1)
+    rot = lambda v: np.stack([R[k, 0] * v[:, 0] + R[k, 1] * v[:, 1] + R[k, 2] * v[:, 2] for k in range(3)], 1)  # noqa: E731
+    np.testing.assert_array_equal(coord, rot(p))
+    np.testing.assert_array_equal(normal, rot(m))
+    np.testing.assert_array_equal(color, rgb[keep])
+    np.testing.assert_array_equal(pixel, np.flatnonzero(keep))
+    np.testing.assert_array_equal(cls, ok[keep].astype(np.uint8) + (ok[keep] & (rot(m)[:, 2] > cos_up)))
 
 
 def test_lift_points_equal_reference_on_a_synthetic_scene():
