@@ -825,21 +825,40 @@ class MemorySampler(threading.Thread):
 
     PSS splits shared pages (the object store in /dev/shm, shared libraries) between the processes
     that map them, so its sum is the machine's real cost; the RSS sum counts them once per process.
+
+    The sampler shares the machine with what it measures, so it is kept light: RSS (/proc/PID/statm)
+    every `interval_s`, PSS (smaps_rollup, a walk of every page table: ~3 ms of kernel time a Ray
+    process here) and the list of descendants every `pss_every`-th sample. Reading PSS every 0.5 s
+    took ~9 % of a core during the Ray job, which its workers then lacked. Its own CPU is `cpu_s()`,
+    taken out of the driver's in cpu_delta.
     """
 
-    def __init__(self, interval_s: float = 0.5):
+    def __init__(self, interval_s: float = 0.5, pss_every: int = 4):
         super().__init__(daemon=True)
         self.interval_s = interval_s
+        self.pss_every = pss_every
         self.stop_event = threading.Event()
         self.peak_rss = 0
         self.peak_pss = 0
         self.peak_procs = 0
         self.available = True
+        self._cpu = 0.0  # this thread's CPU seconds so far
+        self._lock = threading.Lock()
+
+    def cpu_s(self) -> float:
+        with self._lock:
+            return self._cpu
 
     @staticmethod
-    def cpu_by_process() -> dict[int, tuple[str, float]] | None:
-        """pid → (name, user + system CPU seconds) of this process ("driver") and its live descendants
-        (Ray's GCS, raylet, workers titled ray::<task>, Ray Data's actors)."""
+    def processes() -> list:
+        import psutil
+
+        me = psutil.Process()
+        return [me, *me.children(recursive=True)]
+
+    def cpu_by_process(self) -> dict[int, tuple[str, float]] | None:
+        """pid → (name, user + system CPU seconds) of this process ("driver", less this sampler's CPU)
+        and its live descendants (Ray's GCS, raylet, workers titled ray::<task>, Ray Data's actors)."""
         try:
             import psutil
         except ImportError:
@@ -852,7 +871,7 @@ class MemorySampler(threading.Thread):
                 name = "driver" if p.pid == me.pid else p.name()
             except (psutil.NoSuchProcess, psutil.AccessDenied, psutil.ZombieProcess):
                 continue
-            out[p.pid] = (name, ct.user + ct.system)
+            out[p.pid] = (name, ct.user + ct.system - (self.cpu_s() if p.pid == me.pid else 0.0))
         return out
 
     @staticmethod
@@ -867,20 +886,23 @@ class MemorySampler(threading.Thread):
             out[label] = out.get(label, 0.0) + cpu - (before[pid][1] if pid in before else 0.0)
         return dict(sorted(out.items(), key=lambda kv: -kv[1]))
 
-    def sample(self) -> tuple[int, int, int]:
+    def sample(self, procs: list | None = None, pss: bool = True) -> tuple[int, int, int]:
+        """(summed RSS, summed PSS or 0 when not pss, processes read) of procs (default: all now)."""
         import psutil
 
-        me = psutil.Process()
-        rss = pss = n = 0
-        for p in [me, *me.children(recursive=True)]:
+        rss = total_pss = n = 0
+        for p in self.processes() if procs is None else procs:
             try:
-                mi = p.memory_full_info()
+                if pss:
+                    mi = p.memory_full_info()
+                    total_pss += getattr(mi, "pss", mi.rss)
+                else:
+                    mi = p.memory_info()
             except (psutil.NoSuchProcess, psutil.AccessDenied, psutil.ZombieProcess):
                 continue
             rss += mi.rss
-            pss += getattr(mi, "pss", mi.rss)
             n += 1
-        return rss, pss, n
+        return rss, total_pss, n
 
     def run(self) -> None:
         try:
@@ -888,10 +910,18 @@ class MemorySampler(threading.Thread):
         except ImportError:
             self.available = False
             return
+        k = 0
+        procs: list = []
         while not self.stop_event.is_set():
-            rss, pss, n = self.sample()
+            full = k % self.pss_every == 0
+            if full:
+                procs = self.processes()  # workers come and go: the list is refreshed with the PSS
+            rss, pss, n = self.sample(procs, pss=full)
             self.peak_rss, self.peak_pss = max(self.peak_rss, rss), max(self.peak_pss, pss)
             self.peak_procs = max(self.peak_procs, n)
+            k += 1
+            with self._lock:
+                self._cpu = time.thread_time()
             self.stop_event.wait(self.interval_s)
 
     def finish(self) -> dict:
@@ -903,6 +933,7 @@ class MemorySampler(threading.Thread):
             "pss_mib": self.peak_pss / 2**20,
             "rss_mib": self.peak_rss / 2**20,
             "processes": self.peak_procs,
+            "sampler_cpu_s": self.cpu_s(),
         }
 
 
@@ -1384,7 +1415,8 @@ def report(results: dict, mach: dict, quick: bool, total_s: float) -> str:
             f"   ray.init {r['init_s']:.1f} s and ray.shutdown {r['shutdown_s']:.1f} s are outside the "
             f"walls; rows_per_block {r['rows_per_block']}; steady = images after the first commit marker / "
             f"time from the first to the last; Ray idle {f1(mem['idle_pss_mib'], 0)} MiB PSS, peak "
-            f"{f1(mem['pss_mib'], 0)} MiB PSS / {f1(mem['rss_mib'], 0)} MiB RSS summed"
+            f"{f1(mem['pss_mib'], 0)} MiB PSS / {f1(mem['rss_mib'], 0)} MiB RSS summed (PSS read every 2 s; "
+            f"this memory sampler used {f1(mem.get('sampler_cpu_s'), 2)} CPU s, left out of the driver's)"
         )
     if ray_ok:
         r = results["e2e_ray"]

@@ -19,3 +19,27 @@ def test_the_sequential_loop_runs_the_ray_job_s_steps_and_commits_every_image(tm
     (out,) = [p for p in tmp_path.iterdir() if p.name.endswith("_out")]
     assert len(CommitLog(open_root(str(out))).load().done) == 5
     assert runner.read_journal(open_root(str(out))) == []  # batch functions only: no driver ran
+
+
+def test_the_memory_sampler_sees_a_peak_and_keeps_its_own_cpu_out_of_the_driver_s():
+    import os
+    import time
+
+    import numpy as np
+    import psutil
+
+    sampler = bench.MemorySampler(interval_s=0.02, pss_every=3)
+    base = psutil.Process().memory_info().rss
+    sampler.start()
+    held = np.ones(64 * 2**20, np.uint8)  # 64 MiB, touched
+    time.sleep(0.3)
+    del held
+    time.sleep(0.1)
+    mem = sampler.finish()
+    assert mem["rss_mib"] * 2**20 >= base + 60 * 2**20
+    assert 0 < mem["pss_mib"] <= mem["rss_mib"] + 1  # PSS splits shared pages: never above RSS
+    assert mem["processes"] >= 1 and mem["sampler_cpu_s"] > 0
+    own = sampler.cpu_by_process()[os.getpid()]
+    times = psutil.Process().cpu_times()
+    assert own[0] == "driver"
+    assert abs((times.user + times.system - mem["sampler_cpu_s"]) - own[1]) < 0.05
