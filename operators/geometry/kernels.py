@@ -117,20 +117,43 @@ def flying_pixels(depth, valid, rtol, ksize, out):
     f = np.empty((H + 2 * p, W + 2 * p), np.float32)
     col = np.zeros(W + 2 * p, np.float32)
     dil = np.empty(W, np.float32)
+    # Only invalid pixels need the dilation: a row with a few of them (at most W/16) fills each
+    # from its own window, the same maximum. With the branch-free count below, the kernel went
+    # 1.4 → 0.85 ms on the bench's scene (most rows whole or short of a few edge pixels) and
+    # 2.5 → 2.0 ms on a real Kinect frame with 25 % holes (alternating calls).
+    sparse = max(W // 16, 1)
     for i in range(H):
-        cm = col[p : p + W]
-        cm[:] = zero
-        for a in range(max(i - p, 0), min(i + p + 1, H)):
-            da, va = depth[a], valid[a]
-            for j in range(W):
-                x = da[j] if va[j] else zero
-                cm[j] = x if x > cm[j] else cm[j]
-        dil[:] = col[:W]
-        for b in range(1, ksize):
-            _max_into(dil, col, b, W)
         di, vi, fi = depth[i], valid[i], f[i + p]
+        n_bad = 0
         for j in range(W):
-            fi[j + p] = di[j] if vi[j] else dil[j]
+            n_bad += not vi[j]
+        if n_bad <= sparse:
+            fr = fi[p : p + W]
+            for j in range(W):
+                fr[j] = di[j]
+            a0, a1 = max(i - p, 0), min(i + p + 1, H)
+            for j in range(W if n_bad else 0):
+                if not vi[j]:
+                    m = zero
+                    for a in range(a0, a1):
+                        da, va = depth[a], valid[a]
+                        for b in range(max(j - p, 0), min(j + p + 1, W)):
+                            x = da[b] if va[b] else zero
+                            m = x if x > m else m
+                    fr[j] = m
+        else:
+            cm = col[p : p + W]
+            cm[:] = zero
+            for a in range(max(i - p, 0), min(i + p + 1, H)):
+                da, va = depth[a], valid[a]
+                for j in range(W):
+                    x = da[j] if va[j] else zero
+                    cm[j] = x if x > cm[j] else cm[j]
+            dil[:] = col[:W]
+            for b in range(1, ksize):
+                _max_into(dil, col, b, W)
+            for j in range(W):
+                fi[j + p] = di[j] if vi[j] else dil[j]
         for b in range(p):
             fi[b] = fi[p]
             fi[W + p + b] = fi[W + p - 1]
@@ -178,10 +201,9 @@ def flying_pixels(depth, valid, rtol, ksize, out):
                     fa = f[i + a]
                     for b in range(ksize):
                         x = fa[j + b]
-                        if x <= d:
-                            n_low += (d - x) > r * x
-                        else:
-                            n_high += (x - d) > r * x
+                        le = x <= d  # branch-free: which side a value falls is unpredictable at an edge
+                        n_low += le & ((d - x) > r * x)
+                        n_high += (not le) & ((x - d) > r * x)
                 bad = (n_low >= rank) | (n_high >= rank)
                 oi[j] = bad
                 n += bad
