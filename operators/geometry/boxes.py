@@ -381,15 +381,20 @@ def _outside_sample_hull(pts, step):
 _SAMPLE_HULL_ABOVE = 2048  # candidate sets larger than this are first thinned by _outside_sample_hull
 
 
+@_jit
+def _convex_hull(p):
+    """convex_hull of p (m ≥ 1, 2) float32, C-contiguous."""
+    if p.shape[0] > _SAMPLE_HULL_ABOVE:
+        p = _outside_sample_hull(p, 16)
+    return _monotone_chain(np.sort(_xy_keys(p.view(np.uint32))))
+
+
 def convex_hull(pts: np.ndarray) -> np.ndarray:
     """Convex hull vertices (h, 2) float32, counter-clockwise, of finite points pts (m ≥ 1, 2) float32.
 
     Large sets are first thinned exactly (_outside_sample_hull); the points are sorted as uint64 keys
     that order them by (x, y) (plain integers: no index payload, no tie pass for equal x), then chained."""
-    p = np.ascontiguousarray(pts, np.float32)
-    if p.shape[0] > _SAMPLE_HULL_ABOVE:
-        p = _outside_sample_hull(p, 16)
-    return _monotone_chain(np.sort(_xy_keys(p.view(np.uint32))))
+    return _convex_hull(np.ascontiguousarray(pts, np.float32))
 
 
 RECT_TIE = 0.05
@@ -473,29 +478,56 @@ def _side_distance(xy, step, rect):
     return total / max(m, 1)
 
 
+@_jit
+def _best_rect(xy):
+    """The _calipers row of the points xy (2, k ≥ 1) float32 that yaw_box_xy reports: the least area,
+    or among the rectangles within RECT_TIE of it whose orientations differ (modulo a quarter turn,
+    in bins of _ORIENT_BIN), the smallest of each orientation judged by the mean distance of the
+    points to its sides (_side_distance; then by area, then by the order of first appearance).
+
+    The rectangles depend on the hull alone: its candidates (typically tens, thousands where faces
+    run along it) reduced exactly, by a monotone chain (cv2's hull sorted thousands with a slow
+    comparator, ~3 ms for 25 k points). Compiled whole: done in Python, the steps around the hull
+    cost ~0.1 ms an object, as much as a small object's points."""
+    hull = _convex_hull(_hull_candidates(xy))
+    hx = np.empty(hull.shape[0])
+    hy = np.empty(hull.shape[0])
+    for q in range(hull.shape[0]):
+        hx[q] = hull[q, 0]
+        hy[q] = hull[q, 1]
+    rects = _calipers(hx, hy)
+    best = int(np.argmin(rects[:, 0]))
+    limit = rects[best, 0] * (1 + RECT_TIE)
+    tied = np.flatnonzero(rects[:, 0] <= limit)
+    n_bins = int(round(np.pi / 2 / _ORIENT_BIN))
+    bins = np.empty(tied.shape[0], np.int64)
+    for q in range(tied.shape[0]):
+        r = rects[tied[q]]
+        orient = np.mod(np.arctan2(r[2], r[1]), np.pi / 2)
+        bins[q] = np.int64(np.round(orient / _ORIENT_BIN)) % n_bins
+    if np.all(bins == bins[0]):
+        return rects[best]
+    # Two faces of a box seen without its top outline a right triangle, whose rectangle along the
+    # legs (the box's) and along the hypotenuse have the same area: the one whose sides the points lie
+    # on wins (the box's faces are its sides; a triangle's points fill the other).
+    step = max(1, -(-xy.shape[1] // _SCORE_POINTS))
+    seen = np.zeros(n_bins, np.bool_)
+    pick = -1
+    pick_score = np.inf
+    for q in np.argsort(rects[tied, 0], kind="mergesort"):  # stable: the first of equal areas
+        if seen[bins[q]]:
+            continue  # not the smallest rectangle of its orientation
+        seen[bins[q]] = True
+        r = rects[tied[q]]
+        score = _side_distance(xy, step, r)
+        if pick < 0 or score < pick_score or (score == pick_score and r[0] < rects[pick, 0]):
+            pick, pick_score = tied[q], score
+    return rects[pick]
+
+
 def _min_area_rect(xy: np.ndarray, origin: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
     """yaw_box_xy of the points origin + xy, from xy (2, k ≥ 1) float32 (rows x, y) relative to origin (2,) float64."""
-    # The rectangles depend on the hull alone: its candidates (typically tens, thousands where faces
-    # run along it) reduced exactly, by a monotone chain (cv2's hull sorted thousands with a slow
-    # comparator, ~3 ms for 25 k points).
-    hull = convex_hull(_hull_candidates(xy)).astype(np.float64)
-    rects = _calipers(np.ascontiguousarray(hull[:, 0]), np.ascontiguousarray(hull[:, 1]))
-    best = rects[int(np.argmin(rects[:, 0]))]
-    tied = rects[rects[:, 0] <= best[0] * (1 + RECT_TIE)]
-    # Orientations modulo a quarter turn: a rectangle's sides give the same one twice.
-    orient = np.mod(np.arctan2(tied[:, 2], tied[:, 1]), np.pi / 2)
-    bins = np.round(orient / _ORIENT_BIN).astype(np.int64) % int(round(np.pi / 2 / _ORIENT_BIN))
-    if len(np.unique(bins)) > 1:
-        # Two faces of a box seen without its top outline a right triangle, whose rectangle along the
-        # legs (the box's) and along the hypotenuse have the same area: the one whose sides the points
-        # lie on wins (the box's faces are its sides; a triangle's points fill the other).
-        step = max(1, -(-xy.shape[1] // _SCORE_POINTS))
-        first = {}
-        for k in np.argsort(tied[:, 0], kind="stable"):
-            first.setdefault(int(bins[k]), k)  # the smallest rectangle of each orientation
-        picks = [tied[k] for k in first.values()]
-        best = min(picks, key=lambda r: (_side_distance(xy, step, r), r[0]))
-    _, ux, uy, u0, u1, v0, v1 = best
+    _, ux, uy, u0, u1, v0, v1 = _best_rect(xy)
     du, dv = u1 - u0, v1 - v0
     uc, vc = (u0 + u1) / 2, (v0 + v1) / 2
     center = np.array([uc * ux - vc * uy, uc * uy + vc * ux]) + origin
