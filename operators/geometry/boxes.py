@@ -1081,14 +1081,30 @@ def object_boxes(
 
 @_jit
 def _box_depths(depth, valid, r0, r1, c0, c1):
-    """The depths of depth[r0:r1, c0:c1] that are valid, finite and > 0, row by row, as (n,) of depth's dtype."""
-    out = np.empty((r1 - r0) * (c1 - c0), depth.dtype)
+    """The depths of depth[r0:r1, c0:c1] that are valid, finite and > 0, row by row, as (n,) of depth's dtype.
+
+    A row whose every depth is kept (most rows of most boxes) is copied by a loop that vectorises;
+    the others are compacted value by value."""
+    w = c1 - c0
+    out = np.empty((r1 - r0) * w, depth.dtype)
     n = 0
     for i in range(r0, r1):
-        for j in range(c0, c1):
-            v = depth[i, j]
-            out[n] = v
-            n += valid[i, j] & (v > 0) & (v < np.inf)
+        d, v = depth[i, c0:c1], valid[i, c0:c1]
+        good = 0
+        for j in range(w):
+            x = d[j]
+            good += v[j] & (x > 0) & (x < np.inf)
+        o = out[n : n + w]
+        if good == w:
+            for j in range(w):
+                o[j] = d[j]
+        else:
+            m = 0
+            for j in range(w):
+                x = d[j]
+                o[m] = x
+                m += v[j] & (x > 0) & (x < np.inf)
+        n += good
     return out[:n]
 
 

@@ -247,13 +247,19 @@ def test_frustum_depth_bounds_are_numpy_percentiles_bit_for_bit():
     depth[rng.random(depth.shape) < 0.05] = 0.0
     depth[rng.random(depth.shape) < 0.01] = np.inf
     valid = rng.random(depth.shape) < 0.9
+    # A band of whole rows with every depth kept, which _box_depths copies without a per-value test.
+    clean = depth.copy()
+    clean[100:300] = rng.uniform(0.5, 9.0, (200, 640)).astype(np.float32)
+    clean_valid = valid.copy()
+    clean_valid[100:300] = True
     for trial in range(200):
         bbox = [*rng.uniform(-20, 600, 2).tolist(), *rng.uniform(0.5, 200, 2).tolist()]
         lo, hi = sorted(rng.uniform(0, 100, 2))
-        d = depth.astype(np.float64) if trial % 2 else depth
-        box, reason = frustum_box(bbox, d, valid, K, R_LEVEL, T, lo_pct=lo, hi_pct=hi)
+        d, v = (clean, clean_valid) if trial % 4 >= 2 else (depth, valid)
+        d = d.astype(np.float64) if trial % 2 else d
+        box, reason = frustum_box(bbox, d, v, K, R_LEVEL, T, lo_pct=lo, hi_pct=hi)
         rs, cs = coco_bbox_to_pixel_slice(bbox, *depth.shape)
-        win = d[rs, cs][valid[rs, cs] & np.isfinite(d[rs, cs]) & (d[rs, cs] > 0)]
+        win = d[rs, cs][v[rs, cs] & np.isfinite(d[rs, cs]) & (d[rs, cs] > 0)]
         if win.size == 0:  # outside the image, or no valid depth there
             assert box is None and reason is not None
             continue
