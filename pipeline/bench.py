@@ -612,6 +612,18 @@ def part_cpu(work: Path, q: dict) -> dict:
         crowded,
         per_object_ms=1000 * (crowded[1] - no_annotations[1]) / max(n_many, 1),
     )
+    # The same 20 regions as boxes only (segmentation [], as a boxes-only dataset such as Objects365
+    # without a box-prompted segmenter): each gets a frustum box.
+    boxes = [{**a, "segmentation": [], "area": a["bbox"][2] * a["bbox"][3]} for a in json.loads(many["annotations"][0])]
+    many_boxes = lift_batch(s, boxes)
+    n_boxes = len(stage.lift_row(many_boxes, 0)["objects"])
+    boxed = timed(lambda: stage.lift_row(many_boxes, 0), reps)
+    add(
+        "lift_alt",
+        f"lift_row, {n_boxes} boxes-only annotations (frustum boxes, the same regions)",
+        boxed,
+        per_object_ms=1000 * (boxed[1] - no_annotations[1]) / max(n_boxes, 1),
+    )
 
     # --- reference and floor
     rel = masks["depth_rel"][0]
