@@ -14,7 +14,7 @@ bool masks with True = keep. Loops are written row by row with branch-free inner
 vectorises them; float32 arithmetic is kept float32 (no fastmath: results equal NumPy's, except
 the reassociated sums below). Compiled code is cached on disk next to this file (or in numba's
 user-wide cache where that is not writable), so only the first process on a machine pays the
-compile (~10 s here, ~30 s with the 3D boxes' kernels; `lift3d doctor` compiles them all ahead).
+compile (~10 s here, 30–40 s with the 3D boxes' kernels; `lift3d doctor` compiles them all ahead).
 """
 
 from __future__ import annotations
