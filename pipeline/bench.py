@@ -1202,6 +1202,53 @@ def run_parallel_seq(work: Path, quick: bool, rows_per_block: int | None, copies
     }
 
 
+def _stream_loop(mib: int, seconds: float, core: int | None, out) -> None:
+    """`a += 1` over a float32 array of mib MiB for `seconds`, pinned to core; puts the passes done."""
+    import numpy as np
+
+    if core is not None and hasattr(os, "sched_setaffinity"):
+        os.sched_setaffinity(0, {core})
+    a = np.ones(mib * 2**18, np.float32)
+    passes = 0
+    end = time.perf_counter() + seconds
+    while time.perf_counter() < end:
+        a += 1
+        passes += 1
+    out.put(passes)
+
+
+def streaming_scaling(sizes_mib: tuple[int, ...] = (4, 16, 64), seconds: float = 1.5) -> dict:
+    """How much more streaming work two processes do than one, per array size (one array each): on a
+    machine whose cores share an L3, arrays that overflow it together run at the speed of memory,
+    which one core can nearly fill. This bounds the two-loop ceiling of a memory-heavy pipeline."""
+    import multiprocessing as mp
+
+    cores = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else list(range(os.cpu_count() or 1))
+    ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
+    l3 = None
+    try:
+        raw = Path("/sys/devices/system/cpu/cpu0/cache/index3/size").read_text().strip()
+        l3 = int(raw[:-1]) / 1024 if raw.endswith("K") else int(raw) / 2**20
+    except (OSError, ValueError):
+        pass
+    rows = []
+    for mib in sizes_mib:
+        work = {}
+        for n in (1, 2):
+            out = ctx.Queue()
+            procs = [
+                ctx.Process(target=_stream_loop, args=(mib, seconds, cores[i % len(cores)] if n > 1 else None, out))
+                for i in range(n)
+            ]
+            for proc in procs:
+                proc.start()
+            work[n] = sum(out.get(timeout=seconds + 60) for _ in procs)
+            for proc in procs:
+                proc.join()
+        rows.append({"mib": mib, "one": work[1], "two": work[2], "ratio": work[2] / max(work[1], 1)})
+    return {"l3_mib": l3, "cores": len(cores), "sizes": rows}
+
+
 def machine_busy_s() -> float | None:
     """CPU seconds the whole machine has spent busy since boot (/proc/stat), or None off Linux."""
     try:
@@ -1466,6 +1513,15 @@ def report(results: dict, mach: dict, quick: bool, total_s: float) -> str:
             )
             lines.append("   " + ceiling)
             verdicts.append(ceiling)
+    st = results.get("stream")
+    if st and "error" not in st and st.get("sizes"):
+        l3 = f"{st['l3_mib']:.0f} MiB L3" if st.get("l3_mib") else "L3 of unknown size"
+        sizes = " / ".join(f"{r['mib']}" for r in st["sizes"])
+        ratios = " / ".join(f"{r['ratio']:.2f}×" for r in st["sizes"])
+        lines.append(
+            f"   memory: two processes streaming over {sizes} MiB each do {ratios} the work of one ({l3}): "
+            "work whose arrays overflow the cache together cannot run twice as fast on two cores"
+        )
 
     # 4. memory, resume, output
     lines.append("")
@@ -1592,6 +1648,8 @@ def main(argv: list[str] | None = None) -> int:
             print(f"  demo data: {q['e2e_n']} scenes in {time.perf_counter() - t:.1f} s", flush=True)
             plan.append(("e2e_seq", True))
             plan.append(("e2e_seq_x2", True))
+            if (os.cpu_count() or 1) > 1:
+                plan.append(("stream", True))
             if not args.quick:
                 plan.append(("e2e_seq_threads", False))
             plan.append(("e2e_ray", False))
@@ -1603,6 +1661,13 @@ def main(argv: list[str] | None = None) -> int:
             print(f"  running {name} ...", end="", flush=True)
             if name == "e2e_seq_x2":
                 results[name] = run_parallel_seq(work, args.quick, args.rows_per_block, 2)
+            elif name == "stream":
+                t = time.perf_counter()
+                try:
+                    results[name] = streaming_scaling(seconds=0.5 if args.quick else 1.5)
+                except Exception as e:  # noqa: BLE001 — a probe that failed must not take the table with it
+                    results[name] = {"error": f"{type(e).__name__}: {e}"}
+                results[name]["part_wall_s"] = time.perf_counter() - t
             else:
                 results[name] = run_part(name, work, args.quick, single, args.rows_per_block)
             status = "failed" if "error" in results[name] else "done"

@@ -43,3 +43,11 @@ def test_the_memory_sampler_sees_a_peak_and_keeps_its_own_cpu_out_of_the_driver_
     times = psutil.Process().cpu_times()
     assert own[0] == "driver"
     assert abs((times.user + times.system - mem["sampler_cpu_s"]) - own[1]) < 0.05
+
+
+def test_streaming_scaling_counts_the_work_of_one_and_two_processes():
+    res = bench.streaming_scaling((1,), seconds=0.1)
+    (row,) = res["sizes"]
+    assert row["mib"] == 1 and row["one"] > 0 and row["two"] > 0
+    assert row["ratio"] == row["two"] / row["one"]
+    assert res["l3_mib"] is None or res["l3_mib"] > 0
