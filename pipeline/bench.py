@@ -1418,6 +1418,20 @@ def report(results: dict, mach: dict, quick: bool, total_s: float) -> str:
                     f"{100 * (r.get('other_load') or 0):.0f} %",
                 ]
             )
+        if name == "e2e_seq" and ok("e2e_seq_after"):
+            r = results["e2e_seq_after"]
+            rows.append(
+                [
+                    "sequential loop, 1 thread, again after Ray",
+                    f1(r["wall_s"], 2),
+                    f1(r["images_per_s"], 2),
+                    "-",
+                    f1(r["cpu_ms_per_image"], 0),
+                    f1(r["images_per_cpu_s"], 2),
+                    f"{r['peak_rss_mib']:.0f} MiB RSS",
+                    f"{100 * (r.get('other_load') or 0):.0f} %",
+                ]
+            )
         if name == "e2e_seq" and ok("e2e_seq_x2"):
             r = results["e2e_seq_x2"]
             rows.append(
@@ -1490,16 +1504,20 @@ def report(results: dict, mach: dict, quick: bool, total_s: float) -> str:
         lines.append("   sequential CPU ms/image by step: " + ", ".join(f"{k} {v:.1f}" for k, v in steps.items()))
     if seq_ok and ray_ok:
         s1 = results["e2e_seq"]
+        loops = [s1] + ([results["e2e_seq_after"]] if ok("e2e_seq_after") else [])
+        seq_rate = statistics.mean(r["images_per_s"] for r in loops)
+        seq_cpu = statistics.mean(r["cpu_ms_per_image"] for r in loops)
         warm = results["e2e_ray"]["runs"][-1]
-        ratio_wall = warm["images_per_s"] / s1["images_per_s"]
-        ratio_steady = (warm["steady_images_per_s"] or 0.0) / s1["images_per_s"]
+        ratio_wall = warm["images_per_s"] / seq_rate
+        ratio_steady = (warm["steady_images_per_s"] or 0.0) / seq_rate
         measured = max(ratio_wall, ratio_steady)
+        against = "the loops before and after it" if len(loops) > 1 else "the loop"
         verdict = (
-            f"Ray / sequential: {ratio_wall:.2f}× (warm job) and {ratio_steady:.2f}× (steady) measured vs "
-            f"target ≥ {TARGET_RAY_SPEEDUP:g}×: " + ("MET" if measured >= TARGET_RAY_SPEEDUP else "NOT MET")
+            f"Ray / sequential ({against}): {ratio_wall:.2f}× (warm job) and {ratio_steady:.2f}× (steady) "
+            f"measured vs target ≥ {TARGET_RAY_SPEEDUP:g}×: " + ("MET" if measured >= TARGET_RAY_SPEEDUP else "NOT MET")
         )
         if warm["cpu_ms_per_image"]:
-            eff = s1["cpu_ms_per_image"] / warm["cpu_ms_per_image"]
+            eff = seq_cpu / warm["cpu_ms_per_image"]
             verdict += f"; CPU per image Ray/sequential {1 / eff:.2f}× → at most {2 * eff:.2f}× on 2 idle cores"
         lines.append("   " + verdict)
         verdicts.append(verdict)
@@ -1653,6 +1671,9 @@ def main(argv: list[str] | None = None) -> int:
             if not args.quick:
                 plan.append(("e2e_seq_threads", False))
             plan.append(("e2e_ray", False))
+            # The loop again after Ray: this machine's speed drifts by tens of percent over minutes,
+            # so Ray is compared with the mean of a loop before and one after it.
+            plan.append(("e2e_seq_after", True))
         if "commits" in wanted:
             plan.append(("commits", False))
         if "big" in wanted:
@@ -1661,6 +1682,8 @@ def main(argv: list[str] | None = None) -> int:
             print(f"  running {name} ...", end="", flush=True)
             if name == "e2e_seq_x2":
                 results[name] = run_parallel_seq(work, args.quick, args.rows_per_block, 2)
+            elif name == "e2e_seq_after":
+                results[name] = run_part("e2e_seq", work, args.quick, True, args.rows_per_block, copy=2)
             elif name == "stream":
                 t = time.perf_counter()
                 try:
