@@ -1220,7 +1220,8 @@ def _stream_loop(mib: int, seconds: float, core: int | None, out) -> None:
 def streaming_scaling(sizes_mib: tuple[int, ...] = (4, 16, 64), seconds: float = 1.5) -> dict:
     """How much more streaming work two processes do than one, per array size (one array each): on a
     machine whose cores share an L3, arrays that overflow it together run at the speed of memory,
-    which one core can nearly fill. This bounds the two-loop ceiling of a memory-heavy pipeline."""
+    which one core can nearly fill (docs/benchmarks.md, tenth session). It bears on the two-loop
+    ceiling of a pipeline that touches tens of MB an image."""
     import multiprocessing as mp
 
     cores = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else list(range(os.cpu_count() or 1))
@@ -1538,7 +1539,7 @@ def report(results: dict, mach: dict, quick: bool, total_s: float) -> str:
         ratios = " / ".join(f"{r['ratio']:.2f}×" for r in st["sizes"])
         lines.append(
             f"   memory: two processes streaming over {sizes} MiB each do {ratios} the work of one ({l3}): "
-            "work whose arrays overflow the cache together cannot run twice as fast on two cores"
+            "work whose arrays overflow the cache together does not run twice as fast on two cores here"
         )
 
     # 4. memory, resume, output
