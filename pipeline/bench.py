@@ -603,27 +603,22 @@ def part_cpu(work: Path, q: dict) -> dict:
     bare = lift_batch(s, [])
     no_annotations = timed(lambda: stage.lift_row(bare, 0), reps)
     add("lift_alt", "lift_row, no annotations", no_annotations)
-    many = lift_batch(s, many_polygons(s.categories, WIDTH, HEIGHT, 20))
-    n_many = len(stage.lift_row(many, 0)["objects"])
-    crowded = timed(lambda: stage.lift_row(many, 0), reps)
-    add(
-        "lift_alt",
-        f"lift_row, {n_many} polygon annotations (regions of the same scene)",
-        crowded,
-        per_object_ms=1000 * (crowded[1] - no_annotations[1]) / max(n_many, 1),
+
+    def crowded(label: str, batch: dict) -> dict:
+        """A row for a batch of many annotations, with its per-object cost over none."""
+        n = len(stage.lift_row(batch, 0)["objects"])
+        wall_cpu = timed(lambda: stage.lift_row(batch, 0), reps)
+        add("lift_alt", label.format(n=n), wall_cpu, per_object_ms=1000 * (wall_cpu[1] - no_annotations[1]) / max(n, 1))
+        return batch
+
+    many = crowded(
+        "lift_row, {n} polygon annotations (regions of the same scene)",
+        lift_batch(s, many_polygons(s.categories, WIDTH, HEIGHT, 20)),
     )
     # The same 20 regions as boxes only (segmentation [], as a boxes-only dataset such as Objects365
     # without a box-prompted segmenter): each gets a frustum box.
     boxes = [{**a, "segmentation": [], "area": a["bbox"][2] * a["bbox"][3]} for a in json.loads(many["annotations"][0])]
-    many_boxes = lift_batch(s, boxes)
-    n_boxes = len(stage.lift_row(many_boxes, 0)["objects"])
-    boxed = timed(lambda: stage.lift_row(many_boxes, 0), reps)
-    add(
-        "lift_alt",
-        f"lift_row, {n_boxes} boxes-only annotations (frustum boxes, the same regions)",
-        boxed,
-        per_object_ms=1000 * (boxed[1] - no_annotations[1]) / max(n_boxes, 1),
-    )
+    crowded("lift_row, {n} boxes-only annotations (frustum boxes, the same regions)", lift_batch(s, boxes))
 
     # --- reference and floor
     rel = masks["depth_rel"][0]
@@ -1401,38 +1396,27 @@ def report(results: dict, mach: dict, quick: bool, total_s: float) -> str:
     lines.append(f"3. End to end, {n} demo images {WIDTH}×{HEIGHT} (fake backends, mean-ratio fusion, write, commit)")
     seq_ok, ray_ok = ok("e2e_seq"), ok("e2e_ray")
     rows = []
+
+    def seq_row(label: str, r: dict) -> list:
+        return [
+            label,
+            f1(r["wall_s"], 2),
+            f1(r["images_per_s"], 2),
+            "-",
+            f1(r["cpu_ms_per_image"], 0),
+            f1(r["images_per_cpu_s"], 2),
+            f"{r['peak_rss_mib']:.0f} MiB RSS",
+            f"{100 * (r.get('other_load') or 0):.0f} %",
+        ]
+
     for name, label in (
         ("e2e_seq", "sequential loop, 1 thread"),
         ("e2e_seq_threads", "sequential, library threads"),
     ):
         if name in results and (name == "e2e_seq" and seq_ok or name != "e2e_seq" and ok(name)):
-            r = results[name]
-            rows.append(
-                [
-                    label,
-                    f1(r["wall_s"], 2),
-                    f1(r["images_per_s"], 2),
-                    "-",
-                    f1(r["cpu_ms_per_image"], 0),
-                    f1(r["images_per_cpu_s"], 2),
-                    f"{r['peak_rss_mib']:.0f} MiB RSS",
-                    f"{100 * (r.get('other_load') or 0):.0f} %",
-                ]
-            )
+            rows.append(seq_row(label, results[name]))
         if name == "e2e_seq" and ok("e2e_seq_after"):
-            r = results["e2e_seq_after"]
-            rows.append(
-                [
-                    "sequential loop, 1 thread, again after Ray",
-                    f1(r["wall_s"], 2),
-                    f1(r["images_per_s"], 2),
-                    "-",
-                    f1(r["cpu_ms_per_image"], 0),
-                    f1(r["images_per_cpu_s"], 2),
-                    f"{r['peak_rss_mib']:.0f} MiB RSS",
-                    f"{100 * (r.get('other_load') or 0):.0f} %",
-                ]
-            )
+            rows.append(seq_row("sequential loop, 1 thread, again after Ray", results["e2e_seq_after"]))
         if name == "e2e_seq" and ok("e2e_seq_x2"):
             r = results["e2e_seq_x2"]
             rows.append(
