@@ -849,12 +849,10 @@ class MemorySampler(threading.Thread):
         self.peak_pss = 0
         self.peak_procs = 0
         self.available = True
-        self._cpu = 0.0  # this thread's CPU seconds so far
-        self._lock = threading.Lock()
+        self._cpu = 0.0  # this thread's CPU seconds so far (one float: read and written whole)
 
     def cpu_s(self) -> float:
-        with self._lock:
-            return self._cpu
+        return self._cpu
 
     @staticmethod
     def processes() -> list:
@@ -870,15 +868,15 @@ class MemorySampler(threading.Thread):
             import psutil
         except ImportError:
             return None
-        me = psutil.Process()
+        me = os.getpid()
         out = {}
-        for p in [me, *me.children(recursive=True)]:
+        for p in self.processes():
             try:
                 ct = p.cpu_times()
-                name = "driver" if p.pid == me.pid else p.name()
+                name = "driver" if p.pid == me else p.name()
             except (psutil.NoSuchProcess, psutil.AccessDenied, psutil.ZombieProcess):
                 continue
-            out[p.pid] = (name, ct.user + ct.system - (self.cpu_s() if p.pid == me.pid else 0.0))
+            out[p.pid] = (name, ct.user + ct.system - (self.cpu_s() if p.pid == me else 0.0))
         return out
 
     @staticmethod
@@ -927,8 +925,7 @@ class MemorySampler(threading.Thread):
             self.peak_rss, self.peak_pss = max(self.peak_rss, rss), max(self.peak_pss, pss)
             self.peak_procs = max(self.peak_procs, n)
             k += 1
-            with self._lock:
-                self._cpu = time.thread_time()
+            self._cpu = time.thread_time()
             self.stop_event.wait(self.interval_s)
 
     def finish(self) -> dict:

@@ -132,15 +132,16 @@ def flying_pixels(depth, valid, rtol, ksize, out):
             for j in range(W):
                 fr[j] = di[j]
             a0, a1 = max(i - p, 0), min(i + p + 1, H)
-            for j in range(W if n_bad else 0):
-                if not vi[j]:
-                    m = zero
-                    for a in range(a0, a1):
-                        da, va = depth[a], valid[a]
-                        for b in range(max(j - p, 0), min(j + p + 1, W)):
-                            x = da[b] if va[b] else zero
-                            m = x if x > m else m
-                    fr[j] = m
+            for j in range(W if n_bad else 0):  # whole rows: nothing to fill
+                if vi[j]:
+                    continue
+                m = zero
+                for a in range(a0, a1):
+                    da, va = depth[a], valid[a]
+                    for b in range(max(j - p, 0), min(j + p + 1, W)):
+                        x = da[b] if va[b] else zero
+                        m = x if x > m else m
+                fr[j] = m
         else:
             cm = col[p : p + W]
             cm[:] = zero
