@@ -287,6 +287,8 @@ class Root:
                     fh.write(chunk)
                 fh.flush()
                 os.fsync(fh.fileno())
+                if len(data) >= _UNCACHE_BYTES:
+                    _drop_from_page_cache(fh.fileno())
         except BaseException:
             _unlink_quietly(tmp)
             raise
@@ -485,6 +487,31 @@ def _unlink_quietly(path: str) -> None:
         os.unlink(path)
     except FileNotFoundError:
         pass
+
+
+_UNCACHE_BYTES = 1 << 16
+"""Local files of at least this size leave the page cache once fsync'd (_drop_from_page_cache)."""
+
+
+def _drop_from_page_cache(fd: int) -> None:
+    """Let the kernel drop an fsync'd file's pages from the page cache (POSIX_FADV_DONTNEED).
+
+    A run writes ~10 MB of scene arrays per image and never reads them back; kept cached, they
+    grow the page cache by gigabytes an hour, which evicts the inputs and model files, and every
+    new page of the next write has to be taken from free memory or reclaimed. Dropped, the next
+    scene's pages come from the ones just freed: on this project's 2-vCPU VM a 10.7 MB fsync'd
+    write of a new file cost 21-23 ms of system time with the cache growing and 3-4 ms with its
+    pages dropped (docs/benchmarks.md, eleventh session). The pages are clean after fsync, so
+    nothing is lost; a later read comes from disk. A no-op where the call is missing or refused.
+    """
+    if _FADVISE is not None and os.environ.get("LIFT3D_KEEP_PAGE_CACHE") != "1":
+        try:
+            _FADVISE(fd, 0, 0, os.POSIX_FADV_DONTNEED)
+        except OSError:
+            pass
+
+
+_FADVISE = getattr(os, "posix_fadvise", None)
 
 
 def _fsync_dir(folder: str) -> None:

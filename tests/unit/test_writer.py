@@ -280,6 +280,53 @@ def test_local_files_get_normal_permissions(tmp_path):
     assert (tmp_path / "out" / "g").stat().st_mode & 0o777 == want
 
 
+def _cached_fraction(path: Path) -> float:
+    """The fraction of path's pages in the page cache (mincore over a read-only map, no page touched)."""
+    import ctypes
+    import mmap
+
+    size = path.stat().st_size
+    libc = ctypes.CDLL(None, use_errno=True)
+    libc.mmap.restype = ctypes.c_void_p
+    libc.mmap.argtypes = [ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int, ctypes.c_int, ctypes.c_int, ctypes.c_long]
+    libc.munmap.argtypes = [ctypes.c_void_p, ctypes.c_size_t]
+    libc.mincore.argtypes = [ctypes.c_void_p, ctypes.c_size_t, ctypes.c_char_p]
+    pages = -(-size // mmap.PAGESIZE)
+    vec = ctypes.create_string_buffer(pages)
+    with open(path, "rb") as fh:
+        addr = libc.mmap(None, size, mmap.PROT_READ, mmap.MAP_SHARED, fh.fileno(), 0)
+        assert addr not in (None, ctypes.c_void_p(-1).value), os.strerror(ctypes.get_errno())
+        try:
+            assert libc.mincore(addr, size, vec) == 0, os.strerror(ctypes.get_errno())
+        finally:
+            libc.munmap(addr, size)
+    return sum(b & 1 for b in vec.raw) / pages
+
+
+def test_large_local_files_leave_the_page_cache_once_fsynced(tmp_path, monkeypatch):
+    # A run never reads its scene arrays back: kept cached they would grow the page cache by ~10 MB
+    # an image (storage._drop_from_page_cache). Small files (JSON, markers) stay cached.
+    if not hasattr(os, "posix_fadvise"):
+        pytest.skip("no posix_fadvise on this platform")
+    data = np.random.default_rng(0).integers(0, 256, 4 << 20, dtype=np.uint8).tobytes()
+    r = open_root(tmp_path / "out")
+    monkeypatch.setenv("LIFT3D_KEEP_PAGE_CACHE", "1")  # the switch: the same write, its pages kept
+    r.write_bytes_atomic("kept.bin", data)
+    kept = _cached_fraction(tmp_path / "out" / "kept.bin")
+    with open(tmp_path / "out" / "kept.bin", "rb") as fh:  # does this filesystem drop pages at all?
+        os.posix_fadvise(fh.fileno(), 0, 0, os.POSIX_FADV_DONTNEED)
+    if kept < 0.9 or _cached_fraction(tmp_path / "out" / "kept.bin") > 0.1:
+        pytest.skip("this filesystem does not keep written pages cached, or ignores DONTNEED (tmpfs)")
+    monkeypatch.delenv("LIFT3D_KEEP_PAGE_CACHE")
+    r.write_bytes_atomic("big.bin", data)
+    assert r.write_if_absent("big2.bin", data)
+    r.write_bytes_atomic("small.json", b"{}" * 100)
+    assert _cached_fraction(tmp_path / "out" / "big.bin") < 0.1
+    assert _cached_fraction(tmp_path / "out" / "big2.bin") < 0.1
+    assert _cached_fraction(tmp_path / "out" / "small.json") == 1.0
+    assert r.read_bytes("big.bin") == data == r.read_bytes("big2.bin")  # dropped from the cache, not lost
+
+
 # ----------------------------------------------------------------------------- scene paths
 def test_scene_dir_is_safe_and_distinct_for_hostile_ids():
     dirs = [scene_dir(i) for i in HOSTILE_IDS]
