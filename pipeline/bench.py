@@ -1147,16 +1147,16 @@ def run_part(
         cmd += ["--rows-per-block", str(rows_per_block)]
     if copy is not None:
         cmd += ["--copy", str(copy)]
-    busy0, ours0 = machine_busy_s(), children_cpu_s()
+    before = other_processes_cpu()
     t = time.perf_counter()
     proc = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True)
     wall = time.perf_counter() - t
-    busy1, ours1 = machine_busy_s(), children_cpu_s()
+    after = other_processes_cpu()
     other = None
-    if busy0 is not None and busy1 is not None and wall > 0:
-        # CPU the rest of the machine used meanwhile, as a fraction of all cores (Ray processes that
-        # outlived the part are not in `ours`, so this can only overstate the others' share).
-        other = max(0.0, (busy1 - busy0) - (ours1 - ours0)) / (wall * (os.cpu_count() or 1))
+    if before is not None and after is not None and wall > 0:
+        # CPU the rest of the machine used meanwhile, as a fraction of all cores.
+        used = sum(cpu - before[key] for key, cpu in after.items() if key in before)
+        other = max(0.0, used) / (wall * (os.cpu_count() or 1))
     if proc.returncode != 0 or not out.is_file():
         tail = (proc.stderr or proc.stdout or "").strip().splitlines()[-15:]
         return {"error": f"exit {proc.returncode}", "log": tail, "part_wall_s": wall, "other_load": other}
@@ -1242,20 +1242,27 @@ def streaming_scaling(sizes_mib: tuple[int, ...] = (4, 16, 64), seconds: float =
     return {"l3_mib": l3, "cores": len(cores), "sizes": rows}
 
 
-def machine_busy_s() -> float | None:
-    """CPU seconds the whole machine has spent busy since boot (/proc/stat), or None off Linux."""
+def other_processes_cpu() -> dict[tuple[int, float], float] | None:
+    """(pid, start time) → user + system CPU seconds of every user-space process but this one, or None
+    without psutil. A part's own processes (its interpreter, Ray's GCS, raylet and workers) start after
+    one snapshot and are gone by the next, so the processes in both are the others: jobs that ran
+    before the part and still ran after it. Kernel threads are left out: the writeback our fsyncs
+    cause runs in them (machine-wide /proc/stat counted it, and Ray's workers, as others' load)."""
     try:
-        with open("/proc/stat") as f:
-            vals = [int(x) for x in f.readline().split()[1:9]]
-    except (OSError, ValueError):
+        import psutil
+    except ImportError:
         return None
-    idle = vals[3] + vals[4]  # idle + iowait
-    return (sum(vals) - idle) / os.sysconf("SC_CLK_TCK")
-
-
-def children_cpu_s() -> float:
-    ru = resource.getrusage(resource.RUSAGE_CHILDREN)
-    return ru.ru_utime + ru.ru_stime
+    me = os.getpid()
+    out = {}
+    for p in psutil.process_iter():
+        try:
+            if p.pid == me or p.pid == 2 or p.ppid() == 2:  # kthreadd and its kernel threads
+                continue
+            ct = p.cpu_times()
+            out[(p.pid, p.create_time())] = ct.user + ct.system
+        except (psutil.NoSuchProcess, psutil.AccessDenied, psutil.ZombieProcess):
+            continue
+    return out
 
 
 def fmt_table(headers: list[str], rows: list[list], right: set[int] | None = None) -> str:
@@ -1461,7 +1468,7 @@ def report(results: dict, mach: dict, quick: bool, total_s: float) -> str:
         lines.append(fmt_table(heads, rows, right={1, 2, 3, 4, 5, 7}))
         lines.append(
             "   CPU ms/img: all CPU the pipeline's processes used (Ray: driver, GCS, raylet, workers) per "
-            "image; others: CPU other jobs used meanwhile, % of the machine"
+            "image; others: CPU of the processes that ran before and after the part (other jobs), % of the machine"
         )
     if ray_ok:
         r = results["e2e_ray"]

@@ -3,6 +3,8 @@ without Ray (PlanRecorder), so it breaks whenever the job's Dataset calls change
 unnoticed: `make bench` lost its Ray-vs-sequential rows when build_dataset began passing
 repartition a keyword."""
 
+import os
+
 from pipeline import bench, runner
 from pipeline.commits import CommitLog
 from pipeline.demo import write_demo_data
@@ -51,3 +53,27 @@ def test_streaming_scaling_counts_the_work_of_one_and_two_processes():
     assert row["mib"] == 1 and row["one"] > 0 and row["two"] > 0
     assert row["ratio"] == row["two"] / row["one"]
     assert res["l3_mib"] is None or res["l3_mib"] > 0
+
+
+def test_others_are_the_processes_that_ran_through_a_part_not_the_part_s_own():
+    # The "others" column counted Ray's workers, and the kernel's writeback of our own fsyncs, as
+    # other jobs' load (machine-wide /proc/stat less the waited-for children).
+    import subprocess
+    import sys
+    import time
+
+    spin = [sys.executable, "-c", "import time\nt = time.time()\nwhile time.time() - t < 0.6: pass"]
+    other = subprocess.Popen(spin)  # an other job: running before the snapshot and after it
+    try:
+        time.sleep(0.1)
+        before = bench.other_processes_cpu()
+        subprocess.run(spin, check=True)  # the part's own work: starts and ends between the snapshots
+        after = bench.other_processes_cpu()
+    finally:
+        other.wait()
+    assert os.getpid() not in {pid for pid, _ in after}
+    mine = [k for k in after if k[0] == other.pid]
+    assert len(mine) == 1 and mine[0] in before
+    assert after[mine[0]] - before[mine[0]] > 0.2  # its CPU between the snapshots counts
+    used = sum(cpu - before[k] for k, cpu in after.items() if k in before)
+    assert used < 0.6 + 0.3  # the part's own 0.6 s of spinning is not in it
