@@ -462,20 +462,18 @@ def _calipers(hx, hy):
     return out[:n]
 
 
-@_jit
-def _side_distance(xy, step, rect):
-    """Mean distance of every step-th point of xy (2, k) float32 to the nearest side of rect, a
-    _calipers row (the points lie inside it)."""
+@numba.njit(cache=True, nogil=True, fastmath={"reassoc"})
+def _side_distance(px, py, rect):
+    """Mean distance of the points (px, py) (m ≥ 1,) float64 to the nearest side of rect, a _calipers
+    row (the points lie inside it). The sum may be reassociated: the loop vectorises (a sequential
+    float64 sum held it to one point at a time, ~2 ns each)."""
     ux, uy, u0, u1, v0, v1 = rect[1], rect[2], rect[3], rect[4], rect[5], rect[6]
     total = 0.0
-    m = 0
-    for i in range(0, xy.shape[1], step):
-        x, y = np.float64(xy[0, i]), np.float64(xy[1, i])
-        u = x * ux + y * uy
-        v = y * ux - x * uy
+    for i in range(px.shape[0]):
+        u = px[i] * ux + py[i] * uy
+        v = py[i] * ux - px[i] * uy
         total += max(min(u - u0, u1 - u, v - v0, v1 - v), 0.0)
-        m += 1
-    return total / max(m, 1)
+    return total / max(px.shape[0], 1)
 
 
 @_jit
@@ -511,6 +509,8 @@ def _best_rect(xy):
     # legs (the box's) and along the hypotenuse have the same area: the one whose sides the points lie
     # on wins (the box's faces are its sides; a triangle's points fill the other).
     step = max(1, -(-xy.shape[1] // _SCORE_POINTS))
+    px = xy[0, ::step].astype(np.float64)  # every step-th point, contiguous for the scoring loops
+    py = xy[1, ::step].astype(np.float64)
     seen = np.zeros(n_bins, np.bool_)
     pick = -1
     pick_score = np.inf
@@ -519,7 +519,7 @@ def _best_rect(xy):
             continue  # not the smallest rectangle of its orientation
         seen[bins[q]] = True
         r = rects[tied[q]]
-        score = _side_distance(xy, step, r)
+        score = _side_distance(px, py, r)
         if pick < 0 or score < pick_score or (score == pick_score and r[0] < rects[pick, 0]):
             pick, pick_score = tied[q], score
     return rects[pick]
@@ -681,6 +681,7 @@ def _inside(cols, bounds):
 
 _SMALL = 512  # at most this many values are sorted outright (_order_stats)
 _BINS = 4096  # the most bins of _order_stats' value histogram
+_SORT_BIN = 256  # _order_stats sorts bins of at most this many values, selects in larger ones
 
 
 @_jit
@@ -690,8 +691,9 @@ def _order_stats(x, ranks):
     A histogram of about n/4 equal bins (64 to _BINS) over [min, max] (the bin index is a monotone
     function of the value, so every value of a bin lies between those of the bins before and after
     it) tells which bin holds each rank; only the values of those bins are gathered and sorted (a
-    few, a few hundred at most unless the values crowd into one bin, which one far stray can make
-    them do: then that bin's sort is still smaller than the whole). Three passes over x: NumPy's sort
+    few, a few hundred at most unless the values crowd into one bin, as a flat top face's heights or
+    one far stray make them do: a bin of more than _SORT_BIN is selected in by np.partition, 10 µs
+    for 4 k values where its sort took 50). Three passes over x: NumPy's sort
     ran at 18-50 ns a value on this project's AMD EPYC (Zen 4), this ~3. Values of _SMALL or fewer,
     or with a NaN or ±inf (which have no bin), are sorted outright."""
     n = x.shape[0]
@@ -747,10 +749,14 @@ def _order_stats(x, ranks):
             buf[fill[q]] = x[i]
             fill[q] += 1
     for q in range(n_slots):
-        buf[start[q] : start[q + 1]].sort()
+        if start[q + 1] - start[q] <= _SORT_BIN:
+            buf[start[q] : start[q + 1]].sort()
     for j in range(k):
         b = bin_of[j]
-        out[j] = buf[start[slot[b]] + ranks[j] - before[b]]
+        seg = buf[start[slot[b]] : start[slot[b] + 1]]
+        r = ranks[j] - before[b]
+        # A crowded bin (a flat top face puts thousands of heights in the last one) is selected in, not sorted.
+        out[j] = seg[r] if seg.shape[0] <= _SORT_BIN else np.partition(seg, r)[r]
     return out
 
 

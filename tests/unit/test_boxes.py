@@ -552,7 +552,7 @@ def test_tiny_and_degenerate_objects_get_boxes():
 def test_order_stats_are_the_sorted_values_at_those_ranks():
     """_order_stats (histogram selection, no sort) against np.sort: ties, float32/64, ranks in any
     order and repeated, and values so concentrated (a few far outliers) that the rank's bin holds
-    nearly all of them (that bin's sort then does the work)."""
+    nearly all of them (that bin's selection, np.partition, then does the work)."""
     from operators.geometry.boxes import _order_stats
 
     rng = np.random.default_rng(RNG_SEED)
