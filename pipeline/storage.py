@@ -4,7 +4,9 @@ Everything the writer and the commit log put under a run's root goes through :cl
 the two guarantees resume depends on live in one place:
 
 - ``write_bytes_atomic``: a reader sees either the old file or the complete new one, never a
-  prefix. Local disk: a temp file in the same folder, fsync, ``os.replace``. Object stores: one
+  prefix. Local disk: a temp file in the same folder, fsync, ``os.replace`` (``write_many_atomic``
+  writes all its temp files before the first fsync, so their writeback overlaps, and files of
+  64 KiB or more then leave the page cache: a run never reads its scenes back). Object stores: one
   PUT (S3 makes an object visible only once its upload completes, multipart included).
 - ``write_if_absent``: of several writers racing for one path, exactly one creates it and the
   others learn they lost. Local disk: the data goes to a temp file first, then ``os.link`` to
@@ -203,12 +205,7 @@ class Root:
         """
         full = self.path(relpath)
         if self.is_local:
-            tmp = self._local_temp_with(full, data)
-            try:
-                os.replace(tmp, full)
-            except BaseException:
-                _unlink_quietly(tmp)
-                raise
+            self._local_replace_many({full: data})
         else:
             self._call(self.fs.pipe_file, full, bytes(data))
             self._forget(full)
@@ -220,7 +217,9 @@ class Root:
         Each file is atomic on its own (not the set). On async object stores the PUTs run
         concurrently, which matters when one scene is eight small objects.
         """
-        if self.is_local or len(files) < 2:
+        if self.is_local:
+            return self._local_replace_many({self.path(rel): data for rel, data in files.items()})
+        if len(files) < 2:
             return sum(self.write_bytes_atomic(rel, data) for rel, data in files.items())
         fulls = {self.path(rel): bytes(data) for rel, data in files.items()}
         self._call(self.fs.pipe, fulls)
@@ -276,23 +275,56 @@ class Root:
 
     def _local_temp_with(self, full: str, data: bytes) -> str:
         """Write ``data`` to a hidden temp file beside ``full``, fsync'd; return its path."""
-        folder, name = os.path.split(full)
-        os.makedirs(folder, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{name}.", suffix=".tmp")
+        tmp, fd = self._local_write_temp(full, data)
         try:
-            with os.fdopen(fd, "wb") as fh:
-                # mkstemp makes 0600 files; outputs get the permissions a plain open() would give.
-                os.fchmod(fh.fileno(), 0o666 & ~_umask())
-                for chunk in data.chunks() if hasattr(data, "chunks") else (data,):
-                    fh.write(chunk)
-                fh.flush()
-                os.fsync(fh.fileno())
-                if len(data) >= _UNCACHE_BYTES:
-                    _drop_from_page_cache(fh.fileno())
+            _sync_and_close(fd, len(data))
         except BaseException:
             _unlink_quietly(tmp)
             raise
         return tmp
+
+    def _local_write_temp(self, full: str, data: bytes) -> tuple[str, int]:
+        """Write ``data`` to a hidden temp file beside ``full`` and start its writeback; return its
+        path and its still open descriptor (for _sync_and_close)."""
+        folder, name = os.path.split(full)
+        os.makedirs(folder, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{name}.", suffix=".tmp")
+        try:
+            # mkstemp makes 0600 files; outputs get the permissions a plain open() would give.
+            os.fchmod(fd, 0o666 & ~_umask())
+            with open(fd, "wb", closefd=False) as fh:
+                for chunk in data.chunks() if hasattr(data, "chunks") else (data,):
+                    fh.write(chunk)
+            _start_writeback(fd)
+        except BaseException:
+            os.close(fd)
+            _unlink_quietly(tmp)
+            raise
+        return tmp, fd
+
+    def _local_replace_many(self, files: Mapping[str, bytes]) -> int:
+        """Each of ``files`` (full path → data) atomically: all written to temp files first, then each
+        fsync'd and renamed into place. The writeback of every file is under way before the first
+        fsync waits, so the disk's round trips overlap: 8 files of a scene cost about one, not eight."""
+        pending: list[tuple[str, int | None, str, int]] = []  # temp path, open fd, final path, size
+        try:
+            for full, data in files.items():
+                tmp, fd = self._local_write_temp(full, data)
+                pending.append((tmp, fd, full, len(data)))
+            for k, (tmp, fd, full, size) in enumerate(pending):
+                pending[k] = (tmp, None, full, size)
+                _sync_and_close(fd, size)
+            while pending:
+                tmp, _, full, _ = pending[0]
+                os.replace(tmp, full)
+                pending.pop(0)
+        except BaseException:
+            for tmp, fd, _, _ in pending:
+                if fd is not None:
+                    os.close(fd)
+                _unlink_quietly(tmp)
+            raise
+        return sum(len(d) for d in files.values())
 
     def _local_create_exclusive(self, full: str, data: bytes) -> bool:
         tmp = self._local_temp_with(full, data)
@@ -490,28 +522,37 @@ def _unlink_quietly(path: str) -> None:
 
 
 _UNCACHE_BYTES = 1 << 16
-"""Local files of at least this size leave the page cache once fsync'd (_drop_from_page_cache)."""
+"""Local files of at least this size leave the page cache once fsync'd (_sync_and_close)."""
+_FADVISE = getattr(os, "posix_fadvise", None)
 
 
-def _drop_from_page_cache(fd: int) -> None:
-    """Let the kernel drop an fsync'd file's pages from the page cache (POSIX_FADV_DONTNEED).
-
-    A run writes ~10 MB of scene arrays per image and never reads them back; kept cached, they
-    grow the page cache by gigabytes an hour, which evicts the inputs and model files, and every
-    new page of the next write has to be taken from free memory or reclaimed. Dropped, the next
-    scene's pages come from the ones just freed: on this project's 2-vCPU VM a 10.7 MB fsync'd
-    write of a new file cost 21-23 ms of system time with the cache growing and 3-4 ms with its
-    pages dropped (docs/benchmarks.md, eleventh session). The pages are clean after fsync, so
-    nothing is lost; a later read comes from disk. A no-op where the call is missing or refused.
-    """
-    if _FADVISE is not None and os.environ.get("LIFT3D_KEEP_PAGE_CACHE") != "1":
+def _start_writeback(fd: int) -> None:
+    """Start writing a file's dirty pages to disk without waiting (Linux's POSIX_FADV_DONTNEED does:
+    it queues the dirty pages and drops only the clean ones, none yet). A no-op without the call."""
+    if _FADVISE is not None:
         try:
             _FADVISE(fd, 0, 0, os.POSIX_FADV_DONTNEED)
         except OSError:
             pass
 
 
-_FADVISE = getattr(os, "posix_fadvise", None)
+def _sync_and_close(fd: int, size: int) -> None:
+    """fsync and close fd; a file of at least _UNCACHE_BYTES then leaves the page cache.
+
+    A run writes ~10 MB of scene arrays per image and never reads them back; kept cached, they
+    grow the page cache by gigabytes an hour, which evicts the inputs and model files, and every
+    new page of the next write has to be taken from free memory or reclaimed. Dropped, the next
+    scene's pages come from the ones just freed: on this project's 2-vCPU VM a 10.7 MB fsync'd
+    write of a new file cost 19-23 ms of system time with the cache growing and 3.5-4.7 ms with its
+    pages dropped (docs/benchmarks.md, eleventh session). The pages are clean after fsync, so
+    nothing is lost; a later read comes from disk. LIFT3D_KEEP_PAGE_CACHE=1 keeps them.
+    """
+    try:
+        os.fsync(fd)
+        if size >= _UNCACHE_BYTES and os.environ.get("LIFT3D_KEEP_PAGE_CACHE") != "1":
+            _start_writeback(fd)  # the pages are clean now: this drops them
+    finally:
+        os.close(fd)
 
 
 def _fsync_dir(folder: str) -> None:

@@ -271,6 +271,43 @@ def test_atomic_write_leaves_no_temp_files_and_old_content_on_failure(tmp_path, 
     assert local_tree(tmp_path / "out") == ["d", "d/f.bin", "d/g.bin"]
 
 
+def test_a_scene_s_files_are_all_fsynced_before_any_is_renamed(tmp_path, monkeypatch):
+    # write_many_atomic writes every temp file, then fsyncs each, then renames them (the disk's round
+    # trips overlap): a failure before the renames leaves every old file and no temp file.
+    r = open_root(tmp_path / "out")
+    old = {f"d/{n}.bin": n.encode() for n in "abc"}
+    r.write_many_atomic(old)
+    real_fsync, calls = os.fsync, []
+
+    def fsync_fails_second(fd):
+        calls.append(fd)
+        if len(calls) == 2:
+            raise OSError(5, "Input/output error")
+        real_fsync(fd)
+
+    monkeypatch.setattr(storage.os, "fsync", fsync_fails_second)
+    with pytest.raises(OSError, match="Input/output"):
+        r.write_many_atomic({rel: b"new" * 30_000 for rel in old})
+    assert {rel: r.read_bytes(rel) for rel in old} == old
+    assert local_tree(tmp_path / "out") == ["d", "d/a.bin", "d/b.bin", "d/c.bin"]
+
+    class Broken:  # a blob that fails while its bytes are written (the second file of three)
+        def __len__(self):
+            return 3
+
+        def chunks(self):
+            raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(storage.os, "fsync", real_fsync)
+    with pytest.raises(OSError, match="No space"):
+        r.write_many_atomic({"d/a.bin": b"new", "d/b.bin": Broken(), "d/c.bin": b"new"})
+    assert {rel: r.read_bytes(rel) for rel in old} == old
+    assert local_tree(tmp_path / "out") == ["d", "d/a.bin", "d/b.bin", "d/c.bin"]
+    new = {rel: rel.encode() * 1000 for rel in old}
+    assert r.write_many_atomic(new) == sum(map(len, new.values()))
+    assert {rel: r.read_bytes(rel) for rel in old} == new
+
+
 def test_local_files_get_normal_permissions(tmp_path):
     r = open_root(tmp_path / "out")
     r.write_bytes_atomic("f", b"x")
