@@ -295,7 +295,7 @@ class Root:
             with open(fd, "wb", closefd=False) as fh:
                 for chunk in data.chunks() if hasattr(data, "chunks") else (data,):
                     fh.write(chunk)
-            _start_writeback(fd)
+            _dontneed(fd)  # starts the writeback
         except BaseException:
             os.close(fd)
             _unlink_quietly(tmp)
@@ -526,9 +526,10 @@ _UNCACHE_BYTES = 1 << 16
 _FADVISE = getattr(os, "posix_fadvise", None)
 
 
-def _start_writeback(fd: int) -> None:
-    """Start writing a file's dirty pages to disk without waiting (Linux's POSIX_FADV_DONTNEED does:
-    it queues the dirty pages and drops only the clean ones, none yet). A no-op without the call."""
+def _dontneed(fd: int) -> None:
+    """POSIX_FADV_DONTNEED on a whole file: Linux starts writing its dirty pages back without waiting
+    and drops its clean ones from the page cache. Right after a write that starts the writeback (no
+    page is clean yet); after fsync it drops them all. A no-op without the call."""
     if _FADVISE is not None:
         try:
             _FADVISE(fd, 0, 0, os.POSIX_FADV_DONTNEED)
@@ -550,7 +551,7 @@ def _sync_and_close(fd: int, size: int) -> None:
     try:
         os.fsync(fd)
         if size >= _UNCACHE_BYTES and os.environ.get("LIFT3D_KEEP_PAGE_CACHE") != "1":
-            _start_writeback(fd)  # the pages are clean now: this drops them
+            _dontneed(fd)  # the pages are clean now: this drops them
     finally:
         os.close(fd)
 
