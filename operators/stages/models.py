@@ -266,7 +266,10 @@ class _Stage:
         h, w = batch["image"][i].shape[:2]
         wh = _decoded_wh(batch, i) or (w, h)  # as decoded: a map of that size follows a downscale
         scale = meta.get(f"{column}_scale", meta.get("depth_scale"))
-        d = decode_depth(self._bytes(batch, i, column), scale, column, image_wh=wh)
+        data = self._bytes(batch, i, column)
+        d = _DECODED.get(batch[f"{column}_bytes"], i, (scale, column, wh))
+        if d is None:
+            d = _DECODED.put(decode_depth(data, scale, column, image_wh=wh))
         d = _follow_downscale(d, batch, i, inverse)
         check_size(d, batch["image"][i], column)
         return d
@@ -282,6 +285,47 @@ class _Stage:
                 raise RowError(f"{column!r} is {type(given).__name__} {str(given)[:40]}, not the path or URL of a file")
             raise RowError(f"{column!r} is missing for this image")
         return bytes(data)
+
+
+class _DecodedDepths:
+    """The depth maps decoded from one batch's column, for the next stage that reads the same file.
+
+    The relative and metric stages of an RGB-D source (or the demo's fake backends) both read the
+    row's depth file: each decoded it (2.7 ms a 640×480 16-bit PNG here, a fifth of what those two
+    stages cost in the demo). Entries are kept for one column array at a time (a batch's
+    `<column>_bytes`: a new batch, or the same one after an Arrow round trip between stages, starts
+    afresh), up to MAX_BYTES (a 16-row batch of 640×480 maps is 19 MB; of 16 MP ones, one map fits:
+    the memo never costs a batch more than that), and hold that array, so no id is reused while they
+    live. The maps are read-only: every caller copies before it changes one.
+    """
+
+    MAX_BYTES = 64 << 20
+
+    def __init__(self) -> None:
+        self._cells: np.ndarray | None = None
+        self._maps: dict[tuple, np.ndarray] = {}
+        self._nbytes = 0
+        self._pending: tuple | None = None
+
+    def get(self, cells: np.ndarray, i: int, how: tuple) -> np.ndarray | None:
+        """The map decoded from cells[i] as `how` (scale, column, image size) says, or None (then put())."""
+        if cells is not self._cells:
+            self._cells, self._maps, self._nbytes = cells, {}, 0
+        key = (i, *how)
+        self._pending = key
+        return self._maps.get(key)
+
+    def put(self, depth: np.ndarray) -> np.ndarray:
+        """Keep the map decoded for the last get() that found none (within MAX_BYTES); returns it read-only."""
+        depth.setflags(write=False)
+        if self._pending is not None and self._nbytes + depth.nbytes <= self.MAX_BYTES:
+            self._maps[self._pending] = depth
+            self._nbytes += depth.nbytes
+        self._pending = None
+        return depth
+
+
+_DECODED = _DecodedDepths()
 
 
 def _call_or_one_by_one(call, rows: list[int], errs: np.ndarray, stage: str) -> list:

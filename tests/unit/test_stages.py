@@ -382,6 +382,44 @@ def test_depth_input_backend_reads_npy_and_scaled_png_and_checks_size():
     assert "needs depth_scale" in out["error"][3]
 
 
+def test_the_relative_and_metric_stages_decode_a_row_s_depth_file_once(monkeypatch):
+    """Both stages read the same depth PNG (an RGB-D source, the demo's fake backends): the second
+    takes the first's decoded map (models._DecodedDepths), with the same outputs as decoding again,
+    and a new batch decodes afresh."""
+    from operators.stages import models
+
+    rng = np.random.default_rng(0)
+    img = np.zeros((6, 8, 3), np.uint8)
+    pngs = [_png((rng.uniform(0.5, 4.0, (6, 8)) * 1000).astype(np.uint16)) for _ in range(3)]
+    meta = [json.dumps({"depth_scale": 1000})] * 3
+    stages = [
+        build_stage("relative_depth", {"backend": "fake", "column": "depth", "options": {"scale": 3.0}}),
+        build_stage("metric_depth", {"backend": "input", "column": "depth"}),
+    ]
+    calls = []
+    real = models.decode_depth
+    monkeypatch.setattr(models, "decode_depth", lambda *a, **k: calls.append(1) or real(*a, **k))
+
+    def run():
+        b = _batch(image=[img] * 3, meta=meta, depth_bytes=list(pngs), image_id=["a", "b", "c"])
+        for stage in stages:
+            b = stage(b)
+        assert list(b["error"]) == ["", "", ""]
+        return b
+
+    shared = run()
+    assert len(calls) == 3  # once a row, not once a row and stage
+    run()
+    assert len(calls) == 6  # a new batch: decoded again
+    monkeypatch.setattr(models._DecodedDepths, "MAX_BYTES", 0)  # nothing kept: every stage decodes
+    alone = run()
+    assert len(calls) == 12
+    for col in ("depth_rel", "valid_rel", "depth_metric", "valid_metric"):
+        for a, b in zip(shared[col], alone[col], strict=True):
+            np.testing.assert_array_equal(a, b)
+            assert a.flags.writeable  # the stages' outputs are their own copies, never the memo's maps
+
+
 def test_depth_input_reasons_name_what_the_row_holds():
     """QA: a depth column holding a list read "'depth' is missing"; depth_scale 0 (which reads as none)
     gave "integer map needs depth_scale" as if none were given; a grey + alpha PNG was "4 channels"."""
