@@ -342,7 +342,7 @@ def _cached_fraction(path: Path) -> float:
 
 def test_large_local_files_leave_the_page_cache_once_fsynced(tmp_path, monkeypatch):
     # A run never reads its scene arrays back: kept cached they would grow the page cache by ~10 MB
-    # an image (storage._drop_from_page_cache). Small files (JSON, markers) stay cached.
+    # an image (storage._sync_and_close). Small files (JSON, markers) stay cached.
     if not hasattr(os, "posix_fadvise"):
         pytest.skip("no posix_fadvise on this platform")
     data = np.random.default_rng(0).integers(0, 256, 4 << 20, dtype=np.uint8).tobytes()
