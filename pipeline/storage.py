@@ -306,22 +306,22 @@ class Root:
         """Each of ``files`` (full path → data) atomically: all written to temp files first, then each
         fsync'd and renamed into place. The writeback of every file is under way before the first
         fsync waits, so the disk's round trips overlap: 8 files of a scene cost about one, not eight."""
-        pending: list[tuple[str, int | None, str, int]] = []  # temp path, open fd, final path, size
+        temps: list[tuple[str, str]] = []  # (temp path, final path), not yet renamed
+        fds: list[tuple[int, int]] = []  # (open descriptor, size), not yet fsync'd
         try:
             for full, data in files.items():
                 tmp, fd = self._local_write_temp(full, data)
-                pending.append((tmp, fd, full, len(data)))
-            for k, (tmp, fd, full, size) in enumerate(pending):
-                pending[k] = (tmp, None, full, size)
-                _sync_and_close(fd, size)
-            while pending:
-                tmp, _, full, _ = pending[0]
-                os.replace(tmp, full)
-                pending.pop(0)
+                temps.append((tmp, full))
+                fds.append((fd, len(data)))
+            while fds:
+                _sync_and_close(*fds.pop(0))  # closes its descriptor whatever happens
+            while temps:
+                os.replace(*temps[0])
+                temps.pop(0)
         except BaseException:
-            for tmp, fd, _, _ in pending:
-                if fd is not None:
-                    os.close(fd)
+            for fd, _ in fds:
+                os.close(fd)
+            for tmp, _ in temps:
                 _unlink_quietly(tmp)
             raise
         return sum(len(d) for d in files.values())

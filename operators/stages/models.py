@@ -267,9 +267,9 @@ class _Stage:
         wh = _decoded_wh(batch, i) or (w, h)  # as decoded: a map of that size follows a downscale
         scale = meta.get(f"{column}_scale", meta.get("depth_scale"))
         data = self._bytes(batch, i, column)
-        d = _DECODED.get(batch[f"{column}_bytes"], i, (scale, column, wh))
-        if d is None:
-            d = _DECODED.put(decode_depth(data, scale, column, image_wh=wh))
+        d = _DECODED.get(
+            batch[f"{column}_bytes"], i, (scale, column, wh), lambda: decode_depth(data, scale, column, image_wh=wh)
+        )
         d = _follow_downscale(d, batch, i, inverse)
         check_size(d, batch["image"][i], column)
         return d
@@ -305,23 +305,20 @@ class _DecodedDepths:
         self._cells: np.ndarray | None = None
         self._maps: dict[tuple, np.ndarray] = {}
         self._nbytes = 0
-        self._pending: tuple | None = None
 
-    def get(self, cells: np.ndarray, i: int, how: tuple) -> np.ndarray | None:
-        """The map decoded from cells[i] as `how` (scale, column, image size) says, or None (then put())."""
+    def get(self, cells: np.ndarray, i: int, how: tuple, decode: Callable[[], np.ndarray]) -> np.ndarray:
+        """The map decoded from cells[i] as `how` (scale, column, image size) says: kept, or decode()'s
+        (then kept within MAX_BYTES); read-only."""
         if cells is not self._cells:
             self._cells, self._maps, self._nbytes = cells, {}, 0
         key = (i, *how)
-        self._pending = key
-        return self._maps.get(key)
-
-    def put(self, depth: np.ndarray) -> np.ndarray:
-        """Keep the map decoded for the last get() that found none (within MAX_BYTES); returns it read-only."""
-        depth.setflags(write=False)
-        if self._pending is not None and self._nbytes + depth.nbytes <= self.MAX_BYTES:
-            self._maps[self._pending] = depth
-            self._nbytes += depth.nbytes
-        self._pending = None
+        depth = self._maps.get(key)
+        if depth is None:
+            depth = decode()
+            depth.setflags(write=False)
+            if self._nbytes + depth.nbytes <= self.MAX_BYTES:
+                self._maps[key] = depth
+                self._nbytes += depth.nbytes
         return depth
 
 
