@@ -762,7 +762,11 @@ def eval_(
     ),
     set_: list[str] = typer.Option([], "--set", metavar="KEY=VALUE", help=SET_HELP),
 ) -> None:
-    """Run the config's stages in process on frames with ground truth and report the errors."""
+    """Run the config's stages in process on frames with ground truth and report the errors.
+
+    Exit status: 0 when every frame was evaluated; 1 when some frame failed (each is listed with its
+    reason, the others are still reported), none was evaluated, or a model stage could not start;
+    2 for a bad config, --gt manifest or --json path (nothing is evaluated)."""
     from pipeline.eval import eval_command
 
     raise typer.Exit(eval_command(config, gt, out_json, ablation, set_, frames=frames))

@@ -128,7 +128,14 @@ class StageConfig(_Strict):
 
     backend: str = Field(description="Backend name; see `lift3d doctor` for those available.")
     model: str | None = Field(default=None, description="Hub id, local path or URL of the weights.")
-    column: str | None = Field(default=None, description="`input` backend: the source column to read.")
+    column: str | None = Field(
+        default=None,
+        description=(
+            "`input` backend: the source column to read. For the depth stages it names a file, read like "
+            "`depth` (relative to a manifest); its scale is the row's `<column>_scale`, else `depth_scale` "
+            "for an integer map (a float .npy of its own is metres)."
+        ),
+    )
     kind: str | None = Field(default=None, description="relative_depth: the map's kind when the backend cannot tell.")
     batch_size: int = Field(default=8, ge=1, description="Images per model call.")
     max_batch_pixels: int | None = Field(
@@ -555,7 +562,7 @@ def _parse_override(item: str) -> _Override:
     if not parts:
         raise ConfigError(f"--set: empty key in {item!r}")
     try:
-        value = yaml.safe_load(text)
+        value = yaml.load(text, Loader=_UniqueKeyLoader)
     except yaml.YAMLError as e:
         if text.lstrip().startswith(("[", "{")):  # meant as a list or mapping: say what is wrong with it
             why = " ".join(str(e).split())
@@ -627,6 +634,16 @@ class _UniqueKeyLoader(yaml.SafeLoader):
                 )
             seen[key] = key_node.start_mark.line
         return super().construct_mapping(node, deep=deep)
+
+
+# YAML 1.1 (PyYAML) reads `1e9` and `1.5e-3` as text: its floats need a dot and a signed exponent
+# (`1.5e-3` passes, `1e9` does not), so `blur_px: 1e9` failed as "must be a number, got '1e9'".
+# YAML 1.2 reads them as numbers, as JSON and Python do; so does this loader.
+_UniqueKeyLoader.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    re.compile(r"^[-+]?(?:[0-9][0-9_]*(?:\.[0-9_]*)?|\.[0-9_]+)[eE][-+]?[0-9]+$"),
+    list("-+0123456789."),
+)
 
 
 def load_config(

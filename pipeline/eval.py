@@ -26,6 +26,7 @@ from __future__ import annotations
 import fnmatch
 import json
 import math
+import os
 import tempfile
 import time
 from collections.abc import Sequence
@@ -36,7 +37,7 @@ import numpy as np
 from operators.backends.base import BackendUnavailable
 from operators.backends.input import decode_depth
 from operators.geometry import metrics
-from operators.geometry.camera import K_as_3x3
+from operators.geometry.camera import K_as_3x3, K_resize, resize_depth
 from operators.geometry.errors import GeometryError
 from operators.geometry.fusion import METHODS_FOR_KIND, calibrate
 from operators.geometry.gravity import R_world_from_gravity
@@ -49,7 +50,15 @@ from operators.stages.models import build_stage
 from pipeline import rgbd_readers
 from pipeline.config import ConfigError, ManifestSource, RunConfig, config_hash, load_config
 from pipeline.runner import STAGE_ORDER
-from pipeline.sources import fetch_batch, manifest_rows
+from pipeline.sources import (
+    FILE_COLUMNS,
+    SourceError,
+    check_categories,
+    fetch_batch,
+    file_columns,
+    manifest_rows,
+    max_file_bytes,
+)
 
 ABLATION_TRIMS = (0.0, 0.1, 0.2)
 CHAMFER_VOXEL_M = 0.05
@@ -128,32 +137,16 @@ def convert_rgbd_manifest(path: Path) -> tuple[list[dict], list[dict]]:
         raise ValueError(f"{path}: not an rgbd_manifest.json list (entries with rgb/depth/K)")
     cat_ids: dict[str, int] = {}
     rows = []
-    for e in entries:
-        src, fid = str(e["source"]), str(e["id"])
-        row: dict = {
-            "image_id": f"{src}/{fid}",
-            "image": str(root / e["rgb"]),
-            "depth": str(root / e["depth"]),
-            "depth_scale": float(e["depth_scale"]),
-            "K": np.asarray(e["K"], dtype=np.float64).tolist(),
-        }
-        if e.get("K_alt") is not None:
-            row["K_alt"] = e["K_alt"]
-        g = e.get("gravity_cam_ydown")
-        if g is not None:
-            row["g_cam"] = (np.asarray(g, dtype=np.float64) / np.linalg.norm(g)).tolist()
-        height = (e.get("ground_plane_cam") or {}).get("camera_height_m")
-        boxes: list[rgbd_readers.Box3D] = []
-        if src == "mmdet3d_sunrgbd_tests":
-            calib = root / src / "derived" / "calib_gravity.json"
-            if calib.is_file():
-                height = json.loads(calib.read_text()).get(fid, {}).get("camera_height_above_floor_m", height)
-            if e.get("labels") and e.get("Rtilt") is not None:
-                boxes = rgbd_readers.read_sunrgbd_boxes(root / e["labels"], np.asarray(e["Rtilt"]))
-        elif src == "mmdet3d_kitti_demo" and e.get("labels"):
-            boxes = rgbd_readers.read_kitti_boxes(json.loads((root / e["labels"]).read_text()))
-        if height is not None:
-            row["camera_height_m"] = float(height)
+    for n, e in enumerate(entries):
+        try:
+            row, boxes = _rgbd_entry(e, root)
+        except (KeyError, IndexError, TypeError, ValueError, OSError, GeometryError) as exc:
+            # One broken entry fails its frame (a missing field, a labels file gone), not the eval.
+            why = f"no `{exc.args[0]}` field" if isinstance(exc, KeyError) else f"{type(exc).__name__}: {exc}"
+            named = isinstance(e, dict) and e.get("source") is not None and e.get("id") is not None
+            iid = f"{e['source']}/{e['id']}" if named else f"{path.name}[{n}]"
+            rows.append({"image_id": iid, "error": f"ground truth: {path.name} entry {n}: {why}"})
+            continue
         if boxes:
             anns, b3d = [], []
             for k, b in enumerate(boxes):
@@ -167,6 +160,36 @@ def convert_rgbd_manifest(path: Path) -> tuple[list[dict], list[dict]]:
         rows.append(row)
     categories = [{"id": i, "name": n} for n, i in cat_ids.items()]
     return rows, categories
+
+
+def _rgbd_entry(e: dict, root: Path) -> tuple[dict, list[rgbd_readers.Box3D]]:
+    """One rgbd_manifest.json entry as a manifest row, and its 3D boxes (convert_rgbd_manifest)."""
+    src, fid = str(e["source"]), str(e["id"])
+    row: dict = {
+        "image_id": f"{src}/{fid}",
+        "image": str(root / e["rgb"]),
+        "depth": str(root / e["depth"]),
+        "depth_scale": float(e["depth_scale"]),
+        "K": np.asarray(e["K"], dtype=np.float64).tolist(),
+    }
+    if e.get("K_alt") is not None:
+        row["K_alt"] = e["K_alt"]
+    g = e.get("gravity_cam_ydown")
+    if g is not None:
+        row["g_cam"] = (np.asarray(g, dtype=np.float64) / np.linalg.norm(g)).tolist()
+    height = (e.get("ground_plane_cam") or {}).get("camera_height_m")
+    boxes: list[rgbd_readers.Box3D] = []
+    if src == "mmdet3d_sunrgbd_tests":
+        calib = root / src / "derived" / "calib_gravity.json"
+        if calib.is_file():
+            height = json.loads(calib.read_text()).get(fid, {}).get("camera_height_above_floor_m", height)
+        if e.get("labels") and e.get("Rtilt") is not None:
+            boxes = rgbd_readers.read_sunrgbd_boxes(root / e["labels"], np.asarray(e["Rtilt"]))
+    elif src == "mmdet3d_kitti_demo" and e.get("labels"):
+        boxes = rgbd_readers.read_kitti_boxes(json.loads((root / e["labels"]).read_text()))
+    if height is not None:
+        row["camera_height_m"] = float(height)
+    return row, boxes
 
 
 def write_manifest(
@@ -190,24 +213,35 @@ def write_manifest(
     return man, cats
 
 
-def load_gt_rows(gt_manifest: Path) -> tuple[list[dict], list[dict]]:
+def load_gt_rows(gt_manifest: Path, file_columns: Sequence[str] = FILE_COLUMNS) -> tuple[list[dict], list[dict]]:
     """(rows, categories) of a ground-truth manifest in either format (paths made absolute).
 
     A JSONL/CSV/Parquet manifest takes its category table from a `categories.json` beside it. A
     row the manifest source marks as bad (a cell that is not valid JSON, a repeated id) keeps its
     reason as `error`; `evaluate` lists such rows as failed instead of evaluating them.
+    file_columns: the columns that name files (relative paths are read from the manifest's folder).
+    ValueError (naming `--gt`) when the manifest as a whole cannot be read.
     """
     # Absolute, so relative image paths survive the rewrite into a temporary manifest.
     gt_manifest = Path(gt_manifest).resolve()
+    if gt_manifest.is_dir():
+        raise ValueError(f"--gt {gt_manifest} is a folder; give the ground-truth manifest file in it")
     if not gt_manifest.is_file():
         raise ValueError(f"ground-truth manifest not found: {gt_manifest}")
     if gt_manifest.suffix.lower() == ".json":
-        data = json.loads(gt_manifest.read_text())
+        try:
+            data = json.loads(gt_manifest.read_text(encoding="utf-8"))
+        except (UnicodeDecodeError, json.JSONDecodeError) as e:
+            raise ValueError(f"--gt {gt_manifest}: not valid JSON ({e})") from None
         if _is_rgbd_manifest(data):
             return convert_rgbd_manifest(gt_manifest)
     cats = gt_manifest.parent / "categories.json"  # as write_manifest leaves it
     src = ManifestSource(path=str(gt_manifest), categories=str(cats) if cats.is_file() else None)
-    source_rows = manifest_rows(src)
+    try:
+        source_rows = manifest_rows(src, None, file_columns)
+    except SourceError as e:  # worded for a run's config: here the file came from --gt
+        msg = str(e).replace("source.path: ", "--gt: ", 1).replace("source.categories", "categories.json", 1)
+        raise ValueError(msg) from None
     table = source_rows.table.to_pylist()
     rows = []
     for r in table:
@@ -218,6 +252,20 @@ def load_gt_rows(gt_manifest: Path) -> tuple[list[dict], list[dict]]:
             row["error"] = r["error"]
         rows.append(row)
     return rows, source_rows.categories
+
+
+def _config_categories(path: str) -> list[dict]:
+    """The config's `source.categories`, the category table of ground truth with no categories.json
+    beside it; ValueError naming the field when it cannot be read."""
+    where = f"source.categories of the config ({path}, read as no categories.json lies beside --gt)"
+    try:
+        data = json.loads(Path(path).read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ValueError(f"{where}: cannot read it ({type(e).__name__}: {e})") from None
+    try:
+        return check_categories(data.get("categories", []) if isinstance(data, dict) else data, where)
+    except SourceError as e:
+        raise ValueError(str(e)) from None
 
 
 # ------------------------------------------------------------------ per-frame evaluation
@@ -232,26 +280,82 @@ def _nan_to_none(x: object) -> object:
 
 
 def _gt_of_row(batch: dict, i: int) -> dict:
-    """Ground truth of row i: depth (H, W) metres, K, g_cam, camera height, 3D boxes."""
+    """Ground truth of row i: depth (H, W) metres, K, g_cam, camera height, 3D boxes; RowError
+    naming the field when one is malformed (the frame fails, the others are evaluated).
+
+    An image that the decode downscaled (decode.resize_above_pixels) is lifted at its new size: the
+    true depth and K follow it as the depth inputs do (camera.resize_depth, K_resize), so the scene
+    is scored at the resolution a run writes."""
     meta = json.loads(batch["meta"][i] or "{}")
     data = batch["depth_bytes"][i]
     if not data:
         raise RowError("ground truth has no `depth` file")
     depth = decode_depth(bytes(data), meta.get("depth_scale"), "ground-truth depth")
+    if not np.any(np.isfinite(depth) & (depth > 0)):
+        raise RowError("ground-truth depth has no valid pixel (every value is 0 or not finite)")
     if "K" not in meta:
         raise RowError("ground truth has no `K`")
-    g = meta.get("g_cam")
+    try:
+        K = K_as_3x3(meta["K"])
+    except GeometryError as e:
+        raise RowError(f"ground-truth `K`: {e}") from None
+    h, w = batch["image"][i].shape[:2]
+    decoded = batch["decoded_wh"][i] if "decoded_wh" in batch else None
+    src = tuple(int(v) for v in np.asarray(decoded).ravel()) if decoded is not None else (w, h)
+    if len(src) == 2 and src != (w, h) and depth.shape == (src[1], src[0]):
+        depth = resize_depth(depth, (w, h))
+        K = K_resize(K, src, (w, h))
     return {
         "depth": depth,
-        "K": K_as_3x3(meta["K"]),
-        "g_cam": None if g is None else np.asarray(g, dtype=np.float64),
-        "camera_height_m": meta.get("camera_height_m"),
-        "boxes_3d": _gt_boxes(meta.get("boxes_3d")),
+        "K": K,
+        "g_cam": _gt_gravity(meta.get("g_cam")),
+        "camera_height_m": _gt_number(meta.get("camera_height_m"), "camera_height_m"),
+        "boxes_3d": _gt_boxes(meta.get("boxes_3d"), _n_annotations(batch, i)),
     }
 
 
-def _gt_boxes(value: object) -> list[dict]:
-    """The ground truth's `boxes_3d`: a list of {annotation: index, corners_cam: 8×3}; RowError otherwise."""
+def _gt_number(value: object, name: str) -> float | None:
+    """A ground-truth scalar as a finite float (None when absent), from a number or its text (a CSV
+    cell); RowError otherwise (true, a word, a list)."""
+    if value is None:
+        return None
+    if isinstance(value, str):
+        try:
+            value = float(value)
+        except ValueError:
+            pass
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+        raise RowError(f"ground-truth `{name}` must be a finite number, got {json.dumps(value, default=str)[:80]}")
+    return float(value)
+
+
+def _gt_gravity(value: object) -> np.ndarray | None:
+    """The ground truth's `g_cam` as (3,) float64 (None when absent); RowError unless it is three
+    finite numbers, not all zero."""
+    if value is None:
+        return None
+    ok = isinstance(value, list | tuple) and len(value) == 3
+    ok = ok and all(not isinstance(v, bool) and isinstance(v, int | float) for v in value)
+    g = np.asarray(value, dtype=np.float64) if ok else None
+    if g is None or not np.all(np.isfinite(g)) or not np.any(g):
+        raise RowError(
+            f"ground-truth `g_cam` must be three finite numbers, not all 0, got {json.dumps(value, default=str)[:80]}"
+        )
+    return g
+
+
+def _n_annotations(batch: dict, i: int) -> int:
+    anns = batch["annotations"][i] if "annotations" in batch else None
+    try:
+        value = json.loads(anns) if isinstance(anns, str) and anns else anns
+    except json.JSONDecodeError:
+        return 0
+    return len(value) if isinstance(value, list) else 0
+
+
+def _gt_boxes(value: object, n_annotations: int | None = None) -> list[dict]:
+    """The ground truth's `boxes_3d`: a list of {annotation: index, corners_cam: 8×3}; RowError
+    otherwise, and for an index past the row's n_annotations annotations (when given)."""
     if value is None:
         return []
     if not isinstance(value, list) or not all(isinstance(b, dict) for b in value):
@@ -263,6 +367,11 @@ def _gt_boxes(value: object) -> list[dict]:
         ann = b.get("annotation")
         if isinstance(ann, bool) or not isinstance(ann, int | float) or not float(ann).is_integer():
             raise RowError(f"ground-truth boxes_3d[{n}]: `annotation` must be an annotation index, got {ann!r}")
+        if n_annotations is not None and not 0 <= int(ann) < n_annotations:
+            raise RowError(
+                f"ground-truth boxes_3d[{n}]: annotation index {int(ann)} is not one of the row's "
+                f"{n_annotations} annotation(s)"
+            )
         try:
             corners = np.asarray(b.get("corners_cam"), dtype=np.float64)
         except (TypeError, ValueError):
@@ -379,7 +488,7 @@ def evaluate_frame(batch: dict, i: int, scene: dict, filters: FilterConfig, cham
         out["gravity_roll_deg"], out["gravity_pitch_deg"] = ge["roll_deg"], ge["pitch_deg"]
     h_pred = cam.get("camera_height_m")
     out["camera_height_err_m"] = (
-        float(h_pred) - float(gt["camera_height_m"])
+        float(h_pred) - gt["camera_height_m"]
         if h_pred is not None and gt["camera_height_m"] is not None
         else float("nan")
     )
@@ -491,10 +600,10 @@ def evaluate(
     t0 = time.time()
     if ablation and cfg.stages.relative_depth is None:
         raise ValueError("--ablation compares fusion methods: configure a stages.relative_depth to calibrate")
-    rows, categories = load_gt_rows(gt_manifest)
+    files = file_columns(cfg)
+    rows, categories = load_gt_rows(gt_manifest, files)
     if not categories and getattr(cfg.source, "categories", None):
-        categories = json.loads(Path(cfg.source.categories).read_text())
-        categories = categories.get("categories", []) if isinstance(categories, dict) else categories
+        categories = _config_categories(cfg.source.categories)
     if frames:
         rows = [r for r in rows if any(fnmatch.fnmatchcase(str(r["image_id"]), p) for p in frames)]
     if cfg.limit is not None:
@@ -508,7 +617,7 @@ def evaluate(
     with tempfile.TemporaryDirectory(prefix="lift3d-eval-") as tmp:
         # Through the manifest source itself, so rows reach the stages exactly as in a run.
         man, cats = write_manifest(rows, Path(tmp), categories)
-        table = manifest_rows(ManifestSource(path=str(man), categories=str(cats) if cats else None))
+        table = manifest_rows(ManifestSource(path=str(man), categories=str(cats) if cats else None), None, files)
         src_rows, categories = table.table.to_pylist(), table.categories or categories
 
     stages = [
@@ -519,11 +628,12 @@ def evaluate(
     filters = FilterConfig(**cfg.filters.model_dump())
     fusion = cfg.fusion
     lift = LiftStage(categories, fusion_method=fusion.method, fusion_trim=fusion.trim, filters=filters)
-    decode = DecodeStage()
+    decode = DecodeStage(cfg.decode.max_pixels, cfg.decode.resize_above_pixels)  # as the run's _decode step
+    max_bytes = max_file_bytes(cfg.decode.max_pixels)
 
     per_frame, abl = [], {}
     for batch in _batches(src_rows, BATCH_ROWS):
-        batch = fetch_batch(batch, cfg.storage_options)
+        batch = fetch_batch(batch, cfg.storage_options, max_bytes=max_bytes, file_columns=files)
         batch = decode(batch)
         for _, stage in stages:
             batch = stage(batch)
@@ -629,6 +739,7 @@ def print_report(report: dict, per_frame: bool = True) -> None:
     """Print the report's tables with rich (plain text when the output is not a terminal)."""
     from rich.console import Console
     from rich.table import Table
+    from rich.text import Text
 
     console = Console(width=250)
     for title, heads, rows in format_report(report, per_frame):
@@ -636,10 +747,12 @@ def print_report(report: dict, per_frame: bool = True) -> None:
         for k, h in enumerate(heads):
             table.add_column(h, justify="left" if k == 0 else "right", no_wrap=True)
         for r in rows:
-            table.add_row(*r)
+            table.add_row(*(Text(c) for c in r))  # as text: an id like `scan [v2]` is no markup
         console.print(table)
     for f in report["failed"]:
-        console.print(f"[red]failed[/red] {f['image_id']}: {f['error']}", highlight=False)
+        line = Text("failed", style="red")
+        line.append(f" {f['image_id']}: {f['error']}")  # plain: `[fx, fy, cx, cy]` in a reason stays
+        console.print(line, highlight=False)
     n_ok, n_failed = len(report["frames"]), len(report["failed"])
     console.print(f"{n_ok} frame(s) evaluated, {n_failed} failed, {report['wall_s']:.1f}s", highlight=False)
 
@@ -662,6 +775,8 @@ def eval_command(
 
     try:
         cfg = load_config(config, set_)
+        if out_json is not None:
+            _check_writable(Path(out_json))
         report = evaluate(cfg, gt, ablation=ablation, frames=frames or None)
     except BackendUnavailable as e:
         print(f"a model stage could not start: {e}", file=sys.stderr)
@@ -669,9 +784,22 @@ def eval_command(
     except (ConfigError, ValueError) as e:
         print(str(e), file=sys.stderr)
         return 2
+    if out_json is not None:  # before the tables: what printing does cannot lose the report
+        Path(out_json).write_text(json.dumps(report, indent=1, allow_nan=False))
     print_report(report)
     if out_json is not None:
-        Path(out_json).parent.mkdir(parents=True, exist_ok=True)
-        Path(out_json).write_text(json.dumps(report, indent=1, allow_nan=False))
         print(f"report written to {out_json}")
     return 0 if report["frames"] and not report["failed"] else 1
+
+
+def _check_writable(path: Path) -> None:
+    """ValueError before any frame is evaluated when the report could not be written to path (a
+    folder, a parent that is a file); creates the missing parent folders."""
+    if path.is_dir():
+        raise ValueError(f"--json {path} is a folder; give the report's file name")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise ValueError(f"--json {path}: cannot create its folder ({type(e).__name__}: {e})") from None
+    if not os.access(path.parent, os.W_OK) or (path.exists() and not os.access(path, os.W_OK)):
+        raise ValueError(f"--json {path}: not writable")

@@ -43,7 +43,14 @@ from pipeline.config import (
     config_hash,
     with_absolute_paths,
 )
-from pipeline.sources import SourceError, check_categories, default_dataset, load_source, max_file_bytes
+from pipeline.sources import (
+    SourceError,
+    check_categories,
+    default_dataset,
+    file_columns,
+    load_source,
+    max_file_bytes,
+)
 from pipeline.storage import open_root, transient_store_error, without_secrets
 from pipeline.writer import (
     CATEGORIES_FILE,
@@ -111,10 +118,12 @@ def versions() -> dict:
 
 
 # ------------------------------------------------------------------ batch functions (on workers)
-def _fetch(batch: dict, storage_options: dict, base_dir: str | None, max_bytes: int, retry_s: float) -> dict:
+def _fetch(
+    batch: dict, storage_options: dict, base_dir: str | None, max_bytes: int, retry_s: float, file_columns: tuple
+) -> dict:
     from pipeline.sources import fetch_batch
 
-    return fetch_batch(batch, storage_options, base_dir, max_bytes, retry_s)
+    return fetch_batch(batch, storage_options, base_dir, max_bytes, retry_s, file_columns)
 
 
 def _decode(batch: dict, max_pixels: int, resize_above_pixels: int | None) -> dict:
@@ -755,7 +764,7 @@ def check_images_root(field_name: str, images: str, storage_options: dict | None
 
 
 def _plan_table(cfg: RunConfig, state, retry_failed: bool, h: str) -> InputPlan:
-    src = load_source(cfg.source, cfg.storage_options, cfg.output)
+    src = load_source(cfg.source, cfg.storage_options, cfg.output, file_columns(cfg))
     table = src.table
     _check_whole_source(cfg, table, src.notes)
     _check_category_table(
@@ -957,6 +966,7 @@ def build_dataset(cfg: RunConfig, plan: InputPlan, run_id: str = ""):
                 "base_dir": os.getcwd(),
                 "max_bytes": max_file_bytes(cfg.decode.max_pixels),
                 "retry_s": cfg.ray.storage_retry_s,
+                "file_columns": file_columns(cfg),
             },
         ),
         (_decode, {"max_pixels": cfg.decode.max_pixels, "resize_above_pixels": cfg.decode.resize_above_pixels}),

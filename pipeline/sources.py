@@ -17,6 +17,7 @@ import os
 import posixpath
 import stat
 from collections import Counter
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import PurePosixPath
 
@@ -33,7 +34,21 @@ on; the decode stage checks the file against it (operators/stages/decode.py). On
 index rows carry it: a manifest's own `width`/`height` columns may mean anything."""
 
 FILE_COLUMNS = ("depth", "depth_rel", "depth_metric")
-"""Manifest columns that name files (fetched as `<name>_bytes` before the stages run)."""
+"""Manifest columns that name files (fetched as `<name>_bytes` before the stages run); a run adds
+the columns its depth stages read (file_columns)."""
+
+DEPTH_STAGES = ("relative_depth", "metric_depth")
+"""The stages whose `column` names a depth-like file (the `input` and `fake` backends read it)."""
+
+
+def file_columns(cfg) -> tuple[str, ...]:
+    """The columns of a run config's source rows that name files: FILE_COLUMNS and each depth
+    stage's `column` (a second sensor's depth, or a degraded copy that `lift3d eval` scores). A
+    column left out was neither resolved against the manifest's folder nor fetched, so its stage
+    failed every row with "source row has no '<column>' file"."""
+    named = [getattr(cfg.stages, n, None) for n in DEPTH_STAGES]
+    return tuple(dict.fromkeys([*FILE_COLUMNS, *(st.column for st in named if st is not None and st.column)]))
+
 
 JSON_COLUMNS = ("K", "K_alt", "g_cam", "boxes_3d")
 """Manifest columns holding a JSON value: a text cell (a CSV's, or a string in any format) is decoded;
@@ -407,7 +422,11 @@ def _json_cell(v: object):
     return str(v)
 
 
-def manifest_rows(src: ManifestSource, storage_options: dict | None = None) -> SourceRows:
+def manifest_rows(
+    src: ManifestSource, storage_options: dict | None = None, file_columns: Sequence[str] = FILE_COLUMNS
+) -> SourceRows:
+    """The rows of a manifest; values of file_columns that are relative paths are taken relative
+    to the manifest's folder."""
     base = posixpath.dirname(src.path) if "://" in src.path else str(PurePosixPath(src.path).parent)
     dataset = _dataset_name(src.dataset, src.path)
     recs = _read_manifest(src.path, storage_options)
@@ -454,7 +473,7 @@ def manifest_rows(src: ManifestSource, storage_options: dict | None = None) -> S
                 except json.JSONDecodeError as e:
                     row["error"] = row.get("error") or f"source: column `{k}` is not valid JSON ({e}): {v[:80]!r}"
                     continue
-            meta[k] = _join(base, v) if k in FILE_COLUMNS and isinstance(v, str) else v
+            meta[k] = _join(base, v) if k in file_columns and isinstance(v, str) else v
         anns, problem = _manifest_annotations(rec.get("annotations"))
         row["annotations"] = anns
         if problem:
@@ -581,14 +600,17 @@ def check_categories(items, where: str) -> list[dict]:
     return categories
 
 
-def load_source(src, storage_options: dict | None = None, output: str | None = None) -> SourceRows:
-    """Rows for any configured source. output: the run's output root, which a folder source leaves out."""
+def load_source(
+    src, storage_options: dict | None = None, output: str | None = None, file_columns: Sequence[str] = FILE_COLUMNS
+) -> SourceRows:
+    """Rows for any configured source. output: the run's output root, which a folder source leaves
+    out; file_columns: a manifest's columns that name files (file_columns())."""
     if isinstance(src, FolderSource):
         return folder_rows(src, storage_options, output)
     if isinstance(src, CocoSource):
         return coco_rows(src, storage_options)
     if isinstance(src, ManifestSource):
-        return manifest_rows(src, storage_options)
+        return manifest_rows(src, storage_options, file_columns)
     if isinstance(src, IndexSource):
         from pipeline.coco_index import index_rows
 
@@ -626,8 +648,9 @@ def fetch_batch(
     base_dir: str | None = None,
     max_bytes: int = DEFAULT_MAX_FILE_BYTES,
     retry_s: float = 0.0,
+    file_columns: Sequence[str] = FILE_COLUMNS,
 ) -> dict:
-    """Read each row's image (and files named in its meta) into `*_bytes` columns.
+    """Read each row's image (and the files its meta names in file_columns) into `*_bytes` columns.
 
     A missing or unreadable file becomes the row's error; the batch goes on. base_dir: where a
     relative local path is read from (the driver's working directory; an index built with a
@@ -642,7 +665,7 @@ def fetch_batch(
     n = len(batch["image_id"])
     errors = np.array([e or "" for e in batch["error"]], dtype=object)
     image_bytes = np.empty(n, dtype=object)
-    extra = {c: np.empty(n, dtype=object) for c in FILE_COLUMNS}
+    extra = {c: np.empty(n, dtype=object) for c in file_columns}
     filesystems: dict = {}  # one filesystem per protocol for the whole batch
     retry = [retry_s]
 
@@ -656,7 +679,7 @@ def fetch_batch(
 
     for i in range(n):
         image_bytes[i] = b""
-        for c in FILE_COLUMNS:
+        for c in file_columns:
             extra[c][i] = b""
         if errors[i]:
             continue
@@ -667,7 +690,7 @@ def fetch_batch(
             uri = exact
         try:
             image_bytes[i] = read(uri)
-            for c in FILE_COLUMNS:
+            for c in file_columns:
                 if isinstance(meta.get(c), str):
                     uri = meta[c]
                     extra[c][i] = read(uri)

@@ -20,12 +20,18 @@ DEFAULT_MAX_PIXELS = 100_000_000  # decode.max_pixels' default: the limit of a m
 
 
 def decode_depth(
-    data: bytes, scale: float | None, what: str = "depth", image_wh: tuple[int, int] | None = None
+    data: bytes,
+    scale: float | None,
+    what: str = "depth",
+    image_wh: tuple[int, int] | None = None,
+    scale_floats: bool = True,
 ) -> np.ndarray:
     """Decode a depth-like map from .npy (float, metres unless `scale`) or an integer PNG/TIFF.
 
     scale: raw value / scale = metres (1000 for millimetre PNGs, 5000 for TUM, 256 for KITTI).
     Integer images need a scale; 0 means invalid and stays 0. Returns (H, W) float32.
+    scale_floats: False when `scale` is another file's (a row's `depth_scale` read for its
+    `depth_metric` column): it then applies to integer maps only, and a float map is metres.
     image_wh: the (W, H) of the row's image as decoded. A map whose header (PNG, TIFF, .npy) gives
     more pixels than that (than DEFAULT_MAX_PIXELS without it) is refused before it is decoded — a
     decompression bomb: a 0.8 MB PNG of 20000×20000 took 2.3 GB to decode, only to be refused for its
@@ -42,8 +48,9 @@ def decode_depth(
             raise RowError(f"{what}: unreadable .npy ({e})") from None
         if arr.dtype.kind not in "iuf":  # booleans too: a mask would read as 1 m everywhere
             raise RowError(f"{what}: the .npy holds {arr.dtype}, not numbers")
+        floats = arr.dtype.kind == "f"
         arr = np.asarray(arr, dtype=np.float32)
-        if scale:
+        if scale and (scale_floats or not floats):
             arr = arr / np.float32(scale)
     else:
         raw = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
@@ -57,7 +64,7 @@ def decode_depth(
                 raise RowError(f"{what}: integer map needs depth_scale (raw / scale = metres){zero}")
             arr = raw.astype(np.float32) / np.float32(scale)
         else:
-            arr = raw.astype(np.float32) / np.float32(scale or 1.0)
+            arr = raw.astype(np.float32) / np.float32(scale if scale and scale_floats else 1.0)
     if arr.ndim != 2:
         raise RowError(f"{what}: expected an (H, W) map, got shape {arr.shape}")
     return arr

@@ -265,10 +265,16 @@ class _Stage:
         meta = meta_of(batch, i)
         h, w = batch["image"][i].shape[:2]
         wh = _decoded_wh(batch, i) or (w, h)  # as decoded: a map of that size follows a downscale
-        scale = meta.get(f"{column}_scale", meta.get("depth_scale"))
+        # A column's own `<column>_scale`, else the row's `depth_scale`: the `depth` file's, which
+        # another file shares only as an integer encoding (a float map of its own is metres).
+        own = column == "depth" or f"{column}_scale" in meta
+        scale = meta.get("depth_scale") if column == "depth" else meta.get(f"{column}_scale", meta.get("depth_scale"))
         data = self._bytes(batch, i, column)
         d = _DECODED.get(
-            batch[f"{column}_bytes"], i, (scale, column, wh), lambda: decode_depth(data, scale, column, image_wh=wh)
+            batch[f"{column}_bytes"],
+            i,
+            (scale, own, column, wh),
+            lambda: decode_depth(data, scale, column, image_wh=wh, scale_floats=own),
         )
         d = _follow_downscale(d, batch, i, inverse)
         check_size(d, batch["image"][i], column)
@@ -420,7 +426,7 @@ class MetricDepthStage(_Stage):
         "input": {},
         "fake": {
             "delay_s": _number(0),
-            "rel_noise": _number(0),
+            "rel_noise": _number(0, 1 / 3, hi_open=True),  # noisy_metric keeps depth > 0 below 1/3
             "blur_px": _number(0),
             "bias": _number(0, lo_open=True),
         },

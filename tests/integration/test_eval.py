@@ -282,3 +282,159 @@ def test_summary_reports_absolute_errors_not_signed_means(gt, tmp_path):
     table = {row[0]: row for row in format_report(r)[0][2]}
     col = format_report(r)[0][1].index("focal")
     assert table["mean |·|"][col] == "0.100" and table["bias (signed mean)"][col] in ("+0.000", "-0.000")
+
+
+FRAME = "open3d_other_formats/TUM"
+
+
+def _one_frame(gt, **changes) -> tuple[list[dict], list[dict]]:
+    rows, cats = load_gt_rows(gt)
+    rows = [dict(r, **changes) for r in rows if r["image_id"] in (FRAME, "open3d_other_formats/SUN")]
+    assert len(rows) == 2
+    return rows, cats
+
+
+@pytest.mark.parametrize(
+    ("changes", "message"),
+    [
+        ({"camera_height_m": "tall"}, "`camera_height_m` must be a finite number"),
+        ({"camera_height_m": [1.2]}, "`camera_height_m` must be a finite number"),
+        ({"camera_height_m": True}, "`camera_height_m` must be a finite number, got true"),
+        ({"g_cam": [0, 1]}, "`g_cam` must be three finite numbers"),
+        ({"g_cam": [0, 0, 0]}, "`g_cam` must be three finite numbers, not all 0"),
+        ({"boxes_3d": [{"annotation": 7, "corners_cam": [[0, 0, 1]] * 8}]}, "annotation index 7 is not one of"),
+    ],
+)
+def test_a_malformed_ground_truth_value_fails_its_frame_only(gt, tmp_path, changes, message):
+    """QA: each of these ended the whole eval (exit 2 or a traceback) without naming the frame."""
+    rows, cats = _one_frame(gt)
+    rows[0].update(changes)
+    manifest, _ = write_manifest(rows, tmp_path, cats)
+    r = evaluate(_cfg(INPUT), manifest)
+    assert [f["image_id"] for f in r["frames"]] == ["open3d_other_formats/SUN"]
+    assert [f["image_id"] for f in r["failed"]] == [FRAME] and message in r["failed"][0]["error"], r["failed"]
+
+
+def test_ground_truth_depth_without_a_valid_pixel_fails_the_frame(gt, tmp_path):
+    rows, cats = _one_frame(gt)
+    zero = tmp_path / "zero.png"
+    import cv2
+
+    cv2.imwrite(str(zero), np.zeros((480, 640), np.uint16))
+    for row in rows:
+        row["depth_metric"] = row["depth"]  # the lift still has depth: only the first frame's truth is empty
+    rows[0]["depth"] = str(zero)
+    manifest, _ = write_manifest(rows, tmp_path, cats)
+    r = evaluate(_cfg({**INPUT, "metric_depth": {"backend": "input", "column": "depth_metric"}}), manifest)
+    assert [f["image_id"] for f in r["failed"]] == [FRAME]
+    assert "ground-truth depth has no valid pixel" in r["failed"][0]["error"]
+
+
+def test_broken_rgbd_manifest_entries_fail_their_frames(gt, tmp_path):
+    entries = json.loads(gt.read_text())
+    root = gt.parent
+    for e in entries:  # the entries' paths, absolute: the copy lives elsewhere
+        for k in ("rgb", "depth", "labels"):
+            if e.get(k):
+                e[k] = str(root / e[k])
+    sun = next(n for n, e in enumerate(entries) if e.get("labels") and e["source"] == "mmdet3d_sunrgbd_tests")
+    entries[sun]["labels"] = str(tmp_path / "gone.txt")
+    del entries[0]["source"]
+    entries[1]["depth_scale"] = None
+    (tmp_path / "rgbd_manifest.json").write_text(json.dumps(entries))
+    rows, _ = load_gt_rows(tmp_path / "rgbd_manifest.json")
+    bad = {r["image_id"]: r["error"] for r in rows if r.get("error")}
+    assert len(rows) == len(entries) and len(bad) == 3
+    assert bad["rgbd_manifest.json[0]"] == "ground truth: rgbd_manifest.json entry 0: no `source` field"
+    assert "entry 1: TypeError" in bad[f"{entries[1]['source']}/{entries[1]['id']}"]
+    assert "FileNotFoundError" in bad[f"mmdet3d_sunrgbd_tests/{entries[sun]['id']}"]
+    r = evaluate(_cfg(INPUT), tmp_path / "rgbd_manifest.json", frames=["open3d_other_formats/*", "rgbd*"])
+    assert [f["image_id"] for f in r["frames"]] == ["open3d_other_formats/SUN"]  # the third open3d frame
+    assert len(r["failed"]) == 2  # entries 0 and 1; the broken SUN RGB-D frame is not selected
+
+
+def test_a_degraded_depth_in_a_column_of_its_own_is_read_as_a_file(gt, tmp_path):
+    """QA: any column but depth/depth_rel/depth_metric was never fetched ("source row has no
+    'depth_x11' file"), in `lift3d run` as in eval; and a float .npy in metres took the row's
+    depth_scale (meant for the depth PNG), so every frame lost all its points."""
+    import cv2
+
+    rows, cats = _one_frame(gt)
+    for n, row in enumerate(rows):
+        true = cv2.imread(row["depth"], cv2.IMREAD_UNCHANGED).astype(np.float32) / row["depth_scale"]
+        np.save(tmp_path / f"d{n}.npy", true * 1.1)  # metres, 10 % too deep
+        cv2.imwrite(str(tmp_path / f"d{n}.png"), np.round(true * 1.1 * row["depth_scale"]).astype(np.uint16))
+        row["depth_x11"] = f"d{n}.npy"  # relative: to the manifest's folder, as `depth` is
+        row["depth_x11png"] = f"d{n}.png"
+    manifest, _ = write_manifest(rows, tmp_path, cats)
+    for column in ("depth_x11", "depth_x11png"):
+        cfg = _cfg({**INPUT, "metric_depth": {"backend": "input", "column": column}})
+        r = evaluate(cfg, manifest)
+        assert len(r["frames"]) == 2, (column, r["failed"])
+        for f in r["frames"]:
+            assert f["raw_scale_err"] == pytest.approx(0.1, abs=2e-3), (column, f["image_id"])
+    rows[0]["depth_x11_scale"] = 0.001  # its own scale applies to a float map too: mm as metres × 1000
+    manifest, _ = write_manifest(rows, tmp_path, cats)
+    r = evaluate(_cfg({**INPUT, "metric_depth": {"backend": "input", "column": "depth_x11"}}), manifest)
+    assert [f["image_id"] for f in r["failed"]] == [FRAME]
+
+
+def test_eval_follows_the_configs_decode_downscale(gt):
+    """QA: eval built DecodeStage() with its defaults, so decode.resize_above_pixels was ignored and
+    eval scored scenes a run never writes. The truth follows the downscale as the depth inputs do."""
+    full = evaluate(_cfg(INPUT), gt, frames=[FRAME, "mmdet3d_sunrgbd_tests/000001"])
+    small_cfg = _cfg(INPUT, decode={"resize_above_pixels": 100_000})
+    small = evaluate(small_cfg, gt, frames=[FRAME, "mmdet3d_sunrgbd_tests/000001"])
+    assert len(small["frames"]) == 2, small["failed"]
+    for a, b in zip(full["frames"], small["frames"], strict=True):
+        assert b["width"] * b["height"] <= 100_000 < a["width"] * a["height"]
+        assert b["n_points"] < a["n_points"] / 2
+        assert b["depth_abs_rel"] < 1e-4 and abs(b["focal_rel"]) < 1e-9 and b["chamfer_cam_m"] < 0.01, b
+    assert small["frames"][1]["box_iou"] == pytest.approx(full["frames"][1]["box_iou"], abs=0.05)
+
+
+def test_eval_command_messages(gt, tmp_path, capsys):
+    cfg = tmp_path / "eval.yaml"
+    cfg.write_text(json.dumps({**UNUSED, "stages": INPUT}))
+    assert eval_command(cfg, tmp_path, None, False, []) == 2
+    assert "is a folder; give the ground-truth manifest file" in capsys.readouterr().err
+    (tmp_path / "bad.json").write_text("{\n")
+    assert eval_command(cfg, tmp_path / "bad.json", None, False, []) == 2
+    assert f"--gt {tmp_path / 'bad.json'}: not valid JSON" in capsys.readouterr().err
+    (tmp_path / "bad.jsonl").write_text("{\n")
+    assert eval_command(cfg, tmp_path / "bad.jsonl", None, False, []) == 2
+    assert capsys.readouterr().err.startswith("--gt: ")
+    # a --json that could not be written is refused before the frames are evaluated
+    (tmp_path / "afile").write_text("")
+    assert eval_command(cfg, gt, tmp_path, False, []) == 2
+    assert "is a folder; give the report's file name" in capsys.readouterr().err
+    assert eval_command(cfg, gt, tmp_path / "afile" / "r.json", False, []) == 2
+    assert "cannot create its folder" in capsys.readouterr().err
+
+
+def test_ids_and_reasons_are_printed_as_written(gt, tmp_path, capsys):
+    """QA: rich read `[...]` in ids and reasons as markup: `[fx, fy, cx, cy]` vanished from a reason,
+    `photo [bold]v2` lost its tag, and an id `run[/x]` crashed the print before the JSON was written."""
+    rows, cats = _one_frame(gt)
+    rows[0]["image_id"] = "run[/x]"
+    rows[1]["image_id"] = "scans/photo [bold]v2"
+    rows[1]["K"] = [1, 2]
+    manifest, _ = write_manifest(rows, tmp_path, cats)
+    cfg = tmp_path / "eval.yaml"
+    cfg.write_text(json.dumps({**UNUSED, "stages": INPUT}))
+    assert eval_command(cfg, manifest, tmp_path / "r.json", False, []) == 1
+    out = capsys.readouterr().out
+    assert "run[/x]" in out and "failed scans/photo [bold]v2: intrinsics: intrinsics must be [fx, fy, cx, cy]" in out
+    assert json.loads((tmp_path / "r.json").read_text())["frames"][0]["image_id"] == "run[/x]"
+
+
+def test_config_categories_are_read_from_their_own_path(gt, tmp_path):
+    rows, _ = _one_frame(gt)
+    manifest, _ = write_manifest(rows, tmp_path)  # no categories.json beside it
+    (tmp_path / "cats.json").write_text("7")
+    src = {"type": "manifest", "path": "unused.jsonl", "categories": str(tmp_path / "cats.json")}
+    with pytest.raises(ValueError, match=r"source.categories of the config \(.*cats.json.*must be a list"):
+        evaluate(load_config({**UNUSED, "source": src, "stages": INPUT}), manifest)
+    src["categories"] = str(tmp_path / "none.json")
+    with pytest.raises(ValueError, match="source.categories of the config .* cannot read it"):
+        evaluate(load_config({**UNUSED, "source": src, "stages": INPUT}), manifest)

@@ -238,3 +238,31 @@ def test_a_finished_root_whose_compaction_was_killed_is_compacted_by_the_next_ru
     assert [p.rsplit("/", 1)[-1][:10] for p in CommitLog(root).marker_files()] == ["compacted-"]
     assert [p.rsplit("/", 1)[-1][:10] for p in root.list("index")] == ["compacted-"]
     assert len(CommitLog(root).load().done) == 8
+
+
+def test_a_depth_stage_reads_a_file_column_of_its_own(ray_local, demo_data, tmp_path):
+    """A depth stage's `column` other than depth/depth_rel/depth_metric (a second sensor, a copy in
+    metres) was neither resolved against the manifest's folder nor fetched: every row failed with
+    "source row has no 'depth_m' file". A float .npy of its own is metres (the row's depth_scale
+    is the depth PNG's)."""
+    import cv2
+
+    rows = [json.loads(line) for line in (demo_data / "frames.jsonl").read_text().splitlines()[:6]]
+    (tmp_path / "m").mkdir()
+    for n, row in enumerate(rows):
+        for k in ("image", "depth"):
+            row[k] = str(demo_data / row[k])
+        depth = cv2.imread(row["depth"], cv2.IMREAD_UNCHANGED).astype(np.float32) / row["depth_scale"]
+        np.save(tmp_path / "m" / f"{n}.npy", depth)
+        row["depth_m"] = f"m/{n}.npy"  # relative to the manifest
+    (tmp_path / "frames.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    raw = demo_config(demo_data, tmp_path / "out")
+    raw["source"]["path"] = str(tmp_path / "frames.jsonl")
+    raw["stages"]["metric_depth"] = {"backend": "input", "column": "depth_m"}
+    s = runner.run(RunConfig.model_validate(raw), progress=False)
+    assert (s.ok, s.failed) == (6, 0), s.failures
+    truth = json.loads((demo_data / "truth.json").read_text())
+    root = open_root(str(tmp_path / "out"))
+    for row in rows:
+        cam = load_scene(root, row["image_id"])["camera"]
+        assert cam["camera_height_m"] == pytest.approx(truth[row["image_id"]]["camera_height_m"], abs=0.02)

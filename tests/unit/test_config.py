@@ -273,7 +273,7 @@ VALID_OPTION = {
         ("intrinsics", "input", {"value": [500, 500, 32]}, "stages.intrinsics.options.value: intrinsics must be"),
         ("gravity", "input", {"value": [0, 0, 0]}, "stages.gravity.options.value: value must be a finite non-zero"),
         ("gravity", "fake", {"value": [0, 1]}, "stages.gravity.options.value: value must be a 3-vector"),
-        ("metric_depth", "fake", {"rel_noise": -0.1}, "metric_depth.options.rel_noise: must be in [0, inf), got -0.1"),
+        ("metric_depth", "fake", {"rel_noise": -0.1}, "options.rel_noise: must be in [0, 0.333333), got -0.1"),
         ("relative_depth", "fake", {"kind": "disparity"}, "stages.relative_depth.options.kind: must be one of"),
     ],
 )  # fmt: skip
@@ -529,3 +529,17 @@ def test_an_empty_storage_options_key_is_no_options():
     raw = dict(PINNED_CONFIG, storage_options=None)
     cfg = RunConfig.model_validate(raw)
     assert cfg.storage_options == {} and config_hash(cfg, paths_as_spelled=True) == PINNED_HASH
+
+
+def test_exponent_numbers_read_as_numbers_in_files_and_set(tmp_path):
+    """YAML 1.1 reads `1e9` as text (its floats need a dot and a signed exponent), so a backend
+    option set to 1e9 failed as "must be a number, got '1e9'" (QA); a text field keeps the text."""
+    fake = {"backend": "fake", "column": "depth"}
+    cfg = load_config(_with(stages__metric_depth=fake), ["stages.metric_depth.options.blur_px=1e9", "output=1e5"])
+    assert cfg.stages.metric_depth.options == {"blur_px": 1e9} and cfg.output == "1e5"
+    path = tmp_path / "c.yaml"
+    raw = _with(stages__metric_depth={**fake, "options": {"blur_px": "BLUR", "bias": "BIAS"}})
+    path.write_text(yaml.safe_dump(raw).replace("BLUR", "2.5E-1").replace("BIAS", "1e0"))
+    assert load_config(path).stages.metric_depth.options == {"blur_px": 0.25, "bias": 1.0}
+    with pytest.raises(ConfigError, match=r"rel_noise: must be in \[0, 0.333333\), got 0.5"):
+        load_config(_with(stages__metric_depth=fake), ["stages.metric_depth.options.rel_noise=0.5"])
