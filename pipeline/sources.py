@@ -26,7 +26,7 @@ import pyarrow as pa
 from fsspec.implementations.local import LocalFileSystem
 
 from pipeline.config import CocoSource, DecodeConfig, FolderSource, IndexSource, ManifestSource, Source
-from pipeline.storage import call_with_retries, transient_store_error
+from pipeline.storage import call_with_retries, store_error_cause, transient_store_error
 
 COCO_SIZE = "coco_wh"
 """Row meta key: [width, height] of the COCO `images` entry, the size its annotations were made
@@ -696,20 +696,36 @@ def fetch_batch(
                     extra[c][i] = read(uri)
         except Unreadable as e:
             errors[i] = f"fetch: {e}"
-        except FileNotFoundError:  # the URL as the row names it: the filesystem's name drops the scheme
-            errors[i] = f"fetch: missing file {uri}"
-        except (PermissionError, IsADirectoryError) as e:
-            errors[i] = f"fetch: unreadable file {uri} ({type(e).__name__})"
-        except OSError as e:
-            errors[i] = f"fetch: cannot read file ({type(e).__name__}: {e})"
-        except Exception as e:  # noqa: BLE001 - a filesystem's odd failure on one file must not end the batch
-            errors[i] = f"fetch: cannot read {uri} ({type(e).__name__}: {e})"
+        except Exception as e:  # noqa: BLE001 - a store that stayed away, else the image's own fault (_fetch_error)
+            if not transient_store_error(e):
+                errors[i] = _fetch_error(e, uri)
+            else:
+                # Not the image's fault: `unexpected` (stages.base.is_unexpected) counts it in the run's
+                # error streak, so a store gone for good stops the run instead of failing every image.
+                cause = store_error_cause(e)
+                first = (str(cause).strip().splitlines() or [""])[0][:200]
+                errors[i] = (
+                    f"fetch: unexpected store outage: {uri}: {type(cause).__name__}: {first} "
+                    "(unreachable or busy beyond ray.storage_retry_s)"
+                )
         errors[i] = _text(errors[i])  # a file name in the message may hold undecodable bytes
     batch["error"] = errors
     batch["image_bytes"] = image_bytes
     for c, v in extra.items():
         batch[f"{c}_bytes"] = v
     return batch
+
+
+def _fetch_error(e: Exception, uri: str) -> str:
+    """The row error of a file that could not be read for its own reasons (any exception: a
+    filesystem's odd failure on one file must not end the batch)."""
+    if isinstance(e, FileNotFoundError):  # the URL as the row names it: the filesystem's name drops the scheme
+        return f"fetch: missing file {uri}"
+    if isinstance(e, PermissionError | IsADirectoryError):
+        return f"fetch: unreadable file {uri} ({type(e).__name__})"
+    if isinstance(e, OSError):
+        return f"fetch: cannot read file ({type(e).__name__}: {e})"
+    return f"fetch: cannot read {uri} ({type(e).__name__}: {e})"
 
 
 _NOT_REGULAR = {

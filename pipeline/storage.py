@@ -94,10 +94,28 @@ def call_with_retries(fn, where: str, retry_s: float):
             delay = min(delay * 2, _RETRY_MAX_S)
 
 
+_TRANSIENT_HTTP = {408, 425, 429, 500, 502, 503, 504}
+"""HTTP statuses of a server that is busy or briefly broken, not of a request that is wrong."""
+
+
+def store_error_cause(e: BaseException) -> BaseException:
+    """The exception that says why a store call failed: fsspec's HTTP filesystem raises every failed
+    request as FileNotFoundError(url), the real failure (a refused connection, a 503, a 404) its cause."""
+    if isinstance(e, FileNotFoundError) and e.__cause__ is not None:
+        return e.__cause__
+    return e
+
+
 def transient_store_error(e: BaseException) -> bool:
     """Whether an exception of an object-store call says the store was unreachable or busy (worth
     retrying), not that the request was wrong: a missing file, a refused credential, a bucket that does
-    not exist, a conditional write that lost are never transient."""
+    not exist, a conditional write that lost are never transient. An HTTP(S) source's outage comes
+    as a FileNotFoundError caused by a refused connection or a 5xx: transient (a 404's is not)."""
+    cause = store_error_cause(e)
+    if cause is not e:
+        return transient_store_error(cause)
+    if type(e).__name__ == "ClientResponseError":  # aiohttp's, with the server's status
+        return getattr(e, "status", None) in _TRANSIENT_HTTP
     if isinstance(e, (FileNotFoundError, FileExistsError, PermissionError, IsADirectoryError, NotADirectoryError)):
         return False
     if isinstance(e, (ConnectionError, TimeoutError)):  # the builtin ones: refused, reset, timed out

@@ -53,6 +53,16 @@ def test_transient_errors_are_told_from_the_requests_own_faults():
     assert transient_store_error(ReadTimeoutError(endpoint_url="http://x"))
     assert transient_store_error(OSError(errno.EBUSY, "SlowDown"))  # s3fs's 503
     assert transient_store_error(ConnectionResetError())
+    try:  # fsspec's HTTP filesystem: FileNotFoundError(url) from the real failure
+        import aiohttp
+    except ImportError:
+        aiohttp = None
+    if aiohttp is not None:
+        info = aiohttp.RequestInfo(url="http://x/a", method="GET", headers={}, real_url="http://x/a")
+        for status, transient in ((503, True), (429, True), (404, False), (403, False)):
+            err = FileNotFoundError("http://x/a")
+            err.__cause__ = aiohttp.ClientResponseError(info, (), status=status)
+            assert transient_store_error(err) is transient, status
     assert not transient_store_error(FileNotFoundError("no such key"))
     assert not transient_store_error(PermissionError("Forbidden"))
     assert not transient_store_error(FileExistsError("412: a conditional write lost"))
@@ -134,7 +144,92 @@ def test_fetch_waits_for_a_source_store_and_a_batch_waits_once(proxy, s3_endpoin
     t0 = time.monotonic()
     out = fetch_batch(batch(), _fast_fail(proxy.url), retry_s=3)
     assert 3 <= time.monotonic() - t0 < 20
-    assert all(e.startswith("fetch: cannot read") and "EndpointConnectionError" in e for e in out["error"])
+    assert all(
+        e.startswith("fetch: unexpected store outage: s3://") and "EndpointConnectionError" in e for e in out["error"]
+    )
+    from operators.stages.base import is_unexpected
+
+    assert all(is_unexpected(e) for e in out["error"])  # no fault of the images: the run's error streak counts them
+
+
+class _FlakyHTTP:
+    """A real HTTP server on loopback that answers 503 until `up()`, then serves `files`; 404 for others."""
+
+    def __init__(self, files: dict[str, bytes]):
+        import http.server
+
+        flaky = self
+
+        class Handler(http.server.BaseHTTPRequestHandler):
+            def do_GET(self):
+                body = files.get(self.path)
+                code = 503 if not flaky.is_up else (200 if body is not None else 404)
+                self.send_response(code)
+                self.send_header("Content-Length", str(len(body) if code == 200 else 0))
+                self.end_headers()
+                if code == 200 and self.command == "GET":
+                    self.wfile.write(body)
+
+            do_HEAD = do_GET
+
+            def log_message(self, *args):
+                pass
+
+        self.is_up = False
+        self.server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+        self.url = f"http://127.0.0.1:{self.server.server_address[1]}"
+        threading.Thread(target=self.server.serve_forever, daemon=True).start()
+
+    def up(self):
+        self.is_up = True
+
+    def close(self):
+        self.server.shutdown()
+        self.server.server_close()
+
+
+def test_an_http_source_that_answers_503_or_refuses_is_waited_for_not_missing():
+    """QA: fsspec's HTTP filesystem raises every failed request as FileNotFoundError, so a server
+    answering 503, or not listening, failed each image at once as `fetch: missing file`: the image's
+    own fault, never retried, never counted in the error streak. A 404 still is a missing file."""
+    import socket
+
+    import numpy as np
+
+    from operators.stages.base import is_unexpected
+    from pipeline.sources import fetch_batch
+
+    srv = _FlakyHTTP({"/a.jpg": b"jpeg-a"})
+
+    def batch(*urls):
+        n = len(urls)
+        return {
+            "image_id": np.array([f"d/{k}" for k in range(n)], dtype=object),
+            "uri": np.array(urls, dtype=object),
+            "meta": np.array([""] * n, dtype=object),
+            "error": np.array([""] * n, dtype=object),
+        }
+
+    try:
+        _back_after(srv, 2.0)  # 503 for 2 s
+        t0 = time.monotonic()
+        out = fetch_batch(batch(f"{srv.url}/a.jpg"), {"skip_instance_cache": True}, retry_s=30)
+        assert list(out["error"]) == [""] and out["image_bytes"][0] == b"jpeg-a"
+        assert time.monotonic() - t0 >= 1.5
+        t0 = time.monotonic()
+        out = fetch_batch(batch(f"{srv.url}/gone.jpg"), {"skip_instance_cache": True}, retry_s=30)
+        assert list(out["error"]) == [f"fetch: missing file {srv.url}/gone.jpg"] and time.monotonic() - t0 < 5
+    finally:
+        srv.close()
+    with socket.socket() as s:  # a port nothing listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    t0 = time.monotonic()
+    out = fetch_batch(batch(f"http://127.0.0.1:{port}/a.jpg"), {"skip_instance_cache": True}, retry_s=2)
+    assert 2 <= time.monotonic() - t0 < 20
+    (err,) = out["error"]
+    assert err.startswith(f"fetch: unexpected store outage: http://127.0.0.1:{port}/a.jpg: ClientConnectorError")
+    assert is_unexpected(err)
 
 
 @pytest.mark.slow
