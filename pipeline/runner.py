@@ -565,6 +565,7 @@ def plan_input(cfg: RunConfig, retry_failed: bool, force_config: bool) -> InputP
         # failed, say on a model that would not load): nothing would mix, so this config takes the
         # root over instead of being refused.
         root.remove_many([RUN_JSON, CATEGORIES_FILE])
+        _supersede_runs(root)
         existing = None
     cfg = _with_dataset(spelled, cfg, existing, h)
     if existing is not None and not force_config:
@@ -643,15 +644,29 @@ def _check_categories_file(root, categories: list, force_config: bool) -> None:
 
 
 def _abandoned(root, state, run_json: dict) -> bool:
-    """Whether a root holds no commit, and the config its run.json names has run and every run has
-    ended: then no scene of that config exists and no driver is still starting with it. A start
-    that wrote run.json but has not journaled yet keeps its claim (its hash has no entry), and so
-    does one killed outright (it journals no end)."""
+    """Whether a root holds no commit, and the config its run.json names has run and no run is
+    live: then no scene of that config exists and no driver is still starting with it. A start
+    that wrote run.json but has not journaled yet keeps its claim (its hash has no entry). A run
+    killed outright (SIGKILL, the OOM killer, a lost node) journals no end: it is over once its
+    process is gone (this host) or its heartbeat is stale (other_live_runs); before, such a root
+    refused every other config for good."""
     if state.n_markers:
         return False
     runs = read_journal(root)
     mine = [r for r in runs if r.get("config_hash") == run_json.get("config_hash")]
-    return bool(mine) and all(r.get("ended_at") is not None for r in runs)
+    return bool(mine) and not other_live_runs(runs, {})
+
+
+def _supersede_runs(root) -> None:
+    """Mark every journaled run of a root taken over (_abandoned) as superseded: none committed
+    anything, so `lift3d status` lists no second config for them."""
+    for rel in root.list(RUNS_DIR):
+        try:
+            doc = json.loads(root.read_bytes(rel))
+        except (OSError, ValueError):
+            continue
+        if isinstance(doc, dict) and not doc.get("superseded"):
+            root.write_bytes_atomic(rel, json.dumps({**doc, "superseded": True}, indent=1).encode())
 
 
 def _hash_matches(cfg: RunConfig, run_json: dict, h: str) -> bool:
@@ -1096,6 +1111,11 @@ def run(
         init_ray(cfg, address)
         if main:  # after ray.init, which sets its own SIGTERM handler (it exits at once)
             previous[signal.SIGTERM] = signal.signal(signal.SIGTERM, stop.handler)
+            # A closed terminal or a dropped ssh session (SIGHUP) stops the run as SIGTERM does: it
+            # ended with 129, no end journaled and Ray's processes orphaned. Under nohup (SIGHUP
+            # ignored) the run goes on, as asked.
+            if hasattr(signal, "SIGHUP") and signal.getsignal(signal.SIGHUP) is signal.SIG_DFL:
+                previous[signal.SIGHUP] = signal.signal(signal.SIGHUP, stop.handler)
         stop.check()
         check_resources(cfg)
         ds = build_dataset(cfg, plan, run_id=journal.path)
@@ -1267,7 +1287,10 @@ STALE_S = 600.0
 
 
 def _wrote(run: dict) -> bool:
-    """Whether a journaled run may have committed scenes (a start that failed before any commit made none)."""
+    """Whether a journaled run may have committed scenes (a start that failed before any commit made
+    none, nor did the runs of a root another config took over)."""
+    if run.get("superseded"):
+        return False
     return run.get("ended_at") is None or int(run.get("ok") or 0) > 0
 
 
@@ -1395,7 +1418,7 @@ class Interrupted(KeyboardInterrupt):
 
 
 class _StopRequest:
-    """Set by SIGINT/SIGTERM during a run; `check` raises KeyboardInterrupt once it is set."""
+    """Set by SIGINT/SIGTERM/SIGHUP during a run; `check` raises KeyboardInterrupt once it is set."""
 
     def __init__(self) -> None:
         self.requested = False

@@ -1,4 +1,4 @@
-"""Stopping `lift3d run` with Ctrl-C (SIGINT) or SIGTERM: a one-line message that says how to
+"""Stopping `lift3d run` with Ctrl-C (SIGINT), SIGTERM or SIGHUP: a one-line message that says how to
 resume, exit code 130, no tracebacks from Ray's threads, the stop journaled, and a rerun that
 finishes the job."""
 
@@ -30,7 +30,8 @@ def config(tmp_path) -> Path:
     return path
 
 
-def _start(config: Path) -> subprocess.Popen:
+def _start(config: Path, hup=signal.SIG_DFL) -> subprocess.Popen:
+    """hup: SIGHUP's disposition in the run (SIG_IGN: as under nohup)."""
     env = dict(os.environ, PYTHONPATH=str(REPO))
     return subprocess.Popen(
         [sys.executable, "-m", "pipeline", "run", str(config), "--no-progress"],  # what `lift3d` runs
@@ -40,7 +41,7 @@ def _start(config: Path) -> subprocess.Popen:
         stderr=subprocess.STDOUT,
         text=True,
         # A shell starts background jobs with SIGINT ignored; Python then never raises KeyboardInterrupt.
-        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+        preexec_fn=lambda: (signal.signal(signal.SIGINT, signal.SIG_DFL), signal.signal(signal.SIGHUP, hup)),
     )
 
 
@@ -55,7 +56,9 @@ def _stop_after_first_commit(proc: subprocess.Popen, out: Path, sig: int) -> tup
     return proc.returncode, output
 
 
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["ctrl-c", "sigterm"])
+@pytest.mark.parametrize(
+    "sig", [signal.SIGINT, signal.SIGTERM, signal.SIGHUP], ids=["ctrl-c", "sigterm", "sighup-terminal-closed"]
+)
 def test_a_stopped_run_says_how_to_resume_and_resumes(config, sig):
     out = config.parent / "out"
     rc, output = _stop_after_first_commit(_start(config), out, sig)
@@ -64,8 +67,8 @@ def test_a_stopped_run_says_how_to_resume_and_resumes(config, sig):
     assert "Traceback" not in output and "RaySystemError" not in output, output
     runs = [json.loads(p.read_text()) for p in sorted((out / "_runs").glob("*.json"))]
     assert [r["outcome"] for r in runs] == ["interrupted"]
-    if sig == signal.SIGTERM:
-        return  # resuming is the same after either stop; once is enough
+    if sig != signal.SIGINT:
+        return  # resuming is the same after any stop; once is enough
 
     done = subprocess.run(
         [sys.executable, "-m", "pipeline.cli", "run", str(config), "--no-progress"],
@@ -84,6 +87,16 @@ def test_a_stopped_run_says_how_to_resume_and_resumes(config, sig):
     for p in (out / "_commits").glob("*.parquet"):
         committed |= set(pq.read_table(p, columns=["image_id"])["image_id"].to_pylist())
     assert len(committed) == 12
+
+
+def test_a_run_under_nohup_goes_on_through_a_sighup(config):
+    """SIGHUP stops a run as SIGTERM does (a closed terminal: it ended with 129, no end journaled, Ray's
+    processes orphaned), unless it is ignored, as nohup has it: then the run goes on to the end."""
+    out = config.parent / "out"
+    rc, output = _stop_after_first_commit(_start(config, hup=signal.SIG_IGN), out, signal.SIGHUP)
+    assert rc == 0 and "interrupted" not in output, output
+    runs = [json.loads(p.read_text()) for p in sorted((out / "_runs").glob("*.json"))]
+    assert [(r["outcome"], r["ok"]) for r in runs] == [("finished", 12)]
 
 
 @pytest.mark.parametrize("delay_s", [0.5, 1.5, 3.0, 4.5])

@@ -1,6 +1,7 @@
 """The runner's driver and write-task functions, called directly (no Ray): run.json and index parts."""
 
 import json
+import time
 
 import numpy as np
 import pyarrow as pa
@@ -357,7 +358,7 @@ def test_a_root_whose_runs_all_ended_before_any_commit_takes_another_config(demo
     first, second = RunConfig.model_validate(demo), RunConfig.model_validate(other)
     runner.plan_input(first, False, False)
     root = open_root(str(tmp_path / "out"))
-    _journal(root, config_hash(first), 1000.0, None)  # started, no end: maybe starting right now
+    _journal(root, config_hash(first), time.time(), None)  # started, no end, its process alive: running
     with pytest.raises(ConfigError, match="config hash") as refused:
         runner.plan_input(second, False, False)
     # ...naming what differs, and nothing else (paths, the dataset name and batching are the same; QA)
@@ -372,6 +373,40 @@ def test_a_root_whose_runs_all_ended_before_any_commit_takes_another_config(demo
     CommitLog(root).commit(batch_key(["x"]), [{"image_id": "x", "status": "failed", "reason": "r"}])
     with pytest.raises(ConfigError, match="config hash"):  # a commit: the root is the second config's
         runner.plan_input(first, False, False)
+
+
+def test_a_root_whose_only_run_was_killed_before_any_commit_takes_another_config(demo, tmp_path):
+    """QA: a run killed outright (SIGKILL, the OOM killer) before its first commit journals no end,
+    so the root refused every other config for good (--force-config then listed both configs in
+    status, though the first made nothing). Its process gone, nothing of it can be running."""
+    import subprocess
+    import sys
+
+    from pipeline.config import config_hash
+
+    other = json.loads(json.dumps(demo))
+    other["fusion"] = {"method": "median_ratio"}
+    first, second = RunConfig.model_validate(demo), RunConfig.model_validate(other)
+    runner.plan_input(first, False, False)
+    root = open_root(str(tmp_path / "out"))
+    gone = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    j = runner.RunJournal.start(root, config_hash(first), todo=2, retry_failed=False, forced=False, t0=time.time())
+    j.doc["pid"] = int(gone.stdout)  # the killed run's process: exited
+    j._write()
+    assert runner.plan_input(second, False, False).n_todo == 2  # taken over, no --force-config
+    _journal(root, config_hash(second), time.time(), ("finished", 2, 0, 5.0))
+    st = runner.status(str(tmp_path / "out"))
+    assert st["config_hash"] == config_hash(second) and "config_hashes" not in st
+    # On another host a run is judged by its heartbeat: a fresh one keeps its claim.
+    fresh = json.loads(json.dumps(other))
+    fresh["fusion"] = {"method": "least_squares"}
+    j = runner.RunJournal.start(root, config_hash(second), todo=2, retry_failed=False, forced=False, t0=time.time())
+    j.doc.update(host="another-node", pid=1)
+    j._write()
+    for rel in root.list("_commits"):
+        root.remove_many([rel])
+    with pytest.raises(ConfigError, match="config hash"):
+        runner.plan_input(RunConfig.model_validate(fresh), False, False)
 
 
 def test_hash_mismatch_names_a_source_path_that_does_not_exist(demo, tmp_path):
