@@ -495,7 +495,9 @@ def status(
     if len(kinds) > 15:
         typer.echo(f"    ... {len(kinds) - 15} more kinds ({sum(k['n'] for _, k in kinds[15:])} images)")
     if st["remaining"] is not None:
-        typer.echo(f"  remaining {st['remaining']}")
+        typer.echo(f"  remaining {st['remaining']}  (of {st['total']} in the source)")
+        if st.get("not_in_source"):
+            typer.echo(f"  note      {st['not_in_source']} done or failed image(s) are no longer in the source")
     else:
         typer.echo(f"  remaining unknown: the source is unreadable here ({st.get('source_unreadable', '')[:300]})")
     last = st.get("last_run")

@@ -1533,9 +1533,22 @@ def status(output: str, storage_options: dict | None = None, cfg: RunConfig | No
         # (an options key it now checks), which say nothing about how many images there are.
         conf = run_json["config"]
         source = TypeAdapter(Source).validate_python(conf["source"])
-        total = _source_total(source, storage_options or conf.get("storage_options") or {}, conf.get("output"))
+        so = storage_options or conf.get("storage_options") or {}
+        ids = _source_ids(source, so, conf.get("output"))
+        if ids is None:  # not listed (a COCO JSON): the count, as if the source had not changed
+            total = _source_total(source, so, conf.get("output"))
+            out["remaining"] = max(0, total - len(state.done) - len(state.failed))
+        else:
+            # What the source holds now: images added since count as remaining, and images done or
+            # failed that it no longer holds are counted apart (QA: "done 10, remaining 0" for a
+            # folder of 9 images, 2 of them new).
+            total = len(ids)
+            seen = state.done | set(state.failed)
+            n_seen = int(pc.sum(pc.is_in(ids, value_set=pa.array(list(seen), pa.string()))).as_py() or 0)
+            out["remaining"] = total - n_seen
+            if len(seen) > n_seen:
+                out["not_in_source"] = len(seen) - n_seen
         out["total"] = total
-        out["remaining"] = max(0, total - len(state.done) - len(state.failed))
     except (ValueError, OSError, KeyError, TypeError) as e:
         out["remaining"] = None
         out["source_unreadable"] = " ".join(str(e).split())
@@ -1574,6 +1587,20 @@ def status(output: str, storage_options: dict | None = None, cfg: RunConfig | No
 
 RATE_GAP_S = 600.0
 """A pause between commits longer than this separates two runs of a root (`status`'s rate)."""
+
+
+def _source_ids(src, storage_options: dict | None, output: str | None = None) -> pa.Array | None:
+    """The image ids a source gives now, where listing them costs what a run's plan does (an index's
+    shards' id column, a folder or manifest); None for a COCO JSON (parsed whole to list its ids)."""
+    if isinstance(src, CocoSource):
+        return None
+    if isinstance(src, IndexSource):
+        from pipeline.coco_index import list_shards
+
+        shards = list_shards(src.path, storage_options)
+        cols = [_read_parquet(p, storage_options, columns=["image_id"])["image_id"].combine_chunks() for p in shards]
+        return pa.concat_arrays(cols) if cols else pa.array([], pa.string())
+    return load_source(src, storage_options, output).table["image_id"].combine_chunks()
 
 
 def _source_total(src, storage_options: dict | None, output: str | None = None) -> int:

@@ -983,3 +983,17 @@ def test_write_behind_keeps_each_image_s_record_in_order_with_lift_and_write_fai
     state = CommitLog(open_root(str(tmp_path))).load()
     assert sorted(state.done) == ["d/0", "d/4"] and sorted(state.failed) == ["d/1!", "d/2", "d/3!"]
     assert sorted(read_index(open_root(str(tmp_path)))["image_id"].to_pylist()) == ["d/0", "d/4"]
+
+
+def test_status_counts_what_the_source_holds_now(demo, tmp_path):
+    """QA: remaining was total − done − failed, so a folder that lost 3 images and gained 2 after a
+    finished run read "done 10, remaining 0". It is now the source's ids not yet done or failed, and
+    the root's ids the source no longer holds are counted apart."""
+    runner.plan_input(RunConfig.model_validate(demo), False, False)
+    root = open_root(str(tmp_path / "out"))
+    ids = [json.loads(line)["image_id"] for line in (tmp_path / "data" / "frames.jsonl").read_text().splitlines()]
+    recs = [{"image_id": ids[0], "status": "ok"}, {"image_id": "demo/gone_1", "status": "ok"}]
+    recs.append({"image_id": "demo/gone_2", "status": "failed", "reason": "fetch: missing file /x"})
+    CommitLog(root).commit(batch_key([r["image_id"] for r in recs]), recs)
+    st = runner.status(str(tmp_path / "out"))
+    assert (st["total"], st["done"], st["failed"], st["remaining"], st["not_in_source"]) == (2, 2, 1, 1, 2)
