@@ -64,7 +64,9 @@ from pipeline.sources import (
     _join,
     _text,
     check_categories,
+    coco_file_name,
     dup_numbers,
+    no_file_name,
 )
 from pipeline.storage import open_root
 
@@ -602,13 +604,13 @@ class _ImageTable:
         else:
             self._other.append((row, iid))
         # The same rules, in the same order, as pipeline.sources.coco_rows (duplicates: see finish).
-        name = str(img.get("file_name", ""))
+        name = coco_file_name(img)
         meta = {k: img[k] for k in ("width", "height", "file_name") if k in img}
         if "width" in img and "height" in img:
             meta[COCO_SIZE] = [img["width"], img["height"]]  # what the annotations were made on (decode checks it)
         uri, error = "", ""
         if not name:
-            error = "source: image has no file_name"
+            error = no_file_name(img)
         elif _may_escape(name) and _escapes(name):
             error = f"source: file_name {name!r} escapes the image root (absolute or '..')"
         else:

@@ -315,7 +315,7 @@ def coco_rows(src: CocoSource, storage_options: dict | None = None) -> SourceRow
     for n, img in enumerate(images):
         iid = img["id"]
         row = {"image_id": f"{dataset}/{texts[n]}", "dataset": dataset}
-        name = str(img.get("file_name", ""))
+        name = coco_file_name(img)
         meta = {k: img[k] for k in ("width", "height", "file_name") if k in img}
         if "width" in img and "height" in img:
             meta[COCO_SIZE] = [img["width"], img["height"]]  # what the annotations were made on (decode checks it)
@@ -323,7 +323,7 @@ def coco_rows(src: CocoSource, storage_options: dict | None = None) -> SourceRow
             row["image_id"] = f"{dataset}/{texts[n]}#dup{dup_number[n]}"
             row["error"] = f"source: image id {iid!r} appears more than once in the COCO JSON"
         elif not name:
-            row["error"] = "source: image has no file_name"
+            row["error"] = no_file_name(img)
         elif _escapes(name):
             row["error"] = f"source: file_name {name!r} escapes the image root (absolute or '..')"
         else:
@@ -434,12 +434,19 @@ def manifest_rows(
     # `#row` id that a real row uses) becomes `<id>#dup<N>`, N chosen so no row's id is reused.
     ids: list[str | None] = []
     for rec in recs:
-        has_image = isinstance(rec, dict) and isinstance(rec.get("image"), str) and rec["image"]
-        ids.append(_text(str(rec.get("image_id") or f"{dataset}/{rec['image']}")) if has_image else None)
+        own = rec.get("image_id") if isinstance(rec, dict) else None
+        if _has_image(rec):
+            ids.append(_text(str(own or f"{dataset}/{rec['image']}")))
+        else:  # failed under its own id where it names one (QA: `bad7` was recorded as `#row14`)
+            named = isinstance(own, str | int) and not isinstance(own, bool) and str(own) != ""
+            ids.append(_text(str(own)) if named else None)
     real = {iid for iid in ids if iid is not None}
     first: set[str] = set()
     dups: dict[int, str] = {}
-    for n, iid in enumerate(ids):
+    # Rows with an image claim their ids first: a broken row naming the same id takes the #dup.
+    order = sorted(range(len(ids)), key=lambda n: not _has_image(recs[n]))
+    for n in order:
+        iid = ids[n]
         if iid is None:
             if f"{dataset}/#row{n}" in real:
                 dups[n] = f"{dataset}/#row{n}"
@@ -450,8 +457,9 @@ def manifest_rows(
     dup_number = dup_numbers(dups, real)
     rows = []
     for n, rec in enumerate(recs):
-        if ids[n] is None:
-            iid = f"{dataset}/#row{n}" + (f"#dup{dup_number[n]}" if n in dup_number else "")
+        if not _has_image(rec):
+            iid = f"{dataset}/#row{n}" if ids[n] is None else ids[n]
+            iid += f"#dup{dup_number[n]}" if n in dup_number else ""
             error = _image_problem(rec.get("image") if isinstance(rec, dict) else None)
             rows.append({"image_id": iid, "dataset": dataset, "error": error})
             continue
@@ -490,6 +498,24 @@ def manifest_rows(
         items = data.get("categories", []) if isinstance(data, dict) else data
         categories = check_categories(items, f"source.categories ({src.categories})")
     return SourceRows(_table(rows), categories)
+
+
+def _has_image(rec) -> bool:
+    return isinstance(rec, dict) and isinstance(rec.get("image"), str) and bool(rec["image"])
+
+
+def coco_file_name(img: dict) -> str:
+    """A COCO images entry's file_name, "" when it has none that is text (null read as the file `None`)."""
+    name = img.get("file_name")
+    return name if isinstance(name, str) else ""
+
+
+def no_file_name(img: dict) -> str:
+    """The row error of a COCO images entry whose coco_file_name is empty."""
+    name = img.get("file_name")
+    if name is None or name == "":
+        return "source: image has no file_name"
+    return f"source: file_name must be text, got {json.dumps(name, default=str)[:80]}"
 
 
 def _image_problem(value) -> str:

@@ -573,3 +573,33 @@ def test_a_folder_or_binary_file_as_coco_json_or_categories_is_refused_naming_th
     (tmp_path / "cats.json").write_bytes(b"\x8a\xff\x00 not text")
     with pytest.raises(SourceError, match="source.categories: cannot read .*cats.json.*UnicodeDecodeError"):
         manifest_rows(ManifestSource(path=str(manifest), categories=str(tmp_path / "cats.json")))
+
+
+def test_broken_rows_fail_under_their_own_names(tmp_path):
+    """QA: a COCO `file_name: null` was read as the file `None` ("fetch: missing file …/None"), and a
+    manifest row naming its image_id but no image failed as `<dataset>/#row<n>`. A broken row naming
+    a real row's id never takes it from the real one."""
+    from pipeline.coco_index import build_index, index_rows
+
+    coco = {
+        "images": [{"id": 1, "file_name": None}, {"id": 2, "file_name": 123}, {"id": 3, "file_name": "c.jpg"}],
+        "annotations": [],
+        "categories": [{"id": 1, "name": "x"}],
+    }
+    (tmp_path / "c.json").write_text(json.dumps(coco))
+    build_index(str(tmp_path / "c.json"), str(tmp_path), str(tmp_path / "idx"), progress=False)
+    for t in (
+        coco_rows(CocoSource(annotations=str(tmp_path / "c.json"), images=str(tmp_path))).table,
+        index_rows(str(tmp_path / "idx")).table,  # the same rules
+    ):
+        errors = {r["image_id"]: r["error"] for r in t.to_pylist()}
+        assert errors == {
+            "c/1": "source: image has no file_name",
+            "c/2": "source: file_name must be text, got 123",
+            "c/3": "",
+        }
+    rows = [{"image_id": "bad7", "image": None}, {"image": "a.jpg", "image_id": "a"}, {"image_id": "a"}]
+    (tmp_path / "m.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    t = manifest_rows(ManifestSource(path=str(tmp_path / "m.jsonl"))).table.to_pylist()
+    assert [r["image_id"] for r in t] == ["bad7", "a", "a#dup2"]  # #dup<row>, as every repeat
+    assert "no `image`" in t[0]["error"] and t[1]["error"] == "" and "no `image`" in t[2]["error"]
