@@ -681,6 +681,8 @@ def report_(
     distributions of camera height, calibration scale and residual over the committed scenes."""
     from pipeline.report import format_report, load_priors, report
 
+    if json_out is not None and json_out.is_dir():  # before the scenes are read, not after
+        _fail(f"--json {json_out} is a folder; give the report's file name")
     try:
         root, storage_options = _output_root(root)
         table = load_priors(priors) if priors is not None else None
@@ -709,9 +711,15 @@ def validate(
     config: Path = typer.Argument(..., metavar="CONFIG", help="Run config YAML."),
     set_: list[str] = typer.Option([], "--set", metavar="KEY=VALUE", help=SET_HELP),
 ) -> None:
-    """Check a config and print it resolved, with its hash; starts nothing."""
+    """Check a config as `lift3d run` does before it starts (the stages' columns against the source)
+    and print it resolved, with its hash; starts nothing and reads no data."""
+    from pipeline.config import column_problems
+
     try:
         cfg = load_config(config, set_)
+        problems = column_problems(cfg)
+        if problems:  # what run refuses before anything starts (QA: validate passed it)
+            raise ConfigError("invalid config for this source:\n  " + "\n  ".join(problems))
     except ConfigError as e:
         _fail(str(e))
     from pipeline.storage import without_secrets
@@ -746,11 +754,15 @@ def index_(
     except (SourceError, ValueError, OSError) as e:
         # The same checks serve `source: {type: coco}`; here the JSON is this command's argument.
         _fail(str(e).replace("source.annotations: ", f"{annotations}: ", 1))
+    from pipeline.coco_index import index_notes
+
     c = info["counts"]
     typer.echo(
         f"indexed {c['images']} images, {c['annotations']} annotations into {c['shards']} shard(s) at {out} "
         f"({c['error_rows']} rows with errors, {c['orphan_annotations']} annotations of unknown images)"
     )
+    for note in index_notes(info, annotations):  # what a `coco` source says at a run's start, said here
+        typer.secho(note, fg=typer.colors.YELLOW, err=True)
 
 
 @app.command("eval", short_help="Errors against RGB-D ground truth (and --ablation).")

@@ -66,6 +66,7 @@ from pipeline.sources import (
     check_categories,
     coco_file_name,
     dup_numbers,
+    left_out_images_note,
     no_file_name,
 )
 from pipeline.storage import open_root
@@ -152,6 +153,8 @@ def build_index(
         batch_ids: list = []
         batch_json: list[str] = []
         n_annotations = 0
+        ann_not_objects = 0
+        left_out: dict[str, list[int]] = {"without_id": [], "not_objects": []}  # images entries giving no row
         dumps = _fast_dumps()
         run_tag, seen_tags = "", set()
 
@@ -177,6 +180,7 @@ def build_index(
                     run_tag = tag
                 if tag == _ANNS:
                     if type(item) is not dict:
+                        ann_not_objects += 1
                         continue
                     if router is None and images.n_rows:
                         # Annotations after images: the images array is complete (arrays are
@@ -189,6 +193,8 @@ def build_index(
                         flush()
                         meter.tick(images.n_rows, n_annotations)
                 elif tag == _IMAGES:
+                    if not isinstance(item, dict) or "id" not in item:  # as coco_rows: no row, in a note
+                        left_out["not_objects" if not isinstance(item, dict) else "without_id"].append(raw_image_items)
                     raw_image_items += 1
                     images.add(item)
                     if images.n_rows % _IMAGE_BATCH == 0:
@@ -235,7 +241,13 @@ def build_index(
             "duplicate_ids": len(images.ids.dup_rows),
             "categories": len(categories),
             "shards": len(shard_entries),
+            "images_entries": raw_image_items,
+            "images_without_id": len(left_out["without_id"]),
+            "images_not_objects": len(left_out["not_objects"]),
+            "annotations_not_objects": ann_not_objects,
         },
+        # The first entries of each kind left out, for the notes (index_notes).
+        "left_out": {k: v[:3] for k, v in left_out.items()},
         "shards": shard_entries,
     }
     root.write_bytes_atomic("index.json", json.dumps(index, indent=1).encode())
@@ -261,6 +273,34 @@ def read_index(index_dir: str, storage_options: dict | None = None) -> dict:
             f"{INDEX_VERSION}; rebuild it with `lift3d index`"
         )
     return index
+
+
+def index_notes(index: dict, where: str) -> list[str]:
+    """The notes a `coco` source gives on its JSON (sources.coco_rows), from an index's index.json:
+    images entries that give no image, annotations that belong to none or are not objects."""
+    c, first = index.get("counts", {}), index.get("left_out", {})
+    notes = []
+    n_no_id, n_not_dict = int(c.get("images_without_id") or 0), int(c.get("images_not_objects") or 0)
+    if n_no_id or n_not_dict:
+        notes.append(
+            left_out_images_note(
+                where,
+                int(c.get("images_entries") or 0),
+                first.get("without_id", []),
+                n_no_id,
+                first.get("not_objects", []),
+                n_not_dict,
+            )
+        )
+    if c.get("orphan_annotations"):
+        notes.append(
+            f"note: {where}: {c['orphan_annotations']} annotation(s) name an image_id that no image has; they "
+            "belong to no image and are not used"
+        )
+    if c.get("annotations_not_objects"):
+        n = c["annotations_not_objects"]
+        notes.append(f"note: {where}: {n} `annotations` entries are not objects and are not used")
+    return notes
 
 
 def list_shards(index_dir: str, storage_options: dict | None = None) -> list[str]:

@@ -369,7 +369,9 @@ def format_report(rep: Mapping[str, Any]) -> str:
             lines.append(f"  {col:<20} " + ", ".join(f"{k} {v}" for k, v in s[col].items()))
     fixed = ("objects", "compared", "sampled_scenes", "read_scenes")
     skipped = {k: v for k, v in o.items() if type(v) is int and k not in fixed}
-    left_out = [] if o["include_cut_off"] else ["objects cut off by the image border (--include-cut-off)"]
+    left_out = []  # how to bring back what was left out, where something was
+    if o.get("cut off by the image border") and not o["include_cut_off"]:
+        left_out.append("objects cut off by the image border (--include-cut-off)")
     if o.get("frustum boxes"):
         left_out.append("frustum boxes of boxes-only annotations, whose heights are upper bounds (--include-frustum)")
     cut = f" (left out: {'; '.join(left_out)})" if left_out else ""

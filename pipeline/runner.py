@@ -803,7 +803,7 @@ def _plan_table(cfg: RunConfig, state, retry_failed: bool, h: str) -> InputPlan:
 
 
 def _plan_index(cfg: RunConfig, state, retry_failed: bool, h: str) -> InputPlan:
-    from pipeline.coco_index import list_shards
+    from pipeline.coco_index import index_notes, list_shards
     from pipeline.coco_index import read_index as read_coco_index
 
     so = cfg.storage_options
@@ -824,13 +824,7 @@ def _plan_index(cfg: RunConfig, state, retry_failed: bool, h: str) -> InputPlan:
     images_root = index.get("images_root")
     if images_root:
         check_images_root(f"the index's images_root ({cfg.source.path}/index.json)", images_root, so)
-    orphans = int(index.get("counts", {}).get("orphan_annotations") or 0)
-    notes = []
-    if orphans:
-        notes.append(
-            f"note: source.path ({cfg.source.path}): {orphans} annotation(s) of the COCO JSON it was built from "
-            "name an image_id that no image has; they belong to no image and are not used"
-        )
+    notes = index_notes(index, f"source.path ({cfg.source.path}), from its COCO JSON")
 
     def n_annotated() -> int:  # index.json counts each shard's annotations (attached ones; orphans are not)
         return sum(int(s.get("annotations") or 0) for s in read_coco_index(cfg.source.path, so)["shards"])

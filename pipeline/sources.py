@@ -344,17 +344,23 @@ def _left_out_images(entries: list, path: str) -> list[str]:
     """The note on the `images` entries that give no row (not an object, or no `id`): which and how many."""
     no_id = [n for n, e in enumerate(entries) if isinstance(e, dict) and "id" not in e]
     not_dict = [n for n, e in enumerate(entries) if not isinstance(e, dict)]
+    where = f"source.annotations ({path})"
+    return [left_out_images_note(where, len(entries), no_id[:3], len(no_id), not_dict[:3], len(not_dict))]
 
-    def first(ns: list[int]) -> str:
-        return ", ".join(f"images[{n}]" for n in ns[:3]) + (", ..." if len(ns) > 3 else "")
 
-    parts = [f"{len(no_id)} without an `id` ({first(no_id)})"] if no_id else []
-    parts += [f"{len(not_dict)} not an object ({first(not_dict)})"] if not_dict else []
-    n = len(no_id) + len(not_dict)
-    return [
-        f"note: source.annotations ({path}): {n} of its {len(entries)} `images` entries give no image: "
-        + "; ".join(parts)
-    ]
+def left_out_images_note(
+    where: str, n_entries: int, no_id: list[int], n_no_id: int, not_dict: list[int], n_not_dict: int
+) -> str:
+    """The note on `images` entries that give no image: n_no_id without an `id` (the first at the
+    indices no_id), n_not_dict that are not objects (not_dict)."""
+
+    def first(ns: list[int], n: int) -> str:
+        return ", ".join(f"images[{k}]" for k in ns[:3]) + (", ..." if n > 3 else "")
+
+    parts = [f"{n_no_id} without an `id` ({first(no_id, n_no_id)})"] if n_no_id else []
+    parts += [f"{n_not_dict} not an object ({first(not_dict, n_not_dict)})"] if n_not_dict else []
+    n = n_no_id + n_not_dict
+    return f"note: {where}: {n} of its {n_entries} `images` entries give no image: " + "; ".join(parts)
 
 
 def _read_manifest(path: str, storage_options: dict | None) -> list[dict]:

@@ -48,8 +48,10 @@ def decode_image(data: bytes, max_pixels: int = DEFAULT_MAX_PIXELS) -> tuple[np.
         raise
     except Image.DecompressionBombError as e:  # a check of Pillow's outside the guard above: this row's error
         raise RowError(f"image is over Pillow's pixel limit ({e})") from None
-    except UnidentifiedImageError as e:
-        raise RowError(f"not a decodable image ({type(e).__name__}: {e})") from None
+    except UnidentifiedImageError:
+        # Pillow's message names only the in-memory buffer ("cannot identify image file <_io.BytesIO
+        # object at 0x…>"); the row's id and uri say which file it was.
+        raise RowError("not a decodable image (no image format Pillow reads: UnidentifiedImageError)") from None
     except (OSError, SyntaxError, ValueError) as e:
         raise RowError(f"corrupt or truncated image ({type(e).__name__}: {e})") from None
     if rgb.ndim != 3 or rgb.shape[0] < 2 or rgb.shape[1] < 2:

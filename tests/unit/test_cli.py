@@ -70,9 +70,9 @@ def test_doctor_reports_that_pipeline_is_ours():
     assert "crashtest" not in res.output  # a test-suite backend, not offered to users
 
 
-def _config(tmp_path, metric_depth: dict):
+def _config(tmp_path, metric_depth: dict, source: dict | None = None):
     cfg = {
-        "source": {"type": "folder", "path": "x"},
+        "source": source or {"type": "folder", "path": "x"},
         "stages": {"intrinsics": {"backend": "default_fov"}, "metric_depth": metric_depth},
         "output": "o",
     }
@@ -112,12 +112,20 @@ def test_validate_names_a_typo_and_exits_2(tmp_path):
 
 
 def test_validate_prints_resolved_config_and_hash(tmp_path):
-    f = _config(tmp_path, {"backend": "input", "column": "d"})
+    f = _config(tmp_path, {"backend": "input", "column": "d"}, {"type": "manifest", "path": "frames.jsonl"})
     res = runner.invoke(app, ["validate", str(f), "--set", "filters.far_m=12"])
     assert res.exit_code == 0
     body, last = res.output.rsplit("\n", 2)[0], res.output.strip().splitlines()[-1]
     assert json.loads(body[: body.rindex("}") + 1])["filters"]["far_m"] == 12
     assert last.startswith("config hash: ")
+
+
+def test_validate_refuses_what_run_refuses_before_it_starts(tmp_path):
+    """QA: validate passed a stage reading a row column from a source that has none; run refused it."""
+    f = _config(tmp_path, {"backend": "fake", "column": "depth"}, {"type": "index", "path": "idx"})
+    res = runner.invoke(app, ["validate", str(f)])
+    assert res.exit_code == 2 and "invalid config for this source" in res.output
+    assert "stages.metric_depth" in res.output and "config hash" not in res.output
 
 
 def test_status_of_a_folder_that_is_no_run(tmp_path):

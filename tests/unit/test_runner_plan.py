@@ -834,6 +834,33 @@ def test_a_run_tells_what_the_source_could_not_use(tmp_path):
     assert "2 of its 3 `images` entries give no image: 1 without an `id` (images[1]); 1 not an object" in told[0]
     assert "1 annotation(s) name an image_id that no image has (the first: annotations[0], image_id '1')" in told[1]
 
+    # The same JSON through `lift3d index`: it says so when it builds, and a run of the index at its start
+    # (QA: an index source never gave the notes the README promises).
+    from typer.testing import CliRunner
+
+    from pipeline.cli import app
+
+    coco["annotations"].append("not an annotation")
+    (tmp_path / "c.json").write_text(json.dumps(coco))
+    res = CliRunner().invoke(
+        app, ["index", str(tmp_path / "c.json"), "--images", str(tmp_path / "imgs"), "--out", str(tmp_path / "idx")]
+    )
+    assert res.exit_code == 0, res.output
+    assert (
+        "2 of its 3 `images` entries give no image: 1 without an `id` (images[1]); 1 not an object (images[2])"
+        in res.output
+    )
+    assert "1 annotation(s) name an image_id that no image has" in res.output
+    assert "1 `annotations` entries are not objects and are not used" in res.output
+    raw = json.loads(json.dumps(cfg.model_dump(mode="json")))
+    raw["source"] = {"type": "index", "path": str(tmp_path / "idx")}
+    raw["output"] = str(tmp_path / "out_idx")
+    plan = runner.plan_input(RunConfig.model_validate(raw), False, False)
+    assert len(plan.notes) == 3 and all(
+        n.startswith(f"note: source.path ({tmp_path / 'idx'}), from its COCO JSON:") for n in plan.notes
+    )
+    assert "1 without an `id` (images[1]); 1 not an object (images[2])" in plan.notes[0]
+
 
 def test_a_folder_source_s_output_root_inside_it_is_not_lifted(tmp_path):
     (tmp_path / "imgs" / "out" / "scenes" / "x").mkdir(parents=True)
