@@ -65,12 +65,14 @@ from pipeline.writer import (
     INDEX_DIR,
     POINT_FILES,
     SCENES_DIR,
+    UNINDEXED_NOTE,
     id_hash64,
     load_scene,
     read_categories,
     read_index,
     read_run_json,
     scene_dir,
+    unindexed_scenes,
 )
 
 __all__ = [
@@ -439,6 +441,31 @@ def _same_place(a: Root, b: Root) -> tuple[str, str] | None:
     return a.fs_root.rstrip("/"), b.fs_root.rstrip("/")
 
 
+SCAN_SUFFIXES = ("_aligned_vert.npy", "_sem_label.npy", "_ins_label.npy", "_aligned_bbox.npy", ".pth")
+"""The files a scan gets in OUT (ll3da's four, tgnn's one: _ll3da_files, _tgnn_files)."""
+
+
+def _stale_scans(dst: Root, scans: set[str]) -> list[str]:
+    """Remove the files of the scans an earlier export to dst listed in its scans.txt that are not in
+    `scans` (a smaller --limit left the old ones beside the new list, and LL3DA globs the folder);
+    returns those scans. Only files named as an export names a listed scan's are removed."""
+    try:
+        before = dst.read_bytes(SCANS_FILE).decode("utf-8", "replace").split()
+    except FileNotFoundError:
+        return []
+    stale = sorted(s for s in set(before) - scans if "/" not in s and s not in (".", ".."))  # flat names only
+    paths = []
+    for scan in stale:
+        for suffix in SCAN_SUFFIXES:
+            try:
+                if dst.exists(f"{scan}{suffix}"):
+                    paths.append(f"{scan}{suffix}")
+            except ValueError:  # not a name an export writes (a hand-edited scans.txt)
+                break
+    dst.remove_many(paths)
+    return stale
+
+
 def _check_out(src: Root, dst: Root) -> None:
     """ExportError when OUT is the run root itself or inside one of its own folders."""
     paths = _same_place(src, dst)
@@ -447,7 +474,8 @@ def _check_out(src: Root, dst: Root) -> None:
     root, out = paths
     if out == root:
         raise ExportError(f"--out {dst} is the run root itself: pick another folder (e.g. {src}/export_ll3da)")
-    for sub in (SCENES_DIR, INDEX_DIR, COMMITS_DIR):
+    # A run's own folders (its _runs journal, crash records and split files too): nothing to mix in there.
+    for sub in (SCENES_DIR, INDEX_DIR, COMMITS_DIR, "_runs", "_crashes", "splits"):
         inside = f"{root}/{sub}"
         if out == inside or out.startswith(inside + "/"):
             raise ExportError(f"--out {dst} is inside the run's {sub}/ folder: pick a folder outside {src}/{sub}")
@@ -510,8 +538,10 @@ def export(
             raise ExportError(f"--format tgnn needs torch ({e}): pip install torch") from None
     table = read_index(src)
     ids = sorted({i for i in table.column("image_id").to_pylist() if isinstance(i, str) and i})
+    unindexed = unindexed_scenes(src, table)
     if not ids:
-        raise ExportError(f"{src} has no committed scenes yet (`lift3d status {src}` counts them)")
+        more = f"; {UNINDEXED_NOTE.format(n=unindexed)}" if unindexed else ""
+        raise ExportError(f"{src} has no committed scenes yet (`lift3d status {src}` counts them){more}")
     if limit is not None:
         ids = ids[:limit]
 
@@ -567,6 +597,8 @@ def export(
 
     doc, notes = label_table(evidence, categories, where)
     summary.labels_source, summary.notes = doc["source"], table_notes + notes
+    if unindexed:
+        summary.notes.append(UNINDEXED_NOTE.format(n=unindexed))
     if crowded:
         most = max(sorted(crowded), key=crowded.get)
         summary.notes.append(
@@ -575,6 +607,13 @@ def export(
             "your dataset subclass"
         )
     if summary.exported:  # a run where everything failed keeps the previous export's lists
+        stale = _stale_scans(dst, set(scans))
+        if stale:
+            summary.notes.append(
+                f"removed the files of {len(stale)} scan(s) an earlier export to {dst} wrote and this one does not "
+                f"hold (a smaller --limit, or scenes that failed now), so a loader globbing {dst} finds only this "
+                "export's scans"
+            )
         dst.write_bytes_atomic(SCANS_FILE, "".join(f"{s}\n" for s in sorted(scans)).encode())
         dst.write_bytes_atomic(LABELS_FILE, (json.dumps(doc, indent=1, ensure_ascii=False) + "\n").encode())
     summary.failed = dict(sorted(summary.failed.items()))

@@ -35,7 +35,7 @@ import numpy as np
 import pyarrow as pa
 
 from pipeline.storage import Root, open_root
-from pipeline.writer import OBJECTS_FILE, read_index, read_run_json
+from pipeline.writer import OBJECTS_FILE, UNINDEXED_NOTE, read_index, read_run_json, unindexed_scenes
 
 
 @dataclass(frozen=True)
@@ -144,6 +144,10 @@ def _scene_stats(index: pa.Table) -> dict[str, Any]:
     for col in ("origin_method", "gravity_method"):
         if col in index.column_names:
             out[col] = dict(Counter(str(x) for x in index[col].to_pylist()).most_common())
+    skipped = np.nan_to_num(_column(index, "n_skipped_annotations"))
+    # Annotations a scene could not use (a 3-number bbox, an unknown category, a broken RLE): the
+    # image is lifted, the object is not; each scene's camera.json names them and why.
+    out["skipped_annotations"] = {"annotations": int(skipped.sum()), "scenes": int(np.count_nonzero(skipped))}
     return out
 
 
@@ -322,6 +326,7 @@ def report(
         }
     return {
         "output": str(root),
+        "unindexed_scenes": unindexed_scenes(root, index),
         "scenes": _scene_stats(index),
         "objects": {
             "sampled_scenes": len(dirs),
@@ -352,6 +357,8 @@ def format_report(rep: Mapping[str, Any]) -> str:
     """The report as text: scene distributions, then one line per category."""
     s, o = rep["scenes"], rep["objects"]
     lines = [f"{rep['output']}: {s['scenes']} committed scenes"]
+    if rep.get("unindexed_scenes"):
+        lines.append("  note: " + UNINDEXED_NOTE.format(n=rep["unindexed_scenes"]))
     for col, label, fmt in (
         ("camera_height_m", "camera height m", ".2f"),
         ("scale", "calibration scale", ".3g"),
@@ -367,6 +374,12 @@ def format_report(rep: Mapping[str, Any]) -> str:
     for col in ("origin_method", "gravity_method"):
         if s.get(col):
             lines.append(f"  {col:<20} " + ", ".join(f"{k} {v}" for k, v in s[col].items()))
+    sk = s.get("skipped_annotations") or {}
+    if sk.get("annotations"):
+        lines.append(
+            f"  {'annotations skipped':<20} {sk['annotations']} in {sk['scenes']} scene(s): not lifted (broken or "
+            "unknown; each scene's camera.json lists them under skipped_annotations, with the reason)"
+        )
     fixed = ("objects", "compared", "sampled_scenes", "read_scenes")
     skipped = {k: v for k, v in o.items() if type(v) is int and k not in fixed}
     left_out = []  # how to bring back what was left out, where something was

@@ -26,7 +26,7 @@ from collections.abc import Mapping
 from typing import Any
 
 from pipeline.storage import Root, open_root
-from pipeline.writer import id_hash64, read_index, read_run_json
+from pipeline.writer import UNINDEXED_NOTE, id_hash64, read_index, read_run_json, unindexed_scenes
 
 SPLITS_DIR = "splits"
 
@@ -39,7 +39,8 @@ def held_out(image_id: str, val: float) -> bool:
 def write_splits(output: str | Root, storage_options: Mapping[str, Any] | None = None, val: float = 0.0) -> dict:
     """Write the split files of a root's committed scenes (module doc); returns {file: scenes}.
 
-    Raises FileNotFoundError for a root without run.json and ValueError for val outside [0, 1)."""
+    Raises FileNotFoundError for a root without run.json, ValueError for val outside [0, 1), for a root
+    with no committed scene, and for a --val that leaves train or val empty (nothing is written)."""
     if not 0.0 <= val < 1.0:
         raise ValueError(f"--val must be in [0, 1), got {val}")
     root = open_root(output, dict(storage_options or {}))
@@ -50,10 +51,21 @@ def write_splits(output: str | Root, storage_options: Mapping[str, Any] | None =
     if index.num_rows:
         for iid, folder in zip(index["image_id"].to_pylist(), index["scene_dir"].to_pylist(), strict=True):
             scenes[str(iid)] = str(folder)
+    unindexed = unindexed_scenes(root, index)
+    if unindexed:  # a split without them would train on a subset no one chose
+        raise ValueError(f"{root}: {UNINDEXED_NOTE.format(n=unindexed)}; no split written")
+    if not scenes:
+        raise ValueError(f"{root} has no committed scenes yet: no split to write")
     lists = {"all": sorted(scenes.values())}
     if val > 0:
         lists["train"] = sorted(d for i, d in scenes.items() if not held_out(i, val))
         lists["val"] = sorted(d for i, d in scenes.items() if held_out(i, val))
+        empty = [name for name in ("train", "val") if not lists[name]]
+        if empty:  # Pointcept's loader fails on an empty split, far into a training job's start
+            raise ValueError(
+                f"splits/{empty[0]}.json would list no scene ({len(scenes)} committed, --val {val:g}): "
+                "choose another --val, or lift more images first"
+            )
     root.write_many_atomic({f"{SPLITS_DIR}/{name}.json": json.dumps(v, indent=0).encode() for name, v in lists.items()})
     if val == 0:  # files of an earlier split with --val would not match all.json any more
         root.remove_many([f"{SPLITS_DIR}/train.json", f"{SPLITS_DIR}/val.json"])

@@ -384,6 +384,21 @@ def read_index(root: Root, committed_only: bool = True) -> pa.Table:
     return _read_index_files(root, sorted(compacted) + sorted(parts))
 
 
+def unindexed_scenes(root: Root, index: pa.Table) -> int:
+    """How many lifted (ok) images the commit markers name that have no row in `index` (read_index):
+    their index part is gone, as in a partly copied or synced root. `lift3d status` and a resumed run
+    count them as done, but export, report and splits read the index and would leave them out."""
+    done = CommitLog(root).load().done
+    have = set(index["image_id"].to_pylist()) if index.num_rows else set()
+    return len(done - have)
+
+
+UNINDEXED_NOTE = (
+    "{n} lifted scene(s) have a commit marker but no index row (their index/ part is missing: a partly "
+    "copied or synced root?) and are left out; copy the root's index/ folder again"
+)
+
+
 def compact_index(root: Root, min_files: int = 2) -> dict[str, Any]:
     """Fold the committed index parts, and earlier compacted files, into one
     ``index/compacted-<hash>.parquet``; return counts. A million-image root has ~10⁵ parts, one per

@@ -371,3 +371,49 @@ def test_the_label_note_of_a_root_with_an_empty_category_table_reads():
     assert [e["name"] for e in doc["labels"]] == ["chair"]
     _, notes = label_table(evidence, None, "the run's category table: none (a folder source)")
     assert notes[0].startswith("the run's category table: none (a folder source); labels.json lists only")
+
+
+def test_a_smaller_export_removes_the_scans_an_earlier_one_wrote(tmp_path):
+    """QA: `--limit 1` after a full export left the other scans beside a one-line scans.txt, and
+    LL3DA's loader globs the folder. Only files named as an export names a listed scan are removed."""
+    committed_root(tmp_path / "run", [labelled_scene(f"a/{k}", n=10, seed=k) for k in range(3)])
+    out = tmp_path / "ll3da"
+    export(str(tmp_path / "run"), str(out), "ll3da")
+    (out / "mine.txt").write_text("the user's")
+    s = export(str(tmp_path / "run"), str(out), "ll3da", limit=1)
+    kept = scan_of("a/0")
+    assert (out / "scans.txt").read_text() == f"{kept}\n"
+    assert sorted(p.name for p in out.iterdir()) == sorted(
+        [f"{kept}{x}" for x in ("_aligned_vert.npy", "_sem_label.npy", "_ins_label.npy", "_aligned_bbox.npy")]
+        + ["labels.json", "mine.txt", "scans.txt"]
+    )
+    assert any("removed the files of 2 scan(s)" in n for n in s.notes)
+
+
+def test_export_refuses_the_run_s_journal_and_split_folders(tmp_path):
+    committed_root(tmp_path / "run", [labelled_scene("a", n=10)])
+    for sub in ("_runs", "splits", "_crashes/x"):
+        with pytest.raises(ExportError, match="inside the run's"):
+            export(str(tmp_path / "run"), str(tmp_path / "run" / sub), "ll3da")
+
+
+def test_committed_scenes_without_their_index_part_are_named_not_dropped_silently(tmp_path):
+    """QA: a marker whose index part is missing (a partly copied root): status and a resumed run count
+    its scenes as done, while export, report and splits read the index and left them out, exit 0."""
+    from pipeline.report import format_report, report
+    from pipeline.splits import write_splits
+
+    root = committed_root(tmp_path / "run", [labelled_scene("a/1", n=10)])
+    rows = [write_scene(root, labelled_scene(f"b/{k}", n=10, seed=k)) for k in range(2)]
+    key = batch_key([r["image_id"] for r in rows])
+    write_index_part(root, rows, key)
+    CommitLog(root).commit(key, [{"image_id": r["image_id"], "status": "ok"} for r in rows])
+    root.remove_many([p for p in root.list("index") if key in p])  # the second part did not arrive
+    s = export(str(tmp_path / "run"), str(tmp_path / "out"), "ll3da")
+    assert s.exported == 1 and any(
+        n.startswith("2 lifted scene(s) have a commit marker but no index row") for n in s.notes
+    )
+    rep = report(str(tmp_path / "run"), progress=False)
+    assert rep["unindexed_scenes"] == 2 and "note: 2 lifted scene(s)" in format_report(rep)
+    with pytest.raises(ValueError, match="2 lifted scene.s. have a commit marker but no index row"):
+        write_splits(str(tmp_path / "run"))

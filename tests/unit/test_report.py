@@ -139,3 +139,18 @@ def test_frustum_boxes_are_left_out_unless_asked_and_names_match_without_case(tm
     assert rep["objects"]["compared"] == 5 and rep["objects"]["box_methods"] == {"frustum": 5}
     row = rep["categories"][0]
     assert row["category"] == "Person" and row["prior"]["typical"] == 1.7 and row["flag"] == "ok"
+
+
+def test_skipped_annotations_are_counted(tmp_path):
+    """QA: a broken annotation (a 3-number bbox, an unknown category) leaves its image `ok`, the
+    reason only in camera.json: nothing a user would see. The report counts them."""
+    scenes = [scene_with(f"a/{k}", [person(1.7)], seed=k) for k in range(4)]
+    for k, s in enumerate(scenes):
+        s["summary"]["n_skipped_annotations"] = [0, 2, 0, 1][k]
+    committed_root(tmp_path / "r", scenes)
+    rep = report(str(tmp_path / "r"), progress=False)
+    assert rep["scenes"]["skipped_annotations"] == {"annotations": 3, "scenes": 2}
+    assert "  annotations skipped  3 in 2 scene(s): not lifted" in format_report(rep)
+    clean = report(str(tmp_path / "r"), progress=False)
+    clean["scenes"]["skipped_annotations"] = {"annotations": 0, "scenes": 0}
+    assert "annotations skipped" not in format_report(clean)

@@ -66,7 +66,7 @@ def test_a_growing_root_moves_no_scene_between_train_and_val(tmp_path):
 
 
 def test_cli(tmp_path):
-    committed_root(tmp_path / "r", [labelled_scene("x/1", n=10)])
+    committed_root(tmp_path / "r", [labelled_scene(f"x/{k}", n=10) for k in range(8)])
     res = CliRunner().invoke(app, ["splits", str(tmp_path / "r"), "--val", "0.5"])
     assert res.exit_code == 0, res.output
     assert 'split="splits/train.json"' in res.output and "splits/val.json" in res.output
@@ -83,3 +83,21 @@ def test_cli(tmp_path):
     assert res.exit_code == 0, res.output
     assert "Pointcept reads local files: copy or mount memory://" in res.output
     assert "data_root=THAT_FOLDER" in res.output
+
+
+def test_no_split_file_lists_no_scene(tmp_path):
+    """QA: a root where every image failed got empty all/train/val.json (exit 0), which Pointcept's
+    loader fails on when training starts; and a --val too small for a root left val.json empty."""
+    from pipeline.storage import open_root
+    from pipeline.writer import write_run_json
+
+    write_run_json(open_root(str(tmp_path / "none")), {"source": {"type": "folder", "path": "imgs"}}, "0" * 16, {})
+    res = CliRunner().invoke(app, ["splits", str(tmp_path / "none")])
+    assert res.exit_code == 2 and "has no committed scenes yet" in res.output
+    assert not (tmp_path / "none" / "splits").exists()
+    committed_root(tmp_path / "one", [labelled_scene("x/1", n=10)])
+    side = "val" if held_out("x/1", 0.5) else "train"
+    other = "train" if side == "val" else "val"
+    with pytest.raises(ValueError, match=f"splits/{other}.json would list no scene \\(1 committed, --val 0.5\\)"):
+        write_splits(str(tmp_path / "one"), val=0.5)
+    assert not (tmp_path / "one" / "splits").exists()
