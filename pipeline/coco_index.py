@@ -134,7 +134,10 @@ def build_index(
     opts = dict(storage_options or {})
     ds = _dataset_name(dataset, annotations)
     fingerprint = source_fingerprint(annotations, opts)
-    root = open_root(out, opts)
+    try:
+        root = open_root(out, opts)
+    except ValueError as e:  # a file where the folder should be: it is --out
+        raise ValueError(f"--out: {str(e).removeprefix('root ')}") from None
     if root.exists("run.json"):  # writer.RUN_JSON; a typo'd --out replaced a run's categories.json (QA)
         raise ValueError(
             f"--out {out} is the output root of a lift3d run (it holds run.json): the index's files would "

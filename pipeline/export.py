@@ -515,7 +515,10 @@ def export(
     if workers < 1:
         raise ExportError(f"--workers must be >= 1, got {workers}")
     src = open_root(root, storage_options)
-    dst = open_root(out, storage_options)
+    try:
+        dst = open_root(out, storage_options)
+    except ValueError as e:  # a file where the folder should be: say it is --out, not a run root
+        raise ExportError(f"--out: {str(e).removeprefix('root ')}") from None
     _check_out(src, dst)
     run_json = read_run_json(src)
     if run_json is None:

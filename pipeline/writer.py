@@ -288,8 +288,8 @@ def load_scene(root: Root, image_id: str) -> dict[str, Any]:
     names = [f"{folder}/{name}.npy" for name in POINT_FILES]
     names += [f"{folder}/{DEPTH_FILE}", f"{folder}/{CAMERA_FILE}", f"{folder}/{OBJECTS_FILE}"]
     blobs = root.read_many(names)
-    camera = json.loads(blobs[f"{folder}/{CAMERA_FILE}"])
-    stored_id = camera.pop("image_id", None)
+    camera = _json_file(blobs, f"{folder}/{CAMERA_FILE}")
+    stored_id = camera.pop("image_id", None) if isinstance(camera, dict) else None
     if stored_id != image_id:
         raise ValueError(f"{folder} holds the scene of image {stored_id!r}, not {image_id!r}")
     out: dict[str, Any] = {"image_id": image_id}
@@ -306,8 +306,16 @@ def load_scene(root: Root, image_id: str) -> dict[str, Any]:
         raise ValueError(f"{folder}/{DEPTH_FILE} is not a readable PNG")
     out["depth_mm"] = depth
     out["camera"] = camera
-    out["objects"] = json.loads(blobs[f"{folder}/{OBJECTS_FILE}"])
+    out["objects"] = _json_file(blobs, f"{folder}/{OBJECTS_FILE}")
     return out
+
+
+def _json_file(blobs: Mapping[str, bytes], name: str) -> Any:
+    """A scene's JSON file, or ValueError naming it (a bare JSONDecodeError named no file, QA)."""
+    try:
+        return json.loads(blobs[name])
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ValueError(f"{name} is not readable JSON ({' '.join(str(e).split())[:200]})") from None
 
 
 # ----------------------------------------------------------------------------- index

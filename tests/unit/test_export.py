@@ -266,6 +266,9 @@ def test_only_committed_scenes_and_a_broken_scene_does_not_stop_the_rest(tmp_pat
 
     s = export(str(tmp_path / "run"), str(tmp_path / "one"), "ll3da", limit=1)  # first by image id
     assert s.exported == 1 and (tmp_path / "one" / "scans.txt").read_text() == f"{scan_of('d/0')}\n"
+    root.write_bytes_atomic(f"{scene_dir('d/2')}/objects.json", b"[{")  # torn: the failure names the file
+    s = export(str(tmp_path / "run"), str(tmp_path / "out"), "ll3da", workers=2)
+    assert s.failed["d/2"].startswith(f"ValueError: {scene_dir('d/2')}/objects.json is not readable JSON")
 
 
 def test_labels_from_the_scenes_when_the_run_table_is_missing_or_contradicts_them(tmp_path):
@@ -315,6 +318,9 @@ def test_export_refusals(tmp_path):
             export(str(tmp_path / "run"), str(out), "ll3da")
     with pytest.raises(ExportError, match="no run.json"):
         export(str(tmp_path / "nothing"), str(tmp_path / "o"), "ll3da")
+    (tmp_path / "rep.json").write_text("{}")
+    with pytest.raises(ExportError, match=r"^--out: .*rep.json is a file, not a folder"):  # not "root …" (QA)
+        export(str(tmp_path / "run"), str(tmp_path / "rep.json"), "ll3da")
     root.remove_many(root.list("_commits"))  # the scenes are there but not committed
     with pytest.raises(ExportError, match="no committed scenes"):
         export(str(tmp_path / "run"), str(tmp_path / "o"), "tgnn")
