@@ -1068,7 +1068,9 @@ def run(
     if plan.n_todo == 0:
         # A run killed in its end-of-run compaction left the markers of a finished root: fold them
         # now, or no later run would (each would have nothing to do).
-        return _tidy_up(open_root(cfg.output, cfg.storage_options, cfg.ray.storage_retry_s), {}, summary, t0)
+        root = open_root(cfg.output, cfg.storage_options, cfg.ray.storage_retry_s)
+        mine = _journal_nothing_to_do(root, summary, retry_failed, plan.forced, t0)
+        return _tidy_up(root, mine, summary, t0)
     root = open_root(cfg.output, cfg.storage_options, cfg.ray.storage_retry_s)
     journal = RunJournal.start(root, summary.config_hash, plan.n_todo, retry_failed, plan.forced, t0)
     runs = read_journal(root)
@@ -1184,6 +1186,18 @@ def error_line(e: BaseException) -> str:
             return named[-1][:300]
     first = (str(e).strip().splitlines() or [""])[0]
     return f"{type(e).__name__}: {first}"[:300]
+
+
+def _journal_nothing_to_do(root, summary: RunSummary, retry_failed: bool, forced: bool, t0: float) -> dict:
+    """Journal a run that found nothing to do, started and finished at once, so `lift3d status`
+    shows it as the last run (it kept showing the kill before it, QA). A root this process cannot
+    write to (someone checking a finished root) is no reason to fail: then nothing is journaled."""
+    try:
+        journal = RunJournal.start(root, summary.config_hash, 0, retry_failed, forced, t0)
+    except Exception:  # noqa: BLE001 - the journal is a record; the run had nothing to do either way
+        return {}
+    journal.end("finished", 0, 0, time.time() - t0)
+    return journal.doc
 
 
 def _tidy_up(root, mine: dict, summary: RunSummary, t0: float, clear_crashes: bool = False) -> RunSummary:
@@ -1570,7 +1584,9 @@ def status(output: str, storage_options: dict | None = None, cfg: RunConfig | No
         revs = Counter(r.get("outputs_rev", 1) for r in wrote)
         if len(revs) > 1:
             out["outputs_revs"] = {int(k): n for k, n in sorted(revs.items())}  # resumed by a newer lift3d
-    rate = _run_rate(runs[-1], state.records) if runs else _latest_rate(state.records)
+    # The rate of the last run that had images to lift (a rerun that found nothing to do has none).
+    lifting = [r for r in runs if r.get("todo") or r.get("ended_at") is None]
+    rate = _run_rate(lifting[-1], state.records) if lifting else _latest_rate(state.records)
     if rate is not None:
         out["images_per_s"], out["rate_window"] = rate
     # A root no run of its config committed to is taken over by another config (plan_input): no note.

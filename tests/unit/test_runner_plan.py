@@ -1024,3 +1024,21 @@ def test_status_counts_what_the_source_holds_now(demo, tmp_path):
     CommitLog(root).commit(batch_key([r["image_id"] for r in recs]), recs)
     st = runner.status(str(tmp_path / "out"))
     assert (st["total"], st["done"], st["failed"], st["remaining"], st["not_in_source"]) == (2, 2, 1, 1, 2)
+
+
+def test_a_rerun_with_nothing_to_do_is_the_last_run_status_shows(demo, tmp_path):
+    """QA: a rerun that found everything done journaled nothing, so status kept naming the kill
+    before it as the last run. Its rate stays the last lifting run's."""
+    from pipeline.config import config_hash
+
+    cfg = RunConfig.model_validate(demo)
+    runner.plan_input(cfg, False, False)
+    root = open_root(str(tmp_path / "out"))
+    ids = [json.loads(line)["image_id"] for line in (tmp_path / "data" / "frames.jsonl").read_text().splitlines()]
+    _journal(root, config_hash(cfg), time.time() - 100, ("interrupted", 2, 0, 50.0))
+    CommitLog(root).commit(batch_key(ids), [{"image_id": i, "status": "ok"} for i in ids])
+    summary = runner.run(cfg, progress=False)  # nothing to do: no Ray starts
+    assert summary.ok == 0 and summary.skipped_done == 2
+    st = runner.status(str(tmp_path / "out"))
+    assert st["runs"] == 2 and st["last_run"]["outcome"] == "finished" and st["last_run"]["ok"] == 0
+    assert st["images_per_s"] == pytest.approx(2 / 50.0)  # the interrupted run's, not the no-op's
