@@ -713,13 +713,11 @@ def validate(
 ) -> None:
     """Check a config as `lift3d run` does before it starts (the stages' columns against the source)
     and print it resolved, with its hash; starts nothing and reads no data."""
-    from pipeline.config import column_problems
+    from pipeline.config import check_columns
 
     try:
         cfg = load_config(config, set_)
-        problems = column_problems(cfg)
-        if problems:  # what run refuses before anything starts (QA: validate passed it)
-            raise ConfigError("invalid config for this source:\n  " + "\n  ".join(problems))
+        check_columns(cfg)  # what run refuses before anything starts (QA: validate passed it)
     except ConfigError as e:
         _fail(str(e))
     from pipeline.storage import without_secrets

@@ -217,6 +217,13 @@ def column_problems(cfg: RunConfig) -> list[str]:
     return out
 
 
+def check_columns(cfg: RunConfig) -> None:
+    """ConfigError listing the column_problems of cfg (`lift3d run` and `lift3d validate` refuse them)."""
+    problems = column_problems(cfg)
+    if problems:
+        raise ConfigError("invalid config for this source:\n  " + "\n  ".join(problems))
+
+
 def _unknown_options(name: str, stage: StageConfig) -> list[str]:
     """One message per `stages.<name>.options` key that the stage's backend never reads (it
     would be ignored silently: `fov: 90` for `fov_deg` gave every scene the default 60°)."""

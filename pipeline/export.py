@@ -59,7 +59,7 @@ import numpy as np
 from pipeline.commits import COMMITS_DIR
 from pipeline.config import absolute_path
 from pipeline.sources import check_categories
-from pipeline.storage import Root, open_root
+from pipeline.storage import Root, check_relpath, open_root
 from pipeline.writer import (
     CATEGORIES_FILE,
     INDEX_DIR,
@@ -453,17 +453,17 @@ def _stale_scans(dst: Root, scans: set[str]) -> list[str]:
         before = dst.read_bytes(SCANS_FILE).decode("utf-8", "replace").split()
     except FileNotFoundError:
         return []
-    stale = sorted(s for s in set(before) - scans if "/" not in s and s not in (".", ".."))  # flat names only
-    paths = []
-    for scan in stale:
-        for suffix in SCAN_SUFFIXES:
-            try:
-                if dst.exists(f"{scan}{suffix}"):
-                    paths.append(f"{scan}{suffix}")
-            except ValueError:  # not a name an export writes (a hand-edited scans.txt)
-                break
-    dst.remove_many(paths)
+    stale = sorted(s for s in set(before) - scans if _flat_name(s))
+    dst.remove_many(f"{scan}{suffix}" for scan in stale for suffix in SCAN_SUFFIXES)  # missing ones are fine
     return stale
+
+
+def _flat_name(name: str) -> bool:
+    """Whether a scans.txt line is a file name an export could have written (not a hand-edited path)."""
+    try:
+        return "/" not in name and check_relpath(name) == name
+    except ValueError:
+        return False
 
 
 def _check_out(src: Root, dst: Root) -> None:

@@ -38,7 +38,7 @@ from pipeline.config import (
     RunConfig,
     Source,
     StageConfig,
-    column_problems,
+    check_columns,
     config_differences,
     config_hash,
     with_absolute_paths,
@@ -808,9 +808,7 @@ def _plan_index(cfg: RunConfig, state, retry_failed: bool, h: str) -> InputPlan:
 
     so = cfg.storage_options
     shards = list_shards(cfg.source.path, so)
-    ids = pa.concat_arrays(
-        [_read_parquet(path, so, columns=["image_id"])["image_id"].combine_chunks() for path in shards]
-    ) if shards else pa.array([], pa.string())  # fmt: skip
+    ids = _shard_ids(shards, so)
     skip = state.ids_to_skip(retry_failed)
     n_skip = int(pc.sum(pc.is_in(ids, value_set=pa.array(list(skip), pa.string()))).as_py() or 0) if skip else 0
     todo = len(ids) - n_skip if cfg.limit is None else min(len(ids) - n_skip, cfg.limit)
@@ -839,6 +837,12 @@ def _read_parquet(path: str, storage_options: dict | None, columns: list[str] | 
 
     with fsspec.open(path, "rb", **(storage_options or {})) as f:
         return pq.read_table(f, columns=columns)
+
+
+def _shard_ids(shards: list[str], storage_options: dict | None) -> pa.Array:
+    """The image ids of an index's shards, in order: their image_id column alone."""
+    cols = [_read_parquet(p, storage_options, columns=["image_id"])["image_id"].combine_chunks() for p in shards]
+    return pa.concat_arrays(cols) if cols else pa.array([], pa.string())
 
 
 def _drop_ids(batch: pa.Table, skip) -> pa.Table:
@@ -1046,9 +1050,7 @@ def run(
     warn: told of anything the user should know before the run goes on (another live run, source
     entries left out)."""
     t0 = time.time()
-    problems = column_problems(cfg)
-    if problems:
-        raise ConfigError("invalid config for this source:\n  " + "\n  ".join(problems))
+    check_columns(cfg)
     local = not (address or cfg.ray.address or os.environ.get("RAY_ADDRESS"))
     missing = missing_backend_packages(cfg) if local else []  # a cluster's workers may have what we lack
     if missing:
@@ -1607,9 +1609,7 @@ def _source_ids(src, storage_options: dict | None, output: str | None = None) ->
     if isinstance(src, IndexSource):
         from pipeline.coco_index import list_shards
 
-        shards = list_shards(src.path, storage_options)
-        cols = [_read_parquet(p, storage_options, columns=["image_id"])["image_id"].combine_chunks() for p in shards]
-        return pa.concat_arrays(cols) if cols else pa.array([], pa.string())
+        return _shard_ids(list_shards(src.path, storage_options), storage_options)
     return load_source(src, storage_options, output).table["image_id"].combine_chunks()
 
 

@@ -438,10 +438,11 @@ def manifest_rows(
     recs = _read_manifest(src.path, storage_options)
     # Each row's id: its own, or `<dataset>/#row<n>` for a row without an image. A repeated id (or a
     # `#row` id that a real row uses) becomes `<id>#dup<N>`, N chosen so no row's id is reused.
+    has_image = [_has_image(rec) for rec in recs]
     ids: list[str | None] = []
-    for rec in recs:
+    for rec, has in zip(recs, has_image, strict=True):
         own = rec.get("image_id") if isinstance(rec, dict) else None
-        if _has_image(rec):
+        if has:
             ids.append(_text(str(own or f"{dataset}/{rec['image']}")))
         else:  # failed under its own id where it names one (QA: `bad7` was recorded as `#row14`)
             named = isinstance(own, str | int) and not isinstance(own, bool) and str(own) != ""
@@ -450,7 +451,7 @@ def manifest_rows(
     first: set[str] = set()
     dups: dict[int, str] = {}
     # Rows with an image claim their ids first: a broken row naming the same id takes the #dup.
-    order = sorted(range(len(ids)), key=lambda n: not _has_image(recs[n]))
+    order = sorted(range(len(ids)), key=lambda n: not has_image[n])
     for n in order:
         iid = ids[n]
         if iid is None:
@@ -463,7 +464,7 @@ def manifest_rows(
     dup_number = dup_numbers(dups, real)
     rows = []
     for n, rec in enumerate(recs):
-        if not _has_image(rec):
+        if not has_image[n]:
             iid = f"{dataset}/#row{n}" if ids[n] is None else ids[n]
             iid += f"#dup{dup_number[n]}" if n in dup_number else ""
             error = _image_problem(rec.get("image") if isinstance(rec, dict) else None)

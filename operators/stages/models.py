@@ -268,7 +268,7 @@ class _Stage:
         # A column's own `<column>_scale`, else the row's `depth_scale`: the `depth` file's, which
         # another file shares only as an integer encoding (a float map of its own is metres).
         own = column == "depth" or f"{column}_scale" in meta
-        scale = meta.get("depth_scale") if column == "depth" else meta.get(f"{column}_scale", meta.get("depth_scale"))
+        scale = meta.get(f"{column}_scale", meta.get("depth_scale"))
         data = self._bytes(batch, i, column)
         d = _DECODED.get(
             batch[f"{column}_bytes"],
