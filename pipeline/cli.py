@@ -9,6 +9,7 @@ import os
 import re
 import sys
 import time
+import traceback
 from enum import Enum
 from pathlib import Path
 
@@ -120,7 +121,9 @@ def task_os_error(e: BaseException) -> tuple[str, int] | None:
 
 class _Commands(typer.core.TyperGroup):
     """Every command ends a file or object-store failure with one line and exit 1 (an OSError: a
-    root or source that cannot be read or written, permissions, a full disk; storage_error), a
+    root or source that cannot be read or written, permissions, a full disk; storage_error), any
+    other exception (a bug) with its traceback and exit 3, so that a scheduler can tell a crash from
+    work that failed, a
     Ctrl-C it does not handle itself with one line and exit 130 (typer exits silently), and output
     into a pipe whose reader has gone (`| head`) quietly."""
 
@@ -134,9 +137,13 @@ class _Commands(typer.core.TyperGroup):
             typer.echo("interrupted", err=True)
             raise typer.Exit(130) from None
         except Exception as e:
+            if type(e).__module__.partition(".")[0] in ("typer", "click"):
+                raise  # --help's exit, usage errors: click handles them (older typers use click's own)
             msg = storage_error(e)
             if msg is None and not isinstance(e, OSError):
-                raise
+                traceback.print_exc()
+                name = type(e).__name__
+                _fail(f"lift3d: internal error ({name}), a bug: please report it with the traceback above", code=3)
             _fail(msg or f"{type(e).__name__}: {e}", code=1)
 
 
@@ -148,8 +155,8 @@ app = typer.Typer(
         "Exit codes: 0 done (also a --retry-failed run whose images were all bad again); 1 the work failed "
         "(every image of a run, a stall, an error streak, a model that would not load, a storage error, scenes an "
         "export could not read, a frame eval could not lift); "
-        "2 a config or usage error, refused before anything ran; 130 stopped by Ctrl-C or SIGTERM "
-        "(committed work is kept)."
+        "2 a config or usage error, refused before anything ran; 3 an internal error (a bug; the traceback is "
+        "printed); 130 stopped by Ctrl-C or SIGTERM (committed work is kept)."
     ),
     no_args_is_help=True,
     add_completion=False,
@@ -778,7 +785,8 @@ def eval_(
 
     Exit status: 0 when every frame was evaluated; 1 when some frame failed (each is listed with its
     reason, the others are still reported), none was evaluated, or a model stage could not start;
-    2 for a bad config, --gt manifest or --json path (nothing is evaluated)."""
+    2 for a bad config, --gt manifest or --json path (nothing is evaluated); 3 when eval itself crashed (a
+    bug: the traceback is printed)."""
     from pipeline.eval import eval_command
 
     raise typer.Exit(eval_command(config, gt, out_json, ablation, set_, frames=frames))

@@ -405,3 +405,22 @@ def test_a_task_s_os_error_ends_the_run_with_one_line(tmp_path, monkeypatch):
     res = _run_stopped_by(full, tmp_path, monkeypatch)
     assert f"stopped: a task failed with {line}\n" in res.output and "Traceback" not in res.output
     assert "free space there, then rerun the same command to resume" in res.output
+
+
+def test_a_bug_ends_any_command_with_its_traceback_and_exit_3(tmp_path, monkeypatch):
+    """An exception no command handles (a bug) ended with Python's traceback and exit 1, the code of work
+    that failed: a scheduler could not tell a crash from a run whose images all failed. Now: the
+    traceback, one line saying it is an internal error, exit 3. Usage errors keep exit 2."""
+    from pipeline import runner as run_module
+
+    def crashed(*_a, **_k):
+        raise KeyError("a bug")
+
+    monkeypatch.setattr(run_module, "run", crashed)
+    res = runner.invoke(app, ["run", str(_manifest_config(tmp_path)), "--no-progress"])
+    assert res.exit_code == 3, (res.exit_code, res.output)
+    assert "Traceback (most recent call last)" in res.output and "KeyError: 'a bug'" in res.output
+    assert "internal error (KeyError), a bug: please report it" in res.output
+    assert runner.invoke(app, ["run", str(tmp_path / "none.yaml")]).exit_code == 2
+    assert runner.invoke(app, ["status"]).exit_code == 2  # click's own usage error passes through
+    assert "3 an internal error" in runner.invoke(app, ["--help"]).output
