@@ -67,6 +67,7 @@ from pipeline.sources import (
     coco_file_name,
     dup_numbers,
     left_out_images_note,
+    mixed_files_error,
     no_file_name,
 )
 from pipeline.storage import open_root
@@ -566,6 +567,7 @@ class _IdTable:
     rank: np.ndarray  # (n_rows,) int64: each row's output position
     dup_rows: dict[int, int]  # row -> N: rows whose image_id becomes "<id>#dup<N>" (same str(id) as an earlier row)
     extra_buckets: dict[int, list[int]] = field(default_factory=dict)  # gid -> other buckets of its rows
+    mixed_rows: set[int] = field(default_factory=set)  # rows of an id repeated with another file: errors
 
     @property
     def n_shards(self) -> int:
@@ -628,6 +630,7 @@ class _ImageTable:
         self.n_rows = 0
         self._int_ids = array("q")
         self._int_rows = array("q")
+        self._name_hash = array("q")  # hash() of each row's file name: repeats of an id are compared (finish)
         self._other: list[tuple[int, object]] = []  # (row, id) for ids that are not int64
         self._cols: dict[str, list] = {name: [] for name in _IMAGE_SPILL.names}
         self._writer = pa.ipc.new_stream(pa.OSFile(self.spill_path, "wb"), _IMAGE_SPILL, options=_SPILL_OPTIONS)
@@ -648,6 +651,7 @@ class _ImageTable:
             self._other.append((row, iid))
         # The same rules, in the same order, as pipeline.sources.coco_rows (duplicates: see finish).
         name = coco_file_name(img)
+        self._name_hash.append(hash(name))
         meta = {k: img[k] for k in ("width", "height", "file_name") if k in img}
         if "width" in img and "height" in img:
             meta[COCO_SIZE] = [img["width"], img["height"]]  # what the annotations were made on (decode checks it)
@@ -734,6 +738,14 @@ class _ImageTable:
                     dup_text.update((r, text) for r in group if r != min(group))
 
         del s_ids, s_rows
+        # Rows that share an earlier row's annotations (an equal id) but name another file: neither
+        # can be lifted with them (sources._mixed_files). A hash collision would only miss a mixed pair.
+        names = np.array(self._name_hash, dtype=np.int64)
+        self._name_hash = array("q")
+        shared = np.flatnonzero((row_gid >= 0) & (row_gid != np.arange(n)))
+        mixed = shared[names[shared] != names[row_gid[shared]]]
+        table.mixed_rows = set(mixed.tolist()) | set(row_gid[mixed].tolist())
+        del names, shared, mixed
         # New ids "<text>#dup<N>" must not be ids of the JSON. They hold a '#', so only the texts of
         # the non-int64 ids (first_by_text: all of them, once each) can equal one.
         table.dup_rows = dup_numbers(dup_text, first_by_text)
@@ -1007,13 +1019,18 @@ def _write_shards(root, images: _ImageTable, router: _AnnRouter, dataset: str, m
         row_no = rows.column("row").to_numpy()
         image_id = pc.binary_join_element_wise(f"{dataset}/", rows.column("id_text"), "")
         uri, error = rows.column("uri"), rows.column("error")
-        dups = [i for i, r in enumerate(row_no.tolist()) if r in ids.dup_rows] if ids.dup_rows else []
+        marked = ids.dup_rows.keys() | ids.mixed_rows
+        dups = [i for i, r in enumerate(row_no.tolist()) if r in marked] if marked else []
         if dups:
             image_id, uri, error = image_id.to_pylist(), uri.to_pylist(), error.to_pylist()
             reprs, texts = rows.column("id_repr").to_pylist(), rows.column("id_text").to_pylist()
             for i in dups:
-                image_id[i] = f"{dataset}/{texts[i]}#dup{ids.dup_rows[int(row_no[i])]}"
-                error[i] = f"source: image id {reprs[i]} appears more than once in the COCO JSON"
+                r = int(row_no[i])
+                if r in ids.dup_rows:
+                    image_id[i] = f"{dataset}/{texts[i]}#dup{ids.dup_rows[r]}"
+                    error[i] = f"source: image id {reprs[i]} appears more than once in the COCO JSON"
+                else:  # the same rule, in the same order, as coco_rows
+                    error[i] = mixed_files_error(reprs[i])
                 uri[i] = ""
             image_id, uri, error = (pa.array(c, pa.string()) for c in (image_id, uri, error))
         for s in range(0, rows.num_rows, _ROW_GROUP):

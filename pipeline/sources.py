@@ -311,6 +311,7 @@ def coco_rows(src: CocoSource, storage_options: dict | None = None) -> SourceRow
         else:
             first_row[text] = n
     dup_number = dup_numbers(dups, first_row)
+    mixed = _mixed_files(images)
     rows = []
     for n, img in enumerate(images):
         iid = img["id"]
@@ -322,6 +323,8 @@ def coco_rows(src: CocoSource, storage_options: dict | None = None) -> SourceRow
         if n in dup_number:
             row["image_id"] = f"{dataset}/{texts[n]}#dup{dup_number[n]}"
             row["error"] = f"source: image id {iid!r} appears more than once in the COCO JSON"
+        elif n in mixed:
+            row["error"] = mixed_files_error(repr(iid))
         elif not name:
             row["error"] = no_file_name(img)
         elif _escapes(name):
@@ -338,6 +341,32 @@ def coco_rows(src: CocoSource, storage_options: dict | None = None) -> SourceRow
         row["meta"] = json.dumps(meta, default=_json_cell)
         rows.append(row)
     return SourceRows(_table(rows), categories, orphans, notes)
+
+
+def mixed_files_error(id_repr: str) -> str:
+    """The row error of an image whose id (its repr) another images entry repeats with another file_name."""
+    return (
+        f"source: image id {id_repr} appears more than once in the COCO JSON with different file_names: which "
+        "image its annotations belong to is unknown"
+    )
+
+
+def _mixed_files(images: list[dict]) -> set[int]:
+    """The rows (positions in images) that are lifted under an id whose annotations other rows share:
+    an id equal to an earlier row's (a repeat, or 1.0 after 1) with another file_name. Annotations
+    find their image by the id alone, so such a row would be lifted with the other image's objects
+    (QA: a second entry of id 26 painted its annotation onto the first's picture). Repeats with the
+    same file_name are one image listed twice: the first keeps its annotations."""
+    first: dict = {}  # id -> (its first row, its file name)
+    out: set[int] = set()
+    for n, img in enumerate(images):
+        try:
+            at, name = first.setdefault(img["id"], (n, coco_file_name(img)))
+        except TypeError:  # unhashable: its row gets no annotations
+            continue
+        if at != n and name != coco_file_name(img):
+            out.update((at, n))
+    return out
 
 
 def _left_out_images(entries: list, path: str) -> list[str]:

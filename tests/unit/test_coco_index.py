@@ -142,10 +142,13 @@ def test_hostile_names_duplicates_orphans(shard_images, order, bucket_rows, tmp_
 
     rows = _by_id(index_rows(str(tmp_path / "idx")))
     assert sorted(rows) == sorted(HOSTILE_ORDER)
-    assert rows["ds/1"]["uri"] == "/r/a.jpg" and rows["ds/abc"]["uri"] == "/r/sub/x.png"
+    assert rows["ds/abc"]["uri"] == "/r/sub/x.png"
     assert [a["id"] for a in rows["ds/1"]["annotations"]] == [100, 106]  # file order
     assert rows["ds/1#dup4"]["annotations"] == rows["ds/1"]["annotations"]  # a duplicate gets them too
-    assert rows["ds/1.0"]["annotations"] == rows["ds/1"]["annotations"] and rows["ds/1.0"]["error"] == ""
+    assert rows["ds/1.0"]["annotations"] == rows["ds/1"]["annotations"]
+    # 1, its repeat and 1.0 (equal to 1) name three files: whose annotations 100 and 106 are is unknown
+    mixed = "appears more than once in the COCO JSON with different file_names"
+    assert mixed in rows["ds/1"]["error"] and rows["ds/1"]["uri"] == "" and mixed in rows["ds/1.0"]["error"]
     assert rows["ds/1#dup4"]["error"] == "source: image id 1 appears more than once in the COCO JSON"
     assert rows["ds/1#dup4"]["uri"] == ""
     assert [a["id"] for a in rows["ds/7"]["annotations"]] == [102]  # "7" is not 7 ...
@@ -158,7 +161,7 @@ def test_hostile_names_duplicates_orphans(shard_images, order, bucket_rows, tmp_
     assert rows["ds/1"]["meta"] == {"width": 4, "height": 3, "file_name": "a.jpg", "coco_wh": [4, 3]}
     c = index["counts"]
     assert (c["images"], c["annotations"], c["orphan_annotations"], c["duplicate_ids"]) == (12, 9, 2, 2)
-    assert c["error_rows"] == 7 and c["categories"] == 1
+    assert c["error_rows"] == 9 and c["categories"] == 1
     assert c["shards"] == -(-12 // shard_images)
     # Output order: integer ids numerically (a duplicate after its original), then the others by text.
     assert [r["image_id"] for r in index_rows(str(tmp_path / "idx")).table.to_pylist()] == HOSTILE_ORDER
@@ -399,11 +402,12 @@ ODD_IDS = {
 @pytest.mark.parametrize("case", sorted(ODD_IDS))
 @pytest.mark.parametrize("shard_images", [1, 2, 1000])
 @pytest.mark.parametrize("order", ["images-first", "annotations-first"])
-def test_duplicate_and_odd_ids_match_coco_rows(case, shard_images, order, tmp_path, monkeypatch):
+@pytest.mark.parametrize("files", ["one per id", "one per row"])
+def test_duplicate_and_odd_ids_match_coco_rows(case, shard_images, order, files, tmp_path, monkeypatch):
     monkeypatch.setattr(coco_index, "_ROW_GROUP", 1)  # buckets of 1-2 rows: copies across buckets too
     monkeypatch.setattr(coco_index, "_MAX_OPEN_SPILLS", 4)
     ids, want = ODD_IDS[case]
-    images = [{"id": i, "file_name": f"{n}.jpg"} for n, i in enumerate(ids)]
+    images = [{"id": i, "file_name": f"{i if files == 'one per id' else n}.jpg"} for n, i in enumerate(ids)]
     anns = [{"id": 100 + n, "image_id": i} for n, i in enumerate(ids + [[1], {"k": 1}, 999])]
     doc = {"images": images, "annotations": anns, "categories": None}
     if order == "annotations-first":
@@ -418,7 +422,10 @@ def test_duplicate_and_odd_ids_match_coco_rows(case, shard_images, order, tmp_pa
         assert sorted(r["image_id"] for r in got) == sorted(want)
     texts = [f"{i}" for i in ids]
     firsts = {f"ds/{t}" for n, t in enumerate(texts) if t not in texts[:n]}
-    assert {r["image_id"] for r in got if r["error"] == ""} == firsts  # every first occurrence keeps its id
+    assert {r["image_id"] for r in got} >= firsts  # every first occurrence keeps its id
+    if files == "one per row":  # a first occurrence whose id a later row repeats (==) fails too
+        firsts -= {f"ds/{texts[n]}" for n, i in enumerate(ids) if not isinstance(i, list | dict) and ids.count(i) > 1}
+    assert {r["image_id"] for r in got if r["error"] == ""} == firsts
 
 
 @pytest.mark.parametrize("value", ["null", "5", '"abc"', '{"a": {"id": 1}}'])

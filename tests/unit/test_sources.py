@@ -263,12 +263,35 @@ def _coco(tmp_path, doc, **kw):
     ],
 )
 def test_coco_duplicate_ids_never_take_a_real_id(ids, want, tmp_path):
-    images = [{"id": i, "file_name": f"{n}.jpg"} for n, i in enumerate(ids)]
+    images = [{"id": i, "file_name": f"{i}.jpg"} for i in ids]  # one image listed again (_mixed_files)
     rows = _coco(tmp_path, {"images": images}).table.to_pylist()
     assert [r["image_id"] for r in rows] == want
     firsts = [n for n, i in enumerate(ids) if i not in ids[:n]]
     assert [n for n, r in enumerate(rows) if r["error"] == ""] == firsts  # only the repeats are errors
     assert all("appears more than once" in r["error"] for n, r in enumerate(rows) if n not in firsts)
+
+
+def test_a_coco_id_repeated_with_another_file_lifts_neither_image(tmp_path):
+    """Annotations find their image by id alone: a second entry of id 26 with another file had its
+    annotation painted onto the first entry's picture, no note (QA). Now every entry of such an id
+    fails; an id listed again with the same file is one image (the first keeps its annotations)."""
+    images = [
+        {"id": 26, "file_name": "dupA.jpg"},
+        {"id": 5, "file_name": "five.jpg"},
+        {"id": 26, "file_name": "dupB.jpg"},
+        {"id": 5, "file_name": "five.jpg"},
+        {"id": 9, "file_name": "nine.jpg"},
+        {"id": 9.0, "file_name": "other.jpg"},  # equal to 9: it would get 9's annotations
+    ]
+    anns = [{"id": a, "image_id": i} for a, i in [(28, 26), (29, 26), (30, 5), (31, 9)]]
+    rows = _coco(tmp_path, {"images": images, "annotations": anns}).table.to_pylist()
+    got = {r["image_id"]: (r["error"], r["uri"]) for r in rows}
+    mixed = "appears more than once in the COCO JSON with different file_names: which image its annotations"
+    assert mixed in got["ds/26"][0] and got["ds/26"][1] == ""
+    assert got["ds/26#dup2"][0] == "source: image id 26 appears more than once in the COCO JSON"
+    assert got["ds/5"] == ("", "/r/five.jpg") and "more than once" in got["ds/5#dup3"][0]
+    assert mixed in got["ds/9"][0] and mixed in got["ds/9.0"][0]
+    assert got["ds/9"][0].startswith("source: image id 9 ") and got["ds/9.0"][0].startswith("source: image id 9.0 ")
 
 
 def test_manifest_duplicate_ids_never_take_a_real_id(tmp_path):
