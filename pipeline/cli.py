@@ -367,6 +367,7 @@ def run(
         typer.echo(f"  failed ×{k['n']}: {k['example'] if k['same'] else kind}")
     if len(kinds) > 10:
         typer.echo(f"  ... {len(kinds) - 10} more kinds of failure (lift3d status {cfg.output} --failed lists them)")
+    _echo_skipped(summary.skipped_counts(), "  ")
     if summary.failed and not summary.ok:
         text, code = nothing_lifted(summary, retry_failed)
         typer.echo(text, err=True)
@@ -524,6 +525,7 @@ def status(
             how = f"{how} ({last['error']})"
         done = f", {last['ok']} lifted, {last['failed']} failed" if last.get("ok") is not None else ""
         typer.echo(f"  last run  started {started} (config {last['config_hash']}): {how}{done}")
+        _echo_skipped(last.get("skipped_annotations"), "            ")
     if st.get("config_hashes"):
         mixed = ", ".join(f"{h} ×{n} run(s)" for h, n in st["config_hashes"].items())
         typer.echo(f"  note      written with more than one config (--force-config): {mixed}")
@@ -541,6 +543,21 @@ def status(
         typer.secho(
             f"  note      this config is not the root's: `lift3d run` of it would refuse it. {text}", fg="yellow"
         )
+
+
+def _echo_skipped(skipped: dict | None, indent: str) -> None:
+    """The annotations a run's lifted scenes left out (RunSummary.skipped_counts), by kind: the images
+    were lifted, so the failures said nothing of a half-broken annotation file (QA)."""
+    if not skipped:
+        return
+    typer.echo(
+        f"{indent}annotations skipped: {skipped['annotations']} in {skipped['scenes']} lifted scene(s), not lifted "
+        "(each scene's camera.json names them under skipped_annotations; lift3d report counts the root's)"
+    )
+    for kind, k in list(skipped["kinds"].items())[:5]:
+        typer.echo(f"{indent}  ×{k['n']}: {k['example'] if k['same'] else kind}")
+    if len(skipped["kinds"]) > 5:
+        typer.echo(f"{indent}  ... more kinds")
 
 
 class ExportFormat(str, Enum):

@@ -92,6 +92,26 @@ class RunSummary:
     done_elsewhere: int = 0  # of skipped_done: committed by another driver while this run lifted them
     failed_again: int = 0  # of failed: images an earlier run had recorded as failed (--retry-failed)
     unexpected: int = 0  # of failed: failures no rule foresaw (failed_unexpectedly)
+    skipped_annotations: int = 0  # annotations this run's scenes left out (broken, unknown category)
+    scenes_with_skipped: int = 0  # lifted scenes with one or more of them
+    skipped_kinds: dict = field(default_factory=dict)  # reason_kinds of their reasons, as they come
+
+    def skip(self, reasons: list[str]) -> None:
+        """Count the annotations one lifted scene left out, by the kind of their reasons."""
+        self.skipped_annotations += len(reasons)
+        self.scenes_with_skipped += 1
+        for r in reasons:
+            k = self.skipped_kinds.setdefault(reason_kind(r), {"n": 0, "example": r, "same": True})
+            k["n"] += 1
+            k["same"] &= k["example"] == r
+
+    def skipped_counts(self) -> dict | None:
+        """{annotations, scenes, kinds: reason_kinds (at most 10)} of the annotations this run's scenes
+        left out (broken or of unknown categories: each scene's camera.json names them), or None."""
+        if not self.skipped_annotations:
+            return None
+        kinds = sorted(self.skipped_kinds.items(), key=lambda kv: -kv[1]["n"])
+        return {"annotations": self.skipped_annotations, "scenes": self.scenes_with_skipped, "kinds": dict(kinds[:10])}
 
     def line(self) -> str:
         rate = self.ok / self.wall_s if self.wall_s > 0 else 0.0
@@ -408,6 +428,7 @@ def _lift_write(
     kwargs["filters"] = FilterConfig(**kwargs.pop("filters"))
     stage = LiftStage(**kwargs)
     records, index_rows = [], []
+    skipped: dict[str, str] = {}  # image id -> the reasons of its annotations not lifted, one a line
 
     def record(i: int, att: int, err: str) -> None:
         status = "failed" if err else "ok"
@@ -438,6 +459,8 @@ def _lift_write(
             if scene is None:
                 record(i, att, err)
                 continue
+            left_out = scene["camera"].get("skipped_annotations", ())
+            skipped[ids[i]] = "\n".join(" ".join(str(a["reason"]).split()) for a in left_out)
             if config_hash:
                 scene["camera"]["config_hash"] = config_hash
                 scene["camera"]["outputs_rev"] = OUTPUTS_REV
@@ -471,6 +494,7 @@ def _lift_write(
         "status": np.array([r["status"] for r in records], dtype=object),
         "reason": np.array([r["reason"] or "" for r in records], dtype=object),
         "elsewhere": np.zeros(len(ids), dtype=bool),
+        "skipped": np.array([skipped.get(r["image_id"], "") * (r["status"] == "ok") for r in records], dtype=object),
     }
 
 
@@ -511,6 +535,7 @@ def _committed_result(log: CommitLog, marker: str, ids: list[str], elsewhere: bo
         "status": np.array([by_id[i][0] for i in ids], dtype=object),
         "reason": np.array([by_id[i][1] or "" for i in ids], dtype=object),
         "elsewhere": np.full(len(ids), elsewhere, dtype=bool),
+        "skipped": np.full(len(ids), "", dtype=object),  # counted by the run that lifted them
     }
 
 
@@ -1145,6 +1170,9 @@ def run(
                             summary.unexpected += failed_unexpectedly(reason)
                         if not elsewhere:
                             streak.see(str(status), reason)
+                    for text in out["skipped"]:
+                        if text:
+                            summary.skip(text.split("\n"))
                     if bar is not None:
                         bar[0].update(bar[1], advance=len(out["status"]), ok=summary.ok, failed=summary.failed)
                     if streak.tripped():
@@ -1174,7 +1202,7 @@ def run(
     finally:
         for sig, handler in previous.items():  # None: a handler not set from Python; the default then
             signal.signal(sig, signal.SIG_DFL if handler is None else handler)
-        journal.end(outcome, summary.ok, summary.failed, time.time() - t0, error)
+        journal.end(outcome, summary.ok, summary.failed, time.time() - t0, error, summary.skipped_counts())
     return _tidy_up(root, journal.doc, summary, t0, clear_crashes=True)
 
 
@@ -1265,11 +1293,16 @@ class RunJournal:
         journal._write()
         return journal
 
-    def end(self, outcome: str, ok: int, failed: int, wall_s: float, error: str = "") -> None:
-        """error: what ended a run whose outcome is "error" (`lift3d status` shows it)."""
+    def end(
+        self, outcome: str, ok: int, failed: int, wall_s: float, error: str = "", skipped: dict | None = None
+    ) -> None:
+        """error: what ended a run whose outcome is "error" (`lift3d status` shows it). skipped:
+        RunSummary.skipped_counts, when annotations were not lifted."""
         self.doc.update({"ended_at": time.time(), "outcome": outcome, "ok": ok, "failed": failed, "wall_s": wall_s})
         if error:
             self.doc["error"] = error
+        if skipped:
+            self.doc["skipped_annotations"] = skipped
         self._write(quiet=True)
 
     def beat(self) -> None:
@@ -1569,6 +1602,8 @@ def status(output: str, storage_options: dict | None = None, cfg: RunConfig | No
         out["last_run"] = {
             k: last.get(k) for k in ("started_at", "ended_at", "alive_at", "outcome", "ok", "failed", "wall_s", "error")
         }
+        if last.get("skipped_annotations"):
+            out["last_run"]["skipped_annotations"] = last["skipped_annotations"]
         out["last_run"]["config_hash"] = last.get("config_hash")
         # A run of this host whose process is gone was killed, whatever its heartbeat's age says.
         out["last_run"]["gone"] = (

@@ -147,11 +147,22 @@ def test_bad_input_corpus(ray_local, corpus):
     skipped = {s["annotation"]: s["reason"] for s in scene["camera"]["skipped_annotations"]}
     assert set(skipped) == {1, 2, 3, 4}  # ann 0 is good; 1: <3 points, 2: RLE size, 3: category, 4: NaN
     assert len(scene["objects"]) == 1 and scene["objects"][0]["n_points"] > 100
+    # The run and status say so: the image was lifted, so its failures did not (QA: a half-broken
+    # annotation file gave a clean-looking run).
+    line = "annotations skipped: 4 in 1 lifted scene(s), not lifted (each scene's camera.json names them"
+    assert line in res.output, res.output
+    assert f"  ×1: {skipped[4]}" in res.output  # each reason is its own kind here, shown whole
+    st = cli.invoke(app, ["status", str(out)])
+    assert line in st.output and "×1: " in st.output, st.output
+    assert json.loads(cli.invoke(app, ["status", str(out), "--json"]).output)["last_run"]["skipped_annotations"][
+        "annotations"
+    ] == 4
     up = load_scene(root, "instances/2")  # the EXIF-rotated photo is lifted upright
     assert up["depth_mm"].shape == (64, 48)
 
     again = cli.invoke(app, ["run", str(f), "--no-progress"])
     assert again.exit_code == 0 and f"0 failed, {len(GOOD) + len(expected)} already done" in again.output
+    assert "annotations skipped" not in again.output  # nothing lifted again
     assert f"{len(expected)} of them failed before (--retry-failed re-runs them)" in again.output
     retry = cli.invoke(app, ["run", str(f), "--no-progress", "--retry-failed"])
     assert f"lifted 0 scene(s), {len(expected)} failed" in retry.output
