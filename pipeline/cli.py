@@ -17,9 +17,9 @@ import typer
 
 from pipeline import interrupts
 from pipeline.config import ConfigError, config_hash, load_config
+from pipeline.storage import STORE_MODULES, json_report_path
 from pipeline.submit import SUBMITTED_ENV
 
-_STORE_MODULES = ("botocore", "aiobotocore", "s3fs", "gcsfs", "adlfs", "google.auth", "azure")
 STORE_HINT = (
     "S3: credentials from AWS_ACCESS_KEY_ID/AWS_SECRET_ACCESS_KEY, ~/.aws or an instance role, or the "
     "config's storage_options {key, secret}; an S3-compatible server also needs AWS_ENDPOINT_URL or "
@@ -32,7 +32,7 @@ def storage_error(e: BaseException) -> str | None:
     botocore's and the fsspec backends' exceptions are not OSError, so they escaped every command as
     a 100-line traceback, and s3fs's PermissionError('Forbidden') named no cause. None for any
     other exception."""
-    stores = {m.split(".")[0] for m in _STORE_MODULES}
+    stores = {m.split(".")[0] for m in STORE_MODULES}
     # The explicit chain only: s3fs's PermissionError raised from botocore's ClientError; a Ray
     # task's error (RayTaskError.cause) when a write task met it during a run. Not __context__: a
     # bug raised while handling a store error must keep its traceback.
@@ -56,7 +56,7 @@ def storage_error(e: BaseException) -> str | None:
     return f"object store error: {name}: {text}{during} ({hint})"
 
 
-_STORES_RE = "|".join(re.escape(m) for m in _STORE_MODULES)
+_STORES_RE = "|".join(re.escape(m) for m in STORE_MODULES)
 _REMOTE_LINE = re.compile(rf"^(?:{_STORES_RE})[\w.]*\.(\w+): (.*)$")
 
 
@@ -189,20 +189,43 @@ def _fail(msg: str, code: int = 2) -> None:
     raise typer.Exit(code)
 
 
-def _output_root(root: str) -> tuple[str, dict | None]:
+def _output_root(root: str, set_: list[str] = ()) -> tuple[str, dict | None]:
     """(output root, storage_options) of a ROOT argument: a path/URL as given, or a run config YAML,
-    whose `output` and `storage_options` are used (an S3 endpoint set only there needs this). The
-    config's weights need not be here: these commands only read the run's outputs."""
-    output, storage_options, _ = _root_and_config(root)
+    whose `output` and `storage_options` are used (an S3 endpoint set only there needs this), after
+    the --set overrides `lift3d run` was given. The config's weights need not be here: these commands
+    only read the run's outputs."""
+    output, storage_options, _ = _root_and_config(root, set_)
     return output, storage_options
 
 
-def _root_and_config(root: str):
+def _root_and_config(root: str, set_: list[str] = ()):
     """_output_root's (output root, storage_options), and the config when ROOT names one (else None)."""
     if root.lower().endswith((".yaml", ".yml")) and Path(root).is_file():
-        cfg = load_config(root, check_model_paths=False)
+        try:
+            cfg = load_config(root, list(set_), check_model_paths=False)
+        except ConfigError as e:
+            _fail(str(e))
         return cfg.output, cfg.storage_options, cfg
+    if set_:
+        _fail(f"--set overrides a config's values: ROOT must then be a run config YAML, not {root!r}")
     return root, None, None
+
+
+ROOT_SET_HELP = (
+    "With a config ROOT: override one of its values as `lift3d run --set` did, e.g. --set output=s3://b/run2 "
+    "(repeatable)."
+)
+
+
+def _status_command(config: Path, set_: list[str], cfg) -> str:
+    """The `lift3d status` that reads a run's root: by its URL or path, or, when the config sets
+    storage_options (an S3 endpoint, credentials), by the config and its --set overrides, since the
+    URL alone would be read without them (QA: the hint after a Ctrl-C failed to connect)."""
+    import shlex
+
+    if not cfg.storage_options:
+        return f"lift3d status {cfg.output}"
+    return "lift3d status " + shlex.join([str(config), *(a for kv in set_ for a in ("--set", kv))])
 
 
 def _quiet_ray_data() -> None:
@@ -226,19 +249,22 @@ def _quiet_ray_data() -> None:
     # for a storage failure) or shows its traceback once.
     logging.getLogger("ray.data._internal.execution.streaming_executor_state").addFilter(_not_the_abort)
     # ...and a model actor that could not load its model read to Ray Data as a bug of its own ("please
-    # open an issue on the Ray project"), with ~95 lines of its stack: `run` says it in one line.
-    logging.getLogger("ray.data.exceptions").addFilter(_not_a_model_load)
+    # open an issue on the Ray project"), with ~95 lines of its stack: `run` says it in one line, as
+    # it does a store that stayed away and a full output root (Ray's line promised a stack trace
+    # that never followed: QA).
+    logging.getLogger("ray.data.exceptions").addFilter(_not_worded_by_run)
 
 
 def _not_the_abort(record: logging.LogRecord) -> bool:
     return "Dataset execution will now abort" not in record.getMessage()
 
 
-def _not_a_model_load(record: logging.LogRecord) -> bool:
-    """False for Ray Data's records of a model_load_error: it logs them while handling the exception
-    (sys.exc_info), before raising it to `run`."""
+def _not_worded_by_run(record: logging.LogRecord) -> bool:
+    """False for Ray Data's records of the exceptions `run` words in one line (model_load_error,
+    storage_error, task_os_error): it logs them while handling the exception (sys.exc_info), before
+    raising it to `run`."""
     exc = record.exc_info[1] if record.exc_info else sys.exc_info()[1]
-    return exc is None or model_load_error(exc) is None
+    return exc is None or (model_load_error(exc) is None and storage_error(exc) is None and task_os_error(exc) is None)
 
 
 def _stop_ray_and_exit(message: str, code: int, red: bool = False) -> None:
@@ -326,7 +352,7 @@ def run(
         _stop_ray_and_exit(
             # "so far": writes already running may still commit while Ray stops (status counts them)
             f"interrupted after {s.wall_s:.0f} s: {s.ok} lifted and {s.failed} failed in this run so far (committed "
-            f"images are kept; lift3d status {cfg.output} counts them); {again} to resume",
+            f"images are kept; {_status_command(config, set_, cfg)} counts them); {again} to resume",
             130,
         )
     except runner.ErrorStreak as e:
@@ -350,13 +376,13 @@ def run(
             fix = "free space there" if code in runner.NO_SPACE_ERRNOS else "fix the cause"
             _stop_ray_and_exit(
                 f"stopped: a task failed with {line}\nCommitted images are kept, and the "
-                f"images in flight were not recorded (lift3d status {cfg.output}); {fix}, then rerun the same "
-                "command to resume.",
+                f"images in flight were not recorded ({_status_command(config, set_, cfg)}); {fix}, then rerun "
+                "the same command to resume.",
                 1,
                 red=True,
             )
         _stop_ray_and_exit(
-            f"a model stage could not start: {msg}\nCommitted images are kept (lift3d status {cfg.output}); "
+            f"a model stage could not start: {msg}\nCommitted images are kept ({_status_command(config, set_, cfg)}); "
             "rerun the same command once the model loads.",
             1,
             red=True,
@@ -366,20 +392,22 @@ def run(
     for kind, k in kinds[:10]:
         typer.echo(f"  failed ×{k['n']}: {k['example'] if k['same'] else kind}")
     if len(kinds) > 10:
-        typer.echo(f"  ... {len(kinds) - 10} more kinds of failure (lift3d status {cfg.output} --failed lists them)")
+        more = f"{_status_command(config, set_, cfg)} --failed lists them"
+        typer.echo(f"  ... {len(kinds) - 10} more kinds of failure ({more})")
     _echo_skipped(summary.skipped_counts(), "  ")
     if summary.failed and not summary.ok:
-        text, code = nothing_lifted(summary, retry_failed)
+        text, code = nothing_lifted(summary, retry_failed, _status_command(config, set_, cfg))
         typer.echo(text, err=True)
         raise typer.Exit(code)
 
 
-def nothing_lifted(summary, retry_failed: bool) -> tuple[str, int]:
+def nothing_lifted(summary, retry_failed: bool, status: str | None = None) -> tuple[str, int]:
     """The last line and exit code of a run in which every image failed. That is a failed job (1),
     except a --retry-failed run over images recorded as failed before that failed again, each for a
-    reason of its own (a corrupt or missing file): a scheduled retry must not read as broken (0)."""
+    reason of its own (a corrupt or missing file): a scheduled retry must not read as broken (0).
+    status: the `lift3d status` command of the root (_status_command)."""
     if retry_failed and summary.failed_again == summary.failed and not summary.unexpected:
-        where = f"lift3d status {summary.output} --failed lists them"
+        where = f"{status or f'lift3d status {summary.output}'} --failed lists them"
         return f"the {summary.failed} retried image(s) failed again, each for a reason of its own ({where})", 0
     if retry_failed and summary.failed_again:
         # Say which part makes it a failed job: images new to this root, or failures no rule foresaw.
@@ -471,6 +499,7 @@ def status(
         "are used (an S3-compatible endpoint set only in the config needs this), and a note says when "
         "`lift3d run` of that config would refuse the root (the counts are the root's).",
     ),
+    set_: list[str] = typer.Option([], "--set", metavar="KEY=VALUE", help=ROOT_SET_HELP),
     as_json: bool = typer.Option(False, "--json", help="Print JSON."),
     failed: bool = typer.Option(
         False,
@@ -483,7 +512,7 @@ def status(
     from pipeline import runner
 
     try:
-        root, storage_options, cfg = _root_and_config(root)
+        root, storage_options, cfg = _root_and_config(root, set_)
         if failed:
             for image_id, reason in runner.failed_images(root, storage_options).items():
                 typer.echo(f"{_field(image_id)}\t{_field(reason)}")  # `| head`: the group's BrokenPipe rule
@@ -573,6 +602,7 @@ def export_(
         help="Output root (path or URL) of a run, or the run's config YAML: its output and storage_options "
         "are used, for OUT too.",
     ),
+    set_: list[str] = typer.Option([], "--set", metavar="KEY=VALUE", help=ROOT_SET_HELP),
     fmt: ExportFormat = typer.Option(
         ..., "--format", help="ll3da (VoteNet/ScanNet .npy files) or tgnn (one .pth a scene)."
     ),
@@ -604,7 +634,7 @@ def export_(
     from pipeline.export import export
 
     try:
-        root, storage_options = _output_root(root)
+        root, storage_options = _output_root(root, set_)
         summary = export(
             root,
             out,
@@ -636,6 +666,7 @@ def splits_(
         metavar="ROOT",
         help="Output root (path or URL) of a run, or the run's config YAML (its output and storage_options).",
     ),
+    set_: list[str] = typer.Option([], "--set", metavar="KEY=VALUE", help=ROOT_SET_HELP),
     val: float = typer.Option(
         0.0,
         "--val",
@@ -652,7 +683,7 @@ def splits_(
     from pipeline.splits import write_splits
 
     try:
-        root, storage_options = _output_root(root)
+        root, storage_options = _output_root(root, set_)
         written = write_splits(root, storage_options, val=val)
     except (FileNotFoundError, ConfigError, ValueError) as e:  # no run.json, a bad --val
         _fail(str(e))
@@ -672,7 +703,10 @@ def report_(
         metavar="ROOT",
         help="Output root (path or URL) of a run, or the run's config YAML (its output and storage_options).",
     ),
-    json_out: Path = typer.Option(None, "--json", help="Also write the whole report (with histograms) as JSON."),
+    set_: list[str] = typer.Option([], "--set", metavar="KEY=VALUE", help=ROOT_SET_HELP),
+    json_out: str = typer.Option(
+        None, "--json", help="Also write the whole report (with histograms) as JSON, to this local file."
+    ),
     max_scenes: int = typer.Option(
         20_000,
         "--max-scenes",
@@ -705,10 +739,13 @@ def report_(
     distributions of camera height, calibration scale and residual over the committed scenes."""
     from pipeline.report import format_report, load_priors, report
 
-    if json_out is not None and json_out.is_dir():  # before the scenes are read, not after
-        _fail(f"--json {json_out} is a folder; give the report's file name")
+    if json_out is not None:  # before the scenes are read, not after
+        try:
+            json_out = json_report_path(json_out)
+        except ValueError as e:
+            _fail(str(e))
     try:
-        root, storage_options = _output_root(root)
+        root, storage_options = _output_root(root, set_)
         table = load_priors(priors) if priors is not None else None
         rep = report(
             root,
@@ -791,7 +828,7 @@ def index_(
 def eval_(
     config: Path = typer.Argument(..., metavar="CONFIG", help="Run config YAML whose stages are evaluated."),
     gt: Path = typer.Option(..., "--gt", help="Ground truth: a manifest (JSONL/CSV/Parquet) or rgbd_manifest.json."),
-    out_json: Path = typer.Option(None, "--json", help="Also write the full report as JSON."),
+    out_json: str = typer.Option(None, "--json", help="Also write the full report as JSON, to this local file."),
     ablation: bool = typer.Option(False, "--ablation", help="Compare every fusion method (and trims) on the frames."),
     frames: list[str] = typer.Option(
         [], "--frames", metavar="GLOB", help="Only frames whose image_id matches this glob (repeatable)."

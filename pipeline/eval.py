@@ -26,7 +26,6 @@ from __future__ import annotations
 import fnmatch
 import json
 import math
-import os
 import tempfile
 import time
 from collections.abc import Sequence
@@ -59,6 +58,7 @@ from pipeline.sources import (
     manifest_rows,
     max_file_bytes,
 )
+from pipeline.storage import json_report_path
 
 ABLATION_TRIMS = (0.0, 0.1, 0.2)
 CHAMFER_VOXEL_M = 0.05
@@ -760,7 +760,7 @@ def print_report(report: dict, per_frame: bool = True) -> None:
 def eval_command(
     config: Path,
     gt: Path,
-    out_json: Path | None,
+    out_json: str | Path | None,
     ablation: bool,
     set_: list[str],
     frames: list[str] | None = None,
@@ -776,7 +776,7 @@ def eval_command(
     try:
         cfg = load_config(config, set_)
         if out_json is not None:
-            _check_writable(Path(out_json))
+            out_json = json_report_path(str(out_json))
         report = evaluate(cfg, gt, ablation=ablation, frames=frames or None)
     except BackendUnavailable as e:
         print(f"a model stage could not start: {e}", file=sys.stderr)
@@ -790,16 +790,3 @@ def eval_command(
     if out_json is not None:
         print(f"report written to {out_json}")
     return 0 if report["frames"] and not report["failed"] else 1
-
-
-def _check_writable(path: Path) -> None:
-    """ValueError before any frame is evaluated when the report could not be written to path (a
-    folder, a parent that is a file); creates the missing parent folders."""
-    if path.is_dir():
-        raise ValueError(f"--json {path} is a folder; give the report's file name")
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise ValueError(f"--json {path}: cannot create its folder ({type(e).__name__}: {e})") from None
-    if not os.access(path.parent, os.W_OK) or (path.exists() and not os.access(path, os.W_OK)):
-        raise ValueError(f"--json {path}: not writable")

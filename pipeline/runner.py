@@ -51,7 +51,7 @@ from pipeline.sources import (
     load_source,
     max_file_bytes,
 )
-from pipeline.storage import open_root, transient_store_error, without_secrets
+from pipeline.storage import is_store_error, open_root, transient_store_error, without_secrets
 from pipeline.writer import (
     CATEGORIES_FILE,
     INDEX_DIR,
@@ -1592,9 +1592,15 @@ def status(output: str, storage_options: dict | None = None, cfg: RunConfig | No
             if len(seen) > n_seen:
                 out["not_in_source"] = len(seen) - n_seen
         out["total"] = total
-    except (ValueError, OSError, KeyError, TypeError) as e:
+    except Exception as e:
+        # A source on another store than the root, unreachable or without credentials here (a root
+        # copied to local disk): the counts of the root still print (QA: status ended with the
+        # store's error instead). botocore's errors are no OSError.
+        if not (isinstance(e, ValueError | OSError | KeyError | TypeError) or is_store_error(e)):
+            raise
         out["remaining"] = None
-        out["source_unreadable"] = " ".join(str(e).split())
+        why = f"{type(e).__name__}: {e}" if is_store_error(e) else str(e)  # botocore's text names no type
+        out["source_unreadable"] = " ".join(why.split())
     runs = read_journal(root)
     if runs:
         last = runs[-1]

@@ -98,6 +98,21 @@ _TRANSIENT_HTTP = {408, 425, 429, 500, 502, 503, 504}
 """HTTP statuses of a server that is busy or briefly broken, not of a request that is wrong."""
 
 
+STORE_MODULES = ("botocore", "aiobotocore", "s3fs", "gcsfs", "adlfs", "google.auth", "azure")
+"""Packages whose exceptions are object-store failures (none of them is an OSError)."""
+
+
+def is_store_error(e: BaseException) -> bool:
+    """Whether e, or an exception it was raised from, comes from an object-store client (STORE_MODULES)."""
+    roots = {m.split(".")[0] for m in STORE_MODULES}
+    x, seen = e, 0
+    while x is not None and seen < 8:
+        if (type(x).__module__ or "").split(".")[0] in roots:
+            return True
+        x, seen = x.__cause__, seen + 1
+    return False
+
+
 def store_error_cause(e: BaseException) -> BaseException:
     """The exception that says why a store call failed: fsspec's HTTP filesystem raises every failed
     request as FileNotFoundError(url), the real failure (a refused connection, a 503, a 404) its cause."""
@@ -123,6 +138,25 @@ def transient_store_error(e: BaseException) -> bool:
     if isinstance(e, OSError) and e.errno in _TRANSIENT_ERRNOS:
         return True
     return any(c.__name__ in _TRANSIENT_NAMES for c in type(e).__mro__)
+
+
+def json_report_path(text: str) -> Path:
+    """The local file a command's `--json` report goes to, checked before any work is done: ValueError
+    for a URL (it is written with open(), which read `s3://b/r.json` as the folder `s3:`, after the
+    minutes a report of a large root takes: QA), a folder, a parent that is a file or is not writable.
+    Creates missing parent folders."""
+    if "://" in text:
+        raise ValueError(f"--json {text}: give a local file path (reports are not written to object stores)")
+    path = Path(text)
+    if path.is_dir():
+        raise ValueError(f"--json {path} is a folder; give the report's file name")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise ValueError(f"--json {path}: cannot create its folder ({type(e).__name__}: {e})") from None
+    if not os.access(path.parent, os.W_OK) or (path.exists() and not os.access(path, os.W_OK)):
+        raise ValueError(f"--json {path}: not writable")
+    return path
 
 
 def check_relpath(relpath: str) -> str:

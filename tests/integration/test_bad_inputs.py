@@ -154,9 +154,12 @@ def test_bad_input_corpus(ray_local, corpus):
     assert f"  ×1: {skipped[4]}" in res.output  # each reason is its own kind here, shown whole
     st = cli.invoke(app, ["status", str(out)])
     assert line in st.output and "×1: " in st.output, st.output
-    assert json.loads(cli.invoke(app, ["status", str(out), "--json"]).output)["last_run"]["skipped_annotations"][
-        "annotations"
-    ] == 4
+    assert (
+        json.loads(cli.invoke(app, ["status", str(out), "--json"]).output)["last_run"]["skipped_annotations"][
+            "annotations"
+        ]
+        == 4
+    )
     up = load_scene(root, "instances/2")  # the EXIF-rotated photo is lifted upright
     assert up["depth_mm"].shape == (64, 48)
 

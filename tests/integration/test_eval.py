@@ -410,6 +410,8 @@ def test_eval_command_messages(gt, tmp_path, capsys):
     assert "is a folder; give the report's file name" in capsys.readouterr().err
     assert eval_command(cfg, gt, tmp_path / "afile" / "r.json", False, []) == 2
     assert "cannot create its folder" in capsys.readouterr().err
+    assert eval_command(cfg, gt, "s3://b/r.json", False, []) == 2
+    assert "--json s3://b/r.json: give a local file path" in capsys.readouterr().err
 
 
 def test_ids_and_reasons_are_printed_as_written(gt, tmp_path, capsys):

@@ -13,7 +13,7 @@ from pipeline.writer import load_scene
 from tests.conftest import s3_options
 
 
-def test_run_and_resume_with_source_and_output_on_s3(ray_local, s3_endpoint, tmp_path):
+def test_run_and_resume_with_source_and_output_on_s3(ray_local, s3_endpoint, tmp_path, monkeypatch):
     opts = s3_options(s3_endpoint)
     fs = s3fs.S3FileSystem(**opts)
     fs.mkdir("lift3d-data")
@@ -63,6 +63,27 @@ def test_run_and_resume_with_source_and_output_on_s3(ray_local, s3_endpoint, tmp
     assert (st["done"], st["failed"], st["remaining"]) == (12, 0, 0)
     shown = CliRunner().invoke(app, ["validate", str(cfg_file)])
     assert shown.exit_code == 0 and '"secret": "***"' in shown.output and '"testing"' not in shown.output
+    # The output given with --set (as `lift3d run CONFIG --set output=...` was): status takes it too.
+    other = tmp_path / "other.yaml"
+    other.write_text(yaml.safe_dump(dict(raw, output="s3://lift3d-out/not-this-one")))
+    res = CliRunner().invoke(app, ["status", str(other), "--set", "output=s3://lift3d-out/run1", "--json"])
+    assert res.exit_code == 0 and json.loads(res.output)["done"] == 12, res.output
+    assert "--set overrides a config's values" in CliRunner().invoke(app, ["status", "x", "--set", "a=1"]).output
+
+    # A copy of the root on local disk, read where the source's store has no credentials: the root's
+    # counts still print, the remaining ones are unknown (QA: status ended with NoCredentialsError).
+    fs.get("lift3d-out/run1/", str(tmp_path / "copy"), recursive=True)
+    for var in ("AWS_ACCESS_KEY_ID", "AWS_SECRET_ACCESS_KEY", "AWS_SESSION_TOKEN", "AWS_PROFILE"):
+        monkeypatch.delenv(var, raising=False)
+    monkeypatch.setenv("AWS_CONFIG_FILE", "/dev/null")
+    monkeypatch.setenv("AWS_SHARED_CREDENTIALS_FILE", "/dev/null")
+    monkeypatch.setenv("AWS_EC2_METADATA_DISABLED", "true")
+    s3fs.S3FileSystem.clear_instance_cache()
+    res = CliRunner().invoke(app, ["status", str(tmp_path / "copy")])
+    assert res.exit_code == 0, res.output
+    assert "done      12" in res.output and "remaining unknown: the source is unreadable here (NoCredentialsError" in (
+        res.output
+    )
 
 
 def test_object_store_errors_are_one_line(s3_endpoint, tmp_path, monkeypatch):

@@ -328,7 +328,7 @@ def test_a_model_that_will_not_load_ends_the_run_with_its_message(tmp_path, monk
     from ray.exceptions import RayTaskError, UserCodeException
 
     from operators.backends.base import BackendUnavailable
-    from pipeline.cli import _not_a_model_load, model_load_error
+    from pipeline.cli import _not_worded_by_run, model_load_error
 
     actor_text = (
         "The actor died because of an error raised in its creation task, ray::MapWorker(...).__init__()\n"
@@ -354,11 +354,18 @@ def test_a_model_that_will_not_load_ends_the_run_with_its_message(tmp_path, monk
         raise died
     except ActorDied:
         rec = logging.LogRecord("ray.data.exceptions", logging.ERROR, "x", 1, "internal code", None, None)
-        assert not _not_a_model_load(rec)
-        assert _not_a_model_load(
+        assert not _not_worded_by_run(rec)
+        assert _not_worded_by_run(
             logging.LogRecord("r", logging.ERROR, "x", 1, "m", None, (RuntimeError, RuntimeError("bug"), None))
         )
-    assert sys.exc_info()[1] is None and _not_a_model_load(rec)
+    assert sys.exc_info()[1] is None and _not_worded_by_run(rec)
+    # ...as are its records of a store gone for good and of a full root, which `run` words in one line
+    store = RayTaskError(
+        "f", "Traceback ...\nbotocore.exceptions.EndpointConnectionError: Could not connect", UserCodeException("x")
+    )
+    full = RayTaskError("f", "Traceback ...\nOSError: [Errno 28] No space left on device", UserCodeException("x"))
+    for e in (store.as_instanceof_cause(), full.as_instanceof_cause()):
+        assert not _not_worded_by_run(logging.LogRecord("r", logging.ERROR, "x", 1, "m", None, (type(e), e, None)))
 
     res = _run_stopped_by(died, tmp_path, monkeypatch)
     assert f"a model stage could not start: {want}" in res.output and "Traceback" not in res.output
@@ -424,3 +431,24 @@ def test_a_bug_ends_any_command_with_its_traceback_and_exit_3(tmp_path, monkeypa
     assert runner.invoke(app, ["run", str(tmp_path / "none.yaml")]).exit_code == 2
     assert runner.invoke(app, ["status"]).exit_code == 2  # click's own usage error passes through
     assert "3 an internal error" in runner.invoke(app, ["--help"]).output
+
+
+def test_the_status_hint_of_a_run_names_the_config_when_it_holds_the_store_settings(tmp_path):
+    """After a Ctrl-C the run said `lift3d status s3://out/x`, which failed to connect when the S3
+    endpoint was set only in the config (QA): such a run names the config and its --set overrides."""
+    from pipeline.cli import _status_command
+    from pipeline.config import load_config
+
+    cfg = load_config(_manifest_config(tmp_path))
+    assert _status_command(Path("run.yaml"), [], cfg) == f"lift3d status {cfg.output}"
+    store = cfg.model_copy(update={"storage_options": {"client_kwargs": {"endpoint_url": "http://127.0.0.1:9"}}})
+    hint = _status_command(Path("my run.yaml"), ["output=s3://b/x y"], store)
+    assert hint == "lift3d status 'my run.yaml' --set 'output=s3://b/x y'"
+
+
+def test_a_json_report_url_is_refused_before_anything_is_read(tmp_path):
+    """`report --json s3://b/r.json` printed the whole report, then failed on the folder `s3:` (QA)."""
+    res = runner.invoke(app, ["report", str(tmp_path / "nothing"), "--json", "s3://b/r.json"])
+    assert res.exit_code == 2 and "--json s3://b/r.json: give a local file path" in res.output, res.output
+    res = runner.invoke(app, ["report", str(tmp_path / "nothing"), "--json", str(tmp_path)])
+    assert res.exit_code == 2 and "is a folder; give the report's file name" in res.output
