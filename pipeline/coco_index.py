@@ -209,7 +209,7 @@ def build_index(
         except FileNotFoundError:
             raise SourceError(f"source.annotations: file not found: {annotations}") from None
         except ijson.JSONError as e:
-            raise SourceError(f"source.annotations: not valid JSON ({_one_line(e)})") from None
+            raise SourceError(_invalid_json(annotations, opts, e)) from None
         except UnicodeDecodeError as e:
             raise SourceError(_not_utf8(annotations, e)) from None
         except RecursionError:  # an item nested too deeply to serialise (json.load refuses it too)
@@ -441,10 +441,26 @@ def count_images(path: str, storage_options: dict | None = None) -> int:
     except FileNotFoundError:
         raise SourceError(f"source.annotations: file not found: {path}") from None
     except ijson.JSONError as e:
-        raise SourceError(f"source.annotations: not valid JSON ({_one_line(e)})") from None
+        raise SourceError(_invalid_json(path, storage_options, e)) from None
     except UnicodeDecodeError as e:
         raise SourceError(_not_utf8(path, e)) from None
     return n
+
+
+def _invalid_json(path: str, storage_options: dict | None, e: Exception) -> str:
+    """The error of a COCO JSON the parser refused; an empty file (or only whitespace) says so: yajl
+    called it a "premature EOF" (QA)."""
+    try:
+        with fsspec.open(path, "rb", **(storage_options or {})) as f:
+            _skip_bom(f)
+            while (chunk := f.read(1 << 16)) and not chunk.strip():
+                pass
+            empty = not chunk
+    except (OSError, ValueError):
+        empty = False
+    if empty:
+        return "source.annotations: the file is empty (a COCO JSON is an object with an `images` list)"
+    return f"source.annotations: not valid JSON ({_one_line(e)})"
 
 
 def _not_utf8(path: str, e: UnicodeDecodeError) -> str:

@@ -243,7 +243,13 @@ def test_items_spanning_reads_keep_their_tags(order, tmp_path, monkeypatch):
 @pytest.mark.parametrize(
     "text, message",
     [
-        ('{"images": [{"id": 1, "file_name": "a.jpg"}], "annotations": [', "not valid JSON"),
+        (
+            '{"images": [{"id": 1, "file_name": "a.jpg"}], "annotations": [',
+            r"not valid JSON \(parse error: premature EOF",
+        ),
+        ("", "the file is empty"),  # yajl said "premature EOF" (QA)
+        ("\ufeff \n\t" + " " * 70_000, "the file is empty"),
+        (" " * 70_000 + "{", "not valid JSON"),
         ('[{"images": []}]', "needs an `images` list"),
         ('{"annotations": [{"image_id": 1}]}', "needs an `images` list"),
         ('{"images": {"a": 1}}', "needs an `images` list"),
