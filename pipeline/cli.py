@@ -223,6 +223,8 @@ def _status_command(config: Path, set_: list[str], cfg) -> str:
     URL alone would be read without them (QA: the hint after a Ctrl-C failed to connect)."""
     import shlex
 
+    if os.environ.get(SUBMITTED_ENV):  # a job: its run.yaml is the job package's, not the submitter's file
+        return f"lift3d status {cfg.output}" + (" (or lift3d status CONFIG)" if cfg.storage_options else "")
     if not cfg.storage_options:
         return f"lift3d status {cfg.output}"
     return "lift3d status " + shlex.join([str(config), *(a for kv in set_ for a in ("--set", kv))])
@@ -322,10 +324,21 @@ def run(
     set_: list[str] = typer.Option([], "--set", metavar="KEY=VALUE", help=SET_HELP),
     retry_failed: bool = typer.Option(False, "--retry-failed", help="Re-run images recorded as failed."),
     force_config: bool = typer.Option(False, "--force-config", help="Continue a root made with another config."),
-    address: str = typer.Option(None, "--address", help="Ray cluster address (default: RAY_ADDRESS or local)."),
+    address: str = typer.Option(
+        None,
+        "--address",
+        help="Join this Ray cluster: its GCS address HEAD:6379 (or ray://HEAD:10001); default RAY_ADDRESS, else a "
+        "private local Ray. The dashboard's http://HEAD:8265 is for `lift3d submit`.",
+    ),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show the live progress bar."),
 ) -> None:
     """Lift every image of the config's source; resumes an existing output root."""
+    if address and address.lower().startswith(("http://", "https://")):
+        # Ray's own refusal spoke of a RAY_ADDRESS nobody had set (QA)
+        _fail(
+            f"--address {address}: `lift3d run` joins a cluster by its GCS address (HEAD:6379, or ray://HEAD:10001); "
+            "an http:// address is the dashboard's, which `lift3d submit CONFIG --address` takes"
+        )
     try:
         from pipeline import runner
 

@@ -73,8 +73,15 @@ def submit(
                 break
             except RuntimeError as e:
                 # A cluster that has just started answers 500 until its job agent is up.
-                if "No available agent" not in str(e) or time.time() > deadline:
+                if "No available agent" not in str(e):
                     raise
+                if time.time() > deadline:
+                    raise ConnectionError(
+                        f"the cluster at {address} has no job agent after {AGENT_WAIT_S} s (Ray: 'No available "
+                        "agent to submit job'): the head's dashboard agent did not start. Its log says why "
+                        "(/tmp/ray/session_latest/logs/dashboard_agent.log on the head); a port another Ray on "
+                        "that machine holds (52365) is moved with `ray start --head --dashboard-agent-listen-port N`"
+                    ) from None
                 time.sleep(2)
     echo(f"submitted {job_id} to {address} (config {config_hash(cfg)}, output {cfg.output})")
     follow = (
@@ -135,21 +142,27 @@ def connect(address: str):
     from ray.job_submission import JobSubmissionClient
 
     if "://" in address:
-        return JobSubmissionClient(address)
+        try:
+            return JobSubmissionClient(address)
+        except RuntimeError as e:  # a server that is not Ray's dashboard: "Version check returned 404"
+            raise ConnectionError(
+                f"{address} answered, but not as a Ray dashboard with the Jobs API ({_first_line(e)}); give the "
+                "dashboard's address, e.g. --address http://HEAD:8265"
+            ) from None
     try:
         return JobSubmissionClient(f"http://{address}")
     except Exception as as_http:  # noqa: BLE001 — not a dashboard: the GCS reading
         try:
             return JobSubmissionClient(address)
         except Exception as as_gcs:  # noqa: BLE001 — Ray raises RpcError, ConnectionError, ValueError...
-
-            def first(e: Exception) -> str:
-                return f"{type(e).__name__}: {(str(e).strip().splitlines() or [''])[0][:200]}"
-
             raise ConnectionError(
-                f"no Ray cluster answered at {address!r}, as a dashboard (http://{address}: {first(as_http)}) "
-                f"or as its GCS ({first(as_gcs)}); give the dashboard's address, e.g. --address http://HEAD:8265"
+                f"no Ray cluster answered at {address!r}, as a dashboard (http://{address}: {_first_line(as_http)}) "
+                f"or as its GCS ({_first_line(as_gcs)}); give the dashboard's address, e.g. --address http://HEAD:8265"
             ) from None
+
+
+def _first_line(e: Exception) -> str:
+    return f"{type(e).__name__}: {(str(e).strip().splitlines() or [''])[0][:200]}"
 
 
 def exit_code(client, job_id: str, status: str) -> int:

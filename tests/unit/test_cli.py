@@ -433,7 +433,7 @@ def test_a_bug_ends_any_command_with_its_traceback_and_exit_3(tmp_path, monkeypa
     assert "3 an internal error" in runner.invoke(app, ["--help"]).output
 
 
-def test_the_status_hint_of_a_run_names_the_config_when_it_holds_the_store_settings(tmp_path):
+def test_the_status_hint_of_a_run_names_the_config_when_it_holds_the_store_settings(tmp_path, monkeypatch):
     """After a Ctrl-C the run said `lift3d status s3://out/x`, which failed to connect when the S3
     endpoint was set only in the config (QA): such a run names the config and its --set overrides."""
     from pipeline.cli import _status_command
@@ -444,6 +444,15 @@ def test_the_status_hint_of_a_run_names_the_config_when_it_holds_the_store_setti
     store = cfg.model_copy(update={"storage_options": {"client_kwargs": {"endpoint_url": "http://127.0.0.1:9"}}})
     hint = _status_command(Path("my run.yaml"), ["output=s3://b/x y"], store)
     assert hint == "lift3d status 'my run.yaml' --set 'output=s3://b/x y'"
+    # In a submitted job its run.yaml is the job package's file, which the submitter does not have (QA)
+    monkeypatch.setenv("LIFT3D_SUBMITTED", "1")
+    assert _status_command(Path("run.yaml"), [], store) == f"lift3d status {cfg.output} (or lift3d status CONFIG)"
+
+
+def test_run_refuses_a_dashboard_address(tmp_path):
+    """`lift3d run --address http://HEAD:8265` failed with Ray's words on a RAY_ADDRESS nobody had set (QA)."""
+    res = runner.invoke(app, ["run", str(_manifest_config(tmp_path)), "--address", "http://127.0.0.1:8265"])
+    assert res.exit_code == 2 and "joins a cluster by its GCS address (HEAD:6379" in res.output, res.output
 
 
 def test_a_json_report_url_is_refused_before_anything_is_read(tmp_path):

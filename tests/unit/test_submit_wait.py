@@ -5,6 +5,7 @@ a real `ray start --head` in tests/integration/test_submit.py."""
 
 import os
 
+import pytest
 from ray.job_submission import JobStatus
 
 from pipeline import submit
@@ -64,3 +65,39 @@ def test_submit_notes_what_the_cluster_will_not_have(monkeypatch):
     lines = notes(RunConfig.model_validate(local), passed)
     assert lines[0].startswith(f"note: output {os.path.abspath('out/x')}: local, so the job reads and writes it")
     assert lines[1].startswith("note: the credentials in storage_options travel in the job's package")
+
+
+def test_an_http_server_that_is_not_ray_is_one_line(tmp_path):
+    """`lift3d submit --address http://HOST:PORT` of a server that is not Ray's dashboard (an S3 endpoint
+    given by mistake) ended in a traceback from the Jobs SDK's version check (QA): now a ConnectionError,
+    which the command prints as one line, exit 1."""
+    import threading
+    from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+
+    import yaml
+    from typer.testing import CliRunner
+
+    from pipeline.cli import app
+    from pipeline.demo import demo_config
+    from pipeline.submit import connect
+
+    class NotRay(BaseHTTPRequestHandler):
+        def do_GET(self):  # noqa: N802 — http.server's name
+            self.send_error(404)
+
+        def log_message(self, *_a):
+            pass
+
+    server = ThreadingHTTPServer(("127.0.0.1", 0), NotRay)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    address = f"http://127.0.0.1:{server.server_address[1]}"
+    try:
+        with pytest.raises(ConnectionError, match="answered, but not as a Ray dashboard with the Jobs API"):
+            connect(address)
+        cfg = tmp_path / "run.yaml"
+        cfg.write_text(yaml.safe_dump(demo_config(tmp_path, "s3://b/out")))
+        res = CliRunner().invoke(app, ["submit", str(cfg), "--address", address])
+        assert res.exit_code == 1 and "Traceback" not in res.output, res.output
+        assert res.output.strip().splitlines()[-1].startswith(f"ConnectionError: {address} answered, but not as")
+    finally:
+        server.shutdown()
