@@ -101,3 +101,20 @@ def test_an_http_server_that_is_not_ray_is_one_line(tmp_path):
         assert res.output.strip().splitlines()[-1].startswith(f"ConnectionError: {address} answered, but not as")
     finally:
         server.shutdown()
+
+
+def test_a_head_whose_job_agent_never_starts_is_one_line(monkeypatch, tmp_path):
+    """A head whose dashboard agent could not bind its port answers 'No available agent' for ever; submit
+    waited AGENT_WAIT_S, then ended in a traceback (QA). Now a ConnectionError naming the agent's log."""
+    from pipeline.config import RunConfig
+    from pipeline.demo import demo_config
+
+    class NoAgent:
+        def submit_job(self, **_kw):
+            raise RuntimeError("Request failed with status code 500: No available agent to submit job.")
+
+    monkeypatch.setattr(submit, "connect", lambda address: NoAgent())
+    monkeypatch.setattr(submit, "AGENT_WAIT_S", 0)
+    cfg = RunConfig.model_validate(demo_config(tmp_path, "s3://b/out"))
+    with pytest.raises(ConnectionError, match="has no job agent after 0 s.*dashboard_agent.log.*listen-port"):
+        submit.submit(cfg, "http://head:8265", wait=False)
