@@ -458,6 +458,12 @@ class RunConfig(_Strict):
                 f"the model stages' actors reserve {need_cpu:g} CPUs of {cpus:g}: nothing is left for decoding, "
                 "lifting and writing; lower resources.num_cpus or concurrency"
             )
+        elif cpus - need_cpu < 1:  # the decode/lift/write tasks take 1 CPU each: none would ever start (QA: a hang)
+            problems.append(
+                f"the model stages' actors reserve {need_cpu:g} CPUs of {cpus:g}: the {cpus - need_cpu:g} left "
+                "cannot run a decoding, lifting or writing task, which needs 1 CPU; lower resources.num_cpus or "
+                "concurrency"
+            )
         return problems
 
     def model_stage_names(self) -> list[str]:
@@ -744,6 +750,9 @@ def missing_local_model(model: str | None) -> bool:
     return spelled_as_path(model) and not os.path.exists(os.path.expanduser(model))
 
 
+FOLDER_BACKENDS = ("hf",)
+"""Backends whose local `model` is a transformers checkpoint folder (save_pretrained)."""
+
 FOLDER_OPTIONS = ("hub_dir",)
 """`options:` names whose value is always a local folder (a clone for torch.hub's source="local")."""
 WEIGHTS_OPTIONS = ("weights",)
@@ -758,12 +767,24 @@ def _local_option(key: str, value) -> bool:
 
 
 def missing_local_paths(name: str, stage: StageConfig) -> list[str]:
-    """One line per local path of a stage (its `model`, path-valued `options:`) that is not here."""
+    """One line per local path of a stage (its `model`, path-valued `options:`) that is not here, or (a
+    `model`) not of the kind its backend loads: a folder for hf (SAM too), a file for onnx."""
     out = []
     if missing_local_model(stage.model):
         out.append(
             f"stages.{name}.model: no such file or folder {stage.model!r} (a local path; a hub id looks like org/name)"
         )
+    elif stage.model and spelled_as_path(stage.model) and "://" not in stage.model:
+        # The model actor said "folder does not exist" of a file, "file not found" of a folder (QA)
+        local = os.path.expanduser(stage.model)
+        if stage.backend in FOLDER_BACKENDS and not os.path.isdir(local):
+            onnx = " (an .onnx file: backend onnx)" if local.endswith(".onnx") else ""
+            out.append(
+                f"stages.{name}.model: {stage.model!r} is a file; backend {stage.backend} loads a folder saved with "
+                f"save_pretrained (config.json + weights){onnx}"
+            )
+        elif stage.backend == "onnx" and not os.path.isfile(local):
+            out.append(f"stages.{name}.model: {stage.model!r} is a folder; backend onnx loads an exported .onnx file")
     for key, value in stage.options.items():
         if _local_option(key, value) and not os.path.exists(os.path.expanduser(value)):
             out.append(f"stages.{name}.options.{key}: no such file or folder {value!r} (a local path)")

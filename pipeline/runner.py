@@ -177,6 +177,27 @@ def _run_steps(batch: dict, steps: list) -> dict:
 CRASH_DIR = "_crashes"
 
 
+def _start_stage(name: str, spec: dict):
+    """build_stage in a model actor. Whatever stops a backend from starting (a model of the wrong kind,
+    an option its model refuses, a file that is no model) is a BackendUnavailable, so the run ends
+    with `a model stage could not start: <why>` (exit 1): as a ValueError the actor's death read as a
+    bug of lift3d (exit 3, two tracebacks; QA). The actor's log keeps the traceback."""
+    from operators.backends.base import BackendUnavailable
+    from operators.stages.models import build_stage
+
+    try:
+        return build_stage(name, spec)
+    except BackendUnavailable:
+        raise
+    except Exception as e:  # noqa: BLE001 — see the docstring
+        text = " ".join(str(e).split()) or type(e).__name__
+        if not isinstance(e, ValueError | TypeError):
+            text = f"{type(e).__name__}: {text}"
+        if not text.startswith(f"{name}:"):
+            text = f"{name}: backend {spec.get('backend')!r} could not start: {text}"
+        raise BackendUnavailable(text) from e
+
+
 class _ModelStage:
     """Actor wrapper: builds the stage (loads weights) once per actor, and survives images that
     kill the worker process (a segfault in a model library, the OOM killer).
@@ -212,10 +233,8 @@ class _ModelStage:
         restart_after: int = 0,
         retry_s: float | None = None,
     ):
-        from operators.stages.models import build_stage
-
         self.name = "+".join(names)
-        stages = [build_stage(n, sp) for n, sp in zip(names, specs, strict=True)]
+        stages = [_start_stage(n, sp) for n, sp in zip(names, specs, strict=True)]
         self.stage = stages[0] if len(stages) == 1 else _Chain(stages)
         self.root = open_root(output, storage_options, retry_s)
         self.max_crashes = max_crashes

@@ -69,7 +69,7 @@ from operators.backends.base import BackendUnavailable, require_module
 from operators.geometry import camera
 from operators.geometry.fusion import RELATIVE_KINDS
 from operators.geometry.gravity import g_cam_from_geocalib
-from operators.stages.base import RowError
+from operators.stages.base import RowError, choice_option, number_option, parsed_option
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -135,6 +135,27 @@ def _static(dim) -> int | None:
     return dim if isinstance(dim, int) and dim > 0 else None
 
 
+def _positive_int(v: object, name: str) -> int:
+    whole = isinstance(v, int) or (isinstance(v, float) and v.is_integer())
+    if isinstance(v, bool) or not whole or v < 1:
+        raise ValueError(f"must be a whole number >= 1 ({name}), got {v!r}")
+    return int(v)
+
+
+def _pair_of_positive_ints(v: object, name: str) -> tuple[int, int]:
+    if not isinstance(v, list | tuple) or len(v) != 2:
+        raise ValueError(f"must be [h, w], two whole numbers >= 1, got {v!r}")
+    return _positive_int(v[0], name), _positive_int(v[1], name)
+
+
+def _three_numbers(v: object, name: str, positive: bool = False) -> list[float]:
+    ok = isinstance(v, list | tuple) and len(v) == 3
+    ok = ok and all(isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x) for x in v)
+    if not ok or (positive and min(v) <= 0):
+        raise ValueError(f"must be three {'positive ' if positive else ''}numbers (R, G, B), got {v!r}")
+    return [float(x) for x in v]
+
+
 class OnnxBackend:
     """ONNX Runtime session for one exported model; see the module docstring for the contract."""
 
@@ -157,6 +178,19 @@ class OnnxBackend:
             "emit",
         }
     )
+    # Checked at config load (`lift3d validate`), before a model actor starts: each was a ValueError
+    # in __init__, which a run meets only once Ray has started its actors (QA).
+    OPTION_CHECKS = {
+        "input_size": parsed_option(lambda v: _pair_of_positive_ints(v, "input_size")),
+        "resize": choice_option("pad", "stretch"),
+        "multiple_of": parsed_option(lambda v: _positive_int(v, "multiple_of")),
+        "max_side": number_option(0, lo_open=True),
+        "mean": parsed_option(lambda v: _three_numbers(v, "mean")),
+        "std": parsed_option(lambda v: _three_numbers(v, "std", positive=True)),
+        "fov_axis": choice_option("x", "y"),
+        "valid_threshold": number_option(),
+        "depth": choice_option("metric", "relative", "ignore"),
+    }
 
     def __init__(self, spec: dict):
         ort = require_module("onnxruntime", _ORT_HINT)

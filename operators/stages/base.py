@@ -127,3 +127,44 @@ def map_rows(batch: dict, outputs: dict[str, Callable[[], object]], fn: Callable
     for c, v in cols.items():
         batch[c] = object_column(v)
     return batch
+
+
+# ----------------------------------------------------------------- option checks (config load)
+def number_option(lo: float | None = None, hi: float | None = None, lo_open: bool = False, hi_open: bool = False):
+    """A check of an option's value at config load (None: fine, else what is wrong): a real number
+    within the bounds (None: unbounded)."""
+
+    def check(v: object) -> str | None:
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v):
+            return f"must be a number, got {v!r}"
+        low_bad = lo is not None and (v <= lo if lo_open else v < lo)
+        high_bad = hi is not None and (v >= hi if hi_open else v > hi)
+        if low_bad or high_bad:
+            left = "(-inf" if lo is None else f"{'(' if lo_open else '['}{lo:g}"
+            right = "inf)" if hi is None else f"{hi:g}{')' if hi_open else ']'}"
+            return f"must be in {left}, {right}, got {v!r}"
+        return None
+
+    return check
+
+
+def choice_option(*allowed: str):
+    """A check that an option is one of `allowed`."""
+
+    def check(v: object) -> str | None:
+        return None if v in allowed else f"must be one of {', '.join(map(repr, allowed))}, got {v!r}"
+
+    return check
+
+
+def parsed_option(parse):
+    """A check that `parse(value)` accepts the option (its error is the message)."""
+
+    def check(v: object) -> str | None:
+        try:
+            parse(v)
+        except (GeometryError, RowError, TypeError, ValueError) as e:
+            return str(e)
+        return None
+
+    return check

@@ -26,11 +26,14 @@ from operators.stages.base import (
     PLACEHOLDER,
     RowError,
     add_provenance,
+    choice_option,
     errors_of,
     map_rows,
     meta_of,
     num_rows,
+    number_option,
     object_column,
+    parsed_option,
     require,
     unexpected_reason,
 )
@@ -72,45 +75,10 @@ class UndeclaredOptionError(LookupError):
     `options:` keys against the declared names, so an undeclared one would be ignored silently)."""
 
 
-def _number(lo: float | None = None, hi: float | None = None, lo_open: bool = False, hi_open: bool = False):
-    """A check that an option is a real number within the bounds (None: unbounded)."""
-
-    def check(v: object) -> str | None:
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v):
-            return f"must be a number, got {v!r}"
-        low_bad = lo is not None and (v <= lo if lo_open else v < lo)
-        high_bad = hi is not None and (v >= hi if hi_open else v > hi)
-        if low_bad or high_bad:
-            left = "(-inf" if lo is None else f"{'(' if lo_open else '['}{lo:g}"
-            right = "inf)" if hi is None else f"{hi:g}{')' if hi_open else ']'}"
-            return f"must be in {left}, {right}, got {v!r}"
-        return None
-
-    return check
-
-
-def _choice(*allowed: str):
-    def check(v: object) -> str | None:
-        return None if v in allowed else f"must be one of {', '.join(map(repr, allowed))}, got {v!r}"
-
-    return check
-
-
-def _via(parse):
-    def check(v: object) -> str | None:
-        try:
-            parse(v)
-        except (GeometryError, RowError, TypeError, ValueError) as e:
-            return str(e)
-        return None
-
-    return check
-
-
-_FOV = _number(0, camera.MAX_FOV_DEG, lo_open=True)  # wider is no pinhole: the lift refuses such a K
-_AXIS = _choice("x", "y", "diagonal", "long")
-_K = _via(camera.K_as_3x3)
-_G = _via(lambda v: vector3(v, "value"))
+_FOV = number_option(0, camera.MAX_FOV_DEG, lo_open=True)  # wider is no pinhole: the lift refuses such a K
+_AXIS = choice_option("x", "y", "diagonal", "long")
+_K = parsed_option(camera.K_as_3x3)
+_G = parsed_option(lambda v: vector3(v, "value"))
 
 
 class _Stage:
@@ -425,10 +393,10 @@ class MetricDepthStage(_Stage):
     backends = {
         "input": {},
         "fake": {
-            "delay_s": _number(0),
-            "rel_noise": _number(0, 1 / 3, hi_open=True),  # noisy_metric keeps depth > 0 below 1/3
-            "blur_px": _number(0),
-            "bias": _number(0, lo_open=True),
+            "delay_s": number_option(0),
+            "rel_noise": number_option(0, 1 / 3, hi_open=True),  # noisy_metric keeps depth > 0 below 1/3
+            "blur_px": number_option(0),
+            "bias": number_option(0, lo_open=True),
         },
     }
     primary = {"depth": "depth_metric", "valid": "valid_metric"}
@@ -466,7 +434,11 @@ class RelativeDepthStage(_Stage):
     name = "relative_depth"
     backends = {
         "input": {},
-        "fake": {"kind": _choice(*RELATIVE_KINDS), "scale": _number(0, lo_open=True), "shift": _number()},
+        "fake": {
+            "kind": choice_option(*RELATIVE_KINDS),
+            "scale": number_option(0, lo_open=True),
+            "shift": number_option(),
+        },
     }
     primary = {"depth": "depth_rel", "valid": "valid_rel", "kind": "depth_rel_kind"}
 
@@ -512,7 +484,7 @@ class GravityStage(_Stage):
     backends = {
         "input": {"value": _G},
         "floor_plane": {},
-        "fake": {"value": _G, "noise_deg": _number(0, 180)},
+        "fake": {"value": _G, "noise_deg": number_option(0, 180)},
     }
     primary = {"g_cam": "g_cam"}
     method_columns = ("gravity_method",)
@@ -618,9 +590,17 @@ STAGES = {
 
 
 def option_problems(stage: str, backend: str, options: dict) -> list[str]:
-    """One message per option value a weightless backend would refuse (or misread) when it runs,
-    by the checks its stage declares (`backends`); a model backend judges its own when it loads."""
-    checks = STAGES[stage].backends.get(backend, {}) if stage in STAGES else {}
+    """One message per option value a backend would refuse (or misread) when it runs, by the checks
+    a weightless backend's stage declares (`backends`) or a model backend's class (`OPTION_CHECKS`,
+    where it has them; what only its model can tell, it judges when it loads)."""
+    if stage not in STAGES:
+        checks = {}
+    elif backend in STAGES[stage].backends:
+        checks = STAGES[stage].backends[backend]
+    elif backend in MODEL_BACKENDS.get(stage, {}):
+        checks = getattr(backend_class(stage, backend), "OPTION_CHECKS", {})
+    else:
+        checks = {}
     out = []
     for key, value in options.items():
         problem = checks[key](value) if key in checks and value is not None else None

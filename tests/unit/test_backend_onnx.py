@@ -356,3 +356,35 @@ def test_construction_errors(models, tmp_path):
         OnnxBackend({"stage": "relative_depth", "model": models["conv"][1]})
     with pytest.raises(ValueError, match="resize"):
         OnnxBackend({"stage": "metric_depth", "model": models["conv"][1], "options": {"resize": "crop"}})
+
+
+@pytest.mark.parametrize(
+    "options, message",
+    [
+        ({"input_size": "abc"}, "options.input_size: must be [h, w], two whole numbers >= 1, got 'abc'"),
+        ({"input_size": [518, 0]}, "options.input_size: must be a whole number >= 1 (input_size), got 0"),
+        ({"resize": "crop"}, "options.resize: must be one of 'pad', 'stretch', got 'crop'"),
+        ({"mean": [0, 0]}, "options.mean: must be three numbers (R, G, B), got [0, 0]"),
+        ({"std": [1, 0, 1]}, "options.std: must be three positive numbers"),
+        ({"depth": "disparity"}, "options.depth: must be one of 'metric', 'relative', 'ignore'"),
+        ({"multiple_of": 2.5}, "options.multiple_of: must be a whole number >= 1"),
+        ({"max_side": -1}, "options.max_side: must be in (0, inf), got -1"),
+        ({"fov_axis": "z"}, "options.fov_axis: must be one of 'x', 'y'"),
+    ],
+)
+def test_option_values_are_refused_at_config_load(options, message, tmp_path):
+    """Each was a ValueError (or int('a')) in the actor's __init__, met only once Ray had started the run;
+    `lift3d validate` passed them (QA)."""
+    from pipeline.config import ConfigError, load_config
+    from pipeline.demo import demo_config
+
+    model = tmp_path / "m.onnx"
+    model.write_bytes(b"x")  # config load reads no model: the path need only exist
+    raw = demo_config(tmp_path, str(tmp_path / "out"))
+    raw["stages"]["metric_depth"] = {"backend": "onnx", "model": str(model), "options": options}
+    with pytest.raises(ConfigError) as e:
+        load_config(raw)
+    assert f"stages.metric_depth.{message}" in str(e.value)
+    ok = {"input_size": [518.0, 518], "mean": [0, 0, 0], "std": [1, 1, 1], "multiple_of": 14, "max_side": 1024.5}
+    raw["stages"]["metric_depth"]["options"] = ok
+    assert load_config(raw).stages.metric_depth.options == ok

@@ -192,6 +192,12 @@ def test_impossible_resource_requests_are_named():
     assert "need 1.5 GPUs" in load_config(raw).resource_problems(cpus=8, gpus=1)[0]
     raw["stages"]["metric_depth"]["resources"] = {"num_cpus": 2}
     assert "nothing is left" in load_config(raw).resource_problems(cpus=2, gpus=0)[0]
+    # 0.5 CPU left runs no decode/lift/write task (1 CPU each): the run hung until its stall timeout (QA)
+    raw["stages"]["metric_depth"]["resources"] = {"num_cpus": 0.5, "concurrency": 3}
+    [p] = load_config(raw).resource_problems(cpus=2, gpus=0)
+    assert "reserve 1.5 CPUs of 2: the 0.5 left cannot run a decoding, lifting or writing task" in p
+    raw["stages"]["metric_depth"]["resources"] = {"num_cpus": 0.5, "concurrency": 2}
+    assert load_config(raw).resource_problems(cpus=2, gpus=0) == []
     raw["stages"]["metric_depth"]["resources"] = {"num_gpus": 1.5}
     with pytest.raises(ConfigError, match="whole number"):
         load_config(raw)
@@ -241,7 +247,9 @@ def test_every_declared_option_of_every_backend_loads():
                 "column": "c",
                 "kind": "scale_invariant_depth" if stage == "relative_depth" else None,
             }
-            spec["options"] = {k: VALID_OPTION.get((stage, k), [0, 1, 0]) for k in names}
+            spec["options"] = {
+                k: VALID_OPTION.get((stage, k), VALID_OPTION.get((backend, k), [0, 1, 0])) for k in names
+            }
             cfg = load_config(_with(**{f"stages__{stage}": spec}))
             assert set(getattr(cfg.stages, stage).options) == names
 
@@ -260,6 +268,15 @@ VALID_OPTION = {
     ("relative_depth", "scale"): 3.0,
     ("relative_depth", "shift"): 0.0,
     ("gravity", "noise_deg"): 2.0,
+    # the onnx backend's, in every stage
+    ("onnx", "input_size"): [518, 518],
+    ("onnx", "resize"): "pad",
+    ("onnx", "multiple_of"): 14,
+    ("onnx", "max_side"): 1024,
+    ("onnx", "std"): [0.2, 0.2, 0.2],
+    ("onnx", "fov_axis"): "x",
+    ("onnx", "valid_threshold"): 0.5,
+    ("onnx", "depth"): "metric",
 }
 
 
@@ -325,6 +342,20 @@ def test_a_model_spelled_as_a_local_path_must_exist(tmp_path, monkeypatch, model
     assert load_config(_with(stages__metric_depth=stage), check_model_paths=False).stages.metric_depth.model == model
 
 
+def test_a_local_model_of_the_wrong_kind_is_refused_at_load(tmp_path, monkeypatch):
+    """hf loads a checkpoint folder, onnx one file: the model actor said "folder does not exist" of a
+    file and "file not found" of a folder, after Ray had started (QA)."""
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "conv.onnx").write_bytes(b"x")
+    (tmp_path / "ckpt").mkdir()
+    with pytest.raises(ConfigError, match=r"'./conv.onnx' is a file; backend hf loads a folder .*backend onnx\)"):
+        load_config(_with(stages__metric_depth={"backend": "hf", "model": "./conv.onnx"}))
+    with pytest.raises(ConfigError, match=r"'./ckpt' is a folder; backend onnx loads an exported .onnx file"):
+        load_config(_with(stages__metric_depth={"backend": "onnx", "model": "./ckpt"}))
+    assert load_config(_with(stages__metric_depth={"backend": "hf", "model": "./ckpt"})).stages.metric_depth
+    assert load_config(_with(stages__metric_depth={"backend": "onnx", "model": "./conv.onnx"})).stages.metric_depth
+
+
 def test_path_options_must_exist_and_hash_and_ship_absolute(tmp_path, monkeypatch):
     """`options.hub_dir` (always a folder) and a GeoCalib `options.weights` spelled as a path are local
     paths like `model`: checked at load, hashed and shipped absolute. `weights: pinhole` is a name."""
@@ -379,8 +410,9 @@ def test_hub_ids_bare_names_urls_and_existing_paths_load(tmp_path, monkeypatch):
         assert load_config(_with(stages__metric_depth=stage)).stages.metric_depth.model == stage["model"]
     (tmp_path / "model.onnx").write_bytes(b"onnx")
     (tmp_path / "ckpt").mkdir()
-    for spelled in ("model.onnx", "./model.onnx", str(tmp_path / "model.onnx"), "./ckpt", "ckpt/../model.onnx"):
+    for spelled in ("model.onnx", "./model.onnx", str(tmp_path / "model.onnx"), "ckpt/../model.onnx"):
         load_config(_with(stages__metric_depth={"backend": "onnx", "model": spelled}))
+    load_config(_with(stages__metric_depth={"backend": "hf", "model": "./ckpt"}))
     # a bare weights file name is a local path too: hashed and shipped absolute like ./model.onnx
     bare = load_config(_with(stages__metric_depth={"backend": "onnx", "model": "model.onnx"}))
     dotted = load_config(_with(stages__metric_depth={"backend": "onnx", "model": "./model.onnx"}))

@@ -1,11 +1,16 @@
 """The install commands a missing backend prints are the ones docs/install-models.md gives (QA:
 the hints left out `--no-deps`, which pulls a second OpenCV in, and named a `lift3d` package that
-is not on PyPI, so that whoever published one would be installed instead)."""
+is not on PyPI, so that whoever published one would be installed instead), and a model that will
+not load ends a run with one line saying why."""
 
 import re
 from pathlib import Path
 
+import pytest
+from PIL import Image
+
 from operators.backends import geocalib, hf, perspective_fields, sam
+from operators.backends.base import BackendUnavailable
 
 DOC = (Path(__file__).resolve().parents[2] / "docs" / "install-models.md").read_text()
 
@@ -149,3 +154,32 @@ def test_an_offline_run_whose_hub_model_is_not_cached_stops_before_ray(tmp_path,
     assert res.stderr.startswith(f"a model stage could not start: metric_depth: cannot load hf model {model!r}")
     assert "Traceback" not in res.stderr and len(res.stderr.splitlines()) == 2, res.stderr
     assert seconds < 60 and not (tmp_path / "out").exists()  # no Ray started, nothing written
+
+
+def test_a_model_file_the_backend_cannot_start_ends_the_run_as_a_model_that_will_not_load(tmp_path):
+    """A file that is no ONNX model (or a model of the wrong kind: a ValueError of the backend) killed the
+    model actor in its constructor; the run ended with two tracebacks and exit 3, "a bug" (QA). It is a
+    model that will not load: one line naming the stage and the cause, exit 1."""
+    pytest.importorskip("onnxruntime")
+    from pipeline.config import RunConfig
+    from pipeline.runner import _start_stage
+
+    fake = tmp_path / "photo.onnx"
+    fake.write_bytes(b"\xff\xd8\xff\xe0 not a protobuf" * 20)
+    spec = {"backend": "onnx", "model": str(fake), "options": {}}
+    with pytest.raises(BackendUnavailable, match=r"^metric_depth: backend 'onnx' could not start: \w+: "):
+        _start_stage("metric_depth", spec)
+
+    (tmp_path / "imgs").mkdir()
+    Image.new("RGB", (64, 48), (90, 120, 150)).save(tmp_path / "imgs" / "a.jpg")
+    cfg = RunConfig.model_validate(
+        {
+            "source": {"type": "folder", "path": str(tmp_path / "imgs")},
+            "stages": {"intrinsics": {"backend": "default_fov"}, "metric_depth": spec},
+            "output": str(tmp_path / "out"),
+        }
+    )
+    res, _ = _lift3d_run(cfg, tmp_path)
+    assert res.returncode == 1, res.stderr[-3000:]
+    assert "a model stage could not start: metric_depth: backend 'onnx' could not start: " in res.stderr
+    assert "Traceback" not in res.stderr and "internal error" not in res.stderr, res.stderr[-3000:]
