@@ -44,7 +44,7 @@ import numpy as np
 
 from operators.backends.base import BackendUnavailable, pick_device, require_module
 from operators.geometry import camera
-from operators.stages.base import RowError
+from operators.stages.base import RowError, choice_option, whole_number_option
 
 HINT = "install the hf extra: pip install -e '.[hf]' in the lift3d checkout (transformers>=4.45)"
 FAMILIES = ("depth_anything", "depth_pro", "zoedepth")
@@ -132,6 +132,8 @@ class HfDepthBackend:
     READS_HF_HUB = True  # a `model` that is a hub id loads through the Hugging Face cache
     # The `options:` names read below; config load rejects any other key.
     OPTIONS = frozenset({"device", "dtype", "input_size"})
+    # Checked at config load (lift3d validate); input_size 0 fell back to the processor's size (QA).
+    OPTION_CHECKS = {"dtype": choice_option(*DTYPES), "input_size": whole_number_option(1)}
 
     def __init__(self, spec: dict):
         self.spec = dict(spec)

@@ -69,7 +69,7 @@ from operators.backends.base import BackendUnavailable, require_module
 from operators.geometry import camera
 from operators.geometry.fusion import RELATIVE_KINDS
 from operators.geometry.gravity import g_cam_from_geocalib
-from operators.stages.base import RowError, choice_option, number_option, parsed_option
+from operators.stages.base import RowError, choice_option, number_option, parsed_option, whole_number_option
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -183,7 +183,7 @@ class OnnxBackend:
     OPTION_CHECKS = {
         "input_size": parsed_option(lambda v: _pair_of_positive_ints(v, "input_size")),
         "resize": choice_option("pad", "stretch"),
-        "multiple_of": parsed_option(lambda v: _positive_int(v, "multiple_of")),
+        "multiple_of": whole_number_option(1),
         "max_side": number_option(0, lo_open=True),
         "mean": parsed_option(lambda v: _three_numbers(v, "mean")),
         "std": parsed_option(lambda v: _three_numbers(v, "std", positive=True)),

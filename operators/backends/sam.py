@@ -42,7 +42,7 @@ import numpy as np
 
 from operators.backends.base import BackendUnavailable, pick_device, require_module
 from operators.geometry import camera
-from operators.stages.base import RowError
+from operators.stages.base import RowError, choice_option, number_option, whole_number_option
 
 DEFAULT_MODEL = "facebook/sam-vit-base"
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -75,6 +75,12 @@ class SamBackend:
     READS_HF_HUB = True  # a `model` that is a hub id loads through the Hugging Face cache
     # The `options:` names read below; config load rejects any other key.
     OPTIONS = frozenset({"revision", "device", "dtype", "max_boxes_per_call", "images_per_call", "mask_threshold"})
+    OPTION_CHECKS = {  # at config load (lift3d validate), not when the actor starts
+        "dtype": choice_option("float16", "fp16", "bfloat16", "bf16", "float32", "fp32"),
+        "max_boxes_per_call": whole_number_option(1),
+        "images_per_call": whole_number_option(1),
+        "mask_threshold": number_option(),
+    }
 
     def __init__(self, spec: dict):
         self.torch = torch = require_module("torch", _HINT)

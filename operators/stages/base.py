@@ -148,6 +148,16 @@ def number_option(lo: float | None = None, hi: float | None = None, lo_open: boo
     return check
 
 
+def whole_number_option(lo: int = 1):
+    """A check that an option is a whole number >= lo (a float such as 518.0 counts)."""
+
+    def check(v: object) -> str | None:
+        whole = isinstance(v, int) or (isinstance(v, float) and v.is_integer())
+        return None if whole and not isinstance(v, bool) and v >= lo else f"must be a whole number >= {lo}, got {v!r}"
+
+    return check
+
+
 def choice_option(*allowed: str):
     """A check that an option is one of `allowed`."""
 

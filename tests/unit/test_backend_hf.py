@@ -314,3 +314,26 @@ def test_unsupported_model_type(tmp_path):
     assert transformers.SamModel.from_pretrained(str(path)) is not None  # the SAM builder round-trips
     with pytest.raises(ValueError, match="'sam'.*supported"):
         _backend(path, "metric_depth")
+
+
+@pytest.mark.parametrize(
+    "stage, options, message",
+    [
+        ("metric_depth", {"dtype": "float8"}, "options.dtype: must be one of 'float32', 'float16', 'bfloat16'"),
+        ("metric_depth", {"input_size": "abc"}, "options.input_size: must be a whole number >= 1, got 'abc'"),
+        ("metric_depth", {"input_size": 0}, "options.input_size: must be a whole number >= 1, got 0"),
+        ("box_masks", {"max_boxes_per_call": 0}, "options.max_boxes_per_call: must be a whole number >= 1"),
+        ("box_masks", {"mask_threshold": "high"}, "options.mask_threshold: must be a number, got 'high'"),
+    ],
+)
+def test_option_values_are_refused_at_config_load(stage, options, message, tmp_path):
+    """`dtype: float8` and `input_size: abc` failed in the actor (int('abc')), after Ray started; an
+    input_size of 0 fell back to the processor's size without a word (QA). Now refused at load."""
+    from pipeline.config import ConfigError, load_config
+    from pipeline.demo import demo_config
+
+    raw = demo_config(tmp_path, str(tmp_path / "out"))
+    raw["stages"][stage] = {"backend": "hf", "model": "org/some-model", "options": options}
+    with pytest.raises(ConfigError) as e:
+        load_config(raw)
+    assert f"stages.{stage}.{message}" in str(e.value)

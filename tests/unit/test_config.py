@@ -277,6 +277,12 @@ VALID_OPTION = {
     ("onnx", "fov_axis"): "x",
     ("onnx", "valid_threshold"): 0.5,
     ("onnx", "depth"): "metric",
+    # the hf backends' (depth models and SAM)
+    ("hf", "dtype"): "float32",
+    ("hf", "input_size"): 518,
+    ("hf", "max_boxes_per_call"): 64,
+    ("hf", "images_per_call"): 4,
+    ("hf", "mask_threshold"): 0.0,
 }
 
 
@@ -575,3 +581,27 @@ def test_exponent_numbers_read_as_numbers_in_files_and_set(tmp_path):
     assert load_config(path).stages.metric_depth.options == {"blur_px": 0.25, "bias": 1.0}
     with pytest.raises(ConfigError, match=r"rel_noise: must be in \[0, 0.333333\), got 0.5"):
         load_config(_with(stages__metric_depth=fake), ["stages.metric_depth.options.rel_noise=0.5"])
+
+
+def test_the_kind_of_a_local_hf_checkpoint_is_read_from_its_config_json(tmp_path, monkeypatch):
+    """A relative Depth Anything in a folder whose name does not say so (`models/da_rel`) passed with a
+    depth method; every image then failed with 'calibration method ... does not fit' (QA)."""
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "models" / "da_rel").mkdir(parents=True)
+    (tmp_path / "models" / "da_rel" / "config.json").write_text(json.dumps({"model_type": "depth_anything"}))
+    (tmp_path / "models" / "da_metric").mkdir()
+    (tmp_path / "models" / "da_metric" / "config.json").write_text(
+        json.dumps({"model_type": "depth_anything", "depth_estimation_type": "metric"})
+    )
+
+    def cfg(model, method, **stage):
+        return _with(stages__relative_depth={"backend": "hf", "model": model, **stage}, fusion={"method": method})
+
+    with pytest.raises(ConfigError, match=r"'median_ratio' cannot calibrate affine_invariant_disparity, which the"):
+        load_config(cfg("./models/da_rel", "median_ratio"))
+    assert load_config(cfg("./models/da_rel", "disparity_scale_shift")).fusion.method == "disparity_scale_shift"
+    assert load_config(cfg("./models/da_metric", "median_ratio")).fusion.method == "median_ratio"
+    with pytest.raises(ConfigError, match=r"kind: 'scale_invariant_depth', but the local model .* predicts affine"):
+        load_config(cfg("./models/da_rel", "median_ratio", kind="scale_invariant_depth"))
+    # a root's config read where the folder is not (status, report): no check of it
+    assert load_config(cfg("./models/da_rel", "median_ratio"), check_model_paths=False)
