@@ -785,12 +785,15 @@ def validate(
     config: Path = typer.Argument(..., metavar="CONFIG", help="Run config YAML."),
     set_: list[str] = typer.Option([], "--set", metavar="KEY=VALUE", help=SET_HELP),
 ) -> None:
-    """Check a config as `lift3d run` does before it starts (the stages' columns against the source)
-    and print it resolved, with its hash; starts nothing and reads no data."""
-    from pipeline.config import check_columns
+    """Check a config as `lift3d run` does before it starts (the source's local paths, the stages'
+    columns against the source) and print it resolved, with its hash; starts nothing and reads no
+    data (a COCO JSON's contents are checked when a run or `lift3d index` reads it)."""
+    from pipeline.config import check_columns, source_path_problems
 
     try:
         cfg = load_config(config, set_)
+        if problems := source_path_problems(cfg.source):
+            raise ConfigError("invalid config:\n  " + "\n  ".join(problems))
         check_columns(cfg)  # what run refuses before anything starts (QA: validate passed it)
     except ConfigError as e:
         _fail(str(e))

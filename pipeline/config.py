@@ -217,6 +217,29 @@ def column_problems(cfg: RunConfig) -> list[str]:
     return out
 
 
+def source_path_problems(src) -> list[str]:
+    """One line per local path of the source that is not there as the kind it must be (a folder, a
+    file); URLs are the run's to read. `lift3d validate` says these without reading any data: it passed
+    a missing source that `run` refuses (QA)."""
+    want = {
+        "folder": {"path": "folder"},
+        "coco": {"annotations": "file", "images": "folder"},
+        "manifest": {"path": "file", "categories": "file"},
+        "index": {"path": "folder"},
+    }[src.type]
+    out = []
+    for key, kind in want.items():
+        value = getattr(src, key, None)
+        if not value or "://" in value:
+            continue
+        local = os.path.expanduser(value)
+        if not os.path.exists(local):
+            out.append(f"source.{key}: no such {kind} {value!r}")
+        elif (kind == "folder") != os.path.isdir(local):
+            out.append(f"source.{key}: {value!r} is a {'file' if kind == 'folder' else 'folder'}, not a {kind}")
+    return out
+
+
 def check_columns(cfg: RunConfig) -> None:
     """ConfigError listing the column_problems of cfg (`lift3d run` and `lift3d validate` refuse them)."""
     problems = column_problems(cfg)

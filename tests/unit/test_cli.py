@@ -112,9 +112,12 @@ def test_validate_names_a_typo_and_exits_2(tmp_path):
 
 
 def test_validate_prints_resolved_config_and_hash(tmp_path):
-    f = _config(tmp_path, {"backend": "input", "column": "d"}, {"type": "manifest", "path": "frames.jsonl"})
+    (tmp_path / "frames.jsonl").write_text("")
+    f = _config(
+        tmp_path, {"backend": "input", "column": "d"}, {"type": "manifest", "path": str(tmp_path / "frames.jsonl")}
+    )
     res = runner.invoke(app, ["validate", str(f), "--set", "filters.far_m=12"])
-    assert res.exit_code == 0
+    assert res.exit_code == 0, res.output
     body, last = res.output.rsplit("\n", 2)[0], res.output.strip().splitlines()[-1]
     assert json.loads(body[: body.rindex("}") + 1])["filters"]["far_m"] == 12
     assert last.startswith("config hash: ")
@@ -122,10 +125,22 @@ def test_validate_prints_resolved_config_and_hash(tmp_path):
 
 def test_validate_refuses_what_run_refuses_before_it_starts(tmp_path):
     """QA: validate passed a stage reading a row column from a source that has none; run refused it."""
-    f = _config(tmp_path, {"backend": "fake", "column": "depth"}, {"type": "index", "path": "idx"})
+    (tmp_path / "idx").mkdir()
+    f = _config(tmp_path, {"backend": "fake", "column": "depth"}, {"type": "index", "path": str(tmp_path / "idx")})
     res = runner.invoke(app, ["validate", str(f)])
     assert res.exit_code == 2 and "invalid config for this source" in res.output
     assert "stages.metric_depth" in res.output and "config hash" not in res.output
+    # ...and a source that is not there, or not what it must be (QA: validate passed it, run refused it)
+    for source, said in [
+        ({"type": "folder", "path": str(tmp_path / "nope")}, f"source.path: no such folder '{tmp_path / 'nope'}'"),
+        ({"type": "manifest", "path": str(tmp_path / "idx")}, "is a folder, not a file"),
+        (
+            {"type": "coco", "annotations": str(tmp_path / "i.json"), "images": str(tmp_path / "idx")},
+            "source.annotations: no such file",
+        ),
+    ]:
+        res = runner.invoke(app, ["validate", str(_config(tmp_path, {"backend": "input", "column": "d"}, source))])
+        assert res.exit_code == 2 and said in res.output, res.output
 
 
 def test_status_of_a_folder_that_is_no_run(tmp_path):
