@@ -34,7 +34,7 @@ def decode_image(data: bytes, max_pixels: int = DEFAULT_MAX_PIXELS) -> tuple[np.
             im = Image.open(io.BytesIO(data))
             w, h = im.size  # from the header: nothing is decoded yet
             if w * h > max_pixels:
-                raise RowError(f"image is {w}x{h} = {w * h} pixels, over the limit of {max_pixels}")
+                raise RowError(f"image is {w}x{h} = {w * h} pixels, over the limit of {max_pixels} (decode.max_pixels)")
             im.load()
             # After load: a PNG's tags may follow its pixels, and Pillow decoded the whole image a
             # second time to find them when asked first (two fifths of a 640x480 PNG's decode time).

@@ -23,7 +23,7 @@ def test_decode_limit_is_lift3ds_not_pillows(monkeypatch):
     data = _png(np.zeros((50, 60, 3), np.uint8))  # 3000 pixels
     rgb, _, _ = decode_image(data, max_pixels=3000)
     assert rgb.shape == (50, 60, 3)
-    with pytest.raises(RowError, match="50 = 3000 pixels, over the limit of 2999"):
+    with pytest.raises(RowError, match=r"50 = 3000 pixels, over the limit of 2999 \(decode.max_pixels\)"):
         decode_image(data, max_pixels=2999)
     assert Image.MAX_IMAGE_PIXELS == 1000  # put back
 
