@@ -116,6 +116,9 @@ class LiftStage:
                     "bbox_xywh": [float(v) for v in inst.bbox_xywh],
                     "mask_pixels": int(inst.area_px),
                 }
+                raw = anns[inst.ann_index] if isinstance(anns[inst.ann_index], dict) else {}
+                if raw.get("mask_source"):  # a mask the box_masks stage made from the 2D box
+                    obj["mask_source"] = str(raw["mask_source"])
                 if inst.has_mask:
                     b = boxes.get(inst.ann_index, {"n_points": 0, "reason": "no points survived filtering"})
                     obj.update(
@@ -127,6 +130,9 @@ class LiftStage:
                     obj.update(fb or {"aabb": None, "yaw_box": None, "height_m": None})
                     obj.pop("corners_world", None)
                     obj["n_points"] = 0
+                    if raw.get("mask_empty"):  # QA: such a box read as a plain boxes-only one
+                        empty = f"the box_masks stage ({raw['mask_empty']}) returned an empty mask"
+                        why = f"{empty}; {why}" if why else empty
                     obj["reason"] = why
                     obj["box_method"] = "frustum"
                 objects.append(obj)

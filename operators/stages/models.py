@@ -562,8 +562,9 @@ class BoxMasksStage(_Stage):
                     continue
                 anns, idx = anns_of[i]
                 for k, mask in zip(idx, m, strict=True):
-                    if not mask.any():
-                        continue  # an empty mask stays boxes-only (the frustum rule still boxes it)
+                    if not mask.any():  # stays boxes-only (the frustum rule still boxes it), saying why
+                        anns[k]["mask_empty"] = source
+                        continue
                     rle = mask_utils.encode(np.asfortranarray(mask.astype(np.uint8)))
                     anns[k]["segmentation"] = {"size": list(rle["size"]), "counts": rle["counts"].decode("ascii")}
                     anns[k]["mask_source"] = source

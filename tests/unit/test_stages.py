@@ -562,6 +562,44 @@ def test_box_masks_stage_fills_boxes_only_annotations_then_lift_uses_them(tmp_pa
         assert err == "" and scene["objects"][0]["box_method"] == "mask_points"
 
 
+@pytest.mark.parametrize("threshold, method", [(1e9, "frustum"), (-1e9, "mask_points")])
+def test_an_empty_segmenter_mask_is_named_on_its_frustum_box(threshold, method, tmp_path):
+    """A threshold above every logit: the mask is empty and the frustum rule boxes the object; its entry
+    said nothing of the segmenter (reason None, QA). Now the reason says so; a mask it made is named by
+    `mask_source` in objects.json."""
+    from operators.geometry.synthetic import SceneObject, make_scene
+    from tests.tiny_models import build_sam
+
+    path = build_sam(tmp_path / "sam")
+    s = make_scene(
+        seed=1,
+        width=160,
+        height=120,
+        objects=(SceneObject("chair", "box", (0.0, 3.0), 0.2, (0.6, 0.6, 0.9), (150, 90, 40)),),
+        pitch_deg=15,
+        roll_deg=0,
+    )
+    st = build_stage("box_masks", {"backend": "hf", "model": str(path), "options": {"mask_threshold": threshold}})
+    out = st(_batch(image=[s.rgb], annotations=[json.dumps(s.coco_annotations(boxes_only=True))]))
+    lift_in = _batch(
+        image=[s.rgb],
+        K=[s.K],
+        depth_metric=[s.depth_m],
+        valid_metric=[s.valid],
+        g_cam=[s.g_cam],
+        gravity_method=["input"],
+        annotations=[out["annotations"][0]],
+    )
+    [(_, scene, err)] = list(LiftStage(categories=s.categories).scenes(lift_in))
+    [obj] = scene["objects"]
+    assert err == "" and obj["box_method"] == method
+    if method == "frustum":
+        assert obj["reason"].startswith(f"the box_masks stage (hf:{path}) returned an empty mask")
+        assert "mask_source" not in obj and obj["aabb"] is not None
+    else:
+        assert obj["mask_source"] == f"hf:{path}"
+
+
 def test_box_masks_prompts_only_boxes_the_lift_reads(tmp_path):
     """A box the lift would skip (three numbers, NaN, negative or zero size, off the image, text)
     is not prompted: it crashed the job ([x, y, w] unpacked outside any guard), failed the whole
