@@ -258,6 +258,12 @@ def _unknown_options(name: str, stage: StageConfig) -> list[str]:
             close = _closest(key, declared)
             hint = f" (did you mean {close!r}?)" if close else ""
             out.append(f"stages.{name}.options: unknown option {key!r} for backend {stage.backend}{hint}; {takes}")
+    if "value" in stage.options and "value" in declared and stage.column is not None:
+        # value won, and the column's per-row values were never read (QA)
+        out.append(
+            f"stages.{name}: options.value (one value for every image) and column {stage.column!r} (a value per "
+            "row) exclude each other; keep one"
+        )
     # and the values of those it reads (`fov_deg: abc` failed in the workers, `fov_deg: 0` on every image)
     return out + option_problems(name, stage.backend, stage.options)
 

@@ -244,7 +244,7 @@ def test_every_declared_option_of_every_backend_loads():
             names = backend_options(stage, backend)
             spec = {
                 "backend": backend,
-                "column": "c",
+                "column": None if "value" in names else "c",  # a fixed value excludes a column
                 "kind": "scale_invariant_depth" if stage == "relative_depth" else None,
             }
             spec["options"] = {
@@ -605,3 +605,13 @@ def test_the_kind_of_a_local_hf_checkpoint_is_read_from_its_config_json(tmp_path
         load_config(cfg("./models/da_rel", "median_ratio", kind="scale_invariant_depth"))
     # a root's config read where the folder is not (status, report): no check of it
     assert load_config(cfg("./models/da_rel", "median_ratio"), check_model_paths=False)
+
+
+def test_a_fixed_value_and_a_column_exclude_each_other():
+    """`gravity: {backend: input, column: g_cam, options: {value: [0, 1, 0]}}` lifted every row with the
+    fixed value, its g_cam column unread (QA)."""
+    stage = {"backend": "input", "column": "g_cam", "options": {"value": [0, 1, 0]}}
+    with pytest.raises(ConfigError, match=r"stages.gravity: options.value .* and column 'g_cam' .* exclude each"):
+        load_config(_with(stages__gravity=stage))
+    assert load_config(_with(stages__gravity={"backend": "input", "options": {"value": [0, 1, 0]}}))
+    assert load_config(_with(stages__gravity={"backend": "input", "column": "g_cam"}))
