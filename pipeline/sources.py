@@ -26,7 +26,7 @@ import pyarrow as pa
 from fsspec.implementations.local import LocalFileSystem
 
 from pipeline.config import CocoSource, DecodeConfig, FolderSource, IndexSource, ManifestSource, Source
-from pipeline.storage import call_with_retries, store_error_cause, transient_store_error
+from pipeline.storage import call_with_retries, host_not_found, store_error_cause, transient_store_error
 
 COCO_SIZE = "coco_wh"
 """Row meta key: [width, height] of the COCO `images` entry, the size its annotations were made
@@ -781,6 +781,8 @@ def fetch_batch(
 def _fetch_error(e: Exception, uri: str) -> str:
     """The row error of a file that could not be read for its own reasons (any exception: a
     filesystem's odd failure on one file must not end the batch)."""
+    if host_not_found(e):  # a dead link of a per-image URL list (the URL makes all of them one kind)
+        return f"fetch: host not found: {uri}"
     if isinstance(e, FileNotFoundError):  # the URL as the row names it: the filesystem's name drops the scheme
         return f"fetch: missing file {uri}"
     if isinstance(e, PermissionError | IsADirectoryError):

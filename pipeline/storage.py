@@ -34,6 +34,7 @@ import errno
 import functools
 import inspect
 import os
+import socket
 import sys
 import tempfile
 import time
@@ -121,11 +122,28 @@ def store_error_cause(e: BaseException) -> BaseException:
     return e
 
 
+_NO_SUCH_HOST = {getattr(socket, n) for n in ("EAI_NONAME", "EAI_NODATA") if hasattr(socket, n)}
+
+
+def host_not_found(e: BaseException) -> bool:
+    """Whether an HTTP(S) request (aiohttp, fsspec's HTTP filesystem) failed because its host name does
+    not exist (DNS: no such name), as dead links in a list of per-image URLs do: the image's own fault,
+    like a 404. A resolver that is down (EAI_AGAIN) is not this: that stays a transient store error."""
+    chain, x = [], e
+    while x is not None and len(chain) < 8:
+        chain.append(x)
+        x = x.__cause__ or x.__context__
+    http = any((type(x).__module__ or "").startswith("aiohttp") for x in chain)
+    return http and any(isinstance(x, socket.gaierror) and x.errno in _NO_SUCH_HOST for x in chain)
+
+
 def transient_store_error(e: BaseException) -> bool:
     """Whether an exception of an object-store call says the store was unreachable or busy (worth
     retrying), not that the request was wrong: a missing file, a refused credential, a bucket that does
     not exist, a conditional write that lost are never transient. An HTTP(S) source's outage comes
     as a FileNotFoundError caused by a refused connection or a 5xx: transient (a 404's is not)."""
+    if host_not_found(e):
+        return False
     cause = store_error_cause(e)
     if cause is not e:
         return transient_store_error(cause)

@@ -232,6 +232,38 @@ def test_an_http_source_that_answers_503_or_refuses_is_waited_for_not_missing():
     assert is_unexpected(err)
 
 
+def test_a_per_image_url_whose_host_does_not_exist_fails_its_image_at_once():
+    """A list of per-image URLs has dead links on hosts that no longer exist: each was retried for
+    ray.storage_retry_s (300 s by default) and counted in the error streak as a store outage, its host
+    a failure kind of its own (QA). No such host (NXDOMAIN) is the image's own fault, like a 404."""
+    import socket
+
+    import numpy as np
+
+    from operators.stages.base import is_unexpected
+    from pipeline.runner import reason_kind
+    from pipeline.sources import fetch_batch
+
+    try:
+        socket.getaddrinfo("lift3d-dead-1.invalid", 443)
+    except socket.gaierror as e:
+        if e.errno != socket.EAI_NONAME:  # no resolver here (EAI_AGAIN): a transient outage, rightly
+            pytest.skip(f"this machine's resolver does not answer NXDOMAIN ({e})")
+    urls = [f"https://lift3d-dead-{k}.invalid/x.jpg" for k in (1, 2)]
+    batch = {
+        "image_id": np.array(["d/1", "d/2"], dtype=object),
+        "uri": np.array(urls, dtype=object),
+        "meta": np.array(["", ""], dtype=object),
+        "error": np.array(["", ""], dtype=object),
+    }
+    t0 = time.monotonic()
+    out = fetch_batch(batch, {"skip_instance_cache": True}, retry_s=30)
+    assert time.monotonic() - t0 < 10  # not retried
+    assert list(out["error"]) == [f"fetch: host not found: {u}" for u in urls]
+    assert not any(is_unexpected(e) for e in out["error"])
+    assert reason_kind(out["error"][0]) == reason_kind(out["error"][1])  # one kind, not one per host
+
+
 @pytest.mark.slow
 def test_a_run_goes_on_through_an_outage_of_its_output_store(proxy, s3_endpoint, tmp_path):
     """The output store refuses connections for 8 s after the first commit: the run waits for it
