@@ -121,7 +121,8 @@ class RunSummary:
             earlier += f", {self.done_elsewhere} of them committed meanwhile by another run on this root"
         return (
             f"lifted {self.ok} scene(s), {self.failed} failed, {self.skipped_done} already done{earlier} "
-            f"(of {self.total} in the source) in {self.wall_s:.1f}s ({rate:.1f} images/s) → {self.output}"
+            f"(of {self.total} in the source) in {self.wall_s:.1f}s ({rate:.{1 if rate >= 1 else 2}f} images/s) → "
+            f"{self.output}"
         )
 
 
