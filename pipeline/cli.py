@@ -255,6 +255,11 @@ def _quiet_ray_data() -> None:
     # it does a store that stayed away and a full output root (Ray's line promised a stack trace
     # that never followed: QA).
     logging.getLogger("ray.data.exceptions").addFilter(_not_worded_by_run)
+    # ...and the model actor's death was announced once more ("actors died during initialization ...;
+    # failing execution") above the line that says why.
+    logging.getLogger("ray.data._internal.execution.operators.actor_pool_map_operator").addFilter(
+        lambda record: "died during initialization" not in record.getMessage()
+    )
 
 
 def _not_the_abort(record: logging.LogRecord) -> bool:

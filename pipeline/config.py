@@ -723,37 +723,51 @@ def load_config(
         if check_model_paths and (st := getattr(cfg.stages, name)) is not None
         for line in missing_local_paths(name, st)
     ]
-    if check_model_paths and (rel := cfg.stages.relative_depth) is not None and (kind := local_hf_kind(rel)):
-        if rel.kind and rel.kind != kind:
-            missing.append(
-                f"stages.relative_depth.kind: {rel.kind!r}, but the local model {rel.model!r} predicts {kind} "
-                "(its config.json)"
-            )
-        elif cfg.fusion.method not in METHODS_FOR_KIND[kind]:
-            missing.append(
-                f"fusion.method {cfg.fusion.method!r} cannot calibrate {kind}, which the local model "
-                f"{rel.model!r} predicts (its config.json); set fusion.method to {DEFAULT_METHOD_FOR_KIND[kind]!r}"
-            )
+    if check_model_paths and not missing:
+        missing += local_checkpoint_problems(cfg)
     if missing:
         raise ConfigError("invalid config:\n  " + "\n  ".join(missing))
     return cfg
 
 
-def local_hf_kind(stage: StageConfig) -> str | None:
-    """The relative depth kind of a local hf checkpoint folder, from its config.json as the hf backend
-    reads it (a Depth Anything that is not metric predicts disparity), when relative_kind cannot tell it
-    from the name: a folder `models/da_rel` passed with a depth method, and every image then failed (QA)."""
-    if stage.backend != "hf" or not stage.model or not spelled_as_path(stage.model):
+def local_checkpoint_problems(cfg: RunConfig) -> list[str]:
+    """What a local hf checkpoint folder's config.json says about the stage it serves, by the hf
+    backend's own rules (checkpoint_problem: a SAM folder as metric_depth, relative Depth Anything as
+    metric depth), and the fusion method against the relative kind it predicts, which relative_kind
+    could not tell from a folder's name (`models/da_rel` passed with a depth method, and every image
+    then failed; QA). Read where the run starts, as the model paths are."""
+    from operators.backends.hf import checkpoint_problem
+
+    out = []
+    for name in ("intrinsics", "relative_depth", "metric_depth"):
+        st = getattr(cfg.stages, name)
+        conf = _local_hf_config(st) if st is not None and st.backend == "hf" else None
+        if conf is None:
+            continue
+        problem = checkpoint_problem(name, st.model, conf, st.kind)
+        if problem:
+            out.append(f"stages.{name}.model: {problem.removeprefix(f'{name}: ')}")
+        elif name == "relative_depth":
+            metric = conf["model_type"] != "depth_anything" or conf.get("depth_estimation_type") == "metric"
+            kind = "scale_invariant_depth" if metric else "affine_invariant_disparity"
+            if cfg.fusion.method not in METHODS_FOR_KIND[kind]:
+                out.append(
+                    f"fusion.method {cfg.fusion.method!r} cannot calibrate {kind}, which the local model "
+                    f"{st.model!r} predicts (its config.json); set fusion.method to {DEFAULT_METHOD_FOR_KIND[kind]!r}"
+                )
+    return out
+
+
+def _local_hf_config(stage: StageConfig) -> dict | None:
+    """The config.json of a stage's local checkpoint folder, when it has a readable one with a model_type."""
+    if not stage.model or not spelled_as_path(stage.model) or "://" in stage.model:
         return None
     try:
         with open(os.path.join(os.path.expanduser(stage.model), "config.json"), encoding="utf-8") as f:
             conf = json.load(f)
     except (OSError, ValueError):
         return None  # the backend says what is wrong with the folder when it loads
-    if not isinstance(conf, dict) or not conf.get("model_type"):
-        return None
-    metric = conf["model_type"] != "depth_anything" or conf.get("depth_estimation_type") == "metric"
-    return "scale_invariant_depth" if metric else "affine_invariant_disparity"
+    return conf if isinstance(conf, dict) and conf.get("model_type") else None
 
 
 _NOT_HASHED_STAGE_FIELDS = {"batch_size", "resources", "runtime_env", "max_batch_pixels", "actor_group"}

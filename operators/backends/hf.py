@@ -114,6 +114,41 @@ def keep_aspect_size(h: int, w: int, target_hw: tuple[int, int], multiple: float
     return _constrain_to_multiple(sh * h, multiple), _constrain_to_multiple(sw * w, multiple)
 
 
+def _is_metric(conf: dict) -> bool:
+    """Whether a checkpoint's config (config.json) predicts metres: all but relative Depth Anything."""
+    return conf.get("model_type") != "depth_anything" or conf.get("depth_estimation_type") == "metric"
+
+
+def checkpoint_problem(stage: str, model_id: str, conf: dict, kind: str | None = None) -> str | None:
+    """Why a checkpoint whose config (config.json, as a dict) cannot serve `stage`, or None: an
+    unsupported family, a camera stage without Depth Pro's FoV head, relative Depth Anything as
+    metric depth, a relative kind the config names that the model does not predict. The backend
+    refuses these when it loads; config load (`lift3d validate`) reads a local folder's config.json
+    with the same rules, before Ray starts (QA: validate passed a SAM folder as metric_depth)."""
+    family = conf.get("model_type")
+    if family not in FAMILIES:
+        return f"{stage}: hf model {model_id!r} is a {family!r}; supported: {FAMILIES}"
+    metric = _is_metric(conf)
+    if stage == "intrinsics":
+        if family != "depth_pro":
+            return (
+                f"intrinsics: hf model {model_id!r} ({family}) predicts no camera; use a Depth Pro checkpoint "
+                "(e.g. apple/DepthPro-hf)"
+            )
+        if not conf.get("use_fov_model", False):
+            return f"intrinsics: Depth Pro checkpoint {model_id!r} has no FoV head (use_fov_model)"
+    elif stage == "metric_depth" and not metric:
+        return (
+            f"metric_depth: hf model {model_id!r} is a relative Depth Anything checkpoint (affine-invariant "
+            "disparity); serve relative_depth with it, or use a -Metric- one"
+        )
+    elif stage == "relative_depth" and kind:
+        predicts = "scale_invariant_depth" if metric else "affine_invariant_disparity"
+        if kind != predicts:
+            return f"relative_depth: kind {kind!r} configured, but {model_id!r} predicts {predicts!r}"
+    return None
+
+
 class HfDepthBackend:
     """One transformers depth checkpoint behind the backend interface (operators/backends/base.py).
 
@@ -159,10 +194,10 @@ class HfDepthBackend:
                 "(`hf download <id>`) or point `model` at a saved checkpoint folder"
             ) from None
         self.family = self.config.model_type
-        if self.family not in FAMILIES:
-            raise ValueError(f"{self.stage}: hf model {self.model_id!r} is a {self.family!r}; supported: {FAMILIES}")
-        self.metric = self.family != "depth_anything" or getattr(self.config, "depth_estimation_type", None) == "metric"
-        self._check_stage()
+        problem = checkpoint_problem(self.stage, self.model_id, self.config.to_dict(), self.spec.get("kind"))
+        if problem:
+            raise ValueError(problem)
+        self.metric = _is_metric(self.config.to_dict())
 
         self.device = pick_device(self.options.get("device"))
         self.dtype = self._pick_dtype()
@@ -174,26 +209,6 @@ class HfDepthBackend:
         self.model = model.to(self.device).eval()
 
     # --- construction helpers ----------------------------------------------------------------
-
-    def _check_stage(self) -> None:
-        kind = self.spec.get("kind")
-        if self.stage == "intrinsics":
-            if self.family != "depth_pro":
-                raise ValueError(
-                    f"intrinsics: hf model {self.model_id!r} ({self.family}) predicts no camera; "
-                    "use a Depth Pro checkpoint (e.g. apple/DepthPro-hf)"
-                )
-            if not getattr(self.config, "use_fov_model", False):
-                raise ValueError(f"intrinsics: Depth Pro checkpoint {self.model_id!r} has no FoV head (use_fov_model)")
-        elif self.stage == "metric_depth" and not self.metric:
-            raise ValueError(
-                f"metric_depth: hf model {self.model_id!r} is a relative Depth Anything checkpoint "
-                "(affine-invariant disparity); serve relative_depth with it, or use a -Metric- one"
-            )
-        elif self.stage == "relative_depth" and kind and kind != self.rel_kind:
-            raise ValueError(
-                f"relative_depth: kind {kind!r} configured, but {self.model_id!r} predicts {self.rel_kind!r}"
-            )
 
     @property
     def rel_kind(self) -> str:

@@ -601,8 +601,21 @@ def test_the_kind_of_a_local_hf_checkpoint_is_read_from_its_config_json(tmp_path
         load_config(cfg("./models/da_rel", "median_ratio"))
     assert load_config(cfg("./models/da_rel", "disparity_scale_shift")).fusion.method == "disparity_scale_shift"
     assert load_config(cfg("./models/da_metric", "median_ratio")).fusion.method == "median_ratio"
-    with pytest.raises(ConfigError, match=r"kind: 'scale_invariant_depth', but the local model .* predicts affine"):
+    with pytest.raises(ConfigError, match=r"kind 'scale_invariant_depth' configured, but './models/da_rel' predicts"):
         load_config(cfg("./models/da_rel", "median_ratio", kind="scale_invariant_depth"))
+    # ...and by the hf backend's own rules, what each stage can be served by (QA: a SAM folder as
+    # metric_depth passed validate, then failed in the actor)
+    (tmp_path / "models" / "sam").mkdir()
+    (tmp_path / "models" / "sam" / "config.json").write_text(json.dumps({"model_type": "sam"}))
+    with pytest.raises(ConfigError, match=r"stages.metric_depth.model: hf model './models/sam' is a 'sam'; supported"):
+        load_config(_with(stages__metric_depth={"backend": "hf", "model": "./models/sam"}))
+    with pytest.raises(
+        ConfigError, match=r"metric_depth.model: hf model './models/da_rel' is a relative Depth Anything"
+    ):
+        load_config(_with(stages__metric_depth={"backend": "hf", "model": "./models/da_rel"}))
+    with pytest.raises(ConfigError, match=r"stages.intrinsics.model: .*predicts no camera"):
+        load_config(_with(stages__intrinsics={"backend": "hf", "model": "./models/da_metric"}))
+    assert load_config(_with(stages__metric_depth={"backend": "hf", "model": "./models/da_metric"}))
     # a root's config read where the folder is not (status, report): no check of it
     assert load_config(cfg("./models/da_rel", "median_ratio"), check_model_paths=False)
 
