@@ -123,9 +123,8 @@ class _Commands(typer.core.TyperGroup):
     """Every command ends a file or object-store failure with one line and exit 1 (an OSError: a
     root or source that cannot be read or written, permissions, a full disk; storage_error), any
     other exception (a bug) with its traceback and exit 3, so that a scheduler can tell a crash from
-    work that failed, a
-    Ctrl-C it does not handle itself with one line and exit 130 (typer exits silently), and output
-    into a pipe whose reader has gone (`| head`) quietly."""
+    work that failed, a Ctrl-C it does not handle itself with one line and exit 130 (typer exits
+    silently), and output into a pipe whose reader has gone (`| head`) quietly."""
 
     def invoke(self, ctx):
         try:
