@@ -1044,9 +1044,10 @@ def _write_shards(root, images: _ImageTable, router: _AnnRouter, dataset: str, m
                 r = int(row_no[i])
                 if r in ids.dup_rows:
                     image_id[i] = f"{dataset}/{texts[i]}#dup{ids.dup_rows[r]}"
-                    error[i] = f"source: image id {reprs[i]} appears more than once in the COCO JSON"
-                else:  # the same rule, in the same order, as coco_rows
+                if r in ids.mixed_rows:  # the same rules, in the same order, as coco_rows
                     error[i] = mixed_files_error(reprs[i])
+                else:
+                    error[i] = f"source: image id {reprs[i]} appears more than once in the COCO JSON"
                 uri[i] = ""
             image_id, uri, error = (pa.array(c, pa.string()) for c in (image_id, uri, error))
         for s in range(0, rows.num_rows, _ROW_GROUP):

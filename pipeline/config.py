@@ -57,7 +57,8 @@ class FolderSource(_StrictSource):
     path: str = Field(description="Folder or URL (s3://, gs://, memory://) searched recursively for images.")
     extensions: list[str] = Field(
         default=[".jpg", ".jpeg", ".png", ".bmp", ".webp", ".tif", ".tiff", ".ppm"],
-        description="File extensions (case-insensitive) that count as images.",
+        description="File extensions (case-insensitive) that count as images (add .gif for GIFs: an animated "
+        "image is lifted from its first frame).",
     )
     dataset: str | None = Field(default=None, description="Dataset name prefixed to image ids (default: folder name).")
 

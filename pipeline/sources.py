@@ -322,7 +322,11 @@ def coco_rows(src: CocoSource, storage_options: dict | None = None) -> SourceRow
             meta[COCO_SIZE] = [img["width"], img["height"]]  # what the annotations were made on (decode checks it)
         if n in dup_number:
             row["image_id"] = f"{dataset}/{texts[n]}#dup{dup_number[n]}"
-            row["error"] = f"source: image id {iid!r} appears more than once in the COCO JSON"
+            row["error"] = (
+                mixed_files_error(repr(iid))
+                if n in mixed
+                else f"source: image id {iid!r} appears more than once in the COCO JSON"
+            )
         elif n in mixed:
             row["error"] = mixed_files_error(repr(iid))
         elif not name:

@@ -149,7 +149,7 @@ def test_hostile_names_duplicates_orphans(shard_images, order, bucket_rows, tmp_
     # 1, its repeat and 1.0 (equal to 1) name three files: whose annotations 100 and 106 are is unknown
     mixed = "appears more than once in the COCO JSON with different file_names"
     assert mixed in rows["ds/1"]["error"] and rows["ds/1"]["uri"] == "" and mixed in rows["ds/1.0"]["error"]
-    assert rows["ds/1#dup4"]["error"] == "source: image id 1 appears more than once in the COCO JSON"
+    assert rows["ds/1#dup4"]["error"].startswith("source: image id 1 ") and mixed in rows["ds/1#dup4"]["error"]
     assert rows["ds/1#dup4"]["uri"] == ""
     assert [a["id"] for a in rows["ds/7"]["annotations"]] == [102]  # "7" is not 7 ...
     assert [a["id"] for a in rows["ds/7#dup6"]["annotations"]] == [101]  # ... but its image_id text is

@@ -288,7 +288,7 @@ def test_a_coco_id_repeated_with_another_file_lifts_neither_image(tmp_path):
     got = {r["image_id"]: (r["error"], r["uri"]) for r in rows}
     mixed = "appears more than once in the COCO JSON with different file_names: which image its annotations"
     assert mixed in got["ds/26"][0] and got["ds/26"][1] == ""
-    assert got["ds/26#dup2"][0] == "source: image id 26 appears more than once in the COCO JSON"
+    assert mixed in got["ds/26#dup2"][0]  # both entries say why (QA: the repeat's reason read differently)
     assert got["ds/5"] == ("", "/r/five.jpg") and "more than once" in got["ds/5#dup3"][0]
     assert mixed in got["ds/9"][0] and mixed in got["ds/9.0"][0]
     assert got["ds/9"][0].startswith("source: image id 9 ") and got["ds/9.0"][0].startswith("source: image id 9.0 ")
