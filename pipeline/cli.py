@@ -374,8 +374,9 @@ def run(
         )
     except runner.ErrorStreak as e:
         s = e.summary
+        why = str(e).replace(f"lift3d status {cfg.output} ", f"{_status_command(config, set_, cfg)} ")
         _stop_ray_and_exit(
-            f"{e}\nThis run lifted {s.ok} and recorded {s.failed} as failed in {s.wall_s:.0f} s.", 1, red=True
+            f"{why}\nThis run lifted {s.ok} and recorded {s.failed} as failed in {s.wall_s:.0f} s.", 1, red=True
         )
     except KeyboardInterrupt:  # before the run started (loading, planning): nothing was lifted
         _interrupted_before_the_run()
