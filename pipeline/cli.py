@@ -259,6 +259,28 @@ def _quiet_ray_data() -> None:
     logging.getLogger("ray.data._internal.execution.operators.actor_pool_map_operator").addFilter(
         lambda record: "died during initialization" not in record.getMessage()
     )
+    # ...and the GCS pushed the dead actor's traceback to the driver once more, as a "(raylet) Task
+    # ... get_location failed. There are infinite retries remaining" message (~150 lines, QA), which
+    # Ray prints whatever log_to_driver says. Only messages naming a BackendUnavailable are dropped.
+    _drop_raylet_messages_naming("BackendUnavailable")
+
+
+def _drop_raylet_messages_naming(word: str) -> None:
+    """Ray's driver prints the error messages the GCS pushes to it (ray._private.worker.listen_error_messages
+    → print_to_stdstream); drop those that name `word`. Left as it is on a Ray without that function."""
+    import ray._private.worker as ray_worker
+
+    show = getattr(ray_worker, "print_to_stdstream", None)
+    if show is None or getattr(show, "lift3d_filtered", False):
+        return
+
+    def filtered(data, ignore_prefix: bool):
+        if data.get("pid") == "raylet" and any(word in str(line) for line in data.get("lines", ())):
+            return None
+        return show(data, ignore_prefix)
+
+    filtered.lift3d_filtered = True
+    ray_worker.print_to_stdstream = filtered
 
 
 def _not_the_abort(record: logging.LogRecord) -> bool:
