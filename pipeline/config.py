@@ -733,19 +733,22 @@ def load_config(
 
 def local_checkpoint_problems(cfg: RunConfig) -> list[str]:
     """What a local hf checkpoint folder's config.json says about the stage it serves, by the hf
-    backend's own rules (checkpoint_problem: a SAM folder as metric_depth, relative Depth Anything as
-    metric depth), and the fusion method against the relative kind it predicts, which relative_kind
-    could not tell from a folder's name (`models/da_rel` passed with a depth method, and every image
-    then failed; QA). Read where the run starts, as the model paths are."""
-    from operators.backends.hf import checkpoint_problem
+    backends' own rules (checkpoint_problem: a SAM folder as metric_depth, relative Depth Anything as
+    metric depth, a depth model as box_masks), and the fusion method against the relative kind it
+    predicts, which relative_kind could not tell from a folder's name (`models/da_rel` passed with a
+    depth method, and every image then failed; QA). Read where the run starts, as the model paths are."""
+    from operators.backends import hf, sam
 
     out = []
-    for name in ("intrinsics", "relative_depth", "metric_depth"):
+    for name in ("intrinsics", "relative_depth", "metric_depth", "box_masks"):
         st = getattr(cfg.stages, name)
         conf = _local_hf_config(st) if st is not None and st.backend == "hf" else None
         if conf is None:
             continue
-        problem = checkpoint_problem(name, st.model, conf, st.kind)
+        if name == "box_masks":
+            problem = sam.checkpoint_problem(st.model, conf)
+        else:
+            problem = hf.checkpoint_problem(name, st.model, conf, st.kind)
         if problem:
             out.append(f"stages.{name}.model: {problem.removeprefix(f'{name}: ')}")
         elif name == "relative_depth":

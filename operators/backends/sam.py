@@ -52,6 +52,18 @@ _HINT = "install the hf extra: pip install -e '.[hf]' in the lift3d checkout (tr
 _UPSAMPLE_BUDGET = 2**28
 
 
+FAMILIES = ("sam", "sam2")
+
+
+def checkpoint_problem(model_id: str, conf: dict) -> str | None:
+    """Why a checkpoint whose config (config.json, as a dict) is no box-promptable segmenter this
+    backend runs, or None; config load reads a local folder's config.json with it (`lift3d validate`)."""
+    family = conf.get("model_type")
+    if family in FAMILIES:
+        return None
+    return f"sam backend: {model_id!r} is a {family!r} model, not sam or sam2"
+
+
 def _dtype(torch, name: str | None, device: str):
     if not device.startswith("cuda"):
         return torch.float32
@@ -104,7 +116,7 @@ class SamBackend:
             cls = transformers.Sam2Model
             self.size = int(config.prompt_encoder_config.image_size)
         else:
-            raise ValueError(f"sam backend: {self.model_id!r} is a {self.family!r} model, not sam or sam2")
+            raise ValueError(checkpoint_problem(self.model_id, config.to_dict()))
         self.device = pick_device(opts.get("device"))
         self.dtype = _dtype(torch, opts.get("dtype"), self.device)
         self.model = cls.from_pretrained(self.model_id, dtype=self.dtype, **kw).to(self.device).eval()

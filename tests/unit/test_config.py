@@ -616,6 +616,9 @@ def test_the_kind_of_a_local_hf_checkpoint_is_read_from_its_config_json(tmp_path
     with pytest.raises(ConfigError, match=r"stages.intrinsics.model: .*predicts no camera"):
         load_config(_with(stages__intrinsics={"backend": "hf", "model": "./models/da_metric"}))
     assert load_config(_with(stages__metric_depth={"backend": "hf", "model": "./models/da_metric"}))
+    with pytest.raises(ConfigError, match=r"stages.box_masks.model: sam backend: './models/da_metric' is a 'depth_"):
+        load_config(_with(stages__box_masks={"backend": "hf", "model": "./models/da_metric"}))
+    assert load_config(_with(stages__box_masks={"backend": "hf", "model": "./models/sam"}))
     # a root's config read where the folder is not (status, report): no check of it
     assert load_config(cfg("./models/da_rel", "median_ratio"), check_model_paths=False)
 
