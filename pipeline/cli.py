@@ -16,7 +16,7 @@ from pathlib import Path
 import typer
 
 from pipeline import interrupts
-from pipeline.config import ConfigError, config_hash, load_config
+from pipeline.config import DASHBOARD_ADDRESS_HINT, ConfigError, config_hash, load_config
 from pipeline.storage import STORE_MODULES, json_report_path
 from pipeline.submit import SUBMITTED_ENV
 
@@ -360,11 +360,7 @@ def run(
 ) -> None:
     """Lift every image of the config's source; resumes an existing output root."""
     if address and address.lower().startswith(("http://", "https://")):
-        # Ray's own refusal spoke of a RAY_ADDRESS nobody had set (QA)
-        _fail(
-            f"--address {address}: `lift3d run` joins a cluster by its GCS address (HEAD:6379, or ray://HEAD:10001); "
-            "an http:// address is the dashboard's, which `lift3d submit CONFIG --address` takes"
-        )
+        _fail(f"--address {address}: {DASHBOARD_ADDRESS_HINT}")  # Ray's refusal spoke of RAY_ADDRESS (QA)
     try:
         from pipeline import runner
 
@@ -372,6 +368,9 @@ def run(
             cfg = load_config(config, set_)
         except ConfigError as e:
             _fail(str(e))
+        env = "" if address or cfg.ray.address else os.environ.get("RAY_ADDRESS", "")
+        if env.lower().startswith(("http://", "https://")):  # set for `ray job submit`, say
+            _fail(f"RAY_ADDRESS {env}: {DASHBOARD_ADDRESS_HINT}")
         _quiet_ray_data()  # imports ray.data: a second or more
     except KeyboardInterrupt:
         _interrupted_before_the_run()
@@ -824,6 +823,16 @@ def validate(
         check_columns(cfg)  # what run refuses before anything starts (QA: validate passed it)
     except ConfigError as e:
         _fail(str(e))
+    from pipeline.runner import local_cpus, local_resource_problems
+
+    if not (cfg.ray.address or os.environ.get("RAY_ADDRESS")) and (problems := local_resource_problems(cfg)):
+        # a note, not a refusal: the config may be meant for a cluster (`run --address`, `submit`)
+        typer.secho(
+            f"note: a local `lift3d run` of it on this machine ({local_cpus(cfg):g} CPUs) would refuse it: "
+            + "; ".join(problems),
+            fg="yellow",
+            err=True,
+        )
     from pipeline.storage import without_secrets
 
     doc = cfg.model_dump(mode="json")

@@ -326,6 +326,12 @@ class DecodeConfig(_Strict):
     )
 
 
+DASHBOARD_ADDRESS_HINT = (
+    "`lift3d run` joins a cluster by its GCS address (HEAD:6379, or ray://HEAD:10001); an http:// address is "
+    "the dashboard's, which `lift3d submit CONFIG --address` takes"
+)
+
+
 class RayConfig(_Strict):
     """How Ray is reached and sized, and when the driver gives up. Not part of the config hash."""
 
@@ -374,6 +380,13 @@ class RayConfig(_Strict):
             "rate ~25 % over 16 on 640x480 images on 2 cores (docs/benchmarks.md)."
         ),
     )
+
+    @field_validator("address")
+    @classmethod
+    def _not_a_dashboard(cls, v: str | None) -> str | None:
+        if v and v.lower().startswith(("http://", "https://")):
+            raise ValueError(f"{v}: {DASHBOARD_ADDRESS_HINT}")
+        return v
 
     @model_validator(mode="after")
     def _retry_within_stall(self) -> RayConfig:

@@ -105,8 +105,14 @@ def load_priors(path: str | Path) -> dict[str, HeightPrior]:
     ``{name: {low, typical, high}}`` (metres). Raises ValueError naming a bad entry."""
     import yaml
 
-    text = Path(path).read_text()
-    data = yaml.safe_load(text)  # JSON is YAML
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except UnicodeDecodeError as e:
+        raise ValueError(f"{path}: not a text (UTF-8) JSON or YAML file ({e})") from None
+    try:
+        data = yaml.safe_load(text)  # JSON is YAML
+    except yaml.YAMLError as e:  # a bug's exit 3 before (QA)
+        raise ValueError(f"{path}: not valid JSON or YAML ({' '.join(str(e).split())})") from None
     if not isinstance(data, Mapping):
         raise ValueError(f"{path}: a priors table maps category names to [low, typical, high]")
     out: dict[str, HeightPrior] = {}

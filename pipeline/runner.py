@@ -121,8 +121,9 @@ class RunSummary:
             earlier += f", {self.done_elsewhere} of them committed meanwhile by another run on this root"
         return (
             f"lifted {self.ok} scene(s), {self.failed} failed, {self.skipped_done} already done{earlier} "
-            f"(of {self.total} in the source) in {self.wall_s:.1f}s ({rate:.{1 if rate >= 1 else 2}f} images/s) → "
-            f"{self.output}"
+            f"(of {self.total} in the source) in {self.wall_s:.1f}s"
+            + (f" ({rate:.{1 if rate >= 1 else 2}f} images/s)" if self.ok else "")  # none lifted: no rate (QA)
+            + f" → {self.output}"
         )
 
 
@@ -936,6 +937,19 @@ def offline_hub_models(cfg: RunConfig) -> list[str]:
     return [why for why in found if why]
 
 
+def local_cpus(cfg: RunConfig) -> float:
+    """The CPUs a private local Ray of this config has: ray.num_cpus, else this process's CPUs (its
+    affinity mask, as Ray counts them outside a container's quota)."""
+    if cfg.ray.num_cpus:
+        return float(cfg.ray.num_cpus)
+    return float(len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1)
+
+
+def local_resource_problems(cfg: RunConfig) -> list[str]:
+    """resource_problems of the CPUs a local run would have (GPUs are counted once Ray has started)."""
+    return cfg.resource_problems(local_cpus(cfg), float("inf"))
+
+
 def init_ray(cfg: RunConfig, address: str | None = None) -> None:
     import ray
 
@@ -1106,6 +1120,10 @@ def run(
         from operators.backends.base import BackendUnavailable
 
         raise BackendUnavailable("; ".join(offline))
+    if local and (problems := local_resource_problems(cfg)):
+        # before Ray starts and anything is written (check_resources, after ray.init, left a root
+        # with run.json and an error journal behind; QA)
+        raise ConfigError("the config asks for resources this machine lacks:\n  " + "\n  ".join(problems))
     plan = plan_input(cfg, retry_failed, force_config)
     cfg = plan.cfg  # as the rows: the workers get absolute paths only
     summary = plan.summary
@@ -1234,7 +1252,10 @@ def error_line(e: BaseException) -> str:
         named = [ln.strip() for ln in text.splitlines() if re.match(r"^\s*[\w.]+(Error|Exception|Exit)\b.*: ", ln)]
         if named:
             return named[-1][:300]
-    first = (str(e).strip().splitlines() or [""])[0]
+    lines = str(e).strip().splitlines() or [""]
+    first = lines[0]
+    if first.endswith(":") and len(lines) > 1:  # "... lacks:" and the list under it (QA: status showed the colon)
+        first = f"{first} {' '.join(line.strip() for line in lines[1:])}"
     return f"{type(e).__name__}: {first}"[:300]
 
 

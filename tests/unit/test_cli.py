@@ -466,8 +466,14 @@ def test_the_status_hint_of_a_run_names_the_config_when_it_holds_the_store_setti
 
 def test_run_refuses_a_dashboard_address(tmp_path):
     """`lift3d run --address http://HEAD:8265` failed with Ray's words on a RAY_ADDRESS nobody had set (QA)."""
-    res = runner.invoke(app, ["run", str(_manifest_config(tmp_path)), "--address", "http://127.0.0.1:8265"])
+    f = str(_manifest_config(tmp_path))
+    res = runner.invoke(app, ["run", f, "--address", "http://127.0.0.1:8265"])
     assert res.exit_code == 2 and "joins a cluster by its GCS address (HEAD:6379" in res.output, res.output
+    # ...nor one in RAY_ADDRESS (set for `ray job submit`, say) or in the config
+    res = runner.invoke(app, ["run", f], env={"RAY_ADDRESS": "http://127.0.0.1:8265"})
+    assert res.exit_code == 2 and res.output.startswith("RAY_ADDRESS http://127.0.0.1:8265: `lift3d run` joins")
+    res = runner.invoke(app, ["validate", f, "--set", "ray.address=https://head:8265"])
+    assert res.exit_code == 2 and "ray.address" in res.output and "joins a cluster by its GCS address" in res.output
 
 
 def test_a_json_report_url_is_refused_before_anything_is_read(tmp_path):
@@ -476,3 +482,38 @@ def test_a_json_report_url_is_refused_before_anything_is_read(tmp_path):
     assert res.exit_code == 2 and "--json s3://b/r.json: give a local file path" in res.output, res.output
     res = runner.invoke(app, ["report", str(tmp_path / "nothing"), "--json", str(tmp_path)])
     assert res.exit_code == 2 and "is a folder; give the report's file name" in res.output
+
+
+def test_model_actors_leaving_no_cpu_are_refused_before_anything_is_written(tmp_path, monkeypatch):
+    """`run` refused such a config only once Ray had started, leaving run.json and an error journal
+    whose line stopped at "lacks:"; validate passed it (QA). Now run refuses it first, validate notes it."""
+    monkeypatch.delenv("RAY_ADDRESS", raising=False)
+    f = _manifest_config(tmp_path)
+    cfg = yaml.safe_load(f.read_text())
+    (tmp_path / "m.onnx").write_bytes(b"x")  # never loaded: the run stops before its actor starts
+    cfg["stages"]["metric_depth"] = {
+        "backend": "onnx",
+        "model": str(tmp_path / "m.onnx"),
+        "resources": {"num_cpus": 1.5},
+    }
+    cfg["ray"] = {"num_cpus": 2}
+    cfg["output"] = str(tmp_path / "out")
+    f.write_text(yaml.safe_dump(cfg))
+    res = runner.invoke(app, ["run", str(f), "--no-progress"])
+    assert res.exit_code == 2 and "the config asks for resources this machine lacks:" in res.output, res.output
+    assert "reserve 1.5 CPUs of 2: the 0.5 left cannot run" in res.output and not (tmp_path / "out").exists()
+    shown = runner.invoke(app, ["validate", str(f)])
+    assert shown.exit_code == 0 and "note: a local `lift3d run` of it on this machine (2 CPUs) would refuse it" in (
+        shown.output
+    )
+
+
+def test_the_error_line_of_a_listed_refusal_keeps_its_list():
+    from pipeline.config import ConfigError
+    from pipeline.runner import error_line
+
+    e = ConfigError("the config asks for resources this Ray cluster lacks:\n  stages.x.resources.num_gpus=1")
+    assert (
+        error_line(e)
+        == "ConfigError: the config asks for resources this Ray cluster lacks: stages.x.resources.num_gpus=1"
+    )

@@ -98,11 +98,15 @@ def test_priors_tables(tmp_path):
         "cat: [0.3, 0.2, 0.4]": "low <= typical",
         "cat: [a, b, c]": "needs \\[low, typical, high\\]",
         "cat: [0, 0.2, 0.4]": "0 < low",
+        "{bad": "bad.yaml: not valid JSON or YAML",  # yaml's ParserError ended `report` as a bug, exit 3 (QA)
     }
     for bad, message in bads.items():
         (tmp_path / "bad.yaml").write_text(bad)
         with pytest.raises(ValueError, match=message):
             load_priors(tmp_path / "bad.yaml")
+    (tmp_path / "bad.yaml").write_bytes(b"cat: [\xff]")
+    with pytest.raises(ValueError, match="bad.yaml: not a text"):
+        load_priors(tmp_path / "bad.yaml")
     committed_root(tmp_path / "r", [scene_with("a/1", [person(1.7) for _ in range(5)])])
     rep = report(str(tmp_path / "r"), priors=table, progress=False)
     assert rep["categories"][0]["flag"] == "short" and rep["categories"][0]["in_range"] == 0.0
