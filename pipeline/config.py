@@ -610,13 +610,16 @@ _YAML_COMMENT = re.compile(r"(^|\s)#")
 def _parse_override(item: str) -> _Override:
     """Read one `--set KEY=VALUE`. VALUE is YAML (numbers, true/false, null, [lists], {maps}),
     except where YAML would drop text: a ` #` (YAML's comment) is kept as part of a string, and
-    text that is not valid YAML (`@home`, `a: b: c`) is the string as written."""
+    text that is not valid YAML (`@home`, `a: b: c`) or starts as YAML's anchors, aliases and tags do
+    (`&`, `*`, `!`) is the string as written."""
     if "=" not in item:
         raise ConfigError(f"--set expects KEY=VALUE (e.g. stages.metric_depth.batch_size=8), got {item!r}")
     key, text = item.split("=", 1)
     parts = tuple(p for p in key.strip().split(".") if p)
     if not parts:
         raise ConfigError(f"--set: empty key in {item!r}")
+    if text.lstrip().startswith(("&", "*", "!")):  # YAML's anchors, aliases and tags: `&a x` read as `x` (QA)
+        return _Override(item, parts, text, text, scalar=False)
     try:
         value = yaml.load(text, Loader=_UniqueKeyLoader)
     except yaml.YAMLError as e:

@@ -438,6 +438,8 @@ def test_set_values_that_yaml_would_cut_or_retype_stay_the_text_written():
         assert load_config(_with(), [f"output={word}"]).output == word
     assert load_config(_with(), ['output="run #2"']).output == "run #2"  # quoted: YAML keeps the '#'
     assert load_config(_with(), ["source.dataset=@home"]).source.dataset == "@home"  # not YAML: the text
+    for text in ("&a x", "*b", "!c d"):  # YAML's anchor, alias, tag: `&a x` was read as `x` (QA)
+        assert load_config(_with(), [f"output={text}"]).output == text
 
 
 def test_set_values_still_read_as_yaml_where_the_field_takes_them():
