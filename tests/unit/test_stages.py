@@ -528,12 +528,11 @@ def test_provided_backend_requires_an_earlier_stage():
         st(_batch(image=[np.zeros((2, 2, 3), np.uint8)]))
 
 
-def test_box_masks_stage_fills_boxes_only_annotations_then_lift_uses_them(tmp_path):
+def _chair_scene():
+    """A 160×120 synthetic scene with one chair-sized box, for the box_masks tests."""
     from operators.geometry.synthetic import SceneObject, make_scene
-    from tests.tiny_models import build_sam
 
-    path = build_sam(tmp_path / "sam")
-    s = make_scene(
+    return make_scene(
         seed=1,
         width=160,
         height=120,
@@ -541,6 +540,26 @@ def test_box_masks_stage_fills_boxes_only_annotations_then_lift_uses_them(tmp_pa
         pitch_deg=15,
         roll_deg=0,
     )
+
+
+def _lift_input(s, annotations: str) -> dict:
+    """The lift stage's row of scene s with its exact depth, K and gravity and these annotations (JSON)."""
+    return _batch(
+        image=[s.rgb],
+        K=[s.K],
+        depth_metric=[s.depth_m],
+        valid_metric=[s.valid],
+        g_cam=[s.g_cam],
+        gravity_method=["input"],
+        annotations=[annotations],
+    )
+
+
+def test_box_masks_stage_fills_boxes_only_annotations_then_lift_uses_them(tmp_path):
+    from tests.tiny_models import build_sam
+
+    path = build_sam(tmp_path / "sam")
+    s = _chair_scene()
     anns = s.coco_annotations(boxes_only=True)
     anns.append({"id": 9, "bbox": [1, 1, 5, 5], "category_id": 62, "iscrowd": 1, "segmentation": []})
     b = _batch(image=[s.rgb], annotations=[json.dumps(anns)])
@@ -549,16 +568,7 @@ def test_box_masks_stage_fills_boxes_only_annotations_then_lift_uses_them(tmp_pa
     assert got[0].get("mask_source", "").startswith("hf:") or got[0]["segmentation"] == []
     assert got[1]["segmentation"] == [] and "mask_source" not in got[1]  # crowd boxes stay as they are
     if got[0]["segmentation"]:  # a random-weight SAM may return an empty mask; then the box rule applies
-        b2 = _batch(
-            image=[s.rgb],
-            K=[s.K],
-            depth_metric=[s.depth_m],
-            valid_metric=[s.valid],
-            g_cam=[s.g_cam],
-            gravity_method=["input"],
-            annotations=[out["annotations"][0]],
-        )
-        [(_, scene, err)] = list(LiftStage(categories=s.categories).scenes(b2))
+        [(_, scene, err)] = list(LiftStage(categories=s.categories).scenes(_lift_input(s, out["annotations"][0])))
         assert err == "" and scene["objects"][0]["box_method"] == "mask_points"
 
 
@@ -567,30 +577,13 @@ def test_an_empty_segmenter_mask_is_named_on_its_frustum_box(threshold, method, 
     """A threshold above every logit: the mask is empty and the frustum rule boxes the object; its entry
     said nothing of the segmenter (reason None, QA). Now the reason says so; a mask it made is named by
     `mask_source` in objects.json."""
-    from operators.geometry.synthetic import SceneObject, make_scene
     from tests.tiny_models import build_sam
 
     path = build_sam(tmp_path / "sam")
-    s = make_scene(
-        seed=1,
-        width=160,
-        height=120,
-        objects=(SceneObject("chair", "box", (0.0, 3.0), 0.2, (0.6, 0.6, 0.9), (150, 90, 40)),),
-        pitch_deg=15,
-        roll_deg=0,
-    )
+    s = _chair_scene()
     st = build_stage("box_masks", {"backend": "hf", "model": str(path), "options": {"mask_threshold": threshold}})
     out = st(_batch(image=[s.rgb], annotations=[json.dumps(s.coco_annotations(boxes_only=True))]))
-    lift_in = _batch(
-        image=[s.rgb],
-        K=[s.K],
-        depth_metric=[s.depth_m],
-        valid_metric=[s.valid],
-        g_cam=[s.g_cam],
-        gravity_method=["input"],
-        annotations=[out["annotations"][0]],
-    )
-    [(_, scene, err)] = list(LiftStage(categories=s.categories).scenes(lift_in))
+    [(_, scene, err)] = list(LiftStage(categories=s.categories).scenes(_lift_input(s, out["annotations"][0])))
     [obj] = scene["objects"]
     assert err == "" and obj["box_method"] == method
     if method == "frustum":
