@@ -768,8 +768,7 @@ def local_checkpoint_problems(cfg: RunConfig) -> list[str]:
         if problem:
             out.append(f"stages.{name}.model: {problem.removeprefix(f'{name}: ')}")
         elif name == "relative_depth":
-            metric = conf["model_type"] != "depth_anything" or conf.get("depth_estimation_type") == "metric"
-            kind = "scale_invariant_depth" if metric else "affine_invariant_disparity"
+            kind = "scale_invariant_depth" if hf.is_metric_checkpoint(conf) else "affine_invariant_disparity"
             if cfg.fusion.method not in METHODS_FOR_KIND[kind]:
                 out.append(
                     f"fusion.method {cfg.fusion.method!r} cannot calibrate {kind}, which the local model "

@@ -114,7 +114,7 @@ def keep_aspect_size(h: int, w: int, target_hw: tuple[int, int], multiple: float
     return _constrain_to_multiple(sh * h, multiple), _constrain_to_multiple(sw * w, multiple)
 
 
-def _is_metric(conf: dict) -> bool:
+def is_metric_checkpoint(conf: dict) -> bool:
     """Whether a checkpoint's config (config.json) predicts metres: all but relative Depth Anything."""
     return conf.get("model_type") != "depth_anything" or conf.get("depth_estimation_type") == "metric"
 
@@ -128,7 +128,7 @@ def checkpoint_problem(stage: str, model_id: str, conf: dict, kind: str | None =
     family = conf.get("model_type")
     if family not in FAMILIES:
         return f"{stage}: hf model {model_id!r} is a {family!r}; supported: {FAMILIES}"
-    metric = _is_metric(conf)
+    metric = is_metric_checkpoint(conf)
     if stage == "intrinsics":
         if family != "depth_pro":
             return (
@@ -197,7 +197,7 @@ class HfDepthBackend:
         problem = checkpoint_problem(self.stage, self.model_id, self.config.to_dict(), self.spec.get("kind"))
         if problem:
             raise ValueError(problem)
-        self.metric = _is_metric(self.config.to_dict())
+        self.metric = is_metric_checkpoint(self.config.to_dict())
 
         self.device = pick_device(self.options.get("device"))
         self.dtype = self._pick_dtype()
