@@ -135,25 +135,19 @@ def _static(dim) -> int | None:
     return dim if isinstance(dim, int) and dim > 0 else None
 
 
-def _positive_int(v: object, name: str) -> int:
-    whole = isinstance(v, int) or (isinstance(v, float) and v.is_integer())
-    if isinstance(v, bool) or not whole or v < 1:
-        raise ValueError(f"must be a whole number >= 1 ({name}), got {v!r}")
-    return int(v)
+_WHOLE = whole_number_option(1)
 
 
-def _pair_of_positive_ints(v: object, name: str) -> tuple[int, int]:
-    if not isinstance(v, list | tuple) or len(v) != 2:
+def _size_pair(v: object) -> None:
+    if not isinstance(v, list | tuple) or len(v) != 2 or any(_WHOLE(x) for x in v):
         raise ValueError(f"must be [h, w], two whole numbers >= 1, got {v!r}")
-    return _positive_int(v[0], name), _positive_int(v[1], name)
 
 
-def _three_numbers(v: object, name: str, positive: bool = False) -> list[float]:
+def _three_numbers(v: object, positive: bool = False) -> None:
     ok = isinstance(v, list | tuple) and len(v) == 3
     ok = ok and all(isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x) for x in v)
     if not ok or (positive and min(v) <= 0):
         raise ValueError(f"must be three {'positive ' if positive else ''}numbers (R, G, B), got {v!r}")
-    return [float(x) for x in v]
 
 
 class OnnxBackend:
@@ -181,12 +175,12 @@ class OnnxBackend:
     # Checked at config load (`lift3d validate`), before a model actor starts: each was a ValueError
     # in __init__, which a run meets only once Ray has started its actors (QA).
     OPTION_CHECKS = {
-        "input_size": parsed_option(lambda v: _pair_of_positive_ints(v, "input_size")),
+        "input_size": parsed_option(_size_pair),
         "resize": choice_option("pad", "stretch"),
         "multiple_of": whole_number_option(1),
         "max_side": number_option(0, lo_open=True),
-        "mean": parsed_option(lambda v: _three_numbers(v, "mean")),
-        "std": parsed_option(lambda v: _three_numbers(v, "std", positive=True)),
+        "mean": parsed_option(_three_numbers),
+        "std": parsed_option(lambda v: _three_numbers(v, positive=True)),
         "fov_axis": choice_option("x", "y"),
         "valid_threshold": number_option(),
         "depth": choice_option("metric", "relative", "ignore"),

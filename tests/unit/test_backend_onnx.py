@@ -362,7 +362,7 @@ def test_construction_errors(models, tmp_path):
     "options, message",
     [
         ({"input_size": "abc"}, "options.input_size: must be [h, w], two whole numbers >= 1, got 'abc'"),
-        ({"input_size": [518, 0]}, "options.input_size: must be a whole number >= 1 (input_size), got 0"),
+        ({"input_size": [518, 0]}, "options.input_size: must be [h, w], two whole numbers >= 1, got [518, 0]"),
         ({"resize": "crop"}, "options.resize: must be one of 'pad', 'stretch', got 'crop'"),
         ({"mean": [0, 0]}, "options.mean: must be three numbers (R, G, B), got [0, 0]"),
         ({"std": [1, 0, 1]}, "options.std: must be three positive numbers"),
