@@ -94,16 +94,13 @@ class RunSummary:
     unexpected: int = 0  # of failed: failures no rule foresaw (failed_unexpectedly)
     skipped_annotations: int = 0  # annotations this run's scenes left out (broken, unknown category)
     scenes_with_skipped: int = 0  # lifted scenes with one or more of them
-    skipped_kinds: dict = field(default_factory=dict)  # reason_kinds of their reasons, as they come
+    skipped_kinds: dict = field(default_factory=dict)  # reason_kinds' table of their reasons, unsorted
 
     def skip(self, reasons: list[str]) -> None:
         """Count the annotations one lifted scene left out, by the kind of their reasons."""
         self.skipped_annotations += len(reasons)
         self.scenes_with_skipped += 1
-        for r in reasons:
-            k = self.skipped_kinds.setdefault(reason_kind(r), {"n": 0, "example": r, "same": True})
-            k["n"] += 1
-            k["same"] &= k["example"] == r
+        _count_kinds(self.skipped_kinds, reasons)
 
     def skipped_counts(self) -> dict | None:
         """{annotations, scenes, kinds: reason_kinds (at most 10)} of the annotations this run's scenes
@@ -367,11 +364,16 @@ def reason_kinds(reasons) -> dict[str, dict]:
     """{kind: {"n": count, "example": one reason, "same": all reasons identical}} over failure
     reasons, most common first."""
     kinds: dict[str, dict] = {}
-    for r in reasons:
-        k = kinds.setdefault(reason_kind(str(r)), {"n": 0, "example": str(r), "same": True})
-        k["n"] += 1
-        k["same"] &= k["example"] == str(r)  # every reason of the kind word for word: show it whole
+    _count_kinds(kinds, reasons)
     return dict(sorted(kinds.items(), key=lambda kv: -kv[1]["n"]))
+
+
+def _count_kinds(kinds: dict[str, dict], reasons) -> None:
+    """Add reasons to reason_kinds' table `kinds`, in place."""
+    for r in map(str, reasons):
+        k = kinds.setdefault(reason_kind(r), {"n": 0, "example": r, "same": True})
+        k["n"] += 1
+        k["same"] &= k["example"] == r  # every reason of the kind word for word: show it whole
 
 
 def clear_stale_crash_records(root, before: float) -> int:

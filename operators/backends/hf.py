@@ -194,10 +194,11 @@ class HfDepthBackend:
                 "(`hf download <id>`) or point `model` at a saved checkpoint folder"
             ) from None
         self.family = self.config.model_type
-        problem = checkpoint_problem(self.stage, self.model_id, self.config.to_dict(), self.spec.get("kind"))
+        conf = self.config.to_dict()
+        problem = checkpoint_problem(self.stage, self.model_id, conf, self.spec.get("kind"))
         if problem:
             raise ValueError(problem)
-        self.metric = is_metric_checkpoint(self.config.to_dict())
+        self.metric = is_metric_checkpoint(conf)
 
         self.device = pick_device(self.options.get("device"))
         self.dtype = self._pick_dtype()

@@ -594,14 +594,9 @@ def option_problems(stage: str, backend: str, options: dict) -> list[str]:
     """One message per option value a backend would refuse (or misread) when it runs, by the checks
     a weightless backend's stage declares (`backends`) or a model backend's class (`OPTION_CHECKS`,
     where it has them; what only its model can tell, it judges when it loads)."""
-    if stage not in STAGES:
-        checks = {}
-    elif backend in STAGES[stage].backends:
-        checks = STAGES[stage].backends[backend]
-    elif backend in MODEL_BACKENDS.get(stage, {}):
-        checks = getattr(backend_class(stage, backend), "OPTION_CHECKS", {})
-    else:
-        checks = {}
+    checks = STAGES[stage].backends.get(backend) if stage in STAGES else {}
+    if checks is None:  # not weightless: a model backend's own, if it has any
+        checks = getattr(backend_class(stage, backend), "OPTION_CHECKS", {}) if backend in MODEL_BACKENDS[stage] else {}
     out = []
     for key, value in options.items():
         problem = checks[key](value) if key in checks and value is not None else None
