@@ -65,6 +65,7 @@ from pipeline.sources import (
     _text,
     check_categories,
     coco_file_name,
+    coco_id_text,
     dup_numbers,
     left_out_images_note,
     mixed_files_error,
@@ -190,7 +191,7 @@ def build_index(
                         # Annotations after images: the images array is complete (arrays are
                         # contiguous), so ids can be resolved from here on, without a spill pass.
                         router = _AnnRouter(images.finish(shard_images), spill_dir)
-                    batch_ids.append(item.get("image_id"))
+                    batch_ids.append(_annotation_key(item))
                     batch_json.append(dumps(item))
                     n_annotations += 1
                     if len(batch_json) >= _ANN_BATCH:
@@ -566,9 +567,9 @@ class _CountingReader:
 class _IdTable:
     """Image ids resolved once all images are read.
 
-    ``gid``: a row number naming an id group (the first row whose id equals it, with Python
-    equality, as the dict in coco_rows: duplicates, and 1 vs 1.0, share a group and all get its
-    annotations). ``rank``: a row's place in the output order, by id (integers numerically
+    ``gid``: a row number naming an id group (the first row whose id has the same text,
+    sources.coco_id_text, as coco_rows groups them: duplicates, and 7 with "7", share a group and all
+    get its annotations). ``rank``: a row's place in the output order, by id (integers numerically
     first, then other ids by text, ties in file order). Output shard ``k`` holds ranks
     ``[k·shard_images, …)``; spill bucket ``b`` holds ranks ``[b·bucket_rows, …)``.
     """
@@ -578,8 +579,8 @@ class _IdTable:
     bucket_rows: int
     uniq_ids: np.ndarray  # (U,) int64, sorted
     uniq_gid: np.ndarray  # (U,) int64
-    other_gid: dict  # non-int64 id -> gid
-    row_gid: np.ndarray  # (n_rows,) int64: each row's gid (-1: an unhashable id, matches nothing)
+    other_gid: dict[str, int]  # the text of a non-int64 id -> gid
+    row_gid: np.ndarray  # (n_rows,) int64: each row's gid
     rank: np.ndarray  # (n_rows,) int64: each row's output position
     dup_rows: dict[int, int]  # row -> N: rows whose image_id becomes "<id>#dup<N>" (same str(id) as an earlier row)
     extra_buckets: dict[int, list[int]] = field(default_factory=dict)  # gid -> other buckets of its rows
@@ -594,7 +595,7 @@ class _IdTable:
         return -(-self.n_rows // self.bucket_rows)
 
     def lookup(self, values: list) -> np.ndarray:
-        """(N,) int64 gids of annotation ``image_id`` values; -1 for an id no image has."""
+        """(N,) int64 gids of annotations' _annotation_key values; -1 for an id no image has."""
         n = len(values)
         if n and all(type(v) is int for v in values):  # the common case: one vectorised search
             try:
@@ -602,7 +603,7 @@ class _IdTable:
             except OverflowError:
                 gids = None
             if gids is not None:
-                if self.other_gid:  # e.g. an image id 1.0 matches annotation image_id 1, as in a dict
+                if self.other_gid:  # e.g. an image id "7" matches annotation image_id 7
                     for i in np.flatnonzero(gids < 0).tolist():
                         gids[i] = self._lookup_other(values[i])
                 return gids
@@ -620,19 +621,27 @@ class _IdTable:
         at = np.minimum(np.searchsorted(self.uniq_ids, ids), len(self.uniq_ids) - 1)
         return np.where(self.uniq_ids[at] == ids, self.uniq_gid[at], -1)
 
-    def _lookup_other(self, v) -> int:
-        """gid of a non-int64 id (Python equality, as the dict in coco_rows), or -1."""
-        try:
-            g = self.other_gid.get(v)
-        except TypeError:  # unhashable (a list as image_id): matches nothing
+    def _lookup_other(self, key: int | str | None) -> int:
+        """gid of an annotation key (_annotation_key) by its text: an int 7 that no int id has may be
+        an image "7"'s; -1 when no image has it."""
+        if key is None:
             return -1
+        key = key if isinstance(key, str) else coco_id_text(key)
+        g = self.other_gid.get(key)
         if g is not None:
             return g
-        if isinstance(v, bool) or (isinstance(v, float) and v.is_integer()):
-            v = int(v)  # True == 1.0 == 1
-        if type(v) is int and _I64_MIN <= v <= _I64_MAX:
-            return int(self._lookup_ints(np.array([v], dtype=np.int64))[0])
+        if _CANONICAL_INT.fullmatch(key) and _I64_MIN <= int(key) <= _I64_MAX:  # "7" is image 7's id
+            return int(self._lookup_ints(np.array([int(key)], dtype=np.int64))[0])
         return -1
+
+
+def _annotation_key(ann: dict) -> int | str | None:
+    """What an annotation's image_id is looked up by: an int64 as it is (equal ints, equal texts), any
+    other id as its text (sources.coco_id_text), None when it has none (it matches no image)."""
+    if "image_id" not in ann:
+        return None
+    v = ann["image_id"]
+    return v if type(v) is int and _I64_MIN <= v <= _I64_MAX else coco_id_text(v)
 
 
 class _ImageTable:
@@ -726,32 +735,31 @@ class _ImageTable:
         bucket_rows = max(_ROW_GROUP, -(-n // _MAX_OPEN_SPILLS))
         table = _IdTable(n, shard_images, bucket_rows, uniq_ids, uniq_gid, {}, row_gid, rank, {})
 
-        # Other ids (strings, floats, big ints, ...): Python equality for grouping, str() for duplicates.
+        # Other ids (strings, floats, big ints, ...): grouped by their text, as duplicates are.
         first_by_text: dict[str, int] = {}
+        int_texts: dict[str, list[int]] = {}  # the rows of other ids that spell an int64 ("7")
         for row, iid in self._other:
-            try:
-                g = table._lookup_other(iid)
-                if g < 0:
-                    g = row
-                    table.other_gid[iid] = g
-            except TypeError:
-                g = -1  # an unhashable id can match no annotation
-            row_gid[row] = g
-            text = _text(f"{iid}")
+            text = coco_id_text(iid)
             if text in first_by_text:
                 dup_text[row] = text
             else:
                 first_by_text[text] = row
+            row_gid[row] = table.other_gid.setdefault(text, row)
+            if _CANONICAL_INT.fullmatch(text) and _I64_MIN <= int(text) <= _I64_MAX:
+                int_texts.setdefault(text, []).append(row)
         self._other = []
-        # A string id "7" and an integer id 7 make the same image_id text: the later row is the dup.
-        if len(s_ids):
-            for text, row in first_by_text.items():
-                if not _CANONICAL_INT.fullmatch(text) or not _I64_MIN <= int(text) <= _I64_MAX:
-                    continue
-                lo, hi = np.searchsorted(s_ids, int(text), "left"), np.searchsorted(s_ids, int(text), "right")
-                if hi > lo:
-                    group = [row, *s_rows[lo:hi].tolist()]
-                    dup_text.update((r, text) for r in group if r != min(group))
+        # A string id "7" and an integer id 7 are one id: one group, named by its first row, and
+        # every row after that one is a dup.
+        for text, rows in int_texts.items():
+            at = int(np.searchsorted(uniq_ids, int(text)))
+            if at == len(uniq_ids) or uniq_ids[at] != int(text):
+                continue
+            lo, hi = np.searchsorted(s_ids, int(text), "left"), np.searchsorted(s_ids, int(text), "right")
+            group = [*rows, *s_rows[lo:hi].tolist()]
+            g = min(group)
+            row_gid[group] = g
+            uniq_gid[at] = table.other_gid[text] = g
+            dup_text.update((r, text) for r in group if r != g)
 
         del s_ids, s_rows
         # Rows that share an earlier row's annotations (an equal id) but name another file: neither

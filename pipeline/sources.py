@@ -271,29 +271,20 @@ def coco_rows(src: CocoSource, storage_options: dict | None = None) -> SourceRow
     categories = check_categories(_list_or_empty(data.get("categories")), f"source.annotations ({src.annotations})")
     images = [img for img in data["images"] if isinstance(img, dict) and "id" in img]
     notes = _left_out_images(data["images"], src.annotations) if len(images) < len(data["images"]) else []
-    texts = [_text(f"{img['id']}") for img in images]  # what each row's image_id is made of
-    image_ids: set = set()
-    for img in images:
-        try:
-            image_ids.add(img["id"])
-        except TypeError:  # unhashable (a list as id): its row has no annotations, as in the index
-            pass
-    by_image: dict = {}
+    texts = [coco_id_text(img["id"]) for img in images]  # what each row's image_id is made of
+    known = set(texts)
+    by_image: dict[str, list] = {}
     orphans, first_orphan, not_objects = 0, None, 0
     for n, ann in enumerate(_list_or_empty(data.get("annotations"))):
         if not isinstance(ann, dict):
             not_objects += 1
             continue
-        iid = ann.get("image_id")
-        try:
-            known = iid in image_ids
-        except TypeError:  # unhashable: matches no image
-            known = False
-        if known:
-            by_image.setdefault(iid, []).append(ann)
+        key = coco_id_text(ann["image_id"]) if "image_id" in ann else None
+        if key in known:
+            by_image.setdefault(key, []).append(ann)
         else:
             orphans += 1
-            first_orphan = (n, iid) if first_orphan is None else first_orphan
+            first_orphan = (n, ann.get("image_id")) if first_orphan is None else first_orphan
     where = f"source.annotations ({src.annotations})"
     if orphans:
         n, iid = first_orphan
@@ -311,7 +302,7 @@ def coco_rows(src: CocoSource, storage_options: dict | None = None) -> SourceRow
         else:
             first_row[text] = n
     dup_number = dup_numbers(dups, first_row)
-    mixed = _mixed_files(images)
+    mixed = _mixed_files(images, texts)
     rows = []
     for n, img in enumerate(images):
         iid = img["id"]
@@ -337,14 +328,19 @@ def coco_rows(src: CocoSource, storage_options: dict | None = None) -> SourceRow
             row["uri"] = _join(src.images, _text(name))
         if name and _text(name) != name and not _escapes(name):  # not UTF-8: read by its own bytes, as the index
             meta[EXACT_URI] = _join(src.images, name)
-        try:
-            anns = by_image.get(iid, [])
-        except TypeError:  # unhashable id
-            anns = []
-        row["annotations"] = json.dumps(anns)
+        row["annotations"] = json.dumps(by_image.get(texts[n], []))
         row["meta"] = json.dumps(meta, default=_json_cell)
         rows.append(row)
     return SourceRows(_table(rows), categories, orphans, notes)
+
+
+def coco_id_text(value) -> str:
+    """A COCO id as both readers compare it: its text, f"{value}" as UTF-8, which the row's image_id
+    is made of. An annotation belongs to the image whose id it spells the same way, and two images
+    entries whose ids spell the same are one id: 7 and "7" are one id, 7 and 7.0 two (a JSON whose
+    ids mix types is read by the ids it writes; Python's equality had 1 == 1.0 and "7" != 7, so one
+    picture got another's boxes, or an image lost its own)."""
+    return _text(f"{value}")
 
 
 def mixed_files_error(id_repr: str) -> str:
@@ -355,19 +351,17 @@ def mixed_files_error(id_repr: str) -> str:
     )
 
 
-def _mixed_files(images: list[dict]) -> set[int]:
-    """The rows (positions in images) that are lifted under an id whose annotations other rows share:
-    an id equal to an earlier row's (a repeat, or 1.0 after 1) with another file_name. Annotations
-    find their image by the id alone, so such a row would be lifted with the other image's objects
-    (QA: a second entry of id 26 painted its annotation onto the first's picture). Repeats with the
-    same file_name are one image listed twice: the first keeps its annotations."""
-    first: dict = {}  # id -> (its first row, its file name)
+def _mixed_files(images: list[dict], texts: list[str]) -> set[int]:
+    """The rows (positions in images; texts: their coco_id_text) that are lifted under an id whose
+    annotations other rows share: an id an earlier row has (7 after 7, or after "7") with another
+    file_name. Annotations find their image by the id alone, so such a row would be lifted with the
+    other image's objects (QA: a second entry of id 26 painted its annotation onto the first's
+    picture). Repeats with the same file_name are one image listed twice: the first keeps its
+    annotations."""
+    first: dict[str, tuple[int, str]] = {}  # id text -> (its first row, its file name)
     out: set[int] = set()
-    for n, img in enumerate(images):
-        try:
-            at, name = first.setdefault(img["id"], (n, coco_file_name(img)))
-        except TypeError:  # unhashable: its row gets no annotations
-            continue
+    for n, (img, text) in enumerate(zip(images, texts, strict=True)):
+        at, name = first.setdefault(text, (n, coco_file_name(img)))
         if at != n and name != coco_file_name(img):
             out.update((at, n))
     return out

@@ -41,10 +41,8 @@ def _by_id(rows) -> dict[str, dict]:
     return out
 
 
-def _assert_same_as_coco_rows(
-    json_path: Path, index_dir: str, images: str = "/data/imgs", dataset=None, orphans: int | None = None
-) -> None:
-    """Same rows, categories and orphan count as coco_rows (``orphans``: the count expected instead)."""
+def _assert_same_as_coco_rows(json_path: Path, index_dir: str, images: str = "/data/imgs", dataset=None) -> None:
+    """Same rows, categories and orphan count as coco_rows."""
     got = index_rows(index_dir)
     want = coco_rows(CocoSource(annotations=str(json_path), images=images, dataset=dataset))
     g, w = _by_id(got), _by_id(want)
@@ -52,8 +50,7 @@ def _assert_same_as_coco_rows(
     for image_id in w:
         assert g[image_id] == w[image_id], image_id
     assert got.categories == want.categories
-    want_orphans = want.orphan_annotations if orphans is None else orphans  # type: ignore[attr-defined]
-    assert got.orphan_annotations == want_orphans  # type: ignore[attr-defined]
+    assert got.orphan_annotations == want.orphan_annotations  # type: ignore[attr-defined]
     assert got.table.schema.equals(ROW_SCHEMA)
 
 
@@ -98,12 +95,12 @@ HOSTILE = {
         "not a dict",
         {"file_name": "no-id.jpg"},
         {"id": "7", "file_name": "s7.jpg"},  # row 5
-        {"id": 7, "file_name": "i7.jpg"},  # row 6: same image_id text as row 5 -> #dup6
+        {"id": 7, "file_name": "i7.jpg"},  # row 6: the same id as row 5 (its text) -> #dup6, another file
         {"id": "abc", "file_name": "sub/x.png"},  # row 7
         {"id": 10, "file_name": "~/x.jpg"},  # row 8: home dir
         {"id": 11, "file_name": "s3://bucket/x.jpg"},  # row 9: a URL
-        {"id": 12.0, "file_name": "f.jpg"},  # row 10: float id, equals annotation image_id 12
-        {"id": 1.0, "file_name": "one.jpg"},  # row 11: not a duplicate of 1 by text, but shares its boxes
+        {"id": 12.0, "file_name": "f.jpg"},  # row 10: float id, not annotation image_id 12's
+        {"id": 1.0, "file_name": "one.jpg"},  # row 11: not id 1 (its text), nor given its boxes
     ],
     "annotations": [
         {"id": 100, "image_id": 1, "bbox": [1.5, 2.25, 3, 4.125], "category_id": 1},
@@ -115,7 +112,8 @@ HOSTILE = {
         {"id": 105, "image_id": "abc", "segmentation": {"size": [3, 4], "counts": "a1b"}},
         {"id": 106, "image_id": 1, "bbox": [1e-7, 123456789.125, 0.1, 0.2]},
         {"id": 107, "image_id": 3},
-        {"id": 108, "image_id": 12},
+        {"id": 108, "image_id": 12},  # orphan: 12 is not 12.0
+        {"id": 109, "image_id": 12.0},
     ],
     "categories": [{"id": 1, "name": "a"}, {"name": "no id"}],
 }
@@ -136,31 +134,38 @@ def test_hostile_names_duplicates_orphans(shard_images, order, bucket_rows, tmp_
     path = tmp_path / "hostile.json"
     path.write_text(json.dumps({k: HOSTILE[k] for k in keys} | HOSTILE))
     index = build_index(str(path), "/r", str(tmp_path / "idx"), dataset="ds", shard_images=shard_images, progress=False)
-    # coco_rows counts 1 orphan: the image without an id puts None among its known ids, so the
-    # annotation without an image_id is neither attached nor counted there. The index counts it.
-    _assert_same_as_coco_rows(path, str(tmp_path / "idx"), images="/r", dataset="ds", orphans=2)
+    _assert_same_as_coco_rows(path, str(tmp_path / "idx"), images="/r", dataset="ds")
 
     rows = _by_id(index_rows(str(tmp_path / "idx")))
     assert sorted(rows) == sorted(HOSTILE_ORDER)
     assert rows["ds/abc"]["uri"] == "/r/sub/x.png"
     assert [a["id"] for a in rows["ds/1"]["annotations"]] == [100, 106]  # file order
     assert rows["ds/1#dup4"]["annotations"] == rows["ds/1"]["annotations"]  # a duplicate gets them too
-    assert rows["ds/1.0"]["annotations"] == rows["ds/1"]["annotations"]
-    # 1, its repeat and 1.0 (equal to 1) name three files: whose annotations 100 and 106 are is unknown
+    assert rows["ds/1.0"]["annotations"] == [] and (rows["ds/1.0"]["uri"], rows["ds/1.0"]["error"]) == (
+        "/r/one.jpg",
+        "",
+    )
+    # 1 and its repeat name two files: whose annotations 100 and 106 are is unknown
     mixed = "appears more than once in the COCO JSON with different file_names"
-    assert mixed in rows["ds/1"]["error"] and rows["ds/1"]["uri"] == "" and mixed in rows["ds/1.0"]["error"]
+    assert mixed in rows["ds/1"]["error"] and rows["ds/1"]["uri"] == ""
     assert rows["ds/1#dup4"]["error"].startswith("source: image id 1 ") and mixed in rows["ds/1#dup4"]["error"]
     assert rows["ds/1#dup4"]["uri"] == ""
-    assert [a["id"] for a in rows["ds/7"]["annotations"]] == [102]  # "7" is not 7 ...
-    assert [a["id"] for a in rows["ds/7#dup6"]["annotations"]] == [101]  # ... but its image_id text is
-    assert [a["id"] for a in rows["ds/12.0"]["annotations"]] == [108]
+    # "7" and 7 are one id (its text) of two files: both get the annotations of either spelling, and fail
+    assert (
+        [a["id"] for a in rows["ds/7"]["annotations"]]
+        == [101, 102]
+        == [a["id"] for a in rows["ds/7#dup6"]["annotations"]]
+    )
+    assert mixed in rows["ds/7"]["error"] and rows["ds/7#dup6"]["error"].startswith("source: image id 7 ")
+    assert mixed in rows["ds/7#dup6"]["error"] and rows["ds/7"]["uri"] == rows["ds/7#dup6"]["uri"] == ""
+    assert [a["id"] for a in rows["ds/12.0"]["annotations"]] == [109]
     assert rows["ds/1"]["annotations"][1]["bbox"] == [1e-7, 123456789.125, 0.1, 0.2]
     for iid, word in [("ds/2", "escapes"), ("ds/3", "escapes"), ("ds/10", "escapes"), ("ds/11", "escapes")]:
         assert word in rows[iid]["error"] and rows[iid]["uri"] == ""
     assert rows["ds/4"]["error"] == "source: image has no file_name"
     assert rows["ds/1"]["meta"] == {"width": 4, "height": 3, "file_name": "a.jpg", "coco_wh": [4, 3]}
     c = index["counts"]
-    assert (c["images"], c["annotations"], c["orphan_annotations"], c["duplicate_ids"]) == (12, 9, 2, 2)
+    assert (c["images"], c["annotations"], c["orphan_annotations"], c["duplicate_ids"]) == (12, 10, 3, 2)
     assert c["error_rows"] == 9 and c["categories"] == 1
     assert c["shards"] == -(-12 // shard_images)
     # Output order: integer ids numerically (a duplicate after its original), then the others by text.
@@ -227,7 +232,7 @@ def test_fallback_one_parse_per_array(tmp_path, monkeypatch):
     path.write_text(json.dumps(HOSTILE))
     monkeypatch.setattr(coco_index, "_multi_prefix_works", lambda: False)
     build_index(str(path), "/r", str(tmp_path / "idx"), shard_images=2, progress=False)
-    _assert_same_as_coco_rows(path, str(tmp_path / "idx"), images="/r", orphans=2)
+    _assert_same_as_coco_rows(path, str(tmp_path / "idx"), images="/r")
 
 
 @pytest.mark.parametrize("order", [["images", "annotations"], ["annotations", "categories", "images"]])
@@ -237,7 +242,7 @@ def test_items_spanning_reads_keep_their_tags(order, tmp_path, monkeypatch):
     path = tmp_path / "hostile.json"
     path.write_text(json.dumps({k: HOSTILE[k] for k in order} | HOSTILE))
     build_index(str(path), "/r", str(tmp_path / "idx"), shard_images=3, progress=False)
-    _assert_same_as_coco_rows(path, str(tmp_path / "idx"), images="/r", orphans=2)
+    _assert_same_as_coco_rows(path, str(tmp_path / "idx"), images="/r")
 
 
 @pytest.mark.parametrize(
@@ -397,7 +402,7 @@ ODD_IDS = {
     "no-collision": ([3, 1, 3, "x", "x", 3], ["ds/3", "ds/1", "ds/3#dup2", "ds/x", "ds/x#dup4", "ds/3#dup5"]),
     # "-0" is not the text of 0: not a duplicate
     "minus-zero": ([0, "-0", "0"], ["ds/0", "ds/-0", "ds/0#dup2"]),
-    # unhashable ids match no annotation (and no other row's id object), but their text still counts
+    # a list or an object as id is its text too: annotations find it by that
     "unhashable": (
         [[1], 2, {"k": 1}, [1], "[1]#dup3"],
         ["ds/[1]", "ds/2", "ds/{'k': 1}", "ds/[1]#dup4", "ds/[1]#dup3"],
@@ -429,8 +434,8 @@ def test_duplicate_and_odd_ids_match_coco_rows(case, shard_images, order, files,
     texts = [f"{i}" for i in ids]
     firsts = {f"ds/{t}" for n, t in enumerate(texts) if t not in texts[:n]}
     assert {r["image_id"] for r in got} >= firsts  # every first occurrence keeps its id
-    if files == "one per row":  # a first occurrence whose id a later row repeats (==) fails too
-        firsts -= {f"ds/{texts[n]}" for n, i in enumerate(ids) if not isinstance(i, list | dict) and ids.count(i) > 1}
+    if files == "one per row":  # a first occurrence whose id (its text) a later row repeats fails too
+        firsts -= {f"ds/{t}" for t in texts if texts.count(t) > 1}
     assert {r["image_id"] for r in got if r["error"] == ""} == firsts
 
 

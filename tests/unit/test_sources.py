@@ -281,7 +281,7 @@ def test_a_coco_id_repeated_with_another_file_lifts_neither_image(tmp_path):
         {"id": 26, "file_name": "dupB.jpg"},
         {"id": 5, "file_name": "five.jpg"},
         {"id": 9, "file_name": "nine.jpg"},
-        {"id": 9.0, "file_name": "other.jpg"},  # equal to 9: it would get 9's annotations
+        {"id": "9", "file_name": "other.jpg"},  # the same id as 9 (its text): it would get 9's annotations
     ]
     anns = [{"id": a, "image_id": i} for a, i in [(28, 26), (29, 26), (30, 5), (31, 9)]]
     rows = _coco(tmp_path, {"images": images, "annotations": anns}).table.to_pylist()
@@ -290,8 +290,8 @@ def test_a_coco_id_repeated_with_another_file_lifts_neither_image(tmp_path):
     assert mixed in got["ds/26"][0] and got["ds/26"][1] == ""
     assert mixed in got["ds/26#dup2"][0]  # both entries say why (QA: the repeat's reason read differently)
     assert got["ds/5"] == ("", "/r/five.jpg") and "more than once" in got["ds/5#dup3"][0]
-    assert mixed in got["ds/9"][0] and mixed in got["ds/9.0"][0]
-    assert got["ds/9"][0].startswith("source: image id 9 ") and got["ds/9.0"][0].startswith("source: image id 9.0 ")
+    assert mixed in got["ds/9"][0] and mixed in got["ds/9#dup5"][0]
+    assert got["ds/9"][0].startswith("source: image id 9 ") and got["ds/9#dup5"][0].startswith("source: image id '9' ")
 
 
 def test_manifest_duplicate_ids_never_take_a_real_id(tmp_path):
@@ -313,14 +313,27 @@ def test_manifest_duplicate_ids_never_take_a_real_id(tmp_path):
     assert "no `image`" in t[4]["error"] and "more than once" in t[3]["error"]
 
 
-def test_coco_unhashable_ids_match_nothing(tmp_path):
-    images = [{"id": i, "file_name": f"{n}.jpg"} for n, i in enumerate([[1], 2, {"k": 1}])]
-    anns = [{"id": 7, "image_id": [1]}, {"id": 8, "image_id": {"k": 1}}, {"id": 9, "image_id": 2}]
+def test_coco_ids_are_their_text(tmp_path):
+    """An annotation belongs to the image whose id it spells the same way, and two entries that spell
+    one id are one image (QA: by Python equality, "7" then 7 kept "7" without the int-7 boxes, and
+    1 with 1.0 of one file lifted that picture twice with the same boxes)."""
+    ids = [[1], 2, {"k": 1}, "7", 7, 1, 1.0, True]
+    images = [{"id": i, "file_name": "same.jpg" if i in ("7", 7) else f"{n}.jpg"} for n, i in enumerate(ids)]
+    refs = [[1], {"k": 1}, 2, 7, "7", 1, 1.0, True, 1.5]
+    anns = [{"id": 10 + n, "image_id": i} for n, i in enumerate(refs)] + [{"id": 99}]  # 1.5, no image_id: orphans
     src = _coco(tmp_path, {"images": images, "annotations": anns}, dataset="ds")
     rows = src.table.to_pylist()
-    assert [r["image_id"] for r in rows] == ["ds/[1]", "ds/2", "ds/{'k': 1}"]
-    assert [json.loads(r["annotations"]) for r in rows] == [[], [anns[2]], []]
-    assert [r["error"] for r in rows] == ["", "", ""] and src.orphan_annotations == 2
+    want_ids = ["ds/[1]", "ds/2", "ds/{'k': 1}", "ds/7", "ds/7#dup4", "ds/1", "ds/1.0", "ds/True"]
+    assert [r["image_id"] for r in rows] == want_ids
+    got = [[a["id"] for a in json.loads(r["annotations"])] for r in rows]
+    assert got == [[10], [12], [11], [13, 14], [13, 14], [15], [16], [17]]
+    assert [r["error"] for r in rows[:4] + rows[5:]] == [""] * 7  # one file listed twice: the first is lifted
+    assert rows[4]["error"] == "source: image id 7 appears more than once in the COCO JSON"
+    assert src.orphan_annotations == 2
+    # Another file under "7" and 7: neither can be lifted with the boxes of both
+    images[4]["file_name"] = "other.jpg"
+    rows = _coco(tmp_path, {"images": images, "annotations": anns}, dataset="ds").table.to_pylist()
+    assert "with different file_names" in rows[3]["error"] and "with different file_names" in rows[4]["error"]
 
 
 @pytest.mark.parametrize("value", ["null", "5", '"abc"', '{"a": {"id": 1}}'])
@@ -495,7 +508,7 @@ def test_coco_entries_that_give_no_image_and_orphan_annotations_are_noted(tmp_pa
     """Entries without an `id` or that are no object were dropped with no word ("of 30 in the source"
     for 33 entries), and `lift3d run` never told of annotations whose image_id matched no image."""
     images = [{"id": 1, "file_name": "a.jpg"}, {"file_name": "b.jpg"}, "c.jpg", None, {"id": 2, "file_name": "d.jpg"}]
-    anns = [{"id": 1, "image_id": 1}, {"id": 2, "image_id": "1"}, {"id": 3, "image_id": 7}, "junk"]
+    anns = [{"id": 1, "image_id": 1}, {"id": 2, "image_id": "1.0"}, {"id": 3, "image_id": 7}, "junk"]
     src = _coco(tmp_path, {"images": images, "annotations": anns})
     where = f"source.annotations ({tmp_path}/ds.json)"
     assert src.table.num_rows == 2 and src.orphan_annotations == 2
@@ -503,7 +516,7 @@ def test_coco_entries_that_give_no_image_and_orphan_annotations_are_noted(tmp_pa
         f"note: {where}: 3 of its 5 `images` entries give no image: 1 without an `id` (images[1]); "
         "2 not an object (images[2], images[3])",
         f"note: {where}: 2 annotation(s) name an image_id that no image has (the first: annotations[1], "
-        "image_id '1'); they belong to no image and are not used",
+        "image_id '1.0'); they belong to no image and are not used",
         f"note: {where}: 1 `annotations` entries are not objects and are not used",
     ]
     assert _coco(tmp_path, {"images": images[:1], "annotations": anns[:1]}).notes == []
