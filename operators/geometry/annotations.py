@@ -158,6 +158,39 @@ def box_prompt(bbox: object, height: int, width: int) -> np.ndarray | None:
     return np.clip(e, -0.5, [width - 0.5, height - 0.5, width - 0.5, height - 0.5])
 
 
+BOX_MASK_MARGIN_PX = 2.0
+BOX_MASK_MARGIN_FRAC = 0.05
+"""A segmenter's mask for a box prompt keeps the pixels whose centres lie in the box grown by
+BOX_MASK_MARGIN_PX + BOX_MASK_MARGIN_FRAC of its side on each side (clip_mask_to_box)."""
+
+
+def clip_mask_to_box(mask: np.ndarray, box: Sequence[float]) -> tuple[np.ndarray, int]:
+    """A box-prompted segmenter's mask (H, W) bool limited to its prompt box, and how many of its
+    pixels lay outside.
+
+    box: the prompt's continuous (u0, v0, u1, v1) edges (box_prompt). The 2D box is the annotation,
+    the mask a model's guess: the object's pixels lie inside the box, up to the annotator's and the
+    model's boundary noise, so pixels beyond the box grown by BOX_MASK_MARGIN_PX +
+    BOX_MASK_MARGIN_FRAC of its side are not the object (a mask that bled onto the floor or a
+    neighbour would lift them into its points and 3D box). The mask is returned as it is when none
+    lay outside."""
+    H, W = mask.shape
+    u0, v0, u1, v1 = (float(x) for x in box)
+    mu = BOX_MASK_MARGIN_PX + BOX_MASK_MARGIN_FRAC * (u1 - u0)
+    mv = BOX_MASK_MARGIN_PX + BOX_MASK_MARGIN_FRAC * (v1 - v0)
+    # pixel centres at integers: column j is kept when u0 − mu ≤ j ≤ u1 + mu
+    c0, c1 = max(0, math.ceil(u0 - mu)), min(W, math.floor(u1 + mu) + 1)
+    r0, r1 = max(0, math.ceil(v0 - mv)), min(H, math.floor(v1 + mv) + 1)
+    total = int(np.count_nonzero(mask))
+    inside = int(np.count_nonzero(mask[r0:r1, c0:c1])) if r1 > r0 and c1 > c0 else 0
+    if inside == total:
+        return mask, 0
+    out = np.zeros_like(mask)
+    if inside:
+        out[r0:r1, c0:c1] = mask[r0:r1, c0:c1]
+    return out, total - inside
+
+
 def coco_bbox_to_pixel_slice(bbox_xywh: Sequence[float], height: int, width: int) -> tuple[slice, slice]:
     """Pixels covered by a COCO box, as (row_slice, col_slice) clipped to an (H, W) image.
 

@@ -119,6 +119,8 @@ class LiftStage:
                 raw = anns[inst.ann_index] if isinstance(anns[inst.ann_index], dict) else {}
                 if raw.get("mask_source"):  # a mask the box_masks stage made from the 2D box
                     obj["mask_source"] = str(raw["mask_source"])
+                if type(raw.get("mask_outside_px")) is int:  # its pixels dropped beyond the box
+                    obj["mask_outside_px"] = raw["mask_outside_px"]
                 if inst.has_mask:
                     b = boxes.get(inst.ann_index, {"n_points": 0, "reason": "no points survived filtering"})
                     obj.update(

@@ -512,7 +512,9 @@ class GravityStage(_Stage):
 
 class BoxMasksStage(_Stage):
     """Boxes-only annotations → masks from a box-prompted segmenter (SAM), written back into the
-    row's `annotations` as compressed RLE with `"mask_source": "<backend>:<model>"`."""
+    row's `annotations` as compressed RLE with `"mask_source": "<backend>:<model>"`. A mask's pixels
+    beyond its box (grown by a margin: annotations.clip_mask_to_box) are dropped, their count kept as
+    `"mask_outside_px"`."""
 
     name = "box_masks"
     backends = {}
@@ -524,7 +526,7 @@ class BoxMasksStage(_Stage):
         require(batch, ["image", "annotations"], self.name)
         from pycocotools import mask as mask_utils
 
-        from operators.geometry.annotations import box_prompt
+        from operators.geometry.annotations import box_prompt, clip_mask_to_box
 
         errs = errors_of(batch)
         source = f"{self.backend}:{self.spec.get('model') or ''}"
@@ -561,7 +563,10 @@ class BoxMasksStage(_Stage):
                 if m is None:
                     continue
                 anns, idx = anns_of[i]
-                for k, mask in zip(idx, m, strict=True):
+                for k, mask, box in zip(idx, m, boxes_of[i], strict=True):
+                    mask, outside = clip_mask_to_box(mask, box)
+                    if outside:
+                        anns[k]["mask_outside_px"] = outside
                     if not mask.any():  # stays boxes-only (the frustum rule still boxes it), saying why
                         anns[k]["mask_empty"] = source
                         continue

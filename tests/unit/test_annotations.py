@@ -19,6 +19,7 @@ from operators.geometry.annotations import (
     DecodedInstances,
     Instance,
     category_index_table,
+    clip_mask_to_box,
     coco_bbox_to_cv_xyxy,
     coco_bbox_to_pixel_slice,
     decode_instances,
@@ -88,6 +89,28 @@ def test_bbox_pixel_slice_equals_pycocotools_box_rasterisation():
 
 # ---------------------------------------------------------------------------------------------
 # Decoding
+
+
+def test_a_segmenter_mask_is_clipped_to_its_box_grown_by_the_margin():
+    """Pixels whose centres lie beyond the prompt box grown by 2 px + 5 % of its side are dropped
+    (QA: a random-weight SAM returned 43 k pixels for an 80×60 box, all lifted as the object)."""
+    mask = np.ones((20, 30), bool)
+    # box edges u 4.5…14.5 (margin 2.5), v 3.5…9.5 (margin 2.3): columns 2…17, rows 2…11
+    out, outside = clip_mask_to_box(mask, (4.5, 3.5, 14.5, 9.5))
+    want = np.zeros_like(mask)
+    want[2:12, 2:18] = True
+    assert np.array_equal(out, want) and outside == 600 - 160
+    inner = np.zeros_like(mask)
+    inner[5:9, 6:12] = True
+    same, none_out = clip_mask_to_box(inner, (4.5, 3.5, 14.5, 9.5))
+    assert same is inner and none_out == 0  # nothing beyond the box: the mask as it is
+    far = np.zeros_like(mask)
+    far[15:, 25:] = True
+    empty, n = clip_mask_to_box(far, (4.5, 3.5, 14.5, 9.5))
+    assert not empty.any() and n == 25
+    # a box at the image's edge: the margin reaches past it, nothing breaks
+    edge, n = clip_mask_to_box(mask, (-0.5, -0.5, 3.5, 2.5))
+    assert edge[:5, :6].all() and n == 600 - 5 * 6
 
 
 def test_polygons_have_exact_pixel_counts():

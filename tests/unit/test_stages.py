@@ -589,8 +589,10 @@ def test_an_empty_segmenter_mask_is_named_on_its_frustum_box(threshold, method, 
     if method == "frustum":
         assert obj["reason"].startswith(f"the box_masks stage (hf:{path}) returned an empty mask")
         assert "mask_source" not in obj and obj["aabb"] is not None
-    else:
-        assert obj["mask_source"] == f"hf:{path}"
+    else:  # the whole image, clipped to the box: its pixels beyond the box are counted
+        ann = json.loads(out["annotations"][0])[0]
+        assert obj["mask_source"] == f"hf:{path}" and obj["mask_outside_px"] == ann["mask_outside_px"] > 0
+        assert obj["mask_pixels"] + obj["mask_outside_px"] == s.rgb.shape[0] * s.rgb.shape[1]
 
 
 def test_box_masks_prompts_only_boxes_the_lift_reads(tmp_path):
@@ -625,9 +627,13 @@ def test_box_masks_prompts_only_boxes_the_lift_reads(tmp_path):
     got = json.loads(out["annotations"][0])
     assert json.dumps([a["bbox"] for a in got[:-1]]) == json.dumps(bad)  # untouched (NaN != NaN)
     assert all("mask_source" not in a and not a.get("segmentation") for a in got[:-1])
-    # a threshold below every logit: the random-weight model's mask is never empty
+    # a threshold below every logit: the random-weight model's mask is the whole image, clipped to the
+    # box's edges 19.5…79.5 × 15.5…65.5 grown by 2 px + 5 % (5 and 4.5 px): columns 15…84, rows 11…70
     assert got[-1]["mask_source"].startswith("hf:")
-    assert mask_utils.decode(got[-1]["segmentation"]).shape == (96, 128)
+    want = np.zeros((96, 128), np.uint8)
+    want[11:71, 15:85] = 1
+    assert np.array_equal(mask_utils.decode(got[-1]["segmentation"]), want)
+    assert got[-1]["mask_outside_px"] == 96 * 128 - 60 * 70
 
 
 def test_unexpected_errors_stay_with_their_row():
