@@ -431,7 +431,7 @@ def compact_index(root: Root, min_files: int = 2) -> dict[str, Any]:
 
 
 # ----------------------------------------------------------------------------- run.json
-OUTPUTS_REV = 3
+OUTPUTS_REV = 4
 """Revision of the rules that make a scene from the same inputs and config: scenes of one config
 hash but of different revisions may differ. Every scene's camera.json and every run's journal
 record name it; a run continuing a root written at another revision says so, and `lift3d status`
@@ -446,6 +446,9 @@ lists the revisions a root holds.
    rectangle along the legs, not the tied one along the hypotenuse (13-27° of yaw); depth inputs of
    images downscaled at decode are sampled at the new pixels' centres (interpolated on smooth
    surfaces), not half a source pixel off.
+4: a box_masks mask is clipped to its prompt box grown by 2 px + 5 % of its side; COCO annotations
+   find their image by the id's text (7 and "7" one id, 7.0 another: only JSONs whose ids mix types
+   change).
 """
 
 
