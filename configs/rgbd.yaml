@@ -13,4 +13,5 @@ stages:
 filters:
   near_m: 0.1
   far_m: 10.0
+  normal_smooth_px: 3   # sensor depth in millimetres: 1-pixel normals are noise (docs/conventions.md)
 output: out/rgbd

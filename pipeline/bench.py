@@ -422,7 +422,7 @@ def lift_substeps(batch: dict, stage) -> dict[str, tuple[float, float]]:
     color, pixel, normal_class = np.empty((n, 3), np.uint8), np.empty(n, np.int32), np.empty(n, np.uint8)
     cos_up = np.float32(np.cos(np.radians(15.0)))
     kernels.lift_points(
-        depth_m, keep, xr, yr, R.astype(np.float32), rgb, cos_up, coord, normal, color, pixel, normal_class
+        depth_m, keep, xr, yr, R.astype(np.float32), rgb, cos_up, coord, normal, color, pixel, normal_class, depth_m
     )
     laps.lap("lift points (back-project, normals, rotate, gather)")
     frame = frame_from_heights(coord[:, 2], normal_class == 2, g, R, "input")

@@ -305,6 +305,14 @@ class FiltersConfig(_Strict):
         description="Record an image as failed when its scene keeps fewer points than this after every filter "
         "(a photo of sky, a blank wall beyond far_m); 1 commits any scene with a point.",
     )
+    normal_smooth_px: int = Field(
+        default=0,
+        ge=0,
+        le=16,
+        description="Take normals on the depth averaged (as disparity: planes stay exact) over this radius "
+        "where the whole window is kept; for sensor depth quantised to millimetres (RGB-D), whose 1-pixel "
+        "normals are noise: 3 (configs/rgbd.yaml). 0 = the depth as it is (model depth).",
+    )
 
     @model_validator(mode="after")
     def _range(self) -> FiltersConfig:
@@ -955,7 +963,7 @@ def config_hash(
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
-LATER_FIELDS: dict[str, object] = {"filters.min_points": 1}
+LATER_FIELDS: dict[str, object] = {"filters.min_points": 1, "filters.normal_smooth_px": 0}
 """Hashed fields added after roots were first written, by dotted key, each with the value that does
 what lift3d did before the field existed. config_hash leaves such a field out while it holds that
 value, so a new field changes no existing root's hash (each would otherwise refuse every root

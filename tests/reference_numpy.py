@@ -42,6 +42,24 @@ def flying_pixels(depth: np.ndarray, valid: np.ndarray, rtol: float, ksize: int 
         return v & (np.abs(d - med) > rtol * med)
 
 
+def normal_depth(depth, keep, r):
+    """Where the (2r + 1)² window around a pixel is all kept: k² / (box sum of 1/d over it) (cv2.boxFilter,
+    float64); elsewhere the depth itself."""
+    k = 2 * r + 1
+    keep = np.asarray(keep, dtype=bool)
+    d = np.asarray(depth, dtype=np.float64)
+    with np.errstate(divide="ignore"):
+        inv = np.where(keep, 1.0 / d, 0.0)
+    box = dict(ddepth=-1, ksize=(k, k), normalize=False, borderType=cv2.BORDER_CONSTANT)
+    s_inv = cv2.boxFilter(inv, **box)
+    s_n = cv2.boxFilter(keep.astype(np.float64), **box)
+    full = np.zeros(keep.shape, bool)
+    full[r : keep.shape[0] - r, r : keep.shape[1] - r] = True  # the window inside the image
+    full &= np.rint(s_n) == k * k
+    with np.errstate(divide="ignore"):
+        return np.where(full, (k * k / s_inv).astype(np.float32), np.asarray(depth, np.float32))
+
+
 def normal_planes(X, Y, Z, valid):
     """Central-difference cross product facing the camera; (0, 0, −1) and ok False where undefined."""
     v = np.asarray(valid, dtype=bool)

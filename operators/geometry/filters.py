@@ -85,6 +85,26 @@ def flying_pixels(depth_m: np.ndarray, valid: np.ndarray, rtol: float = 0.1, ksi
     return out
 
 
+def normal_depth(depth_m: np.ndarray, keep: np.ndarray, radius: int) -> np.ndarray:
+    """The depth grid normals are taken on, (H, W) float32: at each pixel whose whole
+    (2·radius + 1)² window is kept, the harmonic mean of the window's depths; elsewhere its own.
+
+    Sensor depth quantised to millimetres (and its noise) makes 1-pixel central differences
+    meaningless: over the real RGB-D frames of ../shared/data the grid normals of the dominant
+    planes (floor, walls) are a median 16–44° off the plane's (TUM, NYU, SUN RGB-D), 5–13° with a
+    radius of 3 (docs/benchmarks.md, "Fourteenth session"). Disparity (1/depth) is affine in the
+    pixel coordinates on any plane, so its mean over a window on one plane is the plane's: exact
+    planes keep exact normals. A window that reaches a dropped pixel (an edge, a hole) could span
+    two surfaces, so such pixels keep their own depth. radius 0: the depth as it is.
+    """
+    d = _f32(depth_m)
+    if radius <= 0:
+        return d
+    out = np.empty_like(d)
+    kernels.normal_depth(d, _mask(keep, d.shape), int(radius), out)
+    return out
+
+
 def normal_planes(
     X: np.ndarray, Y: np.ndarray, Z: np.ndarray, valid: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

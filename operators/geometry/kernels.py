@@ -260,13 +260,69 @@ def normal_planes(X, Y, Z, valid, nx, ny, nz, ok):
 
 
 @njit(**_JIT)
-def lift_points(depth, keep, xr, yr, R, rgb, cos_up, coord, normal, color, pixel, normal_class):
+def normal_depth(depth, keep, r, out):
+    """out ← the depth grid normals are taken on (filters.normal_depth): at a pixel whose whole
+    (2r + 1)² window is kept, the harmonic mean of the window's depths (the mean of their disparity,
+    which is affine in (u, v) on any plane, so planes stay exact); elsewhere its own depth. Returns
+    how many pixels were averaged.
+
+    Box sums by a sliding window: per row the column sums of the window's rows (float64 disparity,
+    int counts), then a sliding sum along the row."""
+    H, W = depth.shape
+    k = 2 * r + 1
+    full = k * k
+    col_inv = np.zeros(W, np.float64)
+    col_n = np.zeros(W, np.int64)
+    n_avg = 0
+    for i in range(H):
+        oi, di = out[i], depth[i]
+        for j in range(W):
+            oi[j] = di[j]
+        if i == 0:  # the window's first rows
+            for q in range(min(r, H)):
+                for j in range(W):
+                    kq = keep[q, j]
+                    col_inv[j] += (1.0 / np.float64(depth[q, j])) if kq else 0.0
+                    col_n[j] += kq
+        a = i + r  # the row entering the window
+        if a < H:
+            for j in range(W):
+                ka = keep[a, j]
+                col_inv[j] += (1.0 / np.float64(depth[a, j])) if ka else 0.0
+                col_n[j] += ka
+        b = i - r - 1  # the row leaving it
+        if b >= 0:
+            for j in range(W):
+                kb = keep[b, j]
+                col_inv[j] -= (1.0 / np.float64(depth[b, j])) if kb else 0.0
+                col_n[j] -= kb
+        if i < r or i >= H - r:
+            continue
+        s_inv = 0.0
+        s_n = 0
+        for j in range(k - 1):
+            s_inv += col_inv[j]
+            s_n += col_n[j]
+        for j in range(r, W - r):
+            s_inv += col_inv[j + r]
+            s_n += col_n[j + r]
+            if s_n == full and s_inv > 0:
+                oi[j] = np.float32(full / s_inv)
+                n_avg += 1
+            s_inv -= col_inv[j - r]
+            s_n -= col_n[j - r]
+    return n_avg
+
+
+@njit(**_JIT)
+def lift_points(depth, keep, xr, yr, R, rgb, cos_up, coord, normal, color, pixel, normal_class, ndepth):
     """Back-project, rotate and gather the kept pixels, in row-major order. Returns the count.
 
     depth (H, W) float32 metres; keep (H, W) bool; xr (W,), yr (H,) float32 normalised rays
-    (projection.ray_grid); R (3, 3) float32, P_world = R · P_cam; rgb (H, W, 3) uint8.
+    (projection.ray_grid); R (3, 3) float32, P_world = R · P_cam; rgb (H, W, 3) uint8; ndepth
+    (H, W) float32: the depth the normals are taken on (depth itself, or normal_depth's).
     Writes, for the k-th kept pixel: coord[k] = R · d·(xr, yr, 1), normal[k] = R · grid normal
-    (the `normal_planes` rule on the kept pixels), color[k], pixel[k] = i·W + j, and
+    (the `normal_planes` rule on the kept pixels of ndepth), color[k], pixel[k] = i·W + j, and
     normal_class[k] = 0 (no normal), 1 (a normal), 2 (a normal with world z > cos_up: facing
     up). Outputs must be C-contiguous and hold count(keep) rows.
     """
@@ -281,9 +337,9 @@ def lift_points(depth, keep, xr, yr, R, rgb, cos_up, coord, normal, color, pixel
     coord_flat, normal_flat, color_flat = coord.reshape(-1), normal.reshape(-1), color.reshape(-1)
     k = 0
     for i in range(H):
-        di, ki = depth[i], keep[i]
+        di, ki, ni = depth[i], keep[i], ndepth[i]
         inner = 0 < i < H - 1
-        du, dd = (depth[i - 1], depth[i + 1]) if inner else (no_depth, no_depth)
+        du, dd = (ndepth[i - 1], ndepth[i + 1]) if inner else (no_depth, no_depth)
         ku, kd = (keep[i - 1], keep[i + 1]) if inner else (no_keep, no_keep)
         y = yr[i]
         yu, yd = (yr[i - 1], yr[i + 1]) if inner else (y, y)
@@ -297,7 +353,7 @@ def lift_points(depth, keep, xr, yr, R, rgb, cos_up, coord, normal, color, pixel
             mx[j], my[j], mz[j] = -r02, -r12, -r22  # R · (0, 0, −1): no normal
             class_row[j] = 0
         for j in range(1, W - 1):
-            d, dl, dr = di[j], di[j - 1], di[j + 1]
+            d, dl, dr = ni[j], ni[j - 1], ni[j + 1]
             ok = ki[j] & ki[j - 1] & ki[j + 1] & ku[j] & kd[j]
             nx, ny, nz, ok = _normal(
                 dr * xr[j + 1] - dl * xr[j - 1],

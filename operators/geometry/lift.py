@@ -31,6 +31,7 @@ class FilterConfig:
     outlier_std_ratio: float | None = None  # statistical outliers, only on voxel-downsampled clouds
     min_points: int = 1  # an image whose scene keeps fewer points fails
     gravity_sample: int = 20000
+    normal_smooth_px: int = 0  # normals on the depth averaged over this radius (filters.normal_depth)
 
 
 @dataclass
@@ -144,7 +145,8 @@ def lift_depth(
     normal_class = np.empty(n_kept, np.uint8)  # 0 no normal, 1 a normal, 2 one within 15° of up
     R32 = np.eye(3, dtype=np.float32) if R is None else R.astype(np.float32)
     cos_up = np.float32(np.cos(np.radians(15.0)))
-    kernels.lift_points(depth_m, keep, xr, yr, R32, rgb, cos_up, coord, normal, color, pixel, normal_class)
+    ndepth = filters.normal_depth(depth_m, keep, cfg.normal_smooth_px)
+    kernels.lift_points(depth_m, keep, xr, yr, R32, rgb, cos_up, coord, normal, color, pixel, normal_class, ndepth)
 
     # Only grid normals that were really computed may vote for the floor; on sparse depth (LiDAR)
     # almost none are, and the floor search then runs on positions alone.

@@ -103,6 +103,20 @@ def _check_lift(rgb, depth, valid, K, g_cam):
     return res
 
 
+@pytest.mark.parametrize("r", [1, 2, 3])
+@pytest.mark.parametrize("seed", range(3))
+@pytest.mark.parametrize("shape", SIZES)
+def test_normal_depth_equals_box_filtered_disparity(shape, seed, r):
+    """The sliding-window harmonic mean against cv2.boxFilter over 1/d: windows with a dropped pixel,
+    the image's border rows and columns and images smaller than the window keep their own depth."""
+    rng = np.random.default_rng(seed + 7 * r)
+    d = rng.uniform(0.5, 4.0, shape).astype(np.float32)
+    keep = rng.random(shape) < (0.97 if seed else 1.0)  # seed 0: everything kept
+    got = filters.normal_depth(d, keep, r)
+    np.testing.assert_allclose(got, ref.normal_depth(d, keep, r), rtol=2e-7, atol=0)
+    assert np.array_equal(filters.normal_depth(d, keep, 0), d)
+
+
 @pytest.mark.parametrize("pattern", ["all", "none", "random", "runs"])
 @pytest.mark.parametrize("shape", SIZES + [(6, 64)])
 def test_lift_points_kernel_on_any_keep_pattern(shape, pattern):
@@ -125,7 +139,7 @@ def test_lift_points_kernel_on_any_keep_pattern(shape, pattern):
     color, pixel, cls = np.empty((n, 3), np.uint8), np.empty(n, np.int32), np.empty(n, np.uint8)
     xr, yr = ray_grid(K, h, w)
     cos_up = np.float32(0.5)
-    assert kernels.lift_points(depth, keep, xr, yr, R, rgb, cos_up, coord, normal, color, pixel, cls) == n
+    assert kernels.lift_points(depth, keep, xr, yr, R, rgb, cos_up, coord, normal, color, pixel, cls, depth) == n
     d = np.where(keep, depth, 0).astype(np.float32)
     X, Y, Z = d * xr[None, :], d * yr[:, None], d
     nx, ny, nz, ok = ref.normal_planes(X, Y, Z, keep)

@@ -37,6 +37,48 @@ def test_floor_is_z0_within_1mm_and_level_within_0p1deg():
     np.testing.assert_allclose(res.world.R, s.R_world_from_cam, atol=1e-9)
 
 
+def _normal_errors_deg(s, depth, radius):
+    res = lift_depth(s.rgb, depth, s.valid, s.K, s.g_cam, FilterConfig(normal_smooth_px=radius))
+    truth = s.normal_cam[res.rows, res.cols] @ s.R_world_from_cam.T
+    return np.degrees(np.arccos(np.clip(np.sum(res.normal * truth, axis=1), -1, 1)))
+
+
+def test_normals_of_sensor_like_depth_are_taken_on_smoothed_disparity():
+    """Depth rounded to millimetres with a Kinect-like noise (σ = 0.7 mm · z²): 1-pixel normals are a
+    median ~38° off the surfaces' (QA: 23-44° on the real RGB-D frames), 3.5° on the disparity
+    averaged over 7×7 windows; on exact depth the planes keep their normals (the mean of an affine
+    disparity is the plane's), only creases blur."""
+    s = _scene()
+    rng = np.random.default_rng(0)
+    noisy = np.round((s.depth_m + rng.normal(0, 1, s.depth_m.shape) * 0.7e-3 * s.depth_m**2) * 1000) / 1000
+    sensor = np.where(s.valid, noisy, 0).astype(np.float32)
+    assert np.median(_normal_errors_deg(s, sensor, 0)) > 25
+    assert np.median(_normal_errors_deg(s, sensor, 3)) < 6
+    exact0, exact3 = _normal_errors_deg(s, s.depth_m, 0), _normal_errors_deg(s, s.depth_m, 3)
+    assert np.median(exact0) < 0.05 and np.median(exact3) < 0.05
+    assert np.mean(exact3 > 5) < 0.05  # creases within the window: 3.8 % of the points here (2.0 % unsmoothed)
+
+
+def test_the_normals_script_finds_a_scenes_planes_and_their_normals():
+    """scripts/normals_real.py judges real frames' normals against their largest planes: on a synthetic
+    scene its planes are the floor and walls, and their normals the scene's."""
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location("normals_real", Path(__file__).parents[2] / "scripts/normals_real.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    s = _scene(width=320, height=240)
+    res = lift_depth(s.rgb, s.depth_m, s.valid, s.K, s.g_cam)
+    labels = mod.planes(res.coord.astype(np.float64))
+    surface = s.surface_map[res.rows, res.cols]
+    for p in range(3):
+        on = labels == p
+        assert on.sum() > 2_500 and np.bincount(surface[on]).max() > 0.98 * on.sum()  # one kind of surface
+        truth = np.median(s.normal_cam[res.rows, res.cols][on] @ s.R_world_from_cam.T, axis=0)
+        assert angle_between_deg(np.abs(mod.plane_normal(res.coord[on].astype(np.float64))), np.abs(truth)) < 0.5
+
+
 def test_floor_plane_fallback_without_gravity():
     s = _scene()
     res = lift_depth(s.rgb, s.depth_m, s.valid, s.K, None)
