@@ -31,15 +31,21 @@ def planar_edges(depth: np.ndarray, valid: np.ndarray, rtol: float) -> np.ndarra
     return edge
 
 
-def flying_pixels(depth: np.ndarray, valid: np.ndarray, rtol: float, ksize: int = 5) -> np.ndarray:
+def flying_pixels(depth: np.ndarray, valid: np.ndarray, rtol: float, ksize: int = 5, min_valid: int | None = None):
     """valid & |d − median| > rtol · median, the median by cv2.medianBlur over the depth with invalid
-    pixels filled by the cv2.dilate (largest) of the valid depths around them."""
+    pixels filled by the cv2.dilate (largest) of the valid depths around them; only where the window
+    (replicated border) holds at least min_valid valid pixels (default: 7 of 25, 3 of 9; 0: everywhere)."""
     d = np.asarray(depth, dtype=np.float32)
     v = np.asarray(valid, dtype=bool)
     filled = np.where(v, d, cv2.dilate(np.where(v, d, 0).astype(np.float32), np.ones((ksize, ksize), np.uint8)))
     med = cv2.medianBlur(filled.astype(np.float32), ksize)
     with np.errstate(invalid="ignore", divide="ignore"):
-        return v & (np.abs(d - med) > rtol * med)
+        out = v & (np.abs(d - med) > rtol * med)
+    min_valid = {3: 3, 5: 7}[ksize] if min_valid is None else min_valid
+    padded = np.pad(v, ksize // 2, mode="edge").astype(np.int32)
+    H, W = v.shape
+    count = sum(padded[a : a + H, b : b + W] for a in range(ksize) for b in range(ksize))
+    return out & (count >= min_valid)
 
 
 def normal_depth(depth, keep, r):

@@ -70,18 +70,33 @@ def _mask(m: np.ndarray, shape: tuple) -> np.ndarray:
     return m
 
 
+FLYING_MIN_VALID = {3: 3, 5: 7}
+"""flying_pixels judges a pixel only when its ksize×ksize window holds at least this many valid depths."""
+
+
 def flying_pixels(depth_m: np.ndarray, valid: np.ndarray, rtol: float = 0.1, ksize: int = 5) -> np.ndarray:
     """(H, W) bool: True on isolated pixels whose depth differs from the local median by > rtol.
 
     A grid stand-in for statistical outlier removal. The median is OpenCV's `medianBlur` (ksize
     3 or 5, replicated border) of the depth with every invalid pixel filled by the largest valid
     depth of its ksize×ksize neighbourhood (0 when there is none), so holes do not pull the median
-    down; computed without sorting (kernels.flying_pixels).
+    down; computed without sorting (kernels.flying_pixels). A pixel whose window holds fewer than
+    FLYING_MIN_VALID valid depths (counted with the median's replicated border) is not judged: there
+    the median is the fill's, the far side's largest depth, and sparse depth (LiDAR) lost its near
+    points to it (QA: on KITTI 000008 6 % of the LiDAR pixels, every one nearer than that median, 9.5 %
+    inside the cars' boxes; with the rule 25 of them). Dense sensor depth keeps its judgement: on
+    the Kinect frames of ../shared/data 0–11 flagged pixels a frame are left unjudged (TUM, NYU, SUN).
     """
     if ksize not in (3, 5):
         raise GeometryError(f"ksize must be 3 or 5 (OpenCV's float median), got {ksize}")
     out = np.empty(np.shape(depth_m), bool)
-    kernels.flying_pixels(_f32(depth_m), _mask(valid, out.shape), float(rtol), ksize, out)
+    v = _mask(valid, out.shape)
+    kernels.flying_pixels(_f32(depth_m), v, float(rtol), ksize, out)
+    if not v.all():  # dense model depth skips the count
+        n = cv2.boxFilter(
+            v.view(np.uint8), cv2.CV_16U, (ksize, ksize), normalize=False, borderType=cv2.BORDER_REPLICATE
+        )
+        out &= n >= FLYING_MIN_VALID[ksize]
     return out
 
 

@@ -59,6 +59,33 @@ def test_flying_pixels_equal_opencv_median_at_any_hole_density(invalid_frac):
     np.testing.assert_array_equal(filters.flying_pixels(d, valid, 0.1, 3), ref.flying_pixels(d, valid, 0.1, 3))
 
 
+@pytest.mark.parametrize("ksize", [3, 5])
+@pytest.mark.parametrize("density", [0.05, 0.3, 0.9])
+def test_flying_pixels_kernel_judges_every_pixel_and_the_filter_only_those_with_data(density, ksize):
+    """The kernel's median rule everywhere (sparse windows too); the filter leaves unjudged the
+    pixels whose window holds too few valid depths (its median is then the fill's)."""
+    rng = np.random.default_rng(int(density * 100) + ksize)
+    d = rng.uniform(0.5, 4.0, (50, 70)).astype(np.float32)
+    d[rng.random(d.shape) < 0.2] *= 3.0
+    valid = rng.random(d.shape) < density
+    raw = np.empty(d.shape, bool)
+    kernels.flying_pixels(d, valid, 0.1, ksize, raw)
+    np.testing.assert_array_equal(raw, ref.flying_pixels(d, valid, 0.1, ksize, min_valid=0))
+    got = filters.flying_pixels(d, valid, 0.1, ksize)
+    np.testing.assert_array_equal(got, ref.flying_pixels(d, valid, 0.1, ksize))
+    if density < 0.1:  # most windows hold fewer valid depths than a judgement needs
+        assert got.sum() < raw.sum() / 2
+
+
+def test_flying_pixels_leave_sparse_lidar_alone(shared_data):
+    """KITTI 000008's LiDAR (4 % of the pixels): the filled median is the background's, and the
+    rule flagged 1069 of its pixels, every one nearer than that median (QA); 25 stay judged now."""
+    f = rf.load_frame(shared_data, "mmdet3d_kitti_demo", "000008")
+    raw = ref.flying_pixels(f.depth_m, f.valid, 0.1, min_valid=0)
+    got = filters.flying_pixels(f.depth_m, f.valid, 0.1)
+    assert raw.sum() > 1000 and got.sum() < 50
+
+
 def test_flying_pixels_equal_opencv_on_real_depth(shared_data):
     f = rf.load_frame(shared_data, "metric3d_kitti_nyu_demo", "rgb_00050.jpg")
     valid = f.valid & ref.finite_positive(f.depth_m)
