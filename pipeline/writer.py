@@ -448,7 +448,8 @@ lists the revisions a root holds.
    surfaces), not half a source pixel off.
 4: a box_masks mask is clipped to its prompt box grown by 2 px + 5 % of its side; COCO annotations
    find their image by the id's text (7 and "7" one id, 7.0 another: only JSONs whose ids mix types
-   change).
+   change); the flying-pixel filter does not judge pixels whose 5×5 window holds fewer than 7 valid
+   depths (sparse depth keeps more points).
 """
 
 
