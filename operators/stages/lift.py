@@ -122,7 +122,7 @@ class LiftStage:
                 if type(raw.get("mask_outside_px")) is int:  # its pixels dropped beyond the box
                     obj["mask_outside_px"] = raw["mask_outside_px"]
                 if inst.has_mask:
-                    b = boxes.get(inst.ann_index, {"n_points": 0, "reason": "no points survived filtering"})
+                    b = boxes.get(inst.ann_index) or {"n_points": 0, "reason": _no_points_reason(inst, res.pixel)}
                     obj.update(
                         {k: b.get(k) for k in ("n_points", "n_inliers", "aabb", "yaw_box", "height_m", "reason")}
                     )
@@ -209,3 +209,16 @@ def _annotations(text):
         return json.loads(text or "[]")
     except (TypeError, ValueError) as e:
         raise RowError(f"annotations are not valid JSON: {e}") from None
+
+
+def _no_points_reason(inst, pixel: np.ndarray) -> str:
+    """Why a mask's instance has no point (pixel: the scene's points' flat pixel indices): its pixels
+    were all filtered out, or the points on them all went to overlapping masks (QA: two identical
+    masks, and the second read "no points survived filtering" while 3479 of its pixels had)."""
+    on_mask = int(np.count_nonzero(inst.mask.reshape(-1)[pixel]))
+    if not on_mask:
+        return "no points survived filtering"
+    return (
+        f"its {on_mask} point(s) all went to overlapping masks (a pixel goes to the smallest mask covering "
+        "it, ties to the lower annotation index)"
+    )

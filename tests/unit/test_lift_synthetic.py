@@ -175,6 +175,24 @@ def test_a_box_taller_than_the_camera_gets_its_yaw(yaw, distance_m):
     assert o["yaw_box"]["size"][0] == pytest.approx(3.0, abs=0.15)  # it sees only part of the far face
 
 
+def test_a_mask_whose_points_all_went_to_an_overlapping_mask_says_so():
+    """Two identical masks: the lower index wins every pixel; the other's entry read "no points
+    survived filtering" although its pixels had (QA). A mask on nothing kept still says that."""
+    s = _scene()
+    first = s.coco_annotations()[0]
+    twin = dict(first, id=99)
+    sky = dict(first, id=98, segmentation=[[0, 0, 3, 0, 3, 3, 0, 3]], bbox=[0, 0, 3, 3])  # the image's corner
+    dvalid = s.valid.copy()
+    dvalid[:4, :4] = False  # nothing there is lifted
+    s = type(s)(**{**s.__dict__, "valid": dvalid})
+    objs = _lift_scene(s, [first, twin, sky])["objects"]
+    assert objs[0]["n_points"] > 1000 and objs[1]["n_points"] == 0
+    assert objs[1]["reason"] == f"its {objs[0]['n_points']} point(s) all went to overlapping masks " + (
+        "(a pixel goes to the smallest mask covering it, ties to the lower annotation index)"
+    )
+    assert objs[2]["n_points"] == 0 and objs[2]["reason"] == "no points survived filtering"
+
+
 def test_small_objects_keep_their_height():
     """The same room at 96 × 72: the objects span 8-25 pixel rows. Their points sit in levels one
     pixel footprint apart, which the spread-relative gap rule alone read as gaps: the table came
