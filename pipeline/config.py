@@ -201,6 +201,18 @@ def column_problems(cfg: RunConfig) -> list[str]:
     replaces the source with its ground-truth manifest, so not at load)."""
     if cfg.source.type == "manifest":
         return []
+    return [
+        f"stages.{name}: backend {backend!r} reads the `{column}` column of each source row, which only a "
+        f"manifest source has (source.type is {cfg.source.type}): every image would fail; use a model backend, "
+        "or a manifest that gives the column"
+        for name, backend, column in read_columns(cfg)
+    ]
+
+
+def read_columns(cfg: RunConfig) -> list[tuple[str, str, str]]:
+    """(stage, backend, column) of each stage that reads a column of every source row: an `input` or
+    `fake` backend without a constant `options.value`; the column is its `column:` or the stage's
+    default (intrinsics K, the depth stages depth, gravity g_cam)."""
     out = []
     for name, column in (
         ("intrinsics", "K"),
@@ -210,11 +222,7 @@ def column_problems(cfg: RunConfig) -> list[str]:
     ):
         st = getattr(cfg.stages, name)
         if st is not None and st.backend in ("input", "fake") and "value" not in st.options:
-            out.append(
-                f"stages.{name}: backend {st.backend!r} reads the `{st.column or column}` column of each source "
-                f"row, which only a manifest source has (source.type is {cfg.source.type}): every image would "
-                "fail; use a model backend, or a manifest that gives the column"
-            )
+            out.append((name, st.backend, st.column or column))
     return out
 
 
@@ -1013,9 +1021,18 @@ def config_differences(old: dict, new: dict, limit: int = 8) -> list[str]:
                 out[f"{prefix}{k}"] = v
         return out
 
+    def subtree_elsewhere(k, here, there) -> bool:
+        """k is empty here ({} or null) and a subtree there, whose keys say what differs (QA: `options: {}
+        → null` was printed above `options.value: null → [0, 1, 0]`)."""
+        return here.get(k) in (None, {}) and any(x.startswith(f"{k}.") for x in there)
+
     a, b = flat(hashed_part(old)), flat(hashed_part(new))
     a, b = {**LATER_FIELDS, **a}, {**LATER_FIELDS, **b}  # a field from before it existed: its old behaviour
-    keys = sorted(k for k in a.keys() | b.keys() if a.get(k) != b.get(k))
+    keys = sorted(
+        k
+        for k in a.keys() | b.keys()
+        if a.get(k) != b.get(k) and not subtree_elsewhere(k, a, b) and not subtree_elsewhere(k, b, a)
+    )
     return [f"{k}: {json.dumps(a.get(k))} → {json.dumps(b.get(k))}" for k in keys[:limit]] + (
         [f"... and {len(keys) - limit} more"] if len(keys) > limit else []
     )

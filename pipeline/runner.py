@@ -5,6 +5,7 @@ done only once its files are complete (see DESIGN.md, "Resume")."""
 from __future__ import annotations
 
 import contextlib
+import difflib
 import errno
 import json
 import os
@@ -41,9 +42,11 @@ from pipeline.config import (
     check_columns,
     config_differences,
     config_hash,
+    read_columns,
     with_absolute_paths,
 )
 from pipeline.sources import (
+    EXACT_URI,
     SourceError,
     check_categories,
     default_dataset,
@@ -810,11 +813,32 @@ def _check_whole_source(cfg: RunConfig, table: pa.Table, notes: list[str] = ()) 
                 f"source.path {src.path!r}: none of its {table.num_rows} rows has an `image` (the path or URL of "
                 "the picture); a ground-truth file for `lift3d eval --gt` is another format"
             )
+        _check_read_columns(cfg, table)
     if isinstance(src, CocoSource):
         if table.num_rows == 0:  # as an empty folder or manifest (it ran, lifting nothing, with exit 0)
             why = "".join(f"\n  {n.removeprefix('note: ')}" for n in notes)  # which entries, and why not
             raise SourceError(f"source.annotations {src.annotations!r}: the COCO JSON lists no usable `images`{why}")
         check_images_root("source.images", src.images, cfg.storage_options)
+
+
+def _check_read_columns(cfg: RunConfig, table: pa.Table) -> None:
+    """Refuse a stage whose column no manifest row has (a typo, `column: KK`): every image failed with
+    "source row has no 'KK' value", and the root then needed --force-config --retry-failed (QA). A
+    column some rows have is the data's business: the others fail one by one."""
+    meta = pc.fill_null(table["meta"], "{}")
+    for name, _, column in read_columns(cfg):
+        key = json.dumps(column) + ": "  # how json.dumps writes the rows' meta keys (sources._table)
+        if pc.any(pc.match_substring(meta, key)).as_py():
+            continue
+        have: set[str] = set()
+        for text in meta.slice(0, 200).to_pylist():
+            have.update(k for k in json.loads(text) if k != EXACT_URI)
+        close = difflib.get_close_matches(column, sorted(have), n=1)
+        hint = f"; did you mean {close[0]!r}?" if close else ""
+        raise SourceError(
+            f"stages.{name}.column {column!r}: none of the {table.num_rows} rows of source.path {cfg.source.path!r} "
+            f"has it (their columns: {', '.join(sorted(have | {'image'})) or 'image'}){hint}"
+        )
 
 
 def check_images_root(field_name: str, images: str, storage_options: dict | None) -> None:

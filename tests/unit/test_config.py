@@ -514,6 +514,20 @@ def test_config_differences_list_the_hashed_keys_that_differ():
     new["filters"] = {f"k{i}": i for i in range(12)}
     out = config_differences(old, new, limit=3)
     assert len(out) == 4 and out[-1] == "... and 11 more"
+    # an empty mapping (or a stage that was off) against one with keys: only the keys' lines (QA: a false
+    # `options: {} → null` line came first)
+    old["stages"]["gravity"] = {"backend": "fake", "options": {}}
+    new = json.loads(json.dumps(old))
+    new["stages"]["gravity"]["options"] = {"value": [0, 1, 0]}
+    new["stages"]["relative_depth"], old["stages"]["relative_depth"] = {"backend": "fake"}, None
+    assert config_differences(old, new) == [
+        "stages.gravity.options.value: null → [0, 1, 0]",
+        'stages.relative_depth.backend: null → "fake"',
+    ]
+    assert config_differences(new, old) == [
+        "stages.gravity.options.value: [0, 1, 0] → null",
+        'stages.relative_depth.backend: "fake" → null',
+    ]
 
 
 # A root keeps the hash it was started with, and a run continues it only if the config hashes alike:

@@ -475,6 +475,32 @@ def test_failure_reasons_drop_object_addresses():
     assert runner.reason_kind("lift: no floor/ground plane found") == "lift: no floor/ground plane found"
 
 
+def test_a_stage_column_no_manifest_row_has_is_refused_before_anything_runs(tmp_path):
+    """`column: KK` (a typo) failed every image one by one, and the root then needed --force-config
+    --retry-failed (QA). A column no row has is refused at the plan, naming the rows' columns; one
+    that some rows have is left to the rows."""
+    rows = [{"image": f"{k}.png", "depth": f"{k}.png", "depth_scale": 1000, "K": [500, 500, 2, 2]} for k in range(3)]
+    rows[1]["g_cam"] = [0, 1, 0]
+    (tmp_path / "m.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+
+    def plan(out="out", **stages):
+        base = {
+            "intrinsics": {"backend": "input", "column": "K"},
+            "metric_depth": {"backend": "input", "column": "depth"},
+        }
+        cfg = {"source": {"type": "manifest", "path": str(tmp_path / "m.jsonl")}, "stages": base | stages}
+        return runner.plan_input(RunConfig.model_validate(cfg | {"output": str(tmp_path / out)}), False, False)
+
+    with pytest.raises(SourceError, match=r"stages.intrinsics.column 'KK': none of the 3 rows .* has it \(their "
+                       r"columns: K, depth, depth_scale, g_cam, image\); did you mean 'K'\?"):  # fmt: skip
+        plan(intrinsics={"backend": "input", "column": "KK"})
+    with pytest.raises(SourceError, match="stages.metric_depth.column 'depth_m'"):
+        plan(metric_depth={"backend": "fake", "column": "depth_m"})
+    assert not (tmp_path / "out").exists()
+    assert plan("a", gravity={"backend": "input", "column": "g_cam"}).table.num_rows == 3  # one row has it
+    assert plan("b", intrinsics={"backend": "input", "options": {"value": [500, 500, 2, 2]}}).table.num_rows == 3
+
+
 def test_a_source_that_cannot_give_one_image_is_refused_before_anything_runs(tmp_path):
     def plan(source: dict):
         stages = {"intrinsics": {"backend": "default_fov"}, "metric_depth": {"backend": "fake"}}
