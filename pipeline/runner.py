@@ -1007,6 +1007,41 @@ def init_ray(cfg: RunConfig, address: str | None = None) -> None:
         os.chdir(here)
 
 
+CLUSTER_PROBE_S = 5.0
+
+
+def check_cluster_reachable(address: str, timeout_s: float = CLUSTER_PROBE_S) -> None:
+    """ConnectionError (one line, exit 1) when nothing listens at a cluster address, before anything is
+    written: ray.init retried a wrong address for minutes, printing Ray's GCS warnings every ~40 s,
+    after the root's run.json was made (QA). HEAD:PORT is the GCS (6379 when no port is given),
+    ray://HEAD:PORT Ray Client; "auto" and "local" are Ray's to resolve."""
+    import socket
+
+    text = address.strip()
+    if text.lower() in ("auto", "local"):
+        return
+    hostport = text.split("://", 1)[1] if "://" in text else text
+    host, sep, port = hostport.rpartition(":")
+    if not sep or "]" in port:  # no port (an IPv6 literal's colons are inside its brackets)
+        host, port = hostport, "10001" if text.startswith("ray://") else "6379"
+    host = host.strip("[]")
+    try:
+        with socket.create_connection((host, int(port)), timeout=timeout_s):
+            return
+    except ValueError:
+        why = f"{port!r} is no port number"
+    except socket.gaierror:
+        why = f"no host {host!r} (not found)"
+    except TimeoutError:
+        why = f"no answer from {host}:{port} in {timeout_s:.0f} s"
+    except OSError as e:
+        why = f"{host}:{port} {(e.strerror or str(e)).lower()}"
+    raise ConnectionError(
+        f"cannot reach a Ray cluster at {address}: {why}. Give the head's GCS address (HEAD:6379, as `ray start "
+        "--head` prints it) or ray://HEAD:10001 for Ray Client; nothing was written"
+    )
+
+
 def _stage_groups(cfg: RunConfig) -> list[list[str]]:
     """Configured stages in pipeline order; consecutive model stages sharing an `actor_group`
     form one group (one actor), every other stage is a group of its own."""
@@ -1150,6 +1185,8 @@ def run(
         # before Ray starts and anything is written (check_resources, after ray.init, left a root
         # with run.json and an error journal behind; QA)
         raise ConfigError("the config asks for resources this machine lacks:\n  " + "\n  ".join(problems))
+    if not local:
+        check_cluster_reachable(address or cfg.ray.address or os.environ["RAY_ADDRESS"])
     plan = plan_input(cfg, retry_failed, force_config)
     cfg = plan.cfg  # as the rows: the workers get absolute paths only
     summary = plan.summary

@@ -1068,3 +1068,36 @@ def test_a_rerun_with_nothing_to_do_is_the_last_run_status_shows(demo, tmp_path)
     st = runner.status(str(tmp_path / "out"))
     assert st["runs"] == 2 and st["last_run"]["outcome"] == "finished" and st["last_run"]["ok"] == 0
     assert st["images_per_s"] == pytest.approx(2 / 50.0)  # the interrupted run's, not the no-op's
+
+
+def test_a_cluster_address_nothing_listens_at_fails_at_once_and_writes_nothing(tmp_path):
+    """`--address 127.0.0.1:1` hung in ray.init for minutes, Ray's GCS warnings every ~40 s, after the
+    root's run.json was made (QA). A TCP probe before the plan fails it in one line."""
+    import socket
+
+    with socket.socket() as s:  # a port that was free a moment ago: nothing listens there now
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    with pytest.raises(ConnectionError, match=rf"cannot reach a Ray cluster at 127.0.0.1:{port}: 127.0.0.1:{port} "
+                       "connection refused. Give the head's GCS address"):  # fmt: skip
+        runner.check_cluster_reachable(f"127.0.0.1:{port}")
+    with pytest.raises(ConnectionError, match="'x' is no port number"):
+        runner.check_cluster_reachable("127.0.0.1:x")
+    with socket.socket() as s:  # something listens: the probe passes (ray.init then judges it)
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        runner.check_cluster_reachable(f"127.0.0.1:{s.getsockname()[1]}")
+        runner.check_cluster_reachable(f"ray://127.0.0.1:{s.getsockname()[1]}")
+    runner.check_cluster_reachable("auto")  # Ray's to resolve
+    (tmp_path / "m.jsonl").write_text(json.dumps({"image": "a.png", "depth": "a.png", "K": [9, 9, 2, 2]}) + "\n")
+    cfg = RunConfig.model_validate(
+        {
+            "source": {"type": "manifest", "path": str(tmp_path / "m.jsonl")},
+            "stages": {"intrinsics": {"backend": "input"}, "metric_depth": {"backend": "input", "column": "depth"}},
+            "output": str(tmp_path / "out"),
+        }
+    )
+    with pytest.raises(ConnectionError, match="cannot reach a Ray cluster"):
+        runner.run(cfg, address=f"127.0.0.1:{port}", progress=False)
+    assert not (tmp_path / "out").exists()
+
