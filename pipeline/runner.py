@@ -1298,7 +1298,7 @@ def run(
         raise
     except Exception as e:
         if outcome == "error":  # what ended it, for `lift3d status` (days later, on another machine)
-            error = error_line(e)
+            error = journal_error(e)
         raise
     finally:
         for sig, handler in previous.items():  # None: a handler not set from Python; the default then
@@ -1307,15 +1307,32 @@ def run(
     return _tidy_up(root, journal.doc, summary, t0, clear_crashes=True)
 
 
+def journal_error(e: BaseException) -> str:
+    """The journal's line for the exception that ended a run: what the command printed for it (a model
+    stage that could not start, an object-store failure, a task's OSError), else error_line."""
+    from pipeline.run_errors import model_load_error, storage_error, task_os_error
+
+    if (msg := model_load_error(e)) is not None:
+        return f"a model stage could not start: {msg}"[:300]
+    if (msg := storage_error(e)) is not None:
+        return msg[:300]
+    if (failed := task_os_error(e)) is not None:
+        return f"a task failed with {failed[0]}"[:300]
+    return error_line(e)
+
+
+_ANSI = re.compile(r"\x1b\[[0-9;]*m")
+
+
 def error_line(e: BaseException) -> str:
     """One line naming an exception that ended a run: its type and first line, or, for a Ray task's
     error (whose first lines name Ray's wrappers), the last `Name: message` line of its traceback."""
-    text = getattr(e, "traceback_str", None) or str(e)
+    text = _ANSI.sub("", getattr(e, "traceback_str", None) or str(e))  # Ray colours its tracebacks
     if type(e).__module__.startswith("ray."):
         named = [ln.strip() for ln in text.splitlines() if re.match(r"^\s*[\w.]+(Error|Exception|Exit)\b.*: ", ln)]
         if named:
             return named[-1][:300]
-    lines = str(e).strip().splitlines() or [""]
+    lines = _ANSI.sub("", str(e)).strip().splitlines() or [""]
     first = lines[0]
     if first.endswith(":") and len(lines) > 1:  # "... lacks:" and the list under it (QA: status showed the colon)
         first = f"{first} {' '.join(line.strip() for line in lines[1:])}"

@@ -429,6 +429,38 @@ def test_a_task_s_os_error_ends_the_run_with_one_line(tmp_path, monkeypatch):
     assert "free space there, then rerun the same command to resume" in res.output
 
 
+def test_the_journal_records_the_line_the_run_printed():
+    """`lift3d status` showed Ray's wrapper ("ActorDiedError: The actor died because of an error raised in
+    its creation task ...", with ANSI colours) where the run had printed the cause (QA): the journal now
+    records the same line the command prints."""
+    from ray.exceptions import RayTaskError, UserCodeException
+
+    from pipeline.runner import journal_error
+
+    class ActorDied(Exception):  # ray.exceptions.ActorDiedError's str is the actor's traceback text
+        pass
+
+    died = ActorDied(
+        "The actor died because of an error raised in its creation task, ray::MapWorker(...).__init__()\n"
+        "Traceback (most recent call last):\n"
+        "operators.backends.base.BackendUnavailable: metric_depth: cannot load hf model 'x/y' (offline)"
+    )
+    assert journal_error(died) == "a model stage could not start: metric_depth: cannot load hf model 'x/y' (offline)"
+    full = RayTaskError(
+        "f", "Traceback ...\nOSError: [Errno 28] No space left on device", UserCodeException("UDF failed")
+    ).as_instanceof_cause()
+    assert journal_error(full) == "a task failed with OSError: [Errno 28] No space left on device"
+    store = RayTaskError(
+        "f", "Traceback ...\nbotocore.exceptions.EndpointConnectionError: Could not connect", UserCodeException("x")
+    ).as_instanceof_cause()
+    assert journal_error(store).startswith("object store error: EndpointConnectionError: Could not connect")
+    coloured = RayTaskError(
+        "f", "Traceback ...\n\x1b[36mValueError\x1b[39m: a bug", UserCodeException("x")
+    ).as_instanceof_cause()
+    assert journal_error(coloured) == "ValueError: a bug"
+    assert journal_error(KeyError("k")) == "KeyError: 'k'"
+
+
 def test_a_bug_ends_any_command_with_its_traceback_and_exit_3(tmp_path, monkeypatch):
     """An exception no command handles (a bug) ended with Python's traceback and exit 1, the code of work
     that failed: a scheduler could not tell a crash from a run whose images all failed. Now: the

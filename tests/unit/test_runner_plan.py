@@ -1100,4 +1100,3 @@ def test_a_cluster_address_nothing_listens_at_fails_at_once_and_writes_nothing(t
     with pytest.raises(ConnectionError, match="cannot reach a Ray cluster"):
         runner.run(cfg, address=f"127.0.0.1:{port}", progress=False)
     assert not (tmp_path / "out").exists()
-
