@@ -610,14 +610,24 @@ def plan_input(cfg: RunConfig, retry_failed: bool, force_config: bool) -> InputP
         )
     if existing is not None and scrub_run_json(root, existing, without_secrets):
         existing = read_run_json(root)  # a root from before credentials were kept out: now they are
-    state = CommitLog(root).load()
+    log = CommitLog(root)
+    state = log.load()
+    taken_over = ""
     if existing is not None and not _hash_matches(spelled, existing, h) and _abandoned(root, state, existing):
-        # No image was ever committed under that config and every run of it has ended (its start
-        # failed, say on a model that would not load): nothing would mix, so this config takes the
-        # root over instead of being refused.
-        root.remove_many([RUN_JSON, CATEGORIES_FILE])
+        # No image was ever lifted under that config and every run of it has ended (its start
+        # failed, say on a model that would not load, or it failed every image: a column typo):
+        # nothing would mix, so this config takes the root over instead of being refused. The
+        # failures recorded are that config's: they go too (QA: kept, a forced run then lifted every
+        # image and the root still named the config that made none, refusing the one that made all).
+        if state.failed:
+            taken_over = (
+                f"note: {cfg.output}: its config (hash {existing.get('config_hash')}) lifted no image and recorded "
+                f"{len(state.failed)} failure(s); this config takes the root over and those records are cleared"
+            )
+        root.remove_many([RUN_JSON, CATEGORIES_FILE, *log.marker_files()])
         _supersede_runs(root)
         existing = None
+        state = log.load()
     cfg = _with_dataset(spelled, cfg, existing, h)
     if existing is not None and not force_config:
         _check_hash(spelled, existing, h, cfg)
@@ -635,6 +645,8 @@ def plan_input(cfg: RunConfig, retry_failed: bool, force_config: bool) -> InputP
     _check_categories_file(root, plan.categories, force_config)
     plan.forced = force_config and existing is not None and not _hash_matches(spelled, existing, h)
     plan.cfg = cfg
+    if taken_over:
+        plan.notes = [taken_over, *plan.notes]
     return plan
 
 
@@ -695,13 +707,14 @@ def _check_categories_file(root, categories: list, force_config: bool) -> None:
 
 
 def _abandoned(root, state, run_json: dict) -> bool:
-    """Whether a root holds no commit, and the config its run.json names has run and no run is
-    live: then no scene of that config exists and no driver is still starting with it. A start
+    """Whether a root holds no lifted image (its markers, if any, record failures only), and the
+    config its run.json names has run and no run is live: then no scene of that config exists and no
+    driver is still starting with it. A start
     that wrote run.json but has not journaled yet keeps its claim (its hash has no entry). A run
     killed outright (SIGKILL, the OOM killer, a lost node) journals no end: it is over once its
     process is gone (this host) or its heartbeat is stale (other_live_runs); before, such a root
     refused every other config for good."""
-    if state.n_markers:
+    if state.done:
         return False
     runs = read_journal(root)
     mine = [r for r in runs if r.get("config_hash") == run_json.get("config_hash")]

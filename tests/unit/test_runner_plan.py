@@ -349,8 +349,9 @@ def _journal(root, config_hash: str, t0: float, end: tuple | None) -> None:
 
 
 def test_a_root_whose_runs_all_ended_before_any_commit_takes_another_config(demo, tmp_path):
-    """A start that failed (say a model that would not load) leaves run.json but no scene: the next
-    config may take the root over. One still running (no end journaled) or with commits may not."""
+    """A start that failed (say a model that would not load), or a run that failed every image, leaves
+    run.json but no scene: the next config may take the root over. One still running (no end
+    journaled) or with a lifted image may not."""
     from pipeline.config import config_hash
 
     other = json.loads(json.dumps(demo))
@@ -371,8 +372,22 @@ def test_a_root_whose_runs_all_ended_before_any_commit_takes_another_config(demo
     assert runner.plan_input(second, False, False).n_todo == 2
     assert json.loads((tmp_path / "out" / "run.json").read_text())["config_hash"] == config_hash(second)
     CommitLog(root).commit(batch_key(["x"]), [{"image_id": "x", "status": "failed", "reason": "r"}])
-    with pytest.raises(ConfigError, match="config hash"):  # a commit: the root is the second config's
+    with pytest.raises(ConfigError, match="config hash"):  # its start has not journaled: its claim stands
         runner.plan_input(first, False, False)
+    # Every run of it ended and it recorded failures only (QA: a column typo failed every image): no
+    # scene of it exists, so the first config takes the root back, and those failures go with it
+    _journal(root, config_hash(second), 2000.0, ("finished", 0, 1, 3.0))
+    plan = runner.plan_input(first, False, False)
+    assert plan.notes[0] == (
+        f"note: {tmp_path / 'out'}: its config (hash {config_hash(second)}) lifted no image and recorded 1 "
+        "failure(s); this config takes the root over and those records are cleared"
+    )
+    assert CommitLog(root).load().n_markers == 0 and plan.n_todo == 2
+    assert json.loads((tmp_path / "out" / "run.json").read_text())["config_hash"] == config_hash(first)
+    CommitLog(root).commit(batch_key(["y"]), [{"image_id": "y", "status": "ok"}])
+    _journal(root, config_hash(first), 3000.0, ("finished", 1, 0, 3.0))
+    with pytest.raises(ConfigError, match="config hash"):  # a scene: the root is the first config's
+        runner.plan_input(second, False, False)
 
 
 def test_a_root_whose_only_run_was_killed_before_any_commit_takes_another_config(demo, tmp_path):
