@@ -270,14 +270,17 @@ class _Converted:
     evidence: Counter
     n_points: int
     n_boxes: int
-    n_pointless: int  # objects.json records whose instance has no points (frustum boxes): no box row
+    n_pointless: tuple[int, int]  # objects.json records whose instance has no points: (frustum boxes, masks)
 
 
-def _pointless(objects: Any, ids: np.ndarray) -> int:
+def _pointless(objects: Any, ids: np.ndarray) -> tuple[int, int]:
+    """(boxes-only objects, masked objects) of objects.json whose instance has no point: no box row."""
     have = set(ids.tolist())
     if not isinstance(objects, list):
-        return 0
-    return sum(1 for o in objects if isinstance(o, Mapping) and o.get("instance") not in have)
+        return 0, 0
+    none = [o for o in objects if isinstance(o, Mapping) and o.get("instance") not in have]
+    frustum = sum(1 for o in none if o.get("box_method") == "frustum")
+    return frustum, len(none) - frustum
 
 
 def _convert(scene: Mapping[str, Any], fmt: str, scan: str | None, max_points: int | None) -> _Converted:
@@ -414,6 +417,7 @@ class ExportSummary:
     points: int = 0
     boxes: int = 0
     pointless: int = 0  # objects without points of their own (frustum boxes of boxes-only annotations)
+    pointless_masks: int = 0  # masked objects that kept no point (filtered out, or taken by overlapping masks)
     labels_source: str = ""
     notes: list[str] = field(default_factory=list)
     wall_s: float = 0.0
@@ -427,6 +431,12 @@ class ExportSummary:
                 f"\n{self.pointless} object(s) have no points of their own (boxes-only annotations: frustum boxes) "
                 "and so no box or instance here; a box_masks stage (SAM) gives them masks"
                 if self.pointless
+                else ""
+            )
+            + (
+                f"\n{self.pointless_masks} masked object(s) kept no point (filtered out, or their pixels went to "
+                "overlapping masks: the `reason` in each scene's objects.json) and so have no box or instance here"
+                if self.pointless_masks
                 else ""
             )
         )
@@ -574,7 +584,8 @@ def export(
             summary.exported += 1
             summary.points += done.n_points
             summary.boxes += done.n_boxes
-            summary.pointless += done.n_pointless
+            summary.pointless += done.n_pointless[0]
+            summary.pointless_masks += done.n_pointless[1]
             evidence.update(done.evidence)
             scans.append(scan)
             if fmt == "ll3da" and done.n_boxes > LL3DA_MAX_OBJ:

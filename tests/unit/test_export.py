@@ -83,6 +83,18 @@ def tree_bytes(folder: Path) -> dict[str, bytes]:
 
 
 # ----------------------------------------------------------------------------- LL3DA
+def test_masked_objects_without_points_are_not_called_boxes_only(tmp_path):
+    """A polygon whose pixels were all filtered out was counted as a boxes-only frustum box and told to
+    get a SAM mask (QA: every object of an all-polygon COCO file)."""
+    scene = labelled_scene("coco/1.jpg", seed=1)
+    scene["objects"].append({"instance": 4, "category_id": 1, "category": "person", "n_points": 0,
+                             "box_method": "mask_points", "reason": "no points survived filtering"})  # fmt: skip
+    committed_root(tmp_path / "run", [scene], source=manifest_source(tmp_path, CATEGORIES))
+    s = export(str(tmp_path / "run"), str(tmp_path / "ll3da"), "ll3da")
+    assert (s.pointless, s.pointless_masks) == (1, 1)
+    assert "\n1 masked object(s) kept no point (filtered out, or their pixels went to overlapping masks" in s.line()
+
+
 def test_ll3da_layout_labels_and_boxes(tmp_path):
     scenes = [labelled_scene("coco/1.jpg", seed=1), labelled_scene("coco/2.jpg", n=100, seed=2)]
     committed_root(tmp_path / "run", scenes, source=manifest_source(tmp_path, CATEGORIES))
@@ -90,6 +102,7 @@ def test_ll3da_layout_labels_and_boxes(tmp_path):
     assert (s.exported, s.failed, s.points, s.boxes) == (2, {}, 500, 6)
     # ...and the boxes-only object of each scene has none, which the summary says (it was silent)
     assert s.pointless == 2 and "2 object(s) have no points of their own" in s.line() and "box_masks" in s.line()
+    assert s.pointless_masks == 0 and "masked object" not in s.line()
     out = tmp_path / "ll3da"
     assert (out / "scans.txt").read_text() == "".join(f"{n}\n" for n in sorted(scan_of(x["image_id"]) for x in scenes))
 
