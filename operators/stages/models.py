@@ -379,7 +379,9 @@ class IntrinsicsStage(_Stage):
                     "K": camera.K_from_fov(float(fallback), w, h, axis),
                     "K_method": f"default_fov:{fallback}deg (no EXIF: {res.reason})",
                 }
-            raise RowError(f"no usable EXIF intrinsics: {res.reason}")
+            raise RowError(
+                f"{res.reason}; set stages.intrinsics.options.fallback_fov_deg to use a field of view instead"
+            )
 
         batch = map_rows(batch, {"K": PLACEHOLDER["K"], "K_method": lambda: ""}, one, self.name)
         add_provenance(batch, self.name, self.provenance())
