@@ -451,8 +451,11 @@ def status(
     ),
 ) -> None:
     """Done / failed (by kind of reason) / remaining counts of an output root, its last run and rate."""
+    import shlex
+
     from pipeline import runner
 
+    again = "lift3d status " + shlex.join([root, *(a for kv in set_ for a in ("--set", kv))])  # as typed
     try:
         root, storage_options, cfg = _root_and_config(root, set_)
         if failed:
@@ -467,7 +470,7 @@ def status(
         return
     typer.echo(f"{st['output']}  (config {st['config_hash']})")
     typer.echo(f"  done      {st['done']}")
-    typer.echo(f"  failed    {st['failed']}" + ("  (list them: lift3d status ROOT --failed)" if st["failed"] else ""))
+    typer.echo(f"  failed    {st['failed']}" + (f"  (list them: {again} --failed)" if st["failed"] else ""))
     kinds = list(st["failed_by_kind"].items())
     for kind, k in kinds[:15]:
         typer.echo(f"    ×{k['n']}  {k['example'] if k.get('same', k['n'] == 1) else kind}")

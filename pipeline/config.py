@@ -734,6 +734,10 @@ def load_config(
         raw = json.loads(json.dumps(source))
     else:
         path = Path(source)
+        if path.is_dir():
+            yamls = sorted(p.name for p in path.glob("*.y*ml"))[:6]
+            which = f"one of its YAML files: {', '.join(yamls)}" if yamls else "a config file (YAML)"
+            raise ConfigError(f"{path} is a folder, not a config file; give {which}")
         if not path.is_file():
             raise ConfigError(f"config file not found: {path}")
         try:

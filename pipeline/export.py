@@ -68,6 +68,7 @@ from pipeline.writer import (
     UNINDEXED_NOTE,
     id_hash64,
     load_scene,
+    no_run_json,
     read_categories,
     read_index,
     read_run_json,
@@ -532,7 +533,7 @@ def export(
     _check_out(src, dst)
     run_json = read_run_json(src)
     if run_json is None:
-        raise ExportError(f"{src} holds no lift3d run (no run.json)")
+        raise ExportError(no_run_json(src))
     # The label table first, so that a broken one is known before any scene is converted.
     table_notes: list[str] = []
     try:

@@ -35,7 +35,7 @@ import numpy as np
 import pyarrow as pa
 
 from pipeline.storage import Root, open_root
-from pipeline.writer import OBJECTS_FILE, UNINDEXED_NOTE, read_index, read_run_json, unindexed_scenes
+from pipeline.writer import OBJECTS_FILE, UNINDEXED_NOTE, no_run_json, read_index, read_run_json, unindexed_scenes
 
 
 @dataclass(frozen=True)
@@ -266,7 +266,7 @@ def report(
     """
     root = open_root(output, storage_options)
     if read_run_json(root) is None:
-        raise FileNotFoundError(f"{root} holds no lift3d run (no run.json)")
+        raise FileNotFoundError(no_run_json(root))
     priors = PRIORS if priors is None else priors
     index = read_index(root)
     if index.num_rows:

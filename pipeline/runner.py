@@ -63,6 +63,7 @@ from pipeline.writer import (
     category_table,
     compact_index,
     index_part_path,
+    no_run_json,
     read_run_json,
     scrub_run_json,
     write_categories,
@@ -639,7 +640,12 @@ def plan_input(cfg: RunConfig, retry_failed: bool, force_config: bool) -> InputP
         # Another start may have created run.json meanwhile; the first one wins, so check again.
         doc = cfg.model_dump(mode="json")
         doc["storage_options"] = without_secrets(doc["storage_options"])  # never into the dataset
-        created = write_run_json(root, doc, h, versions())
+        try:
+            created = write_run_json(root, doc, h, versions())
+        except OSError as e:  # QA: a bare "FileNotFoundError: ... '/proc/nope'" named no field
+            if not root.is_local or e.errno is None:
+                raise
+            raise OSError(e.errno, f"output {cfg.output}: cannot write the output root there ({e.strerror})") from None
         if not force_config:
             _check_hash(spelled, created, h, cfg)
     _check_categories_file(root, plan.categories, force_config)
@@ -1694,7 +1700,7 @@ def status(output: str, storage_options: dict | None = None, cfg: RunConfig | No
     root = open_root(output, storage_options)
     run_json = read_run_json(root)
     if run_json is None:
-        raise ConfigError(f"{output} holds no lift3d run (no run.json)")
+        raise ConfigError(no_run_json(root, output))
     state = CommitLog(root).load()
     out = {
         "output": output,

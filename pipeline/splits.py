@@ -26,7 +26,7 @@ from collections.abc import Mapping
 from typing import Any
 
 from pipeline.storage import Root, open_root
-from pipeline.writer import UNINDEXED_NOTE, id_hash64, read_index, read_run_json, unindexed_scenes
+from pipeline.writer import UNINDEXED_NOTE, id_hash64, no_run_json, read_index, read_run_json, unindexed_scenes
 
 SPLITS_DIR = "splits"
 
@@ -45,7 +45,7 @@ def write_splits(output: str | Root, storage_options: Mapping[str, Any] | None =
         raise ValueError(f"--val must be in [0, 1), got {val}")
     root = open_root(output, dict(storage_options or {}))
     if read_run_json(root) is None:
-        raise FileNotFoundError(f"{root} holds no lift3d run (no run.json)")
+        raise FileNotFoundError(no_run_json(root))
     index = read_index(root)
     scenes: dict[str, str] = {}
     if index.num_rows:

@@ -26,6 +26,7 @@ from __future__ import annotations
 import hashlib
 import io
 import json
+import os
 import re
 from collections.abc import Mapping, Sequence
 from datetime import datetime, timezone
@@ -504,6 +505,15 @@ def read_run_json(root: Root) -> dict[str, Any] | None:
     if not isinstance(doc, dict) or "config_hash" not in doc:
         raise ValueError(f"{root.path(RUN_JSON)} is not a lift3d run.json (no config_hash)")
     return doc
+
+
+def no_run_json(root: Root, shown: object = None) -> str:
+    """Why a root has no run.json, in words: a local folder that is not there (or is a file) says so
+    (QA: `lift3d status /nonexist` said it "holds no lift3d run"). shown: how to name the root."""
+    name = root if shown is None else shown
+    if root.is_local and not os.path.isdir(root.path()):
+        return f"{name}: no such folder" if not os.path.exists(root.path()) else f"{name} is a file, not an output root"
+    return f"{name} holds no lift3d run (no run.json)"
 
 
 # ----------------------------------------------------------------------------- categories.json

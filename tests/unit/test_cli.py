@@ -549,3 +549,33 @@ def test_the_error_line_of_a_listed_refusal_keeps_its_list():
         error_line(e)
         == "ConfigError: the config asks for resources this Ray cluster lacks: stages.x.resources.num_gpus=1"
     )
+
+
+def test_a_missing_root_a_folder_as_config_and_an_unwritable_output_say_what_they_are(tmp_path):
+    """QA: `status /nonexist` said it "holds no lift3d run", `run configs/` "config file not found", and an
+    output that cannot be made a bare "FileNotFoundError: ... '/proc/nope'"."""
+    for command in (["status"], ["report"], ["splits"], ["export", "--format", "ll3da", "--out", str(tmp_path / "x")]):
+        res = runner.invoke(app, [command[0], str(tmp_path / "nowhere"), *command[1:]])
+        assert res.exit_code == 2 and f"{tmp_path / 'nowhere'}: no such folder" in res.output, (command, res.output)
+    (tmp_path / "cfgs").mkdir()
+    (tmp_path / "cfgs" / "a.yaml").write_text("{}")
+    res = runner.invoke(app, ["run", str(tmp_path / "cfgs")])
+    assert (
+        res.exit_code == 2 and "cfgs is a folder, not a config file; give one of its YAML files: a.yaml" in res.output
+    )
+    f = _manifest_config(tmp_path)  # /proc takes no new folder, even from root
+    res = runner.invoke(app, ["run", str(f), "--set", "output=/proc/lift3d-nope", "--no-progress"])
+    assert res.exit_code == 1 and "output /proc/lift3d-nope: cannot write the output root there" in res.output
+
+
+def test_status_names_the_root_as_typed_in_its_failed_hint(tmp_path):
+    """The hint read `(list them: lift3d status ROOT --failed)`, a placeholder (QA)."""
+    from pipeline.commits import CommitLog, batch_key
+    from pipeline.storage import open_root
+    from pipeline.writer import write_run_json
+
+    root = open_root(str(tmp_path / "out"))
+    write_run_json(root, {"source": {"type": "folder", "path": str(tmp_path)}}, "0123456789abcdef", {})
+    CommitLog(root).commit(batch_key(["a"]), [{"image_id": "a", "status": "failed", "reason": "decode: bad"}])
+    res = runner.invoke(app, ["status", str(tmp_path / "out")])
+    assert res.exit_code == 0 and f"(list them: lift3d status {tmp_path / 'out'} --failed)" in res.output

@@ -338,7 +338,9 @@ def test_intrinsics_backends():
     st = build_stage("intrinsics", {"backend": "exif"})
     out = st(_batch(image=[img], exif=["{}"]))
     # the reason once (QA: "no usable EXIF intrinsics: no usable EXIF intrinsics (...)") and the fix
-    assert out["error"][0].startswith("intrinsics: no usable EXIF intrinsics (") and out["error"][0].count("usable") == 1
+    assert (
+        out["error"][0].startswith("intrinsics: no usable EXIF intrinsics (") and out["error"][0].count("usable") == 1
+    )
     assert out["error"][0].endswith("; set stages.intrinsics.options.fallback_fov_deg to use a field of view instead")
     st = build_stage("intrinsics", {"backend": "exif", "options": {"fallback_fov_deg": 60}})
     out = st(_batch(image=[img], exif=["{}"]))
