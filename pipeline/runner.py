@@ -99,6 +99,7 @@ class RunSummary:
     skipped_annotations: int = 0  # annotations this run's scenes left out (broken, unknown category)
     scenes_with_skipped: int = 0  # lifted scenes with one or more of them
     skipped_kinds: dict = field(default_factory=dict)  # reason_kinds' table of their reasons, unsorted
+    left_by_limit: int = 0  # images to do that `limit` left for a later run
 
     def skip(self, reasons: list[str]) -> None:
         """Count the annotations one lifted scene left out, by the kind of their reasons."""
@@ -125,6 +126,11 @@ class RunSummary:
             f"(of {self.total} in the source) in {self.wall_s:.1f}s"
             + (f" ({rate:.{1 if rate >= 1 else 2}f} images/s)" if self.ok else "")  # none lifted: no rate (QA)
             + f" → {self.output}"
+            + (
+                f"\n{self.left_by_limit} more to lift: `limit` stopped this run (rerun without it)"
+                if self.left_by_limit
+                else ""
+            )
         )
 
 
@@ -885,6 +891,7 @@ def _plan_table(cfg: RunConfig, state, retry_failed: bool, h: str) -> InputPlan:
     if not retry_failed:
         summary.skipped_failed = _n_failed_before(src.table["image_id"], state)
     if cfg.limit is not None:
+        summary.left_by_limit = max(table.num_rows - cfg.limit, 0)
         table = table.slice(0, cfg.limit)
     attempts = {}
     if retry_failed and state.failed:
@@ -904,6 +911,7 @@ def _plan_index(cfg: RunConfig, state, retry_failed: bool, h: str) -> InputPlan:
     n_skip = int(pc.sum(pc.is_in(ids, value_set=pa.array(list(skip), pa.string()))).as_py() or 0) if skip else 0
     todo = len(ids) - n_skip if cfg.limit is None else min(len(ids) - n_skip, cfg.limit)
     summary = RunSummary(output=cfg.output, config_hash=h, total=len(ids), skipped_done=n_skip)
+    summary.left_by_limit = len(ids) - n_skip - todo
     if not retry_failed:
         summary.skipped_failed = _n_failed_before(ids, state)
     attempts = {k: v for k, v in state.attempts.items() if k in state.failed} if retry_failed else {}

@@ -1115,3 +1115,13 @@ def test_a_cluster_address_nothing_listens_at_fails_at_once_and_writes_nothing(t
     with pytest.raises(ConnectionError, match="cannot reach a Ray cluster"):
         runner.run(cfg, address=f"127.0.0.1:{port}", progress=False)
     assert not (tmp_path / "out").exists()
+
+
+def test_the_summary_says_when_limit_left_images_for_a_later_run(demo):
+    """`limit: 1` of 2 images: the summary read "lifted 1 ..., 0 already done (of 2 in the source)",
+    nothing saying why the rest was not lifted (QA)."""
+    plan = runner.plan_input(RunConfig.model_validate({**demo, "limit": 1}), False, False)
+    assert plan.n_todo == 1 and plan.summary.left_by_limit == 1
+    assert plan.summary.line().endswith("\n1 more to lift: `limit` stopped this run (rerun without it)")
+    plan = runner.plan_input(RunConfig.model_validate({**demo, "limit": 5}), False, False)
+    assert plan.summary.left_by_limit == 0 and "limit" not in plan.summary.line()
