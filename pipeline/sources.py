@@ -197,13 +197,19 @@ def folder_rows(src: FolderSource, storage_options: dict | None = None, output: 
     exts = tuple(e.lower() for e in src.extensions)
     dataset = _dataset_name(src.dataset, src.path)
     inner = _output_inside(src.path, fs, root, output, storage_options)
-    rows, n_inner = [], 0
-    for full in sorted(fs.find(root)):
+    base = root.rstrip("/") or "/"
+    found = sorted(fs.find(root))
+    others = _roots_within([posixpath.relpath(f, base) for f in found])
+    rows, n_inner, n_others = [], 0, 0
+    for full in found:
         if not full.lower().endswith(exts):
             continue
-        rel = posixpath.relpath(full, root.rstrip("/") or "/")
+        rel = posixpath.relpath(full, base)
         if inner is not None and (rel + "/").startswith(inner + "/"):
             n_inner += 1
+            continue
+        if any(r == "." or (rel + "/").startswith(r + "/") for r in others):
+            n_others += 1
             continue
         text = _text(rel)
         row = {"image_id": f"{dataset}/{text}", "uri": _join(src.path, text), "dataset": dataset}
@@ -216,6 +222,13 @@ def folder_rows(src: FolderSource, storage_options: dict | None = None, output: 
             f"note: the output root {output} lies inside source.path {src.path}: its files are not lifted as photos"
             + (f" ({n_inner} left out)" if n_inner else "")
         )
+    others = [r for r in others if inner is None or r != inner]
+    if others:
+        shown = ", ".join(others[:3]) + (f" and {len(others) - 3} more" if len(others) > 3 else "")
+        notes.append(
+            f"note: source.path {src.path} holds lift3d output root(s) ({shown}): their files are not lifted as "
+            f"photos ({n_others} left out)"
+        )
     counts = Counter(r["image_id"] for r in rows)
     for r in rows:
         if r.get("meta") and counts[r["image_id"]] > 1:  # its %-escaped id is another file's id too
@@ -226,6 +239,21 @@ def folder_rows(src: FolderSource, storage_options: dict | None = None, output: 
                 "would be another file's; rename it"
             )
     return SourceRows(_table(rows), notes=notes)
+
+
+def _roots_within(rels: list[str]) -> list[str]:
+    """The folders (relative paths, "." for the folder itself) among the files rels that are lift3d
+    output roots: a run.json beside a `_commits/` or `scenes/` folder. Their depth.png files are a
+    run's outputs, not photos (QA: a folder of photos holding another run's root lifted its 6
+    depth maps as pictures)."""
+    have = set(rels)
+    heads = {posixpath.dirname(r) or "." for r in rels if posixpath.basename(r) == "run.json"}
+    out = []
+    for head in sorted(heads):
+        pre = "" if head == "." else head + "/"
+        if any(r.startswith((pre + "_commits/", pre + "scenes/")) for r in have):
+            out.append(head)
+    return out
 
 
 def _output_inside(path: str, fs, root: str, output: str | None, storage_options: dict | None) -> str | None:

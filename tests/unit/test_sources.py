@@ -416,6 +416,22 @@ def test_a_file_over_the_size_cap_fails_its_row_unread(tmp_path):
     assert list(mem["image_bytes"]) == [b"", b"y" * 1000]
 
 
+def test_a_folder_source_leaves_out_other_lift3d_roots_inside_it(tmp_path):
+    """A folder of photos holding another run's root lifted that root's depth.png files as photos (QA).
+    A run.json beside `_commits/` or `scenes/` marks a root; a lone run.json (someone's file) does not."""
+    files = ["a.jpg", "old/run.json", "old/_commits/k.parquet", "old/scenes/ab/x/depth.png", "old/keep.jpg",
+             "other/run.json", "other/p.png", "deep/r/run.json", "deep/r/scenes/cd/y/depth.png"]  # fmt: skip
+    for name in files:
+        (tmp_path / name).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / name).write_bytes(b"img")
+    rows = folder_rows(FolderSource(path=str(tmp_path), dataset="ds"))
+    assert [r["image_id"] for r in rows.table.to_pylist()] == ["ds/a.jpg", "ds/other/p.png"]
+    assert rows.notes == [
+        f"note: source.path {tmp_path} holds lift3d output root(s) (deep/r, old): their files are not lifted as "
+        "photos (3 left out)"
+    ]
+
+
 def test_a_folder_source_leaves_out_an_output_root_inside_it(tmp_path):
     """`source.path: imgs` with `output: imgs/out` lifted its own scenes on every rerun (2, 4, 6 images:
     `imgs/out/scenes/.../depth.png`). The output root's files are no photos: left out, with a note."""
