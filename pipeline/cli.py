@@ -729,12 +729,13 @@ def validate(
         check_columns(cfg)  # what run refuses before anything starts (QA: validate passed it)
     except ConfigError as e:
         _fail(str(e))
-    from pipeline.runner import local_cpus, local_resource_problems
+    from pipeline.runner import local_cpus, local_gpus, local_resource_problems
 
     if not (cfg.ray.address or os.environ.get("RAY_ADDRESS")) and (problems := local_resource_problems(cfg)):
         # a note, not a refusal: the config may be meant for a cluster (`run --address`, `submit`)
+        gpus = f", {local_gpus():g} GPUs" if local_gpus() != float("inf") else ""
         typer.secho(
-            f"note: a local `lift3d run` of it on this machine ({local_cpus(cfg):g} CPUs) would refuse it: "
+            f"note: a local `lift3d run` of it on this machine ({local_cpus(cfg):g} CPUs{gpus}) would refuse it: "
             + "; ".join(problems),
             fg="yellow",
             err=True,

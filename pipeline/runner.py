@@ -998,9 +998,25 @@ def local_cpus(cfg: RunConfig) -> float:
     return float(len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1)
 
 
+def local_gpus() -> float:
+    """The GPUs a private local Ray would find, by Ray's own detection (its accelerator manager for
+    "GPU", capped by CUDA_VISIBLE_DEVICES); inf when that cannot be known (then Ray's count, once it
+    has started, is checked: check_resources)."""
+    try:
+        from ray._private import accelerators
+
+        manager = accelerators.get_accelerator_manager_for_resource("GPU")
+        n = manager.get_current_node_num_accelerators()
+        visible = manager.get_current_process_visible_accelerator_ids()
+        return float(n if visible is None else min(n, len(visible)))
+    except Exception:  # noqa: BLE001 — a Ray without this internal API: leave it to check_resources
+        return float("inf")
+
+
 def local_resource_problems(cfg: RunConfig) -> list[str]:
-    """resource_problems of the CPUs a local run would have (GPUs are counted once Ray has started)."""
-    return cfg.resource_problems(local_cpus(cfg), float("inf"))
+    """resource_problems of the CPUs and GPUs a local run would have, before Ray starts (QA: the CPUs
+    were checked here and the GPUs only after Ray had started, leaving a root with run.json behind)."""
+    return cfg.resource_problems(local_cpus(cfg), local_gpus())
 
 
 def init_ray(cfg: RunConfig, address: str | None = None) -> None:

@@ -535,9 +535,18 @@ def test_model_actors_leaving_no_cpu_are_refused_before_anything_is_written(tmp_
     assert res.exit_code == 2 and "the config asks for resources this machine lacks:" in res.output, res.output
     assert "reserve 1.5 CPUs of 2: the 0.5 left cannot run" in res.output and not (tmp_path / "out").exists()
     shown = runner.invoke(app, ["validate", str(f)])
-    assert shown.exit_code == 0 and "note: a local `lift3d run` of it on this machine (2 CPUs) would refuse it" in (
-        shown.output
-    )
+    assert shown.exit_code == 0 and "note: a local `lift3d run` of it on this machine (2 CPUs" in shown.output
+    assert ") would refuse it" in shown.output
+    # GPUs too, before Ray starts (QA: found only once Ray had started, leaving run.json behind)
+    from pipeline.runner import local_gpus
+
+    if local_gpus() >= 1:
+        pytest.skip("this machine has a GPU")
+    cfg["stages"]["metric_depth"]["resources"] = {"num_cpus": 0.5, "num_gpus": 1}
+    f.write_text(yaml.safe_dump(cfg))
+    res = runner.invoke(app, ["run", str(f), "--no-progress"])
+    assert res.exit_code == 2 and "the config asks for resources this machine lacks:" in res.output, res.output
+    assert "num_gpus" in res.output and not (tmp_path / "out").exists()
 
 
 def test_the_error_line_of_a_listed_refusal_keeps_its_list():
