@@ -615,6 +615,8 @@ def plan_input(cfg: RunConfig, retry_failed: bool, force_config: bool) -> InputP
             f"output {cfg.output} holds a `lift3d index` (index.json, its categories.json and shards): "
             "a run there would mix its files with the index's; pick another output root"
         )
+    if existing is None:
+        _check_new_root(root, cfg.output)
     if existing is not None and scrub_run_json(root, existing, without_secrets):
         existing = read_run_json(root)  # a root from before credentials were kept out: now they are
     log = CommitLog(root)
@@ -660,6 +662,31 @@ def plan_input(cfg: RunConfig, retry_failed: bool, force_config: bool) -> InputP
     if taken_over:
         plan.notes = [taken_over, *plan.notes]
     return plan
+
+
+ROOT_ENTRIES = frozenset({RUN_JSON, CATEGORIES_FILE, "_runs", "_commits", CRASH_DIR, INDEX_DIR, "scenes", "splits"})
+"""What a lift3d output root holds at its top: a folder of only these (and hidden files) may become one."""
+
+
+def _check_new_root(root, output: str) -> None:
+    """Refuse a local output folder that holds files of its own and no run.json: the run wrote its
+    scenes, _commits/ and run.json among them without a word (QA: `output: .`, `output: ~`), and no
+    later command could tell them apart. Hidden files (.DS_Store, .gitkeep) and a root's own entries
+    (a takeover, a run whose run.json was lost) are fine. Object stores: a prefix is no folder to
+    list cheaply, left alone."""
+    if not root.is_local:
+        return
+    try:
+        names = os.listdir(root.path())
+    except (FileNotFoundError, NotADirectoryError):
+        return
+    foreign = sorted(n for n in names if not n.startswith(".") and n not in ROOT_ENTRIES)
+    if foreign:
+        shown = ", ".join(foreign[:3]) + (f" and {len(foreign) - 3} more" if len(foreign) > 3 else "")
+        raise ConfigError(
+            f"output {output} is a folder with files of its own ({shown}) and no lift3d run (no run.json): the "
+            "run would write its scenes among them; give a new or empty folder"
+        )
 
 
 def _dataset_name(spelled: RunConfig, run_json: dict | None, h: str) -> str | None:

@@ -1125,3 +1125,20 @@ def test_the_summary_says_when_limit_left_images_for_a_later_run(demo):
     assert plan.summary.line().endswith("\n1 more to lift: `limit` stopped this run (rerun without it)")
     plan = runner.plan_input(RunConfig.model_validate({**demo, "limit": 5}), False, False)
     assert plan.summary.left_by_limit == 0 and "limit" not in plan.summary.line()
+
+
+def test_an_output_folder_with_files_of_its_own_is_refused(demo, tmp_path):
+    """`output: .` (or ~) wrote scenes, _commits/ and run.json among the user's files without a word
+    (QA). A folder with files of its own and no run.json is refused; hidden files and a root's own
+    entries are fine."""
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "notes.txt").write_text("mine")
+    (out / ".DS_Store").write_text("")
+    with pytest.raises(ConfigError, match=r"output .*out is a folder with files of its own \(notes.txt\) and no "
+                       r"lift3d run \(no run.json\)"):  # fmt: skip
+        runner.plan_input(RunConfig.model_validate(demo), False, False)
+    assert sorted(p.name for p in out.iterdir()) == [".DS_Store", "notes.txt"]
+    (out / "notes.txt").unlink()
+    (out / "_commits").mkdir()  # a root's own (its run.json lost): continued
+    assert runner.plan_input(RunConfig.model_validate(demo), False, False).n_todo == 2
