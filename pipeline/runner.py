@@ -358,7 +358,7 @@ _SPECIFICS = [
     (re.compile(r"'[^']*'|\"[^\"]*\""), "'…'"),  # quoted names, ids, values
     (re.compile(r"(?:\b[A-Za-z][\w+.-]*://|(?<!\w)[/~])\S*|\S+/\S+\.\w+"), "…"),  # URLs, paths, files
     (re.compile(r"\b\d+x\d+\b"), "NxN"),  # sizes
-    (re.compile(r"\b0x[0-9a-fA-F]+\b|\b\d+(\.\d+)?(e[-+]?\d+)?\b"), "N"),  # numbers, addresses
+    (re.compile(r"\b0x[0-9a-fA-F]+\b|(?:(?<![\w)])-)?\b\d+(\.\d+)?(e[-+]?\d+)?\b"), "N"),  # numbers (signed), addresses
 ]
 
 

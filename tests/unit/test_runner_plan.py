@@ -488,6 +488,10 @@ def test_failure_reasons_drop_object_addresses():
         "decode: image is NxN = N pixels, over the limit of N"
     )
     assert runner.reason_kind("lift: no floor/ground plane found") == "lift: no floor/ground plane found"
+    # a sign is part of its number (QA: "non-finite scale -N" read like data); a hyphen between words is not
+    assert runner.reason_kind("fusion: scale -3.5 (got [-0.5, 2]) on 2024-12-01, x-1") == (
+        "fusion: scale N (got [N, N]) on N-N-N, x-N"
+    )
 
 
 def test_a_stage_column_no_manifest_row_has_is_refused_before_anything_runs(tmp_path):
