@@ -884,7 +884,7 @@ def _check_read_columns(cfg: RunConfig, table: pa.Table) -> None:
             continue
         have: set[str] = set()
         for text in meta.slice(0, 200).to_pylist():
-            have.update(k for k in json.loads(text) if k != EXACT_URI)
+            have.update(k for k in json.loads(text or "{}") if k != EXACT_URI)
         close = difflib.get_close_matches(column, sorted(have), n=1)
         hint = f"; did you mean {close[0]!r}?" if close else ""
         raise SourceError(

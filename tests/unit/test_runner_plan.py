@@ -516,6 +516,12 @@ def test_a_stage_column_no_manifest_row_has_is_refused_before_anything_runs(tmp_
     with pytest.raises(SourceError, match="stages.metric_depth.column 'depth_m'"):
         plan(metric_depth={"backend": "fake", "column": "depth_m"})
     assert not (tmp_path / "out").exists()
+    (tmp_path / "m.jsonl").write_text("".join(json.dumps({"image": f"{k}.png"}) + "\n" for k in range(2)))
+    with pytest.raises(
+        SourceError, match=r"stages.intrinsics.column 'K': none of the 2 rows .* \(their columns: image\)$"
+    ):
+        plan()  # rows with no other column: nothing to read at all
+    (tmp_path / "m.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
     assert plan("a", gravity={"backend": "input", "column": "g_cam"}).table.num_rows == 3  # one row has it
     assert plan("b", intrinsics={"backend": "input", "options": {"value": [500, 500, 2, 2]}}).table.num_rows == 3
 
