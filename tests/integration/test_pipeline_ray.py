@@ -134,13 +134,15 @@ def test_cli_run_then_status(ray_local, demo_data, tmp_path):
     assert "done      5" in res.output and "remaining 195" in res.output
 
 
-def test_status_says_what_ended_a_run_that_failed(ray_local, demo_data, tmp_path):
-    """`lift3d status` said only "last run ... error" (QA): the journal now keeps what ended it."""
+def test_status_says_what_ended_a_run_that_failed(ray_local, demo_data, tmp_path, monkeypatch):
+    """`lift3d status` said only "last run ... error" (QA): the journal now keeps what ended it. (Here the
+    cluster's check of GPUs, after Ray has started, as on a machine whose GPUs lift3d cannot count.)"""
     from typer.testing import CliRunner
 
     from pipeline.cli import app
     from pipeline.config import ConfigError
 
+    monkeypatch.setattr(runner, "local_gpus", lambda: float("inf"))
     raw = demo_config(demo_data, tmp_path / "out")
     raw["stages"]["metric_depth"] = {"backend": "crashtest", "resources": {"num_gpus": 1}}  # the local Ray has none
     with pytest.raises(ConfigError, match="resources this Ray cluster lacks"):

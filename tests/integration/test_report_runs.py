@@ -21,7 +21,7 @@ def roots(ray_local, tmp_path_factory):
     tmp = tmp_path_factory.mktemp("report")
     data = tmp / "data"
     write_demo_data(data, n=10, width=240, height=180, visibility=True)
-    far = tmp / "far"
+    far = tmp / "far_data"  # its output root is tmp / "far"
     shutil.copytree(data, far)
     rows = [json.loads(x) for x in (far / "frames.jsonl").read_text().splitlines()]
     for r in rows:

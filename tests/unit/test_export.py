@@ -329,8 +329,11 @@ def test_export_refusals(tmp_path):
     for out, what in [(tmp_path / "run", "run root itself"), (tmp_path / "run/scenes/x", "scenes/")]:
         with pytest.raises(ExportError, match=what):
             export(str(tmp_path / "run"), str(out), "ll3da")
-    with pytest.raises(ExportError, match="no run.json"):
+    with pytest.raises(ExportError, match="nothing: no such folder"):
         export(str(tmp_path / "nothing"), str(tmp_path / "o"), "ll3da")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(ExportError, match="empty holds no lift3d run \\(no run.json\\)"):
+        export(str(tmp_path / "empty"), str(tmp_path / "o"), "ll3da")
     (tmp_path / "rep.json").write_text("{}")
     with pytest.raises(ExportError, match=r"^--out: .*rep.json is a file, not a folder"):  # not "root …" (QA)
         export(str(tmp_path / "run"), str(tmp_path / "rep.json"), "ll3da")
@@ -362,7 +365,7 @@ def test_cli_help_and_a_run(tmp_path):
 
 def test_cli_errors_are_one_line_with_exit_2_and_failures_exit_1(tmp_path):
     res = runner.invoke(app, ["export", str(tmp_path / "none"), "--format", "ll3da", "--out", str(tmp_path / "o")])
-    assert res.exit_code == 2 and res.output.strip().endswith("holds no lift3d run (no run.json)")
+    assert res.exit_code == 2 and res.output.strip().endswith("none: no such folder")
     assert len(res.output.strip().splitlines()) == 1
     res = runner.invoke(app, ["export", str(tmp_path), "--format", "ply", "--out", str(tmp_path / "o")])
     assert res.exit_code == 2

@@ -123,7 +123,7 @@ def test_cli(tmp_path):
     assert "person" in res.output and "1.70 (1.00–1.95)" in res.output
     assert json.loads((tmp_path / "rep.json").read_text())["categories"][0]["n"] == 5
     missing = runner.invoke(app, ["report", str(tmp_path / "nothing")])
-    assert missing.exit_code == 2 and "no run.json" in missing.output and "Traceback" not in missing.output
+    assert missing.exit_code == 2 and "nothing: no such folder" in missing.output and "Traceback" not in missing.output
     assert sorted(p.name for p in (tmp_path / "r").iterdir()) == ["_commits", "index", "run.json", "scenes"]
 
 

@@ -867,7 +867,7 @@ def test_a_run_tells_what_the_source_could_not_use(tmp_path):
     orphans). The run warns of them, also when nothing is left to do."""
     (tmp_path / "imgs").mkdir()
     images = [{"id": 1, "file_name": "a.jpg"}, {"file_name": "b.jpg"}, "c.jpg"]
-    coco = {"images": images, "annotations": [{"id": 1, "image_id": "1", "bbox": [0, 0, 1, 1]}], "categories": []}
+    coco = {"images": images, "annotations": [{"id": 1, "image_id": 7, "bbox": [0, 0, 1, 1]}], "categories": []}
     (tmp_path / "c.json").write_text(json.dumps(coco))
     cfg = RunConfig.model_validate(
         {
@@ -883,7 +883,7 @@ def test_a_run_tells_what_the_source_could_not_use(tmp_path):
     summary = runner.run(cfg, warn=told.append)  # nothing to do: no Ray starts
     assert summary.total == 1 and told == plan.notes
     assert "2 of its 3 `images` entries give no image: 1 without an `id` (images[1]); 1 not an object" in told[0]
-    assert "1 annotation(s) name an image_id that no image has (the first: annotations[0], image_id '1')" in told[1]
+    assert "1 annotation(s) name an image_id that no image has (the first: annotations[0], image_id 7)" in told[1]
 
     # The same JSON through `lift3d index`: it says so when it builds, and a run of the index at its start
     # (QA: an index source never gave the notes the README promises).

@@ -71,7 +71,7 @@ def test_cli(tmp_path):
     assert res.exit_code == 0, res.output
     assert 'split="splits/train.json"' in res.output and "splits/val.json" in res.output
     bad = CliRunner().invoke(app, ["splits", str(tmp_path / "none")])
-    assert bad.exit_code == 2 and "no run.json" in bad.output
+    assert bad.exit_code == 2 and "none: no such folder" in bad.output
     assert CliRunner().invoke(app, ["splits", str(tmp_path / "r"), "--val", "1"]).exit_code == 2
     with pytest.raises(ValueError, match="--val"):
         write_splits(str(tmp_path / "r"), val=-0.1)

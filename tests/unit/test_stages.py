@@ -338,10 +338,11 @@ def test_intrinsics_backends():
     st = build_stage("intrinsics", {"backend": "exif"})
     out = st(_batch(image=[img], exif=["{}"]))
     # the reason once (QA: "no usable EXIF intrinsics: no usable EXIF intrinsics (...)") and the fix
-    assert (
-        out["error"][0].startswith("intrinsics: no usable EXIF intrinsics (") and out["error"][0].count("usable") == 1
-    )
-    assert out["error"][0].endswith("; set stages.intrinsics.options.fallback_fov_deg to use a field of view instead")
+    fix = "; set stages.intrinsics.options.fallback_fov_deg to use a field of view instead"
+    assert out["error"][0] == f"intrinsics: no EXIF tags{fix}"
+    told = st(_batch(image=[img], exif=[json.dumps({"Make": "x", "Orientation": 1})]))["error"][0]
+    assert told.startswith("intrinsics: no usable EXIF intrinsics (") and told.count("usable") == 1
+    assert told.endswith(fix)
     st = build_stage("intrinsics", {"backend": "exif", "options": {"fallback_fov_deg": 60}})
     out = st(_batch(image=[img], exif=["{}"]))
     assert out["error"][0] == "" and out["K_method"][0].startswith("default_fov:60")
