@@ -558,6 +558,11 @@ def export(
         raise ExportError(f"{src} has no committed scenes yet (`lift3d status {src}` counts them){more}")
     if limit is not None:
         ids = ids[:limit]
+    if dst.is_local:  # QA: an OUT that cannot be made failed every scene, after claiming labels.json
+        try:
+            os.makedirs(dst.path(), exist_ok=True)
+        except OSError as e:
+            raise ExportError(f"--out {dst}: cannot create it ({e.strerror or e})") from None
 
     summary = ExportSummary(fmt=fmt, out=str(dst))
     evidence: Counter = Counter()

@@ -329,6 +329,8 @@ def test_export_refusals(tmp_path):
     for out, what in [(tmp_path / "run", "run root itself"), (tmp_path / "run/scenes/x", "scenes/")]:
         with pytest.raises(ExportError, match=what):
             export(str(tmp_path / "run"), str(out), "ll3da")
+    with pytest.raises(ExportError, match="--out /proc/lift3d-x: cannot create it"):  # not a failure per scene
+        export(str(tmp_path / "run"), "/proc/lift3d-x", "ll3da")
     with pytest.raises(ExportError, match="nothing: no such folder"):
         export(str(tmp_path / "nothing"), str(tmp_path / "o"), "ll3da")
     (tmp_path / "empty").mkdir()
