@@ -91,12 +91,8 @@ def flying_pixels(depth_m: np.ndarray, valid: np.ndarray, rtol: float = 0.1, ksi
         raise GeometryError(f"ksize must be 3 or 5 (OpenCV's float median), got {ksize}")
     out = np.empty(np.shape(depth_m), bool)
     v = _mask(valid, out.shape)
-    kernels.flying_pixels(_f32(depth_m), v, float(rtol), ksize, out)
-    if not v.all():  # dense model depth skips the count
-        n = cv2.boxFilter(
-            v.view(np.uint8), cv2.CV_16U, (ksize, ksize), normalize=False, borderType=cv2.BORDER_REPLICATE
-        )
-        out &= n >= FLYING_MIN_VALID[ksize]
+    if kernels.flying_pixels(_f32(depth_m), v, float(rtol), ksize, out):
+        kernels.unjudge_sparse(out, v, np.flatnonzero(out), ksize, FLYING_MIN_VALID[ksize])
     return out
 
 

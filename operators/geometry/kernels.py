@@ -211,6 +211,27 @@ def flying_pixels(depth, valid, rtol, ksize, out):
     return n
 
 
+@njit(**_JIT)
+def unjudge_sparse(out, valid, flagged, ksize, min_valid):
+    """out.flat[p] ← False for the flagged pixels p (flat indices) whose ksize×ksize window (replicated
+    border, as the median's) holds fewer than min_valid valid pixels. Returns how many: a window
+    count per flagged pixel (hundreds a frame), not a box filter over the image."""
+    H, W = out.shape
+    r = ksize // 2
+    n = 0
+    for p in flagged:
+        i, j = p // W, p % W
+        c = 0
+        for a in range(-r, r + 1):
+            ii = min(max(i + a, 0), H - 1)
+            for b in range(-r, r + 1):
+                c += valid[ii, min(max(j + b, 0), W - 1)]
+        if c < min_valid:
+            out[i, j] = False
+            n += 1
+    return n
+
+
 @njit(**_JIT, inline="always")
 def _normal(ax, ay, az, bx, by, bz, px, py, pz, ok):
     """Unit normal (nx, ny, nz, ok) from the u- and v-differences a, b at point p (camera frame).
