@@ -48,7 +48,7 @@ from operators.stages.lift import LiftStage
 from operators.stages.models import build_stage
 from pipeline import rgbd_readers
 from pipeline.config import ConfigError, ManifestSource, RunConfig, config_hash, load_config
-from pipeline.runner import STAGE_ORDER
+from pipeline.runner import STAGE_ORDER, check_read_columns
 from pipeline.sources import (
     FILE_COLUMNS,
     SourceError,
@@ -618,6 +618,7 @@ def evaluate(
         # Through the manifest source itself, so rows reach the stages exactly as in a run.
         man, cats = write_manifest(rows, Path(tmp), categories)
         table = manifest_rows(ManifestSource(path=str(man), categories=str(cats) if cats else None), None, files)
+        check_read_columns(cfg, table.table, f"--gt {gt_manifest}")  # a typo failed every frame, exit 1 (QA)
         src_rows, categories = table.table.to_pylist(), table.categories or categories
 
     stages = [

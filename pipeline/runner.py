@@ -358,7 +358,10 @@ _SPECIFICS = [
     (re.compile(r"'[^']*'|\"[^\"]*\""), "'…'"),  # quoted names, ids, values
     (re.compile(r"(?:\b[A-Za-z][\w+.-]*://|(?<!\w)[/~])\S*|\S+/\S+\.\w+"), "…"),  # URLs, paths, files
     (re.compile(r"\b\d+x\d+\b"), "NxN"),  # sizes
-    (re.compile(r"\b0x[0-9a-fA-F]+\b|(?:(?<![\w)])-)?\b\d+(\.\d+)?(e[-+]?\d+)?\b"), "N"),  # numbers (signed), addresses
+    (
+        re.compile(r"\b0x[0-9a-fA-F]+\b|(?:(?<![\w)\]])-)?\b\d+(\.\d+)?(e[-+]?\d+)?\b"),
+        "N",
+    ),  # numbers (signed), addresses
 ]
 
 
@@ -852,6 +855,9 @@ def _check_whole_source(cfg: RunConfig, table: pa.Table, notes: list[str] = ()) 
     (a COCO image folder that does not exist gave 300 × "missing file" and exit code 0)."""
     src = cfg.source
     if isinstance(src, FolderSource) and table.num_rows == 0:
+        if notes:  # its files were left out (output roots inside it): that, not the extensions, is why
+            why = "".join(f"\n  {n.removeprefix('note: ')}" for n in notes)
+            raise SourceError(f"source.path {src.path!r}: no images left to lift{why}")
         raise SourceError(
             f"source.path {src.path!r}: no images found (files ending {', '.join(src.extensions)}); "
             "set source.extensions for other file types"
@@ -865,7 +871,7 @@ def _check_whole_source(cfg: RunConfig, table: pa.Table, notes: list[str] = ()) 
                 f"source.path {src.path!r}: none of its {table.num_rows} rows has an `image` (the path or URL of "
                 "the picture); a ground-truth file for `lift3d eval --gt` is another format"
             )
-        _check_read_columns(cfg, table)
+        check_read_columns(cfg, table, f"source.path {src.path!r}")
     if isinstance(src, CocoSource):
         if table.num_rows == 0:  # as an empty folder or manifest (it ran, lifting nothing, with exit 0)
             why = "".join(f"\n  {n.removeprefix('note: ')}" for n in notes)  # which entries, and why not
@@ -873,14 +879,16 @@ def _check_whole_source(cfg: RunConfig, table: pa.Table, notes: list[str] = ()) 
         check_images_root("source.images", src.images, cfg.storage_options)
 
 
-def _check_read_columns(cfg: RunConfig, table: pa.Table) -> None:
+def check_read_columns(cfg: RunConfig, table: pa.Table, where: str) -> None:
     """Refuse a stage whose column no manifest row has (a typo, `column: KK`): every image failed with
     "source row has no 'KK' value", and the root then needed --force-config --retry-failed (QA). A
-    column some rows have is the data's business: the others fail one by one."""
+    column some rows have is the data's business: the others fail one by one. where: the rows' file,
+    as the message names it. `lift3d eval` checks its ground-truth rows the same way."""
     meta = pc.fill_null(table["meta"], "{}")
     for name, _, column in read_columns(cfg):
         key = json.dumps(column) + ": "  # how json.dumps writes the rows' meta keys (sources._table)
-        if pc.any(pc.match_substring(meta, key)).as_py():
+        candidates = meta.filter(pc.match_substring(meta, key))  # the text may also be a nested key's
+        if any(column in json.loads(text) for text in _first_rows(candidates)):
             continue
         have: set[str] = set()
         for text in meta.slice(0, 200).to_pylist():
@@ -888,9 +896,15 @@ def _check_read_columns(cfg: RunConfig, table: pa.Table) -> None:
         close = difflib.get_close_matches(column, sorted(have), n=1)
         hint = f"; did you mean {close[0]!r}?" if close else ""
         raise SourceError(
-            f"stages.{name}.column {column!r}: none of the {table.num_rows} rows of source.path {cfg.source.path!r} "
-            f"has it (their columns: {', '.join(sorted(have | {'image'})) or 'image'}){hint}"
+            f"stages.{name}.column {column!r}: none of the {table.num_rows} rows of {where} has it (their "
+            f"columns: {', '.join(sorted(have | {'image'}))}){hint}"
         )
+
+
+def _first_rows(texts: pa.ChunkedArray | pa.Array, batch: int = 256):
+    """The values of texts, a slice at a time (a column that is there is found in the first)."""
+    for start in range(0, len(texts), batch):
+        yield from texts.slice(start, batch).to_pylist()
 
 
 def check_images_root(field_name: str, images: str, storage_options: dict | None) -> None:

@@ -199,8 +199,13 @@ def folder_rows(src: FolderSource, storage_options: dict | None = None, output: 
     inner = _output_inside(src.path, fs, root, output, storage_options)
     base = root.rstrip("/") or "/"
     found = sorted(fs.find(root))
-    others = _roots_within([posixpath.relpath(f, base) for f in found])
-    rows, n_inner, n_others = [], 0, 0
+    others = _roots_within(fs, base, [posixpath.relpath(f, base) for f in found])
+    if "." in others:
+        raise SourceError(
+            f"source.path {src.path!r} is a lift3d output root (run.json, scenes/): its files are a run's outputs, "
+            "not photos; give the folder of the images it was lifted from"
+        )
+    rows, n_inner, n_others, others_set = [], 0, 0, set(others)
     for full in found:
         if not full.lower().endswith(exts):
             continue
@@ -208,7 +213,7 @@ def folder_rows(src: FolderSource, storage_options: dict | None = None, output: 
         if inner is not None and (rel + "/").startswith(inner + "/"):
             n_inner += 1
             continue
-        if any(r == "." or (rel + "/").startswith(r + "/") for r in others):
+        if others and _under_any(rel, others_set):
             n_others += 1
             continue
         text = _text(rel)
@@ -241,19 +246,44 @@ def folder_rows(src: FolderSource, storage_options: dict | None = None, output: 
     return SourceRows(_table(rows), notes=notes)
 
 
-def _roots_within(rels: list[str]) -> list[str]:
-    """The folders (relative paths, "." for the folder itself) among the files rels that are lift3d
-    output roots: a run.json beside a `_commits/` or `scenes/` folder. Their depth.png files are a
-    run's outputs, not photos (QA: a folder of photos holding another run's root lifted its 6
-    depth maps as pictures)."""
-    have = set(rels)
-    heads = {posixpath.dirname(r) or "." for r in rels if posixpath.basename(r) == "run.json"}
+def _roots_within(fs, base: str, rels: list[str]) -> list[str]:
+    """The folders (relative paths, "." for the folder itself) among the files rels (relative to base
+    on fs) that are lift3d output roots: a lift3d run.json (a JSON object with `config_hash`) beside a
+    `_commits/` or `scenes/` folder. Their depth.png files are a run's outputs, not photos (QA: a
+    folder of photos holding another run's root lifted its 6 depth maps as pictures). Linear in the
+    files: each run.json folder is looked up in the set of folders that hold those."""
+    holders = set()
+    for r in rels:
+        for sub in ("/_commits/", "/scenes/"):
+            at = ("/" + r).find(sub)
+            if at >= 0:
+                holders.add(r[: at - 1] if at else ".")
     out = []
-    for head in sorted(heads):
-        pre = "" if head == "." else head + "/"
-        if any(r.startswith((pre + "_commits/", pre + "scenes/")) for r in have):
+    for r in rels:
+        if posixpath.basename(r) != "run.json":
+            continue
+        head = posixpath.dirname(r) or "."
+        if head in holders and _is_run_json(fs, posixpath.join(base, r)):
             out.append(head)
-    return out
+    return sorted(out)
+
+
+def _under_any(rel: str, folders: set[str]) -> bool:
+    """Whether the file rel lies in one of the folders (a set lookup per parent folder of rel)."""
+    head = posixpath.dirname(rel)
+    while head:
+        if head in folders:
+            return True
+        head = posixpath.dirname(head)
+    return False
+
+
+def _is_run_json(fs, path: str) -> bool:
+    try:
+        doc = json.loads(fs.cat_file(path))
+    except (OSError, ValueError):
+        return False
+    return isinstance(doc, dict) and "config_hash" in doc
 
 
 def _output_inside(path: str, fs, root: str, output: str | None, storage_options: dict | None) -> str | None:

@@ -198,6 +198,10 @@ def test_eval_command_writes_strict_json(gt, tmp_path, capsys):
     assert "lift3d eval" in capsys.readouterr().out
     # ablation without a relative stage is a usage error
     assert eval_command(cfg, gt, None, True, [], frames=None) == 2
+    # so is a column no frame has: every frame failed one by one, exit 1 (QA)
+    capsys.readouterr()
+    assert eval_command(cfg, gt, None, False, ["stages.intrinsics.column=KK"], frames=None) == 2
+    assert "stages.intrinsics.column 'KK': none of the 15 rows of --gt" in capsys.readouterr().err
 
 
 def test_eval_of_a_model_that_will_not_load_exits_1_as_run_does(gt, tmp_path, capsys, monkeypatch):

@@ -489,8 +489,8 @@ def test_failure_reasons_drop_object_addresses():
     )
     assert runner.reason_kind("lift: no floor/ground plane found") == "lift: no floor/ground plane found"
     # a sign is part of its number (QA: "non-finite scale -N" read like data); a hyphen between words is not
-    assert runner.reason_kind("fusion: scale -3.5 (got [-0.5, 2]) on 2024-12-01, x-1") == (
-        "fusion: scale N (got [N, N]) on N-N-N, x-N"
+    assert runner.reason_kind("fusion: scale -3.5 (got [-0.5, 2]) on 2024-12-01, x-1, K[0]-1") == (
+        "fusion: scale N (got [N, N]) on N-N-N, x-N, K[N]-N"
     )
 
 
@@ -515,6 +515,11 @@ def test_a_stage_column_no_manifest_row_has_is_refused_before_anything_runs(tmp_
         plan(intrinsics={"backend": "input", "column": "KK"})
     with pytest.raises(SourceError, match="stages.metric_depth.column 'depth_m'"):
         plan(metric_depth={"backend": "fake", "column": "depth_m"})
+    with pytest.raises(SourceError, match="stages.intrinsics.column 'fx'"):  # a key nested in a value is none (QA)
+        rows[0]["calib"] = {"fx": 500}
+        (tmp_path / "m.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+        plan(intrinsics={"backend": "input", "column": "fx"})
+    del rows[0]["calib"]
     assert not (tmp_path / "out").exists()
     (tmp_path / "m.jsonl").write_text("".join(json.dumps({"image": f"{k}.png"}) + "\n" for k in range(2)))
     with pytest.raises(
@@ -535,6 +540,13 @@ def test_a_source_that_cannot_give_one_image_is_refused_before_anything_runs(tmp
     (tmp_path / "empty").mkdir()
     (tmp_path / "empty" / "notes.txt").write_text("no pictures here")
     with pytest.raises(SourceError, match="no images found"):
+        plan({"type": "folder", "path": str(tmp_path / "empty")})
+    for name in ("old/run.json", "old/scenes/ab/x/depth.png"):  # only another run's outputs: say so (QA)
+        (tmp_path / "empty" / name).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / "empty" / name).write_text('{"config_hash": "0123"}')
+    with pytest.raises(
+        SourceError, match=r"no images left to lift\n  source.path .* holds lift3d output root\(s\) \(old\)"
+    ):
         plan({"type": "folder", "path": str(tmp_path / "empty")})
     gt = tmp_path / "gt.jsonl"  # rows with other columns but no `image`: not a lift3d manifest
     gt.write_text("".join(json.dumps({"rgb": f"{k}.png", "depth": f"{k}.png"}) + "\n" for k in range(3)))

@@ -420,16 +420,24 @@ def test_a_folder_source_leaves_out_other_lift3d_roots_inside_it(tmp_path):
     """A folder of photos holding another run's root lifted that root's depth.png files as photos (QA).
     A run.json beside `_commits/` or `scenes/` marks a root; a lone run.json (someone's file) does not."""
     files = ["a.jpg", "old/run.json", "old/_commits/k.parquet", "old/scenes/ab/x/depth.png", "old/keep.jpg",
-             "other/run.json", "other/p.png", "deep/r/run.json", "deep/r/scenes/cd/y/depth.png"]  # fmt: skip
+             "other/run.json", "other/p.png", "deep/r/run.json", "deep/r/scenes/cd/y/depth.png",
+             "tool/run.json", "tool/scenes/kitchen/c.jpg"]  # fmt: skip
     for name in files:
         (tmp_path / name).parent.mkdir(parents=True, exist_ok=True)
-        (tmp_path / name).write_bytes(b"img")
+        (tmp_path / name).write_bytes(b'{"config_hash": "0123"}' if name.endswith("run.json") else b"img")
+    (tmp_path / "tool" / "run.json").write_text('{"note": "a photo tool\'s settings"}')  # not lift3d's (QA)
     rows = folder_rows(FolderSource(path=str(tmp_path), dataset="ds"))
-    assert [r["image_id"] for r in rows.table.to_pylist()] == ["ds/a.jpg", "ds/other/p.png"]
+    assert [r["image_id"] for r in rows.table.to_pylist()] == [
+        "ds/a.jpg",
+        "ds/other/p.png",
+        "ds/tool/scenes/kitchen/c.jpg",
+    ]
     assert rows.notes == [
         f"note: source.path {tmp_path} holds lift3d output root(s) (deep/r, old): their files are not lifted as "
         "photos (3 left out)"
     ]
+    with pytest.raises(SourceError, match="is a lift3d output root .*give the folder of the images"):
+        folder_rows(FolderSource(path=str(tmp_path / "old")))  # a root itself, never emptied silently
 
 
 def test_a_folder_source_leaves_out_an_output_root_inside_it(tmp_path):

@@ -600,6 +600,34 @@ def test_an_empty_segmenter_mask_is_named_on_its_frustum_box(threshold, method, 
         assert obj["mask_pixels"] + obj["mask_outside_px"] == s.rgb.shape[0] * s.rgb.shape[1]
 
 
+def test_a_segmenter_mask_wholly_outside_its_box_is_named_so(tmp_path):
+    """A mask whose every pixel lay beyond its box (grown by the margin) is dropped whole, and the frustum
+    box said the segmenter "returned an empty mask" (QA): it now says where the mask was."""
+    from tests.tiny_models import build_sam
+
+    s = _chair_scene()
+    st = build_stage("box_masks", {"backend": "hf", "model": str(build_sam(tmp_path / "sam"))})
+    x0 = int(s.coco_annotations(boxes_only=True)[0]["bbox"][0])
+    assert x0 > 12  # columns 0…4 lie outside the box and its margin
+
+    def left_strip(images, boxes):
+        out = []
+        for im, b in zip(images, boxes, strict=True):
+            m = np.zeros((len(b), *im.shape[:2]), bool)
+            m[:, :, :5] = True
+            out.append(m)
+        return out
+
+    st.model.infer_boxes = left_strip
+    out = st(_batch(image=[s.rgb], annotations=[json.dumps(s.coco_annotations(boxes_only=True))]))
+    [(_, scene, err)] = list(LiftStage(categories=s.categories).scenes(_lift_input(s, out["annotations"][0])))
+    [obj] = scene["objects"]
+    h = s.rgb.shape[0]
+    assert err == "" and obj["box_method"] == "frustum" and obj["mask_outside_px"] == 5 * h
+    assert obj["reason"].startswith(f"the box_masks stage (hf:{tmp_path / 'sam'}) returned a mask whose {5 * h} pixels")
+    assert "all lay outside the box (grown by its margin)" in obj["reason"]
+
+
 def test_box_masks_prompts_only_boxes_the_lift_reads(tmp_path):
     """A box the lift would skip (three numbers, NaN, negative or zero size, off the image, text)
     is not prompted: it crashed the job ([x, y, w] unpacked outside any guard), failed the whole
