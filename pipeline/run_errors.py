@@ -80,13 +80,18 @@ def _remote_store_error(e: BaseException) -> tuple[str, str] | None:
     """(type name, message) of the last object-store exception in a Ray task error's traceback text.
     Ray Data wraps a task's exception in a UserCodeException, whose cause does not survive pickling
     to the driver: only the task's traceback text still names it (`botocore.exceptions.X: message`)."""
+    m = _last_traceback_match(e, _REMOTE_LINE)
+    return (m.group(1), m.group(2).strip()) if m else None
+
+
+def _last_traceback_match(e: BaseException, pattern: re.Pattern) -> re.Match | None:
+    """The last line of a Ray task error's traceback text that `pattern` matches; None for any other
+    exception (the driver's own keep their traceback) or when no line matches."""
     if type(e).__module__ != "ray.exceptions":
         return None
     found = None
     for line in (getattr(e, "traceback_str", None) or str(e)).splitlines():
-        m = _REMOTE_LINE.match(line.strip())
-        if m:
-            found = (m.group(1), m.group(2).strip())
+        found = pattern.match(line.strip()) or found
     return found
 
 
@@ -98,11 +103,5 @@ def task_os_error(e: BaseException) -> tuple[str, int] | None:
     (runner.OutputFull), unwritable, gone. Ray Data wraps it in a UserCodeException whose cause does not
     survive pickling: only the task's traceback text still names it. None for any other error (a bug
     keeps its traceback) and for object-store errors (storage_error words those)."""
-    if type(e).__module__ != "ray.exceptions":
-        return None
-    found = None
-    for line in (getattr(e, "traceback_str", None) or str(e)).splitlines():
-        m = _OS_ERROR_LINE.match(line.strip())
-        if m:
-            found = (f"{m.group(1).rsplit('.', 1)[-1]}: {m.group(2).strip()}", int(m.group(3)))
-    return found
+    m = _last_traceback_match(e, _OS_ERROR_LINE)
+    return (f"{m.group(1).rsplit('.', 1)[-1]}: {m.group(2).strip()}", int(m.group(3))) if m else None
