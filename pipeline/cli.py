@@ -718,16 +718,21 @@ def validate(
     set_: list[str] = typer.Option([], "--set", metavar="KEY=VALUE", help=SET_HELP),
 ) -> None:
     """Check a config as `lift3d run` does before it starts (the source's local paths, the stages'
-    columns against the source) and print it resolved, with its hash; starts nothing and reads no
-    data (a COCO JSON's contents are checked when a run or `lift3d index` reads it)."""
-    from pipeline.config import check_columns, source_path_problems
+    columns against the source: a local manifest's rows are read, not its images) and print it
+    resolved, with its hash; starts nothing and reads no images (a COCO JSON's contents are checked
+    when a run or `lift3d index` reads it)."""
+    from pipeline.config import ManifestSource, check_columns, source_path_problems
 
     try:
         cfg = load_config(config, set_)
         if problems := source_path_problems(cfg.source):
             raise ConfigError("invalid config:\n  " + "\n  ".join(problems))
         check_columns(cfg)  # what run refuses before anything starts (QA: validate passed it)
-    except ConfigError as e:
+        if isinstance(cfg.source, ManifestSource) and "://" not in cfg.source.path:
+            from pipeline.runner import check_manifest_rows
+
+            check_manifest_rows(cfg)  # rows without `image`, a column no row has (QA: validate passed a typo)
+    except (ConfigError, ValueError) as e:
         _fail(str(e))
     from pipeline.runner import local_cpus, local_gpus, local_resource_problems
 

@@ -113,7 +113,7 @@ def test_validate_names_a_typo_and_exits_2(tmp_path):
 
 
 def test_validate_prints_resolved_config_and_hash(tmp_path):
-    (tmp_path / "frames.jsonl").write_text("")
+    (tmp_path / "frames.jsonl").write_text('{"image": "a.png", "d": "d.png"}\n')  # read, its files not
     f = _config(
         tmp_path, {"backend": "input", "column": "d"}, {"type": "manifest", "path": str(tmp_path / "frames.jsonl")}
     )
@@ -122,6 +122,13 @@ def test_validate_prints_resolved_config_and_hash(tmp_path):
     body, last = res.output.rsplit("\n", 2)[0], res.output.strip().splitlines()[-1]
     assert json.loads(body[: body.rindex("}") + 1])["filters"]["far_m"] == 12
     assert last.startswith("config hash: ")
+    # the manifest's rows are checked as run checks them (QA: validate passed a column typo, run refused it)
+    res = runner.invoke(app, ["validate", str(f), "--set", "stages.metric_depth.column=dd"])
+    assert res.exit_code == 2 and "stages.metric_depth.column 'dd': none of the 1 rows" in res.output
+    assert "did you mean 'd'?" in res.output and "config hash" not in res.output
+    (tmp_path / "frames.jsonl").write_text("")
+    res = runner.invoke(app, ["validate", str(f)])
+    assert res.exit_code == 2 and "the manifest has no rows" in res.output
 
 
 def test_validate_refuses_what_run_refuses_before_it_starts(tmp_path):
