@@ -1111,9 +1111,10 @@ def check_cluster_reachable(address: str, timeout_s: float = CLUSTER_PROBE_S) ->
     text = address.strip()
     if text.lower() in ("auto", "local"):
         return
-    hostport = text.split("://", 1)[1] if "://" in text else text
+    hostport = (text.split("://", 1)[1] if "://" in text else text).rstrip("/")
     host, sep, port = hostport.rpartition(":")
-    if not sep or "]" in port:  # no port (an IPv6 literal's colons are inside its brackets)
+    bare_ipv6 = hostport.count(":") > 1 and not hostport.startswith("[")  # ::1: no port
+    if not sep or "]" in port or bare_ipv6:  # no port (a bracketed IPv6 literal's colons are inside them)
         host, port = hostport, "10001" if text.startswith("ray://") else "6379"
     host = host.strip("[]")
     try:

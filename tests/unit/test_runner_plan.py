@@ -1120,6 +1120,8 @@ def test_a_cluster_address_nothing_listens_at_fails_at_once_and_writes_nothing(t
         runner.check_cluster_reachable(f"127.0.0.1:{port}")
     with pytest.raises(ConnectionError, match="'x' is no port number"):
         runner.check_cluster_reachable("127.0.0.1:x")
+    with pytest.raises(ConnectionError, match=f"127.0.0.1:{port} connection refused"):  # a trailing / is no part
+        runner.check_cluster_reachable(f"ray://127.0.0.1:{port}/")
     with socket.socket() as s:  # something listens: the probe passes (ray.init then judges it)
         s.bind(("127.0.0.1", 0))
         s.listen()
