@@ -722,6 +722,7 @@ def validate(
     resolved, with its hash; starts nothing and reads no images (a COCO JSON's contents are checked
     when a run or `lift3d index` reads it)."""
     from pipeline.config import ManifestSource, check_columns, source_path_problems
+    from pipeline.runner import check_manifest_rows, local_cpus, local_gpus, local_resource_problems
 
     try:
         cfg = load_config(config, set_)
@@ -729,13 +730,9 @@ def validate(
             raise ConfigError("invalid config:\n  " + "\n  ".join(problems))
         check_columns(cfg)  # what run refuses before anything starts (QA: validate passed it)
         if isinstance(cfg.source, ManifestSource) and "://" not in cfg.source.path:
-            from pipeline.runner import check_manifest_rows
-
             check_manifest_rows(cfg)  # rows without `image`, a column no row has (QA: validate passed a typo)
     except (ConfigError, ValueError) as e:
         _fail(str(e))
-    from pipeline.runner import local_cpus, local_gpus, local_resource_problems
-
     if not (cfg.ray.address or os.environ.get("RAY_ADDRESS")) and (problems := local_resource_problems(cfg)):
         # a note, not a refusal: the config may be meant for a cluster (`run --address`, `submit`)
         gpus = f", {local_gpus():g} GPUs" if local_gpus() != float("inf") else ""

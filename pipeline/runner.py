@@ -7,6 +7,7 @@ from __future__ import annotations
 import contextlib
 import difflib
 import errno
+import functools
 import json
 import os
 import platform
@@ -28,7 +29,7 @@ import pyarrow.compute as pc
 from pydantic import TypeAdapter
 
 from operators.stages.base import is_unexpected, unexpected_reason
-from pipeline.commits import CommitLog, batch_key
+from pipeline.commits import COMMITS_DIR, CommitLog, batch_key
 from pipeline.config import (
     SOURCE_PATH_FIELDS,
     CocoSource,
@@ -54,12 +55,14 @@ from pipeline.sources import (
     load_source,
     max_file_bytes,
 )
+from pipeline.splits import SPLITS_DIR
 from pipeline.storage import is_store_error, open_root, transient_store_error, without_secrets
 from pipeline.writer import (
     CATEGORIES_FILE,
     INDEX_DIR,
     OUTPUTS_REV,
     RUN_JSON,
+    SCENES_DIR,
     category_table,
     compact_index,
     index_part_path,
@@ -667,10 +670,6 @@ def plan_input(cfg: RunConfig, retry_failed: bool, force_config: bool) -> InputP
     return plan
 
 
-ROOT_ENTRIES = frozenset({RUN_JSON, CATEGORIES_FILE, "_runs", "_commits", CRASH_DIR, INDEX_DIR, "scenes", "splits"})
-"""What a lift3d output root holds at its top: a folder of only these (and hidden files) may become one."""
-
-
 def _check_new_root(root, output: str) -> None:
     """Refuse a local output folder that holds files of its own and no run.json: the run wrote its
     scenes, _commits/ and run.json among them without a word (QA: `output: .`, `output: ~`), and no
@@ -683,7 +682,9 @@ def _check_new_root(root, output: str) -> None:
         names = os.listdir(root.path())
     except (FileNotFoundError, NotADirectoryError):
         return
-    foreign = sorted(n for n in names if not n.startswith(".") and n not in ROOT_ENTRIES)
+    # what a lift3d output root holds at its top: a folder of only these (and hidden files) may become one
+    own = {RUN_JSON, CATEGORIES_FILE, RUNS_DIR, COMMITS_DIR, CRASH_DIR, INDEX_DIR, SCENES_DIR, SPLITS_DIR}
+    foreign = sorted(n for n in names if not n.startswith(".") and n not in own)
     if foreign:
         shown = ", ".join(foreign[:3]) + (f" and {len(foreign) - 3} more" if len(foreign) > 3 else "")
         raise ConfigError(
@@ -1046,6 +1047,7 @@ def local_cpus(cfg: RunConfig) -> float:
     return float(len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1)
 
 
+@functools.cache
 def local_gpus() -> float:
     """The GPUs a private local Ray would find, by Ray's own detection (its accelerator manager for
     "GPU", capped by CUDA_VISIBLE_DEVICES); inf when that cannot be known (then Ray's count, once it

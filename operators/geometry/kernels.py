@@ -280,6 +280,15 @@ def normal_planes(X, Y, Z, valid, nx, ny, nz, ok):
             )
 
 
+@njit(**_JIT, inline="always")
+def _add_row(col_inv, col_n, d, kept, sign):
+    """col_inv += sign · 1/d and col_n += sign over the kept pixels of one depth row (normal_depth's window)."""
+    for j in range(d.shape[0]):
+        if kept[j]:
+            col_inv[j] += sign / np.float64(d[j])
+            col_n[j] += sign
+
+
 @njit(**_JIT)
 def normal_depth(depth, keep, r, out):
     """out ← the depth grid normals are taken on (filters.normal_depth): at a pixel whose whole
@@ -294,29 +303,17 @@ def normal_depth(depth, keep, r, out):
     full = k * k
     col_inv = np.zeros(W, np.float64)
     col_n = np.zeros(W, np.int64)
+    for q in range(min(r, H)):  # the window of row 0 holds rows 0 … r; row r enters below
+        _add_row(col_inv, col_n, depth[q], keep[q], 1)
     n_avg = 0
     for i in range(H):
         oi, di = out[i], depth[i]
         for j in range(W):
             oi[j] = di[j]
-        if i == 0:  # the window's first rows
-            for q in range(min(r, H)):
-                for j in range(W):
-                    kq = keep[q, j]
-                    col_inv[j] += (1.0 / np.float64(depth[q, j])) if kq else 0.0
-                    col_n[j] += kq
-        a = i + r  # the row entering the window
-        if a < H:
-            for j in range(W):
-                ka = keep[a, j]
-                col_inv[j] += (1.0 / np.float64(depth[a, j])) if ka else 0.0
-                col_n[j] += ka
-        b = i - r - 1  # the row leaving it
-        if b >= 0:
-            for j in range(W):
-                kb = keep[b, j]
-                col_inv[j] -= (1.0 / np.float64(depth[b, j])) if kb else 0.0
-                col_n[j] -= kb
+        if i + r < H:  # the row entering the window
+            _add_row(col_inv, col_n, depth[i + r], keep[i + r], 1)
+        if i - r - 1 >= 0:  # the row leaving it
+            _add_row(col_inv, col_n, depth[i - r - 1], keep[i - r - 1], -1)
         if i < r or i >= H - r:
             continue
         s_inv = 0.0

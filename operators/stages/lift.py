@@ -133,12 +133,13 @@ class LiftStage:
                     obj.pop("corners_world", None)
                     obj["n_points"] = 0
                     if raw.get("mask_empty"):  # QA: such a box read as a plain boxes-only one
-                        empty = f"the box_masks stage ({raw['mask_empty']}) returned an empty mask"
-                        if type(raw.get("mask_outside_px")) is int and raw["mask_outside_px"] > 0:
-                            empty = (
-                                f"the box_masks stage ({raw['mask_empty']}) returned a mask whose "
-                                f"{raw['mask_outside_px']} pixels all lay outside the box (grown by its margin)"
-                            )
+                        outside = obj.get("mask_outside_px")
+                        got = (
+                            f"a mask whose {outside} pixels all lay outside the box (grown by its margin)"
+                            if outside
+                            else "an empty mask"
+                        )
+                        empty = f"the box_masks stage ({raw['mask_empty']}) returned {got}"
                         why = f"{empty}; {why}" if why else empty
                     obj["reason"] = why
                     obj["box_method"] = "frustum"
