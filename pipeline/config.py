@@ -117,6 +117,9 @@ WEIGHTLESS_BACKENDS: dict[str, tuple[str, ...]] = {
     "gravity": ("input", "floor_plane", "fake", "provided"),
     "box_masks": ("provided",),
 }
+TASK_BACKENDS = frozenset(b for names in WEIGHTLESS_BACKENDS.values() for b in names) | {"crashtest_task"}
+"""Backends whose stage runs in the task steps, built per task (no actor pool, no resources of its own): the
+weightless ones, and the test backend that kills its worker there."""
 BACKENDS: dict[str, tuple[str, ...]] = {
     stage: names + tuple(sorted(MODEL_BACKENDS.get(stage, {}))) for stage, names in WEIGHTLESS_BACKENDS.items()
 }
@@ -493,7 +496,7 @@ class RunConfig(_Strict):
         groups_seen: set[str] = set()
         for name in BACKENDS:
             st = getattr(self.stages, name)
-            if st is None or st.backend in WEIGHTLESS_BACKENDS.get(name, ()):
+            if st is None or st.backend in TASK_BACKENDS:
                 continue
             if st.actor_group is not None:  # one actor per group: the first stage's resources
                 if st.actor_group in groups_seen:

@@ -32,6 +32,7 @@ from operators.stages.base import is_unexpected, unexpected_reason
 from pipeline.commits import COMMITS_DIR, CommitLog, batch_key
 from pipeline.config import (
     SOURCE_PATH_FIELDS,
+    TASK_BACKENDS,
     CocoSource,
     ConfigError,
     FolderSource,
@@ -46,6 +47,7 @@ from pipeline.config import (
     read_columns,
     with_absolute_paths,
 )
+from pipeline.crashes import CRASH_DIR, CRASHED, MAX_CRASHES, StepGuard, read_crash_record
 from pipeline.sources import (
     EXACT_URI,
     SourceError,
@@ -76,11 +78,9 @@ from pipeline.writer import (
 )
 
 # Backends that cost nothing to build run as plain tasks; model backends get fixed actor pools.
-CHEAP_BACKENDS = {"input", "fake", "default_fov", "floor_plane", "exif", "provided"}
-MAX_CRASHES = 2  # worker deaths on one image before it is recorded as failed
+CHEAP_BACKENDS = TASK_BACKENDS
 RESTART_MIN_IMAGES = 8  # a worker restarts itself only after this many images failed in its bad batches
 RESTART_EXIT = 75  # a model worker that found itself broken exits with it (EX_TEMPFAIL), for Ray to restart
-CRASHED = "the worker process died"  # how an image that kept killing its worker is recorded
 COMPACT_AT = 256  # marker files before the driver compacts them at the end of a run
 STAGE_ORDER = ("intrinsics", "relative_depth", "metric_depth", "gravity", "box_masks")
 
@@ -170,23 +170,31 @@ def _run_stage(batch: dict, name: str, spec: dict) -> dict:
     return build_stage(name, spec)(batch)
 
 
-def _run_steps(batch: dict, steps: list) -> dict:
+def _run_steps(batch: dict, steps: list, guard: StepGuard | None = None) -> dict:
     """Consecutive task-based steps as one Ray Data task: the batch goes from one step to the next
     as the same numpy dict. Separate map_batches calls would be fused into one task too, but each
-    converts its output back into an Arrow block and the next converts it out again.
+    converts its output back into an Arrow block and the next converts it out again. With a guard,
+    an image that kills the worker is found and recorded as failed (pipeline/crashes.py).
 
     OpenCV sizes its thread pool to the machine, not to the task: a 1-CPU task then competes with
     its neighbours for every core. Ray sets OMP_NUM_THREADS to the task's CPUs; OpenCV follows it.
     """
     import cv2
 
+    from operators.stages.base import PLACEHOLDER
+
     cv2.setNumThreads(max(1, int(os.environ.get("OMP_NUM_THREADS") or 1)))
-    for fn, kwargs in steps:
-        batch = fn(batch, **kwargs)
-    return batch
 
+    def apply(b: dict) -> dict:
+        for fn, kwargs in steps:
+            b = fn(b, **kwargs)
+        return b
 
-CRASH_DIR = "_crashes"
+    if guard is None:
+        return apply(batch)
+    last, kwargs = steps[-1]
+    committed = functools.partial(_lift_committed, **kwargs) if last is _lift_write else None
+    return guard.run(batch, apply, committed, lambda c: PLACEHOLDER.get(c, lambda: "")())
 
 
 def _start_stage(name: str, spec: dict):
@@ -259,10 +267,7 @@ class _ModelStage:
         if not live:
             return self.stage(batch)
         key = f"{CRASH_DIR}/{self.name}-{batch_key([str(batch['image_id'][i]) for i in live])}.json"
-        try:
-            record = json.loads(self.root.read_bytes(key))
-        except FileNotFoundError:
-            record = None
+        record = read_crash_record(self.root, key)
         if record is None or record.get("mode") == "restart":
             self.root.write_bytes_atomic(key, json.dumps({"mode": "batch", "t": time.time()}).encode())
             out = self.stage(batch)
@@ -436,6 +441,34 @@ def _scene_nbytes(scene: dict) -> int:
     return sum(v.nbytes for v in scene.values() if isinstance(v, np.ndarray))
 
 
+def _commit_key(ids: list[str], attempts: dict) -> str:
+    return batch_key(ids, attempt=max(int(attempts.get(i, 0)) + 1 for i in ids))
+
+
+def _lift_committed(
+    batch: dict,
+    output: str,
+    storage_options: dict,
+    attempts: dict,
+    run_id: str = "",
+    retry_s: float | None = None,
+    **_lift: object,
+) -> dict | None:
+    """_lift_write's result for a batch committed already, or None. By this run (Ray re-ran a task
+    whose worker died after the marker), or by another run on this root: the first commit stands, so
+    it is reported rather than scenes and the index part it lists rewritten; the marker's writer
+    tells whose it was."""
+    root = open_root(output, storage_options, retry_s)
+    return _committed_in(CommitLog(root), [str(x) for x in batch["image_id"]], attempts, run_id)
+
+
+def _committed_in(log: CommitLog, ids: list[str], attempts: dict, run_id: str) -> dict | None:
+    marker = log.marker_path(_commit_key(ids, attempts))
+    if not log.root.exists(marker):
+        return None
+    return _committed_result(log, marker, ids, elsewhere=_elsewhere(log, marker, run_id))
+
+
 def _lift_write(
     batch: dict,
     output: str,
@@ -455,14 +488,12 @@ def _lift_write(
 
     root = open_root(output, storage_options, retry_s)
     ids = [str(x) for x in batch["image_id"]]
-    key = batch_key(ids, attempt=max(int(attempts.get(i, 0)) + 1 for i in ids))
     log = CommitLog(root)
+    done = _committed_in(log, ids, attempts, run_id)
+    if done is not None:
+        return done
+    key = _commit_key(ids, attempts)
     marker = log.marker_path(key)
-    if root.exists(marker):
-        # Committed already: by this run (Ray re-ran a task whose worker died after the marker), or
-        # by another run on this root. The first commit stands, so report it rather than rewrite
-        # scenes and the index part it lists; the marker's writer tells whose it was.
-        return _committed_result(log, marker, ids, elsewhere=_elsewhere(log, marker, run_id))
     kwargs = dict(lift_kwargs)
     kwargs["filters"] = FilterConfig(**kwargs.pop("filters"))
     stage = LiftStage(**kwargs)
@@ -1164,10 +1195,21 @@ def check_resources(cfg: RunConfig) -> None:
         raise ConfigError("the config asks for resources this Ray cluster lacks:\n  " + "\n  ".join(problems))
 
 
-def build_dataset(cfg: RunConfig, plan: InputPlan, run_id: str = ""):
+_STEP_NAMES = {"_fetch": "fetch", "_decode": "decode", "_lift_write": "lift"}
+
+
+def _steps_name(steps: list) -> str:
+    """How failure reasons and crash records name a map_batches of task steps: `fetch+decode+lift`."""
+    return "+".join(kw["name"] if fn is _run_stage else _STEP_NAMES[fn.__name__] for fn, kw in steps)
+
+
+def build_dataset(cfg: RunConfig, plan: InputPlan, run_id: str = "", started: float | None = None):
     """The Ray Dataset whose rows are (image_id, status, reason, elsewhere) once every scene is
-    committed; run_id names this run in its commit markers."""
+    committed; run_id names this run in its commit markers, started (time.time(), default now) is its
+    start: crash records older than it are a stopped job's (pipeline/crashes.py)."""
     import ray
+
+    started = time.time() if started is None else started
 
     bs = cfg.ray.rows_per_block
     so = cfg.storage_options
@@ -1200,7 +1242,9 @@ def build_dataset(cfg: RunConfig, plan: InputPlan, run_id: str = ""):
     ]
 
     def task_steps(ds):
-        return ds.map_batches(_run_steps, batch_size=bs, batch_format="numpy", fn_kwargs={"steps": list(steps)})
+        guard = StepGuard(_steps_name(steps), cfg.output, so, cfg.ray.storage_retry_s, started)
+        kwargs = {"steps": list(steps), "guard": guard}
+        return ds.map_batches(_run_steps, batch_size=bs, batch_format="numpy", fn_kwargs=kwargs)
 
     for names in _stage_groups(cfg):
         stage = getattr(cfg.stages, names[0])
@@ -1336,7 +1380,7 @@ def run(
                 previous[signal.SIGHUP] = signal.signal(signal.SIGHUP, stop.handler)
         stop.check()
         check_resources(cfg)
-        ds = build_dataset(cfg, plan, run_id=journal.path)
+        ds = build_dataset(cfg, plan, run_id=journal.path, started=t0)
         stop.check()
         bar = _progress(plan.n_todo) if progress else None
         try:

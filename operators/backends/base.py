@@ -80,6 +80,7 @@ MODEL_BACKENDS: dict[str, dict[str, str]] = {
         "moge": "operators.backends.moge:MoGeBackend",
         "metric3d": "operators.backends.metric3d:Metric3DBackend",
         "crashtest": "operators.backends.testing:CrashTestBackend",  # tests only: kills its worker
+        "crashtest_task": "operators.backends.testing:CrashTestBackend",  # the same, run in the task steps
     },
     "gravity": {
         "onnx": "operators.backends.onnx:OnnxBackend",
@@ -92,7 +93,7 @@ MODEL_BACKENDS: dict[str, dict[str, str]] = {
 }
 
 
-TEST_BACKENDS = frozenset({"crashtest"})
+TEST_BACKENDS = frozenset({"crashtest", "crashtest_task"})
 """Backends for the test suite: accepted in configs, left out of the lists users are shown."""
 
 

@@ -6,6 +6,7 @@ import os
 import subprocess
 import sys
 import time
+import warnings
 from pathlib import Path
 
 import cv2
@@ -189,3 +190,76 @@ def test_a_worker_broken_for_good_restarts_itself_and_its_last_batch_is_retried(
     s = runner.run(RunConfig.model_validate(raw), progress=False)
     assert (s.ok, s.failed) == (0, 24), s
     assert len(starts.read_text().split()) == 2  # 6 batches: without the rule, a restart every third
+
+
+def _marked_demo(tmp_path, n=8):
+    """Demo frames with the crash marker on one image; (data folder, that image's row)."""
+    data = tmp_path / "data"
+    write_demo_data(data, n=n, width=96, height=72, visibility=False)
+    rows = [json.loads(x) for x in (data / "frames.jsonl").read_text().splitlines()]
+    bad = rows[5]
+    img = cv2.imread(str(data / bad["image"]))
+    img[0, 0] = (255, 0, 255)  # BGR magenta: the crash marker
+    cv2.imwrite(str(data / bad["image"]), img)
+    return data, rows, bad
+
+
+def test_an_image_that_kills_a_task_step_is_isolated_and_recorded(ray_local, tmp_path):
+    """The crash in the steps that run as Ray tasks (here a cheap stage, as a segfaulting decoder or the
+    OOM killer in the lift would be): Ray retries those tasks for ever, and the batch used to die on
+    the image again and again until the stall timeout."""
+    data, rows, bad = _marked_demo(tmp_path)
+    raw = demo_config(data, tmp_path / "out")
+    raw["stages"]["relative_depth"] = None
+    raw["stages"]["metric_depth"] = {"backend": "crashtest_task"}
+    raw["ray"]["rows_per_block"] = 4
+    raw["ray"]["stall_timeout_s"] = 120  # a loop of deaths fails the test in minutes, not 30
+    s = runner.run(RunConfig.model_validate(raw), progress=False)
+    assert (s.ok, s.failed) == (7, 1), s.failures
+    state = CommitLog(open_root(str(tmp_path / "out"))).load()
+    reason = state.failed[bad["image_id"]]
+    assert reason.startswith("fetch+decode+intrinsics+metric_depth+gravity+lift: the worker process died 2 times")
+    assert state.done == {r["image_id"] for r in rows} - {bad["image_id"]}
+    assert not list((tmp_path / "out" / "_crashes").glob("*.json"))
+    again = runner.run(RunConfig.model_validate(raw), progress=False)
+    assert (again.ok, again.failed, again.skipped_done) == (0, 0, 8)
+
+
+def test_a_task_step_crash_before_a_model_stage(ray_local, tmp_path):
+    """The crash in a group of task steps whose batch then goes to a model actor: the image's row goes on
+    with its reason, the actor passes it through, the write records it."""
+    import torch
+
+    class Down(torch.nn.Module):
+        def forward(self, image):
+            return image[:, :1, 0, 0] * 0.0 + torch.tensor([[0.0, 1.0, 0.0]])
+
+    model = tmp_path / "g.onnx"
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        torch.onnx.export(
+            Down(),
+            (torch.randn(2, 3, 16, 16),),
+            str(model),
+            input_names=["image"],
+            output_names=["g_cam"],
+            dynamic_axes={"image": {0: "B"}, "g_cam": {0: "B"}},
+            dynamo=False,
+        )
+    data, rows, bad = _marked_demo(tmp_path)
+    raw = demo_config(data, tmp_path / "out")
+    raw["stages"]["relative_depth"] = None
+    raw["stages"]["metric_depth"] = {"backend": "crashtest_task"}
+    raw["stages"]["gravity"] = {
+        "backend": "onnx",
+        "model": str(model),
+        "options": {"input_size": [16, 16]},
+        "resources": {"num_cpus": 0.5, "concurrency": 1},
+    }
+    raw["ray"]["rows_per_block"] = 4
+    raw["ray"]["stall_timeout_s"] = 120
+    s = runner.run(RunConfig.model_validate(raw), progress=False)
+    assert (s.ok, s.failed) == (7, 1), s.failures
+    state = CommitLog(open_root(str(tmp_path / "out"))).load()
+    assert state.failed[bad["image_id"]].startswith("fetch+decode+intrinsics+metric_depth: the worker process died 2")
+    assert state.done == {r["image_id"] for r in rows} - {bad["image_id"]}

@@ -1,0 +1,190 @@
+"""pipeline/crashes.py: an image that kills its worker in the task steps is found and recorded as
+failed; the batch's other rows come back whole, in order.
+
+Each attempt runs in a forked child that really dies (os._exit, as a segfault would end it), and the
+test runs the next attempt as Ray's retry of the task would: a fresh process, the same batch, the
+output root on disk between them."""
+
+import json
+import multiprocessing as mp
+import os
+import time
+
+import numpy as np
+import pytest
+
+from pipeline.commits import batch_key
+from pipeline.crashes import CRASH_DIR, CRASHED, StepGuard, StrayDeaths, merge_rows, rows_of
+from pipeline.storage import open_root
+
+_fork = mp.get_context("fork")
+
+
+def _attempt(guard, batch, apply, committed=None):
+    """One try of guard.run in a fresh process: its output, or None when the process died."""
+    recv, send = _fork.Pipe(duplex=False)
+
+    def child():
+        try:
+            out = guard.run(batch, apply, committed)
+            send.send(("ok", out))
+        except Exception as e:  # noqa: BLE001 — handed back to the test
+            send.send(("raised", e))
+        os._exit(0)
+
+    p = _fork.Process(target=child)
+    p.start()
+    p.join(60)
+    got = recv.recv() if recv.poll() else None
+    if p.exitcode != 0 or got is None:
+        return None
+    kind, value = got
+    if kind == "raised":
+        raise value
+    return value
+
+
+def _until_done(guard, batch, apply, committed=None, most=20):
+    """Attempts until one returns: (its output, how many attempts)."""
+    for n in range(1, most + 1):
+        out = _attempt(guard, batch, apply, committed)
+        if out is not None:
+            return out, n
+    raise AssertionError(f"no attempt of {most} returned")
+
+
+def _batch(ids, errors=None):
+    n = len(ids)
+    return {
+        "image_id": np.array(ids, dtype=object),
+        "error": np.array(errors or [""] * n, dtype=object),
+        "value": np.arange(n, dtype=np.int64) * 10,
+    }
+
+
+def _killer(kill: set, calls_file=None):
+    """A step that dies on the rows it is told to, and otherwise adds a fixed-shape and a
+    variable-shape column (as decode adds K and the image)."""
+
+    def apply(b):
+        if calls_file is not None:
+            with open(calls_file, "a") as f:
+                f.write(json.dumps([str(x) for x in b["image_id"]]) + "\n")
+        live = [str(i) for i, e in zip(b["image_id"], b["error"], strict=True) if not e]
+        if kill & set(live):
+            os._exit(17)  # no exception, no cleanup
+        out = dict(b)
+        out["K"] = np.stack([np.eye(3) * (v + 1) for v in b["value"]])
+        image = np.empty(len(b["value"]), dtype=object)
+        for j, v in enumerate(b["value"]):
+            image[j] = np.full((int(v) // 10 + 1, 2), v, np.uint8)  # a size of its own per row
+        out["image"] = image
+        return out
+
+    return apply
+
+
+def _guard(tmp_path, since=None):
+    return StepGuard("fetch+decode", str(tmp_path), {}, None, time.time() - 1 if since is None else since)
+
+
+def test_an_image_that_kills_its_worker_fails_alone_after_two_deaths(tmp_path):
+    ids = ["a", "b", "c", "d", "e"]
+    out, attempts = _until_done(_guard(tmp_path), _batch(ids), _killer({"c"}))
+    # the batch died whole once, then "c" twice in flight; the fourth attempt records it
+    assert attempts == 4
+    assert list(out["image_id"]) == ids  # back in the batch's order
+    assert list(out["error"]) == [
+        "",
+        "",
+        f"fetch+decode: {CRASHED} 2 times on this image (a crash in native code, or the OOM killer)",
+        "",
+        "",
+    ]
+    assert list(out["value"]) == [0, 10, 20, 30, 40]
+    assert out["K"].shape == (5, 3, 3) and out["K"].dtype == np.float64  # fixed-shape: one array again
+    np.testing.assert_array_equal(out["K"][4], np.eye(3) * 41)
+    assert out["image"].dtype == object and [im.shape[0] for im in out["image"]] == [1, 2, 3, 4, 5]
+    assert not os.listdir(tmp_path / CRASH_DIR)  # the record goes with the batch
+
+
+def test_two_bad_images_and_rows_failed_upstream(tmp_path):
+    ids = ["a", "b", "c", "d"]
+    batch = _batch(ids, errors=["", "fetch: missing file", "", ""])
+    out, attempts = _until_done(_guard(tmp_path), batch, _killer({"a", "d"}))
+    assert attempts == 1 + 2 + 2 + 1
+    err = list(out["error"])
+    assert CRASHED in err[0] and CRASHED in err[3]
+    assert err[1] == "fetch: missing file" and err[2] == ""
+    assert list(out["image_id"]) == ids
+
+
+def test_a_batch_that_never_dies_runs_once_whole(tmp_path):
+    calls = tmp_path / "calls.jsonl"
+    out, attempts = _until_done(_guard(tmp_path / "out"), _batch(["a", "b"]), _killer(set(), str(calls)))
+    assert attempts == 1
+    assert calls.read_text().splitlines() == [json.dumps(["a", "b"])]
+    assert list(out["error"]) == ["", ""]
+
+
+def test_a_stopped_jobs_record_is_not_a_death(tmp_path):
+    """A record written before this run began (a job stopped with the batch in flight) runs the batch
+    whole: its in-flight image is not counted as a crash."""
+    root = open_root(str(tmp_path / "out"))
+    key = f"{CRASH_DIR}/fetch+decode-{batch_key(['a', 'b'])}.json"
+    root.write_bytes_atomic(
+        key, json.dumps({"mode": "single", "in_flight": "a", "crashes": {"a": 1}, "t": 5.0}).encode()
+    )
+    calls = tmp_path / "calls.jsonl"
+    out, attempts = _until_done(_guard(tmp_path / "out"), _batch(["a", "b"]), _killer(set(), str(calls)))
+    assert attempts == 1 and list(out["error"]) == ["", ""]
+    assert calls.read_text().splitlines() == [json.dumps(["a", "b"])]  # whole, not one by one
+    # the same record written during this run is a death: the batch then runs image by image
+    root.write_bytes_atomic(key, json.dumps({"mode": "batch", "t": time.time()}).encode())
+    calls.unlink()
+    _until_done(_guard(tmp_path / "out", since=time.time() - 60), _batch(["a", "b"]), _killer(set(), str(calls)))
+    assert calls.read_text().splitlines() == [json.dumps(["a"]), json.dumps(["b"])]
+
+
+def test_a_batch_committed_before_its_worker_died_is_not_run_again(tmp_path):
+    calls = tmp_path / "calls.jsonl"
+    root = open_root(str(tmp_path / "out"))
+    key = f"{CRASH_DIR}/fetch+decode-{batch_key(['a', 'b'])}.json"
+    root.write_bytes_atomic(key, json.dumps({"mode": "batch", "t": time.time()}).encode())
+    done = {"image_id": np.array(["a", "b"], dtype=object), "status": np.array(["ok", "ok"], dtype=object)}
+    out, _ = _until_done(
+        _guard(tmp_path / "out"), _batch(["a", "b"]), _killer(set(), str(calls)), committed=lambda b: done
+    )
+    assert list(out["status"]) == ["ok", "ok"] and not calls.exists()
+    assert not root.exists(key)
+
+
+def test_deaths_with_no_image_in_flight_end_the_run_with_the_cause(tmp_path):
+    """A worker that dies while only failed rows are in its sub-batch (committing them) was not
+    killed by an image: after max_crashes such deaths the guard says so instead of retrying for ever."""
+
+    def dies_on_failed_rows(b):
+        if all(b["error"]):
+            os._exit(17)
+        return dict(b)
+
+    batch = _batch(["a", "b"], errors=["fetch: missing file", ""])
+    guard = _guard(tmp_path)
+    key = f"{CRASH_DIR}/fetch+decode-{batch_key(['a', 'b'])}.json"  # the batch died whole once
+    open_root(str(tmp_path)).write_bytes_atomic(key, json.dumps({"mode": "batch", "t": time.time()}).encode())
+    with pytest.raises(StrayDeaths, match="died 3 times while no image was in flight"):
+        _until_done(guard, batch, dies_on_failed_rows)
+
+
+def test_merge_rows_fills_a_column_some_parts_lack_and_checks_the_rows():
+    parts = [
+        ([1], {"image_id": np.array(["b"], dtype=object), "x": np.array([2.0])}),
+        ([0, 2], {"image_id": np.array(["a", "c"], dtype=object)}),
+    ]
+    out = merge_rows(parts, 3, lambda c: -1.0)
+    assert list(out["image_id"]) == ["a", "b", "c"]
+    assert list(out["x"]) == [-1.0, 2.0, -1.0]
+    with pytest.raises(ValueError, match="not 0..3"):
+        merge_rows(parts, 4, lambda c: "")
+    sub = rows_of({"v": np.arange(4), "o": np.array(["w", "x", "y", "z"], dtype=object)}, [3, 1])
+    assert list(sub["v"]) == [3, 1] and list(sub["o"]) == ["z", "x"]
