@@ -33,6 +33,7 @@ import sys
 import tempfile
 import threading
 import time
+import types
 from collections.abc import Callable
 from pathlib import Path
 
@@ -710,6 +711,7 @@ class PlanRecorder:
 
     def __init__(self) -> None:
         self.steps: list[tuple[object, dict, dict | None]] = []
+        self.context = types.SimpleNamespace()  # the Dataset's DataContext: execution settings, no step
 
     def from_arrow(self, _table):
         return self
@@ -731,7 +733,6 @@ class PlanRecorder:
 def recorded_steps(cfg, plan) -> list[tuple[str, Callable[[dict], dict]]]:
     """(label, batch → batch) for every map_batches of runner.build_dataset, in order; actor stages
     are constructed once here, as an actor would be. Real Ray is never imported."""
-    import types
 
     from pipeline import runner
 

@@ -1246,12 +1246,14 @@ def build_dataset(cfg: RunConfig, plan: InputPlan, run_id: str = "", started: fl
         kwargs = {"steps": list(steps), "guard": guard}
         return ds.map_batches(_run_steps, batch_size=bs, batch_format="numpy", fn_kwargs=kwargs)
 
+    actors = False
     for names in _stage_groups(cfg):
         stage = getattr(cfg.stages, names[0])
         specs = [_stage_spec(getattr(cfg.stages, n)) for n in names]
         if stage.backend in CHEAP_BACKENDS:
             steps.append((_run_stage, {"name": names[0], "spec": specs[0]}))
             continue
+        actors = True
         if steps:
             ds, steps = task_steps(ds), []
         r = stage.resources
@@ -1293,7 +1295,16 @@ def build_dataset(cfg: RunConfig, plan: InputPlan, run_id: str = "", started: fl
         "retry_s": cfg.ray.storage_retry_s,
     }
     steps.append((_lift_write, write_kwargs))
-    return task_steps(ds)
+    ds = task_steps(ds)
+    if not actors:
+        # Only tasks, whose blocks are rows and results (the scenes go to the output root, never to the
+        # object store). Ray Data's per-operator reservations bound the object store memory an operator
+        # may fill ahead of the next (decoded images ahead of a model's actors); here they only held
+        # CPUs back from the write tasks: warm jobs of 128 images on 2 CPUs, alternating in one Ray,
+        # 32.5-36.5 images/s with them, 35.6-40.0 without (docs/benchmarks.md, fifteenth session).
+        # Set on this dataset's own context, not the process's.
+        ds.context.op_resource_reservation_enabled = False
+    return ds
 
 
 def run(

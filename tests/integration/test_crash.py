@@ -192,10 +192,10 @@ def test_a_worker_broken_for_good_restarts_itself_and_its_last_batch_is_retried(
     assert len(starts.read_text().split()) == 2  # 6 batches: without the rule, a restart every third
 
 
-def _marked_demo(tmp_path, n=8):
+def _marked_demo(tmp_path):
     """Demo frames with the crash marker on one image; (data folder, that image's row)."""
     data = tmp_path / "data"
-    write_demo_data(data, n=n, width=96, height=72, visibility=False)
+    write_demo_data(data, n=8, width=96, height=72, visibility=False)
     rows = [json.loads(x) for x in (data / "frames.jsonl").read_text().splitlines()]
     bad = rows[5]
     img = cv2.imread(str(data / bad["image"]))
@@ -263,3 +263,21 @@ def test_a_task_step_crash_before_a_model_stage(ray_local, tmp_path):
     state = CommitLog(open_root(str(tmp_path / "out"))).load()
     assert state.failed[bad["image_id"]].startswith("fetch+decode+intrinsics+metric_depth: the worker process died 2")
     assert state.done == {r["image_id"] for r in rows} - {bad["image_id"]}
+
+
+def test_a_job_of_tasks_only_runs_without_ray_datas_operator_reservations(ray_local, tmp_path):
+    """Only the job's own dataset loses them (they held CPUs back from the write tasks); one with a model
+    actor keeps them, and the process's DataContext is left as it was."""
+    from ray.data import DataContext
+
+    data = tmp_path / "data"
+    write_demo_data(data, n=2, width=64, height=48, visibility=False)
+    tasks = RunConfig.model_validate(demo_config(data, tmp_path / "a"))
+    ds = runner.build_dataset(tasks, runner.plan_input(tasks, False, False))
+    assert ds.context.op_resource_reservation_enabled is False
+    assert DataContext.get_current().op_resource_reservation_enabled is True
+    raw = demo_config(data, tmp_path / "b")
+    raw["stages"]["metric_depth"] = {"backend": "crashtest", "resources": {"num_cpus": 0.5, "concurrency": 1}}
+    actors = RunConfig.model_validate(raw)
+    ds = runner.build_dataset(actors, runner.plan_input(actors, False, False))
+    assert ds.context.op_resource_reservation_enabled is True
