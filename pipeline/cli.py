@@ -17,7 +17,7 @@ import typer
 
 from pipeline import interrupts
 from pipeline.config import DASHBOARD_ADDRESS_HINT, ConfigError, config_hash, load_config
-from pipeline.run_errors import model_load_error, storage_error, task_os_error
+from pipeline.run_errors import model_load_error, storage_error, stray_deaths, task_os_error
 from pipeline.storage import json_report_path
 from pipeline.submit import SUBMITTED_ENV
 
@@ -195,7 +195,8 @@ def _not_worded_by_run(record: logging.LogRecord) -> bool:
     storage_error, task_os_error): it logs them while handling the exception (sys.exc_info), before
     raising it to `run`."""
     exc = record.exc_info[1] if record.exc_info else sys.exc_info()[1]
-    return exc is None or (model_load_error(exc) is None and storage_error(exc) is None and task_os_error(exc) is None)
+    worded = (model_load_error, storage_error, task_os_error, stray_deaths)
+    return exc is None or all(f(exc) is None for f in worded)
 
 
 def _stop_ray_and_exit(message: str, code: int, red: bool = False) -> None:
@@ -309,6 +310,8 @@ def run(
     except (ConfigError, ValueError) as e:
         _fail(str(e), code=2)
     except Exception as e:
+        if (died := stray_deaths(e)) is not None:
+            _stop_ray_and_exit(f"stopped: {died}", 1, red=True)
         msg = model_load_error(e)
         if msg is None:
             failed = task_os_error(e) if storage_error(e) is None else None

@@ -14,15 +14,22 @@ that kills the worker is found and, after `max_crashes` deaths, recorded as fail
 are lifted (their rows run as before, each committed on its own when the steps end in the write).
 The record lives in the output root, so this works whichever node the retry lands on.
 
-A record written before this run began is a stopped job's (a user's kill, a lost driver), not a
-death of this run's: the batch runs whole, and the end of the run removes the record
-(runner.clear_stale_crash_records). A worker that dies outside every image (committing the rows the
-steps only pass through) more than `max_crashes` times ends the run with that said: nothing an image
-did caused it, and retrying would not end.
+Records are named by run (its id hashed), so no run reads another's: not a stopped job's (a user's
+kill, a lost driver), whose batch is no death of this run's, nor a second driver's on the same root.
+The end of a complete run removes the records older than its start
+(runner.clear_stale_crash_records). A worker that dies with no image in flight (between the images
+of a batch run one by one) more than `max_crashes` times ends the run with that said: nothing an
+image did caused it, and retrying would not end.
+
+One window is left: a worker that dies after a batch's record is removed but before its task returns
+has the batch run whole again; where the steps end in the write, images committed one by one by the
+isolation are then committed a second time in the batch's marker, with the same outcome (ok wins in
+the commit log, the index drops the duplicate rows).
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import time
 from collections.abc import Callable
@@ -51,7 +58,11 @@ def read_crash_record(root, key: str) -> dict | None:
 
 
 def _write_record(root, key: str, record: dict) -> None:
-    root.write_bytes_atomic(key, json.dumps({**record, "t": time.time()}).encode())
+    data = json.dumps({**record, "t": time.time()}).encode()
+    try:
+        root.write_bytes_atomic(key, data)
+    except FileNotFoundError:  # the folder removed between its making and the write (another run's end)
+        root.write_bytes_atomic(key, data)
 
 
 def rows_of(batch: dict, rows: list[int]) -> dict:
@@ -107,33 +118,36 @@ class StrayDeaths(RuntimeError):
 @dataclass(frozen=True)
 class StepGuard:
     """Crash isolation for one map_batches of task steps (module doc). name: the steps, as the failure
-    reasons and record names say them (`fetch+decode+lift`); since: the run's start (time.time())."""
+    reasons and record names say them (`fetch+decode+lift`); run: the run's id (its journal's path),
+    in the records' names, so that no run reads another's."""
 
     name: str
     output: str
     storage_options: dict
     retry_s: float | None
-    since: float
+    run: str
     max_crashes: int = MAX_CRASHES
 
-    def run(
+    def record_key(self, ids: list[str]) -> str:
+        run = hashlib.sha1(self.run.encode()).hexdigest()[:12]
+        return f"{CRASH_DIR}/{self.name}-{run}-{batch_key(ids)}.json"
+
+    def run_batch(
         self,
         batch: dict,
         apply: Callable[[dict], dict],
         committed: Callable[[dict], dict | None] | None = None,
         placeholder: Callable[[str], object] = lambda _c: "",
     ) -> dict:
-        """apply(batch) under the guard. committed(batch): the batch's result when it was committed
-        whole already (a worker that died after its commit marker); placeholder(column): the value of a
-        column for rows whose output lacks it."""
+        """apply(batch) under the guard. committed(sub): the result of rows committed already (a worker
+        that died after their commit marker), else None; placeholder(column): the value of a column for
+        rows whose output lacks it."""
         ids = [str(x) for x in batch["image_id"]]
         if not ids:
             return apply(batch)
         root = open_root(self.output, self.storage_options, self.retry_s)
-        key = f"{CRASH_DIR}/{self.name}-{batch_key(ids)}.json"
+        key = self.record_key(ids)
         record = read_crash_record(root, key)
-        if record is not None and not (isinstance(record.get("t"), int | float) and record["t"] >= self.since):
-            record = None  # a stopped job's: its batch runs whole (module doc)
         if record is None:
             _write_record(root, key, {"mode": "batch"})
             out = apply(batch)
@@ -152,35 +166,38 @@ class StepGuard:
             stray += 1
         if stray > self.max_crashes:
             raise StrayDeaths(
-                f"{self.name}: the worker process died {stray} times while no image was in flight (committing the "
-                "batch's failed rows); no image caused it, so retrying would not end. Look for the cause in the "
-                "workers' logs (the OOM killer, a full disk), then run again: the run resumes."
+                f"task steps {self.name}: the worker process died {stray} times with no image in flight (between "
+                "the images of a batch run one by one); no image caused it, so retrying would not end. Look for the "
+                "cause in the workers' logs (the OOM killer, a full disk), then run the same command again: "
+                "committed images are kept."
             )
+        # Until a row is in flight, a death is no image's (committed() reads markers, merging the rows).
+        _write_record(root, key, {"mode": "rest", "crashes": crashes, "stray": stray})
         errors = batch.get("error")
         errs = ["" if errors is None or not errors[i] else str(errors[i]) for i in range(len(ids))]
-        alone, rest = [], []
+        parts, rest = [], []
         for i, iid in enumerate(ids):
             if errs[i]:
                 rest.append(i)
-            elif crashes.get(iid, 0) >= self.max_crashes:
-                errs[i] = f"{self.name}: {CRASHED} {crashes[iid]} times on this image ({CAUSES})"
-                rest.append(i)
-            else:
-                alone.append(i)
-        parts = []
-        for i in alone:
+                continue
             sub = rows_of(batch, [i])
-            done = committed(sub) if committed is not None else None  # by an attempt that died later
+            # committed by an attempt that died after it (before its crash count: it was in flight then)
+            done = committed(sub) if committed is not None else None
+            if done is None and crashes.get(iid, 0) >= self.max_crashes:
+                errs[i] = (
+                    f"task steps {self.name}: {CRASHED} {crashes[iid]} times with this image alone and once with its "
+                    f"batch ({CAUSES})"
+                )
+                rest.append(i)
+                continue
             if done is None:
-                _write_record(root, key, {"mode": "single", "in_flight": ids[i], "crashes": crashes, "stray": stray})
+                _write_record(root, key, {"mode": "single", "in_flight": iid, "crashes": crashes, "stray": stray})
                 done = apply(sub)
+                _write_record(root, key, {"mode": "rest", "crashes": crashes, "stray": stray})
             parts.append(([i], done))
         if rest:  # failed rows, upstream or here: the steps pass them through (and the write records them)
             sub = rows_of(batch, rest)
             sub["error"] = np.array([errs[i] for i in rest], dtype=object)
             done = committed(sub) if committed is not None else None
-            if done is None:
-                _write_record(root, key, {"mode": "rest", "crashes": crashes, "stray": stray})
-                done = apply(sub)
-            parts.append((rest, done))
+            parts.append((rest, apply(sub) if done is None else done))
         return merge_rows(parts, len(ids), placeholder)

@@ -95,6 +95,20 @@ def _last_traceback_match(e: BaseException, pattern: re.Pattern) -> re.Match | N
     return found
 
 
+_STRAY_LINE = re.compile(r"^(?:[\w.]+\.)?StrayDeaths: (.*)$")
+
+
+def stray_deaths(e: BaseException) -> str | None:
+    """The message of the crashes.StrayDeaths a task raised (its worker kept dying with no image in
+    flight), or None: it read as a bug of lift3d, a traceback and exit 3, its advice buried in it."""
+    from pipeline.crashes import StrayDeaths
+
+    if isinstance(e, StrayDeaths):
+        return str(e)
+    m = _last_traceback_match(e, _STRAY_LINE)
+    return m.group(1).strip() if m else None
+
+
 _OS_ERROR_LINE = re.compile(r"^((?:[\w.]+\.)?\w+): (\[Errno (\d+)\] .*)$")
 
 

@@ -194,7 +194,7 @@ def _run_steps(batch: dict, steps: list, guard: StepGuard | None = None) -> dict
         return apply(batch)
     last, kwargs = steps[-1]
     committed = functools.partial(_lift_committed, **kwargs) if last is _lift_write else None
-    return guard.run(batch, apply, committed, lambda c: PLACEHOLDER.get(c, lambda: "")())
+    return guard.run_batch(batch, apply, committed, lambda c: PLACEHOLDER.get(c, lambda: "")())
 
 
 def _start_stage(name: str, spec: dict):
@@ -415,6 +415,9 @@ def clear_stale_crash_records(root, before: float) -> int:
         if not isinstance(t, int | float) or t < before:
             stale.append(rel)
     root.remove_many(stale)
+    if root.is_local:  # each batch's record comes and goes: a finished root keeps no empty folder
+        with contextlib.suppress(OSError):
+            os.rmdir(root.path(CRASH_DIR))
     return len(stale)
 
 
@@ -1203,13 +1206,10 @@ def _steps_name(steps: list) -> str:
     return "+".join(kw["name"] if fn is _run_stage else _STEP_NAMES[fn.__name__] for fn, kw in steps)
 
 
-def build_dataset(cfg: RunConfig, plan: InputPlan, run_id: str = "", started: float | None = None):
+def build_dataset(cfg: RunConfig, plan: InputPlan, run_id: str = ""):
     """The Ray Dataset whose rows are (image_id, status, reason, elsewhere) once every scene is
-    committed; run_id names this run in its commit markers, started (time.time(), default now) is its
-    start: crash records older than it are a stopped job's (pipeline/crashes.py)."""
+    committed; run_id names this run in its commit markers and crash records."""
     import ray
-
-    started = time.time() if started is None else started
 
     bs = cfg.ray.rows_per_block
     so = cfg.storage_options
@@ -1242,7 +1242,7 @@ def build_dataset(cfg: RunConfig, plan: InputPlan, run_id: str = "", started: fl
     ]
 
     def task_steps(ds):
-        guard = StepGuard(_steps_name(steps), cfg.output, so, cfg.ray.storage_retry_s, started)
+        guard = StepGuard(_steps_name(steps), cfg.output, so, cfg.ray.storage_retry_s, run_id)
         kwargs = {"steps": list(steps), "guard": guard}
         return ds.map_batches(_run_steps, batch_size=bs, batch_format="numpy", fn_kwargs=kwargs)
 
@@ -1391,7 +1391,7 @@ def run(
                 previous[signal.SIGHUP] = signal.signal(signal.SIGHUP, stop.handler)
         stop.check()
         check_resources(cfg)
-        ds = build_dataset(cfg, plan, run_id=journal.path, started=t0)
+        ds = build_dataset(cfg, plan, run_id=journal.path)
         stop.check()
         bar = _progress(plan.n_todo) if progress else None
         try:
@@ -1459,8 +1459,10 @@ def run(
 def journal_error(e: BaseException) -> str:
     """The journal's line for the exception that ended a run: what the command printed for it (a model
     stage that could not start, an object-store failure, a task's OSError), else error_line."""
-    from pipeline.run_errors import model_load_error, storage_error, task_os_error
+    from pipeline.run_errors import model_load_error, storage_error, stray_deaths, task_os_error
 
+    if (msg := stray_deaths(e)) is not None:
+        return f"stopped: {msg}"[:300]
     if (msg := model_load_error(e)) is not None:
         return f"a model stage could not start: {msg}"[:300]
     if (msg := storage_error(e)) is not None:

@@ -218,9 +218,12 @@ def test_an_image_that_kills_a_task_step_is_isolated_and_recorded(ray_local, tmp
     assert (s.ok, s.failed) == (7, 1), s.failures
     state = CommitLog(open_root(str(tmp_path / "out"))).load()
     reason = state.failed[bad["image_id"]]
-    assert reason.startswith("fetch+decode+intrinsics+metric_depth+gravity+lift: the worker process died 2 times")
+    assert reason.startswith(
+        "task steps fetch+decode+intrinsics+metric_depth+gravity+lift: the worker process died 2 times with this "
+        "image alone and once with its batch"
+    )
     assert state.done == {r["image_id"] for r in rows} - {bad["image_id"]}
-    assert not list((tmp_path / "out" / "_crashes").glob("*.json"))
+    assert not (tmp_path / "out" / "_crashes").exists()  # each batch's record went with it, then the folder
     again = runner.run(RunConfig.model_validate(raw), progress=False)
     assert (again.ok, again.failed, again.skipped_done) == (0, 0, 8)
 
@@ -261,7 +264,7 @@ def test_a_task_step_crash_before_a_model_stage(ray_local, tmp_path):
     s = runner.run(RunConfig.model_validate(raw), progress=False)
     assert (s.ok, s.failed) == (7, 1), s.failures
     state = CommitLog(open_root(str(tmp_path / "out"))).load()
-    assert state.failed[bad["image_id"]].startswith("fetch+decode+intrinsics+metric_depth: the worker process died 2")
+    assert state.failed[bad["image_id"]].startswith("task steps fetch+decode+intrinsics+metric_depth: the worker")
     assert state.done == {r["image_id"] for r in rows} - {bad["image_id"]}
 
 

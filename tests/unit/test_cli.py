@@ -437,6 +437,31 @@ def test_a_task_s_os_error_ends_the_run_with_one_line(tmp_path, monkeypatch):
     assert "free space there, then rerun the same command to resume" in res.output
 
 
+def test_a_worker_that_kept_dying_with_no_image_in_flight_ends_the_run_with_one_line(tmp_path, monkeypatch):
+    """crashes.StrayDeaths, raised in a task and wrapped by Ray Data, read as a bug of lift3d (a traceback,
+    exit 3) with its advice buried in it: now its one line and exit 1, in the journal too."""
+    from ray.exceptions import RayTaskError, UserCodeException
+
+    from pipeline import runner as run_module
+    from pipeline.run_errors import stray_deaths
+
+    msg = (
+        "task steps fetch+decode+lift: the worker process died 3 times with no image in flight (between the images "
+        "of a batch run one by one); no image caused it, so retrying would not end."
+    )
+    text = (
+        'Traceback (most recent call last):\n  File "crashes.py", line 160, in _isolate\n'
+        f"pipeline.crashes.StrayDeaths: {msg}\n\nThe above exception was the direct cause of the following "
+        "exception:\n\nray.exceptions.UserCodeException: UDF failed to process a data block."
+    )
+    full = RayTaskError("MapBatches(_run_steps)", text, UserCodeException("UDF failed")).as_instanceof_cause()
+    assert stray_deaths(full) == msg
+    assert stray_deaths(RayTaskError("f", "Traceback ...\nValueError: a bug", UserCodeException("x"))) is None
+    assert run_module.journal_error(full) == f"stopped: {msg}"
+    res = _run_stopped_by(full, tmp_path, monkeypatch)
+    assert f"stopped: {msg}" in res.output and "Traceback" not in res.output
+
+
 def test_the_journal_records_the_line_the_run_printed():
     """`lift3d status` showed Ray's wrapper ("ActorDiedError: The actor died because of an error raised in
     its creation task ...", with ANSI colours) where the run had printed the cause (QA): the journal now

@@ -13,7 +13,6 @@ import time
 import numpy as np
 import pytest
 
-from pipeline.commits import batch_key
 from pipeline.crashes import CRASH_DIR, CRASHED, StepGuard, StrayDeaths, merge_rows, rows_of
 from pipeline.storage import open_root
 
@@ -26,7 +25,7 @@ def _attempt(guard, batch, apply, committed=None):
 
     def child():
         try:
-            out = guard.run(batch, apply, committed)
+            out = guard.run_batch(batch, apply, committed)
             send.send(("ok", out))
         except Exception as e:  # noqa: BLE001 — handed back to the test
             send.send(("raised", e))
@@ -84,8 +83,14 @@ def _killer(kill: set, calls_file=None):
     return apply
 
 
-def _guard(tmp_path, since=None):
-    return StepGuard("fetch+decode", str(tmp_path), {}, None, time.time() - 1 if since is None else since)
+def _guard(tmp_path, run="_runs/run-1.json"):
+    return StepGuard("fetch+decode", str(tmp_path), {}, None, run)
+
+
+CRASH_REASON = (
+    f"task steps fetch+decode: {CRASHED} 2 times with this image alone and once with its batch (a crash in native "
+    "code, or the OOM killer)"
+)
 
 
 def test_an_image_that_kills_its_worker_fails_alone_after_two_deaths(tmp_path):
@@ -97,7 +102,7 @@ def test_an_image_that_kills_its_worker_fails_alone_after_two_deaths(tmp_path):
     assert list(out["error"]) == [
         "",
         "",
-        f"fetch+decode: {CRASHED} 2 times on this image (a crash in native code, or the OOM killer)",
+        CRASH_REASON,
         "",
         "",
     ]
@@ -127,29 +132,49 @@ def test_a_batch_that_never_dies_runs_once_whole(tmp_path):
     assert list(out["error"]) == ["", ""]
 
 
-def test_a_stopped_jobs_record_is_not_a_death(tmp_path):
-    """A record written before this run began (a job stopped with the batch in flight) runs the batch
-    whole: its in-flight image is not counted as a crash."""
+def test_another_runs_record_is_not_read(tmp_path):
+    """Records are named by run: a stopped job's (or a second driver's) record of the same batch is not a
+    death of this run's, so its in-flight image is not counted and the batch runs whole."""
+    ids = ["a", "b"]
     root = open_root(str(tmp_path / "out"))
-    key = f"{CRASH_DIR}/fetch+decode-{batch_key(['a', 'b'])}.json"
-    root.write_bytes_atomic(
-        key, json.dumps({"mode": "single", "in_flight": "a", "crashes": {"a": 1}, "t": 5.0}).encode()
-    )
+    old = _guard(tmp_path / "out", run="_runs/stopped.json")
+    stopped = {"mode": "single", "in_flight": "a", "crashes": {"a": 1}, "t": time.time()}
+    root.write_bytes_atomic(old.record_key(ids), json.dumps(stopped).encode())
     calls = tmp_path / "calls.jsonl"
-    out, attempts = _until_done(_guard(tmp_path / "out"), _batch(["a", "b"]), _killer(set(), str(calls)))
+    out, attempts = _until_done(_guard(tmp_path / "out"), _batch(ids), _killer(set(), str(calls)))
     assert attempts == 1 and list(out["error"]) == ["", ""]
-    assert calls.read_text().splitlines() == [json.dumps(["a", "b"])]  # whole, not one by one
-    # the same record written during this run is a death: the batch then runs image by image
-    root.write_bytes_atomic(key, json.dumps({"mode": "batch", "t": time.time()}).encode())
+    assert calls.read_text().splitlines() == [json.dumps(ids)]  # whole, not one by one
+    assert root.exists(old.record_key(ids))  # the other run's record is its own to remove
+    # this run's own record of a death: the batch then runs image by image
+    root.write_bytes_atomic(_guard(tmp_path / "out").record_key(ids), json.dumps({"mode": "batch", "t": 1}).encode())
     calls.unlink()
-    _until_done(_guard(tmp_path / "out", since=time.time() - 60), _batch(["a", "b"]), _killer(set(), str(calls)))
+    _until_done(_guard(tmp_path / "out"), _batch(ids), _killer(set(), str(calls)))
     assert calls.read_text().splitlines() == [json.dumps(["a"]), json.dumps(["b"])]
+
+
+def test_a_row_committed_before_its_worker_died_is_not_charged_with_the_death(tmp_path):
+    """The worker died after row a's commit marker, with a still named in flight: the retry finds a
+    committed and reports it, even at the crash limit, instead of recording it failed a second time."""
+    ids = ["a", "b"]
+    guard = _guard(tmp_path)
+    died = {"mode": "single", "in_flight": "a", "crashes": {"a": 1}, "t": time.time()}
+    open_root(str(tmp_path)).write_bytes_atomic(guard.record_key(ids), json.dumps(died).encode())
+    calls = tmp_path / "calls.jsonl"
+
+    def committed(sub):
+        if [str(x) for x in sub["image_id"]] == ["a"]:
+            return {"image_id": np.array(["a"], dtype=object), "error": np.array([""], dtype=object)}
+        return None
+
+    out, attempts = _until_done(guard, _batch(ids), _killer(set(), str(calls)), committed=committed)
+    assert attempts == 1 and list(out["error"]) == ["", ""]
+    assert calls.read_text().splitlines() == [json.dumps(["b"])]  # a was not run again
 
 
 def test_a_batch_committed_before_its_worker_died_is_not_run_again(tmp_path):
     calls = tmp_path / "calls.jsonl"
     root = open_root(str(tmp_path / "out"))
-    key = f"{CRASH_DIR}/fetch+decode-{batch_key(['a', 'b'])}.json"
+    key = _guard(tmp_path / "out").record_key(["a", "b"])
     root.write_bytes_atomic(key, json.dumps({"mode": "batch", "t": time.time()}).encode())
     done = {"image_id": np.array(["a", "b"], dtype=object), "status": np.array(["ok", "ok"], dtype=object)}
     out, _ = _until_done(
@@ -170,9 +195,9 @@ def test_deaths_with_no_image_in_flight_end_the_run_with_the_cause(tmp_path):
 
     batch = _batch(["a", "b"], errors=["fetch: missing file", ""])
     guard = _guard(tmp_path)
-    key = f"{CRASH_DIR}/fetch+decode-{batch_key(['a', 'b'])}.json"  # the batch died whole once
+    key = guard.record_key(["a", "b"])  # the batch died whole once
     open_root(str(tmp_path)).write_bytes_atomic(key, json.dumps({"mode": "batch", "t": time.time()}).encode())
-    with pytest.raises(StrayDeaths, match="died 3 times while no image was in flight"):
+    with pytest.raises(StrayDeaths, match="died 3 times with no image in flight"):
         _until_done(guard, batch, dies_on_failed_rows)
 
 
