@@ -46,6 +46,12 @@ CRASHED = "the worker process died"  # how an image that kept killing its worker
 CAUSES = "a crash in native code, or the OOM killer"
 
 
+def crash_record_key(name: str, run: str, ids: list[str]) -> str:
+    """Where the crash record of a batch of these ids lives: named by its steps or stage, its run (the
+    journal's path, hashed: no run reads another's record) and its ids."""
+    return f"{CRASH_DIR}/{name}-{hashlib.sha1(run.encode()).hexdigest()[:12]}-{batch_key(ids)}.json"
+
+
 def read_crash_record(root, key: str) -> dict | None:
     """The record at key, or None (none there, or a torn or foreign file: not one this version wrote)."""
     try:
@@ -129,8 +135,7 @@ class StepGuard:
     max_crashes: int = MAX_CRASHES
 
     def record_key(self, ids: list[str]) -> str:
-        run = hashlib.sha1(self.run.encode()).hexdigest()[:12]
-        return f"{CRASH_DIR}/{self.name}-{run}-{batch_key(ids)}.json"
+        return crash_record_key(self.name, self.run, ids)
 
     def run_batch(
         self,

@@ -47,7 +47,7 @@ from pipeline.config import (
     read_columns,
     with_absolute_paths,
 )
-from pipeline.crashes import CRASH_DIR, CRASHED, MAX_CRASHES, StepGuard, read_crash_record
+from pipeline.crashes import CAUSES, CRASH_DIR, CRASHED, MAX_CRASHES, StepGuard, crash_record_key, read_crash_record
 from pipeline.sources import (
     EXACT_URI,
     SourceError,
@@ -229,8 +229,10 @@ class _ModelStage:
     `max_crashes` deaths, recorded as failed while the others are lifted. The record lives in the
     output root, so this works whichever node the retry lands on.
 
-    A record also stays when the whole job is stopped (a user's kill, a lost driver) with the batch
-    in flight; it carries its write time, so the end of the next complete run removes it
+    Records are named by run (pipeline/crashes.py): one left when the whole job is stopped (a user's
+    kill, a lost driver) with the batch in flight is no death of the next run's, which would find it
+    for the same first batch after a resume and charge the image in flight at each kill with a crash
+    (two stops there recorded a healthy image as failed); the end of a complete run removes it
     (`clear_stale_crash_records`).
 
     A worker whose every image failed unexpectedly in `restart_after` batches in a row is taken as
@@ -252,6 +254,7 @@ class _ModelStage:
         max_crashes: int,
         restart_after: int = 0,
         retry_s: float | None = None,
+        run_id: str = "",
     ):
         self.name = "+".join(names)
         stages = [_start_stage(n, sp) for n, sp in zip(names, specs, strict=True)]
@@ -260,13 +263,14 @@ class _ModelStage:
         self.max_crashes = max_crashes
         self.restart_after = restart_after
         self.bad_batches = self.bad_images = 0
+        self.run_id = run_id
 
     def __call__(self, batch: dict) -> dict:
         errs = batch.get("error")
         live = [i for i in range(len(batch["image_id"])) if errs is None or not errs[i]]
         if not live:
             return self.stage(batch)
-        key = f"{CRASH_DIR}/{self.name}-{batch_key([str(batch['image_id'][i]) for i in live])}.json"
+        key = crash_record_key(self.name, self.run_id, [str(batch["image_id"][i]) for i in live])
         record = read_crash_record(self.root, key)
         if record is None or record.get("mode") == "restart":
             self.root.write_bytes_atomic(key, json.dumps({"mode": "batch", "t": time.time()}).encode())
@@ -325,10 +329,7 @@ class _ModelStage:
         for i in live:
             iid = str(batch["image_id"][i])
             if crashes.get(iid, 0) >= self.max_crashes:
-                errs[i] = (
-                    f"{self.name}: {CRASHED} {crashes[iid]} times on this image "
-                    "(a crash, the OOM killer, or the job stopped while it ran)"
-                )
+                errs[i] = f"{self.name}: {CRASHED} {crashes[iid]} times on this image ({CAUSES})"
                 continue
             record = {"mode": "single", "in_flight": iid, "crashes": crashes, "t": time.time()}
             self.root.write_bytes_atomic(key, json.dumps(record).encode())
@@ -1269,6 +1270,7 @@ def build_dataset(cfg: RunConfig, plan: InputPlan, run_id: str = ""):
                 "retry_s": cfg.ray.storage_retry_s,
                 "max_crashes": MAX_CRASHES,
                 "restart_after": cfg.ray.restart_worker_after,
+                "run_id": run_id,
             },
             compute=ray.data.ActorPoolStrategy(size=r.concurrency),
             num_gpus=r.num_gpus,

@@ -213,3 +213,38 @@ def test_merge_rows_fills_a_column_some_parts_lack_and_checks_the_rows():
         merge_rows(parts, 4, lambda c: "")
     sub = rows_of({"v": np.arange(4), "o": np.array(["w", "x", "y", "z"], dtype=object)}, [3, 1])
     assert list(sub["v"]) == [3, 1] and list(sub["o"]) == ["z", "x"]
+
+
+def test_a_model_stage_reads_only_its_own_runs_records(tmp_path):
+    """A record a stopped job left for the batch that was in flight: the next run (after a resume its
+    first batch is often that one) does not read it, so the image in flight at each stop is not charged
+    with a crash; a record of its own run's is a death."""
+    from pathlib import Path
+
+    from pipeline.config import RunConfig
+    from pipeline.crashes import crash_record_key
+    from pipeline.demo import demo_config
+    from pipeline.runner import _ModelStage, _stage_spec
+
+    raw = demo_config(Path(tmp_path), tmp_path / "out")
+    raw["stages"]["metric_depth"] = {"backend": "crashtest", "resources": {"num_cpus": 0.5, "concurrency": 1}}
+    spec = _stage_spec(RunConfig.model_validate(raw).stages.metric_depth)
+    actor = _ModelStage(["metric_depth"], [spec], str(tmp_path / "out"), {}, max_crashes=2, run_id="_runs/new.json")
+    root = open_root(str(tmp_path / "out"))
+    stopped = {"mode": "single", "in_flight": "a", "crashes": {"a": 1}, "t": time.time()}
+    old_key = crash_record_key("metric_depth", "_runs/old.json", ["a", "b"])
+    root.write_bytes_atomic(old_key, json.dumps(stopped).encode())
+    batch = {"image_id": np.array(["a", "b"], dtype=object), "error": np.array(["", ""], dtype=object)}
+    batch["image"] = np.empty(2, dtype=object)
+    for i in range(2):
+        batch["image"][i] = np.zeros((6, 8, 3), np.uint8)
+    assert list(actor(dict(batch))["error"]) == ["", ""]
+    assert root.exists(old_key)  # another run's, left for its end-of-run cleanup
+    root.write_bytes_atomic(
+        crash_record_key("metric_depth", "_runs/new.json", ["a", "b"]), json.dumps(stopped).encode()
+    )
+    errs = list(actor(dict(batch))["error"])
+    assert (
+        errs[1] == ""
+        and errs[0] == f"metric_depth: {CRASHED} 2 times on this image (a crash in native code, or the OOM killer)"
+    )
