@@ -231,8 +231,9 @@ class _ModelStage:
 
     Records are named by run (pipeline/crashes.py): one left when the whole job is stopped (a user's
     kill, a lost driver) with the batch in flight is no death of the next run's, which would find it
-    for the same first batch after a resume and charge the image in flight at each kill with a crash
-    (two stops there recorded a healthy image as failed); the end of a complete run removes it
+    for the same first batch after a resume, run it image by image and charge the image in flight at
+    each later stop with a crash (a stop in batch mode, then two with the same image in flight,
+    recorded a healthy image as failed); the end of a complete run removes it
     (`clear_stale_crash_records`).
 
     A worker whose every image failed unexpectedly in `restart_after` batches in a row is taken as

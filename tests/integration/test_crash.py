@@ -23,14 +23,7 @@ from pipeline.writer import load_scene
 
 
 def test_worker_crash_on_one_image_is_isolated_and_recorded(ray_local, tmp_path):
-    data = tmp_path / "data"
-    write_demo_data(data, n=8, width=96, height=72, visibility=False)
-    rows = [json.loads(x) for x in (data / "frames.jsonl").read_text().splitlines()]
-    bad = rows[5]
-    img = cv2.imread(str(data / bad["image"]))
-    img[0, 0] = (255, 0, 255)  # BGR magenta: the crash marker
-    cv2.imwrite(str(data / bad["image"]), img)
-
+    data, rows, bad = _marked_demo(tmp_path)
     raw = demo_config(data, tmp_path / "out")
     raw["stages"]["relative_depth"] = None
     raw["stages"]["metric_depth"] = {

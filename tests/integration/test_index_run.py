@@ -3,6 +3,7 @@
 import json
 
 import cv2
+import pytest
 from typer.testing import CliRunner
 
 from operators.geometry.synthetic import make_scene
@@ -26,7 +27,8 @@ def _coco(folder, n):
     (folder / "instances.json").write_text(json.dumps(coco))
 
 
-def test_index_then_run_and_resume(ray_local, tmp_path):
+@pytest.mark.parametrize("metric", ["crashtest", "crashtest_task"])  # a model actor; tasks only (no reservations)
+def test_index_then_run_and_resume(ray_local, tmp_path, metric):
     _coco(tmp_path, 10)
     res = CliRunner().invoke(
         app,
@@ -35,11 +37,15 @@ def test_index_then_run_and_resume(ray_local, tmp_path):
     )  # fmt: skip
     assert res.exit_code == 0, res.output
     assert "indexed 10 images" in res.output and "into 3 shard(s)" in res.output
+    if metric == "crashtest":
+        raw_metric = {"backend": metric, "options": {"depth_m": 3.0}, "resources": {"num_cpus": 0.5}}
+    else:
+        raw_metric = {"backend": metric, "options": {"depth_m": 3.0}}
     raw = {
         "source": {"type": "index", "path": str(tmp_path / "idx")},
         "stages": {
             "intrinsics": {"backend": "default_fov"},
-            "metric_depth": {"backend": "crashtest", "options": {"depth_m": 3.0}, "resources": {"num_cpus": 0.5}},
+            "metric_depth": raw_metric,
             "gravity": {"backend": "input", "options": {"value": [0, 1, 0]}},
         },
         "output": str(tmp_path / "out"),
