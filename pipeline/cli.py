@@ -192,8 +192,8 @@ def _not_the_abort(record: logging.LogRecord) -> bool:
 
 def _not_worded_by_run(record: logging.LogRecord) -> bool:
     """False for Ray Data's records of the exceptions `run` words in one line (model_load_error,
-    storage_error, task_os_error): it logs them while handling the exception (sys.exc_info), before
-    raising it to `run`."""
+    storage_error, task_os_error, stray_deaths): it logs them while handling the exception
+    (sys.exc_info), before raising it to `run`."""
     exc = record.exc_info[1] if record.exc_info else sys.exc_info()[1]
     worded = (model_load_error, storage_error, task_os_error, stray_deaths)
     return exc is None or all(f(exc) is None for f in worded)

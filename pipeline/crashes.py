@@ -6,7 +6,7 @@ ever (its tasks' `max_retries` is -1), so one such image held its batch in a loo
 end of the job — every other batch finished, then the run sat until `ray.stall_timeout_s` called
 it stalled — and every resume did the same.
 
-`StepGuard.run` breaks the loop as the model actors' `_ModelStage` does. Before a batch runs, a
+`StepGuard.run_batch` breaks the loop as the model actors' `_ModelStage` does. Before a batch runs, a
 crash record is written under the output root (`_crashes/`); it is removed when the batch finishes.
 A record found on entry means an earlier attempt at this batch died with its worker: the batch then
 runs image by image, each a batch of one row, the record naming the image in flight, so the image
