@@ -733,7 +733,6 @@ class PlanRecorder:
 def recorded_steps(cfg, plan) -> list[tuple[str, Callable[[dict], dict]]]:
     """(label, batch → batch) for every map_batches of runner.build_dataset, in order; actor stages
     are constructed once here, as an actor would be. Real Ray is never imported."""
-
     from pipeline import runner
 
     rec = PlanRecorder()

@@ -37,6 +37,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from operators.stages.base import PLACEHOLDER, object_column
 from pipeline.commits import batch_key
 from pipeline.storage import open_root
 
@@ -56,9 +57,7 @@ def read_crash_record(root, key: str) -> dict | None:
     """The record at key, or None (none there, or a torn or foreign file: not one this version wrote)."""
     try:
         record = json.loads(root.read_bytes(key))
-    except FileNotFoundError:
-        return None
-    except ValueError:
+    except (FileNotFoundError, ValueError):
         return None
     return record if isinstance(record, dict) else None
 
@@ -87,14 +86,17 @@ def _column(parts: list) -> np.ndarray:
         isinstance(p, np.ndarray) and p.dtype.kind == kind and p.shape[1:] == shape for p in parts
     ):
         return np.concatenate(parts)
-    values = [x for p in parts for x in p]
-    out = np.empty(len(values), dtype=object)
-    for i, v in enumerate(values):
-        out[i] = v
-    return out
+    return object_column([x for p in parts for x in p])
 
 
-def merge_rows(parts: list[tuple[list[int], dict]], n: int, placeholder: Callable[[str], object]) -> dict:
+def stage_placeholder(column: str) -> object:
+    """The value a failed row takes in a column (operators.stages.base.PLACEHOLDER, else "")."""
+    return PLACEHOLDER.get(column, lambda: "")()
+
+
+def merge_rows(
+    parts: list[tuple[list[int], dict]], n: int, placeholder: Callable[[str], object] = stage_placeholder
+) -> dict:
     """The batch of n rows made of sub-batch outputs (rows, out), each row back at its index. A column
     some outputs lack takes placeholder(column) in their rows."""
     order = [i for rows, _ in parts for i in rows]
@@ -109,10 +111,7 @@ def merge_rows(parts: list[tuple[list[int], dict]], n: int, placeholder: Callabl
             if c in out:
                 pieces.append(out[c])
             else:
-                fill = np.empty(len(rows), dtype=object)
-                for j in range(len(rows)):
-                    fill[j] = placeholder(c)
-                pieces.append(fill)
+                pieces.append(object_column([placeholder(c) for _ in rows]))
         merged[c] = _column(pieces)[inverse]
     return merged
 
@@ -142,7 +141,7 @@ class StepGuard:
         batch: dict,
         apply: Callable[[dict], dict],
         committed: Callable[[dict], dict | None] | None = None,
-        placeholder: Callable[[str], object] = lambda _c: "",
+        placeholder: Callable[[str], object] = stage_placeholder,
     ) -> dict:
         """apply(batch) under the guard. committed(sub): the result of rows committed already (a worker
         that died after their commit marker), else None; placeholder(column): the value of a column for

@@ -101,7 +101,7 @@ _STRAY_LINE = re.compile(r"^(?:[\w.]+\.)?StrayDeaths: (.*)$")
 def stray_deaths(e: BaseException) -> str | None:
     """The message of the crashes.StrayDeaths a task raised (its worker kept dying with no image in
     flight), or None: it read as a bug of lift3d, a traceback and exit 3, its advice buried in it."""
-    from pipeline.crashes import StrayDeaths
+    from pipeline.crashes import StrayDeaths  # here: the CLI's import stays free of pyarrow
 
     if isinstance(e, StrayDeaths):
         return str(e)

@@ -47,7 +47,16 @@ from pipeline.config import (
     read_columns,
     with_absolute_paths,
 )
-from pipeline.crashes import CAUSES, CRASH_DIR, CRASHED, MAX_CRASHES, StepGuard, crash_record_key, read_crash_record
+from pipeline.crashes import (
+    CAUSES,
+    CRASH_DIR,
+    CRASHED,
+    MAX_CRASHES,
+    StepGuard,
+    crash_record_key,
+    read_crash_record,
+    stage_placeholder,
+)
 from pipeline.sources import (
     EXACT_URI,
     SourceError,
@@ -77,8 +86,6 @@ from pipeline.writer import (
     write_scene,
 )
 
-# Backends that cost nothing to build run as plain tasks; model backends get fixed actor pools.
-CHEAP_BACKENDS = TASK_BACKENDS
 RESTART_MIN_IMAGES = 8  # a worker restarts itself only after this many images failed in its bad batches
 RESTART_EXIT = 75  # a model worker that found itself broken exits with it (EX_TEMPFAIL), for Ray to restart
 COMPACT_AT = 256  # marker files before the driver compacts them at the end of a run
@@ -181,8 +188,6 @@ def _run_steps(batch: dict, steps: list, guard: StepGuard | None = None) -> dict
     """
     import cv2
 
-    from operators.stages.base import PLACEHOLDER
-
     cv2.setNumThreads(max(1, int(os.environ.get("OMP_NUM_THREADS") or 1)))
 
     def apply(b: dict) -> dict:
@@ -194,7 +199,7 @@ def _run_steps(batch: dict, steps: list, guard: StepGuard | None = None) -> dict
         return apply(batch)
     last, kwargs = steps[-1]
     committed = functools.partial(_lift_committed, **kwargs) if last is _lift_write else None
-    return guard.run_batch(batch, apply, committed, lambda c: PLACEHOLDER.get(c, lambda: "")())
+    return guard.run_batch(batch, apply, committed)
 
 
 def _start_stage(name: str, spec: dict):
@@ -320,7 +325,7 @@ class _ModelStage:
             )
 
     def _isolate(self, batch: dict, live: list[int], record: dict, key: str) -> dict:
-        from operators.stages.base import PLACEHOLDER, object_column
+        from operators.stages.base import object_column
 
         crashes: dict[str, int] = dict(record.get("crashes", {}))
         if record.get("in_flight"):
@@ -344,8 +349,7 @@ class _ModelStage:
             if c in batch:  # a column the batch had: keep rows that did not run
                 values = list(batch[c])
             else:
-                make = PLACEHOLDER.get(c, lambda: "")
-                values = [make() for _ in range(n)]
+                values = [stage_placeholder(c) for _ in range(n)]
             for i, r in results.items():
                 values[i] = r[c]
             batch[c] = object_column(values)
@@ -1181,7 +1185,7 @@ def _stage_groups(cfg: RunConfig) -> list[list[str]]:
         st = getattr(cfg.stages, name)
         if st is None:
             continue
-        group = st.actor_group if st.backend not in CHEAP_BACKENDS else None
+        group = st.actor_group if st.backend not in TASK_BACKENDS else None
         if group is not None and group == last:
             groups[-1].append(name)
         else:
@@ -1200,12 +1204,12 @@ def check_resources(cfg: RunConfig) -> None:
         raise ConfigError("the config asks for resources this Ray cluster lacks:\n  " + "\n  ".join(problems))
 
 
-_STEP_NAMES = {"_fetch": "fetch", "_decode": "decode", "_lift_write": "lift"}
+_STEP_NAMES = {_fetch: "fetch", _decode: "decode", _lift_write: "lift"}
 
 
 def _steps_name(steps: list) -> str:
     """How failure reasons and crash records name a map_batches of task steps: `fetch+decode+lift`."""
-    return "+".join(kw["name"] if fn is _run_stage else _STEP_NAMES[fn.__name__] for fn, kw in steps)
+    return "+".join(kw["name"] if fn is _run_stage else _STEP_NAMES[fn] for fn, kw in steps)
 
 
 def build_dataset(cfg: RunConfig, plan: InputPlan, run_id: str = ""):
@@ -1252,7 +1256,7 @@ def build_dataset(cfg: RunConfig, plan: InputPlan, run_id: str = ""):
     for names in _stage_groups(cfg):
         stage = getattr(cfg.stages, names[0])
         specs = [_stage_spec(getattr(cfg.stages, n)) for n in names]
-        if stage.backend in CHEAP_BACKENDS:
+        if stage.backend in TASK_BACKENDS:
             steps.append((_run_stage, {"name": names[0], "spec": specs[0]}))
             continue
         actors = True
