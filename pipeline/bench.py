@@ -730,9 +730,8 @@ class PlanRecorder:
         )
 
 
-def recorded_steps(cfg, plan) -> list[tuple[str, Callable[[dict], dict]]]:
-    """(label, batch → batch) for every map_batches of runner.build_dataset, in order; actor stages
-    are constructed once here, as an actor would be. Real Ray is never imported."""
+def record_plan(cfg, plan) -> PlanRecorder:
+    """runner.build_dataset(cfg, plan) against a PlanRecorder, which is returned. Real Ray is never imported."""
     from pipeline import runner
 
     rec = PlanRecorder()
@@ -747,8 +746,19 @@ def recorded_steps(cfg, plan) -> list[tuple[str, Callable[[dict], dict]]]:
             del sys.modules["ray"]
         else:
             sys.modules["ray"] = saved
+    return rec
+
+
+def recorded_steps(cfg, plan) -> list[tuple[str, Callable[[dict], dict]]]:
+    """(label, batch → batch) for every map_batches of runner.build_dataset, in order; actor stages
+    are constructed once here, as an actor would be."""
+    from pipeline import heap, runner
+
+    rec = record_plan(cfg, plan)
     calls = []
     for fn, kwargs, ctor in rec.steps:  # runner._run_steps: its steps one by one, to time each
+        if fn is runner._run_steps:
+            heap.keep_freed(kwargs["heap_keep_mib"])  # as _run_steps sets it in the Ray worker
         calls += [(f, kw, None) for f, kw in kwargs["steps"]] if fn is runner._run_steps else [(fn, kwargs, ctor)]
     steps = []
     for fn, kwargs, ctor in calls:
@@ -1066,6 +1076,26 @@ def part_commits(work: Path, q: dict) -> dict:
 BIG_W, BIG_H = 4608, 3456  # 15.9 MP: just under decode.resize_above_pixels (16 MP), the largest image a stage sees
 
 
+def next_image(stage, batch: dict, root) -> dict:
+    """One more lift_row of batch row 0 and write_scene of it into root: the CPU ms of each, the kernel's
+    share and minor page faults of both, and the RSS after."""
+    from pipeline.writer import write_scene
+
+    r0, c0 = resource.getrusage(resource.RUSAGE_SELF), time.process_time()
+    scene = stage.lift_row(batch, 0)
+    c1 = time.process_time()
+    write_scene(root, scene)
+    c2, r1 = time.process_time(), resource.getrusage(resource.RUSAGE_SELF)
+    del scene
+    return {
+        "lift_cpu_ms": 1000 * (c1 - c0),
+        "write_cpu_ms": 1000 * (c2 - c1),
+        "sys_ms": 1000 * (r1.ru_stime - r0.ru_stime),
+        "minor_faults": r1.ru_minflt - r0.ru_minflt,
+        "rss_after_mib": rss_mib(),
+    }
+
+
 def part_big(work: Path, q: dict) -> dict:
     """Memory and time of the lifting stage and the writer on one image at the decode cap (16 MP)."""
     limit_threads()
@@ -1073,6 +1103,8 @@ def part_big(work: Path, q: dict) -> dict:
 
     from operators.geometry.synthetic import SceneObject, make_scene
     from operators.stages.lift import LiftStage
+    from pipeline import heap
+    from pipeline.config import RayConfig
     from pipeline.storage import open_root
     from pipeline.writer import write_scene
 
@@ -1099,17 +1131,31 @@ def part_big(work: Path, q: dict) -> dict:
     write_cpu = time.process_time() - c0
     write_peak = peak_rss_mib()
     mp = BIG_W * BIG_H / 1e6
+    n_points, written = int(len(scene["coord"])), row["bytes_written"]
+    del scene, row
+    # The next image of a worker: with glibc's defaults each array of this size is a fresh mapping,
+    # faulted in page by page; with ray.heap_keep_mib the heap keeps what the last image freed.
+    again = open_root(str(work / "big_write_again"))
+    defaults = next_image(stage, batch, again)
+    keep_mib = RayConfig().heap_keep_mib
+    kept = None
+    if heap.keep_freed(keep_mib):
+        next_image(stage, batch, again)  # what the defaults gave back to the kernel comes into the heap once
+        kept = next_image(stage, batch, again)
+        kept["mib"] = keep_mib
     return {
+        "next_image_defaults": defaults,
+        "next_image_kept": kept,
         "image": f"{BIG_W}×{BIG_H}",
         "megapixels": mp,
-        "points": int(len(scene["coord"])),
+        "points": n_points,
         "lift_cpu_ms": 1000 * cpu,
         "lift_wall_ms": 1000 * wall,
         "lift_ms_per_mp": 1000 * cpu / mp,
         "write_cpu_ms": 1000 * write_cpu,
         "inputs_mib": inputs / 2**20,
         "scene_mib": out_bytes / 2**20,
-        "bytes_written_mib": row["bytes_written"] / 2**20,
+        "bytes_written_mib": written / 2**20,
         "rss_before_mib": base,
         "lift_peak_over_before_mib": (lift_peak - base) if can_reset and base is not None else None,
         "write_peak_over_held_mib": (write_peak - held) if can_reset and held is not None else None,
@@ -1557,6 +1603,20 @@ def report(results: dict, mach: dict, quick: bool, total_s: float) -> str:
             f"the inputs held before it, during write_scene {f1(b['write_peak_over_held_mib'], 0)} MiB above the "
             f"scene held ({b['bytes_written_mib']:.0f} MiB written, {b['write_cpu_ms']:.0f} ms CPU)"
         )
+        nd, nk = b.get("next_image_defaults"), b.get("next_image_kept")
+        if nd:
+
+            def lifted(n: dict) -> str:
+                return (
+                    f"lift {n['lift_cpu_ms']:.0f} + write {n['write_cpu_ms']:.0f} ms CPU ({n['sys_ms']:.0f} of it in "
+                    f"the kernel), {n['minor_faults']:,} page faults, RSS after {f1(n['rss_after_mib'], 0)} MiB"
+                )
+
+            lines.append(f"   the next image in the same process, glibc's malloc defaults: {lifted(nd)}")
+            if nk:
+                lines.append(f"   the next image with ray.heap_keep_mib = {nk['mib']}: {lifted(nk)}")
+            else:
+                lines.append("   ray.heap_keep_mib: not settable here (no glibc mallopt)")
     if ok("commits"):
         c = results["commits"]
         rows = []

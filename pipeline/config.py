@@ -400,6 +400,18 @@ class RayConfig(_Strict):
         ),
     )
 
+    heap_keep_mib: int = Field(
+        default=1024,
+        ge=0,
+        le=2047,
+        description=(
+            "Arrays up to this many MiB come from, and go back to, each worker's heap (glibc's mmap and trim "
+            "thresholds) instead of fresh mappings: on 12-16 MP photos every array of the lift was page-faulted in "
+            "again for each image, and the lift took 1.4-2.4x the CPU (docs/benchmarks.md). A worker "
+            "then holds its peak memory between images. 0 = the C library's defaults; no effect off glibc."
+        ),
+    )
+
     @field_validator("address")
     @classmethod
     def _not_a_dashboard(cls, v: str | None) -> str | None:

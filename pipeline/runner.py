@@ -29,6 +29,7 @@ import pyarrow.compute as pc
 from pydantic import TypeAdapter
 
 from operators.stages.base import is_unexpected, unexpected_reason
+from pipeline import heap
 from pipeline.commits import COMMITS_DIR, CommitLog, batch_key
 from pipeline.config import (
     SOURCE_PATH_FIELDS,
@@ -177,7 +178,7 @@ def _run_stage(batch: dict, name: str, spec: dict) -> dict:
     return build_stage(name, spec)(batch)
 
 
-def _run_steps(batch: dict, steps: list, guard: StepGuard | None = None) -> dict:
+def _run_steps(batch: dict, steps: list, guard: StepGuard | None = None, heap_keep_mib: int = 0) -> dict:
     """Consecutive task-based steps as one Ray Data task: the batch goes from one step to the next
     as the same numpy dict. Separate map_batches calls would be fused into one task too, but each
     converts its output back into an Arrow block and the next converts it out again. With a guard,
@@ -185,10 +186,12 @@ def _run_steps(batch: dict, steps: list, guard: StepGuard | None = None) -> dict
 
     OpenCV sizes its thread pool to the machine, not to the task: a 1-CPU task then competes with
     its neighbours for every core. Ray sets OMP_NUM_THREADS to the task's CPUs; OpenCV follows it.
+    heap_keep_mib: `ray.heap_keep_mib`, set on the worker's malloc (pipeline/heap.py).
     """
     import cv2
 
     cv2.setNumThreads(max(1, int(os.environ.get("OMP_NUM_THREADS") or 1)))
+    heap.keep_freed(heap_keep_mib)
 
     def apply(b: dict) -> dict:
         for fn, kwargs in steps:
@@ -261,8 +264,10 @@ class _ModelStage:
         restart_after: int = 0,
         retry_s: float | None = None,
         run_id: str = "",
+        heap_keep_mib: int = 0,
     ):
         self.name = "+".join(names)
+        heap.keep_freed(heap_keep_mib)  # before the model's own buffers (pipeline/heap.py)
         stages = [_start_stage(n, sp) for n, sp in zip(names, specs, strict=True)]
         self.stage = stages[0] if len(stages) == 1 else _Chain(stages)
         self.root = open_root(output, storage_options, retry_s)
@@ -1249,7 +1254,7 @@ def build_dataset(cfg: RunConfig, plan: InputPlan, run_id: str = ""):
 
     def task_steps(ds):
         guard = StepGuard(_steps_name(steps), cfg.output, so, cfg.ray.storage_retry_s, run_id)
-        kwargs = {"steps": list(steps), "guard": guard}
+        kwargs = {"steps": list(steps), "guard": guard, "heap_keep_mib": cfg.ray.heap_keep_mib}
         return ds.map_batches(_run_steps, batch_size=bs, batch_format="numpy", fn_kwargs=kwargs)
 
     actors = False
@@ -1276,6 +1281,7 @@ def build_dataset(cfg: RunConfig, plan: InputPlan, run_id: str = ""):
                 "max_crashes": MAX_CRASHES,
                 "restart_after": cfg.ray.restart_worker_after,
                 "run_id": run_id,
+                "heap_keep_mib": cfg.ray.heap_keep_mib,
             },
             compute=ray.data.ActorPoolStrategy(size=r.concurrency),
             num_gpus=r.num_gpus,

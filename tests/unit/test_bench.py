@@ -24,6 +24,7 @@ def test_the_sequential_loop_runs_the_ray_job_s_steps_and_commits_every_image(tm
 
 
 def test_the_memory_sampler_sees_a_peak_and_keeps_its_own_cpu_out_of_the_driver_s():
+    import mmap
     import os
     import time
 
@@ -33,9 +34,14 @@ def test_the_memory_sampler_sees_a_peak_and_keeps_its_own_cpu_out_of_the_driver_
     sampler = bench.MemorySampler(interval_s=0.02, pss_every=3)
     base = psutil.Process().memory_info().rss
     sampler.start()
-    held = np.ones(64 * 2**20, np.uint8)  # 64 MiB, touched
+    # 64 MiB, touched, in a mapping of its own: numpy's arrays come from malloc, and this process may
+    # already keep freed memory in its heap (part_e2e_seq above sets ray.heap_keep_mib, pipeline/heap.py)
+    area = mmap.mmap(-1, 64 * 2**20)
+    held = np.frombuffer(area, np.uint8)
+    held[:] = 1
     time.sleep(0.3)
     del held
+    area.close()
     time.sleep(0.1)
     mem = sampler.finish()
     assert mem["rss_mib"] * 2**20 >= base + 60 * 2**20
