@@ -87,6 +87,7 @@ from pipeline.writer import (
     write_scene,
 )
 
+STREAM_BUFFER_BLOCKS = 1024  # blocks a streaming task may yield ahead of the executor (build_dataset)
 RESTART_MIN_IMAGES = 8  # a worker restarts itself only after this many images failed in its bad batches
 RESTART_EXIT = 75  # a model worker that found itself broken exits with it (EX_TEMPFAIL), for Ray to restart
 COMPACT_AT = 256  # marker files before the driver compacts them at the end of a run
@@ -1317,6 +1318,15 @@ def build_dataset(cfg: RunConfig, plan: InputPlan, run_id: str = ""):
         # 32.5-36.5 images/s with them, 35.6-40.0 without (docs/benchmarks.md, fifteenth session).
         # Set on this dataset's own context, not the process's.
         ds.context.op_resource_reservation_enabled = False
+    # The streaming repartition cuts its input into blocks in a task, a generator that Ray Data lets run
+    # only 2 blocks ahead of the executor (DataContext._max_num_blocks_in_streaming_gen_buffer): paused
+    # there it keeps its CPU, so on 2 CPUs the second task-steps task of a job started 0.55 s after the
+    # first (0.22 s with 64), and a probe of 4 096 blocks of 10 ms ran 0.47 tasks at once on average
+    # (0.89 with 64 blocks, 0.98 with 1 024 or no limit; docs/benchmarks.md, sixteenth session). Its
+    # blocks are rows of the plan (tens of KiB each): STREAM_BUFFER_BLOCKS of them are little memory. The
+    # other operators' tasks yield one block per batch (a shard read: one per 128 MiB), unaffected.
+    if hasattr(ds.context, "_max_num_blocks_in_streaming_gen_buffer"):  # Ray Data's private knob (2.60)
+        ds.context._max_num_blocks_in_streaming_gen_buffer = STREAM_BUFFER_BLOCKS
     return ds
 
 

@@ -261,9 +261,10 @@ def test_a_task_step_crash_before_a_model_stage(ray_local, tmp_path):
     assert state.done == {r["image_id"] for r in rows} - {bad["image_id"]}
 
 
-def test_a_job_of_tasks_only_runs_without_ray_datas_operator_reservations(ray_local, tmp_path):
+def test_a_job_s_dataset_drops_reservations_for_tasks_only_and_lets_the_repartition_run_ahead(ray_local, tmp_path):
     """Only the job's own dataset loses them (they held CPUs back from the write tasks); one with a model
-    actor keeps them, and the process's DataContext is left as it was."""
+    actor keeps them, and the process's DataContext is left as it was. Both let the streaming repartition's
+    task run ahead by STREAM_BUFFER_BLOCKS blocks (held at 2, it kept a CPU from the first task steps)."""
     from ray.data import DataContext
 
     data = tmp_path / "data"
@@ -272,8 +273,11 @@ def test_a_job_of_tasks_only_runs_without_ray_datas_operator_reservations(ray_lo
     ds = runner.build_dataset(tasks, runner.plan_input(tasks, False, False))
     assert ds.context.op_resource_reservation_enabled is False
     assert DataContext.get_current().op_resource_reservation_enabled is True
+    buffered = ds.context._max_num_blocks_in_streaming_gen_buffer
+    assert buffered == runner.STREAM_BUFFER_BLOCKS > DataContext.get_current()._max_num_blocks_in_streaming_gen_buffer
     raw = demo_config(data, tmp_path / "b")
     raw["stages"]["metric_depth"] = {"backend": "crashtest", "resources": {"num_cpus": 0.5, "concurrency": 1}}
     actors = RunConfig.model_validate(raw)
     ds = runner.build_dataset(actors, runner.plan_input(actors, False, False))
     assert ds.context.op_resource_reservation_enabled is True
+    assert ds.context._max_num_blocks_in_streaming_gen_buffer == runner.STREAM_BUFFER_BLOCKS
