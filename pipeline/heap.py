@@ -8,7 +8,8 @@ its whole working set in again: each lift of one 4000×3000 scene took 53 k mino
 pipeline's whole sequential loop over such images used 1.2-1.6× the CPU an image (docs/benchmarks.md,
 sixteenth session). With both thresholds raised the arrays come from the heap and go back to it: no faults
 after the first image; the process holds its peak memory between images instead of giving it back.
-Images of 640×480 stay below the adaptive threshold after the first and see no difference.
+The arrays of 640×480 images come from the heap anyway once the threshold has adapted to them; there
+the pipeline's loop faulted less (2 500 → 680 faults an image) and its CPU moved within the noise.
 
 `keep_freed` is called where a worker starts its work (runner's task steps and model actors) with
 `ray.heap_keep_mib`; it changes nothing off glibc (mallopt is missing, or refuses).
@@ -29,7 +30,8 @@ def keep_freed(mib: int) -> bool:
     """Raise this process's malloc mmap and trim thresholds to `mib` MiB (module doc), once per value.
 
     0 leaves the C library's defaults (and a process already set keeps its setting: glibc has no way
-    back to its adaptive threshold). Returns whether the thresholds are set to `mib` now."""
+    back to its adaptive threshold). Returns whether both thresholds are set to `mib` now (False where
+    mallopt refused one of them)."""
     global _set
     mib = int(mib)
     if not 0 < mib <= MAX_MIB:
