@@ -62,7 +62,8 @@ def read_crash_record(root, key: str) -> dict | None:
     return record if isinstance(record, dict) else None
 
 
-def _write_record(root, key: str, record: dict) -> None:
+def write_crash_record(root, key: str, record: dict) -> None:
+    """record, stamped with its write time ("t"), at key (the task steps' guard and the model stages')."""
     data = json.dumps({**record, "t": time.time()}).encode()
     try:
         root.write_bytes_atomic(key, data)
@@ -153,7 +154,7 @@ class StepGuard:
         key = self.record_key(ids)
         record = read_crash_record(root, key)
         if record is None:
-            _write_record(root, key, {"mode": "batch"})
+            write_crash_record(root, key, {"mode": "batch"})
             out = apply(batch)
         elif (out := committed(batch) if committed is not None else None) is None:
             out = self._isolate(root, key, record, batch, ids, (apply, committed), placeholder)
@@ -176,7 +177,7 @@ class StepGuard:
                 "committed images are kept."
             )
         # Until a row is in flight, a death is no image's (committed() reads markers, merging the rows).
-        _write_record(root, key, {"mode": "rest", "crashes": crashes, "stray": stray})
+        write_crash_record(root, key, {"mode": "rest", "crashes": crashes, "stray": stray})
         errors = batch.get("error")
         errs = ["" if errors is None or not errors[i] else str(errors[i]) for i in range(len(ids))]
         parts, rest = [], []
@@ -195,9 +196,9 @@ class StepGuard:
                 rest.append(i)
                 continue
             if done is None:
-                _write_record(root, key, {"mode": "single", "in_flight": iid, "crashes": crashes, "stray": stray})
+                write_crash_record(root, key, {"mode": "single", "in_flight": iid, "crashes": crashes, "stray": stray})
                 done = apply(sub)
-                _write_record(root, key, {"mode": "rest", "crashes": crashes, "stray": stray})
+                write_crash_record(root, key, {"mode": "rest", "crashes": crashes, "stray": stray})
             parts.append(([i], done))
         if rest:  # failed rows, upstream or here: the steps pass them through (and the write records them)
             sub = rows_of(batch, rest)

@@ -57,6 +57,7 @@ from pipeline.crashes import (
     crash_record_key,
     read_crash_record,
     stage_placeholder,
+    write_crash_record,
 )
 from pipeline.sources import (
     EXACT_URI,
@@ -285,7 +286,7 @@ class _ModelStage:
         key = crash_record_key(self.name, self.run_id, [str(batch["image_id"][i]) for i in live])
         record = read_crash_record(self.root, key)
         if record is None or record.get("mode") == "restart":
-            self.root.write_bytes_atomic(key, json.dumps({"mode": "batch", "t": time.time()}).encode())
+            write_crash_record(self.root, key, {"mode": "batch"})
             out = self.stage(batch)
             if record is not None:  # the batch a broken worker left: did the fresh process help?
                 self._after_restart(out, live)
@@ -308,7 +309,7 @@ class _ModelStage:
 
     def _restart(self, key: str, last: str) -> None:
         """Exit, leaving a record that has the retry run this batch whole in the fresh process."""
-        self.root.write_bytes_atomic(key, json.dumps({"mode": "restart", "t": time.time()}).encode())
+        write_crash_record(self.root, key, {"mode": "restart"})
         print(
             f"{self.name}: every image failed unexpectedly in {self.bad_batches} batches in a row in this worker "
             f"(pid {os.getpid()}; last: {last}); it exits so that Ray starts it afresh and retries the batch "
@@ -343,8 +344,7 @@ class _ModelStage:
             if crashes.get(iid, 0) >= self.max_crashes:
                 errs[i] = f"{self.name}: {CRASHED} {crashes[iid]} times on this image ({CAUSES})"
                 continue
-            record = {"mode": "single", "in_flight": iid, "crashes": crashes, "t": time.time()}
-            self.root.write_bytes_atomic(key, json.dumps(record).encode())
+            write_crash_record(self.root, key, {"mode": "single", "in_flight": iid, "crashes": crashes})
             one = dict(batch)
             one["error"] = np.array([e if j == i else (e or "skipped") for j, e in enumerate(errs)], dtype=object)
             out = self.stage(one)
