@@ -951,8 +951,30 @@ class MemorySampler(threading.Thread):
         }
 
 
-def steady_rate(output: Path) -> float | None:
-    """Images/s between the first and the last commit marker of a run (startup and ramp-up left out)."""
+def steady_span(times: list[float], counts: list[int], concurrency: int) -> float | None:
+    """Images/s of a run whose commits (time, images) came from `concurrency` tasks at a time, once
+    every one of them had committed its first block: the images of the commits after the first
+    `concurrency` (in time order), over the time from the last of those to the last commit. None
+    with too few commits.
+
+    Counting from the first commit alone credits the other tasks' first blocks, all but done by
+    then, to the window: two tasks in step over 8 blocks of 16 (commits in pairs at P, 2P, 3P, 4P)
+    read 112 images in 3P, 17 % over their true 32 a period; counted from the second commit, 96 in 3P."""
+    if concurrency < 1:
+        raise ValueError(f"concurrency must be ≥ 1, got {concurrency}")
+    order = sorted(range(len(times)), key=times.__getitem__)
+    if len(order) <= concurrency:
+        return None
+    start = times[order[concurrency - 1]]
+    span = times[order[-1]] - start
+    if span <= 0:
+        return None
+    return sum(counts[i] for i in order[concurrency:]) / span
+
+
+def steady_rate(output: Path, concurrency: int) -> float | None:
+    """steady_span of a run's commit markers (start-up and ramp-up left out); concurrency: the
+    write tasks that ran at once (the job's CPUs)."""
     from pipeline.commits import CommitLog
     from pipeline.storage import open_root
 
@@ -961,13 +983,7 @@ def steady_rate(output: Path) -> float | None:
         return None
     g = t.group_by("key").aggregate([("committed_at", "min"), ("key", "count")])
     times = [x.timestamp() for x in g["committed_at_min"].to_pylist()]
-    counts = g["key_count"].to_pylist()
-    order = sorted(range(len(times)), key=times.__getitem__)
-    span = times[order[-1]] - times[order[0]]
-    if span <= 0:
-        return None
-    # Images committed after the first marker, over the time since it.
-    return (sum(counts) - counts[order[0]]) / span
+    return steady_span(times, g["key_count"].to_pylist(), concurrency)
 
 
 def part_e2e_ray(work: Path, q: dict) -> dict:
@@ -1007,7 +1023,7 @@ def part_e2e_ray(work: Path, q: dict) -> dict:
                 "failures": dict(s.failures),
                 "wall_s": s.wall_s,
                 "images_per_s": s.ok / s.wall_s if s.wall_s else 0.0,
-                "steady_images_per_s": steady_rate(out),
+                "steady_images_per_s": steady_rate(out, int(cfg.ray.num_cpus)),
                 # CPU of the driver and every Ray process (GCS, raylet, workers) over the job.
                 "cpu_s": cpu,
                 "cpu_ms_per_image": None if cpu is None or not s.ok else 1000 * cpu / s.ok,
@@ -1041,6 +1057,7 @@ def part_e2e_ray(work: Path, q: dict) -> dict:
         "init_s": init_s,
         "shutdown_s": shutdown_s,
         "rows_per_block": cfg.ray.rows_per_block,
+        "concurrency": int(cfg.ray.num_cpus),
         "runs": runs,
         "memory": {**mem, "idle_pss_mib": idle[1] / 2**20, "idle_rss_mib": idle[0] / 2**20},
         # Share of one core Ray's processes burn while no job runs (heartbeats, metrics, actors).
@@ -1521,8 +1538,9 @@ def report(results: dict, mach: dict, quick: bool, total_s: float) -> str:
         mem = r["memory"]
         lines.append(
             f"   ray.init {r['init_s']:.1f} s and ray.shutdown {r['shutdown_s']:.1f} s are outside the "
-            f"walls; rows_per_block {r['rows_per_block']}; steady = images after the first commit marker / "
-            f"time from the first to the last; Ray idle {f1(mem['idle_pss_mib'], 0)} MiB PSS, peak "
+            f"walls; rows_per_block {r['rows_per_block']}; steady = images after the first marker of each of the "
+            f"{r.get('concurrency', '?')} write tasks at once / time from the last of those to the last marker; "
+            f"Ray idle {f1(mem['idle_pss_mib'], 0)} MiB PSS, peak "
             f"{f1(mem['pss_mib'], 0)} MiB PSS / {f1(mem['rss_mib'], 0)} MiB RSS summed (PSS read every 2 s; "
             f"this memory sampler used {f1(mem.get('sampler_cpu_s'), 2)} CPU s, left out of the driver's)"
         )

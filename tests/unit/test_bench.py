@@ -83,3 +83,33 @@ def test_others_are_the_processes_that_ran_through_a_part_not_the_part_s_own():
     assert after[mine[0]] - before[mine[0]] > 0.2  # its CPU between the snapshots counts
     used = sum(cpu - before[k] for k, cpu in after.items() if k in before)
     assert used < 0.6 + 0.3  # the part's own 0.6 s of spinning is not in it
+
+
+def test_the_steady_rate_starts_once_every_task_at_once_has_committed_a_block():
+    period, block = 1.5, 16
+    # Two write tasks in step: commits in pairs at P, 2P, 3P, 4P, i.e. 32 images a period.
+    in_step = [period * r for r in (1, 2, 3, 4) for _ in range(2)]
+    assert bench.steady_span(in_step, [block] * 8, 2) == 2 * block / period
+    # Counted from the first commit only, the second task's first block fell inside the window.
+    assert bench.steady_span(in_step, [block] * 8, 1) == 7 * block / (3 * period)
+    # Half a period apart, the same rate; a short last block counts its own images.
+    staggered = sorted([period * r for r in (1, 2, 3, 4)] + [period * (r + 0.5) for r in (1, 2, 3, 4)])
+    counts = [block] * 7 + [block // 2]
+    assert bench.steady_span(staggered, counts, 2) == (5 * block + block // 2) / (3 * period)
+    # Unordered input is ordered by time; too few commits, or none after the first round, give None.
+    assert bench.steady_span(in_step[::-1], [block] * 8, 2) == 2 * block / period
+    assert bench.steady_span([1.0, 2.0], [block, block], 2) is None
+    assert bench.steady_span([1.0, 1.0, 1.0], [block] * 3, 2) is None
+
+
+def test_the_steady_rate_reads_a_run_s_commit_markers(tmp_path):
+    write_demo_data(tmp_path / "demo", n=6, width=64, height=48, visibility=False)
+    bench.part_e2e_seq(tmp_path, {"rows_per_block": 2, "copy": None})
+    (out,) = [p for p in tmp_path.iterdir() if p.name.endswith("_out")]
+    stamps = CommitLog(open_root(str(out))).read_table(["committed_at"])["committed_at"].to_pylist()
+    times = [r.timestamp() for r in stamps]
+    rate = bench.steady_rate(out, 1)
+    span = max(times) - min(times)
+    assert len(times) == 6  # one row per image, three markers of two
+    # 4 images committed after the first marker, over the markers' span (ms stamps: may be 0 on a fast run)
+    assert rate == (4 / span if span > 0 else None)
