@@ -1,9 +1,10 @@
 """`lift3d submit`: run a config on a Ray cluster through the Ray Jobs API.
 
 The job's working_dir is a fresh folder holding this build's `pipeline/` and `operators/`
-packages and the resolved config, so the cluster runs exactly the code and config that were
-validated here. The cluster's Python must have lift3d's dependencies (a Ray image built from
-this repo, or `--pip` to install them into the job's runtime_env).
+packages (with numba's cache of their kernels) and the resolved config, so the cluster runs
+exactly the code and config that were validated here. The cluster's Python must have lift3d's
+dependencies (a Ray image built from this repo, or `--pip` to install them into the job's
+runtime_env).
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ import os
 import shutil
 import tempfile
 import time
+import zipfile
 from pathlib import Path
 
 import yaml
@@ -20,7 +22,8 @@ from pipeline.config import RunConfig, absolute_path, config_hash, with_absolute
 
 PACKAGES = ("pipeline", "operators")
 AGENT_WAIT_S = 60
-_IGNORE = shutil.ignore_patterns("__pycache__", "*.pyc")
+# Bytecode stays behind (the cluster's Python writes its own); numba's cache (__pycache__/*.nbi, *.nbc) goes along.
+_IGNORE = shutil.ignore_patterns("*.pyc")
 
 
 def resolved_for_cluster(cfg: RunConfig) -> dict:
@@ -31,12 +34,31 @@ def resolved_for_cluster(cfg: RunConfig) -> dict:
 
 
 def build_working_dir(cfg: RunConfig, into: Path) -> Path:
-    """Copy the packages and the resolved config (as run.yaml) into `into`."""
+    """Copy the packages, with numba's cache of the kernels compiled here, and the resolved config
+    (as run.yaml) into `into`."""
     here = Path(__file__).resolve().parents[1]
     for pkg in PACKAGES:
         shutil.copytree(here / pkg, into / pkg, ignore=_IGNORE)
     (into / "run.yaml").write_text(yaml.safe_dump(resolved_for_cluster(cfg), sort_keys=False))
     return into
+
+
+def zip_working_dir(folder: Path, path: Path) -> Path:
+    """The job's working_dir as a zip file of folder's files, which Ray uploads as it is.
+
+    Given a folder, Ray packs it without any `__pycache__` (Ray 2.60's default excludes), and the
+    job's workers then compiled every kernel again: ~55 s of CPU in each worker process that lifted,
+    on every node, at every job. numba keys its cache by the source's contents (not its modification
+    time, which unpacking changes), the CPU and its own version, so nodes of another CPU or numba
+    still compile afresh. Entries in sorted order: the same files give the same package (Ray names
+    it by its hash and reuses it)."""
+    with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as z:
+        for f in sorted(p for p in folder.rglob("*") if p.is_file()):
+            info = zipfile.ZipInfo(f.relative_to(folder).as_posix(), date_time=(1980, 1, 1, 0, 0, 0))
+            info.external_attr = (f.stat().st_mode & 0o777) << 16
+            info.compress_type = zipfile.ZIP_DEFLATED
+            z.writestr(info, f.read_bytes())
+    return path
 
 
 def submit(
@@ -56,8 +78,8 @@ def submit(
     job: Detached is raised after saying how to follow and stop it."""
     client = connect(address)
     with tempfile.TemporaryDirectory(prefix="lift3d-job-") as tmp:
-        wd = build_working_dir(cfg, Path(tmp))
-        runtime_env: dict = {"working_dir": str(wd)}
+        wd = build_working_dir(cfg, Path(tmp) / "job")
+        runtime_env: dict = {"working_dir": str(zip_working_dir(wd, Path(tmp) / "lift3d-job.zip"))}
         if pip:
             runtime_env["pip"] = list(pip)
         runtime_env["env_vars"] = {**(env or {}), SUBMITTED_ENV: "1"}

@@ -103,7 +103,9 @@ def _kill_tree(proc: subprocess.Popen) -> None:
             p.terminate()
         except psutil.NoSuchProcess:
             pass
-    _, alive = psutil.wait_procs(family, timeout=20)
+    # Some of the cluster's processes outlive a SIGTERM by far (the wait ran its whole 20 s at every
+    # teardown): whatever is left after a few seconds is killed; the cluster's folder goes next.
+    _, alive = psutil.wait_procs(family, timeout=5)
     for p in alive:
         p.kill()
     psutil.wait_procs(alive, timeout=10)
