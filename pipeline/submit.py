@@ -9,6 +9,7 @@ runtime_env).
 
 from __future__ import annotations
 
+import ast
 import os
 import shutil
 import tempfile
@@ -22,8 +23,6 @@ from pipeline.config import RunConfig, absolute_path, config_hash, with_absolute
 
 PACKAGES = ("pipeline", "operators")
 AGENT_WAIT_S = 60
-# Bytecode stays behind (the cluster's Python writes its own); numba's cache (__pycache__/*.nbi, *.nbc) goes along.
-_IGNORE = shutil.ignore_patterns("*.pyc")
 
 
 def resolved_for_cluster(cfg: RunConfig) -> dict:
@@ -38,9 +37,37 @@ def build_working_dir(cfg: RunConfig, into: Path) -> Path:
     (as run.yaml) into `into`."""
     here = Path(__file__).resolve().parents[1]
     for pkg in PACKAGES:
-        shutil.copytree(here / pkg, into / pkg, ignore=_IGNORE)
+        shutil.copytree(here / pkg, into / pkg, ignore=_leave_out)
     (into / "run.yaml").write_text(yaml.safe_dump(resolved_for_cluster(cfg), sort_keys=False))
     return into
+
+
+def _leave_out(folder: str, names: list[str]) -> set[str]:
+    """What the job package leaves out of `folder` (a shutil.copytree ignore): bytecode (the
+    cluster's Python writes its own) and numba's cache files of functions the sources no longer
+    hold at that line (numba never deletes them: every edit that moves a kernel leaves its old
+    entries behind, ~8 MB a version)."""
+    out = {n for n in names if n.endswith(".pyc")}
+    if Path(folder).name == "__pycache__":
+        live = _jitted_stems(Path(folder).parent)
+        out |= {n for n in names if n.endswith((".nbi", ".nbc")) and n.split(".py", 1)[0] not in live}
+    return out
+
+
+def _jitted_stems(folder: Path) -> set[str]:
+    """`module.function-line` of every decorated top-level function of the sources in folder: the
+    stem numba names its cache files by (the code's first line, a decorated function's first
+    decorator's)."""
+    stems = set()
+    for src in folder.glob("*.py"):
+        try:
+            tree = ast.parse(src.read_bytes())
+        except (SyntaxError, ValueError):
+            continue
+        for node in tree.body:
+            if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef) and node.decorator_list:
+                stems.add(f"{src.stem}.{node.name}-{node.decorator_list[0].lineno}")
+    return stems
 
 
 def zip_working_dir(folder: Path, path: Path) -> Path:

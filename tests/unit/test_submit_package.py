@@ -55,3 +55,30 @@ def test_a_job_package_unpacked_as_ray_does_loads_the_kernels_from_its_cache(tmp
     assert got["file"] == str(job / "operators" / "__init__.py")  # the package's code, not this checkout's
     assert got["misses"] == 0 and got["hits"] >= 20, got  # numba's in-tree cache there: nothing compiled
     assert "numba cache: " + str(job / "operators" / "geometry" / "__pycache__") in proc.stdout
+
+
+def test_the_package_leaves_out_bytecode_and_the_cache_of_functions_that_moved_or_went(tmp_path):
+    """numba never deletes a cache entry: an edit that moves a kernel leaves the old one behind, and
+    a package carrying them all would grow by the cache's size at every version."""
+    from pipeline.submit import _leave_out
+
+    # Sources are only parsed, never imported.
+    (tmp_path / "kern.py").write_text(
+        "import numba\n\n@numba.njit(cache=True)\ndef f(x):\n    return x\n\n\n@numba.njit(cache=True)\n"
+        "@another_decorator\ndef g(x):\n    return x\n\n\ndef plain(x):\n    return x\n"
+    )
+    (tmp_path / "broken.py").write_text("def (:\n")  # a source that does not parse keeps no cache files
+    cache = tmp_path / "__pycache__"
+    names = [
+        "kern.f-3.py311.nbi",  # f's decorator is on line 3
+        "kern.f-3.py311.1.nbc",
+        "kern.g-8.py311.nbi",  # g's first decorator
+        "kern.f-4.py311.nbi",  # f when its decorator was on line 4: stale
+        "kern.f-4.py311.1.nbc",
+        "kern.gone-3.py311.nbc",  # a function no longer there
+        "broken.h-1.py311.nbi",
+        "kern.cpython-311.pyc",
+    ]
+    kept = {"kern.f-3.py311.nbi", "kern.f-3.py311.1.nbc", "kern.g-8.py311.nbi"}
+    assert _leave_out(str(cache), names) == set(names) - kept
+    assert _leave_out(str(tmp_path), ["kern.py", "x.pyc", "kern.f-9.py311.nbi"]) == {"x.pyc"}  # only in __pycache__
