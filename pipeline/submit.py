@@ -48,9 +48,10 @@ def _leave_out(folder: str, names: list[str]) -> set[str]:
     hold at that line (numba never deletes them: every edit that moves a kernel leaves its old
     entries behind, ~8 MB a version)."""
     out = {n for n in names if n.endswith(".pyc")}
-    if Path(folder).name == "__pycache__":
+    cached = [n for n in names if n.endswith((".nbi", ".nbc"))] if Path(folder).name == "__pycache__" else []
+    if cached:  # `stem.py311.nbi`, `stem.py311.2.nbc`: the last ".py" starts the Python version
         live = _jitted_stems(Path(folder).parent)
-        out |= {n for n in names if n.endswith((".nbi", ".nbc")) and n.split(".py", 1)[0] not in live}
+        out |= {n for n in cached if n.rsplit(".py", 1)[0] not in live}
     return out
 
 

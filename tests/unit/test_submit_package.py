@@ -65,7 +65,8 @@ def test_the_package_leaves_out_bytecode_and_the_cache_of_functions_that_moved_o
     # Sources are only parsed, never imported.
     (tmp_path / "kern.py").write_text(
         "import numba\n\n@numba.njit(cache=True)\ndef f(x):\n    return x\n\n\n@numba.njit(cache=True)\n"
-        "@another_decorator\ndef g(x):\n    return x\n\n\ndef plain(x):\n    return x\n"
+        "@another_decorator\ndef g(x):\n    return x\n\n\ndef plain(x):\n    return x\n\n\n@numba.njit(cache=True)\n"
+        "def pyramid(x):\n    return x\n"
     )
     (tmp_path / "broken.py").write_text("def (:\n")  # a source that does not parse keeps no cache files
     cache = tmp_path / "__pycache__"
@@ -78,7 +79,8 @@ def test_the_package_leaves_out_bytecode_and_the_cache_of_functions_that_moved_o
         "kern.gone-3.py311.nbc",  # a function no longer there
         "broken.h-1.py311.nbi",
         "kern.cpython-311.pyc",
+        "kern.pyramid-18.py311.nbi",  # a name that starts with "py"
     ]
-    kept = {"kern.f-3.py311.nbi", "kern.f-3.py311.1.nbc", "kern.g-8.py311.nbi"}
+    kept = {"kern.f-3.py311.nbi", "kern.f-3.py311.1.nbc", "kern.g-8.py311.nbi", "kern.pyramid-18.py311.nbi"}
     assert _leave_out(str(cache), names) == set(names) - kept
     assert _leave_out(str(tmp_path), ["kern.py", "x.pyc", "kern.f-9.py311.nbi"]) == {"x.pyc"}  # only in __pycache__
