@@ -877,15 +877,27 @@ def _trim(cols: np.ndarray, trim: Trim, footprint_m: float = 0.0) -> tuple[np.nd
     return _inside(cols, fences), core
 
 
+_MEDIAN_SELECT_ABOVE = 4096  # _median_range selects by _order_stats beyond this many points
+
+
 @_jit
 def _median_range(cols, cx, cy, cz):
-    """Median distance of the points cols (3, n) from (cx, cy, cz), float64."""
+    """Median distance of the points cols (3, n ≥ 1) from (cx, cy, cz), float64: np.median's value,
+    bit for bit (the middle order statistic, or the mean of the two as (a + b) / 2). Beyond
+    _MEDIAN_SELECT_ABOVE points those come from _order_stats: numba's np.median cost 17-19 ns a point
+    on 16-106 k points on this project's Intel VM (4-5 below 4 k), _order_stats 5-6."""
     n = cols.shape[1]
     d = np.empty(n)
     for i in range(n):
         dx, dy, dz = cols[0, i] - cx, cols[1, i] - cy, cols[2, i] - cz
         d[i] = np.sqrt(dx * dx + dy * dy + dz * dz)
-    return np.median(d)
+    if n <= _MEDIAN_SELECT_ABOVE:
+        return np.median(d)
+    half = n // 2
+    if n % 2:
+        return _order_stats(d, np.array([half], np.int64))[0]
+    v = _order_stats(d, np.array([half - 1, half], np.int64))
+    return (v[0] + v[1]) / 2
 
 
 def _float_points(points: np.ndarray) -> np.ndarray:

@@ -661,3 +661,22 @@ def test_core_and_median_equal_numpy_bit_for_bit():
         w = x.astype(np.float64)
         assert (q_lo, q_hi) == (np.percentile(w, lo), np.percentile(w, hi)), trial
         assert med == np.sort(w)[n // 2], trial
+
+
+def test_median_range_is_numpy_median_of_the_distances_bit_for_bit():
+    """The object's median distance (its pixel footprint's scale): np.median of the float64 distances,
+    below and above the size where it switches from numba's np.median to _order_stats, odd and even
+    counts, repeated points and a far stray."""
+    from operators.geometry.boxes import _MEDIAN_SELECT_ABOVE, _median_range
+
+    rng = np.random.default_rng(RNG_SEED)
+    for n in (1, 2, 3, _MEDIAN_SELECT_ABOVE - 1, _MEDIAN_SELECT_ABOVE, _MEDIAN_SELECT_ABOVE + 1, 10_000, 60_001):
+        for trial in range(3):
+            cols = (rng.normal(0, 0.4, (3, n)) + [[1.0], [3.0], [0.5]]).astype(np.float32)
+            if trial == 1:
+                cols = np.round(cols, 2)  # repeated points: equal distances
+            if trial == 2:
+                cols[:, 0] = 1e6  # one far stray
+            c = (0.1, -0.2, 1.4)
+            d = cols.astype(np.float64) - np.asarray(c)[:, None]
+            assert _median_range(cols, *c) == np.median(np.sqrt((d * d).sum(axis=0))), (n, trial)
