@@ -36,6 +36,10 @@ import time
 import types
 from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:  # numpy loads inside the parts: `--help` and the JSON report do without it
+    import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 WIDTH, HEIGHT = 640, 480
@@ -358,6 +362,81 @@ def lift_batch(s, annotations: list | None) -> dict:
     }
 
 
+def box_mask(depth: np.ndarray, K: np.ndarray, corners_cam: np.ndarray) -> np.ndarray:
+    """(H, W) bool: the pixels whose back-projected depth (metres, 0 = none) lies inside the box of
+    corners_cam (8, 3) OpenCV camera metres (rgbd_readers._box_corners' order: corner 0 minus corners
+    1, 2 and 4 spans the three axes)."""
+    import numpy as np
+
+    H, W = depth.shape
+    v, u = np.mgrid[0:H, 0:W]
+    z = depth.astype(np.float64)
+    P = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], axis=-1)
+    c = corners_cam.mean(axis=0)
+    inside = z > 0
+    for k in (1, 2, 4):
+        axis = corners_cam[0] - corners_cam[k]
+        half = np.linalg.norm(axis) / 2
+        inside &= np.abs((P - c) @ (axis / (2 * half))) <= half
+    return inside
+
+
+def real_frames(shared: Path) -> list[tuple[str, list[dict], dict]]:
+    """The SUN RGB-D frames of the shared data with 3D labels, as (image_id, categories, {variant:
+    batch}) for LiftStage.lift_row: their Kinect depth as metric depth and, ×1/3, as scale-invariant
+    relative depth (the calibration's scale is 3 exactly, so the cost is the real depth's: its holes,
+    noise and object shapes), K and gravity from the labels; variants "none" (no annotations),
+    "boxes" (the frames' 2D boxes, boxes-only: frustum boxes) and "masks" (each labelled object's
+    pixels, those whose depth falls inside its 3D box, as RLE). [] when the data is not there."""
+    import cv2
+    import numpy as np
+    from pycocotools import mask as mask_utils
+
+    from operators.backends.input import decode_depth
+    from pipeline.eval import convert_rgbd_manifest
+
+    manifest = shared / "rgbd_manifest.json"
+    if not manifest.is_file():
+        return []
+    rows, categories = convert_rgbd_manifest(manifest)
+    out = []
+    for row in rows:
+        if not row["image_id"].startswith("mmdet3d_sunrgbd_tests/") or not row.get("boxes_3d"):
+            continue
+        rgb = cv2.cvtColor(cv2.imread(row["image"], cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+        depth = decode_depth(Path(row["depth"]).read_bytes(), row["depth_scale"])
+        K = np.asarray(row["K"], dtype=np.float64)
+        valid = depth > 0
+        masks = []
+        for ann, b3d in zip(row["annotations"], row["boxes_3d"], strict=True):
+            inside = box_mask(depth, K, np.asarray(b3d["corners_cam"]))
+            if not inside.any():
+                continue
+            rle = mask_utils.encode(np.asfortranarray(inside.astype(np.uint8)))
+            masks.append({**ann, "segmentation": {"size": rle["size"], "counts": rle["counts"].decode()}})
+        boxes = [{**a, "segmentation": []} for a in row["annotations"]]
+        one = lambda v: object_column([v])  # noqa: E731
+
+        def batch(anns: list, rgb=rgb, depth=depth, K=K, valid=valid, row=row, one=one) -> dict:
+            return {
+                "image_id": np.array([row["image_id"]], dtype=object),
+                "image": one(rgb),
+                "K": one(K),
+                "depth_rel": one(depth / np.float32(3)),
+                "valid_rel": one(valid),
+                "depth_rel_kind": np.array(["scale_invariant_depth"], dtype=object),
+                "depth_metric": one(depth),
+                "valid_metric": one(valid),
+                "g_cam": one(np.asarray(row["g_cam"], dtype=np.float64)),
+                "gravity_method": np.array(["input"], dtype=object),
+                "annotations": np.array([json.dumps(anns)], dtype=object),
+                "error": np.array([""], dtype=object),
+            }
+
+        out.append((row["image_id"], categories, {"none": batch([]), "boxes": batch(boxes), "masks": batch(masks)}))
+    return out
+
+
 def many_polygons(categories: list, width: int, height: int, n: int) -> list:
     """n COCO polygon annotations (ellipses of 12-28 vertices, 30-150 px across, seed 0) over a
     width × height image, for the per-object cost of a crowded image (COCO averages ~7 objects, some
@@ -620,6 +699,37 @@ def part_cpu(work: Path, q: dict) -> dict:
     # without a box-prompted segmenter): each gets a frustum box.
     boxes = [{**a, "segmentation": [], "area": a["bbox"][2] * a["bbox"][3]} for a in json.loads(many["annotations"][0])]
     crowded("lift_row, {n} boxes-only annotations (frustum boxes, the same regions)", lift_batch(s, boxes))
+
+    # --- the real frames: SUN RGB-D's Kinect depth and its labelled objects (module doc of real_frames)
+    real = real_frames(shared)
+    if real:
+        real_stage = LiftStage(categories=real[0][1], fusion_method="mean_ratio")
+        labels = {
+            "none": "no annotations",
+            "boxes": "boxes-only annotations (their 2D boxes: frustum boxes)",
+            "masks": "masks (each labelled object's pixels inside its 3D box)",
+        }
+        for variant, label in labels.items():
+            walls, cpus, mps, points, objects = [], [], [], 0, 0
+            for _iid, _cats, batches in real:
+                b = batches[variant]
+                lifted = real_stage.lift_row(b, 0)
+                points += len(lifted["coord"])
+                objects += len(lifted["objects"])
+                wall, cpu = timed(lambda b=b: real_stage.lift_row(b, 0), reps)
+                walls.append(wall)
+                cpus.append(cpu)
+                image = b["image"][0]
+                mps.append(image.shape[0] * image.shape[1] / 1e6)
+            n = len(real)
+            add(
+                "lift_real",
+                f"lift_row, {n} real SUN RGB-D frames ({real[0][2]['none']['image'][0].shape[1]}×"
+                f"{real[0][2]['none']['image'][0].shape[0]}), {label}",
+                (sum(walls) / n, sum(cpus) / n),
+                sum(mps) / n,
+                note=f"{points // n} points and {objects / n:.2g} objects a frame",
+            )
 
     # --- reference and floor
     rel = masks["depth_rel"][0]
@@ -1432,6 +1542,8 @@ def report(results: dict, mach: dict, quick: bool, total_s: float) -> str:
                 notes.append(f"{r['bytes'] / 1024:.0f} KiB")
             if "points" in r:
                 notes.append(f"{r['points']} points, {r['objects']} objects")
+            if "note" in r:
+                notes.append(r["note"])
             if "per_object_ms" in r:
                 notes.append(f"{r['per_object_ms']:.2f} ms an object over none")
             rows.append([name, f1(r["cpu_ms"], 2), f1(r["ms_per_mp"]), f1(r["wall_ms"], 2), ", ".join(notes)])

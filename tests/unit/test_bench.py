@@ -113,3 +113,38 @@ def test_the_steady_rate_reads_a_run_s_commit_markers(tmp_path):
     assert len(times) == 6  # one row per image, three markers of two
     # 4 images committed after the first marker, over the markers' span (ms stamps: may be 0 on a fast run)
     assert rate == (4 / span if span > 0 else None)
+
+
+def test_the_real_frames_masks_are_their_labelled_objects():
+    """The bench's real-frame rows (SUN RGB-D's Kinect depth): each labelled object's mask, the pixels
+    whose depth lies inside its 3D box, lifts to an object no taller than that box (the lift uses the
+    labels' own gravity, so the box stands upright in the world) and, for most, nearly as tall (some
+    are cut by the image's edge or hidden behind others)."""
+    import json
+
+    import numpy as np
+
+    from operators.stages.lift import LiftStage
+    from pipeline.eval import convert_rgbd_manifest
+    from tests.rgbd_frames import shared_data_or_skip
+
+    shared = shared_data_or_skip()
+    frames = bench.real_frames(shared)
+    assert len(frames) == 4
+    rows = {r["image_id"]: r for r in convert_rgbd_manifest(shared / "rgbd_manifest.json")[0]}
+    stage = LiftStage(categories=frames[0][1], fusion_method="mean_ratio")
+    ratios = []
+    for image_id, _categories, batches in frames:
+        boxes = rows[image_id]["boxes_3d"]
+        assert len(json.loads(batches["masks"]["annotations"][0])) == len(boxes)
+        assert json.loads(batches["none"]["annotations"][0]) == []
+        scene = stage.lift_row(batches["masks"], 0)
+        assert len(scene["objects"]) == len(boxes)
+        for obj in scene["objects"]:
+            corners = np.asarray(boxes[obj["annotation_id"] - 1]["corners_cam"])
+            height = float(np.linalg.norm(corners[0] - corners[4]))
+            assert obj["height_m"] <= height + 0.01, (image_id, obj["category"])
+            ratios.append(obj["height_m"] / height)
+        lifted = stage.lift_row(batches["boxes"], 0)
+        assert len(lifted["objects"]) == len(boxes)  # a frustum box each
+    assert np.median(ratios) > 0.85
