@@ -34,7 +34,7 @@ def planes(points: np.ndarray, n_planes: int = 3, tol_m: float = 0.01, draws: in
         free = np.flatnonzero(label < 0)
         if len(free) < 3:
             break
-        best, best_n = None, None
+        best = None
         for _ in range(draws):
             a, b, c = points[rng.choice(free, 3, replace=False)]
             n = np.cross(b - a, c - a)
@@ -43,7 +43,7 @@ def planes(points: np.ndarray, n_planes: int = 3, tol_m: float = 0.01, draws: in
             n /= np.linalg.norm(n)
             on = np.abs((points[free] - a) @ n) < tol_m
             if best is None or on.sum() > best.sum():
-                best, best_n = on, n
+                best = on
         q = points[free[best]]
         centre = q.mean(0)
         n = np.linalg.eigh(np.cov((q - centre).T))[1][:, 0]  # refit: the direction of least scatter
