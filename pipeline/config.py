@@ -54,7 +54,10 @@ class FolderSource(_StrictSource):
     """Every image under a local folder or fsspec URL."""
 
     type: Literal["folder"] = "folder"
-    path: str = Field(description="Folder or URL (s3://, gs://, memory://) searched recursively for images.")
+    path: str = Field(
+        description="Folder or URL (s3://, gs://, memory://) searched recursively for images. Local symlinked "
+        "subfolders are followed, except links back into the folder, above it, or to a folder already read."
+    )
     extensions: list[str] = Field(
         default=[".jpg", ".jpeg", ".png", ".bmp", ".webp", ".tif", ".tiff", ".ppm"],
         description="File extensions (case-insensitive) that count as images (add .gif for GIFs: an animated "

@@ -198,7 +198,12 @@ def folder_rows(src: FolderSource, storage_options: dict | None = None, output: 
     dataset = _dataset_name(src.dataset, src.path)
     inner = _output_inside(src.path, fs, root, output, storage_options)
     base = root.rstrip("/") or "/"
-    found = sorted(fs.find(root))
+    walk_notes: list[str] = []
+    if isinstance(fs, LocalFileSystem):
+        found, walk_notes = _local_files(root)
+    else:
+        found = fs.find(root)
+    found = sorted(found)
     others = _roots_within(fs, base, [posixpath.relpath(f, base) for f in found])
     if "." in others:
         raise SourceError(
@@ -221,7 +226,7 @@ def folder_rows(src: FolderSource, storage_options: dict | None = None, output: 
         if text != rel:  # a name that is not UTF-8: read it by its own bytes
             row["meta"] = json.dumps({EXACT_URI: _join(src.path, rel)})
         rows.append(row)
-    notes = []
+    notes = walk_notes
     if inner is not None:
         notes.append(
             f"note: the output root {output} lies inside source.path {src.path}: its files are not lifted as photos"
@@ -229,10 +234,9 @@ def folder_rows(src: FolderSource, storage_options: dict | None = None, output: 
         )
     others = [r for r in others if inner is None or r != inner]
     if others:
-        shown = ", ".join(others[:3]) + (f" and {len(others) - 3} more" if len(others) > 3 else "")
         notes.append(
-            f"note: source.path {src.path} holds lift3d output root(s) ({shown}): their files are not lifted as "
-            f"photos ({n_others} left out)"
+            f"note: source.path {src.path} holds lift3d output root(s) ({_some(others)}): their files are not "
+            f"lifted as photos ({n_others} left out)"
         )
     counts = Counter(r["image_id"] for r in rows)
     for r in rows:
@@ -244,6 +248,85 @@ def folder_rows(src: FolderSource, storage_options: dict | None = None, output: 
                 "would be another file's; rename it"
             )
     return SourceRows(_table(rows), notes=notes)
+
+
+def _local_files(root: str) -> tuple[list[str], list[str]]:
+    """Every file under the local folder root (paths as reached, not resolved), and notes.
+
+    Symlinked folders are followed (fsspec's find does not descend into them, so `train ->
+    /mnt/disk/train` beside photos lost its images without a word), except a link into the folder's
+    own tree or to a folder above it (its files would be lifted twice, under a second id, or the walk
+    would never end) and a second link to a folder already walked: each of those is counted in a
+    note. A subfolder that cannot be listed is skipped with a note. Anything that is not a folder
+    (a file, a link to one, a dangling or looping link, a device) is listed as a file: reading it
+    fails that image with its reason."""
+    real_root = os.path.realpath(root)
+    seen = {_dir_key(root)}
+    files: list[str] = []
+    skipped_links: list[str] = []
+    unlisted: list[str] = []
+    stack = [root]
+    while stack:
+        folder = stack.pop()
+        try:
+            with os.scandir(folder) as it:
+                entries = sorted(it, key=lambda e: e.name)
+        except OSError as e:
+            if folder == root:
+                raise SourceError(f"source.path {root!r} cannot be listed ({e.strerror or e})") from None
+            unlisted.append(folder)
+            continue
+        subfolders = []
+        for e in entries:
+            try:
+                is_dir = e.is_dir()  # follows a link
+            except OSError:  # a link that loops on itself: read as a file, which fails with the reason
+                is_dir = False
+            if not is_dir:
+                files.append(e.path)
+                continue
+            if e.is_symlink():
+                target = os.path.realpath(e.path)
+                inside = target == real_root or target.startswith(real_root.rstrip("/") + "/")
+                above = real_root.startswith(target.rstrip("/") + "/")
+                if inside or above:
+                    skipped_links.append(e.path)
+                    continue
+            try:
+                key = _dir_key(e.path)
+            except OSError:  # gone or unreadable since it was listed
+                unlisted.append(e.path)
+                continue
+            if key in seen:  # a second link to a folder already walked
+                skipped_links.append(e.path)
+                continue
+            seen.add(key)
+            subfolders.append(e.path)
+        stack.extend(reversed(subfolders))
+    notes = []
+    if skipped_links:
+        rel = sorted(posixpath.relpath(p, root) for p in skipped_links)
+        notes.append(
+            f"note: {len(rel)} symlinked folder(s) under source.path not followed ({_some(rel)}): each leads into the "
+            "folder itself, to a folder above it, or to a folder already read, whose images would be lifted twice"
+        )
+    if unlisted:
+        rel = sorted(posixpath.relpath(p, root) for p in unlisted)
+        shown = ", ".join(rel[:3]) + (f" and {len(rel) - 3} more" if len(rel) > 3 else "")
+        notes.append(
+            f"note: {len(rel)} folder(s) under source.path could not be listed ({shown}): their files are not lifted"
+        )
+    return files, notes
+
+
+def _some(names: list[str]) -> str:
+    """The first three names, and how many more."""
+    return ", ".join(names[:3]) + (f" and {len(names) - 3} more" if len(names) > 3 else "")
+
+
+def _dir_key(path: str) -> tuple[int, int]:
+    st = os.stat(path)
+    return st.st_dev, st.st_ino
 
 
 def _roots_within(fs, base: str, rels: list[str]) -> list[str]:

@@ -663,3 +663,45 @@ def test_broken_rows_fail_under_their_own_names(tmp_path):
     t = manifest_rows(ManifestSource(path=str(tmp_path / "m.jsonl"))).table.to_pylist()
     assert [r["image_id"] for r in t] == ["bad7", "a", "a#dup2"]  # #dup<row>, as every repeat
     assert "no `image`" in t[0]["error"] and t[1]["error"] == "" and "no `image`" in t[2]["error"]
+
+
+def test_folder_source_follows_symlinked_folders_once_and_never_back_in(tmp_path):
+    """A symlinked subfolder (`train -> /mnt/disk/train`) is walked like a real one: fsspec's find did not
+    descend into it, so its images were left out without a word (QA). A link into the folder's own tree,
+    to a folder above it, or a second link to a folder already walked is not followed (its images would
+    be lifted twice, or the walk would not end), and a note counts them; links to files, dangling links
+    and links that loop on themselves are listed as files (reading them fails that image, with why)."""
+    photos, disk = tmp_path / "photos", tmp_path / "disk"
+    (photos / "real").mkdir(parents=True)
+    (photos / "real" / "a.jpg").write_bytes(b"1")
+    (disk / "train" / "deep").mkdir(parents=True)
+    (disk / "train" / "b.jpg").write_bytes(b"2")
+    (disk / "train" / "deep" / "c.jpg").write_bytes(b"3")
+    (disk / "other.jpg").write_bytes(b"4")  # beside the linked folder, not under it: never listed
+    (photos / "train").symlink_to(disk / "train")
+    (photos / "train_again").symlink_to(disk / "train")  # the same folder a second time
+    (photos / "real_again").symlink_to(photos / "real")  # into the folder's own tree
+    (photos / "real" / "up").symlink_to(photos)  # a loop to a folder above
+    (disk / "train" / "deep" / "back").symlink_to(disk / "train")  # a loop inside the linked tree
+    (photos / "gone.jpg").symlink_to(tmp_path / "missing.jpg")
+    (photos / "self.jpg").symlink_to(photos / "self.jpg")
+    rows = folder_rows(FolderSource(path=str(photos), dataset="ds"))
+    assert sorted(r["image_id"] for r in rows.table.to_pylist()) == [
+        "ds/gone.jpg",
+        "ds/real/a.jpg",
+        "ds/self.jpg",
+        "ds/train/b.jpg",
+        "ds/train/deep/c.jpg",
+    ]
+    (note,) = rows.notes
+    assert note.startswith(
+        "note: 4 symlinked folder(s) under source.path not followed (real/up, real_again, train/deep/back and 1 more)"
+    )
+    # The folder itself given through a link: the same files, under the link's path.
+    link = tmp_path / "photos-link"
+    link.symlink_to(photos)
+    again = folder_rows(FolderSource(path=str(link), dataset="ds"))
+    assert sorted(r["image_id"] for r in again.table.to_pylist()) == sorted(
+        r["image_id"] for r in rows.table.to_pylist()
+    )
+    assert all(r["uri"].startswith(str(link) + "/") for r in again.table.to_pylist())
