@@ -65,6 +65,15 @@ class FolderSource(_StrictSource):
     )
     dataset: str | None = Field(default=None, description="Dataset name prefixed to image ids (default: folder name).")
 
+    @field_validator("extensions")
+    @classmethod
+    def _some_extensions(cls, value: list[str]) -> list[str]:
+        if not value:
+            raise ValueError("lists no extension: no file would count as an image (e.g. ['.jpg', '.png'])")
+        if any(not e for e in value):
+            raise ValueError("holds an empty extension, which every file name ends with (e.g. ['.jpg', '.png'])")
+        return value
+
 
 class CocoSource(_StrictSource):
     """A COCO instances JSON plus its image root."""
@@ -452,6 +461,8 @@ class RunConfig(_Strict):
     @field_validator("output")
     @classmethod
     def _normal_output(cls, value: str) -> str:
+        if not value.strip():
+            raise ValueError("is empty: give a local folder or an fsspec URL (s3://bucket/prefix)")
         return normal_url(value)  # one spelling for open_root, the folder source's check, submit's notes
 
     @field_validator("storage_options", mode="before")
@@ -670,8 +681,11 @@ def _parse_override(item: str) -> _Override:
             )
         return _Override(item, parts, text, text, scalar=False)
     # Anything YAML read as other than the text itself (a number, a bool, a date, or a mapping
-    # from `out/exp: v2`) is retried as the text where its field rejects it.
-    scalar = value is not None and not (isinstance(value, str) and value == text.strip())
+    # from `out/exp: v2`) is retried as the text where its field rejects it; not a list or mapping
+    # spelled as one (`[]`, `{...}`): retried as text, `source.extensions=[]` was reported as "should be
+    # a valid list (got '[]')" instead of what is wrong with the list.
+    bracketed = isinstance(value, (list, dict)) and text.lstrip().startswith(("[", "{"))
+    scalar = value is not None and not bracketed and not (isinstance(value, str) and value == text.strip())
     return _Override(item, parts, text, value, scalar)
 
 

@@ -482,6 +482,32 @@ def test_set_text_that_yaml_reads_as_a_mapping_is_kept_where_a_string_is_wanted(
     assert load_config(_with(), ["stages.gravity.options={}"]).stages.gravity.options == {}  # a mapping still works
 
 
+FOLDER = {"type": "folder", "path": "imgs"}
+
+
+def test_a_list_spelled_as_one_is_judged_as_that_list():
+    """`--set source.extensions=[]` was retried as the text '[]' and refused as "should be a valid list"."""
+    with pytest.raises(
+        ConfigError, match=r"source.extensions: lists no extension.*\(from --set source.extensions=\[\]\)"
+    ):
+        load_config(_with(source=FOLDER), ["source.extensions=[]"])
+    with pytest.raises(ConfigError, match=r"source.extensions: holds an empty extension"):
+        load_config(_with(source=FOLDER), ['source.extensions=[".jpg", ""]'])
+    assert load_config(_with(source=FOLDER), ["source.extensions=[.jpg, .heic]"]).source.extensions == [".jpg", ".heic"]
+
+
+def test_validate_refuses_what_run_would_refuse():
+    """`lift3d validate` exists to check a config before a run: an empty output and an empty (or
+    all-matching) extension list passed it, then failed the run (QA)."""
+    for output in ("", "  "):
+        with pytest.raises(ConfigError, match="output: is empty: give a local folder or an fsspec URL"):
+            load_config(_with(output=output))
+    with pytest.raises(ConfigError, match="source.extensions: lists no extension"):
+        load_config(_with(source={**FOLDER, "extensions": []}))
+    with pytest.raises(ConfigError, match="source.extensions: holds an empty extension"):
+        load_config(_with(source={**FOLDER, "extensions": [".png", ""]}))
+
+
 def test_a_key_given_twice_is_refused(tmp_path):
     """YAML keeps the last of two equal keys silently: the first `filters:` block was lost."""
     f = tmp_path / "dup.yaml"
