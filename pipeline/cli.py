@@ -632,9 +632,12 @@ def splits_(
 
     try:
         root, storage_options = _output_root(root, set_)
-        written = write_splits(root, storage_options, val=val)
+        notes: list[str] = []
+        written = write_splits(root, storage_options, val=val, notes=notes)
     except (FileNotFoundError, ConfigError, ValueError) as e:  # no run.json, a bad --val
         _fail(str(e))
+    for line in notes:
+        typer.echo(line, err=True)
     for name, n in written.items():
         typer.echo(f"{n:>9} scenes  {root.rstrip('/')}/{name}")
     split = f'split="splits/{"train" if val else "all"}.json"'

@@ -22,6 +22,7 @@ and val, and two roots of the same images split them alike.
 from __future__ import annotations
 
 import json
+import os
 from collections.abc import Mapping
 from typing import Any
 
@@ -36,9 +37,17 @@ def held_out(image_id: str, val: float) -> bool:
     return id_hash64(image_id) / 2.0**64 < val
 
 
-def write_splits(output: str | Root, storage_options: Mapping[str, Any] | None = None, val: float = 0.0) -> dict:
+def write_splits(
+    output: str | Root,
+    storage_options: Mapping[str, Any] | None = None,
+    val: float = 0.0,
+    notes: list[str] | None = None,
+) -> dict:
     """Write the split files of a root's committed scenes (module doc); returns {file: scenes}.
 
+    On a local root, a committed scene whose folder (its coord.npy) is gone is left out, and a line
+    saying so is appended to `notes`: Pointcept's loader would fail on it far into a training job's start
+    (on an object store each scene would cost a request; they are listed as committed).
     Raises FileNotFoundError for a root without run.json, ValueError for val outside [0, 1), for a root
     with no committed scene, and for a --val that leaves train or val empty (nothing is written)."""
     if not 0.0 <= val < 1.0:
@@ -54,7 +63,20 @@ def write_splits(output: str | Root, storage_options: Mapping[str, Any] | None =
     unindexed = unindexed_scenes(root, index)
     if unindexed:  # a split without them would train on a subset no one chose
         raise ValueError(f"{root}: {UNINDEXED_NOTE.format(n=unindexed)}; no split written")
+    gone: list[str] = []
+    if root.is_local:
+        gone = sorted(i for i, folder in scenes.items() if not os.path.isfile(root.path(folder, "coord.npy")))
+        if gone and notes is not None:
+            shown = ", ".join(gone[:3]) + (f" and {len(gone) - 3} more" if len(gone) > 3 else "")
+            notes.append(
+                f"note: {len(gone)} committed scene(s) have no coord.npy in their folder (deleted or moved?) and "
+                f"are left out: {shown}; `lift3d status` still counts them as done"
+            )
+        for i in gone:
+            del scenes[i]
     if not scenes:
+        if gone:
+            raise ValueError(f"{root}: the folders of all {len(gone)} committed scenes are gone: no split to write")
         raise ValueError(f"{root} has no committed scenes yet: no split to write")
     lists = {"all": sorted(scenes.values())}
     if val > 0:

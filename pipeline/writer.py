@@ -371,7 +371,16 @@ def _read_index_files(root: Root, paths: Sequence[str]) -> pa.Table:
     if not paths:
         return pa.table({name: pa.array([], pa.null()) for name in _ROW_KEYS})
     blobs = root.read_many(paths)
-    table = pa.concat_tables([pq.read_table(pa.BufferReader(blobs[p])) for p in paths], promote_options="permissive")
+    tables = []
+    for p in paths:
+        try:
+            tables.append(pq.read_table(pa.BufferReader(blobs[p])))
+        except (pa.ArrowInvalid, OSError) as exc:  # damaged on disk or in the store: written atomically
+            raise ValueError(
+                f"{root.path(p)} is unreadable ({exc}). Restore it from a backup; or move it out of index/: its "
+                "scenes stay lifted (their commit markers), but export, report and splits then leave them out"
+            ) from exc
+    table = pa.concat_tables(tables, promote_options="permissive")
     ids = table["image_id"]
     if pc.count_distinct(ids).as_py() == len(ids):
         return table

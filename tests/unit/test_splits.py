@@ -101,3 +101,47 @@ def test_no_split_file_lists_no_scene(tmp_path):
     with pytest.raises(ValueError, match=f"splits/{other}.json would list no scene \\(1 committed, --val 0.5\\)"):
         write_splits(str(tmp_path / "one"), val=0.5)
     assert not (tmp_path / "one" / "splits").exists()
+
+
+def test_a_committed_scene_whose_folder_is_gone_is_left_out_with_a_note(tmp_path):
+    """Pointcept's loader fails on a listed folder that is not there (QA: a scene deleted by hand was
+    still listed); on a local root such scenes are left out, and the command says which."""
+    import shutil
+
+    done = [labelled_scene(f"coco/{i}.jpg", n=20, seed=i) for i in range(5)]
+    committed_root(tmp_path / "r", done)
+    shutil.rmtree(tmp_path / "r" / scene_dir("coco/3.jpg"))
+    notes: list[str] = []
+    assert write_splits(str(tmp_path / "r"), notes=notes) == {"splits/all.json": 4}
+    listed = json.loads((tmp_path / "r/splits/all.json").read_text())
+    assert scene_dir("coco/3.jpg") not in listed and len(listed) == 4
+    assert notes == [
+        "note: 1 committed scene(s) have no coord.npy in their folder (deleted or moved?) and are left out: "
+        "coco/3.jpg; `lift3d status` still counts them as done"
+    ]
+    res = CliRunner().invoke(app, ["splits", str(tmp_path / "r")])
+    assert res.exit_code == 0 and "left out: coco/3.jpg" in res.output and "4 scenes" in res.output
+    for s in done:
+        shutil.rmtree(tmp_path / "r" / scene_dir(s["image_id"]), ignore_errors=True)
+    with pytest.raises(ValueError, match="the folders of all 5 committed scenes are gone"):
+        write_splits(str(tmp_path / "r"))
+
+
+def test_an_unreadable_index_part_is_named_by_splits_report_and_export(tmp_path):
+    """A damaged index/ part failed splits, report and export with Arrow's 'Parquet magic bytes not found
+    in footer' and no file name (QA); the message names the file and what to do."""
+    from pipeline.export import export
+    from pipeline.report import report
+
+    committed_root(tmp_path / "r", [labelled_scene("coco/1.jpg", n=20)])
+    (part,) = (tmp_path / "r" / "index").glob("*.parquet")
+    part.write_bytes(b"garbage\n")
+    for call in (
+        lambda: write_splits(str(tmp_path / "r")),
+        lambda: report(str(tmp_path / "r"), progress=False),
+        lambda: export(str(tmp_path / "r"), str(tmp_path / "out"), "ll3da"),
+    ):
+        with pytest.raises(ValueError, match=rf"{part} is unreadable \(.*\)\. Restore it from a backup; or move it"):
+            call()
+    res = CliRunner().invoke(app, ["splits", str(tmp_path / "r")])
+    assert res.exit_code == 2 and f"{part} is unreadable" in res.output
