@@ -7,9 +7,12 @@ import json
 import logging
 import os
 import re
+import signal
 import sys
+import threading
 import time
 import traceback
+from collections.abc import Callable
 from enum import Enum
 from pathlib import Path
 
@@ -204,11 +207,69 @@ def _stop_ray_and_exit(message: str, code: int, red: bool = False) -> None:
     thread touch Ray after the shutdown, Ray's core worker ends the process at once (exit 1, "The
     core worker has already been shutdown"), which happened to about every other Ctrl-C typed in a
     terminal (QA); _quiet_shutdown stops the thread that did."""
-    typer.secho(message, fg=typer.colors.RED if red else None, err=True)
-    sys.stderr.flush()
-    sys.stdout.flush()
-    _quiet_shutdown()
+    with _held_signals(code) as held:
+        typer.secho(message, fg=typer.colors.RED if red else None, err=True)
+        sys.stderr.flush()
+        sys.stdout.flush()
+        _quiet_shutdown()
+        held.rearm()
     raise typer.Exit(code)
+
+
+class _Held:
+    """The exit code a second signal ends the process with, while _held_signals holds them off."""
+
+    def __init__(self, code: int) -> None:
+        self.code = code
+        self.handlers: dict[int, Callable] = {}
+
+    def rearm(self) -> None:
+        """Set the handlers again after ray.shutdown: its core worker puts SIGINT and SIGTERM back to the
+        OS default as it stops (signal.getsignal still names the Python handler), so from there to the end
+        of the shutdown a second signal ends the process by the signal itself (exit −15, or 130/143 as a
+        shell reports it), at once all the same."""
+        for sig, handler in self.handlers.items():
+            signal.signal(sig, handler)
+
+
+@contextlib.contextmanager
+def _held_signals(code: int = 0):
+    """SIGINT, SIGTERM and SIGHUP held off while the command says how a run ended and stops Ray: the
+    shutdown takes seconds, and a signal in it (left to atexit, under Ray's own SIGTERM handler, which
+    the run restores when it ends) printed a traceback from the atexit hook and ended the command
+    with 1, 0, 15 or 143 by chance (QA). The first signal is answered with a line and the work goes
+    on, the exit code staying the run's; a second ends the process at once with `held.code` (or by the
+    signal, during the last part of Ray's shutdown: _Held.rearm). In the
+    command line's own process (`lift3d`) any signal after that ends it with that code too: the command
+    is over; elsewhere (tests, a notebook) the handlers before are put back."""
+    held = _Held(code)
+    if threading.current_thread() is not threading.main_thread():
+        yield held
+        return
+    seen: list[int] = []
+
+    def handler(signum, frame) -> None:
+        if seen:
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(held.code)
+        seen.append(signum)
+        sys.stderr.write("the run has ended; stopping Ray (a second signal quits at once)\n")
+        sys.stderr.flush()
+
+    names = ("SIGINT", "SIGTERM", "SIGHUP")
+    held.handlers = {sig: handler for name in names if (sig := getattr(signal, name, None)) is not None}
+    previous = {sig: signal.signal(sig, handler) for sig in held.handlers}
+    try:
+        yield held
+    finally:
+        for sig, old in previous.items():
+            # Ray's SIGTERM handler (ray.init's) has nothing left to stop: the default ends the process.
+            stale = (getattr(old, "__module__", "") or "").startswith("ray")
+            if interrupts.command_process:
+                signal.signal(sig, lambda signum, frame: os._exit(held.code))
+            else:
+                signal.signal(sig, signal.SIG_DFL if old is None or stale else old)
 
 
 def _interrupted_before_the_run() -> None:
@@ -278,6 +339,9 @@ def run(
         _quiet_ray_data()  # imports ray.data: a second or more
     except KeyboardInterrupt:
         _interrupted_before_the_run()
+    import ray
+
+    ray_was_up = ray.is_initialized()  # a caller's Ray (tests, a notebook) is left running
     try:
         interrupts.raise_if_swallowed()
         summary = runner.run(
@@ -332,18 +396,24 @@ def run(
             1,
             red=True,
         )
-    typer.echo(summary.line())
-    kinds = list(runner.reason_kinds(summary.failures.elements()).items())
-    for kind, k in kinds[:10]:
-        typer.echo(f"  failed ×{k['n']}: {k['example'] if k['same'] else kind}")
-    if len(kinds) > 10:
-        more = f"{_status_command(config, set_, cfg)} --failed lists them"
-        typer.echo(f"  ... {len(kinds) - 10} more kinds of failure ({more})")
-    _echo_skipped(summary.skipped_counts(), "  ")
-    if summary.failed and not summary.ok:
-        text, code = nothing_lifted(summary, retry_failed, _status_command(config, set_, cfg))
-        typer.echo(text, err=True)
-        raise typer.Exit(code)
+    with _held_signals() as held:  # the run is over: a signal now changes nothing (_held_signals)
+        typer.echo(summary.line())
+        kinds = list(runner.reason_kinds(summary.failures.elements()).items())
+        for kind, k in kinds[:10]:
+            typer.echo(f"  failed ×{k['n']}: {k['example'] if k['same'] else kind}")
+        if len(kinds) > 10:
+            more = f"{_status_command(config, set_, cfg)} --failed lists them"
+            typer.echo(f"  ... {len(kinds) - 10} more kinds of failure ({more})")
+        _echo_skipped(summary.skipped_counts(), "  ")
+        if summary.failed and not summary.ok:
+            text, held.code = nothing_lifted(summary, retry_failed, _status_command(config, set_, cfg))
+            typer.echo(text, err=True)
+        sys.stdout.flush()
+        if not ray_was_up:  # the run started Ray: stopped here, not in an atexit hook
+            _quiet_shutdown()
+            held.rearm()
+    if held.code:
+        raise typer.Exit(held.code)
 
 
 def nothing_lifted(summary, retry_failed: bool, status: str | None = None) -> tuple[str, int]:

@@ -14,6 +14,9 @@ import signal
 _seen = False
 exit_without_finalising = False
 """Set by a command that stopped on Ctrl-C before it started anything (pipeline/__main__.py reads it)."""
+command_process = False
+"""True in the process of the command line (`lift3d`, `python -m pipeline`: install ran), whose exit
+follows its command; False where a caller runs a command in its own process (tests, a notebook)."""
 
 
 def _handler(signum, frame) -> None:
@@ -24,6 +27,8 @@ def _handler(signum, frame) -> None:
 
 def install() -> None:
     """Take over SIGINT from Python's default handler (one the user or a shell set is left alone)."""
+    global command_process
+    command_process = True
     if signal.getsignal(signal.SIGINT) is signal.default_int_handler:
         signal.signal(signal.SIGINT, _handler)
 

@@ -172,3 +172,36 @@ def test_ctrl_c_typed_in_a_terminal_reaches_the_whole_group_and_still_ends_clean
     output, _ = proc.communicate(timeout=60)
     assert proc.returncode == 130, output
     assert "interrupted after" in output and "core worker has already been shutdown" not in output, output
+
+
+@pytest.mark.parametrize("second", [False, True], ids=["one-sigterm", "two-sigterms"])
+def test_a_signal_after_the_last_line_does_not_change_how_the_run_ended(tmp_path, second):
+    """The run finished and said so; Ray's shutdown still takes a second or more. A SIGTERM then (left to
+    an atexit hook under Ray's own handler) printed a traceback and ended with 1, 0 or 143 by chance (QA).
+    Now the first signal gets a line, the shutdown goes on and the exit code is the run's (0); a second
+    ends the process at once, with the run's code or, in the part of Ray's shutdown after its core
+    worker put the OS default back, by the signal itself."""
+    write_demo_data(tmp_path / "data", n=2, width=64, height=48, visibility=False)
+    path = tmp_path / "run.yaml"
+    path.write_text(yaml.safe_dump(demo_config(tmp_path / "data", tmp_path / "out")))
+    proc = _start(path)
+    lines = []
+    for line in proc.stdout:  # the summary comes before the shutdown starts
+        lines.append(line)
+        if line.startswith("lifted "):
+            break
+    assert lines and lines[-1].startswith("lifted 2 scene(s)"), "".join(lines)
+    proc.send_signal(signal.SIGTERM)
+    if second:
+        time.sleep(0.3)
+        proc.send_signal(signal.SIGTERM)
+        t = time.time()
+    rest, _ = proc.communicate(timeout=60)
+    output = "".join(lines) + rest
+    assert proc.returncode in ((0, -signal.SIGTERM) if second else (0,)), output
+    if second:
+        assert time.time() - t < 5, "the second signal did not end the process at once"
+    assert "the run has ended; stopping Ray (a second signal quits at once)" in output
+    assert "Traceback" not in output and "Exception ignored" not in output, output
+    runs = [json.loads(p.read_text()) for p in sorted((tmp_path / "out" / "_runs").glob("*.json"))]
+    assert [r["outcome"] for r in runs] == ["finished"]
