@@ -608,8 +608,14 @@ def manifest_rows(
     # `#row` id that a real row uses) becomes `<id>#dup<N>`, N chosen so no row's id is reused.
     has_image = [_has_image(rec) for rec in recs]
     ids: list[str | None] = []
-    for rec, has in zip(recs, has_image, strict=True):
+    bad_ids: dict[int, str] = {}
+    for n, (rec, has) in enumerate(zip(recs, has_image, strict=True)):
         own = rec.get("image_id") if isinstance(rec, dict) else None
+        if own is not None and own != "" and (isinstance(own, bool) or not isinstance(own, str | int)):
+            # A list or mapping became its Python repr as the id (`[1, 2]` -> a folder `_1__2_-...`, QA):
+            # the row fails under the id its image gives.
+            bad_ids[n] = f"source: image_id must be text or an integer, got {json.dumps(own, default=str)[:80]}"
+            own = None
         if has:
             ids.append(_text(str(own or f"{dataset}/{rec['image']}")))
         else:  # failed under its own id where it names one (QA: `bad7` was recorded as `#row14`)
@@ -635,15 +641,17 @@ def manifest_rows(
         if not has_image[n]:
             iid = f"{dataset}/#row{n}" if ids[n] is None else ids[n]
             iid += f"#dup{dup_number[n]}" if n in dup_number else ""
-            error = _image_problem(rec.get("image") if isinstance(rec, dict) else None)
+            error = bad_ids.get(n) or _image_problem(rec.get("image") if isinstance(rec, dict) else None)
             rows.append({"image_id": iid, "dataset": dataset, "error": error})
             continue
         image = rec["image"]
         iid = ids[n]
         row = {"image_id": iid, "dataset": dataset, "uri": _join(base, _text(image))}
+        if n in bad_ids:
+            row["error"] = bad_ids[n]
         if n in dup_number:
             row["image_id"] = f"{iid}#dup{dup_number[n]}"
-            row["error"] = f"source: image_id {iid!r} appears more than once"
+            row["error"] = row.get("error") or f"source: image_id {iid!r} appears more than once"
         meta = {}
         if row["uri"] != _join(base, image):  # not UTF-8 (as the folder source): read by its own bytes
             meta[EXACT_URI] = _join(base, image)

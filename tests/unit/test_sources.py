@@ -705,3 +705,26 @@ def test_folder_source_follows_symlinked_folders_once_and_never_back_in(tmp_path
         r["image_id"] for r in rows.table.to_pylist()
     )
     assert all(r["uri"].startswith(str(link) + "/") for r in again.table.to_pylist())
+
+
+def test_manifest_image_id_that_is_not_text_or_an_integer_fails_its_row(tmp_path):
+    """A list or mapping as image_id became its Python repr (`[1, 2]`, a scene folder `_1__2_-...`, QA):
+    the row fails, named by its image, and the others keep their ids."""
+    rows = [
+        {"image": "a.png", "image_id": [1, 2]},
+        {"image": "b.png", "image_id": {"a": 1}},
+        {"image": "c.png", "image_id": True},
+        {"image": "d.png", "image_id": 7},
+        {"image": "e.png", "image_id": "cam/e"},
+        {"image_id": [3]},  # no image either: one reason
+    ]
+    (tmp_path / "m.jsonl").write_text("\n".join(json.dumps(r) for r in rows))
+    t = manifest_rows(ManifestSource(path=str(tmp_path / "m.jsonl"))).table.to_pylist()
+    assert [r["image_id"] for r in t] == ["m/a.png", "m/b.png", "m/c.png", "7", "cam/e", "m/#row5"]
+    assert [r["error"] for r in t[:3]] == [
+        "source: image_id must be text or an integer, got [1, 2]",
+        'source: image_id must be text or an integer, got {"a": 1}',
+        "source: image_id must be text or an integer, got true",
+    ]
+    assert not t[3]["error"] and not t[4]["error"]
+    assert t[5]["error"] == "source: image_id must be text or an integer, got [3]"
