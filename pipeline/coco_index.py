@@ -461,6 +461,11 @@ def _invalid_json(path: str, storage_options: dict | None, e: Exception) -> str:
         empty = False
     if empty:
         return "source.annotations: the file is empty (a COCO JSON is an object with an `images` list)"
+    if "integer overflow" in str(e):  # yajl's own limit, not the JSON's: json.load reads such numbers
+        return (
+            f"source.annotations: an integer in the JSON lies beyond 64 bits, which the streaming parser cannot "
+            f"read ({_one_line(e)}); read the JSON as `source: {{type: coco}}` (whole, in memory), which takes it"
+        )
     return f"source.annotations: not valid JSON ({_one_line(e)})"
 
 

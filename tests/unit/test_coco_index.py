@@ -255,6 +255,8 @@ def test_items_spanning_reads_keep_their_tags(order, tmp_path, monkeypatch):
         ("", "the file is empty"),  # yajl said "premature EOF" (QA)
         ("\ufeff \n\t" + " " * 70_000, "the file is empty"),
         (" " * 70_000 + "{", "not valid JSON"),
+        # yajl's limit, not the file's: json.load (the coco source) reads it; said so, not "not valid JSON"
+        ('{"images": [{"id": 1000000000000000000000000000000, "file_name": "a.jpg"}]}', "lies beyond 64 bits"),
         ('[{"images": []}]', "needs an `images` list"),
         ('{"annotations": [{"image_id": 1}]}', "needs an `images` list"),
         ('{"images": {"a": 1}}', "needs an `images` list"),
