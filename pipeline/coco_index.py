@@ -437,7 +437,7 @@ def count_images(path: str, storage_options: dict | None = None) -> int:
     try:
         with fsspec.open(path, "rb", **(storage_options or {})) as f:
             _skip_bom(f)
-            for item in ijson.items(f, _IMAGES, use_float=True, buf_size=_READ_SIZE):
+            for item in ijson.items(_CountingReader(f), _IMAGES, use_float=True, buf_size=_READ_SIZE):
                 n += type(item) is dict and "id" in item
     except FileNotFoundError:
         raise SourceError(f"source.annotations: file not found: {path}") from None
@@ -486,7 +486,7 @@ def _has_images_list(path: str, opts: dict) -> bool:
     found = False
     with fsspec.open(path, "rb", **opts) as f:
         _skip_bom(f)
-        events = ijson.parse(f, buf_size=_READ_SIZE)
+        events = ijson.parse(_CountingReader(f), buf_size=_READ_SIZE)
         first = next(events, None)
         if first is None or first[1] != "start_map":
             return False
@@ -554,16 +554,80 @@ def _skip_bom(f) -> None:
         f.seek(0)
 
 
-class _CountingReader:
-    """A file wrapper that reports bytes read to the progress meter."""
+MAX_DEPTH = 512
+"""Deepest nesting of arrays and objects `lift3d index` reads (a COCO JSON nests 5 deep): ijson keeps a
+prefix string a level, so memory grew with the square of the depth (a 200 KB file of 100 000 nested
+lists was killed for memory with no message, QA)."""
 
-    def __init__(self, f, meter: _Progress):
+
+_JSON_SPECIAL = np.zeros(256, np.bool_)
+_JSON_SPECIAL[list(b'"[]{}')] = True
+_JSON_STEP = np.zeros(256, np.int8)
+_JSON_STEP[list(b"[{")] = 1
+_JSON_STEP[list(b"]}")] = -1
+
+
+class _DepthGuard:
+    """The nesting depth of a JSON byte stream, chunk by chunk (brackets inside strings, and escaped
+    quotes, counted right across chunk boundaries); SourceError beyond MAX_DEPTH, before the parser
+    reaches that part of the stream. Vectorised over the chunk's quotes and brackets only (a few
+    percent of a COCO JSON's bytes); a chunk with a backslash (an escape) takes every byte."""
+
+    def __init__(self) -> None:
+        self.depth = 0
+        self.in_string = False
+        self.backslashes = 0  # the run of backslashes that ended the last chunk
+        self.deepest = 0
+
+    def feed(self, data: bytes) -> None:
+        if not data:
+            return
+        b = np.frombuffer(data, np.uint8)
+        if self.backslashes or data.find(b"\\") >= 0:
+            c, quote = self._escaped(b)
+        else:
+            c = b[np.flatnonzero(_JSON_SPECIAL[b])]
+            quote = c == 0x22
+        # Inside a string from an opening quote to its closing one: the parity of the quotes before.
+        before = np.cumsum(quote, dtype=np.int64) - quote
+        inside = (before + self.in_string) % 2 == 1
+        if c.size:
+            depth = self.depth + np.cumsum(np.where(inside, 0, _JSON_STEP[c]), dtype=np.int64)
+            self.deepest = max(self.deepest, int(depth.max()))
+            self.depth = int(depth[-1])
+        self.in_string = bool((int(np.count_nonzero(quote)) + self.in_string) % 2)
+        if self.deepest > MAX_DEPTH:
+            raise SourceError(
+                f"source.annotations: the JSON nests too deeply to read (deeper than {MAX_DEPTH} arrays or objects; "
+                "a COCO JSON nests 5 deep)"
+            )
+
+    def _escaped(self, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(every byte, its unescaped quotes) of a chunk with backslashes: a quote after an odd run of
+        them (which may have begun in the last chunk) is part of its string."""
+        pos = np.arange(b.size)
+        last = np.maximum.accumulate(np.where(b != 0x5C, pos, -1 - self.backslashes))  # latest non-backslash ≤ i
+        quotes = np.flatnonzero(b == 0x22)
+        run = quotes - 1 - np.concatenate(([-1 - self.backslashes], last))[quotes]  # backslashes right before
+        quote = np.zeros(b.size, np.bool_)
+        quote[quotes[run % 2 == 0]] = True
+        self.backslashes = b.size - 1 - int(last[-1])  # the run ending this chunk (with the last one's)
+        return b, quote
+
+
+class _CountingReader:
+    """A file wrapper that reports bytes read to the progress meter and checks the nesting depth."""
+
+    def __init__(self, f, meter: _Progress | None = None):
         self._f = f
         self._meter = meter
+        self._depth = _DepthGuard()
 
     def read(self, n: int = -1) -> bytes:
         data = self._f.read(n)
-        self._meter.bytes_read += len(data)
+        if self._meter is not None:
+            self._meter.bytes_read += len(data)
+        self._depth.feed(data)
         return data
 
 

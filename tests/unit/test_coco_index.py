@@ -8,6 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
@@ -554,3 +555,64 @@ def test_progress_sizes_read_sensibly_for_small_and_large_files():
     assert _megabytes(20_000, 48_000) == "20 of 48 kB"
     assert _megabytes(1_250_000, 3_500_000) == "1.2 of 3.5 MB"
     assert _megabytes(1_500_000_000, 25_000_000_000) == "1,500 of 25,000 MB"
+
+
+def _plain_depths(text: str) -> tuple[int, int]:
+    """(deepest, final) nesting of a JSON text, walked a character at a time (the reference)."""
+    depth = deepest = 0
+    in_string = escaped = False
+    for ch in text:
+        if in_string:
+            if escaped:
+                escaped = False
+            elif ch == "\\":
+                escaped = True
+            elif ch == '"':
+                in_string = False
+        elif ch == '"':
+            in_string = True
+        elif ch in "[{":
+            depth += 1
+            deepest = max(deepest, depth)
+        elif ch in "]}":
+            depth -= 1
+    return deepest, depth
+
+
+def test_the_depth_guard_counts_brackets_outside_strings_across_any_chunking():
+    """Brackets in file names, escaped quotes and runs of backslashes, cut into chunks of 1-9 bytes
+    (an escape split between two reads): the same depths as a walk of the text."""
+    from pipeline.coco_index import _DepthGuard
+
+    rng = np.random.default_rng(0)
+    pieces = ["[", "]", "{", "}", '"', "\\", "a", ",", "\\\\", '\\"', "é"]
+    for _ in range(1500):
+        names = ["".join(rng.choice(pieces, int(rng.integers(0, 12)))) for _ in range(int(rng.integers(1, 4)))]
+        text = json.dumps({"images": [{"file_name": n, "segmentation": [[1, [2]], {"k": "]}\\"}]} for n in names]})
+        data = text.encode()
+        guard, i = _DepthGuard(), 0
+        while i < len(data):
+            k = int(rng.integers(1, 10))
+            guard.feed(data[i : i + k])
+            i += k
+        assert (guard.deepest, guard.depth, guard.in_string) == (*_plain_depths(text), False), text
+
+
+def test_a_json_nested_too_deeply_is_refused_before_it_is_parsed(tmp_path):
+    """ijson keeps a prefix string a level: 40 000 nested lists in an 80 KB file took 4 GB, 100 000 got
+    the process killed for memory without a word (QA). Beyond MAX_DEPTH levels the file is refused."""
+    from pipeline.coco_index import MAX_DEPTH, count_images
+
+    n = 100_000
+    path = tmp_path / "deep.json"
+    path.write_text('{"images": [{"id": 1, "file_name": "1.jpg", "x": ' + "[" * n + "]" * n + "}]}")
+    message = rf"the JSON nests too deeply to read \(deeper than {MAX_DEPTH} arrays or objects"
+    with pytest.raises(SourceError, match=message):
+        build_index(str(path), "/r", str(tmp_path / "idx"), progress=False)
+    with pytest.raises(SourceError, match=message):
+        count_images(str(path))
+    ok = tmp_path / "ok.json"  # as deep as allowed: read
+    ok.write_text(
+        '{"images": [{"id": 1, "file_name": "1.jpg", "x": ' + "[" * (MAX_DEPTH - 3) + "]" * (MAX_DEPTH - 3) + "}]}"
+    )
+    assert count_images(str(ok)) == 1
