@@ -562,12 +562,17 @@ def status(
         if not how:
             seen = last.get("alive_at") or last["started_at"]
             ago = time.time() - seen
+            # A run that ended while the store was away may have had its end record let go (END_RETRY_S).
             if last.get("gone"):
-                how = f"no end recorded: killed (its process, pid {last['pid']} on this host, is gone)"
+                how = (
+                    f"no end recorded: killed, or ended while the store was away (its process, pid {last['pid']} on "
+                    "this host, is gone)"
+                )
             elif ago <= runner.STALE_S:
                 how = f"running (alive {ago:.0f} s ago)"
             else:
-                how = f"no end recorded: killed, last seen {runner.format_time(seen)}"
+                when = runner.format_time(seen)
+                how = f"no end recorded: killed, or ended while the store was away; last seen {when}"
         if last.get("error"):
             how = f"{how} ({last['error']})"
         done = f", {last['ok']} lifted, {last['failed']} failed" if last.get("ok") is not None else ""

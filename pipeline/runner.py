@@ -5,6 +5,7 @@ done only once its files are complete (see DESIGN.md, "Resume")."""
 from __future__ import annotations
 
 import contextlib
+import copy
 import difflib
 import errno
 import functools
@@ -1475,7 +1476,14 @@ def run(
     finally:
         for sig, handler in previous.items():  # None: a handler not set from Python; the default then
             signal.signal(sig, signal.SIG_DFL if handler is None else handler)
-        journal.end(outcome, summary.ok, summary.failed, time.time() - t0, error, summary.skipped_counts())
+        try:
+            journal.end(outcome, summary.ok, summary.failed, time.time() - t0, error, summary.skipped_counts())
+        except (KeyboardInterrupt, SystemExit):
+            # A second signal while the end record waits for a store that is away: the record is let go,
+            # and the run ends as it was ending (it ended as "interrupted before the run started", QA).
+            if outcome == "finished":
+                summary.wall_s = time.time() - t0
+                raise Interrupted(summary) from None
     return _tidy_up(root, journal.doc, summary, t0, clear_crashes=True)
 
 
@@ -1598,28 +1606,38 @@ class RunJournal:
             self.doc["error"] = error
         if skipped:
             self.doc["skipped_annotations"] = skipped
-        self._write(quiet=True)
+        self._write(quiet=True, retry_s=END_RETRY_S)
 
     def beat(self) -> None:
-        """Record that the run is alive, at most every HEARTBEAT_S."""
+        """Record that the run is alive, at most every HEARTBEAT_S: one try, never retried. The driver
+        beats between its stop checks, and a beat retried for ray.storage_retry_s while the store was
+        away held a Ctrl-C for as long (5-10 minutes at the default, QA); a lost beat costs nothing."""
         now = time.time()
         if now - self._beat_at < HEARTBEAT_S:
             return
         self._beat_at = now
         self.doc["alive_at"] = now
-        self._write(quiet=True)
+        self._write(quiet=True, retry_s=0.0)
 
-    def _write(self, quiet: bool = False) -> None:
+    def _write(self, quiet: bool = False, retry_s: float | None = None) -> None:
         """quiet: a failed write is let go. The journal is a record, not the outputs: a storage blip
-        (botocore's errors are not OSError) must neither stop a run nor mask how it ended."""
+        (botocore's errors are not OSError) must neither stop a run nor mask how it ended. retry_s: at
+        most this long retried while the store is away (the root's own ray.storage_retry_s if less)."""
+        root = self.root
+        if retry_s is not None and retry_s < root.retry_s:
+            root = copy.copy(root)
+            root.retry_s = retry_s
         try:
-            self.root.write_bytes_atomic(self.path, json.dumps(self.doc, indent=1).encode())
+            root.write_bytes_atomic(self.path, json.dumps(self.doc, indent=1).encode())
         except Exception:  # noqa: BLE001 — see the docstring
             if not quiet:
                 raise
 
 
 HEARTBEAT_S = 60.0
+END_RETRY_S = 30.0
+"""A run's end record is retried at most this long while the store is away: a stopped run (Ctrl-C) waited
+the whole ray.storage_retry_s for it. Lost, `lift3d status` says the run has no end recorded."""
 STALE_S = 600.0
 """A run with no end whose last sign of life (alive_at, else started_at) is older is taken as killed."""
 

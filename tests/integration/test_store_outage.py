@@ -312,3 +312,30 @@ def test_a_run_goes_on_through_an_outage_of_its_output_store(proxy, s3_endpoint,
     assert len(state.done) == 40 and not state.failed
     # Work went on after the store came back (the workers' retry lines go to Ray's worker logs).
     assert max(t.timestamp() for t in log.read_table(["committed_at"]).column("committed_at").to_pylist()) > back
+
+
+def test_the_run_journal_does_not_hold_the_driver_while_the_store_is_away(proxy, s3_endpoint, monkeypatch):
+    """The driver beats between its stop checks: a beat retried for ray.storage_retry_s held a Ctrl-C for
+    as long (5-10 minutes at the default, QA). A beat is tried once; the end record is retried at most
+    END_RETRY_S, then let go (the run's own outcome stands); with the store back both are written."""
+    import json
+
+    from pipeline import runner
+    from pipeline.storage import open_root
+
+    bucket = _bucket(s3_endpoint)
+    root = open_root(f"s3://{bucket}/run", _fast_fail(proxy.url), retry_s=300)
+    journal = runner.RunJournal.start(root, "0123456789abcdef", 4, False, False, time.time() - 120)
+    proxy.down()
+    t = time.monotonic()
+    journal.beat()  # due: the last one was 120 s ago
+    assert time.monotonic() - t < 5
+    monkeypatch.setattr(runner, "END_RETRY_S", 2.0)
+    t = time.monotonic()
+    journal.end("interrupted", 1, 0, 3.0)
+    assert 2.0 <= time.monotonic() - t < 10  # retried, but for END_RETRY_S, not the root's 300 s
+    proxy.up()
+    journal._beat_at = 0.0
+    journal.beat()
+    doc = json.loads(root.read_bytes(journal.path))
+    assert doc["outcome"] == "interrupted" and doc["alive_at"] > doc["started_at"]

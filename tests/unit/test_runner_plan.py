@@ -621,7 +621,7 @@ def test_url_image_roots_are_left_to_the_rows():
 
 
 @pytest.mark.parametrize(
-    "age_s, shown", [(30, "running (alive 30 s ago)"), (3600, "no end recorded: killed, last seen")]
+    "age_s, shown", [(30, "running (alive 30 s ago)"), (3600, "ended while the store was away; last seen")]
 )
 def test_status_tells_a_running_run_from_a_killed_one(demo, tmp_path, age_s, shown):
     import time
@@ -657,7 +657,7 @@ def test_status_calls_a_run_whose_process_is_gone_killed_at_once(demo, tmp_path)
     j.doc["alive_at"], j.doc["pid"] = time.time() - 20, dead.pid
     j._write()
     res = CliRunner().invoke(app, ["status", str(tmp_path / "out")])
-    assert res.exit_code == 0 and f"killed (its process, pid {dead.pid} on this host, is gone)" in res.output
+    assert res.exit_code == 0 and f"(its process, pid {dead.pid} on this host, is gone)" in res.output
     assert "running" not in res.output
 
 
