@@ -331,8 +331,13 @@ def index_rows(index_dir: str, storage_options: dict | None = None) -> SourceRow
             raise SourceError(f"{index_dir}/{s['path']}: columns {t.schema.names} are not the row schema")
         tables.append(t)
     table = pa.concat_tables(tables) if tables else ROW_SCHEMA.empty_table()
-    categories = check_categories(json.loads(root.read_bytes("categories.json")), f"{index_dir}/categories.json")
-    return SourceRows(table, categories, index["counts"]["orphan_annotations"])
+    return SourceRows(table, read_index_categories(index_dir, storage_options), index["counts"]["orphan_annotations"])
+
+
+def read_index_categories(index_dir: str, storage_options: dict | None = None) -> list[dict]:
+    """An index's category table (its categories.json), checked."""
+    root = open_root(index_dir, storage_options)
+    return check_categories(json.loads(root.read_bytes("categories.json")), f"{index_dir}/categories.json")
 
 
 def source_fingerprint(path: str, storage_options: dict | None = None) -> dict:

@@ -67,6 +67,7 @@ from pipeline.sources import (
     default_dataset,
     file_columns,
     load_source,
+    manifest_categories,
     max_file_bytes,
 )
 from pipeline.splits import SPLITS_DIR
@@ -81,6 +82,7 @@ from pipeline.writer import (
     compact_index,
     index_part_path,
     no_run_json,
+    read_categories,
     read_run_json,
     scrub_run_json,
     write_categories,
@@ -781,19 +783,29 @@ def _check_categories_file(root, categories: list, force_config: bool) -> None:
     """Store the run's category table in the root (segment k = categories[k]), and refuse to go on
     with another one: the config hash names the source's files, not what they hold, so an edited
     categories file would give the same segment numbers to other categories."""
+    change = category_change(root, categories, write_categories(root, categories, replace=force_config))
+    if change:
+        raise ConfigError(f"{change}. Use a new output root, or pass --force-config to continue with the new table.")
+
+
+def category_change(root, categories: list, there: list[dict] | None) -> str | None:
+    """Why the category table `there` (the root's categories.json) is not the source's `categories`
+    now, or None when it is (or the root has none)."""
+    if there is None:
+        return None
     now = [(c["id"], c["name"]) for c in category_table(categories)]
-    there = [(c.get("id"), c.get("name")) for c in write_categories(root, categories, replace=force_config)]
-    if there != now:
-        k = next((k for k, (a, b) in enumerate(zip(there, now, strict=False)) if a != b), None)
-        if k is None:
-            diff = f"{len(there)} categories there, {len(now)} now"
-        else:
-            diff = f"segment {k} is {there[k][0]}:{there[k][1]!r} there, {now[k][0]}:{now[k][1]!r} now"
-        raise ConfigError(
-            f"{root.path(CATEGORIES_FILE)}: the source's category table changed since this root started ({diff}), "
-            "so segment numbers would mean other categories in new scenes. Use a new output root, or pass "
-            "--force-config to continue with the new table."
-        )
+    old = [(c.get("id"), c.get("name")) for c in there]
+    if old == now:
+        return None
+    k = next((k for k, (a, b) in enumerate(zip(old, now, strict=False)) if a != b), None)
+    if k is None:
+        diff = f"{len(old)} categories there, {len(now)} now"
+    else:
+        diff = f"segment {k} is {old[k][0]}:{old[k][1]!r} there, {now[k][0]}:{now[k][1]!r} now"
+    return (
+        f"{root.path(CATEGORIES_FILE)}: the source's category table changed since this root started ({diff}), "
+        "so segment numbers would mean other categories in new scenes"
+    )
 
 
 def _abandoned(root, state, run_json: dict) -> bool:
@@ -1948,7 +1960,28 @@ def status(output: str, storage_options: dict | None = None, cfg: RunConfig | No
     # A root no run of its config committed to is taken over by another config (plan_input): no note.
     if cfg is not None and (mismatch := config_mismatch(cfg, run_json)) and not _abandoned(root, state, run_json):
         out["config_mismatch"] = mismatch
+    elif cfg is not None and state.done and (change := _categories_changed(root, cfg)):
+        out["config_mismatch"] = f"{change}; --force-config continues with the new table"  # as run refuses it
     return out
+
+
+def _categories_changed(root, cfg: RunConfig) -> str | None:
+    """category_change of the config's source now against the root's table, where reading the source's
+    table is cheap (a manifest's categories file, an index's); a COCO JSON's is inside the JSON itself,
+    which `status` does not parse whole: not checked. None when unreadable (the run will say why)."""
+    src = cfg.source
+    try:
+        if isinstance(src, ManifestSource):
+            categories = manifest_categories(src, cfg.storage_options)
+        elif isinstance(src, IndexSource):
+            from pipeline.coco_index import read_index_categories
+
+            categories = read_index_categories(src.path, cfg.storage_options)
+        else:
+            return None
+        return category_change(root, categories, read_categories(root))
+    except (SourceError, ValueError, OSError):
+        return None
 
 
 RATE_GAP_S = 600.0

@@ -671,16 +671,20 @@ def manifest_rows(
             row["error"] = row.get("error") or f"source: column `annotations` {problem}"
         row["meta"] = json.dumps(meta, default=_json_cell)
         rows.append(row)
-    categories: list[dict] = []
-    if src.categories:
-        try:
-            with _open(src.categories, storage_options) as f:
-                data = json.load(f)
-        except (FileNotFoundError, IsADirectoryError, json.JSONDecodeError, UnicodeDecodeError) as e:
-            raise SourceError(f"source.categories: cannot read {src.categories!r} ({type(e).__name__}: {e})") from None
-        items = data.get("categories", []) if isinstance(data, dict) else data
-        categories = check_categories(items, f"source.categories ({src.categories})")
-    return SourceRows(_table(rows), categories)
+    return SourceRows(_table(rows), manifest_categories(src, storage_options))
+
+
+def manifest_categories(src: ManifestSource, storage_options: dict | None = None) -> list[dict]:
+    """The category table a manifest source names (`categories:`), checked; [] without one."""
+    if not src.categories:
+        return []
+    try:
+        with _open(src.categories, storage_options) as f:
+            data = json.load(f)
+    except (FileNotFoundError, IsADirectoryError, json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise SourceError(f"source.categories: cannot read {src.categories!r} ({type(e).__name__}: {e})") from None
+    items = data.get("categories", []) if isinstance(data, dict) else data
+    return check_categories(items, f"source.categories ({src.categories})")
 
 
 def _has_image(rec) -> bool:

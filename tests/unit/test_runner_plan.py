@@ -175,6 +175,31 @@ def test_the_root_keeps_the_category_table_and_refuses_another(demo, tmp_path):
     assert [c["id"] for c in stored] == [c["id"] for c in swapped]
 
 
+def test_status_of_the_config_notes_a_category_table_that_run_would_refuse(demo, tmp_path):
+    """`status --help` promises a note when `lift3d run` of the config would refuse the root; an edited
+    categories file (the same path: the hash cannot see it) got none (QA)."""
+    from typer.testing import CliRunner
+
+    from pipeline.cli import app
+
+    cfg = RunConfig.model_validate(demo)
+    runner.plan_input(cfg, False, False)
+    root = open_root(str(tmp_path / "out"))
+    CommitLog(root).commit(batch_key(["x"]), [{"image_id": "x", "status": "ok"}])
+    assert "config_mismatch" not in runner.status(str(tmp_path / "out"), cfg=cfg)
+    cats = json.loads((tmp_path / "data" / "categories.json").read_text())["categories"]
+    renamed = [{**cats[0], "name": "renamed"}, *cats[1:]]
+    (tmp_path / "data" / "categories.json").write_text(json.dumps({"categories": renamed}))
+    note = runner.status(str(tmp_path / "out"), cfg=cfg)["config_mismatch"]
+    assert f"segment 0 is {cats[0]['id']}:'{cats[0]['name']}' there, {cats[0]['id']}:'renamed' now" in note
+    with pytest.raises(ConfigError, match="the source's category table changed"):  # as run says
+        runner.plan_input(cfg, False, False)
+    config = tmp_path / "run.yaml"
+    config.write_text(json.dumps(demo))
+    res = CliRunner().invoke(app, ["status", str(config)])
+    assert res.exit_code == 0 and "would refuse it" in res.output and "'renamed' now" in res.output
+
+
 def test_failed_source_load_does_not_write_run_json(demo, tmp_path):
     bad = json.loads(json.dumps(demo))
     bad["source"]["path"] = str(tmp_path / "data" / "frames.jsnol")
