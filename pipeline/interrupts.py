@@ -1,5 +1,5 @@
-"""Ctrl-C while the command line starts (imports, the config, planning), before a run installs its
-own handlers (runner.run).
+"""Ctrl-C (or SIGTERM) while the command line starts (imports, the config, planning), before a run
+installs its own handlers (runner.run).
 
 Python raises a SIGINT's KeyboardInterrupt wherever the main thread is; inside a callback Python
 calls for itself (an import lock's, a weakref's) it is printed as "Exception ignored" and lost, and
@@ -26,11 +26,15 @@ def _handler(signum, frame) -> None:
 
 
 def install() -> None:
-    """Take over SIGINT from Python's default handler (one the user or a shell set is left alone)."""
+    """Take over SIGINT from Python's default handler, and SIGTERM from the OS default, so that either
+    before a run ends the command as a Ctrl-C does (a SIGTERM in the first second, while the command
+    imported, ended it with 143 and no word, QA); handlers the user or a shell set are left alone."""
     global command_process
     command_process = True
     if signal.getsignal(signal.SIGINT) is signal.default_int_handler:
         signal.signal(signal.SIGINT, _handler)
+    if signal.getsignal(signal.SIGTERM) is signal.SIG_DFL:
+        signal.signal(signal.SIGTERM, _handler)
 
 
 def raise_if_swallowed() -> None:

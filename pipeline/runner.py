@@ -1143,20 +1143,57 @@ def init_ray(cfg: RunConfig, address: str | None = None) -> None:
     here, home = os.getcwd(), str(Path(__file__).resolve().parents[1])
     os.chdir(home)
     try:
-        if address:
-            ray.init(address=address, log_to_driver=False)
-        else:
-            os.environ.setdefault("RAY_AUTH_MODE", "disabled")
-            # "local" always starts a private Ray, never joins one started elsewhere on this machine.
-            ray.init(
-                address="local",
-                num_cpus=cfg.ray.num_cpus,
-                include_dashboard=False,
-                log_to_driver=False,
-                configure_logging=False,
-            )
+        with _signal_handlers_kept_in_ray_init():
+            if address:
+                ray.init(address=address, log_to_driver=False)
+            else:
+                os.environ.setdefault("RAY_AUTH_MODE", "disabled")
+                # "local" always starts a private Ray, never joins one started elsewhere on this machine.
+                ray.init(
+                    address="local",
+                    num_cpus=cfg.ray.num_cpus,
+                    include_dashboard=False,
+                    log_to_driver=False,
+                    configure_logging=False,
+                )
     finally:
         os.chdir(here)
+
+
+@contextlib.contextmanager
+def _signal_handlers_kept_in_ray_init():
+    """A SIGTERM while Ray starts (QA: about 4-7 s into a run) aborted the driver (exit 134, a C++
+    "*** SIGTERM received" trace) or left Ray's agents running: ray.init sets a SIGTERM handler of
+    its own first (sys.exit, in the middle of its start), and the driver's core worker installs the
+    C++ failure-signal handler, which takes SIGTERM before Python does. Within this block, in the
+    driver's process only (workers keep their crash traces), Ray's C++ handler is left out and, where
+    the caller set a SIGTERM handler (runner.run sets its stop handler before ray.init), ray.init's
+    Python one is not set: the run is asked to stop and Ray finishes starting before it is stopped.
+    Ray 2.60's names; on another Ray nothing is changed."""
+    try:
+        import ray._private.ray_constants as ray_constants
+        import ray._private.utils as ray_utils
+    except ImportError:
+        yield
+        return
+    saved_flag = getattr(ray_constants, "RAY_DISABLE_FAILURE_SIGNAL_HANDLER", None)
+    saved_setter = getattr(ray_utils, "set_sigterm_handler", None)
+    if saved_flag is not None:
+        ray_constants.RAY_DISABLE_FAILURE_SIGNAL_HANDLER = True
+    caller_set = threading.current_thread() is threading.main_thread() and signal.getsignal(signal.SIGTERM) not in (
+        signal.SIG_DFL,
+        signal.SIG_IGN,
+        None,
+    )
+    if saved_setter is not None and caller_set:
+        ray_utils.set_sigterm_handler = lambda handler: None  # the caller's handler stays
+    try:
+        yield
+    finally:
+        if saved_flag is not None:
+            ray_constants.RAY_DISABLE_FAILURE_SIGNAL_HANDLER = saved_flag
+        if saved_setter is not None:
+            ray_utils.set_sigterm_handler = saved_setter
 
 
 CLUSTER_PROBE_S = 5.0
@@ -1417,9 +1454,11 @@ def run(
             # Ray started its processes: swallowed there, with the logging lock left held, the run
             # hung. A second signal raises at once.
             previous[signal.SIGINT] = signal.signal(signal.SIGINT, stop.handler)
-        init_ray(cfg, address)
-        if main:  # after ray.init, which sets its own SIGTERM handler (it exits at once)
+            # SIGTERM too, before ray.init: Ray's own handler is not set there (_keep_signal_handlers_in_ray_init).
             previous[signal.SIGTERM] = signal.signal(signal.SIGTERM, stop.handler)
+        init_ray(cfg, address)
+        if main:  # again after ray.init, should a Ray set its own SIGTERM handler all the same
+            signal.signal(signal.SIGTERM, stop.handler)
             # A closed terminal or a dropped ssh session (SIGHUP) stops the run as SIGTERM does: it
             # ended with 129, no end journaled and Ray's processes orphaned. Under nohup (SIGHUP
             # ignored) the run goes on, as asked.
@@ -1470,9 +1509,10 @@ def run(
                 bar[0].stop()
         outcome = "finished"
     except (KeyboardInterrupt, SystemExit) as e:
-        # A SystemExit(15) is a SIGTERM while Ray started: ray.init's own handler (ours is set after
-        # it) exits with the signal's number; it was journaled as an error and ended with exit 15
-        # and no message (QA). Any other exit is not ours to reinterpret.
+        # A SystemExit(15) is a SIGTERM while Ray started under ray.init's own handler (kept out of
+        # Ray 2.60's start: _signal_handlers_kept_in_ray_init), which exits with the signal's number;
+        # it was journaled as an error and ended with exit 15 and no message (QA). Any other exit is
+        # not ours to reinterpret.
         if isinstance(e, SystemExit) and e.code != signal.SIGTERM:
             raise
         outcome = "interrupted"

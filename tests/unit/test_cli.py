@@ -621,3 +621,52 @@ def test_status_names_the_root_as_typed_in_its_failed_hint(tmp_path):
     CommitLog(root).commit(batch_key(["a"]), [{"image_id": "a", "status": "failed", "reason": "decode: bad"}])
     res = runner.invoke(app, ["status", str(tmp_path / "out")])
     assert res.exit_code == 0 and f"(list them: lift3d status {tmp_path / 'out'} --failed)" in res.output
+
+
+def test_a_sigterm_while_the_command_starts_ends_it_as_a_ctrl_c_does():
+    """A SIGTERM in the first second (the command importing) ended it with 143 and no word (QA): it is
+    taken as a Ctrl-C, one line and 130. The process signals itself where the imports are done."""
+    import subprocess
+
+    code = (
+        "import os, signal\n"
+        "import pipeline.__main__ as entry, pipeline.cli as cli\n"
+        "def building_the_group():\n"
+        "    os.kill(os.getpid(), signal.SIGTERM)\n"
+        "    import time; time.sleep(5)  # the handler raises here\n"
+        "cli.main = building_the_group\n"
+        "entry.main()\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=REPO)
+    assert done.returncode == 130, done.stderr
+    assert done.stderr == "interrupted before the run started; nothing was lifted\n"
+
+
+def test_a_sigterm_while_ray_starts_asks_the_run_to_stop_once_ray_has_started():
+    """SIGTERMs sent all through ray.init (QA: one there aborted the driver with exit 134 and a C++
+    "*** SIGTERM received" trace, or left Ray's agents running): the caller's handler sees them, Ray
+    finishes starting, works, and stops cleanly."""
+    import subprocess
+
+    code = (
+        "import os, signal, threading, time, ray\n"
+        "from pipeline.runner import _signal_handlers_kept_in_ray_init\n"
+        "seen = []\n"
+        "signal.signal(signal.SIGTERM, lambda s, f: seen.append(s))\n"
+        "done = threading.Event()\n"
+        "def pester():\n"
+        "    while not done.is_set():\n"
+        "        os.kill(os.getpid(), signal.SIGTERM)\n"
+        "        time.sleep(0.05)\n"
+        "threading.Thread(target=pester, daemon=True).start()\n"
+        "with _signal_handlers_kept_in_ray_init():\n"
+        "    ray.init(address='local', num_cpus=1, include_dashboard=False, log_to_driver=False)\n"
+        "done.set()\n"
+        "assert ray.get(ray.remote(lambda: 7).remote()) == 7\n"
+        "ray.shutdown()\n"
+        "print('seen', len(seen))\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=180, cwd=REPO)
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert int(done.stdout.split("seen ")[1]) > 5  # the signals came during the start and were the caller's
+    assert "SIGTERM received" not in done.stderr, done.stderr
