@@ -339,3 +339,54 @@ def test_the_run_journal_does_not_hold_the_driver_while_the_store_is_away(proxy,
     journal.beat()
     doc = json.loads(root.read_bytes(journal.path))
     assert doc["outcome"] == "interrupted" and doc["alive_at"] > doc["started_at"]
+
+
+def test_a_ctrl_c_while_the_output_store_is_away_stops_the_run_without_waiting_out_the_retries(
+    proxy, s3_endpoint, tmp_path
+):
+    """QA: a Ctrl-C during an outage took effect once ray.storage_retry_s had run out (5-10 minutes at
+    the default): the driver waited for its journal. Now the end record is let go after END_RETRY_S
+    (30 s) and the run ends as interrupted, resumable, with its one line."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    import yaml
+
+    from pipeline.demo import demo_config, write_demo_data
+    from pipeline.runner import END_RETRY_S
+
+    bucket = _bucket(s3_endpoint)
+    write_demo_data(tmp_path / "data", n=40, width=64, height=48, visibility=False)
+    raw = demo_config(tmp_path / "data", f"s3://{bucket}/out")
+    raw["storage_options"] = _fast_fail(proxy.url)
+    raw["stages"]["metric_depth"]["options"]["delay_s"] = 0.3
+    raw["ray"] = {"storage_retry_s": 240, "stall_timeout_s": 600, "rows_per_block": 4}
+    (tmp_path / "run.yaml").write_text(yaml.safe_dump(raw))
+    repo = Path(__file__).resolve().parents[2]
+    env = dict(os.environ, PYTHONPATH=str(repo), AWS_ACCESS_KEY_ID="testing", AWS_SECRET_ACCESS_KEY="testing")
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "pipeline", "run", str(tmp_path / "run.yaml"), "--no-progress"],
+        cwd=tmp_path,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),  # as a terminal's Ctrl-C
+    )
+    fs = s3fs.S3FileSystem(**s3_options(s3_endpoint), skip_instance_cache=True)
+    deadline = time.time() + 120
+    while time.time() < deadline and not fs.glob(f"{bucket}/out/_commits/*", refresh=True):
+        time.sleep(0.2)
+    proxy.down()
+    time.sleep(2)
+    assert proc.poll() is None
+    t = time.monotonic()
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=200)
+    took = time.monotonic() - t
+    assert proc.returncode == 130, err[-3000:]
+    assert "interrupted after" in err and "to resume" in err, err[-3000:]
+    assert took < END_RETRY_S + 30, f"{took:.0f} s after Ctrl-C (ray.storage_retry_s is 240)"
