@@ -1454,7 +1454,7 @@ def run(
             # Ray started its processes: swallowed there, with the logging lock left held, the run
             # hung. A second signal raises at once.
             previous[signal.SIGINT] = signal.signal(signal.SIGINT, stop.handler)
-            # SIGTERM too, before ray.init: Ray's own handler is not set there (_keep_signal_handlers_in_ray_init).
+            # SIGTERM too, before ray.init: Ray's own handler is not set there (_signal_handlers_kept_in_ray_init).
             previous[signal.SIGTERM] = signal.signal(signal.SIGTERM, stop.handler)
         init_ray(cfg, address)
         if main:  # again after ray.init, should a Ray set its own SIGTERM handler all the same
@@ -1687,7 +1687,7 @@ class RunJournal:
 
 
 HEARTBEAT_S = 60.0
-END_RETRY_S = 30.0
+END_RETRY_S = 15.0
 """A run's end record is retried at most this long while the store is away: a stopped run (Ctrl-C) waited
 the whole ray.storage_retry_s for it. Lost, `lift3d status` says the run has no end recorded."""
 STALE_S = 600.0

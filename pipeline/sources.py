@@ -312,9 +312,9 @@ def _local_files(root: str) -> tuple[list[str], list[str]]:
         )
     if unlisted:
         rel = sorted(posixpath.relpath(p, root) for p in unlisted)
-        shown = ", ".join(rel[:3]) + (f" and {len(rel) - 3} more" if len(rel) > 3 else "")
         notes.append(
-            f"note: {len(rel)} folder(s) under source.path could not be listed ({shown}): their files are not lifted"
+            f"note: {len(rel)} folder(s) under source.path could not be listed ({_some(rel)}): their files are not "
+            "lifted"
         )
     return files, notes
 

@@ -346,7 +346,7 @@ def test_a_ctrl_c_while_the_output_store_is_away_stops_the_run_without_waiting_o
 ):
     """QA: a Ctrl-C during an outage took effect once ray.storage_retry_s had run out (5-10 minutes at
     the default): the driver waited for its journal. Now the end record is let go after END_RETRY_S
-    (30 s) and the run ends as interrupted, resumable, with its one line."""
+    (15 s) and the run ends as interrupted, resumable, with its one line."""
     import os
     import signal
     import subprocess
