@@ -265,26 +265,26 @@ def test_a_per_image_url_whose_host_does_not_exist_fails_its_image_at_once():
 
 
 @pytest.mark.slow
-def test_a_run_goes_on_through_an_outage_of_its_output_store(proxy, s3_endpoint, tmp_path):
-    """The output store refuses connections for 8 s after the first commit: the run waits for it
-    and finishes with every image committed once (it ended at the first refused write)."""
+def _run_on_s3_through_proxy(proxy, s3_endpoint, tmp_path, ray: dict):
+    """`lift3d run` (its own process, SIGINT at the default as under a terminal) of 40 small demo images
+    into s3 through the proxy, each write task slowed so the run outlasts an outage's start; returns
+    (the process, the bucket) once the first commit marker is in the store."""
     import os
+    import signal
     import subprocess
     import sys
     from pathlib import Path
 
     import yaml
 
-    from pipeline.commits import CommitLog
     from pipeline.demo import demo_config, write_demo_data
-    from pipeline.storage import open_root
 
     bucket = _bucket(s3_endpoint)
     write_demo_data(tmp_path / "data", n=40, width=64, height=48, visibility=False)
     raw = demo_config(tmp_path / "data", f"s3://{bucket}/out")
     raw["storage_options"] = _fast_fail(proxy.url)
-    raw["stages"]["metric_depth"]["options"]["delay_s"] = 0.3  # the run outlasts the outage's start
-    raw["ray"] = {"storage_retry_s": 120, "rows_per_block": 4}
+    raw["stages"]["metric_depth"]["options"]["delay_s"] = 0.3
+    raw["ray"] = {"rows_per_block": 4, **ray}
     (tmp_path / "run.yaml").write_text(yaml.safe_dump(raw))
     repo = Path(__file__).resolve().parents[2]
     env = dict(os.environ, PYTHONPATH=str(repo), AWS_ACCESS_KEY_ID="testing", AWS_SECRET_ACCESS_KEY="testing")
@@ -295,11 +295,22 @@ def test_a_run_goes_on_through_an_outage_of_its_output_store(proxy, s3_endpoint,
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     fs = s3fs.S3FileSystem(**s3_options(s3_endpoint), skip_instance_cache=True)
     deadline = time.time() + 120
     while time.time() < deadline and not fs.glob(f"{bucket}/out/_commits/*", refresh=True):
         time.sleep(0.2)
+    return proc, bucket
+
+
+def test_a_run_goes_on_through_an_outage_of_its_output_store(proxy, s3_endpoint, tmp_path):
+    """The output store refuses connections for 8 s after the first commit: the run waits for it
+    and finishes with every image committed once (it ended at the first refused write)."""
+    from pipeline.commits import CommitLog
+    from pipeline.storage import open_root
+
+    proc, bucket = _run_on_s3_through_proxy(proxy, s3_endpoint, tmp_path, {"storage_retry_s": 120})
     proxy.down()
     assert proc.poll() is None  # the outage starts mid-run
     time.sleep(8)
@@ -347,39 +358,11 @@ def test_a_ctrl_c_while_the_output_store_is_away_stops_the_run_without_waiting_o
     """QA: a Ctrl-C during an outage took effect once ray.storage_retry_s had run out (5-10 minutes at
     the default): the driver waited for its journal. Now the end record is let go after END_RETRY_S
     (15 s) and the run ends as interrupted, resumable, with its one line."""
-    import os
     import signal
-    import subprocess
-    import sys
-    from pathlib import Path
 
-    import yaml
-
-    from pipeline.demo import demo_config, write_demo_data
     from pipeline.runner import END_RETRY_S
 
-    bucket = _bucket(s3_endpoint)
-    write_demo_data(tmp_path / "data", n=40, width=64, height=48, visibility=False)
-    raw = demo_config(tmp_path / "data", f"s3://{bucket}/out")
-    raw["storage_options"] = _fast_fail(proxy.url)
-    raw["stages"]["metric_depth"]["options"]["delay_s"] = 0.3
-    raw["ray"] = {"storage_retry_s": 240, "stall_timeout_s": 600, "rows_per_block": 4}
-    (tmp_path / "run.yaml").write_text(yaml.safe_dump(raw))
-    repo = Path(__file__).resolve().parents[2]
-    env = dict(os.environ, PYTHONPATH=str(repo), AWS_ACCESS_KEY_ID="testing", AWS_SECRET_ACCESS_KEY="testing")
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "pipeline", "run", str(tmp_path / "run.yaml"), "--no-progress"],
-        cwd=tmp_path,
-        env=env,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),  # as a terminal's Ctrl-C
-    )
-    fs = s3fs.S3FileSystem(**s3_options(s3_endpoint), skip_instance_cache=True)
-    deadline = time.time() + 120
-    while time.time() < deadline and not fs.glob(f"{bucket}/out/_commits/*", refresh=True):
-        time.sleep(0.2)
+    proc, _ = _run_on_s3_through_proxy(proxy, s3_endpoint, tmp_path, {"storage_retry_s": 240, "stall_timeout_s": 600})
     proxy.down()
     time.sleep(2)
     assert proc.poll() is None

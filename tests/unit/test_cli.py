@@ -288,16 +288,26 @@ def test_a_run_whose_stages_read_columns_a_folder_lacks_is_refused(tmp_path):
     assert column_problems(const) == []  # a constant value reads no column
 
 
-def test_a_ctrl_c_while_typer_builds_the_commands_ends_with_one_line():
+@pytest.mark.parametrize(
+    "landed",
+    [
+        "raise KeyboardInterrupt  # where a Ctrl-C landed",
+        # A SIGTERM in the first second ended the command with 143 and no word (QA): taken as a Ctrl-C.
+        "os.kill(os.getpid(), signal.SIGTERM); time.sleep(5)  # the handler raises in the sleep",
+    ],
+    ids=["ctrl-c", "sigterm"],
+)
+def test_a_signal_while_typer_builds_the_commands_ends_with_one_line(landed):
     """A Ctrl-C 0.5 s after the start landed in typer's get_type_hints, before any command ran (and
     its group's handler), and printed a traceback with exit -2 (seen once in CI). The entry point
     ends such a process without the interpreter's finalisation (os._exit), so it runs in its own."""
     import subprocess
 
     code = (
+        "import os, signal, time\n"
         "import pipeline.__main__ as entry, pipeline.cli as cli\n"
         "def building_the_group():\n"
-        "    raise KeyboardInterrupt  # where the signal landed\n"
+        f"    {landed}\n"
         "cli.main = building_the_group\n"
         "entry.main()\n"
     )
@@ -621,25 +631,6 @@ def test_status_names_the_root_as_typed_in_its_failed_hint(tmp_path):
     CommitLog(root).commit(batch_key(["a"]), [{"image_id": "a", "status": "failed", "reason": "decode: bad"}])
     res = runner.invoke(app, ["status", str(tmp_path / "out")])
     assert res.exit_code == 0 and f"(list them: lift3d status {tmp_path / 'out'} --failed)" in res.output
-
-
-def test_a_sigterm_while_the_command_starts_ends_it_as_a_ctrl_c_does():
-    """A SIGTERM in the first second (the command importing) ended it with 143 and no word (QA): it is
-    taken as a Ctrl-C, one line and 130. The process signals itself where the imports are done."""
-    import subprocess
-
-    code = (
-        "import os, signal\n"
-        "import pipeline.__main__ as entry, pipeline.cli as cli\n"
-        "def building_the_group():\n"
-        "    os.kill(os.getpid(), signal.SIGTERM)\n"
-        "    import time; time.sleep(5)  # the handler raises here\n"
-        "cli.main = building_the_group\n"
-        "entry.main()\n"
-    )
-    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=REPO)
-    assert done.returncode == 130, done.stderr
-    assert done.stderr == "interrupted before the run started; nothing was lifted\n"
 
 
 def test_a_sigterm_while_ray_starts_asks_the_run_to_stop_once_ray_has_started():
