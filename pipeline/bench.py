@@ -339,25 +339,31 @@ def lift_scene():
 def lift_batch(s, annotations: list | None) -> dict:
     """One row as the lift stage receives it: relative (scale-invariant, ×1/3) + noisy metric depth
     (5 % noise, 1.5 px blur, like the demo), K, given gravity and the scene's COCO annotations."""
-    import numpy as np
-
     from operators.geometry.synthetic import noisy_metric, relative_from_metric
 
     rel, _ = relative_from_metric(s.depth_m, s.valid, "scale_invariant_depth", 3.0)
     metric = noisy_metric(s.depth_m, s.valid, rel_noise=0.05, blur_px=1.5, rng=7)
+    return row_batch("synthetic/3", s.rgb, s.K, rel, s.valid, metric, s.valid, s.g_cam, annotations or [])
+
+
+def row_batch(image_id: str, rgb, K, rel, valid_rel, metric, valid_metric, g_cam, annotations: list) -> dict:
+    """A one-row batch as the lift stage receives it: scale-invariant relative depth, metric depth, K,
+    gravity given (method "input") and COCO annotations."""
+    import numpy as np
+
     one = lambda v: object_column([v])  # noqa: E731
     return {
-        "image_id": np.array(["synthetic/3"], dtype=object),
-        "image": one(s.rgb),
-        "K": one(s.K),
+        "image_id": np.array([image_id], dtype=object),
+        "image": one(rgb),
+        "K": one(K),
         "depth_rel": one(rel),
-        "valid_rel": one(s.valid),
+        "valid_rel": one(valid_rel),
         "depth_rel_kind": np.array(["scale_invariant_depth"], dtype=object),
         "depth_metric": one(metric),
-        "valid_metric": one(s.valid),
-        "g_cam": one(s.g_cam),
+        "valid_metric": one(valid_metric),
+        "g_cam": one(g_cam),
         "gravity_method": np.array(["input"], dtype=object),
-        "annotations": np.array([json.dumps(annotations or [])], dtype=object),
+        "annotations": np.array([json.dumps(annotations)], dtype=object),
         "error": np.array([""], dtype=object),
     }
 
@@ -368,12 +374,11 @@ def box_mask(depth: np.ndarray, K: np.ndarray, corners_cam: np.ndarray) -> np.nd
     1, 2 and 4 spans the three axes)."""
     import numpy as np
 
-    H, W = depth.shape
-    v, u = np.mgrid[0:H, 0:W]
-    z = depth.astype(np.float64)
-    P = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], axis=-1)
+    from operators.geometry.projection import backproject_map
+
+    P = backproject_map(depth, K).astype(np.float64)
     c = corners_cam.mean(axis=0)
-    inside = z > 0
+    inside = depth > 0
     for k in (1, 2, 4):
         axis = corners_cam[0] - corners_cam[k]
         half = np.linalg.norm(axis) / 2
@@ -415,25 +420,12 @@ def real_frames(shared: Path) -> list[tuple[str, list[dict], dict]]:
             rle = mask_utils.encode(np.asfortranarray(inside.astype(np.uint8)))
             masks.append({**ann, "segmentation": {"size": rle["size"], "counts": rle["counts"].decode()}})
         boxes = [{**a, "segmentation": []} for a in row["annotations"]]
-        one = lambda v: object_column([v])  # noqa: E731
-
-        def batch(anns: list, rgb=rgb, depth=depth, K=K, valid=valid, row=row, one=one) -> dict:
-            return {
-                "image_id": np.array([row["image_id"]], dtype=object),
-                "image": one(rgb),
-                "K": one(K),
-                "depth_rel": one(depth / np.float32(3)),
-                "valid_rel": one(valid),
-                "depth_rel_kind": np.array(["scale_invariant_depth"], dtype=object),
-                "depth_metric": one(depth),
-                "valid_metric": one(valid),
-                "g_cam": one(np.asarray(row["g_cam"], dtype=np.float64)),
-                "gravity_method": np.array(["input"], dtype=object),
-                "annotations": np.array([json.dumps(anns)], dtype=object),
-                "error": np.array([""], dtype=object),
-            }
-
-        out.append((row["image_id"], categories, {"none": batch([]), "boxes": batch(boxes), "masks": batch(masks)}))
+        rel, g_cam = depth / np.float32(3), np.asarray(row["g_cam"], dtype=np.float64)
+        batches = {
+            variant: row_batch(row["image_id"], rgb, K, rel, valid, depth, valid, g_cam, anns)
+            for variant, anns in (("none", []), ("boxes", boxes), ("masks", masks))
+        }
+        out.append((row["image_id"], categories, batches))
     return out
 
 
@@ -722,10 +714,10 @@ def part_cpu(work: Path, q: dict) -> dict:
                 image = b["image"][0]
                 mps.append(image.shape[0] * image.shape[1] / 1e6)
             n = len(real)
+            h, w = real[0][2]["none"]["image"][0].shape[:2]
             add(
                 "lift_real",
-                f"lift_row, {n} real SUN RGB-D frames ({real[0][2]['none']['image'][0].shape[1]}×"
-                f"{real[0][2]['none']['image'][0].shape[0]}), {label}",
+                f"lift_row, {n} real SUN RGB-D frames ({w}×{h}), {label}",
                 (sum(walls) / n, sum(cpus) / n),
                 sum(mps) / n,
                 note=f"{points // n} points and {objects / n:.2g} objects a frame",

@@ -264,12 +264,12 @@ def _held_signals(code: int = 0):
         yield held
     finally:
         for sig, old in previous.items():
-            # Ray's SIGTERM handler (ray.init's) has nothing left to stop: the default ends the process.
-            stale = (getattr(old, "__module__", "") or "").startswith("ray")
             if interrupts.command_process:
                 signal.signal(sig, lambda signum, frame: os._exit(held.code))
-            else:
-                signal.signal(sig, signal.SIG_DFL if old is None or stale else old)
+                continue
+            # Ray's SIGTERM handler (ray.init's) has nothing left to stop: the default ends the process.
+            stale = (getattr(old, "__module__", "") or "").startswith("ray")
+            signal.signal(sig, signal.SIG_DFL if old is None or stale else old)
 
 
 def _interrupted_before_the_run() -> None:

@@ -69,6 +69,7 @@ from pipeline.sources import (
     load_source,
     manifest_categories,
     max_file_bytes,
+    some_names,
 )
 from pipeline.splits import SPLITS_DIR
 from pipeline.storage import is_store_error, open_root, transient_store_error, without_secrets
@@ -735,10 +736,9 @@ def _check_new_root(root, output: str) -> None:
     own = {RUN_JSON, CATEGORIES_FILE, RUNS_DIR, COMMITS_DIR, CRASH_DIR, INDEX_DIR, SCENES_DIR, SPLITS_DIR}
     foreign = sorted(n for n in names if not n.startswith(".") and n not in own)
     if foreign:
-        shown = ", ".join(foreign[:3]) + (f" and {len(foreign) - 3} more" if len(foreign) > 3 else "")
         raise ConfigError(
-            f"output {output} is a folder with files of its own ({shown}) and no lift3d run (no run.json): the "
-            "run would write its scenes among them; give a new or empty folder"
+            f"output {output} is a folder with files of its own ({some_names(foreign)}) and no lift3d run (no "
+            "run.json): the run would write its scenes among them; give a new or empty folder"
         )
 
 

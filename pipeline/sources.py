@@ -235,7 +235,7 @@ def folder_rows(src: FolderSource, storage_options: dict | None = None, output: 
     others = [r for r in others if inner is None or r != inner]
     if others:
         notes.append(
-            f"note: source.path {src.path} holds lift3d output root(s) ({_some(others)}): their files are not "
+            f"note: source.path {src.path} holds lift3d output root(s) ({some_names(others)}): their files are not "
             f"lifted as photos ({n_others} left out)"
         )
     counts = Counter(r["image_id"] for r in rows)
@@ -307,20 +307,21 @@ def _local_files(root: str) -> tuple[list[str], list[str]]:
     if skipped_links:
         rel = sorted(posixpath.relpath(p, root) for p in skipped_links)
         notes.append(
-            f"note: {len(rel)} symlinked folder(s) under source.path not followed ({_some(rel)}): each leads into the "
-            "folder itself, to a folder above it, or to a folder already read, whose images would be lifted twice"
+            f"note: {len(rel)} symlinked folder(s) under source.path not followed ({some_names(rel)}): each leads "
+            "into the folder itself, to a folder above it, or to a folder already read, whose images would be lifted "
+            "twice"
         )
     if unlisted:
         rel = sorted(posixpath.relpath(p, root) for p in unlisted)
         notes.append(
-            f"note: {len(rel)} folder(s) under source.path could not be listed ({_some(rel)}): their files are not "
-            "lifted"
+            f"note: {len(rel)} folder(s) under source.path could not be listed ({some_names(rel)}): their files are "
+            "not lifted"
         )
     return files, notes
 
 
-def _some(names: list[str]) -> str:
-    """The first three names, and how many more."""
+def some_names(names: list[str]) -> str:
+    """The first three names, and how many more (for a message)."""
     return ", ".join(names[:3]) + (f" and {len(names) - 3} more" if len(names) > 3 else "")
 
 

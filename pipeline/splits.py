@@ -26,6 +26,7 @@ import os
 from collections.abc import Mapping
 from typing import Any
 
+from pipeline.sources import some_names
 from pipeline.storage import Root, open_root
 from pipeline.writer import UNINDEXED_NOTE, id_hash64, no_run_json, read_index, read_run_json, unindexed_scenes
 
@@ -67,10 +68,9 @@ def write_splits(
     if root.is_local:
         gone = sorted(i for i, folder in scenes.items() if not os.path.isfile(root.path(folder, "coord.npy")))
         if gone and notes is not None:
-            shown = ", ".join(gone[:3]) + (f" and {len(gone) - 3} more" if len(gone) > 3 else "")
             notes.append(
                 f"note: {len(gone)} committed scene(s) have no coord.npy in their folder (deleted or moved?) and "
-                f"are left out: {shown}; `lift3d status` still counts them as done"
+                f"are left out: {some_names(gone)}; `lift3d status` still counts them as done"
             )
         for i in gone:
             del scenes[i]
