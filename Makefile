@@ -32,8 +32,12 @@ setup: system-deps $(BIN)/python  ## create .venv and install lift3d with test/d
 demo:  ## render synthetic scenes and lift them through the real pipeline (no weights needed)
 	$(BIN)/lift3d demo --n 8 --out demo_out
 
-test:  ## run the test suite
-	$(BIN)/python -m pytest tests -m "not gpu"
+# Two workers, each test file on one of them (its module fixtures and its order kept): most of the
+# suite's time is Ray starting and stopping in `lift3d run` subprocesses, which leaves a core idle
+# (13.5 min on one worker, 8 on two, on 2 vCPUs). TEST_WORKERS=0 runs it in this process.
+TEST_WORKERS ?= 2
+test:  ## run the test suite (TEST_WORKERS=2 processes)
+	$(BIN)/python -m pytest tests -m "not gpu" -n $(TEST_WORKERS) --dist loadfile
 
 lint:  ## ruff + the import contract (operators never imports pipeline or ray)
 	$(BIN)/ruff check pipeline operators tests
