@@ -309,6 +309,60 @@ def _quiet_shutdown() -> None:
     ray.shutdown()
 
 
+def _run_worded(cfg, status: str, resume: str, **kwargs):
+    """runner.run(cfg, **kwargs), every way it ends short said in a line, Ray stopped and the command
+    exited with its code (_stop_ray_and_exit): a stop (130), an error streak, a stall, workers dying, a
+    task's OS error, a model that will not load (1), a bad config (2). status: the root's `lift3d
+    status` command; resume: what a stopped run's line ends with ("run the same command again to resume")."""
+    from pipeline import runner
+
+    try:
+        interrupts.raise_if_swallowed()
+        return runner.run(cfg, **kwargs)
+    except runner.Interrupted as e:
+        s = e.summary
+        _stop_ray_and_exit(
+            # "so far": writes already running may still commit while Ray stops (status counts them)
+            f"interrupted after {s.wall_s:.0f} s: {s.ok} lifted and {s.failed} failed in this run so far (committed "
+            f"images are kept; {status} counts them); {resume}",
+            130,
+        )
+    except runner.ErrorStreak as e:
+        s = e.summary
+        why = str(e).replace(f"lift3d status {cfg.output} ", f"{status} ")
+        _stop_ray_and_exit(
+            f"{why}\nThis run lifted {s.ok} and recorded {s.failed} as failed in {s.wall_s:.0f} s.", 1, red=True
+        )
+    except KeyboardInterrupt:  # before the run started (loading, planning): nothing was lifted
+        _interrupted_before_the_run()
+    except runner.StallError as e:
+        _stop_ray_and_exit(str(e), 1, red=True)  # without the stop, ~70 lines of Ray tracebacks followed (QA)
+    except (ConfigError, ValueError) as e:
+        _fail(str(e), code=2)
+    except Exception as e:
+        if (died := stray_deaths(e)) is not None:
+            _stop_ray_and_exit(f"stopped: {died}", 1, red=True)
+        msg = model_load_error(e)
+        if msg is None:
+            failed = task_os_error(e) if storage_error(e) is None else None
+            if failed is None:
+                raise
+            line, code = failed
+            fix = "free space there" if code in runner.NO_SPACE_ERRNOS else "fix the cause"
+            _stop_ray_and_exit(
+                f"stopped: a task failed with {line}\nCommitted images are kept, and the "
+                f"images in flight were not recorded ({status}); {fix}, then rerun the same command to resume.",
+                1,
+                red=True,
+            )
+        _stop_ray_and_exit(
+            f"a model stage could not start: {msg}\nCommitted images are kept ({status}); "
+            "rerun the same command once the model loads.",
+            1,
+            red=True,
+        )
+
+
 @app.command(short_help="Lift a config's images to 3D scenes; resumes its output root.")
 def run(
     config: Path = typer.Argument(..., metavar="CONFIG", help="Run config YAML (see configs/)."),
@@ -342,60 +396,17 @@ def run(
     import ray
 
     ray_was_up = ray.is_initialized()  # a caller's Ray (tests, a notebook) is left running
-    try:
-        interrupts.raise_if_swallowed()
-        summary = runner.run(
-            cfg,
-            retry_failed=retry_failed,
-            force_config=force_config,
-            address=address,
-            progress=progress,
-            warn=lambda text: typer.echo(text, err=True),
-        )
-    except runner.Interrupted as e:
-        s = e.summary
-        again = "submit the same config again" if os.environ.get(SUBMITTED_ENV) else "run the same command again"
-        _stop_ray_and_exit(
-            # "so far": writes already running may still commit while Ray stops (status counts them)
-            f"interrupted after {s.wall_s:.0f} s: {s.ok} lifted and {s.failed} failed in this run so far (committed "
-            f"images are kept; {_status_command(config, set_, cfg)} counts them); {again} to resume",
-            130,
-        )
-    except runner.ErrorStreak as e:
-        s = e.summary
-        why = str(e).replace(f"lift3d status {cfg.output} ", f"{_status_command(config, set_, cfg)} ")
-        _stop_ray_and_exit(
-            f"{why}\nThis run lifted {s.ok} and recorded {s.failed} as failed in {s.wall_s:.0f} s.", 1, red=True
-        )
-    except KeyboardInterrupt:  # before the run started (loading, planning): nothing was lifted
-        _interrupted_before_the_run()
-    except runner.StallError as e:
-        _stop_ray_and_exit(str(e), 1, red=True)  # without the stop, ~70 lines of Ray tracebacks followed (QA)
-    except (ConfigError, ValueError) as e:
-        _fail(str(e), code=2)
-    except Exception as e:
-        if (died := stray_deaths(e)) is not None:
-            _stop_ray_and_exit(f"stopped: {died}", 1, red=True)
-        msg = model_load_error(e)
-        if msg is None:
-            failed = task_os_error(e) if storage_error(e) is None else None
-            if failed is None:
-                raise
-            line, code = failed
-            fix = "free space there" if code in runner.NO_SPACE_ERRNOS else "fix the cause"
-            _stop_ray_and_exit(
-                f"stopped: a task failed with {line}\nCommitted images are kept, and the "
-                f"images in flight were not recorded ({_status_command(config, set_, cfg)}); {fix}, then rerun "
-                "the same command to resume.",
-                1,
-                red=True,
-            )
-        _stop_ray_and_exit(
-            f"a model stage could not start: {msg}\nCommitted images are kept ({_status_command(config, set_, cfg)}); "
-            "rerun the same command once the model loads.",
-            1,
-            red=True,
-        )
+    again = "submit the same config again" if os.environ.get(SUBMITTED_ENV) else "run the same command again"
+    summary = _run_worded(
+        cfg,
+        _status_command(config, set_, cfg),
+        f"{again} to resume",
+        retry_failed=retry_failed,
+        force_config=force_config,
+        address=address,
+        progress=progress,
+        warn=lambda text: typer.echo(text, err=True),
+    )
     with _held_signals() as held:  # the run is over: a signal now changes nothing (_held_signals)
         typer.echo(summary.line())
         kinds = list(runner.reason_kinds(summary.failures.elements()).items())
@@ -979,7 +990,6 @@ def demo(
     """Render synthetic scenes with known answers, lift them, and compare heights to the truth."""
     import shutil
 
-    from pipeline import runner
     from pipeline.config import RunConfig
     from pipeline.demo import demo_config, height_report, write_demo_data
 
@@ -998,10 +1008,20 @@ def demo(
     write_demo_data(data, n=n)
     cfg = RunConfig.model_validate(demo_config(data, out / "lifted"))
     _quiet_ray_data()
-    summary = runner.run(cfg)
-    typer.echo(summary.line())
-    for reason, k in summary.failures.most_common(10):
-        typer.echo(f"  failed ×{k}: {reason}")
+    import ray
+
+    ray_was_up = ray.is_initialized()
+    # As `run` ends: a Ctrl-C said in one line (it printed ~70 lines of Ray's threads' tracebacks), Ray
+    # stopped here with signals held, not in an atexit hook.
+    summary = _run_worded(cfg, f"lift3d status {cfg.output}", f"`lift3d demo --out {out}` again starts it over")
+    with _held_signals(1 if summary.failed else 0) as held:
+        typer.echo(summary.line())
+        for reason, k in summary.failures.most_common(10):
+            typer.echo(f"  failed ×{k}: {reason}")
+        sys.stdout.flush()
+        if not ray_was_up:
+            _quiet_shutdown()
+            held.rearm()
     rows = height_report(str(out / "lifted"), data / "truth.json")
     if rows:
         whole = [r for r in rows if r["whole"]]

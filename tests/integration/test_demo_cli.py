@@ -1,8 +1,16 @@
 """`lift3d demo` end to end through the command (the first thing a new user runs)."""
 
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
 from typer.testing import CliRunner
 
 from pipeline.cli import app
+
+REPO = Path(__file__).resolve().parents[2]
 
 
 def test_demo_lifts_reports_and_says_what_to_do_next(ray_local, tmp_path):
@@ -18,3 +26,46 @@ def test_demo_lifts_reports_and_says_what_to_do_next(ray_local, tmp_path):
         assert f"... {total - 12} more objects (the first 12 of {total} are shown)" in res.output
     for hint in ("lift3d status", "lift3d report", "lift3d splits", "lift3d export"):
         assert hint in res.output
+
+
+def _demo(out, n: int):
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    return subprocess.Popen(
+        [sys.executable, "-m", "pipeline", "demo", "--n", str(n), "--out", str(out)],  # what `lift3d` runs
+        cwd=out.parent,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),  # as under a terminal
+    )
+
+
+def test_a_ctrl_c_during_the_demo_ends_in_one_line(tmp_path):
+    """QA: a Ctrl-C while the demo lifted printed ~70 lines of Ray's threads' tracebacks (it called the
+    runner without `run`'s handling) and a signal after its summary line was left to an atexit hook."""
+    proc = _demo(tmp_path / "d", 40)
+    lines = []
+    for line in proc.stdout:  # the progress line comes once the dataset runs
+        lines.append(line)
+        if line.startswith("lifting:"):
+            break
+    proc.send_signal(signal.SIGINT)
+    output = "".join(lines) + proc.communicate(timeout=60)[0]
+    assert proc.returncode == 130, output
+    assert "Traceback" not in output and "RaySystemError" not in output, output
+    assert "interrupted after" in output and f"`lift3d demo --out {tmp_path / 'd'}` again starts it over" in output
+
+
+def test_a_signal_after_the_demo_s_summary_line_is_held(tmp_path):
+    proc = _demo(tmp_path / "d", 2)
+    lines = []
+    for line in proc.stdout:
+        lines.append(line)
+        if line.startswith("lifted "):
+            break
+    proc.send_signal(signal.SIGTERM)
+    output = "".join(lines) + proc.communicate(timeout=60)[0]
+    assert proc.returncode == 0, output
+    assert "the run has ended; stopping Ray (a second signal quits at once)" in output
+    assert "Traceback" not in output and "object heights, lifted vs true" in output, output
