@@ -618,7 +618,8 @@ def manifest_rows(
             bad_ids[n] = f"source: image_id must be text or an integer, got {json.dumps(own, default=str)[:80]}"
             own = None
         if has:
-            ids.append(_text(str(own or f"{dataset}/{rec['image']}")))
+            # An id 0 is an id (frames numbered from 0: the first took its path's id, `own or ...`, QA).
+            ids.append(_text(str(own if own is not None and own != "" else f"{dataset}/{rec['image']}")))
         else:  # failed under its own id where it names one (QA: `bad7` was recorded as `#row14`)
             named = isinstance(own, str | int) and not isinstance(own, bool) and str(own) != ""
             ids.append(_text(str(own)) if named else None)

@@ -717,10 +717,12 @@ def test_manifest_image_id_that_is_not_text_or_an_integer_fails_its_row(tmp_path
         {"image": "d.png", "image_id": 7},
         {"image": "e.png", "image_id": "cam/e"},
         {"image_id": [3]},  # no image either: one reason
+        {"image": "f.png", "image_id": 0},  # frames numbered from 0: 0 is its id (it took the path's)
+        {"image": "g.png", "image_id": ""},  # no id: the path's
     ]
     (tmp_path / "m.jsonl").write_text("\n".join(json.dumps(r) for r in rows))
     t = manifest_rows(ManifestSource(path=str(tmp_path / "m.jsonl"))).table.to_pylist()
-    assert [r["image_id"] for r in t] == ["m/a.png", "m/b.png", "m/c.png", "7", "cam/e", "m/#row5"]
+    assert [r["image_id"] for r in t] == ["m/a.png", "m/b.png", "m/c.png", "7", "cam/e", "m/#row5", "0", "m/g.png"]
     assert [r["error"] for r in t[:3]] == [
         "source: image_id must be text or an integer, got [1, 2]",
         'source: image_id must be text or an integer, got {"a": 1}',
