@@ -643,8 +643,9 @@ def export_(
     out: str = typer.Option(
         ...,
         "--out",
-        help="Folder/URL for the files (flat, plus scans.txt and labels.json); not ROOT itself nor inside its "
-        "scenes/, index/ or _commits/. A rerun overwrites with the same bytes.",
+        help="Folder/URL for the files (flat, plus scans.txt and labels.json); not ROOT itself nor one of its "
+        "folders, nor another run's root. It holds one root's export: a rerun overwrites with the same bytes, "
+        "another root's export there is refused.",
     ),
     max_points: int = typer.Option(
         None,

@@ -64,6 +64,7 @@ from pipeline.writer import (
     CATEGORIES_FILE,
     INDEX_DIR,
     POINT_FILES,
+    RUN_JSON,
     SCENES_DIR,
     UNINDEXED_NOTE,
     id_hash64,
@@ -259,9 +260,10 @@ def _tgnn_files(points: dict[str, np.ndarray], scan: str, keep: np.ndarray | Non
     buf = io.BytesIO()
     # The legacy (pre-1.6) format, not the zip one: torch < 1.6, which TGNN pins (1.4.0, its README), refuses a
     # zip file ("is a zip archive (did you mean to use torch.jit.load()?)"); every later torch reads both.
-    torch.save(
-        (coords, colors, sem, ins), buf, pickle_module=_PICKLE_MODULE, _use_new_zipfile_serialization=False
-    )  # protocol 2, torch's default
+    # Pickle protocol 2, torch's default. It writes each array's bytes as latin-1 text, two bytes for every
+    # byte >= 0x80 (files ~1.7x their arrays, QA), but protocols 3 and 4 write them with opcodes (BINBYTES,
+    # FRAME) that torch's weights_only unpickler refuses, and the safe_globals recipe (module doc) needs it.
+    torch.save((coords, colors, sem, ins), buf, pickle_module=_PICKLE_MODULE, _use_new_zipfile_serialization=False)
     return {f"{scan}.pth": buf.getvalue()}
 
 
@@ -424,19 +426,20 @@ class ExportSummary:
     wall_s: float = 0.0
 
     def line(self) -> str:
+        what = "box or instance" if self.fmt == "ll3da" else "instance"  # tgnn has no boxes
         return (
             f"exported {self.exported} scene(s) as {self.fmt} to {self.out}: {self.points} points"
             + (f", {self.boxes} boxes" if self.fmt == "ll3da" else "")
             + f"; {len(self.failed)} failed; {self.wall_s:.1f} s"
             + (
                 f"\n{self.pointless} object(s) have no points of their own (boxes-only annotations: frustum boxes) "
-                "and so no box or instance here; a box_masks stage (SAM) gives them masks"
+                f"and so no {what} here; a box_masks stage (SAM) gives them masks"
                 if self.pointless
                 else ""
             )
             + (
                 f"\n{self.pointless_masks} masked object(s) kept no point (filtered out, or their pixels went to "
-                "overlapping masks: the `reason` in each scene's objects.json) and so have no box or instance here"
+                f"overlapping masks: the `reason` in each scene's objects.json) and so have no {what} here"
                 if self.pointless_masks
                 else ""
             )
@@ -469,6 +472,31 @@ def _stale_scans(dst: Root, scans: set[str]) -> list[str]:
     return stale
 
 
+def _root_identity(src: Root, run_json: Mapping[str, Any]) -> dict:
+    """What names the run root an export came from, in labels.json: run.json is written once, so its hash and
+    creation time stay the root's across moves and copies; the path is for the message."""
+    return {"root": str(src), "config_hash": run_json.get("config_hash"), "created_at": run_json.get("created_at")}
+
+
+def _check_same_root(dst: Root, ident: dict) -> None:
+    """ExportError when OUT holds an export of another run root (its labels.json says whose): this one would
+    remove that export's scans (_stale_scans) and replace its labels (QA: two roots exported into one folder
+    left only the second's, with a note that blamed a smaller --limit). Exports written before labels.json
+    named their root are taken as this root's."""
+    try:
+        doc = json.loads(dst.read_bytes(LABELS_FILE))
+    except (FileNotFoundError, ValueError):  # none, or not ours to judge
+        return
+    prev = doc.get("exported_from") if isinstance(doc, dict) else None
+    if not isinstance(prev, dict):
+        return
+    if (prev.get("config_hash"), prev.get("created_at")) != (ident["config_hash"], ident["created_at"]):
+        raise ExportError(
+            f"--out {dst} holds an export of another run root ({prev.get('root')}, as its {LABELS_FILE} says): "
+            "this export would remove its scans and replace its labels; export each root into a folder of its own"
+        )
+
+
 def _flat_name(name: str) -> bool:
     """Whether a scans.txt line is a file name an export could have written (not a hand-edited path)."""
     try:
@@ -477,19 +505,22 @@ def _flat_name(name: str) -> bool:
         return False
 
 
-def _check_out(src: Root, dst: Root) -> None:
-    """ExportError when OUT is the run root itself or inside one of its own folders."""
+def _check_out(src: Root, dst: Root, fmt: str) -> None:
+    """ExportError when OUT is the run root itself, inside one of its own folders, or another run's root."""
     paths = _same_place(src, dst)
-    if paths is None:
-        return
-    root, out = paths
-    if out == root:
-        raise ExportError(f"--out {dst} is the run root itself: pick another folder (e.g. {src}/export_ll3da)")
-    # A run's own folders (its _runs journal, crash records and split files too): nothing to mix in there.
-    for sub in (SCENES_DIR, INDEX_DIR, COMMITS_DIR, "_runs", "_crashes", "splits"):
-        inside = f"{root}/{sub}"
-        if out == inside or out.startswith(inside + "/"):
-            raise ExportError(f"--out {dst} is inside the run's {sub}/ folder: pick a folder outside {src}/{sub}")
+    if paths is not None:
+        root, out = paths
+        if out == root:
+            raise ExportError(f"--out {dst} is the run root itself: pick another folder (e.g. {src}/export_{fmt})")
+        # A run's own folders (its _runs journal, crash records and split files too): nothing to mix in there.
+        for sub in (SCENES_DIR, INDEX_DIR, COMMITS_DIR, "_runs", "_crashes", "splits"):
+            inside = f"{root}/{sub}"
+            if out == inside or out.startswith(inside + "/"):
+                raise ExportError(f"--out {dst} is inside the run's {sub}/ folder: pick a folder outside {src}/{sub}")
+    if dst.exists(RUN_JSON):  # QA: scan files were written flat beside another run's run.json
+        raise ExportError(
+            f"--out {dst} is the output root of a lift3d run (it holds {RUN_JSON}): pick a folder of its own"
+        )
 
 
 def _progress(total: int):
@@ -530,10 +561,12 @@ def export(
         dst = open_root(out, storage_options)
     except ValueError as e:  # a file where the folder should be: say it is --out, not a run root
         raise ExportError(f"--out: {str(e).removeprefix('root ')}") from None
-    _check_out(src, dst)
+    _check_out(src, dst, fmt)
     run_json = read_run_json(src)
     if run_json is None:
         raise ExportError(no_run_json(src))
+    ident = _root_identity(src, run_json)
+    _check_same_root(dst, ident)
     # The label table first, so that a broken one is known before any scene is converted.
     table_notes: list[str] = []
     try:
@@ -616,6 +649,7 @@ def export(
             bar[0].stop()
 
     doc, notes = label_table(evidence, categories, where)
+    doc = {"exported_from": ident, **doc}
     summary.labels_source, summary.notes = doc["source"], table_notes + notes
     if unindexed:
         summary.notes.append(UNINDEXED_NOTE.format(n=unindexed))

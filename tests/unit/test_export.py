@@ -3,6 +3,7 @@ and TGNN files, and the files read back the way those projects read them."""
 
 from __future__ import annotations
 
+import importlib.util
 import io
 import json
 import pickle
@@ -52,11 +53,13 @@ def labelled_scene(image_id: str, n: int = 400, seed: int = 0) -> dict:
     return scene
 
 
-def committed_root(where, scenes: list[dict], uncommitted: list[dict] = (), source: dict | None = None):
+def committed_root(
+    where, scenes: list[dict], uncommitted: list[dict] = (), source: dict | None = None, config_hash="0123456789abcdef"
+):
     """A root as a run leaves it: run.json, the scenes, their index part and (last) the commit marker.
     `uncommitted` scenes get files and an index part but no marker (a task killed before committing)."""
     root = open_root(where)
-    write_run_json(root, {"source": source or {"type": "folder", "path": "imgs"}}, "0123456789abcdef", {})
+    write_run_json(root, {"source": source or {"type": "folder", "path": "imgs"}}, config_hash, {})
     rows = [write_scene(root, s) for s in scenes]
     key = batch_key([s["image_id"] for s in scenes])
     write_index_part(root, rows, key)
@@ -93,6 +96,10 @@ def test_masked_objects_without_points_are_not_called_boxes_only(tmp_path):
     s = export(str(tmp_path / "run"), str(tmp_path / "ll3da"), "ll3da")
     assert (s.pointless, s.pointless_masks) == (1, 1)
     assert "\n1 masked object(s) kept no point (filtered out, or their pixels went to overlapping masks" in s.line()
+    assert s.line().count("so have no box or instance here") == 1
+    if importlib.util.find_spec("torch"):  # tgnn has no boxes: its line does not speak of them
+        t = export(str(tmp_path / "run"), str(tmp_path / "tgnn"), "tgnn")
+        assert t.line().count("and so have no instance here") == 1 and "box or instance" not in t.line()
 
 
 def test_ll3da_layout_labels_and_boxes(tmp_path):
@@ -339,10 +346,47 @@ def test_export_refusals(tmp_path):
     (tmp_path / "rep.json").write_text("{}")
     with pytest.raises(ExportError, match=r"^--out: .*rep.json is a file, not a folder"):  # not "root …" (QA)
         export(str(tmp_path / "run"), str(tmp_path / "rep.json"), "ll3da")
+    # Another run's root (QA: the scans went flat beside its run.json), whichever format.
+    committed_root(tmp_path / "other", [labelled_scene("b", n=10)])
+    for fmt in ("ll3da", "tgnn"):
+        with pytest.raises(ExportError, match=r"other is the output root of a lift3d run \(it holds run.json\)"):
+            export(str(tmp_path / "run"), str(tmp_path / "other"), fmt)
+    with pytest.raises(ExportError, match="run root itself: pick another folder \\(e.g. .*/run/export_tgnn\\)"):
+        export(str(tmp_path / "run"), str(tmp_path / "run"), "tgnn")
     root.remove_many(root.list("_commits"))  # the scenes are there but not committed
     with pytest.raises(ExportError, match="no committed scenes"):
         export(str(tmp_path / "run"), str(tmp_path / "o"), "tgnn")
     assert not (tmp_path / "o").exists()
+
+
+def test_an_export_of_another_root_in_out_is_kept_not_replaced(tmp_path):
+    """QA: exporting a second root into the folder of a first's export removed the first's scans (as stale,
+    with a note that blamed a smaller --limit) and replaced its labels. labels.json names the root it came
+    from; the same root exports there again, another is refused; an export written before labels.json
+    named its root is taken as this root's."""
+    committed_root(tmp_path / "one", [labelled_scene("a", n=20)], config_hash="1111111111111111")
+    committed_root(tmp_path / "two", [labelled_scene("b", n=20)], config_hash="2222222222222222")
+    out = tmp_path / "out"
+    assert export(str(tmp_path / "one"), str(out), "ll3da").exported == 1
+    doc = json.loads((out / "labels.json").read_text())
+    run = json.loads((tmp_path / "one" / "run.json").read_text())
+    assert doc["exported_from"] == {
+        "root": str(tmp_path / "one"),
+        "config_hash": "1111111111111111",
+        "created_at": run["created_at"],
+    }
+    before = sorted(p.name for p in out.iterdir())
+    with pytest.raises(ExportError, match=r"holds an export of another run root \(.*/one, as its labels.json says\)"):
+        export(str(tmp_path / "two"), str(out), "ll3da")
+    assert sorted(p.name for p in out.iterdir()) == before  # nothing written or removed
+    assert export(str(tmp_path / "one"), str(out), "ll3da").exported == 1  # the same root: again
+    (tmp_path / "moved").mkdir()
+    (tmp_path / "one").rename(tmp_path / "moved" / "one")  # moved, still the same root
+    assert export(str(tmp_path / "moved" / "one"), str(out), "ll3da").exported == 1
+    del doc["exported_from"]  # an export before labels.json named its root
+    (out / "labels.json").write_text(json.dumps(doc))
+    s = export(str(tmp_path / "two"), str(out), "ll3da")
+    assert s.exported == 1 and any("removed the files of 1 scan(s)" in n for n in s.notes)
 
 
 # ----------------------------------------------------------------------------- CLI
