@@ -992,7 +992,7 @@ def demo(
     import shutil
 
     from pipeline.config import RunConfig
-    from pipeline.demo import demo_config, height_report, write_demo_data
+    from pipeline.demo import demo_config, height_report, split_fraction, write_demo_data
 
     marker = out / DEMO_MARKER
     if out.exists() and not out.is_dir():
@@ -1046,11 +1046,13 @@ def demo(
             )
         if len(rows) > 12:
             typer.echo(f"{'':>14} ... {len(rows) - 12} more objects (the first 12 of {len(rows)} are shown)")
+    lifted = [json.loads(line)["image_id"] for line in (data / "frames.jsonl").read_text().splitlines() if line]
+    val = "" if (v := split_fraction(lifted)) is None else f" --val {v}"
     typer.echo(
         f"\nscenes (Pointcept layout: coord/color/normal/segment/instance.npy, depth.png, camera.json, "
         f"objects.json) are under {out / 'lifted' / 'scenes'}; `lift3d status {out / 'lifted'}` counts them, "
         f"`lift3d report {out / 'lifted'}` compares their object heights with typical sizes, "
-        f"`lift3d splits {out / 'lifted'} --val 0.1` writes the split files Pointcept reads them by, and "
+        f"`lift3d splits {out / 'lifted'}{val}` writes the split files Pointcept reads them by, and "
         f"`lift3d export {out / 'lifted'} --format ll3da --out {out / 'll3da'}` rewrites them for LL3DA (or tgnn)."
     )
     typer.echo(

@@ -142,3 +142,16 @@ def height_report(output: str, truth_path: Path) -> list[dict]:
                 }
             )
     return rows
+
+
+def split_fraction(image_ids: list[str]) -> float | None:
+    """A `lift3d splits --val` that holds out at least one of these images and keeps one for train: the
+    first of 0.1, 0.2, 0.25, 0.3, 0.4, 0.5 that does, or None (QA: the demo suggested 0.1, and none of its
+    8 scenes' ids falls below it, so the command it printed was refused)."""
+    from pipeline.splits import held_out
+
+    for val in (0.1, 0.2, 0.25, 0.3, 0.4, 0.5):
+        n = sum(held_out(i, val) for i in image_ids)
+        if 0 < n < len(image_ids):
+            return val
+    return None

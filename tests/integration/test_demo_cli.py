@@ -26,6 +26,23 @@ def test_demo_lifts_reports_and_says_what_to_do_next(ray_local, tmp_path):
         assert f"... {total - 12} more objects (the first 12 of {total} are shown)" in res.output
     for hint in ("lift3d status", "lift3d report", "lift3d splits", "lift3d export"):
         assert hint in res.output
+    # The splits command it prints works on its scenes (QA: `--val 0.1` held none of 8 demo scenes out).
+    splits = res.output.split("`lift3d splits ", 1)[1].split("`", 1)[0].split()
+    done = CliRunner().invoke(app, ["splits", *splits])
+    assert done.exit_code == 0, done.output
+    if "--val" in splits:
+        assert (tmp_path / "d" / "lifted" / "splits" / "val.json").is_file()
+
+
+def test_the_demo_s_splits_hint_holds_some_scenes_out_for_its_usual_sizes():
+    from pipeline.demo import split_fraction
+    from pipeline.splits import held_out
+
+    for n in (8, 16, 100):  # `make demo` lifts 8
+        ids = [f"demo/scene_{k:04d}" for k in range(n)]  # write_demo_data's ids
+        val = split_fraction(ids)
+        assert val is not None and 0 < sum(held_out(i, val) for i in ids) < n
+    assert split_fraction(["demo/scene_0000"]) is None  # one scene: no split
 
 
 def _demo(out, n: int):
