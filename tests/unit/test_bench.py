@@ -73,7 +73,8 @@ def test_others_are_the_processes_that_ran_through_a_part_not_the_part_s_own():
     try:
         time.sleep(0.1)
         before = bench.other_processes_cpu()
-        subprocess.run(spin, check=True)  # the part's own work: starts and ends between the snapshots
+        part = subprocess.Popen(spin)  # the part's own work: starts and ends between the snapshots
+        assert part.wait() == 0
         after = bench.other_processes_cpu()
     finally:
         other.wait()
@@ -81,8 +82,9 @@ def test_others_are_the_processes_that_ran_through_a_part_not_the_part_s_own():
     mine = [k for k in after if k[0] == other.pid]
     assert len(mine) == 1 and mine[0] in before
     assert after[mine[0]] - before[mine[0]] > 0.2  # its CPU between the snapshots counts
-    used = sum(cpu - before[k] for k, cpu in after.items() if k in before)
-    assert used < 0.6 + 0.3  # the part's own 0.6 s of spinning is not in it
+    # The part's own 0.6 s of spinning is not in it. (Judged by its pid: a sum over every process would
+    # also hold whatever else the machine ran meanwhile, such as the tests' other worker.)
+    assert part.pid not in {pid for pid, _ in before} | {pid for pid, _ in after}
 
 
 def test_the_steady_rate_starts_once_every_task_at_once_has_committed_a_block():
