@@ -149,7 +149,9 @@ class StageConfig(_Strict):
         description=(
             "`input` backend: the source column to read. For the depth stages it names a file, read like "
             "`depth` (relative to a manifest); its scale is the row's `<column>_scale`, else `depth_scale` "
-            "for an integer map (a float .npy of its own is metres)."
+            "for an integer map (a float .npy of its own is metres), and a raw sensor file's encoding the row's "
+            "`<column>_encoding` (`depth_encoding` for `depth`): linear (raw / scale, the default), "
+            "sun_bitshift (SUN RGB-D PNGs) or nyu_disparity (NYU v2 raw .pgm, no scale)."
         ),
     )
     kind: str | None = Field(default=None, description="relative_depth: the map's kind when the backend cannot tell.")

@@ -290,7 +290,9 @@ def _gt_of_row(batch: dict, i: int) -> dict:
     data = batch["depth_bytes"][i]
     if not data:
         raise RowError("ground truth has no `depth` file")
-    depth = decode_depth(bytes(data), meta.get("depth_scale"), "ground-truth depth")
+    depth = decode_depth(
+        bytes(data), meta.get("depth_scale"), "ground-truth depth", encoding=meta.get("depth_encoding")
+    )
     if not np.any(np.isfinite(depth) & (depth > 0)):
         raise RowError("ground-truth depth has no valid pixel (every value is 0 or not finite)")
     if "K" not in meta:

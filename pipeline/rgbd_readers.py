@@ -20,6 +20,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from operators.backends.input import nyu_disparity_m, sun_depth_mm
+
 ENV_VAR = "LIFT3D_SHARED_DATA"
 
 # OpenCV camera (x right, y down, z forward) -> SUN RGB-D "depth" axes (x right, y forward, z up),
@@ -123,14 +125,8 @@ def decode_tum_depth(raw: np.ndarray) -> np.ndarray:
 
 
 def decode_sun_depth_mm(raw: np.ndarray) -> np.ndarray:
-    """SUN RGB-D depth PNG -> (H, W) uint16 millimetres.
-
-    The stored value is the depth rotated left by 3 bits within 16 bits; the toolbox undoes it with
-    bitor(bitshift(d, -3), bitshift(d, 13)) (read3dPoints.m; Open3D's SUN reader does the same).
-    The toolbox then caps depth at 8 m; that cap is the caller's choice, not part of the encoding.
-    """
-    v = np.asarray(raw, dtype=np.uint16)
-    return (v >> np.uint16(3)) | (v << np.uint16(13))
+    """SUN RGB-D depth PNG -> (H, W) uint16 millimetres (the `sun_bitshift` encoding: input.sun_depth_mm)."""
+    return sun_depth_mm(raw)
 
 
 def read_nyu_raw_pgm(path: Path) -> np.ndarray:
@@ -156,21 +152,9 @@ def read_nyu_raw_pgm(path: Path) -> np.ndarray:
     return np.frombuffer(payload, dtype="<u2").reshape(h, w).copy()
 
 
-NYU_MAX_DEPTH_M = 10.0
-"""The NYU toolbox's maxDepth (depth_rel2depth_abs clamps to it); raw values just under 1092.5 map
-to hundreds of metres, far beyond the Kinect's range."""
-
-
 def decode_nyu_disparity(raw: np.ndarray) -> np.ndarray:
-    """NYU v2 raw disparity -> (H, W) float32 metres = 351.3 / (1092.5 − raw); 2047 = invalid (0).
-
-    Depths beyond NYU_MAX_DEPTH_M are invalid (0) too: the toolbox clamps them to 10 m, which would
-    put a false wall there."""
-    r = np.asarray(raw, dtype=np.float64)
-    ok = (r < 2047) & (r < 1092.5)
-    with np.errstate(divide="ignore"):
-        d = np.where(ok, 351.3 / (1092.5 - r), 0.0)
-    return np.where(d <= NYU_MAX_DEPTH_M, d, 0.0).astype(np.float32)
+    """NYU v2 raw disparity -> (H, W) float32 metres (the `nyu_disparity` encoding: input.nyu_disparity_m)."""
+    return nyu_disparity_m(raw)
 
 
 # ---------------------------------------------------------------------------------------------

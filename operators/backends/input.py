@@ -18,6 +18,37 @@ NPY_MAGIC = b"\x93NUMPY"
 
 DEFAULT_MAX_PIXELS = 100_000_000  # decode.max_pixels' default: the limit of a map with no image to match
 
+DEPTH_ENCODINGS = ("linear", "sun_bitshift", "nyu_disparity")
+"""How an integer map's values are depth (a row's `<column>_encoding`, `depth_encoding` for its `depth`):
+linear: raw / scale metres (mm PNGs 1000, TUM 5000, KITTI 256); sun_bitshift: SUN RGB-D's PNGs, the
+millimetres rotated left by 3 bits within 16 (sun_depth_mm), then / scale; nyu_disparity: NYU v2's raw
+Kinect disparity (nyu_disparity_m; a .pgm's payload is little-endian, though the format says big), no
+scale."""
+
+NYU_MAX_DEPTH_M = 10.0
+"""The NYU toolbox's maxDepth (depth_rel2depth_abs clamps to it); raw values just under 1092.5 map
+to hundreds of metres, far beyond the Kinect's range."""
+
+
+def sun_depth_mm(raw: np.ndarray) -> np.ndarray:
+    """SUN RGB-D depth PNG values -> (H, W) uint16 millimetres: the stored value is the depth rotated
+    left by 3 bits within 16 bits; the toolbox undoes it with bitor(bitshift(d, -3), bitshift(d, 13))
+    (read3dPoints.m; Open3D's SUN reader does the same). The toolbox then caps depth at 8 m; that cap is
+    the caller's (filters.far_m), not part of the encoding."""
+    v = np.asarray(raw, dtype=np.uint16)
+    return (v >> np.uint16(3)) | (v << np.uint16(13))
+
+
+def nyu_disparity_m(raw: np.ndarray) -> np.ndarray:
+    """NYU v2 raw disparity -> (H, W) float32 metres = 351.3 / (1092.5 − raw); 2047 = invalid (0).
+    Depths beyond NYU_MAX_DEPTH_M are invalid (0) too: the toolbox clamps them to 10 m, which would
+    put a false wall there."""
+    r = np.asarray(raw, dtype=np.float64)
+    ok = (r < 2047) & (r < 1092.5)
+    with np.errstate(divide="ignore"):
+        d = np.where(ok, 351.3 / (1092.5 - r), 0.0)
+    return np.where(d <= NYU_MAX_DEPTH_M, d, 0.0).astype(np.float32)
+
 
 def decode_depth(
     data: bytes,
@@ -25,11 +56,14 @@ def decode_depth(
     what: str = "depth",
     image_wh: tuple[int, int] | None = None,
     scale_floats: bool = True,
+    encoding: object = None,
 ) -> np.ndarray:
-    """Decode a depth-like map from .npy (float, metres unless `scale`) or an integer PNG/TIFF.
+    """Decode a depth-like map from .npy (float, metres unless `scale`) or an integer PNG/TIFF/PGM.
 
     scale: raw value / scale = metres (1000 for millimetre PNGs, 5000 for TUM, 256 for KITTI).
     Integer images need a scale; 0 means invalid and stays 0. Returns (H, W) float32.
+    encoding: one of DEPTH_ENCODINGS for an integer map (None or "" = linear); the others are sensor
+    formats read as their toolboxes do (QA: a raw SUN RGB-D PNG read linearly gave a 21 m median).
     scale_floats: False when `scale` is another file's (a row's `depth_scale` read for its
     `depth_metric` column): it then applies to integer maps only, and a float map is metres.
     image_wh: the (W, H) of the row's image as decoded. A map whose header (PNG, TIFF, .npy) gives
@@ -40,6 +74,7 @@ def decode_depth(
     if not data:
         raise RowError(f"{what}: empty file")
     given, scale = scale, _scale(scale, what)
+    encoding = _encoding(encoding, what)
     _check_header(data, what, image_wh)
     if data[:6] == NPY_MAGIC:
         try:
@@ -49,6 +84,8 @@ def decode_depth(
         if arr.dtype.kind not in "iuf":  # booleans too: a mask would read as 1 m everywhere
             raise RowError(f"{what}: the .npy holds {arr.dtype}, not numbers")
         floats = arr.dtype.kind == "f"
+        if encoding != "linear":
+            return _sensor_depth(arr, encoding, scale, what, given)
         arr = np.asarray(arr, dtype=np.float32)
         if scale and (scale_floats or not floats):
             arr = arr / np.float32(scale)
@@ -58,7 +95,11 @@ def decode_depth(
             raise RowError(f"{what}: not a decodable image or .npy file")
         if raw.ndim == 3:
             raise RowError(f"{what}: expected a single-channel map, got {_channels(data, raw.shape[2])}")
-        if np.issubdtype(raw.dtype, np.integer):
+        if encoding == "nyu_disparity" and data[:2] == b"P5" and raw.dtype == np.uint16:
+            raw = raw.byteswap()  # OpenCV reads a 16-bit PGM big-endian, as the format says; NYU wrote it little
+        if encoding != "linear":
+            arr = _sensor_depth(raw, encoding, scale, what, given)
+        elif np.issubdtype(raw.dtype, np.integer):
             if not scale:
                 zero = " (its depth_scale is 0, which reads as none)" if given not in (None, "") else ""
                 raise RowError(f"{what}: integer map needs depth_scale (raw / scale = metres){zero}")
@@ -132,6 +173,29 @@ def _image_header_size(data: bytes) -> tuple[int, int] | None:
             return (int(m.group(1)) if m else 1 << 62, 0)
         except (UnidentifiedImageError, OSError, SyntaxError, ValueError):
             return None
+
+
+def _encoding(value: object, what: str) -> str:
+    """A row's `<column>_encoding` as one of DEPTH_ENCODINGS (absent or empty: linear)."""
+    if value is None or value == "":
+        return "linear"
+    if value not in DEPTH_ENCODINGS:
+        raise RowError(f"{what}: unknown depth encoding {value!r}; one of {', '.join(DEPTH_ENCODINGS)}")
+    return str(value)
+
+
+def _sensor_depth(raw: np.ndarray, encoding: str, scale: float | None, what: str, given: object) -> np.ndarray:
+    """Metres of an integer map in a sensor's encoding (DEPTH_ENCODINGS other than linear)."""
+    if raw.dtype.kind not in "iu":
+        raise RowError(f"{what}: depth encoding {encoding} is for integer maps, the file holds {raw.dtype}")
+    if encoding == "nyu_disparity":
+        return nyu_disparity_m(raw)
+    if raw.dtype.itemsize != 2 or raw.min(initial=0) < 0:
+        raise RowError(f"{what}: depth encoding {encoding} is for 16-bit maps, the file holds {raw.dtype}")
+    if not scale:
+        zero = " (its depth_scale is 0, which reads as none)" if given not in (None, "") else ""
+        raise RowError(f"{what}: integer map needs depth_scale (raw / scale = metres){zero}")
+    return sun_depth_mm(raw.astype(np.uint16)).astype(np.float32) / np.float32(scale)
 
 
 def _scale(value: object, what: str) -> float | None:

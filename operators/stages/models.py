@@ -237,12 +237,14 @@ class _Stage:
         # another file shares only as an integer encoding (a float map of its own is metres).
         own = column == "depth" or f"{column}_scale" in meta
         scale = meta.get(f"{column}_scale", meta.get("depth_scale"))
+        # An encoding is the file's own: `<column>_encoding`, or `depth_encoding` for the `depth` file only.
+        encoding = meta.get(f"{column}_encoding", meta.get("depth_encoding") if column == "depth" else None)
         data = self._bytes(batch, i, column)
         d = _DECODED.get(
             batch[f"{column}_bytes"],
             i,
-            (scale, own, column, wh),
-            lambda: decode_depth(data, scale, column, image_wh=wh, scale_floats=own),
+            (scale, own, column, wh, encoding),
+            lambda: decode_depth(data, scale, column, image_wh=wh, scale_floats=own, encoding=encoding),
         )
         d = _follow_downscale(d, batch, i, inverse)
         check_size(d, batch["image"][i], column)

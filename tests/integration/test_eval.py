@@ -444,3 +444,44 @@ def test_config_categories_are_read_from_their_own_path(gt, tmp_path):
     src["categories"] = str(tmp_path / "none.json")
     with pytest.raises(ValueError, match="source.categories of the config .* cannot read it"):
         evaluate(load_config({**UNUSED, "source": src, "stages": INPUT}), manifest)
+
+
+def test_raw_sensor_encodings_are_evaluated_and_as_ground_truth(gt, tmp_path):
+    """QA: the raw SUN RGB-D (bit-shifted) and NYU v2 (disparity PGM) files of the shared data could not be
+    pointed at: read as raw / scale they gave 21 m and 55 m medians, and a manifest of them as ground truth
+    scored itself perfect. With `<column>_encoding` the raw files as input score ~0 against the decoded
+    copies, and as ground truth (`depth_encoding`) they score the decoded copies ~0 too."""
+    rows, cats = load_gt_rows(gt)
+    by = {r["image_id"]: r for r in rows}
+    folder = gt.parent / "open3d_other_formats"
+    picked = []
+    for image_id, raw, encoding, scale in (
+        ("open3d_other_formats/SUN", "SUN_depth.png", "sun_bitshift", 1000),
+        ("open3d_other_formats/NYU_raw", "NYU_depth.pgm", "nyu_disparity", None),
+    ):
+        row = dict(by[image_id], raw=str(folder / raw), raw_encoding=encoding, g_cam=[0.0, 1.0, 0.0])
+        if scale:
+            row["raw_scale"] = scale
+        picked.append(row)
+    manifest, _ = write_manifest(picked, tmp_path, cats)
+    gravity = {"backend": "input", "column": "g_cam"}
+    far = {"filters": {"far_m": 80.0}}
+    cfg = _cfg({**INPUT, "metric_depth": {"backend": "input", "column": "raw"}, "gravity": gravity}, **far)
+    r = evaluate(cfg, manifest)
+    assert len(r["frames"]) == 2, r["failed"]
+    for f in r["frames"]:
+        assert f["raw_abs_rel"] < 2e-4, f  # the decoded copies are rounded to whole millimetres
+    # The raw files as the ground truth, the decoded copies as the input.
+    for row in picked:
+        row["depth_mm"], row["depth"] = row["depth"], row.pop("raw")
+        row["depth_mm_scale"] = 1000
+        if "raw_scale" in row:
+            row["depth_scale"] = row.pop("raw_scale")
+        else:
+            del row["depth_scale"]
+        row["depth_encoding"] = row.pop("raw_encoding")
+    manifest, _ = write_manifest(picked, tmp_path / "gt_raw", cats)
+    cfg = _cfg({**INPUT, "metric_depth": {"backend": "input", "column": "depth_mm"}, "gravity": gravity}, **far)
+    r = evaluate(cfg, manifest)
+    assert len(r["frames"]) == 2, r["failed"]
+    assert all(f["raw_abs_rel"] < 2e-4 for f in r["frames"]), r["frames"]

@@ -467,6 +467,71 @@ def test_depth_input_refuses_bad_scales_and_non_numeric_npy_per_image():
     assert "the .npy holds [('a', '<f4'), ('b', '<f4')], not numbers" in out["error"][5]
 
 
+def test_depth_input_reads_sensor_encodings_of_the_real_raw_files(shared_data):
+    """QA: a raw SUN RGB-D PNG (bit-shifted) or NYU v2 disparity PGM in a manifest was read as raw / scale
+    metres (medians of 21 and 55 m, with no word). `<column>_encoding` (`depth_encoding` for `depth`)
+    decodes them as their toolboxes do: equal to the shared data's decoded copies, to the rounding of mm."""
+    d = shared_data / "open3d_other_formats"
+    cases = {  # raw file, its encoding, the row's scale, the decoded mm copy
+        "SUN": (d / "SUN_depth.png", "sun_bitshift", 1000),
+        "NYU": (d / "NYU_depth.pgm", "nyu_disparity", None),
+        "TUM": (d / "TUM_depth.png", "linear", 5000),
+    }
+    for name, (raw, encoding, scale) in cases.items():
+        truth = cv2.imread(str(d / "derived" / f"{name}_depth_mm.png"), cv2.IMREAD_UNCHANGED) / 1000.0
+        img = np.zeros((*truth.shape, 3), np.uint8)
+        meta = {"depth_encoding": encoding, **({"depth_scale": scale} if scale else {})}
+        b = _batch(image=[img], meta=[json.dumps(meta)], depth_bytes=[raw.read_bytes()])
+        out = build_stage("metric_depth", {"backend": "input", "column": "depth"})(b)
+        assert out["error"][0] == "", (name, out["error"][0])
+        got = out["depth_metric"][0]
+        np.testing.assert_array_equal(got > 0, truth > 0, err_msg=name)
+        assert np.abs(got - truth).max() <= 0.0005 + 1e-6, name
+        assert 0.5 < np.median(got[got > 0]) < 6, name  # indoor metres, not 21 or 55
+    # Another column's file: its own `<column>_encoding` (the row's depth_encoding is the depth file's).
+    sun = cases["SUN"][0].read_bytes()
+    truth = cv2.imread(str(d / "derived" / "SUN_depth_mm.png"), cv2.IMREAD_UNCHANGED) / 1000.0
+    img = np.zeros((*truth.shape, 3), np.uint8)
+    metas = [
+        {"raw_encoding": "sun_bitshift", "raw_scale": 1000},
+        {"depth_encoding": "sun_bitshift", "raw_scale": 1000},
+    ]
+    b = _batch(image=[img] * 2, meta=[json.dumps(m) for m in metas], raw_bytes=[sun, sun])
+    out = build_stage("metric_depth", {"backend": "input", "column": "raw"})(b)
+    assert out["error"][0] == "" and np.abs(out["depth_metric"][0] - truth).max() <= 0.0005 + 1e-6
+    assert np.median(out["depth_metric"][1][truth > 0]) > 15  # read linearly: depth_encoding is not its
+
+
+def test_depth_encodings_refuse_what_they_cannot_read_per_image():
+    img = np.zeros((4, 5, 3), np.uint8)
+    png16 = cv2.imencode(".png", np.full((4, 5), 3000, np.uint16))[1].tobytes()
+    png8 = cv2.imencode(".png", np.full((4, 5), 30, np.uint8))[1].tobytes()
+    buf = io.BytesIO()
+    np.save(buf, np.ones((4, 5), np.float32))
+    cells = [
+        {"depth_encoding": "kinect"},
+        {"depth_encoding": "sun_bitshift", "depth_scale": 1000},
+        {"depth_encoding": "sun_bitshift"},
+        {"depth_encoding": "nyu_disparity"},
+        {"depth_encoding": "linear", "depth_scale": 1000},
+    ]
+    data = [png16, png8, png16, buf.getvalue(), png16]
+    b = _batch(image=[img] * 5, meta=[json.dumps(c) for c in cells], depth_bytes=data)
+    out = build_stage("metric_depth", {"backend": "input", "column": "depth"})(b)
+    assert out["error"][0] == (
+        "metric_depth: depth: unknown depth encoding 'kinect'; one of linear, sun_bitshift, nyu_disparity"
+    )
+    assert (
+        out["error"][1] == "metric_depth: depth: depth encoding sun_bitshift is for 16-bit maps, the file holds uint8"
+    )
+    assert out["error"][2] == "metric_depth: depth: integer map needs depth_scale (raw / scale = metres)"
+    assert (
+        out["error"][3]
+        == "metric_depth: depth: depth encoding nyu_disparity is for integer maps, the file holds float32"
+    )
+    assert out["error"][4] == "" and np.allclose(out["depth_metric"][4], 3.0)
+
+
 def _png_claiming(width: int, height: int) -> bytes:
     """A small 16-bit PNG whose header (IHDR, its CRC redone) says width x height."""
     import struct
