@@ -931,26 +931,46 @@ def doctor() -> None:
         gpu = "torch not installed"
     typer.echo(f"{'gpu':>24}: {gpu}")
     problems += _check_kernels()
-    for mod, what in [
-        ("open3d", "open3d (needs libusb-1.0-0)"),
-        ("onnxruntime", "onnx backend"),
-        ("transformers", "hf backend"),
-        ("s3fs", "s3:// output roots"),
-        ("moge", "moge backend"),
-    ]:
-        try:
-            importlib.import_module(mod)
-            typer.echo(f"{what:>24}: importable")
-        except Exception as e:  # noqa: BLE001 - doctor reports any import failure verbatim
-            typer.echo(f"{what:>24}: not available ({type(e).__name__}: {str(e)[:80]})")
-    from operators.backends.base import TEST_BACKENDS
+    for mod, what in [("open3d", "open3d (needs libusb-1.0-0)"), ("s3fs", "s3:// output roots")]:
+        typer.echo(f"{what:>24}: {_importable(mod)}")
+    from operators.backends.base import MODEL_BACKENDS, TEST_BACKENDS, backend_class
     from pipeline.config import BACKENDS
 
+    # Every model backend by what it needs, as `run` looks it up before Ray starts (missing_packages),
+    # then imported (a broken install is found here, not in each actor). QA: geocalib, which the
+    # default config's gravity stage needs, was not mentioned, and `run` then refused to start.
+    stages: dict[tuple[str, str], list[str]] = {}  # (name, class) -> the stages it serves
+    for stage, table in MODEL_BACKENDS.items():
+        for name, where in table.items():
+            if name not in TEST_BACKENDS:
+                stages.setdefault((name, where), []).append(stage)
+    for (name, _), used in stages.items():
+        needs = getattr(backend_class(used[0], name), "REQUIRES", ())
+        state = next((s for s in (_importable(m, hint) for m, hint in needs) if s != "importable"), "ready")
+        typer.echo(f"{name + ' backend':>24}: {state} ({', '.join(used)})")
     for stage, names in BACKENDS.items():
         shown = [n for n in names if n not in TEST_BACKENDS]
         typer.echo(f"{'backends ' + stage:>24}: {', '.join(shown) or '(none yet)'}")
     if problems:
         raise typer.Exit(1)
+
+
+def _importable(module: str, hint: str = "") -> str:
+    """'importable', or why not: not installed (with hint), or its import's error verbatim."""
+    import importlib
+    import importlib.util
+
+    try:
+        found = importlib.util.find_spec(module) is not None
+    except (ImportError, ValueError):
+        found = False
+    if not found:
+        return f"{module} is not installed" + (f"; {hint}" if hint else "")
+    try:
+        importlib.import_module(module)
+    except Exception as e:  # noqa: BLE001 - doctor reports any import failure verbatim
+        return f"{module} does not import ({type(e).__name__}: {str(e)[:80]})"
+    return "importable"
 
 
 def _check_kernels() -> int:

@@ -69,6 +69,16 @@ def test_doctor_reports_that_pipeline_is_ours():
     assert "import pipeline: ok" in res.output and "backends metric_depth" in res.output
     assert "lifting kernels: ready in" in res.output and "numba cache:" in res.output
     assert "crashtest" not in res.output  # a test-suite backend, not offered to users
+    # Each model backend by the packages `run` looks up (QA: geocalib, the default config's gravity, went
+    # unmentioned); `make setup` installs transformers, not geocalib or perspective2d.
+    import importlib.util
+
+    lines = {line.split(":", 1)[0].strip(): line.split(":", 1)[1].strip() for line in res.output.splitlines()}
+    assert lines["hf backend"].startswith("ready (")
+    for backend, module in (("geocalib", "geocalib"), ("perspective_fields", "perspective2d")):
+        if importlib.util.find_spec(module) is None:
+            assert lines[f"{backend} backend"].startswith(f"{module} is not installed; pip install")
+        assert lines[f"{backend} backend"].endswith("(intrinsics, gravity)")
 
 
 def _config(tmp_path, metric_depth: dict, source: dict | None = None):
