@@ -57,6 +57,7 @@ from pipeline.sources import (
     file_columns,
     manifest_rows,
     max_file_bytes,
+    some_names,
 )
 from pipeline.storage import json_report_path
 
@@ -606,13 +607,20 @@ def evaluate(
     rows, categories = load_gt_rows(gt_manifest, files)
     if not categories and getattr(cfg.source, "categories", None):
         categories = _config_categories(cfg.source.categories)
+    every = [str(r["image_id"]) for r in rows]
     if frames:
         rows = [r for r in rows if any(fnmatch.fnmatchcase(str(r["image_id"]), p) for p in frames)]
     if cfg.limit is not None:
         rows = rows[: cfg.limit]
     if not rows:
         which = f" matching {list(frames)}" if frames else ""
-        raise ValueError(f"no frames to evaluate in {gt_manifest}{which}")
+        # QA: a glob by a folder name (`SUN*`) matched nothing and the ids it should have used went unsaid.
+        one_each: dict[str, str] = {}  # the first id of each source
+        for image_id in every:
+            one_each.setdefault(image_id.split("/", 1)[0], image_id)
+        ids = f" (ids such as {some_names(list(one_each.values()))}; --frames globs match the whole id)"
+        ids = ids if frames and every else ""
+        raise ValueError(f"no frames to evaluate in {gt_manifest}{which}{ids}")
     # Rows the source already rejected (a malformed cell) fail with its reason, as in a run.
     failed = [{"image_id": str(r["image_id"]), "error": r["error"]} for r in rows if r.get("error")]
     rows = [r for r in rows if not r.get("error")]

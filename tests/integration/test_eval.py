@@ -416,6 +416,11 @@ def test_eval_command_messages(gt, tmp_path, capsys):
     assert "cannot create its folder" in capsys.readouterr().err
     assert eval_command(cfg, gt, "s3://b/r.json", False, []) == 2
     assert "--json s3://b/r.json: give a local file path" in capsys.readouterr().err
+    # --frames matching nothing shows what the ids look like, one of each source (QA: `SUN*`, a folder's name)
+    assert eval_command(cfg, gt, None, False, [], frames=["SUN*"]) == 2
+    err = capsys.readouterr().err
+    assert "matching ['SUN*'] (ids such as " in err and "open3d_other_formats/" in err
+    assert "--frames globs match the whole id" in err
 
 
 def test_ids_and_reasons_are_printed_as_written(gt, tmp_path, capsys):
