@@ -218,13 +218,19 @@ def _key(name: str) -> str:
     return " ".join(name.lower().split())
 
 
-def _category_rows(heights: dict[str, list[float]], priors: Mapping[str, HeightPrior], min_objects: int) -> list[dict]:
+def _category_rows(
+    heights: dict[tuple[Any, str], list[float]], priors: Mapping[str, HeightPrior], min_objects: int
+) -> list[dict]:
+    """One row per category, keyed (category id, name): two categories of one name (Roboflow exports
+    number a supercategory and its class alike) are two rows, each named with its id (QA: one merged row)."""
     by_key = {_key(k): v for k, v in priors.items()}
+    names = Counter(name for _, name in heights)
     rows = []
-    for name, hs in heights.items():
+    for (cid, name), hs in heights.items():
         v = np.asarray(hs, np.float64)
         q = _quantiles(v)
-        row: dict[str, Any] = {"category": name, "n": int(v.size), **q}
+        shown = f"{name} (id {cid})" if names[name] > 1 else name
+        row: dict[str, Any] = {"category": shown, "category_id": cid, "n": int(v.size), **q}
         prior = by_key.get(_key(name))
         if prior is not None:
             row["prior"] = {"low": prior.low, "typical": prior.typical, "high": prior.high}
@@ -287,7 +293,7 @@ def report(
             size[d] = (float(w or 0), float(h or 0))
     counts: Counter = Counter({"objects": 0, "compared": 0})  # in the JSON even when none
     methods: Counter = Counter()
-    heights: dict[str, list[float]] = {}
+    heights: dict[tuple[Any, str], list[float]] = {}  # (category id, name) -> heights
     for d, objs in objects.items():
         w, h = size.get(d, (0.0, 0.0))
         for o in objs:
@@ -319,7 +325,9 @@ def report(
                 continue
             counts["compared"] += 1
             methods[str(o.get("box_method"))] += 1
-            heights.setdefault(str(o.get("category")), []).append(float(hm))
+            cid = o.get("category_id")
+            cid = cid if cid is None or type(cid) in (int, str) else str(cid)  # a key, whatever the file holds
+            heights.setdefault((cid, str(o.get("category"))), []).append(float(hm))
 
     rows = _category_rows(heights, priors, min_objects)
     ratios = [r["ratio"] for r in rows if "ratio" in r and r["flag"] != "few"]

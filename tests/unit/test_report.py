@@ -158,3 +158,17 @@ def test_skipped_annotations_are_counted(tmp_path):
     clean = report(str(tmp_path / "r"), progress=False)
     clean["scenes"]["skipped_annotations"] = {"annotations": 0, "scenes": 0}
     assert "annotations skipped" not in format_report(clean)
+
+
+def test_two_categories_of_one_name_are_two_rows(tmp_path):
+    """QA: a Roboflow table numbers its supercategory and its one class alike ("object", ids 0 and 1);
+    the report grouped by name and merged them into one row."""
+    objs = [person(1.0 + 0.01 * k, category="object", category_id=k % 2) for k in range(6)]
+    objs += [person(1.7, category_id=1)]  # a name of its own: shown as it is
+    committed_root(tmp_path / "r", [scene_with("a/1", objs)])
+    rep = report(str(tmp_path / "r"), progress=False)
+    rows = {r["category"]: r for r in rep["categories"]}
+    assert set(rows) == {"object (id 0)", "object (id 1)", "person"}
+    assert (rows["object (id 0)"]["n"], rows["object (id 1)"]["n"]) == (3, 3)
+    assert rows["object (id 1)"]["p50"] == pytest.approx(1.03) and rows["object (id 1)"]["category_id"] == 1
+    assert "object (id 0)" in format_report(rep)
