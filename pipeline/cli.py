@@ -755,8 +755,9 @@ def report_(
     priors: Path = typer.Option(
         None,
         "--priors",
-        help="Typical heights to compare with, JSON/YAML {category: [low, typical, high]} in metres "
-        "(default: rough figures for COCO categories, pipeline/report.py).",
+        help="Typical heights to compare with, JSON/YAML {category: [low, typical, high]} in metres, added to "
+        "the built-in rough figures for COCO categories (pipeline/report.py) and replacing those of the same "
+        "names (matched without case).",
     ),
     min_objects: int = typer.Option(
         5, "--min-objects", min=1, help="A category with fewer compared objects is flagged 'few'."
@@ -775,7 +776,7 @@ def report_(
     """Quality of a run without ground truth: lifted object heights per category against typical
     real-world heights (a wrong metric scale makes every category too tall or too short), and the
     distributions of camera height, calibration scale and residual over the committed scenes."""
-    from pipeline.report import format_report, load_priors, report
+    from pipeline.report import PRIORS, format_report, load_priors, report
 
     if json_out is not None:  # before the scenes are read, not after
         try:
@@ -784,7 +785,8 @@ def report_(
             _fail(str(e))
     try:
         root, storage_options = _output_root(root, set_)
-        table = load_priors(priors) if priors is not None else None
+        # Added to the built-in table (QA: a file of a few categories took the comparison from all others)
+        table = {**PRIORS, **load_priors(priors)} if priors is not None else None
         rep = report(
             root,
             storage_options=storage_options,

@@ -122,6 +122,16 @@ def test_cli(tmp_path):
     assert res.exit_code == 0, res.output
     assert "person" in res.output and "1.70 (1.00–1.95)" in res.output
     assert json.loads((tmp_path / "rep.json").read_text())["categories"][0]["n"] == 5
+    # --priors adds to the built-in table (QA: it replaced it): chair stays compared, person is the file's.
+    chairs = [{"category": "Chair", "height_m": 0.85, "bbox_xywh": [10, 5, 5, 5], "n_inliers": 99}] * 5
+    committed_root(tmp_path / "r2", [scene_with("a/1", [person(1.7) for _ in range(5)] + chairs)])
+    (tmp_path / "p.yaml").write_text("Person: [1.8, 1.9, 2.0]\n")
+    args = ["report", str(tmp_path / "r2"), "--priors", str(tmp_path / "p.yaml"), "--json", str(tmp_path / "r2.json")]
+    res = runner.invoke(app, [*args, "--no-progress"])
+    assert res.exit_code == 0, res.output
+    rows = {r["category"]: r for r in json.loads((tmp_path / "r2.json").read_text())["categories"]}
+    assert rows["person"]["prior"]["typical"] == 1.9 and rows["person"]["flag"] == "short"
+    assert rows["Chair"]["prior"]["typical"] == PRIORS["chair"].typical
     missing = runner.invoke(app, ["report", str(tmp_path / "nothing")])
     assert missing.exit_code == 2 and "nothing: no such folder" in missing.output and "Traceback" not in missing.output
     assert sorted(p.name for p in (tmp_path / "r").iterdir()) == ["_commits", "index", "run.json", "scenes"]
