@@ -731,7 +731,8 @@ def splits_(
     if "://" in root and not root.startswith("file://"):  # Pointcept reads data_root with os.path and np.load
         typer.echo(f"Pointcept reads local files: copy or mount {root} there, then data_root=THAT_FOLDER, {split}")
     else:
-        typer.echo(f'Pointcept: data_root="{root.removeprefix("file://")}", {split}')
+        # Absolute: a Pointcept config runs from its own working directory, not this one
+        typer.echo(f'Pointcept: data_root="{os.path.abspath(root.removeprefix("file://"))}", {split}')
 
 
 @app.command("report", short_help="Object heights per category vs typical sizes (quality).")

@@ -77,6 +77,11 @@ def test_cli(tmp_path):
         write_splits(str(tmp_path / "r"), val=-0.1)
     res = CliRunner().invoke(app, ["splits", f"file://{tmp_path / 'r'}"])
     assert f'Pointcept: data_root="{tmp_path / "r"}"' in res.output  # a path Pointcept opens, no file:// (QA)
+    # A root given relative is shown absolute: Pointcept's config runs from a working directory of its own.
+    with pytest.MonkeyPatch.context() as mp:
+        mp.chdir(tmp_path)
+        res = CliRunner().invoke(app, ["splits", "r"])
+    assert res.exit_code == 0 and f'Pointcept: data_root="{tmp_path / "r"}"' in res.output, res.output
     # A root on an object store: Pointcept reads data_root with os.path and np.load (QA)
     committed_root(f"memory://splits-{os.getpid()}/r", [labelled_scene("x/1", n=10)])
     res = CliRunner().invoke(app, ["splits", f"memory://splits-{os.getpid()}/r"])
