@@ -606,6 +606,22 @@ def summary(rows: list[dict]) -> list[str]:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """The command (module doc). The process-wide torch settings it changes, grad mode and TF32, are put
+    back when it returns: called in a process that goes on (the tests), grad mode left off made a later
+    ONNX export of a transformer take torch's fused inference path, which does not export."""
+    try:
+        import torch
+    except ImportError:
+        return _main(argv)
+    grad, tf32 = torch.is_grad_enabled(), torch.backends.cuda.matmul.allow_tf32
+    try:
+        return _main(argv)
+    finally:
+        torch.set_grad_enabled(grad)
+        torch.backends.cuda.matmul.allow_tf32 = tf32
+
+
+def _main(argv: list[str] | None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--dry-run", action="store_true", help="tiny configs on the CPU (checks the script runs)")
     ap.add_argument("--budget-s", type=float, default=420.0, help="stop starting new settings after this many s")

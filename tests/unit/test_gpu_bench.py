@@ -34,6 +34,11 @@ def test_a_failing_network_keeps_the_other_rows_and_the_json(gpu_bench, tmp_path
     args = ["--dry-run", "--no-backend", "--dtypes", "fp32", "--batch-sizes", "1"]
     rc = gpu_bench.main([*args, "--models", "depth-anything-v2-large,sam-vit-base", "--json", str(out)])
     assert rc == 0
+    import torch
+
+    # Grad mode is the caller's again (it was left off: an ONNX export of a transformer in a later test of
+    # the same process then failed, aten::_transformer_encoder_layer_fwd, as soon as test order changed).
+    assert torch.is_grad_enabled()
     rows = json.loads(out.read_text())["rows"]
     by_model = {r["model"]: r for r in rows}
     assert (
