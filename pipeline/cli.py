@@ -935,8 +935,8 @@ def doctor() -> None:
     typer.echo(f"{'gpu':>24}: {gpu}")
     problems += _check_kernels()
     for mod, what in [("open3d", "open3d (needs libusb-1.0-0)"), ("s3fs", "s3:// output roots")]:
-        typer.echo(f"{what:>24}: {_importable(mod)}")
-    from operators.backends.base import MODEL_BACKENDS, TEST_BACKENDS, backend_class
+        typer.echo(f"{what:>24}: {_import_error(mod) or 'importable'}")
+    from operators.backends.base import MODEL_BACKENDS, TEST_BACKENDS, backend_class, missing_packages
     from pipeline.config import BACKENDS
 
     # Every model backend by what it needs, as `run` looks it up before Ray starts (missing_packages),
@@ -948,8 +948,9 @@ def doctor() -> None:
             if name not in TEST_BACKENDS:
                 stages.setdefault((name, where), []).append(stage)
     for (name, _), used in stages.items():
-        needs = getattr(backend_class(used[0], name), "REQUIRES", ())
-        state = next((s for s in (_importable(m, hint) for m, hint in needs) if s != "importable"), "ready")
+        missing = missing_packages(used[0], {"backend": name})
+        needs = [m for m, _ in getattr(backend_class(used[0], name), "REQUIRES", ())]
+        state = missing[0] if missing else next(filter(None, map(_import_error, needs)), "ready")
         typer.echo(f"{name + ' backend':>24}: {state} ({', '.join(used)})")
     for stage, names in BACKENDS.items():
         shown = [n for n in names if n not in TEST_BACKENDS]
@@ -958,22 +959,16 @@ def doctor() -> None:
         raise typer.Exit(1)
 
 
-def _importable(module: str, hint: str = "") -> str:
-    """'importable', or why not: not installed (with hint), or its import's error verbatim."""
+def _import_error(module: str) -> str | None:
+    """Why `module` does not import here (its error verbatim), or None when it does."""
     import importlib
-    import importlib.util
 
-    try:
-        found = importlib.util.find_spec(module) is not None
-    except (ImportError, ValueError):
-        found = False
-    if not found:
-        return f"{module} is not installed" + (f"; {hint}" if hint else "")
     try:
         importlib.import_module(module)
     except Exception as e:  # noqa: BLE001 - doctor reports any import failure verbatim
-        return f"{module} does not import ({type(e).__name__}: {str(e)[:80]})"
-    return "importable"
+        what = "is not installed" if isinstance(e, ModuleNotFoundError) and e.name == module else "does not import"
+        return f"{module} {what} ({type(e).__name__}: {str(e)[:80]})"
+    return None
 
 
 def _check_kernels() -> int:

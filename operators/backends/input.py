@@ -85,10 +85,11 @@ def decode_depth(
             raise RowError(f"{what}: the .npy holds {arr.dtype}, not numbers")
         floats = arr.dtype.kind == "f"
         if encoding != "linear":
-            return _sensor_depth(arr, encoding, scale, what, given)
-        arr = np.asarray(arr, dtype=np.float32)
-        if scale and (scale_floats or not floats):
-            arr = arr / np.float32(scale)
+            arr = _sensor_depth(arr, encoding, scale, what, given)
+        else:
+            arr = np.asarray(arr, dtype=np.float32)
+            if scale and (scale_floats or not floats):
+                arr = arr / np.float32(scale)
     else:
         raw = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
         if raw is None:

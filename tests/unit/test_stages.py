@@ -515,8 +515,11 @@ def test_depth_encodings_refuse_what_they_cannot_read_per_image():
         {"depth_encoding": "nyu_disparity"},
         {"depth_encoding": "linear", "depth_scale": 1000},
     ]
-    data = [png16, png8, png16, buf.getvalue(), png16]
-    b = _batch(image=[img] * 5, meta=[json.dumps(c) for c in cells], depth_bytes=data)
+    cube = io.BytesIO()
+    np.save(cube, np.ones((4, 5, 2), np.uint16))
+    cells.append({"depth_encoding": "sun_bitshift", "depth_scale": 1000})
+    data = [png16, png8, png16, buf.getvalue(), png16, cube.getvalue()]
+    b = _batch(image=[img] * 6, meta=[json.dumps(c) for c in cells], depth_bytes=data)
     out = build_stage("metric_depth", {"backend": "input", "column": "depth"})(b)
     assert out["error"][0] == (
         "metric_depth: depth: unknown depth encoding 'kinect'; one of linear, sun_bitshift, nyu_disparity"
@@ -530,6 +533,7 @@ def test_depth_encodings_refuse_what_they_cannot_read_per_image():
         == "metric_depth: depth: depth encoding nyu_disparity is for integer maps, the file holds float32"
     )
     assert out["error"][4] == "" and np.allclose(out["depth_metric"][4], 3.0)
+    assert out["error"][5] == "metric_depth: depth: expected an (H, W) map, got shape (4, 5, 2)"
 
 
 def _png_claiming(width: int, height: int) -> bytes:
