@@ -23,6 +23,7 @@ kind, with and without trimming, and reports the calibrated depth's errors per m
 
 from __future__ import annotations
 
+import contextlib
 import fnmatch
 import json
 import math
@@ -652,6 +653,11 @@ def evaluate(
             iid = str(batch["image_id"][i])
             if scene is None:
                 failed.append({"image_id": iid, "error": err})
+                if ablation and err.startswith("lift: "):
+                    # Its depths arrived and the lift failed after them (a floor not found, too few points):
+                    # the ablation scores the calibration, which needs neither (QA: such frames were left out).
+                    with contextlib.suppress(RowError, GeometryError):
+                        abl[iid] = ablation_frame(batch, i, trims)
                 continue
             try:
                 per_frame.append(evaluate_frame(batch, i, scene, filters, chamfer_voxel_m))

@@ -58,15 +58,21 @@ def _demo(out, n: int):
     )
 
 
+def _lines_until(proc, prefix: str) -> list[str]:
+    """The process's output lines up to the first that starts with prefix (all of them if none does)."""
+    lines = []
+    for line in proc.stdout:
+        lines.append(line)
+        if line.startswith(prefix):
+            break
+    return lines
+
+
 def test_a_ctrl_c_during_the_demo_ends_in_one_line(tmp_path):
     """QA: a Ctrl-C while the demo lifted printed ~70 lines of Ray's threads' tracebacks (it called the
     runner without `run`'s handling) and a signal after its summary line was left to an atexit hook."""
     proc = _demo(tmp_path / "d", 40)
-    lines = []
-    for line in proc.stdout:  # the progress line comes once the dataset runs
-        lines.append(line)
-        if line.startswith("lifting:"):
-            break
+    lines = _lines_until(proc, "lifting:")  # the progress line comes once the dataset runs
     proc.send_signal(signal.SIGINT)
     output = "".join(lines) + proc.communicate(timeout=60)[0]
     assert proc.returncode == 130, output
@@ -76,11 +82,7 @@ def test_a_ctrl_c_during_the_demo_ends_in_one_line(tmp_path):
 
 def test_a_signal_after_the_demo_s_summary_line_is_held(tmp_path):
     proc = _demo(tmp_path / "d", 2)
-    lines = []
-    for line in proc.stdout:
-        lines.append(line)
-        if line.startswith("lifted "):
-            break
+    lines = _lines_until(proc, "lifted ")
     proc.send_signal(signal.SIGTERM)
     output = "".join(lines) + proc.communicate(timeout=60)[0]
     assert proc.returncode == 0, output

@@ -137,6 +137,26 @@ def test_relative_depth_calibrated_against_noisy_metric(gt):
     assert "|scale err| mean" in heads and len(rows) == len(s)
 
 
+def test_a_frame_whose_lift_fails_after_its_depths_is_still_in_the_ablation(gt, tmp_path):
+    """The ablation scores the calibration, which needs no floor and no point count: a frame whose lift failed
+    after its depths arrived was left out of it (QA). A frame whose depths never arrived still is."""
+    stages = {
+        **INPUT,
+        "metric_depth": NOISY_METRIC,
+        "relative_depth": {"backend": "fake", "column": "depth", "options": {"kind": "scale_invariant_depth"}},
+    }
+    rows, cats = load_gt_rows(gt)
+    picked = [r for r in rows if r["image_id"] in MIXED[:2]]
+    picked.append(dict(picked[0], image_id="x/no-depth", depth=str(tmp_path / "gone.png")))
+    manifest, _ = write_manifest(picked, tmp_path, cats)
+    r = evaluate(_cfg(stages, filters={"min_points": 10**9}), manifest, ablation=True)
+    assert not r["frames"] and len(r["failed"]) == 3
+    why = {f["image_id"]: f["error"] for f in r["failed"]}
+    assert all(why[i].startswith("lift: only ") for i in MIXED[:2]), why
+    assert sorted(r["ablation"]["per_frame"]) == sorted(MIXED[:2])  # not x/no-depth
+    assert r["ablation"]["summary"]["mean_ratio"]["abs_rel"]["n"] == 2
+
+
 def test_affine_disparity_needs_the_disparity_fit(gt):
     rel = {
         "backend": "fake",
