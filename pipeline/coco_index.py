@@ -176,11 +176,8 @@ def build_index(
         try:
             for tag, item in _tagged_items(annotations, opts, meter):
                 if tag != run_tag:  # arrays are contiguous: a tag seen before means a repeated key
-                    if tag in seen_tags:
-                        raise SourceError(
-                            f"source.annotations: the JSON has more than one top-level `{tag.split('.')[0]}` "
-                            "key (json.load would keep only the last one)"
-                        )
+                    if tag in seen_tags:  # (the one-parse reader tells two in a row too: _Prefixes)
+                        raise SourceError(_repeated_key(tag.split(".")[0]))
                     seen_tags.add(tag)
                     run_tag = tag
                 if tag == _ANNS:
@@ -376,12 +373,30 @@ class _Prefixes:
     def __init__(self, paths: tuple[str, ...]):
         self.paths = frozenset(paths)
         self.tags: collections.deque[str] = collections.deque()
+        # A top-level key's value starts with an event at the key's path right after the top-level map
+        # key's event (path ""): counted per key, a second one is a repeated key, even two arrays in a
+        # row, whose items would read as one array (json.load keeps only the last).
+        self._keys = {p.removesuffix(".item") for p in paths}
+        self._previous: object = None
+        self.repeated: str | None = None
+        self._started: set[str] = set()
 
     def __eq__(self, other: object) -> bool:
+        if self._previous == "" and other in self._keys:
+            if other in self._started:
+                self.repeated = self.repeated or other  # type: ignore[assignment]
+            self._started.add(other)  # type: ignore[arg-type]
+        self._previous = other
         if other in self.paths:
             self.tags.append(other)  # type: ignore[arg-type]
             return True
         return False
+
+
+def _repeated_key(key: str) -> str:
+    return (
+        f"source.annotations: the JSON has more than one top-level `{key}` key (json.load would keep only the last one)"
+    )
 
 
 @functools.cache
@@ -421,7 +436,11 @@ def _tagged_items(path: str, opts: dict, meter: _Progress) -> Iterator[tuple[str
         with fsspec.open(path, "rb", **opts) as f:
             _skip_bom(f)
             for item in ijson.items(_CountingReader(f, meter), prefixes, use_float=True, buf_size=_READ_SIZE):
+                if prefixes.repeated:
+                    raise SourceError(_repeated_key(prefixes.repeated))
                 yield pop(), item
+        if prefixes.repeated:  # a repeated key whose value held no item
+            raise SourceError(_repeated_key(prefixes.repeated))
         return
     print(
         "lift3d index: this ijson cannot match several prefixes; parsing the JSON once per array",

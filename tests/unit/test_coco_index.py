@@ -262,6 +262,10 @@ def test_items_spanning_reads_keep_their_tags(order, tmp_path, monkeypatch):
         ('{"annotations": [{"image_id": 1}]}', "needs an `images` list"),
         ('{"images": {"a": 1}}', "needs an `images` list"),
         ('{"images": [{"id": 1}], "annotations": [{"image_id": 1}], "images": [{"id": 2}]}', "more than one"),
+        # Two in a row: their items read as one array (QA); the second empty, or not an array, all the same.
+        ('{"images": [{"id": 1}], "images": [{"id": 2}], "annotations": []}', "more than one top-level `images`"),
+        ('{"images": [{"id": 1}], "images": []}', "more than one top-level `images`"),
+        ('{"images": [{"id": 1}], "categories": [], "categories": 5}', "more than one top-level `categories`"),
         (
             '{"annotations": [{"image_id": 1}], "images": [{"id": 1}], "annotations": [3]}',
             "`annotations` key",
