@@ -132,7 +132,7 @@ def lift_depth(
         keep &= ~flying
     n_kept = int(np.count_nonzero(keep))
     if n_kept < max(cfg.min_points, 1):  # the voxel and outlier filters below only drop more
-        raise GeometryError(_too_few_points(n_kept, cfg.min_points))
+        raise GeometryError(_too_few_points(n_kept, cfg.min_points, counts))
 
     # One fused pass back-projects, takes grid normals, rotates and gathers colours (kernels.py);
     # without gravity it works in the camera frame (R = I) and the floor plane's R follows.
@@ -181,7 +181,7 @@ def lift_depth(
         coord, normal, color, pixel = coord[sel], normal[sel], color[sel], pixel[sel]
     counts["kept"] = int(len(coord))
     if counts["kept"] < cfg.min_points:
-        raise GeometryError(_too_few_points(counts["kept"], cfg.min_points))
+        raise GeometryError(_too_few_points(counts["kept"], cfg.min_points, counts))
     depth_out = np.empty((H, W), np.float32)
     kernels.kept_depth(depth_m, keep, depth_out)
     return LiftResult(
@@ -197,7 +197,23 @@ def lift_depth(
     )
 
 
-def _too_few_points(n: int, min_points: int) -> str:
-    if n == 0:
-        return "no valid points left after filtering"
-    return f"only {n} point(s) left after filtering, fewer than filters.min_points ({min_points})"
+_DROPPED = (  # counts' keys, in the filters' order, and how the message names them
+    ("invalid", "without a valid depth"),
+    ("range", "outside filters.near_m-far_m"),
+    ("edges", "on depth edges"),
+    ("flying", "flying pixels"),
+    ("voxel", "merged by the voxel grid"),
+    ("outliers", "statistical outliers"),
+)
+
+
+def _too_few_points(n: int, min_points: int, counts: dict) -> str:
+    """Why a scene failed for its point count, with what each filter dropped (QA: an all-zero depth map
+    read only "no valid points left after filtering")."""
+    why = (
+        "no valid points left after filtering"
+        if n == 0
+        else f"only {n} point(s) left after filtering, fewer than filters.min_points ({min_points})"
+    )
+    dropped = [f"{counts[k]} {label}" for k, label in _DROPPED if counts.get(k)]
+    return f"{why} (of {counts['pixels']} pixels: {', '.join(dropped)})" if dropped else why

@@ -245,7 +245,9 @@ def test_min_points_fails_a_near_empty_scene_with_its_count():
     assert few.sum() == 4
     res = lift_depth(s.rgb, s.depth_m, few, s.K, s.g_cam, FilterConfig(edge_rtol=None, flying_rtol=None))
     assert len(res.coord) == 4  # the old behaviour, and the default's
-    msg = r"only 4 point\(s\) left after filtering, fewer than filters.min_points \(5\)"
+    # With what each filter dropped (QA: an all-zero depth map read only "no valid points left").
+    msg = r"^only 4 point\(s\) left after filtering, fewer than filters.min_points \(5\)"
+    msg += r" \(of 3072 pixels: 3068 without a valid depth\)$"
     with pytest.raises(GeometryError, match=msg):
         lift_depth(s.rgb, s.depth_m, few, s.K, s.g_cam, FilterConfig(edge_rtol=None, flying_rtol=None, min_points=5))
     whole = lift_depth(s.rgb, s.depth_m, s.valid, s.K, s.g_cam, FilterConfig(voxel_m=0.5))
@@ -253,5 +255,10 @@ def test_min_points_fails_a_near_empty_scene_with_its_count():
     assert n < whole.counts["pixels"] - whole.counts["invalid"] - whole.counts["range"] - whole.counts["edges"] - 1
     with pytest.raises(GeometryError, match=f"only {n} point"):
         lift_depth(s.rgb, s.depth_m, s.valid, s.K, s.g_cam, FilterConfig(voxel_m=0.5, min_points=n + 1))
-    with pytest.raises(GeometryError, match="^no valid points left after filtering$"):
+    with pytest.raises(GeometryError, match=r"^no valid points left after filtering \(of 3072 pixels: 3072 without"):
         lift_depth(s.rgb, s.depth_m, np.zeros_like(s.valid), s.K, s.g_cam, FilterConfig(min_points=5))
+    far = FilterConfig(far_m=0.5)  # every depth beyond far_m
+    with pytest.raises(
+        GeometryError, match=r"^no valid points .* \(of 3072 pixels: 3072 outside filters.near_m-far_m\)$"
+    ):
+        lift_depth(s.rgb, s.depth_m, s.valid, s.K, s.g_cam, far)
