@@ -124,9 +124,7 @@ def decode_tum_depth(raw: np.ndarray) -> np.ndarray:
     return (np.asarray(raw, dtype=np.float32) / np.float32(5000.0)).astype(np.float32)
 
 
-def decode_sun_depth_mm(raw: np.ndarray) -> np.ndarray:
-    """SUN RGB-D depth PNG -> (H, W) uint16 millimetres (the `sun_bitshift` encoding: input.sun_depth_mm)."""
-    return sun_depth_mm(raw)
+decode_sun_depth_mm = sun_depth_mm  # SUN RGB-D depth PNG -> uint16 mm: the input backend's `sun_bitshift` rule
 
 
 def read_nyu_raw_pgm(path: Path) -> np.ndarray:
@@ -152,9 +150,7 @@ def read_nyu_raw_pgm(path: Path) -> np.ndarray:
     return np.frombuffer(payload, dtype="<u2").reshape(h, w).copy()
 
 
-def decode_nyu_disparity(raw: np.ndarray) -> np.ndarray:
-    """NYU v2 raw disparity -> (H, W) float32 metres (the `nyu_disparity` encoding: input.nyu_disparity_m)."""
-    return nyu_disparity_m(raw)
+decode_nyu_disparity = nyu_disparity_m  # NYU v2 raw disparity -> metres: the input backend's `nyu_disparity` rule
 
 
 # ---------------------------------------------------------------------------------------------

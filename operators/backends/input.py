@@ -102,8 +102,7 @@ def decode_depth(
             arr = _sensor_depth(raw, encoding, scale, what, given)
         elif np.issubdtype(raw.dtype, np.integer):
             if not scale:
-                zero = " (its depth_scale is 0, which reads as none)" if given not in (None, "") else ""
-                raise RowError(f"{what}: integer map needs depth_scale (raw / scale = metres){zero}")
+                raise _needs_scale(what, given)
             arr = raw.astype(np.float32) / np.float32(scale)
         else:
             arr = raw.astype(np.float32) / np.float32(scale if scale and scale_floats else 1.0)
@@ -185,6 +184,12 @@ def _encoding(value: object, what: str) -> str:
     return str(value)
 
 
+def _needs_scale(what: str, given: object) -> RowError:
+    """The error of an integer map read without a scale (given: the row's value, 0 reads as none)."""
+    zero = " (its depth_scale is 0, which reads as none)" if given not in (None, "") else ""
+    return RowError(f"{what}: integer map needs depth_scale (raw / scale = metres){zero}")
+
+
 def _sensor_depth(raw: np.ndarray, encoding: str, scale: float | None, what: str, given: object) -> np.ndarray:
     """Metres of an integer map in a sensor's encoding (DEPTH_ENCODINGS other than linear)."""
     if raw.dtype.kind not in "iu":
@@ -194,8 +199,7 @@ def _sensor_depth(raw: np.ndarray, encoding: str, scale: float | None, what: str
     if raw.dtype.itemsize != 2 or raw.min(initial=0) < 0:
         raise RowError(f"{what}: depth encoding {encoding} is for 16-bit maps, the file holds {raw.dtype}")
     if not scale:
-        zero = " (its depth_scale is 0, which reads as none)" if given not in (None, "") else ""
-        raise RowError(f"{what}: integer map needs depth_scale (raw / scale = metres){zero}")
+        raise _needs_scale(what, given)
     return sun_depth_mm(raw.astype(np.uint16)).astype(np.float32) / np.float32(scale)
 
 
