@@ -820,15 +820,18 @@ def validate(
     from pipeline.config import ManifestSource, check_columns, source_path_problems
     from pipeline.runner import check_manifest_rows, local_cpus, local_gpus, local_resource_problems
 
+    notes: list[str] = []
     try:
         cfg = load_config(config, set_)
         if problems := source_path_problems(cfg.source):
             raise ConfigError("invalid config:\n  " + "\n  ".join(problems))
         check_columns(cfg)  # what run refuses before anything starts (QA: validate passed it)
         if isinstance(cfg.source, ManifestSource) and "://" not in cfg.source.path:
-            check_manifest_rows(cfg)  # rows without `image`, a column no row has (QA: validate passed a typo)
+            notes = check_manifest_rows(cfg)  # rows without `image`, a column no row has (QA: validate passed a typo)
     except (ConfigError, ValueError) as e:
         _fail(str(e))
+    for note in notes:  # what a run says at its start (lines that are no JSON), said here
+        typer.secho(note, fg="yellow", err=True)
     if not (cfg.ray.address or os.environ.get("RAY_ADDRESS")) and (problems := local_resource_problems(cfg)):
         # a note, not a refusal: the config may be meant for a cluster (`run --address`, `submit`)
         gpus = f", {local_gpus():g} GPUs" if local_gpus() != float("inf") else ""

@@ -85,7 +85,9 @@ class CocoSource(_StrictSource):
 
 
 class ManifestSource(_StrictSource):
-    """A JSONL/CSV/Parquet table, one row per image (RGB-D datasets, predictions made elsewhere)."""
+    """A JSONL/CSV/Parquet table, one row per image (RGB-D datasets, predictions made elsewhere). A
+    row that gives no image (a JSONL line that is no JSON, no `image`) fails as `<dataset>/#row<n>`,
+    n its place among the rows from 0, with its reason; the other rows are lifted."""
 
     type: Literal["manifest"] = "manifest"
     path: str = Field(description="JSONL, CSV or Parquet file; columns: image, optional image_id, depth, ...")

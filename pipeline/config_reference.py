@@ -9,6 +9,7 @@ reference cannot drift from the code.
 
 from __future__ import annotations
 
+import inspect
 import json
 import typing
 
@@ -69,9 +70,9 @@ def reference() -> str:
     out += ["## source", "", "One of the source types, chosen by `type`.", ""]
     for model in _models(C.RunConfig.model_fields["source"].annotation):
         kind = model.model_fields["type"].default
-        out += [f"### `type: {kind}`", "", (model.__doc__ or "").strip(), ""]
+        out += [f"### `type: {kind}`", "", inspect.cleandoc(model.__doc__ or ""), ""]
         out += _table(_rows(model, "source."))
-    out += ["## stages", "", (C.Stages.__doc__ or "").strip(), ""]
+    out += ["## stages", "", inspect.cleandoc(C.Stages.__doc__ or ""), ""]
     out += _table([f"| `stages.{n}` | {_default(f)} | {f.description} |" for n, f in C.Stages.model_fields.items()])
     out += ["Each stage (`stages.NAME`):", ""]
     out += _table(_rows(C.StageConfig, "stages.NAME."))
@@ -86,7 +87,7 @@ def reference() -> str:
     out.append("")
     for name in ("fusion", "filters", "decode", "ray"):
         model = _models(C.RunConfig.model_fields[name].annotation)[0]
-        out += [f"## {name}", "", (model.__doc__ or "").strip(), ""]
+        out += [f"## {name}", "", inspect.cleandoc(model.__doc__ or ""), ""]
         out += _table(_rows(model, f"{name}."))
     out += ["## the rest", ""]
     out += _table(

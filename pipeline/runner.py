@@ -939,11 +939,12 @@ def _check_whole_source(cfg: RunConfig, table: pa.Table, notes: list[str] = ()) 
         check_images_root("source.images", src.images, cfg.storage_options)
 
 
-def check_manifest_rows(cfg: RunConfig) -> None:
+def check_manifest_rows(cfg: RunConfig) -> list[str]:
     """The checks a run makes of a manifest source's rows before anything starts (_check_whole_source):
-    for `lift3d validate`, which reads the manifest but no image."""
+    for `lift3d validate`, which reads the manifest but no image. Returns the notes a run would print."""
     src = load_source(cfg.source, cfg.storage_options, cfg.output, file_columns(cfg))
     _check_whole_source(with_absolute_paths(cfg), src.table, src.notes)
+    return src.notes
 
 
 def check_read_columns(cfg: RunConfig, table: pa.Table, where: str) -> None:

@@ -567,14 +567,34 @@ def _read_manifest(path: str, storage_options: dict | None) -> list[dict]:
         if not isinstance(data, list):
             raise SourceError(f"source.path: {path}: a .json manifest must be a list of rows")
         return data
-    rows = []
-    for n, line in enumerate(text.splitlines(), 1):
+    rows: list = []
+    n_bad, first = 0, ""
+    # Lines end at "\n" only: str.splitlines also splits at U+2028, U+0085 and others that JSON
+    # strings may hold as they are (a caption's line separator cut its row in two).
+    for n, line in enumerate(text.split("\n"), 1):
         if line.strip():
             try:
                 rows.append(json.loads(line))
             except json.JSONDecodeError as e:
-                raise SourceError(f"source.path: {path}: line {n} is not valid JSON ({e})") from None
+                why = f"{e.msg} at column {e.colno}"  # the line's own column: e's "line 1" is the line itself
+                if n_bad == 0:
+                    first = f"line {n} is not valid JSON ({why})"
+                n_bad += 1
+                error = f"source: line {n} of the manifest is not valid JSON ({why}): {line.strip()[:80]!r}"
+                rows.append(_BadLine(f"line {n}", error))
+    if rows and n_bad == len(rows):  # not JSON Lines at all (a CSV named .jsonl): no row to record
+        raise SourceError(f"source.path: {path}: {first}; none of its {n_bad} lines is a JSON row")
     return rows
+
+
+@dataclass(frozen=True)
+class _BadLine:
+    """A JSON Lines manifest's line that does not parse: a failed row (`#row<n>`) with this error,
+    as a row that is no object is; the other rows are lifted (a 10⁶-row manifest with one line cut
+    short by a crashed writer was refused whole, QA)."""
+
+    line: str  # "line 7"
+    error: str
 
 
 def _json_cell(v: object):
@@ -643,7 +663,10 @@ def manifest_rows(
         if not has_image[n]:
             iid = f"{dataset}/#row{n}" if ids[n] is None else ids[n]
             iid += f"#dup{dup_number[n]}" if n in dup_number else ""
-            error = bad_ids.get(n) or _image_problem(rec.get("image") if isinstance(rec, dict) else None)
+            if isinstance(rec, _BadLine):
+                error = rec.error
+            else:
+                error = bad_ids.get(n) or _image_problem(rec.get("image") if isinstance(rec, dict) else None)
             rows.append({"image_id": iid, "dataset": dataset, "error": error})
             continue
         image = rec["image"]
@@ -673,7 +696,23 @@ def manifest_rows(
             row["error"] = row.get("error") or f"source: column `annotations` {problem}"
         row["meta"] = json.dumps(meta, default=_json_cell)
         rows.append(row)
-    return SourceRows(_table(rows), manifest_categories(src, storage_options))
+    return SourceRows(
+        _table(rows), manifest_categories(src, storage_options), notes=_bad_line_notes(src.path, recs, rows)
+    )
+
+
+def _bad_line_notes(path: str, recs: list, rows: list[dict]) -> list[str]:
+    """The note a run and `lift3d validate` print for a manifest's lines that are no JSON (their rows fail)."""
+    bad = [rows[n]["image_id"] for n, rec in enumerate(recs) if isinstance(rec, _BadLine)]
+    if not bad:
+        return []
+    lines = [rec.line for rec in recs if isinstance(rec, _BadLine)]
+    more = f", … ({len(bad) - 3} more)" if len(bad) > 3 else ""
+    verb = "is" if len(bad) == 1 else "are"
+    return [
+        f"note: source.path {path!r}: {len(bad)} of its {len(recs)} rows {verb} not valid JSON "
+        f"({', '.join(lines[:3])}{more}); each fails as its own row ({', '.join(bad[:3])}{more}), the others are lifted"
+    ]
 
 
 def manifest_categories(src: ManifestSource, storage_options: dict | None = None) -> list[dict]:

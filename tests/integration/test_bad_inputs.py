@@ -173,3 +173,34 @@ def test_bad_input_corpus(ray_local, corpus):
     assert retry.exit_code == 0, retry.output
     assert f"the {len(expected)} retried image(s) failed again, each for a reason of its own" in retry.output
     assert all(n == 2 for k, n in CommitLog(root).load().attempts.items() if k in expected)
+
+
+def test_a_manifest_with_broken_lines_lifts_the_others(ray_local, tmp_path):
+    """A JSON Lines manifest whose lines 2 and 4 do not parse (one cut short, one a stray log line):
+    the run warns at its start, lifts rows 1 and 3 and records the two with their line numbers."""
+    (tmp_path / "a.jpg").write_bytes(_save(Image.fromarray(RGB), "JPEG"))
+    (tmp_path / "b.jpg").write_bytes(_save(Image.fromarray(RGB[::-1].copy()), "JPEG"))
+    lines = ['{"image": "a.jpg"}', '{"image": "c.jpg", "K": [[60, 0, 32],', '{"image": "b.jpg"}', "WARN disk slow"]
+    (tmp_path / "frames.jsonl").write_text("\n".join(lines) + "\n")
+    cfg = {
+        "source": {"type": "manifest", "path": str(tmp_path / "frames.jsonl")},
+        "stages": {
+            "intrinsics": {"backend": "default_fov", "options": {"fov_deg": 60}},
+            "metric_depth": {"backend": "crashtest", "options": {"depth_m": 2.5}, "resources": {"num_cpus": 0.5}},
+            "gravity": {"backend": "input", "options": {"value": [0, 1, 0]}},
+        },
+        "output": str(tmp_path / "out"),
+        "ray": {"stall_timeout_s": 120},
+    }
+    f = tmp_path / "run.yaml"
+    f.write_text(yaml.safe_dump(cfg))
+    res = CliRunner().invoke(app, ["run", str(f), "--no-progress"])
+    assert res.exit_code == 0, res.output
+    assert "2 of its 4 rows are not valid JSON (line 2, line 4); each fails as its own row" in res.output
+    assert "lifted 2 scene(s), 2 failed" in res.output
+    state = CommitLog(open_root(str(tmp_path / "out"))).load()
+    assert state.done == {"frames/a.jpg", "frames/b.jpg"}
+    assert state.failed["frames/#row1"].startswith("source: line 2 of the manifest is not valid JSON (")
+    assert state.failed["frames/#row3"] == (
+        "source: line 4 of the manifest is not valid JSON (Expecting value at column 1): 'WARN disk slow'"
+    )

@@ -161,6 +161,16 @@ def test_validate_refuses_what_run_refuses_before_it_starts(tmp_path):
         assert res.exit_code == 2 and said in res.output, res.output
 
 
+def test_validate_tells_of_manifest_lines_that_are_no_json(tmp_path):
+    """A run lifts the other rows of a manifest with a broken line and says so at its start; validate says it too."""
+    f = _manifest_config(tmp_path)
+    with open(tmp_path / "frames.jsonl", "a") as out:
+        out.write('{"image": "b.png", "depth": "e.png"\n')
+    res = runner.invoke(app, ["validate", str(f)])
+    assert res.exit_code == 0 and "config hash" in res.output
+    assert "1 of its 2 rows is not valid JSON (line 2); each fails as its own row (frames/#row1)" in res.output
+
+
 def test_status_of_a_folder_that_is_no_run(tmp_path):
     res = runner.invoke(app, ["status", str(tmp_path)])
     assert res.exit_code == 2 and "no lift3d run" in res.output

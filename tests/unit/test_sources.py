@@ -588,6 +588,40 @@ def test_a_manifest_that_cannot_be_read_is_named_in_the_refusal(tmp_path):
         assert str(e.value).startswith(message), str(e.value)
 
 
+def test_a_jsonl_line_that_is_no_json_fails_as_its_row_and_the_others_are_lifted(tmp_path):
+    """One line cut short (a crashed writer) refused a whole manifest: every other row was lost to the
+    run. It is a failed row with its line number and text; a file no line of which parses is refused."""
+    lines = ['{"image": "a.png"}', '{"image": "b.png", "depth": ', "", '{"image": "c.png"}', "not json"]
+    (tmp_path / "m.jsonl").write_text("\n".join(lines) + "\n")
+    got = manifest_rows(ManifestSource(path=str(tmp_path / "m.jsonl")))
+    t = got.table.to_pylist()
+    assert [r["image_id"] for r in t] == ["m/a.png", "m/#row1", "m/c.png", "m/#row3"]
+    assert [r["error"] for r in t][::2] == ["", ""]
+    assert t[1]["error"] == (
+        "source: line 2 of the manifest is not valid JSON (Expecting value at column 29): "
+        '\'{"image": "b.png", "depth":\''
+    )
+    assert t[3]["error"].startswith("source: line 5 of the manifest is not valid JSON (Expecting value at column 1)")
+    assert got.notes == [
+        f"note: source.path '{tmp_path / 'm.jsonl'}': 2 of its 4 rows are not valid JSON (line 2, line 5); "
+        "each fails as its own row (m/#row1, m/#row3), the others are lifted"
+    ]
+    (tmp_path / "n.jsonl").write_text("image,depth\na.png,d.png\n")  # a CSV by another name
+    with pytest.raises(
+        SourceError, match=r"n.jsonl: line 1 is not valid JSON \(Expecting value at column 1\); none of"
+    ):
+        manifest_rows(ManifestSource(path=str(tmp_path / "n.jsonl")))
+
+
+def test_a_jsonl_string_may_hold_unicode_line_separators(tmp_path):
+    """str.splitlines cut a row at U+2028 / U+0085 inside a caption (valid JSON as it stands): lines end at \\n."""
+    rows = [{"image": "a.png", "caption": "one\u2028two\x85three"}, {"image": "b.png"}]
+    (tmp_path / "m.jsonl").write_text("".join(json.dumps(r, ensure_ascii=False) + "\r\n" for r in rows))
+    t = manifest_rows(ManifestSource(path=str(tmp_path / "m.jsonl"))).table.to_pylist()
+    assert [(r["image_id"], r["error"]) for r in t] == [("m/a.png", ""), ("m/b.png", "")]
+    assert json.loads(t[0]["meta"])["caption"] == "one\u2028two\x85three"
+
+
 def test_a_manifest_that_is_a_fifo_is_refused_unread(tmp_path):
     """fetch refuses FIFOs; a manifest or COCO JSON that is one blocked the driver's read for ever."""
     import os
