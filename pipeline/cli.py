@@ -21,7 +21,7 @@ import typer
 from pipeline import interrupts
 from pipeline.config import DASHBOARD_ADDRESS_HINT, ConfigError, config_hash, load_config
 from pipeline.run_errors import model_load_error, storage_error, stray_deaths, task_os_error
-from pipeline.storage import json_report_path
+from pipeline.storage import json_report_path, write_json_report
 from pipeline.submit import SUBMITTED_ENV
 
 
@@ -804,7 +804,9 @@ def report_(
         _fail(str(e))
     typer.echo(format_report(rep))
     if json_out is not None:
-        json_out.write_text(json.dumps(rep, indent=1) + "\n")
+        written, why = write_json_report(json_out, json.dumps(rep, indent=1) + "\n")
+        if why:
+            _fail(f"--json {json_out}: the report could not be written there ({why}); it is in {written}")
         typer.echo(f"report written to {json_out}")
 
 
@@ -899,8 +901,9 @@ def eval_(
 
     Exit status: 0 when every frame was evaluated; 1 when some frame failed (each is listed with its
     reason, the others are still reported), none was evaluated, or a model stage could not start;
-    2 for a bad config, --gt manifest or --json path (nothing is evaluated); 3 when eval itself crashed (a
-    bug: the traceback is printed)."""
+    2 for a bad config, --gt manifest or --json path (nothing is evaluated; a --json file whose write
+    fails only at the end, a full disk, goes to the temp folder and is named); 3 when eval itself
+    crashed (a bug: the traceback is printed)."""
     from pipeline.eval import eval_command
 
     raise typer.Exit(eval_command(config, gt, out_json, ablation, set_, frames=frames))

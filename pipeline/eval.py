@@ -60,7 +60,7 @@ from pipeline.sources import (
     max_file_bytes,
     some_names,
 )
-from pipeline.storage import json_report_path
+from pipeline.storage import json_report_path, write_json_report
 
 ABLATION_TRIMS = (0.0, 0.1, 0.2)
 CHAMFER_VOXEL_M = 0.05
@@ -801,9 +801,13 @@ def eval_command(
     except (ConfigError, ValueError) as e:
         print(str(e), file=sys.stderr)
         return 2
+    why = None
     if out_json is not None:  # before the tables: what printing does cannot lose the report
-        Path(out_json).write_text(json.dumps(report, indent=1, allow_nan=False))
+        written, why = write_json_report(Path(out_json), json.dumps(report, indent=1, allow_nan=False))
     print_report(report)
+    if why:
+        print(f"--json {out_json}: the report could not be written there ({why}); it is in {written}", file=sys.stderr)
+        return 2
     if out_json is not None:
         print(f"report written to {out_json}")
     return 0 if report["frames"] and not report["failed"] else 1

@@ -177,6 +177,22 @@ def json_report_path(text: str) -> Path:
     return path
 
 
+def write_json_report(path: Path, text: str) -> tuple[Path, str | None]:
+    """Write a command's `--json` report (json_report_path checked the path before the work) and
+    return (where it went, None), or, when that write fails after all (a full disk, a read-only
+    mount that os.access passes as root), (a file in the temp folder holding it, why the path
+    failed): the minutes of work behind a report are not lost to the last step (QA)."""
+    try:
+        path.write_text(text)
+        return path, None
+    except OSError as e:
+        why = f"{type(e).__name__}: {e.strerror or e}"
+    fd, spare = tempfile.mkstemp(prefix=f"lift3d-{path.stem}-", suffix=path.suffix or ".json")
+    with os.fdopen(fd, "w") as f:
+        f.write(text)
+    return Path(spare), why
+
+
 def check_relpath(relpath: str) -> str:
     """Validate a root-relative path and return it normalised (no trailing ``/``).
 

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import csv
 import json
+import os
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -436,6 +438,14 @@ def test_eval_command_messages(gt, tmp_path, capsys):
     assert "cannot create its folder" in capsys.readouterr().err
     assert eval_command(cfg, gt, "s3://b/r.json", False, []) == 2
     assert "--json s3://b/r.json: give a local file path" in capsys.readouterr().err
+    if os.access("/dev/full", os.W_OK) and os.access("/dev", os.W_OK):  # root: the path passes the check
+        # A write that fails after the evaluation (a full disk) leaves the report in the temp folder (QA).
+        assert eval_command(cfg, gt, "/dev/full", False, [], frames=[FRAME]) == 2
+        out = capsys.readouterr()
+        assert FRAME in out.out and "--json /dev/full: the report could not be written there (OSError: " in out.err
+        spare = Path(out.err.split("it is in ")[-1].strip())
+        assert [f["image_id"] for f in json.loads(spare.read_text())["frames"]] == [FRAME]
+        spare.unlink()
     # --frames matching nothing shows what the ids look like, one of each source (QA: `SUN*`, a folder's name)
     assert eval_command(cfg, gt, None, False, [], frames=["SUN*"]) == 2
     err = capsys.readouterr().err

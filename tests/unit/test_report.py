@@ -4,6 +4,8 @@ the sample, unreadable scenes, priors tables and the CLI."""
 from __future__ import annotations
 
 import json
+import os
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -132,6 +134,14 @@ def test_cli(tmp_path):
     rows = {r["category"]: r for r in json.loads((tmp_path / "r2.json").read_text())["categories"]}
     assert rows["person"]["prior"]["typical"] == 1.9 and rows["person"]["flag"] == "short"
     assert rows["Chair"]["prior"]["typical"] == PRIORS["chair"].typical
+    if os.access("/dev/full", os.W_OK) and os.access("/dev", os.W_OK):  # root: the path passes the check
+        # A write that fails only at the end (a full disk) keeps the report in the temp folder and says so (QA).
+        res = runner.invoke(app, ["report", str(tmp_path / "r"), "--json", "/dev/full", "--no-progress"])
+        assert res.exit_code == 2 and "person" in res.output, res.output
+        said = res.output.split("it is in ")[-1].strip()
+        assert "--json /dev/full: the report could not be written there (OSError: No space left" in res.output
+        assert json.loads(Path(said).read_text())["categories"][0]["n"] == 5
+        Path(said).unlink()
     missing = runner.invoke(app, ["report", str(tmp_path / "nothing")])
     assert missing.exit_code == 2 and "nothing: no such folder" in missing.output and "Traceback" not in missing.output
     assert sorted(p.name for p in (tmp_path / "r").iterdir()) == ["_commits", "index", "run.json", "scenes"]
