@@ -174,12 +174,14 @@ def test_affine_disparity_needs_the_disparity_fit(gt):
         assert f["depth_abs_rel"] < 0.5 * f["raw_abs_rel"] and f["depth_delta1"] > 0.99, f["image_id"]
 
 
-def test_ten_percent_wrong_focal(gt, exact, tmp_path):
+def test_ten_percent_wrong_focal_and_a_shifted_principal_point(gt, exact, tmp_path):
     rows, cats = load_gt_rows(gt)
     for row in rows:
         K = np.array(row["K"], dtype=np.float64)
         K[0, 0] *= 1.1
         K[1, 1] *= 1.1
+        K[0, 2] += 12.0
+        K[1, 2] -= 5.0
         row["K_wrong"] = K.tolist()
     manifest, _ = write_manifest(rows, tmp_path, cats)
     wrong = _cfg({**INPUT, "intrinsics": {"backend": "input", "column": "K_wrong"}})
@@ -188,6 +190,7 @@ def test_ten_percent_wrong_focal(gt, exact, tmp_path):
     assert len(r["frames"]) == 4, r["failed"]
     for f in r["frames"]:
         assert f["focal_rel"] == pytest.approx(0.1, abs=1e-9) and f["hfov_deg"] < -3.0, f["image_id"]
+        assert f["pp_px"] == pytest.approx(13.0, abs=1e-9), f["image_id"]  # hypot(12, 5), a column of the table
         assert f["depth_abs_rel"] < 1e-5, f["image_id"]  # the depth is right, the rays are not
         assert f["chamfer_cam_m"] > 5 * base[f["image_id"]]["chamfer_cam_m"] + 0.02, f["image_id"]
 
