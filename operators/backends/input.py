@@ -85,8 +85,10 @@ def decode_depth(
             raise RowError(f"{what}: the .npy holds {arr.dtype}, not numbers")
         floats = arr.dtype.kind == "f"
         if encoding != "linear":
-            arr = _sensor_depth(arr, encoding, scale, what, given)
+            arr = _sensor_depth(arr, encoding, scale, what, given, scale_floats)
         else:
+            if not floats and not scale:  # as an integer PNG: millimetres read as metres passed unseen (QA)
+                raise _needs_scale(what, given)
             arr = np.asarray(arr, dtype=np.float32)
             if scale and (scale_floats or not floats):
                 arr = arr / np.float32(scale)
@@ -99,7 +101,7 @@ def decode_depth(
         if encoding == "nyu_disparity" and data[:2] == b"P5" and raw.dtype == np.uint16:
             raw = raw.byteswap()  # OpenCV reads a 16-bit PGM big-endian, as the format says; NYU wrote it little
         if encoding != "linear":
-            arr = _sensor_depth(raw, encoding, scale, what, given)
+            arr = _sensor_depth(raw, encoding, scale, what, given, scale_floats)
         elif np.issubdtype(raw.dtype, np.integer):
             if not scale:
                 raise _needs_scale(what, given)
@@ -184,22 +186,29 @@ def _encoding(value: object, what: str) -> str:
     return str(value)
 
 
-def _needs_scale(what: str, given: object) -> RowError:
+def _needs_scale(what: str, given: object, hint: str = "") -> RowError:
     """The error of an integer map read without a scale (given: the row's value, 0 reads as none)."""
     zero = " (its depth_scale is 0, which reads as none)" if given not in (None, "") else ""
-    return RowError(f"{what}: integer map needs depth_scale (raw / scale = metres){zero}")
+    return RowError(f"{what}: integer map needs depth_scale (raw / scale = metres{hint}){zero}")
 
 
-def _sensor_depth(raw: np.ndarray, encoding: str, scale: float | None, what: str, given: object) -> np.ndarray:
-    """Metres of an integer map in a sensor's encoding (DEPTH_ENCODINGS other than linear)."""
+def _sensor_depth(
+    raw: np.ndarray, encoding: str, scale: float | None, what: str, given: object, own_scale: bool = True
+) -> np.ndarray:
+    """Metres of an integer map in a sensor's encoding (DEPTH_ENCODINGS other than linear). own_scale:
+    the scale is this file's (not the row's `depth` file's, which another column shares)."""
     if raw.dtype.kind not in "iu":
         raise RowError(f"{what}: depth encoding {encoding} is for integer maps, the file holds {raw.dtype}")
     if encoding == "nyu_disparity":
+        if scale and own_scale:  # the toolbox's constants give metres: a scale here was ignored (QA)
+            raise RowError(
+                f"{what}: depth encoding nyu_disparity takes no depth_scale (its disparity gives metres), got {given!r}"
+            )
         return nyu_disparity_m(raw)
     if raw.dtype.itemsize != 2 or raw.min(initial=0) < 0:
         raise RowError(f"{what}: depth encoding {encoding} is for 16-bit maps, the file holds {raw.dtype}")
     if not scale:
-        raise _needs_scale(what, given)
+        raise _needs_scale(what, given, "; SUN RGB-D's are millimetres: 1000")
     return sun_depth_mm(raw.astype(np.uint16)).astype(np.float32) / np.float32(scale)
 
 

@@ -527,13 +527,52 @@ def test_depth_encodings_refuse_what_they_cannot_read_per_image():
     assert (
         out["error"][1] == "metric_depth: depth: depth encoding sun_bitshift is for 16-bit maps, the file holds uint8"
     )
-    assert out["error"][2] == "metric_depth: depth: integer map needs depth_scale (raw / scale = metres)"
+    assert out["error"][2] == (
+        "metric_depth: depth: integer map needs depth_scale (raw / scale = metres; SUN RGB-D's are millimetres: 1000)"
+    )
     assert (
         out["error"][3]
         == "metric_depth: depth: depth encoding nyu_disparity is for integer maps, the file holds float32"
     )
     assert out["error"][4] == "" and np.allclose(out["depth_metric"][4], 3.0)
     assert out["error"][5] == "metric_depth: depth: expected an (H, W) map, got shape (4, 5, 2)"
+
+
+def test_integer_npy_needs_a_scale_as_an_integer_png_does():
+    """QA: an int32 millimetre .npy without depth_scale was read as metres (3000 m: the frame failed
+    far from the reason, and centimetres within far_m would have been lifted 100x too deep) where the
+    same values as a PNG were refused. A SUN RGB-D map without a scale is told its unit; an NYU
+    disparity with a scale of its own is refused (the toolbox's constants give metres; it was ignored)."""
+    img = np.zeros((4, 5, 3), np.uint8)
+
+    def npy(a):
+        buf = io.BytesIO()
+        np.save(buf, a)
+        return buf.getvalue()
+
+    png16 = cv2.imencode(".png", np.full((4, 5), 3000, np.uint16))[1].tobytes()
+    cells = [{}, {"depth_scale": 1000}, {}, {"depth_encoding": "sun_bitshift"}, {"depth_encoding": "nyu_disparity"}]
+    cells.append({"depth_encoding": "nyu_disparity", "depth_scale": 1000})
+    i32 = npy(np.full((4, 5), 3000, np.int32))
+    nyu = npy(np.full((4, 5), 1000, np.uint16))
+    data = [i32, i32, npy(np.full((4, 5), 3.0, np.float32)), png16, nyu, nyu]
+    b = _batch(image=[img] * 6, meta=[json.dumps(c) for c in cells], depth_bytes=data)
+    out = build_stage("metric_depth", {"backend": "input", "column": "depth"})(b)
+    assert out["error"][0] == "metric_depth: depth: integer map needs depth_scale (raw / scale = metres)"
+    assert out["error"][1] == "" and np.allclose(out["depth_metric"][1], 3.0)
+    assert out["error"][2] == "" and np.allclose(out["depth_metric"][2], 3.0)  # a float map is metres
+    assert out["error"][3] == (
+        "metric_depth: depth: integer map needs depth_scale (raw / scale = metres; SUN RGB-D's are millimetres: 1000)"
+    )
+    assert out["error"][4] == "" and np.allclose(out["depth_metric"][4], 351.3 / 92.5)
+    assert out["error"][5] == (
+        "metric_depth: depth: depth encoding nyu_disparity takes no depth_scale (its disparity gives metres), got 1000"
+    )
+    # Another column's file with the row's depth_scale (the `depth` file's) is not refused for it.
+    meta = {"depth_scale": 1000, "raw_encoding": "nyu_disparity", "raw": "r.npy"}
+    b = _batch(image=[img], meta=[json.dumps(meta)], depth_bytes=[png16], raw_bytes=[nyu])
+    out = build_stage("metric_depth", {"backend": "input", "column": "raw"})(b)
+    assert out["error"][0] == "" and np.allclose(out["depth_metric"][0], 351.3 / 92.5)
 
 
 def _png_claiming(width: int, height: int) -> bytes:
