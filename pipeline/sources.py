@@ -646,8 +646,10 @@ def manifest_rows(
     real = {iid for iid in ids if iid is not None}
     first: set[str] = set()
     dups: dict[int, str] = {}
-    # Rows with an image claim their ids first: a broken row naming the same id takes the #dup.
-    order = sorted(range(len(ids)), key=lambda n: not has_image[n])
+    # Rows with an image claim their ids first, and of those the ones whose own id is usable: a broken
+    # row naming the same id takes the #dup (QA: a row with image_id 1.5 took its path's id, and the
+    # good row of the same image after it failed as its duplicate).
+    order = sorted(range(len(ids)), key=lambda n: (not has_image[n], n in bad_ids))
     for n in order:
         iid = ids[n]
         if iid is None:

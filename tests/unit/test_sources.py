@@ -764,3 +764,16 @@ def test_manifest_image_id_that_is_not_text_or_an_integer_fails_its_row(tmp_path
     ]
     assert not t[3]["error"] and not t[4]["error"]
     assert t[5]["error"] == "source: image_id must be text or an integer, got [3]"
+
+
+def test_a_row_with_an_unusable_id_never_takes_a_good_rows_id(tmp_path):
+    """QA: a row with image_id 1.5 took its image's path id, and the good row of the same image after it
+    (image_id "", so the path's id too) failed as its duplicate and was never lifted."""
+    rows = [{"image": "a.png", "image_id": 1.5}, {"image": "a.png", "image_id": ""}, {"image": "b.png"}]
+    (tmp_path / "m.jsonl").write_text("\n".join(json.dumps(r) for r in rows))
+    t = manifest_rows(ManifestSource(path=str(tmp_path / "m.jsonl"))).table.to_pylist()
+    assert [(r["image_id"], r["error"]) for r in t] == [
+        ("m/a.png#dup0", "source: image_id must be text or an integer, got 1.5"),  # #dup<its row>
+        ("m/a.png", ""),
+        ("m/b.png", ""),
+    ]
