@@ -561,7 +561,8 @@ def status(
     if len(kinds) > 15:
         typer.echo(f"    ... {len(kinds) - 15} more kinds ({sum(k['n'] for _, k in kinds[15:])} images)")
     if st["remaining"] is not None:
-        typer.echo(f"  remaining {st['remaining']}  (of {st['total']} in the source)")
+        where = "the latest run's source (--force-config: not run.json's)" if st.get("source_of") else "the source"
+        typer.echo(f"  remaining {st['remaining']}  (of {st['total']} in {where})")
         if st.get("not_in_source"):
             typer.echo(f"  note      {st['not_in_source']} done or failed image(s) are no longer in the source")
     else:

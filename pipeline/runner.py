@@ -1420,10 +1420,11 @@ def run(
         # A run killed in its end-of-run compaction left the markers of a finished root: fold them
         # now, or no later run would (each would have nothing to do).
         root = open_root(cfg.output, cfg.storage_options, cfg.ray.storage_retry_s)
-        mine = _journal_nothing_to_do(root, summary, retry_failed, plan.forced, t0)
+        mine = _journal_nothing_to_do(root, summary, retry_failed, plan.forced, t0, cfg.source.model_dump(mode="json"))
         return _tidy_up(root, mine, summary, t0)
     root = open_root(cfg.output, cfg.storage_options, cfg.ray.storage_retry_s)
-    journal = RunJournal.start(root, summary.config_hash, plan.n_todo, retry_failed, plan.forced, t0)
+    source = cfg.source.model_dump(mode="json")
+    journal = RunJournal.start(root, summary.config_hash, plan.n_todo, retry_failed, plan.forced, t0, source)
     runs = read_journal(root)
     older = sorted({int(r.get("outputs_rev", 1)) for r in runs if _wrote(r)} - {OUTPUTS_REV})
     if older and warn is not None:
@@ -1574,12 +1575,14 @@ def error_line(e: BaseException) -> str:
     return f"{type(e).__name__}: {first}"[:300]
 
 
-def _journal_nothing_to_do(root, summary: RunSummary, retry_failed: bool, forced: bool, t0: float) -> dict:
+def _journal_nothing_to_do(
+    root, summary: RunSummary, retry_failed: bool, forced: bool, t0: float, source: dict | None = None
+) -> dict:
     """Journal a run that found nothing to do, started and finished at once, so `lift3d status`
     shows it as the last run (it kept showing the kill before it, QA). A root this process cannot
     write to (someone checking a finished root) is no reason to fail: then nothing is journaled."""
     try:
-        journal = RunJournal.start(root, summary.config_hash, 0, retry_failed, forced, t0)
+        journal = RunJournal.start(root, summary.config_hash, 0, retry_failed, forced, t0, source)
     except Exception:  # noqa: BLE001 - the journal is a record; the run had nothing to do either way
         return {}
     journal.end("finished", 0, 0, time.time() - t0)
@@ -1633,7 +1636,11 @@ class RunJournal:
     _beat_at: float = 0.0
 
     @classmethod
-    def start(cls, root, config_hash: str, todo: int, retry_failed: bool, forced: bool, t0: float):
+    def start(
+        cls, root, config_hash: str, todo: int, retry_failed: bool, forced: bool, t0: float, source: dict | None = None
+    ):
+        """source: the run's source (its config's, paths absolute): a --force-config run's may be
+        another than run.json's, and `lift3d status` counts what remains against the latest run's."""
         stamp = time.strftime("%Y%m%dT%H%M%S", time.gmtime(t0)) + f"{t0 % 1:.3f}"[1:]
         doc = {
             "started_at": t0,
@@ -1645,6 +1652,8 @@ class RunJournal:
             "pid": os.getpid(),
             "outputs_rev": OUTPUTS_REV,
         }
+        if source is not None:
+            doc["source"] = source
         journal = cls(root, f"{RUNS_DIR}/{stamp}Z-{os.getpid()}.json", doc, _beat_at=t0)
         journal._write()
         return journal
@@ -1937,11 +1946,18 @@ def status(output: str, storage_options: dict | None = None, cfg: RunConfig | No
         "failed_by_kind": reason_kinds(state.failed.values()),
         "markers": state.n_markers,
     }
+    runs = read_journal(root)
     try:
         # The source alone: a run.json written by an older lift3d may hold settings this one refuses
         # (an options key it now checks), which say nothing about how many images there are.
         conf = run_json["config"]
-        source = TypeAdapter(Source).validate_python(conf["source"])
+        # The latest run's source: a --force-config run over another manifest counted against run.json's
+        # (the first run's) said "remaining 0" while that run had images left (QA).
+        latest = next((r["source"] for r in reversed(runs) if isinstance(r.get("source"), dict)), None)
+        counted = conf["source"] if latest is None or latest == conf["source"] else latest
+        if counted is not conf["source"]:
+            out["source_of"] = "latest run"
+        source = TypeAdapter(Source).validate_python(counted)
         so = storage_options or conf.get("storage_options") or {}
         ids = _source_ids(source, so, conf.get("output"))
         if ids is None:  # not listed (a COCO JSON): the count, as if the source had not changed
@@ -1967,7 +1983,6 @@ def status(output: str, storage_options: dict | None = None, cfg: RunConfig | No
         out["remaining"] = None
         why = f"{type(e).__name__}: {e}" if is_store_error(e) else str(e)  # botocore's text names no type
         out["source_unreadable"] = " ".join(why.split())
-    runs = read_journal(root)
     if runs:
         last = runs[-1]
         out["runs"] = len(runs)

@@ -22,12 +22,15 @@ def shared_data() -> Path:
 
 @pytest.fixture(scope="session")
 def ray_local():
-    """A local Ray with 2 CPUs for the whole session (starting Ray costs seconds)."""
+    """A local Ray with 2 CPUs for the whole session (starting Ray costs seconds). A private one, as
+    `lift3d run` starts: a `ray start` cluster on the machine (a developer's, another session's) is
+    not joined (ray.init() joined it and then refused num_cpus)."""
     import ray
     from ray.data import DataContext
 
     if not ray.is_initialized():
-        ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False)
+        kw = {"include_dashboard": False, "log_to_driver": False, "configure_logging": False}
+        ray.init(address="local", num_cpus=2, **kw)
     ctx = DataContext.get_current()
     ctx.enable_progress_bars = False
     yield ray

@@ -5,8 +5,10 @@ import shutil
 
 import numpy as np
 import pytest
+from typer.testing import CliRunner
 
 from pipeline import runner
+from pipeline.cli import app
 from pipeline.commits import CommitLog
 from pipeline.config import ConfigError, RunConfig
 from pipeline.demo import demo_config, write_demo_data
@@ -74,6 +76,28 @@ def test_a_different_config_is_refused_unless_forced(ray_local, demo_data, tmp_p
     assert by_hash == {first: 4, runner.config_hash(other): 8}
     st = runner.status(str(out))
     assert st["config_hashes"] == {first: 1, runner.config_hash(other): 1}
+
+
+def test_status_counts_a_forced_runs_source(ray_local, demo_data, tmp_path):
+    """QA: a --force-config run over another manifest (its first 4 rows of 6 under new ids, limit 3)
+    said "6 more to lift", and status, counting against run.json's (the first run's) source, said
+    "remaining 0": a scheduler polling it would have stopped. It counts against the latest run's."""
+    out = tmp_path / "out"
+    runner.run(_cfg(demo_data, out, limit=2), progress=False)
+    rows = [json.loads(line) for line in (demo_data / "frames.jsonl").read_text().splitlines()]
+    moved = tmp_path / "moved.jsonl"
+    at = {"image": "", "depth": ""}  # the files stay where they are: absolute paths
+    more = [{**r, **{k: f"{demo_data}/{r[k]}" for k in at}, "image_id": f"m/{n}"} for n, r in enumerate(rows[:6])]
+    moved.write_text("".join(json.dumps(r) + "\n" for r in more))
+    source = {"type": "manifest", "path": str(moved), "categories": str(demo_data / "categories.json")}
+    other = _cfg(demo_data, out, limit=3, source=source)
+    s = runner.run(other, force_config=True, progress=False)
+    assert (s.ok, s.total) == (3, 6), s.failures
+    st = runner.status(str(out))
+    assert (st["done"], st["total"], st["remaining"], st["source_of"]) == (5, 6, 3, "latest run")
+    assert st["not_in_source"] == 2  # the first run's two, under their own ids
+    res = CliRunner().invoke(app, ["status", str(out)])
+    assert "remaining 3  (of 6 in the latest run's source (--force-config: not run.json's))" in res.output
 
 
 def test_bad_rows_are_recorded_and_retried_only_on_request(ray_local, demo_data, tmp_path):
