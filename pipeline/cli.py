@@ -258,7 +258,12 @@ def _held_signals(code: int = 0):
         sys.stderr.flush()
 
     names = ("SIGINT", "SIGTERM", "SIGHUP")
-    held.handlers = {sig: handler for name in names if (sig := getattr(signal, name, None)) is not None}
+    # Signals the command was started with ignored stay ignored (runner.run leaves them so too).
+    held.handlers = {
+        sig: handler
+        for name in names
+        if (sig := getattr(signal, name, None)) is not None and signal.getsignal(sig) is not signal.SIG_IGN
+    }
     previous = {sig: signal.signal(sig, handler) for sig in held.handlers}
     try:
         yield held

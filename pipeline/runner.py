@@ -1454,12 +1454,16 @@ def run(
             # its next check (within half a second) and the journal records it. Raised wherever
             # the signal landed, a KeyboardInterrupt could fire inside logging's fork handlers while
             # Ray started its processes: swallowed there, with the logging lock left held, the run
-            # hung. A second signal raises at once.
-            previous[signal.SIGINT] = signal.signal(signal.SIGINT, stop.handler)
-            # SIGTERM too, before ray.init: Ray's own handler is not set there (_signal_handlers_kept_in_ray_init).
-            previous[signal.SIGTERM] = signal.signal(signal.SIGTERM, stop.handler)
+            # hung. A second signal raises at once. A signal the run was started with ignored stays
+            # ignored, as SIGHUP under nohup: a script's background job (`lift3d run ... &`) has SIGINT
+            # ignored, and a Ctrl-C or `kill -INT` in its first seconds did nothing, later it stopped
+            # the run (QA). SIGTERM stops such a job.
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                # SIGTERM before ray.init: Ray's own handler is not set there (_signal_handlers_kept_in_ray_init).
+                if signal.getsignal(sig) is not signal.SIG_IGN:
+                    previous[sig] = signal.signal(sig, stop.handler)
         init_ray(cfg, address)
-        if main:  # again after ray.init, should a Ray set its own SIGTERM handler all the same
+        if main and signal.SIGTERM in previous:  # again after ray.init, should a Ray set its own SIGTERM handler
             signal.signal(signal.SIGTERM, stop.handler)
             # A closed terminal or a dropped ssh session (SIGHUP) stops the run as SIGTERM does: it
             # ended with 129, no end journaled and Ray's processes orphaned. Under nohup (SIGHUP

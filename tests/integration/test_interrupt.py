@@ -30,8 +30,9 @@ def config(tmp_path) -> Path:
     return path
 
 
-def _start(config: Path, hup=signal.SIG_DFL) -> subprocess.Popen:
-    """hup: SIGHUP's disposition in the run (SIG_IGN: as under nohup)."""
+def _start(config: Path, hup=signal.SIG_DFL, intr=signal.SIG_DFL) -> subprocess.Popen:
+    """hup, intr: SIGHUP's and SIGINT's dispositions in the run (SIG_IGN: as under nohup, as a script's
+    background job)."""
     env = dict(os.environ, PYTHONPATH=str(REPO))
     return subprocess.Popen(
         [sys.executable, "-m", "pipeline", "run", str(config), "--no-progress"],  # what `lift3d` runs
@@ -41,7 +42,7 @@ def _start(config: Path, hup=signal.SIG_DFL) -> subprocess.Popen:
         stderr=subprocess.STDOUT,
         text=True,
         # A shell starts background jobs with SIGINT ignored; Python then never raises KeyboardInterrupt.
-        preexec_fn=lambda: (signal.signal(signal.SIGINT, signal.SIG_DFL), signal.signal(signal.SIGHUP, hup)),
+        preexec_fn=lambda: (signal.signal(signal.SIGINT, intr), signal.signal(signal.SIGHUP, hup)),
     )
 
 
@@ -97,6 +98,17 @@ def test_a_run_under_nohup_goes_on_through_a_sighup(config):
     assert rc == 0 and "interrupted" not in output, output
     runs = [json.loads(p.read_text()) for p in sorted((out / "_runs").glob("*.json"))]
     assert [(r["outcome"], r["ok"]) for r in runs] == [("finished", 12)]
+
+
+def test_a_background_job_started_with_sigint_ignored_keeps_ignoring_it(config):
+    """A script's `lift3d run ... &` starts with SIGINT ignored: a SIGINT in its first seconds did nothing
+    and a later one stopped it (QA). It is ignored throughout, as SIGHUP under nohup; SIGTERM stops it."""
+    proc = _start(config, intr=signal.SIG_IGN)
+    time.sleep(1.0)
+    proc.send_signal(signal.SIGINT)  # while it starts
+    code, output = _stop_after_first_commit(proc, config.parent / "out", signal.SIGINT)
+    assert code == 0 and "lifted 12 scene(s), 0 failed" in output, output
+    assert "interrupted" not in output and "a second signal" not in output, output
 
 
 @pytest.mark.parametrize("delay_s", [0.5, 1.5, 3.0, 4.5])
