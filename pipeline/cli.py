@@ -13,7 +13,6 @@ import threading
 import time
 import traceback
 from collections.abc import Callable
-from enum import Enum
 from pathlib import Path
 
 import typer
@@ -381,6 +380,9 @@ def run(
         "private local Ray. The dashboard's http://HEAD:8265 is for `lift3d submit`.",
     ),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show the live progress bar."),
+    limit: int = typer.Option(
+        None, "--limit", min=1, help="Lift at most N more images this run (--set limit=N; the next run N more)."
+    ),
 ) -> None:
     """Lift every image of the config's source; resumes an existing output root."""
     if address and address.lower().startswith(("http://", "https://")):
@@ -389,7 +391,7 @@ def run(
         from pipeline import runner
 
         try:
-            cfg = load_config(config, set_)
+            cfg = load_config(config, [*set_, *([f"limit={limit}"] if limit is not None else [])])
         except ConfigError as e:
             _fail(str(e))
         env = "" if address or cfg.ray.address else os.environ.get("RAY_ADDRESS", "")
@@ -603,7 +605,7 @@ def status(
         typer.echo(f"  note      scenes of more than one outputs revision (camera.json names each): {revs}")
     if st.get("images_per_s"):
         w = st["rate_window"]
-        latest = f"latest run: {w['images']} images in {w['seconds']:.0f} s"
+        latest = f"latest run: {w['images']} image{'' if w['images'] == 1 else 's'} in {w['seconds']:.0f} s"
         typer.echo(f"  rate      {st['images_per_s']} images/s ({latest})")
     if st.get("config_mismatch"):
         # The counts above are the root's (its run.json's source), not this config's: `lift3d run`
@@ -629,11 +631,6 @@ def _echo_skipped(skipped: dict | None, indent: str) -> None:
         typer.echo(f"{indent}  ... more kinds")
 
 
-class ExportFormat(str, Enum):
-    ll3da = "ll3da"
-    tgnn = "tgnn"
-
-
 @app.command("export", short_help="Committed scenes as LL3DA or TGNN training files.")
 def export_(
     root: str = typer.Argument(
@@ -643,8 +640,13 @@ def export_(
         "are used, for OUT too.",
     ),
     set_: list[str] = typer.Option([], "--set", metavar="KEY=VALUE", help=ROOT_SET_HELP),
-    fmt: ExportFormat = typer.Option(
-        ..., "--format", help="ll3da (VoteNet/ScanNet .npy files) or tgnn (one .pth a scene)."
+    # Checked below, not an Enum: typer's Enum conversion put pydantic's "Value error, " in click's message.
+    fmt: str = typer.Option(
+        ...,
+        "--format",
+        metavar="[ll3da|tgnn]",
+        help="ll3da (VoteNet/ScanNet .npy files) or tgnn (one .pth a scene). Pointcept reads a root as it is "
+        "(`lift3d splits`).",
     ),
     out: str = typer.Option(
         ...,
@@ -674,12 +676,15 @@ def export_(
     """
     from pipeline.export import export
 
+    if fmt not in ("ll3da", "tgnn"):
+        hint = " (Pointcept reads a root as it is: `lift3d splits`)" if fmt.lower() == "pointcept" else ""
+        raise typer.BadParameter(f"{fmt!r} is not one of 'll3da', 'tgnn'{hint}", param_hint="'--format'")
     try:
         root, storage_options = _output_root(root, set_)
         summary = export(
             root,
             out,
-            fmt.value,
+            fmt,
             max_points=max_points,
             limit=limit,
             storage_options=storage_options,

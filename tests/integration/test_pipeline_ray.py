@@ -156,6 +156,10 @@ def test_cli_run_then_status(ray_local, demo_data, tmp_path):
     assert (st["done"], st["failed"], st["total"], st["remaining"]) == (5, 0, 200, 195)
     res = cli.invoke(app, ["status", str(tmp_path / "out")])
     assert "done      5" in res.output and "remaining 195" in res.output
+    res = cli.invoke(app, ["run", str(cfg), "--no-progress", "--limit", "1"])  # the option wins over the file's
+    assert res.exit_code == 0 and "lifted 1 scene(s), 0 failed, 5 already done (of 200 in the source)" in res.output
+    res = cli.invoke(app, ["status", str(tmp_path / "out")])
+    assert "done      6" in res.output and "(latest run: 1 image in " in res.output, res.output
 
 
 def test_status_says_what_ended_a_run_that_failed(ray_local, demo_data, tmp_path, monkeypatch):

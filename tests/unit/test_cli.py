@@ -24,7 +24,13 @@ def test_help_lists_every_command():
     commands = res.output.split("Commands:")[1]
     assert "..." not in commands  # each command has a whole one-line summary, not a cut sentence
     res = runner.invoke(app, ["run", "--help"])
-    assert "--retry-failed" in res.output and "--set KEY=VALUE" in res.output
+    assert "--retry-failed" in res.output and "--set KEY=VALUE" in res.output and "--limit" in res.output
+    # click's own words, without pydantic's "Value error, " that typer's Enum conversion put in (QA)
+    res = runner.invoke(app, ["export", "r", "--format", "pointcept", "--out", "o"])
+    assert (
+        res.exit_code == 2 and "Invalid value for '--format': 'pointcept' is not one of 'll3da', 'tgnn'" in res.output
+    )
+    assert "Pointcept reads a root as it is: `lift3d splits`" in res.output and "Value error" not in res.output
 
 
 def test_a_run_that_lifted_nothing_fails_unless_a_retry_found_its_images_bad_again():
