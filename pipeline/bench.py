@@ -655,16 +655,15 @@ def part_cpu(work: Path, q: dict) -> dict:
         (sum(w for w, _ in medians.values()), sum(c for _, c in medians.values())),
     )
 
-    from operators.geometry.gravity import world_frame
+    from operators.geometry.gravity import floor_plane_frame
 
     pts = scene["coord"]  # any (N, 3) cloud of this size: the RANSAC cost depends on its sample
-    sub = np.random.default_rng(0).choice(len(pts), size=min(len(pts), stage.filters.gravity_sample), replace=False)
     cam_pts = (pts - np.asarray(scene["camera"]["t"], np.float32)) @ np.asarray(scene["camera"]["R"], np.float32)
     cam_nrm = scene["normal"] @ np.asarray(scene["camera"]["R"], np.float32)
     add(
         "lift_alt",
-        "world frame, floor_plane RANSAC (no gravity)",
-        timed(lambda: world_frame(cam_pts[sub], cam_nrm[sub], None, seed=0), reps),
+        "world frame, floor_plane RANSAC (no gravity) + refit on all points",
+        timed(lambda: floor_plane_frame(cam_pts, cam_nrm, None, stage.filters.gravity_sample, seed=0), reps),
     )
     boxes_only = lift_batch(s, s.coco_annotations(boxes_only=True))
     add(

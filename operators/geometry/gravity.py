@@ -29,6 +29,7 @@ _CAM_X = np.array([1.0, 0.0, 0.0])
 _CAM_Z = np.array([0.0, 0.0, 1.0])
 _FIT_FACING_DEG = 45.0
 _COS_0P1_DEG, _COS_1_DEG, _COS_3_DEG = (float(np.cos(np.radians(a))) for a in (0.1, 1.0, 3.0))
+_COS_0P01_DEG, _COS_2_DEG = (float(np.cos(np.radians(a))) for a in (0.01, 2.0))
 
 
 def _unit(v: np.ndarray, what: str) -> np.ndarray:
@@ -394,6 +395,59 @@ def fit_floor_plane(
     return Plane(n, float(d), int(np.count_nonzero(inl)), float(np.sqrt(np.mean(dist**2))))
 
 
+def polish_floor(
+    points_cam: np.ndarray,
+    normals_cam: np.ndarray | None,
+    has_normal: np.ndarray | None,
+    normal: np.ndarray,
+    d: float,
+    inlier_m: float = 0.03,
+    min_inliers: int = 200,
+    max_steps: int = 6,
+) -> tuple[np.ndarray, float]:
+    """The floor plane (n, d) (n·P_cam + d = 0, d > 0: the camera above it) that fit_floor_plane found on a
+    sample, refit by least squares on ALL the points within inlier_m of it that face its way (a normal,
+    has_normal, within _FIT_FACING_DEG, as the search's refits take them: a point without one sits on a
+    depth edge, the foot of a wall or a box side that would tilt the fit; every point without normals_cam),
+    until it settles (0.01°, 0.1 mm).
+
+    Why: the search runs on a random sample of ~2·10⁴ points seeded by the image id, and its plane is the
+    sample's: the same frame under other ids found floors up to 0.53° and 20 mm apart on TUM's Kinect frame
+    (configs/rgbd.yaml's filters, 12 seeds; QA: 23 copies of one frame, 3 cm). Refit on all the points they
+    are 0.03° and 0.9 mm apart (NYU raw 0.26° / 14 mm → 0.03° / 1.5 mm; the SUN RGB-D frames 0.1° / 6 mm →
+    0.002° / 0.1 mm), and the SUN RGB-D gravity errors stay as they were (1.60, 2.67, 2.20, 2.91° against
+    Rtilt, from 1.60, 2.62, 2.19, 2.90°; tests/unit/test_floor_plane_real.py). Where the search finds
+    different planes under different seeds (sparse LiDAR frames of metric3d_kitti_nyu_demo: 8-22 cm apart),
+    the refit keeps each. A refit that moves more than 2° or inlier_m from the plane found, or keeps fewer
+    than min_inliers points, is not taken (the plane found is returned): the polish refines the floor the
+    rules chose, it does not choose another."""
+    p = np.ascontiguousarray(points_cam, dtype=np.float32)
+    if normals_cam is None:  # positions only: every point may be floor (a normal (0, 0, 0)·n > −2)
+        nrm, has, cos_fit = np.zeros((len(p), 3), np.float32), np.ones(len(p), bool), -2.0
+    else:
+        nrm = np.ascontiguousarray(normals_cam, dtype=np.float32)
+        has = np.ones(len(p), bool) if has_normal is None else np.ascontiguousarray(has_normal, dtype=bool)
+        cos_fit = float(np.cos(np.radians(_FIT_FACING_DEG)))
+    n0, d0 = np.asarray(normal, dtype=np.float64), float(d)
+    n, d = n0, d0
+    origin = -d0 * n0  # the plane's point nearest the camera: the moments stay small and exact
+    for _ in range(max_steps):
+        k, s, S = kernels.plane_moments(p, nrm, has, n, d, float(inlier_m), cos_fit, origin)
+        if k < max(min_inliers, 3):
+            return n0, d0
+        c = s / k
+        _, vecs = np.linalg.eigh(S / k - np.outer(c, c))
+        n_new = vecs[:, 0] if vecs[:, 0] @ n >= 0 else -vecs[:, 0]
+        d_new = -float(n_new @ (c + origin))
+        settled = n_new @ n > _COS_0P01_DEG and abs(d_new - d) < 1e-4
+        n, d = n_new, d_new
+        if settled:
+            break
+    if n @ n0 < _COS_2_DEG or abs(d - d0) > inlier_m or d <= 0:
+        return n0, d0
+    return n, d
+
+
 def _distinct(n: np.ndarray, d: np.ndarray, order: np.ndarray, k: int, inlier_m: float) -> list[int]:
     """Up to k indices from `order` (best first) of planes that differ from each earlier pick by
     more than 3° or inlier_m: the best of each cluster of near-identical hypotheses."""
@@ -499,6 +553,34 @@ def world_frame(
     if normals_cam is not None:
         up_facing = np.nan_to_num(np.asarray(normals_cam, dtype=np.float64) @ R[2]) > np.cos(np.radians(up_normal_deg))
     return frame_from_heights(z, up_facing, g, R, gravity_method, origin_percentile)
+
+
+def floor_plane_frame(
+    points_cam: np.ndarray,
+    normals_cam: np.ndarray | None,
+    has_normal: np.ndarray | None,
+    sample: int = 20000,
+    seed: int = 0,
+) -> WorldFrame:
+    """The world frame of an image without a gravity: the floor plane searched on `sample` of the points
+    (world_frame's RANSAC path; seed draws them), then refit on all of them (polish_floor).
+
+    points_cam, normals_cam: (N, 3) float32 camera-frame points and unit normals, or None for no normals
+    (sparse depth); has_normal: (N,) bool, the rows whose normal was computed (None: all). Raises
+    GeometryError when no floor is found."""
+    n_pts = len(points_cam)
+    sub = slice(None)
+    if n_pts > sample:
+        sub = np.sort(np.random.default_rng(seed).choice(n_pts, size=sample, replace=False))
+    nrm_s = None
+    if normals_cam is not None:
+        nrm_s = np.array(normals_cam[sub], dtype=np.float64)
+        if has_normal is not None:
+            nrm_s[~np.asarray(has_normal, bool)[sub]] = np.nan
+    frame = world_frame(points_cam[sub], nrm_s, None, seed=seed)
+    n, d = polish_floor(points_cam, normals_cam, has_normal, -frame.g_cam, float(frame.t[2]))
+    g = -n
+    return WorldFrame(R_world_from_gravity(g), np.array([0.0, 0.0, d]), g, "floor_plane", "floor_plane", d)
 
 
 def frame_from_heights(

@@ -532,6 +532,34 @@ def floor_height(z, up, bin_m, window_bins, min_frac, min_points, median_sample)
     return np.median(near[:i])
 
 
+@njit(**_JIT_SUMS)
+def plane_moments(p, nrm, has_normal, n, d, inlier_m, cos_fit, origin):
+    """(k, Σq (3,), Σqqᵀ (3, 3)) of the points p[i] (N, 3) float32 within inlier_m of the plane
+    n·x + d = 0 that have a normal (has_normal[i]) within acos(cos_fit) of n; q = p − origin, float64
+    (`gravity.polish_floor`)."""
+    nx, ny, nz = n[0], n[1], n[2]
+    ox, oy, oz = origin[0], origin[1], origin[2]
+    k = 0
+    sx = sy = sz = 0.0
+    sxx = sxy = sxz = syy = syz = szz = 0.0
+    for i in range(p.shape[0]):
+        x, y, z = np.float64(p[i, 0]), np.float64(p[i, 1]), np.float64(p[i, 2])
+        facing = has_normal[i] and (nx * nrm[i, 0] + ny * nrm[i, 1] + nz * nrm[i, 2] > cos_fit)
+        if facing and abs(nx * x + ny * y + nz * z + d) < inlier_m:
+            qx, qy, qz = x - ox, y - oy, z - oz
+            k += 1
+            sx += qx
+            sy += qy
+            sz += qz
+            sxx += qx * qx
+            sxy += qx * qy
+            sxz += qx * qz
+            syy += qy * qy
+            syz += qy * qz
+            szz += qz * qz
+    return k, np.array([sx, sy, sz]), np.array([[sxx, sxy, sxz], [sxy, syy, syz], [sxz, syz, szz]])
+
+
 # The relative kinds, as the fusion kernels take them (`kind` below).
 SCALE_INVARIANT_DEPTH, AFFINE_DEPTH, AFFINE_DISPARITY = 0, 1, 2
 

@@ -14,7 +14,7 @@ from operators.geometry import filters, kernels
 from operators.geometry.camera import check_K_fits
 from operators.geometry.errors import GeometryError
 from operators.geometry.fusion import Calibration, calibrate
-from operators.geometry.gravity import R_world_from_gravity, frame_from_heights, world_frame
+from operators.geometry.gravity import R_world_from_gravity, floor_plane_frame, frame_from_heights
 from operators.geometry.projection import ray_grid
 
 
@@ -152,14 +152,9 @@ def lift_depth(
     # almost none are, and the floor search then runs on positions alone.
     use_normals = np.count_nonzero(normal_class) >= 0.2 * n_kept
     if R is None:
-        sub = np.arange(n_kept)
-        if n_kept > cfg.gravity_sample:
-            sub = np.sort(np.random.default_rng(seed).choice(n_kept, size=cfg.gravity_sample, replace=False))
-        nrm_s = None
-        if use_normals:
-            nrm_s = normal[sub]
-            nrm_s[normal_class[sub] == 0] = np.nan
-        frame = world_frame(coord[sub], nrm_s, None, seed=seed)
+        # The floor searched on a sample, then refit on every point (gravity.floor_plane_frame).
+        nrm = normal if use_normals else None
+        frame = floor_plane_frame(coord, nrm, normal_class > 0, cfg.gravity_sample, seed)
         R32 = frame.R.astype(np.float32)
         coord = coord @ R32.T
         normal = normal @ R32.T

@@ -61,10 +61,11 @@ def _check_floors(heights, ups, g_cam, h_cal, n_ref, d_ref):
     # against the depth's own floor plane (the folder's check), tightly
     assert max(angle_between_deg(u, n_ref) for u in ups) < 1.5
     assert np.abs(heights - d_ref).max() < 0.035
-    # and the same floor whatever the seed
+    # and the same floor whatever the seed: the search's plane is refit on all points (polish_floor;
+    # before it, up to 0.1° and 6 mm apart here)
     mean_up = ups.mean(0) / np.linalg.norm(ups.mean(0))
-    assert max(angle_between_deg(u, mean_up) for u in ups) < 1.0
-    assert np.ptp(heights) < 0.02
+    assert max(angle_between_deg(u, mean_up) for u in ups) < 0.02
+    assert np.ptp(heights) < 0.001
 
 
 @pytest.mark.parametrize("fid", ["000001", "000002", "000003", "000004"])
@@ -121,6 +122,35 @@ def test_unidepth_small_floor_found_for_every_seed(root):
         ups.append(lr.world.R[2])
     ups = np.asarray(ups)
     mean_up = ups.mean(0) / np.linalg.norm(ups.mean(0))
-    assert max(angle_between_deg(u, mean_up) for u in ups) < 1.0
-    assert np.ptp(heights) < 0.04
+    assert (
+        max(angle_between_deg(u, mean_up) for u in ups) < 0.1
+    )  # 0.3°, 18 mm before the refit on all points (rgbd.yaml)
+    assert np.ptp(heights) < 0.005
     assert 1.40 < np.median(heights) < 1.50
+
+
+@pytest.mark.parametrize(
+    "source, fid",
+    [
+        ("open3d_other_formats", "TUM"),
+        ("open3d_other_formats", "NYU_raw"),
+        ("metric3d_kitti_nyu_demo", "rgb_00000.jpg"),
+    ],
+)
+def test_the_same_kinect_frame_gives_the_same_floor_under_any_seed(root, source, fid):
+    """QA: 23 copies of one TUM frame under other ids gave camera heights 3 cm and gravities 1° apart (the
+    search runs on a sample the id seeds). The plane found is refit on all the points (polish_floor):
+    measured 0.03° / 0.9 mm on TUM with configs/rgbd.yaml's filters, where it was 0.53° / 20 mm."""
+    from operators.geometry.lift import FilterConfig
+
+    f = rf.load_frame(root, source, fid)
+    cfg = FilterConfig(near_m=0.1, far_m=10.0, normal_smooth_px=3)  # configs/rgbd.yaml's
+    heights, ups = [], []
+    for seed in range(12):
+        lr = lift_depth(f.rgb, f.depth_m, f.valid, f.K, None, cfg=cfg, seed=seed * 7919)
+        heights.append(lr.world.camera_height_m)
+        ups.append(lr.world.R[2])
+    ups = np.asarray(ups)
+    mean_up = ups.mean(0) / np.linalg.norm(ups.mean(0))
+    assert max(angle_between_deg(u, mean_up) for u in ups) < 0.2
+    assert np.ptp(heights) < 0.005

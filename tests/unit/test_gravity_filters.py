@@ -227,3 +227,37 @@ def test_a_floor_at_the_lens_is_no_floor():
     assert fit_floor_plane(np.stack([x, np.full_like(x, 0.003), z], 1), up) is None
     plane = fit_floor_plane(np.stack([x, np.full_like(x, 1.5), z], 1), up)
     assert plane is not None and plane.d == pytest.approx(1.5)
+
+
+def test_polish_floor_refits_the_plane_found_on_all_points_and_keeps_a_far_one():
+    """polish_floor: a start 1° and 1 cm off a noiseless floor (with a wall and a box top in view) settles on
+    the floor itself; a start that no floor point is near, or whose refit would move it by more than 2°, is
+    returned as it is (the polish refines the plane the search chose, never picks another)."""
+    from operators.geometry.gravity import polish_floor
+
+    rng = np.random.default_rng(0)
+    up = np.array([0.05, -0.99, 0.12])
+    up /= np.linalg.norm(up)
+    a = np.cross(up, [1.0, 0, 0])
+    a /= np.linalg.norm(a)
+    b = np.cross(up, a)
+    h = 1.4
+    floor = (-h * up) + rng.uniform(-3, 3, (4000, 1)) * a + rng.uniform(1, 5, (4000, 1)) * b  # n·p + h = 0
+    top = floor[:800] + 0.7 * up  # a box top 70 cm up, facing up too
+    wall = (-h * up) + 4 * b + rng.uniform(-3, 3, (1500, 1)) * a + rng.uniform(0, 2.5, (1500, 1)) * up
+    pts = np.concatenate([floor, top, wall]).astype(np.float32)
+    nrm = np.concatenate([np.tile(up, (4800, 1)), np.tile(-b, (1500, 1))]).astype(np.float32)
+    tilt = np.cos(np.radians(1.0)) * up + np.sin(np.radians(1.0)) * a
+    n, d = polish_floor(pts, nrm, None, tilt, h + 0.01)
+    assert np.degrees(np.arccos(min(1.0, n @ up))) < 1e-4 and abs(d - h) < 1e-5
+    has = np.ones(len(pts), bool)
+    has[::2] = False  # rows without a normal are left out, as the search's refits leave them
+    n2, d2 = polish_floor(pts, nrm, has, tilt, h + 0.01)
+    assert np.degrees(np.arccos(min(1.0, n2 @ up))) < 1e-4 and abs(d2 - h) < 1e-5
+    n5, _ = polish_floor(pts, None, None, tilt, h + 0.01)  # positions alone take the wall's foot in
+    assert 1e-4 < np.degrees(np.arccos(min(1.0, n5 @ up))) < 0.01
+    n3, d3 = polish_floor(pts, None, None, up, h - 0.35)  # halfway to the box top: no point within 3 cm
+    assert (n3 == up).all() and d3 == h - 0.35
+    steep = np.cos(np.radians(10.0)) * up + np.sin(np.radians(10.0)) * a  # its band cuts the floor in a strip
+    n4, d4 = polish_floor(pts, None, None, steep, h)
+    assert (n4 == steep).all() and d4 == h
