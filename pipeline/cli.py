@@ -995,6 +995,8 @@ def _check_kernels() -> int:
 
     t = time.perf_counter()
     try:
+        import numpy as np
+
         from operators.geometry import kernels
         from operators.stages.lift import LiftStage
         from pipeline.bench import lift_batch, lift_scene
@@ -1005,6 +1007,9 @@ def _check_kernels() -> int:
         stage = LiftStage(categories=s.categories)
         for anns in (s.coco_annotations(), s.coco_annotations(boxes_only=True)):
             stage.lift_row(lift_batch(s, anns), 0)
+        no_gravity = lift_batch(s, None)  # the floor_plane path's kernels (the floor's refit on all points)
+        no_gravity["g_cam"][0] = np.full(3, np.nan)
+        stage.lift_row(no_gravity, 0)
         cache = kernels.lift_points._cache._cache_path
     except Exception as e:  # noqa: BLE001 - doctor reports any failure verbatim
         typer.secho(f"{'lifting kernels':>24}: FAILED ({type(e).__name__}: {str(e)[:120]})", fg="red")
