@@ -481,6 +481,11 @@ class RelativeDepthStage(_Stage):
         return batch
 
 
+UPSIDE_DOWN_Y = -0.5
+"""A given g_cam whose image-y component is below this (a camera rolled more than 120° at zero pitch)
+is refused as an up vector given for gravity (GravityStage)."""
+
+
 class GravityStage(_Stage):
     """Adds `g_cam` (3,) unit gravity in the camera frame (NaN = find the floor) and `gravity_method`."""
 
@@ -501,6 +506,14 @@ class GravityStage(_Stage):
             if self.backend == "floor_plane":
                 return {"g_cam": np.full(3, np.nan), "gravity_method": "floor_plane"}
             g = vector3(self._value(batch, i, column), column)
+            if g[1] < UPSIDE_DOWN_Y:
+                # QA: an "up" vector given as gravity lifted the scene upside down (no floor found below
+                # the camera, the origin at a percentile) without a word. A camera rolled past 120° is
+                # rarer by far than a sign slip; EXIF-rotated photos are upright by then.
+                raise RowError(
+                    f"{column} {np.round(g, 3).tolist()} points up the image (its y is {g[1]:+.2f}): lift3d's "
+                    "g_cam is gravity, pointing down (OpenCV camera: y down); an up vector? give its negative"
+                )
             if self.backend == "fake" and noise_deg > 0:
                 rng = np.random.default_rng(_seed(str(batch["image_id"][i])))
                 axis = np.cross(g, rng.standard_normal(3))

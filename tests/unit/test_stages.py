@@ -635,6 +635,23 @@ def test_fake_gravity_noise_rotates_by_exactly_the_angle():
     assert ang == pytest.approx(2.5, abs=1e-9) and np.linalg.norm(gv) == pytest.approx(1)
 
 
+def test_a_given_gravity_pointing_up_the_image_is_refused_per_image():
+    """QA: g_cam given as an up vector (some datasets store up; GeoCalib's vector is −g_cam) lifted the
+    scene upside down without a word (no floor below the camera: origin at a percentile). A gravity whose
+    image-y is below −0.5 (a camera rolled past 120°) fails its image, naming the sign; a camera rolled
+    90° (y 0) or tilted steeply is still taken."""
+    rows = [[0.0, -0.95, 0.3], [0.0, 0.95, 0.3], [1.0, 0.0, 0.0], [0.0, 0.2, -0.98], [0.0, -0.4, 0.9]]
+    b = _batch(image=[np.zeros((2, 2, 3), np.uint8)] * 5, meta=[json.dumps({"g_cam": g}) for g in rows])
+    out = build_stage("gravity", {"backend": "input", "column": "g_cam"})(b)
+    assert out["error"][0] == (
+        "gravity: g_cam [0.0, -0.954, 0.301] points up the image (its y is -0.95): lift3d's g_cam is gravity, "
+        "pointing down (OpenCV camera: y down); an up vector? give its negative"
+    )
+    assert list(out["error"][1:]) == [""] * 4
+    const = build_stage("gravity", {"backend": "input", "options": {"value": [0, -1, 0]}})(b)
+    assert all("points up the image" in e for e in const["error"])
+
+
 def test_provided_backend_requires_an_earlier_stage():
     st = build_stage("metric_depth", {"backend": "provided"})
     with pytest.raises(KeyError, match="no earlier stage filled"):
