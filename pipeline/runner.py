@@ -693,7 +693,20 @@ def plan_input(cfg: RunConfig, retry_failed: bool, force_config: bool) -> InputP
         _supersede_runs(root)
         existing = None
         state = log.load()
-    cfg = _with_dataset(spelled, cfg, existing, h)
+    cfg = _with_dataset(spelled, cfg, existing, h, force_config)
+    kept_name = ""
+    named = getattr(cfg.source, "dataset", None)
+    if (
+        force_config
+        and existing is not None
+        and spelled.source.type != "index"
+        and getattr(spelled.source, "dataset", 1) is None
+    ):
+        if named != default_dataset(spelled.source):
+            kept_name = (
+                f"note: image ids keep this root's dataset name {named!r} (its first run's), not "
+                f"{default_dataset(spelled.source)!r}; set source.dataset to name them otherwise"
+            )
     if existing is not None and not force_config:
         _check_hash(spelled, existing, h, cfg)
     if isinstance(cfg.source, IndexSource):
@@ -715,8 +728,7 @@ def plan_input(cfg: RunConfig, retry_failed: bool, force_config: bool) -> InputP
     _check_categories_file(root, plan.categories, force_config)
     plan.forced = force_config and existing is not None and not _hash_matches(spelled, existing, h)
     plan.cfg = cfg
-    if taken_over:
-        plan.notes = [taken_over, *plan.notes]
+    plan.notes = [*filter(None, [taken_over, kept_name]), *plan.notes]
     return plan
 
 
@@ -742,28 +754,31 @@ def _check_new_root(root, output: str) -> None:
         )
 
 
-def _dataset_name(spelled: RunConfig, run_json: dict | None, h: str) -> str | None:
+def _dataset_name(spelled: RunConfig, run_json: dict | None, h: str, forced: bool = False) -> str | None:
     """The dataset name of the image ids of a source whose `dataset` is not set: the one the root's
-    run.json recorded at its first run, when this config continues it; else that of the path as
-    written (a folder `.` names its ids `data/...`).
+    run.json recorded at its first run, when this config continues it (forced: --force-config, a
+    source of the same type); else that of the path as written (a folder `.` names its ids `data/...`).
 
     The root's name wins because the path as written differs between the ways one config reaches a
     root: `lift3d submit` sends the cluster the paths absolute (the folder `.` becomes the working
     folder's name), and both hash alike. Without it a root started by `run` and continued by
-    `submit`, or the other way, lifted every image a second time under new ids."""
-    if run_json is not None and _hash_matches(spelled, run_json, h):
-        name = ((run_json.get("config") or {}).get("source") or {}).get("dataset")
+    `submit`, or the other way, lifted every image a second time under new ids. A forced run over a
+    renamed manifest (`frames_fixed.jsonl`) named its images anew and lifted them all again (QA)."""
+    recorded = ((run_json or {}).get("config") or {}).get("source") or {}
+    same_type = recorded.get("type") == spelled.source.type
+    if run_json is not None and (_hash_matches(spelled, run_json, h) or (forced and same_type)):
+        name = recorded.get("dataset")
         if isinstance(name, str) and name:
             return name
     return default_dataset(spelled.source)
 
 
-def _with_dataset(spelled: RunConfig, cfg: RunConfig, run_json: dict | None, h: str) -> RunConfig:
+def _with_dataset(spelled: RunConfig, cfg: RunConfig, run_json: dict | None, h: str, forced: bool = False) -> RunConfig:
     """cfg (spelled's paths made absolute) with its source's dataset named (_dataset_name), as run.json holds it."""
     if getattr(cfg.source, "dataset", "") is not None:
         return cfg
     return cfg.model_copy(
-        update={"source": cfg.source.model_copy(update={"dataset": _dataset_name(spelled, run_json, h)})}
+        update={"source": cfg.source.model_copy(update={"dataset": _dataset_name(spelled, run_json, h, forced)})}
     )
 
 

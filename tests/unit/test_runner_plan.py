@@ -1191,3 +1191,29 @@ def test_an_output_folder_with_files_of_its_own_is_refused(demo, tmp_path):
     (out / "notes.txt").unlink()
     (out / "_commits").mkdir()  # a root's own (its run.json lost): continued
     assert runner.plan_input(RunConfig.model_validate(demo), False, False).n_todo == 2
+
+
+def test_a_forced_run_over_a_renamed_manifest_keeps_the_roots_image_ids(demo, tmp_path):
+    """QA: a root started from dup.jsonl (path-made ids `dup/...`) continued with --force-config from
+    dup_fixed.jsonl named every image `dup_fixed/...` and lifted it again. A forced run of a source of the
+    same type keeps the root's dataset name, and says so; source.dataset set names them as it says."""
+    data = tmp_path / "data"
+    rows = [
+        {k: v for k, v in json.loads(line).items() if k != "image_id"}
+        for line in (data / "frames.jsonl").read_text().splitlines()
+    ]
+    (data / "dup.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    (data / "dup_fixed.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    demo["source"]["path"] = str(data / "dup.jsonl")
+    first = runner.plan_input(RunConfig.model_validate(demo), False, False)
+    assert first.table["image_id"].to_pylist() == ["dup/rgb/scene_0000.png", "dup/rgb/scene_0001.png"]
+    demo["source"]["path"] = str(data / "dup_fixed.jsonl")
+    forced = runner.plan_input(RunConfig.model_validate(demo), False, True)
+    assert forced.table["image_id"].to_pylist() == first.table["image_id"].to_pylist()
+    assert forced.notes == [
+        "note: image ids keep this root's dataset name 'dup' (its first run's), not 'dup_fixed'; "
+        "set source.dataset to name them otherwise"
+    ]
+    demo["source"]["dataset"] = "fixed"
+    named = runner.plan_input(RunConfig.model_validate(demo), False, True)
+    assert named.table["image_id"].to_pylist()[0] == "fixed/rgb/scene_0000.png" and not named.notes
