@@ -411,10 +411,10 @@ def polish_floor(
     depth edge, the foot of a wall or a box side that would tilt the fit; every point without normals_cam),
     until it settles (0.01°, 0.1 mm).
 
-    Why: the search runs on a random sample of ~2·10⁴ points seeded by the image id, and its plane is the
-    sample's: the same frame under other ids found floors up to 0.53° and 20 mm apart on TUM's Kinect frame
-    (configs/rgbd.yaml's filters, 12 seeds; QA: 23 copies of one frame, 3 cm). Refit on all the points they
-    are 0.03° and 0.9 mm apart (NYU raw 0.26° / 14 mm → 0.03° / 1.5 mm; the SUN RGB-D frames 0.1° / 6 mm →
+    Why: the search runs on a random sample of ~2·10⁴ points, and its plane is the sample's: under 12 seeds
+    (the lifting stage seeded it by the image id; now by the depth map) floors were up to 0.53° and 20 mm
+    apart on TUM's Kinect frame (configs/rgbd.yaml's filters; QA: 23 copies of one frame, 3 cm). Refit on
+    all the points they are 0.03° and 0.9 mm apart (NYU raw 0.26° / 14 mm → 0.03° / 1.5 mm; the SUN RGB-D frames 0.1° / 6 mm →
     0.002° / 0.1 mm), and the SUN RGB-D gravity errors stay as they were (1.60, 2.67, 2.20, 2.91° against
     Rtilt, from 1.60, 2.62, 2.19, 2.90°; tests/unit/test_floor_plane_real.py). Where the search finds
     different planes under different seeds (sparse LiDAR frames of metric3d_kitti_nyu_demo: 8-22 cm apart),

@@ -6,8 +6,8 @@ camera, objects, summary); see pipeline/writer.py for the files it becomes.
 
 from __future__ import annotations
 
-import hashlib
 import json
+import zlib
 
 import numpy as np
 
@@ -68,9 +68,10 @@ class LiftStage:
             gv = np.asarray(batch["g_cam"][i], dtype=np.float64)
             if np.all(np.isfinite(gv)):
                 g, gravity_method = gv, str(batch["gravity_method"][i])
-        # The whole id seeds the floor search (its first 8 bytes did: every `dataset/...` id of one
-        # dataset shared a seed); surrogatepass for ids made from undecodable file names.
-        seed = int.from_bytes(hashlib.sha1(image_id.encode("utf-8", "surrogatepass")).digest()[:4], "little")
+        # The depth map seeds the floor search (its sample), not the image id: the same frame under two
+        # ids (a copy, a renamed dataset) found floors apart, 8-22 cm on sparse LiDAR frames where the
+        # search picks among planes (QA). crc32 of the map: ~0.6 ms at 640×480, only without a gravity.
+        seed = zlib.crc32(np.ascontiguousarray(depth_m).data) if g is None else 0
         res = lift_depth(
             rgb,
             depth_m,

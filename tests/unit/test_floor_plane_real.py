@@ -1,9 +1,9 @@
 """The floor-plane gravity fallback on the real RGB-D frames of ../shared/data, under many seeds.
 
-The lifting stage seeds the floor search with the image id, so the same frame lifted under
-another id must give the same floor. SUN RGB-D 000002 shows only a strip of floor past a bed and a
-bench (≈5 % of the points, 12 % of the up-facing ones); before the adaptive search it was found
-for 6 seeds in 50 (QA: 13 of 14 ids failed with "no floor/ground plane found").
+The same frame lifted under another image id must give the same floor: the search runs on a sample
+that the lifting stage seeds from the depth map (it was the id), and its plane is refit on all points.
+SUN RGB-D 000002 shows only a strip of floor past a bed and a bench (≈5 % of the points, 12 % of
+the up-facing ones); before the adaptive search it was found for 6 seeds in 50 (QA: 13 of 14 ids failed with "no floor/ground plane found").
 
 Truth: SUN RGB-D's Rtilt gives gravity and `derived/calib_gravity.json` the camera height above
 the floor measured along Rtilt's up. The depth's own floor is tilted 1.5–1.9° against that up
@@ -81,7 +81,7 @@ def test_sunrgbd_floor_found_for_every_seed(root, fid):
 
 
 def test_sunrgbd_000002_lifted_under_twenty_image_ids(root):
-    """The user's path: the lifting stage, which derives the floor search's seed from the image id."""
+    """The user's path: the lifting stage, which seeds the floor search (from the depth map; from the id before)."""
     f, h_cal, (n_ref, d_ref) = _sun_truth(root, "000002")
     n = len(IDS)
     batch = {k: np.empty(n, dtype=object) for k in ("image", "K", "depth_metric", "valid_metric")}
@@ -95,6 +95,27 @@ def test_sunrgbd_000002_lifted_under_twenty_image_ids(root):
     assert {c["gravity_method"] for c in cams} == {"floor_plane"}
     ups = [-np.asarray(c["g_cam"]) for c in cams]
     _check_floors([c["camera_height_m"] for c in cams], ups, f.g_cam, h_cal, n_ref, d_ref)
+    # The depth map seeds the search, not the id: twenty ids, one floor, exactly.
+    assert len({(c["camera_height_m"], *c["g_cam"]) for c in cams}) == 1
+
+
+def test_a_sparse_lidar_frame_under_other_ids_gets_the_same_floor(root):
+    """QA: the same frame under other ids gave other floors. On a KITTI frame of metric3d_kitti_nyu_demo
+    (projected LiDAR, no grid normals) the search picks among planes: under 12 seeds 22 cm apart in
+    height. Seeded by the depth map, every id gets the one floor."""
+    f = rf.load_frame(root, "metric3d_kitti_nyu_demo", "0000000005.png")
+    ids = [f"kitti/{k}" for k in range(6)]
+    n = len(ids)
+    batch = {k: np.empty(n, dtype=object) for k in ("image", "K", "depth_metric", "valid_metric")}
+    batch["image_id"] = np.array(ids, dtype=object)
+    for i in range(n):
+        batch["image"][i], batch["K"][i] = f.rgb, f.K
+        batch["depth_metric"][i], batch["valid_metric"][i] = f.depth_m, f.valid
+    out = list(LiftStage().scenes(batch))
+    assert [err for _, _, err in out] == [""] * n
+    cams = [scene["camera"] for _, scene, _ in out]
+    assert len({(c["camera_height_m"], *c["g_cam"]) for c in cams}) == 1
+    assert 1.5 < cams[0]["camera_height_m"] < 1.9  # a KITTI camera, 1.65 m above the road
 
 
 def test_kitti_road_plane_found_for_every_seed(root):
