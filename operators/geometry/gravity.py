@@ -411,16 +411,17 @@ def polish_floor(
     depth edge, the foot of a wall or a box side that would tilt the fit; every point without normals_cam),
     until it settles (0.01°, 0.1 mm).
 
-    Why: the search runs on a random sample of ~2·10⁴ points, and its plane is the sample's: under 12 seeds
-    (the lifting stage seeded it by the image id; now by the depth map) floors were up to 0.53° and 20 mm
-    apart on TUM's Kinect frame (configs/rgbd.yaml's filters; QA: 23 copies of one frame, 3 cm). Refit on
-    all the points they are 0.03° and 0.9 mm apart (NYU raw 0.26° / 14 mm → 0.03° / 1.5 mm; the SUN RGB-D frames 0.1° / 6 mm →
-    0.002° / 0.1 mm), and the SUN RGB-D gravity errors stay as they were (1.60, 2.67, 2.20, 2.91° against
-    Rtilt, from 1.60, 2.62, 2.19, 2.90°; tests/unit/test_floor_plane_real.py). Where the search finds
-    different planes under different seeds (sparse LiDAR frames of metric3d_kitti_nyu_demo: 8-22 cm apart),
-    the refit keeps each. A refit that moves more than 2° or inlier_m from the plane found, or keeps fewer
-    than min_inliers points, is not taken (the plane found is returned): the polish refines the floor the
-    rules chose, it does not choose another."""
+    Why: the search runs on a random sample of ~2·10⁴ points, and its plane is the sample's: under 12
+    seeds (the lifting stage seeded it by the image id; now by the depth map) floors were up to 0.53° and
+    20 mm apart on TUM's Kinect frame (configs/rgbd.yaml's filters; QA: 23 copies of one frame, 3 cm).
+    Refit on all the points they are 0.03° and 0.9 mm apart (NYU raw 0.26° / 14 mm → 0.03° / 1.5 mm; the
+    SUN RGB-D frames 0.1° / 6 mm → 0.002° / 0.1 mm), and the SUN RGB-D gravity errors stay as they were
+    (1.60, 2.67, 2.20, 2.91° against Rtilt, from 1.60, 2.62, 2.19, 2.90°; tests/unit/test_floor_plane_real.py).
+    Where the search finds different planes under different seeds (sparse LiDAR frames of
+    metric3d_kitti_nyu_demo: 8-22 cm apart) the refit keeps each (the stage's seed from the depth map
+    makes one frame's choice the same each time). A refit that moves more than 2° or inlier_m from the
+    plane found, or keeps fewer than min_inliers points, is not taken (the plane found is returned): the
+    polish refines the floor the rules chose, it does not choose another."""
     p = np.ascontiguousarray(points_cam, dtype=np.float32)
     if normals_cam is None:  # positions only: every point may be floor (a normal (0, 0, 0)·n > −2)
         nrm, has, cos_fit = np.zeros((len(p), 3), np.float32), np.ones(len(p), bool), -2.0

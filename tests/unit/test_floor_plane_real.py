@@ -3,7 +3,8 @@
 The same frame lifted under another image id must give the same floor: the search runs on a sample
 that the lifting stage seeds from the depth map (it was the id), and its plane is refit on all points.
 SUN RGB-D 000002 shows only a strip of floor past a bed and a bench (≈5 % of the points, 12 % of
-the up-facing ones); before the adaptive search it was found for 6 seeds in 50 (QA: 13 of 14 ids failed with "no floor/ground plane found").
+the up-facing ones); before the adaptive search it was found for 6 seeds in 50 (QA: 13 of 14 ids
+failed with "no floor/ground plane found").
 
 Truth: SUN RGB-D's Rtilt gives gravity and `derived/calib_gravity.json` the camera height above
 the floor measured along Rtilt's up. The depth's own floor is tilted 1.5–1.9° against that up
