@@ -18,7 +18,7 @@ from pathlib import Path
 import typer
 
 from pipeline import interrupts
-from pipeline.config import DASHBOARD_ADDRESS_HINT, ConfigError, config_hash, load_config
+from pipeline.config import ConfigError, address_problem, config_hash, load_config
 from pipeline.run_errors import model_load_error, storage_error, stray_deaths, task_os_error
 from pipeline.storage import json_report_path, write_json_report
 from pipeline.submit import SUBMITTED_ENV
@@ -376,8 +376,9 @@ def run(
     address: str = typer.Option(
         None,
         "--address",
-        help="Join this Ray cluster: its GCS address HEAD:6379 (or ray://HEAD:10001); default RAY_ADDRESS, else a "
-        "private local Ray. The dashboard's http://HEAD:8265 is for `lift3d submit`.",
+        help="Join this Ray cluster: its GCS address HEAD:6379, from a node of it; default RAY_ADDRESS, else a "
+        "private local Ray. The dashboard's http://HEAD:8265 is for `lift3d submit` (Ray Client's ray:// cannot "
+        "run Ray Data).",
     ),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show the live progress bar."),
     limit: int = typer.Option(
@@ -385,8 +386,8 @@ def run(
     ),
 ) -> None:
     """Lift every image of the config's source; resumes an existing output root."""
-    if address and address.lower().startswith(("http://", "https://")):
-        _fail(f"--address {address}: {DASHBOARD_ADDRESS_HINT}")  # Ray's refusal spoke of RAY_ADDRESS (QA)
+    if problem := address_problem(address):  # Ray's refusal spoke of RAY_ADDRESS (QA)
+        _fail(f"--address {address}: {problem}")
     try:
         from pipeline import runner
 
@@ -395,8 +396,8 @@ def run(
         except ConfigError as e:
             _fail(str(e))
         env = "" if address or cfg.ray.address else os.environ.get("RAY_ADDRESS", "")
-        if env.lower().startswith(("http://", "https://")):  # set for `ray job submit`, say
-            _fail(f"RAY_ADDRESS {env}: {DASHBOARD_ADDRESS_HINT}")
+        if problem := address_problem(env):  # set for `ray job submit`, say
+            _fail(f"RAY_ADDRESS {env}: {problem}")
         _quiet_ray_data()  # imports ray.data: a second or more
     except KeyboardInterrupt:
         _interrupted_before_the_run()

@@ -362,9 +362,24 @@ class DecodeConfig(_Strict):
 
 
 DASHBOARD_ADDRESS_HINT = (
-    "`lift3d run` joins a cluster by its GCS address (HEAD:6379, or ray://HEAD:10001); an http:// address is "
+    "`lift3d run` joins a cluster by its GCS address (HEAD:6379); an http:// address is "
     "the dashboard's, which `lift3d submit CONFIG --address` takes"
 )
+RAY_CLIENT_HINT = (
+    "Ray Client (ray://) cannot run a lift3d run: Ray Data's executor needs the driver's core worker, which a "
+    "Ray Client driver has not (it ended as an internal AttributeError, QA). Run `lift3d run --address HEAD:6379` "
+    "on a node of the cluster, or `lift3d submit CONFIG --address http://HEAD:8265` from here"
+)
+
+
+def address_problem(address: str | None) -> str | None:
+    """Why `lift3d run` cannot join a cluster at this address (a dashboard's, a Ray Client's), or None."""
+    text = (address or "").strip().lower()
+    if text.startswith(("http://", "https://")):
+        return DASHBOARD_ADDRESS_HINT
+    if text.startswith("ray://"):
+        return RAY_CLIENT_HINT
+    return None
 
 
 class RayConfig(_Strict):
@@ -431,8 +446,8 @@ class RayConfig(_Strict):
     @field_validator("address")
     @classmethod
     def _not_a_dashboard(cls, v: str | None) -> str | None:
-        if v and v.lower().startswith(("http://", "https://")):
-            raise ValueError(f"{v}: {DASHBOARD_ADDRESS_HINT}")
+        if problem := address_problem(v):
+            raise ValueError(f"{v}: {problem}")
         return v
 
     @model_validator(mode="after")

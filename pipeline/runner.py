@@ -1244,7 +1244,7 @@ def check_cluster_reachable(address: str, timeout_s: float = CLUSTER_PROBE_S) ->
         why = f"{host}:{port} {(e.strerror or str(e)).lower()}"
     raise ConnectionError(
         f"cannot reach a Ray cluster at {address}: {why}. Give the head's GCS address (HEAD:6379, as `ray start "
-        "--head` prints it) or ray://HEAD:10001 for Ray Client; nothing was written"
+        "--head` prints it); nothing was written"
     )
 
 

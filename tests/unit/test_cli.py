@@ -577,6 +577,20 @@ def test_run_refuses_a_dashboard_address(tmp_path):
     assert res.exit_code == 2 and "ray.address" in res.output and "joins a cluster by its GCS address" in res.output
 
 
+def test_run_refuses_a_ray_client_address(tmp_path):
+    """QA: `lift3d run --address ray://HEAD:10001` (which its help offered) connected, wrote a run record,
+    then failed inside Ray Data ('Worker' object has no attribute 'core_worker') as an internal error, exit 3."""
+    f = str(_manifest_config(tmp_path))
+    said = "Ray Client (ray://) cannot run a lift3d run: Ray Data's executor needs the driver's core worker"
+    for args, env in [
+        (["--address", "ray://127.0.0.1:10001"], {}),
+        ([], {"RAY_ADDRESS": "ray://127.0.0.1:10001"}),
+        (["--set", "ray.address=RAY://head:10001"], {}),
+    ]:
+        res = runner.invoke(app, ["run", f, *args], env=env)
+        assert res.exit_code == 2 and said in res.output and "lift3d submit CONFIG" in res.output, res.output
+
+
 def test_a_json_report_url_is_refused_before_anything_is_read(tmp_path):
     """`report --json s3://b/r.json` printed the whole report, then failed on the folder `s3:` (QA)."""
     res = runner.invoke(app, ["report", str(tmp_path / "nothing"), "--json", "s3://b/r.json"])
