@@ -258,6 +258,9 @@ def source_path_problems(src) -> list[str]:
     out = []
     for key, kind in want.items():
         value = getattr(src, key, None)
+        if value and (problem := half_url(value)):
+            out.append(f"source.{key}: {problem}")
+            continue
         if not value or "://" in value:
             continue
         local = os.path.expanduser(value)
@@ -482,6 +485,8 @@ class RunConfig(_Strict):
     def _normal_output(cls, value: str) -> str:
         if not value.strip():
             raise ValueError("is empty: give a local folder or an fsspec URL (s3://bucket/prefix)")
+        if problem := half_url(value):  # `s3:/out/x` wrote to the local folder `s3:` (QA)
+            raise ValueError(problem)
         return normal_url(value)  # one spelling for open_root, the folder source's check, submit's notes
 
     @field_validator("storage_options", mode="before")
@@ -883,6 +888,20 @@ def normal_url(text: str) -> str:
         return text
     path, q, query = rest.partition("?")
     return f"{scheme.lower()}://{path[:1]}{re.sub(r'/{2,}', '/', path[1:])}{q}{query}"
+
+
+_HALF_URL = re.compile(r"^([A-Za-z][A-Za-z0-9+.-]*):(/?)(?!/)")
+
+
+def half_url(text: str) -> str | None:
+    """Why `s3:/bucket/x` or `s3:bucket/x` is refused (an object-store or http scheme without its `//`),
+    or None: read as a local path, it wrote a folder `s3:` in the working directory while the user
+    took the output for the bucket's (QA)."""
+    m = _HALF_URL.match(text.strip())
+    if not m or m.group(1).lower() not in (*OBJECT_STORES, "http", "https"):
+        return None
+    rest = text.strip()[m.end() :]
+    return f"{text!r} is not a URL (no // after '{m.group(1)}:'): did you mean '{m.group(1)}://{rest}'?"
 
 
 def absolute_path(path: str | None) -> str | None:

@@ -673,3 +673,21 @@ def test_a_fixed_value_and_a_column_exclude_each_other():
         load_config(_with(stages__gravity=stage))
     assert load_config(_with(stages__gravity={"backend": "input", "options": {"value": [0, 1, 0]}}))
     assert load_config(_with(stages__gravity={"backend": "input", "column": "g_cam"}))
+
+
+def test_an_object_store_url_missing_its_slashes_is_refused():
+    """QA: `output: s3:/out/x` lifted into a local folder `s3:` under the working directory and exit 0, the
+    user taking it for the bucket's (and their storage_options' credentials in a config that wrote locally)."""
+    from pipeline.config import half_url, source_path_problems
+
+    base = {"source": {"type": "folder", "path": "imgs"}, "output": "o"}
+    for bad, fixed in [("s3:/out/x", "s3://out/x"), ("S3:out/x", "S3://out/x"), ("gs:/b/p", "gs://b/p")]:
+        with pytest.raises(ConfigError, match=f"output: '{bad}' is not a URL .*did you mean '{fixed}'"):
+            load_config({**base, "output": bad})
+    for fine in ("s3://out/x", "/data/s3:/x", "out/s3:x", "C:/data", "file:/tmp/x", "memory://r"):
+        assert half_url(fine) is None, fine
+    from pipeline.config import FolderSource
+
+    assert source_path_problems(FolderSource(path="s3:/src/imgs")) == [
+        "source.path: 's3:/src/imgs' is not a URL (no // after 's3:'): did you mean 's3://src/imgs'?"
+    ]
