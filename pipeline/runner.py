@@ -69,6 +69,7 @@ from pipeline.sources import (
     load_source,
     manifest_categories,
     max_file_bytes,
+    probe_images,
     some_names,
 )
 from pipeline.splits import SPLITS_DIR
@@ -947,11 +948,27 @@ def _check_whole_source(cfg: RunConfig, table: pa.Table, notes: list[str] = ()) 
                 "the picture); a ground-truth file for `lift3d eval --gt` is another format"
             )
         check_read_columns(cfg, table, f"source.path {src.path!r}")
+        _check_first_images(f"source.path {src.path!r}: its rows' images", table, cfg.storage_options)
     if isinstance(src, CocoSource):
         if table.num_rows == 0:  # as an empty folder or manifest (it ran, lifting nothing, with exit 0)
             why = "".join(f"\n  {n.removeprefix('note: ')}" for n in notes)  # which entries, and why not
             raise SourceError(f"source.annotations {src.annotations!r}: the COCO JSON lists no usable `images`{why}")
         check_images_root("source.images", src.images, cfg.storage_options)
+        _check_first_images(f"source.images {src.images!r}", table, cfg.storage_options)
+
+
+def _check_first_images(where: str, table: pa.Table, storage_options: dict | None) -> None:
+    """Refuse a source whose first images on an object store (or the web) are none of them there: a typo
+    in the bucket or prefix recorded every image as "fetch: missing file", one by one, and the run went
+    through all of them (the image's own fault counts toward no error streak; QA). A store that refuses
+    the credentials ends the start with its one line (the command's storage_error)."""
+    probed, missing = probe_images(table, storage_options)
+    if probed and len(missing) == len(probed):
+        shown = ", ".join(missing[:2]) + (", ..." if len(missing) > 2 else "")
+        raise SourceError(
+            f"{where}: none of the first {len(probed)} is there ({shown}): a wrong bucket or prefix? "
+            "Nothing was written"
+        )
 
 
 def check_manifest_rows(cfg: RunConfig) -> list[str]:

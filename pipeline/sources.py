@@ -26,7 +26,13 @@ import pyarrow as pa
 from fsspec.implementations.local import LocalFileSystem
 
 from pipeline.config import CocoSource, DecodeConfig, FolderSource, IndexSource, ManifestSource, Source
-from pipeline.storage import call_with_retries, host_not_found, store_error_cause, transient_store_error
+from pipeline.storage import (
+    call_with_retries,
+    host_not_found,
+    is_store_error,
+    store_error_cause,
+    transient_store_error,
+)
 
 COCO_SIZE = "coco_wh"
 """Row meta key: [width, height] of the COCO `images` entry, the size its annotations were made
@@ -896,6 +902,33 @@ DEFAULT_MAX_FILE_BYTES = max_file_bytes(DecodeConfig.model_fields["max_pixels"].
 
 class Unreadable(OSError):
     """A file fetch will not read: not a regular file, or over the size cap. Its message is the reason."""
+
+
+def probe_images(table: pa.Table, storage_options: dict | None, n: int = 5) -> tuple[list[str], list[str]]:
+    """(the URLs probed, those of them not there) for the first n rows that name an object-store or
+    web image without an error of their own. A PermissionError or a store's refusal (credentials) is
+    raised as it is; anything else unknown about a probe (the store slow, a quirk) leaves it out."""
+    probed: list[str] = []
+    missing: list[str] = []
+    errors, uris = table["error"].to_pylist(), table["uri"].to_pylist()
+    for uri, err in zip(uris, errors, strict=True):
+        if len(probed) >= n:
+            break
+        if err or not uri or "://" not in uri or uri.startswith("file://"):
+            continue
+        try:
+            fs, path = _fs_path(uri, storage_options)
+            fs.info(path)
+        except FileNotFoundError:
+            missing.append(uri)
+        except PermissionError:
+            raise
+        except Exception as e:  # noqa: BLE001 - a refusal of credentials is the run's to say; the rest is no verdict
+            if is_store_error(e) and not transient_store_error(e):
+                raise
+            continue
+        probed.append(uri)
+    return probed, missing
 
 
 def fetch_batch(

@@ -163,3 +163,35 @@ def test_an_object_store_gone_during_a_run_ends_with_one_line(tmp_path, monkeypa
     assert err.strip().splitlines() == [err.strip()], err[-3000:]  # one line
     assert err.startswith("object store error: EndpointConnectionError: Could not connect to the endpoint URL")
     assert "committed images are kept, rerun to resume" in err
+
+
+def test_a_source_whose_images_are_not_on_the_store_is_refused_at_the_start(s3_endpoint, tmp_path):
+    """QA: a typo in the images' bucket or prefix recorded every image as "fetch: missing file", one by
+    one (the image's own fault stops no run), and the run went through all of them. The first images are
+    probed before anything is written; one missing among found ones is the row's own business."""
+    import pytest
+
+    from pipeline.sources import SourceError
+
+    opts = s3_options(s3_endpoint)
+    fs = s3fs.S3FileSystem(**opts)
+    fs.mkdir("lift3d-probe")
+    local = tmp_path / "data"
+    write_demo_data(local, n=6, width=64, height=48, visibility=False)
+    fs.put(str(local) + "/", "lift3d-probe/demo/", recursive=True)
+    fs.put(str(local / "frames.jsonl"), "lift3d-probe/typo/frames.jsonl")  # its rows' rgb/... are not beside it
+    raw = demo_config(local, "s3://lift3d-probe/out")
+    raw["source"] = {"type": "manifest", "path": "s3://lift3d-probe/typo/frames.jsonl"}
+    raw["storage_options"] = opts
+    with pytest.raises(SourceError) as e:
+        runner.plan_input(RunConfig.model_validate(raw), False, False)
+    said = str(e.value)
+    assert said.startswith("source.path 's3://lift3d-probe/typo/frames.jsonl': its rows' images: none of the first 5")
+    assert "s3://lift3d-probe/typo/rgb/scene_0000.png" in said and "a wrong bucket or prefix?" in said
+    assert not fs.exists("lift3d-probe/out/run.json")
+    # The right prefix, with its first image gone: planned (that row fails by itself in the run).
+    fs.rm("lift3d-probe/demo/rgb/scene_0000.png")
+    cats = "s3://lift3d-probe/demo/categories.json"
+    raw["source"] = {"type": "manifest", "path": "s3://lift3d-probe/demo/frames.jsonl", "categories": cats}
+    plan = runner.plan_input(RunConfig.model_validate(raw), False, False)
+    assert plan.table.num_rows == 6
