@@ -872,7 +872,9 @@ def index_(
     shard_images: int = typer.Option(100_000, "--shard-images", help="Images per Parquet shard."),
 ) -> None:
     """Convert a huge COCO JSON into Parquet shards once (streaming, bounded memory); runs then use
-    `source: {type: index, path: OUT}`."""
+    `source: {type: index, path: OUT}`. Object-store URLs read their credentials and endpoint from the
+    environment (AWS_ACCESS_KEY_ID, AWS_SECRET_ACCESS_KEY, AWS_ENDPOINT_URL for an S3-compatible server):
+    `index` takes no config."""
     from pipeline.coco_index import build_index
     from pipeline.runner import check_images_root
     from pipeline.sources import SourceError
@@ -965,10 +967,13 @@ def doctor() -> None:
         for name, where in table.items():
             if name not in TEST_BACKENDS:
                 stages.setdefault((name, where), []).append(stage)
+    lines: dict[tuple[str, str], list[str]] = {}  # (name, state) -> stages: one line for hf's two classes alike
     for (name, _), used in stages.items():
         missing = missing_packages(used[0], {"backend": name})
         needs = [m for m, _ in getattr(backend_class(used[0], name), "REQUIRES", ())]
         state = missing[0] if missing else next(filter(None, map(_import_error, needs)), "ready")
+        lines.setdefault((name, state), []).extend(used)
+    for (name, state), used in lines.items():
         typer.echo(f"{name + ' backend':>24}: {state} ({', '.join(used)})")
     for stage, names in BACKENDS.items():
         shown = [n for n in names if n not in TEST_BACKENDS]

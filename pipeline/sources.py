@@ -397,6 +397,18 @@ def _output_inside(path: str, fs, root: str, output: str | None, storage_options
     return None if rel == ".." or rel.startswith("../") else rel
 
 
+def results_file_hint(data: object) -> str:
+    """What a COCO JSON without `images` is when it is a list of detections (the COCO results format:
+    image_id, category_id, bbox, score), for its refusal: that file lists no images to lift (QA)."""
+    first = data[0] if isinstance(data, list) and data else None
+    if isinstance(first, dict) and "image_id" in first and ("score" in first or "bbox" in first):
+        return (
+            "; this is a list of detections (the COCO results format: image_id, bbox, score), which names no "
+            "image files: give the instances JSON they were made on (and the detections as a manifest's annotations)"
+        )
+    return ""
+
+
 def coco_rows(src: CocoSource, storage_options: dict | None = None) -> SourceRows:
     try:
         with _open(src.annotations, storage_options) as f:
@@ -412,7 +424,7 @@ def coco_rows(src: CocoSource, storage_options: dict | None = None) -> SourceRow
     except RecursionError:
         raise SourceError("source.annotations: the JSON nests too deeply to read") from None
     if not isinstance(data, dict) or not isinstance(data.get("images"), list):
-        raise SourceError("source.annotations: a COCO JSON needs an `images` list")
+        raise SourceError(f"source.annotations: a COCO JSON needs an `images` list{results_file_hint(data)}")
     dataset = _dataset_name(src.dataset, src.annotations)
     # A field that is not a list (null, a number, an object) holds nothing, as for `lift3d index`,
     # which streams only the items of top-level arrays.

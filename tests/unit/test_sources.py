@@ -777,3 +777,16 @@ def test_a_row_with_an_unusable_id_never_takes_a_good_rows_id(tmp_path):
         ("m/a.png", ""),
         ("m/b.png", ""),
     ]
+
+
+def test_a_coco_results_file_given_as_annotations_is_named_for_what_it_is():
+    """QA: mmpose's detections file (the COCO results format, a bare list) as source.annotations read only
+    "a COCO JSON needs an `images` list"; it says it is a list of detections and what to give instead."""
+    from tests.rgbd_frames import shared_data_or_skip
+
+    det = shared_data_or_skip() / "mmpose_coco_tests" / "test_coco_det_AP_H_56.json"
+    with pytest.raises(SourceError) as e:
+        coco_rows(CocoSource(annotations=str(det), images=str(det.parent)))
+    assert str(e.value).startswith(
+        "source.annotations: a COCO JSON needs an `images` list; this is a list of detections"
+    )
