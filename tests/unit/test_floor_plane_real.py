@@ -81,18 +81,23 @@ def test_sunrgbd_floor_found_for_every_seed(root, fid):
     _check_floors(heights, ups, f.g_cam, h_cal, n_ref, d_ref)
 
 
-def test_sunrgbd_000002_lifted_under_twenty_image_ids(root):
-    """The user's path: the lifting stage, which seeds the floor search (from the depth map; from the id before)."""
-    f, h_cal, (n_ref, d_ref) = _sun_truth(root, "000002")
-    n = len(IDS)
+def _lifted_under(f, ids: list[str]) -> list[dict]:
+    """The camera records of frame f lifted by the stage once under each id (every one must lift)."""
+    n = len(ids)
     batch = {k: np.empty(n, dtype=object) for k in ("image", "K", "depth_metric", "valid_metric")}
-    batch["image_id"] = np.array(IDS, dtype=object)
+    batch["image_id"] = np.array(ids, dtype=object)
     for i in range(n):
         batch["image"][i], batch["K"][i] = f.rgb, f.K
         batch["depth_metric"][i], batch["valid_metric"][i] = f.depth_m, f.valid
     out = list(LiftStage().scenes(batch))
     assert [err for _, _, err in out] == [""] * n
-    cams = [scene["camera"] for _, scene, _ in out]
+    return [scene["camera"] for _, scene, _ in out]
+
+
+def test_sunrgbd_000002_lifted_under_twenty_image_ids(root):
+    """The user's path: the lifting stage, which seeds the floor search (from the depth map; from the id before)."""
+    f, h_cal, (n_ref, d_ref) = _sun_truth(root, "000002")
+    cams = _lifted_under(f, IDS)
     assert {c["gravity_method"] for c in cams} == {"floor_plane"}
     ups = [-np.asarray(c["g_cam"]) for c in cams]
     _check_floors([c["camera_height_m"] for c in cams], ups, f.g_cam, h_cal, n_ref, d_ref)
@@ -105,16 +110,7 @@ def test_a_sparse_lidar_frame_under_other_ids_gets_the_same_floor(root):
     (projected LiDAR, no grid normals) the search picks among planes: under 12 seeds 22 cm apart in
     height. Seeded by the depth map, every id gets the one floor."""
     f = rf.load_frame(root, "metric3d_kitti_nyu_demo", "0000000005.png")
-    ids = [f"kitti/{k}" for k in range(6)]
-    n = len(ids)
-    batch = {k: np.empty(n, dtype=object) for k in ("image", "K", "depth_metric", "valid_metric")}
-    batch["image_id"] = np.array(ids, dtype=object)
-    for i in range(n):
-        batch["image"][i], batch["K"][i] = f.rgb, f.K
-        batch["depth_metric"][i], batch["valid_metric"][i] = f.depth_m, f.valid
-    out = list(LiftStage().scenes(batch))
-    assert [err for _, _, err in out] == [""] * n
-    cams = [scene["camera"] for _, scene, _ in out]
+    cams = _lifted_under(f, [f"kitti/{k}" for k in range(6)])
     assert len({(c["camera_height_m"], *c["g_cam"]) for c in cams}) == 1
     assert 1.5 < cams[0]["camera_height_m"] < 1.9  # a KITTI camera, 1.65 m above the road
 
