@@ -145,6 +145,7 @@ def build_index(
             f"--out {out} is the output root of a lift3d run (it holds run.json): the index's files would "
             "replace the run's categories.json; index into a folder of its own"
         )
+    _check_index_out(root, out, annotations)
     # A rebuild must never leave an old index.json describing a half-written set of shards.
     root.remove_many(["index.json"])
     meter = _Progress(enabled=progress, total_bytes=fingerprint["size"])
@@ -255,6 +256,43 @@ def build_index(
     root.write_bytes_atomic("index.json", json.dumps(index, indent=1).encode())
     meter.done(index)
     return index
+
+
+def _same_file(a: str, b: str) -> bool:
+    """Whether two spellings of a JSON's path name the same file (local paths made absolute)."""
+    local = lambda p: p if "://" in p else os.path.abspath(os.path.expanduser(p))  # noqa: E731
+    return local(a) == local(b)
+
+
+def _check_index_out(root, out: str, annotations: str) -> None:
+    """Refuse an --out that holds the index of another JSON, or (a local folder) files of its own: the
+    index replaced it without a word, and the runs of that index then lifted the other dataset's images
+    into their roots under the same config hash (QA). The same JSON's index is rebuilt (a new version of
+    the file); a rebuild killed before its index.json (shards, categories.json) is taken up again."""
+    if root.exists("index.json"):
+        try:
+            there = (json.loads(root.read_bytes("index.json")).get("source") or {}).get("path")
+        except (ValueError, AttributeError):
+            there = None
+        if isinstance(there, str) and not _same_file(there, annotations):
+            raise ValueError(
+                f"--out {out} holds the index of another JSON ({there}): index {annotations} into a folder of "
+                "its own (or remove that index first)"
+            )
+        return
+    if not root.is_local:
+        return  # a prefix is no folder to list cheaply (as a run's root)
+    try:
+        names = os.listdir(root.path())
+    except (FileNotFoundError, NotADirectoryError):
+        return
+    own = [n for n in names if not n.startswith(".") and n != "categories.json" and not _SHARD_NAME.fullmatch(n)]
+    if own:
+        shown = ", ".join(sorted(own)[:3]) + (", ..." if len(own) > 3 else "")
+        raise ValueError(f"--out {out} holds files of its own ({shown}): index into a new or empty folder")
+
+
+_SHARD_NAME = re.compile(r"shard-\d+\.parquet")
 
 
 def read_index(index_dir: str, storage_options: dict | None = None) -> dict:

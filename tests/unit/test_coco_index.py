@@ -226,6 +226,39 @@ def test_rebuild_removes_stale_shards(tmp_path):
     assert index_rows(str(out)).table.num_rows == 4
 
 
+def test_an_index_of_another_json_or_a_folder_of_files_is_not_replaced(tmp_path):
+    """QA: `lift3d index other.json --out idx` over another JSON's index replaced it without a word (the
+    runs of idx then lifted the other dataset into their roots under the same config hash), and an --out
+    holding a user's files got the shards among them. Both are refused, nothing written; the same JSON's
+    index is rebuilt, and a rebuild killed before its index.json (shards left) is taken up again, by any
+    JSON (without index.json nothing says whose the shards were)."""
+    a, b = _real(REAL_JSONS[1]), _real(REAL_JSONS[0])
+    out = tmp_path / "idx"
+    build_index(str(a), "/r", str(out), progress=False)
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    with pytest.raises(ValueError, match=f"--out {out} holds the index of another JSON \\({a}\\)"):
+        build_index(str(b), "/r", str(out), progress=False)
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    build_index(os.path.relpath(a), "/r", str(out), progress=False)  # the same file, spelled otherwise
+    (out / "index.json").unlink()  # as a rebuild killed before its last write
+    build_index(str(b), "/r", str(out), progress=False)
+    assert index_rows(str(out)).table.num_rows == index_rows_count(b)
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "notes.txt").write_text("keep")
+    with pytest.raises(ValueError, match=f"--out {mine} holds files of its own \\(notes.txt\\)"):
+        build_index(str(a), "/r", str(mine), progress=False)
+    assert sorted(p.name for p in mine.iterdir()) == ["notes.txt"]
+
+
+def index_rows_count(path) -> int:
+    """How many images coco_rows reads from the COCO JSON at path (the index must hold as many)."""
+    from pipeline.config import CocoSource
+    from pipeline.sources import coco_rows
+
+    return coco_rows(CocoSource(annotations=str(path), images="/r")).table.num_rows
+
+
 def test_fallback_one_parse_per_array(tmp_path, monkeypatch):
     """The multi-prefix trick works with the installed ijson; without it the result is the same."""
     assert coco_index._multi_prefix_works()
