@@ -201,17 +201,22 @@ def _not_worded_by_run(record: logging.LogRecord) -> bool:
     return exc is None or all(f(exc) is None for f in worded)
 
 
-def _stop_ray_and_exit(message: str, code: int, red: bool = False) -> None:
+def _stop_ray_and_exit(
+    message: str, code: int, red: bool = False, after: Callable[[], str | None] | None = None
+) -> None:
     """Say how the run ended, then stop Ray and exit with `code`. The message goes first: should a
     thread touch Ray after the shutdown, Ray's core worker ends the process at once (exit 1, "The
     core worker has already been shutdown"), which happened to about every other Ctrl-C typed in a
-    terminal (QA); _quiet_shutdown stops the thread that did."""
+    terminal (QA); _quiet_shutdown stops the thread that did. after: called once Ray has stopped;
+    a line it returns is said too."""
     with _held_signals(code) as held:
         typer.secho(message, fg=typer.colors.RED if red else None, err=True)
         sys.stderr.flush()
         sys.stdout.flush()
         _quiet_shutdown()
         held.rearm()
+        if after is not None and (line := after()):
+            typer.secho(line, err=True)
     raise typer.Exit(code)
 
 
@@ -324,12 +329,22 @@ def _run_worded(cfg, status: str, resume: str, **kwargs):
         interrupts.raise_if_swallowed()
         return runner.run(cfg, **kwargs)
     except runner.Interrupted as e:
-        s = e.summary
+        s, stopped = e.summary, e
+
+        def late() -> str | None:  # once Ray has stopped: the writes that were running committed by then
+            ok, failed = stopped.late_commits()
+            if not (ok or failed):
+                return None
+            return (
+                f"while Ray stopped, {ok + failed} more committed: this run lifted {s.ok} and failed {s.failed} in all"
+            )
+
         _stop_ray_and_exit(
-            # "so far": writes already running may still commit while Ray stops (status counts them)
+            # "so far": writes already running may still commit while Ray stops (counted after it: late)
             f"interrupted after {s.wall_s:.0f} s: {s.ok} lifted and {s.failed} failed in this run so far (committed "
             f"images are kept; {status} counts them); {resume}",
             130,
+            after=late,
         )
     except runner.ErrorStreak as e:
         s = e.summary

@@ -1457,6 +1457,8 @@ def run(
     root = open_root(cfg.output, cfg.storage_options, cfg.ray.storage_retry_s)
     source = cfg.source.model_dump(mode="json")
     journal = RunJournal.start(root, summary.config_hash, plan.n_todo, retry_failed, plan.forced, t0, source)
+    log = CommitLog(root)
+    late = _LateCommits(log, journal, set(log.marker_files()), set())  # a stop counts what committed after it
     runs = read_journal(root)
     older = sorted({int(r.get("outputs_rev", 1)) for r in runs if _wrote(r)} - {OUTPUTS_REV})
     if older and warn is not None:
@@ -1519,6 +1521,7 @@ def run(
             # closed at once when the loop stops early, so the dataset's execution ends with it
             with contextlib.closing(_watch(batches, cfg.ray.stall_timeout_s, tick)) as results:
                 for out in results:
+                    late.received.add(log.marker_path(_commit_key([str(i) for i in out["image_id"]], plan.attempts)))
                     rows = zip(out["image_id"], out["status"], out["reason"], out["elsewhere"], strict=True)
                     for image_id, status, reason, elsewhere in rows:
                         if elsewhere:  # committed by another driver meanwhile
@@ -1555,7 +1558,7 @@ def run(
             raise
         outcome = "interrupted"
         summary.wall_s = time.time() - t0
-        raise Interrupted(summary) from None
+        raise Interrupted(summary, late) from None
     except StallError:
         outcome = "stalled"
         raise
@@ -1864,11 +1867,52 @@ class _Streak:
 
 
 class Interrupted(KeyboardInterrupt):
-    """The run was stopped (Ctrl-C, SIGTERM); `summary` counts what the driver saw committed."""
+    """The run was stopped (Ctrl-C, SIGTERM); `summary` counts what the driver saw committed, and
+    `late_commits` (once Ray has stopped) adds the write tasks that committed after the driver stopped."""
 
-    def __init__(self, summary: RunSummary):
+    def __init__(self, summary: RunSummary, late: _LateCommits | None = None):
         super().__init__("interrupted")
         self.summary = summary
+        self._late = late
+
+    def late_commits(self) -> tuple[int, int]:
+        """(lifted, failed) committed by this run's write tasks that the driver did not see: the tasks
+        running when it stopped finish their commits while Ray stops (the run said "2 lifted", its
+        journal 2, status "done 4", QA). Counted into `summary` and the journal; call it after Ray has
+        stopped, when no task is left to commit. (0, 0) when none, or when the store cannot say."""
+        if self._late is None:
+            return 0, 0
+        try:
+            ok, failed = self._late.count()
+        except Exception:  # noqa: BLE001 - a store away at the end: the counts stay the driver's
+            return 0, 0
+        if ok or failed:
+            self.summary.ok += ok
+            self.summary.failed += failed
+            self._late.journal.doc.update(ok=self.summary.ok, failed=self.summary.failed)
+            self._late.journal._write(quiet=True, retry_s=0.0)
+        return ok, failed
+
+
+@dataclass
+class _LateCommits:
+    """The commit markers a stopped run's driver did not receive: those present now that were neither
+    there at its start nor the result of a write task it saw, and that name this run as their writer."""
+
+    log: CommitLog
+    journal: RunJournal
+    before: set[str]
+    received: set[str]
+
+    def count(self) -> tuple[int, int]:
+        ok = failed = 0
+        for marker in sorted(set(self.log.marker_files()) - self.before - self.received):
+            if self.log.writer_of(marker) != self.journal.path:
+                continue  # another run's (two drivers of one root)
+            status = self.log.read_table(columns=["status"], paths=[marker])["status"].to_pylist()
+            ok += status.count("ok")
+            failed += len(status) - status.count("ok")
+        return ok, failed
 
 
 class _StopRequest:

@@ -68,6 +68,16 @@ def test_a_stopped_run_says_how_to_resume_and_resumes(config, sig):
     assert "Traceback" not in output and "RaySystemError" not in output, output
     runs = [json.loads(p.read_text()) for p in sorted((out / "_runs").glob("*.json"))]
     assert [r["outcome"] for r in runs] == ["interrupted"]
+    # What the run says and journals is what its write tasks committed, those that finished while Ray
+    # stopped included (the driver had stopped counting: "2 lifted", status "done 4", QA).
+    (journal,) = sorted((out / "_runs").glob("*.json"))
+    mine = _records_written_by(out, f"_runs/{journal.name}")
+    assert runs[0]["ok"] + runs[0]["failed"] == mine > 0, (runs[0], mine)
+    said = output.split("in this run so far")[0].split(":")[-1].strip()  # "4 lifted and 0 failed"
+    late = [line for line in output.splitlines() if line.startswith("while Ray stopped, ")]
+    assert (late and f"this run lifted {runs[0]['ok']} and failed" in late[0]) or (
+        f"{runs[0]['ok']} lifted and {runs[0]['failed']} failed" == said
+    ), output
     if sig != signal.SIGINT:
         return  # resuming is the same after any stop; once is enough
 
@@ -88,6 +98,16 @@ def test_a_stopped_run_says_how_to_resume_and_resumes(config, sig):
     for p in (out / "_commits").glob("*.parquet"):
         committed |= set(pq.read_table(p, columns=["image_id"])["image_id"].to_pylist())
     assert len(committed) == 12
+
+
+def _records_written_by(out: Path, writer: str) -> int:
+    """How many image records the commit markers under out/_commits name `writer` (a run's journal) for."""
+    n = 0
+    for p in (out / "_commits").glob("*.parquet"):
+        meta = pq.read_schema(p).metadata or {}
+        if meta.get(b"lift3d_writer") == writer.encode():
+            n += pq.read_metadata(p).num_rows
+    return n
 
 
 def test_a_run_under_nohup_goes_on_through_a_sighup(config):

@@ -1217,3 +1217,27 @@ def test_a_forced_run_over_a_renamed_manifest_keeps_the_roots_image_ids(demo, tm
     demo["source"]["dataset"] = "fixed"
     named = runner.plan_input(RunConfig.model_validate(demo), False, True)
     assert named.table["image_id"].to_pylist()[0] == "fixed/rgb/scene_0000.png" and not named.notes
+
+
+def test_a_stopped_run_counts_the_commits_its_driver_did_not_see(tmp_path):
+    """QA: a stopped run said "2 lifted" and journaled 2 while its write tasks, running when it stopped,
+    committed 2 more as Ray stopped (status: done 4). Once Ray has stopped, the markers that name the run
+    as their writer and that the driver neither had at its start nor received are counted in."""
+    root = open_root(str(tmp_path / "out"))
+    log = CommitLog(root)
+    log.commit("old", [{"image_id": "d/0", "status": "ok"}], writer="_runs/earlier.json")
+    journal = runner.RunJournal.start(root, "h", 6, False, False, 1.0e9)
+    before = set(log.marker_files())
+    seen = [{"image_id": "d/1", "status": "ok"}]
+    log.commit("seen", seen, writer=journal.path)
+    late = [{"image_id": "d/2", "status": "ok"}, {"image_id": "d/3", "status": "failed", "reason": "lift: x"}]
+    log.commit("late", late, writer=journal.path)
+    log.commit("other", [{"image_id": "d/4", "status": "ok"}], writer="_runs/another-driver.json")
+    summary = runner.RunSummary(output=str(tmp_path / "out"), config_hash="h", total=6, ok=1)
+    journal.end("interrupted", summary.ok, summary.failed, 3.0)
+    stop = runner.Interrupted(summary, runner._LateCommits(log, journal, before, {log.marker_path("seen")}))
+    assert stop.late_commits() == (1, 1)
+    assert (summary.ok, summary.failed) == (2, 1)
+    (rec,) = [r for r in runner.read_journal(root) if r["started_at"] == 1.0e9]
+    assert (rec["outcome"], rec["ok"], rec["failed"]) == ("interrupted", 2, 1)
+    assert runner.Interrupted(summary).late_commits() == (0, 0)  # a stop with nothing to look at
