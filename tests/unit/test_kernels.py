@@ -333,3 +333,24 @@ def test_rle_runs_equal_the_numpy_decoding_of_any_string():
         assert got == want, (trial, counts)
         seen.add(want if isinstance(want, str) else "runs")
     assert len(seen) == 4  # every error and successful decodes were exercised
+
+
+def test_plane_moments_equal_numpy_sums_over_the_selected_points():
+    """kernels.plane_moments (gravity.polish_floor's pass) against the NumPy statement of its rule: the
+    points within inlier_m of the plane whose normal (where they have one) faces it within the angle."""
+    rng = np.random.default_rng(5)
+    p = rng.normal(0, 1.0, (5000, 3)).astype(np.float32)
+    p[:2000, 1] = rng.normal(1.3, 0.01, 2000)  # a floor 1.3 m below the camera (y down), with noise
+    nrm = rng.normal(0, 1, (5000, 3)).astype(np.float32)
+    nrm[:1500] = [0, -1, 0]
+    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+    has = rng.random(5000) < 0.9
+    n, d, inlier, cos_fit = np.array([0.0, -1.0, 0.0]), 1.3, 0.03, float(np.cos(np.radians(45)))
+    origin = -d * n
+    k, s, S = kernels.plane_moments(p, nrm, has, n, d, inlier, cos_fit, origin)
+    pd = p.astype(np.float64)
+    sel = has & (nrm.astype(np.float64) @ n > cos_fit) & (np.abs(pd @ n + d) < inlier)
+    q = pd[sel] - origin
+    assert k == int(sel.sum()) > 1000
+    np.testing.assert_allclose(s, q.sum(0), rtol=1e-12, atol=1e-9)
+    np.testing.assert_allclose(S, q.T @ q, rtol=1e-12, atol=1e-9)
