@@ -1458,7 +1458,9 @@ def run(
     source = cfg.source.model_dump(mode="json")
     journal = RunJournal.start(root, summary.config_hash, plan.n_todo, retry_failed, plan.forced, t0, source)
     log = CommitLog(root)
-    late = _LateCommits(log, journal, set(log.marker_files()), set())  # a stop counts what committed after it
+    # A stop counts what committed after it, once Ray is down: on a root without retries, so that a Ctrl-C
+    # while the store is away never waits out ray.storage_retry_s for the count (test_store_outage.py).
+    late = _LateCommits(CommitLog(open_root(cfg.output, cfg.storage_options)), journal, set(log.marker_files()), set())
     runs = read_journal(root)
     older = sorted({int(r.get("outputs_rev", 1)) for r in runs if _wrote(r)} - {OUTPUTS_REV})
     if older and warn is not None:
