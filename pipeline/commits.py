@@ -107,12 +107,17 @@ class CommitState:
     ``done``: ids some marker lists as ok. ``failed``: id -> reason of its latest failed record,
     for ids never committed ok. ``reason_counts``: how many failed ids have each reason.
     ``attempts`` (computed on first use): id -> the highest attempt count recorded for it.
+    ``markers``: the root-relative paths of the marker files read.
     """
 
     done: set[str] = field(default_factory=set)
     failed: dict[str, str] = field(default_factory=dict)
-    n_markers: int = 0
+    markers: frozenset[str] = frozenset()
     _table: pa.Table | None = field(default=None, repr=False)
+
+    @property
+    def n_markers(self) -> int:
+        return len(self.markers)
 
     @property
     def records(self) -> pa.Table | None:
@@ -279,13 +284,13 @@ class CommitLog:
             "rewritten in place)"
         )
 
-    def _read_consistent(self, columns: Sequence[str] | None = None) -> tuple[pa.Table, int]:
+    def _read_consistent(self, columns: Sequence[str] | None = None) -> tuple[pa.Table, list[str]]:
         # A compaction between our listing and our reads removes files we listed; its output
         # holds their rows, so listing again gives a complete view.
         for _ in range(5):
             paths = self.marker_files()
             try:
-                return self.read_table(columns, paths), len(paths)
+                return self.read_table(columns, paths), paths
             except FileNotFoundError:
                 continue
         where = self.root.path(COMMITS_DIR)
@@ -298,9 +303,9 @@ class CommitLog:
 
     def load(self) -> CommitState:
         """Read every marker and resolve each id: ok anywhere wins; else its latest failure."""
-        table, n_files = self._read_consistent(["image_id", "status", "reason", "attempts", "committed_at"])
+        table, paths = self._read_consistent(["image_id", "status", "reason", "attempts", "committed_at"])
         if table.num_rows == 0:
-            return CommitState(n_markers=n_files, _table=table)
+            return CommitState(markers=frozenset(paths), _table=table)
         statuses = set(pc.unique(table["status"]).to_pylist())
         unknown = statuses - set(STATUSES)
         if unknown:
@@ -316,7 +321,7 @@ class CommitLog:
             bad = bad.sort_by([("attempts", "ascending"), ("committed_at", "ascending")])
             ids, reasons = bad["image_id"].to_pylist(), bad["reason"].to_pylist()
             failed = {i: r for i, r in zip(ids, reasons, strict=True) if i not in done}
-        return CommitState(done=done, failed=failed, n_markers=n_files, _table=table)
+        return CommitState(done=done, failed=failed, markers=frozenset(paths), _table=table)
 
     # ----------------------------------------------------------------------------- compact
     def compact(self, min_files: int = 2) -> dict[str, Any]:

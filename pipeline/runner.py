@@ -649,6 +649,7 @@ class InputPlan:
     forced: bool = False  # --force-config continues a root started with another config
     cfg: RunConfig | None = None  # the config the rows were made with: every local path absolute
     notes: list[str] = field(default_factory=list)  # the source's (SourceRows.notes), for the run to warn of
+    markers: frozenset[str] = frozenset()  # the commit markers the plan read (a stop counts those written after)
 
 
 def plan_input(cfg: RunConfig, retry_failed: bool, force_config: bool) -> InputPlan:
@@ -696,18 +697,12 @@ def plan_input(cfg: RunConfig, retry_failed: bool, force_config: bool) -> InputP
         state = log.load()
     cfg = _with_dataset(spelled, cfg, existing, h, force_config)
     kept_name = ""
-    named = getattr(cfg.source, "dataset", None)
-    if (
-        force_config
-        and existing is not None
-        and spelled.source.type != "index"
-        and getattr(spelled.source, "dataset", 1) is None
-    ):
-        if named != default_dataset(spelled.source):
-            kept_name = (
-                f"note: image ids keep this root's dataset name {named!r} (its first run's), not "
-                f"{default_dataset(spelled.source)!r}; set source.dataset to name them otherwise"
-            )
+    named, own = getattr(cfg.source, "dataset", None), default_dataset(spelled.source)
+    if force_config and getattr(spelled.source, "dataset", None) is None and named != own:  # the root's (_dataset_name)
+        kept_name = (
+            f"note: image ids keep this root's dataset name {named!r} (its first run's), not {own!r}; "
+            "set source.dataset to name them otherwise"
+        )
     if existing is not None and not force_config:
         _check_hash(spelled, existing, h, cfg)
     if isinstance(cfg.source, IndexSource):
@@ -729,6 +724,7 @@ def plan_input(cfg: RunConfig, retry_failed: bool, force_config: bool) -> InputP
     _check_categories_file(root, plan.categories, force_config)
     plan.forced = force_config and existing is not None and not _hash_matches(spelled, existing, h)
     plan.cfg = cfg
+    plan.markers = state.markers
     plan.notes = [*filter(None, [taken_over, kept_name]), *plan.notes]
     return plan
 
@@ -1457,10 +1453,12 @@ def run(
     root = open_root(cfg.output, cfg.storage_options, cfg.ray.storage_retry_s)
     source = cfg.source.model_dump(mode="json")
     journal = RunJournal.start(root, summary.config_hash, plan.n_todo, retry_failed, plan.forced, t0, source)
-    log = CommitLog(root)
     # A stop counts what committed after it, once Ray is down: on a root without retries, so that a Ctrl-C
     # while the store is away never waits out ray.storage_retry_s for the count (test_store_outage.py).
-    late = _LateCommits(CommitLog(open_root(cfg.output, cfg.storage_options)), journal, set(log.marker_files()), set())
+    # The markers the plan read are not this run's: a marker committed since then by another driver is
+    # told apart by its writer.
+    log = CommitLog(open_root(cfg.output, cfg.storage_options))
+    late = _LateCommits(log, journal, set(plan.markers), set())
     runs = read_journal(root)
     older = sorted({int(r.get("outputs_rev", 1)) for r in runs if _wrote(r)} - {OUTPUTS_REV})
     if older and warn is not None:
@@ -1711,6 +1709,11 @@ class RunJournal:
             self.doc["skipped_annotations"] = skipped
         self._write(quiet=True, retry_s=END_RETRY_S)
 
+    def recount(self, ok: int, failed: int) -> None:
+        """Correct an ended run's counts (Interrupted.late_commits): one try, never retried."""
+        self.doc.update(ok=ok, failed=failed)
+        self._write(quiet=True, retry_s=0.0)
+
     def beat(self) -> None:
         """Record that the run is alive, at most every HEARTBEAT_S: one try, never retried. The driver
         beats between its stop checks, and a beat retried for ray.storage_retry_s while the store was
@@ -1891,8 +1894,7 @@ class Interrupted(KeyboardInterrupt):
         if ok or failed:
             self.summary.ok += ok
             self.summary.failed += failed
-            self._late.journal.doc.update(ok=self.summary.ok, failed=self.summary.failed)
-            self._late.journal._write(quiet=True, retry_s=0.0)
+            self._late.journal.recount(self.summary.ok, self.summary.failed)
         return ok, failed
 
 

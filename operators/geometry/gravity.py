@@ -578,7 +578,7 @@ def floor_plane_frame(
         nrm_s = np.array(normals_cam[sub], dtype=np.float64)
         if has_normal is not None:
             nrm_s[~np.asarray(has_normal, bool)[sub]] = np.nan
-    frame = world_frame(points_cam[sub], nrm_s, None, seed=seed)
+    frame = world_frame(points_cam[sub], nrm_s, None, ransac_sample=sample, seed=seed)  # sampled already
     n, d = polish_floor(points_cam, normals_cam, has_normal, -frame.g_cam, float(frame.t[2]))
     g = -n
     return WorldFrame(R_world_from_gravity(g), np.array([0.0, 0.0, d]), g, "floor_plane", "floor_plane", d)
