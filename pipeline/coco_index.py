@@ -47,7 +47,6 @@ from array import array
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 
-import fsspec
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
@@ -71,7 +70,7 @@ from pipeline.sources import (
     mixed_files_error,
     no_file_name,
 )
-from pipeline.storage import open_root
+from pipeline.storage import open_root, open_url, store_fs
 
 __all__ = ["INDEX_FORMAT", "build_index", "index_rows", "list_shards", "read_index", "source_fingerprint"]
 
@@ -381,7 +380,7 @@ def source_fingerprint(path: str, storage_options: dict | None = None) -> dict:
     Cheap (one stat) and changes whenever the file is rewritten, so a run can tell that an index
     was built from another version of the JSON. :class:`SourceError` when the file is missing.
     """
-    fs, fs_path = fsspec.core.url_to_fs(path, **(storage_options or {}))
+    fs, fs_path = store_fs(path, storage_options)
     try:
         info = fs.info(fs_path)
     except FileNotFoundError:
@@ -471,7 +470,7 @@ def _tagged_items(path: str, opts: dict, meter: _Progress) -> Iterator[tuple[str
     if _multi_prefix_works():
         prefixes = _Prefixes((_IMAGES, _ANNS, _CATS))
         pop = prefixes.tags.popleft
-        with fsspec.open(path, "rb", **opts) as f:
+        with open_url(path, opts) as f:
             _skip_bom(f)
             for item in ijson.items(_CountingReader(f, meter), prefixes, use_float=True, buf_size=_READ_SIZE):
                 if prefixes.repeated:
@@ -485,7 +484,7 @@ def _tagged_items(path: str, opts: dict, meter: _Progress) -> Iterator[tuple[str
         file=sys.stderr,
     )
     for tag in (_IMAGES, _ANNS, _CATS):
-        with fsspec.open(path, "rb", **opts) as f:
+        with open_url(path, opts) as f:
             _skip_bom(f)
             for item in ijson.items(_CountingReader(f, meter), tag, use_float=True, buf_size=_READ_SIZE):
                 yield tag, item
@@ -497,7 +496,7 @@ def count_images(path: str, storage_options: dict | None = None) -> int:
     ijson = _require_ijson()
     n = 0
     try:
-        with fsspec.open(path, "rb", **(storage_options or {})) as f:
+        with open_url(path, storage_options) as f:
             _skip_bom(f)
             for item in ijson.items(_CountingReader(f), _IMAGES, use_float=True, buf_size=_READ_SIZE):
                 n += type(item) is dict and "id" in item
@@ -514,7 +513,7 @@ def _invalid_json(path: str, storage_options: dict | None, e: Exception) -> str:
     """The error of a COCO JSON the parser refused; an empty file (or only whitespace) says so: yajl
     called it a "premature EOF" (QA)."""
     try:
-        with fsspec.open(path, "rb", **(storage_options or {})) as f:
+        with open_url(path, storage_options) as f:
             _skip_bom(f)
             while (chunk := f.read(1 << 16)) and not chunk.strip():
                 pass
@@ -546,7 +545,7 @@ def _has_images_list(path: str, opts: dict) -> bool:
     import ijson
 
     found = False
-    with fsspec.open(path, "rb", **opts) as f:
+    with open_url(path, opts) as f:
         _skip_bom(f)
         events = ijson.parse(_CountingReader(f), buf_size=_READ_SIZE)
         first = next(events, None)

@@ -73,7 +73,7 @@ from pipeline.sources import (
     some_names,
 )
 from pipeline.splits import SPLITS_DIR
-from pipeline.storage import is_store_error, open_root, transient_store_error, without_secrets
+from pipeline.storage import is_store_error, open_root, open_url, transient_store_error, without_secrets
 from pipeline.writer import (
     CATEGORIES_FILE,
     INDEX_DIR,
@@ -1068,10 +1068,9 @@ def _plan_index(cfg: RunConfig, state, retry_failed: bool, h: str) -> InputPlan:
 
 
 def _read_parquet(path: str, storage_options: dict | None, columns: list[str] | None = None) -> pa.Table:
-    import fsspec
     import pyarrow.parquet as pq
 
-    with fsspec.open(path, "rb", **(storage_options or {})) as f:
+    with open_url(path, storage_options) as f:
         return pq.read_table(f, columns=columns)
 
 

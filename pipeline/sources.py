@@ -30,7 +30,9 @@ from pipeline.storage import (
     call_with_retries,
     host_not_found,
     is_store_error,
+    one_retry_layer,
     store_error_cause,
+    store_fs,
     transient_store_error,
 )
 
@@ -125,11 +127,11 @@ def _fs_path(uri: str, storage_options: dict | None, cache: dict | None = None):
     not a URL chain (only a protocol spelled as a chain, e.g. `simplecache::s3://...`, is one)."""
     proto, sep, _ = uri.partition("://")
     if sep and "::" in proto:
-        return fsspec.core.url_to_fs(uri, **(storage_options or {}))
+        return store_fs(uri, storage_options)
     proto = proto if sep else "file"
     fs = None if cache is None else cache.get(proto)
     if fs is None:
-        fs = fsspec.filesystem(proto, **(storage_options or {}))
+        fs = one_retry_layer(fsspec.filesystem(proto, **(storage_options or {})))
         if cache is not None:
             cache[proto] = fs
     return fs, fs._strip_protocol(uri)

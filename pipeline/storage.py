@@ -19,8 +19,11 @@ the two guarantees resume depends on live in one place:
 Object-store calls (everything but local disk) are retried while the store is unreachable or busy
 (connection refused or reset, timeouts, 500/503 SlowDown), with backoff, for up to ``retry_s``
 seconds: a run's roots (``ray.storage_retry_s``, 300 s) once it has started, so that a store
-restarting or a network blip mid-run no longer ends a days-long job. The clients' own retries
-(botocore's, s3fs's) give up after ~10 s. Missing files, refused credentials and the like are not
+restarting or a network blip mid-run no longer ends a days-long job. Below that, botocore's own
+retries (5 attempts by default; ``AWS_MAX_ATTEMPTS`` or ``~/.aws/config`` set them) are the client's only
+layer: s3fs's, which repeated each of botocore's timed-out attempts 5 times, are off (``store_fs``), so
+an endpoint that accepts connections and never answers fails a call after ~80 s (5 × s3fs's 15 s read
+timeout), not ~7 min. Missing files, refused credentials and the like are not
 retried, and a root opened without ``retry_s`` (a command's, a run's start) is not either: a
 mistyped endpoint fails at once.
 
@@ -49,7 +52,16 @@ from fsspec.implementations.memory import MemoryFileSystem
 
 from pipeline.config import normal_url
 
-__all__ = ["Root", "open_root", "check_relpath", "call_with_retries", "transient_store_error"]
+__all__ = [
+    "Root",
+    "open_root",
+    "store_fs",
+    "open_url",
+    "one_retry_layer",
+    "check_relpath",
+    "call_with_retries",
+    "transient_store_error",
+]
 
 _RETRY_FIRST_S, _RETRY_MAX_S = 1.0, 30.0  # backoff: 1, 2, 4, ... 30, 30 s between attempts
 # errno values s3fs and the OS give a store that is busy or gone: 503 SlowDown/ServiceUnavailable
@@ -93,6 +105,29 @@ def call_with_retries(fn, where: str, retry_s: float):
             )
             time.sleep(wait)
             delay = min(delay * 2, _RETRY_MAX_S)
+
+
+def one_retry_layer(fs):
+    """fs, with s3fs's own retries of a failed request off (botocore's stay, as the user set them): each
+    of s3fs's 5 attempts made botocore's 5, so a store that accepts connections and never answers held
+    a call ~7 min (25 read timeouts of 15 s) before `lift3d status` could say so. Other filesystems pass
+    through. An instance attribute: s3fs reads it per call and takes no `retries` option."""
+    if "s3" in (fs.protocol if isinstance(fs.protocol, tuple | list) else (fs.protocol,)):
+        fs.retries = 1
+    return fs
+
+
+def store_fs(url: str, storage_options: Mapping[str, Any] | None = None):
+    """(filesystem, path) of an fsspec URL or local path, as fsspec.core.url_to_fs gives them, with one
+    layer of client retries (one_retry_layer): how every lift3d read and write finds its filesystem."""
+    fs, path = fsspec.core.url_to_fs(url, **(storage_options or {}))
+    return one_retry_layer(fs), path
+
+
+def open_url(url: str, storage_options: Mapping[str, Any] | None = None, mode: str = "rb"):
+    """The file at an fsspec URL or local path, opened (a context manager), through store_fs."""
+    fs, path = store_fs(url, storage_options)
+    return fs.open(path, mode)
 
 
 _TRANSIENT_HTTP = {408, 425, 429, 500, 502, 503, 504}
@@ -531,7 +566,7 @@ def _open_root(url_or_path: str | os.PathLike[str], storage_options: Mapping[str
         _check_local_folder(local)
         return Root(fs=LocalFileSystem(), fs_root=local, url=local)
     text = normal_url(text)
-    fs, fs_root = fsspec.core.url_to_fs(text, **opts)
+    fs, fs_root = store_fs(text, opts)
     if isinstance(fs, LocalFileSystem):
         fs_root = os.path.abspath(fs_root)
         _check_local_folder(fs_root)

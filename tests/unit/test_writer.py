@@ -230,6 +230,49 @@ def test_s3_uses_a_conditional_put_not_an_exists_check(s3_endpoint, monkeypatch)
     assert r.read_bytes("k") == b"first"
 
 
+def _silent_server():
+    """A loopback server that accepts every connection and never answers: (url, connections accepted)."""
+    import socket
+
+    listener = socket.create_server(("127.0.0.1", 0))
+    accepted = []
+
+    def accept():
+        while True:
+            try:
+                accepted.append(listener.accept()[0])
+            except OSError:
+                return
+
+    threading.Thread(target=accept, daemon=True).start()
+    return f"http://127.0.0.1:{listener.getsockname()[1]}", accepted, listener
+
+
+def test_a_store_that_never_answers_is_asked_once_per_botocore_attempt(monkeypatch):
+    # s3fs repeated each of botocore's timed-out attempts 5 times: `lift3d status` against such an
+    # endpoint took ~7 min (5 x 5 read timeouts of 15 s) to say what was wrong.
+    from pipeline import sources
+
+    url, accepted, listener = _silent_server()
+    monkeypatch.setenv("AWS_MAX_ATTEMPTS", "2")
+    opts = {"client_kwargs": {"endpoint_url": url}, "key": "k", "secret": "s", "config_kwargs": {"read_timeout": 0.3}}
+    try:
+        r = open_root(f"s3://lift3d-silent-{uuid.uuid4().hex[:8]}/run", opts)
+        with pytest.raises(Exception) as e:
+            r.read_bytes("run.json")
+        assert storage.transient_store_error(e.value), e.value  # a run's own retries still take it
+        assert len(accepted) == 2, len(accepted)  # botocore's 2 attempts, each once
+        # A source's images and an index's files are read through the same single layer (new
+        # instances: fsspec would hand back the root's own).
+        fresh = {**opts, "skip_instance_cache": True}
+        assert sources._fs_path("s3://b/a.jpg", fresh)[0].retries == 1
+        assert storage.store_fs("s3://b/a.json", fresh)[0].retries == 1
+    finally:
+        listener.close()
+        for c in accepted:
+            c.close()
+
+
 def test_write_if_absent_race_local_exactly_one_wins(tmp_path):
     r = open_root(tmp_path / "out")
     n_threads, n_trials = 8, 40
