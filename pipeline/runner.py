@@ -733,21 +733,20 @@ def _check_new_root(root, output: str) -> None:
     """Refuse a local output folder that holds files of its own and no run.json: the run wrote its
     scenes, _commits/ and run.json among them without a word (QA: `output: .`, `output: ~`), and no
     later command could tell them apart. Hidden files (.DS_Store, .gitkeep) and a root's own entries
-    (a takeover, a run whose run.json was lost) are fine. Object stores: a prefix is no folder to
-    list cheaply, left alone."""
-    if not root.is_local:
-        return
-    try:
-        names = os.listdir(root.path())
-    except (FileNotFoundError, NotADirectoryError):
+    (a takeover, a run whose run.json was lost) are fine. An S3 prefix alike, from one page of its
+    listing (Root.top_names: a prefix of a bucket holding a user's objects got scenes/ and _commits/
+    among them); other object stores offer no bounded listing and are left alone."""
+    names = root.top_names()
+    if names is None:
         return
     # what a lift3d output root holds at its top: a folder of only these (and hidden files) may become one
     own = {RUN_JSON, CATEGORIES_FILE, RUNS_DIR, COMMITS_DIR, CRASH_DIR, INDEX_DIR, SCENES_DIR, SPLITS_DIR}
     foreign = sorted(n for n in names if not n.startswith(".") and n not in own)
     if foreign:
         raise ConfigError(
-            f"output {output} is a folder with files of its own ({some_names(foreign)}) and no lift3d run (no "
-            "run.json): the run would write its scenes among them; give a new or empty folder"
+            f"output {output} is a {'folder' if root.is_local else 'prefix'} with files of its own "
+            f"({some_names(foreign)}) and no lift3d run (no run.json): the run would write its scenes among "
+            f"them; give a new or empty {'folder' if root.is_local else 'prefix'}"
         )
 
 

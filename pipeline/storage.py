@@ -107,12 +107,21 @@ def call_with_retries(fn, where: str, retry_s: float):
             delay = min(delay * 2, _RETRY_MAX_S)
 
 
+def _protocols(fs) -> tuple[str, ...]:
+    return tuple(fs.protocol) if isinstance(fs.protocol, tuple | list) else (fs.protocol,)
+
+
+def _last_name(path: str) -> str:
+    """The last component of a /-separated path (a trailing / ignored)."""
+    return path.rstrip("/").rpartition("/")[2]
+
+
 def one_retry_layer(fs):
     """fs, with s3fs's own retries of a failed request off (botocore's stay, as the user set them): each
     of s3fs's 5 attempts made botocore's 5, so a store that accepts connections and never answers held
     a call ~7 min (25 read timeouts of 15 s) before `lift3d status` could say so. Other filesystems pass
     through. An instance attribute: s3fs reads it per call and takes no `retries` option."""
-    if "s3" in (fs.protocol if isinstance(fs.protocol, tuple | list) else (fs.protocol,)):
+    if "s3" in _protocols(fs):
         fs.retries = 1
     return fs
 
@@ -522,6 +531,31 @@ class Root:
         except FileNotFoundError:
             return []
         return sorted(self.relpath(p) for p in found)
+
+    def top_names(self, limit: int = 100) -> list[str] | None:
+        """Names directly under the root (files and folders, no trailing '/'), at most `limit` of them
+        from a bounded listing; [] when nothing is there. None where the filesystem offers no bounded
+        listing (an object store other than S3: a prefix holding millions of objects would be listed
+        whole). Local disk lists the folder; S3 asks for one page of `limit` keys with a delimiter."""
+        full = self.path()
+        if self.is_local or isinstance(self.fs, MemoryFileSystem):
+            try:
+                return sorted(_last_name(p) for p in self.fs.ls(full, detail=False))[:limit]
+            except (FileNotFoundError, NotADirectoryError):
+                return []
+        if "s3" not in _protocols(self.fs) or not hasattr(self.fs, "call_s3"):
+            return None
+        bucket, _, key = full.partition("/")
+        prefix = key.rstrip("/") + "/" if key.strip("/") else ""
+        try:
+            page = self._call(
+                self.fs.call_s3, "list_objects_v2", Bucket=bucket, Prefix=prefix, Delimiter="/", MaxKeys=limit
+            )
+        except FileNotFoundError:  # no such bucket: nothing there (the first write says why it fails)
+            return []
+        names = [c["Prefix"][len(prefix) :].rstrip("/") for c in page.get("CommonPrefixes", [])]
+        names += [c["Key"][len(prefix) :] for c in page.get("Contents", [])]
+        return sorted(n for n in names if n)[:limit]
 
     def glob(self, pattern: str) -> list[str]:
         """Sorted root-relative paths matching the fsspec glob ``pattern`` (e.g. ``index/*.parquet``)."""

@@ -1193,6 +1193,29 @@ def test_an_output_folder_with_files_of_its_own_is_refused(demo, tmp_path):
     assert runner.plan_input(RunConfig.model_validate(demo), False, False).n_todo == 2
 
 
+def test_an_s3_output_prefix_with_objects_of_its_own_is_refused(demo, s3_endpoint):
+    """The same on S3, from one page of the prefix's listing: a prefix holding a user's objects got
+    scenes/, _commits/ and run.json among them (QA). Another prefix of the same bucket is no concern."""
+    import uuid
+
+    from tests.conftest import s3_options
+
+    bucket = f"lift3d-{uuid.uuid4().hex[:12]}"
+    opts = s3_options(s3_endpoint)
+    mine = open_root(f"s3://{bucket}/data", opts)
+    mine.fs.mkdir(bucket)
+    mine.write_bytes_atomic("photos/a.jpg", b"jpeg")
+    mine.write_bytes_atomic("notes.txt", b"mine")
+    demo["storage_options"] = opts
+    demo["output"] = f"s3://{bucket}/data"
+    with pytest.raises(ConfigError, match=rf"output s3://{bucket}/data is a prefix with files of its own "
+                       r"\(notes.txt, photos\) and no lift3d run"):  # fmt: skip
+        runner.plan_input(RunConfig.model_validate(demo), False, False)
+    assert mine.list() == ["notes.txt", "photos/a.jpg"]
+    demo["output"] = f"s3://{bucket}/dat"  # a sibling prefix whose name the other's begins with
+    assert runner.plan_input(RunConfig.model_validate(demo), False, False).n_todo == 2
+
+
 def test_a_forced_run_over_a_renamed_manifest_keeps_the_roots_image_ids(demo, tmp_path):
     """QA: a root started from dup.jsonl (path-made ids `dup/...`) continued with --force-config from
     dup_fixed.jsonl named every image `dup_fixed/...` and lifted it again. A forced run of a source of the

@@ -203,6 +203,14 @@ def test_write_read_list_glob(root):
         root.read_bytes("a/missing.bin")
 
 
+def test_top_names_are_the_roots_first_level_bounded(root):
+    assert root.top_names() == []
+    for rel in ("b.txt", "a/x.npy", "a/y/z.npy", "c/d.json", ".hidden"):
+        root.write_bytes_atomic(rel, b"1")
+    assert root.top_names() == [".hidden", "a", "b.txt", "c"]
+    assert root.top_names(limit=2) == [".hidden", "a"]
+
+
 def test_listing_stays_inside_a_root_with_a_sibling_prefix(root):
     # "run" and "run2" share a string prefix; a naive prefix listing would mix them.
     sibling = open_root(root.url + "2", getattr(root.fs, "storage_options", None))
