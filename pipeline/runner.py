@@ -736,6 +736,12 @@ def _check_new_root(root, output: str) -> None:
     (a takeover, a run whose run.json was lost) are fine. An S3 prefix alike, from one page of its
     listing (Root.top_names: a prefix of a bucket holding a user's objects got scenes/ and _commits/
     among them); other object stores offer no bounded listing and are left alone."""
+    outer = _enclosing_root(root)
+    if outer is not None:
+        raise ConfigError(
+            f"output {output} lies inside the output root {outer} (it has a run.json): the run would put its "
+            "files among that root's; give a root outside it"
+        )
     names = root.top_names()
     if names is None:
         return
@@ -748,6 +754,22 @@ def _check_new_root(root, output: str) -> None:
             f"({some_names(foreign)}) and no lift3d run (no run.json): the run would write its scenes among "
             f"them; give a new or empty {'folder' if root.is_local else 'prefix'}"
         )
+
+
+def _enclosing_root(root) -> str | None:
+    """The nearest folder (or prefix) above root that is a lift3d output root (holds a run.json), or
+    None: a root made in another's scenes/ was accepted, and its files lay among that root's scenes."""
+    parts = root.fs_root.rstrip("/").split("/")
+    for k in range(len(parts) - 1, 0, -1):
+        above = "/".join(parts[:k])
+        if not above.strip("/"):
+            return None
+        try:
+            if root.fs.isfile(f"{above}/{RUN_JSON}"):
+                return above if root.is_local else f"{root.url.partition('://')[0]}://{above}"
+        except OSError:  # a prefix above that these credentials may not read: no root of theirs
+            return None
+    return None
 
 
 def _dataset_name(spelled: RunConfig, run_json: dict | None, h: str, forced: bool = False) -> str | None:

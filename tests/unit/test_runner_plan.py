@@ -1193,6 +1193,21 @@ def test_an_output_folder_with_files_of_its_own_is_refused(demo, tmp_path):
     assert runner.plan_input(RunConfig.model_validate(demo), False, False).n_todo == 2
 
 
+def test_an_output_inside_another_root_is_refused(demo, tmp_path):
+    """A root made in another's scenes/ was accepted (QA): its run.json, _commits/ and scenes lay among
+    the outer root's scenes."""
+    outer = tmp_path / "out"
+    assert runner.plan_input(RunConfig.model_validate(demo), False, False).n_todo == 2
+    assert (outer / "run.json").is_file()
+    for inner in (outer / "scenes" / "x", outer / "a" / "b"):
+        demo["output"] = str(inner)
+        with pytest.raises(ConfigError, match=rf"output {inner} lies inside the output root {outer} \(it has"):
+            runner.plan_input(RunConfig.model_validate(demo), False, False)
+        assert not inner.exists()
+    demo["output"] = str(tmp_path / "out2" / "x")  # beside it: fine
+    assert runner.plan_input(RunConfig.model_validate(demo), False, False).n_todo == 2
+
+
 def test_an_s3_output_prefix_with_objects_of_its_own_is_refused(demo, s3_endpoint):
     """The same on S3, from one page of the prefix's listing: a prefix holding a user's objects got
     scenes/, _commits/ and run.json among them (QA). Another prefix of the same bucket is no concern."""
