@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import ast
 import os
+import re
 import shutil
 import tempfile
 import time
@@ -105,6 +106,7 @@ def submit(
     While waiting, the job's log is streamed as it is written. Ctrl-C stops the waiting, not the
     job: Detached is raised after saying how to follow and stop it."""
     client = connect(address)
+    output = with_absolute_paths(cfg).output  # as the job gets it (build_working_dir)
     with tempfile.TemporaryDirectory(prefix="lift3d-job-") as tmp:
         wd = build_working_dir(cfg, Path(tmp) / "job")
         runtime_env: dict = {"working_dir": str(zip_working_dir(wd, Path(tmp) / "lift3d-job.zip"))}
@@ -118,7 +120,7 @@ def submit(
                 job_id = client.submit_job(
                     entrypoint=f"python -m pipeline.cli run run.yaml --no-progress {args}".strip(),
                     runtime_env=runtime_env,
-                    metadata={"lift3d_config_hash": config_hash(cfg), "output": cfg.output},
+                    metadata={"lift3d_config_hash": config_hash(cfg), "output": output},
                 )
                 break
             except RuntimeError as e:
@@ -133,7 +135,7 @@ def submit(
                         "that machine holds (52365) is moved with `ray start --head --dashboard-agent-listen-port N`"
                     ) from None
                 time.sleep(2)
-    echo(f"submitted {job_id} to {address} (config {config_hash(cfg)}, output {cfg.output})")
+    echo(f"submitted {job_id} to {address} (config {config_hash(cfg)}, output {output})")
     follow = (
         f"follow it with `ray job logs -f {job_id} --address {address}`, "
         f"stop it with `ray job stop {job_id} --address {address}`"
@@ -142,7 +144,31 @@ def submit(
         echo(follow)
         return job_id, str(client.get_job_status(job_id)), 0
     status = wait_for_job(client, job_id, follow, timeout_s, echo)
+    if status == "FAILED" and (hint := missing_module_hint(_job_log_tail(client, job_id))):
+        echo(hint)
     return job_id, status, exit_code(client, job_id, status)
+
+
+def _job_log_tail(client, job_id: str) -> str:
+    try:
+        return client.get_job_logs(job_id)[-4000:]
+    except Exception:  # noqa: BLE001 — the dashboard gone: no hint
+        return ""
+
+
+def missing_module_hint(log: str) -> str | None:
+    """What to do about a job that died importing lift3d's packages: its entry command is the `python`
+    on the PATH that `ray start` had on the head, and a head started as `.venv/bin/ray start` from a
+    shell without the venv active runs the system's, which lacks them (QA: every job died with
+    `No module named 'typer'`, and nothing said why)."""
+    found = re.findall(r"ModuleNotFoundError: No module named '([^']+)'", log)
+    if not found:
+        return None
+    return (
+        f"hint: the job's python has no module {found[-1]!r}: a job's entry command runs the `python` on the "
+        "PATH that `ray start` had on the head; start the head (and workers) with lift3d's environment active "
+        "(`source .venv/bin/activate && ray start --head`), or pass packages with --pip (cluster/README.md)"
+    )
 
 
 SUBMITTED_ENV = "LIFT3D_SUBMITTED"

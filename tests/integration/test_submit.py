@@ -2,6 +2,7 @@
 
 import json
 import os
+import re
 import shutil
 import socket
 import subprocess
@@ -239,6 +240,7 @@ def test_a_config_the_cluster_refuses_exits_2_and_a_dashboard_address_needs_no_s
     cfg, _ = _job_config(tmp_path)
     raw = yaml.safe_load(cfg.read_text())
     raw["stages"]["metric_depth"] = {"backend": "onnx", "model": "./not-here.onnx"}
+    raw["output"] = "out"  # relative: the job gets it absolute, and the submitter is told that path
     cfg.write_text(yaml.safe_dump(raw))
     proc = subprocess.run(
         [sys.executable, "-m", "pipeline.cli", "submit", str(cfg), "--address", address.removeprefix("http://")],
@@ -249,3 +251,5 @@ def test_a_config_the_cluster_refuses_exits_2_and_a_dashboard_address_needs_no_s
     assert "stages.metric_depth.model: no such file or folder" in out and ": FAILED" in out
     # what the submitter is told before the job goes: the output is a local path on the cluster's disks
     assert f"note: output {tmp_path / 'out'}" in proc.stderr and "cluster's own disks" in proc.stderr
+    assert re.search(rf"submitted raysubmit_\w+ to .*, output {re.escape(str(tmp_path / 'out'))}\)", proc.stdout)
+    assert "hint: the job's python" not in out  # it imported lift3d: no missing module

@@ -118,3 +118,18 @@ def test_a_head_whose_job_agent_never_starts_is_one_line(monkeypatch, tmp_path):
     cfg = RunConfig.model_validate(demo_config(tmp_path, "s3://b/out"))
     with pytest.raises(ConnectionError, match="has no job agent after 0 s.*dashboard_agent.log.*listen-port"):
         submit.submit(cfg, "http://head:8265", wait=False)
+
+
+def test_a_job_that_died_importing_lift3d_s_packages_gets_a_hint():
+    """A head started as `.venv/bin/ray start` from a shell without the venv runs jobs with the system's
+    python: every job died with `No module named 'typer'`, and nothing said why (QA)."""
+    log = (
+        "Running entrypoint for job raysubmit_x: python -m pipeline.cli run run.yaml --no-progress\n"
+        "Traceback (most recent call last):\n"
+        '  File "/tmp/ray/session/runtime_resources/working_dir_files/_ray_pkg/pipeline/cli.py", line 16\n'
+        "    import typer\n"
+        "ModuleNotFoundError: No module named 'typer'\n"
+    )
+    hint = submit.missing_module_hint(log)
+    assert hint.startswith("hint: the job's python has no module 'typer'") and "ray start --head" in hint
+    assert submit.missing_module_hint("lifted 0 scene(s), 4 failed\n") is None
