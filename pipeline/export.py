@@ -473,9 +473,19 @@ def _stale_scans(dst: Root, scans: set[str]) -> list[str]:
 
 
 def _root_identity(src: Root, run_json: Mapping[str, Any]) -> dict:
-    """What names the run root an export came from, in labels.json: run.json is written once, so its hash and
-    creation time stay the root's across moves and copies; the path is for the message."""
-    return {"root": str(src), "config_hash": run_json.get("config_hash"), "created_at": run_json.get("created_at")}
+    """What names the run root an export came from, in labels.json: run.json is written once, so its hash,
+    creation time and root_id stay the root's across moves and copies; the path is for the message. Roots
+    made before run.json had a root_id are told apart by the first two alone (two of one config made in
+    the same second were one root to an export)."""
+    ident = {"root": str(src), "config_hash": run_json.get("config_hash"), "created_at": run_json.get("created_at")}
+    if isinstance(run_json.get("root_id"), str):
+        ident["root_id"] = run_json["root_id"]
+    return ident
+
+
+def _same_root(a: Mapping[str, Any], b: Mapping[str, Any]) -> bool:
+    keys = ["config_hash", "created_at"] + (["root_id"] if "root_id" in a and "root_id" in b else [])
+    return all(a.get(k) == b.get(k) for k in keys)
 
 
 def _check_same_root(dst: Root, ident: dict) -> None:
@@ -490,7 +500,7 @@ def _check_same_root(dst: Root, ident: dict) -> None:
     prev = doc.get("exported_from") if isinstance(doc, dict) else None
     if not isinstance(prev, dict):
         return
-    if (prev.get("config_hash"), prev.get("created_at")) != (ident["config_hash"], ident["created_at"]):
+    if not _same_root(prev, ident):
         raise ExportError(
             f"--out {dst} holds an export of another run root ({prev.get('root')}, as its {LABELS_FILE} says): "
             "this export would remove its scans and replace its labels; export each root into a folder of its own"

@@ -28,6 +28,7 @@ import io
 import json
 import os
 import re
+import uuid
 from collections.abc import Mapping, Sequence
 from datetime import datetime, timezone
 from typing import Any
@@ -476,6 +477,8 @@ def write_run_json(
     doc = {
         "config_hash": config_hash,
         "created_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        # Names this root among others of one config made in the same second (an export's source).
+        "root_id": uuid.uuid4().hex,
         "versions": dict(versions),
         "config": dict(resolved_config),
     }

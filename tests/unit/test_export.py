@@ -374,6 +374,7 @@ def test_an_export_of_another_root_in_out_is_kept_not_replaced(tmp_path):
         "root": str(tmp_path / "one"),
         "config_hash": "1111111111111111",
         "created_at": run["created_at"],
+        "root_id": run["root_id"],
     }
     before = sorted(p.name for p in out.iterdir())
     with pytest.raises(ExportError, match=r"holds an export of another run root \(.*/one, as its labels.json says\)"):
@@ -387,6 +388,26 @@ def test_an_export_of_another_root_in_out_is_kept_not_replaced(tmp_path):
     (out / "labels.json").write_text(json.dumps(doc))
     s = export(str(tmp_path / "two"), str(out), "ll3da")
     assert s.exported == 1 and any("removed the files of 1 scan(s)" in n for n in s.notes)
+
+
+def test_roots_of_one_config_made_in_the_same_second_are_two_roots_to_an_export(tmp_path):
+    """An export's source was named by config hash and creation time (to the second): two roots of one
+    config started together (two shards of a dataset) were one root, and the second's export removed
+    the first's scans as stale. run.json's root_id tells them apart; a root from before it had one is
+    judged as before."""
+    committed_root(tmp_path / "one", [labelled_scene("a", n=20)])
+    committed_root(tmp_path / "two", [labelled_scene("b", n=20)])
+    one, two = (json.loads((tmp_path / r / "run.json").read_text()) for r in ("one", "two"))
+    two["created_at"] = one["created_at"]  # the same second, whatever the clock did here
+    (tmp_path / "two" / "run.json").write_text(json.dumps(two))
+    assert one["config_hash"] == two["config_hash"] and one["root_id"] != two["root_id"]
+    out = tmp_path / "out"
+    assert export(str(tmp_path / "one"), str(out), "ll3da").exported == 1
+    with pytest.raises(ExportError, match="holds an export of another run root"):
+        export(str(tmp_path / "two"), str(out), "ll3da")
+    del two["root_id"]  # a root made before run.json named itself: hash and time alone
+    (tmp_path / "two" / "run.json").write_text(json.dumps(two))
+    assert export(str(tmp_path / "two"), str(out), "ll3da").exported == 1
 
 
 # ----------------------------------------------------------------------------- CLI
