@@ -160,8 +160,10 @@ def missing_module_hint(log: str) -> str | None:
     """What to do about a job that died importing lift3d's packages: its entry command is the `python`
     on the PATH that `ray start` had on the head, and a head started as `.venv/bin/ray start` from a
     shell without the venv active runs the system's, which lacks them (QA: every job died with
-    `No module named 'typer'`, and nothing said why)."""
-    found = re.findall(r"ModuleNotFoundError: No module named '([^']+)'", log)
+    `No module named 'typer'`, and nothing said why). Only the driver's own uncaught error counts (at a
+    line's start: a worker's lines reach the log prefixed `(pid=...)`, and a backend's missing package is
+    a model-load error of its own words)."""
+    found = re.findall(r"^ModuleNotFoundError: No module named '([^']+)'", log, re.M)
     if not found:
         return None
     return (

@@ -133,3 +133,5 @@ def test_a_job_that_died_importing_lift3d_s_packages_gets_a_hint():
     hint = submit.missing_module_hint(log)
     assert hint.startswith("hint: the job's python has no module 'typer'") and "ray start --head" in hint
     assert submit.missing_module_hint("lifted 0 scene(s), 4 failed\n") is None
+    worker = "(MapWorker(DepthStage) pid=4242) ModuleNotFoundError: No module named 'geocalib'\n"
+    assert submit.missing_module_hint(worker) is None  # a worker's, forwarded: not the driver's python
