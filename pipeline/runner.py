@@ -1192,12 +1192,13 @@ def init_ray(cfg: RunConfig, address: str | None = None) -> None:
     here, home = os.getcwd(), str(Path(__file__).resolve().parents[1])
     os.chdir(home)
     try:
-        with _signal_handlers_kept_in_ray_init():
+        with _signal_handlers_kept_in_ray_init(), contextlib.ExitStack() as stack:
             if address:
                 ray.init(address=address, log_to_driver=False)
             else:
                 os.environ.setdefault("RAY_AUTH_MODE", "disabled")
                 # "local" always starts a private Ray, never joins one started elsewhere on this machine.
+                stack.enter_context(_ray_processes_in_a_group_of_their_own())
                 ray.init(
                     address="local",
                     num_cpus=cfg.ray.num_cpus,
@@ -1243,6 +1244,38 @@ def _signal_handlers_kept_in_ray_init():
             ray_constants.RAY_DISABLE_FAILURE_SIGNAL_HANDLER = saved_flag
         if saved_setter is not None:
             ray_utils.set_sigterm_handler = saved_setter
+
+
+@contextlib.contextmanager
+def _ray_processes_in_a_group_of_their_own():
+    """The processes a local ray.init starts (GCS, raylet, and through the raylet the workers) in a
+    process group of their own, not the driver's: a terminal's SIGHUP or a `kill -TERM -- -PGID` (a
+    closed terminal, a dropped ssh session, a supervisor stopping the job's group) reached them too,
+    and while Ray started or before the first commit the driver then lost its GCS (QA: a 60 s hang
+    ending in "Failed to connect to GCS", exit 1, no end journaled; or "Failed to start GCS", exit 3).
+    They block SIGINT already (Ray's own rule: Ctrl-C is the driver's to handle), and die with the
+    driver's thread as before (Ray's kernel fate-sharing, PR_SET_PDEATHSIG). Linux and macOS; Ray
+    2.60's name (ray._private.services.ConsolePopen); on another Ray nothing is changed."""
+    try:
+        import ray._private.services as ray_services
+    except ImportError:
+        yield
+        return
+    saved = getattr(ray_services, "ConsolePopen", None)
+    if saved is None or sys.platform == "win32" or not isinstance(saved, type):
+        yield
+        return
+
+    class OwnGroupPopen(saved):
+        def __init__(self, *args, **kwargs):
+            kwargs.setdefault("process_group", 0)
+            super().__init__(*args, **kwargs)
+
+    ray_services.ConsolePopen = OwnGroupPopen
+    try:
+        yield
+    finally:
+        ray_services.ConsolePopen = saved
 
 
 CLUSTER_PROBE_S = 5.0
@@ -1512,18 +1545,18 @@ def run(
             # ignored, as SIGHUP under nohup: a script's background job (`lift3d run ... &`) has SIGINT
             # ignored, and a Ctrl-C or `kill -INT` in its first seconds did nothing, later it stopped
             # the run (QA). SIGTERM stops such a job.
-            for sig in (signal.SIGINT, signal.SIGTERM):
+            # A closed terminal or a dropped ssh session (SIGHUP) stops the run as SIGTERM does, also
+            # while Ray starts: it ended with 129, no end journaled and Ray's processes orphaned. Under
+            # nohup (SIGHUP ignored) the run goes on, as asked.
+            hup = getattr(signal, "SIGHUP", None)
+            for sig in (signal.SIGINT, signal.SIGTERM, hup):
                 # SIGTERM before ray.init: Ray's own handler is not set there (_signal_handlers_kept_in_ray_init).
-                if signal.getsignal(sig) is not signal.SIG_IGN:
+                if sig is not None and signal.getsignal(sig) is not signal.SIG_IGN:
                     previous[sig] = signal.signal(sig, stop.handler)
         init_ray(cfg, address)
-        if main and signal.SIGTERM in previous:  # again after ray.init, should a Ray set its own SIGTERM handler
-            signal.signal(signal.SIGTERM, stop.handler)
-            # A closed terminal or a dropped ssh session (SIGHUP) stops the run as SIGTERM does: it
-            # ended with 129, no end journaled and Ray's processes orphaned. Under nohup (SIGHUP
-            # ignored) the run goes on, as asked.
-            if hasattr(signal, "SIGHUP") and signal.getsignal(signal.SIGHUP) is signal.SIG_DFL:
-                previous[signal.SIGHUP] = signal.signal(signal.SIGHUP, stop.handler)
+        for sig in (signal.SIGTERM, getattr(signal, "SIGHUP", None)):  # again, should a Ray set its own
+            if main and sig in previous:
+                signal.signal(sig, stop.handler)
         stop.check()
         check_resources(cfg)
         ds = build_dataset(cfg, plan, run_id=journal.path)

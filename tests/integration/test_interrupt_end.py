@@ -83,3 +83,51 @@ def test_a_signal_after_the_last_line_does_not_change_how_the_run_ended(tmp_path
     assert "Traceback" not in output and "Exception ignored" not in output, output
     runs = [json.loads(p.read_text()) for p in sorted((tmp_path / "out" / "_runs").glob("*.json"))]
     assert [r["outcome"] for r in runs] == ["finished"]
+
+
+def _session_processes(sid: int) -> list[str]:
+    import psutil
+
+    found = []
+    for p in psutil.process_iter(["name"]):
+        try:
+            if os.getsid(p.pid) == sid:
+                found.append(p.info["name"])
+        except (ProcessLookupError, PermissionError):
+            pass
+    return found
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGHUP], ids=["sigterm", "sighup"])
+def test_a_signal_to_the_whole_group_while_ray_starts_stops_the_run_cleanly(tmp_path, sig):
+    """A closed terminal (SIGHUP) or a supervisor stopping the job's process group (SIGTERM) reached
+    Ray's GCS and raylet too: a signal while Ray started or before the first commit left the driver
+    without its GCS (QA: a 60 s hang ending in "Failed to connect to GCS", exit 1, no end journaled;
+    or "Failed to start GCS", exit 3 as a bug). Ray's processes are in a group of their own: the run
+    stops as for a signal to its pid, and leaves nothing behind."""
+    import psutil
+
+    write_demo_data(tmp_path / "data", n=4, width=64, height=48, visibility=False)
+    (tmp_path / "run.yaml").write_text(yaml.safe_dump(demo_config(tmp_path / "data", tmp_path / "out")))
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "pipeline", "run", str(tmp_path / "run.yaml"), "--no-progress"],
+        cwd=tmp_path,
+        env=dict(os.environ, PYTHONPATH=str(REPO)),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        start_new_session=True,  # its own session and group, as a terminal's job
+    )
+    deadline = time.time() + 120
+    while "gcs_server" not in {c.name() for c in psutil.Process(proc.pid).children(recursive=True)}:
+        assert proc.poll() is None, proc.communicate()[0]
+        assert time.time() < deadline, "Ray's GCS did not start within 120 s"
+        time.sleep(0.05)
+    os.killpg(proc.pid, sig)
+    output, _ = proc.communicate(timeout=90)
+    assert proc.returncode == 130, output
+    assert "interrupted after" in output and "GCS" not in output, output
+    runs = [json.loads(p.read_text()) for p in sorted((tmp_path / "out" / "_runs").glob("*.json"))]
+    assert [r["outcome"] for r in runs] == ["interrupted"]
+    time.sleep(1)
+    assert _session_processes(proc.pid) == [], "Ray's processes outlived the run"
