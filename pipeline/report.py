@@ -97,6 +97,7 @@ PRIORS: dict[str, HeightPrior] = {
 
 BORDER_PX = 2.0  # a 2D box this close to the image edge is cut off by it
 MIN_INLIERS = 30  # fewer points than this give no height worth comparing
+FALLBACK_BOXES = "boxes with a reason (objects.json says it)"
 QUANTILES = (0.1, 0.25, 0.5, 0.75, 0.9)
 
 
@@ -302,15 +303,20 @@ def report(
                 continue
             counts["objects"] += 1
             hm = o.get("height_m")
-            if o.get("reason") or not isinstance(hm, int | float) or not math.isfinite(hm):
+            if not isinstance(hm, int | float) or not math.isfinite(hm):
                 counts["no height"] += 1
                 continue
             # A frustum box (boxes-only annotations) keeps no points of its own: its height comes
-            # from the depths inside the 2D box, so the point count does not apply.
+            # from the depths inside the 2D box, so the point count does not apply. Its reason says
+            # why it is one (the box_masks stage returned an empty mask, QA: such boxes were counted
+            # as "no height", and --include-frustum left them out).
             if o.get("box_method") == "frustum":
                 if not include_frustum:
                     counts["frustum boxes"] += 1
                     continue
+            elif o.get("reason"):  # a box from too few points, or from the trimming's fallback
+                counts[FALLBACK_BOXES] += 1
+                continue
             else:
                 n_pts = o.get("n_inliers") if o.get("n_inliers") is not None else o.get("n_points")
                 if not isinstance(n_pts, int | float) or n_pts < MIN_INLIERS:
@@ -401,7 +407,7 @@ def format_report(rep: Mapping[str, Any]) -> str:
         left_out.append("objects cut off by the image border (--include-cut-off)")
     if o.get("frustum boxes"):
         left_out.append("frustum boxes of boxes-only annotations, whose heights are upper bounds (--include-frustum)")
-    cut = f" (left out: {'; '.join(left_out)})" if left_out else ""
+    cut = f" (to compare them too: {'; '.join(left_out)})" if left_out else ""
     lines.append(
         f"objects: {o.get('compared', 0)} compared of {o.get('objects', 0)} in {o['read_scenes']} scenes"
         + (f" (sampled {o['sampled_scenes']})" if o["sampled_scenes"] < s["scenes"] else "")

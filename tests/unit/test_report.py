@@ -39,7 +39,7 @@ def test_which_objects_are_compared(tmp_path):
         person(1.75, n_inliers=5),  # too few points
         person(1.75, n_inliers=0, n_points=900),  # all its points trimmed as outliers
         person(None),  # no height
-        person(1.6, reason="no points left after filtering"),
+        person(1.6, reason="trimming runs did not overlap; used the percentile core"),
         {"category": "chair", "height_m": 0.9, "bbox_xywh": [10, 5, 5, 5], "n_points": 80},  # no n_inliers
         "not a record",
         person(1.7, bbox=(None, 4, 6, 14)),  # a box that is not four numbers
@@ -50,7 +50,8 @@ def test_which_objects_are_compared(tmp_path):
     o = rep["objects"]
     assert (o["objects"], o["compared"], o["cut off by the image border"]) == (14, 6, 2)
     assert o["2D box unreadable"] == 2
-    assert (o["fewer than 30 points"], o["no height"], o["not an object record"]) == (2, 2, 1)
+    assert (o["fewer than 30 points"], o["no height"], o["not an object record"]) == (2, 1, 1)
+    assert o["boxes with a reason (objects.json says it)"] == 1
     rows = {r["category"]: r for r in rep["categories"]}
     assert rows["person"]["n"] == 5 and rows["person"]["p50"] == pytest.approx(1.72)
     assert rows["person"]["ratio"] == pytest.approx(1.72 / PRIORS["person"].typical)
@@ -163,6 +164,18 @@ def test_frustum_boxes_are_left_out_unless_asked_and_names_match_without_case(tm
     assert rep["objects"]["compared"] == 5 and rep["objects"]["box_methods"] == {"frustum": 5}
     row = rep["categories"][0]
     assert row["category"] == "Person" and row["prior"]["typical"] == 1.7 and row["flag"] == "ok"
+
+
+def test_a_frustum_box_with_a_reason_is_a_frustum_box(tmp_path):
+    """A box whose SAM mask came back empty falls back to its frustum, with the reason in objects.json:
+    the report counted it under "no height", and --include-frustum left it out (QA)."""
+    why = "the box_masks stage (hf:sam) returned an empty mask"
+    obj = {"category": "person", "height_m": 1.7, "bbox_xywh": [8, 4, 6, 14], "n_points": 0, "box_method": "frustum"}
+    committed_root(tmp_path / "r", [scene_with("a/1", [{**obj, "reason": why}, {**obj, "height_m": None}])])
+    rep = report(str(tmp_path / "r"), progress=False)
+    assert (rep["objects"]["frustum boxes"], rep["objects"]["no height"]) == (1, 1)
+    rep = report(str(tmp_path / "r"), progress=False, include_frustum=True)
+    assert rep["objects"]["compared"] == 1 and rep["objects"]["box_methods"] == {"frustum": 1}
 
 
 def test_skipped_annotations_are_counted(tmp_path):
