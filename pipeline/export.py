@@ -273,17 +273,20 @@ class _Converted:
     evidence: Counter
     n_points: int
     n_boxes: int
-    n_pointless: tuple[int, int]  # objects.json records whose instance has no points: (frustum boxes, masks)
+    # objects.json records whose instance has no points: (frustum boxes, masks, frustum boxes of an empty SAM mask)
+    n_pointless: tuple[int, int, int]
 
 
-def _pointless(objects: Any, ids: np.ndarray) -> tuple[int, int]:
-    """(boxes-only objects, masked objects) of objects.json whose instance has no point: no box row."""
+def _pointless(objects: Any, ids: np.ndarray) -> tuple[int, int, int]:
+    """(boxes-only objects, masked objects, boxes-only objects whose box_masks mask came back empty) of
+    objects.json whose instance has no point: no box row."""
     have = set(ids.tolist())
     if not isinstance(objects, list):
-        return 0, 0
+        return 0, 0, 0
     none = [o for o in objects if isinstance(o, Mapping) and o.get("instance") not in have]
-    frustum = sum(1 for o in none if o.get("box_method") == "frustum")
-    return frustum, len(none) - frustum
+    frustum = [o for o in none if o.get("box_method") == "frustum"]
+    empty = sum(1 for o in frustum if str(o.get("reason") or "").startswith("the box_masks stage"))
+    return len(frustum) - empty, len(none) - len(frustum), empty
 
 
 def _convert(scene: Mapping[str, Any], fmt: str, scan: str | None, max_points: int | None) -> _Converted:
@@ -421,6 +424,7 @@ class ExportSummary:
     boxes: int = 0
     pointless: int = 0  # objects without points of their own (frustum boxes of boxes-only annotations)
     pointless_masks: int = 0  # masked objects that kept no point (filtered out, or taken by overlapping masks)
+    pointless_empty: int = 0  # frustum boxes whose box_masks stage returned an empty mask
     labels_source: str = ""
     notes: list[str] = field(default_factory=list)
     wall_s: float = 0.0
@@ -435,6 +439,12 @@ class ExportSummary:
                 f"\n{self.pointless} object(s) have no points of their own (boxes-only annotations: frustum boxes) "
                 f"and so no {what} here; a box_masks stage (SAM) gives them masks"
                 if self.pointless
+                else ""
+            )
+            + (
+                f"\n{self.pointless_empty} object(s) got an empty mask from the box_masks stage (frustum boxes: "
+                f"the `reason` in each scene's objects.json) and so have no {what} here"
+                if self.pointless_empty
                 else ""
             )
             + (
@@ -635,6 +645,7 @@ def export(
             summary.boxes += done.n_boxes
             summary.pointless += done.n_pointless[0]
             summary.pointless_masks += done.n_pointless[1]
+            summary.pointless_empty += done.n_pointless[2]
             evidence.update(done.evidence)
             scans.append(scan)
             if fmt == "ll3da" and done.n_boxes > LL3DA_MAX_OBJ:

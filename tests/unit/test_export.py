@@ -94,12 +94,25 @@ def test_masked_objects_without_points_are_not_called_boxes_only(tmp_path):
                              "box_method": "mask_points", "reason": "no points survived filtering"})  # fmt: skip
     committed_root(tmp_path / "run", [scene], source=manifest_source(tmp_path, CATEGORIES))
     s = export(str(tmp_path / "run"), str(tmp_path / "ll3da"), "ll3da")
-    assert (s.pointless, s.pointless_masks) == (1, 1)
+    assert (s.pointless, s.pointless_masks, s.pointless_empty) == (1, 1, 0)
     assert "\n1 masked object(s) kept no point (filtered out, or their pixels went to overlapping masks" in s.line()
     assert s.line().count("so have no box or instance here") == 1
     if importlib.util.find_spec("torch"):  # tgnn has no boxes: its line does not speak of them
         t = export(str(tmp_path / "run"), str(tmp_path / "tgnn"), "tgnn")
         assert t.line().count("and so have no instance here") == 1 and "box or instance" not in t.line()
+
+
+def test_boxes_whose_sam_mask_came_back_empty_are_not_told_to_get_one(tmp_path):
+    """A run with a box_masks stage whose mask came back empty: the export told it to add the stage it had (QA)."""
+    scene = labelled_scene("coco/1.jpg", seed=1)
+    for o in scene["objects"]:
+        if o.get("box_method") == "frustum":
+            o["reason"] = "the box_masks stage (hf:sam) returned an empty mask"
+    committed_root(tmp_path / "run", [scene], source=manifest_source(tmp_path, CATEGORIES))
+    s = export(str(tmp_path / "run"), str(tmp_path / "ll3da"), "ll3da")
+    assert (s.pointless, s.pointless_masks, s.pointless_empty) == (0, 0, 1)
+    assert "\n1 object(s) got an empty mask from the box_masks stage" in s.line()
+    assert "gives them masks" not in s.line()
 
 
 def test_ll3da_layout_labels_and_boxes(tmp_path):
