@@ -543,7 +543,10 @@ def world_frame(
             sub = np.sort(np.random.default_rng(seed).choice(len(pts), size=ransac_sample, replace=False))
         plane = fit_floor_plane(pts[sub], None if normals_cam is None else np.asarray(normals_cam)[sub], seed=seed)
         if plane is None:
-            raise GeometryError("no gravity given and no floor/ground plane found (configure a gravity model)")
+            raise GeometryError(
+                "no gravity given and no floor/ground plane found in the scene by the floor-plane search (a gravity "
+                "model in stages.gravity needs none)"
+            )
         g = -plane.normal
         R = R_world_from_gravity(g)
         return WorldFrame(R, np.array([0.0, 0.0, plane.d]), g, "floor_plane", "floor_plane", plane.d)
