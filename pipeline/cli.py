@@ -841,13 +841,25 @@ def report_(
 def validate(
     config: Path = typer.Argument(..., metavar="CONFIG", help="Run config YAML."),
     set_: list[str] = typer.Option([], "--set", metavar="KEY=VALUE", help=SET_HELP),
+    strict: bool = typer.Option(
+        False, "--strict", help="Exit 2 when a note says a local `lift3d run` would refuse the config or its root."
+    ),
 ) -> None:
     """Check a config as `lift3d run` does before it starts (the source's local paths, the stages'
     columns against the source: a local manifest's rows are read, not its images) and print it
     resolved, with its hash; starts nothing and reads no images (a COCO JSON's contents are checked
-    when a run or `lift3d index` reads it)."""
+    when a run or `lift3d index` reads it). What a local run on this machine would still refuse (its
+    CPUs and GPUs for the stages' resources; a local output root of another config, or a folder with
+    files of its own) is a note on stderr, not an error, as the config may be meant for a cluster or
+    another root: --strict makes it one (exit 2)."""
     from pipeline.config import ManifestSource, check_columns, source_path_problems
-    from pipeline.runner import check_manifest_rows, local_cpus, local_gpus, local_resource_problems
+    from pipeline.runner import (
+        check_manifest_rows,
+        local_cpus,
+        local_gpus,
+        local_resource_problems,
+        local_root_problem,
+    )
 
     notes: list[str] = []
     try:
@@ -861,6 +873,7 @@ def validate(
         _fail(str(e))
     for note in notes:  # what a run says at its start (lines that are no JSON), said here
         typer.secho(note, fg="yellow", err=True)
+    refused = False
     if not (cfg.ray.address or os.environ.get("RAY_ADDRESS")) and (problems := local_resource_problems(cfg)):
         # a note, not a refusal: the config may be meant for a cluster (`run --address`, `submit`)
         gpus = f", {local_gpus():g} GPUs" if local_gpus() != float("inf") else ""
@@ -870,12 +883,18 @@ def validate(
             fg="yellow",
             err=True,
         )
+        refused = True
+    if problem := local_root_problem(cfg):  # QA: validate passed what run refused at once
+        typer.secho(f"note: `lift3d run` of it would refuse its output root: {problem}", fg="yellow", err=True)
+        refused = True
     from pipeline.storage import without_secrets
 
     doc = cfg.model_dump(mode="json")
     doc["storage_options"] = without_secrets(doc["storage_options"], mask="***")  # a terminal is shared too
     typer.echo(json.dumps(doc, indent=2))
     typer.echo(f"config hash: {config_hash(cfg)}")
+    if strict and refused:
+        raise typer.Exit(2)
 
 
 @app.command("index", short_help="Stream a huge COCO JSON into Parquet shards, once.")

@@ -812,6 +812,25 @@ def config_mismatch(cfg: RunConfig, run_json: dict) -> str | None:
     return None
 
 
+def local_root_problem(cfg: RunConfig) -> str | None:
+    """Why `lift3d run` of cfg would refuse its output root, read without writing: another config's root,
+    a `lift3d index`, a folder with files of its own, one inside another root. None when it would go on,
+    and for an object-store root (`lift3d validate` reaches no store)."""
+    if "://" in cfg.output:
+        return None
+    try:
+        root = open_root(with_absolute_paths(cfg).output, cfg.storage_options)
+        run_json = read_run_json(root)
+        if run_json is not None:
+            return config_mismatch(cfg, run_json)
+        if root.exists("index.json"):
+            return f"output {cfg.output} holds a `lift3d index` (index.json): pick another output root"
+        _check_new_root(root, cfg.output)
+    except (ConfigError, ValueError, OSError) as e:
+        return str(e)
+    return None
+
+
 def _check_categories_file(root, categories: list, force_config: bool) -> None:
     """Store the run's category table in the root (segment k = categories[k]), and refuse to go on
     with another one: the config hash names the source's files, not what they hold, so an edited

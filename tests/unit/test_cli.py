@@ -167,6 +167,32 @@ def test_validate_refuses_what_run_refuses_before_it_starts(tmp_path):
         assert res.exit_code == 2 and said in res.output, res.output
 
 
+def test_validate_notes_an_output_root_run_would_refuse_and_strict_exits_2(tmp_path):
+    """QA: validate passed an output folder with files of its own and a root of another config, both of
+    which run refused at once; a script gating on its exit code got a false pass. They are notes (the
+    config may be meant for another root), and --strict makes any such note exit 2."""
+    (tmp_path / "frames.jsonl").write_text('{"image": "a.png", "d": "d.png"}\n')
+    src = {"type": "manifest", "path": str(tmp_path / "frames.jsonl")}
+    f = _config(tmp_path, {"backend": "input", "column": "d"}, src)
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "notes.txt").write_text("mine")
+    args = ["validate", str(f), "--set", f"output={out}"]
+    res = runner.invoke(app, args)
+    assert res.exit_code == 0 and "config hash: " in res.output
+    assert "note: `lift3d run` of it would refuse its output root: output " in res.output
+    assert "is a folder with files of its own (notes.txt)" in res.output
+    assert runner.invoke(app, [*args, "--strict"]).exit_code == 2
+    (out / "notes.txt").unlink()
+    assert runner.invoke(app, [*args, "--strict"]).exit_code == 0  # empty: a run would make it its root
+    from pipeline.storage import open_root
+    from pipeline.writer import write_run_json
+
+    write_run_json(open_root(str(out)), {"source": src}, "0123456789abcdef", {})  # another config's root
+    res = runner.invoke(app, [*args, "--strict"])
+    assert res.exit_code == 2 and "was written with config hash 0123456789abcdef" in res.output
+
+
 def test_validate_tells_of_manifest_lines_that_are_no_json(tmp_path):
     """A run lifts the other rows of a manifest with a broken line and says so at its start; validate says it too."""
     f = _manifest_config(tmp_path)
