@@ -612,7 +612,8 @@ def status(
             how = f"{how} ({last['error']})"
         done = f", {last['ok']} lifted, {last['failed']} failed" if last.get("ok") is not None else ""
         typer.echo(f"  last run  started {started} (config {last['config_hash']}): {how}{done}")
-        _echo_skipped(last.get("skipped_annotations"), "            ")
+    if st.get("skipped_annotations"):  # the root's runs' (status_counts)
+        _echo_skipped(st["skipped_annotations"], "  ")
     if st.get("config_hashes"):
         mixed = ", ".join(f"{h} ×{n} run(s)" for h, n in st["config_hashes"].items())
         typer.echo(f"  note      written with more than one config (--force-config): {mixed}")
@@ -621,7 +622,8 @@ def status(
         typer.echo(f"  note      scenes of more than one outputs revision (camera.json names each): {revs}")
     if st.get("images_per_s"):
         w = st["rate_window"]
-        latest = f"latest run: {w['images']} image{'' if w['images'] == 1 else 's'} in {w['seconds']:.0f} s"
+        which = "latest run" if (st.get("last_run") or {}).get("ok") else "latest run that lifted images"
+        latest = f"{which}: {w['images']} image{'' if w['images'] == 1 else 's'} in {w['seconds']:.0f} s"
         typer.echo(f"  rate      {st['images_per_s']} images/s ({latest})")
     if st.get("config_mismatch"):
         # The counts above are the root's (its run.json's source), not this config's: `lift3d run`

@@ -414,6 +414,27 @@ def _count_kinds(kinds: dict[str, dict], reasons) -> None:
         k["same"] &= k["example"] == r  # every reason of the kind word for word: show it whole
 
 
+def merged_skipped(per_run: list) -> dict | None:
+    """RunSummary.skipped_counts of several runs (None for a run without) as one: annotations and scenes
+    summed, kinds merged (an example word for word when every run's was the same), at most 10."""
+    total, scenes, kinds = 0, 0, {}
+    for one in per_run:
+        if not isinstance(one, dict) or not isinstance(one.get("annotations"), int):
+            continue
+        total += one["annotations"]
+        scenes += int(one.get("scenes") or 0)
+        for kind, k in (one.get("kinds") or {}).items():
+            if not isinstance(k, dict) or not isinstance(k.get("n"), int):
+                continue
+            had = kinds.setdefault(kind, {"n": 0, "example": k.get("example"), "same": True})
+            had["n"] += k["n"]
+            had["same"] = had["same"] and bool(k.get("same")) and had["example"] == k.get("example")
+    if not total:
+        return None
+    top = sorted(kinds.items(), key=lambda kv: -kv[1]["n"])[:10]
+    return {"annotations": total, "scenes": scenes, "kinds": dict(top)}
+
+
 def clear_stale_crash_records(root, before: float) -> int:
     """Remove the crash records written before `before` (a run's start); returns how many.
 
@@ -2147,6 +2168,10 @@ def status(output: str, storage_options: dict | None = None, cfg: RunConfig | No
         }
         if last.get("skipped_annotations"):
             out["last_run"]["skipped_annotations"] = last["skipped_annotations"]
+        # The root's: every run's lifted scenes (a rerun with nothing to do hid them, as the block
+        # lived under its last run alone, QA).
+        if skipped := merged_skipped([r.get("skipped_annotations") for r in runs]):
+            out["skipped_annotations"] = skipped
         out["last_run"]["config_hash"] = last.get("config_hash")
         # A run of this host whose process is gone was killed, whatever its heartbeat's age says.
         out["last_run"]["gone"] = (

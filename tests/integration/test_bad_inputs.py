@@ -166,6 +166,11 @@ def test_bad_input_corpus(ray_local, corpus):
     again = cli.invoke(app, ["run", str(f), "--no-progress"])
     assert again.exit_code == 0 and f"0 failed, {len(GOOD) + len(expected)} already done" in again.output
     assert "annotations skipped" not in again.output  # nothing lifted again
+    # ...but the root's status still counts them: they lived under its last run alone, which now lifted
+    # nothing (QA); the rate names the run it is of.
+    st = cli.invoke(app, ["status", str(out)])
+    assert line in st.output and "(latest run that lifted images: " in st.output, st.output
+    assert json.loads(cli.invoke(app, ["status", str(out), "--json"]).output)["skipped_annotations"]["annotations"] == 4
     assert f"{len(expected)} of them failed before (--retry-failed re-runs them)" in again.output
     retry = cli.invoke(app, ["run", str(f), "--no-progress", "--retry-failed"])
     assert f"lifted 0 scene(s), {len(expected)} failed" in retry.output

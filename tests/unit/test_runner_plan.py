@@ -1279,3 +1279,18 @@ def test_a_stopped_run_counts_the_commits_its_driver_did_not_see(tmp_path):
     (rec,) = [r for r in runner.read_journal(root) if r["started_at"] == 1.0e9]
     assert (rec["outcome"], rec["ok"], rec["failed"]) == ("interrupted", 2, 1)
     assert runner.Interrupted(summary).late_commits() == (0, 0)  # a stop with nothing to look at
+
+
+def test_skipped_annotations_of_several_runs_merge():
+    one = {"annotations": 3, "scenes": 2, "kinds": {"bbox: bad": {"n": 3, "example": "bbox: bad x", "same": True}}}
+    kinds = {
+        "bbox: bad": {"n": 1, "example": "bbox: bad y", "same": True},
+        "category": {"n": 1, "example": "category 9", "same": True},
+    }
+    two = {"annotations": 2, "scenes": 1, "kinds": kinds}
+    got = runner.merged_skipped([one, None, two, {"annotations": "x"}])
+    assert (got["annotations"], got["scenes"]) == (5, 3)
+    assert list(got["kinds"]) == ["bbox: bad", "category"]
+    assert got["kinds"]["bbox: bad"] == {"n": 4, "example": "bbox: bad x", "same": False}  # two wordings
+    assert got["kinds"]["category"]["same"] is True
+    assert runner.merged_skipped([None, {}]) is None
