@@ -379,7 +379,7 @@ class IntrinsicsStage(_Stage):
             if fallback is not None:
                 return {
                     "K": camera.K_from_fov(float(fallback), w, h, axis),
-                    "K_method": f"default_fov:{fallback}deg (no EXIF: {res.reason})",
+                    "K_method": f"default_fov:{fallback}deg ({res.reason})",
                 }
             raise RowError(
                 f"{res.reason}; set stages.intrinsics.options.fallback_fov_deg to use a field of view instead"

@@ -345,7 +345,9 @@ def test_intrinsics_backends():
     assert told.endswith(fix)
     st = build_stage("intrinsics", {"backend": "exif", "options": {"fallback_fov_deg": 60}})
     out = st(_batch(image=[img], exif=["{}"]))
-    assert out["error"][0] == "" and out["K_method"][0].startswith("default_fov:60")
+    assert out["error"][0] == "" and out["K_method"][0] == "default_fov:60deg (no EXIF tags)"
+    tagged = st(_batch(image=[img], exif=[json.dumps({"Make": "x", "Orientation": 1})]))["K_method"][0]
+    assert tagged.startswith("default_fov:60deg (no usable EXIF intrinsics (")  # QA: it said "no EXIF: no usable"
     exif = {"FocalLengthIn35mmFilm": 28, "Orientation": 1}
     out = st(_batch(image=[img], exif=[json.dumps(exif)]))
     assert out["K_method"][0].startswith("exif:")
