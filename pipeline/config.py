@@ -630,8 +630,9 @@ def _format_error(err: ValidationError, raw: dict, overrides: tuple[_Override, .
             msg = e["msg"].removeprefix("Value error, ")
             shown = e["type"] == "missing" or isinstance(e["input"], dict) or repr(e["input"]) in msg
             got = "" if shown else f" (got {e['input']!r})"
-            # A model validator's message that names its own field needs no location before it.
-            line = f"  {msg}{got}" if loc and msg.startswith(f"{loc}.") else f"  {loc or '<top>'}: {msg}{got}"
+            # A model validator's message that names its own field needs no location before it; the
+            # whole config's validators name theirs ("<top>: stages.intrinsics is required", QA).
+            line = f"  {msg}{got}" if not loc or msg.startswith(f"{loc}.") else f"  {loc}: {msg}{got}"
         source = next((o for o in reversed(overrides) if path[: len(o.parts)] == o.parts), None)
         lines.append(line + (f" (from --set {source.item})" if source else ""))
     return "invalid config:\n" + "\n".join(lines)

@@ -50,6 +50,16 @@ def test_typo_key_is_named_with_a_suggestion(tmp_path):
     assert "stages.metric_depth.batch_szie" in msg and "did you mean 'batch_size'" in msg
 
 
+def test_a_whole_config_rule_names_its_field_first():
+    raw = _with()
+    del raw["stages"]["intrinsics"]
+    with pytest.raises(ConfigError) as e:
+        load_config(raw)
+    assert str(e.value) == (  # QA: it read "<top>: stages.intrinsics is required"
+        "invalid config:\n  stages.intrinsics is required: use `{backend: default_fov}` for an explicit FoV prior"
+    )
+
+
 def test_wrong_type_names_field_and_value():
     with pytest.raises(ConfigError) as e:
         load_config(_with(stages__metric_depth__batch_size="eight"))
