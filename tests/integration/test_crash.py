@@ -109,7 +109,7 @@ def test_a_model_failing_every_image_stops_the_run_and_a_retry_lifts_them(ray_lo
     # Tasks already running when the run stopped still commit theirs (failed); the execution ends
     # with them. Wait for that before the retry, or their commits would race the retry's.
     seen, still = -1, 0
-    while still < 3:
+    while still < 6:  # 6 s without a commit (3 s was too short beside the other xdist worker: 8 came after)
         time.sleep(1)
         n = len(CommitLog(root).load().failed)
         still = still + 1 if n == seen else 0
