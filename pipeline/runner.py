@@ -1766,6 +1766,7 @@ class RunJournal:
     path: str
     doc: dict
     _beat_at: float = 0.0
+    _beating: threading.Thread | None = None  # the beat being written, if any
 
     @classmethod
     def start(
@@ -1800,25 +1801,37 @@ class RunJournal:
             self.doc["error"] = error
         if skipped:
             self.doc["skipped_annotations"] = skipped
-        self._write(quiet=True, retry_s=END_RETRY_S)
+        # A beat still on its way would land after the end and hide it: waited for, as long as the end.
+        if self._beating is not None:
+            self._beating.join(END_RETRY_S)
+        within(lambda: self._write(quiet=True, retry_s=END_RETRY_S), END_RETRY_S + END_CALL_S)
 
     def recount(self, ok: int, failed: int) -> None:
         """Correct an ended run's counts (Interrupted.late_commits): one try, never retried."""
         self.doc.update(ok=ok, failed=failed)
-        self._write(quiet=True, retry_s=0.0)
+        within(lambda: self._write(quiet=True, retry_s=0.0), END_CALL_S)
 
     def beat(self) -> None:
-        """Record that the run is alive, at most every HEARTBEAT_S: one try, never retried. The driver
-        beats between its stop checks, and a beat retried for ray.storage_retry_s while the store was
-        away held a Ctrl-C for as long (5-10 minutes at the default, QA); a lost beat costs nothing."""
+        """Record that the run is alive, at most every HEARTBEAT_S: one try, never retried, in a thread
+        of its own (one at a time). The driver beats between its stop checks: a beat retried for
+        ray.storage_retry_s while the store was away held a Ctrl-C for as long (5-10 minutes at the
+        default, QA), and one try on a store that accepts connections and never answers still held it
+        ~80 s (botocore's attempts); a lost beat costs nothing."""
         now = time.time()
-        if now - self._beat_at < HEARTBEAT_S:
+        if now - self._beat_at < HEARTBEAT_S or (self._beating is not None and self._beating.is_alive()):
             return
         self._beat_at = now
         self.doc["alive_at"] = now
-        self._write(quiet=True, retry_s=0.0)
+        data = self._bytes()  # here: the driver changes the doc while the thread writes
+        self._beating = threading.Thread(
+            target=self._write, kwargs={"quiet": True, "retry_s": 0.0, "data": data}, daemon=True, name="lift3d-beat"
+        )
+        self._beating.start()
 
-    def _write(self, quiet: bool = False, retry_s: float | None = None) -> None:
+    def _bytes(self) -> bytes:
+        return json.dumps(self.doc, indent=1).encode()
+
+    def _write(self, quiet: bool = False, retry_s: float | None = None, data: bytes | None = None) -> None:
         """quiet: a failed write is let go. The journal is a record, not the outputs: a storage blip
         (botocore's errors are not OSError) must neither stop a run nor mask how it ended. retry_s: at
         most this long retried while the store is away (the root's own ray.storage_retry_s if less)."""
@@ -1827,16 +1840,44 @@ class RunJournal:
             root = copy.copy(root)
             root.retry_s = retry_s
         try:
-            root.write_bytes_atomic(self.path, json.dumps(self.doc, indent=1).encode())
+            root.write_bytes_atomic(self.path, self._bytes() if data is None else data)
         except Exception:  # noqa: BLE001 — see the docstring
             if not quiet:
                 raise
+
+
+def within(fn, timeout_s: float, default=None):
+    """fn() in a thread of its own, waited for at most timeout_s: its result, or `default` when it has
+    not returned by then (it is let go: a daemon thread, gone with the process). Its exception is
+    raised. For the records a stopping run writes to a store that may accept connections and never
+    answer: one call there takes ~80 s (botocore's 5 attempts of a 15 s read timeout), and a Ctrl-C
+    waited for each (QA: a stopped run exited minutes after the signal, as an error). The wait is
+    interruptible: a second signal still ends the process."""
+    box: dict = {}
+
+    def call() -> None:
+        try:
+            box["value"] = fn()
+        except BaseException as e:  # noqa: BLE001 - raised in the caller's thread
+            box["error"] = e
+
+    t = threading.Thread(target=call, daemon=True, name="lift3d-within")
+    t.start()
+    t.join(timeout_s)
+    if t.is_alive():
+        return default
+    if "error" in box:
+        raise box["error"]
+    return box.get("value")
 
 
 HEARTBEAT_S = 60.0
 END_RETRY_S = 15.0
 """A run's end record is retried at most this long while the store is away: a stopped run (Ctrl-C) waited
 the whole ray.storage_retry_s for it. Lost, `lift3d status` says the run has no end recorded."""
+END_CALL_S = 10.0
+"""How long a stopping run waits for one more record call (the end's last try, the count of late commits,
+the journal's correction) on a store that does not answer (`within`)."""
 STALE_S = 600.0
 """A run with no end whose last sign of life (alive_at, else started_at) is older is taken as killed."""
 
@@ -1981,7 +2022,8 @@ class Interrupted(KeyboardInterrupt):
         if self._late is None:
             return 0, 0
         try:
-            ok, failed = self._late.count()
+            # A store that accepts and never answers held the stopped run ~80 s a call (within).
+            ok, failed = within(self._late.count, 2 * END_CALL_S, (0, 0))
         except Exception:  # noqa: BLE001 - a store away at the end: the counts stay the driver's
             return 0, 0
         if ok or failed:

@@ -10,7 +10,9 @@ import threading
 
 class PausableProxy:
     """Forwards 127.0.0.1:port to 127.0.0.1:target_port. `down()` closes the listening socket and every
-    open connection (clients see 'connection refused'); `up()` listens on the same port again."""
+    open connection (clients see 'connection refused'); `up()` listens on the same port again. `hang()`
+    resets the open connections and accepts new ones without ever answering (a server stopped with
+    SIGSTOP, a black-holed network path); `up()` forwards again."""
 
     def __init__(self, target_port: int) -> None:
         self.target_port = target_port
@@ -18,13 +20,32 @@ class PausableProxy:
         self._lock = threading.Lock()
         self._open: list[socket.socket] = []
         self._listener: socket.socket | None = None
+        self._hung = False
         self.up()
 
     @property
     def url(self) -> str:
         return f"http://127.0.0.1:{self.port}"
 
+    def hang(self) -> None:
+        with self._lock:
+            self._hung = True
+            conns, self._open = self._open, []
+        for c in conns:
+            try:
+                c.shutdown(socket.SHUT_RDWR)
+            except OSError:
+                pass
+            c.close()
+
     def up(self) -> None:
+        if self._listener is not None:  # hung: answer again, on the same listener
+            with self._lock:
+                self._hung = False
+                conns, self._open = self._open, []
+            for c in conns:  # the connections held unanswered: reset, as the server's restart would
+                c.close()
+            return
         s = socket.socket()
         s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         s.bind(("127.0.0.1", self.port))
@@ -52,6 +73,10 @@ class PausableProxy:
                 client, _ = listener.accept()
             except OSError:  # closed by down()
                 return
+            with self._lock:
+                if self._hung:  # held open, never answered
+                    self._open.append(client)
+                    continue
             try:
                 server = socket.create_connection(("127.0.0.1", self.target_port))
             except OSError:

@@ -348,22 +348,62 @@ def test_the_run_journal_does_not_hold_the_driver_while_the_store_is_away(proxy,
     proxy.up()
     journal._beat_at = 0.0
     journal.beat()
+    journal._beating.join(30)  # a beat is written in a thread of its own
     doc = json.loads(root.read_bytes(journal.path))
     assert doc["outcome"] == "interrupted" and doc["alive_at"] > doc["started_at"]
 
 
+def test_the_journal_does_not_hold_the_driver_on_a_store_that_never_answers(proxy, s3_endpoint, monkeypatch):
+    """A store that accepts connections and never answers (SIGSTOPped, black-holed): one call there takes
+    botocore's attempts × its read timeout (~80 s by default; here 3 × 1 s), and a Ctrl-C waited for the
+    beat, the end record and the count of late commits in turn (QA: minutes). The beat goes in a thread
+    of its own, the end waits END_RETRY_S + END_CALL_S at most, the late count 2 × END_CALL_S."""
+    import json
+
+    from pipeline import runner
+    from pipeline.commits import CommitLog
+    from pipeline.storage import open_root
+
+    monkeypatch.setenv("AWS_MAX_ATTEMPTS", "3")
+    monkeypatch.setattr(runner, "END_RETRY_S", 1.0)
+    monkeypatch.setattr(runner, "END_CALL_S", 1.0)
+    bucket = _bucket(s3_endpoint)
+    opts = {**s3_options(proxy.url), "skip_instance_cache": True, "config_kwargs": {"read_timeout": 1}}
+    root = open_root(f"s3://{bucket}/run", opts, retry_s=300)
+    journal = runner.RunJournal.start(root, "0123456789abcdef", 4, False, False, time.time() - 120)
+    proxy.hang()
+    t = time.monotonic()
+    journal.beat()  # due
+    assert time.monotonic() - t < 0.5 and journal._beating.is_alive()  # on its way, unanswered
+    t = time.monotonic()
+    journal.end("interrupted", 1, 0, 3.0)  # waits for the beat, then for its own write: both bounded
+    assert time.monotonic() - t < 1.0 + 1.0 + 1.0 + 1.5
+    late = runner._LateCommits(CommitLog(root), journal, set(), set())
+    t = time.monotonic()
+    assert runner.Interrupted(runner.RunSummary(output="x", config_hash="h"), late).late_commits() == (0, 0)
+    assert time.monotonic() - t < 2 * 1.0 + 1.5
+    proxy.up()
+    journal.end("interrupted", 1, 0, 3.0)  # answered again: written
+    doc = json.loads(root.read_bytes(journal.path))
+    assert doc["outcome"] == "interrupted"
+
+
+@pytest.mark.parametrize("outage", ["refused", "hung"])
 def test_a_ctrl_c_while_the_output_store_is_away_stops_the_run_without_waiting_out_the_retries(
-    proxy, s3_endpoint, tmp_path
+    proxy, s3_endpoint, tmp_path, outage
 ):
     """QA: a Ctrl-C during an outage took effect once ray.storage_retry_s had run out (5-10 minutes at
     the default): the driver waited for its journal. Now the end record is let go after END_RETRY_S
-    (15 s) and the run ends as interrupted, resumable, with its one line."""
+    (15 s) and the run ends as interrupted, resumable, with its one line. A store that accepts and never
+    answers (hung: each call here 15 s, botocore's read timeout of one attempt) held the driver in its
+    beat, its end record and its count of late commits in turn (QA: minutes, then exit 1): each is
+    bounded (END_RETRY_S + END_CALL_S, 2 × END_CALL_S)."""
     import signal
 
-    from pipeline.runner import END_RETRY_S
+    from pipeline.runner import END_CALL_S, END_RETRY_S
 
     proc, _ = _run_on_s3_through_proxy(proxy, s3_endpoint, tmp_path, {"storage_retry_s": 240, "stall_timeout_s": 600})
-    proxy.down()
+    proxy.down() if outage == "refused" else proxy.hang()
     time.sleep(2)
     assert proc.poll() is None
     t = time.monotonic()
@@ -372,4 +412,5 @@ def test_a_ctrl_c_while_the_output_store_is_away_stops_the_run_without_waiting_o
     took = time.monotonic() - t
     assert proc.returncode == 130, err[-3000:]
     assert "interrupted after" in err and "to resume" in err, err[-3000:]
-    assert took < END_RETRY_S + 30, f"{took:.0f} s after Ctrl-C (ray.storage_retry_s is 240)"
+    bound = END_RETRY_S + 30 if outage == "refused" else END_RETRY_S + 3 * END_CALL_S + 20
+    assert took < bound, f"{took:.0f} s after Ctrl-C (ray.storage_retry_s is 240)"

@@ -141,6 +141,7 @@ def test_the_journal_beats_while_a_run_lasts(tmp_path, monkeypatch):
     assert "alive_at" not in json.loads((tmp_path / j.path).read_text())
     clock[0] += runner.HEARTBEAT_S + 1
     j.beat()
+    j._beating.join(10)  # written in a thread of its own
     assert json.loads((tmp_path / j.path).read_text())["alive_at"] == clock[0]
 
 
