@@ -951,9 +951,9 @@ def eval_(
 
     Exit status: 0 when every frame was evaluated; 1 when some frame failed (each is listed with its
     reason, the others are still reported), none was evaluated, or a model stage could not start;
-    2 for a bad config, --gt manifest, --json path or a --frames glob no frame matches (nothing is evaluated; a --json file whose write
-    fails only at the end, a full disk, goes to the temp folder and is named); 3 when eval itself
-    crashed (a bug: the traceback is printed)."""
+    2 for a bad config, --gt manifest, --json path or a --frames glob no frame matches (nothing is
+    evaluated; a --json file whose write fails only at the end, a full disk, goes to the temp folder
+    and is named); 3 when eval itself crashed (a bug: the traceback is printed)."""
     from pipeline.eval import eval_command
 
     raise typer.Exit(eval_command(config, gt, out_json, ablation, set_, frames=frames))
