@@ -281,6 +281,17 @@ def test_a_store_that_never_answers_is_asked_once_per_botocore_attempt(monkeypat
             c.close()
 
 
+def test_a_root_in_a_bucket_that_is_not_there_says_so(s3_endpoint):
+    from pipeline.writer import no_run_json
+
+    gone = open_root(f"s3://lift3d-none-{uuid.uuid4().hex[:8]}/x", s3_options(s3_endpoint))
+    assert "no such bucket 'lift3d-none-" in no_run_json(gone)  # QA: "holds no lift3d run (no run.json)"
+    bucket = f"lift3d-{uuid.uuid4().hex[:12]}"
+    there = open_root(f"s3://{bucket}/x", s3_options(s3_endpoint))
+    there.fs.mkdir(bucket)
+    assert no_run_json(there).endswith("holds no lift3d run (no run.json)")
+
+
 def test_write_if_absent_race_local_exactly_one_wins(tmp_path):
     r = open_root(tmp_path / "out")
     n_threads, n_trials = 8, 40
