@@ -470,7 +470,7 @@ def _tagged_items(path: str, opts: dict, meter: _Progress) -> Iterator[tuple[str
     if _multi_prefix_works():
         prefixes = _Prefixes((_IMAGES, _ANNS, _CATS))
         pop = prefixes.tags.popleft
-        with open_url(path, opts) as f:
+        with open_url(path, opts, stream=True) as f:
             _skip_bom(f)
             for item in ijson.items(_CountingReader(f, meter), prefixes, use_float=True, buf_size=_READ_SIZE):
                 if prefixes.repeated:
@@ -484,7 +484,7 @@ def _tagged_items(path: str, opts: dict, meter: _Progress) -> Iterator[tuple[str
         file=sys.stderr,
     )
     for tag in (_IMAGES, _ANNS, _CATS):
-        with open_url(path, opts) as f:
+        with open_url(path, opts, stream=True) as f:
             _skip_bom(f)
             for item in ijson.items(_CountingReader(f, meter), tag, use_float=True, buf_size=_READ_SIZE):
                 yield tag, item
@@ -496,7 +496,7 @@ def count_images(path: str, storage_options: dict | None = None) -> int:
     ijson = _require_ijson()
     n = 0
     try:
-        with open_url(path, storage_options) as f:
+        with open_url(path, storage_options, stream=True) as f:
             _skip_bom(f)
             for item in ijson.items(_CountingReader(f), _IMAGES, use_float=True, buf_size=_READ_SIZE):
                 n += type(item) is dict and "id" in item
@@ -545,7 +545,7 @@ def _has_images_list(path: str, opts: dict) -> bool:
     import ijson
 
     found = False
-    with open_url(path, opts) as f:
+    with open_url(path, opts, stream=True) as f:
         _skip_bom(f)
         events = ijson.parse(_CountingReader(f), buf_size=_READ_SIZE)
         first = next(events, None)

@@ -778,18 +778,22 @@ def _check_new_root(root, output: str) -> None:
 
 
 def _enclosing_root(root) -> str | None:
-    """The nearest folder (or prefix) above root that is a lift3d output root (holds a run.json), or
-    None: a root made in another's scenes/ was accepted, and its files lay among that root's scenes."""
+    """The nearest folder (or prefix) above root that is a lift3d output root (holds lift3d's run.json:
+    a JSON object with a config_hash), or None: a root made in another's scenes/ was accepted, and its
+    files lay among that root's scenes. Another tool's run.json above is no root."""
     parts = root.fs_root.rstrip("/").split("/")
     for k in range(len(parts) - 1, 0, -1):
         above = "/".join(parts[:k])
         if not above.strip("/"):
             return None
         try:
-            if root.fs.isfile(f"{above}/{RUN_JSON}"):
-                return above if root.is_local else f"{root.url.partition('://')[0]}://{above}"
-        except OSError:  # a prefix above that these credentials may not read: no root of theirs
-            return None
+            doc = json.loads(root.fs.cat_file(f"{above}/{RUN_JSON}"))
+        except FileNotFoundError:
+            continue
+        except Exception:  # noqa: BLE001 — unreadable, not JSON, a prefix these credentials may not read
+            continue
+        if isinstance(doc, dict) and "config_hash" in doc:
+            return above if root.is_local else f"{root.url.partition('://')[0]}://{above}"
     return None
 
 
@@ -842,8 +846,9 @@ def local_root_problem(cfg: RunConfig) -> str | None:
     try:
         root = open_root(with_absolute_paths(cfg).output, cfg.storage_options)
         run_json = read_run_json(root)
-        if run_json is not None:
-            return config_mismatch(cfg, run_json)
+        if run_json is not None:  # a root no run of its config committed to is taken over (plan_input)
+            mismatch = config_mismatch(cfg, run_json)
+            return mismatch if mismatch and not _abandoned(root, CommitLog(root).load(), run_json) else None
         if root.exists("index.json"):
             return f"output {cfg.output} holds a `lift3d index` (index.json): pick another output root"
         _check_new_root(root, cfg.output)
@@ -1294,21 +1299,29 @@ def _ray_processes_in_a_group_of_their_own():
     and while Ray started or before the first commit the driver then lost its GCS (QA: a 60 s hang
     ending in "Failed to connect to GCS", exit 1, no end journaled; or "Failed to start GCS", exit 3).
     They block SIGINT already (Ray's own rule: Ctrl-C is the driver's to handle), and die with the
-    driver's thread as before (Ray's kernel fate-sharing, PR_SET_PDEATHSIG). Linux and macOS; Ray
-    2.60's name (ray._private.services.ConsolePopen); on another Ray nothing is changed."""
+    driver's thread as before (Ray's kernel fate-sharing, PR_SET_PDEATHSIG). Linux only: elsewhere Ray
+    cleans up through a reaper process that kills its own process group, which must stay theirs.
+    Ray 2.60's name (ray._private.services.ConsolePopen); on another Ray nothing is changed."""
     try:
         import ray._private.services as ray_services
     except ImportError:
         yield
         return
     saved = getattr(ray_services, "ConsolePopen", None)
-    if saved is None or sys.platform == "win32" or not isinstance(saved, type):
+    if saved is None or not sys.platform.startswith("linux") or not isinstance(saved, type):
         yield
         return
 
     class OwnGroupPopen(saved):
         def __init__(self, *args, **kwargs):
-            kwargs.setdefault("process_group", 0)
+            then = kwargs.get("preexec_fn")
+
+            def own_group() -> None:  # Popen's process_group= is Python 3.11's; this is any Python's
+                os.setpgid(0, 0)
+                if then is not None:
+                    then()
+
+            kwargs["preexec_fn"] = own_group
             super().__init__(*args, **kwargs)
 
     ray_services.ConsolePopen = OwnGroupPopen
@@ -1802,9 +1815,12 @@ class RunJournal:
         if skipped:
             self.doc["skipped_annotations"] = skipped
         # A beat still on its way would land after the end and hide it: waited for, as long as the end.
-        if self._beating is not None:
+        beating = self._beating is not None and self._beating.is_alive()
+        if beating:
             self._beating.join(END_RETRY_S)
         within(lambda: self._write(quiet=True, retry_s=END_RETRY_S), END_RETRY_S + END_CALL_S)
+        if beating and not self._beating.is_alive():  # it landed while the end was written: the end again, last
+            within(lambda: self._write(quiet=True, retry_s=0.0), END_CALL_S)
 
     def recount(self, ok: int, failed: int) -> None:
         """Correct an ended run's counts (Interrupted.late_commits): one try, never retried."""

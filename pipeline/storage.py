@@ -23,7 +23,8 @@ restarting or a network blip mid-run no longer ends a days-long job. Below that,
 retries (5 attempts by default; ``AWS_MAX_ATTEMPTS`` or ``~/.aws/config`` set them) are the client's only
 layer: s3fs's, which repeated each of botocore's timed-out attempts 5 times, are off (``store_fs``), so
 an endpoint that accepts connections and never answers fails a call after ~80 s (5 × s3fs's 15 s read
-timeout), not ~7 min. Missing files, refused credentials and the like are not
+timeout), not ~7 min; a long streamed read (``open_url(stream=True)``) keeps them, for blocks whose
+body breaks off mid-read, which botocore does not retry. Missing files, refused credentials and the like are not
 retried, and a root opened without ``retry_s`` (a command's, a run's start) is not either: a
 mistyped endpoint fails at once.
 
@@ -77,6 +78,9 @@ _TRANSIENT_NAMES = {
     "ClientPayloadError",
     "ServerTimeoutError",
     "FSTimeoutError",  # fsspec's
+    "IncompleteRead",  # a body that broke off mid-read: http.client's, urllib3's
+    "IncompleteReadError",  # botocore's
+    "ResponseStreamingError",  # botocore's
 }
 
 
@@ -133,8 +137,14 @@ def store_fs(url: str, storage_options: Mapping[str, Any] | None = None):
     return one_retry_layer(fs), path
 
 
-def open_url(url: str, storage_options: Mapping[str, Any] | None = None, mode: str = "rb"):
-    """The file at an fsspec URL or local path, opened (a context manager), through store_fs."""
+def open_url(url: str, storage_options: Mapping[str, Any] | None = None, mode: str = "rb", stream: bool = False):
+    """The file at an fsspec URL or local path, opened (a context manager), through store_fs. stream: a
+    long read (a multi-GB COCO JSON streamed by `lift3d index`) keeps s3fs's own retries, on a filesystem
+    of its own: they also retry a block whose body broke off mid-read (a reset, an incomplete read),
+    which botocore's do not, and one such break ended an index build of hours."""
+    if stream:
+        fs, path = fsspec.core.url_to_fs(url, **{**(storage_options or {}), "skip_instance_cache": True})
+        return fs.open(path, mode)
     fs, path = store_fs(url, storage_options)
     return fs.open(path, mode)
 

@@ -383,7 +383,8 @@ def test_the_journal_does_not_hold_the_driver_on_a_store_that_never_answers(prox
     assert runner.Interrupted(runner.RunSummary(output="x", config_hash="h"), late).late_commits() == (0, 0)
     assert time.monotonic() - t < 2 * 1.0 + 1.5
     proxy.up()
-    journal.end("interrupted", 1, 0, 3.0)  # answered again: written
+    journal._beating.join(30)  # the held beat, answered now (end() waits for one at most END_RETRY_S)
+    journal.end("interrupted", 1, 0, 3.0)  # answered again: written, last
     doc = json.loads(root.read_bytes(journal.path))
     assert doc["outcome"] == "interrupted"
 

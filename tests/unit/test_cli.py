@@ -2,6 +2,7 @@
 
 import json
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -185,10 +186,18 @@ def test_validate_notes_an_output_root_run_would_refuse_and_strict_exits_2(tmp_p
     assert runner.invoke(app, [*args, "--strict"]).exit_code == 2
     (out / "notes.txt").unlink()
     assert runner.invoke(app, [*args, "--strict"]).exit_code == 0  # empty: a run would make it its root
+    from pipeline.commits import CommitLog
     from pipeline.storage import open_root
     from pipeline.writer import write_run_json
 
-    write_run_json(open_root(str(out)), {"source": src}, "0123456789abcdef", {})  # another config's root
+    other = open_root(str(out))
+    write_run_json(other, {"source": src}, "0123456789abcdef", {})  # another config's root...
+    from pipeline import runner as run_mod
+
+    journal = run_mod.RunJournal.start(other, "0123456789abcdef", 1, False, False, time.time() - 60)
+    journal.end("finished", 0, 1, 1.0)
+    assert runner.invoke(app, [*args, "--strict"]).exit_code == 0  # ...whose run lifted nothing: run takes it over
+    CommitLog(other).commit("k" * 16, [{"image_id": "x", "status": "ok"}])  # ...with a scene of its own: refused
     res = runner.invoke(app, [*args, "--strict"])
     assert res.exit_code == 2 and "was written with config hash 0123456789abcdef" in res.output
 

@@ -1207,6 +1207,10 @@ def test_an_output_inside_another_root_is_refused(demo, tmp_path):
         assert not inner.exists()
     demo["output"] = str(tmp_path / "out2" / "x")  # beside it: fine
     assert runner.plan_input(RunConfig.model_validate(demo), False, False).n_todo == 2
+    (tmp_path / "tool").mkdir()
+    (tmp_path / "tool" / "run.json").write_text('{"name": "another tool\'s"}')  # no lift3d root above
+    demo["output"] = str(tmp_path / "tool" / "lifted")
+    assert runner.plan_input(RunConfig.model_validate(demo), False, False).n_todo == 2
 
 
 def test_an_s3_output_prefix_with_objects_of_its_own_is_refused(demo, s3_endpoint):

@@ -203,6 +203,22 @@ def test_write_read_list_glob(root):
         root.read_bytes("a/missing.bin")
 
 
+def test_a_streamed_read_keeps_s3fs_s_own_retries(s3_endpoint):
+    """A long read (a COCO JSON streamed by `lift3d index`) keeps s3fs's retries, which also retry a block
+    whose body broke off mid-read (botocore's do not), on a filesystem of its own; other reads have one
+    layer, botocore's (test_a_store_that_never_answers_is_asked_once_per_botocore_attempt)."""
+    import s3fs
+
+    bucket = f"lift3d-{uuid.uuid4().hex[:12]}"
+    r = open_root(f"s3://{bucket}/x", s3_options(s3_endpoint))
+    r.fs.mkdir(bucket)
+    r.write_bytes_atomic("big.json", b'{"images": []}')
+    with storage.open_url(f"s3://{bucket}/x/big.json", s3_options(s3_endpoint), stream=True) as f:
+        assert f.read() == b'{"images": []}' and f.fs.retries == s3fs.S3FileSystem.retries > 1
+    with storage.open_url(f"s3://{bucket}/x/big.json", s3_options(s3_endpoint)) as f:
+        assert f.read() == b'{"images": []}' and f.fs.retries == 1
+
+
 def test_top_names_are_the_roots_first_level_bounded(root):
     assert root.top_names() == []
     for rel in ("b.txt", "a/x.npy", "a/y/z.npy", "c/d.json", ".hidden"):
