@@ -8,6 +8,16 @@ import socket
 import threading
 
 
+def _reset(conns: list[socket.socket]) -> None:
+    """Shut down and close connections: their peers see them reset."""
+    for c in conns:
+        try:
+            c.shutdown(socket.SHUT_RDWR)
+        except OSError:
+            pass
+        c.close()
+
+
 class PausableProxy:
     """Forwards 127.0.0.1:port to 127.0.0.1:target_port. `down()` closes the listening socket and every
     open connection (clients see 'connection refused'); `up()` listens on the same port again. `hang()`
@@ -31,12 +41,7 @@ class PausableProxy:
         with self._lock:
             self._hung = True
             conns, self._open = self._open, []
-        for c in conns:
-            try:
-                c.shutdown(socket.SHUT_RDWR)
-            except OSError:
-                pass
-            c.close()
+        _reset(conns)
 
     def up(self) -> None:
         if self._listener is not None:  # hung: answer again, on the same listener
@@ -60,12 +65,7 @@ class PausableProxy:
             conns, self._open = self._open, []
         if listener is not None:
             listener.close()
-        for c in conns:
-            try:
-                c.shutdown(socket.SHUT_RDWR)
-            except OSError:
-                pass
-            c.close()
+        _reset(conns)
 
     def _accept(self, listener: socket.socket) -> None:
         while True:

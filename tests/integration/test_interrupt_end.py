@@ -15,6 +15,21 @@ from pipeline.demo import demo_config, write_demo_data
 from tests.integration.test_interrupt import REPO, _start
 
 
+def _start_as_a_terminal_job(config) -> subprocess.Popen:
+    """`lift3d run CONFIG` in a session and process group of its own, SIGINT at its default: as a
+    terminal's foreground job, whose whole group a Ctrl-C or a hangup signals."""
+    return subprocess.Popen(
+        [sys.executable, "-m", "pipeline", "run", str(config), "--no-progress"],
+        cwd=config.parent,
+        env=dict(os.environ, PYTHONPATH=str(REPO)),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        start_new_session=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )
+
+
 @pytest.mark.parametrize("attempt", [1, 2, 3])
 def test_ctrl_c_typed_in_a_terminal_reaches_the_whole_group_and_still_ends_cleanly(tmp_path, attempt):
     """A terminal's Ctrl-C signals the driver's whole process group, Ray's processes included. With
@@ -31,16 +46,7 @@ def test_ctrl_c_typed_in_a_terminal_reaches_the_whole_group_and_still_ends_clean
         "resources": {"num_cpus": 0.5, "concurrency": 1},
     }
     (tmp_path / "run.yaml").write_text(yaml.safe_dump(raw))
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "pipeline", "run", str(tmp_path / "run.yaml"), "--no-progress"],
-        cwd=tmp_path,
-        env=dict(os.environ, PYTHONPATH=str(REPO)),
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-        start_new_session=True,  # its own group, as a terminal's foreground job
-        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
-    )
+    proc = _start_as_a_terminal_job(tmp_path / "run.yaml")
     deadline = time.time() + 120
     while not list((tmp_path / "out" / "_commits").glob("*.parquet")):
         assert proc.poll() is None, proc.communicate()[0]
@@ -109,15 +115,7 @@ def test_a_signal_to_the_whole_group_while_ray_starts_stops_the_run_cleanly(tmp_
 
     write_demo_data(tmp_path / "data", n=4, width=64, height=48, visibility=False)
     (tmp_path / "run.yaml").write_text(yaml.safe_dump(demo_config(tmp_path / "data", tmp_path / "out")))
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "pipeline", "run", str(tmp_path / "run.yaml"), "--no-progress"],
-        cwd=tmp_path,
-        env=dict(os.environ, PYTHONPATH=str(REPO)),
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-        start_new_session=True,  # its own session and group, as a terminal's job
-    )
+    proc = _start_as_a_terminal_job(tmp_path / "run.yaml")
     deadline = time.time() + 120
     while "gcs_server" not in {c.name() for c in psutil.Process(proc.pid).children(recursive=True)}:
         assert proc.poll() is None, proc.communicate()[0]
