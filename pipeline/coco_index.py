@@ -69,6 +69,7 @@ from pipeline.sources import (
     left_out_images_note,
     mixed_files_error,
     no_file_name,
+    some_names,
 )
 from pipeline.storage import open_root, open_url, store_fs
 
@@ -264,7 +265,7 @@ def _same_file(a: str, b: str) -> bool:
 
 
 def _check_index_out(root, out: str, annotations: str) -> None:
-    """Refuse an --out that holds the index of another JSON, or (a local folder) files of its own: the
+    """Refuse an --out that holds the index of another JSON, or (a folder, an S3 prefix) files of its own: the
     index replaced it without a word, and the runs of that index then lifted the other dataset's images
     into their roots under the same config hash (QA). The same JSON's index is rebuilt (a new version of
     the file); a rebuild killed before its index.json (shards, categories.json) is taken up again."""
@@ -279,16 +280,10 @@ def _check_index_out(root, out: str, annotations: str) -> None:
                 "its own (or remove that index first)"
             )
         return
-    if not root.is_local:
-        return  # a prefix is no folder to list cheaply (as a run's root)
-    try:
-        names = os.listdir(root.path())
-    except (FileNotFoundError, NotADirectoryError):
-        return
-    own = [n for n in names if not n.startswith(".") and n != "categories.json" and not _SHARD_NAME.fullmatch(n)]
+    names = root.top_names()  # one page of an S3 prefix's listing; None: a store with no bounded listing
+    own = [n for n in names or () if not n.startswith(".") and n != "categories.json" and not _SHARD_NAME.fullmatch(n)]
     if own:
-        shown = ", ".join(sorted(own)[:3]) + (", ..." if len(own) > 3 else "")
-        raise ValueError(f"--out {out} holds files of its own ({shown}): index into a new or empty folder")
+        raise ValueError(f"--out {out} holds files of its own ({some_names(own)}): index into a new or empty folder")
 
 
 _SHARD_NAME = re.compile(r"shard-\d+\.parquet")

@@ -73,7 +73,7 @@ from pipeline.sources import (
     some_names,
 )
 from pipeline.splits import SPLITS_DIR
-from pipeline.storage import is_store_error, open_root, open_url, transient_store_error, without_secrets
+from pipeline.storage import Root, is_store_error, open_root, open_url, transient_store_error, without_secrets
 from pipeline.writer import (
     CATEGORIES_FILE,
     INDEX_DIR,
@@ -689,11 +689,6 @@ def plan_input(cfg: RunConfig, retry_failed: bool, force_config: bool) -> InputP
     root = open_root(cfg.output, cfg.storage_options)  # no retries: a mistyped endpoint fails the start at once
     h = config_hash(spelled)
     existing = read_run_json(root)
-    if existing is None and root.exists("index.json"):  # coco_index's; a run root has index/ parts instead
-        raise ConfigError(
-            f"output {cfg.output} holds a `lift3d index` (index.json, its categories.json and shards): "
-            "a run there would mix its files with the index's; pick another output root"
-        )
     if existing is None:
         _check_new_root(root, cfg.output)
     if existing is not None and scrub_run_json(root, existing, without_secrets):
@@ -756,7 +751,13 @@ def _check_new_root(root, output: str) -> None:
     later command could tell them apart. Hidden files (.DS_Store, .gitkeep) and a root's own entries
     (a takeover, a run whose run.json was lost) are fine. An S3 prefix alike, from one page of its
     listing (Root.top_names: a prefix of a bucket holding a user's objects got scenes/ and _commits/
-    among them); other object stores offer no bounded listing and are left alone."""
+    among them); other object stores offer no bounded listing and are left alone. A `lift3d index` is
+    refused by name, and a root inside another root too."""
+    if root.exists("index.json"):  # coco_index's; a run root has index/ parts instead
+        raise ConfigError(
+            f"output {output} holds a `lift3d index` (index.json, its categories.json and shards): "
+            "a run there would mix its files with the index's; pick another output root"
+        )
     outer = _enclosing_root(root)
     if outer is not None:
         raise ConfigError(
@@ -786,14 +787,12 @@ def _enclosing_root(root) -> str | None:
         above = "/".join(parts[:k])
         if not above.strip("/"):
             return None
+        url = above if root.is_local else f"{root.url.partition('://')[0]}://{above}"
         try:
-            doc = json.loads(root.fs.cat_file(f"{above}/{RUN_JSON}"))
-        except FileNotFoundError:
+            if read_run_json(Root(fs=root.fs, fs_root=above, url=url)) is not None:
+                return url
+        except Exception:  # noqa: BLE001 — another tool's run.json, unreadable, a prefix these credentials may not read
             continue
-        except Exception:  # noqa: BLE001 — unreadable, not JSON, a prefix these credentials may not read
-            continue
-        if isinstance(doc, dict) and "config_hash" in doc:
-            return above if root.is_local else f"{root.url.partition('://')[0]}://{above}"
     return None
 
 
@@ -849,8 +848,6 @@ def local_root_problem(cfg: RunConfig) -> str | None:
         if run_json is not None:  # a root no run of its config committed to is taken over (plan_input)
             mismatch = config_mismatch(cfg, run_json)
             return mismatch if mismatch and not _abandoned(root, CommitLog(root).load(), run_json) else None
-        if root.exists("index.json"):
-            return f"output {cfg.output} holds a `lift3d index` (index.json): pick another output root"
         _check_new_root(root, cfg.output)
     except (ConfigError, ValueError, OSError) as e:
         return str(e)
@@ -1237,20 +1234,20 @@ def init_ray(cfg: RunConfig, address: str | None = None) -> None:
     here, home = os.getcwd(), str(Path(__file__).resolve().parents[1])
     os.chdir(home)
     try:
-        with _signal_handlers_kept_in_ray_init(), contextlib.ExitStack() as stack:
+        with _signal_handlers_kept_in_ray_init():
             if address:
                 ray.init(address=address, log_to_driver=False)
             else:
                 os.environ.setdefault("RAY_AUTH_MODE", "disabled")
                 # "local" always starts a private Ray, never joins one started elsewhere on this machine.
-                stack.enter_context(_ray_processes_in_a_group_of_their_own())
-                ray.init(
-                    address="local",
-                    num_cpus=cfg.ray.num_cpus,
-                    include_dashboard=False,
-                    log_to_driver=False,
-                    configure_logging=False,
-                )
+                with _ray_processes_in_a_group_of_their_own():
+                    ray.init(
+                        address="local",
+                        num_cpus=cfg.ray.num_cpus,
+                        include_dashboard=False,
+                        log_to_driver=False,
+                        configure_logging=False,
+                    )
     finally:
         os.chdir(here)
 

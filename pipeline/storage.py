@@ -305,6 +305,11 @@ class Root:
         """True when the root is on the local filesystem (temp + rename and hard links work)."""
         return isinstance(self.fs, LocalFileSystem)
 
+    @property
+    def is_s3(self) -> bool:
+        """True when the root is on S3 through s3fs (its own calls reach botocore's client)."""
+        return "s3" in _protocols(self.fs) and hasattr(self.fs, "call_s3")
+
     def path(self, *parts: str) -> str:
         """Full filesystem path of ``parts`` joined with ``/`` under the root (validated)."""
         if not parts:
@@ -553,7 +558,7 @@ class Root:
                 return sorted(_last_name(p) for p in self.fs.ls(full, detail=False))[:limit]
             except (FileNotFoundError, NotADirectoryError):
                 return []
-        if "s3" not in _protocols(self.fs) or not hasattr(self.fs, "call_s3"):
+        if not self.is_s3:
             return None
         bucket, _, key = full.partition("/")
         prefix = key.rstrip("/") + "/" if key.strip("/") else ""

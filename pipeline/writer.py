@@ -525,7 +525,7 @@ def no_run_json(root: Root, shown: object = None) -> str:
     name = root if shown is None else shown
     if root.is_local and not os.path.isdir(root.path()):
         return f"{name}: no such folder" if not os.path.exists(root.path()) else f"{name} is a file, not an output root"
-    if hasattr(root.fs, "call_s3"):  # S3: a bucket that is not there says so
+    if root.is_s3:  # a bucket that is not there says so
         bucket = root.fs_root.strip("/").partition("/")[0]
         try:
             there = root.fs.exists(bucket)
