@@ -88,6 +88,7 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
+from operators.geometry import kernels
 from operators.geometry.annotations import coco_bbox_to_cv_xyxy, coco_bbox_to_pixel_slice
 from operators.geometry.errors import GeometryError
 from operators.geometry.projection import transform
@@ -339,7 +340,6 @@ def _chain_search(hx, lo, hi, x, rising):
     return a - lo
 
 
-@_jit
 def _outside_sample_hull(pts, step):
     """The points of pts (m, 2) float32 that are not strictly inside the hull of every `step`-th of
     them, in input order (m', 2) float32: the same convex hull, since that hull's vertices are points of
@@ -348,11 +348,22 @@ def _outside_sample_hull(pts, step):
     straight faces, which no polygon of a few extremes can drop (they lie on its edges within
     rounding), cost a sort of 1/step of them; the sample's hull hugs their rounding noise from outside,
     which leaves a few percent."""
+    keys = _xy_keys(np.ascontiguousarray(pts[::step]).view(np.uint32))
+    keys.sort()  # NumPy's sort (SIMD where the CPU has it), not numba's (_convex_hull)
+    return _outside_chain(pts, keys)
+
+
+@_jit
+def _outside_chain(pts, keys):
+    """_outside_sample_hull's filter of pts (m, 2) float32 by the hull of the points whose sorted
+    _xy_keys are keys: each point against its lower and upper hull edge at x, found by bisection.
+    A hull holding more than a quarter of the sample outlines a curve (a cylinder's visible half: 295
+    of 325) whose points nearly all lie on it: they are returned untested (the test kept 4 629 of
+    5 197 such points for 0.25 ms, 5x the sort it saved)."""
     m = pts.shape[0]
-    sub = np.ascontiguousarray(pts[::step])
-    sx, sy = _unkey(np.sort(_xy_keys(sub.view(np.uint32))))
+    sx, sy = _unkey(keys)
     hx, hy, h, n_low = _chain(sx, sy)
-    if h < 3:
+    if h < 3 or 4 * h > keys.shape[0]:
         return pts
     x_lo, x_hi = hx[0], hx[n_low]
     keep = np.empty(m, np.bool_)
@@ -381,12 +392,17 @@ def _outside_sample_hull(pts, step):
 _SAMPLE_HULL_ABOVE = 2048  # candidate sets larger than this are first thinned by _outside_sample_hull
 
 
-@_jit
 def _convex_hull(p):
-    """convex_hull of p (m ≥ 1, 2) float32, C-contiguous."""
+    """convex_hull of p (m ≥ 1, 2) float32, C-contiguous.
+
+    The keys are sorted by NumPy between compiled steps: its sort uses SIMD where the CPU has it
+    (x86-simd-sort), numba's is a scalar quicksort, 10x slower here (Xeon with AVX-512: 5 k keys
+    29 vs 283 µs, 21 k keys 130 vs 1 390 µs)."""
     if p.shape[0] > _SAMPLE_HULL_ABOVE:
         p = _outside_sample_hull(p, 16)
-    return _monotone_chain(np.sort(_xy_keys(p.view(np.uint32))))
+    keys = _xy_keys(p.view(np.uint32))
+    keys.sort()
+    return _monotone_chain(keys)
 
 
 def convex_hull(pts: np.ndarray) -> np.ndarray:
@@ -476,7 +492,6 @@ def _side_distance(px, py, rect):
     return total / max(px.shape[0], 1)
 
 
-@_jit
 def _best_rect(xy):
     """The _calipers row of the points xy (2, k ≥ 1) float32 that yaw_box_xy reports: the least area,
     or among the rectangles within RECT_TIE of it whose orientations differ (modulo a quarter turn,
@@ -485,9 +500,14 @@ def _best_rect(xy):
 
     The rectangles depend on the hull alone: its candidates (typically tens, thousands where faces
     run along it) reduced exactly, by a monotone chain (cv2's hull sorted thousands with a slow
-    comparator, ~3 ms for 25 k points). Compiled whole: done in Python, the steps around the hull
-    cost ~0.1 ms an object, as much as a small object's points."""
-    hull = _convex_hull(_hull_candidates(xy))
+    comparator, ~3 ms for 25 k points). The steps are compiled but for the key sorts (_convex_hull):
+    done in Python, the steps around the hull cost ~0.1 ms an object, as much as a small object's points."""
+    return _rect_of_hull(_convex_hull(_hull_candidates(xy)), xy)
+
+
+@_jit
+def _rect_of_hull(hull, xy):
+    """_best_rect's choice among the rectangles of hull (h, 2) float32, the convex hull of xy (2, k)."""
     hx = np.empty(hull.shape[0])
     hy = np.empty(hull.shape[0])
     for q in range(hull.shape[0]):
@@ -870,34 +890,34 @@ def _trim(cols: np.ndarray, trim: Trim, footprint_m: float = 0.0) -> tuple[np.nd
     footprint_m: one pixel's size at the object's distance, 0 when unknown."""
     min_gap = max(trim.min_gap_m, trim.pixel_gap_k * footprint_m)
     args = (trim.lo_pct, trim.hi_pct, trim.gap_frac, trim.gap_k, min_gap, trim.cap)
-    fences, core, ok = _trim_fences_unsorted(cols, *args)
+    # float32 sorts keep the order and values of a float64 sort, so nothing is lost. Where NumPy sorts
+    # with SIMD the sort is the faster way (on this project's Xeon, 3 objects of 5-26 k points: 0.46 ms
+    # against the selection's 1.06); where it sorts at scalar speed (18-50 ns a value, measured on an
+    # AMD EPYC), the selection is, and the sort serves the values it cannot bucket.
+    ok = False
+    if not kernels.SIMD_SORT:
+        fences, core, ok = _trim_fences_unsorted(cols, *args)
     if not ok:
-        # float32 sorts keep the order and values of a float64 sort, so nothing is lost.
         fences, core = _trim_fences(np.sort(cols, axis=1), *args)
     return _inside(cols, fences), core
 
 
-_MEDIAN_SELECT_ABOVE = 4096  # _median_range selects by _order_stats beyond this many points
-
-
 @_jit
-def _median_range(cols, cx, cy, cz):
-    """Median distance of the points cols (3, n ≥ 1) from (cx, cy, cz), float64: np.median's value,
-    bit for bit (the middle order statistic, or the mean of the two as (a + b) / 2). Beyond
-    _MEDIAN_SELECT_ABOVE points those come from _order_stats: numba's np.median cost 17-19 ns a point
-    on 16-106 k points on this project's Intel VM (4-5 below 4 k), _order_stats 5-6."""
+def _ranges(cols, cx, cy, cz):
+    """Distances (n,) float64 of the points cols (3, n) from (cx, cy, cz)."""
     n = cols.shape[1]
     d = np.empty(n)
     for i in range(n):
         dx, dy, dz = cols[0, i] - cx, cols[1, i] - cy, cols[2, i] - cz
         d[i] = np.sqrt(dx * dx + dy * dy + dz * dz)
-    if n <= _MEDIAN_SELECT_ABOVE:
-        return np.median(d)
-    half = n // 2
-    if n % 2:
-        return _order_stats(d, np.array([half], np.int64))[0]
-    v = _order_stats(d, np.array([half - 1, half], np.int64))
-    return (v[0] + v[1]) / 2
+    return d
+
+
+def _median_range(cols, cx, cy, cz):
+    """Median distance of the points cols (3, n ≥ 1) from (cx, cy, cz), float64: np.median's value,
+    bit for bit, selected by NumPy (kernels.median: numba's np.median cost 17-19 ns a point on 16-106 k
+    points on this project's Intel VM, _order_stats 5-6, NumPy's SIMD selection ~2)."""
+    return kernels.median(_ranges(cols, float(cx), float(cy), float(cz)))
 
 
 def _float_points(points: np.ndarray) -> np.ndarray:

@@ -486,8 +486,8 @@ def floor_height(
     up = np.ones(zz.shape, bool) if up_facing is None else np.ascontiguousarray(up_facing, dtype=bool)
     if zz.ndim != 1 or up.shape != zz.shape:
         raise GeometryError(f"z and up_facing must be (N,) arrays of equal length, got {zz.shape}, {up.shape}")
-    h = kernels.floor_height(zz, up, float(bin_m), window_bins, float(min_frac), min_points, median_sample)
-    return None if np.isnan(h) else float(h)
+    near = kernels.floor_height(zz, up, float(bin_m), window_bins, float(min_frac), min_points, median_sample)
+    return kernels.median(near) if near.size else None
 
 
 @dataclass(frozen=True)

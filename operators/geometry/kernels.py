@@ -22,10 +22,40 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+# NumPy sorts and selects with SIMD (x86-simd-sort on AVX2 / AVX-512, Highway's vqsort on Arm); numba's
+# np.sort, np.median and np.partition are scalar code, 5-10x slower on this project's Xeon (AVX-512):
+# 16 k float64, numba's median 132 µs against np.partition's 26; 21 k uint64 keys, numba's sort 1 390
+# µs against NumPy's 130. Kernels that need a sort or a median hand their values back to Python for it.
 _JIT = {"cache": True, "nogil": True, "error_model": "numpy"}
 # Sums may be reassociated (vectorised): they then differ from a sequential or NumPy's pairwise
 # sum in the last bits, as those two differ from each other.
 _JIT_SUMS = {**_JIT, "fastmath": {"reassoc"}}
+
+
+def _simd_sort() -> bool:
+    """Whether NumPy sorts with SIMD on this CPU (its private CPU-feature table; False where it is gone)."""
+    try:
+        from numpy._core._multiarray_umath import __cpu_features__ as features
+    except ImportError:
+        return False
+    return any(features.get(f) for f in ("AVX512_SKX", "AVX2", "ASIMD"))
+
+
+SIMD_SORT = _simd_sort()
+
+
+def median(values: np.ndarray) -> float:
+    """np.median(values) bit for bit, for a 1-D float array with no NaN: the middle order statistic,
+    or the two middle ones' mean (a + b) / 2 as np.median computes it. One single-rank np.partition
+    (SIMD; np.median's two ranks take NumPy's scalar path, ~5x slower) and a max below it."""
+    n = values.shape[0]
+    if n == 0:
+        raise ValueError("median of no values")
+    half = n // 2
+    part = np.partition(values, half)
+    if n % 2:
+        return float(part[half])
+    return float((part[:half].max() + part[half]) / 2)
 
 
 @njit(**_JIT)
@@ -457,7 +487,8 @@ def depth_millimetres(depth, out):
 
 @njit(**_JIT)
 def floor_height(z, up, bin_m, window_bins, min_frac, min_points, median_sample):
-    """`gravity.floor_height` over the finite z[k] with up[k]; NaN where it finds none.
+    """The points `gravity.floor_height` takes the median of, over the finite z[k] with up[k] (float64,
+    empty where it finds no floor): its caller selects the median (`median`).
 
     Bin q = floor(z / bin_m) (one division per point; monotone in z, so the lowest bin is that of
     the lowest point), counts per bin, the first window of `window_bins` bins holding ≥ need
@@ -471,7 +502,7 @@ def floor_height(z, up, bin_m, window_bins, min_frac, min_points, median_sample)
         zs[n] = v
         n += up[k] & (v > -np.inf) & (v < np.inf)
     if n < min_points:
-        return np.nan
+        return np.empty(0)
     q = np.empty(n, np.int64)
     for k in range(n):
         q[k] = np.int64(np.floor(zs[k] / bin_m))
@@ -506,7 +537,7 @@ def floor_height(z, up, bin_m, window_bins, min_frac, min_points, median_sample)
             start = b
             break
     if start < 0:
-        return np.nan
+        return np.empty(0)
     peak = start
     for b in range(start, min(start + window_bins, nb)):
         if counts[b] > counts[peak]:
@@ -529,7 +560,7 @@ def floor_height(z, up, bin_m, window_bins, min_frac, min_points, median_sample)
                 i += 1
                 skip = step
             skip -= 1
-    return np.median(near[:i])
+    return near[:i]
 
 
 @njit(**_JIT_SUMS)

@@ -355,7 +355,12 @@ def test_sorted_percentile_equals_numpy_linear_bit_for_bit():
                 assert sorted_percentile(values, pct) == np.percentile(values.astype(np.float64), pct), (n, pct)
 
 
-def test_inlier_mask_equals_the_plain_reference_of_the_rule():
+@pytest.mark.parametrize("simd_sort", [True, False])
+def test_inlier_mask_equals_the_plain_reference_of_the_rule(simd_sort, monkeypatch):
+    """Both of _trim's ways (NumPy's sort where it is SIMD, the sort-free selection elsewhere)."""
+    from operators.geometry import kernels
+
+    monkeypatch.setattr(kernels, "SIMD_SORT", simd_sort)
     rng = np.random.default_rng(RNG_SEED)
     trims = [Trim(), Trim(lo_pct=5, hi_pct=95, gap_frac=0.02, gap_k=4, min_gap_m=0.005, cap=0.2)]
     trimmed = 0
@@ -624,6 +629,27 @@ def test_convex_hull_of_face_points_thinned_by_a_sample_hull_is_unchanged():
             assert len(boxes._outside_sample_hull(pts, 16)) < n / 4  # the thinning is worth its pass
 
 
+def test_convex_hull_of_a_curved_outline_skips_the_sample_hull_and_is_unchanged():
+    """A cylinder's visible half projects onto an arc: nearly every point lies on the hull, so the
+    sample hull holds most of its sample and the thinning returns the points untested; the hull is
+    still the monotone chain's of all of them (and of the arc with interior points added), on the arc
+    and on a noisy band around it."""
+    from operators.geometry import boxes
+
+    rng = np.random.default_rng(RNG_SEED)
+    for trial in range(20):
+        n = int(rng.integers(boxes._SAMPLE_HULL_ABOVE + 1, 20000))
+        angle = np.sort(rng.uniform(0, np.pi, n))
+        r = 0.22 + (rng.normal(0, 0.002, n) if trial % 2 else 0.0)
+        pts = (np.c_[r * np.cos(angle), r * np.sin(angle)] + rng.uniform(-5, 5, 2)).astype(np.float32)
+        if trial % 2 == 0:  # exactly on the arc (a noisy band's sample hull is its outer edge: thinned)
+            assert len(boxes._outside_sample_hull(pts, 16)) == n
+        unthinned = boxes._monotone_chain(np.sort(boxes._xy_keys(pts.view(np.uint32))))
+        np.testing.assert_array_equal(boxes.convex_hull(pts), unthinned, err_msg=str(trial))
+        filled = np.concatenate([pts, (pts[: n // 2] * 0.5 + pts[n // 2 :][: n // 2] * 0.5)])
+        np.testing.assert_array_equal(boxes.convex_hull(filled), unthinned, err_msg=str(trial))
+
+
 def test_non_finite_values_take_the_sorted_path():
     """A NaN or inf has no histogram bin (its bin index would be undefined, a write out of bounds):
     _order_stats sorts such values as np.sort does, and the trimming declines for the caller to sort,
@@ -665,12 +691,11 @@ def test_core_and_median_equal_numpy_bit_for_bit():
 
 def test_median_range_is_numpy_median_of_the_distances_bit_for_bit():
     """The object's median distance (its pixel footprint's scale): np.median of the float64 distances,
-    below and above the size where it switches from numba's np.median to _order_stats, odd and even
-    counts, repeated points and a far stray."""
-    from operators.geometry.boxes import _MEDIAN_SELECT_ABOVE, _median_range
+    for odd and even counts, repeated points and a far stray."""
+    from operators.geometry.boxes import _median_range
 
     rng = np.random.default_rng(RNG_SEED)
-    for n in (1, 2, 3, _MEDIAN_SELECT_ABOVE - 1, _MEDIAN_SELECT_ABOVE, _MEDIAN_SELECT_ABOVE + 1, 10_000, 60_001):
+    for n in (1, 2, 3, 4095, 4096, 4097, 10_000, 60_001):
         for trial in range(3):
             cols = (rng.normal(0, 0.4, (3, n)) + [[1.0], [3.0], [0.5]]).astype(np.float32)
             if trial == 1:

@@ -193,6 +193,17 @@ def test_lift_points_equal_reference_on_a_real_frame(shared_data):
     _check_lift(f.rgb, f.depth_m, f.valid, f.K, g)
 
 
+def test_median_is_numpy_median_bit_for_bit():
+    """kernels.median (one SIMD np.partition and a max) against np.median: odd and even counts, ties,
+    float32 and float64, one value; it refuses an empty array."""
+    rng = np.random.default_rng(5)
+    for n in (1, 2, 3, 4, 5, 100, 101, 16384, 16385):
+        for x in (rng.normal(1.5, 0.01, n), np.round(rng.normal(0, 1, n), 1), rng.normal(0, 1, n).astype(np.float32)):
+            assert kernels.median(x) == np.median(x), (n, x.dtype)
+    with pytest.raises(ValueError):
+        kernels.median(np.empty(0))
+
+
 def test_floor_height_equals_the_full_median_rule():
     rng = np.random.default_rng(3)
     # A floor at −1.5 m (1 cm noise), a table top, walls; few points: every near point is sorted.
