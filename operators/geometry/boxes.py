@@ -69,15 +69,17 @@ rectangles along the legs (the box's) and along the hypotenuse have exactly the 
 cv2.minAreaRect took the hypotenuse's in most cases, 13-27° of yaw off (a box taller than the
 camera, or far away). The box's faces lie on the sides of its own rectangle.
 
-The trimming matches a float64 implementation of the rule exactly, and sorts nothing: the five
-order statistics it reads per axis (the two around each percentile, the median) come from a
-histogram selection, the percentiles are interpolated from them in float64 as np.percentile's
-'linear' method does, and the gaps are found by a walk over buckets half a gap wide (their float64
-differences are those of the sorted values' neighbours). NumPy's sort ran at scalar speed on this
-project's AMD EPYC (Zen 4), 18-50 ns a value (3.4 of the 5.6 ms below); the selection ~3. The per-point work
-runs in numba kernels (compiled on first use, cached in __pycache__): about 3 ms of CPU on one
-core of an AMD EPYC (Zen 4) for the bench's lifted 640 × 480 scene: 45k object points in 3 objects
-(pipeline/bench.py, `3D boxes`; 5.6 ms with sorts, 2.3 ms with sorts on an AVX-512 Xeon).
+The trimming matches a float64 implementation of the rule exactly, two ways with the same result
+bit for bit. Where NumPy sorts with SIMD (kernels.SIMD_SORT: AVX2 / AVX-512 / Arm NEON) each axis is
+sorted and walked. Elsewhere nothing is sorted: the five order statistics it reads per axis (the two
+around each percentile, the median) come from a histogram selection, the percentiles are
+interpolated from them in float64 as np.percentile's 'linear' method does, and the gaps are found by
+a walk over buckets half a gap wide (their float64 differences are those of the sorted values'
+neighbours); NumPy's sort ran at scalar speed on this project's AMD EPYC (Zen 4), 18-50 ns a value,
+the selection ~3. On the Xeon (AVX-512) the sort is the faster: 0.46 against 1.06 ms for the bench
+scene's 3 objects (45 k points). The per-point work runs in numba kernels (compiled on first use,
+cached in __pycache__); sorts and medians are NumPy's, between them (numba's are scalar code:
+kernels.py). pipeline/bench.py's `3D boxes` row times the whole of it.
 """
 
 from __future__ import annotations
