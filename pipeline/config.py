@@ -61,7 +61,8 @@ class FolderSource(_StrictSource):
     extensions: list[str] = Field(
         default=[".jpg", ".jpeg", ".png", ".bmp", ".webp", ".tif", ".tiff", ".ppm"],
         description="File extensions (case-insensitive) that count as images (add .gif for GIFs: an animated "
-        "image is lifted from its first frame).",
+        "image is lifted from its first frame). One without a dot is an extension (`jpg` = `.jpg`); one with a "
+        "dot is a name ending as written (`_rgb.png`).",
     )
     dataset: str | None = Field(default=None, description="Dataset name prefixed to image ids (default: folder name).")
 

@@ -195,6 +195,13 @@ def dup_numbers(dups: dict[int, str], ids) -> dict[int, int]:
     return out
 
 
+def name_endings(extensions: list[str]) -> tuple[str, ...]:
+    """The lower-case name endings source.extensions stand for: one without a dot is an extension
+    (`jpg` is `.jpg`: as written it matched `photo.xjpg` too); one with a dot is taken as written
+    (`_rgb.png` picks one kind of frame). The config keeps them as written (its hash is unchanged)."""
+    return tuple(e.lower() if "." in e else "." + e.lower() for e in extensions)
+
+
 def folder_rows(src: FolderSource, storage_options: dict | None = None, output: str | None = None) -> SourceRows:
     """Every file of the folder with one of the extensions. output: the run's output root; when it lies
     inside the folder, its files are left out (with a note): they are the run's own scenes, which each
@@ -202,7 +209,7 @@ def folder_rows(src: FolderSource, storage_options: dict | None = None, output: 
     fs, root = _fs_path(src.path, storage_options)
     if not fs.isdir(root):
         raise SourceError(f"source.path {src.path!r} is not a folder")
-    exts = tuple(e.lower() for e in src.extensions)
+    exts = name_endings(src.extensions)
     dataset = _dataset_name(src.dataset, src.path)
     inner = _output_inside(src.path, fs, root, output, storage_options)
     base = root.rstrip("/") or "/"

@@ -32,6 +32,22 @@ def test_folder_source_local_and_memory(tmp_path):
         folder_rows(FolderSource(path=str(tmp_path / "nope")))
 
 
+def test_an_extension_without_a_dot_is_an_extension_and_one_with_a_dot_a_name_ending(tmp_path):
+    """`extensions: [jpg]` matched `photo.xjpg` too (a bare suffix); it now means `.jpg`, while an
+    ending with a dot of its own (`_rgb.png`) still picks one kind of file, as written."""
+    for name in ("a.jpg", "b.XJPG", "c.JPG", "d_rgb.png", "d_depth.png", "ejpg"):
+        (tmp_path / name).write_bytes(b"img")
+
+    def ids(exts):
+        rows = folder_rows(FolderSource(path=str(tmp_path), dataset="ds", extensions=exts)).table.to_pylist()
+        return [r["image_id"] for r in rows]
+
+    assert ids(["jpg"]) == ["ds/a.jpg", "ds/c.JPG"]
+    assert ids(["jpg"]) == ids([".jpg"])
+    assert ids(["_rgb.png"]) == ["ds/d_rgb.png"]
+    assert FolderSource(path=str(tmp_path), extensions=["jpg"]).extensions == ["jpg"]  # kept as written: same hash
+
+
 def test_manifest_paths_are_relative_to_the_manifest_and_dups_flagged(tmp_path):
     rows = [
         {"image": "rgb/1.png", "depth": "d/1.png", "depth_scale": 1000, "K": [1, 1, 0, 0]},
