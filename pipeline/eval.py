@@ -717,6 +717,11 @@ def format_report(report: dict, per_frame: bool = True) -> list[tuple[str, list[
         ["bias (signed mean)"]
         + [_fmt(summary[f"{k}_bias"]["mean"], s) if k in SIGNED_KEYS else "" for k, _, s in TABLE_COLUMNS]
     )
+    # Columns are summarised over the frames that define them (a camera height needs a known floor,
+    # a box error annotated frames): how many each is of.
+    body.append(
+        ["frames (n)"] + [str(summary[f"abs_{k}" if k in SIGNED_KEYS else k]["n"]) for k, _, _ in TABLE_COLUMNS]
+    )
     tables = [("lift3d eval", heads, body)]
     if report.get("ablation"):
         rows = []

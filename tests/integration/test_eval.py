@@ -311,6 +311,7 @@ def test_summary_reports_absolute_errors_not_signed_means(gt, tmp_path):
     table = {row[0]: row for row in format_report(r)[0][2]}
     col = format_report(r)[0][1].index("focal")
     assert table["mean |·|"][col] == "0.100" and table["bias (signed mean)"][col] in ("+0.000", "-0.000")
+    assert table["frames (n)"][col] == "2"  # each column's mean is of this many frames
 
 
 FRAME = "open3d_other_formats/TUM"
