@@ -36,8 +36,10 @@ from __future__ import annotations
 
 import errno
 import functools
+import hashlib
 import inspect
 import os
+import re
 import socket
 import sys
 import tempfile
@@ -151,6 +153,30 @@ def open_url(url: str, storage_options: Mapping[str, Any] | None = None, mode: s
 
 _TRANSIENT_HTTP = {408, 425, 429, 500, 502, 503, 504}
 """HTTP statuses of a server that is busy or briefly broken, not of a request that is wrong."""
+
+STALE_TEMP_S = 600.0
+"""A scene folder's temp file older than this was left by a killed writer (Root.remove_stale_temps);
+a live one's lasts one write. The same span as a run's heartbeat counts it alive."""
+_HOST_TAG = hashlib.sha256(socket.gethostname().encode()).hexdigest()[:8]
+_TEMP_TAG_RE = re.compile(r"\.([0-9a-f]{8})-(\d+)-[^.]*\.tmp$")
+
+
+def _temp_writer_gone(name: str) -> bool:
+    """Whether the temp file `name` was made on this host by a process that no longer runs (False
+    for one of another host, an untagged one, or a live or unknowable process)."""
+    m = _TEMP_TAG_RE.search(name)
+    if m is None or m.group(1) != _HOST_TAG:
+        return False
+    pid = int(m.group(2))
+    if pid == os.getpid():
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    except (PermissionError, OverflowError, OSError):
+        return False
+    return False
 
 
 STORE_MODULES = ("botocore", "aiobotocore", "s3fs", "gcsfs", "adlfs", "google.auth", "azure")
@@ -402,10 +428,13 @@ class Root:
         self._forget(full)
         return True
 
-    def remove_stale_temps(self, reldir: str) -> int:
+    def remove_stale_temps(self, reldir: str, older_than_s: float = STALE_TEMP_S) -> int:
         """Delete temp files a killed writer left in ``reldir`` (local roots only; object stores
-        have none). Call only where no other writer can be active, e.g. before rewriting a scene
-        that no commit marker lists. Returns how many were removed."""
+        have none): those a process of this host made that no longer runs, and any last written
+        more than ``older_than_s`` ago. A scene that no commit marker lists may be being written by
+        another run on the root at this moment (a job submitted twice, maybe on another node of a
+        shared file system), whose temp files live for the seconds of one write: deleting them
+        failed its rename. Returns how many were removed."""
         if not self.is_local:
             return 0
         folder = self.path(check_relpath(reldir))
@@ -413,10 +442,21 @@ class Root:
             names = os.listdir(folder)
         except FileNotFoundError:
             return 0
-        stale = [n for n in names if n.startswith(".") and n.endswith(".tmp")]
-        for n in stale:
-            _unlink_quietly(os.path.join(folder, n))
-        return len(stale)
+        cutoff = time.time() - older_than_s
+        removed = 0
+        for n in names:
+            if not (n.startswith(".") and n.endswith(".tmp")):
+                continue
+            full = os.path.join(folder, n)
+            if not _temp_writer_gone(n):
+                try:
+                    if os.stat(full).st_mtime > cutoff:
+                        continue
+                except FileNotFoundError:
+                    continue
+            _unlink_quietly(full)
+            removed += 1
+        return removed
 
     def _local_temp_with(self, full: str, data: bytes) -> str:
         """Write ``data`` to a hidden temp file beside ``full``, fsync'd; return its path."""
@@ -433,7 +473,8 @@ class Root:
         path and its still open descriptor (for _sync_and_close)."""
         folder, name = os.path.split(full)
         os.makedirs(folder, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{name}.", suffix=".tmp")
+        # `.coord.npy.<host>-<pid>-<random>.tmp`: whose it is (_temp_writer_gone)
+        fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{name}.{_HOST_TAG}-{os.getpid()}-", suffix=".tmp")
         try:
             # mkstemp makes 0600 files; outputs get the permissions a plain open() would give.
             os.fchmod(fd, 0o666 & ~_umask())

@@ -352,6 +352,15 @@ def write_index_part(root: Root, rows: Sequence[Mapping[str, Any]], key: str) ->
     return relpath
 
 
+def index_part_ids(root: Root, key: str) -> set[str] | None:
+    """The image ids the index part of write task ``key`` lists; None where there is no such part."""
+    try:
+        data = root.read_bytes(index_part_path(key))
+    except FileNotFoundError:
+        return None
+    return set(pq.read_table(pa.BufferReader(data), columns=["image_id"])["image_id"].to_pylist())
+
+
 _PART_HEAD, _PART_TAIL = f"{INDEX_DIR}/part-", ".parquet"
 _COMPACTED_HEAD = f"{INDEX_DIR}/compacted-"
 

@@ -94,6 +94,77 @@ def test_a_batch_another_driver_commits_first_counts_as_done_elsewhere(tmp_path,
     assert list(plain["elsewhere"]) == [False]
 
 
+def test_a_marker_that_lands_while_the_task_lifts_keeps_the_other_driver_s_index_part(tmp_path, monkeypatch):
+    """Two runs on one root at once: the other driver commits the batch (its part, then its marker)
+    while this task lifts it. This task's index part overwrote the other's (an audit's two runs left
+    3 committed scenes without an index row, export dropped them, splits refused the root); now the
+    task looks for the marker again before its part and writes nothing."""
+    ids = ["d/a", "d/b"]
+    root = open_root(str(tmp_path))
+    theirs = [{"image_id": "d/a", "status": "ok"}, {"image_id": "d/b", "status": "ok"}]
+
+    def other_driver_commits(i):
+        if i == 1:
+            write_index_part(root, [{**_index_row(r["image_id"]), "n_points": 7} for r in theirs], batch_key(ids))
+            CommitLog(root).commit(batch_key(ids), theirs, writer="_runs/other.json")
+
+    batch = _lifting_batch(monkeypatch, ["d/a", "d/b"], other_driver_commits)
+    monkeypatch.setattr(runner, "write_scene", lambda root, scene: _index_row(scene["image_id"]))
+    out = runner._lift_write(batch, str(tmp_path), {}, LIFT_KWARGS, {}, run_id="_runs/me.json")
+    assert list(out["elsewhere"]) == [True, True] and list(out["status"]) == ["ok", "ok"]
+    index = read_index(root)
+    assert sorted(index["image_id"].to_pylist()) == ids and index["n_points"].to_pylist() == [7, 7]
+
+
+@pytest.mark.parametrize(
+    "mine,theirs",
+    [
+        (["ok", "ok"], ["ok", "failed"]),  # this task's part lists d/b, which the winning marker failed
+        (["ok", "failed"], ["ok", "ok"]),  # the other's d/b row is gone with its part: not recoverable here
+        (["failed", "failed"], ["ok", "failed"]),  # this task removed the part (all failed)
+    ],
+)
+def test_a_marker_that_lands_between_the_part_and_the_commit_leaves_the_part_matching_it(
+    tmp_path, monkeypatch, mine, theirs
+):
+    """The other driver's marker lands after this task's check, between its index part and its own
+    marker: the part on disk is this task's, the marker the other's. The part is made to list no image
+    the marker does not commit, and every one it does that this task lifted too."""
+    ids = ["d/a", "d/b"]
+    root = open_root(str(tmp_path))
+    names = [i + ("!" if st == "failed" else "") for i, st in zip(ids, mine, strict=True)]
+    batch = _lifting_batch(monkeypatch, names)
+    batch["image_id"] = np.array(ids, dtype=object)
+    real_commit = CommitLog.commit
+    other = [
+        {"image_id": i, "status": st, "reason": "theirs" if st == "failed" else None}
+        for i, st in zip(ids, theirs, strict=True)
+    ]
+
+    def lose_the_race(log, key, records, writer=None):
+        real_commit(log, key, other, writer="_runs/other.json")
+        return real_commit(log, key, records, writer)
+
+    def scenes(self, b):  # rows named as `names` say (failed ends in '!'), ids as `ids`
+        for i, name in enumerate(names):
+            if name.endswith("!"):
+                yield i, None, "lift: no valid depth"
+            else:
+                yield i, {"image_id": ids[i], "camera": {}, "summary": {}, "coord": np.zeros((4, 3), np.float32)}, ""
+
+    from operators.stages.lift import LiftStage
+
+    monkeypatch.setattr(LiftStage, "scenes", scenes)
+    monkeypatch.setattr(runner, "write_scene", lambda root, scene: _index_row(scene["image_id"]))
+    monkeypatch.setattr(CommitLog, "commit", lose_the_race)
+    out = runner._lift_write(batch, str(tmp_path), {}, LIFT_KWARGS, {}, run_id="_runs/me.json")
+    assert list(out["elsewhere"]) == [True, True] and list(out["status"]) == theirs
+    done = CommitLog(root).load().done
+    indexed = set(read_index(root)["image_id"].to_pylist())
+    assert indexed <= done  # no row for an image the marker failed
+    assert indexed == done & {i for i, st in zip(ids, mine, strict=True) if st == "ok"}
+
+
 def test_a_marker_found_at_the_start_of_a_task_is_told_by_its_writer(tmp_path):
     """The usual two-driver case: the other run committed the batch before this run's task began.
     The marker's writer tells it from this run's own earlier attempt (a Ray retry), whose commit

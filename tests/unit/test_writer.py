@@ -8,6 +8,7 @@ import json
 import os
 import re
 import threading
+import time
 import uuid
 from pathlib import Path
 
@@ -725,3 +726,37 @@ def test_a_scene_file_that_is_no_npy_array_is_named(root):
     root.write_bytes_atomic(f"{folder}/coord.npy", good.getvalue()[:-40])  # truncated
     with pytest.raises(ValueError, match=r"coord\.npy is not a readable \.npy array \("):
         load_scene(root, scene["image_id"])
+
+
+def test_stale_temps_are_those_of_dead_writers_or_old_never_a_live_run_s(tmp_path):
+    """A scene's rewrite clears the temp files a killed writer left, but not those of another run
+    writing the same scene at this moment (a job submitted twice): deleting them failed its rename
+    (`write: unexpected FileNotFoundError: ... .coord.npy.<rand>.tmp -> .../coord.npy`). Temps are
+    tagged with their host and pid; a dead pid of this host's, or an age past STALE_TEMP_S, is stale."""
+    import subprocess
+    import sys
+
+    root = open_root(str(tmp_path))
+    folder = tmp_path / "scenes" / "d" / "a"
+    folder.mkdir(parents=True)
+    root.write_bytes_atomic("scenes/d/a/coord.npy", b"x")
+    assert [p.name for p in folder.iterdir()] == ["coord.npy"]  # the writer's own temp is renamed away
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    host = storage._HOST_TAG
+    names = {
+        "dead": f".coord.npy.{host}-{int(dead.stdout)}-abc.tmp",  # a killed writer of this host
+        "live": f".coord.npy.{host}-{os.getppid()}-abc.tmp",  # a running process's
+        "mine": f".coord.npy.{host}-{os.getpid()}-abc.tmp",
+        "other_host": f".coord.npy.0000ffff-{int(dead.stdout)}-abc.tmp",  # pid unknowable there
+        "untagged": ".coord.npy.k2j3h4.tmp",  # an older lift3d's
+        "old_live": f".normal.npy.{host}-{os.getppid()}-abc.tmp",
+        "old_untagged": ".normal.npy.zz.tmp",
+    }
+    for key, name in names.items():
+        (folder / name).write_bytes(b"half")
+        if key.startswith("old_"):
+            old = time.time() - storage.STALE_TEMP_S - 5
+            os.utime(folder / name, (old, old))
+    assert root.remove_stale_temps("scenes/d/a") == 3
+    left = {p.name for p in folder.iterdir()}
+    assert left == {"coord.npy", *(names[k] for k in ("live", "mine", "other_host", "untagged"))}
