@@ -614,6 +614,7 @@ def _lift_write(
         "reason": np.array([r["reason"] or "" for r in records], dtype=object),
         "elsewhere": np.zeros(len(ids), dtype=bool),
         "skipped": np.array([skipped.get(r["image_id"], "") * (r["status"] == "ok") for r in records], dtype=object),
+        "marker": np.full(len(ids), marker, dtype=object),
     }
 
 
@@ -676,6 +677,7 @@ def _committed_result(log: CommitLog, marker: str, ids: list[str], elsewhere: bo
         "reason": np.array([by_id[i][1] or "" for i in ids], dtype=object),
         "elsewhere": np.full(len(ids), elsewhere, dtype=bool),
         "skipped": np.full(len(ids), "", dtype=object),  # counted by the run that lifted them
+        "marker": np.full(len(ids), marker, dtype=object),
     }
 
 
@@ -1653,7 +1655,10 @@ def run(
             # closed at once when the loop stops early, so the dataset's execution ends with it
             with contextlib.closing(_watch(batches, cfg.ray.stall_timeout_s, tick)) as results:
                 for out in results:
-                    late.received.add(log.marker_path(_commit_key([str(i) for i in out["image_id"]], plan.attempts)))
+                    # Each row names its task's marker: Ray may hand two tasks' blocks over as one batch,
+                    # whose ids made a key of no marker (a stopped run then counted all its commits as
+                    # late ones: "16 more committed ... lifted 22 and failed 2" of 16 images).
+                    late.received.update(str(m) for m in set(out["marker"]))
                     rows = zip(out["image_id"], out["status"], out["reason"], out["elsewhere"], strict=True)
                     for image_id, status, reason, elsewhere in rows:
                         if elsewhere:  # committed by another driver meanwhile

@@ -1370,3 +1370,17 @@ def test_skipped_annotations_of_several_runs_merge():
     assert got["kinds"]["bbox: bad"] == {"n": 4, "example": "bbox: bad x", "same": False}  # two wordings
     assert got["kinds"]["category"]["same"] is True
     assert runner.merged_skipped([None, {}]) is None
+
+
+def test_each_write_result_row_names_its_task_s_marker_so_merged_batches_count_right(tmp_path):
+    """Ray may hand the driver two write tasks' blocks as one batch: the key the driver rebuilt from the
+    batch's ids named no marker, and a stopped run counted every commit it had received as a late one
+    ("16 more committed: this run lifted 22 and failed 2 in all", of 16 images). Each row now names its
+    task's marker, and those are the markers received."""
+    root = open_root(str(tmp_path))
+    a = runner._lift_write(_failed_batch(["d/a", "d/b"]), str(tmp_path), {}, LIFT_KWARGS, {})
+    b = runner._lift_write(_failed_batch(["d/c"]), str(tmp_path), {}, LIFT_KWARGS, {})
+    again = runner._lift_write(_failed_batch(["d/c"]), str(tmp_path), {}, LIFT_KWARGS, {})  # committed already
+    merged = {k: np.concatenate([a[k], b[k]]) for k in a}
+    assert set(merged["marker"]) == set(CommitLog(root).marker_files())
+    assert list(again["marker"]) == list(b["marker"])
