@@ -91,7 +91,14 @@ class Metric3DBackend:
     """Metric3D v2 behind the backend interface (see the module docstring for the contract)."""
 
     # The packages __init__ imports (module, install hint), looked up before a local run starts.
-    REQUIRES = (("torch", "pip install torch"),)
+    # torch.hub runs the repository's hubconf, which imports torchvision, mmcv and timm (_load checks
+    # them too, with the hint): `lift3d doctor` said ready and a run started Ray before finding them missing.
+    REQUIRES = (
+        ("torch", "pip install torch"),
+        ("torchvision", "pip install torchvision"),
+        ("mmcv", "pip install 'mmcv<2'"),
+        ("timm", "pip install timm"),
+    )
     # The `options:` names read below; config load rejects any other key.
     OPTIONS = frozenset({"input_size", "max_depth_m", "min_confidence", "device", "dtype", "hub_dir"})
 

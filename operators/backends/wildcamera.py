@@ -49,7 +49,17 @@ class WildCameraBackend:
     """WildCamera behind the backend interface (see the module docstring for the contract)."""
 
     # The packages __init__ imports (module, install hint), looked up before a local run starts.
-    REQUIRES = (("torch", "pip install torch"), ("PIL", "pip install pillow"))
+    # And what the repository's hubconf imports (_load checks them too, with the hint): `lift3d doctor`
+    # said ready and a run started Ray before finding them missing.
+    REQUIRES = (
+        ("torch", "pip install torch"),
+        ("PIL", "pip install pillow"),
+        ("torchvision", "pip install torchvision"),
+        ("mmcv", "pip install mmcv==2.0.0"),
+        ("timm", "pip install timm"),
+        ("einops", "pip install einops"),
+        ("matplotlib", "pip install matplotlib"),
+    )
     # The `options:` names read below; config load rejects any other key.
     OPTIONS = frozenset({"wtassumption", "hub_dir", "device"})
 

@@ -561,3 +561,23 @@ def test_missing_package_raises_with_install_hint(monkeypatch, cls, spec, hide, 
         monkeypatch.setitem(sys.modules, mod, None)  # makes `import mod` raise ImportError
     with pytest.raises(BackendUnavailable, match=hint):
         cls({**spec, "options": CPU})
+
+
+@pytest.mark.parametrize(
+    "stage,backend,hub",
+    [("metric_depth", "metric3d", ["torchvision", "mmcv", "timm"]), ("intrinsics", "wildcamera", ["mmcv", "einops"])],
+)
+def test_a_torch_hub_backend_requires_what_its_hubconf_imports(stage, backend, hub):
+    """`lift3d doctor` said `metric3d backend: ready` without mmcv or timm, and a run started Ray, then
+    failed in the actor: the packages the repository's hubconf imports are looked up before a run too."""
+    import importlib.util
+
+    from operators.backends.base import backend_class, missing_packages
+
+    required = [m for m, _ in backend_class(stage, backend).REQUIRES]
+    assert set(hub) <= set(required)
+    missing = missing_packages(stage, {"backend": backend})
+    for module in hub:
+        assert (importlib.util.find_spec(module) is None) == any(
+            m.startswith(f"{module} is not installed") for m in missing
+        )
