@@ -479,7 +479,12 @@ class RunConfig(_Strict):
     output: str = Field(description="Output root: local path or fsspec URL (s3://bucket/prefix).")
     storage_options: dict[str, Any] = Field(default_factory=dict, description="fsspec options (e.g. endpoint_url).")
     ray: RayConfig = Field(default_factory=RayConfig)
-    limit: int | None = Field(default=None, ge=1, description="Process at most this many source images.")
+    limit: int | None = Field(
+        default=None,
+        ge=1,
+        description="Lift at most this many more images in a run (those the root has not committed yet): "
+        "each rerun with it lifts that many more; a run without it lifts the rest.",
+    )
 
     @field_validator("output")
     @classmethod

@@ -404,10 +404,10 @@ def format_report(rep: Mapping[str, Any]) -> str:
     skipped = {k: v for k, v in o.items() if type(v) is int and k not in fixed}
     left_out = []  # how to bring back what was left out, where something was
     if o.get("cut off by the image border") and not o["include_cut_off"]:
-        left_out.append("objects cut off by the image border (--include-cut-off)")
+        left_out.append("--include-cut-off")
     if o.get("frustum boxes"):
-        left_out.append("frustum boxes of boxes-only annotations, whose heights are upper bounds (--include-frustum)")
-    cut = f" (to compare them too: {'; '.join(left_out)})" if left_out else ""
+        left_out.append("--include-frustum (boxes-only annotations' frustum boxes: their heights are upper bounds)")
+    cut = f" (to compare those too: {'; '.join(left_out)})" if left_out else ""
     lines.append(
         f"objects: {o.get('compared', 0)} compared of {o.get('objects', 0)} in {o['read_scenes']} scenes"
         + (f" (sampled {o['sampled_scenes']})" if o["sampled_scenes"] < s["scenes"] else "")

@@ -59,8 +59,11 @@ def test_which_objects_are_compared(tmp_path):
     assert rows["chair"]["flag"] == "few"  # 1 < min_objects: not in the overall ratio
     assert rep["height_ratio"] == {"median_ratio": pytest.approx(1.72 / 1.7), "categories": 1, "objects": 5}
     assert sum(rows["person"]["hist"]["counts"]) == 5
+    text = format_report(rep)  # the count once, then the flag (the phrase was written out twice)
+    assert text.count("cut off by the image border") == 1 and "(to compare those too: --include-cut-off)" in text
     with_cut = report(str(tmp_path / "r"), include_cut_off=True, progress=False)
     assert with_cut["objects"]["compared"] == 8
+    assert "--include-cut-off" not in format_report(with_cut)
     assert {r["category"]: r["n"] for r in with_cut["categories"]}["person"] == 7
 
 
