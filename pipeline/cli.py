@@ -74,6 +74,26 @@ app = typer.Typer(
 SET_HELP = "Override a config value, e.g. --set stages.metric_depth.batch_size=8 (repeatable)."
 
 
+def _print_version(value: bool) -> None:
+    if value:
+        from importlib.metadata import PackageNotFoundError, version
+
+        try:
+            typer.echo(f"lift3d {version('lift3d')}")
+        except PackageNotFoundError:  # run from a checkout that was never installed
+            typer.echo("lift3d (not installed: no version)")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(
+    _version: bool = typer.Option(
+        False, "--version", callback=_print_version, is_eager=True, help="Print lift3d's version and exit."
+    ),
+) -> None:
+    """The commands below (`lift3d COMMAND --help` for each)."""
+
+
 DEMO_MARKER = ".lift3d-demo"  # in a folder `lift3d demo` made, so that only such a folder is ever replaced
 
 
@@ -850,10 +870,11 @@ def validate(
     """Check a config as `lift3d run` does before it starts (the source's local paths, the stages'
     columns against the source: a local manifest's rows are read, not its images) and print it
     resolved, with its hash; starts nothing and reads no images (a COCO JSON's contents are checked
-    when a run or `lift3d index` reads it). What a local run on this machine would still refuse (its
-    CPUs and GPUs for the stages' resources; a local output root of another config, or a folder with
-    files of its own) is a note on stderr, not an error, as the config may be meant for a cluster or
-    another root: --strict makes it one (exit 2)."""
+    when a run or `lift3d index` reads it). What a local run on this machine would still refuse (a
+    model stage's package missing here, or its hub model offline; its CPUs and GPUs for the stages'
+    resources; a local output root of another config, or a folder with files of its own) is a note on
+    stderr, not an error, as the config may be meant for a cluster or another root: --strict makes it
+    one (exit 2)."""
     from pipeline.config import ManifestSource, check_columns, source_path_problems
     from pipeline.runner import (
         check_manifest_rows,
@@ -861,6 +882,8 @@ def validate(
         local_gpus,
         local_resource_problems,
         local_root_problem,
+        missing_backend_packages,
+        offline_hub_models,
     )
 
     notes: list[str] = []
@@ -876,7 +899,18 @@ def validate(
     for note in notes:  # what a run says at its start (lines that are no JSON), said here
         typer.secho(note, fg="yellow", err=True)
     refused = False
-    if not (cfg.ray.address or os.environ.get("RAY_ADDRESS")) and (problems := local_resource_problems(cfg)):
+    local = not (cfg.ray.address or os.environ.get("RAY_ADDRESS"))
+    if local and (missing := missing_backend_packages(cfg) + offline_hub_models(cfg)):
+        # what a local run refuses before Ray starts (QA: validate passed the default config without
+        # GeoCalib installed, and run refused it)
+        typer.secho(
+            "note: a local `lift3d run` of it would refuse it: its model stages cannot start here:\n  "
+            + "\n  ".join(missing),
+            fg="yellow",
+            err=True,
+        )
+        refused = True
+    if local and (problems := local_resource_problems(cfg)):
         # a note, not a refusal: the config may be meant for a cluster (`run --address`, `submit`)
         gpus = f", {local_gpus():g} GPUs" if local_gpus() != float("inf") else ""
         typer.secho(

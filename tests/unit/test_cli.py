@@ -202,6 +202,26 @@ def test_validate_notes_an_output_root_run_would_refuse_and_strict_exits_2(tmp_p
     assert res.exit_code == 2 and "was written with config hash 0123456789abcdef" in res.output
 
 
+def test_validate_notes_a_model_stage_whose_package_is_missing_and_strict_exits_2(tmp_path):
+    """QA: validate passed the default config on a machine without GeoCalib (its gravity stage), and
+    `lift3d run` of it refused at once; with mmcv missing, the metric3d stage is such a stage here."""
+    import importlib.util
+
+    if importlib.util.find_spec("mmcv") is not None:
+        pytest.skip("mmcv is installed here")
+    (tmp_path / "frames.jsonl").write_text('{"image": "a.png", "K": [500, 500, 320, 240]}\n')
+    src = {"type": "manifest", "path": str(tmp_path / "frames.jsonl")}
+    f = _config(tmp_path, {"backend": "metric3d", "model": "metric3d_vit_small"}, src)
+    args = ["validate", str(f), "--set", "stages.metric_depth.resources.num_gpus=0"]
+    res = runner.invoke(app, args)
+    assert res.exit_code == 0 and "config hash: " in res.output, res.output
+    assert "would refuse it: its model stages cannot start here" in res.output
+    assert "stages.metric_depth (backend metric3d): mmcv is not installed" in res.output
+    assert runner.invoke(app, [*args, "--strict"]).exit_code == 2
+    res = runner.invoke(app, [*args, "--set", "ray.address=ray://head:10001"])  # a cluster's workers may have it
+    assert "cannot start here" not in res.output
+
+
 def test_validate_tells_of_manifest_lines_that_are_no_json(tmp_path):
     """A run lifts the other rows of a manifest with a broken line and says so at its start; validate says it too."""
     f = _manifest_config(tmp_path)
@@ -736,3 +756,11 @@ def test_a_sigterm_while_ray_starts_asks_the_run_to_stop_once_ray_has_started():
     assert done.returncode == 0, done.stdout + done.stderr
     assert int(done.stdout.split("seen ")[1]) > 5  # the signals came during the start and were the caller's
     assert "SIGTERM received" not in done.stderr, done.stderr
+
+
+def test_version():
+    from importlib.metadata import version
+
+    res = runner.invoke(app, ["--version"])
+    assert res.exit_code == 0 and res.output.strip() == f"lift3d {version('lift3d')}"
+    assert "--version" in runner.invoke(app, ["--help"]).output
