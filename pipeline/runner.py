@@ -1089,6 +1089,26 @@ def check_read_columns(cfg: RunConfig, table: pa.Table, where: str) -> None:
             f"stages.{name}.column {column!r}: none of the {table.num_rows} rows of {where} has it (their "
             f"columns: {', '.join(sorted(have | {'image'}))}){hint}"
         )
+    _check_relative_kind(cfg, meta, where)
+
+
+def _check_relative_kind(cfg: RunConfig, meta: pa.ChunkedArray, where: str) -> None:
+    """Refuse an `input` relative-depth stage whose maps' kind nothing gives: no `kind:`, and no row has a
+    `<column>_kind` (or `depth_rel_kind`) value. Every image failed with "relative depth kind unknown
+    (None)", as the image's own fault, so ray.max_error_streak never stopped the run (QA)."""
+    stage = cfg.stages.relative_depth
+    if stage is None or stage.backend != "input" or stage.kind:
+        return
+    column = stage.column or "depth"
+    for key in (f"{column}_kind", "depth_rel_kind"):
+        candidates = meta.filter(pc.match_substring(meta, json.dumps(key) + ": "))
+        if any(key in json.loads(text) for text in _first_rows(candidates)):
+            return
+    raise SourceError(
+        f"stages.relative_depth: nothing gives the kind of the relative maps in column {column!r} (none of the "
+        f"{len(meta)} rows of {where} has a {column + '_kind'!r} value): set stages.relative_depth.kind to one "
+        "of scale_invariant_depth, affine_invariant_depth, affine_invariant_disparity"
+    )
 
 
 def _first_rows(texts: pa.ChunkedArray | pa.Array, batch: int = 256):

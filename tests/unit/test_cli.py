@@ -222,6 +222,25 @@ def test_validate_notes_a_model_stage_whose_package_is_missing_and_strict_exits_
     assert "cannot start here" not in res.output
 
 
+def test_an_input_relative_depth_whose_kind_nothing_gives_is_refused(tmp_path):
+    """QA: `relative_depth: {backend: input, column: rel}` passed validation and failed every image with
+    "relative depth kind unknown (None)", each the image's own fault (no error streak stopped it). It is
+    refused before anything runs unless `kind:` or a row's `rel_kind` gives it."""
+    rows = tmp_path / "frames.jsonl"
+    rows.write_text('{"image": "a.png", "d": "d.png", "rel": "r.png"}\n')
+    f = _config(tmp_path, {"backend": "input", "column": "d"}, {"type": "manifest", "path": str(rows)})
+    rel = ["--set", "stages.relative_depth.backend=input", "--set", "stages.relative_depth.column=rel"]
+    res = runner.invoke(app, ["validate", str(f), *rel])
+    assert res.exit_code == 2 and "nothing gives the kind of the relative maps in column 'rel'" in res.output
+    assert "set stages.relative_depth.kind" in res.output
+    ok = runner.invoke(
+        app, ["validate", str(f), *rel, "--set", "stages.relative_depth.kind=scale_invariant_depth"]
+    )
+    assert ok.exit_code == 0, ok.output
+    rows.write_text('{"image": "a.png", "d": "d.png", "rel": "r.png", "rel_kind": "scale_invariant_depth"}\n')
+    assert runner.invoke(app, ["validate", str(f), *rel]).exit_code == 0
+
+
 def test_validate_tells_of_manifest_lines_that_are_no_json(tmp_path):
     """A run lifts the other rows of a manifest with a broken line and says so at its start; validate says it too."""
     f = _manifest_config(tmp_path)
