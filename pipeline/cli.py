@@ -900,7 +900,8 @@ def validate(
         typer.secho(note, fg="yellow", err=True)
     refused = False
     local = not (cfg.ray.address or os.environ.get("RAY_ADDRESS"))
-    if local and (missing := missing_backend_packages(cfg) + offline_hub_models(cfg)):
+    # as run checks: the offline look-up only where the packages are there (it imports huggingface_hub)
+    if local and (missing := missing_backend_packages(cfg) or offline_hub_models(cfg)):
         # what a local run refuses before Ray starts (QA: validate passed the default config without
         # GeoCalib installed, and run refused it)
         typer.secho(

@@ -606,8 +606,10 @@ def _lift_write(
             raise OutputFull.of(e, root, "the index part and commit marker of a batch") from e
         raise
     if not committed:
-        # Its commit stands; these images count as done elsewhere, not as lifted by this run.
-        return _committed_result(log, marker, ids, elsewhere=True)
+        # Its commit stands; these images count as done elsewhere, not as lifted by this run (unless
+        # the winner is this run's own retry of the task, which the marker's writer tells).
+        mine = bool(run_id) and log.writer_of(marker) == run_id
+        return _committed_result(log, marker, ids, elsewhere=not mine)
     return {
         "image_id": np.array(ids, dtype=object),
         "status": np.array([r["status"] for r in records], dtype=object),
@@ -1452,8 +1454,9 @@ def _steps_name(steps: list) -> str:
 
 
 def build_dataset(cfg: RunConfig, plan: InputPlan, run_id: str = ""):
-    """The Ray Dataset whose rows are (image_id, status, reason, elsewhere) once every scene is
-    committed; run_id names this run in its commit markers and crash records."""
+    """The Ray Dataset whose rows are (image_id, status, reason, elsewhere, skipped, marker: the
+    commit marker of the row's batch) once every scene is committed; run_id names this run in its
+    commit markers and crash records."""
     import ray
 
     bs = cfg.ray.rows_per_block

@@ -157,7 +157,25 @@ _TRANSIENT_HTTP = {408, 425, 429, 500, 502, 503, 504}
 STALE_TEMP_S = 600.0
 """A scene folder's temp file older than this was left by a killed writer (Root.remove_stale_temps);
 a live one's lasts one write. The same span as a run's heartbeat counts it alive."""
-_HOST_TAG = hashlib.sha256(socket.gethostname().encode()).hexdigest()[:8]
+
+
+def _host_tag() -> str:
+    """8 hex digits naming this machine's process space: its host name, boot and pid namespace.
+    Containers that share a host name (Ray's docker default, --net=host) have pid namespaces of
+    their own, where another's live pid reads as gone."""
+    parts = [socket.gethostname()]
+    for where, read in (
+        ("/proc/sys/kernel/random/boot_id", lambda p: open(p).read().strip()),
+        ("/proc/self/ns/pid", lambda p: str(os.stat(p).st_ino)),
+    ):
+        try:
+            parts.append(read(where))
+        except OSError:
+            parts.append("")
+    return hashlib.sha256("\0".join(parts).encode()).hexdigest()[:8]
+
+
+_HOST_TAG = _host_tag()
 _TEMP_TAG_RE = re.compile(r"\.([0-9a-f]{8})-(\d+)-[^.]*\.tmp$")
 
 

@@ -268,8 +268,8 @@ def write_scene(root: Root, scene: Mapping[str, Any]) -> dict[str, Any]:
     (nothing is written then) and ``OSError`` for storage failures.
     """
     folder, files, row = encode_scene(scene)
-    # A run killed mid-write may have left temp files here; this image is not committed, so no
-    # other writer owns the folder now.
+    # A run killed mid-write may have left temp files here (this image is not committed); another run
+    # on the root may be writing the same scene now: only dead writers' temps go (remove_stale_temps).
     root.remove_stale_temps(folder)
     total = root.write_many_atomic(files)
     row["bytes_written"] = total

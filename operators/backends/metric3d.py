@@ -91,8 +91,9 @@ class Metric3DBackend:
     """Metric3D v2 behind the backend interface (see the module docstring for the contract)."""
 
     # The packages __init__ imports (module, install hint), looked up before a local run starts.
-    # torch.hub runs the repository's hubconf, which imports torchvision, mmcv and timm (_load checks
-    # them too, with the hint): `lift3d doctor` said ready and a run started Ray before finding them missing.
+    # What loading the torch.hub repository imports (its model code needs torchvision, mmcv and timm;
+    # _load checks them too, with the hint): `lift3d doctor` said ready and a run started Ray before
+    # finding them missing.
     REQUIRES = (
         ("torch", "pip install torch"),
         ("torchvision", "pip install torchvision"),

@@ -70,8 +70,8 @@ cv2.minAreaRect took the hypotenuse's in most cases, 13-27° of yaw off (a box t
 camera, or far away). The box's faces lie on the sides of its own rectangle.
 
 The trimming matches a float64 implementation of the rule exactly, two ways with the same result
-bit for bit. Where NumPy sorts with SIMD (kernels.SIMD_SORT: AVX2 / AVX-512 / Arm NEON) each axis is
-sorted and walked. Elsewhere nothing is sorted: the five order statistics it reads per axis (the two
+bit for bit. Where NumPy sorts at SIMD speed (kernels.sort_is_fast, measured once a process) each
+axis is sorted and walked. Elsewhere nothing is sorted: the five order statistics it reads per axis (the two
 around each percentile, the median) come from a histogram selection, the percentiles are
 interpolated from them in float64 as np.percentile's 'linear' method does, and the gaps are found by
 a walk over buckets half a gap wide (their float64 differences are those of the sorted values'
@@ -893,11 +893,11 @@ def _trim(cols: np.ndarray, trim: Trim, footprint_m: float = 0.0) -> tuple[np.nd
     min_gap = max(trim.min_gap_m, trim.pixel_gap_k * footprint_m)
     args = (trim.lo_pct, trim.hi_pct, trim.gap_frac, trim.gap_k, min_gap, trim.cap)
     # float32 sorts keep the order and values of a float64 sort, so nothing is lost. Where NumPy sorts
-    # with SIMD the sort is the faster way (on this project's Xeon, 3 objects of 5-26 k points: 0.46 ms
-    # against the selection's 1.06); where it sorts at scalar speed (18-50 ns a value, measured on an
+    # at SIMD speed the sort is the faster way (on this project's Xeon, 3 objects of 5-26 k points: 0.46
+    # ms against the selection's 1.06); where it sorts at scalar speed (18-50 ns a value, measured on an
     # AMD EPYC), the selection is, and the sort serves the values it cannot bucket.
     ok = False
-    if not kernels.SIMD_SORT:
+    if not kernels.sort_is_fast():
         fences, core, ok = _trim_fences_unsorted(cols, *args)
     if not ok:
         fences, core = _trim_fences(np.sort(cols, axis=1), *args)

@@ -19,6 +19,10 @@ compile (~10 s here, 30–40 s with the 3D boxes' kernels; `lift3d doctor` compi
 
 from __future__ import annotations
 
+import functools
+import os
+import time
+
 import numpy as np
 from numba import njit
 
@@ -32,16 +36,27 @@ _JIT = {"cache": True, "nogil": True, "error_model": "numpy"}
 _JIT_SUMS = {**_JIT, "fastmath": {"reassoc"}}
 
 
-def _simd_sort() -> bool:
-    """Whether NumPy sorts with SIMD on this CPU (its private CPU-feature table; False where it is gone)."""
-    try:
-        from numpy._core._multiarray_umath import __cpu_features__ as features
-    except ImportError:
-        return False
-    return any(features.get(f) for f in ("AVX512_SKX", "AVX2", "ASIMD"))
+SORT_NS_FAST = 8.0
+"""NumPy sorts this fast or faster per value (16 k random float32) where its SIMD kernels run: ~3 ns on
+this project's Xeon (AVX-512); its AMD EPYC (Zen 4) ran them at a scalar sort's 18-22 ns although
+NumPy found AVX512_ICL there, so a CPU-feature check cannot tell."""
 
 
-SIMD_SORT = _simd_sort()
+@functools.cache
+def sort_is_fast() -> bool:
+    """Whether NumPy's sort runs at SIMD speed in this process: measured once (the best of three
+    sorts of 16 k values, under a millisecond) and kept. Decides speed only: both ways that use it
+    (boxes._trim) give the same result bit for bit. LIFT3D_SORT=simd or =select fixes the answer."""
+    forced = os.environ.get("LIFT3D_SORT", "").strip().lower()
+    if forced in ("simd", "select"):
+        return forced == "simd"
+    x = np.random.default_rng(0).random(16384, dtype=np.float32)
+    best = np.inf
+    for _ in range(3):
+        t = time.perf_counter()
+        np.sort(x)
+        best = min(best, time.perf_counter() - t)
+    return best / x.size * 1e9 <= SORT_NS_FAST
 
 
 def median(values: np.ndarray) -> float:
@@ -54,8 +69,8 @@ def median(values: np.ndarray) -> float:
     half = n // 2
     part = np.partition(values, half)
     if n % 2:
-        return float(part[half])
-    return float((part[:half].max() + part[half]) / 2)
+        return float(part[half]) + 0.0  # + 0.0: np.median's mean turns −0.0 into 0.0
+    return float((part[:half].max() + part[half]) / 2) + 0.0
 
 
 @njit(**_JIT)

@@ -360,7 +360,7 @@ def test_inlier_mask_equals_the_plain_reference_of_the_rule(simd_sort, monkeypat
     """Both of _trim's ways (NumPy's sort where it is SIMD, the sort-free selection elsewhere)."""
     from operators.geometry import kernels
 
-    monkeypatch.setattr(kernels, "SIMD_SORT", simd_sort)
+    monkeypatch.setattr(kernels, "sort_is_fast", lambda: simd_sort)
     rng = np.random.default_rng(RNG_SEED)
     trims = [Trim(), Trim(lo_pct=5, hi_pct=95, gap_frac=0.02, gap_k=4, min_gap_m=0.005, cap=0.2)]
     trimmed = 0

@@ -233,9 +233,7 @@ def test_an_input_relative_depth_whose_kind_nothing_gives_is_refused(tmp_path):
     res = runner.invoke(app, ["validate", str(f), *rel])
     assert res.exit_code == 2 and "nothing gives the kind of the relative maps in column 'rel'" in res.output
     assert "set stages.relative_depth.kind" in res.output
-    ok = runner.invoke(
-        app, ["validate", str(f), *rel, "--set", "stages.relative_depth.kind=scale_invariant_depth"]
-    )
+    ok = runner.invoke(app, ["validate", str(f), *rel, "--set", "stages.relative_depth.kind=scale_invariant_depth"])
     assert ok.exit_code == 0, ok.output
     rows.write_text('{"image": "a.png", "d": "d.png", "rel": "r.png", "rel_kind": "scale_invariant_depth"}\n')
     assert runner.invoke(app, ["validate", str(f), *rel]).exit_code == 0

@@ -202,6 +202,25 @@ def test_median_is_numpy_median_bit_for_bit():
             assert kernels.median(x) == np.median(x), (n, x.dtype)
     with pytest.raises(ValueError):
         kernels.median(np.empty(0))
+    for zeros in ([-0.0], [-0.0, -0.0], [0.0, -0.0, -0.0]):  # np.median's mean gives +0.0
+        z = np.array(zeros)
+        assert np.signbit(kernels.median(z)) == np.signbit(np.median(z)), zeros
+
+
+def test_sort_speed_is_measured_once_and_can_be_fixed(monkeypatch):
+    """The trimming's way depends on how fast NumPy sorts here (an EPYC with AVX512_ICL sorted at
+    scalar speed): measured once a process, or fixed by LIFT3D_SORT."""
+    kernels.sort_is_fast.cache_clear()
+    try:
+        assert isinstance(kernels.sort_is_fast(), bool) and kernels.sort_is_fast.cache_info().hits == 0
+        kernels.sort_is_fast()
+        assert kernels.sort_is_fast.cache_info().hits == 1
+        for value, fast in (("simd", True), ("select", False)):
+            kernels.sort_is_fast.cache_clear()
+            monkeypatch.setenv("LIFT3D_SORT", value)
+            assert kernels.sort_is_fast() is fast
+    finally:
+        kernels.sort_is_fast.cache_clear()
 
 
 def test_floor_height_equals_the_full_median_rule():

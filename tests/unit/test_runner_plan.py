@@ -1384,3 +1384,18 @@ def test_each_write_result_row_names_its_task_s_marker_so_merged_batches_count_r
     merged = {k: np.concatenate([a[k], b[k]]) for k in a}
     assert set(merged["marker"]) == set(CommitLog(root).marker_files())
     assert list(again["marker"]) == list(b["marker"])
+
+
+def test_a_commit_lost_to_this_run_s_own_retry_is_not_done_elsewhere(tmp_path, monkeypatch):
+    """Ray re-ran a task whose first attempt was still writing: the retry's marker (this run's) wins;
+    the images are this run's lifts, not another driver's."""
+    ids = ["d/a"]
+    real_commit = CommitLog.commit
+
+    def retry_first(log, key, records, writer=None):
+        real_commit(log, key, records, writer)  # the retry, same run
+        return real_commit(log, key, records, writer)
+
+    monkeypatch.setattr(CommitLog, "commit", retry_first)
+    out = runner._lift_write(_failed_batch(ids), str(tmp_path), {}, LIFT_KWARGS, {}, run_id="_runs/me.json")
+    assert list(out["elsewhere"]) == [False] and list(out["status"]) == ["failed"]
