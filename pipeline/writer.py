@@ -422,8 +422,9 @@ def unindexed_scenes(root: Root, index: pa.Table) -> int:
 
 
 UNINDEXED_NOTE = (
-    "{n} lifted scene(s) have a commit marker but no index row (their index/ part is missing: a partly "
-    "copied or synced root?) and are left out; copy the root's index/ folder again"
+    "{n} lifted scene(s) have a commit marker but no index row and are left out: their index/ part is "
+    "missing (a partly copied or synced root: copy its index/ folder again) or was rewritten by a second run "
+    "on the root at the same moment (README, two runs on one root)"
 )
 
 
