@@ -301,6 +301,15 @@ class CommitLog:
         table, _ = self._read_consistent(["key"])
         return set(pc.unique(table["key"]).to_pylist()) if table.num_rows else set()
 
+    def keys_and_done(self) -> tuple[set[str], pa.Array]:
+        """(committed_keys, the ids lifted ok in any marker as a unique string array): what read_index
+        keeps index parts and rows by, from one read of the markers."""
+        table, _ = self._read_consistent(["key", "image_id", "status"])
+        if not table.num_rows:
+            return set(), pa.array([], pa.string())
+        ok = table.filter(pc.equal(table["status"], "ok"))["image_id"]
+        return set(pc.unique(table["key"]).to_pylist()), pc.unique(ok.combine_chunks())
+
     def load(self) -> CommitState:
         """Read every marker and resolve each id: ok anywhere wins; else its latest failure."""
         table, paths = self._read_consistent(["image_id", "status", "reason", "attempts", "committed_at"])

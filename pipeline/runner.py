@@ -82,7 +82,6 @@ from pipeline.writer import (
     SCENES_DIR,
     category_table,
     compact_index,
-    index_part_ids,
     index_part_path,
     no_run_json,
     read_categories,
@@ -92,6 +91,7 @@ from pipeline.writer import (
     write_index_part,
     write_run_json,
     write_scene,
+    writer_tag,
 )
 
 STREAM_BUFFER_BLOCKS = 1024  # blocks a streaming task may yield ahead of the executor (build_dataset)
@@ -585,22 +585,21 @@ def _lift_write(
         if pending is not None:
             settle(*pending)
     # Another driver on this root (the same config, so the same batches) may have committed the batch
-    # while this task lifted it: its commit and its index part stand, and are not overwritten.
+    # while this task lifted it: its commit stands, and this task writes nothing more. (Should its
+    # marker land after this look, the part written below is this run's own, beside the other's:
+    # index parts carry their run's tag, and read_index keeps the rows of images lifted ok.)
     done = _committed_in(log, ids, attempts, run_id)
     if done is not None:
         return done
+    tag = writer_tag(run_id)
     try:
         if index_rows:
-            write_index_part(root, index_rows, key)
+            write_index_part(root, index_rows, key, tag)
         else:
-            # Every image failed. An attempt at this same batch killed before its marker may have left
-            # a part under this key, which the marker written now would make count (read_index).
-            root.remove_many([index_part_path(key)])
+            # Every image failed. An attempt of this run at this same batch killed before its marker may
+            # have left a part (its rows would count for nothing: read_index keeps lifted images' rows).
+            root.remove_many([index_part_path(key, tag)])
         committed = log.commit(key, records, writer=run_id or None)
-        if not committed:
-            # The other driver's marker came between the check above and this one: its index part
-            # may have been overwritten by this task's. Make the part list what its marker does.
-            _match_index_part(log, marker, key, index_rows)
     except OSError as e:
         if _out_of_space(e):
             raise OutputFull.of(e, root, "the index part and commit marker of a batch") from e
@@ -646,27 +645,6 @@ def _elsewhere(log: CommitLog, marker: str, run_id: str) -> bool:
     """Whether a marker was written by a run other than `run_id` (unknown writer: taken as ours)."""
     writer = log.writer_of(marker)
     return bool(run_id and writer and writer != run_id)
-
-
-def _match_index_part(log: CommitLog, marker: str, key: str, rows: list[dict]) -> None:
-    """After losing a batch's commit to another driver: make the batch's index part hold a row for
-    each image the winning marker lists as lifted. Both drivers wrote the same scenes (the same
-    config and inputs) and the same rows, so this task's rows serve where the part on disk no longer
-    matches (this task wrote it last); one the other driver lifted and this task did not is left out
-    (read_index counts such scenes as unindexed)."""
-    done = log.read_table(columns=["image_id", "status"], paths=[marker]).to_pydict()
-    want = {i for i, st in zip(done["image_id"], done["status"], strict=True) if st == "ok"}
-    part = index_part_path(key)
-    have = index_part_ids(log.root, key) or set()
-    if have == want:
-        return
-    mine = [r for r in rows if r["image_id"] in want]
-    if len(mine) < len(want) and have >= want:
-        return  # the part on disk lists every lifted image (and more): better than this task's rows
-    if mine:
-        write_index_part(log.root, mine, key)
-    else:
-        log.root.remove_many([part])
 
 
 def _committed_result(log: CommitLog, marker: str, ids: list[str], elsewhere: bool) -> dict:

@@ -13,7 +13,7 @@ or the batch key, so a rerun overwrites and never duplicates::
         depth.png   (H,W) uint16, millimetres, 0 = invalid (the pseudo-RGBD half)
         camera.json K, R, t, scale, method, provenance, ... plus "image_id"
         objects.json per-instance records
-    index/part-<key>.parquet          one summary row per scene of a write task
+    index/part-<key>~<tag>.parquet    one summary row per scene of a write task (tag: the run's)
     index/compacted-<hash>.parquet    committed parts folded into one (compact_index)
     categories.json                   the run's category table: segment k = categories[k]
 
@@ -52,6 +52,7 @@ __all__ = [
     "write_scene",
     "load_scene",
     "index_part_path",
+    "writer_tag",
     "write_index_part",
     "read_index",
     "compact_index",
@@ -321,19 +322,28 @@ def _json_file(blobs: Mapping[str, bytes], name: str) -> Any:
 
 
 # ----------------------------------------------------------------------------- index
-def index_part_path(key: str) -> str:
-    """Root-relative path of the index part of write task ``key``."""
-    return f"{INDEX_DIR}/part-{check_key(key)}.parquet"
+def writer_tag(run_id: str) -> str:
+    """The tag a run's index parts carry (8 hex digits of its id; "" for none)."""
+    return hashlib.sha1(run_id.encode("utf-8")).hexdigest()[:8] if run_id else ""
 
 
-def write_index_part(root: Root, rows: Sequence[Mapping[str, Any]], key: str) -> str | None:
-    """Write ``index/part-<key>.parquet`` (one row per scene) atomically; return its path.
+def index_part_path(key: str, tag: str = "") -> str:
+    """Root-relative path of the index part of write task ``key`` written by the run of ``tag``
+    (writer_tag): ``index/part-<key>~<tag>.parquet`` (``~`` is in no key), or ``part-<key>.parquet``."""
+    return f"{INDEX_DIR}/part-{check_key(key)}{'~' + tag if tag else ''}.parquet"
+
+
+def write_index_part(root: Root, rows: Sequence[Mapping[str, Any]], key: str, tag: str = "") -> str | None:
+    """Write ``index/part-<key>[~<tag>].parquet`` (one row per scene) atomically; return its path.
 
     ``key`` is the write task's batch key (:func:`pipeline.commits.batch_key`), so a retried task
-    overwrites its own part. Columns are the union of the rows' keys (missing values are null).
-    With no rows (every image of the batch failed) nothing is written and None is returned.
+    overwrites its own part; ``tag`` names the run (writer_tag), so that two runs lifting the same
+    batch at once never overwrite each other's part (the one that lost the commit wrote last, and
+    the winner's rows were gone: committed scenes without an index row). Columns are the union of
+    the rows' keys (missing values are null). With no rows (every image of the batch failed) nothing
+    is written and None is returned.
     """
-    relpath = index_part_path(key)
+    relpath = index_part_path(key, tag)
     if not rows:
         return None
     names: dict[str, None] = {}
@@ -352,28 +362,36 @@ def write_index_part(root: Root, rows: Sequence[Mapping[str, Any]], key: str) ->
     return relpath
 
 
-def index_part_ids(root: Root, key: str) -> set[str] | None:
-    """The image ids the index part of write task ``key`` lists; None where there is no such part."""
-    try:
-        data = root.read_bytes(index_part_path(key))
-    except FileNotFoundError:
-        return None
-    return set(pq.read_table(pa.BufferReader(data), columns=["image_id"])["image_id"].to_pylist())
-
-
 _PART_HEAD, _PART_TAIL = f"{INDEX_DIR}/part-", ".parquet"
 _COMPACTED_HEAD = f"{INDEX_DIR}/compacted-"
 
 
-def _index_files(root: Root, committed_only: bool) -> tuple[list[str], list[str]]:
-    """(compacted files, part files) under index/; parts only of committed tasks if asked."""
+def _part_key(path: str) -> str:
+    """The write task key of an index part's path (index_part_path undone, its writer tag dropped)."""
+    return path[len(_PART_HEAD) : -len(_PART_TAIL)].split("~", 1)[0]
+
+
+def _index_files(root: Root, committed_only: bool) -> tuple[list[str], list[str], pa.Array | None]:
+    """(compacted files, part files, ids lifted ok) under index/; with committed_only, parts only of
+    committed tasks, and the ids the markers list as lifted (None without it)."""
     names = root.list(INDEX_DIR)
     compacted = [p for p in names if p.startswith(_COMPACTED_HEAD) and p.endswith(_PART_TAIL)]
     parts = [p for p in names if p.startswith(_PART_HEAD) and p.endswith(_PART_TAIL)]
+    done = None
     if committed_only:
-        committed = CommitLog(root).committed_keys()
-        parts = [p for p in parts if p[len(_PART_HEAD) : -len(_PART_TAIL)] in committed]
-    return compacted, parts
+        committed, done = CommitLog(root).keys_and_done()
+        parts = [p for p in parts if _part_key(p) in committed]
+    return compacted, parts, done
+
+
+def _committed_rows(table: pa.Table, done: pa.Array | None) -> pa.Table:
+    """The rows of images the markers list as lifted. A batch two runs lifted at once has a part of
+    each; the losing run's may list an image the winning marker failed (or a part a killed task left
+    under a key later committed may list one): such rows name no committed scene."""
+    if done is None or not table.num_rows:
+        return table
+    keep = pc.is_in(table["image_id"], value_set=done)
+    return table if pc.all(keep).as_py() else table.filter(keep)
 
 
 def _read_index_files(root: Root, paths: Sequence[str]) -> pa.Table:
@@ -404,12 +422,13 @@ def read_index(root: Root, committed_only: bool = True) -> pa.Table:
 
     With ``committed_only`` (the default) only parts whose write task has a commit marker are
     read: a task killed between writing its part and its marker is redone later under another
-    key, and its orphan part must not count twice. Compacted files (:func:`compact_index`) hold
-    committed rows only and are always read. Parts with different summary columns are unified
-    (missing columns become null).
+    key, and its orphan part must not count twice; and only rows of images a marker lists as
+    lifted are kept (two runs lifting one batch at once each leave a part). Compacted files
+    (:func:`compact_index`) hold committed rows only and are always read. Parts with different
+    summary columns are unified (missing columns become null).
     """
-    compacted, parts = _index_files(root, committed_only)
-    return _read_index_files(root, sorted(compacted) + sorted(parts))
+    compacted, parts, done = _index_files(root, committed_only)
+    return _committed_rows(_read_index_files(root, sorted(compacted) + sorted(parts)), done)
 
 
 def unindexed_scenes(root: Root, index: pa.Table) -> int:
@@ -422,9 +441,8 @@ def unindexed_scenes(root: Root, index: pa.Table) -> int:
 
 
 UNINDEXED_NOTE = (
-    "{n} lifted scene(s) have a commit marker but no index row and are left out: their index/ part is "
-    "missing (a partly copied or synced root: copy its index/ folder again) or was rewritten by a second run "
-    "on the root at the same moment (README, two runs on one root)"
+    "{n} lifted scene(s) have a commit marker but no index row (their index/ part is missing: a partly "
+    "copied or synced root?) and are left out; copy the root's index/ folder again"
 )
 
 
@@ -437,11 +455,11 @@ def compact_index(root: Root, min_files: int = 2) -> dict[str, Any]:
     read_index keeps one row per image should both be there. Parts of uncommitted tasks are left.
     Does nothing with fewer than ``min_files`` inputs. One process at a time.
     """
-    compacted, parts = _index_files(root, committed_only=True)
+    compacted, parts, done = _index_files(root, committed_only=True)
     inputs = sorted(compacted) + sorted(parts)
     if len(inputs) < max(2, min_files):
         return {"files_in": len(inputs), "rows": None, "compacted": None}
-    table = _read_index_files(root, inputs)
+    table = _committed_rows(_read_index_files(root, inputs), done)
     digest = hashlib.sha1("\n".join(inputs).encode("utf-8")).hexdigest()
     out = f"{_COMPACTED_HEAD}{digest}{_PART_TAIL}"
     buf = io.BytesIO()

@@ -40,6 +40,9 @@ def test_all_failed_batch_drops_the_part_of_a_killed_attempt(tmp_path):
     assert CommitLog(root).committed_keys() == {key}
     assert not root.exists(index_part_path(key))
     assert read_index(root).num_rows == 0
+    # A killed attempt of another run (its tag) left a part too: its rows name no lifted image.
+    write_index_part(root, [_index_row(i) for i in ids], key, "0badf00d")
+    assert read_index(root).num_rows == 0
 
 
 def test_all_failed_retry_of_a_committed_task_keeps_its_part(tmp_path):
@@ -120,16 +123,20 @@ def test_a_marker_that_lands_while_the_task_lifts_keeps_the_other_driver_s_index
     "mine,theirs",
     [
         (["ok", "ok"], ["ok", "failed"]),  # this task's part lists d/b, which the winning marker failed
-        (["ok", "failed"], ["ok", "ok"]),  # the other's d/b row is gone with its part: not recoverable here
-        (["failed", "failed"], ["ok", "failed"]),  # this task removed the part (all failed)
+        (["ok", "failed"], ["ok", "ok"]),  # the other's d/b row must survive this task's part
+        (["failed", "failed"], ["ok", "failed"]),  # this task has no part (all failed): the other's stays
     ],
 )
-def test_a_marker_that_lands_between_the_part_and_the_commit_leaves_the_part_matching_it(
+def test_a_marker_that_lands_between_the_part_and_the_commit_leaves_an_index_that_matches_it(
     tmp_path, monkeypatch, mine, theirs
 ):
-    """The other driver's marker lands after this task's check, between its index part and its own
-    marker: the part on disk is this task's, the marker the other's. The part is made to list no image
-    the marker does not commit, and every one it does that this task lifted too."""
+    """The other driver wrote its part and then its marker after this task's last look, while this task
+    wrote its own part: one part was overwritten by the other (the loser wrote last, the winner's rows
+    were gone, or an all-failed loser removed the winner's part). Parts now carry their run's tag, and
+    read_index keeps the rows of images a marker lists as lifted: the index is exactly the committed
+    scenes, whichever run lifted them."""
+    from pipeline.writer import writer_tag
+
     ids = ["d/a", "d/b"]
     root = open_root(str(tmp_path))
     names = [i + ("!" if st == "failed" else "") for i, st in zip(ids, mine, strict=True)]
@@ -140,8 +147,10 @@ def test_a_marker_that_lands_between_the_part_and_the_commit_leaves_the_part_mat
         {"image_id": i, "status": st, "reason": "theirs" if st == "failed" else None}
         for i, st in zip(ids, theirs, strict=True)
     ]
+    their_rows = [{**_index_row(r["image_id"]), "n_points": 7} for r in other if r["status"] == "ok"]
 
     def lose_the_race(log, key, records, writer=None):
+        write_index_part(root, their_rows, key, writer_tag("_runs/other.json"))  # before our part: see below
         real_commit(log, key, other, writer="_runs/other.json")
         return real_commit(log, key, records, writer)
 
@@ -160,9 +169,12 @@ def test_a_marker_that_lands_between_the_part_and_the_commit_leaves_the_part_mat
     out = runner._lift_write(batch, str(tmp_path), {}, LIFT_KWARGS, {}, run_id="_runs/me.json")
     assert list(out["elsewhere"]) == [True, True] and list(out["status"]) == theirs
     done = CommitLog(root).load().done
-    indexed = set(read_index(root)["image_id"].to_pylist())
-    assert indexed <= done  # no row for an image the marker failed
-    assert indexed == done & {i for i, st in zip(ids, mine, strict=True) if st == "ok"}
+    index = read_index(root)
+    assert set(index["image_id"].to_pylist()) == done  # every committed scene, no failed image
+    from pipeline.writer import compact_index
+
+    compact_index(root, min_files=1)  # the same after compaction
+    assert set(read_index(root)["image_id"].to_pylist()) == done
 
 
 def test_a_marker_found_at_the_start_of_a_task_is_told_by_its_writer(tmp_path):
