@@ -998,17 +998,18 @@ def fetch_batch(
         exact = meta.get(EXACT_URI)
         if isinstance(exact, str) and _text(exact) == uri:
             uri = exact
+        what = ""  # which of the row's files: the image, else the column naming it (a depth map)
         try:
             image_bytes[i] = read(uri)
             for c in file_columns:
                 if isinstance(meta.get(c), str):
-                    uri = meta[c]
+                    uri, what = meta[c], c
                     extra[c][i] = read(uri)
         except Unreadable as e:
-            errors[i] = f"fetch: {e}"
+            errors[i] = f"fetch: {what + ': ' if what else ''}{e}"
         except Exception as e:  # noqa: BLE001 - a store that stayed away, else the image's own fault (_fetch_error)
             if not transient_store_error(e):
-                errors[i] = _fetch_error(e, uri)
+                errors[i] = _fetch_error(e, uri, what)
             else:
                 # Not the image's fault: `unexpected` (stages.base.is_unexpected) counts it in the run's
                 # error streak, so a store gone for good stops the run instead of failing every image.
@@ -1026,18 +1027,20 @@ def fetch_batch(
     return batch
 
 
-def _fetch_error(e: Exception, uri: str) -> str:
+def _fetch_error(e: Exception, uri: str, what: str = "") -> str:
     """The row error of a file that could not be read for its own reasons (any exception: a
-    filesystem's odd failure on one file must not end the batch)."""
+    filesystem's odd failure on one file must not end the batch). what: the column naming the file
+    when it is not the image (`fetch: missing depth file ...`: it read as the image's)."""
+    file = f"{what} file" if what else "file"
     if host_not_found(e):  # a dead link of a per-image URL list (the URL makes all of them one kind)
         return f"fetch: host not found: {uri}"
     if isinstance(e, FileNotFoundError):  # the URL as the row names it: the filesystem's name drops the scheme
-        return f"fetch: missing file {uri}"
+        return f"fetch: missing {file} {uri}"
     if isinstance(e, PermissionError | IsADirectoryError):
-        return f"fetch: unreadable file {uri} ({type(e).__name__})"
+        return f"fetch: unreadable {file} {uri} ({type(e).__name__})"
     if isinstance(e, OSError):
-        return f"fetch: cannot read file ({type(e).__name__}: {e})"
-    return f"fetch: cannot read {uri} ({type(e).__name__}: {e})"
+        return f"fetch: cannot read {file} ({type(e).__name__}: {e})"
+    return f"fetch: cannot read {what + ' ' if what else ''}{uri} ({type(e).__name__}: {e})"
 
 
 _NOT_REGULAR = {

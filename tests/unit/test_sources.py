@@ -806,3 +806,16 @@ def test_a_coco_results_file_given_as_annotations_is_named_for_what_it_is():
     assert str(e.value).startswith(
         "source.annotations: a COCO JSON needs an `images` list; this is a list of detections"
     )
+
+
+def test_a_missing_depth_file_is_named_as_the_depth_not_the_image(tmp_path):
+    """QA: a row whose depth file is missing failed as "fetch: missing file <depth path>", read as the
+    image's; the column naming the file now says which."""
+    (tmp_path / "rgb.png").write_bytes(b"img")
+    rows = [{"image": "rgb.png", "depth": "gone.png", "depth_scale": 1000}, {"image": "nope.png"}]
+    (tmp_path / "m.jsonl").write_text("\n".join(json.dumps(r) for r in rows))
+    t = manifest_rows(ManifestSource(path=str(tmp_path / "m.jsonl"))).table.to_pylist()
+    out = fetch_batch({k: [r[k] for r in t] for k in t[0]})
+    assert out["error"][0] == f"fetch: missing depth file {tmp_path}/gone.png"
+    assert out["error"][1] == f"fetch: missing file {tmp_path}/nope.png"
+    assert out["depth_bytes"][0] == b""
