@@ -1089,7 +1089,12 @@ def _read_local(uri: str, path: str, max_bytes: int) -> bytes:
     waits for a writer, for ever (a FIFO named x.jpg stalled the run); O_NONBLOCK opens it at once, and
     fstat then tells what was opened (a symlink followed), before anything is read."""
     flags = os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0) | getattr(os, "O_BINARY", 0)
-    fd = os.open(path, flags)
+    try:
+        fd = os.open(path, flags)
+    except FileNotFoundError:
+        if os.path.islink(path):  # there, but what it points at is not: "missing file" sent users looking for it
+            raise Unreadable(f"broken symlink {uri} (to {os.readlink(path)}, which does not exist)") from None
+        raise
     with os.fdopen(fd, "rb") as f:
         st = os.fstat(fd)
         if not stat.S_ISREG(st.st_mode):

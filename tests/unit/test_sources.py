@@ -819,3 +819,12 @@ def test_a_missing_depth_file_is_named_as_the_depth_not_the_image(tmp_path):
     assert out["error"][0] == f"fetch: missing depth file {tmp_path}/gone.png"
     assert out["error"][1] == f"fetch: missing file {tmp_path}/nope.png"
     assert out["depth_bytes"][0] == b""
+
+
+def test_a_dangling_symlink_is_a_broken_symlink_not_a_missing_file(tmp_path):
+    (tmp_path / "a.png").symlink_to(tmp_path / "moved" / "a.png")
+    rows = folder_rows(FolderSource(path=str(tmp_path), dataset="ds")).table.to_pylist()
+    out = fetch_batch({k: [r[k] for r in rows] for k in rows[0]})
+    assert (
+        out["error"][0] == f"fetch: broken symlink {tmp_path}/a.png (to {tmp_path}/moved/a.png, which does not exist)"
+    )
