@@ -92,6 +92,8 @@ SUMMARY_KEYS = (
     "depth_scale_err",
     "calib_scale",
     "vfov_deg",
+    "fx_rel",
+    "fy_rel",
     "gravity_roll_deg",
     "gravity_pitch_deg",
     "chamfer_cam_accuracy_m",
@@ -106,6 +108,8 @@ SIGNED_KEYS = frozenset(
         "depth_scale_err",
         "calib_scale_err",
         "focal_rel",
+        "fx_rel",
+        "fy_rel",
         "hfov_deg",
         "vfov_deg",
         "gravity_roll_deg",
@@ -482,7 +486,8 @@ def evaluate_frame(batch: dict, i: int, scene: dict, filters: FilterConfig, cham
             out["calib_scale_note"] = f"oracle fit failed: {e}"
 
     ke = metrics.intrinsics_errors(cam["K"], gt["K"], W, H)
-    out.update(focal_rel=ke["focal_rel"], pp_px=ke["pp_px"], hfov_deg=ke["hfov_deg"], vfov_deg=ke["vfov_deg"])
+    # fx and fy apart too: their mean (the table's `focal`) halves an error of one of them (QA)
+    out.update({k: ke[k] for k in ("focal_rel", "fx_rel", "fy_rel", "pp_px", "hfov_deg", "vfov_deg")})
 
     out["gravity_method"] = cam.get("gravity_method")
     out["gravity_deg"] = out["gravity_roll_deg"] = out["gravity_pitch_deg"] = float("nan")

@@ -188,8 +188,10 @@ def test_ten_percent_wrong_focal_and_a_shifted_principal_point(gt, exact, tmp_pa
     r = evaluate(wrong, manifest, frames=MIXED)
     base = _by_id(exact)
     assert len(r["frames"]) == 4, r["failed"]
+    assert r["summary"]["abs_fx_rel"]["mean"] == pytest.approx(0.1, abs=1e-9) and r["summary"]["abs_fx_rel"]["n"] == 4
     for f in r["frames"]:
         assert f["focal_rel"] == pytest.approx(0.1, abs=1e-9) and f["hfov_deg"] < -3.0, f["image_id"]
+        assert f["fx_rel"] == pytest.approx(0.1, abs=1e-9) and f["fy_rel"] == pytest.approx(0.1, abs=1e-9)
         assert f["pp_px"] == pytest.approx(13.0, abs=1e-9), f["image_id"]  # hypot(12, 5), a column of the table
         assert f["depth_abs_rel"] < 1e-5, f["image_id"]  # the depth is right, the rays are not
         assert f["chamfer_cam_m"] > 5 * base[f["image_id"]]["chamfer_cam_m"] + 0.02, f["image_id"]
