@@ -71,10 +71,9 @@ from pipeline.writer import (
     load_scene,
     no_run_json,
     read_categories,
-    read_index,
+    read_index_and_unindexed,
     read_run_json,
     scene_dir,
-    unindexed_scenes,
 )
 
 __all__ = [
@@ -603,9 +602,8 @@ def export(
             import torch  # noqa: F401 - fail here, not once per scene
         except ImportError as e:
             raise ExportError(f"--format tgnn needs torch ({e}): pip install torch") from None
-    table = read_index(src)
+    table, unindexed = read_index_and_unindexed(src)
     ids = sorted({i for i in table.column("image_id").to_pylist() if isinstance(i, str) and i})
-    unindexed = unindexed_scenes(src, table)
     if not ids:
         more = f"; {UNINDEXED_NOTE.format(n=unindexed)}" if unindexed else ""
         raise ExportError(f"{src} has no committed scenes yet (`lift3d status {src}` counts them){more}")

@@ -35,7 +35,7 @@ import numpy as np
 import pyarrow as pa
 
 from pipeline.storage import Root, open_root
-from pipeline.writer import OBJECTS_FILE, UNINDEXED_NOTE, no_run_json, read_index, read_run_json, unindexed_scenes
+from pipeline.writer import OBJECTS_FILE, UNINDEXED_NOTE, no_run_json, read_index_and_unindexed, read_run_json
 
 
 @dataclass(frozen=True)
@@ -275,7 +275,7 @@ def report(
     if read_run_json(root) is None:
         raise FileNotFoundError(no_run_json(root))
     priors = PRIORS if priors is None else priors
-    index = read_index(root)
+    index, unindexed = read_index_and_unindexed(root)
     if index.num_rows:
         # One row per image (the latest, should a retried task have listed an image again).
         last = {iid: n for n, iid in enumerate(index["image_id"].to_pylist())}
@@ -346,7 +346,7 @@ def report(
         }
     return {
         "output": str(root),
-        "unindexed_scenes": unindexed_scenes(root, index),
+        "unindexed_scenes": unindexed,
         "scenes": _scene_stats(index),
         "objects": {
             "sampled_scenes": len(dirs),

@@ -28,7 +28,7 @@ from typing import Any
 
 from pipeline.sources import some_names
 from pipeline.storage import Root, open_root
-from pipeline.writer import UNINDEXED_NOTE, id_hash64, no_run_json, read_index, read_run_json, unindexed_scenes
+from pipeline.writer import UNINDEXED_NOTE, id_hash64, no_run_json, read_index_and_unindexed, read_run_json
 
 SPLITS_DIR = "splits"
 
@@ -56,12 +56,11 @@ def write_splits(
     root = open_root(output, dict(storage_options or {}))
     if read_run_json(root) is None:
         raise FileNotFoundError(no_run_json(root))
-    index = read_index(root)
+    index, unindexed = read_index_and_unindexed(root)
     scenes: dict[str, str] = {}
     if index.num_rows:
         for iid, folder in zip(index["image_id"].to_pylist(), index["scene_dir"].to_pylist(), strict=True):
             scenes[str(iid)] = str(folder)
-    unindexed = unindexed_scenes(root, index)
     if unindexed:  # a split without them would train on a subset no one chose
         raise ValueError(f"{root}: {UNINDEXED_NOTE.format(n=unindexed)}; no split written")
     gone: list[str] = []

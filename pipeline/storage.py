@@ -159,6 +159,7 @@ STALE_TEMP_S = 600.0
 a live one's lasts one write. The same span as a run's heartbeat counts it alive."""
 
 
+@functools.cache
 def _host_tag() -> str:
     """8 hex digits naming this machine's process space: its host name, boot and pid namespace.
     Containers that share a host name (Ray's docker default, --net=host) have pid namespaces of
@@ -175,7 +176,6 @@ def _host_tag() -> str:
     return hashlib.sha256("\0".join(parts).encode()).hexdigest()[:8]
 
 
-_HOST_TAG = _host_tag()
 _TEMP_TAG_RE = re.compile(r"\.([0-9a-f]{8})-(\d+)-[^.]*\.tmp$")
 
 
@@ -183,17 +183,14 @@ def _temp_writer_gone(name: str) -> bool:
     """Whether the temp file `name` was made on this host by a process that no longer runs (False
     for one of another host, an untagged one, or a live or unknowable process)."""
     m = _TEMP_TAG_RE.search(name)
-    if m is None or m.group(1) != _HOST_TAG:
-        return False
-    pid = int(m.group(2))
-    if pid == os.getpid():
+    if m is None or m.group(1) != _host_tag() or int(m.group(2)) == os.getpid():
         return False
     try:
-        os.kill(pid, 0)
+        os.kill(int(m.group(2)), 0)
     except ProcessLookupError:
         return True
-    except (PermissionError, OverflowError, OSError):
-        return False
+    except (OSError, OverflowError):  # another user's process (EPERM), or no pid at all
+        pass
     return False
 
 
@@ -492,7 +489,7 @@ class Root:
         folder, name = os.path.split(full)
         os.makedirs(folder, exist_ok=True)
         # `.coord.npy.<host>-<pid>-<random>.tmp`: whose it is (_temp_writer_gone)
-        fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{name}.{_HOST_TAG}-{os.getpid()}-", suffix=".tmp")
+        fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{name}.{_host_tag()}-{os.getpid()}-", suffix=".tmp")
         try:
             # mkstemp makes 0600 files; outputs get the permissions a plain open() would give.
             os.fchmod(fd, 0o666 & ~_umask())

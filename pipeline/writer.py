@@ -55,6 +55,7 @@ __all__ = [
     "writer_tag",
     "write_index_part",
     "read_index",
+    "read_index_and_unindexed",
     "compact_index",
     "write_run_json",
     "read_run_json",
@@ -427,17 +428,25 @@ def read_index(root: Root, committed_only: bool = True) -> pa.Table:
     (:func:`compact_index`) hold committed rows only and are always read. Parts with different
     summary columns are unified (missing columns become null).
     """
+    return _read_committed(root, committed_only)[0]
+
+
+def _read_committed(root: Root, committed_only: bool) -> tuple[pa.Table, pa.Array | None]:
+    """(read_index's table, the ids the markers list as lifted; None without committed_only)."""
     compacted, parts, done = _index_files(root, committed_only)
-    return _committed_rows(_read_index_files(root, sorted(compacted) + sorted(parts)), done)
+    return _committed_rows(_read_index_files(root, sorted(compacted) + sorted(parts)), done), done
 
 
-def unindexed_scenes(root: Root, index: pa.Table) -> int:
-    """How many lifted (ok) images the commit markers name that have no row in `index` (read_index):
-    their index part is gone, as in a partly copied or synced root. `lift3d status` and a resumed run
-    count them as done, but export, report and splits read the index and would leave them out."""
-    done = CommitLog(root).load().done
-    have = set(index["image_id"].to_pylist()) if index.num_rows else set()
-    return len(done - have)
+def read_index_and_unindexed(root: Root) -> tuple[pa.Table, int]:
+    """(read_index(root), how many lifted images the commit markers name that have no row in it), from
+    one read of the markers: their index part is gone, as in a partly copied or synced root. `lift3d
+    status` and a resumed run count them as done, but export, report and splits read the index and
+    would leave them out."""
+    index, done = _read_committed(root, committed_only=True)
+    if not len(done):
+        return index, 0
+    have = index["image_id"] if index.num_rows else pa.array([], pa.string())
+    return index, len(done) - pc.sum(pc.is_in(done, value_set=have)).as_py()
 
 
 UNINDEXED_NOTE = (

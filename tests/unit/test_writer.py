@@ -742,7 +742,7 @@ def test_stale_temps_are_those_of_dead_writers_or_old_never_a_live_run_s(tmp_pat
     root.write_bytes_atomic("scenes/d/a/coord.npy", b"x")
     assert [p.name for p in folder.iterdir()] == ["coord.npy"]  # the writer's own temp is renamed away
     dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
-    host = storage._HOST_TAG
+    host = storage._host_tag()
     names = {
         "dead": f".coord.npy.{host}-{int(dead.stdout)}-abc.tmp",  # a killed writer of this host
         "live": f".coord.npy.{host}-{os.getppid()}-abc.tmp",  # a running process's
