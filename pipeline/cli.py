@@ -1025,6 +1025,11 @@ def doctor() -> None:
         gpu = "torch not installed"
     typer.echo(f"{'gpu':>24}: {gpu}")
     problems += _check_kernels()
+    from pipeline.depth_png import deflate_backend
+
+    deflate = deflate_backend()
+    note = "ISA-L" if deflate == "isal" else "the stdlib's zlib (pip install isal: ~4x faster depth.png writes)"
+    typer.echo(f"{'depth.png deflate':>24}: {note}")
     for mod, what in [("open3d", "open3d (needs libusb-1.0-0)"), ("s3fs", "s3:// output roots")]:
         typer.echo(f"{what:>24}: {_import_error(mod) or 'importable'}")
     from operators.backends.base import MODEL_BACKENDS, TEST_BACKENDS, backend_class, missing_packages

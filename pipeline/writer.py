@@ -40,6 +40,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from pipeline.commits import CommitLog, check_key
+from pipeline.depth_png import encode_depth_png
 from pipeline.storage import Root
 
 __all__ = [
@@ -195,15 +196,6 @@ def _summary_value(key: str, value: Any) -> Any:
     raise ValueError(f"scene['summary'][{key!r}] must be a flat scalar, got {type(value).__name__}")
 
 
-# depth.png: zlib level 1 and PNG's "sub" filter on every row, a lossless 16-bit PNG. On depth maps
-# level 1 is both faster and smaller than OpenCV's default level; the fixed filter halves the encode
-# again against libpng's adaptive choice, for about 3 % more bytes on a lifted scene's smooth map
-# (up to 17 % on sensor maps with holes; docs/benchmarks.md). Older OpenCV builds lack the option.
-_DEPTH_PNG_PARAMS = [cv2.IMWRITE_PNG_COMPRESSION, 1]
-if hasattr(cv2, "IMWRITE_PNG_FILTER"):
-    _DEPTH_PNG_PARAMS += [cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB]
-
-
 def encode_scene(scene: Mapping[str, Any]) -> tuple[str, dict[str, bytes], dict[str, Any]]:
     """Validate a lifted scene and encode its files.
 
@@ -226,9 +218,7 @@ def encode_scene(scene: Mapping[str, Any]) -> tuple[str, dict[str, bytes], dict[
         raise ValueError(f"scene['depth_mm'] must be a non-empty (H,W) array, got shape {depth.shape}")
     if depth.dtype != np.uint16:
         raise ValueError(f"scene['depth_mm'] has dtype {depth.dtype}, expected uint16 millimetres")
-    ok, png = cv2.imencode(".png", np.ascontiguousarray(depth), _DEPTH_PNG_PARAMS)
-    if not ok:
-        raise ValueError("cv2.imencode failed to encode depth_mm as a 16-bit PNG")
+    png = encode_depth_png(depth)  # the sub filter, deflate level 1 (pipeline/depth_png.py)
 
     camera = scene.get("camera")
     if not isinstance(camera, Mapping):
@@ -246,7 +236,7 @@ def encode_scene(scene: Mapping[str, Any]) -> tuple[str, dict[str, bytes], dict[
         raise ValueError(f"scene['summary'] may not use the reserved index columns {clash}")
 
     files: dict[str, Any] = {f"{folder}/{name}.npy": NpyBlob(arr) for name, arr in arrays.items()}
-    files[f"{folder}/{DEPTH_FILE}"] = png.tobytes()
+    files[f"{folder}/{DEPTH_FILE}"] = png
     # The id goes into camera.json so a scene folder says which image it came from.
     files[f"{folder}/{CAMERA_FILE}"] = _json_bytes({"image_id": image_id, **camera}, "scene['camera']")
     files[f"{folder}/{OBJECTS_FILE}"] = _json_bytes(list(objects), "scene['objects']")
