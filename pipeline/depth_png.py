@@ -9,8 +9,9 @@ map, up to 17 % on sensor maps with holes; docs/benchmarks.md) at half its cost.
 Why not cv2.imencode: its time is the deflate of zlib 1.2 (3.4 of its 4.0 ms for a 640×480 map here,
 about 40 % of writing the whole scene). ISA-L's deflate (the `isal` package, where a wheel exists)
 makes the same zlib format at level 1 in a quarter of the time, the same size within 2 %; without it
-the stdlib's zlib at level 1 writes the same PNG as before, a little slower than this.
-Any PNG reader (OpenCV, Pillow, libpng) reads either back as the same uint16 array.
+the stdlib's zlib at level 1 (cv2's deflate) is used, at about cv2's speed. Both release the GIL, so
+the writer thread's encode runs beside the next lift. Any PNG reader (OpenCV, Pillow, libpng) reads
+either stream back as the same uint16 array.
 """
 
 from __future__ import annotations
