@@ -37,9 +37,9 @@ def deflate_backend() -> str:
     return "zlib" if _deflate is zlib else "isal"
 
 
-def _chunk(kind: bytes, data: bytes | memoryview) -> bytes:
-    """One PNG chunk: length, type, data, CRC-32 of type + data."""
-    return struct.pack(">I", len(data)) + kind + bytes(data) + struct.pack(">I", zlib.crc32(data, zlib.crc32(kind)))
+def _chunk(kind: bytes, data: bytes | memoryview) -> list:
+    """One PNG chunk's pieces, joined once with the others: length, type, data, CRC-32 of type + data."""
+    return [struct.pack(">I", len(data)), kind, data, struct.pack(">I", zlib.crc32(data, zlib.crc32(kind)))]
 
 
 def sub_filtered(depth: np.ndarray) -> np.ndarray:
@@ -63,8 +63,8 @@ def encode_depth_png(depth: np.ndarray) -> bytes:
     if h >= 1 << 31 or 1 + 2 * w >= 1 << 31:
         raise ValueError(f"{w}x{h} is beyond a PNG's size limits")
     stream = memoryview(_deflate.compress(sub_filtered(depth).data, LEVEL))
-    parts = [SIGNATURE, _chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 16, 0, 0, 0, 0))]
+    parts = [SIGNATURE, *_chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 16, 0, 0, 0, 0))]
     for start in range(0, len(stream), IDAT_MAX_BYTES):
-        parts.append(_chunk(b"IDAT", stream[start : start + IDAT_MAX_BYTES]))
-    parts.append(_chunk(b"IEND", b""))
+        parts += _chunk(b"IDAT", stream[start : start + IDAT_MAX_BYTES])
+    parts += _chunk(b"IEND", b"")
     return b"".join(parts)

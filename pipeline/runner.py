@@ -69,6 +69,7 @@ from pipeline.sources import (
     load_source,
     manifest_categories,
     max_file_bytes,
+    name_endings,
     probe_images,
     some_names,
 )
@@ -1005,7 +1006,7 @@ def _check_whole_source(cfg: RunConfig, table: pa.Table, notes: list[str] = ()) 
             why = "".join(f"\n  {n.removeprefix('note: ')}" for n in notes)
             raise SourceError(f"source.path {src.path!r}: no images left to lift{why}")
         raise SourceError(
-            f"source.path {src.path!r}: no images found (files ending {', '.join(src.extensions)}); "
+            f"source.path {src.path!r}: no images found (files ending {', '.join(name_endings(src.extensions))}); "
             "set source.extensions for other file types"
         )
     if isinstance(src, ManifestSource):

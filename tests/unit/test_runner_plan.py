@@ -650,6 +650,8 @@ def test_a_source_that_cannot_give_one_image_is_refused_before_anything_runs(tmp
     (tmp_path / "empty" / "notes.txt").write_text("no pictures here")
     with pytest.raises(SourceError, match="no images found"):
         plan({"type": "folder", "path": str(tmp_path / "empty")})
+    with pytest.raises(SourceError, match=r"no images found \(files ending \.jpg, _rgb\.png\)"):  # as matched
+        plan({"type": "folder", "path": str(tmp_path / "empty"), "extensions": ["JPG", "_rgb.png"]})
     for name in ("old/run.json", "old/scenes/ab/x/depth.png"):  # only another run's outputs: say so (QA)
         (tmp_path / "empty" / name).parent.mkdir(parents=True, exist_ok=True)
         (tmp_path / "empty" / name).write_text('{"config_hash": "0123"}')
