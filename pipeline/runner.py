@@ -1655,7 +1655,8 @@ def run(
                 journal.beat()
 
             # closed at once when the loop stops early, so the dataset's execution ends with it
-            with contextlib.closing(_watch(batches, cfg.ray.stall_timeout_s, tick)) as results:
+            ended = threading.Event()
+            with contextlib.closing(_watch(batches, cfg.ray.stall_timeout_s, tick, ended)) as results:
                 for out in results:
                     # Each row names its task's marker: Ray may hand two tasks' blocks over as one batch,
                     # whose ids made a key of no marker (a stopped run then counted all its commits as
@@ -1682,6 +1683,11 @@ def run(
                         bar[0].update(bar[1], advance=len(out["status"]), ok=summary.ok, failed=summary.failed)
                     if streak.tripped():
                         outcome = "stopped: error streak"
+                        # The execution ends before run returns: left to end with the next batch the
+                        # helper took, it went on failing images into the root behind the caller's back
+                        # (a retry in the same process saw 8 of them "done elsewhere", CI).
+                        results.close()
+                        ended.wait(STREAK_END_S)
                         summary.wall_s = time.time() - t0
                         raise ErrorStreak(streak.message(cfg.output), summary)
         finally:
@@ -2120,11 +2126,15 @@ class _StopRequest:
 
 
 POLL_S = 0.5
+STREAK_END_S = 120.0
+"""How long a run stopped by its error streak waits for its execution to end (the batch in flight to
+reach the helper, which then closes the dataset's iterator)."""
 
 
-def _watch(batches, timeout_s: float, check: Callable[[], None] = lambda: None):
+def _watch(batches, timeout_s: float, check: Callable[[], None] = lambda: None, ended: threading.Event | None = None):
     """Yield from `batches`, raising StallError when none arrives for timeout_s seconds, and calling
-    `check` (which may raise to stop) at least every POLL_S seconds.
+    `check` (which may raise to stop) at least every POLL_S seconds. `ended` is set once the helper
+    has closed `batches` (the execution is over).
 
     The iteration runs in a helper thread so the driver notices a stall (a wedged actor, a
     cluster without the resources a stage waits for) instead of hanging forever. When the driver
@@ -2156,9 +2166,13 @@ def _watch(batches, timeout_s: float, check: Callable[[], None] = lambda: None):
         except BaseException as e:  # noqa: BLE001 - handed to the driver thread, re-raised there
             put(e)
         finally:
-            close = getattr(it, "close", None)
-            if close is not None:
-                close()
+            try:
+                close = getattr(it, "close", None)
+                if close is not None:
+                    close()
+            finally:
+                if ended is not None:
+                    ended.set()
 
     threading.Thread(target=pump, daemon=True, name="lift3d-results").start()
     last = time.monotonic()

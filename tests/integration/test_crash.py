@@ -106,20 +106,19 @@ def test_a_model_failing_every_image_stops_the_run_and_a_retry_lifts_them(ray_lo
     (journal,) = runner.read_journal(root)
     assert journal["outcome"] == "stopped: error streak" and journal["failed"] == s.failed
 
-    # Tasks already running when the run stopped still commit theirs (failed); the execution ends
-    # with them. Wait for that before the retry, or their commits would race the retry's.
-    seen, still = -1, 0
-    while still < 6:  # 6 s without a commit (3 s was too short beside the other xdist worker: 8 came after)
-        time.sleep(1)
-        n = len(CommitLog(root).load().failed)
-        still = still + 1 if n == seen else 0
-        seen = n
-    assert seen < 48  # ...and then nothing more: the other images were never tried
+    # run() returned once the execution had ended (its actors killed, its tasks cancelled). A task
+    # cancelled mid-commit may still finish it: wait until nothing of the run holds a CPU, so no
+    # commit of it races the retry's (a quiet window of 6 s was not enough on a loaded CI machine).
+    deadline = time.time() + 180
+    while ray_local.available_resources().get("CPU", 0) < ray_local.cluster_resources()["CPU"]:
+        assert time.time() < deadline, f"the stopped run still holds CPUs: {ray_local.available_resources()}"
+        time.sleep(0.5)
+    assert len(CommitLog(root).load().failed) < 48  # the other images were never tried
     fixed = {**metric, "resources": {"num_cpus": 0.5, "concurrency": 1}}
     fault = raw["stages"]["metric_depth"]
     raw["stages"]["metric_depth"] = fixed
     again = runner.run(RunConfig.model_validate(raw), retry_failed=True, progress=False)
-    # 24: the stopped run's execution ended with it (nothing went on being committed behind its back)
+    # all 48 lifted by the retry: nothing of the stopped run went on committing behind its back
     assert (again.ok, again.failed, again.done_elsewhere) == (48, 0, 0), again
 
     # The command: exit 1 and what to do, without a traceback.

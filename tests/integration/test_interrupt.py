@@ -47,13 +47,17 @@ def _start(config: Path, hup=signal.SIG_DFL, intr=signal.SIG_DFL) -> subprocess.
 
 
 def _stop_after_first_commit(proc: subprocess.Popen, out: Path, sig: int) -> tuple[int, str]:
-    deadline = time.time() + 90
+    # 9-26 s here; a loaded CI machine took over 90 s twice (its suite ran 21 min against 10 here)
+    deadline = time.time() + 300
     while not list((out / "_commits").glob("*.parquet")):
-        assert proc.poll() is None, proc.communicate()[0]
-        assert time.time() < deadline, "no commit within 90 s"
+        if proc.poll() is not None:
+            pytest.fail(f"the run ended before its first commit:\n{proc.communicate()[0]}")
+        if time.time() > deadline:
+            proc.kill()  # not left running beside the next test, as it was
+            pytest.fail(f"no commit within 300 s; the run printed:\n{proc.communicate(timeout=30)[0]}")
         time.sleep(0.2)
     proc.send_signal(sig)
-    output, _ = proc.communicate(timeout=60)
+    output, _ = proc.communicate(timeout=120)
     return proc.returncode, output
 
 

@@ -204,8 +204,8 @@ def test_results_reach_the_driver_as_each_write_task_commits(ray_local, demo_dat
     arrivals = []
     watch = runner._watch
 
-    def timed(batches, timeout, check):
-        for b in watch(batches, timeout, check):
+    def timed(batches, timeout, check, ended=None):
+        for b in watch(batches, timeout, check, ended):
             arrivals.append((time.time(), [str(i) for i in b["image_id"]]))
             yield b
 

@@ -130,11 +130,13 @@ def test_a_run_that_stops_early_ends_its_source():
             finally:
                 closed.set()
 
-    results = runner._watch(Batches(), timeout_s=60)
+    ended = threading.Event()
+    results = runner._watch(Batches(), timeout_s=60, ended=ended)
     assert next(results) == 0
     time.sleep(4 * runner.POLL_S)  # the helper fills the queue and waits
+    assert not ended.is_set()
     results.close()
-    assert closed.wait(10 * runner.POLL_S)
+    assert ended.wait(10 * runner.POLL_S) and closed.is_set()  # ended: set after the source was closed
     assert len(made) <= 6  # the one taken, four queued, one waiting: nothing after the stop
 
 
