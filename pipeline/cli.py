@@ -43,6 +43,9 @@ class _Commands(typer.core.TyperGroup):
         except Exception as e:
             if type(e).__module__.partition(".")[0] in ("typer", "click"):
                 raise  # --help's exit, usage errors: click handles them (older typers use click's own)
+            if interrupts.signalled():  # a Ctrl-C that a library turned into another exception
+                typer.echo("interrupted", err=True)
+                raise typer.Exit(130) from None
             msg = storage_error(e)
             if msg is None and not isinstance(e, OSError):
                 traceback.print_exc()
@@ -436,6 +439,10 @@ def run(
         _quiet_ray_data()  # imports ray.data: a second or more
     except KeyboardInterrupt:
         _interrupted_before_the_run()
+    except Exception as e:
+        if interrupts.signalled() and type(e).__module__.partition(".")[0] not in ("typer", "click"):
+            _interrupted_before_the_run()  # a Ctrl-C in ray.data's import, turned into a SchemaError
+        raise
     import ray
 
     ray_was_up = ray.is_initialized()  # a caller's Ray (tests, a notebook) is left running

@@ -37,6 +37,13 @@ def install() -> None:
         signal.signal(signal.SIGTERM, _handler)
 
 
+def signalled() -> bool:
+    """Whether a SIGINT or SIGTERM reached the handler here. An exception raised after it is the
+    interrupt's doing: pydantic-core turned one that landed while ray.data built its pydantic models
+    into a SchemaError ("... KeyboardInterrupt"), and the command reported a bug (exit 3, CI)."""
+    return _seen
+
+
 def raise_if_swallowed() -> None:
     """KeyboardInterrupt when a SIGINT came and its exception was lost on the way."""
     if _seen:

@@ -781,3 +781,46 @@ def test_version():
     res = runner.invoke(app, ["--version"])
     assert res.exit_code == 0 and res.output.strip() == f"lift3d {version('lift3d')}"
     assert "--version" in runner.invoke(app, ["--help"]).output
+
+
+def test_a_ctrl_c_a_library_turned_into_another_exception_still_reads_as_a_ctrl_c(tmp_path, monkeypatch):
+    """A Ctrl-C 1.5 s into `lift3d run` landed while `import ray.data` built its pydantic models:
+    pydantic-core raised it as a SchemaError ("... KeyboardInterrupt: "), and the command reported an
+    internal error, exit 3 (CI). Once the command's handler has seen the signal, such an exception
+    ends the command as the Ctrl-C it is: one line, exit 130."""
+    import pydantic_core
+
+    from pipeline import cli, interrupts
+    from pipeline.demo import demo_config
+
+    cfg = tmp_path / "run.yaml"
+    cfg.write_text(yaml.safe_dump(demo_config(tmp_path, tmp_path / "out")))
+    disguised = pydantic_core.SchemaError('Error building "enum" validator:\n  KeyboardInterrupt: ')
+
+    def quiet_ray_data():
+        monkeypatch.setattr(interrupts, "_seen", True)  # what the handler does before it raises
+        raise disguised
+
+    monkeypatch.setattr(cli, "_quiet_ray_data", quiet_ray_data)
+    monkeypatch.setattr(interrupts, "exit_without_finalising", False)
+    res = runner.invoke(app, ["run", str(cfg), "--no-progress"])
+    assert res.exit_code == 130, res.output
+    assert "interrupted before the run started; nothing was lifted" in res.output
+    assert "internal error" not in res.output and "Traceback" not in res.output
+    assert interrupts.exit_without_finalising  # the process skips its finalisation, as for a plain Ctrl-C
+
+    # Without the signal, the same exception is the bug it looks like.
+    monkeypatch.setattr(cli, "_quiet_ray_data", lambda: (_ for _ in ()).throw(disguised))
+    monkeypatch.setattr(interrupts, "_seen", False)
+    res = runner.invoke(app, ["run", str(cfg), "--no-progress"])
+    assert res.exit_code == 3 and "internal error (SchemaError), a bug" in res.output
+
+    # Any command: once the signal was seen, an exception other than KeyboardInterrupt is the Ctrl-C.
+    from pipeline import runner as pipeline_runner
+
+    monkeypatch.setattr(pipeline_runner, "status", lambda *a, **k: (_ for _ in ()).throw(disguised))
+    res = runner.invoke(app, ["status", str(tmp_path / "out")])
+    assert res.exit_code == 3 and "internal error (SchemaError)" in res.output
+    monkeypatch.setattr(interrupts, "_seen", True)
+    res = runner.invoke(app, ["status", str(tmp_path / "out")])
+    assert res.exit_code == 130 and res.output.strip() == "interrupted", res.output
