@@ -21,6 +21,7 @@ Run it from the repository root (it imports tests.tiny_models). `--quick` is a s
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib.metadata as md
 import json
 import os
@@ -557,6 +558,21 @@ def memory_bandwidth_gbs() -> float:
     return 2 * src.nbytes / best / 1e9
 
 
+@contextlib.contextmanager
+def _png_decoder_off():
+    """decode_image and the input backend's depth maps without operators/stages/png.py: the PNGs go
+    to Pillow and OpenCV, as before it."""
+    from operators.backends import input as input_backend
+    from operators.stages import decode
+
+    saved = decode.decode_png, input_backend.decode_png
+    decode.decode_png = input_backend.decode_png = lambda *a, **k: None
+    try:
+        yield
+    finally:
+        decode.decode_png, input_backend.decode_png = saved
+
+
 def part_cpu(work: Path, q: dict) -> dict:
     threads = limit_threads()
     import cProfile
@@ -568,6 +584,7 @@ def part_cpu(work: Path, q: dict) -> dict:
     from operators.backends.input import decode_depth
     from operators.stages.decode import decode_image
     from operators.stages.lift import LiftStage
+    from operators.stages.png import decode_png
     from pipeline.storage import open_root
     from pipeline.writer import write_scene
 
@@ -613,6 +630,9 @@ def part_cpu(work: Path, q: dict) -> dict:
             mp,
             bytes=len(data),
         )
+        if decode_png(data) is not None:  # the same file through Pillow, as before operators/stages/png.py
+            with _png_decoder_off():
+                add("decode", f"  … by Pillow (no ISA-L path) {name}", timed(lambda d=data: decode_image(d), reps), mp)
     depth_png = cv2.imencode(".png", np.clip(np.round(s.depth_m * 1000), 0, 65535).astype(np.uint16))[1].tobytes()
     add(
         "decode",
@@ -620,6 +640,9 @@ def part_cpu(work: Path, q: dict) -> dict:
         timed(lambda: decode_depth(depth_png, 1000.0), reps),
         bytes=len(depth_png),
     )
+    if decode_png(depth_png) is not None:
+        with _png_decoder_off():
+            add("decode", "  … by OpenCV (no ISA-L path)", timed(lambda: decode_depth(depth_png, 1000.0), reps))
 
     # --- the lifting stage
     stage = LiftStage(categories=s.categories, fusion_method="mean_ratio")

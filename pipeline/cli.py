@@ -1037,6 +1037,14 @@ def doctor() -> None:
     deflate = deflate_backend()
     note = "ISA-L" if deflate == "isal" else "the stdlib's zlib (pip install isal: ~4x faster depth.png writes)"
     typer.echo(f"{'depth.png deflate':>24}: {note}")
+    from operators.stages.png import inflate_backend
+
+    note = (
+        "ISA-L inflate and lift3d's unfilter for 8-bit grey/RGB/RGBA and 16-bit grey PNGs, Pillow/OpenCV for the rest"
+        if inflate_backend() == "isal"
+        else "Pillow and OpenCV (pip install isal: ~2x faster PNG decodes)"
+    )
+    typer.echo(f"{'png decode':>24}: {note}")
     for mod, what in [("open3d", "open3d (needs libusb-1.0-0)"), ("s3fs", "s3:// output roots")]:
         typer.echo(f"{what:>24}: {_import_error(mod) or 'importable'}")
     from operators.backends.base import MODEL_BACKENDS, TEST_BACKENDS, backend_class, missing_packages
@@ -1099,6 +1107,10 @@ def _check_kernels() -> int:
         no_gravity = lift_batch(s, None)  # the floor_plane path's kernels (the floor's refit on all points)
         no_gravity["g_cam"][0] = np.full(3, np.nan)
         stage.lift_row(no_gravity, 0)
+        from operators.stages.png import decode_png
+        from pipeline.depth_png import encode_depth_png
+
+        decode_png(encode_depth_png(np.arange(12, dtype=np.uint16).reshape(3, 4)))  # the PNG unfilter's kernel
         cache = kernels.lift_points._cache._cache_path
     except Exception as e:  # noqa: BLE001 - doctor reports any failure verbatim
         typer.secho(f"{'lifting kernels':>24}: FAILED ({type(e).__name__}: {str(e)[:120]})", fg="red")

@@ -12,6 +12,7 @@ import cv2
 import numpy as np
 
 from operators.stages.base import RowError
+from operators.stages.png import decode_png
 
 NPY_MAGIC = b"\x93NUMPY"
 
@@ -93,7 +94,9 @@ def decode_depth(
             if scale and (scale_floats or not floats):
                 arr = arr / np.float32(scale)
     else:
-        raw = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+        raw = decode_png(data)  # ISA-L and a compiled unfilter; None: a PNG it leaves to OpenCV, or no PNG
+        if raw is None:
+            raw = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
         if raw is None:
             raise RowError(f"{what}: not a decodable image or .npy file")
         if raw.ndim == 3:

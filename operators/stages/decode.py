@@ -14,6 +14,7 @@ import numpy as np
 from PIL import Image, ImageOps, UnidentifiedImageError
 
 from operators.stages.base import PLACEHOLDER, RowError, map_rows, meta_of, require
+from operators.stages.png import decode_png
 
 DEFAULT_MAX_PIXELS = 100_000_000
 
@@ -26,6 +27,12 @@ def decode_image(data: bytes, max_pixels: int = DEFAULT_MAX_PIXELS) -> tuple[np.
     """
     if not data:
         raise RowError("empty file (0 bytes)")
+    if (stored := decode_png(data, max_pixels)) is not None:
+        # A PNG decode_png takes has no EXIF (no eXIf or text chunk): upright, no tags, as from Pillow.
+        rgb = _stored_to_rgb8(stored)
+        if rgb.shape[0] < 2 or rgb.shape[1] < 2:
+            raise RowError(f"image too small to lift: {rgb.shape[1]}x{rgb.shape[0]}")
+        return rgb, 1, {}
     try:
         from operators.backends.exif import exif_tags
         from operators.geometry.exif import exif_orientation
@@ -74,9 +81,23 @@ def _to_rgb8(im: Image.Image) -> np.ndarray:
         else:
             a = a.astype(np.int64)
             g = np.clip(a, 0, 65535) / 257.0 if im.mode.startswith("I;16") or a.max(initial=0) > 255 else a
-        grey = np.rint(np.clip(g, 0, 255)).astype(np.uint8)
-        return np.repeat(grey[..., None], 3, axis=2)
+        return _grey_to_rgb8(g)
     return np.asarray(im.convert("RGB"))
+
+
+def _grey_to_rgb8(g: np.ndarray) -> np.ndarray:
+    grey = np.rint(np.clip(g, 0, 255)).astype(np.uint8)
+    return np.repeat(grey[..., None], 3, axis=2)
+
+
+def _stored_to_rgb8(stored: np.ndarray) -> np.ndarray:
+    """decode_png's pixels as Pillow's decode gives them: 16-bit grey scaled by 1/257 (_to_rgb8), 8-bit
+    grey repeated, RGBA's alpha dropped (Pillow's convert("RGB") neither blends nor keeps it)."""
+    if stored.dtype == np.uint16:
+        return _grey_to_rgb8(stored / 257.0)
+    if stored.ndim == 2:
+        return np.repeat(stored[..., None], 3, axis=2)
+    return np.ascontiguousarray(stored[..., :3])
 
 
 _PIL_LIMIT_LOCK = threading.Lock()

@@ -76,6 +76,9 @@ def test_doctor_reports_that_pipeline_is_ours():
     assert "import pipeline: ok" in res.output and "backends metric_depth" in res.output
     assert "lifting kernels: ready in" in res.output and "numba cache:" in res.output
     assert "crashtest" not in res.output  # a test-suite backend, not offered to users
+    from operators.stages.png import inflate_backend
+
+    assert ("png decode: ISA-L inflate" in res.output) == (inflate_backend() == "isal")
     # Each model backend by the packages `run` looks up (QA: geocalib, the default config's gravity, went
     # unmentioned); `make setup` installs transformers, not geocalib or perspective2d.
     import importlib.util
