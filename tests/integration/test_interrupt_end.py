@@ -47,10 +47,10 @@ def test_ctrl_c_typed_in_a_terminal_reaches_the_whole_group_and_still_ends_clean
     }
     (tmp_path / "run.yaml").write_text(yaml.safe_dump(raw))
     proc = _start_as_a_terminal_job(tmp_path / "run.yaml")
-    deadline = time.time() + 120
+    deadline = time.time() + 300  # generous: a loaded CI machine took over 90 s for a first commit
     while not list((tmp_path / "out" / "_commits").glob("*.parquet")):
         assert proc.poll() is None, proc.communicate()[0]
-        assert time.time() < deadline, "no commit within 120 s"
+        assert time.time() < deadline, "no commit within 300 s"
         time.sleep(0.1)
     os.killpg(proc.pid, signal.SIGINT)
     output, _ = proc.communicate(timeout=60)
@@ -116,10 +116,10 @@ def test_a_signal_to_the_whole_group_while_ray_starts_stops_the_run_cleanly(tmp_
     write_demo_data(tmp_path / "data", n=4, width=64, height=48, visibility=False)
     (tmp_path / "run.yaml").write_text(yaml.safe_dump(demo_config(tmp_path / "data", tmp_path / "out")))
     proc = _start_as_a_terminal_job(tmp_path / "run.yaml")
-    deadline = time.time() + 120
+    deadline = time.time() + 300  # generous: a loaded CI machine took over 90 s for a first commit
     while "gcs_server" not in {c.name() for c in psutil.Process(proc.pid).children(recursive=True)}:
         assert proc.poll() is None, proc.communicate()[0]
-        assert time.time() < deadline, "Ray's GCS did not start within 120 s"
+        assert time.time() < deadline, "Ray's GCS did not start within 300 s"
         time.sleep(0.05)
     os.killpg(proc.pid, sig)
     output, _ = proc.communicate(timeout=90)
