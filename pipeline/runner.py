@@ -1687,7 +1687,9 @@ def run(
                         # helper took, it went on failing images into the root behind the caller's back
                         # (a retry in the same process saw 8 of them "done elsewhere", CI).
                         results.close()
-                        ended.wait(STREAK_END_S)
+                        until = time.monotonic() + STREAK_END_S
+                        while not ended.wait(POLL_S) and not stop.requested and time.monotonic() < until:
+                            pass  # a Ctrl-C meanwhile ends the wait (a second one raises at once)
                         summary.wall_s = time.time() - t0
                         raise ErrorStreak(streak.message(cfg.output), summary)
         finally:

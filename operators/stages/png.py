@@ -40,10 +40,15 @@ def inflate_backend() -> str | None:
     return None if _inflate is None else "isal"
 
 
-def decode_png(data: bytes, max_pixels: int | None = None) -> np.ndarray | None:
+MAX_PIXELS = 2**30
+"""decode_png's default limit: OpenCV's own (CV_IO_MAX_IMAGE_PIXELS), which then refuses the file."""
+
+
+def decode_png(data: bytes, max_pixels: int = MAX_PIXELS) -> np.ndarray | None:
     """The pixels of a PNG as stored: (H, W) grey, (H, W, 3) RGB or (H, W, 4) RGBA, uint8, or (H, W)
-    uint16 for 16-bit grey; None when it is not one decoded here (see the module's note), or when it
-    has more than max_pixels pixels (the caller's own check then refuses it)."""
+    uint16 for 16-bit grey; None when it is not one decoded here (see the module's note), or when its
+    header says more than max_pixels pixels (the caller's own check then refuses it, before a zlib
+    stream of a few megabytes is inflated to gigabytes)."""
     if _inflate is None or not data.startswith(PNG_SIGNATURE):
         return None
     view = memoryview(data)
@@ -72,7 +77,7 @@ def decode_png(data: bytes, max_pixels: int | None = None) -> np.ndarray | None:
     channels = _CHANNELS.get((colour, depth))
     if channels is None or compression or filtering or interlace or not idat or w == 0 or h == 0:
         return None
-    if max_pixels is not None and w * h > max_pixels:
+    if w * h > max_pixels:
         return None
     bpp = channels * depth // 8
     stride = w * bpp

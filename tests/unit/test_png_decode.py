@@ -229,6 +229,19 @@ def test_what_it_cannot_be_sure_of_is_left_to_pillow(monkeypatch):
     for why, data in left.items():
         assert png.decode_png(data) is None, why
     assert png.decode_png(good, max_pixels=47) is None and png.decode_png(good, max_pixels=48) is not None
+    # A header of 40 000 × 40 000 (over OpenCV's 2**30 pixels, the default here): not inflated (a few
+    # megabytes of zlib stream inflate to gigabytes); the depth reader's own limit refuses it first.
+    huge = (
+        png.PNG_SIGNATURE
+        + _chunk(b"IHDR", struct.pack(">IIBBBBB", 40000, 40000, 8, 0, 0, 0, 0))
+        + _chunk(b"IDAT", zlib.compress(bytes(40001 * 64)))
+        + _chunk(b"IEND", b"")
+    )
+    assert png.decode_png(huge) is None
+    from operators.backends.input import decode_depth
+
+    with pytest.raises(RowError, match="40000x40000 by its header, over 100000000 pixels; not decoded"):
+        decode_depth(huge, 1000.0)
 
     # ...and decode_image answers for them as it did: Pillow's pixels, EXIF and errors.
     rgb, orientation, _ = decode_mod.decode_image(left["an eXIf chunk"])
