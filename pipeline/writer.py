@@ -295,7 +295,12 @@ def load_scene(root: Root, image_id: str) -> dict[str, Any]:
             # allow_pickle (export printed that advice for a truncated or overwritten scene file, QA)
             what = "no .npy header" if "pickled" in str(e) else " ".join(str(e).split())[:200]
             raise ValueError(f"{folder}/{name}.npy is not a readable .npy array ({what})") from None
-    depth = cv2.imdecode(np.frombuffer(blobs[f"{folder}/{DEPTH_FILE}"], np.uint8), cv2.IMREAD_UNCHANGED)
+    from operators.stages.png import decode_png  # here: numba loads only where scenes are read
+
+    data = blobs[f"{folder}/{DEPTH_FILE}"]
+    depth = decode_png(data)  # ISA-L and a compiled unfilter; None: a file it leaves to OpenCV
+    if depth is None:
+        depth = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
     if depth is None:
         raise ValueError(f"{folder}/{DEPTH_FILE} is not a readable PNG")
     out["depth_mm"] = depth

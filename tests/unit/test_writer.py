@@ -470,6 +470,25 @@ def test_scene_dir_refuses_non_text_ids(bad):
 
 
 # ----------------------------------------------------------------------------- scenes
+def test_a_scene_s_depth_png_reads_back_whichever_decoder_takes_it(root):
+    """load_scene reads depth.png through operators/stages/png.py; a file that decoder leaves (written
+    by another tool, a text chunk) comes through OpenCV, and a damaged one is refused in a line."""
+    import zlib
+
+    scene = make_scene("coco/000000140.jpg")
+    write_scene(root, scene)
+    path = f"{scene_dir(scene['image_id'])}/depth.png"
+    ours = root.read_bytes(path)
+    text = b"tEXt" + b"Software\x00other"
+    chunk = len(text[4:]).to_bytes(4, "big") + text + zlib.crc32(text).to_bytes(4, "big")
+    with_text = ours[:33] + chunk + ours[33:]  # after the signature and IHDR
+    root.write_bytes_atomic(path, with_text)
+    np.testing.assert_array_equal(load_scene(root, scene["image_id"])["depth_mm"], scene["depth_mm"])
+    root.write_bytes_atomic(path, ours[:60])
+    with pytest.raises(ValueError, match="depth.png is not a readable PNG"):
+        load_scene(root, scene["image_id"])
+
+
 def test_scene_round_trip_exact(root):
     scene = make_scene("coco/000000139.jpg")
     row = write_scene(root, scene)
