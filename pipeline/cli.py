@@ -19,7 +19,7 @@ import typer
 
 from pipeline import interrupts
 from pipeline.config import ConfigError, address_problem, config_hash, load_config
-from pipeline.run_errors import model_load_error, storage_error, stray_deaths, task_os_error
+from pipeline.run_errors import Unreachable, model_load_error, storage_error, stray_deaths, task_os_error
 from pipeline.storage import json_report_path, write_json_report
 from pipeline.submit import SUBMITTED_ENV
 
@@ -46,6 +46,8 @@ class _Commands(typer.core.TyperGroup):
             if interrupts.signalled():  # a Ctrl-C that a library turned into another exception
                 typer.echo("interrupted", err=True)
                 raise typer.Exit(130) from None
+            if isinstance(e, Unreachable):  # already worded: no class name before it
+                _fail(str(e), code=1)
             msg = storage_error(e)
             if msg is None and not isinstance(e, OSError):
                 traceback.print_exc()

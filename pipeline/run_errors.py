@@ -9,6 +9,12 @@ import re
 
 from pipeline.storage import STORE_MODULES
 
+
+class Unreachable(ConnectionError):
+    """A Ray cluster that cannot be reached or used, said in lift3d's words: the command prints the
+    message alone, exit 1 (it read "ConnectionError: cannot reach a Ray cluster at ...")."""
+
+
 STORE_HINT = (
     "S3: credentials from AWS_ACCESS_KEY_ID/AWS_SECRET_ACCESS_KEY, ~/.aws or an instance role, or the "
     "config's storage_options {key, secret}; an S3-compatible server also needs AWS_ENDPOINT_URL or "

@@ -1364,7 +1364,7 @@ CLUSTER_PROBE_S = 5.0
 
 
 def check_cluster_reachable(address: str, timeout_s: float = CLUSTER_PROBE_S) -> None:
-    """ConnectionError (one line, exit 1) when nothing listens at a cluster address, before anything is
+    """Unreachable (a ConnectionError: one line, exit 1) when nothing listens at a cluster address, before anything is
     written: ray.init retried a wrong address for minutes, printing Ray's GCS warnings every ~40 s,
     after the root's run.json was made (QA). HEAD:PORT is the GCS (6379 when no port is given),
     ray://HEAD:PORT Ray Client; "auto" and "local" are Ray's to resolve."""
@@ -1390,7 +1390,9 @@ def check_cluster_reachable(address: str, timeout_s: float = CLUSTER_PROBE_S) ->
         why = f"no answer from {host}:{port} in {timeout_s:.0f} s"
     except OSError as e:
         why = f"{host}:{port} {(e.strerror or str(e)).lower()}"
-    raise ConnectionError(
+    from pipeline.run_errors import Unreachable
+
+    raise Unreachable(
         f"cannot reach a Ray cluster at {address}: {why}. Give the head's GCS address (HEAD:6379, as `ray start "
         "--head` prints it); nothing was written"
     )

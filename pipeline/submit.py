@@ -21,6 +21,7 @@ from pathlib import Path
 import yaml
 
 from pipeline.config import RunConfig, absolute_path, config_hash, with_absolute_paths
+from pipeline.run_errors import Unreachable
 
 PACKAGES = ("pipeline", "operators")
 AGENT_WAIT_S = 60
@@ -128,7 +129,7 @@ def submit(
                 if "No available agent" not in str(e):
                     raise
                 if time.time() > deadline:
-                    raise ConnectionError(
+                    raise Unreachable(
                         f"the cluster at {address} has no job agent after {AGENT_WAIT_S} s (Ray: 'No available "
                         "agent to submit job'): the head's dashboard agent did not start. Its log says why "
                         "(/tmp/ray/session_latest/logs/dashboard_agent.log on the head); a port another Ray on "
@@ -222,8 +223,13 @@ def connect(address: str):
     if "://" in address:
         try:
             return JobSubmissionClient(address)
+        except ConnectionError as e:  # nothing answers there (Ray's "Failed to connect to Ray at address")
+            raise Unreachable(
+                f"no Ray dashboard answered at {address} ({_first_line(e)}); is the cluster up, and is that its "
+                "dashboard's address (http://HEAD:8265)?"
+            ) from None
         except RuntimeError as e:  # a server that is not Ray's dashboard: "Version check returned 404"
-            raise ConnectionError(
+            raise Unreachable(
                 f"{address} answered, but not as a Ray dashboard with the Jobs API ({_first_line(e)}); give the "
                 "dashboard's address, e.g. --address http://HEAD:8265"
             ) from None
@@ -233,7 +239,7 @@ def connect(address: str):
         try:
             return JobSubmissionClient(address)
         except Exception as as_gcs:  # noqa: BLE001 — Ray raises RpcError, ConnectionError, ValueError...
-            raise ConnectionError(
+            raise Unreachable(
                 f"no Ray cluster answered at {address!r}, as a dashboard (http://{address}: {_first_line(as_http)}) "
                 f"or as its GCS ({_first_line(as_gcs)}); give the dashboard's address, e.g. --address http://HEAD:8265"
             ) from None

@@ -827,3 +827,27 @@ def test_a_ctrl_c_a_library_turned_into_another_exception_still_reads_as_a_ctrl_
     monkeypatch.setattr(interrupts, "_seen", True)
     res = runner.invoke(app, ["status", str(tmp_path / "out")])
     assert res.exit_code == 130 and res.output.strip() == "interrupted", res.output
+
+
+def test_a_cluster_address_nothing_answers_at_is_said_in_one_line_without_a_class_name(tmp_path):
+    """`run --address HOST:PORT` and `submit --address http://HOST:PORT` where nothing listens: exit 1 and
+    lift3d's own line (it read "ConnectionError: cannot reach a Ray cluster ...", and submit gave Ray's
+    bare "ConnectionError: Failed to connect to Ray at address: ...")."""
+    import socket
+
+    from pipeline.demo import demo_config
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]  # closed once the block ends: nothing listens there
+    cfg = tmp_path / "run.yaml"
+    cfg.write_text(yaml.safe_dump(demo_config(tmp_path, tmp_path / "out")))
+    res = runner.invoke(app, ["run", str(cfg), "--address", f"127.0.0.1:{port}", "--no-progress"])
+    assert res.exit_code == 1, res.output
+    assert res.output.startswith(f"cannot reach a Ray cluster at 127.0.0.1:{port}: 127.0.0.1:{port} connection refused")
+    assert "ConnectionError" not in res.output and not (tmp_path / "out").exists()
+    res = runner.invoke(app, ["submit", str(cfg), "--address", f"http://127.0.0.1:{port}"])
+    assert res.exit_code == 1, res.output
+    last = res.output.strip().splitlines()[-1]
+    assert last.startswith(f"no Ray dashboard answered at http://127.0.0.1:{port} (ConnectionError: "), last
+    assert last.endswith("is the cluster up, and is that its dashboard's address (http://HEAD:8265)?")

@@ -98,7 +98,7 @@ def test_an_http_server_that_is_not_ray_is_one_line(tmp_path):
         cfg.write_text(yaml.safe_dump(demo_config(tmp_path, "s3://b/out")))
         res = CliRunner().invoke(app, ["submit", str(cfg), "--address", address])
         assert res.exit_code == 1 and "Traceback" not in res.output, res.output
-        assert res.output.strip().splitlines()[-1].startswith(f"ConnectionError: {address} answered, but not as")
+        assert res.output.strip().splitlines()[-1].startswith(f"{address} answered, but not as")  # no class name
     finally:
         server.shutdown()
 
