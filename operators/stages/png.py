@@ -35,13 +35,13 @@ _CHANNELS = {(0, 8): 1, (2, 8): 3, (6, 8): 4, (0, 16): 1}
 _JIT = {"cache": True, "nogil": True, "error_model": "numpy", "boundscheck": False}
 
 
-def inflate_backend() -> str | None:
-    """ "isal" when PNGs are decoded here, None when Pillow decodes them all."""
-    return None if _inflate is None else "isal"
-
-
 MAX_PIXELS = 2**30
 """decode_png's default limit: OpenCV's own (CV_IO_MAX_IMAGE_PIXELS), which then refuses the file."""
+
+
+def inflate_backend() -> str | None:
+    """The inflate PNGs are decoded with here ("isal"), or None when Pillow and OpenCV decode them all."""
+    return None if _inflate is None else "isal"
 
 
 def decode_png(data: bytes, max_pixels: int = MAX_PIXELS) -> np.ndarray | None:
