@@ -441,9 +441,9 @@ def run(
         _quiet_ray_data()  # imports ray.data: a second or more
     except KeyboardInterrupt:
         _interrupted_before_the_run()
-    except Exception as e:
-        if interrupts.signalled() and type(e).__module__.partition(".")[0] not in ("typer", "click"):
-            _interrupted_before_the_run()  # a Ctrl-C in ray.data's import, turned into a SchemaError
+    except Exception:
+        if interrupts.signalled():  # a Ctrl-C a library turned into another exception (pydantic's SchemaError)
+            _interrupted_before_the_run()
         raise
     import ray
 

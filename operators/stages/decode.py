@@ -29,10 +29,16 @@ def decode_image(data: bytes, max_pixels: int = DEFAULT_MAX_PIXELS) -> tuple[np.
         raise RowError("empty file (0 bytes)")
     if (stored := decode_png(data, max_pixels)) is not None:
         # A PNG decode_png takes has no EXIF (no eXIf or text chunk): upright, no tags, as from Pillow.
-        rgb = _stored_to_rgb8(stored)
-        if rgb.shape[0] < 2 or rgb.shape[1] < 2:
-            raise RowError(f"image too small to lift: {rgb.shape[1]}x{rgb.shape[0]}")
-        return rgb, 1, {}
+        rgb, orientation, tags = _stored_to_rgb8(stored), 1, {}
+    else:
+        rgb, orientation, tags = _decode_by_pillow(data, max_pixels)
+    if rgb.ndim != 3 or rgb.shape[0] < 2 or rgb.shape[1] < 2:
+        raise RowError(f"image too small to lift: {rgb.shape[1]}x{rgb.shape[0]}")
+    return np.ascontiguousarray(rgb), orientation, {k: v for k, v in tags.items() if _jsonable(v)}
+
+
+def _decode_by_pillow(data: bytes, max_pixels: int) -> tuple[np.ndarray, int, dict]:
+    """decode_image's (rgb, orientation, tags) by Pillow; RowError for what it cannot decode."""
     try:
         from operators.backends.exif import exif_tags
         from operators.geometry.exif import exif_orientation
@@ -49,8 +55,7 @@ def decode_image(data: bytes, max_pixels: int = DEFAULT_MAX_PIXELS) -> tuple[np.
         # 1 unless 1..8, as the intrinsics read it, and as exif_transpose (which turns only for
         # 2..8) applies it: a rational 0/0 (NaN) or 13/2 failed the image or was taken for 6.
         orientation = exif_orientation(tags)
-        im = ImageOps.exif_transpose(im)
-        rgb = _to_rgb8(im)
+        return _to_rgb8(ImageOps.exif_transpose(im)), orientation, tags
     except RowError:
         raise
     except Image.DecompressionBombError as e:  # a check of Pillow's outside the guard above: this row's error
@@ -61,9 +66,6 @@ def decode_image(data: bytes, max_pixels: int = DEFAULT_MAX_PIXELS) -> tuple[np.
         raise RowError("not a decodable image (no image format Pillow reads: UnidentifiedImageError)") from None
     except (OSError, SyntaxError, ValueError) as e:
         raise RowError(f"corrupt or truncated image ({type(e).__name__}: {e})") from None
-    if rgb.ndim != 3 or rgb.shape[0] < 2 or rgb.shape[1] < 2:
-        raise RowError(f"image too small to lift: {rgb.shape[1]}x{rgb.shape[0]}")
-    return np.ascontiguousarray(rgb), orientation, {k: v for k, v in tags.items() if _jsonable(v)}
 
 
 def _to_rgb8(im: Image.Image) -> np.ndarray:
@@ -97,7 +99,7 @@ def _stored_to_rgb8(stored: np.ndarray) -> np.ndarray:
         return _grey_to_rgb8(stored / 257.0)
     if stored.ndim == 2:
         return np.repeat(stored[..., None], 3, axis=2)
-    return np.ascontiguousarray(stored[..., :3])
+    return stored[..., :3]  # made contiguous by decode_image
 
 
 _PIL_LIMIT_LOCK = threading.Lock()

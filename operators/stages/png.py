@@ -52,7 +52,7 @@ def decode_png(data: bytes, max_pixels: int = MAX_PIXELS) -> np.ndarray | None:
     if _inflate is None or not data.startswith(PNG_SIGNATURE):
         return None
     view = memoryview(data)
-    pos, header, idat = 8, None, []
+    pos, header, idat, idat_end = 8, None, [], None
     while True:
         if pos + 12 > len(data):
             return None  # no IEND: truncated
@@ -65,9 +65,10 @@ def decode_png(data: bytes, max_pixels: int = MAX_PIXELS) -> np.ndarray | None:
                 return None
             header = struct.unpack_from(">IIBBBBB", data, pos + 8)
         elif kind == b"IDAT":
-            if idat and idat[-1][1] != pos:
+            if idat and idat_end != pos:
                 return None  # IDAT chunks must follow one another
-            idat.append((view[pos + 8 : end - 4], end))
+            idat.append(view[pos + 8 : end - 4])
+            idat_end = end
         elif kind == b"IEND":
             break
         elif kind not in _PASSIVE_CHUNKS:
@@ -84,7 +85,7 @@ def decode_png(data: bytes, max_pixels: int = MAX_PIXELS) -> np.ndarray | None:
     expected = h * (stride + 1)
     stream = _inflate.decompressobj()
     try:
-        raw = stream.decompress(b"".join(piece for piece, _ in idat), expected)
+        raw = stream.decompress(b"".join(idat), expected)
     except _inflate.error:
         return None
     if len(raw) != expected or not stream.eof or stream.unused_data:
