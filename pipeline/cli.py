@@ -983,7 +983,9 @@ def index_(
 @app.command("eval", short_help="Errors against RGB-D ground truth (and --ablation).")
 def eval_(
     config: Path = typer.Argument(..., metavar="CONFIG", help="Run config YAML whose stages are evaluated."),
-    gt: Path = typer.Option(..., "--gt", help="Ground truth: a manifest (JSONL/CSV/Parquet) or rgbd_manifest.json."),
+    gt: str = typer.Option(
+        ..., "--gt", help="Ground truth: a local manifest file (JSONL/CSV/Parquet) or rgbd_manifest.json."
+    ),
     out_json: str = typer.Option(None, "--json", help="Also write the full report as JSON, to this local file."),
     ablation: bool = typer.Option(False, "--ablation", help="Compare every fusion method (and trims) on the frames."),
     frames: list[str] = typer.Option(

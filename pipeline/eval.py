@@ -219,7 +219,7 @@ def write_manifest(
     return man, cats
 
 
-def load_gt_rows(gt_manifest: Path, file_columns: Sequence[str] = FILE_COLUMNS) -> tuple[list[dict], list[dict]]:
+def load_gt_rows(gt_manifest: str | Path, file_columns: Sequence[str] = FILE_COLUMNS) -> tuple[list[dict], list[dict]]:
     """(rows, categories) of a ground-truth manifest in either format (paths made absolute).
 
     A JSONL/CSV/Parquet manifest takes its category table from a `categories.json` beside it. A
@@ -228,6 +228,8 @@ def load_gt_rows(gt_manifest: Path, file_columns: Sequence[str] = FILE_COLUMNS) 
     file_columns: the columns that name files (relative paths are read from the manifest's folder).
     ValueError (naming `--gt`) when the manifest as a whole cannot be read.
     """
+    if "://" in str(gt_manifest):  # a Path read `s3://b/gt.jsonl` as the local `s3:/b/gt.jsonl` (QA)
+        raise ValueError(f"--gt {gt_manifest}: give a local manifest file (eval reads its frames from local disk)")
     # Absolute, so relative image paths survive the rewrite into a temporary manifest.
     gt_manifest = Path(gt_manifest).resolve()
     if gt_manifest.is_dir():
@@ -589,7 +591,7 @@ def _batches(rows: list[dict], n: int):
 
 def evaluate(
     cfg: RunConfig,
-    gt_manifest: Path,
+    gt_manifest: str | Path,
     ablation: bool = False,
     frames: Sequence[str] | None = None,
     chamfer_voxel_m: float = CHAMFER_VOXEL_M,
@@ -786,7 +788,7 @@ def print_report(report: dict, per_frame: bool = True) -> None:
 
 def eval_command(
     config: Path,
-    gt: Path,
+    gt: str | Path,
     out_json: str | Path | None,
     ablation: bool,
     set_: list[str],

@@ -2209,8 +2209,12 @@ def _progress(total: int):
 
 
 def failed_images(output: str, storage_options: dict | None = None) -> dict[str, str]:
-    """image_id → reason of every image a root records as failed (and never lifted), by id."""
-    state = CommitLog(open_root(output, storage_options)).load()
+    """image_id → reason of every image a root records as failed (and never lifted), by id. A root with
+    no run (a mistyped path) raises ConfigError, as `status` does: an empty list read as "no failures" (QA)."""
+    root = open_root(output, storage_options)
+    if read_run_json(root) is None:
+        raise ConfigError(no_run_json(root, output))
+    state = CommitLog(root).load()
     return dict(sorted(state.failed.items()))
 
 

@@ -721,9 +721,19 @@ def test_the_error_line_of_a_listed_refusal_keeps_its_list():
 def test_a_missing_root_a_folder_as_config_and_an_unwritable_output_say_what_they_are(tmp_path):
     """QA: `status /nonexist` said it "holds no lift3d run", `run configs/` "config file not found", and an
     output that cannot be made a bare "FileNotFoundError: ... '/proc/nope'"."""
-    for command in (["status"], ["report"], ["splits"], ["export", "--format", "ll3da", "--out", str(tmp_path / "x")]):
+    commands = (
+        ["status"],
+        ["status", "--failed"],
+        ["report"],
+        ["splits"],
+        ["export", "--format", "ll3da", "--out", str(tmp_path / "x")],
+    )
+    for command in commands:
         res = runner.invoke(app, [command[0], str(tmp_path / "nowhere"), *command[1:]])
         assert res.exit_code == 2 and f"{tmp_path / 'nowhere'}: no such folder" in res.output, (command, res.output)
+    (tmp_path / "empty").mkdir()  # `status --failed` listed nothing and exited 0: "no failures" to a script (QA)
+    res = runner.invoke(app, ["status", str(tmp_path / "empty"), "--failed"])
+    assert res.exit_code == 2 and "empty holds no lift3d run (no run.json)" in res.output, res.output
     (tmp_path / "cfgs").mkdir()
     (tmp_path / "cfgs" / "a.yaml").write_text("{}")
     res = runner.invoke(app, ["run", str(tmp_path / "cfgs")])
@@ -851,3 +861,10 @@ def test_a_cluster_address_nothing_answers_at_is_said_in_one_line_without_a_clas
     last = res.output.strip().splitlines()[-1]
     assert last.startswith(f"no Ray dashboard answered at http://127.0.0.1:{port} (ConnectionError: "), last
     assert last.endswith("is the cluster up, and is that its dashboard's address (http://HEAD:8265)?")
+
+
+def test_eval_refuses_a_ground_truth_url_in_its_own_words(tmp_path):
+    """typer's Path read `--gt s3://b/gt.jsonl` as the local `s3:/b/gt.jsonl`: "ground-truth manifest not
+    found: /cwd/s3:/b/gt.jsonl" (QA)."""
+    res = runner.invoke(app, ["eval", str(_manifest_config(tmp_path)), "--gt", "s3://b/gt.jsonl"])
+    assert res.exit_code == 2 and "--gt s3://b/gt.jsonl: give a local manifest file" in res.output, res.output
