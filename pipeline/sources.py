@@ -31,6 +31,7 @@ from pipeline.storage import (
     host_not_found,
     is_store_error,
     one_retry_layer,
+    own_copy,
     store_error_cause,
     store_fs,
     transient_store_error,
@@ -131,7 +132,7 @@ def _fs_path(uri: str, storage_options: dict | None, cache: dict | None = None):
     proto = proto if sep else "file"
     fs = None if cache is None else cache.get(proto)
     if fs is None:
-        fs = one_retry_layer(fsspec.filesystem(proto, **(storage_options or {})))
+        fs = one_retry_layer(fsspec.filesystem(proto, **own_copy(storage_options)))
         if cache is not None:
             cache[proto] = fs
     return fs, fs._strip_protocol(uri)

@@ -34,6 +34,7 @@ Paths handed to a Root are relative, ``/``-separated, and may not escape it: abs
 
 from __future__ import annotations
 
+import copy
 import errno
 import functools
 import hashlib
@@ -135,8 +136,15 @@ def one_retry_layer(fs):
 def store_fs(url: str, storage_options: Mapping[str, Any] | None = None):
     """(filesystem, path) of an fsspec URL or local path, as fsspec.core.url_to_fs gives them, with one
     layer of client retries (one_retry_layer): how every lift3d read and write finds its filesystem."""
-    fs, path = fsspec.core.url_to_fs(url, **(storage_options or {}))
+    fs, path = fsspec.core.url_to_fs(url, **own_copy(storage_options))
     return one_retry_layer(fs), path
+
+
+def own_copy(storage_options: Mapping[str, Any] | None) -> dict:
+    """A deep copy of storage_options for a filesystem to keep: botocore rewrites a `config_kwargs.retries`
+    dict in place (`max_attempts: 2` became `total_max_attempts: 3`), which then went into run.json as
+    written by the user and gave the next lookup of the same options another fsspec cache key (QA)."""
+    return copy.deepcopy(dict(storage_options or {}))
 
 
 def open_url(url: str, storage_options: Mapping[str, Any] | None = None, mode: str = "rb", stream: bool = False):
@@ -145,7 +153,7 @@ def open_url(url: str, storage_options: Mapping[str, Any] | None = None, mode: s
     of its own: they also retry a block whose body broke off mid-read (a reset, an incomplete read),
     which botocore's do not, and one such break ended an index build of hours."""
     if stream:
-        fs, path = fsspec.core.url_to_fs(url, **{**(storage_options or {}), "skip_instance_cache": True})
+        fs, path = fsspec.core.url_to_fs(url, **own_copy(storage_options), skip_instance_cache=True)
         return fs.open(path, mode)
     fs, path = store_fs(url, storage_options)
     return fs.open(path, mode)

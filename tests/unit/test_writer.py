@@ -220,6 +220,20 @@ def test_a_streamed_read_keeps_s3fs_s_own_retries(s3_endpoint):
         assert f.read() == b'{"images": []}' and f.fs.retries == 1
 
 
+def test_the_options_a_store_is_opened_with_stay_as_written(s3_endpoint):
+    """botocore rewrote a `config_kwargs.retries` dict in place (`max_attempts: 2` became
+    `total_max_attempts: 3, mode: legacy`), and run.json recorded that instead of the user's options (QA)."""
+    bucket = f"lift3d-{uuid.uuid4().hex[:12]}"
+    opts = {**s3_options(s3_endpoint), "config_kwargs": {"retries": {"max_attempts": 2}}}
+    written = json.loads(json.dumps(opts))
+    r = open_root(f"s3://{bucket}/x", opts)
+    r.fs.mkdir(bucket)
+    r.write_bytes_atomic("a.json", b"{}")  # the client exists (botocore read its config) once a call went out
+    with storage.open_url(f"s3://{bucket}/x/a.json", opts, stream=True) as f:
+        assert f.read() == b"{}"
+    assert opts == written
+
+
 def test_top_names_are_the_roots_first_level_bounded(root):
     assert root.top_names() == []
     for rel in ("b.txt", "a/x.npy", "a/y/z.npy", "c/d.json", ".hidden"):
