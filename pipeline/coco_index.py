@@ -145,7 +145,7 @@ def build_index(
             f"--out {out} is the output root of a lift3d run (it holds run.json): the index's files would "
             "replace the run's categories.json; index into a folder of its own"
         )
-    _check_index_out(root, out, annotations)
+    _check_index_out(root, out, annotations, images_root)
     # A rebuild must never leave an old index.json describing a half-written set of shards.
     root.remove_many(["index.json"])
     meter = _Progress(enabled=progress, total_bytes=fingerprint["size"])
@@ -264,20 +264,29 @@ def _same_file(a: str, b: str) -> bool:
     return local(a) == local(b)
 
 
-def _check_index_out(root, out: str, annotations: str) -> None:
-    """Refuse an --out that holds the index of another JSON, or (a folder, an S3 prefix) files of its own: the
+def _check_index_out(root, out: str, annotations: str, images_root: str) -> None:
+    """Refuse an --out that holds the index of another JSON (or of this one with another images root), or (a folder, an S3 prefix) files of its own: the
     index replaced it without a word, and the runs of that index then lifted the other dataset's images
     into their roots under the same config hash (QA). The same JSON's index is rebuilt (a new version of
     the file); a rebuild killed before its index.json (shards, categories.json) is taken up again."""
     if root.exists("index.json"):
         try:
-            there = (json.loads(root.read_bytes("index.json")).get("source") or {}).get("path")
+            doc = json.loads(root.read_bytes("index.json"))
+            there, images_there = (doc.get("source") or {}).get("path"), doc.get("images_root")
         except (ValueError, AttributeError):
-            there = None
+            there = images_there = None
         if isinstance(there, str) and not _same_file(there, annotations):
             raise ValueError(
                 f"--out {out} holds the index of another JSON ({there}): index {annotations} into a folder of "
                 "its own (or remove that index first)"
+            )
+        # Another --images repointed the index without a word: the roots of its runs would go on with the
+        # files of another folder under the same image ids (QA).
+        if isinstance(there, str) and isinstance(images_there, str) and not _same_file(images_there, images_root):
+            raise ValueError(
+                f"--out {out} holds this JSON's index with its images under {images_there}, not {images_root}: "
+                "runs of it would read other files under the same image ids; index into a folder of its own (or "
+                "remove that index first)"
             )
         return
     names = root.top_names()  # one page of an S3 prefix's listing; None: a store with no bounded listing

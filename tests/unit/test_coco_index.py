@@ -240,6 +240,12 @@ def test_an_index_of_another_json_or_a_folder_of_files_is_not_replaced(tmp_path)
         build_index(str(b), "/r", str(out), progress=False)
     assert {p.name: p.read_bytes() for p in out.iterdir()} == before
     build_index(os.path.relpath(a), "/r", str(out), progress=False)  # the same file, spelled otherwise
+    # the same JSON with its images elsewhere: runs of idx would read other files under the same ids (QA)
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    with pytest.raises(ValueError, match=f"--out {out} holds this JSON's index with its images under /r, not /s"):
+        build_index(str(a), "/s", str(out), progress=False)
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    build_index(str(a), "/r/", str(out), progress=False)  # the same folder, spelled otherwise
     (out / "index.json").unlink()  # as a rebuild killed before its last write
     build_index(str(b), "/r", str(out), progress=False)
     assert index_rows(str(out)).table.num_rows == index_rows_count(b)
