@@ -113,6 +113,20 @@ def _old_demo_folder(out: Path) -> bool:
     )
 
 
+def _exports_of(root: Path, out: Path) -> list[str]:
+    """The folders in out that hold an export of the run root at root (their labels.json names it)."""
+    found = []
+    for d in out.iterdir() if out.is_dir() else ():
+        try:
+            doc = json.loads((d / "labels.json").read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            continue
+        ident = doc.get("exported_from") if isinstance(doc, dict) else None
+        if isinstance(ident, dict) and ident.get("root") == os.path.abspath(root):
+            found.append(d.name)
+    return found
+
+
 def _fail(msg: str, code: int = 2) -> None:
     typer.secho(msg, fg=typer.colors.RED, err=True)
     raise typer.Exit(code)
@@ -1130,7 +1144,8 @@ def demo(
         Path("demo_out"),
         "--out",
         help="Folder for the demo's data and outputs: a new or empty folder, or one an earlier demo made "
-        "(whose data/ and lifted/ are replaced; anything else there is kept); any other folder is refused.",
+        "(whose data/, lifted/ and exports of lifted/ are replaced; anything else there is kept); any other "
+        "folder is refused.",
     ),
 ) -> None:
     """Render synthetic scenes with known answers, lift them, and compare heights to the truth."""
@@ -1145,11 +1160,12 @@ def demo(
     if out.is_dir() and any(out.iterdir()):
         if not (marker.is_file() or _old_demo_folder(out)):
             _fail(f"--out {out} is a folder the demo did not make and it is not empty: pick a new or empty folder")
-        # Only what the demo wrote: an export it suggested (ll3da/) or a user's notes stay.
-        for name in ("data", "lifted"):
+        # Only what the demo wrote, and the exports of the lifted/ it replaces: kept, they refused the
+        # export command the demo prints (another root's export, QA). A user's notes stay.
+        for name in ("data", "lifted", *_exports_of(out / "lifted", out)):
             shutil.rmtree(out / name, ignore_errors=True)
     out.mkdir(parents=True, exist_ok=True)
-    marker.write_text("made by `lift3d demo`, which replaces its data/ and lifted/ on its next run\n")
+    marker.write_text("made by `lift3d demo`, which replaces its data/, lifted/ and their exports on its next run\n")
     data = out / "data"
     write_demo_data(data, n=n)
     cfg = RunConfig.model_validate(demo_config(data, out / "lifted"))

@@ -509,6 +509,13 @@ def _check_same_root(dst: Root, ident: dict) -> None:
     prev = doc.get("exported_from") if isinstance(doc, dict) else None
     if not isinstance(prev, dict):
         return
+    if not _same_root(prev, ident) and prev.get("root") == ident["root"]:  # it named this very path (QA)
+        raise ExportError(
+            f"--out {dst} holds an export of an earlier run root at {ident['root']} (made "
+            f"{prev.get('created_at')}, as its {LABELS_FILE} says); the root there now was made anew "
+            f"({ident.get('created_at')}). This export would remove the earlier one's scans and replace its "
+            "labels: export into a new folder, or remove that one first"
+        )
     if not _same_root(prev, ident):
         raise ExportError(
             f"--out {dst} holds an export of another run root ({prev.get('root')}, as its {LABELS_FILE} says): "

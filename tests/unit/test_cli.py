@@ -347,8 +347,8 @@ def test_storage_errors_are_recognised_by_their_origin():
 
 
 def test_demo_replaces_only_what_it_wrote(tmp_path):
-    """A rerun into an earlier demo's folder replaces its data/ and lifted/; the export the demo
-    suggests (ll3da/ inside it) and a user's notes stay (the whole folder was deleted)."""
+    """A rerun into an earlier demo's folder replaces its data/, lifted/ and the exports of lifted/; other
+    folders and a user's notes stay (the whole folder was deleted)."""
     from pipeline.cli import DEMO_MARKER
 
     out = tmp_path / "demo_out"
@@ -363,6 +363,15 @@ def test_demo_replaces_only_what_it_wrote(tmp_path):
     assert (out / "notes.txt").read_text() == "mine" and (out / "ll3da" / "scans.txt").read_text() == "exported"
     assert not (out / "data" / "stale.txt").exists() and (out / "data" / "frames.jsonl").is_file()
     assert (out / "lifted" / "run.json").is_file()
+    # An export of the lifted/ it replaces goes with it: kept, it refused the export command the demo
+    # prints ("holds an export of another run root", QA).
+    lifted = out / "lifted"
+    res = runner.invoke(app, ["export", str(lifted), "--format", "ll3da", "--out", str(out / "mine")])
+    assert res.exit_code == 0, res.output
+    res = runner.invoke(app, ["demo", "--n", "1", "--out", str(out)])
+    assert res.exit_code == 0 and not (out / "mine").exists(), res.output
+    res = runner.invoke(app, ["export", str(lifted), "--format", "ll3da", "--out", str(out / "mine")])
+    assert res.exit_code == 0 and (out / "ll3da" / "scans.txt").read_text() == "exported", res.output
     res = runner.invoke(app, ["demo", "--n", "0", "--out", str(tmp_path / "zero")])
     assert res.exit_code == 2 and "Invalid value for '--n'" in res.output and not (tmp_path / "zero").exists()
 

@@ -8,6 +8,7 @@ import io
 import json
 import pickle
 import pickletools
+import shutil
 import uuid
 import zipfile
 from pathlib import Path
@@ -421,6 +422,20 @@ def test_roots_of_one_config_made_in_the_same_second_are_two_roots_to_an_export(
     del two["root_id"]  # a root made before run.json named itself: hash and time alone
     (tmp_path / "two" / "run.json").write_text(json.dumps(two))
     assert export(str(tmp_path / "two"), str(out), "ll3da").exported == 1
+
+
+def test_a_root_made_anew_at_the_same_path_is_named_as_such(tmp_path):
+    """QA: a root removed and made again at its path got "holds an export of another run root (/x/kre)",
+    naming the very path being exported."""
+    committed_root(tmp_path / "kre", [labelled_scene("a", n=20)])
+    out = tmp_path / "out"
+    assert export(str(tmp_path / "kre"), str(out), "ll3da").exported == 1
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    shutil.rmtree(tmp_path / "kre")
+    committed_root(tmp_path / "kre", [labelled_scene("b", n=20)])
+    with pytest.raises(ExportError, match=f"holds an export of an earlier run root at {tmp_path / 'kre'} \\(made"):
+        export(str(tmp_path / "kre"), str(out), "ll3da")
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
 
 
 # ----------------------------------------------------------------------------- CLI
