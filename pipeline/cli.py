@@ -477,7 +477,7 @@ def run(
         typer.echo(summary.line())
         kinds = list(runner.reason_kinds(summary.failures.elements()).items())
         for kind, k in kinds[:10]:
-            typer.echo(f"  failed ×{k['n']}: {k['example'] if k['same'] else kind}")
+            typer.echo(f"  failed ×{k['n']}: {_shown(k['example'] if k['same'] else kind)}")
         if len(kinds) > 10:
             more = f"{_status_command(config, set_, cfg)} --failed lists them"
             typer.echo(f"  ... {len(kinds) - 10} more kinds of failure ({more})")
@@ -574,12 +574,24 @@ def submit(
         raise typer.Exit(code)
 
 
-_ESCAPES = str.maketrans({"\\": "\\\\", "\t": "\\t", "\n": "\\n", "\r": "\\r"})
+_CONTROLS = {
+    **{c: f"\\x{c:02x}" for c in (*range(0x20), 0x7F, *range(0x80, 0xA0))},
+    **{ord("\t"): "\\t", ord("\n"): "\\n", ord("\r"): "\\r"},
+}
+_SHOWN = str.maketrans(_CONTROLS)
+_ESCAPES = str.maketrans({"\\": "\\\\", **_CONTROLS})
 
 
 def _field(text: object) -> str:
-    """One field of a tab-separated line: a file name may hold a tab or a newline."""
+    """One field of a tab-separated line: a file name may hold a tab, a newline or a terminal's escape
+    code; each control character is written \\t, \\n, \\r or \\xNN, and a backslash \\\\ (reversible)."""
     return str(text).translate(_ESCAPES)
+
+
+def _shown(text: object) -> str:
+    """A reason (which may quote a file name) in a summary line: its control characters written \\t, \\n,
+    \\r, \\xNN, so that one line stays one line and a name's escape codes reach no terminal (QA)."""
+    return str(text).translate(_SHOWN)
 
 
 @app.command(short_help="Done / failed / remaining counts of a root, its last run.")
@@ -597,7 +609,7 @@ def status(
         False,
         "--failed",
         help="List every failed image: its id and reason, tab-separated, one a line (a backslash, tab, "
-        "newline or carriage return inside either is written \\\\, \\t, \\n, \\r).",
+        "newline or carriage return inside either is written \\\\, \\t, \\n, \\r, another control character \\xNN).",
     ),
 ) -> None:
     """Done / failed (by kind of reason) / remaining counts of an output root, its last run and rate."""
@@ -623,7 +635,7 @@ def status(
     typer.echo(f"  failed    {st['failed']}" + (f"  (list them: {again} --failed)" if st["failed"] else ""))
     kinds = list(st["failed_by_kind"].items())
     for kind, k in kinds[:15]:
-        typer.echo(f"    ×{k['n']}  {k['example'] if k.get('same', k['n'] == 1) else kind}")
+        typer.echo(f"    ×{k['n']}  {_shown(k['example'] if k.get('same', k['n'] == 1) else kind)}")
     if len(kinds) > 15:
         typer.echo(f"    ... {len(kinds) - 15} more kinds ({sum(k['n'] for _, k in kinds[15:])} images)")
     if st["remaining"] is not None:
@@ -687,7 +699,7 @@ def _echo_skipped(skipped: dict | None, indent: str) -> None:
         "(each scene's camera.json names them under skipped_annotations; lift3d report counts the root's)"
     )
     for kind, k in list(skipped["kinds"].items())[:5]:
-        typer.echo(f"{indent}  ×{k['n']}: {k['example'] if k['same'] else kind}")
+        typer.echo(f"{indent}  ×{k['n']}: {_shown(k['example'] if k['same'] else kind)}")
     if len(skipped["kinds"]) > 5:
         typer.echo(f"{indent}  ... more kinds")
 
@@ -1179,7 +1191,7 @@ def demo(
     with _held_signals(1 if summary.failed else 0) as held:
         typer.echo(summary.line())
         for reason, k in summary.failures.most_common(10):
-            typer.echo(f"  failed ×{k}: {reason}")
+            typer.echo(f"  failed ×{k}: {_shown(reason)}")
         sys.stdout.flush()
         if not ray_was_up:
             _quiet_shutdown()

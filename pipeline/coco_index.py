@@ -265,10 +265,11 @@ def _same_file(a: str, b: str) -> bool:
 
 
 def _check_index_out(root, out: str, annotations: str, images_root: str) -> None:
-    """Refuse an --out that holds the index of another JSON (or of this one with another images root), or (a folder, an S3 prefix) files of its own: the
-    index replaced it without a word, and the runs of that index then lifted the other dataset's images
-    into their roots under the same config hash (QA). The same JSON's index is rebuilt (a new version of
-    the file); a rebuild killed before its index.json (shards, categories.json) is taken up again."""
+    """Refuse an --out that holds the index of another JSON (or of this one with another images root), or (a
+    folder, an S3 prefix) files of its own: the index replaced it without a word, and the runs of that index
+    then lifted the other dataset's images into their roots under the same config hash (QA). The same JSON's
+    index is rebuilt (a new version of the file); a rebuild killed before its index.json (shards,
+    categories.json) is taken up again."""
     if root.exists("index.json"):
         try:
             doc = json.loads(root.read_bytes("index.json"))

@@ -557,6 +557,7 @@ def test_status_reads_the_journal_groups_reasons_and_lists_failures(demo, tmp_pa
     ] + [
         {"image_id": "d/z", "status": "failed", "reason": "decode: cannot identify image file <_io.BytesIO object>"},
         {"image_id": "d/a\tb\nc.jpg", "status": "failed", "reason": "lift: C:\\x\n"},
+        {"image_id": "d/r\x1b[31med", "status": "failed", "reason": "fetch: missing file /data/\x1b[31mred\tx"},
     ]
     CommitLog(root).commit(batch_key(["d/0"]), failed + [{"image_id": "d/ok", "status": "ok"}])
     st = runner.status(str(tmp_path / "out"))
@@ -567,14 +568,17 @@ def test_status_reads_the_journal_groups_reasons_and_lists_failures(demo, tmp_pa
     res = CliRunner().invoke(app, ["status", str(tmp_path / "out")])
     assert res.exit_code == 0, res.output
     assert "×3  fetch: missing file …" in res.output and "×1  decode: cannot identify" in res.output
+    # a reason's control characters are written out: one line stays one, and no escape code reaches a terminal
+    assert "×1  fetch: missing file /data/\\x1b[31mred\\tx" in res.output and "\x1b" not in res.output
     assert "last run  started" in res.output and ": finished, 8 lifted, 3 failed" in res.output
     assert "written with more than one config" in res.output
     listed = CliRunner().invoke(app, ["status", str(tmp_path / "out"), "--failed"])
     lines = listed.output.splitlines()
-    assert lines[0] == "d/0\tfetch: missing file /data/img_0.jpg" and len(lines) == 5
+    assert lines[0] == "d/0\tfetch: missing file /data/img_0.jpg" and len(lines) == 6
     # one line and two fields per image, whatever its name holds (escaped as \t, \n, \\)
     assert all(len(line.split("\t")) == 2 for line in lines)
     assert "d/a\\tb\\nc.jpg\tlift: C:\\\\x\\n" in lines
+    assert "d/r\\x1b[31med\tfetch: missing file /data/\\x1b[31mred\\tx" in lines
 
 
 def test_a_kind_whose_reasons_are_all_alike_is_shown_whole():
