@@ -1033,13 +1033,31 @@ def _check_first_images(where: str, table: pa.Table, storage_options: dict | Non
     in the bucket or prefix recorded every image as "fetch: missing file", one by one, and the run went
     through all of them (the image's own fault counts toward no error streak; QA). A store that refuses
     the credentials ends the start with its one line (the command's storage_error)."""
-    probed, missing = probe_images(table, storage_options)
-    if probed and len(missing) == len(probed):
+    probed, missing = probe_images(table, storage_options, PROBED_IMAGES)
+    # A few dead links among local files are those rows' own failures: one such URL before three local
+    # images refused the whole job (QA). The sample speaks for the source when it is full, or when the
+    # source holds no local image.
+    if probed and len(missing) == len(probed) and (len(probed) >= PROBED_IMAGES or not _has_local_image(table)):
         shown = ", ".join(missing[:2]) + (", ..." if len(missing) > 2 else "")
         raise SourceError(
             f"{where}: none of the first {len(probed)} is there ({shown}): a wrong bucket or prefix? "
             "Nothing was written"
         )
+
+
+PROBED_IMAGES = 5
+"""How many of a source's first object-store or web images _check_first_images looks up."""
+
+
+def _has_local_image(table: pa.Table) -> bool:
+    """Whether a row without an error of its own names a local image (a path, or a file:// URL)."""
+    uri = pc.fill_null(table["uri"], "")
+    local = pc.and_(
+        pc.not_equal(uri, ""),
+        pc.or_(pc.invert(pc.match_substring(uri, "://")), pc.starts_with(uri, "file://")),
+    )
+    ok = pc.equal(pc.fill_null(table["error"], ""), "")
+    return bool(pc.any(pc.and_(local, ok)).as_py())
 
 
 def check_manifest_rows(cfg: RunConfig) -> list[str]:

@@ -85,6 +85,23 @@ class SourceError(ValueError):
     """The source as a whole cannot be read (missing JSON, unreadable manifest)."""
 
 
+def _missing(e: BaseException) -> bool:
+    """Whether a failed read of a source file means it is not there: a FileNotFoundError, except one that
+    fsspec's HTTP filesystem raised for a request that failed otherwise (a refused connection, a 503)."""
+    if not isinstance(e, FileNotFoundError):
+        return False
+    cause = store_error_cause(e)
+    return cause is e or getattr(cause, "status", None) in (404, 410)
+
+
+def _unreadable(field: str, uri: str, e: BaseException) -> SourceError:
+    """The error of a source file that exists (or may) but could not be read: a refused connection, a
+    permission, a store that failed. It ended the run as a bare `ConnectionRefusedError: ...` (ftp://),
+    or as "manifest not found" for an HTTP server that refused the connection (QA)."""
+    cause = store_error_cause(e)
+    return SourceError(f"{field}: cannot read {uri} ({type(cause).__name__}: {cause})")
+
+
 @dataclass
 class SourceRows:
     table: pa.Table
@@ -130,11 +147,16 @@ def _fs_path(uri: str, storage_options: dict | None, cache: dict | None = None):
     if sep and "::" in proto:
         return store_fs(uri, storage_options)
     proto = proto if sep else "file"
-    fs = None if cache is None else cache.get(proto)
+    cls = fsspec.get_filesystem_class(proto)
+    # A host-based protocol's filesystem is its host's (ftp://, sftp://, smb://): built from the protocol
+    # alone, FTPFileSystem() lacked its host, a TypeError that ended the run as a bug (QA).
+    from_url = cls._get_kwargs_from_urls(uri) if sep else {}
+    key = (proto, repr(sorted(from_url.items())))
+    fs = None if cache is None else cache.get(key)
     if fs is None:
-        fs = one_retry_layer(fsspec.filesystem(proto, **own_copy(storage_options)))
+        fs = one_retry_layer(cls(**{**from_url, **own_copy(storage_options)}))
         if cache is not None:
-            cache[proto] = fs
+            cache[key] = fs
     return fs, fs._strip_protocol(uri)
 
 
@@ -423,7 +445,9 @@ def coco_rows(src: CocoSource, storage_options: dict | None = None) -> SourceRow
     try:
         with _open(src.annotations, storage_options) as f:
             data = json.load(f)
-    except FileNotFoundError:
+    except FileNotFoundError as e:
+        if not _missing(e):
+            raise _unreadable("source.annotations", src.annotations, e) from None
         raise SourceError(f"source.annotations: file not found: {src.annotations}") from None
     except IsADirectoryError:
         raise SourceError(f"source.annotations: {src.annotations} is a folder, not a COCO JSON file") from None
@@ -433,6 +457,8 @@ def coco_rows(src: CocoSource, storage_options: dict | None = None) -> SourceRow
         raise SourceError(f"source.annotations: not valid JSON (not UTF-8: {e})") from None
     except RecursionError:
         raise SourceError("source.annotations: the JSON nests too deeply to read") from None
+    except OSError as e:
+        raise _unreadable("source.annotations", src.annotations, e) from None
     if not isinstance(data, dict) or not isinstance(data.get("images"), list):
         raise SourceError(f"source.annotations: a COCO JSON needs an `images` list{results_file_hint(data)}")
     dataset = _dataset_name(src.dataset, src.annotations)
@@ -564,11 +590,15 @@ def _read_manifest(path: str, storage_options: dict | None) -> list[dict]:
     try:
         with _open(path, storage_options) as f:
             raw = f.read()
-    except FileNotFoundError:
+    except FileNotFoundError as e:
+        if not _missing(e):
+            raise _unreadable("source.path", path, e) from None
         raise SourceError(f"source.path: manifest not found: {path}") from None
     except IsADirectoryError:
         hint = "for a folder of images: type folder"
         raise SourceError(f"source.path: {path} is a folder, not a manifest file ({hint})") from None
+    except OSError as e:
+        raise _unreadable("source.path", path, e) from None
     low = path.lower()
     if low.endswith(".parquet"):
         import pyarrow.parquet as pq
@@ -752,8 +782,11 @@ def manifest_categories(src: ManifestSource, storage_options: dict | None = None
     try:
         with _open(src.categories, storage_options) as f:
             data = json.load(f)
-    except (FileNotFoundError, IsADirectoryError, json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise SourceError(f"source.categories: cannot read {src.categories!r} ({type(e).__name__}: {e})") from None
+    except (OSError, json.JSONDecodeError, UnicodeDecodeError) as e:
+        cause = store_error_cause(e) if isinstance(e, OSError) else e
+        raise SourceError(
+            f"source.categories: cannot read {src.categories!r} ({type(cause).__name__}: {cause})"
+        ) from None
     items = data.get("categories", []) if isinstance(data, dict) else data
     return check_categories(items, f"source.categories ({src.categories})")
 

@@ -1417,3 +1417,33 @@ def test_a_commit_lost_to_this_run_s_own_retry_is_not_done_elsewhere(tmp_path, m
     monkeypatch.setattr(CommitLog, "commit", retry_first)
     out = runner._lift_write(_failed_batch(ids), str(tmp_path), {}, LIFT_KWARGS, {}, run_id="_runs/me.json")
     assert list(out["elsewhere"]) == [False] and list(out["status"]) == ["failed"]
+
+
+def test_a_dead_link_among_local_images_fails_alone(tmp_path):
+    """One URL that is not there, before three local images, refused the whole job ("none of the first 1 is
+    there: a wrong bucket or prefix?", QA). The first images are judged together when they fill the
+    sample, or when the source has no local image: a typo'd bucket is still refused."""
+    import functools
+    import http.server
+    import threading
+
+    handler = functools.partial(http.server.SimpleHTTPRequestHandler, directory=str(tmp_path))
+    handler.log_message = lambda *a, **k: None
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), handler)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    try:
+        (tmp_path / "there.png").write_bytes(b"x")
+        base = f"http://127.0.0.1:{server.server_port}"
+
+        def check(uris):
+            runner._check_first_images("rows", pa.table({"uri": uris, "error": [""] * len(uris)}), None)
+
+        check([f"{base}/gone.png", "/data/a.png", "/data/b.png", "/data/c.png"])  # the dead link's own failure
+        check([f"{base}/gone.png", f"{base}/there.png"])  # one is there
+        with pytest.raises(SourceError, match=r"rows: none of the first 2 is there \(http://.*/gone0.png, "):
+            check([f"{base}/gone0.png", f"{base}/gone1.png"])  # no local image: the sample speaks for the source
+        with pytest.raises(SourceError, match="rows: none of the first 5 is there"):
+            check([f"{base}/gone{k}.png" for k in range(6)] + ["/data/a.png"])  # a full sample does too
+    finally:
+        server.shutdown()
+        server.server_close()

@@ -828,3 +828,27 @@ def test_a_dangling_symlink_is_a_broken_symlink_not_a_missing_file(tmp_path):
     assert (
         out["error"][0] == f"fetch: broken symlink {tmp_path}/a.png (to {tmp_path}/moved/a.png, which does not exist)"
     )
+
+
+def _closed_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_a_source_file_that_cannot_be_read_says_why_and_names_its_field(tmp_path):
+    """An ftp:// manifest ended the run as a bug (FTPFileSystem built without the URL's host: TypeError,
+    exit 3), and an HTTP server that refused the connection read as "manifest not found" (QA)."""
+    port = _closed_port()
+    with pytest.raises(SourceError, match=rf"source.path: cannot read ftp://127.0.0.1:{port}/f.jsonl \(Connection"):
+        manifest_rows(ManifestSource(path=f"ftp://127.0.0.1:{port}/f.jsonl"))
+    with pytest.raises(SourceError, match=rf"source.path: cannot read http://127.0.0.1:{port}/f.jsonl \(Client"):
+        manifest_rows(ManifestSource(path=f"http://127.0.0.1:{port}/f.jsonl"))
+    with pytest.raises(SourceError, match=rf"source.annotations: cannot read ftp://127.0.0.1:{port}/i.json \("):
+        coco_rows(CocoSource(annotations=f"ftp://127.0.0.1:{port}/i.json", images="/r"))
+    # an image row's ftp:// URL is that image's failure, with the URL's host asked
+    rows = {"image_id": ["a"], "uri": [f"ftp://127.0.0.1:{port}/x.png"], "error": [""], "meta": ["{}"]}
+    out = fetch_batch(rows)
+    assert "ConnectionRefusedError" in out["error"][0] and "TypeError" not in out["error"][0], out["error"]
