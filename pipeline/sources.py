@@ -196,6 +196,13 @@ def _dataset_name(explicit: str | None, path: str) -> str:
     return stem or "data"
 
 
+def _json_type(value) -> str:
+    """A JSON value's type in words: "an object", "a string", "a number", "true"."""
+    if isinstance(value, bool):
+        return json.dumps(value)
+    return {dict: "an object", str: "a string", int: "a number", float: "a number"}.get(type(value), "a value")
+
+
 def _list_or_empty(value) -> list:
     """A JSON field that should be a list: itself, or [] when it is anything else (null, an object)."""
     return value if isinstance(value, list) else []
@@ -490,6 +497,11 @@ def coco_rows(src: CocoSource, storage_options: dict | None = None) -> SourceRow
         )
     if not_objects:
         notes.append(f"note: {where}: {not_objects} `annotations` entries are not objects and are not used")
+    for key in ("annotations", "categories"):  # one of another type read as none, without a word (QA)
+        if data.get(key) is not None and not isinstance(data[key], list):
+            notes.append(
+                f"note: {where}: its `{key}` is {_json_type(data[key])}, not a list: no {key} are read from it"
+            )
     first_row: dict[str, int] = {}
     dups: dict[int, str] = {}
     for n, text in enumerate(texts):
@@ -787,8 +799,17 @@ def manifest_categories(src: ManifestSource, storage_options: dict | None = None
         raise SourceError(
             f"source.categories: cannot read {src.categories!r} ({type(cause).__name__}: {cause})"
         ) from None
-    items = data.get("categories", []) if isinstance(data, dict) else data
-    return check_categories(items, f"source.categories ({src.categories})")
+    where = f"source.categories ({src.categories})"
+    # A table the file does not hold was read as none: the run then asked to "set `source.categories`",
+    # which was set (QA).
+    if isinstance(data, dict) and "categories" not in data:
+        raise SourceError(f"{where}: no `categories` list in it (its keys: {', '.join(map(str, data))[:200]})")
+    items = data["categories"] if isinstance(data, dict) else data
+    categories = check_categories(items, where)
+    if not categories:
+        what = f"none of its {len(items)} entries is an object with an `id`" if items else "the list is empty"
+        raise SourceError(f"{where}: no categories ({what})")
+    return categories
 
 
 def _has_image(rec) -> bool:

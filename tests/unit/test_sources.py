@@ -176,6 +176,25 @@ def test_non_integer_category_id_is_a_source_error_naming_the_entry(bad_id, tmp_
         manifest_rows(ManifestSource(path=str(tmp_path / "m.jsonl"), categories=str(tmp_path / "cats.json")))
 
 
+@pytest.mark.parametrize(
+    "doc, said",
+    [
+        ({"cats": [{"id": 1}]}, r"no `categories` list in it \(its keys: cats\)"),
+        ({"categories": []}, r"no categories \(the list is empty\)"),
+        ([], r"no categories \(the list is empty\)"),
+        ([{"name": "x"}, "y"], r"no categories \(none of its 2 entries is an object with an `id`\)"),
+        ({"categories": {"1": "chair"}}, "`categories` must be a list, got dict"),
+    ],
+)
+def test_a_category_file_that_holds_no_table_says_so(doc, said, tmp_path):
+    """Read as no table, it passed `validate`, and `run` then asked to "set `source.categories`", which
+    was set (QA)."""
+    (tmp_path / "m.jsonl").write_text(json.dumps({"image": "a.png"}))
+    (tmp_path / "cats.json").write_text(json.dumps(doc))
+    with pytest.raises(SourceError, match=rf"source.categories \({tmp_path}/cats.json\): {said}"):
+        manifest_rows(ManifestSource(path=str(tmp_path / "m.jsonl"), categories=str(tmp_path / "cats.json")))
+
+
 def test_integer_like_category_ids_are_kept(tmp_path):
     cats = [{"id": 1}, {"id": 2.0}, {"id": "3"}, {"name": "no id"}, "junk"]
     (tmp_path / "m.jsonl").write_text(json.dumps({"image": "a.png"}))
@@ -560,6 +579,13 @@ def test_coco_entries_that_give_no_image_and_orphan_annotations_are_noted(tmp_pa
         f"note: {where}: 1 `annotations` entries are not objects and are not used",
     ]
     assert _coco(tmp_path, {"images": images[:1], "annotations": anns[:1]}).notes == []
+    # `annotations` or `categories` of another type were read as none, without a word (QA)
+    odd = _coco(tmp_path, {"images": images[:1], "annotations": {"oops": 1}, "categories": "x"})
+    assert odd.notes == [
+        f"note: {where}: its `annotations` is an object, not a list: no annotations are read from it",
+        f"note: {where}: its `categories` is a string, not a list: no categories are read from it",
+    ]
+    assert _coco(tmp_path, {"images": images[:1], "annotations": None}).notes == []  # null: none, as absent
 
 
 def test_a_manifest_image_that_is_no_path_is_refused_or_fails_its_row(tmp_path):
