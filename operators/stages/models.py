@@ -78,7 +78,28 @@ class UndeclaredOptionError(LookupError):
 _FOV = number_option(0, camera.MAX_FOV_DEG, lo_open=True)  # wider is no pinhole: the lift refuses such a K
 _AXIS = choice_option("x", "y", "diagonal", "long")
 _K = parsed_option(camera.K_as_3x3)
-_G = parsed_option(lambda v: vector3(v, "value"))
+UPSIDE_DOWN_Y = -0.5
+"""A given g_cam whose image-y component is below this (a camera rolled more than 120° at zero pitch)
+is refused as an up vector given for gravity (GravityStage)."""
+
+
+def gravity_vector(value: object, what: str) -> np.ndarray:
+    """A given g_cam as a unit vector; RowError for one that is no 3-vector or points up the image."""
+    g = vector3(value, what)
+    if g[1] < UPSIDE_DOWN_Y:
+        # QA: an "up" vector given as gravity lifted the scene upside down (no floor found below the
+        # camera, the origin at a percentile) without a word. A camera rolled past 120° is rarer by far
+        # than a sign slip; EXIF-rotated photos are upright by then.
+        raise RowError(
+            f"{what} {np.round(g, 3).tolist()} points up the image (its y is {g[1]:+.2f}): lift3d's "
+            "g_cam is gravity, pointing down (OpenCV camera: y down); an up vector? give its negative"
+        )
+    return g
+
+
+# A constant given at load is checked as each row's value is: `value: [0, -1, 0]` passed validate and failed
+# every image (QA).
+_G = parsed_option(lambda v: gravity_vector(v, "value"))
 
 
 class _Stage:
@@ -481,11 +502,6 @@ class RelativeDepthStage(_Stage):
         return batch
 
 
-UPSIDE_DOWN_Y = -0.5
-"""A given g_cam whose image-y component is below this (a camera rolled more than 120° at zero pitch)
-is refused as an up vector given for gravity (GravityStage)."""
-
-
 class GravityStage(_Stage):
     """Adds `g_cam` (3,) unit gravity in the camera frame (NaN = find the floor) and `gravity_method`."""
 
@@ -505,15 +521,7 @@ class GravityStage(_Stage):
         def one(i: int) -> dict:
             if self.backend == "floor_plane":
                 return {"g_cam": np.full(3, np.nan), "gravity_method": "floor_plane"}
-            g = vector3(self._value(batch, i, column), column)
-            if g[1] < UPSIDE_DOWN_Y:
-                # QA: an "up" vector given as gravity lifted the scene upside down (no floor found below
-                # the camera, the origin at a percentile) without a word. A camera rolled past 120° is
-                # rarer by far than a sign slip; EXIF-rotated photos are upright by then.
-                raise RowError(
-                    f"{column} {np.round(g, 3).tolist()} points up the image (its y is {g[1]:+.2f}): lift3d's "
-                    "g_cam is gravity, pointing down (OpenCV camera: y down); an up vector? give its negative"
-                )
+            g = gravity_vector(self._value(batch, i, column), column)
             if self.backend == "fake" and noise_deg > 0:
                 rng = np.random.default_rng(_seed(str(batch["image_id"][i])))
                 axis = np.cross(g, rng.standard_normal(3))

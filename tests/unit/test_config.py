@@ -1,6 +1,7 @@
 """Config loading: typed, strict, with messages that name the field and the fix."""
 
 import json
+import re
 from pathlib import Path
 
 import pytest
@@ -306,6 +307,8 @@ VALID_OPTION = {
         ("intrinsics", "input", {"value": [500, 500, 32]}, "stages.intrinsics.options.value: intrinsics must be"),
         ("gravity", "input", {"value": [0, 0, 0]}, "stages.gravity.options.value: value must be a finite non-zero"),
         ("gravity", "fake", {"value": [0, 1]}, "stages.gravity.options.value: value must be a 3-vector"),
+        # an up vector, refused per image before: validate passed it and every image failed (QA)
+        ("gravity", "input", {"value": [0, -1, 0]}, "stages.gravity.options.value: value [0.0, -1.0, 0.0] points up"),
         ("metric_depth", "fake", {"rel_noise": -0.1}, "options.rel_noise: must be in [0, 0.333333), got -0.1"),
         ("relative_depth", "fake", {"kind": "disparity"}, "stages.relative_depth.options.kind: must be one of"),
     ],
@@ -319,7 +322,7 @@ def test_weightless_option_values_are_checked_at_load(stage, backend, options, m
     with pytest.raises(ConfigError) as e:
         load_config(_with(**{f"stages__{stage}": spec}))
     assert message in str(e.value)
-    with pytest.raises(ConfigError, match="must be"):  # the same through --set
+    with pytest.raises(ConfigError, match=re.escape(message)):  # the same through --set
         key, value = next(iter(options.items()))
         load_config(
             _with(**{f"stages__{stage}": {**spec, "options": {}}}),
