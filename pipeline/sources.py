@@ -623,10 +623,17 @@ def _read_manifest(path: str, storage_options: dict | None) -> list[dict]:
         if problem:
             raise SourceError(f"source.path: {path}: {problem}")
         return table.to_pylist()
+    jsonl = not low.endswith((".csv", ".json"))
     try:
         text = raw.decode("utf-8-sig")  # a leading BOM (Excel's "CSV UTF-8") is not part of the header
     except UnicodeDecodeError as e:
-        raise SourceError(f"source.path: {path} is not UTF-8 text ({e})") from None
+        if not jsonl:
+            line_no = raw.count(b"\n", 0, e.start) + 1
+            at = f"line {line_no}, byte {e.object[e.start]:#04x}: {e.reason}"
+            raise SourceError(f"source.path: {path} is not UTF-8 text ({at})") from None
+        # JSON Lines: each line is decoded as its own, and one that is not UTF-8 fails as its row does when
+        # it is not JSON; one such byte refused the whole manifest, with its offset in bytes (QA).
+        text = None
     if low.endswith(".csv"):
         return list(csv.DictReader(io.StringIO(text)))
     if low.endswith(".json"):
@@ -641,7 +648,21 @@ def _read_manifest(path: str, storage_options: dict | None) -> list[dict]:
     n_bad, first = 0, ""
     # Lines end at "\n" only: str.splitlines also splits at U+2028, U+0085 and others that JSON
     # strings may hold as they are (a caption's line separator cut its row in two).
-    for n, line in enumerate(text.split("\n"), 1):
+    lines = text.split("\n") if text is not None else raw.removeprefix(b"\xef\xbb\xbf").split(b"\n")
+    for n, line in enumerate(lines, 1):
+        if isinstance(line, bytes):
+            try:
+                line = line.decode("utf-8")
+            except UnicodeDecodeError as e:
+                why = f"byte {e.object[e.start]:#04x} at column {e.start + 1}: {e.reason}"
+                if n_bad == 0:
+                    first = f"line {n} is not UTF-8 text ({why})"
+                n_bad += 1
+                shown = line.decode("utf-8", "backslashreplace").strip()[:80]
+                rows.append(
+                    _BadLine(f"line {n}", f"source: line {n} of the manifest is not UTF-8 text ({why}): {shown!r}")
+                )
+                continue
         if line.strip():
             try:
                 rows.append(json.loads(line))

@@ -655,6 +655,23 @@ def test_a_jsonl_line_that_is_no_json_fails_as_its_row_and_the_others_are_lifted
         manifest_rows(ManifestSource(path=str(tmp_path / "n.jsonl")))
 
 
+def test_a_jsonl_line_that_is_not_utf8_fails_as_its_row(tmp_path):
+    """One byte that is not UTF-8 refused the whole manifest, naming its offset in bytes (QA). In JSON Lines
+    it fails its line's row; a CSV or a .json manifest (one text) is refused naming the line."""
+    (tmp_path / "m.jsonl").write_bytes(b'\xef\xbb\xbf{"image": "a.png"}\n{"image_id": "caf\xe9", "image": "b.png"}\n\n')
+    got = manifest_rows(ManifestSource(path=str(tmp_path / "m.jsonl")))
+    t = got.table.to_pylist()
+    assert [r["image_id"] for r in t] == ["m/a.png", "m/#row1"] and t[0]["error"] == ""
+    assert t[1]["error"] == (
+        "source: line 2 of the manifest is not UTF-8 text (byte 0xe9 at column 18: invalid continuation byte): "
+        '\'{"image_id": "caf\\\\xe9", "image": "b.png"}\''
+    )
+    assert "1 of its 2 rows is not valid JSON (line 2)" in got.notes[0]
+    (tmp_path / "m.csv").write_bytes(b"image\na.png\n\xe9.png\n")
+    with pytest.raises(SourceError, match=r"m.csv is not UTF-8 text \(line 3, byte 0xe9: invalid continuation"):
+        manifest_rows(ManifestSource(path=str(tmp_path / "m.csv")))
+
+
 def test_a_jsonl_string_may_hold_unicode_line_separators(tmp_path):
     """str.splitlines cut a row at U+2028 / U+0085 inside a caption (valid JSON as it stands): lines end at \\n."""
     rows = [{"image": "a.png", "caption": "one\u2028two\x85three"}, {"image": "b.png"}]
