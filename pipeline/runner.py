@@ -74,7 +74,16 @@ from pipeline.sources import (
     some_names,
 )
 from pipeline.splits import SPLITS_DIR
-from pipeline.storage import Root, is_store_error, open_root, open_url, transient_store_error, without_secrets
+from pipeline.storage import (
+    Root,
+    is_store_error,
+    normal_url,
+    open_root,
+    open_url,
+    transient_store_error,
+    url_problem,
+    without_secrets,
+)
 from pipeline.writer import (
     CATEGORIES_FILE,
     INDEX_DIR,
@@ -852,8 +861,11 @@ def local_root_problem(cfg: RunConfig) -> str | None:
     """Why `lift3d run` of cfg would refuse its output root, read without writing: another config's root,
     a `lift3d index`, a folder with files of its own, one inside another root. None when it would go on,
     and for an object-store root (`lift3d validate` reaches no store)."""
-    if "://" in cfg.output:
-        return None
+    if "://" in cfg.output:  # no store is reached: only what the URL itself says (QA: s3:// passed)
+        problem = url_problem(normal_url(cfg.output))
+        if problem is None and not normal_url(cfg.output).partition("://")[2].strip("/"):
+            problem = "names no bucket/folder"
+        return None if problem is None else f"output {cfg.output!r}: {problem}"
     try:
         root = open_root(with_absolute_paths(cfg).output, cfg.storage_options)
         run_json = read_run_json(root)

@@ -667,6 +667,21 @@ def open_root(
     return root
 
 
+def url_problem(url: str) -> str | None:
+    """Why a root's URL names no store lift3d can open, found without reaching it: a protocol fsspec does
+    not know (`nosuchproto://`), or whose package is not installed (gcs:// without gcsfs). None otherwise.
+    `lift3d validate --strict` passed such an output, and `run` said only "Protocol not known: x" (QA)."""
+    proto = url.partition("://")[0]
+    for name in proto.split("::"):
+        try:
+            fsspec.get_filesystem_class(name)
+        except ValueError:
+            return f"no filesystem is known for {name}:// (fsspec's protocols: s3://, gs://, file://, ...)"
+        except ImportError as e:
+            return f"{name}:// needs a package that is not installed here ({e})"
+    return None
+
+
 def _open_root(url_or_path: str | os.PathLike[str], storage_options: Mapping[str, Any] | None) -> Root:
     opts = dict(storage_options or {})
     text = os.fspath(url_or_path)
@@ -679,6 +694,8 @@ def _open_root(url_or_path: str | os.PathLike[str], storage_options: Mapping[str
         _check_local_folder(local)
         return Root(fs=LocalFileSystem(), fs_root=local, url=local)
     text = normal_url(text)
+    if problem := url_problem(text):
+        raise ValueError(f"output root {text!r}: {problem}")
     fs, fs_root = store_fs(text, opts)
     if isinstance(fs, LocalFileSystem):
         fs_root = os.path.abspath(fs_root)

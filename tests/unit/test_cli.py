@@ -203,6 +203,16 @@ def test_validate_notes_an_output_root_run_would_refuse_and_strict_exits_2(tmp_p
     CommitLog(other).commit("k" * 16, [{"image_id": "x", "status": "ok"}])  # ...with a scene of its own: refused
     res = runner.invoke(app, [*args, "--strict"])
     assert res.exit_code == 2 and "was written with config hash 0123456789abcdef" in res.output
+    # A URL is judged by what it says, no store reached: --strict passed these, which run refused (QA).
+    for url, said in [
+        ("s3://", "output 's3://': names no bucket/folder"),
+        ("nosuchproto://x/y", "output 'nosuchproto://x/y': no filesystem is known for nosuchproto://"),
+        ("s3://bucket/run", None),
+    ]:
+        res = runner.invoke(app, ["validate", str(f), "--set", f"output={url}", "--strict"])
+        assert res.exit_code == (0 if said is None else 2) and (said is None or said in res.output), res.output
+    res = runner.invoke(app, ["run", str(f), "--set", "output=nosuchproto://x/y", "--no-progress"])
+    assert res.exit_code == 2 and "output root 'nosuchproto://x/y': no filesystem is known" in res.output
 
 
 def test_validate_notes_a_model_stage_whose_package_is_missing_and_strict_exits_2(tmp_path):
