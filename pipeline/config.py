@@ -87,7 +87,8 @@ class CocoSource(_StrictSource):
 
 class ManifestSource(_StrictSource):
     """A JSONL/CSV/Parquet table, one row per image (RGB-D datasets, predictions made elsewhere). A
-    row that gives no image (a JSONL line that is no JSON, no `image`) fails as `<dataset>/#row<n>`,
+    row that gives no image (a JSONL line that is no JSON, no `image`) or whose `image_id` is neither text nor an
+    integer fails as `<dataset>/#row<n>`,
     n its place among the rows from 0, with its reason; the other rows are lifted."""
 
     type: Literal["manifest"] = "manifest"

@@ -725,9 +725,11 @@ def manifest_rows(
         own = rec.get("image_id") if isinstance(rec, dict) else None
         if own is not None and own != "" and (isinstance(own, bool) or not isinstance(own, str | int)):
             # A list or mapping became its Python repr as the id (`[1, 2]` -> a folder `_1__2_-...`, QA):
-            # the row fails under the id its image gives.
+            # the row fails as `<dataset>/#row<n>`, as other broken rows do (under its path's id it took a
+            # `#dup` suffix where that id was taken, which read as a repeated id, QA).
             bad_ids[n] = f"source: image_id must be text or an integer, got {json.dumps(own, default=str)[:80]}"
-            own = None
+            ids.append(None)
+            continue
         if has:
             # An id 0 is an id (frames numbered from 0: the first took its path's id, `own or ...`, QA).
             ids.append(_text(str(own if own is not None and own != "" else f"{dataset}/{rec['image']}")))
@@ -737,19 +739,34 @@ def manifest_rows(
     real = {iid for iid in ids if iid is not None}
     first: set[str] = set()
     dups: dict[int, str] = {}
+    # An id made of a path that is not UTF-8 (%XX) may be another file's id: that row asks for a rename,
+    # as the folder source's does (it failed as the other's duplicate, QA).
+    escaped = {
+        n
+        for n, rec in enumerate(recs)
+        if has_image[n] and rec.get("image_id") in (None, "") and _text(rec["image"]) != rec["image"]
+    }
+    renamed: set[int] = set()
+    claimed: dict[str, int] = {}  # id -> the row that holds it
     # Rows with an image claim their ids first, and of those the ones whose own id is usable: a broken
     # row naming the same id takes the #dup (QA: a row with image_id 1.5 took its path's id, and the
     # good row of the same image after it failed as its duplicate).
-    order = sorted(range(len(ids)), key=lambda n: (not has_image[n], n in bad_ids))
+    order = sorted(range(len(ids)), key=lambda n: (not has_image[n], n in escaped))
     for n in order:
         iid = ids[n]
         if iid is None:
             if f"{dataset}/#row{n}" in real:
                 dups[n] = f"{dataset}/#row{n}"
-        elif iid in first:
+            continue
+        if iid in first and n in escaped and recs[claimed[iid]]["image"] != recs[n]["image"]:
+            # another file's id (the same file twice is a repeat: #dup): named by a hash of its name
+            iid = ids[n] = f"{iid}#{hashlib.sha256(recs[n]['image'].encode('utf-8', 'surrogatepass')).hexdigest()[:8]}"
+            renamed.add(n)
+        if iid in first:
             dups[n] = iid
         else:
             first.add(iid)
+            claimed[iid] = n
     dup_number = dup_numbers(dups, real)
     rows = []
     for n, rec in enumerate(recs):
@@ -763,13 +780,18 @@ def manifest_rows(
             rows.append({"image_id": iid, "dataset": dataset, "error": error})
             continue
         image = rec["image"]
-        iid = ids[n]
+        iid = f"{dataset}/#row{n}" if ids[n] is None else ids[n]
         row = {"image_id": iid, "dataset": dataset, "uri": _join(base, _text(image))}
         if n in bad_ids:
             row["error"] = bad_ids[n]
         if n in dup_number:
             row["image_id"] = f"{iid}#dup{dup_number[n]}"
             row["error"] = row.get("error") or f"source: image_id {iid!r} appears more than once"
+        if n in renamed:
+            row["error"] = (
+                f"source: file name {row['uri']!r} is not UTF-8 (%XX: its undecodable bytes) and its id "
+                "would be another file's; rename it"
+            )
         meta = {}
         if row["uri"] != _join(base, image):  # not UTF-8 (as the folder source): read by its own bytes
             meta[EXACT_URI] = _join(base, image)

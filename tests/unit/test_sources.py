@@ -2,6 +2,7 @@
 
 import csv
 import json
+import re
 
 import fsspec
 import pytest
@@ -802,7 +803,7 @@ def test_folder_source_follows_symlinked_folders_once_and_never_back_in(tmp_path
 
 def test_manifest_image_id_that_is_not_text_or_an_integer_fails_its_row(tmp_path):
     """A list or mapping as image_id became its Python repr (`[1, 2]`, a scene folder `_1__2_-...`, QA):
-    the row fails, named by its image, and the others keep their ids."""
+    the row fails as `<dataset>/#row<n>`, and the others keep their ids."""
     rows = [
         {"image": "a.png", "image_id": [1, 2]},
         {"image": "b.png", "image_id": {"a": 1}},
@@ -815,7 +816,7 @@ def test_manifest_image_id_that_is_not_text_or_an_integer_fails_its_row(tmp_path
     ]
     (tmp_path / "m.jsonl").write_text("\n".join(json.dumps(r) for r in rows))
     t = manifest_rows(ManifestSource(path=str(tmp_path / "m.jsonl"))).table.to_pylist()
-    assert [r["image_id"] for r in t] == ["m/a.png", "m/b.png", "m/c.png", "7", "cam/e", "m/#row5", "0", "m/g.png"]
+    assert [r["image_id"] for r in t] == ["m/#row0", "m/#row1", "m/#row2", "7", "cam/e", "m/#row5", "0", "m/g.png"]
     assert [r["error"] for r in t[:3]] == [
         "source: image_id must be text or an integer, got [1, 2]",
         'source: image_id must be text or an integer, got {"a": 1}',
@@ -827,15 +828,21 @@ def test_manifest_image_id_that_is_not_text_or_an_integer_fails_its_row(tmp_path
 
 def test_a_row_with_an_unusable_id_never_takes_a_good_rows_id(tmp_path):
     """QA: a row with image_id 1.5 took its image's path id, and the good row of the same image after it
-    (image_id "", so the path's id too) failed as its duplicate and was never lifted."""
+    (image_id "", so the path's id too) failed as its duplicate and was never lifted. It fails as its row
+    (`#row<n>`): under its path's id it took a `#dup` suffix, which read as a repeated id (QA). A real id
+    `m/#row0` keeps it, and the broken row takes the `#dup`."""
     rows = [{"image": "a.png", "image_id": 1.5}, {"image": "a.png", "image_id": ""}, {"image": "b.png"}]
     (tmp_path / "m.jsonl").write_text("\n".join(json.dumps(r) for r in rows))
     t = manifest_rows(ManifestSource(path=str(tmp_path / "m.jsonl"))).table.to_pylist()
     assert [(r["image_id"], r["error"]) for r in t] == [
-        ("m/a.png#dup0", "source: image_id must be text or an integer, got 1.5"),  # #dup<its row>
+        ("m/#row0", "source: image_id must be text or an integer, got 1.5"),
         ("m/a.png", ""),
         ("m/b.png", ""),
     ]
+    rows.append({"image": "c.png", "image_id": "m/#row0"})
+    (tmp_path / "m.jsonl").write_text("\n".join(json.dumps(r) for r in rows))
+    t = manifest_rows(ManifestSource(path=str(tmp_path / "m.jsonl"))).table.to_pylist()
+    assert [r["image_id"] for r in t] == ["m/#row0#dup0", "m/a.png", "m/b.png", "m/#row0"]
 
 
 def test_a_coco_results_file_given_as_annotations_is_named_for_what_it_is():
@@ -895,3 +902,18 @@ def test_a_source_file_that_cannot_be_read_says_why_and_names_its_field(tmp_path
     rows = {"image_id": ["a"], "uri": [f"ftp://127.0.0.1:{port}/x.png"], "error": [""], "meta": ["{}"]}
     out = fetch_batch(rows)
     assert "ConnectionRefusedError" in out["error"][0] and "TypeError" not in out["error"][0], out["error"]
+
+
+def test_a_manifest_name_whose_escaped_id_is_another_files_asks_for_a_rename(tmp_path):
+    """`a\\xff.png` (id `m/a%FF.png`) and `a%FF.png`: the file with the good name failed as the other's
+    duplicate ("appears more than once", QA). As for a folder, the name that is not UTF-8 fails as
+    `<id>#<8 hex>` asking for a rename, whichever row comes first; the same file twice is a repeat."""
+    rows = [{"image": "a\udcff.png"}, {"image": "a%FF.png"}, {"image": "a\udcff.png"}]
+    (tmp_path / "m.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    t = manifest_rows(ManifestSource(path=str(tmp_path / "m.jsonl"))).table.to_pylist()
+    ids = [r["image_id"] for r in t]
+    assert ids[1] == "m/a%FF.png" and t[1]["error"] == ""
+    assert re.fullmatch(r"m/a%FF\.png#[0-9a-f]{8}", ids[0]) and ids[2] == f"{ids[0]}#dup2"
+    assert t[0]["error"].endswith(
+        "is not UTF-8 (%XX: its undecodable bytes) and its id would be another file's; rename it"
+    )
