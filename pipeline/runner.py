@@ -391,7 +391,9 @@ def clean_reason(reason: str | None) -> str | None:
 
 
 _SPECIFICS = [
-    (re.compile(r"'[^']*'|\"[^\"]*\""), "'…'"),  # quoted names, ids, values
+    # quoted names, ids, values; not a quoted token without a letter or digit, which is the reason's own
+    # word: "escapes the image root (absolute or '..')" read "(absolute or '…')" (QA)
+    (re.compile(r"'(?=[^']*[^\W_])[^']*'|\"(?=[^\"]*[^\W_])[^\"]*\""), "'…'"),
     (re.compile(r"(?:\b[A-Za-z][\w+.-]*://|(?<!\w)[/~])\S*|\S+/\S+\.\w+"), "…"),  # URLs, paths, files
     (re.compile(r"\b\d+x\d+\b"), "NxN"),  # sizes
     (

@@ -605,6 +605,10 @@ def test_failure_reasons_drop_object_addresses():
     assert runner.reason_kind("fusion: scale -3.5 (got [-0.5, 2]) on 2024-12-01, x-1, K[0]-1") == (
         "fusion: scale N (got [N, N]) on N-N-N, x-N, K[N]-N"
     )
+    # a quoted token without a letter or digit is the reason's own word, not a value (QA: it read '…')
+    assert runner.reason_kind("source: file_name '../../x' escapes the image root (absolute or '..')") == (
+        "source: file_name '…' escapes the image root (absolute or '..')"
+    )
 
 
 def test_a_stage_column_no_manifest_row_has_is_refused_before_anything_runs(tmp_path):
