@@ -19,7 +19,7 @@ from operators.backends.base import MODEL_BACKENDS, backend_class, load_backend
 from operators.backends.input import check_size, decode_depth, vector3
 from operators.geometry import camera
 from operators.geometry.errors import GeometryError
-from operators.geometry.exif import intrinsics_from_exif, stored_wh
+from operators.geometry.exif import exif_orientation, intrinsics_from_exif, stored_wh
 from operators.geometry.fusion import RELATIVE_KINDS
 from operators.geometry.synthetic import noisy_metric, relative_from_metric
 from operators.stages.base import (
@@ -44,6 +44,21 @@ def _decoded_wh(batch: dict, i: int) -> tuple[int, int] | None:
         return None
     wh = tuple(int(v) for v in np.asarray(batch["decoded_wh"][i]).ravel())
     return wh if len(wh) == 2 and wh[0] > 0 else None
+
+
+def _turned_by_exif(batch: dict, i: int, given: np.ndarray) -> str:
+    """What to add to a size mismatch of a given map whose size is the upright image's turned a quarter:
+    the file's EXIF orientation turned the image, and both files read W×H to the user (QA)."""
+    try:
+        orientation = exif_orientation(json.loads(batch["exif"][i] or "{}")) if "exif" in batch else 1
+    except (TypeError, ValueError):
+        return ""
+    if orientation < 5 or given.shape[:2] != batch["image"][i].shape[:2][::-1]:
+        return ""
+    return (
+        f" (the image is turned upright by its EXIF orientation {orientation}: give depth, K and g_cam for the "
+        "upright image, or strip the tag)"
+    )
 
 
 def _follow_downscale(depth: np.ndarray, batch: dict, i: int, inverse: bool = True) -> np.ndarray:
@@ -268,7 +283,10 @@ class _Stage:
             lambda: decode_depth(data, scale, column, image_wh=wh, scale_floats=own, encoding=encoding),
         )
         d = _follow_downscale(d, batch, i, inverse)
-        check_size(d, batch["image"][i], column)
+        try:
+            check_size(d, batch["image"][i], column)
+        except RowError as e:
+            raise RowError(f"{e}{_turned_by_exif(batch, i, d)}") from None
         return d
 
     def _bytes(self, batch: dict, i: int, column: str) -> bytes:

@@ -387,6 +387,16 @@ def test_depth_input_backend_reads_npy_and_scaled_png_and_checks_size():
     assert not out["valid_metric"][1][0, 0] and out["valid_metric"][1][0, 1]  # 0 = invalid
     assert "2x2 but the image is 5x4" in out["error"][2]
     assert "needs depth_scale" in out["error"][3]
+    # a map of the file as stored, whose EXIF orientation turned the image a quarter: the message says so (QA)
+    stored = cv2.imencode(".png", np.ones((5, 4), np.uint16))[1].tobytes()
+    exif = [json.dumps({"Orientation": o}) for o in (6, 3)]
+    b = _batch(image=[img] * 2, meta=[json.dumps({"depth_scale": 1000})] * 2, depth_bytes=[stored] * 2, exif=exif)
+    out = build_stage("metric_depth", {"backend": "input", "column": "depth"})(b)
+    assert out["error"][0] == (
+        "metric_depth: depth is 4x5 but the image is 5x4 (the image is turned upright by its EXIF orientation 6: "
+        "give depth, K and g_cam for the upright image, or strip the tag)"
+    )
+    assert out["error"][1] == "metric_depth: depth is 4x5 but the image is 5x4"  # a half turn keeps the size
 
 
 def test_the_relative_and_metric_stages_decode_a_row_s_depth_file_once(monkeypatch):
