@@ -618,7 +618,11 @@ def _field_path(loc: tuple) -> tuple[str, ...]:
     return tuple(str(p) for p in loc if not (isinstance(p, str) and p in _SOURCE_TAGS))
 
 
-def _format_error(err: ValidationError, raw: dict, overrides: tuple[_Override, ...] = ()) -> str:
+def _format_error(
+    err: ValidationError, raw: dict, overrides: tuple[_Override, ...] = (), original: dict | None = None
+) -> str:
+    """The lines of a config's validation errors. raw: the config validated (overrides applied);
+    original: the config before them."""
     lines = []
     for e in err.errors():
         path = _field_path(e["loc"])
@@ -641,6 +645,17 @@ def _format_error(err: ValidationError, raw: dict, overrides: tuple[_Override, .
             # whole config's validators name theirs ("<top>: stages.intrinsics is required", QA).
             line = f"  {msg}{got}" if not loc or msg.startswith(f"{loc}.") else f"  {loc}: {msg}{got}"
         source = next((o for o in reversed(overrides) if path[: len(o.parts)] == o.parts), None)
+        inside = next((o for o in overrides if len(path) == 3 and o.parts[:2] == path[:2]), None)
+        was_off = (
+            isinstance(original, dict) and (original.get("stages") or {}).get(path[1] if len(path) > 1 else "") is None
+        )
+        if e["type"] == "missing" and path[:1] == ("stages",) and path[2:] == ("backend",) and inside and was_off:
+            # `--set stages.relative_depth.batch_size=4` on a stage the config has off (null) made it a stage
+            # without a backend: "stages.relative_depth.backend: Field required" alone (QA)
+            line = (
+                f"  {loc}: Field required: stages.{path[1]} is off (null) in the config, so --set {inside.item} "
+                f"makes it a stage without a backend; add --set stages.{path[1]}.backend=NAME to turn it on"
+            )
         lines.append(line + (f" (from --set {source.item})" if source else ""))
     return "invalid config:\n" + "\n".join(lines)
 
@@ -755,7 +770,7 @@ def _validate(raw: dict, overrides: list[_Override]) -> RunConfig:
                 if o.scalar and i not in literal and any(path[: len(o.parts)] == o.parts for path in failed)
             }
             if not retry:
-                raise ConfigError(_format_error(e, data, tuple(overrides))) from None
+                raise ConfigError(_format_error(e, data, tuple(overrides), raw)) from None
             literal |= retry
 
 

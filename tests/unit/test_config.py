@@ -704,3 +704,18 @@ def test_an_object_store_url_missing_its_slashes_is_refused():
     assert source_path_problems(FolderSource(path="s3:/src/imgs")) == [
         "source.path: 's3:/src/imgs' is not a URL (no // after 's3:'): did you mean 's3://src/imgs'?"
     ]
+
+
+def test_a_set_inside_a_stage_the_config_has_off_says_how_to_turn_it_on():
+    """`--set stages.relative_depth.batch_size=4` on a stage that is null read only
+    "stages.relative_depth.backend: Field required" (QA)."""
+    with pytest.raises(ConfigError) as e:
+        load_config(_with(), ["stages.relative_depth.batch_size=4"])
+    assert (
+        "stages.relative_depth.backend: Field required: stages.relative_depth is off (null) in the config, so "
+        "--set stages.relative_depth.batch_size=4 makes it a stage without a backend; add --set "
+        "stages.relative_depth.backend=NAME to turn it on" in str(e.value)
+    )
+    with pytest.raises(ConfigError) as e:  # a stage written without a backend is the file's own slip
+        load_config(_with(stages__relative_depth={"batch_size": 2}), ["stages.relative_depth.batch_size=4"])
+    assert "is off (null)" not in str(e.value) and "stages.relative_depth.backend: Field required" in str(e.value)
