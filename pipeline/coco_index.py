@@ -205,6 +205,10 @@ def build_index(
                 else:
                     raw_categories.append(item)
             flush()
+            # What the arrays' items cannot tell: a top-level value that is no array yields no items. Looked
+            # up in a second parse only when an array gave none (rare: no annotations, or no images at all).
+            full = raw_image_items and n_annotations and raw_categories
+            kinds = {} if full else _top_level_kinds(annotations, opts)
         except FileNotFoundError:
             raise SourceError(f"source.annotations: file not found: {annotations}") from None
         except ijson.JSONError as e:
@@ -214,8 +218,14 @@ def build_index(
         except RecursionError:  # an item nested too deeply to serialise (json.load refuses it too)
             raise SourceError("source.annotations: the JSON nests too deeply to read") from None
 
-        if raw_image_items == 0 and not _has_images_list(annotations, opts):
+        if raw_image_items == 0 and kinds.get("images") != "start_array":
             raise SourceError("source.annotations: a COCO JSON needs an `images` list")
+        # `annotations` of another type was read as none without a word, as the coco source did (QA)
+        not_lists = {
+            k: _EVENT_TYPE.get(kinds[k], "a value")
+            for k in ("annotations", "categories")
+            if kinds.get(k) not in (None, "start_array", "null")
+        }
         categories = check_categories(raw_categories, f"source.annotations ({annotations})")
         if router is None:
             router = _AnnRouter(images.finish(shard_images), spill_dir)
@@ -251,6 +261,7 @@ def build_index(
         },
         # The first entries of each kind left out, for the notes (index_notes).
         "left_out": {k: v[:3] for k, v in left_out.items()},
+        "not_lists": not_lists,  # top-level fields of another type than a list: {key: its type in words}
         "shards": shard_entries,
     }
     root.write_bytes_atomic("index.json", json.dumps(index, indent=1).encode())
@@ -344,6 +355,8 @@ def index_notes(index: dict, where: str) -> list[str]:
     if c.get("annotations_not_objects"):
         n = c["annotations_not_objects"]
         notes.append(f"note: {where}: {n} `annotations` entries are not objects and are not used")
+    for key, kind in (index.get("not_lists") or {}).items():  # as sources.coco_rows words it
+        notes.append(f"note: {where}: its `{key}` is {kind}, not a list: no {key} are read from it")
     return notes
 
 
@@ -545,21 +558,27 @@ def _not_utf8(path: str, e: UnicodeDecodeError) -> str:
     )
 
 
-def _has_images_list(path: str, opts: dict) -> bool:
-    """Whether the JSON is an object whose (last) ``images`` member is an array (empty here)."""
+_EVENT_TYPE = {"start_map": "an object", "string": "a string", "number": "a number", "boolean": "true or false"}
+"""A JSON value's type in words, by the ijson event that starts it (as sources._json_type words it)."""
+
+
+def _top_level_kinds(path: str, opts: dict) -> dict[str, str]:
+    """The ijson event that starts the (last) value of each top-level key of the JSON's object:
+    ``start_array``, ``start_map``, ``string``, ``number``, ``boolean``, ``null``; {} for a JSON that is
+    no object."""
     import ijson
 
-    found = False
+    kinds: dict[str, str] = {}
     with open_url(path, opts, stream=True) as f:
         _skip_bom(f)
         events = ijson.parse(_CountingReader(f), buf_size=_READ_SIZE)
         first = next(events, None)
         if first is None or first[1] != "start_map":
-            return False
+            return {}
         for prefix, event, value in events:
-            if prefix == "" and event == "map_key" and value == "images":
-                found = next(events)[1] == "start_array"
-    return found
+            if prefix == "" and event == "map_key":
+                kinds[value] = next(events)[1]
+    return kinds
 
 
 @functools.cache

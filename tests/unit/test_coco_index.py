@@ -545,7 +545,9 @@ def test_a_file_name_with_a_lone_surrogate(tmp_path, monkeypatch):
             SourceError, match=r"c.json cannot be streamed: .*lone surrogate .*`source: \{type: coco\}`"
         ):
             build_index(str(path), "/r", str(tmp_path / "c_idx"), dataset="ds", progress=False)
-    monkeypatch.setattr("ijson.items", ijson.get_backend("python").items)
+    python = ijson.get_backend("python")  # an ijson whose every reader is the Python one
+    monkeypatch.setattr("ijson.items", python.items)
+    monkeypatch.setattr("ijson.parse", python.parse)
     build_index(str(path), "/r", str(tmp_path / "idx"), dataset="ds", progress=False)
     _assert_same_as_coco_rows(path, str(tmp_path / "idx"), images="/r", dataset="ds")
     rows = _by_id(index_rows(str(tmp_path / "idx")))
@@ -659,3 +661,23 @@ def test_a_json_nested_too_deeply_is_refused_before_it_is_parsed(tmp_path):
         '{"images": [{"id": 1, "file_name": "1.jpg", "x": ' + "[" * (MAX_DEPTH - 3) + "]" * (MAX_DEPTH - 3) + "}]}"
     )
     assert count_images(str(ok)) == 1
+
+
+def test_annotations_or_categories_of_another_type_are_noted_as_the_coco_source_notes_them(tmp_path):
+    """`"annotations": {...}` gave an index of 0 annotations and no word, as the coco source did (QA); both
+    now say the field is no list. A null field or an empty list is none, without a note."""
+    images = [{"id": 1, "file_name": "a.jpg"}]
+    for anns, cats, said in [
+        ({"oops": 1}, [{"id": 1, "name": "x"}], ["`annotations` is an object"]),
+        ("oops", "x", ["`annotations` is a string", "`categories` is a string"]),
+        (None, [], []),
+        ([], 3, ["`categories` is a number"]),
+    ]:
+        f = tmp_path / "c.json"
+        f.write_text(json.dumps({"images": images, "annotations": anns, "categories": cats}))
+        out = tmp_path / f"idx-{len(list(tmp_path.iterdir()))}"
+        index = build_index(str(f), "/r", str(out), progress=False)
+        notes = coco_index.index_notes(index, "here")
+        want = coco_rows(CocoSource(annotations=str(f), images="/r")).notes
+        assert [n.replace(f"source.annotations ({f})", "here") for n in want] == notes, (notes, want)
+        assert len(notes) == len(said) and all(s in n for s, n in zip(said, notes, strict=True)), notes
