@@ -771,7 +771,7 @@ def export_(
     for note in summary.notes:
         typer.echo(f"  note: {note}")
     for image_id, reason in list(summary.failed.items())[:20]:
-        typer.echo(f"  failed {image_id!r}: {reason}")
+        typer.echo(f"  failed {image_id!r}: {_shown(reason)}")  # repr escapes the id
     if len(summary.failed) > 20:
         typer.echo(f"  ... and {len(summary.failed) - 20} more failed scene(s)")
     if summary.failed:

@@ -52,9 +52,11 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
+from pipeline.config import normal_url
 from pipeline.sources import (
     COCO_SIZE,
     EXACT_URI,
+    JSON_TYPE_WORDS,
     ROW_SCHEMA,
     SourceError,
     SourceRows,
@@ -175,7 +177,10 @@ def build_index(
             batch_json.clear()
 
         try:
-            for tag, item in _tagged_items(annotations, opts, meter):
+            started: set[str] = set()
+            seen: collections.Counter = collections.Counter()
+            for tag, item in _tagged_items(annotations, opts, meter, started):
+                seen[tag] += 1
                 if tag != run_tag:  # arrays are contiguous: a tag seen before means a repeated key
                     if tag in seen_tags:  # (the one-parse reader tells two in a row too: _Prefixes)
                         raise SourceError(_repeated_key(tag.split(".")[0]))
@@ -206,9 +211,14 @@ def build_index(
                     raw_categories.append(item)
             flush()
             # What the arrays' items cannot tell: a top-level value that is no array yields no items. Looked
-            # up in a second parse only when an array gave none (rare: no annotations, or no images at all).
-            full = raw_image_items and n_annotations and raw_categories
-            kinds = {} if full else _top_level_kinds(annotations, opts)
+            # up in a second parse only for a key that is there and gave none (an empty list, or no list),
+            # or with no images (a COCO captions file has no `categories`: no second pass, review).
+            asked = {
+                key
+                for key, tag in (("images", _IMAGES), ("annotations", _ANNS), ("categories", _CATS))
+                if not seen[tag] and (key in started or not _multi_prefix_works())
+            }
+            kinds = _top_level_kinds(annotations, opts) if asked else {}
         except FileNotFoundError:
             raise SourceError(f"source.annotations: file not found: {annotations}") from None
         except ijson.JSONError as e:
@@ -222,7 +232,7 @@ def build_index(
             raise SourceError("source.annotations: a COCO JSON needs an `images` list")
         # `annotations` of another type was read as none without a word, as the coco source did (QA)
         not_lists = {
-            k: _EVENT_TYPE.get(kinds[k], "a value")
+            k: JSON_TYPE_WORDS.get(kinds[k], "a value")
             for k in ("annotations", "categories")
             if kinds.get(k) not in (None, "start_array", "null")
         }
@@ -275,6 +285,13 @@ def _same_file(a: str, b: str) -> bool:
     return local(a) == local(b)
 
 
+def _same_folder(a: str, b: str) -> bool:
+    """Whether two spellings of a folder name the same one: _same_file's, and a URL as its store names it,
+    without a trailing slash (`s3://b/train/` is `S3://b/train`: review)."""
+    url = lambda p: normal_url(p).rstrip("/") if "://" in p else p  # noqa: E731
+    return _same_file(url(a), url(b))
+
+
 def _check_index_out(root, out: str, annotations: str, images_root: str) -> None:
     """Refuse an --out that holds the index of another JSON (or of this one with another images root), or (a
     folder, an S3 prefix) files of its own: the index replaced it without a word, and the runs of that index
@@ -294,7 +311,7 @@ def _check_index_out(root, out: str, annotations: str, images_root: str) -> None
             )
         # Another --images repointed the index without a word: the roots of its runs would go on with the
         # files of another folder under the same image ids (QA).
-        if isinstance(there, str) and isinstance(images_there, str) and not _same_file(images_there, images_root):
+        if isinstance(there, str) and isinstance(images_there, str) and not _same_folder(images_there, images_root):
             raise ValueError(
                 f"--out {out} holds this JSON's index with its images under {images_there}, not {images_root}: "
                 "runs of it would read other files under the same image ids; index into a folder of its own (or "
@@ -434,13 +451,13 @@ class _Prefixes:
         self._keys = {p.removesuffix(".item") for p in paths}
         self._previous: object = None
         self.repeated: str | None = None
-        self._started: set[str] = set()
+        self.started: set[str] = set()  # the keys whose value began (an array or not)
 
     def __eq__(self, other: object) -> bool:
         if self._previous == "" and other in self._keys:
-            if other in self._started:
+            if other in self.started:
                 self.repeated = self.repeated or other  # type: ignore[assignment]
-            self._started.add(other)  # type: ignore[arg-type]
+            self.started.add(other)  # type: ignore[arg-type]
         self._previous = other
         if other in self.paths:
             self.tags.append(other)  # type: ignore[arg-type]
@@ -477,11 +494,14 @@ def _require_ijson():
     return ijson
 
 
-def _tagged_items(path: str, opts: dict, meter: _Progress) -> Iterator[tuple[str, object]]:
+def _tagged_items(
+    path: str, opts: dict, meter: _Progress, started: set[str] | None = None
+) -> Iterator[tuple[str, object]]:
     """``(tag, item)`` for every element of the top-level images/annotations/categories arrays.
 
     One parse in file order; on an ijson that does not honour :class:`_Prefixes` (a future
-    version), one parse per array instead, images first.
+    version), one parse per array instead, images first. started: filled with the top-level keys
+    (of those three) whose value the parse met, array or not, when the one parse tells.
     """
     import ijson
 
@@ -496,6 +516,8 @@ def _tagged_items(path: str, opts: dict, meter: _Progress) -> Iterator[tuple[str
                 yield pop(), item
         if prefixes.repeated:  # a repeated key whose value held no item
             raise SourceError(_repeated_key(prefixes.repeated))
+        if started is not None:
+            started.update(prefixes.started)
         return
     print(
         "lift3d index: this ijson cannot match several prefixes; parsing the JSON once per array",
@@ -556,10 +578,6 @@ def _not_utf8(path: str, e: UnicodeDecodeError) -> str:
         f"surrogate (a \\udcXX escape, as json.dumps writes a file name that is not UTF-8) ({e}). Rename such "
         "files, or read the JSON as `source: {type: coco}` (whole, in memory), which takes those names"
     )
-
-
-_EVENT_TYPE = {"start_map": "an object", "string": "a string", "number": "a number", "boolean": "true or false"}
-"""A JSON value's type in words, by the ijson event that starts it (as sources._json_type words it)."""
 
 
 def _top_level_kinds(path: str, opts: dict) -> dict[str, str]:

@@ -645,11 +645,13 @@ def _format_error(
             # whole config's validators name theirs ("<top>: stages.intrinsics is required", QA).
             line = f"  {msg}{got}" if not loc or msg.startswith(f"{loc}.") else f"  {loc}: {msg}{got}"
         source = next((o for o in reversed(overrides) if path[: len(o.parts)] == o.parts), None)
-        inside = next((o for o in overrides if len(path) == 3 and o.parts[:2] == path[:2]), None)
-        was_off = (
-            isinstance(original, dict) and (original.get("stages") or {}).get(path[1] if len(path) > 1 else "") is None
-        )
-        if e["type"] == "missing" and path[:1] == ("stages",) and path[2:] == ("backend",) and inside and was_off:
+        if e["type"] == "missing" and len(path) == 3 and path[0] == "stages" and path[2] == "backend":
+            inside = next((o for o in overrides if o.parts[:2] == path[:2]), None)
+            stages = original.get("stages") if isinstance(original, dict) else None
+            was_off = isinstance(stages, dict) and stages.get(path[1]) is None
+        else:
+            inside = was_off = None
+        if inside and was_off:
             # `--set stages.relative_depth.batch_size=4` on a stage the config has off (null) made it a stage
             # without a backend: "stages.relative_depth.backend: Field required" alone (QA)
             line = (

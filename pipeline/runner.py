@@ -80,8 +80,8 @@ from pipeline.storage import (
     normal_url,
     open_root,
     open_url,
+    root_url_problem,
     transient_store_error,
-    url_problem,
     without_secrets,
 )
 from pipeline.writer import (
@@ -393,7 +393,7 @@ def clean_reason(reason: str | None) -> str | None:
 _SPECIFICS = [
     # quoted names, ids, values; not a quoted token without a letter or digit, which is the reason's own
     # word: "escapes the image root (absolute or '..')" read "(absolute or '…')" (QA)
-    (re.compile(r"'(?=[^']*[^\W_])[^']*'|\"(?=[^\"]*[^\W_])[^\"]*\""), "'…'"),
+    (re.compile(r"'[^']*'|\"[^\"]*\""), lambda m: "'…'" if re.search(r"[^\W_]", m[0]) else m[0]),
     (re.compile(r"(?:\b[A-Za-z][\w+.-]*://|(?<!\w)[/~])\S*|\S+/\S+\.\w+"), "…"),  # URLs, paths, files
     (re.compile(r"\b\d+x\d+\b"), "NxN"),  # sizes
     (
@@ -864,9 +864,7 @@ def local_root_problem(cfg: RunConfig) -> str | None:
     a `lift3d index`, a folder with files of its own, one inside another root. None when it would go on,
     and for an object-store root (`lift3d validate` reaches no store)."""
     if "://" in cfg.output:  # no store is reached: only what the URL itself says (QA: s3:// passed)
-        problem = url_problem(normal_url(cfg.output))
-        if problem is None and not normal_url(cfg.output).partition("://")[2].strip("/"):
-            problem = "names no bucket/folder"
+        problem = root_url_problem(normal_url(cfg.output))
         return None if problem is None else f"output {cfg.output!r}: {problem}"
     try:
         root = open_root(with_absolute_paths(cfg).output, cfg.storage_options)

@@ -196,11 +196,16 @@ def _dataset_name(explicit: str | None, path: str) -> str:
     return stem or "data"
 
 
+JSON_TYPE_WORDS = {"start_map": "an object", "string": "a string", "number": "a number", "boolean": "a boolean"}
+"""A JSON value's type in words, by the ijson event that starts it (`lift3d index` reads events)."""
+
+
 def _json_type(value) -> str:
-    """A JSON value's type in words: "an object", "a string", "a number", "true"."""
-    if isinstance(value, bool):
-        return json.dumps(value)
-    return {dict: "an object", str: "a string", int: "a number", float: "a number"}.get(type(value), "a value")
+    """A parsed JSON value's type in words, as JSON_TYPE_WORDS names it."""
+    event = "boolean" if isinstance(value, bool) else {dict: "start_map", str: "string"}.get(type(value), "")
+    if isinstance(value, int | float) and not isinstance(value, bool):
+        event = "number"
+    return JSON_TYPE_WORDS.get(event, "a value")
 
 
 def _list_or_empty(value) -> list:
@@ -286,13 +291,22 @@ def folder_rows(src: FolderSource, storage_options: dict | None = None, output: 
     counts = Counter(r["image_id"] for r in rows)
     for r in rows:
         if r.get("meta") and counts[r["image_id"]] > 1:  # its %-escaped id is another file's id too
-            raw = json.loads(r["meta"])[EXACT_URI].encode("utf-8", "surrogatepass")
-            r["image_id"] += f"#{hashlib.sha256(raw).hexdigest()[:8]}"
-            r["error"] = (
-                f"source: file name {r['uri']!r} is not UTF-8 (%XX: its undecodable bytes) and its id "
-                "would be another file's; rename it"
-            )
+            r["image_id"] = _renamed_id(r["image_id"], json.loads(r["meta"])[EXACT_URI])
+            r["error"] = _rename_error(r["uri"])
     return SourceRows(_table(rows), notes=notes)
+
+
+def _renamed_id(iid: str, exact_uri: str) -> str:
+    """The id of a file whose name is not UTF-8 and whose %XX id is another file's: the id and a hash of
+    the name's own bytes."""
+    return f"{iid}#{hashlib.sha256(exact_uri.encode('utf-8', 'surrogatepass')).hexdigest()[:8]}"
+
+
+def _rename_error(uri: str) -> str:
+    return (
+        f"source: file name {uri!r} is not UTF-8 (%XX: its undecodable bytes) and its id would be another "
+        "file's; rename it"
+    )
 
 
 def _local_files(root: str) -> tuple[list[str], list[str]]:
@@ -628,7 +642,7 @@ def _read_manifest(path: str, storage_options: dict | None) -> list[dict]:
         text = raw.decode("utf-8-sig")  # a leading BOM (Excel's "CSV UTF-8") is not part of the header
     except UnicodeDecodeError as e:
         if not jsonl:
-            line_no = raw.count(b"\n", 0, e.start) + 1
+            line_no = e.object.count(b"\n", 0, e.start) + 1  # e.object: the bytes after a BOM (review)
             at = f"line {line_no}, byte {e.object[e.start]:#04x}: {e.reason}"
             raise SourceError(f"source.path: {path} is not UTF-8 text ({at})") from None
         # JSON Lines: each line is decoded as its own, and one that is not UTF-8 fails as its row does when
@@ -654,13 +668,15 @@ def _read_manifest(path: str, storage_options: dict | None) -> list[dict]:
             try:
                 line = line.decode("utf-8")
             except UnicodeDecodeError as e:
-                why = f"byte {e.object[e.start]:#04x} at column {e.start + 1}: {e.reason}"
+                why = f"byte {e.object[e.start]:#04x}, the line's byte {e.start + 1}: {e.reason}"
                 if n_bad == 0:
                     first = f"line {n} is not UTF-8 text ({why})"
                 n_bad += 1
                 shown = line.decode("utf-8", "backslashreplace").strip()[:80]
                 rows.append(
-                    _BadLine(f"line {n}", f"source: line {n} of the manifest is not UTF-8 text ({why}): {shown!r}")
+                    _BadLine(
+                        f"line {n}", f"source: line {n} of the manifest is not UTF-8 text ({why}): {shown!r}", "UTF-8"
+                    )
                 )
                 continue
         if line.strip():
@@ -686,6 +702,7 @@ class _BadLine:
 
     line: str  # "line 7"
     error: str
+    not_what: str = "valid JSON"  # what the line is not: "valid JSON", or "UTF-8" (text)
 
 
 def _json_cell(v: object):
@@ -760,7 +777,7 @@ def manifest_rows(
             continue
         if iid in first and n in escaped and recs[claimed[iid]]["image"] != recs[n]["image"]:
             # another file's id (the same file twice is a repeat: #dup): named by a hash of its name
-            iid = ids[n] = f"{iid}#{hashlib.sha256(recs[n]['image'].encode('utf-8', 'surrogatepass')).hexdigest()[:8]}"
+            iid = ids[n] = _renamed_id(iid, _join(base, recs[n]["image"]))
             renamed.add(n)
         if iid in first:
             dups[n] = iid
@@ -787,11 +804,8 @@ def manifest_rows(
         if n in dup_number:
             row["image_id"] = f"{iid}#dup{dup_number[n]}"
             row["error"] = row.get("error") or f"source: image_id {iid!r} appears more than once"
-        if n in renamed:
-            row["error"] = (
-                f"source: file name {row['uri']!r} is not UTF-8 (%XX: its undecodable bytes) and its id "
-                "would be another file's; rename it"
-            )
+        if n in renamed and n not in dup_number:  # a repeat of a renamed file says it is a repeat
+            row["error"] = _rename_error(row["uri"])
         meta = {}
         if row["uri"] != _join(base, image):  # not UTF-8 (as the folder source): read by its own bytes
             meta[EXACT_URI] = _join(base, image)
@@ -824,8 +838,9 @@ def _bad_line_notes(path: str, recs: list, rows: list[dict]) -> list[str]:
     lines = [rec.line for rec in recs if isinstance(rec, _BadLine)]
     more = f", … ({len(bad) - 3} more)" if len(bad) > 3 else ""
     verb = "is" if len(bad) == 1 else "are"
+    what = " or ".join(sorted({rec.not_what for rec in recs if isinstance(rec, _BadLine)}, reverse=True))
     return [
-        f"note: source.path {path!r}: {len(bad)} of its {len(recs)} rows {verb} not valid JSON "
+        f"note: source.path {path!r}: {len(bad)} of its {len(recs)} rows {verb} not {what} "
         f"({', '.join(lines[:3])}{more}); each fails as its own row ({', '.join(bad[:3])}{more}), the others are lifted"
     ]
 

@@ -153,7 +153,7 @@ def open_url(url: str, storage_options: Mapping[str, Any] | None = None, mode: s
     of its own: they also retry a block whose body broke off mid-read (a reset, an incomplete read),
     which botocore's do not, and one such break ended an index build of hours."""
     if stream:
-        fs, path = fsspec.core.url_to_fs(url, **own_copy(storage_options), skip_instance_cache=True)
+        fs, path = fsspec.core.url_to_fs(url, **{**own_copy(storage_options), "skip_instance_cache": True})
         return fs.open(path, mode)
     fs, path = store_fs(url, storage_options)
     return fs.open(path, mode)
@@ -679,6 +679,18 @@ def url_problem(url: str) -> str | None:
             return f"no filesystem is known for {name}:// (fsspec's protocols: s3://, gs://, file://, ...)"
         except ImportError as e:
             return f"{name}:// needs a package that is not installed here ({e})"
+    return None
+
+
+def root_url_problem(url: str) -> str | None:
+    """Why open_root would refuse a root URL, judged by the URL alone (no store reached, for `lift3d
+    validate`): url_problem's, or a store URL that names no bucket/folder (`s3://`; a local or memory
+    filesystem's root is a root)."""
+    if problem := url_problem(url):
+        return problem
+    proto, _, rest = url.partition("://")
+    if proto.split("::")[-1] not in ("file", "local", "memory") and not rest.strip("/"):
+        return "names no bucket/folder"
     return None
 
 

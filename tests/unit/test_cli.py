@@ -208,6 +208,7 @@ def test_validate_notes_an_output_root_run_would_refuse_and_strict_exits_2(tmp_p
         ("s3://", "output 's3://': names no bucket/folder"),
         ("nosuchproto://x/y", "output 'nosuchproto://x/y': no filesystem is known for nosuchproto://"),
         ("s3://bucket/run", None),
+        ("memory://", None),  # a filesystem's root, which run takes (review)
     ]:
         res = runner.invoke(app, ["validate", str(f), "--set", f"output={url}", "--strict"])
         assert res.exit_code == (0 if said is None else 2) and (said is None or said in res.output), res.output

@@ -246,6 +246,9 @@ def test_an_index_of_another_json_or_a_folder_of_files_is_not_replaced(tmp_path)
         build_index(str(a), "/s", str(out), progress=False)
     assert {p.name: p.read_bytes() for p in out.iterdir()} == before
     build_index(str(a), "/r/", str(out), progress=False)  # the same folder, spelled otherwise
+    assert coco_index._same_folder("s3://b/train/", "S3://b//train") and not coco_index._same_folder(
+        "s3://b/t", "s3://b/u"
+    )
     (out / "index.json").unlink()  # as a rebuild killed before its last write
     build_index(str(b), "/r", str(out), progress=False)
     assert index_rows(str(out)).table.num_rows == index_rows_count(b)
@@ -672,6 +675,7 @@ def test_annotations_or_categories_of_another_type_are_noted_as_the_coco_source_
         ("oops", "x", ["`annotations` is a string", "`categories` is a string"]),
         (None, [], []),
         ([], 3, ["`categories` is a number"]),
+        (True, [{"id": 1}], ["`annotations` is a boolean"]),  # worded alike by both (review)
     ]:
         f = tmp_path / "c.json"
         f.write_text(json.dumps({"images": images, "annotations": anns, "categories": cats}))
@@ -681,3 +685,23 @@ def test_annotations_or_categories_of_another_type_are_noted_as_the_coco_source_
         want = coco_rows(CocoSource(annotations=str(f), images="/r")).notes
         assert [n.replace(f"source.annotations ({f})", "here") for n in want] == notes, (notes, want)
         assert len(notes) == len(said) and all(s in n for s, n in zip(said, notes, strict=True)), notes
+
+
+def test_the_json_is_read_again_only_for_a_key_that_gave_no_items(tmp_path, monkeypatch):
+    """The second parse that tells an empty list from another type ran whenever `categories` was absent
+    (a COCO captions file): a multi-GB JSON streamed twice (review). It runs for a key that is there and
+    gave no item."""
+    calls = []
+    real = coco_index._top_level_kinds
+    monkeypatch.setattr(coco_index, "_top_level_kinds", lambda *a: calls.append(a) or real(*a))
+    images = [{"id": 1, "file_name": "a.jpg"}]
+    f = tmp_path / "c.json"
+    f.write_text(json.dumps({"images": images, "annotations": [{"id": 1, "image_id": 1, "caption": "a cat"}]}))
+    build_index(str(f), "/r", str(tmp_path / "a"), progress=False)
+    assert calls == []  # no categories key: nothing to tell
+    f.write_text(json.dumps({"images": images, "annotations": [], "categories": [{"id": 1}]}))
+    build_index(str(f), "/r", str(tmp_path / "b"), progress=False)
+    assert len(calls) == 1  # an annotations key without items: a list, or not?
+    f.write_text(json.dumps({"annotations": []}))
+    with pytest.raises(SourceError, match="a COCO JSON needs an `images` list"):
+        build_index(str(f), "/r", str(tmp_path / "c"), progress=False)

@@ -719,3 +719,6 @@ def test_a_set_inside_a_stage_the_config_has_off_says_how_to_turn_it_on():
     with pytest.raises(ConfigError) as e:  # a stage written without a backend is the file's own slip
         load_config(_with(stages__relative_depth={"batch_size": 2}), ["stages.relative_depth.batch_size=4"])
     assert "is off (null)" not in str(e.value) and "stages.relative_depth.backend: Field required" in str(e.value)
+    for odd in ([1, 2], "oops"):  # `stages:` no mapping: the config's error, not an AttributeError (review)
+        with pytest.raises(ConfigError, match="stages: Input should be a valid dictionary"):
+            load_config({**_with(), "stages": odd})

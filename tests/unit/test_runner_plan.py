@@ -609,6 +609,9 @@ def test_failure_reasons_drop_object_addresses():
     assert runner.reason_kind("source: file_name '../../x' escapes the image root (absolute or '..')") == (
         "source: file_name '…' escapes the image root (absolute or '..')"
     )
+    assert runner.reason_kind("image_id '' is empty; got 'abc' and '-', column \"depth\"") == (
+        "image_id '' is empty; got '…' and '-', column '…'"  # each quote pairs with its own (review)
+    )
 
 
 def test_a_stage_column_no_manifest_row_has_is_refused_before_anything_runs(tmp_path):

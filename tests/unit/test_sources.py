@@ -664,11 +664,17 @@ def test_a_jsonl_line_that_is_not_utf8_fails_as_its_row(tmp_path):
     t = got.table.to_pylist()
     assert [r["image_id"] for r in t] == ["m/a.png", "m/#row1"] and t[0]["error"] == ""
     assert t[1]["error"] == (
-        "source: line 2 of the manifest is not UTF-8 text (byte 0xe9 at column 18: invalid continuation byte): "
+        "source: line 2 of the manifest is not UTF-8 text (byte 0xe9, the line's byte 18: invalid continuation byte): "
         '\'{"image_id": "caf\\\\xe9", "image": "b.png"}\''
     )
-    assert "1 of its 2 rows is not valid JSON (line 2)" in got.notes[0]
+    assert "1 of its 2 rows is not UTF-8 (line 2)" in got.notes[0]
+    (tmp_path / "m.jsonl").write_bytes(b'{"image": "a.png"}\n{"image": \n{"image": "\xe9"}\n')
+    got = manifest_rows(ManifestSource(path=str(tmp_path / "m.jsonl")))
+    assert "2 of its 3 rows are not valid JSON or UTF-8 (line 2, line 3)" in got.notes[0], got.notes
     (tmp_path / "m.csv").write_bytes(b"image\na.png\n\xe9.png\n")
+    with pytest.raises(SourceError, match=r"m.csv is not UTF-8 text \(line 3, byte 0xe9: invalid continuation"):
+        manifest_rows(ManifestSource(path=str(tmp_path / "m.csv")))
+    (tmp_path / "m.csv").write_bytes(b"\xef\xbb\xbfimage\na.png\n\xe9.png\n")  # after a BOM too (review)
     with pytest.raises(SourceError, match=r"m.csv is not UTF-8 text \(line 3, byte 0xe9: invalid continuation"):
         manifest_rows(ManifestSource(path=str(tmp_path / "m.csv")))
 
@@ -914,6 +920,7 @@ def test_a_manifest_name_whose_escaped_id_is_another_files_asks_for_a_rename(tmp
     ids = [r["image_id"] for r in t]
     assert ids[1] == "m/a%FF.png" and t[1]["error"] == ""
     assert re.fullmatch(r"m/a%FF\.png#[0-9a-f]{8}", ids[0]) and ids[2] == f"{ids[0]}#dup2"
+    assert t[2]["error"] == f"source: image_id {ids[0]!r} appears more than once"  # the repeat is a repeat
     assert t[0]["error"].endswith(
         "is not UTF-8 (%XX: its undecodable bytes) and its id would be another file's; rename it"
     )
