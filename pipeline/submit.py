@@ -119,7 +119,7 @@ def submit(
         while True:
             try:
                 job_id = client.submit_job(
-                    entrypoint=f"python -m pipeline.cli run run.yaml --no-progress {args}".strip(),
+                    entrypoint=f"python -m pipeline.cli run run.yaml {args}".strip(),
                     runtime_env=runtime_env,
                     metadata={"lift3d_config_hash": config_hash(cfg), "output": output},
                 )
@@ -144,10 +144,17 @@ def submit(
     if not wait:
         echo(follow)
         return job_id, str(client.get_job_status(job_id)), 0
-    status = wait_for_job(client, job_id, follow, timeout_s, echo)
-    if status == "FAILED" and (hint := missing_module_hint(_job_log_tail(client, job_id))):
-        echo(hint)
-    return job_id, status, exit_code(client, job_id, status)
+    try:
+        status = wait_for_job(client, job_id, follow, timeout_s, echo)
+        if status == "FAILED" and (hint := missing_module_hint(_job_log_tail(client, job_id))):
+            echo(hint)
+        return job_id, status, exit_code(client, job_id, status)
+    except OSError as e:  # requests' ConnectionError: the head went away (`ray stop`) while the job ran (QA)
+        raise Unreachable(
+            f"lost the cluster at {address} while waiting for job {job_id} ({type(e).__name__}): the job may have "
+            f"ended with it. What it committed is kept: `lift3d status {output}` counts it, and `lift3d submit` "
+            "of the same config resumes once the cluster is back"
+        ) from None
 
 
 def _job_log_tail(client, job_id: str) -> str:
@@ -165,6 +172,13 @@ def missing_module_hint(log: str) -> str | None:
     line's start: a worker's lines reach the log prefixed `(pid=...)`, and a backend's missing package is
     a model-load error of its own words)."""
     found = re.findall(r"^ModuleNotFoundError: No module named '([^']+)'", log, re.M)
+    if not found and re.search(r"^(/bin/)?(ba|da)?sh: (\d+: |line \d+: )?python: (command )?not found", log, re.M):
+        # no `python` on that PATH at all: the job died in the shell, with exit 127 (QA)
+        return (
+            "hint: the head's shell has no `python`: a job's entry command runs the `python` on the PATH that "
+            "`ray start` had on the head; start the head (and workers) with lift3d's environment active "
+            "(`source .venv/bin/activate && ray start --head`) (cluster/README.md)"
+        )
     if not found:
         return None
     return (
@@ -258,7 +272,8 @@ def exit_code(client, job_id: str, status: str) -> int:
         code = client.get_job_info(job_id).driver_exit_code
     except Exception:  # noqa: BLE001 — an older Ray, or the dashboard gone: the status alone
         code = None
-    return code if isinstance(code, int) and code > 0 else 1
+    # A code of lift3d's own passes through; another (127: the head's shell found no `python`) is a failure.
+    return code if code in (1, 2, 3, 130) else 1
 
 
 def wait_for_job(client, job_id: str, follow: str, timeout_s: float | None, echo) -> str:

@@ -135,3 +135,49 @@ def test_a_job_that_died_importing_lift3d_s_packages_gets_a_hint():
     assert submit.missing_module_hint("lifted 0 scene(s), 4 failed\n") is None
     worker = "(MapWorker(DepthStage) pid=4242) ModuleNotFoundError: No module named 'geocalib'\n"
     assert submit.missing_module_hint(worker) is None  # a worker's, forwarded: not the driver's python
+
+
+def test_a_cluster_gone_while_its_job_ran_is_one_line_saying_how_to_go_on(monkeypatch, tmp_path):
+    """`ray stop` on the head while submit waited ended it with a bare `ConnectionError: HTTPConnectionPool
+    (...)` (QA): the status calls after the log stream were not guarded."""
+    import requests
+
+    from pipeline.config import RunConfig
+    from pipeline.demo import demo_config
+
+    class GoneMidJob:
+        def submit_job(self, **_kw):
+            return "raysubmit_9"
+
+        async def tail_job_logs(self, job_id):
+            yield "lifting 3/10\n"
+
+        def get_job_status(self, job_id):
+            raise requests.exceptions.ConnectionError("HTTPConnectionPool(host='head', port=8265): refused")
+
+    monkeypatch.setattr(submit, "connect", lambda address: GoneMidJob())
+    cfg = RunConfig.model_validate(demo_config(tmp_path, "s3://b/out"))
+    with pytest.raises(ConnectionError) as e:
+        submit.submit(cfg, "http://head:8265", echo=lambda _line: None)
+    assert str(e.value).startswith("lost the cluster at http://head:8265 while waiting for job raysubmit_9")
+    assert "`lift3d status s3://b/out` counts it, and `lift3d submit` of the same config resumes" in str(e.value)
+
+
+def test_a_head_without_python_gets_a_hint_and_a_failure_code_of_lift3d_s():
+    """A head started outside the venv from a shell with no `python` failed every job with
+    `/bin/sh: 1: python: not found`, and submit exited 127, no code `lift3d --help` lists (QA)."""
+    hint = submit.missing_module_hint("Running entrypoint ...\n/bin/sh: 1: python: not found\n")
+    assert hint.startswith("hint: the head's shell has no `python`") and "ray start --head" in hint
+
+    class Info:
+        def __init__(self, code):
+            self.driver_exit_code = code
+
+    class Ended:
+        def __init__(self, code):
+            self.code = code
+
+        def get_job_info(self, job_id):
+            return Info(self.code)
+
+    assert [submit.exit_code(Ended(c), "j", "FAILED") for c in (127, 2, 130, 3, 1, 0, None)] == [1, 2, 130, 3, 1, 1, 1]
