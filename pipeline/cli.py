@@ -787,12 +787,13 @@ def splits_(
     ),
     set_: list[str] = typer.Option([], "--set", metavar="KEY=VALUE", help=ROOT_SET_HELP),
     val: float = typer.Option(
-        0.0,
+        None,
         "--val",
         min=0.0,
         max=0.999,
         help="Hold out this share of the scenes as splits/val.json (the rest: splits/train.json), chosen by "
-        "each image id's hash: the same images on every rerun and in every root.",
+        "each image id's hash: the same images on every rerun and in every root. Without it, the share of the "
+        "root's last split (splits/share.json), else none; --val 0 writes all.json only.",
     ),
 ) -> None:
     """Write ROOT/splits/all.json (and train.json / val.json with --val): JSON lists of the committed
@@ -811,7 +812,7 @@ def splits_(
         typer.echo(line, err=True)
     for name, n in written.items():
         typer.echo(f"{n:>9} scenes  {root.rstrip('/')}/{name}")
-    split = f'split="splits/{"train" if val else "all"}.json"'
+    split = f'split="splits/{"train" if "splits/train.json" in written else "all"}.json"'
     if "://" in root and not root.startswith("file://"):  # Pointcept reads data_root with os.path and np.load
         typer.echo(f"Pointcept reads local files: copy or mount {root} there, then data_root=THAT_FOLDER, {split}")
     else:

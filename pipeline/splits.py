@@ -13,6 +13,7 @@ Files, in ROOT (local or object store), each a JSON list of ``scenes/<xx>/<name>
     splits/all.json     every committed scene
     splits/train.json   the scenes not held out (with --val)
     splits/val.json     a fixed share of them, held out (with --val)
+    splits/share.json   {"val": that share}, which a rerun without --val keeps (not a list: no split)
 
 An image's side is a function of its id alone (writer.id_hash64, as a number in [0, 1), below
 `val` → val), so as a root grows, rewriting the files only adds scenes: none moves between train
@@ -38,24 +39,36 @@ def held_out(image_id: str, val: float) -> bool:
     return id_hash64(image_id) / 2.0**64 < val
 
 
+SHARE_FILE = f"{SPLITS_DIR}/share.json"
+"""The --val of the root's last split ({"val": 0.05}): a rerun without --val keeps it (it removed train.json
+and val.json, QA)."""
+
+
 def write_splits(
     output: str | Root,
     storage_options: Mapping[str, Any] | None = None,
-    val: float = 0.0,
+    val: float | None = None,
     notes: list[str] | None = None,
 ) -> dict:
     """Write the split files of a root's committed scenes (module doc); returns {file: scenes}.
+    val: the share held out as val.json; None, the root's last split's (SHARE_FILE), else 0 (all.json only).
 
     On a local root, a committed scene whose folder (its coord.npy) is gone is left out, and a line
     saying so is appended to `notes`: Pointcept's loader would fail on it far into a training job's start
     (on an object store each scene would cost a request; they are listed as committed).
     Raises FileNotFoundError for a root without run.json, ValueError for val outside [0, 1), for a root
     with no committed scene, and for a --val that leaves train or val empty (nothing is written)."""
-    if not 0.0 <= val < 1.0:
+    if val is not None and not 0.0 <= val < 1.0:
         raise ValueError(f"--val must be in [0, 1), got {val}")
     root = open_root(output, dict(storage_options or {}))
     if read_run_json(root) is None:
         raise FileNotFoundError(no_run_json(root))
+    if val is None:
+        val = _last_share(root)
+        if val and notes is not None:
+            notes.append(
+                f"note: --val {val:g}, the share of this root's last split ({SHARE_FILE}); --val 0 for all.json only"
+            )
     index, unindexed = read_index_and_unindexed(root)
     scenes: dict[str, str] = {}
     if index.num_rows:
@@ -87,10 +100,23 @@ def write_splits(
                 f"splits/{empty[0]}.json would list no scene ({len(scenes)} committed, --val {val:g}): "
                 "choose another --val, or lift more images first"
             )
-    root.write_many_atomic({f"{SPLITS_DIR}/{name}.json": json.dumps(v, indent=0).encode() for name, v in lists.items()})
+    files = {f"{SPLITS_DIR}/{name}.json": json.dumps(v, indent=0).encode() for name, v in lists.items()}
+    root.write_many_atomic({**files, SHARE_FILE: json.dumps({"val": val}).encode()})
     if val == 0:  # files of an earlier split with --val would not match all.json any more
-        root.remove_many([f"{SPLITS_DIR}/train.json", f"{SPLITS_DIR}/val.json"])
+        old = [f for f in (f"{SPLITS_DIR}/train.json", f"{SPLITS_DIR}/val.json") if root.exists(f)]
+        root.remove_many(old)
+        if old and notes is not None:
+            notes.append(f"note: removed {' and '.join(old)} of an earlier --val split: they would not match all.json")
     return {f"{SPLITS_DIR}/{name}.json": len(v) for name, v in lists.items()}
 
 
-__all__ = ["SPLITS_DIR", "held_out", "write_splits"]
+def _last_share(root: Root) -> float:
+    """The --val the root's last split used (SHARE_FILE), 0 without one (or one that is not ours)."""
+    try:
+        val = json.loads(root.read_bytes(SHARE_FILE)).get("val")
+    except (FileNotFoundError, ValueError, AttributeError):
+        return 0.0
+    return float(val) if isinstance(val, int | float) and not isinstance(val, bool) and 0 <= val < 1 else 0.0
+
+
+__all__ = ["SHARE_FILE", "SPLITS_DIR", "held_out", "write_splits"]

@@ -60,9 +60,23 @@ def test_a_growing_root_moves_no_scene_between_train_and_val(tmp_path):
     val_after = json.loads((tmp_path / "b/splits/val.json").read_text())
     assert set(val_before) <= set(val_after) and len(val_after) > len(val_before)
     assert 0.05 < len(val_after) / 400 < 0.15
-    # Without --val only all.json: an earlier train/val pair that no longer matches it is removed.
-    write_splits(str(tmp_path / "b"))
-    assert sorted(p.name for p in (tmp_path / "b/splits").iterdir()) == ["all.json"]
+    # A rerun without --val keeps the last split's share (it removed train.json and val.json without a
+    # word, QA); --val 0 writes all.json only, and says it removed the earlier pair.
+    notes: list[str] = []
+    assert write_splits(str(tmp_path / "b"), notes=notes) == {
+        "splits/all.json": 400, "splits/train.json": 400 - len(val_after), "splits/val.json": len(val_after)
+    }  # fmt: skip
+    assert notes == [
+        "note: --val 0.1, the share of this root's last split (splits/share.json); --val 0 for all.json only"
+    ]
+    assert json.loads((tmp_path / "b/splits/val.json").read_text()) == val_after
+    notes = []
+    write_splits(str(tmp_path / "b"), val=0, notes=notes)
+    assert sorted(p.name for p in (tmp_path / "b/splits").iterdir()) == ["all.json", "share.json"]
+    assert notes == [
+        "note: removed splits/train.json and splits/val.json of an earlier --val split: they would not match all.json"
+    ]
+    assert write_splits(str(tmp_path / "b")) == {"splits/all.json": 400}  # the share is now 0
 
 
 def test_cli(tmp_path):
