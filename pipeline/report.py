@@ -419,7 +419,8 @@ def format_report(rep: Mapping[str, Any]) -> str:
         f"  {'category':<16} {'n':>6} {'median':>7} {'p10–p90':>13} {'typical (range)':>19} {'ratio':>6} "
         f"{'in range':>8}  flag"
     )
-    lines += [head, "  " + "-" * (len(head) - 2)]
+    if rep["categories"]:  # a header over no rows read as a table left empty by mistake (QA)
+        lines += [head, "  " + "-" * (len(head) - 2)]
     for r in rep["categories"]:
         pr = r.get("prior")
         typical = f"{pr['typical']:.2f} ({pr['low']:.2f}–{pr['high']:.2f})" if pr else "—"
@@ -430,9 +431,15 @@ def format_report(rep: Mapping[str, Any]) -> str:
         )
     hr = rep["height_ratio"]
     if hr:
+        n_cats = f"{hr['categories']} categor{'y' if hr['categories'] == 1 else 'ies'}"
+        why = (
+            "occlusion pulls it below 1"
+            if hr["median_ratio"] <= 1
+            else "above 1: taller than typical, as too large a depth scale makes them"
+        )
         lines.append(
-            f"median height / typical height over {hr['categories']} categories ({hr['objects']} objects): "
-            f"{hr['median_ratio']:.2f} (1 = the typical sizes; occlusion pulls it below 1)"
+            f"median height / typical height over {n_cats} ({hr['objects']} objects): "
+            f"{hr['median_ratio']:.2f} (1 = the typical sizes; {why})"
         )
     else:
         lines.append("no category has enough compared objects and a typical height to give an overall ratio")
