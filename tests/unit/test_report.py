@@ -66,7 +66,7 @@ def test_which_objects_are_compared(tmp_path):
     assert "over 1 category (5 objects): 1.01 (1 = the typical sizes; above 1: taller than typical" in text
     committed_root(tmp_path / "none", [scene_with("a/1", [])])
     text = format_report(report(str(tmp_path / "none"), progress=False))  # no rows: no table header over them
-    assert "p10–p90" not in text and "no category has enough compared objects" in text
+    assert "typical (range)" not in text and "no category has enough compared objects" in text
     with_cut = report(str(tmp_path / "r"), include_cut_off=True, progress=False)
     assert with_cut["objects"]["compared"] == 8
     assert "--include-cut-off" not in format_report(with_cut)
