@@ -53,7 +53,9 @@ def _turned_by_exif(batch: dict, i: int, given: np.ndarray) -> str:
         orientation = exif_orientation(json.loads(batch["exif"][i] or "{}")) if "exif" in batch else 1
     except (TypeError, ValueError):
         return ""
-    if orientation < 5 or given.shape[:2] != batch["image"][i].shape[:2][::-1]:
+    h, w = batch["image"][i].shape[:2]
+    upright_wh = _decoded_wh(batch, i) or (w, h)  # as decoded, before decode.resize_above_pixels (review)
+    if orientation < 5 or given.shape[:2] != upright_wh:  # rows = the upright width: the file as stored
         return ""
     return (
         f" (the image is turned upright by its EXIF orientation {orientation}: give depth, K and g_cam for the "

@@ -397,6 +397,12 @@ def test_depth_input_backend_reads_npy_and_scaled_png_and_checks_size():
         "give depth, K and g_cam for the upright image, or strip the tag)"
     )
     assert out["error"][1] == "metric_depth: depth is 4x5 but the image is 5x4"  # a half turn keeps the size
+    # the image downscaled after its decode (decode.resize_above_pixels): judged by the decoded size
+    small = np.zeros((2, 3, 3), np.uint8)
+    b = _batch(image=[small], meta=[json.dumps({"depth_scale": 1000})], depth_bytes=[stored], exif=exif[:1])
+    b["decoded_wh"] = object_column([np.array([5, 4])])
+    out = build_stage("metric_depth", {"backend": "input", "column": "depth"})(b)
+    assert out["error"][0].startswith("metric_depth: depth is 4x5 but the image is 3x2 (the image is turned upright")
 
 
 def test_the_relative_and_metric_stages_decode_a_row_s_depth_file_once(monkeypatch):
