@@ -34,7 +34,11 @@ def decode_image(data: bytes, max_pixels: int = DEFAULT_MAX_PIXELS) -> tuple[np.
         rgb, orientation, tags = _decode_by_pillow(data, max_pixels)
     if rgb.ndim != 3 or rgb.shape[0] < 2 or rgb.shape[1] < 2:
         raise RowError(f"image too small to lift: {rgb.shape[1]}x{rgb.shape[0]}")
-    return np.ascontiguousarray(rgb), orientation, {k: v for k, v in tags.items() if _jsonable(v)}
+    return (
+        np.ascontiguousarray(rgb),
+        orientation,
+        {k: _jsonable(v) for k, v in tags.items() if _jsonable(v) is not None},
+    )
 
 
 def _decode_by_pillow(data: bytes, max_pixels: int) -> tuple[np.ndarray, int, dict]:
@@ -120,8 +124,13 @@ def _own_pixel_limit():
             Image.MAX_IMAGE_PIXELS = saved
 
 
-def _jsonable(v: object) -> bool:
-    return isinstance(v, (int, float, str)) and not (isinstance(v, float) and not np.isfinite(v))
+def _jsonable(v: object) -> int | float | str | None:
+    """A tag's value as the row's JSON `exif` holds it: a number or text; a rational that is no number
+    (5/0, 0/0) as the text "nan", so the intrinsics say the tag is there but not a number (it was dropped,
+    and read as absent: QA); None for anything else."""
+    if isinstance(v, float) and not np.isfinite(v):
+        return "nan"
+    return v if isinstance(v, (int, float, str)) else None
 
 
 def downscale(rgb: np.ndarray, max_pixels: int) -> tuple[np.ndarray, tuple[int, int]]:

@@ -132,6 +132,20 @@ def test_an_exif_orientation_that_is_no_integer_1_to_8_is_taken_for_1(rational):
     assert out["error"][0] == "" and out["image"][0].shape == (48, 64, 3)
 
 
+def test_a_focal_length_that_is_no_number_is_said_to_be_there():
+    """FocalLength 5/0 was dropped from the row's EXIF (NaN has no JSON), and the exif intrinsics said
+    "FocalLength absent" (QA); it reaches them as "nan": "FocalLength is not a finite number"."""
+    from PIL.TiffImagePlugin import IFDRational
+
+    exif = Image.Exif()
+    exif.get_ifd(0x8769)[0x920A] = IFDRational(5, 0)  # FocalLength, in the Exif IFD
+    data = _jpeg(Image.fromarray(np.zeros((48, 64, 3), np.uint8)), exif=exif.tobytes())
+    out = DecodeStage()(_batch(image_bytes=[data]))
+    assert out["error"][0] == "" and json.loads(out["exif"][0]) == {"FocalLength": "nan"}
+    k = build_stage("intrinsics", {"backend": "exif", "options": {"fallback_fov_deg": 60}})(out)
+    assert "FocalLength is not a finite number ('nan')" in k["K_method"][0], k["K_method"]
+
+
 @pytest.mark.parametrize("orientation", range(1, 9))
 def test_annotations_of_the_stored_pixels_turn_with_an_exif_rotated_image(orientation):
     """A COCO `images` entry gives the stored size (64x48); EXIF turns the photo upright. For the
