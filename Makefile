@@ -21,7 +21,7 @@ $(BIN)/python:
 	$(PY) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
 
-setup: system-deps $(BIN)/python  ## create .venv and install lift3d with test/dev extras (CPU torch 2.13.0 first)
+setup: system-deps $(BIN)/python  ## create .venv and install lift3d with test/dev extras (torch 2.13.0 first)
 	$(BIN)/pip install -q torch==2.13.0
 	$(BIN)/pip install -q -e '.[hf,s3,dev,onnx-export]' -c requirements-lock.txt
 	@# MoGe without its declared deps: dlr-pipeline would shadow our `pipeline` (docs/install-models.md)

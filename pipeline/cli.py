@@ -65,7 +65,7 @@ app = typer.Typer(
         "(every image of a run, a stall, an error streak, a model that would not load, a storage error, scenes an "
         "export could not read, a frame eval could not lift); "
         "2 a config or usage error, refused before anything ran; 3 an internal error (a bug; the traceback is "
-        "printed); 130 stopped by Ctrl-C or SIGTERM (committed work is kept)."
+        "printed); 130 stopped by Ctrl-C, SIGTERM or SIGHUP (committed work is kept)."
     ),
     no_args_is_help=True,
     add_completion=False,

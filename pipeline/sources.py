@@ -1025,7 +1025,7 @@ HEADER_BYTES = 16 << 20
 
 def max_file_bytes(max_pixels: int) -> int:
     """The size cap of one fetched file: an image of `decode.max_pixels` pixels stored uncompressed at
-    BYTES_PER_PIXEL, plus HEADER_BYTES (816 MiB at the default 100 MP). A larger file cannot be an
+    BYTES_PER_PIXEL, plus HEADER_BYTES (about 779 MiB at the default 100 MP). A larger file cannot be an
     image decode accepts; it is refused before it is read, so that a symlink to /dev/zero or a
     runaway file does not read until memory runs out."""
     return max_pixels * BYTES_PER_PIXEL + HEADER_BYTES
@@ -1214,7 +1214,7 @@ def _read_local(uri: str, path: str, max_bytes: int) -> bytes:
             raise Unreadable(f"unreadable file {uri} ({_kind(st.st_mode)}, not a regular file)")
         if st.st_size > max_bytes:
             raise Unreadable(_too_large(uri, st.st_size, max_bytes))
-        # The size it has: read(n) allocates n bytes at once, and n = max_bytes (816 MiB) failed every
+        # The size it has: read(n) allocates n bytes at once, and n = max_bytes (about 779 MiB) failed every
         # image under an address-space limit. A file grown since is read on, still bounded.
         data = f.read(st.st_size + 1)
         while len(data) > st.st_size and len(data) <= max_bytes and (more := f.read(1 << 20)):
