@@ -3,7 +3,7 @@
 Only committed scenes are read (:func:`pipeline.writer.read_index`), and both ROOT and OUT go
 through :class:`pipeline.storage.Root`, so either may be a local folder or an object-store URL.
 Every output file is a function of its scene alone (subsampling is seeded by the image id), so a
-rerun overwrites with the same bytes. ``<scan>`` is the scene folder's name, ``<safe id>-<hash10>``.
+rerun overwrites with the same bytes. ``<scan>`` is the scene folder's name, ``<safe id>-<hash20>`` (10 hex in older roots).
 Labels: ``segment`` is the category's index in the run's category table, ``instance`` the
 annotation's index in its image (both −1 = none; docs/conventions.md).
 
@@ -110,7 +110,7 @@ class ExportError(ValueError):
 
 # ----------------------------------------------------------------------------- one scene
 def scan_name(folder: str) -> str:
-    """The scan name of a scene folder: its last component, ``<safe id>-<hash10>`` (unique, file-name safe)."""
+    """The scan name of a scene folder: its last component, ``<safe id>-<hash>`` (unique, file-name safe)."""
     return folder.rstrip("/").rsplit("/", 1)[-1]
 
 
@@ -610,6 +610,12 @@ def export(
         except ImportError as e:
             raise ExportError(f"--format tgnn needs torch ({e}): pip install torch") from None
     table, unindexed = read_index_and_unindexed(src)
+    # Each scene where the index says it is: a root's older scenes have 10-hex folder names (writer.scene_dir)
+    folders = {
+        i: d
+        for i, d in zip(table.column("image_id").to_pylist(), table.column("scene_dir").to_pylist(), strict=True)
+        if isinstance(i, str) and i and isinstance(d, str) and d
+    }
     ids = sorted({i for i in table.column("image_id").to_pylist() if isinstance(i, str) and i})
     if not ids:
         more = f"; {UNINDEXED_NOTE.format(n=unindexed)}" if unindexed else ""
@@ -629,9 +635,10 @@ def export(
     bar = _progress(len(ids)) if progress else None
 
     def one(image_id: str):
-        scan = scan_name(scene_dir(image_id))
+        folder = folders.get(image_id) or scene_dir(image_id)
+        scan = scan_name(folder)
         try:
-            done = _convert(load_scene(src, image_id), fmt, scan, max_points)
+            done = _convert(load_scene(src, image_id, folder), fmt, scan, max_points)
         except Exception as e:  # noqa: BLE001 - any reason is this scene's failure; the others go on
             return image_id, scan, f"{type(e).__name__}: {e}", None
         try:

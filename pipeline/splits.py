@@ -86,6 +86,18 @@ def write_splits(
             )
         for i in gone:
             del scenes[i]
+    shared = len(scenes) - len(set(scenes.values()))
+    if shared:  # two ids in one folder (10-hex names, before writer._HASH_HEX): one scene overwrote the other
+        seen: set[str] = set()
+        for i, folder in sorted(scenes.items()):
+            if folder in seen:
+                del scenes[i]
+            seen.add(folder)
+        if notes is not None:
+            notes.append(
+                f"note: {shared} committed scene folder(s) are named for more than one image id (an older lift3d's "
+                "10-hex names): each holds the last image written there and is listed once"
+            )
     if not scenes:
         if gone:
             raise ValueError(f"{root}: the folders of all {len(gone)} committed scenes are gone: no split to write")

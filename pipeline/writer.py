@@ -4,7 +4,7 @@ Layout (see DESIGN.md, "Output layout"); every path is a deterministic function 
 or the batch key, so a rerun overwrites and never duplicates::
 
     run.json                          resolved config + config hash + versions, created once
-    scenes/<xx>/<safe>-<hash10>/      Pointcept DefaultDataset assets:
+    scenes/<xx>/<safe>-<hash20>/      Pointcept DefaultDataset assets:
         coord.npy   (N,3) float32, metres, world frame (z up)
         color.npy   (N,3) uint8, 0-255
         normal.npy  (N,3) float32, unit, world frame
@@ -85,8 +85,12 @@ OBJECTS_FILE = "objects.json"
 # Columns every index row has; a scene's own summary may not reuse these names.
 _ROW_KEYS = ("image_id", "scene_dir", "n_points", "n_objects", "bytes_written")
 
-_SAFE_MAX = 96  # keeps a scene folder name (safe part + '-' + 10 hex) far below the 255-byte limit
-_HASH_HEX = 10
+_SAFE_MAX = 96  # keeps a scene folder name (safe part + '-' + 20 hex) far below the 255-byte limit
+_HASH_HEX = 20
+# Scenes written before were named with 10 hex (40 bits): ids that sanitise alike (a long common prefix,
+# names of the same length in another script) shared a folder after ~10⁶ of them, one scene overwriting
+# the other while both counted as done (QA). load_scene still finds a scene by that name.
+_OLD_HASH_HEX = 10
 _UNSAFE = re.compile(r"[^A-Za-z0-9._-]")
 
 
@@ -107,18 +111,23 @@ def id_hash64(image_id: str) -> int:
 
 
 def scene_dir(image_id: str) -> str:
-    """Root-relative folder of a scene: ``scenes/<xx>/<safe>-<hash10>``.
+    """Root-relative folder of a scene: ``scenes/<xx>/<safe>-<hash20>``.
 
     ``<xx>`` is the first 2 hex chars of sha1(image_id) (256 fan-out folders, so none holds
     millions of entries); ``<safe>`` is the id with every character outside ``[A-Za-z0-9._-]``
     replaced by ``_``, leading dots removed and cut to 96 characters, so the name can never be
-    ``..``, hidden, absolute or nested. The 10-hex sha1 suffix keeps ids that sanitise alike
-    (``a/b``, ``a_b``, ``a?b``) apart. ``image_id`` is untrusted text; it is stored verbatim in
+    ``..``, hidden, absolute or nested. The 20-hex (80-bit) sha1 suffix keeps ids that sanitise alike
+    (``a/b``, ``a_b``, ``a?b``, ids that differ only after their 96th character) apart: 10⁹ such ids
+    share a folder with a chance of about 4e-7. ``image_id`` is untrusted text; it is stored verbatim in
     camera.json, which :func:`load_scene` checks.
     """
+    return _scene_dir(image_id, _HASH_HEX)
+
+
+def _scene_dir(image_id: str, hash_hex: int) -> str:
     digest = _id_digest(image_id)
     safe = _UNSAFE.sub("_", image_id).lstrip(".")[:_SAFE_MAX] or "_"
-    return f"{SCENES_DIR}/{digest[:2]}/{safe}-{digest[:_HASH_HEX]}"
+    return f"{SCENES_DIR}/{digest[:2]}/{safe}-{digest[:hash_hex]}"
 
 
 # ----------------------------------------------------------------------------- encoding
@@ -271,14 +280,20 @@ def write_scene(root: Root, scene: Mapping[str, Any]) -> dict[str, Any]:
     return ordered
 
 
-def load_scene(root: Root, image_id: str) -> dict[str, Any]:
+def load_scene(root: Root, image_id: str, folder: str | None = None) -> dict[str, Any]:
     """Read a scene back: the contract's arrays, ``depth_mm``, ``camera`` and ``objects``.
 
     ``camera`` comes back without the ``image_id`` the writer added. Raises
     ``FileNotFoundError`` when the scene is not there and ``ValueError`` when the folder holds
-    another image's scene.
+    another image's scene. folder: where the scene is (the index's scene_dir); by default its name,
+    or the 10-hex name of a scene written before 20-hex names.
     """
-    folder = scene_dir(image_id)
+    if folder is None:
+        folder = scene_dir(image_id)
+        if not root.exists(f"{folder}/{CAMERA_FILE}") and root.exists(
+            f"{_scene_dir(image_id, _OLD_HASH_HEX)}/{CAMERA_FILE}"
+        ):
+            folder = _scene_dir(image_id, _OLD_HASH_HEX)
     names = [f"{folder}/{name}.npy" for name in POINT_FILES]
     names += [f"{folder}/{DEPTH_FILE}", f"{folder}/{CAMERA_FILE}", f"{folder}/{OBJECTS_FILE}"]
     blobs = root.read_many(names)

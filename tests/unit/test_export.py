@@ -6,6 +6,7 @@ from __future__ import annotations
 import importlib.util
 import io
 import json
+import os
 import pickle
 import pickletools
 import shutil
@@ -534,3 +535,33 @@ def test_committed_scenes_without_their_index_part_are_named_not_dropped_silentl
     assert rep["unindexed_scenes"] == 2 and "note: 2 lifted scene(s)" in format_report(rep)
     with pytest.raises(ValueError, match="2 lifted scene.s. have a commit marker but no index row"):
         write_splits(str(tmp_path / "run"))
+
+
+def test_an_older_root_s_10_hex_folders_export_and_split_where_the_index_says(tmp_path):
+    """Scenes written before 20-hex folder names stay where they are: export reads each where the index
+    says (its scan name that folder's), and splits lists a folder two ids shared (one scene overwrote the
+    other, QA) once, with a note."""
+    from pipeline.splits import write_splits
+    from pipeline.writer import _scene_dir
+
+    root = open_root(tmp_path / "old")
+    write_run_json(root, {"source": {"type": "folder", "path": "imgs"}}, "0123456789abcdef", {})
+    rows = [write_scene(root, labelled_scene(i, n=20)) for i in ("o/1", "o/2")]
+    for row in rows:
+        old = _scene_dir(row["image_id"], 10)
+        os.makedirs(os.path.dirname(root.path(old)), exist_ok=True)
+        os.rename(root.path(row["scene_dir"]), root.path(old))
+        row["scene_dir"] = old
+    key = batch_key(["o/1", "o/2"])
+    write_index_part(root, rows, key)
+    CommitLog(root).commit(key, [{"image_id": r["image_id"], "status": "ok"} for r in rows])
+    s = export(str(tmp_path / "old"), str(tmp_path / "out"), "ll3da")
+    assert s.exported == 2 and not s.failed
+    scans = (tmp_path / "out" / "scans.txt").read_text().split()
+    assert sorted(scans) == sorted(scan_name(r["scene_dir"]) for r in rows)
+    rows[1]["scene_dir"] = rows[0]["scene_dir"]  # as two ids that shared a 10-hex name
+    write_index_part(root, rows, key)
+    notes: list[str] = []
+    assert write_splits(str(tmp_path / "old"), val=0, notes=notes) == {"splits/all.json": 1}
+    assert json.loads((tmp_path / "old" / "splits" / "all.json").read_text()) == [rows[0]["scene_dir"]]
+    assert "1 committed scene folder(s) are named for more than one image id" in notes[0]

@@ -460,18 +460,23 @@ def test_large_local_files_leave_the_page_cache_once_fsynced(tmp_path, monkeypat
 # ----------------------------------------------------------------------------- scene paths
 def test_scene_dir_is_safe_and_distinct_for_hostile_ids():
     dirs = [scene_dir(i) for i in HOSTILE_IDS]
-    pattern = re.compile(r"scenes/[0-9a-f]{2}/[A-Za-z0-9_-][A-Za-z0-9._-]{0,95}-[0-9a-f]{10}")
+    pattern = re.compile(r"scenes/[0-9a-f]{2}/[A-Za-z0-9_-][A-Za-z0-9._-]{0,95}-[0-9a-f]{20}")
     for image_id, d in zip(HOSTILE_IDS, dirs, strict=True):
         assert pattern.fullmatch(d), d
         assert check_relpath(d) == d  # no '..', '.', empty, absolute or backslash parts
         digest = hashlib.sha1(image_id.encode("utf-8")).hexdigest()
-        assert d.split("/")[1] == digest[:2] and d.endswith("-" + digest[:10])
+        assert d.split("/")[1] == digest[:2] and d.endswith("-" + digest[:20])
         assert scene_dir(image_id) == d  # deterministic
     assert len(set(dirs)) == len(dirs)
     # Sanitising alone would merge these; the hash suffix keeps them apart.
     assert scene_dir("a/b").rsplit("-", 1)[0].endswith("a_b")
     assert scene_dir("a_b").rsplit("-", 1)[0].endswith("a_b")
-    assert len(scene_dir("x" * 300).split("/")[-1]) == 96 + 11
+    assert len(scene_dir("x" * 300).split("/")[-1]) == 96 + 21
+    # Ids that sanitise alike and whose sha1s share their first 10 hex shared a folder (QA): one scene overwrote
+    # the other. Their 20-hex names differ.
+    a, b = "dataset/" + "p" * 100 + "/img_34850.jpg", "dataset/" + "p" * 100 + "/img_321135.jpg"
+    assert hashlib.sha1(a.encode()).hexdigest()[:10] == hashlib.sha1(b.encode()).hexdigest()[:10]
+    assert scene_dir(a) != scene_dir(b)
     assert scene_dir("coco/000000139.jpg").startswith("scenes/") and "coco_000000139.jpg-" in scene_dir(
         "coco/000000139.jpg"
     )
@@ -793,3 +798,20 @@ def test_stale_temps_are_those_of_dead_writers_or_old_never_a_live_run_s(tmp_pat
     assert root.remove_stale_temps("scenes/d/a") == 3
     left = {p.name for p in folder.iterdir()}
     assert left == {"coord.npy", *(names[k] for k in ("live", "mine", "other_host", "untagged"))}
+
+
+def test_a_scene_of_an_older_root_is_found_by_its_10_hex_name(tmp_path):
+    """Roots written before 20-hex folder names keep their scenes where they are: load_scene finds one by
+    the older name, or where the index says it is."""
+    from pipeline.writer import _scene_dir
+
+    root = open_root(tmp_path / "out")
+    scene = make_scene("old/1")
+    write_scene(root, scene)
+    new, old = scene_dir("old/1"), _scene_dir("old/1", 10)
+    os.makedirs(os.path.dirname(root.path(old)), exist_ok=True)
+    os.rename(root.path(new), root.path(old))
+    assert load_scene(root, "old/1")["depth_mm"].shape == scene["depth_mm"].shape
+    assert load_scene(root, "old/1", old)["camera"] == load_scene(root, "old/1")["camera"]
+    with pytest.raises(FileNotFoundError):
+        load_scene(root, "old/2")
