@@ -3,7 +3,8 @@
 Only committed scenes are read (:func:`pipeline.writer.read_index`), and both ROOT and OUT go
 through :class:`pipeline.storage.Root`, so either may be a local folder or an object-store URL.
 Every output file is a function of its scene alone (subsampling is seeded by the image id), so a
-rerun overwrites with the same bytes. ``<scan>`` is the scene folder's name, ``<safe id>-<hash20>`` (10 hex in older roots).
+rerun overwrites with the same bytes. ``<scan>`` is the scene folder's name, ``<safe id>-<hash20>`` (10 hex
+in older roots).
 Labels: ``segment`` is the category's index in the run's category table, ``instance`` the
 annotation's index in its image (both −1 = none; docs/conventions.md).
 
