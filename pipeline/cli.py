@@ -393,7 +393,7 @@ def _run_worded(cfg, status: str, resume: str, **kwargs):
         )
     except KeyboardInterrupt:  # before the run started (loading, planning): nothing was lifted
         _interrupted_before_the_run()
-    except runner.StallError as e:
+    except (runner.StallError, runner.RootGone) as e:
         _stop_ray_and_exit(str(e), 1, red=True)  # without the stop, ~70 lines of Ray tracebacks followed (QA)
     except (ConfigError, ValueError) as e:
         _fail(str(e), code=2)

@@ -1684,7 +1684,15 @@ def run(
 
             def tick() -> None:
                 stop.check()
+                journal.look_for_root()
                 journal.beat()
+                if journal.root_gone:
+                    raise RootGone(
+                        f"the output root {cfg.output} lost its run.json mid-run (deleted, or its file system "
+                        "unmounted or replaced): stopped, so that nothing more is written into a folder that is not "
+                        "the root. Put the root back (or mount it again) and rerun the same command to resume; "
+                        "a root deleted on purpose: start again in a new or empty folder"
+                    )
 
             # closed at once when the loop stops early, so the dataset's execution ends with it
             ended = threading.Event()
@@ -1741,6 +1749,9 @@ def run(
     except StallError:
         outcome = "stalled"
         raise
+    except RootGone:
+        outcome = "stopped: root gone"
+        raise
     except Exception as e:
         if outcome == "error":  # what ended it, for `lift3d status` (days later, on another machine)
             error = journal_error(e)
@@ -1749,7 +1760,8 @@ def run(
         for sig, handler in previous.items():  # None: a handler not set from Python; the default then
             signal.signal(sig, signal.SIG_DFL if handler is None else handler)
         try:
-            journal.end(outcome, summary.ok, summary.failed, time.time() - t0, error, summary.skipped_counts())
+            if not journal.root_gone:  # its end record would make a folder of the root again
+                journal.end(outcome, summary.ok, summary.failed, time.time() - t0, error, summary.skipped_counts())
         except (KeyboardInterrupt, SystemExit):
             # A second signal while the end record waits for a store that is away: the record is let go,
             # and the run ends as it was ending (it ended as "interrupted before the run started", QA).
@@ -1853,6 +1865,8 @@ class RunJournal:
     doc: dict
     _beat_at: float = 0.0
     _beating: threading.Thread | None = None  # the beat being written, if any
+    root_gone: bool = False  # run.json vanished mid-run (the root deleted, its file system unmounted)
+    _looked_at: float = 0.0
 
     @classmethod
     def start(
@@ -1912,10 +1926,30 @@ class RunJournal:
         self._beat_at = now
         self.doc["alive_at"] = now
         data = self._bytes()  # here: the driver changes the doc while the thread writes
-        self._beating = threading.Thread(
-            target=self._write, kwargs={"quiet": True, "retry_s": 0.0, "data": data}, daemon=True, name="lift3d-beat"
-        )
+        self._beating = threading.Thread(target=self._beat_write, args=(data,), daemon=True, name="lift3d-beat")
         self._beating.start()
+
+    def _beat_write(self, data: bytes) -> None:
+        """A beat, unless the root lost its run.json: writing it then made a bare folder of a deleted root
+        (the workers went on writing scenes and markers into it, and the run ended "finished", QA)."""
+        try:
+            gone = not self.root.exists(RUN_JSON)
+        except Exception:  # noqa: BLE001 — a store that will not say: no verdict, the beat as always
+            gone = False
+        if gone:
+            self.root_gone = True
+            return
+        self._write(quiet=True, retry_s=0.0, data=data)
+
+    def look_for_root(self) -> None:
+        """On a local root, whether run.json is still there, at most every ROOT_LOOK_S (a stat); an
+        object store's is asked with each beat (_beat_write)."""
+        now = time.monotonic()
+        if not getattr(self.root, "is_local", False) or now - self._looked_at < ROOT_LOOK_S:
+            return
+        self._looked_at = now
+        if not os.path.isfile(self.root.path(RUN_JSON)):
+            self.root_gone = True
 
     def _bytes(self) -> bytes:
         return json.dumps(self.doc, indent=1).encode()
@@ -1961,6 +1995,7 @@ def within(fn, timeout_s: float, default=None):
 
 
 HEARTBEAT_S = 60.0
+ROOT_LOOK_S = 2.0  # how often a run looks for its local root's run.json (RunJournal.look_for_root)
 END_RETRY_S = 15.0
 """A run's end record is retried at most this long while the store is away: a stopped run (Ctrl-C) waited
 the whole ray.storage_retry_s for it. Lost, `lift3d status` says the run has no end recorded."""
@@ -2028,6 +2063,10 @@ def read_journal(root) -> list[dict]:
 
 class StallError(RuntimeError):
     """No image finished within the stall timeout."""
+
+
+class RootGone(RuntimeError):
+    """The output root lost its run.json while the run wrote into it."""
 
 
 class ErrorStreak(RuntimeError):

@@ -296,3 +296,25 @@ def test_a_depth_stage_reads_a_file_column_of_its_own(ray_local, demo_data, tmp_
     for row in rows:
         cam = load_scene(root, row["image_id"])["camera"]
         assert cam["camera_height_m"] == pytest.approx(truth[row["image_id"]]["camera_height_m"], abs=0.02)
+
+
+def test_a_root_deleted_mid_run_stops_the_run(ray_local, demo_data, tmp_path, monkeypatch):
+    """`rm -rf` of the root while a run wrote into it: the workers made a bare folder of it again, the run
+    ended "lifted 15, failed 1" with exit 0, and `lift3d status` said it held no run (QA). The run looks
+    for its run.json and stops, naming the cause, and writes no end record into the folder."""
+    raw = demo_config(demo_data, tmp_path / "out")
+    raw["limit"] = 24
+    raw["ray"]["rows_per_block"] = 4
+    raw["stages"]["metric_depth"]["options"]["delay_s"] = 0.5
+    watch = runner._watch
+
+    def deleting(batches, timeout, check, ended=None):
+        for n, b in enumerate(watch(batches, timeout, check, ended)):
+            if n == 0:
+                shutil.rmtree(tmp_path / "out")
+            yield b
+
+    monkeypatch.setattr(runner, "_watch", deleting)
+    with pytest.raises(runner.RootGone, match=f"the output root {tmp_path / 'out'} lost its run.json mid-run"):
+        runner.run(RunConfig.model_validate(raw), progress=False)
+    assert not (tmp_path / "out" / "run.json").exists() and not (tmp_path / "out" / "_runs").exists()

@@ -1454,3 +1454,24 @@ def test_a_dead_link_among_local_images_fails_alone(tmp_path):
     finally:
         server.shutdown()
         server.server_close()
+
+
+def test_a_beat_into_a_root_without_its_run_json_is_not_written(tmp_path):
+    """A beat recreated a deleted root's `_runs/`; on an object store (no stat per poll) the beat is where
+    a run learns the root is gone."""
+    import uuid
+
+    from pipeline.writer import write_run_json
+
+    root = open_root(f"memory://lift3d-gone-{uuid.uuid4().hex}")
+    write_run_json(root, {"source": {"type": "folder", "path": "imgs"}}, "0123456789abcdef", {})
+    journal = runner.RunJournal.start(root, "0123456789abcdef", 1, False, False, time.time() - 120)
+    journal.beat()
+    journal._beating.join(5)
+    assert not journal.root_gone
+    for rel in root.list():
+        root.remove_many([rel])
+    journal._beat_at = 0.0
+    journal.beat()
+    journal._beating.join(5)
+    assert journal.root_gone and root.list() == []
