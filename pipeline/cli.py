@@ -19,7 +19,15 @@ import typer
 
 from pipeline import interrupts
 from pipeline.config import ConfigError, address_problem, config_hash, load_config
-from pipeline.run_errors import Unreachable, model_load_error, storage_error, stray_deaths, task_os_error
+from pipeline.run_errors import (
+    CONTROLS,
+    Unreachable,
+    model_load_error,
+    shown,
+    storage_error,
+    stray_deaths,
+    task_os_error,
+)
 from pipeline.storage import json_report_path, write_json_report
 from pipeline.submit import SUBMITTED_ENV
 
@@ -477,7 +485,7 @@ def run(
         typer.echo(summary.line())
         kinds = list(runner.reason_kinds(summary.failures.elements()).items())
         for kind, k in kinds[:10]:
-            typer.echo(f"  failed ×{k['n']}: {_shown(k['example'] if k['same'] else kind)}")
+            typer.echo(f"  failed ×{k['n']}: {shown(k['example'] if k['same'] else kind)}")
         if len(kinds) > 10:
             more = f"{_status_command(config, set_, cfg)} --failed lists them"
             typer.echo(f"  ... {len(kinds) - 10} more kinds of failure ({more})")
@@ -574,24 +582,13 @@ def submit(
         raise typer.Exit(code)
 
 
-_CONTROLS = {
-    **{c: f"\\x{c:02x}" for c in (*range(0x20), 0x7F, *range(0x80, 0xA0))},
-    **{ord("\t"): "\\t", ord("\n"): "\\n", ord("\r"): "\\r"},
-}
-_SHOWN = str.maketrans(_CONTROLS)
-_ESCAPES = str.maketrans({"\\": "\\\\", **_CONTROLS})
+_ESCAPES = {**CONTROLS, ord("\\"): "\\\\"}
 
 
 def _field(text: object) -> str:
     """One field of a tab-separated line: a file name may hold a tab, a newline or a terminal's escape
     code; each control character is written \\t, \\n, \\r or \\xNN, and a backslash \\\\ (reversible)."""
     return str(text).translate(_ESCAPES)
-
-
-def _shown(text: object) -> str:
-    """A reason (which may quote a file name) in a summary line: its control characters written \\t, \\n,
-    \\r, \\xNN, so that one line stays one line and a name's escape codes reach no terminal (QA)."""
-    return str(text).translate(_SHOWN)
 
 
 @app.command(short_help="Done / failed / remaining counts of a root, its last run.")
@@ -635,7 +632,7 @@ def status(
     typer.echo(f"  failed    {st['failed']}" + (f"  (list them: {again} --failed)" if st["failed"] else ""))
     kinds = list(st["failed_by_kind"].items())
     for kind, k in kinds[:15]:
-        typer.echo(f"    ×{k['n']}  {_shown(k['example'] if k.get('same', k['n'] == 1) else kind)}")
+        typer.echo(f"    ×{k['n']}  {shown(k['example'] if k.get('same', k['n'] == 1) else kind)}")
     if len(kinds) > 15:
         typer.echo(f"    ... {len(kinds) - 15} more kinds ({sum(k['n'] for _, k in kinds[15:])} images)")
     if st["remaining"] is not None:
@@ -699,7 +696,7 @@ def _echo_skipped(skipped: dict | None, indent: str) -> None:
         "(each scene's camera.json names them under skipped_annotations; lift3d report counts the root's)"
     )
     for kind, k in list(skipped["kinds"].items())[:5]:
-        typer.echo(f"{indent}  ×{k['n']}: {_shown(k['example'] if k['same'] else kind)}")
+        typer.echo(f"{indent}  ×{k['n']}: {shown(k['example'] if k['same'] else kind)}")
     if len(skipped["kinds"]) > 5:
         typer.echo(f"{indent}  ... more kinds")
 
@@ -771,7 +768,7 @@ def export_(
     for note in summary.notes:
         typer.echo(f"  note: {note}")
     for image_id, reason in list(summary.failed.items())[:20]:
-        typer.echo(f"  failed {image_id!r}: {_shown(reason)}")  # repr escapes the id
+        typer.echo(f"  failed {image_id!r}: {shown(reason)}")  # repr escapes the id
     if len(summary.failed) > 20:
         typer.echo(f"  ... and {len(summary.failed) - 20} more failed scene(s)")
     if summary.failed:
@@ -1192,7 +1189,7 @@ def demo(
     with _held_signals(1 if summary.failed else 0) as held:
         typer.echo(summary.line())
         for reason, k in summary.failures.most_common(10):
-            typer.echo(f"  failed ×{k}: {_shown(reason)}")
+            typer.echo(f"  failed ×{k}: {shown(reason)}")
         sys.stdout.flush()
         if not ray_was_up:
             _quiet_shutdown()

@@ -9,6 +9,21 @@ import re
 
 from pipeline.storage import STORE_MODULES
 
+CONTROLS = str.maketrans(
+    {
+        **{c: f"\\x{c:02x}" for c in (*range(0x20), 0x7F, *range(0x80, 0xA0))},
+        **{ord("\t"): "\\t", ord("\n"): "\\n", ord("\r"): "\\r"},
+    }
+)
+"""str.translate's table that writes a text's control characters out: \\t, \\n, \\r, \\xNN (a reason may
+quote a file name holding any of them)."""
+
+
+def shown(text: object) -> str:
+    """A reason in a line of its own: its control characters written out (CONTROLS), so that one line
+    stays one line and a name's escape codes reach no terminal (QA)."""
+    return str(text).translate(CONTROLS)
+
 
 class Unreachable(ConnectionError):
     """A Ray cluster that cannot be reached or used, said in lift3d's words: the command prints the

@@ -60,6 +60,7 @@ from pipeline.crashes import (
     stage_placeholder,
     write_crash_record,
 )
+from pipeline.run_errors import shown
 from pipeline.sources import (
     EXACT_URI,
     SourceError,
@@ -405,7 +406,9 @@ _SPECIFICS = [
 
 def reason_kind(reason: str) -> str:
     """A failure reason with what is specific to one image (paths, quoted names, numbers) replaced,
-    so `fetch: missing file /data/a.jpg` and `... /data/b.jpg` count as one kind."""
+    so `fetch: missing file /data/a.jpg` and `... /data/b.jpg` count as one kind. Control characters are
+    written out first (\\n, \\xNN): a newline in a file name split its path in two kinds (QA)."""
+    reason = shown(reason)
     for pattern, repl in _SPECIFICS:
         reason = pattern.sub(repl, reason)
     return reason

@@ -216,7 +216,10 @@ def test_a_run_warns_of_other_runs_without_an_end(tmp_path):
 
 
 def test_the_journal_beats_while_a_run_lasts(tmp_path, monkeypatch):
+    from pipeline.writer import write_run_json
+
     root = open_root(str(tmp_path))
+    write_run_json(root, {"source": {"type": "folder", "path": "imgs"}}, "h", {})  # a run's root has it
     clock = [1000.0]
     monkeypatch.setattr(runner.time, "time", lambda: clock[0])
     j = runner.RunJournal.start(root, "h", 5, False, False, 1000.0)
@@ -557,7 +560,7 @@ def test_status_reads_the_journal_groups_reasons_and_lists_failures(demo, tmp_pa
     ] + [
         {"image_id": "d/z", "status": "failed", "reason": "decode: cannot identify image file <_io.BytesIO object>"},
         {"image_id": "d/a\tb\nc.jpg", "status": "failed", "reason": "lift: C:\\x\n"},
-        {"image_id": "d/r\x1b[31med", "status": "failed", "reason": "fetch: missing file /data/\x1b[31mred\tx"},
+        {"image_id": "d/r\x1b[31med", "status": "failed", "reason": "lift: odd \x1b[31mred\tx"},
     ]
     CommitLog(root).commit(batch_key(["d/0"]), failed + [{"image_id": "d/ok", "status": "ok"}])
     st = runner.status(str(tmp_path / "out"))
@@ -569,7 +572,7 @@ def test_status_reads_the_journal_groups_reasons_and_lists_failures(demo, tmp_pa
     assert res.exit_code == 0, res.output
     assert "×3  fetch: missing file …" in res.output and "×1  decode: cannot identify" in res.output
     # a reason's control characters are written out: one line stays one, and no escape code reaches a terminal
-    assert "×1  fetch: missing file /data/\\x1b[31mred\\tx" in res.output and "\x1b" not in res.output
+    assert "×1  lift: odd \\x1b[31mred\\tx" in res.output and "\x1b" not in res.output
     assert "last run  started" in res.output and ": finished, 8 lifted, 3 failed" in res.output
     assert "written with more than one config" in res.output
     listed = CliRunner().invoke(app, ["status", str(tmp_path / "out"), "--failed"])
@@ -578,7 +581,7 @@ def test_status_reads_the_journal_groups_reasons_and_lists_failures(demo, tmp_pa
     # one line and two fields per image, whatever its name holds (escaped as \t, \n, \\)
     assert all(len(line.split("\t")) == 2 for line in lines)
     assert "d/a\\tb\\nc.jpg\tlift: C:\\\\x\\n" in lines
-    assert "d/r\\x1b[31med\tfetch: missing file /data/\\x1b[31mred\\tx" in lines
+    assert "d/r\\x1b[31med\tlift: odd \\x1b[31mred\\tx" in lines
 
 
 def test_a_kind_whose_reasons_are_all_alike_is_shown_whole():
@@ -612,6 +615,8 @@ def test_failure_reasons_drop_object_addresses():
     assert runner.reason_kind("image_id '' is empty; got 'abc' and '-', column \"depth\"") == (
         "image_id '' is empty; got '…' and '-', column '…'"  # each quote pairs with its own (review)
     )
+    # a newline in a file name split the path in two kinds, "×6 fetch: missing file …" and "×1 …/n\nl.png" (QA)
+    assert runner.reason_kind("fetch: missing file /data/n\nl.png") == runner.reason_kind("fetch: missing file /d/a")
 
 
 def test_a_stage_column_no_manifest_row_has_is_refused_before_anything_runs(tmp_path):
