@@ -763,8 +763,11 @@ def export_(
         )
     except (ConfigError, ValueError) as e:  # ExportError is a ValueError
         _fail(str(e))
+    except OSError as e:  # writing OUT's lists (a full disk): worded by export
+        _fail(e.strerror or str(e), code=1)
     typer.echo(summary.line())
-    typer.echo(f"  labels from {summary.labels_source} -> labels.json")
+    if summary.exported:  # with none, nothing was written (it said "-> labels.json" all the same, QA)
+        typer.echo(f"  labels from {summary.labels_source} -> labels.json")
     for note in summary.notes:
         typer.echo(f"  note: {note}")
     for image_id, reason in list(summary.failed.items())[:20]:
@@ -805,6 +808,8 @@ def splits_(
         written = write_splits(root, storage_options, val=val, notes=notes)
     except (FileNotFoundError, ConfigError, ValueError) as e:  # no run.json, a bad --val
         _fail(str(e))
+    except OSError as e:  # a full disk (a bare "OSError: [Errno 28] ...", QA); the files before stay whole
+        _fail(f"{root}: cannot write its split files ({e.strerror or e}); the ones there before are unchanged", 1)
     for line in notes:
         typer.echo(line, err=True)
     for name, n in written.items():

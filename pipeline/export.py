@@ -702,8 +702,20 @@ def export(
                 f"hold (a smaller --limit, or scenes that failed now), so a loader globbing {dst} finds only this "
                 "export's scans"
             )
-        dst.write_bytes_atomic(SCANS_FILE, "".join(f"{s}\n" for s in sorted(scans)).encode())
-        dst.write_bytes_atomic(LABELS_FILE, (json.dumps(doc, indent=1, ensure_ascii=False) + "\n").encode())
+        # labels.json before scans.txt: a scans.txt whose labels.json is missing read as a whole export (QA)
+        lists = [
+            (LABELS_FILE, (json.dumps(doc, indent=1, ensure_ascii=False) + "\n").encode()),
+            (SCANS_FILE, "".join(f"{s}\n" for s in sorted(scans)).encode()),
+        ]
+        for name, data in lists:
+            try:
+                dst.write_bytes_atomic(name, data)
+            except OSError as e:  # a full disk: said with the file, as a scene's write is (a bare OSError, QA)
+                raise OSError(
+                    e.errno,
+                    f"--out {dst}: cannot write {name} ({e.strerror or e}); the {summary.exported} scans are written: "
+                    "make room and export again",
+                ) from None
     summary.failed = dict(sorted(summary.failed.items()))
     summary.wall_s = time.time() - t0
     return summary

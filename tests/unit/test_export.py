@@ -565,3 +565,29 @@ def test_an_older_root_s_10_hex_folders_export_and_split_where_the_index_says(tm
     assert write_splits(str(tmp_path / "old"), val=0, notes=notes) == {"splits/all.json": 1}
     assert json.loads((tmp_path / "old" / "splits" / "all.json").read_text()) == [rows[0]["scene_dir"]]
     assert "1 committed scene folder(s) are named for more than one image id" in notes[0]
+
+
+def test_a_full_disk_at_the_export_s_lists_is_one_line_naming_the_file(tmp_path, monkeypatch):
+    """A full disk while writing labels.json printed a bare "OSError: [Errno 28] No space left on device",
+    and scans.txt could be left without the labels.json beside it (QA). labels.json goes first, and the
+    command names what it could not write (exit 1). splits says the same of its files."""
+    import errno
+
+    from pipeline.storage import Root
+
+    committed_root(tmp_path / "r", [labelled_scene("a", n=20)])
+    real = Root.write_bytes_atomic
+
+    def full(self, rel, data, *a, **k):
+        if rel in ("labels.json", "splits/all.json"):
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real(self, rel, data, *a, **k)
+
+    monkeypatch.setattr(Root, "write_bytes_atomic", full)
+    res = runner.invoke(app, ["export", str(tmp_path / "r"), "--format", "ll3da", "--out", str(tmp_path / "o")])
+    assert res.exit_code == 1, res.output
+    assert f"--out {tmp_path / 'o'}: cannot write labels.json (No space left on device); the 1 scans" in res.output
+    assert not (tmp_path / "o" / "scans.txt").exists() and "Traceback" not in res.output
+    monkeypatch.setattr(Root, "write_many_atomic", lambda self, files, *a, **k: full(self, next(iter(files)), b""))
+    res = runner.invoke(app, ["splits", str(tmp_path / "r")])
+    assert res.exit_code == 1 and "cannot write its split files (No space left on device)" in res.output, res.output
