@@ -115,18 +115,23 @@ def scene_dir(image_id: str) -> str:
 
     ``<xx>`` is the first 2 hex chars of sha1(image_id) (256 fan-out folders, so none holds
     millions of entries); ``<safe>`` is the id with every character outside ``[A-Za-z0-9._-]``
-    replaced by ``_``, leading dots removed and cut to 96 characters, so the name can never be
-    ``..``, hidden, absolute or nested. The 20-hex (80-bit) sha1 suffix keeps ids that sanitise alike
-    (``a/b``, ``a_b``, ``a?b``, ids that differ only after their 96th character) apart: 10⁹ such ids
-    share a folder with a chance of about 4e-7. ``image_id`` is untrusted text; it is stored verbatim in
-    camera.json, which :func:`load_scene` checks.
+    replaced by ``_``, leading dots removed, a leading ``-`` made ``_`` and cut to 96 characters, so
+    the name can never be ``..``, hidden, absolute, nested or read as a shell command's option. The
+    20-hex (80-bit) sha1 suffix keeps ids that sanitise alike (``a/b``, ``a_b``, ``a?b``, ids that
+    differ only after their 96th character) apart: 10⁹ such ids share a folder with a chance of about
+    4e-7. ``image_id`` is untrusted text; it is stored verbatim in camera.json, which
+    :func:`load_scene` checks.
     """
     return _scene_dir(image_id, _HASH_HEX)
 
 
 def _scene_dir(image_id: str, hash_hex: int) -> str:
+    """The folder of scene_dir's rule with hash_hex hex digits; the 10-hex names of older roots also kept
+    a leading "-", which a shell reads as an option (`rm *`, `tar cf x *` in an export, QA)."""
     digest = _id_digest(image_id)
     safe = _UNSAFE.sub("_", image_id).lstrip(".")[:_SAFE_MAX] or "_"
+    if hash_hex != _OLD_HASH_HEX and safe.startswith("-"):
+        safe = "_" + safe[1:]
     return f"{SCENES_DIR}/{digest[:2]}/{safe}-{digest[:hash_hex]}"
 
 

@@ -460,7 +460,7 @@ def test_large_local_files_leave_the_page_cache_once_fsynced(tmp_path, monkeypat
 # ----------------------------------------------------------------------------- scene paths
 def test_scene_dir_is_safe_and_distinct_for_hostile_ids():
     dirs = [scene_dir(i) for i in HOSTILE_IDS]
-    pattern = re.compile(r"scenes/[0-9a-f]{2}/[A-Za-z0-9_-][A-Za-z0-9._-]{0,95}-[0-9a-f]{20}")
+    pattern = re.compile(r"scenes/[0-9a-f]{2}/[A-Za-z0-9_][A-Za-z0-9._-]{0,95}-[0-9a-f]{20}")
     for image_id, d in zip(HOSTILE_IDS, dirs, strict=True):
         assert pattern.fullmatch(d), d
         assert check_relpath(d) == d  # no '..', '.', empty, absolute or backslash parts
@@ -477,6 +477,7 @@ def test_scene_dir_is_safe_and_distinct_for_hostile_ids():
     a, b = "dataset/" + "p" * 100 + "/img_34850.jpg", "dataset/" + "p" * 100 + "/img_321135.jpg"
     assert hashlib.sha1(a.encode()).hexdigest()[:10] == hashlib.sha1(b.encode()).hexdigest()[:10]
     assert scene_dir(a) != scene_dir(b)
+    assert scene_dir("-rf").split("/")[-1].startswith("_rf-")  # no name a shell reads as an option (QA)
     assert scene_dir("coco/000000139.jpg").startswith("scenes/") and "coco_000000139.jpg-" in scene_dir(
         "coco/000000139.jpg"
     )
