@@ -23,6 +23,7 @@ from pipeline.run_errors import (
     CONTROLS,
     Unreachable,
     model_load_error,
+    ray_died,
     shown,
     storage_error,
     stray_deaths,
@@ -401,12 +402,12 @@ def _run_worded(cfg, status: str, resume: str, **kwargs):
         )
     except KeyboardInterrupt:  # before the run started (loading, planning): nothing was lifted
         _interrupted_before_the_run()
-    except (runner.StallError, runner.RootGone) as e:
+    except (runner.StallError, runner.RootGone, runner.RayStartError) as e:
         _stop_ray_and_exit(str(e), 1, red=True)  # without the stop, ~70 lines of Ray tracebacks followed (QA)
     except (ConfigError, ValueError) as e:
         _fail(str(e), code=2)
     except Exception as e:
-        if (died := stray_deaths(e)) is not None:
+        if (died := stray_deaths(e) or ray_died(e)) is not None:
             _stop_ray_and_exit(f"stopped: {died}", 1, red=True)
         msg = model_load_error(e)
         if msg is None:

@@ -130,6 +130,17 @@ def stray_deaths(e: BaseException) -> str | None:
     return m.group(1).strip() if m else None
 
 
+def ray_died(e: BaseException) -> str | None:
+    """The line for a run whose Ray itself failed under it: this machine's raylet died (the OOM killer,
+    a memory limit). It read as a bug of lift3d, exit 3 (QA). None for any other error."""
+    if type(e).__name__ in ("LocalRayletDiedError", "NodeDiedError") and type(e).__module__.startswith("ray"):
+        return (
+            f"Ray's raylet on this machine died under the run ({type(e).__name__}): short of memory (the OOM "
+            "killer, a `ulimit -v`, a container's limit)? Its log: /tmp/ray/session_latest/logs/raylet.out"
+        )
+    return None
+
+
 _OS_ERROR_LINE = re.compile(r"^((?:[\w.]+\.)?\w+): (\[Errno (\d+)\] .*)$")
 
 

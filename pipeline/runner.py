@@ -1306,13 +1306,24 @@ def init_ray(cfg: RunConfig, address: str | None = None) -> None:
                 os.environ.setdefault("RAY_AUTH_MODE", "disabled")
                 # "local" always starts a private Ray, never joins one started elsewhere on this machine.
                 with _ray_processes_in_a_group_of_their_own():
-                    ray.init(
-                        address="local",
-                        num_cpus=cfg.ray.num_cpus,
-                        include_dashboard=False,
-                        log_to_driver=False,
-                        configure_logging=False,
-                    )
+                    try:
+                        ray.init(
+                            address="local",
+                            num_cpus=cfg.ray.num_cpus,
+                            include_dashboard=False,
+                            log_to_driver=False,
+                            configure_logging=False,
+                        )
+                    except Exception as e:
+                        # Ray's own start failed (under `ulimit -v`: "The current node timed out during
+                        # startup", a traceback and "internal error, a bug", exit 3; QA)
+                        if "timed out during startup" not in str(e) and not type(e).__module__.startswith("ray"):
+                            raise
+                        raise RayStartError(
+                            f"Ray could not start on this machine ({error_line(e)}): short of memory (a `ulimit -v`, "
+                            "a container's limit, a full /dev/shm) or its ports taken? Ray's logs: "
+                            "/tmp/ray/session_latest/logs"
+                        ) from None
     finally:
         os.chdir(here)
 
@@ -1777,9 +1788,9 @@ def run(
 def journal_error(e: BaseException) -> str:
     """The journal's line for the exception that ended a run: what the command printed for it (a model
     stage that could not start, an object-store failure, a task's OSError), else error_line."""
-    from pipeline.run_errors import model_load_error, storage_error, stray_deaths, task_os_error
+    from pipeline.run_errors import model_load_error, ray_died, storage_error, stray_deaths, task_os_error
 
-    if (msg := stray_deaths(e)) is not None:
+    if (msg := stray_deaths(e) or ray_died(e)) is not None:
         return f"stopped: {msg}"[:300]
     if (msg := model_load_error(e)) is not None:
         return f"a model stage could not start: {msg}"[:300]
@@ -2066,6 +2077,10 @@ def read_journal(root) -> list[dict]:
 
 class StallError(RuntimeError):
     """No image finished within the stall timeout."""
+
+
+class RayStartError(RuntimeError):
+    """The run's private Ray did not start."""
 
 
 class RootGone(RuntimeError):

@@ -888,3 +888,25 @@ def test_eval_refuses_a_ground_truth_url_in_its_own_words(tmp_path):
     found: /cwd/s3:/b/gt.jsonl" (QA)."""
     res = runner.invoke(app, ["eval", str(_manifest_config(tmp_path)), "--gt", "s3://b/gt.jsonl"])
     assert res.exit_code == 2 and "--gt s3://b/gt.jsonl: give a local manifest file" in res.output, res.output
+
+
+def test_ray_failing_under_the_run_is_one_line_not_a_bug(tmp_path, monkeypatch):
+    """Under `ulimit -v` Ray's own start timed out, or its raylet died mid-run: a traceback and "internal
+    error, a bug", exit 3 (QA). Both are one line naming the likely cause, exit 1."""
+    import ray
+    import ray.exceptions
+
+    from pipeline import runner as run_module
+
+    res = _run_stopped_by(ray.exceptions.LocalRayletDiedError(), tmp_path, monkeypatch)
+    assert "stopped: Ray's raylet on this machine died under the run (LocalRayletDiedError)" in res.output
+    assert "Traceback" not in res.output and "a bug" not in res.output
+
+    def no_start(**_kw):
+        raise Exception("The current node timed out during startup. This could happen because ...")  # noqa: TRY002
+
+    monkeypatch.setattr(ray, "is_initialized", lambda: False)
+    monkeypatch.setattr(ray, "init", no_start)
+    cfg = run_module.RunConfig.model_validate(yaml.safe_load(_manifest_config(tmp_path).read_text()))
+    with pytest.raises(run_module.RayStartError, match=r"Ray could not start on this machine \(Exception: The current"):
+        run_module.init_ray(cfg)
