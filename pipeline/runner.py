@@ -1946,8 +1946,11 @@ class RunJournal:
     def _beat_write(self, data: bytes) -> None:
         """A beat, unless the root lost its run.json: writing it then made a bare folder of a deleted root
         (the workers went on writing scenes and markers into it, and the run ended "finished", QA)."""
+        once = copy.copy(self.root)  # one try, as the beat's write: retried, a store away held the beats
+        once.retry_s = 0.0
         try:
-            gone = not self.root.exists(RUN_JSON)
+            # asked twice a second apart: a store's one odd answer must not stop a job of days
+            gone = not once.exists(RUN_JSON) and (time.sleep(1.0) or not once.exists(RUN_JSON))
         except Exception:  # noqa: BLE001 — a store that will not say: no verdict, the beat as always
             gone = False
         if gone:

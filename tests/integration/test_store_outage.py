@@ -334,8 +334,11 @@ def test_the_run_journal_does_not_hold_the_driver_while_the_store_is_away(proxy,
     from pipeline import runner
     from pipeline.storage import open_root
 
+    from pipeline.writer import write_run_json
+
     bucket = _bucket(s3_endpoint)
     root = open_root(f"s3://{bucket}/run", _fast_fail(proxy.url), retry_s=300)
+    write_run_json(root, {"source": {"type": "folder", "path": "imgs"}}, "0123456789abcdef", {})  # a run's root
     journal = runner.RunJournal.start(root, "0123456789abcdef", 4, False, False, time.time() - 120)
     proxy.down()
     t = time.monotonic()
