@@ -333,7 +333,6 @@ def test_the_run_journal_does_not_hold_the_driver_while_the_store_is_away(proxy,
 
     from pipeline import runner
     from pipeline.storage import open_root
-
     from pipeline.writer import write_run_json
 
     bucket = _bucket(s3_endpoint)
