@@ -1881,6 +1881,7 @@ class RunJournal:
     _beating: threading.Thread | None = None  # the beat being written, if any
     root_gone: bool = False  # run.json vanished mid-run (the root deleted, its file system unmounted)
     _looked_at: float = 0.0
+    _missed: int = 0  # local looks in a row that found no run.json
 
     @classmethod
     def start(
@@ -1965,8 +1966,9 @@ class RunJournal:
         if not getattr(self.root, "is_local", False) or now - self._looked_at < ROOT_LOOK_S:
             return
         self._looked_at = now
-        if not os.path.isfile(self.root.path(RUN_JSON)):
-            self.root_gone = True
+        # missed twice in a row (ROOT_LOOK_S apart): a network file system's one failed stat must not stop a run
+        self._missed = 0 if os.path.isfile(self.root.path(RUN_JSON)) else self._missed + 1
+        self.root_gone = self.root_gone or self._missed >= 2
 
     def _bytes(self) -> bytes:
         return json.dumps(self.doc, indent=1).encode()

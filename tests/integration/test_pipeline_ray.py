@@ -303,7 +303,7 @@ def test_a_root_deleted_mid_run_stops_the_run(ray_local, demo_data, tmp_path, mo
     ended "lifted 15, failed 1" with exit 0, and `lift3d status` said it held no run (QA). The run looks
     for its run.json and stops, naming the cause, and writes no end record into the folder."""
     raw = demo_config(demo_data, tmp_path / "out")
-    raw["limit"] = 24
+    raw["limit"] = 48  # 12 tasks of 2 s on 2 CPUs: the run lasts well past the two looks (ROOT_LOOK_S apart)
     raw["ray"]["rows_per_block"] = 4
     raw["stages"]["metric_depth"]["options"]["delay_s"] = 0.5
     watch = runner._watch

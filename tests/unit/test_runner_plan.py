@@ -1480,3 +1480,21 @@ def test_a_beat_into_a_root_without_its_run_json_is_not_written(tmp_path):
     journal.beat()
     journal._beating.join(5)
     assert journal.root_gone and root.list() == []
+
+
+def test_a_local_root_is_gone_after_two_looks_in_a_row(tmp_path):
+    """On local disk the run stats run.json every ROOT_LOOK_S; one failed stat (a network file system's
+    hiccup) does not stop it, two in a row do."""
+    from pipeline.writer import write_run_json
+
+    root = open_root(str(tmp_path / "r"))
+    write_run_json(root, {"source": {"type": "folder", "path": "imgs"}}, "h", {})
+    journal = runner.RunJournal.start(root, "h", 1, False, False, time.time())
+    (tmp_path / "r" / "run.json").unlink()
+    journal.look_for_root()
+    assert not journal.root_gone
+    journal.look_for_root()  # within ROOT_LOOK_S: not looked again
+    assert not journal.root_gone and journal._missed == 1
+    journal._looked_at -= runner.ROOT_LOOK_S
+    journal.look_for_root()
+    assert journal.root_gone
