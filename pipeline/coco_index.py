@@ -178,9 +178,7 @@ def build_index(
 
         try:
             started: set[str] = set()
-            seen: collections.Counter = collections.Counter()
             for tag, item in _tagged_items(annotations, opts, meter, started):
-                seen[tag] += 1
                 if tag != run_tag:  # arrays are contiguous: a tag seen before means a repeated key
                     if tag in seen_tags:  # (the one-parse reader tells two in a row too: _Prefixes)
                         raise SourceError(_repeated_key(tag.split(".")[0]))
@@ -213,11 +211,12 @@ def build_index(
             # What the arrays' items cannot tell: a top-level value that is no array yields no items. Looked
             # up in a second parse only for a key that is there and gave none (an empty list, or no list),
             # or with no images (a COCO captions file has no `categories`: no second pass, review).
-            asked = {
-                key
-                for key, tag in (("images", _IMAGES), ("annotations", _ANNS), ("categories", _CATS))
-                if not seen[tag] and (key in started or not _multi_prefix_works())
+            items = {
+                "images": raw_image_items,
+                "annotations": n_annotations + ann_not_objects,
+                "categories": len(raw_categories),
             }
+            asked = {key for key, n in items.items() if not n and (key in started or not _multi_prefix_works())}
             kinds = _top_level_kinds(annotations, opts) if asked else {}
         except FileNotFoundError:
             raise SourceError(f"source.annotations: file not found: {annotations}") from None

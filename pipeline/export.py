@@ -615,9 +615,9 @@ def export(
     folders = {
         i: d
         for i, d in zip(table.column("image_id").to_pylist(), table.column("scene_dir").to_pylist(), strict=True)
-        if isinstance(i, str) and i and isinstance(d, str) and d
+        if isinstance(i, str) and i
     }
-    ids = sorted({i for i in table.column("image_id").to_pylist() if isinstance(i, str) and i})
+    ids = sorted(folders)
     if not ids:
         more = f"; {UNINDEXED_NOTE.format(n=unindexed)}" if unindexed else ""
         raise ExportError(f"{src} has no committed scenes yet (`lift3d status {src}` counts them){more}")
@@ -636,7 +636,7 @@ def export(
     bar = _progress(len(ids)) if progress else None
 
     def one(image_id: str):
-        folder = folders.get(image_id) or scene_dir(image_id)
+        folder = folders[image_id] or scene_dir(image_id)  # the index names it (older roots: 10-hex names)
         scan = scan_name(folder)
         try:
             done = _convert(load_scene(src, image_id, folder), fmt, scan, max_points)

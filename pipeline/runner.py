@@ -1947,8 +1947,7 @@ class RunJournal:
     def _beat_write(self, data: bytes) -> None:
         """A beat, unless the root lost its run.json: writing it then made a bare folder of a deleted root
         (the workers went on writing scenes and markers into it, and the run ended "finished", QA)."""
-        once = copy.copy(self.root)  # one try, as the beat's write: retried, a store away held the beats
-        once.retry_s = 0.0
+        once = self._root_retried(0.0)  # one try, as the beat's write: retried, a store away held the beats
         try:
             # asked twice a second apart: a store's one odd answer must not stop a job of days
             gone = not once.exists(RUN_JSON) and (time.sleep(1.0) or not once.exists(RUN_JSON))
@@ -1958,6 +1957,14 @@ class RunJournal:
             self.root_gone = True
             return
         self._write(quiet=True, retry_s=0.0, data=data)
+
+    def _root_retried(self, retry_s: float | None):
+        """The root, with its calls retried at most retry_s (None: as the root's own ray.storage_retry_s)."""
+        if retry_s is None or retry_s >= self.root.retry_s:
+            return self.root
+        root = copy.copy(self.root)
+        root.retry_s = retry_s
+        return root
 
     def look_for_root(self) -> None:
         """On a local root, whether run.json is still there, at most every ROOT_LOOK_S (a stat); an
@@ -1977,10 +1984,7 @@ class RunJournal:
         """quiet: a failed write is let go. The journal is a record, not the outputs: a storage blip
         (botocore's errors are not OSError) must neither stop a run nor mask how it ended. retry_s: at
         most this long retried while the store is away (the root's own ray.storage_retry_s if less)."""
-        root = self.root
-        if retry_s is not None and retry_s < root.retry_s:
-            root = copy.copy(root)
-            root.retry_s = retry_s
+        root = self._root_retried(retry_s)
         try:
             root.write_bytes_atomic(self.path, self._bytes() if data is None else data)
         except Exception:  # noqa: BLE001 — see the docstring
