@@ -494,11 +494,13 @@ def lift_substeps(batch: dict, stage) -> dict[str, tuple[float, float]]:
     coord, normal = np.empty((n, 3), np.float32), np.empty((n, 3), np.float32)
     color, pixel, normal_class = np.empty((n, 3), np.uint8), np.empty(n, np.int32), np.empty(n, np.uint8)
     cos_up = np.float32(np.cos(np.radians(15.0)))
-    kernels.lift_points(
-        depth_m, keep, xr, yr, R.astype(np.float32), rgb, cos_up, coord, normal, color, pixel, normal_class, depth_m
+    up_z = np.empty(n + 1, np.float32)
+    R32 = R.astype(np.float32)
+    _, n_up = kernels.lift_points(
+        depth_m, keep, xr, yr, R32, rgb, cos_up, coord, normal, color, pixel, normal_class, depth_m, up_z
     )
     laps.lap("lift points (back-project, normals, rotate, gather)")
-    frame = frame_from_heights(coord[:, 2], normal_class == 2, g, R, "input")
+    frame = frame_from_heights(coord[:, 2], None, g, R, "input", floor_z=up_z[:n_up])
     coord[:, 2] += np.float32(frame.t[2])
     laps.lap("world frame (gravity given: floor height)")
 

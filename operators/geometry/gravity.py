@@ -594,12 +594,15 @@ def frame_from_heights(
     R: np.ndarray,
     gravity_method: str = "given",
     origin_percentile: float = 1.0,
+    floor_z: np.ndarray | None = None,
 ) -> WorldFrame:
     """The world frame for a known gravity, from the points' heights z = R[2]·P_cam (N,) and which
     of them face up: origin on the lowest horizontal surface (`floor`), else at the
-    `origin_percentile` of the heights (`percentile`)."""
+    `origin_percentile` of the heights (`percentile`). floor_z: the heights of the up-facing points
+    already gathered (z[up_facing], in order; the lift's kernel collects them), then up_facing is
+    not used."""
     g = _unit(g_cam, "g_cam")
-    h = floor_height(z, up_facing)
+    h = floor_height(z, up_facing) if floor_z is None else floor_height(floor_z)
     if h is not None:
         return WorldFrame(R, np.array([0.0, 0.0, -h]), g, gravity_method, "floor", -h)
     if len(z) == 0:

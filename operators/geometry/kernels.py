@@ -378,8 +378,8 @@ def normal_depth(depth, keep, r, out):
 
 
 @njit(**_JIT)
-def lift_points(depth, keep, xr, yr, R, rgb, cos_up, coord, normal, color, pixel, normal_class, ndepth):
-    """Back-project, rotate and gather the kept pixels, in row-major order. Returns the count.
+def lift_points(depth, keep, xr, yr, R, rgb, cos_up, coord, normal, color, pixel, normal_class, ndepth, up_z):
+    """Back-project, rotate and gather the kept pixels, in row-major order. Returns (count, count up).
 
     depth (H, W) float32 metres; keep (H, W) bool; xr (W,), yr (H,) float32 normalised rays
     (projection.ray_grid); R (3, 3) float32, P_world = R · P_cam; rgb (H, W, 3) uint8; ndepth
@@ -387,7 +387,11 @@ def lift_points(depth, keep, xr, yr, R, rgb, cos_up, coord, normal, color, pixel
     Writes, for the k-th kept pixel: coord[k] = R · d·(xr, yr, 1), normal[k] = R · grid normal
     (the `normal_planes` rule on the kept pixels of ndepth), color[k], pixel[k] = i·W + j, and
     normal_class[k] = 0 (no normal), 1 (a normal), 2 (a normal with world z > cos_up: facing
-    up). Outputs must be C-contiguous and hold count(keep) rows.
+    up). up_z[:count up] ← the world z of the points of class 2, in the same order: the heights the
+    floor is searched among (`gravity.floor_height`), gathered here while the row is in cache
+    instead of a strided pass over coord afterwards. Outputs must be C-contiguous and hold
+    count(keep) rows, up_z one more (each pixel's z is stored, the next one overwrites it unless
+    it faces up).
     """
     H, W = depth.shape
     r00, r01, r02 = R[0, 0], R[0, 1], R[0, 2]
@@ -399,6 +403,7 @@ def lift_points(depth, keep, xr, yr, R, rgb, cos_up, coord, normal, color, pixel
     no_keep = np.zeros(W, np.bool_)
     coord_flat, normal_flat, color_flat = coord.reshape(-1), normal.reshape(-1), color.reshape(-1)
     k = 0
+    u = 0
     for i in range(H):
         di, ki, ni = depth[i], keep[i], ndepth[i]
         inner = 0 < i < H - 1
@@ -434,6 +439,9 @@ def lift_points(depth, keep, xr, yr, R, rgb, cos_up, coord, normal, color, pixel
             my[j] = r10 * nx + r11 * ny + r12 * nz
             mz[j] = r20 * nx + r21 * ny + r22 * nz
             class_row[j] = np.uint8(ok) + np.uint8(ok & (mz[j] > cos_up))
+        for j in range(1, W - 1):  # class 2 implies kept (ok needs keep): no test of ki here
+            up_z[u] = wz[j]
+            u += class_row[j] == 2
         # The kept pixels, run by run (the bench's scene has ~2.4 runs a row, of ~260 pixels), copied
         # by loops over views that start at 0: those vectorise, where one `if keep` loop over the row
         # stored value by value (this kernel 2.6 → 2.0 ms on that scene, alternating calls).
@@ -460,7 +468,7 @@ def lift_points(depth, keep, xr, yr, R, rgb, cos_up, coord, normal, color, pixel
                 px[q] = base + j + q
             k += n
             j = e
-    return k
+    return k, u
 
 
 @njit(**_JIT, inline="always")

@@ -145,8 +145,11 @@ def lift_depth(
     normal_class = np.empty(n_kept, np.uint8)  # 0 no normal, 1 a normal, 2 one within 15° of up
     R32 = np.eye(3, dtype=np.float32) if R is None else R.astype(np.float32)
     cos_up = np.float32(np.cos(np.radians(15.0)))
+    up_z = np.empty(n_kept + 1, np.float32)  # the heights of the points facing up (class 2)
     ndepth = filters.normal_depth(depth_m, keep, cfg.normal_smooth_px)
-    kernels.lift_points(depth_m, keep, xr, yr, R32, rgb, cos_up, coord, normal, color, pixel, normal_class, ndepth)
+    _, n_up = kernels.lift_points(
+        depth_m, keep, xr, yr, R32, rgb, cos_up, coord, normal, color, pixel, normal_class, ndepth, up_z
+    )
 
     # Only grid normals that were really computed may vote for the floor; on sparse depth (LiDAR)
     # almost none are, and the floor search then runs on positions alone.
@@ -159,8 +162,8 @@ def lift_depth(
         coord = coord @ R32.T
         normal = normal @ R32.T
     else:
-        up = normal_class == 2 if use_normals else None
-        frame = frame_from_heights(coord[:, 2], up, g_cam, R, gravity_method)
+        floor_z = up_z[:n_up] if use_normals else None
+        frame = frame_from_heights(coord[:, 2], None, g_cam, R, gravity_method, floor_z=floor_z)
     coord[:, 2] += np.float32(frame.t[2])
 
     sel = None

@@ -166,7 +166,9 @@ def test_lift_points_kernel_on_any_keep_pattern(shape, pattern):
     color, pixel, cls = np.empty((n, 3), np.uint8), np.empty(n, np.int32), np.empty(n, np.uint8)
     xr, yr = ray_grid(K, h, w)
     cos_up = np.float32(0.5)
-    assert kernels.lift_points(depth, keep, xr, yr, R, rgb, cos_up, coord, normal, color, pixel, cls, depth) == n
+    up_z = np.empty(n + 1, np.float32)
+    got = kernels.lift_points(depth, keep, xr, yr, R, rgb, cos_up, coord, normal, color, pixel, cls, depth, up_z)
+    assert got == (n, np.count_nonzero(cls == 2))
     d = np.where(keep, depth, 0).astype(np.float32)
     X, Y, Z = d * xr[None, :], d * yr[:, None], d
     nx, ny, nz, ok = ref.normal_planes(X, Y, Z, keep)
@@ -178,6 +180,7 @@ def test_lift_points_kernel_on_any_keep_pattern(shape, pattern):
     np.testing.assert_array_equal(color, rgb[keep])
     np.testing.assert_array_equal(pixel, np.flatnonzero(keep))
     np.testing.assert_array_equal(cls, ok[keep].astype(np.uint8) + (ok[keep] & (rot(m)[:, 2] > cos_up)))
+    np.testing.assert_array_equal(up_z[: got[1]], coord[cls == 2, 2])  # the up-facing heights, in order
 
 
 def test_lift_points_equal_reference_on_a_synthetic_scene():
