@@ -600,10 +600,12 @@ def rasterize(
     instance_map = np.full((h, w), -1, dtype=np.int32)
     ignore = np.zeros((h, w), dtype=bool)
     painted = []
+    crowd = False
     for inst in items:
         if inst.has_mask and inst.mask_shape != (h, w):
             raise GeometryError(f"mask of annotation {inst.ann_index} has shape {inst.mask_shape}, expected {(h, w)}")
         if inst.iscrowd:
+            crowd = True
             if inst.has_mask:
                 inst.paint(ignore, True)
             else:
@@ -614,7 +616,8 @@ def rasterize(
     painted.sort(key=lambda s: (-s.area_px, -s.ann_index))
     for inst in painted:
         inst.paint(instance_map, np.int32(inst.ann_index))
-    ignore &= instance_map < 0
+    if crowd:  # else nothing is ignored: no pass over the map
+        ignore &= instance_map < 0
     return instance_map, ignore
 
 
@@ -684,15 +687,17 @@ def label_pixels(
     pixel = np.asarray(pixel)
     if pixel.ndim != 1 or not np.issubdtype(pixel.dtype, np.integer):
         raise GeometryError(f"pixel must be an (N,) integer array, got {pixel.dtype} {pixel.shape}")
-    if pixel.size and (pixel.min() < 0 or pixel.max() >= instance_map.size):
-        raise GeometryError(f"point pixel indices fall outside the {instance_map.shape[0]}x{instance_map.shape[1]} map")
+    outside = f"point pixel indices fall outside the {instance_map.shape[0]}x{instance_map.shape[1]} map"
     table = np.ascontiguousarray(category_index_of_instance, dtype=np.int32).ravel()
     top = int(instance_map.max(initial=-1))
     if top >= table.size:
         raise GeometryError(f"instance_map holds ann_index {top} but the category table has {table.size} entries")
     if top < 0:  # no mask painted (boxes-only annotations): every point is −1 either way
+        if pixel.size and (pixel.min() < 0 or pixel.max() >= instance_map.size):
+            raise GeometryError(outside)
         return np.full(pixel.shape, -1, np.int32), np.full(pixel.shape, -1, np.int32)
     inst = np.empty(pixel.shape, np.int32)
     seg = np.empty(pixel.shape, np.int32)
-    kernels.label_pixels(instance_map, ignore_mask, pixel, table, inst, seg)
+    if not kernels.label_pixels(instance_map, ignore_mask, pixel, table, inst, seg):  # it checks the indices
+        raise GeometryError(outside)
     return inst, seg

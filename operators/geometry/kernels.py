@@ -711,14 +711,19 @@ def apply_calibration(rel, met, valid, rel_valid, scale, shift, kind, out, out_v
 @njit(**_JIT)
 def label_pixels(instance_map, ignore, pixel, table, instance, segment):
     """instance[k], segment[k] ← the labels of flat pixel pixel[k] (−1 none; −1 both on ignored
-    pixels); segment = table[instance]."""
+    pixels); segment = table[instance]. Returns False, the outputs incomplete, at the first pixel index
+    outside the map (checked here, in the one pass, rather than by a min and a max before it)."""
     imap = instance_map.ravel()
     ign = ignore.ravel()
+    size = imap.shape[0]
     for k in range(pixel.shape[0]):
         p = pixel[k]
+        if p < 0 or p >= size:
+            return False
         inst = np.int32(-1) if ign[p] else imap[p]
         instance[k] = inst
         segment[k] = table[inst] if inst >= 0 else np.int32(-1)
+    return True
 
 
 # rle_runs' errors, in the order they are reported when a string has several.

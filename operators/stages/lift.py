@@ -105,7 +105,7 @@ class LiftStage:
                     pixel_angle_rad=1.0 / float(min(K[0, 0], K[1, 1])),
                 )
             }
-            has_depth = res.depth_m > 0  # the kept pixels, for frustum boxes
+            has_depth = None  # the kept pixels, for frustum boxes: made for the first boxes-only instance
             for inst in decoded.instances:
                 if inst.iscrowd:
                     continue
@@ -129,6 +129,8 @@ class LiftStage:
                     )
                     obj["box_method"] = "mask_points"
                 else:
+                    if has_depth is None:
+                        has_depth = res.depth_m > 0
                     fb, why = frustum_box(inst.bbox_xywh, res.depth_m, has_depth, K, res.world.R, res.world.t)
                     obj.update(fb or {"aabb": None, "yaw_box": None, "height_m": None})
                     obj.pop("corners_world", None)

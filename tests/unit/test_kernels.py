@@ -7,6 +7,7 @@ import pytest
 
 from operators.geometry import annotations as ann_geo
 from operators.geometry import filters, kernels
+from operators.geometry.errors import GeometryError
 from operators.geometry.fusion import calibrate
 from operators.geometry.gravity import R_world_from_gravity, floor_height
 from operators.geometry.lift import FilterConfig, lift_depth
@@ -294,6 +295,19 @@ def test_label_pixels_equal_fancy_indexing():
     want = np.where(ignore.ravel()[pixel], -1, imap.ravel()[pixel])
     np.testing.assert_array_equal(inst, want)
     np.testing.assert_array_equal(seg, np.where(want >= 0, table[np.maximum(want, 0)], -1))
+
+
+@pytest.mark.parametrize("painted", [True, False])
+@pytest.mark.parametrize("bad", [-1, 30 * 40])
+def test_label_pixels_refuses_a_pixel_index_outside_the_map(painted, bad):
+    """The kernel checks each index as it reads it (no min and max passes before it); a map with no
+    mask painted (boxes-only annotations) still checks them."""
+    imap = np.full((30, 40), -1, np.int32)
+    if painted:
+        imap[5:9, 5:9] = 0
+    pixel = np.array([0, 7 * 40 + 7, bad, 100], np.int32)
+    with pytest.raises(GeometryError, match="fall outside the 30x40 map"):
+        ann_geo.label_pixels(imap, np.zeros_like(imap, bool), pixel, np.array([2], np.int32))
 
 
 def test_depth_millimetres_rounds_half_even_and_never_clips():
