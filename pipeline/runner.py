@@ -1305,7 +1305,8 @@ def init_ray(cfg: RunConfig, address: str | None = None) -> None:
             else:
                 os.environ.setdefault("RAY_AUTH_MODE", "disabled")
                 # "local" always starts a private Ray, never joins one started elsewhere on this machine.
-                with _ray_processes_in_a_group_of_their_own():
+                started: list[int] = []
+                with _ray_processes_in_a_group_of_their_own(started):
                     try:
                         ray.init(
                             address="local",
@@ -1315,6 +1316,7 @@ def init_ray(cfg: RunConfig, address: str | None = None) -> None:
                             configure_logging=False,
                         )
                     except Exception as e:
+                        _stop_a_failed_start(started)
                         # Ray's own start failed (under `ulimit -v`: "The current node timed out during
                         # startup", a traceback and "internal error, a bug", exit 3; QA)
                         if "timed out during startup" not in str(e) and not type(e).__module__.startswith("ray"):
@@ -1364,8 +1366,26 @@ def _signal_handlers_kept_in_ray_init():
             ray_utils.set_sigterm_handler = saved_setter
 
 
+def _stop_a_failed_start(groups: list[int]) -> None:
+    """After a private ray.init failed: Ray's own shutdown, then SIGKILL to the process group of each
+    process it had started (GCS, raylet: each leads its own, _ray_processes_in_a_group_of_their_own),
+    which holds what they started in turn. A start that timed out left the raylet's agents
+    (ray::DashboardAgent, RuntimeEnvAgent) running after lift3d had exited (QA)."""
+    import ray
+
+    try:
+        ray.shutdown()
+    except Exception:  # noqa: BLE001, S110 — the groups below are killed either way
+        pass
+    for pgid in groups:
+        try:
+            os.killpg(pgid, signal.SIGKILL)
+        except (ProcessLookupError, PermissionError):
+            pass
+
+
 @contextlib.contextmanager
-def _ray_processes_in_a_group_of_their_own():
+def _ray_processes_in_a_group_of_their_own(started: list[int] | None = None):
     """The processes a local ray.init starts (GCS, raylet, and through the raylet the workers) in a
     process group of their own, not the driver's: a terminal's SIGHUP or a `kill -TERM -- -PGID` (a
     closed terminal, a dropped ssh session, a supervisor stopping the job's group) reached them too,
@@ -1374,7 +1394,8 @@ def _ray_processes_in_a_group_of_their_own():
     They block SIGINT already (Ray's own rule: Ctrl-C is the driver's to handle), and die with the
     driver's thread as before (Ray's kernel fate-sharing, PR_SET_PDEATHSIG). Linux only: elsewhere Ray
     cleans up through a reaper process that kills its own process group, which must stay theirs.
-    Ray 2.60's name (ray._private.services.ConsolePopen); on another Ray nothing is changed."""
+    `started` gets the pid (= process group) of each process started. Ray 2.60's name
+    (ray._private.services.ConsolePopen); on another Ray nothing is changed."""
     try:
         import ray._private.services as ray_services
     except ImportError:
@@ -1396,6 +1417,8 @@ def _ray_processes_in_a_group_of_their_own():
 
             kwargs["preexec_fn"] = own_group
             super().__init__(*args, **kwargs)
+            if started is not None:
+                started.append(self.pid)
 
     ray_services.ConsolePopen = OwnGroupPopen
     try:

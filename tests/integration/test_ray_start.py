@@ -1,0 +1,87 @@
+"""A private Ray whose start fails leaves nothing of it running."""
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import psutil
+
+REPO = Path(__file__).resolve().parents[2]
+
+# In a process of its own (a test worker may hold a Ray already): ray.init really starts Ray's
+# processes (GCS, raylet, its agents and a worker), then fails as Ray's own start does when the
+# raylet does not register in time. init_ray must turn that into RayStartError and stop them all.
+SCRIPT = textwrap.dedent(
+    """
+    import json, sys
+    import ray
+    from pipeline import runner
+
+    real = ray.init
+    seen = {}
+
+    def init_then_time_out(**kw):
+        real(**kw)
+        seen["pids"] = [p.pid for p in __import__("psutil").Process().children(recursive=True)]
+        raise Exception("The current node timed out during startup. This could happen because ...")
+
+    ray.init = init_then_time_out
+    from pathlib import Path
+    from pipeline.demo import demo_config
+    raw = demo_config(Path("data"), Path("out"))
+    raw["ray"] = {"num_cpus": 1}
+    cfg = runner.RunConfig.model_validate(raw)
+    try:
+        runner.init_ray(cfg)
+    except runner.RayStartError as e:
+        print(json.dumps({"error": str(e), "pids": seen["pids"]}))
+        sys.stdout.flush()
+    import time
+    time.sleep(30)  # the driver lives on: what Ray started must be gone without its exit
+    """
+)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        return psutil.Process(pid).status() != psutil.STATUS_ZOMBIE
+    except psutil.NoSuchProcess:
+        return False
+
+
+def test_a_failed_ray_start_stops_every_process_it_started(tmp_path):
+    """QA: a start that timed out (under `ulimit -v`) left the raylet's ray::DashboardAgent and
+    RuntimeEnvAgent running after lift3d had exited. The processes Ray started are stopped, their
+    process groups with them, before the error is reported."""
+    proc = subprocess.Popen(
+        [sys.executable, "-c", SCRIPT],
+        cwd=tmp_path,
+        env={
+            **os.environ,
+            "PYTHONPATH": str(REPO),
+            "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0",
+            "RAY_AUTH_MODE": "disabled",
+        },
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        line = proc.stdout.readline()
+        assert line, proc.stderr.read()[-3000:] if proc.poll() is not None else "no output"
+        doc = json.loads(line)
+        assert doc["error"].startswith("Ray could not start on this machine (Exception: The current node timed out")
+        assert len(doc["pids"]) >= 3  # GCS, raylet and the agents at least were running
+        deadline = time.time() + 10
+        while time.time() < deadline and any(_alive(p) for p in doc["pids"]):
+            time.sleep(0.2)
+        left = [p for p in doc["pids"] if _alive(p)]
+        assert not left, [psutil.Process(p).cmdline()[:2] for p in left]
+        assert proc.poll() is None  # and the driver itself is still there: nothing died with it
+    finally:
+        proc.kill()
+        proc.wait(30)
