@@ -465,20 +465,24 @@ def _same_place(a: Root, b: Root) -> tuple[str, str] | None:
     return a.fs_root.rstrip("/"), b.fs_root.rstrip("/")
 
 
-SCAN_SUFFIXES = ("_aligned_vert.npy", "_sem_label.npy", "_ins_label.npy", "_aligned_bbox.npy", ".pth")
-"""The files a scan gets in OUT (ll3da's four, tgnn's one: _ll3da_files, _tgnn_files)."""
+SCAN_SUFFIXES = {
+    "ll3da": ("_aligned_vert.npy", "_sem_label.npy", "_ins_label.npy", "_aligned_bbox.npy"),
+    "tgnn": (".pth",),
+}
+"""The files a scan gets in OUT, by format (_ll3da_files, _tgnn_files)."""
 
 
-def _stale_scans(dst: Root, scans: set[str]) -> list[str]:
+def _stale_scans(dst: Root, scans: set[str], fmt: str) -> list[str]:
     """Remove the files of the scans an earlier export to dst listed in its scans.txt that are not in
     `scans` (a smaller --limit left the old ones beside the new list, and LL3DA globs the folder);
-    returns those scans. Only files named as an export names a listed scan's are removed."""
+    returns those scans. Only files named as an export of this format names a listed scan's are removed
+    (_check_same_root has made sure the list is an export's of this format)."""
     try:
         before = dst.read_bytes(SCANS_FILE).decode("utf-8", "replace").split()
     except FileNotFoundError:
         return []
     stale = sorted(s for s in set(before) - scans if _flat_name(s))
-    dst.remove_many(f"{scan}{suffix}" for scan in stale for suffix in SCAN_SUFFIXES)  # missing ones are fine
+    dst.remove_many(f"{scan}{suffix}" for scan in stale for suffix in SCAN_SUFFIXES[fmt])  # missing ones are fine
     return stale
 
 
@@ -498,16 +502,44 @@ def _same_root(a: Mapping[str, Any], b: Mapping[str, Any]) -> bool:
     return all(a.get(k) == b.get(k) for k in keys)
 
 
-def _check_same_root(dst: Root, ident: dict) -> None:
+def _is_export_labels(doc: Any) -> bool:
+    """Whether a labels.json document is one an export wrote (_labels_doc's keys; older exports' too)."""
+    return isinstance(doc, dict) and isinstance(doc.get("labels"), list) and "ll3da" in doc and "tgnn" in doc
+
+
+def _check_same_root(dst: Root, ident: dict, fmt: str) -> None:
     """ExportError when OUT holds an export of another run root (its labels.json says whose): this one would
     remove that export's scans (_stale_scans) and replace its labels (QA: two roots exported into one folder
-    left only the second's, with a note that blamed a smaller --limit). Exports written before labels.json
-    named their root are taken as this root's."""
+    left only the second's, with a note that blamed a smaller --limit); or an export of another format; or a
+    scans.txt or labels.json that no export wrote (QA: an LL3DA data folder's own scans.txt was taken for an
+    earlier export's, and the files of every scan it listed removed). Exports written before labels.json
+    named their root are taken as this root's, those before it named its format as of this format."""
     try:
-        doc = json.loads(dst.read_bytes(LABELS_FILE))
-    except (FileNotFoundError, ValueError):  # none, or not ours to judge
+        raw = dst.read_bytes(LABELS_FILE)
+    except FileNotFoundError:
+        raw = None
+    if raw is None:
+        if dst.exists(SCANS_FILE):  # an export writes labels.json first: this list is not one of ours
+            raise ExportError(
+                f"--out {dst} holds a {SCANS_FILE} but no {LABELS_FILE}: not a lift3d export, whose files this one "
+                "would take for an earlier export's and remove; export into a folder of its own"
+            )
         return
-    prev = doc.get("exported_from") if isinstance(doc, dict) else None
+    try:
+        doc = json.loads(raw)
+    except ValueError:
+        doc = None
+    if not _is_export_labels(doc):
+        raise ExportError(
+            f"--out {dst} holds a {LABELS_FILE} that no lift3d export wrote: this export would replace it (and "
+            f"remove the files of the scans a {SCANS_FILE} there lists); export into a folder of its own"
+        )
+    if doc.get("format", fmt) != fmt:
+        raise ExportError(
+            f"--out {dst} holds a --format {doc['format']} export (its {LABELS_FILE} says so): one folder, one "
+            f"format; export --format {fmt} into a folder of its own"
+        )
+    prev = doc.get("exported_from")
     if not isinstance(prev, dict):
         return
     if not _same_root(prev, ident) and prev.get("root") == ident["root"]:  # it named this very path (QA)
@@ -593,7 +625,7 @@ def export(
     if run_json is None:
         raise ExportError(no_run_json(src))
     ident = _root_identity(src, run_json)
-    _check_same_root(dst, ident)
+    _check_same_root(dst, ident, fmt)
     # The label table first, so that a broken one is known before any scene is converted.
     table_notes: list[str] = []
     try:
@@ -683,7 +715,7 @@ def export(
             bar[0].stop()
 
     doc, notes = label_table(evidence, categories, where)
-    doc = {"exported_from": ident, **doc}
+    doc = {"exported_from": ident, "format": fmt, **doc}
     summary.labels_source, summary.notes = doc["source"], table_notes + notes
     if unindexed:
         summary.notes.append(UNINDEXED_NOTE.format(n=unindexed))
@@ -695,7 +727,7 @@ def export(
             "your dataset subclass"
         )
     if summary.exported:  # a run where everything failed keeps the previous export's lists
-        stale = _stale_scans(dst, set(scans))
+        stale = _stale_scans(dst, set(scans), fmt)
         if stale:
             summary.notes.append(
                 f"removed the files of {len(stale)} scan(s) an earlier export to {dst} wrote and this one does not "

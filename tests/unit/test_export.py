@@ -405,6 +405,40 @@ def test_an_export_of_another_root_in_out_is_kept_not_replaced(tmp_path):
     assert s.exported == 1 and any("removed the files of 1 scan(s)" in n for n in s.notes)
 
 
+def test_an_out_holding_files_no_export_wrote_is_refused_and_left_as_it_was(tmp_path):
+    """QA: an LL3DA data folder (its own scans.txt, scene0000_00_*.npy) as --out: its scans.txt was taken for
+    an earlier export's list and every file of the scans it named removed; a labels.json of one's own was
+    replaced. Both are refused now, nothing there touched; so is an export of another format into an
+    export's folder (labels.json names its format), whose files the second format's list would have mixed."""
+    committed_root(tmp_path / "run", [labelled_scene("a", n=20)])
+    theirs = tmp_path / "scannet_data"
+    theirs.mkdir()
+    (theirs / "scans.txt").write_text("scene0000_00\n")
+    for suffix in ("_aligned_vert.npy", "_sem_label.npy", "_ins_label.npy", "_aligned_bbox.npy", ".pth"):
+        (theirs / f"scene0000_00{suffix}").write_bytes(b"theirs")
+    before = {p.name: p.read_bytes() for p in theirs.iterdir()}
+    with pytest.raises(ExportError, match=r"holds a scans.txt but no labels.json: not a lift3d export"):
+        export(str(tmp_path / "run"), str(theirs), "ll3da", limit=1)
+    (theirs / "labels.json").write_text(json.dumps({"labels": ["mine"]}))
+    before["labels.json"] = (theirs / "labels.json").read_bytes()
+    for fmt in ("ll3da", "tgnn"):
+        with pytest.raises(ExportError, match="holds a labels.json that no lift3d export wrote"):
+            export(str(tmp_path / "run"), str(theirs), fmt)
+    assert {p.name: p.read_bytes() for p in theirs.iterdir()} == before
+
+    out = tmp_path / "out"
+    assert export(str(tmp_path / "run"), str(out), "ll3da").exported == 1
+    assert json.loads((out / "labels.json").read_text())["format"] == "ll3da"
+    mine = sorted(p.name for p in out.iterdir())
+    with pytest.raises(ExportError, match=r"holds a --format ll3da export .*export --format tgnn into a folder"):
+        export(str(tmp_path / "run"), str(out), "tgnn")
+    assert sorted(p.name for p in out.iterdir()) == mine
+    doc = json.loads((out / "labels.json").read_text())
+    del doc["format"]  # an export before labels.json named its format: taken as of this one
+    (out / "labels.json").write_text(json.dumps(doc))
+    assert export(str(tmp_path / "run"), str(out), "ll3da").exported == 1
+
+
 def test_roots_of_one_config_made_in_the_same_second_are_two_roots_to_an_export(tmp_path):
     """An export's source was named by config hash and creation time (to the second): two roots of one
     config started together (two shards of a dataset) were one root, and the second's export removed
