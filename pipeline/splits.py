@@ -29,7 +29,14 @@ from typing import Any
 
 from pipeline.sources import some_names
 from pipeline.storage import Root, open_root
-from pipeline.writer import UNINDEXED_NOTE, id_hash64, no_run_json, read_index_and_unindexed, read_run_json
+from pipeline.writer import (
+    POINT_FILES,
+    UNINDEXED_NOTE,
+    id_hash64,
+    no_run_json,
+    read_index_and_unindexed,
+    read_run_json,
+)
 
 SPLITS_DIR = "splits"
 
@@ -53,7 +60,7 @@ def write_splits(
     """Write the split files of a root's committed scenes (module doc); returns {file: scenes}.
     val: the share held out as val.json; None, the root's last split's (SHARE_FILE), else 0 (all.json only).
 
-    On a local root, a committed scene whose folder (its coord.npy) is gone is left out, and a line
+    On a local root, a committed scene whose folder (or one of its point files) is gone is left out, and a line
     saying so is appended to `notes`: Pointcept's loader would fail on it far into a training job's start
     (on an object store each scene would cost a request; they are listed as committed).
     Raises FileNotFoundError for a root without run.json, ValueError for val outside [0, 1), for a root
@@ -78,11 +85,17 @@ def write_splits(
         raise ValueError(f"{root}: {UNINDEXED_NOTE.format(n=unindexed)}; no split written")
     gone: list[str] = []
     if root.is_local:
-        gone = sorted(i for i, folder in scenes.items() if not os.path.isfile(root.path(folder, "coord.npy")))
+        # Every point file: Pointcept's loader fills a missing instance/segment with −1 without a word (QA)
+        gone = sorted(
+            i
+            for i, folder in scenes.items()
+            if not all(os.path.isfile(root.path(folder, f"{name}.npy")) for name in POINT_FILES)
+        )
         if gone and notes is not None:
             notes.append(
-                f"note: {len(gone)} committed scene(s) have no coord.npy in their folder (deleted or moved?) and "
-                f"are left out: {some_names(gone)}; `lift3d status` still counts them as done"
+                f"note: {len(gone)} committed scene(s) miss point files ({', '.join(f'{n}.npy' for n in POINT_FILES)}) "
+                f"in their folder (deleted or moved?) and are left out: {some_names(gone)}; `lift3d status` still "
+                "counts them as done"
             )
         for i in gone:
             del scenes[i]
