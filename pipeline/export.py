@@ -115,6 +115,22 @@ def scan_name(folder: str) -> str:
     return folder.rstrip("/").rsplit("/", 1)[-1]
 
 
+def _stock_loader_note(fmt: str, scans: list[str]) -> str | None:
+    """A note when TGNN's stock loader would merge these scans (QA): it keys a scan by the 12 characters
+    from the first `scene` in its path (its file name here; docs/conventions.md). LL3DA's stock loader
+    needs a subclass for every export (its NYU40 classes), which the docs and the README say."""
+    if fmt != "tgnn" or not scans:
+        return None
+    keys = {f[f.find("scene") :][:12] for f in (f"{s}.pth" for s in scans)}
+    if len(keys) == len(scans):
+        return None
+    return (
+        f"note: TGNN's stock loader keys a scan by the 12 characters from the first `scene` in its path: these "
+        f"{len(scans)} scans give {len(keys)} keys, and scans of one key overwrite each other; point a dataset "
+        "subclass at scans.txt and labels.json (docs/conventions.md, Export)"
+    )
+
+
 def _splitmix64(x: np.ndarray) -> np.ndarray:
     """splitmix64's finaliser on uint64 (wrapping arithmetic): a bijection, so distinct inputs get distinct keys."""
     x = x + np.uint64(0x9E3779B97F4A7C15)
@@ -719,6 +735,8 @@ def export(
     summary.labels_source, summary.notes = doc["source"], table_notes + notes
     if unindexed:
         summary.notes.append(UNINDEXED_NOTE.format(n=unindexed))
+    if (stock := _stock_loader_note(fmt, scans)) is not None:
+        summary.notes.append(stock)
     if crowded:
         most = max(sorted(crowded), key=crowded.get)
         summary.notes.append(

@@ -237,6 +237,25 @@ class _NoStorageUnpickler(pickle.Unpickler):
         raise AssertionError(f"unexpected torch storage {pid!r}")
 
 
+def test_tgnn_export_says_when_the_stock_loader_would_merge_scans(tmp_path):
+    """QA: TGNN keys a scan by the 12 characters from the first `scene` in its path, so scans without one
+    (coco/…) share a key and overwrite each other in its loader: the export says so, and says nothing
+    where the keys differ."""
+    pytest.importorskip("torch")
+    committed_root(tmp_path / "coco", [labelled_scene(f"coco/{i}.jpg", n=20, seed=i) for i in range(3)])
+    s = export(str(tmp_path / "coco"), str(tmp_path / "o1"), "tgnn")
+    assert s.exported == 3
+    assert [n for n in s.notes if "TGNN's stock loader" in n] == [
+        "note: TGNN's stock loader keys a scan by the 12 characters from the first `scene` in its path: these 3 "
+        "scans give 1 keys, and scans of one key overwrite each other; point a dataset subclass at scans.txt and "
+        "labels.json (docs/conventions.md, Export)"
+    ]
+    named = [labelled_scene(f"scene{i:04d}_00", n=20, seed=i) for i in range(3)]
+    committed_root(tmp_path / "scannet", named)
+    s = export(str(tmp_path / "scannet"), str(tmp_path / "o2"), "tgnn")
+    assert s.exported == 3 and not any("TGNN's stock loader" in n for n in s.notes)
+
+
 def test_tgnn_tuple_reads_back_centred_with_ignore_labels():
     torch = pytest.importorskip("torch")
     # memory:// roots: the export goes through Root for reading and writing alike.
