@@ -74,6 +74,14 @@ def test_rgbd_manifest_conversion(gt):
     assert abs(kitti["camera_height_m"] - 1.723) < 1e-3 and "g_cam" not in kitti
     assert len(kitti["boxes_3d"]) == 6  # the DontCare instances are dropped
     assert "boxes_3d" not in by["open3d_other_formats/TUM"]
+    # NYU's toolbox intrinsics are 1-based (rgb_plane2rgb_world.m: meshgrid(1:640) - cx_rgb): read 0-based
+    raw = {f"{e['source']}/{e['id']}": np.asarray(e["K"]) for e in json.loads(gt.read_text())}
+    for iid in ("metric3d_kitti_nyu_demo/rgb_00000.jpg", "unidepth_demo/rgb.png", "open3d_other_formats/NYU_raw"):
+        K = np.asarray(by[iid]["K"])
+        np.testing.assert_allclose(K[:2, 2], raw[iid][:2, 2] - 1.0)
+        np.testing.assert_array_equal(K[[0, 1], [0, 1]], raw[iid][[0, 1], [0, 1]])
+    for iid in ("open3d_other_formats/TUM", "mmdet3d_sunrgbd_tests/000001", "mmdet3d_kitti_demo/000008"):
+        np.testing.assert_array_equal(by[iid]["K"], raw[iid])  # already 0-based: as the manifest has them
 
 
 def test_ground_truth_inputs_give_zero_errors(exact):
