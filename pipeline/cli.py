@@ -735,6 +735,15 @@ def export_(
     ),
     limit: int = typer.Option(None, "--limit", min=1, help="Export only the first N committed scenes (by image id)."),
     workers: int = typer.Option(4, "--workers", min=1, help="Scenes read, converted and written at once."),
+    val: float = typer.Option(
+        None,
+        "--val",
+        min=0.0,
+        max=0.999,
+        help="Also list the scans in scans_train.txt and scans_val.txt, this share held out, each image on the "
+        "side `lift3d splits` puts it (the same images as Pointcept's split). Without it, the share of the root's "
+        "last split (splits/share.json), else none; --val 0 writes no split lists.",
+    ),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show the live progress bar."),
 ) -> None:
     """Write the committed scenes of a run as LL3DA or TGNN training files.
@@ -743,7 +752,8 @@ def export_(
     (segment + 1, 0 = unannotated), _ins_label.npy (instance + 1, 0 = none), _aligned_bbox.npy (K×8: cx cy
     cz dx dy dz label object_id). tgnn, per scene: <scan>.pth = torch.save((xyz − mean, rgb/127.5 − 1,
     segment, instance)), −100 = ignore; read it with torch.load(f, weights_only=False). Both: scans.txt and
-    labels.json (label → category). Details: docs/conventions.md, "Export".
+    labels.json (label → category), and with a split scans_train.txt / scans_val.txt. Details:
+    docs/conventions.md, "Export".
     """
     from pipeline.export import export
 
@@ -761,6 +771,7 @@ def export_(
             storage_options=storage_options,
             workers=workers,
             progress=progress,
+            val=val,
         )
     except (ConfigError, ValueError) as e:  # ExportError is a ValueError
         _fail(str(e))

@@ -60,6 +60,7 @@ import numpy as np
 from pipeline.commits import COMMITS_DIR
 from pipeline.config import absolute_path
 from pipeline.sources import check_categories
+from pipeline.splits import SHARE_FILE, held_out, last_share
 from pipeline.storage import Root, check_relpath, open_root
 from pipeline.writer import (
     CATEGORIES_FILE,
@@ -102,6 +103,8 @@ TGNN_IGNORE = -100
 LL3DA_MAX_OBJ = 128
 SCANS_FILE = "scans.txt"
 LABELS_FILE = "labels.json"
+SPLIT_FILES = {"train": "scans_train.txt", "val": "scans_val.txt"}
+"""The scans of each side of a --val split, one name a line, sorted: the images `lift3d splits` puts there."""
 
 
 class ExportError(ValueError):
@@ -115,6 +118,25 @@ def scan_name(folder: str) -> str:
     return folder.rstrip("/").rsplit("/", 1)[-1]
 
 
+def _split_lists(scan_ids: Mapping[str, str], share: float, from_root: bool, notes: list[str]) -> dict[str, list[str]]:
+    """{"train": scans, "val": scans} of a share > 0 (each image where splits.held_out puts it), else {}; a
+    line in `notes` says which share, and whether a side is empty (a loader fails on an empty split)."""
+    if share <= 0:
+        return {}
+    sides: dict[str, list[str]] = {"train": [], "val": []}
+    for scan in sorted(scan_ids):
+        sides["val" if held_out(scan_ids[scan], share) else "train"].append(scan)
+    whence = f", the share of the root's last split ({SHARE_FILE})" if from_root else ""
+    notes.append(
+        f"{SPLIT_FILES['train']}: {len(sides['train'])} scans, {SPLIT_FILES['val']}: {len(sides['val'])} "
+        f"(--val {share:g}{whence}: the images `lift3d splits` puts on each side)"
+    )
+    empty = [side for side, names in sides.items() if not names]
+    if empty:
+        notes.append(f"{SPLIT_FILES[empty[0]]} lists no scan: a loader fails on an empty split; choose another --val")
+    return sides
+
+
 def _stock_loader_note(fmt: str, scans: list[str]) -> str | None:
     """A note when TGNN's stock loader would merge these scans (QA): it keys a scan by the 12 characters
     from the first `scene` in its path (its file name here; docs/conventions.md). LL3DA's stock loader
@@ -125,7 +147,7 @@ def _stock_loader_note(fmt: str, scans: list[str]) -> str | None:
     if len(keys) == len(scans):
         return None
     return (
-        f"note: TGNN's stock loader keys a scan by the 12 characters from the first `scene` in its path: these "
+        f"TGNN's stock loader keys a scan by the 12 characters from the first `scene` in its path: these "
         f"{len(scans)} scans give {len(keys)} keys, and scans of one key overwrite each other; point a dataset "
         "subclass at scans.txt and labels.json (docs/conventions.md, Export)"
     )
@@ -614,8 +636,13 @@ def export(
     storage_options: Mapping[str, Any] | None = None,
     workers: int = 4,
     progress: bool = False,
+    val: float | None = None,
 ) -> ExportSummary:
     """Export the committed scenes of ``root`` into ``out`` in format ``fmt`` (module doc).
+
+    ``val``: the share of the scenes listed in scans_val.txt, the others in scans_train.txt, each image on
+    the side `lift3d splits` puts it (splits.held_out); None, the share of the root's last split
+    (splits/share.json), else none; 0, no split lists (an earlier export's are removed).
 
     Scenes go in image-id order (``limit`` takes the first ones), ``workers`` at a time (threads:
     the time goes to I/O and numpy). A scene that cannot be read, converted or written is recorded
@@ -631,6 +658,8 @@ def export(
         raise ExportError(f"--limit must be >= 1, got {limit}")
     if workers < 1:
         raise ExportError(f"--workers must be >= 1, got {workers}")
+    if val is not None and not 0.0 <= val < 1.0:
+        raise ExportError(f"--val must be in [0, 1), got {val}")
     src = open_root(root, storage_options)
     try:
         dst = open_root(out, storage_options)
@@ -677,9 +706,11 @@ def export(
         except OSError as e:
             raise ExportError(f"--out {dst}: cannot create it ({e.strerror or e})") from None
 
+    share = last_share(src) if val is None else val
     summary = ExportSummary(fmt=fmt, out=str(dst))
     evidence: Counter = Counter()
     scans: list[str] = []
+    scan_ids: dict[str, str] = {}  # scan → its image id, for the split lists
     crowded: dict[str, int] = {}  # ll3da scans with more boxes than LL3DA's loader takes
     bar = _progress(len(ids)) if progress else None
 
@@ -709,6 +740,7 @@ def export(
             summary.pointless_empty += done.n_pointless[2]
             evidence.update(done.evidence)
             scans.append(scan)
+            scan_ids[scan] = image_id
             if fmt == "ll3da" and done.n_boxes > LL3DA_MAX_OBJ:
                 crowded[scan] = done.n_boxes
         if bar is not None:
@@ -752,9 +784,15 @@ def export(
                 f"hold (a smaller --limit, or scenes that failed now), so a loader globbing {dst} finds only this "
                 "export's scans"
             )
+        sides = _split_lists(scan_ids, share, val is None, summary.notes)
+        old_sides = [f for side, f in SPLIT_FILES.items() if side not in sides and dst.exists(f)]
+        if old_sides:  # an earlier export's split, which would not match this scans.txt
+            dst.remove_many(old_sides)
+            summary.notes.append(f"removed {' and '.join(old_sides)} of an earlier export's split (--val 0 now)")
         # labels.json before scans.txt: a scans.txt whose labels.json is missing read as a whole export (QA)
         lists = [
             (LABELS_FILE, (json.dumps(doc, indent=1, ensure_ascii=False) + "\n").encode()),
+            *((SPLIT_FILES[side], "".join(f"{s}\n" for s in names).encode()) for side, names in sides.items()),
             (SCANS_FILE, "".join(f"{s}\n" for s in sorted(scans)).encode()),
         ]
         for name, data in lists:

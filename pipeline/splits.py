@@ -71,7 +71,7 @@ def write_splits(
     if read_run_json(root) is None:
         raise FileNotFoundError(no_run_json(root))
     if val is None:
-        val = _last_share(root)
+        val = last_share(root)
         if val and notes is not None:
             notes.append(
                 f"note: --val {val:g}, the share of this root's last split ({SHARE_FILE}); --val 0 for all.json only"
@@ -135,7 +135,7 @@ def write_splits(
     return {f"{SPLITS_DIR}/{name}.json": len(v) for name, v in lists.items()}
 
 
-def _last_share(root: Root) -> float:
+def last_share(root: Root) -> float:
     """The --val the root's last split used (SHARE_FILE), 0 without one (or one that is not ours)."""
     try:
         val = json.loads(root.read_bytes(SHARE_FILE)).get("val")
@@ -144,4 +144,4 @@ def _last_share(root: Root) -> float:
     return float(val) if isinstance(val, int | float) and not isinstance(val, bool) and 0 <= val < 1 else 0.0
 
 
-__all__ = ["SHARE_FILE", "SPLITS_DIR", "held_out", "write_splits"]
+__all__ = ["SHARE_FILE", "SPLITS_DIR", "held_out", "last_share", "write_splits"]

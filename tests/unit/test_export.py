@@ -237,6 +237,40 @@ class _NoStorageUnpickler(pickle.Unpickler):
         raise AssertionError(f"unexpected torch storage {pid!r}")
 
 
+def test_split_lists_hold_the_images_splits_puts_on_each_side(tmp_path):
+    """QA: an export carried no train/val split, so LL3DA and TGNN users split by hand, unlike Pointcept's
+    `lift3d splits`. --val (or the root's last split's share) writes scans_train.txt / scans_val.txt with each
+    image on the side held_out puts it; --val 0 removes them; an empty side is said."""
+    from pipeline.splits import held_out, write_splits
+
+    done = [labelled_scene(f"coco/{i}.jpg", n=20, seed=i) for i in range(12)]
+    committed_root(tmp_path / "run", done)
+    out = tmp_path / "out"
+    s = export(str(tmp_path / "run"), str(out), "ll3da")
+    assert not (out / "scans_train.txt").exists() and not any("scans_train" in n for n in s.notes)  # no share
+    write_splits(str(tmp_path / "run"), val=0.4)
+    pointcept_val = json.loads((tmp_path / "run/splits/val.json").read_text())
+    s = export(str(tmp_path / "run"), str(out), "ll3da")  # the root's share
+    train = (out / "scans_train.txt").read_text().split()
+    val = (out / "scans_val.txt").read_text().split()
+    scans = (out / "scans.txt").read_text().split()
+    assert sorted(train + val) == scans and not set(train) & set(val) and train == sorted(train) and val
+    want_val = sorted(scan_of(d["image_id"]) for d in done if held_out(d["image_id"], 0.4))
+    assert val == want_val == sorted(p.rsplit("/", 1)[-1] for p in pointcept_val)  # the same images as Pointcept's
+    assert f"scans_train.txt: {len(train)} scans, scans_val.txt: {len(val)} (--val 0.4, the share of" in s.notes[-1]
+    s = export(str(tmp_path / "run"), str(out), "ll3da", val=0.0)
+    assert not (out / "scans_train.txt").exists() and not (out / "scans_val.txt").exists()
+    assert "removed scans_train.txt and scans_val.txt of an earlier export's split (--val 0 now)" in s.notes
+    s = export(str(tmp_path / "run"), str(out), "ll3da", val=0.001, limit=1)
+    assert any("lists no scan: a loader fails on an empty split" in n for n in s.notes)
+    with pytest.raises(ExportError, match=r"--val must be in \[0, 1\), got 1.0"):
+        export(str(tmp_path / "run"), str(out), "ll3da", val=1.0)
+    res = CliRunner().invoke(
+        app, ["export", str(tmp_path / "run"), "--format", "ll3da", "--out", str(out), "--val", "0.5"]
+    )
+    assert res.exit_code == 0 and "note: scans_train.txt: " in res.output, res.output
+
+
 def test_tgnn_export_says_when_the_stock_loader_would_merge_scans(tmp_path):
     """QA: TGNN keys a scan by the 12 characters from the first `scene` in its path, so scans without one
     (coco/…) share a key and overwrite each other in its loader: the export says so, and says nothing
@@ -246,7 +280,7 @@ def test_tgnn_export_says_when_the_stock_loader_would_merge_scans(tmp_path):
     s = export(str(tmp_path / "coco"), str(tmp_path / "o1"), "tgnn")
     assert s.exported == 3
     assert [n for n in s.notes if "TGNN's stock loader" in n] == [
-        "note: TGNN's stock loader keys a scan by the 12 characters from the first `scene` in its path: these 3 "
+        "TGNN's stock loader keys a scan by the 12 characters from the first `scene` in its path: these 3 "
         "scans give 1 keys, and scans of one key overwrite each other; point a dataset subclass at scans.txt and "
         "labels.json (docs/conventions.md, Export)"
     ]
