@@ -285,7 +285,24 @@ _PICKLE_MODULE.Pickler = _Numpy1Pickler
 _PICKLE_MODULE.dump = _numpy1_dump
 
 
-def _tgnn_files(points: dict[str, np.ndarray], scan: str, keep: np.ndarray | None) -> dict[str, bytes]:
+def tgnn_unfit(sem: np.ndarray, ins: np.ndarray) -> str | None:
+    """Why TGNN's stock instance training (hanhung/TGNN instance_seg) stops on a scan of these exported labels,
+    or None. Its loader reads instance − 1 (data.py), so instance 0 becomes −1 and is dropped with the
+    unlabelled points (unet_ins.py keeps > −1); its DiscriminativeLoss takes the pairs of the instances left
+    and fails on fewer than two (loss.py: the empty list of pairs is a 1-D tensor, an IndexError), and its
+    centre loss, over the points of those instances outside segments 0 and 1, is the NaN mean of nothing
+    when there are none."""
+    left = ins >= 1
+    if np.unique(ins[left]).size < 2:
+        return "pairs"
+    if not np.any(left & (sem != 0) & (sem != 1)):
+        return "centre"
+    return None
+
+
+def _tgnn_files(
+    points: dict[str, np.ndarray], scan: str, keep: np.ndarray | None
+) -> tuple[dict[str, bytes], str | None]:
     import torch  # lazily: only this format needs it
 
     if keep is not None:
@@ -302,7 +319,7 @@ def _tgnn_files(points: dict[str, np.ndarray], scan: str, keep: np.ndarray | Non
     # byte >= 0x80 (files ~1.7x their arrays, QA), but protocols 3 and 4 write them with opcodes (BINBYTES,
     # FRAME) that torch's weights_only unpickler refuses, and the safe_globals recipe (module doc) needs it.
     torch.save((coords, colors, sem, ins), buf, pickle_module=_PICKLE_MODULE, _use_new_zipfile_serialization=False)
-    return {f"{scan}.pth": buf.getvalue()}
+    return {f"{scan}.pth": buf.getvalue()}, tgnn_unfit(sem, ins)
 
 
 @dataclass
@@ -313,6 +330,7 @@ class _Converted:
     n_boxes: int
     # objects.json records whose instance has no points: (frustum boxes, masks, frustum boxes of an empty SAM mask)
     n_pointless: tuple[int, int, int]
+    unfit: str | None = None  # tgnn: why TGNN's stock training stops on this scan (tgnn_unfit)
 
 
 def _pointless(objects: Any, ids: np.ndarray) -> tuple[int, int, int]:
@@ -336,13 +354,14 @@ def _convert(scene: Mapping[str, Any], fmt: str, scan: str | None, max_points: i
     ids, labels = _instance_labels(points["segment"], points["instance"])
     cap = DEFAULT_MAX_POINTS[fmt] if max_points is None else max_points
     keep = subsample_indices(len(points["coord"]), cap, image_id)
+    unfit = None
     if fmt == "ll3da":  # boxes from every point, before subsampling, as upstream
         files = _ll3da_files(points, scan, keep, _boxes(points["coord"], points["instance"], ids, labels))
     else:
-        files = _tgnn_files(points, scan, keep)
+        files, unfit = _tgnn_files(points, scan, keep)
     n = len(points["coord"]) if keep is None else len(keep)
     objects = scene.get("objects")
-    return _Converted(files, _evidence(objects, ids, labels), n, len(ids), _pointless(objects, ids))
+    return _Converted(files, _evidence(objects, ids, labels), n, len(ids), _pointless(objects, ids), unfit)
 
 
 def convert_scene(
@@ -712,6 +731,7 @@ def export(
     scans: list[str] = []
     scan_ids: dict[str, str] = {}  # scan → its image id, for the split lists
     crowded: dict[str, int] = {}  # ll3da scans with more boxes than LL3DA's loader takes
+    unfit: dict[str, list[str]] = {}  # tgnn scans TGNN's stock training stops on, by why (tgnn_unfit)
     bar = _progress(len(ids)) if progress else None
 
     def one(image_id: str):
@@ -743,6 +763,8 @@ def export(
             scan_ids[scan] = image_id
             if fmt == "ll3da" and done.n_boxes > LL3DA_MAX_OBJ:
                 crowded[scan] = done.n_boxes
+            if done.unfit is not None:
+                unfit.setdefault(done.unfit, []).append(scan)
         if bar is not None:
             bar[0].update(bar[1], advance=1, ok=summary.exported, failed=len(summary.failed))
 
@@ -769,6 +791,25 @@ def export(
         summary.notes.append(UNINDEXED_NOTE.format(n=unindexed))
     if (stock := _stock_loader_note(fmt, scans)) is not None:
         summary.notes.append(stock)
+    if unfit:
+        pairs, centre = sorted(unfit.get("pairs", [])), sorted(unfit.get("centre", []))
+        summary.notes.append(
+            f"{len(pairs) + len(centre)} scan(s) would stop TGNN's stock instance training (its loader reads "
+            "instance - 1, dropping instance 0): "
+            + "; ".join(
+                part
+                for part in (
+                    f"{len(pairs)} keep fewer than 2 instances, where its DiscriminativeLoss fails (e.g. {pairs[0]})"
+                    if pairs
+                    else "",
+                    f"{len(centre)} keep none outside segments 0 and 1, where its centre loss is NaN (e.g. {centre[0]})"
+                    if centre
+                    else "",
+                )
+                if part
+            )
+            + "; leave them out of its training list, or shift the instances in a dataset subclass"
+        )
     if crowded:
         most = max(sorted(crowded), key=crowded.get)
         summary.notes.append(

@@ -290,6 +290,38 @@ def test_tgnn_export_says_when_the_stock_loader_would_merge_scans(tmp_path):
     assert s.exported == 3 and not any("TGNN's stock loader" in n for n in s.notes)
 
 
+def test_tgnn_export_names_the_scans_its_stock_training_would_stop_on(tmp_path):
+    """QA: TGNN's loader reads instance - 1 (instance_seg/data.py), dropping instance 0; its
+    DiscriminativeLoss fails on a scene with fewer than 2 instances left and its centre loss is NaN on one
+    with none outside segments 0 and 1 (loss.py, unet_ins.py): a COCO image with one or two objects does
+    that. The export names such scans."""
+    from pipeline.export import tgnn_unfit
+
+    none = -100
+    assert tgnn_unfit(np.array([0, 1, 2]), np.array([0, 1, 2])) is None
+    assert tgnn_unfit(np.array([0, 2]), np.array([0, 1])) == "pairs"  # instance 0 is dropped: one left
+    assert tgnn_unfit(np.array([none, none]), np.array([none, none])) == "pairs"
+    assert tgnn_unfit(np.array([5, 0, 1]), np.array([0, 1, 2])) == "centre"  # the two left are segments 0, 1
+    assert tgnn_unfit(np.array([5, 0, none]), np.array([0, 1, 2])) is None  # no category: not left out there
+    pytest.importorskip("torch")
+    fit = labelled_scene("fit", n=40)
+    one = labelled_scene("one", n=40, seed=1)
+    one["instance"][one["instance"] == 2] = -1  # instances 0 and 1: one left after the shift
+    one["segment"][one["instance"] < 0] = -1
+    walls = labelled_scene("walls", n=40, seed=2)
+    walls["segment"][walls["instance"] == 2] = 1  # the instances left are all segment 0 or 1
+    committed_root(tmp_path / "run", [fit, one, walls])
+    s = export(str(tmp_path / "run"), str(tmp_path / "out"), "tgnn")
+    assert s.exported == 3
+    assert [n for n in s.notes if "TGNN's stock instance training" in n] == [
+        "2 scan(s) would stop TGNN's stock instance training (its loader reads instance - 1, dropping instance "
+        f"0): 1 keep fewer than 2 instances, where its DiscriminativeLoss fails (e.g. {scan_of('one')}); 1 keep "
+        f"none outside segments 0 and 1, where its centre loss is NaN (e.g. {scan_of('walls')}); leave them out "
+        "of its training list, or shift the instances in a dataset subclass"
+    ]
+    assert not any("TGNN" in n for n in export(str(tmp_path / "run"), str(tmp_path / "ll"), "ll3da").notes)
+
+
 def test_tgnn_tuple_reads_back_centred_with_ignore_labels():
     torch = pytest.importorskip("torch")
     # memory:// roots: the export goes through Root for reading and writing alike.
