@@ -1366,20 +1366,33 @@ def _signal_handlers_kept_in_ray_init():
             ray_utils.set_sigterm_handler = saved_setter
 
 
-def _stop_a_failed_start(groups: list[int]) -> None:
-    """After a private ray.init failed: Ray's own shutdown, then SIGKILL to the process group of each
-    process it had started (GCS, raylet: each leads its own, _ray_processes_in_a_group_of_their_own),
-    which holds what they started in turn. A start that timed out left the raylet's agents
-    (ray::DashboardAgent, RuntimeEnvAgent) running after lift3d had exited (QA)."""
+def _stop_a_failed_start(started: list[int]) -> None:
+    """After a private ray.init failed: Ray's own shutdown, then SIGKILL to each process it had started
+    (GCS, raylet: each leads its own group, _ray_processes_in_a_group_of_their_own), to their groups (the
+    raylet's agents are in its group) and to their descendants (Ray's workers lead groups of their own).
+    QA: a start that timed out left the raylet's ray::DashboardAgent and RuntimeEnvAgent running after
+    lift3d had exited."""
+    import psutil
     import ray
 
+    family: set[int] = set()
+    for pid in started:  # before anything is killed: a dead parent's children are init's
+        try:
+            family.update(c.pid for c in psutil.Process(pid).children(recursive=True))
+        except psutil.Error:
+            pass
     try:
         ray.shutdown()
-    except Exception:  # noqa: BLE001, S110 — the groups below are killed either way
+    except Exception:  # noqa: BLE001, S110 — what it left is killed below either way
         pass
-    for pgid in groups:
+    for pgid in started:
         try:
             os.killpg(pgid, signal.SIGKILL)
+        except (ProcessLookupError, PermissionError):
+            pass
+    for pid in family:
+        try:
+            os.kill(pid, signal.SIGKILL)
         except (ProcessLookupError, PermissionError):
             pass
 

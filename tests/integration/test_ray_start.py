@@ -30,6 +30,9 @@ SCRIPT = textwrap.dedent(
         raise Exception("The current node timed out during startup. This could happen because ...")
 
     ray.init = init_then_time_out
+    # A start that failed has no node for ray.shutdown to stop (it would stop this one): the processes
+    # must go by what init_ray recorded of them, not by Ray's own shutdown.
+    ray.shutdown = lambda *a, **k: None
     from pathlib import Path
     from pipeline.demo import demo_config
     raw = demo_config(Path("data"), Path("out"))
@@ -56,7 +59,8 @@ def _alive(pid: int) -> bool:
 def test_a_failed_ray_start_stops_every_process_it_started(tmp_path):
     """QA: a start that timed out (under `ulimit -v`) left the raylet's ray::DashboardAgent and
     RuntimeEnvAgent running after lift3d had exited. The processes Ray started are stopped, their
-    process groups with them, before the error is reported."""
+    process groups and descendants with them (workers lead groups of their own), before the error is
+    reported, whatever ray.shutdown does."""
     proc = subprocess.Popen(
         [sys.executable, "-c", SCRIPT],
         cwd=tmp_path,
