@@ -742,7 +742,8 @@ def export_(
         max=0.999,
         help="Also list the scans in scans_train.txt and scans_val.txt, this share held out, each image on the "
         "side `lift3d splits` puts it (the same images as Pointcept's split). Without it, the share of the root's "
-        "last split (splits/share.json), else none; --val 0 writes no split lists.",
+        "last split (splits/share.json), else that of this folder's last export, else none; --val 0 writes no "
+        "split lists.",
     ),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show the live progress bar."),
 ) -> None:

@@ -24,8 +24,10 @@ TGNN (hanhung/TGNN prepare_data.py, PointGroup style), all in OUT::
                 coords (N, 3) float32 = xyz − its mean, colors (N, 3) float32 = rgb/127.5 − 1,
                 sem_labels = segment, instance_labels = instance, (N,) int32, −100 = ignore
 
-Both formats also get ``scans.txt`` (the exported scan names, sorted, one a line) and
-``labels.json`` (label → segment, category id and name; see :func:`label_table`).
+Both formats also get ``scans.txt`` (the exported scan names, sorted, one a line), ``labels.json``
+(label → segment, category id and name, see :func:`label_table`; the root it came from, its format and
+split share), and with a split ``scans_train.txt`` / ``scans_val.txt`` (the images ``lift3d splits``
+puts on each side).
 
 Subsampling (``max_points``; LL3DA's upstream caps scans at 50 000): a uniform random subset
 without replacement, the same for every per-point array, kept in the original point order. The
@@ -118,7 +120,7 @@ def scan_name(folder: str) -> str:
     return folder.rstrip("/").rsplit("/", 1)[-1]
 
 
-def _split_lists(scan_ids: Mapping[str, str], share: float, from_root: bool, notes: list[str]) -> dict[str, list[str]]:
+def _split_lists(scan_ids: Mapping[str, str], share: float, whence: str, notes: list[str]) -> dict[str, list[str]]:
     """{"train": scans, "val": scans} of a share > 0 (each image where splits.held_out puts it), else {}; a
     line in `notes` says which share, and whether a side is empty (a loader fails on an empty split)."""
     if share <= 0:
@@ -126,14 +128,18 @@ def _split_lists(scan_ids: Mapping[str, str], share: float, from_root: bool, not
     sides: dict[str, list[str]] = {"train": [], "val": []}
     for scan in sorted(scan_ids):
         sides["val" if held_out(scan_ids[scan], share) else "train"].append(scan)
-    whence = f", the share of the root's last split ({SHARE_FILE})" if from_root else ""
+    whence = f", the share of {whence}" if whence else ""
     notes.append(
         f"{SPLIT_FILES['train']}: {len(sides['train'])} scans, {SPLIT_FILES['val']}: {len(sides['val'])} "
         f"(--val {share:g}{whence}: the images `lift3d splits` puts on each side)"
     )
     empty = [side for side, names in sides.items() if not names]
-    if empty:
-        notes.append(f"{SPLIT_FILES[empty[0]]} lists no scan: a loader fails on an empty split; choose another --val")
+    if empty:  # a loader fails on an empty split, as `lift3d splits` refuses one
+        notes[-1] = (
+            f"no split lists written: {SPLIT_FILES[empty[0]]} would list no scan of these {len(scan_ids)} "
+            f"(--val {share:g}{whence}); choose another --val"
+        )
+        return {}
     return sides
 
 
@@ -148,7 +154,7 @@ def _stock_loader_note(fmt: str, scans: list[str]) -> str | None:
         return None
     return (
         f"TGNN's stock loader keys a scan by the 12 characters from the first `scene` in its path: these "
-        f"{len(scans)} scans give {len(keys)} keys, and scans of one key overwrite each other; point a dataset "
+        f"{len(scans)} scans give {len(keys)} key(s), and scans of one key overwrite each other; point a dataset "
         "subclass at scans.txt and labels.json (docs/conventions.md, Export)"
     )
 
@@ -564,13 +570,14 @@ def _is_export_labels(doc: Any) -> bool:
     return isinstance(doc, dict) and isinstance(doc.get("labels"), list) and "ll3da" in doc and "tgnn" in doc
 
 
-def _check_same_root(dst: Root, ident: dict, fmt: str) -> None:
+def _check_same_root(dst: Root, ident: dict, fmt: str) -> dict | None:
     """ExportError when OUT holds an export of another run root (its labels.json says whose): this one would
     remove that export's scans (_stale_scans) and replace its labels (QA: two roots exported into one folder
     left only the second's, with a note that blamed a smaller --limit); or an export of another format; or a
     scans.txt or labels.json that no export wrote (QA: an LL3DA data folder's own scans.txt was taken for an
     earlier export's, and the files of every scan it listed removed). Exports written before labels.json
-    named their root are taken as this root's, those before it named its format as of this format."""
+    named their root are taken as this root's, those before it named its format by their files. Returns the
+    earlier export's labels.json document, None without one."""
     try:
         raw = dst.read_bytes(LABELS_FILE)
     except FileNotFoundError:
@@ -578,10 +585,12 @@ def _check_same_root(dst: Root, ident: dict, fmt: str) -> None:
     if raw is None:
         if dst.exists(SCANS_FILE):  # an export writes labels.json first: this list is not one of ours
             raise ExportError(
-                f"--out {dst} holds a {SCANS_FILE} but no {LABELS_FILE}: not a lift3d export, whose files this one "
-                "would take for an earlier export's and remove; export into a folder of its own"
+                f"--out {dst} holds a {SCANS_FILE} but no {LABELS_FILE}: not a lift3d export (or one cut short, or "
+                f"whose {LABELS_FILE} was removed), whose files this one would take for an earlier export's and "
+                f"remove; export into a folder of its own, or, if the folder is lift3d's, remove its {SCANS_FILE} "
+                "and export again"
             )
-        return
+        return None
     try:
         doc = json.loads(raw)
     except ValueError:
@@ -591,14 +600,15 @@ def _check_same_root(dst: Root, ident: dict, fmt: str) -> None:
             f"--out {dst} holds a {LABELS_FILE} that no lift3d export wrote: this export would replace it (and "
             f"remove the files of the scans a {SCANS_FILE} there lists); export into a folder of its own"
         )
-    if doc.get("format", fmt) != fmt:
+    had = doc.get("format") or _format_of_files(dst)  # exports before labels.json named it: by their files
+    if had not in (None, fmt):
         raise ExportError(
-            f"--out {dst} holds a --format {doc['format']} export (its {LABELS_FILE} says so): one folder, one "
+            f"--out {dst} holds a --format {had} export (its {LABELS_FILE} or files say so): one folder, one "
             f"format; export --format {fmt} into a folder of its own"
         )
     prev = doc.get("exported_from")
     if not isinstance(prev, dict):
-        return
+        return doc
     if not _same_root(prev, ident) and prev.get("root") == ident["root"]:  # it named this very path (QA)
         raise ExportError(
             f"--out {dst} holds an export of an earlier run root at {ident['root']} (made "
@@ -611,6 +621,28 @@ def _check_same_root(dst: Root, ident: dict, fmt: str) -> None:
             f"--out {dst} holds an export of another run root ({prev.get('root')}, as its {LABELS_FILE} says): "
             "this export would remove its scans and replace its labels; export each root into a folder of its own"
         )
+    return doc
+
+
+def _share_of(doc: Mapping[str, Any]) -> float:
+    """The split share an earlier export's labels.json records (`val`), 0 without one."""
+    v = doc.get("val")
+    return float(v) if isinstance(v, int | float) and not isinstance(v, bool) and 0 < v < 1 else 0.0
+
+
+def _format_of_files(dst: Root) -> str | None:
+    """The format of an export whose labels.json does not name it, by the files of the first scan in its
+    scans.txt; None when that says nothing."""
+    try:
+        first = next(iter(dst.read_bytes(SCANS_FILE).decode("utf-8", "replace").split()), None)
+    except FileNotFoundError:
+        return None
+    if first is None or not _flat_name(first):
+        return None
+    for fmt, suffixes in SCAN_SUFFIXES.items():
+        if dst.exists(f"{first}{suffixes[0]}"):
+            return fmt
+    return None
 
 
 def _flat_name(name: str) -> bool:
@@ -689,7 +721,7 @@ def export(
     if run_json is None:
         raise ExportError(no_run_json(src))
     ident = _root_identity(src, run_json)
-    _check_same_root(dst, ident, fmt)
+    earlier = _check_same_root(dst, ident, fmt) or {}
     # The label table first, so that a broken one is known before any scene is converted.
     table_notes: list[str] = []
     try:
@@ -725,7 +757,17 @@ def export(
         except OSError as e:
             raise ExportError(f"--out {dst}: cannot create it ({e.strerror or e})") from None
 
-    share = last_share(src) if val is None else val
+    # Without --val: the root's split share, else the one this folder's last export used (a plain re-export
+    # removed the lists of an earlier --val export, review), else none.
+    root_share = last_share(src)
+    share = val if val is not None else (root_share or _share_of(earlier))
+    whence = (
+        ""
+        if val is not None
+        else f"the root's last split ({SHARE_FILE})"
+        if root_share
+        else "this folder's last export"
+    )
     summary = ExportSummary(fmt=fmt, out=str(dst))
     evidence: Counter = Counter()
     scans: list[str] = []
@@ -760,7 +802,8 @@ def export(
             summary.pointless_empty += done.n_pointless[2]
             evidence.update(done.evidence)
             scans.append(scan)
-            scan_ids[scan] = image_id
+            if scan not in scan_ids or image_id < scan_ids[scan]:  # two ids in one old 10-hex folder: as splits
+                scan_ids[scan] = image_id
             if fmt == "ll3da" and done.n_boxes > LL3DA_MAX_OBJ:
                 crowded[scan] = done.n_boxes
             if done.unfit is not None:
@@ -785,7 +828,7 @@ def export(
             bar[0].stop()
 
     doc, notes = label_table(evidence, categories, where)
-    doc = {"exported_from": ident, "format": fmt, **doc}
+    doc = {"exported_from": ident, "format": fmt, "val": share, **doc}
     summary.labels_source, summary.notes = doc["source"], table_notes + notes
     if unindexed:
         summary.notes.append(UNINDEXED_NOTE.format(n=unindexed))
@@ -825,11 +868,12 @@ def export(
                 f"hold (a smaller --limit, or scenes that failed now), so a loader globbing {dst} finds only this "
                 "export's scans"
             )
-        sides = _split_lists(scan_ids, share, val is None, summary.notes)
+        sides = _split_lists(scan_ids, share, whence, summary.notes)
         old_sides = [f for side, f in SPLIT_FILES.items() if side not in sides and dst.exists(f)]
         if old_sides:  # an earlier export's split, which would not match this scans.txt
             dst.remove_many(old_sides)
-            summary.notes.append(f"removed {' and '.join(old_sides)} of an earlier export's split (--val 0 now)")
+            why = "--val 0 now" if share <= 0 else "a side would be empty"
+            summary.notes.append(f"removed {' and '.join(old_sides)} of an earlier export's split ({why})")
         # labels.json before scans.txt: a scans.txt whose labels.json is missing read as a whole export (QA)
         lists = [
             (LABELS_FILE, (json.dumps(doc, indent=1, ensure_ascii=False) + "\n").encode()),

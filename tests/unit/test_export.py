@@ -258,11 +258,23 @@ def test_split_lists_hold_the_images_splits_puts_on_each_side(tmp_path):
     want_val = sorted(scan_of(d["image_id"]) for d in done if held_out(d["image_id"], 0.4))
     assert val == want_val == sorted(p.rsplit("/", 1)[-1] for p in pointcept_val)  # the same images as Pointcept's
     assert f"scans_train.txt: {len(train)} scans, scans_val.txt: {len(val)} (--val 0.4, the share of" in s.notes[-1]
+    assert json.loads((out / "labels.json").read_text())["val"] == 0.4
+    (tmp_path / "run/splits/share.json").unlink()  # the root's share gone: this folder's last one (review)
+    s = export(str(tmp_path / "run"), str(out), "ll3da")
+    assert (out / "scans_val.txt").read_text().split() == val
+    assert "(--val 0.4, the share of this folder's last export:" in s.notes[-1]
     s = export(str(tmp_path / "run"), str(out), "ll3da", val=0.0)
     assert not (out / "scans_train.txt").exists() and not (out / "scans_val.txt").exists()
     assert "removed scans_train.txt and scans_val.txt of an earlier export's split (--val 0 now)" in s.notes
-    s = export(str(tmp_path / "run"), str(out), "ll3da", val=0.001, limit=1)
-    assert any("lists no scan: a loader fails on an empty split" in n for n in s.notes)
+    assert not (out / "scans_train.txt").exists()
+    export(str(tmp_path / "run"), str(out), "ll3da", val=0.4)
+    s = export(str(tmp_path / "run"), str(out), "ll3da", val=0.001, limit=1)  # a side would be empty: no lists
+    assert (
+        "no split lists written: scans_val.txt would list no scan of these 1 (--val 0.001); choose another --val"
+        in s.notes
+    )
+    assert "removed scans_train.txt and scans_val.txt of an earlier export's split (a side would be empty)" in s.notes
+    assert not (out / "scans_train.txt").exists() and not (out / "scans_val.txt").exists()
     with pytest.raises(ExportError, match=r"--val must be in \[0, 1\), got 1.0"):
         export(str(tmp_path / "run"), str(out), "ll3da", val=1.0)
     res = CliRunner().invoke(
@@ -281,7 +293,7 @@ def test_tgnn_export_says_when_the_stock_loader_would_merge_scans(tmp_path):
     assert s.exported == 3
     assert [n for n in s.notes if "TGNN's stock loader" in n] == [
         "TGNN's stock loader keys a scan by the 12 characters from the first `scene` in its path: these 3 "
-        "scans give 1 keys, and scans of one key overwrite each other; point a dataset subclass at scans.txt and "
+        "scans give 1 key(s), and scans of one key overwrite each other; point a dataset subclass at scans.txt and "
         "labels.json (docs/conventions.md, Export)"
     ]
     named = [labelled_scene(f"scene{i:04d}_00", n=20, seed=i) for i in range(3)]
@@ -519,9 +531,14 @@ def test_an_out_holding_files_no_export_wrote_is_refused_and_left_as_it_was(tmp_
         export(str(tmp_path / "run"), str(out), "tgnn")
     assert sorted(p.name for p in out.iterdir()) == mine
     doc = json.loads((out / "labels.json").read_text())
-    del doc["format"]  # an export before labels.json named its format: taken as of this one
+    del doc["format"]  # an export before labels.json named its format: known by its files (review)
     (out / "labels.json").write_text(json.dumps(doc))
+    with pytest.raises(ExportError, match=r"holds a --format ll3da export \(its labels.json or files say so\)"):
+        export(str(tmp_path / "run"), str(out), "tgnn")
     assert export(str(tmp_path / "run"), str(out), "ll3da").exported == 1
+    (out / "labels.json").unlink()  # lift3d's own export, its labels.json lost: says how to go on
+    with pytest.raises(ExportError, match=r"or one cut short.*if the folder is lift3d's, remove its scans.txt"):
+        export(str(tmp_path / "run"), str(out), "ll3da")
 
 
 def test_roots_of_one_config_made_in_the_same_second_are_two_roots_to_an_export(tmp_path):
