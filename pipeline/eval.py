@@ -168,26 +168,6 @@ def convert_rgbd_manifest(path: Path) -> tuple[list[dict], list[dict]]:
     return rows, categories
 
 
-NYU_TOOLBOX_K = (
-    (518.8579, 519.46961, 325.58245, 253.73617),  # the RGB camera's (camera_params.m: fx_rgb, fy_rgb, cx_rgb, cy_rgb)
-    (582.62448, 582.69103, 313.04476, 238.4439),  # the depth camera's (fx_d, fy_d, cx_d, cy_d)
-)
-"""NYU Depth v2's intrinsics as its toolbox states them, in MATLAB's 1-based pixels: rgb_plane2rgb_world.m
-back-projects `meshgrid(1:640, 1:480) - cx_rgb`. lift3d's K is 0-based (docs/conventions.md), so a K of these
-values is read with cx, cy minus 1 (QA: a 1.4 px principal-point floor for any intrinsics model evaluated on
-the NYU frames; the shared SUN RGB-D rows were converted so already, their K_note says)."""
-
-
-def _zero_based_K(K: np.ndarray) -> np.ndarray:
-    """K with the principal point of NYU's 1-based toolbox intrinsics moved to 0-based pixels (NYU_TOOLBOX_K)."""
-    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
-    if any(np.allclose((fx, fy, cx, cy), k, rtol=0, atol=1e-3) for k in NYU_TOOLBOX_K):
-        K = K.copy()
-        K[0, 2] -= 1.0
-        K[1, 2] -= 1.0
-    return K
-
-
 def _rgbd_entry(e: dict, root: Path) -> tuple[dict, list[rgbd_readers.Box3D]]:
     """One rgbd_manifest.json entry as a manifest row, and its 3D boxes (convert_rgbd_manifest)."""
     src, fid = str(e["source"]), str(e["id"])
@@ -196,7 +176,7 @@ def _rgbd_entry(e: dict, root: Path) -> tuple[dict, list[rgbd_readers.Box3D]]:
         "image": str(root / e["rgb"]),
         "depth": str(root / e["depth"]),
         "depth_scale": float(e["depth_scale"]),
-        "K": _zero_based_K(np.asarray(e["K"], dtype=np.float64)).tolist(),
+        "K": rgbd_readers.zero_based_K(np.asarray(e["K"], dtype=np.float64)).tolist(),
     }
     if e.get("K_alt") is not None:
         row["K_alt"] = e["K_alt"]

@@ -72,6 +72,26 @@ def manifest_entry(root: Path, source: str, frame_id: str) -> dict:
     raise KeyError(f"no frame {source}/{frame_id} in {Path(root) / 'rgbd_manifest.json'}")
 
 
+NYU_TOOLBOX_K = (
+    (518.8579, 519.46961, 325.58245, 253.73617),  # the RGB camera's (camera_params.m: fx_rgb, fy_rgb, cx_rgb, cy_rgb)
+    (582.62448, 582.69103, 313.04476, 238.4439),  # the depth camera's (fx_d, fy_d, cx_d, cy_d)
+)
+"""NYU Depth v2's intrinsics as its toolbox states them, in MATLAB's 1-based pixels: rgb_plane2rgb_world.m
+back-projects `meshgrid(1:640, 1:480) - cx_rgb`. lift3d's K is 0-based (docs/conventions.md), so a K of these
+values is read with cx, cy minus 1 (QA: a 1.4 px principal-point floor for any intrinsics model evaluated on
+the NYU frames; the shared SUN RGB-D rows were converted so already, their K_note says)."""
+
+
+def zero_based_K(K: np.ndarray) -> np.ndarray:
+    """K with the principal point of NYU's 1-based toolbox intrinsics moved to 0-based pixels (NYU_TOOLBOX_K)."""
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    if any(np.allclose((fx, fy, cx, cy), k, rtol=0, atol=1e-3) for k in NYU_TOOLBOX_K):
+        K = K.copy()
+        K[0, 2] -= 1.0
+        K[1, 2] -= 1.0
+    return K
+
+
 def load_frame(root: Path, source: str, frame_id: str, k_key: str = "K") -> RGBDFrame:
     """Load one manifest frame. k_key picks the intrinsics entry ("K", or "K_alt" where present)."""
     e = manifest_entry(root, source, frame_id)
@@ -86,7 +106,7 @@ def load_frame(root: Path, source: str, frame_id: str, k_key: str = "K") -> RGBD
         frame_id=frame_id,
         rgb=rgb,
         depth_m=depth,
-        K=np.asarray(e[k_key], dtype=np.float64),
+        K=zero_based_K(np.asarray(e[k_key], dtype=np.float64)),
         g_cam=None if g is None else np.asarray(g, dtype=np.float64) / np.linalg.norm(g),
         entry=e,
     )

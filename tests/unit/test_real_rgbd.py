@@ -46,6 +46,23 @@ BACKPROJECT_FRAMES = [
 ]
 
 
+def test_nyu_toolbox_intrinsics_are_read_zero_based(root):
+    """NYU's toolbox states K in MATLAB's 1-based pixels (rgb_plane2rgb_world.m back-projects
+    meshgrid(1:640) - cx_rgb): load_frame reads it with cx, cy - 1, as the eval's rows; other frames' K as
+    the manifest has it (SUN RGB-D's rows were converted there already)."""
+    raw = {(e["source"], e["id"]): np.asarray(e["K"]) for e in rf.load_manifest(root)}
+    for key in [
+        ("metric3d_kitti_nyu_demo", "rgb_00000.jpg"),
+        ("unidepth_demo", "rgb.png"),
+        ("open3d_other_formats", "NYU_raw"),
+    ]:
+        K = rf.load_frame(root, *key).K
+        np.testing.assert_allclose(K[:2, 2], raw[key][:2, 2] - 1.0)
+        assert K[0, 0] == raw[key][0, 0] and K[1, 1] == raw[key][1, 1]
+    for key in [("open3d_other_formats", "TUM"), (SUN_DIR, "000001"), (KITTI_DIR, "000008")]:
+        np.testing.assert_array_equal(rf.load_frame(root, *key).K, raw[key])
+
+
 def _sun(root, fid: str):
     """(frame, Rtilt, K_matlab, upright-from-camera M) of one SUN RGB-D test frame."""
     frame = rf.load_frame(root, SUN_DIR, fid)
