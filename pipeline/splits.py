@@ -86,16 +86,13 @@ def write_splits(
     gone: list[str] = []
     if root.is_local:
         # Every point file: Pointcept's loader fills a missing instance/segment with −1 without a word (QA)
-        gone = sorted(
-            i
-            for i, folder in scenes.items()
-            if not all(os.path.isfile(root.path(folder, f"{name}.npy")) for name in POINT_FILES)
-        )
+        missing = {i: m for i, folder in scenes.items() if (m := _missing_point_files(root.path(folder)))}
+        gone = sorted(missing)
         if gone and notes is not None:
+            files = sorted({f for m in missing.values() for f in m})
             notes.append(
-                f"note: {len(gone)} committed scene(s) miss point files ({', '.join(f'{n}.npy' for n in POINT_FILES)}) "
-                f"in their folder (deleted or moved?) and are left out: {some_names(gone)}; `lift3d status` still "
-                "counts them as done"
+                f"note: {len(gone)} committed scene(s) miss their folder or point files ({', '.join(files)}: "
+                f"deleted or moved?) and are left out: {some_names(gone)}; `lift3d status` still counts them as done"
             )
         for i in gone:
             del scenes[i]
@@ -113,7 +110,9 @@ def write_splits(
             )
     if not scenes:
         if gone:
-            raise ValueError(f"{root}: the folders of all {len(gone)} committed scenes are gone: no split to write")
+            raise ValueError(
+                f"{root}: all {len(gone)} committed scenes miss their folder or point files: no split to write"
+            )
         raise ValueError(f"{root} has no committed scenes yet: no split to write")
     lists = {"all": sorted(scenes.values())}
     if val > 0:
@@ -133,6 +132,18 @@ def write_splits(
         if old and notes is not None:
             notes.append(f"note: removed {' and '.join(old)} of an earlier --val split: they would not match all.json")
     return {f"{SPLITS_DIR}/{name}.json": len(v) for name, v in lists.items()}
+
+
+def _missing_point_files(folder: str) -> list[str]:
+    """The point files (POINT_FILES' .npy) a local scene folder lacks, all of them when it is gone: one
+    listing of the folder, not a stat a file (a root holds millions of scenes)."""
+    want = [f"{name}.npy" for name in POINT_FILES]
+    try:
+        with os.scandir(folder) as it:
+            have = {e.name for e in it if e.is_file()}
+    except (FileNotFoundError, NotADirectoryError):
+        return want
+    return [f for f in want if f not in have]
 
 
 def last_share(root: Root) -> float:

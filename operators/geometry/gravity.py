@@ -601,6 +601,8 @@ def frame_from_heights(
     `origin_percentile` of the heights (`percentile`). floor_z: the heights of the up-facing points
     already gathered (z[up_facing], in order; the lift's kernel collects them), then up_facing is
     not used."""
+    if floor_z is not None and up_facing is not None:
+        raise GeometryError("give up_facing or floor_z (the up-facing heights already gathered), not both")
     g = _unit(g_cam, "g_cam")
     h = floor_height(z, up_facing) if floor_z is None else floor_height(floor_z)
     if h is not None:

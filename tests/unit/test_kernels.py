@@ -197,6 +197,23 @@ def test_lift_points_equal_reference_on_a_real_frame(shared_data):
     _check_lift(f.rgb, f.depth_m, f.valid, f.K, g)
 
 
+def test_frame_from_heights_takes_gathered_heights_as_the_mask_s():
+    """floor_z (the heights lift_points gathers) gives the frame z[up_facing] gives; both at once is refused."""
+    from operators.geometry.gravity import frame_from_heights
+
+    rng = np.random.default_rng(4)
+    z = np.concatenate([rng.normal(-1.5, 0.01, 3000), rng.uniform(-1.4, 1.0, 3000)]).astype(np.float32)
+    up = np.zeros(z.size, bool)
+    up[:3000] = True
+    up[3000::7] = True
+    g, R = np.array([0.0, 1.0, 0.0]), R_world_from_gravity(np.array([0.0, 1.0, 0.0]))
+    a = frame_from_heights(z, up, g, R, "input")
+    b = frame_from_heights(z, None, g, R, "input", floor_z=np.ascontiguousarray(z[up]))
+    assert a.origin_method == b.origin_method == "floor" and a.t[2] == b.t[2]
+    with pytest.raises(GeometryError, match="give up_facing or floor_z"):
+        frame_from_heights(z, up, g, R, "input", floor_z=z[up])
+
+
 def test_median_is_numpy_median_bit_for_bit():
     """kernels.median (one SIMD np.partition and a max) against np.median: odd and even counts, ties,
     float32 and float64, one value; it refuses an empty array."""

@@ -135,19 +135,31 @@ def test_a_committed_scene_whose_folder_is_gone_is_left_out_with_a_note(tmp_path
     listed = json.loads((tmp_path / "r/splits/all.json").read_text())
     assert scene_dir("coco/3.jpg") not in listed and len(listed) == 4
     assert notes == [
-        "note: 1 committed scene(s) miss point files (coord.npy, color.npy, normal.npy, segment.npy, instance.npy) "
-        "in their folder (deleted or moved?) and are left out: coco/3.jpg; `lift3d status` still counts them as done"
+        "note: 1 committed scene(s) miss their folder or point files (color.npy, coord.npy, instance.npy, normal.npy, "
+        "segment.npy: deleted or moved?) and are left out: coco/3.jpg; `lift3d status` still counts them as done"
     ]
     # One point file gone is enough (QA: Pointcept fills a missing instance.npy with −1 without a word)
     os.remove(tmp_path / "r" / scene_dir("coco/1.jpg") / "instance.npy")
     notes = []
     assert write_splits(str(tmp_path / "r"), notes=notes) == {"splits/all.json": 3}
-    assert notes[0].startswith("note: 2 committed scene(s) miss point files") and "coco/1.jpg" in notes[0]
+    assert (
+        notes[0].startswith("note: 2 committed scene(s) miss their folder or point files") and "coco/1.jpg" in notes[0]
+    )
     res = CliRunner().invoke(app, ["splits", str(tmp_path / "r")])
     assert res.exit_code == 0 and "left out: coco/1.jpg, coco/3.jpg" in res.output and "3 scenes" in res.output
+    for s in done:  # one point file gone from every folder: said as that, not "the folders are gone" (review)
+        (tmp_path / "r" / scene_dir(s["image_id"]) / "segment.npy").unlink(missing_ok=True)
+    with pytest.raises(ValueError, match="all 5 committed scenes miss their folder or point files"):
+        write_splits(str(tmp_path / "r"))
+    notes = []
+    (tmp_path / "r" / scene_dir("coco/3.jpg")).mkdir(parents=True)
+    for name in ("coord", "color", "normal", "segment", "instance"):
+        (tmp_path / "r" / scene_dir("coco/3.jpg") / f"{name}.npy").write_bytes(b"")
+    assert write_splits(str(tmp_path / "r"), notes=notes) == {"splits/all.json": 1}
+    assert "(instance.npy, segment.npy: deleted or moved?)" in notes[0]  # the files that are missing
     for s in done:
         shutil.rmtree(tmp_path / "r" / scene_dir(s["image_id"]), ignore_errors=True)
-    with pytest.raises(ValueError, match="the folders of all 5 committed scenes are gone"):
+    with pytest.raises(ValueError, match="all 5 committed scenes miss their folder or point files"):
         write_splits(str(tmp_path / "r"))
 
 
