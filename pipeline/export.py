@@ -693,7 +693,8 @@ def export(
 
     ``val``: the share of the scenes listed in scans_val.txt, the others in scans_train.txt, each image on
     the side `lift3d splits` puts it (splits.held_out); None, the share of the root's last split
-    (splits/share.json), else none; 0, no split lists (an earlier export's are removed).
+    (splits/share.json), else the share OUT's last export used (labels.json's `val`), else none; 0, no
+    split lists (an earlier export's are removed, as they are when a side would be empty).
 
     Scenes go in image-id order (``limit`` takes the first ones), ``workers`` at a time (threads:
     the time goes to I/O and numpy). A scene that cannot be read, converted or written is recorded
