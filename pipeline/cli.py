@@ -723,8 +723,9 @@ def export_(
         ...,
         "--out",
         help="Folder/URL for the files (flat, plus scans.txt and labels.json); not ROOT itself nor one of its "
-        "folders, nor another run's root. It holds one root's export: a rerun overwrites with the same bytes, "
-        "another root's export there is refused.",
+        "folders, nor another run's root. It holds one root's export in one format: a rerun overwrites with the "
+        "same bytes; another root's or format's export there, or a scans.txt/labels.json no export wrote, is "
+        "refused.",
     ),
     max_points: int = typer.Option(
         None,
