@@ -1314,6 +1314,7 @@ def init_ray(cfg: RunConfig, address: str | None = None) -> None:
                             include_dashboard=False,
                             log_to_driver=False,
                             configure_logging=False,
+                            object_store_memory=object_store_bytes(),
                         )
                     except Exception as e:
                         _stop_a_failed_start(started)
@@ -1364,6 +1365,35 @@ def _signal_handlers_kept_in_ray_init():
             ray_constants.RAY_DISABLE_FAILURE_SIGNAL_HANDLER = saved_flag
         if saved_setter is not None:
             ray_utils.set_sigterm_handler = saved_setter
+
+
+OBJECT_STORE_SHARE_OF_LIMIT = 4
+"""Under a virtual-memory limit a private Ray's object store is at most this fraction (1/n) of it."""
+
+
+def object_store_bytes() -> int | None:
+    """The object store of a private Ray: None (Ray's own default) unless the process has a virtual-memory
+    limit (`ulimit -v`, RLIMIT_AS), then at most a quarter of that limit. Every Ray process maps the whole
+    store: Ray's default (30 % of the machine's memory, 7.4 GB here) under `ulimit -v 8000000` crashed the
+    workers as they mapped it, and ray.init waited for ever in its core worker's connect, where no signal
+    reaches Python (QA; a 2 GB store starts in 7 s under the same limit)."""
+    try:
+        import resource
+
+        soft, _ = resource.getrlimit(resource.RLIMIT_AS)
+    except (ImportError, OSError, ValueError):
+        return None
+    if soft == resource.RLIM_INFINITY or soft <= 0:
+        return None
+    cap = soft // OBJECT_STORE_SHARE_OF_LIMIT
+    try:  # Ray's default, for a limit high enough not to matter (Ray 2.60's names)
+        import psutil
+        from ray._private.utils import resolve_object_store_memory
+
+        cap = min(cap, resolve_object_store_memory(psutil.virtual_memory().available))
+    except Exception:  # noqa: BLE001, S110 — a quarter of the limit then
+        pass
+    return max(int(cap), 75 * 1024**2)  # Ray's minimum (ray_constants.OBJECT_STORE_MINIMUM_MEMORY_BYTES)
 
 
 def _stop_a_failed_start(started: list[int]) -> None:

@@ -89,3 +89,73 @@ def test_a_failed_ray_start_stops_every_process_it_started(tmp_path):
     finally:
         proc.kill()
         proc.wait(30)
+
+
+UNDER_A_LIMIT = textwrap.dedent(
+    """
+    import ray
+    from pathlib import Path
+    from pipeline import runner
+    from pipeline.demo import demo_config
+
+    raw = demo_config(Path("data"), Path("out"))
+    raw["ray"] = {"num_cpus": 1}
+    runner.init_ray(runner.RunConfig.model_validate(raw))
+
+    @ray.remote
+    def plus_one(x):
+        return x + 1
+
+    print("ran", ray.get(plus_one.remote(1)), ray.cluster_resources()["object_store_memory"], flush=True)
+    ray.shutdown()
+    """
+)
+
+
+def test_a_private_ray_starts_under_a_virtual_memory_limit(tmp_path):
+    """QA: under `ulimit -v 8000000` Ray's default object store (30 % of the machine's memory, mapped whole by
+    every Ray process) crashed its workers, and ray.init waited for ever in C++, where no Ctrl-C reaches
+    Python. Under a limit the store is a quarter of it at most (runner.object_store_bytes): Ray starts and
+    runs a task."""
+    import resource
+
+    limit = 8_192_000_000
+
+    def limited() -> None:
+        resource.setrlimit(resource.RLIMIT_AS, (limit, resource.RLIM_INFINITY))
+
+    res = subprocess.run(
+        [sys.executable, "-c", UNDER_A_LIMIT],
+        cwd=tmp_path,
+        env={
+            **os.environ,
+            "PYTHONPATH": str(REPO),
+            "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0",
+            "RAY_AUTH_MODE": "disabled",
+        },
+        capture_output=True,
+        text=True,
+        timeout=180,
+        preexec_fn=limited,
+    )
+    assert res.returncode == 0, res.stderr[-3000:]
+    ran = [ln.split() for ln in res.stdout.splitlines() if ln.startswith("ran ")]
+    assert ran and ran[0][1] == "2" and float(ran[0][2]) <= limit / 4
+
+
+def test_the_object_store_follows_the_limit_not_past_ray_s_own_default(monkeypatch):
+    import resource
+
+    from pipeline import runner
+
+    monkeypatch.setattr(resource, "getrlimit", lambda _r: (resource.RLIM_INFINITY, resource.RLIM_INFINITY))
+    assert runner.object_store_bytes() is None  # no limit: Ray's own default
+    monkeypatch.setattr(resource, "getrlimit", lambda _r: (8 * 1024**3, resource.RLIM_INFINITY))
+    assert runner.object_store_bytes() == 2 * 1024**3
+    monkeypatch.setattr(resource, "getrlimit", lambda _r: (10**15, resource.RLIM_INFINITY))  # a limit far above
+    import psutil
+    from ray._private.utils import resolve_object_store_memory
+
+    assert runner.object_store_bytes() <= resolve_object_store_memory(psutil.virtual_memory().available)
+    monkeypatch.setattr(resource, "getrlimit", lambda _r: (100 * 1024**2, resource.RLIM_INFINITY))
+    assert runner.object_store_bytes() == 75 * 1024**2  # Ray's minimum
