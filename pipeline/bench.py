@@ -1127,7 +1127,14 @@ def part_e2e_ray(work: Path, q: dict) -> dict:
 
     data = work / "demo"
     t = time.perf_counter()
-    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False)
+    ray.init(
+        address="local",
+        num_cpus=2,
+        include_dashboard=False,
+        log_to_driver=False,
+        configure_logging=False,
+        object_store_memory=runner.object_store_bytes(),  # as a run's private Ray (ulimit -v)
+    )
     init_s = time.perf_counter() - t
     DataContext.get_current().enable_progress_bars = False  # this process is a script, not a library
     time.sleep(1.0)

@@ -693,7 +693,7 @@ def export(
 
     ``val``: the share of the scenes listed in scans_val.txt, the others in scans_train.txt, each image on
     the side `lift3d splits` puts it (splits.held_out); None, the share of the root's last split
-    (splits/share.json), else the share OUT's last export used (labels.json's `val`), else none; 0, no
+    (splits/share.json) when it is > 0, else the share OUT's last export used (labels.json's `val`), else none; 0, no
     split lists (an earlier export's are removed, as they are when a side would be empty).
 
     Scenes go in image-id order (``limit`` takes the first ones), ``workers`` at a time (threads:
@@ -802,8 +802,9 @@ def export(
             summary.pointless_masks += done.n_pointless[1]
             summary.pointless_empty += done.n_pointless[2]
             evidence.update(done.evidence)
-            scans.append(scan)
-            if scan not in scan_ids or image_id < scan_ids[scan]:  # two ids in one old 10-hex folder: as splits
+            if scan not in scan_ids:  # two ids in one old 10-hex folder (writer._OLD_HASH_HEX): one scan, as splits
+                scans.append(scan)
+            if scan not in scan_ids or image_id < scan_ids[scan]:  # its side is the smallest id's, as splits
                 scan_ids[scan] = image_id
             if fmt == "ll3da" and done.n_boxes > LL3DA_MAX_OBJ:
                 crowded[scan] = done.n_boxes
@@ -873,7 +874,13 @@ def export(
         old_sides = [f for side, f in SPLIT_FILES.items() if side not in sides and dst.exists(f)]
         if old_sides:  # an earlier export's split, which would not match this scans.txt
             dst.remove_many(old_sides)
-            why = "--val 0 now" if share <= 0 else "a side would be empty"
+            why = (
+                "a side would be empty"
+                if share > 0
+                else "--val 0 now"
+                if val == 0
+                else f"no --val, and neither {SHARE_FILE} nor this folder's {LABELS_FILE} gives a share"
+            )
             summary.notes.append(f"removed {' and '.join(old_sides)} of an earlier export's split ({why})")
         # labels.json before scans.txt: a scans.txt whose labels.json is missing read as a whole export (QA)
         lists = [

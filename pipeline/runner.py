@@ -1385,15 +1385,21 @@ def object_store_bytes() -> int | None:
         return None
     if soft == resource.RLIM_INFINITY or soft <= 0:
         return None
-    cap = soft // OBJECT_STORE_SHARE_OF_LIMIT
-    try:  # Ray's default, for a limit high enough not to matter (Ray 2.60's names)
-        import psutil
-        from ray._private.utils import resolve_object_store_memory
+    return max(int(min(soft // OBJECT_STORE_SHARE_OF_LIMIT, _ray_default_store())), 75 * 1024**2)  # Ray's minimum
 
-        cap = min(cap, resolve_object_store_memory(psutil.virtual_memory().available))
-    except Exception:  # noqa: BLE001, S110 — a quarter of the limit then
-        pass
-    return max(int(cap), 75 * 1024**2)  # Ray's minimum (ray_constants.OBJECT_STORE_MINIMUM_MEMORY_BYTES)
+
+def _ray_default_store() -> int:
+    """The object store Ray would give a private node here: its own rule on the memory it counts available
+    (a container's cgroup limit included, which psutil does not see: review), by Ray 2.60's names; without
+    them 30 % of psutil's available memory (Ray's proportion, without its /dev/shm cap)."""
+    try:
+        from ray._private.utils import estimate_available_memory, resolve_object_store_memory
+
+        return int(resolve_object_store_memory(estimate_available_memory()))
+    except Exception:  # noqa: BLE001 — another Ray
+        import psutil
+
+        return int(0.3 * psutil.virtual_memory().available)
 
 
 def _stop_a_failed_start(started: list[int]) -> None:

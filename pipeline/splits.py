@@ -141,7 +141,7 @@ def _missing_point_files(folder: str) -> list[str]:
     try:
         with os.scandir(folder) as it:
             have = {e.name for e in it if e.is_file()}
-    except (FileNotFoundError, NotADirectoryError):
+    except OSError:  # gone, or unreadable (permissions, a stale NFS handle): left out with the note, as before
         return want
     return [f for f in want if f not in have]
 

@@ -9,6 +9,7 @@ import time
 from pathlib import Path
 
 import psutil
+import pytest
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -106,7 +107,8 @@ UNDER_A_LIMIT = textwrap.dedent(
     def plus_one(x):
         return x + 1
 
-    print("ran", ray.get(plus_one.remote(1)), ray.cluster_resources()["object_store_memory"], flush=True)
+    asked = runner.object_store_bytes()
+    print("ran", ray.get(plus_one.remote(1)), asked, ray.cluster_resources()["object_store_memory"], flush=True)
     ray.shutdown()
     """
 )
@@ -119,10 +121,11 @@ def test_a_private_ray_starts_under_a_virtual_memory_limit(tmp_path):
     runs a task."""
     import resource
 
-    limit = 8_192_000_000
+    _soft, hard = resource.getrlimit(resource.RLIMIT_AS)
+    limit = 8_192_000_000 if hard == resource.RLIM_INFINITY else min(8_192_000_000, hard)
 
     def limited() -> None:
-        resource.setrlimit(resource.RLIMIT_AS, (limit, resource.RLIM_INFINITY))
+        resource.setrlimit(resource.RLIMIT_AS, (limit, hard))
 
     res = subprocess.run(
         [sys.executable, "-c", UNDER_A_LIMIT],
@@ -140,22 +143,33 @@ def test_a_private_ray_starts_under_a_virtual_memory_limit(tmp_path):
     )
     assert res.returncode == 0, res.stderr[-3000:]
     ran = [ln.split() for ln in res.stdout.splitlines() if ln.startswith("ran ")]
-    assert ran and ran[0][1] == "2" and float(ran[0][2]) <= limit / 4
+    assert ran and ran[0][1] == "2", res.stdout
+    asked, got = int(ran[0][2]), float(ran[0][3])
+    assert asked <= limit / 4 and got == asked  # the store init_ray asked for, whatever this machine's memory
 
 
 def test_the_object_store_follows_the_limit_not_past_ray_s_own_default(monkeypatch):
+    """No limit: Ray's own default (None). A limit: a quarter of it, never above what Ray would give the node
+    (runner._ray_default_store, Ray's rule on the memory it counts available) nor below Ray's 75 MiB minimum."""
     import resource
 
     from pipeline import runner
 
-    monkeypatch.setattr(resource, "getrlimit", lambda _r: (resource.RLIM_INFINITY, resource.RLIM_INFINITY))
-    assert runner.object_store_bytes() is None  # no limit: Ray's own default
-    monkeypatch.setattr(resource, "getrlimit", lambda _r: (8 * 1024**3, resource.RLIM_INFINITY))
-    assert runner.object_store_bytes() == 2 * 1024**3
-    monkeypatch.setattr(resource, "getrlimit", lambda _r: (10**15, resource.RLIM_INFINITY))  # a limit far above
-    import psutil
-    from ray._private.utils import resolve_object_store_memory
+    def limit(soft):
+        monkeypatch.setattr(resource, "getrlimit", lambda _r: (soft, resource.RLIM_INFINITY))
 
-    assert runner.object_store_bytes() <= resolve_object_store_memory(psutil.virtual_memory().available)
-    monkeypatch.setattr(resource, "getrlimit", lambda _r: (100 * 1024**2, resource.RLIM_INFINITY))
+    monkeypatch.setattr(runner, "_ray_default_store", lambda: 5 * 1024**3)
+    limit(resource.RLIM_INFINITY)
+    assert runner.object_store_bytes() is None
+    limit(8 * 1024**3)
+    assert runner.object_store_bytes() == 2 * 1024**3
+    limit(10**15)  # a limit far above the machine: Ray's default
+    assert runner.object_store_bytes() == 5 * 1024**3
+    limit(100 * 1024**2)
     assert runner.object_store_bytes() == 75 * 1024**2  # Ray's minimum
+    monkeypatch.undo()
+    from ray._private.utils import estimate_available_memory, resolve_object_store_memory
+
+    assert runner._ray_default_store() == pytest.approx(
+        resolve_object_store_memory(estimate_available_memory()), rel=0.05
+    )

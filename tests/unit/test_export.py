@@ -263,6 +263,15 @@ def test_split_lists_hold_the_images_splits_puts_on_each_side(tmp_path):
     s = export(str(tmp_path / "run"), str(out), "ll3da")
     assert (out / "scans_val.txt").read_text().split() == val
     assert "(--val 0.4, the share of this folder's last export:" in s.notes[-1]
+    doc = json.loads((out / "labels.json").read_text())
+    del doc["val"]  # a --val export from before labels.json kept its share: a plain re-export cannot know it
+    (out / "labels.json").write_text(json.dumps(doc))
+    s = export(str(tmp_path / "run"), str(out), "ll3da")
+    assert not (out / "scans_train.txt").exists()
+    assert any(
+        "(no --val, and neither splits/share.json nor this folder's labels.json gives a share)" in n for n in s.notes
+    )
+    export(str(tmp_path / "run"), str(out), "ll3da", val=0.4)
     s = export(str(tmp_path / "run"), str(out), "ll3da", val=0.0)
     assert not (out / "scans_train.txt").exists() and not (out / "scans_val.txt").exists()
     assert "removed scans_train.txt and scans_val.txt of an earlier export's split (--val 0 now)" in s.notes
@@ -701,6 +710,9 @@ def test_an_older_root_s_10_hex_folders_export_and_split_where_the_index_says(tm
     assert write_splits(str(tmp_path / "old"), val=0, notes=notes) == {"splits/all.json": 1}
     assert json.loads((tmp_path / "old" / "splits" / "all.json").read_text()) == [rows[0]["scene_dir"]]
     assert "1 committed scene folder(s) are named for more than one image id" in notes[0]
+    s = export(str(tmp_path / "old"), str(tmp_path / "out2"), "ll3da", val=0.5)  # one scan, listed once (review)
+    assert (tmp_path / "out2" / "scans.txt").read_text().split() == [scan_name(rows[0]["scene_dir"])]
+    assert any(n.startswith("no split lists written: scans_") and "of these 1 (--val 0.5)" in n for n in s.notes)
 
 
 def test_a_full_disk_at_the_export_s_lists_is_one_line_naming_the_file(tmp_path, monkeypatch):
