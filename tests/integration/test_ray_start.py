@@ -12,6 +12,7 @@ import psutil
 import pytest
 
 REPO = Path(__file__).resolve().parents[2]
+ENV = {**os.environ, "PYTHONPATH": str(REPO), "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0", "RAY_AUTH_MODE": "disabled"}
 
 # In a process of its own (a test worker may hold a Ray already): ray.init really starts Ray's
 # processes (GCS, raylet, its agents and a worker), then fails as Ray's own start does when the
@@ -65,12 +66,7 @@ def test_a_failed_ray_start_stops_every_process_it_started(tmp_path):
     proc = subprocess.Popen(
         [sys.executable, "-c", SCRIPT],
         cwd=tmp_path,
-        env={
-            **os.environ,
-            "PYTHONPATH": str(REPO),
-            "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0",
-            "RAY_AUTH_MODE": "disabled",
-        },
+        env=ENV,
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
@@ -130,12 +126,7 @@ def test_a_private_ray_starts_under_a_virtual_memory_limit(tmp_path):
     res = subprocess.run(
         [sys.executable, "-c", UNDER_A_LIMIT],
         cwd=tmp_path,
-        env={
-            **os.environ,
-            "PYTHONPATH": str(REPO),
-            "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0",
-            "RAY_AUTH_MODE": "disabled",
-        },
+        env=ENV,
         capture_output=True,
         text=True,
         timeout=180,
