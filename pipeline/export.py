@@ -129,17 +129,17 @@ def _split_lists(scan_ids: Mapping[str, str], share: float, whence: str, notes: 
     for scan in sorted(scan_ids):
         sides["val" if held_out(scan_ids[scan], share) else "train"].append(scan)
     whence = f", the share of {whence}" if whence else ""
-    notes.append(
-        f"{SPLIT_FILES['train']}: {len(sides['train'])} scans, {SPLIT_FILES['val']}: {len(sides['val'])} "
-        f"(--val {share:g}{whence}: the images `lift3d splits` puts on each side)"
-    )
     empty = [side for side, names in sides.items() if not names]
     if empty:  # a loader fails on an empty split, as `lift3d splits` refuses one
-        notes[-1] = (
+        notes.append(
             f"no split lists written: {SPLIT_FILES[empty[0]]} would list no scan of these {len(scan_ids)} "
             f"(--val {share:g}{whence}); choose another --val"
         )
         return {}
+    notes.append(
+        f"{SPLIT_FILES['train']}: {len(sides['train'])} scans, {SPLIT_FILES['val']}: {len(sides['val'])} "
+        f"(--val {share:g}{whence}: the images `lift3d splits` puts on each side)"
+    )
     return sides
 
 
@@ -535,16 +535,20 @@ SCAN_SUFFIXES = {
 """The files a scan gets in OUT, by format (_ll3da_files, _tgnn_files)."""
 
 
+def _listed_scans(dst: Root) -> list[str]:
+    """The scan names an earlier export's scans.txt in dst lists ([] without one)."""
+    try:
+        return dst.read_bytes(SCANS_FILE).decode("utf-8", "replace").split()
+    except FileNotFoundError:
+        return []
+
+
 def _stale_scans(dst: Root, scans: set[str], fmt: str) -> list[str]:
     """Remove the files of the scans an earlier export to dst listed in its scans.txt that are not in
     `scans` (a smaller --limit left the old ones beside the new list, and LL3DA globs the folder);
     returns those scans. Only files named as an export of this format names a listed scan's are removed
     (_check_same_root has made sure the list is an export's of this format)."""
-    try:
-        before = dst.read_bytes(SCANS_FILE).decode("utf-8", "replace").split()
-    except FileNotFoundError:
-        return []
-    stale = sorted(s for s in set(before) - scans if _flat_name(s))
+    stale = sorted(s for s in set(_listed_scans(dst)) - scans if _flat_name(s))
     dst.remove_many(f"{scan}{suffix}" for scan in stale for suffix in SCAN_SUFFIXES[fmt])  # missing ones are fine
     return stale
 
@@ -633,10 +637,7 @@ def _share_of(doc: Mapping[str, Any]) -> float:
 def _format_of_files(dst: Root) -> str | None:
     """The format of an export whose labels.json does not name it, by the files of the first scan in its
     scans.txt; None when that says nothing."""
-    try:
-        first = next(iter(dst.read_bytes(SCANS_FILE).decode("utf-8", "replace").split()), None)
-    except FileNotFoundError:
-        return None
+    first = next(iter(_listed_scans(dst)), None)
     if first is None or not _flat_name(first):
         return None
     for fmt, suffixes in SCAN_SUFFIXES.items():
